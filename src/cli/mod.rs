@@ -1,0 +1,84 @@
+//! The `stylecity` command line.
+
+mod info;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use stylecity::gpu::{Context, ContextOptions};
+
+#[derive(Parser)]
+#[command(
+    name = "stylecity",
+    version,
+    about = "Restyle the textures of large urban meshes and 3D Tiles sets"
+)]
+pub struct Cli {
+    /// Print the final figures as one JSON object instead of key=value.
+    #[arg(long, global = true)]
+    json: bool,
+    /// Time every GPU kernel and print a per-kernel table at exit (also STYLECITY_PROFILE=1).
+    #[arg(long, global = true)]
+    profile: bool,
+    /// Enable the Vulkan validation layers (also STYLECITY_VALIDATION=1).
+    #[arg(long, global = true)]
+    validate: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Device, driver, limits and features.
+    Info,
+}
+
+/// The options every command shares.
+pub struct Global {
+    pub json: bool,
+    options: ContextOptions,
+}
+
+impl Global {
+    pub fn context(&self) -> anyhow::Result<std::sync::Arc<Context>> {
+        Ok(Context::with_options(self.options.clone())?)
+    }
+}
+
+/// Prints the one-line summary every command ends with: `key=value ...`, or JSON with `--json`.
+pub fn summary(global: &Global, figures: &serde_json::Map<String, serde_json::Value>) {
+    if global.json {
+        println!("{}", serde_json::Value::Object(figures.clone()));
+    } else {
+        let line: Vec<String> = figures
+            .iter()
+            .map(|(k, v)| match v {
+                serde_json::Value::String(s) => format!("{k}={}", s.replace(' ', "_")),
+                other => format!("{k}={other}"),
+            })
+            .collect();
+        println!("{}", line.join(" "));
+    }
+}
+
+pub fn main() -> ExitCode {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
+    let cli = Cli::parse();
+    let mut options = ContextOptions::from_env();
+    options.profile |= cli.profile;
+    options.validation |= cli.validate;
+    let global = Global {
+        json: cli.json,
+        options,
+    };
+    let result = match cli.command {
+        Command::Info => info::run(&global),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

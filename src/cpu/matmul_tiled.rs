@@ -1,0 +1,37 @@
+//! Reference of `glsl/linalg/matmul_tiled.comp`.
+
+/// C[m,n] (+)= op(A)[m,k]·op(B)[k,n]. Each output sums over k in ascending order, the order the
+/// shader's tiles visit k, so float results agree to rounding.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_tiled(
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    trans_a: bool,
+    trans_b: bool,
+    accumulate: bool,
+) {
+    for row in 0..m {
+        for col in 0..n {
+            let mut acc = 0.0f32;
+            for kk in 0..k {
+                let av = if trans_a {
+                    a[kk * m + row]
+                } else {
+                    a[row * k + kk]
+                };
+                let bv = if trans_b {
+                    b[col * k + kk]
+                } else {
+                    b[kk * n + col]
+                };
+                acc += av * bv;
+            }
+            let at = row * n + col;
+            c[at] = if accumulate { c[at] + acc } else { acc };
+        }
+    }
+}

@@ -1,0 +1,5 @@
+//! Plain-Rust references of every kernel, with the shaders' loop structure, for the tests.
+
+pub mod copy;
+pub mod matmul_tiled;
+pub mod reduce_moments;

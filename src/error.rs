@@ -1,0 +1,64 @@
+//! The library's one error type.
+
+use std::path::PathBuf;
+
+/// Everything the engine can fail with. Each message says what went wrong and, where there is one,
+/// which option or command would fix it.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("Vulkan call {call} failed: {result}")]
+    Vulkan {
+        call: &'static str,
+        result: ash::vk::Result,
+    },
+    #[error("could not load the Vulkan loader (install libvulkan1 and a driver such as mesa-vulkan-drivers): {0}")]
+    Loader(String),
+    #[error("no usable Vulkan device: {0}")]
+    NoDevice(String),
+    #[error("the device cannot do this: {0}")]
+    Unsupported(String),
+    #[error("GPU memory allocation failed: {0}")]
+    Alloc(#[from] gpu_allocator::AllocationError),
+    #[error("kernel {kernel}: {msg}")]
+    Kernel { kernel: &'static str, msg: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {msg}")]
+    Format { path: PathBuf, msg: String },
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// Wraps an I/O error with the path it concerns, so the message names the file.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    /// A malformed or unsupported file.
+    pub fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::Format {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+}
+
+/// Turns an `ash` result into ours, naming the Vulkan call that failed.
+pub(crate) trait VkResultExt<T> {
+    fn vk(self, call: &'static str) -> Result<T>;
+}
+
+impl<T> VkResultExt<T> for std::result::Result<T, ash::vk::Result> {
+    fn vk(self, call: &'static str) -> Result<T> {
+        self.map_err(|result| Error::Vulkan { call, result })
+    }
+}

@@ -1,0 +1,672 @@
+//! Recording and submitting work: `ctx.submit(|rec| { rec.dispatch(...) })`.
+//!
+//! The recorder inserts the barriers itself. Every dispatch declares, through the reflected
+//! `readonly`/`writeonly` qualifiers of its bindings, which buffers it reads and writes; a command
+//! that touches a buffer written since the last barrier (or writes one read since then) gets a
+//! memory barrier first. Synchronization validation checks this in every GPU test.
+
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use ash::vk;
+
+use crate::error::{Error, Result, VkResultExt};
+use crate::gpu::image::Image;
+use crate::gpu::kernel::BindingKind;
+use crate::gpu::{Buffer, Context, Pipeline};
+
+/// A buffer range bound to one kernel binding.
+#[derive(Clone, Copy)]
+pub struct Binding<'a> {
+    buffer: &'a Buffer,
+    offset: u64,
+    range: u64,
+}
+
+impl Buffer {
+    /// The whole buffer. Buffers larger than the device's `maxStorageBufferRange` must be bound in
+    /// windows with [`Buffer::bind_range`].
+    pub fn bind(&self) -> Binding<'_> {
+        Binding {
+            buffer: self,
+            offset: 0,
+            range: self.size(),
+        }
+    }
+
+    /// `range` bytes from byte `offset`, which must be aligned to the device's
+    /// `minStorageBufferOffsetAlignment`.
+    pub fn bind_range(&self, offset: u64, range: u64) -> Binding<'_> {
+        Binding {
+            buffer: self,
+            offset,
+            range,
+        }
+    }
+}
+
+const QUERIES_PER_POOL: u32 = 256;
+const SETS_PER_POOL: u32 = 256;
+
+/// What one submission needs, kept for reuse: recording from one command pool on several threads
+/// at once is not allowed, so each submission takes a frame of its own.
+pub(crate) struct Frame {
+    cmd_pool: vk::CommandPool,
+    cmd: vk::CommandBuffer,
+    fence: vk::Fence,
+    desc_pools: Vec<vk::DescriptorPool>,
+    query_pools: Vec<vk::QueryPool>,
+}
+
+#[derive(Default)]
+pub(crate) struct FramePool {
+    free: Mutex<Vec<Frame>>,
+}
+
+impl FramePool {
+    fn take(&self, ctx: &Context) -> Result<Frame> {
+        if let Some(f) = self.free.lock().unwrap_or_else(|p| p.into_inner()).pop() {
+            return Ok(f);
+        }
+        let d = ctx.device();
+        let pool_info = vk::CommandPoolCreateInfo::default()
+            .queue_family_index(ctx.queue_family())
+            .flags(vk::CommandPoolCreateFlags::TRANSIENT);
+        // SAFETY: valid create infos; the objects are destroyed in `destroy`.
+        unsafe {
+            let cmd_pool = d
+                .create_command_pool(&pool_info, None)
+                .vk("vkCreateCommandPool")?;
+            let alloc = vk::CommandBufferAllocateInfo::default()
+                .command_pool(cmd_pool)
+                .level(vk::CommandBufferLevel::PRIMARY)
+                .command_buffer_count(1);
+            let cmd = match d.allocate_command_buffers(&alloc) {
+                Ok(c) => c[0],
+                Err(e) => {
+                    d.destroy_command_pool(cmd_pool, None);
+                    return Err(Error::Vulkan {
+                        call: "vkAllocateCommandBuffers",
+                        result: e,
+                    });
+                }
+            };
+            let fence = match d.create_fence(&vk::FenceCreateInfo::default(), None) {
+                Ok(f) => f,
+                Err(e) => {
+                    d.destroy_command_pool(cmd_pool, None);
+                    return Err(Error::Vulkan {
+                        call: "vkCreateFence",
+                        result: e,
+                    });
+                }
+            };
+            Ok(Frame {
+                cmd_pool,
+                cmd,
+                fence,
+                desc_pools: Vec::new(),
+                query_pools: Vec::new(),
+            })
+        }
+    }
+
+    fn give_back(&self, frame: Frame) {
+        self.free
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(frame);
+    }
+
+    /// # Safety
+    /// The device must be idle.
+    pub(crate) unsafe fn destroy(&self, d: &ash::Device) {
+        for f in self
+            .free
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .drain(..)
+        {
+            unsafe {
+                for p in f.desc_pools {
+                    d.destroy_descriptor_pool(p, None);
+                }
+                for q in f.query_pools {
+                    d.destroy_query_pool(q, None);
+                }
+                d.destroy_fence(f.fence, None);
+                d.destroy_command_pool(f.cmd_pool, None);
+            }
+        }
+    }
+}
+
+/// Records commands into one command buffer; created by [`Context::submit`].
+pub struct Recorder<'a> {
+    ctx: &'a Arc<Context>,
+    frame: &'a mut Frame,
+    desc_pool_in_use: usize,
+    written: HashSet<u64>,
+    read: HashSet<u64>,
+    timed: Vec<&'static str>,
+    retained: Vec<Buffer>,
+}
+
+impl Context {
+    /// Records work with `f`, submits it, and waits for it to finish. Resources used inside stay
+    /// valid because the call returns only after the fence.
+    pub fn submit<T>(
+        self: &Arc<Self>,
+        f: impl FnOnce(&mut Recorder<'_>) -> Result<T>,
+    ) -> Result<T> {
+        let started = Instant::now();
+        let mut frame = self.frames.take(self)?;
+        let result = self.record_and_run(&mut frame, f);
+        let d = self.device();
+        // SAFETY: the frame's work is complete (or was never submitted), so its pools can be
+        // reset for the next submission.
+        let reset = unsafe {
+            let mut r = d
+                .reset_command_pool(frame.cmd_pool, vk::CommandPoolResetFlags::empty())
+                .vk("vkResetCommandPool");
+            for p in &frame.desc_pools {
+                if r.is_ok() {
+                    r = d
+                        .reset_descriptor_pool(*p, vk::DescriptorPoolResetFlags::empty())
+                        .vk("vkResetDescriptorPool");
+                }
+            }
+            r
+        };
+        self.frames.give_back(frame);
+        if self.profiler.enabled() {
+            self.profiler.record_submit(started.elapsed());
+        }
+        reset?;
+        result
+    }
+
+    fn record_and_run<T>(
+        self: &Arc<Self>,
+        frame: &mut Frame,
+        f: impl FnOnce(&mut Recorder<'_>) -> Result<T>,
+    ) -> Result<T> {
+        let d = self.device();
+        let cmd = frame.cmd;
+        let begin = vk::CommandBufferBeginInfo::default()
+            .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
+        // SAFETY: the command buffer was reset with its pool and is not in use.
+        unsafe { d.begin_command_buffer(cmd, &begin) }.vk("vkBeginCommandBuffer")?;
+        let mut rec = Recorder {
+            ctx: self,
+            frame,
+            desc_pool_in_use: 0,
+            written: HashSet::new(),
+            read: HashSet::new(),
+            timed: Vec::new(),
+            retained: Vec::new(),
+        };
+        let value = f(&mut rec);
+        // Make device writes visible to host reads of mapped memory after the fence.
+        let host = [vk::MemoryBarrier2::default()
+            .src_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+            .src_access_mask(vk::AccessFlags2::MEMORY_WRITE)
+            .dst_stage_mask(vk::PipelineStageFlags2::HOST)
+            .dst_access_mask(vk::AccessFlags2::HOST_READ)];
+        self.pipeline_barrier2(cmd, &vk::DependencyInfo::default().memory_barriers(&host));
+        let Recorder {
+            timed, retained, ..
+        } = rec;
+        // SAFETY: recording started above.
+        unsafe { d.end_command_buffer(cmd) }.vk("vkEndCommandBuffer")?;
+        let value = value?;
+
+        let cmds = [cmd];
+        let submit = [vk::SubmitInfo::default().command_buffers(&cmds)];
+        {
+            let queue = self.queue();
+            // SAFETY: the queue is locked; the command buffer is fully recorded.
+            unsafe { d.queue_submit(*queue, &submit, frame.fence) }.vk("vkQueueSubmit")?;
+        }
+        // SAFETY: the fence belongs to this device and was just submitted.
+        unsafe {
+            d.wait_for_fences(&[frame.fence], true, u64::MAX)
+                .vk("vkWaitForFences")?;
+            d.reset_fences(&[frame.fence]).vk("vkResetFences")?;
+        }
+        drop(retained);
+
+        for (pool_index, chunk) in timed.chunks(QUERIES_PER_POOL as usize / 2).enumerate() {
+            let mut ticks = vec![0u64; chunk.len() * 2];
+            // SAFETY: these queries were written by the completed submission.
+            unsafe {
+                d.get_query_pool_results(
+                    frame.query_pools[pool_index],
+                    0,
+                    &mut ticks,
+                    vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+                )
+            }
+            .vk("vkGetQueryPoolResults")?;
+            for (label, pair) in chunk.iter().zip(ticks.chunks(2)) {
+                self.profiler.record_ticks(label, pair[0], pair[1]);
+            }
+        }
+        Ok(value)
+    }
+}
+
+impl Recorder<'_> {
+    pub fn context(&self) -> &Arc<Context> {
+        self.ctx
+    }
+
+    /// The raw command buffer, for embedders that record their own commands; they must add
+    /// their own barriers around them (see [`Recorder::barrier`]).
+    pub fn raw(&self) -> vk::CommandBuffer {
+        self.frame.cmd
+    }
+
+    /// Keeps a buffer alive until the submission completes (scratch space made while recording).
+    pub fn retain(&mut self, buffer: Buffer) {
+        self.retained.push(buffer);
+    }
+
+    /// A full memory barrier between everything before and everything after.
+    pub fn barrier(&mut self) {
+        let b = [vk::MemoryBarrier2::default()
+            .src_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+            .src_access_mask(vk::AccessFlags2::MEMORY_WRITE)
+            .dst_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+            .dst_access_mask(vk::AccessFlags2::MEMORY_READ | vk::AccessFlags2::MEMORY_WRITE)];
+        self.ctx.pipeline_barrier2(
+            self.frame.cmd,
+            &vk::DependencyInfo::default().memory_barriers(&b),
+        );
+        self.written.clear();
+        self.read.clear();
+    }
+
+    /// Declares the accesses of the next command and inserts a barrier if it depends on an
+    /// earlier one.
+    fn access(&mut self, reads: &[u64], writes: &[u64]) {
+        let hazard = reads.iter().any(|r| self.written.contains(r))
+            || writes
+                .iter()
+                .any(|w| self.written.contains(w) || self.read.contains(w));
+        if hazard {
+            self.barrier();
+        }
+        self.read.extend(reads);
+        self.written.extend(writes);
+    }
+
+    fn begin_timing(&mut self, label: &'static str) -> Result<Option<(vk::QueryPool, u32)>> {
+        if !self.ctx.profiler.enabled() {
+            return Ok(None);
+        }
+        let slot = self.timed.len() as u32;
+        let pool_index = (slot / (QUERIES_PER_POOL / 2)) as usize;
+        let query = (slot % (QUERIES_PER_POOL / 2)) * 2;
+        if pool_index == self.frame.query_pools.len() {
+            let info = vk::QueryPoolCreateInfo::default()
+                .query_type(vk::QueryType::TIMESTAMP)
+                .query_count(QUERIES_PER_POOL);
+            // SAFETY: valid create info; destroyed with the frame.
+            let pool = unsafe { self.ctx.device().create_query_pool(&info, None) }
+                .vk("vkCreateQueryPool")?;
+            self.frame.query_pools.push(pool);
+        }
+        let pool = self.frame.query_pools[pool_index];
+        if query == 0 {
+            // SAFETY: outside any render pass; resets the whole pool before its first use here.
+            unsafe {
+                self.ctx
+                    .device()
+                    .cmd_reset_query_pool(self.frame.cmd, pool, 0, QUERIES_PER_POOL)
+            };
+        }
+        self.timed.push(label);
+        self.ctx.write_timestamp2(self.frame.cmd, pool, query);
+        Ok(Some((pool, query + 1)))
+    }
+
+    fn end_timing(&mut self, t: Option<(vk::QueryPool, u32)>) {
+        if let Some((pool, query)) = t {
+            self.ctx.write_timestamp2(self.frame.cmd, pool, query);
+        }
+    }
+
+    fn allocate_set(&mut self, layout: vk::DescriptorSetLayout) -> Result<vk::DescriptorSet> {
+        let d = self.ctx.device();
+        loop {
+            if self.desc_pool_in_use == self.frame.desc_pools.len() {
+                let sizes = [
+                    vk::DescriptorPoolSize::default()
+                        .ty(vk::DescriptorType::STORAGE_BUFFER)
+                        .descriptor_count(SETS_PER_POOL * 8),
+                    vk::DescriptorPoolSize::default()
+                        .ty(vk::DescriptorType::UNIFORM_BUFFER)
+                        .descriptor_count(SETS_PER_POOL * 2),
+                ];
+                let info = vk::DescriptorPoolCreateInfo::default()
+                    .max_sets(SETS_PER_POOL)
+                    .pool_sizes(&sizes);
+                // SAFETY: valid create info; destroyed with the frame.
+                let pool = unsafe { d.create_descriptor_pool(&info, None) }
+                    .vk("vkCreateDescriptorPool")?;
+                self.frame.desc_pools.push(pool);
+            }
+            let layouts = [layout];
+            let info = vk::DescriptorSetAllocateInfo::default()
+                .descriptor_pool(self.frame.desc_pools[self.desc_pool_in_use])
+                .set_layouts(&layouts);
+            // SAFETY: the pool is owned by this frame and only used by this recorder.
+            match unsafe { d.allocate_descriptor_sets(&info) } {
+                Ok(sets) => return Ok(sets[0]),
+                Err(vk::Result::ERROR_OUT_OF_POOL_MEMORY | vk::Result::ERROR_FRAGMENTED_POOL) => {
+                    self.desc_pool_in_use += 1;
+                }
+                Err(e) => {
+                    return Err(Error::Vulkan {
+                        call: "vkAllocateDescriptorSets",
+                        result: e,
+                    })
+                }
+            }
+        }
+    }
+
+    /// Runs `pipeline` over `groups` workgroups. `bindings` are given in binding order and are
+    /// checked against the kernel's reflected layout, the device's range limits and alignment;
+    /// `push` must have exactly the size of the kernel's push-constant block.
+    pub fn dispatch<P: bytemuck::NoUninit>(
+        &mut self,
+        pipeline: &Pipeline,
+        bindings: &[Binding<'_>],
+        push: &P,
+        groups: [u32; 3],
+    ) -> Result<()> {
+        let info = pipeline.info();
+        let err = |msg: String| Error::Kernel {
+            kernel: info.name,
+            msg,
+        };
+        if bindings.len() != info.bindings.len() {
+            return Err(err(format!(
+                "{} bindings given, the kernel declares {}",
+                bindings.len(),
+                info.bindings.len()
+            )));
+        }
+        let push_bytes = bytemuck::bytes_of(push);
+        if push_bytes.len() != info.push_constant_size {
+            return Err(err(format!(
+                "push constants are {} bytes, the kernel's block is {}",
+                push_bytes.len(),
+                info.push_constant_size
+            )));
+        }
+        let limits = self.ctx.info();
+        if groups
+            .iter()
+            .zip(limits.max_workgroup_count)
+            .any(|(&g, max)| g > max)
+        {
+            return Err(err(format!(
+                "{groups:?} workgroups exceed the device's {:?}",
+                limits.max_workgroup_count
+            )));
+        }
+        if groups.contains(&0) {
+            return Ok(());
+        }
+
+        let mut reads = Vec::new();
+        let mut writes = Vec::new();
+        let mut infos = Vec::with_capacity(bindings.len());
+        for (b, decl) in bindings.iter().zip(info.bindings) {
+            let (usage, max, align) = match decl.kind {
+                BindingKind::StorageBuffer => (
+                    vk::BufferUsageFlags::STORAGE_BUFFER,
+                    limits.max_storage_buffer_range,
+                    limits.min_storage_buffer_offset_alignment,
+                ),
+                BindingKind::UniformBuffer => (
+                    vk::BufferUsageFlags::UNIFORM_BUFFER,
+                    limits.max_uniform_buffer_range,
+                    256,
+                ),
+                other => {
+                    return Err(err(format!(
+                        "binding {} ({}) is a {other:?}; only buffer bindings can be dispatched",
+                        decl.binding, decl.name
+                    )))
+                }
+            };
+            let what = format!(
+                "binding {} ({}) <- buffer {}",
+                decl.binding,
+                decl.name,
+                b.buffer.name()
+            );
+            if !b.buffer.desc().usage.contains(usage) {
+                return Err(err(format!("{what}: the buffer lacks usage {usage:?}")));
+            }
+            if b.range == 0 || b.range > max {
+                return Err(err(format!(
+                    "{what}: {} bytes bound, the device binds 1..={max} bytes per buffer; \
+                     bind it in windows with Buffer::bind_range",
+                    b.range
+                )));
+            }
+            if b.offset % align != 0 {
+                return Err(err(format!(
+                    "{what}: offset {} is not a multiple of {align}",
+                    b.offset
+                )));
+            }
+            b.buffer.check_range(b.offset, b.range)?;
+            let handle = vk::Handle::as_raw(b.buffer.raw());
+            if decl.access.reads() {
+                reads.push(handle);
+            }
+            if decl.access.writes() {
+                writes.push(handle);
+            }
+            infos.push(
+                vk::DescriptorBufferInfo::default()
+                    .buffer(b.buffer.raw())
+                    .offset(b.offset)
+                    .range(b.range),
+            );
+        }
+
+        let set = self.allocate_set(pipeline.set_layout())?;
+        let writes_info: Vec<_> = info
+            .bindings
+            .iter()
+            .zip(&infos)
+            .map(|(decl, bi)| {
+                let ty = if decl.kind == BindingKind::UniformBuffer {
+                    vk::DescriptorType::UNIFORM_BUFFER
+                } else {
+                    vk::DescriptorType::STORAGE_BUFFER
+                };
+                vk::WriteDescriptorSet::default()
+                    .dst_set(set)
+                    .dst_binding(decl.binding)
+                    .descriptor_type(ty)
+                    .buffer_info(std::slice::from_ref(bi))
+            })
+            .collect();
+        self.access(&reads, &writes);
+        let d = self.ctx.device();
+        let cmd = self.frame.cmd;
+        // SAFETY: the set is fresh and matches the pipeline's layout; every binding was checked.
+        unsafe {
+            d.update_descriptor_sets(&writes_info, &[]);
+            d.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, pipeline.raw());
+            d.cmd_bind_descriptor_sets(
+                cmd,
+                vk::PipelineBindPoint::COMPUTE,
+                pipeline.layout(),
+                0,
+                &[set],
+                &[],
+            );
+            if !push_bytes.is_empty() {
+                d.cmd_push_constants(
+                    cmd,
+                    pipeline.layout(),
+                    vk::ShaderStageFlags::COMPUTE,
+                    0,
+                    push_bytes,
+                );
+            }
+        }
+        let t = self.begin_timing(info.short_name())?;
+        // SAFETY: pipeline and descriptors are bound above.
+        unsafe { d.cmd_dispatch(cmd, groups[0], groups[1], groups[2]) };
+        self.end_timing(t);
+        Ok(())
+    }
+
+    /// Like [`Recorder::dispatch`], sized in invocations: each axis is rounded up to whole
+    /// workgroups of the pipeline's (specialised) size.
+    pub fn dispatch_threads<P: bytemuck::NoUninit>(
+        &mut self,
+        pipeline: &Pipeline,
+        bindings: &[Binding<'_>],
+        push: &P,
+        threads: [u32; 3],
+    ) -> Result<()> {
+        let wg = pipeline.workgroup_size();
+        let groups = [0, 1, 2].map(|i| threads[i].div_ceil(wg[i]));
+        self.dispatch(pipeline, bindings, push, groups)
+    }
+
+    pub fn copy_buffer(
+        &mut self,
+        src: &Buffer,
+        src_offset: u64,
+        dst: &Buffer,
+        dst_offset: u64,
+        size: u64,
+    ) -> Result<()> {
+        src.check_range(src_offset, size)?;
+        dst.check_range(dst_offset, size)?;
+        if size == 0 {
+            return Ok(());
+        }
+        self.access(
+            &[vk::Handle::as_raw(src.raw())],
+            &[vk::Handle::as_raw(dst.raw())],
+        );
+        let region = [vk::BufferCopy::default()
+            .src_offset(src_offset)
+            .dst_offset(dst_offset)
+            .size(size)];
+        let t = self.begin_timing("copy_buffer")?;
+        // SAFETY: both ranges were checked against their buffers.
+        unsafe {
+            self.ctx
+                .device()
+                .cmd_copy_buffer(self.frame.cmd, src.raw(), dst.raw(), &region)
+        };
+        self.end_timing(t);
+        Ok(())
+    }
+
+    /// Fills `size` bytes from `offset` with the 32-bit pattern `value` (zeroing gradients).
+    pub fn fill_buffer(
+        &mut self,
+        buffer: &Buffer,
+        offset: u64,
+        size: u64,
+        value: u32,
+    ) -> Result<()> {
+        buffer.check_range(offset, size)?;
+        if offset % 4 != 0 || size % 4 != 0 {
+            return Err(Error::InvalidInput(format!(
+                "fill of buffer {}: offset and size must be multiples of 4",
+                buffer.name()
+            )));
+        }
+        if size == 0 {
+            return Ok(());
+        }
+        self.access(&[], &[vk::Handle::as_raw(buffer.raw())]);
+        let t = self.begin_timing("fill_buffer")?;
+        // SAFETY: the range was checked.
+        unsafe {
+            self.ctx
+                .device()
+                .cmd_fill_buffer(self.frame.cmd, buffer.raw(), offset, size, value)
+        };
+        self.end_timing(t);
+        Ok(())
+    }
+
+    /// Moves `image` from `from` to `to` layout, ordering it after all earlier work.
+    pub fn transition(&mut self, image: &Image, from: vk::ImageLayout, to: vk::ImageLayout) {
+        let b = [vk::ImageMemoryBarrier2::default()
+            .src_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+            .src_access_mask(vk::AccessFlags2::MEMORY_WRITE)
+            .dst_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+            .dst_access_mask(vk::AccessFlags2::MEMORY_READ | vk::AccessFlags2::MEMORY_WRITE)
+            .old_layout(from)
+            .new_layout(to)
+            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .image(image.raw())
+            .subresource_range(image.full_range())];
+        self.ctx.pipeline_barrier2(
+            self.frame.cmd,
+            &vk::DependencyInfo::default().image_memory_barriers(&b),
+        );
+    }
+
+    /// Copies tightly packed texels from `buffer` into mip 0 of `image`, which must be in
+    /// `TRANSFER_DST_OPTIMAL`.
+    pub fn copy_buffer_to_image(&mut self, buffer: &Buffer, image: &Image) -> Result<()> {
+        buffer.check_range(0, image.byte_size())?;
+        self.access(&[vk::Handle::as_raw(buffer.raw())], &[]);
+        let region = [image.copy_region()];
+        let t = self.begin_timing("copy_buffer_to_image")?;
+        // SAFETY: the buffer holds the whole mip level; the layout is the caller's contract,
+        // checked by the validation layer in tests.
+        unsafe {
+            self.ctx.device().cmd_copy_buffer_to_image(
+                self.frame.cmd,
+                buffer.raw(),
+                image.raw(),
+                vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                &region,
+            )
+        };
+        self.end_timing(t);
+        Ok(())
+    }
+
+    /// Copies mip 0 of `image` (in `TRANSFER_SRC_OPTIMAL`) into `buffer`, tightly packed.
+    pub fn copy_image_to_buffer(&mut self, image: &Image, buffer: &Buffer) -> Result<()> {
+        buffer.check_range(0, image.byte_size())?;
+        self.access(&[], &[vk::Handle::as_raw(buffer.raw())]);
+        let region = [image.copy_region()];
+        let t = self.begin_timing("copy_image_to_buffer")?;
+        // SAFETY: as for copy_buffer_to_image.
+        unsafe {
+            self.ctx.device().cmd_copy_image_to_buffer(
+                self.frame.cmd,
+                image.raw(),
+                vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
+                buffer.raw(),
+                &region,
+            )
+        };
+        self.end_timing(t);
+        Ok(())
+    }
+}

@@ -1,0 +1,8 @@
+//! GPU tests: every kernel against its `src/cpu/` reference, with validation on.
+
+mod common;
+mod copy;
+mod matmul_tiled;
+mod recorder;
+mod reduce_moments;
+mod validation;

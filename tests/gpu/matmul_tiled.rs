@@ -1,0 +1,115 @@
+use stylecity::cpu::matmul_tiled::matmul_tiled;
+use stylecity::gpu::ops::MatmulTiled;
+use stylecity::gpu::{Buffer, BufferDesc};
+
+use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
+
+fn run(
+    ctx: &crate::common::Gpu,
+    kernel: &MatmulTiled,
+    a: &[f32],
+    b: &[f32],
+    c0: &[f32],
+    (m, n, k): (usize, usize, usize),
+    accumulate: bool,
+) -> Vec<f32> {
+    let ab = ctx.buffer_from("a", a).unwrap();
+    let bb = ctx.buffer_from("b", b).unwrap();
+    let cb = ctx.buffer_from("c", c0).unwrap();
+    ctx.submit(|rec| kernel.record(rec, &ab, &bb, &cb, m as u32, n as u32, k as u32, accumulate))
+        .unwrap();
+    ctx.readback(&cb, 0, m * n).unwrap()
+}
+
+#[test]
+fn matmul_tiled_matches_cpu() {
+    let ctx = gpu();
+    let plain = MatmulTiled::new(&ctx, false, false).unwrap();
+    // Every awkward size on each axis, the others kept small so the CPU reference stays quick.
+    let mut shapes = Vec::new();
+    for &s in AWKWARD {
+        shapes.push((s, 9, 13));
+        shapes.push((5, s, 17));
+        shapes.push((7, 3, s));
+    }
+    shapes.push((257, 255, 65));
+    for (i, &(m, n, k)) in shapes.iter().enumerate() {
+        let a = random_f32(i as u64 * 3, m * k, -1.0, 1.0);
+        let b = random_f32(i as u64 * 3 + 1, k * n, -1.0, 1.0);
+        let c0 = vec![0.0; m * n];
+        let got = run(&ctx, &plain, &a, &b, &c0, (m, n, k), false);
+        let mut want = vec![0.0; m * n];
+        matmul_tiled(&a, &b, &mut want, m, n, k, false, false, false);
+        assert_close(
+            &format!("matmul {m}x{n}x{k}"),
+            &got,
+            &want,
+            Tol::F32.summing(k),
+        );
+    }
+}
+
+#[test]
+fn matmul_tiled_transposed_and_accumulating_match_cpu() {
+    let ctx = gpu();
+    let (m, n, k) = (67, 130, 257);
+    for (ta, tb) in [(true, false), (false, true), (true, true)] {
+        let kernel = MatmulTiled::new(&ctx, ta, tb).unwrap();
+        let a = random_f32(11, m * k, -1.0, 1.0);
+        let b = random_f32(12, k * n, -1.0, 1.0);
+        let c0 = random_f32(13, m * n, -1.0, 1.0);
+        let got = run(&ctx, &kernel, &a, &b, &c0, (m, n, k), true);
+        let mut want = c0.clone();
+        matmul_tiled(&a, &b, &mut want, m, n, k, ta, tb, true);
+        assert_close(
+            &format!("matmul ta={ta} tb={tb}"),
+            &got,
+            &want,
+            Tol::F32.summing(k),
+        );
+    }
+}
+
+/// The gradients of L = Σ G⊙(A·B) are dA = G·Bᵀ and dB = Aᵀ·G: the transposed kernels are the
+/// backward pass of the plain one, checked here against finite differences of the CPU forward.
+#[test]
+fn matmul_tiled_backward_matches_finite_differences() {
+    let ctx = gpu();
+    let (m, n, k) = (7, 5, 9);
+    let a = random_f32(21, m * k, -1.0, 1.0);
+    let b = random_f32(22, k * n, -1.0, 1.0);
+    let g = random_f32(23, m * n, -1.0, 1.0);
+    let loss = |a: &[f32], b: &[f32]| {
+        let mut c = vec![0.0; m * n];
+        matmul_tiled(a, b, &mut c, m, n, k, false, false, false);
+        c.iter()
+            .zip(&g)
+            .map(|(&c, &g)| c as f64 * g as f64)
+            .sum::<f64>()
+    };
+    let grad_a = {
+        let kernel = MatmulTiled::new(&ctx, false, true).unwrap();
+        run(&ctx, &kernel, &g, &b, &vec![0.0; m * k], (m, k, n), false)
+    };
+    let grad_b = {
+        let kernel = MatmulTiled::new(&ctx, true, false).unwrap();
+        run(&ctx, &kernel, &a, &g, &vec![0.0; k * n], (k, n, m), false)
+    };
+    let tol = Tol {
+        abs: 1e-3,
+        rel: 1e-3,
+    };
+    check_gradient("dL/dA", |x| loss(x, &b), &a, &grad_a, tol);
+    check_gradient("dL/dB", |x| loss(&a, x), &b, &grad_b, tol);
+}
+
+#[test]
+fn matmul_tiled_refuses_short_buffers() {
+    let ctx = gpu();
+    let kernel = MatmulTiled::new(&ctx, false, false).unwrap();
+    let small = Buffer::new(&ctx, "small", BufferDesc::storage(16)).unwrap();
+    let err = ctx
+        .submit(|rec| kernel.record(rec, &small, &small, &small, 8, 8, 8, false))
+        .unwrap_err();
+    assert!(err.to_string().contains("outside its 16 bytes"), "{err}");
+}

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Installs what a fresh Debian/Ubuntu machine lacks to build and test stylecity: the Vulkan loader,
+# Mesa's lavapipe driver (a CPU Vulkan device, so no GPU is needed) and the validation layers.
+set -euo pipefail
+packages=(mesa-vulkan-drivers libvulkan1 vulkan-validationlayers)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}"
+fi
+if ! command -v cargo >/dev/null; then
+  echo "setup: cargo not found; install Rust stable (https://rustup.rs) first" >&2
+  exit 1
+fi
