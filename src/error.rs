@@ -30,6 +30,10 @@ pub enum Error {
     Format { path: PathBuf, msg: String },
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    #[error("no VGG-19 weights at {path}: run `stylecity weights fetch` (or pass your own with --weights FILE)")]
+    WeightsMissing { path: PathBuf },
+    #[error("could not fetch the VGG-19 weights: {0}")]
+    Fetch(String),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -4,5 +4,6 @@
 pub mod cpu;
 pub mod error;
 pub mod gpu;
+pub mod vgg;
 
 pub use error::{Error, Result};

@@ -1,6 +1,7 @@
 //! The `stylecity` command line.
 
 mod info;
+mod weights;
 
 use std::process::ExitCode;
 
@@ -31,6 +32,11 @@ pub struct Cli {
 enum Command {
     /// Device, driver, limits and features.
     Info,
+    /// The VGG-19 weights the losses use.
+    Weights {
+        #[command(subcommand)]
+        command: weights::WeightsCommand,
+    },
 }
 
 /// The options every command shares.
@@ -73,6 +79,7 @@ pub fn main() -> ExitCode {
     };
     let result = match cli.command {
         Command::Info => info::run(&global),
+        Command::Weights { command } => weights::run(&global, &command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
