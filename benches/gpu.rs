@@ -50,11 +50,11 @@ fn main() -> anyhow::Result<()> {
     let a = ctx.buffer_from("mm a", &vec![0.25f32; elems])?;
     let b = ctx.buffer_from("mm b", &vec![0.5f32; elems])?;
     let c = Buffer::new(&ctx, "mm c", BufferDesc::storage(elems as u64 * 4))?;
-    ctx.submit(|rec| mm.record(rec, &a, &b, &c, n, n, n, false))?;
+    ctx.submit(|rec| mm.record(rec, a.bind(), b.bind(), c.bind(), n, n, n, false))?;
     let reps = 3;
     let t = Instant::now();
     for _ in 0..reps {
-        ctx.submit(|rec| mm.record(rec, &a, &b, &c, n, n, n, false))?;
+        ctx.submit(|rec| mm.record(rec, a.bind(), b.bind(), c.bind(), n, n, n, false))?;
     }
     let secs = t.elapsed().as_secs_f64() / reps as f64;
     let matmul_gflops = 2.0 * (n as f64).powi(3) / secs / 1e9;

@@ -3,7 +3,9 @@
 
 pub mod cpu;
 pub mod error;
+pub mod field;
 pub mod gpu;
+pub mod io;
 pub mod vgg;
 
 pub use error::{Error, Result};

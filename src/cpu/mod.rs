@@ -1,5 +1,8 @@
 //! Plain-Rust references of every kernel, with the shaders' loop structure, for the tests.
 
+pub mod adam;
 pub mod copy;
+pub mod field_fwd;
+pub mod field_train;
 pub mod matmul_tiled;
 pub mod reduce_moments;

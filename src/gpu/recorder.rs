@@ -46,6 +46,16 @@ impl Buffer {
     }
 }
 
+impl Binding<'_> {
+    pub fn offset(&self) -> u64 {
+        self.offset
+    }
+
+    pub fn range(&self) -> u64 {
+        self.range
+    }
+}
+
 const QUERIES_PER_POOL: u32 = 256;
 const SETS_PER_POOL: u32 = 256;
 

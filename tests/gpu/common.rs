@@ -116,13 +116,22 @@ pub fn assert_close(what: &str, actual: &[f32], expected: &[f32], tol: Tol) {
     }
 }
 
-/// Checks an analytic gradient against central differences of `f` (evaluated in f64) at `x`.
-pub fn check_gradient(what: &str, f: impl Fn(&[f32]) -> f64, x: &[f32], grad: &[f32], tol: Tol) {
+/// Checks an analytic gradient against central differences of `f` (evaluated in f64) at `x`,
+/// with steps of `step` (relative to |x| where that is larger). Small steps keep ReLU kinks out
+/// of the difference; large ones keep float rounding out of it.
+pub fn check_gradient(
+    what: &str,
+    f: impl Fn(&[f32]) -> f64,
+    x: &[f32],
+    grad: &[f32],
+    step: f32,
+    tol: Tol,
+) {
     assert_eq!(x.len(), grad.len(), "{what}: gradient length");
     let mut fd = Vec::with_capacity(x.len());
     let mut probe = x.to_vec();
     for i in 0..x.len() {
-        let h = 1e-2f32.max(x[i].abs() * 1e-2);
+        let h = step.max(x[i].abs() * step);
         probe[i] = x[i] + h;
         let up = f(&probe);
         probe[i] = x[i] - h;

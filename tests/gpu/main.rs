@@ -2,6 +2,7 @@
 
 mod common;
 mod copy;
+mod field;
 mod matmul_tiled;
 mod recorder;
 mod reduce_moments;

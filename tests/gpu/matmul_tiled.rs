@@ -16,8 +16,19 @@ fn run(
     let ab = ctx.buffer_from("a", a).unwrap();
     let bb = ctx.buffer_from("b", b).unwrap();
     let cb = ctx.buffer_from("c", c0).unwrap();
-    ctx.submit(|rec| kernel.record(rec, &ab, &bb, &cb, m as u32, n as u32, k as u32, accumulate))
-        .unwrap();
+    ctx.submit(|rec| {
+        kernel.record(
+            rec,
+            ab.bind(),
+            bb.bind(),
+            cb.bind(),
+            m as u32,
+            n as u32,
+            k as u32,
+            accumulate,
+        )
+    })
+    .unwrap();
     ctx.readback(&cb, 0, m * n).unwrap()
 }
 
@@ -99,8 +110,8 @@ fn matmul_tiled_backward_matches_finite_differences() {
         abs: 1e-3,
         rel: 1e-3,
     };
-    check_gradient("dL/dA", |x| loss(x, &b), &a, &grad_a, tol);
-    check_gradient("dL/dB", |x| loss(&a, x), &b, &grad_b, tol);
+    check_gradient("dL/dA", |x| loss(x, &b), &a, &grad_a, 1e-2, tol);
+    check_gradient("dL/dB", |x| loss(&a, x), &b, &grad_b, 1e-2, tol);
 }
 
 #[test]
@@ -109,7 +120,22 @@ fn matmul_tiled_refuses_short_buffers() {
     let kernel = MatmulTiled::new(&ctx, false, false).unwrap();
     let small = Buffer::new(&ctx, "small", BufferDesc::storage(16)).unwrap();
     let err = ctx
-        .submit(|rec| kernel.record(rec, &small, &small, &small, 8, 8, 8, false))
+        .submit(|rec| {
+            kernel.record(
+                rec,
+                small.bind(),
+                small.bind(),
+                small.bind(),
+                8,
+                8,
+                8,
+                false,
+            )
+        })
         .unwrap_err();
-    assert!(err.to_string().contains("outside its 16 bytes"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("A is bound to 16 bytes, needs 256"),
+        "{err}"
+    );
 }

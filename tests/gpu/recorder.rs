@@ -61,9 +61,36 @@ fn recorder_orders_dependent_dispatches() {
     let c = Buffer::new(&ctx, "c", BufferDesc::storage((n * n * 4) as u64)).unwrap();
     ctx.submit(|rec| {
         // c = a·I; a = c·I (+a) ; c = a·I: each reads what the previous wrote.
-        mm.record(rec, &a, &eye, &c, n as u32, n as u32, n as u32, false)?;
-        mm.record(rec, &c, &eye, &a, n as u32, n as u32, n as u32, true)?;
-        mm.record(rec, &a, &eye, &c, n as u32, n as u32, n as u32, false)
+        mm.record(
+            rec,
+            a.bind(),
+            eye.bind(),
+            c.bind(),
+            n as u32,
+            n as u32,
+            n as u32,
+            false,
+        )?;
+        mm.record(
+            rec,
+            c.bind(),
+            eye.bind(),
+            a.bind(),
+            n as u32,
+            n as u32,
+            n as u32,
+            true,
+        )?;
+        mm.record(
+            rec,
+            a.bind(),
+            eye.bind(),
+            c.bind(),
+            n as u32,
+            n as u32,
+            n as u32,
+            false,
+        )
     })
     .unwrap();
     let got: Vec<f32> = ctx.readback(&c, 0, n * n).unwrap();
@@ -113,7 +140,7 @@ fn profiler_times_each_kernel() {
     let c = Buffer::new(&ctx, "c", BufferDesc::storage(64 * 64 * 4)).unwrap();
     for _ in 0..3 {
         ctx.submit(|rec| {
-            mm.record(rec, &a, &a, &c, 64, 64, 64, false)?;
+            mm.record(rec, a.bind(), a.bind(), c.bind(), 64, 64, 64, false)?;
             rec.fill_buffer(&c, 0, 64, 0)
         })
         .unwrap();

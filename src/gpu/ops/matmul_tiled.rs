@@ -1,12 +1,12 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Buffer, Context, Pipeline, Recorder, Spec};
+use crate::gpu::{kernels, Binding, Context, Pipeline, Recorder, Spec};
 
 /// `glsl/linalg/matmul_tiled.comp`: C (+)= op(A)·op(B) for packed row-major f32 matrices.
 pub struct MatmulTiled {
     pipeline: Pipeline,
-    block: [u32; 2],
+    block: u32,
 }
 
 #[repr(C)]
@@ -18,41 +18,51 @@ struct Push {
     accumulate: u32,
 }
 
-/// 16×16 threads with 4×4 outputs each: a 64×64 block of C per workgroup, 8 KiB of shared tiles.
-const THREADS: u32 = 16;
-const PER_THREAD: u32 = 4;
-const DEPTH: u32 = 16;
-
 impl MatmulTiled {
-    /// `trans_a`: A is stored as [K,M]; `trans_b`: B is stored as [N,K].
+    /// 16×16 threads with 4×4 outputs each: a 64×64 block of C per workgroup, 8 KiB of shared
+    /// tiles. `trans_a`: A is stored as [K,M]; `trans_b`: B is stored as [N,K].
     pub fn new(ctx: &Arc<Context>, trans_a: bool, trans_b: bool) -> Result<Self> {
+        Self::with_tiles(ctx, trans_a, trans_b, 16, 4)
+    }
+
+    /// `threads`² invocations per workgroup, each computing `per_thread`² outputs. Small blocks
+    /// keep both cores busy on products with few outputs and a long K, such as weight gradients
+    /// summed over a batch.
+    pub fn with_tiles(
+        ctx: &Arc<Context>,
+        trans_a: bool,
+        trans_b: bool,
+        threads: u32,
+        per_thread: u32,
+    ) -> Result<Self> {
         let pipeline = Pipeline::compute(
             ctx,
             &kernels::MATMUL_TILED,
             &[
-                Spec::u32("local_size_x", THREADS),
-                Spec::u32("local_size_y", THREADS),
-                Spec::u32("TM", PER_THREAD),
-                Spec::u32("TN", PER_THREAD),
-                Spec::u32("TK", DEPTH),
+                Spec::u32("local_size_x", threads),
+                Spec::u32("local_size_y", threads),
+                Spec::u32("TM", per_thread),
+                Spec::u32("TN", per_thread),
+                Spec::u32("TK", 16),
                 Spec::bool("TRANS_A", trans_a),
                 Spec::bool("TRANS_B", trans_b),
             ],
         )?;
         Ok(MatmulTiled {
             pipeline,
-            block: [THREADS * PER_THREAD, THREADS * PER_THREAD],
+            block: threads * per_thread,
         })
     }
 
-    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `accumulate`.
+    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `accumulate`. Each binding must
+    /// cover its matrix.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
         rec: &mut Recorder<'_>,
-        a: &Buffer,
-        b: &Buffer,
-        c: &Buffer,
+        a: Binding<'_>,
+        b: Binding<'_>,
+        c: Binding<'_>,
         m: u32,
         n: u32,
         k: u32,
@@ -63,21 +73,25 @@ impl MatmulTiled {
                 "matmul of {m}x{k} by {k}x{n}: every dimension must be at least 1"
             )));
         }
-        let bytes = |r: u32, s: u32| r as u64 * s as u64 * 4;
+        for (name, binding, rows, cols) in [("A", a, m, k), ("B", b, k, n), ("C", c, m, n)] {
+            let need = rows as u64 * cols as u64 * 4;
+            if binding.range() < need {
+                return Err(Error::InvalidInput(format!(
+                    "matmul {m}x{n}x{k}: {name} is bound to {} bytes, needs {need}",
+                    binding.range()
+                )));
+            }
+        }
         rec.dispatch(
             &self.pipeline,
-            &[
-                a.bind_range(0, bytes(m, k)),
-                b.bind_range(0, bytes(k, n)),
-                c.bind_range(0, bytes(m, n)),
-            ],
+            &[a, b, c],
             &Push {
                 m,
                 n,
                 k,
                 accumulate: accumulate as u32,
             },
-            [n.div_ceil(self.block[1]), m.div_ceil(self.block[0]), 1],
+            [n.div_ceil(self.block), m.div_ceil(self.block), 1],
         )
     }
 }

@@ -1,0 +1,39 @@
+#version 460
+#extension GL_GOOGLE_include_directive : require
+
+// Field forward for evaluation and baking: one invocation per sample, encoding and MLP fused.
+layout(local_size_x = 64, local_size_x_id = 0) in;
+layout(constant_id = 1) const uint LEVELS = 16;
+layout(constant_id = 2) const uint FEATURES = 2;
+layout(constant_id = 3) const uint WIDTH = 64;
+layout(constant_id = 4) const uint HIDDEN = 2;
+
+layout(set = 0, binding = 0) readonly buffer Levels { uvec4 levels[]; };
+layout(set = 0, binding = 1) readonly buffer Params { float params[]; };
+layout(set = 0, binding = 2) readonly buffer Uv { vec2 uv[]; };
+layout(set = 0, binding = 3) readonly buffer Region { uint region[]; };
+layout(set = 0, binding = 4) writeonly buffer Rgb { float rgb[]; };
+
+layout(push_constant) uniform Push {
+    uint n;
+    uint grid_per_region; // floats of grid tables per region
+    uint mlp_offset;      // float index of the first MLP
+    uint mlp_stride;      // floats between per-region MLPs; 0 when the MLP is shared
+} pc;
+
+#include "hash_grid.glsl"
+#include "field_mlp.glsl"
+
+void main() {
+    uint s = gl_GlobalInvocationID.x;
+    if (s >= pc.n) {
+        return;
+    }
+    uint r = region[s];
+    encode(r * pc.grid_per_region, uv[s]);
+    vec3 z = mlp_forward(pc.mlp_offset + r * pc.mlp_stride);
+    vec3 y = 1.0 / (1.0 + exp(-z));
+    rgb[s * 3u] = y.x;
+    rgb[s * 3u + 1u] = y.y;
+    rgb[s * 3u + 2u] = y.z;
+}

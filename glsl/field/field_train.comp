@@ -1,0 +1,111 @@
+#version 460
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_shader_atomic_float : require
+
+// One distillation step per sample, fused: encode, MLP forward, L2 loss against the target colour,
+// MLP backward to the encoding, and the scatter of encoding gradients into the grid tables with
+// float atomics. The MLP's weight gradients are sums over the batch, so this kernel leaves the
+// activations and deltas (layer-major, packed per layer) for GEMMs to reduce.
+layout(local_size_x = 64, local_size_x_id = 0) in;
+layout(constant_id = 1) const uint LEVELS = 16;
+layout(constant_id = 2) const uint FEATURES = 2;
+layout(constant_id = 3) const uint WIDTH = 64;
+layout(constant_id = 4) const uint HIDDEN = 2;
+
+layout(set = 0, binding = 0) readonly buffer Levels { uvec4 levels[]; };
+layout(set = 0, binding = 1) readonly buffer Params { float params[]; };
+layout(set = 0, binding = 2) readonly buffer Uv { vec2 uv[]; };
+layout(set = 0, binding = 3) readonly buffer Region { uint region[]; };
+layout(set = 0, binding = 4) readonly buffer Target { float target[]; };
+layout(set = 0, binding = 5) buffer Grads { float grads[]; };
+// [x: n*IN_DIM][h_0: n*WIDTH]...[h_{HIDDEN-1}: n*WIDTH]
+layout(set = 0, binding = 6) writeonly buffer Acts { float acts[]; };
+// [d_0: n*WIDTH]...[d_{HIDDEN-1}: n*WIDTH][dz: n*3], deltas of the pre-activations
+layout(set = 0, binding = 7) writeonly buffer Deltas { float deltas[]; };
+layout(set = 0, binding = 8) writeonly buffer Loss { float loss[]; };
+
+layout(push_constant) uniform Push {
+    uint n;
+    uint grid_per_region;
+    uint mlp_offset;
+    uint mlp_stride;
+    float loss_scale; // L = loss_scale * sum of squared errors (1 / (3 * batch) for the mean)
+} pc;
+
+#include "hash_grid.glsl"
+#include "field_mlp.glsl"
+
+void main() {
+    uint s = gl_GlobalInvocationID.x;
+    if (s >= pc.n) {
+        return;
+    }
+    uint r = region[s];
+    uint grid_base = r * pc.grid_per_region;
+    uint mlp = pc.mlp_offset + r * pc.mlp_stride;
+    vec2 p = uv[s];
+    encode(grid_base, p);
+    vec3 z = mlp_forward(mlp);
+    vec3 y = 1.0 / (1.0 + exp(-z));
+    vec3 err = y - vec3(target[s * 3u], target[s * 3u + 1u], target[s * 3u + 2u]);
+    loss[s] = dot(err, err);
+    vec3 dz = pc.loss_scale * 2.0 * err * y * (1.0 - y);
+
+    for (uint i = 0u; i < IN_DIM; ++i) {
+        acts[s * IN_DIM + i] = x[i];
+    }
+    uint h_base = pc.n * IN_DIM;
+    for (uint j = 0u; j < HIDDEN * WIDTH; ++j) {
+        uint layer = j / WIDTH;
+        acts[h_base + layer * pc.n * WIDTH + s * WIDTH + (j % WIDTH)] = h[j];
+    }
+    uint dz_base = HIDDEN * pc.n * WIDTH;
+    deltas[dz_base + s * 3u] = dz.x;
+    deltas[dz_base + s * 3u + 1u] = dz.y;
+    deltas[dz_base + s * 3u + 2u] = dz.z;
+
+    // Walk the layers backwards; `d` holds the current layer's pre-activation delta.
+    uint w_out = mlp + WIDTH * IN_DIM + (HIDDEN - 1u) * WIDTH * WIDTH;
+    float d[WIDTH];
+    for (uint i = 0u; i < WIDTH; ++i) {
+        float g = params[w_out + i] * dz.x + params[w_out + WIDTH + i] * dz.y
+            + params[w_out + 2u * WIDTH + i] * dz.z;
+        d[i] = h[(HIDDEN - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
+    }
+    for (uint layer = HIDDEN - 1u; layer > 0u; --layer) {
+        for (uint o = 0u; o < WIDTH; ++o) {
+            deltas[layer * pc.n * WIDTH + s * WIDTH + o] = d[o];
+        }
+        uint w = mlp + WIDTH * IN_DIM + (layer - 1u) * WIDTH * WIDTH;
+        float prev[WIDTH];
+        for (uint i = 0u; i < WIDTH; ++i) {
+            float g = 0.0;
+            for (uint o = 0u; o < WIDTH; ++o) {
+                g += params[w + o * WIDTH + i] * d[o];
+            }
+            prev[i] = h[(layer - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
+        }
+        for (uint i = 0u; i < WIDTH; ++i) {
+            d[i] = prev[i];
+        }
+    }
+    for (uint o = 0u; o < WIDTH; ++o) {
+        deltas[s * WIDTH + o] = d[o];
+    }
+
+    for (uint l = 0u; l < LEVELS; ++l) {
+        uint entry[4];
+        float weight[4];
+        grid_corners(l, p, entry, weight);
+        for (uint f = 0u; f < FEATURES; ++f) {
+            uint i = l * FEATURES + f;
+            float g = 0.0;
+            for (uint o = 0u; o < WIDTH; ++o) {
+                g += params[mlp + o * IN_DIM + i] * d[o];
+            }
+            for (uint k = 0u; k < 4u; ++k) {
+                atomicAdd(grads[grid_base + entry[k] * FEATURES + f], weight[k] * g);
+            }
+        }
+    }
+}

@@ -1,0 +1,27 @@
+// Multi-resolution 2D hash grid (Müller et al. 2022). The including shader declares the spec
+// constants LEVELS and FEATURES and the buffers `levels` (uvec4 per level: resolution, entry
+// offset, entry count, dense flag) and `params` (the flat parameter buffer).
+#ifndef HASH_GRID_GLSL
+#define HASH_GRID_GLSL
+
+// Entry index and bilinear weight of each of the 4 cell corners around `uv` at level `l`.
+// Dense levels index the (res+1)^2 vertices directly; larger ones use the spatial hash
+// x*1 xor y*2654435761 modulo the (power-of-two) table size.
+void grid_corners(uint l, vec2 uv, out uint entry[4], out float weight[4]) {
+    uvec4 lv = levels[l];
+    float res = float(lv.x);
+    vec2 pos = clamp(uv, 0.0, 1.0) * res;
+    vec2 cell = min(floor(pos), vec2(res - 1.0));
+    vec2 f = pos - cell;
+    uvec2 c = uvec2(cell);
+    for (uint k = 0u; k < 4u; ++k) {
+        uvec2 p = c + uvec2(k & 1u, k >> 1u);
+        uint e = lv.w != 0u ? p.y * (lv.x + 1u) + p.x : (p.x ^ (p.y * 2654435761u)) & (lv.z - 1u);
+        entry[k] = lv.y + e;
+        float wx = (k & 1u) != 0u ? f.x : 1.0 - f.x;
+        float wy = (k >> 1u) != 0u ? f.y : 1.0 - f.y;
+        weight[k] = wx * wy;
+    }
+}
+
+#endif

@@ -1,0 +1,119 @@
+//! Reference of `glsl/field/field_fwd.comp` and of the shared `hash_grid.glsl` and
+//! `field_mlp.glsl`.
+
+use crate::field::{FieldConfig, Layout, Level};
+
+/// Entries and bilinear weights of the 4 corners around `uv` at level `lv`.
+pub fn grid_corners(lv: &Level, uv: [f32; 2]) -> ([u32; 4], [f32; 4]) {
+    let res = lv.resolution as f32;
+    let pos = [uv[0].clamp(0.0, 1.0) * res, uv[1].clamp(0.0, 1.0) * res];
+    let cell = [pos[0].floor().min(res - 1.0), pos[1].floor().min(res - 1.0)];
+    let f = [pos[0] - cell[0], pos[1] - cell[1]];
+    let c = [cell[0] as u32, cell[1] as u32];
+    let mut entry = [0u32; 4];
+    let mut weight = [0f32; 4];
+    for k in 0..4u32 {
+        let p = [c[0] + (k & 1), c[1] + (k >> 1)];
+        let e = if lv.dense != 0 {
+            p[1] * (lv.resolution + 1) + p[0]
+        } else {
+            (p[0] ^ p[1].wrapping_mul(2654435761)) & (lv.size - 1)
+        };
+        entry[k as usize] = lv.offset + e;
+        let wx = if k & 1 != 0 { f[0] } else { 1.0 - f[0] };
+        let wy = if k >> 1 != 0 { f[1] } else { 1.0 - f[1] };
+        weight[k as usize] = wx * wy;
+    }
+    (entry, weight)
+}
+
+pub fn encode(
+    cfg: &FieldConfig,
+    levels: &[Level],
+    params: &[f32],
+    region_base: usize,
+    uv: [f32; 2],
+) -> Vec<f32> {
+    let feats = cfg.features as usize;
+    let mut x = vec![0.0; cfg.input_dim() as usize];
+    for (l, lv) in levels.iter().enumerate() {
+        let (entry, weight) = grid_corners(lv, uv);
+        for f in 0..feats {
+            let mut acc = 0.0;
+            for k in 0..4 {
+                acc += weight[k] * params[region_base + entry[k] as usize * feats + f];
+            }
+            x[l * feats + f] = acc;
+        }
+    }
+    x
+}
+
+/// Returns the output logits and fills `h` with the HIDDEN*WIDTH hidden activations.
+pub fn mlp_forward(
+    cfg: &FieldConfig,
+    params: &[f32],
+    base: usize,
+    x: &[f32],
+    h: &mut [f32],
+) -> [f32; 3] {
+    let w = cfg.width as usize;
+    let input = x.len();
+    let mut at = base;
+    for o in 0..w {
+        let mut acc = 0.0;
+        for i in 0..input {
+            acc += params[at + o * input + i] * x[i];
+        }
+        h[o] = acc.max(0.0);
+    }
+    at += w * input;
+    for layer in 1..cfg.hidden_layers as usize {
+        for o in 0..w {
+            let mut acc = 0.0;
+            for i in 0..w {
+                acc += params[at + o * w + i] * h[(layer - 1) * w + i];
+            }
+            h[layer * w + o] = acc.max(0.0);
+        }
+        at += w * w;
+    }
+    let last = (cfg.hidden_layers as usize - 1) * w;
+    let mut z = [0.0f32; 3];
+    for i in 0..w {
+        for (c, zc) in z.iter_mut().enumerate() {
+            *zc += params[at + c * w + i] * h[last + i];
+        }
+    }
+    z
+}
+
+pub fn sigmoid(z: f32) -> f32 {
+    1.0 / (1.0 + (-z).exp())
+}
+
+/// RGB of each sample, as the kernel computes it.
+pub fn field_fwd(
+    cfg: &FieldConfig,
+    layout: &Layout,
+    params: &[f32],
+    uv: &[[f32; 2]],
+    region: &[u32],
+) -> Vec<[f32; 3]> {
+    let levels = cfg.grid_levels();
+    let mut h = vec![0.0; (cfg.hidden_layers * cfg.width) as usize];
+    uv.iter()
+        .zip(region)
+        .map(|(&p, &r)| {
+            let x = encode(
+                cfg,
+                &levels,
+                params,
+                r as usize * layout.grid_per_region as usize,
+                p,
+            );
+            let base = layout.mlp_offset as usize + r as usize * layout.mlp_stride as usize;
+            mlp_forward(cfg, params, base, &x, &mut h).map(sigmoid)
+        })
+        .collect()
+}

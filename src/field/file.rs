@@ -1,0 +1,178 @@
+//! The `.field` file: everything needed to bake a field or resume training it.
+//!
+//! ```text
+//! magic    8 bytes  "SCFIELD\0"
+//! version  u32 LE   1
+//! hlen     u32 LE   length of the JSON header
+//! header   hlen     {"config": FieldConfig, "params": N, "optimizer_step": null | t}
+//! params   N f32 LE
+//! m, v     N f32 LE each, only when optimizer_step is set
+//! crc32    u32 LE   of every byte before it
+//! ```
+
+use std::io::Write;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::field::{Field, FieldConfig, OptimizerState};
+
+const MAGIC: &[u8; 8] = b"SCFIELD\0";
+const VERSION: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    config: FieldConfig,
+    params: u64,
+    optimizer_step: Option<u64>,
+}
+
+/// Writes `field` to `path` atomically (a temporary file beside it, then a rename).
+pub fn save(field: &Field, path: &Path) -> Result<()> {
+    let header = serde_json::to_vec(&Header {
+        config: field.config.clone(),
+        params: field.params.len() as u64,
+        optimizer_step: field.optimizer.as_ref().map(|o| o.step),
+    })
+    .map_err(|e| Error::format(path, e.to_string()))?;
+    let mut bytes = Vec::with_capacity(16 + header.len() + field.params.len() * 12 + 4);
+    bytes.extend_from_slice(MAGIC);
+    bytes.extend_from_slice(&VERSION.to_le_bytes());
+    bytes.extend_from_slice(&(header.len() as u32).to_le_bytes());
+    bytes.extend_from_slice(&header);
+    bytes.extend_from_slice(bytemuck::cast_slice(&field.params));
+    if let Some(o) = &field.optimizer {
+        bytes.extend_from_slice(bytemuck::cast_slice(&o.m));
+        bytes.extend_from_slice(bytemuck::cast_slice(&o.v));
+    }
+    let crc = crc32fast::hash(&bytes);
+    bytes.extend_from_slice(&crc.to_le_bytes());
+    crate::io::write_atomic(path, |f| f.write_all(&bytes))
+}
+
+fn floats(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+/// Reads a `.field` file, refusing other versions, truncation and corruption with a clear error.
+pub fn load(path: &Path) -> Result<Field> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |msg: String| Error::format(path, msg);
+    if bytes.len() < 20 || &bytes[..8] != MAGIC {
+        return Err(bad("not a stylecity .field file (bad magic)".into()));
+    }
+    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    if version != VERSION {
+        return Err(bad(format!(
+            "field file version {version}; this build reads version {VERSION} (re-run `stylecity field fit`)"
+        )));
+    }
+    let hlen = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes")) as usize;
+    let body = bytes.len() - 4;
+    if 16 + hlen > body {
+        return Err(bad(format!(
+            "truncated: header of {hlen} bytes, file of {}",
+            bytes.len()
+        )));
+    }
+    let header: Header = serde_json::from_slice(&bytes[16..16 + hlen])
+        .map_err(|e| bad(format!("bad header: {e}")))?;
+    header
+        .config
+        .validate()
+        .map_err(|e| bad(format!("bad configuration: {e}")))?;
+    let n = header.config.layout().total as u64;
+    if header.params != n {
+        return Err(bad(format!(
+            "header says {} parameters, the configuration needs {n}",
+            header.params
+        )));
+    }
+    let arrays = if header.optimizer_step.is_some() {
+        3
+    } else {
+        1
+    };
+    let expected = 16 + hlen as u64 + arrays * n * 4 + 4;
+    if bytes.len() as u64 != expected {
+        return Err(bad(format!(
+            "truncated or padded: {} bytes, expected {expected}",
+            bytes.len()
+        )));
+    }
+    let stored = u32::from_le_bytes(bytes[body..].try_into().expect("4 bytes"));
+    if crc32fast::hash(&bytes[..body]) != stored {
+        return Err(bad("checksum mismatch: the file is corrupt".into()));
+    }
+    let at = 16 + hlen;
+    let len = n as usize * 4;
+    let params = floats(&bytes[at..at + len]);
+    if params.iter().any(|p| !p.is_finite()) {
+        return Err(bad("parameters contain NaN or infinity".into()));
+    }
+    let optimizer = header.optimizer_step.map(|step| OptimizerState {
+        step,
+        m: floats(&bytes[at + len..at + 2 * len]),
+        v: floats(&bytes[at + 2 * len..at + 3 * len]),
+    });
+    Ok(Field {
+        config: header.config,
+        params,
+        optimizer,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> Field {
+        let config = FieldConfig {
+            levels: 3,
+            log2_table: 8,
+            finest_resolution: 40,
+            width: 16,
+            hidden_layers: 1,
+            ..Default::default()
+        };
+        let mut f = Field::init(config, 3).unwrap();
+        let n = f.params.len();
+        f.optimizer = Some(OptimizerState {
+            step: 7,
+            m: vec![0.5; n],
+            v: vec![0.25; n],
+        });
+        f
+    }
+
+    #[test]
+    fn field_file_round_trips_and_refuses_damage() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.field");
+        let f = small();
+        save(&f, &path).unwrap();
+        assert_eq!(load(&path).unwrap(), f);
+
+        let bytes = std::fs::read(&path).unwrap();
+        let check = |data: &[u8], needle: &str| {
+            let p = dir.path().join("bad.field");
+            std::fs::write(&p, data).unwrap();
+            let err = load(&p).unwrap_err().to_string();
+            assert!(err.contains(needle), "{needle}: {err}");
+        };
+        check(&bytes[..bytes.len() - 9], "truncated");
+        check(&bytes[..10], "bad magic");
+        let mut v2 = bytes.clone();
+        v2[8] = 2;
+        check(&v2, "version 2");
+        let mut flipped = bytes.clone();
+        let last = flipped.len() - 20;
+        flipped[last] ^= 0x40;
+        check(&flipped, "checksum");
+        check(b"PK\x03\x04 not a field at all", "bad magic");
+    }
+}

@@ -1,0 +1,244 @@
+//! The UV neural texture field (paper §3.2): per-region multi-resolution hash grids and a small
+//! MLP, all parameters in one flat buffer.
+//!
+//! Layout of the flat buffer (f32):
+//! `[region 0 grid][region 1 grid]...[MLP 0][MLP 1]...`. A region's grid holds every level's
+//! table, level after level, each entry `features` floats. An MLP holds its matrices row-major
+//! ([out][in]) in order: input→hidden, hidden→hidden (`hidden_layers - 1` of them), hidden→RGB.
+//! Every block starts on a 4-float boundary so that GEMMs can bind it directly.
+//!
+//! The MLP is shared by all regions by default: one decoder keeps colours consistent across
+//! region borders, which is where seams would show, and it is what lets a new region start from
+//! a decoder that already works. `mlp_per_region` gives each region its own when regions differ
+//! so much (say, façades against water) that one small decoder underfits.
+
+mod file;
+mod train;
+
+pub use file::{load, save};
+pub use train::{AdamConfig, Batch, Evaluator, Trainer};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Everything that fixes the shape of a field.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FieldConfig {
+    pub levels: u32,
+    pub features: u32,
+    /// log2 of the hash table size per level.
+    pub log2_table: u32,
+    pub base_resolution: u32,
+    /// Grid resolution of the finest level; the texture's larger side makes one level per texel.
+    pub finest_resolution: u32,
+    pub width: u32,
+    pub hidden_layers: u32,
+    pub regions: u32,
+    pub mlp_per_region: bool,
+}
+
+impl Default for FieldConfig {
+    fn default() -> Self {
+        FieldConfig {
+            levels: 16,
+            features: 2,
+            log2_table: 19,
+            base_resolution: 16,
+            finest_resolution: 2048,
+            width: 64,
+            hidden_layers: 2,
+            regions: 1,
+            mlp_per_region: false,
+        }
+    }
+}
+
+/// One grid level: resolution (cells per side), first entry, entry count, dense or hashed.
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+pub struct Level {
+    pub resolution: u32,
+    pub offset: u32,
+    pub size: u32,
+    pub dense: u32,
+}
+
+/// Where each block of the flat parameter buffer starts, in floats.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Layout {
+    pub grid_per_region: u32,
+    pub mlp_offset: u32,
+    pub mlp_size: u32,
+    /// Floats between per-region MLPs: 0 when the MLP is shared.
+    pub mlp_stride: u32,
+    pub total: u32,
+}
+
+fn round4(x: u64) -> u64 {
+    x.div_ceil(4) * 4
+}
+
+impl FieldConfig {
+    pub fn input_dim(&self) -> u32 {
+        self.levels * self.features
+    }
+
+    /// Checks every option and names the one to change.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(Error::InvalidInput(msg));
+        if ![16, 32, 64].contains(&self.width) {
+            return bad(format!(
+                "--width {}: the MLP comes in widths 16, 32 and 64",
+                self.width
+            ));
+        }
+        if ![1, 2, 4, 8].contains(&self.features) {
+            return bad(format!("--features {}: use 1, 2, 4 or 8", self.features));
+        }
+        if !(1..=32).contains(&self.levels) {
+            return bad(format!("--levels {}: use 1 to 32", self.levels));
+        }
+        if !(4..=24).contains(&self.log2_table) {
+            return bad(format!("--log2-table {}: use 4 to 24", self.log2_table));
+        }
+        if !(1..=8).contains(&self.hidden_layers) {
+            return bad(format!(
+                "--layers {}: use 1 to 8 hidden layers",
+                self.hidden_layers
+            ));
+        }
+        if self.base_resolution < 1 || self.finest_resolution < self.base_resolution {
+            return bad(format!(
+                "grid resolutions {}..{}: the finest must be at least the base",
+                self.base_resolution, self.finest_resolution
+            ));
+        }
+        if self.regions == 0 {
+            return bad("a field needs at least one region".into());
+        }
+        self.layout_checked().map(|_| ())
+    }
+
+    /// instant-ngp's level schedule: resolutions grow geometrically from the base to the finest.
+    pub fn grid_levels(&self) -> Vec<Level> {
+        let scale = if self.levels > 1 {
+            ((self.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
+                / (self.levels - 1) as f64
+        } else {
+            0.0
+        };
+        let table = 1u64 << self.log2_table;
+        let mut offset = 0u64;
+        (0..self.levels)
+            .map(|l| {
+                let res = ((self.base_resolution as f64) * (scale * l as f64).exp())
+                    .round()
+                    .max(1.0) as u64;
+                let vertices = (res + 1) * (res + 1);
+                let dense = vertices <= table;
+                let size = if dense { vertices } else { table };
+                let level = Level {
+                    resolution: res as u32,
+                    offset: offset as u32,
+                    size: size as u32,
+                    dense: dense as u32,
+                };
+                offset += size;
+                level
+            })
+            .collect()
+    }
+
+    fn layout_checked(&self) -> Result<Layout> {
+        let entries: u64 = self.grid_levels().iter().map(|l| l.size as u64).sum();
+        let grid = round4(entries * self.features as u64);
+        let w = self.width as u64;
+        let mlp =
+            round4(w * self.input_dim() as u64 + (self.hidden_layers as u64 - 1) * w * w + 3 * w);
+        let sets = if self.mlp_per_region {
+            self.regions as u64
+        } else {
+            1
+        };
+        let mlp_offset = grid * self.regions as u64;
+        let total = mlp_offset + sets * mlp;
+        // Indices are 32-bit in the kernels.
+        if total > u32::MAX as u64 / 2 {
+            return Err(Error::InvalidInput(format!(
+                "{total} parameters do not fit 32-bit indexing; lower --log2-table or the region count"
+            )));
+        }
+        Ok(Layout {
+            grid_per_region: grid as u32,
+            mlp_offset: mlp_offset as u32,
+            mlp_size: mlp as u32,
+            mlp_stride: if self.mlp_per_region { mlp as u32 } else { 0 },
+            total: total as u32,
+        })
+    }
+
+    /// The parameter layout of a valid configuration.
+    pub fn layout(&self) -> Layout {
+        self.layout_checked()
+            .expect("layout of a configuration that passed validate()")
+    }
+}
+
+/// Adam's moments and step count, kept with the field so that training resumes exactly.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OptimizerState {
+    pub step: u64,
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+}
+
+/// A field's configuration and parameters, on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Field {
+    pub config: FieldConfig,
+    pub params: Vec<f32>,
+    pub optimizer: Option<OptimizerState>,
+}
+
+impl Field {
+    /// Grid features uniform in ±1e-4 and MLP weights uniform in ±sqrt(6/(fan_in+fan_out)), as
+    /// tiny-cuda-nn initialises them; deterministic for a seed.
+    pub fn init(config: FieldConfig, seed: u64) -> Result<Field> {
+        config.validate()?;
+        let layout = config.layout();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut params = vec![0.0f32; layout.total as usize];
+        let grid_end = layout.mlp_offset as usize;
+        for p in &mut params[..grid_end] {
+            *p = rng.gen_range(-1e-4..1e-4);
+        }
+        let sets = if config.mlp_per_region {
+            config.regions
+        } else {
+            1
+        };
+        let w = config.width as usize;
+        let input = config.input_dim() as usize;
+        let mut shapes = vec![(w, input)];
+        shapes.extend((1..config.hidden_layers).map(|_| (w, w)));
+        shapes.push((3, w));
+        for s in 0..sets as usize {
+            let mut at = layout.mlp_offset as usize + s * layout.mlp_size as usize;
+            for &(out, inp) in &shapes {
+                let bound = (6.0 / (out + inp) as f32).sqrt();
+                for p in &mut params[at..at + out * inp] {
+                    *p = rng.gen_range(-bound..bound);
+                }
+                at += out * inp;
+            }
+        }
+        Ok(Field {
+            config,
+            params,
+            optimizer: None,
+        })
+    }
+}

@@ -1,0 +1,468 @@
+//! Training and evaluating a field on the GPU.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::field::{Field, FieldConfig, Layout, OptimizerState};
+use crate::gpu::ops::MatmulTiled;
+use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+
+/// Adam's settings; the defaults are tiny-cuda-nn's for neural graphics primitives.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamConfig {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    pub weight_decay: f32,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 1e-2,
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: 1e-15,
+            weight_decay: 0.0,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct FieldPush {
+    pub n: u32,
+    pub grid_per_region: u32,
+    pub mlp_offset: u32,
+    pub mlp_stride: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct TrainPush {
+    pub field: FieldPush,
+    pub loss_scale: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct AdamPush {
+    pub n: u32,
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    pub bias1: f32,
+    pub bias2: f32,
+    pub weight_decay: f32,
+}
+
+const ADAM_GROUPS: u32 = 1024;
+
+fn field_specs(c: &FieldConfig) -> [Spec; 4] {
+    [
+        Spec::u32("LEVELS", c.levels),
+        Spec::u32("FEATURES", c.features),
+        Spec::u32("WIDTH", c.width),
+        Spec::u32("HIDDEN", c.hidden_layers),
+    ]
+}
+
+fn levels_buffer(ctx: &Arc<Context>, config: &FieldConfig) -> Result<Buffer> {
+    ctx.buffer_from("field levels", &config.grid_levels())
+}
+
+fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
+    let bytes = layout.total as u64 * 4;
+    let max = ctx.info().max_storage_buffer_range;
+    if bytes > max {
+        return Err(Error::Unsupported(format!(
+            "the field has {} MiB of parameters but {} binds at most {} MiB per buffer; \
+             lower --log2-table or --levels",
+            bytes >> 20,
+            ctx.info().name,
+            max >> 20
+        )));
+    }
+    Ok(())
+}
+
+/// Trains a field: one fused kernel per sample, GEMMs for the MLP's weight gradients, Adam.
+pub struct Trainer {
+    ctx: Arc<Context>,
+    config: FieldConfig,
+    layout: Layout,
+    adam_config: AdamConfig,
+    train: Pipeline,
+    adam: Pipeline,
+    weight_grad: MatmulTiled,
+    levels: Buffer,
+    params: Buffer,
+    grads: Buffer,
+    m: Buffer,
+    v: Buffer,
+    batch: u32,
+    uv: Buffer,
+    region: Buffer,
+    target: Buffer,
+    acts: Buffer,
+    deltas: Buffer,
+    loss: Buffer,
+    step: u64,
+}
+
+/// (region, first sample, sample count) of one group of a batch.
+pub type RegionRange = (u32, u32, u32);
+
+/// A batch of distillation samples. With per-region MLPs, samples must be grouped by region,
+/// each group starting at a multiple of 4 (so that its GEMM can bind it), as `ranges` says.
+pub struct Batch<'a> {
+    pub uv: &'a [[f32; 2]],
+    pub region: &'a [u32],
+    pub target: &'a [[f32; 3]],
+    /// One range per group; ignored when the MLP is shared.
+    pub ranges: &'a [RegionRange],
+}
+
+impl Trainer {
+    pub fn new(ctx: &Arc<Context>, field: &Field, batch: u32, adam: AdamConfig) -> Result<Self> {
+        let config = field.config.clone();
+        config.validate()?;
+        let layout = config.layout();
+        check_fits(ctx, &layout)?;
+        if batch == 0 || batch % 4 != 0 {
+            return Err(Error::InvalidInput(format!(
+                "--batch {batch}: use a positive multiple of 4"
+            )));
+        }
+        let mut specs = field_specs(&config).to_vec();
+        specs.push(Spec::u32("local_size_x", 64));
+        let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &specs)?;
+        let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
+        let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8, 2)?;
+        let n = layout.total as usize;
+        let zeros = vec![0.0f32; n];
+        let (m0, v0, step) = match &field.optimizer {
+            Some(o) if o.m.len() == n && o.v.len() == n => (&o.m[..], &o.v[..], o.step),
+            Some(_) => {
+                return Err(Error::InvalidInput(
+                    "optimizer state does not match the field's parameters".into(),
+                ))
+            }
+            None => (&zeros[..], &zeros[..], 0),
+        };
+        let b = batch as u64;
+        let in_dim = config.input_dim() as u64;
+        let wh = config.width as u64 * config.hidden_layers as u64;
+        let storage =
+            |name: &str, floats: u64| Buffer::new(ctx, name, BufferDesc::storage(floats * 4));
+        Ok(Trainer {
+            levels: levels_buffer(ctx, &config)?,
+            params: ctx.buffer_from("field params", &field.params)?,
+            grads: ctx.buffer_from("field grads", &zeros)?,
+            m: ctx.buffer_from("adam m", m0)?,
+            v: ctx.buffer_from("adam v", v0)?,
+            uv: storage("batch uv", b * 2)?,
+            region: storage("batch region", b)?,
+            target: storage("batch target", b * 3)?,
+            acts: storage("batch activations", b * (in_dim + wh))?,
+            deltas: storage("batch deltas", b * (wh + 3))?,
+            loss: storage("batch loss", b)?,
+            ctx: ctx.clone(),
+            config,
+            layout,
+            adam_config: adam,
+            train,
+            adam: adam_pipe,
+            weight_grad,
+            batch,
+            step,
+        })
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// Checks a batch and uploads it; returns its size and GEMM groups.
+    fn prepare(&self, batch: &Batch<'_>) -> Result<(u32, Vec<RegionRange>)> {
+        let n = batch.uv.len();
+        if n == 0 || n > self.batch as usize || n % 4 != 0 {
+            return Err(Error::InvalidInput(format!(
+                "batch of {n} samples: use 4..={} in multiples of 4",
+                self.batch
+            )));
+        }
+        if batch.region.len() != n || batch.target.len() != n {
+            return Err(Error::InvalidInput("batch arrays differ in length".into()));
+        }
+        if let Some(r) = batch.region.iter().find(|&&r| r >= self.config.regions) {
+            return Err(Error::InvalidInput(format!(
+                "sample region {r} but the field has {} regions",
+                self.config.regions
+            )));
+        }
+        if batch.target.iter().flatten().any(|t| !t.is_finite()) {
+            return Err(Error::InvalidInput(
+                "target colours contain NaN or infinity".into(),
+            ));
+        }
+        let groups = if self.config.mlp_per_region {
+            let mut covered = 0usize;
+            for &(r, first, count) in batch.ranges {
+                let end = first as usize + count as usize;
+                if first % 4 != 0 || end > n || r >= self.config.regions {
+                    return Err(Error::InvalidInput(format!(
+                        "region range ({r}, {first}, {count}) is out of the batch or unaligned"
+                    )));
+                }
+                if batch.region[first as usize..end].iter().any(|&s| s != r) {
+                    return Err(Error::InvalidInput(format!(
+                        "samples of range ({r}, {first}, {count}) belong to other regions"
+                    )));
+                }
+                covered += count as usize;
+            }
+            if covered != n {
+                return Err(Error::InvalidInput(
+                    "per-region MLPs need every sample in exactly one region range".into(),
+                ));
+            }
+            batch.ranges.iter().copied().filter(|g| g.2 > 0).collect()
+        } else {
+            vec![(0, 0, n as u32)]
+        };
+        self.ctx.upload(&self.uv, 0, batch.uv)?;
+        self.ctx.upload(&self.region, 0, batch.region)?;
+        self.ctx.upload(&self.target, 0, batch.target)?;
+        Ok((n as u32, groups))
+    }
+
+    /// One optimisation step on `batch` (at most the trainer's batch size, a multiple of 4).
+    pub fn step(&mut self, batch: &Batch<'_>) -> Result<()> {
+        let (n, groups) = self.prepare(batch)?;
+        self.step += 1;
+        let step = self.step;
+        let ctx = self.ctx.clone();
+        ctx.submit(|rec| {
+            self.record_gradients(rec, n, &groups)?;
+            self.record_adam(rec, step)
+        })
+    }
+
+    /// The full parameter gradient of the mean squared error on `batch`, without an update.
+    /// This is what the backward-pass tests compare with finite differences.
+    pub fn gradients(&self, batch: &Batch<'_>) -> Result<Vec<f32>> {
+        let (n, groups) = self.prepare(batch)?;
+        self.ctx
+            .submit(|rec| self.record_gradients(rec, n, &groups))?;
+        let grads = self
+            .ctx
+            .readback(&self.grads, 0, self.layout.total as usize)?;
+        // Steps accumulate into a zeroed buffer (Adam clears what it uses).
+        self.ctx
+            .submit(|rec| rec.fill_buffer(&self.grads, 0, self.grads.size(), 0))?;
+        Ok(grads)
+    }
+
+    fn record_gradients(
+        &self,
+        rec: &mut Recorder<'_>,
+        n: u32,
+        groups: &[RegionRange],
+    ) -> Result<()> {
+        let c = &self.config;
+        let l = &self.layout;
+        let push = TrainPush {
+            field: FieldPush {
+                n,
+                grid_per_region: l.grid_per_region,
+                mlp_offset: l.mlp_offset,
+                mlp_stride: l.mlp_stride,
+            },
+            loss_scale: 1.0 / (3.0 * n as f32),
+        };
+        rec.dispatch_threads(
+            &self.train,
+            &[
+                self.levels.bind(),
+                self.params.bind(),
+                self.uv.bind(),
+                self.region.bind(),
+                self.target.bind(),
+                self.grads.bind(),
+                self.acts.bind(),
+                self.deltas.bind(),
+                self.loss.bind(),
+            ],
+            &push,
+            [n, 1, 1],
+        )?;
+
+        // dM = Dᵀ·A over each group's samples; activations and deltas are packed per layer.
+        let w = c.width as u64;
+        let in_dim = c.input_dim() as u64;
+        let n64 = n as u64;
+        let hidden = c.hidden_layers as u64;
+        // (delta block, delta row, activation block, activation row) per matrix, in storage
+        // order: input->hidden, hidden->hidden..., hidden->RGB.
+        let mut blocks = vec![(0, w, 0, in_dim)];
+        for j in 1..hidden {
+            blocks.push((j * n64 * w, w, n64 * in_dim + (j - 1) * n64 * w, w));
+        }
+        blocks.push((
+            hidden * n64 * w,
+            3,
+            n64 * in_dim + (hidden - 1) * n64 * w,
+            w,
+        ));
+        for &(region, first, count) in groups {
+            let first = first as u64;
+            let rows_n = count as u64;
+            let mut matrix = l.mlp_offset as u64 + region as u64 * l.mlp_stride as u64;
+            for &(d_at, d_row, a_at, a_row) in &blocks {
+                self.weight_grad.record(
+                    rec,
+                    self.deltas
+                        .bind_range((d_at + first * d_row) * 4, rows_n * d_row * 4),
+                    self.acts
+                        .bind_range((a_at + first * a_row) * 4, rows_n * a_row * 4),
+                    self.grads.bind_range(matrix * 4, d_row * a_row * 4),
+                    d_row as u32,
+                    a_row as u32,
+                    count,
+                    true,
+                )?;
+                matrix += d_row * a_row;
+            }
+        }
+        Ok(())
+    }
+
+    fn record_adam(&self, rec: &mut Recorder<'_>, step: u64) -> Result<()> {
+        let a = &self.adam_config;
+        let l = &self.layout;
+        let t = step.min(i32::MAX as u64) as i32;
+        rec.dispatch(
+            &self.adam,
+            &[
+                self.params.bind(),
+                self.grads.bind(),
+                self.m.bind(),
+                self.v.bind(),
+            ],
+            &AdamPush {
+                n: l.total,
+                lr: a.lr,
+                beta1: a.beta1,
+                beta2: a.beta2,
+                eps: a.eps,
+                bias1: 1.0 - a.beta1.powi(t),
+                bias2: 1.0 - a.beta2.powi(t),
+                weight_decay: a.weight_decay,
+            },
+            [l.total.div_ceil(256).min(ADAM_GROUPS), 1, 1],
+        )
+    }
+
+    /// Mean squared error (per channel) of the last step's batch, before its update.
+    pub fn last_loss(&self, n: usize) -> Result<f64> {
+        let loss: Vec<f32> = self.ctx.readback(&self.loss, 0, n)?;
+        Ok(loss.iter().map(|&l| l as f64).sum::<f64>() / (3 * n) as f64)
+    }
+
+    /// Copies the parameters and optimizer state back to the host.
+    pub fn download(&self) -> Result<Field> {
+        let n = self.layout.total as usize;
+        Ok(Field {
+            config: self.config.clone(),
+            params: self.ctx.readback(&self.params, 0, n)?,
+            optimizer: Some(OptimizerState {
+                step: self.step,
+                m: self.ctx.readback(&self.m, 0, n)?,
+                v: self.ctx.readback(&self.v, 0, n)?,
+            }),
+        })
+    }
+}
+
+/// Evaluates a field at UVs in chunks of bounded size (baking, PSNR).
+pub struct Evaluator {
+    ctx: Arc<Context>,
+    layout: Layout,
+    regions: u32,
+    fwd: Pipeline,
+    levels: Buffer,
+    params: Buffer,
+    uv: Buffer,
+    region: Buffer,
+    rgb: Buffer,
+    chunk: u32,
+}
+
+impl Evaluator {
+    pub fn new(ctx: &Arc<Context>, field: &Field, chunk: u32) -> Result<Self> {
+        field.config.validate()?;
+        let layout = field.config.layout();
+        check_fits(ctx, &layout)?;
+        let mut specs = field_specs(&field.config).to_vec();
+        specs.push(Spec::u32("local_size_x", 64));
+        let c = chunk.max(1) as u64;
+        Ok(Evaluator {
+            fwd: Pipeline::compute(ctx, &kernels::FIELD_FWD, &specs)?,
+            levels: levels_buffer(ctx, &field.config)?,
+            params: ctx.buffer_from("field params", &field.params)?,
+            uv: Buffer::new(ctx, "eval uv", BufferDesc::storage(c * 8))?,
+            region: Buffer::new(ctx, "eval region", BufferDesc::storage(c * 4))?,
+            rgb: Buffer::new(ctx, "eval rgb", BufferDesc::storage(c * 12))?,
+            ctx: ctx.clone(),
+            layout,
+            regions: field.config.regions,
+            chunk: chunk.max(1),
+        })
+    }
+
+    /// RGB in [0,1] at each (uv, region).
+    pub fn eval(&self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
+        if uv.len() != region.len() {
+            return Err(Error::InvalidInput("uv and region counts differ".into()));
+        }
+        if let Some(r) = region.iter().find(|&&r| r >= self.regions) {
+            return Err(Error::InvalidInput(format!(
+                "region {r} but the field has {} regions",
+                self.regions
+            )));
+        }
+        let mut out = Vec::with_capacity(uv.len());
+        for (uvs, regs) in uv
+            .chunks(self.chunk as usize)
+            .zip(region.chunks(self.chunk as usize))
+        {
+            self.ctx.upload(&self.uv, 0, uvs)?;
+            self.ctx.upload(&self.region, 0, regs)?;
+            let push = FieldPush {
+                n: uvs.len() as u32,
+                grid_per_region: self.layout.grid_per_region,
+                mlp_offset: self.layout.mlp_offset,
+                mlp_stride: self.layout.mlp_stride,
+            };
+            self.ctx.submit(|rec| {
+                rec.dispatch_threads(
+                    &self.fwd,
+                    &[
+                        self.levels.bind(),
+                        self.params.bind(),
+                        self.uv.bind(),
+                        self.region.bind(),
+                        self.rgb.bind(),
+                    ],
+                    &push,
+                    [uvs.len() as u32, 1, 1],
+                )
+            })?;
+            out.extend(self.ctx.readback::<[f32; 3]>(&self.rgb, 0, uvs.len())?);
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,254 @@
+use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
+use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
+
+use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
+
+/// Small enough for CPU references, with dense and hashed levels and two regions.
+fn small(mlp_per_region: bool) -> FieldConfig {
+    FieldConfig {
+        levels: 4,
+        features: 2,
+        log2_table: 8,
+        base_resolution: 4,
+        finest_resolution: 40,
+        width: 16,
+        hidden_layers: 2,
+        regions: 2,
+        mlp_per_region,
+    }
+}
+
+/// A field whose grid features are large enough to matter (trained fields are, init ones not).
+fn field(config: FieldConfig, seed: u64) -> Field {
+    let mut f = Field::init(config, seed).unwrap();
+    let grid = f.config.layout().mlp_offset as usize;
+    let big = random_f32(seed + 100, grid, -0.5, 0.5);
+    f.params[..grid].copy_from_slice(&big);
+    f
+}
+
+struct Samples {
+    uv: Vec<[f32; 2]>,
+    region: Vec<u32>,
+    target: Vec<[f32; 3]>,
+    ranges: Vec<(u32, u32, u32)>,
+}
+
+/// `n` samples, region 0 first then region 1 (the split a multiple of 4), uv including the edges.
+fn samples(n: usize, seed: u64) -> Samples {
+    let raw = random_f32(seed, n * 5, 0.0, 1.0);
+    let split = (n / 2) / 4 * 4;
+    let mut uv: Vec<[f32; 2]> = raw.chunks(5).map(|c| [c[0], c[1]]).collect();
+    if n > 3 {
+        uv[0] = [0.0, 0.0];
+        uv[1] = [1.0, 1.0];
+        uv[2] = [1.0, 0.0];
+    }
+    Samples {
+        target: raw.chunks(5).map(|c| [c[2], c[3], c[4]]).collect(),
+        region: (0..n).map(|i| (i >= split) as u32).collect(),
+        uv,
+        ranges: vec![(0, 0, split as u32), (1, split as u32, (n - split) as u32)],
+    }
+}
+
+fn batch(s: &Samples) -> Batch<'_> {
+    Batch {
+        uv: &s.uv,
+        region: &s.region,
+        target: &s.target,
+        ranges: &s.ranges,
+    }
+}
+
+#[test]
+fn field_fwd_matches_cpu() {
+    let ctx = gpu();
+    for per_region in [false, true] {
+        let f = field(small(per_region), 1);
+        let layout = f.config.layout();
+        let eval = Evaluator::new(&ctx, &f, 1000).unwrap();
+        for &n in AWKWARD {
+            let s = samples(n, n as u64);
+            let got = eval.eval(&s.uv, &s.region).unwrap();
+            let want = field_fwd(&f.config, &layout, &f.params, &s.uv, &s.region);
+            assert_close(
+                &format!("field_fwd n={n} per_region={per_region}"),
+                bytemuck::cast_slice(&got),
+                bytemuck::cast_slice(&want),
+                Tol::F32.summing(64),
+            );
+        }
+    }
+}
+
+#[test]
+fn field_train_matches_cpu() {
+    let ctx = gpu();
+    for per_region in [false, true] {
+        let f = field(small(per_region), 2);
+        let layout = f.config.layout();
+        let trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
+        for n in [4usize, 28, 260] {
+            let s = samples(n, 10 + n as u64);
+            let got = trainer.gradients(&batch(&s)).unwrap();
+            let want = field_train::field_train(
+                &f.config, &layout, &f.params, &s.uv, &s.region, &s.target,
+            );
+            let scale = want.iter().fold(0f32, |m, g| m.max(g.abs())) as f64;
+            assert_close(
+                &format!("field_train n={n} per_region={per_region}"),
+                &got,
+                &want,
+                Tol {
+                    abs: 1e-5 * scale,
+                    rel: 1e-3,
+                },
+            );
+        }
+    }
+}
+
+#[test]
+fn field_train_backward_matches_finite_differences() {
+    let ctx = gpu();
+    let config = FieldConfig {
+        levels: 2,
+        log2_table: 6,
+        base_resolution: 3,
+        finest_resolution: 9,
+        width: 16,
+        hidden_layers: 2,
+        regions: 2,
+        mlp_per_region: true,
+        ..FieldConfig::default()
+    };
+    let f = field(config, 3);
+    let layout = f.config.layout();
+    let s = samples(8, 33);
+    let trainer = Trainer::new(&ctx, &f, 8, AdamConfig::default()).unwrap();
+    let grads = trainer.gradients(&batch(&s)).unwrap();
+    assert!(grads.iter().any(|&g| g != 0.0));
+    let loss = |p: &[f32]| field_train::loss(&f.config, &layout, p, &s.uv, &s.region, &s.target);
+    check_gradient(
+        "dL/dparams",
+        loss,
+        &f.params,
+        &grads,
+        2e-3,
+        Tol {
+            abs: 3e-5,
+            rel: 3e-2,
+        },
+    );
+}
+
+/// A whole step (gradients, GEMMs, Adam with zero-gradient skipping) equals the CPU's.
+#[test]
+fn field_step_matches_cpu() {
+    let ctx = gpu();
+    let f = field(small(false), 4);
+    let layout = f.config.layout();
+    let s = samples(64, 44);
+    let cfg = AdamConfig::default();
+    let mut trainer = Trainer::new(&ctx, &f, 64, cfg).unwrap();
+    trainer.step(&batch(&s)).unwrap();
+    let got = trainer.download().unwrap();
+
+    let mut grads =
+        field_train::field_train(&f.config, &layout, &f.params, &s.uv, &s.region, &s.target);
+    let n = f.params.len();
+    let (mut params, mut m, mut v) = (f.params.clone(), vec![0.0; n], vec![0.0; n]);
+    let untouched = grads.iter().filter(|&&g| g == 0.0).count();
+    adam(
+        &mut params,
+        &mut grads,
+        &mut m,
+        &mut v,
+        cfg.lr,
+        cfg.beta1,
+        cfg.beta2,
+        cfg.eps,
+        1,
+        0.0,
+    );
+    assert!(
+        untouched > 0 && untouched < n,
+        "the batch touches some but not all cells"
+    );
+    assert_close(
+        "params after one step",
+        &got.params,
+        &params,
+        Tol {
+            abs: 2e-5,
+            rel: 1e-4,
+        },
+    );
+    assert_eq!(got.optimizer.unwrap().step, 1);
+}
+
+#[test]
+fn field_distillation_loss_falls() {
+    let ctx = gpu();
+    let config = FieldConfig {
+        levels: 6,
+        log2_table: 10,
+        base_resolution: 4,
+        finest_resolution: 32,
+        width: 16,
+        hidden_layers: 1,
+        ..FieldConfig::default()
+    };
+    let f = Field::init(config, 5).unwrap();
+    let mut trainer = Trainer::new(&ctx, &f, 512, AdamConfig::default()).unwrap();
+    // A smooth colour ramp with a hard edge: what a texture has.
+    let colour = |u: f32, v: f32| [u, v, if u + v > 1.0 { 0.9 } else { 0.1 }];
+    let mut first = None;
+    let mut last = 0.0;
+    for step in 0..60u64 {
+        let uv: Vec<[f32; 2]> = random_f32(step, 1024, 0.0, 1.0)
+            .chunks(2)
+            .map(|c| [c[0], c[1]])
+            .collect();
+        let target: Vec<[f32; 3]> = uv.iter().map(|p| colour(p[0], p[1])).collect();
+        let region = vec![0; uv.len()];
+        trainer
+            .step(&Batch {
+                uv: &uv,
+                region: &region,
+                target: &target,
+                ranges: &[],
+            })
+            .unwrap();
+        last = trainer.last_loss(uv.len()).unwrap();
+        first.get_or_insert(last);
+    }
+    let first = first.unwrap();
+    assert!(
+        last.is_finite() && last < first / 5.0,
+        "loss {first} -> {last}"
+    );
+}
+
+#[test]
+fn trainer_refuses_bad_batches() {
+    let ctx = gpu();
+    let f = field(small(true), 6);
+    let trainer = Trainer::new(&ctx, &f, 16, AdamConfig::default()).unwrap();
+    let mut s = samples(8, 1);
+    s.target[3][1] = f32::NAN;
+    let err = trainer.gradients(&batch(&s)).unwrap_err().to_string();
+    assert!(err.contains("NaN"), "{err}");
+    let mut s = samples(8, 1);
+    s.ranges = vec![(0, 0, 8)];
+    let err = trainer.gradients(&batch(&s)).unwrap_err().to_string();
+    assert!(err.contains("belong to other regions"), "{err}");
+    let s = samples(12, 1);
+    let err = Trainer::new(&ctx, &f, 6, AdamConfig::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("multiple of 4"), "{err}");
+    assert!(trainer.gradients(&batch(&s)).is_ok());
+}
