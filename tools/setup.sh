@@ -2,7 +2,8 @@
 # Installs what a fresh Debian/Ubuntu machine lacks to build and test stylecity: the Vulkan loader,
 # Mesa's lavapipe driver (a CPU Vulkan device, so no GPU is needed) and the validation layers.
 set -euo pipefail
-packages=(mesa-vulkan-drivers libvulkan1 vulkan-validationlayers)
+# assimp-testmodels: real textured glTF/GLB/OBJ samples the scene IO tests read.
+packages=(mesa-vulkan-drivers libvulkan1 vulkan-validationlayers assimp-testmodels g++)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

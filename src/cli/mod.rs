@@ -1,6 +1,8 @@
 //! The `stylecity` command line.
 
+mod field;
 mod info;
+mod tiles;
 mod weights;
 
 use std::process::ExitCode;
@@ -32,6 +34,16 @@ pub struct Cli {
 enum Command {
     /// Device, driver, limits and features.
     Info,
+    /// Neural texture fields: distil from a texture, bake back to an image.
+    Field {
+        #[command(subcommand)]
+        command: field::FieldCommand,
+    },
+    /// Scene and 3D Tiles IO.
+    Tiles {
+        #[command(subcommand)]
+        command: tiles::TilesCommand,
+    },
     /// The VGG-19 weights the losses use.
     Weights {
         #[command(subcommand)]
@@ -79,12 +91,22 @@ pub fn main() -> ExitCode {
     };
     let result = match cli.command {
         Command::Info => info::run(&global),
+        Command::Field { command } => field::run(&global, &command),
+        Command::Tiles { command } => tiles::run(&global, &command),
         Command::Weights { command } => weights::run(&global, &command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // Most of our errors already print their cause; show only causes that add something.
+            let mut message = e.to_string();
+            for cause in e.chain().skip(1) {
+                let text = cause.to_string();
+                if !message.contains(&text) {
+                    message = format!("{message}: {text}");
+                }
+            }
+            eprintln!("error: {message}");
             ExitCode::FAILURE
         }
     }

@@ -131,7 +131,7 @@ impl Trainer {
         config.validate()?;
         let layout = config.layout();
         check_fits(ctx, &layout)?;
-        if batch == 0 || batch % 4 != 0 {
+        if batch == 0 || !batch.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
                 "--batch {batch}: use a positive multiple of 4"
             )));
@@ -188,7 +188,7 @@ impl Trainer {
     /// Checks a batch and uploads it; returns its size and GEMM groups.
     fn prepare(&self, batch: &Batch<'_>) -> Result<(u32, Vec<RegionRange>)> {
         let n = batch.uv.len();
-        if n == 0 || n > self.batch as usize || n % 4 != 0 {
+        if n == 0 || n > self.batch as usize || !n.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
                 "batch of {n} samples: use 4..={} in multiples of 4",
                 self.batch

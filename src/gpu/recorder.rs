@@ -598,7 +598,7 @@ impl Recorder<'_> {
         value: u32,
     ) -> Result<()> {
         buffer.check_range(offset, size)?;
-        if offset % 4 != 0 || size % 4 != 0 {
+        if !offset.is_multiple_of(4) || !size.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
                 "fill of buffer {}: offset and size must be multiples of 4",
                 buffer.name()

@@ -479,7 +479,7 @@ fn unpickle(r: &mut Reader) -> Result<(Value, Heap)> {
         Ok(stack.split_off(m))
     }
     fn set_items(r: &Reader, heap: &mut Heap, stack: &[Value], items: Vec<Value>) -> Result<()> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err(r.err("SETITEMS with an odd number of items"));
         }
         let Some(&Value::Dict(d)) = stack.last() else {

@@ -1,3 +1,4 @@
+use stylecity::bake::bake_image;
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
 use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
 
@@ -251,4 +252,78 @@ fn trainer_refuses_bad_batches() {
         .to_string();
     assert!(err.contains("multiple of 4"), "{err}");
     assert!(trainer.gradients(&batch(&s)).is_ok());
+}
+
+#[test]
+fn field_bake_png_and_exr_match_the_evaluator() {
+    let ctx = gpu();
+    let f = field(small(false), 7);
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (37u32, 23u32);
+    let centres: Vec<[f32; 2]> = (0..h)
+        .flat_map(|y| {
+            (0..w).map(move |x| [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32])
+        })
+        .collect();
+    let want = Evaluator::new(&ctx, &f, 4096)
+        .unwrap()
+        .eval(&centres, &vec![1; centres.len()])
+        .unwrap();
+    let want: Vec<f32> = want.iter().flatten().copied().collect();
+
+    let png = dir.path().join("out.png");
+    bake_image(&ctx, &f, 1, w, h, &png, &|_| {}).unwrap();
+    let img = image::open(&png).unwrap().to_rgb32f();
+    assert_eq!((img.width(), img.height()), (w, h));
+    let got: Vec<f32> = img.pixels().flat_map(|p| p.0).collect();
+    assert_close(
+        "png bake",
+        &got,
+        &want,
+        Tol {
+            abs: 0.5 / 255.0 + 1e-6,
+            rel: 0.0,
+        },
+    );
+
+    let exr_path = dir.path().join("out.exr");
+    bake_image(&ctx, &f, 1, w, h, &exr_path, &|_| {}).unwrap();
+    let img = exr::prelude::read_first_rgba_layer_from_file(
+        &exr_path,
+        |res, _| vec![[0f32; 3]; res.width() * res.height()],
+        move |px: &mut Vec<[f32; 3]>, pos, (r, g, b, _a): (f32, f32, f32, f32)| {
+            px[pos.y() * w as usize + pos.x()] = [r, g, b];
+        },
+    )
+    .unwrap();
+    let got: Vec<f32> = img
+        .layer_data
+        .channel_data
+        .pixels
+        .iter()
+        .flatten()
+        .copied()
+        .collect();
+    assert_close(
+        "exr bake",
+        &got,
+        &want,
+        Tol {
+            abs: 1e-3,
+            rel: 1e-3,
+        },
+    );
+
+    let err = bake_image(&ctx, &f, 0, 0, 5, &png, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("each side"), "{err}");
+    let err = bake_image(&ctx, &f, 0, 5, 5, &dir.path().join("x.bmp"), &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(".png or .exr"), "{err}");
+    let err = bake_image(&ctx, &f, 2, 5, 5, &png, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("2 regions"), "{err}");
 }

@@ -32,7 +32,7 @@ impl Copy {
         dst: &Buffer,
         bytes: u64,
     ) -> Result<()> {
-        if bytes % 16 != 0 || bytes == 0 {
+        if !bytes.is_multiple_of(16) || bytes == 0 {
             return Err(Error::InvalidInput(format!(
                 "copy kernel moves whole vec4s; {bytes} bytes is not a positive multiple of 16"
             )));

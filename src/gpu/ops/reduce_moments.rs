@@ -86,7 +86,7 @@ impl ReduceMoments {
         rows: u32,
         n: u32,
     ) -> Result<Buffer> {
-        if rows == 0 || n == 0 || offset % 4 != 0 {
+        if rows == 0 || n == 0 || !offset.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
                 "moments of {rows}x{n} floats at byte {offset}: need rows, n >= 1 and a 4-byte aligned offset"
             )));

@@ -1,0 +1,48 @@
+//! `stylecity tiles info` and `stylecity tiles copy`.
+
+use std::path::PathBuf;
+
+use serde_json::{json, Map, Value};
+use stylecity_tiles::{copy, Scene};
+
+use super::{summary, Global};
+
+#[derive(clap::Subcommand)]
+pub enum TilesCommand {
+    /// Summarise a glTF/GLB, OBJ or 3D Tiles scene: tiles per level, triangles, texels, textures.
+    Info { path: PathBuf },
+    /// Read a scene and write it back, every base-colour texture re-encoded through the path the
+    /// stylizer uses; geometry is kept byte for byte.
+    Copy { input: PathBuf, output: PathBuf },
+}
+
+pub fn run(global: &Global, cmd: &TilesCommand) -> anyhow::Result<()> {
+    match cmd {
+        TilesCommand::Info { path } => {
+            let scene = Scene::open(path)?;
+            let s = scene.summary()?;
+            if global.json {
+                if let Value::Object(m) = serde_json::to_value(&s)? {
+                    summary(global, &m);
+                }
+            } else {
+                println!("{}", s.line());
+            }
+            Ok(())
+        }
+        TilesCommand::Copy { input, output } => {
+            let started = std::time::Instant::now();
+            let report = copy(input, output, &mut |_, image| Ok(image))?;
+            let mut m = match serde_json::to_value(&report)? {
+                Value::Object(m) => m,
+                _ => Map::new(),
+            };
+            m.insert(
+                "seconds".into(),
+                json!((started.elapsed().as_secs_f64() * 100.0).round() / 100.0),
+            );
+            summary(global, &m);
+            Ok(())
+        }
+    }
+}

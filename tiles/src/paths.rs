@@ -1,0 +1,131 @@
+//! URI resolution confined to a scene folder, and atomic file writes.
+
+use crate::error::{Error, Result};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Decodes `%XX` escapes. Invalid escapes are kept literally, as browsers do.
+fn percent_decode(s: &str) -> String {
+    let bytes = s.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        if bytes[i] == b'%' && i + 2 < bytes.len() {
+            let hex = |b: u8| (b as char).to_digit(16);
+            if let (Some(h), Some(l)) = (hex(bytes[i + 1]), hex(bytes[i + 2])) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(bytes[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// Resolves `uri`, found in a file at `base` (a path relative to the scene root, using `/`), to a
+/// normalised path relative to the root. Refuses anything that could point outside the root, so
+/// that neither reading nor writing ever follows it.
+pub fn resolve(base: &str, uri: &str, what: &str) -> Result<String> {
+    let unsafe_path = || Error::UnsafePath {
+        what: what.to_string(),
+        uri: uri.to_string(),
+    };
+    // Query strings and fragments are for web servers, not for files.
+    let trimmed = uri.split(['?', '#']).next().unwrap_or("");
+    let decoded = percent_decode(trimmed);
+    if decoded.is_empty() {
+        return Err(Error::malformed(what, "empty URI"));
+    }
+    let has_scheme = decoded
+        .split_once(':')
+        .is_some_and(|(scheme, _)| !scheme.is_empty() && !scheme.contains('/'));
+    if decoded.starts_with('/') || decoded.starts_with('\\') || has_scheme || decoded.contains('\0')
+    {
+        return Err(unsafe_path());
+    }
+    let mut parts: Vec<&str> = base.split('/').filter(|p| !p.is_empty()).collect();
+    // `base` names a file: its folder is the starting point.
+    parts.pop();
+    for part in decoded.split(['/', '\\']) {
+        match part {
+            "" | "." => {}
+            ".." => {
+                if parts.pop().is_none() {
+                    return Err(unsafe_path());
+                }
+            }
+            p => parts.push(p),
+        }
+    }
+    if parts.is_empty() {
+        return Err(unsafe_path());
+    }
+    Ok(parts.join("/"))
+}
+
+/// Joins a path from [`resolve`] onto a root folder.
+pub fn join(root: &Path, rel: &str) -> PathBuf {
+    let mut p = root.to_path_buf();
+    for part in rel.split('/') {
+        p.push(part);
+    }
+    p
+}
+
+pub fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
+/// Writes through a temporary file in the same folder and renames it into place, so that a crash
+/// never leaves a half-written file under the final name.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(Error::io(path, e));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resolve_stays_inside() {
+        assert_eq!(
+            resolve("tileset.json", "a/b.b3dm", "t").unwrap(),
+            "a/b.b3dm"
+        );
+        assert_eq!(resolve("sub/t.json", "../c.glb", "t").unwrap(), "c.glb");
+        assert_eq!(resolve("t.json", "a%20b.glb?v=2", "t").unwrap(), "a b.glb");
+        for bad in [
+            "../x.glb",
+            "/etc/passwd",
+            "http://h/x.glb",
+            "file:///x",
+            "a/../../x",
+            "%2e%2e/x",
+            "C:\\x",
+        ] {
+            assert!(
+                matches!(resolve("t.json", bad, "t"), Err(Error::UnsafePath { .. })),
+                "{bad}"
+            );
+        }
+    }
+}
