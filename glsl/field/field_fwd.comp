@@ -13,11 +13,16 @@ layout(set = 0, binding = 1) readonly buffer Params { float params[]; };
 layout(set = 0, binding = 2) readonly buffer Uv { vec2 uv[]; };
 layout(set = 0, binding = 3) readonly buffer Region { uint region[]; };
 layout(set = 0, binding = 4) writeonly buffer Rgb { float rgb[]; };
+// The MLPs, read through a uniform block: weights every invocation reads at the same offset are
+// what CPU drivers (lavapipe) and GPUs alike load fastest from uniform memory.
+layout(constant_id = 5) const uint MLP_VEC4 = 1;
+layout(set = 0, binding = 5) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
+#define MLP_WEIGHT(i) mlp_w[(i) >> 2][(i) & 3u]
 
 layout(push_constant) uniform Push {
     uint n;
     uint grid_per_region; // floats of grid tables per region
-    uint mlp_offset;      // float index of the first MLP
+    uint mlp_offset;      // float index of the first MLP in Params (the Mlp block starts there)
     uint mlp_stride;      // floats between per-region MLPs; 0 when the MLP is shared
 } pc;
 
@@ -31,7 +36,7 @@ void main() {
     }
     uint r = region[s];
     encode(r * pc.grid_per_region, uv[s]);
-    vec3 z = mlp_forward(pc.mlp_offset + r * pc.mlp_stride);
+    vec3 z = mlp_forward(r * pc.mlp_stride);
     vec3 y = 1.0 / (1.0 + exp(-z));
     rgb[s * 3u] = y.x;
     rgb[s * 3u + 1u] = y.y;

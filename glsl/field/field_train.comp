@@ -23,6 +23,10 @@ layout(set = 0, binding = 6) writeonly buffer Acts { float acts[]; };
 // [d_0: n*WIDTH]...[d_{HIDDEN-1}: n*WIDTH][dz: n*3], deltas of the pre-activations
 layout(set = 0, binding = 7) writeonly buffer Deltas { float deltas[]; };
 layout(set = 0, binding = 8) writeonly buffer Loss { float loss[]; };
+// The MLPs again, through a uniform block: see field_fwd.comp.
+layout(constant_id = 5) const uint MLP_VEC4 = 1;
+layout(set = 0, binding = 9) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
+#define MLP_WEIGHT(i) mlp_w[(i) >> 2][(i) & 3u]
 
 layout(push_constant) uniform Push {
     uint n;
@@ -42,7 +46,7 @@ void main() {
     }
     uint r = region[s];
     uint grid_base = r * pc.grid_per_region;
-    uint mlp = pc.mlp_offset + r * pc.mlp_stride;
+    uint mlp = r * pc.mlp_stride;
     vec2 p = uv[s];
     encode(grid_base, p);
     vec3 z = mlp_forward(mlp);
@@ -68,8 +72,8 @@ void main() {
     uint w_out = mlp + WIDTH * IN_DIM + (HIDDEN - 1u) * WIDTH * WIDTH;
     float d[WIDTH];
     for (uint i = 0u; i < WIDTH; ++i) {
-        float g = params[w_out + i] * dz.x + params[w_out + WIDTH + i] * dz.y
-            + params[w_out + 2u * WIDTH + i] * dz.z;
+        float g = MLP_WEIGHT(w_out + i) * dz.x + MLP_WEIGHT(w_out + WIDTH + i) * dz.y
+            + MLP_WEIGHT(w_out + 2u * WIDTH + i) * dz.z;
         d[i] = h[(HIDDEN - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
     }
     for (uint layer = HIDDEN - 1u; layer > 0u; --layer) {
@@ -81,7 +85,7 @@ void main() {
         for (uint i = 0u; i < WIDTH; ++i) {
             float g = 0.0;
             for (uint o = 0u; o < WIDTH; ++o) {
-                g += params[w + o * WIDTH + i] * d[o];
+                g += MLP_WEIGHT(w + o * WIDTH + i) * d[o];
             }
             prev[i] = h[(layer - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
         }
@@ -101,7 +105,7 @@ void main() {
             uint i = l * FEATURES + f;
             float g = 0.0;
             for (uint o = 0u; o < WIDTH; ++o) {
-                g += params[mlp + o * IN_DIM + i] * d[o];
+                g += MLP_WEIGHT(mlp + o * IN_DIM + i) * d[o];
             }
             for (uint k = 0u; k < 4u; ++k) {
                 atomicAdd(grads[grid_base + entry[k] * FEATURES + f], weight[k] * g);

@@ -1,6 +1,6 @@
 // The field's MLP: LEVELS*FEATURES inputs, HIDDEN ReLU layers of WIDTH, 3 sigmoid outputs, no
-// biases (as tiny-cuda-nn). Row-major [out][in] matrices, one after another, from `base` in
-// `params`. The encoding and the hidden activations live in per-invocation globals: arrays sized
+// biases (as tiny-cuda-nn). Row-major [out][in] matrices, one after another, from `base`; the
+// including shader defines MLP_WEIGHT(i) to read weight i. The encoding and the hidden activations live in per-invocation globals: arrays sized
 // by specialization constants cannot be passed to functions in valid SPIR-V.
 #ifndef FIELD_MLP_GLSL
 #define FIELD_MLP_GLSL
@@ -14,7 +14,7 @@ vec3 mlp_forward(uint base) {
     for (uint o = 0u; o < WIDTH; ++o) {
         float acc = 0.0;
         for (uint i = 0u; i < IN_DIM; ++i) {
-            acc += params[w + o * IN_DIM + i] * x[i];
+            acc += MLP_WEIGHT(w + o * IN_DIM + i) * x[i];
         }
         h[o] = max(acc, 0.0);
     }
@@ -23,7 +23,7 @@ vec3 mlp_forward(uint base) {
         for (uint o = 0u; o < WIDTH; ++o) {
             float acc = 0.0;
             for (uint i = 0u; i < WIDTH; ++i) {
-                acc += params[w + o * WIDTH + i] * h[(layer - 1u) * WIDTH + i];
+                acc += MLP_WEIGHT(w + o * WIDTH + i) * h[(layer - 1u) * WIDTH + i];
             }
             h[layer * WIDTH + o] = max(acc, 0.0);
         }
@@ -32,7 +32,7 @@ vec3 mlp_forward(uint base) {
     vec3 z = vec3(0.0);
     for (uint i = 0u; i < WIDTH; ++i) {
         float hv = h[(HIDDEN - 1u) * WIDTH + i];
-        z += vec3(params[w + i], params[w + WIDTH + i], params[w + 2u * WIDTH + i]) * hv;
+        z += vec3(MLP_WEIGHT(w + i), MLP_WEIGHT(w + WIDTH + i), MLP_WEIGHT(w + 2u * WIDTH + i)) * hv;
     }
     return z;
 }

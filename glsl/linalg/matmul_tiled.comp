@@ -1,14 +1,13 @@
 #version 460
 
 // C[M,N] (+)= op(A)[M,K] · op(B)[K,N], all row-major and packed. Each workgroup computes a
-// BM×BN block of C through shared-memory tiles of depth TK; each thread owns TM×TN outputs spread
-// at workgroup-size strides so that loads, shared reads and stores stay contiguous across threads.
+// BM×BN block of C through shared-memory tiles of depth TK; each thread owns a 4×4 block of C and
+// reads its operands as vec4s (4 rows of A, 4 columns of B per k), the load width CPU drivers such
+// as lavapipe and GPUs both handle best.
 layout(local_size_x = 16, local_size_y = 16, local_size_x_id = 0, local_size_y_id = 1) in;
-layout(constant_id = 2) const uint TM = 4;
-layout(constant_id = 3) const uint TN = 4;
-layout(constant_id = 4) const uint TK = 16;
-layout(constant_id = 5) const bool TRANS_A = false;
-layout(constant_id = 6) const bool TRANS_B = false;
+layout(constant_id = 2) const uint TK = 16;
+layout(constant_id = 3) const bool TRANS_A = false;
+layout(constant_id = 4) const bool TRANS_B = false;
 
 layout(set = 0, binding = 0) readonly buffer A { float a[]; };
 layout(set = 0, binding = 1) readonly buffer B { float b[]; };
@@ -23,11 +22,11 @@ layout(push_constant) uniform Push {
 
 const uint WX = gl_WorkGroupSize.x;
 const uint WY = gl_WorkGroupSize.y;
-const uint BM = WY * TM;
-const uint BN = WX * TN;
+const uint BM = WY * 4u;
+const uint BN = WX * 4u;
 
-shared float tile_a[TK * BM]; // [kk][row]
-shared float tile_b[TK * BN]; // [kk][col]
+shared vec4 tile_a[TK * WY]; // [kk][row / 4]
+shared vec4 tile_b[TK * WX]; // [kk][col / 4]
 
 float load_a(uint row, uint kk) {
     if (row >= pc.m || kk >= pc.k) {
@@ -51,42 +50,37 @@ void main() {
     uint row0 = gl_WorkGroupID.y * BM;
     uint col0 = gl_WorkGroupID.x * BN;
 
-    float acc[TM * TN];
-    for (uint i = 0u; i < TM * TN; ++i) {
-        acc[i] = 0.0;
-    }
+    mat4 acc = mat4(0.0); // acc[j][i]: row 4*ty+i, column 4*tx+j
 
     for (uint k0 = 0u; k0 < pc.k; k0 += TK) {
-        // Walk each tile in the order its source is contiguous in memory.
-        for (uint i = tid; i < TK * BM; i += threads) {
-            uint r = TRANS_A ? i % BM : i / TK;
-            uint kk = TRANS_A ? i / BM : i % TK;
-            tile_a[kk * BM + r] = load_a(row0 + r, k0 + kk);
+        for (uint i = tid; i < TK * WY; i += threads) {
+            uint kk = i / WY;
+            uint r = (i % WY) * 4u;
+            tile_a[i] = vec4(load_a(row0 + r, k0 + kk), load_a(row0 + r + 1u, k0 + kk),
+                             load_a(row0 + r + 2u, k0 + kk), load_a(row0 + r + 3u, k0 + kk));
         }
-        for (uint i = tid; i < TK * BN; i += threads) {
-            uint col = TRANS_B ? i / TK : i % BN;
-            uint kk = TRANS_B ? i % TK : i / BN;
-            tile_b[kk * BN + col] = load_b(k0 + kk, col0 + col);
+        for (uint i = tid; i < TK * WX; i += threads) {
+            uint kk = i / WX;
+            uint col = (i % WX) * 4u;
+            tile_b[i] = vec4(load_b(k0 + kk, col0 + col), load_b(k0 + kk, col0 + col + 1u),
+                             load_b(k0 + kk, col0 + col + 2u), load_b(k0 + kk, col0 + col + 3u));
         }
         barrier();
         for (uint kk = 0u; kk < TK; ++kk) {
-            for (uint i = 0u; i < TM; ++i) {
-                float av = tile_a[kk * BM + ty + i * WY];
-                for (uint j = 0u; j < TN; ++j) {
-                    acc[i * TN + j] += av * tile_b[kk * BN + tx + j * WX];
-                }
-            }
+            vec4 av = tile_a[kk * WY + ty];
+            vec4 bv = tile_b[kk * WX + tx];
+            acc += outerProduct(av, bv);
         }
         barrier();
     }
 
-    for (uint i = 0u; i < TM; ++i) {
-        uint row = row0 + ty + i * WY;
-        for (uint j = 0u; j < TN; ++j) {
-            uint col = col0 + tx + j * WX;
+    for (uint i = 0u; i < 4u; ++i) {
+        uint row = row0 + ty * 4u + i;
+        for (uint j = 0u; j < 4u; ++j) {
+            uint col = col0 + tx * 4u + j;
             if (row < pc.m && col < pc.n) {
                 uint at = row * pc.n + col;
-                c[at] = pc.accumulate != 0u ? c[at] + acc[i * TN + j] : acc[i * TN + j];
+                c[at] = pc.accumulate != 0u ? c[at] + acc[j][i] : acc[j][i];
             }
         }
     }

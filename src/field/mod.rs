@@ -163,7 +163,8 @@ impl FieldConfig {
         } else {
             1
         };
-        let mlp_offset = grid * self.regions as u64;
+        // MLPs start on a 256-byte boundary so that any device can bind them as a uniform block.
+        let mlp_offset = (grid * self.regions as u64).div_ceil(64) * 64;
         let total = mlp_offset + sets * mlp;
         // Indices are 32-bit in the kernels.
         if total > u32::MAX as u64 / 2 {

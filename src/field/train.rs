@@ -5,7 +5,7 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::field::{Field, FieldConfig, Layout, OptimizerState};
 use crate::gpu::ops::MatmulTiled;
-use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+use crate::gpu::{kernels, Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
 /// Adam's settings; the defaults are tiny-cuda-nn's for neural graphics primitives.
 #[derive(Clone, Copy, Debug)]
@@ -60,13 +60,33 @@ pub(crate) struct AdamPush {
 
 const ADAM_GROUPS: u32 = 1024;
 
-fn field_specs(c: &FieldConfig) -> [Spec; 4] {
+fn field_specs(c: &FieldConfig, layout: &Layout) -> [Spec; 6] {
     [
+        Spec::u32("local_size_x", 64),
         Spec::u32("LEVELS", c.levels),
         Spec::u32("FEATURES", c.features),
         Spec::u32("WIDTH", c.width),
         Spec::u32("HIDDEN", c.hidden_layers),
+        Spec::u32("MLP_VEC4", mlp_floats(layout).div_ceil(4)),
     ]
+}
+
+/// Floats of the MLP block, which the kernels read as a uniform block.
+fn mlp_floats(layout: &Layout) -> u32 {
+    layout.total - layout.mlp_offset
+}
+
+/// The parameters, bound as storage (grids) and as a uniform block (MLPs).
+fn params_buffer(ctx: &Arc<Context>, params: &[f32]) -> Result<Buffer> {
+    let desc = BufferDesc::storage(params.len() as u64 * 4)
+        .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
+    let buffer = Buffer::new(ctx, "field params", desc)?;
+    ctx.upload(&buffer, 0, params)?;
+    Ok(buffer)
+}
+
+fn mlp_binding<'a>(params: &'a Buffer, layout: &Layout) -> Binding<'a> {
+    params.bind_range(layout.mlp_offset as u64 * 4, mlp_floats(layout) as u64 * 4)
 }
 
 fn levels_buffer(ctx: &Arc<Context>, config: &FieldConfig) -> Result<Buffer> {
@@ -74,6 +94,17 @@ fn levels_buffer(ctx: &Arc<Context>, config: &FieldConfig) -> Result<Buffer> {
 }
 
 fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
+    let mlp = mlp_floats(layout) as u64 * 4;
+    let max_uniform = ctx.info().max_uniform_buffer_range;
+    if mlp > max_uniform {
+        return Err(Error::Unsupported(format!(
+            "the MLPs take {} KiB but {} holds at most {} KiB in a uniform block; use a shared \
+             MLP, fewer --layers or a smaller --width",
+            mlp.div_ceil(1024),
+            ctx.info().name,
+            max_uniform / 1024
+        )));
+    }
     let bytes = layout.total as u64 * 4;
     let max = ctx.info().max_storage_buffer_range;
     if bytes > max {
@@ -136,11 +167,9 @@ impl Trainer {
                 "--batch {batch}: use a positive multiple of 4"
             )));
         }
-        let mut specs = field_specs(&config).to_vec();
-        specs.push(Spec::u32("local_size_x", 64));
-        let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &specs)?;
+        let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &field_specs(&config, &layout))?;
         let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
-        let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8, 2)?;
+        let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8)?;
         let n = layout.total as usize;
         let zeros = vec![0.0f32; n];
         let (m0, v0, step) = match &field.optimizer {
@@ -159,7 +188,7 @@ impl Trainer {
             |name: &str, floats: u64| Buffer::new(ctx, name, BufferDesc::storage(floats * 4));
         Ok(Trainer {
             levels: levels_buffer(ctx, &config)?,
-            params: ctx.buffer_from("field params", &field.params)?,
+            params: params_buffer(ctx, &field.params)?,
             grads: ctx.buffer_from("field grads", &zeros)?,
             m: ctx.buffer_from("adam m", m0)?,
             v: ctx.buffer_from("adam v", v0)?,
@@ -295,6 +324,7 @@ impl Trainer {
                 self.acts.bind(),
                 self.deltas.bind(),
                 self.loss.bind(),
+                mlp_binding(&self.params, l),
             ],
             &push,
             [n, 1, 1],
@@ -406,13 +436,15 @@ impl Evaluator {
         field.config.validate()?;
         let layout = field.config.layout();
         check_fits(ctx, &layout)?;
-        let mut specs = field_specs(&field.config).to_vec();
-        specs.push(Spec::u32("local_size_x", 64));
         let c = chunk.max(1) as u64;
         Ok(Evaluator {
-            fwd: Pipeline::compute(ctx, &kernels::FIELD_FWD, &specs)?,
+            fwd: Pipeline::compute(
+                ctx,
+                &kernels::FIELD_FWD,
+                &field_specs(&field.config, &layout),
+            )?,
             levels: levels_buffer(ctx, &field.config)?,
-            params: ctx.buffer_from("field params", &field.params)?,
+            params: params_buffer(ctx, &field.params)?,
             uv: Buffer::new(ctx, "eval uv", BufferDesc::storage(c * 8))?,
             region: Buffer::new(ctx, "eval region", BufferDesc::storage(c * 4))?,
             rgb: Buffer::new(ctx, "eval rgb", BufferDesc::storage(c * 12))?,
@@ -456,6 +488,7 @@ impl Evaluator {
                         self.uv.bind(),
                         self.region.bind(),
                         self.rgb.bind(),
+                        mlp_binding(&self.params, &self.layout),
                     ],
                     &push,
                     [uvs.len() as u32, 1, 1],

@@ -47,6 +47,12 @@ impl BufferDesc {
         }
     }
 
+    /// The same description with more usages (a storage buffer also bound as a uniform block).
+    pub fn with_usage(mut self, usage: vk::BufferUsageFlags) -> Self {
+        self.usage |= usage;
+        self
+    }
+
     /// A small host-written constant block (weights read at constant offsets are fastest here).
     pub fn uniform(size: u64) -> Self {
         BufferDesc {

@@ -22,18 +22,17 @@ impl MatmulTiled {
     /// 16×16 threads with 4×4 outputs each: a 64×64 block of C per workgroup, 8 KiB of shared
     /// tiles. `trans_a`: A is stored as [K,M]; `trans_b`: B is stored as [N,K].
     pub fn new(ctx: &Arc<Context>, trans_a: bool, trans_b: bool) -> Result<Self> {
-        Self::with_tiles(ctx, trans_a, trans_b, 16, 4)
+        Self::with_tiles(ctx, trans_a, trans_b, 16)
     }
 
-    /// `threads`² invocations per workgroup, each computing `per_thread`² outputs. Small blocks
-    /// keep both cores busy on products with few outputs and a long K, such as weight gradients
-    /// summed over a batch.
+    /// `threads`² invocations per workgroup, each computing 4×4 outputs. Small blocks keep both
+    /// cores busy on products with few outputs and a long K, such as weight gradients summed over
+    /// a batch.
     pub fn with_tiles(
         ctx: &Arc<Context>,
         trans_a: bool,
         trans_b: bool,
         threads: u32,
-        per_thread: u32,
     ) -> Result<Self> {
         let pipeline = Pipeline::compute(
             ctx,
@@ -41,8 +40,6 @@ impl MatmulTiled {
             &[
                 Spec::u32("local_size_x", threads),
                 Spec::u32("local_size_y", threads),
-                Spec::u32("TM", per_thread),
-                Spec::u32("TN", per_thread),
                 Spec::u32("TK", 16),
                 Spec::bool("TRANS_A", trans_a),
                 Spec::bool("TRANS_B", trans_b),
@@ -50,7 +47,7 @@ impl MatmulTiled {
         )?;
         Ok(MatmulTiled {
             pipeline,
-            block: threads * per_thread,
+            block: threads * 4,
         })
     }
 
