@@ -51,6 +51,9 @@ pub struct FitArgs {
     layers: u32,
     #[arg(long, default_value_t = 1e-2)]
     lr: f32,
+    /// L2 weight decay added to every non-zero gradient.
+    #[arg(long = "weight-decay", default_value_t = 0.0)]
+    weight_decay: f32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -134,8 +137,12 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     };
     let field = Field::init(config, a.seed)?;
     let ctx = global.context()?;
+    if !(a.lr.is_finite() && a.lr > 0.0) || !(a.weight_decay.is_finite() && a.weight_decay >= 0.0) {
+        anyhow::bail!("--lr must be positive and --weight-decay non-negative");
+    }
     let adam = AdamConfig {
         lr: a.lr,
+        weight_decay: a.weight_decay,
         ..Default::default()
     };
     let mut trainer = Trainer::new(&ctx, &field, a.batch, adam)?;
