@@ -1,6 +1,7 @@
 //! stylecity: a Vulkan-native engine that restyles the textures of very large textured meshes and
 //! 3D Tiles sets from a style image, following StyleCity (ECCV 2024).
 
+pub mod atlas;
 pub mod cpu;
 pub mod error;
 pub mod gpu;

@@ -1,5 +1,6 @@
 //! The `stylecity` command line.
 
+mod atlas;
 mod info;
 mod weights;
 
@@ -32,6 +33,11 @@ pub struct Cli {
 enum Command {
     /// Device, driver, limits and features.
     Info,
+    /// The out-of-core texture store: ingest, export, info.
+    Atlas {
+        #[command(subcommand)]
+        command: atlas::AtlasCommand,
+    },
     /// The VGG-19 weights the losses use.
     Weights {
         #[command(subcommand)]
@@ -80,6 +86,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Info => info::run(&global),
         Command::Weights { command } => weights::run(&global, &command),
+        Command::Atlas { command } => atlas::run(&global, &command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

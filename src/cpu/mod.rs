@@ -1,5 +1,6 @@
 //! Plain-Rust references of every kernel, with the shaders' loop structure, for the tests.
 
+pub mod atlas_sample;
 pub mod copy;
 pub mod matmul_tiled;
 pub mod reduce_moments;

@@ -1,0 +1,275 @@
+//! Image files into stores, in bounded memory.
+//!
+//! - PNG streams row by row (non-interlaced files; Adam7 needs the whole image and is refused).
+//!   16-bit samples are reduced to 8 bits, palettes and low bit depths expanded, grey replicated.
+//! - EXR and JPEG decoders here decode whole images, so those inputs are bounded by
+//!   [`IngestOptions::max_whole_decode_texels`] (8192² by default: 512 MiB of RGBA half floats
+//!   for EXR, 192 MiB for JPEG).
+//!
+//! Every declared size is checked against the limits before any pixel buffer is allocated.
+
+use std::fs::File;
+use std::io::{BufReader, Read};
+use std::path::Path;
+
+use half::f16;
+
+use crate::atlas::format::{Layout, TexelFormat};
+use crate::atlas::writer::{AtlasWriter, WriterOptions};
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug)]
+pub struct IngestOptions {
+    /// The store's texel format; by default RGB8 or RGBA8 (by the source's alpha) for 8-bit
+    /// sources and RGBA16F for EXR.
+    pub format: Option<TexelFormat>,
+    pub writer: WriterOptions,
+    /// The most texels a whole-image decoder (EXR, JPEG) may be asked for.
+    pub max_whole_decode_texels: u64,
+}
+
+impl Default for IngestOptions {
+    fn default() -> Self {
+        IngestOptions {
+            format: None,
+            writer: WriterOptions::default(),
+            max_whole_decode_texels: 1 << 26,
+        }
+    }
+}
+
+/// What an ingest did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct IngestReport {
+    pub source: &'static str,
+    pub width: u32,
+    pub height: u32,
+    pub format: TexelFormat,
+    pub levels: usize,
+    pub tiles: u64,
+    pub bytes_in: u64,
+    pub bytes_out: u64,
+}
+
+/// The 8-bit layouts decoders hand over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Src8 {
+    Gray,
+    GrayAlpha,
+    Rgb,
+    Rgba,
+}
+
+impl Src8 {
+    fn channels(self) -> usize {
+        match self {
+            Src8::Gray => 1,
+            Src8::GrayAlpha => 2,
+            Src8::Rgb => 3,
+            Src8::Rgba => 4,
+        }
+    }
+
+    fn default_format(self) -> TexelFormat {
+        match self {
+            Src8::Gray | Src8::Rgb => TexelFormat::Rgb8,
+            Src8::GrayAlpha | Src8::Rgba => TexelFormat::Rgba8,
+        }
+    }
+}
+
+/// Converts one 8-bit source row to the store's format.
+fn convert_row8(src: Src8, row: &[u8], dst: TexelFormat, out: &mut Vec<u8>) {
+    out.clear();
+    match (src, dst) {
+        (Src8::Rgb, TexelFormat::Rgb8) | (Src8::Rgba, TexelFormat::Rgba8) => {
+            out.extend_from_slice(row)
+        }
+        _ => {
+            for p in row.chunks_exact(src.channels()) {
+                let rgba = match src {
+                    Src8::Gray => [p[0], p[0], p[0], 255],
+                    Src8::GrayAlpha => [p[0], p[0], p[0], p[1]],
+                    Src8::Rgb => [p[0], p[1], p[2], 255],
+                    Src8::Rgba => [p[0], p[1], p[2], p[3]],
+                };
+                match dst {
+                    TexelFormat::Rgb8 => out.extend_from_slice(&rgba[..3]),
+                    TexelFormat::Rgba8 => out.extend_from_slice(&rgba),
+                    TexelFormat::Rgba16f => {
+                        for v in rgba {
+                            out.extend(f16::from_f32(v as f32 / 255.0).to_le_bytes());
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Refuses a declared size before anything is allocated for it.
+fn check_declared(path: &Path, w: u64, h: u64, limit: u64, what: &str) -> Result<()> {
+    if w == 0 || h == 0 || w.saturating_mul(h) > limit {
+        return Err(Error::format(
+            path,
+            format!(
+                "declares {w}x{h} texels; refused before decoding ({what} limit is {limit} texels)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Reads `src` (PNG, EXR or JPEG, recognised by content) into a new store at `dst`.
+pub fn ingest(src: &Path, dst: &Path, options: &IngestOptions) -> Result<IngestReport> {
+    let mut magic = [0u8; 8];
+    let mut file = File::open(src).map_err(|e| Error::io(src, e))?;
+    let bytes_in = file.metadata().map_err(|e| Error::io(src, e))?.len();
+    let n = file.read(&mut magic).map_err(|e| Error::io(src, e))?;
+    let magic = &magic[..n];
+    let (source, layout) = if magic.starts_with(b"\x89PNG\r\n\x1a\n") {
+        ("png", ingest_png(src, dst, options)?)
+    } else if magic.starts_with(&[0x76, 0x2f, 0x31, 0x01]) {
+        ("exr", ingest_exr(src, dst, options)?)
+    } else if magic.starts_with(&[0xff, 0xd8, 0xff]) {
+        ("jpeg", ingest_jpeg(src, dst, options)?)
+    } else {
+        return Err(Error::format(
+            src,
+            "not a PNG, EXR or JPEG file (recognised by their first bytes)",
+        ));
+    };
+    Ok(IngestReport {
+        source,
+        width: layout.header.width,
+        height: layout.header.height,
+        format: layout.header.format,
+        levels: layout.levels.len(),
+        tiles: layout.total_tiles,
+        bytes_in,
+        bytes_out: layout.file_len,
+    })
+}
+
+fn ingest_png(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout> {
+    let png_err = |e: png::DecodingError| Error::format(src, format!("PNG: {e}"));
+    let file = File::open(src).map_err(|e| Error::io(src, e))?;
+    let mut decoder = png::Decoder::new(BufReader::new(file));
+    decoder.set_transformations(png::Transformations::normalize_to_color8());
+    let info = decoder.read_header_info().map_err(png_err)?;
+    let (w, h) = (info.width, info.height);
+    check_declared(src, w as u64, h as u64, options.writer.max_texels, "store")?;
+    if info.interlaced {
+        return Err(Error::format(
+            src,
+            "interlaced (Adam7) PNG cannot be streamed row by row; save it non-interlaced",
+        ));
+    }
+    let mut reader = decoder.read_info().map_err(png_err)?;
+    let kind = match reader.output_color_type().0 {
+        png::ColorType::Grayscale => Src8::Gray,
+        png::ColorType::GrayscaleAlpha => Src8::GrayAlpha,
+        png::ColorType::Rgb => Src8::Rgb,
+        png::ColorType::Rgba => Src8::Rgba,
+        png::ColorType::Indexed => {
+            return Err(Error::format(src, "PNG palette was not expanded"));
+        }
+    };
+    let format = options.format.unwrap_or(kind.default_format());
+    let mut writer = AtlasWriter::create(dst, format, w, h, options.writer)?;
+    let mut converted = Vec::new();
+    while let Some(row) = reader.next_row().map_err(png_err)? {
+        convert_row8(kind, row.data(), format, &mut converted);
+        writer.push_rows(&converted)?;
+    }
+    writer.finish()
+}
+
+fn ingest_jpeg(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout> {
+    let jpeg_err = |e: jpeg_decoder::Error| Error::format(src, format!("JPEG: {e}"));
+    let file = File::open(src).map_err(|e| Error::io(src, e))?;
+    let mut decoder = jpeg_decoder::Decoder::new(BufReader::new(file));
+    decoder.read_info().map_err(jpeg_err)?;
+    let info = decoder
+        .info()
+        .ok_or_else(|| Error::format(src, "JPEG: no frame header"))?;
+    let (w, h) = (info.width as u32, info.height as u32);
+    let limit = options
+        .max_whole_decode_texels
+        .min(options.writer.max_texels);
+    check_declared(src, w as u64, h as u64, limit, "whole-image JPEG decode")?;
+    let kind = match info.pixel_format {
+        jpeg_decoder::PixelFormat::L8 => Src8::Gray,
+        jpeg_decoder::PixelFormat::RGB24 => Src8::Rgb,
+        other => {
+            return Err(Error::format(
+                src,
+                format!("JPEG pixel format {other:?} is not supported (use 8-bit grey or RGB)"),
+            ))
+        }
+    };
+    decoder.set_max_decoding_buffer_size(w as usize * h as usize * kind.channels());
+    let pixels = decoder.decode().map_err(jpeg_err)?;
+    let format = options.format.unwrap_or(kind.default_format());
+    let mut writer = AtlasWriter::create(dst, format, w, h, options.writer)?;
+    let mut converted = Vec::new();
+    for row in pixels.chunks_exact(w as usize * kind.channels()) {
+        convert_row8(kind, row, format, &mut converted);
+        writer.push_rows(&converted)?;
+    }
+    writer.finish()
+}
+
+fn ingest_exr(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout> {
+    let exr_err = |e: exr::error::Error| Error::format(src, format!("EXR: {e}"));
+    let meta = exr::meta::MetaData::read_from_file(src, false).map_err(exr_err)?;
+    let header = meta
+        .headers
+        .first()
+        .ok_or_else(|| Error::format(src, "EXR: no layers"))?;
+    let (w, h) = (header.layer_size.width(), header.layer_size.height());
+    let limit = options
+        .max_whole_decode_texels
+        .min(options.writer.max_texels);
+    check_declared(src, w as u64, h as u64, limit, "whole-image EXR decode")?;
+    let image = exr::prelude::read_first_rgba_layer_from_file(
+        src,
+        |size, _| {
+            (
+                size.width(),
+                vec![[f16::ZERO; 4]; size.width() * size.height()],
+            )
+        },
+        |px: &mut (usize, Vec<[f16; 4]>), pos, (r, g, b, a): (f16, f16, f16, f16)| {
+            px.1[pos.y() * px.0 + pos.x()] = [r, g, b, a];
+        },
+    )
+    .map_err(exr_err)?;
+    let (iw, pixels) = &image.layer_data.channel_data.pixels;
+    if *iw != w || pixels.len() != w * h {
+        return Err(Error::format(
+            src,
+            "EXR: decoded size differs from the header",
+        ));
+    }
+    let format = options.format.unwrap_or(TexelFormat::Rgba16f);
+    let mut writer = AtlasWriter::create(dst, format, w as u32, h as u32, options.writer)?;
+    let mut row_bytes = Vec::new();
+    let mut colors = Vec::with_capacity(w);
+    for row in pixels.chunks_exact(w) {
+        row_bytes.clear();
+        if format == TexelFormat::Rgba16f {
+            for t in row {
+                for v in t {
+                    row_bytes.extend(v.to_le_bytes());
+                }
+            }
+        } else {
+            colors.clear();
+            colors.extend(row.iter().map(|t| t.map(f32::from)));
+            format.encode(&colors, &mut row_bytes);
+        }
+        writer.push_rows(&row_bytes)?;
+    }
+    writer.finish()
+}
