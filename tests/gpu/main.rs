@@ -1,5 +1,6 @@
 //! GPU tests: every kernel against its `src/cpu/` reference, with validation on.
 
+mod atlas_sample;
 mod common;
 mod copy;
 mod matmul_tiled;
