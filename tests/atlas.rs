@@ -522,3 +522,51 @@ fn tile_writer_matches_row_writer() {
     assert!(!partial.exists());
     no_temp_files(dir.path());
 }
+
+#[test]
+fn tiff_ingest_streams_strips() {
+    use tiff::encoder::{colortype, TiffEncoder};
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (517u32, 263u32);
+    let rgb = random_bytes(31, (w * h) as usize * 3);
+    let rgba = random_bytes(32, (w * h) as usize * 4);
+    let cases: [(&str, &[u8], TexelFormat); 3] = [
+        ("rgb.tif", &rgb, TexelFormat::Rgb8),
+        ("big.tif", &rgb, TexelFormat::Rgb8),
+        ("rgba.tif", &rgba, TexelFormat::Rgba8),
+    ];
+    for (name, data, format) in cases {
+        let path = dir.path().join(name);
+        let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        if name == "big.tif" {
+            let mut enc = TiffEncoder::new_big(file).unwrap();
+            let mut image = enc.new_image::<colortype::RGB8>(w, h).unwrap();
+            image.rows_per_strip(7).unwrap();
+            image.write_data(data).unwrap();
+        } else {
+            let mut enc = TiffEncoder::new(file).unwrap();
+            if format == TexelFormat::Rgba8 {
+                let mut image = enc.new_image::<colortype::RGBA8>(w, h).unwrap();
+                image.rows_per_strip(5).unwrap();
+                image.write_data(data).unwrap();
+            } else {
+                let mut image = enc.new_image::<colortype::RGB8>(w, h).unwrap();
+                image.rows_per_strip(16).unwrap();
+                image.write_data(data).unwrap();
+            }
+        }
+        let store = dir.path().join("tif.atlas");
+        let opts = IngestOptions {
+            writer: options(64),
+            ..IngestOptions::default()
+        };
+        let report = ingest(&path, &store, &opts).unwrap();
+        assert_eq!((report.source, report.format), ("tiff", format));
+        let mut region = Vec::new();
+        Atlas::open(&store)
+            .unwrap()
+            .read_region(0, 0, 0, w, h, &mut region)
+            .unwrap();
+        assert!(region == data, "{name} differs");
+    }
+}

@@ -2,6 +2,9 @@
 //!
 //! - PNG streams row by row (non-interlaced files; Adam7 needs the whole image and is refused).
 //!   16-bit samples are reduced to 8 bits, palettes and low bit depths expanded, grey replicated.
+//! - TIFF and BigTIFF stream one row of strips or tiles at a time (8-bit grey, grey+alpha, RGB or
+//!   RGBA, interleaved; uncompressed, LZW or Deflate). A strip row wider than
+//!   [`MAX_TIFF_BAND_BYTES`] (a whole-image strip of a large file) is refused.
 //! - EXR and JPEG decoders here decode whole images, so those inputs are bounded by
 //!   [`IngestOptions::max_whole_decode_texels`] (8192² by default: 512 MiB of RGBA half floats
 //!   for EXR, 192 MiB for JPEG).
@@ -17,6 +20,9 @@ use half::f16;
 use crate::atlas::format::{Layout, TexelFormat};
 use crate::atlas::writer::{AtlasWriter, WriterOptions};
 use crate::error::{Error, Result};
+
+/// The most bytes one row of TIFF strips or tiles may decode to.
+pub const MAX_TIFF_BAND_BYTES: u64 = 256 << 20;
 
 #[derive(Clone, Copy, Debug)]
 pub struct IngestOptions {
@@ -120,7 +126,7 @@ fn check_declared(path: &Path, w: u64, h: u64, limit: u64, what: &str) -> Result
     Ok(())
 }
 
-/// Reads `src` (PNG, EXR or JPEG, recognised by content) into a new store at `dst`.
+/// Reads `src` (PNG, TIFF, EXR or JPEG, recognised by content) into a new store at `dst`.
 pub fn ingest(src: &Path, dst: &Path, options: &IngestOptions) -> Result<IngestReport> {
     let mut magic = [0u8; 8];
     let mut file = File::open(src).map_err(|e| Error::io(src, e))?;
@@ -129,6 +135,12 @@ pub fn ingest(src: &Path, dst: &Path, options: &IngestOptions) -> Result<IngestR
     let magic = &magic[..n];
     let (source, layout) = if magic.starts_with(b"\x89PNG\r\n\x1a\n") {
         ("png", ingest_png(src, dst, options)?)
+    } else if magic.starts_with(b"II*\0")
+        || magic.starts_with(b"MM\0*")
+        || magic.starts_with(b"II+\0")
+        || magic.starts_with(b"MM\0+")
+    {
+        ("tiff", ingest_tiff(src, dst, options)?)
     } else if magic.starts_with(&[0x76, 0x2f, 0x31, 0x01]) {
         ("exr", ingest_exr(src, dst, options)?)
     } else if magic.starts_with(&[0xff, 0xd8, 0xff]) {
@@ -136,7 +148,7 @@ pub fn ingest(src: &Path, dst: &Path, options: &IngestOptions) -> Result<IngestR
     } else {
         return Err(Error::format(
             src,
-            "not a PNG, EXR or JPEG file (recognised by their first bytes)",
+            "not a PNG, TIFF, EXR or JPEG file (recognised by their first bytes)",
         ));
     };
     Ok(IngestReport {
@@ -181,6 +193,78 @@ fn ingest_png(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout>
     while let Some(row) = reader.next_row().map_err(png_err)? {
         convert_row8(kind, row.data(), format, &mut converted);
         writer.push_rows(&converted)?;
+    }
+    writer.finish()
+}
+
+fn ingest_tiff(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout> {
+    let tiff_err = |e: tiff::TiffError| Error::format(src, format!("TIFF: {e}"));
+    let file = File::open(src).map_err(|e| Error::io(src, e))?;
+    let mut decoder = tiff::decoder::Decoder::new(BufReader::new(file)).map_err(tiff_err)?;
+    let (w, h) = decoder.dimensions().map_err(tiff_err)?;
+    check_declared(src, w as u64, h as u64, options.writer.max_texels, "store")?;
+    let kind = match decoder.colortype().map_err(tiff_err)? {
+        tiff::ColorType::Gray(8) => Src8::Gray,
+        tiff::ColorType::GrayA(8) => Src8::GrayAlpha,
+        tiff::ColorType::RGB(8) => Src8::Rgb,
+        tiff::ColorType::RGBA(8) => Src8::Rgba,
+        other => {
+            return Err(Error::format(
+                src,
+                format!("TIFF colour type {other:?}: only 8-bit grey, grey+alpha, RGB or RGBA"),
+            ))
+        }
+    };
+    let planar: Option<u16> = decoder
+        .find_tag_unsigned(tiff::tags::Tag::PlanarConfiguration)
+        .map_err(tiff_err)?;
+    if planar == Some(2) {
+        return Err(Error::format(
+            src,
+            "TIFF with separate colour planes; save it with interleaved (chunky) samples",
+        ));
+    }
+    let n = kind.channels();
+    let (cw, ch) = decoder.chunk_dimensions();
+    let band_bytes = w as u64 * ch as u64 * n as u64;
+    if band_bytes > MAX_TIFF_BAND_BYTES {
+        return Err(Error::format(
+            src,
+            format!(
+                "TIFF strips or tiles of {ch} rows make {band_bytes}-byte bands, over the \
+                 {MAX_TIFF_BAND_BYTES}-byte streaming bound; re-save with smaller strips or tiles"
+            ),
+        ));
+    }
+    let format = options.format.unwrap_or(kind.default_format());
+    let mut writer = AtlasWriter::create(dst, format, w, h, options.writer)?;
+    let across = w.div_ceil(cw);
+    let row_bytes = w as usize * n;
+    let mut band = vec![0u8; band_bytes as usize];
+    let mut converted = Vec::new();
+    for chunk_row in 0..h.div_ceil(ch) {
+        let mut rows = 0;
+        for c in 0..across {
+            let index = chunk_row * across + c;
+            let (dw, dh) = decoder.chunk_data_dimensions(index);
+            let data = match decoder.read_chunk(index).map_err(tiff_err)? {
+                tiff::decoder::DecodingResult::U8(v) => v,
+                _ => return Err(Error::format(src, "TIFF: chunk is not 8-bit")),
+            };
+            let stride = dw as usize * n;
+            if data.len() < stride * dh as usize {
+                return Err(Error::format(src, format!("TIFF: chunk {index} is short")));
+            }
+            let x0 = (c * cw) as usize * n;
+            for (r, src_row) in data.chunks_exact(stride).take(dh as usize).enumerate() {
+                band[r * row_bytes + x0..r * row_bytes + x0 + stride].copy_from_slice(src_row);
+            }
+            rows = dh as usize;
+        }
+        for row in band[..rows * row_bytes].chunks_exact(row_bytes) {
+            convert_row8(kind, row, format, &mut converted);
+            writer.push_rows(&converted)?;
+        }
     }
     writer.finish()
 }
