@@ -484,7 +484,29 @@ fn exr_and_jpeg_ingest() {
     };
     let msg = ingest(&jpg, &jstore, &tiny).err().unwrap().to_string();
     assert!(msg.contains("refused before decoding"), "{msg}");
-    let msg = ingest(&exr_path, &jstore, &tiny).err().unwrap().to_string();
+    // EXR streams, so only the store's own bound applies; here an RGB file of f32 samples.
+    let rgb_exr = dir.path().join("rgb.exr");
+    exr::prelude::write_rgb_file(&rgb_exr, w as usize, h as usize, |x, y| {
+        (x as f32 * 0.25, y as f32 * 0.5, 1.5f32)
+    })
+    .unwrap();
+    ingest(&rgb_exr, &jstore, &tiny).unwrap();
+    let atlas = Atlas::open(&jstore).unwrap();
+    for (x, y) in [(0, 0), (44, 29), (13, 7)] {
+        let c = TexelFormat::Rgba16f.decode(atlas.texel(0, x, y).unwrap());
+        assert_eq!(c, [x as f32 * 0.25, y as f32 * 0.5, 1.5, 1.0]);
+    }
+    let bounded = IngestOptions {
+        writer: WriterOptions {
+            max_texels: 100,
+            ..WriterOptions::default()
+        },
+        ..IngestOptions::default()
+    };
+    let msg = ingest(&exr_path, &jstore, &bounded)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(msg.contains("refused before decoding"), "{msg}");
 }
 

@@ -5,9 +5,11 @@
 //! - TIFF and BigTIFF stream one row of strips or tiles at a time (8-bit grey, grey+alpha, RGB or
 //!   RGBA, interleaved; uncompressed, LZW or Deflate). A strip row wider than
 //!   [`MAX_TIFF_BAND_BYTES`] (a whole-image strip of a large file) is refused.
-//! - EXR and JPEG decoders here decode whole images, so those inputs are bounded by
-//!   [`IngestOptions::max_whole_decode_texels`] (8192² by default: 512 MiB of RGBA half floats
-//!   for EXR, 192 MiB for JPEG).
+//! - EXR (scanline or tiled, level 0 of the first layer, R/G/B and optional A of any sample type)
+//!   streams block by block: one row of blocks is held at a time, so blocks must come in
+//!   increasing y (the usual line order); other files are refused with a clear error.
+//! - The JPEG decoder here decodes whole images, so JPEG input is bounded by
+//!   [`IngestOptions::max_whole_decode_texels`] (8192² by default: 192 MiB of RGB).
 //!
 //! Every declared size is checked against the limits before any pixel buffer is allocated.
 
@@ -30,7 +32,7 @@ pub struct IngestOptions {
     /// sources and RGBA16F for EXR.
     pub format: Option<TexelFormat>,
     pub writer: WriterOptions,
-    /// The most texels a whole-image decoder (EXR, JPEG) may be asked for.
+    /// The most texels the whole-image decoder (JPEG) may be asked for.
     pub max_whole_decode_texels: u64,
 }
 
@@ -304,56 +306,150 @@ fn ingest_jpeg(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout
     writer.finish()
 }
 
+/// The band of EXR rows being assembled from blocks: RGBA halves, `w` per row.
+struct ExrBand {
+    y0: usize,
+    rows: usize,
+    texels: usize,
+    data: Vec<[f16; 4]>,
+}
+
 fn ingest_exr(src: &Path, dst: &Path, options: &IngestOptions) -> Result<Layout> {
+    use exr::block::chunk::TileCoordinates;
+    use exr::block::reader::ChunksReader;
+    use exr::meta::attribute::SampleType;
+    use exr::prelude::Vec2;
+
     let exr_err = |e: exr::error::Error| Error::format(src, format!("EXR: {e}"));
-    let meta = exr::meta::MetaData::read_from_file(src, false).map_err(exr_err)?;
-    let header = meta
-        .headers
+    let file = File::open(src).map_err(|e| Error::io(src, e))?;
+    let reader = exr::block::read(BufReader::new(file), false).map_err(exr_err)?;
+    let header = reader
+        .headers()
         .first()
-        .ok_or_else(|| Error::format(src, "EXR: no layers"))?;
+        .ok_or_else(|| Error::format(src, "EXR: no layers"))?
+        .clone();
     let (w, h) = (header.layer_size.width(), header.layer_size.height());
-    let limit = options
-        .max_whole_decode_texels
-        .min(options.writer.max_texels);
-    check_declared(src, w as u64, h as u64, limit, "whole-image EXR decode")?;
-    let image = exr::prelude::read_first_rgba_layer_from_file(
-        src,
-        |size, _| {
-            (
-                size.width(),
-                vec![[f16::ZERO; 4]; size.width() * size.height()],
-            )
-        },
-        |px: &mut (usize, Vec<[f16; 4]>), pos, (r, g, b, a): (f16, f16, f16, f16)| {
-            px.1[pos.y() * px.0 + pos.x()] = [r, g, b, a];
-        },
-    )
-    .map_err(exr_err)?;
-    let (iw, pixels) = &image.layer_data.channel_data.pixels;
-    if *iw != w || pixels.len() != w * h {
+    check_declared(src, w as u64, h as u64, options.writer.max_texels, "store")?;
+    let channels = &header.channels.list;
+    if channels.iter().any(|c| c.sampling != Vec2(1, 1)) {
         return Err(Error::format(
             src,
-            "EXR: decoded size differs from the header",
+            "EXR: subsampled channels are not supported",
         ));
     }
+    let find = |name: &str| channels.iter().position(|c| c.name.eq(name));
+    let (r, g, b) = match (find("R"), find("G"), find("B")) {
+        (Some(r), Some(g), Some(b)) => (r, g, b),
+        _ => {
+            return Err(Error::format(
+                src,
+                "EXR: the first layer has no R, G and B channels",
+            ))
+        }
+    };
+    let slots = [Some(r), Some(g), Some(b), find("A")];
+
     let format = options.format.unwrap_or(TexelFormat::Rgba16f);
     let mut writer = AtlasWriter::create(dst, format, w as u32, h as u32, options.writer)?;
+    let chunks = reader
+        .filter_chunks(false, |_, _: TileCoordinates, block| {
+            block.layer == 0 && block.level == Vec2(0, 0)
+        })
+        .map_err(exr_err)?;
+    let mut band: Option<ExrBand> = None;
     let mut row_bytes = Vec::new();
     let mut colors = Vec::with_capacity(w);
-    for row in pixels.chunks_exact(w) {
-        row_bytes.clear();
-        if format == TexelFormat::Rgba16f {
-            for t in row {
-                for v in t {
-                    row_bytes.extend(v.to_le_bytes());
+    let mut flush = |band: &ExrBand, writer: &mut AtlasWriter| -> Result<()> {
+        if band.texels != band.rows * w || band.y0 != writer.rows_written() as usize {
+            return Err(Error::format(
+                src,
+                "EXR: blocks are not in increasing-y order, so the file cannot be streamed",
+            ));
+        }
+        for row in band.data.chunks_exact(w).take(band.rows) {
+            row_bytes.clear();
+            if format == TexelFormat::Rgba16f {
+                for t in row {
+                    for v in t {
+                        row_bytes.extend(v.to_le_bytes());
+                    }
+                }
+            } else {
+                colors.clear();
+                colors.extend(row.iter().map(|t| t.map(f32::from)));
+                format.encode(&colors, &mut row_bytes);
+            }
+            writer.push_rows(&row_bytes)?;
+        }
+        Ok(())
+    };
+    for block in chunks.sequential_decompressor(false) {
+        let block = block.map_err(exr_err)?;
+        let (bx, by) = (
+            block.index.pixel_position.x(),
+            block.index.pixel_position.y(),
+        );
+        let (bw, bh) = (block.index.pixel_size.x(), block.index.pixel_size.y());
+        if bx + bw > w || by + bh > h {
+            return Err(Error::format(src, "EXR: a block lies outside the image"));
+        }
+        if band.as_ref().is_none_or(|band| band.y0 != by) {
+            if let Some(done) = band.take() {
+                flush(&done, &mut writer)?;
+            }
+            band = Some(ExrBand {
+                y0: by,
+                rows: bh,
+                texels: 0,
+                data: vec![[f16::ZERO, f16::ZERO, f16::ZERO, f16::ONE]; w * bh],
+            });
+        }
+        let current = band.as_mut().expect("set above");
+        if bh != current.rows {
+            return Err(Error::format(
+                src,
+                "EXR: blocks of one row differ in height",
+            ));
+        }
+        // Per line: each channel's `bw` samples in turn, native-endian.
+        let mut offsets = Vec::with_capacity(channels.len());
+        let mut line_bytes = 0;
+        for c in channels.iter() {
+            offsets.push(line_bytes);
+            line_bytes += bw * c.sample_type.bytes_per_sample();
+        }
+        if block.data.len() != line_bytes * bh {
+            return Err(Error::format(src, "EXR: a block has the wrong size"));
+        }
+        for (ly, line) in block.data.chunks_exact(line_bytes).enumerate() {
+            let out = &mut current.data[ly * w + bx..ly * w + bx + bw];
+            for (k, slot) in slots.iter().enumerate() {
+                let Some(ci) = *slot else { continue };
+                let at = offsets[ci];
+                for (x, texel) in out.iter_mut().enumerate() {
+                    texel[k] = match channels[ci].sample_type {
+                        SampleType::F16 => {
+                            let o = at + 2 * x;
+                            f16::from_ne_bytes([line[o], line[o + 1]])
+                        }
+                        SampleType::F32 => {
+                            let o = at + 4 * x;
+                            f16::from_f32(f32::from_ne_bytes(line[o..o + 4].try_into().unwrap()))
+                        }
+                        SampleType::U32 => {
+                            let o = at + 4 * x;
+                            f16::from_f32(
+                                u32::from_ne_bytes(line[o..o + 4].try_into().unwrap()) as f32
+                            )
+                        }
+                    };
                 }
             }
-        } else {
-            colors.clear();
-            colors.extend(row.iter().map(|t| t.map(f32::from)));
-            format.encode(&colors, &mut row_bytes);
         }
-        writer.push_rows(&row_bytes)?;
+        current.texels += bw * bh;
+    }
+    if let Some(done) = band.take() {
+        flush(&done, &mut writer)?;
     }
     writer.finish()
 }
