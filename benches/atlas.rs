@@ -4,13 +4,20 @@
 //! generated row by row with a streaming encoder, never whole in memory. Files go to a temporary
 //! folder, or stay in `STYLECITY_ATLAS_BENCH_DIR` when that is set. MB/s count raw texel bytes
 //! (width·height·3). Random tile reads run right after ingest, so the page cache is warm.
+//!
+//! The GPU residency cache is then timed on the same store with a budget of
+//! `STYLECITY_ATLAS_BENCH_BUDGET` (default 128MiB): a batch of random UVs over the whole level
+//! (every group streams its tiles in), and a batch inside a 4×4-tile window sampled twice (the
+//! second pass is all hits, so it times the kernel).
 
 use std::fs::File;
 use std::io::{BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use stylecity::atlas::{export, ingest, Atlas, IngestOptions};
+use stylecity::atlas::cache::parse_byte_size;
+use stylecity::atlas::{export, ingest, Atlas, AtlasCache, IngestOptions};
+use stylecity::gpu::Context;
 
 /// Row `y` of the test image: smooth gradients plus a per-texel hash in blue, so it compresses
 /// like a photograph more than like a flat colour.
@@ -68,6 +75,65 @@ fn peak_rss_mb() -> f64 {
         })
         .map(|kb| (kb / 1024.0).round())
         .unwrap_or(-1.0)
+}
+
+/// xorshift64: uniform floats in [0, 1) without a dependency.
+fn next_unit(state: &mut u64) -> f32 {
+    *state ^= *state << 13;
+    *state ^= *state >> 7;
+    *state ^= *state << 17;
+    (*state >> 40) as f32 / (1u64 << 24) as f32
+}
+
+/// Times the residency cache; returns its `key=value` figures.
+fn gpu_figures(store: &Path) -> anyhow::Result<String> {
+    let budget = parse_byte_size(
+        &std::env::var("STYLECITY_ATLAS_BENCH_BUDGET").unwrap_or_else(|_| "128MiB".into()),
+    )?;
+    let ctx = Context::new()?;
+    let mut cache = AtlasCache::new(&ctx, Atlas::open(store)?, budget)?;
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let n = 1 << 18;
+    let random: Vec<[f32; 2]> = (0..n)
+        .map(|_| [next_unit(&mut state), next_unit(&mut state)])
+        .collect();
+    let t = Instant::now();
+    let colors = cache.sample(0, &random)?;
+    let sum: f32 = ctx.readback::<f32>(&colors, 0, n * 4)?.iter().sum();
+    let random_s = t.elapsed().as_secs_f64();
+    let streamed = cache.stats();
+
+    let l0 = cache.atlas().levels()[0];
+    let window = [
+        4.0 * cache.atlas().header().tile as f32 / l0.width as f32,
+        4.0 * cache.atlas().header().tile as f32 / l0.height as f32,
+    ];
+    let local: Vec<[f32; 2]> = (0..n)
+        .map(|_| {
+            let u = next_unit(&mut state) * window[0].min(1.0);
+            [u, next_unit(&mut state) * window[1].min(1.0)]
+        })
+        .collect();
+    cache.sample(0, &local)?;
+    let t = Instant::now();
+    let colors = cache.sample(0, &local)?;
+    let local_sum: f32 = ctx.readback::<f32>(&colors, 0, n * 4)?.iter().sum();
+    let resident_s = t.elapsed().as_secs_f64();
+    let stats = cache.stats();
+    Ok(format!(
+        "gpu_device={} gpu_budget_mb={} gpu_slots={} gpu_random_samples_per_s={:.0} \
+         gpu_random_upload_mb_per_s={:.1} gpu_resident_samples_per_s={:.0} gpu_hits={} \
+         gpu_misses={} gpu_checksum={:.3}",
+        ctx.info().name.replace(' ', "_"),
+        budget >> 20,
+        stats.slots,
+        n as f64 / random_s,
+        streamed.uploaded_bytes as f64 / 1e6 / random_s,
+        n as f64 / resident_s,
+        stats.hits,
+        stats.misses,
+        sum + local_sum,
+    ))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -130,17 +196,21 @@ fn main() -> anyhow::Result<()> {
     export(&atlas, 0, &out)?;
     let export_s = t.elapsed().as_secs_f64();
     let lossless = verify(&out, side)?;
+    // Before the GPU stage: on lavapipe device memory is host memory and would count here.
+    let rss_mb = peak_rss_mb();
+    let gpu =
+        gpu_figures(&store).unwrap_or_else(|e| format!("gpu=unavailable({e})").replace(' ', "_"));
 
     println!(
         "side={side} png_mb={:.1} atlas_mb={:.1} generate_s={generate_s:.2} ingest_s={ingest_s:.2} \
          ingest_mb_per_s={} random_tile_read_mb_per_s={:.1} export_s={export_s:.2} \
-         export_mb_per_s={} lossless={lossless} peak_rss_mb={} checksum={checksum:x}",
+         export_mb_per_s={} lossless={lossless} peak_rss_mb={} checksum={checksum:x} {gpu}",
         std::fs::metadata(&src)?.len() as f64 / 1e6,
         atlas.layout().file_len as f64 / 1e6,
         mbps(ingest_s),
         read_mbps,
         mbps(export_s),
-        peak_rss_mb(),
+        rss_mb,
     );
     Ok(())
 }
