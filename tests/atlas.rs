@@ -592,3 +592,72 @@ fn tiff_ingest_streams_strips() {
         assert!(region == data, "{name} differs");
     }
 }
+
+#[test]
+fn every_damaged_header_byte_is_caught() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.atlas");
+    write_store(
+        &good,
+        TexelFormat::Rgba8,
+        40,
+        33,
+        16,
+        &random_bytes(8, 40 * 33 * 4),
+    );
+    let bytes = std::fs::read(&good).unwrap();
+    let bad = dir.path().join("bad.atlas");
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    for at in 0..128 {
+        let mut damaged = bytes.clone();
+        damaged[at] ^= 1 << rng.gen_range(0..8);
+        std::fs::write(&bad, &damaged).unwrap();
+        open_err(&bad);
+    }
+}
+
+#[test]
+fn export_writes_any_level_and_bounds_jpeg() {
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (203u32, 77u32);
+    let data = random_bytes(40, (w * h) as usize * 3);
+    let store = dir.path().join("lv.atlas");
+    write_store(&store, TexelFormat::Rgb8, w, h, 32, &data);
+    let atlas = Atlas::open(&store).unwrap();
+    let l = atlas.levels()[2];
+    let out = dir.path().join("lv2.png");
+    let report = export(&atlas, 2, &out).unwrap();
+    assert_eq!((report.width, report.height), (l.width, l.height));
+    let mut region = Vec::new();
+    atlas
+        .read_region(2, 0, 0, l.width, l.height, &mut region)
+        .unwrap();
+    assert_eq!(read_png(&out).3, region);
+
+    let jpg = dir.path().join("lv.jpg");
+    export(&atlas, 0, &jpg).unwrap();
+    let back = dir.path().join("back.atlas");
+    ingest(&jpg, &back, &IngestOptions::default()).unwrap();
+    assert_eq!(Atlas::open(&back).unwrap().header().width, w);
+
+    let msg = export(&atlas, 99, &out).err().unwrap().to_string();
+    assert!(msg.contains("no level 99"), "{msg}");
+    let msg = export(&atlas, 0, &dir.path().join("x.bmp"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(msg.contains(".png"), "{msg}");
+    no_temp_files(dir.path());
+}
+
+#[test]
+fn byte_sizes_parse() {
+    use stylecity::atlas::cache::parse_byte_size;
+    assert_eq!(parse_byte_size("2GiB").unwrap(), 2 << 30);
+    assert_eq!(parse_byte_size("512MiB").unwrap(), 512 << 20);
+    assert_eq!(parse_byte_size("64m").unwrap(), 64 << 20);
+    assert_eq!(parse_byte_size("1000").unwrap(), 1000);
+    assert!(parse_byte_size("lots").is_err());
+    assert!(parse_byte_size("2TiB").is_err());
+    assert!(parse_byte_size("99999999999999G").is_err());
+}

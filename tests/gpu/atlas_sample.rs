@@ -90,3 +90,22 @@ fn atlas_sample_matches_cpu() {
         assert!(after.hits > before.hits, "{after:?}");
     }
 }
+
+#[test]
+fn atlas_cache_refuses_a_budget_below_one_tile() {
+    let ctx = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("small.atlas");
+    let mut writer =
+        AtlasWriter::create(&path, TexelFormat::Rgba8, 20, 20, WriterOptions::default()).unwrap();
+    writer.push_rows(&vec![7u8; 20 * 20 * 4]).unwrap();
+    writer.finish().unwrap();
+    let err = AtlasCache::new(&ctx, Atlas::open(&path).unwrap(), 4096)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("at least") && err.contains("--memory-budget"),
+        "{err}"
+    );
+}
