@@ -254,10 +254,18 @@ impl AtlasCache {
     }
 
     /// Bilinear RGBA colours (clamp to edge, texel centres at (i+0.5)/size) of `level` at each
-    /// UV in [0,1]², as a storage buffer of `uvs.len()` vec4s in the same order.
+    /// UV in [0,1]², as a storage buffer of `uvs.len()` vec4s in the same order. Batches whose
+    /// tiles fit the cache are cheapest: every group of a batch uploads the tiles it misses.
     pub fn sample(&mut self, level: u32, uvs: &[[f32; 2]]) -> Result<Buffer> {
         if uvs.is_empty() {
             return Err(Error::InvalidInput("sampling an empty batch of UVs".into()));
+        }
+        let max_samples = self.ctx.info().max_storage_buffer_range / 16;
+        if uvs.len() as u64 > max_samples {
+            return Err(Error::InvalidInput(format!(
+                "a batch of {} UVs exceeds the {max_samples} one storage binding holds; split it",
+                uvs.len()
+            )));
         }
         let (points, push) = plan(&self.atlas, level, uvs)?;
         let mut sorted = points;
