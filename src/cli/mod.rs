@@ -1,5 +1,6 @@
 //! The `stylecity` command line.
 
+mod atlas;
 mod field;
 mod info;
 mod tiles;
@@ -38,6 +39,11 @@ enum Command {
     Field {
         #[command(subcommand)]
         command: field::FieldCommand,
+    },
+    /// The out-of-core texture store: ingest, export, info.
+    Atlas {
+        #[command(subcommand)]
+        command: atlas::AtlasCommand,
     },
     /// Scene and 3D Tiles IO.
     Tiles {
@@ -94,6 +100,7 @@ pub fn main() -> ExitCode {
         Command::Field { command } => field::run(&global, &command),
         Command::Tiles { command } => tiles::run(&global, &command),
         Command::Weights { command } => weights::run(&global, &command),
+        Command::Atlas { command } => atlas::run(&global, &command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! Plain-Rust references of every kernel, with the shaders' loop structure, for the tests.
 
 pub mod adam;
+pub mod atlas_sample;
 pub mod copy;
 pub mod field_fwd;
 pub mod field_train;
