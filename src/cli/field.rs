@@ -137,7 +137,7 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     };
     let field = Field::init(config, a.seed)?;
     let ctx = global.context()?;
-    if !(a.lr.is_finite() && a.lr > 0.0) || !(a.weight_decay.is_finite() && a.weight_decay >= 0.0) {
+    if !(a.lr.is_finite() && a.lr > 0.0 && a.weight_decay.is_finite() && a.weight_decay >= 0.0) {
         anyhow::bail!("--lr must be positive and --weight-decay non-negative");
     }
     let adam = AdamConfig {
