@@ -1,9 +1,10 @@
-//! Baking a field back to texture images at any resolution, in row blocks so that memory stays
-//! bounded however large the output is.
+//! Baking a field back to texture images (PNG, EXR) or an out-of-core atlas store at any
+//! resolution, in row blocks so that memory stays bounded however large the output is.
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
+use crate::atlas::{AtlasWriter, TexelFormat, WriterOptions};
 use crate::error::{Error, Result};
 use crate::field::{Evaluator, Field};
 use crate::gpu::Context;
@@ -18,6 +19,8 @@ pub enum ImageFormat {
     Png,
     /// Half-float RGB.
     Exr,
+    /// An out-of-core `.atlas` store (RGB8, with its mip pyramid), for outputs of any size.
+    Atlas,
 }
 
 impl ImageFormat {
@@ -30,8 +33,9 @@ impl ImageFormat {
         {
             Some("png") => Ok(ImageFormat::Png),
             Some("exr") => Ok(ImageFormat::Exr),
+            Some("atlas") => Ok(ImageFormat::Atlas),
             _ => Err(Error::InvalidInput(format!(
-                "{}: bake writes .png or .exr",
+                "{}: bake writes .png, .exr or .atlas",
                 path.display()
             ))),
         }
@@ -108,6 +112,30 @@ pub fn bake_image(
         block: Vec::new(),
     };
     match format {
+        ImageFormat::Atlas => {
+            let mut writer = AtlasWriter::create(
+                out,
+                TexelFormat::Rgb8,
+                width,
+                height,
+                WriterOptions::default(),
+            )?;
+            let mut bytes = Vec::with_capacity(width as usize * 3);
+            for y in 0..height {
+                let row = rows.row(y)?;
+                bytes.clear();
+                bytes.extend(
+                    row.iter()
+                        .flatten()
+                        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8),
+                );
+                writer.push_rows(&bytes)?;
+                if y % 256 == 0 {
+                    progress(y);
+                }
+            }
+            writer.finish().map(|_| ())
+        }
         ImageFormat::Png => crate::io::write_atomic(out, |w| {
             let mut enc = png::Encoder::new(w, width, height);
             enc.set_color(png::ColorType::Rgb);

@@ -8,6 +8,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Map};
+use stylecity::atlas::cache::parse_byte_size;
+use stylecity::atlas::{Atlas, AtlasCache};
 use stylecity::bake::bake_image;
 use stylecity::field::{self, AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
 
@@ -17,14 +19,18 @@ use super::{summary, Global};
 pub enum FieldCommand {
     /// Distil a field from a texture image (the paper's L_tex).
     Fit(FitArgs),
-    /// Evaluate a field on a W×H texel grid and write PNG (8-bit) or EXR (half).
+    /// Evaluate a field on a W×H texel grid and write PNG (8-bit), EXR (half) or an .atlas store.
     Bake(BakeArgs),
 }
 
 #[derive(clap::Args)]
 pub struct FitArgs {
+    /// A PNG/JPEG image, or an `.atlas` store (`stylecity atlas ingest`) for textures beyond RAM.
     #[arg(long)]
     texture: PathBuf,
+    /// GPU memory for resident atlas tiles when --texture is an .atlas (e.g. 512MiB, 2GiB).
+    #[arg(long = "memory-budget", default_value = "512MiB")]
+    memory_budget: String,
     #[arg(long)]
     out: PathBuf,
     #[arg(long, default_value_t = 500)]
@@ -81,6 +87,76 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// Where distillation targets come from: an image decoded in RAM, or an atlas store streamed
+/// through the GPU tile cache.
+enum Source {
+    Image(Texture),
+    Atlas(Box<AtlasCache>),
+}
+
+impl Source {
+    fn open(ctx: &std::sync::Arc<stylecity::gpu::Context>, a: &FitArgs) -> anyhow::Result<Source> {
+        if a.texture.extension().and_then(|e| e.to_str()) == Some("atlas") {
+            let atlas = Atlas::open(&a.texture)?;
+            let budget = parse_byte_size(&a.memory_budget)?;
+            Ok(Source::Atlas(Box::new(AtlasCache::new(
+                ctx, atlas, budget,
+            )?)))
+        } else {
+            Ok(Source::Image(load_texture(&a.texture)?))
+        }
+    }
+
+    fn size(&self) -> (usize, usize) {
+        match self {
+            Source::Image(t) => (t.w, t.h),
+            Source::Atlas(c) => {
+                let h = c.atlas().header();
+                (h.width as usize, h.height as usize)
+            }
+        }
+    }
+
+    /// Bilinear colours at `uv` (texel centres at (i+0.5)/size, clamped at the edges).
+    fn targets(
+        &mut self,
+        ctx: &std::sync::Arc<stylecity::gpu::Context>,
+        uv: &[[f32; 2]],
+        out: &mut [[f32; 3]],
+    ) -> anyhow::Result<()> {
+        match self {
+            Source::Image(t) => {
+                for (p, o) in uv.iter().zip(out.iter_mut()) {
+                    *o = t.sample(p[0], p[1]);
+                }
+            }
+            Source::Atlas(c) => {
+                let colours = c.sample(0, uv)?;
+                let rgba: Vec<[f32; 4]> = ctx.readback(&colours, 0, uv.len())?;
+                for (c, o) in rgba.iter().zip(out.iter_mut()) {
+                    *o = [c[0], c[1], c[2]];
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The stored colour of texel (x, y).
+    fn texel(&self, x: usize, y: usize) -> anyhow::Result<[f32; 3]> {
+        Ok(match self {
+            Source::Image(t) => t.rgb[y * t.w + x],
+            Source::Atlas(c) => {
+                let atlas = c.atlas();
+                let v = atlas.format().decode(atlas.texel(0, x as u32, y as u32)?);
+                [v[0], v[1], v[2]]
+            }
+        })
+    }
+}
+
+/// Texel centres PSNR is measured on: all of them up to this many, else a seeded random subset.
+const PSNR_TEXELS: usize = 1 << 22;
+
 /// Linear RGB-agnostic image in [0,1], row-major, with bilinear lookups at texel centres.
 struct Texture {
     w: usize,
@@ -123,13 +199,15 @@ pub fn run(global: &Global, cmd: &FieldCommand) -> anyhow::Result<()> {
 }
 
 fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
-    let texture = load_texture(&a.texture)?;
+    let ctx = global.context()?;
+    let mut source = Source::open(&ctx, a)?;
+    let (tw, th) = source.size();
     let config = FieldConfig {
         levels: a.levels,
         features: a.features,
         log2_table: a.log2_table,
         base_resolution: a.base_resolution,
-        finest_resolution: a.finest.unwrap_or(texture.w.max(texture.h) as u32),
+        finest_resolution: a.finest.unwrap_or(tw.max(th) as u32),
         width: a.width,
         hidden_layers: a.layers,
         regions: 1,
@@ -155,10 +233,10 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let mut loss = f64::NAN;
     for step in 0..a.steps {
-        for (p, t) in uv.iter_mut().zip(target.iter_mut()) {
+        for p in uv.iter_mut() {
             *p = [rng.gen::<f32>(), rng.gen::<f32>()];
-            *t = texture.sample(p[0], p[1]);
         }
+        source.targets(&ctx, &uv, &mut target)?;
         trainer.step(&Batch {
             uv: &uv,
             region: &region,
@@ -176,19 +254,29 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     let trained = trainer.download()?;
     field::save(&trained, &a.out)?;
 
-    // PSNR over every texel centre of the texture.
+    // PSNR over the texture's texel centres (a seeded subset of them for huge atlases).
     let eval = Evaluator::new(&ctx, &trained, 1 << 18)?;
-    let (w, h) = (texture.w as f32, texture.h as f32);
-    let centres: Vec<[f32; 2]> = (0..texture.h)
-        .flat_map(|y| (0..texture.w).map(move |x| [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h]))
+    let texels: Vec<(usize, usize)> = if tw * th <= PSNR_TEXELS {
+        (0..th).flat_map(|y| (0..tw).map(move |x| (x, y))).collect()
+    } else {
+        (0..PSNR_TEXELS)
+            .map(|_| (rng.gen_range(0..tw), rng.gen_range(0..th)))
+            .collect()
+    };
+    let (w, h) = (tw as f32, th as f32);
+    let centres: Vec<[f32; 2]> = texels
+        .iter()
+        .map(|&(x, y)| [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h])
         .collect();
     let rgb = eval.eval(&centres, &vec![0; centres.len()])?;
-    let mse = rgb
-        .iter()
-        .zip(&texture.rgb)
-        .flat_map(|(a, b)| (0..3).map(move |c| (a[c] as f64 - b[c] as f64).powi(2)))
-        .sum::<f64>()
-        / (3 * centres.len()) as f64;
+    let mut sum = 0.0f64;
+    for (got, &(x, y)) in rgb.iter().zip(&texels) {
+        let want = source.texel(x, y)?;
+        sum += (0..3)
+            .map(|c| (got[c] as f64 - want[c] as f64).powi(2))
+            .sum::<f64>();
+    }
+    let mse = sum / (3 * texels.len()) as f64;
     let psnr = 10.0 * (1.0 / mse.max(1e-12)).log10();
 
     let mut m = Map::new();
@@ -201,6 +289,7 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     m.insert("batch".into(), json!(a.batch));
     m.insert("train_s".into(), json!((train_s * 100.0).round() / 100.0));
     m.insert("loss".into(), json!(loss));
+    m.insert("psnr_texels".into(), json!(texels.len()));
     m.insert("params".into(), json!(trained.params.len()));
     m.insert("out".into(), json!(a.out.display().to_string()));
     summary(global, &m);

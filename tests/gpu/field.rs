@@ -314,6 +314,26 @@ fn field_bake_png_and_exr_match_the_evaluator() {
         },
     );
 
+    let store = dir.path().join("out.atlas");
+    bake_image(&ctx, &f, 1, w, h, &store, &|_| {}).unwrap();
+    let atlas = stylecity::atlas::Atlas::open(&store).unwrap();
+    let got: Vec<f32> = (0..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .flat_map(|(x, y)| {
+            let v = atlas.format().decode(atlas.texel(0, x, y).unwrap());
+            [v[0], v[1], v[2]]
+        })
+        .collect();
+    assert_close(
+        "atlas bake",
+        &got,
+        &want,
+        Tol {
+            abs: 0.5 / 255.0 + 1e-6,
+            rel: 0.0,
+        },
+    );
+
     let err = bake_image(&ctx, &f, 0, 0, 5, &png, &|_| {})
         .unwrap_err()
         .to_string();
@@ -321,7 +341,7 @@ fn field_bake_png_and_exr_match_the_evaluator() {
     let err = bake_image(&ctx, &f, 0, 5, 5, &dir.path().join("x.bmp"), &|_| {})
         .unwrap_err()
         .to_string();
-    assert!(err.contains(".png or .exr"), "{err}");
+    assert!(err.contains(".png, .exr or .atlas"), "{err}");
     let err = bake_image(&ctx, &f, 2, 5, 5, &png, &|_| {})
         .unwrap_err()
         .to_string();
