@@ -141,6 +141,43 @@ impl Source {
         Ok(())
     }
 
+    /// Texels to measure PSNR on: all of a small texture; for a large one, a seeded sample of whole
+    /// tiles (an atlas's, or 256² blocks), tile after tile, so that reading them stays local.
+    fn psnr_texels(&self, rng: &mut ChaCha8Rng) -> Vec<(usize, usize)> {
+        let (tw, th) = self.size();
+        if tw * th <= PSNR_TEXELS {
+            return (0..th).flat_map(|y| (0..tw).map(move |x| (x, y))).collect();
+        }
+        let t = self.tile();
+        let (nx, ny) = (tw.div_ceil(t), th.div_ceil(t));
+        let mut out = Vec::with_capacity(PSNR_TEXELS);
+        while out.len() < PSNR_TEXELS {
+            let (bx, by) = (rng.gen_range(0..nx), rng.gen_range(0..ny));
+            for y in by * t..((by + 1) * t).min(th) {
+                for x in bx * t..((bx + 1) * t).min(tw) {
+                    out.push((x, y));
+                }
+            }
+        }
+        out
+    }
+
+    fn tile(&self) -> usize {
+        match self {
+            Source::Image(_) => 256,
+            Source::Atlas(c) => c.atlas().header().tile as usize,
+        }
+    }
+
+    /// Hands back the mapped pages of the tile holding (x, y) once it has been read.
+    fn release(&self, x: usize, y: usize) -> anyhow::Result<()> {
+        if let Source::Atlas(c) = self {
+            let t = self.tile();
+            c.atlas().release_tile(0, (x / t) as u32, (y / t) as u32)?;
+        }
+        Ok(())
+    }
+
     /// The stored colour of texel (x, y).
     fn texel(&self, x: usize, y: usize) -> anyhow::Result<[f32; 3]> {
         Ok(match self {
@@ -154,7 +191,7 @@ impl Source {
     }
 }
 
-/// Texel centres PSNR is measured on: all of them up to this many, else a seeded random subset.
+/// Texel centres PSNR is measured on: all of them up to this many, else a seeded sample of tiles.
 const PSNR_TEXELS: usize = 1 << 22;
 
 /// Linear RGB-agnostic image in [0,1], row-major, with bilinear lookups at texel centres.
@@ -256,13 +293,7 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
 
     // PSNR over the texture's texel centres (a seeded subset of them for huge atlases).
     let eval = Evaluator::new(&ctx, &trained, 1 << 18)?;
-    let texels: Vec<(usize, usize)> = if tw * th <= PSNR_TEXELS {
-        (0..th).flat_map(|y| (0..tw).map(move |x| (x, y))).collect()
-    } else {
-        (0..PSNR_TEXELS)
-            .map(|_| (rng.gen_range(0..tw), rng.gen_range(0..th)))
-            .collect()
-    };
+    let texels = source.psnr_texels(&mut rng);
     let (w, h) = (tw as f32, th as f32);
     let centres: Vec<[f32; 2]> = texels
         .iter()
@@ -270,8 +301,13 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
         .collect();
     let rgb = eval.eval(&centres, &vec![0; centres.len()])?;
     let mut sum = 0.0f64;
-    for (got, &(x, y)) in rgb.iter().zip(&texels) {
+    let tile = source.tile();
+    for (i, (got, &(x, y))) in rgb.iter().zip(&texels).enumerate() {
         let want = source.texel(x, y)?;
+        let next_tile = texels.get(i + 1).map(|&(nx, ny)| (nx / tile, ny / tile));
+        if next_tile != Some((x / tile, y / tile)) {
+            source.release(x, y)?;
+        }
         sum += (0..3)
             .map(|c| (got[c] as f64 - want[c] as f64).powi(2))
             .sum::<f64>();
