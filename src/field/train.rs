@@ -38,6 +38,17 @@ pub(crate) struct FieldPush {
     pub mlp_stride: u32,
 }
 
+impl FieldPush {
+    fn new(n: u32, layout: &Layout) -> Self {
+        FieldPush {
+            n,
+            grid_per_region: layout.grid_per_region,
+            mlp_offset: layout.mlp_offset,
+            mlp_stride: layout.mlp_stride,
+        }
+    }
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 pub(crate) struct TrainPush {
@@ -304,12 +315,7 @@ impl Trainer {
         let c = &self.config;
         let l = &self.layout;
         let push = TrainPush {
-            field: FieldPush {
-                n,
-                grid_per_region: l.grid_per_region,
-                mlp_offset: l.mlp_offset,
-                mlp_stride: l.mlp_stride,
-            },
+            field: FieldPush::new(n, l),
             loss_scale: 1.0 / (3.0 * n as f32),
         };
         rec.dispatch_threads(
@@ -473,12 +479,7 @@ impl Evaluator {
         {
             self.ctx.upload(&self.uv, 0, uvs)?;
             self.ctx.upload(&self.region, 0, regs)?;
-            let push = FieldPush {
-                n: uvs.len() as u32,
-                grid_per_region: self.layout.grid_per_region,
-                mlp_offset: self.layout.mlp_offset,
-                mlp_stride: self.layout.mlp_stride,
-            };
+            let push = FieldPush::new(uvs.len() as u32, &self.layout);
             self.ctx.submit(|rec| {
                 rec.dispatch_threads(
                     &self.fwd,
