@@ -4,11 +4,11 @@ use std::path::{Path, PathBuf};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use stylecity::atlas::cache::{gpu_texels, plan};
+use stylecity::atlas::cache::plan;
 use stylecity::atlas::{
     export, ingest, Atlas, AtlasWriter, IngestOptions, TexelFormat, WriterOptions,
 };
-use stylecity::cpu::atlas_sample::atlas_sample;
+use stylecity::cpu::atlas_sample::{atlas_sample, full_residency};
 use stylecity::Error;
 
 fn random_bytes(seed: u64, n: usize) -> Vec<u8> {
@@ -63,23 +63,6 @@ fn bilinear_full(img: &[[f32; 4]], w: u32, h: u32, uv: [f32; 2]) -> [f32; 4] {
     })
 }
 
-/// Every tile of the store resident, page p in slot p, as the CPU reference reads them.
-fn full_residency(atlas: &Atlas) -> (Vec<u32>, Vec<u32>) {
-    let mut table = Vec::new();
-    let mut texels = Vec::new();
-    let mut words = Vec::new();
-    for (k, l) in atlas.levels().iter().enumerate() {
-        for ty in 0..l.tiles_y {
-            for tx in 0..l.tiles_x {
-                gpu_texels(atlas, k as u32, tx, ty, &mut words).unwrap();
-                texels.extend_from_slice(&words);
-                table.push(table.len() as u32 + 1);
-            }
-        }
-    }
-    (table, texels)
-}
-
 /// UVs at random, on every tile edge and at the corners.
 fn probe_uvs(seed: u64, w: u32, h: u32, tile: u32) -> Vec<[f32; 2]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -119,7 +102,7 @@ fn tile_borders_are_seamless() {
         };
         write_store(&path, format, w, h, 32, &data);
         let atlas = Atlas::open(&path).unwrap();
-        let (table, texels) = full_residency(&atlas);
+        let (table, texels) = full_residency(&atlas).unwrap();
         let mut level_img = decode_all(format, &data);
         for level in 0..3u32 {
             let l = atlas.levels()[level as usize];

@@ -62,3 +62,19 @@ pub fn atlas_sample(
         colors[smp.dst as usize] = mix(mix(c00, c10, f[0]), mix(c01, c11, f[0]), f[1]);
     }
 }
+
+/// The page table and slot texels of a fully resident store (tile p of the store in slot p),
+/// which is how the reference samples without a cache.
+pub fn full_residency(atlas: &crate::atlas::Atlas) -> crate::Result<(Vec<u32>, Vec<u32>)> {
+    let (mut table, mut texels, mut words) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, l) in atlas.levels().iter().enumerate() {
+        for ty in 0..l.tiles_y {
+            for tx in 0..l.tiles_x {
+                crate::atlas::cache::gpu_texels(atlas, k as u32, tx, ty, &mut words)?;
+                texels.extend_from_slice(&words);
+                table.push(table.len() as u32 + 1);
+            }
+        }
+    }
+    Ok((table, texels))
+}

@@ -1,25 +1,10 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use stylecity::atlas::cache::{gpu_texels, plan};
+use stylecity::atlas::cache::plan;
 use stylecity::atlas::{Atlas, AtlasCache, AtlasWriter, TexelFormat, WriterOptions};
-use stylecity::cpu::atlas_sample::atlas_sample;
+use stylecity::cpu::atlas_sample::{atlas_sample, full_residency};
 
 use crate::common::{assert_close, gpu, Tol};
-
-/// Page p in slot p for every tile: the CPU reference's view of a fully resident store.
-fn full_residency(atlas: &Atlas) -> (Vec<u32>, Vec<u32>) {
-    let (mut table, mut texels, mut words) = (Vec::new(), Vec::new(), Vec::new());
-    for (k, l) in atlas.levels().iter().enumerate() {
-        for ty in 0..l.tiles_y {
-            for tx in 0..l.tiles_x {
-                gpu_texels(atlas, k as u32, tx, ty, &mut words).unwrap();
-                texels.extend_from_slice(&words);
-                table.push(table.len() as u32 + 1);
-            }
-        }
-    }
-    (table, texels)
-}
 
 #[test]
 fn atlas_sample_matches_cpu() {
@@ -46,7 +31,7 @@ fn atlas_sample_matches_cpu() {
         writer.finish().unwrap();
 
         let atlas = Atlas::open(&path).unwrap();
-        let (table, texels) = full_residency(&atlas);
+        let (table, texels) = full_residency(&atlas).unwrap();
         // About a dozen slots for 90+ tiles: the batch runs in several groups with evictions.
         let budget = 64 << 10;
         let mut cache = AtlasCache::new(&ctx, Atlas::open(&path).unwrap(), budget).unwrap();
