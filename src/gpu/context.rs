@@ -238,7 +238,7 @@ impl Context {
             }
         };
         match build_device(&instance, &candidate) {
-            Ok((device, sync2, features, info)) => {
+            Ok((device, sync2, info)) => {
                 // SAFETY: the queue family and index were requested at device creation.
                 let queue = unsafe { device.get_device_queue(candidate.family, 0) };
                 let allocator = Allocator::new(&AllocatorCreateDesc {
@@ -259,10 +259,10 @@ impl Context {
                     }
                 };
                 let profiler = Profiler::new(
-                    options.profile && features.timestamps,
+                    options.profile && info.features.timestamps,
                     info.timestamp_period_ns,
                 );
-                if options.profile && !features.timestamps {
+                if options.profile && !info.features.timestamps {
                     log::warn!("profiling requested but this queue has no timestamp support");
                 }
                 Ok(Context {
@@ -555,7 +555,7 @@ fn choose_device(instance: &ash::Instance, wanted: Option<&str>) -> Result<Candi
     Ok(candidates.swap_remove(chosen))
 }
 
-type BuiltDevice = (ash::Device, Sync2, Features, DeviceInfo);
+type BuiltDevice = (ash::Device, Sync2, DeviceInfo);
 
 fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> {
     // SAFETY: plain queries of a physical device from this instance.
@@ -687,5 +687,5 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
         timestamp_period_ns: limits.timestamp_period,
         features,
     };
-    Ok((device, sync2, features, info))
+    Ok((device, sync2, info))
 }

@@ -55,6 +55,14 @@ fn texel_bytes(format: vk::Format) -> Option<u64> {
     })
 }
 
+fn aspect_of(format: vk::Format) -> vk::ImageAspectFlags {
+    if format == vk::Format::D32_SFLOAT {
+        vk::ImageAspectFlags::DEPTH
+    } else {
+        vk::ImageAspectFlags::COLOR
+    }
+}
+
 pub struct Image {
     ctx: Arc<Context>,
     raw: vk::Image,
@@ -76,11 +84,7 @@ impl Image {
             return Err(Error::InvalidInput(format!("image {name}: empty extent")));
         }
         let d = ctx.device();
-        let aspect = if desc.format == vk::Format::D32_SFLOAT {
-            vk::ImageAspectFlags::DEPTH
-        } else {
-            vk::ImageAspectFlags::COLOR
-        };
+        let aspect = aspect_of(desc.format);
         let info = vk::ImageCreateInfo::default()
             .image_type(vk::ImageType::TYPE_2D)
             .format(desc.format)
@@ -165,11 +169,7 @@ impl Image {
     }
 
     fn aspect(&self) -> vk::ImageAspectFlags {
-        if self.desc.format == vk::Format::D32_SFLOAT {
-            vk::ImageAspectFlags::DEPTH
-        } else {
-            vk::ImageAspectFlags::COLOR
-        }
+        aspect_of(self.desc.format)
     }
 
     pub(crate) fn full_range(&self) -> vk::ImageSubresourceRange {
