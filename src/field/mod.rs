@@ -86,6 +86,15 @@ impl FieldConfig {
         self.levels * self.features
     }
 
+    /// (out, in) of each MLP matrix in storage order: input→hidden, hidden→hidden…, hidden→RGB.
+    pub fn mlp_shapes(&self) -> Vec<(u32, u32)> {
+        let w = self.width;
+        let mut shapes = vec![(w, self.input_dim())];
+        shapes.extend((1..self.hidden_layers).map(|_| (w, w)));
+        shapes.push((3, w));
+        shapes
+    }
+
     /// Checks every option and names the one to change.
     pub fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(Error::InvalidInput(msg));
@@ -221,14 +230,11 @@ impl Field {
         } else {
             1
         };
-        let w = config.width as usize;
-        let input = config.input_dim() as usize;
-        let mut shapes = vec![(w, input)];
-        shapes.extend((1..config.hidden_layers).map(|_| (w, w)));
-        shapes.push((3, w));
+        let shapes = config.mlp_shapes();
         for s in 0..sets as usize {
             let mut at = layout.mlp_offset as usize + s * layout.mlp_size as usize;
             for &(out, inp) in &shapes {
+                let (out, inp) = (out as usize, inp as usize);
                 let bound = (6.0 / (out + inp) as f32).sqrt();
                 for p in &mut params[at..at + out * inp] {
                     *p = rng.gen_range(-bound..bound);

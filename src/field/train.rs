@@ -336,23 +336,17 @@ impl Trainer {
             [n, 1, 1],
         )?;
 
-        // dM = Dᵀ·A over each group's samples; activations and deltas are packed per layer.
-        let w = c.width as u64;
-        let in_dim = c.input_dim() as u64;
+        // dM = Dᵀ·A over each group's samples. Deltas and activations are packed per layer, in
+        // matrix order, so each matrix's blocks follow from the shapes before it.
         let n64 = n as u64;
-        let hidden = c.hidden_layers as u64;
-        // (delta block, delta row, activation block, activation row) per matrix, in storage
-        // order: input->hidden, hidden->hidden..., hidden->RGB.
-        let mut blocks = vec![(0, w, 0, in_dim)];
-        for j in 1..hidden {
-            blocks.push((j * n64 * w, w, n64 * in_dim + (j - 1) * n64 * w, w));
+        let mut blocks = Vec::new();
+        let (mut d_at, mut a_at) = (0u64, 0u64);
+        for (out, inp) in c.mlp_shapes() {
+            let (out, inp) = (out as u64, inp as u64);
+            blocks.push((d_at, out, a_at, inp));
+            d_at += n64 * out;
+            a_at += n64 * inp;
         }
-        blocks.push((
-            hidden * n64 * w,
-            3,
-            n64 * in_dim + (hidden - 1) * n64 * w,
-            w,
-        ));
         for &(region, first, count) in groups {
             let first = first as u64;
             let rows_n = count as u64;
