@@ -12,6 +12,11 @@ use crate::gpu::Context;
 /// Texels evaluated per GPU round trip.
 const BLOCK_TEXELS: u32 = 1 << 18;
 
+/// An 8-bit channel value, as the PNG and atlas outputs store it.
+fn to_u8(v: f32) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
 /// The output formats `field bake` writes, chosen by extension.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ImageFormat {
@@ -124,11 +129,7 @@ pub fn bake_image(
             for y in 0..height {
                 let row = rows.row(y)?;
                 bytes.clear();
-                bytes.extend(
-                    row.iter()
-                        .flatten()
-                        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8),
-                );
+                bytes.extend(row.iter().flatten().map(|&v| to_u8(v)));
                 writer.push_rows(&bytes)?;
                 if y % 256 == 0 {
                     progress(y);
@@ -146,7 +147,7 @@ pub fn bake_image(
             for y in 0..height {
                 let row = rows.row(y).map_err(std::io::Error::other)?;
                 for (b, v) in bytes.iter_mut().zip(row.iter().flatten()) {
-                    *b = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+                    *b = to_u8(*v);
                 }
                 std::io::Write::write_all(&mut stream, &bytes)?;
                 if y % 256 == 0 {
