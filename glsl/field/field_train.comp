@@ -4,13 +4,16 @@
 
 // One distillation step per sample, fused: encode, MLP forward, L2 loss against the target colour,
 // MLP backward to the encoding, and the scatter of encoding gradients into the grid tables with
-// float atomics. The MLP's weight gradients are sums over the batch, so this kernel leaves the
+// float atomics. With OUTPUT_GRAD the Target buffer holds dL/dcolour per sample instead (deferred
+// back-propagation: the stylization losses are computed on the rendered view, and their image
+// gradient is pulled back through the field here). The MLP's weight gradients are sums over the batch, so this kernel leaves the
 // activations and deltas (layer-major, packed per layer) for GEMMs to reduce.
 layout(local_size_x = 64, local_size_x_id = 0) in;
 layout(constant_id = 1) const uint LEVELS = 16;
 layout(constant_id = 2) const uint FEATURES = 2;
 layout(constant_id = 3) const uint WIDTH = 64;
 layout(constant_id = 4) const uint HIDDEN = 2;
+layout(constant_id = 6) const bool OUTPUT_GRAD = false;
 
 layout(set = 0, binding = 0) readonly buffer Levels { uvec4 levels[]; };
 layout(set = 0, binding = 1) readonly buffer Params { float params[]; };
@@ -51,9 +54,17 @@ void main() {
     encode(grid_base, p);
     vec3 z = mlp_forward(mlp);
     vec3 y = 1.0 / (1.0 + exp(-z));
-    vec3 err = y - vec3(target[s * 3u], target[s * 3u + 1u], target[s * 3u + 2u]);
-    loss[s] = dot(err, err);
-    vec3 dz = pc.loss_scale * 2.0 * err * y * (1.0 - y);
+    vec3 t = vec3(target[s * 3u], target[s * 3u + 1u], target[s * 3u + 2u]);
+    vec3 dz;
+    if (OUTPUT_GRAD) {
+        // The loss linearised at y: its value is only a diagnostic.
+        loss[s] = dot(t, y);
+        dz = pc.loss_scale * t * y * (1.0 - y);
+    } else {
+        vec3 err = y - t;
+        loss[s] = dot(err, err);
+        dz = pc.loss_scale * 2.0 * err * y * (1.0 - y);
+    }
 
     for (uint i = 0u; i < IN_DIM; ++i) {
         acts[s * IN_DIM + i] = x[i];

@@ -1,5 +1,6 @@
 //! Reference of `glsl/field/field_train.comp` plus the weight-gradient GEMMs the host records
-//! after it: the full gradient of the batch's mean squared error.
+//! after it: the full gradient of the batch's mean squared error, or (the kernel's `OUTPUT_GRAD`
+//! form, for deferred back-propagation) of a loss whose gradient at each sample's colour is given.
 
 use crate::cpu::field_fwd::{encode, grid_corners, mlp_forward, sigmoid};
 use crate::field::{FieldConfig, Layout};
@@ -22,6 +23,23 @@ pub fn loss(
     sum / (3 * uv.len()) as f64
 }
 
+/// Σ_s g_s · y_s: the loss whose gradient at sample s's colour y_s is g_s. Its parameter
+/// gradient is what [`field_train_output_grad`] gives.
+pub fn linear_loss(
+    cfg: &FieldConfig,
+    layout: &Layout,
+    params: &[f32],
+    uv: &[[f32; 2]],
+    region: &[u32],
+    grad: &[[f32; 3]],
+) -> f64 {
+    let rgb = crate::cpu::field_fwd::field_fwd(cfg, layout, params, uv, region);
+    rgb.iter()
+        .zip(grad)
+        .flat_map(|(y, g)| (0..3).map(move |c| y[c] as f64 * g[c] as f64))
+        .sum()
+}
+
 /// dL/dparams of [`loss`], accumulated per sample in the kernel's order.
 pub fn field_train(
     cfg: &FieldConfig,
@@ -31,24 +49,48 @@ pub fn field_train(
     region: &[u32],
     target: &[[f32; 3]],
 ) -> Vec<f32> {
+    let scale = 1.0 / (3.0 * uv.len() as f32);
+    backprop(cfg, layout, params, uv, region, |s, y| {
+        std::array::from_fn(|c| scale * 2.0 * (y[c] - target[s][c]))
+    })
+}
+
+/// dL/dparams of [`linear_loss`]: the colour gradients `grad` pulled back through the field.
+pub fn field_train_output_grad(
+    cfg: &FieldConfig,
+    layout: &Layout,
+    params: &[f32],
+    uv: &[[f32; 2]],
+    region: &[u32],
+    grad: &[[f32; 3]],
+) -> Vec<f32> {
+    backprop(cfg, layout, params, uv, region, |s, _| grad[s])
+}
+
+/// Pulls dL/dy (given per sample by `dl_dy(sample, y)`) back to every parameter.
+fn backprop(
+    cfg: &FieldConfig,
+    layout: &Layout,
+    params: &[f32],
+    uv: &[[f32; 2]],
+    region: &[u32],
+    dl_dy: impl Fn(usize, [f32; 3]) -> [f32; 3],
+) -> Vec<f32> {
     let levels = cfg.grid_levels();
     let w = cfg.width as usize;
     let hidden = cfg.hidden_layers as usize;
     let input = cfg.input_dim() as usize;
     let feats = cfg.features as usize;
-    let scale = 1.0 / (3.0 * uv.len() as f32);
     let mut grads = vec![0.0f32; params.len()];
     let mut h = vec![0.0; hidden * w];
-    for ((&p, &r), t) in uv.iter().zip(region).zip(target) {
+    for (s, (&p, &r)) in uv.iter().zip(region).enumerate() {
         let grid_base = r as usize * layout.grid_per_region as usize;
         let mlp = layout.mlp_offset as usize + r as usize * layout.mlp_stride as usize;
         let x = encode(cfg, &levels, params, grid_base, p);
         let z = mlp_forward(cfg, params, mlp, &x, &mut h);
-        let mut dz = [0.0f32; 3];
-        for c in 0..3 {
-            let y = sigmoid(z[c]);
-            dz[c] = scale * 2.0 * (y - t[c]) * y * (1.0 - y);
-        }
+        let y = z.map(sigmoid);
+        let g = dl_dy(s, y);
+        let dz: [f32; 3] = std::array::from_fn(|c| g[c] * y[c] * (1.0 - y[c]));
         // Output matrix and the last hidden layer's delta.
         let w_out = mlp + w * input + (hidden - 1) * w * w;
         let last = (hidden - 1) * w;

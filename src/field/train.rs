@@ -137,6 +137,10 @@ pub struct Trainer {
     layout: Layout,
     adam_config: AdamConfig,
     train: Pipeline,
+    /// The `OUTPUT_GRAD` form of `train` and the forward, built on first use: distillation
+    /// alone never needs them, and each costs a shader compile.
+    train_output_grad: Option<Pipeline>,
+    fwd: Option<(Pipeline, Buffer)>,
     adam: Pipeline,
     weight_grad: MatmulTiled,
     levels: Buffer,
@@ -162,6 +166,7 @@ pub type RegionRange = (u32, u32, u32);
 pub struct Batch<'a> {
     pub uv: &'a [[f32; 2]],
     pub region: &'a [u32],
+    /// Target colours; dL/dcolour for [`Trainer::step_output_grad`].
     pub target: &'a [[f32; 3]],
     /// One range per group; ignored when the MLP is shared.
     pub ranges: &'a [RegionRange],
@@ -214,6 +219,8 @@ impl Trainer {
             layout,
             adam_config: adam,
             train,
+            train_output_grad: None,
+            fwd: None,
             adam: adam_pipe,
             weight_grad,
             batch,
@@ -245,7 +252,7 @@ impl Trainer {
         }
         if batch.target.iter().flatten().any(|t| !t.is_finite()) {
             return Err(Error::InvalidInput(
-                "target colours contain NaN or infinity".into(),
+                "target colours (or colour gradients) contain NaN or infinity".into(),
             ));
         }
         let groups = if self.config.mlp_per_region {
@@ -285,18 +292,114 @@ impl Trainer {
         self.step += 1;
         let step = self.step;
         let ctx = self.ctx.clone();
+        let scale = 1.0 / (3.0 * n as f32);
         ctx.submit(|rec| {
-            self.record_gradients(rec, n, &groups)?;
+            self.record_gradients(rec, &self.train, scale, n, &groups)?;
             self.record_adam(rec, step)
         })
+    }
+
+    /// One Adam step on a loss known only through its gradient at each sample's colour:
+    /// `batch.target` holds dL/dcolour (deferred back-propagation of image-space losses).
+    pub fn step_output_grad(&mut self, batch: &Batch<'_>) -> Result<()> {
+        let (n, groups) = self.prepare(batch)?;
+        self.ensure_output_grad()?;
+        self.step += 1;
+        let step = self.step;
+        let ctx = self.ctx.clone();
+        let pipe = self.train_output_grad.as_ref().expect("built above");
+        ctx.submit(|rec| {
+            self.record_gradients(rec, pipe, 1.0, n, &groups)?;
+            self.record_adam(rec, step)
+        })
+    }
+
+    /// The parameter gradient [`Trainer::step_output_grad`] would apply, without an update.
+    pub fn output_grad_gradients(&mut self, batch: &Batch<'_>) -> Result<Vec<f32>> {
+        let (n, groups) = self.prepare(batch)?;
+        self.ensure_output_grad()?;
+        let pipe = self.train_output_grad.as_ref().expect("built above");
+        self.ctx
+            .submit(|rec| self.record_gradients(rec, pipe, 1.0, n, &groups))?;
+        self.take_gradients()
+    }
+
+    fn ensure_output_grad(&mut self) -> Result<()> {
+        if self.train_output_grad.is_none() {
+            let mut specs = field_specs(&self.config, &self.layout).to_vec();
+            specs.push(Spec::bool("OUTPUT_GRAD", true));
+            self.train_output_grad =
+                Some(Pipeline::compute(&self.ctx, &kernels::FIELD_TRAIN, &specs)?);
+        }
+        Ok(())
+    }
+
+    /// RGB in [0,1] at each (uv, region) under the current parameters; at most a batch at once.
+    pub fn forward(&mut self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
+        let n = uv.len();
+        if region.len() != n || n > self.batch as usize {
+            return Err(Error::InvalidInput(format!(
+                "forward of {n} UVs and {} regions: give equal counts of at most {}",
+                region.len(),
+                self.batch
+            )));
+        }
+        if let Some(r) = region.iter().find(|&&r| r >= self.config.regions) {
+            return Err(Error::InvalidInput(format!(
+                "region {r} but the field has {} regions",
+                self.config.regions
+            )));
+        }
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        if self.fwd.is_none() {
+            let pipe = Pipeline::compute(
+                &self.ctx,
+                &kernels::FIELD_FWD,
+                &field_specs(&self.config, &self.layout),
+            )?;
+            let rgb = Buffer::new(
+                &self.ctx,
+                "forward rgb",
+                BufferDesc::storage(self.batch as u64 * 12),
+            )?;
+            self.fwd = Some((pipe, rgb));
+        }
+        let (pipe, rgb) = self.fwd.as_ref().expect("built above");
+        self.ctx.upload(&self.uv, 0, uv)?;
+        self.ctx.upload(&self.region, 0, region)?;
+        let push = FieldPush::new(n as u32, &self.layout);
+        self.ctx.submit(|rec| {
+            rec.dispatch_threads(
+                pipe,
+                &[
+                    self.levels.bind(),
+                    self.params.bind(),
+                    self.uv.bind(),
+                    self.region.bind(),
+                    rgb.bind(),
+                    mlp_binding(&self.params, &self.layout),
+                ],
+                &push,
+                [n as u32, 1, 1],
+            )
+        })?;
+        self.ctx.readback::<[f32; 3]>(rgb, 0, n)
     }
 
     /// The full parameter gradient of the mean squared error on `batch`, without an update.
     /// This is what the backward-pass tests compare with finite differences.
     pub fn gradients(&self, batch: &Batch<'_>) -> Result<Vec<f32>> {
         let (n, groups) = self.prepare(batch)?;
+        let scale = 1.0 / (3.0 * n as f32);
         self.ctx
-            .submit(|rec| self.record_gradients(rec, n, &groups))?;
+            .submit(|rec| self.record_gradients(rec, &self.train, scale, n, &groups))?;
+        self.take_gradients()
+    }
+
+    /// Reads the gradient buffer back and clears it.
+    fn take_gradients(&self) -> Result<Vec<f32>> {
         let grads = self
             .ctx
             .readback(&self.grads, 0, self.layout.total as usize)?;
@@ -309,6 +412,8 @@ impl Trainer {
     fn record_gradients(
         &self,
         rec: &mut Recorder<'_>,
+        train: &Pipeline,
+        loss_scale: f32,
         n: u32,
         groups: &[RegionRange],
     ) -> Result<()> {
@@ -316,10 +421,10 @@ impl Trainer {
         let l = &self.layout;
         let push = TrainPush {
             field: FieldPush::new(n, l),
-            loss_scale: 1.0 / (3.0 * n as f32),
+            loss_scale,
         };
         rec.dispatch_threads(
-            &self.train,
+            train,
             &[
                 self.levels.bind(),
                 self.params.bind(),

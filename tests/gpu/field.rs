@@ -144,6 +144,65 @@ fn field_train_backward_matches_finite_differences() {
     );
 }
 
+/// Deferred back-propagation: colour gradients pulled back through the field match the CPU
+/// reference, and finite differences of Σ g·y.
+#[test]
+fn field_output_grad_matches_cpu_and_finite_differences() {
+    let ctx = gpu();
+    let f = field(small(false), 4);
+    let layout = f.config.layout();
+    let mut trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
+    for n in [4usize, 260] {
+        let mut s = samples(n, 40 + n as u64);
+        // Gradients of either sign, as an image-space loss gives.
+        for g in &mut s.target {
+            *g = g.map(|v| 2.0 * v - 1.0);
+        }
+        let got = trainer.output_grad_gradients(&batch(&s)).unwrap();
+        let want = field_train::field_train_output_grad(
+            &f.config, &layout, &f.params, &s.uv, &s.region, &s.target,
+        );
+        let scale = want.iter().fold(0f32, |m, g| m.max(g.abs())) as f64;
+        assert!(scale > 0.0);
+        assert_close(
+            &format!("field_train OUTPUT_GRAD n={n}"),
+            &got,
+            &want,
+            Tol {
+                abs: 1e-5 * scale,
+                rel: 1e-3,
+            },
+        );
+        if n == 4 {
+            let loss = |p: &[f32]| {
+                field_train::linear_loss(&f.config, &layout, p, &s.uv, &s.region, &s.target)
+            };
+            check_gradient(
+                "d(g.y)/dparams",
+                loss,
+                &f.params,
+                &got,
+                2e-3,
+                Tol {
+                    abs: 3e-5,
+                    rel: 3e-2,
+                },
+            );
+        }
+    }
+    // The trainer's own forward sees its current parameters, as the evaluator of a copy does.
+    let s = samples(37, 5);
+    let got = trainer.forward(&s.uv, &s.region).unwrap();
+    let want = field_fwd(&f.config, &layout, &f.params, &s.uv, &s.region);
+    assert_close(
+        "trainer forward",
+        got.as_flattened(),
+        want.as_flattened(),
+        Tol::F32.summing(64),
+    );
+    assert!(trainer.forward(&s.uv, &vec![7; 37]).is_err());
+}
+
 /// A whole step (gradients, GEMMs, Adam with zero-gradient skipping) equals the CPU's.
 #[test]
 fn field_step_matches_cpu() {
