@@ -1,6 +1,8 @@
 //! Baking a field back to texture images (PNG, EXR) or an out-of-core atlas store at any
 //! resolution, in row blocks so that memory stays bounded however large the output is.
 
+pub mod charts;
+
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 

@@ -406,3 +406,36 @@ fn field_bake_png_and_exr_match_the_evaluator() {
         .to_string();
     assert!(err.contains("2 regions"), "{err}");
 }
+
+/// Chart baking evaluates the field exactly where a chart is, and fills the rest from it.
+#[test]
+fn bake_charts_matches_the_evaluator_inside_charts() {
+    use stylecity::bake::charts::{bake_charts, chart_mask};
+    let ctx = gpu();
+    let f = field(small(false), 9);
+    let layout = f.config.layout();
+    let (w, h) = (13u32, 7u32);
+    let tri = [[0.05, 0.1], [0.6, 0.2], [0.3, 0.9]];
+    let rgb = bake_charts(&ctx, &f, 1, w, h, &[tri], 3).unwrap();
+    let mask = chart_mask(&[tri], w, h);
+    let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    assert!(inside.len() > 10);
+    let uv: Vec<[f32; 2]> = inside
+        .iter()
+        .map(|&i| {
+            let (x, y) = (i as u32 % w, i as u32 / w);
+            [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32]
+        })
+        .collect();
+    let want = field_fwd(&f.config, &layout, &f.params, &uv, &vec![1; uv.len()]);
+    let got: Vec<[f32; 3]> = inside.iter().map(|&i| rgb[i]).collect();
+    assert_close(
+        "bake_charts",
+        got.as_flattened(),
+        want.as_flattened(),
+        Tol::F32.summing(64),
+    );
+    // Every texel has a finite colour in [0,1], gutters included.
+    assert!(rgb.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
+    assert!(bake_charts(&ctx, &f, 2, w, h, &[tri], 3).is_err());
+}

@@ -1,0 +1,243 @@
+//! Baking into a scene's own texture: only the texels its UV charts use are evaluated, and the
+//! gutters between charts are filled outward from the chart borders, so that bilinear lookups
+//! and mip levels near a border never mix in texels that no surface trained.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::field::{Evaluator, Field};
+use crate::gpu::Context;
+
+/// A triangle in UV space (glTF convention: v grows downwards in the image).
+pub type UvTriangle = [[f32; 2]; 3];
+
+/// Texels per side beyond which a texture is refused, as `field bake` does.
+const MAX_SIDE: u32 = 1 << 20;
+
+/// Marks the texels of a `width`×`height` texture whose centres lie in some triangle, with UVs
+/// wrapped as a repeating sampler wraps them. Triangles too thin to hold a texel centre still
+/// mark the texels under their corners, so that no surface is left without a colour.
+pub fn chart_mask(triangles: &[UvTriangle], width: u32, height: u32) -> Vec<bool> {
+    let (w, h) = (width as usize, height as usize);
+    let mut mask = vec![false; w * h];
+    let wrap = |v: i64, n: usize| v.rem_euclid(n as i64) as usize;
+    for t in triangles {
+        if t.iter().flatten().any(|v| !v.is_finite()) {
+            continue;
+        }
+        let p: Vec<[f64; 2]> = t
+            .iter()
+            .map(|q| [q[0] as f64 * w as f64, q[1] as f64 * h as f64])
+            .collect();
+        for q in &p {
+            mask[wrap(q[1].floor() as i64, h) * w + wrap(q[0].floor() as i64, w)] = true;
+        }
+        let x0 = p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min);
+        let x1 = p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max);
+        let y0 = p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min);
+        let y1 = p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max);
+        if (x1 - x0) * (y1 - y0) > 4.0 * (w * h) as f64 {
+            // A triangle that tiles the texture several times covers all of it.
+            mask.iter_mut().for_each(|m| *m = true);
+            return mask;
+        }
+        let edge = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {
+            (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        };
+        let area = edge(p[0], p[1], p[2]);
+        if area == 0.0 {
+            continue;
+        }
+        for y in (y0 - 0.5).ceil() as i64..=(y1 - 0.5).floor() as i64 {
+            for x in (x0 - 0.5).ceil() as i64..=(x1 - 0.5).floor() as i64 {
+                let c = [x as f64 + 0.5, y as f64 + 0.5];
+                let inside = [(0, 1), (1, 2), (2, 0)]
+                    .iter()
+                    .all(|&(i, j)| edge(p[i], p[j], c) * area.signum() >= 0.0);
+                if inside {
+                    mask[wrap(y, h) * w + wrap(x, w)] = true;
+                }
+            }
+        }
+    }
+    mask
+}
+
+/// Grows `mask` by `texels` in the 8-neighbourhood.
+pub fn grow(mask: &[bool], width: u32, height: u32, texels: u32) -> Vec<bool> {
+    let (w, h) = (width as usize, height as usize);
+    let mut cur = mask.to_vec();
+    for _ in 0..texels {
+        let prev = cur.clone();
+        for y in 0..h {
+            for x in 0..w {
+                if prev[y * w + x] {
+                    continue;
+                }
+                cur[y * w + x] = neighbours(x, y, w, h).any(|(nx, ny)| prev[ny * w + nx]);
+            }
+        }
+    }
+    cur
+}
+
+fn neighbours(x: usize, y: usize, w: usize, h: usize) -> impl Iterator<Item = (usize, usize)> {
+    (-1i64..=1)
+        .flat_map(|dy| (-1i64..=1).map(move |dx| (dx, dy)))
+        .filter(|&d| d != (0, 0))
+        .map(move |(dx, dy)| (x as i64 + dx, y as i64 + dy))
+        .filter(move |&(nx, ny)| nx >= 0 && ny >= 0 && nx < w as i64 && ny < h as i64)
+        .map(|(nx, ny)| (nx as usize, ny as usize))
+}
+
+/// Fills the texels outside `mask`: ring by ring for `gutter` rings, each texel the mean of its
+/// already-filled neighbours; whatever lies further from every chart gets the charts' mean colour.
+pub fn dilate(rgb: &mut [[f32; 3]], mask: &[bool], width: u32, height: u32, gutter: u32) {
+    let (w, h) = (width as usize, height as usize);
+    let mut filled = mask.to_vec();
+    let mut frontier: Vec<usize> = (0..w * h)
+        .filter(|&i| !filled[i] && neighbours(i % w, i / w, w, h).any(|(x, y)| filled[y * w + x]))
+        .collect();
+    for _ in 0..gutter {
+        if frontier.is_empty() {
+            break;
+        }
+        let ring: Vec<(usize, [f32; 3])> = frontier
+            .iter()
+            .map(|&i| {
+                let (mut sum, mut n) = ([0.0f32; 3], 0.0f32);
+                for (x, y) in neighbours(i % w, i / w, w, h) {
+                    if filled[y * w + x] {
+                        let c = rgb[y * w + x];
+                        (0..3).for_each(|k| sum[k] += c[k]);
+                        n += 1.0;
+                    }
+                }
+                (i, sum.map(|s| s / n))
+            })
+            .collect();
+        for &(i, c) in &ring {
+            rgb[i] = c;
+            filled[i] = true;
+        }
+        let mut next: Vec<usize> = ring
+            .iter()
+            .flat_map(|&(i, _)| neighbours(i % w, i / w, w, h))
+            .map(|(x, y)| y * w + x)
+            .filter(|&j| !filled[j])
+            .collect();
+        next.sort_unstable();
+        next.dedup();
+        frontier = next;
+    }
+    let (mut sum, mut n) = ([0.0f64; 3], 0u64);
+    for (c, _) in rgb.iter().zip(mask).filter(|(_, &m)| m) {
+        (0..3).for_each(|k| sum[k] += c[k] as f64);
+        n += 1;
+    }
+    let mean = sum.map(|s| (s / n.max(1) as f64) as f32);
+    for (c, _) in rgb.iter_mut().zip(&filled).filter(|(_, &f)| !f) {
+        *c = mean;
+    }
+}
+
+/// Bakes `region` at `width`×`height` for the given UV charts: the field is evaluated at the
+/// chart texels and one texel around them (what bilinear filtering at a chart border reads), and
+/// `gutter` further rings are dilated. Returns RGB in [0,1], row-major.
+pub fn bake_charts(
+    ctx: &Arc<Context>,
+    field: &Field,
+    region: u32,
+    width: u32,
+    height: u32,
+    triangles: &[UvTriangle],
+    gutter: u32,
+) -> Result<Vec<[f32; 3]>> {
+    if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+        return Err(Error::InvalidInput(format!(
+            "texture size {width}x{height}: each side must be 1..={MAX_SIDE}"
+        )));
+    }
+    if region >= field.config.regions {
+        return Err(Error::InvalidInput(format!(
+            "region {region} but the field has {} regions",
+            field.config.regions
+        )));
+    }
+    let mask = grow(&chart_mask(triangles, width, height), width, height, 1);
+    let texels: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    let (w, h) = (width as f32, height as f32);
+    let uv: Vec<[f32; 2]> = texels
+        .iter()
+        .map(|&i| {
+            let (x, y) = (i % width as usize, i / width as usize);
+            [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h]
+        })
+        .collect();
+    let eval = Evaluator::new(ctx, field, 1 << 18)?;
+    let colours = eval.eval(&uv, &vec![region; uv.len()])?;
+    let mut rgb = vec![[0.0f32; 3]; mask.len()];
+    for (&i, c) in texels.iter().zip(colours) {
+        rgb[i] = c;
+    }
+    dilate(&mut rgb, &mask, width, height, gutter);
+    Ok(rgb)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mask_holds_exactly_the_texel_centres_inside() {
+        // The lower-left half of a 4×4 texture, diagonal through texel corners: centres on
+        // neither side of it are ambiguous, so the count is exact.
+        let t = [[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]];
+        let m = chart_mask(&[t], 4, 4);
+        let want: Vec<bool> = (0..16).map(|i| i % 4 <= i / 4).collect();
+        assert_eq!(m, want);
+    }
+
+    #[test]
+    fn mask_wraps_repeating_uvs_and_keeps_slivers() {
+        // A triangle in the repeat tile [1,2)² lands on the same texels as in [0,1)².
+        let a = chart_mask(&[[[0.1, 0.1], [0.1, 0.9], [0.9, 0.9]]], 8, 8);
+        let b = chart_mask(&[[[1.1, 1.1], [1.1, 1.9], [1.9, 1.9]]], 8, 8);
+        assert_eq!(a, b);
+        // A zero-area sliver still marks the texels under its corners.
+        let s = chart_mask(&[[[0.35, 0.35], [0.35, 0.35], [0.75, 0.75]]], 10, 10);
+        assert!(s[3 * 10 + 3] && s[7 * 10 + 7]);
+        assert_eq!(s.iter().filter(|&&m| m).count(), 2);
+        // NaN corners are ignored rather than marking texel 0.
+        assert!(!chart_mask(&[[[f32::NAN, 0.0], [0.0, 1.0], [1.0, 1.0]]], 4, 4)[0]);
+    }
+
+    #[test]
+    fn dilation_fills_gutters_from_the_nearest_chart() {
+        // Two charts of different colours at either end of a 9×1 strip.
+        let (w, h) = (9, 1);
+        let mut rgb = vec![[0.0f32; 3]; 9];
+        let mut mask = vec![false; 9];
+        rgb[0] = [1.0, 0.0, 0.0];
+        mask[0] = true;
+        rgb[8] = [0.0, 0.0, 1.0];
+        mask[8] = true;
+        dilate(&mut rgb, &mask, w, h, 2);
+        assert_eq!(&rgb[1..3], &[[1.0, 0.0, 0.0]; 2]);
+        assert_eq!(&rgb[6..8], &[[0.0, 0.0, 1.0]; 2]);
+        // Beyond the gutter: the charts' mean.
+        assert_eq!(rgb[4], [0.5, 0.0, 0.5]);
+        // Chart texels are never touched.
+        assert_eq!(rgb[0], [1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn grow_adds_one_ring_per_texel() {
+        let mut m = vec![false; 25];
+        m[12] = true;
+        let g = grow(&m, 5, 5, 1);
+        assert_eq!(g.iter().filter(|&&v| v).count(), 9);
+        let g2 = grow(&m, 5, 5, 2);
+        assert!(g2.iter().all(|&v| v));
+    }
+}
