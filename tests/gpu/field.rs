@@ -200,7 +200,7 @@ fn field_output_grad_matches_cpu_and_finite_differences() {
         want.as_flattened(),
         Tol::F32.summing(64),
     );
-    assert!(trainer.forward(&s.uv, &vec![7; 37]).is_err());
+    assert!(trainer.forward(&s.uv, &[7; 37]).is_err());
 }
 
 /// A whole step (gradients, GEMMs, Adam with zero-gradient skipping) equals the CPU's.
