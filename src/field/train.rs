@@ -232,6 +232,11 @@ impl Trainer {
         self.step
     }
 
+    /// The most samples a step or a forward call takes.
+    pub fn batch_size(&self) -> u32 {
+        self.batch
+    }
+
     /// Checks a batch and uploads it; returns its size and GEMM groups.
     fn prepare(&self, batch: &Batch<'_>) -> Result<(u32, Vec<RegionRange>)> {
         let n = batch.uv.len();

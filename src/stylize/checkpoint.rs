@@ -1,0 +1,231 @@
+//! Checkpoints of a stylize run: the field with its optimizer state, and where the schedule
+//! stands. A checkpoint is a pair written in an order that survives a crash at any point: the
+//! field goes to a new file named by the step count, then `state.json` is replaced to point at
+//! it, then older field files are removed. `state.json` therefore always names a complete field.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::field::{file, Field};
+
+const STATE: &str = "state.json";
+const VERSION: u32 = 1;
+
+/// Which part of the run the checkpoint was taken in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Distilling the field from the original textures; `step` steps done.
+    Distill,
+    /// Optimising the style; `level` and `step` (within the level) say where.
+    Style,
+    /// The optimisation is over; only baking and writing remain.
+    Done,
+}
+
+/// Where the schedule stands, and the loss history so far.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct State {
+    pub version: u32,
+    /// What the run was started with (scene, style, settings): a resume with anything else
+    /// would silently mix two runs, so it is refused.
+    pub fingerprint: String,
+    pub stage: Stage,
+    pub distill_step: u32,
+    pub psnr_db: Option<f64>,
+    pub level: u32,
+    pub step: u32,
+    /// Style steps done over all levels.
+    pub style_steps: u64,
+    pub content_loss: Vec<f32>,
+    pub style_loss: Vec<f32>,
+    /// The field file beside `state.json`.
+    pub field_file: String,
+}
+
+impl State {
+    pub fn new(fingerprint: String) -> State {
+        State {
+            version: VERSION,
+            fingerprint,
+            stage: Stage::Distill,
+            distill_step: 0,
+            psnr_db: None,
+            level: 0,
+            step: 0,
+            style_steps: 0,
+            content_loss: Vec::new(),
+            style_loss: Vec::new(),
+            field_file: String::new(),
+        }
+    }
+}
+
+/// A run's checkpoint folder.
+pub struct Checkpoints {
+    dir: PathBuf,
+    serial: u64,
+}
+
+impl Checkpoints {
+    pub fn new(dir: &Path) -> Result<Checkpoints> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        Ok(Checkpoints {
+            dir: dir.to_path_buf(),
+            serial: 0,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Whether a checkpoint exists here.
+    pub fn exists(&self) -> bool {
+        self.dir.join(STATE).is_file()
+    }
+
+    /// Reads the last checkpoint; refuses one of another run or another version.
+    pub fn load(&mut self, fingerprint: &str) -> Result<(State, Field)> {
+        let path = self.dir.join(STATE);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        let state: State = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::format(&path, format!("not a stylize checkpoint: {e}")))?;
+        if state.version != VERSION {
+            return Err(Error::format(
+                &path,
+                format!(
+                    "checkpoint version {} but this build writes {VERSION}; start afresh in \
+                     another --out folder",
+                    state.version
+                ),
+            ));
+        }
+        if state.fingerprint != fingerprint {
+            return Err(Error::InvalidInput(format!(
+                "{} belongs to a run with other inputs or settings ({}); resume with the same \
+                 arguments, or choose another --out folder",
+                path.display(),
+                state.fingerprint
+            )));
+        }
+        if state.field_file.contains(['/', '\\']) || state.field_file.starts_with('.') {
+            return Err(Error::format(&path, "field_file must name a file beside it"));
+        }
+        let field = file::load(&self.dir.join(&state.field_file))?;
+        self.serial = serial_of(&state.field_file).map_or(0, |s| s + 1);
+        Ok((state, field))
+    }
+
+    /// Writes `field` and then `state` (pointing at it), and removes the older field files.
+    pub fn save(&mut self, state: &mut State, field: &Field) -> Result<()> {
+        let name = format!("field-{:06}.field", self.serial);
+        self.serial += 1;
+        file::save(field, &self.dir.join(&name))?;
+        state.field_file = name.clone();
+        let json = serde_json::to_vec_pretty(state)
+            .map_err(|e| Error::format(self.dir.join(STATE), e.to_string()))?;
+        crate::io::write_atomic(&self.dir.join(STATE), |w| {
+            std::io::Write::write_all(w, &json)
+        })?;
+        let entries = std::fs::read_dir(&self.dir).map_err(|e| Error::io(&self.dir, e))?;
+        for entry in entries.flatten() {
+            let n = entry.file_name().to_string_lossy().into_owned();
+            if serial_of(&n).is_some() && n != name {
+                // A stale file left behind costs only disk space; the state never names it.
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Removes the checkpoint in `dir` if its run finished; an unfinished one is left for `--resume`.
+pub fn clear_finished(dir: &Path) -> Result<()> {
+    let path = dir.join(STATE);
+    let Ok(bytes) = std::fs::read(&path) else {
+        return Ok(());
+    };
+    match serde_json::from_slice::<State>(&bytes) {
+        Ok(s) if s.stage == Stage::Done => {
+            std::fs::remove_dir_all(dir).map_err(|e| Error::io(dir, e))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn serial_of(name: &str) -> Option<u64> {
+    name.strip_prefix("field-")?
+        .strip_suffix(".field")?
+        .parse()
+        .ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::FieldConfig;
+
+    fn tiny() -> Field {
+        let config = FieldConfig {
+            levels: 2,
+            log2_table: 6,
+            base_resolution: 4,
+            finest_resolution: 8,
+            width: 16,
+            hidden_layers: 1,
+            ..FieldConfig::default()
+        };
+        Field::init(config, 1).unwrap()
+    }
+
+    #[test]
+    fn checkpoints_round_trip_and_keep_one_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Checkpoints::new(dir.path()).unwrap();
+        assert!(!c.exists());
+        let mut state = State::new("run a".into());
+        let f = tiny();
+        c.save(&mut state, &f).unwrap();
+        state.stage = Stage::Style;
+        state.level = 2;
+        state.content_loss.push(1.5);
+        c.save(&mut state, &f).unwrap();
+        let fields = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter(|e| serial_of(&e.as_ref().unwrap().file_name().to_string_lossy()).is_some())
+            .count();
+        assert_eq!(fields, 1);
+
+        let mut again = Checkpoints::new(dir.path()).unwrap();
+        let (s, g) = again.load("run a").unwrap();
+        assert_eq!(s, state);
+        assert_eq!(g.params, f.params);
+        // The next save never reuses the name the state points at.
+        let mut s2 = s.clone();
+        again.save(&mut s2, &g).unwrap();
+        assert_ne!(s2.field_file, s.field_file);
+
+        let err = again.load("run b").unwrap_err().to_string();
+        assert!(err.contains("other inputs"), "{err}");
+    }
+
+    #[test]
+    fn damaged_state_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Checkpoints::new(dir.path()).unwrap();
+        std::fs::write(dir.path().join(STATE), b"{not json").unwrap();
+        assert!(c.load("x").is_err());
+        let mut state = State::new("x".into());
+        state.field_file = "../escape.field".into();
+        std::fs::write(
+            dir.path().join(STATE),
+            serde_json::to_vec(&state).unwrap(),
+        )
+        .unwrap();
+        let err = c.load("x").unwrap_err().to_string();
+        assert!(err.contains("beside"), "{err}");
+    }
+}

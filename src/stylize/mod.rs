@@ -1,0 +1,697 @@
+//! The main job (paper Fig. 3, first version: content and global style terms): a textured scene
+//! and a style image in, the same scene with stylized baked textures out.
+//!
+//! 1. Every base-colour texture of the scene becomes a region of one neural texture field.
+//! 2. The field is distilled from the textures (L_tex) until a PSNR target or a step budget.
+//! 3. Views are planned (pivots, Bezier novel views, progressive levels).
+//! 4. Level by level, each step rasterises a view's G-buffer, renders the content view c from
+//!    the original textures and the stylized view z from the field, computes
+//!    λ_c·L_c + λ_gs·L_gs on VGG-19 features against a style patch, and pulls dL/dz back into the
+//!    field (deferred back-propagation), then takes an Adam step. The background is masked out:
+//!    it has no UVs, so no gradient reaches the field from it.
+//! 5. Every region is baked at its texture's resolution (times `texture_scale`), charts padded,
+//!    and the scene is written back in its own format with before/after previews.
+//!
+//! The run checkpoints (field, Adam state, schedule position, loss history) every few minutes
+//! and at each stage and level boundary; `resume` continues from the last checkpoint.
+
+pub mod checkpoint;
+pub mod style;
+pub mod texture;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::bake::charts::{bake_charts, UvTriangle};
+use crate::error::{Error, Result};
+use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
+use crate::gpu::Context;
+use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
+use crate::render::plan::{plan, PlanConfig, ViewPlan};
+use crate::render::{GBuffer, GBufferRenderer, RenderScene};
+use crate::vgg::weights::VggWeights;
+use checkpoint::{Checkpoints, Stage, State};
+use style::Rgb;
+use texture::{wrap_uv, RegionTexture};
+
+/// Everything a run can be told. The defaults are the paper's where it gives them.
+#[derive(Clone, Debug)]
+pub struct StylizeConfig {
+    /// Side of the square training views, in pixels.
+    pub resolution: u32,
+    /// Progressive levels (paper: N = 5).
+    pub levels: u32,
+    /// Style steps per level.
+    pub steps_per_level: u32,
+    /// Distillation step budget and PSNR target (whichever comes first).
+    pub distill_steps: u32,
+    pub distill_psnr_db: f64,
+    pub distill_batch: u32,
+    /// λ_c and λ_gs (paper: 10 and 1).
+    pub content_weight: f32,
+    pub style_weight: f32,
+    /// Adam learning rates of the two stages.
+    pub distill_lr: f32,
+    pub style_lr: f32,
+    /// Style patches drawn per level beyond the first.
+    pub patches_per_level: u32,
+    /// Baked texture size relative to the original.
+    pub texture_scale: f32,
+    /// Gutter texels dilated around every chart.
+    pub gutter: u32,
+    /// Seconds between checkpoints (besides those at stage and level ends).
+    pub checkpoint_interval: Duration,
+    /// Planned views rendered before and after, for the previews and the contact sheet.
+    pub previews: u32,
+    pub sky: [f32; 3],
+    pub seed: u64,
+    /// The field's hash-grid and MLP shape; `regions` and the finest resolution are set per scene.
+    pub field: FieldConfig,
+    /// The view planner's settings; `levels`, `resolution` and `seed` follow the fields above.
+    pub plan: PlanConfig,
+}
+
+impl Default for StylizeConfig {
+    fn default() -> Self {
+        StylizeConfig {
+            resolution: 256,
+            levels: 5,
+            steps_per_level: 40,
+            distill_steps: 400,
+            distill_psnr_db: 35.0,
+            distill_batch: 1 << 14,
+            content_weight: 10.0,
+            style_weight: 1.0,
+            distill_lr: 1e-2,
+            style_lr: 5e-3,
+            patches_per_level: 2,
+            texture_scale: 1.0,
+            gutter: 8,
+            checkpoint_interval: Duration::from_secs(120),
+            previews: 4,
+            sky: [0.62, 0.72, 0.85],
+            seed: 0,
+            field: FieldConfig {
+                levels: 16,
+                features: 2,
+                log2_table: 18,
+                base_resolution: 16,
+                finest_resolution: 1024,
+                width: 32,
+                hidden_layers: 2,
+                regions: 1,
+                mlp_per_region: false,
+            },
+            plan: PlanConfig::default(),
+        }
+    }
+}
+
+impl StylizeConfig {
+    fn validate(&self) -> Result<()> {
+        let bad = |what: &str| Err(Error::InvalidInput(what.to_string()));
+        if !(32..=2048).contains(&self.resolution) {
+            return bad("--resolution must be 32..=2048 (VGG-19 pools five times)");
+        }
+        if self.levels == 0 || self.levels > 16 {
+            return bad("--levels must be 1..=16");
+        }
+        for (v, name) in [
+            (self.content_weight, "--content-weight"),
+            (self.style_weight, "--style-weight"),
+            (self.distill_lr, "distillation learning rate"),
+            (self.style_lr, "--lr"),
+            (self.texture_scale, "--texture-scale"),
+        ] {
+            if !v.is_finite() || v < 0.0 {
+                return Err(Error::InvalidInput(format!(
+                    "{name} must be a finite non-negative number"
+                )));
+            }
+        }
+        if self.texture_scale == 0.0 || self.texture_scale > 16.0 {
+            return bad("--texture-scale must be in (0, 16]");
+        }
+        Ok(())
+    }
+}
+
+/// What a run did, for the summary line and the per-stage table.
+#[derive(Clone, Debug, Default)]
+pub struct StylizeReport {
+    pub regions: u32,
+    pub views: u32,
+    pub distill_steps: u32,
+    pub psnr_db: f64,
+    pub style_steps: u64,
+    /// Mean of the first and of the last few steps' losses.
+    pub content_loss: (f32, f32),
+    pub style_loss: (f32, f32),
+    /// Style steps done before this invocation (a resumed run), if any.
+    pub resumed_at: Option<u64>,
+    pub stages: Vec<(&'static str, f64)>,
+    pub scene_out: PathBuf,
+    pub texels_baked: u64,
+}
+
+/// Where a run's outputs go, all below one folder.
+pub struct OutDir {
+    pub root: PathBuf,
+}
+
+impl OutDir {
+    pub fn scene(&self) -> PathBuf {
+        self.root.join("scene")
+    }
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoint")
+    }
+    pub fn previews(&self) -> PathBuf {
+        self.root.join("previews")
+    }
+    pub fn views(&self) -> PathBuf {
+        self.root.join("views.json")
+    }
+    pub fn field(&self) -> PathBuf {
+        self.root.join("field.field")
+    }
+}
+
+/// Calls back with (stage, done, total) as the run goes.
+pub type Progress<'a> = &'a dyn Fn(&str, u64, u64);
+
+/// One foreground sample of a view: its pixel and the field query it makes.
+struct ViewSamples {
+    pixel: Vec<u32>,
+    uv: Vec<[f32; 2]>,
+    region: Vec<u32>,
+}
+
+/// Runs the whole job. `resume` continues from `out`'s checkpoint; without it, a checkpoint
+/// already in `out` is refused rather than overwritten.
+pub fn stylize(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    scene_path: &Path,
+    style_path: &Path,
+    out: &Path,
+    cfg: &StylizeConfig,
+    resume: bool,
+    progress: Progress<'_>,
+) -> Result<StylizeReport> {
+    cfg.validate()?;
+    let t_all = Instant::now();
+    let mut report = StylizeReport::default();
+    let dirs = OutDir {
+        root: out.to_path_buf(),
+    };
+    let style_img = style::load_style(style_path)?;
+
+    let t = Instant::now();
+    let scene = RenderScene::open(scene_path)?;
+    let regions = scene.regions().len() as u32;
+    if regions == 0 {
+        return Err(Error::InvalidInput(format!(
+            "{} has no textured triangles (no baseColorTexture with TEXCOORD_0): stylize \
+             restyles textures, so give it a scene whose meshes have UVs and base-colour textures",
+            scene_path.display()
+        )));
+    }
+    let mut textures = Vec::with_capacity(regions as usize);
+    for r in 0..regions {
+        let img = scene.decode_region_texture(r)?;
+        textures.push(RegionTexture::new(&img, &region_uv_triangles(&scene, r)));
+    }
+    report.regions = regions;
+    report.stages.push(("read", t.elapsed().as_secs_f64()));
+
+    let fingerprint = fingerprint(scene_path, style_path, cfg)?;
+    let mut checkpoints = Checkpoints::new(&dirs.checkpoints())?;
+    let (mut state, mut field) = if checkpoints.exists() {
+        if !resume {
+            return Err(Error::InvalidInput(format!(
+                "{} holds the checkpoint of an earlier run: pass --resume to continue it, or \
+                 choose an empty --out folder",
+                out.display()
+            )));
+        }
+        let (s, f) = checkpoints.load(&fingerprint)?;
+        report.resumed_at = Some(s.style_steps);
+        (s, f)
+    } else {
+        let mut config = cfg.field.clone();
+        config.regions = regions;
+        let largest = textures.iter().map(|t| t.width.max(t.height)).max();
+        config.finest_resolution = largest.unwrap_or(1).max(config.base_resolution);
+        (State::new(fingerprint), Field::init(config, cfg.seed)?)
+    };
+
+    // Distillation.
+    let t = Instant::now();
+    if state.stage == Stage::Distill {
+        distill(ctx, cfg, &textures, &mut state, &mut field, &mut checkpoints, progress)?;
+    }
+    report.distill_steps = state.distill_step;
+    report.psnr_db = state.psnr_db.unwrap_or(0.0);
+    report.stages.push(("distill", t.elapsed().as_secs_f64()));
+
+    // View planning: deterministic, so a resumed run plans the same views again.
+    let t = Instant::now();
+    let plan_cfg = PlanConfig {
+        levels: cfg.levels,
+        resolution: cfg.resolution,
+        seed: cfg.seed,
+        ..cfg.plan.clone()
+    };
+    let views = plan(ctx, &scene, &plan_cfg)?;
+    views.save(&dirs.views())?;
+    report.views = views.views.len() as u32;
+    report.stages.push(("plan", t.elapsed().as_secs_f64()));
+
+    // Style optimisation.
+    let t = Instant::now();
+    let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
+    if state.stage == Stage::Style {
+        optimise(
+            ctx,
+            weights,
+            cfg,
+            &style_img,
+            &views,
+            &mut renderer,
+            &textures,
+            &mut state,
+            &mut field,
+            &mut checkpoints,
+            progress,
+        )?;
+    }
+    report.style_steps = state.style_steps;
+    report.content_loss = ends(&state.content_loss);
+    report.style_loss = ends(&state.style_loss);
+    report.stages.push(("stylize", t.elapsed().as_secs_f64()));
+
+    // Bake and write the scene back.
+    let t = Instant::now();
+    crate::field::file::save(&field, &dirs.field())?;
+    let mut baked = Vec::with_capacity(regions as usize);
+    for (r, tex) in textures.iter().enumerate() {
+        progress("bake", r as u64, regions as u64);
+        let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
+        let h = ((tex.height as f32 * cfg.texture_scale).round() as u32).max(1);
+        let tris = region_uv_triangles(&scene, r as u32);
+        let rgb = bake_charts(ctx, &field, r as u32, w, h, &tris, cfg.gutter)?;
+        report.texels_baked += w as u64 * h as u64;
+        baked.push(to_rgba(&rgb, w, h, tex));
+    }
+    let scene_out = dirs.scene();
+    let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, _img| {
+        let r = scene
+            .region_of(&id.file, id.image)
+            .ok_or_else(|| format!("image {} of {} is not a region", id.image, id.file))?;
+        Ok(baked[r as usize].clone())
+    })
+    .map_err(|e| Error::InvalidInput(format!("writing the stylized scene: {e}")))?;
+    report.scene_out = scene_out;
+    log::info!(
+        "wrote {} files ({} images replaced)",
+        copy.files_written,
+        copy.images_replaced
+    );
+    report.stages.push(("bake", t.elapsed().as_secs_f64()));
+
+    let t = Instant::now();
+    previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
+    report.stages.push(("previews", t.elapsed().as_secs_f64()));
+    report.stages.push(("total", t_all.elapsed().as_secs_f64()));
+    Ok(report)
+}
+
+/// The run's identity: a resume must see the same inputs and settings.
+fn fingerprint(scene: &Path, style: &Path, cfg: &StylizeConfig) -> Result<String> {
+    let hash = |p: &Path| -> Result<u32> {
+        let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+        Ok(crc32fast::hash(&bytes))
+    };
+    let scene_file = if scene.is_dir() {
+        scene.join("tileset.json")
+    } else {
+        scene.to_path_buf()
+    };
+    Ok(format!(
+        "scene={:08x} style={:08x} settings={:08x}",
+        hash(&scene_file)?,
+        hash(style)?,
+        crc32fast::hash(format!("{cfg:?}").as_bytes())
+    ))
+}
+
+/// Means of the first and the last five values (single steps are noisy).
+fn ends(v: &[f32]) -> (f32, f32) {
+    if v.is_empty() {
+        return (0.0, 0.0);
+    }
+    let k = v.len().min(5);
+    let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
+    (mean(&v[..k]), mean(&v[v.len() - k..]))
+}
+
+fn region_uv_triangles(scene: &RenderScene, region: u32) -> Vec<UvTriangle> {
+    scene.uv_triangles(region)
+}
+
+/// The baked colours as RGBA, alpha carried over from the original where the size is the same.
+fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image::RgbaImage {
+    let same = (w, h) == (original.width, original.height);
+    image::RgbaImage::from_fn(w, h, |x, y| {
+        let i = (y * w + x) as usize;
+        let c = rgb[i].map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
+        let a = if same { original.alpha[i] } else { 255 };
+        image::Rgba([c[0], c[1], c[2], a])
+    })
+}
+
+/// Distils the field from the textures, sampling chart texels uniformly over all regions.
+fn distill(
+    ctx: &Arc<Context>,
+    cfg: &StylizeConfig,
+    textures: &[RegionTexture],
+    state: &mut State,
+    field: &mut Field,
+    checkpoints: &mut Checkpoints,
+    progress: Progress<'_>,
+) -> Result<()> {
+    let adam = AdamConfig {
+        lr: cfg.distill_lr,
+        ..AdamConfig::default()
+    };
+    let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
+    // Cumulative chart texel counts, to draw a texel uniformly over every region's charts.
+    let mut cumulative = Vec::with_capacity(textures.len());
+    let mut total = 0u64;
+    for t in textures {
+        total += t.charts.len() as u64;
+        cumulative.push(total);
+    }
+    if total == 0 {
+        return Err(Error::InvalidInput(
+            "the scene's UV charts cover no texel of any texture".into(),
+        ));
+    }
+    let n = cfg.distill_batch as usize;
+    let (mut uv, mut region, mut target) = (vec![[0.0; 2]; n], vec![0u32; n], vec![[0.0; 3]; n]);
+    let mut last_save = Instant::now();
+    let check_every = 50;
+    while state.distill_step < cfg.distill_steps {
+        // Seeded by the step, so a resumed run draws what an uninterrupted one would have.
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ state.distill_step as u64);
+        for i in 0..n {
+            let k = rng.gen_range(0..total);
+            let r = cumulative.partition_point(|&c| c <= k);
+            let t = &textures[r];
+            let before = if r == 0 { 0 } else { cumulative[r - 1] };
+            let texel = t.charts[(k - before) as usize];
+            let (x, y) = (texel % t.width, texel / t.width);
+            let p = [
+                (x as f32 + rng.gen::<f32>()) / t.width as f32,
+                (y as f32 + rng.gen::<f32>()) / t.height as f32,
+            ];
+            uv[i] = p;
+            region[i] = r as u32;
+            target[i] = t.sample(p);
+        }
+        trainer.step(&Batch {
+            uv: &uv,
+            region: &region,
+            target: &target,
+            ranges: &[],
+        })?;
+        state.distill_step += 1;
+        progress("distill", state.distill_step as u64, cfg.distill_steps as u64);
+        let at_end = state.distill_step == cfg.distill_steps;
+        if at_end || state.distill_step.is_multiple_of(check_every) {
+            let psnr = chart_psnr(&mut trainer, textures)?;
+            state.psnr_db = Some(psnr);
+            if psnr >= cfg.distill_psnr_db {
+                break;
+            }
+        }
+        if last_save.elapsed() >= cfg.checkpoint_interval {
+            *field = trainer.download()?;
+            checkpoints.save(state, field)?;
+            last_save = Instant::now();
+        }
+    }
+    if state.psnr_db.is_none() {
+        state.psnr_db = Some(chart_psnr(&mut trainer, textures)?);
+    }
+    // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
+    *field = trainer.download()?;
+    field.optimizer = None;
+    state.stage = Stage::Style;
+    checkpoints.save(state, field)
+}
+
+/// PSNR of the field against the textures over chart texels (at most 2^20, evenly strided).
+fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture]) -> Result<f64> {
+    let total: usize = textures.iter().map(|t| t.charts.len()).sum();
+    let stride = total.div_ceil(1 << 20).max(1);
+    let mut uv = Vec::new();
+    let mut region = Vec::new();
+    let mut want = Vec::new();
+    for (r, t) in textures.iter().enumerate() {
+        for &texel in t.charts.iter().step_by(stride) {
+            uv.push(t.texel_uv(texel));
+            region.push(r as u32);
+            want.push(t.rgb[texel as usize]);
+        }
+    }
+    let (mut se, mut count) = (0f64, 0u64);
+    let chunk = trainer.batch_size() as usize;
+    for ((u, r), w) in uv.chunks(chunk).zip(region.chunks(chunk)).zip(want.chunks(chunk)) {
+        let got = trainer.forward(u, r)?;
+        for (g, w) in got.iter().zip(w) {
+            for c in 0..3 {
+                se += (g[c] as f64 - w[c] as f64).powi(2);
+            }
+            count += 3;
+        }
+    }
+    let mse = se / count.max(1) as f64;
+    Ok(10.0 * (1.0 / mse.max(1e-12)).log10())
+}
+
+/// The foreground samples of a G-buffer, UVs wrapped as the sampler wraps them.
+fn view_samples(g: &GBuffer) -> ViewSamples {
+    let k = g.samples as usize;
+    let mut s = ViewSamples {
+        pixel: Vec::new(),
+        uv: Vec::new(),
+        region: Vec::new(),
+    };
+    for (i, (&r, &uv)) in g.region.iter().zip(&g.uv).enumerate() {
+        if r != u32::MAX {
+            s.pixel.push((i / k) as u32);
+            s.uv.push(wrap_uv(uv));
+            s.region.push(r);
+        }
+    }
+    s
+}
+
+/// A view image from per-sample colours: each pixel the mean of its k samples, the background
+/// samples sky-coloured.
+fn compose(g: &GBuffer, s: &ViewSamples, colours: &[[f32; 3]], sky: [f32; 3]) -> Rgb {
+    let (w, h, k) = (g.width, g.height, g.samples as f32);
+    let mut data = Vec::with_capacity((w * h * 3) as usize);
+    for _ in 0..w * h {
+        data.extend_from_slice(&sky);
+    }
+    let mut fg = vec![0u32; (w * h) as usize];
+    for &p in &s.pixel {
+        fg[p as usize] += 1;
+    }
+    for (p, n) in fg.iter().enumerate() {
+        if *n > 0 {
+            let bg = (k - *n as f32) / k;
+            for c in 0..3 {
+                data[p * 3 + c] = sky[c] * bg;
+            }
+        }
+    }
+    for (&p, c) in s.pixel.iter().zip(colours) {
+        for ch in 0..3 {
+            data[p as usize * 3 + ch] += c[ch] / k;
+        }
+    }
+    Rgb {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+fn content_colours(s: &ViewSamples, textures: &[RegionTexture]) -> Vec<[f32; 3]> {
+    s.uv.iter()
+        .zip(&s.region)
+        .map(|(&uv, &r)| textures[r as usize].sample(uv))
+        .collect()
+}
+
+/// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
+fn view_batch(cfg: &StylizeConfig) -> u32 {
+    (cfg.resolution * cfg.resolution).div_ceil(4) * 4
+}
+
+#[allow(clippy::too_many_arguments)]
+fn optimise(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    cfg: &StylizeConfig,
+    style_img: &image::RgbImage,
+    views: &ViewPlan,
+    renderer: &mut GBufferRenderer,
+    textures: &[RegionTexture],
+    state: &mut State,
+    field: &mut Field,
+    checkpoints: &mut Checkpoints,
+    progress: Progress<'_>,
+) -> Result<()> {
+    let adam = AdamConfig {
+        lr: cfg.style_lr,
+        ..AdamConfig::default()
+    };
+    let mut trainer = Trainer::new(ctx, field, view_batch(cfg), adam)?;
+    let loss_cfg = LossConfig {
+        content_weight: cfg.content_weight,
+        style_weight: cfg.style_weight,
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(ctx, weights, cfg.resolution, cfg.resolution, loss_cfg)?;
+    let total_steps = cfg.levels as u64 * cfg.steps_per_level as u64;
+    let mut last_save = Instant::now();
+    while state.level < cfg.levels {
+        let level = state.level;
+        let level_views: Vec<usize> = (0..views.views.len())
+            .filter(|&i| views.views[i].level == level)
+            .collect();
+        if level_views.is_empty() {
+            return Err(Error::InvalidInput(format!(
+                "the view plan has no views at level {level}"
+            )));
+        }
+        let count = if level == 0 { 1 } else { cfg.patches_per_level };
+        let patches = style::patches(style_img, level, cfg.levels, count, cfg.resolution.max(style::MIN_PATCH), cfg.seed);
+        let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
+        for p in &patches {
+            style_targets.push(loss.style_targets(&p.data, p.width, p.height)?);
+        }
+        let mut content_cache: Vec<Option<ContentTargets>> = vec![None; level_views.len()];
+        while state.step < cfg.steps_per_level {
+            let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x57e9 << 32) ^ state.style_steps);
+            let which = rng.gen_range(0..level_views.len());
+            let view = &views.views[level_views[which]];
+            let g = renderer.render(&view.camera())?;
+            let s = view_samples(&g);
+            if s.pixel.is_empty() {
+                // A view that sees nothing teaches nothing; it still counts as a step so that
+                // the schedule ends.
+                state.step += 1;
+                state.style_steps += 1;
+                continue;
+            }
+            if content_cache[which].is_none() {
+                let c = compose(&g, &s, &content_colours(&s, textures), cfg.sky);
+                content_cache[which] = Some(loss.content_targets(&c.data)?);
+            }
+            let z_samples = trainer.forward(&s.uv, &s.region)?;
+            let z = compose(&g, &s, &z_samples, cfg.sky);
+            let patch = &style_targets[rng.gen_range(0..style_targets.len())];
+            let value = loss.eval(&z.data, content_cache[which].as_ref().expect("filled"), patch)?;
+            // dL/dz per pixel to dL/dcolour per sample: each sample weighs 1/k in its pixel.
+            let k = g.samples as f32;
+            let n = s.pixel.len().div_ceil(4) * 4;
+            let mut grad = vec![[0.0f32; 3]; n];
+            for (gs, &p) in grad.iter_mut().zip(&s.pixel) {
+                for c in 0..3 {
+                    gs[c] = value.grad[p as usize * 3 + c] / k;
+                }
+            }
+            let (mut uv, mut region) = (s.uv.clone(), s.region.clone());
+            // Padding samples carry no gradient, so they change nothing.
+            uv.resize(n, [0.0, 0.0]);
+            region.resize(n, 0);
+            trainer.step_output_grad(&Batch {
+                uv: &uv,
+                region: &region,
+                target: &grad,
+                ranges: &[],
+            })?;
+            state.content_loss.push(value.content);
+            state.style_loss.push(value.style);
+            state.step += 1;
+            state.style_steps += 1;
+            progress("stylize", state.style_steps, total_steps);
+            if last_save.elapsed() >= cfg.checkpoint_interval {
+                *field = trainer.download()?;
+                checkpoints.save(state, field)?;
+                last_save = Instant::now();
+            }
+        }
+        state.level += 1;
+        state.step = 0;
+        if state.level == cfg.levels {
+            state.stage = Stage::Done;
+        }
+        *field = trainer.download()?;
+        checkpoints.save(state, field)?;
+        last_save = Instant::now();
+    }
+    Ok(())
+}
+
+/// Before/after renders of a few planned views (spread over the levels), and a contact sheet
+/// with the befores on top and the afters below.
+fn previews(
+    cfg: &StylizeConfig,
+    views: &ViewPlan,
+    renderer: &mut GBufferRenderer,
+    textures: &[RegionTexture],
+    baked: &[image::RgbaImage],
+    dirs: &OutDir,
+) -> Result<()> {
+    let dir = dirs.previews();
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    let n = views.views.len();
+    let count = (cfg.previews as usize).min(n);
+    let after_textures: Vec<RegionTexture> = baked
+        .iter()
+        .map(|img| RegionTexture::new(img, &[]))
+        .collect();
+    let mut sheet = Vec::new();
+    let mut afters = Vec::new();
+    for i in 0..count {
+        let view = &views.views[i * n / count.max(1)];
+        let g = renderer.render(&view.camera())?;
+        let s = view_samples(&g);
+        let before = compose(&g, &s, &content_colours(&s, textures), cfg.sky).to_image();
+        let after = compose(&g, &s, &content_colours(&s, &after_textures), cfg.sky).to_image();
+        save_png(&dir.join(format!("before_{i:02}.png")), &before)?;
+        save_png(&dir.join(format!("after_{i:02}.png")), &after)?;
+        sheet.push(before);
+        afters.push(after);
+    }
+    sheet.extend(afters);
+    crate::render::preview::write_contact_sheet(&sheet, count as u32, &dir.join("contact_sheet.png"))
+}
+
+fn save_png(path: &Path, img: &image::RgbImage) -> Result<()> {
+    crate::io::write_atomic(path, |w| {
+        img.write_to(w, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })
+}

@@ -1,0 +1,215 @@
+//! The main job end to end on a tiny procedural city: a valid glTF comes out, its textures moved
+//! towards the style while the structure stayed; bad inputs give clear errors.
+
+use std::path::Path;
+use std::time::Duration;
+
+use stylecity::city::{self, CityConfig};
+use stylecity::field::FieldConfig;
+use stylecity::loss::{LossConfig, PerceptualLoss};
+use stylecity::stylize::style::Rgb;
+use stylecity::stylize::{stylize, StylizeConfig};
+use stylecity::vgg::weights::{default_cache_path, VggWeights};
+
+use crate::common::gpu;
+
+/// The real weights, or `None` (with a note) off CI when they have not been fetched.
+pub fn real_weights() -> Option<VggWeights> {
+    let path = default_cache_path().unwrap();
+    if !path.is_file() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI fetches the weights before the tests; {} is missing",
+            path.display()
+        );
+        println!("skipped: no cache at {} (run `stylecity weights fetch`)", path.display());
+        return None;
+    }
+    Some(VggWeights::load_default().unwrap())
+}
+
+/// Small enough to run in seconds on lavapipe.
+pub fn tiny_config() -> StylizeConfig {
+    StylizeConfig {
+        resolution: 64,
+        levels: 2,
+        steps_per_level: 4,
+        distill_steps: 60,
+        distill_batch: 4096,
+        patches_per_level: 1,
+        previews: 2,
+        checkpoint_interval: Duration::from_secs(3600),
+        style_lr: 2e-2,
+        field: FieldConfig {
+            levels: 8,
+            features: 2,
+            log2_table: 14,
+            base_resolution: 8,
+            finest_resolution: 256,
+            width: 16,
+            hidden_layers: 1,
+            regions: 1,
+            mlp_per_region: false,
+        },
+        ..StylizeConfig::default()
+    }
+}
+
+pub fn tiny_city(dir: &Path) -> std::path::PathBuf {
+    let cfg = CityConfig {
+        blocks: 1,
+        texture_size: 128,
+        ..CityConfig::default()
+    };
+    city::generate(&cfg, dir).unwrap().gltf
+}
+
+pub fn style_path() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png")
+}
+
+fn read_rgb(path: &Path) -> Rgb {
+    Rgb::from_image(&image::open(path).unwrap().to_rgb8())
+}
+
+/// Sobel edge magnitude of the luminance.
+fn edges(img: &Rgb) -> Vec<f32> {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let lum = |x: usize, y: usize| {
+        let p = &img.data[(y * w + x) * 3..];
+        0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2]
+    };
+    let mut out = vec![0.0; w * h];
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let gx = lum(x + 1, y - 1) + 2.0 * lum(x + 1, y) + lum(x + 1, y + 1)
+                - lum(x - 1, y - 1)
+                - 2.0 * lum(x - 1, y)
+                - lum(x - 1, y + 1);
+            let gy = lum(x - 1, y + 1) + 2.0 * lum(x, y + 1) + lum(x + 1, y + 1)
+                - lum(x - 1, y - 1)
+                - 2.0 * lum(x, y - 1)
+                - lum(x + 1, y - 1);
+            out[y * w + x] = (gx * gx + gy * gy).sqrt();
+        }
+    }
+    out
+}
+
+fn correlation(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (
+        a.iter().map(|&v| v as f64).sum::<f64>() / n,
+        b.iter().map(|&v| v as f64).sum::<f64>() / n,
+    );
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (x, y) = (x as f64 - ma, y as f64 - mb);
+        ab += x * y;
+        aa += x * x;
+        bb += y * y;
+    }
+    ab / (aa * bb).sqrt().max(1e-12)
+}
+
+#[test]
+fn stylize_tiny_city_end_to_end() {
+    let Some(weights) = real_weights() else {
+        return;
+    };
+    let ctx = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_city(&dir.path().join("city"));
+    let out = dir.path().join("out");
+    let cfg = tiny_config();
+    let report = stylize(&ctx, &weights, &scene, &style_path(), &out, &cfg, false, &|_, _, _| {})
+        .unwrap();
+    assert_eq!(report.style_steps, 8);
+    assert!(report.psnr_db > 15.0, "distillation psnr {}", report.psnr_db);
+
+    // The written scene opens, has the same geometry, and its textures changed.
+    let written = out.join("scene").join(scene.file_name().unwrap());
+    let before = stylecity_tiles::Scene::open(&scene).unwrap().summary().unwrap();
+    let after = stylecity_tiles::Scene::open(&written).unwrap().summary().unwrap();
+    assert_eq!(before.triangles, after.triangles);
+    assert_eq!(before.textures, after.textures);
+
+    // Before/after renders: the after is closer to the style in mean/std VGG statistics, and
+    // keeps the before's edges.
+    let prev = out.join("previews");
+    assert!(prev.join("contact_sheet.png").is_file());
+    let b = read_rgb(&prev.join("before_00.png"));
+    let a = read_rgb(&prev.join("after_00.png"));
+    let corr = correlation(&edges(&b), &edges(&a));
+    assert!(corr > 0.5, "edge correlation before/after {corr}");
+    let mut loss = PerceptualLoss::new(
+        &ctx,
+        &weights,
+        b.width,
+        b.height,
+        LossConfig {
+            content_weight: 0.0,
+            ..LossConfig::default()
+        },
+    )
+    .unwrap();
+    let style = Rgb::from_image(
+        &image::imageops::resize(
+            &image::open(style_path()).unwrap().to_rgb8(),
+            b.width,
+            b.height,
+            image::imageops::FilterType::Triangle,
+        ),
+    );
+    let targets = loss.style_targets(&style.data, style.width, style.height).unwrap();
+    let content = loss.content_targets(&b.data).unwrap();
+    let style_before = loss.eval(&b.data, &content, &targets).unwrap().style;
+    let style_after = loss.eval(&a.data, &content, &targets).unwrap().style;
+    assert!(
+        style_after < style_before,
+        "style distance before {style_before} after {style_after}"
+    );
+
+    // A second run into the same folder must not overwrite the checkpoint silently.
+    let err = stylize(&ctx, &weights, &scene, &style_path(), &out, &cfg, false, &|_, _, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--resume"), "{err}");
+}
+
+#[test]
+fn stylize_refuses_bad_inputs_clearly() {
+    let Some(weights) = real_weights() else {
+        return;
+    };
+    let ctx = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_city(&dir.path().join("city"));
+    let cfg = tiny_config();
+    let run = |scene: &Path, style: &Path| {
+        stylize(&ctx, &weights, scene, style, &dir.path().join("o"), &cfg, false, &|_, _, _| {})
+            .unwrap_err()
+            .to_string()
+    };
+    // An unreadable style image.
+    let bad_style = dir.path().join("style.png");
+    std::fs::write(&bad_style, b"\x89PNG but not really").unwrap();
+    let err = run(&scene, &bad_style);
+    assert!(err.contains("cannot read the style image"), "{err}");
+    // A missing texture.
+    let png = std::fs::read_dir(scene.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "png"))
+        .unwrap();
+    let moved = dir.path().join("moved.png");
+    std::fs::rename(&png, &moved).unwrap();
+    let err = run(&scene, &style_path());
+    assert!(err.contains(png.file_name().unwrap().to_str().unwrap()), "{err}");
+    std::fs::rename(&moved, &png).unwrap();
+    // A scene without UVs.
+    let obj = dir.path().join("plain.obj");
+    std::fs::write(&obj, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n").unwrap();
+    let err = run(&obj, &style_path());
+    assert!(err.contains("UVs"), "{err}");
+}

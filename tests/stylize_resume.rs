@@ -1,0 +1,120 @@
+//! Killing `stylecity stylize` mid-run and re-running it with `--resume` finishes the schedule
+//! with no step lost and none repeated.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use stylecity::city::{self, CityConfig};
+
+fn state(out: &Path) -> Option<serde_json::Value> {
+    let bytes = std::fs::read(out.join("checkpoint/state.json")).ok()?;
+    serde_json::from_slice(&bytes).ok()
+}
+
+fn args(scene: &Path, style: &Path, out: &Path) -> Vec<String> {
+    [
+        "stylize",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--style",
+        style.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--resolution",
+        "64",
+        "--levels",
+        "2",
+        "--steps-per-level",
+        "10",
+        "--distill-steps",
+        "40",
+        "--distill-batch",
+        "4096",
+        "--checkpoint-every",
+        "0",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
+#[test]
+fn stylize_resumes_after_kill_without_losing_steps() {
+    let weights = stylecity::vgg::weights::default_cache_path().unwrap();
+    if !weights.is_file() {
+        assert!(std::env::var_os("CI").is_none(), "CI fetches the weights first");
+        println!("skipped: no VGG-19 cache (run `stylecity weights fetch`)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = CityConfig {
+        blocks: 1,
+        texture_size: 128,
+        ..CityConfig::default()
+    };
+    let scene = city::generate(&cfg, &dir.path().join("city")).unwrap().gltf;
+    let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
+    let out = dir.path().join("out");
+    let bin = env!("CARGO_BIN_EXE_stylecity");
+
+    let mut child = Command::new(bin)
+        .args(args(&scene, &style, &out))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    let killed_at = loop {
+        if let Some(s) = state(&out) {
+            let steps = s["style_steps"].as_u64().unwrap();
+            if steps >= 3 {
+                child.kill().unwrap();
+                child.wait().unwrap();
+                break steps;
+            }
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it could be killed"
+        );
+        assert!(started.elapsed() < Duration::from_secs(300), "no progress");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    // What the checkpoint holds after the kill is what the resumed run starts from.
+    let at_kill = state(&out).unwrap();
+    let resumed_from = at_kill["style_steps"].as_u64().unwrap();
+    assert!(resumed_from >= killed_at);
+
+    // Without --resume the checkpoint is kept and the run refused.
+    let refused = Command::new(bin).args(args(&scene, &style, &out)).output().unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--resume"));
+
+    let done = Command::new(bin)
+        .args(args(&scene, &style, &out))
+        .arg("--resume")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&done.stdout);
+    assert!(
+        done.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    assert!(
+        stdout.contains(&format!("resumed_at_step={resumed_from}")),
+        "{stdout}"
+    );
+    assert!(stdout.contains("steps=20"), "{stdout}");
+    let end = state(&out).unwrap();
+    assert_eq!(end["stage"], "done");
+    // One loss entry per step: none lost to the kill, none done twice.
+    assert_eq!(end["content_loss"].as_array().unwrap().len(), 20);
+    let before: Vec<_> = at_kill["content_loss"].as_array().unwrap().clone();
+    assert_eq!(
+        &end["content_loss"].as_array().unwrap()[..before.len()],
+        &before[..]
+    );
+    assert!(out.join("scene").join(scene.file_name().unwrap()).is_file());
+}
