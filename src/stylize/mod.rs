@@ -32,11 +32,12 @@ use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::plan::{plan, PlanConfig, ViewPlan};
-use crate::render::{GBuffer, GBufferRenderer, RenderScene};
+use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
+use crate::render::scene::RenderScene;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
 use style::Rgb;
-use texture::{wrap_uv, RegionTexture};
+use texture::RegionTexture;
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
 #[derive(Clone, Debug)]
@@ -223,8 +224,9 @@ pub fn stylize(
     }
     let mut textures = Vec::with_capacity(regions as usize);
     for r in 0..regions {
-        let img = scene.decode_region_texture(r)?;
-        textures.push(RegionTexture::new(&img, &region_uv_triangles(&scene, r)));
+        let img = scene.decode_region_texture(r as usize)?;
+        let wrap = scene.regions()[r as usize].wrap;
+        textures.push(RegionTexture::new(&img, wrap, &uv_triangles(&scene, r)));
     }
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
@@ -262,12 +264,12 @@ pub fn stylize(
     // View planning: deterministic, so a resumed run plans the same views again.
     let t = Instant::now();
     let plan_cfg = PlanConfig {
-        levels: cfg.levels,
+        levels: cfg.levels as usize,
         resolution: cfg.resolution,
         seed: cfg.seed,
         ..cfg.plan.clone()
     };
-    let views = plan(ctx, &scene, &plan_cfg)?;
+    let views = plan(&scene, &plan_cfg)?;
     views.save(&dirs.views())?;
     report.views = views.views.len() as u32;
     report.stages.push(("plan", t.elapsed().as_secs_f64()));
@@ -303,7 +305,7 @@ pub fn stylize(
         progress("bake", r as u64, regions as u64);
         let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
         let h = ((tex.height as f32 * cfg.texture_scale).round() as u32).max(1);
-        let tris = region_uv_triangles(&scene, r as u32);
+        let tris = uv_triangles(&scene, r as u32);
         let rgb = bake_charts(ctx, &field, r as u32, w, h, &tris, cfg.gutter)?;
         report.texels_baked += w as u64 * h as u64;
         baked.push(to_rgba(&rgb, w, h, tex));
@@ -311,9 +313,11 @@ pub fn stylize(
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, _img| {
         let r = scene
-            .region_of(&id.file, id.image)
+            .regions()
+            .iter()
+            .position(|info| info.file == id.file && info.image == id.image)
             .ok_or_else(|| format!("image {} of {} is not a region", id.image, id.file))?;
-        Ok(baked[r as usize].clone())
+        Ok(baked[r].clone())
     })
     .map_err(|e| Error::InvalidInput(format!("writing the stylized scene: {e}")))?;
     report.scene_out = scene_out;
@@ -360,8 +364,19 @@ fn ends(v: &[f32]) -> (f32, f32) {
     (mean(&v[..k]), mean(&v[v.len() - k..]))
 }
 
-fn region_uv_triangles(scene: &RenderScene, region: u32) -> Vec<UvTriangle> {
-    scene.uv_triangles(region)
+/// The UV triangles of one region: its charts.
+fn uv_triangles(scene: &RenderScene, region: u32) -> Vec<UvTriangle> {
+    scene
+        .chunks
+        .iter()
+        .filter(|c| c.region == region)
+        .flat_map(|c| {
+            c.indices
+                .chunks_exact(3)
+                .map(|t| t.iter().map(|&i| c.vertices[i as usize].uv))
+                .map(|mut t| std::array::from_fn(|_| t.next().expect("three corners")))
+        })
+        .collect()
 }
 
 /// The baked colours as RGBA, alpha carried over from the original where the size is the same.
@@ -486,7 +501,7 @@ fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture]) -> Result<f64> 
 }
 
 /// The foreground samples of a G-buffer, UVs wrapped as the sampler wraps them.
-fn view_samples(g: &GBuffer) -> ViewSamples {
+fn view_samples(g: &GBuffer, textures: &[RegionTexture]) -> ViewSamples {
     let k = g.samples as usize;
     let mut s = ViewSamples {
         pixel: Vec::new(),
@@ -494,9 +509,9 @@ fn view_samples(g: &GBuffer) -> ViewSamples {
         region: Vec::new(),
     };
     for (i, (&r, &uv)) in g.region.iter().zip(&g.uv).enumerate() {
-        if r != u32::MAX {
+        if r != BACKGROUND {
             s.pixel.push((i / k) as u32);
-            s.uv.push(wrap_uv(uv));
+            s.uv.push(textures[r as usize].fold(uv));
             s.region.push(r);
         }
     }
@@ -577,7 +592,7 @@ fn optimise(
     while state.level < cfg.levels {
         let level = state.level;
         let level_views: Vec<usize> = (0..views.views.len())
-            .filter(|&i| views.views[i].level == level)
+            .filter(|&i| views.views[i].level == level as usize)
             .collect();
         if level_views.is_empty() {
             return Err(Error::InvalidInput(format!(
@@ -596,7 +611,7 @@ fn optimise(
             let which = rng.gen_range(0..level_views.len());
             let view = &views.views[level_views[which]];
             let g = renderer.render(&view.camera())?;
-            let s = view_samples(&g);
+            let s = view_samples(&g, textures);
             if s.pixel.is_empty() {
                 // A view that sees nothing teaches nothing; it still counts as a step so that
                 // the schedule ends.
@@ -670,14 +685,15 @@ fn previews(
     let count = (cfg.previews as usize).min(n);
     let after_textures: Vec<RegionTexture> = baked
         .iter()
-        .map(|img| RegionTexture::new(img, &[]))
+        .zip(textures)
+        .map(|(img, t)| RegionTexture::new(img, t.wrap, &[]))
         .collect();
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
     for i in 0..count {
         let view = &views.views[i * n / count.max(1)];
         let g = renderer.render(&view.camera())?;
-        let s = view_samples(&g);
+        let s = view_samples(&g, textures);
         let before = compose(&g, &s, &content_colours(&s, textures), cfg.sky).to_image();
         let after = compose(&g, &s, &content_colours(&s, &after_textures), cfg.sky).to_image();
         save_png(&dir.join(format!("before_{i:02}.png")), &before)?;

@@ -2,6 +2,7 @@
 //! the texels its UV charts use (what distillation samples and its PSNR is measured on).
 
 use crate::bake::charts::{chart_mask, UvTriangle};
+use crate::render::scene::Wrap;
 
 pub struct RegionTexture {
     pub width: u32,
@@ -13,10 +14,12 @@ pub struct RegionTexture {
     pub alpha: Vec<u8>,
     /// Texels whose centres lie in some UV triangle of this region.
     pub charts: Vec<u32>,
+    /// The sampler's wrap modes in u and v.
+    pub wrap: [Wrap; 2],
 }
 
 impl RegionTexture {
-    pub fn new(img: &image::RgbaImage, triangles: &[UvTriangle]) -> RegionTexture {
+    pub fn new(img: &image::RgbaImage, wrap: [Wrap; 2], triangles: &[UvTriangle]) -> RegionTexture {
         let (width, height) = img.dimensions();
         let rgb = img
             .pixels()
@@ -33,18 +36,25 @@ impl RegionTexture {
             rgb,
             alpha,
             charts,
+            wrap,
         }
     }
 
-    /// Bilinear lookup with repeat wrapping, texel centres at half-integers.
+    /// The UV folded into [0,1]² as the sampler folds it: the point the field is asked about.
+    pub fn fold(&self, uv: [f32; 2]) -> [f32; 2] {
+        [self.wrap[0].fold(uv[0]), self.wrap[1].fold(uv[1])]
+    }
+
+    /// Bilinear lookup under the wrap modes, texel centres at half-integers.
     pub fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
-        let (w, h) = (self.width as i64, self.height as i64);
-        let x = uv[0] as f64 * w as f64 - 0.5;
-        let y = uv[1] as f64 * h as f64 - 0.5;
+        let x = uv[0] as f64 * self.width as f64 - 0.5;
+        let y = uv[1] as f64 * self.height as f64 - 0.5;
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
         let at = |xi: i64, yi: i64| {
-            self.rgb[(yi.rem_euclid(h) * w + xi.rem_euclid(w)) as usize]
+            let tx = self.wrap[0].texel(xi, self.width);
+            let ty = self.wrap[1].texel(yi, self.height);
+            self.rgb[(ty * self.width + tx) as usize]
         };
         let (x0, y0) = (x0 as i64, y0 as i64);
         let (a, b, c, d) = (at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1));
@@ -65,20 +75,6 @@ impl RegionTexture {
     }
 }
 
-/// Maps a UV into [0,1)², as the repeating sampler (glTF's default) does, so that the field sees
-/// the same texel the original texture was sampled at.
-pub fn wrap_uv(uv: [f32; 2]) -> [f32; 2] {
-    uv.map(|v| {
-        let f = v - v.floor();
-        // `v - floor(v)` rounds up to 1.0 for tiny negative v.
-        if f >= 1.0 {
-            0.0
-        } else {
-            f
-        }
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -88,7 +84,11 @@ mod tests {
             let v = if (x + y) % 2 == 0 { 255 } else { 0 };
             image::Rgba([v, v, v, 7])
         });
-        RegionTexture::new(&img, &[[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]])
+        RegionTexture::new(
+            &img,
+            [Wrap::Repeat; 2],
+            &[[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]],
+        )
     }
 
     #[test]
@@ -106,9 +106,11 @@ mod tests {
     }
 
     #[test]
-    fn wrap_stays_below_one() {
-        assert_eq!(wrap_uv([1.25, -0.25]), [0.25, 0.75]);
-        let w = wrap_uv([-1e-9, 2.0]);
-        assert!(w[0] < 1.0 && w[1] == 0.0);
+    fn clamped_textures_do_not_wrap() {
+        let mut t = checker();
+        t.wrap = [Wrap::ClampToEdge; 2];
+        // At the left edge a clamped sampler reads only the edge texel.
+        assert_eq!(t.sample([0.0, 0.25]), [1.0; 3]);
+        assert_eq!(t.fold([1.5, -0.5]), [1.0, 0.0]);
     }
 }
