@@ -17,6 +17,7 @@ use rspirv::spirv::{BuiltIn, Decoration, ExecutionMode, Op, StorageClass};
 /// SPIR-V capabilities that need an optional device feature; the runtime refuses to create a
 /// pipeline needing one the device lacks, naming the kernel and the feature.
 const OPTIONAL_CAPABILITIES: &[(u32, &str)] = &[
+    (2, "Geometry"),
     (9, "Float16"),
     (10, "Float64"),
     (11, "Int64"),
@@ -269,6 +270,18 @@ impl Reflection {
                 match inst.operands.get(1) {
                     Some(Operand::LiteralBit32(n)) => Ok(comp * *n as usize),
                     _ => Err("vector without length".into()),
+                }
+            }
+            Op::TypeMatrix => {
+                // Columns are vectors; a 3-vector column is padded to 16 bytes in both std140
+                // and std430 layouts.
+                let column = match self.size_of(self.id_operand(inst, 0)?)? {
+                    12 => 16,
+                    c => c,
+                };
+                match inst.operands.get(1) {
+                    Some(Operand::LiteralBit32(n)) => Ok(column * *n as usize),
+                    _ => Err("matrix without column count".into()),
                 }
             }
             Op::TypeArray => {

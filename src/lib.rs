@@ -8,6 +8,7 @@ pub mod error;
 pub mod field;
 pub mod gpu;
 pub mod io;
+pub mod render;
 pub mod vgg;
 
 pub use error::{Error, Result};

@@ -3,6 +3,7 @@
 mod atlas;
 mod field;
 mod info;
+mod render;
 mod tiles;
 mod weights;
 
@@ -50,6 +51,10 @@ enum Command {
         #[command(subcommand)]
         command: tiles::TilesCommand,
     },
+    /// Plan training views: pivots, Bezier novel views, progressive levels; coverage report.
+    Plan(render::PlanArgs),
+    /// Render a plan's views from the original textures: view PNGs and a contact sheet.
+    Render(render::RenderArgs),
     /// The VGG-19 weights the losses use.
     Weights {
         #[command(subcommand)]
@@ -101,6 +106,8 @@ pub fn main() -> ExitCode {
         Command::Tiles { command } => tiles::run(&global, &command),
         Command::Weights { command } => weights::run(&global, &command),
         Command::Atlas { command } => atlas::run(&global, &command),
+        Command::Plan(args) => render::run_plan(&global, &args),
+        Command::Render(args) => render::run_render(&global, &args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,4 +6,5 @@ pub mod copy;
 pub mod field_fwd;
 pub mod field_train;
 pub mod matmul_tiled;
+pub mod raster;
 pub mod reduce_moments;

@@ -50,6 +50,10 @@ pub struct Features {
     pub storage_buffer_8bit: bool,
     pub float32_atomic_add: bool,
     pub timestamps: bool,
+    /// Vulkan 1.3 dynamic rendering, which the graphics pipelines draw with.
+    pub dynamic_rendering: bool,
+    /// Needed by fragment shaders that read `gl_PrimitiveID` (the G-buffer's triangle ids).
+    pub geometry_shader: bool,
 }
 
 /// The facts about a device that decide what kernels can do, as `stylecity info` prints them.
@@ -348,6 +352,7 @@ impl Context {
                 "StorageBuffer16BitAccess" => f.storage_buffer_16bit,
                 "StorageBuffer8BitAccess" => f.storage_buffer_8bit,
                 "AtomicFloat32AddEXT" => f.float32_atomic_add,
+                "Geometry" => f.geometry_shader,
                 _ => false,
             };
             if !ok {
@@ -577,18 +582,24 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
     let has_atomic_float = has_ext(ash::ext::shader_atomic_float::NAME);
 
     // Query what the device offers.
+    let base_features: vk::PhysicalDeviceFeatures;
     let mut q11 = vk::PhysicalDeviceVulkan11Features::default();
     let mut q12 = vk::PhysicalDeviceVulkan12Features::default();
+    let mut q13 = vk::PhysicalDeviceVulkan13Features::default();
     let mut qaf = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
     {
         let mut q = vk::PhysicalDeviceFeatures2::default()
             .push_next(&mut q11)
             .push_next(&mut q12);
+        if core13 {
+            q = q.push_next(&mut q13);
+        }
         if has_atomic_float {
             q = q.push_next(&mut qaf);
         }
         // SAFETY: the chain only holds structs this device's API version knows.
         unsafe { instance.get_physical_device_features2(c.pd, &mut q) };
+        base_features = q.features;
     }
     let mut p11 = vk::PhysicalDeviceVulkan11Properties::default();
     let mut p12 = vk::PhysicalDeviceVulkan12Properties::default();
@@ -612,6 +623,8 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
         float32_atomic_add: has_atomic_float && qaf.shader_buffer_float32_atomic_add == vk::TRUE,
         timestamps: families[c.family as usize].timestamp_valid_bits > 0
             && limits.timestamp_compute_and_graphics == vk::TRUE,
+        dynamic_rendering: core13 && q13.dynamic_rendering == vk::TRUE,
+        geometry_shader: base_features.geometry_shader == vk::TRUE,
     };
 
     // Enable exactly what was found.
@@ -622,7 +635,11 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
         .shader_int8(features.shader_int8)
         .storage_buffer8_bit_access(features.storage_buffer_8bit)
         .host_query_reset(true);
-    let mut e13 = vk::PhysicalDeviceVulkan13Features::default().synchronization2(true);
+    let mut e13 = vk::PhysicalDeviceVulkan13Features::default()
+        .synchronization2(true)
+        .dynamic_rendering(features.dynamic_rendering);
+    let enabled_base =
+        vk::PhysicalDeviceFeatures::default().geometry_shader(features.geometry_shader);
     let mut esync = vk::PhysicalDeviceSynchronization2Features::default().synchronization2(true);
     let mut eaf = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default()
         .shader_buffer_float32_atomic_add(features.float32_atomic_add);
@@ -640,6 +657,7 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
     let mut info = vk::DeviceCreateInfo::default()
         .queue_create_infos(&queues)
         .enabled_extension_names(&extensions)
+        .enabled_features(&enabled_base)
         .push_next(&mut e11)
         .push_next(&mut e12);
     info = if core13 {

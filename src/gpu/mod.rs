@@ -13,5 +13,5 @@ pub use buffer::{Buffer, BufferDesc};
 pub use context::{Context, ContextOptions, DeviceInfo, Features};
 pub use image::{Image, ImageDesc};
 pub use kernel::kernels;
-pub use pipeline::{Pipeline, Spec};
-pub use recorder::{Binding, Recorder};
+pub use pipeline::{GraphicsDesc, GraphicsTargets, Pipeline, Spec, VertexAttribute};
+pub use recorder::{Attachment, Binding, DrawCall, Recorder};

@@ -37,7 +37,12 @@ impl Spec {
 
 pub struct Pipeline {
     ctx: Arc<Context>,
+    /// The compute kernel, or the vertex shader of a graphics pipeline.
     info: &'static KernelInfo,
+    /// Stages the push-constant block is visible to.
+    push_stages: vk::ShaderStageFlags,
+    push_size: usize,
+    graphics: Option<GraphicsTargets>,
     workgroup_size: [u32; 3],
     set_layout: vk::DescriptorSetLayout,
     layout: vk::PipelineLayout,
@@ -210,6 +215,9 @@ impl Pipeline {
         Ok(Pipeline {
             ctx: ctx.clone(),
             info,
+            push_stages: vk::ShaderStageFlags::COMPUTE,
+            push_size: info.push_constant_size,
+            graphics: None,
             workgroup_size,
             set_layout,
             layout,
@@ -236,6 +244,229 @@ impl Pipeline {
 
     pub(crate) fn set_layout(&self) -> vk::DescriptorSetLayout {
         self.set_layout
+    }
+
+    pub(crate) fn push_stages(&self) -> vk::ShaderStageFlags {
+        self.push_stages
+    }
+
+    /// The size of the push-constant block the layout declares.
+    pub(crate) fn layout_push_size(&self) -> usize {
+        self.push_size
+    }
+
+    /// The attachment formats of a graphics pipeline; `None` for compute.
+    pub fn graphics_targets(&self) -> Option<&GraphicsTargets> {
+        self.graphics.as_ref()
+    }
+}
+
+/// One vertex attribute of the single interleaved vertex buffer a graphics pipeline reads.
+#[derive(Clone, Copy, Debug)]
+pub struct VertexAttribute {
+    pub location: u32,
+    pub format: vk::Format,
+    pub offset: u32,
+}
+
+/// What a graphics pipeline draws from and into. Triangles are drawn without culling (scenes mix
+/// windings and open surfaces) with a less-than depth test that writes depth.
+#[derive(Clone, Copy, Debug)]
+pub struct GraphicsDesc<'a> {
+    pub vertex_stride: u32,
+    pub attributes: &'a [VertexAttribute],
+    pub color_formats: &'a [vk::Format],
+    pub depth_format: Option<vk::Format>,
+}
+
+/// The attachment formats a graphics pipeline was built for; draws are checked against them.
+#[derive(Clone, Debug)]
+pub struct GraphicsTargets {
+    pub color_formats: Vec<vk::Format>,
+    pub depth_format: Option<vk::Format>,
+}
+
+impl Pipeline {
+    /// Builds a graphics pipeline for dynamic rendering (Vulkan 1.3) from a vertex and a fragment
+    /// shader. Both stages see one push-constant block (the larger of the two declared sizes);
+    /// descriptor bindings are not supported here, so shaders that declare any are refused.
+    pub fn graphics(
+        ctx: &Arc<Context>,
+        vert: &'static KernelInfo,
+        frag: &'static KernelInfo,
+        desc: &GraphicsDesc<'_>,
+    ) -> Result<Pipeline> {
+        let err = |msg: String| Error::Kernel {
+            kernel: vert.name,
+            msg,
+        };
+        if vert.stage != Stage::Vertex || frag.stage != Stage::Fragment {
+            return Err(err(format!(
+                "needs a vertex and a fragment shader, got {:?} and {:?}",
+                vert.stage, frag.stage
+            )));
+        }
+        if !ctx.features().dynamic_rendering {
+            return Err(Error::Unsupported(format!(
+                "{} lacks Vulkan 1.3 dynamic rendering, which graphics pipelines use",
+                ctx.info().name
+            )));
+        }
+        for k in [vert, frag] {
+            ctx.check_capabilities(k.name, k.capabilities)?;
+            if !k.bindings.is_empty() {
+                return Err(Error::Kernel {
+                    kernel: k.name,
+                    msg: "graphics pipelines take no descriptor bindings; pass data as vertex \
+                          attributes or push constants"
+                        .into(),
+                });
+            }
+        }
+        let push_size = vert.push_constant_size.max(frag.push_constant_size) as u32;
+        if push_size > ctx.info().max_push_constants_bytes {
+            return Err(err(format!(
+                "{push_size} bytes of push constants exceed the device's {}",
+                ctx.info().max_push_constants_bytes
+            )));
+        }
+        let push_stages = vk::ShaderStageFlags::VERTEX | vk::ShaderStageFlags::FRAGMENT;
+        let device = ctx.device();
+        let ranges = [vk::PushConstantRange::default()
+            .stage_flags(push_stages)
+            .size(push_size)];
+        let mut layout_info = vk::PipelineLayoutCreateInfo::default();
+        if push_size > 0 {
+            layout_info = layout_info.push_constant_ranges(&ranges);
+        }
+        // SAFETY: valid create infos throughout; every object is destroyed in Drop or on the
+        // error paths below.
+        let layout = unsafe { device.create_pipeline_layout(&layout_info, None) }
+            .vk("vkCreatePipelineLayout")?;
+        let mut modules = Vec::new();
+        let mut result = Ok(());
+        for k in [vert, frag] {
+            let info = vk::ShaderModuleCreateInfo::default().code(k.spirv);
+            match unsafe { device.create_shader_module(&info, None) } {
+                Ok(m) => modules.push(m),
+                Err(e) => {
+                    result = Err(Error::Vulkan {
+                        call: "vkCreateShaderModule",
+                        result: e,
+                    });
+                    break;
+                }
+            }
+        }
+        let raw = result.and_then(|()| {
+            let stages = [
+                vk::PipelineShaderStageCreateInfo::default()
+                    .stage(vk::ShaderStageFlags::VERTEX)
+                    .module(modules[0])
+                    .name(c"main"),
+                vk::PipelineShaderStageCreateInfo::default()
+                    .stage(vk::ShaderStageFlags::FRAGMENT)
+                    .module(modules[1])
+                    .name(c"main"),
+            ];
+            let bindings = [vk::VertexInputBindingDescription::default()
+                .binding(0)
+                .stride(desc.vertex_stride)
+                .input_rate(vk::VertexInputRate::VERTEX)];
+            let attributes: Vec<_> = desc
+                .attributes
+                .iter()
+                .map(|a| {
+                    vk::VertexInputAttributeDescription::default()
+                        .location(a.location)
+                        .binding(0)
+                        .format(a.format)
+                        .offset(a.offset)
+                })
+                .collect();
+            let vertex_input = vk::PipelineVertexInputStateCreateInfo::default()
+                .vertex_binding_descriptions(&bindings)
+                .vertex_attribute_descriptions(&attributes);
+            let assembly = vk::PipelineInputAssemblyStateCreateInfo::default()
+                .topology(vk::PrimitiveTopology::TRIANGLE_LIST);
+            let viewport = vk::PipelineViewportStateCreateInfo::default()
+                .viewport_count(1)
+                .scissor_count(1);
+            let raster = vk::PipelineRasterizationStateCreateInfo::default()
+                .polygon_mode(vk::PolygonMode::FILL)
+                .cull_mode(vk::CullModeFlags::NONE)
+                .front_face(vk::FrontFace::COUNTER_CLOCKWISE)
+                .line_width(1.0);
+            let multisample = vk::PipelineMultisampleStateCreateInfo::default()
+                .rasterization_samples(vk::SampleCountFlags::TYPE_1);
+            let depth = vk::PipelineDepthStencilStateCreateInfo::default()
+                .depth_test_enable(desc.depth_format.is_some())
+                .depth_write_enable(desc.depth_format.is_some())
+                .depth_compare_op(vk::CompareOp::LESS);
+            // Integer targets cannot blend; every attachment is written whole.
+            let blend_attachments: Vec<_> = desc
+                .color_formats
+                .iter()
+                .map(|_| {
+                    vk::PipelineColorBlendAttachmentState::default()
+                        .color_write_mask(vk::ColorComponentFlags::RGBA)
+                })
+                .collect();
+            let blend =
+                vk::PipelineColorBlendStateCreateInfo::default().attachments(&blend_attachments);
+            let dynamic_states = [vk::DynamicState::VIEWPORT, vk::DynamicState::SCISSOR];
+            let dynamic =
+                vk::PipelineDynamicStateCreateInfo::default().dynamic_states(&dynamic_states);
+            let mut rendering = vk::PipelineRenderingCreateInfo::default()
+                .color_attachment_formats(desc.color_formats)
+                .depth_attachment_format(desc.depth_format.unwrap_or(vk::Format::UNDEFINED));
+            let create = [vk::GraphicsPipelineCreateInfo::default()
+                .push_next(&mut rendering)
+                .stages(&stages)
+                .vertex_input_state(&vertex_input)
+                .input_assembly_state(&assembly)
+                .viewport_state(&viewport)
+                .rasterization_state(&raster)
+                .multisample_state(&multisample)
+                .depth_stencil_state(&depth)
+                .color_blend_state(&blend)
+                .dynamic_state(&dynamic)
+                .layout(layout)];
+            unsafe { device.create_graphics_pipelines(vk::PipelineCache::null(), &create, None) }
+                .map(|p| p[0])
+                .map_err(|(_, e)| Error::Vulkan {
+                    call: "vkCreateGraphicsPipelines",
+                    result: e,
+                })
+        });
+        // SAFETY: the modules are no longer needed once the pipeline exists (or failed).
+        unsafe {
+            for m in modules {
+                device.destroy_shader_module(m, None);
+            }
+        }
+        let raw = match raw {
+            Ok(p) => p,
+            Err(e) => {
+                unsafe { device.destroy_pipeline_layout(layout, None) };
+                return Err(e);
+            }
+        };
+        Ok(Pipeline {
+            ctx: ctx.clone(),
+            info: vert,
+            push_stages,
+            push_size: push_size as usize,
+            graphics: Some(GraphicsTargets {
+                color_formats: desc.color_formats.to_vec(),
+                depth_format: desc.depth_format,
+            }),
+            workgroup_size: [1; 3],
+            // No descriptor sets: destroying a null layout in Drop is a no-op.
+            set_layout: vk::DescriptorSetLayout::null(),
+            layout,
+            raw,
+        })
     }
 }
 

@@ -152,6 +152,24 @@ impl FramePool {
     }
 }
 
+/// A render target of [`Recorder::draw`] and the value it is cleared to.
+#[derive(Clone, Copy)]
+pub struct Attachment<'a> {
+    pub image: &'a Image,
+    pub clear: vk::ClearValue,
+}
+
+/// One indexed draw: `index_count` indices from `first_index` of `indices` (u32), into
+/// `vertices`, with the push constants `push` (the pipeline's block size exactly).
+#[derive(Clone, Copy)]
+pub struct DrawCall<'a> {
+    pub vertices: &'a Buffer,
+    pub indices: &'a Buffer,
+    pub first_index: u32,
+    pub index_count: u32,
+    pub push: &'a [u8],
+}
+
 /// Records commands into one command buffer; created by [`Context::submit`].
 pub struct Recorder<'a> {
     ctx: &'a Arc<Context>,
@@ -403,6 +421,9 @@ impl Recorder<'_> {
             kernel: info.name,
             msg,
         };
+        if pipeline.graphics_targets().is_some() {
+            return Err(err("a graphics pipeline is drawn, not dispatched".into()));
+        }
         if bindings.len() != info.bindings.len() {
             return Err(err(format!(
                 "{} bindings given, the kernel declares {}",
@@ -530,7 +551,7 @@ impl Recorder<'_> {
                 d.cmd_push_constants(
                     cmd,
                     pipeline.layout(),
-                    vk::ShaderStageFlags::COMPUTE,
+                    pipeline.push_stages(),
                     0,
                     push_bytes,
                 );
@@ -677,6 +698,200 @@ impl Recorder<'_> {
             )
         };
         self.end_timing(t);
+        Ok(())
+    }
+
+    /// Clears the attachments and draws `draws` into them with `pipeline` over their whole
+    /// extent. The attachments' earlier contents are discarded (they enter from `UNDEFINED`) and
+    /// they are left in `TRANSFER_SRC_OPTIMAL`, ordered before any later command, ready for
+    /// [`Recorder::copy_image_to_buffer`].
+    pub fn draw(
+        &mut self,
+        pipeline: &Pipeline,
+        colors: &[Attachment<'_>],
+        depth: Option<Attachment<'_>>,
+        draws: &[DrawCall<'_>],
+    ) -> Result<()> {
+        let info = pipeline.info();
+        let err = |msg: String| Error::Kernel {
+            kernel: info.name,
+            msg,
+        };
+        let targets = pipeline
+            .graphics_targets()
+            .ok_or_else(|| err("a compute pipeline cannot draw".into()))?;
+        let color_formats: Vec<_> = colors.iter().map(|a| a.image.desc().format).collect();
+        if color_formats != targets.color_formats
+            || depth.map(|d| d.image.desc().format) != targets.depth_format
+        {
+            return Err(err(format!(
+                "attachments {color_formats:?} + {:?} differ from the pipeline's {:?} + {:?}",
+                depth.map(|d| d.image.desc().format),
+                targets.color_formats,
+                targets.depth_format
+            )));
+        }
+        let first = colors
+            .first()
+            .or(depth.as_ref())
+            .ok_or_else(|| err("a draw needs at least one attachment".into()))?;
+        let (width, height) = (first.image.desc().width, first.image.desc().height);
+        if colors
+            .iter()
+            .chain(depth.as_ref())
+            .any(|a| a.image.desc().width != width || a.image.desc().height != height)
+        {
+            return Err(err("attachments differ in size".into()));
+        }
+        let push_size = pipeline.layout_push_size();
+        let mut reads = Vec::new();
+        for dc in draws {
+            if dc.push.len() != push_size {
+                return Err(err(format!(
+                    "push constants are {} bytes, the pipeline's block is {push_size}",
+                    dc.push.len()
+                )));
+            }
+            for (buf, usage) in [
+                (dc.vertices, vk::BufferUsageFlags::VERTEX_BUFFER),
+                (dc.indices, vk::BufferUsageFlags::INDEX_BUFFER),
+            ] {
+                if !buf.desc().usage.contains(usage) {
+                    return Err(err(format!("buffer {} lacks usage {usage:?}", buf.name())));
+                }
+            }
+            dc.indices
+                .check_range(dc.first_index as u64 * 4, dc.index_count as u64 * 4)?;
+            reads.push(vk::Handle::as_raw(dc.vertices.raw()));
+            reads.push(vk::Handle::as_raw(dc.indices.raw()));
+        }
+        self.access(&reads, &[]);
+
+        let attachment_stages = vk::PipelineStageFlags2::COLOR_ATTACHMENT_OUTPUT
+            | vk::PipelineStageFlags2::EARLY_FRAGMENT_TESTS
+            | vk::PipelineStageFlags2::LATE_FRAGMENT_TESTS;
+        let attachment_access = vk::AccessFlags2::COLOR_ATTACHMENT_WRITE
+            | vk::AccessFlags2::DEPTH_STENCIL_ATTACHMENT_READ
+            | vk::AccessFlags2::DEPTH_STENCIL_ATTACHMENT_WRITE;
+        let layout_of = |a: &Attachment<'_>| {
+            if a.image.full_range().aspect_mask == vk::ImageAspectFlags::DEPTH {
+                vk::ImageLayout::DEPTH_ATTACHMENT_OPTIMAL
+            } else {
+                vk::ImageLayout::COLOR_ATTACHMENT_OPTIMAL
+            }
+        };
+        let all: Vec<&Attachment<'_>> = colors.iter().chain(depth.as_ref()).collect();
+        let before: Vec<_> = all
+            .iter()
+            .map(|a| {
+                vk::ImageMemoryBarrier2::default()
+                    .src_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+                    .src_access_mask(vk::AccessFlags2::MEMORY_WRITE)
+                    .dst_stage_mask(attachment_stages)
+                    .dst_access_mask(attachment_access)
+                    .old_layout(vk::ImageLayout::UNDEFINED)
+                    .new_layout(layout_of(a))
+                    .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                    .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                    .image(a.image.raw())
+                    .subresource_range(a.image.full_range())
+            })
+            .collect();
+        self.ctx.pipeline_barrier2(
+            self.frame.cmd,
+            &vk::DependencyInfo::default().image_memory_barriers(&before),
+        );
+        let color_infos: Vec<_> = colors
+            .iter()
+            .map(|a| {
+                vk::RenderingAttachmentInfo::default()
+                    .image_view(a.image.view())
+                    .image_layout(vk::ImageLayout::COLOR_ATTACHMENT_OPTIMAL)
+                    .load_op(vk::AttachmentLoadOp::CLEAR)
+                    .store_op(vk::AttachmentStoreOp::STORE)
+                    .clear_value(a.clear)
+            })
+            .collect();
+        let depth_info = depth.map(|a| {
+            vk::RenderingAttachmentInfo::default()
+                .image_view(a.image.view())
+                .image_layout(vk::ImageLayout::DEPTH_ATTACHMENT_OPTIMAL)
+                .load_op(vk::AttachmentLoadOp::CLEAR)
+                .store_op(vk::AttachmentStoreOp::STORE)
+                .clear_value(a.clear)
+        });
+        let area = vk::Rect2D {
+            offset: vk::Offset2D { x: 0, y: 0 },
+            extent: vk::Extent2D { width, height },
+        };
+        let mut rendering = vk::RenderingInfo::default()
+            .render_area(area)
+            .layer_count(1)
+            .color_attachments(&color_infos);
+        if let Some(d) = depth_info.as_ref() {
+            rendering = rendering.depth_attachment(d);
+        }
+        let t = self.begin_timing(info.short_name())?;
+        let d = self.ctx.device();
+        let cmd = self.frame.cmd;
+        // SAFETY: the attachments are in the layouts named above, the pipeline was built for
+        // their formats, and every buffer range was checked.
+        unsafe {
+            d.cmd_begin_rendering(cmd, &rendering);
+            d.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::GRAPHICS, pipeline.raw());
+            d.cmd_set_viewport(
+                cmd,
+                0,
+                &[vk::Viewport {
+                    x: 0.0,
+                    y: 0.0,
+                    width: width as f32,
+                    height: height as f32,
+                    min_depth: 0.0,
+                    max_depth: 1.0,
+                }],
+            );
+            d.cmd_set_scissor(cmd, 0, &[area]);
+            for dc in draws {
+                if dc.index_count == 0 {
+                    continue;
+                }
+                d.cmd_bind_vertex_buffers(cmd, 0, &[dc.vertices.raw()], &[0]);
+                d.cmd_bind_index_buffer(cmd, dc.indices.raw(), 0, vk::IndexType::UINT32);
+                if !dc.push.is_empty() {
+                    d.cmd_push_constants(
+                        cmd,
+                        pipeline.layout(),
+                        pipeline.push_stages(),
+                        0,
+                        dc.push,
+                    );
+                }
+                d.cmd_draw_indexed(cmd, dc.index_count, 1, dc.first_index, 0, 0);
+            }
+            d.cmd_end_rendering(cmd);
+        }
+        self.end_timing(t);
+        let after: Vec<_> = all
+            .iter()
+            .map(|a| {
+                vk::ImageMemoryBarrier2::default()
+                    .src_stage_mask(attachment_stages)
+                    .src_access_mask(attachment_access)
+                    .dst_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+                    .dst_access_mask(vk::AccessFlags2::MEMORY_READ | vk::AccessFlags2::MEMORY_WRITE)
+                    .old_layout(layout_of(a))
+                    .new_layout(vk::ImageLayout::TRANSFER_SRC_OPTIMAL)
+                    .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                    .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                    .image(a.image.raw())
+                    .subresource_range(a.image.full_range())
+            })
+            .collect();
+        self.ctx.pipeline_barrier2(
+            self.frame.cmd,
+            &vk::DependencyInfo::default().image_memory_barriers(&after),
+        );
         Ok(())
     }
 }

@@ -5,6 +5,7 @@ mod common;
 mod copy;
 mod field;
 mod matmul_tiled;
+mod raster;
 mod recorder;
 mod reduce_moments;
 mod validation;

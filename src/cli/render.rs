@@ -1,0 +1,224 @@
+//! `stylecity plan` (view planning with a coverage report) and `stylecity render` (preview
+//! renders of a plan's views from the original textures).
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{json, Map};
+use stylecity::render::plan::{CoverageTracker, ViewKind};
+use stylecity::render::preview::{self, RegionTextures};
+use stylecity::render::{plan, GBufferRenderer, PlanConfig, RenderScene, ViewPlan};
+
+use super::{summary, Global};
+
+#[derive(clap::Args)]
+pub struct PlanArgs {
+    /// glTF/GLB, OBJ or 3D Tiles scene (tileset.json or its folder).
+    #[arg(long)]
+    scene: PathBuf,
+    /// Where to write views.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// P: pivot camera positions on the top and side faces of the bounding box.
+    #[arg(long, default_value_t = 12)]
+    pivots: usize,
+    /// r: sub-regions whose centroids the pivots look at.
+    #[arg(long, default_value_t = 4)]
+    regions: usize,
+    #[arg(long, default_value_t = 5)]
+    levels: usize,
+    /// Field of view of the first level, degrees.
+    #[arg(long, default_value_t = 90.0)]
+    fov_start: f32,
+    /// Field of view of the last level, degrees.
+    #[arg(long, default_value_t = 20.0)]
+    fov_end: f32,
+    /// Views per level, comma-separated (default P·r·(level + 1)).
+    #[arg(long, value_delimiter = ',')]
+    views_per_level: Vec<usize>,
+    /// Random translation of novel views, as a fraction of the camera's distance to the centre.
+    #[arg(long, default_value_t = 0.25)]
+    alpha: f32,
+    /// How far the pivot box is grown outward, as a fraction of the scene's diagonal.
+    #[arg(long, default_value_t = 0.25)]
+    offset: f32,
+    /// Square render resolution of every view (and of the coverage renders).
+    #[arg(long, default_value_t = 256)]
+    resolution: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Skip the coverage renders (no GPU needed).
+    #[arg(long)]
+    no_coverage: bool,
+    /// GPU memory for cached geometry, MiB.
+    #[arg(long, default_value_t = 512)]
+    gpu_budget_mib: u64,
+}
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    #[arg(long)]
+    scene: PathBuf,
+    /// views.json from `stylecity plan`.
+    #[arg(long)]
+    views: PathBuf,
+    /// Folder for view_NNNN.png and contact_sheet.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Render only the first N views.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Sky colour as sRGB 0-255 r,g,b.
+    #[arg(long, value_delimiter = ',', default_value = "135,185,235")]
+    background: Vec<u8>,
+    /// Samples per pixel (a square number: supersampled s × s).
+    #[arg(long, default_value_t = 4)]
+    samples: u32,
+    /// GPU memory for cached geometry, MiB.
+    #[arg(long, default_value_t = 512)]
+    gpu_budget_mib: u64,
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    // indicatif hides the bar by itself when stderr is not a terminal.
+    let bar = ProgressBar::new(len).with_message(what.to_string());
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed}<{eta}")
+    {
+        bar.set_style(style);
+    }
+    bar
+}
+
+fn open_scene(path: &std::path::Path) -> anyhow::Result<RenderScene> {
+    let scene = RenderScene::open(path)?;
+    if scene.skipped_meshes > 0 {
+        log::warn!(
+            "{}: skipped {} meshes ({} triangles) without UVs or a base-colour texture",
+            path.display(),
+            scene.skipped_meshes,
+            scene.skipped_triangles
+        );
+    }
+    Ok(scene)
+}
+
+pub fn run_plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let scene = open_scene(&a.scene)?;
+    let cfg = PlanConfig {
+        pivots: a.pivots,
+        regions: a.regions,
+        levels: a.levels,
+        fov_start: a.fov_start,
+        fov_end: a.fov_end,
+        views_per_level: a.views_per_level.clone(),
+        alpha: a.alpha,
+        resolution: a.resolution,
+        offset: a.offset,
+        seed: a.seed,
+    };
+    let plan = plan(&scene, &cfg)?;
+    plan.save(&a.out)?;
+    let mut m = Map::new();
+    m.insert("views".into(), json!(plan.views.len()));
+    m.insert("pivot_views".into(), json!(plan.pivot_views().count()));
+    m.insert("triangles".into(), json!(scene.triangle_count()));
+    m.insert("regions".into(), json!(scene.regions().len()));
+    m.insert("skipped_meshes".into(), json!(scene.skipped_meshes));
+    if !a.no_coverage {
+        let ctx = global.context()?;
+        let mut r = GBufferRenderer::new(&ctx, &scene, a.resolution, a.resolution, 1)?;
+        r.set_memory_budget(a.gpu_budget_mib << 20);
+        let mut tracker = CoverageTracker::new(&scene);
+        let mut pivots = None;
+        let mut uploads = 0;
+        let progress = bar(plan.views.len() as u64, "coverage");
+        // Pivot views come first in the plan, so the pivot coverage is a prefix.
+        for v in &plan.views {
+            if v.kind == ViewKind::Novel && pivots.is_none() {
+                pivots = Some(tracker.coverage());
+            }
+            let g = r.render(&v.camera())?;
+            uploads += r.last_stats().uploaded_chunks;
+            tracker.add(&g.triangle);
+            progress.inc(1);
+        }
+        progress.finish_and_clear();
+        let all = tracker.coverage();
+        let pivots = pivots.unwrap_or(all);
+        let round = |x: f64| (x * 10000.0).round() / 10000.0;
+        m.insert("coverage_pivots".into(), json!(round(pivots.area)));
+        m.insert("coverage_plan".into(), json!(round(all.area)));
+        m.insert("texel_coverage_pivots".into(), json!(round(pivots.texels)));
+        m.insert("texel_coverage_plan".into(), json!(round(all.texels)));
+        m.insert("chunks_uploaded".into(), json!(uploads));
+    }
+    m.insert(
+        "seconds".into(),
+        json!((started.elapsed().as_secs_f64() * 100.0).round() / 100.0),
+    );
+    m.insert("out".into(), json!(a.out.display().to_string()));
+    summary(global, &m);
+    Ok(())
+}
+
+pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let [r, g, b] = a.background[..] else {
+        anyhow::bail!("--background takes three numbers r,g,b (0-255)");
+    };
+    let background = [r, g, b].map(|c| preview::srgb_to_linear(c as f32 / 255.0));
+    let scene = open_scene(&a.scene)?;
+    let plan = ViewPlan::load(&a.views)?;
+    if plan
+        .origin
+        .iter()
+        .zip(scene.origin)
+        .any(|(p, s)| (p - s).abs() > 1e-6 * s.abs().max(1.0))
+    {
+        anyhow::bail!(
+            "{} was planned for a scene with origin {:?}, but {} has origin {:?}; plan it again",
+            a.views.display(),
+            plan.origin,
+            a.scene.display(),
+            scene.origin
+        );
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let textures = RegionTextures::load(&scene)?;
+    let ctx = global.context()?;
+    let mut renderer = GBufferRenderer::new(&ctx, &scene, plan.width, plan.height, a.samples)?;
+    renderer.set_memory_budget(a.gpu_budget_mib << 20);
+    let views = &plan.views[..a.limit.unwrap_or(usize::MAX).min(plan.views.len())];
+    let progress = bar(views.len() as u64, "render");
+    let mut images = Vec::new();
+    let mut uploads = 0;
+    let mut coverage = 0.0;
+    for v in views {
+        let gbuf = renderer.render(&v.camera())?;
+        uploads += renderer.last_stats().uploaded_chunks;
+        coverage += gbuf.coverage().iter().sum::<f32>() as f64 / (gbuf.width * gbuf.height) as f64;
+        let px = preview::shade(&gbuf, &textures, background);
+        let img = preview::to_srgb8(&px, gbuf.width, gbuf.height);
+        preview::write_png(&img, &a.out.join(format!("view_{:04}.png", v.index)))?;
+        images.push(img);
+        progress.inc(1);
+    }
+    progress.finish_and_clear();
+    preview::write_contact_sheet(&images, &a.out.join("contact_sheet.png"))?;
+    let mut m = Map::new();
+    m.insert("views".into(), json!(images.len()));
+    m.insert("chunks_uploaded".into(), json!(uploads));
+    m.insert(
+        "mean_pixel_coverage".into(),
+        json!((coverage / images.len().max(1) as f64 * 1000.0).round() / 1000.0),
+    );
+    m.insert(
+        "seconds".into(),
+        json!((started.elapsed().as_secs_f64() * 100.0).round() / 100.0),
+    );
+    m.insert("out".into(), json!(a.out.display().to_string()));
+    summary(global, &m);
+    Ok(())
+}

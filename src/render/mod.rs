@@ -1,0 +1,19 @@
+//! The G-buffer rasteriser, view planning and preview renders.
+//!
+//! - [`scene`]: textured triangle chunks from glTF/GLB, OBJ and 3D Tiles in one local frame.
+//! - [`camera`]: Vulkan-convention cameras and frustum tests.
+//! - [`gbuffer`]: the graphics pipeline that renders UV/region/triangle/semantic/depth targets,
+//!   streaming chunks under a GPU memory budget.
+//! - [`plan`]: pivot views, Bezier novel views and progressive levels (paper §3.1, §3.3).
+//! - [`preview`]: original-texture shading of a G-buffer and contact sheets.
+
+pub mod camera;
+pub mod gbuffer;
+pub mod plan;
+pub mod preview;
+pub mod scene;
+
+pub use camera::Camera;
+pub use gbuffer::{GBuffer, GBufferRenderer, ViewStats, BACKGROUND};
+pub use plan::{plan, PlanConfig, View, ViewPlan};
+pub use scene::{Aabb, Chunk, RasterVertex, RegionInfo, RenderScene, Wrap};

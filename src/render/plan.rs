@@ -1,0 +1,675 @@
+//! View planning (paper §3.1 pivot-based view planning, §3.3 multi-scale progressive levels).
+//!
+//! 1. Pivot positions: `pivots` points spread uniformly (by area, stratified) over the top and
+//!    the four side faces of the scene's bounding box, grown outward and upward (not downward:
+//!    the side faces start at the scene's lowest point) by `offset` × its diagonal. The box is
+//!    taken in an up-aligned frame (the scene's up axis and two horizontal axes).
+//! 2. Sub-regions: k-means (k = `regions`) over area-weighted triangle centroids; the cluster
+//!    centroids are the look-at targets. Pivot views = every position × every target.
+//! 3. Levels: `levels` levels with the FoV going uniformly from `fov_start` to `fov_end`. Level
+//!    0 holds the pivot views themselves, then every level is filled with novel views up to its
+//!    count (`views_per_level`, by default P·r·(l + 1): more views as they zoom in).
+//! 4. A novel view picks a pivot view and its two nearest pivot views (by eye position) as the
+//!    control points of a quadratic Bezier curve for the eye and for the target, takes a random
+//!    point on it, then shifts the camera along its own right and up axes by amounts uniform in
+//!    [−α, α] · dist_cam (dist_cam: eye to scene centre).
+//!
+//! Everything is drawn from one ChaCha8 stream seeded by `seed`, so a plan is reproducible.
+//!
+//! `views.json` (version 1) holds `origin` (world position of the local frame, f64), `up`,
+//! `width`/`height`, the `config`, and `views`, each with `index`, `level`, `kind`
+//! (`pivot`/`novel`), `parents` (indices into `views` of the pivot views it came from; a pivot
+//! names itself), `camera` (local-frame `eye`, `target`, `up`, `fov_y` radians, `aspect`,
+//! `near`, `far`), `intrinsics` (`fx`, `fy`, `cx`, `cy` in pixels) and `world_to_camera`
+//! (column-major 4×4, local frame, OpenGL/Vulkan right-handed camera looking down −Z).
+
+use std::path::Path;
+
+use glam::Vec3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::render::camera::Camera;
+use crate::render::scene::RenderScene;
+
+pub const PLAN_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlanConfig {
+    /// P: pivot camera positions.
+    pub pivots: usize,
+    /// r: sub-regions (look-at targets).
+    pub regions: usize,
+    pub levels: usize,
+    /// Degrees.
+    pub fov_start: f32,
+    pub fov_end: f32,
+    /// Views per level (pivots included in level 0); empty for the default P·r·(l + 1).
+    pub views_per_level: Vec<usize>,
+    pub alpha: f32,
+    /// Square render resolution in pixels.
+    pub resolution: u32,
+    /// How far the pivot box is grown outward, as a fraction of the scene's diagonal.
+    pub offset: f32,
+    pub seed: u64,
+}
+
+impl Default for PlanConfig {
+    fn default() -> Self {
+        PlanConfig {
+            pivots: 12,
+            regions: 4,
+            levels: 5,
+            fov_start: 90.0,
+            fov_end: 20.0,
+            views_per_level: Vec::new(),
+            alpha: 0.25,
+            resolution: 256,
+            offset: 0.25,
+            seed: 0,
+        }
+    }
+}
+
+impl PlanConfig {
+    fn level_counts(&self) -> Vec<usize> {
+        if self.views_per_level.is_empty() {
+            (0..self.levels)
+                .map(|l| self.pivots * self.regions * (l + 1))
+                .collect()
+        } else {
+            self.views_per_level.clone()
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::InvalidInput(m));
+        if self.pivots == 0 || self.regions == 0 || self.levels == 0 {
+            return bad("pivots, regions and levels must be at least 1".into());
+        }
+        if !self.views_per_level.is_empty() && self.views_per_level.len() != self.levels {
+            return bad(format!(
+                "{} views-per-level counts for {} levels",
+                self.views_per_level.len(),
+                self.levels
+            ));
+        }
+        if let Some(&n) = self.views_per_level.first() {
+            if n < self.pivots * self.regions {
+                return bad(format!(
+                    "level 0 holds the {} pivot views; views-per-level[0] = {n} is fewer",
+                    self.pivots * self.regions
+                ));
+            }
+        }
+        for f in [self.fov_start, self.fov_end] {
+            if !(f > 0.0 && f < 180.0) {
+                return bad(format!("field of view {f}° is outside (0, 180)"));
+            }
+        }
+        if self.alpha.is_nan()
+            || self.alpha < 0.0
+            || self.offset.is_nan()
+            || self.offset < 0.0
+            || self.resolution == 0
+        {
+            return bad("alpha and offset must be ≥ 0 and resolution ≥ 1".into());
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ViewKind {
+    Pivot,
+    Novel,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Intrinsics {
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct View {
+    pub index: usize,
+    pub level: usize,
+    pub kind: ViewKind,
+    pub parents: Vec<usize>,
+    camera: Camera,
+    pub intrinsics: Intrinsics,
+    pub world_to_camera: [f32; 16],
+}
+
+impl View {
+    fn new(
+        index: usize,
+        level: usize,
+        kind: ViewKind,
+        parents: Vec<usize>,
+        camera: Camera,
+        res: u32,
+    ) -> View {
+        let [fx, fy, cx, cy] = camera.intrinsics(res, res);
+        View {
+            index,
+            level,
+            kind,
+            parents,
+            camera,
+            intrinsics: Intrinsics { fx, fy, cx, cy },
+            world_to_camera: camera.view().to_cols_array(),
+        }
+    }
+
+    pub fn camera(&self) -> Camera {
+        self.camera
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewPlan {
+    pub version: u32,
+    pub origin: [f64; 3],
+    pub up: [f32; 3],
+    pub width: u32,
+    pub height: u32,
+    pub config: PlanConfig,
+    pub views: Vec<View>,
+}
+
+impl ViewPlan {
+    pub fn pivot_views(&self) -> impl Iterator<Item = &View> {
+        self.views.iter().filter(|v| v.kind == ViewKind::Pivot)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_vec_pretty(self)
+            .map_err(|e| Error::InvalidInput(format!("cannot encode the plan: {e}")))?;
+        crate::io::write_atomic(path, |w| std::io::Write::write_all(w, &text))
+    }
+
+    pub fn load(path: &Path) -> Result<ViewPlan> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let plan: ViewPlan =
+            serde_json::from_slice(&bytes).map_err(|e| Error::format(path, e.to_string()))?;
+        if plan.version != PLAN_VERSION {
+            return Err(Error::format(
+                path,
+                format!(
+                    "view plan version {} (this build reads {PLAN_VERSION})",
+                    plan.version
+                ),
+            ));
+        }
+        Ok(plan)
+    }
+}
+
+/// An orthonormal frame with `up` as its third axis.
+fn frame(up: Vec3) -> [Vec3; 3] {
+    // Prefer the X axis as the first horizontal one so that boxes stay aligned with the data.
+    let x = if up.x.abs() < 0.9 { Vec3::X } else { Vec3::Y };
+    let e1 = (x - up * up.dot(x)).normalize();
+    [e1, up.cross(e1), up]
+}
+
+/// The `i`-th element of the base-`b` van der Corput sequence.
+fn radical_inverse(mut i: u64, b: u64) -> f32 {
+    let (mut f, mut r) = (1.0f64, 0.0f64);
+    while i > 0 {
+        f /= b as f64;
+        r += f * (i % b) as f64;
+        i /= b;
+    }
+    r as f32
+}
+
+/// Pivot positions spread over the top and side faces of the box `lo`..`hi` (frame
+/// coordinates: two horizontal axes, then up).
+fn pivot_positions(
+    lo: Vec3,
+    hi: Vec3,
+    axes: &[Vec3; 3],
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Vec3> {
+    let to_local = |q: Vec3| axes[0] * q.x + axes[1] * q.y + axes[2] * q.z;
+    let mid = (lo + hi) * 0.5;
+    let h = (hi - lo) * 0.5;
+    // Faces as (centre, two spanning half-vectors) in frame coordinates: top, ±e1, ±e2.
+    let faces = [
+        (Vec3::new(mid.x, mid.y, hi.z), Vec3::X * h.x, Vec3::Y * h.y),
+        (Vec3::new(hi.x, mid.y, mid.z), Vec3::Y * h.y, Vec3::Z * h.z),
+        (Vec3::new(lo.x, mid.y, mid.z), Vec3::Y * h.y, Vec3::Z * h.z),
+        (Vec3::new(mid.x, hi.y, mid.z), Vec3::X * h.x, Vec3::Z * h.z),
+        (Vec3::new(mid.x, lo.y, mid.z), Vec3::X * h.x, Vec3::Z * h.z),
+    ];
+    let areas: Vec<f32> = faces.iter().map(|f| f.1.length() * f.2.length()).collect();
+    let total: f32 = areas.iter().sum();
+    // A random rotation of a stratified sequence: uniform by area, reproducible, and spread.
+    let shift: [f32; 3] = [rng.gen(), rng.gen(), rng.gen()];
+    (0..n)
+        .map(|i| {
+            let a = ((i as f32 + 0.5) / n as f32 + shift[0]).fract() * total;
+            let mut face = 0;
+            let mut acc = 0.0;
+            while face + 1 < faces.len() && acc + areas[face] < a {
+                acc += areas[face];
+                face += 1;
+            }
+            let s = (radical_inverse(i as u64 + 1, 2) + shift[1]).fract() * 2.0 - 1.0;
+            let t = (radical_inverse(i as u64 + 1, 3) + shift[2]).fract() * 2.0 - 1.0;
+            let (c, u, v) = faces[face];
+            to_local(c + u * s + v * t)
+        })
+        .collect()
+}
+
+/// At most this many triangle centroids feed the k-means.
+const KMEANS_SAMPLES: usize = 20_000;
+
+/// k-means over area-weighted triangle centroids: the look-at targets.
+fn region_targets(scene: &RenderScene, k: usize, rng: &mut ChaCha8Rng) -> Vec<Vec3> {
+    let total = scene.triangle_count();
+    let stride = total.div_ceil(KMEANS_SAMPLES).max(1);
+    let mut pts = Vec::new();
+    let mut i = 0usize;
+    for c in &scene.chunks {
+        for t in c.indices.chunks_exact(3) {
+            if i.is_multiple_of(stride) {
+                let p = |j: u32| Vec3::from(c.vertices[j as usize].position);
+                let (a, b, d) = (p(t[0]), p(t[1]), p(t[2]));
+                let area = (b - a).cross(d - a).length() * 0.5;
+                if area > 0.0 {
+                    pts.push(((a + b + d) / 3.0, area));
+                }
+            }
+            i += 1;
+        }
+    }
+    if pts.is_empty() {
+        return vec![scene.bounds.center(); k];
+    }
+    // k-means++ seeding, then Lloyd iterations.
+    let mut centres = vec![pts[rng.gen_range(0..pts.len())].0];
+    while centres.len() < k {
+        let d2: Vec<f32> = pts
+            .iter()
+            .map(|(p, w)| {
+                w * centres
+                    .iter()
+                    .map(|c| c.distance_squared(*p))
+                    .fold(f32::MAX, f32::min)
+            })
+            .collect();
+        let sum: f32 = d2.iter().sum();
+        if sum <= 0.0 {
+            centres.push(centres[0]);
+            continue;
+        }
+        let mut pick = rng.gen::<f32>() * sum;
+        let mut j = 0;
+        while j + 1 < d2.len() && pick > d2[j] {
+            pick -= d2[j];
+            j += 1;
+        }
+        centres.push(pts[j].0);
+    }
+    for _ in 0..16 {
+        let mut sums = vec![(Vec3::ZERO, 0.0f32); k];
+        for (p, w) in &pts {
+            let j = (0..k)
+                .min_by(|&a, &b| {
+                    centres[a]
+                        .distance_squared(*p)
+                        .total_cmp(&centres[b].distance_squared(*p))
+                })
+                .unwrap_or(0);
+            sums[j].0 += *p * *w;
+            sums[j].1 += w;
+        }
+        for (c, (s, w)) in centres.iter_mut().zip(sums) {
+            if w > 0.0 {
+                *c = s / w;
+            }
+        }
+    }
+    centres
+}
+
+fn bezier(p: [Vec3; 3], t: f32) -> Vec3 {
+    let u = 1.0 - t;
+    p[0] * (u * u) + p[1] * (2.0 * u * t) + p[2] * (t * t)
+}
+
+/// Plans the views of `scene` (CPU only; see the module notes).
+pub fn plan(scene: &RenderScene, cfg: &PlanConfig) -> Result<ViewPlan> {
+    cfg.check()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let axes = frame(scene.up.normalize());
+    // The scene box in the up-aligned frame, from the chunk boxes' corners.
+    let mut lo = Vec3::splat(f32::INFINITY);
+    let mut hi = Vec3::splat(f32::NEG_INFINITY);
+    for c in &scene.chunks {
+        let b = c.bounds;
+        for i in 0..8 {
+            let p = Vec3::new(
+                if i & 1 == 0 { b.min.x } else { b.max.x },
+                if i & 2 == 0 { b.min.y } else { b.max.y },
+                if i & 4 == 0 { b.min.z } else { b.max.z },
+            );
+            let q = Vec3::new(axes[0].dot(p), axes[1].dot(p), axes[2].dot(p));
+            lo = lo.min(q);
+            hi = hi.max(q);
+        }
+    }
+    let diag = (hi - lo).length().max(1e-6);
+    let mid = (hi + lo) * 0.5;
+    let centre = axes[0] * mid.x + axes[1] * mid.y + axes[2] * mid.z;
+    // Grown outward and upward but not downward: cameras below the ground see nothing useful.
+    let grow = Vec3::splat(cfg.offset * diag);
+    let positions = pivot_positions(
+        lo - grow * Vec3::new(1.0, 1.0, 0.0),
+        hi + grow,
+        &axes,
+        cfg.pivots,
+        &mut rng,
+    );
+    let targets = region_targets(scene, cfg.regions, &mut rng);
+    let fov_at = |l: usize| {
+        let t = if cfg.levels > 1 {
+            l as f32 / (cfg.levels - 1) as f32
+        } else {
+            0.0
+        };
+        (cfg.fov_start + (cfg.fov_end - cfg.fov_start) * t).to_radians()
+    };
+    let up = axes[2];
+    let bounds = scene.bounds;
+    let camera =
+        |eye: Vec3, target: Vec3, fov: f32| Camera::look_at(eye, target, up, fov, 1.0, &bounds);
+    let mut views = Vec::new();
+    for &eye in &positions {
+        for &target in &targets {
+            let i = views.len();
+            views.push(View::new(
+                i,
+                0,
+                ViewKind::Pivot,
+                vec![i],
+                camera(eye, target, fov_at(0)),
+                cfg.resolution,
+            ));
+        }
+    }
+    let pivots: Vec<(Vec3, Vec3)> = views
+        .iter()
+        .map(|v| (v.camera.eye, v.camera.target))
+        .collect();
+    for (level, &count) in cfg.level_counts().iter().enumerate() {
+        let fov = fov_at(level);
+        let have = if level == 0 { pivots.len() } else { 0 };
+        for _ in have..count {
+            let a = rng.gen_range(0..pivots.len());
+            let mut near: Vec<usize> = (0..pivots.len()).filter(|&j| j != a).collect();
+            near.sort_by(|&x, &y| {
+                pivots[x]
+                    .0
+                    .distance_squared(pivots[a].0)
+                    .total_cmp(&pivots[y].0.distance_squared(pivots[a].0))
+            });
+            let mut parents = vec![a];
+            parents.extend(near.iter().take(2));
+            while parents.len() < 3 {
+                parents.push(a);
+            }
+            let t = rng.gen::<f32>();
+            let ctrl = |f: fn(&(Vec3, Vec3)) -> Vec3| [0, 1, 2].map(|k| f(&pivots[parents[k]]));
+            let eye = bezier(ctrl(|p| p.0), t);
+            let target = bezier(ctrl(|p| p.1), t);
+            let dist = eye.distance(centre);
+            let base = camera(eye, target, fov);
+            let fwd = (target - eye).normalize_or_zero();
+            let right = fwd.cross(up).normalize_or(axes[0]);
+            let cam_up = right.cross(fwd);
+            let shift = right * (rng.gen_range(-1.0..=1.0) * cfg.alpha * dist)
+                + cam_up * (rng.gen_range(-1.0..=1.0) * cfg.alpha * dist);
+            let moved = camera(base.eye + shift, base.target + shift, fov);
+            parents.sort_unstable();
+            parents.dedup();
+            let i = views.len();
+            views.push(View::new(
+                i,
+                level,
+                ViewKind::Novel,
+                parents,
+                moved,
+                cfg.resolution,
+            ));
+        }
+    }
+    Ok(ViewPlan {
+        version: PLAN_VERSION,
+        origin: scene.origin,
+        up: up.to_array(),
+        width: cfg.resolution,
+        height: cfg.resolution,
+        config: cfg.clone(),
+        views,
+    })
+}
+
+/// How much of the scene a set of views sees.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Coverage {
+    /// Seen triangle area over all triangle area.
+    pub area: f64,
+    /// Seen texture area, in texels of each triangle's region, over all of it.
+    pub texels: f64,
+}
+
+/// Accumulates which triangles some view hit: a triangle counts as seen when any G-buffer
+/// sample of any view lands on it (so coverage is measured at the render resolution), and is
+/// weighted by its area (or by its texel footprint). Hidden surfaces count as unseen.
+pub struct CoverageTracker {
+    seen: Vec<bool>,
+    area: Vec<f32>,
+    texels: Vec<f32>,
+}
+
+impl CoverageTracker {
+    pub fn new(scene: &RenderScene) -> Self {
+        let mut texels = Vec::with_capacity(scene.triangle_count());
+        for c in &scene.chunks {
+            let r = &scene.regions()[c.region as usize];
+            let texel_area = r.width as f32 * r.height as f32;
+            for t in c.indices.chunks_exact(3) {
+                let uv = |i: u32| glam::Vec2::from(c.vertices[i as usize].uv);
+                let (a, b, d) = (uv(t[0]), uv(t[1]), uv(t[2]));
+                texels.push((b - a).perp_dot(d - a).abs() * 0.5 * texel_area);
+            }
+        }
+        CoverageTracker {
+            seen: vec![false; scene.triangle_count()],
+            area: scene.triangle_areas(),
+            texels,
+        }
+    }
+
+    pub fn add(&mut self, triangles: &[u32]) {
+        for &t in triangles {
+            if let Some(s) = self.seen.get_mut(t as usize) {
+                *s = true;
+            }
+        }
+    }
+
+    pub fn coverage(&self) -> Coverage {
+        let frac = |w: &[f32]| {
+            let total: f64 = w.iter().map(|&x| x as f64).sum();
+            let seen: f64 = w
+                .iter()
+                .zip(&self.seen)
+                .filter(|(_, &s)| s)
+                .map(|(&x, _)| x as f64)
+                .sum();
+            if total > 0.0 {
+                seen / total
+            } else {
+                0.0
+            }
+        };
+        Coverage {
+            area: frac(&self.area),
+            texels: frac(&self.texels),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::scene::{Chunk, RasterVertex};
+
+    /// A flat 10 × 10 ground of 2 triangles with a 2 × 2 × 4 block on it (Y up).
+    fn block_scene() -> RenderScene {
+        let mut chunks = Vec::new();
+        let quad = |p: [[f32; 3]; 4]| Chunk {
+            vertices: p
+                .iter()
+                .zip([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+                .map(|(p, uv)| RasterVertex {
+                    position: *p,
+                    uv,
+                    semantic: 0,
+                })
+                .collect(),
+            indices: vec![0, 1, 2, 0, 2, 3],
+            region: 0,
+            triangle_base: 0,
+            bounds: crate::render::scene::Aabb::EMPTY,
+        };
+        chunks.push(quad([
+            [-5.0, 0.0, -5.0],
+            [5.0, 0.0, -5.0],
+            [5.0, 0.0, 5.0],
+            [-5.0, 0.0, 5.0],
+        ]));
+        chunks.push(quad([
+            [-1.0, 4.0, -1.0],
+            [1.0, 4.0, -1.0],
+            [1.0, 4.0, 1.0],
+            [-1.0, 4.0, 1.0],
+        ]));
+        chunks.push(quad([
+            [-1.0, 0.0, 1.0],
+            [1.0, 0.0, 1.0],
+            [1.0, 4.0, 1.0],
+            [-1.0, 4.0, 1.0],
+        ]));
+        RenderScene::from_chunks(chunks, vec![image::RgbaImage::new(4, 4)]).expect("scene")
+    }
+
+    #[test]
+    fn plan_is_deterministic_and_shaped_by_the_config() {
+        let scene = block_scene();
+        let cfg = PlanConfig {
+            pivots: 5,
+            regions: 2,
+            levels: 3,
+            ..PlanConfig::default()
+        };
+        let a = plan(&scene, &cfg).expect("plan");
+        let b = plan(&scene, &cfg).expect("plan");
+        assert_eq!(a, b);
+        let c = plan(
+            &scene,
+            &PlanConfig {
+                seed: 7,
+                ..cfg.clone()
+            },
+        )
+        .expect("plan");
+        assert_ne!(a.views, c.views);
+        assert_eq!(a.pivot_views().count(), 10);
+        let per_level: Vec<usize> = (0..3)
+            .map(|l| a.views.iter().filter(|v| v.level == l).count())
+            .collect();
+        assert_eq!(per_level, vec![10, 20, 30]);
+        let fovs: Vec<f32> = (0..3)
+            .map(|l| {
+                a.views
+                    .iter()
+                    .find(|v| v.level == l)
+                    .expect("view")
+                    .camera()
+                    .fov_y
+                    .to_degrees()
+            })
+            .collect();
+        assert!(
+            (fovs[0] - 90.0).abs() < 1e-3
+                && (fovs[1] - 55.0).abs() < 1e-3
+                && (fovs[2] - 20.0).abs() < 1e-3
+        );
+        // Pivot eyes sit on the grown box: outside the scene bounds, none below the ground.
+        for v in a.pivot_views() {
+            let e = v.camera().eye;
+            let inside = e.cmpge(scene.bounds.min).all() && e.cmple(scene.bounds.max).all();
+            assert!(!inside && e.y >= 0.0, "{e}");
+            assert!(v.parents == vec![v.index]);
+        }
+        for v in a.views.iter().filter(|v| v.kind == ViewKind::Novel) {
+            assert!(
+                !v.parents.is_empty()
+                    && v.parents
+                        .iter()
+                        .all(|&p| a.views[p].kind == ViewKind::Pivot)
+            );
+        }
+    }
+
+    #[test]
+    fn bezier_ends_at_its_control_points() {
+        let p = [Vec3::X, Vec3::Y * 3.0, Vec3::Z * 2.0];
+        assert_eq!(bezier(p, 0.0), p[0]);
+        assert_eq!(bezier(p, 1.0), p[2]);
+        assert!((bezier(p, 0.5) - (p[0] * 0.25 + p[1] * 0.5 + p[2] * 0.25)).length() < 1e-6);
+    }
+
+    #[test]
+    fn plan_round_trips_through_json() {
+        let scene = block_scene();
+        let cfg = PlanConfig {
+            pivots: 2,
+            regions: 1,
+            levels: 2,
+            ..PlanConfig::default()
+        };
+        let p = plan(&scene, &cfg).expect("plan");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("views.json");
+        p.save(&path).expect("save");
+        assert_eq!(ViewPlan::load(&path).expect("load"), p);
+        std::fs::write(&path, b"{").expect("write");
+        assert!(ViewPlan::load(&path).is_err());
+    }
+
+    #[test]
+    fn coverage_weighs_seen_triangles_by_area() {
+        let scene = block_scene();
+        let mut t = CoverageTracker::new(&scene);
+        assert_eq!(t.coverage().area, 0.0);
+        // Triangles 0 and 1 are the 100 m² ground of a 100 + 4 + 8 m² scene.
+        t.add(&[0, 1, crate::render::BACKGROUND]);
+        assert!((t.coverage().area - 100.0 / 112.0).abs() < 1e-6);
+        assert!((t.coverage().texels - 1.0 / 3.0).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,568 @@
+//! Scenes as the rasteriser sees them: textured triangle chunks in one local frame.
+//!
+//! Every glTF/GLB, OBJ or 3D Tiles scene becomes a list of [`Chunk`]s. Positions are world
+//! coordinates (3D Tiles: tile transforms, RTC centres and the Y-up → Z-up turn applied by
+//! `stylecity_tiles`) minus one f64 scene origin, stored as f32: city tilesets sit millions of
+//! metres from the Earth's centre, where f32 world coordinates would be decimetres apart.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use bytemuck::{Pod, Zeroable};
+use glam::Vec3;
+use serde_json::Value;
+use stylecity_tiles::{mesh, Filter, GltfAsset, ObjScene, Scene, Tileset, TriangleMesh};
+
+use crate::error::{Error, Result};
+
+/// Most triangles in one chunk: the unit of frustum culling and of GPU upload.
+pub const CHUNK_TRIANGLES: usize = 1 << 16;
+
+/// One vertex as the G-buffer pipeline reads it (`glsl/raster/gbuffer.vert`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct RasterVertex {
+    /// Scene-local position (world minus [`RenderScene::origin`]).
+    pub position: [f32; 3],
+    /// Base-colour texture coordinate, glTF convention: (0, 0) is the image's top-left corner.
+    pub uv: [f32; 2],
+    /// Semantic class; the G-buffer takes the first vertex's value for the whole triangle.
+    pub semantic: u32,
+}
+
+/// An axis-aligned box in scene-local coordinates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Aabb {
+    pub min: Vec3,
+    pub max: Vec3,
+}
+
+impl Aabb {
+    pub const EMPTY: Aabb = Aabb {
+        min: Vec3::splat(f32::INFINITY),
+        max: Vec3::splat(f32::NEG_INFINITY),
+    };
+
+    pub fn of_points(points: impl IntoIterator<Item = Vec3>) -> Aabb {
+        let mut b = Aabb::EMPTY;
+        for p in points {
+            b.min = b.min.min(p);
+            b.max = b.max.max(p);
+        }
+        b
+    }
+
+    pub fn union(&self, o: &Aabb) -> Aabb {
+        Aabb {
+            min: self.min.min(o.min),
+            max: self.max.max(o.max),
+        }
+    }
+
+    pub fn center(&self) -> Vec3 {
+        (self.min + self.max) * 0.5
+    }
+
+    pub fn size(&self) -> Vec3 {
+        self.max - self.min
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.min.cmpgt(self.max).any()
+    }
+}
+
+/// Triangles of one texture, drawn with one call.
+#[derive(Clone, Debug)]
+pub struct Chunk {
+    pub vertices: Vec<RasterVertex>,
+    /// Three per triangle, into `vertices`.
+    pub indices: Vec<u32>,
+    /// Index into [`RenderScene::regions`].
+    pub region: u32,
+    /// Scene-wide id of this chunk's first triangle; the G-buffer's triangle id is this plus the
+    /// triangle's place in the chunk.
+    pub triangle_base: u32,
+    pub bounds: Aabb,
+}
+
+impl Chunk {
+    pub fn triangle_count(&self) -> usize {
+        self.indices.len() / 3
+    }
+
+    /// Bytes the chunk takes on the GPU (vertex and index buffers).
+    pub fn gpu_bytes(&self) -> u64 {
+        (std::mem::size_of_val(self.vertices.as_slice()) + self.indices.len() * 4) as u64
+    }
+}
+
+/// How a texture coordinate outside [0, 1] is folded back (the glTF sampler's wrap modes).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Wrap {
+    #[default]
+    Repeat,
+    MirroredRepeat,
+    ClampToEdge,
+}
+
+impl Wrap {
+    fn from_gl(code: Option<u64>) -> Wrap {
+        match code {
+            Some(33071) => Wrap::ClampToEdge,
+            Some(33648) => Wrap::MirroredRepeat,
+            _ => Wrap::Repeat,
+        }
+    }
+}
+
+/// One distinct base-colour texture: a region of the neural field.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RegionInfo {
+    /// The document that holds the image, below the scene root (for a 3D Tiles composite with
+    /// several models, `content#k` names the k-th).
+    pub file: String,
+    /// Image index in that document (glTF) or texture index (OBJ).
+    pub image: usize,
+    pub width: u32,
+    pub height: u32,
+    /// Wrap modes in u and v.
+    pub wrap: [Wrap; 2],
+}
+
+/// Where the region textures are decoded from.
+enum Source {
+    Gltf(Box<GltfAsset>),
+    Obj(ObjScene),
+    Tileset(Tileset),
+    Memory(Vec<image::RgbaImage>),
+}
+
+/// A scene ready to rasterise.
+pub struct RenderScene {
+    path: PathBuf,
+    /// World position of the local frame's zero.
+    pub origin: [f64; 3],
+    /// Unit up direction in the local frame: +Y for glTF and OBJ, +Z for 3D Tiles (the local
+    /// vertical at the origin for Earth-centred tilesets).
+    pub up: Vec3,
+    pub chunks: Vec<Chunk>,
+    regions: Vec<RegionInfo>,
+    source: Source,
+    pub bounds: Aabb,
+    /// Meshes left out because they have no texture coordinates or no base-colour texture.
+    pub skipped_meshes: usize,
+    pub skipped_triangles: usize,
+}
+
+/// A mesh with its region key, before the scene origin is known.
+struct Pending {
+    mesh: TriangleMesh,
+    key: (String, usize),
+    wrap: [Wrap; 2],
+}
+
+/// Texture → image and wrap modes of a glTF document, read through its JSON form so that this
+/// crate need not name `gltf_json` types.
+fn gltf_wraps(asset: &GltfAsset, material: Option<usize>) -> [Wrap; 2] {
+    let doc = asset.document();
+    let Some(m) = material else {
+        return [Wrap::Repeat; 2];
+    };
+    let mat = serde_json::to_value(doc.materials.get(m)).unwrap_or(Value::Null);
+    let tex = mat["pbrMetallicRoughness"]["baseColorTexture"]["index"].as_u64();
+    let sampler = tex
+        .and_then(|t| doc.textures.get(t as usize))
+        .and_then(|t| serde_json::to_value(t).ok())
+        .and_then(|t| t["sampler"].as_u64())
+        .and_then(|s| doc.samplers.get(s as usize))
+        .and_then(|s| serde_json::to_value(s).ok())
+        .unwrap_or(Value::Null);
+    [
+        Wrap::from_gl(sampler["wrapS"].as_u64()),
+        Wrap::from_gl(sampler["wrapT"].as_u64()),
+    ]
+}
+
+fn tiles_err(path: &Path) -> impl Fn(stylecity_tiles::Error) -> Error + '_ {
+    move |e| Error::format(path, e.to_string())
+}
+
+impl RenderScene {
+    /// Reads a glTF/GLB, OBJ or 3D Tiles scene (its finest tiles: every leaf) into chunks.
+    /// Meshes without UVs or a base-colour texture cannot be restyled and are skipped (counted
+    /// in `skipped_meshes`); a scene with none left is an error.
+    pub fn open(path: &Path) -> Result<RenderScene> {
+        let err = tiles_err(path);
+        let scene = Scene::open(path).map_err(&err)?;
+        let mut pending = Vec::new();
+        let mut sizes: BTreeMap<(String, usize), (u32, u32)> = BTreeMap::new();
+        let (source, up) = match scene {
+            Scene::Gltf(asset) => {
+                let file = path
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                for m in asset.meshes().map_err(&err)? {
+                    let wrap = gltf_wraps(&asset, m.material);
+                    if let Some(i) = m.base_color_image {
+                        let key = (file.clone(), i);
+                        if !sizes.contains_key(&key) {
+                            let img = asset.image_bytes(i).map_err(&err)?;
+                            let what = format!("{file}: image {i}");
+                            let dims = stylecity_tiles::gltf::image_dimensions(&img, &what)
+                                .map_err(&err)?;
+                            sizes.insert(key.clone(), dims);
+                        }
+                        pending.push(Pending { mesh: m, key, wrap });
+                    } else {
+                        pending.push(Pending {
+                            mesh: m,
+                            key: (String::new(), usize::MAX),
+                            wrap,
+                        });
+                    }
+                }
+                (Source::Gltf(asset), Vec3::Y)
+            }
+            Scene::Obj(obj) => {
+                for m in obj.meshes.clone() {
+                    let tex = m.material.and_then(|i| obj.materials.get(i)?.texture);
+                    let key = match tex {
+                        Some(t) => {
+                            let k = (obj.obj.clone(), t);
+                            if !sizes.contains_key(&k) {
+                                let bytes = obj.texture_bytes(t).map_err(&err)?;
+                                let dims = stylecity_tiles::gltf::image_dimensions(
+                                    &bytes,
+                                    &obj.textures[t],
+                                )
+                                .map_err(&err)?;
+                                sizes.insert(k.clone(), dims);
+                            }
+                            k
+                        }
+                        None => (String::new(), usize::MAX),
+                    };
+                    pending.push(Pending {
+                        mesh: m,
+                        key,
+                        wrap: [Wrap::Repeat; 2],
+                    });
+                }
+                (Source::Obj(obj), Vec3::Y)
+            }
+            Scene::Tileset(set) => {
+                Self::gather_tiles(&set, &mut pending, &mut sizes, &err)?;
+                (Source::Tileset(set), Vec3::Z)
+            }
+        };
+        let images = sizes;
+        Self::build(path, pending, &images, source, up)
+    }
+
+    fn gather_tiles(
+        set: &Tileset,
+        pending: &mut Vec<Pending>,
+        sizes: &mut BTreeMap<(String, usize), (u32, u32)>,
+        err: &impl Fn(stylecity_tiles::Error) -> Error,
+    ) -> Result<()> {
+        for tile in set.tiles(Filter::Leaves) {
+            let tile = tile.map_err(err)?;
+            let meshes = set.tile_meshes(&tile).map_err(err)?;
+            // `tile_meshes` lists each content's models in order; recover which model each
+            // mesh came from so that its image index can be resolved.
+            let contents = tile
+                .contents
+                .iter()
+                .map(|rel| set.load_content(rel).map_err(err))
+                .collect::<Result<Vec<_>>>()?;
+            let mut owners: Vec<(String, usize, &GltfAsset)> = Vec::new();
+            for (rel, content) in tile.contents.iter().zip(&contents) {
+                let assets = content.data.assets(false);
+                let several = assets.len() > 1;
+                for (k, (asset, _)) in assets.iter().enumerate() {
+                    let file = if several {
+                        format!("{rel}#{k}")
+                    } else {
+                        rel.clone()
+                    };
+                    let n = if several {
+                        asset.meshes().map_err(err)?.len()
+                    } else {
+                        usize::MAX
+                    };
+                    owners.push((file, n, asset));
+                }
+            }
+            let mut owner = 0;
+            let mut used = 0;
+            for m in meshes {
+                while owner + 1 < owners.len() && used >= owners[owner].1 {
+                    owner += 1;
+                    used = 0;
+                }
+                used += 1;
+                let (file, _, asset) = &owners[owner];
+                let wrap = gltf_wraps(asset, m.material);
+                let key = match m.base_color_image {
+                    Some(i) => {
+                        let k = (file.clone(), i);
+                        if !sizes.contains_key(&k) {
+                            let bytes = asset.image_bytes(i).map_err(err)?;
+                            let dims = stylecity_tiles::gltf::image_dimensions(
+                                &bytes,
+                                &format!("{file}: image {i}"),
+                            )
+                            .map_err(err)?;
+                            sizes.insert(k.clone(), dims);
+                        }
+                        k
+                    }
+                    None => (String::new(), usize::MAX),
+                };
+                pending.push(Pending { mesh: m, key, wrap });
+            }
+        }
+        Ok(())
+    }
+
+    fn build(
+        path: &Path,
+        pending: Vec<Pending>,
+        sizes: &BTreeMap<(String, usize), (u32, u32)>,
+        source: Source,
+        up: Vec3,
+    ) -> Result<RenderScene> {
+        // The origin is the centre of the world box of every textured mesh, in f64.
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        let mut skipped_meshes = 0;
+        let mut skipped_triangles = 0;
+        let mut usable = Vec::new();
+        for p in pending {
+            if p.mesh.uvs.is_none() || p.key.1 == usize::MAX || p.mesh.indices.is_empty() {
+                skipped_meshes += 1;
+                skipped_triangles += p.mesh.triangle_count();
+                continue;
+            }
+            for v in &p.mesh.positions {
+                let w = mesh::transform_point(&p.mesh.transform, v.map(f64::from));
+                for d in 0..3 {
+                    lo[d] = lo[d].min(w[d]);
+                    hi[d] = hi[d].max(w[d]);
+                }
+            }
+            usable.push(p);
+        }
+        if usable.is_empty() {
+            return Err(Error::format(
+                path,
+                format!(
+                    "no textured triangles: {skipped_meshes} meshes lack TEXCOORD_0 or a \
+                     base-colour texture; give the meshes UVs and a base-colour texture"
+                ),
+            ));
+        }
+        let origin: [f64; 3] = std::array::from_fn(|d| (lo[d] + hi[d]) * 0.5);
+        // Regions in a stable order: sorted by (file, image).
+        let regions: Vec<RegionInfo> = sizes
+            .iter()
+            .map(|((file, image), &(width, height))| RegionInfo {
+                file: file.clone(),
+                image: *image,
+                width,
+                height,
+                wrap: [Wrap::Repeat; 2],
+            })
+            .collect();
+        let mut regions = regions;
+        let region_of: BTreeMap<(String, usize), u32> = sizes
+            .keys()
+            .enumerate()
+            .map(|(i, k)| (k.clone(), i as u32))
+            .collect();
+        let mut chunks = Vec::new();
+        for p in usable {
+            let region = region_of[&p.key];
+            regions[region as usize].wrap = p.wrap;
+            let uvs = p.mesh.uvs.as_ref().expect("checked above");
+            let local: Vec<RasterVertex> = p
+                .mesh
+                .positions
+                .iter()
+                .zip(uvs)
+                .map(|(v, uv)| {
+                    let w = mesh::transform_point(&p.mesh.transform, v.map(f64::from));
+                    RasterVertex {
+                        position: std::array::from_fn(|d| (w[d] - origin[d]) as f32),
+                        uv: *uv,
+                        semantic: 0,
+                    }
+                })
+                .collect();
+            for tris in p.mesh.indices.chunks(CHUNK_TRIANGLES * 3) {
+                chunks.push(chunk_of(&local, tris, region));
+            }
+        }
+        Ok(RenderScene {
+            path: path.to_path_buf(),
+            origin,
+            up,
+            chunks,
+            regions,
+            source,
+            bounds: Aabb::EMPTY,
+            skipped_meshes,
+            skipped_triangles,
+        }
+        .finish())
+    }
+
+    /// Numbers the triangles, sums the bounds and settles the up direction.
+    fn finish(mut self) -> RenderScene {
+        let mut base = 0u32;
+        let mut bounds = Aabb::EMPTY;
+        for c in &mut self.chunks {
+            c.triangle_base = base;
+            base += c.triangle_count() as u32;
+            bounds = bounds.union(&c.bounds);
+        }
+        self.bounds = bounds;
+        // An Earth-centred tileset's vertical is the direction from the Earth's centre.
+        let o = Vec3::new(
+            self.origin[0] as f32,
+            self.origin[1] as f32,
+            self.origin[2] as f32,
+        );
+        if o.length() > 6.0e6 {
+            self.up = o.normalize();
+        }
+        self
+    }
+
+    /// A scene built in memory (tests, benchmarks, generated scenes): `chunks` index into
+    /// `textures`, whose regions are named `memory` / image index. Triangle bases and bounds are
+    /// recomputed here.
+    pub fn from_chunks(mut chunks: Vec<Chunk>, textures: Vec<image::RgbaImage>) -> Result<Self> {
+        if let Some(c) = chunks.iter().find(|c| c.region as usize >= textures.len()) {
+            return Err(Error::InvalidInput(format!(
+                "chunk region {} but only {} textures",
+                c.region,
+                textures.len()
+            )));
+        }
+        for c in &mut chunks {
+            if let Some(bad) = c.indices.iter().find(|&&i| i as usize >= c.vertices.len()) {
+                return Err(Error::InvalidInput(format!(
+                    "chunk index {bad} out of range of {} vertices",
+                    c.vertices.len()
+                )));
+            }
+            c.bounds = Aabb::of_points(c.vertices.iter().map(|v| Vec3::from(v.position)));
+        }
+        let regions = textures
+            .iter()
+            .enumerate()
+            .map(|(i, t)| RegionInfo {
+                file: "memory".into(),
+                image: i,
+                width: t.width(),
+                height: t.height(),
+                wrap: [Wrap::Repeat; 2],
+            })
+            .collect();
+        Ok(RenderScene {
+            path: PathBuf::from("memory"),
+            origin: [0.0; 3],
+            up: Vec3::Y,
+            chunks,
+            regions,
+            source: Source::Memory(textures),
+            bounds: Aabb::EMPTY,
+            skipped_meshes: 0,
+            skipped_triangles: 0,
+        }
+        .finish())
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn regions(&self) -> &[RegionInfo] {
+        &self.regions
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.chunks.iter().map(Chunk::triangle_count).sum()
+    }
+
+    /// Decodes region `r`'s original texture (explicit file reads and decoding).
+    pub fn decode_region_texture(&self, r: usize) -> Result<image::RgbaImage> {
+        let info = self
+            .regions
+            .get(r)
+            .ok_or_else(|| Error::InvalidInput(format!("region {r} of {}", self.regions.len())))?;
+        let err = tiles_err(&self.path);
+        match &self.source {
+            Source::Gltf(a) => a.decode_image(info.image).map_err(err),
+            Source::Obj(o) => o.decode_texture(info.image).map_err(err),
+            Source::Memory(t) => Ok(t[r].clone()),
+            Source::Tileset(set) => {
+                let (rel, k) = match info.file.rsplit_once('#') {
+                    Some((rel, k)) if k.parse::<usize>().is_ok() => {
+                        (rel.to_string(), k.parse().unwrap_or(0))
+                    }
+                    _ => (info.file.clone(), 0),
+                };
+                let content = set.load_content(&rel).map_err(&err)?;
+                let assets = content.data.assets(false);
+                let (asset, _) = assets.get(k).ok_or_else(|| {
+                    Error::format(&self.path, format!("{} has no model {k}", rel))
+                })?;
+                asset.decode_image(info.image).map_err(err)
+            }
+        }
+    }
+
+    /// The area of each triangle, indexed by scene triangle id (coverage weights).
+    pub fn triangle_areas(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.triangle_count());
+        for c in &self.chunks {
+            for t in c.indices.chunks_exact(3) {
+                let p = |i: u32| Vec3::from(c.vertices[i as usize].position);
+                let (a, b, d) = (p(t[0]), p(t[1]), p(t[2]));
+                out.push((b - a).cross(d - a).length() * 0.5);
+            }
+        }
+        out
+    }
+}
+
+/// A chunk of the triangles `tris` (indices into `local`), with only the vertices they use.
+fn chunk_of(local: &[RasterVertex], tris: &[u32], region: u32) -> Chunk {
+    let mut remap: BTreeMap<u32, u32> = BTreeMap::new();
+    let mut vertices = Vec::new();
+    let indices = tris
+        .iter()
+        .map(|&i| {
+            *remap.entry(i).or_insert_with(|| {
+                vertices.push(local[i as usize]);
+                vertices.len() as u32 - 1
+            })
+        })
+        .collect();
+    let bounds = Aabb::of_points(
+        vertices
+            .iter()
+            .map(|v: &RasterVertex| Vec3::from(v.position)),
+    );
+    Chunk {
+        vertices,
+        indices,
+        region,
+        triangle_base: 0,
+        bounds,
+    }
+}
