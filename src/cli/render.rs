@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
-use stylecity::render::plan::{CoverageTracker, ViewKind};
+use stylecity::render::plan::{reference_cameras, CoverageTracker, ViewKind};
 use stylecity::render::preview::{self, RegionTextures};
 use stylecity::render::{plan, GBufferRenderer, PlanConfig, RenderScene, ViewPlan};
 
@@ -54,6 +54,10 @@ pub struct PlanArgs {
     /// GPU memory for cached geometry, MiB.
     #[arg(long, default_value_t = 512)]
     gpu_budget_mib: u64,
+    /// Outside views over the upper hemisphere that, with the plan's, define the visible
+    /// surface the coverage is measured against.
+    #[arg(long, default_value_t = 64)]
+    reference_views: usize,
 }
 
 #[derive(clap::Args)]
@@ -131,25 +135,35 @@ pub fn run_plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         let mut r = GBufferRenderer::new(&ctx, &scene, a.resolution, a.resolution, 1)?;
         r.set_memory_budget(a.gpu_budget_mib << 20);
         let mut tracker = CoverageTracker::new(&scene);
-        let mut pivots = None;
+        let mut pivot_tracker = CoverageTracker::new(&scene);
+        // The visible surface: whatever the plan or the outside reference views see.
+        let mut visible = CoverageTracker::new(&scene);
         let mut uploads = 0;
         let progress = bar(plan.views.len() as u64, "coverage");
-        // Pivot views come first in the plan, so the pivot coverage is a prefix.
         for v in &plan.views {
-            if v.kind == ViewKind::Novel && pivots.is_none() {
-                pivots = Some(tracker.coverage());
-            }
             let g = r.render(&v.camera())?;
             uploads += r.last_stats().uploaded_chunks;
             tracker.add(&g.triangle);
+            visible.add(&g.triangle);
+            if v.kind == ViewKind::Pivot {
+                pivot_tracker.add(&g.triangle);
+            }
             progress.inc(1);
         }
         progress.finish_and_clear();
+        for cam in reference_cameras(&scene, a.reference_views) {
+            visible.add(&r.render(&cam)?.triangle);
+            uploads += r.last_stats().uploaded_chunks;
+        }
         let all = tracker.coverage();
-        let pivots = pivots.unwrap_or(all);
+        let pivots = pivot_tracker.coverage();
+        let visible_plan = tracker.coverage_of_visible(&visible);
+        let visible_pivots = pivot_tracker.coverage_of_visible(&visible);
         let round = |x: f64| (x * 10000.0).round() / 10000.0;
-        m.insert("coverage_pivots".into(), json!(round(pivots.area)));
-        m.insert("coverage_plan".into(), json!(round(all.area)));
+        m.insert("coverage_pivots".into(), json!(round(visible_pivots)));
+        m.insert("coverage_plan".into(), json!(round(visible_plan)));
+        m.insert("surface_coverage_pivots".into(), json!(round(pivots.area)));
+        m.insert("surface_coverage_plan".into(), json!(round(all.area)));
         m.insert("texel_coverage_pivots".into(), json!(round(pivots.texels)));
         m.insert("texel_coverage_plan".into(), json!(round(all.texels)));
         m.insert("chunks_uploaded".into(), json!(uploads));

@@ -511,6 +511,25 @@ impl CoverageTracker {
         }
     }
 
+    /// Seen area over the area seen by `self` or by `reference` (the visible surface, when
+    /// `reference` has seen through these views and others from all around).
+    pub fn coverage_of_visible(&self, reference: &CoverageTracker) -> f64 {
+        let (mut seen, mut visible) = (0.0f64, 0.0f64);
+        for ((&a, &s), &r) in self.area.iter().zip(&self.seen).zip(&reference.seen) {
+            if s || r {
+                visible += a as f64;
+            }
+            if s {
+                seen += a as f64;
+            }
+        }
+        if visible > 0.0 {
+            seen / visible
+        } else {
+            0.0
+        }
+    }
+
     pub fn coverage(&self) -> Coverage {
         let frac = |w: &[f32]| {
             let total: f64 = w.iter().map(|&x| x as f64).sum();
@@ -531,6 +550,32 @@ impl CoverageTracker {
             texels: frac(&self.texels),
         }
     }
+}
+
+/// `n` cameras spread evenly (a Fibonacci spiral) over the upper hemisphere around the scene,
+/// from 5° to 85° of elevation, each at 1.2 scene diagonals from the centre with a 50° FoV,
+/// looking at the centre: a dense outside reference for what surface can be seen at all.
+pub fn reference_cameras(scene: &RenderScene, n: usize) -> Vec<Camera> {
+    let axes = frame(scene.up.normalize());
+    let centre = scene.bounds.center();
+    let dist = scene.bounds.size().length().max(1e-6) * 1.2;
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..n)
+        .map(|i| {
+            let t = (i as f32 + 0.5) / n as f32;
+            let elev = (5.0 + 80.0 * t).to_radians();
+            let az = golden * i as f32;
+            let dir = (axes[0] * az.cos() + axes[1] * az.sin()) * elev.cos() + axes[2] * elev.sin();
+            Camera::look_at(
+                centre + dir * dist,
+                centre,
+                axes[2],
+                50f32.to_radians(),
+                1.0,
+                &scene.bounds,
+            )
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -671,5 +716,14 @@ mod tests {
         t.add(&[0, 1, crate::render::BACKGROUND]);
         assert!((t.coverage().area - 100.0 / 112.0).abs() < 1e-6);
         assert!((t.coverage().texels - 1.0 / 3.0).abs() < 1e-6);
+        // Against a reference that saw the roof (triangles 2, 3) too: 100 of 104 m².
+        let mut reference = CoverageTracker::new(&scene);
+        reference.add(&[2, 3]);
+        assert!((t.coverage_of_visible(&reference) - 100.0 / 104.0).abs() < 1e-6);
+        let cams = reference_cameras(&scene, 16);
+        assert_eq!(cams.len(), 16);
+        for c in &cams {
+            assert!(c.eye.y > scene.bounds.center().y && c.sees(&scene.bounds));
+        }
     }
 }
