@@ -54,9 +54,9 @@ fn main() -> anyhow::Result<()> {
     let side = arg("--boxes-side", 289);
     let size = arg("--size", 512);
     let views = arg("--views", 8).max(1);
-    let per_chunk = 16;
+    let per_chunk: u32 = 16;
     let mut chunks = Vec::new();
-    for cy in (0..side).step_by(per_chunk) {
+    for cy in (0..side).step_by(per_chunk as usize) {
         for cx in (0..side).step_by(per_chunk as usize) {
             let mut chunk = Chunk {
                 vertices: Vec::new(),
@@ -65,8 +65,8 @@ fn main() -> anyhow::Result<()> {
                 triangle_base: 0,
                 bounds: stylecity::render::Aabb::EMPTY,
             };
-            for y in cy..(cy + per_chunk as u32).min(side) {
-                for x in cx..(cx + per_chunk as u32).min(side) {
+            for y in cy..(cy + per_chunk).min(side) {
+                for x in cx..(cx + per_chunk).min(side) {
                     let h = 1.0 + ((x * 7 + y * 13) % 10) as f32;
                     let min = Vec3::new(x as f32 * 2.0, 0.0, y as f32 * 2.0);
                     push_box(min, min + Vec3::new(1.4, h, 1.4), &mut chunk);
