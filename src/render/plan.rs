@@ -477,7 +477,10 @@ pub struct Coverage {
 
 /// Accumulates which triangles some view hit: a triangle counts as seen when any G-buffer
 /// sample of any view lands on it (so coverage is measured at the render resolution), and is
-/// weighted by its area (or by its texel footprint). Hidden surfaces count as unseen.
+/// weighted by its area (or by its texel footprint). Hidden surfaces count as unseen. Being this
+/// generous errs upward in one case: a face hidden behind a face it shares an edge with (a
+/// box's bottom seen from just above the ground) can win a pixel on the shared edge, where the
+/// two depths tie.
 pub struct CoverageTracker {
     seen: Vec<bool>,
     area: Vec<f32>,

@@ -345,3 +345,69 @@ fn gbuffer_renders_real_files_upright() {
         "the tileset view differs from the glTF view by {diff} on average"
     );
 }
+
+/// Quad `a b c d` (counter-clockwise seen from the front) as one chunk.
+fn quad(p: [[f32; 3]; 4]) -> Chunk {
+    let uv = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+    chunk(
+        (0..4).map(|i| vertex(p[i], uv[i], 0)).collect(),
+        vec![0, 1, 2, 0, 2, 3],
+        0,
+    )
+}
+
+/// A 10 × 10 ground with a closed 2 × 2 × 4 tower on it, and a 1 × 1 floor plate inside the
+/// tower: pivots (all outside) see everything but the plate, so the pivot views cover exactly
+/// 136 of the 137 m², and all of the visible surface.
+#[test]
+fn plan_coverage_on_a_known_scene() {
+    use stylecity::render::plan::{plan, reference_cameras, CoverageTracker, PlanConfig};
+    let g = gpu();
+    let (a, b) = (-1.0, 1.0);
+    let chunks = vec![
+        quad([
+            [-5.0, 0.0, -5.0],
+            [5.0, 0.0, -5.0],
+            [5.0, 0.0, 5.0],
+            [-5.0, 0.0, 5.0],
+        ]),
+        quad([
+            [-0.5, 2.0, -0.5],
+            [0.5, 2.0, -0.5],
+            [0.5, 2.0, 0.5],
+            [-0.5, 2.0, 0.5],
+        ]),
+        quad([[a, 4.0, a], [b, 4.0, a], [b, 4.0, b], [a, 4.0, b]]),
+        quad([[a, 0.0, b], [b, 0.0, b], [b, 4.0, b], [a, 4.0, b]]),
+        quad([[a, 0.0, a], [b, 0.0, a], [b, 4.0, a], [a, 4.0, a]]),
+        quad([[a, 0.0, a], [a, 0.0, b], [a, 4.0, b], [a, 4.0, a]]),
+        quad([[b, 0.0, a], [b, 0.0, b], [b, 4.0, b], [b, 4.0, a]]),
+    ];
+    let scene = RenderScene::from_chunks(chunks, vec![image::RgbaImage::new(2, 2)]).expect("scene");
+    let cfg = PlanConfig {
+        pivots: 12,
+        regions: 2,
+        levels: 1,
+        resolution: 48,
+        ..PlanConfig::default()
+    };
+    let p = plan(&scene, &cfg).expect("plan");
+    let mut r = GBufferRenderer::new(&g, &scene, 48, 48, 1).expect("renderer");
+    let mut pivots = CoverageTracker::new(&scene);
+    let mut visible = CoverageTracker::new(&scene);
+    for v in p.pivot_views() {
+        let tri = r.render(&v.camera()).expect("render").triangle;
+        pivots.add(&tri);
+        visible.add(&tri);
+    }
+    for cam in reference_cameras(&scene, 16) {
+        visible.add(&r.render(&cam).expect("render").triangle);
+    }
+    let c = pivots.coverage();
+    assert!(
+        (c.area - 136.0 / 137.0).abs() < 1e-5,
+        "surface coverage {}",
+        c.area
+    );
+    assert!((pivots.coverage_of_visible(&visible) - 1.0).abs() < 1e-6);
+}
