@@ -765,6 +765,11 @@ impl Recorder<'_> {
             reads.push(vk::Handle::as_raw(dc.vertices.raw()));
             reads.push(vk::Handle::as_raw(dc.indices.raw()));
         }
+        // Geometry is typically uploaded by earlier submissions (staging copies on devices
+        // without host-visible device memory), which the in-submission tracking cannot see; a
+        // barrier's first scope reaches back over them, so one full barrier per draw orders
+        // every upload before vertex input.
+        self.barrier();
         self.access(&reads, &[]);
 
         let attachment_stages = vk::PipelineStageFlags2::COLOR_ATTACHMENT_OUTPUT

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use bytemuck::{Pod, Zeroable};
 use glam::Vec3;
 use serde_json::Value;
-use stylecity_tiles::{mesh, Filter, GltfAsset, ObjScene, Scene, Tileset, TriangleMesh};
+use stylecity_tiles::{mesh, Filter, GltfAsset, ObjScene, Refine, Scene, Tileset, TriangleMesh};
 
 use crate::error::{Error, Result};
 
@@ -189,7 +189,9 @@ fn tiles_err(path: &Path) -> impl Fn(stylecity_tiles::Error) -> Error + '_ {
 }
 
 impl RenderScene {
-    /// Reads a glTF/GLB, OBJ or 3D Tiles scene (its finest tiles: every leaf) into chunks.
+    /// Reads a glTF/GLB, OBJ or 3D Tiles scene into chunks. Of a tileset it takes the finest
+    /// detail: every leaf, and every tile refined by addition. The whole scene is read into
+    /// host memory; only the GPU side streams.
     /// Meshes without UVs or a base-colour texture cannot be restyled and are skipped (counted
     /// in `skipped_meshes`); a scene with none left is an error.
     pub fn open(path: &Path) -> Result<RenderScene> {
@@ -267,8 +269,13 @@ impl RenderScene {
         sizes: &mut BTreeMap<(String, usize), (u32, u32)>,
         err: &impl Fn(stylecity_tiles::Error) -> Error,
     ) -> Result<()> {
-        for tile in set.tiles(Filter::Leaves) {
+        for tile in set.tiles(Filter::All) {
             let tile = tile.map_err(err)?;
+            // The finest detail: leaves, plus every tile whose children add to it rather than
+            // replace it.
+            if !tile.leaf && tile.refine == Refine::Replace {
+                continue;
+            }
             let meshes = set.tile_meshes(&tile).map_err(err)?;
             // `tile_meshes` lists each content's models in order; recover which model each
             // mesh came from so that its image index can be resolved.
