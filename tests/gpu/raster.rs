@@ -411,3 +411,90 @@ fn plan_coverage_on_a_known_scene() {
     );
     assert!((pivots.coverage_of_visible(&visible) - 1.0).abs() < 1e-6);
 }
+
+/// Compares `actual` with the golden PNG `tests/golden/NAME.png` by the mean and the 99th
+/// percentile of the per-pixel error (mean over channels, 0-255). `BLESS=1` rewrites the golden
+/// file; on failure the actual image and a diff go to `target/test-output/`.
+fn check_golden_image(name: &str, actual: &image::RgbImage) {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let golden_path = root.join("tests/golden").join(format!("{name}.png"));
+    if std::env::var_os("BLESS").is_some() {
+        std::fs::create_dir_all(golden_path.parent().expect("folder")).expect("mkdir");
+        actual.save(&golden_path).expect("write golden");
+        return;
+    }
+    let golden = image::open(&golden_path)
+        .unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (run with BLESS=1 to create it)",
+                golden_path.display()
+            )
+        })
+        .to_rgb8();
+    assert_eq!(golden.dimensions(), actual.dimensions());
+    let mut errors: Vec<f32> = golden
+        .pixels()
+        .zip(actual.pixels())
+        .map(|(a, b)| {
+            (0..3)
+                .map(|k| (a[k] as f32 - b[k] as f32).abs())
+                .sum::<f32>()
+                / 3.0
+        })
+        .collect();
+    let mean = errors.iter().sum::<f32>() / errors.len() as f32;
+    errors.sort_by(f32::total_cmp);
+    let p99 = errors[errors.len() * 99 / 100];
+    if mean > 1.0 || p99 > 8.0 {
+        let out = root.join("target/test-output");
+        std::fs::create_dir_all(&out).expect("mkdir");
+        actual
+            .save(out.join(format!("{name}-actual.png")))
+            .expect("write");
+        let diff = image::RgbImage::from_fn(actual.width(), actual.height(), |x, y| {
+            let (a, b) = (actual.get_pixel(x, y), golden.get_pixel(x, y));
+            image::Rgb(std::array::from_fn(|k| {
+                a[k].abs_diff(b[k]).saturating_mul(4)
+            }))
+        });
+        diff.save(out.join(format!("{name}-diff.png")))
+            .expect("write");
+        panic!(
+            "{name}: mean error {mean:.2}, p99 {p99:.1} (images in {})",
+            out.display()
+        );
+    }
+}
+
+/// BoxTextured seen from +Z, +X and above, 4 samples per pixel, against golden colours.
+#[test]
+fn preview_box_matches_golden() {
+    let g = gpu();
+    let scene = RenderScene::open(&fixture("box_meshopt.glb")).expect("open glb");
+    let textures = RegionTextures::load(&scene).expect("textures");
+    let mut r = GBufferRenderer::new(&g, &scene, 40, 40, 4).expect("renderer");
+    let c = scene.bounds.center();
+    let mut views = Vec::new();
+    for (dir, up) in [
+        (Vec3::Z, Vec3::Y),
+        (Vec3::X, Vec3::Y),
+        (Vec3::new(0.6, 1.0, 0.8), Vec3::Y),
+    ] {
+        let cam = Camera::look_at(
+            c + dir.normalize() * 2.6,
+            c,
+            up,
+            45f32.to_radians(),
+            1.0,
+            &scene.bounds,
+        );
+        let gb = r.render(&cam).expect("render");
+        let px = preview::shade(&gb, &textures, [0.3, 0.5, 0.8]);
+        views.push(preview::to_srgb8(&px, 40, 40));
+    }
+    let mut strip = image::RgbImage::new(120, 40);
+    for (i, v) in views.iter().enumerate() {
+        image::imageops::replace(&mut strip, v, i as i64 * 40, 0);
+    }
+    check_golden_image("box_views", &strip);
+}
