@@ -45,7 +45,8 @@ pub struct GBuffer {
     pub region: Vec<u32>,
     /// Scene triangle id, [`BACKGROUND`] where no triangle was hit.
     pub triangle: Vec<u32>,
-    /// Semantic class (0 on background and where the scene has none).
+    /// Semantic class: the first vertex's class, or the region's label texture where it has one
+    /// (`RenderScene::semantic_maps`); 0 on background and where the scene has none.
     pub semantic: Vec<u8>,
     /// Clip-space depth in [0, 1]; 1 on background.
     pub depth: Vec<f32>,
@@ -382,7 +383,7 @@ impl<'s> GBufferRenderer<'s> {
         let triangle: Vec<u32> = self.ctx.readback(&t.readback[2], 0, n)?;
         let semantic: Vec<u8> = self.ctx.readback(&t.readback[3], 0, n)?;
         let depth: Vec<f32> = self.ctx.readback(&t.readback[4], 0, n)?;
-        let gbuf = GBuffer {
+        let mut gbuf = GBuffer {
             width: self.width,
             height: self.height,
             samples: self.samples,
@@ -392,6 +393,7 @@ impl<'s> GBufferRenderer<'s> {
             semantic: self.to_sample_order(&semantic),
             depth: self.to_sample_order(&depth),
         };
+        scene.apply_semantic_maps(&mut gbuf);
         self.last = stats;
         Ok(gbuf)
     }

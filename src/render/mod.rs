@@ -16,4 +16,4 @@ pub mod scene;
 pub use camera::Camera;
 pub use gbuffer::{GBuffer, GBufferRenderer, ViewStats, BACKGROUND};
 pub use plan::{plan, PlanConfig, View, ViewPlan};
-pub use scene::{Aabb, Chunk, RasterVertex, RegionInfo, RenderScene, Wrap};
+pub use scene::{Aabb, Chunk, RasterVertex, RegionInfo, RenderScene, SemanticMap, Wrap};

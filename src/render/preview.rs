@@ -42,22 +42,6 @@ pub fn linear_to_srgb(c: f32) -> f32 {
     }
 }
 
-fn wrap_index(i: i64, n: u32, mode: Wrap) -> u32 {
-    let n = n as i64;
-    (match mode {
-        Wrap::Repeat => i.rem_euclid(n),
-        Wrap::ClampToEdge => i.clamp(0, n - 1),
-        Wrap::MirroredRepeat => {
-            let m = i.rem_euclid(2 * n);
-            if m >= n {
-                2 * n - 1 - m
-            } else {
-                m
-            }
-        }
-    }) as u32
-}
-
 impl RegionTextures {
     pub fn new(images: Vec<RgbaImage>, wraps: Vec<[Wrap; 2]>) -> Result<Self> {
         if images.len() != wraps.len() {
@@ -98,8 +82,8 @@ impl TextureSampler for RegionTextures {
         let mut out = [0.0; 3];
         for (dy, wy) in [(0, 1.0 - fy), (1, fy)] {
             for (dx, wx) in [(0, 1.0 - fx), (1, fx)] {
-                let tx = wrap_index(x0 as i64 + dx, w, wu);
-                let ty = wrap_index(y0 as i64 + dy, h, wv);
+                let tx = wu.fold(x0 as i64 + dx, w);
+                let ty = wv.fold(y0 as i64 + dy, h);
                 let p = img.get_pixel(tx, ty).0;
                 for c in 0..3 {
                     out[c] += wx * wy * self.to_linear[p[c] as usize];
@@ -190,12 +174,12 @@ mod tests {
 
     #[test]
     fn wrap_modes_fold_indices() {
-        assert_eq!(wrap_index(-1, 4, Wrap::Repeat), 3);
-        assert_eq!(wrap_index(5, 4, Wrap::Repeat), 1);
-        assert_eq!(wrap_index(-1, 4, Wrap::ClampToEdge), 0);
-        assert_eq!(wrap_index(9, 4, Wrap::ClampToEdge), 3);
-        assert_eq!(wrap_index(4, 4, Wrap::MirroredRepeat), 3);
-        assert_eq!(wrap_index(-1, 4, Wrap::MirroredRepeat), 0);
+        assert_eq!(Wrap::Repeat.fold(-1, 4), 3);
+        assert_eq!(Wrap::Repeat.fold(5, 4), 1);
+        assert_eq!(Wrap::ClampToEdge.fold(-1, 4), 0);
+        assert_eq!(Wrap::ClampToEdge.fold(9, 4), 3);
+        assert_eq!(Wrap::MirroredRepeat.fold(4, 4), 3);
+        assert_eq!(Wrap::MirroredRepeat.fold(-1, 4), 0);
     }
 
     #[test]

@@ -107,6 +107,23 @@ pub enum Wrap {
 }
 
 impl Wrap {
+    /// Folds texel index `i` into `0..n`.
+    pub fn fold(self, i: i64, n: u32) -> u32 {
+        let n = n as i64;
+        (match self {
+            Wrap::Repeat => i.rem_euclid(n),
+            Wrap::ClampToEdge => i.clamp(0, n - 1),
+            Wrap::MirroredRepeat => {
+                let m = i.rem_euclid(2 * n);
+                if m >= n {
+                    2 * n - 1 - m
+                } else {
+                    m
+                }
+            }
+        }) as u32
+    }
+
     fn from_gl(code: Option<u64>) -> Wrap {
         match code {
             Some(33071) => Wrap::ClampToEdge,
@@ -130,6 +147,38 @@ pub struct RegionInfo {
     pub wrap: [Wrap; 2],
 }
 
+/// A label texture in a region's UV space (StyleCity's `seg_texture_index.png`): the class of
+/// a texel is its first channel.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SemanticMap {
+    pub width: u32,
+    pub height: u32,
+    pub labels: Vec<u8>,
+}
+
+impl SemanticMap {
+    pub fn from_image(img: &image::RgbaImage) -> SemanticMap {
+        SemanticMap {
+            width: img.width(),
+            height: img.height(),
+            labels: img.pixels().map(|p| p.0[0]).collect(),
+        }
+    }
+
+    /// The class at the texel nearest to `uv` (labels are not interpolated).
+    pub fn label_at(&self, uv: [f32; 2], wrap: [Wrap; 2]) -> u8 {
+        let x = wrap[0].fold(
+            (uv[0] as f64 * self.width as f64).floor() as i64,
+            self.width,
+        );
+        let y = wrap[1].fold(
+            (uv[1] as f64 * self.height as f64).floor() as i64,
+            self.height,
+        );
+        self.labels[(y * self.width + x) as usize]
+    }
+}
+
 /// Where the region textures are decoded from.
 enum Source {
     Gltf(Box<GltfAsset>),
@@ -150,6 +199,8 @@ pub struct RenderScene {
     regions: Vec<RegionInfo>,
     source: Source,
     pub bounds: Aabb,
+    /// Per region, a label texture that gives the semantic class of every sample on it.
+    pub semantic_maps: Vec<Option<SemanticMap>>,
     /// Meshes left out because they have no texture coordinates or no base-colour texture.
     pub skipped_meshes: usize,
     pub skipped_triangles: usize,
@@ -260,7 +311,45 @@ impl RenderScene {
             }
         };
         let images = sizes;
-        Self::build(path, pending, &images, source, up)
+        let mut scene = Self::build(path, pending, &images, source, up)?;
+        scene.load_obj_semantics()?;
+        Ok(scene)
+    }
+
+    /// StyleCity's OBJ samples carry one atlas and a label texture in the same UV space.
+    fn load_obj_semantics(&mut self) -> Result<()> {
+        let Source::Obj(obj) = &self.source else {
+            return Ok(());
+        };
+        let Some(rel) = &obj.semantic_texture else {
+            return Ok(());
+        };
+        if self.regions.len() != 1 {
+            log::warn!(
+                "{}: {rel} ignored: it labels one atlas, but the OBJ uses {} textures",
+                self.path.display(),
+                self.regions.len()
+            );
+            return Ok(());
+        }
+        let file = obj.root_dir().join(rel);
+        let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;
+        let img = stylecity_tiles::gltf::decode_image(&bytes, rel).map_err(tiles_err(&file))?;
+        self.semantic_maps[0] = Some(SemanticMap::from_image(&img));
+        Ok(())
+    }
+
+    /// Gives every sample on a region with a label texture the class found there.
+    pub fn apply_semantic_maps(&self, gbuf: &mut crate::render::GBuffer) {
+        if self.semantic_maps.iter().all(Option::is_none) {
+            return;
+        }
+        for i in 0..gbuf.region.len() {
+            let r = gbuf.region[i] as usize;
+            if let Some(Some(map)) = self.semantic_maps.get(r) {
+                gbuf.semantic[i] = map.label_at(gbuf.uv[i], self.regions[r].wrap);
+            }
+        }
     }
 
     fn gather_tiles(
@@ -420,6 +509,7 @@ impl RenderScene {
             regions,
             source,
             bounds: Aabb::EMPTY,
+            semantic_maps: Vec::new(),
             skipped_meshes,
             skipped_triangles,
         }
@@ -436,6 +526,7 @@ impl RenderScene {
             bounds = bounds.union(&c.bounds);
         }
         self.bounds = bounds;
+        self.semantic_maps.resize(self.regions.len(), None);
         // An Earth-centred tileset's vertical is the direction from the Earth's centre.
         let o = Vec3::new(
             self.origin[0] as f32,
@@ -487,6 +578,7 @@ impl RenderScene {
             regions,
             source: Source::Memory(textures),
             bounds: Aabb::EMPTY,
+            semantic_maps: Vec::new(),
             skipped_meshes: 0,
             skipped_triangles: 0,
         }

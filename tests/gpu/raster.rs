@@ -498,3 +498,43 @@ fn preview_box_matches_golden() {
     }
     check_golden_image("box_views", &strip);
 }
+
+/// A StyleCity-style OBJ sample (one atlas plus `seg_texture_index.png`) gets its semantic
+/// classes from the label texture, upright like the colours: OBJ's V runs bottom-up.
+#[test]
+fn gbuffer_semantic_from_label_texture() {
+    let g = gpu();
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("quad.obj"),
+        "mtllib quad.mtl\nv -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\n\
+         vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nusemtl m\nf 1/1 2/2 3/3 4/4\n",
+    )
+    .expect("write obj");
+    std::fs::write(dir.path().join("quad.mtl"), "newmtl m\nmap_Kd atlas.png\n").expect("write mtl");
+    image::RgbaImage::from_pixel(4, 4, image::Rgba([200, 100, 50, 255]))
+        .save(dir.path().join("atlas.png"))
+        .expect("write atlas");
+    // Row 0 is the top: classes 3 5 over 7 9.
+    let labels = image::GrayImage::from_raw(2, 2, vec![3, 5, 7, 9]).expect("labels");
+    labels
+        .save(dir.path().join("seg_texture_index.png"))
+        .expect("write labels");
+    let scene = RenderScene::open(&dir.path().join("quad.obj")).expect("open obj");
+    assert!(scene.semantic_maps[0].is_some());
+    let cam = Camera::look_at(
+        Vec3::new(0.0, 0.0, 2.0),
+        Vec3::ZERO,
+        Vec3::Y,
+        90f32.to_radians(),
+        1.0,
+        &scene.bounds,
+    );
+    let gb = GBufferRenderer::new(&g, &scene, 8, 8, 1)
+        .expect("renderer")
+        .render(&cam)
+        .expect("render");
+    let at = |x: usize, y: usize| gb.semantic[y * 8 + x];
+    assert_eq!([at(2, 2), at(5, 2), at(2, 5), at(5, 5)], [3, 5, 7, 9]);
+    assert_eq!(at(0, 0), 0);
+}
