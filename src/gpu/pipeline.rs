@@ -290,6 +290,9 @@ impl Pipeline {
     /// Builds a graphics pipeline for dynamic rendering (Vulkan 1.3) from a vertex and a fragment
     /// shader. Both stages see one push-constant block (the larger of the two declared sizes);
     /// descriptor bindings are not supported here, so shaders that declare any are refused.
+    /// `desc.attributes` must feed every vertex-shader input and `desc.color_formats` match the
+    /// fragment outputs (the reflection does not record stage interfaces; the validation layer
+    /// checks both).
     pub fn graphics(
         ctx: &Arc<Context>,
         vert: &'static KernelInfo,

@@ -538,3 +538,70 @@ fn gbuffer_semantic_from_label_texture() {
     assert_eq!([at(2, 2), at(5, 2), at(2, 5), at(5, 5)], [3, 5, 7, 9]);
     assert_eq!(at(0, 0), 0);
 }
+
+/// Graphics and compute pipelines are not interchangeable, and draws are checked against the
+/// pipeline's attachment formats and push-constant size before anything is recorded.
+#[test]
+fn draw_and_graphics_pipelines_refuse_misuse() {
+    use ash::vk;
+    use stylecity::gpu::{
+        kernels, Attachment, GraphicsDesc, Image, ImageDesc, Pipeline, VertexAttribute,
+    };
+    let g = gpu();
+    let attribute = |location, format, offset| VertexAttribute {
+        location,
+        format,
+        offset,
+    };
+    let desc = GraphicsDesc {
+        vertex_stride: 24,
+        attributes: &[
+            attribute(0, vk::Format::R32G32B32_SFLOAT, 0),
+            attribute(1, vk::Format::R32G32_SFLOAT, 12),
+            attribute(2, vk::Format::R32_UINT, 20),
+        ],
+        color_formats: &[
+            vk::Format::R32G32_SFLOAT,
+            vk::Format::R32_UINT,
+            vk::Format::R32_UINT,
+            vk::Format::R8_UINT,
+        ],
+        depth_format: None,
+    };
+    assert!(Pipeline::graphics(&g, &kernels::COPY, &kernels::GBUFFER_FRAG, &desc).is_err());
+    let gfx = Pipeline::graphics(&g, &kernels::GBUFFER_VERT, &kernels::GBUFFER_FRAG, &desc)
+        .expect("pipeline");
+    let compute = Pipeline::compute(&g, &kernels::COPY, &[]).expect("pipeline");
+    let wrong = Image::new(
+        &g,
+        "rgba target",
+        ImageDesc::render_target(4, 4, vk::Format::R8G8B8A8_UNORM),
+    )
+    .expect("image");
+    let clear = vk::ClearValue::default();
+    let err = g
+        .submit(|rec| {
+            rec.draw(
+                &gfx,
+                &[Attachment {
+                    image: &wrong,
+                    clear,
+                }],
+                None,
+                &[],
+            )
+        })
+        .expect_err("format mismatch")
+        .to_string();
+    assert!(err.contains("differ"), "{err}");
+    let err = g
+        .submit(|rec| rec.draw(&compute, &[], None, &[]))
+        .expect_err("compute draw")
+        .to_string();
+    assert!(err.contains("compute"), "{err}");
+    let err = g
+        .submit(|rec| rec.dispatch(&gfx, &[], &0u32, [1, 1, 1]))
+        .expect_err("graphics dispatch")
+        .to_string();
+    assert!(err.contains("drawn"), "{err}");
+}
