@@ -167,6 +167,11 @@ pub fn run_plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         m.insert("texel_coverage_pivots".into(), json!(round(pivots.texels)));
         m.insert("texel_coverage_plan".into(), json!(round(all.texels)));
         m.insert("chunks_uploaded".into(), json!(uploads));
+        let renders = plan.views.len() + a.reference_views;
+        m.insert(
+            "chunks_uploaded_per_view".into(),
+            json!((uploads as f64 / renders.max(1) as f64 * 100.0).round() / 100.0),
+        );
     }
     m.insert(
         "seconds".into(),
@@ -224,6 +229,10 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     let mut m = Map::new();
     m.insert("views".into(), json!(images.len()));
     m.insert("chunks_uploaded".into(), json!(uploads));
+    m.insert(
+        "chunks_uploaded_per_view".into(),
+        json!((uploads as f64 / images.len().max(1) as f64 * 100.0).round() / 100.0),
+    );
     m.insert(
         "mean_pixel_coverage".into(),
         json!((coverage / images.len().max(1) as f64 * 1000.0).round() / 1000.0),
