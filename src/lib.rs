@@ -3,6 +3,7 @@
 
 pub mod atlas;
 pub mod bake;
+pub mod city;
 pub mod cpu;
 pub mod error;
 pub mod field;

@@ -1,6 +1,7 @@
 //! The `stylecity` command line.
 
 mod atlas;
+mod city;
 mod field;
 mod info;
 mod tiles;
@@ -50,6 +51,8 @@ enum Command {
         #[command(subcommand)]
         command: tiles::TilesCommand,
     },
+    /// Write the procedural demo city (textured glTF with semantic label atlases).
+    City(city::CityArgs),
     /// The VGG-19 weights the losses use.
     Weights {
         #[command(subcommand)]
@@ -101,6 +104,7 @@ pub fn main() -> ExitCode {
         Command::Tiles { command } => tiles::run(&global, &command),
         Command::Weights { command } => weights::run(&global, &command),
         Command::Atlas { command } => atlas::run(&global, &command),
+        Command::City(args) => city::run(&global, &args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
