@@ -217,7 +217,7 @@ mod tests {
             .indices
             .chunks(3)
             .map(|t| {
-                let p = t.map(|i| part.positions[i as usize]);
+                let p = [0, 1, 2].map(|k| part.positions[t[k] as usize]);
                 let c = cross(sub(p[1], p[0]), sub(p[2], p[0]));
                 0.5 * (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()
             })

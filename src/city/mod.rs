@@ -239,3 +239,24 @@ pub fn generate(cfg: &CityConfig, out_dir: &Path) -> Result<CityReport> {
         bytes,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn output_names_cannot_leave_the_folder() {
+        let dir = Path::new("out");
+        assert_eq!(inside(dir, "city.gltf").unwrap(), dir.join("city.gltf"));
+        for bad in [
+            "../city.gltf",
+            "/etc/city.gltf",
+            "a/city.gltf",
+            "..",
+            ".",
+            "",
+        ] {
+            assert!(inside(dir, bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -411,6 +411,26 @@ impl City<'_> {
         let roof = self.cell(Atlas::Ground, roof);
         self.b
             .stretched(g, Atlas::Ground, &roof, box_top(rest.0, rest.1));
+        // A parapet in the roof's coping colour (the cell's edge band) around the roof.
+        let (t, h) = (0.3, 0.9);
+        let parapets = [
+            ([fp.x0, fp.z0], [fp.x1, fp.z0 + t]),
+            ([fp.x0, fp.z1 - t], [fp.x1, fp.z1]),
+            ([fp.x0, fp.z0 + t], [fp.x0 + t, fp.z1 - t]),
+            ([fp.x1 - t, fp.z0 + t], [fp.x1, fp.z1 - t]),
+        ];
+        let coping = [0.0, 0.0, 0.02, 1.0];
+        for (lo, hi) in parapets {
+            self.b.cuboid(
+                g,
+                Atlas::Ground,
+                &roof,
+                [lo[0], top, lo[1]],
+                [hi[0], top + h, hi[1]],
+                coping,
+                coping,
+            );
+        }
         // Rooftop plant: lift housings and air handlers.
         if fp.w() >= 10.0 && fp.d() >= 10.0 {
             let metal = self.cell(Atlas::Props, Paint::Metal);

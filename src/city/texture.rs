@@ -245,10 +245,10 @@ impl AtlasLayout {
             let h = (y1 - y0 - 2 * self.gutter) as f32;
             let cell_salt = salt.wrapping_add((i as u32).wrapping_mul(0x9e37_79b9));
             for y in y0..y1 {
-                // Clamping the local coordinates is what fills the gutter with the cell's edge.
-                let v = ((y as f32 + 0.5 - iy0 as f32) / h).clamp(0.0, 1.0);
+                // Clamping to the edge texels' centres is what fills the gutter with copies of them.
+                let v = ((y as f32 + 0.5 - iy0 as f32) / h).clamp(0.5 / h, 1.0 - 0.5 / h);
                 for x in x0..x1 {
-                    let u = ((x as f32 + 0.5 - ix0 as f32) / w).clamp(0.0, 1.0);
+                    let u = ((x as f32 + 0.5 - ix0 as f32) / w).clamp(0.5 / w, 1.0 - 0.5 / w);
                     let t = Texel {
                         u,
                         v,
@@ -578,9 +578,16 @@ fn slabs(t: &Texel, nx: f32, ny: f32, base: Rgb, spread: f32) -> Rgb {
 
 fn water(t: &Texel) -> (Rgb, Class) {
     let ripple = value_noise(t.u * 6.0, t.v * 30.0, t.salt) * 0.6 + 0.4 * t.noise(3.0, 25);
-    let sparkle = t.grain(26) > 0.985;
+    let sparkle = t.grain(26) > 0.996;
     let c = mix(rgb(28, 64, 78), rgb(60, 108, 120), ripple);
-    (if sparkle { rgb(190, 210, 214) } else { c }, Class::Water)
+    (
+        if sparkle {
+            mix(c, rgb(190, 210, 214), 0.5)
+        } else {
+            c
+        },
+        Class::Water,
+    )
 }
 
 fn quay(t: &Texel) -> (Rgb, Class) {
