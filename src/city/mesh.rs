@@ -83,6 +83,13 @@ impl Face {
     }
 }
 
+/// The cell-local rectangles a cuboid's walls and top show.
+#[derive(Clone, Copy)]
+pub struct Rects {
+    pub sides: [f32; 4],
+    pub top: [f32; 4],
+}
+
 #[derive(Default)]
 pub struct Builder {
     pub parts: BTreeMap<(Group, Atlas), Part>,
@@ -151,20 +158,12 @@ impl Builder {
     }
 
     /// The five visible faces of an axis-aligned box (no bottom), each showing `rect` of `cell`.
-    pub fn cuboid(
-        &mut self,
-        g: Group,
-        a: Atlas,
-        cell: &Cell,
-        min: Vec3,
-        max: Vec3,
-        sides: [f32; 4],
-        top: [f32; 4],
-    ) {
+    pub fn cuboid(&mut self, g: Group, a: Atlas, cell: &Cell, bounds: [Vec3; 2], rects: Rects) {
+        let [min, max] = bounds;
         for f in box_sides(min, max) {
-            self.quad(g, a, cell, f, sides);
+            self.quad(g, a, cell, f, rects.sides);
         }
-        self.quad(g, a, cell, box_top(min, max), top);
+        self.quad(g, a, cell, box_top(min, max), rects.top);
     }
 
     pub fn triangles(&self) -> u64 {

@@ -8,7 +8,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::mesh::{box_sides, box_top, cross, dot, sub, Builder, Face, Group, Vec3};
+use super::mesh::{box_sides, box_top, cross, dot, sub, Builder, Face, Group, Rects, Vec3};
 use super::texture::{
     Atlas, AtlasLayout, Cell, Paint, Style, CELL_BAYS, CELL_FLOORS, FACADE_VARIANTS,
 };
@@ -234,19 +234,21 @@ impl City<'_> {
             g,
             a,
             &cell,
-            body.0,
-            body.1,
-            [0.0, 0.5, 1.0, 1.0],
-            [0.1, 0.55, 0.9, 0.6],
+            [body.0, body.1],
+            Rects {
+                sides: [0.0, 0.5, 1.0, 1.0],
+                top: [0.1, 0.55, 0.9, 0.6],
+            },
         );
         self.b.cuboid(
             g,
             a,
             &cell,
-            cabin.0,
-            cabin.1,
-            [0.0, 0.0, 1.0, 0.5],
-            [0.1, 0.01, 0.9, 0.05],
+            [cabin.0, cabin.1],
+            Rects {
+                sides: [0.0, 0.0, 1.0, 0.5],
+                top: [0.1, 0.01, 0.9, 0.05],
+            },
         );
         self.counts.cars += 1;
     }
@@ -425,10 +427,11 @@ impl City<'_> {
                 g,
                 Atlas::Ground,
                 &roof,
-                [lo[0], top, lo[1]],
-                [hi[0], top + h, hi[1]],
-                coping,
-                coping,
+                [[lo[0], top, lo[1]], [hi[0], top + h, hi[1]]],
+                Rects {
+                    sides: coping,
+                    top: coping,
+                },
             );
         }
         // Rooftop plant: lift housings and air handlers.
@@ -443,10 +446,11 @@ impl City<'_> {
                     g,
                     Atlas::Props,
                     &metal,
-                    [x, top, z],
-                    [x + sx, top + h, z + sz],
-                    [0.0, 0.0, 1.0, 1.0],
-                    [0.0, 0.0, 1.0, 1.0],
+                    [[x, top, z], [x + sx, top + h, z + sz]],
+                    Rects {
+                        sides: [0.0, 0.0, 1.0, 1.0],
+                        top: [0.0, 0.0, 1.0, 1.0],
+                    },
                 );
             }
         }
@@ -518,19 +522,27 @@ impl City<'_> {
             g,
             a,
             &cell,
-            [p[0] - 0.08, KERB, p[1] - 0.08],
-            [p[0] + 0.08, top, p[1] + 0.08],
-            [0.0, 0.25, 1.0, 1.0],
-            [0.0, 0.25, 1.0, 0.3],
+            [
+                [p[0] - 0.08, KERB, p[1] - 0.08],
+                [p[0] + 0.08, top, p[1] + 0.08],
+            ],
+            Rects {
+                sides: [0.0, 0.25, 1.0, 1.0],
+                top: [0.0, 0.25, 1.0, 0.3],
+            },
         );
         self.b.cuboid(
             g,
             a,
             &cell,
-            [p[0] - 0.3, top, p[1] - 0.3],
-            [p[0] + 0.3, top + 0.25, p[1] + 0.3],
-            [0.0, 0.0, 1.0, 0.18],
-            [0.0, 0.0, 1.0, 0.18],
+            [
+                [p[0] - 0.3, top, p[1] - 0.3],
+                [p[0] + 0.3, top + 0.25, p[1] + 0.3],
+            ],
+            Rects {
+                sides: [0.0, 0.0, 1.0, 0.18],
+                top: [0.0, 0.0, 1.0, 0.18],
+            },
         );
         self.counts.lamps += 1;
     }
@@ -543,10 +555,14 @@ impl City<'_> {
             Group::People,
             Atlas::Props,
             &cell,
-            [p[0] - 0.25, KERB, p[1] - 0.15],
-            [p[0] + 0.25, KERB + h, p[1] + 0.15],
-            [0.0, 0.0, 1.0, 1.0],
-            [0.2, 0.0, 0.8, 0.1],
+            [
+                [p[0] - 0.25, KERB, p[1] - 0.15],
+                [p[0] + 0.25, KERB + h, p[1] + 0.15],
+            ],
+            Rects {
+                sides: [0.0, 0.0, 1.0, 1.0],
+                top: [0.2, 0.0, 0.8, 0.1],
+            },
         );
         self.counts.people += 1;
     }

@@ -523,7 +523,7 @@ fn shops(style: Style, t: &Texel) -> (Rgb, Class) {
         if door {
             return (rgb(74, 52, 38), Class::Building);
         }
-        let frame = ly < 0.04 || ly > 0.97 || tx < 0.11 || tx > 0.89;
+        let frame = !(0.04..=0.97).contains(&ly) || !(0.11..=0.89).contains(&tx);
         if frame {
             return (rgb(40, 40, 44), Class::Window);
         }
