@@ -53,6 +53,27 @@ fn scene_opens_and_counts_match_the_report() {
         .sum();
     assert_eq!(written, r.bytes);
     assert_eq!(r.files.last(), Some(&r.gltf));
+    // Metres, Y up, centred: about 200 m across, the canal below street level, no building
+    // taller than the tallest tower the plan allows (22 floors).
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&r.gltf).unwrap()).unwrap();
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for m in doc["meshes"].as_array().unwrap() {
+        for p in m["primitives"].as_array().unwrap() {
+            let a = &doc["accessors"][p["attributes"]["POSITION"].as_u64().unwrap() as usize];
+            for i in 0..3 {
+                lo[i] = lo[i].min(a["min"][i].as_f64().unwrap());
+                hi[i] = hi[i].max(a["max"][i].as_f64().unwrap());
+            }
+        }
+    }
+    for i in [0, 2] {
+        assert!((150.0..300.0).contains(&(hi[i] - lo[i])), "{lo:?} {hi:?}");
+        assert!((lo[i] + hi[i]).abs() < 1.0, "not centred: {lo:?} {hi:?}");
+    }
+    assert!(
+        lo[1] < -1.0 && hi[1] > 10.0 && hi[1] < 80.0,
+        "{lo:?} {hi:?}"
+    );
     // No temporary files are left behind by the atomic writes.
     assert_eq!(
         std::fs::read_dir(dir.path()).unwrap().count(),
