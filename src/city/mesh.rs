@@ -59,7 +59,7 @@ pub fn dot(a: Vec3, b: Vec3) -> f32 {
 }
 
 fn normalize(a: Vec3) -> Vec3 {
-    let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    let l = dot(a, a).sqrt();
     a.map(|x| x / l)
 }
 

@@ -76,7 +76,7 @@ impl Rect {
 }
 
 fn len(v: Vec3) -> f32 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+    dot(v, v).sqrt()
 }
 
 struct City<'a> {
