@@ -1,6 +1,7 @@
 //! The `stylecity` command line.
 
 mod atlas;
+mod city;
 mod field;
 mod info;
 mod render;
@@ -55,6 +56,8 @@ enum Command {
     Plan(render::PlanArgs),
     /// Render a plan's views from the original textures: view PNGs and a contact sheet.
     Render(render::RenderArgs),
+    /// Write the procedural demo city (textured glTF with semantic label atlases).
+    City(city::CityArgs),
     /// The VGG-19 weights the losses use.
     Weights {
         #[command(subcommand)]
@@ -108,6 +111,7 @@ pub fn main() -> ExitCode {
         Command::Atlas { command } => atlas::run(&global, &command),
         Command::Plan(args) => render::run_plan(&global, &args),
         Command::Render(args) => render::run_render(&global, &args),
+        Command::City(args) => city::run(&global, &args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

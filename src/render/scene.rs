@@ -124,6 +124,31 @@ impl Wrap {
         }) as u32
     }
 
+    /// A texture coordinate folded into [0, 1] the way the sampler folds it: the point of the
+    /// texture it shows, which is what the neural field is asked about.
+    pub fn fold_uv(self, v: f32) -> f32 {
+        match self {
+            Wrap::Repeat => {
+                let f = v - v.floor();
+                // `v - floor(v)` rounds up to 1 for tiny negative v; 1 and 0 are the same place.
+                if f >= 1.0 {
+                    0.0
+                } else {
+                    f
+                }
+            }
+            Wrap::ClampToEdge => v.clamp(0.0, 1.0),
+            Wrap::MirroredRepeat => {
+                let m = v.rem_euclid(2.0);
+                if m > 1.0 {
+                    2.0 - m
+                } else {
+                    m
+                }
+            }
+        }
+    }
+
     fn from_gl(code: Option<u64>) -> Wrap {
         match code {
             Some(33071) => Wrap::ClampToEdge,

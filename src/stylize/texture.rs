@@ -42,7 +42,7 @@ impl RegionTexture {
 
     /// The UV folded into [0,1]² as the sampler folds it: the point the field is asked about.
     pub fn fold(&self, uv: [f32; 2]) -> [f32; 2] {
-        [self.wrap[0].fold(uv[0]), self.wrap[1].fold(uv[1])]
+        [self.wrap[0].fold_uv(uv[0]), self.wrap[1].fold_uv(uv[1])]
     }
 
     /// Bilinear lookup under the wrap modes, texel centres at half-integers.
@@ -52,8 +52,8 @@ impl RegionTexture {
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
         let at = |xi: i64, yi: i64| {
-            let tx = self.wrap[0].texel(xi, self.width);
-            let ty = self.wrap[1].texel(yi, self.height);
+            let tx = self.wrap[0].fold(xi, self.width);
+            let ty = self.wrap[1].fold(yi, self.height);
             self.rgb[(ty * self.width + tx) as usize]
         };
         let (x0, y0) = (x0 as i64, y0 as i64);
@@ -112,5 +112,10 @@ mod tests {
         // At the left edge a clamped sampler reads only the edge texel.
         assert_eq!(t.sample([0.0, 0.25]), [1.0; 3]);
         assert_eq!(t.fold([1.5, -0.5]), [1.0, 0.0]);
+        t.wrap = [Wrap::MirroredRepeat; 2];
+        assert_eq!(t.fold([1.25, -0.25]), [0.75, 0.25]);
+        t.wrap = [Wrap::Repeat; 2];
+        assert_eq!(t.fold([1.25, -0.25]), [0.25, 0.75]);
+        assert!(t.fold([-1e-9, 0.0])[0] < 1.0);
     }
 }
