@@ -8,6 +8,7 @@ pub mod error;
 pub mod field;
 pub mod gpu;
 pub mod io;
+pub mod loss;
 pub mod vgg;
 
 pub use error::{Error, Result};

@@ -5,5 +5,7 @@ pub mod atlas_sample;
 pub mod copy;
 pub mod field_fwd;
 pub mod field_train;
+pub mod loss;
 pub mod matmul_tiled;
 pub mod reduce_moments;
+pub mod vgg;

@@ -1,0 +1,65 @@
+//! References of the loss kernels in `glsl/loss/`.
+
+/// `content_mse.comp`: grad = scale·(feat − target), sq = (feat − target)².
+pub fn content_mse(
+    feat: &[f32],
+    target: &[f32],
+    grad: &mut [f32],
+    sq: &mut [f32],
+    scale: f32,
+    accumulate: bool,
+) {
+    for i in 0..feat.len() {
+        let d = feat[i] - target[i];
+        grad[i] = if accumulate { grad[i] } else { 0.0 } + scale * d;
+        sq[i] = d * d;
+    }
+}
+
+/// Per-channel mean and σ = sqrt(var + eps) of [channels][pixels] features, in f64.
+pub fn mean_std(feat: &[f32], channels: usize, pixels: usize, eps: f32) -> Vec<[f32; 2]> {
+    (0..channels)
+        .map(|c| {
+            let xs = &feat[c * pixels..(c + 1) * pixels];
+            let mean = xs.iter().map(|&x| x as f64).sum::<f64>() / pixels as f64;
+            let var = xs.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / pixels as f64;
+            [mean as f32, (var + eps as f64).sqrt() as f32]
+        })
+        .collect()
+}
+
+/// `style_meanstd_bwd.comp`, with the moments computed here rather than by the reduction.
+#[allow(clippy::too_many_arguments)]
+pub fn style_meanstd_bwd(
+    feat: &[f32],
+    target: &[[f32; 2]],
+    grad: &mut [f32],
+    channels: usize,
+    pixels: usize,
+    scale: f32,
+    eps: f32,
+    accumulate: bool,
+) {
+    let stats = mean_std(feat, channels, pixels, eps);
+    let inv_n = 1.0 / pixels as f32;
+    for c in 0..channels {
+        let [mean, sigma] = stats[c];
+        for p in 0..pixels {
+            let i = c * pixels + p;
+            let g = scale
+                * inv_n
+                * ((mean - target[c][0]) + (sigma - target[c][1]) * (feat[i] - mean) / sigma);
+            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
+        }
+    }
+}
+
+/// The mean/std style term of one tap: Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², divided by C.
+pub fn style_meanstd(stats: &[[f32; 2]], target: &[[f32; 2]]) -> f64 {
+    let sum: f64 = stats
+        .iter()
+        .zip(target)
+        .map(|(s, t)| (s[0] as f64 - t[0] as f64).powi(2) + (s[1] as f64 - t[1] as f64).powi(2))
+        .sum();
+    sum / stats.len() as f64
+}

@@ -1,0 +1,125 @@
+//! Host sides of the loss kernels in `glsl/loss/`.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::{kernels, Buffer, Context, Pipeline, Recorder};
+use crate::vgg::ops::elementwise_groups;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ContentPush {
+    n: u32,
+    scale: f32,
+    accumulate: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct StylePush {
+    channels: u32,
+    pixels: u32,
+    scale: f32,
+    eps: f32,
+    accumulate: u32,
+}
+
+pub struct LossKernels {
+    content_mse: Pipeline,
+    style_meanstd_bwd: Pipeline,
+}
+
+fn covers(what: &str, buffer: &Buffer, bytes: u64) -> Result<()> {
+    if buffer.size() < bytes {
+        return Err(Error::InvalidInput(format!(
+            "{what}: buffer {} holds {} bytes, needs {bytes}",
+            buffer.name(),
+            buffer.size()
+        )));
+    }
+    Ok(())
+}
+
+impl LossKernels {
+    pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        Ok(LossKernels {
+            content_mse: Pipeline::compute(ctx, &kernels::CONTENT_MSE, &[])?,
+            style_meanstd_bwd: Pipeline::compute(ctx, &kernels::STYLE_MEANSTD_BWD, &[])?,
+        })
+    }
+
+    /// `grad` (+)= scale·(feat − target) and `sq` = (feat − target)² over `n` floats.
+    #[allow(clippy::too_many_arguments)]
+    pub fn content_mse(
+        &self,
+        rec: &mut Recorder<'_>,
+        feat: &Buffer,
+        target: &Buffer,
+        grad: &Buffer,
+        sq: &Buffer,
+        n: usize,
+        scale: f32,
+        accumulate: bool,
+    ) -> Result<()> {
+        let bytes = n as u64 * 4;
+        for (what, b) in [("features", feat), ("target", target), ("gradient", grad), ("squares", sq)] {
+            covers(what, b, bytes)?;
+        }
+        rec.dispatch(
+            &self.content_mse,
+            &[
+                feat.bind_range(0, bytes),
+                target.bind_range(0, bytes),
+                grad.bind_range(0, bytes),
+                sq.bind_range(0, bytes),
+            ],
+            &ContentPush {
+                n: n as u32,
+                scale,
+                accumulate: accumulate as u32,
+            },
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
+    }
+
+    /// `grad` (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for [channels][pixels]
+    /// features, given their (count, mean, M2) `moments` and the [C][mean, std] `target`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn style_meanstd_bwd(
+        &self,
+        rec: &mut Recorder<'_>,
+        feat: &Buffer,
+        moments: &Buffer,
+        target: &Buffer,
+        grad: &Buffer,
+        channels: u32,
+        pixels: u32,
+        scale: f32,
+        eps: f32,
+        accumulate: bool,
+    ) -> Result<()> {
+        let n = channels as usize * pixels as usize;
+        let bytes = n as u64 * 4;
+        covers("features", feat, bytes)?;
+        covers("gradient", grad, bytes)?;
+        covers("moments", moments, channels as u64 * 12)?;
+        covers("target", target, channels as u64 * 8)?;
+        rec.dispatch(
+            &self.style_meanstd_bwd,
+            &[
+                feat.bind_range(0, bytes),
+                moments.bind_range(0, channels as u64 * 12),
+                target.bind_range(0, channels as u64 * 8),
+                grad.bind_range(0, bytes),
+            ],
+            &StylePush {
+                channels,
+                pixels,
+                scale,
+                eps,
+                accumulate: accumulate as u32,
+            },
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
+    }
+}

@@ -1,0 +1,440 @@
+//! The VGG-19 feature network on the GPU: the 16 convolutions (+ReLU) and 4 max-pools up to
+//! relu5_1, the named feature taps the losses read, and the input-gradient backward pass.
+//!
+//! A [`Network`] holds the weights (forward and input-gradient layouts) on the device; an
+//! [`Activations`] holds one batch's buffers for one image size, forward outputs of every stage
+//! up to the deepest tap it was made for (the backward pass needs them all) and their gradients.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::{Buffer, BufferDesc, Context, Recorder};
+use crate::vgg::ops::{self, Shape, VggKernels};
+use crate::vgg::weights::{ChannelAffine, VggWeights};
+
+/// One step of the network: a conv (index into `VggWeights::convs`) with its ReLU, or a pool.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    Conv(usize),
+    Pool,
+}
+
+/// VGG-19's stages up to conv5_1, the deepest tap (the rest of block 5 feeds no loss).
+pub const STAGES: [Stage; 17] = [
+    Stage::Conv(0),
+    Stage::Conv(1),
+    Stage::Pool,
+    Stage::Conv(2),
+    Stage::Conv(3),
+    Stage::Pool,
+    Stage::Conv(4),
+    Stage::Conv(5),
+    Stage::Conv(6),
+    Stage::Conv(7),
+    Stage::Pool,
+    Stage::Conv(8),
+    Stage::Conv(9),
+    Stage::Conv(10),
+    Stage::Conv(11),
+    Stage::Pool,
+    Stage::Conv(12),
+];
+
+/// A feature tap: the output of a conv's ReLU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Tap {
+    Relu1_1,
+    Relu2_1,
+    Relu3_1,
+    Relu4_1,
+    Relu5_1,
+    Relu4_2,
+}
+
+impl Tap {
+    pub const ALL: [Tap; 6] = [
+        Tap::Relu1_1,
+        Tap::Relu2_1,
+        Tap::Relu3_1,
+        Tap::Relu4_1,
+        Tap::Relu5_1,
+        Tap::Relu4_2,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Tap::Relu1_1 => "relu1_1",
+            Tap::Relu2_1 => "relu2_1",
+            Tap::Relu3_1 => "relu3_1",
+            Tap::Relu4_1 => "relu4_1",
+            Tap::Relu5_1 => "relu5_1",
+            Tap::Relu4_2 => "relu4_2",
+        }
+    }
+
+    /// Parses a tap name such as `relu4_2`.
+    pub fn parse(name: &str) -> Result<Tap> {
+        Tap::ALL
+            .into_iter()
+            .find(|t| t.name() == name)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Tap::ALL.iter().map(|t| t.name()).collect();
+                Error::InvalidInput(format!(
+                    "unknown VGG tap '{name}': choose from {}",
+                    names.join(", ")
+                ))
+            })
+    }
+
+    /// Parses a comma-separated list of tap names.
+    pub fn parse_list(names: &str) -> Result<Vec<Tap>> {
+        names
+            .split(',')
+            .map(str::trim)
+            .filter(|n| !n.is_empty())
+            .map(Tap::parse)
+            .collect()
+    }
+
+    /// The index into [`STAGES`] of the stage whose output this tap is.
+    pub fn stage(self) -> usize {
+        match self {
+            Tap::Relu1_1 => 0,
+            Tap::Relu2_1 => 3,
+            Tap::Relu3_1 => 6,
+            Tap::Relu4_1 => 11,
+            Tap::Relu4_2 => 12,
+            Tap::Relu5_1 => 16,
+        }
+    }
+
+    /// How many pools lie before the tap: its resolution is the input's halved this often.
+    pub fn pools(self) -> u32 {
+        STAGES[..self.stage()]
+            .iter()
+            .filter(|s| **s == Stage::Pool)
+            .count() as u32
+    }
+}
+
+impl std::fmt::Display for Tap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+struct GpuConv {
+    cin: u32,
+    cout: u32,
+    weights: Buffer,
+    grad_weights: Buffer,
+    bias: Buffer,
+}
+
+/// The frozen VGG-19 on the device.
+pub struct Network {
+    ctx: Arc<Context>,
+    kernels: VggKernels,
+    convs: Vec<GpuConv>,
+    zero_bias: Buffer,
+    affine: ChannelAffine,
+}
+
+/// FLOPs (2 per multiply-add) of the convolutions up to and including stage `stages - 1`, per
+/// image of `width`×`height`; the backward input gradient costs the same again (plus the first
+/// conv's, computed to three channels).
+pub fn conv_flops(weights: &VggWeights, width: u32, height: u32, stages: usize) -> f64 {
+    let (mut w, mut h) = (width as f64, height as f64);
+    let mut flops = 0.0;
+    for stage in &STAGES[..stages] {
+        match *stage {
+            Stage::Conv(k) => {
+                let s = weights.convs()[k].spec;
+                flops += 2.0 * 9.0 * (s.in_channels * s.out_channels) as f64 * w * h;
+            }
+            Stage::Pool => {
+                w = (w / 2.0).floor();
+                h = (h / 2.0).floor();
+            }
+        }
+    }
+    flops
+}
+
+impl Network {
+    pub fn new(ctx: &Arc<Context>, weights: &VggWeights) -> Result<Self> {
+        let mut convs = Vec::new();
+        let mut widest = 0;
+        for conv in &weights.convs()[..13] {
+            let (cin, cout) = (conv.spec.in_channels, conv.spec.out_channels);
+            widest = widest.max(cin).max(cout);
+            let name = conv.spec.name;
+            convs.push(GpuConv {
+                cin: cin as u32,
+                cout: cout as u32,
+                weights: ctx.buffer_from(
+                    name,
+                    &ops::pack_conv_weights(&conv.weight, cin, cout),
+                )?,
+                grad_weights: ctx.buffer_from(
+                    name,
+                    &ops::pack_conv_input_grad(&conv.weight, cin, cout),
+                )?,
+                bias: ctx.buffer_from(name, &ops::pack_bias(&conv.bias))?,
+            });
+        }
+        Ok(Network {
+            ctx: ctx.clone(),
+            kernels: VggKernels::new(ctx)?,
+            convs,
+            zero_bias: ctx.buffer_from("zero bias", &ops::pack_bias(&vec![0.0; widest]))?,
+            affine: weights.preprocess().affine(),
+        })
+    }
+
+    pub fn context(&self) -> &Arc<Context> {
+        &self.ctx
+    }
+
+    /// Records the forward pass of `acts.rgb` through every stage `acts` keeps.
+    pub fn forward(&self, rec: &mut Recorder<'_>, acts: &Activations) -> Result<()> {
+        let k = &self.kernels;
+        let pixels = acts.width * acts.height;
+        k.preprocess_fwd(rec, &acts.rgb, &acts.input, pixels, acts.images, &self.affine)?;
+        for (s, stage) in STAGES[..acts.outputs.len()].iter().enumerate() {
+            let (src, shape) = acts.stage_input(s);
+            match *stage {
+                Stage::Conv(c) => {
+                    let conv = &self.convs[c];
+                    k.conv3x3(
+                        rec,
+                        src,
+                        &conv.weights,
+                        &conv.bias,
+                        &acts.outputs[s],
+                        shape,
+                        conv.cout,
+                        true,
+                        false,
+                    )?
+                }
+                Stage::Pool => k.maxpool_fwd(rec, src, &acts.outputs[s], shape)?,
+            }
+        }
+        Ok(())
+    }
+
+    /// Records the input-gradient pass: from the tap gradients written into
+    /// `acts.grad(tap)` (the taps named in `seeded`; other stages start from zero) back to
+    /// `acts.grad_rgb()`. Overwrites the stage gradients on the way.
+    pub fn backward(&self, rec: &mut Recorder<'_>, acts: &Activations, seeded: &[Tap]) -> Result<()> {
+        let k = &self.kernels;
+        let stages = acts.outputs.len();
+        let deepest = seeded
+            .iter()
+            .map(|t| t.stage())
+            .max()
+            .ok_or_else(|| Error::InvalidInput("backward with no tap gradient".into()))?;
+        if deepest >= stages {
+            return Err(Error::InvalidInput(format!(
+                "a gradient at a tap deeper than the activations kept ({} stages)",
+                stages
+            )));
+        }
+        let mut has_grad = vec![false; stages];
+        for t in seeded {
+            has_grad[t.stage()] = true;
+        }
+        for s in (0..=deepest).rev() {
+            if !has_grad[s] {
+                // Nothing deeper reaches this stage: no loss term depends on it.
+                continue;
+            }
+            let g = &acts.grads[s];
+            let (src, shape) = acts.stage_input(s);
+            let below = if s == 0 { &acts.grad_input } else { &acts.grads[s - 1] };
+            let accumulate = s > 0 && has_grad[s - 1];
+            match STAGES[s] {
+                Stage::Conv(c) => {
+                    let conv = &self.convs[c];
+                    let out = acts.shapes[s];
+                    k.relu_bwd(rec, &acts.outputs[s], g, out.len())?;
+                    k.conv3x3(
+                        rec,
+                        g,
+                        &conv.grad_weights,
+                        &self.zero_bias,
+                        below,
+                        out,
+                        conv.cin,
+                        false,
+                        accumulate,
+                    )?;
+                }
+                Stage::Pool => k.maxpool_bwd(rec, src, g, below, shape, accumulate)?,
+            }
+            if s > 0 {
+                has_grad[s - 1] = true;
+            }
+        }
+        let pixels = acts.width * acts.height;
+        k.preprocess_bwd(
+            rec,
+            &acts.grad_input,
+            &acts.grad_rgb,
+            pixels,
+            acts.images,
+            &self.affine,
+        )
+    }
+}
+
+/// One batch's device buffers for the network at one image size.
+pub struct Activations {
+    pub images: u32,
+    pub width: u32,
+    pub height: u32,
+    rgb: Buffer,
+    input: Buffer,
+    outputs: Vec<Buffer>,
+    shapes: Vec<Shape>,
+    grads: Vec<Buffer>,
+    grad_input: Buffer,
+    grad_rgb: Buffer,
+}
+
+impl Activations {
+    /// Buffers for `images` images of `width`×`height` up to the deepest of `taps`, with
+    /// gradients when `backward`. Refuses sizes that pool to nothing before the deepest tap, and
+    /// stages larger than one storage binding.
+    pub fn new(
+        net: &Network,
+        images: u32,
+        width: u32,
+        height: u32,
+        taps: &[Tap],
+        backward: bool,
+    ) -> Result<Self> {
+        let ctx = &net.ctx;
+        let deepest = taps
+            .iter()
+            .copied()
+            .max_by_key(|t| t.stage())
+            .ok_or_else(|| Error::InvalidInput("no VGG tap requested".into()))?;
+        let min = 1u32 << deepest.pools();
+        if images == 0 || width < min || height < min {
+            return Err(Error::InvalidInput(format!(
+                "{images} image(s) of {width}x{height}: tap {deepest} needs at least one image of \
+                 {min}x{min} pixels ({} 2x2 pools before it)",
+                deepest.pools()
+            )));
+        }
+        let stages = deepest.stage() + 1;
+        let mut shapes = Vec::with_capacity(stages);
+        let mut cur = Shape {
+            images,
+            channels: 3,
+            width,
+            height,
+        };
+        for stage in &STAGES[..stages] {
+            cur = match *stage {
+                Stage::Conv(c) => Shape {
+                    channels: net.convs[c].cout,
+                    ..cur
+                },
+                Stage::Pool => ops::pooled(cur)?,
+            };
+            shapes.push(cur);
+        }
+        let max = ctx.info().max_storage_buffer_range;
+        if let Some(big) = shapes.iter().find(|s| s.bytes() > max) {
+            return Err(Error::InvalidInput(format!(
+                "VGG activations of {big:?} take {} MiB, more than one storage binding ({} MiB): \
+                 use fewer images per batch or a smaller size",
+                big.bytes() >> 20,
+                max >> 20
+            )));
+        }
+        let buf = |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes.max(4)));
+        let rgb_bytes = images as u64 * width as u64 * height as u64 * 12;
+        let outputs = shapes
+            .iter()
+            .map(|s| buf("vgg activation", s.bytes()))
+            .collect::<Result<Vec<_>>>()?;
+        let grads = if backward {
+            shapes
+                .iter()
+                .map(|s| buf("vgg gradient", s.bytes()))
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
+        let grad_bytes = if backward { rgb_bytes } else { 4 };
+        Ok(Activations {
+            images,
+            width,
+            height,
+            rgb: buf("vgg rgb", rgb_bytes)?,
+            input: buf("vgg input", rgb_bytes)?,
+            outputs,
+            shapes,
+            grads,
+            grad_input: buf("vgg input gradient", grad_bytes)?,
+            grad_rgb: buf("vgg rgb gradient", grad_bytes)?,
+        })
+    }
+
+    fn stage_input(&self, s: usize) -> (&Buffer, Shape) {
+        if s == 0 {
+            (
+                &self.input,
+                Shape {
+                    images: self.images,
+                    channels: 3,
+                    width: self.width,
+                    height: self.height,
+                },
+            )
+        } else {
+            (&self.outputs[s - 1], self.shapes[s - 1])
+        }
+    }
+
+    /// The interleaved RGB (0-1) input, [images][height][width][3].
+    pub fn rgb(&self) -> &Buffer {
+        &self.rgb
+    }
+
+    /// dL/dRGB after [`Network::backward`], laid out as [`Activations::rgb`].
+    pub fn grad_rgb(&self) -> &Buffer {
+        &self.grad_rgb
+    }
+
+    fn check_tap(&self, tap: Tap) -> Result<usize> {
+        let s = tap.stage();
+        if s >= self.outputs.len() {
+            return Err(Error::InvalidInput(format!(
+                "tap {tap} is deeper than these activations keep"
+            )));
+        }
+        Ok(s)
+    }
+
+    /// A tap's features, planar [images][C][H][W].
+    pub fn tap(&self, tap: Tap) -> Result<&Buffer> {
+        Ok(&self.outputs[self.check_tap(tap)?])
+    }
+
+    /// The gradient buffer of a tap, which a loss writes before [`Network::backward`].
+    pub fn grad(&self, tap: Tap) -> Result<&Buffer> {
+        let s = self.check_tap(tap)?;
+        self.grads.get(s).ok_or_else(|| {
+            Error::InvalidInput("these activations were made without gradients".into())
+        })
+    }
+
+    pub fn shape(&self, tap: Tap) -> Result<Shape> {
+        Ok(self.shapes[self.check_tap(tap)?])
+    }
+}

@@ -1,0 +1,380 @@
+//! Host sides of the VGG kernels in `glsl/vgg/`: each records one dispatch over planar NCHW f32
+//! buffers. `vgg::net::Network` chains them; the tests call them one by one.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::{kernels, Buffer, Context, Pipeline, Recorder, Spec};
+use crate::vgg::weights::ChannelAffine;
+
+/// Pixels along x per conv invocation and vec4 groups of output channels per invocation: 4×8
+/// outputs per invocation measured fastest on lavapipe (benches/vgg.rs).
+pub const CONV_PX: u32 = 4;
+pub const CONV_OCV: u32 = 2;
+/// Output channels one conv workgroup covers; weights and biases are padded to a multiple.
+pub const CONV_CHANNEL_BLOCK: usize = 4 * CONV_OCV as usize;
+const CONV_WORKGROUP: u32 = 64;
+const ELEMENTWISE_WORKGROUP: u32 = 256;
+
+/// Re-lays `weight` [cout][cin][3][3] as the kernel reads it: [cout_padded/4][cin][9] vec4s,
+/// zero-padded to whole channel blocks.
+pub fn pack_conv_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
+    let padded = cout.div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK;
+    let mut out = vec![0.0; padded * cin * 9];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for k in 0..9 {
+                out[(((co / 4) * cin + ci) * 9 + k) * 4 + co % 4] = weight[(co * cin + ci) * 9 + k];
+            }
+        }
+    }
+    out
+}
+
+/// The weights of the input-gradient convolution: dL/dx = conv(dL/dy, W') with
+/// W'[ci][co][ky][kx] = W[co][ci][2−ky][2−kx] (transposed channels, flipped taps), packed.
+pub fn pack_conv_input_grad(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
+    let mut flipped = vec![0.0; weight.len()];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for k in 0..9 {
+                flipped[(ci * cout + co) * 9 + (8 - k)] = weight[(co * cin + ci) * 9 + k];
+            }
+        }
+    }
+    pack_conv_weights(&flipped, cout, cin)
+}
+
+/// Bias padded to whole channel blocks.
+pub fn pack_bias(bias: &[f32]) -> Vec<f32> {
+    let mut out = bias.to_vec();
+    out.resize(bias.len().div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK, 0.0);
+    out
+}
+
+/// The shape of one planar batch: `images` × `channels` × `height` × `width`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shape {
+    pub images: u32,
+    pub channels: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Shape {
+    pub fn len(&self) -> usize {
+        self.images as usize * self.channels as usize * self.width as usize * self.height as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn bytes(&self) -> u64 {
+        self.len() as u64 * 4
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ConvPush {
+    cin: u32,
+    cout: u32,
+    width: u32,
+    height: u32,
+    accumulate: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PoolPush {
+    planes: u32,
+    width: u32,
+    height: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PoolBwdPush {
+    planes: u32,
+    width: u32,
+    height: u32,
+    accumulate: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PreprocessPush {
+    pixels: u32,
+    images: u32,
+    source: [u32; 3],
+    scale: [f32; 3],
+    offset: [f32; 3],
+}
+
+/// The pipelines of every VGG kernel.
+pub struct VggKernels {
+    conv_relu: Pipeline,
+    conv_linear: Pipeline,
+    pool_fwd: Pipeline,
+    pool_bwd: Pipeline,
+    relu_bwd: Pipeline,
+    preprocess_fwd: Pipeline,
+    preprocess_bwd: Pipeline,
+}
+
+/// Grid-stride workgroup count for `n` elements, within the device's limit.
+pub(crate) fn elementwise_groups(ctx: &Context, n: usize) -> u32 {
+    let groups = n.div_ceil(ELEMENTWISE_WORKGROUP as usize).max(1);
+    groups.min(ctx.info().max_workgroup_count[0] as usize) as u32
+}
+
+fn need(what: &str, buffer: &Buffer, bytes: u64) -> Result<()> {
+    if buffer.size() < bytes {
+        return Err(Error::InvalidInput(format!(
+            "{what}: buffer {} holds {} bytes, needs {bytes}",
+            buffer.name(),
+            buffer.size()
+        )));
+    }
+    Ok(())
+}
+
+impl VggKernels {
+    pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        let conv = |relu| {
+            Pipeline::compute(
+                ctx,
+                &kernels::CONV3X3,
+                &[
+                    Spec::u32("local_size_x", CONV_WORKGROUP),
+                    Spec::u32("PX", CONV_PX),
+                    Spec::u32("OCV", CONV_OCV),
+                    Spec::bool("RELU", relu),
+                ],
+            )
+        };
+        let plain = |k| Pipeline::compute(ctx, k, &[]);
+        Ok(VggKernels {
+            conv_relu: conv(true)?,
+            conv_linear: conv(false)?,
+            pool_fwd: plain(&kernels::MAXPOOL2X2_FWD)?,
+            pool_bwd: plain(&kernels::MAXPOOL2X2_BWD)?,
+            relu_bwd: plain(&kernels::RELU_BWD)?,
+            preprocess_fwd: plain(&kernels::VGG_PREPROCESS_FWD)?,
+            preprocess_bwd: plain(&kernels::VGG_PREPROCESS_BWD)?,
+        })
+    }
+
+    /// `dst` (+)= conv3x3(`src`) + bias, ReLU'd when `relu`. `src` has shape `input`, `dst`
+    /// `input` with `cout` channels; `weights`/`bias` come from [`pack_conv_weights`] (or
+    /// [`pack_conv_input_grad`] with a zero bias for the input gradient) and [`pack_bias`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv3x3(
+        &self,
+        rec: &mut Recorder<'_>,
+        src: &Buffer,
+        weights: &Buffer,
+        bias: &Buffer,
+        dst: &Buffer,
+        input: Shape,
+        cout: u32,
+        relu: bool,
+        accumulate: bool,
+    ) -> Result<()> {
+        let output = Shape {
+            channels: cout,
+            ..input
+        };
+        let blocks = (cout as usize).div_ceil(CONV_CHANNEL_BLOCK) as u64;
+        need("conv3x3 input", src, input.bytes())?;
+        need("conv3x3 output", dst, output.bytes())?;
+        need(
+            "conv3x3 weights",
+            weights,
+            blocks * CONV_CHANNEL_BLOCK as u64 * input.channels as u64 * 36,
+        )?;
+        need("conv3x3 bias", bias, blocks * CONV_CHANNEL_BLOCK as u64 * 4)?;
+        if input.is_empty() || cout == 0 {
+            return Err(Error::InvalidInput(format!(
+                "conv3x3 of {input:?} to {cout} channels: nothing to compute"
+            )));
+        }
+        let pixel_blocks = input.width.div_ceil(CONV_PX) * input.height;
+        let pipe = if relu {
+            &self.conv_relu
+        } else {
+            &self.conv_linear
+        };
+        rec.dispatch(
+            pipe,
+            &[
+                src.bind_range(0, input.bytes()),
+                weights.bind(),
+                bias.bind(),
+                dst.bind_range(0, output.bytes()),
+            ],
+            &ConvPush {
+                cin: input.channels,
+                cout,
+                width: input.width,
+                height: input.height,
+                accumulate: accumulate as u32,
+            },
+            [
+                pixel_blocks.div_ceil(CONV_WORKGROUP),
+                blocks as u32,
+                input.images,
+            ],
+        )
+    }
+
+    /// `dst` = 2×2 stride-2 max-pool of `src` (shape `input`; odd rows/columns dropped).
+    pub fn maxpool_fwd(
+        &self,
+        rec: &mut Recorder<'_>,
+        src: &Buffer,
+        dst: &Buffer,
+        input: Shape,
+    ) -> Result<()> {
+        let out = pooled(input)?;
+        need("maxpool input", src, input.bytes())?;
+        need("maxpool output", dst, out.bytes())?;
+        rec.dispatch(
+            &self.pool_fwd,
+            &[
+                src.bind_range(0, input.bytes()),
+                dst.bind_range(0, out.bytes()),
+            ],
+            &PoolPush {
+                planes: input.images * input.channels,
+                width: input.width,
+                height: input.height,
+            },
+            [elementwise_groups(rec.context(), out.len()), 1, 1],
+        )
+    }
+
+    /// `grad_in` (+)= max-pool input gradient, routed to each window's first maximum.
+    pub fn maxpool_bwd(
+        &self,
+        rec: &mut Recorder<'_>,
+        src: &Buffer,
+        grad_out: &Buffer,
+        grad_in: &Buffer,
+        input: Shape,
+        accumulate: bool,
+    ) -> Result<()> {
+        let out = pooled(input)?;
+        need("maxpool input", src, input.bytes())?;
+        need("maxpool output gradient", grad_out, out.bytes())?;
+        need("maxpool input gradient", grad_in, input.bytes())?;
+        rec.dispatch(
+            &self.pool_bwd,
+            &[
+                src.bind_range(0, input.bytes()),
+                grad_out.bind_range(0, out.bytes()),
+                grad_in.bind_range(0, input.bytes()),
+            ],
+            &PoolBwdPush {
+                planes: input.images * input.channels,
+                width: input.width,
+                height: input.height,
+                accumulate: accumulate as u32,
+            },
+            [elementwise_groups(rec.context(), input.len()), 1, 1],
+        )
+    }
+
+    /// `grad` *= (`act` > 0) over `n` floats.
+    pub fn relu_bwd(
+        &self,
+        rec: &mut Recorder<'_>,
+        act: &Buffer,
+        grad: &Buffer,
+        n: usize,
+    ) -> Result<()> {
+        let bytes = n as u64 * 4;
+        need("relu activations", act, bytes)?;
+        need("relu gradient", grad, bytes)?;
+        rec.dispatch(
+            &self.relu_bwd,
+            &[act.bind_range(0, bytes), grad.bind_range(0, bytes)],
+            &(n as u32),
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
+    }
+
+    /// Interleaved RGB 0-1 [images][pixels][3] → planar network input [images][3][pixels].
+    pub fn preprocess_fwd(
+        &self,
+        rec: &mut Recorder<'_>,
+        rgb: &Buffer,
+        dst: &Buffer,
+        pixels: u32,
+        images: u32,
+        affine: &ChannelAffine,
+    ) -> Result<()> {
+        self.preprocess(rec, &self.preprocess_fwd, rgb, dst, pixels, images, affine)
+    }
+
+    /// Planar dL/d(network input) → interleaved dL/dRGB.
+    pub fn preprocess_bwd(
+        &self,
+        rec: &mut Recorder<'_>,
+        grad: &Buffer,
+        grad_rgb: &Buffer,
+        pixels: u32,
+        images: u32,
+        affine: &ChannelAffine,
+    ) -> Result<()> {
+        self.preprocess(rec, &self.preprocess_bwd, grad, grad_rgb, pixels, images, affine)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn preprocess(
+        &self,
+        rec: &mut Recorder<'_>,
+        pipe: &Pipeline,
+        src: &Buffer,
+        dst: &Buffer,
+        pixels: u32,
+        images: u32,
+        affine: &ChannelAffine,
+    ) -> Result<()> {
+        let n = pixels as usize * images as usize;
+        let bytes = n as u64 * 12;
+        need("preprocess source", src, bytes)?;
+        need("preprocess destination", dst, bytes)?;
+        if n == 0 {
+            return Err(Error::InvalidInput("preprocess of an empty image".into()));
+        }
+        rec.dispatch(
+            pipe,
+            &[src.bind_range(0, bytes), dst.bind_range(0, bytes)],
+            &PreprocessPush {
+                pixels,
+                images,
+                source: affine.source.map(|s| s as u32),
+                scale: affine.scale,
+                offset: affine.offset,
+            },
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
+    }
+}
+
+/// The output shape of a 2×2 pool, refusing inputs that pool to nothing.
+pub fn pooled(input: Shape) -> Result<Shape> {
+    if input.width < 2 || input.height < 2 || input.is_empty() {
+        return Err(Error::InvalidInput(format!(
+            "a 2x2 max-pool needs at least 2x2 pixels, got {}x{}",
+            input.width, input.height
+        )));
+    }
+    Ok(Shape {
+        width: input.width / 2,
+        height: input.height / 2,
+        ..input
+    })
+}
