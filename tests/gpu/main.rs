@@ -8,3 +8,4 @@ mod matmul_tiled;
 mod recorder;
 mod reduce_moments;
 mod validation;
+mod vgg;

@@ -1,0 +1,353 @@
+//! VGG kernels, network and losses against their `src/cpu/` references, finite differences of
+//! the whole loss chain, and a sanity check of the real weights.
+
+use stylecity::cpu::{loss as cpu_loss, vgg as cpu};
+use stylecity::gpu::{Buffer, BufferDesc};
+use stylecity::loss::{LossConfig, PerceptualLoss, STD_EPS};
+use stylecity::vgg::net::{Activations, Network, Tap};
+use stylecity::vgg::ops::{self, Shape, VggKernels};
+use stylecity::vgg::weights::{Conv3x3, Preprocess, VggWeights, VGG19_CONVS};
+
+use crate::common::{assert_close, gpu, random_f32, Tol};
+
+/// (images, cin, cout, width, height): odd sizes, 1×1, channel counts off multiples of 4 and of
+/// the 8-channel block.
+const CONV_SHAPES: &[(u32, u32, u32, u32, u32)] = &[
+    (1, 3, 5, 7, 5),
+    (2, 6, 9, 1, 1),
+    (1, 13, 4, 13, 9),
+    (2, 4, 17, 9, 13),
+    (1, 1, 1, 2, 3),
+];
+
+fn shape(images: u32, channels: u32, width: u32, height: u32) -> Shape {
+    Shape {
+        images,
+        channels,
+        width,
+        height,
+    }
+}
+
+fn zeros(ctx: &std::sync::Arc<stylecity::gpu::Context>, n: usize) -> Buffer {
+    Buffer::new(ctx, "out", BufferDesc::storage((n as u64 * 4).max(4))).unwrap()
+}
+
+#[test]
+fn conv3x3_matches_cpu() {
+    let ctx = gpu();
+    let k = VggKernels::new(&ctx).unwrap();
+    for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
+        let (ni, ci, co, wi, hi) = (n as usize, cin as usize, cout as usize, w as usize, h as usize);
+        let seed = 100 * i as u64;
+        let x = random_f32(seed, ni * ci * wi * hi, -1.0, 1.0);
+        let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
+        let bias = random_f32(seed + 2, co, -0.3, 0.3);
+        let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
+        let src = ctx.buffer_from("x", &x).unwrap();
+        let wbuf = ctx.buffer_from("w", &ops::pack_conv_weights(&weight, ci, co)).unwrap();
+        let bbuf = ctx.buffer_from("b", &ops::pack_bias(&bias)).unwrap();
+        for (relu, accumulate) in [(true, false), (false, true)] {
+            let dst = ctx.buffer_from("y", &prior).unwrap();
+            ctx.submit(|rec| {
+                k.conv3x3(rec, &src, &wbuf, &bbuf, &dst, shape(n, cin, w, h), cout, relu, accumulate)
+            })
+            .unwrap();
+            let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
+            let mut want = prior.clone();
+            cpu::conv3x3(&x, &weight, Some(&bias), &mut want, ni, ci, co, wi, hi, relu, accumulate);
+            assert_close(
+                &format!("conv3x3 {n}x{cin}->{cout} {w}x{h} relu={relu}"),
+                &got,
+                &want,
+                Tol::F32.summing(ci * 9),
+            );
+        }
+    }
+}
+
+/// The flipped-weight convolution the GPU uses for dL/dx against the scatter formulation.
+#[test]
+fn conv3x3_input_grad_matches_cpu() {
+    let ctx = gpu();
+    let k = VggKernels::new(&ctx).unwrap();
+    for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
+        let (ni, ci, co, wi, hi) = (n as usize, cin as usize, cout as usize, w as usize, h as usize);
+        let seed = 200 * i as u64;
+        let gy = random_f32(seed, ni * co * wi * hi, -1.0, 1.0);
+        let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
+        let src = ctx.buffer_from("gy", &gy).unwrap();
+        let wbuf = ctx.buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co)).unwrap();
+        let bbuf = ctx.buffer_from("b", &ops::pack_bias(&vec![0.0; ci])).unwrap();
+        let dst = zeros(&ctx, ni * ci * wi * hi);
+        ctx.submit(|rec| k.conv3x3(rec, &src, &wbuf, &bbuf, &dst, shape(n, cout, w, h), cin, false, false))
+            .unwrap();
+        let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
+        let mut want = vec![0.0; got.len()];
+        cpu::conv3x3_input_grad(&gy, &weight, &mut want, ni, ci, co, wi, hi);
+        assert_close(
+            &format!("conv3x3 input grad {n}x{cin}<-{cout} {w}x{h}"),
+            &got,
+            &want,
+            Tol::F32.summing(co * 9),
+        );
+    }
+}
+
+#[test]
+fn maxpool2x2_fwd_and_bwd_match_cpu() {
+    let ctx = gpu();
+    let k = VggKernels::new(&ctx).unwrap();
+    for (i, &(planes, w, h)) in [(3u32, 7u32, 5u32), (2, 13, 9), (5, 2, 2), (1, 3, 3), (4, 16, 11)]
+        .iter()
+        .enumerate()
+    {
+        let (p, wi, hi) = (planes as usize, w as usize, h as usize);
+        let mut x = random_f32(300 + i as u64, p * wi * hi, -1.0, 1.0);
+        // Ties: a flat plane and repeated values check the first-in-scan-order rule.
+        x[..wi * hi].fill(0.25);
+        let input = shape(1, planes, w, h);
+        let out_len = p * (wi / 2) * (hi / 2);
+        let gy = random_f32(400 + i as u64, out_len, -1.0, 1.0);
+        let prior = random_f32(500 + i as u64, x.len(), -1.0, 1.0);
+        let src = ctx.buffer_from("x", &x).unwrap();
+        let gbuf = ctx.buffer_from("gy", &gy).unwrap();
+        let dst = zeros(&ctx, out_len);
+        let gx = ctx.buffer_from("gx", &prior).unwrap();
+        ctx.submit(|rec| {
+            k.maxpool_fwd(rec, &src, &dst, input)?;
+            k.maxpool_bwd(rec, &src, &gbuf, &gx, input, true)
+        })
+        .unwrap();
+        let mut want = vec![0.0; out_len];
+        cpu::maxpool2x2_fwd(&x, &mut want, p, wi, hi);
+        let exact = Tol { abs: 0.0, rel: 0.0 };
+        assert_close(&format!("maxpool {planes}x{w}x{h}"), &ctx.readback(&dst, 0, out_len).unwrap(), &want, exact);
+        let mut want_g = prior.clone();
+        cpu::maxpool2x2_bwd(&x, &gy, &mut want_g, p, wi, hi, true);
+        assert_close(
+            &format!("maxpool bwd {planes}x{w}x{h}"),
+            &ctx.readback(&gx, 0, x.len()).unwrap(),
+            &want_g,
+            Tol::F32,
+        );
+    }
+    let one = ctx.buffer_from("x", &[1.0f32]).unwrap();
+    let err = ctx
+        .submit(|rec| k.maxpool_fwd(rec, &one, &one, shape(1, 1, 1, 1)))
+        .unwrap_err();
+    assert!(err.to_string().contains("at least 2x2"), "{err}");
+}
+
+#[test]
+fn relu_and_preprocess_match_cpu() {
+    let ctx = gpu();
+    let k = VggKernels::new(&ctx).unwrap();
+    for &n in &[1usize, 7, 257] {
+        let act = random_f32(n as u64, n, -1.0, 1.0);
+        let g = random_f32(n as u64 + 1, n, -1.0, 1.0);
+        let abuf = ctx.buffer_from("act", &act).unwrap();
+        let gbuf = ctx.buffer_from("g", &g).unwrap();
+        ctx.submit(|rec| k.relu_bwd(rec, &abuf, &gbuf, n)).unwrap();
+        let mut want = g.clone();
+        cpu::relu_bwd(&act, &mut want);
+        assert_close("relu_bwd", &ctx.readback(&gbuf, 0, n).unwrap(), &want, Tol::F32);
+    }
+    for pre in [Preprocess::CaffeBgr, Preprocess::TorchvisionRgb] {
+        let affine = pre.affine();
+        let (pixels, images) = (7 * 5, 2);
+        let rgb = random_f32(7, pixels * images * 3, 0.0, 1.0);
+        let g = random_f32(8, pixels * images * 3, -1.0, 1.0);
+        let rbuf = ctx.buffer_from("rgb", &rgb).unwrap();
+        let gbuf = ctx.buffer_from("g", &g).unwrap();
+        let out = zeros(&ctx, rgb.len());
+        let gout = zeros(&ctx, rgb.len());
+        ctx.submit(|rec| {
+            k.preprocess_fwd(rec, &rbuf, &out, pixels as u32, images as u32, &affine)?;
+            k.preprocess_bwd(rec, &gbuf, &gout, pixels as u32, images as u32, &affine)
+        })
+        .unwrap();
+        let mut want = vec![0.0; rgb.len()];
+        cpu::vgg_preprocess_fwd(&rgb, &mut want, pixels, images, &affine);
+        assert_close("preprocess fwd", &ctx.readback(&out, 0, rgb.len()).unwrap(), &want, Tol::F32);
+        cpu::vgg_preprocess_bwd(&g, &mut want, pixels, images, &affine);
+        assert_close("preprocess bwd", &ctx.readback(&gout, 0, rgb.len()).unwrap(), &want, Tol::F32);
+    }
+}
+
+/// VGG-19-shaped weights, seeded random, scaled (He-like) so that activations stay O(1) through
+/// the 13 convolutions.
+pub fn random_weights(seed: u64) -> VggWeights {
+    let convs = VGG19_CONVS
+        .iter()
+        .enumerate()
+        .map(|(i, &spec)| {
+            let fan_in = (spec.in_channels * 9) as f32;
+            let a = (6.0 / fan_in).sqrt();
+            Conv3x3 {
+                spec,
+                weight: random_f32(seed + 2 * i as u64, spec.out_channels * spec.in_channels * 9, -a, a),
+                bias: random_f32(seed + 2 * i as u64 + 1, spec.out_channels, -0.05, 0.1),
+            }
+        })
+        .collect();
+    // A unit affine (RGB, 0-1 scaled by 1) keeps finite differences on pixels well-conditioned.
+    VggWeights::new(convs, Preprocess::TorchvisionRgb).unwrap()
+}
+
+#[test]
+fn network_taps_match_cpu() {
+    let ctx = gpu();
+    let weights = random_weights(1000);
+    let net = Network::new(&ctx, &weights).unwrap();
+    let (w, h) = (19u32, 17u32);
+    let rgb = random_f32(9, (w * h * 3) as usize, 0.0, 1.0);
+    let acts = Activations::new(&net, 1, w, h, &Tap::ALL, false).unwrap();
+    ctx.upload(acts.rgb(), 0, &rgb).unwrap();
+    ctx.submit(|rec| net.forward(rec, &acts)).unwrap();
+    let trace = cpu::forward(weights.convs(), &weights.preprocess().affine(), &rgb, w as usize, h as usize, 17);
+    for tap in Tap::ALL {
+        let s = acts.shape(tap).unwrap();
+        let got: Vec<f32> = ctx.readback(acts.tap(tap).unwrap(), 0, s.len()).unwrap();
+        let (want, c, tw, th) = &trace.outputs[tap.stage()];
+        assert_eq!((s.channels, s.width, s.height), (*c as u32, *tw as u32, *th as u32), "{tap}");
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+        assert_close(tap.name(), &got, want, Tol { abs: 1e-4 * scale, rel: 1e-3 });
+    }
+    let err = Activations::new(&net, 1, 15, 40, &[Tap::Relu5_1], false).err().unwrap();
+    assert!(err.to_string().contains("16x16"), "{err}");
+}
+
+fn image_gradient_problem(seed: u64, w: u32, h: u32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let n = (w * h * 3) as usize;
+    (
+        random_f32(seed, n, 0.0, 1.0),
+        random_f32(seed + 1, n, 0.0, 1.0),
+        random_f32(seed + 2, (2 * w * 2 * h * 3) as usize, 0.0, 1.0),
+    )
+}
+
+/// The CPU value and gradient of the same loss, from the reference forward and backward chain.
+fn cpu_loss_and_grad(
+    weights: &VggWeights,
+    cfg: &LossConfig,
+    z: &[f32],
+    content: &[f32],
+    style: (&[f32], usize, usize),
+    w: usize,
+    h: usize,
+) -> (f64, f64, Vec<f32>) {
+    let affine = weights.preprocess().affine();
+    let convs = weights.convs();
+    let deepest = cfg.style_taps.iter().chain([&cfg.content_tap]).map(|t| t.stage()).max().unwrap() + 1;
+    let zt = cpu::forward(convs, &affine, z, w, h, deepest);
+    let ct = cpu::forward(convs, &affine, content, w, h, deepest);
+    let st = cpu::forward(convs, &affine, style.0, style.1, style.2, deepest);
+    let mut grads = vec![Vec::new(); deepest];
+    let ci = cfg.content_tap.stage();
+    let (feat, ..) = &zt.outputs[ci];
+    let mut g = vec![0.0; feat.len()];
+    let mut sq = vec![0.0; feat.len()];
+    cpu_loss::content_mse(feat, &ct.outputs[ci].0, &mut g, &mut sq, 2.0 * cfg.content_weight / feat.len() as f32, false);
+    let content_loss = cfg.content_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>() / sq.len() as f64;
+    grads[ci] = g;
+    let mut style_loss = 0.0;
+    for tap in &cfg.style_taps {
+        let s = tap.stage();
+        let (feat, c, tw, th) = &zt.outputs[s];
+        let (sfeat, _, sw, sh) = &st.outputs[s];
+        let target = cpu_loss::mean_std(sfeat, *c, sw * sh, STD_EPS);
+        style_loss += cfg.style_weight as f64 * cpu_loss::style_meanstd(&cpu_loss::mean_std(feat, *c, tw * th, STD_EPS), &target);
+        if grads[s].is_empty() {
+            grads[s] = vec![0.0; feat.len()];
+        }
+        let mut gs = std::mem::take(&mut grads[s]);
+        cpu_loss::style_meanstd_bwd(feat, &target, &mut gs, *c, tw * th, 2.0 * cfg.style_weight / *c as f32, STD_EPS, true);
+        grads[s] = gs;
+    }
+    let grad = cpu::backward(convs, &affine, &zt, grads, w, h);
+    (content_loss, style_loss, grad)
+}
+
+#[test]
+fn perceptual_loss_matches_cpu_and_finite_differences() {
+    let ctx = gpu();
+    let weights = random_weights(2000);
+    let (w, h) = (11u32, 9u32);
+    let (z, content, style) = image_gradient_problem(20, w, h);
+    // Content at relu3_1 and a style tap shared with it check gradients meeting at one tap.
+    let cfg = LossConfig {
+        content_tap: Tap::Relu3_1,
+        style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1, Tap::Relu4_1],
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
+    let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
+    let ct = loss.content_targets(&content).unwrap();
+    let got = loss.eval(&z, &ct, &st).unwrap();
+    let (c_loss, s_loss, grad) =
+        cpu_loss_and_grad(&weights, &cfg, &z, &content, (&style, 2 * w as usize, 2 * h as usize), w as usize, h as usize);
+    assert!(c_loss > 0.0 && s_loss > 0.0);
+    assert!((got.content as f64 - c_loss).abs() < 1e-3 * c_loss, "content {} vs {c_loss}", got.content);
+    assert!((got.style as f64 - s_loss).abs() < 1e-3 * s_loss, "style {} vs {s_loss}", got.style);
+    assert!((got.total - got.content - got.style).abs() <= 1e-6 * got.total.abs());
+    let gmax = grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    assert_close("dL/dz", &got.grad, &grad, Tol { abs: 2e-3 * gmax, rel: 1e-2 });
+
+    // Central differences of the GPU loss itself at a few pixels.
+    let step = 2e-3f32;
+    for &i in &[0usize, 5, 58, 150, 296] {
+        let mut zp = z.clone();
+        zp[i] += step;
+        let up = loss.eval(&zp, &ct, &st).unwrap().total as f64;
+        zp[i] = z[i] - step;
+        let down = loss.eval(&zp, &ct, &st).unwrap().total as f64;
+        let fd = (up - down) / (2.0 * step as f64);
+        assert!(
+            (fd - got.grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
+            "dL/dz[{i}]: finite difference {fd}, analytic {}",
+            got.grad[i]
+        );
+    }
+
+    let err = loss.eval(&z[1..], &ct, &st).unwrap_err();
+    assert!(err.to_string().contains("floats"), "{err}");
+}
+
+/// The real weights: a photo's features differ from a flat image's as they should.
+#[test]
+fn real_weights_photo_vs_flat() {
+    let weights = match VggWeights::load_default() {
+        Ok(w) => w,
+        Err(e) => {
+            eprintln!("skipping real_weights_photo_vs_flat: {e}");
+            return;
+        }
+    };
+    let ctx = gpu();
+    let img = image::open(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles/city_overcast.png"))
+        .unwrap()
+        .resize_exact(48, 32, image::imageops::FilterType::Triangle)
+        .to_rgb32f();
+    let (w, h) = (48u32, 32u32);
+    let photo: Vec<f32> = img.into_raw();
+    let mean: Vec<f32> = (0..3)
+        .map(|c| photo.iter().skip(c).step_by(3).sum::<f32>() / (w * h) as f32)
+        .collect();
+    let flat: Vec<f32> = (0..(w * h) as usize).flat_map(|_| mean.clone()).collect();
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, LossConfig::default()).unwrap();
+    let photo_style = loss.style_targets(&photo, w, h).unwrap();
+    let flat_style = loss.style_targets(&flat, w, h).unwrap();
+    // Edges drive VGG's filters: the photo's channels vary far more than a flat image's, whose
+    // only variation comes from the zero padding at the border.
+    for (p, f) in photo_style.layers.iter().zip(&flat_style.layers) {
+        let ps: f32 = p.stats.iter().map(|s| s[1]).sum();
+        let fs: f32 = f.stats.iter().map(|s| s[1]).sum();
+        assert!(ps > 1.5 * fs, "{}: photo sum of std {ps}, flat {fs}", p.tap);
+    }
+    let ct = loss.content_targets(&photo).unwrap();
+    let same = loss.eval(&photo, &ct, &photo_style).unwrap();
+    assert!(same.content < 1e-6 && same.style < 1e-6, "{same:?}");
+    let other = loss.eval(&flat, &ct, &photo_style).unwrap();
+    assert!(other.content > 1.0 && other.style > 1.0, "content {} style {}", other.content, other.style);
+}
