@@ -3,7 +3,9 @@
 mod atlas;
 mod field;
 mod info;
+mod style2d;
 mod tiles;
+mod vgg;
 mod weights;
 
 use std::process::ExitCode;
@@ -55,6 +57,13 @@ enum Command {
         #[command(subcommand)]
         command: weights::WeightsCommand,
     },
+    /// The VGG-19 loss network: feature taps of an image.
+    Vgg {
+        #[command(subcommand)]
+        command: vgg::VggCommand,
+    },
+    /// Classic neural style transfer on one image: optimise its pixels under the VGG losses.
+    Style2d(style2d::Style2dArgs),
 }
 
 /// The options every command shares.
@@ -101,6 +110,8 @@ pub fn main() -> ExitCode {
         Command::Tiles { command } => tiles::run(&global, &command),
         Command::Weights { command } => weights::run(&global, &command),
         Command::Atlas { command } => atlas::run(&global, &command),
+        Command::Vgg { command } => vgg::run(&global, &command),
+        Command::Style2d(args) => style2d::run(&global, &args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

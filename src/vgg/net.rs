@@ -196,6 +196,33 @@ impl Network {
         &self.ctx
     }
 
+    /// Runs one interleaved RGB (0-1) image of `width`×`height` as given and reads back the
+    /// requested taps, planar [C][H][W], in the order asked.
+    pub fn features(
+        &self,
+        rgb: &[f32],
+        width: u32,
+        height: u32,
+        taps: &[Tap],
+    ) -> Result<Vec<(Tap, Shape, Vec<f32>)>> {
+        if rgb.len() != width as usize * height as usize * 3 {
+            return Err(Error::InvalidInput(format!(
+                "an RGB image of {width}x{height} has {} floats, got {}",
+                width as usize * height as usize * 3,
+                rgb.len()
+            )));
+        }
+        let acts = Activations::new(self, 1, width, height, taps, false)?;
+        self.ctx.upload(&acts.rgb, 0, rgb)?;
+        self.ctx.submit(|rec| self.forward(rec, &acts))?;
+        taps.iter()
+            .map(|&t| {
+                let s = acts.shape(t)?;
+                Ok((t, s, self.ctx.readback(acts.tap(t)?, 0, s.len())?))
+            })
+            .collect()
+    }
+
     /// Records the forward pass of `acts.rgb` through every stage `acts` keeps.
     pub fn forward(&self, rec: &mut Recorder<'_>, acts: &Activations) -> Result<()> {
         let k = &self.kernels;

@@ -1,0 +1,181 @@
+//! `stylecity style2d`: classic neural style transfer on one image. The pixels themselves,
+//! initialised from the content image, are optimised with Adam under the VGG-19 content and
+//! mean/std style losses: the loss network end to end, without any texture field.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context as _;
+use image::imageops::FilterType;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{json, Map};
+use stylecity::loss::{LossConfig, PerceptualLoss};
+
+use super::vgg::load_weights;
+use super::{summary, Global};
+
+#[derive(clap::Args)]
+pub struct Style2dArgs {
+    #[arg(long)]
+    content: PathBuf,
+    #[arg(long)]
+    style: PathBuf,
+    /// The stylised image (PNG); `<stem>_side.png` beside it shows content | style | result.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 200)]
+    steps: u32,
+    /// Long side of the optimised image, in pixels (the content is resized to it).
+    #[arg(long, default_value_t = 256)]
+    size: u32,
+    /// Long side the style image is resized to before its statistics are taken (default --size).
+    #[arg(long)]
+    style_size: Option<u32>,
+    #[arg(long, default_value_t = 10.0)]
+    content_weight: f32,
+    #[arg(long, default_value_t = 1.0)]
+    style_weight: f32,
+    /// Adam step size on pixels in 0-1.
+    #[arg(long, default_value_t = 0.02)]
+    lr: f32,
+    /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+}
+
+/// Opens an image and resizes it so that its long side is `long` pixels.
+fn load_resized(path: &Path, long: u32) -> anyhow::Result<image::Rgb32FImage> {
+    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let (w, h) = (img.width(), img.height());
+    let scale = long as f64 / w.max(h) as f64;
+    let (nw, nh) = (
+        ((w as f64 * scale).round() as u32).max(1),
+        ((h as f64 * scale).round() as u32).max(1),
+    );
+    Ok(img.resize_exact(nw, nh, FilterType::Lanczos3).to_rgb32f())
+}
+
+fn to_rgb8(rgb: &[f32], w: u32, h: u32) -> image::RgbImage {
+    let bytes = rgb
+        .iter()
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
+    image::RgbImage::from_raw(w, h, bytes).expect("w*h*3 bytes")
+}
+
+fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
+    stylecity::io::write_atomic(path, |f| {
+        img.write_to(f, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })?;
+    Ok(())
+}
+
+/// Adam over the pixels, kept inside [0, 1] after each step.
+struct PixelAdam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+    lr: f32,
+}
+
+impl PixelAdam {
+    const BETA1: f32 = 0.9;
+    const BETA2: f32 = 0.999;
+    const EPS: f32 = 1e-8;
+
+    fn step(&mut self, x: &mut [f32], g: &[f32]) {
+        self.t += 1;
+        let b1 = 1.0 - Self::BETA1.powi(self.t);
+        let b2 = 1.0 - Self::BETA2.powi(self.t);
+        for i in 0..x.len() {
+            self.m[i] = Self::BETA1 * self.m[i] + (1.0 - Self::BETA1) * g[i];
+            self.v[i] = Self::BETA2 * self.v[i] + (1.0 - Self::BETA2) * g[i] * g[i];
+            let update = self.lr * (self.m[i] / b1) / ((self.v[i] / b2).sqrt() + Self::EPS);
+            x[i] = (x[i] - update).clamp(0.0, 1.0);
+        }
+    }
+}
+
+pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(a.steps >= 1, "--steps must be at least 1");
+    anyhow::ensure!(
+        a.size >= 16,
+        "--size {} is too small: the style taps need at least 8x8 pixels after resizing (use 16 or more)",
+        a.size
+    );
+    anyhow::ensure!(a.lr > 0.0 && a.lr.is_finite(), "--lr must be positive");
+    let weights = load_weights(a.weights.as_deref())?;
+    let content = load_resized(&a.content, a.size)?;
+    let style = load_resized(&a.style, a.style_size.unwrap_or(a.size))?;
+    let (w, h) = content.dimensions();
+    let ctx = global.context()?;
+    let cfg = LossConfig {
+        content_weight: a.content_weight,
+        style_weight: a.style_weight,
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg)?;
+    let style_targets = loss.style_targets(style.as_raw(), style.width(), style.height())?;
+    let content_targets = loss.content_targets(content.as_raw())?;
+
+    let mut z = content.as_raw().clone();
+    let mut adam = PixelAdam {
+        m: vec![0.0; z.len()],
+        v: vec![0.0; z.len()],
+        t: 0,
+        lr: a.lr,
+    };
+    let bar = ProgressBar::new(a.steps as u64).with_message("style2d");
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed}<{eta}") {
+        bar.set_style(style);
+    }
+    let started = std::time::Instant::now();
+    let mut first = None;
+    for _ in 0..a.steps {
+        let value = loss.eval(&z, &content_targets, &style_targets)?;
+        anyhow::ensure!(value.total.is_finite(), "the loss diverged (lower --lr)");
+        adam.step(&mut z, &value.grad);
+        first.get_or_insert((value.content, value.style));
+        bar.inc(1);
+    }
+    let ms_per_step = started.elapsed().as_secs_f64() * 1000.0 / a.steps as f64;
+    // The losses of the final pixels, after the last update.
+    let end = loss.eval(&z, &content_targets, &style_targets)?;
+    bar.finish_and_clear();
+    let (c0, s0) = first.expect("at least one step");
+
+    let result = to_rgb8(&z, w, h);
+    write_png(&a.out, &result)?;
+    let style_small = image::imageops::resize(
+        &to_rgb8(style.as_raw(), style.width(), style.height()),
+        ((style.width() as f64 * h as f64 / style.height() as f64).round() as u32).max(1),
+        h,
+        FilterType::Triangle,
+    );
+    let mut side = image::RgbImage::new(2 * w + style_small.width(), h);
+    image::imageops::replace(&mut side, &to_rgb8(content.as_raw(), w, h), 0, 0);
+    image::imageops::replace(&mut side, &style_small, w as i64, 0);
+    image::imageops::replace(&mut side, &result, (w + style_small.width()) as i64, 0);
+    let stem = a
+        .out
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "style2d".into());
+    let side_path = a.out.with_file_name(format!("{stem}_side.png"));
+    write_png(&side_path, &side)?;
+
+    let round = |v: f32| json!((v as f64 * 1e4).round() / 1e4);
+    let mut m = Map::new();
+    m.insert("steps".into(), json!(a.steps));
+    m.insert("width".into(), json!(w));
+    m.insert("height".into(), json!(h));
+    m.insert("content_loss_start".into(), round(c0));
+    m.insert("content_loss_end".into(), round(end.content));
+    m.insert("style_loss_start".into(), round(s0));
+    m.insert("style_loss_end".into(), round(end.style));
+    m.insert("ms_per_step".into(), json!(ms_per_step.round()));
+    m.insert("out".into(), json!(a.out.display().to_string()));
+    m.insert("side".into(), json!(side_path.display().to_string()));
+    summary(global, &m);
+    Ok(())
+}
