@@ -351,3 +351,50 @@ fn real_weights_photo_vs_flat() {
     let other = loss.eval(&flat, &ct, &photo_style).unwrap();
     assert!(other.content > 1.0 && other.style > 1.0, "content {} style {}", other.content, other.style);
 }
+
+/// `stylecity vgg features` with a weights file of random VGG-19 weights: the six taps under
+/// their names as f32 [C, H, W], equal to the CPU reference; bad input fails with a message.
+#[test]
+fn vgg_features_cli_writes_taps() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = random_weights(3000);
+    let wpath = dir.path().join("w.safetensors");
+    std::fs::write(&wpath, weights.to_safetensors().unwrap()).unwrap();
+    let weights = VggWeights::load(&wpath).unwrap();
+    let (w, h) = (20u32, 17u32);
+    let pixels: Vec<u8> = random_f32(31, (w * h * 3) as usize, 0.0, 255.0)
+        .iter()
+        .map(|v| *v as u8)
+        .collect();
+    let img_path = dir.path().join("in.png");
+    image::RgbImage::from_raw(w, h, pixels.clone()).unwrap().save(&img_path).unwrap();
+    let out = dir.path().join("f.safetensors");
+    let run = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_stylecity"))
+            .args(args)
+            .env("STYLECITY_VALIDATION", "1")
+            .output()
+            .unwrap()
+    };
+    let ok = run(&["vgg".as_ref(), "features".as_ref(), img_path.as_os_str(), "--out".as_ref(), out.as_os_str(), "--weights".as_ref(), wpath.as_os_str()]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let bytes = std::fs::read(&out).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let rgb: Vec<f32> = pixels.iter().map(|&p| p as f32 / 255.0).collect();
+    let trace = cpu::forward(weights.convs(), &weights.preprocess().affine(), &rgb, w as usize, h as usize, 17);
+    for tap in Tap::ALL {
+        let t = file.tensor(tap.name()).unwrap();
+        let (want, c, tw, th) = &trace.outputs[tap.stage()];
+        assert_eq!(t.dtype(), safetensors::Dtype::F32);
+        assert_eq!(t.shape(), &[*c, *th, *tw], "{tap}");
+        let got: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+        assert_close(tap.name(), &got, want, Tol { abs: 1e-4 * scale, rel: 1e-3 });
+    }
+    let bad = run(&["vgg".as_ref(), "features".as_ref(), img_path.as_os_str(), "--out".as_ref(), out.as_os_str(), "--weights".as_ref(), wpath.as_os_str(), "--layers".as_ref(), "relu9_9".as_ref()]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("relu4_2"), "{}", String::from_utf8_lossy(&bad.stderr));
+    let missing = run(&["vgg".as_ref(), "features".as_ref(), dir.path().join("nope.png").as_os_str(), "--out".as_ref(), out.as_os_str(), "--weights".as_ref(), wpath.as_os_str()]);
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("nope.png"));
+}

@@ -1,0 +1,99 @@
+//! VGG-19 on this device: forward, and forward + input-gradient backward, to relu4_1 and relu5_1
+//! at 128² and 256² (512² too with `VGG_BENCH_512=1`; about 3 minutes on lavapipe).
+//! `cargo bench --bench vgg` prints one `key=value` line per configuration: ms per image and
+//! GFLOP/s of the convolutions (2 FLOPs per multiply-add; the backward pass costs as much again).
+//! Uses the real weights when cached, else VGG-shaped random ones (the speed is the same).
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use stylecity::gpu::Context;
+use stylecity::vgg::net::{conv_flops, Activations, Network, Tap};
+use stylecity::vgg::weights::{Conv3x3, Preprocess, VggWeights, VGG19_CONVS};
+
+fn random_weights() -> anyhow::Result<VggWeights> {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let convs = VGG19_CONVS
+        .iter()
+        .map(|&spec| {
+            let a = (6.0 / (spec.in_channels * 9) as f32).sqrt();
+            Conv3x3 {
+                spec,
+                weight: (0..spec.out_channels * spec.in_channels * 9)
+                    .map(|_| rng.gen_range(-a..a))
+                    .collect(),
+                bias: (0..spec.out_channels).map(|_| rng.gen_range(0.0..0.1)).collect(),
+            }
+        })
+        .collect();
+    Ok(VggWeights::new(convs, Preprocess::CaffeBgr)?)
+}
+
+/// One forward (and, with `backward`, the input gradient from a gradient of ones at the tap);
+/// returns the seconds taken and a checksum that consumes the results.
+fn run(
+    ctx: &std::sync::Arc<Context>,
+    net: &Network,
+    acts: &Activations,
+    tap: Tap,
+    backward: bool,
+) -> anyhow::Result<(f64, f64)> {
+    let t = Instant::now();
+    ctx.submit(|rec| {
+        net.forward(rec, acts)?;
+        if backward {
+            let g = acts.grad(tap)?;
+            rec.fill_buffer(g, 0, acts.shape(tap)?.bytes(), 1.0f32.to_bits())?;
+            net.backward(rec, acts, &[tap])?;
+        }
+        Ok(())
+    })?;
+    let seconds = t.elapsed().as_secs_f64();
+    let out: Vec<f32> = if backward {
+        ctx.readback(acts.grad_rgb(), 0, (acts.width * acts.height * 3) as usize)?
+    } else {
+        ctx.readback(acts.tap(tap)?, 0, acts.shape(tap)?.len())?
+    };
+    let sum: f64 = out.iter().map(|&v| v as f64).sum();
+    anyhow::ensure!(sum.is_finite(), "non-finite result");
+    Ok((seconds, sum))
+}
+
+fn main() -> anyhow::Result<()> {
+    let ctx = Context::new()?;
+    let (weights, source) = match VggWeights::load_default() {
+        Ok(w) => (w, "cache"),
+        Err(_) => (random_weights()?, "random"),
+    };
+    let net = Network::new(&ctx, &weights)?;
+    let mut sizes = vec![128u32, 256];
+    if std::env::var_os("VGG_BENCH_512").is_some() {
+        sizes.push(512);
+    }
+    // JIT-compile every kernel once on a tiny image, outside the timings.
+    let warm = Activations::new(&net, 1, 16, 16, &[Tap::Relu5_1], true)?;
+    run(&ctx, &net, &warm, Tap::Relu5_1, true)?;
+    for &size in &sizes {
+        for tap in [Tap::Relu4_1, Tap::Relu5_1] {
+            let acts = Activations::new(&net, 1, size, size, &[tap], true)?;
+            let rgb: Vec<f32> = (0..size * size * 3)
+                .map(|i| ((i * 7919) % 1000) as f32 / 1000.0)
+                .collect();
+            ctx.upload(acts.rgb(), 0, &rgb)?;
+            let flops = conv_flops(&weights, size, size, tap.stage() + 1);
+            for backward in [false, true] {
+                let (seconds, checksum) = run(&ctx, &net, &acts, tap, backward)?;
+                let total = if backward { 2.0 * flops } else { flops };
+                println!(
+                    "pass={} tap={tap} size={size} weights={source} ms_per_image={:.1} gflop={:.2} gflop_per_s={:.2} checksum={checksum:.4e}",
+                    if backward { "forward_backward" } else { "forward" },
+                    seconds * 1000.0,
+                    total / 1e9,
+                    total / seconds / 1e9,
+                );
+            }
+        }
+    }
+    Ok(())
+}
