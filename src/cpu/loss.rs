@@ -63,3 +63,32 @@ pub fn style_meanstd(stats: &[[f32; 2]], target: &[[f32; 2]]) -> f64 {
         .sum();
     sum / stats.len() as f64
 }
+
+/// G = F·Fᵀ / pixels of [channels][pixels] features, accumulated in f64.
+pub fn gram(feat: &[f32], channels: usize, pixels: usize) -> Vec<f32> {
+    let mut g = vec![0.0; channels * channels];
+    for i in 0..channels {
+        for j in 0..channels {
+            let (a, b) = (&feat[i * pixels..][..pixels], &feat[j * pixels..][..pixels]);
+            let dot: f64 = a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            g[i * channels + j] = (dot / pixels as f64) as f32;
+        }
+    }
+    g
+}
+
+/// `gram_diff.comp`: diff = scale·(raw·inv_pixels − target), sq = (raw·inv_pixels − target)².
+pub fn gram_diff(
+    raw: &[f32],
+    target: &[f32],
+    diff: &mut [f32],
+    sq: &mut [f32],
+    inv_pixels: f32,
+    scale: f32,
+) {
+    for i in 0..raw.len() {
+        let d = raw[i] * inv_pixels - target[i];
+        diff[i] = scale * d;
+        sq[i] = d * d;
+    }
+}

@@ -24,9 +24,18 @@ struct StylePush {
     accumulate: u32,
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct GramPush {
+    n: u32,
+    inv_pixels: f32,
+    scale: f32,
+}
+
 pub struct LossKernels {
     content_mse: Pipeline,
     style_meanstd_bwd: Pipeline,
+    gram_diff: Pipeline,
 }
 
 fn covers(what: &str, buffer: &Buffer, bytes: u64) -> Result<()> {
@@ -45,6 +54,7 @@ impl LossKernels {
         Ok(LossKernels {
             content_mse: Pipeline::compute(ctx, &kernels::CONTENT_MSE, &[])?,
             style_meanstd_bwd: Pipeline::compute(ctx, &kernels::STYLE_MEANSTD_BWD, &[])?,
+            gram_diff: Pipeline::compute(ctx, &kernels::GRAM_DIFF, &[])?,
         })
     }
 
@@ -118,6 +128,40 @@ impl LossKernels {
                 scale,
                 eps,
                 accumulate: accumulate as u32,
+            },
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
+    }
+
+    /// `diff` = scale·(raw·inv_pixels − target), `sq` = (raw·inv_pixels − target)² over `n`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn gram_diff(
+        &self,
+        rec: &mut Recorder<'_>,
+        raw: &Buffer,
+        target: &Buffer,
+        diff: &Buffer,
+        sq: &Buffer,
+        n: usize,
+        inv_pixels: f32,
+        scale: f32,
+    ) -> Result<()> {
+        let bytes = n as u64 * 4;
+        for (what, b) in [("gram", raw), ("target", target), ("diff", diff), ("squares", sq)] {
+            covers(what, b, bytes)?;
+        }
+        rec.dispatch(
+            &self.gram_diff,
+            &[
+                raw.bind_range(0, bytes),
+                target.bind_range(0, bytes),
+                diff.bind_range(0, bytes),
+                sq.bind_range(0, bytes),
+            ],
+            &GramPush {
+                n: n as u32,
+                inv_pixels,
+                scale,
             },
             [elementwise_groups(rec.context(), n), 1, 1],
         )

@@ -7,14 +7,16 @@
 //! - style (mean/std): `style_weight · Σ_l (1/C_l) Σ_c (μ_c(F_l(z)) − μ_c(F_l(ŝ)))² +
 //!   (σ_c(F_l(z)) − σ_c(F_l(ŝ)))²` over relu2_1, relu3_1, relu4_1 by default, with per-channel
 //!   means and standard deviations over the pixels (σ = sqrt(var + 1e-5)). The style image may
-//!   have any size: only its statistics are compared.
+//!   have any size: only its statistics are compared;
+//! - style (Gram, the option): `style_weight · Σ_l mean((G_l(z) − G_l(ŝ))²)` over the C_l²
+//!   entries, with `G = F·Fᵀ / (H·W)`.
 
 pub mod kernels;
 
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::ops::{Moments, ReduceMoments};
+use crate::gpu::ops::{MatmulTiled, Moments, ReduceMoments};
 use crate::gpu::{Buffer, BufferDesc, Context};
 use crate::vgg::net::{Activations, Network, Tap};
 use crate::vgg::weights::VggWeights;
@@ -29,6 +31,8 @@ pub const STD_EPS: f32 = 1e-5;
 pub enum StyleKind {
     /// Per-channel mean and standard deviation (the paper's global style loss).
     MeanStd,
+    /// Gram matrices of the channels (Gatys et al.).
+    Gram,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -52,10 +56,12 @@ impl Default for LossConfig {
     }
 }
 
-/// One style tap's target statistics: [C][mean, std] on the device and on the host.
+/// One style tap's target statistics, on the device and on the host: [C][mean, std] for
+/// [`StyleKind::MeanStd`], the [C][C] Gram matrix for [`StyleKind::Gram`].
 pub struct StyleLayer {
     pub tap: Tap,
-    pub stats: Vec<[f32; 2]>,
+    pub kind: StyleKind,
+    pub target: Vec<f32>,
     buffer: Buffer,
 }
 
@@ -105,6 +111,11 @@ pub struct PerceptualLoss {
     height: u32,
     acts: Activations,
     squares: Buffer,
+    /// F·Fᵀ and d·F for the Gram option.
+    gram: MatmulTiled,
+    gram_grad: MatmulTiled,
+    /// Per style tap (Gram only): the raw product, the scaled difference and its squares.
+    gram_scratch: Vec<[Buffer; 3]>,
 }
 
 fn taps_of(cfg: &LossConfig) -> Vec<Tap> {
@@ -130,7 +141,18 @@ impl PerceptualLoss {
         let net = Network::new(ctx, weights)?;
         let acts = Activations::new(&net, 1, width, height, &taps_of(&cfg), true)?;
         let content_len = acts.shape(cfg.content_tap)?.len();
+        let mut gram_scratch = Vec::new();
+        if cfg.style == StyleKind::Gram {
+            for &tap in &cfg.style_taps {
+                let c = acts.shape(tap)?.channels as u64;
+                let make = || Buffer::new(ctx, "gram scratch", BufferDesc::storage(c * c * 4));
+                gram_scratch.push([make()?, make()?, make()?]);
+            }
+        }
         Ok(PerceptualLoss {
+            gram: MatmulTiled::new(ctx, false, true)?,
+            gram_grad: MatmulTiled::new(ctx, false, false)?,
+            gram_scratch,
             ctx: ctx.clone(),
             kernels: LossKernels::new(ctx)?,
             moments: ReduceMoments::new(ctx)?,
@@ -169,27 +191,56 @@ impl PerceptualLoss {
     pub fn style_targets(&mut self, rgb: &[f32], width: u32, height: u32) -> Result<StyleTargets> {
         Self::check_rgb(rgb, width, height)?;
         let taps = self.cfg.style_taps.clone();
+        let kind = self.cfg.style;
         let acts = Activations::new(&self.net, 1, width, height, &taps, false)?;
         self.ctx.upload(acts.rgb(), 0, rgb)?;
-        let partials = self.ctx.submit(|rec| {
+        let stats = self.ctx.submit(|rec| {
             self.net.forward(rec, &acts)?;
             taps.iter()
                 .map(|&t| {
                     let s = acts.shape(t)?;
-                    self.moments
-                        .record(rec, acts.tap(t)?, 0, s.channels, s.width * s.height)
+                    let feat = acts.tap(t)?;
+                    match kind {
+                        StyleKind::MeanStd => {
+                            self.moments
+                                .record(rec, feat, 0, s.channels, s.width * s.height)
+                        }
+                        StyleKind::Gram => {
+                            let c = s.channels;
+                            let raw = Buffer::new(
+                                rec.context(),
+                                "style gram",
+                                BufferDesc::storage(c as u64 * c as u64 * 4),
+                            )?;
+                            let f = feat.bind_range(0, s.bytes());
+                            self.gram
+                                .record(rec, f, f, raw.bind(), c, c, s.width * s.height, false)?;
+                            Ok(raw)
+                        }
+                    }
                 })
                 .collect::<Result<Vec<_>>>()
         })?;
         let mut layers = Vec::new();
-        for (&tap, buffer) in taps.iter().zip(&partials) {
+        for (&tap, buffer) in taps.iter().zip(&stats) {
             let s = acts.shape(tap)?;
-            let stats = mean_std(&self.ctx.readback(buffer, 0, s.channels as usize * 3)?);
-            let flat: Vec<f32> = stats.iter().flatten().copied().collect();
+            let c = s.channels as usize;
+            let target: Vec<f32> = match kind {
+                StyleKind::MeanStd => mean_std(&self.ctx.readback(buffer, 0, c * 3)?)
+                    .into_iter()
+                    .flatten()
+                    .collect(),
+                StyleKind::Gram => {
+                    let inv = 1.0 / (s.width * s.height) as f32;
+                    let raw: Vec<f32> = self.ctx.readback(buffer, 0, c * c)?;
+                    raw.iter().map(|v| v * inv).collect()
+                }
+            };
             layers.push(StyleLayer {
                 tap,
-                buffer: self.ctx.buffer_from("style target", &flat)?,
-                stats,
+                kind,
+                buffer: self.ctx.buffer_from("style target", &target)?,
+                target,
             });
         }
         Ok(StyleTargets { layers })
@@ -225,9 +276,11 @@ impl PerceptualLoss {
             )));
         }
         let style_taps: Vec<Tap> = style.layers.iter().map(|l| l.tap).collect();
-        if style_taps != cfg.style_taps {
+        if style_taps != cfg.style_taps || style.layers.iter().any(|l| l.kind != cfg.style) {
             return Err(Error::InvalidInput(format!(
-                "style targets are for taps {style_taps:?}, this loss uses {:?}",
+                "style targets are {:?} statistics of taps {style_taps:?}; this loss uses {:?} of {:?}",
+                style.layers.first().map(|l| l.kind),
+                cfg.style,
                 cfg.style_taps
             )));
         }
@@ -250,23 +303,57 @@ impl PerceptualLoss {
             seeded.push(tap);
             let content_moments = self.moments.record(rec, &self.squares, 0, 1, content.len as u32)?;
             let mut style_moments = Vec::new();
-            for layer in &style.layers {
+            for (i, layer) in style.layers.iter().enumerate() {
                 let s = acts.shape(layer.tap)?;
-                let pixels = s.width * s.height;
+                let (c, pixels) = (s.channels, s.width * s.height);
                 let feat = acts.tap(layer.tap)?;
-                let m = self.moments.record(rec, feat, 0, s.channels, pixels)?;
-                self.kernels.style_meanstd_bwd(
-                    rec,
-                    feat,
-                    &m,
-                    &layer.buffer,
-                    acts.grad(layer.tap)?,
-                    s.channels,
-                    pixels,
-                    2.0 * cfg.style_weight / s.channels as f32,
-                    STD_EPS,
-                    seeded.contains(&layer.tap),
-                )?;
+                let grad = acts.grad(layer.tap)?;
+                let accumulate = seeded.contains(&layer.tap);
+                let m = match cfg.style {
+                    StyleKind::MeanStd => {
+                        let m = self.moments.record(rec, feat, 0, c, pixels)?;
+                        self.kernels.style_meanstd_bwd(
+                            rec,
+                            feat,
+                            &m,
+                            &layer.buffer,
+                            grad,
+                            c,
+                            pixels,
+                            2.0 * cfg.style_weight / c as f32,
+                            STD_EPS,
+                            accumulate,
+                        )?;
+                        m
+                    }
+                    StyleKind::Gram => {
+                        let [raw, diff, sq] = &self.gram_scratch[i];
+                        let f = feat.bind_range(0, s.bytes());
+                        let n = c as usize * c as usize;
+                        self.gram.record(rec, f, f, raw.bind(), c, c, pixels, false)?;
+                        self.kernels.gram_diff(
+                            rec,
+                            raw,
+                            &layer.buffer,
+                            diff,
+                            sq,
+                            n,
+                            1.0 / pixels as f32,
+                            4.0 * cfg.style_weight / (n as f32 * pixels as f32),
+                        )?;
+                        self.gram_grad.record(
+                            rec,
+                            diff.bind(),
+                            f,
+                            grad.bind_range(0, s.bytes()),
+                            c,
+                            pixels,
+                            c,
+                            accumulate,
+                        )?;
+                        self.moments.record(rec, sq, 0, 1, n as u32)?
+                    }
+                };
                 seeded.push(layer.tap);
                 style_moments.push(m);
             }
@@ -277,8 +364,17 @@ impl PerceptualLoss {
         let content_loss = cfg.content_weight as f64 * mse;
         let mut style_loss = 0.0;
         for (layer, m) in style.layers.iter().zip(&style_moments) {
-            let stats = mean_std(&self.ctx.readback(m, 0, layer.stats.len() * 3)?);
-            style_loss += cfg.style_weight as f64 * style_term(&stats, &layer.stats);
+            style_loss += cfg.style_weight as f64
+                * match layer.kind {
+                    StyleKind::MeanStd => {
+                        let c = layer.target.len() / 2;
+                        let stats = mean_std(&self.ctx.readback(m, 0, c * 3)?);
+                        let target: Vec<[f32; 2]> =
+                            layer.target.chunks_exact(2).map(|t| [t[0], t[1]]).collect();
+                        style_term(&stats, &target)
+                    }
+                    StyleKind::Gram => Moments::from_partials(&self.ctx.readback(m, 0, 3)?)[0].mean,
+                };
         }
         let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
         Ok(LossValue {

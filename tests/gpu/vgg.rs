@@ -3,7 +3,7 @@
 
 use stylecity::cpu::{loss as cpu_loss, vgg as cpu};
 use stylecity::gpu::{Buffer, BufferDesc};
-use stylecity::loss::{LossConfig, PerceptualLoss, STD_EPS};
+use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, STD_EPS};
 use stylecity::vgg::net::{Activations, Network, Tap};
 use stylecity::vgg::ops::{self, Shape, VggKernels};
 use stylecity::vgg::weights::{Conv3x3, Preprocess, VggWeights, VGG19_CONVS};
@@ -255,14 +255,34 @@ fn cpu_loss_and_grad(
     for tap in &cfg.style_taps {
         let s = tap.stage();
         let (feat, c, tw, th) = &zt.outputs[s];
+        let (c, pixels) = (*c, tw * th);
         let (sfeat, _, sw, sh) = &st.outputs[s];
-        let target = cpu_loss::mean_std(sfeat, *c, sw * sh, STD_EPS);
-        style_loss += cfg.style_weight as f64 * cpu_loss::style_meanstd(&cpu_loss::mean_std(feat, *c, tw * th, STD_EPS), &target);
         if grads[s].is_empty() {
             grads[s] = vec![0.0; feat.len()];
         }
         let mut gs = std::mem::take(&mut grads[s]);
-        cpu_loss::style_meanstd_bwd(feat, &target, &mut gs, *c, tw * th, 2.0 * cfg.style_weight / *c as f32, STD_EPS, true);
+        match cfg.style {
+            StyleKind::MeanStd => {
+                let target = cpu_loss::mean_std(sfeat, c, sw * sh, STD_EPS);
+                style_loss += cfg.style_weight as f64
+                    * cpu_loss::style_meanstd(&cpu_loss::mean_std(feat, c, pixels, STD_EPS), &target);
+                cpu_loss::style_meanstd_bwd(feat, &target, &mut gs, c, pixels, 2.0 * cfg.style_weight / c as f32, STD_EPS, true);
+            }
+            StyleKind::Gram => {
+                let target = cpu_loss::gram(sfeat, c, sw * sh);
+                let raw: Vec<f32> = cpu_loss::gram(feat, c, pixels).iter().map(|g| g * pixels as f32).collect();
+                let (mut diff, mut sq) = (vec![0.0; c * c], vec![0.0; c * c]);
+                let scale = 4.0 * cfg.style_weight / (c * c * pixels) as f32;
+                cpu_loss::gram_diff(&raw, &target, &mut diff, &mut sq, 1.0 / pixels as f32, scale);
+                style_loss += cfg.style_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>() / sq.len() as f64;
+                // dL/dF = diff · F
+                for i in 0..c {
+                    for p in 0..pixels {
+                        gs[i * pixels + p] += (0..c).map(|j| diff[i * c + j] * feat[j * pixels + p]).sum::<f32>();
+                    }
+                }
+            }
+        }
         grads[s] = gs;
     }
     let grad = cpu::backward(convs, &affine, &zt, grads, w, h);
@@ -271,6 +291,15 @@ fn cpu_loss_and_grad(
 
 #[test]
 fn perceptual_loss_matches_cpu_and_finite_differences() {
+    check_perceptual_loss(StyleKind::MeanStd, &[0, 5, 58, 150, 296]);
+}
+
+#[test]
+fn gram_style_loss_matches_cpu_and_finite_differences() {
+    check_perceptual_loss(StyleKind::Gram, &[7, 101, 222]);
+}
+
+fn check_perceptual_loss(style_kind: StyleKind, fd_points: &[usize]) {
     let ctx = gpu();
     let weights = random_weights(2000);
     let (w, h) = (11u32, 9u32);
@@ -279,6 +308,7 @@ fn perceptual_loss_matches_cpu_and_finite_differences() {
     let cfg = LossConfig {
         content_tap: Tap::Relu3_1,
         style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1, Tap::Relu4_1],
+        style: style_kind,
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
@@ -296,7 +326,7 @@ fn perceptual_loss_matches_cpu_and_finite_differences() {
 
     // Central differences of the GPU loss itself at a few pixels.
     let step = 2e-3f32;
-    for &i in &[0usize, 5, 58, 150, 296] {
+    for &i in fd_points {
         let mut zp = z.clone();
         zp[i] += step;
         let up = loss.eval(&zp, &ct, &st).unwrap().total as f64;
@@ -341,8 +371,8 @@ fn real_weights_photo_vs_flat() {
     // Edges drive VGG's filters: the photo's channels vary far more than a flat image's, whose
     // only variation comes from the zero padding at the border.
     for (p, f) in photo_style.layers.iter().zip(&flat_style.layers) {
-        let ps: f32 = p.stats.iter().map(|s| s[1]).sum();
-        let fs: f32 = f.stats.iter().map(|s| s[1]).sum();
+        let ps: f32 = p.target.iter().skip(1).step_by(2).sum();
+        let fs: f32 = f.target.iter().skip(1).step_by(2).sum();
         assert!(ps > 1.5 * fs, "{}: photo sum of std {ps}, flat {fs}", p.tap);
     }
     let ct = loss.content_targets(&photo).unwrap();
