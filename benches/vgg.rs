@@ -23,7 +23,9 @@ fn random_weights() -> anyhow::Result<VggWeights> {
                 weight: (0..spec.out_channels * spec.in_channels * 9)
                     .map(|_| rng.gen_range(-a..a))
                     .collect(),
-                bias: (0..spec.out_channels).map(|_| rng.gen_range(0.0..0.1)).collect(),
+                bias: (0..spec.out_channels)
+                    .map(|_| rng.gen_range(0.0..0.1))
+                    .collect(),
             }
         })
         .collect();

@@ -1,8 +1,8 @@
 #version 460
 
-// Gradient of the global style term of one tap, w/C · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², with
+// Gradient of the global style term of one tap, w · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², with
 // σ_c = sqrt(var_c + eps) over the H·W pixels of channel c:
-//   dL/dF[c,p] = 2w/C · ((μ_c − μ̂_c) / HW + (σ_c − σ̂_c) (F[c,p] − μ_c) / (HW σ_c)).
+//   dL/dF[c,p] = 2w · ((μ_c − μ̂_c) / HW + (σ_c − σ̂_c) (F[c,p] − μ_c) / (HW σ_c)).
 // `moments` holds the (count, mean, M2) triplets of `reduce_moments.comp`; each invocation reads
 // its channel's few values instead of a separate per-channel pass.
 layout(local_size_x = 256, local_size_x_id = 0) in;
@@ -15,7 +15,7 @@ layout(set = 0, binding = 3) buffer Grad { float grad[]; };
 layout(push_constant) uniform Push {
     uint channels;
     uint pixels;
-    float scale; // 2w / C
+    float scale; // 2w
     float eps;
     uint accumulate;
 } pc;

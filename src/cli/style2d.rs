@@ -126,7 +126,8 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         lr: a.lr,
     };
     let bar = ProgressBar::new(a.steps as u64).with_message("style2d");
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed}<{eta}") {
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed}<{eta}")
+    {
         bar.set_style(style);
     }
     let started = std::time::Instant::now();

@@ -19,7 +19,10 @@ pub enum VggCommand {
         #[arg(long)]
         out: PathBuf,
         /// Comma-separated taps (default: all six).
-        #[arg(long, default_value = "relu1_1,relu2_1,relu3_1,relu4_1,relu5_1,relu4_2")]
+        #[arg(
+            long,
+            default_value = "relu1_1,relu2_1,relu3_1,relu4_1,relu5_1,relu4_2"
+        )]
         layers: String,
         /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
         #[arg(long)]
@@ -74,13 +77,20 @@ pub fn run(global: &Global, cmd: &VggCommand) -> anyhow::Result<()> {
             let views = bytes
                 .iter()
                 .map(|(name, shape, data)| {
-                    safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), data)
-                        .map(|v| (name.clone(), v))
+                    safetensors::tensor::TensorView::new(
+                        safetensors::Dtype::F32,
+                        shape.clone(),
+                        data,
+                    )
+                    .map(|v| (name.clone(), v))
                 })
                 .collect::<Result<Vec<_>, _>>()?;
             let meta = std::collections::HashMap::from([
                 ("format".to_string(), "stylecity-vgg19-features".to_string()),
-                ("preprocess".to_string(), weights.preprocess().name().to_string()),
+                (
+                    "preprocess".to_string(),
+                    weights.preprocess().name().to_string(),
+                ),
             ]);
             let file = safetensors::serialize(views, &Some(meta))?;
             stylecity::io::write_atomic(out, |f| f.write_all(&file))?;

@@ -54,14 +54,14 @@ pub fn style_meanstd_bwd(
     }
 }
 
-/// The mean/std style term of one tap: Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², divided by C.
+/// The mean/std style term of one tap: Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)².
 pub fn style_meanstd(stats: &[[f32; 2]], target: &[[f32; 2]]) -> f64 {
     let sum: f64 = stats
         .iter()
         .zip(target)
         .map(|(s, t)| (s[0] as f64 - t[0] as f64).powi(2) + (s[1] as f64 - t[1] as f64).powi(2))
         .sum();
-    sum / stats.len() as f64
+    sum
 }
 
 /// G = F·Fᵀ / pixels of [channels][pixels] features, accumulated in f64.

@@ -165,7 +165,8 @@ pub fn vgg_preprocess_fwd(
         for p in 0..pixels {
             let i = img * pixels + p;
             for c in 0..3 {
-                dst[(img * 3 + c) * pixels + p] = rgb[i * 3 + a.source[c]] * a.scale[c] + a.offset[c];
+                dst[(img * 3 + c) * pixels + p] =
+                    rgb[i * 3 + a.source[c]] * a.scale[c] + a.offset[c];
             }
         }
     }
@@ -296,7 +297,9 @@ mod tests {
     use super::*;
 
     fn lcg(seed: u64, n: usize, scale: f32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (0..n)
             .map(|_| {
                 s = s
@@ -323,7 +326,19 @@ mod tests {
             let mut p = vec![0.0; cmid * (w / 2) * (h / 2)];
             maxpool2x2_fwd(&a, &mut p, cmid, w, h);
             let mut o = vec![0.0; up.len()];
-            conv3x3(&p, &w2, None, &mut o, 1, cmid, cout, w / 2, h / 2, false, false);
+            conv3x3(
+                &p,
+                &w2,
+                None,
+                &mut o,
+                1,
+                cmid,
+                cout,
+                w / 2,
+                h / 2,
+                false,
+                false,
+            );
             let loss: f64 = o.iter().zip(&up).map(|(&o, &u)| o as f64 * u as f64).sum();
             (loss, a, p)
         };

@@ -72,7 +72,12 @@ impl LossKernels {
         accumulate: bool,
     ) -> Result<()> {
         let bytes = n as u64 * 4;
-        for (what, b) in [("features", feat), ("target", target), ("gradient", grad), ("squares", sq)] {
+        for (what, b) in [
+            ("features", feat),
+            ("target", target),
+            ("gradient", grad),
+            ("squares", sq),
+        ] {
             covers(what, b, bytes)?;
         }
         rec.dispatch(
@@ -147,7 +152,12 @@ impl LossKernels {
         scale: f32,
     ) -> Result<()> {
         let bytes = n as u64 * 4;
-        for (what, b) in [("gram", raw), ("target", target), ("diff", diff), ("squares", sq)] {
+        for (what, b) in [
+            ("gram", raw),
+            ("target", target),
+            ("diff", diff),
+            ("squares", sq),
+        ] {
             covers(what, b, bytes)?;
         }
         rec.dispatch(

@@ -4,10 +4,12 @@
 //! Normalisation (so that the weights mean the same at every image size):
 //! - content: `content_weight · mean((F(z) − F(c))²)` over the C·H·W elements of the content
 //!   tap (relu4_2 by default, the paper's l_c = {4});
-//! - style (mean/std): `style_weight · Σ_l (1/C_l) Σ_c (μ_c(F_l(z)) − μ_c(F_l(ŝ)))² +
-//!   (σ_c(F_l(z)) − σ_c(F_l(ŝ)))²` over relu2_1, relu3_1, relu4_1 by default, with per-channel
-//!   means and standard deviations over the pixels (σ = sqrt(var + 1e-5)). The style image may
-//!   have any size: only its statistics are compared;
+//! - style (mean/std): `style_weight · Σ_l Σ_c (μ_c(F_l(z)) − μ_c(F_l(ŝ)))² +
+//!   (σ_c(F_l(z)) − σ_c(F_l(ŝ)))²` over relu2_1, relu3_1, relu4_1 by default: the paper's squared
+//!   norms of the per-channel mean and standard-deviation vectors (means and σ = sqrt(var + 1e-5)
+//!   over the pixels). The style image may have any size: only its statistics are compared.
+//!   Summed over channels but averaged over content elements, the defaults (10, 1) weigh the
+//!   two terms so that `style2d` visibly moves a photo's palette while keeping its structure;
 //! - style (Gram, the option): `style_weight · Σ_l mean((G_l(z) − G_l(ŝ))²)` over the C_l²
 //!   entries, with `G = F·Fᵀ / (H·W)`.
 
@@ -133,7 +135,9 @@ impl PerceptualLoss {
         cfg: LossConfig,
     ) -> Result<Self> {
         if cfg.style_taps.is_empty() {
-            return Err(Error::InvalidInput("the style loss needs at least one tap".into()));
+            return Err(Error::InvalidInput(
+                "the style loss needs at least one tap".into(),
+            ));
         }
         if !(cfg.content_weight.is_finite() && cfg.style_weight.is_finite()) {
             return Err(Error::InvalidInput("loss weights must be finite".into()));
@@ -156,7 +160,11 @@ impl PerceptualLoss {
             ctx: ctx.clone(),
             kernels: LossKernels::new(ctx)?,
             moments: ReduceMoments::new(ctx)?,
-            squares: Buffer::new(ctx, "content squares", BufferDesc::storage(content_len as u64 * 4))?,
+            squares: Buffer::new(
+                ctx,
+                "content squares",
+                BufferDesc::storage(content_len as u64 * 4),
+            )?,
             net,
             cfg,
             width,
@@ -182,7 +190,9 @@ impl PerceptualLoss {
             )));
         }
         if !rgb.iter().all(|v| v.is_finite()) {
-            return Err(Error::InvalidInput("the image has non-finite pixels".into()));
+            return Err(Error::InvalidInput(
+                "the image has non-finite pixels".into(),
+            ));
         }
         Ok(())
     }
@@ -213,8 +223,16 @@ impl PerceptualLoss {
                                 BufferDesc::storage(c as u64 * c as u64 * 4),
                             )?;
                             let f = feat.bind_range(0, s.bytes());
-                            self.gram
-                                .record(rec, f, f, raw.bind(), c, c, s.width * s.height, false)?;
+                            self.gram.record(
+                                rec,
+                                f,
+                                f,
+                                raw.bind(),
+                                c,
+                                c,
+                                s.width * s.height,
+                                false,
+                            )?;
                             Ok(raw)
                         }
                     }
@@ -251,7 +269,11 @@ impl PerceptualLoss {
         Self::check_rgb(rgb, self.width, self.height)?;
         let tap = self.cfg.content_tap;
         let len = self.acts.shape(tap)?.len();
-        let features = Buffer::new(&self.ctx, "content target", BufferDesc::storage(len as u64 * 4))?;
+        let features = Buffer::new(
+            &self.ctx,
+            "content target",
+            BufferDesc::storage(len as u64 * 4),
+        )?;
         self.ctx.upload(self.acts.rgb(), 0, rgb)?;
         self.ctx.submit(|rec| {
             self.net.forward(rec, &self.acts)?;
@@ -269,7 +291,8 @@ impl PerceptualLoss {
     ) -> Result<LossValue> {
         Self::check_rgb(z, self.width, self.height)?;
         let cfg = &self.cfg;
-        if content.tap != cfg.content_tap || content.len != self.acts.shape(cfg.content_tap)?.len() {
+        if content.tap != cfg.content_tap || content.len != self.acts.shape(cfg.content_tap)?.len()
+        {
             return Err(Error::InvalidInput(format!(
                 "content targets are for {} with {} features; this loss wants {} of a {}x{} image",
                 content.tap, content.len, cfg.content_tap, self.width, self.height
@@ -301,7 +324,9 @@ impl PerceptualLoss {
                 false,
             )?;
             seeded.push(tap);
-            let content_moments = self.moments.record(rec, &self.squares, 0, 1, content.len as u32)?;
+            let content_moments =
+                self.moments
+                    .record(rec, &self.squares, 0, 1, content.len as u32)?;
             let mut style_moments = Vec::new();
             for (i, layer) in style.layers.iter().enumerate() {
                 let s = acts.shape(layer.tap)?;
@@ -320,7 +345,7 @@ impl PerceptualLoss {
                             grad,
                             c,
                             pixels,
-                            2.0 * cfg.style_weight / c as f32,
+                            2.0 * cfg.style_weight,
                             STD_EPS,
                             accumulate,
                         )?;
@@ -330,7 +355,8 @@ impl PerceptualLoss {
                         let [raw, diff, sq] = &self.gram_scratch[i];
                         let f = feat.bind_range(0, s.bytes());
                         let n = c as usize * c as usize;
-                        self.gram.record(rec, f, f, raw.bind(), c, c, pixels, false)?;
+                        self.gram
+                            .record(rec, f, f, raw.bind(), c, c, pixels, false)?;
                         self.kernels.gram_diff(
                             rec,
                             raw,
@@ -394,12 +420,12 @@ fn mean_std(partials: &[f32]) -> Vec<[f32; 2]> {
         .collect()
 }
 
-/// (1/C) Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², in f64.
+/// Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², in f64.
 fn style_term(stats: &[[f32; 2]], target: &[[f32; 2]]) -> f64 {
     let sum: f64 = stats
         .iter()
         .zip(target)
         .map(|(s, t)| (s[0] as f64 - t[0] as f64).powi(2) + (s[1] as f64 - t[1] as f64).powi(2))
         .sum();
-    sum / stats.len() as f64
+    sum
 }

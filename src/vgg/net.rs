@@ -172,14 +172,9 @@ impl Network {
             convs.push(GpuConv {
                 cin: cin as u32,
                 cout: cout as u32,
-                weights: ctx.buffer_from(
-                    name,
-                    &ops::pack_conv_weights(&conv.weight, cin, cout),
-                )?,
-                grad_weights: ctx.buffer_from(
-                    name,
-                    &ops::pack_conv_input_grad(&conv.weight, cin, cout),
-                )?,
+                weights: ctx.buffer_from(name, &ops::pack_conv_weights(&conv.weight, cin, cout))?,
+                grad_weights: ctx
+                    .buffer_from(name, &ops::pack_conv_input_grad(&conv.weight, cin, cout))?,
                 bias: ctx.buffer_from(name, &ops::pack_bias(&conv.bias))?,
             });
         }
@@ -227,7 +222,14 @@ impl Network {
     pub fn forward(&self, rec: &mut Recorder<'_>, acts: &Activations) -> Result<()> {
         let k = &self.kernels;
         let pixels = acts.width * acts.height;
-        k.preprocess_fwd(rec, &acts.rgb, &acts.input, pixels, acts.images, &self.affine)?;
+        k.preprocess_fwd(
+            rec,
+            &acts.rgb,
+            &acts.input,
+            pixels,
+            acts.images,
+            &self.affine,
+        )?;
         for (s, stage) in STAGES[..acts.outputs.len()].iter().enumerate() {
             let (src, shape) = acts.stage_input(s);
             match *stage {
@@ -254,7 +256,12 @@ impl Network {
     /// Records the input-gradient pass: from the tap gradients written into
     /// `acts.grad(tap)` (the taps named in `seeded`; other stages start from zero) back to
     /// `acts.grad_rgb()`. Overwrites the stage gradients on the way.
-    pub fn backward(&self, rec: &mut Recorder<'_>, acts: &Activations, seeded: &[Tap]) -> Result<()> {
+    pub fn backward(
+        &self,
+        rec: &mut Recorder<'_>,
+        acts: &Activations,
+        seeded: &[Tap],
+    ) -> Result<()> {
         let k = &self.kernels;
         let stages = acts.outputs.len();
         let deepest = seeded
@@ -279,7 +286,11 @@ impl Network {
             }
             let g = &acts.grads[s];
             let (src, shape) = acts.stage_input(s);
-            let below = if s == 0 { &acts.grad_input } else { &acts.grads[s - 1] };
+            let below = if s == 0 {
+                &acts.grad_input
+            } else {
+                &acts.grads[s - 1]
+            };
             let accumulate = s > 0 && has_grad[s - 1];
             match STAGES[s] {
                 Stage::Conv(c) => {
@@ -383,7 +394,8 @@ impl Activations {
                 max >> 20
             )));
         }
-        let buf = |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes.max(4)));
+        let buf =
+            |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes.max(4)));
         let rgb_bytes = images as u64 * width as u64 * height as u64 * 12;
         let outputs = shapes
             .iter()

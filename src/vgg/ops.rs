@@ -48,7 +48,10 @@ pub fn pack_conv_input_grad(weight: &[f32], cin: usize, cout: usize) -> Vec<f32>
 /// Bias padded to whole channel blocks.
 pub fn pack_bias(bias: &[f32]) -> Vec<f32> {
     let mut out = bias.to_vec();
-    out.resize(bias.len().div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK, 0.0);
+    out.resize(
+        bias.len().div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK,
+        0.0,
+    );
     out
 }
 
@@ -328,7 +331,15 @@ impl VggKernels {
         images: u32,
         affine: &ChannelAffine,
     ) -> Result<()> {
-        self.preprocess(rec, &self.preprocess_bwd, grad, grad_rgb, pixels, images, affine)
+        self.preprocess(
+            rec,
+            &self.preprocess_bwd,
+            grad,
+            grad_rgb,
+            pixels,
+            images,
+            affine,
+        )
     }
 
     #[allow(clippy::too_many_arguments)]

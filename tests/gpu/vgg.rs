@@ -38,24 +38,54 @@ fn conv3x3_matches_cpu() {
     let ctx = gpu();
     let k = VggKernels::new(&ctx).unwrap();
     for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
-        let (ni, ci, co, wi, hi) = (n as usize, cin as usize, cout as usize, w as usize, h as usize);
+        let (ni, ci, co, wi, hi) = (
+            n as usize,
+            cin as usize,
+            cout as usize,
+            w as usize,
+            h as usize,
+        );
         let seed = 100 * i as u64;
         let x = random_f32(seed, ni * ci * wi * hi, -1.0, 1.0);
         let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
         let bias = random_f32(seed + 2, co, -0.3, 0.3);
         let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
         let src = ctx.buffer_from("x", &x).unwrap();
-        let wbuf = ctx.buffer_from("w", &ops::pack_conv_weights(&weight, ci, co)).unwrap();
+        let wbuf = ctx
+            .buffer_from("w", &ops::pack_conv_weights(&weight, ci, co))
+            .unwrap();
         let bbuf = ctx.buffer_from("b", &ops::pack_bias(&bias)).unwrap();
         for (relu, accumulate) in [(true, false), (false, true)] {
             let dst = ctx.buffer_from("y", &prior).unwrap();
             ctx.submit(|rec| {
-                k.conv3x3(rec, &src, &wbuf, &bbuf, &dst, shape(n, cin, w, h), cout, relu, accumulate)
+                k.conv3x3(
+                    rec,
+                    &src,
+                    &wbuf,
+                    &bbuf,
+                    &dst,
+                    shape(n, cin, w, h),
+                    cout,
+                    relu,
+                    accumulate,
+                )
             })
             .unwrap();
             let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
             let mut want = prior.clone();
-            cpu::conv3x3(&x, &weight, Some(&bias), &mut want, ni, ci, co, wi, hi, relu, accumulate);
+            cpu::conv3x3(
+                &x,
+                &weight,
+                Some(&bias),
+                &mut want,
+                ni,
+                ci,
+                co,
+                wi,
+                hi,
+                relu,
+                accumulate,
+            );
             assert_close(
                 &format!("conv3x3 {n}x{cin}->{cout} {w}x{h} relu={relu}"),
                 &got,
@@ -72,16 +102,38 @@ fn conv3x3_input_grad_matches_cpu() {
     let ctx = gpu();
     let k = VggKernels::new(&ctx).unwrap();
     for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
-        let (ni, ci, co, wi, hi) = (n as usize, cin as usize, cout as usize, w as usize, h as usize);
+        let (ni, ci, co, wi, hi) = (
+            n as usize,
+            cin as usize,
+            cout as usize,
+            w as usize,
+            h as usize,
+        );
         let seed = 200 * i as u64;
         let gy = random_f32(seed, ni * co * wi * hi, -1.0, 1.0);
         let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
         let src = ctx.buffer_from("gy", &gy).unwrap();
-        let wbuf = ctx.buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co)).unwrap();
-        let bbuf = ctx.buffer_from("b", &ops::pack_bias(&vec![0.0; ci])).unwrap();
-        let dst = zeros(&ctx, ni * ci * wi * hi);
-        ctx.submit(|rec| k.conv3x3(rec, &src, &wbuf, &bbuf, &dst, shape(n, cout, w, h), cin, false, false))
+        let wbuf = ctx
+            .buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co))
             .unwrap();
+        let bbuf = ctx
+            .buffer_from("b", &ops::pack_bias(&vec![0.0; ci]))
+            .unwrap();
+        let dst = zeros(&ctx, ni * ci * wi * hi);
+        ctx.submit(|rec| {
+            k.conv3x3(
+                rec,
+                &src,
+                &wbuf,
+                &bbuf,
+                &dst,
+                shape(n, cout, w, h),
+                cin,
+                false,
+                false,
+            )
+        })
+        .unwrap();
         let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
         let mut want = vec![0.0; got.len()];
         cpu::conv3x3_input_grad(&gy, &weight, &mut want, ni, ci, co, wi, hi);
@@ -98,9 +150,15 @@ fn conv3x3_input_grad_matches_cpu() {
 fn maxpool2x2_fwd_and_bwd_match_cpu() {
     let ctx = gpu();
     let k = VggKernels::new(&ctx).unwrap();
-    for (i, &(planes, w, h)) in [(3u32, 7u32, 5u32), (2, 13, 9), (5, 2, 2), (1, 3, 3), (4, 16, 11)]
-        .iter()
-        .enumerate()
+    for (i, &(planes, w, h)) in [
+        (3u32, 7u32, 5u32),
+        (2, 13, 9),
+        (5, 2, 2),
+        (1, 3, 3),
+        (4, 16, 11),
+    ]
+    .iter()
+    .enumerate()
     {
         let (p, wi, hi) = (planes as usize, w as usize, h as usize);
         let mut x = random_f32(300 + i as u64, p * wi * hi, -1.0, 1.0);
@@ -122,7 +180,12 @@ fn maxpool2x2_fwd_and_bwd_match_cpu() {
         let mut want = vec![0.0; out_len];
         cpu::maxpool2x2_fwd(&x, &mut want, p, wi, hi);
         let exact = Tol { abs: 0.0, rel: 0.0 };
-        assert_close(&format!("maxpool {planes}x{w}x{h}"), &ctx.readback(&dst, 0, out_len).unwrap(), &want, exact);
+        assert_close(
+            &format!("maxpool {planes}x{w}x{h}"),
+            &ctx.readback(&dst, 0, out_len).unwrap(),
+            &want,
+            exact,
+        );
         let mut want_g = prior.clone();
         cpu::maxpool2x2_bwd(&x, &gy, &mut want_g, p, wi, hi, true);
         assert_close(
@@ -151,7 +214,12 @@ fn relu_and_preprocess_match_cpu() {
         ctx.submit(|rec| k.relu_bwd(rec, &abuf, &gbuf, n)).unwrap();
         let mut want = g.clone();
         cpu::relu_bwd(&act, &mut want);
-        assert_close("relu_bwd", &ctx.readback(&gbuf, 0, n).unwrap(), &want, Tol::F32);
+        assert_close(
+            "relu_bwd",
+            &ctx.readback(&gbuf, 0, n).unwrap(),
+            &want,
+            Tol::F32,
+        );
     }
     for pre in [Preprocess::CaffeBgr, Preprocess::TorchvisionRgb] {
         let affine = pre.affine();
@@ -169,9 +237,19 @@ fn relu_and_preprocess_match_cpu() {
         .unwrap();
         let mut want = vec![0.0; rgb.len()];
         cpu::vgg_preprocess_fwd(&rgb, &mut want, pixels, images, &affine);
-        assert_close("preprocess fwd", &ctx.readback(&out, 0, rgb.len()).unwrap(), &want, Tol::F32);
+        assert_close(
+            "preprocess fwd",
+            &ctx.readback(&out, 0, rgb.len()).unwrap(),
+            &want,
+            Tol::F32,
+        );
         cpu::vgg_preprocess_bwd(&g, &mut want, pixels, images, &affine);
-        assert_close("preprocess bwd", &ctx.readback(&gout, 0, rgb.len()).unwrap(), &want, Tol::F32);
+        assert_close(
+            "preprocess bwd",
+            &ctx.readback(&gout, 0, rgb.len()).unwrap(),
+            &want,
+            Tol::F32,
+        );
     }
 }
 
@@ -186,7 +264,12 @@ pub fn random_weights(seed: u64) -> VggWeights {
             let a = (6.0 / fan_in).sqrt();
             Conv3x3 {
                 spec,
-                weight: random_f32(seed + 2 * i as u64, spec.out_channels * spec.in_channels * 9, -a, a),
+                weight: random_f32(
+                    seed + 2 * i as u64,
+                    spec.out_channels * spec.in_channels * 9,
+                    -a,
+                    a,
+                ),
                 bias: random_f32(seed + 2 * i as u64 + 1, spec.out_channels, -0.05, 0.1),
             }
         })
@@ -205,16 +288,37 @@ fn network_taps_match_cpu() {
     let acts = Activations::new(&net, 1, w, h, &Tap::ALL, false).unwrap();
     ctx.upload(acts.rgb(), 0, &rgb).unwrap();
     ctx.submit(|rec| net.forward(rec, &acts)).unwrap();
-    let trace = cpu::forward(weights.convs(), &weights.preprocess().affine(), &rgb, w as usize, h as usize, 17);
+    let trace = cpu::forward(
+        weights.convs(),
+        &weights.preprocess().affine(),
+        &rgb,
+        w as usize,
+        h as usize,
+        17,
+    );
     for tap in Tap::ALL {
         let s = acts.shape(tap).unwrap();
         let got: Vec<f32> = ctx.readback(acts.tap(tap).unwrap(), 0, s.len()).unwrap();
         let (want, c, tw, th) = &trace.outputs[tap.stage()];
-        assert_eq!((s.channels, s.width, s.height), (*c as u32, *tw as u32, *th as u32), "{tap}");
+        assert_eq!(
+            (s.channels, s.width, s.height),
+            (*c as u32, *tw as u32, *th as u32),
+            "{tap}"
+        );
         let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
-        assert_close(tap.name(), &got, want, Tol { abs: 1e-4 * scale, rel: 1e-3 });
+        assert_close(
+            tap.name(),
+            &got,
+            want,
+            Tol {
+                abs: 1e-4 * scale,
+                rel: 1e-3,
+            },
+        );
     }
-    let err = Activations::new(&net, 1, 15, 40, &[Tap::Relu5_1], false).err().unwrap();
+    let err = Activations::new(&net, 1, 15, 40, &[Tap::Relu5_1], false)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("16x16"), "{err}");
 }
 
@@ -239,7 +343,14 @@ fn cpu_loss_and_grad(
 ) -> (f64, f64, Vec<f32>) {
     let affine = weights.preprocess().affine();
     let convs = weights.convs();
-    let deepest = cfg.style_taps.iter().chain([&cfg.content_tap]).map(|t| t.stage()).max().unwrap() + 1;
+    let deepest = cfg
+        .style_taps
+        .iter()
+        .chain([&cfg.content_tap])
+        .map(|t| t.stage())
+        .max()
+        .unwrap()
+        + 1;
     let zt = cpu::forward(convs, &affine, z, w, h, deepest);
     let ct = cpu::forward(convs, &affine, content, w, h, deepest);
     let st = cpu::forward(convs, &affine, style.0, style.1, style.2, deepest);
@@ -248,8 +359,16 @@ fn cpu_loss_and_grad(
     let (feat, ..) = &zt.outputs[ci];
     let mut g = vec![0.0; feat.len()];
     let mut sq = vec![0.0; feat.len()];
-    cpu_loss::content_mse(feat, &ct.outputs[ci].0, &mut g, &mut sq, 2.0 * cfg.content_weight / feat.len() as f32, false);
-    let content_loss = cfg.content_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>() / sq.len() as f64;
+    cpu_loss::content_mse(
+        feat,
+        &ct.outputs[ci].0,
+        &mut g,
+        &mut sq,
+        2.0 * cfg.content_weight / feat.len() as f32,
+        false,
+    );
+    let content_loss =
+        cfg.content_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>() / sq.len() as f64;
     grads[ci] = g;
     let mut style_loss = 0.0;
     for tap in &cfg.style_taps {
@@ -265,20 +384,45 @@ fn cpu_loss_and_grad(
             StyleKind::MeanStd => {
                 let target = cpu_loss::mean_std(sfeat, c, sw * sh, STD_EPS);
                 style_loss += cfg.style_weight as f64
-                    * cpu_loss::style_meanstd(&cpu_loss::mean_std(feat, c, pixels, STD_EPS), &target);
-                cpu_loss::style_meanstd_bwd(feat, &target, &mut gs, c, pixels, 2.0 * cfg.style_weight / c as f32, STD_EPS, true);
+                    * cpu_loss::style_meanstd(
+                        &cpu_loss::mean_std(feat, c, pixels, STD_EPS),
+                        &target,
+                    );
+                cpu_loss::style_meanstd_bwd(
+                    feat,
+                    &target,
+                    &mut gs,
+                    c,
+                    pixels,
+                    2.0 * cfg.style_weight,
+                    STD_EPS,
+                    true,
+                );
             }
             StyleKind::Gram => {
                 let target = cpu_loss::gram(sfeat, c, sw * sh);
-                let raw: Vec<f32> = cpu_loss::gram(feat, c, pixels).iter().map(|g| g * pixels as f32).collect();
+                let raw: Vec<f32> = cpu_loss::gram(feat, c, pixels)
+                    .iter()
+                    .map(|g| g * pixels as f32)
+                    .collect();
                 let (mut diff, mut sq) = (vec![0.0; c * c], vec![0.0; c * c]);
                 let scale = 4.0 * cfg.style_weight / (c * c * pixels) as f32;
-                cpu_loss::gram_diff(&raw, &target, &mut diff, &mut sq, 1.0 / pixels as f32, scale);
-                style_loss += cfg.style_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>() / sq.len() as f64;
+                cpu_loss::gram_diff(
+                    &raw,
+                    &target,
+                    &mut diff,
+                    &mut sq,
+                    1.0 / pixels as f32,
+                    scale,
+                );
+                style_loss += cfg.style_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>()
+                    / sq.len() as f64;
                 // dL/dF = diff · F
                 for i in 0..c {
                     for p in 0..pixels {
-                        gs[i * pixels + p] += (0..c).map(|j| diff[i * c + j] * feat[j * pixels + p]).sum::<f32>();
+                        gs[i * pixels + p] += (0..c)
+                            .map(|j| diff[i * c + j] * feat[j * pixels + p])
+                            .sum::<f32>();
                     }
                 }
             }
@@ -315,14 +459,37 @@ fn check_perceptual_loss(style_kind: StyleKind, fd_points: &[usize]) {
     let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
     let ct = loss.content_targets(&content).unwrap();
     let got = loss.eval(&z, &ct, &st).unwrap();
-    let (c_loss, s_loss, grad) =
-        cpu_loss_and_grad(&weights, &cfg, &z, &content, (&style, 2 * w as usize, 2 * h as usize), w as usize, h as usize);
+    let (c_loss, s_loss, grad) = cpu_loss_and_grad(
+        &weights,
+        &cfg,
+        &z,
+        &content,
+        (&style, 2 * w as usize, 2 * h as usize),
+        w as usize,
+        h as usize,
+    );
     assert!(c_loss > 0.0 && s_loss > 0.0);
-    assert!((got.content as f64 - c_loss).abs() < 1e-3 * c_loss, "content {} vs {c_loss}", got.content);
-    assert!((got.style as f64 - s_loss).abs() < 1e-3 * s_loss, "style {} vs {s_loss}", got.style);
+    assert!(
+        (got.content as f64 - c_loss).abs() < 1e-3 * c_loss,
+        "content {} vs {c_loss}",
+        got.content
+    );
+    assert!(
+        (got.style as f64 - s_loss).abs() < 1e-3 * s_loss,
+        "style {} vs {s_loss}",
+        got.style
+    );
     assert!((got.total - got.content - got.style).abs() <= 1e-6 * got.total.abs());
     let gmax = grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
-    assert_close("dL/dz", &got.grad, &grad, Tol { abs: 2e-3 * gmax, rel: 1e-2 });
+    assert_close(
+        "dL/dz",
+        &got.grad,
+        &grad,
+        Tol {
+            abs: 2e-3 * gmax,
+            rel: 1e-2,
+        },
+    );
 
     // Central differences of the GPU loss itself at a few pixels.
     let step = 2e-3f32;
@@ -355,10 +522,13 @@ fn real_weights_photo_vs_flat() {
         }
     };
     let ctx = gpu();
-    let img = image::open(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles/city_overcast.png"))
-        .unwrap()
-        .resize_exact(48, 32, image::imageops::FilterType::Triangle)
-        .to_rgb32f();
+    let img = image::open(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tools/data/styles/city_overcast.png"
+    ))
+    .unwrap()
+    .resize_exact(48, 32, image::imageops::FilterType::Triangle)
+    .to_rgb32f();
     let (w, h) = (48u32, 32u32);
     let photo: Vec<f32> = img.into_raw();
     let mean: Vec<f32> = (0..3)
@@ -379,7 +549,12 @@ fn real_weights_photo_vs_flat() {
     let same = loss.eval(&photo, &ct, &photo_style).unwrap();
     assert!(same.content < 1e-6 && same.style < 1e-6, "{same:?}");
     let other = loss.eval(&flat, &ct, &photo_style).unwrap();
-    assert!(other.content > 1.0 && other.style > 1.0, "content {} style {}", other.content, other.style);
+    assert!(
+        other.content > 1.0 && other.style > 1.0,
+        "content {} style {}",
+        other.content,
+        other.style
+    );
 }
 
 /// `stylecity vgg features` with a weights file of random VGG-19 weights: the six taps under
@@ -397,7 +572,10 @@ fn vgg_features_cli_writes_taps() {
         .map(|v| *v as u8)
         .collect();
     let img_path = dir.path().join("in.png");
-    image::RgbImage::from_raw(w, h, pixels.clone()).unwrap().save(&img_path).unwrap();
+    image::RgbImage::from_raw(w, h, pixels.clone())
+        .unwrap()
+        .save(&img_path)
+        .unwrap();
     let out = dir.path().join("f.safetensors");
     let run = |args: &[&std::ffi::OsStr]| {
         std::process::Command::new(env!("CARGO_BIN_EXE_stylecity"))
@@ -406,25 +584,78 @@ fn vgg_features_cli_writes_taps() {
             .output()
             .unwrap()
     };
-    let ok = run(&["vgg".as_ref(), "features".as_ref(), img_path.as_os_str(), "--out".as_ref(), out.as_os_str(), "--weights".as_ref(), wpath.as_os_str()]);
-    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let ok = run(&[
+        "vgg".as_ref(),
+        "features".as_ref(),
+        img_path.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--weights".as_ref(),
+        wpath.as_os_str(),
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
     let bytes = std::fs::read(&out).unwrap();
     let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let rgb: Vec<f32> = pixels.iter().map(|&p| p as f32 / 255.0).collect();
-    let trace = cpu::forward(weights.convs(), &weights.preprocess().affine(), &rgb, w as usize, h as usize, 17);
+    let trace = cpu::forward(
+        weights.convs(),
+        &weights.preprocess().affine(),
+        &rgb,
+        w as usize,
+        h as usize,
+        17,
+    );
     for tap in Tap::ALL {
         let t = file.tensor(tap.name()).unwrap();
         let (want, c, tw, th) = &trace.outputs[tap.stage()];
         assert_eq!(t.dtype(), safetensors::Dtype::F32);
         assert_eq!(t.shape(), &[*c, *th, *tw], "{tap}");
-        let got: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let got: Vec<f32> = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
         let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
-        assert_close(tap.name(), &got, want, Tol { abs: 1e-4 * scale, rel: 1e-3 });
+        assert_close(
+            tap.name(),
+            &got,
+            want,
+            Tol {
+                abs: 1e-4 * scale,
+                rel: 1e-3,
+            },
+        );
     }
-    let bad = run(&["vgg".as_ref(), "features".as_ref(), img_path.as_os_str(), "--out".as_ref(), out.as_os_str(), "--weights".as_ref(), wpath.as_os_str(), "--layers".as_ref(), "relu9_9".as_ref()]);
+    let bad = run(&[
+        "vgg".as_ref(),
+        "features".as_ref(),
+        img_path.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--weights".as_ref(),
+        wpath.as_os_str(),
+        "--layers".as_ref(),
+        "relu9_9".as_ref(),
+    ]);
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("relu4_2"), "{}", String::from_utf8_lossy(&bad.stderr));
-    let missing = run(&["vgg".as_ref(), "features".as_ref(), dir.path().join("nope.png").as_os_str(), "--out".as_ref(), out.as_os_str(), "--weights".as_ref(), wpath.as_os_str()]);
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("relu4_2"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    let missing = run(&[
+        "vgg".as_ref(),
+        "features".as_ref(),
+        dir.path().join("nope.png").as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--weights".as_ref(),
+        wpath.as_os_str(),
+    ]);
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nope.png"));
 }
