@@ -12,6 +12,10 @@ if [ -z "$bin" ]; then
     bin="${CARGO_TARGET_DIR:-$root/target}/release/stylecity"
     [ -x "$bin" ] || (cd "$root" && cargo build --release --bin stylecity)
 fi
+if ! python3 -c "import numpy, PIL" 2>/dev/null; then
+    echo "vgg_crosscheck: python3 lacks numpy or pillow: pip install numpy pillow" >&2
+    exit 1
+fi
 image="$root/tools/data/vgg/city_overcast_64x48.png"
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
