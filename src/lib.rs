@@ -9,7 +9,9 @@ pub mod error;
 pub mod field;
 pub mod gpu;
 pub mod io;
+pub mod loss;
 pub mod render;
+pub mod stylize;
 pub mod vgg;
 
 pub use error::{Error, Result};

@@ -5,7 +5,10 @@ mod city;
 mod field;
 mod info;
 mod render;
+mod style2d;
+mod stylize;
 mod tiles;
+mod vgg;
 mod weights;
 
 use std::process::ExitCode;
@@ -63,6 +66,17 @@ enum Command {
         #[command(subcommand)]
         command: weights::WeightsCommand,
     },
+    /// The VGG-19 loss network: feature taps of an image.
+    Vgg {
+        #[command(subcommand)]
+        command: vgg::VggCommand,
+    },
+    /// Classic neural style transfer on one image: optimise its pixels under the VGG losses.
+    Style2d(style2d::Style2dArgs),
+    /// The main job: restyle a scene's textures from a style image; writes the scene back.
+    Stylize(stylize::StylizeArgs),
+    /// The main job on the procedural demo city with a bundled style photo.
+    Demo(stylize::DemoArgs),
 }
 
 /// The options every command shares.
@@ -112,6 +126,10 @@ pub fn main() -> ExitCode {
         Command::Plan(args) => render::run_plan(&global, &args),
         Command::Render(args) => render::run_render(&global, &args),
         Command::City(args) => city::run(&global, &args),
+        Command::Vgg { command } => vgg::run(&global, &command),
+        Command::Style2d(args) => style2d::run(&global, &args),
+        Command::Stylize(args) => stylize::stylize(&global, &args),
+        Command::Demo(args) => stylize::demo(&global, &args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -297,13 +297,5 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
         "city_s".into(),
         json!((started.elapsed().as_secs_f64() * 10.0).round() / 10.0),
     );
-    run_stylize(
-        global,
-        &city.gltf,
-        &style,
-        &run_dir,
-        &cfg,
-        a.resume,
-        extra,
-    )
+    run_stylize(global, &city.gltf, &style, &run_dir, &cfg, a.resume, extra)
 }

@@ -5,6 +5,8 @@ pub mod atlas_sample;
 pub mod copy;
 pub mod field_fwd;
 pub mod field_train;
+pub mod loss;
 pub mod matmul_tiled;
 pub mod raster;
 pub mod reduce_moments;
+pub mod vgg;

@@ -137,13 +137,18 @@ const CELL: u32 = 256;
 
 /// Writes the views side by side in a near-square grid with 4-pixel white gutters.
 pub fn write_contact_sheet(images: &[RgbImage], path: &Path) -> Result<()> {
+    write_grid(images, (images.len() as f64).sqrt().ceil() as u32, path)
+}
+
+/// Writes the views `cols` to a row (e.g. before/after pairs in rows) with 4-pixel gutters.
+pub fn write_grid(images: &[RgbImage], cols: u32, path: &Path) -> Result<()> {
+    let cols = cols.max(1);
     let first = images
         .first()
         .ok_or_else(|| Error::InvalidInput("a contact sheet needs at least one view".into()))?;
     let scale = (CELL as f32 / first.width() as f32).min(1.0);
     let cw = ((first.width() as f32 * scale).round() as u32).max(1);
     let ch = ((first.height() as f32 * scale).round() as u32).max(1);
-    let cols = (images.len() as f64).sqrt().ceil() as u32;
     let rows = (images.len() as u32).div_ceil(cols);
     let gap = 4;
     let mut sheet = RgbImage::from_pixel(

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::field::{file, Field};
+use crate::field::{self as file, Field};
 
 const STATE: &str = "state.json";
 const VERSION: u32 = 1;
@@ -112,7 +112,10 @@ impl Checkpoints {
             )));
         }
         if state.field_file.contains(['/', '\\']) || state.field_file.starts_with('.') {
-            return Err(Error::format(&path, "field_file must name a file beside it"));
+            return Err(Error::format(
+                &path,
+                "field_file must name a file beside it",
+            ));
         }
         let field = file::load(&self.dir.join(&state.field_file))?;
         self.serial = serial_of(&state.field_file).map_or(0, |s| s + 1);
@@ -220,11 +223,7 @@ mod tests {
         assert!(c.load("x").is_err());
         let mut state = State::new("x".into());
         state.field_file = "../escape.field".into();
-        std::fs::write(
-            dir.path().join(STATE),
-            serde_json::to_vec(&state).unwrap(),
-        )
-        .unwrap();
+        std::fs::write(dir.path().join(STATE), serde_json::to_vec(&state).unwrap()).unwrap();
         let err = c.load("x").unwrap_err().to_string();
         assert!(err.contains("beside"), "{err}");
     }

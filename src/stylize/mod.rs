@@ -31,8 +31,8 @@ use crate::error::{Error, Result};
 use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
-use crate::render::plan::{plan, PlanConfig, ViewPlan};
 use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
+use crate::render::plan::{plan, PlanConfig, ViewPlan};
 use crate::render::scene::RenderScene;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
@@ -255,7 +255,15 @@ pub fn stylize(
     // Distillation.
     let t = Instant::now();
     if state.stage == Stage::Distill {
-        distill(ctx, cfg, &textures, &mut state, &mut field, &mut checkpoints, progress)?;
+        distill(
+            ctx,
+            cfg,
+            &textures,
+            &mut state,
+            &mut field,
+            &mut checkpoints,
+            progress,
+        )?;
     }
     report.distill_steps = state.distill_step;
     report.psnr_db = state.psnr_db.unwrap_or(0.0);
@@ -299,7 +307,7 @@ pub fn stylize(
 
     // Bake and write the scene back.
     let t = Instant::now();
-    crate::field::file::save(&field, &dirs.field())?;
+    crate::field::save(&field, &dirs.field())?;
     let mut baked = Vec::with_capacity(regions as usize);
     for (r, tex) in textures.iter().enumerate() {
         progress("bake", r as u64, regions as u64);
@@ -423,7 +431,8 @@ fn distill(
     let check_every = 50;
     while state.distill_step < cfg.distill_steps {
         // Seeded by the step, so a resumed run draws what an uninterrupted one would have.
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ state.distill_step as u64);
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ state.distill_step as u64);
         for i in 0..n {
             let k = rng.gen_range(0..total);
             let r = cumulative.partition_point(|&c| c <= k);
@@ -446,7 +455,11 @@ fn distill(
             ranges: &[],
         })?;
         state.distill_step += 1;
-        progress("distill", state.distill_step as u64, cfg.distill_steps as u64);
+        progress(
+            "distill",
+            state.distill_step as u64,
+            cfg.distill_steps as u64,
+        );
         let at_end = state.distill_step == cfg.distill_steps;
         if at_end || state.distill_step.is_multiple_of(check_every) {
             let psnr = chart_psnr(&mut trainer, textures)?;
@@ -487,7 +500,11 @@ fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture]) -> Result<f64> 
     }
     let (mut se, mut count) = (0f64, 0u64);
     let chunk = trainer.batch_size() as usize;
-    for ((u, r), w) in uv.chunks(chunk).zip(region.chunks(chunk)).zip(want.chunks(chunk)) {
+    for ((u, r), w) in uv
+        .chunks(chunk)
+        .zip(region.chunks(chunk))
+        .zip(want.chunks(chunk))
+    {
         let got = trainer.forward(u, r)?;
         for (g, w) in got.iter().zip(w) {
             for c in 0..3 {
@@ -600,12 +617,20 @@ fn optimise(
             )));
         }
         let count = if level == 0 { 1 } else { cfg.patches_per_level };
-        let patches = style::patches(style_img, level, cfg.levels, count, cfg.resolution.max(style::MIN_PATCH), cfg.seed);
+        let patches = style::patches(
+            style_img,
+            level,
+            cfg.levels,
+            count,
+            cfg.resolution.max(style::MIN_PATCH),
+            cfg.seed,
+        );
         let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
         for p in &patches {
             style_targets.push(loss.style_targets(&p.data, p.width, p.height)?);
         }
-        let mut content_cache: Vec<Option<ContentTargets>> = vec![None; level_views.len()];
+        let mut content_cache: Vec<Option<ContentTargets>> =
+            level_views.iter().map(|_| None).collect();
         while state.step < cfg.steps_per_level {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x57e9 << 32) ^ state.style_steps);
             let which = rng.gen_range(0..level_views.len());
@@ -626,7 +651,11 @@ fn optimise(
             let z_samples = trainer.forward(&s.uv, &s.region)?;
             let z = compose(&g, &s, &z_samples, cfg.sky);
             let patch = &style_targets[rng.gen_range(0..style_targets.len())];
-            let value = loss.eval(&z.data, content_cache[which].as_ref().expect("filled"), patch)?;
+            let value = loss.eval(
+                &z.data,
+                content_cache[which].as_ref().expect("filled"),
+                patch,
+            )?;
             // dL/dz per pixel to dL/dcolour per sample: each sample weighs 1/k in its pixel.
             let k = g.samples as f32;
             let n = s.pixel.len().div_ceil(4) * 4;
@@ -702,7 +731,7 @@ fn previews(
         afters.push(after);
     }
     sheet.extend(afters);
-    crate::render::preview::write_contact_sheet(&sheet, count as u32, &dir.join("contact_sheet.png"))
+    crate::render::preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
 }
 
 fn save_png(path: &Path, img: &image::RgbImage) -> Result<()> {

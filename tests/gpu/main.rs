@@ -8,4 +8,6 @@ mod matmul_tiled;
 mod raster;
 mod recorder;
 mod reduce_moments;
+mod stylize;
 mod validation;
+mod vgg;

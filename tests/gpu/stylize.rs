@@ -22,7 +22,10 @@ pub fn real_weights() -> Option<VggWeights> {
             "CI fetches the weights before the tests; {} is missing",
             path.display()
         );
-        println!("skipped: no cache at {} (run `stylecity weights fetch`)", path.display());
+        println!(
+            "skipped: no cache at {} (run `stylecity weights fetch`)",
+            path.display()
+        );
         return None;
     }
     Some(VggWeights::load_default().unwrap())
@@ -122,15 +125,34 @@ fn stylize_tiny_city_end_to_end() {
     let scene = tiny_city(&dir.path().join("city"));
     let out = dir.path().join("out");
     let cfg = tiny_config();
-    let report = stylize(&ctx, &weights, &scene, &style_path(), &out, &cfg, false, &|_, _, _| {})
-        .unwrap();
+    let report = stylize(
+        &ctx,
+        &weights,
+        &scene,
+        &style_path(),
+        &out,
+        &cfg,
+        false,
+        &|_, _, _| {},
+    )
+    .unwrap();
     assert_eq!(report.style_steps, 8);
-    assert!(report.psnr_db > 15.0, "distillation psnr {}", report.psnr_db);
+    assert!(
+        report.psnr_db > 15.0,
+        "distillation psnr {}",
+        report.psnr_db
+    );
 
     // The written scene opens, has the same geometry, and its textures changed.
     let written = out.join("scene").join(scene.file_name().unwrap());
-    let before = stylecity_tiles::Scene::open(&scene).unwrap().summary().unwrap();
-    let after = stylecity_tiles::Scene::open(&written).unwrap().summary().unwrap();
+    let before = stylecity_tiles::Scene::open(&scene)
+        .unwrap()
+        .summary()
+        .unwrap();
+    let after = stylecity_tiles::Scene::open(&written)
+        .unwrap()
+        .summary()
+        .unwrap();
     assert_eq!(before.triangles, after.triangles);
     assert_eq!(before.textures, after.textures);
 
@@ -153,15 +175,15 @@ fn stylize_tiny_city_end_to_end() {
         },
     )
     .unwrap();
-    let style = Rgb::from_image(
-        &image::imageops::resize(
-            &image::open(style_path()).unwrap().to_rgb8(),
-            b.width,
-            b.height,
-            image::imageops::FilterType::Triangle,
-        ),
-    );
-    let targets = loss.style_targets(&style.data, style.width, style.height).unwrap();
+    let style = Rgb::from_image(&image::imageops::resize(
+        &image::open(style_path()).unwrap().to_rgb8(),
+        b.width,
+        b.height,
+        image::imageops::FilterType::Triangle,
+    ));
+    let targets = loss
+        .style_targets(&style.data, style.width, style.height)
+        .unwrap();
     let content = loss.content_targets(&b.data).unwrap();
     let style_before = loss.eval(&b.data, &content, &targets).unwrap().style;
     let style_after = loss.eval(&a.data, &content, &targets).unwrap().style;
@@ -171,9 +193,18 @@ fn stylize_tiny_city_end_to_end() {
     );
 
     // A second run into the same folder must not overwrite the checkpoint silently.
-    let err = stylize(&ctx, &weights, &scene, &style_path(), &out, &cfg, false, &|_, _, _| {})
-        .unwrap_err()
-        .to_string();
+    let err = stylize(
+        &ctx,
+        &weights,
+        &scene,
+        &style_path(),
+        &out,
+        &cfg,
+        false,
+        &|_, _, _| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("--resume"), "{err}");
 }
 
@@ -187,9 +218,18 @@ fn stylize_refuses_bad_inputs_clearly() {
     let scene = tiny_city(&dir.path().join("city"));
     let cfg = tiny_config();
     let run = |scene: &Path, style: &Path| {
-        stylize(&ctx, &weights, scene, style, &dir.path().join("o"), &cfg, false, &|_, _, _| {})
-            .unwrap_err()
-            .to_string()
+        stylize(
+            &ctx,
+            &weights,
+            scene,
+            style,
+            &dir.path().join("o"),
+            &cfg,
+            false,
+            &|_, _, _| {},
+        )
+        .unwrap_err()
+        .to_string()
     };
     // An unreadable style image.
     let bad_style = dir.path().join("style.png");
@@ -205,7 +245,10 @@ fn stylize_refuses_bad_inputs_clearly() {
     let moved = dir.path().join("moved.png");
     std::fs::rename(&png, &moved).unwrap();
     let err = run(&scene, &style_path());
-    assert!(err.contains(png.file_name().unwrap().to_str().unwrap()), "{err}");
+    assert!(
+        err.contains(png.file_name().unwrap().to_str().unwrap()),
+        "{err}"
+    );
     std::fs::rename(&moved, &png).unwrap();
     // A scene without UVs.
     let obj = dir.path().join("plain.obj");
