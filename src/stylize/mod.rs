@@ -698,7 +698,7 @@ fn optimise(
     Ok(())
 }
 
-/// Before/after renders of a few planned views (spread over the levels), and a contact sheet
+/// Before/after renders of a few planned views of the middle level, and a contact sheet
 /// with the befores on top and the afters below.
 fn previews(
     cfg: &StylizeConfig,
@@ -710,7 +710,11 @@ fn previews(
 ) -> Result<()> {
     let dir = dirs.previews();
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    let n = views.views.len();
+    // The middle level: zoomed in enough to show texture detail, wide enough to show context.
+    let middle = (cfg.levels / 2) as usize;
+    let pool: Vec<&crate::render::plan::View> =
+        views.views.iter().filter(|v| v.level == middle).collect();
+    let n = pool.len();
     let count = (cfg.previews as usize).min(n);
     let after_textures: Vec<RegionTexture> = baked
         .iter()
@@ -720,7 +724,7 @@ fn previews(
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
     for i in 0..count {
-        let view = &views.views[i * n / count.max(1)];
+        let view = pool[i * n / count];
         let g = renderer.render(&view.camera())?;
         let s = view_samples(&g, textures);
         let before = compose(&g, &s, &content_colours(&s, textures), cfg.sky).to_image();
@@ -729,6 +733,9 @@ fn previews(
         save_png(&dir.join(format!("after_{i:02}.png")), &after)?;
         sheet.push(before);
         afters.push(after);
+    }
+    if sheet.is_empty() {
+        return Ok(());
     }
     sheet.extend(afters);
     crate::render::preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
