@@ -176,16 +176,15 @@ fn run_stylize(
     let ctx = global.context()?;
     let weights = weights_or_fetch()?;
     let bars = Bars::new();
-    let report = stylize::stylize(
-        &ctx,
-        &weights,
+    let job = stylize::Job {
         scene,
         style,
         out,
-        cfg,
         resume,
-        &|stage, done, total| bars.update(stage, done, total),
-    )?;
+    };
+    let report = stylize::stylize(&ctx, &weights, &job, cfg, &|stage, done, total| {
+        bars.update(stage, done, total)
+    })?;
     bars.finish();
     print_report(global, &report, extra);
     Ok(())

@@ -192,18 +192,26 @@ struct ViewSamples {
     region: Vec<u32>,
 }
 
-/// Runs the whole job. `resume` continues from `out`'s checkpoint; without it, a checkpoint
-/// already in `out` is refused rather than overwritten.
+/// What to stylize and where the results go.
+pub struct Job<'a> {
+    pub scene: &'a Path,
+    pub style: &'a Path,
+    /// The output folder (see [`OutDir`]).
+    pub out: &'a Path,
+    /// Continue from `out`'s checkpoint; without it, a checkpoint already in `out` is refused
+    /// rather than overwritten.
+    pub resume: bool,
+}
+
+/// Runs the whole job.
 pub fn stylize(
     ctx: &Arc<Context>,
     weights: &VggWeights,
-    scene_path: &Path,
-    style_path: &Path,
-    out: &Path,
+    job: &Job<'_>,
     cfg: &StylizeConfig,
-    resume: bool,
     progress: Progress<'_>,
 ) -> Result<StylizeReport> {
+    let (scene_path, style_path, out, resume) = (job.scene, job.style, job.out, job.resume);
     cfg.validate()?;
     let t_all = Instant::now();
     let mut report = StylizeReport::default();
@@ -661,9 +669,7 @@ fn optimise(
             let n = s.pixel.len().div_ceil(4) * 4;
             let mut grad = vec![[0.0f32; 3]; n];
             for (gs, &p) in grad.iter_mut().zip(&s.pixel) {
-                for c in 0..3 {
-                    gs[c] = value.grad[p as usize * 3 + c] / k;
-                }
+                *gs = std::array::from_fn(|c| value.grad[p as usize * 3 + c] / k);
             }
             let (mut uv, mut region) = (s.uv.clone(), s.region.clone());
             // Padding samples carry no gradient, so they change nothing.

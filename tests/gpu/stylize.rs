@@ -8,7 +8,7 @@ use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
 use stylecity::loss::{LossConfig, PerceptualLoss};
 use stylecity::stylize::style::Rgb;
-use stylecity::stylize::{stylize, StylizeConfig};
+use stylecity::stylize::{stylize, Job, StylizeConfig};
 use stylecity::vgg::weights::{default_cache_path, VggWeights};
 
 use crate::common::gpu;
@@ -125,17 +125,14 @@ fn stylize_tiny_city_end_to_end() {
     let scene = tiny_city(&dir.path().join("city"));
     let out = dir.path().join("out");
     let cfg = tiny_config();
-    let report = stylize(
-        &ctx,
-        &weights,
-        &scene,
-        &style_path(),
-        &out,
-        &cfg,
-        false,
-        &|_, _, _| {},
-    )
-    .unwrap();
+    let style = style_path();
+    let job = Job {
+        scene: &scene,
+        style: &style,
+        out: &out,
+        resume: false,
+    };
+    let report = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {}).unwrap();
     assert_eq!(report.style_steps, 8);
     assert!(
         report.psnr_db > 15.0,
@@ -193,18 +190,9 @@ fn stylize_tiny_city_end_to_end() {
     );
 
     // A second run into the same folder must not overwrite the checkpoint silently.
-    let err = stylize(
-        &ctx,
-        &weights,
-        &scene,
-        &style_path(),
-        &out,
-        &cfg,
-        false,
-        &|_, _, _| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let err = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {})
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("--resume"), "{err}");
 }
 
@@ -217,19 +205,17 @@ fn stylize_refuses_bad_inputs_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_city(&dir.path().join("city"));
     let cfg = tiny_config();
+    let out = dir.path().join("o");
     let run = |scene: &Path, style: &Path| {
-        stylize(
-            &ctx,
-            &weights,
+        let job = Job {
             scene,
             style,
-            &dir.path().join("o"),
-            &cfg,
-            false,
-            &|_, _, _| {},
-        )
-        .unwrap_err()
-        .to_string()
+            out: &out,
+            resume: false,
+        };
+        stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {})
+            .unwrap_err()
+            .to_string()
     };
     // An unreadable style image.
     let bad_style = dir.path().join("style.png");
