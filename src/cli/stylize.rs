@@ -63,7 +63,7 @@ pub struct Settings {
     #[arg(long = "style-weight", default_value_t = 1.0)]
     style_weight: f32,
     /// Adam learning rate of the style stage.
-    #[arg(long, default_value_t = 5e-3)]
+    #[arg(long, default_value_t = 2e-3)]
     lr: f32,
     /// Baked texture size relative to the original.
     #[arg(long = "texture-scale", default_value_t = 1.0)]
