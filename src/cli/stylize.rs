@@ -256,21 +256,26 @@ pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
 
 pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     let city_dir = a.out.join("city");
+    // Sized for a 2-core CPU running lavapipe: about 2 minutes with --quick, 12 without
+    // (VGG-19 forward and backward dominate: ~3 s per step at 96², ~5 s at 128²).
     let cfg = if a.quick {
         StylizeConfig {
-            resolution: 128,
-            levels: 3,
+            resolution: 96,
+            levels: 2,
             steps_per_level: 12,
             distill_steps: 150,
+            patches_per_level: 1,
+            previews: 3,
             seed: a.seed,
             ..StylizeConfig::default()
         }
     } else {
         StylizeConfig {
-            resolution: 192,
+            resolution: 128,
             levels: 5,
-            steps_per_level: 24,
-            distill_steps: 400,
+            steps_per_level: 20,
+            distill_steps: 500,
+            patches_per_level: 1,
             seed: a.seed,
             ..StylizeConfig::default()
         }
