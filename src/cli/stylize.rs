@@ -208,22 +208,11 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     if let Some(at) = r.resumed_at {
         m.insert("resumed_at_step".into(), json!(at));
     }
-    m.insert(
-        "content_loss_start".into(),
-        json!(round(r.content_loss.0 as f64, 1e4)),
-    );
-    m.insert(
-        "content_loss_end".into(),
-        json!(round(r.content_loss.1 as f64, 1e4)),
-    );
-    m.insert(
-        "style_loss_start".into(),
-        json!(round(r.style_loss.0 as f64, 1e4)),
-    );
-    m.insert(
-        "style_loss_end".into(),
-        json!(round(r.style_loss.1 as f64, 1e4)),
-    );
+    for (name, (start, end)) in [("content", r.content_loss), ("style", r.style_loss)] {
+        // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
+        m.insert(format!("{name}_loss_start"), json!(round(start as f64, 1e4)));
+        m.insert(format!("{name}_loss_end"), json!(round(end as f64, 1e4)));
+    }
     m.insert("texels_baked".into(), json!(r.texels_baked));
     for (stage, s) in &r.stages {
         m.insert(format!("{stage}_s"), json!(round(*s, 10.0)));
