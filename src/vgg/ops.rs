@@ -7,8 +7,9 @@ use crate::error::{Error, Result};
 use crate::gpu::{kernels, Buffer, Context, Pipeline, Recorder, Spec};
 use crate::vgg::weights::ChannelAffine;
 
-/// Pixels along x per conv invocation and vec4 groups of output channels per invocation: 4×8
-/// outputs per invocation measured fastest on lavapipe (benches/vgg.rs).
+/// Pixels along x per conv invocation and vec4 groups of output channels per invocation. With
+/// `stylecity --profile vgg features` on a 128² image under lavapipe, 4 px × 8 channels took
+/// 1.75 s of conv time; 8×8 3.5 s, 4×16 2.8 s, 2×16 3.8 s and 2×8 5.5 s (larger blocks spill).
 pub const CONV_PX: u32 = 4;
 pub const CONV_OCV: u32 = 2;
 /// Output channels one conv workgroup covers; weights and biases are padded to a multiple.
