@@ -283,38 +283,49 @@ fn network_taps_match_cpu() {
     let ctx = gpu();
     let weights = random_weights(1000);
     let net = Network::new(&ctx, &weights).unwrap();
+    // Two different images in one batch: each must match its own CPU run.
     let (w, h) = (19u32, 17u32);
-    let rgb = random_f32(9, (w * h * 3) as usize, 0.0, 1.0);
-    let acts = Activations::new(&net, 1, w, h, &Tap::ALL, false).unwrap();
+    let n = (w * h * 3) as usize;
+    let rgb = random_f32(9, 2 * n, 0.0, 1.0);
+    let acts = Activations::new(&net, 2, w, h, &Tap::ALL, false).unwrap();
     ctx.upload(acts.rgb(), 0, &rgb).unwrap();
     ctx.submit(|rec| net.forward(rec, &acts)).unwrap();
-    let trace = cpu::forward(
-        weights.convs(),
-        &weights.preprocess().affine(),
-        &rgb,
-        w as usize,
-        h as usize,
-        17,
-    );
-    for tap in Tap::ALL {
-        let s = acts.shape(tap).unwrap();
-        let got: Vec<f32> = ctx.readback(acts.tap(tap).unwrap(), 0, s.len()).unwrap();
-        let (want, c, tw, th) = &trace.outputs[tap.stage()];
-        assert_eq!(
-            (s.channels, s.width, s.height),
-            (*c as u32, *tw as u32, *th as u32),
-            "{tap}"
+    for img in 0..2 {
+        let trace = cpu::forward(
+            weights.convs(),
+            &weights.preprocess().affine(),
+            &rgb[img * n..][..n],
+            w as usize,
+            h as usize,
+            17,
         );
-        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
-        assert_close(
-            tap.name(),
-            &got,
-            want,
-            Tol {
-                abs: 1e-4 * scale,
-                rel: 1e-3,
-            },
-        );
+        for tap in Tap::ALL {
+            let s = acts.shape(tap).unwrap();
+            let per_image = s.len() / 2;
+            let got: Vec<f32> = ctx
+                .readback(
+                    acts.tap(tap).unwrap(),
+                    (img * per_image * 4) as u64,
+                    per_image,
+                )
+                .unwrap();
+            let (want, c, tw, th) = &trace.outputs[tap.stage()];
+            assert_eq!(
+                (s.images, s.channels, s.width, s.height),
+                (2, *c as u32, *tw as u32, *th as u32),
+                "{tap}"
+            );
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+            assert_close(
+                &format!("image {img} {tap}"),
+                &got,
+                want,
+                Tol {
+                    abs: 1e-4 * scale,
+                    rel: 1e-3,
+                },
+            );
+        }
     }
     let err = Activations::new(&net, 1, 15, 40, &[Tap::Relu5_1], false)
         .err()
