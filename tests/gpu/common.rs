@@ -142,3 +142,21 @@ pub fn check_gradient(
     }
     assert_close(what, grad, &fd, tol);
 }
+
+/// The real weights, or `None` (with a note) off CI when they have not been fetched.
+pub fn real_weights() -> Option<stylecity::vgg::weights::VggWeights> {
+    let path = stylecity::vgg::weights::default_cache_path().unwrap();
+    if !path.is_file() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI fetches the weights before the tests; {} is missing",
+            path.display()
+        );
+        println!(
+            "skipped: no cache at {} (run `stylecity weights fetch`)",
+            path.display()
+        );
+        return None;
+    }
+    Some(stylecity::vgg::weights::VggWeights::load_default().unwrap())
+}

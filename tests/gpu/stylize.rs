@@ -9,27 +9,8 @@ use stylecity::field::FieldConfig;
 use stylecity::loss::{LossConfig, PerceptualLoss};
 use stylecity::stylize::style::Rgb;
 use stylecity::stylize::{stylize, Job, StylizeConfig};
-use stylecity::vgg::weights::{default_cache_path, VggWeights};
 
-use crate::common::gpu;
-
-/// The real weights, or `None` (with a note) off CI when they have not been fetched.
-pub fn real_weights() -> Option<VggWeights> {
-    let path = default_cache_path().unwrap();
-    if !path.is_file() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI fetches the weights before the tests; {} is missing",
-            path.display()
-        );
-        println!(
-            "skipped: no cache at {} (run `stylecity weights fetch`)",
-            path.display()
-        );
-        return None;
-    }
-    Some(VggWeights::load_default().unwrap())
-}
+use crate::common::{gpu, real_weights};
 
 /// Small enough to run in seconds on lavapipe.
 pub fn tiny_config() -> StylizeConfig {

@@ -525,12 +525,8 @@ fn check_perceptual_loss(style_kind: StyleKind, fd_points: &[usize]) {
 /// The real weights: a photo's features differ from a flat image's as they should.
 #[test]
 fn real_weights_photo_vs_flat() {
-    let weights = match VggWeights::load_default() {
-        Ok(w) => w,
-        Err(e) => {
-            eprintln!("skipping real_weights_photo_vs_flat: {e}");
-            return;
-        }
+    let Some(weights) = crate::common::real_weights() else {
+        return;
     };
     let ctx = gpu();
     let img = image::open(concat!(
