@@ -327,13 +327,14 @@ pub fn stylize(
         baked.push(to_rgba(&rgb, w, h, tex));
     }
     let scene_out = dirs.scene();
-    let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, _img| {
+    let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
         let r = scene
             .regions()
             .iter()
-            .position(|info| info.file == id.file && info.image == id.image)
-            .ok_or_else(|| format!("image {} of {} is not a region", id.image, id.file))?;
-        Ok(baked[r].clone())
+            .position(|info| info.file == id.file && info.image == id.image);
+        // A texture no textured triangle uses (e.g. on meshes without UVs) was never
+        // trained: it is written back as it was.
+        Ok(r.map_or(img, |r| baked[r].clone()))
     })
     .map_err(|e| Error::InvalidInput(format!("writing the stylized scene: {e}")))?;
     report.scene_out = scene_out;
