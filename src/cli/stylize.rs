@@ -210,7 +210,10 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     }
     for (name, (start, end)) in [("content", r.content_loss), ("style", r.style_loss)] {
         // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
-        m.insert(format!("{name}_loss_start"), json!(round(start as f64, 1e4)));
+        m.insert(
+            format!("{name}_loss_start"),
+            json!(round(start as f64, 1e4)),
+        );
         m.insert(format!("{name}_loss_end"), json!(round(end as f64, 1e4)));
     }
     m.insert("texels_baked".into(), json!(r.texels_baked));

@@ -92,3 +92,93 @@ pub fn gram_diff(
         sq[i] = d * d;
     }
 }
+
+/// `masked_moments.comp`: (Σw, mean, M2) of each row of [rows][n] values with column weights,
+/// two-pass in f64.
+pub fn masked_moments(src: &[f32], weight: &[f32], rows: usize, n: usize) -> Vec<[f32; 3]> {
+    (0..rows)
+        .map(|r| {
+            let xs = &src[r * n..(r + 1) * n];
+            let sum_w: f64 = weight.iter().map(|&w| w as f64).sum();
+            if sum_w == 0.0 {
+                return [0.0; 3];
+            }
+            let mean = xs
+                .iter()
+                .zip(weight)
+                .map(|(&x, &w)| w as f64 * x as f64)
+                .sum::<f64>()
+                / sum_w;
+            let m2: f64 = xs
+                .iter()
+                .zip(weight)
+                .map(|(&x, &w)| w as f64 * (x as f64 - mean).powi(2))
+                .sum();
+            [sum_w as f32, mean as f32, m2 as f32]
+        })
+        .collect()
+}
+
+/// Per-channel weighted mean and σ = sqrt(weighted var + eps) of [channels][pixels] features.
+pub fn mean_std_masked(
+    feat: &[f32],
+    weight: &[f32],
+    channels: usize,
+    pixels: usize,
+    eps: f32,
+) -> Vec<[f32; 2]> {
+    masked_moments(feat, weight, channels, pixels)
+        .iter()
+        .map(|&[sum_w, mean, m2]| {
+            [
+                mean,
+                ((m2 as f64 / sum_w as f64) + eps as f64).sqrt() as f32,
+            ]
+        })
+        .collect()
+}
+
+/// `content_mse_masked.comp`: grad = scale·w[p]·(feat − target), sq = (feat − target)² over
+/// [channels][positions] features.
+pub fn content_mse_masked(
+    feat: &[f32],
+    target: &[f32],
+    weight: &[f32],
+    grad: &mut [f32],
+    sq: &mut [f32],
+    scale: f32,
+    accumulate: bool,
+) {
+    let positions = weight.len();
+    for i in 0..feat.len() {
+        let d = feat[i] - target[i];
+        grad[i] = if accumulate { grad[i] } else { 0.0 } + scale * weight[i % positions] * d;
+        sq[i] = d * d;
+    }
+}
+
+/// `style_meanstd_masked_bwd.comp`, with the weighted moments computed here.
+#[allow(clippy::too_many_arguments)]
+pub fn style_meanstd_masked_bwd(
+    feat: &[f32],
+    weight: &[f32],
+    target: &[[f32; 2]],
+    grad: &mut [f32],
+    channels: usize,
+    pixels: usize,
+    scale: f32,
+    eps: f32,
+    accumulate: bool,
+) {
+    let moments = masked_moments(feat, weight, channels, pixels);
+    for c in 0..channels {
+        let [sum_w, mean, m2] = moments[c];
+        let sigma = (m2 / sum_w + eps).sqrt();
+        for p in 0..pixels {
+            let i = c * pixels + p;
+            let g = scale * weight[p] / sum_w
+                * ((mean - target[c][0]) + (sigma - target[c][1]) * (feat[i] - mean) / sigma);
+            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
+        }
+    }
+}

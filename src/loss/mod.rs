@@ -12,6 +12,19 @@
 //!   two terms so that `style2d` visibly moves a photo's palette while keeping its structure;
 //! - style (Gram, the option): `style_weight · Σ_l mean((G_l(z) − G_l(ŝ))²)` over the C_l²
 //!   entries, with `G = F·Fᵀ / (H·W)`.
+//!
+//! Masked evaluation ([`PerceptualLoss::eval_masked`], paper §3.3: the sky and background stay out
+//! of the losses) takes a per-pixel foreground weight m ∈ [0,1]. The mask goes down the network
+//! by the same 2×2 pooling as the features, as an average, and with the max-pool's floor for odd
+//! sizes (a last row or column that the pool drops is dropped from the mask too): every feature
+//! position p of a tap gets a weight w_p ([`pool_mask2x2`]). Then, with Σw over that tap's positions:
+//! - content: `content_weight · Σ_{c,p} w_p (F(z) − F(c))² / (C · Σw)`;
+//! - style (mean/std): the same Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² with weighted statistics of z,
+//!   `μ_c = Σ_p w_p F / Σw`, `σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + 1e-5)` (the style image's
+//!   statistics stay unmasked), and their exact gradients (dμ/dF = w/Σw, dσ/dF = w(F−μ)/(σΣw)).
+//!
+//! An all-ones mask gives the unmasked loss. Gram style statistics are not masked: asked for,
+//! `eval_masked` refuses with an error.
 
 pub mod kernels;
 
@@ -282,13 +295,8 @@ impl PerceptualLoss {
         Ok(ContentTargets { tap, features, len })
     }
 
-    /// The loss terms of `z` and dL/dz (same layout as z: interleaved H×W×3 f32).
-    pub fn eval(
-        &mut self,
-        z: &[f32],
-        content: &ContentTargets,
-        style: &StyleTargets,
-    ) -> Result<LossValue> {
+    /// Checks that `z` and the targets fit this loss.
+    fn check_eval(&self, z: &[f32], content: &ContentTargets, style: &StyleTargets) -> Result<()> {
         Self::check_rgb(z, self.width, self.height)?;
         let cfg = &self.cfg;
         if content.tap != cfg.content_tap || content.len != self.acts.shape(cfg.content_tap)?.len()
@@ -307,6 +315,18 @@ impl PerceptualLoss {
                 cfg.style_taps
             )));
         }
+        Ok(())
+    }
+
+    /// The loss terms of `z` and dL/dz (same layout as z: interleaved H×W×3 f32).
+    pub fn eval(
+        &mut self,
+        z: &[f32],
+        content: &ContentTargets,
+        style: &StyleTargets,
+    ) -> Result<LossValue> {
+        self.check_eval(z, content, style)?;
+        let cfg = &self.cfg;
         let acts = &self.acts;
         self.ctx.upload(acts.rgb(), 0, z)?;
         let (content_moments, style_moments) = self.ctx.submit(|rec| {
@@ -410,6 +430,169 @@ impl PerceptualLoss {
             grad,
         })
     }
+
+    /// As [`Self::eval`], with a per-pixel foreground weight in [0,1] (`mask`: width×height,
+    /// row-major; e.g. a pixel's coverage). See the module documentation for the normalisation:
+    /// the content term averages only over weighted feature positions and z's style statistics
+    /// are weighted means and standard deviations over them. dL/dF is zero at feature positions
+    /// of weight zero; dL/dz reaches a pixel of mask zero only through the receptive field of
+    /// weighted positions (pixels near the foreground), never from the masked-out region alone.
+    /// Errors if a tap has no weight at all (nothing visible), or for [`StyleKind::Gram`].
+    pub fn eval_masked(
+        &mut self,
+        z: &[f32],
+        mask: &[f32],
+        content: &ContentTargets,
+        style: &StyleTargets,
+    ) -> Result<LossValue> {
+        self.check_eval(z, content, style)?;
+        let cfg = &self.cfg;
+        if cfg.style != StyleKind::MeanStd {
+            return Err(Error::InvalidInput(
+                "masked losses support the mean/std style statistics only; use StyleKind::MeanStd"
+                    .into(),
+            ));
+        }
+        let (width, height) = (self.width as usize, self.height as usize);
+        if mask.len() != width * height {
+            return Err(Error::InvalidInput(format!(
+                "a mask of {width}x{height} has {} floats, got {}",
+                width * height,
+                mask.len()
+            )));
+        }
+        if !mask.iter().all(|m| (0.0..=1.0).contains(m)) {
+            return Err(Error::InvalidInput(
+                "mask weights must lie in [0, 1]".into(),
+            ));
+        }
+        // One pooled mask per tap (content and style taps may share one).
+        let mut levels = vec![(mask.to_vec(), width, height)];
+        let mut weights: Vec<(Tap, Buffer, f32)> = Vec::new();
+        for tap in taps_of(cfg) {
+            if weights.iter().any(|(t, ..)| *t == tap) {
+                continue;
+            }
+            while levels.len() <= tap.pools() as usize {
+                let (m, w, h) = levels.last().unwrap();
+                levels.push(pool_mask2x2(m, *w, *h));
+            }
+            let (m, w, h) = &levels[tap.pools() as usize];
+            let s = self.acts.shape(tap)?;
+            if (s.width as usize, s.height as usize) != (*w, *h) {
+                return Err(Error::InvalidInput(format!(
+                    "the mask pooled to {tap} is {w}x{h}, its features are {}x{}",
+                    s.width, s.height
+                )));
+            }
+            let sum: f64 = m.iter().map(|&v| v as f64).sum();
+            if sum <= 0.0 {
+                return Err(Error::InvalidInput(format!(
+                    "the mask covers nothing at {tap} ({w}x{h} positions): nothing is visible to the loss"
+                )));
+            }
+            weights.push((tap, self.ctx.buffer_from("loss mask", m)?, sum as f32));
+        }
+        let weight_of = |tap: Tap| {
+            let (_, buffer, sum) = weights.iter().find(|(t, ..)| *t == tap).unwrap();
+            (buffer, *sum)
+        };
+        let acts = &self.acts;
+        self.ctx.upload(acts.rgb(), 0, z)?;
+        let (content_moments, style_moments) = self.ctx.submit(|rec| {
+            self.net.forward(rec, acts)?;
+            let tap = cfg.content_tap;
+            let s = acts.shape(tap)?;
+            let (c, positions) = (s.channels, s.width * s.height);
+            let (weight, sum_w) = weight_of(tap);
+            self.kernels.content_mse_masked(
+                rec,
+                acts.tap(tap)?,
+                &content.features,
+                weight,
+                acts.grad(tap)?,
+                &self.squares,
+                c,
+                positions,
+                2.0 * cfg.content_weight / (c as f32 * sum_w),
+                false,
+            )?;
+            let mut seeded = vec![tap];
+            let content_moments =
+                self.kernels
+                    .masked_moments(rec, &self.squares, weight, c, positions)?;
+            let mut style_moments = Vec::new();
+            for layer in &style.layers {
+                let s = acts.shape(layer.tap)?;
+                let (c, pixels) = (s.channels, s.width * s.height);
+                let feat = acts.tap(layer.tap)?;
+                let (weight, _) = weight_of(layer.tap);
+                let m = self.kernels.masked_moments(rec, feat, weight, c, pixels)?;
+                self.kernels.style_meanstd_masked_bwd(
+                    rec,
+                    feat,
+                    weight,
+                    &m,
+                    &layer.buffer,
+                    acts.grad(layer.tap)?,
+                    c,
+                    pixels,
+                    2.0 * cfg.style_weight,
+                    STD_EPS,
+                    seeded.contains(&layer.tap),
+                )?;
+                seeded.push(layer.tap);
+                style_moments.push(m);
+            }
+            self.net.backward(rec, acts, &seeded)?;
+            Ok((content_moments, style_moments))
+        })?;
+        // Every channel's weighted mean of d² has the same Σw: their mean is Σ w·d² / (C·Σw).
+        let rows: Vec<f32> = self.ctx.readback(
+            &content_moments,
+            0,
+            acts.shape(cfg.content_tap)?.channels as usize * 3,
+        )?;
+        let mse = rows.chunks_exact(3).map(|t| t[1] as f64).sum::<f64>() / (rows.len() / 3) as f64;
+        let content_loss = cfg.content_weight as f64 * mse;
+        let mut style_loss = 0.0;
+        for (layer, m) in style.layers.iter().zip(&style_moments) {
+            let c = layer.target.len() / 2;
+            let stats: Vec<[f32; 2]> = self
+                .ctx
+                .readback::<f32>(m, 0, c * 3)?
+                .chunks_exact(3)
+                .map(|t| {
+                    let var = t[2] as f64 / t[0] as f64;
+                    [t[1], (var + STD_EPS as f64).sqrt() as f32]
+                })
+                .collect();
+            let target: Vec<[f32; 2]> =
+                layer.target.chunks_exact(2).map(|t| [t[0], t[1]]).collect();
+            style_loss += cfg.style_weight as f64 * style_term(&stats, &target);
+        }
+        let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
+        Ok(LossValue {
+            content: content_loss as f32,
+            style: style_loss as f32,
+            total: (content_loss + style_loss) as f32,
+            grad,
+        })
+    }
+}
+
+/// One 2×2 average pooling of a width×height mask (row-major), flooring odd sizes like the
+/// network's max-pool: returns the pooled mask and its size.
+pub fn pool_mask2x2(mask: &[f32], width: usize, height: usize) -> (Vec<f32>, usize, usize) {
+    let (ow, oh) = (width / 2, height / 2);
+    let mut out = Vec::with_capacity(ow * oh);
+    for y in 0..oh {
+        for x in 0..ow {
+            let at = 2 * y * width + 2 * x;
+            out.push(0.25 * (mask[at] + mask[at + 1] + mask[at + width] + mask[at + width + 1]));
+        }
+    }
+    (out, ow, oh)
 }
 
 /// [C][mean, std] from the (count, mean, M2) triplets of `ReduceMoments`.

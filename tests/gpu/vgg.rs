@@ -3,12 +3,13 @@
 
 use stylecity::cpu::{loss as cpu_loss, vgg as cpu};
 use stylecity::gpu::{Buffer, BufferDesc};
-use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, STD_EPS};
+use stylecity::loss::kernels::LossKernels;
+use stylecity::loss::{pool_mask2x2, LossConfig, PerceptualLoss, StyleKind, STD_EPS};
 use stylecity::vgg::net::{Activations, Network, Tap};
 use stylecity::vgg::ops::{self, Shape, VggKernels};
 use stylecity::vgg::weights::{Conv3x3, Preprocess, VggWeights, VGG19_CONVS};
 
-use crate::common::{assert_close, gpu, random_f32, Tol};
+use crate::common::{assert_close, gpu, random_f32, Tol, AWKWARD};
 
 /// (images, cin, cout, width, height): odd sizes, 1×1, channel counts off multiples of 4 and of
 /// the 8-channel block.
@@ -520,6 +521,278 @@ fn check_perceptual_loss(style_kind: StyleKind, fd_points: &[usize]) {
 
     let err = loss.eval(&z[1..], &ct, &st).unwrap_err();
     assert!(err.to_string().contains("floats"), "{err}");
+}
+
+/// Seeded weights in [0,1] with about a third exact zeros and some exact ones.
+fn random_mask(seed: u64, n: usize) -> Vec<f32> {
+    let pick = random_f32(seed + 1, n, 0.0, 1.0);
+    random_f32(seed, n, 0.0, 1.0)
+        .iter()
+        .zip(&pick)
+        .map(|(&m, &p)| match p {
+            p if p < 0.3 => 0.0,
+            p if p > 0.9 => 1.0,
+            _ => m,
+        })
+        .collect()
+}
+
+#[test]
+fn masked_moments_matches_cpu() {
+    let ctx = gpu();
+    let kernels = LossKernels::new(&ctx).unwrap();
+    for (k, &n) in AWKWARD.iter().enumerate() {
+        for rows in [1usize, 7] {
+            let seed = 40 + 10 * k as u64 + rows as u64;
+            let src = random_f32(seed, rows * n, -2.0, 3.0);
+            let mut weight = random_mask(seed + 2, n);
+            if n == 7 {
+                // A row of weights that are all zero gives (0, 0, 0), not NaN.
+                weight.iter_mut().for_each(|w| *w = 0.0);
+            }
+            let (sb, wb) = (
+                ctx.buffer_from("src", &src).unwrap(),
+                ctx.buffer_from("weight", &weight).unwrap(),
+            );
+            let out = ctx
+                .submit(|rec| kernels.masked_moments(rec, &sb, &wb, rows as u32, n as u32))
+                .unwrap();
+            let got: Vec<f32> = ctx.readback(&out, 0, rows * 3).unwrap();
+            let want: Vec<f32> = cpu_loss::masked_moments(&src, &weight, rows, n)
+                .into_iter()
+                .flatten()
+                .collect();
+            assert_close(
+                &format!("masked moments {rows}x{n}"),
+                &got,
+                &want,
+                Tol {
+                    abs: 1e-5 * n as f64,
+                    rel: 1e-4,
+                },
+            );
+        }
+    }
+}
+
+/// The CPU value and gradient of the masked mean/std loss, from the reference chain.
+#[allow(clippy::too_many_arguments)]
+fn cpu_masked_loss_and_grad(
+    weights: &VggWeights,
+    cfg: &LossConfig,
+    z: &[f32],
+    content: &[f32],
+    style: (&[f32], usize, usize),
+    mask: &[f32],
+    w: usize,
+    h: usize,
+) -> (f64, f64, Vec<f32>) {
+    let affine = weights.preprocess().affine();
+    let convs = weights.convs();
+    let taps: Vec<Tap> = cfg
+        .style_taps
+        .iter()
+        .chain([&cfg.content_tap])
+        .copied()
+        .collect();
+    let deepest = taps.iter().map(|t| t.stage()).max().unwrap() + 1;
+    let zt = cpu::forward(convs, &affine, z, w, h, deepest);
+    let ct = cpu::forward(convs, &affine, content, w, h, deepest);
+    let st = cpu::forward(convs, &affine, style.0, style.1, style.2, deepest);
+    let mut levels = vec![(mask.to_vec(), w, h)];
+    while levels.len() <= taps.iter().map(|t| t.pools()).max().unwrap() as usize {
+        let (m, lw, lh) = levels.last().unwrap();
+        levels.push(pool_mask2x2(m, *lw, *lh));
+    }
+    let weight_at = |tap: Tap| &levels[tap.pools() as usize].0;
+    let mut grads = vec![Vec::new(); deepest];
+    let ci = cfg.content_tap.stage();
+    let (feat, c, ..) = &zt.outputs[ci];
+    let wc = weight_at(cfg.content_tap);
+    let sum_w: f64 = wc.iter().map(|&v| v as f64).sum();
+    let mut g = vec![0.0; feat.len()];
+    let mut sq = vec![0.0; feat.len()];
+    cpu_loss::content_mse_masked(
+        feat,
+        &ct.outputs[ci].0,
+        wc,
+        &mut g,
+        &mut sq,
+        (2.0 * cfg.content_weight as f64 / (*c as f64 * sum_w)) as f32,
+        false,
+    );
+    let weighted: f64 = sq
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| wc[i % wc.len()] as f64 * v as f64)
+        .sum();
+    let content_loss = cfg.content_weight as f64 * weighted / (*c as f64 * sum_w);
+    grads[ci] = g;
+    let mut style_loss = 0.0;
+    for &tap in &cfg.style_taps {
+        let s = tap.stage();
+        let (feat, c, tw, th) = &zt.outputs[s];
+        let (c, pixels) = (*c, tw * th);
+        let (sfeat, _, sw, sh) = &st.outputs[s];
+        if grads[s].is_empty() {
+            grads[s] = vec![0.0; feat.len()];
+        }
+        let target = cpu_loss::mean_std(sfeat, c, sw * sh, STD_EPS);
+        let wt = weight_at(tap);
+        style_loss += cfg.style_weight as f64
+            * cpu_loss::style_meanstd(
+                &cpu_loss::mean_std_masked(feat, wt, c, pixels, STD_EPS),
+                &target,
+            );
+        cpu_loss::style_meanstd_masked_bwd(
+            feat,
+            wt,
+            &target,
+            &mut grads[s],
+            c,
+            pixels,
+            2.0 * cfg.style_weight,
+            STD_EPS,
+            true,
+        );
+    }
+    let grad = cpu::backward(convs, &affine, &zt, grads, w, h);
+    (content_loss, style_loss, grad)
+}
+
+#[test]
+fn masked_loss_matches_cpu_and_finite_differences() {
+    let ctx = gpu();
+    let weights = random_weights(2100);
+    // Odd sizes, so that the pools' floor drops a row and a column of the mask: 11x9 → 5x4 → 2x2 → 1x1.
+    let (w, h) = (11u32, 9u32);
+    let (z, content, style) = image_gradient_problem(30, w, h);
+    let mask = random_mask(33, (w * h) as usize);
+    let cfg = LossConfig {
+        content_tap: Tap::Relu3_1,
+        style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1, Tap::Relu4_1],
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
+    let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
+    let ct = loss.content_targets(&content).unwrap();
+    let got = loss.eval_masked(&z, &mask, &ct, &st).unwrap();
+    let (c_loss, s_loss, grad) = cpu_masked_loss_and_grad(
+        &weights,
+        &cfg,
+        &z,
+        &content,
+        (&style, 2 * w as usize, 2 * h as usize),
+        &mask,
+        w as usize,
+        h as usize,
+    );
+    assert!(c_loss > 0.0 && s_loss > 0.0);
+    assert!(
+        (got.content as f64 - c_loss).abs() < 1e-3 * c_loss,
+        "content {} vs {c_loss}",
+        got.content
+    );
+    assert!(
+        (got.style as f64 - s_loss).abs() < 1e-3 * s_loss,
+        "style {} vs {s_loss}",
+        got.style
+    );
+    let gmax = grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    assert_close(
+        "masked dL/dz",
+        &got.grad,
+        &grad,
+        Tol {
+            abs: 2e-3 * gmax,
+            rel: 1e-2,
+        },
+    );
+    // The mask changes the loss: it is not the unmasked one.
+    let plain = loss.eval(&z, &ct, &st).unwrap();
+    assert!((plain.total - got.total).abs() > 1e-3 * plain.total);
+
+    // Central differences of the GPU masked loss, including pixels of mask zero.
+    let zero = mask.iter().position(|&m| m == 0.0).unwrap();
+    let step = 2e-3f32;
+    for i in [3 * zero + 1, 17, 133, 250] {
+        let mut zp = z.clone();
+        zp[i] += step;
+        let up = loss.eval_masked(&zp, &mask, &ct, &st).unwrap().total as f64;
+        zp[i] = z[i] - step;
+        let down = loss.eval_masked(&zp, &mask, &ct, &st).unwrap().total as f64;
+        let fd = (up - down) / (2.0 * step as f64);
+        assert!(
+            (fd - got.grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
+            "masked dL/dz[{i}]: finite difference {fd}, analytic {}",
+            got.grad[i]
+        );
+    }
+
+    let err = loss.eval_masked(&z, &mask[1..], &ct, &st).unwrap_err();
+    assert!(err.to_string().contains("mask of 11x9"), "{err}");
+    let mut bad = mask.clone();
+    bad[4] = 1.5;
+    let err = loss.eval_masked(&z, &bad, &ct, &st).unwrap_err();
+    assert!(err.to_string().contains("[0, 1]"), "{err}");
+    bad[4] = f32::NAN;
+    assert!(loss.eval_masked(&z, &bad, &ct, &st).is_err());
+    // Only the last row and column (dropped by the first pool) are visible: nothing is left.
+    let edge: Vec<f32> = (0..(w * h) as usize)
+        .map(|p| (p % w as usize == 10 || p / w as usize == 8) as u32 as f32)
+        .collect();
+    let err = loss.eval_masked(&z, &edge, &ct, &st).unwrap_err();
+    assert!(err.to_string().contains("covers nothing"), "{err}");
+}
+
+#[test]
+fn masked_loss_with_ones_equals_eval() {
+    let ctx = gpu();
+    let weights = random_weights(2200);
+    let (w, h) = (13u32, 10u32);
+    let (z, content, style) = image_gradient_problem(50, w, h);
+    let cfg = LossConfig {
+        content_tap: Tap::Relu2_1,
+        style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1],
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
+    let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
+    let ct = loss.content_targets(&content).unwrap();
+    let plain = loss.eval(&z, &ct, &st).unwrap();
+    let ones = vec![1.0; (w * h) as usize];
+    let masked = loss.eval_masked(&z, &ones, &ct, &st).unwrap();
+    for (what, a, b) in [
+        ("content", masked.content, plain.content),
+        ("style", masked.style, plain.style),
+        ("total", masked.total, plain.total),
+    ] {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs(),
+            "{what}: masked {a}, plain {b}"
+        );
+    }
+    let gmax = plain.grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    assert_close(
+        "dL/dz, all-ones mask",
+        &masked.grad,
+        &plain.grad,
+        Tol {
+            abs: 1e-4 * gmax,
+            rel: 1e-3,
+        },
+    );
+
+    // Gram statistics are not masked: the loss says so instead of ignoring the mask.
+    let gram_cfg = LossConfig {
+        style: StyleKind::Gram,
+        ..cfg
+    };
+    let mut gram = PerceptualLoss::new(&ctx, &weights, w, h, gram_cfg).unwrap();
+    let gst = gram.style_targets(&style, 2 * w, 2 * h).unwrap();
+    let gct = gram.content_targets(&content).unwrap();
+    let err = gram.eval_masked(&z, &ones, &gct, &gst).unwrap_err();
+    assert!(err.to_string().contains("MeanStd"), "{err}");
 }
 
 /// The real weights: a photo's features differ from a flat image's as they should.

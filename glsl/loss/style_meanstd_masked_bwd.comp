@@ -1,0 +1,35 @@
+#version 460
+
+// Gradient of the masked global style term of one tap, w · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², with
+// the weighted statistics μ_c = Σ_p w_p F / Σw and σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + eps):
+//   dL/dF[c,p] = 2w · w_p / Σw · ((μ_c − μ̂_c) + (σ_c − σ̂_c) (F[c,p] − μ_c) / σ_c).
+// `moments` holds the (Σw, mean, M2) triplets of `masked_moments.comp`.
+layout(local_size_x = 256, local_size_x_id = 0) in;
+
+layout(set = 0, binding = 0) readonly buffer Feat { float feat[]; };
+layout(set = 0, binding = 1) readonly buffer Weight { float weight[]; };
+layout(set = 0, binding = 2) readonly buffer Moments { float moments[]; };
+layout(set = 0, binding = 3) readonly buffer Target { float target[]; }; // [C][mean, std]
+layout(set = 0, binding = 4) buffer Grad { float grad[]; };
+
+layout(push_constant) uniform Push {
+    uint channels;
+    uint pixels;
+    float scale; // 2w
+    float eps;
+    uint accumulate;
+} pc;
+
+void main() {
+    uint total = pc.channels * pc.pixels;
+    uint stride = gl_NumWorkGroups.x * gl_WorkGroupSize.x;
+    for (uint i = gl_GlobalInvocationID.x; i < total; i += stride) {
+        uint c = i / pc.pixels;
+        float sum_w = moments[c * 3u];
+        float mean = moments[c * 3u + 1u];
+        float sigma = sqrt(moments[c * 3u + 2u] / sum_w + pc.eps);
+        float g = pc.scale * weight[i - c * pc.pixels] / sum_w
+                  * ((mean - target[c * 2u]) + (sigma - target[c * 2u + 1u]) * (feat[i] - mean) / sigma);
+        grad[i] = pc.accumulate != 0u ? grad[i] + g : g;
+    }
+}
