@@ -174,9 +174,9 @@ pub fn style_meanstd_masked_bwd(
     for c in 0..channels {
         let [sum_w, mean, m2] = moments[c];
         let sigma = (m2 / sum_w + eps).sqrt();
-        for p in 0..pixels {
+        for (p, &w) in weight.iter().enumerate().take(pixels) {
             let i = c * pixels + p;
-            let g = scale * weight[p] / sum_w
+            let g = scale * w / sum_w
                 * ((mean - target[c][0]) + (sigma - target[c][1]) * (feat[i] - mean) / sigma);
             grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
         }
