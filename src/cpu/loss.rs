@@ -182,3 +182,10 @@ pub fn style_meanstd_masked_bwd(
         }
     }
 }
+
+/// `mask_features.comp`: out = feat · w[p] over [channels][positions] features.
+pub fn mask_features(feat: &[f32], weight: &[f32], out: &mut [f32]) {
+    for i in 0..feat.len() {
+        out[i] = feat[i] * weight[i % weight.len()];
+    }
+}

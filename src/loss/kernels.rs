@@ -43,6 +43,13 @@ struct ContentMaskedPush {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MaskPush {
+    n: u32,
+    positions: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct MomentsPush {
     n: u32,
 }
@@ -54,6 +61,7 @@ pub struct LossKernels {
     content_mse_masked: Pipeline,
     style_meanstd_masked_bwd: Pipeline,
     masked_moments: Pipeline,
+    mask_features: Pipeline,
 }
 
 fn covers(what: &str, buffer: &Buffer, bytes: u64) -> Result<()> {
@@ -80,6 +88,7 @@ impl LossKernels {
                 &[],
             )?,
             masked_moments: Pipeline::compute(ctx, &kernels::MASKED_MOMENTS, &[])?,
+            mask_features: Pipeline::compute(ctx, &kernels::MASK_FEATURES, &[])?,
         })
     }
 
@@ -329,5 +338,35 @@ impl LossKernels {
             [rows, 1, 1],
         )?;
         Ok(dst)
+    }
+
+    /// `out` = `feat`·w[p] over [channels][positions] features.
+    pub fn mask_features(
+        &self,
+        rec: &mut Recorder<'_>,
+        feat: &Buffer,
+        weight: &Buffer,
+        out: &Buffer,
+        channels: u32,
+        positions: u32,
+    ) -> Result<()> {
+        let n = channels as usize * positions as usize;
+        let bytes = n as u64 * 4;
+        covers("features", feat, bytes)?;
+        covers("output", out, bytes)?;
+        covers("weights", weight, positions as u64 * 4)?;
+        rec.dispatch(
+            &self.mask_features,
+            &[
+                feat.bind_range(0, bytes),
+                weight.bind_range(0, positions as u64 * 4),
+                out.bind_range(0, bytes),
+            ],
+            &MaskPush {
+                n: n as u32,
+                positions,
+            },
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
     }
 }

@@ -23,8 +23,9 @@
 //!   `μ_c = Σ_p w_p F / Σw`, `σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + 1e-5)` (the style image's
 //!   statistics stay unmasked), and their exact gradients (dμ/dF = w/Σw, dσ/dF = w(F−μ)/(σΣw)).
 //!
-//! An all-ones mask gives the unmasked loss. Gram style statistics are not masked: asked for,
-//! `eval_masked` refuses with an error.
+//! - style (Gram): the same mean over C² entries with `G = F·diag(w)·Fᵀ / Σw`.
+//!
+//! An all-ones mask gives the unmasked loss.
 
 pub mod kernels;
 
@@ -437,7 +438,7 @@ impl PerceptualLoss {
     /// are weighted means and standard deviations over them. dL/dF is zero at feature positions
     /// of weight zero; dL/dz reaches a pixel of mask zero only through the receptive field of
     /// weighted positions (pixels near the foreground), never from the masked-out region alone.
-    /// Errors if a tap has no weight at all (nothing visible), or for [`StyleKind::Gram`].
+    /// Errors if a tap has no weight at all (nothing visible).
     pub fn eval_masked(
         &mut self,
         z: &[f32],
@@ -447,12 +448,6 @@ impl PerceptualLoss {
     ) -> Result<LossValue> {
         self.check_eval(z, content, style)?;
         let cfg = &self.cfg;
-        if cfg.style != StyleKind::MeanStd {
-            return Err(Error::InvalidInput(
-                "masked losses support the mean/std style statistics only; use StyleKind::MeanStd"
-                    .into(),
-            ));
-        }
         let (width, height) = (self.width as usize, self.height as usize);
         if mask.len() != width * height {
             return Err(Error::InvalidInput(format!(
@@ -522,25 +517,76 @@ impl PerceptualLoss {
                 self.kernels
                     .masked_moments(rec, &self.squares, weight, c, positions)?;
             let mut style_moments = Vec::new();
-            for layer in &style.layers {
+            for (i, layer) in style.layers.iter().enumerate() {
                 let s = acts.shape(layer.tap)?;
                 let (c, pixels) = (s.channels, s.width * s.height);
                 let feat = acts.tap(layer.tap)?;
-                let (weight, _) = weight_of(layer.tap);
-                let m = self.kernels.masked_moments(rec, feat, weight, c, pixels)?;
-                self.kernels.style_meanstd_masked_bwd(
-                    rec,
-                    feat,
-                    weight,
-                    &m,
-                    &layer.buffer,
-                    acts.grad(layer.tap)?,
-                    c,
-                    pixels,
-                    2.0 * cfg.style_weight,
-                    STD_EPS,
-                    seeded.contains(&layer.tap),
-                )?;
+                let grad = acts.grad(layer.tap)?;
+                let accumulate = seeded.contains(&layer.tap);
+                let (weight, sum_w) = weight_of(layer.tap);
+                let m = match cfg.style {
+                    StyleKind::MeanStd => {
+                        let m = self.kernels.masked_moments(rec, feat, weight, c, pixels)?;
+                        self.kernels.style_meanstd_masked_bwd(
+                            rec,
+                            feat,
+                            weight,
+                            &m,
+                            &layer.buffer,
+                            grad,
+                            c,
+                            pixels,
+                            2.0 * cfg.style_weight,
+                            STD_EPS,
+                            accumulate,
+                        )?;
+                        m
+                    }
+                    StyleKind::Gram => {
+                        // G = F·diag(w)·Fᵀ / Σw is symmetric, and dL/dF = D·F·diag(w).
+                        let [raw, diff, sq] = &self.gram_scratch[i];
+                        let weighted = Buffer::new(
+                            rec.context(),
+                            "masked features",
+                            BufferDesc::storage(s.bytes()),
+                        )?;
+                        self.kernels
+                            .mask_features(rec, feat, weight, &weighted, c, pixels)?;
+                        let n = c as usize * c as usize;
+                        self.gram.record(
+                            rec,
+                            weighted.bind(),
+                            feat.bind_range(0, s.bytes()),
+                            raw.bind(),
+                            c,
+                            c,
+                            pixels,
+                            false,
+                        )?;
+                        self.kernels.gram_diff(
+                            rec,
+                            raw,
+                            &layer.buffer,
+                            diff,
+                            sq,
+                            n,
+                            1.0 / sum_w,
+                            4.0 * cfg.style_weight / (n as f32 * sum_w),
+                        )?;
+                        self.gram_grad.record(
+                            rec,
+                            diff.bind(),
+                            weighted.bind(),
+                            grad.bind_range(0, s.bytes()),
+                            c,
+                            pixels,
+                            c,
+                            accumulate,
+                        )?;
+                        rec.retain(weighted);
+                        self.moments.record(rec, sq, 0, 1, n as u32)?
+                    }
+                };
                 seeded.push(layer.tap);
                 style_moments.push(m);
             }
@@ -557,19 +603,25 @@ impl PerceptualLoss {
         let content_loss = cfg.content_weight as f64 * mse;
         let mut style_loss = 0.0;
         for (layer, m) in style.layers.iter().zip(&style_moments) {
-            let c = layer.target.len() / 2;
-            let stats: Vec<[f32; 2]> = self
-                .ctx
-                .readback::<f32>(m, 0, c * 3)?
-                .chunks_exact(3)
-                .map(|t| {
-                    let var = t[2] as f64 / t[0] as f64;
-                    [t[1], (var + STD_EPS as f64).sqrt() as f32]
-                })
-                .collect();
-            let target: Vec<[f32; 2]> =
-                layer.target.chunks_exact(2).map(|t| [t[0], t[1]]).collect();
-            style_loss += cfg.style_weight as f64 * style_term(&stats, &target);
+            style_loss += cfg.style_weight as f64
+                * match layer.kind {
+                    StyleKind::MeanStd => {
+                        let c = layer.target.len() / 2;
+                        let stats: Vec<[f32; 2]> = self
+                            .ctx
+                            .readback::<f32>(m, 0, c * 3)?
+                            .chunks_exact(3)
+                            .map(|t| {
+                                let var = t[2] as f64 / t[0] as f64;
+                                [t[1], (var + STD_EPS as f64).sqrt() as f32]
+                            })
+                            .collect();
+                        let target: Vec<[f32; 2]> =
+                            layer.target.chunks_exact(2).map(|t| [t[0], t[1]]).collect();
+                        style_term(&stats, &target)
+                    }
+                    StyleKind::Gram => Moments::from_partials(&self.ctx.readback(m, 0, 3)?)[0].mean,
+                };
         }
         let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
         Ok(LossValue {

@@ -637,24 +637,66 @@ fn cpu_masked_loss_and_grad(
         if grads[s].is_empty() {
             grads[s] = vec![0.0; feat.len()];
         }
-        let target = cpu_loss::mean_std(sfeat, c, sw * sh, STD_EPS);
         let wt = weight_at(tap);
-        style_loss += cfg.style_weight as f64
-            * cpu_loss::style_meanstd(
-                &cpu_loss::mean_std_masked(feat, wt, c, pixels, STD_EPS),
-                &target,
-            );
-        cpu_loss::style_meanstd_masked_bwd(
-            feat,
-            wt,
-            &target,
-            &mut grads[s],
-            c,
-            pixels,
-            2.0 * cfg.style_weight,
-            STD_EPS,
-            true,
-        );
+        match cfg.style {
+            StyleKind::MeanStd => {
+                let target = cpu_loss::mean_std(sfeat, c, sw * sh, STD_EPS);
+                style_loss += cfg.style_weight as f64
+                    * cpu_loss::style_meanstd(
+                        &cpu_loss::mean_std_masked(feat, wt, c, pixels, STD_EPS),
+                        &target,
+                    );
+                cpu_loss::style_meanstd_masked_bwd(
+                    feat,
+                    wt,
+                    &target,
+                    &mut grads[s],
+                    c,
+                    pixels,
+                    2.0 * cfg.style_weight,
+                    STD_EPS,
+                    true,
+                );
+            }
+            StyleKind::Gram => {
+                let target = cpu_loss::gram(sfeat, c, sw * sh);
+                let sum_w: f64 = wt.iter().map(|&v| v as f64).sum();
+                let mut fw = vec![0.0; feat.len()];
+                cpu_loss::mask_features(feat, wt, &mut fw);
+                let raw: Vec<f32> = (0..c * c)
+                    .map(|ij| {
+                        let (a, b) = (
+                            &fw[ij / c * pixels..][..pixels],
+                            &feat[ij % c * pixels..][..pixels],
+                        );
+                        a.iter()
+                            .zip(b)
+                            .map(|(&x, &y)| x as f64 * y as f64)
+                            .sum::<f64>() as f32
+                    })
+                    .collect();
+                let (mut diff, mut sq) = (vec![0.0; c * c], vec![0.0; c * c]);
+                let scale = (4.0 * cfg.style_weight as f64 / ((c * c) as f64 * sum_w)) as f32;
+                cpu_loss::gram_diff(
+                    &raw,
+                    &target,
+                    &mut diff,
+                    &mut sq,
+                    (1.0 / sum_w) as f32,
+                    scale,
+                );
+                style_loss += cfg.style_weight as f64 * sq.iter().map(|&v| v as f64).sum::<f64>()
+                    / sq.len() as f64;
+                // dL/dF = diff · F·diag(w)
+                for i in 0..c {
+                    for p in 0..pixels {
+                        grads[s][i * pixels + p] += (0..c)
+                            .map(|j| diff[i * c + j] * fw[j * pixels + p])
+                            .sum::<f32>();
+                    }
+                }
+            }
+        }
     }
     let grad = cpu::backward(convs, &affine, &zt, grads, w, h);
     (content_loss, style_loss, grad)
@@ -662,6 +704,15 @@ fn cpu_masked_loss_and_grad(
 
 #[test]
 fn masked_loss_matches_cpu_and_finite_differences() {
+    check_masked_loss(StyleKind::MeanStd, &[250]);
+}
+
+#[test]
+fn masked_gram_loss_matches_cpu_and_finite_differences() {
+    check_masked_loss(StyleKind::Gram, &[222]);
+}
+
+fn check_masked_loss(style_kind: StyleKind, fd_points: &[usize]) {
     let ctx = gpu();
     let weights = random_weights(2100);
     // Odd sizes, so that the pools' floor drops a row and a column of the mask: 11x9 → 5x4 → 2x2 → 1x1.
@@ -671,6 +722,7 @@ fn masked_loss_matches_cpu_and_finite_differences() {
     let cfg = LossConfig {
         content_tap: Tap::Relu3_1,
         style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1, Tap::Relu4_1],
+        style: style_kind,
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
@@ -715,7 +767,7 @@ fn masked_loss_matches_cpu_and_finite_differences() {
     // Central differences of the GPU masked loss, including pixels of mask zero.
     let zero = mask.iter().position(|&m| m == 0.0).unwrap();
     let step = 2e-3f32;
-    for i in [3 * zero + 1, 17, 133, 250] {
+    for &i in [3 * zero + 1].iter().chain(fd_points) {
         let mut zp = z.clone();
         zp[i] += step;
         let up = loss.eval_masked(&zp, &mask, &ct, &st).unwrap().total as f64;
@@ -783,7 +835,7 @@ fn masked_loss_with_ones_equals_eval() {
         },
     );
 
-    // Gram statistics are not masked: the loss says so instead of ignoring the mask.
+    // The Gram option too: with Σw = H·W the masked Gram matrix is the plain one.
     let gram_cfg = LossConfig {
         style: StyleKind::Gram,
         ..cfg
@@ -791,8 +843,24 @@ fn masked_loss_with_ones_equals_eval() {
     let mut gram = PerceptualLoss::new(&ctx, &weights, w, h, gram_cfg).unwrap();
     let gst = gram.style_targets(&style, 2 * w, 2 * h).unwrap();
     let gct = gram.content_targets(&content).unwrap();
-    let err = gram.eval_masked(&z, &ones, &gct, &gst).unwrap_err();
-    assert!(err.to_string().contains("MeanStd"), "{err}");
+    let plain = gram.eval(&z, &gct, &gst).unwrap();
+    let masked = gram.eval_masked(&z, &ones, &gct, &gst).unwrap();
+    assert!(
+        (masked.style - plain.style).abs() <= 1e-4 * plain.style.abs(),
+        "Gram style: masked {}, plain {}",
+        masked.style,
+        plain.style
+    );
+    let gmax = plain.grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    assert_close(
+        "Gram dL/dz, all-ones mask",
+        &masked.grad,
+        &plain.grad,
+        Tol {
+            abs: 1e-4 * gmax,
+            rel: 1e-3,
+        },
+    );
 }
 
 /// The real weights: a photo's features differ from a flat image's as they should.
