@@ -718,6 +718,8 @@ fn check_masked_loss(style_kind: StyleKind, fd_points: &[usize]) {
     // Odd sizes, so that the pools' floor drops a row and a column of the mask: 11x9 → 5x4 → 2x2 → 1x1.
     let (w, h) = (11u32, 9u32);
     let (z, content, style) = image_gradient_problem(30, w, h);
+    // A style image of the loss's own size keeps the CPU reference quick: only its statistics count.
+    let style = &style[..z.len()];
     let mask = random_mask(33, (w * h) as usize);
     let cfg = LossConfig {
         content_tap: Tap::Relu3_1,
@@ -726,7 +728,7 @@ fn check_masked_loss(style_kind: StyleKind, fd_points: &[usize]) {
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
-    let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
+    let st = loss.style_targets(style, w, h).unwrap();
     let ct = loss.content_targets(&content).unwrap();
     let got = loss.eval_masked(&z, &mask, &ct, &st).unwrap();
     let (c_loss, s_loss, grad) = cpu_masked_loss_and_grad(
@@ -734,7 +736,7 @@ fn check_masked_loss(style_kind: StyleKind, fd_points: &[usize]) {
         &cfg,
         &z,
         &content,
-        (&style, 2 * w as usize, 2 * h as usize),
+        (style, w as usize, h as usize),
         &mask,
         w as usize,
         h as usize,
