@@ -20,12 +20,12 @@
 //! position p of a tap gets a weight w_p ([`pool_mask2x2`]). Then, with Σw over that tap's positions:
 //! - content: `content_weight · Σ_{c,p} w_p (F(z) − F(c))² / (C · Σw)`;
 //! - style (mean/std): the same Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² with weighted statistics of z,
-//!   `μ_c = Σ_p w_p F / Σw`, `σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + 1e-5)` (the style image's
-//!   statistics stay unmasked), and their exact gradients (dμ/dF = w/Σw, dσ/dF = w(F−μ)/(σΣw)).
+//!   `μ_c = Σ_p w_p F / Σw`, `σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + 1e-5)`, and their exact
+//!   gradients (dμ/dF = w/Σw, dσ/dF = w(F−μ)/(σΣw));
+//! - style (Gram): the same mean over the C² entries with `G = F·diag(w)·Fᵀ / Σw`.
 //!
-//! - style (Gram): the same mean over C² entries with `G = F·diag(w)·Fᵀ / Σw`.
-//!
-//! An all-ones mask gives the unmasked loss.
+//! Only z is masked: the style image's statistics and the content image's features are the
+//! unmasked targets. An all-ones mask gives the unmasked loss (up to rounding: Σw = H·W).
 
 pub mod kernels;
 
@@ -489,7 +489,10 @@ impl PerceptualLoss {
             weights.push((tap, self.ctx.buffer_from("loss mask", m)?, sum as f32));
         }
         let weight_of = |tap: Tap| {
-            let (_, buffer, sum) = weights.iter().find(|(t, ..)| *t == tap).unwrap();
+            let (_, buffer, sum) = weights
+                .iter()
+                .find(|(t, ..)| *t == tap)
+                .expect("every tap of the loss has its mask");
             (buffer, *sum)
         };
         let acts = &self.acts;
