@@ -367,7 +367,17 @@ fn fingerprint(scene: &Path, style: &Path, cfg: &StylizeConfig) -> Result<String
         "scene={:08x} style={:08x} settings={:08x}",
         hash(&scene_file)?,
         hash(style)?,
-        crc32fast::hash(format!("{cfg:?}").as_bytes())
+        // How often checkpoints are taken does not change the result, so it may differ.
+        crc32fast::hash(
+            format!(
+                "{:?}",
+                StylizeConfig {
+                    checkpoint_interval: Duration::ZERO,
+                    ..cfg.clone()
+                }
+            )
+            .as_bytes()
+        )
     ))
 }
 
@@ -471,7 +481,8 @@ fn distill(
         );
         let at_end = state.distill_step == cfg.distill_steps;
         if at_end || state.distill_step.is_multiple_of(check_every) {
-            let psnr = chart_psnr(&mut trainer, textures)?;
+            // A strided sample is enough to decide whether to stop; the report measures more.
+            let psnr = chart_psnr(&mut trainer, textures, 1 << 16)?;
             state.psnr_db = Some(psnr);
             if psnr >= cfg.distill_psnr_db {
                 break;
@@ -483,9 +494,7 @@ fn distill(
             last_save = Instant::now();
         }
     }
-    if state.psnr_db.is_none() {
-        state.psnr_db = Some(chart_psnr(&mut trainer, textures)?);
-    }
+    state.psnr_db = Some(chart_psnr(&mut trainer, textures, 1 << 20)?);
     // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
     *field = trainer.download()?;
     field.optimizer = None;
@@ -493,10 +502,10 @@ fn distill(
     checkpoints.save(state, field)
 }
 
-/// PSNR of the field against the textures over chart texels (at most 2^20, evenly strided).
-fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture]) -> Result<f64> {
+/// PSNR of the field against the textures over chart texels (at most `max`, evenly strided).
+fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture], max: usize) -> Result<f64> {
     let total: usize = textures.iter().map(|t| t.charts.len()).sum();
-    let stride = total.div_ceil(1 << 20).max(1);
+    let stride = total.div_ceil(max).max(1);
     let mut uv = Vec::new();
     let mut region = Vec::new();
     let mut want = Vec::new();
