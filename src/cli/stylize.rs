@@ -16,6 +16,9 @@ use super::{summary, Global};
 /// the README. Bundled in the binary so that the demo runs from any folder.
 const DEMO_STYLE: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.png");
 
+/// λ_gs of the demo's short schedules (see `demo`).
+const DEMO_STYLE_WEIGHT: f32 = 0.1;
+
 #[derive(clap::Args)]
 pub struct StylizeArgs {
     /// The scene: .gltf, .glb, .obj, or a 3D Tiles tileset.json (or its folder).
@@ -249,7 +252,9 @@ pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
 pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     let city_dir = a.out.join("city");
     // Sized for a 2-core CPU running lavapipe: about 2 minutes with --quick, 12 without
-    // (VGG-19 forward and backward dominate: ~3 s per step at 96², ~5 s at 128²).
+    // (VGG-19 forward and backward dominate: ~3 s per step at 96², ~5 s at 128²). The style
+    // weight is a tenth of the paper's: over a budget of a hundred steps, λ_gs = 1 washes the
+    // whole city into the photo's haze, and 0.1 tints it while the structure stays crisp.
     let cfg = if a.quick {
         StylizeConfig {
             resolution: 96,
@@ -258,6 +263,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             distill_steps: 150,
             patches_per_level: 1,
             previews: 3,
+            style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
             ..StylizeConfig::default()
         }
@@ -268,6 +274,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             steps_per_level: 20,
             distill_steps: 500,
             patches_per_level: 1,
+            style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
             ..StylizeConfig::default()
         }
