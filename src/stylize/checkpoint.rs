@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::field::{self as file, Field};
+use crate::field::{load as load_field, save as save_field, Field};
 
 const STATE: &str = "state.json";
 const VERSION: u32 = 1;
@@ -117,7 +117,7 @@ impl Checkpoints {
                 "field_file must name a file beside it",
             ));
         }
-        let field = file::load(&self.dir.join(&state.field_file))?;
+        let field = load_field(&self.dir.join(&state.field_file))?;
         self.serial = serial_of(&state.field_file).map_or(0, |s| s + 1);
         Ok((state, field))
     }
@@ -126,7 +126,7 @@ impl Checkpoints {
     pub fn save(&mut self, state: &mut State, field: &Field) -> Result<()> {
         let name = format!("field-{:06}.field", self.serial);
         self.serial += 1;
-        file::save(field, &self.dir.join(&name))?;
+        save_field(field, &self.dir.join(&name))?;
         state.field_file = name.clone();
         let json = serde_json::to_vec_pretty(state)
             .map_err(|e| Error::format(self.dir.join(STATE), e.to_string()))?;
