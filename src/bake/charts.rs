@@ -4,15 +4,12 @@
 
 use std::sync::Arc;
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::field::{Evaluator, Field};
 use crate::gpu::Context;
 
 /// A triangle in UV space (glTF convention: v grows downwards in the image).
 pub type UvTriangle = [[f32; 2]; 3];
-
-/// Texels per side beyond which a texture is refused, as `field bake` does.
-const MAX_SIDE: u32 = 1 << 20;
 
 /// Marks the texels of a `width`×`height` texture whose centres lie in some triangle, with UVs
 /// wrapped as a repeating sampler wraps them. Triangles too thin to hold a texel centre still
@@ -153,17 +150,7 @@ pub fn bake_charts(
     triangles: &[UvTriangle],
     gutter: u32,
 ) -> Result<Vec<[f32; 3]>> {
-    if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
-        return Err(Error::InvalidInput(format!(
-            "texture size {width}x{height}: each side must be 1..={MAX_SIDE}"
-        )));
-    }
-    if region >= field.config.regions {
-        return Err(Error::InvalidInput(format!(
-            "region {region} but the field has {} regions",
-            field.config.regions
-        )));
-    }
+    super::check_request(field, region, width, height)?;
     let mask = grow(&chart_mask(triangles, width, height), width, height, 1);
     let texels: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
     let (w, h) = (width as f32, height as f32);

@@ -86,6 +86,19 @@ impl Rows {
     }
 }
 
+/// Most texels per side a bake writes.
+const MAX_SIDE: u32 = 1 << 20;
+
+/// Refuses a bake of a size or region the field cannot give.
+fn check_request(field: &Field, region: u32, width: u32, height: u32) -> Result<()> {
+    if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+        return Err(Error::InvalidInput(format!(
+            "bake size {width}x{height}: each side must be 1..={MAX_SIDE}"
+        )));
+    }
+    crate::field::check_regions(&[region], field.config.regions)
+}
+
 /// Bakes `region` of `field` to `out` (PNG or EXR by extension), atomically. `progress` is called
 /// with the rows done so far.
 pub fn bake_image(
@@ -98,17 +111,7 @@ pub fn bake_image(
     progress: &(dyn Fn(u32) + Sync),
 ) -> Result<()> {
     let format = ImageFormat::from_path(out)?;
-    if width == 0 || height == 0 || width > 1 << 20 || height > 1 << 20 {
-        return Err(Error::InvalidInput(format!(
-            "bake size {width}x{height}: each side must be 1..=1048576"
-        )));
-    }
-    if region >= field.config.regions {
-        return Err(Error::InvalidInput(format!(
-            "region {region} but the field has {} regions",
-            field.config.regions
-        )));
-    }
+    check_request(field, region, width, height)?;
     let chunk = BLOCK_TEXELS.max(width);
     let mut rows = Rows {
         eval: Evaluator::new(ctx, field, chunk)?,

@@ -16,7 +16,7 @@ mod file;
 mod train;
 
 pub use file::{load, save};
-pub use train::{AdamConfig, Batch, Evaluator, Trainer};
+pub use train::{check_regions, AdamConfig, Batch, Evaluator, Trainer};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -130,6 +130,16 @@ fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
     Ok(())
 }
 
+/// Refuses region ids the field does not have.
+pub fn check_regions(region: &[u32], regions: u32) -> Result<()> {
+    match region.iter().find(|&&r| r >= regions) {
+        Some(r) => Err(Error::InvalidInput(format!(
+            "region {r} but the field has {regions} regions"
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// Trains a field: one fused kernel per sample, GEMMs for the MLP's weight gradients, Adam.
 pub struct Trainer {
     ctx: Arc<Context>,
@@ -349,12 +359,7 @@ impl Trainer {
                 self.batch
             )));
         }
-        if let Some(r) = region.iter().find(|&&r| r >= self.config.regions) {
-            return Err(Error::InvalidInput(format!(
-                "region {r} but the field has {} regions",
-                self.config.regions
-            )));
-        }
+        check_regions(region, self.config.regions)?;
         if n == 0 {
             return Ok(Vec::new());
         }
@@ -570,12 +575,7 @@ impl Evaluator {
         if uv.len() != region.len() {
             return Err(Error::InvalidInput("uv and region counts differ".into()));
         }
-        if let Some(r) = region.iter().find(|&&r| r >= self.regions) {
-            return Err(Error::InvalidInput(format!(
-                "region {r} but the field has {} regions",
-                self.regions
-            )));
-        }
+        check_regions(region, self.regions)?;
         let mut out = Vec::with_capacity(uv.len());
         for (uvs, regs) in uv
             .chunks(self.chunk as usize)

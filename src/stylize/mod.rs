@@ -230,11 +230,12 @@ pub fn stylize(
             scene_path.display()
         )));
     }
+    // Each region's UV triangles: its charts, for distillation now and for baking at the end.
+    let charts: Vec<Vec<UvTriangle>> = (0..regions).map(|r| uv_triangles(&scene, r)).collect();
     let mut textures = Vec::with_capacity(regions as usize);
-    for r in 0..regions {
-        let img = scene.decode_region_texture(r as usize)?;
-        let wrap = scene.regions()[r as usize].wrap;
-        textures.push(RegionTexture::new(&img, wrap, &uv_triangles(&scene, r)));
+    for (r, tris) in charts.iter().enumerate() {
+        let img = scene.decode_region_texture(r)?;
+        textures.push(RegionTexture::new(&img, scene.regions()[r].wrap, tris));
     }
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
@@ -317,12 +318,11 @@ pub fn stylize(
     let t = Instant::now();
     crate::field::save(&field, &dirs.field())?;
     let mut baked = Vec::with_capacity(regions as usize);
-    for (r, tex) in textures.iter().enumerate() {
+    for (r, (tex, tris)) in textures.iter().zip(&charts).enumerate() {
         progress("bake", r as u64, regions as u64);
         let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
         let h = ((tex.height as f32 * cfg.texture_scale).round() as u32).max(1);
-        let tris = uv_triangles(&scene, r as u32);
-        let rgb = bake_charts(ctx, &field, r as u32, w, h, &tris, cfg.gutter)?;
+        let rgb = bake_charts(ctx, &field, r as u32, w, h, tris, cfg.gutter)?;
         report.texels_baked += w as u64 * h as u64;
         baked.push(to_rgba(&rgb, w, h, tex));
     }
