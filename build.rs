@@ -97,6 +97,13 @@ fn main() {
     let include_dir = glsl_dir.join("include");
     println!("cargo:rerun-if-changed=glsl");
     println!("cargo:rerun-if-changed=build.rs");
+    // The tests that need the real VGG-19 weights run on CI (`CI=true`), where a missing cache
+    // fails them, and are ignored elsewhere: `#[cfg_attr(not(ci), ignore = "...")]`.
+    println!("cargo:rerun-if-env-changed=CI");
+    println!("cargo:rustc-check-cfg=cfg(ci)");
+    if std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "false" && v != "0") {
+        println!("cargo:rustc-cfg=ci");
+    }
 
     let mut shaders = Vec::new();
     collect(&glsl_dir, &include_dir, &mut shaders);

@@ -1,5 +1,5 @@
 //! The perceptual loss (default configuration: content relu4_2, mean/std style at relu2_1,
-//! relu3_1, relu4_1) on this device, unmasked (`eval`) and masked (`eval_masked`, half the image
+//! relu3_1, relu4_1) on this device, unmasked (`eval` without a mask) and masked (half the image
 //! masked out), at 64² and 128². `cargo bench --bench loss` prints one `key=value` line per size
 //! and mode: ms per evaluation (forward, loss, backward to the image, readback), best of two.
 //! Uses the real weights when cached, else VGG-shaped random ones (the speed is the same).
@@ -8,36 +8,13 @@ use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use stylecity::gpu::Context;
 use stylecity::loss::{LossConfig, PerceptualLoss};
-use stylecity::vgg::weights::{Conv3x3, Preprocess, VggWeights, VGG19_CONVS};
 
-fn random_weights(rng: &mut ChaCha8Rng) -> anyhow::Result<VggWeights> {
-    let convs = VGG19_CONVS
-        .iter()
-        .map(|&spec| {
-            let a = (6.0 / (spec.in_channels * 9) as f32).sqrt();
-            Conv3x3 {
-                spec,
-                weight: (0..spec.out_channels * spec.in_channels * 9)
-                    .map(|_| rng.gen_range(-a..a))
-                    .collect(),
-                bias: (0..spec.out_channels)
-                    .map(|_| rng.gen_range(0.0..0.1))
-                    .collect(),
-            }
-        })
-        .collect();
-    Ok(VggWeights::new(convs, Preprocess::CaffeBgr)?)
-}
+mod common;
 
 fn main() -> anyhow::Result<()> {
-    let ctx = Context::new()?;
+    let (ctx, weights, source) = common::setup()?;
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let (weights, source) = match VggWeights::load_default() {
-        Ok(w) => (w, "cache"),
-        Err(_) => (random_weights(&mut rng)?, "random"),
-    };
     for size in [64u32, 128] {
         let n = (size * size) as usize;
         let mut image = || -> Vec<f32> { (0..n * 3).map(|_| rng.gen_range(0.0..1.0)).collect() };
@@ -59,11 +36,7 @@ fn main() -> anyhow::Result<()> {
             // The first evaluation also JIT-compiles the loss kernels: not timed.
             for round in 0..3 {
                 let t = Instant::now();
-                let v = if masked {
-                    loss.eval_masked(&z, &mask, &ct, &st)?
-                } else {
-                    loss.eval(&z, &ct, &st)?
-                };
+                let v = loss.eval(&z, masked.then_some(mask.as_slice()), &ct, &st)?;
                 if round > 0 {
                     best = best.min(t.elapsed().as_secs_f64());
                 }

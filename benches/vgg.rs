@@ -6,31 +6,10 @@
 
 use std::time::Instant;
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use stylecity::gpu::Context;
 use stylecity::vgg::net::{conv_flops, Activations, Network, Tap};
-use stylecity::vgg::weights::{Conv3x3, Preprocess, VggWeights, VGG19_CONVS};
 
-fn random_weights() -> anyhow::Result<VggWeights> {
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let convs = VGG19_CONVS
-        .iter()
-        .map(|&spec| {
-            let a = (6.0 / (spec.in_channels * 9) as f32).sqrt();
-            Conv3x3 {
-                spec,
-                weight: (0..spec.out_channels * spec.in_channels * 9)
-                    .map(|_| rng.gen_range(-a..a))
-                    .collect(),
-                bias: (0..spec.out_channels)
-                    .map(|_| rng.gen_range(0.0..0.1))
-                    .collect(),
-            }
-        })
-        .collect();
-    Ok(VggWeights::new(convs, Preprocess::CaffeBgr)?)
-}
+mod common;
 
 /// One forward (and, with `backward`, the input gradient from a gradient of ones at the tap);
 /// returns the seconds taken and a checksum that consumes the results.
@@ -63,11 +42,7 @@ fn run(
 }
 
 fn main() -> anyhow::Result<()> {
-    let ctx = Context::new()?;
-    let (weights, source) = match VggWeights::load_default() {
-        Ok(w) => (w, "cache"),
-        Err(_) => (random_weights()?, "random"),
-    };
+    let (ctx, weights, source) = common::setup()?;
     let net = Network::new(&ctx, &weights)?;
     let mut sizes = vec![128u32, 256];
     if std::env::var_os("VGG_BENCH_512").is_some() {

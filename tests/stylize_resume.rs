@@ -40,16 +40,17 @@ fn args(scene: &Path, style: &Path, out: &Path) -> Vec<String> {
 }
 
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+)]
 fn stylize_resumes_after_kill_without_losing_steps() {
     let weights = stylecity::vgg::weights::default_cache_path().unwrap();
-    if !weights.is_file() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI fetches the weights first"
-        );
-        println!("skipped: no VGG-19 cache (run `stylecity weights fetch`)");
-        return;
-    }
+    assert!(
+        weights.is_file(),
+        "this test needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
+        weights.display()
+    );
     let dir = tempfile::tempdir().unwrap();
     let cfg = CityConfig {
         blocks: 1,

@@ -1,185 +1,98 @@
-//! References of the loss kernels in `glsl/loss/`.
+//! References of the loss kernels in `glsl/loss/` (a `weight` of `None` is the kernel with
+//! `MASKED` false: every position weighs 1), and [`perceptual_loss`], the whole of
+//! `PerceptualLoss::eval` composed from them and the VGG-19 reference.
 
-/// `content_mse.comp`: grad = scale·(feat − target), sq = (feat − target)².
+use crate::cpu::matmul_tiled::matmul_tiled;
+use crate::cpu::vgg;
+use crate::loss::{pool_mask2x2, style_term, LossConfig, StyleKind, STD_EPS};
+use crate::vgg::net::Tap;
+use crate::vgg::weights::VggWeights;
+
+/// `content_mse.comp`: grad (+)= scale·w[p]·(feat − target), sq = (feat − target)² over
+/// [channels][positions] features.
+#[allow(clippy::too_many_arguments)]
 pub fn content_mse(
     feat: &[f32],
     target: &[f32],
+    weight: Option<&[f32]>,
     grad: &mut [f32],
     sq: &mut [f32],
+    positions: usize,
     scale: f32,
     accumulate: bool,
 ) {
     for i in 0..feat.len() {
         let d = feat[i] - target[i];
-        grad[i] = if accumulate { grad[i] } else { 0.0 } + scale * d;
-        sq[i] = d * d;
-    }
-}
-
-/// Per-channel mean and σ = sqrt(var + eps) of [channels][pixels] features, in f64.
-pub fn mean_std(feat: &[f32], channels: usize, pixels: usize, eps: f32) -> Vec<[f32; 2]> {
-    (0..channels)
-        .map(|c| {
-            let xs = &feat[c * pixels..(c + 1) * pixels];
-            let mean = xs.iter().map(|&x| x as f64).sum::<f64>() / pixels as f64;
-            let var = xs.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / pixels as f64;
-            [mean as f32, (var + eps as f64).sqrt() as f32]
-        })
-        .collect()
-}
-
-/// `style_meanstd_bwd.comp`, with the moments computed here rather than by the reduction.
-#[allow(clippy::too_many_arguments)]
-pub fn style_meanstd_bwd(
-    feat: &[f32],
-    target: &[[f32; 2]],
-    grad: &mut [f32],
-    channels: usize,
-    pixels: usize,
-    scale: f32,
-    eps: f32,
-    accumulate: bool,
-) {
-    let stats = mean_std(feat, channels, pixels, eps);
-    let inv_n = 1.0 / pixels as f32;
-    for c in 0..channels {
-        let [mean, sigma] = stats[c];
-        for p in 0..pixels {
-            let i = c * pixels + p;
-            let g = scale
-                * inv_n
-                * ((mean - target[c][0]) + (sigma - target[c][1]) * (feat[i] - mean) / sigma);
-            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
-        }
-    }
-}
-
-/// The mean/std style term of one tap: Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)².
-pub fn style_meanstd(stats: &[[f32; 2]], target: &[[f32; 2]]) -> f64 {
-    let sum: f64 = stats
-        .iter()
-        .zip(target)
-        .map(|(s, t)| (s[0] as f64 - t[0] as f64).powi(2) + (s[1] as f64 - t[1] as f64).powi(2))
-        .sum();
-    sum
-}
-
-/// G = F·Fᵀ / pixels of [channels][pixels] features, accumulated in f64.
-pub fn gram(feat: &[f32], channels: usize, pixels: usize) -> Vec<f32> {
-    let mut g = vec![0.0; channels * channels];
-    for i in 0..channels {
-        for j in 0..channels {
-            let (a, b) = (&feat[i * pixels..][..pixels], &feat[j * pixels..][..pixels]);
-            let dot: f64 = a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum();
-            g[i * channels + j] = (dot / pixels as f64) as f32;
-        }
-    }
-    g
-}
-
-/// `gram_diff.comp`: diff = scale·(raw·inv_pixels − target), sq = (raw·inv_pixels − target)².
-pub fn gram_diff(
-    raw: &[f32],
-    target: &[f32],
-    diff: &mut [f32],
-    sq: &mut [f32],
-    inv_pixels: f32,
-    scale: f32,
-) {
-    for i in 0..raw.len() {
-        let d = raw[i] * inv_pixels - target[i];
-        diff[i] = scale * d;
+        let g = scale * d * weight.map_or(1.0, |w| w[i % positions]);
+        grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
         sq[i] = d * d;
     }
 }
 
 /// `masked_moments.comp`: (Σw, mean, M2) of each row of [rows][n] values with column weights,
-/// two-pass in f64.
-pub fn masked_moments(src: &[f32], weight: &[f32], rows: usize, n: usize) -> Vec<[f32; 3]> {
+/// two-pass in f64; without weights, the (count, mean, M2) of `reduce_moments.comp`.
+pub fn masked_moments(src: &[f32], weight: Option<&[f32]>, rows: usize, n: usize) -> Vec<[f32; 3]> {
+    let w = |i: usize| weight.map_or(1.0, |w| w[i] as f64);
+    let sum_w: f64 = (0..n).map(w).sum();
     (0..rows)
         .map(|r| {
-            let xs = &src[r * n..(r + 1) * n];
-            let sum_w: f64 = weight.iter().map(|&w| w as f64).sum();
             if sum_w == 0.0 {
                 return [0.0; 3];
             }
-            let mean = xs
-                .iter()
-                .zip(weight)
-                .map(|(&x, &w)| w as f64 * x as f64)
-                .sum::<f64>()
-                / sum_w;
-            let m2: f64 = xs
-                .iter()
-                .zip(weight)
-                .map(|(&x, &w)| w as f64 * (x as f64 - mean).powi(2))
-                .sum();
+            let xs = &src[r * n..(r + 1) * n];
+            let mean = (0..n).map(|i| w(i) * xs[i] as f64).sum::<f64>() / sum_w;
+            let m2: f64 = (0..n).map(|i| w(i) * (xs[i] as f64 - mean).powi(2)).sum();
             [sum_w as f32, mean as f32, m2 as f32]
         })
         .collect()
 }
 
-/// Per-channel weighted mean and σ = sqrt(weighted var + eps) of [channels][pixels] features.
-pub fn mean_std_masked(
-    feat: &[f32],
-    weight: &[f32],
-    channels: usize,
-    pixels: usize,
-    eps: f32,
-) -> Vec<[f32; 2]> {
-    masked_moments(feat, weight, channels, pixels)
-        .iter()
-        .map(|&[sum_w, mean, m2]| {
-            [
-                mean,
-                ((m2 as f64 / sum_w as f64) + eps as f64).sqrt() as f32,
-            ]
-        })
-        .collect()
+/// The flat [C][mean, std] of (Σw, mean, M2) moments, σ = sqrt(M2 / Σw + eps).
+pub fn mean_std(moments: &[[f32; 3]]) -> Vec<f32> {
+    let std = |m: &[f32; 3]| (m[2] as f64 / m[0] as f64 + STD_EPS as f64).sqrt() as f32;
+    moments.iter().flat_map(|m| [m[1], std(m)]).collect()
 }
 
-/// `content_mse_masked.comp`: grad = scale·w[p]·(feat − target), sq = (feat − target)² over
-/// [channels][positions] features.
-pub fn content_mse_masked(
+/// `style_meanstd_bwd.comp`: grad (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for
+/// [channels][pixels] features, given their `moments` and the flat [C][mean, std] `target`.
+#[allow(clippy::too_many_arguments)]
+pub fn style_meanstd_bwd(
     feat: &[f32],
+    weight: Option<&[f32]>,
+    moments: &[[f32; 3]],
     target: &[f32],
-    weight: &[f32],
     grad: &mut [f32],
-    sq: &mut [f32],
+    channels: usize,
+    pixels: usize,
     scale: f32,
     accumulate: bool,
 ) {
-    let positions = weight.len();
-    for i in 0..feat.len() {
-        let d = feat[i] - target[i];
-        grad[i] = if accumulate { grad[i] } else { 0.0 } + scale * weight[i % positions] * d;
-        sq[i] = d * d;
+    for c in 0..channels {
+        let [sum_w, mean, m2] = moments[c];
+        let sigma = (m2 / sum_w + STD_EPS).sqrt();
+        for p in 0..pixels {
+            let i = c * pixels + p;
+            let w = weight.map_or(1.0, |w| w[p]);
+            let g = scale * w / sum_w
+                * ((mean - target[2 * c]) + (sigma - target[2 * c + 1]) * (feat[i] - mean) / sigma);
+            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
+        }
     }
 }
 
-/// `style_meanstd_masked_bwd.comp`, with the weighted moments computed here.
-#[allow(clippy::too_many_arguments)]
-pub fn style_meanstd_masked_bwd(
-    feat: &[f32],
-    weight: &[f32],
-    target: &[[f32; 2]],
-    grad: &mut [f32],
-    channels: usize,
-    pixels: usize,
+/// `gram_diff.comp`: diff = scale·(raw·inv_sum_w − target), sq = (raw·inv_sum_w − target)².
+pub fn gram_diff(
+    raw: &[f32],
+    target: &[f32],
+    diff: &mut [f32],
+    sq: &mut [f32],
+    inv_sum_w: f32,
     scale: f32,
-    eps: f32,
-    accumulate: bool,
 ) {
-    let moments = masked_moments(feat, weight, channels, pixels);
-    for c in 0..channels {
-        let [sum_w, mean, m2] = moments[c];
-        let sigma = (m2 / sum_w + eps).sqrt();
-        for (p, &w) in weight.iter().enumerate().take(pixels) {
-            let i = c * pixels + p;
-            let g = scale * w / sum_w
-                * ((mean - target[c][0]) + (sigma - target[c][1]) * (feat[i] - mean) / sigma);
-            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
-        }
+    for i in 0..raw.len() {
+        let d = raw[i] * inv_sum_w - target[i];
+        diff[i] = scale * d;
+        sq[i] = d * d;
     }
 }
 
@@ -187,5 +100,130 @@ pub fn style_meanstd_masked_bwd(
 pub fn mask_features(feat: &[f32], weight: &[f32], out: &mut [f32]) {
     for i in 0..feat.len() {
         out[i] = feat[i] * weight[i % weight.len()];
+    }
+}
+
+/// An interleaved H×W×3 RGB image.
+#[derive(Clone, Copy)]
+pub struct Rgb<'a> {
+    pub data: &'a [f32],
+    pub width: usize,
+    pub height: usize,
+}
+
+/// The loss terms (weights applied, in f64) and dL/dz.
+pub struct Loss {
+    pub content: f64,
+    pub style: f64,
+    pub grad: Vec<f32>,
+}
+
+/// `PerceptualLoss::eval` of `z` against the features of `content` (an image of z's size) and
+/// the statistics of `style`, under `mask` (z's width×height) if given, in the order the GPU
+/// takes: forward, the terms and their gradients at each tap, backward.
+pub fn perceptual_loss(
+    weights: &VggWeights,
+    cfg: &LossConfig,
+    z: Rgb<'_>,
+    content: &[f32],
+    style: Rgb<'_>,
+    mask: Option<&[f32]>,
+) -> Loss {
+    let (affine, convs) = (weights.preprocess().affine(), weights.convs());
+    let taps = || cfg.style_taps.iter().chain([&cfg.content_tap]);
+    let stages = taps().map(|t| t.stage()).max().expect("a tap") + 1;
+    let (w, h) = (z.width, z.height);
+    let zt = vgg::forward(convs, &affine, z.data, w, h, stages);
+    let ct = vgg::forward(convs, &affine, content, w, h, stages);
+    let st = vgg::forward(
+        convs,
+        &affine,
+        style.data,
+        style.width,
+        style.height,
+        stages,
+    );
+    // The mask after each pool of the network.
+    let mut levels = vec![mask.map(<[f32]>::to_vec)];
+    let (mut lw, mut lh) = (w, h);
+    for _ in 0..taps().map(|t| t.pools()).max().expect("a tap") {
+        let next = levels[levels.len() - 1].as_ref();
+        levels.push(next.map(|m| pool_mask2x2(m, lw, lh).0));
+        (lw, lh) = (lw / 2, lh / 2);
+    }
+    let weight_at = |tap: Tap| levels[tap.pools() as usize].as_deref();
+    let sum_of = |weight: Option<&[f32]>, positions: usize| {
+        weight.map_or(positions as f64, |w| w.iter().map(|&v| v as f64).sum())
+    };
+
+    let mut grads = vec![Vec::new(); stages];
+    let ci = cfg.content_tap.stage();
+    let (feat, c, tw, th) = &zt.outputs[ci];
+    let positions = tw * th;
+    let weight = weight_at(cfg.content_tap);
+    let norm = *c as f64 * sum_of(weight, positions);
+    let (mut g, mut sq) = (vec![0.0; feat.len()], vec![0.0; feat.len()]);
+    let scale = (2.0 * cfg.content_weight as f64 / norm) as f32;
+    let target = &ct.outputs[ci].0;
+    content_mse(
+        feat, target, weight, &mut g, &mut sq, positions, scale, false,
+    );
+    let w_of = |i: usize| weight.map_or(1.0, |w| w[i % positions] as f64);
+    let weighted: f64 = sq
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| w_of(i) * v as f64)
+        .sum();
+    let content_loss = cfg.content_weight as f64 * weighted / norm;
+    grads[ci] = g;
+
+    let mut style_loss = 0.0;
+    for &tap in &cfg.style_taps {
+        let s = tap.stage();
+        let (feat, c, tw, th) = &zt.outputs[s];
+        let (c, pixels) = (*c, tw * th);
+        let (sfeat, _, sw, sh) = &st.outputs[s];
+        let weight = weight_at(tap);
+        let sum_w = sum_of(weight, pixels);
+        if grads[s].is_empty() {
+            grads[s] = vec![0.0; feat.len()];
+        }
+        let style_w = cfg.style_weight as f64;
+        match cfg.style {
+            StyleKind::MeanStd => {
+                let target = mean_std(&masked_moments(sfeat, None, c, sw * sh));
+                let moments = masked_moments(feat, weight, c, pixels);
+                style_loss += style_w * style_term(&mean_std(&moments), &target);
+                let scale = 2.0 * cfg.style_weight;
+                let grad = &mut grads[s];
+                style_meanstd_bwd(
+                    feat, weight, &moments, &target, grad, c, pixels, scale, true,
+                );
+            }
+            StyleKind::Gram => {
+                // The style image's G = F·Fᵀ / HW; z's raw F·diag(w)·Fᵀ and dL/dF = D·F·diag(w).
+                let mut target = vec![0.0; c * c];
+                matmul_tiled(sfeat, sfeat, &mut target, c, c, sw * sh, false, true, false);
+                let inv = 1.0 / (sw * sh) as f32;
+                target.iter_mut().for_each(|t| *t *= inv);
+                let mut fw = feat.clone();
+                if let Some(weight) = weight {
+                    mask_features(feat, weight, &mut fw);
+                }
+                let n = c * c;
+                let (mut raw, mut diff, mut sq) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+                matmul_tiled(&fw, feat, &mut raw, c, c, pixels, false, true, false);
+                let scale = (4.0 * style_w / (n as f64 * sum_w)) as f32;
+                let inv_sum_w = (1.0 / sum_w) as f32;
+                gram_diff(&raw, &target, &mut diff, &mut sq, inv_sum_w, scale);
+                style_loss += style_w * sq.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+                matmul_tiled(&diff, &fw, &mut grads[s], c, pixels, c, false, false, true);
+            }
+        }
+    }
+    Loss {
+        content: content_loss,
+        style: style_loss,
+        grad: vgg::backward(convs, &affine, &zt, grads, w, h),
     }
 }

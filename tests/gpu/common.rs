@@ -1,11 +1,17 @@
-//! The kernel test harness: a validated context per test, seeded inputs, tolerant comparison and
-//! a finite-difference gradient checker.
+//! The kernel test harness: a validated context per test, seeded inputs, tolerant comparison, a
+//! finite-difference gradient checker, random and real VGG-19 weights, and golden images.
 
 use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use stylecity::gpu::{Context, ContextOptions};
+use stylecity::vgg::weights::VggWeights;
+
+// Its own file, so that the benches share it.
+#[path = "vgg_weights.rs"]
+mod vgg_weights;
+pub use vgg_weights::random_weights;
 
 /// A context with the validation layers on. Dropping it fails the test if the layer reported any
 /// error, so no test can forget to check.
@@ -143,20 +149,71 @@ pub fn check_gradient(
     assert_close(what, grad, &fd, tol);
 }
 
-/// The real weights, or `None` (with a note) off CI when they have not been fetched.
-pub fn real_weights() -> Option<stylecity::vgg::weights::VggWeights> {
+/// The real weights from the cache, for the tests marked
+/// `#[cfg_attr(not(ci), ignore = "needs the real VGG-19 weights ...")]`: they run on CI (`CI=true`
+/// when building, see `build.rs`), where a missing cache fails them, and are ignored elsewhere
+/// unless asked for (`cargo test -- --ignored`).
+pub fn real_weights() -> VggWeights {
     let path = stylecity::vgg::weights::default_cache_path().unwrap();
-    if !path.is_file() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI fetches the weights before the tests; {} is missing",
-            path.display()
-        );
-        println!(
-            "skipped: no cache at {} (run `stylecity weights fetch`)",
-            path.display()
-        );
-        return None;
+    assert!(
+        path.is_file(),
+        "this test needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
+        path.display()
+    );
+    VggWeights::load_default().unwrap()
+}
+
+/// Compares `actual` with the golden PNG `tests/golden/NAME.png` by the mean and the 99th
+/// percentile of the per-pixel error (mean over channels, 0-255). `BLESS=1` rewrites the golden
+/// file; on failure the actual image and a diff go to `target/test-output/`.
+pub fn check_golden_image(name: &str, actual: &image::RgbImage) {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let golden_path = root.join("tests/golden").join(format!("{name}.png"));
+    if std::env::var_os("BLESS").is_some() {
+        std::fs::create_dir_all(golden_path.parent().expect("folder")).expect("mkdir");
+        actual.save(&golden_path).expect("write golden");
+        println!("blessed {}", golden_path.display());
+        return;
     }
-    Some(stylecity::vgg::weights::VggWeights::load_default().unwrap())
+    let golden = image::open(&golden_path)
+        .unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (run with BLESS=1 to create it)",
+                golden_path.display()
+            )
+        })
+        .to_rgb8();
+    assert_eq!(golden.dimensions(), actual.dimensions());
+    let mut errors: Vec<f32> = golden
+        .pixels()
+        .zip(actual.pixels())
+        .map(|(a, b)| {
+            (0..3)
+                .map(|k| (a[k] as f32 - b[k] as f32).abs())
+                .sum::<f32>()
+                / 3.0
+        })
+        .collect();
+    let mean = errors.iter().sum::<f32>() / errors.len() as f32;
+    errors.sort_by(f32::total_cmp);
+    let p99 = errors[errors.len() * 99 / 100];
+    if mean > 1.0 || p99 > 8.0 {
+        let out = root.join("target/test-output");
+        std::fs::create_dir_all(&out).expect("mkdir");
+        actual
+            .save(out.join(format!("{name}-actual.png")))
+            .expect("write");
+        let diff = image::RgbImage::from_fn(actual.width(), actual.height(), |x, y| {
+            let (a, b) = (actual.get_pixel(x, y), golden.get_pixel(x, y));
+            image::Rgb(std::array::from_fn(|k| {
+                a[k].abs_diff(b[k]).saturating_mul(4)
+            }))
+        });
+        diff.save(out.join(format!("{name}-diff.png")))
+            .expect("write");
+        panic!(
+            "{name}: mean error {mean:.2}, p99 {p99:.1} (images in {})",
+            out.display()
+        );
+    }
 }

@@ -4,6 +4,7 @@ mod atlas_sample;
 mod common;
 mod copy;
 mod field;
+mod loss;
 mod matmul_tiled;
 mod raster;
 mod recorder;

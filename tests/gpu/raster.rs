@@ -10,7 +10,7 @@ use stylecity::render::{
     Aabb, Camera, Chunk, GBuffer, GBufferRenderer, RasterVertex, RenderScene, BACKGROUND,
 };
 
-use crate::common::gpu;
+use crate::common::{check_golden_image, gpu};
 
 fn chunk(vertices: Vec<RasterVertex>, indices: Vec<u32>, region: u32) -> Chunk {
     Chunk {
@@ -410,60 +410,6 @@ fn plan_coverage_on_a_known_scene() {
         c.area
     );
     assert!((pivots.coverage_of_visible(&visible) - 1.0).abs() < 1e-6);
-}
-
-/// Compares `actual` with the golden PNG `tests/golden/NAME.png` by the mean and the 99th
-/// percentile of the per-pixel error (mean over channels, 0-255). `BLESS=1` rewrites the golden
-/// file; on failure the actual image and a diff go to `target/test-output/`.
-fn check_golden_image(name: &str, actual: &image::RgbImage) {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let golden_path = root.join("tests/golden").join(format!("{name}.png"));
-    if std::env::var_os("BLESS").is_some() {
-        std::fs::create_dir_all(golden_path.parent().expect("folder")).expect("mkdir");
-        actual.save(&golden_path).expect("write golden");
-        return;
-    }
-    let golden = image::open(&golden_path)
-        .unwrap_or_else(|e| {
-            panic!(
-                "{}: {e} (run with BLESS=1 to create it)",
-                golden_path.display()
-            )
-        })
-        .to_rgb8();
-    assert_eq!(golden.dimensions(), actual.dimensions());
-    let mut errors: Vec<f32> = golden
-        .pixels()
-        .zip(actual.pixels())
-        .map(|(a, b)| {
-            (0..3)
-                .map(|k| (a[k] as f32 - b[k] as f32).abs())
-                .sum::<f32>()
-                / 3.0
-        })
-        .collect();
-    let mean = errors.iter().sum::<f32>() / errors.len() as f32;
-    errors.sort_by(f32::total_cmp);
-    let p99 = errors[errors.len() * 99 / 100];
-    if mean > 1.0 || p99 > 8.0 {
-        let out = root.join("target/test-output");
-        std::fs::create_dir_all(&out).expect("mkdir");
-        actual
-            .save(out.join(format!("{name}-actual.png")))
-            .expect("write");
-        let diff = image::RgbImage::from_fn(actual.width(), actual.height(), |x, y| {
-            let (a, b) = (actual.get_pixel(x, y), golden.get_pixel(x, y));
-            image::Rgb(std::array::from_fn(|k| {
-                a[k].abs_diff(b[k]).saturating_mul(4)
-            }))
-        });
-        diff.save(out.join(format!("{name}-diff.png")))
-            .expect("write");
-        panic!(
-            "{name}: mean error {mean:.2}, p99 {p99:.1} (images in {})",
-            out.display()
-        );
-    }
 }
 
 /// BoxTextured seen from +Z, +X and above, 4 samples per pixel, against golden colours.

@@ -10,7 +10,7 @@ use stylecity::loss::{LossConfig, PerceptualLoss};
 use stylecity::stylize::style::Rgb;
 use stylecity::stylize::{stylize, Job, StylizeConfig};
 
-use crate::common::{gpu, real_weights};
+use crate::common::{gpu, random_weights, real_weights};
 
 /// Small enough to run in seconds on lavapipe.
 pub fn tiny_config() -> StylizeConfig {
@@ -97,10 +97,12 @@ fn correlation(a: &[f32], b: &[f32]) -> f64 {
 }
 
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+)]
 fn stylize_tiny_city_end_to_end() {
-    let Some(weights) = real_weights() else {
-        return;
-    };
+    let weights = real_weights();
     let ctx = gpu();
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_city(&dir.path().join("city"));
@@ -163,8 +165,8 @@ fn stylize_tiny_city_end_to_end() {
         .style_targets(&style.data, style.width, style.height)
         .unwrap();
     let content = loss.content_targets(&b.data).unwrap();
-    let style_before = loss.eval(&b.data, &content, &targets).unwrap().style;
-    let style_after = loss.eval(&a.data, &content, &targets).unwrap().style;
+    let style_before = loss.eval(&b.data, None, &content, &targets).unwrap().style;
+    let style_after = loss.eval(&a.data, None, &content, &targets).unwrap().style;
     assert!(
         style_after < style_before,
         "style distance before {style_before} after {style_after}"
@@ -177,11 +179,10 @@ fn stylize_tiny_city_end_to_end() {
     assert!(err.contains("--resume"), "{err}");
 }
 
+/// Every refusal comes before the losses, so random weights serve.
 #[test]
 fn stylize_refuses_bad_inputs_clearly() {
-    let Some(weights) = real_weights() else {
-        return;
-    };
+    let weights = random_weights(4000);
     let ctx = gpu();
     let dir = tempfile::tempdir().unwrap();
     let scene = tiny_city(&dir.path().join("city"));
