@@ -1,6 +1,8 @@
 //! Compiles every shader under `glsl/` to SPIR-V with glslang, reflects its interface with rspirv,
-//! and writes `$OUT_DIR/kernels.rs`: one `KernelInfo` constant per shader. Nothing compiled is
-//! committed; the table is regenerated whenever a shader or an include changes.
+//! and writes `$OUT_DIR/kernels.rs`: one `KernelInfo` constant per shader and, beside it, a module
+//! with the kernel's `#[repr(C)]` push-constant struct and its named bindings, so that the host
+//! side cannot drift from the shader. Nothing compiled is committed; the table is regenerated
+//! whenever a shader or an include changes.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Write as _;
@@ -192,6 +194,7 @@ fn main() {
 #[derive(Default)]
 struct Reflection {
     names: HashMap<u32, String>,
+    member_names: HashMap<(u32, u32), String>,
     decorations: HashMap<(u32, Decoration), u32>,
     member_decorations: HashMap<(u32, u32, Decoration), u32>,
     defs: HashMap<u32, Instruction>,
@@ -202,10 +205,17 @@ impl Reflection {
         let module = rspirv::dr::load_words(words).map_err(|e| format!("bad SPIR-V: {e}"))?;
         let mut r = Reflection::default();
         for inst in &module.debug_names {
-            if let (Op::Name, [Operand::IdRef(id), Operand::LiteralString(n)]) =
-                (inst.class.opcode, inst.operands.as_slice())
-            {
-                r.names.insert(*id, n.clone());
+            match (inst.class.opcode, inst.operands.as_slice()) {
+                (Op::Name, [Operand::IdRef(id), Operand::LiteralString(n)]) => {
+                    r.names.insert(*id, n.clone());
+                }
+                (
+                    Op::MemberName,
+                    [Operand::IdRef(id), Operand::LiteralBit32(m), Operand::LiteralString(n)],
+                ) => {
+                    r.member_names.insert((*id, *m), n.clone());
+                }
+                _ => {}
             }
         }
         for inst in &module.annotations {
@@ -339,6 +349,7 @@ fn reflect(name: &str, const_name: &str, stage: &str, words: &[u32]) -> Result<S
 
     let mut bindings = Vec::new();
     let mut push_size = 0usize;
+    let mut push_block = None;
     let mut specs = Vec::new();
     let mut workgroup = [1u32; 3];
     for mode in &module.execution_modes {
@@ -380,6 +391,7 @@ fn reflect(name: &str, const_name: &str, stage: &str, words: &[u32]) -> Result<S
                 let kind = match class {
                     StorageClass::PushConstant => {
                         push_size = r.size_of(pointee)?;
+                        push_block = Some(pointee);
                         continue;
                     }
                     StorageClass::StorageBuffer => {
@@ -485,5 +497,276 @@ fn reflect(name: &str, const_name: &str, stage: &str, words: &[u32]) -> Result<S
         let _ = write!(code, "{w:#010x}, ");
     }
     let _ = writeln!(code, "\n    ],\n}};\n");
+    code.push_str(&interface(
+        &r,
+        name,
+        const_name,
+        stage == "Compute",
+        push_block,
+        push_size,
+        &bindings,
+    )?);
     Ok(code)
+}
+
+/// The module `kernels::<kernel>` for one shader: `Push`, laid out at the SPIR-V offsets and
+/// checked against them by const assertions, and for compute kernels `Bindings`, one named field
+/// per descriptor in binding order. Named fields are the point: a caller cannot swap two push
+/// values or two buffers without renaming them, and a shader edit that renames or retypes one
+/// breaks the build at every call site.
+fn interface(
+    r: &Reflection,
+    name: &str,
+    const_name: &str,
+    compute: bool,
+    push_block: Option<u32>,
+    push_size: usize,
+    bindings: &[(u32, String, &str, &str)],
+) -> Result<String, String> {
+    let mut code = String::new();
+    let _ = writeln!(code, "/// The typed interface of `glsl/{name}`.");
+    let _ = writeln!(code, "pub mod {} {{", const_name.to_lowercase());
+    let _ = writeln!(code, "    use super::*;");
+    let _ = writeln!(code, "    /// The kernel these types belong to.");
+    let _ = writeln!(code, "    pub const KERNEL: &KernelInfo = &{const_name};");
+    match push_block {
+        None => {
+            let _ = writeln!(code, "    /// The shader declares no push constants.");
+            let _ = writeln!(code, "    pub type Push = ();");
+        }
+        Some(block) => {
+            let fields = r.push_fields(block)?;
+            let _ = writeln!(
+                code,
+                "    /// The push-constant block, at the offsets the SPIR-V gives."
+            );
+            let _ = writeln!(code, "    #[repr(C)]");
+            let _ = writeln!(
+                code,
+                "    #[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]"
+            );
+            let _ = writeln!(code, "    pub struct Push {{");
+            for f in &fields {
+                let _ = writeln!(code, "        pub {}: {},", f.name, f.ty);
+            }
+            let _ = writeln!(code, "    }}");
+            let _ = writeln!(code, "    const _: () = {{");
+            let _ = writeln!(
+                code,
+                "        assert!(core::mem::size_of::<Push>() == {push_size});"
+            );
+            let _ = writeln!(
+                code,
+                "        assert!(core::mem::size_of::<Push>() == {const_name}.push_constant_size);"
+            );
+            for f in &fields {
+                let _ = writeln!(
+                    code,
+                    "        assert!(core::mem::offset_of!(Push, {}) == {});",
+                    f.name, f.offset
+                );
+            }
+            let _ = writeln!(code, "    }};");
+        }
+    }
+    if compute {
+        let names: Vec<String> = bindings.iter().map(|b| field_name(&b.1)).collect();
+        for (i, n) in names.iter().enumerate() {
+            if names[..i].contains(n) {
+                return Err(format!(
+                    "two bindings are both named {n} in Rust; rename one block"
+                ));
+            }
+        }
+        let _ = writeln!(
+            code,
+            "    /// The buffers of one dispatch, one field per binding."
+        );
+        if bindings.is_empty() {
+            let _ = writeln!(code, "    pub struct Bindings;");
+            let _ = writeln!(code, "    impl<'a> KernelBindings<'a> for Bindings {{");
+        } else {
+            let _ = writeln!(code, "    #[derive(Clone, Copy)]");
+            let _ = writeln!(code, "    pub struct Bindings<'a> {{");
+            for ((binding, label, kind, access), field) in bindings.iter().zip(&names) {
+                let _ = writeln!(
+                    code,
+                    "        /// binding {binding}, `{label}`: {kind}, {access}"
+                );
+                let _ = writeln!(code, "        pub {field}: Binding<'a>,");
+            }
+            let _ = writeln!(code, "    }}");
+            let _ = writeln!(code, "    impl<'a> KernelBindings<'a> for Bindings<'a> {{");
+        }
+        let _ = writeln!(code, "        const KERNEL: &'static KernelInfo = KERNEL;");
+        let _ = writeln!(code, "        type Push = Push;");
+        let _ = writeln!(code, "        type Slots = [Binding<'a>; {}];", names.len());
+        let _ = writeln!(code, "        fn slots(&self) -> Self::Slots {{");
+        let list: Vec<String> = names.iter().map(|n| format!("self.{n}")).collect();
+        let _ = writeln!(code, "            [{}]", list.join(", "));
+        let _ = writeln!(code, "        }}");
+        let _ = writeln!(code, "    }}");
+    }
+    let _ = writeln!(code, "}}\n");
+    Ok(code)
+}
+
+/// One member of a generated push-constant struct.
+struct PushField {
+    name: String,
+    ty: String,
+    offset: usize,
+}
+
+const RUST_KEYWORDS: &[&str] = &[
+    "abstract", "as", "async", "await", "become", "box", "break", "const", "continue", "crate",
+    "do", "dyn", "else", "enum", "extern", "false", "final", "fn", "for", "gen", "if", "impl",
+    "in", "let", "loop", "macro", "match", "mod", "move", "mut", "override", "priv", "pub", "ref",
+    "return", "self", "static", "struct", "super", "trait", "true", "try", "type", "typeof",
+    "unsafe", "unsized", "use", "virtual", "where", "while", "yield",
+];
+
+/// A GLSL name as a Rust field: `GradOut` becomes `grad_out`, `page_table` stays, a keyword is
+/// written raw.
+fn field_name(glsl: &str) -> String {
+    let chars: Vec<char> = glsl.chars().collect();
+    let mut out = String::new();
+    for (i, &c) in chars.iter().enumerate() {
+        if c.is_ascii_uppercase() && i > 0 {
+            let prev = chars[i - 1];
+            let next_lower = chars.get(i + 1).is_some_and(|n| n.is_ascii_lowercase());
+            if prev.is_ascii_lowercase()
+                || prev.is_ascii_digit()
+                || (prev.is_ascii_uppercase() && next_lower)
+            {
+                out.push('_');
+            }
+        }
+        out.push(c.to_ascii_lowercase());
+    }
+    if RUST_KEYWORDS.contains(&out.as_str()) {
+        format!("r#{out}")
+    } else {
+        out
+    }
+}
+
+impl Reflection {
+    /// The members of a push-constant block as Rust fields, with explicit padding wherever the
+    /// SPIR-V offset lies past the end of the previous member.
+    fn push_fields(&self, block: u32) -> Result<Vec<PushField>, String> {
+        let inst = self.def(block)?;
+        let mut fields = Vec::new();
+        let mut end = 0usize;
+        for m in 0..inst.operands.len() {
+            let offset = self
+                .member_decorations
+                .get(&(block, m as u32, Decoration::Offset))
+                .copied()
+                .ok_or("push constant member without Offset")? as usize;
+            let member = self
+                .member_names
+                .get(&(block, m as u32))
+                .filter(|n| !n.is_empty())
+                .ok_or_else(|| format!("push constant member {m} has no name"))?;
+            let ty = self.id_operand(inst, m)?;
+            let (rust, size) = if self.def(ty)?.class.opcode == Op::TypeMatrix {
+                let stride =
+                    self.member_decorations
+                        .get(&(block, m as u32, Decoration::MatrixStride))
+                        .copied()
+                        .ok_or("matrix member without MatrixStride")? as usize;
+                self.rust_matrix(ty, stride)?
+            } else {
+                self.rust_type(ty)?
+            };
+            if offset < end {
+                return Err(format!(
+                    "push constant {member} overlaps the member before it"
+                ));
+            }
+            if offset > end {
+                // Every generated type is 4-byte aligned, so the gap is whole words.
+                fields.push(PushField {
+                    name: format!("_pad{}", fields.len()),
+                    ty: format!("[u32; {}]", (offset - end) / 4),
+                    offset: end,
+                });
+            }
+            fields.push(PushField {
+                name: field_name(member),
+                ty: rust,
+                offset,
+            });
+            end = offset + size;
+        }
+        Ok(fields)
+    }
+
+    /// The Rust type of a push-constant member and its size. Only 32-bit components are
+    /// generated: they keep every Rust field 4-byte aligned, so `#[repr(C)]` adds no padding
+    /// of its own and the explicit offsets hold.
+    fn rust_type(&self, ty: u32) -> Result<(String, usize), String> {
+        let inst = self.def(ty)?;
+        let width = |inst: &Instruction| match inst.operands.first() {
+            Some(Operand::LiteralBit32(32)) => Ok(()),
+            _ => Err("only 32-bit push constants are generated".to_string()),
+        };
+        match inst.class.opcode {
+            Op::TypeInt => {
+                width(inst)?;
+                match inst.operands.get(1) {
+                    Some(Operand::LiteralBit32(1)) => Ok(("i32".into(), 4)),
+                    _ => Ok(("u32".into(), 4)),
+                }
+            }
+            Op::TypeFloat => {
+                width(inst)?;
+                Ok(("f32".into(), 4))
+            }
+            Op::TypeVector => {
+                let (comp, size) = self.rust_type(self.id_operand(inst, 0)?)?;
+                match inst.operands.get(1) {
+                    Some(Operand::LiteralBit32(n)) => {
+                        Ok((format!("[{comp}; {n}]"), size * *n as usize))
+                    }
+                    _ => Err("vector without length".into()),
+                }
+            }
+            Op::TypeArray => {
+                let (elem, size) = self.rust_type(self.id_operand(inst, 0)?)?;
+                let len = self.constant_u32(self.id_operand(inst, 1)?)? as usize;
+                let stride = self
+                    .decorations
+                    .get(&(ty, Decoration::ArrayStride))
+                    .copied()
+                    .ok_or("array without ArrayStride")? as usize;
+                if stride != size {
+                    return Err(format!(
+                        "array stride {stride} differs from its element's {size} bytes; \
+                         use a vec4 element"
+                    ));
+                }
+                Ok((format!("[{elem}; {len}]"), size * len))
+            }
+            other => Err(format!(
+                "no Rust type is generated for a {other:?} push constant"
+            )),
+        }
+    }
+
+    /// A column-major matrix as an array of its columns, which must be tightly strided.
+    fn rust_matrix(&self, ty: u32, stride: usize) -> Result<(String, usize), String> {
+        let inst = self.def(ty)?;
+        let (column, size) = self.rust_type(self.id_operand(inst, 0)?)?;
+        if stride != size {
+            return Err(format!(
+                "matrix column stride {stride} differs from its {size}-byte columns; use mat4 or mat2"
+            ));
+        }
+        match inst.operands.get(1) {
+            Some(Operand::LiteralBit32(n)) => Ok((format!("[{column}; {n}]"), size * *n as usize)),
+            _ => Err("matrix without column count".into()),
+        }
+    }
 }

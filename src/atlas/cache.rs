@@ -11,7 +11,8 @@ use std::sync::Arc;
 use crate::atlas::format::TexelFormat;
 use crate::atlas::store::Atlas;
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Spec};
+use crate::gpu::kernels::{self, atlas_sample};
+use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Spec};
 
 /// One sample as the kernel reads it.
 #[repr(C)]
@@ -22,21 +23,6 @@ pub struct SamplePoint {
     pub page: u32,
     /// Where the colour goes in the output.
     pub dst: u32,
-}
-
-/// The kernel's push constants.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct SamplePush {
-    pub first: u32,
-    pub count: u32,
-    pub width: u32,
-    pub height: u32,
-    pub tile: u32,
-    pub border: u32,
-    pub pitch: u32,
-    pub tiles_x: u32,
-    pub first_page: u32,
 }
 
 const WORKGROUP: u32 = 64;
@@ -106,7 +92,11 @@ pub fn gpu_texels(atlas: &Atlas, level: u32, tx: u32, ty: u32, out: &mut Vec<u32
 }
 
 /// The tile each UV's bilinear footprint is read from, and the kernel's view of the level.
-pub fn plan(atlas: &Atlas, level: u32, uvs: &[[f32; 2]]) -> Result<(Vec<SamplePoint>, SamplePush)> {
+pub fn plan(
+    atlas: &Atlas,
+    level: u32,
+    uvs: &[[f32; 2]],
+) -> Result<(Vec<SamplePoint>, atlas_sample::Push)> {
     let l = *atlas.level(level)?;
     let h = atlas.header();
     let n = u32::try_from(uvs.len())
@@ -129,7 +119,7 @@ pub fn plan(atlas: &Atlas, level: u32, uvs: &[[f32; 2]]) -> Result<(Vec<SamplePo
             }
         })
         .collect();
-    let push = SamplePush {
+    let push = atlas_sample::Push {
         first: 0,
         count: n,
         width: l.width,
@@ -294,21 +284,21 @@ impl AtlasCache {
                 self.ctx.upload(&self.page_table, 0, &self.table)?;
                 self.table_dirty = false;
             }
-            let group = SamplePush {
+            let group = atlas_sample::Push {
                 first: start as u32,
                 count: (end - start) as u32,
                 ..push
             };
             let groups = group.count.div_ceil(WORKGROUP).min(MAX_GROUPS);
             self.ctx.submit(|rec| {
-                rec.dispatch(
+                rec.run(
                     &self.pipeline,
-                    &[
-                        self.page_table.bind(),
-                        self.texels.bind(),
-                        samples.bind(),
-                        colors.bind(),
-                    ],
+                    &atlas_sample::Bindings {
+                        page_table: self.page_table.bind(),
+                        texels: self.texels.bind(),
+                        samples: samples.bind(),
+                        colors: colors.bind(),
+                    },
                     &group,
                     [groups, 1, 1],
                 )

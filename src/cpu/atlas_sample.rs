@@ -2,7 +2,8 @@
 
 use half::f16;
 
-use crate::atlas::cache::{SamplePoint, SamplePush};
+use crate::atlas::cache::SamplePoint;
+use crate::gpu::kernels::atlas_sample;
 
 /// One texel of slot `base` (in texels) at (`x`, `y`), as `fetch` in the shader.
 fn fetch(texels: &[u32], half: bool, pitch: u32, base: usize, x: i64, y: i64) -> [f32; 4] {
@@ -31,7 +32,7 @@ pub fn atlas_sample(
     texels: &[u32],
     samples: &[SamplePoint],
     colors: &mut [[f32; 4]],
-    pc: &SamplePush,
+    pc: &atlas_sample::Push,
     half: bool,
 ) {
     for s in 0..pc.count as usize {

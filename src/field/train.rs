@@ -4,8 +4,9 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::field::{Field, FieldConfig, Layout, OptimizerState};
+use crate::gpu::kernels::{self, adam, field_fwd, field_train};
 use crate::gpu::ops::MatmulTiled;
-use crate::gpu::{kernels, Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
 /// Adam's settings; the defaults are tiny-cuda-nn's for neural graphics primitives.
 #[derive(Clone, Copy, Debug)]
@@ -29,44 +30,14 @@ impl Default for AdamConfig {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct FieldPush {
-    pub n: u32,
-    pub grid_per_region: u32,
-    pub mlp_offset: u32,
-    pub mlp_stride: u32,
-}
-
-impl FieldPush {
-    fn new(n: u32, layout: &Layout) -> Self {
-        FieldPush {
-            n,
-            grid_per_region: layout.grid_per_region,
-            mlp_offset: layout.mlp_offset,
-            mlp_stride: layout.mlp_stride,
-        }
+/// The push constants of `field_fwd` for `n` samples.
+fn fwd_push(n: u32, layout: &Layout) -> field_fwd::Push {
+    field_fwd::Push {
+        n,
+        grid_per_region: layout.grid_per_region,
+        mlp_offset: layout.mlp_offset,
+        mlp_stride: layout.mlp_stride,
     }
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct TrainPush {
-    pub field: FieldPush,
-    pub loss_scale: f32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct AdamPush {
-    pub n: u32,
-    pub lr: f32,
-    pub beta1: f32,
-    pub beta2: f32,
-    pub eps: f32,
-    pub bias1: f32,
-    pub bias2: f32,
-    pub weight_decay: f32,
 }
 
 const ADAM_GROUPS: u32 = 1024;
@@ -379,18 +350,18 @@ impl Trainer {
         let (pipe, rgb) = self.fwd.as_ref().expect("built above");
         self.ctx.upload(&self.uv, 0, uv)?;
         self.ctx.upload(&self.region, 0, region)?;
-        let push = FieldPush::new(n as u32, &self.layout);
+        let push = fwd_push(n as u32, &self.layout);
         self.ctx.submit(|rec| {
-            rec.dispatch_threads(
+            rec.run_threads(
                 pipe,
-                &[
-                    self.levels.bind(),
-                    self.params.bind(),
-                    self.uv.bind(),
-                    self.region.bind(),
-                    rgb.bind(),
-                    mlp_binding(&self.params, &self.layout),
-                ],
+                &field_fwd::Bindings {
+                    levels: self.levels.bind(),
+                    params: self.params.bind(),
+                    uv: self.uv.bind(),
+                    region: self.region.bind(),
+                    rgb: rgb.bind(),
+                    mlp: mlp_binding(&self.params, &self.layout),
+                },
                 &push,
                 [n as u32, 1, 1],
             )
@@ -429,25 +400,27 @@ impl Trainer {
     ) -> Result<()> {
         let c = &self.config;
         let l = &self.layout;
-        let push = TrainPush {
-            field: FieldPush::new(n, l),
-            loss_scale,
-        };
-        rec.dispatch_threads(
+        rec.run_threads(
             train,
-            &[
-                self.levels.bind(),
-                self.params.bind(),
-                self.uv.bind(),
-                self.region.bind(),
-                self.target.bind(),
-                self.grads.bind(),
-                self.acts.bind(),
-                self.deltas.bind(),
-                self.loss.bind(),
-                mlp_binding(&self.params, l),
-            ],
-            &push,
+            &field_train::Bindings {
+                levels: self.levels.bind(),
+                params: self.params.bind(),
+                uv: self.uv.bind(),
+                region: self.region.bind(),
+                target: self.target.bind(),
+                grads: self.grads.bind(),
+                acts: self.acts.bind(),
+                deltas: self.deltas.bind(),
+                loss: self.loss.bind(),
+                mlp: mlp_binding(&self.params, l),
+            },
+            &field_train::Push {
+                n,
+                grid_per_region: l.grid_per_region,
+                mlp_offset: l.mlp_offset,
+                mlp_stride: l.mlp_stride,
+                loss_scale,
+            },
             [n, 1, 1],
         )?;
 
@@ -489,15 +462,15 @@ impl Trainer {
         let a = &self.adam_config;
         let l = &self.layout;
         let t = step.min(i32::MAX as u64) as i32;
-        rec.dispatch(
+        rec.run(
             &self.adam,
-            &[
-                self.params.bind(),
-                self.grads.bind(),
-                self.m.bind(),
-                self.v.bind(),
-            ],
-            &AdamPush {
+            &adam::Bindings {
+                params: self.params.bind(),
+                grads: self.grads.bind(),
+                m: self.m.bind(),
+                v: self.v.bind(),
+            },
+            &adam::Push {
                 n: l.total,
                 lr: a.lr,
                 beta1: a.beta1,
@@ -583,18 +556,18 @@ impl Evaluator {
         {
             self.ctx.upload(&self.uv, 0, uvs)?;
             self.ctx.upload(&self.region, 0, regs)?;
-            let push = FieldPush::new(uvs.len() as u32, &self.layout);
+            let push = fwd_push(uvs.len() as u32, &self.layout);
             self.ctx.submit(|rec| {
-                rec.dispatch_threads(
+                rec.run_threads(
                     &self.fwd,
-                    &[
-                        self.levels.bind(),
-                        self.params.bind(),
-                        self.uv.bind(),
-                        self.region.bind(),
-                        self.rgb.bind(),
-                        mlp_binding(&self.params, &self.layout),
-                    ],
+                    &field_fwd::Bindings {
+                        levels: self.levels.bind(),
+                        params: self.params.bind(),
+                        uv: self.uv.bind(),
+                        region: self.region.bind(),
+                        rgb: self.rgb.bind(),
+                        mlp: mlp_binding(&self.params, &self.layout),
+                    },
                     &push,
                     [uvs.len() as u32, 1, 1],
                 )

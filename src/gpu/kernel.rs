@@ -1,4 +1,8 @@
-//! What `build.rs` knows about each compiled shader, reflected from its SPIR-V.
+//! What `build.rs` knows about each compiled shader, reflected from its SPIR-V, and the typed
+//! dispatch that its generated interfaces feed.
+
+use crate::error::{Error, Result};
+use crate::gpu::{Binding, Pipeline, Recorder};
 
 /// The pipeline stage a shader runs in.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -77,7 +81,86 @@ impl KernelInfo {
     }
 }
 
-/// One constant per shader under `glsl/`, named after its file (`MATMUL_TILED`, `GBUFFER_VERT`).
+/// The generated interface of one compute kernel: `kernels::<kernel>::Bindings`, whose named fields
+/// list the kernel's buffers in binding order, with its `Push` block.
+///
+/// Buffers and push values are given by name, and the push block is the kernel's own type:
+///
+/// ```no_run
+/// use stylecity::gpu::kernels::matmul_tiled;
+/// use stylecity::gpu::{Buffer, Pipeline, Recorder};
+///
+/// fn square(rec: &mut Recorder<'_>, pipe: &Pipeline, x: &Buffer, y: &Buffer) -> stylecity::Result<()> {
+///     let bindings = matmul_tiled::Bindings { a: x.bind(), b: x.bind(), c: y.bind() };
+///     let push = matmul_tiled::Push { m: 4, n: 4, k: 4, accumulate: 0 };
+///     rec.run(pipe, &bindings, &push, [1, 1, 1])
+/// }
+/// ```
+///
+/// The same dispatch with another kernel's push block does not build:
+///
+/// ```compile_fail
+/// use stylecity::gpu::kernels::{copy, matmul_tiled};
+/// use stylecity::gpu::{Buffer, Pipeline, Recorder};
+///
+/// fn square(rec: &mut Recorder<'_>, pipe: &Pipeline, x: &Buffer, y: &Buffer) -> stylecity::Result<()> {
+///     let bindings = matmul_tiled::Bindings { a: x.bind(), b: x.bind(), c: y.bind() };
+///     let push = copy::Push { n4: 4 };
+///     rec.run(pipe, &bindings, &push, [1, 1, 1])
+/// }
+/// ```
+pub trait KernelBindings<'a> {
+    const KERNEL: &'static KernelInfo;
+    type Push: bytemuck::NoUninit;
+    /// The bindings in binding order, as [`Recorder::dispatch`] takes them.
+    type Slots: AsRef<[Binding<'a>]>;
+    fn slots(&self) -> Self::Slots;
+}
+
+impl Recorder<'_> {
+    /// Runs `pipeline` over `groups` workgroups with the generated bindings and push constants of
+    /// its kernel, so that neither the binding order nor the push layout can be mixed up. The
+    /// checks of [`Recorder::dispatch`] apply, and `pipeline` must be built from `B::KERNEL`.
+    pub fn run<'b, B: KernelBindings<'b>>(
+        &mut self,
+        pipeline: &Pipeline,
+        bindings: &B,
+        push: &B::Push,
+        groups: [u32; 3],
+    ) -> Result<()> {
+        same_kernel::<B>(pipeline)?;
+        self.dispatch(pipeline, bindings.slots().as_ref(), push, groups)
+    }
+
+    /// Like [`Recorder::run`], sized in invocations as [`Recorder::dispatch_threads`] is.
+    pub fn run_threads<'b, B: KernelBindings<'b>>(
+        &mut self,
+        pipeline: &Pipeline,
+        bindings: &B,
+        push: &B::Push,
+        threads: [u32; 3],
+    ) -> Result<()> {
+        same_kernel::<B>(pipeline)?;
+        self.dispatch_threads(pipeline, bindings.slots().as_ref(), push, threads)
+    }
+}
+
+/// Kernel names are their unique paths under `glsl/`; the constants' addresses are not
+/// guaranteed unique, so the names are compared.
+fn same_kernel<'b, B: KernelBindings<'b>>(pipeline: &Pipeline) -> Result<()> {
+    let built = pipeline.info().name;
+    if built != B::KERNEL.name {
+        return Err(Error::Kernel {
+            kernel: built,
+            msg: format!("dispatched with the bindings of {}", B::KERNEL.name),
+        });
+    }
+    Ok(())
+}
+
+/// One constant per shader under `glsl/`, named after its file (`MATMUL_TILED`, `GBUFFER_VERT`),
+/// and one module per shader with its generated interface (`matmul_tiled::Push`,
+/// `matmul_tiled::Bindings`).
 pub mod kernels {
     use super::*;
     include!(concat!(env!("OUT_DIR"), "/kernels.rs"));

@@ -14,12 +14,12 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use ash::vk;
-use bytemuck::{Pod, Zeroable};
 
 use crate::error::{Error, Result};
 use crate::gpu::{
-    kernels, Attachment, Buffer, BufferDesc, Context, DrawCall, GraphicsDesc, Image, ImageDesc,
-    Pipeline, VertexAttribute,
+    kernels::{self, gbuffer_vert},
+    Attachment, Buffer, BufferDesc, Context, DrawCall, GraphicsDesc, Image, ImageDesc, Pipeline,
+    VertexAttribute,
 };
 use crate::render::camera::Camera;
 use crate::render::scene::{RasterVertex, RenderScene};
@@ -73,14 +73,6 @@ pub struct ViewStats {
     pub uploaded_bytes: u64,
     pub resident_bytes: u64,
     pub triangles_drawn: u64,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Push {
-    view_proj: [f32; 16],
-    triangle_base: u32,
-    region: u32,
 }
 
 struct Resident {
@@ -314,10 +306,12 @@ impl<'s> GBufferRenderer<'s> {
             })
             .collect();
         let mut stats = self.stream(&visible)?;
-        let view_proj = camera.view_proj().to_cols_array();
-        let pushes: Vec<Push> = visible
+        let view_proj = camera.view_proj().to_cols_array_2d();
+        // The fragment shader declares the same block; the pipeline's range is the vertex
+        // shader's.
+        let pushes: Vec<gbuffer_vert::Push> = visible
             .iter()
-            .map(|&c| Push {
+            .map(|&c| gbuffer_vert::Push {
                 view_proj,
                 triangle_base: scene.chunks[c].triangle_base,
                 region: scene.chunks[c].region,

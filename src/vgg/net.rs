@@ -8,6 +8,9 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
+use crate::gpu::kernels::{
+    conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
+};
 use crate::gpu::{Buffer, BufferDesc, Context, Recorder};
 use crate::vgg::ops::{self, Shape, VggKernels};
 use crate::vgg::weights::{ChannelAffine, VggWeights};
@@ -224,8 +227,10 @@ impl Network {
         let pixels = acts.width * acts.height;
         k.preprocess_fwd(
             rec,
-            &acts.rgb,
-            &acts.input,
+            &vgg_preprocess_fwd::Bindings {
+                rgb: acts.rgb.bind(),
+                dst: acts.input.bind(),
+            },
             pixels,
             acts.images,
             &self.affine,
@@ -237,17 +242,26 @@ impl Network {
                     let conv = &self.convs[c];
                     k.conv3x3(
                         rec,
-                        src,
-                        &conv.weights,
-                        &conv.bias,
-                        &acts.outputs[s],
+                        &conv3x3::Bindings {
+                            src: src.bind(),
+                            weights: conv.weights.bind(),
+                            bias: conv.bias.bind(),
+                            dst: acts.outputs[s].bind(),
+                        },
                         shape,
                         conv.cout,
                         true,
                         false,
                     )?
                 }
-                Stage::Pool => k.maxpool_fwd(rec, src, &acts.outputs[s], shape)?,
+                Stage::Pool => k.maxpool_fwd(
+                    rec,
+                    &maxpool2x2_fwd::Bindings {
+                        src: src.bind(),
+                        dst: acts.outputs[s].bind(),
+                    },
+                    shape,
+                )?,
             }
         }
         Ok(())
@@ -296,20 +310,38 @@ impl Network {
                 Stage::Conv(c) => {
                     let conv = &self.convs[c];
                     let out = acts.shapes[s];
-                    k.relu_bwd(rec, &acts.outputs[s], g, out.len())?;
+                    k.relu_bwd(
+                        rec,
+                        &relu_bwd::Bindings {
+                            act: acts.outputs[s].bind(),
+                            grad: g.bind(),
+                        },
+                        out.len(),
+                    )?;
                     k.conv3x3(
                         rec,
-                        g,
-                        &conv.grad_weights,
-                        &self.zero_bias,
-                        below,
+                        &conv3x3::Bindings {
+                            src: g.bind(),
+                            weights: conv.grad_weights.bind(),
+                            bias: self.zero_bias.bind(),
+                            dst: below.bind(),
+                        },
                         out,
                         conv.cin,
                         false,
                         accumulate,
                     )?;
                 }
-                Stage::Pool => k.maxpool_bwd(rec, src, g, below, shape, accumulate)?,
+                Stage::Pool => k.maxpool_bwd(
+                    rec,
+                    &maxpool2x2_bwd::Bindings {
+                        src: src.bind(),
+                        grad_out: g.bind(),
+                        grad_in: below.bind(),
+                    },
+                    shape,
+                    accumulate,
+                )?,
             }
             if s > 0 {
                 has_grad[s - 1] = true;
@@ -318,8 +350,10 @@ impl Network {
         let pixels = acts.width * acts.height;
         k.preprocess_bwd(
             rec,
-            &acts.grad_input,
-            &acts.grad_rgb,
+            &vgg_preprocess_bwd::Bindings {
+                grad: acts.grad_input.bind(),
+                grad_rgb: acts.grad_rgb.bind(),
+            },
             pixels,
             acts.images,
             &self.affine,

@@ -4,7 +4,10 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Buffer, Context, Pipeline, Recorder, Spec};
+use crate::gpu::kernels::{
+    self, conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
+};
+use crate::gpu::{Binding, Context, Pipeline, Recorder, Spec};
 use crate::vgg::weights::ChannelAffine;
 
 /// Pixels along x per conv invocation and vec4 groups of output channels per invocation. With
@@ -79,43 +82,6 @@ impl Shape {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ConvPush {
-    cin: u32,
-    cout: u32,
-    width: u32,
-    height: u32,
-    accumulate: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PoolPush {
-    planes: u32,
-    width: u32,
-    height: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PoolBwdPush {
-    planes: u32,
-    width: u32,
-    height: u32,
-    accumulate: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PreprocessPush {
-    pixels: u32,
-    images: u32,
-    source: [u32; 3],
-    scale: [f32; 3],
-    offset: [f32; 3],
-}
-
 /// The pipelines of every VGG kernel.
 pub struct VggKernels {
     conv_relu: Pipeline,
@@ -133,12 +99,11 @@ pub(crate) fn elementwise_groups(ctx: &Context, n: usize) -> u32 {
     groups.min(ctx.info().max_workgroup_count[0] as usize) as u32
 }
 
-fn need(what: &str, buffer: &Buffer, bytes: u64) -> Result<()> {
-    if buffer.size() < bytes {
+fn need(what: &str, binding: Binding<'_>, bytes: u64) -> Result<()> {
+    if binding.range() < bytes {
         return Err(Error::InvalidInput(format!(
-            "{what}: buffer {} holds {} bytes, needs {bytes}",
-            buffer.name(),
-            buffer.size()
+            "{what}: {} bytes bound, needs {bytes}",
+            binding.range()
         )));
     }
     Ok(())
@@ -173,14 +138,10 @@ impl VggKernels {
     /// `dst` (+)= conv3x3(`src`) + bias, ReLU'd when `relu`. `src` has shape `input`, `dst`
     /// `input` with `cout` channels; `weights`/`bias` come from [`pack_conv_weights`] (or
     /// [`pack_conv_input_grad`] with a zero bias for the input gradient) and [`pack_bias`].
-    #[allow(clippy::too_many_arguments)]
     pub fn conv3x3(
         &self,
         rec: &mut Recorder<'_>,
-        src: &Buffer,
-        weights: &Buffer,
-        bias: &Buffer,
-        dst: &Buffer,
+        b: &conv3x3::Bindings<'_>,
         input: Shape,
         cout: u32,
         relu: bool,
@@ -191,14 +152,18 @@ impl VggKernels {
             ..input
         };
         let blocks = (cout as usize).div_ceil(CONV_CHANNEL_BLOCK) as u64;
-        need("conv3x3 input", src, input.bytes())?;
-        need("conv3x3 output", dst, output.bytes())?;
+        need("conv3x3 input", b.src, input.bytes())?;
+        need("conv3x3 output", b.dst, output.bytes())?;
         need(
             "conv3x3 weights",
-            weights,
+            b.weights,
             blocks * CONV_CHANNEL_BLOCK as u64 * input.channels as u64 * 36,
         )?;
-        need("conv3x3 bias", bias, blocks * CONV_CHANNEL_BLOCK as u64 * 4)?;
+        need(
+            "conv3x3 bias",
+            b.bias,
+            blocks * CONV_CHANNEL_BLOCK as u64 * 4,
+        )?;
         if input.is_empty() || cout == 0 {
             return Err(Error::InvalidInput(format!(
                 "conv3x3 of {input:?} to {cout} channels: nothing to compute"
@@ -210,15 +175,10 @@ impl VggKernels {
         } else {
             &self.conv_linear
         };
-        rec.dispatch(
+        rec.run(
             pipe,
-            &[
-                src.bind_range(0, input.bytes()),
-                weights.bind(),
-                bias.bind(),
-                dst.bind_range(0, output.bytes()),
-            ],
-            &ConvPush {
+            b,
+            &conv3x3::Push {
                 cin: input.channels,
                 cout,
                 width: input.width,
@@ -237,20 +197,16 @@ impl VggKernels {
     pub fn maxpool_fwd(
         &self,
         rec: &mut Recorder<'_>,
-        src: &Buffer,
-        dst: &Buffer,
+        b: &maxpool2x2_fwd::Bindings<'_>,
         input: Shape,
     ) -> Result<()> {
         let out = pooled(input)?;
-        need("maxpool input", src, input.bytes())?;
-        need("maxpool output", dst, out.bytes())?;
-        rec.dispatch(
+        need("maxpool input", b.src, input.bytes())?;
+        need("maxpool output", b.dst, out.bytes())?;
+        rec.run(
             &self.pool_fwd,
-            &[
-                src.bind_range(0, input.bytes()),
-                dst.bind_range(0, out.bytes()),
-            ],
-            &PoolPush {
+            b,
+            &maxpool2x2_fwd::Push {
                 planes: input.images * input.channels,
                 width: input.width,
                 height: input.height,
@@ -263,24 +219,18 @@ impl VggKernels {
     pub fn maxpool_bwd(
         &self,
         rec: &mut Recorder<'_>,
-        src: &Buffer,
-        grad_out: &Buffer,
-        grad_in: &Buffer,
+        b: &maxpool2x2_bwd::Bindings<'_>,
         input: Shape,
         accumulate: bool,
     ) -> Result<()> {
         let out = pooled(input)?;
-        need("maxpool input", src, input.bytes())?;
-        need("maxpool output gradient", grad_out, out.bytes())?;
-        need("maxpool input gradient", grad_in, input.bytes())?;
-        rec.dispatch(
+        need("maxpool input", b.src, input.bytes())?;
+        need("maxpool output gradient", b.grad_out, out.bytes())?;
+        need("maxpool input gradient", b.grad_in, input.bytes())?;
+        rec.run(
             &self.pool_bwd,
-            &[
-                src.bind_range(0, input.bytes()),
-                grad_out.bind_range(0, out.bytes()),
-                grad_in.bind_range(0, input.bytes()),
-            ],
-            &PoolBwdPush {
+            b,
+            &maxpool2x2_bwd::Push {
                 planes: input.images * input.channels,
                 width: input.width,
                 height: input.height,
@@ -294,17 +244,16 @@ impl VggKernels {
     pub fn relu_bwd(
         &self,
         rec: &mut Recorder<'_>,
-        act: &Buffer,
-        grad: &Buffer,
+        b: &relu_bwd::Bindings<'_>,
         n: usize,
     ) -> Result<()> {
         let bytes = n as u64 * 4;
-        need("relu activations", act, bytes)?;
-        need("relu gradient", grad, bytes)?;
-        rec.dispatch(
+        need("relu activations", b.act, bytes)?;
+        need("relu gradient", b.grad, bytes)?;
+        rec.run(
             &self.relu_bwd,
-            &[act.bind_range(0, bytes), grad.bind_range(0, bytes)],
-            &(n as u32),
+            b,
+            &relu_bwd::Push { n: n as u32 },
             [elementwise_groups(rec.context(), n), 1, 1],
         )
     }
@@ -313,67 +262,80 @@ impl VggKernels {
     pub fn preprocess_fwd(
         &self,
         rec: &mut Recorder<'_>,
-        rgb: &Buffer,
-        dst: &Buffer,
+        b: &vgg_preprocess_fwd::Bindings<'_>,
         pixels: u32,
         images: u32,
         affine: &ChannelAffine,
     ) -> Result<()> {
-        self.preprocess(rec, &self.preprocess_fwd, rgb, dst, pixels, images, affine)
+        let n = preprocess_len(b.rgb, b.dst, pixels, images)?;
+        let [source0, source1, source2] = affine.source.map(|s| s as u32);
+        let [scale0, scale1, scale2] = affine.scale;
+        let [offset0, offset1, offset2] = affine.offset;
+        rec.run(
+            &self.preprocess_fwd,
+            b,
+            &vgg_preprocess_fwd::Push {
+                pixels,
+                images,
+                source0,
+                source1,
+                source2,
+                scale0,
+                scale1,
+                scale2,
+                offset0,
+                offset1,
+                offset2,
+            },
+            [elementwise_groups(rec.context(), n), 1, 1],
+        )
     }
 
     /// Planar dL/d(network input) → interleaved dL/dRGB.
     pub fn preprocess_bwd(
         &self,
         rec: &mut Recorder<'_>,
-        grad: &Buffer,
-        grad_rgb: &Buffer,
+        b: &vgg_preprocess_bwd::Bindings<'_>,
         pixels: u32,
         images: u32,
         affine: &ChannelAffine,
     ) -> Result<()> {
-        self.preprocess(
-            rec,
+        let n = preprocess_len(b.grad, b.grad_rgb, pixels, images)?;
+        let [source0, source1, source2] = affine.source.map(|s| s as u32);
+        let [scale0, scale1, scale2] = affine.scale;
+        let [offset0, offset1, offset2] = affine.offset;
+        rec.run(
             &self.preprocess_bwd,
-            grad,
-            grad_rgb,
-            pixels,
-            images,
-            affine,
-        )
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn preprocess(
-        &self,
-        rec: &mut Recorder<'_>,
-        pipe: &Pipeline,
-        src: &Buffer,
-        dst: &Buffer,
-        pixels: u32,
-        images: u32,
-        affine: &ChannelAffine,
-    ) -> Result<()> {
-        let n = pixels as usize * images as usize;
-        let bytes = n as u64 * 12;
-        need("preprocess source", src, bytes)?;
-        need("preprocess destination", dst, bytes)?;
-        if n == 0 {
-            return Err(Error::InvalidInput("preprocess of an empty image".into()));
-        }
-        rec.dispatch(
-            pipe,
-            &[src.bind_range(0, bytes), dst.bind_range(0, bytes)],
-            &PreprocessPush {
+            b,
+            &vgg_preprocess_bwd::Push {
                 pixels,
                 images,
-                source: affine.source.map(|s| s as u32),
-                scale: affine.scale,
-                offset: affine.offset,
+                source0,
+                source1,
+                source2,
+                scale0,
+                scale1,
+                scale2,
+                offset0,
+                offset1,
+                offset2,
             },
             [elementwise_groups(rec.context(), n), 1, 1],
         )
     }
+}
+
+/// The pixel count of a preprocess of `images` × `pixels` RGB triplets, once both bindings are
+/// checked to hold them.
+fn preprocess_len(src: Binding<'_>, dst: Binding<'_>, pixels: u32, images: u32) -> Result<usize> {
+    let n = pixels as usize * images as usize;
+    let bytes = n as u64 * 12;
+    need("preprocess source", src, bytes)?;
+    need("preprocess destination", dst, bytes)?;
+    if n == 0 {
+        return Err(Error::InvalidInput("preprocess of an empty image".into()));
+    }
+    Ok(n)
 }
 
 /// The output shape of a 2×2 pool, refusing inputs that pool to nothing.

@@ -1,6 +1,7 @@
 use ash::vk;
+use stylecity::gpu::kernels::{self, copy, reduce_moments};
 use stylecity::gpu::ops::MatmulTiled;
-use stylecity::gpu::{kernels, Buffer, BufferDesc, Image, ImageDesc, Pipeline, Spec};
+use stylecity::gpu::{Buffer, BufferDesc, Image, ImageDesc, Pipeline, Spec};
 
 use crate::common::{gpu, random_f32};
 
@@ -43,6 +44,55 @@ fn dispatch_checks_bindings_push_constants_and_specs() {
         .submit(|rec| rec.dispatch(&pipe, &[a.bind_range(4, 16), a.bind()], &1u32, [1, 1, 1]))
         .unwrap_err();
     assert!(err.to_string().contains("not a multiple of"), "{err}");
+}
+
+/// The typed entry point refuses a pipeline built from another kernel than its bindings'; the
+/// matching pair runs.
+#[test]
+fn run_checks_the_pipeline_kernel() {
+    let ctx = gpu();
+    let pipe = Pipeline::compute(&ctx, &kernels::COPY, &[]).unwrap();
+    let a = Buffer::new(&ctx, "a", BufferDesc::storage(64)).unwrap();
+    let b = Buffer::new(&ctx, "b", BufferDesc::storage(64)).unwrap();
+    let err = ctx
+        .submit(|rec| {
+            rec.run(
+                &pipe,
+                &reduce_moments::Bindings {
+                    src: a.bind(),
+                    dst: b.bind(),
+                },
+                &reduce_moments::Push {
+                    n: 1,
+                    src_first: 0,
+                    src_row_stride: 1,
+                    dst_first: 0,
+                    dst_row_stride: 1,
+                },
+                [1, 1, 1],
+            )
+        })
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("dispatched with the bindings of reduce/reduce_moments"),
+        "{err}"
+    );
+    let src: Vec<f32> = (0..16).map(|i| i as f32).collect();
+    ctx.upload(&a, 0, &src).unwrap();
+    ctx.submit(|rec| {
+        rec.run(
+            &pipe,
+            &copy::Bindings {
+                src: a.bind(),
+                dst: b.bind(),
+            },
+            &copy::Push { n4: 4 },
+            [1, 1, 1],
+        )
+    })
+    .unwrap();
+    assert_eq!(ctx.readback::<f32>(&b, 0, 16).unwrap(), src);
 }
 
 /// Back-to-back dependent dispatches on the same buffers: the recorder's barriers make the chain

@@ -2,6 +2,9 @@
 //! the whole loss chain, and a sanity check of the real weights.
 
 use stylecity::cpu::{loss as cpu_loss, vgg as cpu};
+use stylecity::gpu::kernels::{
+    conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
+};
 use stylecity::gpu::{Buffer, BufferDesc};
 use stylecity::loss::kernels::LossKernels;
 use stylecity::loss::{pool_mask2x2, LossConfig, PerceptualLoss, StyleKind, STD_EPS};
@@ -61,10 +64,12 @@ fn conv3x3_matches_cpu() {
             ctx.submit(|rec| {
                 k.conv3x3(
                     rec,
-                    &src,
-                    &wbuf,
-                    &bbuf,
-                    &dst,
+                    &conv3x3::Bindings {
+                        src: src.bind(),
+                        weights: wbuf.bind(),
+                        bias: bbuf.bind(),
+                        dst: dst.bind(),
+                    },
                     shape(n, cin, w, h),
                     cout,
                     relu,
@@ -124,10 +129,12 @@ fn conv3x3_input_grad_matches_cpu() {
         ctx.submit(|rec| {
             k.conv3x3(
                 rec,
-                &src,
-                &wbuf,
-                &bbuf,
-                &dst,
+                &conv3x3::Bindings {
+                    src: src.bind(),
+                    weights: wbuf.bind(),
+                    bias: bbuf.bind(),
+                    dst: dst.bind(),
+                },
                 shape(n, cout, w, h),
                 cin,
                 false,
@@ -174,8 +181,24 @@ fn maxpool2x2_fwd_and_bwd_match_cpu() {
         let dst = zeros(&ctx, out_len);
         let gx = ctx.buffer_from("gx", &prior).unwrap();
         ctx.submit(|rec| {
-            k.maxpool_fwd(rec, &src, &dst, input)?;
-            k.maxpool_bwd(rec, &src, &gbuf, &gx, input, true)
+            k.maxpool_fwd(
+                rec,
+                &maxpool2x2_fwd::Bindings {
+                    src: src.bind(),
+                    dst: dst.bind(),
+                },
+                input,
+            )?;
+            k.maxpool_bwd(
+                rec,
+                &maxpool2x2_bwd::Bindings {
+                    src: src.bind(),
+                    grad_out: gbuf.bind(),
+                    grad_in: gx.bind(),
+                },
+                input,
+                true,
+            )
         })
         .unwrap();
         let mut want = vec![0.0; out_len];
@@ -198,7 +221,16 @@ fn maxpool2x2_fwd_and_bwd_match_cpu() {
     }
     let one = ctx.buffer_from("x", &[1.0f32]).unwrap();
     let err = ctx
-        .submit(|rec| k.maxpool_fwd(rec, &one, &one, shape(1, 1, 1, 1)))
+        .submit(|rec| {
+            k.maxpool_fwd(
+                rec,
+                &maxpool2x2_fwd::Bindings {
+                    src: one.bind(),
+                    dst: one.bind(),
+                },
+                shape(1, 1, 1, 1),
+            )
+        })
         .unwrap_err();
     assert!(err.to_string().contains("at least 2x2"), "{err}");
 }
@@ -212,7 +244,17 @@ fn relu_and_preprocess_match_cpu() {
         let g = random_f32(n as u64 + 1, n, -1.0, 1.0);
         let abuf = ctx.buffer_from("act", &act).unwrap();
         let gbuf = ctx.buffer_from("g", &g).unwrap();
-        ctx.submit(|rec| k.relu_bwd(rec, &abuf, &gbuf, n)).unwrap();
+        ctx.submit(|rec| {
+            k.relu_bwd(
+                rec,
+                &relu_bwd::Bindings {
+                    act: abuf.bind(),
+                    grad: gbuf.bind(),
+                },
+                n,
+            )
+        })
+        .unwrap();
         let mut want = g.clone();
         cpu::relu_bwd(&act, &mut want);
         assert_close(
@@ -232,8 +274,26 @@ fn relu_and_preprocess_match_cpu() {
         let out = zeros(&ctx, rgb.len());
         let gout = zeros(&ctx, rgb.len());
         ctx.submit(|rec| {
-            k.preprocess_fwd(rec, &rbuf, &out, pixels as u32, images as u32, &affine)?;
-            k.preprocess_bwd(rec, &gbuf, &gout, pixels as u32, images as u32, &affine)
+            k.preprocess_fwd(
+                rec,
+                &vgg_preprocess_fwd::Bindings {
+                    rgb: rbuf.bind(),
+                    dst: out.bind(),
+                },
+                pixels as u32,
+                images as u32,
+                &affine,
+            )?;
+            k.preprocess_bwd(
+                rec,
+                &vgg_preprocess_bwd::Bindings {
+                    grad: gbuf.bind(),
+                    grad_rgb: gout.bind(),
+                },
+                pixels as u32,
+                images as u32,
+                &affine,
+            )
         })
         .unwrap();
         let mut want = vec![0.0; rgb.len()];

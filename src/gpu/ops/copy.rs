@@ -1,17 +1,12 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Buffer, Context, Pipeline, Recorder, Spec};
+use crate::gpu::kernels::{self, copy};
+use crate::gpu::{Buffer, Context, Pipeline, Recorder, Spec};
 
 /// `glsl/util/copy.comp`: a vec4 copy inside the compute stream.
 pub struct Copy {
     pipeline: Pipeline,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    n4: u32,
 }
 
 /// Grid-stride loops let a bounded grid cover any length.
@@ -40,10 +35,13 @@ impl Copy {
         let n4 = u32::try_from(bytes / 16)
             .map_err(|_| Error::InvalidInput(format!("copy of {bytes} bytes is too large")))?;
         let groups = n4.div_ceil(256).min(MAX_GROUPS);
-        rec.dispatch(
+        rec.run(
             &self.pipeline,
-            &[src.bind_range(0, bytes), dst.bind_range(0, bytes)],
-            &Push { n4 },
+            &copy::Bindings {
+                src: src.bind_range(0, bytes),
+                dst: dst.bind_range(0, bytes),
+            },
+            &copy::Push { n4 },
             [groups, 1, 1],
         )
     }

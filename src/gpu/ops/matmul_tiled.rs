@@ -1,21 +1,13 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Binding, Context, Pipeline, Recorder, Spec};
+use crate::gpu::kernels::{self, matmul_tiled};
+use crate::gpu::{Binding, Context, Pipeline, Recorder, Spec};
 
 /// `glsl/linalg/matmul_tiled.comp`: C (+)= op(A)·op(B) for packed row-major f32 matrices.
 pub struct MatmulTiled {
     pipeline: Pipeline,
     block: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    m: u32,
-    n: u32,
-    k: u32,
-    accumulate: u32,
 }
 
 impl MatmulTiled {
@@ -79,10 +71,10 @@ impl MatmulTiled {
                 )));
             }
         }
-        rec.dispatch(
+        rec.run(
             &self.pipeline,
-            &[a, b, c],
-            &Push {
+            &matmul_tiled::Bindings { a, b, c },
+            &matmul_tiled::Push {
                 m,
                 n,
                 k,

@@ -1,7 +1,8 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+use crate::gpu::kernels::{self, reduce_moments};
+use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
 /// `glsl/reduce/reduce_moments.comp`: per-row count, mean and variance of a [rows][n] f32 array,
 /// in as many passes as it takes, over buffers of any size (bound in windows when they exceed
@@ -9,16 +10,6 @@ use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec}
 pub struct ReduceMoments {
     values: Pipeline,
     partials: Pipeline,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    n: u32,
-    src_first: u32,
-    src_row_stride: u32,
-    dst_first: u32,
-    dst_row_stride: u32,
 }
 
 pub const WORKGROUP: u32 = 256;
@@ -117,10 +108,13 @@ impl ReduceMoments {
                 let count = rows_per.min(rows - r0);
                 let (aligned, first) = window(offset + r0 as u64 * n as u64 * 4);
                 let range = first as u64 * 4 + count as u64 * n as u64 * 4;
-                rec.dispatch(
+                rec.run(
                     &self.values,
-                    &[src.bind_range(aligned, range), cur.bind()],
-                    &Push {
+                    &reduce_moments::Bindings {
+                        src: src.bind_range(aligned, range),
+                        dst: cur.bind(),
+                    },
+                    &reduce_moments::Push {
                         n,
                         src_first: first,
                         src_row_stride: n,
@@ -138,13 +132,13 @@ impl ReduceMoments {
                 for s0 in (0..n).step_by(seg as usize) {
                     let len = seg.min(n - s0);
                     let (aligned, first) = window(offset + (r as u64 * n as u64 + s0 as u64) * 4);
-                    rec.dispatch(
+                    rec.run(
                         &self.values,
-                        &[
-                            src.bind_range(aligned, first as u64 * 4 + len as u64 * 4),
-                            cur.bind(),
-                        ],
-                        &Push {
+                        &reduce_moments::Bindings {
+                            src: src.bind_range(aligned, first as u64 * 4 + len as u64 * 4),
+                            dst: cur.bind(),
+                        },
+                        &reduce_moments::Push {
                             n: len,
                             src_first: first,
                             src_row_stride: 0,
@@ -167,10 +161,13 @@ impl ReduceMoments {
             )?;
             for r0 in (0..rows).step_by(max_groups[1] as usize) {
                 let block = max_groups[1].min(rows - r0);
-                rec.dispatch(
+                rec.run(
                     &self.partials,
-                    &[cur.bind(), next.bind()],
-                    &Push {
+                    &reduce_moments::Bindings {
+                        src: cur.bind(),
+                        dst: next.bind(),
+                    },
+                    &reduce_moments::Push {
                         n: count,
                         src_first: r0 * count * 3,
                         src_row_stride: count,
