@@ -17,7 +17,7 @@ use ash::vk;
 
 use crate::error::{Error, Result};
 use crate::gpu::{
-    kernels::{self, gbuffer_vert},
+    kernels::{self, gbuffer_frag, gbuffer_vert},
     Attachment, Buffer, BufferDesc, Context, DrawCall, GraphicsDesc, Image, ImageDesc, Pipeline,
     VertexAttribute,
 };
@@ -74,6 +74,18 @@ pub struct ViewStats {
     pub resident_bytes: u64,
     pub triangles_drawn: u64,
 }
+
+// Both stages declare one push block and the draw pushes the vertex shader's; a drift between
+// the two declarations stops the build.
+const _: () = {
+    use gbuffer_frag::Push as Frag;
+    use gbuffer_vert::Push as Vert;
+    use std::mem::{offset_of, size_of};
+    assert!(size_of::<Vert>() == size_of::<Frag>());
+    assert!(offset_of!(Vert, view_proj) == offset_of!(Frag, view_proj));
+    assert!(offset_of!(Vert, triangle_base) == offset_of!(Frag, triangle_base));
+    assert!(offset_of!(Vert, region) == offset_of!(Frag, region));
+};
 
 struct Resident {
     vertices: Buffer,
@@ -307,8 +319,6 @@ impl<'s> GBufferRenderer<'s> {
             .collect();
         let mut stats = self.stream(&visible)?;
         let view_proj = camera.view_proj().to_cols_array_2d();
-        // The fragment shader declares the same block; the pipeline's range is the vertex
-        // shader's.
         let pushes: Vec<gbuffer_vert::Push> = visible
             .iter()
             .map(|&c| gbuffer_vert::Push {
