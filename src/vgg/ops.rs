@@ -82,6 +82,29 @@ impl Shape {
     }
 }
 
+/// The push block both preprocess kernels declare (the backward one ignores the offsets), as
+/// either kernel's generated type.
+macro_rules! preprocess_push {
+    ($push:path, $pixels:expr, $images:expr, $affine:expr) => {{
+        let [source0, source1, source2] = $affine.source.map(|s| s as u32);
+        let [scale0, scale1, scale2] = $affine.scale;
+        let [offset0, offset1, offset2] = $affine.offset;
+        $push {
+            pixels: $pixels,
+            images: $images,
+            source0,
+            source1,
+            source2,
+            scale0,
+            scale1,
+            scale2,
+            offset0,
+            offset1,
+            offset2,
+        }
+    }};
+}
+
 /// The pipelines of every VGG kernel.
 pub struct VggKernels {
     conv_relu: Pipeline,
@@ -268,25 +291,10 @@ impl VggKernels {
         affine: &ChannelAffine,
     ) -> Result<()> {
         let n = preprocess_len(b.rgb, b.dst, pixels, images)?;
-        let [source0, source1, source2] = affine.source.map(|s| s as u32);
-        let [scale0, scale1, scale2] = affine.scale;
-        let [offset0, offset1, offset2] = affine.offset;
         rec.run(
             &self.preprocess_fwd,
             b,
-            &vgg_preprocess_fwd::Push {
-                pixels,
-                images,
-                source0,
-                source1,
-                source2,
-                scale0,
-                scale1,
-                scale2,
-                offset0,
-                offset1,
-                offset2,
-            },
+            &preprocess_push!(vgg_preprocess_fwd::Push, pixels, images, affine),
             [elementwise_groups(rec.context(), n), 1, 1],
         )
     }
@@ -301,25 +309,10 @@ impl VggKernels {
         affine: &ChannelAffine,
     ) -> Result<()> {
         let n = preprocess_len(b.grad, b.grad_rgb, pixels, images)?;
-        let [source0, source1, source2] = affine.source.map(|s| s as u32);
-        let [scale0, scale1, scale2] = affine.scale;
-        let [offset0, offset1, offset2] = affine.offset;
         rec.run(
             &self.preprocess_bwd,
             b,
-            &vgg_preprocess_bwd::Push {
-                pixels,
-                images,
-                source0,
-                source1,
-                source2,
-                scale0,
-                scale1,
-                scale2,
-                offset0,
-                offset1,
-                offset2,
-            },
+            &preprocess_push!(vgg_preprocess_bwd::Push, pixels, images, affine),
             [elementwise_groups(rec.context(), n), 1, 1],
         )
     }
