@@ -4,6 +4,7 @@
 
 use std::time::Instant;
 
+use stylecity::gpu::kernels::matmul_tiled;
 use stylecity::gpu::ops::{Copy, MatmulTiled};
 use stylecity::gpu::{Buffer, BufferDesc, Context};
 
@@ -50,11 +51,22 @@ fn main() -> anyhow::Result<()> {
     let a = ctx.buffer_from("mm a", &vec![0.25f32; elems])?;
     let b = ctx.buffer_from("mm b", &vec![0.5f32; elems])?;
     let c = Buffer::new(&ctx, "mm c", BufferDesc::storage(elems as u64 * 4))?;
-    ctx.submit(|rec| mm.record(rec, a.bind(), b.bind(), c.bind(), n, n, n, false))?;
+    let bindings = matmul_tiled::Bindings {
+        a: a.bind(),
+        b: b.bind(),
+        c: c.bind(),
+    };
+    let push = matmul_tiled::Push {
+        m: n,
+        n,
+        k: n,
+        accumulate: 0,
+    };
+    ctx.submit(|rec| mm.run(rec, &bindings, &push))?;
     let reps = 3;
     let t = Instant::now();
     for _ in 0..reps {
-        ctx.submit(|rec| mm.record(rec, a.bind(), b.bind(), c.bind(), n, n, n, false))?;
+        ctx.submit(|rec| mm.run(rec, &bindings, &push))?;
     }
     let secs = t.elapsed().as_secs_f64() / reps as f64;
     let matmul_gflops = 2.0 * (n as f64).powi(3) / secs / 1e9;

@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::field::{Field, FieldConfig, Layout, OptimizerState};
-use crate::gpu::kernels::{self, adam, field_fwd, field_train};
+use crate::gpu::kernels::{self, adam, field_fwd, field_train, matmul_tiled};
 use crate::gpu::ops::MatmulTiled;
 use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
@@ -440,17 +440,23 @@ impl Trainer {
             let rows_n = count as u64;
             let mut matrix = l.mlp_offset as u64 + region as u64 * l.mlp_stride as u64;
             for &(d_at, d_row, a_at, a_row) in &blocks {
-                self.weight_grad.record(
+                self.weight_grad.run(
                     rec,
-                    self.deltas
-                        .bind_range((d_at + first * d_row) * 4, rows_n * d_row * 4),
-                    self.acts
-                        .bind_range((a_at + first * a_row) * 4, rows_n * a_row * 4),
-                    self.grads.bind_range(matrix * 4, d_row * a_row * 4),
-                    d_row as u32,
-                    a_row as u32,
-                    count,
-                    true,
+                    &matmul_tiled::Bindings {
+                        a: self
+                            .deltas
+                            .bind_range((d_at + first * d_row) * 4, rows_n * d_row * 4),
+                        b: self
+                            .acts
+                            .bind_range((a_at + first * a_row) * 4, rows_n * a_row * 4),
+                        c: self.grads.bind_range(matrix * 4, d_row * a_row * 4),
+                    },
+                    &matmul_tiled::Push {
+                        m: d_row as u32,
+                        n: a_row as u32,
+                        k: count,
+                        accumulate: 1,
+                    },
                 )?;
                 matrix += d_row * a_row;
             }

@@ -1,4 +1,5 @@
 use stylecity::cpu::matmul_tiled::matmul_tiled;
+use stylecity::gpu::kernels::matmul_tiled;
 use stylecity::gpu::ops::MatmulTiled;
 use stylecity::gpu::{Buffer, BufferDesc};
 
@@ -17,15 +18,19 @@ fn run(
     let bb = ctx.buffer_from("b", b).unwrap();
     let cb = ctx.buffer_from("c", c0).unwrap();
     ctx.submit(|rec| {
-        kernel.record(
+        kernel.run(
             rec,
-            ab.bind(),
-            bb.bind(),
-            cb.bind(),
-            m as u32,
-            n as u32,
-            k as u32,
-            accumulate,
+            &matmul_tiled::Bindings {
+                a: ab.bind(),
+                b: bb.bind(),
+                c: cb.bind(),
+            },
+            &matmul_tiled::Push {
+                m: m as u32,
+                n: n as u32,
+                k: k as u32,
+                accumulate: accumulate as u32,
+            },
         )
     })
     .unwrap();
@@ -121,15 +126,19 @@ fn matmul_tiled_refuses_short_buffers() {
     let small = Buffer::new(&ctx, "small", BufferDesc::storage(16)).unwrap();
     let err = ctx
         .submit(|rec| {
-            kernel.record(
+            kernel.run(
                 rec,
-                small.bind(),
-                small.bind(),
-                small.bind(),
-                8,
-                8,
-                8,
-                false,
+                &matmul_tiled::Bindings {
+                    a: small.bind(),
+                    b: small.bind(),
+                    c: small.bind(),
+                },
+                &matmul_tiled::Push {
+                    m: 8,
+                    n: 8,
+                    k: 8,
+                    accumulate: 0,
+                },
             )
         })
         .unwrap_err();

@@ -43,8 +43,43 @@ impl MatmulTiled {
         })
     }
 
-    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `accumulate`. Each binding must
-    /// cover its matrix.
+    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `push.accumulate` is 1. Each
+    /// binding must cover its matrix.
+    pub fn run(
+        &self,
+        rec: &mut Recorder<'_>,
+        bindings: &matmul_tiled::Bindings<'_>,
+        push: &matmul_tiled::Push,
+    ) -> Result<()> {
+        let &matmul_tiled::Push { m, n, k, .. } = push;
+        if m == 0 || n == 0 || k == 0 {
+            return Err(Error::InvalidInput(format!(
+                "matmul of {m}x{k} by {k}x{n}: every dimension must be at least 1"
+            )));
+        }
+        for (name, binding, rows, cols) in [
+            ("A", bindings.a, m, k),
+            ("B", bindings.b, k, n),
+            ("C", bindings.c, m, n),
+        ] {
+            let need = rows as u64 * cols as u64 * 4;
+            if binding.range() < need {
+                return Err(Error::InvalidInput(format!(
+                    "matmul {m}x{n}x{k}: {name} is bound to {} bytes, needs {need}",
+                    binding.range()
+                )));
+            }
+        }
+        rec.run(
+            &self.pipeline,
+            bindings,
+            push,
+            [n.div_ceil(self.block), m.div_ceil(self.block), 1],
+        )
+    }
+
+    /// [`MatmulTiled::run`] with positional arguments, kept for the loss call sites until they
+    /// move to it.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -57,22 +92,8 @@ impl MatmulTiled {
         k: u32,
         accumulate: bool,
     ) -> Result<()> {
-        if m == 0 || n == 0 || k == 0 {
-            return Err(Error::InvalidInput(format!(
-                "matmul of {m}x{k} by {k}x{n}: every dimension must be at least 1"
-            )));
-        }
-        for (name, binding, rows, cols) in [("A", a, m, k), ("B", b, k, n), ("C", c, m, n)] {
-            let need = rows as u64 * cols as u64 * 4;
-            if binding.range() < need {
-                return Err(Error::InvalidInput(format!(
-                    "matmul {m}x{n}x{k}: {name} is bound to {} bytes, needs {need}",
-                    binding.range()
-                )));
-            }
-        }
-        rec.run(
-            &self.pipeline,
+        self.run(
+            rec,
             &matmul_tiled::Bindings { a, b, c },
             &matmul_tiled::Push {
                 m,
@@ -80,7 +101,6 @@ impl MatmulTiled {
                 k,
                 accumulate: accumulate as u32,
             },
-            [n.div_ceil(self.block), m.div_ceil(self.block), 1],
         )
     }
 }
