@@ -658,6 +658,7 @@ impl Reflection {
         let inst = self.def(block)?;
         let mut fields = Vec::new();
         let mut end = 0usize;
+        let mut pads = 0;
         for m in 0..inst.operands.len() {
             let offset = self
                 .member_decorations
@@ -688,10 +689,11 @@ impl Reflection {
             if offset > end {
                 // Every generated type is 4-byte aligned, so the gap is whole words.
                 fields.push(PushField {
-                    name: format!("_pad{}", fields.len()),
+                    name: format!("_pad{pads}"),
                     ty: format!("[u32; {}]", (offset - end) / 4),
                     offset: end,
                 });
+                pads += 1;
             }
             fields.push(PushField {
                 name: field_name(member),
