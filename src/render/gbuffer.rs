@@ -14,12 +14,12 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use ash::vk;
-use bytemuck::{Pod, Zeroable};
 
 use crate::error::{Error, Result};
 use crate::gpu::{
-    kernels, Attachment, Buffer, BufferDesc, Context, DrawCall, GraphicsDesc, Image, ImageDesc,
-    Pipeline, VertexAttribute,
+    kernels::{self, gbuffer_frag, gbuffer_vert},
+    Attachment, Buffer, BufferDesc, Context, DrawCall, GraphicsDesc, Image, ImageDesc, Pipeline,
+    VertexAttribute,
 };
 use crate::render::camera::Camera;
 use crate::render::scene::{RasterVertex, RenderScene};
@@ -75,13 +75,17 @@ pub struct ViewStats {
     pub triangles_drawn: u64,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Push {
-    view_proj: [f32; 16],
-    triangle_base: u32,
-    region: u32,
-}
+// Both stages declare one push block and the draw pushes the vertex shader's; a drift between
+// the two declarations stops the build.
+const _: () = {
+    use gbuffer_frag::Push as Frag;
+    use gbuffer_vert::Push as Vert;
+    use std::mem::{offset_of, size_of};
+    assert!(size_of::<Vert>() == size_of::<Frag>());
+    assert!(offset_of!(Vert, view_proj) == offset_of!(Frag, view_proj));
+    assert!(offset_of!(Vert, triangle_base) == offset_of!(Frag, triangle_base));
+    assert!(offset_of!(Vert, region) == offset_of!(Frag, region));
+};
 
 struct Resident {
     vertices: Buffer,
@@ -314,10 +318,10 @@ impl<'s> GBufferRenderer<'s> {
             })
             .collect();
         let mut stats = self.stream(&visible)?;
-        let view_proj = camera.view_proj().to_cols_array();
-        let pushes: Vec<Push> = visible
+        let view_proj = camera.view_proj().to_cols_array_2d();
+        let pushes: Vec<gbuffer_vert::Push> = visible
             .iter()
-            .map(|&c| Push {
+            .map(|&c| gbuffer_vert::Push {
                 view_proj,
                 triangle_base: scene.chunks[c].triangle_base,
                 region: scene.chunks[c].region,
