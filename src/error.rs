@@ -19,6 +19,16 @@ pub enum Error {
     Unsupported(String),
     #[error("GPU memory allocation failed: {0}")]
     Alloc(#[from] gpu_allocator::AllocationError),
+    #[error(
+        "{kind} {name} belongs to GPU context #{owner} and cannot be used on context #{context}; \
+         share one Arc<Context> per process"
+    )]
+    ForeignResource {
+        kind: &'static str,
+        name: String,
+        owner: u64,
+        context: u64,
+    },
     #[error("kernel {kernel}: {msg}")]
     Kernel { kernel: &'static str, msg: String },
     #[error("{path}: {source}")]

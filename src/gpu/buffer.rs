@@ -63,12 +63,19 @@ impl BufferDesc {
     }
 }
 
-pub struct Buffer {
+/// The Vulkan buffer and its memory. A `Buffer` and every submission that records it share this
+/// object, so the memory is freed only when the last of them lets go: a `Buffer` dropped while
+/// a command buffer still refers to it lives on until that submission's fence.
+pub(crate) struct BufferMemory {
     ctx: Arc<Context>,
     raw: vk::Buffer,
     allocation: Option<Allocation>,
-    desc: BufferDesc,
     name: String,
+}
+
+pub struct Buffer {
+    memory: Arc<BufferMemory>,
+    desc: BufferDesc,
 }
 
 impl Buffer {
@@ -103,9 +110,9 @@ impl Buffer {
             }
         };
         // SAFETY: the allocation satisfies the buffer's requirements.
-        if let Err(e) =
-            unsafe { device.bind_buffer_memory(raw, allocation.memory(), allocation.offset()) }
-        {
+        let bound =
+            unsafe { device.bind_buffer_memory(raw, allocation.memory(), allocation.offset()) };
+        if let Err(e) = bound {
             ctx.with_allocator(|a| a.free(allocation)).ok();
             // SAFETY: as above.
             unsafe { device.destroy_buffer(raw, None) };
@@ -115,16 +122,18 @@ impl Buffer {
             });
         }
         Ok(Buffer {
-            ctx: ctx.clone(),
-            raw,
-            allocation: Some(allocation),
+            memory: Arc::new(BufferMemory {
+                ctx: ctx.clone(),
+                raw,
+                allocation: Some(allocation),
+                name: name.to_string(),
+            }),
             desc,
-            name: name.to_string(),
         })
     }
 
     pub fn raw(&self) -> vk::Buffer {
-        self.raw
+        self.memory.raw
     }
 
     pub fn size(&self) -> u64 {
@@ -136,17 +145,28 @@ impl Buffer {
     }
 
     pub fn name(&self) -> &str {
-        &self.name
+        &self.memory.name
     }
 
     pub fn context(&self) -> &Arc<Context> {
-        &self.ctx
+        &self.memory.ctx
+    }
+
+    /// What a submission holds on to until its fence.
+    pub(crate) fn memory(&self) -> &Arc<BufferMemory> {
+        &self.memory
+    }
+
+    /// Refuses a buffer made on another context, whose handle means nothing to `ctx`'s device.
+    pub(crate) fn check_context(&self, ctx: &Context) -> Result<()> {
+        ctx.check_owner("buffer", self.name(), self.context())
     }
 
     /// The host mapping, where the memory is host-visible (always on lavapipe and other
     /// unified-memory devices; never for device-local memory on a discrete GPU).
     pub(crate) fn mapped(&self) -> Option<*mut u8> {
-        self.allocation
+        self.memory
+            .allocation
             .as_ref()
             .and_then(|a| a.mapped_ptr())
             .map(|p| p.as_ptr().cast::<u8>())
@@ -159,21 +179,23 @@ impl Buffer {
         {
             return Err(Error::InvalidInput(format!(
                 "buffer {}: range {offset}+{len} is outside its {} bytes",
-                self.name, self.desc.size
+                self.name(),
+                self.desc.size
             )));
         }
         Ok(())
     }
 }
 
-impl Drop for Buffer {
+impl Drop for BufferMemory {
     fn drop(&mut self) {
         if let Some(a) = self.allocation.take() {
             if let Err(e) = self.ctx.with_allocator(|al| al.free(a)) {
                 log::error!("freeing buffer {}: {e}", self.name);
             }
         }
-        // SAFETY: submissions are waited for before they return, so the buffer is idle.
+        // SAFETY: every submission that recorded the buffer holds this object until its fence
+        // has signalled, so the last reference goes only when no command can touch the buffer.
         unsafe { self.ctx.device().destroy_buffer(self.raw, None) };
     }
 }
@@ -190,6 +212,7 @@ impl Context {
         offset: u64,
         data: &[T],
     ) -> Result<()> {
+        buffer.check_context(self)?;
         let bytes: &[u8] = bytemuck::cast_slice(data);
         buffer.check_range(offset, bytes.len() as u64)?;
         if let Some(ptr) = buffer.mapped() {
@@ -220,6 +243,7 @@ impl Context {
         offset: u64,
         count: usize,
     ) -> Result<Vec<T>> {
+        buffer.check_context(self)?;
         let len = (count * std::mem::size_of::<T>()) as u64;
         buffer.check_range(offset, len)?;
         let mut out = vec![T::zeroed(); count];

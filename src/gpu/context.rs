@@ -93,7 +93,11 @@ enum Sync2 {
     Khr(ash::khr::synchronization2::Device),
 }
 
+/// Numbers contexts in the order they are opened, so that a resource can name the one it belongs to.
+static NEXT_CONTEXT_ID: AtomicU64 = AtomicU64::new(1);
+
 pub struct Context {
+    id: u64,
     _entry: ash::Entry,
     instance: ash::Instance,
     debug: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
@@ -270,6 +274,7 @@ impl Context {
                     log::warn!("profiling requested but this queue has no timestamp support");
                 }
                 Ok(Context {
+                    id: NEXT_CONTEXT_ID.fetch_add(1, Ordering::Relaxed),
                     _entry: entry,
                     instance,
                     debug,
@@ -290,6 +295,30 @@ impl Context {
                 Err(Box::new((instance, e)))
             }
         }
+    }
+
+    /// This context's number, unique in the process; errors about foreign resources name it.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    /// Refuses a resource of another context: its handles belong to another `VkDevice`, and
+    /// recording them here would be undefined behaviour rather than an error.
+    pub(crate) fn check_owner(
+        &self,
+        kind: &'static str,
+        name: &str,
+        owner: &Context,
+    ) -> Result<()> {
+        if owner.id == self.id {
+            return Ok(());
+        }
+        Err(Error::ForeignResource {
+            kind,
+            name: name.to_string(),
+            owner: owner.id,
+            context: self.id,
+        })
     }
 
     pub fn device(&self) -> &ash::Device {
@@ -612,6 +641,7 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
     }
     // SAFETY: as above.
     let families = unsafe { instance.get_physical_device_queue_family_properties(c.pd) };
+    // SAFETY: as above.
     let mem = unsafe { instance.get_physical_device_memory_properties(c.pd) };
     let limits = c.props.limits;
 

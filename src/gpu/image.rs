@@ -63,11 +63,18 @@ fn aspect_of(format: vk::Format) -> vk::ImageAspectFlags {
     }
 }
 
-pub struct Image {
+/// The Vulkan image, its view and its memory, shared between the `Image` and the submissions
+/// that record it (see `BufferMemory`), so that they are destroyed only after the last fence.
+pub(crate) struct ImageMemory {
     ctx: Arc<Context>,
     raw: vk::Image,
     view: vk::ImageView,
     allocation: Option<Allocation>,
+    name: String,
+}
+
+pub struct Image {
+    memory: Arc<ImageMemory>,
     desc: ImageDesc,
     texel_bytes: u64,
 }
@@ -101,6 +108,7 @@ impl Image {
             .initial_layout(vk::ImageLayout::UNDEFINED);
         // SAFETY: valid create info; destroyed in Drop or on the error paths.
         let raw = unsafe { d.create_image(&info, None) }.vk("vkCreateImage")?;
+        // SAFETY: `raw` was just created on this device.
         let requirements = unsafe { d.get_image_memory_requirements(raw) };
         let allocation = ctx.with_allocator(|a| {
             a.allocate(&AllocationCreateDesc {
@@ -114,18 +122,20 @@ impl Image {
         let allocation = match allocation {
             Ok(a) => a,
             Err(e) => {
+                // SAFETY: the image has no memory bound and is not in use.
                 unsafe { d.destroy_image(raw, None) };
                 return Err(e.into());
             }
         };
         let fail = |allocation: Allocation, call, result| {
             ctx.with_allocator(|a| a.free(allocation)).ok();
+            // SAFETY: the image was never used; its view, if any, failed to be created.
             unsafe { d.destroy_image(raw, None) };
             Error::Vulkan { call, result }
         };
-        if let Err(e) =
-            unsafe { d.bind_image_memory(raw, allocation.memory(), allocation.offset()) }
-        {
+        // SAFETY: the allocation satisfies the image's requirements.
+        let bound = unsafe { d.bind_image_memory(raw, allocation.memory(), allocation.offset()) };
+        if let Err(e) = bound {
             return Err(fail(allocation, "vkBindImageMemory", e));
         }
         let range = vk::ImageSubresourceRange::default()
@@ -137,26 +147,48 @@ impl Image {
             .view_type(vk::ImageViewType::TYPE_2D)
             .format(desc.format)
             .subresource_range(range);
+        // SAFETY: the view info names this image with its own format and full range.
         let view = match unsafe { d.create_image_view(&view_info, None) } {
             Ok(v) => v,
             Err(e) => return Err(fail(allocation, "vkCreateImageView", e)),
         };
         Ok(Image {
-            ctx: ctx.clone(),
-            raw,
-            view,
-            allocation: Some(allocation),
+            memory: Arc::new(ImageMemory {
+                ctx: ctx.clone(),
+                raw,
+                view,
+                allocation: Some(allocation),
+                name: name.to_string(),
+            }),
             desc,
             texel_bytes: texel,
         })
     }
 
     pub fn raw(&self) -> vk::Image {
-        self.raw
+        self.memory.raw
     }
 
     pub fn view(&self) -> vk::ImageView {
-        self.view
+        self.memory.view
+    }
+
+    pub fn name(&self) -> &str {
+        &self.memory.name
+    }
+
+    pub fn context(&self) -> &Arc<Context> {
+        &self.memory.ctx
+    }
+
+    /// What a submission holds on to until its fence.
+    pub(crate) fn memory(&self) -> &Arc<ImageMemory> {
+        &self.memory
+    }
+
+    /// Refuses an image made on another context, whose handle means nothing to `ctx`'s device.
+    pub(crate) fn check_context(&self, ctx: &Context) -> Result<()> {
+        ctx.check_owner("image", self.name(), self.context())
     }
 
     pub fn desc(&self) -> &ImageDesc {
@@ -194,15 +226,19 @@ impl Image {
     }
 }
 
-impl Drop for Image {
+impl Drop for ImageMemory {
     fn drop(&mut self) {
-        // SAFETY: submissions complete before they return, so the image is idle.
+        // SAFETY: every submission that recorded the image holds this object until its fence
+        // has signalled, so no command can use the view or the image any more.
         unsafe {
             self.ctx.device().destroy_image_view(self.view, None);
         }
         if let Some(a) = self.allocation.take() {
-            self.ctx.with_allocator(|al| al.free(a)).ok();
+            if let Err(e) = self.ctx.with_allocator(|al| al.free(a)) {
+                log::error!("freeing image {}: {e}", self.name);
+            }
         }
+        // SAFETY: as above; the memory was freed after the view that used it.
         unsafe { self.ctx.device().destroy_image(self.raw, None) };
     }
 }

@@ -35,8 +35,17 @@ impl Spec {
     }
 }
 
-pub struct Pipeline {
+/// The Vulkan pipeline and its layouts, shared between the `Pipeline` and the submissions that
+/// bind it (see `BufferMemory`), so that they are destroyed only after the last fence.
+pub(crate) struct PipelineObjects {
     ctx: Arc<Context>,
+    set_layout: vk::DescriptorSetLayout,
+    layout: vk::PipelineLayout,
+    raw: vk::Pipeline,
+}
+
+pub struct Pipeline {
+    objects: Arc<PipelineObjects>,
     /// The compute kernel, or the vertex shader of a graphics pipeline.
     info: &'static KernelInfo,
     /// Stages the push-constant block is visible to.
@@ -44,9 +53,6 @@ pub struct Pipeline {
     push_size: usize,
     graphics: Option<GraphicsTargets>,
     workgroup_size: [u32; 3],
-    set_layout: vk::DescriptorSetLayout,
-    layout: vk::PipelineLayout,
-    raw: vk::Pipeline,
 }
 
 fn descriptor_type(kind: BindingKind) -> vk::DescriptorType {
@@ -165,6 +171,7 @@ impl Pipeline {
                 device.destroy_descriptor_set_layout(set_layout, None);
             }
         };
+        // SAFETY: the layout info refers to the set layout created above.
         let layout = match unsafe { device.create_pipeline_layout(&layout_info, None) } {
             Ok(l) => l,
             Err(e) => {
@@ -176,6 +183,7 @@ impl Pipeline {
             }
         };
         let module_info = vk::ShaderModuleCreateInfo::default().code(info.spirv);
+        // SAFETY: the code is the SPIR-V that build.rs compiled and reflected.
         let module = match unsafe { device.create_shader_module(&module_info, None) } {
             Ok(m) => m,
             Err(e) => {
@@ -198,6 +206,8 @@ impl Pipeline {
         let create = [vk::ComputePipelineCreateInfo::default()
             .stage(stage)
             .layout(layout)];
+        // SAFETY: the create info refers to the module, layout and specialization data above,
+        // which outlive the call; the constant ids come from the kernel's reflection.
         let result =
             unsafe { device.create_compute_pipelines(vk::PipelineCache::null(), &create, None) };
         // SAFETY: the module is no longer needed once the pipeline exists (or failed).
@@ -213,15 +223,17 @@ impl Pipeline {
             }
         };
         Ok(Pipeline {
-            ctx: ctx.clone(),
+            objects: Arc::new(PipelineObjects {
+                ctx: ctx.clone(),
+                set_layout,
+                layout,
+                raw,
+            }),
             info,
             push_stages: vk::ShaderStageFlags::COMPUTE,
             push_size: info.push_constant_size,
             graphics: None,
             workgroup_size,
-            set_layout,
-            layout,
-            raw,
         })
     }
 
@@ -235,15 +247,29 @@ impl Pipeline {
     }
 
     pub fn raw(&self) -> vk::Pipeline {
-        self.raw
+        self.objects.raw
     }
 
     pub fn layout(&self) -> vk::PipelineLayout {
-        self.layout
+        self.objects.layout
     }
 
     pub(crate) fn set_layout(&self) -> vk::DescriptorSetLayout {
-        self.set_layout
+        self.objects.set_layout
+    }
+
+    pub fn context(&self) -> &Arc<Context> {
+        &self.objects.ctx
+    }
+
+    /// What a submission holds on to until its fence.
+    pub(crate) fn objects(&self) -> &Arc<PipelineObjects> {
+        &self.objects
+    }
+
+    /// Refuses a pipeline built on another context, whose handles mean nothing to `ctx`'s device.
+    pub(crate) fn check_context(&self, ctx: &Context) -> Result<()> {
+        ctx.check_owner("pipeline", self.info.name, self.context())
     }
 
     pub(crate) fn push_stages(&self) -> vk::ShaderStageFlags {
@@ -350,6 +376,7 @@ impl Pipeline {
         let mut result = Ok(());
         for k in [vert, frag] {
             let info = vk::ShaderModuleCreateInfo::default().code(k.spirv);
+            // SAFETY: the code is the SPIR-V that build.rs compiled and reflected.
             match unsafe { device.create_shader_module(&info, None) } {
                 Ok(m) => modules.push(m),
                 Err(e) => {
@@ -435,6 +462,7 @@ impl Pipeline {
                 .color_blend_state(&blend)
                 .dynamic_state(&dynamic)
                 .layout(layout)];
+            // SAFETY: every state struct the create info points to lives until the call returns.
             unsafe { device.create_graphics_pipelines(vk::PipelineCache::null(), &create, None) }
                 .map(|p| p[0])
                 .map_err(|(_, e)| Error::Vulkan {
@@ -451,12 +479,19 @@ impl Pipeline {
         let raw = match raw {
             Ok(p) => p,
             Err(e) => {
+                // SAFETY: no pipeline was made with the layout.
                 unsafe { device.destroy_pipeline_layout(layout, None) };
                 return Err(e);
             }
         };
         Ok(Pipeline {
-            ctx: ctx.clone(),
+            objects: Arc::new(PipelineObjects {
+                ctx: ctx.clone(),
+                // No descriptor sets: destroying a null layout in Drop is a no-op.
+                set_layout: vk::DescriptorSetLayout::null(),
+                layout,
+                raw,
+            }),
             info: vert,
             push_stages,
             push_size: push_size as usize,
@@ -465,17 +500,14 @@ impl Pipeline {
                 depth_format: desc.depth_format,
             }),
             workgroup_size: [1; 3],
-            // No descriptor sets: destroying a null layout in Drop is a no-op.
-            set_layout: vk::DescriptorSetLayout::null(),
-            layout,
-            raw,
         })
     }
 }
 
-impl Drop for Pipeline {
+impl Drop for PipelineObjects {
     fn drop(&mut self) {
-        // SAFETY: submissions complete before they return, so the pipeline is idle.
+        // SAFETY: every submission that bound the pipeline holds this object until its fence
+        // has signalled, so no command can use it any more.
         unsafe {
             let d = self.ctx.device();
             d.destroy_pipeline(self.raw, None);

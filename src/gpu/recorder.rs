@@ -1,11 +1,16 @@
 //! Recording and submitting work: `ctx.submit(|rec| { rec.dispatch(...) })`.
 //!
 //! The recorder inserts the barriers itself. Every dispatch declares, through the reflected
-//! `readonly`/`writeonly` qualifiers of its bindings, which buffers it reads and writes; a command
-//! that touches a buffer written since the last barrier (or writes one read since then) gets a
-//! memory barrier first. Synchronization validation checks this in every GPU test.
+//! `readonly`/`writeonly` qualifiers of its bindings, which buffer ranges it reads and writes; a
+//! command that touches bytes written since the last barrier (or writes bytes read since then)
+//! gets a memory barrier first, so writes to disjoint windows of one buffer run unordered.
+//! Synchronization validation checks this in every GPU test.
+//!
+//! Everything a command records (buffers, images, pipelines) is held by the recorder until the
+//! submission's fence, so dropping a resource inside the closure cannot free it early.
 
-use std::collections::HashSet;
+use std::collections::HashMap;
+use std::ops::Range;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -138,6 +143,8 @@ impl FramePool {
             .unwrap_or_else(|p| p.into_inner())
             .drain(..)
         {
+            // SAFETY: the caller guarantees the device is idle, and a frame in the free list
+            // belongs to no recorder.
             unsafe {
                 for p in f.desc_pools {
                     d.destroy_descriptor_pool(p, None);
@@ -170,20 +177,61 @@ pub struct DrawCall<'a> {
     pub push: &'a [u8],
 }
 
+/// Byte ranges of buffers, keyed by handle, touched since the last barrier. A submission holds
+/// every buffer it records, so a handle cannot be reused for another buffer while it is listed.
+#[derive(Default)]
+struct Touched {
+    ranges: HashMap<u64, Vec<Range<u64>>>,
+}
+
+impl Touched {
+    fn overlaps(&self, buffer: u64, bytes: &Range<u64>) -> bool {
+        self.ranges.get(&buffer).is_some_and(|rs| {
+            rs.iter()
+                .any(|r| r.start < bytes.end && bytes.start < r.end)
+        })
+    }
+
+    fn add(&mut self, buffer: u64, bytes: Range<u64>) {
+        self.ranges.entry(buffer).or_default().push(bytes);
+    }
+
+    fn clear(&mut self) {
+        self.ranges.clear();
+    }
+}
+
+/// One buffer range a command reads or writes.
+struct Access {
+    buffer: u64,
+    bytes: Range<u64>,
+}
+
+impl Access {
+    fn of(buffer: &Buffer, offset: u64, size: u64) -> Access {
+        Access {
+            buffer: vk::Handle::as_raw(buffer.raw()),
+            bytes: offset..offset + size,
+        }
+    }
+}
+
 /// Records commands into one command buffer; created by [`Context::submit`].
 pub struct Recorder<'a> {
     ctx: &'a Arc<Context>,
     frame: &'a mut Frame,
     desc_pool_in_use: usize,
-    written: HashSet<u64>,
-    read: HashSet<u64>,
+    written: Touched,
+    read: Touched,
+    barriers: u32,
     timed: Vec<&'static str>,
-    retained: Vec<Buffer>,
+    /// The resources recorded so far, released after the fence; only their drop matters.
+    held: Vec<Arc<dyn Send + Sync>>,
 }
 
 impl Context {
-    /// Records work with `f`, submits it, and waits for it to finish. Resources used inside stay
-    /// valid because the call returns only after the fence.
+    /// Records work with `f`, submits it, and waits for it to finish. Every resource recorded
+    /// inside is held until the fence, even one the closure drops.
     pub fn submit<T>(
         self: &Arc<Self>,
         f: impl FnOnce(&mut Recorder<'_>) -> Result<T>,
@@ -230,10 +278,11 @@ impl Context {
             ctx: self,
             frame,
             desc_pool_in_use: 0,
-            written: HashSet::new(),
-            read: HashSet::new(),
+            written: Touched::default(),
+            read: Touched::default(),
+            barriers: 0,
             timed: Vec::new(),
-            retained: Vec::new(),
+            held: Vec::new(),
         };
         let value = f(&mut rec);
         // Make device writes visible to host reads of mapped memory after the fence.
@@ -243,9 +292,7 @@ impl Context {
             .dst_stage_mask(vk::PipelineStageFlags2::HOST)
             .dst_access_mask(vk::AccessFlags2::HOST_READ)];
         self.pipeline_barrier2(cmd, &vk::DependencyInfo::default().memory_barriers(&host));
-        let Recorder {
-            timed, retained, ..
-        } = rec;
+        let Recorder { timed, held, .. } = rec;
         // SAFETY: recording started above.
         unsafe { d.end_command_buffer(cmd) }.vk("vkEndCommandBuffer")?;
         let value = value?;
@@ -258,12 +305,21 @@ impl Context {
             unsafe { d.queue_submit(*queue, &submit, frame.fence) }.vk("vkQueueSubmit")?;
         }
         // SAFETY: the fence belongs to this device and was just submitted.
-        unsafe {
-            d.wait_for_fences(&[frame.fence], true, u64::MAX)
-                .vk("vkWaitForFences")?;
-            d.reset_fences(&[frame.fence]).vk("vkResetFences")?;
+        let waited = unsafe { d.wait_for_fences(&[frame.fence], true, u64::MAX) };
+        if let Err(e) = waited {
+            // The held resources may still be in use: wait for the whole device before they go.
+            // It fails only on a lost device, where destroying them is allowed again.
+            // SAFETY: waiting for idle has no preconditions beyond a valid device.
+            let _ = unsafe { d.device_wait_idle() };
+            drop(held);
+            return Err(Error::Vulkan {
+                call: "vkWaitForFences",
+                result: e,
+            });
         }
-        drop(retained);
+        drop(held);
+        // SAFETY: the fence has signalled, so no queue operation refers to it.
+        unsafe { d.reset_fences(&[frame.fence]) }.vk("vkResetFences")?;
 
         for (pool_index, chunk) in timed.chunks(QUERIES_PER_POOL as usize / 2).enumerate() {
             let mut ticks = vec![0u64; chunk.len() * 2];
@@ -296,11 +352,6 @@ impl Recorder<'_> {
         self.frame.cmd
     }
 
-    /// Keeps a buffer alive until the submission completes (scratch space made while recording).
-    pub fn retain(&mut self, buffer: Buffer) {
-        self.retained.push(buffer);
-    }
-
     /// A full memory barrier between everything before and everything after.
     pub fn barrier(&mut self) {
         let b = [vk::MemoryBarrier2::default()
@@ -314,20 +365,55 @@ impl Recorder<'_> {
         );
         self.written.clear();
         self.read.clear();
+        self.barriers += 1;
+    }
+
+    /// The memory barriers recorded so far, automatic and explicit: what the tests count to
+    /// see that independent commands were left to overlap.
+    pub fn barriers(&self) -> u32 {
+        self.barriers
     }
 
     /// Declares the accesses of the next command and inserts a barrier if it depends on an
-    /// earlier one.
-    fn access(&mut self, reads: &[u64], writes: &[u64]) {
-        let hazard = reads.iter().any(|r| self.written.contains(r))
-            || writes
-                .iter()
-                .any(|w| self.written.contains(w) || self.read.contains(w));
+    /// earlier one: it reads bytes written since the last barrier, or writes bytes read or
+    /// written since then.
+    fn access(&mut self, reads: Vec<Access>, writes: Vec<Access>) {
+        let hazard = reads
+            .iter()
+            .any(|r| self.written.overlaps(r.buffer, &r.bytes))
+            || writes.iter().any(|w| {
+                self.written.overlaps(w.buffer, &w.bytes) || self.read.overlaps(w.buffer, &w.bytes)
+            });
         if hazard {
             self.barrier();
         }
-        self.read.extend(reads);
-        self.written.extend(writes);
+        for r in reads {
+            self.read.add(r.buffer, r.bytes);
+        }
+        for w in writes {
+            self.written.add(w.buffer, w.bytes);
+        }
+    }
+
+    /// Refuses a buffer of another context and holds this one until the fence.
+    fn hold_buffer(&mut self, buffer: &Buffer) -> Result<()> {
+        buffer.check_context(self.ctx)?;
+        self.held.push(buffer.memory().clone());
+        Ok(())
+    }
+
+    /// Refuses an image of another context and holds this one until the fence.
+    fn hold_image(&mut self, image: &Image) -> Result<()> {
+        image.check_context(self.ctx)?;
+        self.held.push(image.memory().clone());
+        Ok(())
+    }
+
+    /// Refuses a pipeline of another context and holds this one until the fence.
+    fn hold_pipeline(&mut self, pipeline: &Pipeline) -> Result<()> {
+        pipeline.check_context(self.ctx)?;
+        self.held.push(pipeline.objects().clone());
+        Ok(())
     }
 
     fn begin_timing(&mut self, label: &'static str) -> Result<Option<(vk::QueryPool, u32)>> {
@@ -421,6 +507,7 @@ impl Recorder<'_> {
             kernel: info.name,
             msg,
         };
+        pipeline.check_context(self.ctx)?;
         if pipeline.graphics_targets().is_some() {
             return Err(err("a graphics pipeline is drawn, not dispatched".into()));
         }
@@ -476,6 +563,7 @@ impl Recorder<'_> {
                     )))
                 }
             };
+            b.buffer.check_context(self.ctx)?;
             let what = format!(
                 "binding {} ({}) <- buffer {}",
                 decl.binding,
@@ -499,12 +587,11 @@ impl Recorder<'_> {
                 )));
             }
             b.buffer.check_range(b.offset, b.range)?;
-            let handle = vk::Handle::as_raw(b.buffer.raw());
             if decl.access.reads() {
-                reads.push(handle);
+                reads.push(Access::of(b.buffer, b.offset, b.range));
             }
             if decl.access.writes() {
-                writes.push(handle);
+                writes.push(Access::of(b.buffer, b.offset, b.range));
             }
             infos.push(
                 vk::DescriptorBufferInfo::default()
@@ -532,7 +619,11 @@ impl Recorder<'_> {
                     .buffer_info(std::slice::from_ref(bi))
             })
             .collect();
-        self.access(&reads, &writes);
+        self.access(reads, writes);
+        self.hold_pipeline(pipeline)?;
+        for b in bindings {
+            self.hold_buffer(b.buffer)?;
+        }
         let d = self.ctx.device();
         let cmd = self.frame.cmd;
         // SAFETY: the set is fresh and matches the pipeline's layout; every binding was checked.
@@ -586,14 +677,16 @@ impl Recorder<'_> {
         dst_offset: u64,
         size: u64,
     ) -> Result<()> {
+        self.hold_buffer(src)?;
+        self.hold_buffer(dst)?;
         src.check_range(src_offset, size)?;
         dst.check_range(dst_offset, size)?;
         if size == 0 {
             return Ok(());
         }
         self.access(
-            &[vk::Handle::as_raw(src.raw())],
-            &[vk::Handle::as_raw(dst.raw())],
+            vec![Access::of(src, src_offset, size)],
+            vec![Access::of(dst, dst_offset, size)],
         );
         let region = [vk::BufferCopy::default()
             .src_offset(src_offset)
@@ -618,6 +711,7 @@ impl Recorder<'_> {
         size: u64,
         value: u32,
     ) -> Result<()> {
+        self.hold_buffer(buffer)?;
         buffer.check_range(offset, size)?;
         if !offset.is_multiple_of(4) || !size.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
@@ -628,7 +722,7 @@ impl Recorder<'_> {
         if size == 0 {
             return Ok(());
         }
-        self.access(&[], &[vk::Handle::as_raw(buffer.raw())]);
+        self.access(Vec::new(), vec![Access::of(buffer, offset, size)]);
         let t = self.begin_timing("fill_buffer")?;
         // SAFETY: the range was checked.
         unsafe {
@@ -641,7 +735,13 @@ impl Recorder<'_> {
     }
 
     /// Moves `image` from `from` to `to` layout, ordering it after all earlier work.
-    pub fn transition(&mut self, image: &Image, from: vk::ImageLayout, to: vk::ImageLayout) {
+    pub fn transition(
+        &mut self,
+        image: &Image,
+        from: vk::ImageLayout,
+        to: vk::ImageLayout,
+    ) -> Result<()> {
+        self.hold_image(image)?;
         let b = [vk::ImageMemoryBarrier2::default()
             .src_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
             .src_access_mask(vk::AccessFlags2::MEMORY_WRITE)
@@ -657,13 +757,16 @@ impl Recorder<'_> {
             self.frame.cmd,
             &vk::DependencyInfo::default().image_memory_barriers(&b),
         );
+        Ok(())
     }
 
     /// Copies tightly packed texels from `buffer` into mip 0 of `image`, which must be in
     /// `TRANSFER_DST_OPTIMAL`.
     pub fn copy_buffer_to_image(&mut self, buffer: &Buffer, image: &Image) -> Result<()> {
+        self.hold_buffer(buffer)?;
+        self.hold_image(image)?;
         buffer.check_range(0, image.byte_size())?;
-        self.access(&[vk::Handle::as_raw(buffer.raw())], &[]);
+        self.access(vec![Access::of(buffer, 0, image.byte_size())], Vec::new());
         let region = [image.copy_region()];
         let t = self.begin_timing("copy_buffer_to_image")?;
         // SAFETY: the buffer holds the whole mip level; the layout is the caller's contract,
@@ -683,8 +786,10 @@ impl Recorder<'_> {
 
     /// Copies mip 0 of `image` (in `TRANSFER_SRC_OPTIMAL`) into `buffer`, tightly packed.
     pub fn copy_image_to_buffer(&mut self, image: &Image, buffer: &Buffer) -> Result<()> {
+        self.hold_image(image)?;
+        self.hold_buffer(buffer)?;
         buffer.check_range(0, image.byte_size())?;
-        self.access(&[], &[vk::Handle::as_raw(buffer.raw())]);
+        self.access(Vec::new(), vec![Access::of(buffer, 0, image.byte_size())]);
         let region = [image.copy_region()];
         let t = self.begin_timing("copy_image_to_buffer")?;
         // SAFETY: as for copy_buffer_to_image.
@@ -717,6 +822,14 @@ impl Recorder<'_> {
             kernel: info.name,
             msg,
         };
+        self.hold_pipeline(pipeline)?;
+        for a in colors.iter().chain(depth.as_ref()) {
+            self.hold_image(a.image)?;
+        }
+        for dc in draws {
+            self.hold_buffer(dc.vertices)?;
+            self.hold_buffer(dc.indices)?;
+        }
         let targets = pipeline
             .graphics_targets()
             .ok_or_else(|| err("a compute pipeline cannot draw".into()))?;
@@ -762,15 +875,19 @@ impl Recorder<'_> {
             }
             dc.indices
                 .check_range(dc.first_index as u64 * 4, dc.index_count as u64 * 4)?;
-            reads.push(vk::Handle::as_raw(dc.vertices.raw()));
-            reads.push(vk::Handle::as_raw(dc.indices.raw()));
+            reads.push(Access::of(dc.vertices, 0, dc.vertices.size()));
+            reads.push(Access::of(
+                dc.indices,
+                dc.first_index as u64 * 4,
+                dc.index_count as u64 * 4,
+            ));
         }
         // Geometry is typically uploaded by earlier submissions (staging copies on devices
         // without host-visible device memory), which the in-submission tracking cannot see; a
         // barrier's first scope reaches back over them, so one full barrier per draw orders
         // every upload before vertex input.
         self.barrier();
-        self.access(&reads, &[]);
+        self.access(reads, Vec::new());
 
         let attachment_stages = vk::PipelineStageFlags2::COLOR_ATTACHMENT_OUTPUT
             | vk::PipelineStageFlags2::EARLY_FRAGMENT_TESTS

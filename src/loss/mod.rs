@@ -586,7 +586,6 @@ impl PerceptualLoss {
                             c,
                             accumulate,
                         )?;
-                        rec.retain(weighted);
                         self.moments.record(rec, sq, 0, 1, n as u32)?
                     }
                 };

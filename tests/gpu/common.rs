@@ -160,3 +160,18 @@ pub fn real_weights() -> Option<stylecity::vgg::weights::VggWeights> {
     }
     Some(stylecity::vgg::weights::VggWeights::load_default().unwrap())
 }
+
+/// Like [`gpu`], with kernel timing on as well.
+pub fn gpu_profiled() -> Gpu {
+    let options = ContextOptions {
+        validation: true,
+        profile: true,
+        ..ContextOptions::from_env()
+    };
+    let ctx = Context::with_options(options).expect("open a Vulkan device with validation");
+    assert!(ctx.validation_enabled());
+    Gpu {
+        ctx,
+        expected_errors: 0,
+    }
+}

@@ -1,8 +1,12 @@
 use ash::vk;
-use stylecity::gpu::ops::MatmulTiled;
-use stylecity::gpu::{kernels, Buffer, BufferDesc, Image, ImageDesc, Pipeline, Spec};
+use stylecity::cpu::matmul_tiled::matmul_tiled;
+use stylecity::error::Error;
+use stylecity::gpu::ops::{self, MatmulTiled};
+use stylecity::gpu::{
+    kernels, Attachment, Buffer, BufferDesc, Context, DrawCall, Image, ImageDesc, Pipeline, Spec,
+};
 
-use crate::common::{gpu, random_f32};
+use crate::common::{assert_close, gpu, gpu_profiled, random_f32, Tol};
 
 #[test]
 fn dispatch_checks_bindings_push_constants_and_specs() {
@@ -112,13 +116,13 @@ fn image_round_trip_through_copies() {
             &image,
             vk::ImageLayout::UNDEFINED,
             vk::ImageLayout::TRANSFER_DST_OPTIMAL,
-        );
+        )?;
         rec.copy_buffer_to_image(&src, &image)?;
         rec.transition(
             &image,
             vk::ImageLayout::TRANSFER_DST_OPTIMAL,
             vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
-        );
+        )?;
         rec.copy_image_to_buffer(&image, &dst)
     })
     .unwrap();
@@ -127,12 +131,7 @@ fn image_round_trip_through_copies() {
 
 #[test]
 fn profiler_times_each_kernel() {
-    let options = stylecity::gpu::ContextOptions {
-        validation: true,
-        profile: true,
-        device: None,
-    };
-    let ctx = stylecity::gpu::Context::with_options(options).unwrap();
+    let ctx = gpu_profiled();
     let mm = MatmulTiled::new(&ctx, false, false).unwrap();
     let a = ctx
         .buffer_from("a", &random_f32(1, 64 * 64, -1.0, 1.0))
@@ -167,10 +166,262 @@ fn profiler_times_each_kernel() {
         table.contains("matmul_tiled") && table.contains("mean us"),
         "{table}"
     );
-    assert_eq!(
-        ctx.validation_errors(),
-        0,
-        "{:?}",
-        ctx.validation_messages()
+}
+
+/// Asserts that `result` refused `kind` `name` of context `owner` on context `user`.
+fn assert_foreign<T>(
+    result: stylecity::error::Result<T>,
+    kind: &str,
+    name: &str,
+    owner: &Context,
+    user: &Context,
+) {
+    match result {
+        Err(Error::ForeignResource {
+            kind: k,
+            name: n,
+            owner: o,
+            context: c,
+        }) => {
+            assert_eq!((k, n.as_str(), o, c), (kind, name, owner.id(), user.id()));
+        }
+        Err(e) => panic!("{kind} {name}: expected a foreign-resource error, got {e}"),
+        Ok(_) => panic!(
+            "{kind} {name} of context #{} was accepted by #{}",
+            owner.id(),
+            user.id()
+        ),
+    }
+}
+
+/// A resource of one context is refused by every entry point of another, before any command
+/// is recorded (its handles would name objects of a different `VkDevice`).
+#[test]
+fn resources_of_another_context_are_refused() {
+    let ctx = gpu();
+    let other = gpu();
+    assert_ne!(ctx.id(), other.id());
+    let mine = Buffer::new(&ctx, "mine", BufferDesc::storage(64)).unwrap();
+    let theirs = Buffer::new(&other, "theirs", BufferDesc::storage(64)).unwrap();
+    assert_foreign(
+        ctx.upload(&theirs, 0, &[1u32; 4]),
+        "buffer",
+        "theirs",
+        &other,
+        &ctx,
     );
+    assert_foreign(
+        ctx.readback::<u32>(&theirs, 0, 4),
+        "buffer",
+        "theirs",
+        &other,
+        &ctx,
+    );
+    assert_foreign(
+        ctx.submit(|rec| rec.fill_buffer(&theirs, 0, 64, 0)),
+        "buffer",
+        "theirs",
+        &other,
+        &ctx,
+    );
+    assert_foreign(
+        ctx.submit(|rec| rec.copy_buffer(&mine, 0, &theirs, 0, 64)),
+        "buffer",
+        "theirs",
+        &other,
+        &ctx,
+    );
+
+    let pipe = Pipeline::compute(&ctx, &kernels::COPY, &[]).unwrap();
+    let their_pipe = Pipeline::compute(&other, &kernels::COPY, &[]).unwrap();
+    assert_foreign(
+        ctx.submit(|rec| rec.dispatch(&pipe, &[mine.bind(), theirs.bind()], &4u32, [1, 1, 1])),
+        "buffer",
+        "theirs",
+        &other,
+        &ctx,
+    );
+    assert_foreign(
+        ctx.submit(|rec| rec.dispatch(&their_pipe, &[mine.bind(), mine.bind()], &4u32, [1, 1, 1])),
+        "pipeline",
+        kernels::COPY.name,
+        &other,
+        &ctx,
+    );
+
+    let image = Image::new(
+        &other,
+        "their image",
+        ImageDesc::sampled(4, 4, vk::Format::R32_UINT),
+    )
+    .unwrap();
+    assert_foreign(
+        ctx.submit(|rec| {
+            rec.transition(
+                &image,
+                vk::ImageLayout::UNDEFINED,
+                vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+            )
+        }),
+        "image",
+        "their image",
+        &other,
+        &ctx,
+    );
+    assert_foreign(
+        ctx.submit(|rec| rec.copy_image_to_buffer(&image, &mine)),
+        "image",
+        "their image",
+        &other,
+        &ctx,
+    );
+    let target = Attachment {
+        image: &image,
+        clear: vk::ClearValue::default(),
+    };
+    assert_foreign(
+        ctx.submit(|rec| rec.draw(&pipe, &[target], None, &[])),
+        "image",
+        "their image",
+        &other,
+        &ctx,
+    );
+    let geometry = DrawCall {
+        vertices: &theirs,
+        indices: &theirs,
+        first_index: 0,
+        index_count: 3,
+        push: &[],
+    };
+    assert_foreign(
+        ctx.submit(|rec| rec.draw(&pipe, &[], None, &[geometry])),
+        "buffer",
+        "theirs",
+        &other,
+        &ctx,
+    );
+    let message = ctx.upload(&theirs, 0, &[0u32]).unwrap_err().to_string();
+    assert!(
+        message.contains(&format!("context #{}", other.id()))
+            && message.contains(&format!("context #{}", ctx.id())),
+        "{message}"
+    );
+}
+
+/// Scratch buffers and a pipeline dropped inside the closure, right after the commands that use
+/// them are recorded: the submission holds them until its fence. Were they freed at the drop,
+/// the validation layer would report the destroyed objects at submit and the harness would fail.
+#[test]
+fn resources_dropped_while_recording_live_until_the_fence() {
+    let ctx = gpu();
+    let n = 4099;
+    let bytes = n as u64 * 4;
+    let out = Buffer::new(&ctx, "out", BufferDesc::storage(bytes)).unwrap();
+    let copied = Buffer::new(&ctx, "copied", BufferDesc::storage(bytes)).unwrap();
+    ctx.submit(|rec| {
+        let scratch = Buffer::new(rec.context(), "scratch", BufferDesc::storage(bytes))?;
+        rec.fill_buffer(&scratch, 0, bytes, 1.5f32.to_bits())?;
+        rec.copy_buffer(&scratch, 0, &out, 0, bytes)?;
+        drop(scratch);
+        let copy = ops::Copy::new(rec.context())?;
+        copy.record(rec, &out, &copied, bytes / 16 * 16)?;
+        drop(copy);
+        Ok(())
+    })
+    .unwrap();
+    let got: Vec<f32> = ctx.readback(&out, 0, n).unwrap();
+    assert!(got.iter().all(|&v| v == 1.5), "{:?}", &got[..8]);
+    let got: Vec<f32> = ctx.readback(&copied, 0, n / 4 * 4).unwrap();
+    assert!(got.iter().all(|&v| v == 1.5), "{:?}", &got[..8]);
+}
+
+/// Barriers follow byte ranges: writes to disjoint windows of one buffer (the pattern of the
+/// field trainer's weight-gradient GEMMs) are left unordered, and overlapping ones still get a
+/// barrier. Synchronization validation would report a missing one.
+#[test]
+fn disjoint_windows_of_one_buffer_need_no_barrier() {
+    let ctx = gpu();
+    let mm = MatmulTiled::new(&ctx, false, false).unwrap();
+    let (m, n, k, parts) = (7usize, 5usize, 33usize, 3usize);
+    let align = (ctx.info().min_storage_buffer_offset_alignment.max(4) / 4) as usize;
+    let a_stride = (m * k).div_ceil(align) * align;
+    let c_stride = (m * n).div_ceil(align) * align;
+    let a = random_f32(21, parts * a_stride, -1.0, 1.0);
+    let b = random_f32(22, k * n, -1.0, 1.0);
+    let a_buf = ctx.buffer_from("a", &a).unwrap();
+    let b_buf = ctx.buffer_from("b", &b).unwrap();
+    let c_buf = Buffer::new(
+        &ctx,
+        "c",
+        BufferDesc::storage((parts * c_stride * 4) as u64),
+    )
+    .unwrap();
+    let last = Buffer::new(&ctx, "last", BufferDesc::storage((m * n * 4) as u64)).unwrap();
+    let counts = ctx
+        .submit(|rec| {
+            let mut counts = Vec::new();
+            rec.fill_buffer(&c_buf, 0, c_buf.size(), 0)?;
+            for p in 0..parts {
+                mm.record(
+                    rec,
+                    a_buf.bind_range((p * a_stride * 4) as u64, (m * k * 4) as u64),
+                    b_buf.bind(),
+                    c_buf.bind_range((p * c_stride * 4) as u64, (m * n * 4) as u64),
+                    m as u32,
+                    n as u32,
+                    k as u32,
+                    true,
+                )?;
+                counts.push(rec.barriers());
+            }
+            rec.copy_buffer(
+                &c_buf,
+                ((parts - 1) * c_stride * 4) as u64,
+                &last,
+                0,
+                last.size(),
+            )?;
+            counts.push(rec.barriers());
+            Ok(counts)
+        })
+        .unwrap();
+    // The fill is ordered before the first GEMM; the others write disjoint windows of C and read
+    // nothing written since; the copy reads the last window.
+    assert_eq!(counts, [1, 1, 1, 2]);
+    let c: Vec<f32> = ctx.readback(&c_buf, 0, parts * c_stride).unwrap();
+    for p in 0..parts {
+        let mut want = vec![0.0; m * n];
+        matmul_tiled(
+            &a[p * a_stride..][..m * k],
+            &b,
+            &mut want,
+            m,
+            n,
+            k,
+            false,
+            false,
+            true,
+        );
+        let at = p * c_stride;
+        assert_close(
+            &format!("window {p}"),
+            &c[at..at + m * n],
+            &want,
+            Tol::F32.summing(k),
+        );
+    }
+    let tail: Vec<f32> = ctx.readback(&last, 0, m * n).unwrap();
+    let at = (parts - 1) * c_stride;
+    assert_eq!(tail, &c[at..at + m * n]);
+
+    let counts = ctx
+        .submit(|rec| {
+            rec.fill_buffer(&last, 0, 64, 0)?;
+            rec.fill_buffer(&last, 64, 64, 0)?;
+            let disjoint = rec.barriers();
+            rec.fill_buffer(&last, 32, 64, 0)?;
+            Ok([disjoint, rec.barriers()])
+        })
+        .unwrap();
+    assert_eq!(counts, [0, 1]);
 }

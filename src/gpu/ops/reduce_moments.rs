@@ -180,7 +180,7 @@ impl ReduceMoments {
                     [next_count, block, 1],
                 )?;
             }
-            rec.retain(std::mem::replace(&mut cur, next));
+            cur = next;
             count = next_count;
         }
         Ok(cur)
