@@ -12,6 +12,7 @@ mod vgg;
 mod weights;
 
 use std::process::ExitCode;
+use std::sync::{Arc, OnceLock};
 
 use clap::{Parser, Subcommand};
 use stylecity::gpu::{Context, ContextOptions};
@@ -79,15 +80,22 @@ enum Command {
     Demo(stylize::DemoArgs),
 }
 
-/// The options every command shares.
+/// The options every command shares, and the process's one GPU context.
 pub struct Global {
     pub json: bool,
     options: ContextOptions,
+    context: OnceLock<Arc<Context>>,
 }
 
 impl Global {
-    pub fn context(&self) -> anyhow::Result<std::sync::Arc<Context>> {
-        Ok(Context::with_options(self.options.clone())?)
+    /// The context, opened at the first call; every later call shares it, so that resources
+    /// made by one part of a command can be used by another.
+    pub fn context(&self) -> anyhow::Result<Arc<Context>> {
+        if let Some(ctx) = self.context.get() {
+            return Ok(ctx.clone());
+        }
+        let ctx = Context::with_options(self.options.clone())?;
+        Ok(self.context.get_or_init(|| ctx).clone())
     }
 }
 
@@ -113,9 +121,10 @@ pub fn main() -> ExitCode {
     let mut options = ContextOptions::from_env();
     options.profile |= cli.profile;
     options.validation |= cli.validate;
-    let global = Global {
+    let mut global = Global {
         json: cli.json,
         options,
+        context: OnceLock::new(),
     };
     let result = match cli.command {
         Command::Info => info::run(&global),
@@ -131,8 +140,18 @@ pub fn main() -> ExitCode {
         Command::Stylize(args) => stylize::stylize(&global, &args),
         Command::Demo(args) => stylize::demo(&global, &args),
     };
+    // A run the validation layer objected to has failed, even if it produced its output: the
+    // CLI-driven tests count on the exit status.
+    let validation_errors = global
+        .context
+        .take()
+        .map_or(0, |ctx| ctx.validation_errors());
+    if validation_errors > 0 {
+        eprintln!("error: the Vulkan validation layer reported {validation_errors} error(s), logged above");
+    }
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(()) if validation_errors == 0 => ExitCode::SUCCESS,
+        Ok(()) => ExitCode::FAILURE,
         Err(e) => {
             // Most of our errors already print their cause; show only causes that add something.
             let mut message = e.to_string();
