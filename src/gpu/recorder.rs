@@ -347,7 +347,8 @@ impl Recorder<'_> {
     }
 
     /// The raw command buffer, for embedders that record their own commands; they must add
-    /// their own barriers around them (see [`Recorder::barrier`]).
+    /// their own barriers around them (see [`Recorder::barrier`]) and keep what those commands
+    /// use alive until `submit` returns, since the recorder only holds what it recorded itself.
     pub fn raw(&self) -> vk::CommandBuffer {
         self.frame.cmd
     }
