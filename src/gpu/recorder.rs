@@ -193,7 +193,15 @@ impl Touched {
     }
 
     fn add(&mut self, buffer: u64, bytes: Range<u64>) {
-        self.ranges.entry(buffer).or_default().push(bytes);
+        let ranges = self.ranges.entry(buffer).or_default();
+        // Kernels that read one whole buffer again and again would otherwise grow the list that
+        // every later write is checked against.
+        if !ranges
+            .iter()
+            .any(|r| r.start <= bytes.start && bytes.end <= r.end)
+        {
+            ranges.push(bytes);
+        }
     }
 
     fn clear(&mut self) {
