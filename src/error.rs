@@ -28,6 +28,10 @@ pub enum Error {
     },
     #[error("{path}: {msg}")]
     Format { path: PathBuf, msg: String },
+    /// Reading or writing a scene (glTF, GLB, OBJ, 3D Tiles) failed; the cause says which file and
+    /// why, and its variant tells an unsafe URI from a malformed file or an I/O error.
+    #[error("{0}")]
+    Scene(#[from] stylecity_tiles::Error),
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("no VGG-19 weights at {path}: run `stylecity weights fetch` (or pass your own with --weights FILE)")]

@@ -260,10 +260,6 @@ fn gltf_wraps(asset: &GltfAsset, material: Option<usize>) -> [Wrap; 2] {
     ]
 }
 
-fn tiles_err(path: &Path) -> impl Fn(stylecity_tiles::Error) -> Error + '_ {
-    move |e| Error::format(path, e.to_string())
-}
-
 impl RenderScene {
     /// Reads a glTF/GLB, OBJ or 3D Tiles scene into chunks. Of a tileset it takes the finest
     /// detail: every leaf, and every tile refined by addition. The whole scene is read into
@@ -271,8 +267,7 @@ impl RenderScene {
     /// Meshes without UVs or a base-colour texture cannot be restyled and are skipped (counted
     /// in `skipped_meshes`); a scene with none left is an error.
     pub fn open(path: &Path) -> Result<RenderScene> {
-        let err = tiles_err(path);
-        let scene = Scene::open(path).map_err(&err)?;
+        let scene = Scene::open(path)?;
         let mut pending = Vec::new();
         let mut sizes: BTreeMap<(String, usize), (u32, u32)> = BTreeMap::new();
         let (source, up) = match scene {
@@ -281,15 +276,14 @@ impl RenderScene {
                     .file_name()
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default();
-                for m in asset.meshes().map_err(&err)? {
+                for m in asset.meshes()? {
                     let wrap = gltf_wraps(&asset, m.material);
                     if let Some(i) = m.base_color_image {
                         let key = (file.clone(), i);
                         if !sizes.contains_key(&key) {
-                            let img = asset.image_bytes(i).map_err(&err)?;
+                            let img = asset.image_bytes(i)?;
                             let what = format!("{file}: image {i}");
-                            let dims = stylecity_tiles::gltf::image_dimensions(&img, &what)
-                                .map_err(&err)?;
+                            let dims = stylecity_tiles::gltf::image_dimensions(&img, &what)?;
                             sizes.insert(key.clone(), dims);
                         }
                         pending.push(Pending { mesh: m, key, wrap });
@@ -310,12 +304,11 @@ impl RenderScene {
                         Some(t) => {
                             let k = (obj.obj.clone(), t);
                             if !sizes.contains_key(&k) {
-                                let bytes = obj.texture_bytes(t).map_err(&err)?;
+                                let bytes = obj.texture_bytes(t)?;
                                 let dims = stylecity_tiles::gltf::image_dimensions(
                                     &bytes,
                                     &obj.textures[t],
-                                )
-                                .map_err(&err)?;
+                                )?;
                                 sizes.insert(k.clone(), dims);
                             }
                             k
@@ -331,7 +324,7 @@ impl RenderScene {
                 (Source::Obj(obj), Vec3::Y)
             }
             Scene::Tileset(set) => {
-                Self::gather_tiles(&set, &mut pending, &mut sizes, &err)?;
+                Self::gather_tiles(&set, &mut pending, &mut sizes)?;
                 (Source::Tileset(set), Vec3::Z)
             }
         };
@@ -359,7 +352,7 @@ impl RenderScene {
         }
         let file = obj.root_dir().join(rel);
         let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;
-        let img = stylecity_tiles::gltf::decode_image(&bytes, rel).map_err(tiles_err(&file))?;
+        let img = stylecity_tiles::gltf::decode_image(&bytes, rel)?;
         self.semantic_maps[0] = Some(SemanticMap::from_image(&img));
         Ok(())
     }
@@ -381,22 +374,21 @@ impl RenderScene {
         set: &Tileset,
         pending: &mut Vec<Pending>,
         sizes: &mut BTreeMap<(String, usize), (u32, u32)>,
-        err: &impl Fn(stylecity_tiles::Error) -> Error,
     ) -> Result<()> {
         for tile in set.tiles(Filter::All) {
-            let tile = tile.map_err(err)?;
+            let tile = tile?;
             // The finest detail: leaves, plus every tile whose children add to it rather than
             // replace it.
             if !tile.leaf && tile.refine == Refine::Replace {
                 continue;
             }
-            let meshes = set.tile_meshes(&tile).map_err(err)?;
+            let meshes = set.tile_meshes(&tile)?;
             // `tile_meshes` lists each content's models in order; recover which model each
             // mesh came from so that its image index can be resolved.
             let contents = tile
                 .contents
                 .iter()
-                .map(|rel| set.load_content(rel).map_err(err))
+                .map(|rel| set.load_content(rel).map_err(Error::from))
                 .collect::<Result<Vec<_>>>()?;
             let mut owners: Vec<(String, usize, &GltfAsset)> = Vec::new();
             for (rel, content) in tile.contents.iter().zip(&contents) {
@@ -409,7 +401,7 @@ impl RenderScene {
                         rel.clone()
                     };
                     let n = if several {
-                        asset.meshes().map_err(err)?.len()
+                        asset.meshes()?.len()
                     } else {
                         usize::MAX
                     };
@@ -430,12 +422,11 @@ impl RenderScene {
                     Some(i) => {
                         let k = (file.clone(), i);
                         if !sizes.contains_key(&k) {
-                            let bytes = asset.image_bytes(i).map_err(err)?;
+                            let bytes = asset.image_bytes(i)?;
                             let dims = stylecity_tiles::gltf::image_dimensions(
                                 &bytes,
                                 &format!("{file}: image {i}"),
-                            )
-                            .map_err(err)?;
+                            )?;
                             sizes.insert(k.clone(), dims);
                         }
                         k
@@ -628,10 +619,9 @@ impl RenderScene {
             .regions
             .get(r)
             .ok_or_else(|| Error::InvalidInput(format!("region {r} of {}", self.regions.len())))?;
-        let err = tiles_err(&self.path);
         match &self.source {
-            Source::Gltf(a) => a.decode_image(info.image).map_err(err),
-            Source::Obj(o) => o.decode_texture(info.image).map_err(err),
+            Source::Gltf(a) => Ok(a.decode_image(info.image)?),
+            Source::Obj(o) => Ok(o.decode_texture(info.image)?),
             Source::Memory(t) => Ok(t[r].clone()),
             Source::Tileset(set) => {
                 let (rel, k) = match info.file.rsplit_once('#') {
@@ -640,12 +630,12 @@ impl RenderScene {
                     }
                     _ => (info.file.clone(), 0),
                 };
-                let content = set.load_content(&rel).map_err(&err)?;
+                let content = set.load_content(&rel)?;
                 let assets = content.data.assets(false);
                 let (asset, _) = assets.get(k).ok_or_else(|| {
                     Error::format(&self.path, format!("{} has no model {k}", rel))
                 })?;
-                asset.decode_image(info.image).map_err(err)
+                Ok(asset.decode_image(info.image)?)
             }
         }
     }

@@ -335,8 +335,7 @@ pub fn stylize(
         // A texture no textured triangle uses (e.g. on meshes without UVs) was never
         // trained: it is written back as it was.
         Ok(r.map_or(img, |r| baked[r].clone()))
-    })
-    .map_err(|e| Error::InvalidInput(format!("writing the stylized scene: {e}")))?;
+    })?;
     report.scene_out = scene_out;
     log::info!(
         "wrote {} files ({} images replaced)",

@@ -43,8 +43,12 @@ pub enum Error {
         source: image::ImageError,
     },
     /// The texture callback given to `copy` refused an image.
-    #[error("texture callback failed on {what}: {msg}")]
-    Callback { what: String, msg: String },
+    #[error("texture callback failed on {what}: {source}")]
+    Callback {
+        what: String,
+        #[source]
+        source: crate::scene::CallbackError,
+    },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -216,7 +216,7 @@ pub struct ImageId {
     pub format: ImageFormat,
 }
 
-/// An error from the texture callback, kept as text in [`Error::Callback`].
+/// An error from the texture callback, kept as the cause of [`Error::Callback`].
 pub type CallbackError = Box<dyn std::error::Error + Send + Sync>;
 
 /// What `copy` did.
@@ -261,9 +261,9 @@ impl Writer<'_, '_> {
     fn restyle(&mut self, id: ImageId, bytes: &[u8]) -> Result<Vec<u8>> {
         let what = format!("{}: image {}", id.file, id.image);
         let img = gltf::decode_image(bytes, &what)?;
-        let new = (self.callback)(&id, img).map_err(|e| Error::Callback {
+        let new = (self.callback)(&id, img).map_err(|source| Error::Callback {
             what: what.clone(),
-            msg: e.to_string(),
+            source,
         })?;
         self.report.images_replaced += 1;
         gltf::encode_image(&new, id.format, &what)
