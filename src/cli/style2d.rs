@@ -8,6 +8,8 @@ use anyhow::Context as _;
 use image::imageops::FilterType;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
+use stylecity::cpu::adam::adam;
+use stylecity::field::AdamConfig;
 use stylecity::loss::{LossConfig, PerceptualLoss};
 
 use super::vgg::load_weights;
@@ -70,7 +72,7 @@ fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Adam over the pixels, kept inside [0, 1] after each step.
+/// Adam over the pixels (the one host Adam, `cpu::adam`), kept inside [0, 1] after each step.
 struct PixelAdam {
     m: Vec<f32>,
     v: Vec<f32>,
@@ -79,19 +81,21 @@ struct PixelAdam {
 }
 
 impl PixelAdam {
-    const BETA1: f32 = 0.9;
-    const BETA2: f32 = 0.999;
-    const EPS: f32 = 1e-8;
-
     fn step(&mut self, x: &mut [f32], g: &[f32]) {
         self.t += 1;
-        let b1 = 1.0 - Self::BETA1.powi(self.t);
-        let b2 = 1.0 - Self::BETA2.powi(self.t);
-        for i in 0..x.len() {
-            self.m[i] = Self::BETA1 * self.m[i] + (1.0 - Self::BETA1) * g[i];
-            self.v[i] = Self::BETA2 * self.v[i] + (1.0 - Self::BETA2) * g[i] * g[i];
-            let update = self.lr * (self.m[i] / b1) / ((self.v[i] / b2).sqrt() + Self::EPS);
-            x[i] = (x[i] - update).clamp(0.0, 1.0);
+        // Kingma and Ba's defaults: pixels want a longer second-moment memory than a hash grid.
+        let cfg = AdamConfig {
+            lr: self.lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        };
+        // `adam` clears the gradients it uses; the loss keeps its own.
+        let mut grads = g.to_vec();
+        adam(x, &mut grads, &mut self.m, &mut self.v, &cfg, self.t);
+        for p in x.iter_mut() {
+            *p = p.clamp(0.0, 1.0);
         }
     }
 }

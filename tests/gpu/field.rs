@@ -220,18 +220,7 @@ fn field_step_matches_cpu() {
     let n = f.params.len();
     let (mut params, mut m, mut v) = (f.params.clone(), vec![0.0; n], vec![0.0; n]);
     let untouched = grads.iter().filter(|&&g| g == 0.0).count();
-    adam(
-        &mut params,
-        &mut grads,
-        &mut m,
-        &mut v,
-        cfg.lr,
-        cfg.beta1,
-        cfg.beta2,
-        cfg.eps,
-        1,
-        0.0,
-    );
+    adam(&mut params, &mut grads, &mut m, &mut v, &cfg, 1);
     assert!(
         untouched > 0 && untouched < n,
         "the batch touches some but not all cells"
