@@ -315,16 +315,11 @@ fn malformed_glb_gives_errors_not_panics() {
     assert!(open_bytes(&glb_from(&d, &bin)).unwrap().meshes().is_err());
 }
 
-const ASSIMP: &str = "/usr/share/assimp/models/glTF2";
-
-/// Real third-party samples from Debian's assimp-testmodels, when installed.
+/// Real third-party samples from Debian's assimp-testmodels.
 #[test]
+#[ignore = "needs assimp-testmodels (/usr/share/assimp/models); tools/test.sh runs it"]
 fn assimp_box_textured_variants_round_trip() {
-    let root = Path::new(ASSIMP);
-    if !root.is_dir() {
-        eprintln!("skipped: apt-get install assimp-testmodels");
-        return;
-    }
+    let root = assimp_models("glTF2");
     let dir = scratch("assimp");
     for (i, rel) in [
         "BoxTextured-glTF/BoxTextured.gltf",
@@ -358,74 +353,86 @@ fn assimp_box_textured_variants_round_trip() {
             .unwrap_err();
         assert!(e.to_string().contains(needle), "{rel}: {e}");
     }
-    // Draco (real Khronos sample): decoded geometry matches the uncompressed release of the
-    // same model, and `copy` keeps the compressed bytes.
+}
+
+/// Draco (the real Khronos sample in assimp-testmodels): decoded geometry matches the
+/// uncompressed release of the same model, and `copy` keeps the compressed bytes.
+#[test]
+#[ignore = "needs assimp-testmodels (/usr/share/assimp/models); tools/test.sh runs it"]
+fn assimp_draco_engine_matches_its_uncompressed_release() {
+    let root = assimp_models("glTF2");
+    let dir = scratch("assimp_draco");
     let draco = root.join("draco/2CylinderEngine.gltf");
     let plain = root.join("2CylinderEngine-glTF-Binary/2CylinderEngine.glb");
-    if draco.is_file() && plain.is_file() {
-        let s = Scene::open(&draco).unwrap().summary().unwrap();
-        assert!(s.extensions.contains("KHR_draco_mesh_compression"));
-        let d = GltfAsset::open(&draco).unwrap().meshes().unwrap();
-        let p = GltfAsset::open(&plain).unwrap().meshes().unwrap();
-        assert_eq!(d.len(), p.len());
-        // Draco's encoder drops degenerate triangles, and the Draco file's accessors say so.
-        let corners = |m: &stylecity_tiles::TriangleMesh, t: &[u32]| {
-            t.iter()
-                .map(|&i| m.positions[i as usize].map(f64::from))
-                .collect::<Vec<_>>()
-        };
-        let area = |c: &[[f64; 3]]| {
-            let u = [c[1][0] - c[0][0], c[1][1] - c[0][1], c[1][2] - c[0][2]];
-            let v = [c[2][0] - c[0][0], c[2][1] - c[0][1], c[2][2] - c[0][2]];
-            let x = [
-                u[1] * v[2] - u[2] * v[1],
-                u[2] * v[0] - u[0] * v[2],
-                u[0] * v[1] - u[1] * v[0],
-            ];
-            (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() / 2.0
-        };
-        let solid = |m: &stylecity_tiles::TriangleMesh| {
-            m.indices
-                .chunks(3)
-                .map(|t| corners(m, t))
-                .filter(|c| c[0] != c[1] && c[1] != c[2] && c[0] != c[2])
-                .map(|c| area(&c))
-                .collect::<Vec<_>>()
-        };
-        let total: usize = d.iter().map(|m| m.triangle_count()).sum();
-        assert_eq!(s.triangles as usize, total);
-        for (a, b) in d.iter().zip(&p) {
-            let (sa, sb) = (solid(a), solid(b));
-            assert_eq!(a.triangle_count(), sb.len());
-            let (aa, ab) = (sa.iter().sum::<f64>(), sb.iter().sum::<f64>());
-            assert!((aa - ab).abs() <= ab * 1e-2, "surface area {aa} vs {ab}");
-            let bounds = |m: &stylecity_tiles::TriangleMesh| {
-                let mut lo = [f32::MAX; 3];
-                let mut hi = [f32::MIN; 3];
-                for v in &m.positions {
-                    for k in 0..3 {
-                        lo[k] = lo[k].min(v[k]);
-                        hi[k] = hi[k].max(v[k]);
-                    }
-                }
-                (lo, hi)
-            };
-            let ((la, ha), (lb, hb)) = (bounds(a), bounds(b));
-            let size = (0..3).map(|k| hb[k] - lb[k]).fold(0.0, f32::max).max(1e-6);
-            for k in 0..3 {
-                assert!(
-                    (la[k] - lb[k]).abs() <= size * 1e-3 && (ha[k] - hb[k]).abs() <= size * 1e-3,
-                    "{la:?}/{ha:?} vs {lb:?}/{hb:?}"
-                );
-            }
-            assert_eq!(a.transform, b.transform);
-        }
-        copy(&draco, &dir.join("draco"), &mut |_, img| Ok(img)).unwrap();
-        assert_eq!(
-            std::fs::read(dir.join("draco/2CylinderEngine.bin")).unwrap(),
-            std::fs::read(root.join("draco/2CylinderEngine.bin")).unwrap()
+    for f in [&draco, &plain] {
+        assert!(
+            f.is_file(),
+            "{} is missing from assimp-testmodels",
+            f.display()
         );
     }
+    let s = Scene::open(&draco).unwrap().summary().unwrap();
+    assert!(s.extensions.contains("KHR_draco_mesh_compression"));
+    let d = GltfAsset::open(&draco).unwrap().meshes().unwrap();
+    let p = GltfAsset::open(&plain).unwrap().meshes().unwrap();
+    assert_eq!(d.len(), p.len());
+    // Draco's encoder drops degenerate triangles, and the Draco file's accessors say so.
+    let corners = |m: &stylecity_tiles::TriangleMesh, t: &[u32]| {
+        t.iter()
+            .map(|&i| m.positions[i as usize].map(f64::from))
+            .collect::<Vec<_>>()
+    };
+    let area = |c: &[[f64; 3]]| {
+        let u = [c[1][0] - c[0][0], c[1][1] - c[0][1], c[1][2] - c[0][2]];
+        let v = [c[2][0] - c[0][0], c[2][1] - c[0][1], c[2][2] - c[0][2]];
+        let x = [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ];
+        (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() / 2.0
+    };
+    let solid = |m: &stylecity_tiles::TriangleMesh| {
+        m.indices
+            .chunks(3)
+            .map(|t| corners(m, t))
+            .filter(|c| c[0] != c[1] && c[1] != c[2] && c[0] != c[2])
+            .map(|c| area(&c))
+            .collect::<Vec<_>>()
+    };
+    let total: usize = d.iter().map(|m| m.triangle_count()).sum();
+    assert_eq!(s.triangles as usize, total);
+    for (a, b) in d.iter().zip(&p) {
+        let (sa, sb) = (solid(a), solid(b));
+        assert_eq!(a.triangle_count(), sb.len());
+        let (aa, ab) = (sa.iter().sum::<f64>(), sb.iter().sum::<f64>());
+        assert!((aa - ab).abs() <= ab * 1e-2, "surface area {aa} vs {ab}");
+        let bounds = |m: &stylecity_tiles::TriangleMesh| {
+            let mut lo = [f32::MAX; 3];
+            let mut hi = [f32::MIN; 3];
+            for v in &m.positions {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(v[k]);
+                    hi[k] = hi[k].max(v[k]);
+                }
+            }
+            (lo, hi)
+        };
+        let ((la, ha), (lb, hb)) = (bounds(a), bounds(b));
+        let size = (0..3).map(|k| hb[k] - lb[k]).fold(0.0, f32::max).max(1e-6);
+        for k in 0..3 {
+            assert!(
+                (la[k] - lb[k]).abs() <= size * 1e-3 && (ha[k] - hb[k]).abs() <= size * 1e-3,
+                "{la:?}/{ha:?} vs {lb:?}/{hb:?}"
+            );
+        }
+        assert_eq!(a.transform, b.transform);
+    }
+    copy(&draco, &dir.join("draco"), &mut |_, img| Ok(img)).unwrap();
+    assert_eq!(
+        std::fs::read(dir.join("draco/2CylinderEngine.bin")).unwrap(),
+        std::fs::read(root.join("draco/2CylinderEngine.bin")).unwrap()
+    );
 }
 
 /// Real gltfpack output (BoxTextured with `-cc -noq`, and `-cc` which also quantizes with

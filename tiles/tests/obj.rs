@@ -91,12 +91,9 @@ fn malformed_obj_gives_errors() {
 }
 
 #[test]
+#[ignore = "needs assimp-testmodels (/usr/share/assimp/models); tools/test.sh runs it"]
 fn assimp_obj_samples_parse() {
-    let root = std::path::Path::new("/usr/share/assimp/models/OBJ");
-    if !root.is_dir() {
-        eprintln!("skipped: apt-get install assimp-testmodels");
-        return;
-    }
+    let root = assimp_models("OBJ");
     let o = ObjScene::open(&root.join("spider.obj")).unwrap();
     assert!(o.meshes.iter().map(|m| m.triangle_count()).sum::<usize>() > 100);
     assert!(!o.textures.is_empty());

@@ -5,6 +5,21 @@
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
+/// A folder of Debian's `assimp-testmodels` (real third-party samples), which the tests marked
+/// `#[ignore = "needs assimp-testmodels ..."]` read; `tools/test.sh` runs them with `--ignored`.
+/// A missing folder fails the test: one that passed without its data would prove nothing.
+pub fn assimp_models(sub: &str) -> PathBuf {
+    let dir = Path::new("/usr/share/assimp/models").join(sub);
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+    assert!(
+        dir.is_dir(),
+        "{} is missing: apt-get install assimp-testmodels (tools/setup.sh does){}",
+        dir.display(),
+        if ci { "; CI must install it" } else { "" }
+    );
+    dir
+}
+
 /// A fresh empty folder in Cargo's temp space for integration tests, one per test name.
 pub fn scratch(name: &str) -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
