@@ -12,9 +12,11 @@
 //! a decoder that already works. `mlp_per_region` gives each region its own when regions differ
 //! so much (say, façades against water) that one small decoder underfits.
 
+pub mod distill;
 mod file;
 mod train;
 
+pub use distill::{distill, psnr, DistillConfig, DistillSource, DistillStep, Psnr, Texel};
 pub use file::{load, save};
 pub use train::{check_regions, AdamConfig, Batch, Evaluator, Trainer};
 

@@ -5,12 +5,14 @@
 //! - [`gbuffer`]: the graphics pipeline that renders UV/region/triangle/semantic/depth targets,
 //!   streaming chunks under a GPU memory budget.
 //! - [`plan`]: pivot views, Bezier novel views and progressive levels (paper §3.1, §3.3).
-//! - [`preview`]: original-texture shading of a G-buffer and contact sheets.
+//! - [`sampler`]: the one bilinear texture sampler (wrap modes, colour space).
+//! - [`preview`]: texture shading of a G-buffer and contact sheets.
 
 pub mod camera;
 pub mod gbuffer;
 pub mod plan;
 pub mod preview;
+pub mod sampler;
 pub mod scene;
 
 pub use camera::Camera;

@@ -1,15 +1,17 @@
-//! Preview renders: the original textures sampled through a G-buffer's UVs (the training loop's
-//! content image c), and contact sheets of many views.
+//! Preview renders: a scene's textures sampled through a G-buffer's UVs, as `stylecity render`
+//! and `stylize`'s before/after previews show them, and contact sheets of many views.
 //!
 //! Colours are linear RGB in [0, 1]: texels are decoded from sRGB, filtered bilinearly and
 //! averaged over a pixel's samples in linear light, and encoded back to sRGB only for PNGs.
 
 use std::path::Path;
 
-use image::{Rgb, RgbImage, RgbaImage};
+use image::{Rgb, RgbImage};
 
 use crate::error::{Error, Result};
 use crate::render::gbuffer::{GBuffer, BACKGROUND};
+pub use crate::render::sampler::{linear_to_srgb, srgb_to_linear};
+use crate::render::sampler::{ColourSpace, Texels};
 use crate::render::scene::{RenderScene, Wrap};
 
 /// Something that gives a region's colour at a texture coordinate.
@@ -18,79 +20,39 @@ pub trait TextureSampler {
     fn sample(&self, region: u32, uv: [f32; 2]) -> [f32; 3];
 }
 
-/// The decoded original textures of every region, with their wrap modes.
+/// The decoded textures of every region, with their wrap modes, sampled in linear light.
 pub struct RegionTextures {
-    images: Vec<RgbaImage>,
+    texels: Vec<Texels>,
     wraps: Vec<[Wrap; 2]>,
-    to_linear: [f32; 256],
-}
-
-pub fn srgb_to_linear(c: f32) -> f32 {
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
-    }
-}
-
-pub fn linear_to_srgb(c: f32) -> f32 {
-    let c = c.clamp(0.0, 1.0);
-    if c <= 0.0031308 {
-        c * 12.92
-    } else {
-        1.055 * c.powf(1.0 / 2.4) - 0.055
-    }
 }
 
 impl RegionTextures {
-    pub fn new(images: Vec<RgbaImage>, wraps: Vec<[Wrap; 2]>) -> Result<Self> {
-        if images.len() != wraps.len() {
+    pub fn new(texels: Vec<Texels>, wraps: Vec<[Wrap; 2]>) -> Result<Self> {
+        if texels.len() != wraps.len() {
             return Err(Error::InvalidInput(format!(
                 "{} textures but {} wrap modes",
-                images.len(),
+                texels.len(),
                 wraps.len()
             )));
         }
-        Ok(RegionTextures {
-            images,
-            wraps,
-            to_linear: std::array::from_fn(|i| srgb_to_linear(i as f32 / 255.0)),
-        })
+        Ok(RegionTextures { texels, wraps })
     }
 
     /// Decodes every region texture of `scene`.
     pub fn load(scene: &RenderScene) -> Result<Self> {
-        let images = (0..scene.regions().len())
-            .map(|r| scene.decode_region_texture(r))
+        let texels = (0..scene.regions().len())
+            .map(|r| Ok(Texels::from_rgba8(&scene.decode_region_texture(r)?)))
             .collect::<Result<Vec<_>>>()?;
-        RegionTextures::new(images, scene.regions().iter().map(|r| r.wrap).collect())
+        RegionTextures::new(texels, scene.regions().iter().map(|r| r.wrap).collect())
     }
 }
 
 impl TextureSampler for RegionTextures {
     fn sample(&self, region: u32, uv: [f32; 2]) -> [f32; 3] {
-        let Some(img) = self.images.get(region as usize) else {
+        let Some(t) = self.texels.get(region as usize) else {
             return [0.0; 3];
         };
-        let [wu, wv] = self.wraps[region as usize];
-        let (w, h) = img.dimensions();
-        // Texel centres sit at half-integers, as in a GPU sampler.
-        let x = uv[0] as f64 * w as f64 - 0.5;
-        let y = uv[1] as f64 * h as f64 - 0.5;
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-        let mut out = [0.0; 3];
-        for (dy, wy) in [(0, 1.0 - fy), (1, fy)] {
-            for (dx, wx) in [(0, 1.0 - fx), (1, fx)] {
-                let tx = wu.fold(x0 as i64 + dx, w);
-                let ty = wv.fold(y0 as i64 + dy, h);
-                let p = img.get_pixel(tx, ty).0;
-                for c in 0..3 {
-                    out[c] += wx * wy * self.to_linear[p[c] as usize];
-                }
-            }
-        }
-        out
+        t.sample(uv, self.wraps[region as usize], ColourSpace::LinearFromSrgb)
     }
 }
 
@@ -188,24 +150,6 @@ mod tests {
     }
 
     #[test]
-    fn bilinear_sampling_hits_texel_centres_and_blends_between() {
-        let mut img = RgbaImage::new(2, 1);
-        img.put_pixel(0, 0, image::Rgba([0, 0, 0, 255]));
-        img.put_pixel(1, 0, image::Rgba([255, 255, 255, 255]));
-        let t = RegionTextures::new(vec![img], vec![[Wrap::ClampToEdge; 2]]).expect("textures");
-        assert_eq!(t.sample(0, [0.25, 0.5]), [0.0; 3]);
-        assert_eq!(t.sample(0, [0.75, 0.5]), [1.0; 3]);
-        let mid = t.sample(0, [0.5, 0.5]);
-        assert!((mid[0] - 0.5).abs() < 1e-6);
-        // V is not flipped: v = 0 is the top row.
-        let mut tall = RgbaImage::new(1, 2);
-        tall.put_pixel(0, 0, image::Rgba([255, 0, 0, 255]));
-        tall.put_pixel(0, 1, image::Rgba([0, 0, 255, 255]));
-        let t = RegionTextures::new(vec![tall], vec![[Wrap::ClampToEdge; 2]]).expect("textures");
-        assert_eq!(t.sample(0, [0.5, 0.1]), [1.0, 0.0, 0.0]);
-    }
-
-    #[test]
     fn shade_averages_samples_with_background() {
         let g = GBuffer {
             width: 1,
@@ -217,9 +161,10 @@ mod tests {
             semantic: vec![0; 4],
             depth: vec![0.5, 0.5, 1.0, 1.0],
         };
-        let mut img = RgbaImage::new(2, 1);
+        let mut img = image::RgbaImage::new(2, 1);
         img.put_pixel(0, 0, image::Rgba([255, 255, 255, 255]));
-        let t = RegionTextures::new(vec![img], vec![[Wrap::ClampToEdge; 2]]).expect("textures");
+        let texels = vec![Texels::from_rgba8(&img)];
+        let t = RegionTextures::new(texels, vec![[Wrap::ClampToEdge; 2]]).expect("textures");
         let px = shade(&g, &t, [0.0, 0.0, 1.0]);
         assert_eq!(px, vec![[0.5, 0.5, 1.0]]);
         assert_eq!(g.coverage(), vec![0.5]);

@@ -28,16 +28,18 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::bake::charts::{bake_charts, UvTriangle};
 use crate::error::{Error, Result};
-use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
+use crate::field::{psnr, AdamConfig, Batch, DistillConfig, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
 use crate::render::plan::{plan, PlanConfig, ViewPlan};
+use crate::render::preview::{self, RegionTextures};
+use crate::render::sampler::Texels;
 use crate::render::scene::RenderScene;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
 use style::Rgb;
-use texture::RegionTexture;
+use texture::{ChartTexels, RegionTexture};
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
 #[derive(Clone, Debug)]
@@ -416,7 +418,8 @@ fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image:
     })
 }
 
-/// Distils the field from the textures, sampling chart texels uniformly over all regions.
+/// Distils the field from the textures, sampling chart texels uniformly over all regions, until
+/// the PSNR target or the step budget.
 fn distill(
     ctx: &Arc<Context>,
     cfg: &StylizeConfig,
@@ -431,107 +434,40 @@ fn distill(
         ..AdamConfig::default()
     };
     let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
-    // Cumulative chart texel counts, to draw a texel uniformly over every region's charts.
-    let mut cumulative = Vec::with_capacity(textures.len());
-    let mut total = 0u64;
-    for t in textures {
-        total += t.charts.len() as u64;
-        cumulative.push(total);
-    }
-    if total == 0 {
-        return Err(Error::InvalidInput(
-            "the scene's UV charts cover no texel of any texture".into(),
-        ));
-    }
-    let n = cfg.distill_batch as usize;
-    let (mut uv, mut region, mut target) = (vec![[0.0; 2]; n], vec![0u32; n], vec![[0.0; 3]; n]);
+    let mut source = ChartTexels::new(textures);
+    let distill_cfg = DistillConfig {
+        steps: cfg.distill_steps,
+        psnr_target: Some(cfg.distill_psnr_db),
+        check_every: 50,
+        // A strided sample is enough to decide whether to stop; the report measures more.
+        check_texels: 1 << 16,
+        seed: cfg.seed,
+    };
     let mut last_save = Instant::now();
-    let check_every = 50;
-    while state.distill_step < cfg.distill_steps {
-        // Seeded by the step, so a resumed run draws what an uninterrupted one would have.
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ state.distill_step as u64);
-        for i in 0..n {
-            let k = rng.gen_range(0..total);
-            let r = cumulative.partition_point(|&c| c <= k);
-            let t = &textures[r];
-            let before = if r == 0 { 0 } else { cumulative[r - 1] };
-            let texel = t.charts[(k - before) as usize];
-            let (x, y) = (texel % t.width, texel / t.width);
-            let p = [
-                (x as f32 + rng.gen::<f32>()) / t.width as f32,
-                (y as f32 + rng.gen::<f32>()) / t.height as f32,
-            ];
-            uv[i] = p;
-            region[i] = r as u32;
-            target[i] = t.sample(p);
-        }
-        trainer.step(&Batch {
-            uv: &uv,
-            region: &region,
-            target: &target,
-            ranges: &[],
-        })?;
-        state.distill_step += 1;
-        progress(
-            "distill",
-            state.distill_step as u64,
-            cfg.distill_steps as u64,
-        );
-        let at_end = state.distill_step == cfg.distill_steps;
-        if at_end || state.distill_step.is_multiple_of(check_every) {
-            // A strided sample is enough to decide whether to stop; the report measures more.
-            let psnr = chart_psnr(&mut trainer, textures, 1 << 16)?;
-            state.psnr_db = Some(psnr);
-            if psnr >= cfg.distill_psnr_db {
-                break;
+    let from = state.distill_step;
+    crate::field::distill(
+        &mut trainer,
+        &mut source,
+        &distill_cfg,
+        from,
+        &mut |trainer, s| {
+            state.distill_step = s.step;
+            state.psnr_db = s.psnr_db.or(state.psnr_db);
+            progress("distill", s.step as u64, cfg.distill_steps as u64);
+            if last_save.elapsed() >= cfg.checkpoint_interval {
+                *field = trainer.download()?;
+                checkpoints.save(state, field)?;
+                last_save = Instant::now();
             }
-        }
-        if last_save.elapsed() >= cfg.checkpoint_interval {
-            *field = trainer.download()?;
-            checkpoints.save(state, field)?;
-            last_save = Instant::now();
-        }
-    }
-    state.psnr_db = Some(chart_psnr(&mut trainer, textures, 1 << 20)?);
+            Ok(())
+        },
+    )?;
+    state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
     // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
     *field = trainer.download()?;
     field.optimizer = None;
     state.stage = Stage::Style;
     checkpoints.save(state, field)
-}
-
-/// PSNR of the field against the textures over chart texels (at most `max`, evenly strided).
-fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture], max: usize) -> Result<f64> {
-    let total: usize = textures.iter().map(|t| t.charts.len()).sum();
-    let stride = total.div_ceil(max).max(1);
-    let mut uv = Vec::new();
-    let mut region = Vec::new();
-    let mut want = Vec::new();
-    for (r, t) in textures.iter().enumerate() {
-        for &texel in t.charts.iter().step_by(stride) {
-            uv.push(t.texel_uv(texel));
-            region.push(r as u32);
-            want.push(t.rgb[texel as usize]);
-        }
-    }
-    let (mut se, mut count) = (0f64, 0u64);
-    let chunk = trainer.batch_size() as usize;
-    for ((u, r), w) in uv
-        .chunks(chunk)
-        .zip(region.chunks(chunk))
-        .zip(want.chunks(chunk))
-    {
-        let got = trainer.forward(u, r)?;
-        for (g, w) in got.iter().zip(w) {
-            for c in 0..3 {
-                se += (g[c] as f64 - w[c] as f64).powi(2);
-            }
-            count += 3;
-        }
-    }
-    let mse = se / count.max(1) as f64;
-    Ok(10.0 * (1.0 / mse.max(1e-12)).log10())
 }
 
 /// The foreground samples of a G-buffer, UVs wrapped as the sampler wraps them.
@@ -713,7 +649,8 @@ fn optimise(
 }
 
 /// Before/after renders of a few planned views of the middle level, and a contact sheet
-/// with the befores on top and the afters below.
+/// with the befores on top and the afters below. They are shaded as `stylecity render` shades a
+/// view (filtered in linear light), so that the two show the same view alike.
 fn previews(
     cfg: &StylizeConfig,
     views: &ViewPlan,
@@ -730,21 +667,30 @@ fn previews(
         views.views.iter().filter(|v| v.level == middle).collect();
     let n = pool.len();
     let count = (cfg.previews as usize).min(n);
-    let after_textures: Vec<RegionTexture> = baked
+    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
+    let original = textures
         .iter()
-        .zip(textures)
-        .map(|(img, t)| RegionTexture::new(img, t.wrap, &[]))
+        .map(|t| Texels {
+            width: t.width,
+            height: t.height,
+            rgb: t.rgb.clone(),
+        })
         .collect();
+    let before_textures = RegionTextures::new(original, wraps.clone())?;
+    let after_textures =
+        RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
+    // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
+    let sky = cfg.sky.map(preview::srgb_to_linear);
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
     for i in 0..count {
         let view = pool[i * n / count];
         let g = renderer.render(&view.camera())?;
-        let s = view_samples(&g, textures);
-        let before = compose(&g, &s, &content_colours(&s, textures), cfg.sky).to_image();
-        let after = compose(&g, &s, &content_colours(&s, &after_textures), cfg.sky).to_image();
-        save_png(&dir.join(format!("before_{i:02}.png")), &before)?;
-        save_png(&dir.join(format!("after_{i:02}.png")), &after)?;
+        let shade =
+            |t: &RegionTextures| preview::to_srgb8(&preview::shade(&g, t, sky), g.width, g.height);
+        let (before, after) = (shade(&before_textures), shade(&after_textures));
+        preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
+        preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
         sheet.push(before);
         afters.push(after);
     }
@@ -752,12 +698,5 @@ fn previews(
         return Ok(());
     }
     sheet.extend(afters);
-    crate::render::preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
-}
-
-fn save_png(path: &Path, img: &image::RgbImage) -> Result<()> {
-    crate::io::write_atomic(path, |w| {
-        img.write_to(w, image::ImageFormat::Png)
-            .map_err(std::io::Error::other)
-    })
+    preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
 }

@@ -1,7 +1,10 @@
-//! A region's original texture in memory, sampled the way a repeating bilinear sampler does, and
-//! the texels its UV charts use (what distillation samples and its PSNR is measured on).
+//! A region's original texture in memory, sampled under its own wrap modes, and the texels its UV
+//! charts use (what distillation samples and its PSNR is measured on).
 
 use crate::bake::charts::{chart_mask, UvTriangle};
+use crate::error::Result;
+use crate::field::{DistillSource, Texel};
+use crate::render::sampler::{bilinear, ColourSpace, Texels};
 use crate::render::scene::Wrap;
 
 pub struct RegionTexture {
@@ -21,10 +24,7 @@ pub struct RegionTexture {
 impl RegionTexture {
     pub fn new(img: &image::RgbaImage, wrap: [Wrap; 2], triangles: &[UvTriangle]) -> RegionTexture {
         let (width, height) = img.dimensions();
-        let rgb = img
-            .pixels()
-            .map(|p| [0, 1, 2].map(|c| p.0[c] as f32 / 255.0))
-            .collect();
+        let rgb = Texels::from_rgba8(img).rgb;
         let alpha = img.pixels().map(|p| p.0[3]).collect();
         let mask = chart_mask(triangles, width, height);
         let charts = (0..mask.len() as u32)
@@ -45,38 +45,81 @@ impl RegionTexture {
         [self.wrap[0].fold_uv(uv[0]), self.wrap[1].fold_uv(uv[1])]
     }
 
-    /// Bilinear lookup under the wrap modes, texel centres at half-integers.
+    /// The bilinear colour at `uv` under the texture's wrap modes, in stored values: the
+    /// numbers the field learns and the losses compare.
     pub fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
-        let x = uv[0] as f64 * self.width as f64 - 0.5;
-        let y = uv[1] as f64 * self.height as f64 - 0.5;
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-        let at = |xi: i64, yi: i64| {
-            let tx = self.wrap[0].fold(xi, self.width);
-            let ty = self.wrap[1].fold(yi, self.height);
-            self.rgb[(ty * self.width + tx) as usize]
-        };
-        let (x0, y0) = (x0 as i64, y0 as i64);
-        let (a, b, c, d) = (
-            at(x0, y0),
-            at(x0 + 1, y0),
-            at(x0, y0 + 1),
-            at(x0 + 1, y0 + 1),
-        );
-        std::array::from_fn(|k| {
-            let top = a[k] + (b[k] - a[k]) * fx;
-            let bottom = c[k] + (d[k] - c[k]) * fx;
-            top + (bottom - top) * fy
-        })
+        bilinear(
+            &self.rgb,
+            [self.width, self.height],
+            uv,
+            self.wrap,
+            ColourSpace::Stored,
+        )
+    }
+}
+
+/// The chart texels of every region, numbered region after region: what `stylize` distils from.
+pub struct ChartTexels<'a> {
+    textures: &'a [RegionTexture],
+    /// Chart texels in the regions up to and including each one.
+    cumulative: Vec<u64>,
+}
+
+impl<'a> ChartTexels<'a> {
+    pub fn new(textures: &'a [RegionTexture]) -> Self {
+        let cumulative = textures
+            .iter()
+            .scan(0u64, |total, t| {
+                *total += t.charts.len() as u64;
+                Some(*total)
+            })
+            .collect();
+        ChartTexels {
+            textures,
+            cumulative,
+        }
     }
 
-    /// The UV of texel `i`'s centre.
-    pub fn texel_uv(&self, i: u32) -> [f32; 2] {
-        let (x, y) = (i % self.width, i / self.width);
-        [
-            (x as f32 + 0.5) / self.width as f32,
-            (y as f32 + 0.5) / self.height as f32,
-        ]
+    /// The region of texel `k` and the index of its texel in that region's texture.
+    fn locate(&self, k: u64) -> (usize, u32) {
+        let r = self.cumulative.partition_point(|&c| c <= k);
+        let before = if r == 0 { 0 } else { self.cumulative[r - 1] };
+        (r, self.textures[r].charts[(k - before) as usize])
+    }
+}
+
+impl DistillSource for ChartTexels<'_> {
+    fn texel_count(&self) -> u64 {
+        self.cumulative.last().copied().unwrap_or(0)
+    }
+
+    fn texel(&self, k: u64) -> Texel {
+        let (r, i) = self.locate(k);
+        let t = &self.textures[r];
+        Texel {
+            region: r as u32,
+            x: i % t.width,
+            y: i / t.width,
+            width: t.width,
+            height: t.height,
+        }
+    }
+
+    fn targets(&mut self, uv: &[[f32; 2]], region: &[u32], out: &mut [[f32; 3]]) -> Result<()> {
+        for ((o, &p), &r) in out.iter_mut().zip(uv).zip(region) {
+            *o = self.textures[r as usize].sample(p);
+        }
+        Ok(())
+    }
+
+    fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>> {
+        Ok(ks
+            .iter()
+            .map(|&k| {
+                let (r, i) = self.locate(k);
+                self.textures[r].rgb[i as usize]
+            })
+            .collect())
     }
 }
 
@@ -97,30 +140,47 @@ mod tests {
     }
 
     #[test]
-    fn samples_texel_centres_exactly_and_wraps() {
+    fn keeps_alpha_and_chart_texels() {
         let t = checker();
-        assert_eq!(t.sample([0.25, 0.25]), [1.0; 3]);
-        assert_eq!(t.sample([0.75, 0.25]), [0.0; 3]);
-        // One tile over: the same texel.
-        assert_eq!(t.sample([1.25, -0.75]), [1.0; 3]);
-        // Halfway between texel centres (across the wrap seam too): the mean.
-        assert_eq!(t.sample([0.5, 0.25]), [0.5; 3]);
-        assert_eq!(t.sample([0.0, 0.25]), [0.5; 3]);
         assert_eq!(t.alpha, vec![7; 4]);
-        assert_eq!(t.texel_uv(3), [0.75, 0.75]);
+        // The triangle's hypotenuse passes through the centres of texels 1 and 2.
+        assert_eq!(t.charts, vec![0, 1, 2]);
+        assert_eq!(t.sample([0.75, 0.75]), [1.0; 3]);
     }
 
     #[test]
-    fn clamped_textures_do_not_wrap() {
+    fn samples_and_folds_under_its_own_wrap_modes() {
         let mut t = checker();
+        // Halfway across the repeat seam: the mean of the two edge texels.
+        assert_eq!(t.sample([0.0, 0.25]), [0.5; 3]);
+        assert_eq!(t.fold([1.25, -0.25]), [0.25, 0.75]);
+        assert!(t.fold([-1e-9, 0.0])[0] < 1.0);
         t.wrap = [Wrap::ClampToEdge; 2];
         // At the left edge a clamped sampler reads only the edge texel.
         assert_eq!(t.sample([0.0, 0.25]), [1.0; 3]);
         assert_eq!(t.fold([1.5, -0.5]), [1.0, 0.0]);
         t.wrap = [Wrap::MirroredRepeat; 2];
         assert_eq!(t.fold([1.25, -0.25]), [0.75, 0.25]);
-        t.wrap = [Wrap::Repeat; 2];
-        assert_eq!(t.fold([1.25, -0.25]), [0.25, 0.75]);
-        assert!(t.fold([-1e-9, 0.0])[0] < 1.0);
+    }
+
+    #[test]
+    fn chart_texels_number_every_region_in_turn() {
+        let a = checker();
+        let mut b = checker();
+        b.charts = vec![3];
+        let textures = [a, b];
+        let mut s = ChartTexels::new(&textures);
+        assert_eq!(s.texel_count(), 4);
+        let t = s.texel(3);
+        assert_eq!((t.region, t.x, t.y, t.width, t.height), (1, 1, 1, 2, 2));
+        assert_eq!(s.texel(1).x, 1);
+        assert_eq!(
+            s.stored(&[0, 1, 3]).unwrap(),
+            vec![[1.0; 3], [0.0; 3], [1.0; 3]]
+        );
+        let mut out = [[0.5; 3]];
+        s.targets(&[t.centre()], &[1], &mut out).unwrap();
+        assert_eq!(out, [[1.0; 3]]);
+        assert_eq!(ChartTexels::new(&[]).texel_count(), 0);
     }
 }

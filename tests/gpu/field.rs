@@ -1,6 +1,12 @@
 use stylecity::bake::bake_image;
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
-use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
+use stylecity::field::distill::psnr_db;
+use stylecity::field::{
+    distill, psnr, AdamConfig, Batch, DistillConfig, DistillSource, Evaluator, Field, FieldConfig,
+    Texel, Trainer,
+};
+use stylecity::render::sampler::{ColourSpace, Texels};
+use stylecity::render::Wrap;
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
 
@@ -278,6 +284,112 @@ fn field_distillation_loss_falls() {
         last.is_finite() && last < first / 5.0,
         "loss {first} -> {last}"
     );
+}
+
+/// One region of 16×8 texels: a smooth ramp, sampled as `field fit` samples an image.
+struct Ramp(Texels);
+
+impl DistillSource for Ramp {
+    fn texel_count(&self) -> u64 {
+        self.0.rgb.len() as u64
+    }
+    fn texel(&self, k: u64) -> Texel {
+        let (width, height) = (self.0.width, self.0.height);
+        Texel {
+            region: 0,
+            x: (k % width as u64) as u32,
+            y: (k / width as u64) as u32,
+            width,
+            height,
+        }
+    }
+    fn targets(
+        &mut self,
+        uv: &[[f32; 2]],
+        _: &[u32],
+        out: &mut [[f32; 3]],
+    ) -> stylecity::Result<()> {
+        for (o, &p) in out.iter_mut().zip(uv) {
+            *o = self
+                .0
+                .sample(p, [Wrap::ClampToEdge; 2], ColourSpace::Stored);
+        }
+        Ok(())
+    }
+    fn stored(&mut self, ks: &[u64]) -> stylecity::Result<Vec<[f32; 3]>> {
+        Ok(ks.iter().map(|&k| self.0.rgb[k as usize]).collect())
+    }
+}
+
+/// The library's distillation loop stops at its PSNR target, reports every step, and its PSNR
+/// agrees with one computed here from the evaluator.
+#[test]
+fn distill_stops_at_its_psnr_target() {
+    let ctx = gpu();
+    let config = FieldConfig {
+        levels: 6,
+        log2_table: 10,
+        base_resolution: 4,
+        finest_resolution: 16,
+        width: 16,
+        hidden_layers: 1,
+        ..FieldConfig::default()
+    };
+    let f = Field::init(config, 3).unwrap();
+    let (w, h) = (16, 8);
+    let rgb = (0..w * h)
+        .map(|i| {
+            let (u, v) = ((i % w) as f32 / w as f32, (i / w) as f32 / h as f32);
+            [u, v, 0.5 * (u + v)]
+        })
+        .collect();
+    let mut source = Ramp(Texels {
+        width: w,
+        height: h,
+        rgb,
+    });
+    let mut trainer = Trainer::new(&ctx, &f, 256, AdamConfig::default()).unwrap();
+    let cfg = DistillConfig {
+        steps: 300,
+        psnr_target: Some(22.0),
+        check_every: 10,
+        check_texels: 1 << 10,
+        seed: 1,
+    };
+    let mut seen = Vec::new();
+    let done = distill(&mut trainer, &mut source, &cfg, 0, &mut |_, s| {
+        seen.push(s);
+        Ok(())
+    })
+    .unwrap();
+    assert!(done < cfg.steps, "no early stop in {done} steps");
+    assert_eq!(seen.len() as u32, done);
+    assert!(seen.iter().enumerate().all(|(i, s)| s.step == i as u32 + 1));
+    let last = seen
+        .last()
+        .unwrap()
+        .psnr_db
+        .expect("measured where it stopped");
+    assert!(last >= 22.0, "{last}");
+    assert!(seen.iter().filter(|s| s.psnr_db.is_some()).count() as u32 == done / 10);
+
+    let p = psnr(&mut trainer, &mut source, 1 << 10, 0).unwrap();
+    assert_eq!(p.texels, (w * h) as usize);
+    let centres: Vec<[f32; 2]> = (0..w * h)
+        .map(|k| source.texel(k as u64).centre())
+        .collect();
+    let field = trainer.download().unwrap();
+    let got = Evaluator::new(&ctx, &field, 128)
+        .unwrap()
+        .eval(&centres, &vec![0; centres.len()])
+        .unwrap();
+    let se: f64 = got
+        .iter()
+        .zip(&source.0.rgb)
+        .flat_map(|(g, want)| (0..3).map(move |c| (g[c] as f64 - want[c] as f64).powi(2)))
+        .sum();
+    let want = psnr_db(se / (3 * got.len()) as f64);
+    assert!((p.db - want).abs() < 1e-3, "{} vs {want}", p.db);
 }
 
 #[test]

@@ -1,0 +1,232 @@
+//! Distillation (the paper's L_tex): the field learns to reproduce textures. `stylize` distils
+//! every region of a scene over its UV charts; `field fit` is the one-region case over a whole
+//! image or atlas store. Both run [`distill`] and measure [`psnr`].
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::{Error, Result};
+use crate::field::{Batch, Trainer};
+
+/// One texel distillation can draw: its region, column and row, and its texture's size.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Texel {
+    pub region: u32,
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Texel {
+    /// The UV of the texel's centre.
+    pub fn centre(&self) -> [f32; 2] {
+        [
+            (self.x as f32 + 0.5) / self.width as f32,
+            (self.y as f32 + 0.5) / self.height as f32,
+        ]
+    }
+}
+
+/// What a field is distilled from: a numbered set of texels over one or more regions.
+pub trait DistillSource {
+    /// How many texels there are, over every region.
+    fn texel_count(&self) -> u64;
+
+    /// Texel `k` of `0..texel_count()`.
+    fn texel(&self, k: u64) -> Texel;
+
+    /// The filtered texture colours at each (uv, region): what a step trains towards.
+    fn targets(&mut self, uv: &[[f32; 2]], region: &[u32], out: &mut [[f32; 3]]) -> Result<()>;
+
+    /// The stored colours of texels `ks`, in that order: what [`psnr`] compares against.
+    fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>>;
+
+    /// Which texels [`psnr`] measures on: every one up to `max`, else about `max` of them
+    /// evenly strided. A source whose texels are costly to reach out of order picks others.
+    fn psnr_texels(&self, max: usize, _seed: u64) -> Vec<u64> {
+        let stride = self.texel_count().div_ceil(max.max(1) as u64).max(1);
+        (0..self.texel_count()).step_by(stride as usize).collect()
+    }
+}
+
+/// How long a distillation runs and when it stops early.
+#[derive(Clone, Copy, Debug)]
+pub struct DistillConfig {
+    /// The step budget; a run resumed at step `s` takes the steps `s..steps`.
+    pub steps: u32,
+    /// Stop once the PSNR reaches this many dB, measured every `check_every` steps and at the
+    /// last on `check_texels` texels; `None` takes every step.
+    pub psnr_target: Option<f64>,
+    pub check_every: u32,
+    pub check_texels: usize,
+    pub seed: u64,
+}
+
+/// Where a distillation stands after a step.
+#[derive(Clone, Copy, Debug)]
+pub struct DistillStep {
+    /// Steps done so far (1 after the first).
+    pub step: u32,
+    /// The PSNR measured after this step, if one was.
+    pub psnr_db: Option<f64>,
+}
+
+/// Runs distillation steps `from..cfg.steps` on `trainer`'s batch size, and after each one calls
+/// `after` (progress, checkpoints). Each step's samples are seeded by the step, so that a resumed
+/// run draws what an uninterrupted one would have. Returns the steps done.
+pub fn distill(
+    trainer: &mut Trainer,
+    source: &mut dyn DistillSource,
+    cfg: &DistillConfig,
+    from: u32,
+    after: &mut dyn FnMut(&mut Trainer, DistillStep) -> Result<()>,
+) -> Result<u32> {
+    let total = source.texel_count();
+    if total == 0 {
+        return Err(Error::InvalidInput(
+            "nothing to distil: the UV charts cover no texel of any texture".into(),
+        ));
+    }
+    let n = trainer.batch_size() as usize;
+    let (mut uv, mut region, mut target) = (vec![[0.0; 2]; n], vec![0u32; n], vec![[0.0; 3]; n]);
+    let mut step = from;
+    while step < cfg.steps {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ step as u64);
+        for (p, r) in uv.iter_mut().zip(region.iter_mut()) {
+            // Every texel is equally likely, whatever its texture's size, and so is every point
+            // inside it: the field learns between texel centres too.
+            let t = source.texel(rng.gen_range(0..total));
+            *p = [
+                (t.x as f32 + rng.gen::<f32>()) / t.width as f32,
+                (t.y as f32 + rng.gen::<f32>()) / t.height as f32,
+            ];
+            *r = t.region;
+        }
+        source.targets(&uv, &region, &mut target)?;
+        trainer.step(&Batch {
+            uv: &uv,
+            region: &region,
+            target: &target,
+            ranges: &[],
+        })?;
+        step += 1;
+        let check = cfg.psnr_target.is_some()
+            && (step == cfg.steps || step.is_multiple_of(cfg.check_every.max(1)));
+        let psnr_db = if check {
+            Some(psnr(trainer, source, cfg.check_texels, cfg.seed)?.db)
+        } else {
+            None
+        };
+        after(trainer, DistillStep { step, psnr_db })?;
+        if let (Some(db), Some(target)) = (psnr_db, cfg.psnr_target) {
+            if db >= target {
+                break;
+            }
+        }
+    }
+    Ok(step)
+}
+
+/// A PSNR and the texels it was measured on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Psnr {
+    pub db: f64,
+    pub texels: usize,
+}
+
+/// The field's PSNR against the stored colours at the centres of [`DistillSource::psnr_texels`]
+/// (at most about `max` of them), with colours in [0, 1] (peak 1).
+pub fn psnr(
+    trainer: &mut Trainer,
+    source: &mut dyn DistillSource,
+    max: usize,
+    seed: u64,
+) -> Result<Psnr> {
+    let ks = source.psnr_texels(max, seed);
+    let want = source.stored(&ks)?;
+    let chunk = trainer.batch_size() as usize;
+    let mut se = 0f64;
+    for (ks, want) in ks.chunks(chunk).zip(want.chunks(chunk)) {
+        let texels: Vec<Texel> = ks.iter().map(|&k| source.texel(k)).collect();
+        let uv: Vec<[f32; 2]> = texels.iter().map(Texel::centre).collect();
+        let region: Vec<u32> = texels.iter().map(|t| t.region).collect();
+        let got = trainer.forward(&uv, &region)?;
+        for (g, w) in got.iter().zip(want) {
+            se += (0..3)
+                .map(|c| (g[c] as f64 - w[c] as f64).powi(2))
+                .sum::<f64>();
+        }
+    }
+    Ok(Psnr {
+        db: psnr_db(se / (3 * ks.len()).max(1) as f64),
+        texels: ks.len(),
+    })
+}
+
+/// PSNR in dB of a mean squared error on colours in [0, 1]; a perfect match reads 120 dB.
+pub fn psnr_db(mse: f64) -> f64 {
+    10.0 * (1.0 / mse.max(1e-12)).log10()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two regions of 3×1 and 2×2 texels, numbered region after region.
+    struct Two;
+
+    impl DistillSource for Two {
+        fn texel_count(&self) -> u64 {
+            7
+        }
+        fn texel(&self, k: u64) -> Texel {
+            let (region, i, width, height) = if k < 3 {
+                (0, k, 3, 1)
+            } else {
+                (1, k - 3, 2, 2)
+            };
+            Texel {
+                region,
+                x: (i % width as u64) as u32,
+                y: (i / width as u64) as u32,
+                width,
+                height,
+            }
+        }
+        fn targets(&mut self, _: &[[f32; 2]], region: &[u32], out: &mut [[f32; 3]]) -> Result<()> {
+            for (o, &r) in out.iter_mut().zip(region) {
+                *o = [r as f32; 3];
+            }
+            Ok(())
+        }
+        fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>> {
+            Ok(ks.iter().map(|&k| [k as f32; 3]).collect())
+        }
+    }
+
+    #[test]
+    fn psnr_texels_stride_evenly_over_every_region() {
+        assert_eq!(Two.psnr_texels(100, 0), (0..7).collect::<Vec<_>>());
+        assert_eq!(Two.psnr_texels(3, 0), vec![0, 3, 6]);
+        let t = Two.texel(6);
+        assert_eq!((t.region, t.x, t.y), (1, 1, 1));
+        assert_eq!(t.centre(), [0.75, 0.75]);
+        assert_eq!(Two.texel(2).centre(), [2.5 / 3.0, 0.5]);
+    }
+
+    #[test]
+    fn targets_and_stored_follow_the_source() {
+        let mut out = [[0.0; 3]; 2];
+        Two.targets(&[[0.5; 2]; 2], &[0, 1], &mut out).unwrap();
+        assert_eq!(out, [[0.0; 3], [1.0; 3]]);
+        assert_eq!(Two.stored(&[4]).unwrap(), vec![[4.0; 3]]);
+    }
+
+    #[test]
+    fn psnr_db_of_known_errors() {
+        assert!((psnr_db(0.01) - 20.0).abs() < 1e-12);
+        assert!((psnr_db(1e-4) - 40.0).abs() < 1e-12);
+        assert_eq!(psnr_db(0.0), 120.0);
+    }
+}
