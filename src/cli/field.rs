@@ -13,11 +13,11 @@ use stylecity::atlas::cache::parse_byte_size;
 use stylecity::atlas::{Atlas, AtlasCache};
 use stylecity::bake::bake_image;
 use stylecity::field::{
-    self, distill, psnr, AdamConfig, DistillConfig, DistillSource, Field, FieldConfig, Texel,
-    Trainer,
+    self, distill, psnr, AdamConfig, DistillConfig, DistillSource, Field, FieldConfig, ImageTexels,
+    Texel, Trainer,
 };
 use stylecity::gpu::Context;
-use stylecity::render::sampler::{ColourSpace, Texels};
+use stylecity::render::sampler::Texels;
 use stylecity::render::Wrap;
 
 use super::{summary, Global};
@@ -97,7 +97,7 @@ fn bar(len: u64, what: &str) -> ProgressBar {
 /// Where distillation targets come from: an image decoded in RAM, or an atlas store streamed
 /// through the GPU tile cache. Either is one region whose every texel is drawn.
 enum Source {
-    Image(Texels),
+    Image(ImageTexels),
     Atlas {
         cache: Box<AtlasCache>,
         ctx: Arc<Context>,
@@ -114,24 +114,20 @@ impl Source {
                 ctx: ctx.clone(),
             })
         } else {
-            Ok(Source::Image(load_texture(&a.texture)?))
+            Ok(Source::Image(ImageTexels {
+                texels: load_texture(&a.texture)?,
+                wrap: [Wrap::ClampToEdge; 2],
+            }))
         }
     }
 
     fn size(&self) -> (u32, u32) {
         match self {
-            Source::Image(t) => (t.width, t.height),
+            Source::Image(t) => (t.texels.width, t.texels.height),
             Source::Atlas { cache, .. } => {
                 let h = cache.atlas().header();
                 (h.width, h.height)
             }
-        }
-    }
-
-    fn tile(&self) -> u32 {
-        match self {
-            Source::Image(_) => 256,
-            Source::Atlas { cache, .. } => cache.atlas().header().tile,
         }
     }
 }
@@ -143,74 +139,64 @@ impl DistillSource for Source {
     }
 
     fn texel(&self, k: u64) -> Texel {
-        let (width, height) = self.size();
-        Texel {
-            region: 0,
-            x: (k % width as u64) as u32,
-            y: (k / width as u64) as u32,
-            width,
-            height,
-        }
+        let (w, h) = self.size();
+        Texel::row_major(k, w, h)
     }
 
     /// Bilinear colours at `uv` (texel centres at (i+0.5)/size, clamped at the edges).
     fn targets(
         &mut self,
         uv: &[[f32; 2]],
-        _region: &[u32],
+        region: &[u32],
         out: &mut [[f32; 3]],
     ) -> stylecity::Result<()> {
-        match self {
-            Source::Image(t) => {
-                for (p, o) in uv.iter().zip(out.iter_mut()) {
-                    *o = t.sample(*p, [Wrap::ClampToEdge; 2], ColourSpace::Stored);
-                }
-            }
-            Source::Atlas { cache, ctx } => {
-                let colours = cache.sample(0, uv)?;
-                let rgba: Vec<[f32; 4]> = ctx.readback(&colours, 0, uv.len())?;
-                for (c, o) in rgba.iter().zip(out.iter_mut()) {
-                    *o = [c[0], c[1], c[2]];
-                }
-            }
+        let (cache, ctx) = match self {
+            Source::Image(t) => return t.targets(uv, region, out),
+            Source::Atlas { cache, ctx } => (cache, ctx),
+        };
+        let colours = cache.sample(0, uv)?;
+        let rgba: Vec<[f32; 4]> = ctx.readback(&colours, 0, uv.len())?;
+        for (c, o) in rgba.iter().zip(out.iter_mut()) {
+            *o = [c[0], c[1], c[2]];
         }
         Ok(())
     }
 
     /// The stored colours; an atlas hands back each tile's mapped pages once it has been read.
     fn stored(&mut self, ks: &[u64]) -> stylecity::Result<Vec<[f32; 3]>> {
-        let tile = self.tile();
-        let at = |k: u64| {
-            let t = self.texel(k);
+        let (w, h) = self.size();
+        let cache = match self {
+            Source::Image(t) => return t.stored(ks),
+            Source::Atlas { cache, .. } => cache,
+        };
+        let atlas = cache.atlas();
+        let tile = atlas.header().tile;
+        let tile_of = |k: u64| {
+            let t = Texel::row_major(k, w, h);
             (t.x, t.y, (t.x / tile, t.y / tile))
         };
         let mut out = Vec::with_capacity(ks.len());
         for (i, &k) in ks.iter().enumerate() {
-            let (x, y, here) = at(k);
-            out.push(match &*self {
-                Source::Image(t) => t.rgb[(y * t.width + x) as usize],
-                Source::Atlas { cache, .. } => {
-                    let atlas = cache.atlas();
-                    let v = atlas.format().decode(atlas.texel(0, x, y)?);
-                    if ks.get(i + 1).map(|&n| at(n).2) != Some(here) {
-                        atlas.release_tile(0, here.0, here.1)?;
-                    }
-                    [v[0], v[1], v[2]]
-                }
-            });
+            let (x, y, here) = tile_of(k);
+            let v = atlas.format().decode(atlas.texel(0, x, y)?);
+            if ks.get(i + 1).map(|&n| tile_of(n).2) != Some(here) {
+                atlas.release_tile(0, here.0, here.1)?;
+            }
+            out.push([v[0], v[1], v[2]]);
         }
         Ok(out)
     }
 
-    /// All texels of a small texture; for a large one, a seeded sample of whole tiles (an
-    /// atlas's, or 256² blocks), tile after tile, so that reading them stays local.
+    /// All texels of a small texture; for a large image, evenly strided texels; for a large atlas,
+    /// a seeded sample of whole tiles, tile after tile, so that reading them stays local.
     fn psnr_texels(&self, max: usize, seed: u64) -> Vec<u64> {
         let (tw, th) = self.size();
-        if self.texel_count() <= max as u64 {
-            return (0..self.texel_count()).collect();
-        }
+        let t = match self {
+            Source::Image(image) => return image.psnr_texels(max, seed),
+            _ if self.texel_count() <= max as u64 => return (0..self.texel_count()).collect(),
+            Source::Atlas { cache, .. } => cache.atlas().header().tile,
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-        let t = self.tile();
         let (nx, ny) = (tw.div_ceil(t), th.div_ceil(t));
         let mut out = Vec::with_capacity(max);
         while out.len() < max {
@@ -225,7 +211,7 @@ impl DistillSource for Source {
     }
 }
 
-/// Texel centres PSNR is measured on: all of them up to this many, else a seeded sample of tiles.
+/// Texel centres PSNR is measured on: all of them up to this many, else a sample of them.
 const PSNR_TEXELS: usize = 1 << 22;
 
 fn load_texture(path: &std::path::Path) -> anyhow::Result<Texels> {

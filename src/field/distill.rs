@@ -7,6 +7,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::field::{Batch, Trainer};
+use crate::render::sampler::{ColourSpace, Texels};
+use crate::render::Wrap;
 
 /// One texel distillation can draw: its region, column and row, and its texture's size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -19,6 +21,17 @@ pub struct Texel {
 }
 
 impl Texel {
+    /// Texel `k` of one `width`×`height` image numbered row after row, as region 0.
+    pub fn row_major(k: u64, width: u32, height: u32) -> Texel {
+        Texel {
+            region: 0,
+            x: (k % width as u64) as u32,
+            y: (k / width as u64) as u32,
+            width,
+            height,
+        }
+    }
+
     /// The UV of the texel's centre.
     pub fn centre(&self) -> [f32; 2] {
         [
@@ -47,6 +60,34 @@ pub trait DistillSource {
     fn psnr_texels(&self, max: usize, _seed: u64) -> Vec<u64> {
         let stride = self.texel_count().div_ceil(max.max(1) as u64).max(1);
         (0..self.texel_count()).step_by(stride as usize).collect()
+    }
+}
+
+/// Every texel of one image in memory, filtered under `wrap` in stored values: the one-region
+/// source of `field fit`.
+pub struct ImageTexels {
+    pub texels: Texels,
+    pub wrap: [Wrap; 2],
+}
+
+impl DistillSource for ImageTexels {
+    fn texel_count(&self) -> u64 {
+        self.texels.rgb.len() as u64
+    }
+
+    fn texel(&self, k: u64) -> Texel {
+        Texel::row_major(k, self.texels.width, self.texels.height)
+    }
+
+    fn targets(&mut self, uv: &[[f32; 2]], _region: &[u32], out: &mut [[f32; 3]]) -> Result<()> {
+        for (o, &p) in out.iter_mut().zip(uv) {
+            *o = self.texels.sample(p, self.wrap, ColourSpace::Stored);
+        }
+        Ok(())
+    }
+
+    fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>> {
+        Ok(ks.iter().map(|&k| self.texels.rgb[k as usize]).collect())
     }
 }
 
@@ -221,6 +262,26 @@ mod tests {
         Two.targets(&[[0.5; 2]; 2], &[0, 1], &mut out).unwrap();
         assert_eq!(out, [[0.0; 3], [1.0; 3]]);
         assert_eq!(Two.stored(&[4]).unwrap(), vec![[4.0; 3]]);
+    }
+
+    #[test]
+    fn image_texels_run_row_after_row() {
+        let texels = Texels {
+            width: 3,
+            height: 2,
+            rgb: (0..6).map(|i| [i as f32; 3]).collect(),
+        };
+        let mut s = ImageTexels {
+            texels,
+            wrap: [Wrap::ClampToEdge; 2],
+        };
+        assert_eq!(s.texel_count(), 6);
+        assert_eq!(s.texel(4), Texel::row_major(4, 3, 2));
+        assert_eq!((s.texel(4).x, s.texel(4).y), (1, 1));
+        assert_eq!(s.stored(&[5, 0]).unwrap(), vec![[5.0; 3], [0.0; 3]]);
+        let mut out = [[0.0; 3]];
+        s.targets(&[s.texel(4).centre()], &[0], &mut out).unwrap();
+        assert_eq!(out, [[4.0; 3]]);
     }
 
     #[test]

@@ -16,7 +16,9 @@ pub mod distill;
 mod file;
 mod train;
 
-pub use distill::{distill, psnr, DistillConfig, DistillSource, DistillStep, Psnr, Texel};
+pub use distill::{
+    distill, psnr, DistillConfig, DistillSource, DistillStep, ImageTexels, Psnr, Texel,
+};
 pub use file::{load, save};
 pub use train::{check_regions, AdamConfig, Batch, Evaluator, Trainer};
 

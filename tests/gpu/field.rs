@@ -3,9 +3,9 @@ use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
 use stylecity::field::distill::psnr_db;
 use stylecity::field::{
     distill, psnr, AdamConfig, Batch, DistillConfig, DistillSource, Evaluator, Field, FieldConfig,
-    Texel, Trainer,
+    ImageTexels, Trainer,
 };
-use stylecity::render::sampler::{ColourSpace, Texels};
+use stylecity::render::sampler::Texels;
 use stylecity::render::Wrap;
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
@@ -286,41 +286,6 @@ fn field_distillation_loss_falls() {
     );
 }
 
-/// One region of 16×8 texels: a smooth ramp, sampled as `field fit` samples an image.
-struct Ramp(Texels);
-
-impl DistillSource for Ramp {
-    fn texel_count(&self) -> u64 {
-        self.0.rgb.len() as u64
-    }
-    fn texel(&self, k: u64) -> Texel {
-        let (width, height) = (self.0.width, self.0.height);
-        Texel {
-            region: 0,
-            x: (k % width as u64) as u32,
-            y: (k / width as u64) as u32,
-            width,
-            height,
-        }
-    }
-    fn targets(
-        &mut self,
-        uv: &[[f32; 2]],
-        _: &[u32],
-        out: &mut [[f32; 3]],
-    ) -> stylecity::Result<()> {
-        for (o, &p) in out.iter_mut().zip(uv) {
-            *o = self
-                .0
-                .sample(p, [Wrap::ClampToEdge; 2], ColourSpace::Stored);
-        }
-        Ok(())
-    }
-    fn stored(&mut self, ks: &[u64]) -> stylecity::Result<Vec<[f32; 3]>> {
-        Ok(ks.iter().map(|&k| self.0.rgb[k as usize]).collect())
-    }
-}
-
 /// The library's distillation loop stops at its PSNR target, reports every step, and its PSNR
 /// agrees with one computed here from the evaluator.
 #[test]
@@ -343,11 +308,15 @@ fn distill_stops_at_its_psnr_target() {
             [u, v, 0.5 * (u + v)]
         })
         .collect();
-    let mut source = Ramp(Texels {
-        width: w,
-        height: h,
-        rgb,
-    });
+    // A smooth ramp, sampled as `field fit` samples an image.
+    let mut source = ImageTexels {
+        texels: Texels {
+            width: w,
+            height: h,
+            rgb,
+        },
+        wrap: [Wrap::ClampToEdge; 2],
+    };
     let mut trainer = Trainer::new(&ctx, &f, 256, AdamConfig::default()).unwrap();
     let cfg = DistillConfig {
         steps: 300,
@@ -385,7 +354,7 @@ fn distill_stops_at_its_psnr_target() {
         .unwrap();
     let se: f64 = got
         .iter()
-        .zip(&source.0.rgb)
+        .zip(&source.texels.rgb)
         .flat_map(|(g, want)| (0..3).map(move |c| (g[c] as f64 - want[c] as f64).powi(2)))
         .sum();
     let want = psnr_db(se / (3 * got.len()) as f64);
