@@ -70,3 +70,27 @@ impl<T> VkResultExt<T> for std::result::Result<T, ash::vk::Result> {
         self.map_err(|result| Error::Vulkan { call, result })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scene_errors_keep_their_variant() {
+        let dir = tempfile::tempdir().unwrap();
+        let broken = dir.path().join("broken.glb");
+        std::fs::write(&broken, b"glTF\x02\0\0\0 not a GLB").unwrap();
+        let open = |p| crate::render::RenderScene::open(p).err().expect("refused");
+        let e = open(&broken);
+        assert!(
+            matches!(e, Error::Scene(stylecity_tiles::Error::Malformed { .. })),
+            "{e:?}"
+        );
+        let missing = dir.path().join("missing.gltf");
+        let e = open(&missing);
+        assert!(
+            matches!(e, Error::Scene(stylecity_tiles::Error::Io { .. })),
+            "{e:?}"
+        );
+    }
+}

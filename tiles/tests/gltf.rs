@@ -127,6 +127,19 @@ fn glb_copy_replaces_only_the_image() {
     assert!(dir.join("out2/renamed.glb").is_file());
     // The input folder itself is refused.
     assert!(copy(&dir.join("in/model.glb"), &dir.join("in"), &mut invert).is_err());
+    // A callback's own error stays the cause, not a string in a message.
+    let mut refuse = |_: &ImageId, _: RgbaImage| -> Result<RgbaImage, CallbackError> {
+        Err(std::io::Error::other("no paint left").into())
+    };
+    let e = copy(&dir.join("in/model.glb"), &dir.join("out3"), &mut refuse).unwrap_err();
+    let Error::Callback { source, .. } = &e else {
+        panic!("{e}")
+    };
+    assert!(source.downcast_ref::<std::io::Error>().is_some(), "{e}");
+    assert_eq!(
+        std::error::Error::source(&e).unwrap().to_string(),
+        "no paint left"
+    );
 }
 
 #[test]
