@@ -54,7 +54,7 @@ fn scene_opens_and_counts_match_the_report() {
     assert_eq!(written, r.bytes);
     assert_eq!(r.files.last(), Some(&r.gltf));
     // Metres, Y up, centred: about 200 m across, the canal below street level, no building
-    // taller than the tallest tower the plan allows (22 floors).
+    // taller than the tallest tower the layout allows (22 floors).
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&r.gltf).unwrap()).unwrap();
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     for m in doc["meshes"].as_array().unwrap() {

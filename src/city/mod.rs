@@ -38,8 +38,8 @@
 //! noise is an integer hash, so the same configuration gives byte-identical files.
 
 mod gltf;
+mod layout;
 mod mesh;
-mod plan;
 pub mod texture;
 
 use std::path::{Component, Path, PathBuf};
@@ -193,7 +193,7 @@ pub fn generate(cfg: &CityConfig, out_dir: &Path) -> Result<CityReport> {
     }
     std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     let layouts = atlas_layouts(cfg.texture_size);
-    let (builder, counts) = plan::build(cfg.seed, cfg.blocks, &layouts);
+    let (builder, counts) = layout::build(cfg.seed, cfg.blocks, &layouts);
     let mut images = Vec::new();
     let mut semantic = Vec::new();
     let mut texels = 0u64;

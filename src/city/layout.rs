@@ -1,4 +1,4 @@
-//! The street plan and everything standing on it, drawn from one seeded generator.
+//! The street layout and everything standing on it, drawn from one seeded generator.
 //!
 //! A grid of city blocks (near-square, surplus grid places become parks) is separated by 12 m
 //! two-lane roads with crossings at the junctions. Each block has a raised 4 m sidewalk with kerbs,
@@ -31,7 +31,7 @@ const FAR_BANK: f32 = 12.0;
 /// Lots longer than this are split again.
 const MAX_LOT: f32 = 34.0;
 
-/// How many of each thing the plan placed.
+/// How many of each thing the layout placed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Counts {
     pub buildings: u32,
