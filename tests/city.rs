@@ -1,13 +1,16 @@
 //! The procedural demo city: it opens as a scene with the counts it reports, every triangle maps
-//! into one atlas cell, the label atlases hold the classes, same seed gives the same bytes.
+//! into one atlas cell, the label atlases hold the classes, same seed gives the same bytes. As 3D
+//! Tiles it is a REPLACE-refined quadtree with a texture per tile that `tiles info` reads.
 
 use std::collections::BTreeSet;
 use std::path::Path;
 
 use stylecity::city::texture::AtlasLayout;
-use stylecity::city::{atlas_layouts, generate, CityConfig, CityReport, Class};
+use stylecity::city::{
+    atlas_layouts, generate, generate_tiles, CityConfig, CityReport, Class, TilesConfig,
+};
 use stylecity::Error;
-use stylecity_tiles::{GltfAsset, Scene};
+use stylecity_tiles::{Filter, GltfAsset, Refine, Scene};
 
 fn small(seed: u64) -> CityConfig {
     CityConfig {
@@ -272,5 +275,235 @@ fn bad_outputs_and_configurations_are_refused() {
         assert!(err.to_string().contains(flag), "{err}");
         // A refused configuration writes nothing.
         assert!(!out.exists());
+    }
+}
+
+fn small_tiles() -> (CityConfig, TilesConfig) {
+    (
+        CityConfig {
+            seed: 2,
+            blocks: 4,
+            texture_size: 256,
+        },
+        TilesConfig {
+            tiles_per_side: 4,
+            lod_levels: 2,
+            tile_texture_size: 256,
+            origin: Some([45.43, 12.33, 2.0]),
+        },
+    )
+}
+
+#[test]
+fn tiled_city_is_a_replace_refined_quadtree_with_a_texture_per_tile() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tiles");
+    let (cfg, tiles) = small_tiles();
+    let r = generate_tiles(&cfg, &tiles, &out).unwrap();
+    // A content-less root over 2×2 coarse tiles over 4×4 leaves, one texture per content tile.
+    assert_eq!((r.tiles, r.levels, r.leaves, r.textures), (21, 3, 16, 20));
+    assert_eq!(r.texels, 20 * 256 * 256);
+    let info = std::process::Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .args(["--json", "tiles", "info"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    let s: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(s["format"], "3dtiles");
+    assert_eq!(s["version"], "1.1");
+    assert_eq!(s["tiles_per_level"], serde_json::json!([1, 4, 16]));
+    assert_eq!(s["leaves"], 16);
+    assert_eq!(s["contents"]["glb"], 20);
+    assert_eq!(s["textures"], 20);
+    assert_eq!(s["texels"], r.texels);
+    assert_eq!(s["triangles"], r.triangles);
+    let written: u64 = walk(&out)
+        .iter()
+        .map(|f| std::fs::metadata(f).unwrap().len())
+        .sum();
+    assert_eq!(written, r.bytes);
+    // Nothing of the temporary folders is left.
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+
+    let Scene::Tileset(set) = Scene::open(&out).unwrap() else {
+        panic!("not a tileset")
+    };
+    let root = &set.json()["root"];
+    let t: Vec<f64> = serde_json::from_value(root["transform"].clone()).unwrap();
+    let from_centre = (t[12] * t[12] + t[13] * t[13] + t[14] * t[14]).sqrt();
+    assert!((6.36e6..6.39e6).contains(&from_centre), "{t:?}");
+    let mut errors = [f64::NAN; 3];
+    let mut triangles = [0u64; 3];
+    let mut images = BTreeSet::new();
+    for tile in set.tiles(Filter::All) {
+        let tile = tile.unwrap();
+        let level = tile.level as usize;
+        assert_eq!(tile.refine, Refine::Replace);
+        assert!(
+            errors[level].is_nan() || errors[level] == tile.geometric_error,
+            "{}",
+            tile.id
+        );
+        errors[level] = tile.geometric_error;
+        assert_eq!(tile.contents.len(), usize::from(level > 0), "{}", tile.id);
+        let (lo, hi) = tile.bounding_volume.world_aabb(&tile.transform);
+        for m in set.tile_meshes(&tile).unwrap() {
+            for p in &m.positions {
+                let w = stylecity_tiles::mesh::transform_point(&m.transform, p.map(f64::from));
+                assert!((0..3).all(|d| w[d] >= lo[d] - 0.01 && w[d] <= hi[d] + 0.01));
+            }
+            triangles[level] += m.triangle_count() as u64;
+        }
+        for rel in &tile.contents {
+            images.insert(rel.clone());
+            check_tile_content(&set.root_dir().join(rel), tiles.tile_texture_size);
+        }
+    }
+    assert_eq!(images.len(), 20);
+    // Geometric error halves per level (up to JSON's decimal rounding); the coarse level leaves
+    // out props the leaves have.
+    let halves = |a: f64, b: f64| (b - a / 2.0).abs() < 1e-12 * a;
+    assert!(
+        errors[0] > 0.0 && halves(errors[0], errors[1]) && halves(errors[1], errors[2]),
+        "{errors:?}"
+    );
+    assert!(
+        triangles[1] > 0 && triangles[1] < triangles[2],
+        "{triangles:?}"
+    );
+}
+
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// One tile: one mesh and one material whose JPEG and PNG label textures are its own, and every
+/// triangle shows labelled texels.
+fn check_tile_content(glb: &Path, size: u32) {
+    let asset = GltfAsset::open(glb).unwrap();
+    let meshes = asset.meshes().unwrap();
+    assert_eq!(meshes.len(), 1);
+    let bytes = std::fs::read(glb).unwrap();
+    let chunks = stylecity_tiles::glb::parse(&bytes, "tile").unwrap();
+    let json: serde_json::Value = serde_json::from_slice(chunks.json).unwrap();
+    assert_eq!(json["materials"].as_array().unwrap().len(), 1);
+    let image = meshes[0].base_color_image.unwrap();
+    assert_eq!(json["images"][image]["mimeType"], "image/jpeg");
+    let colour = asset.decode_image(image).unwrap();
+    assert_eq!(colour.dimensions(), (size, size));
+    let tex = json["materials"][0]["extras"]["stylecity_semantic"]["index"]
+        .as_u64()
+        .unwrap() as usize;
+    let source = json["textures"][tex]["source"].as_u64().unwrap() as usize;
+    assert_eq!(json["images"][source]["mimeType"], "image/png");
+    let bytes = asset.image_bytes(source).unwrap();
+    let labels = image::load_from_memory(&bytes).unwrap();
+    assert!(matches!(labels, image::DynamicImage::ImageLuma8(_)));
+    let labels = labels.into_luma8();
+    let uvs = meshes[0].uvs.as_ref().unwrap();
+    for t in meshes[0].indices.chunks_exact(3) {
+        let uv = [0, 1, 2].map(|k| uvs[t[k] as usize]);
+        assert!(uv.iter().flatten().all(|x| (0.0..=1.0).contains(x)));
+        let c = [0, 1].map(|k| (uv[0][k] + uv[1][k] + uv[2][k]) / 3.0 * size as f32);
+        let class = labels.get_pixel(c[0] as u32, c[1] as u32)[0];
+        assert!(
+            (1..Class::ALL.len() as u8).contains(&class),
+            "{}: triangle {uv:?} shows class {class}",
+            glb.display()
+        );
+    }
+}
+
+#[test]
+fn tiled_city_is_reproducible_replaces_itself_and_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cfg, tiles) = small_tiles();
+    let cfg = CityConfig { blocks: 1, ..cfg };
+    let tiles = TilesConfig {
+        tiles_per_side: 2,
+        origin: None,
+        ..tiles
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    generate_tiles(&cfg, &tiles, &a).unwrap();
+    generate_tiles(&cfg, &tiles, &b).unwrap();
+    let read = |d: &Path| {
+        let mut v: Vec<_> = walk(d)
+            .into_iter()
+            .map(|p| {
+                (
+                    p.strip_prefix(d).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let first = read(&a);
+    assert!(first == read(&b), "two runs with one seed differ");
+    // A plain local frame has no root transform.
+    let doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("tileset.json")).unwrap()).unwrap();
+    assert!(doc["root"].get("transform").is_none());
+    // Writing again over an earlier tiled city replaces it.
+    let other = CityConfig { seed: 3, ..cfg };
+    generate_tiles(&other, &tiles, &a).unwrap();
+    assert!(read(&a) != first);
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+    // A folder holding anything else is refused and left alone, and so are bad cuts.
+    let c = dir.path().join("c");
+    generate(&small(1), &c).unwrap();
+    let err = generate_tiles(&cfg, &tiles, &c).unwrap_err();
+    assert!(err.to_string().contains("not a tiled city"), "{err}");
+    assert!(c.join("city.gltf").exists());
+    for (bad, flag) in [
+        (
+            TilesConfig {
+                tiles_per_side: 3,
+                ..tiles.clone()
+            },
+            "--tiles-per-side",
+        ),
+        (
+            TilesConfig {
+                lod_levels: 3,
+                ..tiles.clone()
+            },
+            "--lod-levels",
+        ),
+        (
+            TilesConfig {
+                tile_texture_size: 16,
+                ..tiles.clone()
+            },
+            "--tile-texture-size",
+        ),
+        (
+            TilesConfig {
+                origin: Some([91.0, 0.0, 0.0]),
+                ..tiles.clone()
+            },
+            "--origin",
+        ),
+    ] {
+        let d = dir.path().join("d");
+        let err = generate_tiles(&cfg, &bad, &d).unwrap_err();
+        assert!(err.to_string().contains(flag), "{err}");
+        assert!(!d.exists());
     }
 }

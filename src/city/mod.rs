@@ -33,19 +33,26 @@
 //! texture index of its atlas's semantic image (sampled with a nearest-filter sampler), and
 //! `asset.extras.stylecity_semantic_classes` maps class names to ids.
 //!
+//! # As 3D Tiles
+//! [`generate_tiles`] writes the same city as a 3D Tiles 1.1 set shaped like a photogrammetry
+//! export: a quadtree of GLB tiles, each with textures of its own (see `tileset.rs`).
+//!
 //! # Determinism
 //! All randomness comes from one ChaCha8 generator seeded with `CityConfig::seed`, and the texture
 //! noise is an integer hash, so the same configuration gives byte-identical files.
 
+mod charts;
 mod gltf;
 mod layout;
 mod mesh;
 pub mod texture;
+mod tileset;
 
 use std::path::{Component, Path, PathBuf};
 
 use crate::error::{Error, Result};
 use texture::{Atlas, AtlasLayout};
+pub use tileset::{generate_tiles, TilesConfig, TilesReport, TILESET_FILE};
 
 /// The semantic classes of the label textures (the ids are the texel values).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
