@@ -37,7 +37,7 @@ pub struct CityArgs {
     tile_texture_size: u32,
     /// Georeference the set: LAT,LON[,HEIGHT] (degrees, metres) of the city's centre, written as
     /// an east-north-up root transform. Without it the set is in a plain local frame.
-    #[arg(long, requires = "tiles", value_delimiter = ',', num_args = 2..=3)]
+    #[arg(long, requires = "tiles", value_delimiter = ',')]
     origin: Option<Vec<f64>>,
 }
 
@@ -50,14 +50,20 @@ pub fn run(global: &Global, args: &CityArgs) -> anyhow::Result<()> {
     };
     let mut m = Map::new();
     if args.tiles {
+        let origin = match args.origin.as_deref() {
+            None => None,
+            Some(&[lat, lon]) => Some([lat, lon, 0.0]),
+            Some(&[lat, lon, h]) => Some([lat, lon, h]),
+            Some(other) => anyhow::bail!(
+                "--origin takes LAT,LON or LAT,LON,HEIGHT, not {} numbers",
+                other.len()
+            ),
+        };
         let tiles = TilesConfig {
             tiles_per_side: args.tiles_per_side,
             lod_levels: args.lod_levels,
             tile_texture_size: args.tile_texture_size,
-            origin: args
-                .origin
-                .as_ref()
-                .map(|o| [o[0], o[1], o.get(2).copied().unwrap_or(0.0)]),
+            origin,
         };
         let r = generate_tiles(&cfg, &tiles, &args.out)?;
         m.insert("tileset".into(), json!(r.tileset.display().to_string()));
