@@ -21,7 +21,6 @@ layout(set = 0, binding = 5) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
 
 layout(push_constant) uniform Push {
     uint n;
-    uint grid_per_region; // floats of grid tables per region
     uint mlp_offset;      // float index of the first MLP in Params (the Mlp block starts there)
     uint mlp_stride;      // floats between per-region MLPs; 0 when the MLP is shared
 } pc;
@@ -35,7 +34,7 @@ void main() {
         return;
     }
     uint r = region[s];
-    encode(r * pc.grid_per_region, uv[s]);
+    encode(r, uv[s]);
     vec3 z = mlp_forward(r * pc.mlp_stride);
     vec3 y = 1.0 / (1.0 + exp(-z));
     rgb[s * 3u] = y.x;

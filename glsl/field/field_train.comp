@@ -33,7 +33,6 @@ layout(set = 0, binding = 9) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
 
 layout(push_constant) uniform Push {
     uint n;
-    uint grid_per_region;
     uint mlp_offset;
     uint mlp_stride;
     float loss_scale; // L = loss_scale * sum of squared errors (1 / (3 * batch) for the mean)
@@ -48,10 +47,9 @@ void main() {
         return;
     }
     uint r = region[s];
-    uint grid_base = r * pc.grid_per_region;
     uint mlp = r * pc.mlp_stride;
     vec2 p = uv[s];
-    encode(grid_base, p);
+    encode(r, p);
     vec3 z = mlp_forward(mlp);
     vec3 y = 1.0 / (1.0 + exp(-z));
     vec3 t = vec3(target[s * 3u], target[s * 3u + 1u], target[s * 3u + 2u]);
@@ -111,7 +109,7 @@ void main() {
     for (uint l = 0u; l < LEVELS; ++l) {
         uint entry[4];
         float weight[4];
-        grid_corners(l, p, entry, weight);
+        grid_corners(r * LEVELS + l, p, entry, weight);
         for (uint f = 0u; f < FEATURES; ++f) {
             uint i = l * FEATURES + f;
             float g = 0.0;
@@ -119,7 +117,7 @@ void main() {
                 g += MLP_WEIGHT(mlp + o * IN_DIM + i) * d[o];
             }
             for (uint k = 0u; k < 4u; ++k) {
-                atomicAdd(grads[grid_base + entry[k] * FEATURES + f], weight[k] * g);
+                atomicAdd(grads[entry[k] * FEATURES + f], weight[k] * g);
             }
         }
     }

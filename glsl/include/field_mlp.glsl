@@ -37,15 +37,15 @@ vec3 mlp_forward(uint base) {
     return z;
 }
 
-void encode(uint region_base, vec2 uv) {
+void encode(uint region, vec2 uv) {
     for (uint l = 0u; l < LEVELS; ++l) {
         uint entry[4];
         float weight[4];
-        grid_corners(l, uv, entry, weight);
+        grid_corners(region * LEVELS + l, uv, entry, weight);
         for (uint f = 0u; f < FEATURES; ++f) {
             float acc = 0.0;
             for (uint k = 0u; k < 4u; ++k) {
-                acc += weight[k] * params[region_base + entry[k] * FEATURES + f];
+                acc += weight[k] * params[entry[k] * FEATURES + f];
             }
             x[l * FEATURES + f] = acc;
         }

@@ -1,10 +1,13 @@
-// Multi-resolution 2D hash grid (Müller et al. 2022). The including shader declares the spec
-// constants LEVELS and FEATURES and the buffers `levels` (uvec4 per level: resolution, entry
-// offset, entry count, dense flag) and `params` (the flat parameter buffer).
+// Multi-resolution 2D hash grid (Müller et al. 2022), one per region. The including shader
+// declares the spec constants LEVELS and FEATURES and the buffers `levels` (uvec4 per level:
+// resolution, entry offset from the start of `params`, entry count, dense flag; LEVELS per
+// region, region after region, since each region's grid is sized from its own texture) and
+// `params` (the flat parameter buffer).
 #ifndef HASH_GRID_GLSL
 #define HASH_GRID_GLSL
 
-// Entry index and bilinear weight of each of the 4 cell corners around `uv` at level `l`.
+// Entry index and bilinear weight of each of the 4 cell corners around `uv` at level `l` of
+// the levels table (region * LEVELS + level).
 // Dense levels index the (res+1)^2 vertices directly; larger ones use the spatial hash
 // x*1 xor y*2654435761 modulo the (power-of-two) table size.
 void grid_corners(uint l, vec2 uv, out uint entry[4], out float weight[4]) {

@@ -38,7 +38,8 @@ pub struct FitArgs {
     /// Samples per step (a multiple of 4).
     #[arg(long, default_value_t = 16384)]
     batch: u32,
-    #[arg(long, default_value_t = 16)]
+    /// Grid levels (`stylize` calls it --grid-levels; its --levels are view-plan levels).
+    #[arg(long, visible_alias = "grid-levels", default_value_t = 16)]
     levels: u32,
     #[arg(long, default_value_t = 2)]
     features: u32,
@@ -249,6 +250,7 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
         hidden_layers: a.layers,
         regions: 1,
         mlp_per_region: false,
+        region_grids: Vec::new(),
     };
     let field = Field::init(config, a.seed)?;
     let ctx = global.context()?;

@@ -7,6 +7,7 @@ use std::time::Duration;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
+use stylecity::field::FieldConfig;
 use stylecity::stylize::{self, StylizeConfig, StylizeReport};
 use stylecity::vgg::weights::{self, VggWeights};
 
@@ -76,10 +77,24 @@ pub struct Settings {
     checkpoint_every: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Hash-grid parameters per texel of each texture: every region's grid is sized from its
+    /// own texels (README, "How big the field is").
+    #[arg(long = "field-budget", default_value_t = stylize::DEFAULT_FIELD_BUDGET)]
+    field_budget: f64,
+    /// Hash-grid levels of every region (the MLP's input is levels × 2 features).
+    #[arg(long = "grid-levels", default_value_t = 16)]
+    grid_levels: u32,
+    /// log2 of the largest hash table any region's grid may get.
+    #[arg(long = "log2-table", default_value_t = 18)]
+    log2_table: u32,
+    /// GPU memory for cached geometry, MiB.
+    #[arg(long = "gpu-budget-mib", default_value_t = 512)]
+    gpu_budget_mib: u64,
 }
 
 impl Settings {
     fn config(&self) -> StylizeConfig {
+        let defaults = StylizeConfig::default();
         StylizeConfig {
             resolution: self.resolution,
             levels: self.levels,
@@ -93,7 +108,14 @@ impl Settings {
             texture_scale: self.texture_scale,
             checkpoint_interval: Duration::from_secs(self.checkpoint_every),
             seed: self.seed,
-            ..StylizeConfig::default()
+            field_budget: self.field_budget,
+            gpu_budget: self.gpu_budget_mib << 20,
+            field: FieldConfig {
+                levels: self.grid_levels,
+                log2_table: self.log2_table,
+                ..defaults.field.clone()
+            },
+            ..defaults
         }
     }
 }
@@ -195,6 +217,13 @@ fn run_stylize(
 
 fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_json::Value>) {
     let round = |v: f64, k: f64| (v * k).round() / k;
+    if r.skipped_meshes > 0 {
+        log::warn!(
+            "skipped {} meshes ({} triangles) without UVs or a base-colour texture",
+            r.skipped_meshes,
+            r.skipped_triangles
+        );
+    }
     if !global.json {
         // The per-stage time table goes to stderr, so that stdout stays the one summary line.
         eprintln!("{:<10} {:>10}", "stage", "seconds");
@@ -220,6 +249,11 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
         m.insert(format!("{name}_loss_end"), json!(round(end as f64, 1e4)));
     }
     m.insert("texels_baked".into(), json!(r.texels_baked));
+    m.insert("skipped_meshes".into(), json!(r.skipped_meshes));
+    m.insert("field_params".into(), json!(r.field_params));
+    // The field's f32 bytes against the 8-bit RGB textures it stands for.
+    let ratio = (r.field_params * 4) as f64 / (r.texels * 3).max(1) as f64;
+    m.insert("field_to_texture_bytes".into(), json!(round(ratio, 1000.0)));
     for (stage, s) in &r.stages {
         m.insert(format!("{stage}_s"), json!(round(*s, 10.0)));
     }

@@ -27,13 +27,8 @@ pub fn grid_corners(lv: &Level, uv: [f32; 2]) -> ([u32; 4], [f32; 4]) {
     (entry, weight)
 }
 
-pub fn encode(
-    cfg: &FieldConfig,
-    levels: &[Level],
-    params: &[f32],
-    region_base: usize,
-    uv: [f32; 2],
-) -> Vec<f32> {
+/// The encoding at `uv` on one region's grid: `levels` is its slice of the levels table.
+pub fn encode(cfg: &FieldConfig, levels: &[Level], params: &[f32], uv: [f32; 2]) -> Vec<f32> {
     let feats = cfg.features as usize;
     let mut x = vec![0.0; cfg.input_dim() as usize];
     for (l, lv) in levels.iter().enumerate() {
@@ -41,7 +36,7 @@ pub fn encode(
         for f in 0..feats {
             let mut acc = 0.0;
             for k in 0..4 {
-                acc += weight[k] * params[region_base + entry[k] as usize * feats + f];
+                acc += weight[k] * params[entry[k] as usize * feats + f];
             }
             x[l * feats + f] = acc;
         }
@@ -101,17 +96,13 @@ pub fn field_fwd(
     region: &[u32],
 ) -> Vec<[f32; 3]> {
     let levels = cfg.grid_levels();
+    let per_region = cfg.levels as usize;
     let mut h = vec![0.0; (cfg.hidden_layers * cfg.width) as usize];
     uv.iter()
         .zip(region)
         .map(|(&p, &r)| {
-            let x = encode(
-                cfg,
-                &levels,
-                params,
-                r as usize * layout.grid_per_region as usize,
-                p,
-            );
+            let r_levels = &levels[r as usize * per_region..][..per_region];
+            let x = encode(cfg, r_levels, params, p);
             let base = layout.mlp_offset as usize + r as usize * layout.mlp_stride as usize;
             mlp_forward(cfg, params, base, &x, &mut h).map(sigmoid)
         })

@@ -84,9 +84,9 @@ fn backprop(
     let mut grads = vec![0.0f32; params.len()];
     let mut h = vec![0.0; hidden * w];
     for (s, (&p, &r)) in uv.iter().zip(region).enumerate() {
-        let grid_base = r as usize * layout.grid_per_region as usize;
+        let r_levels = &levels[r as usize * cfg.levels as usize..][..cfg.levels as usize];
         let mlp = layout.mlp_offset as usize + r as usize * layout.mlp_stride as usize;
-        let x = encode(cfg, &levels, params, grid_base, p);
+        let x = encode(cfg, r_levels, params, p);
         let z = mlp_forward(cfg, params, mlp, &x, &mut h);
         let y = z.map(sigmoid);
         let g = dl_dy(s, y);
@@ -121,7 +121,7 @@ fn backprop(
                 grads[mlp + o * input + i] += d[o] * x[i];
             }
         }
-        for (l, lv) in levels.iter().enumerate() {
+        for (l, lv) in r_levels.iter().enumerate() {
             let (entry, weight) = grid_corners(lv, p);
             for f in 0..feats {
                 let i = l * feats + f;
@@ -130,7 +130,7 @@ fn backprop(
                     g += params[mlp + o * input + i] * d[o];
                 }
                 for k in 0..4 {
-                    grads[grid_base + entry[k] as usize * feats + f] += weight[k] * g;
+                    grads[entry[k] as usize * feats + f] += weight[k] * g;
                 }
             }
         }

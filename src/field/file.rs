@@ -2,13 +2,17 @@
 //!
 //! ```text
 //! magic    8 bytes  "SCFIELD\0"
-//! version  u32 LE   1
+//! version  u32 LE   2
 //! hlen     u32 LE   length of the JSON header
 //! header   hlen     {"config": FieldConfig, "params": N, "optimizer_step": null | t}
 //! params   N f32 LE
 //! m, v     N f32 LE each, only when optimizer_step is set
 //! crc32    u32 LE   of every byte before it
 //! ```
+//!
+//! Version 2 lets the configuration give every region its own grid (`region_grids`). A
+//! version 1 file is a version 2 file whose regions share one grid, so both are read; a build
+//! that reads only version 1 refuses version 2 by its number rather than misreading it.
 
 use std::io::Write;
 use std::path::Path;
@@ -19,7 +23,9 @@ use crate::error::{Error, Result};
 use crate::field::{Field, FieldConfig, OptimizerState};
 
 const MAGIC: &[u8; 8] = b"SCFIELD\0";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
+/// The versions this build reads.
+const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
 
 #[derive(Serialize, Deserialize)]
 struct Header {
@@ -66,9 +72,11 @@ pub fn load(path: &Path) -> Result<Field> {
         return Err(bad("not a stylecity .field file (bad magic)".into()));
     }
     let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-    if version != VERSION {
+    if !READS.contains(&version) {
         return Err(bad(format!(
-            "field file version {version}; this build reads version {VERSION} (re-run `stylecity field fit`)"
+            "field file version {version}; this build reads versions {} to {VERSION} (re-run \
+             `stylecity field fit` or `stylecity stylize` with this build)",
+            READS.start()
         )));
     }
     let hlen = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes")) as usize;
@@ -129,6 +137,7 @@ pub fn load(path: &Path) -> Result<Field> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::field::RegionGrid;
 
     fn small() -> Field {
         let config = FieldConfig {
@@ -166,13 +175,52 @@ mod tests {
         };
         check(&bytes[..bytes.len() - 9], "truncated");
         check(&bytes[..10], "bad magic");
-        let mut v2 = bytes.clone();
-        v2[8] = 2;
-        check(&v2, "version 2");
+        let mut v3 = bytes.clone();
+        v3[8] = 3;
+        check(&v3, "version 3");
         let mut flipped = bytes.clone();
         let last = flipped.len() - 20;
         flipped[last] ^= 0x40;
         check(&flipped, "checksum");
         check(b"PK\x03\x04 not a field at all", "bad magic");
+
+        // A version 1 file (one grid for every region) is still read.
+        let mut v1 = bytes.clone();
+        v1[8] = 1;
+        let body = v1.len() - 4;
+        let crc = crc32fast::hash(&v1[..body]);
+        v1[body..].copy_from_slice(&crc.to_le_bytes());
+        let p = dir.path().join("v1.field");
+        std::fs::write(&p, &v1).unwrap();
+        assert_eq!(load(&p).unwrap(), f);
+    }
+
+    #[test]
+    fn field_file_keeps_per_region_grids() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("regions.field");
+        let config = FieldConfig {
+            regions: 3,
+            region_grids: vec![
+                RegionGrid {
+                    finest_resolution: 40,
+                    log2_table: 8,
+                },
+                RegionGrid {
+                    finest_resolution: 17,
+                    log2_table: 5,
+                },
+                RegionGrid {
+                    finest_resolution: 300,
+                    log2_table: 10,
+                },
+            ],
+            ..small().config
+        };
+        let f = Field::init(config, 5).unwrap();
+        save(&f, &path).unwrap();
+        let back = load(&path).unwrap();
+        assert_eq!(back.config.region_grids, f.config.region_grids);
+        assert_eq!(back, f);
     }
 }

@@ -29,15 +29,30 @@ use crate::error::{Error, Result};
 pub struct FieldConfig {
     pub levels: u32,
     pub features: u32,
-    /// log2 of the hash table size per level.
+    /// log2 of the hash table size per level, for every region without its own `region_grids`
+    /// entry.
     pub log2_table: u32,
     pub base_resolution: u32,
-    /// Grid resolution of the finest level; the texture's larger side makes one level per texel.
+    /// Grid resolution of the finest level, for every region without its own `region_grids`
+    /// entry; the texture's larger side makes one level per texel.
     pub finest_resolution: u32,
     pub width: u32,
     pub hidden_layers: u32,
     pub regions: u32,
     pub mlp_per_region: bool,
+    /// One grid shape per region, when regions differ in size (stylize sizes each from its own
+    /// texture, see [`FieldConfig::grid_for_texels`]); empty: every region has
+    /// `finest_resolution` and `log2_table`. The level count and features are shared: they set
+    /// the MLP's input.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub region_grids: Vec<RegionGrid>,
+}
+
+/// The part of a hash grid's shape that may differ between regions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RegionGrid {
+    pub finest_resolution: u32,
+    pub log2_table: u32,
 }
 
 impl Default for FieldConfig {
@@ -52,6 +67,7 @@ impl Default for FieldConfig {
             hidden_layers: 2,
             regions: 1,
             mlp_per_region: false,
+            region_grids: Vec::new(),
         }
     }
 }
@@ -66,10 +82,10 @@ pub struct Level {
     pub dense: u32,
 }
 
-/// Where each block of the flat parameter buffer starts, in floats.
+/// Where each block of the flat parameter buffer starts, in floats. The grids' blocks are in
+/// [`FieldConfig::grid_levels`], whose offsets count from the buffer's start.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Layout {
-    pub grid_per_region: u32,
     pub mlp_offset: u32,
     pub mlp_size: u32,
     /// Floats between per-region MLPs: 0 when the MLP is shared.
@@ -80,6 +96,9 @@ pub struct Layout {
 fn round4(x: u64) -> u64 {
     x.div_ceil(4) * 4
 }
+
+/// The table sizes the kernels take: a level's hash is masked with its power-of-two size.
+const LOG2_TABLE: std::ops::RangeInclusive<u32> = 4..=24;
 
 impl FieldConfig {
     pub fn input_dim(&self) -> u32 {
@@ -95,6 +114,17 @@ impl FieldConfig {
         shapes
     }
 
+    /// Region `region`'s grid shape: its `region_grids` entry, or the shared one.
+    pub fn region_grid(&self, region: u32) -> RegionGrid {
+        self.region_grids
+            .get(region as usize)
+            .copied()
+            .unwrap_or(RegionGrid {
+                finest_resolution: self.finest_resolution,
+                log2_table: self.log2_table,
+            })
+    }
+
     /// Checks every option and names the one to change.
     pub fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(Error::InvalidInput(msg));
@@ -108,10 +138,7 @@ impl FieldConfig {
             return bad(format!("--features {}: use 1, 2, 4 or 8", self.features));
         }
         if !(1..=32).contains(&self.levels) {
-            return bad(format!("--levels {}: use 1 to 32", self.levels));
-        }
-        if !(4..=24).contains(&self.log2_table) {
-            return bad(format!("--log2-table {}: use 4 to 24", self.log2_table));
+            return bad(format!("--grid-levels {}: use 1 to 32", self.levels));
         }
         if !(1..=8).contains(&self.hidden_layers) {
             return bad(format!(
@@ -119,27 +146,41 @@ impl FieldConfig {
                 self.hidden_layers
             ));
         }
-        if self.base_resolution < 1 || self.finest_resolution < self.base_resolution {
-            return bad(format!(
-                "grid resolutions {}..{}: the finest must be at least the base",
-                self.base_resolution, self.finest_resolution
-            ));
-        }
         if self.regions == 0 {
             return bad("a field needs at least one region".into());
+        }
+        if !self.region_grids.is_empty() && self.region_grids.len() != self.regions as usize {
+            return bad(format!(
+                "{} region grids for a field of {} regions",
+                self.region_grids.len(),
+                self.regions
+            ));
+        }
+        for r in 0..self.regions {
+            let g = self.region_grid(r);
+            if !LOG2_TABLE.contains(&g.log2_table) {
+                return bad(format!("--log2-table {}: use 4 to 24", g.log2_table));
+            }
+            if self.base_resolution < 1 || g.finest_resolution < self.base_resolution {
+                return bad(format!(
+                    "grid resolutions {}..{}: the finest must be at least the base",
+                    self.base_resolution, g.finest_resolution
+                ));
+            }
         }
         self.layout_checked().map(|_| ())
     }
 
-    /// instant-ngp's level schedule: resolutions grow geometrically from the base to the finest.
-    pub fn grid_levels(&self) -> Vec<Level> {
+    /// instant-ngp's level schedule for one grid: resolutions grow geometrically from the base
+    /// to the finest. Offsets count entries from the grid's first.
+    fn levels_of(&self, grid: RegionGrid) -> Vec<Level> {
         let scale = if self.levels > 1 {
-            ((self.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
+            ((grid.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
                 / (self.levels - 1) as f64
         } else {
             0.0
         };
-        let table = 1u64 << self.log2_table;
+        let table = 1u64 << grid.log2_table;
         let mut offset = 0u64;
         (0..self.levels)
             .map(|l| {
@@ -161,9 +202,61 @@ impl FieldConfig {
             .collect()
     }
 
+    /// Floats of one grid's tables, rounded up to 4 so that the next grid starts aligned.
+    pub fn grid_floats(&self, grid: RegionGrid) -> u64 {
+        let entries: u64 = self.levels_of(grid).iter().map(|l| l.size as u64).sum();
+        round4(entries * self.features as u64)
+    }
+
+    /// Every region's levels, region after region: the table the kernels index with
+    /// `region * levels + level`. Offsets count entries from the start of the parameter buffer.
+    pub fn grid_levels(&self) -> Vec<Level> {
+        let mut start = 0u64;
+        let mut all = Vec::with_capacity((self.regions * self.levels) as usize);
+        for r in 0..self.regions {
+            let grid = self.region_grid(r);
+            // Each grid's float count is a multiple of 4 and of `features` (1, 2, 4 or 8), so
+            // every grid starts on a whole entry.
+            let first = start / self.features as u64;
+            all.extend(self.levels_of(grid).into_iter().map(|l| Level {
+                offset: (first + l.offset as u64) as u32,
+                ..l
+            }));
+            start += self.grid_floats(grid);
+        }
+        all
+    }
+
+    /// The grid a `width`×`height` texture gets when its tables may hold `budget` parameters
+    /// per texel: the finest level makes one cell per texel, and the table is the largest, up
+    /// to 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4 if none
+    /// does). Past the size at which every level is dense a larger table adds nothing, so the
+    /// search stops there.
+    pub fn grid_for_texels(&self, width: u32, height: u32, budget: f64) -> RegionGrid {
+        let finest_resolution = width.max(height).max(self.base_resolution);
+        let limit = budget * width as f64 * height as f64;
+        let mut grid = RegionGrid {
+            finest_resolution,
+            log2_table: *LOG2_TABLE.start(),
+        };
+        for log2_table in LOG2_TABLE.start() + 1..=self.log2_table.min(*LOG2_TABLE.end()) {
+            let next = RegionGrid {
+                finest_resolution,
+                log2_table,
+            };
+            let floats = self.grid_floats(next);
+            if floats as f64 > limit || floats == self.grid_floats(grid) {
+                break;
+            }
+            grid = next;
+        }
+        grid
+    }
+
     fn layout_checked(&self) -> Result<Layout> {
-        let entries: u64 = self.grid_levels().iter().map(|l| l.size as u64).sum();
-        let grid = round4(entries * self.features as u64);
+        let grids: u64 = (0..self.regions)
+            .map(|r| self.grid_floats(self.region_grid(r)))
+            .sum();
         let w = self.width as u64;
         let mlp =
             round4(w * self.input_dim() as u64 + (self.hidden_layers as u64 - 1) * w * w + 3 * w);
@@ -173,7 +266,7 @@ impl FieldConfig {
             1
         };
         // MLPs start on a 256-byte boundary so that any device can bind them as a uniform block.
-        let mlp_offset = (grid * self.regions as u64).div_ceil(64) * 64;
+        let mlp_offset = grids.div_ceil(64) * 64;
         let total = mlp_offset + sets * mlp;
         // Indices are 32-bit in the kernels.
         if total > u32::MAX as u64 / 2 {
@@ -182,7 +275,6 @@ impl FieldConfig {
             )));
         }
         Ok(Layout {
-            grid_per_region: grid as u32,
             mlp_offset: mlp_offset as u32,
             mlp_size: mlp as u32,
             mlp_stride: if self.mlp_per_region { mlp as u32 } else { 0 },

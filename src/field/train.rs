@@ -33,7 +33,6 @@ impl Default for AdamConfig {
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 pub(crate) struct FieldPush {
     pub n: u32,
-    pub grid_per_region: u32,
     pub mlp_offset: u32,
     pub mlp_stride: u32,
 }
@@ -42,7 +41,6 @@ impl FieldPush {
     fn new(n: u32, layout: &Layout) -> Self {
         FieldPush {
             n,
-            grid_per_region: layout.grid_per_region,
             mlp_offset: layout.mlp_offset,
             mlp_stride: layout.mlp_stride,
         }
@@ -121,7 +119,7 @@ fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
     if bytes > max {
         return Err(Error::Unsupported(format!(
             "the field has {} MiB of parameters but {} binds at most {} MiB per buffer; \
-             lower --log2-table or --levels",
+             lower --log2-table or --grid-levels (or stylize's --field-budget)",
             bytes >> 20,
             ctx.info().name,
             max >> 20

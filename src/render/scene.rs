@@ -390,59 +390,40 @@ impl RenderScene {
             if !tile.leaf && tile.refine == Refine::Replace {
                 continue;
             }
-            let meshes = set.tile_meshes(&tile).map_err(err)?;
-            // `tile_meshes` lists each content's models in order; recover which model each
-            // mesh came from so that its image index can be resolved.
-            let contents = tile
-                .contents
-                .iter()
-                .map(|rel| set.load_content(rel).map_err(err))
-                .collect::<Result<Vec<_>>>()?;
-            let mut owners: Vec<(String, usize, &GltfAsset)> = Vec::new();
-            for (rel, content) in tile.contents.iter().zip(&contents) {
-                let assets = content.data.assets(false);
-                let several = assets.len() > 1;
-                for (k, (asset, _)) in assets.iter().enumerate() {
+            // Image indices are per model: a tile's contents (3D Tiles 1.1 allows several, say
+            // a textured glb beside an untextured one) and a composite's inner models each
+            // resolve their own.
+            for rel in &tile.contents {
+                let content = set.load_content(rel).map_err(err)?;
+                let models = set.content_meshes(&tile, &content).map_err(err)?;
+                let several = models.len() > 1;
+                for (k, (asset, meshes)) in models.into_iter().enumerate() {
                     let file = if several {
                         format!("{rel}#{k}")
                     } else {
                         rel.clone()
                     };
-                    let n = if several {
-                        asset.meshes().map_err(err)?.len()
-                    } else {
-                        usize::MAX
-                    };
-                    owners.push((file, n, asset));
-                }
-            }
-            let mut owner = 0;
-            let mut used = 0;
-            for m in meshes {
-                while owner + 1 < owners.len() && used >= owners[owner].1 {
-                    owner += 1;
-                    used = 0;
-                }
-                used += 1;
-                let (file, _, asset) = &owners[owner];
-                let wrap = gltf_wraps(asset, m.material);
-                let key = match m.base_color_image {
-                    Some(i) => {
-                        let k = (file.clone(), i);
-                        if !sizes.contains_key(&k) {
-                            let bytes = asset.image_bytes(i).map_err(err)?;
-                            let dims = stylecity_tiles::gltf::image_dimensions(
-                                &bytes,
-                                &format!("{file}: image {i}"),
-                            )
-                            .map_err(err)?;
-                            sizes.insert(k.clone(), dims);
-                        }
-                        k
+                    for m in meshes {
+                        let wrap = gltf_wraps(asset, m.material);
+                        let key = match m.base_color_image {
+                            Some(i) => {
+                                let k = (file.clone(), i);
+                                if !sizes.contains_key(&k) {
+                                    let bytes = asset.image_bytes(i).map_err(err)?;
+                                    let dims = stylecity_tiles::gltf::image_dimensions(
+                                        &bytes,
+                                        &format!("{file}: image {i}"),
+                                    )
+                                    .map_err(err)?;
+                                    sizes.insert(k.clone(), dims);
+                                }
+                                k
+                            }
+                            None => (String::new(), usize::MAX),
+                        };
+                        pending.push(Pending { mesh: m, key, wrap });
                     }
-                    None => (String::new(), usize::MAX),
-                };
-                pending.push(Pending { mesh: m, key, wrap });
+                }
             }
         }
         Ok(())

@@ -1,7 +1,8 @@
 //! The main job (paper Fig. 3, first version: content and global style terms): a textured scene
 //! and a style image in, the same scene with stylized baked textures out.
 //!
-//! 1. Every base-colour texture of the scene becomes a region of one neural texture field.
+//! 1. Every base-colour texture of the scene becomes a region of one neural texture field,
+//!    its hash grid sized from that texture alone (see [`StylizeConfig::field_budget`]).
 //! 2. The field is distilled from the textures (L_tex) until a PSNR target or a step budget.
 //! 3. Views are planned (pivots, Bezier novel views, progressive levels).
 //! 4. Level by level, each step rasterises a view's G-buffer, renders the content view c from
@@ -39,6 +40,10 @@ use checkpoint::{Checkpoints, Stage, State};
 use style::Rgb;
 use texture::RegionTexture;
 
+/// Grid parameters per texel by default: where distillation PSNR against parameters per texel
+/// flattens on real photographs (README, "How big the field is").
+pub const DEFAULT_FIELD_BUDGET: f64 = 0.5;
+
 /// Everything a run can be told. The defaults are the paper's where it gives them.
 #[derive(Clone, Debug)]
 pub struct StylizeConfig {
@@ -70,7 +75,17 @@ pub struct StylizeConfig {
     pub previews: u32,
     pub sky: [f32; 3],
     pub seed: u64,
-    /// The field's hash-grid and MLP shape; `regions` and the finest resolution are set per scene.
+    /// GPU memory for the scene's cached geometry, in bytes.
+    pub gpu_budget: u64,
+    /// Grid parameters per texel of each region's texture. Capacity follows the data: each
+    /// region's grid has its finest level at one cell per texel of its own texture and the
+    /// largest hash table (at most 2^`field.log2_table`) whose parameters stay within
+    /// `field_budget` × its texel count ([`FieldConfig::grid_for_texels`]). A float per texel
+    /// of 4 bytes against 3 bytes of 8-bit RGB, so 0.25 keeps the grids at a third of the
+    /// textures' bytes.
+    pub field_budget: f64,
+    /// The field's level count, feature count and MLP shape, and in `log2_table` the largest
+    /// table any region may get; `regions` and the per-region grids are set per scene.
     pub field: FieldConfig,
     /// The view planner's settings; `levels`, `resolution` and `seed` follow the fields above.
     pub plan: PlanConfig,
@@ -96,6 +111,8 @@ impl Default for StylizeConfig {
             previews: 4,
             sky: [0.62, 0.72, 0.85],
             seed: 0,
+            gpu_budget: 512 << 20,
+            field_budget: DEFAULT_FIELD_BUDGET,
             field: FieldConfig {
                 levels: 16,
                 features: 2,
@@ -106,6 +123,7 @@ impl Default for StylizeConfig {
                 hidden_layers: 2,
                 regions: 1,
                 mlp_per_region: false,
+                region_grids: Vec::new(),
             },
             plan: PlanConfig::default(),
         }
@@ -137,6 +155,12 @@ impl StylizeConfig {
         if self.texture_scale == 0.0 || self.texture_scale > 16.0 {
             return bad("--texture-scale must be in (0, 16]");
         }
+        if !(self.field_budget.is_finite() && self.field_budget > 0.0) {
+            return bad("--field-budget must be a positive number of parameters per texel");
+        }
+        if self.distill_batch == 0 || !self.distill_batch.is_multiple_of(4) {
+            return bad("--distill-batch must be a positive multiple of 4");
+        }
         Ok(())
     }
 }
@@ -157,6 +181,12 @@ pub struct StylizeReport {
     pub stages: Vec<(&'static str, f64)>,
     pub scene_out: PathBuf,
     pub texels_baked: u64,
+    /// Meshes and triangles of the scene left out: no UVs or no base-colour texture.
+    pub skipped_meshes: usize,
+    pub skipped_triangles: usize,
+    /// Texels of the regions' textures, and the field's parameters (grids and MLP).
+    pub texels: u64,
+    pub field_params: u64,
 }
 
 /// Where a run's outputs go, all below one folder.
@@ -222,6 +252,8 @@ pub fn stylize(
 
     let t = Instant::now();
     let scene = RenderScene::open(scene_path)?;
+    report.skipped_meshes = scene.skipped_meshes;
+    report.skipped_triangles = scene.skipped_triangles;
     let regions = scene.regions().len() as u32;
     if regions == 0 {
         return Err(Error::InvalidInput(format!(
@@ -256,10 +288,17 @@ pub fn stylize(
     } else {
         let mut config = cfg.field.clone();
         config.regions = regions;
-        let largest = textures.iter().map(|t| t.width.max(t.height)).max();
-        config.finest_resolution = largest.unwrap_or(1).max(config.base_resolution);
+        config.region_grids = textures
+            .iter()
+            .map(|t| config.grid_for_texels(t.width, t.height, cfg.field_budget))
+            .collect();
         (State::new(fingerprint), Field::init(config, cfg.seed)?)
     };
+    report.texels = textures
+        .iter()
+        .map(|t| t.width as u64 * t.height as u64)
+        .sum();
+    report.field_params = field.params.len() as u64;
 
     // Distillation.
     let t = Instant::now();
@@ -294,6 +333,7 @@ pub fn stylize(
     // Style optimisation.
     let t = Instant::now();
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
+    renderer.set_memory_budget(cfg.gpu_budget);
     if state.stage == Stage::Style {
         optimise(
             ctx,

@@ -1,10 +1,11 @@
 use stylecity::bake::bake_image;
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
-use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
+use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, RegionGrid, Trainer};
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
 
-/// Small enough for CPU references, with dense and hashed levels and two regions.
+/// Small enough for CPU references, with dense and hashed levels and two regions whose grids
+/// differ in finest resolution and table size.
 fn small(mlp_per_region: bool) -> FieldConfig {
     FieldConfig {
         levels: 4,
@@ -16,6 +17,16 @@ fn small(mlp_per_region: bool) -> FieldConfig {
         hidden_layers: 2,
         regions: 2,
         mlp_per_region,
+        region_grids: vec![
+            RegionGrid {
+                finest_resolution: 40,
+                log2_table: 8,
+            },
+            RegionGrid {
+                finest_resolution: 23,
+                log2_table: 6,
+            },
+        ],
     }
 }
 

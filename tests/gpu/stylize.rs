@@ -34,6 +34,7 @@ pub fn tiny_config() -> StylizeConfig {
             hidden_layers: 1,
             regions: 1,
             mlp_per_region: false,
+            region_grids: Vec::new(),
         },
         ..StylizeConfig::default()
     }

@@ -172,6 +172,9 @@ pub struct AssetStats {
     pub triangles: u64,
     /// Primitives in point or line modes: not restyled, only counted.
     pub non_triangle_primitives: u64,
+    /// Triangles without a base-colour texture or its texture coordinates: drawn as they are,
+    /// not restyled.
+    pub untextured_triangles: u64,
     /// Distinct images used as base-colour textures.
     pub textures: u64,
     /// Pixels in those images.
@@ -1034,7 +1037,19 @@ impl GltfAsset {
                     ))
                 })?;
                 if (4..=6).contains(&mode) {
-                    s.triangles += mesh::triangles_in(mode, count);
+                    let triangles = mesh::triangles_in(mode, count);
+                    s.triangles += triangles;
+                    let textured = p
+                        .material
+                        .and_then(|mat| self.base_color(mat.value()))
+                        .is_some_and(|(_, set, _)| {
+                            p.attributes.contains_key(&Checked::Valid(
+                                gltf_json::mesh::Semantic::TexCoords(set),
+                            ))
+                        });
+                    if !textured {
+                        s.untextured_triangles += triangles;
+                    }
                 } else {
                     s.non_triangle_primitives += 1;
                 }

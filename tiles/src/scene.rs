@@ -33,6 +33,8 @@ pub struct Summary {
     pub contents: BTreeMap<String, u64>,
     pub triangles: u64,
     pub non_triangle_primitives: u64,
+    /// Triangles without a base-colour texture or texture coordinates: not restyled.
+    pub untextured_triangles: u64,
     /// Base-colour textures (distinct images per file).
     pub textures: u64,
     pub texels: u64,
@@ -64,6 +66,9 @@ impl Summary {
             " triangles={} textures={} texels={}",
             self.triangles, self.textures, self.texels
         );
+        if self.untextured_triangles > 0 {
+            s += &format!(" untextured_triangles={}", self.untextured_triangles);
+        }
         if self.non_triangle_primitives > 0 {
             s += &format!(" non_triangle_primitives={}", self.non_triangle_primitives);
         }
@@ -83,6 +88,7 @@ impl Summary {
     fn add(&mut self, st: gltf::AssetStats) {
         self.triangles += st.triangles;
         self.non_triangle_primitives += st.non_triangle_primitives;
+        self.untextured_triangles += st.untextured_triangles;
         self.textures += st.textures;
         self.texels += st.texels;
         self.extensions.extend(st.extensions);
@@ -157,6 +163,17 @@ impl Scene {
             Scene::Obj(o) => {
                 s.format = "obj".into();
                 s.triangles = o.meshes.iter().map(|m| m.triangle_count() as u64).sum();
+                s.untextured_triangles = o
+                    .meshes
+                    .iter()
+                    .filter(|m| {
+                        m.uvs.is_none()
+                            || m.material
+                                .and_then(|i| o.materials.get(i)?.texture)
+                                .is_none()
+                    })
+                    .map(|m| m.triangle_count() as u64)
+                    .sum();
                 s.textures = o.textures.len() as u64;
                 for i in 0..o.textures.len() {
                     let (w, h) = gltf::image_dimensions(&o.texture_bytes(i)?, &o.textures[i])?;

@@ -3,6 +3,7 @@
 
 use crate::content::{self, Content};
 use crate::error::{Error, Result};
+use crate::gltf::GltfAsset;
 use crate::implicit::{self, Subtree};
 use crate::mesh::{self, Mat4, TriangleMesh};
 use crate::paths;
@@ -285,13 +286,28 @@ impl Tileset {
         let mut out = Vec::new();
         for rel in &tile.contents {
             let c = self.load_content(rel)?;
-            for (asset, to_tile) in c.data.assets(tile.gltf_z_up) {
-                let frame = mesh::mul(&tile.transform, &to_tile);
-                for mut m in asset.meshes()? {
-                    m.transform = mesh::mul(&frame, &m.transform);
-                    out.push(m);
-                }
+            for (_, meshes) in self.content_meshes(tile, &c)? {
+                out.extend(meshes);
             }
+        }
+        Ok(out)
+    }
+
+    /// The triangle meshes of one of the tile's contents, with world transforms, per model in
+    /// the order of `content.data.assets`: a mesh's image indices refer to its own model.
+    pub fn content_meshes<'c>(
+        &self,
+        tile: &Tile,
+        content: &'c Content,
+    ) -> Result<Vec<(&'c GltfAsset, Vec<TriangleMesh>)>> {
+        let mut out = Vec::new();
+        for (asset, to_tile) in content.data.assets(tile.gltf_z_up) {
+            let frame = mesh::mul(&tile.transform, &to_tile);
+            let mut meshes = asset.meshes()?;
+            for m in &mut meshes {
+                m.transform = mesh::mul(&frame, &m.transform);
+            }
+            out.push((asset, meshes));
         }
         Ok(out)
     }
