@@ -224,3 +224,61 @@ fn stylize_refuses_bad_inputs_clearly() {
     let err = run(&obj, &style_path());
     assert!(err.contains("UVs"), "{err}");
 }
+
+#[path = "../scenes/mod.rs"]
+mod scenes;
+
+/// A tileset whose tile mixes an untextured glb with a textured one stylizes: the untextured
+/// mesh is skipped and counted, and each texture's grid is sized from its own texels.
+#[test]
+fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
+    let Some(weights) = real_weights() else {
+        return;
+    };
+    let ctx = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let set_dir = dir.path().join("set");
+    std::fs::create_dir_all(&set_dir).unwrap();
+    let scene = scenes::mixed_tileset(&set_dir);
+    let out = dir.path().join("out");
+    let cfg = StylizeConfig {
+        levels: 1,
+        steps_per_level: 2,
+        distill_steps: 20,
+        previews: 1,
+        ..tiny_config()
+    };
+    let style = style_path();
+    let job = Job {
+        scene: &scene,
+        style: &style,
+        out: &out,
+        resume: false,
+    };
+    let report = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {}).unwrap();
+    assert_eq!(report.regions, 2);
+    assert_eq!(report.skipped_meshes, 1);
+    assert_eq!(report.skipped_triangles, scenes::BOX_TRIANGLES);
+    assert_eq!(report.texels, 64 * 48 + 16 * 16);
+
+    let field = stylecity::field::load(&out.join("field.field")).unwrap();
+    let c = &field.config;
+    // Regions in (file, image) order: child.glb's 16×16, then textured.glb's 64×48.
+    let finest: Vec<u32> = c.region_grids.iter().map(|g| g.finest_resolution).collect();
+    assert_eq!(finest, [16, 64]);
+    for (g, texels) in c.region_grids.iter().zip([16 * 16, 64 * 48]) {
+        let floats = c.grid_floats(*g) as f64;
+        assert!(
+            g.log2_table == 4 || floats <= cfg.field_budget * texels as f64,
+            "{g:?}: {floats} floats for {texels} texels"
+        );
+    }
+
+    let written = stylecity_tiles::Scene::open(&out.join("scene").join("tileset.json"))
+        .unwrap()
+        .summary()
+        .unwrap();
+    assert_eq!(written.triangles, 3 * scenes::BOX_TRIANGLES as u64);
+    assert_eq!(written.untextured_triangles, scenes::BOX_TRIANGLES as u64);
+    assert_eq!(written.textures, 2);
+}
