@@ -41,8 +41,9 @@ use style::Rgb;
 use texture::RegionTexture;
 
 /// Grid parameters per texel by default: where distillation PSNR against parameters per texel
-/// flattens on real photographs (README, "How big the field is").
-pub const DEFAULT_FIELD_BUDGET: f64 = 0.5;
+/// flattens on a 1-Mtexel photograph, and every photograph measured passes the 35 dB
+/// distillation target (README, "How big the field is").
+pub const DEFAULT_FIELD_BUDGET: f64 = 1.0;
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
 #[derive(Clone, Debug)]
@@ -80,9 +81,10 @@ pub struct StylizeConfig {
     /// Grid parameters per texel of each region's texture. Capacity follows the data: each
     /// region's grid has its finest level at one cell per texel of its own texture and the
     /// largest hash table (at most 2^`field.log2_table`) whose parameters stay within
-    /// `field_budget` × its texel count ([`FieldConfig::grid_for_texels`]). A float per texel
-    /// of 4 bytes against 3 bytes of 8-bit RGB, so 0.25 keeps the grids at a third of the
-    /// textures' bytes.
+    /// `field_budget` × its texel count ([`FieldConfig::grid_for_texels`]). A parameter is an
+    /// f32 and a texel 3 bytes of 8-bit RGB, so the grids take up to 4/3·`field_budget` of the
+    /// textures' bytes (more only where a texture is so small that even 2^4 entries per level
+    /// are over its budget).
     pub field_budget: f64,
     /// The field's level count, feature count and MLP shape, and in `log2_table` the largest
     /// table any region may get; `regions` and the per-region grids are set per scene.
