@@ -41,8 +41,8 @@ use style::Rgb;
 use texture::RegionTexture;
 
 /// Grid parameters per texel by default: where distillation PSNR against parameters per texel
-/// flattens on a 1-Mtexel photograph, and every photograph measured passes the 35 dB
-/// distillation target (README, "How big the field is").
+/// flattens on the measured photographs of smooth content; finely grained ones (weathered
+/// wood) keep gaining about 1.6 dB per tripling (README, "How big the field is").
 pub const DEFAULT_FIELD_BUDGET: f64 = 1.0;
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
