@@ -34,7 +34,6 @@ impl Default for AdamConfig {
 fn fwd_push(n: u32, layout: &Layout) -> field_fwd::Push {
     field_fwd::Push {
         n,
-        grid_per_region: layout.grid_per_region,
         mlp_offset: layout.mlp_offset,
         mlp_stride: layout.mlp_stride,
     }
@@ -92,7 +91,7 @@ fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
     if bytes > max {
         return Err(Error::Unsupported(format!(
             "the field has {} MiB of parameters but {} binds at most {} MiB per buffer; \
-             lower --log2-table or --levels",
+             lower --log2-table or --grid-levels (or stylize's --field-budget)",
             bytes >> 20,
             ctx.info().name,
             max >> 20
@@ -416,7 +415,6 @@ impl Trainer {
             },
             &field_train::Push {
                 n,
-                grid_per_region: l.grid_per_region,
                 mlp_offset: l.mlp_offset,
                 mlp_stride: l.mlp_stride,
                 loss_scale,
