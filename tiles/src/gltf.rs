@@ -8,6 +8,7 @@
 
 use crate::error::{Error, Result};
 use crate::glb;
+use crate::ktx2;
 use crate::mesh::{self, Mat4, TriangleMesh};
 use crate::paths;
 use base64::Engine as _;
@@ -30,6 +31,7 @@ const SUPPORTED_REQUIRED: &[&str] = &[
     "CESIUM_RTC",
     "EXT_meshopt_compression",
     "KHR_draco_mesh_compression",
+    "KHR_texture_basisu",
 ];
 
 /// The most elements an accessor without a buffer view may declare (its data is all zeros, so
@@ -43,20 +45,26 @@ pub enum ImageFormat {
     Png,
     Jpeg,
     Webp,
+    /// `KHR_texture_basisu`'s KTX2, with the codec and options it was written with.
+    Ktx2(ktx2::Kind),
 }
 
 impl ImageFormat {
-    /// Sniffs the magic bytes; the declared mime type is often wrong in the wild.
-    pub fn sniff(bytes: &[u8]) -> Option<Self> {
-        if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+    /// Sniffs the magic bytes; the declared mime type is often wrong in the wild. `None` is an
+    /// encoding we do not read; a KTX2 file whose header we cannot read is an error, since
+    /// keeping it unchanged would hide a broken texture.
+    pub fn sniff(bytes: &[u8], what: &str) -> Result<Option<Self>> {
+        Ok(if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
             Some(ImageFormat::Png)
         } else if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
             Some(ImageFormat::Jpeg)
         } else if bytes.len() >= 12 && &bytes[0..4] == b"RIFF" && &bytes[8..12] == b"WEBP" {
             Some(ImageFormat::Webp)
+        } else if bytes.starts_with(ktx2::MAGIC) {
+            Some(ImageFormat::Ktx2(ktx2::kind(bytes, what)?))
         } else {
             None
-        }
+        })
     }
 
     pub fn mime(self) -> &'static str {
@@ -64,27 +72,33 @@ impl ImageFormat {
             ImageFormat::Png => "image/png",
             ImageFormat::Jpeg => "image/jpeg",
             ImageFormat::Webp => "image/webp",
+            ImageFormat::Ktx2(_) => "image/ktx2",
         }
     }
 
-    fn image_format(self) -> image::ImageFormat {
+    /// The `image` crate's name for it; `None` for KTX2, which `ktx2` reads.
+    fn image_format(self) -> Option<image::ImageFormat> {
         match self {
-            ImageFormat::Png => image::ImageFormat::Png,
-            ImageFormat::Jpeg => image::ImageFormat::Jpeg,
-            ImageFormat::Webp => image::ImageFormat::WebP,
+            ImageFormat::Png => Some(image::ImageFormat::Png),
+            ImageFormat::Jpeg => Some(image::ImageFormat::Jpeg),
+            ImageFormat::Webp => Some(image::ImageFormat::WebP),
+            ImageFormat::Ktx2(_) => None,
         }
     }
 }
 
 pub fn decode_image(bytes: &[u8], what: &str) -> Result<image::RgbaImage> {
-    let fmt = ImageFormat::sniff(bytes).ok_or_else(|| {
+    let fmt = ImageFormat::sniff(bytes, what)?.ok_or_else(|| {
         Error::unsupported(
             what,
             "this image encoding",
-            "PNG, JPEG and WebP images are decoded",
+            "PNG, JPEG, WebP and KTX2 (Basis Universal) images are decoded",
         )
     })?;
-    image::load_from_memory_with_format(bytes, fmt.image_format())
+    let Some(fmt) = fmt.image_format() else {
+        return ktx2::decode(bytes, what);
+    };
+    image::load_from_memory_with_format(bytes, fmt)
         .map(|i| i.to_rgba8())
         .map_err(|source| Error::Image {
             what: what.to_string(),
@@ -94,14 +108,17 @@ pub fn decode_image(bytes: &[u8], what: &str) -> Result<image::RgbaImage> {
 
 /// Width and height from the image header alone.
 pub fn image_dimensions(bytes: &[u8], what: &str) -> Result<(u32, u32)> {
-    let fmt = ImageFormat::sniff(bytes).ok_or_else(|| {
+    let fmt = ImageFormat::sniff(bytes, what)?.ok_or_else(|| {
         Error::unsupported(
             what,
             "this image encoding",
-            "PNG, JPEG and WebP images are read",
+            "PNG, JPEG, WebP and KTX2 (Basis Universal) images are read",
         )
     })?;
-    image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt.image_format())
+    let Some(fmt) = fmt.image_format() else {
+        return ktx2::dimensions(bytes, what);
+    };
+    image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt)
         .into_dimensions()
         .map_err(|source| Error::Image {
             what: what.to_string(),
@@ -109,7 +126,8 @@ pub fn image_dimensions(bytes: &[u8], what: &str) -> Result<(u32, u32)> {
         })
 }
 
-/// Encodes in `fmt`: PNG and WebP losslessly, JPEG at quality 95 (JPEG has no alpha).
+/// Encodes in `fmt`: PNG and WebP losslessly, JPEG at quality 95 (JPEG has no alpha), KTX2 as
+/// the kind it names.
 pub fn encode_image(img: &image::RgbaImage, fmt: ImageFormat, what: &str) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     let err = |source| Error::Image {
@@ -134,6 +152,7 @@ pub fn encode_image(img: &image::RgbaImage, fmt: ImageFormat, what: &str) -> Res
                 image::ExtendedColorType::Rgba8,
             )
             .map_err(err)?,
+        ImageFormat::Ktx2(kind) => return ktx2::encode(img, kind, what),
     }
     Ok(out)
 }
@@ -640,8 +659,8 @@ impl GltfAsset {
         Some((info.index.value(), tex_coord, transform))
     }
 
-    /// Images that a texture draws from: its `source` and any `EXT_texture_webp` source, so that
-    /// restyling one does not leave the other stale.
+    /// Images that a texture draws from: its `source` and any `EXT_texture_webp` or
+    /// `KHR_texture_basisu` source, so that restyling one does not leave another stale.
     fn texture_images(&self, texture: usize) -> Result<Vec<usize>> {
         let t = self
             .doc
@@ -660,17 +679,19 @@ impl GltfAsset {
             }
             out.push(src);
         }
-        if let Some(webp) =
-            self.json["textures"][texture]["extensions"]["EXT_texture_webp"]["source"].as_u64()
-        {
-            let webp = usize::try_from(webp).unwrap_or(usize::MAX);
-            if webp >= n {
+        for ext in ["EXT_texture_webp", "KHR_texture_basisu"] {
+            let Some(i) = self.json["textures"][texture]["extensions"][ext]["source"].as_u64()
+            else {
+                continue;
+            };
+            let i = usize::try_from(i).unwrap_or(usize::MAX);
+            if i >= n {
                 return Err(self.bad(format!(
-                    "texture {texture} uses WebP image {webp}, which does not exist"
+                    "texture {texture} uses {ext} image {i}, which does not exist"
                 )));
             }
-            if !out.contains(&webp) {
-                out.push(webp);
+            if !out.contains(&i) {
+                out.push(i);
             }
         }
         Ok(out)
@@ -1043,9 +1064,10 @@ impl GltfAsset {
         for i in self.base_color_images()? {
             s.textures += 1;
             let bytes = self.image_bytes(i)?;
-            // KTX2 and other encodings we cannot read count as textures with unknown size.
-            if ImageFormat::sniff(&bytes).is_some() {
-                let (w, h) = image_dimensions(&bytes, &format!("{}: image {i}", self.rel))?;
+            let what = format!("{}: image {i}", self.rel);
+            // Encodings we cannot read count as textures with unknown size.
+            if ImageFormat::sniff(&bytes, &what)?.is_some() {
+                let (w, h) = image_dimensions(&bytes, &what)?;
                 s.texels += w as u64 * h as u64;
             }
         }
@@ -1071,7 +1093,7 @@ impl GltfAsset {
                 (None, Some(uri), new) => {
                     if uri.starts_with("data:") {
                         if let Some(bytes) = new {
-                            let fmt = ImageFormat::sniff(bytes)
+                            let fmt = ImageFormat::sniff(bytes, &what)?
                                 .map_or("application/octet-stream", ImageFormat::mime);
                             json["images"][i]["uri"] = Value::String(data_uri(fmt, bytes));
                         }
@@ -1226,7 +1248,7 @@ mod tests {
         });
         for fmt in [ImageFormat::Png, ImageFormat::Webp, ImageFormat::Jpeg] {
             let bytes = encode_image(&img, fmt, "t").unwrap();
-            assert_eq!(ImageFormat::sniff(&bytes), Some(fmt));
+            assert_eq!(ImageFormat::sniff(&bytes, "t").unwrap(), Some(fmt));
             assert_eq!(image_dimensions(&bytes, "t").unwrap(), (7, 5));
             let back = decode_image(&bytes, "t").unwrap();
             let err = img

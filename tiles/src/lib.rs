@@ -32,6 +32,7 @@ pub mod error;
 pub mod glb;
 pub mod gltf;
 pub mod implicit;
+pub mod ktx2;
 pub mod mesh;
 pub mod obj;
 pub mod paths;

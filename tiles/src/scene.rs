@@ -226,7 +226,7 @@ pub struct CopyReport {
     pub bytes_written: u64,
     /// Base-colour images passed through the callback.
     pub images_replaced: u64,
-    /// Base-colour images in encodings we cannot decode (e.g. KTX2), left as they were.
+    /// Base-colour images in encodings we cannot decode (e.g. GIF), left as they were.
     pub images_kept: u64,
 }
 
@@ -291,7 +291,8 @@ impl Writer<'_, '_> {
                 continue;
             }
             let bytes = asset.image_bytes(i)?;
-            let Some(format) = ImageFormat::sniff(&bytes) else {
+            let what = format!("{file}: image {i}");
+            let Some(format) = ImageFormat::sniff(&bytes, &what)? else {
                 self.report.images_kept += 1;
                 continue;
             };
@@ -366,7 +367,7 @@ pub fn copy(
             for i in 0..obj.textures.len() {
                 let rel = obj.textures[i].clone();
                 let bytes = obj.texture_bytes(i)?;
-                let Some(format) = ImageFormat::sniff(&bytes) else {
+                let Some(format) = ImageFormat::sniff(&bytes, &rel)? else {
                     w.report.images_kept += 1;
                     w.write(&rel, &bytes)?;
                     continue;

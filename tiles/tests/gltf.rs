@@ -552,7 +552,7 @@ fn draco_compressed_files_from_gltf_transform_decode() {
     }
 }
 
-/// A WebP alternative (EXT_texture_webp) is restyled with its PNG fallback; a KTX2 image, which
+/// A WebP alternative (EXT_texture_webp) is restyled with its PNG fallback; a GIF image, which
 /// we cannot decode, is left as it was and counted.
 #[test]
 fn webp_alternatives_and_undecodable_images() {
@@ -585,20 +585,20 @@ fn webp_alternatives_and_undecodable_images() {
         [245, 235, 225, 255]
     );
     assert_eq!(
-        stylecity_tiles::ImageFormat::sniff(&out.image_bytes(1).unwrap()),
+        stylecity_tiles::ImageFormat::sniff(&out.image_bytes(1).unwrap(), "w.glb").unwrap(),
         Some(stylecity_tiles::ImageFormat::Webp)
     );
 
-    let ktx2 = b"\xABKTX 20\xBB\r\n\x1a\n-not-really-a-texture-";
+    let gif = b"GIF89a-not-really-a-picture-";
     let at = bin.len();
-    bin.extend(ktx2);
+    bin.extend(gif);
     bin.resize(bin.len().next_multiple_of(4), 0);
     doc["bufferViews"]
         .as_array_mut()
         .unwrap()
-        .push(json!({"buffer": 0, "byteOffset": at, "byteLength": ktx2.len()}));
-    doc["images"] = json!([{"bufferView": 6, "mimeType": "image/ktx2"}]);
-    doc["textures"][0] = json!({"extensions": {"KHR_texture_basisu": {"source": 0}}, "source": 0});
+        .push(json!({"buffer": 0, "byteOffset": at, "byteLength": gif.len()}));
+    doc["images"] = json!([{"bufferView": 6, "mimeType": "image/gif"}]);
+    doc["textures"][0] = json!({"source": 0});
     doc["buffers"][0]["byteLength"] = json!(bin.len());
     write(&dir, "in/k.glb", &glb_from(&doc, &bin));
     let s = Scene::open(&dir.join("in/k.glb"))
@@ -613,6 +613,6 @@ fn webp_alternatives_and_undecodable_images() {
             .unwrap()
             .image_bytes(0)
             .unwrap(),
-        &ktx2[..]
+        &gif[..]
     );
 }
