@@ -81,13 +81,8 @@ fn basisu_fixtures_decode_as_basisu_unpacks_them() {
             reference.dimensions()
         );
         let (mean, max) = diff(&decode_image(&bytes, name).unwrap(), &reference);
-        // The references are basisu's ETC1 and ASTC unpacks, exact transcodes of ETC1S and
-        // UASTC colour; only ETC1S alpha goes through ETC2's alpha blocks, which round.
-        let max_allowed = if name == "logo_etc1s_alpha" { 8 } else { 0 };
-        assert!(
-            max <= max_allowed && mean <= 0.5,
-            "{name}: mean {mean} max {max}"
-        );
+        // The same transcoder as basisu's unpacker, so the same texels.
+        assert!(max == 0, "{name}: mean {mean} max {max}");
     }
 }
 
@@ -119,11 +114,32 @@ fn ktx2_is_written_back_as_the_same_kind() {
         );
         let back = decode_image(&out, name).unwrap();
         let (mean, _) = diff(&back, &inverted);
-        let bound = match kind.codec {
-            Codec::Etc1s => 6.0,
-            Codec::Uastc => 2.0,
+        // Texels that came out of this codec go back into it almost unchanged.
+        assert!(mean < 0.5, "{name}: mean error {mean}");
+
+        // From the uncompressed source: the loss and the size of basisu's own encoding.
+        let source = if name.starts_with("milk") {
+            "milk_source.png"
+        } else {
+            "logo_source.png"
         };
-        assert!(mean < bound, "{name}: mean error {mean}");
+        let source = image::load_from_memory(&fixture(source))
+            .unwrap()
+            .to_rgba8();
+        let out = encode_image(&source, ImageFormat::Ktx2(kind), name).unwrap();
+        let (mean, _) = diff(&decode_image(&out, name).unwrap(), &source);
+        let (basisu_mean, _) = diff(&decode_image(&bytes, name).unwrap(), &source);
+        assert!(
+            mean < basisu_mean * 1.25 + 0.25,
+            "{name}: mean error {mean} from the source, basisu's {basisu_mean}"
+        );
+        let ratio = out.len() as f64 / bytes.len() as f64;
+        assert!(
+            (0.67..1.5).contains(&ratio),
+            "{name}: {} bytes against basisu's {}",
+            out.len(),
+            bytes.len()
+        );
     }
 }
 
@@ -202,7 +218,7 @@ fn draco_ktx2_tileset_reads_and_copies_as_ktx2() {
             "image/ktx2"
         );
         let (mean, _) = diff(&out.decode_image(0).unwrap(), &inverted(original));
-        assert!(mean < 6.0, "{name}: mean error {mean}");
+        assert!(mean < 0.5, "{name}: mean error {mean}");
         let set = Tileset::open(&dir.join("out/tileset.json")).unwrap();
         let t = set.tiles(Filter::All).next().unwrap().unwrap();
         assert_eq!(set.tile_meshes(&t).unwrap(), meshes, "{name}: geometry");
