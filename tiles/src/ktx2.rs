@@ -524,11 +524,14 @@ pub fn encode(img: &image::RgbaImage, kind: Kind, what: &str) -> Result<Vec<u8>>
     });
     params.set_etc1s_quality_level(basis_universal::ETC1S_QUALITY_DEFAULT);
     params.set_uastc_quality_level(basis_universal::UASTC_QUALITY_DEFAULT);
-    params.set_color_space(if kind.srgb {
+    let space = if kind.srgb {
         ColorSpace::Srgb
     } else {
         ColorSpace::Linear
-    });
+    };
+    // Both, as basisu's `-linear` does: error metrics, and whether mips filter in linear light.
+    params.set_color_space(space);
+    params.set_mip_color_space(space);
     params.set_generate_mipmaps(kind.mipmaps);
     params.source_image_mut(0).init(img.as_raw(), w, h, 4);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get() as u32);

@@ -261,11 +261,17 @@ impl Writer<'_, '_> {
     fn restyle(&mut self, id: ImageId, bytes: &[u8]) -> Result<Vec<u8>> {
         let what = format!("{}: image {}", id.file, id.image);
         let img = gltf::decode_image(bytes, &what)?;
+        let before = img.clone();
         let new = (self.callback)(&id, img).map_err(|e| Error::Callback {
             what: what.clone(),
             msg: e.to_string(),
         })?;
         self.report.images_replaced += 1;
+        // Unchanged texels keep their bytes: re-encoding JPEG or KTX2 would lose a little each
+        // time, and Basis Universal's encoder is slow.
+        if new == before {
+            return Ok(bytes.to_vec());
+        }
         gltf::encode_image(&new, id.format, &what)
     }
 

@@ -222,6 +222,16 @@ fn draco_ktx2_tileset_reads_and_copies_as_ktx2() {
         let set = Tileset::open(&dir.join("out/tileset.json")).unwrap();
         let t = set.tiles(Filter::All).next().unwrap().unwrap();
         assert_eq!(set.tile_meshes(&t).unwrap(), meshes, "{name}: geometry");
+
+        // An unchanged texture keeps its bytes instead of losing a little to re-encoding.
+        copy(
+            &dir.join("in/tileset.json"),
+            &dir.join("same"),
+            &mut |_, img| Ok(img),
+        )
+        .unwrap();
+        let same = GltfAsset::open(&dir.join("same/box.glb")).unwrap();
+        assert_eq!(&*same.image_bytes(0).unwrap(), &ktx2[..], "{name}");
     }
 }
 
