@@ -243,7 +243,7 @@ pub struct CopyReport {
     pub bytes_written: u64,
     /// Base-colour images passed through the callback.
     pub images_replaced: u64,
-    /// Base-colour images in encodings we cannot decode (e.g. KTX2), left as they were.
+    /// Base-colour images in encodings we cannot decode (e.g. GIF), left as they were.
     pub images_kept: u64,
 }
 
@@ -278,11 +278,17 @@ impl Writer<'_, '_> {
     fn restyle(&mut self, id: ImageId, bytes: &[u8]) -> Result<Vec<u8>> {
         let what = format!("{}: image {}", id.file, id.image);
         let img = gltf::decode_image(bytes, &what)?;
+        let before = img.clone();
         let new = (self.callback)(&id, img).map_err(|source| Error::Callback {
             what: what.clone(),
             source,
         })?;
         self.report.images_replaced += 1;
+        // Unchanged texels keep their bytes: re-encoding JPEG or KTX2 would lose a little each
+        // time, and Basis Universal's encoder is slow.
+        if new == before {
+            return Ok(bytes.to_vec());
+        }
         gltf::encode_image(&new, id.format, &what)
     }
 
@@ -308,7 +314,8 @@ impl Writer<'_, '_> {
                 continue;
             }
             let bytes = asset.image_bytes(i)?;
-            let Some(format) = ImageFormat::sniff(&bytes) else {
+            let what = format!("{file}: image {i}");
+            let Some(format) = ImageFormat::sniff(&bytes, &what)? else {
                 self.report.images_kept += 1;
                 continue;
             };
@@ -383,7 +390,7 @@ pub fn copy(
             for i in 0..obj.textures.len() {
                 let rel = obj.textures[i].clone();
                 let bytes = obj.texture_bytes(i)?;
-                let Some(format) = ImageFormat::sniff(&bytes) else {
+                let Some(format) = ImageFormat::sniff(&bytes, &rel)? else {
                     w.report.images_kept += 1;
                     w.write(&rel, &bytes)?;
                     continue;
