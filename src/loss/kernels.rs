@@ -1,49 +1,18 @@
 //! Host sides of the loss kernels in `glsl/loss/`. A masked form is the same shader with its
 //! `MASKED` specialization constant set; unmasked, a one-float placeholder that it never reads
-//! fills the weight binding. Each binding covers exactly what the kernel touches, so that the
-//! recorder's range check names a buffer that is too small.
+//! fills the weight binding ([`LossKernels::weight`]). Each dispatch checks that its bindings
+//! cover what the kernel touches, and names a binding that is too small.
 
 use std::sync::Arc;
 
 use crate::error::Result;
 use crate::gpu::kernel::KernelInfo;
+use crate::gpu::kernels::{
+    self, content_mse, gram_diff, mask_features, masked_moments, style_meanstd_bwd,
+};
 use crate::gpu::ops::ReduceMoments;
-use crate::gpu::{kernels, Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
-use crate::vgg::ops::elementwise_groups;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ContentPush {
-    n: u32,
-    positions: u32,
-    scale: f32,
-    accumulate: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct StylePush {
-    channels: u32,
-    pixels: u32,
-    scale: f32,
-    eps: f32,
-    accumulate: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct GramPush {
-    n: u32,
-    inv_sum_w: f32,
-    scale: f32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct MaskPush {
-    n: u32,
-    positions: u32,
-}
+use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+use crate::vgg::ops::{elementwise_groups, need};
 
 /// A shader built [unmasked, masked].
 fn masked(ctx: &Arc<Context>, info: &'static KernelInfo) -> Result<[Pipeline; 2]> {
@@ -74,115 +43,84 @@ impl LossKernels {
         })
     }
 
-    /// The binding of `weight` over `len` positions, or the placeholder without one.
-    fn weight<'a>(&'a self, weight: Option<&'a Buffer>, len: u32) -> Binding<'a> {
+    /// The binding of `weight` over `len` positions for a kernel with a `MASKED` form, or the
+    /// placeholder without one.
+    pub fn weight<'a>(&'a self, weight: Option<&'a Buffer>, len: u32) -> Binding<'a> {
         weight.map_or(self.no_mask.bind(), |w| w.bind_range(0, len as u64 * 4))
     }
 
-    /// `grad` (+)= scale·w[p]·(feat − target) and `sq` = (feat − target)² over [channels][positions]
-    /// features, with one weight per position (1 without `weight`).
-    #[allow(clippy::too_many_arguments)]
+    /// `grad` (+)= scale·w[p]·(feat − target) and `sq` = (feat − target)² over
+    /// [n / positions][positions] features, with one weight per position when `masked` (1
+    /// otherwise: bind [`Self::weight`] of `None`).
     pub fn content_mse(
         &self,
         rec: &mut Recorder<'_>,
-        feat: &Buffer,
-        target: &Buffer,
-        weight: Option<&Buffer>,
-        grad: &Buffer,
-        sq: &Buffer,
-        channels: u32,
-        positions: u32,
-        scale: f32,
-        accumulate: bool,
+        b: &content_mse::Bindings<'_>,
+        push: &content_mse::Push,
+        masked: bool,
     ) -> Result<()> {
-        let n = channels * positions;
-        let bytes = n as u64 * 4;
-        rec.dispatch(
-            &self.content_mse[weight.is_some() as usize],
-            &[
-                feat.bind_range(0, bytes),
-                target.bind_range(0, bytes),
-                self.weight(weight, positions),
-                grad.bind_range(0, bytes),
-                sq.bind_range(0, bytes),
-            ],
-            &ContentPush {
-                n,
-                positions,
-                scale,
-                accumulate: accumulate as u32,
-            },
-            [elementwise_groups(rec.context(), n as usize), 1, 1],
+        let bytes = push.n as u64 * 4;
+        need("content features", b.feat, bytes)?;
+        need("content target", b.target, bytes)?;
+        if masked {
+            need("content weight", b.weight, push.positions as u64 * 4)?;
+        }
+        need("content gradient", b.grad, bytes)?;
+        need("content squares", b.sq, bytes)?;
+        rec.run(
+            &self.content_mse[masked as usize],
+            b,
+            push,
+            [elementwise_groups(rec.context(), push.n as usize), 1, 1],
         )
     }
 
     /// `grad` (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for [channels][pixels]
-    /// features under per-pixel weights (1 without `weight`), given their (Σw, mean, M2)
-    /// `moments` from [`Self::moments`] and the [C][mean, std] `target`.
-    #[allow(clippy::too_many_arguments)]
+    /// features under per-pixel weights when `masked` (1 otherwise: bind [`Self::weight`] of
+    /// `None`), given their (Σw, mean, M2) `moments` from [`Self::moments`] and the
+    /// [C][mean, std] `target`.
     pub fn style_meanstd_bwd(
         &self,
         rec: &mut Recorder<'_>,
-        feat: &Buffer,
-        weight: Option<&Buffer>,
-        moments: &Buffer,
-        target: &Buffer,
-        grad: &Buffer,
-        channels: u32,
-        pixels: u32,
-        scale: f32,
-        accumulate: bool,
+        b: &style_meanstd_bwd::Bindings<'_>,
+        push: &style_meanstd_bwd::Push,
+        masked: bool,
     ) -> Result<()> {
-        let n = channels * pixels;
-        let bytes = n as u64 * 4;
-        rec.dispatch(
-            &self.style_meanstd_bwd[weight.is_some() as usize],
-            &[
-                feat.bind_range(0, bytes),
-                self.weight(weight, pixels),
-                moments.bind_range(0, channels as u64 * 12),
-                target.bind_range(0, channels as u64 * 8),
-                grad.bind_range(0, bytes),
-            ],
-            &StylePush {
-                channels,
-                pixels,
-                scale,
-                eps: super::STD_EPS,
-                accumulate: accumulate as u32,
-            },
-            [elementwise_groups(rec.context(), n as usize), 1, 1],
+        let (channels, pixels) = (push.channels as u64, push.pixels as u64);
+        let bytes = channels * pixels * 4;
+        need("style features", b.feat, bytes)?;
+        if masked {
+            need("style weight", b.weight, pixels * 4)?;
+        }
+        need("style moments", b.moments, channels * 12)?;
+        need("style target", b.target, channels * 8)?;
+        need("style gradient", b.grad, bytes)?;
+        let n = (channels * pixels) as usize;
+        rec.run(
+            &self.style_meanstd_bwd[masked as usize],
+            b,
+            push,
+            [elementwise_groups(rec.context(), n), 1, 1],
         )
     }
 
-    /// `diff` = scale·(raw·inv_sum_w − target), `sq` = (raw·inv_sum_w − target)² over `n`.
-    #[allow(clippy::too_many_arguments)]
+    /// `diff` = scale·(gram·inv_sum_w − target), `sq` = (gram·inv_sum_w − target)² over `n`.
     pub fn gram_diff(
         &self,
         rec: &mut Recorder<'_>,
-        raw: &Buffer,
-        target: &Buffer,
-        diff: &Buffer,
-        sq: &Buffer,
-        n: u32,
-        inv_sum_w: f32,
-        scale: f32,
+        b: &gram_diff::Bindings<'_>,
+        push: &gram_diff::Push,
     ) -> Result<()> {
-        let bytes = n as u64 * 4;
-        rec.dispatch(
+        let bytes = push.n as u64 * 4;
+        need("raw Gram matrix", b.gram, bytes)?;
+        need("Gram target", b.target, bytes)?;
+        need("Gram difference", b.diff, bytes)?;
+        need("Gram squares", b.sq, bytes)?;
+        rec.run(
             &self.gram_diff,
-            &[
-                raw.bind_range(0, bytes),
-                target.bind_range(0, bytes),
-                diff.bind_range(0, bytes),
-                sq.bind_range(0, bytes),
-            ],
-            &GramPush {
-                n,
-                inv_sum_w,
-                scale,
-            },
-            [elementwise_groups(rec.context(), n as usize), 1, 1],
+            b,
+            push,
+            [elementwise_groups(rec.context(), push.n as usize), 1, 1],
         )
     }
 
@@ -203,40 +141,35 @@ impl LossKernels {
         };
         let bytes = BufferDesc::storage(rows as u64 * 12);
         let dst = Buffer::new(rec.context(), "masked moments", bytes)?;
-        rec.dispatch(
+        rec.run(
             &self.masked_moments,
-            &[
-                src.bind_range(0, rows as u64 * n as u64 * 4),
-                weight.bind_range(0, n as u64 * 4),
-                dst.bind(),
-            ],
-            &n,
+            &masked_moments::Bindings {
+                src: src.bind_range(0, rows as u64 * n as u64 * 4),
+                weight: weight.bind_range(0, n as u64 * 4),
+                dst: dst.bind(),
+            },
+            &masked_moments::Push { n },
             [rows, 1, 1],
         )?;
         Ok(dst)
     }
 
-    /// `out` = `feat`·w[p] over [channels][positions] features.
+    /// `out` = `feat`·w[p] over [n / positions][positions] features.
     pub fn mask_features(
         &self,
         rec: &mut Recorder<'_>,
-        feat: &Buffer,
-        weight: &Buffer,
-        out: &Buffer,
-        channels: u32,
-        positions: u32,
+        b: &mask_features::Bindings<'_>,
+        push: &mask_features::Push,
     ) -> Result<()> {
-        let n = channels * positions;
-        let bytes = n as u64 * 4;
-        rec.dispatch(
+        let bytes = push.n as u64 * 4;
+        need("features to mask", b.feat, bytes)?;
+        need("feature weight", b.weight, push.positions as u64 * 4)?;
+        need("masked features", b.out, bytes)?;
+        rec.run(
             &self.mask_features,
-            &[
-                feat.bind_range(0, bytes),
-                weight.bind_range(0, positions as u64 * 4),
-                out.bind_range(0, bytes),
-            ],
-            &MaskPush { n, positions },
-            [elementwise_groups(rec.context(), n as usize), 1, 1],
+            b,
+            push,
+            [elementwise_groups(rec.context(), push.n as usize), 1, 1],
         )
     }
 }

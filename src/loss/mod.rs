@@ -33,6 +33,7 @@ pub mod kernels;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
+use crate::gpu::kernels::{content_mse, gram_diff, mask_features, style_meanstd_bwd};
 use crate::gpu::ops::{MatmulTiled, Moments};
 use crate::gpu::{Buffer, BufferDesc, Context};
 use crate::vgg::net::{Activations, Network, Tap};
@@ -346,11 +347,22 @@ impl PerceptualLoss {
             let (mask, sum_w) = weight_of(tap, positions);
             let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
             let scale = 2.0 * cfg.content_weight / (c as f32 * sum_w);
-            let (target, sq) = (&content.features, &self.squares);
-            k.content_mse(
-                rec, feat, target, mask, grad, sq, c, positions, scale, false,
-            )?;
-            let content_moments = k.moments(rec, sq, mask, c, positions)?;
+            let (n, bytes) = (c * positions, s.bytes());
+            let bindings = content_mse::Bindings {
+                feat: feat.bind_range(0, bytes),
+                target: content.features.bind_range(0, bytes),
+                weight: k.weight(mask, positions),
+                grad: grad.bind_range(0, bytes),
+                sq: self.squares.bind_range(0, bytes),
+            };
+            let push = content_mse::Push {
+                n,
+                positions,
+                scale,
+                accumulate: 0,
+            };
+            k.content_mse(rec, &bindings, &push, mask.is_some())?;
+            let content_moments = k.moments(rec, &self.squares, mask, c, positions)?;
             let mut seeded = vec![tap];
             let mut style_moments = Vec::new();
             for (layer, scratch) in style.layers.iter().zip(&self.gram_scratch) {
@@ -363,10 +375,21 @@ impl PerceptualLoss {
                 style_moments.push(match scratch {
                     None => {
                         let m = k.moments(rec, feat, mask, c, pixels)?;
-                        let scale = 2.0 * cfg.style_weight;
-                        k.style_meanstd_bwd(
-                            rec, feat, mask, &m, target, grad, c, pixels, scale, accumulate,
-                        )?;
+                        let bindings = style_meanstd_bwd::Bindings {
+                            feat: feat.bind_range(0, s.bytes()),
+                            weight: k.weight(mask, pixels),
+                            moments: m.bind(),
+                            target: target.bind(),
+                            grad: grad.bind_range(0, s.bytes()),
+                        };
+                        let push = style_meanstd_bwd::Push {
+                            channels: c,
+                            pixels,
+                            scale: 2.0 * cfg.style_weight,
+                            eps: STD_EPS,
+                            accumulate: accumulate as u32,
+                        };
+                        k.style_meanstd_bwd(rec, &bindings, &push, mask.is_some())?;
                         m
                     }
                     Some(GramScratch { raw, diff, sq, fw }) => {
@@ -374,8 +397,18 @@ impl PerceptualLoss {
                         let f = feat.bind_range(0, s.bytes());
                         let fw = match mask {
                             Some(mask) => {
-                                k.mask_features(rec, feat, mask, fw, c, pixels)?;
-                                fw.bind_range(0, s.bytes())
+                                let fw = fw.bind_range(0, s.bytes());
+                                let bindings = mask_features::Bindings {
+                                    feat: f,
+                                    weight: mask.bind_range(0, pixels as u64 * 4),
+                                    out: fw,
+                                };
+                                let push = mask_features::Push {
+                                    n: c * pixels,
+                                    positions: pixels,
+                                };
+                                k.mask_features(rec, &bindings, &push)?;
+                                fw
                             }
                             None => f,
                         };
@@ -383,7 +416,18 @@ impl PerceptualLoss {
                         self.gram
                             .record(rec, fw, f, raw.bind(), c, c, pixels, false)?;
                         let scale = 4.0 * cfg.style_weight / (n as f32 * sum_w);
-                        k.gram_diff(rec, raw, target, diff, sq, n, 1.0 / sum_w, scale)?;
+                        let bindings = gram_diff::Bindings {
+                            gram: raw.bind(),
+                            target: target.bind(),
+                            diff: diff.bind(),
+                            sq: sq.bind(),
+                        };
+                        let push = gram_diff::Push {
+                            n,
+                            inv_sum_w: 1.0 / sum_w,
+                            scale,
+                        };
+                        k.gram_diff(rec, &bindings, &push)?;
                         let g = grad.bind_range(0, s.bytes());
                         self.gram_grad
                             .record(rec, diff.bind(), fw, g, c, pixels, c, accumulate)?;

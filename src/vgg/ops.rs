@@ -122,7 +122,8 @@ pub(crate) fn elementwise_groups(ctx: &Context, n: usize) -> u32 {
     groups.min(ctx.info().max_workgroup_count[0] as usize) as u32
 }
 
-fn need(what: &str, binding: Binding<'_>, bytes: u64) -> Result<()> {
+/// Errors, naming `what`, unless `binding` covers `bytes`.
+pub(crate) fn need(what: &str, binding: Binding<'_>, bytes: u64) -> Result<()> {
     if binding.range() < bytes {
         return Err(Error::InvalidInput(format!(
             "{what}: {} bytes bound, needs {bytes}",

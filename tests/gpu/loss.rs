@@ -2,6 +2,7 @@
 //! sizes; the whole loss against its CPU composition and central differences; the real weights.
 
 use stylecity::cpu::loss::{self as cpu, Rgb};
+use stylecity::gpu::kernels::{content_mse, gram_diff, mask_features, style_meanstd_bwd};
 use stylecity::gpu::{Buffer, BufferDesc};
 use stylecity::loss::kernels::LossKernels;
 use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, STD_EPS};
@@ -52,10 +53,21 @@ fn content_mse_matches_cpu() {
                 let (gb, sb) = (ctx.buffer_from("grad", &grad0).unwrap(), zeros(&ctx, n));
                 let w = masked.then_some(&wb);
                 let (c, p) = (CHANNELS as u32, positions as u32);
-                ctx.submit(|rec| {
-                    kernels.content_mse(rec, &fb, &tb, w, &gb, &sb, c, p, 0.7, accumulate)
-                })
-                .unwrap();
+                let bindings = content_mse::Bindings {
+                    feat: fb.bind(),
+                    target: tb.bind(),
+                    weight: kernels.weight(w, p),
+                    grad: gb.bind(),
+                    sq: sb.bind(),
+                };
+                let push = content_mse::Push {
+                    n: c * p,
+                    positions: p,
+                    scale: 0.7,
+                    accumulate: accumulate as u32,
+                };
+                ctx.submit(|rec| kernels.content_mse(rec, &bindings, &push, masked))
+                    .unwrap();
                 let (mut grad, mut sq) = (grad0.clone(), vec![0.0; n]);
                 let w = masked.then_some(weight.as_slice());
                 cpu::content_mse(
@@ -138,10 +150,22 @@ fn style_meanstd_bwd_matches_cpu() {
                     ctx.buffer_from("grad", &grad0).unwrap(),
                 );
                 let (c, p, gw) = (CHANNELS as u32, pixels as u32, masked.then_some(&wb));
-                ctx.submit(|rec| {
-                    kernels.style_meanstd_bwd(rec, &fb, gw, &mb, &tb, &gb, c, p, 1.3, accumulate)
-                })
-                .unwrap();
+                let bindings = style_meanstd_bwd::Bindings {
+                    feat: fb.bind(),
+                    weight: kernels.weight(gw, p),
+                    moments: mb.bind(),
+                    target: tb.bind(),
+                    grad: gb.bind(),
+                };
+                let push = style_meanstd_bwd::Push {
+                    channels: c,
+                    pixels: p,
+                    scale: 1.3,
+                    eps: STD_EPS,
+                    accumulate: accumulate as u32,
+                };
+                ctx.submit(|rec| kernels.style_meanstd_bwd(rec, &bindings, &push, masked))
+                    .unwrap();
                 let mut grad = grad0.clone();
                 cpu::style_meanstd_bwd(
                     &feat, w, &moments, &target, &mut grad, CHANNELS, pixels, 1.3, accumulate,
@@ -182,7 +206,18 @@ fn gram_diff_matches_cpu() {
             zeros(&ctx, n),
         );
         let (inv_sum_w, scale) = (1.0 / 37.5, 0.03);
-        ctx.submit(|rec| kernels.gram_diff(rec, &rb, &tb, &db, &sb, n as u32, inv_sum_w, scale))
+        let bindings = gram_diff::Bindings {
+            gram: rb.bind(),
+            target: tb.bind(),
+            diff: db.bind(),
+            sq: sb.bind(),
+        };
+        let push = gram_diff::Push {
+            n: n as u32,
+            inv_sum_w,
+            scale,
+        };
+        ctx.submit(|rec| kernels.gram_diff(rec, &bindings, &push))
             .unwrap();
         let (mut diff, mut sq) = (vec![0.0; n], vec![0.0; n]);
         cpu::gram_diff(&raw, &target, &mut diff, &mut sq, inv_sum_w, scale);
@@ -208,7 +243,16 @@ fn mask_features_matches_cpu() {
             zeros(&ctx, n),
         );
         let (c, p) = (CHANNELS as u32, positions as u32);
-        ctx.submit(|rec| kernels.mask_features(rec, &fb, &wb, &ob, c, p))
+        let bindings = mask_features::Bindings {
+            feat: fb.bind(),
+            weight: wb.bind(),
+            out: ob.bind(),
+        };
+        let push = mask_features::Push {
+            n: c * p,
+            positions: p,
+        };
+        ctx.submit(|rec| kernels.mask_features(rec, &bindings, &push))
             .unwrap();
         let mut want = vec![0.0; n];
         cpu::mask_features(&feat, &weight, &mut want);
