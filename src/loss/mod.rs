@@ -33,7 +33,7 @@ pub mod kernels;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::kernels::{content_mse, gram_diff, mask_features, style_meanstd_bwd};
+use crate::gpu::kernels::{content_mse, gram_diff, mask_features, matmul_tiled, style_meanstd_bwd};
 use crate::gpu::ops::{MatmulTiled, Moments};
 use crate::gpu::{Buffer, BufferDesc, Context};
 use crate::vgg::net::{Activations, Network, Tap};
@@ -210,8 +210,12 @@ impl PerceptualLoss {
                         let raw =
                             Buffer::new(rec.context(), "style gram", BufferDesc::storage(bytes))?;
                         let f = feat.bind_range(0, s.bytes());
-                        self.gram
-                            .record(rec, f, f, raw.bind(), c, c, pixels, false)?;
+                        let bindings = matmul_tiled::Bindings {
+                            a: f,
+                            b: f,
+                            c: raw.bind(),
+                        };
+                        self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
                         raw
                     }
                 });
@@ -413,8 +417,12 @@ impl PerceptualLoss {
                             None => f,
                         };
                         let n = c * c;
-                        self.gram
-                            .record(rec, fw, f, raw.bind(), c, c, pixels, false)?;
+                        let bindings = matmul_tiled::Bindings {
+                            a: fw,
+                            b: f,
+                            c: raw.bind(),
+                        };
+                        self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
                         let scale = 4.0 * cfg.style_weight / (n as f32 * sum_w);
                         let bindings = gram_diff::Bindings {
                             gram: raw.bind(),
@@ -428,9 +436,18 @@ impl PerceptualLoss {
                             scale,
                         };
                         k.gram_diff(rec, &bindings, &push)?;
-                        let g = grad.bind_range(0, s.bytes());
-                        self.gram_grad
-                            .record(rec, diff.bind(), fw, g, c, pixels, c, accumulate)?;
+                        let bindings = matmul_tiled::Bindings {
+                            a: diff.bind(),
+                            b: fw,
+                            c: grad.bind_range(0, s.bytes()),
+                        };
+                        let push = matmul_tiled::Push {
+                            m: c,
+                            n: pixels,
+                            k: c,
+                            accumulate: accumulate as u32,
+                        };
+                        self.gram_grad.run(rec, &bindings, &push)?;
                         k.moments(rec, sq, None, 1, n)?
                     }
                 });
@@ -462,6 +479,16 @@ impl PerceptualLoss {
             total: (content_loss + style_loss) as f32,
             grad,
         })
+    }
+}
+
+/// The push block of the raw Gram product F·Fᵀ of `channels` rows of `pixels` features.
+fn gram_push(channels: u32, pixels: u32) -> matmul_tiled::Push {
+    matmul_tiled::Push {
+        m: channels,
+        n: channels,
+        k: pixels,
+        accumulate: 0,
     }
 }
 

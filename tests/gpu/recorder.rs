@@ -1,5 +1,5 @@
 use ash::vk;
-use stylecity::gpu::kernels::{self, copy, reduce_moments};
+use stylecity::gpu::kernels::{self, copy, matmul_tiled, reduce_moments};
 use stylecity::gpu::ops::MatmulTiled;
 use stylecity::gpu::{Buffer, BufferDesc, Image, ImageDesc, Pipeline, Spec};
 
@@ -109,37 +109,41 @@ fn recorder_orders_dependent_dispatches() {
         .collect();
     let eye = ctx.buffer_from("eye", &id).unwrap();
     let c = Buffer::new(&ctx, "c", BufferDesc::storage((n * n * 4) as u64)).unwrap();
+    let n32 = n as u32;
+    let push = |accumulate| matmul_tiled::Push {
+        m: n32,
+        n: n32,
+        k: n32,
+        accumulate,
+    };
     ctx.submit(|rec| {
         // c = a·I; a = c·I (+a) ; c = a·I: each reads what the previous wrote.
-        mm.record(
+        mm.run(
             rec,
-            a.bind(),
-            eye.bind(),
-            c.bind(),
-            n as u32,
-            n as u32,
-            n as u32,
-            false,
+            &matmul_tiled::Bindings {
+                a: a.bind(),
+                b: eye.bind(),
+                c: c.bind(),
+            },
+            &push(0),
         )?;
-        mm.record(
+        mm.run(
             rec,
-            c.bind(),
-            eye.bind(),
-            a.bind(),
-            n as u32,
-            n as u32,
-            n as u32,
-            true,
+            &matmul_tiled::Bindings {
+                a: c.bind(),
+                b: eye.bind(),
+                c: a.bind(),
+            },
+            &push(1),
         )?;
-        mm.record(
+        mm.run(
             rec,
-            a.bind(),
-            eye.bind(),
-            c.bind(),
-            n as u32,
-            n as u32,
-            n as u32,
-            false,
+            &matmul_tiled::Bindings {
+                a: a.bind(),
+                b: eye.bind(),
+                c: c.bind(),
+            },
+            &push(0),
         )
     })
     .unwrap();
@@ -190,7 +194,18 @@ fn profiler_times_each_kernel() {
     let c = Buffer::new(&ctx, "c", BufferDesc::storage(64 * 64 * 4)).unwrap();
     for _ in 0..3 {
         ctx.submit(|rec| {
-            mm.record(rec, a.bind(), a.bind(), c.bind(), 64, 64, 64, false)?;
+            let bindings = matmul_tiled::Bindings {
+                a: a.bind(),
+                b: a.bind(),
+                c: c.bind(),
+            };
+            let push = matmul_tiled::Push {
+                m: 64,
+                n: 64,
+                k: 64,
+                accumulate: 0,
+            };
+            mm.run(rec, &bindings, &push)?;
             rec.fill_buffer(&c, 0, 64, 0)
         })
         .unwrap();

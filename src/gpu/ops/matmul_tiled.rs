@@ -2,7 +2,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, matmul_tiled};
-use crate::gpu::{Binding, Context, Pipeline, Recorder, Spec};
+use crate::gpu::{Context, Pipeline, Recorder, Spec};
 
 /// `glsl/linalg/matmul_tiled.comp`: C (+)= op(A)·op(B) for packed row-major f32 matrices.
 pub struct MatmulTiled {
@@ -75,32 +75,6 @@ impl MatmulTiled {
             bindings,
             push,
             [n.div_ceil(self.block), m.div_ceil(self.block), 1],
-        )
-    }
-
-    /// [`MatmulTiled::run`] with positional arguments, kept for the loss call sites until they
-    /// move to it.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
-        &self,
-        rec: &mut Recorder<'_>,
-        a: Binding<'_>,
-        b: Binding<'_>,
-        c: Binding<'_>,
-        m: u32,
-        n: u32,
-        k: u32,
-        accumulate: bool,
-    ) -> Result<()> {
-        self.run(
-            rec,
-            &matmul_tiled::Bindings { a, b, c },
-            &matmul_tiled::Push {
-                m,
-                n,
-                k,
-                accumulate: accumulate as u32,
-            },
         )
     }
 }
