@@ -4,28 +4,29 @@
 
 use crate::cpu::matmul_tiled::matmul_tiled;
 use crate::cpu::vgg;
-use crate::loss::{pool_mask2x2, style_term, LossConfig, StyleKind, STD_EPS};
+use crate::gpu::kernels;
+use crate::loss::{gram_push, pool_mask2x2, style_term, LossConfig, StyleKind, STD_EPS};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
 
+/// The buffers of `content_mse.comp`; `weight` is `None` for the kernel with `MASKED` false.
+pub struct ContentMse<'a> {
+    pub feat: &'a [f32],
+    pub target: &'a [f32],
+    pub weight: Option<&'a [f32]>,
+    pub grad: &'a mut [f32],
+    pub sq: &'a mut [f32],
+}
+
 /// `content_mse.comp`: grad (+)= scale·w[p]·(feat − target), sq = (feat − target)² over
-/// [channels][positions] features.
-#[allow(clippy::too_many_arguments)]
-pub fn content_mse(
-    feat: &[f32],
-    target: &[f32],
-    weight: Option<&[f32]>,
-    grad: &mut [f32],
-    sq: &mut [f32],
-    positions: usize,
-    scale: f32,
-    accumulate: bool,
-) {
-    for i in 0..feat.len() {
-        let d = feat[i] - target[i];
-        let g = scale * d * weight.map_or(1.0, |w| w[i % positions]);
-        grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
-        sq[i] = d * d;
+/// [n / positions][positions] features.
+pub fn content_mse(b: ContentMse<'_>, push: &kernels::content_mse::Push) {
+    let positions = push.positions as usize;
+    for i in 0..push.n as usize {
+        let d = b.feat[i] - b.target[i];
+        let g = push.scale * d * b.weight.map_or(1.0, |w| w[i % positions]);
+        b.grad[i] = if push.accumulate != 0 { b.grad[i] } else { 0.0 } + g;
+        b.sq[i] = d * d;
     }
 }
 
@@ -53,29 +54,30 @@ pub fn mean_std(moments: &[[f32; 3]]) -> Vec<f32> {
     moments.iter().flat_map(|m| [m[1], std(m)]).collect()
 }
 
+/// The buffers of `style_meanstd_bwd.comp`, with the (Σw, mean, M2) `moments` as triplets;
+/// `weight` is `None` for the kernel with `MASKED` false.
+pub struct StyleMeanstdBwd<'a> {
+    pub feat: &'a [f32],
+    pub weight: Option<&'a [f32]>,
+    pub moments: &'a [[f32; 3]],
+    pub target: &'a [f32],
+    pub grad: &'a mut [f32],
+}
+
 /// `style_meanstd_bwd.comp`: grad (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for
 /// [channels][pixels] features, given their `moments` and the flat [C][mean, std] `target`.
-#[allow(clippy::too_many_arguments)]
-pub fn style_meanstd_bwd(
-    feat: &[f32],
-    weight: Option<&[f32]>,
-    moments: &[[f32; 3]],
-    target: &[f32],
-    grad: &mut [f32],
-    channels: usize,
-    pixels: usize,
-    scale: f32,
-    accumulate: bool,
-) {
-    for c in 0..channels {
-        let [sum_w, mean, m2] = moments[c];
-        let sigma = (m2 / sum_w + STD_EPS).sqrt();
+pub fn style_meanstd_bwd(b: StyleMeanstdBwd<'_>, push: &kernels::style_meanstd_bwd::Push) {
+    let (target, pixels) = (b.target, push.pixels as usize);
+    for c in 0..push.channels as usize {
+        let [sum_w, mean, m2] = b.moments[c];
+        let sigma = (m2 / sum_w + push.eps).sqrt();
         for p in 0..pixels {
             let i = c * pixels + p;
-            let w = weight.map_or(1.0, |w| w[p]);
-            let g = scale * w / sum_w
-                * ((mean - target[2 * c]) + (sigma - target[2 * c + 1]) * (feat[i] - mean) / sigma);
-            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
+            let w = b.weight.map_or(1.0, |w| w[p]);
+            let g = push.scale * w / sum_w
+                * ((mean - target[2 * c])
+                    + (sigma - target[2 * c + 1]) * (b.feat[i] - mean) / sigma);
+            b.grad[i] = if push.accumulate != 0 { b.grad[i] } else { 0.0 } + g;
         }
     }
 }
@@ -165,9 +167,20 @@ pub fn perceptual_loss(
     let (mut g, mut sq) = (vec![0.0; feat.len()], vec![0.0; feat.len()]);
     let scale = (2.0 * cfg.content_weight as f64 / norm) as f32;
     let target = &ct.outputs[ci].0;
-    content_mse(
-        feat, target, weight, &mut g, &mut sq, positions, scale, false,
-    );
+    let push = kernels::content_mse::Push {
+        n: feat.len() as u32,
+        positions: positions as u32,
+        scale,
+        accumulate: 0,
+    };
+    let bindings = ContentMse {
+        feat,
+        target,
+        weight,
+        grad: &mut g,
+        sq: &mut sq,
+    };
+    content_mse(bindings, &push);
     let w_of = |i: usize| weight.map_or(1.0, |w| w[i % positions] as f64);
     let weighted: f64 = sq
         .iter()
@@ -194,16 +207,27 @@ pub fn perceptual_loss(
                 let target = mean_std(&masked_moments(sfeat, None, c, sw * sh));
                 let moments = masked_moments(feat, weight, c, pixels);
                 style_loss += style_w * style_term(&mean_std(&moments), &target);
-                let scale = 2.0 * cfg.style_weight;
-                let grad = &mut grads[s];
-                style_meanstd_bwd(
-                    feat, weight, &moments, &target, grad, c, pixels, scale, true,
-                );
+                let push = kernels::style_meanstd_bwd::Push {
+                    channels: c as u32,
+                    pixels: pixels as u32,
+                    scale: 2.0 * cfg.style_weight,
+                    eps: STD_EPS,
+                    accumulate: 1,
+                };
+                let bindings = StyleMeanstdBwd {
+                    feat,
+                    weight,
+                    moments: &moments,
+                    target: &target,
+                    grad: &mut grads[s],
+                };
+                style_meanstd_bwd(bindings, &push);
             }
             StyleKind::Gram => {
                 // The style image's G = F·Fᵀ / HW; z's raw F·diag(w)·Fᵀ and dL/dF = D·F·diag(w).
                 let mut target = vec![0.0; c * c];
-                matmul_tiled(sfeat, sfeat, &mut target, c, c, sw * sh, false, true, false);
+                let push = gram_push(c as u32, (sw * sh) as u32);
+                matmul_tiled(sfeat, sfeat, &mut target, &push, false, true);
                 let inv = 1.0 / (sw * sh) as f32;
                 target.iter_mut().for_each(|t| *t *= inv);
                 let mut fw = feat.clone();
@@ -212,12 +236,25 @@ pub fn perceptual_loss(
                 }
                 let n = c * c;
                 let (mut raw, mut diff, mut sq) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-                matmul_tiled(&fw, feat, &mut raw, c, c, pixels, false, true, false);
+                matmul_tiled(
+                    &fw,
+                    feat,
+                    &mut raw,
+                    &gram_push(c as u32, pixels as u32),
+                    false,
+                    true,
+                );
                 let scale = (4.0 * style_w / (n as f64 * sum_w)) as f32;
                 let inv_sum_w = (1.0 / sum_w) as f32;
                 gram_diff(&raw, &target, &mut diff, &mut sq, inv_sum_w, scale);
                 style_loss += style_w * sq.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
-                matmul_tiled(&diff, &fw, &mut grads[s], c, pixels, c, false, false, true);
+                let push = kernels::matmul_tiled::Push {
+                    m: c as u32,
+                    n: pixels as u32,
+                    k: c as u32,
+                    accumulate: 1,
+                };
+                matmul_tiled(&diff, &fw, &mut grads[s], &push, false, false);
             }
         }
     }

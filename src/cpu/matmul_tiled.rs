@@ -1,19 +1,20 @@
 //! Reference of `glsl/linalg/matmul_tiled.comp`.
 
-/// C[m,n] (+)= op(A)[m,k]·op(B)[k,n]. Each output sums over k in ascending order, the order the
+use crate::gpu::kernels::matmul_tiled::Push;
+
+/// C[m,n] (+)= op(A)[m,k]·op(B)[k,n] for the kernel's `push` block, with its `TRANS_A` and
+/// `TRANS_B` specialization constants. Each output sums over k in ascending order, the order the
 /// shader's tiles visit k, so float results agree to rounding.
-#[allow(clippy::too_many_arguments)]
 pub fn matmul_tiled(
     a: &[f32],
     b: &[f32],
     c: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
+    push: &Push,
     trans_a: bool,
     trans_b: bool,
-    accumulate: bool,
 ) {
+    let (m, n, k) = (push.m as usize, push.n as usize, push.k as usize);
+    let accumulate = push.accumulate != 0;
     for row in 0..m {
         for col in 0..n {
             let mut acc = 0.0f32;

@@ -483,7 +483,7 @@ impl PerceptualLoss {
 }
 
 /// The push block of the raw Gram product F·Fᵀ of `channels` rows of `pixels` features.
-fn gram_push(channels: u32, pixels: u32) -> matmul_tiled::Push {
+pub(crate) fn gram_push(channels: u32, pixels: u32) -> matmul_tiled::Push {
     matmul_tiled::Push {
         m: channels,
         n: channels,

@@ -70,9 +70,14 @@ fn content_mse_matches_cpu() {
                     .unwrap();
                 let (mut grad, mut sq) = (grad0.clone(), vec![0.0; n]);
                 let w = masked.then_some(weight.as_slice());
-                cpu::content_mse(
-                    &feat, &target, w, &mut grad, &mut sq, positions, 0.7, accumulate,
-                );
+                let bindings = cpu::ContentMse {
+                    feat: &feat,
+                    target: &target,
+                    weight: w,
+                    grad: &mut grad,
+                    sq: &mut sq,
+                };
+                cpu::content_mse(bindings, &push);
                 let what = format!("content_mse {n} masked={masked} accumulate={accumulate}");
                 let got: Vec<f32> = ctx.readback(&gb, 0, n).unwrap();
                 assert_close(&format!("{what} grad"), &got, &grad, Tol::F32);
@@ -167,9 +172,14 @@ fn style_meanstd_bwd_matches_cpu() {
                 ctx.submit(|rec| kernels.style_meanstd_bwd(rec, &bindings, &push, masked))
                     .unwrap();
                 let mut grad = grad0.clone();
-                cpu::style_meanstd_bwd(
-                    &feat, w, &moments, &target, &mut grad, CHANNELS, pixels, 1.3, accumulate,
-                );
+                let bindings = cpu::StyleMeanstdBwd {
+                    feat: &feat,
+                    weight: w,
+                    moments: &moments,
+                    target: &target,
+                    grad: &mut grad,
+                };
+                cpu::style_meanstd_bwd(bindings, &push);
                 let what = format!("style_meanstd_bwd {n} masked={masked} accumulate={accumulate}");
                 let got: Vec<f32> = ctx.readback(&gb, 0, n).unwrap();
                 let gmax = grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;

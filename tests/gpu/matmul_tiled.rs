@@ -5,6 +5,15 @@ use stylecity::gpu::{Buffer, BufferDesc};
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
 
+fn push((m, n, k): (usize, usize, usize), accumulate: bool) -> matmul_tiled::Push {
+    matmul_tiled::Push {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        accumulate: accumulate as u32,
+    }
+}
+
 fn run(
     ctx: &crate::common::Gpu,
     kernel: &MatmulTiled,
@@ -25,12 +34,7 @@ fn run(
                 b: bb.bind(),
                 c: cb.bind(),
             },
-            &matmul_tiled::Push {
-                m: m as u32,
-                n: n as u32,
-                k: k as u32,
-                accumulate: accumulate as u32,
-            },
+            &push((m, n, k), accumulate),
         )
     })
     .unwrap();
@@ -55,7 +59,7 @@ fn matmul_tiled_matches_cpu() {
         let c0 = vec![0.0; m * n];
         let got = run(&ctx, &plain, &a, &b, &c0, (m, n, k), false);
         let mut want = vec![0.0; m * n];
-        matmul_tiled(&a, &b, &mut want, m, n, k, false, false, false);
+        matmul_tiled(&a, &b, &mut want, &push((m, n, k), false), false, false);
         assert_close(
             &format!("matmul {m}x{n}x{k}"),
             &got,
@@ -76,7 +80,7 @@ fn matmul_tiled_transposed_and_accumulating_match_cpu() {
         let c0 = random_f32(13, m * n, -1.0, 1.0);
         let got = run(&ctx, &kernel, &a, &b, &c0, (m, n, k), true);
         let mut want = c0.clone();
-        matmul_tiled(&a, &b, &mut want, m, n, k, ta, tb, true);
+        matmul_tiled(&a, &b, &mut want, &push((m, n, k), true), ta, tb);
         assert_close(
             &format!("matmul ta={ta} tb={tb}"),
             &got,
@@ -97,7 +101,7 @@ fn matmul_tiled_backward_matches_finite_differences() {
     let g = random_f32(23, m * n, -1.0, 1.0);
     let loss = |a: &[f32], b: &[f32]| {
         let mut c = vec![0.0; m * n];
-        matmul_tiled(a, b, &mut c, m, n, k, false, false, false);
+        matmul_tiled(a, b, &mut c, &push((m, n, k), false), false, false);
         c.iter()
             .zip(&g)
             .map(|(&c, &g)| c as f64 * g as f64)
