@@ -1,23 +1,21 @@
 //! Reference of `glsl/field/adam.comp`.
 
-/// One Adam step at step `t` (1-based); entries with a zero gradient are skipped and gradients
-/// are cleared after use.
-#[allow(clippy::too_many_arguments)]
-pub fn adam(
-    params: &mut [f32],
-    grads: &mut [f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    lr: f32,
-    beta1: f32,
-    beta2: f32,
-    eps: f32,
-    t: i32,
-    weight_decay: f32,
-) {
-    let bias1 = 1.0 - beta1.powi(t);
-    let bias2 = 1.0 - beta2.powi(t);
-    for i in 0..params.len() {
+use crate::gpu::kernels::adam::Push;
+
+/// One Adam step with the kernel's `push` block (its bias corrections already hold the step);
+/// entries with a zero gradient are skipped and gradients are cleared after use.
+pub fn adam(params: &mut [f32], grads: &mut [f32], m: &mut [f32], v: &mut [f32], push: &Push) {
+    let Push {
+        lr,
+        beta1,
+        beta2,
+        eps,
+        bias1,
+        bias2,
+        weight_decay,
+        ..
+    } = *push;
+    for i in 0..push.n as usize {
         let mut g = grads[i];
         if g == 0.0 {
             continue;

@@ -1,5 +1,7 @@
 //! Reference of `glsl/reduce/reduce_moments.comp` and of the multi-pass scheme its host side runs.
 
+use crate::gpu::kernels::reduce_moments::Push;
+
 pub type Partial = [f32; 3];
 
 fn push(m: Partial, x: f32) -> Partial {
@@ -23,20 +25,21 @@ fn combine(a: Partial, b: Partial) -> Partial {
     ]
 }
 
-/// One dispatch: `groups` workgroups of `wg` threads over each of `rows` rows of `n` items.
-/// `src` holds floats, or (count, mean, M2) triplets when `input_partials`.
-#[allow(clippy::too_many_arguments)]
+/// One dispatch of `reduce_moments.comp` with its push block `pc`: `groups` workgroups of `wg`
+/// threads over each of `rows` rows of `pc.n` items. `src` holds floats, or (count, mean, M2)
+/// triplets when `input_partials`.
 pub fn reduce_moments(
     src: &[f32],
     dst: &mut [Partial],
+    pc: &Push,
     rows: usize,
-    n: usize,
-    src_row_stride: usize,
-    dst_row_stride: usize,
     wg: usize,
     items: usize,
     input_partials: bool,
 ) {
+    let n = pc.n as usize;
+    let (src_first, src_row_stride) = (pc.src_first as usize, pc.src_row_stride as usize);
+    let (dst_first, dst_row_stride) = (pc.dst_first as usize, pc.dst_row_stride as usize);
     let groups = n.div_ceil(wg * items);
     for row in 0..rows {
         for group in 0..groups {
@@ -48,10 +51,10 @@ pub fn reduce_moments(
                     let i = base + k * wg + lid;
                     if i < n {
                         m = if input_partials {
-                            let at = (row * src_row_stride + i) * 3;
+                            let at = src_first + (row * src_row_stride + i) * 3;
                             combine(m, [src[at], src[at + 1], src[at + 2]])
                         } else {
-                            push(m, src[row * src_row_stride + i])
+                            push(m, src[src_first + row * src_row_stride + i])
                         };
                     }
                 }
@@ -64,8 +67,19 @@ pub fn reduce_moments(
                 }
                 s /= 2;
             }
-            dst[row * dst_row_stride + group] = part[0];
+            dst[dst_first + row * dst_row_stride + group] = part[0];
         }
+    }
+}
+
+/// The push block of a pass over packed rows of `n` items into packed rows of `chunks` partials.
+fn rows_of(n: usize, chunks: usize) -> Push {
+    Push {
+        n: n as u32,
+        src_first: 0,
+        src_row_stride: n as u32,
+        dst_first: 0,
+        dst_row_stride: chunks as u32,
     }
 }
 
@@ -73,14 +87,13 @@ pub fn reduce_moments(
 pub fn moments(data: &[f32], rows: usize, n: usize, wg: usize, items: usize) -> Vec<Partial> {
     let mut count = n.div_ceil(wg * items);
     let mut cur = vec![[0.0f32; 3]; rows * count];
-    reduce_moments(data, &mut cur, rows, n, n, count, wg, items, false);
+    reduce_moments(data, &mut cur, &rows_of(n, count), rows, wg, items, false);
     while count > 1 {
         let next_count = count.div_ceil(wg * items);
         let mut next = vec![[0.0f32; 3]; rows * next_count];
         let flat: Vec<f32> = cur.iter().flatten().copied().collect();
-        reduce_moments(
-            &flat, &mut next, rows, count, count, next_count, wg, items, true,
-        );
+        let pc = rows_of(count, next_count);
+        reduce_moments(&flat, &mut next, &pc, rows, wg, items, true);
         cur = next;
         count = next_count;
     }

@@ -1,6 +1,7 @@
 use stylecity::bake::bake_image;
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
 use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
+use stylecity::gpu::kernels::adam;
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
 
@@ -220,18 +221,18 @@ fn field_step_matches_cpu() {
     let n = f.params.len();
     let (mut params, mut m, mut v) = (f.params.clone(), vec![0.0; n], vec![0.0; n]);
     let untouched = grads.iter().filter(|&&g| g == 0.0).count();
-    adam(
-        &mut params,
-        &mut grads,
-        &mut m,
-        &mut v,
-        cfg.lr,
-        cfg.beta1,
-        cfg.beta2,
-        cfg.eps,
-        1,
-        0.0,
-    );
+    // Step 1: the bias corrections are 1 − β.
+    let push = adam::Push {
+        n: n as u32,
+        lr: cfg.lr,
+        beta1: cfg.beta1,
+        beta2: cfg.beta2,
+        eps: cfg.eps,
+        bias1: 1.0 - cfg.beta1,
+        bias2: 1.0 - cfg.beta2,
+        weight_decay: 0.0,
+    };
+    adam(&mut params, &mut grads, &mut m, &mut v, &push);
     assert!(
         untouched > 0 && untouched < n,
         "the batch touches some but not all cells"
