@@ -93,7 +93,13 @@ impl PixelAdam {
         };
         // `adam` clears the gradients it uses; the loss keeps its own.
         let mut grads = g.to_vec();
-        adam(x, &mut grads, &mut self.m, &mut self.v, &cfg, self.t);
+        adam(
+            x,
+            &mut grads,
+            &mut self.m,
+            &mut self.v,
+            &cfg.push(x.len() as u32, self.t),
+        );
         for p in x.iter_mut() {
             *p = p.clamp(0.0, 1.0);
         }

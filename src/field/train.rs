@@ -18,6 +18,23 @@ pub struct AdamConfig {
     pub weight_decay: f32,
 }
 
+impl AdamConfig {
+    /// The `adam` kernel's push block for step `t` (1-based) over `n` parameters: the bias
+    /// corrections hold the step, so the GPU kernel and its CPU reference take the same block.
+    pub fn push(&self, n: u32, t: i32) -> adam::Push {
+        adam::Push {
+            n,
+            lr: self.lr,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: self.eps,
+            bias1: 1.0 - self.beta1.powi(t),
+            bias2: 1.0 - self.beta2.powi(t),
+            weight_decay: self.weight_decay,
+        }
+    }
+}
+
 impl Default for AdamConfig {
     fn default() -> Self {
         AdamConfig {
@@ -474,16 +491,7 @@ impl Trainer {
                 m: self.m.bind(),
                 v: self.v.bind(),
             },
-            &adam::Push {
-                n: l.total,
-                lr: a.lr,
-                beta1: a.beta1,
-                beta2: a.beta2,
-                eps: a.eps,
-                bias1: 1.0 - a.beta1.powi(t),
-                bias2: 1.0 - a.beta2.powi(t),
-                weight_decay: a.weight_decay,
-            },
+            &a.push(l.total, t),
             [l.total.div_ceil(256).min(ADAM_GROUPS), 1, 1],
         )
     }

@@ -33,6 +33,7 @@ pub mod kernels;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
+use crate::gpu::kernels::{content_mse, gram_diff, mask_features, matmul_tiled, style_meanstd_bwd};
 use crate::gpu::ops::{MatmulTiled, Moments};
 use crate::gpu::{Buffer, BufferDesc, Context};
 use crate::vgg::net::{Activations, Network, Tap};
@@ -209,8 +210,12 @@ impl PerceptualLoss {
                         let raw =
                             Buffer::new(rec.context(), "style gram", BufferDesc::storage(bytes))?;
                         let f = feat.bind_range(0, s.bytes());
-                        self.gram
-                            .record(rec, f, f, raw.bind(), c, c, pixels, false)?;
+                        let bindings = matmul_tiled::Bindings {
+                            a: f,
+                            b: f,
+                            c: raw.bind(),
+                        };
+                        self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
                         raw
                     }
                 });
@@ -346,11 +351,22 @@ impl PerceptualLoss {
             let (mask, sum_w) = weight_of(tap, positions);
             let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
             let scale = 2.0 * cfg.content_weight / (c as f32 * sum_w);
-            let (target, sq) = (&content.features, &self.squares);
-            k.content_mse(
-                rec, feat, target, mask, grad, sq, c, positions, scale, false,
-            )?;
-            let content_moments = k.moments(rec, sq, mask, c, positions)?;
+            let (n, bytes) = (c * positions, s.bytes());
+            let bindings = content_mse::Bindings {
+                feat: feat.bind_range(0, bytes),
+                target: content.features.bind_range(0, bytes),
+                weight: k.weight(mask, positions),
+                grad: grad.bind_range(0, bytes),
+                sq: self.squares.bind_range(0, bytes),
+            };
+            let push = content_mse::Push {
+                n,
+                positions,
+                scale,
+                accumulate: 0,
+            };
+            k.content_mse(rec, &bindings, &push, mask.is_some())?;
+            let content_moments = k.moments(rec, &self.squares, mask, c, positions)?;
             let mut seeded = vec![tap];
             let mut style_moments = Vec::new();
             for (layer, scratch) in style.layers.iter().zip(&self.gram_scratch) {
@@ -363,10 +379,21 @@ impl PerceptualLoss {
                 style_moments.push(match scratch {
                     None => {
                         let m = k.moments(rec, feat, mask, c, pixels)?;
-                        let scale = 2.0 * cfg.style_weight;
-                        k.style_meanstd_bwd(
-                            rec, feat, mask, &m, target, grad, c, pixels, scale, accumulate,
-                        )?;
+                        let bindings = style_meanstd_bwd::Bindings {
+                            feat: feat.bind_range(0, s.bytes()),
+                            weight: k.weight(mask, pixels),
+                            moments: m.bind(),
+                            target: target.bind(),
+                            grad: grad.bind_range(0, s.bytes()),
+                        };
+                        let push = style_meanstd_bwd::Push {
+                            channels: c,
+                            pixels,
+                            scale: 2.0 * cfg.style_weight,
+                            eps: STD_EPS,
+                            accumulate: accumulate as u32,
+                        };
+                        k.style_meanstd_bwd(rec, &bindings, &push, mask.is_some())?;
                         m
                     }
                     Some(GramScratch { raw, diff, sq, fw }) => {
@@ -374,19 +401,53 @@ impl PerceptualLoss {
                         let f = feat.bind_range(0, s.bytes());
                         let fw = match mask {
                             Some(mask) => {
-                                k.mask_features(rec, feat, mask, fw, c, pixels)?;
-                                fw.bind_range(0, s.bytes())
+                                let fw = fw.bind_range(0, s.bytes());
+                                let bindings = mask_features::Bindings {
+                                    feat: f,
+                                    weight: mask.bind_range(0, pixels as u64 * 4),
+                                    out: fw,
+                                };
+                                let push = mask_features::Push {
+                                    n: c * pixels,
+                                    positions: pixels,
+                                };
+                                k.mask_features(rec, &bindings, &push)?;
+                                fw
                             }
                             None => f,
                         };
                         let n = c * c;
-                        self.gram
-                            .record(rec, fw, f, raw.bind(), c, c, pixels, false)?;
+                        let bindings = matmul_tiled::Bindings {
+                            a: fw,
+                            b: f,
+                            c: raw.bind(),
+                        };
+                        self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
                         let scale = 4.0 * cfg.style_weight / (n as f32 * sum_w);
-                        k.gram_diff(rec, raw, target, diff, sq, n, 1.0 / sum_w, scale)?;
-                        let g = grad.bind_range(0, s.bytes());
-                        self.gram_grad
-                            .record(rec, diff.bind(), fw, g, c, pixels, c, accumulate)?;
+                        let bindings = gram_diff::Bindings {
+                            gram: raw.bind(),
+                            target: target.bind(),
+                            diff: diff.bind(),
+                            sq: sq.bind(),
+                        };
+                        let push = gram_diff::Push {
+                            n,
+                            inv_sum_w: 1.0 / sum_w,
+                            scale,
+                        };
+                        k.gram_diff(rec, &bindings, &push)?;
+                        let bindings = matmul_tiled::Bindings {
+                            a: diff.bind(),
+                            b: fw,
+                            c: grad.bind_range(0, s.bytes()),
+                        };
+                        let push = matmul_tiled::Push {
+                            m: c,
+                            n: pixels,
+                            k: c,
+                            accumulate: accumulate as u32,
+                        };
+                        self.gram_grad.run(rec, &bindings, &push)?;
                         k.moments(rec, sq, None, 1, n)?
                     }
                 });
@@ -418,6 +479,16 @@ impl PerceptualLoss {
             total: (content_loss + style_loss) as f32,
             grad,
         })
+    }
+}
+
+/// The push block of the raw Gram product F·Fᵀ of `channels` rows of `pixels` features.
+pub(crate) fn gram_push(channels: u32, pixels: u32) -> matmul_tiled::Push {
+    matmul_tiled::Push {
+        m: channels,
+        n: channels,
+        k: pixels,
+        accumulate: 0,
     }
 }
 
