@@ -50,9 +50,14 @@ impl Drop for Gpu {
 }
 
 pub fn gpu() -> Gpu {
+    validated(ContextOptions::from_env())
+}
+
+/// A context from `options` with the validation layers forced on.
+fn validated(options: ContextOptions) -> Gpu {
     let options = ContextOptions {
         validation: true,
-        ..ContextOptions::from_env()
+        ..options
     };
     let ctx = Context::with_options(options).expect("open a Vulkan device with validation");
     assert!(ctx.validation_enabled());
@@ -220,15 +225,8 @@ pub fn check_golden_image(name: &str, actual: &image::RgbImage) {
 
 /// Like [`gpu`], with kernel timing on as well.
 pub fn gpu_profiled() -> Gpu {
-    let options = ContextOptions {
-        validation: true,
+    validated(ContextOptions {
         profile: true,
         ..ContextOptions::from_env()
-    };
-    let ctx = Context::with_options(options).expect("open a Vulkan device with validation");
-    assert!(ctx.validation_enabled());
-    Gpu {
-        ctx,
-        expected_errors: 0,
-    }
+    })
 }

@@ -2,13 +2,16 @@
 //! towards the style while the structure stayed; bad inputs give clear errors.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Duration;
 
 use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
+use stylecity::gpu::Context;
 use stylecity::loss::{LossConfig, PerceptualLoss};
 use stylecity::stylize::style::Rgb;
-use stylecity::stylize::{stylize, Job, StylizeConfig};
+use stylecity::stylize::{stylize, Job, StylizeConfig, StylizeReport};
+use stylecity::vgg::weights::VggWeights;
 
 use crate::common::{gpu, random_weights, real_weights};
 
@@ -97,6 +100,24 @@ fn correlation(a: &[f32], b: &[f32]) -> f64 {
     ab / (aa * bb).sqrt().max(1e-12)
 }
 
+/// One fresh (not resumed) run of `scene` with the bundled style photo.
+fn stylize_once(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    scene: &Path,
+    out: &Path,
+    cfg: &StylizeConfig,
+) -> StylizeReport {
+    let style = style_path();
+    let job = Job {
+        scene,
+        style: &style,
+        out,
+        resume: false,
+    };
+    stylize(ctx, weights, &job, cfg, &|_, _, _| {}).unwrap()
+}
+
 #[test]
 #[cfg_attr(
     not(ci),
@@ -109,14 +130,7 @@ fn stylize_tiny_city_end_to_end() {
     let scene = tiny_city(&dir.path().join("city"));
     let out = dir.path().join("out");
     let cfg = tiny_config();
-    let style = style_path();
-    let job = Job {
-        scene: &scene,
-        style: &style,
-        out: &out,
-        resume: false,
-    };
-    let report = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {}).unwrap();
+    let report = stylize_once(&ctx, &weights, &scene, &out, &cfg);
     assert_eq!(report.style_steps, 8);
     assert!(
         report.psnr_db > 15.0,
@@ -174,6 +188,13 @@ fn stylize_tiny_city_end_to_end() {
     );
 
     // A second run into the same folder must not overwrite the checkpoint silently.
+    let style = style_path();
+    let job = Job {
+        scene: &scene,
+        style: &style,
+        out: &out,
+        resume: false,
+    };
     let err = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {})
         .unwrap_err()
         .to_string();
@@ -248,14 +269,7 @@ fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
         previews: 1,
         ..tiny_config()
     };
-    let style = style_path();
-    let job = Job {
-        scene: &scene,
-        style: &style,
-        out: &out,
-        resume: false,
-    };
-    let report = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {}).unwrap();
+    let report = stylize_once(&ctx, &weights, &scene, &out, &cfg);
     assert_eq!(report.regions, 2);
     assert_eq!(report.skipped_meshes, 1);
     assert_eq!(report.skipped_triangles, scenes::BOX_TRIANGLES);
