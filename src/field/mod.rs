@@ -13,20 +13,27 @@
 //! so much (say, façades against water) that one small decoder underfits.
 
 pub mod distill;
+mod encoding;
 mod file;
-mod train;
+mod network;
+mod optimizer;
+mod trainer;
 
 pub use distill::{
     distill, psnr, DistillConfig, DistillSource, DistillStep, ImageTexels, Psnr, Texel,
 };
+pub use encoding::{Level, RegionGrid};
 pub use file::{load, save};
-pub use train::{check_regions, AdamConfig, Batch, Evaluator, Trainer};
+pub use network::Evaluator;
+pub use optimizer::AdamConfig;
+pub use trainer::{check_regions, Batch, Trainer};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use encoding::LOG2_TABLE;
 
 /// Everything that fixes the shape of a field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -52,13 +59,6 @@ pub struct FieldConfig {
     pub region_grids: Vec<RegionGrid>,
 }
 
-/// The part of a hash grid's shape that may differ between regions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct RegionGrid {
-    pub finest_resolution: u32,
-    pub log2_table: u32,
-}
-
 impl Default for FieldConfig {
     fn default() -> Self {
         FieldConfig {
@@ -76,16 +76,6 @@ impl Default for FieldConfig {
     }
 }
 
-/// One grid level: resolution (cells per side), first entry, entry count, dense or hashed.
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C)]
-pub struct Level {
-    pub resolution: u32,
-    pub offset: u32,
-    pub size: u32,
-    pub dense: u32,
-}
-
 /// Where each block of the flat parameter buffer starts, in floats. The grids' blocks are in
 /// [`FieldConfig::grid_levels`], whose offsets count from the buffer's start.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -101,32 +91,9 @@ fn round4(x: u64) -> u64 {
     x.div_ceil(4) * 4
 }
 
-/// The table sizes the kernels take: a level's hash is masked with its power-of-two size.
-const LOG2_TABLE: std::ops::RangeInclusive<u32> = 4..=24;
-
 impl FieldConfig {
     pub fn input_dim(&self) -> u32 {
         self.levels * self.features
-    }
-
-    /// (out, in) of each MLP matrix in storage order: input→hidden, hidden→hidden…, hidden→RGB.
-    pub fn mlp_shapes(&self) -> Vec<(u32, u32)> {
-        let w = self.width;
-        let mut shapes = vec![(w, self.input_dim())];
-        shapes.extend((1..self.hidden_layers).map(|_| (w, w)));
-        shapes.push((3, w));
-        shapes
-    }
-
-    /// Region `region`'s grid shape: its `region_grids` entry, or the shared one.
-    pub fn region_grid(&self, region: u32) -> RegionGrid {
-        self.region_grids
-            .get(region as usize)
-            .copied()
-            .unwrap_or(RegionGrid {
-                finest_resolution: self.finest_resolution,
-                log2_table: self.log2_table,
-            })
     }
 
     /// Checks every option and names the one to change.
@@ -173,88 +140,6 @@ impl FieldConfig {
             }
         }
         self.layout_checked().map(|_| ())
-    }
-
-    /// instant-ngp's level schedule for one grid: resolutions grow geometrically from the base
-    /// to the finest. Offsets count entries from the grid's first.
-    fn levels_of(&self, grid: RegionGrid) -> Vec<Level> {
-        let scale = if self.levels > 1 {
-            ((grid.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
-                / (self.levels - 1) as f64
-        } else {
-            0.0
-        };
-        let table = 1u64 << grid.log2_table;
-        let mut offset = 0u64;
-        (0..self.levels)
-            .map(|l| {
-                let res = ((self.base_resolution as f64) * (scale * l as f64).exp())
-                    .round()
-                    .max(1.0) as u64;
-                let vertices = (res + 1) * (res + 1);
-                let dense = vertices <= table;
-                let size = if dense { vertices } else { table };
-                let level = Level {
-                    resolution: res as u32,
-                    offset: offset as u32,
-                    size: size as u32,
-                    dense: dense as u32,
-                };
-                offset += size;
-                level
-            })
-            .collect()
-    }
-
-    /// Floats of one grid's tables, rounded up to 4 so that the next grid starts aligned.
-    pub fn grid_floats(&self, grid: RegionGrid) -> u64 {
-        let entries: u64 = self.levels_of(grid).iter().map(|l| l.size as u64).sum();
-        round4(entries * self.features as u64)
-    }
-
-    /// Every region's levels, region after region: the table the kernels index with
-    /// `region * levels + level`. Offsets count entries from the start of the parameter buffer.
-    pub fn grid_levels(&self) -> Vec<Level> {
-        let mut start = 0u64;
-        let mut all = Vec::with_capacity((self.regions * self.levels) as usize);
-        for r in 0..self.regions {
-            let grid = self.region_grid(r);
-            // Each grid's float count is a multiple of 4 and of `features` (1, 2, 4 or 8), so
-            // every grid starts on a whole entry.
-            let first = start / self.features as u64;
-            all.extend(self.levels_of(grid).into_iter().map(|l| Level {
-                offset: (first + l.offset as u64) as u32,
-                ..l
-            }));
-            start += self.grid_floats(grid);
-        }
-        all
-    }
-
-    /// The grid a `width`×`height` texture gets when its tables may hold `budget` parameters
-    /// per texel: the finest level makes one cell per texel, and the table is the largest, up
-    /// to 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4 if none
-    /// does). Past the size at which every level is dense a larger table adds nothing, so the
-    /// search stops there.
-    pub fn grid_for_texels(&self, width: u32, height: u32, budget: f64) -> RegionGrid {
-        let finest_resolution = width.max(height).max(self.base_resolution);
-        let limit = budget * width as f64 * height as f64;
-        let mut grid = RegionGrid {
-            finest_resolution,
-            log2_table: *LOG2_TABLE.start(),
-        };
-        for log2_table in LOG2_TABLE.start() + 1..=self.log2_table.min(*LOG2_TABLE.end()) {
-            let next = RegionGrid {
-                finest_resolution,
-                log2_table,
-            };
-            let floats = self.grid_floats(next);
-            if floats as f64 > limit || floats == self.grid_floats(grid) {
-                break;
-            }
-            grid = next;
-        }
-        grid
     }
 
     fn layout_checked(&self) -> Result<Layout> {

@@ -1,97 +1,18 @@
-//! Training and evaluating a field on the GPU.
+//! The trainer: batches, the fused train kernel, the MLP's weight-gradient GEMMs and the
+//! optimizer step, one submission per step.
 
 use std::sync::Arc;
 
+use super::encoding::levels_buffer;
+use super::network::{field_specs, fwd_push, mlp_binding, mlp_floats, params_buffer};
+use super::optimizer::{record_adam, AdamConfig};
+use super::{Field, FieldConfig, Layout, OptimizerState};
 use crate::error::{Error, Result};
-use crate::field::{Field, FieldConfig, Layout, OptimizerState};
 use crate::gpu::kernels::{self, adam, field_fwd, field_train, matmul_tiled};
 use crate::gpu::ops::MatmulTiled;
-use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
-/// Adam's settings; the defaults are tiny-cuda-nn's for neural graphics primitives.
-#[derive(Clone, Copy, Debug)]
-pub struct AdamConfig {
-    pub lr: f32,
-    pub beta1: f32,
-    pub beta2: f32,
-    pub eps: f32,
-    pub weight_decay: f32,
-}
-
-impl AdamConfig {
-    /// The `adam` kernel's push block for step `t` (1-based) over `n` parameters: the bias
-    /// corrections hold the step, so the GPU kernel and its CPU reference take the same block.
-    pub fn push(&self, n: u32, t: i32) -> adam::Push {
-        adam::Push {
-            n,
-            lr: self.lr,
-            beta1: self.beta1,
-            beta2: self.beta2,
-            eps: self.eps,
-            bias1: 1.0 - self.beta1.powi(t),
-            bias2: 1.0 - self.beta2.powi(t),
-            weight_decay: self.weight_decay,
-        }
-    }
-}
-
-impl Default for AdamConfig {
-    fn default() -> Self {
-        AdamConfig {
-            lr: 1e-2,
-            beta1: 0.9,
-            beta2: 0.99,
-            eps: 1e-15,
-            weight_decay: 0.0,
-        }
-    }
-}
-
-/// The push constants of `field_fwd` for `n` samples.
-fn fwd_push(n: u32, layout: &Layout) -> field_fwd::Push {
-    field_fwd::Push {
-        n,
-        mlp_offset: layout.mlp_offset,
-        mlp_stride: layout.mlp_stride,
-    }
-}
-
-const ADAM_GROUPS: u32 = 1024;
-
-fn field_specs(c: &FieldConfig, layout: &Layout) -> [Spec; 6] {
-    [
-        Spec::u32("local_size_x", 64),
-        Spec::u32("LEVELS", c.levels),
-        Spec::u32("FEATURES", c.features),
-        Spec::u32("WIDTH", c.width),
-        Spec::u32("HIDDEN", c.hidden_layers),
-        Spec::u32("MLP_VEC4", mlp_floats(layout).div_ceil(4)),
-    ]
-}
-
-/// Floats of the MLP block, which the kernels read as a uniform block.
-fn mlp_floats(layout: &Layout) -> u32 {
-    layout.total - layout.mlp_offset
-}
-
-/// The parameters, bound as storage (grids) and as a uniform block (MLPs).
-fn params_buffer(ctx: &Arc<Context>, params: &[f32]) -> Result<Buffer> {
-    let desc = BufferDesc::storage(params.len() as u64 * 4)
-        .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
-    let buffer = Buffer::new(ctx, "field params", desc)?;
-    ctx.upload(&buffer, 0, params)?;
-    Ok(buffer)
-}
-
-fn mlp_binding<'a>(params: &'a Buffer, layout: &Layout) -> Binding<'a> {
-    params.bind_range(layout.mlp_offset as u64 * 4, mlp_floats(layout) as u64 * 4)
-}
-
-fn levels_buffer(ctx: &Arc<Context>, config: &FieldConfig) -> Result<Buffer> {
-    ctx.buffer_from("field levels", &config.grid_levels())
-}
-
-fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
+pub(super) fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
     let mlp = mlp_floats(layout) as u64 * 4;
     let max_uniform = ctx.info().max_uniform_buffer_range;
     if mlp > max_uniform {
@@ -297,7 +218,19 @@ impl Trainer {
         let scale = 1.0 / (3.0 * n as f32);
         ctx.submit(|rec| {
             self.record_gradients(rec, &self.train, scale, n, &groups)?;
-            self.record_adam(rec, step)
+            record_adam(
+                rec,
+                &self.adam,
+                &self.adam_config,
+                &adam::Bindings {
+                    params: self.params.bind(),
+                    grads: self.grads.bind(),
+                    m: self.m.bind(),
+                    v: self.v.bind(),
+                },
+                self.layout.total,
+                step,
+            )
         })
     }
 
@@ -312,7 +245,19 @@ impl Trainer {
         let pipe = self.train_output_grad.as_ref().expect("built above");
         ctx.submit(|rec| {
             self.record_gradients(rec, pipe, 1.0, n, &groups)?;
-            self.record_adam(rec, step)
+            record_adam(
+                rec,
+                &self.adam,
+                &self.adam_config,
+                &adam::Bindings {
+                    params: self.params.bind(),
+                    grads: self.grads.bind(),
+                    m: self.m.bind(),
+                    v: self.v.bind(),
+                },
+                self.layout.total,
+                step,
+            )
         })
     }
 
@@ -479,23 +424,6 @@ impl Trainer {
         Ok(())
     }
 
-    fn record_adam(&self, rec: &mut Recorder<'_>, step: u64) -> Result<()> {
-        let a = &self.adam_config;
-        let l = &self.layout;
-        let t = step.min(i32::MAX as u64) as i32;
-        rec.run(
-            &self.adam,
-            &adam::Bindings {
-                params: self.params.bind(),
-                grads: self.grads.bind(),
-                m: self.m.bind(),
-                v: self.v.bind(),
-            },
-            &a.push(l.total, t),
-            [l.total.div_ceil(256).min(ADAM_GROUPS), 1, 1],
-        )
-    }
-
     /// Mean squared error (per channel) of the last step's batch, before its update.
     pub fn last_loss(&self, n: usize) -> Result<f64> {
         let loss: Vec<f32> = self.ctx.readback(&self.loss, 0, n)?;
@@ -514,78 +442,5 @@ impl Trainer {
                 v: self.ctx.readback(&self.v, 0, n)?,
             }),
         })
-    }
-}
-
-/// Evaluates a field at UVs in chunks of bounded size (baking, PSNR).
-pub struct Evaluator {
-    ctx: Arc<Context>,
-    layout: Layout,
-    regions: u32,
-    fwd: Pipeline,
-    levels: Buffer,
-    params: Buffer,
-    uv: Buffer,
-    region: Buffer,
-    rgb: Buffer,
-    chunk: u32,
-}
-
-impl Evaluator {
-    pub fn new(ctx: &Arc<Context>, field: &Field, chunk: u32) -> Result<Self> {
-        field.config.validate()?;
-        let layout = field.config.layout();
-        check_fits(ctx, &layout)?;
-        let c = chunk.max(1) as u64;
-        Ok(Evaluator {
-            fwd: Pipeline::compute(
-                ctx,
-                &kernels::FIELD_FWD,
-                &field_specs(&field.config, &layout),
-            )?,
-            levels: levels_buffer(ctx, &field.config)?,
-            params: params_buffer(ctx, &field.params)?,
-            uv: Buffer::new(ctx, "eval uv", BufferDesc::storage(c * 8))?,
-            region: Buffer::new(ctx, "eval region", BufferDesc::storage(c * 4))?,
-            rgb: Buffer::new(ctx, "eval rgb", BufferDesc::storage(c * 12))?,
-            ctx: ctx.clone(),
-            layout,
-            regions: field.config.regions,
-            chunk: chunk.max(1),
-        })
-    }
-
-    /// RGB in [0,1] at each (uv, region).
-    pub fn eval(&self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
-        if uv.len() != region.len() {
-            return Err(Error::InvalidInput("uv and region counts differ".into()));
-        }
-        check_regions(region, self.regions)?;
-        let mut out = Vec::with_capacity(uv.len());
-        for (uvs, regs) in uv
-            .chunks(self.chunk as usize)
-            .zip(region.chunks(self.chunk as usize))
-        {
-            self.ctx.upload(&self.uv, 0, uvs)?;
-            self.ctx.upload(&self.region, 0, regs)?;
-            let push = fwd_push(uvs.len() as u32, &self.layout);
-            self.ctx.submit(|rec| {
-                rec.run_threads(
-                    &self.fwd,
-                    &field_fwd::Bindings {
-                        levels: self.levels.bind(),
-                        params: self.params.bind(),
-                        uv: self.uv.bind(),
-                        region: self.region.bind(),
-                        rgb: self.rgb.bind(),
-                        mlp: mlp_binding(&self.params, &self.layout),
-                    },
-                    &push,
-                    [uvs.len() as u32, 1, 1],
-                )
-            })?;
-            out.extend(self.ctx.readback::<[f32; 3]>(&self.rgb, 0, uvs.len())?);
-        }
-        Ok(out)
     }
 }

@@ -1,0 +1,135 @@
+//! The network: the MLP that decodes grid features to RGB, the field kernels' shared settings,
+//! and inference.
+
+use std::sync::Arc;
+
+use super::encoding::levels_buffer;
+use super::trainer::{check_fits, check_regions};
+use super::{Field, FieldConfig, Layout};
+use crate::error::{Error, Result};
+use crate::gpu::kernels::{self, field_fwd};
+use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Spec};
+
+impl FieldConfig {
+    /// (out, in) of each MLP matrix in storage order: input→hidden, hidden→hidden…, hidden→RGB.
+    pub fn mlp_shapes(&self) -> Vec<(u32, u32)> {
+        let w = self.width;
+        let mut shapes = vec![(w, self.input_dim())];
+        shapes.extend((1..self.hidden_layers).map(|_| (w, w)));
+        shapes.push((3, w));
+        shapes
+    }
+}
+
+/// The push constants of `field_fwd` for `n` samples.
+pub(super) fn fwd_push(n: u32, layout: &Layout) -> field_fwd::Push {
+    field_fwd::Push {
+        n,
+        mlp_offset: layout.mlp_offset,
+        mlp_stride: layout.mlp_stride,
+    }
+}
+
+/// The specialization constants the field kernels (forward and train) share.
+pub(super) fn field_specs(c: &FieldConfig, layout: &Layout) -> [Spec; 6] {
+    [
+        Spec::u32("local_size_x", 64),
+        Spec::u32("LEVELS", c.levels),
+        Spec::u32("FEATURES", c.features),
+        Spec::u32("WIDTH", c.width),
+        Spec::u32("HIDDEN", c.hidden_layers),
+        Spec::u32("MLP_VEC4", mlp_floats(layout).div_ceil(4)),
+    ]
+}
+
+/// Floats of the MLP block, which the kernels read as a uniform block.
+pub(super) fn mlp_floats(layout: &Layout) -> u32 {
+    layout.total - layout.mlp_offset
+}
+
+/// The parameters, bound as storage (grids) and as a uniform block (MLPs).
+pub(super) fn params_buffer(ctx: &Arc<Context>, params: &[f32]) -> Result<Buffer> {
+    let desc = BufferDesc::storage(params.len() as u64 * 4)
+        .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
+    let buffer = Buffer::new(ctx, "field params", desc)?;
+    ctx.upload(&buffer, 0, params)?;
+    Ok(buffer)
+}
+
+/// The MLP block of the parameters, as the kernels' uniform binding.
+pub(super) fn mlp_binding<'a>(params: &'a Buffer, layout: &Layout) -> Binding<'a> {
+    params.bind_range(layout.mlp_offset as u64 * 4, mlp_floats(layout) as u64 * 4)
+}
+
+/// Evaluates a field at UVs in chunks of bounded size (baking, PSNR).
+pub struct Evaluator {
+    ctx: Arc<Context>,
+    layout: Layout,
+    regions: u32,
+    fwd: Pipeline,
+    levels: Buffer,
+    params: Buffer,
+    uv: Buffer,
+    region: Buffer,
+    rgb: Buffer,
+    chunk: u32,
+}
+
+impl Evaluator {
+    pub fn new(ctx: &Arc<Context>, field: &Field, chunk: u32) -> Result<Self> {
+        field.config.validate()?;
+        let layout = field.config.layout();
+        check_fits(ctx, &layout)?;
+        let c = chunk.max(1) as u64;
+        Ok(Evaluator {
+            fwd: Pipeline::compute(
+                ctx,
+                &kernels::FIELD_FWD,
+                &field_specs(&field.config, &layout),
+            )?,
+            levels: levels_buffer(ctx, &field.config)?,
+            params: params_buffer(ctx, &field.params)?,
+            uv: Buffer::new(ctx, "eval uv", BufferDesc::storage(c * 8))?,
+            region: Buffer::new(ctx, "eval region", BufferDesc::storage(c * 4))?,
+            rgb: Buffer::new(ctx, "eval rgb", BufferDesc::storage(c * 12))?,
+            ctx: ctx.clone(),
+            layout,
+            regions: field.config.regions,
+            chunk: chunk.max(1),
+        })
+    }
+
+    /// RGB in [0,1] at each (uv, region).
+    pub fn eval(&self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
+        if uv.len() != region.len() {
+            return Err(Error::InvalidInput("uv and region counts differ".into()));
+        }
+        check_regions(region, self.regions)?;
+        let mut out = Vec::with_capacity(uv.len());
+        for (uvs, regs) in uv
+            .chunks(self.chunk as usize)
+            .zip(region.chunks(self.chunk as usize))
+        {
+            self.ctx.upload(&self.uv, 0, uvs)?;
+            self.ctx.upload(&self.region, 0, regs)?;
+            let push = fwd_push(uvs.len() as u32, &self.layout);
+            self.ctx.submit(|rec| {
+                rec.run_threads(
+                    &self.fwd,
+                    &field_fwd::Bindings {
+                        levels: self.levels.bind(),
+                        params: self.params.bind(),
+                        uv: self.uv.bind(),
+                        region: self.region.bind(),
+                        rgb: self.rgb.bind(),
+                        mlp: mlp_binding(&self.params, &self.layout),
+                    },
+                    &push,
+                    [uvs.len() as u32, 1, 1],
+                )
+            })?;
+            out.extend(self.ctx.readback::<[f32; 3]>(&self.rgb, 0, uvs.len())?);
+        }
+        Ok(out)
+    }
+}
