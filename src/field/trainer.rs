@@ -12,6 +12,8 @@ use crate::gpu::kernels::{self, adam, field_fwd, field_train, matmul_tiled};
 use crate::gpu::ops::MatmulTiled;
 use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
+/// Refuses a layout the device cannot bind: the MLPs as one uniform block, all parameters as
+/// one storage buffer.
 pub(super) fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
     let mlp = mlp_floats(layout) as u64 * 4;
     let max_uniform = ctx.info().max_uniform_buffer_range;
