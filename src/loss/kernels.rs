@@ -12,7 +12,7 @@ use crate::gpu::kernels::{
 };
 use crate::gpu::ops::ReduceMoments;
 use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
-use crate::vgg::ops::{elementwise_groups, need};
+use crate::vgg::ops::{elementwise, need};
 
 /// A shader built [unmasked, masked].
 fn masked(ctx: &Arc<Context>, info: &'static KernelInfo) -> Result<[Pipeline; 2]> {
@@ -67,11 +67,12 @@ impl LossKernels {
         }
         need("content gradient", b.grad, bytes)?;
         need("content squares", b.sq, bytes)?;
-        rec.run(
+        elementwise(
+            rec,
             &self.content_mse[masked as usize],
             b,
             push,
-            [elementwise_groups(rec.context(), push.n as usize), 1, 1],
+            push.n as usize,
         )
     }
 
@@ -96,12 +97,7 @@ impl LossKernels {
         need("style target", b.target, channels * 8)?;
         need("style gradient", b.grad, bytes)?;
         let n = (channels * pixels) as usize;
-        rec.run(
-            &self.style_meanstd_bwd[masked as usize],
-            b,
-            push,
-            [elementwise_groups(rec.context(), n), 1, 1],
-        )
+        elementwise(rec, &self.style_meanstd_bwd[masked as usize], b, push, n)
     }
 
     /// `diff` = scale·(gram·inv_sum_w − target), `sq` = (gram·inv_sum_w − target)² over `n`.
@@ -116,12 +112,7 @@ impl LossKernels {
         need("Gram target", b.target, bytes)?;
         need("Gram difference", b.diff, bytes)?;
         need("Gram squares", b.sq, bytes)?;
-        rec.run(
-            &self.gram_diff,
-            b,
-            push,
-            [elementwise_groups(rec.context(), push.n as usize), 1, 1],
-        )
+        elementwise(rec, &self.gram_diff, b, push, push.n as usize)
     }
 
     /// Records the moments of each of `rows` rows of `n` floats of `src`, with the weight
@@ -165,11 +156,6 @@ impl LossKernels {
         need("features to mask", b.feat, bytes)?;
         need("feature weight", b.weight, push.positions as u64 * 4)?;
         need("masked features", b.out, bytes)?;
-        rec.run(
-            &self.mask_features,
-            b,
-            push,
-            [elementwise_groups(rec.context(), push.n as usize), 1, 1],
-        )
+        elementwise(rec, &self.mask_features, b, push, push.n as usize)
     }
 }

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
+use crate::gpu::kernel::KernelBindings;
 use crate::gpu::kernels::{
     self, conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
 };
@@ -116,10 +117,18 @@ pub struct VggKernels {
     preprocess_bwd: Pipeline,
 }
 
-/// Grid-stride workgroup count for `n` elements, within the device's limit.
-pub(crate) fn elementwise_groups(ctx: &Context, n: usize) -> u32 {
+/// Records an elementwise kernel over `n` items: grid-stride, with the workgroup count kept
+/// within the device's limit.
+pub(crate) fn elementwise<'b, B: KernelBindings<'b>>(
+    rec: &mut Recorder<'_>,
+    pipeline: &Pipeline,
+    bindings: &B,
+    push: &B::Push,
+    n: usize,
+) -> Result<()> {
     let groups = n.div_ceil(ELEMENTWISE_WORKGROUP as usize).max(1);
-    groups.min(ctx.info().max_workgroup_count[0] as usize) as u32
+    let groups = groups.min(rec.context().info().max_workgroup_count[0] as usize) as u32;
+    rec.run(pipeline, bindings, push, [groups, 1, 1])
 }
 
 /// Errors, naming `what`, unless `binding` covers `bytes`.
@@ -227,7 +236,8 @@ impl VggKernels {
         let out = pooled(input)?;
         need("maxpool input", b.src, input.bytes())?;
         need("maxpool output", b.dst, out.bytes())?;
-        rec.run(
+        elementwise(
+            rec,
             &self.pool_fwd,
             b,
             &maxpool2x2_fwd::Push {
@@ -235,7 +245,7 @@ impl VggKernels {
                 width: input.width,
                 height: input.height,
             },
-            [elementwise_groups(rec.context(), out.len()), 1, 1],
+            out.len(),
         )
     }
 
@@ -251,7 +261,8 @@ impl VggKernels {
         need("maxpool input", b.src, input.bytes())?;
         need("maxpool output gradient", b.grad_out, out.bytes())?;
         need("maxpool input gradient", b.grad_in, input.bytes())?;
-        rec.run(
+        elementwise(
+            rec,
             &self.pool_bwd,
             b,
             &maxpool2x2_bwd::Push {
@@ -260,7 +271,7 @@ impl VggKernels {
                 height: input.height,
                 accumulate: accumulate as u32,
             },
-            [elementwise_groups(rec.context(), input.len()), 1, 1],
+            input.len(),
         )
     }
 
@@ -274,12 +285,7 @@ impl VggKernels {
         let bytes = n as u64 * 4;
         need("relu activations", b.act, bytes)?;
         need("relu gradient", b.grad, bytes)?;
-        rec.run(
-            &self.relu_bwd,
-            b,
-            &relu_bwd::Push { n: n as u32 },
-            [elementwise_groups(rec.context(), n), 1, 1],
-        )
+        elementwise(rec, &self.relu_bwd, b, &relu_bwd::Push { n: n as u32 }, n)
     }
 
     /// Interleaved RGB 0-1 [images][pixels][3] → planar network input [images][3][pixels].
@@ -292,11 +298,12 @@ impl VggKernels {
         affine: &ChannelAffine,
     ) -> Result<()> {
         let n = preprocess_len(b.rgb, b.dst, pixels, images)?;
-        rec.run(
+        elementwise(
+            rec,
             &self.preprocess_fwd,
             b,
             &preprocess_push!(vgg_preprocess_fwd::Push, pixels, images, affine),
-            [elementwise_groups(rec.context(), n), 1, 1],
+            n,
         )
     }
 
@@ -310,11 +317,12 @@ impl VggKernels {
         affine: &ChannelAffine,
     ) -> Result<()> {
         let n = preprocess_len(b.grad, b.grad_rgb, pixels, images)?;
-        rec.run(
+        elementwise(
+            rec,
             &self.preprocess_bwd,
             b,
             &preprocess_push!(vgg_preprocess_bwd::Push, pixels, images, affine),
-            [elementwise_groups(rec.context(), n), 1, 1],
+            n,
         )
     }
 }
