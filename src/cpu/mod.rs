@@ -7,6 +7,7 @@ pub mod field_fwd;
 pub mod field_train;
 pub mod loss;
 pub mod matmul_tiled;
+pub mod matting;
 pub mod raster;
 pub mod reduce_moments;
 pub mod vgg;

@@ -29,6 +29,7 @@
 //! figures above; the kernels then read no weight (their `MASKED` specialization constant).
 
 pub mod kernels;
+pub mod matting;
 
 use std::sync::Arc;
 

@@ -6,6 +6,7 @@ mod copy;
 mod field;
 mod loss;
 mod matmul_tiled;
+mod matting;
 mod raster;
 mod recorder;
 mod reduce_moments;

@@ -1,0 +1,105 @@
+//! References of the matting Laplacian kernels, `glsl/loss/matting_stats.comp` and
+//! `glsl/loss/matting_lz.comp`, with their loop structure. Images are interleaved [H][W][3].
+
+/// `matting_stats.comp`: per window centre, the mean of `content` and the cofactor inverse of
+/// its covariance plus `eps`/9, as [H][W][μ 3, A⁻¹ (00, 01, 02, 11, 12, 22)]; zeros where the
+/// 3×3 window leaves the image.
+pub fn matting_stats(content: &[f32], width: usize, height: usize, eps: f32) -> Vec<f32> {
+    let colour = |x: usize, y: usize| -> [f32; 3] {
+        let i = (y * width + x) * 3;
+        [content[i], content[i + 1], content[i + 2]]
+    };
+    let mut stats = vec![0.0; width * height * 9];
+    for p in 0..width * height {
+        let (x, y) = (p % width, p / width);
+        if !(x >= 1 && y >= 1 && x + 1 < width && y + 1 < height) {
+            continue;
+        }
+        let mut mean = [0.0f32; 3];
+        for j in 0..9 {
+            let c = colour(x + j % 3 - 1, y + j / 3 - 1);
+            (0..3).for_each(|k| mean[k] += c[k]);
+        }
+        mean = mean.map(|m| m / 9.0);
+        let (mut diag, mut off) = ([0.0f32; 3], [0.0f32; 3]);
+        for j in 0..9 {
+            let c = colour(x + j % 3 - 1, y + j / 3 - 1);
+            let d: [f32; 3] = std::array::from_fn(|k| c[k] - mean[k]);
+            (0..3).for_each(|k| diag[k] += d[k] * d[k]);
+            off[0] += d[0] * d[1];
+            off[1] += d[0] * d[2];
+            off[2] += d[1] * d[2];
+        }
+        let reg = eps / 9.0;
+        let (a, b, c) = (diag[0] / 9.0 + reg, off[0] / 9.0, off[1] / 9.0);
+        let (d, e, f) = (diag[1] / 9.0 + reg, off[2] / 9.0, diag[2] / 9.0 + reg);
+        let (c00, c01, c02) = (d * f - e * e, c * e - b * f, b * e - c * d);
+        let (c11, c12, c22) = (a * f - c * c, b * c - a * e, a * d - b * b);
+        let inv_det = 1.0 / (a * c00 + b * c01 + c * c02);
+        let s = [mean[0], mean[1], mean[2], c00, c01, c02, c11, c12, c22];
+        for (j, v) in s.iter().enumerate() {
+            stats[p * 9 + j] = if j < 3 { *v } else { v * inv_det };
+        }
+    }
+    stats
+}
+
+/// `matting_lz.comp`: grad (+)= scale·(L z) and terms = z·(L z) per pixel and channel, from the
+/// content image and its [`matting_stats`].
+#[allow(clippy::too_many_arguments)]
+pub fn matting_lz(
+    content: &[f32],
+    stats: &[f32],
+    z: &[f32],
+    grad: &mut [f32],
+    terms: &mut [f32],
+    width: usize,
+    height: usize,
+    scale: f32,
+    accumulate: bool,
+) {
+    let load3 = |img: &[f32], x: usize, y: usize| -> [f32; 3] {
+        let i = (y * width + x) * 3;
+        [img[i], img[i + 1], img[i + 2]]
+    };
+    for p in 0..width * height {
+        let (x, y) = (p % width, p / width);
+        let (ci, zi) = (load3(content, x, y), load3(z, x, y));
+        let mut lz = [0.0f32; 3];
+        for k in 0..9 {
+            let cx = x as i64 + (k % 3) as i64 - 1;
+            let cy = y as i64 + (k / 3) as i64 - 1;
+            if cx < 1 || cy < 1 || cx + 1 >= width as i64 || cy + 1 >= height as i64 {
+                continue;
+            }
+            let (cx, cy) = (cx as usize, cy as usize);
+            let s = &stats[(cy * width + cx) * 9..][..9];
+            let mean = [s[0], s[1], s[2]];
+            let inv = [[s[3], s[4], s[5]], [s[4], s[6], s[7]], [s[5], s[7], s[8]]];
+            let mut z_mean = [0.0f32; 3];
+            // v[ch][row]: Σ_j (c_j − μ)[row] z_j[ch].
+            let mut v = [[0.0f32; 3]; 3];
+            for j in 0..9 {
+                let (jx, jy) = (cx + j % 3 - 1, cy + j / 3 - 1);
+                let zj = load3(z, jx, jy);
+                let cj = load3(content, jx, jy);
+                for ch in 0..3 {
+                    z_mean[ch] += zj[ch];
+                    (0..3).for_each(|r| v[ch][r] += (cj[r] - mean[r]) * zj[ch]);
+                }
+            }
+            for ch in 0..3 {
+                let av: [f32; 3] =
+                    std::array::from_fn(|r| (0..3).map(|q| inv[q][r] * v[ch][q]).sum());
+                let proj: f32 = (0..3).map(|r| (ci[r] - mean[r]) * av[r]).sum();
+                lz[ch] += zi[ch] - z_mean[ch] / 9.0 - proj / 9.0;
+            }
+        }
+        for ch in 0..3 {
+            let i = p * 3 + ch;
+            let g = scale * lz[ch];
+            grad[i] = if accumulate { grad[i] } else { 0.0 } + g;
+            terms[i] = zi[ch] * lz[ch];
+        }
+    }
+}

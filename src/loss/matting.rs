@@ -1,0 +1,211 @@
+//! The photorealism term L_pht (paper §3.3, after Luan et al. 2017): the matting Laplacian L of
+//! the content view c (Levin et al. 2008, 3×3 windows, ε = 1e-7) applied to each channel of the
+//! stylized view z, `weight · Σ_ch z_chᵀ L z_ch`, with gradient `2·weight·L z_ch`. L is never
+//! formed: each window's mean and regularised inverse covariance of c are computed once per
+//! content view ([`MattingLoss::stats`]) and every evaluation applies L from them.
+//!
+//! L is zero on every image that is, in each window, an affine function of c's colours (a
+//! constant, c itself, any per-channel gain and offset), so the term lets a restyle recolour
+//! freely and charges only for structure that c does not have: new edges, blur across c's edges.
+//! Every window's block of L has eigenvalues in [0, 1], so the term is at most 9·3 per pixel
+//! times the squared range of z. It is a sum over pixels, not a mean: its scale grows with the
+//! view's area, like the paper's.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::ops::{Moments, ReduceMoments};
+use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Recorder};
+use crate::vgg::ops::elementwise_groups;
+
+/// Levin et al.'s regulariser, added to each window's covariance as ε/9.
+pub const MATTING_EPS: f32 = 1e-7;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct StatsPush {
+    width: u32,
+    height: u32,
+    eps: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LzPush {
+    width: u32,
+    height: u32,
+    scale: f32,
+    accumulate: u32,
+}
+
+/// A content view and its per-window statistics, on the device.
+pub struct MattingStats {
+    content: Buffer,
+    stats: Buffer,
+}
+
+/// The term (weight applied) and its gradient, interleaved H×W×3 like z.
+#[derive(Clone, Debug)]
+pub struct MattingValue {
+    pub loss: f32,
+    pub grad: Vec<f32>,
+}
+
+/// `weight · Σ_ch z_chᵀ L z_ch` for views of one size.
+pub struct MattingLoss {
+    ctx: Arc<Context>,
+    stats: Pipeline,
+    lz: Pipeline,
+    moments: ReduceMoments,
+    weight: f32,
+    width: u32,
+    height: u32,
+    z: Buffer,
+    grad: Buffer,
+    terms: Buffer,
+}
+
+impl MattingLoss {
+    pub fn new(ctx: &Arc<Context>, width: u32, height: u32, weight: f32) -> Result<Self> {
+        if width == 0 || height == 0 || !weight.is_finite() {
+            return Err(Error::InvalidInput(format!(
+                "the matting term needs a non-empty view and a finite weight; got {width}x{height}, weight {weight}"
+            )));
+        }
+        let bytes = width as u64 * height as u64 * 12;
+        let make = |name| Buffer::new(ctx, name, BufferDesc::storage(bytes));
+        Ok(MattingLoss {
+            ctx: ctx.clone(),
+            stats: Pipeline::compute(ctx, &kernels::MATTING_STATS, &[])?,
+            lz: Pipeline::compute(ctx, &kernels::MATTING_LZ, &[])?,
+            moments: ReduceMoments::new(ctx)?,
+            weight,
+            width,
+            height,
+            z: make("matting z")?,
+            grad: make("matting grad")?,
+            terms: make("matting terms")?,
+        })
+    }
+
+    pub fn weight(&self) -> f32 {
+        self.weight
+    }
+
+    fn check_rgb(&self, what: &str, rgb: &[f32]) -> Result<()> {
+        let want = self.width as usize * self.height as usize * 3;
+        let bad = rgb.iter().filter(|v| !v.is_finite()).count();
+        if rgb.len() != want || bad > 0 {
+            return Err(Error::InvalidInput(format!(
+                "the matting term's {what} is {want} finite floats ({}x{}x3); got {}, {bad} not finite",
+                self.width,
+                self.height,
+                rgb.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Uploads a content view (RGB f32 0-1, interleaved H×W×3) and computes its window statistics.
+    pub fn stats(&self, content: &[f32]) -> Result<MattingStats> {
+        self.check_rgb("content view", content)?;
+        let content = self.ctx.buffer_from("matting content", content)?;
+        let pixels = self.width as u64 * self.height as u64;
+        let stats = Buffer::new(&self.ctx, "matting stats", BufferDesc::storage(pixels * 36))?;
+        self.ctx
+            .submit(|rec| self.record_stats(rec, &content, &stats))?;
+        Ok(MattingStats { content, stats })
+    }
+
+    /// Records `matting_stats.comp`: `stats` ([H][W][9]) of the interleaved RGB `content`.
+    pub fn record_stats(
+        &self,
+        rec: &mut Recorder<'_>,
+        content: &Buffer,
+        stats: &Buffer,
+    ) -> Result<()> {
+        let pixels = self.width * self.height;
+        rec.dispatch(
+            &self.stats,
+            &[
+                content.bind_range(0, pixels as u64 * 12),
+                stats.bind_range(0, pixels as u64 * 36),
+            ],
+            &StatsPush {
+                width: self.width,
+                height: self.height,
+                eps: MATTING_EPS,
+            },
+            [elementwise_groups(rec.context(), pixels as usize), 1, 1],
+        )
+    }
+
+    /// Records `matting_lz.comp`: `grad` (+)= scale·(L z) and `terms` = z·(L z), all
+    /// interleaved H×W×3, with L from `content` and its `stats`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_lz(
+        &self,
+        rec: &mut Recorder<'_>,
+        content: &Buffer,
+        stats: &Buffer,
+        z: &Buffer,
+        grad: &Buffer,
+        terms: &Buffer,
+        scale: f32,
+        accumulate: bool,
+    ) -> Result<()> {
+        let pixels = self.width * self.height;
+        let rgb = pixels as u64 * 12;
+        rec.dispatch(
+            &self.lz,
+            &[
+                content.bind_range(0, rgb),
+                stats.bind_range(0, pixels as u64 * 36),
+                z.bind_range(0, rgb),
+                grad.bind_range(0, rgb),
+                terms.bind_range(0, rgb),
+            ],
+            &LzPush {
+                width: self.width,
+                height: self.height,
+                scale,
+                accumulate: accumulate as u32,
+            },
+            [elementwise_groups(rec.context(), pixels as usize), 1, 1],
+        )
+    }
+
+    /// The term of `z` (RGB f32, interleaved H×W×3) against the content view of `stats`, and
+    /// its gradient.
+    pub fn eval(&self, z: &[f32], stats: &MattingStats) -> Result<MattingValue> {
+        self.check_rgb("stylized view", z)?;
+        let n = z.len();
+        if stats.content.size() < n as u64 * 4 || stats.stats.size() < n as u64 * 12 {
+            return Err(Error::InvalidInput(format!(
+                "matting statistics are for a smaller view than {}x{}",
+                self.width, self.height
+            )));
+        }
+        self.ctx.upload(&self.z, 0, z)?;
+        let scale = 2.0 * self.weight;
+        let sums = self.ctx.submit(|rec| {
+            let (content, window) = (&stats.content, &stats.stats);
+            self.record_lz(
+                rec,
+                content,
+                window,
+                &self.z,
+                &self.grad,
+                &self.terms,
+                scale,
+                false,
+            )?;
+            self.moments.record(rec, &self.terms, 0, 1, n as u32)
+        })?;
+        let sum = Moments::from_partials(&self.ctx.readback(&sums, 0, 3)?)[0].sum();
+        Ok(MattingValue {
+            loss: (self.weight as f64 * sum) as f32,
+            grad: self.ctx.readback(&self.grad, 0, n)?,
+        })
+    }
+}
