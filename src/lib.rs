@@ -6,6 +6,7 @@ pub mod bake;
 pub mod city;
 pub mod cpu;
 pub mod error;
+pub mod eval;
 pub mod field;
 pub mod gpu;
 pub mod io;

@@ -2,6 +2,7 @@
 
 mod atlas;
 mod city;
+mod eval;
 mod field;
 mod info;
 mod render;
@@ -77,6 +78,8 @@ enum Command {
     Stylize(stylize::StylizeArgs),
     /// The main job on the procedural demo city with a bundled style photo.
     Demo(stylize::DemoArgs),
+    /// How a restyle did: eSSIM, perceptual and style distances, edge energy of before/after.
+    Eval(eval::EvalArgs),
 }
 
 /// The options every command shares.
@@ -130,6 +133,7 @@ pub fn main() -> ExitCode {
         Command::Style2d(args) => style2d::run(&global, &args),
         Command::Stylize(args) => stylize::stylize(&global, &args),
         Command::Demo(args) => stylize::demo(&global, &args),
+        Command::Eval(args) => eval::run(&global, &args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

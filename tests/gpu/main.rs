@@ -3,6 +3,7 @@
 mod atlas_sample;
 mod common;
 mod copy;
+mod eval;
 mod field;
 mod loss;
 mod matmul_tiled;

@@ -1,0 +1,281 @@
+//! Figures that say how a restyle did, from before/after renders of the same views (paper §4):
+//! - **eSSIM**: SSIM (Wang et al. 2004: 11×11 Gaussian window, σ = 1.5, C1 = 0.01², C2 = 0.03²)
+//!   of the two images' edge maps. The paper takes HED edges; here the edge map is the Sobel
+//!   gradient magnitude of the luma, scaled so that a unit step is 1. 1 means the structure is
+//!   kept exactly.
+//! - **perceptual**: the mean squared difference of VGG-19 relu4_2 features (the content term at
+//!   weight 1), 0 for identical images.
+//! - **style distance**: the mean/std style term at weight 1 (relu2_1, relu3_1, relu4_1) of the
+//!   before and of the after image against the style image, so that the two can be compared.
+//! - **edge energy**: the mean squared Sobel magnitude; the ratio after/before says whether the
+//!   restyle kept the befores' sharpness (1) or blurred them (< 1).
+//!
+//! The images are compared whole: a render's sky counts like the scene.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::Context;
+use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
+use crate::stylize::style::Rgb;
+use crate::vgg::weights::VggWeights;
+
+/// The figures of one before/after pair.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PairFigures {
+    pub essim: f64,
+    pub perceptual: f64,
+    pub style_before: f64,
+    pub style_after: f64,
+    pub edge_energy_before: f64,
+    pub edge_energy_after: f64,
+}
+
+/// The figures of a set of pairs: means over the pairs, and the ratio of the summed edge energies.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Summary {
+    pub pairs: usize,
+    pub essim: f64,
+    pub essim_min: f64,
+    pub perceptual: f64,
+    pub style_before: f64,
+    pub style_after: f64,
+    pub edge_energy_ratio: f64,
+}
+
+impl Summary {
+    pub fn of(pairs: &[PairFigures]) -> Result<Summary> {
+        if pairs.is_empty() {
+            return Err(Error::InvalidInput(
+                "no before/after pairs to evaluate".into(),
+            ));
+        }
+        let mean =
+            |f: fn(&PairFigures) -> f64| pairs.iter().map(f).sum::<f64>() / pairs.len() as f64;
+        let energy = |f: fn(&PairFigures) -> f64| pairs.iter().map(f).sum::<f64>();
+        let before = energy(|p| p.edge_energy_before);
+        Ok(Summary {
+            pairs: pairs.len(),
+            essim: mean(|p| p.essim),
+            essim_min: pairs.iter().map(|p| p.essim).fold(f64::INFINITY, f64::min),
+            perceptual: mean(|p| p.perceptual),
+            style_before: mean(|p| p.style_before),
+            style_after: mean(|p| p.style_after),
+            // Flat befores have no edges to keep: their ratio is 1 when the afters are flat too.
+            edge_energy_ratio: match before {
+                0.0 => (energy(|p| p.edge_energy_after) == 0.0) as u8 as f64,
+                b => energy(|p| p.edge_energy_after) / b,
+            },
+        })
+    }
+}
+
+/// The VGG-19 figures need one loss network per image size; the style image's statistics are
+/// taken once.
+pub struct Evaluator<'w> {
+    ctx: Arc<Context>,
+    weights: &'w VggWeights,
+    style: Rgb,
+    /// Per image size: its loss and the style targets.
+    losses: Vec<((u32, u32), PerceptualLoss, StyleTargets)>,
+}
+
+impl<'w> Evaluator<'w> {
+    pub fn new(ctx: &Arc<Context>, weights: &'w VggWeights, style: Rgb) -> Evaluator<'w> {
+        Evaluator {
+            ctx: ctx.clone(),
+            weights,
+            style,
+            losses: Vec::new(),
+        }
+    }
+
+    pub fn pair(&mut self, before: &Rgb, after: &Rgb) -> Result<PairFigures> {
+        let size = (before.width, before.height);
+        if size != (after.width, after.height) {
+            return Err(Error::InvalidInput(format!(
+                "a before image of {}x{} and an after image of {}x{}: a pair must be one view",
+                size.0, size.1, after.width, after.height
+            )));
+        }
+        let (edges_before, edges_after) = (sobel(before), sobel(after));
+        let at = match self.losses.iter().position(|(s, ..)| *s == size) {
+            Some(at) => at,
+            None => {
+                let cfg = LossConfig {
+                    content_weight: 1.0,
+                    style_weight: 1.0,
+                    ..LossConfig::default()
+                };
+                let mut loss = PerceptualLoss::new(&self.ctx, self.weights, size.0, size.1, cfg)?;
+                let s = &self.style;
+                let targets = loss.style_targets(&s.data, s.width, s.height)?;
+                self.losses.push((size, loss, targets));
+                self.losses.len() - 1
+            }
+        };
+        let (_, loss, style) = &mut self.losses[at];
+        let content: ContentTargets = loss.content_targets(&before.data)?;
+        // The loss's gradient is computed and not used: one loss path serves training and this.
+        let of_after = loss.eval(&after.data, None, &content, style)?;
+        let of_before = loss.eval(&before.data, None, &content, style)?;
+        Ok(PairFigures {
+            essim: ssim(
+                &edges_before,
+                &edges_after,
+                size.0 as usize,
+                size.1 as usize,
+            ),
+            perceptual: of_after.content as f64,
+            style_before: of_before.style as f64,
+            style_after: of_after.style as f64,
+            edge_energy_before: edge_energy(&edges_before),
+            edge_energy_after: edge_energy(&edges_after),
+        })
+    }
+}
+
+/// The Sobel gradient magnitude of the luma (Rec. 601 weights on the stored values), borders
+/// clamped, scaled so that a unit step edge gives 1.
+pub fn sobel(img: &Rgb) -> Vec<f32> {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let luma: Vec<f32> = img
+        .data
+        .chunks_exact(3)
+        .map(|c| 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2])
+        .collect();
+    let at = |x: isize, y: isize| {
+        let x = x.clamp(0, w as isize - 1) as usize;
+        let y = y.clamp(0, h as isize - 1) as usize;
+        luma[y * w + x]
+    };
+    let mut out = Vec::with_capacity(w * h);
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let gx = (at(x + 1, y - 1) + 2.0 * at(x + 1, y) + at(x + 1, y + 1))
+                - (at(x - 1, y - 1) + 2.0 * at(x - 1, y) + at(x - 1, y + 1));
+            let gy = (at(x - 1, y + 1) + 2.0 * at(x, y + 1) + at(x + 1, y + 1))
+                - (at(x - 1, y - 1) + 2.0 * at(x, y - 1) + at(x + 1, y - 1));
+            // A unit step gives |g| = 4 across it.
+            out.push((gx * gx + gy * gy).sqrt() / 4.0);
+        }
+    }
+    out
+}
+
+/// Mean squared value of an edge map.
+pub fn edge_energy(edges: &[f32]) -> f64 {
+    edges.iter().map(|&e| (e as f64).powi(2)).sum::<f64>() / edges.len().max(1) as f64
+}
+
+/// Mean SSIM of two single-channel images of `w`×`h` with a dynamic range of 1: local
+/// statistics under an 11×11 Gaussian window (σ = 1.5, renormalised where it leaves the image).
+pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize) -> f64 {
+    const RADIUS: isize = 5;
+    const SIGMA: f64 = 1.5;
+    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let kernel: Vec<f64> = (-RADIUS..=RADIUS)
+        .map(|i| (-(i * i) as f64 / (2.0 * SIGMA * SIGMA)).exp())
+        .collect();
+    // Separable blur of each of the five products.
+    let blur = |f: &dyn Fn(usize) -> f64| -> Vec<f64> {
+        let mut rows = vec![0.0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (mut sum, mut norm) = (0.0, 0.0);
+                for (k, &g) in kernel.iter().enumerate() {
+                    let xx = x as isize + k as isize - RADIUS;
+                    if (0..w as isize).contains(&xx) {
+                        sum += g * f(y * w + xx as usize);
+                        norm += g;
+                    }
+                }
+                rows[y * w + x] = sum / norm;
+            }
+        }
+        let mut out = vec![0.0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (mut sum, mut norm) = (0.0, 0.0);
+                for (k, &g) in kernel.iter().enumerate() {
+                    let yy = y as isize + k as isize - RADIUS;
+                    if (0..h as isize).contains(&yy) {
+                        sum += g * rows[yy as usize * w + x];
+                        norm += g;
+                    }
+                }
+                out[y * w + x] = sum / norm;
+            }
+        }
+        out
+    };
+    let (fa, fb) = (|i: usize| a[i] as f64, |i: usize| b[i] as f64);
+    let (ma, mb) = (blur(&fa), blur(&fb));
+    let aa = blur(&|i| fa(i) * fa(i));
+    let bb = blur(&|i| fb(i) * fb(i));
+    let ab = blur(&|i| fa(i) * fb(i));
+    let sum: f64 = (0..w * h)
+        .map(|i| {
+            let (va, vb) = (aa[i] - ma[i] * ma[i], bb[i] - mb[i] * mb[i]);
+            let cov = ab[i] - ma[i] * mb[i];
+            ((2.0 * ma[i] * mb[i] + c1) * (2.0 * cov + c2))
+                / ((ma[i] * ma[i] + mb[i] * mb[i] + c1) * (va + vb + c2))
+        })
+        .sum();
+    sum / (w * h).max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grey(w: u32, h: u32, f: impl Fn(u32, u32) -> f32) -> Rgb {
+        let data = (0..w * h).flat_map(|i| [f(i % w, i / w); 3]).collect();
+        Rgb {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    #[test]
+    fn sobel_of_a_unit_step_is_one_across_it() {
+        let step = grey(9, 5, |x, _| (x >= 4) as u8 as f32);
+        let edges = sobel(&step);
+        for y in 0..5 {
+            let row = &edges[y * 9..][..9];
+            let want = [0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+            for (x, (&e, &w)) in row.iter().zip(&want).enumerate() {
+                assert!((e - w).abs() < 1e-6, "edge at ({x}, {y}) is {e}, want {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn ssim_is_one_for_identical_images_and_falls_with_noise() {
+        let a = sobel(&grey(23, 17, |x, y| ((x * 7 + y * 3) % 5) as f32 / 4.0));
+        assert_eq!(ssim(&a, &a, 23, 17), 1.0);
+        let b: Vec<f32> = a
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + (i % 3) as f32 * 0.2)
+            .collect();
+        let s = ssim(&a, &b, 23, 17);
+        assert!(s > 0.0 && s < 0.95, "ssim of a perturbed edge map is {s}");
+    }
+
+    #[test]
+    fn summary_ratio_is_of_summed_energies() {
+        let pair = |before, after| PairFigures {
+            essim: 0.5,
+            perceptual: 1.0,
+            style_before: 2.0,
+            style_after: 1.0,
+            edge_energy_before: before,
+            edge_energy_after: after,
+        };
+        let s = Summary::of(&[pair(1.0, 0.5), pair(3.0, 3.0)]).unwrap();
+        assert_eq!((s.pairs, s.edge_energy_ratio, s.essim_min), (2, 0.875, 0.5));
+        assert!(Summary::of(&[]).is_err());
+    }
+}
