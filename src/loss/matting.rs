@@ -14,29 +14,13 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
+use crate::gpu::kernels::{self, matting_lz, matting_stats};
 use crate::gpu::ops::{Moments, ReduceMoments};
-use crate::gpu::{kernels, Buffer, BufferDesc, Context, Pipeline, Recorder};
+use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder};
 use crate::vgg::ops::elementwise_groups;
 
 /// Levin et al.'s regulariser, added to each window's covariance as ε/9.
 pub const MATTING_EPS: f32 = 1e-7;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct StatsPush {
-    width: u32,
-    height: u32,
-    eps: f32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct LzPush {
-    width: u32,
-    height: u32,
-    scale: f32,
-    accumulate: u32,
-}
 
 /// A content view and its per-window statistics, on the device.
 pub struct MattingStats {
@@ -125,13 +109,13 @@ impl MattingLoss {
         stats: &Buffer,
     ) -> Result<()> {
         let pixels = self.width * self.height;
-        rec.dispatch(
+        rec.run(
             &self.stats,
-            &[
-                content.bind_range(0, pixels as u64 * 12),
-                stats.bind_range(0, pixels as u64 * 36),
-            ],
-            &StatsPush {
+            &matting_stats::Bindings {
+                content: content.bind_range(0, pixels as u64 * 12),
+                stats: stats.bind_range(0, pixels as u64 * 36),
+            },
+            &matting_stats::Push {
                 width: self.width,
                 height: self.height,
                 eps: MATTING_EPS,
@@ -156,16 +140,16 @@ impl MattingLoss {
     ) -> Result<()> {
         let pixels = self.width * self.height;
         let rgb = pixels as u64 * 12;
-        rec.dispatch(
+        rec.run(
             &self.lz,
-            &[
-                content.bind_range(0, rgb),
-                stats.bind_range(0, pixels as u64 * 36),
-                z.bind_range(0, rgb),
-                grad.bind_range(0, rgb),
-                terms.bind_range(0, rgb),
-            ],
-            &LzPush {
+            &matting_lz::Bindings {
+                content: content.bind_range(0, rgb),
+                stats: stats.bind_range(0, pixels as u64 * 36),
+                z: z.bind_range(0, rgb),
+                grad: grad.bind_range(0, rgb),
+                terms: terms.bind_range(0, rgb),
+            },
+            &matting_lz::Push {
                 width: self.width,
                 height: self.height,
                 scale,

@@ -3,7 +3,9 @@ use stylecity::cpu::matmul_tiled::matmul_tiled;
 use stylecity::error::Error;
 use stylecity::gpu::kernels::{self, copy, reduce_moments};
 use stylecity::gpu::ops::{self, MatmulTiled};
-use stylecity::gpu::{Attachment, Buffer, BufferDesc, Context, DrawCall, Image, ImageDesc, Pipeline, Spec};
+use stylecity::gpu::{
+    Attachment, Buffer, BufferDesc, Context, DrawCall, Image, ImageDesc, Pipeline, Spec,
+};
 
 use crate::common::{assert_close, gpu, gpu_profiled, random_f32, Tol};
 
