@@ -65,6 +65,12 @@ pub struct Settings {
     /// λ_gs, the global style loss weight (paper: 1).
     #[arg(long = "style-weight", default_value_t = 1.0)]
     style_weight: f32,
+    /// λ_pht, the matting-Laplacian photorealism weight (paper: 1e-3; 0 turns the term off).
+    #[arg(long = "photoreal-weight", default_value_t = 1e-3)]
+    photoreal_weight: f32,
+    /// Style steps before the photorealism term is switched on (the paper: two epochs).
+    #[arg(long = "photoreal-warmup", default_value_t = 0)]
+    photoreal_warmup: u64,
     /// Adam learning rate of the style stage.
     #[arg(long, default_value_t = 2e-3)]
     lr: f32,
@@ -89,6 +95,8 @@ impl Settings {
             distill_batch: self.distill_batch,
             content_weight: self.content_weight,
             style_weight: self.style_weight,
+            photoreal_weight: self.photoreal_weight,
+            photoreal_warmup: self.photoreal_warmup,
             style_lr: self.lr,
             texture_scale: self.texture_scale,
             checkpoint_interval: Duration::from_secs(self.checkpoint_every),
@@ -211,7 +219,11 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     if let Some(at) = r.resumed_at {
         m.insert("resumed_at_step".into(), json!(at));
     }
-    for (name, (start, end)) in [("content", r.content_loss), ("style", r.style_loss)] {
+    for (name, (start, end)) in [
+        ("content", r.content_loss),
+        ("style", r.style_loss),
+        ("photoreal", r.photoreal_loss),
+    ] {
         // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
         m.insert(
             format!("{name}_loss_start"),

@@ -30,6 +30,7 @@ use crate::bake::charts::{bake_charts, UvTriangle};
 use crate::error::{Error, Result};
 use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
+use crate::loss::matting::{MattingLoss, MattingStats};
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
 use crate::render::plan::{plan, PlanConfig, ViewPlan};
@@ -55,6 +56,11 @@ pub struct StylizeConfig {
     /// λ_c and λ_gs (paper: 10 and 1).
     pub content_weight: f32,
     pub style_weight: f32,
+    /// λ_pht, the weight of the matting-Laplacian photorealism term (paper: 1e-3); 0 turns it off.
+    pub photoreal_weight: f32,
+    /// Style steps before the photorealism term is switched on (the paper keeps it off for the
+    /// first two epochs, so that the style is found before the structure is held to c's).
+    pub photoreal_warmup: u64,
     /// Adam learning rates of the two stages.
     pub distill_lr: f32,
     pub style_lr: f32,
@@ -87,6 +93,8 @@ impl Default for StylizeConfig {
             distill_batch: 1 << 14,
             content_weight: 10.0,
             style_weight: 1.0,
+            photoreal_weight: 1e-3,
+            photoreal_warmup: 0,
             distill_lr: 1e-2,
             style_lr: 2e-3,
             patches_per_level: 2,
@@ -124,6 +132,7 @@ impl StylizeConfig {
         for (v, name) in [
             (self.content_weight, "--content-weight"),
             (self.style_weight, "--style-weight"),
+            (self.photoreal_weight, "--photoreal-weight"),
             (self.distill_lr, "distillation learning rate"),
             (self.style_lr, "--lr"),
             (self.texture_scale, "--texture-scale"),
@@ -152,6 +161,7 @@ pub struct StylizeReport {
     /// Mean of the first and of the last few steps' losses.
     pub content_loss: (f32, f32),
     pub style_loss: (f32, f32),
+    pub photoreal_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
@@ -312,6 +322,7 @@ pub fn stylize(
     report.style_steps = state.style_steps;
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
+    report.photoreal_loss = ends(&state.photoreal_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));
 
     // Bake and write the scene back.
@@ -622,6 +633,10 @@ fn optimise(
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(ctx, weights, cfg.resolution, cfg.resolution, loss_cfg)?;
+    let (res, pht) = (cfg.resolution, cfg.photoreal_weight);
+    let matting = (pht > 0.0)
+        .then(|| MattingLoss::new(ctx, res, res, pht))
+        .transpose()?;
     let total_steps = cfg.levels as u64 * cfg.steps_per_level as u64;
     let mut last_save = Instant::now();
     while state.level < cfg.levels {
@@ -647,7 +662,8 @@ fn optimise(
         for p in &patches {
             style_targets.push(loss.style_targets(&p.data, p.width, p.height)?);
         }
-        let mut content_cache: Vec<Option<ContentTargets>> =
+        // Per view: c's features and, with the photorealism term, its matting statistics.
+        let mut content_cache: Vec<Option<(ContentTargets, Option<MattingStats>)>> =
             level_views.iter().map(|_| None).collect();
         while state.step < cfg.steps_per_level {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x57e9 << 32) ^ state.style_steps);
@@ -664,15 +680,29 @@ fn optimise(
             }
             if content_cache[which].is_none() {
                 let c = compose(&g, &s, &content_colours(&s, textures), cfg.sky);
-                content_cache[which] = Some(loss.content_targets(&c.data)?);
+                let stats = matting.as_ref().map(|m| m.stats(&c.data)).transpose()?;
+                content_cache[which] = Some((loss.content_targets(&c.data)?, stats));
             }
             let z_samples = trainer.forward(&s.uv, &s.region)?;
             let z = compose(&g, &s, &z_samples, cfg.sky);
             let patch = &style_targets[rng.gen_range(0..style_targets.len())];
             // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
             let mask = g.coverage();
-            let content = content_cache[which].as_ref().expect("filled");
-            let value = loss.eval(&z.data, Some(&mask), content, patch)?;
+            let (content, stats) = content_cache[which].as_ref().expect("filled");
+            let mut value = loss.eval(&z.data, Some(&mask), content, patch)?;
+            // L_pht is unmasked: the sky is flat in c and in z, so L costs nothing there.
+            let photoreal = match (&matting, stats) {
+                (Some(m), Some(stats)) if state.style_steps >= cfg.photoreal_warmup => {
+                    let p = m.eval(&z.data, stats)?;
+                    value
+                        .grad
+                        .iter_mut()
+                        .zip(&p.grad)
+                        .for_each(|(g, d)| *g += d);
+                    p.loss
+                }
+                _ => 0.0,
+            };
             // dL/dz per pixel to dL/dcolour per sample: each sample weighs 1/k in its pixel.
             let k = g.samples as f32;
             let n = s.pixel.len().div_ceil(4) * 4;
@@ -692,6 +722,7 @@ fn optimise(
             })?;
             state.content_loss.push(value.content);
             state.style_loss.push(value.style);
+            state.photoreal_loss.push(photoreal);
             state.step += 1;
             state.style_steps += 1;
             progress("stylize", state.style_steps, total_steps);
