@@ -177,37 +177,26 @@ pub fn ssim(a: &[f32], b: &[f32], w: usize, h: usize) -> f64 {
     let kernel: Vec<f64> = (-RADIUS..=RADIUS)
         .map(|i| (-(i * i) as f64 / (2.0 * SIGMA * SIGMA)).exp())
         .collect();
-    // Separable blur of each of the five products.
+    // One axis of the separable window: along x with (step 1, length w), along y with (w, h).
+    let pass = |src: &[f64], step: usize, len: usize| -> Vec<f64> {
+        (0..w * h)
+            .map(|i| {
+                let at = (i / step) % len;
+                let (mut sum, mut norm) = (0.0, 0.0);
+                for (k, &g) in kernel.iter().enumerate() {
+                    let t = at as isize + k as isize - RADIUS;
+                    if (0..len as isize).contains(&t) {
+                        sum += g * src[i - at * step + t as usize * step];
+                        norm += g;
+                    }
+                }
+                sum / norm
+            })
+            .collect()
+    };
     let blur = |f: &dyn Fn(usize) -> f64| -> Vec<f64> {
-        let mut rows = vec![0.0; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                let (mut sum, mut norm) = (0.0, 0.0);
-                for (k, &g) in kernel.iter().enumerate() {
-                    let xx = x as isize + k as isize - RADIUS;
-                    if (0..w as isize).contains(&xx) {
-                        sum += g * f(y * w + xx as usize);
-                        norm += g;
-                    }
-                }
-                rows[y * w + x] = sum / norm;
-            }
-        }
-        let mut out = vec![0.0; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                let (mut sum, mut norm) = (0.0, 0.0);
-                for (k, &g) in kernel.iter().enumerate() {
-                    let yy = y as isize + k as isize - RADIUS;
-                    if (0..h as isize).contains(&yy) {
-                        sum += g * rows[yy as usize * w + x];
-                        norm += g;
-                    }
-                }
-                out[y * w + x] = sum / norm;
-            }
-        }
-        out
+        let values: Vec<f64> = (0..w * h).map(f).collect();
+        pass(&pass(&values, 1, w), w, h)
     };
     let (fa, fb) = (|i: usize| a[i] as f64, |i: usize| b[i] as f64);
     let (ma, mb) = (blur(&fa), blur(&fb));
