@@ -1,9 +1,9 @@
 //! References of the matting Laplacian kernels, `glsl/loss/matting_stats.comp` and
 //! `glsl/loss/matting_lz.comp`, with their loop structure. Images are interleaved [H][W][3].
 
-/// `matting_stats.comp`: per window centre, the mean of `content` and the cofactor inverse of
-/// its covariance plus `eps`/9, as [H][W][μ 3, A⁻¹ (00, 01, 02, 11, 12, 22)]; zeros where the
-/// 3×3 window leaves the image.
+/// `matting_stats.comp`: per window centre, the mean of `content` and the inverse M of the
+/// Cholesky factor of its covariance plus `eps`/9, as [H][W][μ 3, M (00, 10, 11, 20, 21, 22)];
+/// zeros where the 3×3 window leaves the image.
 pub fn matting_stats(content: &[f32], width: usize, height: usize, eps: f32) -> Vec<f32> {
     let colour = |x: usize, y: usize| -> [f32; 3] {
         let i = (y * width + x) * 3;
@@ -33,13 +33,18 @@ pub fn matting_stats(content: &[f32], width: usize, height: usize, eps: f32) -> 
         let reg = eps / 9.0;
         let (a, b, c) = (diag[0] / 9.0 + reg, off[0] / 9.0, off[1] / 9.0);
         let (d, e, f) = (diag[1] / 9.0 + reg, off[2] / 9.0, diag[2] / 9.0 + reg);
-        let (c00, c01, c02) = (d * f - e * e, c * e - b * f, b * e - c * d);
-        let (c11, c12, c22) = (a * f - c * c, b * c - a * e, a * d - b * b);
-        let inv_det = 1.0 / (a * c00 + b * c01 + c * c02);
-        let s = [mean[0], mean[1], mean[2], c00, c01, c02, c11, c12, c22];
-        for (j, v) in s.iter().enumerate() {
-            stats[p * 9 + j] = if j < 3 { *v } else { v * inv_det };
-        }
+        // Cholesky factor G, pivots clamped to ε/9, and M = G⁻¹.
+        let g00 = a.sqrt();
+        let (g10, g20) = (b / g00, c / g00);
+        let g11 = (d - g10 * g10).max(reg).sqrt();
+        let g21 = (e - g10 * g20) / g11;
+        let g22 = (f - g20 * g20 - g21 * g21).max(reg).sqrt();
+        let (m00, m11, m22) = (1.0 / g00, 1.0 / g11, 1.0 / g22);
+        let m10 = -g10 * m00 * m11;
+        let m21 = -g21 * m11 * m22;
+        let m20 = -(g20 * m00 + g21 * m10) * m22;
+        let s = [mean[0], mean[1], mean[2], m00, m10, m11, m20, m21, m22];
+        stats[p * 9..][..9].copy_from_slice(&s);
     }
     stats
 }
@@ -75,23 +80,29 @@ pub fn matting_lz(
             let (cx, cy) = (cx as usize, cy as usize);
             let s = &stats[(cy * width + cx) * 9..][..9];
             let mean = [s[0], s[1], s[2]];
-            let inv = [[s[3], s[4], s[5]], [s[4], s[6], s[7]], [s[5], s[7], s[8]]];
+            let whiten = |c: [f32; 3]| -> [f32; 3] {
+                let d: [f32; 3] = std::array::from_fn(|r| c[r] - mean[r]);
+                [
+                    s[3] * d[0],
+                    s[4] * d[0] + s[5] * d[1],
+                    s[6] * d[0] + s[7] * d[1] + s[8] * d[2],
+                ]
+            };
+            let wi = whiten(ci);
             let mut z_mean = [0.0f32; 3];
-            // v[ch][row]: Σ_j (c_j − μ)[row] z_j[ch].
+            // v[ch][row]: Σ_j w_j[row] z_j[ch].
             let mut v = [[0.0f32; 3]; 3];
             for j in 0..9 {
                 let (jx, jy) = (cx + j % 3 - 1, cy + j / 3 - 1);
                 let zj = load3(z, jx, jy);
-                let cj = load3(content, jx, jy);
+                let wj = whiten(load3(content, jx, jy));
                 for ch in 0..3 {
                     z_mean[ch] += zj[ch];
-                    (0..3).for_each(|r| v[ch][r] += (cj[r] - mean[r]) * zj[ch]);
+                    (0..3).for_each(|r| v[ch][r] += wj[r] * zj[ch]);
                 }
             }
             for ch in 0..3 {
-                let av: [f32; 3] =
-                    std::array::from_fn(|r| (0..3).map(|q| inv[q][r] * v[ch][q]).sum());
-                let proj: f32 = (0..3).map(|r| (ci[r] - mean[r]) * av[r]).sum();
+                let proj: f32 = (0..3).map(|r| wi[r] * v[ch][r]).sum();
                 lz[ch] += zi[ch] - z_mean[ch] / 9.0 - proj / 9.0;
             }
         }

@@ -1,8 +1,10 @@
 //! The photorealism term L_pht (paper §3.3, after Luan et al. 2017): the matting Laplacian L of
 //! the content view c (Levin et al. 2008, 3×3 windows, ε = 1e-7) applied to each channel of the
 //! stylized view z, `weight · Σ_ch z_chᵀ L z_ch`, with gradient `2·weight·L z_ch`. L is never
-//! formed: each window's mean and regularised inverse covariance of c are computed once per
-//! content view ([`MattingLoss::stats`]) and every evaluation applies L from them.
+//! formed: each window's mean of c and the whitening M (MᵀM = (Σ + ε/9·I)⁻¹, from a Cholesky
+//! factor, stable in f32 where an explicit inverse of a flat or two-coloured window is not) are
+//! computed once per content view ([`MattingLoss::stats`]) and every evaluation applies L from
+//! them.
 //!
 //! L is zero on every image that is, in each window, an affine function of c's colours (a
 //! constant, c itself, any per-channel gain and offset), so the term lets a restyle recolour

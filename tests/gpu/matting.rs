@@ -11,18 +11,35 @@ use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol};
 /// Sizes with no window (1×1, 2×7), one row or column of windows (257×3, 3×257) and odd ones.
 const SIZES: &[(usize, usize)] = &[(1, 1), (2, 7), (7, 5), (13, 9), (257, 3), (3, 257)];
 
+/// Content like a rendered city's: blocks of three flat colours, one of them grey, so that
+/// windows are flat (Σ = 0) or two-coloured (rank 1), where f32 rounding is at its worst.
+fn blocky(w: usize, h: usize) -> Vec<f32> {
+    let palette = [[0.5, 0.5, 0.5], [0.2, 0.4, 0.9], [0.8, 0.1, 0.1]];
+    (0..w * h)
+        .flat_map(|p| palette[(p % w / 3 + p / w / 2) % 3])
+        .collect()
+}
+
+/// The random content of `seed`, or [`blocky`] content for odd seeds.
+fn content(seed: u64, w: usize, h: usize) -> Vec<f32> {
+    match seed % 2 {
+        0 => random_f32(seed, w * h * 3, 0.0, 1.0),
+        _ => blocky(w, h),
+    }
+}
+
 #[test]
 fn matting_stats_matches_cpu() {
     let ctx = gpu();
-    for (k, &(w, h)) in SIZES.iter().enumerate() {
-        let content = random_f32(700 + k as u64, w * h * 3, 0.0, 1.0);
+    for (k, &(w, h)) in SIZES.iter().chain(&[(13, 9), (40, 31)]).enumerate() {
+        let content = content(k as u64 / SIZES.len() as u64, w, h);
         let loss = MattingLoss::new(&ctx, w as u32, h as u32, 1.0).unwrap();
         let cb = ctx.buffer_from("content", &content).unwrap();
         let sb = Buffer::new(&ctx, "stats", BufferDesc::storage((w * h * 36) as u64)).unwrap();
         ctx.submit(|rec| loss.record_stats(rec, &cb, &sb)).unwrap();
         let got: Vec<f32> = ctx.readback(&sb, 0, w * h * 9).unwrap();
         let want = cpu::matting_stats(&content, w, h, MATTING_EPS);
-        // The inverse covariances are ~10-1000 and their cofactors cancel: relative tolerance.
+        // Whitening entries reach 1/sqrt(ε/9) ≈ 1e4 in flat windows: relative tolerance.
         let tol = Tol {
             abs: 1e-5,
             rel: 2e-3,
@@ -34,10 +51,10 @@ fn matting_stats_matches_cpu() {
 #[test]
 fn matting_lz_matches_cpu() {
     let ctx = gpu();
-    for (k, &(w, h)) in SIZES.iter().enumerate() {
+    for (k, &(w, h)) in SIZES.iter().chain(&[(13, 9), (40, 31)]).enumerate() {
         let n = w * h * 3;
         let seed = 800 + 10 * k as u64;
-        let content = random_f32(seed, n, 0.0, 1.0);
+        let content = content(k as u64 / SIZES.len() as u64, w, h);
         let z = random_f32(seed + 1, n, -0.5, 1.5);
         let grad0 = random_f32(seed + 2, n, -1.0, 1.0);
         let loss = MattingLoss::new(&ctx, w as u32, h as u32, 1.0).unwrap();
@@ -57,7 +74,7 @@ fn matting_lz_matches_cpu() {
                 &content, &stats, &z, &mut grad, &mut terms, w, h, 0.7, accumulate,
             );
             let what = format!("matting_lz {w}x{h} accumulate={accumulate}");
-            // L z sums 81 products of inverse-covariance size per pixel, most of them cancelling.
+            // L z sums 81 products of whitened colours per pixel, most of them cancelling.
             let tol = Tol {
                 abs: 2e-4,
                 rel: 1e-3,
@@ -135,10 +152,13 @@ fn quadratic(l: &[Vec<f64>], z: &[f32], weight: f64) -> f64 {
 fn matting_loss_matches_dense_laplacian_and_finite_differences() {
     let ctx = gpu();
     let weight = 0.3;
-    for (k, &(w, h)) in [(7usize, 5usize), (13, 9), (4, 3)].iter().enumerate() {
+    for (k, &(w, h)) in [(7usize, 5usize), (13, 9), (4, 3), (13, 9), (8, 8)]
+        .iter()
+        .enumerate()
+    {
         let n = w * h * 3;
-        let seed = 900 + 10 * k as u64;
-        let content = random_f32(seed, n, 0.0, 1.0);
+        let seed = 900 + 10 * k as u64 + (k >= 3) as u64;
+        let content = content(seed, w, h);
         let z = random_f32(seed + 1, n, 0.0, 1.0);
         let loss = MattingLoss::new(&ctx, w as u32, h as u32, weight).unwrap();
         let stats = loss.stats(&content).unwrap();
