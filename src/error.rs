@@ -38,6 +38,10 @@ pub enum Error {
     },
     #[error("{path}: {msg}")]
     Format { path: PathBuf, msg: String },
+    /// Reading or writing a scene (glTF, GLB, OBJ, 3D Tiles) failed; the cause says which file and
+    /// why, and its variant tells an unsafe URI from a malformed file or an I/O error.
+    #[error("{0}")]
+    Scene(#[from] stylecity_tiles::Error),
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("no VGG-19 weights at {path}: run `stylecity weights fetch` (or pass your own with --weights FILE)")]
@@ -74,5 +78,29 @@ pub(crate) trait VkResultExt<T> {
 impl<T> VkResultExt<T> for std::result::Result<T, ash::vk::Result> {
     fn vk(self, call: &'static str) -> Result<T> {
         self.map_err(|result| Error::Vulkan { call, result })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scene_errors_keep_their_variant() {
+        let dir = tempfile::tempdir().unwrap();
+        let broken = dir.path().join("broken.glb");
+        std::fs::write(&broken, b"glTF\x02\0\0\0 not a GLB").unwrap();
+        let open = |p| crate::render::RenderScene::open(p).err().expect("refused");
+        let e = open(&broken);
+        assert!(
+            matches!(e, Error::Scene(stylecity_tiles::Error::Malformed { .. })),
+            "{e:?}"
+        );
+        let missing = dir.path().join("missing.gltf");
+        let e = open(&missing);
+        assert!(
+            matches!(e, Error::Scene(stylecity_tiles::Error::Io { .. })),
+            "{e:?}"
+        );
     }
 }

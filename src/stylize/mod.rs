@@ -1,7 +1,8 @@
 //! The main job (paper Fig. 3, first version: content and global style terms): a textured scene
 //! and a style image in, the same scene with stylized baked textures out.
 //!
-//! 1. Every base-colour texture of the scene becomes a region of one neural texture field.
+//! 1. Every base-colour texture of the scene becomes a region of one neural texture field,
+//!    its hash grid sized from that texture alone (see [`StylizeConfig::field_budget`]).
 //! 2. The field is distilled from the textures (L_tex) until a PSNR target or a step budget.
 //! 3. Views are planned (pivots, Bezier novel views, progressive levels).
 //! 4. Level by level, each step rasterises a view's G-buffer, renders the content view c from
@@ -28,17 +29,24 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::bake::charts::{bake_charts, UvTriangle};
 use crate::error::{Error, Result};
-use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
+use crate::field::{psnr, AdamConfig, Batch, DistillConfig, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
 use crate::loss::matting::{MattingLoss, MattingStats};
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
 use crate::render::plan::{plan, PlanConfig, ViewPlan};
+use crate::render::preview::{self, RegionTextures};
+use crate::render::sampler::Texels;
 use crate::render::scene::RenderScene;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
 use style::Rgb;
-use texture::RegionTexture;
+use texture::{ChartTexels, RegionTexture};
+
+/// Grid parameters per texel by default: where distillation PSNR against parameters per texel
+/// flattens on the measured photographs of smooth content; finely grained ones (weathered
+/// wood) keep gaining about 1.6 dB per tripling (README, "How big the field is").
+pub const DEFAULT_FIELD_BUDGET: f64 = 1.0;
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
 #[derive(Clone, Debug)]
@@ -76,7 +84,18 @@ pub struct StylizeConfig {
     pub previews: u32,
     pub sky: [f32; 3],
     pub seed: u64,
-    /// The field's hash-grid and MLP shape; `regions` and the finest resolution are set per scene.
+    /// GPU memory for the scene's cached geometry, in bytes.
+    pub gpu_budget: u64,
+    /// Grid parameters per texel of each region's texture. Capacity follows the data: each
+    /// region's grid has its finest level at one cell per texel of its own texture and the
+    /// largest hash table (at most 2^`field.log2_table`) whose parameters stay within
+    /// `field_budget` × its texel count ([`FieldConfig::grid_for_texels`]). A parameter is an
+    /// f32 and a texel 3 bytes of 8-bit RGB, so the grids take up to 4/3·`field_budget` of the
+    /// textures' bytes (more only where a texture is so small that even 2^4 entries per level
+    /// are over its budget).
+    pub field_budget: f64,
+    /// The field's level count, feature count and MLP shape, and in `log2_table` the largest
+    /// table any region may get; `regions` and the per-region grids are set per scene.
     pub field: FieldConfig,
     /// The view planner's settings; `levels`, `resolution` and `seed` follow the fields above.
     pub plan: PlanConfig,
@@ -104,6 +123,8 @@ impl Default for StylizeConfig {
             previews: 4,
             sky: [0.62, 0.72, 0.85],
             seed: 0,
+            gpu_budget: 512 << 20,
+            field_budget: DEFAULT_FIELD_BUDGET,
             field: FieldConfig {
                 levels: 16,
                 features: 2,
@@ -114,6 +135,7 @@ impl Default for StylizeConfig {
                 hidden_layers: 2,
                 regions: 1,
                 mlp_per_region: false,
+                region_grids: Vec::new(),
             },
             plan: PlanConfig::default(),
         }
@@ -146,6 +168,12 @@ impl StylizeConfig {
         if self.texture_scale == 0.0 || self.texture_scale > 16.0 {
             return bad("--texture-scale must be in (0, 16]");
         }
+        if !(self.field_budget.is_finite() && self.field_budget > 0.0) {
+            return bad("--field-budget must be a positive number of parameters per texel");
+        }
+        if self.distill_batch == 0 || !self.distill_batch.is_multiple_of(4) {
+            return bad("--distill-batch must be a positive multiple of 4");
+        }
         Ok(())
     }
 }
@@ -167,6 +195,12 @@ pub struct StylizeReport {
     pub stages: Vec<(&'static str, f64)>,
     pub scene_out: PathBuf,
     pub texels_baked: u64,
+    /// Meshes and triangles of the scene left out: no UVs or no base-colour texture.
+    pub skipped_meshes: usize,
+    pub skipped_triangles: usize,
+    /// Texels of the regions' textures, and the field's parameters (grids and MLP).
+    pub texels: u64,
+    pub field_params: u64,
 }
 
 /// Where a run's outputs go, all below one folder.
@@ -232,6 +266,8 @@ pub fn stylize(
 
     let t = Instant::now();
     let scene = RenderScene::open(scene_path)?;
+    report.skipped_meshes = scene.skipped_meshes;
+    report.skipped_triangles = scene.skipped_triangles;
     let regions = scene.regions().len() as u32;
     if regions == 0 {
         return Err(Error::InvalidInput(format!(
@@ -266,10 +302,17 @@ pub fn stylize(
     } else {
         let mut config = cfg.field.clone();
         config.regions = regions;
-        let largest = textures.iter().map(|t| t.width.max(t.height)).max();
-        config.finest_resolution = largest.unwrap_or(1).max(config.base_resolution);
+        config.region_grids = textures
+            .iter()
+            .map(|t| config.grid_for_texels(t.width, t.height, cfg.field_budget))
+            .collect();
         (State::new(fingerprint), Field::init(config, cfg.seed)?)
     };
+    report.texels = textures
+        .iter()
+        .map(|t| t.width as u64 * t.height as u64)
+        .sum();
+    report.field_params = field.params.len() as u64;
 
     // Distillation.
     let t = Instant::now();
@@ -304,6 +347,7 @@ pub fn stylize(
     // Style optimisation.
     let t = Instant::now();
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
+    renderer.set_memory_budget(cfg.gpu_budget);
     if state.stage == Stage::Style {
         optimise(
             ctx,
@@ -346,8 +390,7 @@ pub fn stylize(
         // A texture no textured triangle uses (e.g. on meshes without UVs) was never
         // trained: it is written back as it was.
         Ok(r.map_or(img, |r| baked[r].clone()))
-    })
-    .map_err(|e| Error::InvalidInput(format!("writing the stylized scene: {e}")))?;
+    })?;
     report.scene_out = scene_out;
     log::info!(
         "wrote {} files ({} images replaced)",
@@ -428,7 +471,8 @@ fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image:
     })
 }
 
-/// Distils the field from the textures, sampling chart texels uniformly over all regions.
+/// Distils the field from the textures, sampling chart texels uniformly over all regions, until
+/// the PSNR target or the step budget.
 fn distill(
     ctx: &Arc<Context>,
     cfg: &StylizeConfig,
@@ -443,107 +487,40 @@ fn distill(
         ..AdamConfig::default()
     };
     let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
-    // Cumulative chart texel counts, to draw a texel uniformly over every region's charts.
-    let mut cumulative = Vec::with_capacity(textures.len());
-    let mut total = 0u64;
-    for t in textures {
-        total += t.charts.len() as u64;
-        cumulative.push(total);
-    }
-    if total == 0 {
-        return Err(Error::InvalidInput(
-            "the scene's UV charts cover no texel of any texture".into(),
-        ));
-    }
-    let n = cfg.distill_batch as usize;
-    let (mut uv, mut region, mut target) = (vec![[0.0; 2]; n], vec![0u32; n], vec![[0.0; 3]; n]);
+    let mut source = ChartTexels::new(textures);
+    let distill_cfg = DistillConfig {
+        steps: cfg.distill_steps,
+        psnr_target: Some(cfg.distill_psnr_db),
+        check_every: 50,
+        // A strided sample is enough to decide whether to stop; the report measures more.
+        check_texels: 1 << 16,
+        seed: cfg.seed,
+    };
     let mut last_save = Instant::now();
-    let check_every = 50;
-    while state.distill_step < cfg.distill_steps {
-        // Seeded by the step, so a resumed run draws what an uninterrupted one would have.
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ state.distill_step as u64);
-        for i in 0..n {
-            let k = rng.gen_range(0..total);
-            let r = cumulative.partition_point(|&c| c <= k);
-            let t = &textures[r];
-            let before = if r == 0 { 0 } else { cumulative[r - 1] };
-            let texel = t.charts[(k - before) as usize];
-            let (x, y) = (texel % t.width, texel / t.width);
-            let p = [
-                (x as f32 + rng.gen::<f32>()) / t.width as f32,
-                (y as f32 + rng.gen::<f32>()) / t.height as f32,
-            ];
-            uv[i] = p;
-            region[i] = r as u32;
-            target[i] = t.sample(p);
-        }
-        trainer.step(&Batch {
-            uv: &uv,
-            region: &region,
-            target: &target,
-            ranges: &[],
-        })?;
-        state.distill_step += 1;
-        progress(
-            "distill",
-            state.distill_step as u64,
-            cfg.distill_steps as u64,
-        );
-        let at_end = state.distill_step == cfg.distill_steps;
-        if at_end || state.distill_step.is_multiple_of(check_every) {
-            // A strided sample is enough to decide whether to stop; the report measures more.
-            let psnr = chart_psnr(&mut trainer, textures, 1 << 16)?;
-            state.psnr_db = Some(psnr);
-            if psnr >= cfg.distill_psnr_db {
-                break;
+    let from = state.distill_step;
+    crate::field::distill(
+        &mut trainer,
+        &mut source,
+        &distill_cfg,
+        from,
+        &mut |trainer, s| {
+            state.distill_step = s.step;
+            state.psnr_db = s.psnr_db.or(state.psnr_db);
+            progress("distill", s.step as u64, cfg.distill_steps as u64);
+            if last_save.elapsed() >= cfg.checkpoint_interval {
+                *field = trainer.download()?;
+                checkpoints.save(state, field)?;
+                last_save = Instant::now();
             }
-        }
-        if last_save.elapsed() >= cfg.checkpoint_interval {
-            *field = trainer.download()?;
-            checkpoints.save(state, field)?;
-            last_save = Instant::now();
-        }
-    }
-    state.psnr_db = Some(chart_psnr(&mut trainer, textures, 1 << 20)?);
+            Ok(())
+        },
+    )?;
+    state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
     // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
     *field = trainer.download()?;
     field.optimizer = None;
     state.stage = Stage::Style;
     checkpoints.save(state, field)
-}
-
-/// PSNR of the field against the textures over chart texels (at most `max`, evenly strided).
-fn chart_psnr(trainer: &mut Trainer, textures: &[RegionTexture], max: usize) -> Result<f64> {
-    let total: usize = textures.iter().map(|t| t.charts.len()).sum();
-    let stride = total.div_ceil(max).max(1);
-    let mut uv = Vec::new();
-    let mut region = Vec::new();
-    let mut want = Vec::new();
-    for (r, t) in textures.iter().enumerate() {
-        for &texel in t.charts.iter().step_by(stride) {
-            uv.push(t.texel_uv(texel));
-            region.push(r as u32);
-            want.push(t.rgb[texel as usize]);
-        }
-    }
-    let (mut se, mut count) = (0f64, 0u64);
-    let chunk = trainer.batch_size() as usize;
-    for ((u, r), w) in uv
-        .chunks(chunk)
-        .zip(region.chunks(chunk))
-        .zip(want.chunks(chunk))
-    {
-        let got = trainer.forward(u, r)?;
-        for (g, w) in got.iter().zip(w) {
-            for c in 0..3 {
-                se += (g[c] as f64 - w[c] as f64).powi(2);
-            }
-            count += 3;
-        }
-    }
-    let mse = se / count.max(1) as f64;
-    Ok(10.0 * (1.0 / mse.max(1e-12)).log10())
 }
 
 /// The foreground samples of a G-buffer, UVs wrapped as the sampler wraps them.
@@ -745,7 +722,8 @@ fn optimise(
 }
 
 /// Before/after renders of a few planned views of the middle level, and a contact sheet
-/// with the befores on top and the afters below.
+/// with the befores on top and the afters below. They are shaded as `stylecity render` shades a
+/// view (filtered in linear light), so that the two show the same view alike.
 fn previews(
     cfg: &StylizeConfig,
     views: &ViewPlan,
@@ -762,21 +740,30 @@ fn previews(
         views.views.iter().filter(|v| v.level == middle).collect();
     let n = pool.len();
     let count = (cfg.previews as usize).min(n);
-    let after_textures: Vec<RegionTexture> = baked
+    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
+    let original = textures
         .iter()
-        .zip(textures)
-        .map(|(img, t)| RegionTexture::new(img, t.wrap, &[]))
+        .map(|t| Texels {
+            width: t.width,
+            height: t.height,
+            rgb: t.rgb.clone(),
+        })
         .collect();
+    let before_textures = RegionTextures::new(original, wraps.clone())?;
+    let after_textures =
+        RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
+    // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
+    let sky = cfg.sky.map(preview::srgb_to_linear);
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
     for i in 0..count {
         let view = pool[i * n / count];
         let g = renderer.render(&view.camera())?;
-        let s = view_samples(&g, textures);
-        let before = compose(&g, &s, &content_colours(&s, textures), cfg.sky).to_image();
-        let after = compose(&g, &s, &content_colours(&s, &after_textures), cfg.sky).to_image();
-        save_png(&dir.join(format!("before_{i:02}.png")), &before)?;
-        save_png(&dir.join(format!("after_{i:02}.png")), &after)?;
+        let shade =
+            |t: &RegionTextures| preview::to_srgb8(&preview::shade(&g, t, sky), g.width, g.height);
+        let (before, after) = (shade(&before_textures), shade(&after_textures));
+        preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
+        preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
         sheet.push(before);
         afters.push(after);
     }
@@ -784,12 +771,5 @@ fn previews(
         return Ok(());
     }
     sheet.extend(afters);
-    crate::render::preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
-}
-
-fn save_png(path: &Path, img: &image::RgbImage) -> Result<()> {
-    crate::io::write_atomic(path, |w| {
-        img.write_to(w, image::ImageFormat::Png)
-            .map_err(std::io::Error::other)
-    })
+    preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
 }

@@ -1,10 +1,17 @@
 use stylecity::bake::bake_image;
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
-use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
+use stylecity::field::distill::psnr_db;
+use stylecity::field::{
+    distill, psnr, AdamConfig, Batch, DistillConfig, DistillSource, Evaluator, Field, FieldConfig,
+    ImageTexels, RegionGrid, Trainer,
+};
+use stylecity::render::sampler::Texels;
+use stylecity::render::Wrap;
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
 
-/// Small enough for CPU references, with dense and hashed levels and two regions.
+/// Small enough for CPU references, with dense and hashed levels and two regions whose grids
+/// differ in finest resolution and table size.
 fn small(mlp_per_region: bool) -> FieldConfig {
     FieldConfig {
         levels: 4,
@@ -16,6 +23,16 @@ fn small(mlp_per_region: bool) -> FieldConfig {
         hidden_layers: 2,
         regions: 2,
         mlp_per_region,
+        region_grids: vec![
+            RegionGrid {
+                finest_resolution: 40,
+                log2_table: 8,
+            },
+            RegionGrid {
+                finest_resolution: 23,
+                log2_table: 6,
+            },
+        ],
     }
 }
 
@@ -220,18 +237,7 @@ fn field_step_matches_cpu() {
     let n = f.params.len();
     let (mut params, mut m, mut v) = (f.params.clone(), vec![0.0; n], vec![0.0; n]);
     let untouched = grads.iter().filter(|&&g| g == 0.0).count();
-    adam(
-        &mut params,
-        &mut grads,
-        &mut m,
-        &mut v,
-        cfg.lr,
-        cfg.beta1,
-        cfg.beta2,
-        cfg.eps,
-        1,
-        0.0,
-    );
+    adam(&mut params, &mut grads, &mut m, &mut v, &cfg, 1);
     assert!(
         untouched > 0 && untouched < n,
         "the batch touches some but not all cells"
@@ -289,6 +295,81 @@ fn field_distillation_loss_falls() {
         last.is_finite() && last < first / 5.0,
         "loss {first} -> {last}"
     );
+}
+
+/// The library's distillation loop stops at its PSNR target, reports every step, and its PSNR
+/// agrees with one computed here from the evaluator.
+#[test]
+fn distill_stops_at_its_psnr_target() {
+    let ctx = gpu();
+    let config = FieldConfig {
+        levels: 6,
+        log2_table: 10,
+        base_resolution: 4,
+        finest_resolution: 16,
+        width: 16,
+        hidden_layers: 1,
+        ..FieldConfig::default()
+    };
+    let f = Field::init(config, 3).unwrap();
+    let (w, h) = (16, 8);
+    let rgb = (0..w * h)
+        .map(|i| {
+            let (u, v) = ((i % w) as f32 / w as f32, (i / w) as f32 / h as f32);
+            [u, v, 0.5 * (u + v)]
+        })
+        .collect();
+    // A smooth ramp, sampled as `field fit` samples an image.
+    let mut source = ImageTexels {
+        texels: Texels {
+            width: w,
+            height: h,
+            rgb,
+        },
+        wrap: [Wrap::ClampToEdge; 2],
+    };
+    let mut trainer = Trainer::new(&ctx, &f, 256, AdamConfig::default()).unwrap();
+    let cfg = DistillConfig {
+        steps: 300,
+        psnr_target: Some(22.0),
+        check_every: 10,
+        check_texels: 1 << 10,
+        seed: 1,
+    };
+    let mut seen = Vec::new();
+    let done = distill(&mut trainer, &mut source, &cfg, 0, &mut |_, s| {
+        seen.push(s);
+        Ok(())
+    })
+    .unwrap();
+    assert!(done < cfg.steps, "no early stop in {done} steps");
+    assert_eq!(seen.len() as u32, done);
+    assert!(seen.iter().enumerate().all(|(i, s)| s.step == i as u32 + 1));
+    let last = seen
+        .last()
+        .unwrap()
+        .psnr_db
+        .expect("measured where it stopped");
+    assert!(last >= 22.0, "{last}");
+    assert!(seen.iter().filter(|s| s.psnr_db.is_some()).count() as u32 == done / 10);
+
+    let p = psnr(&mut trainer, &mut source, 1 << 10, 0).unwrap();
+    assert_eq!(p.texels, (w * h) as usize);
+    let centres: Vec<[f32; 2]> = (0..w * h)
+        .map(|k| source.texel(k as u64).centre())
+        .collect();
+    let field = trainer.download().unwrap();
+    let got = Evaluator::new(&ctx, &field, 128)
+        .unwrap()
+        .eval(&centres, &vec![0; centres.len()])
+        .unwrap();
+    let se: f64 = got
+        .iter()
+        .zip(&source.texels.rgb)
+        .flat_map(|(g, want)| (0..3).map(move |c| (g[c] as f64 - want[c] as f64).powi(2)))
+        .sum();
+    let want = psnr_db(se / (3 * got.len()) as f64);
+    assert!((p.db - want).abs() < 1e-3, "{} vs {want}", p.db);
 }
 
 #[test]
