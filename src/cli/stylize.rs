@@ -69,9 +69,9 @@ pub struct Settings {
     /// λ_pht, the matting-Laplacian photorealism weight (paper: 1e-3; 0 turns the term off).
     #[arg(long = "photoreal-weight", default_value_t = 1e-3)]
     photoreal_weight: f32,
-    /// Style steps before the photorealism term is switched on (the paper: two epochs).
-    #[arg(long = "photoreal-warmup", default_value_t = 0)]
-    photoreal_warmup: u64,
+    /// Levels before the photorealism term is switched on (the paper: two epochs).
+    #[arg(long = "photoreal-warmup", default_value_t = 2)]
+    photoreal_warmup: u32,
     /// Adam learning rate of the style stage.
     #[arg(long, default_value_t = 2e-3)]
     lr: f32,
@@ -305,6 +305,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
         StylizeConfig {
             resolution: 96,
             levels: 2,
+            // The paper's two warm-up epochs would leave the term off for the whole quick run.
+            photoreal_warmup: 1,
             steps_per_level: 12,
             distill_steps: 150,
             patches_per_level: 1,

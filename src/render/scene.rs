@@ -405,8 +405,7 @@ impl RenderScene {
                                     let dims = stylecity_tiles::gltf::image_dimensions(
                                         &bytes,
                                         &format!("{file}: image {i}"),
-                                    )
-                                    ?;
+                                    )?;
                                     sizes.insert(k.clone(), dims);
                                 }
                                 k

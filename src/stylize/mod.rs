@@ -66,9 +66,10 @@ pub struct StylizeConfig {
     pub style_weight: f32,
     /// λ_pht, the weight of the matting-Laplacian photorealism term (paper: 1e-3); 0 turns it off.
     pub photoreal_weight: f32,
-    /// Style steps before the photorealism term is switched on (the paper keeps it off for the
-    /// first two epochs, so that the style is found before the structure is held to c's).
-    pub photoreal_warmup: u64,
+    /// Levels before the photorealism term is switched on. The paper keeps it off for the first
+    /// two epochs, so that the style is found before the structure is held to c's; a level is
+    /// this schedule's pass, so the default is two levels.
+    pub photoreal_warmup: u32,
     /// Adam learning rates of the two stages.
     pub distill_lr: f32,
     pub style_lr: f32,
@@ -113,7 +114,7 @@ impl Default for StylizeConfig {
             content_weight: 10.0,
             style_weight: 1.0,
             photoreal_weight: 1e-3,
-            photoreal_warmup: 0,
+            photoreal_warmup: 2,
             distill_lr: 1e-2,
             style_lr: 2e-3,
             patches_per_level: 2,
@@ -669,7 +670,7 @@ fn optimise(
             let mut value = loss.eval(&z.data, Some(&mask), content, patch)?;
             // L_pht is unmasked: the sky is flat in c and in z, so L costs nothing there.
             let photoreal = match (&matting, stats) {
-                (Some(m), Some(stats)) if state.style_steps >= cfg.photoreal_warmup => {
+                (Some(m), Some(stats)) if level >= cfg.photoreal_warmup => {
                     let p = m.eval(&z.data, stats)?;
                     value
                         .grad
