@@ -24,6 +24,8 @@ pub fn tiny_config() -> StylizeConfig {
         previews: 2,
         checkpoint_interval: Duration::from_secs(3600),
         style_lr: 2e-2,
+        // The photorealism term on for the second of the two levels.
+        photoreal_warmup: 1,
         field: FieldConfig {
             levels: 8,
             features: 2,
@@ -118,6 +120,20 @@ fn stylize_tiny_city_end_to_end() {
     };
     let report = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {}).unwrap();
     assert_eq!(report.style_steps, 8);
+    // The photorealism term is off for the first level's four steps and on for the last's.
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("checkpoint").join("state.json")).unwrap())
+            .unwrap();
+    let pht: Vec<f64> = state["photoreal_loss"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(
+        pht.len() == 8 && pht[..4].iter().all(|&v| v == 0.0) && pht[4..].iter().all(|&v| v > 0.0),
+        "photorealism term per step: {pht:?}"
+    );
     assert!(
         report.psnr_db > 15.0,
         "distillation psnr {}",
