@@ -1,7 +1,6 @@
 use ash::vk;
-use stylecity::cpu::matmul_tiled::matmul_tiled;
 use stylecity::error::Error;
-use stylecity::gpu::kernels::{self, copy, reduce_moments};
+use stylecity::gpu::kernels::{self, copy, matmul_tiled, reduce_moments};
 use stylecity::gpu::ops::{self, MatmulTiled};
 use stylecity::gpu::{
     Attachment, Buffer, BufferDesc, Context, DrawCall, Image, ImageDesc, Pipeline, Spec,
@@ -113,37 +112,41 @@ fn recorder_orders_dependent_dispatches() {
         .collect();
     let eye = ctx.buffer_from("eye", &id).unwrap();
     let c = Buffer::new(&ctx, "c", BufferDesc::storage((n * n * 4) as u64)).unwrap();
+    let n32 = n as u32;
+    let push = |accumulate| matmul_tiled::Push {
+        m: n32,
+        n: n32,
+        k: n32,
+        accumulate,
+    };
     ctx.submit(|rec| {
         // c = a·I; a = c·I (+a) ; c = a·I: each reads what the previous wrote.
-        mm.record(
+        mm.run(
             rec,
-            a.bind(),
-            eye.bind(),
-            c.bind(),
-            n as u32,
-            n as u32,
-            n as u32,
-            false,
+            &matmul_tiled::Bindings {
+                a: a.bind(),
+                b: eye.bind(),
+                c: c.bind(),
+            },
+            &push(0),
         )?;
-        mm.record(
+        mm.run(
             rec,
-            c.bind(),
-            eye.bind(),
-            a.bind(),
-            n as u32,
-            n as u32,
-            n as u32,
-            true,
+            &matmul_tiled::Bindings {
+                a: c.bind(),
+                b: eye.bind(),
+                c: a.bind(),
+            },
+            &push(1),
         )?;
-        mm.record(
+        mm.run(
             rec,
-            a.bind(),
-            eye.bind(),
-            c.bind(),
-            n as u32,
-            n as u32,
-            n as u32,
-            false,
+            &matmul_tiled::Bindings {
+                a: a.bind(),
+                b: eye.bind(),
+                c: c.bind(),
+            },
+            &push(0),
         )
     })
     .unwrap();
@@ -189,7 +192,18 @@ fn profiler_times_each_kernel() {
     let c = Buffer::new(&ctx, "c", BufferDesc::storage(64 * 64 * 4)).unwrap();
     for _ in 0..3 {
         ctx.submit(|rec| {
-            mm.record(rec, a.bind(), a.bind(), c.bind(), 64, 64, 64, false)?;
+            let bindings = matmul_tiled::Bindings {
+                a: a.bind(),
+                b: a.bind(),
+                c: c.bind(),
+            };
+            let push = matmul_tiled::Push {
+                m: 64,
+                n: 64,
+                k: 64,
+                accumulate: 0,
+            };
+            mm.run(rec, &bindings, &push)?;
             rec.fill_buffer(&c, 0, 64, 0)
         })
         .unwrap();
@@ -407,20 +421,25 @@ fn disjoint_windows_of_one_buffer_need_no_barrier() {
     )
     .unwrap();
     let last = Buffer::new(&ctx, "last", BufferDesc::storage((m * n * 4) as u64)).unwrap();
+    let push = matmul_tiled::Push {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        accumulate: 1,
+    };
     let counts = ctx
         .submit(|rec| {
             let mut counts = Vec::new();
             rec.fill_buffer(&c_buf, 0, c_buf.size(), 0)?;
             for p in 0..parts {
-                mm.record(
+                mm.run(
                     rec,
-                    a_buf.bind_range((p * a_stride * 4) as u64, (m * k * 4) as u64),
-                    b_buf.bind(),
-                    c_buf.bind_range((p * c_stride * 4) as u64, (m * n * 4) as u64),
-                    m as u32,
-                    n as u32,
-                    k as u32,
-                    true,
+                    &matmul_tiled::Bindings {
+                        a: a_buf.bind_range((p * a_stride * 4) as u64, (m * k * 4) as u64),
+                        b: b_buf.bind(),
+                        c: c_buf.bind_range((p * c_stride * 4) as u64, (m * n * 4) as u64),
+                    },
+                    &push,
                 )?;
                 counts.push(rec.barriers());
             }
@@ -441,16 +460,13 @@ fn disjoint_windows_of_one_buffer_need_no_barrier() {
     let c: Vec<f32> = ctx.readback(&c_buf, 0, parts * c_stride).unwrap();
     for p in 0..parts {
         let mut want = vec![0.0; m * n];
-        matmul_tiled(
+        stylecity::cpu::matmul_tiled::matmul_tiled(
             &a[p * a_stride..][..m * k],
             &b,
             &mut want,
-            m,
-            n,
-            k,
+            &push,
             false,
             false,
-            true,
         );
         let at = p * c_stride;
         assert_close(
