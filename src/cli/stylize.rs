@@ -66,6 +66,12 @@ pub struct Settings {
     /// λ_gs, the global style loss weight (paper: 1).
     #[arg(long = "style-weight", default_value_t = 1.0)]
     style_weight: f32,
+    /// λ_pht, the matting-Laplacian photorealism weight (paper: 1e-3; 0 turns the term off).
+    #[arg(long = "photoreal-weight", default_value_t = 1e-3)]
+    photoreal_weight: f32,
+    /// Levels before the photorealism term is switched on (the paper: two epochs).
+    #[arg(long = "photoreal-warmup", default_value_t = 2)]
+    photoreal_warmup: u32,
     /// Adam learning rate of the style stage.
     #[arg(long, default_value_t = 2e-3)]
     lr: f32,
@@ -104,6 +110,8 @@ impl Settings {
             distill_batch: self.distill_batch,
             content_weight: self.content_weight,
             style_weight: self.style_weight,
+            photoreal_weight: self.photoreal_weight,
+            photoreal_warmup: self.photoreal_warmup,
             style_lr: self.lr,
             texture_scale: self.texture_scale,
             checkpoint_interval: Duration::from_secs(self.checkpoint_every),
@@ -240,7 +248,11 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     if let Some(at) = r.resumed_at {
         m.insert("resumed_at_step".into(), json!(at));
     }
-    for (name, (start, end)) in [("content", r.content_loss), ("style", r.style_loss)] {
+    for (name, (start, end)) in [
+        ("content", r.content_loss),
+        ("style", r.style_loss),
+        ("photoreal", r.photoreal_loss),
+    ] {
         // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
         m.insert(
             format!("{name}_loss_start"),
@@ -293,6 +305,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
         StylizeConfig {
             resolution: 96,
             levels: 2,
+            // The paper's two warm-up epochs would leave the term off for the whole quick run.
+            photoreal_warmup: 1,
             steps_per_level: 12,
             distill_steps: 150,
             patches_per_level: 1,

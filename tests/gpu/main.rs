@@ -3,9 +3,11 @@
 mod atlas_sample;
 mod common;
 mod copy;
+mod eval;
 mod field;
 mod loss;
 mod matmul_tiled;
+mod matting;
 mod raster;
 mod recorder;
 mod reduce_moments;
