@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, matting_lz, matting_stats};
 use crate::gpu::ops::{Moments, ReduceMoments};
 use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder};
-use crate::vgg::ops::elementwise_groups;
+use crate::vgg::ops::elementwise;
 
 /// Levin et al.'s regulariser, added to each window's covariance as ε/9.
 pub const MATTING_EPS: f32 = 1e-7;
@@ -111,7 +111,8 @@ impl MattingLoss {
         stats: &Buffer,
     ) -> Result<()> {
         let pixels = self.width * self.height;
-        rec.run(
+        elementwise(
+            rec,
             &self.stats,
             &matting_stats::Bindings {
                 content: content.bind_range(0, pixels as u64 * 12),
@@ -122,7 +123,7 @@ impl MattingLoss {
                 height: self.height,
                 eps: MATTING_EPS,
             },
-            [elementwise_groups(rec.context(), pixels as usize), 1, 1],
+            pixels as usize,
         )
     }
 
@@ -142,7 +143,8 @@ impl MattingLoss {
     ) -> Result<()> {
         let pixels = self.width * self.height;
         let rgb = pixels as u64 * 12;
-        rec.run(
+        elementwise(
+            rec,
             &self.lz,
             &matting_lz::Bindings {
                 content: content.bind_range(0, rgb),
@@ -157,7 +159,7 @@ impl MattingLoss {
                 scale,
                 accumulate: accumulate as u32,
             },
-            [elementwise_groups(rec.context(), pixels as usize), 1, 1],
+            pixels as usize,
         )
     }
 
