@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
             })
             .collect();
         let mut loss = PerceptualLoss::new(&ctx, &weights, size, size, LossConfig::default())?;
-        let st = loss.style_targets(&style, size, size)?;
+        let st = loss.style_targets(&style, size, size, None)?;
         let ct = loss.content_targets(&content)?;
         for masked in [false, true] {
             let mut best = f64::INFINITY;
@@ -36,7 +36,7 @@ fn main() -> anyhow::Result<()> {
             // The first evaluation also JIT-compiles the loss kernels: not timed.
             for round in 0..3 {
                 let t = Instant::now();
-                let v = loss.eval(&z, masked.then_some(mask.as_slice()), &ct, &st)?;
+                let v = loss.eval(&z, masked.then_some(mask.as_slice()), None, &ct, &st)?;
                 if round > 0 {
                     best = best.min(t.elapsed().as_secs_f64());
                 }

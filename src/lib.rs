@@ -9,6 +9,7 @@ pub mod error;
 pub mod field;
 pub mod gpu;
 pub mod io;
+pub mod labels;
 pub mod loss;
 pub mod render;
 pub mod stylize;

@@ -47,53 +47,7 @@ use std::path::{Component, Path, PathBuf};
 use crate::error::{Error, Result};
 use texture::{Atlas, AtlasLayout};
 
-/// The semantic classes of the label textures (the ids are the texel values).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-#[repr(u8)]
-pub enum Class {
-    Sky = 0,
-    Building = 1,
-    Window = 2,
-    Road = 3,
-    Person = 4,
-    Plant = 5,
-    Car = 6,
-    Water = 7,
-    Lights = 8,
-}
-
-impl Class {
-    pub const ALL: [Class; 9] = [
-        Class::Sky,
-        Class::Building,
-        Class::Window,
-        Class::Road,
-        Class::Person,
-        Class::Plant,
-        Class::Car,
-        Class::Water,
-        Class::Lights,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Class::Sky => "sky",
-            Class::Building => "building",
-            Class::Window => "window",
-            Class::Road => "road",
-            Class::Person => "person",
-            Class::Plant => "plant",
-            Class::Car => "car",
-            Class::Water => "water",
-            Class::Lights => "lights",
-        }
-    }
-
-    /// The class of a label texel value, if it is one.
-    pub fn from_id(id: u8) -> Option<Class> {
-        Class::ALL.get(id as usize).copied()
-    }
-}
+pub use crate::labels::Class;
 
 /// What to generate.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -115,7 +115,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg)?;
-    let style_targets = loss.style_targets(style.as_raw(), style.width(), style.height())?;
+    let style_targets = loss.style_targets(style.as_raw(), style.width(), style.height(), None)?;
     let content_targets = loss.content_targets(content.as_raw())?;
 
     let mut z = content.as_raw().clone();
@@ -133,7 +133,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let mut first = None;
     for _ in 0..a.steps {
-        let value = loss.eval(&z, None, &content_targets, &style_targets)?;
+        let value = loss.eval(&z, None, None, &content_targets, &style_targets)?;
         anyhow::ensure!(value.total.is_finite(), "the loss diverged (lower --lr)");
         adam.step(&mut z, &value.grad);
         first.get_or_insert((value.content, value.style));
@@ -141,7 +141,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
     }
     let ms_per_step = started.elapsed().as_secs_f64() * 1000.0 / a.steps as f64;
     // The losses of the final pixels, after the last update.
-    let end = loss.eval(&z, None, &content_targets, &style_targets)?;
+    let end = loss.eval(&z, None, None, &content_targets, &style_targets)?;
     bar.finish_and_clear();
     let (c0, s0) = first.expect("at least one step");
 

@@ -1,9 +1,10 @@
 //! References of the loss kernels in `glsl/loss/` (a `weight` of `None` is the kernel with
 //! `MASKED` false: every position weighs 1), and [`perceptual_loss`], the whole of
-//! `PerceptualLoss::eval` composed from them and the VGG-19 reference.
+//! `PerceptualLoss::eval` (with its semantic term) composed from them and the VGG-19 reference.
 
 use crate::cpu::matmul_tiled::matmul_tiled;
 use crate::cpu::vgg;
+use crate::loss::semantic::{class_masks, present, without_sky};
 use crate::loss::{pool_mask2x2, style_term, LossConfig, StyleKind, STD_EPS};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
@@ -111,16 +112,25 @@ pub struct Rgb<'a> {
     pub height: usize,
 }
 
+/// The class ids of z (its width×height) and of the style image (its own size).
+#[derive(Clone, Copy)]
+pub struct Semantics<'a> {
+    pub view: &'a [u8],
+    pub style: &'a [u8],
+}
+
 /// The loss terms (weights applied, in f64) and dL/dz.
 pub struct Loss {
     pub content: f64,
     pub style: f64,
+    pub semantic: f64,
     pub grad: Vec<f32>,
 }
 
 /// `PerceptualLoss::eval` of `z` against the features of `content` (an image of z's size) and
-/// the statistics of `style`, under `mask` (z's width×height) if given, in the order the GPU
-/// takes: forward, the terms and their gradients at each tap, backward.
+/// the statistics of `style`, under `mask` (z's width×height) if given, with the semantic term
+/// if `semantics` are given, in the order the GPU takes: forward, the terms and their
+/// gradients at each tap, backward.
 pub fn perceptual_loss(
     weights: &VggWeights,
     cfg: &LossConfig,
@@ -128,6 +138,7 @@ pub fn perceptual_loss(
     content: &[f32],
     style: Rgb<'_>,
     mask: Option<&[f32]>,
+    semantics: Option<Semantics<'_>>,
 ) -> Loss {
     let (affine, convs) = (weights.preprocess().affine(), weights.convs());
     let taps = || cfg.style_taps.iter().chain([&cfg.content_tap]);
@@ -177,6 +188,25 @@ pub fn perceptual_loss(
     let content_loss = cfg.content_weight as f64 * weighted / norm;
     grads[ci] = g;
 
+    // The style image's weights: without its sky, and per class present at every style tap.
+    let pools = cfg
+        .style_taps
+        .iter()
+        .map(|t| t.pools())
+        .max()
+        .expect("a tap");
+    let (sw, sh) = (style.width, style.height);
+    let style_whole = semantics.map(|s| without_sky(s.style, sw, sh, pools));
+    let mut style_classes =
+        semantics.map_or(Vec::new(), |s| class_masks(s.style, None, sw, sh, pools));
+    let kept = present(&style_classes, &cfg.style_taps);
+    style_classes.retain(|m| kept.contains(&m.class));
+    let whole_at = |tap: Tap| {
+        style_whole
+            .as_ref()
+            .map(|l| l[tap.pools() as usize].0.as_slice())
+    };
+
     let mut style_loss = 0.0;
     for &tap in &cfg.style_taps {
         let s = tap.stage();
@@ -191,7 +221,7 @@ pub fn perceptual_loss(
         let style_w = cfg.style_weight as f64;
         match cfg.style {
             StyleKind::MeanStd => {
-                let target = mean_std(&masked_moments(sfeat, None, c, sw * sh));
+                let target = mean_std(&masked_moments(sfeat, whole_at(tap), c, sw * sh));
                 let moments = masked_moments(feat, weight, c, pixels);
                 style_loss += style_w * style_term(&mean_std(&moments), &target);
                 let scale = 2.0 * cfg.style_weight;
@@ -221,9 +251,41 @@ pub fn perceptual_loss(
             }
         }
     }
+
+    let mut semantic_loss = 0.0;
+    let view_classes = semantics.map_or(Vec::new(), |s| class_masks(s.view, mask, w, h, pools));
+    for m in &view_classes {
+        let find = |c| style_classes.iter().find(|k| k.class == c);
+        let matched = m.class.rematch(|c| find(c).is_some()).and_then(find);
+        for &tap in &cfg.style_taps {
+            let Some(weight) = m.at(tap) else { continue };
+            let s = tap.stage();
+            let (feat, c, tw, th) = &zt.outputs[s];
+            let (c, pixels) = (*c, tw * th);
+            let (sfeat, _, sw, sh) = &st.outputs[s];
+            let style_weight = matched.map_or(whole_at(tap), |k| k.at(tap));
+            let target = mean_std(&masked_moments(sfeat, style_weight, c, sw * sh));
+            let moments = masked_moments(feat, Some(weight), c, pixels);
+            let lambda = cfg.semantic_weight;
+            semantic_loss += lambda as f64 * style_term(&mean_std(&moments), &target);
+            let grad = &mut grads[s];
+            style_meanstd_bwd(
+                feat,
+                Some(weight),
+                &moments,
+                &target,
+                grad,
+                c,
+                pixels,
+                2.0 * lambda,
+                true,
+            );
+        }
+    }
     Loss {
         content: content_loss,
         style: style_loss,
+        semantic: semantic_loss,
         grad: vgg::backward(convs, &affine, &zt, grads, w, h),
     }
 }

@@ -24,17 +24,25 @@
 //!   gradients (dμ/dF = w/Σw, dσ/dF = w(F−μ)/(σΣw));
 //! - style (Gram): the same mean over the C² entries with `G = F·diag(w)·Fᵀ / Σw`.
 //!
-//! Only z is masked: the style image's statistics and the content image's features are the
-//! unmasked targets. Without a mask every position weighs 1 (Σw = H·W), which gives the unmasked
-//! figures above; the kernels then read no weight (their `MASKED` specialization constant).
+//! Only z is masked by that mask: the content image's features are the unmasked targets.
+//! Without a mask every position weighs 1 (Σw = H·W), which gives the unmasked figures above;
+//! the kernels then read no weight (their `MASKED` specialization constant).
+//!
+//! Labels ([`PerceptualLoss::style_targets`] and [`PerceptualLoss::eval`] with class ids, see
+//! [`crate::labels`]) add the local semantic style term, `semantic_weight` (λ_ls, 0.1 as in the
+//! paper) times the class-wise mean/std distance of [`semantic`], on the same weighted-moment
+//! kernels. With style labels the global term's style statistics leave out the style image's
+//! sky, as z's leave out the scene's (paper §3.3). Both take the mean/std statistic.
 
 pub mod kernels;
+pub mod semantic;
 
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::ops::{MatmulTiled, Moments};
 use crate::gpu::{Buffer, BufferDesc, Context};
+use crate::labels::Class;
 use crate::vgg::net::{Activations, Network, Tap};
 use crate::vgg::weights::VggWeights;
 use kernels::LossKernels;
@@ -56,6 +64,8 @@ pub enum StyleKind {
 pub struct LossConfig {
     pub content_weight: f32,
     pub style_weight: f32,
+    /// λ_ls, the weight of the local semantic style term (used when labels are given).
+    pub semantic_weight: f32,
     pub style: StyleKind,
     pub content_tap: Tap,
     pub style_taps: Vec<Tap>,
@@ -66,6 +76,7 @@ impl Default for LossConfig {
         LossConfig {
             content_weight: 10.0,
             style_weight: 1.0,
+            semantic_weight: 0.1,
             style: StyleKind::MeanStd,
             content_tap: Tap::Relu4_2,
             style_taps: vec![Tap::Relu2_1, Tap::Relu3_1, Tap::Relu4_1],
@@ -82,9 +93,29 @@ pub struct StyleLayer {
     buffer: Buffer,
 }
 
-/// The style image's statistics at every style tap.
+/// The style image's statistics at every style tap (without its sky when it has labels), and
+/// each labelled class's mean/std statistics.
 pub struct StyleTargets {
     pub layers: Vec<StyleLayer>,
+    pub classes: Vec<ClassTargets>,
+}
+
+/// One class of the style image: its mean/std statistics at every style tap.
+pub struct ClassTargets {
+    pub class: Class,
+    pub layers: Vec<StyleLayer>,
+}
+
+impl StyleTargets {
+    /// The statistics that the view's `class` is matched to: its own, an ancestor's
+    /// ([`Class::rematch`]), or the whole image's.
+    pub fn matched(&self, class: Class) -> &[StyleLayer] {
+        let find = |c: Class| self.classes.iter().find(|t| t.class == c);
+        class
+            .rematch(|c| find(c).is_some())
+            .and_then(find)
+            .map_or(&self.layers, |t| &t.layers)
+    }
 }
 
 /// The content image's features at the content tap, on the device.
@@ -98,6 +129,7 @@ pub struct ContentTargets {
 pub struct LossValue {
     pub content: f32,
     pub style: f32,
+    pub semantic: f32,
     pub total: f32,
     pub grad: Vec<f32>,
 }
@@ -140,7 +172,8 @@ impl PerceptualLoss {
                 "the style loss needs at least one tap".into(),
             ));
         }
-        if !(cfg.content_weight.is_finite() && cfg.style_weight.is_finite()) {
+        let terms = [cfg.content_weight, cfg.style_weight, cfg.semantic_weight];
+        if !terms.iter().all(|w| w.is_finite()) {
             return Err(Error::InvalidInput("loss weights must be finite".into()));
         }
         let net = Network::new(ctx, weights)?;
@@ -189,21 +222,68 @@ impl PerceptualLoss {
         Ok(())
     }
 
-    /// Style statistics of an image of any size (RGB f32 0-1, interleaved H×W×3, row-major).
-    pub fn style_targets(&mut self, rgb: &[f32], width: u32, height: u32) -> Result<StyleTargets> {
+    /// Style statistics of an image of any size (RGB f32 0-1, interleaved H×W×3, row-major),
+    /// with its class ids (width×height, [`crate::labels::Class`]) if it has labels: then the
+    /// global statistics leave out its sky, and every class with enough pixels at every style
+    /// tap ([`semantic::present`]) gets its own.
+    pub fn style_targets(
+        &mut self,
+        rgb: &[f32],
+        width: u32,
+        height: u32,
+        labels: Option<&[u8]>,
+    ) -> Result<StyleTargets> {
         Self::check_rgb(rgb, width, height)?;
         let (taps, kind) = (&self.cfg.style_taps, self.cfg.style);
+        let (w, h) = (width as usize, height as usize);
+        let pools = taps.iter().map(|t| t.pools()).max().unwrap_or(0);
+        // Per weighted set (the image less its sky, then each class): its weights at each tap.
+        let mut sets: Vec<(Option<Class>, Vec<Buffer>)> = Vec::new();
+        if let Some(labels) = labels {
+            semantic::check_labels(labels, w * h, "the style labels")
+                .map_err(Error::InvalidInput)?;
+            if kind != StyleKind::MeanStd {
+                return Err(Error::InvalidInput(
+                    "style labels need the mean/std style statistic (the paper's), not Gram".into(),
+                ));
+            }
+            let whole = semantic::without_sky(labels, w, h, pools);
+            if let Some(t) = taps
+                .iter()
+                .find(|t| whole[t.pools() as usize].1 < semantic::MIN_CLASS_WEIGHT)
+            {
+                return Err(Error::InvalidInput(format!(
+                    "the style labels leave too little that is not sky for {t}: is the label map the style image's?"
+                )));
+            }
+            let classes = semantic::class_masks(labels, None, w, h, pools);
+            let present = semantic::present(&classes, taps);
+            let upload = |levels: &[(Vec<f32>, f64)]| -> Result<Vec<Buffer>> {
+                taps.iter()
+                    .map(|t| {
+                        self.ctx
+                            .buffer_from("style weight", &levels[t.pools() as usize].0)
+                    })
+                    .collect()
+            };
+            sets.push((None, upload(&whole)?));
+            for m in classes.iter().filter(|m| present.contains(&m.class)) {
+                sets.push((Some(m.class), upload(&m.levels)?));
+            }
+        }
         let acts = Activations::new(&self.net, 1, width, height, taps, false)?;
         self.ctx.upload(acts.rgb(), 0, rgb)?;
-        // Per tap: the (count, mean, M2) triplets, or the raw Gram product F·Fᵀ.
-        let stats = self.ctx.submit(|rec| {
+        // Per tap: the (Σw, mean, M2) triplets, or the raw Gram product F·Fᵀ; then the
+        // classes' triplets, class by class.
+        let (stats, class_stats) = self.ctx.submit(|rec| {
             self.net.forward(rec, &acts)?;
             let mut stats = Vec::new();
-            for &tap in taps {
+            for (i, &tap) in taps.iter().enumerate() {
                 let s = acts.shape(tap)?;
                 let (c, pixels, feat) = (s.channels, s.width * s.height, acts.tap(tap)?);
+                let whole = sets.first().map(|(_, w)| &w[i]);
                 stats.push(match kind {
-                    StyleKind::MeanStd => self.kernels.moments(rec, feat, None, c, pixels)?,
+                    StyleKind::MeanStd => self.kernels.moments(rec, feat, whole, c, pixels)?,
                     StyleKind::Gram => {
                         let bytes = c as u64 * c as u64 * 4;
                         let raw =
@@ -215,29 +295,56 @@ impl PerceptualLoss {
                     }
                 });
             }
-            Ok(stats)
+            let mut class_stats = Vec::new();
+            for (_, weights) in sets.iter().skip(1) {
+                for (&tap, weight) in taps.iter().zip(weights) {
+                    let s = acts.shape(tap)?;
+                    let (c, pixels, feat) = (s.channels, s.width * s.height, acts.tap(tap)?);
+                    class_stats.push(self.kernels.moments(rec, feat, Some(weight), c, pixels)?);
+                }
+            }
+            Ok((stats, class_stats))
         })?;
+        let mean_std_layer = |tap: Tap, buffer: &Buffer| -> Result<StyleLayer> {
+            let c = acts.shape(tap)?.channels as usize;
+            let target = mean_std(&self.ctx.readback(buffer, 0, c * 3)?);
+            Ok(StyleLayer {
+                tap,
+                kind: StyleKind::MeanStd,
+                buffer: self.ctx.buffer_from("style target", &target)?,
+                target,
+            })
+        };
         let mut layers = Vec::new();
         for (&tap, buffer) in taps.iter().zip(&stats) {
-            let s = acts.shape(tap)?;
-            let c = s.channels as usize;
-            let target: Vec<f32> = match kind {
-                StyleKind::MeanStd => mean_std(&self.ctx.readback(buffer, 0, c * 3)?),
+            layers.push(match kind {
+                StyleKind::MeanStd => mean_std_layer(tap, buffer)?,
                 StyleKind::Gram => {
+                    let s = acts.shape(tap)?;
+                    let c = s.channels as usize;
                     let inv = 1.0 / (s.width * s.height) as f32;
                     let raw: Vec<f32> = self.ctx.readback(buffer, 0, c * c)?;
-                    raw.iter().map(|v| v * inv).collect()
+                    let target: Vec<f32> = raw.iter().map(|v| v * inv).collect();
+                    StyleLayer {
+                        tap,
+                        kind,
+                        buffer: self.ctx.buffer_from("style target", &target)?,
+                        target,
+                    }
                 }
-            };
-            let buffer = self.ctx.buffer_from("style target", &target)?;
-            layers.push(StyleLayer {
-                tap,
-                kind,
-                target,
-                buffer,
             });
         }
-        Ok(StyleTargets { layers })
+        let mut classes = Vec::new();
+        let class_ids = sets.iter().filter_map(|(c, _)| *c);
+        for (class, stats) in class_ids.zip(class_stats.chunks(taps.len().max(1))) {
+            let layers = taps
+                .iter()
+                .zip(stats)
+                .map(|(&tap, b)| mean_std_layer(tap, b))
+                .collect::<Result<_>>()?;
+            classes.push(ClassTargets { class, layers });
+        }
+        Ok(StyleTargets { layers, classes })
     }
 
     /// Content features of an image of the loss's own width×height.
@@ -318,16 +425,46 @@ impl PerceptualLoss {
     /// coverage), normalised as the module documentation says; without one every pixel weighs 1.
     /// dL/dF is zero at feature positions of weight zero; dL/dz reaches a pixel of mask zero only
     /// through the receptive field of weighted positions, never from the masked-out region
-    /// alone. Errors if a tap has no weight at all (nothing visible).
+    /// alone. Errors if a tap has no weight at all (nothing visible). `labels`, when given, are
+    /// the view's class ids (width×height): they add the local semantic style term against
+    /// `style`'s classes ([`semantic`]).
     pub fn eval(
         &mut self,
         z: &[f32],
         mask: Option<&[f32]>,
+        labels: Option<&[u8]>,
         content: &ContentTargets,
         style: &StyleTargets,
     ) -> Result<LossValue> {
         self.check_eval(z, content, style)?;
         let masks = mask.map(|m| self.pooled_masks(m)).transpose()?;
+        // Per class of the view: its weights at each style tap where it has enough of them.
+        let mut class_weights: Vec<(Class, Vec<Option<Buffer>>)> = Vec::new();
+        if let Some(labels) = labels {
+            let (w, h) = (self.width as usize, self.height as usize);
+            semantic::check_labels(labels, w * h, "the view's labels")
+                .map_err(Error::InvalidInput)?;
+            if self.cfg.style != StyleKind::MeanStd {
+                return Err(Error::InvalidInput(
+                    "the semantic style term needs the mean/std style statistic, not Gram".into(),
+                ));
+            }
+            let pools = self
+                .cfg
+                .style_taps
+                .iter()
+                .map(|t| t.pools())
+                .max()
+                .unwrap_or(0);
+            for m in semantic::class_masks(labels, mask, w, h, pools) {
+                let weights = self.cfg.style_taps.iter().map(|&t| {
+                    m.at(t)
+                        .map(|w| self.ctx.buffer_from("class weight", w))
+                        .transpose()
+                });
+                class_weights.push((m.class, weights.collect::<Result<_>>()?));
+            }
+        }
         // A tap's pooled mask and Σw; without a mask every position weighs 1.
         let weight_of = |tap: Tap, positions: u32| match &masks {
             Some(levels) => {
@@ -338,7 +475,7 @@ impl PerceptualLoss {
         };
         let (cfg, acts, k) = (&self.cfg, &self.acts, &self.kernels);
         self.ctx.upload(acts.rgb(), 0, z)?;
-        let (content_moments, style_moments) = self.ctx.submit(|rec| {
+        let (content_moments, style_moments, class_moments) = self.ctx.submit(|rec| {
             self.net.forward(rec, acts)?;
             let tap = cfg.content_tap;
             let s = acts.shape(tap)?;
@@ -392,8 +529,35 @@ impl PerceptualLoss {
                 });
                 seeded.push(layer.tap);
             }
+            // The semantic term adds to the style taps' gradients, which the loop above seeded.
+            let mut class_moments = Vec::new();
+            for (class, weights) in &class_weights {
+                let targets = style.matched(*class);
+                for ((&tap, target), weight) in cfg.style_taps.iter().zip(targets).zip(weights) {
+                    let Some(weight) = weight else { continue };
+                    let s = acts.shape(tap)?;
+                    let (c, pixels) = (s.channels, s.width * s.height);
+                    let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
+                    let m = k.moments(rec, feat, Some(weight), c, pixels)?;
+                    let scale = 2.0 * cfg.semantic_weight;
+                    let target_buf = &target.buffer;
+                    k.style_meanstd_bwd(
+                        rec,
+                        feat,
+                        Some(weight),
+                        &m,
+                        target_buf,
+                        grad,
+                        c,
+                        pixels,
+                        scale,
+                        true,
+                    )?;
+                    class_moments.push((m, target));
+                }
+            }
             self.net.backward(rec, acts, &seeded)?;
-            Ok((content_moments, style_moments))
+            Ok((content_moments, style_moments, class_moments))
         })?;
         // Every channel's (weighted) mean of d² has the same Σw: their mean is Σ w·d² / (C·Σw).
         let c = acts.shape(cfg.content_tap)?.channels as usize;
@@ -411,11 +575,18 @@ impl PerceptualLoss {
                     StyleKind::Gram => Moments::from_partials(&self.ctx.readback(m, 0, 3)?)[0].mean,
                 };
         }
+        let mut semantic_loss = 0.0;
+        for (m, target) in &class_moments {
+            let c = target.target.len() / 2;
+            let stats = mean_std(&self.ctx.readback(m, 0, c * 3)?);
+            semantic_loss += cfg.semantic_weight as f64 * style_term(&stats, &target.target);
+        }
         let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
         Ok(LossValue {
             content: content_loss as f32,
             style: style_loss as f32,
-            total: (content_loss + style_loss) as f32,
+            semantic: semantic_loss as f32,
+            total: (content_loss + style_loss + semantic_loss) as f32,
             grad,
         })
     }

@@ -645,7 +645,7 @@ fn optimise(
         );
         let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
         for p in &patches {
-            style_targets.push(loss.style_targets(&p.data, p.width, p.height)?);
+            style_targets.push(loss.style_targets(&p.data, p.width, p.height, None)?);
         }
         let mut content_cache: Vec<Option<ContentTargets>> =
             level_views.iter().map(|_| None).collect();
@@ -672,7 +672,7 @@ fn optimise(
             // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
             let mask = g.coverage();
             let content = content_cache[which].as_ref().expect("filled");
-            let value = loss.eval(&z.data, Some(&mask), content, patch)?;
+            let value = loss.eval(&z.data, Some(&mask), None, content, patch)?;
             // dL/dz per pixel to dL/dcolour per sample: each sample weighs 1/k in its pixel.
             let k = g.samples as f32;
             let n = s.pixel.len().div_ceil(4) * 4;

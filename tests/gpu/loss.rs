@@ -1,9 +1,12 @@
 //! The loss kernels against their `src/cpu/loss.rs` references, unmasked and masked, on awkward
-//! sizes; the whole loss against its CPU composition and central differences; the real weights.
+//! sizes; the whole loss against its CPU composition and central differences (with the local
+//! semantic style term too); the real weights.
 
-use stylecity::cpu::loss::{self as cpu, Rgb};
+use stylecity::cpu::loss::{self as cpu, Rgb, Semantics};
 use stylecity::gpu::{Buffer, BufferDesc};
+use stylecity::labels::Class;
 use stylecity::loss::kernels::LossKernels;
+use stylecity::loss::semantic::class_masks;
 use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, STD_EPS};
 use stylecity::vgg::net::Tap;
 
@@ -286,9 +289,9 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
-    let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
+    let st = loss.style_targets(&style, 2 * w, 2 * h, None).unwrap();
     let ct = loss.content_targets(&content).unwrap();
-    let got = loss.eval(&z, mask.as_deref(), &ct, &st).unwrap();
+    let got = loss.eval(&z, mask.as_deref(), None, &ct, &st).unwrap();
     let rgb = |data, width, height| Rgb {
         data,
         width: width as usize,
@@ -301,6 +304,7 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
         &content,
         rgb(&style, 2 * w, 2 * h),
         mask.as_deref(),
+        None,
     );
     assert!(want.content > 0.0 && want.style > 0.0);
     for (what, got, want) in [
@@ -323,7 +327,7 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
     let mut points = fd_points.to_vec();
     if let Some(mask) = &mask {
         // The mask changes the loss: it is not the unmasked one.
-        let plain = loss.eval(&z, None, &ct, &st).unwrap();
+        let plain = loss.eval(&z, None, None, &ct, &st).unwrap();
         assert!((plain.total - got.total).abs() > 1e-3 * plain.total);
         points.push(3 * mask.iter().position(|&m| m == 0.0).unwrap() + 1);
     }
@@ -331,9 +335,15 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
     for i in points {
         let mut zp = z.clone();
         zp[i] += step;
-        let up = loss.eval(&zp, mask.as_deref(), &ct, &st).unwrap().total as f64;
+        let up = loss
+            .eval(&zp, mask.as_deref(), None, &ct, &st)
+            .unwrap()
+            .total as f64;
         zp[i] = z[i] - step;
-        let down = loss.eval(&zp, mask.as_deref(), &ct, &st).unwrap().total as f64;
+        let down = loss
+            .eval(&zp, mask.as_deref(), None, &ct, &st)
+            .unwrap()
+            .total as f64;
         let fd = (up - down) / (2.0 * step as f64);
         assert!(
             (fd - got.grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
@@ -342,22 +352,24 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
         );
     }
 
-    let err = loss.eval(&z[1..], mask.as_deref(), &ct, &st).unwrap_err();
+    let err = loss
+        .eval(&z[1..], mask.as_deref(), None, &ct, &st)
+        .unwrap_err();
     assert!(err.to_string().contains("floats"), "{err}");
     if let Some(mask) = &mask {
-        let err = loss.eval(&z, Some(&mask[1..]), &ct, &st).unwrap_err();
+        let err = loss.eval(&z, Some(&mask[1..]), None, &ct, &st).unwrap_err();
         assert!(err.to_string().contains("mask of 11x9"), "{err}");
         let mut bad = mask.clone();
         bad[4] = 1.5;
-        let err = loss.eval(&z, Some(&bad), &ct, &st).unwrap_err();
+        let err = loss.eval(&z, Some(&bad), None, &ct, &st).unwrap_err();
         assert!(err.to_string().contains("[0, 1]"), "{err}");
         bad[4] = f32::NAN;
-        assert!(loss.eval(&z, Some(&bad), &ct, &st).is_err());
+        assert!(loss.eval(&z, Some(&bad), None, &ct, &st).is_err());
         // Only the last row and column (dropped by the first pool) are visible: nothing is left.
         let edge: Vec<f32> = (0..(w * h) as usize)
             .map(|p| (p % w as usize == 10 || p / w as usize == 8) as u32 as f32)
             .collect();
-        let err = loss.eval(&z, Some(&edge), &ct, &st).unwrap_err();
+        let err = loss.eval(&z, Some(&edge), None, &ct, &st).unwrap_err();
         assert!(err.to_string().contains("covers nothing"), "{err}");
     }
 }
@@ -382,6 +394,165 @@ fn masked_gram_loss_matches_cpu_and_finite_differences() {
     check_loss(StyleKind::Gram, true, &[222]);
 }
 
+/// View labels in blocks: sky top-left, building, window top-right, car bottom-right, and a
+/// 3x3 plant patch too small to survive two pools.
+fn view_labels(w: usize, h: usize) -> Vec<u8> {
+    (0..w * h)
+        .map(|p| {
+            let (x, y) = (p % w, p / w);
+            let class = match (x, y) {
+                (1..=3, 6..=8) => Class::Plant,
+                (0..=5, 0..=2) => Class::Sky,
+                (0..=5, _) => Class::Building,
+                (_, 0..=4) => Class::Window,
+                _ => Class::Car,
+            };
+            class as u8
+        })
+        .collect()
+}
+
+/// Style labels in bands: sky, building, road. Window, car and plant are missing.
+fn style_labels(w: usize, h: usize) -> Vec<u8> {
+    (0..w * h)
+        .map(|p| match p / w {
+            y if y < 6 => Class::Sky as u8,
+            y if y < 14 => Class::Building as u8,
+            _ => Class::Road as u8,
+        })
+        .collect()
+}
+
+/// The semantic term: GPU against the CPU composition, central differences, re-matching.
+#[test]
+fn semantic_loss_matches_cpu_and_finite_differences() {
+    let ctx = gpu();
+    let weights = random_weights(2100);
+    // 12x10 → 6x5 → 3x2.
+    let (w, h) = (12u32, 10u32);
+    let (z, content, style) = image_gradient_problem(70, w, h);
+    let mask = random_mask(71, (w * h) as usize);
+    let (view, sty) = (
+        view_labels(w as usize, h as usize),
+        style_labels(2 * w as usize, 2 * h as usize),
+    );
+    let cfg = LossConfig {
+        content_tap: Tap::Relu2_1,
+        style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1],
+        // Weigh the semantic term like the global one so that it shows in the gradient.
+        semantic_weight: 1.0,
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
+    let st = loss
+        .style_targets(&style, 2 * w, 2 * h, Some(&sty))
+        .unwrap();
+    let classes: Vec<Class> = st.classes.iter().map(|c| c.class).collect();
+    assert_eq!(classes, [Class::Building, Class::Road]);
+    // Window climbs to building, car to road; plant falls back to the whole image.
+    let same = |a: &[_], b: &[_]| std::ptr::eq(a, b);
+    assert!(same(st.matched(Class::Window), &st.classes[0].layers));
+    assert!(same(st.matched(Class::Car), &st.classes[1].layers));
+    assert!(same(st.matched(Class::Plant), &st.layers));
+    // Without its sky, the style's global statistics are others.
+    let plain = loss.style_targets(&style, 2 * w, 2 * h, None).unwrap();
+    assert!(plain.classes.is_empty());
+    assert_ne!(plain.layers[0].target, st.layers[0].target);
+
+    let view_masks = class_masks(&view, Some(&mask), w as usize, h as usize, 2);
+    let plant = view_masks.iter().find(|m| m.class == Class::Plant).unwrap();
+    assert!(plant.at(Tap::Relu1_1).is_some() && plant.at(Tap::Relu3_1).is_none());
+
+    let ct = loss.content_targets(&content).unwrap();
+    let got = loss.eval(&z, Some(&mask), Some(&view), &ct, &st).unwrap();
+    let rgb = |data, width, height| Rgb {
+        data,
+        width: width as usize,
+        height: height as usize,
+    };
+    let semantics = Semantics {
+        view: &view,
+        style: &sty,
+    };
+    let want = cpu::perceptual_loss(
+        &weights,
+        &cfg,
+        rgb(&z, w, h),
+        &content,
+        rgb(&style, 2 * w, 2 * h),
+        Some(&mask),
+        Some(semantics),
+    );
+    assert!(want.semantic > 0.0 && want.style > 0.0);
+    for (what, got, want) in [
+        ("content", got.content, want.content),
+        ("style", got.style, want.style),
+        ("semantic", got.semantic, want.semantic),
+    ] {
+        assert!(
+            (got as f64 - want).abs() < 1e-3 * want,
+            "{what} {got} vs {want}"
+        );
+    }
+    let sum = got.content + got.style + got.semantic;
+    assert!((got.total - sum).abs() <= 1e-6 * got.total.abs());
+    let gmax = want.grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    let tol = Tol {
+        abs: 2e-3 * gmax,
+        rel: 1e-2,
+    };
+    assert_close("dL/dz with labels", &got.grad, &want.grad, tol);
+    // The labels change the gradient: the semantic term is in it.
+    let global = loss.eval(&z, Some(&mask), None, &ct, &st).unwrap();
+    assert_eq!(global.semantic, 0.0);
+    let moved = got
+        .grad
+        .iter()
+        .zip(&global.grad)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-3 * gmax as f32);
+    assert!(moved.count() > 10);
+
+    let step = 2e-3f32;
+    // A plant pixel, a window pixel and a car pixel (green channel).
+    for p in [7 * 12 + 2, 2 * 12 + 9, 7 * 12 + 10] {
+        let i = 3 * p + 1;
+        let mut zp = z.clone();
+        zp[i] += step;
+        let up = loss
+            .eval(&zp, Some(&mask), Some(&view), &ct, &st)
+            .unwrap()
+            .total as f64;
+        zp[i] = z[i] - step;
+        let down = loss
+            .eval(&zp, Some(&mask), Some(&view), &ct, &st)
+            .unwrap()
+            .total as f64;
+        let fd = (up - down) / (2.0 * step as f64);
+        assert!(
+            (fd - got.grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
+            "dL/dz[{i}]: finite difference {fd}, analytic {}",
+            got.grad[i]
+        );
+    }
+
+    let err = loss
+        .eval(&z, Some(&mask), Some(&view[1..]), &ct, &st)
+        .unwrap_err();
+    assert!(err.to_string().contains("view's labels"), "{err}");
+    let mut bad = view.clone();
+    bad[3] = 9;
+    let err = loss
+        .eval(&z, Some(&mask), Some(&bad), &ct, &st)
+        .unwrap_err();
+    assert!(err.to_string().contains("class id 9"), "{err}");
+    let all_sky = vec![0u8; sty.len()];
+    let err = loss
+        .style_targets(&style, 2 * w, 2 * h, Some(&all_sky))
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("not sky"), "{err}");
+}
+
 /// The unmasked kernels (no weight read) against the masked ones with a mask of ones.
 #[test]
 fn masked_loss_with_ones_equals_eval() {
@@ -398,10 +569,10 @@ fn masked_loss_with_ones_equals_eval() {
             ..LossConfig::default()
         };
         let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg).unwrap();
-        let st = loss.style_targets(&style, 2 * w, 2 * h).unwrap();
+        let st = loss.style_targets(&style, 2 * w, 2 * h, None).unwrap();
         let ct = loss.content_targets(&content).unwrap();
-        let plain = loss.eval(&z, None, &ct, &st).unwrap();
-        let masked = loss.eval(&z, Some(&ones), &ct, &st).unwrap();
+        let plain = loss.eval(&z, None, None, &ct, &st).unwrap();
+        let masked = loss.eval(&z, Some(&ones), None, &ct, &st).unwrap();
         for (what, a, b) in [
             ("content", masked.content, plain.content),
             ("style", masked.style, plain.style),
@@ -449,8 +620,8 @@ fn real_weights_photo_vs_flat() {
         .collect();
     let flat: Vec<f32> = (0..(w * h) as usize).flat_map(|_| mean.clone()).collect();
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, LossConfig::default()).unwrap();
-    let photo_style = loss.style_targets(&photo, w, h).unwrap();
-    let flat_style = loss.style_targets(&flat, w, h).unwrap();
+    let photo_style = loss.style_targets(&photo, w, h, None).unwrap();
+    let flat_style = loss.style_targets(&flat, w, h, None).unwrap();
     // Edges drive VGG's filters: the photo's channels vary far more than a flat image's, whose
     // only variation comes from the zero padding at the border.
     for (p, f) in photo_style.layers.iter().zip(&flat_style.layers) {
@@ -459,9 +630,9 @@ fn real_weights_photo_vs_flat() {
         assert!(ps > 1.5 * fs, "{}: photo sum of std {ps}, flat {fs}", p.tap);
     }
     let ct = loss.content_targets(&photo).unwrap();
-    let same = loss.eval(&photo, None, &ct, &photo_style).unwrap();
+    let same = loss.eval(&photo, None, None, &ct, &photo_style).unwrap();
     assert!(same.content < 1e-6 && same.style < 1e-6, "{same:?}");
-    let other = loss.eval(&flat, None, &ct, &photo_style).unwrap();
+    let other = loss.eval(&flat, None, None, &ct, &photo_style).unwrap();
     assert!(
         other.content > 1.0 && other.style > 1.0,
         "content {} style {}",

@@ -162,11 +162,17 @@ fn stylize_tiny_city_end_to_end() {
         image::imageops::FilterType::Triangle,
     ));
     let targets = loss
-        .style_targets(&style.data, style.width, style.height)
+        .style_targets(&style.data, style.width, style.height, None)
         .unwrap();
     let content = loss.content_targets(&b.data).unwrap();
-    let style_before = loss.eval(&b.data, None, &content, &targets).unwrap().style;
-    let style_after = loss.eval(&a.data, None, &content, &targets).unwrap().style;
+    let style_before = loss
+        .eval(&b.data, None, None, &content, &targets)
+        .unwrap()
+        .style;
+    let style_after = loss
+        .eval(&a.data, None, None, &content, &targets)
+        .unwrap()
+        .style;
     assert!(
         style_after < style_before,
         "style distance before {style_before} after {style_after}"

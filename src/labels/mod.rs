@@ -1,0 +1,278 @@
+//! Semantic labels in the paper's nine classes (§3.3): the classes and their re-matching
+//! hierarchy, the style image's labels ([`style`]), and the label sources of a scene's 3D
+//! semantic texture ([`scene`]).
+
+pub mod style;
+
+/// The semantic classes of the label textures (the ids are the texel values).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[repr(u8)]
+pub enum Class {
+    Sky = 0,
+    Building = 1,
+    Window = 2,
+    Road = 3,
+    Person = 4,
+    Plant = 5,
+    Car = 6,
+    Water = 7,
+    Lights = 8,
+}
+
+impl Class {
+    pub const ALL: [Class; 9] = [
+        Class::Sky,
+        Class::Building,
+        Class::Window,
+        Class::Road,
+        Class::Person,
+        Class::Plant,
+        Class::Car,
+        Class::Water,
+        Class::Lights,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Class::Sky => "sky",
+            Class::Building => "building",
+            Class::Window => "window",
+            Class::Road => "road",
+            Class::Person => "person",
+            Class::Plant => "plant",
+            Class::Car => "car",
+            Class::Water => "water",
+            Class::Lights => "lights",
+        }
+    }
+
+    /// The class of a label texel value, if it is one.
+    pub fn from_id(id: u8) -> Option<Class> {
+        Class::ALL.get(id as usize).copied()
+    }
+}
+
+impl Class {
+    /// The class a missing class is re-matched to (DESIGN.md: lights → window → building;
+    /// person, car → road); `None` means the whole image.
+    pub fn parent(self) -> Option<Class> {
+        match self {
+            Class::Lights => Some(Class::Window),
+            Class::Window => Some(Class::Building),
+            Class::Person | Class::Car => Some(Class::Road),
+            _ => None,
+        }
+    }
+
+    /// The first of `self`, its parent, its parent's parent … for which `present` holds; `None`
+    /// when none does (then the whole image stands in).
+    pub fn rematch(self, present: impl Fn(Class) -> bool) -> Option<Class> {
+        let mut at = Some(self);
+        while let Some(c) = at {
+            if present(c) {
+                return Some(c);
+            }
+            at = c.parent();
+        }
+        None
+    }
+
+    /// The colour of the class in label previews.
+    pub fn colour(self) -> [u8; 3] {
+        match self {
+            Class::Sky => [135, 206, 235],
+            Class::Building => [190, 120, 80],
+            Class::Window => [50, 110, 220],
+            Class::Road => [120, 120, 120],
+            Class::Person => [220, 30, 70],
+            Class::Plant => [40, 170, 40],
+            Class::Car => [250, 160, 20],
+            Class::Water => [0, 60, 140],
+            Class::Lights => [255, 240, 60],
+        }
+    }
+
+    /// The class a material, node or metadata class name speaks of, if any: the words of the
+    /// name (split at non-letters and lower-to-upper case changes, compared without case and
+    /// without a plural s) looked up in [`NAME_TABLE`], the first listed class winning, so that
+    /// "WindowFrame_wall" is a window and "street_lamp" lights.
+    pub fn from_name(name: &str) -> Option<Class> {
+        let words = words(name);
+        NAME_TABLE.iter().find_map(|(class, names)| {
+            let hit = words.iter().any(|w| {
+                let singular = w.strip_suffix('s').unwrap_or(w);
+                names.contains(&w.as_str()) || names.contains(&singular)
+            });
+            hit.then_some(*class)
+        })
+    }
+}
+
+/// The words that name each class, most specific class first (a name with words of two classes
+/// takes the first). Used for `EXT_structural_metadata` class values and for material and node
+/// names.
+pub const NAME_TABLE: [(Class, &[&str]); 9] = [
+    (
+        Class::Lights,
+        &[
+            "light",
+            "lights",
+            "lamp",
+            "streetlight",
+            "lantern",
+            "neon",
+            "sign",
+            "signage",
+        ],
+    ),
+    (
+        Class::Window,
+        &["window", "glass", "glazing", "pane", "windowpane"],
+    ),
+    (
+        Class::Person,
+        &[
+            "person",
+            "people",
+            "pedestrian",
+            "human",
+            "man",
+            "woman",
+            "figure",
+        ],
+    ),
+    (
+        Class::Car,
+        &[
+            "car",
+            "vehicle",
+            "truck",
+            "bus",
+            "van",
+            "automobile",
+            "taxi",
+        ],
+    ),
+    (
+        Class::Plant,
+        &[
+            "plant",
+            "tree",
+            "vegetation",
+            "grass",
+            "foliage",
+            "leaf",
+            "leaves",
+            "bush",
+            "shrub",
+            "hedge",
+            "lawn",
+        ],
+    ),
+    (
+        Class::Water,
+        &["water", "river", "canal", "sea", "lake", "pond", "pool"],
+    ),
+    (
+        Class::Road,
+        &[
+            "road",
+            "street",
+            "asphalt",
+            "sidewalk",
+            "pavement",
+            "ground",
+            "terrain",
+            "floor",
+            "path",
+            "parking",
+            "cobble",
+            "cobblestone",
+            "kerb",
+            "curb",
+            "plaza",
+            "square",
+        ],
+    ),
+    (
+        Class::Building,
+        &[
+            "building", "wall", "facade", "roof", "house", "brick", "concrete", "door", "balcony",
+            "chimney",
+        ],
+    ),
+    (Class::Sky, &["sky"]),
+];
+
+/// The lower-case words of a name: runs of letters, split where a lower-case letter is followed
+/// by an upper-case one.
+fn words(name: &str) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    let mut prev_lower = false;
+    let mut current = String::new();
+    for ch in name.chars() {
+        let letter = ch.is_alphabetic();
+        let boundary = !letter || (prev_lower && ch.is_uppercase());
+        if boundary && !current.is_empty() {
+            out.push(std::mem::take(&mut current));
+        }
+        if letter {
+            current.extend(ch.to_lowercase());
+        }
+        prev_lower = ch.is_lowercase();
+    }
+    if !current.is_empty() {
+        out.push(current);
+    }
+    out
+}
+
+/// A label image (one class id per pixel) as the classes' preview colours.
+pub fn colourise(labels: &image::GrayImage) -> image::RgbImage {
+    image::RgbImage::from_fn(labels.width(), labels.height(), |x, y| {
+        let id = labels.get_pixel(x, y).0[0];
+        image::Rgb(Class::from_id(id).map_or([255, 0, 255], Class::colour))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn missing_classes_climb_the_hierarchy() {
+        let only = |set: &'static [Class]| move |c: Class| set.contains(&c);
+        assert_eq!(
+            Class::Lights.rematch(only(&[Class::Building])),
+            Some(Class::Building)
+        );
+        assert_eq!(
+            Class::Lights.rematch(only(&[Class::Window, Class::Building])),
+            Some(Class::Window)
+        );
+        assert_eq!(Class::Car.rematch(only(&[Class::Road])), Some(Class::Road));
+        assert_eq!(Class::Person.rematch(only(&[Class::Building])), None);
+        assert_eq!(Class::Water.rematch(only(&[Class::Road])), None);
+        assert_eq!(
+            Class::Plant.rematch(only(&[Class::Plant])),
+            Some(Class::Plant)
+        );
+    }
+
+    #[test]
+    fn names_map_to_classes() {
+        for (name, class) in [
+            ("WindowFrame_wall", Some(Class::Window)),
+            ("street_lamp.001", Some(Class::Lights)),
+            ("Trees", Some(Class::Plant)),
+            ("RoofTiles", Some(Class::Building)),
+            ("CesiumMilkTruck", Some(Class::Car)),
+            ("canal", Some(Class::Water)),
+            ("Sidewalk-2", Some(Class::Road)),
+            ("Material_0", None),
+            ("carpet", None),
+        ] {
+            assert_eq!(Class::from_name(name), class, "{name}");
+        }
+    }
+}
