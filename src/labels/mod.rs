@@ -2,6 +2,7 @@
 //! hierarchy, the style image's labels ([`style`]), and the label sources of a scene's 3D
 //! semantic texture ([`scene`]).
 
+pub mod scene;
 pub mod style;
 
 /// The semantic classes of the label textures (the ids are the texel values).

@@ -295,7 +295,7 @@ impl GltfAsset {
     }
 
     /// The bytes of buffer view `v` and its byte stride, bounds-checked.
-    fn view(&self, v: usize) -> Result<(&[u8], Option<usize>)> {
+    pub fn view(&self, v: usize) -> Result<(&[u8], Option<usize>)> {
         let view = self
             .doc
             .buffer_views
@@ -445,7 +445,7 @@ impl GltfAsset {
 
     /// Reads accessor `a` as `f64` components (exact for every glTF component type), normalised
     /// when the accessor says so. Returns the values and the component count per element.
-    fn read_accessor(&self, a: usize) -> Result<(Vec<f64>, usize)> {
+    pub fn read_accessor(&self, a: usize) -> Result<(Vec<f64>, usize)> {
         use gltf_json::accessor::{ComponentType as C, Type as T};
         let acc = self
             .doc
