@@ -85,3 +85,23 @@ fn unlabelled_scenes_get_the_heuristic() {
     assert_eq!(at(3, 3), Class::Plant as u8);
     assert_eq!(at(24, 8), Class::Building as u8);
 }
+
+/// A glTF made by 3d-tiles-tools (`tools/fixtures/mesh_features.mjs`): a feature ID attribute
+/// whose property table names the classes 'grass' (the UV left half) and 'car' (the right).
+#[test]
+fn mesh_features_give_their_classes() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/mesh_features.glb");
+    let scene = RenderScene::open(&path).unwrap();
+    let labels = label_scene(&scene, &ClassMap::default()).unwrap();
+    assert_eq!(labels.summary(), "mesh_features");
+    let map = &labels.maps[0];
+    let at = |x: u32, y: u32| map.labels[(y * map.width + x) as usize];
+    assert_eq!((map.width, map.height), (16, 16));
+    assert_eq!(at(3, 8), Class::Plant as u8);
+    assert_eq!(at(12, 8), Class::Car as u8);
+    // The user's class map comes before the name table.
+    let json = serde_json::json!({"grass": "road"});
+    let mapped = label_scene(&scene, &ClassMap::from_json(&json).unwrap()).unwrap();
+    assert_eq!(mapped.maps[0].labels[8 * 16 + 3], Class::Road as u8);
+}
