@@ -4,6 +4,7 @@ mod atlas;
 mod city;
 mod field;
 mod info;
+mod labels;
 mod render;
 mod style2d;
 mod stylize;
@@ -61,6 +62,8 @@ enum Command {
     Render(render::RenderArgs),
     /// Write the procedural demo city (textured glTF with semantic label atlases).
     City(city::CityArgs),
+    /// The scene's 3D semantic texture (label textures per region and a coloured preview).
+    Labels(labels::LabelsArgs),
     /// The VGG-19 weights the losses use.
     Weights {
         #[command(subcommand)]
@@ -126,6 +129,7 @@ pub fn main() -> ExitCode {
         Command::Plan(args) => render::run_plan(&global, &args),
         Command::Render(args) => render::run_render(&global, &args),
         Command::City(args) => city::run(&global, &args),
+        Command::Labels(args) => labels::run(&global, &args),
         Command::Vgg { command } => vgg::run(&global, &command),
         Command::Style2d(args) => style2d::run(&global, &args),
         Command::Stylize(args) => stylize::stylize(&global, &args),

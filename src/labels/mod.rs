@@ -228,6 +228,31 @@ fn words(name: &str) -> Vec<String> {
     out
 }
 
+/// Each pixel's class in a rendered view: the commonest class among its samples that hit
+/// geometry (the lower id on a tie), sky where none did.
+pub fn pixel_labels(g: &crate::render::GBuffer) -> Vec<u8> {
+    let k = g.samples as usize;
+    let coverage = g.coverage();
+    g.semantic
+        .chunks(k)
+        .zip(&coverage)
+        .zip(g.region.chunks(k))
+        .map(|((classes, &cov), regions)| {
+            if cov == 0.0 {
+                return Class::Sky as u8;
+            }
+            let mut counts = [0u32; 256];
+            for (&c, &r) in classes.iter().zip(regions) {
+                if r != crate::render::BACKGROUND {
+                    counts[c as usize] += 1;
+                }
+            }
+            let best = (0..256).max_by_key(|&c| (counts[c], std::cmp::Reverse(c)));
+            best.unwrap_or(0) as u8
+        })
+        .collect()
+}
+
 /// A label image (one class id per pixel) as the classes' preview colours.
 pub fn colourise(labels: &image::GrayImage) -> image::RgbImage {
     image::RgbImage::from_fn(labels.width(), labels.height(), |x, y| {
