@@ -65,6 +65,18 @@ pub struct Settings {
     /// λ_gs, the global style loss weight (paper: 1).
     #[arg(long = "style-weight", default_value_t = 1.0)]
     style_weight: f32,
+    /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 for the global term alone.
+    #[arg(long = "semantic-weight", default_value_t = 0.1)]
+    semantic_weight: f32,
+    /// The style image's labels: a PNG of its size whose first channel is each pixel's class
+    /// (0 sky, 1 building, 2 window, 3 road, 4 person, 5 plant, 6 car, 7 water, 8 lights), e.g.
+    /// from an external segmenter. Without it, a heuristic finds sky, plant, ground and building.
+    #[arg(long = "style-labels")]
+    style_labels: Option<PathBuf>,
+    /// JSON object of the scene's material, mesh or feature class names to classes, looked up
+    /// before the built-in name table, e.g. {"Vegetation": "plant"}.
+    #[arg(long = "class-map")]
+    class_map: Option<PathBuf>,
     /// Adam learning rate of the style stage.
     #[arg(long, default_value_t = 2e-3)]
     lr: f32,
@@ -89,6 +101,9 @@ impl Settings {
             distill_batch: self.distill_batch,
             content_weight: self.content_weight,
             style_weight: self.style_weight,
+            semantic_weight: self.semantic_weight,
+            style_labels: self.style_labels.clone(),
+            class_map: self.class_map.clone(),
             style_lr: self.lr,
             texture_scale: self.texture_scale,
             checkpoint_interval: Duration::from_secs(self.checkpoint_every),
@@ -204,6 +219,8 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     }
     let mut m = extra;
     m.insert("regions".into(), json!(r.regions));
+    m.insert("labels".into(), json!(r.labels));
+    m.insert("style_labels".into(), json!(r.style_labels));
     m.insert("views".into(), json!(r.views));
     m.insert("distill_steps".into(), json!(r.distill_steps));
     m.insert("psnr_db".into(), json!(round(r.psnr_db, 100.0)));

@@ -30,6 +30,8 @@ use crate::bake::charts::{bake_charts, UvTriangle};
 use crate::error::{Error, Result};
 use crate::field::{AdamConfig, Batch, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
+use crate::labels;
+use crate::labels::scene::{label_scene, ClassMap};
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
 use crate::render::plan::{plan, PlanConfig, ViewPlan};
@@ -55,6 +57,12 @@ pub struct StylizeConfig {
     /// λ_c and λ_gs (paper: 10 and 1).
     pub content_weight: f32,
     pub style_weight: f32,
+    /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 leaves only the global term.
+    pub semantic_weight: f32,
+    /// The style image's class ids (a PNG of its size); without one, the heuristic segmenter's.
+    pub style_labels: Option<PathBuf>,
+    /// The user's names for the scene's classes (`--class-map`).
+    pub class_map: Option<PathBuf>,
     /// Adam learning rates of the two stages.
     pub distill_lr: f32,
     pub style_lr: f32,
@@ -87,6 +95,9 @@ impl Default for StylizeConfig {
             distill_batch: 1 << 14,
             content_weight: 10.0,
             style_weight: 1.0,
+            semantic_weight: 0.1,
+            style_labels: None,
+            class_map: None,
             distill_lr: 1e-2,
             style_lr: 2e-3,
             patches_per_level: 2,
@@ -124,6 +135,7 @@ impl StylizeConfig {
         for (v, name) in [
             (self.content_weight, "--content-weight"),
             (self.style_weight, "--style-weight"),
+            (self.semantic_weight, "--semantic-weight"),
             (self.distill_lr, "distillation learning rate"),
             (self.style_lr, "--lr"),
             (self.texture_scale, "--texture-scale"),
@@ -155,6 +167,10 @@ pub struct StylizeReport {
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
+    /// Where the scene's labels and the style's came from ([`crate::labels::scene::Source`]
+    /// names joined by '+'; "file" or "heuristic").
+    pub labels: String,
+    pub style_labels: String,
     pub scene_out: PathBuf,
     pub texels_baked: u64,
 }
@@ -219,9 +235,27 @@ pub fn stylize(
         root: out.to_path_buf(),
     };
     let style_img = style::load_style(style_path)?;
+    let (w, h) = style_img.dimensions();
+    let style_labels = match &cfg.style_labels {
+        Some(p) => labels::style::load(p, w, h)?,
+        None => labels::style::segment(&style_img),
+    };
+    report.style_labels = if cfg.style_labels.is_some() {
+        "file"
+    } else {
+        "heuristic"
+    }
+    .into();
 
     let t = Instant::now();
-    let scene = RenderScene::open(scene_path)?;
+    let mut scene = RenderScene::open(scene_path)?;
+    let class_map = match &cfg.class_map {
+        Some(p) => ClassMap::load(p)?,
+        None => ClassMap::default(),
+    };
+    let scene_labels = label_scene(&scene, &class_map)?;
+    scene_labels.apply(&mut scene);
+    report.labels = scene_labels.summary();
     let regions = scene.regions().len() as u32;
     if regions == 0 {
         return Err(Error::InvalidInput(format!(
@@ -300,6 +334,7 @@ pub fn stylize(
             weights,
             cfg,
             &style_img,
+            &style_labels,
             &views,
             &mut renderer,
             &textures,
@@ -603,6 +638,7 @@ fn optimise(
     weights: &VggWeights,
     cfg: &StylizeConfig,
     style_img: &image::RgbImage,
+    style_labels: &image::GrayImage,
     views: &ViewPlan,
     renderer: &mut GBufferRenderer,
     textures: &[RegionTexture],
@@ -619,6 +655,7 @@ fn optimise(
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
+        semantic_weight: cfg.semantic_weight,
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(ctx, weights, cfg.resolution, cfg.resolution, loss_cfg)?;
@@ -637,6 +674,7 @@ fn optimise(
         let count = if level == 0 { 1 } else { cfg.patches_per_level };
         let patches = style::patches(
             style_img,
+            Some(style_labels),
             level,
             cfg.levels,
             count,
@@ -645,7 +683,8 @@ fn optimise(
         );
         let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
         for p in &patches {
-            style_targets.push(loss.style_targets(&p.data, p.width, p.height, None)?);
+            let (rgb, labels) = (&p.rgb, p.labels.as_deref());
+            style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
         }
         let mut content_cache: Vec<Option<ContentTargets>> =
             level_views.iter().map(|_| None).collect();
@@ -672,7 +711,8 @@ fn optimise(
             // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
             let mask = g.coverage();
             let content = content_cache[which].as_ref().expect("filled");
-            let value = loss.eval(&z.data, Some(&mask), None, content, patch)?;
+            let view_labels = (cfg.semantic_weight > 0.0).then(|| labels::pixel_labels(&g));
+            let value = loss.eval(&z.data, Some(&mask), view_labels.as_deref(), content, patch)?;
             // dL/dz per pixel to dL/dcolour per sample: each sample weighs 1/k in its pixel.
             let k = g.samples as f32;
             let n = s.pixel.len().div_ceil(4) * 4;
