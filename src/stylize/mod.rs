@@ -382,6 +382,9 @@ pub fn stylize(
 
     let t = Instant::now();
     previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
+    // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
+    let style_classes = dirs.previews().join("style_labels.png");
+    save_png(&style_classes, &labels::colourise(&style_labels))?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     Ok(report)
@@ -753,8 +756,9 @@ fn optimise(
     Ok(())
 }
 
-/// Before/after renders of a few planned views of the middle level, and a contact sheet
-/// with the befores on top and the afters below.
+/// Before/after renders of a few planned views of the middle level with their class ids
+/// (`labels_NN.png`, 8-bit grey), and a contact sheet with the befores on top and the afters
+/// below.
 fn previews(
     cfg: &StylizeConfig,
     views: &ViewPlan,
@@ -786,6 +790,11 @@ fn previews(
         let after = compose(&g, &s, &content_colours(&s, &after_textures), cfg.sky).to_image();
         save_png(&dir.join(format!("before_{i:02}.png")), &before)?;
         save_png(&dir.join(format!("after_{i:02}.png")), &after)?;
+        let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(&g))
+            .expect("one class per pixel");
+        let path = dir.join(format!("labels_{i:02}.png"));
+        ids.save(&path)
+            .map_err(|e| Error::format(&path, e.to_string()))?;
         sheet.push(before);
         afters.push(after);
     }
