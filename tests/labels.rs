@@ -105,3 +105,32 @@ fn mesh_features_give_their_classes() {
     let mapped = label_scene(&scene, &ClassMap::from_json(&json).unwrap()).unwrap();
     assert_eq!(mapped.maps[0].labels[8 * 16 + 3], Class::Road as u8);
 }
+
+/// A real glTF with no labels (assimp-testmodels' BoxTextured: material "Texture", mesh
+/// "Mesh"): the heuristic labels it, and a class map naming its material takes over.
+#[test]
+fn names_come_from_the_class_map_before_the_heuristic() {
+    let path =
+        std::path::Path::new("/usr/share/assimp/models/glTF2/BoxTextured-glTF/BoxTextured.gltf");
+    let scene = RenderScene::open(path).expect("assimp-testmodels (tools/setup.sh installs it)");
+    let labels = label_scene(&scene, &ClassMap::default()).unwrap();
+    assert_eq!(labels.summary(), "heuristic");
+    let json = serde_json::json!({"texture": "car"});
+    let named = label_scene(&scene, &ClassMap::from_json(&json).unwrap()).unwrap();
+    assert_eq!(named.summary(), "names");
+    let map = &named.maps[0];
+    let cars = map
+        .labels
+        .iter()
+        .filter(|&&l| l == Class::Car as u8)
+        .count();
+    let others = map
+        .labels
+        .iter()
+        .filter(|&&l| l != 0 && l != Class::Car as u8)
+        .count();
+    assert!(
+        cars > 0 && others == 0,
+        "{cars} car texels, {others} others"
+    );
+}

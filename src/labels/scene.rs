@@ -616,7 +616,8 @@ fn hue_sat(px: [u8; 4]) -> (f32, f32) {
     (hue, sat)
 }
 
-/// The heuristic (module documentation), for every region that no source labelled.
+/// The heuristic (module documentation), for the texels of every region that no source
+/// labelled (a region labelled by names in part gets it for its other triangles).
 fn heuristic(
     scene: &RenderScene,
     maps: &[Option<SemanticMap>],
@@ -624,7 +625,7 @@ fn heuristic(
     sources: &mut [BTreeSet<Source>],
 ) -> Result<()> {
     let todo: Vec<usize> = (0..canvases.len())
-        .filter(|&r| maps[r].is_none() && sources[r].is_empty())
+        .filter(|&r| maps[r].is_none() && !sources[r].contains(&Source::MeshFeatures))
         .collect();
     if todo.is_empty() {
         return Ok(());
@@ -640,9 +641,10 @@ fn heuristic(
     let band = (GROUND_BAND * (high - low)).max(0.5);
     let regions = scene.regions().to_vec();
     for r in todo {
-        sources[r].insert(Source::Heuristic);
         let texture = scene.decode_region_texture(r)?;
         let canvas = &mut canvases[r];
+        let (width, named) = (canvas.width, canvas.labels.clone());
+        let mut drew = false;
         let (sx, sy) = (
             texture.width() as f32 / canvas.width as f32,
             texture.height() as f32 / canvas.height as f32,
@@ -657,6 +659,11 @@ fn heuristic(
                 let ground = upward && height < band;
                 let base = if ground { Class::Road } else { Class::Building };
                 canvas.draw(v.map(|v| v.uv), regions[r].wrap, |x, y| {
+                    let named = named[(y * width + x) as usize];
+                    if named != 0 {
+                        return named;
+                    }
+                    drew = true;
                     let tx = ((x as f32 + 0.5) * sx) as u32;
                     let ty = ((y as f32 + 0.5) * sy) as u32;
                     let px = texture
@@ -673,6 +680,9 @@ fn heuristic(
                     class as u8
                 });
             }
+        }
+        if drew {
+            sources[r].insert(Source::Heuristic);
         }
     }
     Ok(())
