@@ -228,7 +228,12 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     if let Some(at) = r.resumed_at {
         m.insert("resumed_at_step".into(), json!(at));
     }
-    for (name, (start, end)) in [("content", r.content_loss), ("style", r.style_loss)] {
+    let terms = [
+        ("content", r.content_loss),
+        ("style", r.style_loss),
+        ("semantic", r.semantic_loss),
+    ];
+    for (name, (start, end)) in terms {
         // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
         m.insert(
             format!("{name}_loss_start"),

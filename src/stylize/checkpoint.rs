@@ -41,6 +41,9 @@ pub struct State {
     pub style_steps: u64,
     pub content_loss: Vec<f32>,
     pub style_loss: Vec<f32>,
+    /// The local semantic style term (absent from checkpoints taken before it existed).
+    #[serde(default)]
+    pub semantic_loss: Vec<f32>,
     /// The field file beside `state.json`.
     pub field_file: String,
 }
@@ -58,6 +61,7 @@ impl State {
             style_steps: 0,
             content_loss: Vec::new(),
             style_loss: Vec::new(),
+            semantic_loss: Vec::new(),
             field_file: String::new(),
         }
     }

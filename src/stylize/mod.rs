@@ -164,6 +164,7 @@ pub struct StylizeReport {
     /// Mean of the first and of the last few steps' losses.
     pub content_loss: (f32, f32),
     pub style_loss: (f32, f32),
+    pub semantic_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
@@ -347,6 +348,7 @@ pub fn stylize(
     report.style_steps = state.style_steps;
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
+    report.semantic_loss = ends(&state.semantic_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));
 
     // Bake and write the scene back.
@@ -735,6 +737,7 @@ fn optimise(
             })?;
             state.content_loss.push(value.content);
             state.style_loss.push(value.style);
+            state.semantic_loss.push(value.semantic);
             state.step += 1;
             state.style_steps += 1;
             progress("stylize", state.style_steps, total_steps);
