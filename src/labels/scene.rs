@@ -13,9 +13,9 @@
 //! 5. the heuristic ([`Source::Heuristic`]) for every triangle that none of these labels.
 //!
 //! The heuristic looks at each triangle and at the texels it covers. Geometry: a face whose
-//! normal is within 37° of the up direction is ground (road) when it lies within
-//! [`GROUND_BAND`] of the scene's lowest point, else roof (building); any other face is a façade
-//! (building). Colour, per texel: vegetation hues make plant, saturated blue on the ground makes
+//! normal is within 37° of the up direction is ground (road) when it lies no higher than
+//! [`GROUND_BAND`] above the ground level (the height with the most upward-facing area), else
+//! roof (building); any other face is a façade (building). Colour, per texel: vegetation hues make plant, saturated blue on the ground makes
 //! water. It cannot tell windows, lights, people or cars (their terms then re-match up the
 //! hierarchy), and mistakes a green roof for plant and a grey canal for road.
 //!
@@ -58,7 +58,7 @@ impl Source {
     }
 }
 
-/// The height above the scene's lowest point, as a share of its height (at least half a
+/// The height above the ground level, as a share of the scene's height (at least half a
 /// metre), below which an upward face is ground.
 pub const GROUND_BAND: f32 = 0.03;
 
@@ -142,10 +142,9 @@ impl Canvas {
         }
     }
 
-    /// Calls `class(x, y)` for each texel whose centre the UV triangle covers, folding texel
-    /// coordinates by `wrap`, and draws what it returns. A triangle that repeats the texture
-    /// more than four times over visits every texel once instead.
-    fn draw(&mut self, uv: [[f32; 2]; 3], wrap: [Wrap; 2], mut class: impl FnMut(u32, u32) -> u8) {
+    /// The texels whose centres the UV triangle covers, folded by `wrap`. A triangle that
+    /// repeats the texture more than four times over covers every texel once instead.
+    fn covered(&self, uv: [[f32; 2]; 3], wrap: [Wrap; 2]) -> Vec<usize> {
         let (w, h) = (self.width as f64, self.height as f64);
         let p = uv.map(|[u, v]| [u as f64 * w, v as f64 * h]);
         let lo = |d: usize| p.iter().map(|q| q[d]).fold(f64::INFINITY, f64::min);
@@ -153,17 +152,13 @@ impl Canvas {
         let (x0, x1) = ((lo(0) - 0.5).floor() as i64, (hi(0) - 0.5).ceil() as i64);
         let (y0, y1) = ((lo(1) - 0.5).floor() as i64, (hi(1) - 0.5).ceil() as i64);
         if ((x1 - x0 + 1) as f64) * ((y1 - y0 + 1) as f64) > 4.0 * w * h {
-            for y in 0..self.height {
-                for x in 0..self.width {
-                    self.labels[(y * self.width + x) as usize] = class(x, y);
-                }
-            }
-            return;
+            return (0..self.labels.len()).collect();
         }
         let area =
             (p[1][0] - p[0][0]) * (p[2][1] - p[0][1]) - (p[2][0] - p[0][0]) * (p[1][1] - p[0][1]);
+        let mut out = Vec::new();
         if area == 0.0 {
-            return;
+            return out;
         }
         for y in y0..=y1 {
             for x in x0..=x1 {
@@ -174,10 +169,17 @@ impl Canvas {
                 let (e0, e1, e2) = (edge(p[1], p[2]), edge(p[2], p[0]), edge(p[0], p[1]));
                 if e0 >= 0.0 && e1 >= 0.0 && e2 >= 0.0 {
                     let (fx, fy) = (wrap[0].fold(x, self.width), wrap[1].fold(y, self.height));
-                    let label = class(fx, fy);
-                    self.labels[(fy * self.width + fx) as usize] = label;
+                    out.push((fy * self.width + fx) as usize);
                 }
             }
+        }
+        out
+    }
+
+    /// Draws `class` at the texels the UV triangle covers.
+    fn draw(&mut self, uv: [[f32; 2]; 3], wrap: [Wrap; 2], class: u8) {
+        for i in self.covered(uv, wrap) {
+            self.labels[i] = class;
         }
     }
 
@@ -272,7 +274,7 @@ pub fn label_scene(scene: &RenderScene, class_map: &ClassMap) -> Result<SceneLab
             sources[r].insert(Source::Names);
             for t in mesh.indices.chunks_exact(3) {
                 let uv = [0, 1, 2].map(|k| uvs[t[k] as usize]);
-                canvases[r].draw(uv, regions[r].wrap, |_, _| class as u8);
+                canvases[r].draw(uv, regions[r].wrap, class as u8);
             }
         }
     }
@@ -586,7 +588,7 @@ fn mesh_features(
                         canvases[r].draw(
                             [corner(0), corner(1), corner(2)],
                             [Wrap::Repeat; 2],
-                            |_, _| label,
+                            label,
                         );
                     }
                     drawn.push((r, true));
@@ -639,33 +641,52 @@ fn heuristic(
         (l.min(y), h.max(y))
     });
     let band = (GROUND_BAND * (high - low)).max(0.5);
+    // The ground level: the height bin (a quarter of the band) holding the most upward-facing
+    // area, which in a city is the streets, not a canal bed or the roofs.
+    let bin = band / 4.0;
+    let mut area_at: BTreeMap<i64, f32> = BTreeMap::new();
+    for c in &scene.chunks {
+        for t in c.indices.chunks_exact(3) {
+            let p = [0, 1, 2].map(|k| Vec3::from(c.vertices[t[k] as usize].position));
+            let cross = (p[1] - p[0]).cross(p[2] - p[0]);
+            if cross.normalize_or_zero().dot(up).abs() > 0.8 {
+                let height = (p[0] + p[1] + p[2]).dot(up) / 3.0 - low;
+                *area_at.entry((height / bin).floor() as i64).or_default() += cross.length();
+            }
+        }
+    }
+    let ground_bin = area_at
+        .iter()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(&k, _)| k);
+    let ground_level = (ground_bin as f32 + 0.5) * bin;
     let regions = scene.regions().to_vec();
     for r in todo {
         let texture = scene.decode_region_texture(r)?;
         let canvas = &mut canvases[r];
-        let (width, named) = (canvas.width, canvas.labels.clone());
-        let mut drew = false;
+        let width = canvas.width as usize;
         let (sx, sy) = (
             texture.width() as f32 / canvas.width as f32,
             texture.height() as f32 / canvas.height as f32,
         );
+        // Texels that several triangles share (an atlas cell used by a road and by a kerb's
+        // side) take the class with the most surface: each triangle votes with its area per
+        // texel covered.
+        let mut votes = vec![[0.0f32; 9]; canvas.labels.len()];
         for c in scene.chunks.iter().filter(|c| c.region as usize == r) {
             for t in c.indices.chunks_exact(3) {
                 let v = [0, 1, 2].map(|k| c.vertices[t[k] as usize]);
                 let p = v.map(|v| Vec3::from(v.position));
-                let normal = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
-                let upward = normal.dot(up).abs() > 0.8;
+                let cross = (p[1] - p[0]).cross(p[2] - p[0]);
+                let upward = cross.normalize_or_zero().dot(up).abs() > 0.8;
                 let height = (p[0] + p[1] + p[2]).dot(up) / 3.0 - low;
-                let ground = upward && height < band;
+                let ground = upward && height < ground_level + band;
                 let base = if ground { Class::Road } else { Class::Building };
-                canvas.draw(v.map(|v| v.uv), regions[r].wrap, |x, y| {
-                    let named = named[(y * width + x) as usize];
-                    if named != 0 {
-                        return named;
-                    }
-                    drew = true;
-                    let tx = ((x as f32 + 0.5) * sx) as u32;
-                    let ty = ((y as f32 + 0.5) * sy) as u32;
+                let texels = canvas.covered(v.map(|v| v.uv), regions[r].wrap);
+                let weight = 0.5 * cross.length() / texels.len().max(1) as f32;
+                for i in texels {
+                    let tx = ((((i % width) as f32) + 0.5) * sx) as u32;
+                    let ty = ((((i / width) as f32) + 0.5) * sy) as u32;
                     let px = texture
                         .get_pixel(tx.min(texture.width() - 1), ty.min(texture.height() - 1))
                         .0;
@@ -677,8 +698,17 @@ fn heuristic(
                     } else {
                         base
                     };
-                    class as u8
-                });
+                    votes[i][class as usize] += weight.max(f32::MIN_POSITIVE);
+                }
+            }
+        }
+        let mut drew = false;
+        for (label, v) in canvas.labels.iter_mut().zip(&votes) {
+            let best = (1..9).max_by(|&a, &b| v[a].total_cmp(&v[b])).unwrap_or(1);
+            // Texels that names labelled keep their class.
+            if *label == 0 && v[best] > 0.0 {
+                *label = best as u8;
+                drew = true;
             }
         }
         if drew {
@@ -709,23 +739,20 @@ mod tests {
     fn triangles_draw_the_texel_centres_they_cover() {
         let mut c = Canvas::new(4, 4);
         // The lower-left half of the texture, diagonal included.
-        c.draw(
-            [[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]],
-            [Wrap::Repeat; 2],
-            |_, _| 5,
-        );
+        c.draw([[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]], [Wrap::Repeat; 2], 5);
         let drawn: Vec<u8> = c.labels.clone();
         assert_eq!(drawn, [5, 0, 0, 0, 5, 5, 0, 0, 5, 5, 5, 0, 5, 5, 5, 5]);
         c.grow(1);
         assert_eq!(c.labels[1], 5);
         assert_eq!(c.labels[3], 0);
         // Repeating far past the texture: every texel once.
-        let mut c = Canvas::new(2, 2);
-        c.draw(
-            [[0.0, 0.0], [0.0, 9.0], [9.0, 9.0]],
-            [Wrap::Repeat; 2],
-            |x, y| (x + 2 * y + 1) as u8,
-        );
-        assert_eq!(c.labels, [1, 2, 3, 4]);
+        let c = Canvas::new(2, 2);
+        let all = c.covered([[0.0, 0.0], [0.0, 9.0], [9.0, 9.0]], [Wrap::Repeat; 2]);
+        assert_eq!(all, [0, 1, 2, 3]);
+        // A repeat of a small triangle folds back onto the same texels.
+        let c = Canvas::new(4, 4);
+        let near = c.covered([[0.0, 0.0], [0.0, 0.5], [0.5, 0.5]], [Wrap::Repeat; 2]);
+        let far = c.covered([[2.0, 0.0], [2.0, 0.5], [2.5, 0.5]], [Wrap::Repeat; 2]);
+        assert_eq!(near, far);
     }
 }
