@@ -217,3 +217,18 @@ pub fn check_golden_image(name: &str, actual: &image::RgbImage) {
         );
     }
 }
+
+/// Like [`gpu`], with kernel timing on as well.
+pub fn gpu_profiled() -> Gpu {
+    let options = ContextOptions {
+        validation: true,
+        profile: true,
+        ..ContextOptions::from_env()
+    };
+    let ctx = Context::with_options(options).expect("open a Vulkan device with validation");
+    assert!(ctx.validation_enabled());
+    Gpu {
+        ctx,
+        expected_errors: 0,
+    }
+}

@@ -1,8 +1,18 @@
 use stylecity::cpu::matmul_tiled::matmul_tiled;
+use stylecity::gpu::kernels::matmul_tiled;
 use stylecity::gpu::ops::MatmulTiled;
 use stylecity::gpu::{Buffer, BufferDesc};
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
+
+fn push((m, n, k): (usize, usize, usize), accumulate: bool) -> matmul_tiled::Push {
+    matmul_tiled::Push {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        accumulate: accumulate as u32,
+    }
+}
 
 fn run(
     ctx: &crate::common::Gpu,
@@ -17,15 +27,14 @@ fn run(
     let bb = ctx.buffer_from("b", b).unwrap();
     let cb = ctx.buffer_from("c", c0).unwrap();
     ctx.submit(|rec| {
-        kernel.record(
+        kernel.run(
             rec,
-            ab.bind(),
-            bb.bind(),
-            cb.bind(),
-            m as u32,
-            n as u32,
-            k as u32,
-            accumulate,
+            &matmul_tiled::Bindings {
+                a: ab.bind(),
+                b: bb.bind(),
+                c: cb.bind(),
+            },
+            &push((m, n, k), accumulate),
         )
     })
     .unwrap();
@@ -50,7 +59,7 @@ fn matmul_tiled_matches_cpu() {
         let c0 = vec![0.0; m * n];
         let got = run(&ctx, &plain, &a, &b, &c0, (m, n, k), false);
         let mut want = vec![0.0; m * n];
-        matmul_tiled(&a, &b, &mut want, m, n, k, false, false, false);
+        matmul_tiled(&a, &b, &mut want, &push((m, n, k), false), false, false);
         assert_close(
             &format!("matmul {m}x{n}x{k}"),
             &got,
@@ -71,7 +80,7 @@ fn matmul_tiled_transposed_and_accumulating_match_cpu() {
         let c0 = random_f32(13, m * n, -1.0, 1.0);
         let got = run(&ctx, &kernel, &a, &b, &c0, (m, n, k), true);
         let mut want = c0.clone();
-        matmul_tiled(&a, &b, &mut want, m, n, k, ta, tb, true);
+        matmul_tiled(&a, &b, &mut want, &push((m, n, k), true), ta, tb);
         assert_close(
             &format!("matmul ta={ta} tb={tb}"),
             &got,
@@ -92,7 +101,7 @@ fn matmul_tiled_backward_matches_finite_differences() {
     let g = random_f32(23, m * n, -1.0, 1.0);
     let loss = |a: &[f32], b: &[f32]| {
         let mut c = vec![0.0; m * n];
-        matmul_tiled(a, b, &mut c, m, n, k, false, false, false);
+        matmul_tiled(a, b, &mut c, &push((m, n, k), false), false, false);
         c.iter()
             .zip(&g)
             .map(|(&c, &g)| c as f64 * g as f64)
@@ -121,15 +130,19 @@ fn matmul_tiled_refuses_short_buffers() {
     let small = Buffer::new(&ctx, "small", BufferDesc::storage(16)).unwrap();
     let err = ctx
         .submit(|rec| {
-            kernel.record(
+            kernel.run(
                 rec,
-                small.bind(),
-                small.bind(),
-                small.bind(),
-                8,
-                8,
-                8,
-                false,
+                &matmul_tiled::Bindings {
+                    a: small.bind(),
+                    b: small.bind(),
+                    c: small.bind(),
+                },
+                &matmul_tiled::Push {
+                    m: 8,
+                    n: 8,
+                    k: 8,
+                    accumulate: 0,
+                },
             )
         })
         .unwrap_err();

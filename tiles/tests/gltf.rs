@@ -127,6 +127,19 @@ fn glb_copy_replaces_only_the_image() {
     assert!(dir.join("out2/renamed.glb").is_file());
     // The input folder itself is refused.
     assert!(copy(&dir.join("in/model.glb"), &dir.join("in"), &mut invert).is_err());
+    // A callback's own error stays the cause, not a string in a message.
+    let mut refuse = |_: &ImageId, _: RgbaImage| -> Result<RgbaImage, CallbackError> {
+        Err(std::io::Error::other("no paint left").into())
+    };
+    let e = copy(&dir.join("in/model.glb"), &dir.join("out3"), &mut refuse).unwrap_err();
+    let Error::Callback { source, .. } = &e else {
+        panic!("{e}")
+    };
+    assert!(source.downcast_ref::<std::io::Error>().is_some(), "{e}");
+    assert_eq!(
+        std::error::Error::source(&e).unwrap().to_string(),
+        "no paint left"
+    );
 }
 
 #[test]
@@ -315,16 +328,11 @@ fn malformed_glb_gives_errors_not_panics() {
     assert!(open_bytes(&glb_from(&d, &bin)).unwrap().meshes().is_err());
 }
 
-const ASSIMP: &str = "/usr/share/assimp/models/glTF2";
-
-/// Real third-party samples from Debian's assimp-testmodels, when installed.
+/// Real third-party samples from Debian's assimp-testmodels.
 #[test]
+#[ignore = "needs assimp-testmodels (/usr/share/assimp/models); tools/test.sh runs it"]
 fn assimp_box_textured_variants_round_trip() {
-    let root = Path::new(ASSIMP);
-    if !root.is_dir() {
-        eprintln!("skipped: apt-get install assimp-testmodels");
-        return;
-    }
+    let root = assimp_models("glTF2");
     let dir = scratch("assimp");
     for (i, rel) in [
         "BoxTextured-glTF/BoxTextured.gltf",
@@ -358,74 +366,86 @@ fn assimp_box_textured_variants_round_trip() {
             .unwrap_err();
         assert!(e.to_string().contains(needle), "{rel}: {e}");
     }
-    // Draco (real Khronos sample): decoded geometry matches the uncompressed release of the
-    // same model, and `copy` keeps the compressed bytes.
+}
+
+/// Draco (the real Khronos sample in assimp-testmodels): decoded geometry matches the
+/// uncompressed release of the same model, and `copy` keeps the compressed bytes.
+#[test]
+#[ignore = "needs assimp-testmodels (/usr/share/assimp/models); tools/test.sh runs it"]
+fn assimp_draco_engine_matches_its_uncompressed_release() {
+    let root = assimp_models("glTF2");
+    let dir = scratch("assimp_draco");
     let draco = root.join("draco/2CylinderEngine.gltf");
     let plain = root.join("2CylinderEngine-glTF-Binary/2CylinderEngine.glb");
-    if draco.is_file() && plain.is_file() {
-        let s = Scene::open(&draco).unwrap().summary().unwrap();
-        assert!(s.extensions.contains("KHR_draco_mesh_compression"));
-        let d = GltfAsset::open(&draco).unwrap().meshes().unwrap();
-        let p = GltfAsset::open(&plain).unwrap().meshes().unwrap();
-        assert_eq!(d.len(), p.len());
-        // Draco's encoder drops degenerate triangles, and the Draco file's accessors say so.
-        let corners = |m: &stylecity_tiles::TriangleMesh, t: &[u32]| {
-            t.iter()
-                .map(|&i| m.positions[i as usize].map(f64::from))
-                .collect::<Vec<_>>()
-        };
-        let area = |c: &[[f64; 3]]| {
-            let u = [c[1][0] - c[0][0], c[1][1] - c[0][1], c[1][2] - c[0][2]];
-            let v = [c[2][0] - c[0][0], c[2][1] - c[0][1], c[2][2] - c[0][2]];
-            let x = [
-                u[1] * v[2] - u[2] * v[1],
-                u[2] * v[0] - u[0] * v[2],
-                u[0] * v[1] - u[1] * v[0],
-            ];
-            (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() / 2.0
-        };
-        let solid = |m: &stylecity_tiles::TriangleMesh| {
-            m.indices
-                .chunks(3)
-                .map(|t| corners(m, t))
-                .filter(|c| c[0] != c[1] && c[1] != c[2] && c[0] != c[2])
-                .map(|c| area(&c))
-                .collect::<Vec<_>>()
-        };
-        let total: usize = d.iter().map(|m| m.triangle_count()).sum();
-        assert_eq!(s.triangles as usize, total);
-        for (a, b) in d.iter().zip(&p) {
-            let (sa, sb) = (solid(a), solid(b));
-            assert_eq!(a.triangle_count(), sb.len());
-            let (aa, ab) = (sa.iter().sum::<f64>(), sb.iter().sum::<f64>());
-            assert!((aa - ab).abs() <= ab * 1e-2, "surface area {aa} vs {ab}");
-            let bounds = |m: &stylecity_tiles::TriangleMesh| {
-                let mut lo = [f32::MAX; 3];
-                let mut hi = [f32::MIN; 3];
-                for v in &m.positions {
-                    for k in 0..3 {
-                        lo[k] = lo[k].min(v[k]);
-                        hi[k] = hi[k].max(v[k]);
-                    }
-                }
-                (lo, hi)
-            };
-            let ((la, ha), (lb, hb)) = (bounds(a), bounds(b));
-            let size = (0..3).map(|k| hb[k] - lb[k]).fold(0.0, f32::max).max(1e-6);
-            for k in 0..3 {
-                assert!(
-                    (la[k] - lb[k]).abs() <= size * 1e-3 && (ha[k] - hb[k]).abs() <= size * 1e-3,
-                    "{la:?}/{ha:?} vs {lb:?}/{hb:?}"
-                );
-            }
-            assert_eq!(a.transform, b.transform);
-        }
-        copy(&draco, &dir.join("draco"), &mut |_, img| Ok(img)).unwrap();
-        assert_eq!(
-            std::fs::read(dir.join("draco/2CylinderEngine.bin")).unwrap(),
-            std::fs::read(root.join("draco/2CylinderEngine.bin")).unwrap()
+    for f in [&draco, &plain] {
+        assert!(
+            f.is_file(),
+            "{} is missing from assimp-testmodels",
+            f.display()
         );
     }
+    let s = Scene::open(&draco).unwrap().summary().unwrap();
+    assert!(s.extensions.contains("KHR_draco_mesh_compression"));
+    let d = GltfAsset::open(&draco).unwrap().meshes().unwrap();
+    let p = GltfAsset::open(&plain).unwrap().meshes().unwrap();
+    assert_eq!(d.len(), p.len());
+    // Draco's encoder drops degenerate triangles, and the Draco file's accessors say so.
+    let corners = |m: &stylecity_tiles::TriangleMesh, t: &[u32]| {
+        t.iter()
+            .map(|&i| m.positions[i as usize].map(f64::from))
+            .collect::<Vec<_>>()
+    };
+    let area = |c: &[[f64; 3]]| {
+        let u = [c[1][0] - c[0][0], c[1][1] - c[0][1], c[1][2] - c[0][2]];
+        let v = [c[2][0] - c[0][0], c[2][1] - c[0][1], c[2][2] - c[0][2]];
+        let x = [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ];
+        (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() / 2.0
+    };
+    let solid = |m: &stylecity_tiles::TriangleMesh| {
+        m.indices
+            .chunks(3)
+            .map(|t| corners(m, t))
+            .filter(|c| c[0] != c[1] && c[1] != c[2] && c[0] != c[2])
+            .map(|c| area(&c))
+            .collect::<Vec<_>>()
+    };
+    let total: usize = d.iter().map(|m| m.triangle_count()).sum();
+    assert_eq!(s.triangles as usize, total);
+    for (a, b) in d.iter().zip(&p) {
+        let (sa, sb) = (solid(a), solid(b));
+        assert_eq!(a.triangle_count(), sb.len());
+        let (aa, ab) = (sa.iter().sum::<f64>(), sb.iter().sum::<f64>());
+        assert!((aa - ab).abs() <= ab * 1e-2, "surface area {aa} vs {ab}");
+        let bounds = |m: &stylecity_tiles::TriangleMesh| {
+            let mut lo = [f32::MAX; 3];
+            let mut hi = [f32::MIN; 3];
+            for v in &m.positions {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(v[k]);
+                    hi[k] = hi[k].max(v[k]);
+                }
+            }
+            (lo, hi)
+        };
+        let ((la, ha), (lb, hb)) = (bounds(a), bounds(b));
+        let size = (0..3).map(|k| hb[k] - lb[k]).fold(0.0, f32::max).max(1e-6);
+        for k in 0..3 {
+            assert!(
+                (la[k] - lb[k]).abs() <= size * 1e-3 && (ha[k] - hb[k]).abs() <= size * 1e-3,
+                "{la:?}/{ha:?} vs {lb:?}/{hb:?}"
+            );
+        }
+        assert_eq!(a.transform, b.transform);
+    }
+    copy(&draco, &dir.join("draco"), &mut |_, img| Ok(img)).unwrap();
+    assert_eq!(
+        std::fs::read(dir.join("draco/2CylinderEngine.bin")).unwrap(),
+        std::fs::read(root.join("draco/2CylinderEngine.bin")).unwrap()
+    );
 }
 
 /// Real gltfpack output (BoxTextured with `-cc -noq`, and `-cc` which also quantizes with
@@ -552,7 +572,7 @@ fn draco_compressed_files_from_gltf_transform_decode() {
     }
 }
 
-/// A WebP alternative (EXT_texture_webp) is restyled with its PNG fallback; a KTX2 image, which
+/// A WebP alternative (EXT_texture_webp) is restyled with its PNG fallback; a GIF image, which
 /// we cannot decode, is left as it was and counted.
 #[test]
 fn webp_alternatives_and_undecodable_images() {
@@ -585,20 +605,20 @@ fn webp_alternatives_and_undecodable_images() {
         [245, 235, 225, 255]
     );
     assert_eq!(
-        stylecity_tiles::ImageFormat::sniff(&out.image_bytes(1).unwrap()),
+        stylecity_tiles::ImageFormat::sniff(&out.image_bytes(1).unwrap(), "w.glb").unwrap(),
         Some(stylecity_tiles::ImageFormat::Webp)
     );
 
-    let ktx2 = b"\xABKTX 20\xBB\r\n\x1a\n-not-really-a-texture-";
+    let gif = b"GIF89a-not-really-a-picture-";
     let at = bin.len();
-    bin.extend(ktx2);
+    bin.extend(gif);
     bin.resize(bin.len().next_multiple_of(4), 0);
     doc["bufferViews"]
         .as_array_mut()
         .unwrap()
-        .push(json!({"buffer": 0, "byteOffset": at, "byteLength": ktx2.len()}));
-    doc["images"] = json!([{"bufferView": 6, "mimeType": "image/ktx2"}]);
-    doc["textures"][0] = json!({"extensions": {"KHR_texture_basisu": {"source": 0}}, "source": 0});
+        .push(json!({"buffer": 0, "byteOffset": at, "byteLength": gif.len()}));
+    doc["images"] = json!([{"bufferView": 6, "mimeType": "image/gif"}]);
+    doc["textures"][0] = json!({"source": 0});
     doc["buffers"][0]["byteLength"] = json!(bin.len());
     write(&dir, "in/k.glb", &glb_from(&doc, &bin));
     let s = Scene::open(&dir.join("in/k.glb"))
@@ -613,6 +633,6 @@ fn webp_alternatives_and_undecodable_images() {
             .unwrap()
             .image_bytes(0)
             .unwrap(),
-        &ktx2[..]
+        &gif[..]
     );
 }

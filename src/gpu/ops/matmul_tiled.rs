@@ -1,21 +1,13 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, Binding, Context, Pipeline, Recorder, Spec};
+use crate::gpu::kernels::{self, matmul_tiled};
+use crate::gpu::{Context, Pipeline, Recorder, Spec};
 
 /// `glsl/linalg/matmul_tiled.comp`: C (+)= op(A)·op(B) for packed row-major f32 matrices.
 pub struct MatmulTiled {
     pipeline: Pipeline,
     block: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Push {
-    m: u32,
-    n: u32,
-    k: u32,
-    accumulate: u32,
 }
 
 impl MatmulTiled {
@@ -51,26 +43,25 @@ impl MatmulTiled {
         })
     }
 
-    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `accumulate`. Each binding must
-    /// cover its matrix.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
+    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `push.accumulate` is 1. Each
+    /// binding must cover its matrix.
+    pub fn run(
         &self,
         rec: &mut Recorder<'_>,
-        a: Binding<'_>,
-        b: Binding<'_>,
-        c: Binding<'_>,
-        m: u32,
-        n: u32,
-        k: u32,
-        accumulate: bool,
+        bindings: &matmul_tiled::Bindings<'_>,
+        push: &matmul_tiled::Push,
     ) -> Result<()> {
+        let &matmul_tiled::Push { m, n, k, .. } = push;
         if m == 0 || n == 0 || k == 0 {
             return Err(Error::InvalidInput(format!(
                 "matmul of {m}x{k} by {k}x{n}: every dimension must be at least 1"
             )));
         }
-        for (name, binding, rows, cols) in [("A", a, m, k), ("B", b, k, n), ("C", c, m, n)] {
+        for (name, binding, rows, cols) in [
+            ("A", bindings.a, m, k),
+            ("B", bindings.b, k, n),
+            ("C", bindings.c, m, n),
+        ] {
             let need = rows as u64 * cols as u64 * 4;
             if binding.range() < need {
                 return Err(Error::InvalidInput(format!(
@@ -79,15 +70,10 @@ impl MatmulTiled {
                 )));
             }
         }
-        rec.dispatch(
+        rec.run(
             &self.pipeline,
-            &[a, b, c],
-            &Push {
-                m,
-                n,
-                k,
-                accumulate: accumulate as u32,
-            },
+            bindings,
+            push,
             [n.div_ceil(self.block), m.div_ceil(self.block), 1],
         )
     }
