@@ -253,6 +253,24 @@ pub fn pixel_labels(g: &crate::render::GBuffer) -> Vec<u8> {
         .collect()
 }
 
+/// HSV hue (degrees) and saturation of an RGB colour.
+pub(crate) fn hue_sat([r, g, b]: [f32; 3]) -> (f32, f32) {
+    let (max, min) = (r.max(g).max(b), r.min(g).min(b));
+    let d = max - min;
+    let sat = if max > 0.0 { d / max } else { 0.0 };
+    if d <= 0.0 {
+        return (0.0, sat);
+    }
+    let hue = if max == r {
+        60.0 * ((g - b) / d).rem_euclid(6.0)
+    } else if max == g {
+        60.0 * ((b - r) / d + 2.0)
+    } else {
+        60.0 * ((r - g) / d + 4.0)
+    };
+    (hue, sat)
+}
+
 /// A label image (one class id per pixel) as the classes' preview colours.
 pub fn colourise(labels: &image::GrayImage) -> image::RgbImage {
     image::RgbImage::from_fn(labels.width(), labels.height(), |x, y| {

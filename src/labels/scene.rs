@@ -32,7 +32,7 @@ use glam::Vec3;
 use serde_json::Value;
 use stylecity_tiles::gltf::GltfAsset;
 
-use super::Class;
+use super::{hue_sat, Class};
 use crate::error::{Error, Result};
 use crate::render::scene::{RenderScene, SemanticMap, Wrap};
 
@@ -599,25 +599,6 @@ fn mesh_features(
     Ok(drawn)
 }
 
-/// HSV hue (degrees) and saturation of an RGB8 colour.
-fn hue_sat(px: [u8; 4]) -> (f32, f32) {
-    let [r, g, b] = [0, 1, 2].map(|c| px[c] as f32 / 255.0);
-    let (max, min) = (r.max(g).max(b), r.min(g).min(b));
-    let d = max - min;
-    let sat = if max > 0.0 { d / max } else { 0.0 };
-    if d <= 0.0 {
-        return (0.0, sat);
-    }
-    let hue = if max == r {
-        60.0 * ((g - b) / d).rem_euclid(6.0)
-    } else if max == g {
-        60.0 * ((b - r) / d + 2.0)
-    } else {
-        60.0 * ((r - g) / d + 4.0)
-    };
-    (hue, sat)
-}
-
 /// The heuristic (module documentation), for the texels of every region that no source
 /// labelled (a region labelled by names in part gets it for its other triangles).
 fn heuristic(
@@ -690,7 +671,7 @@ fn heuristic(
                     let px = texture
                         .get_pixel(tx.min(texture.width() - 1), ty.min(texture.height() - 1))
                         .0;
-                    let (hue, sat) = hue_sat(px);
+                    let (hue, sat) = hue_sat([px[0], px[1], px[2]].map(|v| v as f32 / 255.0));
                     let class = if (65.0..=170.0).contains(&hue) && sat >= 0.2 {
                         Class::Plant
                     } else if ground && (190.0..=250.0).contains(&hue) && sat >= 0.3 {

@@ -16,7 +16,7 @@
 use std::collections::VecDeque;
 use std::path::Path;
 
-use super::Class;
+use super::{hue_sat, Class};
 use crate::error::{Error, Result};
 
 /// The least luminance (0-1) of a sky pixel.
@@ -100,24 +100,6 @@ pub fn segment(img: &image::RgbImage) -> image::GrayImage {
         })
         .collect();
     image::GrayImage::from_raw(w as u32, h as u32, label).expect("sized by construction")
-}
-
-/// HSV hue (degrees) and saturation of an RGB colour.
-fn hue_sat([r, g, b]: [f32; 3]) -> (f32, f32) {
-    let (max, min) = (r.max(g).max(b), r.min(g).min(b));
-    let d = max - min;
-    let sat = if max > 0.0 { d / max } else { 0.0 };
-    if d <= 0.0 {
-        return (0.0, sat);
-    }
-    let hue = if max == r {
-        60.0 * ((g - b) / d).rem_euclid(6.0)
-    } else if max == g {
-        60.0 * ((b - r) / d + 2.0)
-    } else {
-        60.0 * ((r - g) / d + 4.0)
-    };
-    (hue, sat)
 }
 
 fn neighbours(x: usize, y: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
