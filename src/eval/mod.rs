@@ -109,7 +109,7 @@ impl<'w> Evaluator<'w> {
                 };
                 let mut loss = PerceptualLoss::new(&self.ctx, self.weights, size.0, size.1, cfg)?;
                 let s = &self.style;
-                let targets = loss.style_targets(&s.data, s.width, s.height)?;
+                let targets = loss.style_targets(&s.data, s.width, s.height, None)?;
                 self.losses.push((size, loss, targets));
                 self.losses.len() - 1
             }
@@ -117,8 +117,8 @@ impl<'w> Evaluator<'w> {
         let (_, loss, style) = &mut self.losses[at];
         let content: ContentTargets = loss.content_targets(&before.data)?;
         // The loss's gradient is computed and not used: one loss path serves training and this.
-        let of_after = loss.eval(&after.data, None, &content, style)?;
-        let of_before = loss.eval(&before.data, None, &content, style)?;
+        let of_after = loss.eval(&after.data, None, None, &content, style)?;
+        let of_before = loss.eval(&before.data, None, None, &content, style)?;
         Ok(PairFigures {
             essim: ssim(
                 &edges_before,

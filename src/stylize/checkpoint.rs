@@ -44,6 +44,9 @@ pub struct State {
     /// The photorealism term's, 0 while it is off; absent in checkpoints from before it.
     #[serde(default)]
     pub photoreal_loss: Vec<f32>,
+    /// The local semantic style term (absent from checkpoints taken before it existed).
+    #[serde(default)]
+    pub semantic_loss: Vec<f32>,
     /// The field file beside `state.json`.
     pub field_file: String,
 }
@@ -62,6 +65,7 @@ impl State {
             content_loss: Vec::new(),
             style_loss: Vec::new(),
             photoreal_loss: Vec::new(),
+            semantic_loss: Vec::new(),
             field_file: String::new(),
         }
     }

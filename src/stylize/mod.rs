@@ -31,6 +31,8 @@ use crate::bake::charts::{bake_charts, UvTriangle};
 use crate::error::{Error, Result};
 use crate::field::{psnr, AdamConfig, Batch, DistillConfig, Field, FieldConfig, Trainer};
 use crate::gpu::Context;
+use crate::labels;
+use crate::labels::scene::{label_scene, ClassMap};
 use crate::loss::matting::{MattingLoss, MattingStats};
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
@@ -70,6 +72,12 @@ pub struct StylizeConfig {
     /// two epochs, so that the style is found before the structure is held to c's; a level is
     /// this schedule's pass, so the default is two levels.
     pub photoreal_warmup: u32,
+    /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 leaves only the global term.
+    pub semantic_weight: f32,
+    /// The style image's class ids (a PNG of its size); without one, the heuristic segmenter's.
+    pub style_labels: Option<PathBuf>,
+    /// The user's names for the scene's classes (`--class-map`).
+    pub class_map: Option<PathBuf>,
     /// Adam learning rates of the two stages.
     pub distill_lr: f32,
     pub style_lr: f32,
@@ -115,6 +123,9 @@ impl Default for StylizeConfig {
             style_weight: 1.0,
             photoreal_weight: 1e-3,
             photoreal_warmup: 2,
+            semantic_weight: 0.1,
+            style_labels: None,
+            class_map: None,
             distill_lr: 1e-2,
             style_lr: 2e-3,
             patches_per_level: 2,
@@ -156,6 +167,7 @@ impl StylizeConfig {
             (self.content_weight, "--content-weight"),
             (self.style_weight, "--style-weight"),
             (self.photoreal_weight, "--photoreal-weight"),
+            (self.semantic_weight, "--semantic-weight"),
             (self.distill_lr, "distillation learning rate"),
             (self.style_lr, "--lr"),
             (self.texture_scale, "--texture-scale"),
@@ -191,9 +203,14 @@ pub struct StylizeReport {
     pub content_loss: (f32, f32),
     pub style_loss: (f32, f32),
     pub photoreal_loss: (f32, f32),
+    pub semantic_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
+    /// Where the scene's labels and the style's came from ([`crate::labels::scene::Source`]
+    /// names joined by '+'; "file" or "heuristic").
+    pub labels: String,
+    pub style_labels: String,
     pub scene_out: PathBuf,
     pub texels_baked: u64,
     /// Meshes and triangles of the scene left out: no UVs or no base-colour texture.
@@ -264,11 +281,29 @@ pub fn stylize(
         root: out.to_path_buf(),
     };
     let style_img = style::load_style(style_path)?;
+    let (w, h) = style_img.dimensions();
+    let style_labels = match &cfg.style_labels {
+        Some(p) => labels::style::load(p, w, h)?,
+        None => labels::style::segment(&style_img),
+    };
+    report.style_labels = if cfg.style_labels.is_some() {
+        "file"
+    } else {
+        "heuristic"
+    }
+    .into();
 
     let t = Instant::now();
-    let scene = RenderScene::open(scene_path)?;
+    let mut scene = RenderScene::open(scene_path)?;
     report.skipped_meshes = scene.skipped_meshes;
     report.skipped_triangles = scene.skipped_triangles;
+    let class_map = match &cfg.class_map {
+        Some(p) => ClassMap::load(p)?,
+        None => ClassMap::default(),
+    };
+    let scene_labels = label_scene(&scene, &class_map)?;
+    scene_labels.apply(&mut scene);
+    report.labels = scene_labels.summary();
     let regions = scene.regions().len() as u32;
     if regions == 0 {
         return Err(Error::InvalidInput(format!(
@@ -355,6 +390,7 @@ pub fn stylize(
             weights,
             cfg,
             &style_img,
+            &style_labels,
             &views,
             &mut renderer,
             &textures,
@@ -368,6 +404,7 @@ pub fn stylize(
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
     report.photoreal_loss = ends(&state.photoreal_loss);
+    report.semantic_loss = ends(&state.semantic_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));
 
     // Bake and write the scene back.
@@ -402,6 +439,9 @@ pub fn stylize(
 
     let t = Instant::now();
     previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
+    // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
+    let style_classes = dirs.previews().join("style_labels.png");
+    preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     Ok(report)
@@ -592,6 +632,7 @@ fn optimise(
     weights: &VggWeights,
     cfg: &StylizeConfig,
     style_img: &image::RgbImage,
+    style_labels: &image::GrayImage,
     views: &ViewPlan,
     renderer: &mut GBufferRenderer,
     textures: &[RegionTexture],
@@ -608,6 +649,7 @@ fn optimise(
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
+        semantic_weight: cfg.semantic_weight,
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(ctx, weights, cfg.resolution, cfg.resolution, loss_cfg)?;
@@ -630,6 +672,7 @@ fn optimise(
         let count = if level == 0 { 1 } else { cfg.patches_per_level };
         let patches = style::patches(
             style_img,
+            Some(style_labels),
             level,
             cfg.levels,
             count,
@@ -638,7 +681,8 @@ fn optimise(
         );
         let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
         for p in &patches {
-            style_targets.push(loss.style_targets(&p.data, p.width, p.height)?);
+            let (rgb, labels) = (&p.rgb, p.labels.as_deref());
+            style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
         }
         // Per view: c's features and, with the photorealism term, its matting statistics.
         let mut content_cache: Vec<Option<(ContentTargets, Option<MattingStats>)>> =
@@ -667,7 +711,9 @@ fn optimise(
             // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
             let mask = g.coverage();
             let (content, stats) = content_cache[which].as_ref().expect("filled");
-            let mut value = loss.eval(&z.data, Some(&mask), content, patch)?;
+            let view_labels = (cfg.semantic_weight > 0.0).then(|| labels::pixel_labels(&g));
+            let mut value =
+                loss.eval(&z.data, Some(&mask), view_labels.as_deref(), content, patch)?;
             // L_pht is unmasked: the sky is flat in c and in z, so L costs nothing there.
             let photoreal = match (&matting, stats) {
                 (Some(m), Some(stats)) if level >= cfg.photoreal_warmup => {
@@ -701,6 +747,7 @@ fn optimise(
             state.content_loss.push(value.content);
             state.style_loss.push(value.style);
             state.photoreal_loss.push(photoreal);
+            state.semantic_loss.push(value.semantic);
             state.step += 1;
             state.style_steps += 1;
             progress("stylize", state.style_steps, total_steps);
@@ -722,9 +769,10 @@ fn optimise(
     Ok(())
 }
 
-/// Before/after renders of a few planned views of the middle level, and a contact sheet
-/// with the befores on top and the afters below. They are shaded as `stylecity render` shades a
-/// view (filtered in linear light), so that the two show the same view alike.
+/// Before/after renders of a few planned views of the middle level with their class ids
+/// (`labels_NN.png`, 8-bit grey), and a contact sheet with the befores on top and the afters
+/// below. They are shaded as `stylecity render` shades a view (filtered in linear light), so
+/// that the two show the same view alike.
 fn previews(
     cfg: &StylizeConfig,
     views: &ViewPlan,
@@ -765,6 +813,11 @@ fn previews(
         let (before, after) = (shade(&before_textures), shade(&after_textures));
         preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
         preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
+        let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(&g))
+            .expect("one class per pixel");
+        let path = dir.join(format!("labels_{i:02}.png"));
+        ids.save(&path)
+            .map_err(|e| Error::format(&path, e.to_string()))?;
         sheet.push(before);
         afters.push(after);
     }
