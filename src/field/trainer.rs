@@ -220,20 +220,25 @@ impl Trainer {
         let scale = 1.0 / (3.0 * n as f32);
         ctx.submit(|rec| {
             self.record_gradients(rec, &self.train, scale, n, &groups)?;
-            record_adam(
-                rec,
-                &self.adam,
-                &self.adam_config,
-                &adam::Bindings {
-                    params: self.params.bind(),
-                    grads: self.grads.bind(),
-                    m: self.m.bind(),
-                    v: self.v.bind(),
-                },
-                self.layout.total,
-                step,
-            )
+            self.record_adam(rec, step)
         })
+    }
+
+    /// Records the optimizer's step `step` over all of this trainer's parameters.
+    fn record_adam(&self, rec: &mut Recorder<'_>, step: u64) -> Result<()> {
+        record_adam(
+            rec,
+            &self.adam,
+            &self.adam_config,
+            &adam::Bindings {
+                params: self.params.bind(),
+                grads: self.grads.bind(),
+                m: self.m.bind(),
+                v: self.v.bind(),
+            },
+            self.layout.total,
+            step,
+        )
     }
 
     /// One Adam step on a loss known only through its gradient at each sample's colour:
@@ -247,19 +252,7 @@ impl Trainer {
         let pipe = self.train_output_grad.as_ref().expect("built above");
         ctx.submit(|rec| {
             self.record_gradients(rec, pipe, 1.0, n, &groups)?;
-            record_adam(
-                rec,
-                &self.adam,
-                &self.adam_config,
-                &adam::Bindings {
-                    params: self.params.bind(),
-                    grads: self.grads.bind(),
-                    m: self.m.bind(),
-                    v: self.v.bind(),
-                },
-                self.layout.total,
-                step,
-            )
+            self.record_adam(rec, step)
         })
     }
 
