@@ -385,26 +385,12 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
         assert!((plain.total - got.total).abs() > 1e-3 * plain.total);
         points.push(3 * mask.iter().position(|&m| m == 0.0).unwrap() + 1);
     }
-    let step = 2e-3f32;
-    for i in points {
-        let mut zp = z.clone();
-        zp[i] += step;
-        let up = loss
-            .eval(&zp, mask.as_deref(), None, &ct, &st)
+    let f = |zp: &[f32]| {
+        loss.eval(zp, mask.as_deref(), None, &ct, &st)
             .unwrap()
-            .total as f64;
-        zp[i] = z[i] - step;
-        let down = loss
-            .eval(&zp, mask.as_deref(), None, &ct, &st)
-            .unwrap()
-            .total as f64;
-        let fd = (up - down) / (2.0 * step as f64);
-        assert!(
-            (fd - got.grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
-            "dL/dz[{i}]: finite difference {fd}, analytic {}",
-            got.grad[i]
-        );
-    }
+            .total as f64
+    };
+    check_points(f, &z, &got.grad, points, gmax);
 
     let err = loss
         .eval(&z[1..], mask.as_deref(), None, &ct, &st)
@@ -566,28 +552,13 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
         .filter(|(a, b)| (*a - *b).abs() > 1e-3 * gmax as f32);
     assert!(moved.count() > 10);
 
-    let step = 2e-3f32;
     // A plant pixel, a window pixel and a car pixel (green channel).
-    for p in [7 * 12 + 2, 2 * 12 + 9, 7 * 12 + 10] {
-        let i = 3 * p + 1;
-        let mut zp = z.clone();
-        zp[i] += step;
-        let up = loss
-            .eval(&zp, Some(&mask), Some(&view), &ct, &st)
-            .unwrap()
-            .total as f64;
-        zp[i] = z[i] - step;
-        let down = loss
-            .eval(&zp, Some(&mask), Some(&view), &ct, &st)
-            .unwrap()
-            .total as f64;
-        let fd = (up - down) / (2.0 * step as f64);
-        assert!(
-            (fd - got.grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
-            "dL/dz[{i}]: finite difference {fd}, analytic {}",
-            got.grad[i]
-        );
-    }
+    let points = [7 * 12 + 2, 2 * 12 + 9, 7 * 12 + 10].map(|p| 3 * p + 1);
+    let f = |zp: &[f32]| {
+        let v = loss.eval(zp, Some(&mask), Some(&view), &ct, &st);
+        v.unwrap().total as f64
+    };
+    check_points(f, &z, &got.grad, points, gmax);
 
     let err = loss
         .eval(&z, Some(&mask), Some(&view[1..]), &ct, &st)
@@ -693,4 +664,30 @@ fn real_weights_photo_vs_flat() {
         other.content,
         other.style
     );
+}
+
+/// Central differences of `f` at entries `points` of `z` against the analytic `grad`, within 5%
+/// of the largest gradient `gmax` plus 5% of the difference. A step of 2e-3 keeps float rounding
+/// of the loss out of the difference.
+fn check_points(
+    mut f: impl FnMut(&[f32]) -> f64,
+    z: &[f32],
+    grad: &[f32],
+    points: impl IntoIterator<Item = usize>,
+    gmax: f64,
+) {
+    let step = 2e-3f32;
+    for i in points {
+        let mut zp = z.to_vec();
+        zp[i] += step;
+        let up = f(&zp);
+        zp[i] = z[i] - step;
+        let down = f(&zp);
+        let fd = (up - down) / (2.0 * step as f64);
+        assert!(
+            (fd - grad[i] as f64).abs() < 0.05 * gmax + 0.05 * fd.abs(),
+            "dL/dz[{i}]: finite difference {fd}, analytic {}",
+            grad[i]
+        );
+    }
 }
