@@ -43,7 +43,7 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{content_mse, gram_diff, mask_features, matmul_tiled, style_meanstd_bwd};
 use crate::gpu::ops::{MatmulTiled, Moments};
-use crate::gpu::{Buffer, BufferDesc, Context};
+use crate::gpu::{Buffer, BufferDesc, Context, Recorder};
 use crate::labels::Class;
 use crate::vgg::net::{Activations, Network, Tap};
 use crate::vgg::weights::VggWeights;
@@ -516,23 +516,17 @@ impl PerceptualLoss {
                 let target = &layer.buffer;
                 style_moments.push(match scratch {
                     None => {
-                        let m = k.moments(rec, feat, mask, c, pixels)?;
-                        let bindings = style_meanstd_bwd::Bindings {
-                            feat: feat.bind_range(0, s.bytes()),
-                            weight: k.weight(mask, pixels),
-                            moments: m.bind(),
-                            target: target.bind(),
-                            grad: grad.bind_range(0, s.bytes()),
-                        };
-                        let push = style_meanstd_bwd::Push {
+                        let term = MeanStdTerm {
+                            feat,
+                            grad,
+                            bytes: s.bytes(),
                             channels: c,
                             pixels,
+                            target,
                             scale: 2.0 * cfg.style_weight,
-                            eps: STD_EPS,
-                            accumulate: accumulate as u32,
+                            accumulate,
                         };
-                        k.style_meanstd_bwd(rec, &bindings, &push, mask.is_some())?;
-                        m
+                        meanstd_term(k, rec, &term, mask)?
                     }
                     Some(GramScratch { raw, diff, sq, fw }) => {
                         // G = F·diag(w)·Fᵀ / Σw is symmetric, and dL/dF = D·F·diag(w).
@@ -600,22 +594,17 @@ impl PerceptualLoss {
                     let s = acts.shape(tap)?;
                     let (c, pixels) = (s.channels, s.width * s.height);
                     let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
-                    let m = k.moments(rec, feat, Some(weight), c, pixels)?;
-                    let bindings = style_meanstd_bwd::Bindings {
-                        feat: feat.bind_range(0, s.bytes()),
-                        weight: k.weight(Some(weight), pixels),
-                        moments: m.bind(),
-                        target: target.buffer.bind(),
-                        grad: grad.bind_range(0, s.bytes()),
-                    };
-                    let push = style_meanstd_bwd::Push {
+                    let term = MeanStdTerm {
+                        feat,
+                        grad,
+                        bytes: s.bytes(),
                         channels: c,
                         pixels,
+                        target: &target.buffer,
                         scale: 2.0 * cfg.semantic_weight,
-                        eps: STD_EPS,
-                        accumulate: 1,
+                        accumulate: true,
                     };
-                    k.style_meanstd_bwd(rec, &bindings, &push, true)?;
+                    let m = meanstd_term(k, rec, &term, Some(weight))?;
                     class_moments.push((m, target));
                 }
             }
@@ -693,4 +682,44 @@ fn mean_std(triplets: &[f32]) -> Vec<f32> {
 pub fn style_term(stats: &[f32], target: &[f32]) -> f64 {
     let square = |(&s, &t): (&f32, &f32)| (s as f64 - t as f64).powi(2);
     stats.iter().zip(target).map(square).sum()
+}
+
+/// One mean/std style term at a tap: its `feat` features (`bytes` of [channels][pixels]), their
+/// gradient `grad`, the [C][mean, std] `target` and its weight `scale`.
+struct MeanStdTerm<'a> {
+    feat: &'a Buffer,
+    grad: &'a Buffer,
+    bytes: u64,
+    channels: u32,
+    pixels: u32,
+    target: &'a Buffer,
+    scale: f32,
+    accumulate: bool,
+}
+
+/// Records the term's moments under `weight` (every pixel 1 without one) and adds its gradient;
+/// returns the moments. The global term and each class of the semantic term are this.
+fn meanstd_term(
+    k: &LossKernels,
+    rec: &mut Recorder<'_>,
+    t: &MeanStdTerm<'_>,
+    weight: Option<&Buffer>,
+) -> Result<Buffer> {
+    let m = k.moments(rec, t.feat, weight, t.channels, t.pixels)?;
+    let bindings = style_meanstd_bwd::Bindings {
+        feat: t.feat.bind_range(0, t.bytes),
+        weight: k.weight(weight, t.pixels),
+        moments: m.bind(),
+        target: t.target.bind(),
+        grad: t.grad.bind_range(0, t.bytes),
+    };
+    let push = style_meanstd_bwd::Push {
+        channels: t.channels,
+        pixels: t.pixels,
+        scale: t.scale,
+        eps: STD_EPS,
+        accumulate: t.accumulate as u32,
+    };
+    k.style_meanstd_bwd(rec, &bindings, &push, weight.is_some())?;
+    Ok(m)
 }
