@@ -9,7 +9,8 @@ use std::time::Instant;
 
 use glam::Vec3;
 use stylecity::gpu::Context;
-use stylecity::render::{Camera, Chunk, GBufferRenderer, RasterVertex, RenderScene, BACKGROUND};
+use stylecity::render::{Camera, GBufferRenderer, BACKGROUND};
+use stylecity::scene::{Chunk, RasterVertex, RenderScene};
 
 fn arg(name: &str, default: u32) -> u32 {
     let args: Vec<String> = std::env::args().collect();
@@ -63,7 +64,7 @@ fn main() -> anyhow::Result<()> {
                 indices: Vec::new(),
                 region: 0,
                 triangle_base: 0,
-                bounds: stylecity::render::Aabb::EMPTY,
+                bounds: stylecity::scene::Aabb::EMPTY,
             };
             for y in cy..(cy + per_chunk).min(side) {
                 for x in cx..(cx + per_chunk).min(side) {

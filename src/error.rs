@@ -90,7 +90,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let broken = dir.path().join("broken.glb");
         std::fs::write(&broken, b"glTF\x02\0\0\0 not a GLB").unwrap();
-        let open = |p| crate::render::RenderScene::open(p).err().expect("refused");
+        let open = |p| crate::scene::RenderScene::open(p).err().expect("refused");
         let e = open(&broken);
         assert!(
             matches!(e, Error::Scene(stylecity_tiles::Error::Malformed { .. })),

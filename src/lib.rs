@@ -13,6 +13,7 @@ pub mod io;
 pub mod labels;
 pub mod loss;
 pub mod render;
+pub mod scene;
 pub mod stylize;
 pub mod vgg;
 

@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 use stylecity::city::{generate, CityConfig};
 use stylecity::labels::scene::{label_scene, ClassMap, Source};
 use stylecity::labels::Class;
-use stylecity::render::scene::{Aabb, Chunk, RasterVertex, RenderScene};
+use stylecity::scene::{Aabb, Chunk, RasterVertex, RenderScene};
 use stylecity_tiles::GltfAsset;
 
 #[test]

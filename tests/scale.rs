@@ -6,7 +6,7 @@ mod scenes;
 use std::process::Command;
 
 use stylecity::field::{FieldConfig, RegionGrid};
-use stylecity::render::scene::RenderScene;
+use stylecity::scene::RenderScene;
 use stylecity_tiles::Scene;
 
 use scenes::{mixed_tileset, BOX_TRIANGLES};

@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::field::{Evaluator, Field};
 use crate::gpu::Context;
 
@@ -138,20 +138,26 @@ pub fn dilate(rgb: &mut [[f32; 3]], mask: &[bool], width: u32, height: u32, gutt
     }
 }
 
-/// Bakes `region` at `width`×`height` for the given UV charts: the field is evaluated at the
-/// chart texels and one texel around them (what bilinear filtering at a chart border reads), and
-/// `gutter` further rings are dilated. Returns RGB in [0,1], row-major.
+/// Bakes `region` at `width`×`height` for its UV charts (`charts`, a [`chart_mask`] at that
+/// size): the field is evaluated at the chart texels and one texel around them (what bilinear
+/// filtering at a chart border reads), and `gutter` further rings are dilated. Returns RGB in
+/// [0,1], row-major.
 pub fn bake_charts(
     ctx: &Arc<Context>,
     field: &Field,
     region: u32,
-    width: u32,
-    height: u32,
-    triangles: &[UvTriangle],
+    [width, height]: [u32; 2],
+    charts: &[bool],
     gutter: u32,
 ) -> Result<Vec<[f32; 3]>> {
     super::check_request(field, region, width, height)?;
-    let mask = grow(&chart_mask(triangles, width, height), width, height, 1);
+    if charts.len() != width as usize * height as usize {
+        return Err(Error::InvalidInput(format!(
+            "a chart mask of {} texels for a {width}×{height} bake",
+            charts.len()
+        )));
+    }
+    let mask = grow(charts, width, height, 1);
     let texels: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
     let (w, h) = (width as f32, height as f32);
     let uv: Vec<[f32; 2]> = texels

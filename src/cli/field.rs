@@ -18,7 +18,7 @@ use stylecity::field::{
 };
 use stylecity::gpu::Context;
 use stylecity::render::sampler::Texels;
-use stylecity::render::Wrap;
+use stylecity::scene::Wrap;
 
 use super::{summary, Global};
 

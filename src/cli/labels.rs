@@ -7,7 +7,8 @@ use serde_json::{json, Map};
 use stylecity::labels::scene::{label_scene, ClassMap};
 use stylecity::labels::{colourise, pixel_labels, Class};
 use stylecity::render::plan::reference_cameras;
-use stylecity::render::{preview, GBufferRenderer, RenderScene};
+use stylecity::render::{preview, GBufferRenderer};
+use stylecity::scene::RenderScene;
 
 use super::{summary, Global};
 

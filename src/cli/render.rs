@@ -8,7 +8,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::render::plan::{reference_cameras, CoverageTracker, ViewKind};
 use stylecity::render::preview::{self, RegionTextures};
-use stylecity::render::{plan, GBufferRenderer, PlanConfig, RenderScene, ViewPlan};
+use stylecity::render::{plan, GBufferRenderer, PlanConfig, ViewPlan};
+use stylecity::scene::RenderScene;
 
 use super::{summary, Global};
 

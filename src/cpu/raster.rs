@@ -12,7 +12,7 @@
 use glam::{DVec2, Mat4, Vec4};
 
 use crate::render::gbuffer::{GBuffer, BACKGROUND};
-use crate::render::scene::Chunk;
+use crate::scene::Chunk;
 
 const SUBPIXEL: f64 = 256.0;
 

@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::error::{Error, Result};
 use crate::field::{Batch, Trainer};
 use crate::render::sampler::{ColourSpace, Texels};
-use crate::render::Wrap;
+use crate::scene::Wrap;
 
 /// One texel distillation can draw: its region, column and row, and its texture's size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -34,7 +34,7 @@ use stylecity_tiles::gltf::GltfAsset;
 
 use super::{hue_sat, Class};
 use crate::error::{Error, Result};
-use crate::render::scene::{RenderScene, SemanticMap, Wrap};
+use crate::scene::{RenderScene, SemanticMap, Wrap};
 
 /// Where a region's labels came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]

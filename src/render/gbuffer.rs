@@ -22,7 +22,7 @@ use crate::gpu::{
     VertexAttribute,
 };
 use crate::render::camera::Camera;
-use crate::render::scene::{RasterVertex, RenderScene};
+use crate::scene::{RasterVertex, RenderScene};
 
 /// The region and triangle id of a sample that hit nothing.
 pub const BACKGROUND: u32 = u32::MAX;

@@ -1,6 +1,5 @@
 //! The G-buffer rasteriser, view planning and preview renders.
 //!
-//! - [`scene`]: textured triangle chunks from glTF/GLB, OBJ and 3D Tiles in one local frame.
 //! - [`camera`]: Vulkan-convention cameras and frustum tests.
 //! - [`gbuffer`]: the graphics pipeline that renders UV/region/triangle/semantic/depth targets,
 //!   streaming chunks under a GPU memory budget.
@@ -13,9 +12,7 @@ pub mod gbuffer;
 pub mod plan;
 pub mod preview;
 pub mod sampler;
-pub mod scene;
 
 pub use camera::Camera;
 pub use gbuffer::{GBuffer, GBufferRenderer, ViewStats, BACKGROUND};
 pub use plan::{plan, PlanConfig, View, ViewPlan};
-pub use scene::{Aabb, Chunk, RasterVertex, RegionInfo, RenderScene, SemanticMap, Wrap};

@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::render::camera::Camera;
-use crate::render::scene::RenderScene;
+use crate::scene::RenderScene;
 
 pub const PLAN_VERSION: u32 = 1;
 
@@ -584,7 +584,7 @@ pub fn reference_cameras(scene: &RenderScene, n: usize) -> Vec<Camera> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::render::scene::{Chunk, RasterVertex};
+    use crate::scene::{Chunk, RasterVertex};
 
     /// A flat 10 × 10 ground of 2 triangles with a 2 × 2 × 4 block on it (Y up).
     fn block_scene() -> RenderScene {
@@ -602,7 +602,7 @@ mod tests {
             indices: vec![0, 1, 2, 0, 2, 3],
             region: 0,
             triangle_base: 0,
-            bounds: crate::render::scene::Aabb::EMPTY,
+            bounds: crate::scene::Aabb::EMPTY,
         };
         chunks.push(quad([
             [-5.0, 0.0, -5.0],

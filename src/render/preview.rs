@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::render::gbuffer::{GBuffer, BACKGROUND};
 pub use crate::render::sampler::{linear_to_srgb, srgb_to_linear};
 use crate::render::sampler::{ColourSpace, Texels};
-use crate::render::scene::{RenderScene, Wrap};
+use crate::scene::{RenderScene, Wrap};
 
 /// Something that gives a region's colour at a texture coordinate.
 pub trait TextureSampler {

@@ -2,7 +2,7 @@
 //! `field fit` and the preview renders all filter texels through [`bilinear`], so that they agree
 //! on texel centres, wrap modes and colour space.
 
-use crate::render::scene::Wrap;
+use crate::scene::Wrap;
 
 /// Which numbers a lookup filters and returns.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

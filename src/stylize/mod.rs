@@ -17,33 +17,29 @@
 //! and at each stage and level boundary; `resume` continues from the last checkpoint.
 
 pub mod checkpoint;
+mod deferred;
+mod distill;
+mod optimise;
+mod previews;
 pub mod style;
-pub mod texture;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
-use crate::bake::charts::{bake_charts, UvTriangle};
+use crate::bake::charts::{bake_charts, chart_mask};
 use crate::error::{Error, Result};
-use crate::field::{psnr, AdamConfig, Batch, DistillConfig, Field, FieldConfig, Trainer};
+use crate::field::{Field, FieldConfig};
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
-use crate::loss::matting::{MattingLoss, MattingStats};
-use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
-use crate::render::gbuffer::{GBuffer, GBufferRenderer, BACKGROUND};
-use crate::render::plan::{plan, PlanConfig, ViewPlan};
-use crate::render::preview::{self, RegionTextures};
-use crate::render::sampler::Texels;
-use crate::render::scene::RenderScene;
+use crate::render::gbuffer::GBufferRenderer;
+use crate::render::plan::{plan, PlanConfig};
+use crate::render::preview;
+use crate::scene::texture::RegionTexture;
+use crate::scene::RenderScene;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
-use style::Rgb;
-use texture::{ChartTexels, RegionTexture};
 
 /// Grid parameters per texel by default: where distillation PSNR against parameters per texel
 /// flattens on the measured photographs of smooth content; finely grained ones (weathered
@@ -247,13 +243,6 @@ impl OutDir {
 /// Calls back with (stage, done, total) as the run goes.
 pub type Progress<'a> = &'a dyn Fn(&str, u64, u64);
 
-/// One foreground sample of a view: its pixel and the field query it makes.
-struct ViewSamples {
-    pixel: Vec<u32>,
-    uv: Vec<[f32; 2]>,
-    region: Vec<u32>,
-}
-
 /// What to stylize and where the results go.
 pub struct Job<'a> {
     pub scene: &'a Path,
@@ -312,12 +301,11 @@ pub fn stylize(
             scene_path.display()
         )));
     }
-    // Each region's UV triangles: its charts, for distillation now and for baking at the end.
-    let charts: Vec<Vec<UvTriangle>> = (0..regions).map(|r| uv_triangles(&scene, r)).collect();
     let mut textures = Vec::with_capacity(regions as usize);
-    for (r, tris) in charts.iter().enumerate() {
-        let img = scene.decode_region_texture(r)?;
-        textures.push(RegionTexture::new(&img, scene.regions()[r].wrap, tris));
+    for r in 0..regions {
+        let img = scene.decode_region_texture(r as usize)?;
+        let wrap = scene.regions()[r as usize].wrap;
+        textures.push(RegionTexture::new(&img, wrap, &scene.uv_triangles(r)));
     }
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
@@ -353,7 +341,7 @@ pub fn stylize(
     // Distillation.
     let t = Instant::now();
     if state.stage == Stage::Distill {
-        distill(
+        distill::distill(
             ctx,
             cfg,
             &textures,
@@ -385,15 +373,18 @@ pub fn stylize(
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
     renderer.set_memory_budget(cfg.gpu_budget);
     if state.stage == Stage::Style {
-        optimise(
+        let inputs = optimise::StyleInputs {
             ctx,
             weights,
             cfg,
-            &style_img,
-            &style_labels,
-            &views,
+            style_img: &style_img,
+            style_labels: &style_labels,
+            views: &views,
+            textures: &textures,
+        };
+        optimise::optimise(
+            &inputs,
             &mut renderer,
-            &textures,
             &mut state,
             &mut field,
             &mut checkpoints,
@@ -411,11 +402,17 @@ pub fn stylize(
     let t = Instant::now();
     crate::field::save(&field, &dirs.field())?;
     let mut baked = Vec::with_capacity(regions as usize);
-    for (r, (tex, tris)) in textures.iter().zip(&charts).enumerate() {
+    for (r, tex) in textures.iter().enumerate() {
         progress("bake", r as u64, regions as u64);
         let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
         let h = ((tex.height as f32 * cfg.texture_scale).round() as u32).max(1);
-        let rgb = bake_charts(ctx, &field, r as u32, w, h, tris, cfg.gutter)?;
+        // At the texture's own size the charts are the ones distillation sampled.
+        let mask = if (w, h) == (tex.width, tex.height) {
+            tex.chart_mask()
+        } else {
+            chart_mask(&scene.uv_triangles(r as u32), w, h)
+        };
+        let rgb = bake_charts(ctx, &field, r as u32, [w, h], &mask, cfg.gutter)?;
         report.texels_baked += w as u64 * h as u64;
         baked.push(to_rgba(&rgb, w, h, tex));
     }
@@ -438,7 +435,7 @@ pub fn stylize(
     report.stages.push(("bake", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
-    previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
+    previews::previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
@@ -486,21 +483,6 @@ fn ends(v: &[f32]) -> (f32, f32) {
     (mean(&v[..k]), mean(&v[v.len() - k..]))
 }
 
-/// The UV triangles of one region: its charts.
-fn uv_triangles(scene: &RenderScene, region: u32) -> Vec<UvTriangle> {
-    scene
-        .chunks
-        .iter()
-        .filter(|c| c.region == region)
-        .flat_map(|c| {
-            c.indices
-                .chunks_exact(3)
-                .map(|t| t.iter().map(|&i| c.vertices[i as usize].uv))
-                .map(|mut t| std::array::from_fn(|_| t.next().expect("three corners")))
-        })
-        .collect()
-}
-
 /// The baked colours as RGBA, alpha carried over from the original where the size is the same.
 fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image::RgbaImage {
     let same = (w, h) == (original.width, original.height);
@@ -510,320 +492,4 @@ fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image:
         let a = if same { original.alpha[i] } else { 255 };
         image::Rgba([c[0], c[1], c[2], a])
     })
-}
-
-/// Distils the field from the textures, sampling chart texels uniformly over all regions, until
-/// the PSNR target or the step budget.
-fn distill(
-    ctx: &Arc<Context>,
-    cfg: &StylizeConfig,
-    textures: &[RegionTexture],
-    state: &mut State,
-    field: &mut Field,
-    checkpoints: &mut Checkpoints,
-    progress: Progress<'_>,
-) -> Result<()> {
-    let adam = AdamConfig {
-        lr: cfg.distill_lr,
-        ..AdamConfig::default()
-    };
-    let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
-    let mut source = ChartTexels::new(textures);
-    let distill_cfg = DistillConfig {
-        steps: cfg.distill_steps,
-        psnr_target: Some(cfg.distill_psnr_db),
-        check_every: 50,
-        // A strided sample is enough to decide whether to stop; the report measures more.
-        check_texels: 1 << 16,
-        seed: cfg.seed,
-    };
-    let mut last_save = Instant::now();
-    let from = state.distill_step;
-    crate::field::distill(
-        &mut trainer,
-        &mut source,
-        &distill_cfg,
-        from,
-        &mut |trainer, s| {
-            state.distill_step = s.step;
-            state.psnr_db = s.psnr_db.or(state.psnr_db);
-            progress("distill", s.step as u64, cfg.distill_steps as u64);
-            if last_save.elapsed() >= cfg.checkpoint_interval {
-                *field = trainer.download()?;
-                checkpoints.save(state, field)?;
-                last_save = Instant::now();
-            }
-            Ok(())
-        },
-    )?;
-    state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
-    // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
-    *field = trainer.download()?;
-    field.optimizer = None;
-    state.stage = Stage::Style;
-    checkpoints.save(state, field)
-}
-
-/// The foreground samples of a G-buffer, UVs wrapped as the sampler wraps them.
-fn view_samples(g: &GBuffer, textures: &[RegionTexture]) -> ViewSamples {
-    let k = g.samples as usize;
-    let mut s = ViewSamples {
-        pixel: Vec::new(),
-        uv: Vec::new(),
-        region: Vec::new(),
-    };
-    for (i, (&r, &uv)) in g.region.iter().zip(&g.uv).enumerate() {
-        if r != BACKGROUND {
-            s.pixel.push((i / k) as u32);
-            s.uv.push(textures[r as usize].fold(uv));
-            s.region.push(r);
-        }
-    }
-    s
-}
-
-/// A view image from per-sample colours: each pixel the mean of its k samples, the background
-/// samples sky-coloured.
-fn compose(g: &GBuffer, s: &ViewSamples, colours: &[[f32; 3]], sky: [f32; 3]) -> Rgb {
-    let (w, h, k) = (g.width, g.height, g.samples as f32);
-    let mut data = Vec::with_capacity((w * h * 3) as usize);
-    for _ in 0..w * h {
-        data.extend_from_slice(&sky);
-    }
-    let mut fg = vec![0u32; (w * h) as usize];
-    for &p in &s.pixel {
-        fg[p as usize] += 1;
-    }
-    for (p, n) in fg.iter().enumerate() {
-        if *n > 0 {
-            let bg = (k - *n as f32) / k;
-            for c in 0..3 {
-                data[p * 3 + c] = sky[c] * bg;
-            }
-        }
-    }
-    for (&p, c) in s.pixel.iter().zip(colours) {
-        for ch in 0..3 {
-            data[p as usize * 3 + ch] += c[ch] / k;
-        }
-    }
-    Rgb {
-        width: w,
-        height: h,
-        data,
-    }
-}
-
-fn content_colours(s: &ViewSamples, textures: &[RegionTexture]) -> Vec<[f32; 3]> {
-    s.uv.iter()
-        .zip(&s.region)
-        .map(|(&uv, &r)| textures[r as usize].sample(uv))
-        .collect()
-}
-
-/// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
-fn view_batch(cfg: &StylizeConfig) -> u32 {
-    (cfg.resolution * cfg.resolution).div_ceil(4) * 4
-}
-
-#[allow(clippy::too_many_arguments)]
-fn optimise(
-    ctx: &Arc<Context>,
-    weights: &VggWeights,
-    cfg: &StylizeConfig,
-    style_img: &image::RgbImage,
-    style_labels: &image::GrayImage,
-    views: &ViewPlan,
-    renderer: &mut GBufferRenderer,
-    textures: &[RegionTexture],
-    state: &mut State,
-    field: &mut Field,
-    checkpoints: &mut Checkpoints,
-    progress: Progress<'_>,
-) -> Result<()> {
-    let adam = AdamConfig {
-        lr: cfg.style_lr,
-        ..AdamConfig::default()
-    };
-    let mut trainer = Trainer::new(ctx, field, view_batch(cfg), adam)?;
-    let loss_cfg = LossConfig {
-        content_weight: cfg.content_weight,
-        style_weight: cfg.style_weight,
-        semantic_weight: cfg.semantic_weight,
-        ..LossConfig::default()
-    };
-    let mut loss = PerceptualLoss::new(ctx, weights, cfg.resolution, cfg.resolution, loss_cfg)?;
-    let (res, pht) = (cfg.resolution, cfg.photoreal_weight);
-    let matting = (pht > 0.0)
-        .then(|| MattingLoss::new(ctx, res, res, pht))
-        .transpose()?;
-    let total_steps = cfg.levels as u64 * cfg.steps_per_level as u64;
-    let mut last_save = Instant::now();
-    while state.level < cfg.levels {
-        let level = state.level;
-        let level_views: Vec<usize> = (0..views.views.len())
-            .filter(|&i| views.views[i].level == level as usize)
-            .collect();
-        if level_views.is_empty() {
-            return Err(Error::InvalidInput(format!(
-                "the view plan has no views at level {level}"
-            )));
-        }
-        let count = if level == 0 { 1 } else { cfg.patches_per_level };
-        let patches = style::patches(
-            style_img,
-            Some(style_labels),
-            level,
-            cfg.levels,
-            count,
-            cfg.resolution.max(style::MIN_PATCH),
-            cfg.seed,
-        );
-        let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
-        for p in &patches {
-            let (rgb, labels) = (&p.rgb, p.labels.as_deref());
-            style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
-        }
-        // Per view: c's features and, with the photorealism term, its matting statistics.
-        let mut content_cache: Vec<Option<(ContentTargets, Option<MattingStats>)>> =
-            level_views.iter().map(|_| None).collect();
-        while state.step < cfg.steps_per_level {
-            let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x57e9 << 32) ^ state.style_steps);
-            let which = rng.gen_range(0..level_views.len());
-            let view = &views.views[level_views[which]];
-            let g = renderer.render(&view.camera())?;
-            let s = view_samples(&g, textures);
-            if s.pixel.is_empty() {
-                // A view that sees nothing teaches nothing; it still counts as a step so that
-                // the schedule ends.
-                state.step += 1;
-                state.style_steps += 1;
-                continue;
-            }
-            if content_cache[which].is_none() {
-                let c = compose(&g, &s, &content_colours(&s, textures), cfg.sky);
-                let stats = matting.as_ref().map(|m| m.stats(&c.data)).transpose()?;
-                content_cache[which] = Some((loss.content_targets(&c.data)?, stats));
-            }
-            let z_samples = trainer.forward(&s.uv, &s.region)?;
-            let z = compose(&g, &s, &z_samples, cfg.sky);
-            let patch = &style_targets[rng.gen_range(0..style_targets.len())];
-            // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
-            let mask = g.coverage();
-            let (content, stats) = content_cache[which].as_ref().expect("filled");
-            let view_labels = (cfg.semantic_weight > 0.0).then(|| labels::pixel_labels(&g));
-            let mut value =
-                loss.eval(&z.data, Some(&mask), view_labels.as_deref(), content, patch)?;
-            // L_pht is unmasked: the sky is flat in c and in z, so L costs nothing there.
-            let photoreal = match (&matting, stats) {
-                (Some(m), Some(stats)) if level >= cfg.photoreal_warmup => {
-                    let p = m.eval(&z.data, stats)?;
-                    value
-                        .grad
-                        .iter_mut()
-                        .zip(&p.grad)
-                        .for_each(|(g, d)| *g += d);
-                    p.loss
-                }
-                _ => 0.0,
-            };
-            // dL/dz per pixel to dL/dcolour per sample: each sample weighs 1/k in its pixel.
-            let k = g.samples as f32;
-            let n = s.pixel.len().div_ceil(4) * 4;
-            let mut grad = vec![[0.0f32; 3]; n];
-            for (gs, &p) in grad.iter_mut().zip(&s.pixel) {
-                *gs = std::array::from_fn(|c| value.grad[p as usize * 3 + c] / k);
-            }
-            let (mut uv, mut region) = (s.uv.clone(), s.region.clone());
-            // Padding samples carry no gradient, so they change nothing.
-            uv.resize(n, [0.0, 0.0]);
-            region.resize(n, 0);
-            trainer.step_output_grad(&Batch {
-                uv: &uv,
-                region: &region,
-                target: &grad,
-                ranges: &[],
-            })?;
-            state.content_loss.push(value.content);
-            state.style_loss.push(value.style);
-            state.photoreal_loss.push(photoreal);
-            state.semantic_loss.push(value.semantic);
-            state.step += 1;
-            state.style_steps += 1;
-            progress("stylize", state.style_steps, total_steps);
-            if last_save.elapsed() >= cfg.checkpoint_interval {
-                *field = trainer.download()?;
-                checkpoints.save(state, field)?;
-                last_save = Instant::now();
-            }
-        }
-        state.level += 1;
-        state.step = 0;
-        if state.level == cfg.levels {
-            state.stage = Stage::Done;
-        }
-        *field = trainer.download()?;
-        checkpoints.save(state, field)?;
-        last_save = Instant::now();
-    }
-    Ok(())
-}
-
-/// Before/after renders of a few planned views of the middle level with their class ids
-/// (`labels_NN.png`, 8-bit grey), and a contact sheet with the befores on top and the afters
-/// below. They are shaded as `stylecity render` shades a view (filtered in linear light), so
-/// that the two show the same view alike.
-fn previews(
-    cfg: &StylizeConfig,
-    views: &ViewPlan,
-    renderer: &mut GBufferRenderer,
-    textures: &[RegionTexture],
-    baked: &[image::RgbaImage],
-    dirs: &OutDir,
-) -> Result<()> {
-    let dir = dirs.previews();
-    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    // The middle level: zoomed in enough to show texture detail, wide enough to show context.
-    let middle = (cfg.levels / 2) as usize;
-    let pool: Vec<&crate::render::plan::View> =
-        views.views.iter().filter(|v| v.level == middle).collect();
-    let n = pool.len();
-    let count = (cfg.previews as usize).min(n);
-    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
-    let original = textures
-        .iter()
-        .map(|t| Texels {
-            width: t.width,
-            height: t.height,
-            rgb: t.rgb.clone(),
-        })
-        .collect();
-    let before_textures = RegionTextures::new(original, wraps.clone())?;
-    let after_textures =
-        RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
-    // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
-    let sky = cfg.sky.map(preview::srgb_to_linear);
-    let mut sheet = Vec::new();
-    let mut afters = Vec::new();
-    for i in 0..count {
-        let view = pool[i * n / count];
-        let g = renderer.render(&view.camera())?;
-        let shade =
-            |t: &RegionTextures| preview::to_srgb8(&preview::shade(&g, t, sky), g.width, g.height);
-        let (before, after) = (shade(&before_textures), shade(&after_textures));
-        preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
-        preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
-        let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(&g))
-            .expect("one class per pixel");
-        let path = dir.join(format!("labels_{i:02}.png"));
-        ids.save(&path)
-            .map_err(|e| Error::format(&path, e.to_string()))?;
-        sheet.push(before);
-        afters.push(after);
-    }
-    if sheet.is_empty() {
-        return Ok(());
-    }
-    sheet.extend(afters);
-    preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
 }

@@ -6,9 +6,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use stylecity::cpu::raster::raster;
 use stylecity::render::preview::{self, RegionTextures, TextureSampler};
-use stylecity::render::{
-    Aabb, Camera, Chunk, GBuffer, GBufferRenderer, RasterVertex, RenderScene, BACKGROUND,
-};
+use stylecity::render::{Camera, GBuffer, GBufferRenderer, BACKGROUND};
+use stylecity::scene::{Aabb, Chunk, RasterVertex, RenderScene};
 
 use crate::common::{check_golden_image, gpu};
 

@@ -5,7 +5,7 @@ use crate::bake::charts::{chart_mask, UvTriangle};
 use crate::error::Result;
 use crate::field::{DistillSource, Texel};
 use crate::render::sampler::{bilinear, ColourSpace, Texels};
-use crate::render::scene::Wrap;
+use crate::scene::Wrap;
 
 pub struct RegionTexture {
     pub width: u32,
@@ -38,6 +38,15 @@ impl RegionTexture {
             charts,
             wrap,
         }
+    }
+
+    /// The chart texels as a mask over the texture, as [`chart_mask`] made it.
+    pub fn chart_mask(&self) -> Vec<bool> {
+        let mut mask = vec![false; self.rgb.len()];
+        for &i in &self.charts {
+            mask[i as usize] = true;
+        }
+        mask
     }
 
     /// The UV folded into [0,1]² as the sampler folds it: the point the field is asked about.

@@ -4,6 +4,7 @@
 //! coordinates (3D Tiles: tile transforms, RTC centres and the Y-up → Z-up turn applied by
 //! `stylecity_tiles`) minus one f64 scene origin, stored as f32: city tilesets sit millions of
 //! metres from the Earth's centre, where f32 world coordinates would be decimetres apart.
+//! [`texture`] holds a region's original texture as distillation and the content views read it.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -13,7 +14,10 @@ use glam::Vec3;
 use serde_json::Value;
 use stylecity_tiles::{mesh, Filter, GltfAsset, ObjScene, Refine, Scene, Tileset, TriangleMesh};
 
+use crate::bake::charts::UvTriangle;
 use crate::error::{Error, Result};
+
+pub mod texture;
 
 /// Most triangles in one chunk: the unit of frustum culling and of GPU upload.
 pub const CHUNK_TRIANGLES: usize = 1 << 16;
@@ -588,6 +592,20 @@ impl RenderScene {
 
     pub fn regions(&self) -> &[RegionInfo] {
         &self.regions
+    }
+
+    /// The UV triangles of one region: its charts, which distillation samples and baking fills.
+    pub fn uv_triangles(&self, region: u32) -> Vec<UvTriangle> {
+        self.chunks
+            .iter()
+            .filter(|c| c.region == region)
+            .flat_map(|c| {
+                c.indices
+                    .chunks_exact(3)
+                    .map(|t| t.iter().map(|&i| c.vertices[i as usize].uv))
+                    .map(|mut t| std::array::from_fn(|_| t.next().expect("three corners")))
+            })
+            .collect()
     }
 
     pub fn triangle_count(&self) -> usize {

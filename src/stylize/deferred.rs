@@ -1,0 +1,92 @@
+//! Deferred back-propagation (paper §3.2): a view is rendered once as a G-buffer, its foreground
+//! samples query the field, the colours are composited over the sky into the image the losses
+//! see, and the losses' per-pixel gradient is scattered back to the samples.
+
+use crate::render::gbuffer::{GBuffer, BACKGROUND};
+use crate::scene::texture::RegionTexture;
+
+use super::style::Rgb;
+
+/// One foreground sample of a view: its pixel and the field query it makes.
+pub(super) struct ViewSamples {
+    pub pixel: Vec<u32>,
+    pub uv: Vec<[f32; 2]>,
+    pub region: Vec<u32>,
+}
+
+/// The foreground samples of a G-buffer, UVs wrapped as the sampler wraps them.
+pub(super) fn view_samples(g: &GBuffer, textures: &[RegionTexture]) -> ViewSamples {
+    let k = g.samples as usize;
+    let mut s = ViewSamples {
+        pixel: Vec::new(),
+        uv: Vec::new(),
+        region: Vec::new(),
+    };
+    for (i, (&r, &uv)) in g.region.iter().zip(&g.uv).enumerate() {
+        if r != BACKGROUND {
+            s.pixel.push((i / k) as u32);
+            s.uv.push(textures[r as usize].fold(uv));
+            s.region.push(r);
+        }
+    }
+    s
+}
+
+/// A view image from per-sample colours: each pixel the mean of its k samples, the background
+/// samples sky-coloured.
+pub(super) fn compose(g: &GBuffer, s: &ViewSamples, colours: &[[f32; 3]], sky: [f32; 3]) -> Rgb {
+    let (w, h, k) = (g.width, g.height, g.samples as f32);
+    let mut data = Vec::with_capacity((w * h * 3) as usize);
+    for _ in 0..w * h {
+        data.extend_from_slice(&sky);
+    }
+    let mut fg = vec![0u32; (w * h) as usize];
+    for &p in &s.pixel {
+        fg[p as usize] += 1;
+    }
+    for (p, n) in fg.iter().enumerate() {
+        if *n > 0 {
+            let bg = (k - *n as f32) / k;
+            for c in 0..3 {
+                data[p * 3 + c] = sky[c] * bg;
+            }
+        }
+    }
+    for (&p, c) in s.pixel.iter().zip(colours) {
+        for ch in 0..3 {
+            data[p as usize * 3 + ch] += c[ch] / k;
+        }
+    }
+    Rgb {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+/// The content view's colour at each sample, from the original textures.
+pub(super) fn content_colours(s: &ViewSamples, textures: &[RegionTexture]) -> Vec<[f32; 3]> {
+    s.uv.iter()
+        .zip(&s.region)
+        .map(|(&uv, &r)| textures[r as usize].sample(uv))
+        .collect()
+}
+
+/// dL/dz per pixel to dL/dcolour per sample, padded to a multiple of 4 samples: each sample
+/// weighs 1/k in its pixel, and padding samples carry no gradient, so they change nothing.
+pub(super) fn scatter(
+    g: &GBuffer,
+    s: &ViewSamples,
+    pixel_grad: &[f32],
+) -> (Vec<[f32; 2]>, Vec<u32>, Vec<[f32; 3]>) {
+    let k = g.samples as f32;
+    let n = s.pixel.len().div_ceil(4) * 4;
+    let mut grad = vec![[0.0f32; 3]; n];
+    for (gs, &p) in grad.iter_mut().zip(&s.pixel) {
+        *gs = std::array::from_fn(|c| pixel_grad[p as usize * 3 + c] / k);
+    }
+    let (mut uv, mut region) = (s.uv.clone(), s.region.clone());
+    uv.resize(n, [0.0, 0.0]);
+    region.resize(n, 0);
+    (uv, region, grad)
+}

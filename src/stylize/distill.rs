@@ -1,0 +1,64 @@
+//! The distillation stage (L_tex): the field learns the original textures before styling.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::error::Result;
+use crate::field::{psnr, AdamConfig, DistillConfig, Field, Trainer};
+use crate::gpu::Context;
+use crate::scene::texture::{ChartTexels, RegionTexture};
+
+use super::checkpoint::{Checkpoints, Stage, State};
+use super::{Progress, StylizeConfig};
+
+/// Distils the field from the textures, sampling chart texels uniformly over all regions, until
+/// the PSNR target or the step budget.
+pub(super) fn distill(
+    ctx: &Arc<Context>,
+    cfg: &StylizeConfig,
+    textures: &[RegionTexture],
+    state: &mut State,
+    field: &mut Field,
+    checkpoints: &mut Checkpoints,
+    progress: Progress<'_>,
+) -> Result<()> {
+    let adam = AdamConfig {
+        lr: cfg.distill_lr,
+        ..AdamConfig::default()
+    };
+    let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
+    let mut source = ChartTexels::new(textures);
+    let distill_cfg = DistillConfig {
+        steps: cfg.distill_steps,
+        psnr_target: Some(cfg.distill_psnr_db),
+        check_every: 50,
+        // A strided sample is enough to decide whether to stop; the report measures more.
+        check_texels: 1 << 16,
+        seed: cfg.seed,
+    };
+    let mut last_save = Instant::now();
+    let from = state.distill_step;
+    crate::field::distill(
+        &mut trainer,
+        &mut source,
+        &distill_cfg,
+        from,
+        &mut |trainer, s| {
+            state.distill_step = s.step;
+            state.psnr_db = s.psnr_db.or(state.psnr_db);
+            progress("distill", s.step as u64, cfg.distill_steps as u64);
+            if last_save.elapsed() >= cfg.checkpoint_interval {
+                *field = trainer.download()?;
+                checkpoints.save(state, field)?;
+                last_save = Instant::now();
+            }
+            Ok(())
+        },
+    )?;
+    state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
+    // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
+    *field = trainer.download()?;
+    field.optimizer = None;
+    state.stage = Stage::Style;
+    checkpoints.save(state, field)
+}

@@ -1,0 +1,70 @@
+//! Before/after previews of a finished run.
+
+use crate::error::{Error, Result};
+use crate::labels;
+use crate::render::gbuffer::GBufferRenderer;
+use crate::render::plan::ViewPlan;
+use crate::render::preview::{self, RegionTextures};
+use crate::render::sampler::Texels;
+use crate::scene::texture::RegionTexture;
+
+use super::{OutDir, StylizeConfig};
+
+/// Before/after renders of a few planned views of the middle level with their class ids
+/// (`labels_NN.png`, 8-bit grey), and a contact sheet with the befores on top and the afters
+/// below. They are shaded as `stylecity render` shades a view (filtered in linear light), so
+/// that the two show the same view alike.
+pub(super) fn previews(
+    cfg: &StylizeConfig,
+    views: &ViewPlan,
+    renderer: &mut GBufferRenderer,
+    textures: &[RegionTexture],
+    baked: &[image::RgbaImage],
+    dirs: &OutDir,
+) -> Result<()> {
+    let dir = dirs.previews();
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    // The middle level: zoomed in enough to show texture detail, wide enough to show context.
+    let middle = (cfg.levels / 2) as usize;
+    let pool: Vec<&crate::render::plan::View> =
+        views.views.iter().filter(|v| v.level == middle).collect();
+    let n = pool.len();
+    let count = (cfg.previews as usize).min(n);
+    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
+    let original = textures
+        .iter()
+        .map(|t| Texels {
+            width: t.width,
+            height: t.height,
+            rgb: t.rgb.clone(),
+        })
+        .collect();
+    let before_textures = RegionTextures::new(original, wraps.clone())?;
+    let after_textures =
+        RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
+    // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
+    let sky = cfg.sky.map(preview::srgb_to_linear);
+    let mut sheet = Vec::new();
+    let mut afters = Vec::new();
+    for i in 0..count {
+        let view = pool[i * n / count];
+        let g = renderer.render(&view.camera())?;
+        let shade =
+            |t: &RegionTextures| preview::to_srgb8(&preview::shade(&g, t, sky), g.width, g.height);
+        let (before, after) = (shade(&before_textures), shade(&after_textures));
+        preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
+        preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
+        let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(&g))
+            .expect("one class per pixel");
+        let path = dir.join(format!("labels_{i:02}.png"));
+        ids.save(&path)
+            .map_err(|e| Error::format(&path, e.to_string()))?;
+        sheet.push(before);
+        afters.push(after);
+    }
+    if sheet.is_empty() {
+        return Ok(());
+    }
+    sheet.extend(afters);
+    preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
+}
