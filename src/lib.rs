@@ -14,6 +14,7 @@ pub mod labels;
 pub mod loss;
 pub mod render;
 pub mod scene;
+pub mod sky;
 pub mod stylize;
 pub mod vgg;
 

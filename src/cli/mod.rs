@@ -7,6 +7,7 @@ mod field;
 mod info;
 mod labels;
 mod render;
+mod sky;
 mod style2d;
 mod stylize;
 mod tiles;
@@ -82,6 +83,8 @@ enum Command {
     Stylize(stylize::StylizeArgs),
     /// The main job on the procedural demo city with a bundled style photo.
     Demo(stylize::DemoArgs),
+    /// A style-aligned 360° sky from a style image: EXR, PNG and CesiumJS sky-box faces.
+    Sky(sky::SkyArgs),
     /// How a restyle did: eSSIM, perceptual and style distances, edge energy of before/after.
     Eval(eval::EvalArgs),
 }
@@ -147,6 +150,7 @@ pub fn main() -> ExitCode {
         Command::Stylize(args) => stylize::stylize(&global, &args),
         Command::Demo(args) => stylize::demo(&global, &args),
         Command::Eval(args) => eval::run(&global, &args),
+        Command::Sky(args) => sky::run(&global, &args),
     };
     // A run the validation layer objected to has failed, even if it produced its output: the
     // CLI-driven tests count on the exit status.

@@ -7,9 +7,10 @@ use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::render::plan::{reference_cameras, CoverageTracker, ViewKind};
-use stylecity::render::preview::{self, RegionTextures};
+use stylecity::render::preview::{self, Backdrop, RegionTextures};
 use stylecity::render::{plan, GBufferRenderer, PlanConfig, ViewPlan};
 use stylecity::scene::RenderScene;
+use stylecity::sky::Panorama;
 
 use super::{summary, Global};
 
@@ -77,6 +78,10 @@ pub struct RenderArgs {
     /// Sky colour as sRGB 0-255 r,g,b.
     #[arg(long, value_delimiter = ',', default_value = "135,185,235")]
     background: Vec<u8>,
+    /// A sky panorama (equirectangular, 2:1, EXR linear or PNG/JPEG sRGB; e.g. `stylecity
+    /// sky`'s sky.exr) shown behind the scene instead of --background.
+    #[arg(long)]
+    sky: Option<PathBuf>,
     /// Samples per pixel (a square number: supersampled s × s).
     #[arg(long, default_value_t = 4)]
     samples: u32,
@@ -189,6 +194,7 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
         anyhow::bail!("--background takes three numbers r,g,b (0-255)");
     };
     let background = [r, g, b].map(|c| preview::srgb_to_linear(c as f32 / 255.0));
+    let sky = a.sky.as_deref().map(Panorama::load).transpose()?;
     let scene = open_scene(&a.scene)?;
     let plan = ViewPlan::load(&a.views)?;
     if plan
@@ -216,10 +222,15 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     let mut uploads = 0;
     let mut coverage = 0.0;
     for v in views {
-        let gbuf = renderer.render(&v.camera())?;
+        let camera = v.camera();
+        let gbuf = renderer.render(&camera)?;
         uploads += renderer.last_stats().uploaded_chunks;
         coverage += gbuf.coverage().iter().sum::<f32>() as f64 / (gbuf.width * gbuf.height) as f64;
-        let px = preview::shade(&gbuf, &textures, background);
+        let backdrop = match &sky {
+            Some(pano) => Backdrop::Sky(pano, camera),
+            None => Backdrop::Colour(background),
+        };
+        let px = preview::shade(&gbuf, &textures, &backdrop);
         let img = preview::to_srgb8(&px, gbuf.width, gbuf.height);
         preview::write_png(&img, &a.out.join(format!("view_{:04}.png", v.index)))?;
         images.push(img);

@@ -108,6 +108,13 @@ pub struct Settings {
     /// GPU memory for cached geometry, MiB.
     #[arg(long = "gpu-budget-mib", default_value_t = 512)]
     gpu_budget_mib: u64,
+    /// A sky panorama for the previews (equirectangular 2:1, EXR or PNG/JPEG), e.g. from the
+    /// paper's sky program; without it one is synthesised from the style image into OUT/sky/.
+    #[arg(long)]
+    sky: Option<PathBuf>,
+    /// Width of the synthesised sky panorama (the height is half).
+    #[arg(long = "sky-size", default_value_t = 4096)]
+    sky_size: u32,
 }
 
 impl Settings {
@@ -133,6 +140,8 @@ impl Settings {
             seed: self.seed,
             field_budget: self.field_budget,
             gpu_budget: self.gpu_budget_mib << 20,
+            sky_panorama: self.sky.clone(),
+            sky_size: self.sky_size,
             field: FieldConfig {
                 levels: self.grid_levels,
                 log2_table: self.log2_table,
@@ -257,6 +266,7 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     let mut m = extra;
     m.insert("regions".into(), json!(r.regions));
     m.insert("labels".into(), json!(r.labels));
+    m.insert("sky".into(), json!(r.sky));
     m.insert("style_labels".into(), json!(r.style_labels));
     m.insert("views".into(), json!(r.views));
     m.insert("distill_steps".into(), json!(r.distill_steps));
@@ -330,6 +340,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             distill_steps: 150,
             patches_per_level: 1,
             previews: 3,
+            sky_size: 1024,
             style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
             ..StylizeConfig::default()

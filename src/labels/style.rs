@@ -23,6 +23,10 @@ use crate::error::{Error, Result};
 const SKY_MIN_LUMA: f32 = 0.35;
 /// The largest luminance step to a 4-neighbour inside a smooth region.
 const SMOOTH_STEP: f32 = 0.035;
+/// The window (radius, px) in which a sky pixel may have at most [`SMOOTH_MAX_ROUGH`] rough
+/// pixels.
+const SMOOTH_RADIUS: usize = 3;
+const SMOOTH_MAX_ROUGH: u32 = 2;
 /// The largest colour step (max over RGB) that a region grows across.
 const GROW_STEP: f32 = 0.06;
 /// The largest saturation (HSV) of ground.
@@ -74,13 +78,19 @@ pub fn segment(img: &image::RgbImage) -> image::GrayImage {
         .map(|c| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2])
         .collect();
     let hsv: Vec<(f32, f32)> = rgb.iter().map(|c| hue_sat(*c)).collect();
-    // Smooth: no 4-neighbour differs by more than SMOOTH_STEP in luminance.
-    let smooth: Vec<bool> = (0..w * h)
+    // Rough: some 4-neighbour differs by more than SMOOTH_STEP in luminance.
+    let rough: Vec<bool> = (0..w * h)
         .map(|i| {
             let (x, y) = (i % w, i / w);
-            neighbours(x, y, w, h).all(|j| (luma[i] - luma[j]).abs() <= SMOOTH_STEP)
+            neighbours(x, y, w, h).any(|j| (luma[i] - luma[j]).abs() > SMOOTH_STEP)
         })
         .collect();
+    // Smooth: (almost) no rough pixel in the window around. A pale façade is smooth between
+    // its windows pixel by pixel, but not over a window's width, where sky is.
+    let smooth = window_counts(&rough, w, h, SMOOTH_RADIUS)
+        .into_iter()
+        .map(|n| n <= SMOOTH_MAX_ROUGH)
+        .collect::<Vec<bool>>();
     let sky = grow(w, h, &rgb, 0..w, |i| luma[i] >= SKY_MIN_LUMA && smooth[i]);
     let plant = |i: usize| PLANT_HUES.contains(&hsv[i].0) && hsv[i].1 >= PLANT_MIN_SAT;
     let ground = grow(w, h, &rgb, (0..w).map(|x| (h - 1) * w + x), |i| {
@@ -100,6 +110,29 @@ pub fn segment(img: &image::RgbImage) -> image::GrayImage {
         })
         .collect();
     image::GrayImage::from_raw(w as u32, h as u32, label).expect("sized by construction")
+}
+
+/// For every pixel, how many `flags` are set in the (2r+1)² window around it (clipped at the
+/// borders), by a summed-area table.
+fn window_counts(flags: &[bool], w: usize, h: usize, r: usize) -> Vec<u32> {
+    let mut sat = vec![0u32; (w + 1) * (h + 1)];
+    for y in 0..h {
+        for x in 0..w {
+            sat[(y + 1) * (w + 1) + x + 1] =
+                flags[y * w + x] as u32 + sat[y * (w + 1) + x + 1] + sat[(y + 1) * (w + 1) + x]
+                    - sat[y * (w + 1) + x];
+        }
+    }
+    (0..w * h)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            let (x0, y0) = (x.saturating_sub(r), y.saturating_sub(r));
+            let (x1, y1) = ((x + r + 1).min(w), (y + r + 1).min(h));
+            sat[y1 * (w + 1) + x1] + sat[y0 * (w + 1) + x0]
+                - sat[y0 * (w + 1) + x1]
+                - sat[y1 * (w + 1) + x0]
+        })
+        .collect()
 }
 
 fn neighbours(x: usize, y: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
@@ -161,6 +194,47 @@ mod tests {
         assert_eq!(at(6, 15), Class::Plant as u8);
         assert_eq!(at(20, 28), Class::Road as u8);
         assert_eq!(at(30, 15), Class::Building as u8);
+    }
+
+    #[test]
+    fn a_pale_facade_with_windows_is_not_sky() {
+        // Left: sky. Right: a white façade up to the top edge, a window every 8 px each way
+        // (the last column of windows at the image's edge), its wall pixels as pale and
+        // smooth as the sky's.
+        let img = image::RgbImage::from_fn(59, 48, |x, y| {
+            image::Rgb(if x < 24 {
+                [205, 210, 215]
+            } else if x % 8 < 3 && y % 8 < 4 {
+                [60, 70, 80]
+            } else {
+                [210, 212, 214]
+            })
+        });
+        let labels = segment(&img);
+        assert_eq!(labels.get_pixel(8, 10).0[0], Class::Sky as u8);
+        let facade_sky = (0..48)
+            .flat_map(|y| (30..59).map(move |x| (x, y)))
+            .filter(|&(x, y)| labels.get_pixel(x, y).0[0] == Class::Sky as u8)
+            .count();
+        assert_eq!(facade_sky, 0);
+    }
+
+    #[test]
+    fn window_counts_match_a_direct_count() {
+        let (w, h) = (7usize, 5usize);
+        let flags: Vec<bool> = (0..w * h).map(|i| (i * 7) % 5 == 0).collect();
+        let counts = window_counts(&flags, w, h, 1);
+        for y in 0..h {
+            for x in 0..w {
+                let mut n = 0;
+                for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                        n += flags[yy * w + xx] as u32;
+                    }
+                }
+                assert_eq!(counts[y * w + x], n, "({x}, {y})");
+            }
+        }
     }
 
     #[test]

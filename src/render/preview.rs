@@ -6,13 +6,16 @@
 
 use std::path::Path;
 
+use glam::{Mat4, Vec3};
 use image::{Rgb, RgbImage};
 
 use crate::error::{Error, Result};
+use crate::render::camera::Camera;
 use crate::render::gbuffer::{GBuffer, BACKGROUND};
 pub use crate::render::sampler::{linear_to_srgb, srgb_to_linear};
 use crate::render::sampler::{ColourSpace, Texels};
 use crate::scene::{RenderScene, Wrap};
+use crate::sky::Panorama;
 
 /// Something that gives a region's colour at a texture coordinate.
 pub trait TextureSampler {
@@ -56,16 +59,43 @@ impl TextureSampler for RegionTextures {
     }
 }
 
-/// Linear RGB per pixel: each sample's texture colour (or `background` where it hit nothing),
+/// What a sample that hits nothing shows.
+pub enum Backdrop<'a> {
+    /// One linear colour.
+    Colour([f32; 3]),
+    /// The sky panorama along the pixel's ray through the camera the G-buffer was rendered with.
+    Sky(&'a Panorama, Camera),
+}
+
+impl Backdrop<'_> {
+    /// The backdrop at pixel `px` of a `width`×`height` view.
+    fn at(&self, px: usize, width: u32, height: u32, unproject: &Mat4) -> [f32; 3] {
+        match self {
+            Backdrop::Colour(c) => *c,
+            Backdrop::Sky(pano, camera) => {
+                let x = ((px as u32 % width) as f32 + 0.5) / width as f32 * 2.0 - 1.0;
+                let y = ((px as u32 / width) as f32 + 0.5) / height as f32 * 2.0 - 1.0;
+                let far = unproject.project_point3(Vec3::new(x, y, 1.0));
+                pano.lookup(far - camera.eye)
+            }
+        }
+    }
+}
+
+/// Linear RGB per pixel: each sample's texture colour (or the backdrop where it hit nothing),
 /// averaged over the pixel's samples.
-pub fn shade(gbuf: &GBuffer, sampler: &impl TextureSampler, background: [f32; 3]) -> Vec<[f32; 3]> {
+pub fn shade(gbuf: &GBuffer, sampler: &impl TextureSampler, backdrop: &Backdrop) -> Vec<[f32; 3]> {
     let s = gbuf.samples as usize;
+    let unproject = match backdrop {
+        Backdrop::Sky(_, camera) => camera.view_proj().inverse(),
+        Backdrop::Colour(_) => Mat4::IDENTITY,
+    };
     (0..(gbuf.width * gbuf.height) as usize)
         .map(|px| {
             let mut acc = [0.0f32; 3];
             for i in px * s..(px + 1) * s {
                 let c = if gbuf.region[i] == BACKGROUND {
-                    background
+                    backdrop.at(px, gbuf.width, gbuf.height, &unproject)
                 } else {
                     sampler.sample(gbuf.region[i], gbuf.uv[i])
                 };
@@ -165,7 +195,7 @@ mod tests {
         img.put_pixel(0, 0, image::Rgba([255, 255, 255, 255]));
         let texels = vec![Texels::from_rgba8(&img)];
         let t = RegionTextures::new(texels, vec![[Wrap::ClampToEdge; 2]]).expect("textures");
-        let px = shade(&g, &t, [0.0, 0.0, 1.0]);
+        let px = shade(&g, &t, &Backdrop::Colour([0.0, 0.0, 1.0]));
         assert_eq!(px, vec![[0.5, 0.5, 1.0]]);
         assert_eq!(g.coverage(), vec![0.5]);
     }

@@ -104,6 +104,24 @@ pub fn linear_to_srgb(c: f32) -> f32 {
     }
 }
 
+/// Linear sRGB (D65) → CIELAB (L* 0-100), the space colour distances are reported in.
+pub fn linear_to_lab(rgb: [f32; 3]) -> [f32; 3] {
+    let [r, g, b] = rgb.map(|c| c.max(0.0));
+    // sRGB primaries to XYZ, normalised by the D65 white.
+    let x = (0.4124 * r + 0.3576 * g + 0.1805 * b) / 0.95047;
+    let y = 0.2126 * r + 0.7152 * g + 0.0722 * b;
+    let z = (0.0193 * r + 0.1192 * g + 0.9505 * b) / 1.08883;
+    let f = |t: f32| {
+        if t > 216.0 / 24389.0 {
+            t.cbrt()
+        } else {
+            (24389.0 / 27.0 * t + 16.0) / 116.0
+        }
+    };
+    let (fx, fy, fz) = (f(x), f(y), f(z));
+    [116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -172,5 +190,19 @@ mod tests {
         let t = Texels::from_rgba8(&tall);
         let top = t.sample([0.5, 0.1], [Wrap::ClampToEdge; 2], ColourSpace::Stored);
         assert_eq!(top, [1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn lab_of_white_grey_and_primaries() {
+        let white = linear_to_lab([1.0; 3]);
+        assert!((white[0] - 100.0).abs() < 0.05 && white[1].abs() < 0.05 && white[2].abs() < 0.05);
+        // Mid grey (sRGB 119/255 ≈ L* 50): neutral, and L* from the CIE formula.
+        let grey = linear_to_lab([srgb_to_linear(119.0 / 255.0); 3]);
+        assert!((grey[0] - 50.0).abs() < 0.3, "{grey:?}");
+        // Published L*a*b* of the sRGB red primary: (53.24, 80.09, 67.20).
+        let red = linear_to_lab([1.0, 0.0, 0.0]);
+        for (got, want) in red.iter().zip([53.24, 80.09, 67.20]) {
+            assert!((got - want).abs() < 0.1, "{red:?}");
+        }
     }
 }

@@ -38,6 +38,8 @@ use crate::render::plan::{plan, PlanConfig};
 use crate::render::preview;
 use crate::scene::texture::RegionTexture;
 use crate::scene::RenderScene;
+use crate::sky::synth::{synthesize, SkyConfig};
+use crate::sky::{Panorama, MAX_WIDTH};
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
 
@@ -87,7 +89,12 @@ pub struct StylizeConfig {
     pub checkpoint_interval: Duration,
     /// Planned views rendered before and after, for the previews and the contact sheet.
     pub previews: u32,
+    /// The colour the training views put behind the scene, where the losses mask it out.
     pub sky: [f32; 3],
+    /// The sky the previews show: a user's panorama (`--sky`), else one synthesised from the
+    /// style image as `stylecity sky` makes it, `sky_size` pixels wide, written to `OUT/sky/`.
+    pub sky_panorama: Option<PathBuf>,
+    pub sky_size: u32,
     pub seed: u64,
     /// GPU memory for the scene's cached geometry, in bytes.
     pub gpu_budget: u64,
@@ -130,6 +137,8 @@ impl Default for StylizeConfig {
             checkpoint_interval: Duration::from_secs(120),
             previews: 4,
             sky: [0.62, 0.72, 0.85],
+            sky_panorama: None,
+            sky_size: 4096,
             seed: 0,
             gpu_budget: 512 << 20,
             field_budget: DEFAULT_FIELD_BUDGET,
@@ -180,6 +189,11 @@ impl StylizeConfig {
         if !(self.field_budget.is_finite() && self.field_budget > 0.0) {
             return bad("--field-budget must be a positive number of parameters per texel");
         }
+        if self.sky_size < 16 || !self.sky_size.is_multiple_of(2) || self.sky_size > MAX_WIDTH {
+            return Err(Error::InvalidInput(format!(
+                "--sky-size must be an even width from 16 to {MAX_WIDTH}"
+            )));
+        }
         if self.distill_batch == 0 || !self.distill_batch.is_multiple_of(4) {
             return bad("--distill-batch must be a positive multiple of 4");
         }
@@ -191,6 +205,8 @@ impl StylizeConfig {
 #[derive(Clone, Debug, Default)]
 pub struct StylizeReport {
     pub regions: u32,
+    /// Where the previews' sky came from: "file", or the synthesis's source ("sky", "palette").
+    pub sky: String,
     pub views: u32,
     pub distill_steps: u32,
     pub psnr_db: f64,
@@ -238,6 +254,10 @@ impl OutDir {
     pub fn field(&self) -> PathBuf {
         self.root.join("field.field")
     }
+    /// sky.exr, sky.png and the cube faces of a synthesised sky.
+    pub fn sky(&self) -> PathBuf {
+        self.root.join("sky")
+    }
 }
 
 /// Calls back with (stage, done, total) as the run goes.
@@ -281,6 +301,26 @@ pub fn stylize(
         "heuristic"
     }
     .into();
+
+    let t = Instant::now();
+    let sky = match &cfg.sky_panorama {
+        Some(path) => {
+            report.sky = "file".into();
+            Panorama::load(path)?
+        }
+        None => {
+            let sky_cfg = SkyConfig {
+                width: cfg.sky_size,
+                seed: cfg.seed,
+                ..SkyConfig::default()
+            };
+            let (pano, sky_report) = synthesize(&style_img, &style_labels, &sky_cfg)?;
+            report.sky = sky_report.source.as_str().into();
+            pano.write(&dirs.sky())?;
+            pano
+        }
+    };
+    report.stages.push(("sky", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
     let mut scene = RenderScene::open(scene_path)?;
@@ -435,7 +475,7 @@ pub fn stylize(
     report.stages.push(("bake", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
-    previews::previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
+    previews::previews(cfg, &sky, &views, &mut renderer, &textures, &baked, &dirs)?;
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;

@@ -4,9 +4,10 @@ use crate::error::{Error, Result};
 use crate::labels;
 use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::ViewPlan;
-use crate::render::preview::{self, RegionTextures};
+use crate::render::preview::{self, Backdrop, RegionTextures};
 use crate::render::sampler::Texels;
 use crate::scene::texture::RegionTexture;
+use crate::sky::Panorama;
 
 use super::{OutDir, StylizeConfig};
 
@@ -16,6 +17,7 @@ use super::{OutDir, StylizeConfig};
 /// that the two show the same view alike.
 pub(super) fn previews(
     cfg: &StylizeConfig,
+    sky: &Panorama,
     views: &ViewPlan,
     renderer: &mut GBufferRenderer,
     textures: &[RegionTexture],
@@ -42,15 +44,16 @@ pub(super) fn previews(
     let before_textures = RegionTextures::new(original, wraps.clone())?;
     let after_textures =
         RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
-    // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
-    let sky = cfg.sky.map(preview::srgb_to_linear);
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
     for i in 0..count {
         let view = pool[i * n / count];
-        let g = renderer.render(&view.camera())?;
-        let shade =
-            |t: &RegionTextures| preview::to_srgb8(&preview::shade(&g, t, sky), g.width, g.height);
+        let camera = view.camera();
+        let g = renderer.render(&camera)?;
+        let backdrop = Backdrop::Sky(sky, camera);
+        let shade = |t: &RegionTextures| {
+            preview::to_srgb8(&preview::shade(&g, t, &backdrop), g.width, g.height)
+        };
         let (before, after) = (shade(&before_textures), shade(&after_textures));
         preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
         preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;

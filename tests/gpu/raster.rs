@@ -312,7 +312,7 @@ fn gbuffer_renders_real_files_upright() {
         mismatched * 100 <= (w * h) as usize && uv_err < 1e-4,
         "{mismatched} {uv_err}"
     );
-    let px = preview::shade(&gb, &textures, [0.0, 0.0, 1.0]);
+    let px = preview::shade(&gb, &textures, &preview::Backdrop::Colour([0.0, 0.0, 1.0]));
     // The centre of the face samples the texture at the UV the G-buffer gives.
     let centre = (h / 2 * w + w / 2) as usize;
     assert_ne!(gb.region[centre], BACKGROUND);
@@ -332,7 +332,11 @@ fn gbuffer_renders_real_files_upright() {
     let sgb = rs.render(&set_cam).expect("render");
     let (mismatched, _, _) = compare(&sgb, &raster(&set.chunks, set_cam.view_proj(), w, h));
     assert!(mismatched * 100 <= (w * h) as usize);
-    let spx = preview::shade(&sgb, &set_textures, [0.0, 0.0, 1.0]);
+    let spx = preview::shade(
+        &sgb,
+        &set_textures,
+        &preview::Backdrop::Colour([0.0, 0.0, 1.0]),
+    );
     let diff: f32 = px
         .iter()
         .zip(&spx)
@@ -434,7 +438,7 @@ fn preview_box_matches_golden() {
             &scene.bounds,
         );
         let gb = r.render(&cam).expect("render");
-        let px = preview::shade(&gb, &textures, [0.3, 0.5, 0.8]);
+        let px = preview::shade(&gb, &textures, &preview::Backdrop::Colour([0.3, 0.5, 0.8]));
         views.push(preview::to_srgb8(&px, 40, 40));
     }
     let mut strip = image::RgbImage::new(120, 40);
