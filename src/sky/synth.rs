@@ -5,7 +5,7 @@
 //! scales with the brightness under it):
 //! 1. **Profile.** The median of the sky pixels in each row, fitted by a quadratic in sin(elevation)
 //!    and carried on linearly, with a bounded slope, to the zenith and down to the horizon; below
-//!    the horizon it fades into the style's ground colour, as haze does.
+//!    the horizon it fades half-way into the style's ground colour, a haze.
 //! 2. **Texture.** What the profile leaves (clouds, glow, grain) is split into octaves by a masked
 //!    Laplacian pyramid; each octave's 3×3 colour covariance is measured. The panorama's texture
 //!    is one band of 3D gradient noise per octave, evaluated at each pixel's unit direction (so it
@@ -40,6 +40,10 @@ const MIN_ROW_SHARE: u32 = 20;
 const TEXTURE_FADE: (f32, f32) = (-0.1, 0.02);
 /// Elevations (as −sin) over which the horizon colour fades into the ground below it.
 const GROUND_FADE: f32 = 0.35;
+/// How far (in log colour) the sky below the horizon goes from the horizon towards the ground:
+/// half-way, a haze. Aerial views see mostly this part behind a city; the full ground colour
+/// reads as a void under it.
+const GROUND_SHARE: f32 = 0.5;
 
 #[derive(Clone, Debug)]
 pub struct SkyConfig {
@@ -206,7 +210,7 @@ impl Profile {
             return sky(t);
         }
         let horizon = sky(0.0);
-        let w = smoothstep(0.0, GROUND_FADE, -t);
+        let w = GROUND_SHARE * smoothstep(0.0, GROUND_FADE, -t);
         std::array::from_fn(|k| horizon[k] + (self.ground[k] - horizon[k]) * w)
     }
 }
@@ -719,8 +723,12 @@ mod tests {
                 assert!(*v >= lo - 1e-6 && *v <= hi + 1e-6);
             }
         }
-        // Far below the horizon: the ground.
-        assert_eq!(p.at(-1.0), [-3.0; 3]);
+        // Far below the horizon: half-way (in log colour) from the horizon to the ground.
+        let (horizon, nadir) = (p.at(0.0), p.at(-1.0));
+        for k in 0..3 {
+            let want = horizon[k] + GROUND_SHARE * (-3.0 - horizon[k]);
+            assert!((nadir[k] - want).abs() < 1e-5, "{nadir:?} {horizon:?}");
+        }
     }
 
     #[test]
