@@ -52,6 +52,34 @@ pub enum Error {
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+/// What kind of failure an error is, for a caller deciding what to do next (a farm: fail the
+/// job, retry on another node, retry later, report a bug). The CLI's exit status follows it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Category {
+    /// The input is wrong (a missing or malformed file, a bad setting): rerunning will not help.
+    BadInput,
+    /// The device cannot do what was asked (no device, a missing feature, out of GPU memory):
+    /// another device, or smaller settings, may.
+    Device,
+    /// Reading or writing failed for another reason than the input (disk full, permissions) or
+    /// a download failed: retrying later may help.
+    Environment,
+    /// A bug or a driver failure.
+    Internal,
+}
+
+impl Category {
+    /// The process exit status of a command that failed this way (README, "Exit status").
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Category::Internal => 1,
+            Category::BadInput => 2,
+            Category::Device => 3,
+            Category::Environment => 4,
+        }
+    }
+}
+
 impl Error {
     /// Wraps an I/O error with the path it concerns, so the message names the file.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
@@ -61,12 +89,48 @@ impl Error {
         }
     }
 
+    pub fn category(&self) -> Category {
+        use std::io::ErrorKind::NotFound;
+        match self {
+            Error::Vulkan { result, .. } => match *result {
+                ash::vk::Result::ERROR_OUT_OF_DEVICE_MEMORY
+                | ash::vk::Result::ERROR_OUT_OF_HOST_MEMORY
+                | ash::vk::Result::ERROR_DEVICE_LOST
+                | ash::vk::Result::ERROR_FEATURE_NOT_PRESENT
+                | ash::vk::Result::ERROR_EXTENSION_NOT_PRESENT => Category::Device,
+                _ => Category::Internal,
+            },
+            Error::Loader(_) | Error::NoDevice(_) | Error::Unsupported(_) | Error::Alloc(_) => {
+                Category::Device
+            }
+            Error::ForeignResource { .. } | Error::Kernel { .. } => Category::Internal,
+            Error::Io { source, .. } if source.kind() == NotFound => Category::BadInput,
+            Error::Io { .. } | Error::Fetch(_) => Category::Environment,
+            Error::Scene(e) => scene_category(e),
+            Error::Format { .. } | Error::InvalidInput(_) | Error::WeightsMissing { .. } => {
+                Category::BadInput
+            }
+        }
+    }
+
     /// A malformed or unsupported file.
     pub fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
         Error::Format {
             path: path.into(),
             msg: msg.into(),
         }
+    }
+}
+
+/// The category of a scene IO error: the input's fault unless the file system failed.
+pub fn scene_category(e: &stylecity_tiles::Error) -> Category {
+    match e {
+        stylecity_tiles::Error::Io { source, .. }
+            if source.kind() != std::io::ErrorKind::NotFound =>
+        {
+            Category::Environment
+        }
+        _ => Category::BadInput,
     }
 }
 
@@ -84,6 +148,30 @@ impl<T> VkResultExt<T> for std::result::Result<T, ash::vk::Result> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn categories_tell_input_from_device_from_environment() {
+        let missing = std::io::Error::from(std::io::ErrorKind::NotFound);
+        assert_eq!(Error::io("a", missing).category(), Category::BadInput);
+        let full = std::io::Error::from(std::io::ErrorKind::StorageFull);
+        assert_eq!(Error::io("a", full).category(), Category::Environment);
+        assert_eq!(Error::format("a", "b").category(), Category::BadInput);
+        assert_eq!(Error::Unsupported("x".into()).category(), Category::Device);
+        let oom = Error::Vulkan {
+            call: "vkAllocateMemory",
+            result: ash::vk::Result::ERROR_OUT_OF_DEVICE_MEMORY,
+        };
+        assert_eq!(oom.category(), Category::Device);
+        let codes: Vec<u8> = [
+            Category::Internal,
+            Category::BadInput,
+            Category::Device,
+            Category::Environment,
+        ]
+        .map(Category::exit_code)
+        .to_vec();
+        assert_eq!(codes, [1, 2, 3, 4]);
+    }
 
     #[test]
     fn scene_errors_keep_their_variant() {

@@ -18,6 +18,7 @@ use std::process::ExitCode;
 use std::sync::{Arc, OnceLock};
 
 use clap::{Parser, Subcommand};
+use stylecity::error::{scene_category, Category};
 use stylecity::gpu::{Context, ContextOptions};
 
 #[derive(Parser)]
@@ -124,6 +125,28 @@ pub fn summary(global: &Global, figures: &serde_json::Map<String, serde_json::Va
     }
 }
 
+/// What kind of failure a command's error is: the library's own errors say; the CLI's own checks
+/// (bail!) are of its arguments; other I/O is the environment's unless a file was missing.
+/// Usage errors clap finds exit 2 before a command runs, as bad input does.
+fn category(e: &anyhow::Error) -> Category {
+    for cause in e.chain() {
+        if let Some(ours) = cause.downcast_ref::<stylecity::error::Error>() {
+            return ours.category();
+        }
+        if let Some(scene) = cause.downcast_ref::<stylecity_tiles::Error>() {
+            return scene_category(scene);
+        }
+        if let Some(io) = cause.downcast_ref::<std::io::Error>() {
+            return if io.kind() == std::io::ErrorKind::NotFound {
+                Category::BadInput
+            } else {
+                Category::Environment
+            };
+        }
+    }
+    Category::BadInput
+}
+
 pub fn main() -> ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
@@ -174,7 +197,7 @@ pub fn main() -> ExitCode {
                 }
             }
             eprintln!("error: {message}");
-            ExitCode::FAILURE
+            ExitCode::from(category(&e).exit_code())
         }
     }
 }

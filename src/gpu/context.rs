@@ -196,12 +196,17 @@ impl Context {
             messages: Mutex::new(Vec::new()),
         });
         let instance = create_instance(&entry, options.validation, &debug_state)?;
-        match Self::open_device(entry, instance, options, debug_state) {
+        // A clone shares the loaded library: this one keeps it loaded until the instance is
+        // destroyed below if opening the device fails (dropping the last Entry unloads the
+        // loader, and destroy_instance would then call into unmapped code).
+        match Self::open_device(entry.clone(), instance, options, debug_state) {
             Ok(ctx) => Ok(Arc::new(ctx)),
             Err(failed) => {
                 let (instance, e) = *failed;
-                // SAFETY: nothing else was created from the instance when open_device failed.
+                // SAFETY: nothing else was created from the instance when open_device failed,
+                // and `entry` still holds the loader.
                 unsafe { instance.destroy_instance(None) };
+                drop(entry);
                 Err(e)
             }
         }
