@@ -1,6 +1,7 @@
 //! Field training samples/s and bake texels/s on this device, for the default configuration
 //! (16 levels × 2 features, 2^19 table, 64-wide MLP with 2 hidden layers) and a small one.
-//! `cargo bench --bench field` prints one `key=value` line per configuration.
+//! `cargo bench --bench field` prints one `key=value` line per configuration, with the JAX peer's
+//! samples/s for the same step (`benches/peers/field_step.py`) and the ratio.
 
 use std::time::Instant;
 
@@ -9,6 +10,9 @@ use rand_chacha::ChaCha8Rng;
 use stylecity::field::{AdamConfig, Batch, Evaluator, Field, FieldConfig, Trainer};
 use stylecity::gpu::Context;
 
+#[path = "common/peer.rs"]
+mod peer;
+
 fn run(
     ctx: &std::sync::Arc<Context>,
     name: &str,
@@ -16,7 +20,7 @@ fn run(
     steps: u32,
 ) -> anyhow::Result<()> {
     let batch = 16384usize;
-    let field = Field::init(config, 1)?;
+    let field = Field::init(config.clone(), 1)?;
     let mut trainer = Trainer::new(ctx, &field, batch as u32, AdamConfig::default())?;
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let region = vec![0u32; batch];
@@ -42,6 +46,21 @@ fn run(
     let loss = trainer.last_loss(batch)?;
     assert!(loss.is_finite());
 
+    let samples_per_s = steps as f64 * batch as f64 / train_s;
+    let peer_args = [
+        format!("--name={name}"),
+        format!("--levels={}", config.levels),
+        format!("--features={}", config.features),
+        format!("--log2-table={}", config.log2_table),
+        format!("--base={}", config.base_resolution),
+        format!("--finest={}", config.finest_resolution),
+        format!("--width={}", config.width),
+        format!("--hidden={}", config.hidden_layers),
+        format!("--batch={batch}"),
+        format!("--steps={}", steps.max(5)),
+    ];
+    let peer = peer::run("field_step.py", &peer_args);
+
     let trained = trainer.download()?;
     let texels = 512 * 512;
     let eval = Evaluator::new(ctx, &trained, texels as u32)?;
@@ -55,10 +74,10 @@ fn run(
     let bake_s = t.elapsed().as_secs_f64();
     assert!(rgb.iter().flatten().all(|v| v.is_finite()));
     println!(
-        "config={name} params={} batch={batch} steps={steps} train_samples_per_s={:.0} bake_texels_per_s={:.0}",
+        "config={name} params={} batch={batch} steps={steps} train_samples_per_s={samples_per_s:.0} bake_texels_per_s={:.0} {}",
         trained.params.len(),
-        steps as f64 * batch as f64 / train_s,
-        texels as f64 / bake_s
+        texels as f64 / bake_s,
+        peer::report(&peer, &[("config", name)], "train_samples_per_s", samples_per_s, true),
     );
     Ok(())
 }

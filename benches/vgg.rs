@@ -3,6 +3,8 @@
 //! `cargo bench --bench vgg` prints one `key=value` line per configuration: ms per image and
 //! GFLOP/s of the convolutions (2 FLOPs per multiply-add; the backward pass costs as much again).
 //! Uses the real weights when cached, else VGG-shaped random ones (the speed is the same).
+//! Each line ends with the JAX peer's ms for the same pass (`benches/peers/vgg_passes.py`, run
+//! first in the same process) and the ratio of the speeds.
 
 use std::time::Instant;
 
@@ -10,6 +12,8 @@ use stylecity::gpu::Context;
 use stylecity::vgg::net::{conv_flops, Activations, Network, Tap};
 
 mod common;
+#[path = "common/peer.rs"]
+mod peer;
 
 /// One forward (and, with `backward`, the input gradient from a gradient of ones at the tap);
 /// returns the seconds taken and a checksum that consumes the results.
@@ -42,12 +46,14 @@ fn run(
 }
 
 fn main() -> anyhow::Result<()> {
-    let (ctx, weights, source) = common::setup()?;
-    let net = Network::new(&ctx, &weights)?;
     let mut sizes = vec![128u32, 256];
     if std::env::var_os("VGG_BENCH_512").is_some() {
         sizes.push(512);
     }
+    let list: Vec<String> = sizes.iter().map(|s| s.to_string()).collect();
+    let peer = peer::run("vgg_passes.py", &[format!("--sizes={}", list.join(","))]);
+    let (ctx, weights, source) = common::setup()?;
+    let net = Network::new(&ctx, &weights)?;
     // JIT-compile every kernel once on a tiny image, outside the timings.
     let warm = Activations::new(&net, 1, 16, 16, &[Tap::Relu5_1], true)?;
     run(&ctx, &net, &warm, Tap::Relu5_1, true)?;
@@ -62,12 +68,19 @@ fn main() -> anyhow::Result<()> {
             for backward in [false, true] {
                 let (seconds, checksum) = run(&ctx, &net, &acts, tap, backward)?;
                 let total = if backward { 2.0 * flops } else { flops };
+                let pass = if backward {
+                    "forward_backward"
+                } else {
+                    "forward"
+                };
+                let (tap_name, size_name) = (tap.to_string(), size.to_string());
+                let key = [("pass", pass), ("tap", &tap_name), ("size", &size_name)];
+                let ms = seconds * 1000.0;
                 println!(
-                    "pass={} tap={tap} size={size} weights={source} ms_per_image={:.1} gflop={:.2} gflop_per_s={:.2} checksum={checksum:.4e}",
-                    if backward { "forward_backward" } else { "forward" },
-                    seconds * 1000.0,
+                    "pass={pass} tap={tap} size={size} weights={source} ms_per_image={ms:.1} gflop={:.2} gflop_per_s={:.2} checksum={checksum:.4e} {}",
                     total / 1e9,
                     total / seconds / 1e9,
+                    peer::report(&peer, &key, "ms_per_image", ms, false),
                 );
             }
         }
