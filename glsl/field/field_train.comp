@@ -93,9 +93,7 @@ void main() {
         float prev[WIDTH];
         for (uint i = 0u; i < WIDTH; ++i) {
             float g = 0.0;
-            for (uint o = 0u; o < WIDTH; ++o) {
-                g += MLP_WEIGHT(w + o * WIDTH + i) * d[o];
-            }
+            MLP_DOT(g, w + i, WIDTH, d, 0u, WIDTH)
             prev[i] = h[(layer - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
         }
         for (uint i = 0u; i < WIDTH; ++i) {
@@ -113,9 +111,7 @@ void main() {
         for (uint f = 0u; f < FEATURES; ++f) {
             uint i = l * FEATURES + f;
             float g = 0.0;
-            for (uint o = 0u; o < WIDTH; ++o) {
-                g += MLP_WEIGHT(mlp + o * IN_DIM + i) * d[o];
-            }
+            MLP_DOT(g, mlp + i, IN_DIM, d, 0u, WIDTH)
             for (uint k = 0u; k < 4u; ++k) {
                 atomicAdd(grads[entry[k] * FEATURES + f], weight[k] * g);
             }

@@ -36,6 +36,20 @@ fn small(mlp_per_region: bool) -> FieldConfig {
     }
 }
 
+/// The kernel-matching configurations: `small` with a shared and with per-region MLPs, and
+/// one whose encoding (3 levels × 1 feature) is not a whole number of the MLP's four-term steps.
+fn kernel_configs() -> Vec<FieldConfig> {
+    vec![
+        small(false),
+        small(true),
+        FieldConfig {
+            levels: 3,
+            features: 1,
+            ..small(false)
+        },
+    ]
+}
+
 /// A field whose grid features are large enough to matter (trained fields are, init ones not).
 fn field(config: FieldConfig, seed: u64) -> Field {
     let mut f = Field::init(config, seed).unwrap();
@@ -82,8 +96,9 @@ fn batch(s: &Samples) -> Batch<'_> {
 #[test]
 fn field_fwd_matches_cpu() {
     let ctx = gpu();
-    for per_region in [false, true] {
-        let f = field(small(per_region), 1);
+    for config in kernel_configs() {
+        let (per_region, levels) = (config.mlp_per_region, config.levels);
+        let f = field(config, 1);
         let layout = f.config.layout();
         let eval = Evaluator::new(&ctx, &f, 1000).unwrap();
         for &n in AWKWARD {
@@ -91,7 +106,7 @@ fn field_fwd_matches_cpu() {
             let got = eval.eval(&s.uv, &s.region).unwrap();
             let want = field_fwd(&f.config, &layout, &f.params, &s.uv, &s.region);
             assert_close(
-                &format!("field_fwd n={n} per_region={per_region}"),
+                &format!("field_fwd n={n} per_region={per_region} levels={levels}"),
                 bytemuck::cast_slice(&got),
                 bytemuck::cast_slice(&want),
                 Tol::F32.summing(64),
@@ -103,8 +118,9 @@ fn field_fwd_matches_cpu() {
 #[test]
 fn field_train_matches_cpu() {
     let ctx = gpu();
-    for per_region in [false, true] {
-        let f = field(small(per_region), 2);
+    for config in kernel_configs() {
+        let (per_region, levels) = (config.mlp_per_region, config.levels);
+        let f = field(config, 2);
         let layout = f.config.layout();
         let trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
         for n in [4usize, 28, 260] {
@@ -115,7 +131,7 @@ fn field_train_matches_cpu() {
             );
             let scale = want.iter().fold(0f32, |m, g| m.max(g.abs())) as f64;
             assert_close(
-                &format!("field_train n={n} per_region={per_region}"),
+                &format!("field_train n={n} per_region={per_region} levels={levels}"),
                 &got,
                 &want,
                 Tol {
