@@ -44,7 +44,7 @@ fn run(
 
     let trained = trainer.download()?;
     let texels = 512 * 512;
-    let eval = Evaluator::new(ctx, &trained, texels as u32)?;
+    let mut eval = Evaluator::new(ctx, &trained, texels as u32)?;
     let centres: Vec<[f32; 2]> = (0..texels)
         .map(|i| [(i % 512) as f32 / 512.0, (i / 512) as f32 / 512.0])
         .collect();

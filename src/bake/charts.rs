@@ -167,7 +167,7 @@ pub fn bake_charts(
             [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h]
         })
         .collect();
-    let eval = Evaluator::new(ctx, field, 1 << 18)?;
+    let mut eval = Evaluator::new(ctx, field, 1 << 18)?;
     let colours = eval.eval(&uv, &vec![region; uv.len()])?;
     let mut rgb = vec![[0.0f32; 3]; mask.len()];
     for (&i, c) in texels.iter().zip(colours) {

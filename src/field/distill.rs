@@ -41,7 +41,8 @@ impl Texel {
     }
 }
 
-/// What a field is distilled from: a numbered set of texels over one or more regions.
+/// What a field is distilled from: a numbered set of texels over one or more regions, numbered
+/// region after region (so that a run of regions is a run of texels).
 pub trait DistillSource {
     /// How many texels there are, over every region.
     fn texel_count(&self) -> u64;
@@ -130,14 +131,28 @@ pub fn distill(
         ));
     }
     let n = trainer.batch_size() as usize;
+    // A field larger than the GPU holds is distilled one group of regions per step, the groups
+    // in turn, so that a step never pages; a field that fits draws from every texel.
+    let groups: Vec<std::ops::Range<u64>> = if trainer.holds_all() {
+        std::iter::once(0..total).collect()
+    } else {
+        let first = |region: u32| first_texel(source, region);
+        trainer
+            .region_groups()
+            .into_iter()
+            .map(|g| first(g.start)..first(g.end))
+            .filter(|texels| !texels.is_empty())
+            .collect()
+    };
     let (mut uv, mut region, mut target) = (vec![[0.0; 2]; n], vec![0u32; n], vec![[0.0; 3]; n]);
     let mut step = from;
     while step < cfg.steps {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd157 << 32) ^ step as u64);
+        let texels = groups[step as usize % groups.len()].clone();
         for (p, r) in uv.iter_mut().zip(region.iter_mut()) {
             // Every texel is equally likely, whatever its texture's size, and so is every point
             // inside it: the field learns between texel centres too.
-            let t = source.texel(rng.gen_range(0..total));
+            let t = source.texel(rng.gen_range(texels.clone()));
             *p = [
                 (t.x as f32 + rng.gen::<f32>()) / t.width as f32,
                 (t.y as f32 + rng.gen::<f32>()) / t.height as f32,
@@ -167,6 +182,20 @@ pub fn distill(
         }
     }
     Ok(step)
+}
+
+/// The first texel of `region` or a later one (the source numbers texels region after region).
+fn first_texel(source: &dyn DistillSource, region: u32) -> u64 {
+    let (mut lo, mut hi) = (0, source.texel_count());
+    while lo < hi {
+        let mid = lo + (hi - lo) / 2;
+        if source.texel(mid).region < region {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
 }
 
 /// A PSNR and the texels it was measured on.
@@ -254,6 +283,13 @@ mod tests {
         assert_eq!((t.region, t.x, t.y), (1, 1, 1));
         assert_eq!(t.centre(), [0.75, 0.75]);
         assert_eq!(Two.texel(2).centre(), [2.5 / 3.0, 0.5]);
+    }
+
+    #[test]
+    fn first_texel_finds_each_region_start() {
+        assert_eq!(first_texel(&Two, 0), 0);
+        assert_eq!(first_texel(&Two, 1), 3);
+        assert_eq!(first_texel(&Two, 2), 7);
     }
 
     #[test]

@@ -1,12 +1,8 @@
 //! The encoding: per-region multi-resolution hash grids (instant-ngp) and their level schedule.
 
-use std::sync::Arc;
-
 use serde::{Deserialize, Serialize};
 
 use super::{round4, FieldConfig};
-use crate::error::Result;
-use crate::gpu::{Buffer, Context};
 
 /// The part of a hash grid's shape that may differ between regions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,7 +38,7 @@ impl FieldConfig {
 
     /// instant-ngp's level schedule for one grid: resolutions grow geometrically from the base
     /// to the finest. Offsets count entries from the grid's first.
-    fn levels_of(&self, grid: RegionGrid) -> Vec<Level> {
+    pub(super) fn levels_of(&self, grid: RegionGrid) -> Vec<Level> {
         let scale = if self.levels > 1 {
             ((grid.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
                 / (self.levels - 1) as f64
@@ -121,9 +117,4 @@ impl FieldConfig {
         }
         grid
     }
-}
-
-/// Every region's levels on the device, as the field kernels index them.
-pub(super) fn levels_buffer(ctx: &Arc<Context>, config: &FieldConfig) -> Result<Buffer> {
-    ctx.buffer_from("field levels", &config.grid_levels())
 }

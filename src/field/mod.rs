@@ -11,12 +11,17 @@
 //! region borders, which is where seams would show, and it is what lets a new region start from
 //! a decoder that already works. `mlp_per_region` gives each region its own when regions differ
 //! so much (say, façades against water) that one small decoder underfits.
+//!
+//! On the GPU the flat buffer is paged ([`Paging`]): the trainer and the evaluator keep the
+//! whole field in a memory-mapped store and only the regions a batch sees in an arena under a
+//! budget, so no binding ever has to hold the whole field.
 
 pub mod distill;
 mod encoding;
 mod file;
 mod network;
 mod optimizer;
+mod resident;
 mod trainer;
 
 pub use distill::{
@@ -26,6 +31,7 @@ pub use encoding::{Level, RegionGrid};
 pub use file::{load, save};
 pub use network::Evaluator;
 pub use optimizer::AdamConfig;
+pub use resident::Paging;
 pub use trainer::{check_regions, Batch, Trainer};
 
 use rand::{Rng, SeedableRng};

@@ -3,8 +3,8 @@
 
 use std::sync::Arc;
 
-use super::encoding::levels_buffer;
-use super::trainer::{check_fits, check_regions};
+use super::resident::{Paging, Resident};
+use super::trainer::check_regions;
 use super::{Field, FieldConfig, Layout};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, field_fwd};
@@ -47,28 +47,17 @@ pub(super) fn mlp_floats(layout: &Layout) -> u32 {
     layout.total - layout.mlp_offset
 }
 
-/// The parameters, bound as storage (grids) and as a uniform block (MLPs).
-pub(super) fn params_buffer(ctx: &Arc<Context>, params: &[f32]) -> Result<Buffer> {
-    let desc = BufferDesc::storage(params.len() as u64 * 4)
-        .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
-    let buffer = Buffer::new(ctx, "field params", desc)?;
-    ctx.upload(&buffer, 0, params)?;
-    Ok(buffer)
-}
-
 /// The MLP block of the parameters, as the kernels' uniform binding.
 pub(super) fn mlp_binding<'a>(params: &'a Buffer, layout: &Layout) -> Binding<'a> {
     params.bind_range(layout.mlp_offset as u64 * 4, mlp_floats(layout) as u64 * 4)
 }
 
-/// Evaluates a field at UVs in chunks of bounded size (baking, PSNR).
+/// Evaluates a field at UVs in chunks of bounded size (baking, PSNR), paging its regions in as
+/// the chunks see them.
 pub struct Evaluator {
     ctx: Arc<Context>,
-    layout: Layout,
-    regions: u32,
+    field: Resident,
     fwd: Pipeline,
-    levels: Buffer,
-    params: Buffer,
     uv: Buffer,
     region: Buffer,
     rgb: Buffer,
@@ -77,52 +66,54 @@ pub struct Evaluator {
 
 impl Evaluator {
     pub fn new(ctx: &Arc<Context>, field: &Field, chunk: u32) -> Result<Self> {
-        field.config.validate()?;
-        let layout = field.config.layout();
-        check_fits(ctx, &layout)?;
+        Evaluator::paged(ctx, field, chunk, &Paging::default())
+    }
+
+    /// An evaluator whose resident regions stay within `paging`.
+    pub fn paged(ctx: &Arc<Context>, field: &Field, chunk: u32, paging: &Paging) -> Result<Self> {
+        let resident = Resident::new(ctx, field, false, 1, paging)?;
         let c = chunk.max(1) as u64;
         Ok(Evaluator {
             fwd: Pipeline::compute(
                 ctx,
                 &kernels::FIELD_FWD,
-                &field_specs(&field.config, &layout),
+                &field_specs(&field.config, &resident.arena),
             )?,
-            levels: levels_buffer(ctx, &field.config)?,
-            params: params_buffer(ctx, &field.params)?,
+            field: resident,
             uv: Buffer::new(ctx, "eval uv", BufferDesc::storage(c * 8))?,
             region: Buffer::new(ctx, "eval region", BufferDesc::storage(c * 4))?,
             rgb: Buffer::new(ctx, "eval rgb", BufferDesc::storage(c * 12))?,
             ctx: ctx.clone(),
-            layout,
-            regions: field.config.regions,
             chunk: chunk.max(1),
         })
     }
 
     /// RGB in [0,1] at each (uv, region).
-    pub fn eval(&self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
+    pub fn eval(&mut self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
         if uv.len() != region.len() {
             return Err(Error::InvalidInput("uv and region counts differ".into()));
         }
-        check_regions(region, self.regions)?;
+        check_regions(region, self.field.config.regions)?;
         let mut out = Vec::with_capacity(uv.len());
         for (uvs, regs) in uv
             .chunks(self.chunk as usize)
             .zip(region.chunks(self.chunk as usize))
         {
+            let slots = self.field.admit(regs)?;
             self.ctx.upload(&self.uv, 0, uvs)?;
-            self.ctx.upload(&self.region, 0, regs)?;
-            let push = fwd_push(uvs.len() as u32, &self.layout);
+            self.ctx.upload(&self.region, 0, &slots)?;
+            let arena = &self.field.arena;
+            let push = fwd_push(uvs.len() as u32, arena);
             self.ctx.submit(|rec| {
                 rec.run_threads(
                     &self.fwd,
                     &field_fwd::Bindings {
-                        levels: self.levels.bind(),
-                        params: self.params.bind(),
+                        levels: self.field.levels.bind(),
+                        params: self.field.params.bind(),
                         uv: self.uv.bind(),
                         region: self.region.bind(),
                         rgb: self.rgb.bind(),
-                        mlp: mlp_binding(&self.params, &self.layout),
+                        mlp: mlp_binding(&self.field.params, arena),
                     },
                     &push,
                     [uvs.len() as u32, 1, 1],

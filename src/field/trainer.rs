@@ -3,42 +3,14 @@
 
 use std::sync::Arc;
 
-use super::encoding::levels_buffer;
-use super::network::{field_specs, fwd_push, mlp_binding, mlp_floats, params_buffer};
+use super::network::{field_specs, fwd_push, mlp_binding};
 use super::optimizer::{record_adam, AdamConfig};
-use super::{Field, FieldConfig, Layout, OptimizerState};
+use super::resident::{Paging, Resident};
+use super::{Field, FieldConfig};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, adam, field_fwd, field_train, matmul_tiled};
 use crate::gpu::ops::MatmulTiled;
 use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
-
-/// Refuses a layout the device cannot bind: the MLPs as one uniform block, all parameters as
-/// one storage buffer.
-pub(super) fn check_fits(ctx: &Context, layout: &Layout) -> Result<()> {
-    let mlp = mlp_floats(layout) as u64 * 4;
-    let max_uniform = ctx.info().max_uniform_buffer_range;
-    if mlp > max_uniform {
-        return Err(Error::Unsupported(format!(
-            "the MLPs take {} KiB but {} holds at most {} KiB in a uniform block; use a shared \
-             MLP, fewer --layers or a smaller --width",
-            mlp.div_ceil(1024),
-            ctx.info().name,
-            max_uniform / 1024
-        )));
-    }
-    let bytes = layout.total as u64 * 4;
-    let max = ctx.info().max_storage_buffer_range;
-    if bytes > max {
-        return Err(Error::Unsupported(format!(
-            "the field has {} MiB of parameters but {} binds at most {} MiB per buffer; \
-             lower --log2-table or --grid-levels (or stylize's --field-budget)",
-            bytes >> 20,
-            ctx.info().name,
-            max >> 20
-        )));
-    }
-    Ok(())
-}
 
 /// Refuses region ids the field does not have.
 pub fn check_regions(region: &[u32], regions: u32) -> Result<()> {
@@ -51,10 +23,11 @@ pub fn check_regions(region: &[u32], regions: u32) -> Result<()> {
 }
 
 /// Trains a field: one fused kernel per sample, GEMMs for the MLP's weight gradients, Adam.
+/// The regions a batch sees are made resident first ([`Paging`]); the kernels see slots.
 pub struct Trainer {
     ctx: Arc<Context>,
     config: FieldConfig,
-    layout: Layout,
+    field: Resident,
     adam_config: AdamConfig,
     train: Pipeline,
     /// The `OUTPUT_GRAD` form of `train` and the forward, built on first use: distillation
@@ -63,11 +36,8 @@ pub struct Trainer {
     fwd: Option<(Pipeline, Buffer)>,
     adam: Pipeline,
     weight_grad: MatmulTiled,
-    levels: Buffer,
-    params: Buffer,
+    /// Over the arena, like the parameters.
     grads: Buffer,
-    m: Buffer,
-    v: Buffer,
     batch: u32,
     uv: Buffer,
     region: Buffer,
@@ -93,41 +63,50 @@ pub struct Batch<'a> {
 }
 
 impl Trainer {
+    /// A trainer that pages only when the device cannot bind the whole field.
     pub fn new(ctx: &Arc<Context>, field: &Field, batch: u32, adam: AdamConfig) -> Result<Self> {
+        Trainer::paged(ctx, field, batch, adam, &Paging::default())
+    }
+
+    /// A trainer whose resident regions, moments and gradients stay within `paging`.
+    pub fn paged(
+        ctx: &Arc<Context>,
+        field: &Field,
+        batch: u32,
+        adam: AdamConfig,
+        paging: &Paging,
+    ) -> Result<Self> {
         let config = field.config.clone();
         config.validate()?;
-        let layout = config.layout();
-        check_fits(ctx, &layout)?;
         if batch == 0 || !batch.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
                 "--batch {batch}: use a positive multiple of 4"
             )));
         }
-        let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &field_specs(&config, &layout))?;
-        let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
-        let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8)?;
-        let n = layout.total as usize;
-        let zeros = vec![0.0f32; n];
-        let (m0, v0, step) = match &field.optimizer {
-            Some(o) if o.m.len() == n && o.v.len() == n => (&o.m[..], &o.v[..], o.step),
+        let n = config.layout().total as usize;
+        let step = match &field.optimizer {
+            Some(o) if o.m.len() == n && o.v.len() == n => o.step,
             Some(_) => {
                 return Err(Error::InvalidInput(
                     "optimizer state does not match the field's parameters".into(),
                 ))
             }
-            None => (&zeros[..], &zeros[..], 0),
+            None => 0,
         };
+        // Each arena float has a parameter, a gradient and two moments.
+        let resident = Resident::new(ctx, field, true, 4, paging)?;
+        let arena = resident.arena;
+        let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &field_specs(&config, &arena))?;
+        let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
+        let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8)?;
         let b = batch as u64;
         let in_dim = config.input_dim() as u64;
         let wh = config.width as u64 * config.hidden_layers as u64;
         let storage =
             |name: &str, floats: u64| Buffer::new(ctx, name, BufferDesc::storage(floats * 4));
         Ok(Trainer {
-            levels: levels_buffer(ctx, &config)?,
-            params: params_buffer(ctx, &field.params)?,
-            grads: ctx.buffer_from("field grads", &zeros)?,
-            m: ctx.buffer_from("adam m", m0)?,
-            v: ctx.buffer_from("adam v", v0)?,
+            grads: ctx.buffer_from("field grads", &vec![0.0f32; arena.total as usize])?,
+            field: resident,
             uv: storage("batch uv", b * 2)?,
             region: storage("batch region", b)?,
             target: storage("batch target", b * 3)?,
@@ -136,7 +115,6 @@ impl Trainer {
             loss: storage("batch loss", b)?,
             ctx: ctx.clone(),
             config,
-            layout,
             adam_config: adam,
             train,
             train_output_grad: None,
@@ -148,6 +126,17 @@ impl Trainer {
         })
     }
 
+    /// Whether the whole field fits on the GPU at once (no paging).
+    pub fn holds_all(&self) -> bool {
+        self.field.holds_all()
+    }
+
+    /// Runs of consecutive regions that fit on the GPU together: a sampler that draws each
+    /// batch from one of them never thrashes.
+    pub fn region_groups(&self) -> Vec<std::ops::Range<u32>> {
+        self.field.groups()
+    }
+
     pub fn step_count(&self) -> u64 {
         self.step
     }
@@ -157,8 +146,9 @@ impl Trainer {
         self.batch
     }
 
-    /// Checks a batch and uploads it; returns its size and GEMM groups.
-    fn prepare(&self, batch: &Batch<'_>) -> Result<(u32, Vec<RegionRange>)> {
+    /// Checks a batch, makes its regions resident and uploads it with regions as slots;
+    /// returns its size and GEMM groups (by slot).
+    fn prepare(&mut self, batch: &Batch<'_>) -> Result<(u32, Vec<RegionRange>)> {
         let n = batch.uv.len();
         if n == 0 || n > self.batch as usize || !n.is_multiple_of(4) {
             return Err(Error::InvalidInput(format!(
@@ -180,6 +170,7 @@ impl Trainer {
                 "target colours (or colour gradients) contain NaN or infinity".into(),
             ));
         }
+        let slots = self.field.admit(batch.region)?;
         let groups = if self.config.mlp_per_region {
             let mut covered = 0usize;
             for &(r, first, count) in batch.ranges {
@@ -201,12 +192,17 @@ impl Trainer {
                     "per-region MLPs need every sample in exactly one region range".into(),
                 ));
             }
-            batch.ranges.iter().copied().filter(|g| g.2 > 0).collect()
+            batch
+                .ranges
+                .iter()
+                .filter(|g| g.2 > 0)
+                .map(|&(_, first, count)| (slots[first as usize], first, count))
+                .collect()
         } else {
             vec![(0, 0, n as u32)]
         };
         self.ctx.upload(&self.uv, 0, batch.uv)?;
-        self.ctx.upload(&self.region, 0, batch.region)?;
+        self.ctx.upload(&self.region, 0, &slots)?;
         self.ctx.upload(&self.target, 0, batch.target)?;
         Ok((n as u32, groups))
     }
@@ -224,19 +220,26 @@ impl Trainer {
         })
     }
 
-    /// Records the optimizer's step `step` over all of this trainer's parameters.
+    /// Records the optimizer's step `step` over the arena. Only the batch's regions have
+    /// gradients, and Adam leaves zero-gradient entries alone, so a resident region outside
+    /// the batch is untouched exactly as it would be off the GPU.
     fn record_adam(&self, rec: &mut Recorder<'_>, step: u64) -> Result<()> {
+        let (m, v) = self
+            .field
+            .moments
+            .as_ref()
+            .expect("a trainer keeps moments");
         record_adam(
             rec,
             &self.adam,
             &self.adam_config,
             &adam::Bindings {
-                params: self.params.bind(),
+                params: self.field.params.bind(),
                 grads: self.grads.bind(),
-                m: self.m.bind(),
-                v: self.v.bind(),
+                m: m.bind(),
+                v: v.bind(),
             },
-            self.layout.total,
+            self.field.arena.total,
             step,
         )
     }
@@ -268,7 +271,7 @@ impl Trainer {
 
     fn ensure_output_grad(&mut self) -> Result<()> {
         if self.train_output_grad.is_none() {
-            let mut specs = field_specs(&self.config, &self.layout).to_vec();
+            let mut specs = field_specs(&self.config, &self.field.arena).to_vec();
             specs.push(Spec::bool("OUTPUT_GRAD", true));
             self.train_output_grad =
                 Some(Pipeline::compute(&self.ctx, &kernels::FIELD_TRAIN, &specs)?);
@@ -294,7 +297,7 @@ impl Trainer {
             let pipe = Pipeline::compute(
                 &self.ctx,
                 &kernels::FIELD_FWD,
-                &field_specs(&self.config, &self.layout),
+                &field_specs(&self.config, &self.field.arena),
             )?;
             let rgb = Buffer::new(
                 &self.ctx,
@@ -303,20 +306,22 @@ impl Trainer {
             )?;
             self.fwd = Some((pipe, rgb));
         }
+        let slots = self.field.admit(region)?;
         let (pipe, rgb) = self.fwd.as_ref().expect("built above");
         self.ctx.upload(&self.uv, 0, uv)?;
-        self.ctx.upload(&self.region, 0, region)?;
-        let push = fwd_push(n as u32, &self.layout);
+        self.ctx.upload(&self.region, 0, &slots)?;
+        let arena = &self.field.arena;
+        let push = fwd_push(n as u32, arena);
         self.ctx.submit(|rec| {
             rec.run_threads(
                 pipe,
                 &field_fwd::Bindings {
-                    levels: self.levels.bind(),
-                    params: self.params.bind(),
+                    levels: self.field.levels.bind(),
+                    params: self.field.params.bind(),
                     uv: self.uv.bind(),
                     region: self.region.bind(),
                     rgb: rgb.bind(),
-                    mlp: mlp_binding(&self.params, &self.layout),
+                    mlp: mlp_binding(&self.field.params, arena),
                 },
                 &push,
                 [n as u32, 1, 1],
@@ -327,7 +332,7 @@ impl Trainer {
 
     /// The full parameter gradient of the mean squared error on `batch`, without an update.
     /// This is what the backward-pass tests compare with finite differences.
-    pub fn gradients(&self, batch: &Batch<'_>) -> Result<Vec<f32>> {
+    pub fn gradients(&mut self, batch: &Batch<'_>) -> Result<Vec<f32>> {
         let (n, groups) = self.prepare(batch)?;
         let scale = 1.0 / (3.0 * n as f32);
         self.ctx
@@ -335,15 +340,15 @@ impl Trainer {
         self.take_gradients()
     }
 
-    /// Reads the gradient buffer back and clears it.
+    /// Reads the gradient buffer back, in the field's layout, and clears it.
     fn take_gradients(&self) -> Result<Vec<f32>> {
         let grads = self
             .ctx
-            .readback(&self.grads, 0, self.layout.total as usize)?;
+            .readback(&self.grads, 0, self.field.arena.total as usize)?;
         // Steps accumulate into a zeroed buffer (Adam clears what it uses).
         self.ctx
             .submit(|rec| rec.fill_buffer(&self.grads, 0, self.grads.size(), 0))?;
-        Ok(grads)
+        Ok(self.field.to_field_layout(&grads))
     }
 
     fn record_gradients(
@@ -355,12 +360,12 @@ impl Trainer {
         groups: &[RegionRange],
     ) -> Result<()> {
         let c = &self.config;
-        let l = &self.layout;
+        let l = &self.field.arena;
         rec.run_threads(
             train,
             &field_train::Bindings {
-                levels: self.levels.bind(),
-                params: self.params.bind(),
+                levels: self.field.levels.bind(),
+                params: self.field.params.bind(),
                 uv: self.uv.bind(),
                 region: self.region.bind(),
                 target: self.target.bind(),
@@ -368,7 +373,7 @@ impl Trainer {
                 acts: self.acts.bind(),
                 deltas: self.deltas.bind(),
                 loss: self.loss.bind(),
-                mlp: mlp_binding(&self.params, l),
+                mlp: mlp_binding(&self.field.params, l),
             },
             &field_train::Push {
                 n,
@@ -425,17 +430,8 @@ impl Trainer {
         Ok(loss.iter().map(|&l| l as f64).sum::<f64>() / (3 * n) as f64)
     }
 
-    /// Copies the parameters and optimizer state back to the host.
-    pub fn download(&self) -> Result<Field> {
-        let n = self.layout.total as usize;
-        Ok(Field {
-            config: self.config.clone(),
-            params: self.ctx.readback(&self.params, 0, n)?,
-            optimizer: Some(OptimizerState {
-                step: self.step,
-                m: self.ctx.readback(&self.m, 0, n)?,
-                v: self.ctx.readback(&self.v, 0, n)?,
-            }),
-        })
+    /// Writes the resident regions back and returns the whole field with its optimizer state.
+    pub fn download(&mut self) -> Result<Field> {
+        self.field.download(self.step)
     }
 }

@@ -3,7 +3,7 @@ use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
 use stylecity::field::distill::psnr_db;
 use stylecity::field::{
     distill, psnr, AdamConfig, Batch, DistillConfig, DistillSource, Evaluator, Field, FieldConfig,
-    ImageTexels, RegionGrid, Trainer,
+    ImageTexels, OptimizerState, Paging, RegionGrid, Trainer,
 };
 use stylecity::render::sampler::Texels;
 use stylecity::scene::Wrap;
@@ -85,7 +85,7 @@ fn field_fwd_matches_cpu() {
     for per_region in [false, true] {
         let f = field(small(per_region), 1);
         let layout = f.config.layout();
-        let eval = Evaluator::new(&ctx, &f, 1000).unwrap();
+        let mut eval = Evaluator::new(&ctx, &f, 1000).unwrap();
         for &n in AWKWARD {
             let s = samples(n, n as u64);
             let got = eval.eval(&s.uv, &s.region).unwrap();
@@ -106,7 +106,7 @@ fn field_train_matches_cpu() {
     for per_region in [false, true] {
         let f = field(small(per_region), 2);
         let layout = f.config.layout();
-        let trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
+        let mut trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
         for n in [4usize, 28, 260] {
             let s = samples(n, 10 + n as u64);
             let got = trainer.gradients(&batch(&s)).unwrap();
@@ -144,7 +144,7 @@ fn field_train_backward_matches_finite_differences() {
     let f = field(config, 3);
     let layout = f.config.layout();
     let s = samples(8, 33);
-    let trainer = Trainer::new(&ctx, &f, 8, AdamConfig::default()).unwrap();
+    let mut trainer = Trainer::new(&ctx, &f, 8, AdamConfig::default()).unwrap();
     let grads = trainer.gradients(&batch(&s)).unwrap();
     assert!(grads.iter().any(|&g| g != 0.0));
     let loss = |p: &[f32]| field_train::loss(&f.config, &layout, p, &s.uv, &s.region, &s.target);
@@ -378,11 +378,118 @@ fn distill_stops_at_its_psnr_target() {
     assert!((p.db - want).abs() < 1e-3, "{} vs {want}", p.db);
 }
 
+/// Six regions of one grid, and a binding limit that holds the MLPs and three of the grids.
+fn paged_setup(mlp_per_region: bool, seed: u64) -> (Field, Paging) {
+    let config = FieldConfig {
+        regions: 6,
+        region_grids: Vec::new(),
+        ..small(mlp_per_region)
+    };
+    let f = field(config, seed);
+    let layout = f.config.layout();
+    let grid = f.config.grid_floats(f.config.region_grid(0));
+    let mlps = if mlp_per_region { 6 } else { 1 } * layout.mlp_size as u64;
+    let max_binding = (3 * grid + mlps + 128) * 4;
+    assert!(
+        layout.total as u64 * 4 > max_binding,
+        "the field must not fit"
+    );
+    let paging = Paging {
+        max_binding: Some(max_binding),
+        ..Paging::default()
+    };
+    (f, paging)
+}
+
+/// `samples` moved onto regions `a` (first half) and `b`.
+fn samples_on(n: usize, seed: u64, a: u32, b: u32) -> Samples {
+    let mut s = samples(n, seed);
+    for r in &mut s.region {
+        *r = if *r == 0 { a } else { b };
+    }
+    s.ranges[0].0 = a;
+    s.ranges[1].0 = b;
+    s
+}
+
+/// A field larger than its binding limit trains through evictions and reloads and ends where
+/// an unpaged trainer does on the same batches, with shared and with per-region MLPs.
+#[test]
+fn paged_field_trains_like_an_unpaged_one() {
+    let ctx = gpu();
+    for mlp_per_region in [false, true] {
+        let (f, paging) = paged_setup(mlp_per_region, 21);
+        let cfg = AdamConfig::default();
+        let mut paged = Trainer::paged(&ctx, &f, 64, cfg, &paging).unwrap();
+        let mut whole = Trainer::new(&ctx, &f, 64, cfg).unwrap();
+        assert!(!paged.holds_all() && whole.holds_all());
+        // Two regions a batch, in an order that makes every region leave and come back.
+        for (step, (a, b)) in [(0, 1), (2, 3), (4, 5), (1, 0), (3, 5), (2, 4), (0, 5)]
+            .into_iter()
+            .enumerate()
+        {
+            let s = samples_on(64, 60 + step as u64, a, b);
+            paged.step(&batch(&s)).unwrap();
+            whole.step(&batch(&s)).unwrap();
+        }
+        let s = samples_on(64, 99, 3, 1);
+        let tol = Tol {
+            abs: 1e-6,
+            rel: 1e-5,
+        };
+        let got = paged.forward(&s.uv, &s.region).unwrap();
+        let want = whole.forward(&s.uv, &s.region).unwrap();
+        assert_close(
+            "paged forward",
+            got.as_flattened(),
+            want.as_flattened(),
+            tol,
+        );
+        let (got, want) = (paged.download().unwrap(), whole.download().unwrap());
+        assert_close("paged params", &got.params, &want.params, tol);
+        let (go, wo) = (got.optimizer.unwrap(), want.optimizer.unwrap());
+        assert_eq!(go.step, 7);
+        assert_close("paged m", &go.m, &wo.m, tol);
+        assert_close("paged v", &go.v, &wo.v, tol);
+        assert_ne!(got.params, f.params, "the steps changed the field");
+    }
+}
+
+/// Regions evicted and reloaded come back bit for bit, parameters and moments, and a paged
+/// evaluator reads exactly what an unpaged one does.
+#[test]
+fn paged_field_round_trips_through_eviction() {
+    let ctx = gpu();
+    let (mut f, paging) = paged_setup(true, 22);
+    let n = f.params.len();
+    f.optimizer = Some(OptimizerState {
+        step: 3,
+        m: random_f32(5, n, -1.0, 1.0),
+        v: random_f32(6, n, 0.0, 1.0),
+    });
+    let mut trainer = Trainer::paged(&ctx, &f, 64, AdamConfig::default(), &paging).unwrap();
+    let mut eval = Evaluator::paged(&ctx, &f, 64, &paging).unwrap();
+    let mut whole = Evaluator::new(&ctx, &f, 64).unwrap();
+    let s: Vec<Samples> = (0..6)
+        .map(|r| samples_on(64, 70 + r, r as u32, r as u32))
+        .collect();
+    let first: Vec<_> = s
+        .iter()
+        .map(|s| trainer.forward(&s.uv, &s.region).unwrap())
+        .collect();
+    for (s, want) in s.iter().zip(&first).rev() {
+        assert_eq!(&trainer.forward(&s.uv, &s.region).unwrap(), want);
+        assert_eq!(&eval.eval(&s.uv, &s.region).unwrap(), want);
+        assert_eq!(&whole.eval(&s.uv, &s.region).unwrap(), want);
+    }
+    assert_eq!(trainer.download().unwrap(), f);
+}
+
 #[test]
 fn trainer_refuses_bad_batches() {
     let ctx = gpu();
     let f = field(small(true), 6);
-    let trainer = Trainer::new(&ctx, &f, 16, AdamConfig::default()).unwrap();
+    let mut trainer = Trainer::new(&ctx, &f, 16, AdamConfig::default()).unwrap();
     let mut s = samples(8, 1);
     s.target[3][1] = f32::NAN;
     let err = trainer.gradients(&batch(&s)).unwrap_err().to_string();

@@ -1,0 +1,648 @@
+//! Residency: which regions of a field are on the GPU. The whole field (parameters and, when
+//! training, Adam's moments) lives in a memory-mapped store on the host; the GPU holds an arena
+//! of region grids under a budget, least recently used out, like the G-buffer's chunk cache. A
+//! batch's region ids are remapped to the slots their regions sit in, and the kernels' level
+//! table points each slot's levels at its grid in the arena, so no buffer ever has to hold the
+//! whole field.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use memmap2::MmapMut;
+
+use super::{round4, Field, FieldConfig, Layout, OptimizerState};
+use crate::error::{Error, Result};
+use crate::gpu::{Buffer, BufferDesc, Context};
+
+/// Arena placements are whole multiples of this many floats: a grid entry is at most 8 floats.
+const ALIGN: u64 = 8;
+
+/// How much of the GPU a field may take, and where its host copy lives.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Paging {
+    /// Bytes of GPU memory for the field's resident parameters, moments and gradients.
+    pub gpu_budget: u64,
+    /// The largest buffer to bind, in bytes: the device's `maxStorageBufferRange` unless a
+    /// smaller one is asked for (tests force paging on small fields with it).
+    pub max_binding: Option<u64>,
+    /// The file that holds the whole field on the host (created, and truncated); `None` keeps
+    /// it in anonymous memory.
+    pub store: Option<PathBuf>,
+}
+
+impl Default for Paging {
+    fn default() -> Self {
+        Paging {
+            gpu_budget: u64::MAX,
+            max_binding: None,
+            store: None,
+        }
+    }
+}
+
+/// Where a resident region sits.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Place {
+    slot: u32,
+    /// First float of its grid in the arena.
+    offset: u64,
+    last_used: u64,
+}
+
+/// A region moving between the store and the arena; evictions come before the loads that
+/// may reuse their space.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) enum Move {
+    Evict { region: u32, slot: u32, offset: u64 },
+    Load { region: u32, slot: u32, offset: u64 },
+}
+
+/// The bookkeeping of an arena of `capacity` floats and `slots` slots: no GPU, so that the
+/// policy is tested on its own.
+#[derive(Clone, Debug)]
+pub(super) struct Residency {
+    /// Floats each region's grid takes in the arena.
+    sizes: Vec<u64>,
+    capacity: u64,
+    slots: u32,
+    placed: Vec<Option<Place>>,
+    slot_free: Vec<bool>,
+    tick: u64,
+}
+
+impl Residency {
+    pub(super) fn new(sizes: Vec<u64>, capacity: u64, slots: u32) -> Self {
+        let regions = sizes.len();
+        Residency {
+            sizes: sizes
+                .into_iter()
+                .map(|s| s.div_ceil(ALIGN) * ALIGN)
+                .collect(),
+            capacity,
+            slots,
+            placed: vec![None; regions],
+            slot_free: vec![true; slots as usize],
+            tick: 0,
+        }
+    }
+
+    /// The slot of a resident region.
+    pub(super) fn slot(&self, region: u32) -> Option<u32> {
+        self.placed[region as usize].map(|p| p.slot)
+    }
+
+    /// Every resident region with its slot and arena offset.
+    pub(super) fn resident(&self) -> impl Iterator<Item = (u32, u32, u64)> + '_ {
+        self.placed
+            .iter()
+            .enumerate()
+            .filter_map(|(r, p)| p.map(|p| (r as u32, p.slot, p.offset)))
+    }
+
+    /// Whether every region fits at once.
+    pub(super) fn holds_all(&self) -> bool {
+        self.sizes.len() <= self.slots as usize && self.sizes.iter().sum::<u64>() <= self.capacity
+    }
+
+    /// Consecutive runs of regions that fit the arena together, in region order: what a
+    /// sampler that must not thrash draws from in turn.
+    pub(super) fn groups(&self) -> Vec<std::ops::Range<u32>> {
+        let mut groups = Vec::new();
+        let (mut start, mut floats) = (0u32, 0u64);
+        for (r, &size) in self.sizes.iter().enumerate() {
+            let r = r as u32;
+            if r > start && (floats + size > self.capacity || r - start >= self.slots) {
+                groups.push(start..r);
+                (start, floats) = (r, 0);
+            }
+            floats += size;
+        }
+        groups.push(start..self.sizes.len() as u32);
+        groups
+    }
+
+    /// Makes `regions` (any order, repeats allowed) resident and returns the moves that do it.
+    pub(super) fn admit(&mut self, regions: &[u32]) -> Result<Vec<Move>> {
+        self.tick += 1;
+        let mut need: Vec<u32> = regions.to_vec();
+        need.sort_unstable();
+        need.dedup();
+        let floats: u64 = need.iter().map(|&r| self.sizes[r as usize]).sum();
+        if floats > self.capacity || need.len() > self.slots as usize {
+            return Err(Error::Unsupported(format!(
+                "one batch sees {} regions with {} MiB of grids, but the GPU holds {} regions \
+                 and {} MiB of grids at once; raise --gpu-budget-mib, or lower --field-budget \
+                 or --log2-table",
+                need.len(),
+                (floats * 4) >> 20,
+                self.slots,
+                (self.capacity * 4) >> 20
+            )));
+        }
+        for &r in &need {
+            if let Some(p) = &mut self.placed[r as usize] {
+                p.last_used = self.tick;
+            }
+        }
+        let mut moves = Vec::new();
+        for &r in &need {
+            if self.placed[r as usize].is_some() {
+                continue;
+            }
+            loop {
+                if let Some(place) = self.find_space(self.sizes[r as usize]) {
+                    self.place(r, place, &mut moves);
+                    break;
+                }
+                match self.least_recent() {
+                    Some(victim) => self.evict(victim, &mut moves),
+                    None => {
+                        // The batch fits but not around its own scattered regions: write
+                        // them all back and lay the batch out from the start.
+                        for &n in &need {
+                            if self.placed[n as usize].is_some() {
+                                self.evict(n, &mut moves);
+                            }
+                        }
+                        let mut offset = 0;
+                        for (slot, &n) in need.iter().enumerate() {
+                            let place = Place {
+                                slot: slot as u32,
+                                offset,
+                                last_used: self.tick,
+                            };
+                            offset += self.sizes[n as usize];
+                            self.place(n, place, &mut moves);
+                        }
+                        return Ok(moves);
+                    }
+                }
+            }
+        }
+        Ok(moves)
+    }
+
+    fn place(&mut self, region: u32, place: Place, moves: &mut Vec<Move>) {
+        self.slot_free[place.slot as usize] = false;
+        self.placed[region as usize] = Some(place);
+        moves.push(Move::Load {
+            region,
+            slot: place.slot,
+            offset: place.offset,
+        });
+    }
+
+    fn evict(&mut self, region: u32, moves: &mut Vec<Move>) {
+        let p = self.placed[region as usize]
+            .take()
+            .expect("only resident regions are evicted");
+        self.slot_free[p.slot as usize] = true;
+        moves.push(Move::Evict {
+            region,
+            slot: p.slot,
+            offset: p.offset,
+        });
+    }
+
+    /// The resident region used longest ago, outside the batch being admitted.
+    fn least_recent(&self) -> Option<u32> {
+        self.placed
+            .iter()
+            .enumerate()
+            .filter_map(|(r, p)| p.filter(|p| p.last_used < self.tick).map(|p| (p, r)))
+            .min_by_key(|(p, _)| p.last_used)
+            .map(|(_, r)| r as u32)
+    }
+
+    /// A free slot and the first gap of `size` floats in the arena, if both exist.
+    fn find_space(&self, size: u64) -> Option<Place> {
+        let slot = self.slot_free.iter().position(|&f| f)? as u32;
+        let mut taken: Vec<(u64, u64)> = self
+            .placed
+            .iter()
+            .enumerate()
+            .filter_map(|(r, p)| p.map(|p| (p.offset, p.offset + self.sizes[r])))
+            .collect();
+        taken.sort_unstable();
+        let mut at = 0;
+        for (start, end) in taken {
+            if start >= at + size {
+                break;
+            }
+            at = at.max(end);
+        }
+        (at + size <= self.capacity).then_some(Place {
+            slot,
+            offset: at,
+            last_used: self.tick,
+        })
+    }
+}
+
+/// The host copy of a whole field: parameters, then Adam's m and v when training, in the
+/// field's own layout, in a memory-mapped file (or anonymous memory) so that the OS pages it.
+struct Store {
+    map: MmapMut,
+    n: usize,
+}
+
+impl Store {
+    fn new(field: &Field, moments: bool, path: Option<&Path>) -> Result<Self> {
+        let n = field.params.len();
+        let arrays = if moments { 3 } else { 1 };
+        let bytes = (n * arrays * 4).max(4);
+        let map = match path {
+            Some(path) => {
+                let file = std::fs::OpenOptions::new()
+                    .read(true)
+                    .write(true)
+                    .create(true)
+                    .truncate(true)
+                    .open(path)
+                    .map_err(|e| Error::io(path, e))?;
+                file.set_len(bytes as u64).map_err(|e| Error::io(path, e))?;
+                // SAFETY: the file was just created for this store and nothing else maps it.
+                unsafe { MmapMut::map_mut(&file) }.map_err(|e| Error::io(path, e))?
+            }
+            None => MmapMut::map_anon(bytes).map_err(|e| Error::io(Path::new("<anon>"), e))?,
+        };
+        let mut store = Store { map, n };
+        store.array_mut(0).copy_from_slice(&field.params);
+        if moments {
+            if let Some(o) = &field.optimizer {
+                store.array_mut(1).copy_from_slice(&o.m);
+                store.array_mut(2).copy_from_slice(&o.v);
+            }
+        }
+        Ok(store)
+    }
+
+    fn array(&self, i: usize) -> &[f32] {
+        &bytemuck::cast_slice(&self.map[..])[i * self.n..(i + 1) * self.n]
+    }
+
+    fn array_mut(&mut self, i: usize) -> &mut [f32] {
+        let n = self.n;
+        &mut bytemuck::cast_slice_mut(&mut self.map[..])[i * n..(i + 1) * n]
+    }
+}
+
+/// The GPU side of a paged field: the arena's parameters (and moments), its level table, and
+/// the store behind them.
+pub(super) struct Resident {
+    ctx: Arc<Context>,
+    pub(super) config: FieldConfig,
+    /// The whole field's layout, as the store holds it.
+    full: Layout,
+    /// The arena's layout: grids up to `mlp_offset`, then the slots' MLPs. The kernels take it.
+    pub(super) arena: Layout,
+    /// First float of each region's grid in the store.
+    grid_start: Vec<u64>,
+    residency: Residency,
+    store: Store,
+    pub(super) levels: Buffer,
+    pub(super) params: Buffer,
+    /// Adam's m and v over the arena, when training.
+    pub(super) moments: Option<(Buffer, Buffer)>,
+}
+
+impl Resident {
+    /// Sizes the arena: the whole field if it fits, else the largest that `paging` allows.
+    /// `per_float` is how many floats of GPU memory each arena parameter costs (itself, and a
+    /// gradient and two moments when training).
+    pub(super) fn new(
+        ctx: &Arc<Context>,
+        field: &Field,
+        moments: bool,
+        per_float: u64,
+        paging: &Paging,
+    ) -> Result<Self> {
+        let config = field.config.clone();
+        config.validate()?;
+        let full = config.layout();
+        let sizes: Vec<u64> = (0..config.regions)
+            .map(|r| config.grid_floats(config.region_grid(r)))
+            .collect();
+        let grid_start: Vec<u64> = sizes
+            .iter()
+            .scan(0u64, |at, &s| {
+                let start = *at;
+                *at += s;
+                Some(start)
+            })
+            .collect();
+        let info = ctx.info();
+        let max_binding = paging
+            .max_binding
+            .unwrap_or(info.max_storage_buffer_range)
+            .min(info.max_storage_buffer_range);
+        let fit = info.max_uniform_buffer_range / (full.mlp_size as u64 * 4);
+        if fit == 0 {
+            return Err(Error::Unsupported(format!(
+                "one MLP takes {} KiB but {} holds at most {} KiB in a uniform block; use \
+                 fewer --layers or a smaller --width",
+                (full.mlp_size as u64 * 4).div_ceil(1024),
+                info.name,
+                info.max_uniform_buffer_range / 1024
+            )));
+        }
+        // Per-region MLPs follow their regions into slots, all in one uniform block.
+        let slots = if config.mlp_per_region {
+            fit.min(config.regions as u64) as u32
+        } else {
+            config.regions
+        };
+        let mlp_sets = if config.mlp_per_region { slots } else { 1 } as u64;
+        let mlp_floats = mlp_sets * full.mlp_size as u64;
+        let limit = (max_binding / 4).min(paging.gpu_budget / (4 * per_float.max(1)));
+        let all: u64 = sizes.iter().map(|s| s.div_ceil(ALIGN) * ALIGN).sum();
+        let capacity = all.min(limit.saturating_sub(mlp_floats + 64) / 64 * 64);
+        let mlp_offset = capacity.div_ceil(64) * 64;
+        let arena = Layout {
+            mlp_offset: mlp_offset as u32,
+            mlp_size: full.mlp_size,
+            mlp_stride: full.mlp_stride,
+            total: round4(mlp_offset + mlp_floats) as u32,
+        };
+        let residency = Residency::new(sizes, capacity, slots);
+        let store = Store::new(field, moments, paging.store.as_deref())?;
+        let arena_buffer = |name: &str| {
+            let desc = BufferDesc::storage(arena.total as u64 * 4)
+                .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
+            Buffer::new(ctx, name, desc)
+        };
+        let params = arena_buffer("field params")?;
+        let moments = if moments {
+            let zeros = vec![0.0f32; arena.total as usize];
+            Some((
+                ctx.buffer_from("adam m", &zeros)?,
+                ctx.buffer_from("adam v", &zeros)?,
+            ))
+        } else {
+            None
+        };
+        let levels = Buffer::new(
+            ctx,
+            "field levels",
+            BufferDesc::storage(slots as u64 * config.levels as u64 * 16),
+        )?;
+        let mut resident = Resident {
+            ctx: ctx.clone(),
+            config,
+            full,
+            arena,
+            grid_start,
+            residency,
+            store,
+            levels,
+            params,
+            moments,
+        };
+        // The shared MLP is always resident.
+        if !resident.config.mlp_per_region {
+            let (at, len) = (full.mlp_offset as u64, full.mlp_size as u64);
+            resident.transfer(Transfer::Load, at, mlp_offset, len)?;
+        }
+        Ok(resident)
+    }
+
+    /// Whether the whole field is on the GPU once every region has been seen.
+    pub(super) fn holds_all(&self) -> bool {
+        self.residency.holds_all()
+    }
+
+    /// Runs of consecutive regions that fit on the GPU together.
+    pub(super) fn groups(&self) -> Vec<std::ops::Range<u32>> {
+        self.residency.groups()
+    }
+
+    /// Makes `regions` resident (writing back what makes room) and returns each one's slot.
+    pub(super) fn admit(&mut self, regions: &[u32]) -> Result<Vec<u32>> {
+        for m in self.residency.admit(regions)? {
+            match m {
+                Move::Evict {
+                    region,
+                    slot,
+                    offset,
+                } => self.move_region(Transfer::WriteBack, region, slot, offset)?,
+                Move::Load {
+                    region,
+                    slot,
+                    offset,
+                } => {
+                    self.move_region(Transfer::Load, region, slot, offset)?;
+                    let first = offset / self.config.features as u64;
+                    let mut levels = self.config.levels_of(self.config.region_grid(region));
+                    for l in &mut levels {
+                        l.offset = (first + l.offset as u64) as u32;
+                    }
+                    let at = slot as u64 * self.config.levels as u64 * 16;
+                    self.ctx.upload(&self.levels, at, &levels)?;
+                }
+            }
+        }
+        Ok(regions
+            .iter()
+            .map(|&r| self.residency.slot(r).expect("admitted above"))
+            .collect())
+    }
+
+    fn move_region(&mut self, how: Transfer, region: u32, slot: u32, offset: u64) -> Result<()> {
+        let size = self.config.grid_floats(self.config.region_grid(region));
+        self.transfer(how, self.grid_start[region as usize], offset, size)?;
+        if self.config.mlp_per_region {
+            let mlp = self.full.mlp_size as u64;
+            self.transfer(
+                how,
+                self.full.mlp_offset as u64 + region as u64 * mlp,
+                self.arena.mlp_offset as u64 + slot as u64 * mlp,
+                mlp,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Copies `len` floats of every paged array between the store at `at` and the arena at
+    /// `offset`.
+    fn transfer(&mut self, how: Transfer, at: u64, offset: u64, len: u64) -> Result<()> {
+        let (at, len) = (at as usize, len as usize);
+        let mut buffers = vec![&self.params];
+        if let Some((m, v)) = &self.moments {
+            buffers.extend([m, v]);
+        }
+        for (i, buffer) in buffers.into_iter().enumerate() {
+            let stored = &mut self.store.array_mut(i)[at..at + len];
+            match how {
+                Transfer::Load => self.ctx.upload(buffer, offset * 4, stored)?,
+                Transfer::WriteBack => {
+                    stored.copy_from_slice(&self.ctx.readback::<f32>(buffer, offset * 4, len)?)
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes every resident region (and the shared MLP) back to the store, keeping them
+    /// resident.
+    fn write_back(&mut self) -> Result<()> {
+        let resident: Vec<_> = self.residency.resident().collect();
+        for (region, slot, offset) in resident {
+            self.move_region(Transfer::WriteBack, region, slot, offset)?;
+        }
+        if !self.config.mlp_per_region {
+            let (full, arena) = (self.full, self.arena);
+            self.transfer(
+                Transfer::WriteBack,
+                full.mlp_offset as u64,
+                arena.mlp_offset as u64,
+                full.mlp_size as u64,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The whole field as it stands, with Adam's moments at step `step` when training.
+    pub(super) fn download(&mut self, step: u64) -> Result<Field> {
+        self.write_back()?;
+        let optimizer = self.moments.as_ref().map(|_| OptimizerState {
+            step,
+            m: self.store.array(1).to_vec(),
+            v: self.store.array(2).to_vec(),
+        });
+        Ok(Field {
+            config: self.config.clone(),
+            params: self.store.array(0).to_vec(),
+            optimizer,
+        })
+    }
+
+    /// An arena-sized array (gradients) in the whole field's layout: resident regions and
+    /// MLPs carry their values, everything else is zero.
+    pub(super) fn to_field_layout(&self, arena: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0f32; self.full.total as usize];
+        let mut copy = |at: u64, offset: u64, len: u64| {
+            let (at, offset, len) = (at as usize, offset as usize, len as usize);
+            out[at..at + len].copy_from_slice(&arena[offset..offset + len]);
+        };
+        let mlp = self.full.mlp_size as u64;
+        for (region, slot, offset) in self.residency.resident() {
+            let size = self.config.grid_floats(self.config.region_grid(region));
+            copy(self.grid_start[region as usize], offset, size);
+            if self.config.mlp_per_region {
+                copy(
+                    self.full.mlp_offset as u64 + region as u64 * mlp,
+                    self.arena.mlp_offset as u64 + slot as u64 * mlp,
+                    mlp,
+                );
+            }
+        }
+        if !self.config.mlp_per_region {
+            copy(
+                self.full.mlp_offset as u64,
+                self.arena.mlp_offset as u64,
+                mlp,
+            );
+        }
+        out
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Transfer {
+    Load,
+    WriteBack,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn loads(moves: &[Move]) -> Vec<u32> {
+        moves
+            .iter()
+            .filter_map(|m| match *m {
+                Move::Load { region, .. } => Some(region),
+                Move::Evict { .. } => None,
+            })
+            .collect()
+    }
+
+    fn evictions(moves: &[Move]) -> Vec<u32> {
+        moves
+            .iter()
+            .filter_map(|m| match *m {
+                Move::Evict { region, .. } => Some(region),
+                Move::Load { .. } => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn residency_evicts_the_least_recently_used() {
+        // Four regions of 16 floats in an arena of three.
+        let mut r = Residency::new(vec![16; 4], 48, 4);
+        assert!(!r.holds_all());
+        assert_eq!(loads(&r.admit(&[0, 1, 1]).unwrap()), vec![0, 1]);
+        assert_eq!(loads(&r.admit(&[2]).unwrap()), vec![2]);
+        // 0 was used before 1 and 2 but is used again now, so 1 goes.
+        let moves = r.admit(&[0, 3]).unwrap();
+        assert_eq!(evictions(&moves), vec![1]);
+        assert_eq!(loads(&moves), vec![3]);
+        assert_eq!(r.slot(1), None);
+        let resident: Vec<u32> = r.resident().map(|(region, ..)| region).collect();
+        assert_eq!(resident, vec![0, 2, 3]);
+        // Placements never overlap and stay in the arena.
+        let mut spans: Vec<(u64, u64)> = r.resident().map(|(_, _, o)| (o, o + 16)).collect();
+        spans.sort_unstable();
+        assert!(spans.windows(2).all(|w| w[0].1 <= w[1].0));
+        assert!(spans.iter().all(|s| s.1 <= 48));
+        // Resident regions cost nothing.
+        assert!(r.admit(&[3, 2, 0]).unwrap().is_empty());
+    }
+
+    #[test]
+    fn residency_repacks_a_batch_split_by_holes() {
+        // Three of 8 in an arena of 32: once 1 leaves, 0 and 2 split the free 16 floats in two
+        // holes of 8, neither large enough for 3.
+        let mut r = Residency::new(vec![8, 8, 8, 16], 32, 4);
+        r.admit(&[0, 1, 2]).unwrap();
+        let moves = r.admit(&[0, 2, 3]).unwrap();
+        assert_eq!(evictions(&moves), vec![1, 0, 2]);
+        let mut loaded = loads(&moves);
+        loaded.sort_unstable();
+        assert_eq!(loaded, vec![0, 2, 3]);
+        let mut spans: Vec<(u64, u64)> = [0, 2, 3]
+            .iter()
+            .map(|&g| {
+                let (_, _, o) = r.resident().find(|&(x, ..)| x == g).unwrap();
+                (o, o + r.sizes[g as usize])
+            })
+            .collect();
+        spans.sort_unstable();
+        assert!(spans.windows(2).all(|w| w[0].1 <= w[1].0));
+        assert!(spans.last().unwrap().1 <= 32);
+    }
+
+    #[test]
+    fn residency_refuses_a_batch_larger_than_the_arena_and_names_flags() {
+        let mut r = Residency::new(vec![16; 4], 40, 4);
+        let err = r.admit(&[0, 1, 3]).unwrap_err().to_string();
+        for flag in ["--gpu-budget-mib", "--field-budget", "--log2-table"] {
+            assert!(err.contains(flag), "{err}");
+        }
+        let mut slots = Residency::new(vec![8; 4], 1000, 2);
+        assert!(slots.admit(&[0, 1, 2]).is_err());
+        assert!(slots.admit(&[3, 1]).is_ok());
+    }
+
+    #[test]
+    fn residency_groups_fit_the_arena() {
+        let r = Residency::new(vec![16, 16, 8, 24, 8], 32, 4);
+        assert_eq!(r.groups(), vec![0..2, 2..4, 4..5]);
+        let by_slots = Residency::new(vec![1; 5], 1000, 2);
+        assert_eq!(by_slots.groups(), vec![0..2, 2..4, 4..5]);
+        let all = Residency::new(vec![16; 3], 48, 3);
+        assert!(all.holds_all());
+        assert_eq!(all.groups(), vec![0..3]);
+    }
+}
