@@ -2,11 +2,8 @@
 //! gutters between charts are filled outward from the chart borders, so that bilinear lookups
 //! and mip levels near a border never mix in texels that no surface trained.
 
-use std::sync::Arc;
-
 use crate::error::{Error, Result};
-use crate::field::{Evaluator, Field};
-use crate::gpu::Context;
+use crate::field::Evaluator;
 
 /// A triangle in UV space (glTF convention: v grows downwards in the image).
 pub type UvTriangle = [[f32; 2]; 3];
@@ -141,16 +138,15 @@ pub fn dilate(rgb: &mut [[f32; 3]], mask: &[bool], width: u32, height: u32, gutt
 /// Bakes `region` at `width`×`height` for its UV charts (`charts`, a [`chart_mask`] at that
 /// size): the field is evaluated at the chart texels and one texel around them (what bilinear
 /// filtering at a chart border reads), and `gutter` further rings are dilated. Returns RGB in
-/// [0,1], row-major.
+/// [0,1], row-major. One evaluator serves every region of a bake, paging regions in as asked.
 pub fn bake_charts(
-    ctx: &Arc<Context>,
-    field: &Field,
+    eval: &mut Evaluator,
     region: u32,
     [width, height]: [u32; 2],
     charts: &[bool],
     gutter: u32,
 ) -> Result<Vec<[f32; 3]>> {
-    super::check_request(field, region, width, height)?;
+    super::check_request(eval.regions(), region, width, height)?;
     if charts.len() != width as usize * height as usize {
         return Err(Error::InvalidInput(format!(
             "a chart mask of {} texels for a {width}×{height} bake",
@@ -167,7 +163,6 @@ pub fn bake_charts(
             [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h]
         })
         .collect();
-    let mut eval = Evaluator::new(ctx, field, 1 << 18)?;
     let colours = eval.eval(&uv, &vec![region; uv.len()])?;
     let mut rgb = vec![[0.0f32; 3]; mask.len()];
     for (&i, c) in texels.iter().zip(colours) {

@@ -90,13 +90,13 @@ impl Rows {
 const MAX_SIDE: u32 = 1 << 20;
 
 /// Refuses a bake of a size or region the field cannot give.
-fn check_request(field: &Field, region: u32, width: u32, height: u32) -> Result<()> {
+fn check_request(regions: u32, region: u32, width: u32, height: u32) -> Result<()> {
     if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
         return Err(Error::InvalidInput(format!(
             "bake size {width}x{height}: each side must be 1..={MAX_SIDE}"
         )));
     }
-    crate::field::check_regions(&[region], field.config.regions)
+    crate::field::check_regions(&[region], regions)
 }
 
 /// Bakes `region` of `field` to `out` (PNG or EXR by extension), atomically. `progress` is called
@@ -111,7 +111,7 @@ pub fn bake_image(
     progress: &(dyn Fn(u32) + Sync),
 ) -> Result<()> {
     let format = ImageFormat::from_path(out)?;
-    check_request(field, region, width, height)?;
+    check_request(field.config.regions, region, width, height)?;
     let chunk = BLOCK_TEXELS.max(width);
     let mut rows = Rows {
         eval: Evaluator::new(ctx, field, chunk)?,

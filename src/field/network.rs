@@ -88,6 +88,11 @@ impl Evaluator {
         })
     }
 
+    /// How many regions the field has.
+    pub fn regions(&self) -> u32 {
+        self.field.config.regions
+    }
+
     /// RGB in [0,1] at each (uv, region).
     pub fn eval(&mut self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
         if uv.len() != region.len() {

@@ -4,7 +4,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::error::Result;
-use crate::field::{psnr, AdamConfig, DistillConfig, Field, Trainer};
+use crate::field::{psnr, AdamConfig, DistillConfig, Field, Paging, Trainer};
 use crate::gpu::Context;
 use crate::scene::texture::{ChartTexels, RegionTexture};
 
@@ -14,7 +14,7 @@ use super::{Progress, StylizeConfig};
 /// Distils the field from the textures, sampling chart texels uniformly over all regions, until
 /// the PSNR target or the step budget.
 pub(super) fn distill(
-    ctx: &Arc<Context>,
+    (ctx, paging): (&Arc<Context>, &Paging),
     cfg: &StylizeConfig,
     textures: &[RegionTexture],
     state: &mut State,
@@ -26,7 +26,7 @@ pub(super) fn distill(
         lr: cfg.distill_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
+    let mut trainer = Trainer::paged(ctx, field, cfg.distill_batch, adam, paging)?;
     let mut source = ChartTexels::new(textures);
     let distill_cfg = DistillConfig {
         steps: cfg.distill_steps,

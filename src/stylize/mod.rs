@@ -29,7 +29,7 @@ use std::time::{Duration, Instant};
 
 use crate::bake::charts::{bake_charts, chart_mask};
 use crate::error::{Error, Result};
-use crate::field::{Field, FieldConfig};
+use crate::field::{Evaluator, Field, FieldConfig, Paging};
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
@@ -238,6 +238,25 @@ impl OutDir {
     pub fn field(&self) -> PathBuf {
         self.root.join("field.field")
     }
+    /// The whole field while a stage trains or bakes it (the GPU holds only some regions);
+    /// scratch, removed at the end: checkpoints are what a resume reads.
+    pub fn field_pages(&self) -> PathBuf {
+        self.root.join("field.pages")
+    }
+    /// Each region's baked texture, one PNG a region, until the scene is written back.
+    pub fn baked(&self) -> PathBuf {
+        self.root.join("baked")
+    }
+}
+
+/// How much of the GPU the field may take while it trains or bakes: the same budget as the
+/// G-buffer's chunks, the whole field on the host in `dirs.field_pages()`.
+fn paging(cfg: &StylizeConfig, dirs: &OutDir) -> Paging {
+    Paging {
+        gpu_budget: cfg.gpu_budget,
+        max_binding: None,
+        store: Some(dirs.field_pages()),
+    }
 }
 
 /// Calls back with (stage, done, total) as the run goes.
@@ -342,7 +361,7 @@ pub fn stylize(
     let t = Instant::now();
     if state.stage == Stage::Distill {
         distill::distill(
-            ctx,
+            (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
             &mut state,
@@ -381,6 +400,7 @@ pub fn stylize(
             style_labels: &style_labels,
             views: &views,
             textures: &textures,
+            paging: &paging(cfg, &dirs),
         };
         optimise::optimise(
             &inputs,
@@ -401,7 +421,10 @@ pub fn stylize(
     // Bake and write the scene back.
     let t = Instant::now();
     crate::field::save(&field, &dirs.field())?;
-    let mut baked = Vec::with_capacity(regions as usize);
+    let mut eval = Evaluator::paged(ctx, &field, 1 << 18, &paging(cfg, &dirs))?;
+    let baked_dir = dirs.baked();
+    std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
+    let baked_path = |r: usize| baked_dir.join(format!("{r}.png"));
     for (r, tex) in textures.iter().enumerate() {
         progress("bake", r as u64, regions as u64);
         let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
@@ -412,10 +435,12 @@ pub fn stylize(
         } else {
             chart_mask(&scene.uv_triangles(r as u32), w, h)
         };
-        let rgb = bake_charts(ctx, &field, r as u32, [w, h], &mask, cfg.gutter)?;
+        let rgb = bake_charts(&mut eval, r as u32, [w, h], &mask, cfg.gutter)?;
         report.texels_baked += w as u64 * h as u64;
-        baked.push(to_rgba(&rgb, w, h, tex));
+        // Streamed to disk so that no more than one baked texture is in memory at a time.
+        write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
     }
+    drop(eval);
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
         let r = scene
@@ -424,7 +449,10 @@ pub fn stylize(
             .position(|info| info.file == id.file && info.image == id.image);
         // A texture no textured triangle uses (e.g. on meshes without UVs) was never
         // trained: it is written back as it was.
-        Ok(r.map_or(img, |r| baked[r].clone()))
+        match r {
+            Some(r) => Ok(read_baked(&baked_path(r))?),
+            None => Ok(img),
+        }
     })?;
     report.scene_out = scene_out;
     log::info!(
@@ -435,11 +463,19 @@ pub fn stylize(
     report.stages.push(("bake", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
-    previews::previews(cfg, &views, &mut renderer, &textures, &baked, &dirs)?;
+    previews::previews(cfg, &views, &mut renderer, &textures, &baked_path, &dirs)?;
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
+    for scratch in [dirs.field_pages(), baked_dir.clone()] {
+        let removed = if scratch.is_dir() {
+            std::fs::remove_dir_all(&scratch)
+        } else {
+            std::fs::remove_file(&scratch)
+        };
+        removed.map_err(|e| Error::io(&scratch, e))?;
+    }
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     Ok(report)
 }
@@ -481,6 +517,20 @@ fn ends(v: &[f32]) -> (f32, f32) {
     let k = v.len().min(5);
     let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
     (mean(&v[..k]), mean(&v[v.len() - k..]))
+}
+
+/// Writes one baked texture (RGBA, lossless) for write-back and previews to read back.
+fn write_baked(img: &image::RgbaImage, path: &Path) -> Result<()> {
+    crate::io::write_atomic(path, |w| {
+        img.write_to(w, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })
+}
+
+/// Reads a texture [`write_baked`] wrote.
+pub(super) fn read_baked(path: &Path) -> Result<image::RgbaImage> {
+    let img = image::open(path).map_err(|e| Error::format(path, e.to_string()))?;
+    Ok(img.into_rgba8())
 }
 
 /// The baked colours as RGBA, alpha carried over from the original where the size is the same.

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
-use crate::field::{AdamConfig, Batch, Field, Trainer};
+use crate::field::{AdamConfig, Batch, Field, Paging, Trainer};
 use crate::gpu::Context;
 use crate::labels;
 use crate::loss::matting::{MattingLoss, MattingStats};
@@ -36,6 +36,7 @@ pub(super) struct StyleInputs<'a> {
     pub style_labels: &'a image::GrayImage,
     pub views: &'a ViewPlan,
     pub textures: &'a [RegionTexture],
+    pub paging: &'a Paging,
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
@@ -56,12 +57,13 @@ pub(super) fn optimise(
         style_labels,
         views,
         textures,
+        paging,
     } = *inputs;
     let adam = AdamConfig {
         lr: cfg.style_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::new(ctx, field, view_batch(cfg), adam)?;
+    let mut trainer = Trainer::paged(ctx, field, view_batch(cfg), adam, paging)?;
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,

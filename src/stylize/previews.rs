@@ -1,5 +1,7 @@
 //! Before/after previews of a finished run.
 
+use std::path::PathBuf;
+
 use crate::error::{Error, Result};
 use crate::labels;
 use crate::render::gbuffer::GBufferRenderer;
@@ -19,7 +21,7 @@ pub(super) fn previews(
     views: &ViewPlan,
     renderer: &mut GBufferRenderer,
     textures: &[RegionTexture],
-    baked: &[image::RgbaImage],
+    baked: &dyn Fn(usize) -> PathBuf,
     dirs: &OutDir,
 ) -> Result<()> {
     let dir = dirs.previews();
@@ -40,8 +42,10 @@ pub(super) fn previews(
         })
         .collect();
     let before_textures = RegionTextures::new(original, wraps.clone())?;
-    let after_textures =
-        RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
+    let after: Vec<Texels> = (0..textures.len())
+        .map(|r| Ok(Texels::from_rgba8(&super::read_baked(&baked(r))?)))
+        .collect::<Result<_>>()?;
+    let after_textures = RegionTextures::new(after, wraps)?;
     // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
     let sky = cfg.sky.map(preview::srgb_to_linear);
     let mut sheet = Vec::new();
