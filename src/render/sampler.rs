@@ -46,15 +46,15 @@ impl Texels {
 
     /// The bilinear colour at `uv` (see [`bilinear`]).
     pub fn sample(&self, uv: [f32; 2], wrap: [Wrap; 2], space: ColourSpace) -> [f32; 3] {
-        bilinear(&self.rgb, [self.width, self.height], uv, wrap, space)
+        bilinear(|i| self.rgb[i], [self.width, self.height], uv, wrap, space)
     }
 }
 
-/// The bilinear colour of the `size[0]`×`size[1]` texels `rgb` at `uv`: texel centres at
-/// half-integers as in a GPU sampler, neighbours beyond an edge folded by the wrap modes in u
-/// and v, the four taps filtered in `space`.
+/// The bilinear colour of the `size[0]`×`size[1]` texels `rgb` (texel `i` of them, row-major) at
+/// `uv`: texel centres at half-integers as in a GPU sampler, neighbours beyond an edge folded by
+/// the wrap modes in u and v, the four taps filtered in `space`.
 pub fn bilinear(
-    rgb: &[[f32; 3]],
+    rgb: impl Fn(usize) -> [f32; 3],
     size: [u32; 2],
     uv: [f32; 2],
     wrap: [Wrap; 2],
@@ -68,7 +68,7 @@ pub fn bilinear(
     let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
     let (x0, y0) = (x0 as i64, y0 as i64);
     let at = |xi: i64, yi: i64| {
-        let texel = rgb[(wrap[1].fold(yi, h) * w + wrap[0].fold(xi, w)) as usize];
+        let texel = rgb((wrap[1].fold(yi, h) * w + wrap[0].fold(xi, w)) as usize);
         match space {
             ColourSpace::Stored => texel,
             ColourSpace::LinearFromSrgb => texel.map(srgb_to_linear),

@@ -1,8 +1,14 @@
-//! A region's original texture in memory, sampled under its own wrap modes, and the texels its UV
-//! charts use (what distillation samples and its PSNR is measured on).
+//! A region's original texture out of core, sampled under its own wrap modes, and the texels its
+//! UV charts use (what distillation samples and its PSNR is measured on).
+
+use std::fs::File;
+use std::io::Write;
+use std::path::Path;
+
+use memmap2::Mmap;
 
 use crate::bake::charts::{chart_mask, UvTriangle};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::field::{DistillSource, Texel};
 use crate::render::sampler::{bilinear, ColourSpace, Texels};
 use crate::scene::Wrap;
@@ -10,40 +16,81 @@ use crate::scene::Wrap;
 pub struct RegionTexture {
     pub width: u32,
     pub height: u32,
-    /// RGB in [0,1], row-major, as stored (sRGB-encoded values; nothing is linearised, so the
-    /// field, the losses and the baked texture all see the same numbers).
-    pub rgb: Vec<[f32; 3]>,
-    /// Alpha as stored, carried over to the baked texture unchanged.
-    pub alpha: Vec<u8>,
-    /// Texels whose centres lie in some UV triangle of this region.
-    pub charts: Vec<u32>,
     /// The sampler's wrap modes in u and v.
     pub wrap: [Wrap; 2],
+    /// The texels as stored (8-bit RGBA, row-major), then the indices of the texels whose
+    /// centres lie in some UV triangle of this region (u32), in a cache file the OS pages in
+    /// and out: a scene's textures are never all decoded in memory at once.
+    map: Mmap,
+    charts: usize,
 }
 
 impl RegionTexture {
-    pub fn new(img: &image::RgbaImage, wrap: [Wrap; 2], triangles: &[UvTriangle]) -> RegionTexture {
+    /// Writes `img` and its chart texels to the cache file `cache` (created or replaced) and
+    /// maps it.
+    pub fn new(
+        img: &image::RgbaImage,
+        wrap: [Wrap; 2],
+        triangles: &[UvTriangle],
+        cache: &Path,
+    ) -> Result<RegionTexture> {
         let (width, height) = img.dimensions();
-        let rgb = Texels::from_rgba8(img).rgb;
-        let alpha = img.pixels().map(|p| p.0[3]).collect();
         let mask = chart_mask(triangles, width, height);
-        let charts = (0..mask.len() as u32)
+        let charts: Vec<u32> = (0..mask.len() as u32)
             .filter(|&i| mask[i as usize])
             .collect();
-        RegionTexture {
+        crate::io::write_atomic(cache, |f| {
+            f.write_all(img.as_raw())?;
+            f.write_all(bytemuck::cast_slice(&charts))
+        })?;
+        let file = File::open(cache).map_err(|e| Error::io(cache, e))?;
+        // SAFETY: the cache file is this texture's own, written above and never changed while
+        // mapped (a later run replaces it by a rename, which leaves this mapping intact).
+        let map = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(cache, e))?;
+        Ok(RegionTexture {
             width,
             height,
-            rgb,
-            alpha,
-            charts,
             wrap,
+            map,
+            charts: charts.len(),
+        })
+    }
+
+    fn texels(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// Texel `i`'s RGB in [0,1], as stored (sRGB-encoded values; nothing is linearised, so the
+    /// field, the losses and the baked texture all see the same numbers).
+    pub fn rgb(&self, i: usize) -> [f32; 3] {
+        let p = &self.map[i * 4..i * 4 + 3];
+        [0, 1, 2].map(|c| p[c] as f32 / 255.0)
+    }
+
+    /// Texel `i`'s alpha as stored, carried over to the baked texture unchanged.
+    pub fn alpha(&self, i: usize) -> u8 {
+        self.map[i * 4 + 3]
+    }
+
+    /// Texels whose centres lie in some UV triangle of this region, in increasing order.
+    pub fn charts(&self) -> &[u32] {
+        let at = self.texels() * 4;
+        bytemuck::cast_slice(&self.map[at..at + self.charts * 4])
+    }
+
+    /// Every texel's RGB, decoded: for the few textures a preview needs whole.
+    pub fn decode(&self) -> Texels {
+        Texels {
+            width: self.width,
+            height: self.height,
+            rgb: (0..self.texels()).map(|i| self.rgb(i)).collect(),
         }
     }
 
     /// The chart texels as a mask over the texture, as [`chart_mask`] made it.
     pub fn chart_mask(&self) -> Vec<bool> {
-        let mut mask = vec![false; self.rgb.len()];
-        for &i in &self.charts {
+        let mut mask = vec![false; self.texels()];
+        for &i in self.charts() {
             mask[i as usize] = true;
         }
         mask
@@ -58,7 +105,7 @@ impl RegionTexture {
     /// numbers the field learns and the losses compare.
     pub fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
         bilinear(
-            &self.rgb,
+            |i| self.rgb(i),
             [self.width, self.height],
             uv,
             self.wrap,
@@ -79,7 +126,7 @@ impl<'a> ChartTexels<'a> {
         let cumulative = textures
             .iter()
             .scan(0u64, |total, t| {
-                *total += t.charts.len() as u64;
+                *total += t.charts().len() as u64;
                 Some(*total)
             })
             .collect();
@@ -93,7 +140,7 @@ impl<'a> ChartTexels<'a> {
     fn locate(&self, k: u64) -> (usize, u32) {
         let r = self.cumulative.partition_point(|&c| c <= k);
         let before = if r == 0 { 0 } else { self.cumulative[r - 1] };
-        (r, self.textures[r].charts[(k - before) as usize])
+        (r, self.textures[r].charts()[(k - before) as usize])
     }
 }
 
@@ -126,7 +173,7 @@ impl DistillSource for ChartTexels<'_> {
             .iter()
             .map(|&k| {
                 let (r, i) = self.locate(k);
-                self.textures[r].rgb[i as usize]
+                self.textures[r].rgb(i as usize)
             })
             .collect())
     }
@@ -136,30 +183,36 @@ impl DistillSource for ChartTexels<'_> {
 mod tests {
     use super::*;
 
-    fn checker() -> RegionTexture {
+    /// A 2×2 checker whose charts are `triangle`, cached in `dir`.
+    fn checker_with(dir: &Path, triangle: UvTriangle) -> RegionTexture {
         let img = image::RgbaImage::from_fn(2, 2, |x, y| {
             let v = if (x + y) % 2 == 0 { 255 } else { 0 };
             image::Rgba([v, v, v, 7])
         });
-        RegionTexture::new(
-            &img,
-            [Wrap::Repeat; 2],
-            &[[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]],
-        )
+        let cache = dir.join(format!("{}.tex", dir.read_dir().unwrap().count()));
+        RegionTexture::new(&img, [Wrap::Repeat; 2], &[triangle], &cache).unwrap()
+    }
+
+    fn checker(dir: &Path) -> RegionTexture {
+        checker_with(dir, [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     }
 
     #[test]
     fn keeps_alpha_and_chart_texels() {
-        let t = checker();
-        assert_eq!(t.alpha, vec![7; 4]);
+        let dir = tempfile::tempdir().unwrap();
+        let t = checker(dir.path());
+        assert_eq!((0..4).map(|i| t.alpha(i)).collect::<Vec<_>>(), vec![7; 4]);
         // The triangle's hypotenuse passes through the centres of texels 1 and 2.
-        assert_eq!(t.charts, vec![0, 1, 2]);
+        assert_eq!(t.charts(), &[0, 1, 2]);
+        assert_eq!(t.chart_mask(), vec![true, true, true, false]);
         assert_eq!(t.sample([0.75, 0.75]), [1.0; 3]);
+        assert_eq!(t.decode().rgb, vec![[1.0; 3], [0.0; 3], [0.0; 3], [1.0; 3]]);
     }
 
     #[test]
     fn samples_and_folds_under_its_own_wrap_modes() {
-        let mut t = checker();
+        let dir = tempfile::tempdir().unwrap();
+        let mut t = checker(dir.path());
         // Halfway across the repeat seam: the mean of the two edge texels.
         assert_eq!(t.sample([0.0, 0.25]), [0.5; 3]);
         assert_eq!(t.fold([1.25, -0.25]), [0.25, 0.75]);
@@ -174,9 +227,11 @@ mod tests {
 
     #[test]
     fn chart_texels_number_every_region_in_turn() {
-        let a = checker();
-        let mut b = checker();
-        b.charts = vec![3];
+        let dir = tempfile::tempdir().unwrap();
+        let a = checker(dir.path());
+        // A small triangle around texel 3's centre.
+        let b = checker_with(dir.path(), [[0.7, 0.7], [0.8, 0.7], [0.75, 0.8]]);
+        assert_eq!(b.charts(), &[3]);
         let textures = [a, b];
         let mut s = ChartTexels::new(&textures);
         assert_eq!(s.texel_count(), 4);

@@ -243,6 +243,11 @@ impl OutDir {
     pub fn field_pages(&self) -> PathBuf {
         self.root.join("field.pages")
     }
+    /// Each region's original texture, decoded (see [`RegionTexture`]); scratch, removed at the
+    /// end.
+    pub fn textures(&self) -> PathBuf {
+        self.root.join("textures")
+    }
     /// Each region's baked texture, one PNG a region, until the scene is written back.
     pub fn baked(&self) -> PathBuf {
         self.root.join("baked")
@@ -320,11 +325,20 @@ pub fn stylize(
             scene_path.display()
         )));
     }
+    // Decoded one at a time into the output folder's texture cache, which the OS pages.
+    let cache = dirs.textures();
+    std::fs::create_dir_all(&cache).map_err(|e| Error::io(&cache, e))?;
     let mut textures = Vec::with_capacity(regions as usize);
     for r in 0..regions {
         let img = scene.decode_region_texture(r as usize)?;
         let wrap = scene.regions()[r as usize].wrap;
-        textures.push(RegionTexture::new(&img, wrap, &scene.uv_triangles(r)));
+        let path = cache.join(format!("{r}.tex"));
+        textures.push(RegionTexture::new(
+            &img,
+            wrap,
+            &scene.uv_triangles(r),
+            &path,
+        )?);
     }
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
@@ -468,7 +482,8 @@ pub fn stylize(
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
-    for scratch in [dirs.field_pages(), baked_dir.clone()] {
+    drop(textures);
+    for scratch in [dirs.field_pages(), baked_dir.clone(), cache] {
         let removed = if scratch.is_dir() {
             std::fs::remove_dir_all(&scratch)
         } else {
@@ -539,7 +554,7 @@ fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image:
     image::RgbaImage::from_fn(w, h, |x, y| {
         let i = (y * w + x) as usize;
         let c = rgb[i].map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
-        let a = if same { original.alpha[i] } else { 255 };
+        let a = if same { original.alpha(i) } else { 255 };
         image::Rgba([c[0], c[1], c[2], a])
     })
 }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use crate::error::{Error, Result};
 use crate::labels;
-use crate::render::gbuffer::GBufferRenderer;
+use crate::render::gbuffer::{GBufferRenderer, BACKGROUND};
 use crate::render::plan::ViewPlan;
 use crate::render::preview::{self, RegionTextures};
 use crate::render::sampler::Texels;
@@ -32,33 +32,49 @@ pub(super) fn previews(
         views.views.iter().filter(|v| v.level == middle).collect();
     let n = pool.len();
     let count = (cfg.previews as usize).min(n);
-    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
-    let original = textures
+    let chosen: Vec<_> = (0..count).map(|i| pool[i * n / count]).collect();
+    let gbuffers = chosen
         .iter()
-        .map(|t| Texels {
-            width: t.width,
-            height: t.height,
-            rgb: t.rgb.clone(),
-        })
-        .collect();
-    let before_textures = RegionTextures::new(original, wraps.clone())?;
-    let after: Vec<Texels> = (0..textures.len())
-        .map(|r| Ok(Texels::from_rgba8(&super::read_baked(&baked(r))?)))
-        .collect::<Result<_>>()?;
+        .map(|view| renderer.render(&view.camera()))
+        .collect::<Result<Vec<_>>>()?;
+    // Only the textures the previews see are decoded, whole; the others are never sampled and
+    // stand in as one texel, so that a large scene's textures are not all in memory at once.
+    let mut seen = vec![false; textures.len()];
+    for g in &gbuffers {
+        for &r in g.region.iter().filter(|&&r| r != BACKGROUND) {
+            seen[r as usize] = true;
+        }
+    }
+    let unseen = || Texels {
+        width: 1,
+        height: 1,
+        rgb: vec![[0.0; 3]],
+    };
+    let mut before = Vec::with_capacity(textures.len());
+    let mut after = Vec::with_capacity(textures.len());
+    for (r, t) in textures.iter().enumerate() {
+        if seen[r] {
+            before.push(t.decode());
+            after.push(Texels::from_rgba8(&super::read_baked(&baked(r))?));
+        } else {
+            before.push(unseen());
+            after.push(unseen());
+        }
+    }
+    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
+    let before_textures = RegionTextures::new(before, wraps.clone())?;
     let after_textures = RegionTextures::new(after, wraps)?;
     // The training views put `cfg.sky` over stored (sRGB-encoded) colours; shading is linear.
     let sky = cfg.sky.map(preview::srgb_to_linear);
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
-    for i in 0..count {
-        let view = pool[i * n / count];
-        let g = renderer.render(&view.camera())?;
+    for (i, g) in gbuffers.iter().enumerate() {
         let shade =
-            |t: &RegionTextures| preview::to_srgb8(&preview::shade(&g, t, sky), g.width, g.height);
+            |t: &RegionTextures| preview::to_srgb8(&preview::shade(g, t, sky), g.width, g.height);
         let (before, after) = (shade(&before_textures), shade(&after_textures));
         preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
         preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
-        let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(&g))
+        let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(g))
             .expect("one class per pixel");
         let path = dir.join(format!("labels_{i:02}.png"));
         ids.save(&path)
