@@ -244,6 +244,9 @@ impl Residency {
 struct Store {
     map: MmapMut,
     n: usize,
+    /// Whether a file backs the map: then pages done with can leave the process (see
+    /// [`Store::release`]); anonymous pages would lose their contents.
+    file_backed: bool,
 }
 
 impl Store {
@@ -266,7 +269,11 @@ impl Store {
             }
             None => MmapMut::map_anon(bytes).map_err(|e| Error::io(Path::new("<anon>"), e))?,
         };
-        let mut store = Store { map, n };
+        let mut store = Store {
+            map,
+            n,
+            file_backed: path.is_some(),
+        };
         store.array_mut(0).copy_from_slice(&field.params);
         if moments {
             if let Some(o) = &field.optimizer {
@@ -274,7 +281,29 @@ impl Store {
                 store.array_mut(2).copy_from_slice(&o.v);
             }
         }
+        store.release(0, store.map.len());
         Ok(store)
+    }
+
+    /// Drops the pages of bytes `at..at + len` from the process once they are copied to or
+    /// from the GPU: they stay in the file (and the page cache) and fault back in when next
+    /// needed, so the host's resident memory does not grow with the field.
+    fn release(&self, at: usize, len: usize) {
+        const PAGE: usize = 4096;
+        let start = at / PAGE * PAGE;
+        let end = (at + len).div_ceil(PAGE) * PAGE;
+        let end = end.min(self.map.len());
+        if !self.file_backed || start >= end {
+            return;
+        }
+        // SAFETY: a shared file mapping refills dropped pages from the file, which holds
+        // everything written so far, so no contents change; no slice of the map is borrowed
+        // across this call (it takes the store by reference between copies).
+        // A failure only leaves the pages resident, so it is not an error.
+        let _ = unsafe {
+            self.map
+                .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start)
+        };
     }
 
     fn array(&self, i: usize) -> &[f32] {
@@ -478,6 +507,7 @@ impl Resident {
                     stored.copy_from_slice(&self.ctx.readback::<f32>(buffer, offset * 4, len)?)
                 }
             }
+            self.store.release((i * self.store.n + at) * 4, len * 4);
         }
         Ok(())
     }
@@ -509,11 +539,13 @@ impl Resident {
             m: self.store.array(1).to_vec(),
             v: self.store.array(2).to_vec(),
         });
-        Ok(Field {
+        let field = Field {
             config: self.config.clone(),
             params: self.store.array(0).to_vec(),
             optimizer,
-        })
+        };
+        self.store.release(0, self.store.map.len());
+        Ok(field)
     }
 
     /// An arena-sized array (gradients) in the whole field's layout: resident regions and

@@ -467,7 +467,14 @@ fn paged_field_round_trips_through_eviction() {
         m: random_f32(5, n, -1.0, 1.0),
         v: random_f32(6, n, 0.0, 1.0),
     });
-    let mut trainer = Trainer::paged(&ctx, &f, 64, AdamConfig::default(), &paging).unwrap();
+    // The trainer's store is a file whose pages leave memory between copies; the evaluator's
+    // is anonymous.
+    let dir = tempfile::tempdir().unwrap();
+    let filed = Paging {
+        store: Some(dir.path().join("field.pages")),
+        ..paging.clone()
+    };
+    let mut trainer = Trainer::paged(&ctx, &f, 64, AdamConfig::default(), &filed).unwrap();
     let mut eval = Evaluator::paged(&ctx, &f, 64, &paging).unwrap();
     let mut whole = Evaluator::new(&ctx, &f, 64).unwrap();
     let s: Vec<Samples> = (0..6)
