@@ -34,7 +34,8 @@ struct Header {
     optimizer_step: Option<u64>,
 }
 
-/// Writes `field` to `path` atomically (a temporary file beside it, then a rename).
+/// Writes `field` to `path` atomically (a temporary file beside it, then a rename), streaming:
+/// no second copy of the parameters is made.
 pub fn save(field: &Field, path: &Path) -> Result<()> {
     let header = serde_json::to_vec(&Header {
         config: field.config.clone(),
@@ -42,19 +43,29 @@ pub fn save(field: &Field, path: &Path) -> Result<()> {
         optimizer_step: field.optimizer.as_ref().map(|o| o.step),
     })
     .map_err(|e| Error::format(path, e.to_string()))?;
-    let mut bytes = Vec::with_capacity(16 + header.len() + field.params.len() * 12 + 4);
-    bytes.extend_from_slice(MAGIC);
-    bytes.extend_from_slice(&VERSION.to_le_bytes());
-    bytes.extend_from_slice(&(header.len() as u32).to_le_bytes());
-    bytes.extend_from_slice(&header);
-    bytes.extend_from_slice(bytemuck::cast_slice(&field.params));
+    let mut arrays: Vec<&[f32]> = vec![&field.params];
     if let Some(o) = &field.optimizer {
-        bytes.extend_from_slice(bytemuck::cast_slice(&o.m));
-        bytes.extend_from_slice(bytemuck::cast_slice(&o.v));
+        arrays.extend([&o.m[..], &o.v[..]]);
     }
-    let crc = crc32fast::hash(&bytes);
-    bytes.extend_from_slice(&crc.to_le_bytes());
-    crate::io::write_atomic(path, |f| f.write_all(&bytes))
+    crate::io::write_atomic(path, |f| {
+        let mut crc = crc32fast::Hasher::new();
+        let mut put = |bytes: &[u8]| {
+            crc.update(bytes);
+            f.write_all(bytes)
+        };
+        put(MAGIC)?;
+        put(&VERSION.to_le_bytes())?;
+        put(&(header.len() as u32).to_le_bytes())?;
+        put(&header)?;
+        for array in arrays {
+            // Little-endian on disk, whatever the host; in chunks so that no copy is whole.
+            for chunk in array.chunks(1 << 14) {
+                let bytes: Vec<u8> = chunk.iter().flat_map(|p| p.to_le_bytes()).collect();
+                put(&bytes)?;
+            }
+        }
+        f.write_all(&crc.finalize().to_le_bytes())
+    })
 }
 
 fn floats(bytes: &[u8]) -> Vec<f32> {
