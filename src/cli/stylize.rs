@@ -285,6 +285,15 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
     // The field's f32 bytes against the 8-bit RGB textures it stands for.
     let ratio = (r.field_params * 4) as f64 / (r.texels * 3).max(1) as f64;
     m.insert("field_to_texture_bytes".into(), json!(round(ratio, 1000.0)));
+    let per_texel = r.field_params as f64 / r.texels.max(1) as f64;
+    m.insert(
+        "field_params_per_texel".into(),
+        json!(round(per_texel, 1000.0)),
+    );
+    if r.field_gpu_bytes > 0 {
+        let mb = r.field_gpu_bytes as f64 / (1u64 << 20) as f64;
+        m.insert("gpu_resident_mb".into(), json!(round(mb, 10.0)));
+    }
     for (stage, s) in &r.stages {
         m.insert(format!("{stage}_s"), json!(round(*s, 10.0)));
     }

@@ -126,6 +126,11 @@ impl Trainer {
         })
     }
 
+    /// Bytes of GPU memory the field takes: the arena's parameters, gradients and moments.
+    pub fn gpu_bytes(&self) -> u64 {
+        self.field.arena.total as u64 * 4 * 4
+    }
+
     /// Whether the whole field fits on the GPU at once (no paging).
     pub fn holds_all(&self) -> bool {
         self.field.holds_all()

@@ -11,8 +11,9 @@ use crate::scene::texture::{ChartTexels, RegionTexture};
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::{Progress, StylizeConfig};
 
-/// Distils the field from the textures, sampling chart texels uniformly over all regions, until
-/// the PSNR target or the step budget.
+/// Distils the field from the textures, sampling chart texels uniformly over all regions (over
+/// one group of regions a step when the field is paged), until the PSNR target or the step
+/// budget. Returns the bytes the field took on the GPU.
 pub(super) fn distill(
     (ctx, paging): (&Arc<Context>, &Paging),
     cfg: &StylizeConfig,
@@ -21,7 +22,7 @@ pub(super) fn distill(
     field: &mut Field,
     checkpoints: &mut Checkpoints,
     progress: Progress<'_>,
-) -> Result<()> {
+) -> Result<u64> {
     let adam = AdamConfig {
         lr: cfg.distill_lr,
         ..AdamConfig::default()
@@ -60,5 +61,6 @@ pub(super) fn distill(
     *field = trainer.download()?;
     field.optimizer = None;
     state.stage = Stage::Style;
-    checkpoints.save(state, field)
+    checkpoints.save(state, field)?;
+    Ok(trainer.gpu_bytes())
 }

@@ -215,6 +215,9 @@ pub struct StylizeReport {
     /// Texels of the regions' textures, and the field's parameters (grids and MLP).
     pub texels: u64,
     pub field_params: u64,
+    /// Bytes the field took on the GPU while training (its resident arena: parameters,
+    /// gradients and Adam's moments), 0 when no training stage ran in this invocation.
+    pub field_gpu_bytes: u64,
 }
 
 /// Where a run's outputs go, all below one folder.
@@ -374,7 +377,7 @@ pub fn stylize(
     // Distillation.
     let t = Instant::now();
     if state.stage == Stage::Distill {
-        distill::distill(
+        report.field_gpu_bytes = distill::distill(
             (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
