@@ -492,6 +492,77 @@ fn paged_field_round_trips_through_eviction() {
     assert_eq!(trainer.download().unwrap(), f);
 }
 
+/// Six 8×8 regions of one flat colour each, numbered region after region.
+struct Flat;
+
+impl Flat {
+    fn colour(region: u32) -> [f32; 3] {
+        [region as f32 / 5.0, 1.0 - region as f32 / 5.0, 0.5]
+    }
+}
+
+impl DistillSource for Flat {
+    fn texel_count(&self) -> u64 {
+        6 * 64
+    }
+    fn texel(&self, k: u64) -> stylecity::field::Texel {
+        let mut t = stylecity::field::Texel::row_major(k % 64, 8, 8);
+        t.region = (k / 64) as u32;
+        t
+    }
+    fn targets(
+        &mut self,
+        _: &[[f32; 2]],
+        region: &[u32],
+        out: &mut [[f32; 3]],
+    ) -> Result<(), stylecity::error::Error> {
+        for (o, &r) in out.iter_mut().zip(region) {
+            *o = Flat::colour(r);
+        }
+        Ok(())
+    }
+    fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>, stylecity::error::Error> {
+        Ok(ks.iter().map(|&k| Flat::colour((k / 64) as u32)).collect())
+    }
+}
+
+/// A field that does not fit is distilled one group of regions a step: every batch stays
+/// within the arena, and every region still learns.
+#[test]
+fn paged_distillation_takes_one_group_a_step() {
+    let ctx = gpu();
+    let (f, paging) = paged_setup(false, 23);
+    let adam = AdamConfig {
+        lr: 3e-2,
+        ..AdamConfig::default()
+    };
+    let mut trainer = Trainer::paged(&ctx, &f, 64, adam, &paging).unwrap();
+    let groups = trainer.region_groups();
+    assert!(
+        groups.len() > 1 && groups.iter().all(|g| g.len() <= 3),
+        "{groups:?}"
+    );
+    let before = psnr(&mut trainer, &mut Flat, 1 << 10, 0).unwrap().db;
+    let cfg = DistillConfig {
+        steps: 120,
+        psnr_target: None,
+        check_every: 10,
+        check_texels: 1 << 10,
+        seed: 2,
+    };
+    let done = distill(&mut trainer, &mut Flat, &cfg, 0, &mut |_, _| Ok(())).unwrap();
+    assert_eq!(done, 120);
+    let after = psnr(&mut trainer, &mut Flat, 1 << 10, 0).unwrap().db;
+    assert!(after > before + 6.0, "PSNR {before} -> {after}");
+    // Every region moved towards its colour.
+    for r in 0..6u32 {
+        let got = trainer.forward(&[[0.5, 0.5]; 4], &[r; 4]).unwrap()[0];
+        let want = Flat::colour(r);
+        let err: f32 = (0..3).map(|c| (got[c] - want[c]).abs()).sum();
+        assert!(err < 0.6, "region {r}: {got:?} against {want:?}");
+    }
+}
+
 #[test]
 fn trainer_refuses_bad_batches() {
     let ctx = gpu();
