@@ -131,8 +131,8 @@ impl Residency {
         if floats > self.capacity || need.len() > self.slots as usize {
             return Err(Error::Unsupported(format!(
                 "one batch sees {} regions with {} MiB of grids, but the GPU holds {} regions \
-                 and {} MiB of grids at once; raise --gpu-budget-mib, or lower --field-budget \
-                 or --log2-table",
+                 and {} MiB of grids at once; lower --log2-table or --grid-levels, or (stylize) \
+                 raise --gpu-budget-mib or lower --field-budget",
                 need.len(),
                 (floats * 4) >> 20,
                 self.slots,
@@ -395,12 +395,10 @@ impl Resident {
         };
         let residency = Residency::new(sizes, capacity, slots);
         let store = Store::new(field, moments, paging.store.as_deref())?;
-        let arena_buffer = |name: &str| {
-            let desc = BufferDesc::storage(arena.total as u64 * 4)
-                .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
-            Buffer::new(ctx, name, desc)
-        };
-        let params = arena_buffer("field params")?;
+        // Bound as storage (grids) and as a uniform block (MLPs).
+        let desc = BufferDesc::storage(arena.total as u64 * 4)
+            .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
+        let params = Buffer::new(ctx, "field params", desc)?;
         let moments = if moments {
             let zeros = vec![0.0f32; arena.total as usize];
             Some((
@@ -659,7 +657,12 @@ mod tests {
     fn residency_refuses_a_batch_larger_than_the_arena_and_names_flags() {
         let mut r = Residency::new(vec![16; 4], 40, 4);
         let err = r.admit(&[0, 1, 3]).unwrap_err().to_string();
-        for flag in ["--gpu-budget-mib", "--field-budget", "--log2-table"] {
+        for flag in [
+            "--gpu-budget-mib",
+            "--field-budget",
+            "--log2-table",
+            "--grid-levels",
+        ] {
             assert!(err.contains(flag), "{err}");
         }
         let mut slots = Residency::new(vec![8; 4], 1000, 2);
