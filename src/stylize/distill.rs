@@ -49,8 +49,8 @@ pub(super) fn distill(
             state.psnr_db = s.psnr_db.or(state.psnr_db);
             progress("distill", s.step as u64, cfg.distill_steps as u64);
             if last_save.elapsed() >= cfg.checkpoint_interval {
-                *field = trainer.download()?;
-                checkpoints.save(state, field)?;
+                // Not kept: the field and its moments are in the trainer's store until the end.
+                checkpoints.save(state, &trainer.download()?)?;
                 last_save = Instant::now();
             }
             Ok(())

@@ -428,6 +428,8 @@ pub fn stylize(
             progress,
         )?;
     }
+    // The run is checkpointed as done: baking needs the parameters only.
+    field.optimizer = None;
     report.style_steps = state.style_steps;
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
