@@ -104,27 +104,37 @@ impl Evaluator {
             .chunks(self.chunk as usize)
             .zip(region.chunks(self.chunk as usize))
         {
-            let slots = self.field.admit(regs)?;
-            self.ctx.upload(&self.uv, 0, uvs)?;
-            self.ctx.upload(&self.region, 0, &slots)?;
-            let arena = &self.field.arena;
-            let push = fwd_push(uvs.len() as u32, arena);
-            self.ctx.submit(|rec| {
-                rec.run_threads(
-                    &self.fwd,
-                    &field_fwd::Bindings {
-                        levels: self.field.levels.bind(),
-                        params: self.field.params.bind(),
-                        uv: self.uv.bind(),
-                        region: self.region.bind(),
-                        rgb: self.rgb.bind(),
-                        mlp: mlp_binding(&self.field.params, arena),
-                    },
-                    &push,
-                    [uvs.len() as u32, 1, 1],
-                )
-            })?;
-            out.extend(self.ctx.readback::<[f32; 3]>(&self.rgb, 0, uvs.len())?);
+            // A chunk whose regions do not fit on the GPU together goes a part at a time.
+            let mut rgb = vec![[0.0; 3]; uvs.len()];
+            for part in self.field.split(regs) {
+                let uvs: Vec<[f32; 2]> = part.iter().map(|&i| uvs[i]).collect();
+                let regs: Vec<u32> = part.iter().map(|&i| regs[i]).collect();
+                let slots = self.field.admit(&regs)?;
+                self.ctx.upload(&self.uv, 0, &uvs)?;
+                self.ctx.upload(&self.region, 0, &slots)?;
+                let arena = &self.field.arena;
+                let push = fwd_push(uvs.len() as u32, arena);
+                self.ctx.submit(|rec| {
+                    rec.run_threads(
+                        &self.fwd,
+                        &field_fwd::Bindings {
+                            levels: self.field.levels.bind(),
+                            params: self.field.params.bind(),
+                            uv: self.uv.bind(),
+                            region: self.region.bind(),
+                            rgb: self.rgb.bind(),
+                            mlp: mlp_binding(&self.field.params, arena),
+                        },
+                        &push,
+                        [uvs.len() as u32, 1, 1],
+                    )
+                })?;
+                let got = self.ctx.readback::<[f32; 3]>(&self.rgb, 0, uvs.len())?;
+                for (&i, c) in part.iter().zip(got) {
+                    rgb[i] = c;
+                }
+            }
+            out.extend(rgb);
         }
         Ok(out)
     }

@@ -121,6 +121,35 @@ impl Residency {
         groups
     }
 
+    /// The samples of `regions` in parts whose regions fit the arena together: one part (every
+    /// sample, in order) when they all do, else runs of consecutive region ids.
+    pub(super) fn split(&self, regions: &[u32]) -> Vec<Vec<usize>> {
+        let mut need: Vec<u32> = regions.to_vec();
+        need.sort_unstable();
+        need.dedup();
+        let floats: u64 = need.iter().map(|&r| self.sizes[r as usize]).sum();
+        if floats <= self.capacity && need.len() <= self.slots as usize {
+            return vec![(0..regions.len()).collect()];
+        }
+        let mut part_of = vec![0usize; self.sizes.len()];
+        let (mut parts, mut floats, mut count) = (0usize, 0u64, 0u32);
+        for &r in &need {
+            let size = self.sizes[r as usize];
+            if count > 0 && (floats + size > self.capacity || count >= self.slots) {
+                parts += 1;
+                (floats, count) = (0, 0);
+            }
+            part_of[r as usize] = parts;
+            floats += size;
+            count += 1;
+        }
+        let mut out = vec![Vec::new(); parts + 1];
+        for (i, &r) in regions.iter().enumerate() {
+            out[part_of[r as usize]].push(i);
+        }
+        out
+    }
+
     /// Makes `regions` (any order, repeats allowed) resident and returns the moves that do it.
     pub(super) fn admit(&mut self, regions: &[u32]) -> Result<Vec<Move>> {
         self.tick += 1;
@@ -438,6 +467,11 @@ impl Resident {
         self.residency.holds_all()
     }
 
+    /// The samples of `regions` in parts that fit on the GPU one at a time.
+    pub(super) fn split(&self, regions: &[u32]) -> Vec<Vec<usize>> {
+        self.residency.split(regions)
+    }
+
     /// Runs of consecutive regions that fit on the GPU together.
     pub(super) fn groups(&self) -> Vec<std::ops::Range<u32>> {
         self.residency.groups()
@@ -668,6 +702,19 @@ mod tests {
         let mut slots = Residency::new(vec![8; 4], 1000, 2);
         assert!(slots.admit(&[0, 1, 2]).is_err());
         assert!(slots.admit(&[3, 1]).is_ok());
+    }
+
+    #[test]
+    fn residency_splits_a_batch_into_parts_that_fit() {
+        let r = Residency::new(vec![16, 16, 8, 24, 8], 32, 4);
+        assert_eq!(r.split(&[1, 0, 1]), vec![vec![0, 1, 2]]);
+        // Regions 0 and 1, then 2 and 3, then 4: each part within 32 floats.
+        let parts = r.split(&[4, 0, 3, 1, 2, 0]);
+        assert_eq!(parts, vec![vec![1, 3, 5], vec![2, 4], vec![0]]);
+        // A region too large for the arena on its own is a part of its own; admitting it
+        // reports the flags.
+        let big = Residency::new(vec![40, 8], 32, 4);
+        assert_eq!(big.split(&[0, 1]), vec![vec![0], vec![1]]);
     }
 
     #[test]

@@ -229,39 +229,90 @@ impl Trainer {
     /// gradients, and Adam leaves zero-gradient entries alone, so a resident region outside
     /// the batch is untouched exactly as it would be off the GPU.
     fn record_adam(&self, rec: &mut Recorder<'_>, step: u64) -> Result<()> {
+        self.record_adam_range(rec, step, 0, self.field.arena.total)
+    }
+
+    /// Records the optimizer's step `step` over `len` arena floats from `first`.
+    fn record_adam_range(
+        &self,
+        rec: &mut Recorder<'_>,
+        step: u64,
+        first: u32,
+        len: u32,
+    ) -> Result<()> {
+        if len == 0 {
+            return Ok(());
+        }
         let (m, v) = self
             .field
             .moments
             .as_ref()
             .expect("a trainer keeps moments");
-        record_adam(
-            rec,
-            &self.adam,
-            &self.adam_config,
-            &adam::Bindings {
-                params: self.field.params.bind(),
-                grads: self.grads.bind(),
-                m: m.bind(),
-                v: v.bind(),
-            },
-            self.field.arena.total,
-            step,
-        )
+        let (at, bytes) = (first as u64 * 4, len as u64 * 4);
+        let bindings = adam::Bindings {
+            params: self.field.params.bind_range(at, bytes),
+            grads: self.grads.bind_range(at, bytes),
+            m: m.bind_range(at, bytes),
+            v: v.bind_range(at, bytes),
+        };
+        record_adam(rec, &self.adam, &self.adam_config, &bindings, len, step)
     }
 
     /// One Adam step on a loss known only through its gradient at each sample's colour:
     /// `batch.target` holds dL/dcolour (deferred back-propagation of image-space losses).
+    ///
+    /// A batch whose regions do not fit on the GPU together (a wide view of a large scene) is
+    /// taken in parts that do, as one step: each part's grids get their Adam update before
+    /// they may be evicted (regions' grids are disjoint, so that is the update of the whole
+    /// batch), and the shared MLP's gradient, summed over the parts, gets one. Per-region MLPs
+    /// need the batch's regions resident at once.
     pub fn step_output_grad(&mut self, batch: &Batch<'_>) -> Result<()> {
-        let (n, groups) = self.prepare(batch)?;
         self.ensure_output_grad()?;
+        let n = batch.uv.len();
+        if batch.region.len() != n || batch.target.len() != n {
+            return Err(Error::InvalidInput("batch arrays differ in length".into()));
+        }
+        check_regions(batch.region, self.config.regions)?;
+        let parts = self.field.split(batch.region);
+        let ctx = self.ctx.clone();
+        if parts.len() == 1 || self.config.mlp_per_region {
+            let (n, groups) = self.prepare(batch)?;
+            self.step += 1;
+            let step = self.step;
+            let pipe = self.train_output_grad.as_ref().expect("built above");
+            return ctx.submit(|rec| {
+                self.record_gradients(rec, pipe, 1.0, n, &groups)?;
+                self.record_adam(rec, step)
+            });
+        }
         self.step += 1;
         let step = self.step;
-        let ctx = self.ctx.clone();
-        let pipe = self.train_output_grad.as_ref().expect("built above");
-        ctx.submit(|rec| {
-            self.record_gradients(rec, pipe, 1.0, n, &groups)?;
-            self.record_adam(rec, step)
-        })
+        let arena = self.field.arena;
+        for part in parts {
+            let mut uv: Vec<[f32; 2]> = part.iter().map(|&i| batch.uv[i]).collect();
+            let mut region: Vec<u32> = part.iter().map(|&i| batch.region[i]).collect();
+            let mut target: Vec<[f32; 3]> = part.iter().map(|&i| batch.target[i]).collect();
+            // Padded to a multiple of 4 with samples of zero colour gradient: they add nothing.
+            while !uv.len().is_multiple_of(4) {
+                uv.push(uv[0]);
+                region.push(region[0]);
+                target.push([0.0; 3]);
+            }
+            let part = Batch {
+                uv: &uv,
+                region: &region,
+                target: &target,
+                ranges: &[],
+            };
+            let (n, groups) = self.prepare(&part)?;
+            let pipe = self.train_output_grad.as_ref().expect("built above");
+            ctx.submit(|rec| {
+                self.record_gradients(rec, pipe, 1.0, n, &groups)?;
+                self.record_adam_range(rec, step, 0, arena.mlp_offset)
+            })?;
+        }
+        let mlp = arena.total - arena.mlp_offset;
+        ctx.submit(|rec| self.record_adam_range(rec, step, arena.mlp_offset, mlp))
     }
 
     /// The parameter gradient [`Trainer::step_output_grad`] would apply, without an update.
@@ -297,6 +348,19 @@ impl Trainer {
         check_regions(region, self.config.regions)?;
         if n == 0 {
             return Ok(Vec::new());
+        }
+        let parts = self.field.split(region);
+        if parts.len() > 1 {
+            // Regions that do not fit together are evaluated a part at a time.
+            let mut out = vec![[0.0; 3]; n];
+            for part in parts {
+                let uv: Vec<[f32; 2]> = part.iter().map(|&i| uv[i]).collect();
+                let region: Vec<u32> = part.iter().map(|&i| region[i]).collect();
+                for (&i, rgb) in part.iter().zip(self.forward(&uv, &region)?) {
+                    out[i] = rgb;
+                }
+            }
+            return Ok(out);
         }
         if self.fwd.is_none() {
             let pipe = Pipeline::compute(

@@ -455,6 +455,54 @@ fn paged_field_trains_like_an_unpaged_one() {
     }
 }
 
+/// A view-sized batch over more regions than the GPU holds at once is taken in parts as one
+/// step, and lands where an unpaged step does; its forward pass agrees too.
+#[test]
+fn paged_view_step_takes_its_regions_in_parts() {
+    let ctx = gpu();
+    let (f, paging) = paged_setup(false, 24);
+    let cfg = AdamConfig::default();
+    let mut paged = Trainer::paged(&ctx, &f, 64, cfg, &paging).unwrap();
+    let mut whole = Trainer::new(&ctx, &f, 64, cfg).unwrap();
+    let mut eval = Evaluator::paged(&ctx, &f, 64, &paging).unwrap();
+    // 62 samples (not a multiple of 4) over all six regions, in no order.
+    let mut s = samples(62, 80);
+    s.region = (0..62).map(|i| (i * 5 % 6) as u32).collect();
+    let tol = Tol {
+        abs: 1e-6,
+        rel: 1e-5,
+    };
+    let want = whole.forward(&s.uv, &s.region).unwrap();
+    let got = paged.forward(&s.uv, &s.region).unwrap();
+    assert_close(
+        "paged forward",
+        got.as_flattened(),
+        want.as_flattened(),
+        tol,
+    );
+    let got = eval.eval(&s.uv, &s.region).unwrap();
+    assert_close("paged eval", got.as_flattened(), want.as_flattened(), tol);
+    let mut four = samples(64, 81);
+    four.region = (0..64).map(|i| (i * 5 % 6) as u32).collect();
+    let b = Batch {
+        uv: &four.uv,
+        region: &four.region,
+        target: &four.target,
+        ranges: &[],
+    };
+    for _ in 0..2 {
+        paged.step_output_grad(&b).unwrap();
+        whole.step_output_grad(&b).unwrap();
+    }
+    let (got, want) = (paged.download().unwrap(), whole.download().unwrap());
+    assert_eq!(got.optimizer.as_ref().unwrap().step, 2);
+    assert_close("paged view params", &got.params, &want.params, tol);
+    let (go, wo) = (got.optimizer.unwrap(), want.optimizer.unwrap());
+    assert_close("paged view m", &go.m, &wo.m, tol);
+    assert_close("paged view v", &go.v, &wo.v, tol);
+    assert_ne!(got.params, f.params, "the steps changed the field");
+}
+
 /// Regions evicted and reloaded come back bit for bit, parameters and moments, and a paged
 /// evaluator reads exactly what an unpaged one does.
 #[test]
