@@ -4,29 +4,30 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::error::Result;
-use crate::field::{psnr, AdamConfig, DistillConfig, Field, Trainer};
+use crate::field::{psnr, AdamConfig, DistillConfig, Field, Paging, Trainer};
 use crate::gpu::Context;
 use crate::scene::texture::{ChartTexels, RegionTexture};
 
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::{Progress, StylizeConfig};
 
-/// Distils the field from the textures, sampling chart texels uniformly over all regions, until
-/// the PSNR target or the step budget.
+/// Distils the field from the textures, sampling chart texels uniformly over all regions (over
+/// one group of regions a step when the field is paged), until the PSNR target or the step
+/// budget. Returns the bytes the field took on the GPU.
 pub(super) fn distill(
-    ctx: &Arc<Context>,
+    (ctx, paging): (&Arc<Context>, &Paging),
     cfg: &StylizeConfig,
     textures: &[RegionTexture],
     state: &mut State,
     field: &mut Field,
     checkpoints: &mut Checkpoints,
     progress: Progress<'_>,
-) -> Result<()> {
+) -> Result<u64> {
     let adam = AdamConfig {
         lr: cfg.distill_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::new(ctx, field, cfg.distill_batch, adam)?;
+    let mut trainer = Trainer::paged(ctx, field, cfg.distill_batch, adam, paging)?;
     let mut source = ChartTexels::new(textures);
     let distill_cfg = DistillConfig {
         steps: cfg.distill_steps,
@@ -48,8 +49,8 @@ pub(super) fn distill(
             state.psnr_db = s.psnr_db.or(state.psnr_db);
             progress("distill", s.step as u64, cfg.distill_steps as u64);
             if last_save.elapsed() >= cfg.checkpoint_interval {
-                *field = trainer.download()?;
-                checkpoints.save(state, field)?;
+                // Not kept: the field and its moments are in the trainer's store until the end.
+                checkpoints.save(state, &trainer.download()?)?;
                 last_save = Instant::now();
             }
             Ok(())
@@ -60,5 +61,6 @@ pub(super) fn distill(
     *field = trainer.download()?;
     field.optimizer = None;
     state.stage = Stage::Style;
-    checkpoints.save(state, field)
+    checkpoints.save(state, field)?;
+    Ok(trainer.gpu_bytes())
 }

@@ -29,7 +29,7 @@ use std::time::{Duration, Instant};
 
 use crate::bake::charts::{bake_charts, chart_mask};
 use crate::error::{Error, Result};
-use crate::field::{Field, FieldConfig};
+use crate::field::{Evaluator, Field, FieldConfig, Paging};
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
@@ -231,6 +231,9 @@ pub struct StylizeReport {
     /// Texels of the regions' textures, and the field's parameters (grids and MLP).
     pub texels: u64,
     pub field_params: u64,
+    /// Bytes the field took on the GPU while training (its resident arena: parameters,
+    /// gradients and Adam's moments), 0 when no training stage ran in this invocation.
+    pub field_gpu_bytes: u64,
 }
 
 /// Where a run's outputs go, all below one folder.
@@ -257,6 +260,30 @@ impl OutDir {
     /// sky.exr, sky.png and the cube faces of a synthesised sky.
     pub fn sky(&self) -> PathBuf {
         self.root.join("sky")
+    }
+    /// The whole field while a stage trains or bakes it (the GPU holds only some regions);
+    /// scratch, removed at the end: checkpoints are what a resume reads.
+    pub fn field_pages(&self) -> PathBuf {
+        self.root.join("field.pages")
+    }
+    /// Each region's original texture, decoded (see [`RegionTexture`]); scratch, removed at the
+    /// end.
+    pub fn textures(&self) -> PathBuf {
+        self.root.join("textures")
+    }
+    /// Each region's baked texture, one PNG a region, until the scene is written back.
+    pub fn baked(&self) -> PathBuf {
+        self.root.join("baked")
+    }
+}
+
+/// How much of the GPU the field may take while it trains or bakes: the same budget as the
+/// G-buffer's chunks, the whole field on the host in `dirs.field_pages()`.
+fn paging(cfg: &StylizeConfig, dirs: &OutDir) -> Paging {
+    Paging {
+        gpu_budget: cfg.gpu_budget,
+        max_binding: None,
+        store: Some(dirs.field_pages()),
     }
 }
 
@@ -341,11 +368,20 @@ pub fn stylize(
             scene_path.display()
         )));
     }
+    // Decoded one at a time into the output folder's texture cache, which the OS pages.
+    let cache = dirs.textures();
+    std::fs::create_dir_all(&cache).map_err(|e| Error::io(&cache, e))?;
     let mut textures = Vec::with_capacity(regions as usize);
     for r in 0..regions {
         let img = scene.decode_region_texture(r as usize)?;
         let wrap = scene.regions()[r as usize].wrap;
-        textures.push(RegionTexture::new(&img, wrap, &scene.uv_triangles(r)));
+        let path = cache.join(format!("{r}.tex"));
+        textures.push(RegionTexture::new(
+            &img,
+            wrap,
+            &scene.uv_triangles(r),
+            &path,
+        )?);
     }
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
@@ -381,8 +417,8 @@ pub fn stylize(
     // Distillation.
     let t = Instant::now();
     if state.stage == Stage::Distill {
-        distill::distill(
-            ctx,
+        report.field_gpu_bytes = distill::distill(
+            (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
             &mut state,
@@ -421,6 +457,7 @@ pub fn stylize(
             style_labels: &style_labels,
             views: &views,
             textures: &textures,
+            paging: &paging(cfg, &dirs),
         };
         optimise::optimise(
             &inputs,
@@ -431,6 +468,8 @@ pub fn stylize(
             progress,
         )?;
     }
+    // The run is checkpointed as done: baking needs the parameters only.
+    field.optimizer = None;
     report.style_steps = state.style_steps;
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
@@ -441,7 +480,10 @@ pub fn stylize(
     // Bake and write the scene back.
     let t = Instant::now();
     crate::field::save(&field, &dirs.field())?;
-    let mut baked = Vec::with_capacity(regions as usize);
+    let mut eval = Evaluator::paged(ctx, &field, 1 << 18, &paging(cfg, &dirs))?;
+    let baked_dir = dirs.baked();
+    std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
+    let baked_path = |r: usize| baked_dir.join(format!("{r}.png"));
     for (r, tex) in textures.iter().enumerate() {
         progress("bake", r as u64, regions as u64);
         let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
@@ -452,10 +494,12 @@ pub fn stylize(
         } else {
             chart_mask(&scene.uv_triangles(r as u32), w, h)
         };
-        let rgb = bake_charts(ctx, &field, r as u32, [w, h], &mask, cfg.gutter)?;
+        let rgb = bake_charts(&mut eval, r as u32, [w, h], &mask, cfg.gutter)?;
         report.texels_baked += w as u64 * h as u64;
-        baked.push(to_rgba(&rgb, w, h, tex));
+        // Streamed to disk so that no more than one baked texture is in memory at a time.
+        write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
     }
+    drop(eval);
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
         let r = scene
@@ -464,7 +508,10 @@ pub fn stylize(
             .position(|info| info.file == id.file && info.image == id.image);
         // A texture no textured triangle uses (e.g. on meshes without UVs) was never
         // trained: it is written back as it was.
-        Ok(r.map_or(img, |r| baked[r].clone()))
+        match r {
+            Some(r) => Ok(read_baked(&baked_path(r))?),
+            None => Ok(img),
+        }
     })?;
     report.scene_out = scene_out;
     log::info!(
@@ -475,11 +522,20 @@ pub fn stylize(
     report.stages.push(("bake", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
-    previews::previews(cfg, &sky, &views, &mut renderer, &textures, &baked, &dirs)?;
+    previews::previews(cfg, &sky, &views, &mut renderer, &textures, &baked_path, &dirs)?;
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
+    drop(textures);
+    for scratch in [dirs.field_pages(), baked_dir.clone(), cache] {
+        let removed = if scratch.is_dir() {
+            std::fs::remove_dir_all(&scratch)
+        } else {
+            std::fs::remove_file(&scratch)
+        };
+        removed.map_err(|e| Error::io(&scratch, e))?;
+    }
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     Ok(report)
 }
@@ -523,13 +579,27 @@ fn ends(v: &[f32]) -> (f32, f32) {
     (mean(&v[..k]), mean(&v[v.len() - k..]))
 }
 
+/// Writes one baked texture (RGBA, lossless) for write-back and previews to read back.
+fn write_baked(img: &image::RgbaImage, path: &Path) -> Result<()> {
+    crate::io::write_atomic(path, |w| {
+        img.write_to(w, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })
+}
+
+/// Reads a texture [`write_baked`] wrote.
+pub(super) fn read_baked(path: &Path) -> Result<image::RgbaImage> {
+    let img = image::open(path).map_err(|e| Error::format(path, e.to_string()))?;
+    Ok(img.into_rgba8())
+}
+
 /// The baked colours as RGBA, alpha carried over from the original where the size is the same.
 fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image::RgbaImage {
     let same = (w, h) == (original.width, original.height);
     image::RgbaImage::from_fn(w, h, |x, y| {
         let i = (y * w + x) as usize;
         let c = rgb[i].map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
-        let a = if same { original.alpha[i] } else { 255 };
+        let a = if same { original.alpha(i) } else { 255 };
         image::Rgba([c[0], c[1], c[2], a])
     })
 }
