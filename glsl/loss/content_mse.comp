@@ -2,8 +2,9 @@
 
 // Content term at one tap, over [C][positions] features: d = feat − target; writes scale·w·d into
 // the tap's gradient and d² for the reduction that gives the loss value. Masked, w is the
-// position's weight and scale = 2·w_c / (C·Σw), for w_c·Σ w·d² / (C·Σw); unmasked, w = 1 and no
-// weight is read (Σw = positions: w_c·mean(d²)).
+// position's weight and scale = 2·w_c / (C·Σw·u²), for w_c·Σ w·d² / (C·Σw·u²) with u the size of
+// one unit of the 0-1 image at the network's input; unmasked, w = 1 and no weight is read
+// (Σw = positions: w_c·mean(d²) / u²).
 layout(local_size_x = 256, local_size_x_id = 0) in;
 layout(constant_id = 1) const bool MASKED = false;
 

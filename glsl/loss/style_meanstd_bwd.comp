@@ -1,9 +1,10 @@
 #version 460
 
-// Gradient of the global style term of one tap, w · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², with the
-// statistics over the positions p of channel c weighted by w_p: μ_c = Σ_p w_p F / Σw and
-// σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + eps):
-//   dL/dF[c,p] = 2w · w_p / Σw · ((μ_c − μ̂_c) + (σ_c − σ̂_c) (F[c,p] − μ_c) / σ_c).
+// Gradient of one tap's mean/std style term, (scale/2) · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² (the
+// host folds the term's weight and its normalisation into scale: the mean over channels and
+// taps, the feature unit), with the statistics over the positions p of channel c weighted by
+// w_p: μ_c = Σ_p w_p F / Σw and σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + eps):
+//   dL/dF[c,p] = scale · w_p / Σw · ((μ_c − μ̂_c) + (σ_c − σ̂_c) (F[c,p] − μ_c) / σ_c).
 // `moments` holds (Σw, mean, M2) triplets: those of `masked_moments.comp` when MASKED, else the
 // (count, mean, M2) of `reduce_moments.comp`, with w_p = 1 and no weight read. Each invocation
 // reads its channel's few values instead of a separate per-channel pass.
@@ -19,7 +20,7 @@ layout(set = 0, binding = 4) buffer Grad { float grad[]; };
 layout(push_constant) uniform Push {
     uint channels;
     uint pixels;
-    float scale; // 2w
+    float scale;
     float eps;
     uint accumulate;
 } pc;

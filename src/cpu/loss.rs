@@ -6,7 +6,9 @@ use crate::cpu::matmul_tiled::matmul_tiled;
 use crate::cpu::vgg;
 use crate::gpu::kernels;
 use crate::loss::semantic::{class_masks, present, without_sky};
-use crate::loss::{gram_push, pool_mask2x2, style_term, LossConfig, StyleKind, STD_EPS};
+use crate::loss::{
+    feature_unit2, gram_push, pool_mask2x2, style_term, LossConfig, StyleKind, STD_EPS,
+};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
 
@@ -174,7 +176,8 @@ pub fn perceptual_loss(
     let (feat, c, tw, th) = &zt.outputs[ci];
     let positions = tw * th;
     let weight = weight_at(cfg.content_tap);
-    let norm = *c as f64 * sum_of(weight, positions);
+    let unit2 = feature_unit2(weights);
+    let norm = *c as f64 * sum_of(weight, positions) * unit2;
     let (mut g, mut sq) = (vec![0.0; feat.len()], vec![0.0; feat.len()]);
     let scale = (2.0 * cfg.content_weight as f64 / norm) as f32;
     let target = &ct.outputs[ci].0;
@@ -236,11 +239,12 @@ pub fn perceptual_loss(
             StyleKind::MeanStd => {
                 let target = mean_std(&masked_moments(sfeat, whole_at(tap), c, sw * sh));
                 let moments = masked_moments(feat, weight, c, pixels);
-                style_loss += style_w * style_term(&mean_std(&moments), &target);
+                let norm = c as f64 * unit2;
+                style_loss += style_w * style_term(&mean_std(&moments), &target) / norm;
                 let push = kernels::style_meanstd_bwd::Push {
                     channels: c as u32,
                     pixels: pixels as u32,
-                    scale: 2.0 * cfg.style_weight,
+                    scale: (2.0 * style_w / norm) as f32,
                     eps: STD_EPS,
                     accumulate: 1,
                 };
@@ -274,10 +278,11 @@ pub fn perceptual_loss(
                     false,
                     true,
                 );
-                let scale = (4.0 * style_w / (n as f64 * sum_w)) as f32;
+                let norm = n as f64 * unit2 * unit2;
+                let scale = (4.0 * style_w / (norm * sum_w)) as f32;
                 let inv_sum_w = (1.0 / sum_w) as f32;
                 gram_diff(&raw, &target, &mut diff, &mut sq, inv_sum_w, scale);
-                style_loss += style_w * sq.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+                style_loss += style_w * sq.iter().map(|&v| v as f64).sum::<f64>() / norm;
                 let push = kernels::matmul_tiled::Push {
                     m: c as u32,
                     n: pixels as u32,
@@ -303,12 +308,13 @@ pub fn perceptual_loss(
             let style_weight = matched.map_or(whole_at(tap), |k| k.at(tap));
             let target = mean_std(&masked_moments(sfeat, style_weight, c, sw * sh));
             let moments = masked_moments(feat, Some(weight), c, pixels);
-            let lambda = cfg.semantic_weight;
-            semantic_loss += lambda as f64 * style_term(&mean_std(&moments), &target);
+            let lambda = cfg.semantic_weight as f64;
+            let norm = c as f64 * unit2;
+            semantic_loss += lambda * style_term(&mean_std(&moments), &target) / norm;
             let push = kernels::style_meanstd_bwd::Push {
                 channels: c as u32,
                 pixels: pixels as u32,
-                scale: 2.0 * lambda,
+                scale: (2.0 * lambda / norm) as f32,
                 eps: STD_EPS,
                 accumulate: 1,
             };

@@ -1,17 +1,26 @@
 //! Perceptual losses on VGG-19 features (paper §3.3): the content term and the global style
 //! term, evaluated with their gradient with respect to the image.
 //!
-//! Normalisation (so that the weights mean the same at every image size):
+//! The convention: the paper's sums over taps (and classes) stay sums, and each of its squared
+//! norms becomes a mean over the vector's entries (what PyTorch's `mse_loss` gives), so that
+//! the paper's weights (λ_c = 10, λ_gs = 1, λ_ls = 0.1) weigh terms of one scale whatever the
+//! tap widths and the image size; features are measured per unit of the 0-1 image
+//! ([`feature_unit2`]: the Oxford weights take 0-255, so their squared differences are divided
+//! by 255²):
 //! - content: `content_weight · mean((F(z) − F(c))²)` over the C·H·W elements of the content
 //!   tap (relu4_2 by default, the paper's l_c = {4});
-//! - style (mean/std): `style_weight · Σ_l Σ_c (μ_c(F_l(z)) − μ_c(F_l(ŝ)))² +
+//! - style (mean/std): `style_weight · Σ_l mean_c (μ_c(F_l(z)) − μ_c(F_l(ŝ)))² +
 //!   (σ_c(F_l(z)) − σ_c(F_l(ŝ)))²` over relu2_1, relu3_1, relu4_1 by default: the paper's squared
-//!   norms of the per-channel mean and standard-deviation vectors (means and σ = sqrt(var + 1e-5)
-//!   over the pixels). The style image may have any size: only its statistics are compared.
-//!   Summed over channels but averaged over content elements, the defaults (10, 1) weigh the
-//!   two terms so that `style2d` visibly moves a photo's palette while keeping its structure;
+//!   norms of the per-channel mean and standard-deviation vectors, divided by the channel count
+//!   (means and σ = sqrt(var + 1e-5) over the pixels).
+//!   The style image may have any size: only its statistics are compared;
 //! - style (Gram, the option): `style_weight · Σ_l mean((G_l(z) − G_l(ŝ))²)` over the C_l²
 //!   entries, with `G = F·Fᵀ / (H·W)`.
+//!
+//! A sum over channels instead (the paper's norms read literally) makes the style term 128 to
+//! 512 times the content term at equal per-element error: on the demo city the style gradient
+//! was then 340 times the content gradient at the first step, and the views lost half their
+//! contrast within a level (README, "The loss convention").
 //!
 //! A mask ([`PerceptualLoss::eval`] with one; paper §3.3: the sky and background stay out of the
 //! losses) is a per-pixel foreground weight m ∈ [0,1]. The mask goes down the network
@@ -19,7 +28,7 @@
 //! sizes (a last row or column that the pool drops is dropped from the mask too): every feature
 //! position p of a tap gets a weight w_p ([`pool_mask2x2`]). Then, with Σw over that tap's positions:
 //! - content: `content_weight · Σ_{c,p} w_p (F(z) − F(c))² / (C · Σw)`;
-//! - style (mean/std): the same Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² with weighted statistics of z,
+//! - style (mean/std): the same mean of (μ_c − μ̂_c)² + (σ_c − σ̂_c)² with weighted statistics of z,
 //!   `μ_c = Σ_p w_p F / Σw`, `σ_c = sqrt(Σ_p w_p (F − μ_c)² / Σw + 1e-5)`, and their exact
 //!   gradients (dμ/dF = w/Σw, dσ/dF = w(F−μ)/(σΣw));
 //! - style (Gram): the same mean over the C² entries with `G = F·diag(w)·Fᵀ / Σw`.
@@ -30,8 +39,9 @@
 //!
 //! Labels ([`PerceptualLoss::style_targets`] and [`PerceptualLoss::eval`] with class ids, see
 //! [`crate::labels`]) add the local semantic style term, `semantic_weight` (λ_ls, 0.1 as in the
-//! paper) times the class-wise mean/std distance of [`semantic`], on the same weighted-moment
-//! kernels. With style labels the global term's style statistics leave out the style image's
+//! paper) times the class-wise mean/std distance of [`semantic`] (a sum over the view's classes
+//! and the taps where each has a term, each a mean over the channels), on the same
+//! weighted-moment kernels. With style labels the global term's style statistics leave out the style image's
 //! sky, as z's leave out the scene's (paper §3.3). Both take the mean/std statistic.
 
 pub mod kernels;
@@ -142,6 +152,8 @@ pub struct PerceptualLoss {
     net: Network,
     kernels: LossKernels,
     cfg: LossConfig,
+    /// [`feature_unit2`] of the weights.
+    unit2: f64,
     width: u32,
     height: u32,
     acts: Activations,
@@ -204,6 +216,7 @@ impl PerceptualLoss {
             ctx: ctx.clone(),
             kernels: LossKernels::new(ctx)?,
             squares: Buffer::new(ctx, "content squares", BufferDesc::storage(content_bytes))?,
+            unit2: feature_unit2(weights),
             net,
             cfg,
             width,
@@ -480,6 +493,7 @@ impl PerceptualLoss {
             None => (None, positions as f32),
         };
         let (cfg, acts, k) = (&self.cfg, &self.acts, &self.kernels);
+        let unit2 = self.unit2;
         self.ctx.upload(acts.rgb(), 0, z)?;
         let (content_moments, style_moments, class_moments) = self.ctx.submit(|rec| {
             self.net.forward(rec, acts)?;
@@ -488,7 +502,8 @@ impl PerceptualLoss {
             let (c, positions) = (s.channels, s.width * s.height);
             let (mask, sum_w) = weight_of(tap, positions);
             let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
-            let scale = 2.0 * cfg.content_weight / (c as f32 * sum_w);
+            let scale =
+                (2.0 * cfg.content_weight as f64 / (c as f64 * sum_w as f64 * unit2)) as f32;
             let (n, bytes) = (c * positions, s.bytes());
             let bindings = content_mse::Bindings {
                 feat: feat.bind_range(0, bytes),
@@ -523,7 +538,7 @@ impl PerceptualLoss {
                             channels: c,
                             pixels,
                             target,
-                            scale: 2.0 * cfg.style_weight,
+                            scale: (2.0 * cfg.style_weight as f64 / (c as f64 * unit2)) as f32,
                             accumulate,
                         };
                         meanstd_term(k, rec, &term, mask)?
@@ -555,7 +570,8 @@ impl PerceptualLoss {
                             c: raw.bind(),
                         };
                         self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
-                        let scale = 4.0 * cfg.style_weight / (n as f32 * sum_w);
+                        let norm = n as f64 * sum_w as f64 * unit2 * unit2;
+                        let scale = (4.0 * cfg.style_weight as f64 / norm) as f32;
                         let bindings = gram_diff::Bindings {
                             gram: raw.bind(),
                             target: target.bind(),
@@ -593,6 +609,7 @@ impl PerceptualLoss {
                     let Some(weight) = weight else { continue };
                     let s = acts.shape(tap)?;
                     let (c, pixels) = (s.channels, s.width * s.height);
+                    let norm = c as f64 * unit2;
                     let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
                     let term = MeanStdTerm {
                         feat,
@@ -601,11 +618,11 @@ impl PerceptualLoss {
                         channels: c,
                         pixels,
                         target: &target.buffer,
-                        scale: 2.0 * cfg.semantic_weight,
+                        scale: (2.0 * cfg.semantic_weight as f64 / norm) as f32,
                         accumulate: true,
                     };
                     let m = meanstd_term(k, rec, &term, Some(weight))?;
-                    class_moments.push((m, target));
+                    class_moments.push((m, target, norm));
                 }
             }
             self.net.backward(rec, acts, &seeded)?;
@@ -615,23 +632,27 @@ impl PerceptualLoss {
         let c = acts.shape(cfg.content_tap)?.channels as usize;
         let rows: Vec<f32> = self.ctx.readback(&content_moments, 0, c * 3)?;
         let mse = rows.chunks_exact(3).map(|t| t[1] as f64).sum::<f64>() / c as f64;
-        let content_loss = cfg.content_weight as f64 * mse;
+        let content_loss = cfg.content_weight as f64 * mse / unit2;
         let mut style_loss = 0.0;
         for (layer, m) in style.layers.iter().zip(&style_moments) {
             style_loss += cfg.style_weight as f64
                 * match layer.kind {
                     StyleKind::MeanStd => {
                         let c = layer.target.len() / 2;
-                        style_term(&mean_std(&self.ctx.readback(m, 0, c * 3)?), &layer.target)
+                        let stats = mean_std(&self.ctx.readback(m, 0, c * 3)?);
+                        style_term(&stats, &layer.target) / (c as f64 * unit2)
                     }
-                    StyleKind::Gram => Moments::from_partials(&self.ctx.readback(m, 0, 3)?)[0].mean,
+                    StyleKind::Gram => {
+                        let mean = Moments::from_partials(&self.ctx.readback(m, 0, 3)?)[0].mean;
+                        mean / (unit2 * unit2)
+                    }
                 };
         }
         let mut semantic_loss = 0.0;
-        for (m, target) in &class_moments {
+        for (m, target, norm) in &class_moments {
             let c = target.target.len() / 2;
             let stats = mean_std(&self.ctx.readback(m, 0, c * 3)?);
-            semantic_loss += cfg.semantic_weight as f64 * style_term(&stats, &target.target);
+            semantic_loss += cfg.semantic_weight as f64 * style_term(&stats, &target.target) / norm;
         }
         let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
         Ok(LossValue {
@@ -666,6 +687,17 @@ pub fn pool_mask2x2(mask: &[f32], width: usize, height: usize) -> (Vec<f32>, usi
         }
     }
     (out, ow, oh)
+}
+
+/// The squared size of one unit of the 0-1 image at the network's input: 255² for the Oxford
+/// weights' 0-255 input, about 1/0.226² for torchvision's standardised one. Every term divides
+/// its squared feature differences by it (Gram entries, quadratic in the features, by its
+/// square), so that features are measured per unit of the 0-1 image whatever input range the
+/// weights were trained on.
+pub fn feature_unit2(weights: &VggWeights) -> f64 {
+    let scale = weights.preprocess().affine().scale;
+    let unit = scale.iter().map(|&s| s as f64).sum::<f64>() / 3.0;
+    unit * unit
 }
 
 /// The flat [C][mean, std] of (Σw, mean, M2) triplets: σ = sqrt(M2 / Σw + eps), in f64.

@@ -1,6 +1,8 @@
 //! The classes' weights of the local semantic style loss L_ls (paper §3.3, Eq. 6):
-//! `semantic_weight · Σ_k Σ_l Σ_c (μ_c^k(F_l(z)) − μ_c^r(k)(F_l(ŝ)))² + (σ_c^k − σ_c^r(k))²`,
-//! where k runs over the classes of the view (sky excluded), the statistics of class k weigh each
+//! `semantic_weight · Σ_k Σ_l mean_c (μ_c^k(F_l(z)) − μ_c^r(k)(F_l(ŝ)))² + (σ_c^k − σ_c^r(k))²`
+//! (the convention of [`super`]: each squared norm a mean over the channels, features per unit
+//! of the 0-1 image), where k runs over the classes of the view (sky excluded), l over the taps
+//! where k has a term, and c over their channels; the statistics of class k weigh each
 //! feature position by the view's mask times the share of its pixels labelled k (pooled like the
 //! features, [`pool_mask2x2`]), and r(k) is the class of the style image that k is matched to:
 //! k itself when the style has it, else the first of its ancestors that it has

@@ -380,9 +380,15 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
 
     let mut points = fd_points.to_vec();
     if let Some(mask) = &mask {
-        // The mask changes the loss: it is not the unmasked one.
+        // The mask changes the loss: z's weighted statistics are not the unmasked ones. (The
+        // content term of these random images averages alike over any positions.)
         let plain = loss.eval(&z, None, None, &ct, &st).unwrap();
-        assert!((plain.total - got.total).abs() > 1e-3 * plain.total);
+        assert!(
+            (plain.style - got.style).abs() > 1e-3 * plain.style,
+            "masked style {} against unmasked {}",
+            got.style,
+            plain.style
+        );
         points.push(3 * mask.iter().position(|&m| m == 0.0).unwrap() + 1);
     }
     let f = |zp: &[f32]| {
@@ -659,7 +665,7 @@ fn real_weights_photo_vs_flat() {
     assert!(same.content < 1e-6 && same.style < 1e-6, "{same:?}");
     let other = loss.eval(&flat, None, None, &ct, &photo_style).unwrap();
     assert!(
-        other.content > 1.0 && other.style > 1.0,
+        other.content > 1e-2 && other.style > 1e-2,
         "content {} style {}",
         other.content,
         other.style
