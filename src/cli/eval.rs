@@ -1,12 +1,14 @@
 //! `stylecity eval`: how a restyle did, from before/after renders of the same views: eSSIM,
-//! VGG-19 perceptual distance, style distances and the edge-energy ratio (`stylecity::eval`).
+//! VGG-19 perceptual distance, style distances, the edge-energy ratio and, with the views'
+//! labels, per-class colour distances to the style (`stylecity::eval`).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context as _};
 use image::imageops::FilterType;
 use serde_json::{json, Map};
-use stylecity::eval::{Evaluator, PairFigures, Summary};
+use stylecity::eval::{class_distances, ClassColours, Evaluator, PairFigures, Summary};
+use stylecity::labels;
 use stylecity::stylize::style::{load_style, Rgb};
 
 use super::vgg::load_weights;
@@ -19,12 +21,21 @@ pub struct EvalArgs {
     before: Option<PathBuf>,
     #[arg(long, requires = "before")]
     after: Option<PathBuf>,
-    /// A `stylize` output folder: its `previews/before_NN.png` and `after_NN.png`.
+    /// A `stylize` output folder: its `previews/before_NN.png` and `after_NN.png`, with the
+    /// views' class ids `labels_NN.png`.
     #[arg(long, required_unless_present = "before")]
     run: Option<PathBuf>,
+    /// With --before: a folder of the views' class ids (8-bit PNG, the name of the before
+    /// image), for the per-class colour distances.
+    #[arg(long, requires = "before")]
+    labels: Option<PathBuf>,
     /// The style image the run was given.
     #[arg(long)]
     style: PathBuf,
+    /// The style image's class ids (as `stylize --style-labels`); default: the heuristic
+    /// segmenter's, as `stylize` takes them.
+    #[arg(long = "style-labels")]
+    style_labels: Option<PathBuf>,
     /// Long side the style image is resized to before its statistics are taken (stylize's
     /// smallest patch).
     #[arg(long, default_value_t = 256)]
@@ -45,8 +56,15 @@ fn pngs(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// The (before, after) paths to compare.
-fn pairs(a: &EvalArgs) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
+/// One view to compare: its before and after images and, if it has them, its class ids.
+struct Pair {
+    before: PathBuf,
+    after: PathBuf,
+    labels: Option<PathBuf>,
+}
+
+/// The views to compare.
+fn pairs(a: &EvalArgs) -> anyhow::Result<Vec<Pair>> {
     let pairs: Vec<(PathBuf, PathBuf)> = match (&a.run, &a.before, &a.after) {
         (Some(run), ..) => {
             let previews = run.join("previews");
@@ -80,7 +98,43 @@ fn pairs(a: &EvalArgs) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
             bail!("{} has no after image {}", b.display(), after.display());
         }
     }
-    Ok(pairs)
+    let labels_of = |before: &Path| -> Option<PathBuf> {
+        let name = before.file_name()?.to_str()?;
+        match (&a.run, &a.labels) {
+            (Some(_), _) => Some(before.with_file_name(name.replacen("before_", "labels_", 1))),
+            (None, Some(dir)) => Some(dir.join(name)),
+            (None, None) => None,
+        }
+    };
+    Ok(pairs
+        .into_iter()
+        .map(|(before, after)| {
+            let labels = labels_of(&before);
+            Pair {
+                before,
+                after,
+                labels,
+            }
+        })
+        .collect())
+}
+
+/// Class ids of a label PNG (its first channel), checked against the image size.
+fn load_labels(path: &Path, img: &Rgb) -> anyhow::Result<Vec<u8>> {
+    let ids = image::open(path)
+        .with_context(|| format!("cannot read the labels {}", path.display()))?
+        .to_luma8();
+    if ids.dimensions() != (img.width, img.height) {
+        bail!(
+            "the labels {} are {}x{}; their view is {}x{}",
+            path.display(),
+            ids.width(),
+            ids.height(),
+            img.width,
+            img.height
+        );
+    }
+    Ok(ids.into_raw())
 }
 
 fn load(path: &Path) -> anyhow::Result<Rgb> {
@@ -91,6 +145,15 @@ fn load(path: &Path) -> anyhow::Result<Rgb> {
 pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     let pairs = pairs(a)?;
     let style = load_style(&a.style)?;
+    let style_labels = match &a.style_labels {
+        Some(p) => labels::style::load(p, style.width(), style.height())?,
+        None => labels::style::segment(&style),
+    };
+    let mut style_colours = ClassColours::default();
+    style_colours.add(&Rgb::from_image(&style), style_labels.as_raw())?;
+    let (mut before_colours, mut after_colours) =
+        (ClassColours::default(), ClassColours::default());
+    let mut labelled = 0;
     let scale = a.style_size as f64 / style.width().max(style.height()) as f64;
     let (w, h) = (style.width() as f64 * scale, style.height() as f64 * scale);
     let (w, h) = ((w.round() as u32).max(16), (h.round() as u32).max(16));
@@ -100,10 +163,24 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     let mut evaluator = Evaluator::new(&ctx, &weights, Rgb::from_image(&style));
     let mut figures: Vec<PairFigures> = Vec::new();
     eprintln!("pair  essim  perceptual  style_before  style_after  edge_ratio");
-    for (b, after) in &pairs {
+    for Pair {
+        before: b,
+        after,
+        labels,
+    } in &pairs
+    {
+        let (before_img, after_img) = (load(b)?, load(after)?);
         let f = evaluator
-            .pair(&load(b)?, &load(after)?)
+            .pair(&before_img, &after_img)
             .with_context(|| format!("evaluating {} against {}", after.display(), b.display()))?;
+        // A run's views have labels; a folder without a labels file for a view is left out of
+        // the per-class figures only.
+        if let Some(path) = labels.as_ref().filter(|p| p.is_file()) {
+            let ids = load_labels(path, &before_img)?;
+            before_colours.add(&before_img, &ids)?;
+            after_colours.add(&after_img, &ids)?;
+            labelled += 1;
+        }
         let name = b.file_stem().and_then(|n| n.to_str()).unwrap_or_default();
         eprintln!(
             "{name}  {:.4}  {:.4}  {:.4}  {:.4}  {:.4}",
@@ -125,6 +202,21 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     m.insert("style_before".into(), round(s.style_before));
     m.insert("style_after".into(), round(s.style_after));
     m.insert("edge_energy_ratio".into(), round(s.edge_energy_ratio));
+    m.insert("labelled_pairs".into(), json!(labelled));
+    let classes = class_distances(&before_colours, &after_colours, &style_colours);
+    if !classes.is_empty() {
+        eprintln!("class  delta_e_before  delta_e_after  moved");
+    }
+    for d in &classes {
+        let name = d.class.name();
+        eprintln!("{name}  {:.2}  {:.2}  {:.3}", d.before, d.after, d.moved());
+        m.insert(format!("{name}_delta_e_before"), round(d.before));
+        m.insert(format!("{name}_delta_e_after"), round(d.after));
+        m.insert(format!("{name}_moved"), round(d.moved()));
+    }
+    if let Some(least) = classes.iter().map(|d| d.moved()).reduce(f64::min) {
+        m.insert("classes_moved_min".into(), round(least));
+    }
     summary(global, &m);
     Ok(())
 }

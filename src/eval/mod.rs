@@ -9,6 +9,11 @@
 //!   before and of the after image against the style image, so that the two can be compared.
 //! - **edge energy**: the mean squared Sobel magnitude; the ratio after/before says whether the
 //!   restyle kept the befores' sharpness (1) or blurred them (< 1).
+//! - **per-class colour** ([`ClassColours`], with the views' and the style's labels): for each
+//!   class that the views and the style image both have (sky aside: the renders' sky is a
+//!   backdrop, not texture), the CIELAB distance (ΔE*ab, CIE 1976) of the befores' and of the
+//!   afters' mean colour to the style's mean colour of that class, over all pairs' pixels of it.
+//!   `moved` = 1 − after/before is the share of the before-distance the restyle closed.
 //!
 //! The images are compared whole: a render's sky counts like the scene.
 
@@ -16,6 +21,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::Context;
+use crate::labels::Class;
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::stylize::style::Rgb;
 use crate::vgg::weights::VggWeights;
@@ -135,6 +141,115 @@ impl<'w> Evaluator<'w> {
     }
 }
 
+/// The least pixels of a class, in the views and in the style image, for its colour to count.
+pub const MIN_CLASS_PIXELS: u64 = 64;
+
+/// Summed CIELAB colours of each class over a set of labelled images.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ClassColours {
+    pub count: [u64; 9],
+    pub sum: [[f64; 3]; 9],
+}
+
+impl ClassColours {
+    /// Adds an sRGB-encoded image (values 0-1) with one class id per pixel; ids that are no
+    /// class are skipped.
+    pub fn add(&mut self, img: &Rgb, labels: &[u8]) -> Result<()> {
+        let pixels = img.width as usize * img.height as usize;
+        if labels.len() != pixels {
+            return Err(Error::InvalidInput(format!(
+                "{} labels for an image of {}x{}: give one class id per pixel",
+                labels.len(),
+                img.width,
+                img.height
+            )));
+        }
+        for (rgb, &id) in img.data.chunks_exact(3).zip(labels) {
+            if let Some(class) = Class::from_id(id) {
+                let lab = srgb_to_lab([rgb[0], rgb[1], rgb[2]]);
+                let k = class as usize;
+                self.count[k] += 1;
+                (0..3).for_each(|c| self.sum[k][c] += lab[c]);
+            }
+        }
+        Ok(())
+    }
+
+    /// The class's mean CIELAB colour, if it has at least [`MIN_CLASS_PIXELS`] pixels.
+    pub fn mean(&self, class: Class) -> Option<[f64; 3]> {
+        let (n, sum) = (self.count[class as usize], self.sum[class as usize]);
+        (n >= MIN_CLASS_PIXELS).then(|| sum.map(|v| v / n as f64))
+    }
+}
+
+/// One class's CIELAB distances to the style's colour of that class.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClassDistance {
+    pub class: Class,
+    pub before: f64,
+    pub after: f64,
+}
+
+impl ClassDistance {
+    /// The share of the before-distance that the after closed (1: reached the style's colour).
+    pub fn moved(&self) -> f64 {
+        1.0 - self.after / self.before.max(1e-9)
+    }
+}
+
+/// The classes (sky aside) that the befores, the afters and the style all have, with their
+/// distances to the style's colours.
+pub fn class_distances(
+    before: &ClassColours,
+    after: &ClassColours,
+    style: &ClassColours,
+) -> Vec<ClassDistance> {
+    let delta =
+        |a: [f64; 3], b: [f64; 3]| (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>().sqrt();
+    Class::ALL
+        .into_iter()
+        .filter(|&c| c != Class::Sky)
+        .filter_map(|class| {
+            let (b, a, s) = (before.mean(class)?, after.mean(class)?, style.mean(class)?);
+            Some(ClassDistance {
+                class,
+                before: delta(b, s),
+                after: delta(a, s),
+            })
+        })
+        .collect()
+}
+
+/// CIELAB (D65 white) of an sRGB-encoded colour in 0-1.
+pub fn srgb_to_lab(rgb: [f32; 3]) -> [f64; 3] {
+    let lin = rgb.map(|v| {
+        let v = v.clamp(0.0, 1.0) as f64;
+        if v <= 0.04045 {
+            v / 12.92
+        } else {
+            ((v + 0.055) / 1.055).powf(2.4)
+        }
+    });
+    let [r, g, b] = lin;
+    let xyz = [
+        (0.4124 * r + 0.3576 * g + 0.1805 * b) / 0.95047,
+        0.2126 * r + 0.7152 * g + 0.0722 * b,
+        (0.0193 * r + 0.1192 * g + 0.9505 * b) / 1.08883,
+    ];
+    let f = xyz.map(|t| {
+        if t > (6.0f64 / 29.0).powi(3) {
+            t.cbrt()
+        } else {
+            t / (3.0 * (6.0f64 / 29.0).powi(2)) + 4.0 / 29.0
+        }
+    });
+    [
+        116.0 * f[1] - 16.0,
+        500.0 * (f[0] - f[1]),
+        200.0 * (f[1] - f[2]),
+    ]
+}
+
 /// The Sobel gradient magnitude of the luma (Rec. 601 weights on the stored values), borders
 /// clamped, scaled so that a unit step edge gives 1.
 pub fn sobel(img: &Rgb) -> Vec<f32> {
@@ -251,6 +366,45 @@ mod tests {
             .collect();
         let s = ssim(&a, &b, 23, 17);
         assert!(s > 0.0 && s < 0.95, "ssim of a perturbed edge map is {s}");
+    }
+
+    #[test]
+    fn lab_of_white_black_and_red() {
+        let close = |a: [f64; 3], b: [f64; 3]| (0..3).all(|c| (a[c] - b[c]).abs() < 0.05);
+        assert!(close(srgb_to_lab([1.0; 3]), [100.0, 0.0, 0.0]));
+        assert!(close(srgb_to_lab([0.0; 3]), [0.0, 0.0, 0.0]));
+        // The sRGB primary red: L* 53.24, a* 80.09, b* 67.20 (Lindbloom's calculator).
+        assert!(close(srgb_to_lab([1.0, 0.0, 0.0]), [53.24, 80.09, 67.20]));
+    }
+
+    #[test]
+    fn class_distances_say_how_far_each_class_moved() {
+        let img = |rgb: [f32; 3]| Rgb {
+            width: 10,
+            height: 10,
+            data: (0..100).flat_map(|_| rgb).collect(),
+        };
+        // Left half building (1), right half road (3); a 10x10 image has 50 of each.
+        let labels: Vec<u8> = (0..100).map(|i| if i % 10 < 5 { 1 } else { 3 }).collect();
+        let twice = |rgb| {
+            let mut c = ClassColours::default();
+            c.add(&img(rgb), &labels).unwrap();
+            c.add(&img(rgb), &labels).unwrap();
+            c
+        };
+        let (before, after, style) = (twice([0.2; 3]), twice([0.5; 3]), twice([0.6; 3]));
+        let d = class_distances(&before, &after, &style);
+        let classes: Vec<Class> = d.iter().map(|d| d.class).collect();
+        assert_eq!(classes, [Class::Building, Class::Road]);
+        let l = |v: f32| srgb_to_lab([v; 3])[0];
+        // Greys differ in L* alone (to the rounding of the sRGB matrix).
+        assert!((d[0].before - (l(0.6) - l(0.2))).abs() < 0.05, "{:?}", d[0]);
+        assert!(d[0].moved() > 0.5 && d[0].moved() < 1.0, "{:?}", d[0]);
+        // One image's 50 pixels are too few for a class to count.
+        let mut once = ClassColours::default();
+        once.add(&img([0.2; 3]), &labels).unwrap();
+        assert!(class_distances(&once, &after, &style).is_empty());
+        assert!(once.add(&img([0.2; 3]), &labels[1..]).is_err());
     }
 
     #[test]
