@@ -8,6 +8,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
+use stylecity::render::plan::PlanConfig;
 use stylecity::stylize::{self, StylizeConfig, StylizeReport};
 use stylecity::vgg::weights::{self, VggWeights};
 
@@ -16,9 +17,6 @@ use super::{summary, Global};
 /// The style photo the demo uses: Venice at sunset, CC0 (Greg Zaal, HDRI Haven), credited in
 /// the README. Bundled in the binary so that the demo runs from any folder.
 const DEMO_STYLE: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.png");
-
-/// λ_gs of the demo's short schedules (see `demo`).
-const DEMO_STYLE_WEIGHT: f32 = 0.1;
 
 #[derive(clap::Args)]
 pub struct StylizeArgs {
@@ -50,8 +48,19 @@ pub struct Settings {
     /// Progressive levels (FoV narrows from the first to the last).
     #[arg(long, default_value_t = 5)]
     levels: u32,
-    #[arg(long = "steps-per-level", default_value_t = 40)]
-    steps_per_level: u32,
+    /// Epochs per level: each trains on every planned view of the level once, in an order
+    /// shuffled by --seed.
+    #[arg(long = "epochs-per-level", default_value_t = 1)]
+    epochs_per_level: u32,
+    /// A cap on each level's steps (its last epoch is cut short); default: every epoch whole.
+    #[arg(long = "steps-per-level")]
+    steps_per_level: Option<u32>,
+    /// P: pivot camera positions of the view plan (see `plan`).
+    #[arg(long, default_value_t = 12)]
+    pivots: usize,
+    /// r: sub-regions each pivot looks at; level l has P·r·(l + 1) views.
+    #[arg(long, default_value_t = 4)]
+    regions: usize,
     /// Distillation step budget (it stops earlier at --distill-psnr).
     #[arg(long = "distill-steps", default_value_t = 400)]
     distill_steps: u32,
@@ -116,6 +125,7 @@ impl Settings {
         StylizeConfig {
             resolution: self.resolution,
             levels: self.levels,
+            epochs_per_level: self.epochs_per_level,
             steps_per_level: self.steps_per_level,
             distill_steps: self.distill_steps,
             distill_psnr_db: self.distill_psnr,
@@ -138,6 +148,11 @@ impl Settings {
                 log2_table: self.log2_table,
                 ..defaults.field.clone()
             },
+            plan: PlanConfig {
+                pivots: self.pivots,
+                regions: self.regions,
+                ..defaults.plan.clone()
+            },
             ..defaults
         }
     }
@@ -147,7 +162,7 @@ impl Settings {
 pub struct DemoArgs {
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
-    /// A short run (under 3 minutes here): smaller views, fewer levels and steps.
+    /// A short run: 96² views, two levels, one epoch over a plan of 18 views.
     #[arg(long)]
     quick: bool,
     /// Continue an interrupted demo from its checkpoint.
@@ -316,33 +331,39 @@ pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
 
 pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     let city_dir = a.out.join("city");
-    // Sized for a 2-core CPU running lavapipe: about 2 minutes with --quick, 12 without
-    // (VGG-19 forward and backward dominate: ~3 s per step at 96², ~5 s at 128²). The style
-    // weight is a tenth of the paper's: over a budget of a hundred steps, λ_gs = 1 washes the
-    // whole city into the photo's haze, and 0.1 tints it while the structure stays crisp.
+    // Sized for a 2-core CPU running lavapipe (VGG-19 forward and backward dominate: ~3 s per
+    // step at 96², ~5 s at 128²), with the paper's loss weights: one epoch per level over a
+    // small plan, P·r = 6 views at the first level with --quick (18 steps in all), 8 without
+    // (120 steps over five levels).
     let cfg = if a.quick {
         StylizeConfig {
             resolution: 96,
             levels: 2,
             // The paper's two warm-up epochs would leave the term off for the whole quick run.
             photoreal_warmup: 1,
-            steps_per_level: 12,
             distill_steps: 150,
             patches_per_level: 1,
             previews: 3,
-            style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
+            plan: PlanConfig {
+                pivots: 3,
+                regions: 2,
+                ..PlanConfig::default()
+            },
             ..StylizeConfig::default()
         }
     } else {
         StylizeConfig {
             resolution: 128,
             levels: 5,
-            steps_per_level: 20,
             distill_steps: 500,
             patches_per_level: 1,
-            style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
+            plan: PlanConfig {
+                pivots: 4,
+                regions: 2,
+                ..PlanConfig::default()
+            },
             ..StylizeConfig::default()
         }
     };

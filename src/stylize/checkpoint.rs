@@ -47,6 +47,9 @@ pub struct State {
     /// The local semantic style term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub semantic_loss: Vec<f32>,
+    /// The planned view (index into views.json) of each style step.
+    #[serde(default)]
+    pub views: Vec<u32>,
     /// The field file beside `state.json`.
     pub field_file: String,
 }
@@ -66,6 +69,7 @@ impl State {
             style_loss: Vec::new(),
             photoreal_loss: Vec::new(),
             semantic_loss: Vec::new(),
+            views: Vec::new(),
             field_file: String::new(),
         }
     }

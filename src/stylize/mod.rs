@@ -53,8 +53,13 @@ pub struct StylizeConfig {
     pub resolution: u32,
     /// Progressive levels (paper: N = 5).
     pub levels: u32,
-    /// Style steps per level.
-    pub steps_per_level: u32,
+    /// Epochs per level: each epoch trains on every planned view of the level once, in an order
+    /// shuffled by the seed. The paper trains 20 epochs over its 5 levels; one per level keeps
+    /// a default run within hours on a CPU driver.
+    pub epochs_per_level: u32,
+    /// A cap on the steps of each level, which cuts its last epoch short (no view repeats
+    /// within an epoch all the same); `None` runs every epoch whole.
+    pub steps_per_level: Option<u32>,
     /// Distillation step budget and PSNR target (whichever comes first).
     pub distill_steps: u32,
     pub distill_psnr_db: f64,
@@ -111,7 +116,8 @@ impl Default for StylizeConfig {
         StylizeConfig {
             resolution: 256,
             levels: 5,
-            steps_per_level: 40,
+            epochs_per_level: 1,
+            steps_per_level: None,
             distill_steps: 400,
             distill_psnr_db: 35.0,
             distill_batch: 1 << 14,
@@ -158,6 +164,9 @@ impl StylizeConfig {
         }
         if self.levels == 0 || self.levels > 16 {
             return bad("--levels must be 1..=16");
+        }
+        if self.epochs_per_level == 0 || self.steps_per_level == Some(0) {
+            return bad("--epochs-per-level and --steps-per-level must be at least 1");
         }
         for (v, name) in [
             (self.content_weight, "--content-weight"),

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -25,6 +26,30 @@ use super::{style, Progress, StylizeConfig};
 /// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
 fn view_batch(cfg: &StylizeConfig) -> u32 {
     (cfg.resolution * cfg.resolution).div_ceil(4) * 4
+}
+
+/// The planned views of `level`, as indices into the plan.
+fn level_views(views: &ViewPlan, level: u32) -> Vec<usize> {
+    (0..views.views.len())
+        .filter(|&i| views.views[i].level == level as usize)
+        .collect()
+}
+
+/// The steps of a level of `views` views: its epochs, cut at the cap if there is one.
+pub(super) fn level_steps(cfg: &StylizeConfig, views: usize) -> u32 {
+    let epochs = cfg.epochs_per_level.saturating_mul(views as u32);
+    cfg.steps_per_level.map_or(epochs, |cap| cap.min(epochs))
+}
+
+/// Which of a level's `n` views its `step` trains on: epoch `step / n` goes through all of them
+/// in an order shuffled by (seed, level, epoch), so that every view comes once per epoch and a
+/// resumed run takes the same order.
+fn epoch_view(seed: u64, level: u32, step: u32, n: usize) -> usize {
+    let epoch = step as u64 / n as u64;
+    let mut order: Vec<usize> = (0..n).collect();
+    let key = seed ^ 0xe90c_0000_0000 ^ ((level as u64) << 32) ^ epoch;
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(key));
+    order[step as usize % n]
 }
 
 /// What the style stage reads and never changes.
@@ -73,13 +98,13 @@ pub(super) fn optimise(
     let matting = (pht > 0.0)
         .then(|| MattingLoss::new(ctx, res, res, pht))
         .transpose()?;
-    let total_steps = cfg.levels as u64 * cfg.steps_per_level as u64;
+    let total_steps: u64 = (0..cfg.levels)
+        .map(|l| level_steps(cfg, level_views(views, l).len()) as u64)
+        .sum();
     let mut last_save = Instant::now();
     while state.level < cfg.levels {
         let level = state.level;
-        let level_views: Vec<usize> = (0..views.views.len())
-            .filter(|&i| views.views[i].level == level as usize)
-            .collect();
+        let level_views = level_views(views, level);
         if level_views.is_empty() {
             return Err(Error::InvalidInput(format!(
                 "the view plan has no views at level {level}"
@@ -100,18 +125,25 @@ pub(super) fn optimise(
             let (rgb, labels) = (&p.rgb, p.labels.as_deref());
             style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
         }
-        // Per view: c's features and, with the photorealism term, its matting statistics.
+        // Per view: c's features and, with the photorealism term, its matting statistics, kept
+        // for the level's later epochs.
         let mut content_cache: Vec<Option<(ContentTargets, Option<MattingStats>)>> =
             level_views.iter().map(|_| None).collect();
-        while state.step < cfg.steps_per_level {
+        let steps = level_steps(cfg, level_views.len());
+        while state.step < steps {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x57e9 << 32) ^ state.style_steps);
-            let which = rng.gen_range(0..level_views.len());
+            let which = epoch_view(cfg.seed, level, state.step, level_views.len());
             let view = &views.views[level_views[which]];
+            state.views.push(level_views[which] as u32);
             let g = renderer.render(&view.camera())?;
             let s = view_samples(&g, textures);
             if s.pixel.is_empty() {
-                // A view that sees nothing teaches nothing; it still counts as a step so that
-                // the schedule ends.
+                // A view that sees nothing teaches nothing; it still counts as a step of its
+                // epoch, with no loss.
+                state.content_loss.push(0.0);
+                state.style_loss.push(0.0);
+                state.photoreal_loss.push(0.0);
+                state.semantic_loss.push(0.0);
                 state.step += 1;
                 state.style_steps += 1;
                 continue;
@@ -143,6 +175,11 @@ pub(super) fn optimise(
                 }
                 _ => 0.0,
             };
+            // Each view comes once per epoch: with one epoch its targets are never read again,
+            // and keeping the last level's hundreds would fill the device.
+            if cfg.epochs_per_level == 1 {
+                content_cache[which] = None;
+            }
             let (uv, region, grad) = scatter(&g, &s, &value.grad);
             trainer.step_output_grad(&Batch {
                 uv: &uv,

@@ -20,7 +20,7 @@ pub fn tiny_config() -> StylizeConfig {
     StylizeConfig {
         resolution: 64,
         levels: 2,
-        steps_per_level: 4,
+        steps_per_level: Some(4),
         distill_steps: 60,
         distill_batch: 4096,
         patches_per_level: 1,
@@ -286,7 +286,7 @@ fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
     let out = dir.path().join("out");
     let cfg = StylizeConfig {
         levels: 1,
-        steps_per_level: 2,
+        steps_per_level: Some(2),
         distill_steps: 20,
         previews: 1,
         ..tiny_config()
@@ -317,4 +317,70 @@ fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
     assert_eq!(written.triangles, 3 * scenes::BOX_TRIANGLES as u64);
     assert_eq!(written.untextured_triangles, scenes::BOX_TRIANGLES as u64);
     assert_eq!(written.textures, 2);
+}
+
+/// Each epoch of a level trains on every planned view of that level exactly once, and the
+/// epochs' orders differ (shuffled by the seed).
+#[test]
+fn stylize_epochs_visit_every_view_once() {
+    // The schedule, not the looks: random weights suffice.
+    let weights = random_weights(4002);
+    let ctx = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_city(&dir.path().join("city"));
+    let out = dir.path().join("out");
+    let cfg = StylizeConfig {
+        epochs_per_level: 3,
+        steps_per_level: None,
+        distill_steps: 10,
+        previews: 1,
+        // A plan of 2 views at level 0 and 4 at level 1.
+        plan: stylecity::render::plan::PlanConfig {
+            pivots: 2,
+            regions: 1,
+            ..StylizeConfig::default().plan
+        },
+        ..tiny_config()
+    };
+    let report = stylize_once(&ctx, &weights, &scene, &out, &cfg);
+    assert_eq!(report.style_steps, 3 * (2 + 4));
+    let json = |p: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let plan = json(&out.join("views.json"));
+    let level_of: Vec<u64> = plan["views"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["level"].as_u64().unwrap())
+        .collect();
+    let state = json(&out.join("checkpoint").join("state.json"));
+    let seen: Vec<usize> = state["views"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    assert_eq!(seen.len(), 18);
+    assert_eq!(state["content_loss"].as_array().unwrap().len(), 18);
+    let mut orders = Vec::new();
+    for (level, (start, n)) in [(0, 2), (6, 4)].into_iter().enumerate() {
+        let mut want: Vec<usize> = (0..level_of.len())
+            .filter(|&i| level_of[i] == level as u64)
+            .collect();
+        want.sort();
+        assert_eq!(want.len(), n, "views of level {level}");
+        for epoch in seen[start..start + 3 * n].chunks(n) {
+            let mut got = epoch.to_vec();
+            got.sort();
+            assert_eq!(got, want, "level {level}: epoch {epoch:?}");
+            orders.push(epoch.to_vec());
+        }
+    }
+    let level1 = &orders[3..];
+    assert!(
+        level1.iter().any(|o| o != &level1[0]),
+        "the epochs of level 1 all took the order {:?}",
+        level1[0]
+    );
 }
