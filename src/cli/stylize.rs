@@ -93,8 +93,10 @@ pub struct Settings {
     /// before the built-in name table, e.g. {"Vegetation": "plant"}.
     #[arg(long = "class-map")]
     class_map: Option<PathBuf>,
-    /// Adam learning rate of the style stage.
-    #[arg(long, default_value_t = 2e-3)]
+    /// Adam learning rate of the style stage (2e-3 held back the fog of the earlier loss
+    /// convention; with the balanced terms the style needs the larger step to show within an
+    /// epoch or two).
+    #[arg(long, default_value_t = 5e-3)]
     lr: f32,
     /// Baked texture size relative to the original.
     #[arg(long = "texture-scale", default_value_t = 1.0)]

@@ -129,7 +129,7 @@ impl Default for StylizeConfig {
             style_labels: None,
             class_map: None,
             distill_lr: 1e-2,
-            style_lr: 2e-3,
+            style_lr: 5e-3,
             patches_per_level: 2,
             texture_scale: 1.0,
             gutter: 8,
