@@ -9,10 +9,11 @@
 //! 3. Levels: `levels` levels with the FoV going uniformly from `fov_start` to `fov_end`. Level
 //!    0 holds the pivot views themselves, then every level is filled with novel views up to its
 //!    count (`views_per_level`, by default P·r·(l + 1): more views as they zoom in).
-//! 4. A novel view picks a pivot view and its two nearest pivot views (by eye position) as the
-//!    control points of a quadratic Bezier curve for the eye and for the target, takes a random
-//!    point on it, then shifts the camera along its own right and up axes by amounts uniform in
-//!    [−α, α] · dist_cam (dist_cam: eye to scene centre).
+//! 4. A novel view picks a pivot view, then a pivot view (of a random target) at each of the two
+//!    pivot positions nearest its own, as the control points of a quadratic Bezier curve for the
+//!    eye and for the target; it takes a random point on it, then shifts the camera along its
+//!    own right and up axes by amounts uniform in [−α, α] · dist_cam (dist_cam: eye to scene
+//!    centre).
 //!
 //! Everything is drawn from one ChaCha8 stream seeded by `seed`, so a plan is reproducible.
 //!
@@ -413,22 +414,27 @@ pub fn plan(scene: &RenderScene, cfg: &PlanConfig) -> Result<ViewPlan> {
         .iter()
         .map(|v| (v.camera.eye, v.camera.target))
         .collect();
+    let r = targets.len();
     for (level, &count) in cfg.level_counts().iter().enumerate() {
         let fov = fov_at(level);
         let have = if level == 0 { pivots.len() } else { 0 };
         for _ in have..count {
             let a = rng.gen_range(0..pivots.len());
-            let mut near: Vec<usize> = (0..pivots.len()).filter(|&j| j != a).collect();
+            // The other control points stand at the nearest *other* positions: the r views of
+            // one position share its eye, so nearest views would pin the curve to that eye.
+            let pos = a / r;
+            let mut near: Vec<usize> = (0..positions.len()).filter(|&j| j != pos).collect();
             near.sort_by(|&x, &y| {
-                pivots[x]
-                    .0
-                    .distance_squared(pivots[a].0)
-                    .total_cmp(&pivots[y].0.distance_squared(pivots[a].0))
+                positions[x]
+                    .distance_squared(positions[pos])
+                    .total_cmp(&positions[y].distance_squared(positions[pos]))
             });
             let mut parents = vec![a];
-            parents.extend(near.iter().take(2));
+            for &j in near.iter().take(2) {
+                parents.push(j * r + rng.gen_range(0..r));
+            }
             while parents.len() < 3 {
-                parents.push(a);
+                parents.push(parents[parents.len() - 1]);
             }
             let t = rng.gen::<f32>();
             let ctrl = |f: fn(&(Vec3, Vec3)) -> Vec3| [0, 1, 2].map(|k| f(&pivots[parents[k]]));
@@ -682,6 +688,72 @@ mod tests {
                         .all(|&p| a.views[p].kind == ViewKind::Pivot)
             );
         }
+    }
+
+    #[test]
+    fn novel_views_leave_the_pivot_positions() {
+        let scene = block_scene();
+        // No α shift: whatever moves a novel eye off a pivot position is the Bezier curve.
+        let cfg = PlanConfig {
+            pivots: 12,
+            regions: 4,
+            levels: 3,
+            alpha: 0.0,
+            ..PlanConfig::default()
+        };
+        let p = plan(&scene, &cfg).expect("plan");
+        let eyes = |kind: ViewKind| -> Vec<Vec3> {
+            p.views
+                .iter()
+                .filter(|v| v.kind == kind)
+                .map(|v| v.camera().eye)
+                .collect()
+        };
+        let (pivots, novel) = (eyes(ViewKind::Pivot), eyes(ViewKind::Novel));
+        let nearest = |e: Vec3, set: &[Vec3]| {
+            set.iter()
+                .map(|q| q.distance(e))
+                .filter(|&d| d > 0.0)
+                .fold(f32::INFINITY, f32::min)
+        };
+        // Pivot spacing: each position's distance to the nearest other position.
+        let spacing =
+            pivots.iter().map(|&e| nearest(e, &pivots)).sum::<f32>() / pivots.len() as f32;
+        let off: Vec<f32> = novel
+            .iter()
+            .map(|&e| {
+                pivots
+                    .iter()
+                    .map(|q| q.distance(e))
+                    .fold(f32::INFINITY, f32::min)
+            })
+            .collect();
+        let away = off.iter().filter(|&&d| d > 0.05 * spacing).count();
+        assert!(
+            away * 10 >= novel.len() * 8,
+            "{away} of {} novel eyes leave the pivot positions",
+            novel.len()
+        );
+        let mean_off = off.iter().sum::<f32>() / off.len() as f32;
+        assert!(
+            mean_off > 0.2 * spacing,
+            "{mean_off} against spacing {spacing}"
+        );
+        // Spread: the novel eyes span most of the pivots' extent along every axis.
+        let extent = |set: &[Vec3]| {
+            let lo = set
+                .iter()
+                .fold(Vec3::splat(f32::INFINITY), |a, &b| a.min(b));
+            let hi = set
+                .iter()
+                .fold(Vec3::splat(f32::NEG_INFINITY), |a, &b| a.max(b));
+            hi - lo
+        };
+        let (pe, ne) = (extent(&pivots), extent(&novel));
+        assert!(
+            ne.cmpge(pe * 0.6).all(),
+            "novel extent {ne} of pivot extent {pe}"
+        );
     }
 
     #[test]
