@@ -328,7 +328,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             photoreal_warmup: 1,
             steps_per_level: 12,
             distill_steps: 150,
-            patches_per_level: 1,
+            // Each bank patch costs one VGG pass at the style image's own size, once.
+            style_patches: 2,
             previews: 3,
             style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
@@ -340,7 +341,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             levels: 5,
             steps_per_level: 20,
             distill_steps: 500,
-            patches_per_level: 1,
+            style_patches: 2,
             style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,
             ..StylizeConfig::default()

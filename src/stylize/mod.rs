@@ -20,6 +20,7 @@ pub mod checkpoint;
 mod deferred;
 mod distill;
 mod optimise;
+pub mod patches;
 mod previews;
 pub mod style;
 
@@ -77,8 +78,8 @@ pub struct StylizeConfig {
     /// Adam learning rates of the two stages.
     pub distill_lr: f32,
     pub style_lr: f32,
-    /// Style patches drawn per level beyond the first.
-    pub patches_per_level: u32,
+    /// Random crops in the style patch bank, beside the whole image (paper §3.3).
+    pub style_patches: u32,
     /// Baked texture size relative to the original.
     pub texture_scale: f32,
     /// Gutter texels dilated around every chart.
@@ -124,7 +125,7 @@ impl Default for StylizeConfig {
             class_map: None,
             distill_lr: 1e-2,
             style_lr: 2e-3,
-            patches_per_level: 2,
+            style_patches: 8,
             texture_scale: 1.0,
             gutter: 8,
             checkpoint_interval: Duration::from_secs(120),

@@ -20,7 +20,8 @@ use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::deferred::{compose, content_colours, scatter, view_samples};
-use super::{style, Progress, StylizeConfig};
+use super::patches::{nearest_patch, PatchBank};
+use super::{Progress, StylizeConfig};
 
 /// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
 fn view_batch(cfg: &StylizeConfig) -> u32 {
@@ -73,6 +74,19 @@ pub(super) fn optimise(
     let matting = (pht > 0.0)
         .then(|| MattingLoss::new(ctx, res, res, pht))
         .transpose()?;
+    let bank = PatchBank::new(
+        ctx,
+        weights,
+        style_img,
+        Some(style_labels),
+        cfg.style_patches,
+        cfg.seed,
+    )?;
+    let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(bank.patches.len());
+    for p in &bank.patches {
+        let (rgb, labels) = (&p.rgb, p.labels.as_deref());
+        style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
+    }
     let total_steps = cfg.levels as u64 * cfg.steps_per_level as u64;
     let mut last_save = Instant::now();
     while state.level < cfg.levels {
@@ -85,23 +99,9 @@ pub(super) fn optimise(
                 "the view plan has no views at level {level}"
             )));
         }
-        let count = if level == 0 { 1 } else { cfg.patches_per_level };
-        let patches = style::patches(
-            style_img,
-            Some(style_labels),
-            level,
-            cfg.levels,
-            count,
-            cfg.resolution.max(style::MIN_PATCH),
-            cfg.seed,
-        );
-        let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(patches.len());
-        for p in &patches {
-            let (rgb, labels) = (&p.rgb, p.labels.as_deref());
-            style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
-        }
-        // Per view: c's features and, with the photorealism term, its matting statistics.
-        let mut content_cache: Vec<Option<(ContentTargets, Option<MattingStats>)>> =
+        // Per view: c's features, its nearest style patch and, with the photorealism term, its
+        // matting statistics.
+        let mut content_cache: Vec<Option<(ContentTargets, usize, Option<MattingStats>)>> =
             level_views.iter().map(|_| None).collect();
         while state.step < cfg.steps_per_level {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0x57e9 << 32) ^ state.style_steps);
@@ -119,17 +119,22 @@ pub(super) fn optimise(
             if content_cache[which].is_none() {
                 let c = compose(&g, &s, &content_colours(&s, textures), cfg.sky);
                 let stats = matting.as_ref().map(|m| m.stats(&c.data)).transpose()?;
-                content_cache[which] = Some((loss.content_targets(&c.data)?, stats));
+                let patch = nearest_patch(&bank.descriptor(&c)?, &bank);
+                content_cache[which] = Some((loss.content_targets(&c.data)?, patch, stats));
             }
             let z_samples = trainer.forward(&s.uv, &s.region)?;
             let z = compose(&g, &s, &z_samples, cfg.sky);
-            let patch = &style_targets[rng.gen_range(0..style_targets.len())];
             // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
             let mask = g.coverage();
-            let (content, stats) = content_cache[which].as_ref().expect("filled");
+            let (content, patch, stats) = content_cache[which].as_ref().expect("filled");
             let view_labels = (cfg.semantic_weight > 0.0).then(|| labels::pixel_labels(&g));
-            let mut value =
-                loss.eval(&z.data, Some(&mask), view_labels.as_deref(), content, patch)?;
+            let mut value = loss.eval(
+                &z.data,
+                Some(&mask),
+                view_labels.as_deref(),
+                content,
+                &style_targets[*patch],
+            )?;
             // L_pht is unmasked: the sky is flat in c and in z, so L costs nothing there.
             let photoreal = match (&matting, stats) {
                 (Some(m), Some(stats)) if level >= cfg.photoreal_warmup => {

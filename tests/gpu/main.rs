@@ -8,6 +8,7 @@ mod field;
 mod loss;
 mod matmul_tiled;
 mod matting;
+mod patches;
 mod raster;
 mod recorder;
 mod reduce_moments;

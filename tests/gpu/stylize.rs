@@ -23,7 +23,7 @@ pub fn tiny_config() -> StylizeConfig {
         steps_per_level: 4,
         distill_steps: 60,
         distill_batch: 4096,
-        patches_per_level: 1,
+        style_patches: 1,
         previews: 2,
         checkpoint_interval: Duration::from_secs(3600),
         style_lr: 2e-2,

@@ -1,0 +1,398 @@
+//! Structure-matched, scale-adaptive style patches (paper §3.3, Eq. 3).
+//!
+//! The bank: the whole style image and random crops of it of varied sizes (each side drawn
+//! between the smaller of 256 px and the image's side, and the image's side, so that the long
+//! side is at least 256 px or the image's), all at the image's native resolution. Each patch
+//! carries a self-similarity descriptor D = sim(F, Fᵀ): the cosine similarity between every pair
+//! of cells of its VGG-19 relu3_1 features, the features first averaged over a fixed
+//! [`GRID`]×[`GRID`] grid of cells so that patches and views of any size compare. The bank and
+//! its descriptors are computed once per run; per view, [`nearest_patch`] picks the patch whose
+//! descriptor is nearest the content view's (Eq. 3, in squared distance).
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::{Error, Result};
+use crate::gpu::Context;
+use crate::vgg::net::{Network, Tap};
+use crate::vgg::weights::VggWeights;
+
+use super::style::Rgb;
+
+/// The shortest long side a style patch has (paper §3.3), unless the image itself is smaller.
+pub const MIN_PATCH: u32 = 256;
+
+/// Cells per side of the grid the descriptor's features are averaged over.
+pub const GRID: usize = 8;
+
+/// The tap the descriptor reads (the paper's l_d = 3).
+const TAP: Tap = Tap::Relu3_1;
+
+/// One style patch, with the class id of each of its pixels when the style image has labels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Patch {
+    pub rgb: Rgb,
+    pub labels: Option<Vec<u8>>,
+}
+
+/// A crop of the style image in pixels: column, row, width, height.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Crop {
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// The bank's crops of a `width`×`height` image: the whole image, then `count` random crops
+/// whose sides lie between min(256, side) and the side. Seeded by `seed`, so that a resumed run
+/// cuts the same bank.
+pub fn crops(width: u32, height: u32, count: u32, seed: u64) -> Vec<Crop> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5717_1e00);
+    let whole = Crop {
+        x: 0,
+        y: 0,
+        width,
+        height,
+    };
+    let mut out = vec![whole];
+    for _ in 0..count {
+        let cw = rng.gen_range(MIN_PATCH.min(width)..=width);
+        let ch = rng.gen_range(MIN_PATCH.min(height)..=height);
+        out.push(Crop {
+            x: rng.gen_range(0..=width - cw),
+            y: rng.gen_range(0..=height - ch),
+            width: cw,
+            height: ch,
+        });
+    }
+    out
+}
+
+/// The patch `crop` of `style`, with the same crop of its `labels` (the image's size).
+pub fn cut(style: &image::RgbImage, labels: Option<&image::GrayImage>, crop: Crop) -> Patch {
+    let Crop {
+        x,
+        y,
+        width,
+        height,
+    } = crop;
+    let rgb = Rgb::from_image(&image::imageops::crop_imm(style, x, y, width, height).to_image());
+    let labels = labels.map(|l| {
+        image::imageops::crop_imm(l, x, y, width, height)
+            .to_image()
+            .into_raw()
+    });
+    Patch { rgb, labels }
+}
+
+/// The self-similarity descriptor of the `window` (in feature cells) of planar [C][H][W]
+/// features `features` of `channels`×`height`×`width`: the window averaged over a `grid`×`grid`
+/// grid of cells (a window narrower than the grid repeats its columns or rows), each cell's
+/// feature vector normalised, and the grid²×grid² matrix of their dot products, row-major. A
+/// cell whose features are all zero is similar to nothing (its row and column are 0).
+pub fn self_similarity(
+    features: &[f32],
+    channels: usize,
+    width: usize,
+    height: usize,
+    window: Crop,
+    grid: usize,
+) -> Vec<f32> {
+    let (x0, y0) = (window.x as usize, window.y as usize);
+    let (ww, wh) = (window.width as usize, window.height as usize);
+    // The cell `i` of `n` over `len` features: [⌊i·len/n⌋, ⌊(i+1)·len/n⌋), never empty.
+    let span = |i: usize, len: usize| {
+        let a = i * len / grid;
+        (a, ((i + 1) * len / grid).max(a + 1))
+    };
+    let mut cells = vec![0f32; grid * grid * channels];
+    for gy in 0..grid {
+        let (ya, yb) = span(gy, wh);
+        for gx in 0..grid {
+            let (xa, xb) = span(gx, ww);
+            let cell = &mut cells[(gy * grid + gx) * channels..][..channels];
+            for (c, v) in cell.iter_mut().enumerate() {
+                let plane = &features[c * width * height..][..width * height];
+                let mut sum = 0f64;
+                for y in ya..yb {
+                    let row = &plane[(y0 + y) * width + x0..][..ww];
+                    sum += row[xa..xb].iter().map(|&f| f as f64).sum::<f64>();
+                }
+                *v = (sum / ((yb - ya) * (xb - xa)) as f64) as f32;
+            }
+            let norm = cell.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if norm > 0.0 {
+                cell.iter_mut().for_each(|v| *v /= norm);
+            }
+        }
+    }
+    let n = grid * grid;
+    let mut d = vec![0f32; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            let (a, b) = (
+                &cells[i * channels..][..channels],
+                &cells[j * channels..][..channels],
+            );
+            d[i * n + j] = a.iter().zip(b).map(|(p, q)| p * q).sum();
+        }
+    }
+    d
+}
+
+/// The style patches with their descriptors, and the network that describes views.
+pub struct PatchBank {
+    pub patches: Vec<Patch>,
+    pub crops: Vec<Crop>,
+    pub descriptors: Vec<Vec<f32>>,
+    net: Network,
+}
+
+impl PatchBank {
+    /// Cuts the bank from `style` (and the same crops of its `labels`, of the image's size): the
+    /// whole image and `count` crops. One relu3_1 pass over the whole image gives every crop's
+    /// descriptor from its window of the features.
+    pub fn new(
+        ctx: &Arc<Context>,
+        weights: &VggWeights,
+        style: &image::RgbImage,
+        labels: Option<&image::GrayImage>,
+        count: u32,
+        seed: u64,
+    ) -> Result<PatchBank> {
+        let net = Network::new(ctx, weights)?;
+        let (w, h) = style.dimensions();
+        let rgb = Rgb::from_image(style);
+        let (_, shape, features) = net
+            .features(&rgb.data, w, h, &[TAP])?
+            .pop()
+            .ok_or_else(|| Error::InvalidInput("VGG returned no relu3_1 features".into()))?;
+        let (fw, fh) = (shape.width, shape.height);
+        let scale = 1u32 << TAP.pools();
+        let crops = crops(w, h, count, seed);
+        let mut patches = Vec::with_capacity(crops.len());
+        let mut descriptors = Vec::with_capacity(crops.len());
+        for c in &crops {
+            patches.push(cut(style, labels, *c));
+            // The crop's window of the features: what pooling floors, the window floors too.
+            let (x, y) = ((c.x / scale).min(fw - 1), (c.y / scale).min(fh - 1));
+            let window = Crop {
+                x,
+                y,
+                width: (c.width / scale).clamp(1, fw - x),
+                height: (c.height / scale).clamp(1, fh - y),
+            };
+            descriptors.push(self_similarity(
+                &features,
+                shape.channels as usize,
+                fw as usize,
+                fh as usize,
+                window,
+                GRID,
+            ));
+        }
+        Ok(PatchBank {
+            patches,
+            crops,
+            descriptors,
+            net,
+        })
+    }
+
+    /// The descriptor of a view (or any image).
+    pub fn descriptor(&self, view: &Rgb) -> Result<Vec<f32>> {
+        let (_, shape, features) = self
+            .net
+            .features(&view.data, view.width, view.height, &[TAP])?
+            .pop()
+            .ok_or_else(|| Error::InvalidInput("VGG returned no relu3_1 features".into()))?;
+        let whole = Crop {
+            x: 0,
+            y: 0,
+            width: shape.width,
+            height: shape.height,
+        };
+        Ok(self_similarity(
+            &features,
+            shape.channels as usize,
+            shape.width as usize,
+            shape.height as usize,
+            whole,
+            GRID,
+        ))
+    }
+}
+
+/// The patch of `bank` whose descriptor is nearest `view_descriptor` (Eq. 3); ties go to the
+/// first, the whole image.
+pub fn nearest_patch(view_descriptor: &[f32], bank: &PatchBank) -> usize {
+    nearest(view_descriptor, &bank.descriptors)
+}
+
+fn nearest(view: &[f32], descriptors: &[Vec<f32>]) -> usize {
+    let distance = |d: &[f32]| -> f64 {
+        d.iter()
+            .zip(view)
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum()
+    };
+    let mut best = (0, f64::INFINITY);
+    for (i, d) in descriptors.iter().enumerate() {
+        let e = distance(d);
+        if e < best.1 {
+            best = (i, e);
+        }
+    }
+    best.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crops_start_with_the_image_and_keep_a_long_side_of_256() {
+        let c = crops(512, 384, 20, 3);
+        assert_eq!(c.len(), 21);
+        assert_eq!((c[0].width, c[0].height), (512, 384));
+        for k in &c {
+            assert!(k.width.max(k.height) >= MIN_PATCH);
+            assert!(k.x + k.width <= 512 && k.y + k.height <= 384);
+        }
+        // Varied sizes, reproducible per seed.
+        let sizes: std::collections::HashSet<(u32, u32)> =
+            c.iter().map(|k| (k.width, k.height)).collect();
+        assert!(sizes.len() > 10);
+        assert_eq!(c, crops(512, 384, 20, 3));
+        assert_ne!(c, crops(512, 384, 20, 4));
+        // An image smaller than 256 px is its own only size.
+        assert!(crops(100, 60, 3, 0)
+            .iter()
+            .all(|k| (k.width, k.height) == (100, 60)));
+    }
+
+    #[test]
+    fn labels_follow_their_patch() {
+        // Red is half the column and the label the column's eighth, so that a patch's labels
+        // can be checked against its colours.
+        let s = image::RgbImage::from_fn(512, 384, |x, y| image::Rgb([(x / 2) as u8, y as u8, 0]));
+        let labels = image::GrayImage::from_fn(512, 384, |x, _| image::Luma([(x / 64) as u8]));
+        for c in crops(512, 384, 4, 3) {
+            let p = cut(&s, Some(&labels), c);
+            assert_eq!((p.rgb.width, p.rgb.height), (c.width, c.height));
+            let l = p.labels.unwrap();
+            assert_eq!(l.len(), (c.width * c.height) as usize);
+            for (i, &class) in l.iter().enumerate().step_by(97) {
+                let red = (p.rgb.data[3 * i] * 255.0).round() as u32;
+                assert_eq!(class as u32, red / 32, "{c:?} pixel {i}");
+            }
+        }
+        assert_eq!(cut(&s, None, crops(512, 384, 0, 0)[0]).labels, None);
+    }
+
+    /// Two channels over a 6×4 map: channel 0 on the left half, channel 1 on the right.
+    fn halves(scale_right: f32) -> Vec<f32> {
+        let (w, h) = (6, 4);
+        let mut f = vec![0f32; 2 * w * h];
+        for y in 0..h {
+            for x in 0..w {
+                if x < w / 2 {
+                    f[y * w + x] = 1.0 + y as f32;
+                } else {
+                    f[w * h + y * w + x] = scale_right;
+                }
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn self_similarity_of_two_halves_is_a_block_matrix() {
+        let whole = Crop {
+            x: 0,
+            y: 0,
+            width: 6,
+            height: 4,
+        };
+        let d = self_similarity(&halves(2.0), 2, 6, 4, whole, 2);
+        // Cells 0, 2 are left, 1, 3 right: similar within a half, orthogonal across.
+        let want = [
+            1.0, 0.0, 1.0, 0.0, //
+            0.0, 1.0, 0.0, 1.0, //
+            1.0, 0.0, 1.0, 0.0, //
+            0.0, 1.0, 0.0, 1.0,
+        ];
+        for (a, b) in d.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{d:?}");
+        }
+        // Cosine similarity ignores how strong a feature is.
+        assert_eq!(d, self_similarity(&halves(7.0), 2, 6, 4, whole, 2));
+        // A window on the left half alone is one structure: all ones, on a grid finer than it.
+        let left = Crop {
+            x: 0,
+            y: 0,
+            width: 3,
+            height: 4,
+        };
+        let d = self_similarity(&halves(2.0), 2, 6, 4, left, 4);
+        assert_eq!(d.len(), 256);
+        assert!(d.iter().all(|&v| (v - 1.0).abs() < 1e-6));
+    }
+
+    #[test]
+    fn self_similarity_matches_a_cell_by_cell_reference() {
+        // Random features on an awkward size and window; the reference averages every cell
+        // from its own bounds and takes cosines directly.
+        let (c, w, h) = (5, 13, 11);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let f: Vec<f32> = (0..c * w * h).map(|_| rng.gen_range(0.0..1.0)).collect();
+        let window = Crop {
+            x: 2,
+            y: 1,
+            width: 10,
+            height: 7,
+        };
+        let grid = 3;
+        let d = self_similarity(&f, c, w, h, window, grid);
+        let cell = |g: usize| -> Vec<f64> {
+            let (gx, gy) = (g % grid, g / grid);
+            let (xa, xb) = (gx * 10 / grid, (gx + 1) * 10 / grid);
+            let (ya, yb) = (gy * 7 / grid, (gy + 1) * 7 / grid);
+            (0..c)
+                .map(|ch| {
+                    let mut s = 0.0;
+                    for y in ya..yb {
+                        for x in xa..xb {
+                            s += f[ch * w * h + (1 + y) * w + 2 + x] as f64;
+                        }
+                    }
+                    s / ((yb - ya) * (xb - xa)) as f64
+                })
+                .collect()
+        };
+        for i in 0..grid * grid {
+            for j in 0..grid * grid {
+                let (a, b) = (cell(i), cell(j));
+                let dot: f64 = a.iter().zip(&b).map(|(p, q)| p * q).sum();
+                let norm = |v: &[f64]| v.iter().map(|p| p * p).sum::<f64>().sqrt();
+                let want = dot / (norm(&a) * norm(&b));
+                let got = d[i * grid * grid + j] as f64;
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "({i}, {j}): {got} against {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn nearest_descriptor_wins() {
+        let descriptors = vec![vec![0.0, 0.0], vec![1.0, 1.0], vec![1.0, 0.9]];
+        assert_eq!(nearest(&[0.9, 0.95], &descriptors), 1);
+        assert_eq!(nearest(&[1.0, 0.8], &descriptors), 2);
+        assert_eq!(nearest(&[-1.0, 0.0], &descriptors), 0);
+    }
+}
