@@ -7,6 +7,10 @@ use crate::common::{gpu, real_weights};
 use crate::stylize::style_path;
 
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+)]
 fn patch_bank_picks_the_crop_a_view_shows() {
     let gpu = gpu();
     let style = image::open(style_path()).unwrap().to_rgb8();
