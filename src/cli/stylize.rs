@@ -363,7 +363,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             // The paper's two warm-up epochs would leave the term off for the whole quick run.
             photoreal_warmup: 1,
             distill_steps: 150,
-            patches_per_level: 1,
+            // Each bank patch costs one VGG pass at the style image's own size, once.
+            style_patches: 2,
             previews: 3,
             sky_size: 1024,
             seed: a.seed,
@@ -379,7 +380,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             resolution: 128,
             levels: 5,
             distill_steps: 500,
-            patches_per_level: 1,
+            style_patches: 2,
             seed: a.seed,
             plan: PlanConfig {
                 pivots: 4,
