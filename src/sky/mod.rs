@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 use glam::Vec3;
 
 use crate::error::{Error, Result};
-use crate::render::sampler::{linear_to_srgb, srgb_to_linear};
+use crate::render::sampler::{bilinear, linear_to_srgb, srgb_to_linear, ColourSpace};
+use crate::scene::Wrap;
 
 /// The largest panorama read or made: 16384 × 8192 (1.5 GiB of f32 RGB).
 pub const MAX_WIDTH: u32 = 16384;
@@ -143,25 +144,13 @@ impl Panorama {
 
     /// The colour seen along `dir`, filtered bilinearly; the azimuth wraps, the poles clamp.
     pub fn lookup(&self, dir: Vec3) -> [f32; 3] {
-        let [u, v] = Panorama::uv(dir);
-        let (w, h) = (self.width as i64, self.height as i64);
-        let x = u * w as f32 - 0.5;
-        let y = (v * h as f32 - 0.5).clamp(0.0, (h - 1) as f32);
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        let at = |xi: i64, yi: i64| self.rgb[(yi.clamp(0, h - 1) * w + xi.rem_euclid(w)) as usize];
-        let (x0, y0) = (x0 as i64, y0 as i64);
-        let (a, b, c, d) = (
-            at(x0, y0),
-            at(x0 + 1, y0),
-            at(x0, y0 + 1),
-            at(x0 + 1, y0 + 1),
-        );
-        std::array::from_fn(|k| {
-            let top = a[k] + (b[k] - a[k]) * fx;
-            let bottom = c[k] + (d[k] - c[k]) * fx;
-            top + (bottom - top) * fy
-        })
+        bilinear(
+            |i| self.rgb[i],
+            [self.width, self.height],
+            Panorama::uv(dir),
+            [Wrap::Repeat, Wrap::ClampToEdge],
+            ColourSpace::Stored,
+        )
     }
 
     /// One cube face of `size`², sRGB 8-bit, sampled at each texel's centre.
