@@ -48,6 +48,8 @@ pub enum Error {
     WeightsMissing { path: PathBuf },
     #[error("could not fetch the VGG-19 weights: {0}")]
     Fetch(String),
+    #[error("stopped on request; a checkpoint was written: --resume continues the run")]
+    Cancelled,
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
@@ -66,6 +68,8 @@ pub enum Category {
     Environment,
     /// A bug or a driver failure.
     Internal,
+    /// Stopped on request (a signal, or an embedder's monitor), after a checkpoint.
+    Interrupted,
 }
 
 impl Category {
@@ -76,6 +80,7 @@ impl Category {
             Category::BadInput => 2,
             Category::Device => 3,
             Category::Environment => 4,
+            Category::Interrupted => 5,
         }
     }
 }
@@ -110,6 +115,7 @@ impl Error {
             Error::Format { .. } | Error::InvalidInput(_) | Error::WeightsMissing { .. } => {
                 Category::BadInput
             }
+            Error::Cancelled => Category::Interrupted,
         }
     }
 
@@ -167,10 +173,11 @@ mod tests {
             Category::BadInput,
             Category::Device,
             Category::Environment,
+            Category::Interrupted,
         ]
         .map(Category::exit_code)
         .to_vec();
-        assert_eq!(codes, [1, 2, 3, 4]);
+        assert_eq!(codes, [1, 2, 3, 4, 5]);
     }
 
     #[test]

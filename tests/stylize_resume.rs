@@ -125,3 +125,69 @@ fn stylize_resumes_after_kill_without_losing_steps() {
     );
     assert!(out.join("scene").join(scene.file_name().unwrap()).is_file());
 }
+
+/// `--progress json` prints parseable events, and SIGTERM stops the run at its next step with a
+/// checkpoint written and exit status 5 (interrupted), so that a farm can requeue it with
+/// `--resume`.
+#[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+)]
+fn sigterm_checkpoints_and_exits_interrupted() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = CityConfig {
+        blocks: 1,
+        texture_size: 128,
+        ..CityConfig::default()
+    };
+    let scene = city::generate(&cfg, &dir.path().join("city")).unwrap().gltf;
+    let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
+    let out = dir.path().join("out");
+    let mut a = args(&scene, &style, &out);
+    // Checkpoints only at stage ends and on the signal, and enough steps to be mid-stage.
+    let every = a.iter().position(|s| s == "--checkpoint-every").unwrap();
+    a[every + 1] = "3600".into();
+    let steps = a.iter().position(|s| s == "--distill-steps").unwrap();
+    a[steps + 1] = "100000".into();
+    a.extend(["--sky-size", "64", "--progress", "json"].map(String::from));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .args(&a)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut events = Vec::new();
+    // Wait for a few distillation steps, then ask it to stop.
+    while let Some(Ok(line)) = lines.next() {
+        let event: serde_json::Value = serde_json::from_str(&line).expect("one JSON object a line");
+        let distilling = event["event"] == "progress" && event["stage"] == "distill";
+        let done = event["done"].as_u64().unwrap_or(0);
+        events.push(event);
+        if distilling && done >= 3 {
+            let pid = child.id().to_string();
+            assert!(Command::new("kill")
+                .args(["-TERM", &pid])
+                .status()
+                .unwrap()
+                .success());
+            break;
+        }
+    }
+    events.extend(
+        lines
+            .map_while(Result::ok)
+            .map(|l| serde_json::from_str(&l).unwrap()),
+    );
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(5), "{events:?}");
+    let last = events.last().expect("events");
+    assert_eq!(last["event"], "checkpoint", "{events:?}");
+    assert_eq!(last["stage"], "distill");
+    let progress = events.iter().find(|e| e["event"] == "progress").unwrap();
+    assert!(progress["total"].as_u64() == Some(100000) && progress.get("eta_s").is_some());
+    let saved = state(&out).expect("a checkpoint");
+    assert_eq!(saved["distill_step"], last["distill_step"]);
+}

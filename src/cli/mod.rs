@@ -37,6 +37,10 @@ pub struct Cli {
     /// Enable the Vulkan validation layers (also STYLECITY_VALIDATION=1).
     #[arg(long, global = true)]
     validate: bool,
+    /// How long runs report progress: `bar` (progress bars on a terminal, quiet otherwise) or
+    /// `json` (one JSON object per event on stdout, for farm monitors).
+    #[arg(long, global = true, value_enum, default_value_t = ProgressMode::Bar)]
+    progress: ProgressMode,
     #[command(subcommand)]
     command: Command,
 }
@@ -91,8 +95,15 @@ enum Command {
 }
 
 /// The options every command shares, and the process's one GPU context.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProgressMode {
+    Bar,
+    Json,
+}
+
 pub struct Global {
     pub json: bool,
+    pub progress: ProgressMode,
     options: ContextOptions,
     context: OnceLock<Arc<Context>>,
 }
@@ -155,6 +166,7 @@ pub fn main() -> ExitCode {
     options.validation |= cli.validate;
     let mut global = Global {
         json: cli.json,
+        progress: cli.progress,
         options,
         context: OnceLock::new(),
     };

@@ -2,17 +2,19 @@
 //! with a bundled style photo).
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
 use stylecity::render::plan::PlanConfig;
-use stylecity::stylize::{self, StylizeConfig, StylizeReport};
+use stylecity::stylize::{self, Event, Monitor, StylizeConfig, StylizeReport};
 use stylecity::vgg::weights::{self, VggWeights};
 
-use super::{summary, Global};
+use super::{summary, Global, ProgressMode};
 
 /// The style photo the demo uses: Venice at sunset, CC0 (Greg Zaal, HDRI Haven), credited in
 /// the README. Bundled in the binary so that the demo runs from any folder.
@@ -225,6 +227,59 @@ impl Bars {
     }
 }
 
+/// Reports a run's events as bars or JSON lines, and stops it (after a checkpoint) on SIGINT or
+/// SIGTERM.
+struct RunMonitor {
+    bars: Bars,
+    json: bool,
+    stop: Arc<AtomicBool>,
+    /// The current stage and when it started, for the ETA.
+    stage: std::cell::RefCell<(String, Instant)>,
+}
+
+impl RunMonitor {
+    fn new(mode: ProgressMode) -> anyhow::Result<RunMonitor> {
+        let stop = Arc::new(AtomicBool::new(false));
+        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(signal, stop.clone())?;
+        }
+        Ok(RunMonitor {
+            bars: Bars::new(),
+            json: mode == ProgressMode::Json,
+            stop,
+            stage: std::cell::RefCell::new((String::new(), Instant::now())),
+        })
+    }
+}
+
+impl Monitor for RunMonitor {
+    fn event(&self, event: &Event<'_>) {
+        if let Event::Progress { stage, done, total } = *event {
+            let mut current = self.stage.borrow_mut();
+            if current.0 != stage {
+                *current = (stage.to_string(), Instant::now());
+            }
+            if !self.json {
+                self.bars.update(stage, done, total);
+                return;
+            }
+            // The ETA from this stage's pace so far.
+            let elapsed = current.1.elapsed().as_secs_f64();
+            let eta = (done > 0).then(|| elapsed / done as f64 * total.saturating_sub(done) as f64);
+            let mut line = serde_json::to_value(event).unwrap_or_default();
+            line["elapsed_s"] = json!((elapsed * 10.0).round() / 10.0);
+            line["eta_s"] = json!(eta.map(|e| (e * 10.0).round() / 10.0));
+            println!("{line}");
+        } else if self.json {
+            println!("{}", serde_json::to_value(event).unwrap_or_default());
+        }
+    }
+
+    fn cancelled(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
 /// The weights the losses use: the cache, fetched first when absent.
 fn weights_or_fetch() -> anyhow::Result<VggWeights> {
     match VggWeights::load_default() {
@@ -249,17 +304,15 @@ fn run_stylize(
 ) -> anyhow::Result<()> {
     let ctx = global.context()?;
     let weights = weights_or_fetch()?;
-    let bars = Bars::new();
+    let monitor = RunMonitor::new(global.progress)?;
     let job = stylize::Job {
         scene,
         style,
         out,
         resume,
     };
-    let report = stylize::stylize(&ctx, &weights, &job, cfg, &|stage, done, total| {
-        bars.update(stage, done, total)
-    })?;
-    bars.finish();
+    let report = stylize::stylize(&ctx, &weights, &job, cfg, &monitor)?;
+    monitor.bars.finish();
     print_report(global, &report, extra);
     Ok(())
 }

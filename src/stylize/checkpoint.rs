@@ -25,6 +25,16 @@ pub enum Stage {
     Done,
 }
 
+impl Stage {
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Distill => "distill",
+            Stage::Style => "stylize",
+            Stage::Done => "done",
+        }
+    }
+}
+
 /// Where the schedule stands, and the loss history so far.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct State {

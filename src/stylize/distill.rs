@@ -3,13 +3,13 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::field::{psnr, AdamConfig, DistillConfig, Field, Paging, Trainer};
 use crate::gpu::Context;
 use crate::scene::texture::{ChartTexels, RegionTexture};
 
 use super::checkpoint::{Checkpoints, Stage, State};
-use super::{Progress, StylizeConfig};
+use super::{checkpointed, Event, Progress, StylizeConfig};
 
 /// Distils the field from the textures, sampling chart texels uniformly over all regions (over
 /// one group of regions a step when the field is paged), until the PSNR target or the step
@@ -47,11 +47,20 @@ pub(super) fn distill(
         &mut |trainer, s| {
             state.distill_step = s.step;
             state.psnr_db = s.psnr_db.or(state.psnr_db);
-            progress("distill", s.step as u64, cfg.distill_steps as u64);
-            if last_save.elapsed() >= cfg.checkpoint_interval {
+            progress.event(&Event::Progress {
+                stage: "distill",
+                done: s.step as u64,
+                total: cfg.distill_steps as u64,
+            });
+            let cancelled = progress.cancelled();
+            if cancelled || last_save.elapsed() >= cfg.checkpoint_interval {
                 // Not kept: the field and its moments are in the trainer's store until the end.
                 checkpoints.save(state, &trainer.download()?)?;
+                checkpointed(progress, state);
                 last_save = Instant::now();
+            }
+            if cancelled {
+                return Err(Error::Cancelled);
             }
             Ok(())
         },
@@ -62,5 +71,6 @@ pub(super) fn distill(
     field.optimizer = None;
     state.stage = Stage::Style;
     checkpoints.save(state, field)?;
+    checkpointed(progress, state);
     Ok(trainer.gpu_bytes())
 }

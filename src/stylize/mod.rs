@@ -297,8 +297,135 @@ fn paging(cfg: &StylizeConfig, dirs: &OutDir) -> Paging {
     }
 }
 
-/// Calls back with (stage, done, total) as the run goes.
-pub type Progress<'a> = &'a dyn Fn(&str, u64, u64);
+/// What a run reports as it goes (`--progress json` prints each as one JSON line).
+#[derive(Clone, Debug, serde::Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event<'a> {
+    /// `done` of `total` units of a stage: distillation steps, style steps, regions baked.
+    Progress {
+        stage: &'a str,
+        done: u64,
+        total: u64,
+    },
+    /// A style step's losses, weights applied.
+    Step {
+        step: u64,
+        level: u32,
+        content: f32,
+        style: f32,
+        semantic: f32,
+        photoreal: f32,
+    },
+    /// A checkpoint was written: a resume continues from here.
+    Checkpoint {
+        stage: &'a str,
+        distill_step: u32,
+        style_steps: u64,
+    },
+}
+
+/// Watches a run and may stop it. A run asked to stop writes a checkpoint at its next step (so
+/// that `--resume` loses nothing) and returns [`Error::Cancelled`].
+pub trait Monitor {
+    fn event(&self, event: &Event<'_>);
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// A monitor that ignores everything and never stops a run.
+pub struct Quiet;
+
+impl Monitor for Quiet {
+    fn event(&self, _: &Event<'_>) {}
+}
+
+pub type Progress<'a> = &'a dyn Monitor;
+
+/// Reports a checkpoint just written from `state`.
+fn checkpointed(progress: Progress<'_>, state: &State) {
+    progress.event(&Event::Checkpoint {
+        stage: state.stage.name(),
+        distill_step: state.distill_step,
+        style_steps: state.style_steps,
+    });
+}
+
+/// Embeds the main job: a scene, a style and settings in, the report out, progress through a
+/// [`Monitor`], which can also cancel it.
+///
+/// ```no_run
+/// use stylecity::stylize::{Event, Monitor, Stylizer, StylizeConfig};
+///
+/// struct Log;
+/// impl Monitor for Log {
+///     fn event(&self, e: &Event<'_>) {
+///         eprintln!("{e:?}");
+///     }
+/// }
+/// let report = Stylizer::new("city.glb".as_ref(), "style.png".as_ref(), "out".as_ref())
+///     .config(StylizeConfig::default())
+///     .monitor(&Log)
+///     .run()?;
+/// println!("{} style steps", report.style_steps);
+/// # Ok::<(), stylecity::Error>(())
+/// ```
+pub struct Stylizer<'a> {
+    job: Job<'a>,
+    cfg: StylizeConfig,
+    monitor: &'a dyn Monitor,
+    ctx: Option<Arc<Context>>,
+}
+
+impl<'a> Stylizer<'a> {
+    pub fn new(scene: &'a Path, style: &'a Path, out: &'a Path) -> Self {
+        Stylizer {
+            job: Job {
+                scene,
+                style,
+                out,
+                resume: false,
+            },
+            cfg: StylizeConfig::default(),
+            monitor: &Quiet,
+            ctx: None,
+        }
+    }
+
+    pub fn config(mut self, cfg: StylizeConfig) -> Self {
+        self.cfg = cfg;
+        self
+    }
+
+    /// Continue the checkpoint in the output folder (a finished run is then a no-op but for
+    /// the bake and the previews).
+    pub fn resume(mut self, resume: bool) -> Self {
+        self.job.resume = resume;
+        self
+    }
+
+    pub fn monitor(mut self, monitor: &'a dyn Monitor) -> Self {
+        self.monitor = monitor;
+        self
+    }
+
+    /// The GPU context to run on; without one, the device `STYLECITY_DEVICE` names (else the
+    /// best one) is opened.
+    pub fn context(mut self, ctx: Arc<Context>) -> Self {
+        self.ctx = Some(ctx);
+        self
+    }
+
+    /// Runs the job with the VGG-19 weights from the cache `stylecity weights fetch` fills.
+    pub fn run(self) -> Result<StylizeReport> {
+        let ctx = match self.ctx {
+            Some(ctx) => ctx,
+            None => Context::with_options(crate::gpu::ContextOptions::from_env())?,
+        };
+        let weights = VggWeights::load_default()?;
+        stylize(&ctx, &weights, &self.job, &self.cfg, self.monitor)
+    }
+}
 
 /// What to stylize and where the results go.
 pub struct Job<'a> {
@@ -495,7 +622,15 @@ pub fn stylize(
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
     let baked_path = |r: usize| baked_dir.join(format!("{r}.png"));
     for (r, tex) in textures.iter().enumerate() {
-        progress("bake", r as u64, regions as u64);
+        progress.event(&Event::Progress {
+            stage: "bake",
+            done: r as u64,
+            total: regions as u64,
+        });
+        if progress.cancelled() {
+            // The field is saved: a resume bakes again from it.
+            return Err(Error::Cancelled);
+        }
         let w = ((tex.width as f32 * cfg.texture_scale).round() as u32).max(1);
         let h = ((tex.height as f32 * cfg.texture_scale).round() as u32).max(1);
         // At the texture's own size the charts are the ones distillation sampled.

@@ -22,7 +22,7 @@ use crate::vgg::weights::VggWeights;
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::deferred::{compose, content_colours, scatter, view_samples};
 use super::patches::{nearest_patch, PatchBank};
-use super::{Progress, StylizeConfig};
+use super::{checkpointed, Event, Progress, StylizeConfig};
 
 /// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
 fn view_batch(cfg: &StylizeConfig) -> u32 {
@@ -198,11 +198,28 @@ pub(super) fn optimise(
             state.semantic_loss.push(value.semantic);
             state.step += 1;
             state.style_steps += 1;
-            progress("stylize", state.style_steps, total_steps);
-            if last_save.elapsed() >= cfg.checkpoint_interval {
+            progress.event(&Event::Step {
+                step: state.style_steps,
+                level,
+                content: value.content,
+                style: value.style,
+                semantic: value.semantic,
+                photoreal,
+            });
+            progress.event(&Event::Progress {
+                stage: "stylize",
+                done: state.style_steps,
+                total: total_steps,
+            });
+            let cancelled = progress.cancelled();
+            if cancelled || last_save.elapsed() >= cfg.checkpoint_interval {
                 *field = trainer.download()?;
                 checkpoints.save(state, field)?;
+                checkpointed(progress, state);
                 last_save = Instant::now();
+            }
+            if cancelled {
+                return Err(Error::Cancelled);
             }
         }
         state.level += 1;
@@ -212,6 +229,7 @@ pub(super) fn optimise(
         }
         *field = trainer.download()?;
         checkpoints.save(state, field)?;
+        checkpointed(progress, state);
         last_save = Instant::now();
     }
     Ok(())

@@ -117,7 +117,7 @@ fn stylize_once(
         out,
         resume: false,
     };
-    stylize(ctx, weights, &job, cfg, &|_, _, _| {}).unwrap()
+    stylize(ctx, weights, &job, cfg, &stylecity::stylize::Quiet).unwrap()
 }
 
 #[test]
@@ -217,7 +217,7 @@ fn stylize_tiny_city_end_to_end() {
         out: &out,
         resume: false,
     };
-    let err = stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {})
+    let err = stylize(&ctx, &weights, &job, &cfg, &stylecity::stylize::Quiet)
         .unwrap_err()
         .to_string();
     assert!(err.contains("--resume"), "{err}");
@@ -239,7 +239,7 @@ fn stylize_refuses_bad_inputs_clearly() {
             out: &out,
             resume: false,
         };
-        stylize(&ctx, &weights, &job, &cfg, &|_, _, _| {})
+        stylize(&ctx, &weights, &job, &cfg, &stylecity::stylize::Quiet)
             .unwrap_err()
             .to_string()
     };
