@@ -20,6 +20,10 @@ const DEMO_STYLE: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.
 /// λ_gs of the demo's short schedules (see `demo`).
 const DEMO_STYLE_WEIGHT: f32 = 0.1;
 
+/// Grid parameters per texel of the full demo: enough that every 1024² atlas gets the largest
+/// table (2^18 entries per level); the grids are then 2.75× the default's.
+const DEMO_FIELD_BUDGET: f64 = 4.0;
+
 #[derive(clap::Args)]
 pub struct StylizeArgs {
     /// The scene: .gltf, .glb, .obj, or a 3D Tiles tileset.json (or its folder).
@@ -53,7 +57,7 @@ pub struct Settings {
     #[arg(long = "steps-per-level", default_value_t = 40)]
     steps_per_level: u32,
     /// Distillation step budget (it stops earlier at --distill-psnr).
-    #[arg(long = "distill-steps", default_value_t = 400)]
+    #[arg(long = "distill-steps", default_value_t = 1000)]
     distill_steps: u32,
     #[arg(long = "distill-psnr", default_value_t = 35.0)]
     distill_psnr: f64,
@@ -317,7 +321,9 @@ pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
 pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     let city_dir = a.out.join("city");
     // Sized for a 2-core CPU running lavapipe: about 2 minutes with --quick, 12 without
-    // (VGG-19 forward and backward dominate: ~3 s per step at 96², ~5 s at 128²). The style
+    // (VGG-19 forward and backward dominate: ~3 s per step at 96², ~5 s at 128²), plus, in the
+    // full demo, its distillation: 1000 steps of the larger field took 18 minutes here beside
+    // other builds (about 1 s a step). The style
     // weight is a tenth of the paper's: over a budget of a hundred steps, λ_gs = 1 washes the
     // whole city into the photo's haze, and 0.1 tints it while the structure stays crisp.
     let cfg = if a.quick {
@@ -340,7 +346,11 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             resolution: 128,
             levels: 5,
             steps_per_level: 20,
-            distill_steps: 500,
+            // The city's atlases hold texel-sized grain (a 3×3 blur of the façade atlas is
+            // 22 dB): the largest table (2^18 per level) and more steps gain most, where a
+            // larger batch or learning rate gains little (README, "Distillation").
+            field_budget: DEMO_FIELD_BUDGET,
+            distill_steps: 1000,
             style_patches: 2,
             style_weight: DEMO_STYLE_WEIGHT,
             seed: a.seed,

@@ -20,7 +20,9 @@ fn patch_bank_picks_the_crop_a_view_shows() {
     for (k, c) in bank.crops.iter().enumerate() {
         let d = &bank.descriptors[k];
         assert_eq!(d.len(), GRID.pow(4));
-        assert!(d.iter().all(|v| v.is_finite() && (-1e-4..=1.0 + 1e-4).contains(v)));
+        assert!(d
+            .iter()
+            .all(|v| v.is_finite() && (-1e-4..=1.0 + 1e-4).contains(v)));
         let p = &bank.patches[k];
         assert_eq!((p.rgb.width, p.rgb.height), (c.width, c.height));
         // The crop run through VGG on its own differs from its window of the whole image
