@@ -90,3 +90,34 @@ pub(super) fn scatter(
     region.resize(n, 0);
     (uv, region, grad)
 }
+
+/// Whether any of a `width`×`height` coverage `mask` is left after `pools` 2×2 poolings that
+/// floor odd sizes as VGG's do: foreground only in a row or column they drop is invisible to
+/// a loss at that depth.
+pub(super) fn survives_pooling(mask: &[f32], width: u32, height: u32, pools: u32) -> bool {
+    let (mut m, mut w, mut h) = (mask.to_vec(), width as usize, height as usize);
+    for _ in 0..pools {
+        (m, w, h) = crate::loss::pool_mask2x2(&m, w, h);
+    }
+    m.iter().any(|&v| v > 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn foreground_in_dropped_rows_does_not_survive_pooling() {
+        // 100 → 50 → 25 → 12: the third pooling drops row 24, which holds rows 96..99.
+        let (w, h) = (100u32, 100u32);
+        let mut mask = vec![0.0f32; (w * h) as usize];
+        for x in 0..w as usize {
+            mask[97 * w as usize + x] = 1.0;
+        }
+        assert!(survives_pooling(&mask, w, h, 2));
+        assert!(!survives_pooling(&mask, w, h, 3));
+        mask[95 * w as usize + 3] = 1.0;
+        assert!(survives_pooling(&mask, w, h, 3));
+        assert!(!survives_pooling(&[0.0; 16], 4, 4, 0));
+    }
+}

@@ -19,7 +19,7 @@ use crate::scene::texture::RegionTexture;
 use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, State};
-use super::deferred::{compose, content_colours, scatter, view_samples};
+use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
 use super::patches::{nearest_patch, PatchBank};
 use super::{Progress, StylizeConfig};
 
@@ -69,6 +69,11 @@ pub(super) fn optimise(
         semantic_weight: cfg.semantic_weight,
         ..LossConfig::default()
     };
+    let deepest_pools = (loss_cfg.style_taps.iter())
+        .chain([&loss_cfg.content_tap])
+        .map(|t| t.pools())
+        .max()
+        .unwrap_or(0);
     let mut loss = PerceptualLoss::new(ctx, weights, cfg.resolution, cfg.resolution, loss_cfg)?;
     let (res, pht) = (cfg.resolution, cfg.photoreal_weight);
     let matting = (pht > 0.0)
@@ -109,9 +114,11 @@ pub(super) fn optimise(
             let view = &views.views[level_views[which]];
             let g = renderer.render(&view.camera())?;
             let s = view_samples(&g, textures);
-            if s.pixel.is_empty() {
-                // A view that sees nothing teaches nothing; it still counts as a step so that
-                // the schedule ends.
+            // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
+            let mask = g.coverage();
+            if !survives_pooling(&mask, res, res, deepest_pools) {
+                // A view that sees nothing, or nothing the deepest tap keeps, teaches nothing;
+                // it still counts as a step so that the schedule ends.
                 state.step += 1;
                 state.style_steps += 1;
                 continue;
@@ -124,8 +131,6 @@ pub(super) fn optimise(
             }
             let z_samples = trainer.forward(&s.uv, &s.region)?;
             let z = compose(&g, &s, &z_samples, cfg.sky);
-            // The sky is masked out of the losses (paper §3.3): each pixel weighs its coverage.
-            let mask = g.coverage();
             let (content, patch, stats) = content_cache[which].as_ref().expect("filled");
             let view_labels = (cfg.semantic_weight > 0.0).then(|| labels::pixel_labels(&g));
             let mut value = loss.eval(
