@@ -20,6 +20,10 @@ use super::{summary, Global, ProgressMode};
 /// the README. Bundled in the binary so that the demo runs from any folder.
 const DEMO_STYLE: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.png");
 
+/// Grid parameters per texel of the full demo: enough that every 1024² atlas gets the largest
+/// table (2^18 entries per level); the grids are then 2.75× the default's.
+const DEMO_FIELD_BUDGET: f64 = 4.0;
+
 #[derive(clap::Args)]
 pub struct StylizeArgs {
     /// The scene: .gltf, .glb, .obj, or a 3D Tiles tileset.json (or its folder).
@@ -64,7 +68,7 @@ pub struct Settings {
     #[arg(long, default_value_t = 4)]
     regions: usize,
     /// Distillation step budget (it stops earlier at --distill-psnr).
-    #[arg(long = "distill-steps", default_value_t = 400)]
+    #[arg(long = "distill-steps", default_value_t = 1000)]
     distill_steps: u32,
     #[arg(long = "distill-psnr", default_value_t = 35.0)]
     distill_psnr: f64,
@@ -409,6 +413,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     // step at 96², ~5 s at 128²), with the paper's loss weights: one epoch per level over a
     // small plan, P·r = 6 views at the first level with --quick (18 steps in all), 8 without
     // (120 steps over five levels).
+    // The full demo's distillation adds more: 1000 steps of its larger field took 18 minutes
+    // beside other builds (about 1 s a step).
     let cfg = if a.quick {
         StylizeConfig {
             resolution: 96,
@@ -432,7 +438,11 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
         StylizeConfig {
             resolution: 128,
             levels: 5,
-            distill_steps: 500,
+            // The city's atlases hold texel-sized grain (a 3×3 blur of the façade atlas is
+            // 22 dB): the largest table (2^18 per level) and more steps gain most, where a
+            // larger batch or learning rate gains little (README, "Distillation").
+            field_budget: DEMO_FIELD_BUDGET,
+            distill_steps: 1000,
             style_patches: 2,
             seed: a.seed,
             plan: PlanConfig {
