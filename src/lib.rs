@@ -13,6 +13,7 @@ pub mod io;
 pub mod labels;
 pub mod loss;
 pub mod render;
+pub mod report;
 pub mod scene;
 pub mod sky;
 pub mod stylize;

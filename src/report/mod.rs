@@ -1,0 +1,233 @@
+//! `OUT/report.html`: a finished stylize run to look at in a browser, opened from disk. It holds
+//! the summary figures, the viewer's screenshot, the before/after previews, the style image and
+//! the patches the levels drew from it, the loss curves per term with the level boundaries, the
+//! stage times and the settings. Images are referenced relatively inside OUT and the plots are
+//! inline SVG, so it needs no network.
+
+mod plot;
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+use crate::render::preview;
+use crate::stylize::checkpoint::State;
+use crate::stylize::style;
+use crate::stylize::{StylizeConfig, StylizeReport};
+
+/// Long side of the style image as the report shows it.
+const STYLE_SIDE: u32 = 512;
+
+/// What a run leaves for its report.
+pub struct Run<'a> {
+    pub cfg: &'a StylizeConfig,
+    pub report: &'a StylizeReport,
+    /// The loss histories.
+    pub state: &'a State,
+    pub style: &'a image::RgbImage,
+}
+
+/// Writes `root/report.html` and the style images it shows (`root/report/`); returns the page.
+pub fn write(root: &Path, run: &Run<'_>) -> Result<PathBuf> {
+    let images = root.join("report");
+    std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
+    let mut html = String::new();
+    html.push_str(HEAD);
+    summary(&mut html, run.report);
+    viewer(&mut html);
+    previews(&mut html, root);
+    style_images(&mut html, &images, run)?;
+    losses(&mut html, run);
+    stages(&mut html, run.report);
+    let _ = write!(
+        html,
+        "<h2>Settings</h2>\n<pre>{}</pre>\n</body>\n</html>\n",
+        escape(&format!("{:#?}", run.cfg))
+    );
+    let path = root.join("report.html");
+    crate::io::write_atomic(&path, |w| w.write_all(html.as_bytes()))?;
+    Ok(path)
+}
+
+const HEAD: &str = "<!doctype html>
+<html>
+<head>
+<meta charset=\"utf-8\">
+<title>stylecity run</title>
+<style>
+body { font-family: sans-serif; margin: 1.5em auto; max-width: 1100px; color: #222; }
+table { border-collapse: collapse; } td, th { padding: 2px 12px; text-align: left; }
+tr:nth-child(even) { background: #f2f2f2; } td.n { text-align: right; font-variant-numeric: tabular-nums; }
+figure { display: inline-block; margin: 4px; vertical-align: top; } figcaption { font-size: 90%; color: #555; }
+img { max-width: 100%; image-rendering: auto; } .pair img { width: 512px; max-width: 49%; }
+pre { background: #f6f6f6; padding: 8px; font-size: 85%; overflow-x: auto; }
+</style>
+</head>
+<body>
+<h1>stylecity run</h1>
+";
+
+fn summary(html: &mut String, r: &StylizeReport) {
+    let mut rows: Vec<(&str, String)> = vec![
+        ("scene written", r.scene_out.display().to_string()),
+        ("regions (textures)", r.regions.to_string()),
+        (
+            "texels / baked",
+            format!("{} / {}", r.texels, r.texels_baked),
+        ),
+        ("field parameters", r.field_params.to_string()),
+        ("planned views", r.views.to_string()),
+        (
+            "distillation",
+            format!("{} steps, {:.2} dB PSNR", r.distill_steps, r.psnr_db),
+        ),
+        ("style steps", r.style_steps.to_string()),
+        (
+            "scene labels / style labels",
+            format!("{} / {}", r.labels, r.style_labels),
+        ),
+        ("sky", r.sky.clone()),
+    ];
+    if let Some(at) = r.resumed_at {
+        rows.push(("resumed at step", at.to_string()));
+    }
+    if r.skipped_meshes > 0 {
+        rows.push((
+            "skipped (no UVs or texture)",
+            format!(
+                "{} meshes, {} triangles",
+                r.skipped_meshes, r.skipped_triangles
+            ),
+        ));
+    }
+    for (name, (start, end)) in [
+        ("content loss", r.content_loss),
+        ("style loss", r.style_loss),
+        ("semantic loss", r.semantic_loss),
+        ("photoreal loss", r.photoreal_loss),
+    ] {
+        rows.push((
+            name,
+            format!("{start:.4} → {end:.4} (first → last five steps)"),
+        ));
+    }
+    html.push_str("<h2>Summary</h2>\n<table>\n");
+    for (k, v) in rows {
+        let _ = writeln!(
+            html,
+            "<tr><th>{}</th><td>{}</td></tr>",
+            escape(k),
+            escape(&v)
+        );
+    }
+    html.push_str("</table>\n");
+}
+
+/// The viewer check writes its screenshot after the run (`tools/viewer_check.sh OUT
+/// OUT/viewer.png`, as the demo does); until then the figure hides itself.
+fn viewer(html: &mut String) {
+    html.push_str(
+        "<figure id=\"viewer\"><h2>In CesiumJS</h2>\
+         <img src=\"viewer.png\" alt=\"viewer screenshot\" \
+         onerror=\"document.getElementById('viewer').hidden = true\">\
+         <figcaption>The stylized scene in CesiumJS (headless Chromium), taken by \
+         <code>tools/viewer_check.sh OUT OUT/viewer.png</code>.</figcaption></figure>\n",
+    );
+}
+
+fn previews(html: &mut String, root: &Path) {
+    html.push_str("<h2>Before and after</h2>\n");
+    let dir = root.join("previews");
+    let mut i = 0;
+    while dir.join(format!("before_{i:02}.png")).exists() {
+        let _ = writeln!(
+            html,
+            "<div class=\"pair\"><figure><img src=\"previews/before_{i:02}.png\" alt=\"before\">\
+             <figcaption>view {i}: before</figcaption></figure><figure>\
+             <img src=\"previews/after_{i:02}.png\" alt=\"after\">\
+             <figcaption>view {i}: after</figcaption></figure></div>"
+        );
+        i += 1;
+    }
+    if i == 0 {
+        html.push_str("<p>No previews were written.</p>\n");
+    }
+}
+
+fn style_images(html: &mut String, images: &Path, run: &Run<'_>) -> Result<()> {
+    let (w, h) = run.style.dimensions();
+    let k = (STYLE_SIDE as f32 / w.max(h) as f32).min(1.0);
+    let shown = image::imageops::resize(
+        run.style,
+        ((w as f32 * k).round() as u32).max(1),
+        ((h as f32 * k).round() as u32).max(1),
+        image::imageops::FilterType::Triangle,
+    );
+    preview::write_png(&shown, &images.join("style.png"))?;
+    html.push_str("<h2>Style</h2>\n<figure><img src=\"report/style.png\" alt=\"style image\">");
+    let _ = writeln!(
+        html,
+        "<figcaption>the style image, {w}×{h}</figcaption></figure>"
+    );
+    html.push_str("<h3>Patches per level</h3>\n");
+    let cfg = run.cfg;
+    for level in 0..cfg.levels {
+        // The draw the style stage makes (stylize::optimise): seeded by (seed, level), so the same
+        // crops come out here.
+        let count = if level == 0 { 1 } else { cfg.patches_per_level };
+        let scale = cfg.resolution.max(style::MIN_PATCH);
+        let patches = style::patches(run.style, None, level, cfg.levels, count, scale, cfg.seed);
+        for (k, p) in patches.iter().enumerate() {
+            let name = format!("patch_{level}_{k}.png");
+            preview::write_png(&p.rgb.to_image(), &images.join(&name))?;
+            let _ = writeln!(
+                html,
+                "<figure><img src=\"report/{name}\" alt=\"patch\" style=\"width:160px\">\
+                 <figcaption>level {level}, patch {k}</figcaption></figure>"
+            );
+        }
+    }
+    Ok(())
+}
+
+fn losses(html: &mut String, run: &Run<'_>) {
+    let s = run.state;
+    let cfg = run.cfg;
+    html.push_str("<h2>Losses</h2>\n<p>Per style step; dashed lines are level boundaries.</p>\n");
+    for (name, weight, values) in [
+        ("content", cfg.content_weight, &s.content_loss),
+        ("style", cfg.style_weight, &s.style_loss),
+        ("semantic", cfg.semantic_weight, &s.semantic_loss),
+        ("photoreal", cfg.photoreal_weight, &s.photoreal_loss),
+    ] {
+        let title = format!("{name} loss (weight {weight})");
+        if values.iter().all(|&v| v == 0.0) {
+            let _ = writeln!(html, "<p>{}: off or zero throughout.</p>", escape(&title));
+            continue;
+        }
+        match plot::curve(&title, values, cfg.steps_per_level) {
+            Ok(svg) => {
+                let _ = writeln!(html, "<div>{svg}</div>");
+            }
+            Err(e) => {
+                let _ = writeln!(html, "<p>{}: no plot ({})</p>", escape(&title), escape(&e));
+            }
+        }
+    }
+}
+
+fn stages(html: &mut String, r: &StylizeReport) {
+    html.push_str("<h2>Stage times</h2>\n<table>\n<tr><th>stage</th><th>seconds</th></tr>\n");
+    for (stage, s) in &r.stages {
+        let _ = writeln!(html, "<tr><td>{stage}</td><td class=\"n\">{s:.1}</td></tr>");
+    }
+    html.push_str("</table>\n");
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
