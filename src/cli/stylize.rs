@@ -112,6 +112,9 @@ pub struct Settings {
     /// paper's sky program; without it one is synthesised from the style image into OUT/sky/.
     #[arg(long)]
     sky: Option<PathBuf>,
+    /// Side of the square before/after preview renders, in pixels.
+    #[arg(long = "preview-size", default_value_t = 512)]
+    preview_size: u32,
     /// Width of the synthesised sky panorama (the height is half).
     #[arg(long = "sky-size", default_value_t = 4096)]
     sky_size: u32,
@@ -142,6 +145,7 @@ impl Settings {
             gpu_budget: self.gpu_budget_mib << 20,
             sky_panorama: self.sky.clone(),
             sky_size: self.sky_size,
+            preview_size: self.preview_size,
             field: FieldConfig {
                 levels: self.grid_levels,
                 log2_table: self.log2_table,

@@ -89,6 +89,8 @@ pub struct StylizeConfig {
     pub checkpoint_interval: Duration,
     /// Planned views rendered before and after, for the previews and the contact sheet.
     pub previews: u32,
+    /// Side of the square preview renders, in pixels.
+    pub preview_size: u32,
     /// The colour the training views put behind the scene, where the losses mask it out.
     pub sky: [f32; 3],
     /// The sky the previews show: a user's panorama (`--sky`), else one synthesised from the
@@ -136,6 +138,7 @@ impl Default for StylizeConfig {
             gutter: 8,
             checkpoint_interval: Duration::from_secs(120),
             previews: 4,
+            preview_size: 512,
             sky: [0.62, 0.72, 0.85],
             sky_panorama: None,
             sky_size: 4096,
@@ -164,6 +167,9 @@ impl StylizeConfig {
         let bad = |what: &str| Err(Error::InvalidInput(what.to_string()));
         if !(32..=2048).contains(&self.resolution) {
             return bad("--resolution must be 32..=2048 (VGG-19 pools five times)");
+        }
+        if !(32..=4096).contains(&self.preview_size) {
+            return bad("--preview-size must be 32..=4096");
         }
         if self.levels == 0 || self.levels > 16 {
             return bad("--levels must be 1..=16");
@@ -475,12 +481,26 @@ pub fn stylize(
     report.stages.push(("bake", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
-    previews::previews(cfg, &sky, &views, &mut renderer, &textures, &baked, &dirs)?;
+    let shown = previews::Inputs {
+        cfg,
+        sky: &sky,
+        views: &views,
+        textures: &textures,
+        baked: &baked,
+    };
+    previews::previews(ctx, &scene, &shown, &mut renderer, &dirs)?;
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
+    let run = crate::report::Run {
+        cfg,
+        report: &report,
+        state: &state,
+        style: &style_img,
+    };
+    crate::report::write(&dirs.root, &run)?;
     Ok(report)
 }
 

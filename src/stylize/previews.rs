@@ -1,39 +1,64 @@
 //! Before/after previews of a finished run.
 
+use std::sync::Arc;
+
 use crate::error::{Error, Result};
+use crate::gpu::Context;
 use crate::labels;
 use crate::render::gbuffer::GBufferRenderer;
-use crate::render::plan::ViewPlan;
+use crate::render::plan::{View, ViewPlan};
 use crate::render::preview::{self, Backdrop, RegionTextures};
 use crate::render::sampler::Texels;
 use crate::scene::texture::RegionTexture;
+use crate::scene::RenderScene;
 use crate::sky::Panorama;
 
 use super::{OutDir, StylizeConfig};
 
-/// Before/after renders of a few planned views of the middle level with their class ids
-/// (`labels_NN.png`, 8-bit grey), and a contact sheet with the befores on top and the afters
-/// below. They are shaded as `stylecity render` shades a view (filtered in linear light), so
-/// that the two show the same view alike.
+/// Views of a level scored for coverage: an even sample of them, so that scoring stays a few
+/// cheap G-buffer renders per level however many views the plan has.
+const CANDIDATES: usize = 12;
+
+/// What the previews show.
+pub(super) struct Inputs<'a> {
+    pub cfg: &'a StylizeConfig,
+    pub sky: &'a Panorama,
+    pub views: &'a ViewPlan,
+    pub textures: &'a [RegionTexture],
+    pub baked: &'a [image::RgbaImage],
+}
+
+/// Before/after renders (`cfg.preview_size`²) of `cfg.previews` planned views with their class
+/// ids (`labels_NN.png`, 8-bit grey), and a contact sheet with the befores on top and the
+/// afters below, each labelled. The views are spread from the widest level to the closest, at
+/// each level the ones that show the most scene and the least sky (scored on `scorer`, the
+/// training-size renderer). They are shaded as `stylecity render` shades a view (filtered in
+/// linear light), so that the two show the same view alike.
 pub(super) fn previews(
-    cfg: &StylizeConfig,
-    sky: &Panorama,
-    views: &ViewPlan,
-    renderer: &mut GBufferRenderer,
-    textures: &[RegionTexture],
-    baked: &[image::RgbaImage],
+    ctx: &Arc<Context>,
+    scene: &RenderScene,
+    inputs: &Inputs<'_>,
+    scorer: &mut GBufferRenderer,
     dirs: &OutDir,
 ) -> Result<()> {
+    let cfg = inputs.cfg;
     let dir = dirs.previews();
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    // The middle level: zoomed in enough to show texture detail, wide enough to show context.
-    let middle = (cfg.levels / 2) as usize;
-    let pool: Vec<&crate::render::plan::View> =
-        views.views.iter().filter(|v| v.level == middle).collect();
-    let n = pool.len();
-    let count = (cfg.previews as usize).min(n);
-    let wraps: Vec<_> = textures.iter().map(|t| t.wrap).collect();
-    let original = textures
+    let chosen = choose(
+        inputs.views,
+        cfg.levels as usize,
+        cfg.previews as usize,
+        scorer,
+    )?;
+    if chosen.is_empty() {
+        return Ok(());
+    }
+    let size = cfg.preview_size;
+    let mut renderer = GBufferRenderer::new(ctx, scene, size, size, 1)?;
+    renderer.set_memory_budget(cfg.gpu_budget);
+    let wraps: Vec<_> = inputs.textures.iter().map(|t| t.wrap).collect();
+    let original = inputs
+        .textures
         .iter()
         .map(|t| Texels {
             width: t.width,
@@ -43,18 +68,17 @@ pub(super) fn previews(
         .collect();
     let before_textures = RegionTextures::new(original, wraps.clone())?;
     let after_textures =
-        RegionTextures::new(baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
+        RegionTextures::new(inputs.baked.iter().map(Texels::from_rgba8).collect(), wraps)?;
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
-    for i in 0..count {
-        let view = pool[i * n / count];
+    for (i, view) in chosen.iter().enumerate() {
         let camera = view.camera();
         let g = renderer.render(&camera)?;
-        let backdrop = Backdrop::Sky(sky, camera);
+        let backdrop = Backdrop::Sky(inputs.sky, camera);
         let shade = |t: &RegionTextures| {
             preview::to_srgb8(&preview::shade(&g, t, &backdrop), g.width, g.height)
         };
-        let (before, after) = (shade(&before_textures), shade(&after_textures));
+        let (mut before, mut after) = (shade(&before_textures), shade(&after_textures));
         preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
         preview::write_png(&after, &dir.join(format!("after_{i:02}.png")))?;
         let ids = image::GrayImage::from_raw(g.width, g.height, labels::pixel_labels(&g))
@@ -62,12 +86,128 @@ pub(super) fn previews(
         let path = dir.join(format!("labels_{i:02}.png"));
         ids.save(&path)
             .map_err(|e| Error::format(&path, e.to_string()))?;
+        stamp(&mut before, &format!("BEFORE L{}", view.level));
+        stamp(&mut after, &format!("AFTER L{}", view.level));
         sheet.push(before);
         afters.push(after);
     }
-    if sheet.is_empty() {
-        return Ok(());
-    }
+    let count = sheet.len() as u32;
     sheet.extend(afters);
-    preview::write_grid(&sheet, count as u32, &dir.join("contact_sheet.png"))
+    preview::write_grid(&sheet, count, &dir.join("contact_sheet.png"))
+}
+
+/// `count` views spread over the levels, both ends included; at each level the ones with the
+/// most covered pixels among [`CANDIDATES`] of its views, in plan order on a tie.
+fn choose<'v>(
+    plan: &'v ViewPlan,
+    levels: usize,
+    count: usize,
+    scorer: &mut GBufferRenderer,
+) -> Result<Vec<&'v View>> {
+    let mut wanted = vec![0usize; levels.max(1)];
+    for j in 0..count {
+        let level = if count == 1 || levels <= 1 {
+            (levels.max(1) - 1) / 2
+        } else {
+            (j as f64 * (levels - 1) as f64 / (count - 1) as f64).round() as usize
+        };
+        wanted[level] += 1;
+    }
+    let mut chosen = Vec::with_capacity(count);
+    for (level, &k) in wanted.iter().enumerate() {
+        if k == 0 {
+            continue;
+        }
+        let pool: Vec<&View> = plan.views.iter().filter(|v| v.level == level).collect();
+        let n = pool.len().min(CANDIDATES);
+        let mut scored = Vec::with_capacity(n);
+        for i in 0..n {
+            let view = pool[i * pool.len() / n];
+            let g = scorer.render(&view.camera())?;
+            let cov = g.coverage();
+            let covered = cov.iter().sum::<f32>() / cov.len().max(1) as f32;
+            scored.push((covered, view));
+        }
+        // Stable, so that equal coverage keeps the plan's order.
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+        chosen.extend(scored.into_iter().take(k).map(|(_, v)| v));
+    }
+    Ok(chosen)
+}
+
+/// 5×7 glyphs of the letters the labels use, a row per byte, the high bit of five on the left.
+const GLYPHS: &[(char, [u8; 7])] = &[
+    ('A', [0x0e, 0x11, 0x11, 0x1f, 0x11, 0x11, 0x11]),
+    ('B', [0x1e, 0x11, 0x11, 0x1e, 0x11, 0x11, 0x1e]),
+    ('E', [0x1f, 0x10, 0x10, 0x1e, 0x10, 0x10, 0x1f]),
+    ('F', [0x1f, 0x10, 0x10, 0x1e, 0x10, 0x10, 0x10]),
+    ('L', [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1f]),
+    ('O', [0x0e, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0e]),
+    ('R', [0x1e, 0x11, 0x11, 0x1e, 0x14, 0x12, 0x11]),
+    ('T', [0x1f, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04]),
+    ('0', [0x0e, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0e]),
+    ('1', [0x04, 0x0c, 0x04, 0x04, 0x04, 0x04, 0x0e]),
+    ('2', [0x0e, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1f]),
+    ('3', [0x1e, 0x01, 0x01, 0x0e, 0x01, 0x01, 0x1e]),
+    ('4', [0x02, 0x06, 0x0a, 0x12, 0x1f, 0x02, 0x02]),
+    ('5', [0x1f, 0x10, 0x1e, 0x01, 0x01, 0x11, 0x0e]),
+    ('6', [0x06, 0x08, 0x10, 0x1e, 0x11, 0x11, 0x0e]),
+    ('7', [0x1f, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08]),
+    ('8', [0x0e, 0x11, 0x11, 0x0e, 0x11, 0x11, 0x0e]),
+    ('9', [0x0e, 0x11, 0x11, 0x0f, 0x01, 0x02, 0x0c]),
+];
+
+/// Writes `text` (the letters of [`GLYPHS`] and spaces) in white on a dark band at the top left,
+/// its glyphs scaled so that they stay legible once the contact sheet shrinks the view.
+fn stamp(img: &mut image::RgbImage, text: &str) {
+    let scale = (img.width() / 128).max(1);
+    let (gw, gh) = (6 * scale, 9 * scale);
+    let band_w = (text.chars().count() as u32 * gw + 2 * scale).min(img.width());
+    for y in 0..gh.min(img.height()) {
+        for x in 0..band_w {
+            let p = img.get_pixel_mut(x, y);
+            p.0 = p.0.map(|c| c / 3);
+        }
+    }
+    for (i, ch) in text.chars().enumerate() {
+        let Some((_, rows)) = GLYPHS.iter().find(|(c, _)| *c == ch) else {
+            continue;
+        };
+        for (r, bits) in rows.iter().enumerate() {
+            for col in 0..5 {
+                if bits & (0x10 >> col) == 0 {
+                    continue;
+                }
+                for dy in 0..scale {
+                    for dx in 0..scale {
+                        let x = scale + i as u32 * gw + col * scale + dx;
+                        let y = scale + r as u32 * scale + dy;
+                        if x < img.width() && y < img.height() {
+                            img.put_pixel(x, y, image::Rgb([255, 255, 255]));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stamp_writes_white_glyphs_on_a_dark_band() {
+        let mut img = image::RgbImage::from_pixel(256, 64, image::Rgb([90, 90, 90]));
+        stamp(&mut img, "AFTER L3");
+        let scale = 2;
+        // 'A' has its top bar at columns 1..4 of row 0.
+        assert_eq!(img.get_pixel(scale + 2 * scale, scale).0, [255; 3]);
+        // Its top-left corner is off, on the darkened band.
+        assert_eq!(img.get_pixel(scale, scale).0, [30; 3]);
+        // Past the band the view is untouched.
+        assert_eq!(img.get_pixel(200, 40).0, [90; 3]);
+        let white = img.pixels().filter(|p| p.0 == [255; 3]).count();
+        assert!(white > 50 * scale as usize * scale as usize, "{white}");
+    }
 }
