@@ -231,3 +231,97 @@ fn escape(s: &str) -> String {
         .replace('>', "&gt;")
         .replace('"', "&quot;")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run_dir() -> (tempfile::TempDir, StylizeConfig, StylizeReport, State) {
+        let dir = tempfile::tempdir().unwrap();
+        let previews = dir.path().join("previews");
+        std::fs::create_dir_all(&previews).unwrap();
+        for name in [
+            "before_00.png",
+            "after_00.png",
+            "before_01.png",
+            "after_01.png",
+        ] {
+            std::fs::write(previews.join(name), b"").unwrap();
+        }
+        let cfg = StylizeConfig {
+            levels: 3,
+            steps_per_level: 7,
+            resolution: 64,
+            ..StylizeConfig::default()
+        };
+        let report = StylizeReport {
+            style_steps: 21,
+            stages: vec![("distill", 1.25), ("total", 9.5)],
+            labels: "heuristic<&>".into(),
+            ..StylizeReport::default()
+        };
+        let mut state = State::new("test".into());
+        state.content_loss = (0..21).map(|i| 100.0 / (i + 1) as f32).collect();
+        state.style_loss = (0..21).map(|i| 5e7 - i as f32 * 1e6).collect();
+        state.semantic_loss = vec![0.0; 21];
+        (dir, cfg, report, state)
+    }
+
+    #[test]
+    fn the_page_shows_the_run_and_fetches_nothing() {
+        let (dir, cfg, report, state) = run_dir();
+        let style = image::RgbImage::from_fn(300, 200, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let run = Run {
+            cfg: &cfg,
+            report: &report,
+            state: &state,
+            style: &style,
+        };
+        let page = std::fs::read_to_string(write(dir.path(), &run).unwrap()).unwrap();
+        for want in [
+            "previews/before_01.png",
+            "previews/after_01.png",
+            "viewer.png",
+            "report/style.png",
+            "report/patch_2_1.png",
+            "<td class=\"n\">1.2</td>",
+            "heuristic&lt;&amp;&gt;",
+            "steps_per_level: 7",
+            "semantic loss (weight 0.1): off or zero throughout",
+        ] {
+            assert!(page.contains(want), "report.html lacks {want:?}");
+        }
+        assert!(!page.contains("previews/before_02.png"));
+        // Two plots (content, style); the photoreal and semantic terms were zero.
+        assert_eq!(page.matches("<svg").count(), 2);
+        // Nothing is loaded from a network: the only URLs are SVG's namespace.
+        let urls = page.matches("http").count();
+        assert_eq!(urls, page.matches("http://www.w3.org/").count(), "{page}");
+        // The patches are the ones the style stage draws: one at level 0, then two per level.
+        for (level, count) in [(0, 1), (1, 2), (2, 2)] {
+            for k in 0..3 {
+                let file = dir.path().join(format!("report/patch_{level}_{k}.png"));
+                assert_eq!(file.is_file(), k < count, "{}", file.display());
+            }
+        }
+        let shown = image::open(dir.path().join("report/style.png")).unwrap();
+        assert_eq!((shown.width(), shown.height()), (300, 200));
+    }
+
+    #[test]
+    fn a_curve_marks_every_level_boundary() {
+        let values: Vec<f32> = (0..25).map(|i| (i as f32 * 0.3).sin() + 2.0).collect();
+        let svg = plot::curve("content", &values, 7).unwrap();
+        assert!(svg.starts_with("<svg"), "{}", &svg[..80.min(svg.len())]);
+        // Boundaries after steps 7, 14 and 21; each dashed line is drawn as separate dashes.
+        let plain = plot::curve("content", &values, 0).unwrap();
+        let dashes = svg.matches("<polyline").count() - plain.matches("<polyline").count();
+        assert!(dashes >= 3, "{dashes} dash segments");
+        let one_level = plot::curve("content", &values, 100).unwrap();
+        assert_eq!(
+            one_level.matches("<polyline").count(),
+            plain.matches("<polyline").count()
+        );
+        assert!(svg.contains("content"));
+    }
+}

@@ -25,6 +25,8 @@ pub fn tiny_config() -> StylizeConfig {
         distill_batch: 4096,
         patches_per_level: 1,
         previews: 2,
+        // The training size: the end-to-end check runs VGG-19 on the previews.
+        preview_size: 64,
         checkpoint_interval: Duration::from_secs(3600),
         style_lr: 2e-2,
         // The photorealism term on for the second of the two levels.
@@ -171,6 +173,8 @@ fn stylize_tiny_city_end_to_end() {
     // keeps the before's edges.
     let prev = out.join("previews");
     assert!(prev.join("contact_sheet.png").is_file());
+    let page = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(page.contains("previews/after_01.png") && page.contains("<svg"));
     let b = read_rgb(&prev.join("before_00.png"));
     let a = read_rgb(&prev.join("after_00.png"));
     let corr = correlation(&edges(&b), &edges(&a));
