@@ -200,12 +200,20 @@ fn stylize_tiny_city_end_to_end() {
         .style_targets(&style.data, style.width, style.height, None)
         .unwrap();
     let content = loss.content_targets(&b.data).unwrap();
+    // Over the scene only, as the style stage measures it: the sky behind is the same in both.
+    let labels = image::open(prev.join("labels_00.png"))
+        .unwrap()
+        .into_luma8();
+    let mask: Vec<f32> = labels
+        .pixels()
+        .map(|p| (p.0[0] != 0) as u8 as f32)
+        .collect();
     let style_before = loss
-        .eval(&b.data, None, None, &content, &targets)
+        .eval(&b.data, Some(&mask), None, &content, &targets)
         .unwrap()
         .style;
     let style_after = loss
-        .eval(&a.data, None, None, &content, &targets)
+        .eval(&a.data, Some(&mask), None, &content, &targets)
         .unwrap()
         .style;
     assert!(
