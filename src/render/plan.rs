@@ -149,7 +149,7 @@ pub struct View {
 }
 
 impl View {
-    fn new(
+    pub(crate) fn new(
         index: usize,
         level: usize,
         kind: ViewKind,

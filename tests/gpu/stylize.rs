@@ -25,6 +25,8 @@ pub fn tiny_config() -> StylizeConfig {
         distill_batch: 4096,
         style_patches: 1,
         previews: 2,
+        // The training size: the end-to-end check runs VGG-19 on the previews.
+        preview_size: 64,
         checkpoint_interval: Duration::from_secs(3600),
         style_lr: 2e-2,
         // The photorealism term on for the second of the two levels.
@@ -171,6 +173,8 @@ fn stylize_tiny_city_end_to_end() {
     // keeps the before's edges.
     let prev = out.join("previews");
     assert!(prev.join("contact_sheet.png").is_file());
+    let page = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(page.contains("previews/after_01.png") && page.contains("<svg"));
     let b = read_rgb(&prev.join("before_00.png"));
     let a = read_rgb(&prev.join("after_00.png"));
     let corr = correlation(&edges(&b), &edges(&a));
@@ -196,12 +200,20 @@ fn stylize_tiny_city_end_to_end() {
         .style_targets(&style.data, style.width, style.height, None)
         .unwrap();
     let content = loss.content_targets(&b.data).unwrap();
+    // Over the scene only, as the style stage measures it: the sky behind is the same in both.
+    let labels = image::open(prev.join("labels_00.png"))
+        .unwrap()
+        .into_luma8();
+    let mask: Vec<f32> = labels
+        .pixels()
+        .map(|p| (p.0[0] != 0) as u8 as f32)
+        .collect();
     let style_before = loss
-        .eval(&b.data, None, None, &content, &targets)
+        .eval(&b.data, Some(&mask), None, &content, &targets)
         .unwrap()
         .style;
     let style_after = loss
-        .eval(&a.data, None, None, &content, &targets)
+        .eval(&a.data, Some(&mask), None, &content, &targets)
         .unwrap()
         .style;
     assert!(
