@@ -20,3 +20,4 @@ pub mod stylize;
 pub mod vgg;
 
 pub use error::{Error, Result};
+pub use stylize::Stylizer;
