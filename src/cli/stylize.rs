@@ -12,6 +12,7 @@ use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
 use stylecity::render::plan::PlanConfig;
 use stylecity::stylize::{self, Event, Monitor, StylizeConfig, StylizeReport};
+use stylecity::vgg::net::Tap;
 use stylecity::vgg::weights::{self, VggWeights};
 
 use super::{summary, Global, ProgressMode};
@@ -132,6 +133,15 @@ pub struct Settings {
     /// Side of the square before/after preview renders, in pixels.
     #[arg(long = "preview-size", default_value_t = 512)]
     preview_size: u32,
+    /// The VGG-19 taps of the style terms, comma-separated (relu1_1 relu2_1 relu3_1 relu4_1
+    /// relu5_1 relu4_2); the paper's relu2_1,relu3_1,relu4_1 by default.
+    #[arg(
+        long = "style-taps",
+        value_delimiter = ',',
+        value_parser = parse_tap,
+        default_value = "relu2_1,relu3_1,relu4_1"
+    )]
+    style_taps: Vec<Tap>,
     /// Width of the synthesised sky panorama (the height is half).
     #[arg(long = "sky-size", default_value_t = 4096)]
     sky_size: u32,
@@ -141,6 +151,7 @@ impl Settings {
     fn config(&self) -> StylizeConfig {
         let defaults = StylizeConfig::default();
         StylizeConfig {
+            style_taps: self.style_taps.clone(),
             resolution: self.resolution,
             levels: self.levels,
             epochs_per_level: self.epochs_per_level,
@@ -233,6 +244,10 @@ impl Bars {
             bar.finish();
         }
     }
+}
+
+fn parse_tap(name: &str) -> Result<Tap, String> {
+    Tap::parse(name).map_err(|e| e.to_string())
 }
 
 /// Reports a run's events as bars or JSON lines, and stops it (after a checkpoint) on SIGINT or

@@ -38,7 +38,9 @@ use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::{plan, PlanConfig};
 use crate::render::preview;
 use crate::scene::texture::RegionTexture;
+use crate::loss::LossConfig;
 use crate::scene::RenderScene;
+use crate::vgg::net::Tap;
 use crate::sky::synth::{synthesize, SkyConfig};
 use crate::sky::{Panorama, MAX_WIDTH};
 use crate::vgg::weights::VggWeights;
@@ -97,6 +99,9 @@ pub struct StylizeConfig {
     pub previews: u32,
     /// Side of the square preview renders, in pixels.
     pub preview_size: u32,
+    /// The VGG-19 taps of the style terms (global and semantic): the paper's relu2_1, relu3_1,
+    /// relu4_1 by default.
+    pub style_taps: Vec<Tap>,
     /// The colour the training views put behind the scene, where the losses mask it out.
     pub sky: [f32; 3],
     /// The sky the previews show: a user's panorama (`--sky`), else one synthesised from the
@@ -146,6 +151,7 @@ impl Default for StylizeConfig {
             checkpoint_interval: Duration::from_secs(120),
             previews: 4,
             preview_size: 512,
+            style_taps: LossConfig::default().style_taps,
             sky: [0.62, 0.72, 0.85],
             sky_panorama: None,
             sky_size: 4096,

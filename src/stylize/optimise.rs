@@ -94,6 +94,7 @@ pub(super) fn optimise(
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
         semantic_weight: cfg.semantic_weight,
+        style_taps: cfg.style_taps.clone(),
         ..LossConfig::default()
     };
     let deepest_pools = (loss_cfg.style_taps.iter())
