@@ -49,19 +49,22 @@ pub fn matting_stats(content: &[f32], width: usize, height: usize, eps: f32) -> 
     stats
 }
 
+/// How `matting_lz` writes its gradient: `scale`·(L z), added to what is there with
+/// `accumulate` (the kernel's push constants).
+#[derive(Clone, Copy, Debug)]
+pub struct LzWrite {
+    pub scale: f32,
+    pub accumulate: bool,
+}
+
 /// `matting_lz.comp`: grad (+)= scale·(L z) and terms = z·(L z) per pixel and channel, from the
-/// content image and its [`matting_stats`].
-#[allow(clippy::too_many_arguments)]
+/// `width`×`height` content image and its [`matting_stats`].
 pub fn matting_lz(
-    content: &[f32],
-    stats: &[f32],
-    z: &[f32],
+    (content, stats, z): (&[f32], &[f32], &[f32]),
     grad: &mut [f32],
     terms: &mut [f32],
-    width: usize,
-    height: usize,
-    scale: f32,
-    accumulate: bool,
+    [width, height]: [usize; 2],
+    LzWrite { scale, accumulate }: LzWrite,
 ) {
     let load3 = |img: &[f32], x: usize, y: usize| -> [f32; 3] {
         let i = (y * width + x) * 3;

@@ -4,22 +4,42 @@
 use crate::vgg::net::{Stage, STAGES};
 use crate::vgg::weights::{ChannelAffine, Conv3x3};
 
+/// The shape of a 3×3 convolution: `images` planar NCHW images of `cin` channels in, `cout`
+/// out, `width`×`height` both.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvShape {
+    pub images: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub width: usize,
+    pub height: usize,
+}
+
+/// What the forward convolution does with its sums, as the kernel's push flags say.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvOut {
+    pub relu: bool,
+    /// Add into `dst` rather than overwrite it.
+    pub accumulate: bool,
+}
+
 /// `conv3x3.comp` forward: zero padding 1, `weight` [cout][cin][3][3], optional bias and ReLU.
-/// With `accumulate`, adds into `dst` as the kernel's push flag does.
-#[allow(clippy::too_many_arguments)]
 pub fn conv3x3(
     src: &[f32],
     weight: &[f32],
     bias: Option<&[f32]>,
     dst: &mut [f32],
-    images: usize,
-    cin: usize,
-    cout: usize,
-    width: usize,
-    height: usize,
-    relu: bool,
-    accumulate: bool,
+    shape: ConvShape,
+    out: ConvOut,
 ) {
+    let ConvShape {
+        images,
+        cin,
+        cout,
+        width,
+        height,
+    } = shape;
+    let ConvOut { relu, accumulate } = out;
     let plane = width * height;
     for img in 0..images {
         for co in 0..cout {
@@ -57,17 +77,14 @@ pub fn conv3x3(
 
 /// dL/dx of a (linear) 3×3 convolution from dL/dy, written as the scatter of the forward sum (not
 /// as the flipped-weight convolution the GPU runs), so that the test compares two derivations.
-#[allow(clippy::too_many_arguments)]
-pub fn conv3x3_input_grad(
-    grad_out: &[f32],
-    weight: &[f32],
-    grad_in: &mut [f32],
-    images: usize,
-    cin: usize,
-    cout: usize,
-    width: usize,
-    height: usize,
-) {
+pub fn conv3x3_input_grad(grad_out: &[f32], weight: &[f32], grad_in: &mut [f32], shape: ConvShape) {
+    let ConvShape {
+        images,
+        cin,
+        cout,
+        width,
+        height,
+    } = shape;
     let plane = width * height;
     grad_in.fill(0.0);
     for img in 0..images {
@@ -98,6 +115,23 @@ pub fn conv3x3_input_grad(
         }
     }
 }
+
+/// The shape of one image's convolution.
+fn one(cin: usize, cout: usize, width: usize, height: usize) -> ConvShape {
+    ConvShape {
+        images: 1,
+        cin,
+        cout,
+        width,
+        height,
+    }
+}
+
+/// The network's convolutions: ReLU, written over `dst`.
+const RELU: ConvOut = ConvOut {
+    relu: true,
+    accumulate: false,
+};
 
 /// `maxpool2x2_fwd.comp`: floor(h/2) × floor(w/2) outputs per plane.
 pub fn maxpool2x2_fwd(src: &[f32], dst: &mut [f32], planes: usize, width: usize, height: usize) {
@@ -224,13 +258,8 @@ pub fn forward(
                     &conv.weight,
                     Some(&conv.bias),
                     &mut dst,
-                    1,
-                    c,
-                    co,
-                    w,
-                    h,
-                    true,
-                    false,
+                    one(c, co, w, h),
+                    RELU,
                 );
                 (dst, co, w, h)
             }
@@ -275,7 +304,7 @@ pub fn backward(
             Stage::Conv(k) => {
                 relu_bwd(&trace.outputs[s].0, &mut g);
                 let co = convs[k].spec.out_channels;
-                conv3x3_input_grad(&g, &convs[k].weight, &mut below, 1, c, co, w, h);
+                conv3x3_input_grad(&g, &convs[k].weight, &mut below, one(c, co, w, h));
             }
             Stage::Pool => maxpool2x2_bwd(src, &g, &mut below, c, w, h, false),
         }
@@ -322,34 +351,26 @@ mod tests {
         let x = lcg(5, cin * w * h, 1.0);
         let run = |x: &[f32]| {
             let mut a = vec![0.0; cmid * w * h];
-            conv3x3(x, &w1, Some(&b1), &mut a, 1, cin, cmid, w, h, true, false);
+            conv3x3(x, &w1, Some(&b1), &mut a, one(cin, cmid, w, h), RELU);
             let mut p = vec![0.0; cmid * (w / 2) * (h / 2)];
             maxpool2x2_fwd(&a, &mut p, cmid, w, h);
             let mut o = vec![0.0; up.len()];
-            conv3x3(
-                &p,
-                &w2,
-                None,
-                &mut o,
-                1,
-                cmid,
-                cout,
-                w / 2,
-                h / 2,
-                false,
-                false,
-            );
+            let linear = ConvOut {
+                relu: false,
+                accumulate: false,
+            };
+            conv3x3(&p, &w2, None, &mut o, one(cmid, cout, w / 2, h / 2), linear);
             let loss: f64 = o.iter().zip(&up).map(|(&o, &u)| o as f64 * u as f64).sum();
             (loss, a, p)
         };
         let (_, a, p) = run(&x);
         let mut gp = vec![0.0; p.len()];
-        conv3x3_input_grad(&up, &w2, &mut gp, 1, cmid, cout, w / 2, h / 2);
+        conv3x3_input_grad(&up, &w2, &mut gp, one(cmid, cout, w / 2, h / 2));
         let mut ga = vec![0.0; a.len()];
         maxpool2x2_bwd(&a, &gp, &mut ga, cmid, w, h, false);
         relu_bwd(&a, &mut ga);
         let mut gx = vec![0.0; x.len()];
-        conv3x3_input_grad(&ga, &w1, &mut gx, 1, cin, cmid, w, h);
+        conv3x3_input_grad(&ga, &w1, &mut gx, one(cin, cmid, w, h));
         let hstep = 1e-3f32;
         for i in 0..x.len() {
             let mut xp = x.clone();

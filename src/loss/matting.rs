@@ -15,6 +15,7 @@
 
 use std::sync::Arc;
 
+pub use crate::cpu::matting::LzWrite;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, matting_lz, matting_stats};
 use crate::gpu::ops::{Moments, ReduceMoments};
@@ -129,17 +130,12 @@ impl MattingLoss {
 
     /// Records `matting_lz.comp`: `grad` (+)= scale·(L z) and `terms` = z·(L z), all
     /// interleaved H×W×3, with L from `content` and its `stats`.
-    #[allow(clippy::too_many_arguments)]
     pub fn record_lz(
         &self,
         rec: &mut Recorder<'_>,
-        content: &Buffer,
-        stats: &Buffer,
-        z: &Buffer,
-        grad: &Buffer,
-        terms: &Buffer,
-        scale: f32,
-        accumulate: bool,
+        (content, stats, z): (&Buffer, &Buffer, &Buffer),
+        (grad, terms): (&Buffer, &Buffer),
+        LzWrite { scale, accumulate }: LzWrite,
     ) -> Result<()> {
         let pixels = self.width * self.height;
         let rgb = pixels as u64 * 12;
@@ -177,17 +173,12 @@ impl MattingLoss {
         self.ctx.upload(&self.z, 0, z)?;
         let scale = 2.0 * self.weight;
         let sums = self.ctx.submit(|rec| {
-            let (content, window) = (&stats.content, &stats.stats);
-            self.record_lz(
-                rec,
-                content,
-                window,
-                &self.z,
-                &self.grad,
-                &self.terms,
+            let write = LzWrite {
                 scale,
-                false,
-            )?;
+                accumulate: false,
+            };
+            let inputs = (&stats.content, &stats.stats, &self.z);
+            self.record_lz(rec, inputs, (&self.grad, &self.terms), write)?;
             self.moments.record(rec, &self.terms, 0, 1, n as u32)
         })?;
         let sum = Moments::from_partials(&self.ctx.readback(&sums, 0, 3)?)[0].sum();

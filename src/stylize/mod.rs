@@ -34,15 +34,15 @@ use crate::field::{Evaluator, Field, FieldConfig, Paging};
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
+use crate::loss::LossConfig;
 use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::{plan, PlanConfig};
 use crate::render::preview;
 use crate::scene::texture::RegionTexture;
-use crate::loss::LossConfig;
 use crate::scene::RenderScene;
-use crate::vgg::net::Tap;
 use crate::sky::synth::{synthesize, SkyConfig};
 use crate::sky::{Panorama, MAX_WIDTH};
+use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
 

@@ -65,14 +65,17 @@ fn matting_lz_matches_cpu() {
             ctx.buffer_from("z", &z).unwrap(),
         );
         for accumulate in [false, true] {
+            let write = cpu::LzWrite {
+                scale: 0.7,
+                accumulate,
+            };
             let gb = ctx.buffer_from("grad", &grad0).unwrap();
             let tb = Buffer::new(&ctx, "terms", BufferDesc::storage(n as u64 * 4)).unwrap();
-            ctx.submit(|rec| loss.record_lz(rec, &cb, &sb, &zb, &gb, &tb, 0.7, accumulate))
+            ctx.submit(|rec| loss.record_lz(rec, (&cb, &sb, &zb), (&gb, &tb), write))
                 .unwrap();
             let (mut grad, mut terms) = (grad0.clone(), vec![0.0; n]);
-            cpu::matting_lz(
-                &content, &stats, &z, &mut grad, &mut terms, w, h, 0.7, accumulate,
-            );
+            let images = (&content[..], &stats[..], &z[..]);
+            cpu::matting_lz(images, &mut grad, &mut terms, [w, h], write);
             let what = format!("matting_lz {w}x{h} accumulate={accumulate}");
             // L z sums 81 products of whitened colours per pixel, most of them cancelling.
             let tol = Tol {

@@ -76,19 +76,15 @@ fn conv3x3_matches_cpu() {
             .unwrap();
             let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
             let mut want = prior.clone();
-            cpu::conv3x3(
-                &x,
-                &weight,
-                Some(&bias),
-                &mut want,
-                ni,
-                ci,
-                co,
-                wi,
-                hi,
-                relu,
-                accumulate,
-            );
+            let shape = cpu::ConvShape {
+                images: ni,
+                cin: ci,
+                cout: co,
+                width: wi,
+                height: hi,
+            };
+            let out = cpu::ConvOut { relu, accumulate };
+            cpu::conv3x3(&x, &weight, Some(&bias), &mut want, shape, out);
             assert_close(
                 &format!("conv3x3 {n}x{cin}->{cout} {w}x{h} relu={relu}"),
                 &got,
@@ -141,7 +137,14 @@ fn conv3x3_input_grad_matches_cpu() {
         .unwrap();
         let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
         let mut want = vec![0.0; got.len()];
-        cpu::conv3x3_input_grad(&gy, &weight, &mut want, ni, ci, co, wi, hi);
+        let shape = cpu::ConvShape {
+            images: ni,
+            cin: ci,
+            cout: co,
+            width: wi,
+            height: hi,
+        };
+        cpu::conv3x3_input_grad(&gy, &weight, &mut want, shape);
         assert_close(
             &format!("conv3x3 input grad {n}x{cin}<-{cout} {w}x{h}"),
             &got,
