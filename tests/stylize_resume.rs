@@ -1,7 +1,7 @@
 //! Killing `stylecity stylize` mid-run and re-running it with `--resume` finishes the schedule
 //! with no step lost and none repeated.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -39,6 +39,19 @@ fn args(scene: &Path, style: &Path, out: &Path) -> Vec<String> {
     .collect()
 }
 
+/// A one-block city with 128² atlases in a fresh folder, and the bundled style photo.
+fn tiny_city() -> (tempfile::TempDir, PathBuf, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = CityConfig {
+        blocks: 1,
+        texture_size: 128,
+        ..CityConfig::default()
+    };
+    let scene = city::generate(&cfg, &dir.path().join("city")).unwrap().gltf;
+    let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
+    (dir, scene, style)
+}
+
 #[test]
 #[cfg_attr(
     not(ci),
@@ -51,14 +64,7 @@ fn stylize_resumes_after_kill_without_losing_steps() {
         "this test needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
         weights.display()
     );
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = CityConfig {
-        blocks: 1,
-        texture_size: 128,
-        ..CityConfig::default()
-    };
-    let scene = city::generate(&cfg, &dir.path().join("city")).unwrap().gltf;
-    let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
+    let (dir, scene, style) = tiny_city();
     let out = dir.path().join("out");
     let bin = env!("CARGO_BIN_EXE_stylecity");
 
@@ -136,14 +142,7 @@ fn stylize_resumes_after_kill_without_losing_steps() {
 )]
 fn sigterm_checkpoints_and_exits_interrupted() {
     use std::io::BufRead;
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = CityConfig {
-        blocks: 1,
-        texture_size: 128,
-        ..CityConfig::default()
-    };
-    let scene = city::generate(&cfg, &dir.path().join("city")).unwrap().gltf;
-    let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
+    let (dir, scene, style) = tiny_city();
     let out = dir.path().join("out");
     let mut a = args(&scene, &style, &out);
     // Checkpoints only at stage ends and on the signal, and enough steps to be mid-stage.

@@ -76,14 +76,8 @@ fn conv3x3_matches_cpu() {
             .unwrap();
             let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
             let mut want = prior.clone();
-            let shape = cpu::ConvShape {
-                images: ni,
-                cin: ci,
-                cout: co,
-                width: wi,
-                height: hi,
-            };
             let out = cpu::ConvOut { relu, accumulate };
+            let shape = cpu_shape(ni, ci, co, wi, hi);
             cpu::conv3x3(&x, &weight, Some(&bias), &mut want, shape, out);
             assert_close(
                 &format!("conv3x3 {n}x{cin}->{cout} {w}x{h} relu={relu}"),
@@ -137,14 +131,7 @@ fn conv3x3_input_grad_matches_cpu() {
         .unwrap();
         let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
         let mut want = vec![0.0; got.len()];
-        let shape = cpu::ConvShape {
-            images: ni,
-            cin: ci,
-            cout: co,
-            width: wi,
-            height: hi,
-        };
-        cpu::conv3x3_input_grad(&gy, &weight, &mut want, shape);
+        cpu::conv3x3_input_grad(&gy, &weight, &mut want, cpu_shape(ni, ci, co, wi, hi));
         assert_close(
             &format!("conv3x3 input grad {n}x{cin}<-{cout} {w}x{h}"),
             &got,
@@ -470,4 +457,20 @@ fn vgg_features_cli_writes_taps() {
     ]);
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nope.png"));
+}
+
+fn cpu_shape(
+    images: usize,
+    cin: usize,
+    cout: usize,
+    width: usize,
+    height: usize,
+) -> cpu::ConvShape {
+    cpu::ConvShape {
+        images,
+        cin,
+        cout,
+        width,
+        height,
+    }
 }
