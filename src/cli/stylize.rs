@@ -443,6 +443,10 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             distill_steps: 150,
             // Each bank patch costs one VGG pass at the style image's own size, once.
             style_patches: 2,
+            // 18 Adam steps at the default 5e-3 barely move the field: measured on this city
+            // (eval --run), 2e-2 gives eSSIM 0.86 and style distance 4.67 → 2.78 where 5e-3 gives
+            // 0.89 and 2.80 with no visible change; 5e-2 shows the style but blurs (0.75).
+            style_lr: 2e-2,
             previews: 3,
             sky_size: 1024,
             seed: a.seed,
