@@ -23,6 +23,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Context;
 use crate::labels::Class;
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
+use crate::render::sampler::{linear_to_lab, srgb_to_linear};
 use crate::stylize::style::Rgb;
 use crate::vgg::weights::VggWeights;
 
@@ -166,7 +167,7 @@ impl ClassColours {
         }
         for (rgb, &id) in img.data.chunks_exact(3).zip(labels) {
             if let Some(class) = Class::from_id(id) {
-                let lab = srgb_to_lab([rgb[0], rgb[1], rgb[2]]);
+                let lab = lab_of_stored([rgb[0], rgb[1], rgb[2]]);
                 let k = class as usize;
                 self.count[k] += 1;
                 (0..3).for_each(|c| self.sum[k][c] += lab[c]);
@@ -220,34 +221,9 @@ pub fn class_distances(
         .collect()
 }
 
-/// CIELAB (D65 white) of an sRGB-encoded colour in 0-1.
-pub fn srgb_to_lab(rgb: [f32; 3]) -> [f64; 3] {
-    let lin = rgb.map(|v| {
-        let v = v.clamp(0.0, 1.0) as f64;
-        if v <= 0.04045 {
-            v / 12.92
-        } else {
-            ((v + 0.055) / 1.055).powf(2.4)
-        }
-    });
-    let [r, g, b] = lin;
-    let xyz = [
-        (0.4124 * r + 0.3576 * g + 0.1805 * b) / 0.95047,
-        0.2126 * r + 0.7152 * g + 0.0722 * b,
-        (0.0193 * r + 0.1192 * g + 0.9505 * b) / 1.08883,
-    ];
-    let f = xyz.map(|t| {
-        if t > (6.0f64 / 29.0).powi(3) {
-            t.cbrt()
-        } else {
-            t / (3.0 * (6.0f64 / 29.0).powi(2)) + 4.0 / 29.0
-        }
-    });
-    [
-        116.0 * f[1] - 16.0,
-        500.0 * (f[0] - f[1]),
-        200.0 * (f[1] - f[2]),
-    ]
+/// CIELAB of a stored (sRGB-encoded, 0-1) colour.
+fn lab_of_stored(rgb: [f32; 3]) -> [f64; 3] {
+    linear_to_lab(rgb.map(|v| srgb_to_linear(v.clamp(0.0, 1.0)))).map(f64::from)
 }
 
 /// The Sobel gradient magnitude of the luma (Rec. 601 weights on the stored values), borders
@@ -369,15 +345,6 @@ mod tests {
     }
 
     #[test]
-    fn lab_of_white_black_and_red() {
-        let close = |a: [f64; 3], b: [f64; 3]| (0..3).all(|c| (a[c] - b[c]).abs() < 0.05);
-        assert!(close(srgb_to_lab([1.0; 3]), [100.0, 0.0, 0.0]));
-        assert!(close(srgb_to_lab([0.0; 3]), [0.0, 0.0, 0.0]));
-        // The sRGB primary red: L* 53.24, a* 80.09, b* 67.20 (Lindbloom's calculator).
-        assert!(close(srgb_to_lab([1.0, 0.0, 0.0]), [53.24, 80.09, 67.20]));
-    }
-
-    #[test]
     fn class_distances_say_how_far_each_class_moved() {
         let img = |rgb: [f32; 3]| Rgb {
             width: 10,
@@ -396,7 +363,7 @@ mod tests {
         let d = class_distances(&before, &after, &style);
         let classes: Vec<Class> = d.iter().map(|d| d.class).collect();
         assert_eq!(classes, [Class::Building, Class::Road]);
-        let l = |v: f32| srgb_to_lab([v; 3])[0];
+        let l = |v: f32| lab_of_stored([v; 3])[0];
         // Greys differ in L* alone (to the rounding of the sRGB matrix).
         assert!((d[0].before - (l(0.6) - l(0.2))).abs() < 0.05, "{:?}", d[0]);
         assert!(d[0].moved() > 0.5 && d[0].moved() < 1.0, "{:?}", d[0]);
