@@ -134,6 +134,38 @@ pub struct Loss {
 /// `PerceptualLoss::eval` of `z` against the features of `content` (an image of z's size) and
 /// the statistics of `style`, under `mask` (z's width×height) if given, with the semantic term
 /// if `semantics` are given, in the order the GPU takes: forward, the terms and their
+/// One mean/std style term at a tap, the global and the per-class ones alike (as
+/// `loss::meanstd_term` on the GPU): λ·Σ_c (Δμ² + Δσ²) / (C·unit²) of the `weight`-masked
+/// [C][pixels] features `feat` against `target`, its gradient added into `grad`. `shape` is
+/// (channels, pixels, the feature unit²).
+fn meanstd_term(
+    feat: &[f32],
+    weight: Option<&[f32]>,
+    target: &[f32],
+    (c, pixels, unit2): (usize, usize, f64),
+    lambda: f64,
+    grad: &mut [f32],
+) -> f64 {
+    let moments = masked_moments(feat, weight, c, pixels);
+    let norm = c as f64 * unit2;
+    let push = kernels::style_meanstd_bwd::Push {
+        channels: c as u32,
+        pixels: pixels as u32,
+        scale: (2.0 * lambda / norm) as f32,
+        eps: STD_EPS,
+        accumulate: 1,
+    };
+    let bindings = StyleMeanstdBwd {
+        feat,
+        weight,
+        moments: &moments,
+        target,
+        grad,
+    };
+    style_meanstd_bwd(bindings, &push);
+    lambda * style_term(&mean_std(&moments), target) / norm
+}
+
 /// gradients at each tap, backward.
 pub fn perceptual_loss(
     weights: &VggWeights,
@@ -238,24 +270,8 @@ pub fn perceptual_loss(
         match cfg.style {
             StyleKind::MeanStd => {
                 let target = mean_std(&masked_moments(sfeat, whole_at(tap), c, sw * sh));
-                let moments = masked_moments(feat, weight, c, pixels);
-                let norm = c as f64 * unit2;
-                style_loss += style_w * style_term(&mean_std(&moments), &target) / norm;
-                let push = kernels::style_meanstd_bwd::Push {
-                    channels: c as u32,
-                    pixels: pixels as u32,
-                    scale: (2.0 * style_w / norm) as f32,
-                    eps: STD_EPS,
-                    accumulate: 1,
-                };
-                let bindings = StyleMeanstdBwd {
-                    feat,
-                    weight,
-                    moments: &moments,
-                    target: &target,
-                    grad: &mut grads[s],
-                };
-                style_meanstd_bwd(bindings, &push);
+                let shape = (c, pixels, unit2);
+                style_loss += meanstd_term(feat, weight, &target, shape, style_w, &mut grads[s]);
             }
             StyleKind::Gram => {
                 // The style image's G = F·Fᵀ / HW; z's raw F·diag(w)·Fᵀ and dL/dF = D·F·diag(w).
@@ -307,25 +323,10 @@ pub fn perceptual_loss(
             let (sfeat, _, sw, sh) = &st.outputs[s];
             let style_weight = matched.map_or(whole_at(tap), |k| k.at(tap));
             let target = mean_std(&masked_moments(sfeat, style_weight, c, sw * sh));
-            let moments = masked_moments(feat, Some(weight), c, pixels);
             let lambda = cfg.semantic_weight as f64;
-            let norm = c as f64 * unit2;
-            semantic_loss += lambda * style_term(&mean_std(&moments), &target) / norm;
-            let push = kernels::style_meanstd_bwd::Push {
-                channels: c as u32,
-                pixels: pixels as u32,
-                scale: (2.0 * lambda / norm) as f32,
-                eps: STD_EPS,
-                accumulate: 1,
-            };
-            let bindings = StyleMeanstdBwd {
-                feat,
-                weight: Some(weight),
-                moments: &moments,
-                target: &target,
-                grad: &mut grads[s],
-            };
-            style_meanstd_bwd(bindings, &push);
+            let shape = (c, pixels, unit2);
+            semantic_loss +=
+                meanstd_term(feat, Some(weight), &target, shape, lambda, &mut grads[s]);
         }
     }
     Loss {
