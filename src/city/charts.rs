@@ -425,22 +425,12 @@ pub fn bake_tile(
         // Texels whose centre lies on a triangle show it.
         for src in &triangles {
             let t = &src.texel;
-            let bx0 = (t.iter().map(|p| p[0]).fold(f32::INFINITY, f32::min).floor() as usize)
-                .clamp(x as usize, x1);
-            let by0 = (t.iter().map(|p| p[1]).fold(f32::INFINITY, f32::min).floor() as usize)
-                .clamp(y as usize, y1);
-            let bx1 = (t
-                .iter()
-                .map(|p| p[0])
-                .fold(f32::NEG_INFINITY, f32::max)
-                .ceil() as usize)
-                .clamp(x as usize, x1);
-            let by1 = (t
-                .iter()
-                .map(|p| p[1])
-                .fold(f32::NEG_INFINITY, f32::max)
-                .ceil() as usize)
-                .clamp(y as usize, y1);
+            let min = |k: usize| t.iter().map(|p| p[k]).fold(f32::INFINITY, f32::min);
+            let max = |k: usize| t.iter().map(|p| p[k]).fold(f32::NEG_INFINITY, f32::max);
+            let bx0 = (min(0).floor() as usize).clamp(x as usize, x1);
+            let by0 = (min(1).floor() as usize).clamp(y as usize, y1);
+            let bx1 = (max(0).ceil() as usize).clamp(x as usize, x1);
+            let by1 = (max(1).ceil() as usize).clamp(y as usize, y1);
             for py in by0..by1 {
                 for px in bx0..bx1 {
                     if canvas.covered(px, py) {

@@ -34,7 +34,7 @@ pub struct SkyArgs {
 
 pub fn run(global: &Global, a: &SkyArgs) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
-    if a.size < 16 || !a.size.is_multiple_of(2) || a.size > stylecity::sky::MAX_WIDTH {
+    if !stylecity::sky::valid_width(a.size) {
         anyhow::bail!(
             "--size {}: give an even panorama width from 16 to {}",
             a.size,

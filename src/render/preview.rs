@@ -93,9 +93,13 @@ pub fn shade(gbuf: &GBuffer, sampler: &impl TextureSampler, backdrop: &Backdrop)
     (0..(gbuf.width * gbuf.height) as usize)
         .map(|px| {
             let mut acc = [0.0f32; 3];
+            // The backdrop is one colour per pixel: looked up once, by the first sample that
+            // shows it.
+            let mut behind = None;
             for i in px * s..(px + 1) * s {
                 let c = if gbuf.region[i] == BACKGROUND {
-                    backdrop.at(px, gbuf.width, gbuf.height, &unproject)
+                    *behind
+                        .get_or_insert_with(|| backdrop.at(px, gbuf.width, gbuf.height, &unproject))
                 } else {
                     sampler.sample(gbuf.region[i], gbuf.uv[i])
                 };

@@ -24,6 +24,12 @@ use crate::scene::Wrap;
 /// The largest panorama read or made: 16384 × 8192 (1.5 GiB of f32 RGB).
 pub const MAX_WIDTH: u32 = 16384;
 
+/// Whether a panorama `width` pixels wide can be made: even (the height is half), 16 to
+/// [`MAX_WIDTH`]. Each command that takes a width names its own flag when it is not.
+pub fn valid_width(width: u32) -> bool {
+    (16..=MAX_WIDTH).contains(&width) && width.is_multiple_of(2)
+}
+
 /// An equirectangular panorama, 2:1, linear RGB.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Panorama {

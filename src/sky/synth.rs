@@ -19,7 +19,7 @@ use glam::Vec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Panorama, MAX_WIDTH};
+use super::{valid_width, Panorama, MAX_WIDTH};
 use crate::error::{Error, Result};
 use crate::labels::Class;
 use crate::render::sampler::{linear_to_lab, srgb_to_linear};
@@ -502,7 +502,7 @@ pub fn synthesize(
             labels.height()
         )));
     }
-    if cfg.width < 16 || !cfg.width.is_multiple_of(2) || cfg.width > MAX_WIDTH {
+    if !valid_width(cfg.width) {
         return Err(Error::InvalidInput(format!(
             "a sky {} pixels wide: give an even width from 16 to {MAX_WIDTH}",
             cfg.width
@@ -534,10 +534,12 @@ pub fn synthesize(
         )
     };
     let camera = StyleCamera::new(w, h, cfg.style_fov_deg);
+    // The sin(elevation) each row looks at.
+    let row_t: Vec<f32> = (0..h).map(|y| camera.sin_elevation(y)).collect();
     // Sky below the style's horizon is a reflection (water, glass): it says nothing of the sky
     // above, unless there is nothing else.
     let above: Vec<bool> = (0..w * h)
-        .map(|i| mask[i as usize] && camera.sin_elevation(i / w) >= 0.0)
+        .map(|i| mask[i as usize] && row_t[(i / w) as usize] >= 0.0)
         .collect();
     let mask = if above.iter().any(|&m| m) {
         above
@@ -560,7 +562,7 @@ pub fn synthesize(
                 v.sort_by(f32::total_cmp);
                 v[v.len() / 2]
             });
-            rows.push((camera.sin_elevation(y), px.len() as f32, median));
+            rows.push((row_t[y as usize], px.len() as f32, median));
         }
     }
     if rows.is_empty() {
@@ -568,11 +570,7 @@ pub fn synthesize(
         let idx: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
         let n = idx.len() as f32;
         let mean = std::array::from_fn(|c| idx.iter().map(|&i| log[i][c]).sum::<f32>() / n);
-        let t = idx
-            .iter()
-            .map(|&i| camera.sin_elevation(i as u32 / w))
-            .sum::<f32>()
-            / n;
+        let t = idx.iter().map(|&i| row_t[i / w as usize]).sum::<f32>() / n;
         rows.push((t, n, mean));
     }
     let ground = ground_colour(&log, &mask, w, h);
@@ -582,7 +580,7 @@ pub fn synthesize(
     let residual: Vec<Option<[f32; 3]>> = (0..(w * h) as usize)
         .map(|i| {
             mask[i].then(|| {
-                let p = profile.at(camera.sin_elevation(i as u32 / w));
+                let p = profile.at(row_t[i / w as usize]);
                 std::array::from_fn(|c| log[i][c] - p[c])
             })
         })

@@ -41,7 +41,7 @@ use crate::render::preview;
 use crate::scene::texture::RegionTexture;
 use crate::scene::RenderScene;
 use crate::sky::synth::{synthesize, SkyConfig};
-use crate::sky::{Panorama, MAX_WIDTH};
+use crate::sky::{valid_width, Panorama, MAX_WIDTH};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
@@ -211,7 +211,7 @@ impl StylizeConfig {
         if !(self.field_budget.is_finite() && self.field_budget > 0.0) {
             return bad("--field-budget must be a positive number of parameters per texel");
         }
-        if self.sky_size < 16 || !self.sky_size.is_multiple_of(2) || self.sky_size > MAX_WIDTH {
+        if !valid_width(self.sky_size) {
             return Err(Error::InvalidInput(format!(
                 "--sky-size must be an even width from 16 to {MAX_WIDTH}"
             )));
