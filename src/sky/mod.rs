@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 use glam::Vec3;
 
 use crate::error::{Error, Result};
-use crate::render::sampler::{bilinear, linear_to_srgb, srgb_to_linear, ColourSpace};
+use crate::render::preview;
+use crate::render::sampler::{bilinear, srgb_to_linear, ColourSpace};
 use crate::scene::Wrap;
 
 /// The largest panorama read or made: 16384 × 8192 (1.5 GiB of f32 RGB).
@@ -161,18 +162,19 @@ impl Panorama {
 
     /// One cube face of `size`², sRGB 8-bit, sampled at each texel's centre.
     pub fn cube_face(&self, face: CubeFace, size: u32) -> image::RgbImage {
-        image::RgbImage::from_fn(size, size, |x, y| {
-            let sc = 2.0 * (x as f32 + 0.5) / size as f32 - 1.0;
-            let tc = 2.0 * (y as f32 + 0.5) / size as f32 - 1.0;
-            image::Rgb(srgb8(self.lookup(face.direction(sc, tc))))
-        })
+        let texels: Vec<[f32; 3]> = (0..size * size)
+            .map(|i| {
+                let sc = 2.0 * ((i % size) as f32 + 0.5) / size as f32 - 1.0;
+                let tc = 2.0 * ((i / size) as f32 + 0.5) / size as f32 - 1.0;
+                self.lookup(face.direction(sc, tc))
+            })
+            .collect();
+        preview::to_srgb8(&texels, size, size)
     }
 
     /// The panorama as 8-bit sRGB.
     pub fn to_srgb8(&self) -> image::RgbImage {
-        image::RgbImage::from_fn(self.width, self.height, |x, y| {
-            image::Rgb(srgb8(self.rgb[(y * self.width + x) as usize]))
-        })
+        preview::to_srgb8(&self.rgb, self.width, self.height)
     }
 
     /// The mean colour step across the 0°/360° wrap and, for comparison, the 95th percentile of
@@ -204,19 +206,15 @@ impl Panorama {
         let exr = dir.join("sky.exr");
         write_exr(self, &exr)?;
         let png = dir.join("sky.png");
-        crate::render::preview::write_png(&self.to_srgb8(), &png)?;
+        preview::write_png(&self.to_srgb8(), &png)?;
         let mut faces = Vec::with_capacity(6);
         for (name, face) in FACES {
             let path = dir.join(format!("sky_{name}.png"));
-            crate::render::preview::write_png(&self.cube_face(face, self.width / 4), &path)?;
+            preview::write_png(&self.cube_face(face, self.width / 4), &path)?;
             faces.push(path);
         }
         Ok(SkyFiles { exr, png, faces })
     }
-}
-
-fn srgb8(c: [f32; 3]) -> [u8; 3] {
-    c.map(|v| (linear_to_srgb(v) * 255.0).round() as u8)
 }
 
 fn read_exr(path: &Path) -> Result<(u32, u32, Vec<[f32; 3]>)> {
