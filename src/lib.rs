@@ -10,6 +10,7 @@ pub mod eval;
 pub mod field;
 pub mod gpu;
 pub mod io;
+pub mod job;
 pub mod labels;
 pub mod loss;
 pub mod render;

@@ -28,6 +28,12 @@ if ! python3 -c "import numpy, PIL" 2>/dev/null; then
   python3 -m pip install --quiet --user numpy pillow 2>/dev/null \
     || python3 -m pip install --quiet --user --break-system-packages numpy pillow
 fi
+# openjd-cli (Open Job Description's local runner): the render-farm test runs a job's template
+# with `openjd run` (README, "Render farms"). Pinned; pip puts `openjd` in ~/.local/bin.
+if ! python3 -c "import openjd.cli" 2>/dev/null; then
+  python3 -m pip install --quiet --user openjd-cli==0.8.0 2>/dev/null \
+    || python3 -m pip install --quiet --user --break-system-packages openjd-cli==0.8.0
+fi
 viewer="$(dirname "$0")/viewer"
 # npm records what it installed in node_modules/.package-lock.json: newer than the lock file means
 # the pinned versions are in place. Puppeteer must not fetch a browser: it drives Debian's.

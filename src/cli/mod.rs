@@ -5,6 +5,7 @@ mod city;
 mod eval;
 mod field;
 mod info;
+mod job;
 mod labels;
 mod render;
 mod sky;
@@ -92,6 +93,11 @@ enum Command {
     Sky(sky::SkyArgs),
     /// How a restyle did: eSSIM, perceptual and style distances, edge energy of before/after.
     Eval(eval::EvalArgs),
+    /// Shards for render farms: plan, run one, assemble, export Open Job Description / Slurm.
+    Job {
+        #[command(subcommand)]
+        command: job::JobCommand,
+    },
 }
 
 /// The options every command shares, and the process's one GPU context.
@@ -186,6 +192,7 @@ pub fn main() -> ExitCode {
         Command::Demo(args) => stylize::demo(&global, &args),
         Command::Eval(args) => eval::run(&global, &args),
         Command::Sky(args) => sky::run(&global, &args),
+        Command::Job { command } => job::run(&global, &command),
     };
     // A run the validation layer objected to has failed, even if it produced its output: the
     // CLI-driven tests count on the exit status.

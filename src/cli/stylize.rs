@@ -47,7 +47,8 @@ pub struct StylizeArgs {
     resume: bool,
 }
 
-#[derive(clap::Args)]
+/// The stylize settings; `job plan` records them in the job for every shard to read back.
+#[derive(clap::Args, serde::Serialize, serde::Deserialize)]
 pub struct Settings {
     /// Side of the square training views, in pixels.
     #[arg(long, default_value_t = 256)]
@@ -141,14 +142,34 @@ pub struct Settings {
         value_parser = parse_tap,
         default_value = "relu2_1,relu3_1,relu4_1"
     )]
+    #[serde(with = "tap_names")]
     style_taps: Vec<Tap>,
     /// Width of the synthesised sky panorama (the height is half).
     #[arg(long = "sky-size", default_value_t = 4096)]
     sky_size: u32,
 }
 
+/// Taps as their names in the job file.
+mod tap_names {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+    use stylecity::vgg::net::Tap;
+
+    pub fn serialize<S: Serializer>(taps: &[Tap], s: S) -> Result<S::Ok, S::Error> {
+        let names: Vec<String> = taps.iter().map(|t| t.to_string()).collect();
+        names.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Tap>, D::Error> {
+        let names = Vec::<String>::deserialize(d)?;
+        names
+            .iter()
+            .map(|n| Tap::parse(n).map_err(serde::de::Error::custom))
+            .collect()
+    }
+}
+
 impl Settings {
-    fn config(&self) -> StylizeConfig {
+    pub(super) fn config(&self) -> StylizeConfig {
         let defaults = StylizeConfig::default();
         StylizeConfig {
             style_taps: self.style_taps.clone(),
@@ -252,7 +273,7 @@ fn parse_tap(name: &str) -> Result<Tap, String> {
 
 /// Reports a run's events as bars or JSON lines, and stops it (after a checkpoint) on SIGINT or
 /// SIGTERM.
-struct RunMonitor {
+pub(super) struct RunMonitor {
     bars: Bars,
     json: bool,
     stop: Arc<AtomicBool>,
@@ -261,7 +282,7 @@ struct RunMonitor {
 }
 
 impl RunMonitor {
-    fn new(mode: ProgressMode) -> anyhow::Result<RunMonitor> {
+    pub(super) fn new(mode: ProgressMode) -> anyhow::Result<RunMonitor> {
         let stop = Arc::new(AtomicBool::new(false));
         for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
             signal_hook::flag::register(signal, stop.clone())?;
@@ -304,7 +325,7 @@ impl Monitor for RunMonitor {
 }
 
 /// The weights the losses use: the cache, fetched first when absent.
-fn weights_or_fetch() -> anyhow::Result<VggWeights> {
+pub(super) fn weights_or_fetch() -> anyhow::Result<VggWeights> {
     match VggWeights::load_default() {
         Ok(w) => Ok(w),
         Err(stylecity::Error::WeightsMissing { .. }) => {
@@ -333,6 +354,7 @@ fn run_stylize(
         style,
         out,
         resume,
+        part: None,
     };
     let report = stylize::stylize(&ctx, &weights, &job, cfg, &monitor)?;
     monitor.bars.finish();

@@ -502,7 +502,7 @@ impl RenderScene {
                 chunks.push(chunk_of(&local, tris, region));
             }
         }
-        Ok(RenderScene {
+        let mut scene = RenderScene {
             path: path.to_path_buf(),
             origin,
             up,
@@ -513,12 +513,13 @@ impl RenderScene {
             semantic_maps: Vec::new(),
             skipped_meshes,
             skipped_triangles,
-        }
-        .finish())
+        };
+        scene.finish();
+        Ok(scene)
     }
 
     /// Numbers the triangles, sums the bounds and settles the up direction.
-    fn finish(mut self) -> RenderScene {
+    fn finish(&mut self) {
         let mut base = 0u32;
         let mut bounds = Aabb::EMPTY;
         for c in &mut self.chunks {
@@ -537,7 +538,6 @@ impl RenderScene {
         if o.length() > 6.0e6 {
             self.up = o.normalize();
         }
-        self
     }
 
     /// A scene built in memory (tests, benchmarks, generated scenes): `chunks` index into
@@ -571,7 +571,7 @@ impl RenderScene {
                 wrap: [Wrap::Repeat; 2],
             })
             .collect();
-        Ok(RenderScene {
+        let mut scene = RenderScene {
             path: PathBuf::from("memory"),
             origin: [0.0; 3],
             up: Vec3::Y,
@@ -582,8 +582,49 @@ impl RenderScene {
             semantic_maps: Vec::new(),
             skipped_meshes: 0,
             skipped_triangles: 0,
+        };
+        scene.finish();
+        Ok(scene)
+    }
+
+    /// Keeps only the triangles of `regions` (ascending, distinct scene region ids), which
+    /// become regions `0..regions.len()` in that order: a render-farm shard's part of the scene
+    /// ([`crate::job`]). The origin and up direction stay the whole scene's, so that a view plan
+    /// made on the whole scene still applies.
+    pub fn retain_regions(&mut self, regions: &[u32]) -> Result<()> {
+        if !regions.windows(2).all(|w| w[0] < w[1])
+            || regions.last().is_some_and(|&r| r as usize >= self.regions.len())
+        {
+            return Err(Error::InvalidInput(format!(
+                "a shard's regions must be ascending ids below {}",
+                self.regions.len()
+            )));
         }
-        .finish())
+        let new_id: BTreeMap<u32, u32> = regions
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| (r, i as u32))
+            .collect();
+        self.chunks.retain(|c| new_id.contains_key(&c.region));
+        for c in &mut self.chunks {
+            c.region = new_id[&c.region];
+        }
+        pick(&mut self.regions, regions);
+        pick(&mut self.semantic_maps, regions);
+        if let Source::Memory(textures) = &mut self.source {
+            pick(textures, regions);
+        }
+        self.finish();
+        Ok(())
+    }
+
+    /// Each region's bounds: the union of its chunks'.
+    pub fn region_bounds(&self) -> Vec<Aabb> {
+        let mut out = vec![Aabb::EMPTY; self.regions.len()];
+        for c in &self.chunks {
+            out[c.region as usize] = out[c.region as usize].union(&c.bounds);
+        }
+        out
     }
 
     pub fn path(&self) -> &Path {
@@ -651,6 +692,15 @@ impl RenderScene {
         }
         out
     }
+}
+
+/// Keeps the entries of `v` at `regions` (ascending, in range), in that order.
+fn pick<T>(v: &mut Vec<T>, regions: &[u32]) {
+    let mut all: Vec<Option<T>> = std::mem::take(v).into_iter().map(Some).collect();
+    *v = regions
+        .iter()
+        .filter_map(|&r| all.get_mut(r as usize).and_then(Option::take))
+        .collect();
 }
 
 /// A chunk of the triangles `tris` (indices into `local`), with only the vertices they use.

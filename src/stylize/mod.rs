@@ -176,7 +176,17 @@ impl Default for StylizeConfig {
 }
 
 impl StylizeConfig {
-    fn validate(&self) -> Result<()> {
+    /// The view planner's settings: `plan`'s, with this run's levels, resolution and seed.
+    pub fn plan_config(&self) -> PlanConfig {
+        PlanConfig {
+            levels: self.levels as usize,
+            resolution: self.resolution,
+            seed: self.seed,
+            ..self.plan.clone()
+        }
+    }
+
+    pub(crate) fn validate(&self) -> Result<()> {
         let bad = |what: &str| Err(Error::InvalidInput(what.to_string()));
         if !(32..=2048).contains(&self.resolution) {
             return bad("--resolution must be 32..=2048 (VGG-19 pools five times)");
@@ -397,6 +407,7 @@ impl<'a> Stylizer<'a> {
                 style,
                 out,
                 resume: false,
+                part: None,
             },
             cfg: StylizeConfig::default(),
             monitor: &Quiet,
@@ -448,6 +459,22 @@ pub struct Job<'a> {
     /// Continue from `out`'s checkpoint; without it, a checkpoint already in `out` is refused
     /// rather than overwritten.
     pub resume: bool,
+    /// Only a render-farm shard's part of the scene; `None` runs the whole scene.
+    pub part: Option<Part<'a>>,
+}
+
+/// A render-farm shard's share of a job ([`crate::job`]): some of the scene's regions, trained
+/// on the view plan made once for the whole scene. It bakes only the regions it owns, into
+/// `OUT/baked/ID.png` by scene region id, and writes neither the scene nor previews: the job's
+/// assemble step does.
+#[derive(Clone, Copy)]
+pub struct Part<'a> {
+    /// Scene region ids trained: the shard's own and its overlap ring, ascending.
+    pub regions: &'a [u32],
+    /// The shard's own regions (scene ids, among `regions`).
+    pub owned: &'a [u32],
+    /// The job's view plan, made on the whole scene.
+    pub views: &'a crate::render::plan::ViewPlan,
 }
 
 /// Runs the whole job.
@@ -466,40 +493,32 @@ pub fn stylize(
         root: out.to_path_buf(),
     };
     let style_img = style::load_style(style_path)?;
-    let (w, h) = style_img.dimensions();
-    let style_labels = match &cfg.style_labels {
-        Some(p) => labels::style::load(p, w, h)?,
-        None => labels::style::segment(&style_img),
-    };
-    report.style_labels = if cfg.style_labels.is_some() {
-        "file"
-    } else {
-        "heuristic"
-    }
-    .into();
+    let (style_labels, source) = style_labels(cfg, &style_img)?;
+    report.style_labels = source.into();
 
     let t = Instant::now();
     let sky = match &cfg.sky_panorama {
-        Some(path) => {
-            report.sky = "file".into();
-            Panorama::load(path)?
+        // A shard makes no previews; the job's plan step made the sky once.
+        _ if job.part.is_some() => {
+            report.sky = "job".into();
+            None
         }
-        None => {
-            let sky_cfg = SkyConfig {
-                width: cfg.sky_size,
-                seed: cfg.seed,
-                ..SkyConfig::default()
-            };
-            let (pano, sky_report) = synthesize(&style_img, &style_labels, &sky_cfg)?;
-            report.sky = sky_report.source.as_str().into();
-            pano.write(&dirs.sky())?;
-            pano
+        _ => {
+            let (pano, source) = sky(cfg, &style_img, &style_labels)?;
+            if cfg.sky_panorama.is_none() {
+                pano.write(&dirs.sky())?;
+            }
+            report.sky = source;
+            Some(pano)
         }
     };
     report.stages.push(("sky", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
     let mut scene = RenderScene::open(scene_path)?;
+    if let Some(part) = &job.part {
+        scene.retain_regions(part.regions)?;
+    }
     report.skipped_meshes = scene.skipped_meshes;
     report.skipped_triangles = scene.skipped_triangles;
     let class_map = match &cfg.class_map {
@@ -535,7 +554,7 @@ pub fn stylize(
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
 
-    let fingerprint = fingerprint(scene_path, style_path, cfg)?;
+    let fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
     let mut checkpoints = Checkpoints::new(&dirs.checkpoints())?;
     let (mut state, mut field) = if checkpoints.exists() {
         if !resume {
@@ -582,13 +601,10 @@ pub fn stylize(
 
     // View planning: deterministic, so a resumed run plans the same views again.
     let t = Instant::now();
-    let plan_cfg = PlanConfig {
-        levels: cfg.levels as usize,
-        resolution: cfg.resolution,
-        seed: cfg.seed,
-        ..cfg.plan.clone()
+    let views = match &job.part {
+        Some(part) => part.views.clone(),
+        None => plan(&scene, &cfg.plan_config())?,
     };
-    let views = plan(&scene, &plan_cfg)?;
     views.save(&dirs.views())?;
     report.views = views.views.len() as u32;
     report.stages.push(("plan", t.elapsed().as_secs_f64()));
@@ -632,12 +648,18 @@ pub fn stylize(
     let mut eval = Evaluator::paged(ctx, &field, 1 << 18, &paging(cfg, &dirs))?;
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
-    let baked_path = |r: usize| baked_dir.join(format!("{r}.png"));
-    for (r, tex) in textures.iter().enumerate() {
+    // Named by scene region id, which a shard's own numbering is not.
+    let scene_id = |r: usize| job.part.map_or(r as u32, |p| p.regions[r]);
+    let baked_path = |r: usize| baked_dir.join(format!("{}.png", scene_id(r)));
+    let to_bake: Vec<usize> = (0..regions as usize)
+        .filter(|&r| job.part.is_none_or(|p| p.owned.contains(&scene_id(r))))
+        .collect();
+    for (done, &r) in to_bake.iter().enumerate() {
+        let tex = &textures[r];
         progress.event(&Event::Progress {
             stage: "bake",
-            done: r as u64,
-            total: regions as u64,
+            done: done as u64,
+            total: to_bake.len() as u64,
         });
         if progress.cancelled() {
             // The field is saved: a resume bakes again from it.
@@ -657,6 +679,13 @@ pub fn stylize(
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
     }
     drop(eval);
+    if job.part.is_some() {
+        drop(textures);
+        remove_scratch(&[dirs.field_pages(), cache])?;
+        report.stages.push(("bake", t.elapsed().as_secs_f64()));
+        report.stages.push(("total", t_all.elapsed().as_secs_f64()));
+        return Ok(report);
+    }
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
         let r = scene
@@ -679,6 +708,7 @@ pub fn stylize(
     report.stages.push(("bake", t.elapsed().as_secs_f64()));
 
     let t = Instant::now();
+    let sky = sky.expect("a whole run has a sky");
     let shown = previews::Inputs {
         cfg,
         sky: &sky,
@@ -692,14 +722,7 @@ pub fn stylize(
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     report.stages.push(("previews", t.elapsed().as_secs_f64()));
     drop(textures);
-    for scratch in [dirs.field_pages(), baked_dir.clone(), cache] {
-        let removed = if scratch.is_dir() {
-            std::fs::remove_dir_all(&scratch)
-        } else {
-            std::fs::remove_file(&scratch)
-        };
-        removed.map_err(|e| Error::io(&scratch, e))?;
-    }
+    remove_scratch(&[dirs.field_pages(), baked_dir.clone(), cache])?;
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     let run = crate::report::Run {
         cfg,
@@ -712,8 +735,58 @@ pub fn stylize(
     Ok(report)
 }
 
-/// The run's identity: a resume must see the same inputs and settings.
-fn fingerprint(scene: &Path, style: &Path, cfg: &StylizeConfig) -> Result<String> {
+/// The style image's classes, from `cfg.style_labels` or the heuristic segmenter, and which
+/// ("file" or "heuristic").
+pub fn style_labels(
+    cfg: &StylizeConfig,
+    style_img: &image::RgbImage,
+) -> Result<(image::GrayImage, &'static str)> {
+    let (w, h) = style_img.dimensions();
+    Ok(match &cfg.style_labels {
+        Some(p) => (labels::style::load(p, w, h)?, "file"),
+        None => (labels::style::segment(style_img), "heuristic"),
+    })
+}
+
+/// The previews' sky: the user's panorama, else one synthesised from the style image; and
+/// where it came from ("file", or the synthesis's source).
+pub fn sky(
+    cfg: &StylizeConfig,
+    style_img: &image::RgbImage,
+    style_labels: &image::GrayImage,
+) -> Result<(Panorama, String)> {
+    if let Some(path) = &cfg.sky_panorama {
+        return Ok((Panorama::load(path)?, "file".into()));
+    }
+    let sky_cfg = SkyConfig {
+        width: cfg.sky_size,
+        seed: cfg.seed,
+        ..SkyConfig::default()
+    };
+    let (pano, report) = synthesize(style_img, style_labels, &sky_cfg)?;
+    Ok((pano, report.source.as_str().into()))
+}
+
+/// Removes a run's scratch files and folders.
+fn remove_scratch(paths: &[PathBuf]) -> Result<()> {
+    for scratch in paths {
+        let removed = if scratch.is_dir() {
+            std::fs::remove_dir_all(scratch)
+        } else {
+            std::fs::remove_file(scratch)
+        };
+        removed.map_err(|e| Error::io(scratch, e))?;
+    }
+    Ok(())
+}
+
+/// The run's identity: a resume must see the same inputs, settings and part of the scene.
+fn fingerprint(
+    scene: &Path,
+    style: &Path,
+    cfg: &StylizeConfig,
+    part: Option<&Part<'_>>,
+) -> Result<String> {
     let hash = |p: &Path| -> Result<u32> {
         let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
         Ok(crc32fast::hash(&bytes))
@@ -723,8 +796,12 @@ fn fingerprint(scene: &Path, style: &Path, cfg: &StylizeConfig) -> Result<String
     } else {
         scene.to_path_buf()
     };
+    let part = part.map_or(String::new(), |p| {
+        let key = format!("{:?} {:?} {:?}", p.regions, p.owned, p.views);
+        format!(" part={:08x}", crc32fast::hash(key.as_bytes()))
+    });
     Ok(format!(
-        "scene={:08x} style={:08x} settings={:08x}",
+        "scene={:08x} style={:08x} settings={:08x}{part}",
         hash(&scene_file)?,
         hash(style)?,
         // How often checkpoints are taken does not change the result, so it may differ.
@@ -760,7 +837,7 @@ fn write_baked(img: &image::RgbaImage, path: &Path) -> Result<()> {
 }
 
 /// Reads a texture [`write_baked`] wrote.
-pub(super) fn read_baked(path: &Path) -> Result<image::RgbaImage> {
+pub(crate) fn read_baked(path: &Path) -> Result<image::RgbaImage> {
     let img = image::open(path).map_err(|e| Error::format(path, e.to_string()))?;
     Ok(img.into_rgba8())
 }

@@ -1,0 +1,761 @@
+//! Render-farm jobs (DESIGN.md, "Shards"): one stylization split into spatially coherent shards
+//! of regions that any farm engine runs, each on its own worker, then assembled.
+//!
+//! # The job folder
+//! - `job.json` ([`Manifest`]): the scene, the stylize settings, every region's owner and every
+//!   shard's regions and overlap ring. `job plan` writes it last, so a folder with it is a
+//!   complete plan.
+//! - What every shard must share, made once by `job plan`: `views.json` (the view plan, on the
+//!   whole scene), `style.*` and `style_labels.png` (the style and its classes: the heuristic
+//!   segmentation runs once), `sky/` (the panorama). The style's patch crops and hence its
+//!   statistics follow from the stored style image and the seed, identical for every shard.
+//! - `shards/K/`: all that `job run --shard K` writes: `run/` (the stylize output folder of
+//!   its part: checkpoint, baked textures) and, last and atomically, `done.json`, which makes
+//!   the shard finished. A finished shard is a no-op; an unfinished one resumes its checkpoint.
+//!
+//! A shard trains its own regions and its ring (the neighbouring regions) on every view of the
+//! shared plan that sees them, so the border texels of its own regions see the same context a
+//! whole run would, and bakes only its own regions. `job assemble` writes the scene back whole,
+//! each region's texture from the shard that owns it.
+
+pub mod export;
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::gpu::{Context, DeviceInfo};
+use crate::render::plan::{plan as plan_views, ViewPlan};
+use crate::render::preview;
+use crate::scene::{Aabb, RenderScene};
+use crate::stylize::{self, Job, Monitor, Part, StylizeConfig, StylizeReport};
+use crate::vgg::weights::VggWeights;
+
+pub const JOB_FILE: &str = "job.json";
+const DONE_FILE: &str = "done.json";
+const VERSION: u32 = 1;
+
+/// Channels of VGG-19's first block, whose activations at the training resolution are the
+/// largest buffer a style step binds.
+const VGG_FIRST_CHANNELS: u64 = 64;
+
+/// A planned job, as `job.json` holds it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub version: u32,
+    /// The scene every shard reads (absolute).
+    pub scene: PathBuf,
+    /// The stylize settings as the command line took them; every shard reads them back.
+    pub settings: serde_json::Value,
+    /// The shared inputs, file names in the job folder.
+    pub style: String,
+    pub style_labels: String,
+    pub views: String,
+    /// The sky folder, if the plan made one.
+    pub sky: Option<String>,
+    /// Every region of the scene, by scene region id.
+    pub regions: Vec<RegionEntry>,
+    pub shards: Vec<ShardPlan>,
+}
+
+/// One region (one base-colour texture) and the shard that owns it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RegionEntry {
+    /// The document and image index that hold its texture ([`crate::scene::RegionInfo`]).
+    pub file: String,
+    pub image: usize,
+    pub width: u32,
+    pub height: u32,
+    pub shard: u32,
+}
+
+/// One shard: the regions it owns and bakes, and the ring it trains beside them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardPlan {
+    pub regions: Vec<u32>,
+    pub ring: Vec<u32>,
+    /// Texels of its own regions.
+    pub texels: u64,
+}
+
+impl ShardPlan {
+    /// Own and ring regions together, ascending: what the shard trains.
+    pub fn trained(&self) -> Vec<u32> {
+        let all: BTreeSet<u32> = self.regions.iter().chain(&self.ring).copied().collect();
+        all.into_iter().collect()
+    }
+}
+
+/// How many shards: a count, or a texel budget per shard.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sharding {
+    Count(usize),
+    Texels(u64),
+}
+
+/// Where a job's files are.
+pub struct JobDir {
+    pub root: PathBuf,
+}
+
+impl JobDir {
+    pub fn manifest(&self) -> PathBuf {
+        self.root.join(JOB_FILE)
+    }
+    pub fn shard(&self, k: usize) -> PathBuf {
+        self.root.join("shards").join(k.to_string())
+    }
+    /// The stylize output folder of shard `k`'s part.
+    pub fn shard_run(&self, k: usize) -> PathBuf {
+        self.shard(k).join("run")
+    }
+    pub fn shard_done(&self, k: usize) -> PathBuf {
+        self.shard(k).join(DONE_FILE)
+    }
+
+    pub fn load(&self) -> Result<Manifest> {
+        let path = self.manifest();
+        let bytes = std::fs::read(&path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                Error::InvalidInput(format!(
+                    "{} is not a planned job (no {JOB_FILE}): run `stylecity job plan --out {}` first",
+                    self.root.display(),
+                    self.root.display()
+                ))
+            } else {
+                Error::io(&path, e)
+            }
+        })?;
+        let m: Manifest = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::format(&path, format!("not a job manifest: {e}")))?;
+        if m.version != VERSION {
+            return Err(Error::format(
+                &path,
+                format!(
+                    "job version {} but this build reads {VERSION}: plan the job again",
+                    m.version
+                ),
+            ));
+        }
+        for name in [&m.style, &m.style_labels, &m.views]
+            .into_iter()
+            .chain(&m.sky)
+        {
+            if name.contains(['/', '\\']) || name.starts_with('.') {
+                return Err(Error::format(
+                    &path,
+                    format!("{name:?} must name a file in the job folder"),
+                ));
+            }
+        }
+        Ok(m)
+    }
+}
+
+/// Splits regions into `n` spatially coherent groups by recursive bisection of their centres
+/// along the longest axis, each cut placed so the two sides' texels are in proportion to their
+/// shard counts. Every group gets at least one region.
+pub fn partition(bounds: &[Aabb], texels: &[u64], n: usize) -> Result<Vec<Vec<u32>>> {
+    if n == 0 || n > bounds.len() {
+        return Err(Error::InvalidInput(format!(
+            "--shards {n}: the scene has {} regions (textures); use 1 to {}",
+            bounds.len(),
+            bounds.len()
+        )));
+    }
+    let mut out = Vec::with_capacity(n);
+    bisect((0..bounds.len() as u32).collect(), n, bounds, texels, &mut out);
+    for g in &mut out {
+        g.sort_unstable();
+    }
+    Ok(out)
+}
+
+fn bisect(mut ids: Vec<u32>, n: usize, bounds: &[Aabb], texels: &[u64], out: &mut Vec<Vec<u32>>) {
+    if n == 1 {
+        out.push(ids);
+        return;
+    }
+    let centre = |r: u32| bounds[r as usize].center();
+    let spread = Aabb::of_points(ids.iter().map(|&r| centre(r))).size();
+    let axis = if spread.x >= spread.y && spread.x >= spread.z {
+        0
+    } else if spread.y >= spread.z {
+        1
+    } else {
+        2
+    };
+    // Ties broken by id, so that the split is the same on every machine.
+    ids.sort_by(|&a, &b| {
+        centre(a)[axis]
+            .total_cmp(&centre(b)[axis])
+            .then(a.cmp(&b))
+    });
+    let left_n = n / 2;
+    let total: u64 = ids.iter().map(|&r| texels[r as usize]).sum();
+    let target = total as f64 * left_n as f64 / n as f64;
+    let mut acc = 0u64;
+    let mut cut = 0;
+    while cut < ids.len() && (acc as f64) < target {
+        acc += texels[ids[cut] as usize];
+        cut += 1;
+    }
+    // Enough regions on each side for its shards.
+    let cut = cut.clamp(left_n, ids.len() - (n - left_n));
+    let right = ids.split_off(cut);
+    bisect(ids, left_n, bounds, texels, out);
+    bisect(right, n - left_n, bounds, texels, out);
+}
+
+/// The overlap ring of `own`: the other regions whose bounds, grown by `margin`, touch the
+/// bounds of one of `own`'s.
+pub fn ring(bounds: &[Aabb], own: &[u32], margin: f32) -> Vec<u32> {
+    let grown = |b: &Aabb| Aabb {
+        min: b.min - margin,
+        max: b.max + margin,
+    };
+    let touches = |a: &Aabb, b: &Aabb| a.min.cmple(b.max).all() && b.min.cmple(a.max).all();
+    (0..bounds.len() as u32)
+        .filter(|r| !own.contains(r))
+        .filter(|&r| {
+            let g = grown(&bounds[r as usize]);
+            own.iter().any(|&o| touches(&g, &bounds[o as usize]))
+        })
+        .collect()
+}
+
+/// What `job plan` is given.
+pub struct PlanInputs<'a> {
+    pub scene: &'a Path,
+    pub style: &'a Path,
+    pub out: &'a Path,
+    pub cfg: &'a StylizeConfig,
+    /// The settings as the command line took them, stored for the shards.
+    pub settings: serde_json::Value,
+    pub sharding: Sharding,
+    /// How far, in scene units, a region may be from a shard's own to join its ring; 0 takes
+    /// the regions that touch it.
+    pub ring: f32,
+}
+
+/// Plans a job: shards, and what they share, into `out`.
+pub fn plan(inputs: &PlanInputs<'_>) -> Result<Manifest> {
+    let cfg = inputs.cfg;
+    cfg.validate()?;
+    let dir = JobDir {
+        root: inputs.out.to_path_buf(),
+    };
+    if dir.root.join("shards").exists() || dir.manifest().exists() {
+        return Err(Error::InvalidInput(format!(
+            "{} already holds a job: choose an empty --out folder",
+            dir.root.display()
+        )));
+    }
+    if !(inputs.ring.is_finite() && inputs.ring >= 0.0) {
+        return Err(Error::InvalidInput(
+            "--ring must be a non-negative distance".into(),
+        ));
+    }
+    std::fs::create_dir_all(&dir.root).map_err(|e| Error::io(&dir.root, e))?;
+    let scene_path =
+        std::fs::canonicalize(inputs.scene).map_err(|e| Error::io(inputs.scene, e))?;
+    let scene = RenderScene::open(&scene_path)?;
+    let infos = scene.regions();
+    let bounds = scene.region_bounds();
+    let texels: Vec<u64> = infos
+        .iter()
+        .map(|r| r.width as u64 * r.height as u64)
+        .collect();
+    let n = match inputs.sharding {
+        Sharding::Count(n) => n,
+        Sharding::Texels(0) => {
+            return Err(Error::InvalidInput(
+                "--shard-texels must be positive".into(),
+            ))
+        }
+        Sharding::Texels(t) => (texels.iter().sum::<u64>().div_ceil(t) as usize).min(infos.len()),
+    };
+    let groups = partition(&bounds, &texels, n)?;
+    // Touching boxes meet within rounding of the scene's size.
+    let margin = inputs.ring.max(scene.bounds.size().length() * 1e-5);
+    let mut regions: Vec<RegionEntry> = infos
+        .iter()
+        .map(|r| RegionEntry {
+            file: r.file.clone(),
+            image: r.image,
+            width: r.width,
+            height: r.height,
+            shard: 0,
+        })
+        .collect();
+    let shards: Vec<ShardPlan> = groups
+        .iter()
+        .enumerate()
+        .map(|(k, own)| {
+            for &r in own {
+                regions[r as usize].shard = k as u32;
+            }
+            ShardPlan {
+                regions: own.clone(),
+                ring: ring(&bounds, own, margin),
+                texels: own.iter().map(|&r| texels[r as usize]).sum(),
+            }
+        })
+        .collect();
+
+    let views = plan_views(&scene, &cfg.plan_config())?;
+    let views_name = "views.json".to_string();
+    views.save(&dir.root.join(&views_name))?;
+
+    let style_img = stylize::style::load_style(inputs.style)?;
+    let ext = inputs
+        .style
+        .extension()
+        .map(|e| e.to_string_lossy().to_lowercase())
+        .unwrap_or_else(|| "png".into());
+    let style_name = format!("style.{ext}");
+    let style_bytes = std::fs::read(inputs.style).map_err(|e| Error::io(inputs.style, e))?;
+    crate::io::write_atomic(&dir.root.join(&style_name), |w| {
+        std::io::Write::write_all(w, &style_bytes)
+    })?;
+    let (style_labels, _) = stylize::style_labels(cfg, &style_img)?;
+    let labels_name = "style_labels.png".to_string();
+    let labels_rgb = image::RgbImage::from_fn(style_labels.width(), style_labels.height(), |x, y| {
+        let c = style_labels.get_pixel(x, y).0[0];
+        image::Rgb([c, c, c])
+    });
+    preview::write_png(&labels_rgb, &dir.root.join(&labels_name))?;
+    let (sky, _) = stylize::sky(cfg, &style_img, &style_labels)?;
+    let sky_name = "sky".to_string();
+    sky.write(&dir.root.join(&sky_name))?;
+
+    let manifest = Manifest {
+        version: VERSION,
+        scene: scene_path,
+        settings: inputs.settings.clone(),
+        style: style_name,
+        style_labels: labels_name,
+        views: views_name,
+        sky: Some(sky_name),
+        regions,
+        shards,
+    };
+    let json = serde_json::to_vec_pretty(&manifest)
+        .map_err(|e| Error::format(dir.manifest(), e.to_string()))?;
+    crate::io::write_atomic(&dir.manifest(), |w| std::io::Write::write_all(w, &json))?;
+    Ok(manifest)
+}
+
+/// What a finished shard wrote, as its `done.json` holds it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Done {
+    /// Each own region's baked texture (scene region id, file below the shard folder, CRC-32).
+    pub baked: Vec<(u32, String, u32)>,
+    pub style_steps: u64,
+    pub seconds: f64,
+}
+
+/// How `job run` went.
+pub enum ShardOutcome {
+    /// Finished earlier: nothing was done.
+    AlreadyDone(Done),
+    Ran(Box<StylizeReport>, Done),
+}
+
+/// The largest buffers a shard binds, checked against a device before it starts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Needs {
+    /// VGG-19's first-block activations at the training resolution, in one storage buffer.
+    pub vgg_binding: u64,
+    /// The largest region's hash-grid page, one storage range of the field arena.
+    pub field_page: u64,
+    /// That page with its gradient and Adam moments, which must fit the GPU budget.
+    pub field_training: u64,
+    pub gpu_budget: u64,
+}
+
+impl Needs {
+    pub fn of(cfg: &StylizeConfig, regions: &[&RegionEntry]) -> Needs {
+        let res = cfg.resolution as u64;
+        let field_page = regions
+            .iter()
+            .map(|r| {
+                let grid = cfg
+                    .field
+                    .grid_for_texels(r.width, r.height, cfg.field_budget);
+                cfg.field.grid_floats(grid) * 4
+            })
+            .max()
+            .unwrap_or(0);
+        Needs {
+            vgg_binding: VGG_FIRST_CHANNELS * res * res * 4,
+            field_page,
+            field_training: field_page * 4,
+            gpu_budget: cfg.gpu_budget,
+        }
+    }
+
+    /// Refuses a device whose limits the shard cannot meet ([`Error::Unsupported`]: exit
+    /// status 3, so that a farm retries on another node), naming the limit and the setting.
+    pub fn check(&self, info: &DeviceInfo) -> Result<()> {
+        let mib = |b: u64| b.div_ceil(1 << 20);
+        let range = info.max_storage_buffer_range;
+        let heap = info.heap_sizes_bytes.iter().copied().max().unwrap_or(0);
+        let refuse = |what: String| {
+            Err(Error::Unsupported(format!(
+                "{what} on {}; plan the job with smaller settings or run this shard on another \
+                 device (--device, STYLECITY_DEVICE)",
+                info.name
+            )))
+        };
+        if self.vgg_binding > range {
+            return refuse(format!(
+                "the VGG-19 activations at the job's --resolution take {} MiB in one storage \
+                 buffer, over maxStorageBufferRange ({} MiB): a smaller --resolution fits",
+                mib(self.vgg_binding),
+                mib(range)
+            ));
+        }
+        if self.field_page > range {
+            return refuse(format!(
+                "the largest region's field page takes {} MiB, over maxStorageBufferRange ({} \
+                 MiB): a smaller --log2-table or --field-budget fits",
+                mib(self.field_page),
+                mib(range)
+            ));
+        }
+        if self.field_training > self.gpu_budget {
+            return refuse(format!(
+                "the largest region's field page trains in {} MiB (parameters, gradients, two \
+                 Adam moments), over the job's --gpu-budget-mib {}",
+                mib(self.field_training),
+                mib(self.gpu_budget)
+            ));
+        }
+        if self.gpu_budget + 2 * self.vgg_binding > heap {
+            return refuse(format!(
+                "the job's --gpu-budget-mib {} and the VGG-19 activations and gradients ({} \
+                 MiB) exceed the largest memory heap ({} MiB)",
+                mib(self.gpu_budget),
+                mib(2 * self.vgg_binding),
+                mib(heap)
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Checks that shard `k` exists and that `info`'s device can run it, before anything heavy
+/// (the weights, the scene) is read.
+pub fn preflight(dir: &JobDir, k: usize, cfg: &StylizeConfig, info: &DeviceInfo) -> Result<()> {
+    let m = dir.load()?;
+    let shard = shard_of(&m, k)?;
+    let trained: Vec<&RegionEntry> = shard
+        .trained()
+        .iter()
+        .map(|&r| &m.regions[r as usize])
+        .collect();
+    Needs::of(cfg, &trained).check(info)
+}
+
+fn shard_of(m: &Manifest, k: usize) -> Result<&ShardPlan> {
+    m.shards.get(k).ok_or_else(|| {
+        Error::InvalidInput(format!(
+            "--shard {k}: the job has shards 0 to {}",
+            m.shards.len().saturating_sub(1)
+        ))
+    })
+}
+
+/// The finished record of shard `k`, if it finished.
+pub fn done(dir: &JobDir, k: usize) -> Result<Option<Done>> {
+    let path = dir.shard_done(k);
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes)
+            .map(Some)
+            .map_err(|e| Error::format(&path, format!("not a finished shard record: {e}"))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(Error::io(&path, e)),
+    }
+}
+
+/// Runs shard `k` of the job in `dir`: its part of the stylize pipeline, resumed from its
+/// checkpoint if it has one; nothing if it finished. Writes only below `dir.shard(k)`.
+/// `cfg` is the job's settings ([`Manifest::settings`] as the caller reads them).
+pub fn run_shard(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    dir: &JobDir,
+    k: usize,
+    cfg: &StylizeConfig,
+    monitor: &dyn Monitor,
+) -> Result<ShardOutcome> {
+    let m = dir.load()?;
+    let shard = shard_of(&m, k)?;
+    if let Some(d) = done(dir, k)? {
+        return Ok(ShardOutcome::AlreadyDone(d));
+    }
+    preflight(dir, k, cfg, ctx.info())?;
+    let started = std::time::Instant::now();
+    let views = ViewPlan::load(&dir.root.join(&m.views))?;
+    let cfg = StylizeConfig {
+        style_labels: Some(dir.root.join(&m.style_labels)),
+        ..cfg.clone()
+    };
+    let trained = shard.trained();
+    let run = dir.shard_run(k);
+    let style = dir.root.join(&m.style);
+    let job = Job {
+        scene: &m.scene,
+        style: &style,
+        out: &run,
+        // Continues the shard's own checkpoint if a killed run left one.
+        resume: true,
+        part: Some(Part {
+            regions: &trained,
+            owned: &shard.regions,
+            views: &views,
+        }),
+    };
+    let report = stylize::stylize(ctx, weights, &job, &cfg, monitor)?;
+    let mut baked = Vec::with_capacity(shard.regions.len());
+    for &r in &shard.regions {
+        let rel = format!("run/baked/{r}.png");
+        let path = dir.shard(k).join(&rel);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        baked.push((r, rel, crc32fast::hash(&bytes)));
+    }
+    let d = Done {
+        baked,
+        style_steps: report.style_steps,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_vec_pretty(&d)
+        .map_err(|e| Error::format(dir.shard_done(k), e.to_string()))?;
+    crate::io::write_atomic(&dir.shard_done(k), |w| std::io::Write::write_all(w, &json))?;
+    Ok(ShardOutcome::Ran(Box::new(report), d))
+}
+
+/// What `job assemble` wrote.
+#[derive(Clone, Debug, Default)]
+pub struct AssembleReport {
+    pub shards: usize,
+    pub regions: usize,
+    pub images_replaced: u64,
+    pub files_written: u64,
+    pub scene_out: PathBuf,
+}
+
+/// Writes the job's scene back whole into `out/scene` (and the sky into `out/sky`), each
+/// region's texture from the shard that owns it, once every shard has finished.
+pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
+    let m = dir.load()?;
+    let mut records = Vec::with_capacity(m.shards.len());
+    let mut missing = Vec::new();
+    for k in 0..m.shards.len() {
+        match done(dir, k)? {
+            Some(d) => records.push(d),
+            None => missing.push(k.to_string()),
+        }
+    }
+    if !missing.is_empty() {
+        return Err(Error::InvalidInput(format!(
+            "{} of {} shards have not finished: {} (run `stylecity job run {} --shard K` for each)",
+            missing.len(),
+            m.shards.len(),
+            missing.join(", "),
+            dir.root.display()
+        )));
+    }
+    // Each region's baked texture, read from its owner and checked against its record.
+    let baked_of = |r: usize| -> Result<image::RgbaImage> {
+        let k = m.regions[r].shard as usize;
+        let (_, rel, crc) = records[k]
+            .baked
+            .iter()
+            .find(|(id, _, _)| *id as usize == r)
+            .ok_or_else(|| {
+                Error::format(
+                    dir.shard_done(k),
+                    format!("shard {k} owns region {r} but did not bake it"),
+                )
+            })?;
+        if rel.contains("..") || rel.starts_with('/') {
+            return Err(Error::format(
+                dir.shard_done(k),
+                format!("{rel:?} is not below the shard folder"),
+            ));
+        }
+        let path = dir.shard(k).join(rel);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        if crc32fast::hash(&bytes) != *crc {
+            return Err(Error::format(
+                &path,
+                format!("differs from what shard {k} recorded: run the shard again"),
+            ));
+        }
+        Ok(stylize::read_baked(&path)?)
+    };
+    // Seam stitching across shard borders belongs here: the seam graph (DESIGN.md, "Seams")
+    // pairs the texels on the two sides of every 3D edge shared by regions of different
+    // shards, and assemble would blend each pair as bake blends chart borders inside a shard,
+    // before the textures are written. Until the seam graph lands, a border texel is what its
+    // owner baked; the overlap ring is what keeps the two sides close.
+    let scene_out = out.join("scene");
+    let copy = stylecity_tiles::scene::copy(&m.scene, &scene_out, &mut |id, img| {
+        let r = m
+            .regions
+            .iter()
+            .position(|e| e.file == id.file && e.image == id.image);
+        match r {
+            Some(r) => Ok(baked_of(r)?),
+            // Textures no textured triangle uses (or coarser levels of detail) were not
+            // trained: they are written as they were.
+            None => Ok(img),
+        }
+    })?;
+    if let Some(sky) = &m.sky {
+        copy_dir(&dir.root.join(sky), &out.join("sky"))?;
+    }
+    Ok(AssembleReport {
+        shards: m.shards.len(),
+        regions: m.regions.len(),
+        images_replaced: copy.images_replaced,
+        files_written: copy.files_written,
+        scene_out,
+    })
+}
+
+/// Copies the files of `from` (one level) into `to`, each atomically.
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).map_err(|e| Error::io(to, e))?;
+    let entries = std::fs::read_dir(from).map_err(|e| Error::io(from, e))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| Error::io(from, e))?;
+        let path = entry.path();
+        if path.is_file() {
+            let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+            let dest = to.join(entry.file_name());
+            crate::io::write_atomic(&dest, |w| std::io::Write::write_all(w, &bytes))?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    /// A row-major grid of unit boxes, `w` by `h`.
+    fn grid(w: usize, h: usize) -> Vec<Aabb> {
+        (0..w * h)
+            .map(|i| {
+                let (x, z) = ((i % w) as f32, (i / w) as f32);
+                Aabb {
+                    min: Vec3::new(x, 0.0, z),
+                    max: Vec3::new(x + 1.0, 1.0, z + 1.0),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn partition_is_spatially_coherent_and_balanced() {
+        let b = grid(4, 4);
+        let texels = vec![100; 16];
+        let groups = partition(&b, &texels, 4).unwrap();
+        assert_eq!(groups.len(), 4);
+        let mut all: Vec<u32> = groups.iter().flatten().copied().collect();
+        all.sort_unstable();
+        assert_eq!(all, (0..16).collect::<Vec<_>>());
+        for g in &groups {
+            assert_eq!(g.len(), 4);
+            // Each quarter of a 4x4 grid is a 2x2 block: its boxes span 2 units each way.
+            let span = g
+                .iter()
+                .map(|&r| b[r as usize])
+                .reduce(|a, c| a.union(&c))
+                .unwrap()
+                .size();
+            assert_eq!((span.x, span.z), (2.0, 2.0), "{groups:?}");
+        }
+        // Seven shards of sixteen: every shard gets a region, awkward counts included.
+        let seven = partition(&b, &texels, 7).unwrap();
+        assert!(seven.iter().all(|g| !g.is_empty()));
+        assert_eq!(seven.iter().map(Vec::len).sum::<usize>(), 16);
+        assert!(partition(&b, &texels, 17).is_err());
+        assert!(partition(&b, &texels, 0).is_err());
+    }
+
+    #[test]
+    fn texel_weights_move_the_cut() {
+        // A row of four where the first region has as many texels as the other three.
+        let b = grid(4, 1);
+        let groups = partition(&b, &[300, 100, 100, 100], 2).unwrap();
+        assert_eq!(groups, vec![vec![0], vec![1, 2, 3]]);
+    }
+
+    #[test]
+    fn ring_is_the_touching_neighbours() {
+        let b = grid(4, 4);
+        let ring = ring(&b, &[5], 1e-4);
+        // Region 5 is at (1, 1): its eight neighbours touch it, nothing else does.
+        assert_eq!(ring, vec![0, 1, 2, 4, 6, 8, 9, 10]);
+    }
+
+    #[test]
+    fn device_limits_are_checked_with_the_setting_named() {
+        let cfg = StylizeConfig {
+            resolution: 2048,
+            ..StylizeConfig::default()
+        };
+        let region = RegionEntry {
+            file: "a.glb".into(),
+            image: 0,
+            width: 512,
+            height: 512,
+            shard: 0,
+        };
+        let needs = Needs::of(&cfg, &[&region]);
+        assert_eq!(needs.vgg_binding, 64 * 2048 * 2048 * 4);
+        // Lavapipe's limits (DESIGN.md): 128 MiB per storage binding, one 2 GiB heap.
+        let mut info = DeviceInfo {
+            index: 0,
+            name: "test device".into(),
+            device_type: "cpu".into(),
+            vendor_id: 0,
+            device_id: 0,
+            api_version: "1.3".into(),
+            driver_name: String::new(),
+            driver_info: String::new(),
+            subgroup_size: 8,
+            max_shared_memory_bytes: 32 << 10,
+            max_storage_buffer_range: 128 << 20,
+            max_uniform_buffer_range: 64 << 10,
+            min_storage_buffer_offset_alignment: 16,
+            max_push_constants_bytes: 128,
+            max_workgroup_invocations: 1024,
+            max_workgroup_size: [1024; 3],
+            max_workgroup_count: [65535; 3],
+            heap_sizes_bytes: vec![2 << 30],
+            timestamp_period_ns: 1.0,
+            features: Default::default(),
+        };
+        let err = needs.check(&info).unwrap_err();
+        assert_eq!(err.category(), crate::error::Category::Device);
+        assert!(err.to_string().contains("--resolution"), "{err}");
+        info.max_storage_buffer_range = 4 << 30;
+        info.heap_sizes_bytes = vec![16 << 30];
+        needs.check(&info).unwrap();
+        let small = Needs {
+            gpu_budget: 1 << 20,
+            ..needs
+        };
+        let err = small.check(&info).unwrap_err().to_string();
+        assert!(err.contains("--gpu-budget-mib"), "{err}");
+    }
+}

@@ -1,0 +1,287 @@
+//! Render-farm jobs end to end: a tiled city planned into shards, one shard killed mid-run,
+//! the job run through `openjd run` (Open Job Description) and again through the Slurm
+//! scripts' own command lines, and the two assembled tile sets compared.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use stylecity::city::{generate_tiles, CityConfig, TilesConfig};
+use stylecity::scene::RenderScene;
+
+const BIN: &str = env!("CARGO_BIN_EXE_stylecity");
+
+fn style() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png")
+}
+
+fn stylecity(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).output().unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+/// A one-block tiled city: `side`² leaf tiles (one region each), no coarser levels.
+fn tiled_city(dir: &Path, side: u32) -> PathBuf {
+    let city = CityConfig {
+        blocks: 1,
+        texture_size: 128,
+        ..CityConfig::default()
+    };
+    let tiles = TilesConfig {
+        tiles_per_side: side,
+        lod_levels: 1,
+        tile_texture_size: 64,
+        origin: None,
+    };
+    let out = dir.join("city");
+    generate_tiles(&city, &tiles, &out).unwrap();
+    out
+}
+
+/// `job plan` on a tiny schedule: checkpoints at every step, so a kill loses nothing.
+fn plan(scene: &Path, job: &Path, shards: usize, extra: &[&str]) -> String {
+    let shards = shards.to_string();
+    let mut args = vec![
+        "job",
+        "plan",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--style",
+        style().to_str().unwrap(),
+        "--out",
+        job.to_str().unwrap(),
+        "--shards",
+        &shards,
+        "--resolution",
+        "64",
+        "--levels",
+        "1",
+        "--steps-per-level",
+        "6",
+        "--pivots",
+        "4",
+        "--regions",
+        "2",
+        "--distill-steps",
+        "20",
+        "--distill-batch",
+        "4096",
+        "--checkpoint-every",
+        "0",
+        "--sky-size",
+        "64",
+    ];
+    args.extend_from_slice(extra);
+    ok(&stylecity(&args))
+}
+
+fn state(job: &Path, shard: usize) -> Option<serde_json::Value> {
+    let path = job.join(format!("shards/{shard}/run/checkpoint/state.json"));
+    serde_json::from_slice(&std::fs::read(path).ok()?).ok()
+}
+
+/// Starts shard `k` and kills it (SIGKILL) once it has checkpointed a style step.
+fn kill_mid_way(job: &Path, k: usize) {
+    let mut child = Command::new(BIN)
+        .args(["job", "run", job.to_str().unwrap(), "--shard", &k.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    loop {
+        if state(job, k).is_some_and(|s| s["style_steps"].as_u64().unwrap_or(0) >= 1) {
+            child.kill().unwrap();
+            child.wait().unwrap();
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the shard ended before it could be killed"
+        );
+        assert!(started.elapsed() < Duration::from_secs(300), "no progress");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(!job.join(format!("shards/{k}/done.json")).exists());
+}
+
+/// Every region texture of the assembled tile set, in region order.
+fn textures(scene: &Path) -> Vec<image::RgbaImage> {
+    let s = RenderScene::open(scene).unwrap();
+    (0..s.regions().len())
+        .map(|r| s.decode_region_texture(r).unwrap())
+        .collect()
+}
+
+fn openjd() -> Command {
+    // pip --user puts its scripts here; tools/setup.sh installs openjd-cli so.
+    let home = std::env::var("HOME").unwrap_or_default();
+    let path = format!(
+        "{home}/.local/bin:{}",
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let mut c = Command::new("openjd");
+    c.env("PATH", path);
+    c
+}
+
+/// The whole farm flow on `side`² tiles in `shards` shards.
+fn farm_round_trip(side: u32, shards: usize) {
+    let weights = stylecity::vgg::weights::default_cache_path().unwrap();
+    assert!(
+        weights.is_file(),
+        "needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
+        weights.display()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiled_city(dir.path(), side);
+    let (a, b) = (dir.path().join("job-a"), dir.path().join("job-b"));
+    let planned = plan(&scene, &a, shards, &[]);
+    assert!(planned.contains(&format!("shards={shards}")), "{planned}");
+    plan(&scene, &b, shards, &[]);
+    // The shared inputs are the same for both jobs: planning is deterministic.
+    for f in ["views.json", "style_labels.png", "sky/sky.exr"] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+
+    // Assembling before the shards ran names the missing ones.
+    let early = stylecity(&[
+        "job",
+        "assemble",
+        b.to_str().unwrap(),
+        "--out",
+        dir.path().join("early").to_str().unwrap(),
+    ]);
+    assert_eq!(early.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&early.stderr);
+    assert!(err.contains(&format!("{shards} of {shards} shards have not finished: 0, 1")), "{err}");
+
+    // Job A: shard 1 killed mid-way, then the whole job through Open Job Description, which
+    // reruns it (it resumes its checkpoint) beside the others and then assembles.
+    kill_mid_way(&a, 1);
+    ok(&stylecity(&["job", "export", a.to_str().unwrap(), "--openjd"]));
+    let template = a.join("farm/openjd.json");
+    let run = openjd()
+        .arg("run")
+        .arg(&template)
+        .args(["--step", "assemble", "--run-dependencies"])
+        .output()
+        .expect("openjd-cli is installed (tools/setup.sh)");
+    ok(&run);
+    let log = String::from_utf8_lossy(&run.stdout);
+    assert!(log.contains("resumed_at_step="), "shard 1 resumed: {log}");
+
+    // A finished shard is a no-op.
+    let again = ok(&stylecity(&["job", "run", a.to_str().unwrap(), "--shard", "1"]));
+    assert!(again.contains("done=already"), "{again}");
+
+    // Job B, never killed: each array index of the Slurm script run by its own command line,
+    // then the assemble script.
+    ok(&stylecity(&["job", "export", b.to_str().unwrap(), "--slurm"]));
+    let slurm = b.join("farm/slurm");
+    for k in 0..shards {
+        let out = Command::new("bash")
+            .arg(slurm.join("shard.sbatch"))
+            .env("SLURM_ARRAY_TASK_ID", k.to_string())
+            .output()
+            .unwrap();
+        ok(&out);
+    }
+    ok(&Command::new("bash")
+        .arg(slurm.join("assemble.sbatch"))
+        .output()
+        .unwrap());
+
+    // The two assembled tile sets agree texel for texel, within rounding.
+    let ta = textures(&a.join("assembled/scene"));
+    let tb = textures(&b.join("assembled/scene"));
+    let original = textures(&scene);
+    assert_eq!(ta.len(), (side * side) as usize);
+    assert_eq!(ta.len(), tb.len());
+    let mut worst = 0u8;
+    let mut changed = 0usize;
+    for ((x, y), o) in ta.iter().zip(&tb).zip(&original) {
+        assert_eq!(x.dimensions(), y.dimensions());
+        for (p, q) in x.as_raw().iter().zip(y.as_raw()) {
+            worst = worst.max(p.abs_diff(*q));
+        }
+        changed += (x.as_raw() != o.as_raw()) as usize;
+    }
+    // The tiles are JPEG: the same baked texels encode to the same bytes, and texels within a
+    // rounding step of each other stay within a few levels after the encoder.
+    assert!(worst <= 8, "killed and unkilled jobs differ by {worst} levels");
+    assert_eq!(changed, ta.len(), "every tile was restyled");
+
+    // The assembled set passes the Khronos glTF validator.
+    let glbs: Vec<PathBuf> = walk(&a.join("assembled/scene"))
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "glb"))
+        .collect();
+    assert_eq!(glbs.len(), (side * side) as usize);
+    let validate = Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/gltf_validate.sh"))
+        .args(&glbs)
+        .output()
+        .unwrap();
+    ok(&validate);
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+#[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights, openjd-cli and node (tools/setup.sh); CI runs it"
+)]
+fn farm_job_survives_a_killed_shard_through_openjd_and_slurm() {
+    farm_round_trip(2, 2);
+}
+
+/// The acceptance run: 8 shards on 16 tiles (several minutes on lavapipe).
+#[test]
+#[ignore = "several minutes on a CPU driver: cargo test --test job -- --ignored eight"]
+fn eight_shards_survive_a_killed_shard() {
+    farm_round_trip(4, 8);
+}
+
+#[test]
+fn a_shard_refuses_a_device_it_cannot_fit() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiled_city(dir.path(), 2);
+    let job = dir.path().join("job");
+    // 2048² views need 1 GiB of VGG-19 activations in one buffer; lavapipe binds 128 MiB.
+    plan(&scene, &job, 2, &["--resolution", "2048"]);
+    let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "0"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(err.contains("maxStorageBufferRange") && err.contains("--resolution"), "{err}");
+    // Refused before anything was written.
+    assert!(!job.join("shards/0/run").exists());
+    // A shard that does not exist is bad input, naming the range.
+    let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "2"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("shards 0 to 1"));
+}
