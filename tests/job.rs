@@ -173,7 +173,7 @@ fn farm_round_trip(side: u32, shards: usize) {
     // reruns it (it resumes its checkpoint) beside the others and then assembles.
     kill_mid_way(&a, 1);
     ok(&stylecity(&["job", "export", a.to_str().unwrap(), "--openjd"]));
-    let template = a.join("farm/openjd.json");
+    let template = a.join("openjd.json");
     let run = openjd()
         .arg("run")
         .arg(&template)
@@ -191,7 +191,7 @@ fn farm_round_trip(side: u32, shards: usize) {
     // Job B, never killed: each array index of the Slurm script run by its own command line,
     // then the assemble script.
     ok(&stylecity(&["job", "export", b.to_str().unwrap(), "--slurm"]));
-    let slurm = b.join("farm/slurm");
+    let slurm = b.join("slurm");
     for k in 0..shards {
         let out = Command::new("bash")
             .arg(slurm.join("shard.sbatch"))

@@ -68,10 +68,10 @@ pub struct AssembleArgs {
 pub struct ExportArgs {
     /// The job folder.
     job: PathBuf,
-    /// Write JOB/farm/openjd.json, an Open Job Description (2023-09) template.
+    /// Write JOB/openjd.json, an Open Job Description (2023-09) template.
     #[arg(long)]
     openjd: bool,
-    /// Write JOB/farm/slurm/: shard.sbatch (an array job), assemble.sbatch and submit.sh.
+    /// Write JOB/slurm/: shard.sbatch (an array job), assemble.sbatch and submit.sh.
     #[arg(long)]
     slurm: bool,
     /// Where the templates' assemble step writes the scene; default JOB/assembled.
@@ -200,7 +200,7 @@ fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
 
 fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {
     let dir = JobDir {
-        root: absolute(&a.job)?,
+        root: std::fs::canonicalize(&a.job).with_context(|| a.job.display().to_string())?,
     };
     let m = dir.load()?;
     let out = match &a.assemble_out {
@@ -214,7 +214,6 @@ fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {
         out: &out,
         shards: m.shards.len(),
     };
-    let farm_dir = dir.root.join("farm");
     let write = |path: &Path, text: &[u8]| -> anyhow::Result<()> {
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).with_context(|| parent.display().to_string())?;
@@ -224,12 +223,12 @@ fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {
     };
     let mut f = Map::new();
     if a.openjd {
-        let path = farm_dir.join("openjd.json");
+        let path = dir.root.join("openjd.json");
         write(&path, &serde_json::to_vec_pretty(&export::openjd(&farm))?)?;
         f.insert("openjd".into(), json!(path.display().to_string()));
     }
     if a.slurm {
-        let slurm_dir = farm_dir.join("slurm");
+        let slurm_dir = dir.root.join("slurm");
         let s = export::slurm(&farm, &slurm_dir);
         for (name, text) in [
             ("shard.sbatch", &s.shards),

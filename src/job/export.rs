@@ -8,6 +8,7 @@ use std::path::Path;
 use serde_json::{json, Value};
 
 /// What a template runs: the binary, the job folder and the assembled output, all absolute.
+#[derive(Clone, Copy)]
 pub struct Farm<'a> {
     pub stylecity: &'a Path,
     pub job: &'a Path,
@@ -15,39 +16,41 @@ pub struct Farm<'a> {
     pub shards: usize,
 }
 
-/// The Open Job Description template: a step per stage, a task parameter over the shards, and
-/// the assemble step depending on the shard step. The paths are job parameters (defaults from
-/// `farm`), so that a farm with other mount points maps them.
+/// The Open Job Description template, to be written into the job folder: a step per stage, a
+/// task parameter over the shards, and the assemble step depending on the shard step. The
+/// folders are PATH job parameters, so that a farm with other mount points maps them; their
+/// defaults are relative to the template's folder, which the specification does not let them
+/// leave, so an output outside the job folder has none (`openjd run -p OutDir=...`).
 pub fn openjd(farm: &Farm<'_>) -> Value {
-    let path = |p: &Path| p.display().to_string();
+    let mut out = json!({
+        "name": "OutDir",
+        "type": "PATH",
+        "objectType": "DIRECTORY",
+        "dataFlow": "OUT",
+        "description": "Where the assembled scene goes."
+    });
+    if let Ok(rel) = farm.out.strip_prefix(farm.job) {
+        out["default"] = json!(rel.display().to_string());
+    }
     json!({
         "specificationVersion": "jobtemplate-2023-09",
         "name": format!("stylecity {}", farm.job.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned())),
         "parameterDefinitions": [
             {
                 "name": "Stylecity",
-                "type": "PATH",
-                "objectType": "FILE",
-                "dataFlow": "IN",
-                "default": path(farm.stylecity),
-                "description": "The stylecity binary on the workers."
+                "type": "STRING",
+                "default": farm.stylecity.display().to_string(),
+                "description": "The stylecity binary on the workers (a path, or a name on PATH)."
             },
             {
                 "name": "JobDir",
                 "type": "PATH",
                 "objectType": "DIRECTORY",
                 "dataFlow": "INOUT",
-                "default": path(farm.job),
+                "default": ".",
                 "description": "The job folder `stylecity job plan` wrote, shared by every worker."
             },
-            {
-                "name": "OutDir",
-                "type": "PATH",
-                "objectType": "DIRECTORY",
-                "dataFlow": "OUT",
-                "default": path(farm.out),
-                "description": "Where the assembled scene goes."
-            }
+            out
         ],
         "steps": [
             {
@@ -153,6 +156,13 @@ mod tests {
             shards: 8,
         };
         let t = openjd(&farm);
+        // Outside the job folder the output has no default: the specification allows none.
+        assert!(t["parameterDefinitions"][2].get("default").is_none());
+        let inside = Farm {
+            out: Path::new("/farm/it's a job/assembled"),
+            ..farm
+        };
+        assert_eq!(openjd(&inside)["parameterDefinitions"][2]["default"], "assembled");
         assert_eq!(t["specificationVersion"], "jobtemplate-2023-09");
         let range = &t["steps"][0]["parameterSpace"]["taskParameterDefinitions"][0]["range"];
         assert_eq!(range, "0-7");
