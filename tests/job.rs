@@ -39,7 +39,7 @@ fn tiled_city(dir: &Path, side: u32) -> PathBuf {
     let tiles = TilesConfig {
         tiles_per_side: side,
         lod_levels: 1,
-        tile_texture_size: 64,
+        tile_texture_size: 128,
         origin: None,
     };
     let out = dir.join("city");
@@ -48,21 +48,23 @@ fn tiled_city(dir: &Path, side: u32) -> PathBuf {
 }
 
 /// `job plan` on a tiny schedule: checkpoints at every step, so a kill loses nothing.
-fn plan(scene: &Path, job: &Path, shards: usize, extra: &[&str]) -> String {
+fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32) -> String {
     let shards = shards.to_string();
-    let mut args = vec![
+    let resolution = resolution.to_string();
+    let style = style();
+    let args = [
         "job",
         "plan",
         "--scene",
         scene.to_str().unwrap(),
         "--style",
-        style().to_str().unwrap(),
+        style.to_str().unwrap(),
         "--out",
         job.to_str().unwrap(),
         "--shards",
         &shards,
         "--resolution",
-        "64",
+        &resolution,
         "--levels",
         "1",
         "--steps-per-level",
@@ -80,7 +82,6 @@ fn plan(scene: &Path, job: &Path, shards: usize, extra: &[&str]) -> String {
         "--sky-size",
         "64",
     ];
-    args.extend_from_slice(extra);
     ok(&stylecity(&args))
 }
 
@@ -145,9 +146,9 @@ fn farm_round_trip(side: u32, shards: usize) {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiled_city(dir.path(), side);
     let (a, b) = (dir.path().join("job-a"), dir.path().join("job-b"));
-    let planned = plan(&scene, &a, shards, &[]);
+    let planned = plan(&scene, &a, shards, 64);
     assert!(planned.contains(&format!("shards={shards}")), "{planned}");
-    plan(&scene, &b, shards, &[]);
+    plan(&scene, &b, shards, 64);
     // The shared inputs are the same for both jobs: planning is deterministic.
     for f in ["views.json", "style_labels.png", "sky/sky.exr"] {
         assert_eq!(
@@ -273,7 +274,7 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     let scene = tiled_city(dir.path(), 2);
     let job = dir.path().join("job");
     // 2048² views need 1 GiB of VGG-19 activations in one buffer; lavapipe binds 128 MiB.
-    plan(&scene, &job, 2, &["--resolution", "2048"]);
+    plan(&scene, &job, 2, 2048);
     let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "0"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "{err}");
