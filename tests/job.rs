@@ -93,7 +93,13 @@ fn state(job: &Path, shard: usize) -> Option<serde_json::Value> {
 /// Starts shard `k` and kills it (SIGKILL) once it has checkpointed a style step.
 fn kill_mid_way(job: &Path, k: usize) {
     let mut child = Command::new(BIN)
-        .args(["job", "run", job.to_str().unwrap(), "--shard", &k.to_string()])
+        .args([
+            "job",
+            "run",
+            job.to_str().unwrap(),
+            "--shard",
+            &k.to_string(),
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -168,12 +174,22 @@ fn farm_round_trip(side: u32, shards: usize) {
     ]);
     assert_eq!(early.status.code(), Some(2));
     let err = String::from_utf8_lossy(&early.stderr);
-    assert!(err.contains(&format!("{shards} of {shards} shards have not finished: 0, 1")), "{err}");
+    assert!(
+        err.contains(&format!(
+            "{shards} of {shards} shards have not finished: 0, 1"
+        )),
+        "{err}"
+    );
 
     // Job A: shard 1 killed mid-way, then the whole job through Open Job Description, which
     // reruns it (it resumes its checkpoint) beside the others and then assembles.
     kill_mid_way(&a, 1);
-    ok(&stylecity(&["job", "export", a.to_str().unwrap(), "--openjd"]));
+    ok(&stylecity(&[
+        "job",
+        "export",
+        a.to_str().unwrap(),
+        "--openjd",
+    ]));
     let template = a.join("openjd.json");
     let run = openjd()
         .arg("run")
@@ -186,12 +202,23 @@ fn farm_round_trip(side: u32, shards: usize) {
     assert!(log.contains("resumed_at_step="), "shard 1 resumed: {log}");
 
     // A finished shard is a no-op.
-    let again = ok(&stylecity(&["job", "run", a.to_str().unwrap(), "--shard", "1"]));
+    let again = ok(&stylecity(&[
+        "job",
+        "run",
+        a.to_str().unwrap(),
+        "--shard",
+        "1",
+    ]));
     assert!(again.contains("done=already"), "{again}");
 
     // Job B, never killed: each array index of the Slurm script run by its own command line,
     // then the assemble script.
-    ok(&stylecity(&["job", "export", b.to_str().unwrap(), "--slurm"]));
+    ok(&stylecity(&[
+        "job",
+        "export",
+        b.to_str().unwrap(),
+        "--slurm",
+    ]));
     let slurm = b.join("slurm");
     for k in 0..shards {
         let out = Command::new("bash")
@@ -223,7 +250,10 @@ fn farm_round_trip(side: u32, shards: usize) {
     }
     // The tiles are JPEG: the same baked texels encode to the same bytes, and texels within a
     // rounding step of each other stay within a few levels after the encoder.
-    assert!(worst <= 8, "killed and unkilled jobs differ by {worst} levels");
+    assert!(
+        worst <= 8,
+        "killed and unkilled jobs differ by {worst} levels"
+    );
     assert_eq!(changed, ta.len(), "every tile was restyled");
 
     // The assembled set passes the Khronos glTF validator.
@@ -232,10 +262,11 @@ fn farm_round_trip(side: u32, shards: usize) {
         .filter(|p| p.extension().is_some_and(|e| e == "glb"))
         .collect();
     assert_eq!(glbs.len(), (side * side) as usize);
-    let validate = Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/gltf_validate.sh"))
-        .args(&glbs)
-        .output()
-        .unwrap();
+    let validate =
+        Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/gltf_validate.sh"))
+            .args(&glbs)
+            .output()
+            .unwrap();
     ok(&validate);
 }
 
@@ -278,7 +309,10 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "0"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "{err}");
-    assert!(err.contains("maxStorageBufferRange") && err.contains("--resolution"), "{err}");
+    assert!(
+        err.contains("maxStorageBufferRange") && err.contains("--resolution"),
+        "{err}"
+    );
     // Refused before anything was written.
     assert!(!job.join("shards/0/run").exists());
     // A shard that does not exist is bad input, naming the range.

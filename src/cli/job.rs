@@ -164,11 +164,18 @@ fn run_shard(global: &Global, a: &RunArgs) -> anyhow::Result<()> {
             f.insert("done".into(), json!("now"));
             f.insert("trained_regions".into(), json!(report.regions));
             f.insert("distill_steps".into(), json!(report.distill_steps));
-            f.insert("psnr_db".into(), json!((report.psnr_db * 100.0).round() / 100.0));
+            f.insert(
+                "psnr_db".into(),
+                json!((report.psnr_db * 100.0).round() / 100.0),
+            );
             if let Some(at) = report.resumed_at {
                 f.insert("resumed_at_step".into(), json!(at));
             }
             f.insert("texels_baked".into(), json!(report.texels_baked));
+            // Where a shard's time goes, for sizing farm tasks.
+            for (stage, secs) in &report.stages {
+                f.insert(format!("{stage}_s"), json!((secs * 10.0).round() / 10.0));
+            }
             d
         }
     };

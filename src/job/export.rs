@@ -162,7 +162,10 @@ mod tests {
             out: Path::new("/farm/it's a job/assembled"),
             ..farm
         };
-        assert_eq!(openjd(&inside)["parameterDefinitions"][2]["default"], "assembled");
+        assert_eq!(
+            openjd(&inside)["parameterDefinitions"][2]["default"],
+            "assembled"
+        );
         assert_eq!(t["specificationVersion"], "jobtemplate-2023-09");
         let range = &t["steps"][0]["parameterSpace"]["taskParameterDefinitions"][0]["range"];
         assert_eq!(range, "0-7");

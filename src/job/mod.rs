@@ -167,7 +167,13 @@ pub fn partition(bounds: &[Aabb], texels: &[u64], n: usize) -> Result<Vec<Vec<u3
         )));
     }
     let mut out = Vec::with_capacity(n);
-    bisect((0..bounds.len() as u32).collect(), n, bounds, texels, &mut out);
+    bisect(
+        (0..bounds.len() as u32).collect(),
+        n,
+        bounds,
+        texels,
+        &mut out,
+    );
     for g in &mut out {
         g.sort_unstable();
     }
@@ -189,11 +195,7 @@ fn bisect(mut ids: Vec<u32>, n: usize, bounds: &[Aabb], texels: &[u64], out: &mu
         2
     };
     // Ties broken by id, so that the split is the same on every machine.
-    ids.sort_by(|&a, &b| {
-        centre(a)[axis]
-            .total_cmp(&centre(b)[axis])
-            .then(a.cmp(&b))
-    });
+    ids.sort_by(|&a, &b| centre(a)[axis].total_cmp(&centre(b)[axis]).then(a.cmp(&b)));
     let left_n = n / 2;
     let total: u64 = ids.iter().map(|&r| texels[r as usize]).sum();
     let target = total as f64 * left_n as f64 / n as f64;
@@ -260,8 +262,7 @@ pub fn plan(inputs: &PlanInputs<'_>) -> Result<Manifest> {
         ));
     }
     std::fs::create_dir_all(&dir.root).map_err(|e| Error::io(&dir.root, e))?;
-    let scene_path =
-        std::fs::canonicalize(inputs.scene).map_err(|e| Error::io(inputs.scene, e))?;
+    let scene_path = std::fs::canonicalize(inputs.scene).map_err(|e| Error::io(inputs.scene, e))?;
     let scene = RenderScene::open(&scene_path)?;
     let infos = scene.regions();
     let bounds = scene.region_bounds();
@@ -323,10 +324,11 @@ pub fn plan(inputs: &PlanInputs<'_>) -> Result<Manifest> {
     })?;
     let (style_labels, _) = stylize::style_labels(cfg, &style_img)?;
     let labels_name = "style_labels.png".to_string();
-    let labels_rgb = image::RgbImage::from_fn(style_labels.width(), style_labels.height(), |x, y| {
-        let c = style_labels.get_pixel(x, y).0[0];
-        image::Rgb([c, c, c])
-    });
+    let labels_rgb =
+        image::RgbImage::from_fn(style_labels.width(), style_labels.height(), |x, y| {
+            let c = style_labels.get_pixel(x, y).0[0];
+            image::Rgb([c, c, c])
+        });
     preview::write_png(&labels_rgb, &dir.root.join(&labels_name))?;
     let (sky, _) = stylize::sky(cfg, &style_img, &style_labels)?;
     let sky_name = "sky".to_string();
@@ -407,7 +409,7 @@ impl Needs {
         let refuse = |what: String| {
             Err(Error::Unsupported(format!(
                 "{what} on {}; plan the job with smaller settings or run this shard on another \
-                 device (--device, STYLECITY_DEVICE)",
+                 device (STYLECITY_DEVICE)",
                 info.name
             )))
         };

@@ -593,7 +593,9 @@ impl RenderScene {
     /// made on the whole scene still applies.
     pub fn retain_regions(&mut self, regions: &[u32]) -> Result<()> {
         if !regions.windows(2).all(|w| w[0] < w[1])
-            || regions.last().is_some_and(|&r| r as usize >= self.regions.len())
+            || regions
+                .last()
+                .is_some_and(|&r| r as usize >= self.regions.len())
         {
             return Err(Error::InvalidInput(format!(
                 "a shard's regions must be ascending ids below {}",
