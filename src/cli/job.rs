@@ -202,7 +202,7 @@ fn assemble(global: &Global, a: &AssembleArgs) -> anyhow::Result<()> {
 }
 
 fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
-    Ok(std::path::absolute(p).with_context(|| format!("{}", p.display()))?)
+    std::path::absolute(p).with_context(|| p.display().to_string())
 }
 
 fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {

@@ -497,20 +497,17 @@ pub fn stylize(
     report.style_labels = source.into();
 
     let t = Instant::now();
-    let sky = match &cfg.sky_panorama {
-        // A shard makes no previews; the job's plan step made the sky once.
-        _ if job.part.is_some() => {
-            report.sky = "job".into();
-            None
+    // A shard makes no previews; the job's plan step made the sky once.
+    let sky = if job.part.is_some() {
+        report.sky = "job".into();
+        None
+    } else {
+        let (pano, source) = sky(cfg, &style_img, &style_labels)?;
+        if cfg.sky_panorama.is_none() {
+            pano.write(&dirs.sky())?;
         }
-        _ => {
-            let (pano, source) = sky(cfg, &style_img, &style_labels)?;
-            if cfg.sky_panorama.is_none() {
-                pano.write(&dirs.sky())?;
-            }
-            report.sky = source;
-            Some(pano)
-        }
+        report.sky = source;
+        Some(pano)
     };
     report.stages.push(("sky", t.elapsed().as_secs_f64()));
 
