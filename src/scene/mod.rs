@@ -731,3 +731,49 @@ fn chunk_of(local: &[RasterVertex], tris: &[u32], region: u32) -> Chunk {
         bounds,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One triangle per region at x = region id, and a texture per region of that colour.
+    fn three_regions() -> RenderScene {
+        let chunks = (0..3u32)
+            .map(|r| {
+                let v = |x: f32, y: f32| RasterVertex {
+                    position: [r as f32 + x, y, 0.0],
+                    uv: [x, y],
+                    semantic: 0,
+                };
+                chunk_of(&[v(0.0, 0.0), v(1.0, 0.0), v(0.0, 1.0)], &[0, 1, 2], r)
+            })
+            .collect();
+        let textures = (0..3u8)
+            .map(|r| image::RgbaImage::from_pixel(2 + r as u32, 2, image::Rgba([r, 0, 0, 255])))
+            .collect();
+        RenderScene::from_chunks(chunks, textures).unwrap()
+    }
+
+    #[test]
+    fn retain_regions_renumbers_and_keeps_the_frame() {
+        let mut s = three_regions();
+        let origin = s.origin;
+        s.retain_regions(&[0, 2]).unwrap();
+        assert_eq!(s.regions().len(), 2);
+        assert_eq!(
+            s.chunks.iter().map(|c| c.region).collect::<Vec<_>>(),
+            [0, 1]
+        );
+        // The kept region's texture and size follow it to its new id.
+        assert_eq!(s.regions()[1].width, 4);
+        assert_eq!(s.decode_region_texture(1).unwrap().get_pixel(0, 0).0[0], 2);
+        assert_eq!(s.origin, origin);
+        assert_eq!(s.bounds.min.x, 0.0);
+        assert_eq!(s.bounds.max.x, 3.0);
+        assert_eq!(s.region_bounds().len(), 2);
+
+        let mut s = three_regions();
+        assert!(s.retain_regions(&[2, 0]).is_err());
+        assert!(s.retain_regions(&[3]).is_err());
+    }
+}
