@@ -502,7 +502,7 @@ impl RenderScene {
                 chunks.push(chunk_of(&local, tris, region));
             }
         }
-        Ok(RenderScene {
+        let mut scene = RenderScene {
             path: path.to_path_buf(),
             origin,
             up,
@@ -513,12 +513,13 @@ impl RenderScene {
             semantic_maps: Vec::new(),
             skipped_meshes,
             skipped_triangles,
-        }
-        .finish())
+        };
+        scene.finish();
+        Ok(scene)
     }
 
     /// Numbers the triangles, sums the bounds and settles the up direction.
-    fn finish(mut self) -> RenderScene {
+    fn finish(&mut self) {
         let mut base = 0u32;
         let mut bounds = Aabb::EMPTY;
         for c in &mut self.chunks {
@@ -537,7 +538,6 @@ impl RenderScene {
         if o.length() > 6.0e6 {
             self.up = o.normalize();
         }
-        self
     }
 
     /// A scene built in memory (tests, benchmarks, generated scenes): `chunks` index into
@@ -571,7 +571,7 @@ impl RenderScene {
                 wrap: [Wrap::Repeat; 2],
             })
             .collect();
-        Ok(RenderScene {
+        let mut scene = RenderScene {
             path: PathBuf::from("memory"),
             origin: [0.0; 3],
             up: Vec3::Y,
@@ -582,8 +582,51 @@ impl RenderScene {
             semantic_maps: Vec::new(),
             skipped_meshes: 0,
             skipped_triangles: 0,
+        };
+        scene.finish();
+        Ok(scene)
+    }
+
+    /// Keeps only the triangles of `regions` (ascending, distinct scene region ids), which
+    /// become regions `0..regions.len()` in that order: a render-farm shard's part of the scene
+    /// ([`crate::job`]). The origin and up direction stay the whole scene's, so that a view plan
+    /// made on the whole scene still applies.
+    pub fn retain_regions(&mut self, regions: &[u32]) -> Result<()> {
+        if !regions.windows(2).all(|w| w[0] < w[1])
+            || regions
+                .last()
+                .is_some_and(|&r| r as usize >= self.regions.len())
+        {
+            return Err(Error::InvalidInput(format!(
+                "a shard's regions must be ascending ids below {}",
+                self.regions.len()
+            )));
         }
-        .finish())
+        let new_id: BTreeMap<u32, u32> = regions
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| (r, i as u32))
+            .collect();
+        self.chunks.retain(|c| new_id.contains_key(&c.region));
+        for c in &mut self.chunks {
+            c.region = new_id[&c.region];
+        }
+        pick(&mut self.regions, regions);
+        pick(&mut self.semantic_maps, regions);
+        if let Source::Memory(textures) = &mut self.source {
+            pick(textures, regions);
+        }
+        self.finish();
+        Ok(())
+    }
+
+    /// Each region's bounds: the union of its chunks'.
+    pub fn region_bounds(&self) -> Vec<Aabb> {
+        let mut out = vec![Aabb::EMPTY; self.regions.len()];
+        for c in &self.chunks {
+            out[c.region as usize] = out[c.region as usize].union(&c.bounds);
+        }
+        out
     }
 
     pub fn path(&self) -> &Path {
@@ -653,6 +696,15 @@ impl RenderScene {
     }
 }
 
+/// Keeps the entries of `v` at `regions` (ascending, in range), in that order.
+fn pick<T>(v: &mut Vec<T>, regions: &[u32]) {
+    let mut all: Vec<Option<T>> = std::mem::take(v).into_iter().map(Some).collect();
+    *v = regions
+        .iter()
+        .filter_map(|&r| all.get_mut(r as usize).and_then(Option::take))
+        .collect();
+}
+
 /// A chunk of the triangles `tris` (indices into `local`), with only the vertices they use.
 fn chunk_of(local: &[RasterVertex], tris: &[u32], region: u32) -> Chunk {
     let mut remap: BTreeMap<u32, u32> = BTreeMap::new();
@@ -677,5 +729,51 @@ fn chunk_of(local: &[RasterVertex], tris: &[u32], region: u32) -> Chunk {
         region,
         triangle_base: 0,
         bounds,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One triangle per region at x = region id, and a texture per region of that colour.
+    fn three_regions() -> RenderScene {
+        let chunks = (0..3u32)
+            .map(|r| {
+                let v = |x: f32, y: f32| RasterVertex {
+                    position: [r as f32 + x, y, 0.0],
+                    uv: [x, y],
+                    semantic: 0,
+                };
+                chunk_of(&[v(0.0, 0.0), v(1.0, 0.0), v(0.0, 1.0)], &[0, 1, 2], r)
+            })
+            .collect();
+        let textures = (0..3u8)
+            .map(|r| image::RgbaImage::from_pixel(2 + r as u32, 2, image::Rgba([r, 0, 0, 255])))
+            .collect();
+        RenderScene::from_chunks(chunks, textures).unwrap()
+    }
+
+    #[test]
+    fn retain_regions_renumbers_and_keeps_the_frame() {
+        let mut s = three_regions();
+        let origin = s.origin;
+        s.retain_regions(&[0, 2]).unwrap();
+        assert_eq!(s.regions().len(), 2);
+        assert_eq!(
+            s.chunks.iter().map(|c| c.region).collect::<Vec<_>>(),
+            [0, 1]
+        );
+        // The kept region's texture and size follow it to its new id.
+        assert_eq!(s.regions()[1].width, 4);
+        assert_eq!(s.decode_region_texture(1).unwrap().get_pixel(0, 0).0[0], 2);
+        assert_eq!(s.origin, origin);
+        assert_eq!(s.bounds.min.x, 0.0);
+        assert_eq!(s.bounds.max.x, 3.0);
+        assert_eq!(s.region_bounds().len(), 2);
+
+        let mut s = three_regions();
+        assert!(s.retain_regions(&[2, 0]).is_err());
+        assert!(s.retain_regions(&[3]).is_err());
     }
 }
