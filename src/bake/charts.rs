@@ -2,8 +2,12 @@
 //! gutters between charts are filled outward from the chart borders, so that bilinear lookups
 //! and mip levels near a border never mix in texels that no surface trained.
 
+use std::collections::HashMap;
+
 use crate::error::{Error, Result};
 use crate::field::Evaluator;
+use crate::render::sampler::footprint;
+use crate::scene::Wrap;
 
 /// A triangle in UV space (glTF convention: v grows downwards in the image).
 pub type UvTriangle = [[f32; 2]; 3];
@@ -135,9 +139,50 @@ pub fn dilate(rgb: &mut [[f32; 3]], mask: &[bool], width: u32, height: u32, gutt
     }
 }
 
+/// Colours a baked texture must show at points of it: at each seam pair's side on this region,
+/// the mean of the field's two sides ([`crate::scene::seam`]), so that both textures agree
+/// along the cut.
+pub struct SeamTargets<'a> {
+    /// The region's wrap modes, which fold the bilinear footprint of a point.
+    pub wrap: [Wrap; 2],
+    /// (uv, stored RGB) per point.
+    pub points: &'a [([f32; 2], [f32; 3])],
+}
+
+/// Rounds of [`blend_seams`]: each moves every texel by the mean miss of the points that read
+/// it; texels read by several points with different targets settle over a few rounds.
+const BLEND_ROUNDS: usize = 6;
+
+/// Moves the texels in `mask` under each seam point's bilinear footprint so that the bilinear
+/// colour there comes to the point's target (one point alone, all four texels in the mask: in
+/// one round). Texels outside the mask are left for the gutter's dilation.
+pub fn blend_seams(rgb: &mut [[f32; 3]], size: [u32; 2], mask: &[bool], seams: &SeamTargets<'_>) {
+    for _ in 0..BLEND_ROUNDS {
+        let mut moves: HashMap<usize, ([f32; 3], f32)> = HashMap::new();
+        for &(uv, target) in seams.points {
+            let (taps, [fx, fy]) = footprint(size, uv, seams.wrap);
+            let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+            let now: [f32; 3] =
+                std::array::from_fn(|k| (0..4).map(|i| w[i] * rgb[taps[i]][k]).sum::<f32>());
+            let miss: [f32; 3] = std::array::from_fn(|k| target[k] - now[k]);
+            for (&t, &wi) in taps.iter().zip(&w) {
+                if mask[t] && wi > 0.0 {
+                    let m = moves.entry(t).or_insert(([0.0; 3], 0.0));
+                    (0..3).for_each(|k| m.0[k] += wi * miss[k]);
+                    m.1 += wi;
+                }
+            }
+        }
+        for (t, (sum, wsum)) in moves {
+            (0..3).for_each(|k| rgb[t][k] += sum[k] / wsum);
+        }
+    }
+}
+
 /// Bakes `region` at `width`×`height` for its UV charts (`charts`, a [`chart_mask`] at that
 /// size): the field is evaluated at the chart texels and one texel around them (what bilinear
-/// filtering at a chart border reads), and `gutter` further rings are dilated. Returns RGB in
+/// filtering at a chart border reads), seam points are blended to their targets
+/// ([`blend_seams`]), and `gutter` further rings are dilated from the result. Returns RGB in
 /// [0,1], row-major. One evaluator serves every region of a bake, paging regions in as asked.
 pub fn bake_charts(
     eval: &mut Evaluator,
@@ -145,6 +190,7 @@ pub fn bake_charts(
     [width, height]: [u32; 2],
     charts: &[bool],
     gutter: u32,
+    seams: Option<&SeamTargets<'_>>,
 ) -> Result<Vec<[f32; 3]>> {
     super::check_request(eval.regions(), region, width, height)?;
     if charts.len() != width as usize * height as usize {
@@ -168,6 +214,9 @@ pub fn bake_charts(
     for (&i, c) in texels.iter().zip(colours) {
         rgb[i] = c;
     }
+    if let Some(seams) = seams {
+        blend_seams(&mut rgb, [width, height], &mask, seams);
+    }
     dilate(&mut rgb, &mask, width, height, gutter);
     Ok(rgb)
 }
@@ -175,6 +224,41 @@ pub fn bake_charts(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn blended_seam_points_show_their_targets() {
+        use crate::render::sampler::{bilinear, ColourSpace};
+        // A 16×16 texture of seeded noise; points every half texel down the column u = 0.25
+        // (between texel centres, so neighbouring points share taps), targets a ramp.
+        let (w, h) = (16u32, 16u32);
+        let mut rgb: Vec<[f32; 3]> = (0..w * h)
+            .map(|i| [0, 1, 2].map(|k| ((i * 7 + k * 13) % 17) as f32 / 16.0))
+            .collect();
+        let points: Vec<([f32; 2], [f32; 3])> = (0..28)
+            .map(|k| {
+                let v = (k as f32 + 2.5) / 32.0;
+                ([0.25, v], [v, 0.5, 1.0 - v])
+            })
+            .collect();
+        let mask = vec![true; (w * h) as usize];
+        let seams = SeamTargets {
+            wrap: [Wrap::Repeat; 2],
+            points: &points,
+        };
+        let miss = |rgb: &[[f32; 3]]| {
+            let at = |uv| bilinear(|i| rgb[i], [w, h], uv, seams.wrap, ColourSpace::Stored);
+            (points.iter())
+                .map(|&(uv, t)| (0..3).map(|k| (at(uv)[k] - t[k]).abs()).fold(0.0, f32::max))
+                .fold(0.0f32, f32::max)
+        };
+        let before = miss(&rgb);
+        let far = rgb[15 * 16 + 15];
+        blend_seams(&mut rgb, [w, h], &mask, &seams);
+        let after = miss(&rgb);
+        assert!(before > 0.3 && after < 0.02, "{before} -> {after}");
+        // Texels no point reads are left alone.
+        assert_eq!(rgb[15 * 16 + 15], far);
+    }
 
     #[test]
     fn mask_holds_exactly_the_texel_centres_inside() {

@@ -9,6 +9,9 @@ use image::imageops::FilterType;
 use serde_json::{json, Map};
 use stylecity::eval::{class_distances, ClassColours, Evaluator, PairFigures, Summary};
 use stylecity::labels;
+use stylecity::render::sampler::Texels;
+use stylecity::scene::seam::{SeamConfig, SeamGraph};
+use stylecity::scene::RenderScene;
 use stylecity::stylize::style::{load_style, Rgb};
 
 use super::vgg::load_weights;
@@ -40,6 +43,14 @@ pub struct EvalArgs {
     /// smallest patch).
     #[arg(long, default_value_t = 256)]
     style_size: u32,
+    /// The original scene (glTF/GLB, OBJ or 3D Tiles folder), for `seam_delta`: the mean
+    /// ΔE*ab across its seams (README, "Seams"), before and after.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// The restyled scene of the same geometry, for `seam_delta_after`; with --run, the run's
+    /// `scene/` copy of --scene by default.
+    #[arg(long = "stylized-scene", requires = "scene")]
+    stylized_scene: Option<PathBuf>,
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -142,8 +153,52 @@ fn load(path: &Path) -> anyhow::Result<Rgb> {
     Ok(Rgb::from_image(&img.to_rgb8()))
 }
 
+/// `seam_delta` of the original scene and, where one is given or the run holds one, of the
+/// restyled one: (pairs, before, after).
+fn seams(a: &EvalArgs) -> anyhow::Result<Option<(usize, f64, Option<f64>)>> {
+    let Some(original) = &a.scene else {
+        return Ok(None);
+    };
+    let scene = RenderScene::open(original)?;
+    let graph = SeamGraph::build(&scene, &SeamConfig::default());
+    let delta = |s: &RenderScene| {
+        graph.delta_by_region(s.regions().len(), |r| {
+            let img = Texels::from_rgba8(&s.decode_region_texture(r)?);
+            Ok((img, s.regions()[r].wrap))
+        })
+    };
+    let before = delta(&scene)?;
+    let main = if original.is_dir() {
+        PathBuf::from("tileset.json")
+    } else {
+        PathBuf::from(original.file_name().context("--scene names no file")?)
+    };
+    let stylized = match (&a.stylized_scene, &a.run) {
+        (Some(p), _) => Some(p.clone()),
+        (None, Some(run)) => Some(run.join("scene").join(main)),
+        (None, None) => None,
+    };
+    let Some(path) = stylized else {
+        return Ok(Some((graph.pairs.len(), before, None)));
+    };
+    let after = RenderScene::open(&path)
+        .with_context(|| format!("cannot open the restyled scene {}", path.display()))?;
+    let same = |r: &stylecity::scene::RegionInfo| (r.file.clone(), r.image, r.width, r.height);
+    if !after.regions().iter().map(same).eq(scene.regions().iter().map(same))
+        || after.triangle_count() != scene.triangle_count()
+    {
+        bail!(
+            "{} is not a restyle of {}: its textures or triangles differ",
+            path.display(),
+            original.display()
+        );
+    }
+    Ok(Some((graph.pairs.len(), before, Some(delta(&after)?))))
+}
+
 pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     let pairs = pairs(a)?;
+    let seams = seams(a)?;
     let style = load_style(&a.style)?;
     let style_labels = match &a.style_labels {
         Some(p) => labels::style::load(p, style.width(), style.height())?,
@@ -216,6 +271,13 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     }
     if let Some(least) = classes.iter().map(|d| d.moved()).reduce(f64::min) {
         m.insert("classes_moved_min".into(), round(least));
+    }
+    if let Some((n, before, after)) = seams {
+        m.insert("seam_pairs".into(), json!(n));
+        m.insert("seam_delta_before".into(), round(before));
+        if let Some(after) = after {
+            m.insert("seam_delta_after".into(), round(after));
+        }
     }
     summary(global, &m);
     Ok(())

@@ -91,6 +91,10 @@ pub struct Settings {
     /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 for the global term alone.
     #[arg(long = "semantic-weight", default_value_t = 0.1)]
     semantic_weight: f32,
+    /// w_s, the seam term's weight: the two sides of every cut between charts, textures or
+    /// tiles are pulled together (README, "Seams"); 0 turns it off.
+    #[arg(long = "seam-weight", default_value_t = stylecity::stylize::DEFAULT_SEAM_WEIGHT)]
+    seam_weight: f32,
     /// The style image's labels: a PNG of its size whose first channel is each pixel's class
     /// (0 sky, 1 building, 2 window, 3 road, 4 person, 5 plant, 6 car, 7 water, 8 lights), e.g.
     /// from an external segmenter. Without it, a heuristic finds sky, plant, ground and building.
@@ -164,6 +168,7 @@ impl Settings {
             photoreal_weight: self.photoreal_weight,
             photoreal_warmup: self.photoreal_warmup,
             semantic_weight: self.semantic_weight,
+            seam_weight: self.seam_weight,
             style_labels: self.style_labels.clone(),
             class_map: self.class_map.clone(),
             style_lr: self.lr,
@@ -373,6 +378,7 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
         ("style", r.style_loss),
         ("semantic", r.semantic_loss),
         ("photoreal", r.photoreal_loss),
+        ("seam", r.seam_loss),
     ];
     for (name, (start, end)) in terms {
         // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
@@ -382,6 +388,15 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
         );
         m.insert(format!("{name}_loss_end"), json!(round(end as f64, 1e4)));
     }
+    m.insert("seam_pairs".into(), json!(r.seam_pairs));
+    m.insert(
+        "seam_delta_before".into(),
+        json!(round(r.seam_delta.0, 1000.0)),
+    );
+    m.insert(
+        "seam_delta_after".into(),
+        json!(round(r.seam_delta.1, 1000.0)),
+    );
     m.insert("texels_baked".into(), json!(r.texels_baked));
     m.insert("skipped_meshes".into(), json!(r.skipped_meshes));
     m.insert("field_params".into(), json!(r.field_params));

@@ -10,4 +10,5 @@ pub mod matmul_tiled;
 pub mod matting;
 pub mod raster;
 pub mod reduce_moments;
+pub mod seam_l2;
 pub mod vgg;

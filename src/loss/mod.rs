@@ -46,6 +46,7 @@
 
 pub mod kernels;
 pub mod matting;
+pub mod seam;
 pub mod semantic;
 
 use std::sync::Arc;

@@ -50,16 +50,11 @@ impl Texels {
     }
 }
 
-/// The bilinear colour of the `size[0]`×`size[1]` texels `rgb` (texel `i` of them, row-major) at
-/// `uv`: texel centres at half-integers as in a GPU sampler, neighbours beyond an edge folded by
-/// the wrap modes in u and v, the four taps filtered in `space`.
-pub fn bilinear(
-    rgb: impl Fn(usize) -> [f32; 3],
-    size: [u32; 2],
-    uv: [f32; 2],
-    wrap: [Wrap; 2],
-    space: ColourSpace,
-) -> [f32; 3] {
+/// The four texels a bilinear lookup at `uv` reads (top-left, top-right, bottom-left,
+/// bottom-right, row-major indices into `size[0]`×`size[1]` texels) and its fractions in x and y:
+/// texel centres at half-integers as in a GPU sampler, neighbours beyond an edge folded by the
+/// wrap modes in u and v.
+pub fn footprint(size: [u32; 2], uv: [f32; 2], wrap: [Wrap; 2]) -> ([usize; 4], [f32; 2]) {
     let [w, h] = size;
     // f64: a large texture's texel index must not lose its fraction.
     let x = uv[0] as f64 * w as f64 - 0.5;
@@ -67,19 +62,31 @@ pub fn bilinear(
     let (x0, y0) = (x.floor(), y.floor());
     let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
     let (x0, y0) = (x0 as i64, y0 as i64);
-    let at = |xi: i64, yi: i64| {
-        let texel = rgb((wrap[1].fold(yi, h) * w + wrap[0].fold(xi, w)) as usize);
+    let at = |xi: i64, yi: i64| (wrap[1].fold(yi, h) * w + wrap[0].fold(xi, w)) as usize;
+    (
+        [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)],
+        [fx, fy],
+    )
+}
+
+/// The bilinear colour of the `size[0]`×`size[1]` texels `rgb` (texel `i` of them, row-major) at
+/// `uv`: the four texels of its [`footprint`], filtered in `space`.
+pub fn bilinear(
+    rgb: impl Fn(usize) -> [f32; 3],
+    size: [u32; 2],
+    uv: [f32; 2],
+    wrap: [Wrap; 2],
+    space: ColourSpace,
+) -> [f32; 3] {
+    let (taps, [fx, fy]) = footprint(size, uv, wrap);
+    let at = |i: usize| {
+        let texel = rgb(taps[i]);
         match space {
             ColourSpace::Stored => texel,
             ColourSpace::LinearFromSrgb => texel.map(srgb_to_linear),
         }
     };
-    let (a, b, c, d) = (
-        at(x0, y0),
-        at(x0 + 1, y0),
-        at(x0, y0 + 1),
-        at(x0 + 1, y0 + 1),
-    );
+    let (a, b, c, d) = (at(0), at(1), at(2), at(3));
     std::array::from_fn(|k| {
         let top = a[k] + (b[k] - a[k]) * fx;
         let bottom = c[k] + (d[k] - c[k]) * fx;

@@ -17,6 +17,7 @@ use stylecity_tiles::{mesh, Filter, GltfAsset, ObjScene, Refine, Scene, Tileset,
 use crate::bake::charts::UvTriangle;
 use crate::error::{Error, Result};
 
+pub mod seam;
 pub mod texture;
 
 /// Most triangles in one chunk: the unit of frustum culling and of GPU upload.

@@ -57,6 +57,9 @@ pub struct State {
     /// The local semantic style term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub semantic_loss: Vec<f32>,
+    /// The seam term (absent from checkpoints taken before it existed).
+    #[serde(default)]
+    pub seam_loss: Vec<f32>,
     /// The planned view (index into views.json) of each style step.
     #[serde(default)]
     pub views: Vec<u32>,
@@ -78,6 +81,7 @@ impl State {
             content_loss: Vec::new(),
             style_loss: Vec::new(),
             photoreal_loss: Vec::new(),
+            seam_loss: Vec::new(),
             semantic_loss: Vec::new(),
             views: Vec::new(),
             field_file: String::new(),

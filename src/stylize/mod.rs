@@ -22,13 +22,14 @@ mod distill;
 mod optimise;
 pub mod patches;
 mod previews;
+mod seams;
 pub mod style;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::bake::charts::{bake_charts, chart_mask};
+use crate::bake::charts::{bake_charts, chart_mask, SeamTargets};
 use crate::error::{Error, Result};
 use crate::field::{Evaluator, Field, FieldConfig, Paging};
 use crate::gpu::Context;
@@ -38,6 +39,8 @@ use crate::loss::LossConfig;
 use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::{plan, PlanConfig};
 use crate::render::preview;
+use crate::render::sampler::Texels;
+use crate::scene::seam::{SeamConfig, SeamGraph};
 use crate::scene::texture::RegionTexture;
 use crate::scene::RenderScene;
 use crate::sky::synth::{synthesize, SkyConfig};
@@ -50,6 +53,9 @@ use checkpoint::{Checkpoints, Stage, State};
 /// flattens on the measured photographs of smooth content; finely grained ones (weathered
 /// wood) keep gaining about 1.6 dB per tripling (README, "How big the field is").
 pub const DEFAULT_FIELD_BUDGET: f64 = 1.0;
+
+/// The seam term's weight by default (README, "Seams": measured on the tiled city).
+pub const DEFAULT_SEAM_WEIGHT: f32 = 1.0;
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
 #[derive(Clone, Debug)]
@@ -80,6 +86,9 @@ pub struct StylizeConfig {
     pub photoreal_warmup: u32,
     /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 leaves only the global term.
     pub semantic_weight: f32,
+    /// w_s, the seam term's weight ([`crate::loss::seam`]); 0 turns the term off (the bake
+    /// still blends seams).
+    pub seam_weight: f32,
     /// The style image's class ids (a PNG of its size); without one, the heuristic segmenter's.
     pub style_labels: Option<PathBuf>,
     /// The user's names for the scene's classes (`--class-map`).
@@ -141,6 +150,7 @@ impl Default for StylizeConfig {
             photoreal_weight: 1e-3,
             photoreal_warmup: 2,
             semantic_weight: 0.1,
+            seam_weight: DEFAULT_SEAM_WEIGHT,
             style_labels: None,
             class_map: None,
             distill_lr: 2e-2,
@@ -195,6 +205,7 @@ impl StylizeConfig {
             (self.style_weight, "--style-weight"),
             (self.photoreal_weight, "--photoreal-weight"),
             (self.semantic_weight, "--semantic-weight"),
+            (self.seam_weight, "--seam-weight"),
             (self.distill_lr, "distillation learning rate"),
             (self.style_lr, "--lr"),
             (self.texture_scale, "--texture-scale"),
@@ -238,6 +249,11 @@ pub struct StylizeReport {
     pub style_loss: (f32, f32),
     pub photoreal_loss: (f32, f32),
     pub semantic_loss: (f32, f32),
+    pub seam_loss: (f32, f32),
+    /// Seam pairs of the scene's seam graph, and `seam_delta` (mean ΔE*ab across them) of the
+    /// original textures and of the baked ones.
+    pub seam_pairs: usize,
+    pub seam_delta: (f64, f64),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
@@ -533,6 +549,9 @@ pub fn stylize(
         )?);
     }
     report.regions = regions;
+    let seams = SeamGraph::build(&scene, &SeamConfig::default());
+    report.seam_pairs = seams.pairs.len();
+    report.seam_delta.0 = seams.delta(|s| textures[s.region as usize].sample(s.uv));
     report.stages.push(("read", t.elapsed().as_secs_f64()));
 
     let fingerprint = fingerprint(scene_path, style_path, cfg)?;
@@ -607,6 +626,7 @@ pub fn stylize(
             views: &views,
             textures: &textures,
             paging: &paging(cfg, &dirs),
+            seams: &seams,
         };
         optimise::optimise(
             &inputs,
@@ -624,6 +644,7 @@ pub fn stylize(
     report.style_loss = ends(&state.style_loss);
     report.photoreal_loss = ends(&state.photoreal_loss);
     report.semantic_loss = ends(&state.semantic_loss);
+    report.seam_loss = ends(&state.seam_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));
 
     // Bake and write the scene back.
@@ -633,6 +654,7 @@ pub fn stylize(
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
     let baked_path = |r: usize| baked_dir.join(format!("{r}.png"));
+    let seam_targets = seam_targets(&mut eval, &seams, regions as usize)?;
     for (r, tex) in textures.iter().enumerate() {
         progress.event(&Event::Progress {
             stage: "bake",
@@ -651,12 +673,17 @@ pub fn stylize(
         } else {
             chart_mask(&scene.uv_triangles(r as u32), w, h)
         };
-        let rgb = bake_charts(&mut eval, r as u32, [w, h], &mask, cfg.gutter)?;
+        let targets = SeamTargets {
+            wrap: tex.wrap,
+            points: &seam_targets[r],
+        };
+        let rgb = bake_charts(&mut eval, r as u32, [w, h], &mask, cfg.gutter, Some(&targets))?;
         report.texels_baked += w as u64 * h as u64;
         // Streamed to disk so that no more than one baked texture is in memory at a time.
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
     }
     drop(eval);
+    report.seam_delta.1 = baked_seam_delta(&seams, &textures, &baked_path)?;
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
         let r = scene
@@ -739,6 +766,39 @@ fn fingerprint(scene: &Path, style: &Path, cfg: &StylizeConfig) -> Result<String
             .as_bytes()
         )
     ))
+}
+
+/// Per region, the seam points on it and the colour the bake must give them: the mean of the
+/// field's two sides of each pair.
+fn seam_targets(
+    eval: &mut Evaluator,
+    seams: &SeamGraph,
+    regions: usize,
+) -> Result<Vec<Vec<([f32; 2], [f32; 3])>>> {
+    let sides = || (seams.pairs.iter()).flat_map(|p| [p.a, p.b]);
+    let uv: Vec<[f32; 2]> = sides().map(|s| s.uv).collect();
+    let region: Vec<u32> = sides().map(|s| s.region).collect();
+    let rgb = eval.eval(&uv, &region)?;
+    let mut out = vec![Vec::new(); regions];
+    for (k, p) in seams.pairs.iter().enumerate() {
+        let (a, b) = (rgb[2 * k], rgb[2 * k + 1]);
+        let mean: [f32; 3] = std::array::from_fn(|c| 0.5 * (a[c] + b[c]));
+        out[p.a.region as usize].push((p.a.uv, mean));
+        out[p.b.region as usize].push((p.b.uv, mean));
+    }
+    Ok(out)
+}
+
+/// `seam_delta` of the baked textures, read back one at a time (as the write-back reads them).
+fn baked_seam_delta(
+    seams: &SeamGraph,
+    textures: &[RegionTexture],
+    baked: &dyn Fn(usize) -> PathBuf,
+) -> Result<f64> {
+    seams.delta_by_region(textures.len(), |r| {
+        let img = Texels::from_rgba8(&read_baked(&baked(r))?);
+        Ok((img, textures[r].wrap))
+    })
 }
 
 /// Means of the first and the last five values (single steps are noisy).

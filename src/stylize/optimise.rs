@@ -16,12 +16,14 @@ use crate::loss::matting::{MattingLoss, MattingStats};
 use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
 use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::ViewPlan;
+use crate::scene::seam::SeamGraph;
 use crate::scene::texture::RegionTexture;
 use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
 use super::patches::{nearest_patch, PatchBank};
+use super::seams::SeamStep;
 use super::{checkpointed, Event, Progress, StylizeConfig};
 
 /// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
@@ -63,6 +65,7 @@ pub(super) struct StyleInputs<'a> {
     pub views: &'a ViewPlan,
     pub textures: &'a [RegionTexture],
     pub paging: &'a Paging,
+    pub seams: &'a SeamGraph,
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
@@ -84,12 +87,15 @@ pub(super) fn optimise(
         views,
         textures,
         paging,
+        seams,
     } = *inputs;
     let adam = AdamConfig {
         lr: cfg.style_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::paged(ctx, field, view_batch(cfg), adam, paging)?;
+    let seam_step = SeamStep::new(ctx, seams, cfg.seam_weight)?;
+    let batch = view_batch(cfg) + seam_step.as_ref().map_or(0, SeamStep::batch);
+    let mut trainer = Trainer::paged(ctx, field, batch, adam, paging)?;
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
@@ -152,6 +158,7 @@ pub(super) fn optimise(
                 state.style_loss.push(0.0);
                 state.photoreal_loss.push(0.0);
                 state.semantic_loss.push(0.0);
+                state.seam_loss.push(0.0);
                 state.step += 1;
                 state.style_steps += 1;
                 continue;
@@ -191,7 +198,16 @@ pub(super) fn optimise(
             if cfg.epochs_per_level == 1 {
                 content_cache[which] = None;
             }
-            let (uv, region, grad) = scatter(&g, &s, &value.grad);
+            let (mut uv, mut region, mut grad) = scatter(&g, &s, &value.grad);
+            let seam = match &seam_step {
+                Some(step) => {
+                    let mut resident = vec![false; textures.len()];
+                    s.region.iter().for_each(|&r| resident[r as usize] = true);
+                    let key = cfg.seed ^ 0x5ea3_0000_0000 ^ state.style_steps;
+                    step.append(&mut trainer, &resident, key, (&mut uv, &mut region, &mut grad))?
+                }
+                None => 0.0,
+            };
             trainer.step_output_grad(&Batch {
                 uv: &uv,
                 region: &region,
@@ -202,6 +218,7 @@ pub(super) fn optimise(
             state.style_loss.push(value.style);
             state.photoreal_loss.push(photoreal);
             state.semantic_loss.push(value.semantic);
+            state.seam_loss.push(seam);
             state.step += 1;
             state.style_steps += 1;
             progress.event(&Event::Step {

@@ -754,7 +754,7 @@ fn bake_charts_matches_the_evaluator_inside_charts() {
     let tri = [[0.05, 0.1], [0.6, 0.2], [0.3, 0.9]];
     let mask = chart_mask(&[tri], w, h);
     let mut eval = Evaluator::new(&ctx, &f, 1 << 18).unwrap();
-    let rgb = bake_charts(&mut eval, 1, [w, h], &mask, 3).unwrap();
+    let rgb = bake_charts(&mut eval, 1, [w, h], &mask, 3, None).unwrap();
     let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
     assert!(inside.len() > 10);
     let uv: Vec<[f32; 2]> = inside
@@ -774,6 +774,6 @@ fn bake_charts_matches_the_evaluator_inside_charts() {
     );
     // Every texel has a finite colour in [0,1], gutters included.
     assert!(rgb.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
-    assert!(bake_charts(&mut eval, 2, [w, h], &mask, 3).is_err());
-    assert!(bake_charts(&mut eval, 1, [w, h + 1], &mask, 3).is_err());
+    assert!(bake_charts(&mut eval, 2, [w, h], &mask, 3, None).is_err());
+    assert!(bake_charts(&mut eval, 1, [w, h + 1], &mask, 3, None).is_err());
 }

@@ -12,6 +12,7 @@ mod patches;
 mod raster;
 mod recorder;
 mod reduce_moments;
+mod seam;
 mod stylize;
 mod validation;
 mod vgg;
