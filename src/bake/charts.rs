@@ -150,8 +150,10 @@ pub struct SeamTargets<'a> {
 }
 
 /// Rounds of [`blend_seams`]: each moves every texel by the mean miss of the points that read
-/// it; texels read by several points with different targets settle over a few rounds.
-const BLEND_ROUNDS: usize = 6;
+/// it. Texels read by several points with different targets settle slowly: points every half
+/// texel along a ramp miss by 0.029 after 6 rounds, 0.006 after 24 (the unit test's case);
+/// a round costs four texel updates a point.
+const BLEND_ROUNDS: usize = 24;
 
 /// Moves the texels in `mask` under each seam point's bilinear footprint so that the bilinear
 /// colour there comes to the point's target (one point alone, all four texels in the mask: in
@@ -255,7 +257,7 @@ mod tests {
         let far = rgb[15 * 16 + 15];
         blend_seams(&mut rgb, [w, h], &mask, &seams);
         let after = miss(&rgb);
-        assert!(before > 0.3 && after < 0.02, "{before} -> {after}");
+        assert!(before > 0.3 && after < 0.01, "{before} -> {after}");
         // Texels no point reads are left alone.
         assert_eq!(rgb[15 * 16 + 15], far);
     }
