@@ -42,3 +42,70 @@ fn eval_of_identical_folders_is_perfect() {
     assert_eq!(figures["style_before"], figures["style_after"]);
     assert!(figures["style_after"].as_f64().unwrap() > 0.0);
 }
+
+/// Two copies of one view, for the runs below that need a before/after pair.
+fn one_pair(dir: &std::path::Path) {
+    for name in ["before", "after"] {
+        let folder = dir.join(name);
+        std::fs::create_dir(&folder).unwrap();
+        image::RgbImage::from_pixel(64, 64, image::Rgb([90, 120, 150]))
+            .save(folder.join("v.png"))
+            .unwrap();
+    }
+}
+
+const BOX: &str = "/usr/share/assimp/models/glTF2/BoxTextured-glTF/BoxTextured.gltf";
+
+#[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+)]
+fn eval_reports_seam_delta_of_both_scenes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    one_pair(dir.path());
+    let styles = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
+    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .arg("eval")
+        .arg("--before")
+        .arg(dir.path().join("before"))
+        .arg("--after")
+        .arg(dir.path().join("after"))
+        .args(["--scene", BOX, "--stylized-scene", BOX])
+        .args(["--style", &format!("{styles}/venice_sunset.png"), "--json"])
+        .output()
+        .expect("run stylecity");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let figures: serde_json::Value = serde_json::from_slice(&run.stdout).expect("one JSON object");
+    // The box's faces are separate charts of one logo texture: their edges do not match.
+    assert!(figures["seam_pairs"].as_u64().unwrap() > 0);
+    assert!(figures["seam_delta_before"].as_f64().unwrap() > 1.0);
+    assert_eq!(figures["seam_delta_before"], figures["seam_delta_after"]);
+}
+
+/// The same box packed as a GLB names its regions by another file: it is not the written-back
+/// copy of the glTF, whose regions the seam pairs index.
+#[test]
+fn eval_refuses_a_stylized_scene_that_is_not_a_copy() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    one_pair(dir.path());
+    let glb = "/usr/share/assimp/models/glTF2/BoxTextured-glTF-Binary/BoxTextured.glb";
+    let styles = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
+    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .arg("eval")
+        .arg("--before")
+        .arg(dir.path().join("before"))
+        .arg("--after")
+        .arg(dir.path().join("after"))
+        .args(["--scene", BOX, "--stylized-scene", glb])
+        .args(["--style", &format!("{styles}/venice_sunset.png")])
+        .output()
+        .expect("run stylecity");
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success());
+    assert!(err.contains("is not a restyle of"), "{err}");
+}

@@ -44,9 +44,16 @@ fn tile_borders_of_the_tiled_city_are_seams_whose_sides_agree() {
     // The tile borders cut the ground and every building they cross.
     assert!(g.region_edges >= 10, "{} tile-border edges", g.region_edges);
     assert!(g.edges > g.region_edges, "chart seams inside tiles too");
-    let border: Vec<_> = g.pairs.iter().filter(|p| p.a.region != p.b.region).collect();
+    let border: Vec<_> = g
+        .pairs
+        .iter()
+        .filter(|p| p.a.region != p.b.region)
+        .collect();
     for p in &border {
-        let (a, b) = (&scene.regions()[p.a.region as usize], &scene.regions()[p.b.region as usize]);
+        let (a, b) = (
+            &scene.regions()[p.a.region as usize],
+            &scene.regions()[p.b.region as usize],
+        );
         assert_ne!(a.file, b.file, "a tile border joins two tiles' files");
     }
     // The tiles' textures are baked from one atlas: across the borders both sides show the same
@@ -57,7 +64,9 @@ fn tile_borders_of_the_tiled_city_are_seams_whose_sides_agree() {
         .map(|(_, &c)| c)
         .collect();
     let matched = seam_delta(across.iter().copied());
-    let shuffled = seam_delta((0..across.len()).map(|i| [across[i][0], across[(i * 7919 + 13) % across.len()][1]]));
+    let shuffled = seam_delta(
+        (0..across.len()).map(|i| [across[i][0], across[(i * 7919 + 13) % across.len()][1]]),
+    );
     assert!(
         matched < 0.35 * shuffled,
         "seam_delta across tile borders {matched:.2}, of shuffled pairs {shuffled:.2}"

@@ -163,7 +163,12 @@ pub fn blend_seams(rgb: &mut [[f32; 3]], size: [u32; 2], mask: &[bool], seams: &
         let mut moves: HashMap<usize, ([f32; 3], f32)> = HashMap::new();
         for &(uv, target) in seams.points {
             let (taps, [fx, fy]) = footprint(size, uv, seams.wrap);
-            let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+            let w = [
+                (1.0 - fx) * (1.0 - fy),
+                fx * (1.0 - fy),
+                (1.0 - fx) * fy,
+                fx * fy,
+            ];
             let now: [f32; 3] =
                 std::array::from_fn(|k| (0..4).map(|i| w[i] * rgb[taps[i]][k]).sum::<f32>());
             let miss: [f32; 3] = std::array::from_fn(|k| target[k] - now[k]);

@@ -184,7 +184,11 @@ fn seams(a: &EvalArgs) -> anyhow::Result<Option<(usize, f64, Option<f64>)>> {
     let after = RenderScene::open(&path)
         .with_context(|| format!("cannot open the restyled scene {}", path.display()))?;
     let same = |r: &stylecity::scene::RegionInfo| (r.file.clone(), r.image, r.width, r.height);
-    if !after.regions().iter().map(same).eq(scene.regions().iter().map(same))
+    if !after
+        .regions()
+        .iter()
+        .map(same)
+        .eq(scene.regions().iter().map(same))
         || after.triangle_count() != scene.triangle_count()
     {
         bail!(

@@ -64,7 +64,12 @@ pub fn footprint(size: [u32; 2], uv: [f32; 2], wrap: [Wrap; 2]) -> ([usize; 4], 
     let (x0, y0) = (x0 as i64, y0 as i64);
     let at = |xi: i64, yi: i64| (wrap[1].fold(yi, h) * w + wrap[0].fold(xi, w)) as usize;
     (
-        [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)],
+        [
+            at(x0, y0),
+            at(x0 + 1, y0),
+            at(x0, y0 + 1),
+            at(x0 + 1, y0 + 1),
+        ],
         [fx, fy],
     )
 }

@@ -100,7 +100,9 @@ fn weld(positions: &[Vec3], tol: f32) -> (Vec<u32>, Vec<Vec3>) {
                     let Some(list) = grid.get(&(c + glam::IVec3::new(dx, dy, dz))) else {
                         continue;
                     };
-                    if let Some(&id) = list.iter().find(|&&id| reps[id as usize].distance(p) <= tol)
+                    if let Some(&id) = list
+                        .iter()
+                        .find(|&&id| reps[id as usize].distance(p) <= tol)
                     {
                         found = Some(id);
                         break 'search;
@@ -329,7 +331,13 @@ mod tests {
         let left = quad([0.0; 3], x, z, [0.0, 0.0], 1.0);
         // The right tile starts where the left ends, up to `offset` away (weld tolerance).
         let right = quad([1.0 + offset, 0.0, 0.0], x, z, [0.0, 0.0], 0.5);
-        let up = quad([2.0 + offset, 0.0, 0.0], [0.0, 1.0, 0.0], z, [0.5, 0.5], 0.5);
+        let up = quad(
+            [2.0 + offset, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            z,
+            [0.5, 0.5],
+            0.5,
+        );
         let tex = |w| image::RgbaImage::new(w, w);
         RenderScene::from_chunks(
             vec![chunk(left, 0), chunk(right, 1), chunk(up, 1)],
@@ -348,18 +356,30 @@ mod tests {
         // The border is 8 texels long on the left's side, 8 on the right's (0.5 of 16):
         // 8 pairs; the fold is 8 texels on both charts of region 1.
         assert_eq!(g.pairs.len(), 16);
-        let border: Vec<_> = g.pairs.iter().filter(|p| p.a.region != p.b.region).collect();
+        let border: Vec<_> = g
+            .pairs
+            .iter()
+            .filter(|p| p.a.region != p.b.region)
+            .collect();
         assert_eq!(border.len(), 8);
         for p in &border {
             assert!((p.position[0] - 1.0).abs() < 1e-6 && p.position[1] == 0.0);
             let z = p.position[2];
-            let (l, r) = if p.a.region == 0 { (p.a, p.b) } else { (p.b, p.a) };
+            let (l, r) = if p.a.region == 0 {
+                (p.a, p.b)
+            } else {
+                (p.b, p.a)
+            };
             // Left square: u = x, v = z; the right one: u = 0.5 (x - 1), v = 0.5 z.
             assert!((l.uv[0] - 1.0).abs() < 1e-6 || l.uv[0] == 0.0, "{l:?}");
             assert!((l.uv[1] - z).abs() < 1e-6 && (r.uv[1] - 0.5 * z).abs() < 1e-6);
             assert!(r.uv[0].abs() < 1e-6);
         }
-        let fold: Vec<_> = g.pairs.iter().filter(|p| p.a.region == p.b.region).collect();
+        let fold: Vec<_> = g
+            .pairs
+            .iter()
+            .filter(|p| p.a.region == p.b.region)
+            .collect();
         for p in &fold {
             assert!((p.position[0] - 2.0).abs() < 1e-6);
             let us = [p.a.uv[0], p.b.uv[0]];
@@ -388,7 +408,7 @@ mod tests {
         assert_eq!(SeamGraph::build(&scene, &cfg).pairs.len(), 32);
         // One chart drawn twice over a shared edge, the second copy a whole tile over: the
         // same texels under a repeating wrap, so no seam.
-        let v = |p: [f32; 3], uv| vertex(p, uv);
+        let v = vertex;
         let chunk = Chunk {
             vertices: vec![
                 v([0.0, 0.0, 0.0], [0.2, 0.2]),

@@ -677,7 +677,14 @@ pub fn stylize(
             wrap: tex.wrap,
             points: &seam_targets[r],
         };
-        let rgb = bake_charts(&mut eval, r as u32, [w, h], &mask, cfg.gutter, Some(&targets))?;
+        let rgb = bake_charts(
+            &mut eval,
+            r as u32,
+            [w, h],
+            &mask,
+            cfg.gutter,
+            Some(&targets),
+        )?;
         report.texels_baked += w as u64 * h as u64;
         // Streamed to disk so that no more than one baked texture is in memory at a time.
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;

@@ -204,7 +204,12 @@ pub(super) fn optimise(
                     let mut resident = vec![false; textures.len()];
                     s.region.iter().for_each(|&r| resident[r as usize] = true);
                     let key = cfg.seed ^ 0x5ea3_0000_0000 ^ state.style_steps;
-                    step.append(&mut trainer, &resident, key, (&mut uv, &mut region, &mut grad))?
+                    step.append(
+                        &mut trainer,
+                        &resident,
+                        key,
+                        (&mut uv, &mut region, &mut grad),
+                    )?
                 }
                 None => 0.0,
             };

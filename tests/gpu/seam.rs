@@ -57,7 +57,17 @@ fn seam_l2_matches_cpu() {
                 weight as f64 * (0..3 * n).map(|i| d(i) * d(i)).sum::<f64>() / n as f64
             };
             let g: &[f32] = bytemuck::cast_slice(&got.grad);
-            check_gradient(&what, f, &rgb, g, 1e-3, Tol { abs: 1e-4, rel: 1e-3 });
+            check_gradient(
+                &what,
+                f,
+                &rgb,
+                g,
+                1e-3,
+                Tol {
+                    abs: 1e-4,
+                    rel: 1e-3,
+                },
+            );
         }
     }
     // Pairs need both sides.
