@@ -54,7 +54,8 @@ use checkpoint::{Checkpoints, Stage, State};
 /// wood) keep gaining about 1.6 dB per tripling (README, "How big the field is").
 pub const DEFAULT_FIELD_BUDGET: f64 = 1.0;
 
-/// The seam term's weight by default (README, "Seams": measured on the tiled city).
+/// The seam term's weight by default (README, "Seams": against 0 on the tiled city it lowered
+/// the baked seam_delta from 3.59 to 3.51 ΔE*ab; larger weights are not measured yet).
 pub const DEFAULT_SEAM_WEIGHT: f32 = 1.0;
 
 /// Everything a run can be told. The defaults are the paper's where it gives them.
