@@ -12,10 +12,37 @@ pub type UvTriangle = [[f32; 2]; 3];
 /// wrapped as a repeating sampler wraps them. Triangles too thin to hold a texel centre still
 /// mark the texels under their corners, so that no surface is left without a colour.
 pub fn chart_mask(triangles: &[UvTriangle], width: u32, height: u32) -> Vec<bool> {
+    let mut mask = vec![false; width as usize * height as usize];
+    if rasterise(triangles, width, height, &mut |i, _, _| mask[i] = true) == Raster::TilesAll {
+        mask.iter_mut().for_each(|m| *m = true);
+    }
+    mask
+}
+
+/// How [`rasterise`] ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Raster {
+    /// Every texel centre inside a triangle was visited.
+    Done,
+    /// A triangle tiles the texture several times over, so that every texel is on it (at many
+    /// places): rasterising stopped there.
+    TilesAll,
+}
+
+/// The chart rasteriser: visits `(texel, triangle, barycentrics)` for every texel centre of a
+/// `width`×`height` texture inside a triangle (UVs wrapped as a repeating sampler wraps them),
+/// and the texels under each triangle's corners (with that corner's barycentrics), so that
+/// slivers too thin to hold a texel centre still reach their texels. Barycentrics weigh the
+/// triangle's corners in order.
+pub fn rasterise(
+    triangles: &[UvTriangle],
+    width: u32,
+    height: u32,
+    visit: &mut dyn FnMut(usize, usize, [f64; 3]),
+) -> Raster {
     let (w, h) = (width as usize, height as usize);
-    let mut mask = vec![false; w * h];
     let wrap = |v: i64, n: usize| v.rem_euclid(n as i64) as usize;
-    for t in triangles {
+    for (k, t) in triangles.iter().enumerate() {
         if t.iter().flatten().any(|v| !v.is_finite()) {
             continue;
         }
@@ -23,17 +50,21 @@ pub fn chart_mask(triangles: &[UvTriangle], width: u32, height: u32) -> Vec<bool
             .iter()
             .map(|q| [q[0] as f64 * w as f64, q[1] as f64 * h as f64])
             .collect();
-        for q in &p {
-            mask[wrap(q[1].floor() as i64, h) * w + wrap(q[0].floor() as i64, w)] = true;
+        for (c, q) in p.iter().enumerate() {
+            let mut bary = [0.0; 3];
+            bary[c] = 1.0;
+            visit(
+                wrap(q[1].floor() as i64, h) * w + wrap(q[0].floor() as i64, w),
+                k,
+                bary,
+            );
         }
         let x0 = p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min);
         let x1 = p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max);
         let y0 = p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min);
         let y1 = p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max);
         if (x1 - x0) * (y1 - y0) > 4.0 * (w * h) as f64 {
-            // A triangle that tiles the texture several times covers all of it.
-            mask.iter_mut().for_each(|m| *m = true);
-            return mask;
+            return Raster::TilesAll;
         }
         let edge = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {
             (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
@@ -45,16 +76,20 @@ pub fn chart_mask(triangles: &[UvTriangle], width: u32, height: u32) -> Vec<bool
         for y in (y0 - 0.5).ceil() as i64..=(y1 - 0.5).floor() as i64 {
             for x in (x0 - 0.5).ceil() as i64..=(x1 - 0.5).floor() as i64 {
                 let c = [x as f64 + 0.5, y as f64 + 0.5];
-                let inside = [(0, 1), (1, 2), (2, 0)]
-                    .iter()
-                    .all(|&(i, j)| edge(p[i], p[j], c) * area.signum() >= 0.0);
-                if inside {
-                    mask[wrap(y, h) * w + wrap(x, w)] = true;
+                // Each corner's weight is the signed area of the triangle the other two make
+                // with the centre.
+                let bary = [
+                    edge(p[1], p[2], c) / area,
+                    edge(p[2], p[0], c) / area,
+                    edge(p[0], p[1], c) / area,
+                ];
+                if bary.iter().all(|&b| b >= 0.0) {
+                    visit(wrap(y, h) * w + wrap(x, w), k, bary);
                 }
             }
         }
     }
-    mask
+    Raster::Done
 }
 
 /// Grows `mask` by `texels` in the 8-neighbourhood.

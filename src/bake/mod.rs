@@ -2,6 +2,7 @@
 //! resolution, in row blocks so that memory stays bounded however large the output is.
 
 pub mod charts;
+pub mod lod;
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};

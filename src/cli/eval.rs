@@ -7,8 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _};
 use image::imageops::FilterType;
 use serde_json::{json, Map};
+use stylecity::eval::lod::lod_delta;
 use stylecity::eval::{class_distances, ClassColours, Evaluator, PairFigures, Summary};
 use stylecity::labels;
+use stylecity::render::plan::ViewPlan;
 use stylecity::stylize::style::{load_style, Rgb};
 
 use super::vgg::load_weights;
@@ -40,6 +42,10 @@ pub struct EvalArgs {
     /// smallest patch).
     #[arg(long, default_value_t = 256)]
     style_size: u32,
+    /// With --run: the 3D Tiles set the run restyled, for `lod_delta_before` (on it) and
+    /// `lod_delta_after` (on the run's scene/), over the run's planned views.
+    #[arg(long, requires = "run")]
+    scene: Option<PathBuf>,
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -217,6 +223,46 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     if let Some(least) = classes.iter().map(|d| d.moved()).reduce(f64::min) {
         m.insert("classes_moved_min".into(), round(least));
     }
+    if let (Some(scene), Some(run)) = (&a.scene, &a.run) {
+        lod_figures(&ctx, scene, run, &mut m)?;
+    }
     summary(global, &m);
+    Ok(())
+}
+
+/// Planned views `lod_delta` renders, spread evenly over the plan (every level is a distance).
+const LOD_VIEWS: usize = 8;
+
+/// `lod_delta_before` and `lod_delta_after` of a run over a tileset (`stylecity::eval::lod`).
+fn lod_figures(
+    ctx: &std::sync::Arc<stylecity::gpu::Context>,
+    scene: &Path,
+    run: &Path,
+    m: &mut Map<String, serde_json::Value>,
+) -> anyhow::Result<()> {
+    let plan = ViewPlan::load(&run.join("views.json"))?;
+    let n = plan.views.len();
+    let cameras: Vec<_> = (0..LOD_VIEWS.min(n))
+        .map(|i| plan.views[i * n / LOD_VIEWS.min(n)].camera())
+        .collect();
+    let main = if scene.is_dir() {
+        scene.join("tileset.json")
+    } else {
+        scene.to_path_buf()
+    };
+    let name = main.file_name().context("--scene names no file")?;
+    let after = run.join("scene").join(name);
+    let size = plan.width;
+    let before = lod_delta(ctx, &main, plan.origin, &cameras, size)
+        .with_context(|| format!("--scene {}", scene.display()))?;
+    let after = lod_delta(ctx, &after, plan.origin, &cameras, size)?;
+    eprintln!("lod pair  delta_e_before  delta_e_after");
+    for (b, a) in before.pairs.iter().zip(&after.pairs) {
+        eprintln!("{}-{}  {:.2}  {:.2}", b.0, b.1, b.2, a.2);
+    }
+    let round = |v: f64| json!((v * 1e4).round() / 1e4);
+    m.insert("lod_views".into(), json!(cameras.len()));
+    m.insert("lod_delta_before".into(), round(before.delta_e));
+    m.insert("lod_delta_after".into(), round(after.delta_e));
     Ok(())
 }

@@ -383,6 +383,9 @@ fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_jso
         m.insert(format!("{name}_loss_end"), json!(round(end as f64, 1e4)));
     }
     m.insert("texels_baked".into(), json!(r.texels_baked));
+    m.insert("lod_regions".into(), json!(r.lod_regions));
+    m.insert("lod_texels_baked".into(), json!(r.lod.texels_baked));
+    m.insert("lod_texels_kept".into(), json!(r.lod.texels_kept));
     m.insert("skipped_meshes".into(), json!(r.skipped_meshes));
     m.insert("field_params".into(), json!(r.field_params));
     // The field's f32 bytes against the 8-bit RGB textures it stands for.

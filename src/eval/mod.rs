@@ -16,6 +16,9 @@
 //!   `moved` = 1 − after/before is the share of the before-distance the restyle closed.
 //!
 //! The images are compared whole: a render's sky counts like the scene.
+//! - **lod_delta** ([`lod`]): the colour jump between adjacent levels of detail of a 3D Tiles set.
+
+pub mod lod;
 
 use std::sync::Arc;
 

@@ -174,6 +174,34 @@ pub struct RegionInfo {
     pub height: u32,
     /// Wrap modes in u and v.
     pub wrap: [Wrap; 2],
+    /// The geometric error of the tile that holds it (metres its surface may be off the
+    /// finest one's); 0 outside tilesets.
+    pub geometric_error: f64,
+}
+
+/// Which tiles of a 3D Tiles set a scene takes (other scenes are one level of detail).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Detail {
+    /// The finest detail, which views train: every leaf, and every tile whose children add to
+    /// it rather than replace it.
+    Finest,
+    /// The tiles with content that finer tiles replace (REPLACE-refined, not leaves): what
+    /// `bake::lod` bakes from the finest detail.
+    Replaced,
+    /// What a viewer shows with every tile refined down to this depth and no further: tiles
+    /// with content at that depth, and shallower leaves and ADD-refined tiles.
+    Level(u32),
+}
+
+impl Detail {
+    pub(crate) fn takes(self, tile: &stylecity_tiles::Tile) -> bool {
+        let kept = tile.leaf || tile.refine == Refine::Add;
+        match self {
+            Detail::Finest => kept,
+            Detail::Replaced => !kept,
+            Detail::Level(d) => tile.level == d || (tile.level < d && kept),
+        }
+    }
 }
 
 /// A label texture in a region's UV space (StyleCity's `seg_texture_index.png`): the class of
@@ -240,6 +268,7 @@ struct Pending {
     mesh: TriangleMesh,
     key: (String, usize),
     wrap: [Wrap; 2],
+    geometric_error: f64,
 }
 
 /// Texture → image and wrap modes of a glTF document, read through its JSON form so that this
@@ -271,6 +300,16 @@ impl RenderScene {
     /// Meshes without UVs or a base-colour texture cannot be restyled and are skipped (counted
     /// in `skipped_meshes`); a scene with none left is an error.
     pub fn open(path: &Path) -> Result<RenderScene> {
+        Self::open_detail(path, Detail::Finest, None)
+    }
+
+    /// [`RenderScene::open`] at another level of detail, optionally in the local frame of
+    /// `origin` (another detail's [`RenderScene::origin`]) so that the two share coordinates.
+    pub fn open_detail(
+        path: &Path,
+        detail: Detail,
+        origin: Option<[f64; 3]>,
+    ) -> Result<RenderScene> {
         let scene = Scene::open(path)?;
         let mut pending = Vec::new();
         let mut sizes: BTreeMap<(String, usize), (u32, u32)> = BTreeMap::new();
@@ -290,12 +329,18 @@ impl RenderScene {
                             let dims = stylecity_tiles::gltf::image_dimensions(&img, &what)?;
                             sizes.insert(key.clone(), dims);
                         }
-                        pending.push(Pending { mesh: m, key, wrap });
+                        pending.push(Pending {
+                            mesh: m,
+                            key,
+                            wrap,
+                            geometric_error: 0.0,
+                        });
                     } else {
                         pending.push(Pending {
                             mesh: m,
                             key: (String::new(), usize::MAX),
                             wrap,
+                            geometric_error: 0.0,
                         });
                     }
                 }
@@ -323,17 +368,18 @@ impl RenderScene {
                         mesh: m,
                         key,
                         wrap: [Wrap::Repeat; 2],
+                        geometric_error: 0.0,
                     });
                 }
                 (Source::Obj(obj), Vec3::Y)
             }
             Scene::Tileset(set) => {
-                Self::gather_tiles(&set, &mut pending, &mut sizes)?;
+                Self::gather_tiles(&set, detail, &mut pending, &mut sizes)?;
                 (Source::Tileset(set), Vec3::Z)
             }
         };
         let images = sizes;
-        let mut scene = Self::build(path, pending, &images, source, up)?;
+        let mut scene = Self::build(path, pending, &images, (source, up, origin))?;
         scene.load_obj_semantics()?;
         Ok(scene)
     }
@@ -376,14 +422,13 @@ impl RenderScene {
 
     fn gather_tiles(
         set: &Tileset,
+        detail: Detail,
         pending: &mut Vec<Pending>,
         sizes: &mut BTreeMap<(String, usize), (u32, u32)>,
     ) -> Result<()> {
         for tile in set.tiles(Filter::All) {
             let tile = tile?;
-            // The finest detail: leaves, plus every tile whose children add to it rather than
-            // replace it.
-            if !tile.leaf && tile.refine == Refine::Replace {
+            if !detail.takes(&tile) {
                 continue;
             }
             // Image indices are per model: a tile's contents (3D Tiles 1.1 allows several, say
@@ -416,7 +461,12 @@ impl RenderScene {
                             }
                             None => (String::new(), usize::MAX),
                         };
-                        pending.push(Pending { mesh: m, key, wrap });
+                        pending.push(Pending {
+                            mesh: m,
+                            key,
+                            wrap,
+                            geometric_error: tile.geometric_error,
+                        });
                     }
                 }
             }
@@ -428,8 +478,7 @@ impl RenderScene {
         path: &Path,
         pending: Vec<Pending>,
         sizes: &BTreeMap<(String, usize), (u32, u32)>,
-        source: Source,
-        up: Vec3,
+        (source, up, origin): (Source, Vec3, Option<[f64; 3]>),
     ) -> Result<RenderScene> {
         // The origin is the centre of the world box of every textured mesh, in f64.
         let mut lo = [f64::INFINITY; 3];
@@ -461,7 +510,7 @@ impl RenderScene {
                 ),
             ));
         }
-        let origin: [f64; 3] = std::array::from_fn(|d| (lo[d] + hi[d]) * 0.5);
+        let origin: [f64; 3] = origin.unwrap_or(std::array::from_fn(|d| (lo[d] + hi[d]) * 0.5));
         // Regions in a stable order: sorted by (file, image).
         let regions: Vec<RegionInfo> = sizes
             .iter()
@@ -471,6 +520,7 @@ impl RenderScene {
                 width,
                 height,
                 wrap: [Wrap::Repeat; 2],
+                geometric_error: 0.0,
             })
             .collect();
         let mut regions = regions;
@@ -483,6 +533,7 @@ impl RenderScene {
         for p in usable {
             let region = region_of[&p.key];
             regions[region as usize].wrap = p.wrap;
+            regions[region as usize].geometric_error = p.geometric_error;
             let uvs = p.mesh.uvs.as_ref().expect("checked above");
             let local: Vec<RasterVertex> = p
                 .mesh
@@ -569,6 +620,7 @@ impl RenderScene {
                 width: t.width(),
                 height: t.height(),
                 wrap: [Wrap::Repeat; 2],
+                geometric_error: 0.0,
             })
             .collect();
         Ok(RenderScene {

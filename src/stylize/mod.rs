@@ -29,6 +29,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::bake::charts::{bake_charts, chart_mask};
+use crate::bake::lod;
 use crate::error::{Error, Result};
 use crate::field::{Evaluator, Field, FieldConfig, Paging};
 use crate::gpu::Context;
@@ -247,6 +248,10 @@ pub struct StylizeReport {
     pub style_labels: String,
     pub scene_out: PathBuf,
     pub texels_baked: u64,
+    /// Coarser REPLACE-refined textures of a tileset baked from the finest surface
+    /// (`bake::lod`), and how their chart texels went.
+    pub lod_regions: u32,
+    pub lod: crate::bake::lod::Transfer,
     /// Meshes and triangles of the scene left out: no UVs or no base-colour texture.
     pub skipped_meshes: usize,
     pub skipped_triangles: usize,
@@ -656,18 +661,41 @@ pub fn stylize(
         // Streamed to disk so that no more than one baked texture is in memory at a time.
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
     }
+    // The coarser levels of detail, baked from the field on the finest surface.
+    let coarse = lod::coarse_levels(scene_path, &scene)?;
+    let coarse_path = |r: usize| baked_dir.join(format!("coarse_{r}.png"));
+    if let Some(coarse) = &coarse {
+        let finer = lod::SurfaceIndex::new(&scene);
+        let total = coarse.regions().len();
+        for r in 0..total {
+            progress.event(&Event::Progress {
+                stage: "lod",
+                done: r as u64,
+                total: total as u64,
+            });
+            if progress.cancelled() {
+                return Err(Error::Cancelled);
+            }
+            let original = coarse.decode_region_texture(r)?;
+            let mut colours = |uv: &[[f32; 2]], region: &[u32]| eval.eval(uv, region);
+            let (img, transfer) =
+                lod::bake_coarse(coarse, r as u32, &original, &finer, &mut colours, cfg.gutter)?;
+            report.lod += transfer;
+            report.lod_regions += 1;
+            write_baked(&img, &coarse_path(r))?;
+        }
+    }
     drop(eval);
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
-        let r = scene
-            .regions()
-            .iter()
-            .position(|info| info.file == id.file && info.image == id.image);
+        let is = |info: &crate::scene::RegionInfo| info.file == id.file && info.image == id.image;
+        let coarse_r = coarse.as_ref().and_then(|c| c.regions().iter().position(is));
         // A texture no textured triangle uses (e.g. on meshes without UVs) was never
         // trained: it is written back as it was.
-        match r {
-            Some(r) => Ok(read_baked(&baked_path(r))?),
-            None => Ok(img),
+        match (scene.regions().iter().position(is), coarse_r) {
+            (Some(r), _) => Ok(read_baked(&baked_path(r))?),
+            (None, Some(r)) => Ok(read_baked(&coarse_path(r))?),
+            (None, None) => Ok(img),
         }
     })?;
     report.scene_out = scene_out;

@@ -5,6 +5,7 @@ mod common;
 mod copy;
 mod eval;
 mod field;
+mod lod;
 mod loss;
 mod matmul_tiled;
 mod matting;
