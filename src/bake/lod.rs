@@ -295,7 +295,13 @@ pub fn bake_coarse(
     let mut points = vec![None; sw as usize * sh as usize];
     let raster = charts::rasterise(&uvs, sw, sh, &mut |i, k, bary| {
         let p = corners[k];
-        points[i].get_or_insert(p[0] * bary[0] as f32 + p[1] * bary[1] as f32 + p[2] * bary[2] as f32);
+        let at = p[0] * bary[0] as f32 + p[1] * bary[1] as f32 + p[2] * bary[2] as f32;
+        // A corner stands for a sample only where no triangle holds the sample's centre.
+        if bary.iter().all(|&b| b < 1.0) {
+            points[i] = Some(at);
+        } else {
+            points[i].get_or_insert(at);
+        }
     });
     let charts_mask = charts::chart_mask(&uvs, w, h);
     let mut rgb: Vec<[f32; 3]> = original
