@@ -43,7 +43,7 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
     let tiles = TilesConfig {
         tiles_per_side: 4,
         lod_levels: 3,
-        tile_texture_size: 64,
+        tile_texture_size: 256,
         origin: None,
     };
     generate_tiles(&city, &tiles, &set).unwrap();
