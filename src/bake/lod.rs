@@ -62,7 +62,11 @@ impl<'s> SurfaceIndex<'s> {
         let size = scene.bounds.size().max(Vec3::ZERO);
         // Cells about twice a mean triangle's side, so that each holds a few.
         let mut cell = (2.0 * (area / tris as f64).sqrt()).max(1e-6);
-        let cells = |c: f64| size.to_array().into_iter().map(move |s| (s as f64 / c).floor() + 1.0);
+        let cells = |c: f64| {
+            size.to_array()
+                .into_iter()
+                .map(move |s| (s as f64 / c).floor() + 1.0)
+        };
         while cells(cell).product::<f64>() > MAX_CELLS.min(8.0 * tris as f64 + 64.0) {
             cell *= 1.25;
         }
@@ -289,7 +293,8 @@ pub fn bake_coarse(
         }
     }
     let info = &coarse.regions()[region as usize];
-    let tolerance = (info.geometric_error as f32).max(MIN_TOLERANCE * coarse.bounds.size().length());
+    let tolerance =
+        (info.geometric_error as f32).max(MIN_TOLERANCE * coarse.bounds.size().length());
     // The 3D point of each sample, rasterised at SUPERSAMPLE× the texture's size.
     let (sw, sh) = (w * SUPERSAMPLE, h * SUPERSAMPLE);
     let mut points = vec![None; sw as usize * sh as usize];
@@ -383,12 +388,22 @@ mod tests {
         let fine = RenderScene::from_chunks(
             vec![
                 quad(
-                    [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]],
+                    [
+                        [0.0, 0.0, 0.0],
+                        [1.0, 0.0, 0.0],
+                        [1.0, 1.0, 0.0],
+                        [0.0, 1.0, 0.0],
+                    ],
                     [[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]],
                     0,
                 ),
                 quad(
-                    [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 1.0, 0.0], [1.0, 1.0, 0.0]],
+                    [
+                        [1.0, 0.0, 0.0],
+                        [2.0, 0.0, 0.0],
+                        [2.0, 1.0, 0.0],
+                        [1.0, 1.0, 0.0],
+                    ],
                     [[0.25, 0.0], [0.75, 0.0], [0.75, 0.5], [0.25, 0.5]],
                     1,
                 ),
@@ -401,20 +416,33 @@ mod tests {
         let coarse = RenderScene::from_chunks(
             vec![
                 quad(
-                    [[0.0, 0.0, 1e-4], [2.0, 0.0, 1e-4], [2.0, 1.0, 1e-4], [0.0, 1.0, 1e-4]],
+                    [
+                        [0.0, 0.0, 1e-4],
+                        [2.0, 0.0, 1e-4],
+                        [2.0, 1.0, 1e-4],
+                        [0.0, 1.0, 1e-4],
+                    ],
                     [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]],
                     0,
                 ),
                 Chunk {
                     indices: vec![0, 1, 2],
                     ..quad(
-                        [[0.0, 0.0, 3.0], [1.0, 0.0, 3.0], [1.0, 1.0, 3.0], [0.0, 0.0, 3.0]],
+                        [
+                            [0.0, 0.0, 3.0],
+                            [1.0, 0.0, 3.0],
+                            [1.0, 1.0, 3.0],
+                            [0.0, 0.0, 3.0],
+                        ],
                         [[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.0, 0.0]],
                         1,
                     )
                 },
             ],
-            vec![flat(8, 4, [128, 128, 128, 200]), flat(4, 4, [10, 20, 30, 255])],
+            vec![
+                flat(8, 4, [128, 128, 128, 200]),
+                flat(4, 4, [10, 20, 30, 255]),
+            ],
         )
         .unwrap();
         let index = SurfaceIndex::new(&fine);
@@ -433,7 +461,13 @@ mod tests {
             2,
         )
         .unwrap();
-        assert_eq!(t, Transfer { texels_baked: 32, texels_kept: 0 });
+        assert_eq!(
+            t,
+            Transfer {
+                texels_baked: 32,
+                texels_kept: 0
+            }
+        );
         let s = SUPERSAMPLE as f32;
         for (x, y, p) in img.enumerate_pixels() {
             let mut want = [0.0f32; 3];
@@ -453,7 +487,10 @@ mod tests {
             }
             for k in 0..3 {
                 let got = p.0[k] as f32 / 255.0;
-                assert!((got - want[k]).abs() <= 0.6 / 255.0, "texel {x},{y}: {p:?} for {want:?}");
+                assert!(
+                    (got - want[k]).abs() <= 0.6 / 255.0,
+                    "texel {x},{y}: {p:?} for {want:?}"
+                );
             }
             assert_eq!(p.0[3], 200, "alpha is kept");
         }
@@ -469,7 +506,9 @@ mod tests {
     fn closest_on_triangle_is_no_further_than_any_point_of_it() {
         let mut seed = 7u64;
         let mut rnd = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 33) as f32 / (1u64 << 31) as f32) * 4.0 - 2.0
         };
         for _ in 0..300 {

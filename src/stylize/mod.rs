@@ -662,6 +662,7 @@ pub fn stylize(
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
     }
     // The coarser levels of detail, baked from the field on the finest surface.
+    let t_lod = Instant::now();
     let coarse = lod::coarse_levels(scene_path, &scene)?;
     let coarse_path = |r: usize| baked_dir.join(format!("coarse_{r}.png"));
     if let Some(coarse) = &coarse {
@@ -678,18 +679,27 @@ pub fn stylize(
             }
             let original = coarse.decode_region_texture(r)?;
             let mut colours = |uv: &[[f32; 2]], region: &[u32]| eval.eval(uv, region);
-            let (img, transfer) =
-                lod::bake_coarse(coarse, r as u32, &original, &finer, &mut colours, cfg.gutter)?;
+            let (img, transfer) = lod::bake_coarse(
+                coarse,
+                r as u32,
+                &original,
+                &finer,
+                &mut colours,
+                cfg.gutter,
+            )?;
             report.lod += transfer;
             report.lod_regions += 1;
             write_baked(&img, &coarse_path(r))?;
         }
     }
+    let lod_s = t_lod.elapsed().as_secs_f64();
     drop(eval);
     let scene_out = dirs.scene();
     let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
         let is = |info: &crate::scene::RegionInfo| info.file == id.file && info.image == id.image;
-        let coarse_r = coarse.as_ref().and_then(|c| c.regions().iter().position(is));
+        let coarse_r = coarse
+            .as_ref()
+            .and_then(|c| c.regions().iter().position(is));
         // A texture no textured triangle uses (e.g. on meshes without UVs) was never
         // trained: it is written back as it was.
         match (scene.regions().iter().position(is), coarse_r) {
@@ -704,7 +714,10 @@ pub fn stylize(
         copy.files_written,
         copy.images_replaced
     );
-    report.stages.push(("bake", t.elapsed().as_secs_f64()));
+    report
+        .stages
+        .push(("bake", t.elapsed().as_secs_f64() - lod_s));
+    report.stages.push(("lod", lod_s));
 
     let t = Instant::now();
     let shown = previews::Inputs {

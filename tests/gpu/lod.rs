@@ -56,7 +56,9 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
         .collect();
     let texels: Vec<Texels> = styled.iter().map(Texels::from_rgba8).collect();
     let wraps: Vec<_> = finest.regions().iter().map(|r| r.wrap).collect();
-    let coarse = coarse_levels(&path, &finest).unwrap().expect("coarse tiles");
+    let coarse = coarse_levels(&path, &finest)
+        .unwrap()
+        .expect("coarse tiles");
     // 1 root and 2×2 tiles above the 4×4 leaves.
     assert_eq!((finest.regions().len(), coarse.regions().len()), (16, 5));
     let index = SurfaceIndex::new(&finest);
@@ -78,10 +80,7 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
         })
         .collect();
     // The coarse tiles are the same city: nearly every chart texel has finer surface under it.
-    assert!(
-        total.texels_baked > 20 * total.texels_kept,
-        "{total:?}"
-    );
+    assert!(total.texels_baked > 20 * total.texels_kept, "{total:?}");
 
     let find = |regions: &[stylecity::scene::RegionInfo], id: &stylecity_tiles::ImageId| {
         regions
@@ -121,7 +120,10 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
     );
     assert_eq!(before.pairs.len(), 2);
     assert!(before.delta_e > 0.0 && before.delta_e.is_finite());
-    assert!(after.delta_e <= before.delta_e, "{after:?} against {before:?}");
+    assert!(
+        after.delta_e <= before.delta_e,
+        "{after:?} against {before:?}"
+    );
     // Restyling the finest level alone makes colours jump; the metric must see it.
     assert!(without.delta_e > 2.0 * after.delta_e, "{without:?}");
 }
