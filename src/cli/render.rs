@@ -9,7 +9,7 @@ use serde_json::{json, Map};
 use stylecity::render::plan::{reference_cameras, CoverageTracker, ViewKind};
 use stylecity::render::preview::{self, Backdrop, RegionTextures};
 use stylecity::render::{plan, GBufferRenderer, PlanConfig, ViewPlan};
-use stylecity::scene::{Detail, RenderScene};
+use stylecity::scene::RenderScene;
 use stylecity::sky::Panorama;
 
 use super::{summary, Global};
@@ -88,10 +88,6 @@ pub struct RenderArgs {
     /// GPU memory for cached geometry, MiB.
     #[arg(long, default_value_t = 512)]
     gpu_budget_mib: u64,
-    /// A 3D Tiles set refined down to this tile depth and no further (a level of detail; the
-    /// views are those planned on its finest detail).
-    #[arg(long)]
-    level: Option<u32>,
 }
 
 fn bar(len: u64, what: &str) -> ProgressBar {
@@ -199,21 +195,8 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     };
     let background = [r, g, b].map(|c| preview::srgb_to_linear(c as f32 / 255.0));
     let sky = a.sky.as_deref().map(Panorama::load).transpose()?;
+    let scene = open_scene(&a.scene)?;
     let plan = ViewPlan::load(&a.views)?;
-    let scene = match a.level {
-        Some(level) => {
-            let levels = stylecity::eval::lod::content_levels(&a.scene)?;
-            if !levels.contains(&level) {
-                anyhow::bail!(
-                    "--level {level}: {} has content at tile depths {levels:?} (--level takes \
-                     one of them, of a 3D Tiles set)",
-                    a.scene.display()
-                );
-            }
-            RenderScene::open_detail(&a.scene, Detail::Level(level), Some(plan.origin))?
-        }
-        None => open_scene(&a.scene)?,
-    };
     if plan
         .origin
         .iter()
