@@ -7,8 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _};
 use image::imageops::FilterType;
 use serde_json::{json, Map};
+use stylecity::eval::lod::lod_delta;
 use stylecity::eval::{class_distances, ClassColours, Evaluator, PairFigures, Summary};
 use stylecity::labels;
+use stylecity::render::plan::ViewPlan;
 use stylecity::render::sampler::Texels;
 use stylecity::scene::seam::{SeamConfig, SeamGraph};
 use stylecity::scene::RenderScene;
@@ -44,7 +46,9 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 256)]
     style_size: u32,
     /// The original scene (glTF/GLB, OBJ or 3D Tiles folder), for `seam_delta`: the mean
-    /// ΔE*ab across its seams (README, "Seams"), before and after.
+    /// ΔE*ab across its seams (README, "Seams"), before and after; with --run and a 3D Tiles
+    /// set, also `lod_delta_before` (on it) and `lod_delta_after` (on the run's scene/), over
+    /// the run's planned views (README, "Levels of detail").
     #[arg(long)]
     scene: Option<PathBuf>,
     /// The restyled scene of the same geometry, for `seam_delta_after`; with --run, the run's
@@ -283,6 +287,50 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
             m.insert("seam_delta_after".into(), round(after));
         }
     }
+    // Levels of detail exist only in a 3D Tiles set.
+    let tileset = |p: &Path| p.is_dir() || p.extension().is_some_and(|e| e == "json");
+    if let (Some(scene), Some(run)) = (&a.scene, &a.run) {
+        if tileset(scene) {
+            lod_figures(&ctx, scene, run, &mut m)?;
+        }
+    }
     summary(global, &m);
+    Ok(())
+}
+
+/// Planned views `lod_delta` renders, spread evenly over the plan (every level is a distance).
+const LOD_VIEWS: usize = 8;
+
+/// `lod_delta_before` and `lod_delta_after` of a run over a tileset (`stylecity::eval::lod`).
+fn lod_figures(
+    ctx: &std::sync::Arc<stylecity::gpu::Context>,
+    scene: &Path,
+    run: &Path,
+    m: &mut Map<String, serde_json::Value>,
+) -> anyhow::Result<()> {
+    let plan = ViewPlan::load(&run.join("views.json"))?;
+    let n = plan.views.len();
+    let cameras: Vec<_> = (0..LOD_VIEWS.min(n))
+        .map(|i| plan.views[i * n / LOD_VIEWS.min(n)].camera())
+        .collect();
+    let main = if scene.is_dir() {
+        scene.join("tileset.json")
+    } else {
+        scene.to_path_buf()
+    };
+    let name = main.file_name().context("--scene names no file")?;
+    let after = run.join("scene").join(name);
+    let size = plan.width;
+    let before = lod_delta(ctx, &main, plan.origin, &cameras, size)
+        .with_context(|| format!("--scene {}", scene.display()))?;
+    let after = lod_delta(ctx, &after, plan.origin, &cameras, size)?;
+    eprintln!("lod pair  delta_e_before  delta_e_after");
+    for (b, a) in before.pairs.iter().zip(&after.pairs) {
+        eprintln!("{}-{}  {:.2}  {:.2}", b.0, b.1, b.2, a.2);
+    }
+    let round = |v: f64| json!((v * 1e4).round() / 1e4);
+    m.insert("lod_views".into(), json!(cameras.len()));
+    m.insert("lod_delta_before".into(), round(before.delta_e));
+    m.insert("lod_delta_after".into(), round(after.delta_e));
     Ok(())
 }
