@@ -114,6 +114,7 @@ pub(super) fn optimise(
         Some(style_labels),
         cfg.style_patches,
         cfg.seed,
+        cfg.resolution,
     )?;
     let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(bank.patches.len());
     for p in &bank.patches {

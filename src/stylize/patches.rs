@@ -2,7 +2,13 @@
 //!
 //! The bank: the whole style image and random crops of it of varied sizes (each side drawn
 //! between the smaller of 256 px and the image's side, and the image's side, so that the long
-//! side is at least 256 px or the image's), all at the image's native resolution. Each patch
+//! side is at least 256 px or the image's), cut at the image's native resolution and then each
+//! resized so that its long side is the views' ([`Patch::scaled`]): the paper renders at 512²
+//! against crops of at least 256 px, so its whole style image is about a view and a crop a
+//! zoom of up to 2× or more. Kept at their native size against the 96-128² views of a small
+//! run, every patch would be a zoom-out of 3-5×, whose VGG activations are about half a view's
+//! at every style tap (README, "The loss convention"): the style term would then mostly lower
+//! the views' contrast instead of moving their colours. Each patch
 //! carries a self-similarity descriptor D = sim(F, Fᵀ): the cosine similarity between every pair
 //! of cells of its VGG-19 relu3_1 features, the features first averaged over a fixed
 //! [`GRID`]×[`GRID`] grid of cells so that patches and views of any size compare. The bank and
@@ -11,6 +17,7 @@
 
 use std::sync::Arc;
 
+use image::imageops::FilterType;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -88,6 +95,28 @@ pub fn cut(style: &image::RgbImage, labels: Option<&image::GrayImage>, crop: Cro
     Patch { rgb, labels }
 }
 
+impl Patch {
+    /// The patch resized so that its long side is `long` pixels (its short side at least 16,
+    /// what VGG-19's pools need): colours with a triangle filter, which widens with the
+    /// reduction so that a downscale averages, labels by nearest pixel.
+    pub fn scaled(&self, long: u32) -> Patch {
+        let (w, h) = (self.rgb.width, self.rgb.height);
+        let k = long as f64 / w.max(h) as f64;
+        let side = |s: u32| ((s as f64 * k).round() as u32).max(16);
+        let (nw, nh) = (side(w), side(h));
+        use image::imageops::resize;
+        let rgb = resize(&self.rgb.to_image(), nw, nh, FilterType::Triangle);
+        let labels = self.labels.as_ref().map(|l| {
+            let img = image::GrayImage::from_raw(w, h, l.clone()).expect("one label per pixel");
+            resize(&img, nw, nh, FilterType::Nearest).into_raw()
+        });
+        Patch {
+            rgb: Rgb::from_image(&rgb),
+            labels,
+        }
+    }
+}
+
 /// The self-similarity descriptor of the `window` (in feature cells) of planar [C][H][W]
 /// features `features` of `channels`×`height`×`width`: the window averaged over a `grid`×`grid`
 /// grid of cells (a window narrower than the grid repeats its columns or rows), each cell's
@@ -153,8 +182,10 @@ pub struct PatchBank {
 
 impl PatchBank {
     /// Cuts the bank from `style` (and the same crops of its `labels`, of the image's size): the
-    /// whole image and `count` crops. One relu3_1 pass over the whole image gives every crop's
-    /// descriptor from its window of the features.
+    /// whole image and `count` crops, each resized to a long side of `view_long`, the views'
+    /// ([`Patch::scaled`]). One relu3_1 pass over the whole image gives every crop's descriptor
+    /// from its window of the features (cosine similarities of cells of a fixed grid, which
+    /// the resize leaves nearly as they are).
     pub fn new(
         ctx: &Arc<Context>,
         weights: &VggWeights,
@@ -162,6 +193,7 @@ impl PatchBank {
         labels: Option<&image::GrayImage>,
         count: u32,
         seed: u64,
+        view_long: u32,
     ) -> Result<PatchBank> {
         let net = Network::new(ctx, weights)?;
         let (w, h) = style.dimensions();
@@ -176,7 +208,7 @@ impl PatchBank {
         let mut patches = Vec::with_capacity(crops.len());
         let mut descriptors = Vec::with_capacity(crops.len());
         for c in &crops {
-            patches.push(cut(style, labels, *c));
+            patches.push(cut(style, labels, *c).scaled(view_long));
             // The crop's window of the features: what pooling floors, the window floors too.
             let (x, y) = ((c.x / scale).min(fw - 1), (c.y / scale).min(fh - 1));
             let window = Crop {
