@@ -325,6 +325,49 @@ mod tests {
         assert_eq!(cut(&s, None, crops(512, 384, 0, 0)[0]).labels, None);
     }
 
+    #[test]
+    fn scaled_patches_average_colours_and_keep_labels() {
+        // 512×384 of 2×2 black and white checks, labelled by column (left half 1, right 3):
+        // at 96 px each output pixel averages many checks, so the colour is mid-grey, and every
+        // label is still its column's.
+        let s = image::RgbImage::from_fn(512, 384, |x, y| {
+            image::Rgb([if (x / 2 + y / 2) % 2 == 0 { 0 } else { 255 }; 3])
+        });
+        let labels =
+            image::GrayImage::from_fn(512, 384, |x, _| image::Luma([1 + 2 * (x / 256) as u8]));
+        let p = cut(&s, Some(&labels), crops(512, 384, 0, 0)[0]).scaled(96);
+        assert_eq!((p.rgb.width, p.rgb.height), (96, 72));
+        assert!(
+            p.rgb.data.iter().all(|&v| (v - 0.5).abs() < 0.1),
+            "not averaged"
+        );
+        let l = p.labels.unwrap();
+        for (i, &class) in l.iter().enumerate() {
+            let x = i % 96;
+            let want = if x < 47 {
+                1
+            } else if x > 48 {
+                3
+            } else {
+                class
+            };
+            assert_eq!(class, want, "pixel {i}");
+        }
+        // An elongated crop keeps a short side VGG-19 can pool.
+        let thin = cut(
+            &s,
+            None,
+            Crop {
+                x: 0,
+                y: 0,
+                width: 512,
+                height: 20,
+            },
+        )
+        .scaled(96);
+        assert_eq!((thin.rgb.width, thin.rgb.height), (96, 16));
+    }
+
     /// Two channels over a 6×4 map: channel 0 on the left half, channel 1 on the right.
     fn halves(scale_right: f32) -> Vec<f32> {
         let (w, h) = (6, 4);
