@@ -2,6 +2,7 @@
 
 mod atlas;
 mod city;
+mod edit;
 mod eval;
 mod field;
 mod info;
@@ -88,6 +89,8 @@ enum Command {
     Stylize(stylize::StylizeArgs),
     /// The main job on the procedural demo city with a bundled style photo.
     Demo(stylize::DemoArgs),
+    /// Carry an edit of one rendered view (a recoloured façade, a sign) into the whole scene.
+    Edit(edit::EditArgs),
     /// A style-aligned 360° sky from a style image: EXR, PNG and CesiumJS sky-box faces.
     Sky(sky::SkyArgs),
     /// How a restyle did: eSSIM, perceptual and style distances, edge energy of before/after.
@@ -184,6 +187,7 @@ pub fn main() -> ExitCode {
         Command::Style2d(args) => style2d::run(&global, &args),
         Command::Stylize(args) => stylize::stylize(&global, &args),
         Command::Demo(args) => stylize::demo(&global, &args),
+        Command::Edit(args) => edit::run(&global, &args),
         Command::Eval(args) => eval::run(&global, &args),
         Command::Sky(args) => sky::run(&global, &args),
     };

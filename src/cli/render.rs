@@ -76,7 +76,7 @@ pub struct RenderArgs {
     #[arg(long)]
     limit: Option<usize>,
     /// Sky colour as sRGB 0-255 r,g,b.
-    #[arg(long, value_delimiter = ',', default_value = "135,185,235")]
+    #[arg(long, value_delimiter = ',', default_value = BACKGROUND)]
     background: Vec<u8>,
     /// A sky panorama (equirectangular, 2:1, EXR linear or PNG/JPEG sRGB; e.g. `stylecity
     /// sky`'s sky.exr) shown behind the scene instead of --background.
@@ -188,15 +188,13 @@ pub fn run_plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
-    let started = std::time::Instant::now();
-    let [r, g, b] = a.background[..] else {
-        anyhow::bail!("--background takes three numbers r,g,b (0-255)");
-    };
-    let background = [r, g, b].map(|c| preview::srgb_to_linear(c as f32 / 255.0));
-    let sky = a.sky.as_deref().map(Panorama::load).transpose()?;
-    let scene = open_scene(&a.scene)?;
-    let plan = ViewPlan::load(&a.views)?;
+/// `views`, checked to be a plan of `scene` (opened from `scene_path`).
+pub(super) fn load_plan(
+    views: &std::path::Path,
+    scene: &RenderScene,
+    scene_path: &std::path::Path,
+) -> anyhow::Result<ViewPlan> {
+    let plan = ViewPlan::load(views)?;
     if plan
         .origin
         .iter()
@@ -205,12 +203,32 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     {
         anyhow::bail!(
             "{} was planned for a scene with origin {:?}, but {} has origin {:?}; plan it again",
-            a.views.display(),
+            views.display(),
             plan.origin,
-            a.scene.display(),
+            scene_path.display(),
             scene.origin
         );
     }
+    Ok(plan)
+}
+
+/// The sky colour of `render --background` and `edit --background` (sRGB 0-255).
+pub(super) const BACKGROUND: &str = "135,185,235";
+
+/// `--background r,g,b` (sRGB 0-255) as the linear colour the shading takes.
+pub(super) fn background(rgb: &[u8]) -> anyhow::Result<[f32; 3]> {
+    let [r, g, b] = rgb[..] else {
+        anyhow::bail!("--background takes three numbers r,g,b (0-255)");
+    };
+    Ok([r, g, b].map(|c| preview::srgb_to_linear(c as f32 / 255.0)))
+}
+
+pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let background = background(&a.background)?;
+    let sky = a.sky.as_deref().map(Panorama::load).transpose()?;
+    let scene = open_scene(&a.scene)?;
+    let plan = load_plan(&a.views, &scene, &a.scene)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let textures = RegionTextures::load(&scene)?;
     let ctx = global.context()?;

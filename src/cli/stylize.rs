@@ -11,7 +11,7 @@ use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
 use stylecity::render::plan::PlanConfig;
-use stylecity::stylize::{self, Event, Monitor, StylizeConfig, StylizeReport};
+use stylecity::stylize::{self, Event, Mode, Monitor, StylizeConfig, StylizeReport};
 use stylecity::vgg::net::Tap;
 use stylecity::vgg::weights::{self, VggWeights};
 
@@ -20,6 +20,10 @@ use super::{summary, Global, ProgressMode};
 /// The style photo the demo uses: Venice at sunset, CC0 (Greg Zaal, HDRI Haven), credited in
 /// the README. Bundled in the binary so that the demo runs from any folder.
 const DEMO_STYLE: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.png");
+
+/// The painting `demo --artistic` uses: The Starry Night (Vincent van Gogh, 1889, public
+/// domain), the reproduction Debian's opencv-doc ships; credited in the README.
+const DEMO_PAINTING: &[u8] = include_bytes!("../../tools/data/paintings/starry_night.jpg");
 
 /// Grid parameters per texel of the full demo: enough that every 1024² atlas gets the largest
 /// table (2^18 entries per level); the grids are then 2.75× the default's.
@@ -47,8 +51,30 @@ pub struct StylizeArgs {
     resume: bool,
 }
 
+/// `--mode`: what the run aims at ([`Mode`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum ModeArg {
+    Photoreal,
+    Artistic,
+}
+
+impl From<ModeArg> for Mode {
+    fn from(m: ModeArg) -> Mode {
+        match m {
+            ModeArg::Photoreal => Mode::Photoreal,
+            ModeArg::Artistic => Mode::Artistic,
+        }
+    }
+}
+
 #[derive(clap::Args)]
 pub struct Settings {
+    /// photoreal (the main job) or artistic: an artwork as the style, with the paper's preset
+    /// (λ_pht = 0, λ_gs = 10, λ_ls = 1, no distillation: the field starts from its near-flat
+    /// random initialisation; the whole painting as the one style patch). The weight flags
+    /// below override the preset.
+    #[arg(long, value_enum, default_value_t = ModeArg::Photoreal)]
+    mode: ModeArg,
     /// Side of the square training views, in pixels.
     #[arg(long, default_value_t = 256)]
     resolution: u32,
@@ -79,18 +105,20 @@ pub struct Settings {
     /// λ_c, the content loss weight (paper: 10).
     #[arg(long = "content-weight", default_value_t = 10.0)]
     content_weight: f32,
-    /// λ_gs, the global style loss weight (paper: 1).
-    #[arg(long = "style-weight", default_value_t = 1.0)]
-    style_weight: f32,
-    /// λ_pht, the matting-Laplacian photorealism weight (paper: 1e-3; 0 turns the term off).
-    #[arg(long = "photoreal-weight", default_value_t = 1e-3)]
-    photoreal_weight: f32,
+    /// λ_gs, the global style loss weight (paper: 1; --mode artistic: 10).
+    #[arg(long = "style-weight")]
+    style_weight: Option<f32>,
+    /// λ_pht, the matting-Laplacian photorealism weight (paper: 1e-3; --mode artistic: 0, which
+    /// turns the term off).
+    #[arg(long = "photoreal-weight")]
+    photoreal_weight: Option<f32>,
     /// Levels before the photorealism term is switched on (the paper: two epochs).
     #[arg(long = "photoreal-warmup", default_value_t = 2)]
     photoreal_warmup: u32,
-    /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 for the global term alone.
-    #[arg(long = "semantic-weight", default_value_t = 0.1)]
-    semantic_weight: f32,
+    /// λ_ls, the local semantic style loss weight (paper: 0.1; --mode artistic: 1); 0 for the
+    /// global term alone.
+    #[arg(long = "semantic-weight")]
+    semantic_weight: Option<f32>,
     /// The style image's labels: a PNG of its size whose first channel is each pixel's class
     /// (0 sky, 1 building, 2 window, 3 road, 4 person, 5 plant, 6 car, 7 water, 8 lights), e.g.
     /// from an external segmenter. Without it, a heuristic finds sky, plant, ground and building.
@@ -149,7 +177,7 @@ pub struct Settings {
 
 impl Settings {
     fn config(&self) -> StylizeConfig {
-        let defaults = StylizeConfig::default();
+        let defaults = Mode::from(self.mode).apply(StylizeConfig::default());
         StylizeConfig {
             style_taps: self.style_taps.clone(),
             resolution: self.resolution,
@@ -160,10 +188,10 @@ impl Settings {
             distill_psnr_db: self.distill_psnr,
             distill_batch: self.distill_batch,
             content_weight: self.content_weight,
-            style_weight: self.style_weight,
-            photoreal_weight: self.photoreal_weight,
+            style_weight: self.style_weight.unwrap_or(defaults.style_weight),
+            photoreal_weight: self.photoreal_weight.unwrap_or(defaults.photoreal_weight),
             photoreal_warmup: self.photoreal_warmup,
-            semantic_weight: self.semantic_weight,
+            semantic_weight: self.semantic_weight.unwrap_or(defaults.semantic_weight),
             style_labels: self.style_labels.clone(),
             class_map: self.class_map.clone(),
             style_lr: self.lr,
@@ -200,6 +228,10 @@ pub struct DemoArgs {
     /// Continue an interrupted demo from its checkpoint.
     #[arg(long)]
     resume: bool,
+    /// The artistic mode (`stylize --mode artistic`) with a bundled painting, The Starry Night,
+    /// into OUT/artistic/ instead of OUT/stylized/.
+    #[arg(long)]
+    artistic: bool,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -252,7 +284,7 @@ fn parse_tap(name: &str) -> Result<Tap, String> {
 
 /// Reports a run's events as bars or JSON lines, and stops it (after a checkpoint) on SIGINT or
 /// SIGTERM.
-struct RunMonitor {
+pub(super) struct RunMonitor {
     bars: Bars,
     json: bool,
     stop: Arc<AtomicBool>,
@@ -261,7 +293,7 @@ struct RunMonitor {
 }
 
 impl RunMonitor {
-    fn new(mode: ProgressMode) -> anyhow::Result<RunMonitor> {
+    pub(super) fn new(mode: ProgressMode) -> anyhow::Result<RunMonitor> {
         let stop = Arc::new(AtomicBool::new(false));
         for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
             signal_hook::flag::register(signal, stop.clone())?;
@@ -272,6 +304,11 @@ impl RunMonitor {
             stop,
             stage: std::cell::RefCell::new((String::new(), Instant::now())),
         })
+    }
+
+    /// Closes the progress bars, before the summary line.
+    pub(super) fn finish(&self) {
+        self.bars.finish();
     }
 }
 
@@ -304,7 +341,7 @@ impl Monitor for RunMonitor {
 }
 
 /// The weights the losses use: the cache, fetched first when absent.
-fn weights_or_fetch() -> anyhow::Result<VggWeights> {
+pub(super) fn weights_or_fetch() -> anyhow::Result<VggWeights> {
     match VggWeights::load_default() {
         Ok(w) => Ok(w),
         Err(stylecity::Error::WeightsMissing { .. }) => {
@@ -335,12 +372,12 @@ fn run_stylize(
         resume,
     };
     let report = stylize::stylize(&ctx, &weights, &job, cfg, &monitor)?;
-    monitor.bars.finish();
+    monitor.finish();
     print_report(global, &report, extra);
     Ok(())
 }
 
-fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_json::Value>) {
+pub(super) fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_json::Value>) {
     let round = |v: f64, k: f64| (v * k).round() / k;
     if r.skipped_meshes > 0 {
         log::warn!(
@@ -476,6 +513,11 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             ..StylizeConfig::default()
         }
     };
+    let cfg = if a.artistic {
+        artistic_demo(cfg)
+    } else {
+        cfg
+    };
     let city_cfg = CityConfig {
         seed: a.seed,
         ..CityConfig::default()
@@ -484,13 +526,17 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     // The city is generated afresh unless a resumed run already has it: generation is
     // deterministic, so a regenerated city equals the one the checkpoint was taken on.
     let city = city::generate(&city_cfg, &city_dir)?;
-    let run_dir = a.out.join("stylized");
+    let run_dir = a.out.join(if a.artistic { "artistic" } else { "stylized" });
     if !a.resume {
         // Running the demo again starts it again; only an unfinished run is kept for --resume.
         stylize::checkpoint::clear_finished(&run_dir.join("checkpoint"))?;
     }
-    let style = a.out.join("style.png");
-    stylecity::io::write_atomic(&style, |w| std::io::Write::write_all(w, DEMO_STYLE))?;
+    let (style, bytes) = if a.artistic {
+        (a.out.join("painting.jpg"), DEMO_PAINTING)
+    } else {
+        (a.out.join("style.png"), DEMO_STYLE)
+    };
+    stylecity::io::write_atomic(&style, |w| std::io::Write::write_all(w, bytes))?;
     let mut extra = Map::new();
     extra.insert("city_triangles".into(), json!(city.triangles));
     extra.insert(
@@ -499,3 +545,18 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     );
     run_stylize(global, &city.gltf, &style, &run_dir, &cfg, a.resume, extra)
 }
+
+/// The demo's schedule in the artistic mode. Starting from a flat field, the city has to be
+/// drawn by the content term, which one epoch of the photoreal demo's learning rate leaves a
+/// grey haze (README, "The artistic mode").
+fn artistic_demo(cfg: StylizeConfig) -> StylizeConfig {
+    StylizeConfig {
+        epochs_per_level: ARTISTIC_EPOCHS,
+        style_lr: ARTISTIC_LR,
+        ..Mode::Artistic.apply(cfg)
+    }
+}
+
+/// Measured on the demo city (README, "The artistic mode").
+const ARTISTIC_EPOCHS: u32 = 2;
+const ARTISTIC_LR: f32 = 5e-2;

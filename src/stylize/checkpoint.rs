@@ -57,6 +57,9 @@ pub struct State {
     /// The local semantic style term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub semantic_loss: Vec<f32>,
+    /// L_edited of an edit run (empty otherwise).
+    #[serde(default)]
+    pub edited_loss: Vec<f32>,
     /// The planned view (index into views.json) of each style step.
     #[serde(default)]
     pub views: Vec<u32>,
@@ -79,6 +82,7 @@ impl State {
             style_loss: Vec::new(),
             photoreal_loss: Vec::new(),
             semantic_loss: Vec::new(),
+            edited_loss: Vec::new(),
             views: Vec::new(),
             field_file: String::new(),
         }

@@ -19,6 +19,8 @@
 pub mod checkpoint;
 mod deferred;
 mod distill;
+pub mod edit;
+pub mod mode;
 mod optimise;
 pub mod patches;
 mod previews;
@@ -45,6 +47,8 @@ use crate::sky::{valid_width, Panorama, MAX_WIDTH};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
+use edit::Edit;
+pub use mode::{Init, Mode};
 
 /// Grid parameters per texel by default: where distillation PSNR against parameters per texel
 /// flattens on the measured photographs of smooth content; finely grained ones (weathered
@@ -65,6 +69,9 @@ pub struct StylizeConfig {
     /// A cap on the steps of each level, which cuts its last epoch short (no view repeats
     /// within an epoch all the same); `None` runs every epoch whole.
     pub steps_per_level: Option<u32>,
+    /// How the field starts the style stage: distilled from the textures (the main job), or
+    /// from its random initialisation (the artistic mode, [`Mode::Artistic`]).
+    pub init: Init,
     /// Distillation step budget and PSNR target (whichever comes first).
     pub distill_steps: u32,
     pub distill_psnr_db: f64,
@@ -133,6 +140,7 @@ impl Default for StylizeConfig {
             levels: 5,
             epochs_per_level: 1,
             steps_per_level: None,
+            init: Init::Distill,
             distill_steps: 1000,
             distill_psnr_db: 35.0,
             distill_batch: 1 << 14,
@@ -238,6 +246,8 @@ pub struct StylizeReport {
     pub style_loss: (f32, f32),
     pub photoreal_loss: (f32, f32),
     pub semantic_loss: (f32, f32),
+    /// L_edited of an edit run ([`edit`]), (0, 0) otherwise.
+    pub edited_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
@@ -458,6 +468,37 @@ pub fn stylize(
     cfg: &StylizeConfig,
     progress: Progress<'_>,
 ) -> Result<StylizeReport> {
+    run(ctx, weights, job, cfg, None, progress)
+}
+
+/// Propagates an edit of one view ([`edit::prepare`]) into the scene: the whole job over the
+/// edit's plan, with the edited view (`job.style`) as the style and L_edited at that view.
+pub fn propagate_edit(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    job: &Job<'_>,
+    cfg: &StylizeConfig,
+    edit: &Edit,
+    progress: Progress<'_>,
+) -> Result<StylizeReport> {
+    let levels = edit.plan.views.iter().map(|v| v.level + 1).max().unwrap_or(0);
+    if (cfg.resolution, cfg.levels) != (edit.plan.width, levels as u32) {
+        return Err(Error::InvalidInput(format!(
+            "the edit's plan has {levels} levels of {}x{} views; the settings ask for {} of {}²",
+            edit.plan.width, edit.plan.height, cfg.levels, cfg.resolution
+        )));
+    }
+    run(ctx, weights, job, cfg, Some(edit), progress)
+}
+
+fn run(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    job: &Job<'_>,
+    cfg: &StylizeConfig,
+    edit: Option<&Edit>,
+    progress: Progress<'_>,
+) -> Result<StylizeReport> {
     let (scene_path, style_path, out, resume) = (job.scene, job.style, job.out, job.resume);
     cfg.validate()?;
     let t_all = Instant::now();
@@ -535,7 +576,13 @@ pub fn stylize(
     report.regions = regions;
     report.stages.push(("read", t.elapsed().as_secs_f64()));
 
-    let fingerprint = fingerprint(scene_path, style_path, cfg)?;
+    let mut fingerprint = fingerprint(scene_path, style_path, cfg)?;
+    if let Some(e) = edit {
+        // The style file is the edited view; which view it is and what counts of it are not.
+        let mask: Vec<u8> = e.mask.iter().map(|&m| (m * 255.0) as u8).collect();
+        let view = e.plan.views[e.view].index;
+        fingerprint += &format!(" edit_view={view} mask={:08x}", crc32fast::hash(&mask));
+    }
     let mut checkpoints = Checkpoints::new(&dirs.checkpoints())?;
     let (mut state, mut field) = if checkpoints.exists() {
         if !resume {
@@ -565,6 +612,10 @@ pub fn stylize(
 
     // Distillation.
     let t = Instant::now();
+    if state.stage == Stage::Distill && cfg.init == Init::Random {
+        // The artistic mode starts from the field's initialisation, a near-flat grey.
+        state.stage = Stage::Style;
+    }
     if state.stage == Stage::Distill {
         report.field_gpu_bytes = distill::distill(
             (ctx, &paging(cfg, &dirs)),
@@ -588,7 +639,10 @@ pub fn stylize(
         seed: cfg.seed,
         ..cfg.plan.clone()
     };
-    let views = plan(&scene, &plan_cfg)?;
+    let views = match edit {
+        Some(e) => e.plan.clone(),
+        None => plan(&scene, &plan_cfg)?,
+    };
     views.save(&dirs.views())?;
     report.views = views.views.len() as u32;
     report.stages.push(("plan", t.elapsed().as_secs_f64()));
@@ -607,6 +661,7 @@ pub fn stylize(
             views: &views,
             textures: &textures,
             paging: &paging(cfg, &dirs),
+            edit,
         };
         optimise::optimise(
             &inputs,
@@ -624,6 +679,7 @@ pub fn stylize(
     report.style_loss = ends(&state.style_loss);
     report.photoreal_loss = ends(&state.photoreal_loss);
     report.semantic_loss = ends(&state.semantic_loss);
+    report.edited_loss = ends(&state.edited_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));
 
     // Bake and write the scene back.

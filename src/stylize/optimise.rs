@@ -21,6 +21,7 @@ use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
+use super::edit::{Edit, EditTerm};
 use super::patches::{nearest_patch, PatchBank};
 use super::{checkpointed, Event, Progress, StylizeConfig};
 
@@ -63,6 +64,8 @@ pub(super) struct StyleInputs<'a> {
     pub views: &'a ViewPlan,
     pub textures: &'a [RegionTexture],
     pub paging: &'a Paging,
+    /// An edit run's edited view, whose term joins every step.
+    pub edit: Option<&'a Edit>,
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
@@ -84,12 +87,17 @@ pub(super) fn optimise(
         views,
         textures,
         paging,
+        edit,
     } = *inputs;
     let adam = AdamConfig {
         lr: cfg.style_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::paged(ctx, field, view_batch(cfg), adam, paging)?;
+    let edit = edit
+        .map(|e| EditTerm::new(e, renderer, textures))
+        .transpose()?;
+    let batch = view_batch(cfg) + edit.as_ref().map_or(0, |e| e.len() as u32);
+    let mut trainer = Trainer::paged(ctx, field, batch, adam, paging)?;
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
@@ -152,6 +160,9 @@ pub(super) fn optimise(
                 state.style_loss.push(0.0);
                 state.photoreal_loss.push(0.0);
                 state.semantic_loss.push(0.0);
+                if edit.is_some() {
+                    state.edited_loss.push(0.0);
+                }
                 state.step += 1;
                 state.style_steps += 1;
                 continue;
@@ -191,7 +202,15 @@ pub(super) fn optimise(
             if cfg.epochs_per_level == 1 {
                 content_cache[which] = None;
             }
-            let (uv, region, grad) = scatter(&g, &s, &value.grad);
+            let (mut uv, mut region, mut grad) = scatter(&g, &s, &value.grad);
+            if let Some(e) = &edit {
+                // One Adam step on the sum: the view's terms and L_edited at the edited view.
+                let (loss, edit_grad) = e.at(&mut trainer)?;
+                uv.extend_from_slice(&e.uv);
+                region.extend_from_slice(&e.region);
+                grad.extend(edit_grad);
+                state.edited_loss.push(loss);
+            }
             trainer.step_output_grad(&Batch {
                 uv: &uv,
                 region: &region,

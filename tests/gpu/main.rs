@@ -3,6 +3,7 @@
 mod atlas_sample;
 mod common;
 mod copy;
+mod edit;
 mod eval;
 mod field;
 mod loss;
