@@ -57,6 +57,7 @@ pub struct Prepared {
 
 /// How the original view is drawn: as `stylecity render` draws it, so that the pixels the user
 /// did not touch compare equal.
+#[derive(Clone, Copy, Debug)]
 pub struct RenderStyle {
     /// Linear RGB behind the scene.
     pub background: [f32; 3],

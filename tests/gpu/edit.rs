@@ -1,14 +1,13 @@
 //! 2D-to-3D edit propagation on a tiny procedural city: one façade recoloured in one view shows
 //! the new colour in a view the run never trained on, and the rest of the city keeps its own.
 
-use std::collections::HashSet;
+use std::collections::HashMap;
 
 use stylecity::labels::scene::{label_scene, ClassMap};
 use stylecity::labels::Class;
 use stylecity::render::gbuffer::{GBufferRenderer, BACKGROUND};
 use stylecity::render::plan::{plan, PlanConfig, ViewPlan};
 use stylecity::render::preview::{self, Backdrop, RegionTextures};
-use stylecity::render::GBuffer;
 use stylecity::scene::RenderScene;
 use stylecity::stylize::edit::{self, RenderStyle, Request};
 use stylecity::stylize::{propagate_edit, Job, Quiet, StylizeConfig};
@@ -18,23 +17,6 @@ use crate::stylize::{tiny_city, tiny_config};
 
 /// The colour painted over the façade: far from every colour of the city's atlases.
 const MAGENTA: [u8; 3] = [235, 30, 215];
-
-/// The texel each foreground sample of `g` reads: (region, column, row).
-fn texels(g: &GBuffer, scene: &RenderScene, sizes: &[(u32, u32)]) -> Vec<Option<[u32; 3]>> {
-    g.region
-        .iter()
-        .zip(&g.uv)
-        .map(|(&r, &uv)| {
-            (r != BACKGROUND).then(|| {
-                let wrap = scene.regions()[r as usize].wrap;
-                let (w, h) = sizes[r as usize];
-                let x = (wrap[0].fold_uv(uv[0]) * w as f32) as u32;
-                let y = (wrap[1].fold_uv(uv[1]) * h as f32) as u32;
-                [r, x.min(w - 1), y.min(h - 1)]
-            })
-        })
-        .collect()
-}
 
 /// sRGB 0-1 mean colour of the pixels of a one-sample render `px` that `keep` selects.
 fn mean_srgb(px: &[[f32; 3]], keep: &[bool]) -> [f32; 3] {
@@ -79,28 +61,51 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
         plan(&scene, &cfg).unwrap()
     };
     let views = planned(0);
-    let sizes: Vec<(u32, u32)> = (0..scene.regions().len())
-        .map(|r| scene.decode_region_texture(r).unwrap().dimensions())
-        .collect();
     let mut renderer = GBufferRenderer::new(&ctx, &scene, res, res, 1).unwrap();
 
-    // The edit: in the planned view that sees most of one building triangle, that triangle's
-    // pixels painted magenta.
-    let (view, triangle) = (views.views.iter())
-        .map(|v| {
-            let g = renderer.render(&v.camera()).unwrap();
-            let mut count = std::collections::HashMap::new();
-            for (&t, &c) in g.triangle.iter().zip(&g.semantic) {
-                if t != BACKGROUND && c == Class::Building as u8 {
-                    *count.entry(t).or_insert(0u32) += 1;
+    // The edit: one building triangle painted magenta in a planned view; the held-out view is
+    // one of another plan's. Of all such pairs, the triangle both see most of (the smaller of
+    // its two pixel counts).
+    let held_out = planned(7);
+    let mut building_pixels = |plan: &ViewPlan| -> Vec<HashMap<u32, usize>> {
+        (plan.views.iter())
+            .map(|v| {
+                let g = renderer.render(&v.camera()).unwrap();
+                let mut count = HashMap::new();
+                for (&t, &c) in g.triangle.iter().zip(&g.semantic) {
+                    if t != BACKGROUND && c == Class::Building as u8 {
+                        *count.entry(t).or_insert(0) += 1;
+                    }
                 }
-            }
-            let best = count.into_iter().max_by_key(|&(t, n)| (n, t)).unwrap();
-            (best.1, v.index, best.0)
+                count
+            })
+            .collect()
+    };
+    let (planned_counts, mut held_counts) = (building_pixels(&views), building_pixels(&held_out));
+    // Held out: no planned view looks from there (pivot views may coincide across seeds).
+    for (v, counts) in held_out.views.iter().zip(&mut held_counts) {
+        let same = |w: &stylecity::render::View| {
+            (v.world_to_camera.iter().zip(&w.world_to_camera)).all(|(a, b)| (a - b).abs() < 1e-3)
+        };
+        if views.views.iter().any(same) {
+            counts.clear();
+        }
+    }
+    let (seen, view, triangle, held) = (planned_counts.iter().enumerate())
+        .flat_map(|(a, counts)| {
+            let held_counts = &held_counts;
+            counts.iter().map(move |(&t, &n)| {
+                let (m, b) = (held_counts.iter().enumerate())
+                    .map(|(b, c)| (c.get(&t).copied().unwrap_or(0), b))
+                    .max()
+                    .unwrap();
+                (n.min(m), a, t, b)
+            })
         })
         .max()
-        .map(|(_, v, t)| (v, t))
         .unwrap();
+    assert!(seen >= 20, "no held-out view sees an edited façade ({seen} px)");
+    let view = views.views[view].index;
     let g_edit = renderer.render(&views.views[view].camera()).unwrap();
     let look = RenderStyle {
         background: [0.3, 0.5, 0.8],
@@ -118,37 +123,12 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
             edited.as_mut()[i * 3..i * 3 + 3].copy_from_slice(&MAGENTA);
         }
     }
-    let edited_texels: HashSet<[u32; 3]> = texels(&g_edit, &scene, &sizes)
-        .into_iter()
-        .zip(&g_edit.triangle)
-        .filter_map(|(tx, &t)| tx.filter(|_| t == triangle))
-        .collect();
-    let edited_region = edited_texels.iter().next().unwrap()[0];
-
-    // The held-out view: of another plan's views, the one that sees most of the edited texels.
-    let held_out = planned(7);
-    let (seen, camera) = (held_out.views.iter())
-        .map(|v| {
-            let g = renderer.render(&v.camera()).unwrap();
-            let n = (texels(&g, &scene, &sizes).iter().flatten())
-                .filter(|t| edited_texels.contains(*t))
-                .count();
-            (n, v.index)
-        })
-        .max()
-        .map(|(n, i)| (n, held_out.views[i].camera()))
-        .unwrap();
-    assert!(seen >= 20, "no held-out view sees the edited façade ({seen} px)");
-    let g_held = renderer.render(&camera).unwrap();
-    let held_texels = texels(&g_held, &scene, &sizes);
-    let on_edit: Vec<bool> = (held_texels.iter())
-        .map(|t| t.is_some_and(|t| edited_texels.contains(&t)))
-        .collect();
-    // Unedited: what other textures show (the ground, the props), and façade texels the edit
-    // did not touch.
-    let elsewhere: Vec<bool> = held_texels
-        .iter()
-        .map(|t| t.is_some_and(|t| t[0] != edited_region))
+    let g_held = renderer.render(&held_out.views[held].camera()).unwrap();
+    let on_edit: Vec<bool> = g_held.triangle.iter().map(|&t| t == triangle).collect();
+    // Unedited: what the other textures show (the ground, the props).
+    let edited_region = g_edit.region[g_edit.triangle.iter().position(|&t| t == triangle).unwrap()];
+    let elsewhere: Vec<bool> = (g_held.region.iter())
+        .map(|&r| r != BACKGROUND && r != edited_region)
         .collect();
     assert!(elsewhere.iter().filter(|&&k| k).count() >= 100);
     drop(renderer);
@@ -190,12 +170,6 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
         resume: false,
     };
     let report = propagate_edit(&ctx, &weights, &job, &cfg, &prepared.edit, &Quiet).unwrap();
-    assert_eq!(report.style_steps, EDIT_STEPS as u64);
-    assert!(
-        report.edited_loss.1 < 0.5 * report.edited_loss.0,
-        "L_edited fell too little: {:?}",
-        report.edited_loss
-    );
 
     // The held-out view before (original textures) and after (the baked scene written back).
     let after_scene = RenderScene::open(&out.join("scene").join("city.gltf")).unwrap();
@@ -219,6 +193,13 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
         "held-out view: façade {edit_before:?} -> {edit_after:?} (distance to magenta x{towards:.2}, \
          moved {moved:.3}); elsewhere {rest_before:?} -> {rest_after:?} (moved {rest_moved:.3})"
     );
+    eprintln!("L_edited {:?}", report.edited_loss);
+    assert_eq!(report.style_steps, EDIT_STEPS as u64);
+    assert!(
+        report.edited_loss.1 < 0.5 * report.edited_loss.0,
+        "L_edited fell too little: {:?}",
+        report.edited_loss
+    );
     assert!(towards < 0.6, "the façade did not take the edit: {towards}");
     assert!(
         rest_moved < 0.2 * moved && rest_moved < 0.04,
@@ -227,4 +208,4 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
 }
 
 /// Style steps of the test's one level.
-const EDIT_STEPS: u32 = 8;
+const EDIT_STEPS: u32 = 6;
