@@ -127,7 +127,12 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
     let mask_png = image::GrayImage::from_raw(
         w,
         h,
-        prepared.edit.mask.iter().map(|&m| (m * 255.0) as u8).collect(),
+        prepared
+            .edit
+            .mask
+            .iter()
+            .map(|&m| (m * 255.0) as u8)
+            .collect(),
     )
     .expect("one weight per pixel");
     stylecity::io::write_atomic(&dir.join("mask.png"), |f| {
@@ -146,7 +151,12 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
     let defaults = StylizeConfig::default();
     let cfg = StylizeConfig {
         resolution: plan.width,
-        levels: plan.views.iter().map(|v| v.level as u32 + 1).max().unwrap_or(1),
+        levels: plan
+            .views
+            .iter()
+            .map(|v| v.level as u32 + 1)
+            .max()
+            .unwrap_or(1),
         epochs_per_level: a.epochs_per_level,
         steps_per_level: a.steps_per_level,
         distill_steps: a.distill_steps,
@@ -178,7 +188,10 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
     let edited_pixels = prepared.edit.mask.iter().filter(|&&m| m > 0.0).count();
     extra.insert("edited_pixels".into(), json!(edited_pixels));
     let round = |v: f32| (v as f64 * 1e4).round() / 1e4;
-    extra.insert("edited_loss_start".into(), json!(round(report.edited_loss.0)));
+    extra.insert(
+        "edited_loss_start".into(),
+        json!(round(report.edited_loss.0)),
+    );
     extra.insert("edited_loss_end".into(), json!(round(report.edited_loss.1)));
     print_report(global, &report, extra);
     Ok(())

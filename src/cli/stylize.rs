@@ -377,7 +377,11 @@ fn run_stylize(
     Ok(())
 }
 
-pub(super) fn print_report(global: &Global, r: &StylizeReport, extra: Map<String, serde_json::Value>) {
+pub(super) fn print_report(
+    global: &Global,
+    r: &StylizeReport,
+    extra: Map<String, serde_json::Value>,
+) {
     let round = |v: f64, k: f64| (v * k).round() / k;
     if r.skipped_meshes > 0 {
         log::warn!(
@@ -513,11 +517,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             ..StylizeConfig::default()
         }
     };
-    let cfg = if a.artistic {
-        artistic_demo(cfg)
-    } else {
-        cfg
-    };
+    let cfg = if a.artistic { artistic_demo(cfg) } else { cfg };
     let city_cfg = CityConfig {
         seed: a.seed,
         ..CityConfig::default()
@@ -547,8 +547,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
 }
 
 /// The demo's schedule in the artistic mode. Starting from a flat field, the city has to be
-/// drawn by the content term, which one epoch of the photoreal demo's learning rate leaves a
-/// grey haze (README, "The artistic mode").
+/// drawn by the content term, which takes more steps than moving a distilled one: twice the
+/// epochs, at a larger step (the one setting measured so far: README, "The artistic mode").
 fn artistic_demo(cfg: StylizeConfig) -> StylizeConfig {
     StylizeConfig {
         epochs_per_level: ARTISTIC_EPOCHS,
@@ -557,6 +557,6 @@ fn artistic_demo(cfg: StylizeConfig) -> StylizeConfig {
     }
 }
 
-/// Measured on the demo city (README, "The artistic mode").
+/// Epochs per level and learning rate of `demo --artistic`.
 const ARTISTIC_EPOCHS: u32 = 2;
 const ARTISTIC_LR: f32 = 5e-2;

@@ -24,10 +24,10 @@ use crate::scene::RenderScene;
 use super::deferred::view_samples;
 use super::style::Rgb;
 
-/// λ_e by default. Measured on the test scene (README, "Editing one view"): the edit term's
-/// gradient at z is a mean over the changed pixels, so at 1 it is some hundred times smaller
-/// than the content term's, and the content term pulls the edited façade back.
-pub const DEFAULT_EDIT_WEIGHT: f32 = 100.0;
+/// λ_e by default: of 10 and 1000, measured on the test scene (README, "Editing one view"),
+/// the one whose edit moved the rest of the scene least against the edited façade (the shared
+/// MLP carries a heavier edit term into every surface).
+pub const DEFAULT_EDIT_WEIGHT: f32 = 10.0;
 
 /// A pixel counts as edited when a channel differs from the original render by more than this
 /// (0-255): above the rounding of a lossless round trip, below any deliberate recolouring.
@@ -134,8 +134,8 @@ pub fn prepare(ctx: &Arc<Context>, scene: &RenderScene, request: Request<'_>) ->
     let g = renderer.render(&camera)?;
     let shaded = preview::shade(&g, &textures, &Backdrop::Colour(look.background));
     let original = preview::to_srgb8(&shaded, w, h);
-    let labels = image::GrayImage::from_raw(w, h, labels::pixel_labels(&g))
-        .expect("one class per pixel");
+    let labels =
+        image::GrayImage::from_raw(w, h, labels::pixel_labels(&g)).expect("one class per pixel");
     let mask = match user_mask {
         Some(m) if m.dimensions() != (w, h) => {
             return Err(Error::InvalidInput(format!(
@@ -280,7 +280,11 @@ mod tests {
                 up[s][c] += h;
                 down[s][c] -= h;
                 let fd = (term.eval(&up).0 - term.eval(&down).0) / (2.0 * h);
-                assert!((fd - grad[s][c]).abs() < 1e-3, "{s} {c}: {fd} {}", grad[s][c]);
+                assert!(
+                    (fd - grad[s][c]).abs() < 1e-3,
+                    "{s} {c}: {fd} {}",
+                    grad[s][c]
+                );
             }
         }
         // The unmasked sample has no say.

@@ -481,7 +481,13 @@ pub fn propagate_edit(
     edit: &Edit,
     progress: Progress<'_>,
 ) -> Result<StylizeReport> {
-    let levels = edit.plan.views.iter().map(|v| v.level + 1).max().unwrap_or(0);
+    let levels = edit
+        .plan
+        .views
+        .iter()
+        .map(|v| v.level + 1)
+        .max()
+        .unwrap_or(0);
     if (cfg.resolution, cfg.levels) != (edit.plan.width, levels as u32) {
         return Err(Error::InvalidInput(format!(
             "the edit's plan has {levels} levels of {}x{} views; the settings ask for {} of {}²",
