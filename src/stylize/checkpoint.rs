@@ -60,6 +60,9 @@ pub struct State {
     /// The seam term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub seam_loss: Vec<f32>,
+    /// L_edited of an edit run (empty otherwise).
+    #[serde(default)]
+    pub edited_loss: Vec<f32>,
     /// The planned view (index into views.json) of each style step.
     #[serde(default)]
     pub views: Vec<u32>,
@@ -83,6 +86,7 @@ impl State {
             photoreal_loss: Vec::new(),
             seam_loss: Vec::new(),
             semantic_loss: Vec::new(),
+            edited_loss: Vec::new(),
             views: Vec::new(),
             field_file: String::new(),
         }

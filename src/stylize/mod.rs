@@ -19,6 +19,8 @@
 pub mod checkpoint;
 mod deferred;
 mod distill;
+pub mod edit;
+pub mod mode;
 mod optimise;
 pub mod patches;
 mod previews;
@@ -49,6 +51,8 @@ use crate::sky::{valid_width, Panorama, MAX_WIDTH};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
 use checkpoint::{Checkpoints, Stage, State};
+use edit::Edit;
+pub use mode::{Init, Mode};
 
 /// Grid parameters per texel by default: where distillation PSNR against parameters per texel
 /// flattens on the measured photographs of smooth content; finely grained ones (weathered
@@ -73,6 +77,9 @@ pub struct StylizeConfig {
     /// A cap on the steps of each level, which cuts its last epoch short (no view repeats
     /// within an epoch all the same); `None` runs every epoch whole.
     pub steps_per_level: Option<u32>,
+    /// How the field starts the style stage: distilled from the textures (the main job), or
+    /// from its random initialisation (the artistic mode, [`Mode::Artistic`]).
+    pub init: Init,
     /// Distillation step budget and PSNR target (whichever comes first).
     pub distill_steps: u32,
     pub distill_psnr_db: f64,
@@ -144,6 +151,7 @@ impl Default for StylizeConfig {
             levels: 5,
             epochs_per_level: 1,
             steps_per_level: None,
+            init: Init::Distill,
             distill_steps: 1000,
             distill_psnr_db: 35.0,
             distill_batch: 1 << 14,
@@ -266,6 +274,8 @@ pub struct StylizeReport {
     /// original textures and of the baked ones.
     pub seam_pairs: usize,
     pub seam_delta: (f64, f64),
+    /// L_edited of an edit run ([`edit`]), (0, 0) otherwise.
+    pub edited_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     pub stages: Vec<(&'static str, f64)>,
@@ -507,6 +517,43 @@ pub fn stylize(
     cfg: &StylizeConfig,
     progress: Progress<'_>,
 ) -> Result<StylizeReport> {
+    run(ctx, weights, job, cfg, None, progress)
+}
+
+/// Propagates an edit of one view ([`edit::prepare`]) into the scene: the whole job over the
+/// edit's plan, with the edited view (`job.style`) as the style and L_edited at that view.
+pub fn propagate_edit(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    job: &Job<'_>,
+    cfg: &StylizeConfig,
+    edit: &Edit,
+    progress: Progress<'_>,
+) -> Result<StylizeReport> {
+    let levels = edit
+        .plan
+        .views
+        .iter()
+        .map(|v| v.level + 1)
+        .max()
+        .unwrap_or(0);
+    if (cfg.resolution, cfg.levels) != (edit.plan.width, levels as u32) {
+        return Err(Error::InvalidInput(format!(
+            "the edit's plan has {levels} levels of {}x{} views; the settings ask for {} of {}²",
+            edit.plan.width, edit.plan.height, cfg.levels, cfg.resolution
+        )));
+    }
+    run(ctx, weights, job, cfg, Some(edit), progress)
+}
+
+fn run(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    job: &Job<'_>,
+    cfg: &StylizeConfig,
+    edit: Option<&Edit>,
+    progress: Progress<'_>,
+) -> Result<StylizeReport> {
     let (scene_path, style_path, out, resume) = (job.scene, job.style, job.out, job.resume);
     cfg.validate()?;
     let t_all = Instant::now();
@@ -576,7 +623,13 @@ pub fn stylize(
     report.seam_delta.0 = seams.delta(|s| textures[s.region as usize].sample(s.uv));
     report.stages.push(("read", t.elapsed().as_secs_f64()));
 
-    let fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
+    let mut fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
+    if let Some(e) = edit {
+        // The style file is the edited view; which view it is and what counts of it are not.
+        let mask: Vec<u8> = e.mask.iter().map(|&m| (m * 255.0) as u8).collect();
+        let view = e.plan.views[e.view].index;
+        fingerprint += &format!(" edit_view={view} mask={:08x}", crc32fast::hash(&mask));
+    }
     let mut checkpoints = Checkpoints::new(&dirs.checkpoints())?;
     let (mut state, mut field) = if checkpoints.exists() {
         if !resume {
@@ -606,6 +659,10 @@ pub fn stylize(
 
     // Distillation.
     let t = Instant::now();
+    if state.stage == Stage::Distill && cfg.init == Init::Random {
+        // The artistic mode starts from the field's initialisation, a near-flat grey.
+        state.stage = Stage::Style;
+    }
     if state.stage == Stage::Distill {
         report.field_gpu_bytes = distill::distill(
             (ctx, &paging(cfg, &dirs)),
@@ -623,9 +680,10 @@ pub fn stylize(
 
     // View planning: deterministic, so a resumed run plans the same views again.
     let t = Instant::now();
-    let views = match &job.part {
-        Some(part) => part.views.clone(),
-        None => plan(&scene, &cfg.plan_config())?,
+    let views = match (&job.part, edit) {
+        (Some(part), _) => part.views.clone(),
+        (None, Some(e)) => e.plan.clone(),
+        (None, None) => plan(&scene, &cfg.plan_config())?,
     };
     views.save(&dirs.views())?;
     report.views = views.views.len() as u32;
@@ -646,6 +704,7 @@ pub fn stylize(
             textures: &textures,
             paging: &paging(cfg, &dirs),
             seams: &seams,
+            edit,
         };
         optimise::optimise(
             &inputs,
@@ -664,6 +723,7 @@ pub fn stylize(
     report.photoreal_loss = ends(&state.photoreal_loss);
     report.semantic_loss = ends(&state.semantic_loss);
     report.seam_loss = ends(&state.seam_loss);
+    report.edited_loss = ends(&state.edited_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));
 
     // Bake and write the scene back.

@@ -22,6 +22,7 @@ use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
+use super::edit::{Edit, EditTerm};
 use super::patches::{nearest_patch, PatchBank};
 use super::seams::SeamStep;
 use super::{checkpointed, Event, Progress, StylizeConfig};
@@ -66,6 +67,8 @@ pub(super) struct StyleInputs<'a> {
     pub textures: &'a [RegionTexture],
     pub paging: &'a Paging,
     pub seams: &'a SeamGraph,
+    /// An edit run's edited view, whose term joins every step.
+    pub edit: Option<&'a Edit>,
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
@@ -88,13 +91,19 @@ pub(super) fn optimise(
         textures,
         paging,
         seams,
+        edit,
     } = *inputs;
     let adam = AdamConfig {
         lr: cfg.style_lr,
         ..AdamConfig::default()
     };
     let seam_step = SeamStep::new(ctx, seams, cfg.seam_weight)?;
-    let batch = view_batch(cfg) + seam_step.as_ref().map_or(0, SeamStep::batch);
+    let edit = edit
+        .map(|e| EditTerm::new(e, renderer, textures))
+        .transpose()?;
+    let batch = view_batch(cfg)
+        + seam_step.as_ref().map_or(0, SeamStep::batch)
+        + edit.as_ref().map_or(0, |e| e.len() as u32);
     let mut trainer = Trainer::paged(ctx, field, batch, adam, paging)?;
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
@@ -160,6 +169,9 @@ pub(super) fn optimise(
                 state.photoreal_loss.push(0.0);
                 state.semantic_loss.push(0.0);
                 state.seam_loss.push(0.0);
+                if edit.is_some() {
+                    state.edited_loss.push(0.0);
+                }
                 state.step += 1;
                 state.style_steps += 1;
                 continue;
@@ -214,6 +226,14 @@ pub(super) fn optimise(
                 }
                 None => 0.0,
             };
+            if let Some(e) = &edit {
+                // One Adam step on the sum: the view's terms and L_edited at the edited view.
+                let (loss, edit_grad) = e.at(&mut trainer)?;
+                uv.extend_from_slice(&e.uv);
+                region.extend_from_slice(&e.region);
+                grad.extend(edit_grad);
+                state.edited_loss.push(loss);
+            }
             trainer.step_output_grad(&Batch {
                 uv: &uv,
                 region: &region,

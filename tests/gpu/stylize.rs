@@ -118,6 +118,7 @@ fn stylize_once(
         style: &style,
         out,
         resume: false,
+        part: None,
     };
     stylize(ctx, weights, &job, cfg, &stylecity::stylize::Quiet).unwrap()
 }
@@ -228,6 +229,7 @@ fn stylize_tiny_city_end_to_end() {
         style: &style,
         out: &out,
         resume: false,
+        part: None,
     };
     let err = stylize(&ctx, &weights, &job, &cfg, &stylecity::stylize::Quiet)
         .unwrap_err()
@@ -250,6 +252,7 @@ fn stylize_refuses_bad_inputs_clearly() {
             style,
             out: &out,
             resume: false,
+            part: None,
         };
         stylize(&ctx, &weights, &job, &cfg, &stylecity::stylize::Quiet)
             .unwrap_err()
