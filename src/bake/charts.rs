@@ -174,6 +174,9 @@ pub fn dilate(rgb: &mut [[f32; 3]], mask: &[bool], width: u32, height: u32, gutt
     }
 }
 
+/// A seam point on one region: its UV and the stored RGB the bake must give it.
+pub type SeamPoint = ([f32; 2], [f32; 3]);
+
 /// Colours a baked texture must show at points of it: at each seam pair's side on this region,
 /// the mean of the field's two sides ([`crate::scene::seam`]), so that both textures agree
 /// along the cut.
@@ -181,7 +184,7 @@ pub struct SeamTargets<'a> {
     /// The region's wrap modes, which fold the bilinear footprint of a point.
     pub wrap: [Wrap; 2],
     /// (uv, stored RGB) per point.
-    pub points: &'a [([f32; 2], [f32; 3])],
+    pub points: &'a [SeamPoint],
 }
 
 /// Rounds of [`blend_seams`]: each moves every texel by the mean miss of the points that read

@@ -12,7 +12,7 @@ use super::{summary, Global};
 #[derive(clap::Subcommand)]
 pub enum JobCommand {
     /// Split a stylization into shards and make what they share (view plan, style labels, sky).
-    Plan(PlanArgs),
+    Plan(Box<PlanArgs>),
     /// Run one shard (a no-op if it finished; resumes its checkpoint if it was stopped).
     Run(RunArgs),
     /// Check that every shard finished and write the scene back whole.

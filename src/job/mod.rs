@@ -599,7 +599,7 @@ pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
                 format!("differs from what shard {k} recorded: run the shard again"),
             ));
         }
-        Ok(stylize::read_baked(&path)?)
+        stylize::read_baked(&path)
     };
     // Seam stitching across shard borders belongs here: the seam graph (DESIGN.md, "Seams")
     // pairs the texels on the two sides of every 3D edge shared by regions of different

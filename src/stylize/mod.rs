@@ -31,7 +31,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::bake::charts::{bake_charts, chart_mask, SeamTargets};
+use crate::bake::charts::{bake_charts, chart_mask, SeamPoint, SeamTargets};
 use crate::bake::lod;
 use crate::error::{Error, Result};
 use crate::field::{Evaluator, Field, FieldConfig, Paging};
@@ -957,7 +957,7 @@ fn seam_targets(
     eval: &mut Evaluator,
     seams: &SeamGraph,
     regions: usize,
-) -> Result<Vec<Vec<([f32; 2], [f32; 3])>>> {
+) -> Result<Vec<Vec<SeamPoint>>> {
     let sides = || (seams.pairs.iter()).flat_map(|p| [p.a, p.b]);
     let uv: Vec<[f32; 2]> = sides().map(|s| s.uv).collect();
     let region: Vec<u32> = sides().map(|s| s.region).collect();

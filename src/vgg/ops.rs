@@ -27,7 +27,7 @@ const CONV_CHUNK: u32 = 8;
 /// Bytes of packed weights one conv dispatch reads: a multiple of 256, the strictest uniform
 /// buffer offset alignment Vulkan allows.
 pub const CONV_WINDOW: u64 = (CONV_OCV * CONV_CHUNK * 9 * 16) as u64;
-const _: () = assert!(CONV_WINDOW % 256 == 0);
+const _: () = assert!(CONV_WINDOW.is_multiple_of(256));
 /// Output channels one conv workgroup covers; weights and biases are padded to a multiple.
 pub const CONV_CHANNEL_BLOCK: usize = 4 * CONV_OCV as usize;
 const CONV_WORKGROUP: u32 = 64;
