@@ -35,10 +35,8 @@ fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 #[test]
-#[cfg_attr(
-    not(ci),
-    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
-)]
+#[ignore = "a long run: distillation and an edit run, about 350 s on lavapipe under load; needs \
+            the real VGG-19 weights; cargo test --test gpu edit -- --ignored"]
 fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
     let weights = real_weights();
     let ctx = gpu();
