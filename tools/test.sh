@@ -9,7 +9,10 @@ cargo build --bin stylecity
 target/debug/stylecity weights fetch
 # Tests that need what set-up just installed (the weights cache, assimp-testmodels, pip and PyPI)
 # are #[ignore]d in a plain `cargo test`, so that a machine without them reports them skipped,
-# never passed; here everything is in place, so they all run.
-cargo test --workspace -- --include-ignored
+# never passed; here everything is in place, so they all run, except the long runs named below
+# (README, "Long runs"), which keep the suite within its time and run by name with --ignored.
+cargo test --workspace -- --include-ignored \
+  --skip eight_shards_survive_a_killed_shard \
+  --skip an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does
 # Same weights, independent implementation: every tap to 1e-3 relative error.
 tools/vgg_crosscheck.sh target/debug/stylecity
