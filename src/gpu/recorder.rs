@@ -59,22 +59,6 @@ impl Binding<'_> {
     pub fn range(&self) -> u64 {
         self.range
     }
-
-    /// `range` bytes from byte `offset` of this binding.
-    pub fn window(&self, offset: u64, range: u64) -> Result<Self> {
-        if offset.checked_add(range).is_none_or(|end| end > self.range) {
-            return Err(Error::InvalidInput(format!(
-                "a window of {range} bytes at {offset} does not fit the {} bytes bound of {}",
-                self.range,
-                self.buffer.name()
-            )));
-        }
-        Ok(Binding {
-            offset: self.offset + offset,
-            range,
-            ..*self
-        })
-    }
 }
 
 const QUERIES_PER_POOL: u32 = 256;

@@ -175,16 +175,9 @@ impl Network {
             convs.push(GpuConv {
                 cin: cin as u32,
                 cout: cout as u32,
-                weights: ops::conv_weights_buffer(
-                    ctx,
-                    name,
-                    &ops::pack_conv_weights(&conv.weight, cin, cout),
-                )?,
-                grad_weights: ops::conv_weights_buffer(
-                    ctx,
-                    name,
-                    &ops::pack_conv_input_grad(&conv.weight, cin, cout),
-                )?,
+                weights: ctx.buffer_from(name, &ops::pack_conv_weights(&conv.weight, cin, cout))?,
+                grad_weights: ctx
+                    .buffer_from(name, &ops::pack_conv_input_grad(&conv.weight, cin, cout))?,
                 bias: ctx.buffer_from(name, &ops::pack_bias(&conv.bias))?,
             });
         }

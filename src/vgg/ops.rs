@@ -8,60 +8,32 @@ use crate::gpu::kernel::KernelBindings;
 use crate::gpu::kernels::{
     self, conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
 };
-use ash::vk;
-
-use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
+use crate::gpu::{Binding, Context, Pipeline, Recorder, Spec};
 use crate::vgg::weights::ChannelAffine;
 
-/// Pixels along x per conv invocation and vec4 groups of output channels per invocation (and, in
-/// `CONV_CHUNK`, input channels per dispatch). CPU seconds inside the kernels (`perf record` on
-/// `stylecity vgg features`, 256², forward to relu5_1, lavapipe, other jobs running): 4 px × 2
-/// groups × 8 channels 7.2 s; 2×2×8 7.3 s; 8×1×16 8.8 s; 4×1×16 9.9 s; 4×2×16 10.5 s; 8×2×8
-/// 10.8 s; 4×4×4 13.3 s; 2×4×4 14.9 s (more accumulators spill; smaller chunks mean more
-/// dispatches). A repeat of the first varied by up to 1.7× under that load.
+/// Pixels along x per conv invocation and vec4 groups of output channels per invocation. With
+/// `stylecity --profile vgg features` on a 128² image under lavapipe, 4 px × 8 channels took
+/// 1.75 s of conv time; 8×8 3.5 s, 4×16 2.8 s, 2×16 3.8 s and 2×8 5.5 s (larger blocks spill).
 pub const CONV_PX: u32 = 4;
 pub const CONV_OCV: u32 = 2;
-/// Input channels one conv dispatch covers (the kernel unrolls them; see `conv3x3.comp` for why
-/// they are not a loop).
-const CONV_CHUNK: u32 = 8;
-/// Bytes of packed weights one conv dispatch reads: a multiple of 256, the strictest uniform
-/// buffer offset alignment Vulkan allows.
-pub const CONV_WINDOW: u64 = (CONV_OCV * CONV_CHUNK * 9 * 16) as u64;
-const _: () = assert!(CONV_WINDOW.is_multiple_of(256));
 /// Output channels one conv workgroup covers; weights and biases are padded to a multiple.
 pub const CONV_CHANNEL_BLOCK: usize = 4 * CONV_OCV as usize;
 const CONV_WORKGROUP: u32 = 64;
 const ELEMENTWISE_WORKGROUP: u32 = 256;
 
-/// Re-lays `weight` [cout][cin][3][3] as the kernel reads it: per block of
-/// [`CONV_CHANNEL_BLOCK`] output channels and per chunk of `CONV_CHUNK` input channels, one
-/// window of [`CONV_WINDOW`] bytes, `[group][channel][ky * 3 + kx]` vec4s (4 output channels per
-/// vec4), zero-padded to whole blocks and chunks. A dispatch binds one window as a uniform block.
+/// Re-lays `weight` [cout][cin][3][3] as the kernel reads it: [cout_padded/4][cin][9] vec4s,
+/// zero-padded to whole channel blocks.
 pub fn pack_conv_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
-    let (ocv, chunk) = (CONV_OCV as usize, CONV_CHUNK as usize);
-    let blocks = cout.div_ceil(CONV_CHANNEL_BLOCK);
-    let chunks = cin.div_ceil(chunk);
-    let mut out = vec![0.0; blocks * chunks * CONV_WINDOW as usize / 4];
+    let padded = cout.div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK;
+    let mut out = vec![0.0; padded * cin * 9];
     for co in 0..cout {
-        let (block, group, lane) = (co / CONV_CHANNEL_BLOCK, (co / 4) % ocv, co % 4);
         for ci in 0..cin {
-            let window = block * chunks + ci / chunk;
             for k in 0..9 {
-                let v = ((window * ocv + group) * chunk + ci % chunk) * 9 + k;
-                out[v * 4 + lane] = weight[(co * cin + ci) * 9 + k];
+                out[(((co / 4) * cin + ci) * 9 + k) * 4 + co % 4] = weight[(co * cin + ci) * 9 + k];
             }
         }
     }
     out
-}
-
-/// A buffer of packed conv weights, bound window by window as a uniform block.
-pub fn conv_weights_buffer(ctx: &Arc<Context>, name: &str, packed: &[f32]) -> Result<Buffer> {
-    let bytes = std::mem::size_of_val(packed) as u64;
-    let desc = BufferDesc::storage(bytes.max(4)).with_usage(vk::BufferUsageFlags::UNIFORM_BUFFER);
-    let buffer = Buffer::new(ctx, name, desc)?;
-    ctx.upload(&buffer, 0, packed)?;
-    Ok(buffer)
 }
 
 /// The weights of the input-gradient convolution: dL/dx = conv(dL/dy, W') with
@@ -181,7 +153,6 @@ impl VggKernels {
                     Spec::u32("PX", CONV_PX),
                     Spec::u32("OCV", CONV_OCV),
                     Spec::bool("RELU", relu),
-                    Spec::u32("CHUNK", CONV_CHUNK),
                 ],
             )
         };
@@ -219,7 +190,7 @@ impl VggKernels {
         need(
             "conv3x3 weights",
             b.weights,
-            blocks * input.channels.div_ceil(CONV_CHUNK) as u64 * CONV_WINDOW,
+            blocks * CONV_CHANNEL_BLOCK as u64 * input.channels as u64 * 36,
         )?;
         need(
             "conv3x3 bias",
@@ -231,44 +202,28 @@ impl VggKernels {
                 "conv3x3 of {input:?} to {cout} channels: nothing to compute"
             )));
         }
-        if relu && accumulate {
-            return Err(Error::InvalidInput(
-                "conv3x3: a ReLU'd convolution cannot add into its output".into(),
-            ));
-        }
         let pixel_blocks = input.width.div_ceil(CONV_PX) * input.height;
         let pipe = if relu {
             &self.conv_relu
         } else {
             &self.conv_linear
         };
-        let chunks = input.channels.div_ceil(CONV_CHUNK);
-        for chunk in 0..chunks {
-            let mode = (chunk == 0) as u32
-                | ((chunk + 1 == chunks) as u32) << 1
-                | (accumulate as u32) << 2;
-            for block in 0..blocks as u32 {
-                let window = (block as u64 * chunks as u64 + chunk as u64) * CONV_WINDOW;
-                rec.run(
-                    pipe,
-                    &conv3x3::Bindings {
-                        weights: b.weights.window(window, CONV_WINDOW)?,
-                        ..*b
-                    },
-                    &conv3x3::Push {
-                        cin: input.channels,
-                        cout,
-                        width: input.width,
-                        height: input.height,
-                        ci0: chunk * CONV_CHUNK,
-                        group0: block * CONV_OCV,
-                        mode,
-                    },
-                    [pixel_blocks.div_ceil(CONV_WORKGROUP), 1, input.images],
-                )?;
-            }
-        }
-        Ok(())
+        rec.run(
+            pipe,
+            b,
+            &conv3x3::Push {
+                cin: input.channels,
+                cout,
+                width: input.width,
+                height: input.height,
+                accumulate: accumulate as u32,
+            },
+            [
+                pixel_blocks.div_ceil(CONV_WORKGROUP),
+                blocks as u32,
+                input.images,
+            ],
+        )
     }
 
     /// `dst` = 2×2 stride-2 max-pool of `src` (shape `input`; odd rows/columns dropped).

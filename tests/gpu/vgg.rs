@@ -52,8 +52,9 @@ fn conv3x3_matches_cpu() {
         let bias = random_f32(seed + 2, co, -0.3, 0.3);
         let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
         let src = ctx.buffer_from("x", &x).unwrap();
-        let wbuf =
-            ops::conv_weights_buffer(&ctx, "w", &ops::pack_conv_weights(&weight, ci, co)).unwrap();
+        let wbuf = ctx
+            .buffer_from("w", &ops::pack_conv_weights(&weight, ci, co))
+            .unwrap();
         let bbuf = ctx.buffer_from("b", &ops::pack_bias(&bias)).unwrap();
         for (relu, accumulate) in [(true, false), (false, true)] {
             let dst = ctx.buffer_from("y", &prior).unwrap();
@@ -105,7 +106,8 @@ fn conv3x3_input_grad_matches_cpu() {
         let gy = random_f32(seed, ni * co * wi * hi, -1.0, 1.0);
         let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
         let src = ctx.buffer_from("gy", &gy).unwrap();
-        let wbuf = ops::conv_weights_buffer(&ctx, "w", &ops::pack_conv_input_grad(&weight, ci, co))
+        let wbuf = ctx
+            .buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co))
             .unwrap();
         let bbuf = ctx
             .buffer_from("b", &ops::pack_bias(&vec![0.0; ci]))
