@@ -1,6 +1,34 @@
 //! `stylecity eval` end to end on real photos with the real VGG-19 weights.
 
-use std::process::Command;
+use std::path::Path;
+use std::process::{Command, Output};
+
+const STYLES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
+
+/// `stylecity eval` of `dir`'s before/ against after/ with the bundled sunset as the style, and
+/// `extra` arguments.
+fn eval(dir: &Path, extra: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .arg("eval")
+        .arg("--before")
+        .arg(dir.join("before"))
+        .arg("--after")
+        .arg(dir.join("after"))
+        .args(extra)
+        .args(["--style", &format!("{STYLES}/venice_sunset.png")])
+        .output()
+        .expect("run stylecity")
+}
+
+/// The figures of a successful `eval --json`.
+fn figures(run: &Output) -> serde_json::Value {
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    serde_json::from_slice(&run.stdout).expect("one JSON object")
+}
 
 #[test]
 #[cfg_attr(
@@ -9,32 +37,17 @@ use std::process::Command;
 )]
 fn eval_of_identical_folders_is_perfect() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let styles = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
     for name in ["before", "after"] {
         let folder = dir.path().join(name);
         std::fs::create_dir(&folder).unwrap();
         for photo in ["city_overcast.png", "field_night.png"] {
-            let img = image::open(format!("{styles}/{photo}")).unwrap();
+            let img = image::open(format!("{STYLES}/{photo}")).unwrap();
             img.resize_exact(96, 64, image::imageops::FilterType::Triangle)
                 .save(folder.join(photo))
                 .unwrap();
         }
     }
-    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
-        .arg("eval")
-        .arg("--before")
-        .arg(dir.path().join("before"))
-        .arg("--after")
-        .arg(dir.path().join("after"))
-        .args(["--style", &format!("{styles}/venice_sunset.png"), "--json"])
-        .output()
-        .expect("run stylecity");
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let figures: serde_json::Value = serde_json::from_slice(&run.stdout).expect("one JSON object");
+    let figures = figures(&eval(dir.path(), &["--json"]));
     assert_eq!(figures["pairs"], 2);
     assert_eq!(figures["essim"], 1.0);
     assert_eq!(figures["perceptual"], 0.0);
@@ -44,7 +57,7 @@ fn eval_of_identical_folders_is_perfect() {
 }
 
 /// Two copies of one view, for the runs below that need a before/after pair.
-fn one_pair(dir: &std::path::Path) {
+fn one_pair(dir: &Path) {
     for name in ["before", "after"] {
         let folder = dir.join(name);
         std::fs::create_dir(&folder).unwrap();
@@ -64,23 +77,10 @@ const BOX: &str = "/usr/share/assimp/models/glTF2/BoxTextured-glTF/BoxTextured.g
 fn eval_reports_seam_delta_of_both_scenes() {
     let dir = tempfile::tempdir().expect("tempdir");
     one_pair(dir.path());
-    let styles = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
-    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
-        .arg("eval")
-        .arg("--before")
-        .arg(dir.path().join("before"))
-        .arg("--after")
-        .arg(dir.path().join("after"))
-        .args(["--scene", BOX, "--stylized-scene", BOX])
-        .args(["--style", &format!("{styles}/venice_sunset.png"), "--json"])
-        .output()
-        .expect("run stylecity");
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let figures: serde_json::Value = serde_json::from_slice(&run.stdout).expect("one JSON object");
+    let figures = figures(&eval(
+        dir.path(),
+        &["--scene", BOX, "--stylized-scene", BOX, "--json"],
+    ));
     // The box's faces are separate charts of one logo texture; their cut edges all lie on the
     // logo's plain border, so both sides agree (measured: 1688 pairs, seam_delta 0).
     assert!(figures["seam_pairs"].as_u64().unwrap() > 1000);
@@ -95,17 +95,7 @@ fn eval_refuses_a_stylized_scene_that_is_not_a_copy() {
     let dir = tempfile::tempdir().expect("tempdir");
     one_pair(dir.path());
     let glb = "/usr/share/assimp/models/glTF2/BoxTextured-glTF-Binary/BoxTextured.glb";
-    let styles = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
-    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
-        .arg("eval")
-        .arg("--before")
-        .arg(dir.path().join("before"))
-        .arg("--after")
-        .arg(dir.path().join("after"))
-        .args(["--scene", BOX, "--stylized-scene", glb])
-        .args(["--style", &format!("{styles}/venice_sunset.png")])
-        .output()
-        .expect("run stylecity");
+    let run = eval(dir.path(), &["--scene", BOX, "--stylized-scene", glb]);
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success());
     assert!(err.contains("is not a restyle of"), "{err}");
