@@ -235,16 +235,6 @@ impl SeamGraph {
         graph
     }
 
-    /// The regions each pair touches, as a mask over `regions` regions.
-    pub fn regions_touched(&self, regions: usize) -> Vec<bool> {
-        let mut m = vec![false; regions];
-        for p in &self.pairs {
-            m[p.a.region as usize] = true;
-            m[p.b.region as usize] = true;
-        }
-        m
-    }
-
     /// `seam_delta` of textures given one region at a time (`texture(r)`: its texels as
     /// stored, and its wrap modes), each asked for once, only for regions some pair touches.
     pub fn delta_by_region(
@@ -252,16 +242,24 @@ impl SeamGraph {
         regions: usize,
         mut texture: impl FnMut(usize) -> Result<(Texels, [Wrap; 2])>,
     ) -> Result<f64> {
+        // The pair sides on each region, gathered once, so that each texture's samples visit
+        // only its own sides rather than every pair.
+        let mut sides: Vec<Vec<(usize, usize)>> = vec![Vec::new(); regions];
+        for (i, p) in self.pairs.iter().enumerate() {
+            for (k, side) in [p.a, p.b].iter().enumerate() {
+                sides[side.region as usize].push((i, k));
+            }
+        }
         let mut colours = vec![[[0.0f32; 3]; 2]; self.pairs.len()];
-        let touched = self.regions_touched(regions);
-        for r in (0..regions).filter(|&r| touched[r]) {
+        for (r, on) in sides.iter().enumerate().filter(|(_, on)| !on.is_empty()) {
             let (img, wrap) = texture(r)?;
-            for (c, p) in colours.iter_mut().zip(&self.pairs) {
-                for (k, side) in [p.a, p.b].iter().enumerate() {
-                    if side.region as usize == r {
-                        c[k] = img.sample(side.uv, wrap, ColourSpace::Stored);
-                    }
-                }
+            for &(i, k) in on {
+                let side = if k == 0 {
+                    self.pairs[i].a
+                } else {
+                    self.pairs[i].b
+                };
+                colours[i][k] = img.sample(side.uv, wrap, ColourSpace::Stored);
             }
         }
         Ok(seam_delta(colours))
