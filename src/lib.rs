@@ -4,6 +4,7 @@
 pub mod atlas;
 pub mod bake;
 pub mod city;
+pub mod clip;
 pub mod cpu;
 pub mod error;
 pub mod eval;
