@@ -1,6 +1,8 @@
 //! Killing `stylecity stylize` mid-run and re-running it with `--resume` finishes the schedule
 //! with no step lost and none repeated.
 
+mod cesium;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -55,7 +57,8 @@ fn tiny_city() -> (tempfile::TempDir, PathBuf, PathBuf) {
 #[test]
 #[cfg_attr(
     not(ci),
-    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`), Chromium and the \
+              viewer's npm packages (tools/setup.sh); CI runs it"
 )]
 fn stylize_resumes_after_kill_without_losing_steps() {
     let weights = stylecity::vgg::weights::default_cache_path().unwrap();
@@ -130,6 +133,9 @@ fn stylize_resumes_after_kill_without_losing_steps() {
         &before[..]
     );
     assert!(out.join("scene").join(scene.file_name().unwrap()).is_file());
+    // The finished run opens in a real viewer; its report shows `OUT/viewer.png`.
+    let shot = out.join("viewer.png");
+    cesium::assert_shown(&cesium::viewer_check(&out, &shot), &shot);
 }
 
 /// `--progress json` prints parseable events, and SIGTERM stops the run at its next step with a

@@ -1,10 +1,14 @@
 //! Outputs open in a real viewer: `tools/viewer_check.sh` loads them in CesiumJS in headless
 //! Chromium and fails on a console error, a failed request or a blank canvas. The scenes are the
-//! procedural city written back by `stylecity tiles copy`, the writer `stylize` ends with (a
-//! stylize run is minutes on lavapipe; the viewer only sees the written files).
+//! procedural city written back by `stylecity tiles copy`, the writer `stylize` ends with; a
+//! finished stylize run is checked in `tests/stylize_resume.rs`, which makes one anyway.
+
+mod cesium;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
+
+use cesium::{assert_shown, viewer_check};
 
 fn stylecity(args: &[&str]) {
     let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
@@ -16,31 +20,6 @@ fn stylecity(args: &[&str]) {
         "stylecity {args:?}: {}",
         String::from_utf8_lossy(&run.stderr)
     );
-}
-
-fn viewer_check(scene: &Path, screenshot: &Path) -> Output {
-    Command::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tools/viewer_check.sh"
-    ))
-    .arg(scene)
-    .arg(screenshot)
-    .output()
-    .expect("run tools/viewer_check.sh")
-}
-
-/// Asserts the check passed, and that its screenshot shows a scene.
-fn assert_shown(run: &Output, screenshot: &Path) {
-    let (out, err) = (
-        String::from_utf8_lossy(&run.stdout),
-        String::from_utf8_lossy(&run.stderr),
-    );
-    assert!(run.status.success(), "viewer check failed:\n{out}\n{err}");
-    let seen: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON line");
-    assert_eq!(seen["problems"], serde_json::json!([]), "{out}");
-    assert!(seen["coverage"].as_f64().unwrap() > 0.05, "{out}");
-    let shot = image::open(screenshot).expect("the screenshot").into_rgb8();
-    assert_eq!(shot.dimensions(), (960, 640));
 }
 
 /// The small city, written out and copied as a run's scene/ would be.

@@ -27,7 +27,8 @@ pub struct EvalArgs {
     #[arg(long, requires = "before")]
     after: Option<PathBuf>,
     /// A `stylize` output folder: its `previews/before_NN.png` and `after_NN.png`, with the
-    /// views' class ids `labels_NN.png`.
+    /// views' class ids `labels_NN.png`. The figures are also written to `DIR/eval.json` and
+    /// into the evaluation section of `DIR/report.html`.
     #[arg(long, required_unless_present = "before")]
     run: Option<PathBuf>,
     /// With --before: a folder of the views' class ids (8-bit PNG, the name of the before
@@ -293,6 +294,10 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
         if tileset(scene) {
             lod_figures(&ctx, scene, run, &mut m)?;
         }
+    }
+    if let Some(run) = &a.run {
+        // The run's report shows them too; eval.json keeps them for tools.
+        stylecity::report::add_eval(run, &m)?;
     }
     summary(global, &m);
     Ok(())

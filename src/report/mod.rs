@@ -1,8 +1,9 @@
 //! `OUT/report.html`: a finished stylize run to look at in a browser, opened from disk. It holds
-//! the summary figures, the viewer's screenshot, the before/after previews, the style image and
-//! the patches the levels drew from it, the loss curves per term with the level boundaries, the
-//! stage times and the settings. Images are referenced relatively inside OUT and the plots are
-//! inline SVG, so it needs no network.
+//! the summary figures, `stylecity eval`'s metrics once it has run on OUT, the viewer's
+//! screenshot, the before/after previews, the style image and the patches the levels drew from
+//! it, the loss curves per term with the level boundaries, the stage times and the settings.
+//! Images are referenced relatively inside OUT and the plots are inline SVG, so it needs no
+//! network.
 
 mod plot;
 
@@ -38,6 +39,12 @@ pub fn write(root: &Path, run: &Run<'_>) -> Result<PathBuf> {
     let mut html = String::new();
     html.push_str(HEAD);
     summary(&mut html, run.report);
+    // A resumed run that rewrites its report keeps the metrics an earlier `eval` left.
+    let figures = match std::fs::read(root.join(EVAL_FILE)) {
+        Ok(bytes) => serde_json::from_slice(&bytes).ok(),
+        Err(_) => None,
+    };
+    html.push_str(&evaluation(figures.as_ref()));
     viewer(&mut html);
     previews(&mut html, root);
     style_images(&mut html, &images, run)?;
@@ -51,6 +58,73 @@ pub fn write(root: &Path, run: &Run<'_>) -> Result<PathBuf> {
     let path = root.join("report.html");
     crate::io::write_atomic(&path, |w| w.write_all(html.as_bytes()))?;
     Ok(path)
+}
+
+/// `stylecity eval --run OUT`'s figures, beside the report.
+pub const EVAL_FILE: &str = "eval.json";
+
+/// The page's evaluation section lies between these, so that `eval` can replace it in place.
+const EVAL_BEGIN: &str = "<!-- eval: begin -->";
+const EVAL_END: &str = "<!-- eval: end -->";
+
+/// Records `stylecity eval`'s figures of the run in `root`: writes `root/eval.json` and, when
+/// the run has a report, replaces its evaluation section with them.
+pub fn add_eval(root: &Path, figures: &serde_json::Map<String, serde_json::Value>) -> Result<()> {
+    let json = serde_json::to_vec_pretty(figures).expect("a JSON map serialises");
+    crate::io::write_atomic(&root.join(EVAL_FILE), |w| w.write_all(&json))?;
+    let page = root.join("report.html");
+    let html = match std::fs::read_to_string(&page) {
+        Ok(html) => html,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(Error::io(&page, e)),
+    };
+    let section = |html: &str| {
+        let begin = html.find(EVAL_BEGIN)?;
+        let end = html[begin..].find(EVAL_END)? + begin + EVAL_END.len();
+        Some((begin, end))
+    };
+    let Some((begin, end)) = section(&html) else {
+        return Err(Error::format(
+            &page,
+            "it has no evaluation section (written by an older stylecity?)",
+        ));
+    };
+    let html = format!(
+        "{}{}{}",
+        &html[..begin],
+        evaluation(Some(figures)),
+        &html[end..]
+    );
+    crate::io::write_atomic(&page, |w| w.write_all(html.as_bytes()))
+}
+
+/// The evaluation section: eval's figures as a table, or how to get them.
+fn evaluation(figures: Option<&serde_json::Map<String, serde_json::Value>>) -> String {
+    let mut html = format!("{EVAL_BEGIN}\n<h2>Evaluation</h2>\n");
+    match figures {
+        Some(m) => {
+            html.push_str(
+                "<p>From <code>stylecity eval --run OUT</code> on the before/after previews \
+                 above.</p>\n<table>\n",
+            );
+            for (k, v) in m {
+                let _ = writeln!(
+                    html,
+                    "<tr><th>{}</th><td class=\"n\">{}</td></tr>",
+                    escape(k),
+                    escape(&v.to_string())
+                );
+            }
+            html.push_str("</table>\n");
+        }
+        None => html.push_str(
+            "<p>Not measured yet: <code>stylecity eval --run OUT --style STYLE</code> \
+             fills this section.</p>\n",
+        ),
+    }
+    html.push_str(EVAL_END);
+    html.push('\n');
+    html
 }
 
 const HEAD: &str = "<!doctype html>
@@ -113,6 +187,28 @@ fn summary(html: &mut String, r: &StylizeReport) {
         rows.push((
             name,
             format!("{start:.4} → {end:.4} (first → last five steps)"),
+        ));
+    }
+    // Terms only some runs have: the seam term needs seams, L_edited an edit.
+    for (name, (start, end)) in [
+        ("seam loss", r.seam_loss),
+        ("edited-view loss", r.edited_loss),
+    ] {
+        if start != 0.0 || end != 0.0 {
+            rows.push((
+                name,
+                format!("{start:.4} → {end:.4} (first → last five steps)"),
+            ));
+        }
+    }
+    if r.seam_pairs > 0 {
+        let (original, baked) = r.seam_delta;
+        rows.push((
+            "seam_delta (ΔE*ab across seams)",
+            format!(
+                "{original:.2} original → {baked:.2} baked, {} pairs",
+                r.seam_pairs
+            ),
         ));
     }
     html.push_str("<h2>Summary</h2>\n<table>\n");
@@ -211,12 +307,18 @@ fn losses(html: &mut String, run: &Run<'_>) {
     html.push_str("<h2>Losses</h2>\n<p>Per style step; dashed lines are level boundaries.</p>\n");
     let starts = level_starts(run);
     for (name, weight, values) in [
-        ("content", cfg.content_weight, &s.content_loss),
-        ("style", cfg.style_weight, &s.style_loss),
-        ("semantic", cfg.semantic_weight, &s.semantic_loss),
-        ("photoreal", cfg.photoreal_weight, &s.photoreal_loss),
+        ("content", Some(cfg.content_weight), &s.content_loss),
+        ("style", Some(cfg.style_weight), &s.style_loss),
+        ("semantic", Some(cfg.semantic_weight), &s.semantic_loss),
+        ("photoreal", Some(cfg.photoreal_weight), &s.photoreal_loss),
+        ("seam", Some(cfg.seam_weight), &s.seam_loss),
+        // An edit run's weight is the edit's (`stylecity edit --edit-weight`), not a setting.
+        ("edited-view", None, &s.edited_loss),
     ] {
-        let title = format!("{name} loss (weight {weight})");
+        let title = match weight {
+            Some(w) => format!("{name} loss (weight {w})"),
+            None => format!("{name} loss"),
+        };
         if values.iter().all(|&v| v == 0.0) {
             let _ = writeln!(html, "<p>{}: off or zero throughout.</p>", escape(&title));
             continue;
@@ -352,6 +454,47 @@ mod tests {
         }
         let shown = image::open(dir.path().join("report/style.png")).unwrap();
         assert_eq!((shown.width(), shown.height()), (300, 200));
+    }
+
+    #[test]
+    fn eval_fills_the_evaluation_section_in_place() {
+        let (dir, cfg, report, state) = run_dir();
+        let style = image::RgbImage::from_pixel(64, 48, image::Rgb([200, 120, 40]));
+        let views = plan();
+        let run = Run {
+            cfg: &cfg,
+            report: &report,
+            state: &state,
+            views: &views,
+            style: &style,
+        };
+        let page = write(dir.path(), &run).unwrap();
+        let html = std::fs::read_to_string(&page).unwrap();
+        assert!(html.contains("Not measured yet"), "{html}");
+        let figures = |essim: f64| {
+            let mut m = serde_json::Map::new();
+            m.insert("pairs".into(), serde_json::json!(3));
+            m.insert("essim".into(), serde_json::json!(essim));
+            m
+        };
+        add_eval(dir.path(), &figures(0.8125)).unwrap();
+        add_eval(dir.path(), &figures(0.9375)).unwrap();
+        let html = std::fs::read_to_string(&page).unwrap();
+        assert_eq!(html.matches(EVAL_BEGIN).count(), 1, "{html}");
+        assert_eq!(html.matches(EVAL_END).count(), 1, "{html}");
+        assert!(
+            html.contains("<th>essim</th><td class=\"n\">0.9375</td>"),
+            "{html}"
+        );
+        assert!(!html.contains("0.8125") && !html.contains("Not measured yet"));
+        // The rest of the page is untouched, and a report rewritten later keeps the figures.
+        assert!(html.contains("previews/after_01.png") && html.ends_with("</html>\n"));
+        write(dir.path(), &run).unwrap();
+        assert!(std::fs::read_to_string(&page).unwrap().contains("0.9375"));
+        // A page without the section is refused rather than appended to.
+        std::fs::write(&page, "<html></html>").unwrap();
+        let e = add_eval(dir.path(), &figures(0.5)).unwrap_err().to_string();
+        assert!(e.contains("no evaluation section"), "{e}");
     }
 
     #[test]
