@@ -1,5 +1,7 @@
-//! Text guidance (paper §3.3, "Text-guided style loss"): CLIP ViT-B/32's tokenizer today; the
-//! image and text encoders and the global and directional CLIP losses are issue 21's remaining
-//! work, so `stylize --text` still only records its prompt.
+//! Text guidance (paper §3.3, "Text-guided style loss"), so far: CLIP's tokenizer, its weights
+//! in OpenAI's naming, and the plain-Rust reference of both towers (`cpu::clip`). The Vulkan
+//! kernels, the differentiable preprocessing and the global and directional CLIP losses are still
+//! to come, so `stylize --text` only records its prompt.
 
 pub mod tokenizer;
+pub mod weights;

@@ -2,6 +2,7 @@
 
 pub mod adam;
 pub mod atlas_sample;
+pub mod clip;
 pub mod copy;
 pub mod field_fwd;
 pub mod field_train;

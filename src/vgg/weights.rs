@@ -407,7 +407,7 @@ impl VggWeights {
 }
 
 /// Little-endian floats of any safetensors float type, as f32.
-fn floats(dtype: Dtype, data: &[u8]) -> Option<Vec<f32>> {
+pub(crate) fn floats(dtype: Dtype, data: &[u8]) -> Option<Vec<f32>> {
     Some(match dtype {
         Dtype::F32 => data
             .chunks_exact(4)

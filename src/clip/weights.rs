@@ -1,0 +1,677 @@
+//! CLIP's weights: the image tower (a ViT) and the text tower (a causal transformer), read from a
+//! safetensors file in OpenAI's and open_clip's state-dict naming (`visual.conv1.weight`,
+//! `visual.transformer.resblocks.N.attn.in_proj_weight`, `token_embedding.weight`, ...), which
+//! is what open_clip's `open_clip_model.safetensors` holds and what a user's converted
+//! `ViT-B-32.pt` holds. No CLIP weights can be had on this machine, so the shapes are inferred,
+//! checked against each other, and tested on seeded random weights of any size
+//! ([`ClipWeights::random`]).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+
+use safetensors::{Dtype, SafeTensors};
+
+use crate::error::{Error, Result};
+use crate::vgg::weights::floats;
+
+/// Head width of every CLIP transformer (OpenAI's and open_clip's configs fix it at 64).
+pub const HEAD_WIDTH: usize = 64;
+
+/// The sizes of a CLIP model, as its tensors give them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ClipConfig {
+    /// Joint embedding size (ViT-B/32: 512).
+    pub embed: usize,
+    pub image_size: usize,
+    pub patch: usize,
+    pub vision_width: usize,
+    pub vision_layers: usize,
+    pub context: usize,
+    pub vocab: usize,
+    pub text_width: usize,
+    pub text_layers: usize,
+}
+
+impl ClipConfig {
+    /// OpenAI's ViT-B/32.
+    pub const VIT_B_32: ClipConfig = ClipConfig {
+        embed: 512,
+        image_size: 224,
+        patch: 32,
+        vision_width: 768,
+        vision_layers: 12,
+        context: 77,
+        vocab: 49408,
+        text_width: 512,
+        text_layers: 12,
+    };
+
+    pub fn grid(&self) -> usize {
+        self.image_size / self.patch
+    }
+
+    /// Image tokens: the class token and one per patch.
+    pub fn image_tokens(&self) -> usize {
+        self.grid() * self.grid() + 1
+    }
+}
+
+/// Layer norm's scale and shift.
+#[derive(Clone, Debug)]
+pub struct Norm {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// `y = x Wᵀ + b`, with W stored `[out, in]` as torch stores it.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
+/// One pre-LN residual block: `x += attn(ln_1(x)); x += mlp(ln_2(x))`, the MLP 4× wide with
+/// QuickGELU.
+#[derive(Clone, Debug)]
+pub struct Block {
+    pub ln_1: Norm,
+    /// Q, K and V stacked: `[3·width, width]`.
+    pub in_proj: Linear,
+    pub out_proj: Linear,
+    pub ln_2: Norm,
+    pub fc: Linear,
+    pub proj: Linear,
+}
+
+#[derive(Clone, Debug)]
+pub struct Vision {
+    /// The patch embedding, a stride-`patch` convolution without bias: `[width, 3, patch, patch]`.
+    pub conv1: Vec<f32>,
+    pub class_embedding: Vec<f32>,
+    /// `[image_tokens, width]`.
+    pub positional_embedding: Vec<f32>,
+    pub ln_pre: Norm,
+    pub blocks: Vec<Block>,
+    pub ln_post: Norm,
+    /// `[width, embed]`, applied as `x · proj`.
+    pub proj: Vec<f32>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Text {
+    /// `[vocab, width]`.
+    pub token_embedding: Vec<f32>,
+    /// `[context, width]`.
+    pub positional_embedding: Vec<f32>,
+    pub blocks: Vec<Block>,
+    pub ln_final: Norm,
+    /// `[width, embed]`, applied as `x · text_projection`.
+    pub projection: Vec<f32>,
+}
+
+#[derive(Clone, Debug)]
+pub struct ClipWeights {
+    pub config: ClipConfig,
+    pub vision: Vision,
+    pub text: Text,
+    /// log of the logit scale CLIP learned (it multiplies cosine similarities).
+    pub logit_scale: f32,
+}
+
+/// The tensors of a safetensors file by name, as f32 with their shapes.
+struct Tensors<'a> {
+    st: SafeTensors<'a>,
+    origin: &'a Path,
+}
+
+impl Tensors<'_> {
+    fn shape(&self, name: &str) -> Result<Vec<usize>> {
+        let t = self.st.tensor(name).map_err(|_| self.missing(name))?;
+        Ok(t.shape().to_vec())
+    }
+
+    fn missing(&self, name: &str) -> Error {
+        Error::format(
+            self.origin,
+            format!(
+                "missing tensor `{name}`: expected a CLIP state dict in OpenAI's or open_clip's \
+                 naming (`visual.conv1.weight`, `token_embedding.weight`, ...)"
+            ),
+        )
+    }
+
+    /// The tensor `name`, which must have `shape`.
+    fn read(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let t = self.st.tensor(name).map_err(|_| self.missing(name))?;
+        if t.shape() != shape {
+            return Err(Error::format(
+                self.origin,
+                format!(
+                    "`{name}` has shape {:?} where the rest of the model needs {shape:?}",
+                    t.shape()
+                ),
+            ));
+        }
+        let values = floats(t.dtype(), t.data()).ok_or_else(|| {
+            Error::format(
+                self.origin,
+                format!("`{name}` is {:?}, not a float type", t.dtype()),
+            )
+        })?;
+        if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
+            return Err(Error::format(
+                self.origin,
+                format!("`{name}` holds a non-finite value at element {bad}"),
+            ));
+        }
+        Ok(values)
+    }
+
+    fn norm(&self, prefix: &str, width: usize) -> Result<Norm> {
+        Ok(Norm {
+            weight: self.read(&format!("{prefix}.weight"), &[width])?,
+            bias: self.read(&format!("{prefix}.bias"), &[width])?,
+        })
+    }
+
+    fn linear(&self, weight: &str, bias: &str, inputs: usize, outputs: usize) -> Result<Linear> {
+        Ok(Linear {
+            weight: self.read(weight, &[outputs, inputs])?,
+            bias: self.read(bias, &[outputs])?,
+            inputs,
+            outputs,
+        })
+    }
+
+    fn blocks(&self, prefix: &str, width: usize, layers: usize) -> Result<Vec<Block>> {
+        (0..layers)
+            .map(|i| {
+                let p = format!("{prefix}.resblocks.{i}");
+                Ok(Block {
+                    ln_1: self.norm(&format!("{p}.ln_1"), width)?,
+                    in_proj: self.linear(
+                        &format!("{p}.attn.in_proj_weight"),
+                        &format!("{p}.attn.in_proj_bias"),
+                        width,
+                        3 * width,
+                    )?,
+                    out_proj: self.linear(
+                        &format!("{p}.attn.out_proj.weight"),
+                        &format!("{p}.attn.out_proj.bias"),
+                        width,
+                        width,
+                    )?,
+                    ln_2: self.norm(&format!("{p}.ln_2"), width)?,
+                    fc: self.linear(
+                        &format!("{p}.mlp.c_fc.weight"),
+                        &format!("{p}.mlp.c_fc.bias"),
+                        width,
+                        4 * width,
+                    )?,
+                    proj: self.linear(
+                        &format!("{p}.mlp.c_proj.weight"),
+                        &format!("{p}.mlp.c_proj.bias"),
+                        4 * width,
+                        width,
+                    )?,
+                })
+            })
+            .collect()
+    }
+
+    /// How many `{prefix}.resblocks.N` there are.
+    fn layers(&self, prefix: &str) -> usize {
+        (0..)
+            .take_while(|i| {
+                let name = format!("{prefix}.resblocks.{i}.ln_1.weight");
+                self.st.tensor(&name).is_ok()
+            })
+            .count()
+    }
+}
+
+impl ClipWeights {
+    /// Reads a CLIP state dict from safetensors bytes; `origin` names the file in errors.
+    pub fn from_safetensors(bytes: &[u8], origin: &Path) -> Result<ClipWeights> {
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| Error::format(origin, format!("not a readable safetensors file: {e}")))?;
+        let t = Tensors { st, origin };
+        let bad = |msg: String| Error::format(origin, msg);
+        if t.st.tensor("visual.attnpool.positional_embedding").is_ok() {
+            return Err(bad(
+                "this is a ResNet CLIP (RN50 and the like): only ViT image towers are supported; \
+                 use ViT-B-32's weights"
+                    .into(),
+            ));
+        }
+        let conv = t.shape("visual.conv1.weight")?;
+        let [vision_width, 3, patch, patch2] = conv[..] else {
+            return Err(bad(format!(
+                "`visual.conv1.weight` has shape {conv:?}, not [width, 3, patch, patch]: only \
+                 ViT image towers are supported (not the ResNet ones)"
+            )));
+        };
+        let positions = t.shape("visual.positional_embedding")?;
+        let grid =
+            (positions.first().copied().unwrap_or(0).saturating_sub(1) as f64).sqrt() as usize;
+        let text_pos = t.shape("positional_embedding")?;
+        let tokens = t.shape("token_embedding.weight")?;
+        let projection = t.shape("text_projection")?;
+        let (Some(&context), Some(&vocab), Some(&text_width), Some(&embed)) = (
+            text_pos.first(),
+            tokens.first(),
+            tokens.get(1),
+            projection.get(1),
+        ) else {
+            return Err(bad(
+                "the text tower's embeddings are not two-dimensional".into()
+            ));
+        };
+        let config = ClipConfig {
+            embed,
+            image_size: grid * patch,
+            patch,
+            vision_width,
+            vision_layers: t.layers("visual.transformer"),
+            context,
+            vocab,
+            text_width,
+            text_layers: t.layers("transformer"),
+        };
+        config_check(&config).map_err(bad)?;
+        if patch != patch2 || grid * grid + 1 != positions[0] {
+            return Err(bad(format!(
+                "patches of {patch}×{patch2} and {} image positions do not make a square grid",
+                positions[0]
+            )));
+        }
+        let vw = vision_width;
+        let vision = Vision {
+            conv1: t.read("visual.conv1.weight", &[vw, 3, patch, patch])?,
+            class_embedding: t.read("visual.class_embedding", &[vw])?,
+            positional_embedding: t
+                .read("visual.positional_embedding", &[config.image_tokens(), vw])?,
+            ln_pre: t.norm("visual.ln_pre", vw)?,
+            blocks: t.blocks("visual.transformer", vw, config.vision_layers)?,
+            ln_post: t.norm("visual.ln_post", vw)?,
+            proj: t.read("visual.proj", &[vw, embed])?,
+        };
+        let tw = text_width;
+        let text = Text {
+            token_embedding: t.read("token_embedding.weight", &[vocab, tw])?,
+            positional_embedding: t.read("positional_embedding", &[context, tw])?,
+            blocks: t.blocks("transformer", tw, config.text_layers)?,
+            ln_final: t.norm("ln_final", tw)?,
+            projection: t.read("text_projection", &[tw, embed])?,
+        };
+        let logit_scale = t.read("logit_scale", &[])?[0];
+        Ok(ClipWeights {
+            config,
+            vision,
+            text,
+            logit_scale,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<ClipWeights> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        ClipWeights::from_safetensors(&bytes, path)
+    }
+
+    /// Seeded random weights of `config`, scaled as CLIP's initialisation scales them, so that
+    /// activations stay in range through every layer.
+    pub fn random(config: ClipConfig, seed: u64) -> Result<ClipWeights> {
+        config_check(&config).map_err(Error::InvalidInput)?;
+        let mut g = Gen(rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+        let c = config;
+        let (vw, tw) = (c.vision_width, c.text_width);
+        let inv_sqrt = |n: usize| (n as f32).powf(-0.5);
+        let vision = Vision {
+            conv1: g.normal(vw * 3 * c.patch * c.patch, inv_sqrt(3 * c.patch * c.patch)),
+            class_embedding: g.normal(vw, inv_sqrt(vw)),
+            positional_embedding: g.normal(c.image_tokens() * vw, inv_sqrt(vw)),
+            ln_pre: g.norm(vw),
+            blocks: g.blocks(vw, c.vision_layers),
+            ln_post: g.norm(vw),
+            proj: g.normal(vw * c.embed, inv_sqrt(vw)),
+        };
+        let text = Text {
+            token_embedding: g.normal(c.vocab * tw, 0.02),
+            positional_embedding: g.normal(c.context * tw, 0.01),
+            blocks: g.blocks(tw, c.text_layers),
+            ln_final: g.norm(tw),
+            projection: g.normal(tw * c.embed, inv_sqrt(tw)),
+        };
+        Ok(ClipWeights {
+            config,
+            vision,
+            text,
+            logit_scale: (1.0f32 / 0.07).ln(),
+        })
+    }
+
+    /// The weights as safetensors in OpenAI's naming, f32: what [`ClipWeights::from_safetensors`]
+    /// reads back, and what an independent implementation can load.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        let c = &self.config;
+        let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
+        let (vw, tw) = (c.vision_width, c.text_width);
+        out.push((
+            "visual.conv1.weight".into(),
+            vec![vw, 3, c.patch, c.patch],
+            &self.vision.conv1,
+        ));
+        out.push((
+            "visual.class_embedding".into(),
+            vec![vw],
+            &self.vision.class_embedding,
+        ));
+        out.push((
+            "visual.positional_embedding".into(),
+            vec![c.image_tokens(), vw],
+            &self.vision.positional_embedding,
+        ));
+        push_norm(&mut out, "visual.ln_pre", &self.vision.ln_pre);
+        push_blocks(&mut out, "visual.transformer", &self.vision.blocks);
+        push_norm(&mut out, "visual.ln_post", &self.vision.ln_post);
+        out.push(("visual.proj".into(), vec![vw, c.embed], &self.vision.proj));
+        out.push((
+            "token_embedding.weight".into(),
+            vec![c.vocab, tw],
+            &self.text.token_embedding,
+        ));
+        out.push((
+            "positional_embedding".into(),
+            vec![c.context, tw],
+            &self.text.positional_embedding,
+        ));
+        push_blocks(&mut out, "transformer", &self.text.blocks);
+        push_norm(&mut out, "ln_final", &self.text.ln_final);
+        out.push((
+            "text_projection".into(),
+            vec![tw, c.embed],
+            &self.text.projection,
+        ));
+        let scale = [self.logit_scale];
+        out.push(("logit_scale".into(), vec![], &scale));
+        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = out
+            .into_iter()
+            .map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+            .collect();
+        let views = bytes
+            .iter()
+            .map(|(name, shape, data)| {
+                safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), data)
+                    .map(|v| (name.clone(), v))
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| {
+                Error::InvalidInput(format!("cannot describe CLIP as safetensors: {e}"))
+            })?;
+        let meta = HashMap::from([("format".to_string(), "clip-openai".to_string())]);
+        safetensors::serialize(views, &Some(meta))
+            .map_err(|e| Error::InvalidInput(format!("cannot serialise CLIP: {e}")))
+    }
+}
+
+/// Seeded random tensors for [`ClipWeights::random`].
+struct Gen(rand_chacha::ChaCha8Rng);
+
+impl Gen {
+    /// `n` normal values of deviation `std` (Box-Muller: rand's normal lives in rand_distr, a
+    /// crate the project does not otherwise need).
+    fn normal(&mut self, n: usize, std: f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                let (u, v): (f32, f32) = (self.0.gen_range(1e-7..1.0), self.0.gen());
+                std * (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+            })
+            .collect()
+    }
+
+    fn norm(&mut self, width: usize) -> Norm {
+        Norm {
+            weight: self
+                .normal(width, 0.1)
+                .into_iter()
+                .map(|v| 1.0 + v)
+                .collect(),
+            bias: self.normal(width, 0.1),
+        }
+    }
+
+    fn linear(&mut self, inputs: usize, outputs: usize) -> Linear {
+        Linear {
+            weight: self.normal(inputs * outputs, (inputs as f32).powf(-0.5)),
+            bias: self.normal(outputs, 0.02),
+            inputs,
+            outputs,
+        }
+    }
+
+    fn blocks(&mut self, width: usize, layers: usize) -> Vec<Block> {
+        (0..layers)
+            .map(|_| Block {
+                ln_1: self.norm(width),
+                in_proj: self.linear(width, 3 * width),
+                out_proj: self.linear(width, width),
+                ln_2: self.norm(width),
+                fc: self.linear(width, 4 * width),
+                proj: self.linear(4 * width, width),
+            })
+            .collect()
+    }
+}
+
+fn push_norm<'a>(out: &mut Vec<(String, Vec<usize>, &'a [f32])>, prefix: &str, n: &'a Norm) {
+    out.push((format!("{prefix}.weight"), vec![n.weight.len()], &n.weight));
+    out.push((format!("{prefix}.bias"), vec![n.bias.len()], &n.bias));
+}
+
+fn push_linear<'a>(
+    out: &mut Vec<(String, Vec<usize>, &'a [f32])>,
+    weight: String,
+    bias: String,
+    l: &'a Linear,
+) {
+    out.push((weight, vec![l.outputs, l.inputs], &l.weight));
+    out.push((bias, vec![l.outputs], &l.bias));
+}
+
+fn push_blocks<'a>(
+    out: &mut Vec<(String, Vec<usize>, &'a [f32])>,
+    prefix: &str,
+    blocks: &'a [Block],
+) {
+    for (i, b) in blocks.iter().enumerate() {
+        let p = format!("{prefix}.resblocks.{i}");
+        push_norm(out, &format!("{p}.ln_1"), &b.ln_1);
+        let a = format!("{p}.attn");
+        push_linear(
+            out,
+            format!("{a}.in_proj_weight"),
+            format!("{a}.in_proj_bias"),
+            &b.in_proj,
+        );
+        push_linear(
+            out,
+            format!("{a}.out_proj.weight"),
+            format!("{a}.out_proj.bias"),
+            &b.out_proj,
+        );
+        push_norm(out, &format!("{p}.ln_2"), &b.ln_2);
+        let m = format!("{p}.mlp");
+        push_linear(
+            out,
+            format!("{m}.c_fc.weight"),
+            format!("{m}.c_fc.bias"),
+            &b.fc,
+        );
+        push_linear(
+            out,
+            format!("{m}.c_proj.weight"),
+            format!("{m}.c_proj.bias"),
+            &b.proj,
+        );
+    }
+}
+
+/// Sizes the towers can run with: whole heads, a patch that tiles the image, something of each.
+fn config_check(c: &ClipConfig) -> std::result::Result<(), String> {
+    let sizes = [
+        c.embed,
+        c.patch,
+        c.vision_width,
+        c.vision_layers,
+        c.context,
+        c.vocab,
+        c.text_width,
+        c.text_layers,
+    ];
+    if sizes.contains(&0) || c.image_size < c.patch {
+        return Err(format!("an empty CLIP tower: {c:?}"));
+    }
+    if !c.vision_width.is_multiple_of(HEAD_WIDTH) || !c.text_width.is_multiple_of(HEAD_WIDTH) {
+        return Err(format!(
+            "tower widths {} and {} are not whole heads of {HEAD_WIDTH}",
+            c.vision_width, c.text_width
+        ));
+    }
+    if !c.image_size.is_multiple_of(c.patch) {
+        return Err(format!(
+            "{}-px images do not split into {}-px patches",
+            c.image_size, c.patch
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TINY: ClipConfig = ClipConfig {
+        embed: 8,
+        image_size: 32,
+        patch: 16,
+        vision_width: 64,
+        vision_layers: 1,
+        context: 5,
+        vocab: 11,
+        text_width: 64,
+        text_layers: 2,
+    };
+
+    /// The tiny model's safetensors with `edit` applied to its tensor list before writing.
+    fn written(edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Vec<f32>)>)) -> Vec<u8> {
+        let bytes = ClipWeights::random(TINY, 3)
+            .unwrap()
+            .to_safetensors()
+            .unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.shape().to_vec(), floats(t.dtype(), t.data()).unwrap()))
+            .collect();
+        edit(&mut tensors);
+        let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+            .into_iter()
+            .map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+            .collect();
+        let views = data.iter().map(|(n, s, d)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(Dtype::F32, s.clone(), d).unwrap(),
+            )
+        });
+        safetensors::serialize(views, &None).unwrap()
+    }
+
+    fn error(bytes: &[u8]) -> String {
+        ClipWeights::from_safetensors(bytes, Path::new("clip.safetensors"))
+            .expect_err("refused")
+            .to_string()
+    }
+
+    #[test]
+    fn weights_round_trip_and_their_sizes_are_inferred() {
+        let w = ClipWeights::random(TINY, 3).unwrap();
+        let back =
+            ClipWeights::from_safetensors(&w.to_safetensors().unwrap(), Path::new("x")).unwrap();
+        assert_eq!(back.config, TINY);
+        assert_eq!(
+            back.vision.blocks[0].fc.weight,
+            w.vision.blocks[0].fc.weight
+        );
+        assert_eq!(
+            back.text.blocks[1].in_proj.bias,
+            w.text.blocks[1].in_proj.bias
+        );
+        assert_eq!(back.text.projection, w.text.projection);
+        assert_eq!(back.logit_scale, w.logit_scale);
+        assert_eq!(ClipConfig::VIT_B_32.image_tokens(), 50);
+    }
+
+    #[test]
+    fn bad_weights_are_refused_with_the_tensor_named() {
+        let e = error(&written(|t| t.retain(|(n, ..)| n != "visual.ln_post.bias")));
+        assert!(e.contains("missing tensor `visual.ln_post.bias`"), "{e}");
+        let e = error(&written(|t| {
+            let fc = t
+                .iter_mut()
+                .find(|(n, ..)| n == "transformer.resblocks.1.mlp.c_fc.bias")
+                .unwrap();
+            fc.1 = vec![255];
+            fc.2.truncate(255);
+        }));
+        assert!(
+            e.contains("transformer.resblocks.1.mlp.c_fc.bias") && e.contains("[256]"),
+            "{e}"
+        );
+        let e = error(&written(|t| {
+            t.iter_mut().find(|(n, ..)| n == "visual.proj").unwrap().2[5] = f32::NAN;
+        }));
+        assert!(e.contains("`visual.proj` holds a non-finite value"), "{e}");
+        // A ResNet image tower keeps its positions in an attention pool.
+        let e = error(&written(|t| {
+            let pos = t
+                .iter_mut()
+                .find(|(n, ..)| n == "visual.positional_embedding")
+                .unwrap();
+            pos.0 = "visual.attnpool.positional_embedding".into();
+        }));
+        assert!(e.contains("ResNet CLIP"), "{e}");
+        // Patches that do not tile a square grid.
+        let e = error(&written(|t| {
+            let pos = t
+                .iter_mut()
+                .find(|(n, ..)| n == "visual.positional_embedding")
+                .unwrap();
+            pos.1 = vec![4, 64];
+            pos.2.truncate(4 * 64);
+        }));
+        assert!(e.contains("square grid"), "{e}");
+        assert!(error(b"not safetensors").contains("not a readable safetensors file"));
+    }
+
+    #[test]
+    fn sizes_that_cannot_run_are_refused() {
+        let odd = ClipConfig {
+            vision_width: 96,
+            ..TINY
+        };
+        let e = ClipWeights::random(odd, 1).err().unwrap().to_string();
+        assert!(e.contains("whole heads"), "{e}");
+        let ragged = ClipConfig {
+            image_size: 40,
+            ..TINY
+        };
+        let e = ClipWeights::random(ragged, 1).err().unwrap().to_string();
+        assert!(e.contains("do not split"), "{e}");
+    }
+}

@@ -1,0 +1,183 @@
+//! Reference of CLIP's two towers (OpenAI's ViT image encoder and causal text encoder), in the
+//! layout the Vulkan kernels will take: activations are `[tokens, width]` row-major, weights as
+//! torch stores them (`[out, in]`). Each operation is its own function, one per kernel to come
+//! (`layer_norm`, `linear`, `attention`, `quick_gelu`), so that each kernel's test can hold its
+//! reference beside it.
+
+use crate::clip::tokenizer::Tokens;
+use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
+
+/// CLIP's layer norm epsilon (torch's default).
+const LN_EPS: f32 = 1e-5;
+
+/// Layer norm over each row of `x` (`[rows, width]`), in place.
+pub fn layer_norm(x: &mut [f32], norm: &Norm) {
+    let width = norm.weight.len();
+    for row in x.chunks_exact_mut(width) {
+        let mean = row.iter().sum::<f32>() / width as f32;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
+        let inv = 1.0 / (var + LN_EPS).sqrt();
+        for (i, v) in row.iter_mut().enumerate() {
+            *v = (*v - mean) * inv * norm.weight[i] + norm.bias[i];
+        }
+    }
+}
+
+/// `x Wᵀ + b` for every row of `x` (`[rows, inputs]` → `[rows, outputs]`).
+pub fn linear(x: &[f32], l: &Linear) -> Vec<f32> {
+    let rows = x.len() / l.inputs;
+    let mut y = vec![0.0; rows * l.outputs];
+    for r in 0..rows {
+        let xr = &x[r * l.inputs..(r + 1) * l.inputs];
+        for o in 0..l.outputs {
+            let w = &l.weight[o * l.inputs..(o + 1) * l.inputs];
+            y[r * l.outputs + o] = l.bias[o] + xr.iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
+        }
+    }
+    y
+}
+
+/// CLIP's activation: `x · sigmoid(1.702 x)`, in place.
+pub fn quick_gelu(x: &mut [f32]) {
+    for v in x {
+        *v *= 1.0 / (1.0 + (-1.702 * *v).exp());
+    }
+}
+
+/// Multi-head scaled dot-product attention of stacked `qkv` (`[tokens, 3·width]`, Q then K then
+/// V, as `in_proj` lays them out) into `[tokens, width]`; with `causal`, token i attends to
+/// tokens 0..=i only (the text tower's mask).
+pub fn attention(qkv: &[f32], tokens: usize, width: usize, causal: bool) -> Vec<f32> {
+    let heads = width / HEAD_WIDTH;
+    let scale = (HEAD_WIDTH as f32).powf(-0.5);
+    let at = |t: usize, part: usize, h: usize, d: usize| {
+        qkv[t * 3 * width + part * width + h * HEAD_WIDTH + d]
+    };
+    let mut out = vec![0.0; tokens * width];
+    let mut scores = vec![0.0f32; tokens];
+    for h in 0..heads {
+        for i in 0..tokens {
+            let seen = if causal { i + 1 } else { tokens };
+            for (j, s) in scores[..seen].iter_mut().enumerate() {
+                *s = scale
+                    * (0..HEAD_WIDTH)
+                        .map(|d| at(i, 0, h, d) * at(j, 1, h, d))
+                        .sum::<f32>();
+            }
+            // Softmax with the row's maximum taken out, as the kernel will.
+            let max = scores[..seen]
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max);
+            let mut total = 0.0;
+            for s in &mut scores[..seen] {
+                *s = (*s - max).exp();
+                total += *s;
+            }
+            for d in 0..HEAD_WIDTH {
+                let v: f32 = (0..seen).map(|j| scores[j] * at(j, 2, h, d)).sum();
+                out[i * width + h * HEAD_WIDTH + d] = v / total;
+            }
+        }
+    }
+    out
+}
+
+/// One residual block over `x` (`[tokens, width]`), in place.
+pub fn block(x: &mut [f32], b: &Block, tokens: usize, causal: bool) {
+    let width = b.ln_1.weight.len();
+    let mut h = x.to_vec();
+    layer_norm(&mut h, &b.ln_1);
+    let attended = linear(
+        &attention(&linear(&h, &b.in_proj), tokens, width, causal),
+        &b.out_proj,
+    );
+    for (v, a) in x.iter_mut().zip(&attended) {
+        *v += a;
+    }
+    let mut h = x.to_vec();
+    layer_norm(&mut h, &b.ln_2);
+    let mut hidden = linear(&h, &b.fc);
+    quick_gelu(&mut hidden);
+    for (v, m) in x.iter_mut().zip(&linear(&hidden, &b.proj)) {
+        *v += m;
+    }
+}
+
+/// Row `row` of `x` (`[_, width]`) times `proj` (`[width, embed]`).
+fn project(x: &[f32], row: usize, proj: &[f32], width: usize) -> Vec<f32> {
+    let embed = proj.len() / width;
+    let xr = &x[row * width..(row + 1) * width];
+    (0..embed)
+        .map(|e| (0..width).map(|i| xr[i] * proj[i * embed + e]).sum())
+        .collect()
+}
+
+/// The image tower: `image` is CLIP's preprocessed input, `[3, size, size]` planar RGB, already
+/// normalised by CLIP's mean and deviation. Returns the (unnormalised) image embedding.
+pub fn encode_image(w: &ClipWeights, image: &[f32]) -> Vec<f32> {
+    let c = &w.config;
+    let (size, p, width, grid) = (c.image_size, c.patch, c.vision_width, c.grid());
+    assert_eq!(image.len(), 3 * size * size, "a [3, {size}, {size}] image");
+    let tokens = c.image_tokens();
+    let mut x = vec![0.0; tokens * width];
+    x[..width].copy_from_slice(&w.vision.class_embedding);
+    // The patch embedding: a stride-p convolution, one token per patch in row-major order.
+    for gy in 0..grid {
+        for gx in 0..grid {
+            let t = 1 + gy * grid + gx;
+            for o in 0..width {
+                let mut acc = 0.0;
+                for ch in 0..3 {
+                    for ky in 0..p {
+                        for kx in 0..p {
+                            let pixel = image[(ch * size + gy * p + ky) * size + gx * p + kx];
+                            acc += pixel * w.vision.conv1[((o * 3 + ch) * p + ky) * p + kx];
+                        }
+                    }
+                }
+                x[t * width + o] = acc;
+            }
+        }
+    }
+    for (v, pos) in x.iter_mut().zip(&w.vision.positional_embedding) {
+        *v += pos;
+    }
+    layer_norm(&mut x, &w.vision.ln_pre);
+    for b in &w.vision.blocks {
+        block(&mut x, b, tokens, false);
+    }
+    // The class token carries the image.
+    let mut class = x[..width].to_vec();
+    layer_norm(&mut class, &w.vision.ln_post);
+    project(&class, 0, &w.vision.proj, width)
+}
+
+/// The text tower over a tokenized prompt. Returns the (unnormalised) text embedding, taken at
+/// the end-of-text token, which CLIP finds as the largest id.
+pub fn encode_text(w: &ClipWeights, tokens: &Tokens) -> Vec<f32> {
+    let c = &w.config;
+    let (n, width) = (c.context, c.text_width);
+    assert_eq!(n, tokens.len(), "CLIP's context is the tokenizer's");
+    let mut x = vec![0.0; n * width];
+    for (t, &id) in tokens.iter().enumerate() {
+        let id = id as usize;
+        for i in 0..width {
+            x[t * width + i] =
+                w.text.token_embedding[id * width + i] + w.text.positional_embedding[t * width + i];
+        }
+    }
+    for b in &w.text.blocks {
+        block(&mut x, b, n, true);
+    }
+    layer_norm(&mut x, &w.text.ln_final);
+    let end = (0..n).max_by_key(|&t| tokens[t]).unwrap_or(0);
+    project(&x, end, &w.text.projection, width)
+}
+
+/// Cosine similarity of two embeddings.
+pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    dot / (norm(a) * norm(b))
+}
