@@ -80,22 +80,12 @@ impl MattingLoss {
     }
 
     fn check_rgb(&self, what: &str, rgb: &[f32]) -> Result<()> {
-        let want = self.width as usize * self.height as usize * 3;
-        let bad = rgb.iter().filter(|v| !v.is_finite()).count();
-        if rgb.len() != want || bad > 0 {
-            return Err(Error::InvalidInput(format!(
-                "the matting term's {what} is {want} finite floats ({}x{}x3); got {}, {bad} not finite",
-                self.width,
-                self.height,
-                rgb.len()
-            )));
-        }
-        Ok(())
+        super::check_rgb(what, rgb, self.width, self.height)
     }
 
     /// Uploads a content view (RGB f32 0-1, interleaved H×W×3) and computes its window statistics.
     pub fn stats(&self, content: &[f32]) -> Result<MattingStats> {
-        self.check_rgb("content view", content)?;
+        self.check_rgb("the matting term's content view", content)?;
         let content = self.ctx.buffer_from("matting content", content)?;
         let pixels = self.width as u64 * self.height as u64;
         let stats = Buffer::new(&self.ctx, "matting stats", BufferDesc::storage(pixels * 36))?;
@@ -162,7 +152,7 @@ impl MattingLoss {
     /// The term of `z` (RGB f32, interleaved H×W×3) against the content view of `stats`, and
     /// its gradient.
     pub fn eval(&self, z: &[f32], stats: &MattingStats) -> Result<MattingValue> {
-        self.check_rgb("stylized view", z)?;
+        self.check_rgb("the matting term's stylized view", z)?;
         let n = z.len();
         if stats.content.size() < n as u64 * 4 || stats.stats.size() < n as u64 * 12 {
             return Err(Error::InvalidInput(format!(

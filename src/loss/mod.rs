@@ -51,6 +51,7 @@ pub mod semantic;
 
 use std::sync::Arc;
 
+use crate::cpu::loss::mean_std;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{content_mse, gram_diff, mask_features, matmul_tiled, style_meanstd_bwd};
 use crate::gpu::ops::{MatmulTiled, Moments};
@@ -158,20 +159,25 @@ pub struct PerceptualLoss {
     width: u32,
     height: u32,
     acts: Activations,
-    squares: Buffer,
     /// F·Fᵀ and d·F for the Gram option.
     gram: MatmulTiled,
     gram_grad: MatmulTiled,
-    /// Per style tap, for the Gram option.
-    gram_scratch: Vec<Option<GramScratch>>,
 }
 
-/// One style tap's Gram work space: F·diag(w)·Fᵀ, the scaled difference, its squares, F·diag(w).
-struct GramScratch {
-    raw: Buffer,
-    diff: Buffer,
-    sq: Buffer,
-    fw: Buffer,
+/// One style term of an evaluation: z's statistics at `layer`'s tap under `weight` (every
+/// position 1 without one; Σw `sum_w`) against `layer`, weighed by `lambda`. The global term
+/// has one per style tap, the semantic term one per class and tap.
+struct StyleTerm<'a> {
+    layer: &'a StyleLayer,
+    weight: Option<&'a Buffer>,
+    sum_w: f32,
+    lambda: f32,
+}
+
+/// A tap's features in `acts`, [channels][positions], with those two sizes.
+fn features(acts: &Activations, tap: Tap) -> Result<(&Buffer, u32, u32)> {
+    let s = acts.shape(tap)?;
+    Ok((acts.tap(tap)?, s.channels, s.width * s.height))
 }
 
 impl PerceptualLoss {
@@ -194,29 +200,11 @@ impl PerceptualLoss {
         let net = Network::new(ctx, weights)?;
         let taps = [cfg.style_taps.as_slice(), &[cfg.content_tap]].concat();
         let acts = Activations::new(&net, 1, width, height, &taps, true)?;
-        let content_bytes = acts.shape(cfg.content_tap)?.bytes();
-        let mut gram_scratch = Vec::new();
-        for &tap in &cfg.style_taps {
-            let s = acts.shape(tap)?;
-            let c = s.channels as u64;
-            let make = |bytes| Buffer::new(ctx, "gram scratch", BufferDesc::storage(bytes));
-            gram_scratch.push(match cfg.style {
-                StyleKind::MeanStd => None,
-                StyleKind::Gram => Some(GramScratch {
-                    raw: make(c * c * 4)?,
-                    diff: make(c * c * 4)?,
-                    sq: make(c * c * 4)?,
-                    fw: make(s.bytes())?,
-                }),
-            });
-        }
         Ok(PerceptualLoss {
             gram: MatmulTiled::new(ctx, false, true)?,
             gram_grad: MatmulTiled::new(ctx, false, false)?,
-            gram_scratch,
             ctx: ctx.clone(),
             kernels: LossKernels::new(ctx)?,
-            squares: Buffer::new(ctx, "content squares", BufferDesc::storage(content_bytes))?,
             unit2: feature_unit2(weights),
             net,
             cfg,
@@ -224,18 +212,6 @@ impl PerceptualLoss {
             height,
             acts,
         })
-    }
-
-    fn check_rgb(rgb: &[f32], width: u32, height: u32) -> Result<()> {
-        let want = width as usize * height as usize * 3;
-        let bad = rgb.iter().filter(|v| !v.is_finite()).count();
-        if rgb.len() != want || bad > 0 {
-            return Err(Error::InvalidInput(format!(
-                "an RGB image of {width}x{height} is {want} finite floats; got {}, {bad} not finite",
-                rgb.len()
-            )));
-        }
-        Ok(())
     }
 
     /// Style statistics of an image of any size (RGB f32 0-1, interleaved H×W×3, row-major),
@@ -249,127 +225,97 @@ impl PerceptualLoss {
         height: u32,
         labels: Option<&[u8]>,
     ) -> Result<StyleTargets> {
-        Self::check_rgb(rgb, width, height)?;
-        let (taps, kind) = (&self.cfg.style_taps, self.cfg.style);
+        check_rgb("an RGB image", rgb, width, height)?;
+        let taps = &self.cfg.style_taps;
         let (w, h) = (width as usize, height as usize);
-        let pools = taps.iter().map(|t| t.pools()).max().unwrap_or(0);
-        // Per weighted set (the image less its sky, then each class): its weights at each tap.
-        let mut sets: Vec<(Option<Class>, Vec<Buffer>)> = Vec::new();
+        // The weights at every tap of the whole image (less its sky with labels; every pixel 1
+        // without) and of each class.
+        let mut whole: Vec<Option<Buffer>> = taps.iter().map(|_| None).collect();
+        let mut classes = Vec::new();
         if let Some(labels) = labels {
-            semantic::check_labels(labels, w * h, "the style labels")
-                .map_err(Error::InvalidInput)?;
-            if kind != StyleKind::MeanStd {
-                return Err(Error::InvalidInput(
-                    "style labels need the mean/std style statistic (the paper's), not Gram".into(),
-                ));
-            }
-            let whole = semantic::without_sky(labels, w, h, pools);
+            let pools = self.check_labels(labels, w * h, "the style labels")?;
+            let ground = semantic::without_sky(labels, w, h, pools);
             if let Some(t) = taps
                 .iter()
-                .find(|t| whole[t.pools() as usize].1 < semantic::MIN_CLASS_WEIGHT)
+                .find(|t| ground[t.pools() as usize].1 < semantic::MIN_CLASS_WEIGHT)
             {
                 return Err(Error::InvalidInput(format!(
                     "the style labels leave too little that is not sky for {t}: is the label map the style image's?"
                 )));
             }
-            let classes = semantic::class_masks(labels, None, w, h, pools);
-            let present = semantic::present(&classes, taps);
-            let upload = |levels: &[(Vec<f32>, f64)]| -> Result<Vec<Buffer>> {
-                taps.iter()
-                    .map(|t| {
-                        self.ctx
-                            .buffer_from("style weight", &levels[t.pools() as usize].0)
-                    })
-                    .collect()
+            let masks = semantic::class_masks(labels, None, w, h, pools);
+            let present = semantic::present(&masks, taps);
+            let upload = |levels: &[(Vec<f32>, f64)]| -> Result<Vec<Option<Buffer>>> {
+                let level = |t: &Tap| &levels[t.pools() as usize].0;
+                let buffer = |t| self.ctx.buffer_from("style weight", level(t)).map(Some);
+                taps.iter().map(buffer).collect()
             };
-            sets.push((None, upload(&whole)?));
-            for m in classes.iter().filter(|m| present.contains(&m.class)) {
-                sets.push((Some(m.class), upload(&m.levels)?));
+            whole = upload(&ground)?;
+            for m in masks.iter().filter(|m| present.contains(&m.class)) {
+                classes.push((m.class, upload(&m.levels)?));
             }
         }
         let acts = Activations::new(&self.net, 1, width, height, taps, false)?;
         self.ctx.upload(acts.rgb(), 0, rgb)?;
-        // Per tap: the (Σw, mean, M2) triplets, or the raw Gram product F·Fᵀ; then the
-        // classes' triplets, class by class.
-        let (stats, class_stats) = self.ctx.submit(|rec| {
+        let sets: Vec<_> = std::iter::once(&whole)
+            .chain(classes.iter().map(|(_, w)| w))
+            .collect();
+        // Per set and tap: the (Σw, mean, M2) triplets, or the raw Gram product F·Fᵀ.
+        let kind = self.cfg.style;
+        let stats = self.ctx.submit(|rec| {
             self.net.forward(rec, &acts)?;
             let mut stats = Vec::new();
-            for (i, &tap) in taps.iter().enumerate() {
-                let s = acts.shape(tap)?;
-                let (c, pixels, feat) = (s.channels, s.width * s.height, acts.tap(tap)?);
-                let whole = sets.first().map(|(_, w)| &w[i]);
+            for (&tap, weight) in sets.iter().flat_map(|weights| taps.iter().zip(*weights)) {
+                let (feat, c, pixels) = features(&acts, tap)?;
                 stats.push(match kind {
-                    StyleKind::MeanStd => self.kernels.moments(rec, feat, whole, c, pixels)?,
-                    StyleKind::Gram => {
-                        let bytes = c as u64 * c as u64 * 4;
-                        let raw =
-                            Buffer::new(rec.context(), "style gram", BufferDesc::storage(bytes))?;
-                        let f = feat.bind_range(0, s.bytes());
-                        let bindings = matmul_tiled::Bindings {
-                            a: f,
-                            b: f,
-                            c: raw.bind(),
-                        };
-                        self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
-                        raw
+                    StyleKind::MeanStd => {
+                        self.kernels
+                            .moments(rec, feat, weight.as_ref(), c, pixels)?
                     }
+                    StyleKind::Gram => self.gram_product(rec, feat, None, c, pixels)?.0,
                 });
             }
-            let mut class_stats = Vec::new();
-            for (_, weights) in sets.iter().skip(1) {
-                for (&tap, weight) in taps.iter().zip(weights) {
-                    let s = acts.shape(tap)?;
-                    let (c, pixels, feat) = (s.channels, s.width * s.height, acts.tap(tap)?);
-                    class_stats.push(self.kernels.moments(rec, feat, Some(weight), c, pixels)?);
-                }
-            }
-            Ok((stats, class_stats))
+            Ok(stats)
         })?;
-        let mean_std_layer = |tap: Tap, buffer: &Buffer| -> Result<StyleLayer> {
-            let c = acts.shape(tap)?.channels as usize;
-            let target = mean_std(&self.ctx.readback(buffer, 0, c * 3)?);
-            Ok(StyleLayer {
-                tap,
-                kind: StyleKind::MeanStd,
-                buffer: self.ctx.buffer_from("style target", &target)?,
-                target,
-            })
-        };
-        let mut layers = Vec::new();
-        for (&tap, buffer) in taps.iter().zip(&stats) {
-            layers.push(match kind {
-                StyleKind::MeanStd => mean_std_layer(tap, buffer)?,
-                StyleKind::Gram => {
-                    let s = acts.shape(tap)?;
-                    let c = s.channels as usize;
-                    let inv = 1.0 / (s.width * s.height) as f32;
-                    let raw: Vec<f32> = self.ctx.readback(buffer, 0, c * c)?;
-                    let target: Vec<f32> = raw.iter().map(|v| v * inv).collect();
-                    StyleLayer {
-                        tap,
-                        kind,
-                        buffer: self.ctx.buffer_from("style target", &target)?,
-                        target,
+        let mut sets = Vec::new();
+        for stats in stats.chunks(taps.len()) {
+            let mut layers = Vec::new();
+            for (&tap, stat) in taps.iter().zip(stats) {
+                let (_, c, pixels) = features(&acts, tap)?;
+                let target = match kind {
+                    StyleKind::MeanStd => self.read_mean_std(stat, c)?,
+                    StyleKind::Gram => {
+                        let inv = 1.0 / pixels as f32;
+                        let raw: Vec<f32> = self.ctx.readback(stat, 0, (c * c) as usize)?;
+                        raw.iter().map(|v| v * inv).collect()
                     }
-                }
-            });
+                };
+                let buffer = self.ctx.buffer_from("style target", &target)?;
+                layers.push(StyleLayer {
+                    tap,
+                    kind,
+                    target,
+                    buffer,
+                });
+            }
+            sets.push(layers);
         }
-        let mut classes = Vec::new();
-        let class_ids = sets.iter().filter_map(|(c, _)| *c);
-        for (class, stats) in class_ids.zip(class_stats.chunks(taps.len().max(1))) {
-            let layers = taps
-                .iter()
-                .zip(stats)
-                .map(|(&tap, b)| mean_std_layer(tap, b))
-                .collect::<Result<_>>()?;
-            classes.push(ClassTargets { class, layers });
-        }
+        // The whole image's set comes first, the classes' in their order.
+        let classes = classes
+            .iter()
+            .zip(sets.split_off(1))
+            .map(|((class, _), layers)| ClassTargets {
+                class: *class,
+                layers,
+            })
+            .collect();
+        let layers = sets.remove(0);
         Ok(StyleTargets { layers, classes })
     }
 
     /// Content features of an image of the loss's own width×height.
     pub fn content_targets(&mut self, rgb: &[f32]) -> Result<ContentTargets> {
-        Self::check_rgb(rgb, self.width, self.height)?;
+        check_rgb("an RGB image", rgb, self.width, self.height)?;
         let tap = self.cfg.content_tap;
         let bytes = self.acts.shape(tap)?.bytes();
         let features = Buffer::new(&self.ctx, "content target", BufferDesc::storage(bytes))?;
@@ -383,7 +329,7 @@ impl PerceptualLoss {
 
     /// Checks that `z` and the targets fit this loss.
     fn check_eval(&self, z: &[f32], content: &ContentTargets, style: &StyleTargets) -> Result<()> {
-        Self::check_rgb(z, self.width, self.height)?;
+        check_rgb("an RGB image", z, self.width, self.height)?;
         let cfg = &self.cfg;
         let len = content.features.size() / 4;
         if content.tap != cfg.content_tap || len != self.acts.shape(cfg.content_tap)?.len() as u64 {
@@ -404,10 +350,28 @@ impl PerceptualLoss {
         Ok(())
     }
 
+    /// Checks `len` class ids (`what`) for the semantic term, which takes the mean/std
+    /// statistic; returns how many pools reach the deepest style tap.
+    fn check_labels(&self, labels: &[u8], len: usize, what: &str) -> Result<u32> {
+        semantic::check_labels(labels, len, what).map_err(Error::InvalidInput)?;
+        if self.cfg.style != StyleKind::MeanStd {
+            return Err(Error::InvalidInput(format!(
+                "{what} need the mean/std style statistic (the paper's), not Gram"
+            )));
+        }
+        Ok(self
+            .cfg
+            .style_taps
+            .iter()
+            .map(|t| t.pools())
+            .max()
+            .unwrap_or(0))
+    }
+
     /// `mask` pooled once per 2×2 pool of the network down to the deepest tap, on the device,
     /// with each level's sum Σw.
     fn pooled_masks(&self, mask: &[f32]) -> Result<Vec<(Buffer, f32)>> {
-        let (mut w, mut h) = (self.width as usize, self.height as usize);
+        let (w, h) = (self.width as usize, self.height as usize);
         let outside = mask.iter().filter(|m| !(0.0..=1.0).contains(*m)).count();
         if mask.len() != w * h || outside > 0 {
             return Err(Error::InvalidInput(format!(
@@ -417,27 +381,20 @@ impl PerceptualLoss {
             )));
         }
         let cfg = &self.cfg;
-        let deepest = cfg
-            .style_taps
-            .iter()
-            .chain([&cfg.content_tap])
-            .map(|t| t.pools());
-        let mut m = mask.to_vec();
-        let mut levels = Vec::new();
-        for pools in 0..=deepest.max().unwrap_or(0) {
-            if pools > 0 {
-                (m, w, h) = pool_mask2x2(&m, w, h);
-            }
+        let taps = cfg.style_taps.iter().chain([&cfg.content_tap]);
+        let deepest = taps.map(|t| t.pools()).max().unwrap_or(0);
+        let levels = semantic::pooled(mask.to_vec(), w, h, deepest);
+        let upload = |(pools, (m, sum)): (usize, &(Vec<f32>, f64))| {
             // A level that covers nothing leaves every deeper one empty too.
-            let sum: f64 = m.iter().map(|&v| v as f64).sum();
-            if sum <= 0.0 {
+            if *sum <= 0.0 {
+                let (w, h) = (w >> pools, h >> pools);
                 return Err(Error::InvalidInput(format!(
                     "the mask covers nothing after {pools} pools ({w}x{h} positions): nothing is visible to the loss"
                 )));
             }
-            levels.push((self.ctx.buffer_from("loss mask", &m)?, sum as f32));
-        }
-        Ok(levels)
+            Ok((self.ctx.buffer_from("loss mask", m)?, *sum as f32))
+        };
+        levels.iter().enumerate().map(upload).collect()
     }
 
     /// The loss terms of `z` and dL/dz (same layout as z: interleaved H×W×3 f32). `mask`, when
@@ -457,61 +414,76 @@ impl PerceptualLoss {
         style: &StyleTargets,
     ) -> Result<LossValue> {
         self.check_eval(z, content, style)?;
+        let (cfg, acts, k, unit2) = (&self.cfg, &self.acts, &self.kernels, self.unit2);
         let masks = mask.map(|m| self.pooled_masks(m)).transpose()?;
-        // Per class of the view: its weights at each style tap where it has enough of them.
-        let mut class_weights: Vec<(Class, Vec<Option<Buffer>>)> = Vec::new();
+        // A tap's pooled mask and Σw; without a mask every position weighs 1.
+        let weight_of = |tap: Tap| -> Result<(Option<&Buffer>, f32)> {
+            Ok(match &masks {
+                Some(levels) => {
+                    let (mask, sum) = &levels[tap.pools() as usize];
+                    (Some(mask), *sum)
+                }
+                None => (None, features(acts, tap)?.2 as f32),
+            })
+        };
+        // Per class of the view: its weights at each style tap where it has enough of them,
+        // against the statistics of the class it is matched to.
+        let mut class_weights = Vec::new();
         if let Some(labels) = labels {
             let (w, h) = (self.width as usize, self.height as usize);
-            semantic::check_labels(labels, w * h, "the view's labels")
-                .map_err(Error::InvalidInput)?;
-            if self.cfg.style != StyleKind::MeanStd {
-                return Err(Error::InvalidInput(
-                    "the semantic style term needs the mean/std style statistic, not Gram".into(),
-                ));
-            }
-            let pools = self
-                .cfg
-                .style_taps
-                .iter()
-                .map(|t| t.pools())
-                .max()
-                .unwrap_or(0);
+            let pools = self.check_labels(labels, w * h, "the view's labels")?;
             for m in semantic::class_masks(labels, mask, w, h, pools) {
-                let weights = self.cfg.style_taps.iter().map(|&t| {
-                    m.at(t)
-                        .map(|w| self.ctx.buffer_from("class weight", w))
-                        .transpose()
-                });
-                class_weights.push((m.class, weights.collect::<Result<_>>()?));
+                for layer in style.matched(m.class) {
+                    if let Some(weight) = m.at(layer.tap) {
+                        let sum_w = m.levels[layer.tap.pools() as usize].1 as f32;
+                        let buffer = self.ctx.buffer_from("class weight", weight)?;
+                        class_weights.push((layer, buffer, sum_w));
+                    }
+                }
             }
         }
-        // A tap's pooled mask and Σw; without a mask every position weighs 1.
-        let weight_of = |tap: Tap, positions: u32| match &masks {
-            Some(levels) => {
-                let (mask, sum) = &levels[tap.pools() as usize];
-                (Some(mask), *sum)
-            }
-            None => (None, positions as f32),
-        };
-        let (cfg, acts, k) = (&self.cfg, &self.acts, &self.kernels);
-        let unit2 = self.unit2;
+        // The global style term at each style tap, then the semantic term's.
+        let mut terms = Vec::new();
+        for layer in &style.layers {
+            let (weight, sum_w) = weight_of(layer.tap)?;
+            let lambda = cfg.style_weight;
+            terms.push(StyleTerm {
+                layer,
+                weight,
+                sum_w,
+                lambda,
+            });
+        }
+        for (layer, weight, sum_w) in &class_weights {
+            let (weight, sum_w, lambda) = (Some(weight), *sum_w, cfg.semantic_weight);
+            terms.push(StyleTerm {
+                layer,
+                weight,
+                sum_w,
+                lambda,
+            });
+        }
         self.ctx.upload(acts.rgb(), 0, z)?;
-        let (content_moments, style_moments, class_moments) = self.ctx.submit(|rec| {
+        let (content_moments, style_moments) = self.ctx.submit(|rec| {
             self.net.forward(rec, acts)?;
             let tap = cfg.content_tap;
-            let s = acts.shape(tap)?;
-            let (c, positions) = (s.channels, s.width * s.height);
-            let (mask, sum_w) = weight_of(tap, positions);
-            let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
+            let (feat, c, positions) = features(acts, tap)?;
+            let (mask, sum_w) = weight_of(tap)?;
             let scale =
                 (2.0 * cfg.content_weight as f64 / (c as f64 * sum_w as f64 * unit2)) as f32;
-            let (n, bytes) = (c * positions, s.bytes());
+            let (n, bytes, grad) = (
+                c * positions,
+                c as u64 * positions as u64 * 4,
+                acts.grad(tap)?,
+            );
+            let squares =
+                Buffer::new(rec.context(), "content squares", BufferDesc::storage(bytes))?;
             let bindings = content_mse::Bindings {
                 feat: feat.bind_range(0, bytes),
                 target: content.features.bind_range(0, bytes),
                 weight: k.weight(mask, positions),
                 grad: grad.bind_range(0, bytes),
-                sq: self.squares.bind_range(0, bytes),
+                sq: squares.bind(),
             };
             let push = content_mse::Push {
                 n,
@@ -520,141 +492,45 @@ impl PerceptualLoss {
                 accumulate: 0,
             };
             k.content_mse(rec, &bindings, &push, mask.is_some())?;
-            let content_moments = k.moments(rec, &self.squares, mask, c, positions)?;
+            let content_moments = k.moments(rec, &squares, mask, c, positions)?;
+            // A tap's first term writes its gradient, the others add to it.
             let mut seeded = vec![tap];
             let mut style_moments = Vec::new();
-            for (layer, scratch) in style.layers.iter().zip(&self.gram_scratch) {
-                let s = acts.shape(layer.tap)?;
-                let (c, pixels) = (s.channels, s.width * s.height);
-                let (feat, grad) = (acts.tap(layer.tap)?, acts.grad(layer.tap)?);
-                let accumulate = seeded.contains(&layer.tap);
-                let (mask, sum_w) = weight_of(layer.tap, pixels);
-                let target = &layer.buffer;
-                style_moments.push(match scratch {
-                    None => {
-                        let term = MeanStdTerm {
-                            feat,
-                            grad,
-                            bytes: s.bytes(),
-                            channels: c,
-                            pixels,
-                            target,
-                            scale: (2.0 * cfg.style_weight as f64 / (c as f64 * unit2)) as f32,
-                            accumulate,
-                        };
-                        meanstd_term(k, rec, &term, mask)?
-                    }
-                    Some(GramScratch { raw, diff, sq, fw }) => {
-                        // G = F·diag(w)·Fᵀ / Σw is symmetric, and dL/dF = D·F·diag(w).
-                        let f = feat.bind_range(0, s.bytes());
-                        let fw = match mask {
-                            Some(mask) => {
-                                let fw = fw.bind_range(0, s.bytes());
-                                let bindings = mask_features::Bindings {
-                                    feat: f,
-                                    weight: mask.bind_range(0, pixels as u64 * 4),
-                                    out: fw,
-                                };
-                                let push = mask_features::Push {
-                                    n: c * pixels,
-                                    positions: pixels,
-                                };
-                                k.mask_features(rec, &bindings, &push)?;
-                                fw
-                            }
-                            None => f,
-                        };
-                        let n = c * c;
-                        let bindings = matmul_tiled::Bindings {
-                            a: fw,
-                            b: f,
-                            c: raw.bind(),
-                        };
-                        self.gram.run(rec, &bindings, &gram_push(c, pixels))?;
-                        let norm = n as f64 * sum_w as f64 * unit2 * unit2;
-                        let scale = (4.0 * cfg.style_weight as f64 / norm) as f32;
-                        let bindings = gram_diff::Bindings {
-                            gram: raw.bind(),
-                            target: target.bind(),
-                            diff: diff.bind(),
-                            sq: sq.bind(),
-                        };
-                        let push = gram_diff::Push {
-                            n,
-                            inv_sum_w: 1.0 / sum_w,
-                            scale,
-                        };
-                        k.gram_diff(rec, &bindings, &push)?;
-                        let bindings = matmul_tiled::Bindings {
-                            a: diff.bind(),
-                            b: fw,
-                            c: grad.bind_range(0, s.bytes()),
-                        };
-                        let push = matmul_tiled::Push {
-                            m: c,
-                            n: pixels,
-                            k: c,
-                            accumulate: accumulate as u32,
-                        };
-                        self.gram_grad.run(rec, &bindings, &push)?;
-                        k.moments(rec, sq, None, 1, n)?
-                    }
-                });
-                seeded.push(layer.tap);
-            }
-            // The semantic term adds to the style taps' gradients, which the loop above seeded.
-            let mut class_moments = Vec::new();
-            for (class, weights) in &class_weights {
-                let targets = style.matched(*class);
-                for ((&tap, target), weight) in cfg.style_taps.iter().zip(targets).zip(weights) {
-                    let Some(weight) = weight else { continue };
-                    let s = acts.shape(tap)?;
-                    let (c, pixels) = (s.channels, s.width * s.height);
-                    let norm = c as f64 * unit2;
-                    let (feat, grad) = (acts.tap(tap)?, acts.grad(tap)?);
-                    let term = MeanStdTerm {
-                        feat,
-                        grad,
-                        bytes: s.bytes(),
-                        channels: c,
-                        pixels,
-                        target: &target.buffer,
-                        scale: (2.0 * cfg.semantic_weight as f64 / norm) as f32,
-                        accumulate: true,
-                    };
-                    let m = meanstd_term(k, rec, &term, Some(weight))?;
-                    class_moments.push((m, target, norm));
-                }
+            for term in &terms {
+                let accumulate = seeded.contains(&term.layer.tap);
+                style_moments.push(self.record_style_term(rec, term, accumulate)?);
+                seeded.push(term.layer.tap);
             }
             self.net.backward(rec, acts, &seeded)?;
-            Ok((content_moments, style_moments, class_moments))
+            Ok((content_moments, style_moments))
         })?;
         // Every channel's (weighted) mean of d² has the same Σw: their mean is Σ w·d² / (C·Σw).
         let c = acts.shape(cfg.content_tap)?.channels as usize;
         let rows: Vec<f32> = self.ctx.readback(&content_moments, 0, c * 3)?;
         let mse = rows.chunks_exact(3).map(|t| t[1] as f64).sum::<f64>() / c as f64;
         let content_loss = cfg.content_weight as f64 * mse / unit2;
-        let mut style_loss = 0.0;
-        for (layer, m) in style.layers.iter().zip(&style_moments) {
-            style_loss += cfg.style_weight as f64
-                * match layer.kind {
-                    StyleKind::MeanStd => {
-                        let c = layer.target.len() / 2;
-                        let stats = mean_std(&self.ctx.readback(m, 0, c * 3)?);
-                        style_term(&stats, &layer.target) / (c as f64 * unit2)
-                    }
-                    StyleKind::Gram => {
-                        let mean = Moments::from_partials(&self.ctx.readback(m, 0, 3)?)[0].mean;
-                        mean / (unit2 * unit2)
-                    }
-                };
+        let mut values = Vec::new();
+        for (term, m) in terms.iter().zip(&style_moments) {
+            let layer = term.layer;
+            values.push(
+                term.lambda as f64
+                    * match layer.kind {
+                        StyleKind::MeanStd => {
+                            let c = layer.target.len() / 2;
+                            let stats = self.read_mean_std(m, c as u32)?;
+                            style_term(&stats, &layer.target) / (c as f64 * unit2)
+                        }
+                        StyleKind::Gram => {
+                            let partials = self.ctx.readback(m, 0, 3)?;
+                            Moments::from_partials(&partials)[0].mean / (unit2 * unit2)
+                        }
+                    },
+            );
         }
-        let mut semantic_loss = 0.0;
-        for (m, target, norm) in &class_moments {
-            let c = target.target.len() / 2;
-            let stats = mean_std(&self.ctx.readback(m, 0, c * 3)?);
-            semantic_loss += cfg.semantic_weight as f64 * style_term(&stats, &target.target) / norm;
-        }
+        let (global, classes) = values.split_at(style.layers.len());
+        // Folded from +0: an empty sum (no labels) is 0, where `sum` gives -0.
+        let sum = |values: &[f64]| values.iter().fold(0.0, |s, v| s + v);
+        let (style_loss, semantic_loss) = (sum(global), sum(classes));
         let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
         Ok(LossValue {
             content: content_loss as f32,
@@ -664,6 +540,133 @@ impl PerceptualLoss {
             grad,
         })
     }
+
+    /// Records one style term: z's statistics at its tap under its weight, and their gradient,
+    /// written to the tap's (added, when `accumulate`). Returns the moments that give the term's
+    /// value: per channel for mean/std, of the squared Gram differences for Gram.
+    fn record_style_term(
+        &self,
+        rec: &mut Recorder<'_>,
+        t: &StyleTerm<'_>,
+        accumulate: bool,
+    ) -> Result<Buffer> {
+        let (k, tap, target) = (&self.kernels, t.layer.tap, &t.layer.buffer);
+        let (feat, c, pixels) = features(&self.acts, tap)?;
+        let (grad, bytes) = (self.acts.grad(tap)?, c as u64 * pixels as u64 * 4);
+        if t.layer.kind == StyleKind::MeanStd {
+            let m = k.moments(rec, feat, t.weight, c, pixels)?;
+            let bindings = style_meanstd_bwd::Bindings {
+                feat: feat.bind_range(0, bytes),
+                weight: k.weight(t.weight, pixels),
+                moments: m.bind(),
+                target: target.bind(),
+                grad: grad.bind_range(0, bytes),
+            };
+            let push = style_meanstd_bwd::Push {
+                channels: c,
+                pixels,
+                scale: (2.0 * t.lambda as f64 / (c as f64 * self.unit2)) as f32,
+                eps: STD_EPS,
+                accumulate: accumulate as u32,
+            };
+            k.style_meanstd_bwd(rec, &bindings, &push, t.weight.is_some())?;
+            return Ok(m);
+        }
+        // G = F·diag(w)·Fᵀ / Σw is symmetric, and dL/dF = D·F·diag(w).
+        let (raw, fw) = self.gram_product(rec, feat, t.weight, c, pixels)?;
+        let n = c * c;
+        let scratch = |name| Buffer::new(rec.context(), name, BufferDesc::storage(n as u64 * 4));
+        let (diff, sq) = (scratch("gram difference")?, scratch("gram squares")?);
+        let norm = n as f64 * t.sum_w as f64 * self.unit2 * self.unit2;
+        let bindings = gram_diff::Bindings {
+            gram: raw.bind(),
+            target: target.bind(),
+            diff: diff.bind(),
+            sq: sq.bind(),
+        };
+        let push = gram_diff::Push {
+            n,
+            inv_sum_w: 1.0 / t.sum_w,
+            scale: (4.0 * t.lambda as f64 / norm) as f32,
+        };
+        k.gram_diff(rec, &bindings, &push)?;
+        let bindings = matmul_tiled::Bindings {
+            a: diff.bind(),
+            b: fw.as_ref().unwrap_or(feat).bind_range(0, bytes),
+            c: grad.bind_range(0, bytes),
+        };
+        let push = matmul_tiled::Push {
+            m: c,
+            n: pixels,
+            k: c,
+            accumulate: accumulate as u32,
+        };
+        self.gram_grad.run(rec, &bindings, &push)?;
+        k.moments(rec, &sq, None, 1, n)
+    }
+
+    /// Records the raw Gram product F·diag(w)·Fᵀ of `feat` ([channels][pixels]) under `weight`
+    /// (F·Fᵀ without one); returns it, with F·diag(w) when there is a weight.
+    fn gram_product(
+        &self,
+        rec: &mut Recorder<'_>,
+        feat: &Buffer,
+        weight: Option<&Buffer>,
+        channels: u32,
+        pixels: u32,
+    ) -> Result<(Buffer, Option<Buffer>)> {
+        let bytes = channels as u64 * pixels as u64 * 4;
+        let f = feat.bind_range(0, bytes);
+        let fw = match weight {
+            Some(weight) => {
+                let fw = Buffer::new(rec.context(), "gram fw", BufferDesc::storage(bytes))?;
+                let bindings = mask_features::Bindings {
+                    feat: f,
+                    weight: weight.bind_range(0, pixels as u64 * 4),
+                    out: fw.bind(),
+                };
+                let push = mask_features::Push {
+                    n: channels * pixels,
+                    positions: pixels,
+                };
+                self.kernels.mask_features(rec, &bindings, &push)?;
+                Some(fw)
+            }
+            None => None,
+        };
+        let gram = Buffer::new(
+            rec.context(),
+            "gram",
+            BufferDesc::storage(channels as u64 * channels as u64 * 4),
+        )?;
+        let bindings = matmul_tiled::Bindings {
+            a: fw.as_ref().map_or(f, |fw| fw.bind()),
+            b: f,
+            c: gram.bind(),
+        };
+        self.gram
+            .run(rec, &bindings, &gram_push(channels, pixels))?;
+        Ok((gram, fw))
+    }
+
+    /// The [C][mean, std] statistics of `channels` (Σw, mean, M2) triplets on the device.
+    fn read_mean_std(&self, moments: &Buffer, channels: u32) -> Result<Vec<f32>> {
+        let triplets: Vec<[f32; 3]> = self.ctx.readback(moments, 0, channels as usize)?;
+        Ok(mean_std(&triplets))
+    }
+}
+
+/// Errors unless `rgb` is a finite RGB image of width×height (`what` names it).
+pub(crate) fn check_rgb(what: &str, rgb: &[f32], width: u32, height: u32) -> Result<()> {
+    let want = width as usize * height as usize * 3;
+    let bad = rgb.iter().filter(|v| !v.is_finite()).count();
+    if rgb.len() != want || bad > 0 {
+        return Err(Error::InvalidInput(format!(
+            "{what} of {width}x{height} is {want} finite floats; got {}, {bad} not finite",
+            rgb.len()
+        )));
+    }
+    Ok(())
 }
 
 /// The push block of the raw Gram product F·Fᵀ of `channels` rows of `pixels` features.
@@ -701,58 +704,9 @@ pub fn feature_unit2(weights: &VggWeights) -> f64 {
     unit * unit
 }
 
-/// The flat [C][mean, std] of (Σw, mean, M2) triplets: σ = sqrt(M2 / Σw + eps), in f64.
-fn mean_std(triplets: &[f32]) -> Vec<f32> {
-    let std = |t: &[f32]| (t[2] as f64 / t[0] as f64 + STD_EPS as f64).sqrt() as f32;
-    triplets
-        .chunks_exact(3)
-        .flat_map(|t| [t[1], std(t)])
-        .collect()
-}
-
 /// The mean/std style term of one tap from flat [C][mean, std] statistics and target:
 /// Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)², in f64.
 pub fn style_term(stats: &[f32], target: &[f32]) -> f64 {
     let square = |(&s, &t): (&f32, &f32)| (s as f64 - t as f64).powi(2);
     stats.iter().zip(target).map(square).sum()
-}
-
-/// One mean/std style term at a tap: its `feat` features (`bytes` of [channels][pixels]), their
-/// gradient `grad`, the [C][mean, std] `target` and its weight `scale`.
-struct MeanStdTerm<'a> {
-    feat: &'a Buffer,
-    grad: &'a Buffer,
-    bytes: u64,
-    channels: u32,
-    pixels: u32,
-    target: &'a Buffer,
-    scale: f32,
-    accumulate: bool,
-}
-
-/// Records the term's moments under `weight` (every pixel 1 without one) and adds its gradient;
-/// returns the moments. The global term and each class of the semantic term are this.
-fn meanstd_term(
-    k: &LossKernels,
-    rec: &mut Recorder<'_>,
-    t: &MeanStdTerm<'_>,
-    weight: Option<&Buffer>,
-) -> Result<Buffer> {
-    let m = k.moments(rec, t.feat, weight, t.channels, t.pixels)?;
-    let bindings = style_meanstd_bwd::Bindings {
-        feat: t.feat.bind_range(0, t.bytes),
-        weight: k.weight(weight, t.pixels),
-        moments: m.bind(),
-        target: t.target.bind(),
-        grad: t.grad.bind_range(0, t.bytes),
-    };
-    let push = style_meanstd_bwd::Push {
-        channels: t.channels,
-        pixels: t.pixels,
-        scale: t.scale,
-        eps: STD_EPS,
-        accumulate: t.accumulate as u32,
-    };
-    k.style_meanstd_bwd(rec, &bindings, &push, weight.is_some())?;
-    Ok(m)
 }

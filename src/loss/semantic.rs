@@ -76,7 +76,12 @@ pub fn without_sky(labels: &[u8], width: usize, height: usize, pools: u32) -> Ve
 }
 
 /// `m` and its 2×2 poolings, each with its sum.
-fn pooled(mut m: Vec<f32>, mut w: usize, mut h: usize, pools: u32) -> Vec<(Vec<f32>, f64)> {
+pub(crate) fn pooled(
+    mut m: Vec<f32>,
+    mut w: usize,
+    mut h: usize,
+    pools: u32,
+) -> Vec<(Vec<f32>, f64)> {
     let mut levels = Vec::with_capacity(pools as usize + 1);
     for level in 0..=pools {
         if level > 0 {
