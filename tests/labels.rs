@@ -109,6 +109,10 @@ fn mesh_features_give_their_classes() {
 /// A real glTF with no labels (assimp-testmodels' BoxTextured: material "Texture", mesh
 /// "Mesh"): the heuristic labels it, and a class map naming its material takes over.
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs Debian's assimp-testmodels (tools/setup.sh); CI runs it"
+)]
 fn names_come_from_the_class_map_before_the_heuristic() {
     let path =
         std::path::Path::new("/usr/share/assimp/models/glTF2/BoxTextured-glTF/BoxTextured.gltf");

@@ -74,6 +74,10 @@ fn tile_borders_of_the_tiled_city_are_seams_whose_sides_agree() {
 }
 
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs Debian's assimp-testmodels (tools/setup.sh); CI runs it"
+)]
 fn the_box_has_its_cube_edges_as_seams() {
     let path = Path::new("/usr/share/assimp/models/glTF2/BoxTextured-glTF/BoxTextured.gltf");
     let scene = RenderScene::open(path).expect("assimp-testmodels (tools/setup.sh installs it)");
