@@ -1,4 +1,5 @@
-//! Stores out to image files, written to `X.tmp` and renamed into place.
+//! Stores out to image files, written atomically (`io::write_atomic`: a temporary file, synced,
+//! then renamed into place).
 //!
 //! - PNG streams one row of tiles at a time (8-bit for RGB8/RGBA8, 16-bit RGBA for RGBA16F,
 //!   clamped to [0,1]), releasing each band's mapped pages behind it.
@@ -15,7 +16,6 @@ use half::f16;
 
 use crate::atlas::format::TexelFormat;
 use crate::atlas::store::Atlas;
-use crate::atlas::writer::temp_path;
 use crate::error::{Error, Result};
 
 /// The most texels the whole-image JPEG encoder may be given.
@@ -38,7 +38,6 @@ pub fn export(atlas: &Atlas, level: u32, dst: &Path) -> Result<ExportReport> {
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase())
         .unwrap_or_default();
-    let tmp = temp_path(dst);
     let kind = match ext.as_str() {
         "png" => "png",
         "jpg" | "jpeg" => "jpeg",
@@ -50,16 +49,24 @@ pub fn export(atlas: &Atlas, level: u32, dst: &Path) -> Result<ExportReport> {
             )))
         }
     };
-    let written = match kind {
-        "png" => export_png(atlas, level, &tmp),
-        "jpeg" => export_jpeg(atlas, level, &tmp),
-        _ => export_exr(atlas, level, &tmp),
-    };
+    // The encoders' own errors (a level too large for JPEG, a texel read failing) pass through
+    // the writer's io::Result; they are kept here to be returned as they were.
+    let mut failure = None;
+    let written = crate::io::write_atomic(dst, |w| {
+        let encoded = match kind {
+            "png" => export_png(atlas, level, dst, w),
+            "jpeg" => export_jpeg(atlas, level, dst, w),
+            _ => export_exr(atlas, level, dst, w),
+        };
+        encoded.map_err(|e| {
+            let io = std::io::Error::other(e.to_string());
+            failure = Some(e);
+            io
+        })
+    });
     if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
+        return Err(failure.unwrap_or(e));
     }
-    std::fs::rename(&tmp, dst).map_err(|e| Error::io(dst, e))?;
     let bytes_out = std::fs::metadata(dst).map_err(|e| Error::io(dst, e))?.len();
     Ok(ExportReport {
         kind,
@@ -70,12 +77,11 @@ pub fn export(atlas: &Atlas, level: u32, dst: &Path) -> Result<ExportReport> {
     })
 }
 
-fn export_png(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
+/// The encoders write to `w`; `dst` names the file in errors.
+fn export_png(atlas: &Atlas, level: u32, dst: &Path, w: &mut BufWriter<File>) -> Result<()> {
     let l = *atlas.level(level)?;
-    let png_err = |e: png::EncodingError| Error::format(tmp, format!("PNG: {e}"));
-    // The stream writer gathers whole deflate chunks itself, so the file needs no buffer.
-    let file = File::create(tmp).map_err(|e| Error::io(tmp, e))?;
-    let mut encoder = png::Encoder::new(file, l.width, l.height);
+    let png_err = |e: png::EncodingError| Error::format(dst, format!("PNG: {e}"));
+    let mut encoder = png::Encoder::new(w, l.width, l.height);
     let format = atlas.format();
     let (color, depth) = match format {
         TexelFormat::Rgb8 => (png::ColorType::Rgb, png::BitDepth::Eight),
@@ -85,10 +91,8 @@ fn export_png(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
     encoder.set_color(color);
     encoder.set_depth(depth);
     encoder.set_compression(png::Compression::Fast);
-    let mut stream = encoder
-        .write_header()
-        .and_then(|w| w.into_stream_writer())
-        .map_err(png_err)?;
+    let mut header = encoder.write_header().map_err(png_err)?;
+    let mut stream = header.stream_writer().map_err(png_err)?;
     let t = atlas.header().tile;
     let mut band = Vec::new();
     let mut wide = Vec::new();
@@ -106,14 +110,13 @@ fn export_png(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
         } else {
             &band
         };
-        stream.write_all(bytes).map_err(|e| Error::io(tmp, e))?;
+        stream.write_all(bytes).map_err(|e| Error::io(dst, e))?;
         atlas.release_tile_row(level, ty)?;
     }
-    stream.finish().map_err(png_err)?;
-    sync(tmp)
+    stream.finish().map_err(png_err)
 }
 
-fn export_jpeg(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
+fn export_jpeg(atlas: &Atlas, level: u32, dst: &Path, w: &mut BufWriter<File>) -> Result<()> {
     let l = *atlas.level(level)?;
     let texels = l.width as u64 * l.height as u64;
     if texels > MAX_WHOLE_ENCODE_TEXELS || l.width > 65535 || l.height > 65535 {
@@ -136,27 +139,23 @@ fn export_jpeg(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
             })
             .collect(),
     };
-    let file = File::create(tmp).map_err(|e| Error::io(tmp, e))?;
-    let mut out = BufWriter::new(file);
-    jpeg_encoder::Encoder::new(&mut out, 95)
+    jpeg_encoder::Encoder::new(w, 95)
         .encode(
             &rgb,
             l.width as u16,
             l.height as u16,
             jpeg_encoder::ColorType::Rgb,
         )
-        .map_err(|e| Error::format(tmp, format!("JPEG: {e}")))?;
-    out.flush().map_err(|e| Error::io(tmp, e))?;
-    drop(out);
-    sync(tmp)
+        .map_err(|e| Error::format(dst, format!("JPEG: {e}")))
 }
 
-fn export_exr(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
+fn export_exr(atlas: &Atlas, level: u32, dst: &Path, w: &mut BufWriter<File>) -> Result<()> {
+    use exr::prelude::{Image, SpecificChannels, Vec2, WritableImage};
     let l = *atlas.level(level)?;
     let format = atlas.format();
     let t = atlas.header().tile;
     let nan = f16::NAN;
-    exr::prelude::write_rgba_file(tmp, l.width as usize, l.height as usize, |x, y| {
+    let texels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
         let (x, y) = (x as u32, y as u32);
         if x == 0 && y % t == 0 && y > 0 {
             // Best effort: the pages stay in the page cache either way.
@@ -171,14 +170,9 @@ fn export_exr(atlas: &Atlas, level: u32, tmp: &Path) -> Result<()> {
             }
             Err(_) => (nan, nan, nan, nan),
         }
-    })
-    .map_err(|e| Error::format(tmp, format!("EXR: {e}")))?;
-    sync(tmp)
-}
-
-/// Makes the finished temporary file durable before the rename publishes it.
-fn sync(tmp: &Path) -> Result<()> {
-    File::open(tmp)
-        .and_then(|f| f.sync_all())
-        .map_err(|e| Error::io(tmp, e))
+    });
+    Image::from_channels((l.width as usize, l.height as usize), texels)
+        .write()
+        .to_buffered(w)
+        .map_err(|e| Error::format(dst, format!("EXR: {e}")))
 }
