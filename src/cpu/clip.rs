@@ -4,23 +4,33 @@
 //! (`layer_norm`, `linear`, `attention`, `quick_gelu`), so that each kernel's test can hold its
 //! reference beside it.
 
+use super::layer_norm::LayerNormFwd;
 use crate::clip::tokenizer::Tokens;
 use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
+use crate::gpu::kernels::layer_norm_fwd;
 
 /// CLIP's layer norm epsilon (torch's default).
-const LN_EPS: f32 = 1e-5;
+pub const LN_EPS: f32 = 1e-5;
 
-/// Layer norm over each row of `x` (`[rows, width]`), in place.
+/// Layer norm over each row of `x` (`[rows, width]`), in place, as `layer_norm_fwd.comp` does it.
 pub fn layer_norm(x: &mut [f32], norm: &Norm) {
     let width = norm.weight.len();
-    for row in x.chunks_exact_mut(width) {
-        let mean = row.iter().sum::<f32>() / width as f32;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
-        let inv = 1.0 / (var + LN_EPS).sqrt();
-        for (i, v) in row.iter_mut().enumerate() {
-            *v = (*v - mean) * inv * norm.weight[i] + norm.bias[i];
-        }
-    }
+    let rows = x.len() / width;
+    let (mut y, mut stats) = (vec![0.0; x.len()], vec![0.0; 2 * rows]);
+    let push = layer_norm_fwd::Push {
+        rows: rows as u32,
+        width: width as u32,
+        eps: LN_EPS,
+    };
+    let b = LayerNormFwd {
+        x,
+        weight: &norm.weight,
+        bias: &norm.bias,
+        y: &mut y,
+        stats: &mut stats,
+    };
+    super::layer_norm::layer_norm_fwd(b, &push);
+    x.copy_from_slice(&y);
 }
 
 /// `x Wᵀ + b` for every row of `x` (`[rows, inputs]` → `[rows, outputs]`).

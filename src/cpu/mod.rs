@@ -6,6 +6,7 @@ pub mod clip;
 pub mod copy;
 pub mod field_fwd;
 pub mod field_train;
+pub mod layer_norm;
 pub mod loss;
 pub mod matmul_tiled;
 pub mod matting;

@@ -1,6 +1,7 @@
 //! GPU tests: every kernel against its `src/cpu/` reference, with validation on.
 
 mod atlas_sample;
+mod clip;
 mod common;
 mod copy;
 mod edit;

@@ -1,0 +1,131 @@
+//! CLIP's kernels against their `src/cpu/` references on awkward sizes; the backward also by
+//! finite differences of the reference forward.
+
+use stylecity::clip::ops::LayerNorm;
+use stylecity::cpu::clip::LN_EPS;
+use stylecity::cpu::layer_norm::{layer_norm_fwd, LayerNormFwd};
+use stylecity::gpu::kernels::{layer_norm_bwd, layer_norm_fwd as fwd};
+use stylecity::gpu::{Buffer, BufferDesc};
+
+use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
+
+/// The reference forward: y and the rows' stats.
+fn reference(x: &[f32], weight: &[f32], bias: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
+    let (mut y, mut stats) = (vec![0.0; x.len()], vec![0.0; 2 * rows]);
+    let push = fwd::Push {
+        rows: rows as u32,
+        width: weight.len() as u32,
+        eps: LN_EPS,
+    };
+    let b = LayerNormFwd {
+        x,
+        weight,
+        bias,
+        y: &mut y,
+        stats: &mut stats,
+    };
+    layer_norm_fwd(b, &push);
+    (y, stats)
+}
+
+#[test]
+fn layer_norm_fwd_and_bwd_match_cpu_and_finite_differences() {
+    let ctx = gpu();
+    let kernel = LayerNorm::new(&ctx).unwrap();
+    // CLIP's widths (64-wide test towers, 512 text, 768 vision, 3072 MLP) and awkward ones.
+    let shapes: Vec<(usize, usize)> = AWKWARD
+        .iter()
+        .map(|&w| (3, w))
+        .chain([(50, 768), (77, 512), (5, 64), (2, 3072)])
+        .collect();
+    for (k, &(rows, width)) in shapes.iter().enumerate() {
+        let seed = 100 * k as u64;
+        // An offset keeps the two-pass variance honest (a one-pass one loses digits to it).
+        let x = random_f32(seed, rows * width, 3.0, 5.0);
+        let weight = random_f32(seed + 1, width, 0.5, 1.5);
+        let bias = random_f32(seed + 2, width, -0.3, 0.3);
+        let dy = random_f32(seed + 3, rows * width, -1.0, 1.0);
+        let buf = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
+        let (xb, wb, bb, dyb) = (
+            buf("x", &x),
+            buf("w", &weight),
+            buf("b", &bias),
+            buf("dy", &dy),
+        );
+        let out = |name: &str, n: usize| {
+            Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap()
+        };
+        let (yb, sb, dxb) = (
+            out("y", rows * width),
+            out("stats", 2 * rows),
+            out("dx", rows * width),
+        );
+        ctx.submit(|rec| {
+            let f = fwd::Bindings {
+                x: xb.bind(),
+                weight: wb.bind(),
+                bias: bb.bind(),
+                y: yb.bind(),
+                stats: sb.bind(),
+            };
+            kernel.forward(rec, &f, rows, width, LN_EPS)?;
+            let b = layer_norm_bwd::Bindings {
+                x: xb.bind(),
+                weight: wb.bind(),
+                stats: sb.bind(),
+                dy: dyb.bind(),
+                dx: dxb.bind(),
+            };
+            kernel.backward(rec, &b, rows, width)
+        })
+        .unwrap();
+        let what = format!("layer norm {rows}x{width}");
+        let (y, stats) = reference(&x, &weight, &bias, rows);
+        let got_y: Vec<f32> = ctx.readback(&yb, 0, rows * width).unwrap();
+        let got_stats: Vec<f32> = ctx.readback(&sb, 0, 2 * rows).unwrap();
+        // The statistics are sums over the row in another order: tolerance grows with width.
+        assert_close(&format!("{what} y"), &got_y, &y, Tol::F32.summing(width));
+        assert_close(
+            &format!("{what} stats"),
+            &got_stats,
+            &stats,
+            Tol::F32.summing(width),
+        );
+        let got_dx: Vec<f32> = ctx.readback(&dxb, 0, rows * width).unwrap();
+        let mut dx = vec![0.0; rows * width];
+        let push = layer_norm_bwd::Push {
+            rows: rows as u32,
+            width: width as u32,
+        };
+        let b = stylecity::cpu::layer_norm::LayerNormBwd {
+            x: &x,
+            weight: &weight,
+            stats: &stats,
+            dy: &dy,
+            dx: &mut dx,
+        };
+        stylecity::cpu::layer_norm::layer_norm_bwd(b, &push);
+        assert_close(&format!("{what} dx"), &got_dx, &dx, Tol::F32.summing(width));
+        if rows * width <= 400 {
+            // L = Σ dy·y in f64, so that its differences are the gradient's alone.
+            let f = |xs: &[f32]| {
+                let (y, _) = reference(xs, &weight, &bias, rows);
+                y.iter()
+                    .zip(&dy)
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum::<f64>()
+            };
+            check_gradient(
+                &format!("{what} dx"),
+                f,
+                &x,
+                &got_dx,
+                1e-2,
+                Tol {
+                    abs: 2e-3,
+                    rel: 2e-2,
+                },
+            );
+        }
+    }
+}
