@@ -3,9 +3,9 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::kernels::{self, layer_norm_bwd, layer_norm_fwd};
+use crate::gpu::kernels::{self, layer_norm_bwd, layer_norm_fwd, quick_gelu_bwd, quick_gelu_fwd};
 use crate::gpu::{Context, Pipeline, Recorder};
-use crate::vgg::ops::need;
+use crate::vgg::ops::{elementwise, need};
 
 /// Layer norm, forward and input gradient: one workgroup per row.
 pub struct LayerNorm {
@@ -63,6 +63,46 @@ impl LayerNorm {
             width: width as u32,
         };
         rec.run(&self.bwd, b, &push, [groups(rec, rows)?, 1, 1])
+    }
+}
+
+/// CLIP's activation, forward and input gradient, elementwise.
+pub struct QuickGelu {
+    fwd: Pipeline,
+    bwd: Pipeline,
+}
+
+impl QuickGelu {
+    pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        Ok(QuickGelu {
+            fwd: Pipeline::compute(ctx, &kernels::QUICK_GELU_FWD, &[])?,
+            bwd: Pipeline::compute(ctx, &kernels::QUICK_GELU_BWD, &[])?,
+        })
+    }
+
+    /// Records y = quick_gelu(x) over `n` values.
+    pub fn forward(
+        &self,
+        rec: &mut Recorder<'_>,
+        b: &quick_gelu_fwd::Bindings<'_>,
+        n: usize,
+    ) -> Result<()> {
+        need("quick_gelu x", b.x, 4 * n as u64)?;
+        need("quick_gelu y", b.y, 4 * n as u64)?;
+        elementwise(rec, &self.fwd, b, &quick_gelu_fwd::Push { n: n as u32 }, n)
+    }
+
+    /// Records dx from dy at the forward's input x.
+    pub fn backward(
+        &self,
+        rec: &mut Recorder<'_>,
+        b: &quick_gelu_bwd::Bindings<'_>,
+        n: usize,
+    ) -> Result<()> {
+        for (what, binding) in [("x", b.x), ("dy", b.dy), ("dx", b.dx)] {
+            need(&format!("quick_gelu {what}"), binding, 4 * n as u64)?;
+        }
+        elementwise(rec, &self.bwd, b, &quick_gelu_bwd::Push { n: n as u32 }, n)
     }
 }
 

@@ -5,9 +5,10 @@
 //! reference beside it.
 
 use super::layer_norm::LayerNormFwd;
+use super::quick_gelu::QuickGeluFwd;
 use crate::clip::tokenizer::Tokens;
 use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
-use crate::gpu::kernels::layer_norm_fwd;
+use crate::gpu::kernels::{layer_norm_fwd, quick_gelu_fwd};
 
 /// CLIP's layer norm epsilon (torch's default).
 pub const LN_EPS: f32 = 1e-5;
@@ -47,11 +48,12 @@ pub fn linear(x: &[f32], l: &Linear) -> Vec<f32> {
     y
 }
 
-/// CLIP's activation: `x · sigmoid(1.702 x)`, in place.
+/// CLIP's activation, `x · sigmoid(1.702 x)`, in place, as `quick_gelu_fwd.comp` does it.
 pub fn quick_gelu(x: &mut [f32]) {
-    for v in x {
-        *v *= 1.0 / (1.0 + (-1.702 * *v).exp());
-    }
+    let mut y = vec![0.0; x.len()];
+    let push = quick_gelu_fwd::Push { n: x.len() as u32 };
+    super::quick_gelu::quick_gelu_fwd(QuickGeluFwd { x, y: &mut y }, &push);
+    x.copy_from_slice(&y);
 }
 
 /// Multi-head scaled dot-product attention of stacked `qkv` (`[tokens, 3·width]`, Q then K then

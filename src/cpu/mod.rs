@@ -10,6 +10,7 @@ pub mod layer_norm;
 pub mod loss;
 pub mod matmul_tiled;
 pub mod matting;
+pub mod quick_gelu;
 pub mod raster;
 pub mod reduce_moments;
 pub mod seam_l2;

@@ -129,3 +129,83 @@ fn layer_norm_fwd_and_bwd_match_cpu_and_finite_differences() {
         }
     }
 }
+
+#[test]
+fn quick_gelu_fwd_and_bwd_match_cpu_and_finite_differences() {
+    use stylecity::clip::ops::QuickGelu;
+    use stylecity::cpu::quick_gelu::{quick_gelu_bwd, quick_gelu_fwd, QuickGeluBwd, QuickGeluFwd};
+    use stylecity::gpu::kernels::{quick_gelu_bwd as bwd, quick_gelu_fwd as qfwd};
+    let ctx = gpu();
+    let kernel = QuickGelu::new(&ctx).unwrap();
+    for &n in AWKWARD {
+        let x = random_f32(n as u64, n, -6.0, 6.0);
+        let dy = random_f32(n as u64 + 1, n, -1.0, 1.0);
+        let (xb, dyb) = (
+            ctx.buffer_from("x", &x).unwrap(),
+            ctx.buffer_from("dy", &dy).unwrap(),
+        );
+        let out = |name: &str| Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap();
+        let (yb, dxb) = (out("y"), out("dx"));
+        ctx.submit(|rec| {
+            kernel.forward(
+                rec,
+                &qfwd::Bindings {
+                    x: xb.bind(),
+                    y: yb.bind(),
+                },
+                n,
+            )?;
+            let b = bwd::Bindings {
+                x: xb.bind(),
+                dy: dyb.bind(),
+                dx: dxb.bind(),
+            };
+            kernel.backward(rec, &b, n)
+        })
+        .unwrap();
+        let (mut y, mut dx) = (vec![0.0; n], vec![0.0; n]);
+        quick_gelu_fwd(
+            QuickGeluFwd { x: &x, y: &mut y },
+            &qfwd::Push { n: n as u32 },
+        );
+        let b = QuickGeluBwd {
+            x: &x,
+            dy: &dy,
+            dx: &mut dx,
+        };
+        quick_gelu_bwd(b, &bwd::Push { n: n as u32 });
+        let got_y: Vec<f32> = ctx.readback(&yb, 0, n).unwrap();
+        let got_dx: Vec<f32> = ctx.readback(&dxb, 0, n).unwrap();
+        // exp is approximate on a GPU (a few ulp), hence more than F32's rounding.
+        let tol = Tol {
+            abs: 1e-5,
+            rel: 1e-4,
+        };
+        assert_close(&format!("quick_gelu {n} y"), &got_y, &y, tol);
+        assert_close(&format!("quick_gelu {n} dx"), &got_dx, &dx, tol);
+        if n <= 257 {
+            let f = |xs: &[f32]| {
+                let mut y = vec![0.0; n];
+                quick_gelu_fwd(
+                    QuickGeluFwd { x: xs, y: &mut y },
+                    &qfwd::Push { n: n as u32 },
+                );
+                y.iter()
+                    .zip(&dy)
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum::<f64>()
+            };
+            check_gradient(
+                &format!("quick_gelu {n} dx"),
+                f,
+                &x,
+                &got_dx,
+                1e-3,
+                Tol {
+                    abs: 2e-3,
+                    rel: 2e-2,
+                },
+            );
+        }
+    }
+}
