@@ -933,16 +933,32 @@ fn fingerprint(
         let key = format!("{:?} {:?} {:?}", p.regions, p.owned, p.views);
         format!(" part={:08x}", crc32fast::hash(key.as_bytes()))
     });
+    // The files the settings name count by their contents, not their paths: a render-farm
+    // job's shards read their style labels from the job folder, which may move (or be mounted
+    // elsewhere on another node) between a kill and the resume.
+    let named = |p: &Option<PathBuf>| p.as_deref().map(hash).transpose();
+    let files = format!(
+        " files={:?}",
+        [
+            named(&cfg.style_labels)?,
+            named(&cfg.class_map)?,
+            named(&cfg.sky_panorama)?
+        ]
+    );
     Ok(format!(
         "scene={:08x} style={:08x} settings={:08x}{part}",
         hash(&scene_file)?,
         hash(style)?,
-        // How often checkpoints are taken does not change the result, so it may differ.
         crc32fast::hash(
             format!(
-                "{:?}",
+                "{:?}{files}",
                 StylizeConfig {
+                    // How often checkpoints are taken does not change the result, so it may
+                    // differ.
                     checkpoint_interval: Duration::ZERO,
+                    style_labels: None,
+                    class_map: None,
+                    sky_panorama: None,
                     ..cfg.clone()
                 }
             )
@@ -1017,4 +1033,37 @@ fn to_rgba(rgb: &[[f32; 3]], w: u32, h: u32, original: &RegionTexture) -> image:
         let a = if same { original.alpha(i) } else { 255 };
         image::Rgba([c[0], c[1], c[2], a])
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fingerprint_names_files_by_contents_not_paths() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |name: &str, bytes: &[u8]| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, bytes).unwrap();
+            p
+        };
+        let (scene, style) = (file("a.gltf", b"{}"), file("s.png", b"style"));
+        let labels_here = file("labels.png", b"classes");
+        // A job folder moved elsewhere: the same labels at another path.
+        let labels_moved = file("moved.png", b"classes");
+        let with = |labels: &Path| StylizeConfig {
+            style_labels: Some(labels.to_path_buf()),
+            ..StylizeConfig::default()
+        };
+        let print = |cfg: &StylizeConfig| fingerprint(&scene, &style, cfg, None).unwrap();
+        assert_eq!(print(&with(&labels_here)), print(&with(&labels_moved)));
+        // Other labels are another run; so are none at all.
+        let other = file("other.png", b"other classes");
+        assert_ne!(print(&with(&labels_here)), print(&with(&other)));
+        assert_ne!(print(&with(&labels_here)), print(&StylizeConfig::default()));
+        // A missing file is an error that names it, not a fingerprint that ignores it.
+        let gone = dir.path().join("gone.png");
+        let err = fingerprint(&scene, &style, &with(&gone), None).unwrap_err();
+        assert!(err.to_string().contains("gone.png"), "{err}");
+    }
 }
