@@ -190,12 +190,20 @@ fn assemble(global: &Global, a: &AssembleArgs) -> anyhow::Result<()> {
     let dir = JobDir {
         root: a.job.clone(),
     };
-    let r = job::assemble(&dir, &a.out)?;
+    let r = job::assemble(&dir, &a.out, &settings(&dir)?.config())?;
     let mut f = Map::new();
     f.insert("shards".into(), json!(r.shards));
     f.insert("regions".into(), json!(r.regions));
     f.insert("images_replaced".into(), json!(r.images_replaced));
     f.insert("files_written".into(), json!(r.files_written));
+    // seam_delta (ΔE*ab) inside shards and across their borders, as baked and as stitched.
+    let round = |v: f64| (v * 1000.0).round() / 1000.0;
+    for (when, s) in [("baked", r.seams_baked), ("stitched", r.seams)] {
+        f.insert(format!("seam_delta_inside_{when}"), json!(round(s.inside)));
+        f.insert(format!("seam_delta_across_{when}"), json!(round(s.across)));
+    }
+    f.insert("seam_pairs_inside".into(), json!(r.seams.inside_pairs));
+    f.insert("seam_pairs_across".into(), json!(r.seams.across_pairs));
     f.insert("scene".into(), json!(r.scene_out.display().to_string()));
     summary(global, &f);
     Ok(())

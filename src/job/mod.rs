@@ -26,10 +26,13 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use crate::bake::charts::{blend_seams, chart_mask, dilate, grow, SeamPoint, SeamTargets};
 use crate::error::{Error, Result};
 use crate::gpu::{Context, DeviceInfo};
 use crate::render::plan::{plan as plan_views, ViewPlan};
 use crate::render::preview;
+use crate::render::sampler::Texels;
+use crate::scene::seam::{seam_delta, SeamConfig, SeamGraph, SeamSide};
 use crate::scene::{Aabb, RenderScene};
 use crate::stylize::{self, Job, Monitor, Part, StylizeConfig, StylizeReport};
 use crate::vgg::weights::VggWeights;
@@ -541,6 +544,32 @@ pub fn run_shard(
     Ok(ShardOutcome::Ran(Box::new(report), d))
 }
 
+/// `seam_delta` (mean CIELAB ΔE*ab between the two sides of the scene's seam pairs) split by
+/// whether a pair's two sides are owned by one shard or by two.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SeamSplit {
+    pub inside: f64,
+    pub across: f64,
+    pub inside_pairs: usize,
+    pub across_pairs: usize,
+}
+
+impl SeamSplit {
+    fn of(colours: &[[[f32; 3]; 2]], across: &[bool]) -> SeamSplit {
+        let pick = |want: bool| {
+            (colours.iter().zip(across))
+                .filter(move |(_, &a)| a == want)
+                .map(|(c, _)| *c)
+        };
+        SeamSplit {
+            inside: seam_delta(pick(false)),
+            across: seam_delta(pick(true)),
+            inside_pairs: pick(false).count(),
+            across_pairs: pick(true).count(),
+        }
+    }
+}
+
 /// What `job assemble` wrote.
 #[derive(Clone, Debug, Default)]
 pub struct AssembleReport {
@@ -549,11 +578,19 @@ pub struct AssembleReport {
     pub images_replaced: u64,
     pub files_written: u64,
     pub scene_out: PathBuf,
+    /// Seams of the textures as the shards baked them, and as assembled (stitched).
+    pub seams_baked: SeamSplit,
+    pub seams: SeamSplit,
 }
 
 /// Writes the job's scene back whole into `out/scene` (and the sky into `out/sky`), each
-/// region's texture from the shard that owns it, once every shard has finished.
-pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
+/// region's texture from the shard that owns it, once every shard has finished. The seams
+/// across shard borders are stitched as a bake stitches the seams inside one: each side of a
+/// pair of the whole scene's seam graph whose two regions have different owners is blended
+/// ([`blend_seams`]) to the mean of the two baked sides, and the gutter (`cfg.gutter`) dilated
+/// again. A shard stitched its own seams already, against its field; across a border the two
+/// owners' fields differ, so only assemble sees both sides.
+pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<AssembleReport> {
     let m = dir.load()?;
     let mut records = Vec::with_capacity(m.shards.len());
     let mut missing = Vec::new();
@@ -570,6 +607,17 @@ pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
             m.shards.len(),
             missing.join(", "),
             dir.root.display()
+        )));
+    }
+    let scene = RenderScene::open(&m.scene)?;
+    let same_regions = scene.regions().len() == m.regions.len()
+        && (scene.regions().iter().zip(&m.regions)).all(|(s, e)| {
+            (&s.file, s.image, s.width, s.height) == (&e.file, e.image, e.width, e.height)
+        });
+    if !same_regions {
+        return Err(Error::InvalidInput(format!(
+            "{} is not the scene the job was planned on (its regions differ): plan the job again",
+            m.scene.display()
         )));
     }
     // Each region's baked texture, read from its owner and checked against its record.
@@ -601,11 +649,45 @@ pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
         }
         stylize::read_baked(&path)
     };
-    // Seam stitching across shard borders belongs here: the seam graph (DESIGN.md, "Seams")
-    // pairs the texels on the two sides of every 3D edge shared by regions of different
-    // shards, and assemble would blend each pair as bake blends chart borders inside a shard,
-    // before the textures are written. Until the seam graph lands, a border texel is what its
-    // owner baked; the overlap ring is what keeps the two sides close.
+    let seams = SeamGraph::build(&scene, &SeamConfig::default());
+    let owner = |side: SeamSide| m.regions[side.region as usize].shard;
+    let across: Vec<bool> = (seams.pairs.iter())
+        .map(|p| owner(p.a) != owner(p.b))
+        .collect();
+    let n = m.regions.len();
+    let wrap = |r: usize| scene.regions()[r].wrap;
+    let baked = seams.colours_by_region(n, |r| Ok((Texels::from_rgba8(&baked_of(r)?), wrap(r))))?;
+    // Per region, its sides of the cross-border pairs and the colour both must come to.
+    let mut targets: Vec<Vec<SeamPoint>> = vec![Vec::new(); n];
+    for ((p, c), _) in (seams.pairs.iter().zip(&baked))
+        .zip(&across)
+        .filter(|(_, &a)| a)
+    {
+        let mean: [f32; 3] = std::array::from_fn(|k| 0.5 * (c[0][k] + c[1][k]));
+        targets[p.a.region as usize].push((p.a.uv, mean));
+        targets[p.b.region as usize].push((p.b.uv, mean));
+    }
+    let stitched = |r: usize| -> Result<image::RgbaImage> {
+        let img = baked_of(r)?;
+        if targets[r].is_empty() {
+            return Ok(img);
+        }
+        let (w, h) = img.dimensions();
+        let mut rgb = Texels::from_rgba8(&img).rgb;
+        // The texels the bake evaluated: the charts and one ring (what bilinear reads there).
+        let mask = grow(&chart_mask(&scene.uv_triangles(r as u32), w, h), w, h, 1);
+        let points = SeamTargets {
+            wrap: wrap(r),
+            points: &targets[r],
+        };
+        blend_seams(&mut rgb, [w, h], &mask, &points);
+        dilate(&mut rgb, &mask, w, h, cfg.gutter);
+        Ok(image::RgbaImage::from_fn(w, h, |x, y| {
+            let c = rgb[(y * w + x) as usize].map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
+            image::Rgba([c[0], c[1], c[2], img.get_pixel(x, y).0[3]])
+        }))
+    };
+    let after = seams.colours_by_region(n, |r| Ok((Texels::from_rgba8(&stitched(r)?), wrap(r))))?;
     let scene_out = out.join("scene");
     let copy = stylecity_tiles::scene::copy(&m.scene, &scene_out, &mut |id, img| {
         let r = m
@@ -613,7 +695,7 @@ pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
             .iter()
             .position(|e| e.file == id.file && e.image == id.image);
         match r {
-            Some(r) => Ok(baked_of(r)?),
+            Some(r) => Ok(stitched(r)?),
             // Textures no textured triangle uses (or coarser levels of detail) were not
             // trained: they are written as they were.
             None => Ok(img),
@@ -628,6 +710,8 @@ pub fn assemble(dir: &JobDir, out: &Path) -> Result<AssembleReport> {
         images_replaced: copy.images_replaced,
         files_written: copy.files_written,
         scene_out,
+        seams_baked: SeamSplit::of(&baked, &across),
+        seams: SeamSplit::of(&after, &across),
     })
 }
 

@@ -240,8 +240,18 @@ impl SeamGraph {
     pub fn delta_by_region(
         &self,
         regions: usize,
-        mut texture: impl FnMut(usize) -> Result<(Texels, [Wrap; 2])>,
+        texture: impl FnMut(usize) -> Result<(Texels, [Wrap; 2])>,
     ) -> Result<f64> {
+        Ok(seam_delta(self.colours_by_region(regions, texture)?))
+    }
+
+    /// The stored colour of both sides of every pair, from each region's texture (`texture(r)`,
+    /// called once for each region that has a pair side).
+    pub fn colours_by_region(
+        &self,
+        regions: usize,
+        mut texture: impl FnMut(usize) -> Result<(Texels, [Wrap; 2])>,
+    ) -> Result<Vec<[[f32; 3]; 2]>> {
         // The pair sides on each region, gathered once, so that each texture's samples visit
         // only its own sides rather than every pair.
         let mut sides: Vec<Vec<(usize, usize)>> = vec![Vec::new(); regions];
@@ -262,7 +272,7 @@ impl SeamGraph {
                 colours[i][k] = img.sample(side.uv, wrap, ColourSpace::Stored);
             }
         }
-        Ok(seam_delta(colours))
+        Ok(colours)
     }
 
     /// `seam_delta` with `colour(side)` giving each side's stored colour ([`seam_delta`]).
