@@ -11,7 +11,8 @@ use super::{summary, Global};
 
 #[derive(clap::Subcommand)]
 pub enum JobCommand {
-    /// Split a stylization into shards and make what they share (view plan, style labels, sky).
+    /// Split a stylization into shards and make what they share (view plan, style labels, style
+    /// patch bank, sky).
     Plan(Box<PlanArgs>),
     /// Run one shard (a no-op if it finished; resumes its checkpoint if it was stopped).
     Run(RunArgs),
@@ -95,15 +96,21 @@ fn plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --shards N or --shard-texels T"),
     };
     let started = std::time::Instant::now();
-    let m = job::plan(&PlanInputs {
-        scene: &a.scene,
-        style: &a.style,
-        out: &a.out,
-        cfg: &a.settings.config(),
-        settings: serde_json::to_value(&a.settings)?,
-        sharding,
-        ring: a.ring,
-    })?;
+    let ctx = global.context()?;
+    let weights = weights_or_fetch()?;
+    let m = job::plan(
+        &ctx,
+        &weights,
+        &PlanInputs {
+            scene: &a.scene,
+            style: &a.style,
+            out: &a.out,
+            cfg: &a.settings.config(),
+            settings: serde_json::to_value(&a.settings)?,
+            sharding,
+            ring: a.ring,
+        },
+    )?;
     let mut f = Map::new();
     f.insert("shards".into(), json!(m.shards.len()));
     f.insert("regions".into(), json!(m.regions.len()));

@@ -34,12 +34,15 @@ use crate::render::preview;
 use crate::render::sampler::Texels;
 use crate::scene::seam::{seam_delta, SeamConfig, SeamGraph, SeamSide};
 use crate::scene::{Aabb, RenderScene};
+use crate::stylize::patches::StyleBank;
 use crate::stylize::{self, Job, Monitor, Part, StylizeConfig, StylizeReport};
+use crate::vgg::net::Network;
 use crate::vgg::weights::VggWeights;
 
 pub const JOB_FILE: &str = "job.json";
 const DONE_FILE: &str = "done.json";
-const VERSION: u32 = 1;
+/// 2: the style patch bank in the job folder (`bank`).
+const VERSION: u32 = 2;
 
 /// Channels of VGG-19's first block, whose activations at the training resolution are the
 /// largest buffer a style step binds.
@@ -57,6 +60,8 @@ pub struct Manifest {
     pub style: String,
     pub style_labels: String,
     pub views: String,
+    /// The style patch bank's crops and descriptors ([`StyleBank`]).
+    pub bank: String,
     /// The sky folder, if the plan made one.
     pub sky: Option<String>,
     /// Every region of the scene, by scene region id.
@@ -143,7 +148,7 @@ impl JobDir {
                 ),
             ));
         }
-        for name in [&m.style, &m.style_labels, &m.views]
+        for name in [&m.style, &m.style_labels, &m.views, &m.bank]
             .into_iter()
             .chain(&m.sky)
         {
@@ -246,8 +251,9 @@ pub struct PlanInputs<'a> {
     pub ring: f32,
 }
 
-/// Plans a job: shards, and what they share, into `out`.
-pub fn plan(inputs: &PlanInputs<'_>) -> Result<Manifest> {
+/// Plans a job: shards, and what they share, into `out`. The device and the weights make the
+/// style patch bank's descriptors (one VGG-19 pass over the style image), once for all shards.
+pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -> Result<Manifest> {
     let cfg = inputs.cfg;
     cfg.validate()?;
     let dir = JobDir {
@@ -333,6 +339,14 @@ pub fn plan(inputs: &PlanInputs<'_>) -> Result<Manifest> {
             image::Rgb([c, c, c])
         });
     preview::write_png(&labels_rgb, &dir.root.join(&labels_name))?;
+    let bank = StyleBank::describe(
+        &Network::new(ctx, weights)?,
+        &style_img,
+        cfg.style_patches,
+        cfg.seed,
+    )?;
+    let bank_name = "style_bank.json".to_string();
+    bank.save(&dir.root.join(&bank_name))?;
     let (sky, _) = stylize::sky(cfg, &style_img, &style_labels)?;
     let sky_name = "sky".to_string();
     sky.write(&dir.root.join(&sky_name))?;
@@ -344,6 +358,7 @@ pub fn plan(inputs: &PlanInputs<'_>) -> Result<Manifest> {
         style: style_name,
         style_labels: labels_name,
         views: views_name,
+        bank: bank_name,
         sky: Some(sky_name),
         regions,
         shards,
@@ -506,6 +521,18 @@ pub fn run_shard(
     preflight(dir, k, cfg, ctx.info())?;
     let started = std::time::Instant::now();
     let views = ViewPlan::load(&dir.root.join(&m.views))?;
+    let bank_path = dir.root.join(&m.bank);
+    let bank = StyleBank::load(&bank_path)?;
+    if (bank.count, bank.seed) != (cfg.style_patches, cfg.seed) {
+        return Err(Error::format(
+            &bank_path,
+            format!(
+                "a bank of {} crops seeded {}, but the job's settings ask for {} seeded {}: plan \
+                 the job again",
+                bank.count, bank.seed, cfg.style_patches, cfg.seed
+            ),
+        ));
+    }
     let cfg = StylizeConfig {
         style_labels: Some(dir.root.join(&m.style_labels)),
         ..cfg.clone()
@@ -523,6 +550,7 @@ pub fn run_shard(
             regions: &trained,
             owned: &shard.regions,
             views: &views,
+            bank: &bank,
         }),
     };
     let report = stylize::stylize(ctx, weights, &job, &cfg, monitor)?;

@@ -507,6 +507,8 @@ pub struct Part<'a> {
     pub owned: &'a [u32],
     /// The job's view plan, made on the whole scene.
     pub views: &'a crate::render::plan::ViewPlan,
+    /// The job's style patch bank (crops and descriptors), made once for every shard.
+    pub bank: &'a patches::StyleBank,
 }
 
 /// Runs the whole job.
@@ -705,6 +707,7 @@ fn run(
             paging: &paging(cfg, &dirs),
             seams: &seams,
             edit,
+            stored_bank: job.part.map(|p| p.bank),
         };
         optimise::optimise(
             &inputs,

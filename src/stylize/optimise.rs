@@ -23,7 +23,7 @@ use crate::vgg::weights::VggWeights;
 use super::checkpoint::{Checkpoints, Stage, State};
 use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
 use super::edit::{Edit, EditTerm};
-use super::patches::{nearest_patch, PatchBank};
+use super::patches::{nearest_patch, Crops, PatchBank, StyleBank};
 use super::seams::SeamStep;
 use super::{checkpointed, Event, Progress, StylizeConfig};
 
@@ -69,6 +69,8 @@ pub(super) struct StyleInputs<'a> {
     pub seams: &'a SeamGraph,
     /// An edit run's edited view, whose term joins every step.
     pub edit: Option<&'a Edit>,
+    /// A render-farm job's patch bank, made once for all its shards.
+    pub stored_bank: Option<&'a StyleBank>,
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
@@ -92,6 +94,7 @@ pub(super) fn optimise(
         paging,
         seams,
         edit,
+        stored_bank,
     } = *inputs;
     let adam = AdamConfig {
         lr: cfg.style_lr,
@@ -122,13 +125,19 @@ pub(super) fn optimise(
     let matting = (pht > 0.0)
         .then(|| MattingLoss::new(ctx, res, res, pht))
         .transpose()?;
+    let crops = match stored_bank {
+        Some(bank) => Crops::Stored(bank),
+        None => Crops::Random {
+            count: cfg.style_patches,
+            seed: cfg.seed,
+        },
+    };
     let bank = PatchBank::new(
         ctx,
         weights,
         style_img,
         Some(style_labels),
-        cfg.style_patches,
-        cfg.seed,
+        crops,
         cfg.resolution,
     )?;
     let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(bank.patches.len());

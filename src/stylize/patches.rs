@@ -15,11 +15,13 @@
 //! its descriptors are computed once per run; per view, [`nearest_patch`] picks the patch whose
 //! descriptor is nearest the content view's (Eq. 3, in squared distance).
 
+use std::path::Path;
 use std::sync::Arc;
 
 use image::imageops::FilterType;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::gpu::Context;
@@ -45,7 +47,7 @@ pub struct Patch {
 }
 
 /// A crop of the style image in pixels: column, row, width, height.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Crop {
     pub x: u32,
     pub y: u32,
@@ -172,6 +174,140 @@ pub fn self_similarity(
     d
 }
 
+/// The style image's part of a patch bank: its crops and their descriptors, the one pass of
+/// VGG-19 over the whole style image at its native size that a bank costs (on lavapipe the
+/// bulk of a short run's style set-up). A render-farm job makes it once (`job plan`, into
+/// `JOB/style_bank.json`) and its shards load it ([`PatchBank::new`]) instead of each running
+/// that pass again.
+///
+/// The file is JSON: `version` ([`StyleBank::VERSION`]), what it was made from (`style_crc`,
+/// the CRC-32 of the style image's decoded RGB bytes, its `width` and `height`, the crop
+/// `count` beside the whole image and the `seed`), then `crops` (`x`, `y`, `width`, `height`
+/// in pixels, the whole image first) and `descriptors` (per crop, [`GRID`]⁴ floats, row-major,
+/// as [`self_similarity`] gives them; JSON keeps every f32 exactly).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StyleBank {
+    pub version: u32,
+    pub style_crc: u32,
+    pub width: u32,
+    pub height: u32,
+    pub count: u32,
+    pub seed: u64,
+    pub crops: Vec<Crop>,
+    pub descriptors: Vec<Vec<f32>>,
+}
+
+impl StyleBank {
+    pub const VERSION: u32 = 1;
+
+    /// The crops of `style` (`count` beside the whole image, seeded by `seed`) and their
+    /// descriptors: one relu3_1 pass over the whole image gives every crop's descriptor from
+    /// its window of the features (cosine similarities of cells of a fixed grid, which the
+    /// patches' resize leaves nearly as they are).
+    pub fn describe(
+        net: &Network,
+        style: &image::RgbImage,
+        count: u32,
+        seed: u64,
+    ) -> Result<StyleBank> {
+        let (w, h) = style.dimensions();
+        let rgb = Rgb::from_image(style);
+        let (_, shape, features) = net
+            .features(&rgb.data, w, h, &[TAP])?
+            .pop()
+            .ok_or_else(|| Error::InvalidInput("VGG returned no relu3_1 features".into()))?;
+        let (fw, fh) = (shape.width, shape.height);
+        let scale = 1u32 << TAP.pools();
+        let crops = crops(w, h, count, seed);
+        let descriptors = crops
+            .iter()
+            .map(|c| {
+                // The crop's window of the features: what pooling floors, the window floors too.
+                let (x, y) = ((c.x / scale).min(fw - 1), (c.y / scale).min(fh - 1));
+                let window = Crop {
+                    x,
+                    y,
+                    width: (c.width / scale).clamp(1, fw - x),
+                    height: (c.height / scale).clamp(1, fh - y),
+                };
+                self_similarity(
+                    &features,
+                    shape.channels as usize,
+                    fw as usize,
+                    fh as usize,
+                    window,
+                    GRID,
+                )
+            })
+            .collect();
+        Ok(StyleBank {
+            version: Self::VERSION,
+            style_crc: crc32fast::hash(style.as_raw()),
+            width: w,
+            height: h,
+            count,
+            seed,
+            crops,
+            descriptors,
+        })
+    }
+
+    /// Writes the bank as JSON, atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let json = serde_json::to_vec(self).map_err(|e| Error::format(path, e.to_string()))?;
+        crate::io::write_atomic(path, |w| std::io::Write::write_all(w, &json))
+    }
+
+    /// Reads a bank [`StyleBank::save`] wrote.
+    pub fn load(path: &Path) -> Result<StyleBank> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bank: StyleBank = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::format(path, format!("not a style bank: {e}")))?;
+        if bank.version != Self::VERSION {
+            return Err(Error::format(
+                path,
+                format!(
+                    "style bank version {} but this build reads {}: plan the job again",
+                    bank.version,
+                    Self::VERSION
+                ),
+            ));
+        }
+        let cells = GRID.pow(4);
+        if bank.crops.len() != bank.count as usize + 1
+            || bank.descriptors.len() != bank.crops.len()
+            || bank.descriptors.iter().any(|d| d.len() != cells)
+        {
+            return Err(Error::format(
+                path,
+                format!(
+                    "a style bank of {} crops must hold {} crops and as many descriptors of \
+                     {cells} floats",
+                    bank.count,
+                    bank.count + 1
+                ),
+            ));
+        }
+        Ok(bank)
+    }
+
+    /// Whether the bank was made from `style`.
+    fn made_from(&self, style: &image::RgbImage) -> bool {
+        (self.width, self.height) == style.dimensions()
+            && self.style_crc == crc32fast::hash(style.as_raw())
+    }
+}
+
+/// Where a patch bank's crops and their descriptors come from.
+#[derive(Clone, Copy, Debug)]
+pub enum Crops<'a> {
+    /// `count` random crops beside the whole image, seeded by `seed`, described by a pass over
+    /// the style image ([`StyleBank::describe`]).
+    Random { count: u32, seed: u64 },
+    /// A bank made earlier from the same style image (a render-farm job's).
+    Stored(&'a StyleBank),
+}
+
 /// The style patches with their descriptors, and the network that describes views.
 pub struct PatchBank {
     pub patches: Vec<Patch>,
@@ -182,54 +318,33 @@ pub struct PatchBank {
 
 impl PatchBank {
     /// Cuts the bank from `style` (and the same crops of its `labels`, of the image's size): the
-    /// whole image and `count` crops, each resized to a long side of `view_long`, the views'
-    /// ([`Patch::scaled`]). One relu3_1 pass over the whole image gives every crop's descriptor
-    /// from its window of the features (cosine similarities of cells of a fixed grid, which
-    /// the resize leaves nearly as they are).
+    /// whole image and its `crops`, each resized to a long side of `view_long`, the views'
+    /// ([`Patch::scaled`]).
     pub fn new(
         ctx: &Arc<Context>,
         weights: &VggWeights,
         style: &image::RgbImage,
         labels: Option<&image::GrayImage>,
-        count: u32,
-        seed: u64,
+        crops: Crops<'_>,
         view_long: u32,
     ) -> Result<PatchBank> {
         let net = Network::new(ctx, weights)?;
-        let (w, h) = style.dimensions();
-        let rgb = Rgb::from_image(style);
-        let (_, shape, features) = net
-            .features(&rgb.data, w, h, &[TAP])?
-            .pop()
-            .ok_or_else(|| Error::InvalidInput("VGG returned no relu3_1 features".into()))?;
-        let (fw, fh) = (shape.width, shape.height);
-        let scale = 1u32 << TAP.pools();
-        let crops = crops(w, h, count, seed);
-        let mut patches = Vec::with_capacity(crops.len());
-        let mut descriptors = Vec::with_capacity(crops.len());
-        for c in &crops {
-            patches.push(cut(style, labels, *c).scaled(view_long));
-            // The crop's window of the features: what pooling floors, the window floors too.
-            let (x, y) = ((c.x / scale).min(fw - 1), (c.y / scale).min(fh - 1));
-            let window = Crop {
-                x,
-                y,
-                width: (c.width / scale).clamp(1, fw - x),
-                height: (c.height / scale).clamp(1, fh - y),
+        let described =
+            match crops {
+                Crops::Stored(bank) if bank.made_from(style) => bank.clone(),
+                Crops::Stored(_) => return Err(Error::InvalidInput(
+                    "the stored style bank was made from another style image: plan the job again"
+                        .into(),
+                )),
+                Crops::Random { count, seed } => StyleBank::describe(&net, style, count, seed)?,
             };
-            descriptors.push(self_similarity(
-                &features,
-                shape.channels as usize,
-                fw as usize,
-                fh as usize,
-                window,
-                GRID,
-            ));
-        }
+        let patches = (described.crops.iter())
+            .map(|c| cut(style, labels, *c).scaled(view_long))
+            .collect();
         Ok(PatchBank {
             patches,
-            crops,
-            descriptors,
+            crops: described.crops,
+            descriptors: described.descriptors,
             net,
         })
     }
