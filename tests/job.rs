@@ -151,14 +151,14 @@ fn farm_round_trip(side: u32, shards: usize) {
     );
     let dir = tempfile::tempdir().unwrap();
     let scene = tiled_city(dir.path(), side);
-    let (a, b) = (dir.path().join("job-a"), dir.path().join("job-b"));
-    let planned = plan(&scene, &a, shards, 64);
+    let (planned_a, b) = (dir.path().join("job-a"), dir.path().join("job-b"));
+    let planned = plan(&scene, &planned_a, shards, 64);
     assert!(planned.contains(&format!("shards={shards}")), "{planned}");
     plan(&scene, &b, shards, 64);
     // The shared inputs are the same for both jobs: planning is deterministic.
     for f in ["views.json", "style_labels.png", "sky/sky.exr"] {
         assert_eq!(
-            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(planned_a.join(f)).unwrap(),
             std::fs::read(b.join(f)).unwrap(),
             "{f}"
         );
@@ -181,9 +181,13 @@ fn farm_round_trip(side: u32, shards: usize) {
         "{err}"
     );
 
-    // Job A: shard 1 killed mid-way, then the whole job through Open Job Description, which
-    // reruns it (it resumes its checkpoint) beside the others and then assembles.
-    kill_mid_way(&a, 1);
+    // Job A: shard 1 killed mid-way, the job folder moved (a farm may mount it elsewhere on
+    // the next node), then the whole job through Open Job Description, which reruns shard 1
+    // (it resumes its checkpoint) beside the others and then assembles.
+    kill_mid_way(&planned_a, 1);
+    let a = dir.path().join("moved").join("job-a");
+    std::fs::create_dir(a.parent().unwrap()).unwrap();
+    std::fs::rename(&planned_a, &a).unwrap();
     ok(&stylecity(&[
         "job",
         "export",
@@ -228,10 +232,17 @@ fn farm_round_trip(side: u32, shards: usize) {
             .unwrap();
         ok(&out);
     }
-    ok(&Command::new("bash")
+    let assembled = ok(&Command::new("bash")
         .arg(slurm.join("assemble.sbatch"))
         .output()
         .unwrap());
+    // Seams across shard borders, which assemble stitches from both owners' bakes, are no
+    // worse than the seams inside a shard, which its own bake stitched.
+    let inside = figure(&assembled, "seam_delta_inside_stitched");
+    let across = figure(&assembled, "seam_delta_across_stitched");
+    assert!(figure(&assembled, "seam_pairs_across") > 0.0, "{assembled}");
+    assert!(figure(&assembled, "seam_pairs_inside") > 0.0, "{assembled}");
+    assert!(across <= inside, "{assembled}");
 
     // The two assembled tile sets agree texel for texel, within rounding.
     let ta = textures(&a.join("assembled/scene"));
@@ -276,6 +287,16 @@ fn farm_round_trip(side: u32, shards: usize) {
     ok(&validate);
 }
 
+/// The figure `key` of a command's `key=value` summary line.
+fn figure(summary: &str, key: &str) -> f64 {
+    let prefix = format!("{key}=");
+    summary
+        .split_whitespace()
+        .find_map(|kv| kv.strip_prefix(&prefix))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no number {key} in {summary}"))
+}
+
 fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).unwrap().flatten() {
@@ -306,6 +327,10 @@ fn eight_shards_survive_a_killed_shard() {
 }
 
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "job plan needs the real VGG-19 weights (the style patch bank); CI runs it"
+)]
 fn a_shard_refuses_a_device_it_cannot_fit() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiled_city(dir.path(), 2);
