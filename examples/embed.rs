@@ -51,7 +51,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = StylizeConfig {
         resolution: 64,
         levels: 1,
-        distill_steps: 40,
+        // Two style steps and a short distillation: enough to stop and resume, and short in CI.
+        steps_per_level: Some(2),
+        distill_steps: 20,
         distill_batch: 4096,
         style_patches: 1,
         previews: 1,
@@ -73,6 +75,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .monitor(&printer)
         .run();
     let report = match first {
+        // Asked to stop, a run that ends anyway has not shown that stopping works.
+        Ok(_) if stop_after.is_some() => {
+            return Err(format!(
+                "the run ended before {} events: stop earlier",
+                printer.seen.get()
+            )
+            .into())
+        }
         Ok(report) => report,
         Err(stylecity::Error::Cancelled) => {
             println!("stopped after {} events; resuming", printer.seen.get());
@@ -88,10 +98,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         Err(e) => return Err(e.into()),
     };
+    if stop_after.is_some() && report.resumed_at.is_none() {
+        return Err("the second run did not resume the stopped one's checkpoint".into());
+    }
     println!(
-        "done: {} regions, {} style steps, scene at {}",
+        "done: {} regions, {} style steps, resumed at step {:?}, scene at {}",
         report.regions,
         report.style_steps,
+        report.resumed_at,
         report.scene_out.display()
     );
     Ok(())

@@ -14,5 +14,10 @@ target/debug/stylecity weights fetch
 cargo test --workspace -- --include-ignored \
   --skip eight_shards_survive_a_killed_shard \
   --skip an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does
+# The embedding example (README, "Progress, stopping and embedding"), stopped after its third
+# event and resumed to the end: it fails unless the stop checkpointed and the resume continued.
+embed_out="$(mktemp -d)"
+cargo run --example embed -- "$embed_out" --stop-after 3
+rm -rf "$embed_out"
 # Same weights, independent implementation: every tap to 1e-3 relative error.
 tools/vgg_crosscheck.sh target/debug/stylecity
