@@ -11,7 +11,8 @@ use super::{summary, Global};
 
 #[derive(clap::Subcommand)]
 pub enum JobCommand {
-    /// Split a stylization into shards and make what they share (view plan, style labels, sky).
+    /// Split a stylization into shards and make what they share (view plan, style labels, style
+    /// patch bank, sky).
     Plan(Box<PlanArgs>),
     /// Run one shard (a no-op if it finished; resumes its checkpoint if it was stopped).
     Run(RunArgs),
@@ -95,15 +96,21 @@ fn plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --shards N or --shard-texels T"),
     };
     let started = std::time::Instant::now();
-    let m = job::plan(&PlanInputs {
-        scene: &a.scene,
-        style: &a.style,
-        out: &a.out,
-        cfg: &a.settings.config(),
-        settings: serde_json::to_value(&a.settings)?,
-        sharding,
-        ring: a.ring,
-    })?;
+    let ctx = global.context()?;
+    let weights = weights_or_fetch()?;
+    let m = job::plan(
+        &ctx,
+        &weights,
+        &PlanInputs {
+            scene: &a.scene,
+            style: &a.style,
+            out: &a.out,
+            cfg: &a.settings.config(),
+            settings: serde_json::to_value(&a.settings)?,
+            sharding,
+            ring: a.ring,
+        },
+    )?;
     let mut f = Map::new();
     f.insert("shards".into(), json!(m.shards.len()));
     f.insert("regions".into(), json!(m.regions.len()));
@@ -190,12 +197,20 @@ fn assemble(global: &Global, a: &AssembleArgs) -> anyhow::Result<()> {
     let dir = JobDir {
         root: a.job.clone(),
     };
-    let r = job::assemble(&dir, &a.out)?;
+    let r = job::assemble(&dir, &a.out, &settings(&dir)?.config())?;
     let mut f = Map::new();
     f.insert("shards".into(), json!(r.shards));
     f.insert("regions".into(), json!(r.regions));
     f.insert("images_replaced".into(), json!(r.images_replaced));
     f.insert("files_written".into(), json!(r.files_written));
+    // seam_delta (ΔE*ab) inside shards and across their borders, as baked and as stitched.
+    let round = |v: f64| (v * 1000.0).round() / 1000.0;
+    for (when, s) in [("baked", r.seams_baked), ("stitched", r.seams)] {
+        f.insert(format!("seam_delta_inside_{when}"), json!(round(s.inside)));
+        f.insert(format!("seam_delta_across_{when}"), json!(round(s.across)));
+    }
+    f.insert("seam_pairs_inside".into(), json!(r.seams.inside_pairs));
+    f.insert("seam_pairs_across".into(), json!(r.seams.across_pairs));
     f.insert("scene".into(), json!(r.scene_out.display().to_string()));
     summary(global, &f);
     Ok(())
