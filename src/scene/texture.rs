@@ -10,7 +10,7 @@ use memmap2::Mmap;
 use crate::bake::charts::{chart_mask, UvTriangle};
 use crate::error::{Error, Result};
 use crate::field::{DistillSource, Texel};
-use crate::render::sampler::{bilinear, ColourSpace, Texels};
+use crate::render::sampler::{bilinear, ColourSpace};
 use crate::scene::Wrap;
 
 pub struct RegionTexture {
@@ -78,13 +78,18 @@ impl RegionTexture {
         bytemuck::cast_slice(&self.map[at..at + self.charts * 4])
     }
 
-    /// Every texel's RGB, decoded: for the few textures a preview needs whole.
-    pub fn decode(&self) -> Texels {
-        Texels {
-            width: self.width,
-            height: self.height,
-            rgb: (0..self.texels()).map(|i| self.rgb(i)).collect(),
-        }
+    /// Drops this texture's pages from the process once a pass over it is done: they stay in
+    /// the cache file (and the OS's page cache) and fault back in when next read, so the
+    /// process's resident memory holds the textures one pass touches, not every texture it
+    /// has ever read.
+    pub fn release(&self) {
+        // SAFETY: the map is a read-only mapping of a file nothing writes while it is mapped
+        // (see `new`), so dropped pages refill with the same bytes and no slice borrowed from
+        // the map sees a change. A failure only leaves the pages resident.
+        let _ = unsafe {
+            self.map
+                .unchecked_advise(memmap2::UncheckedAdvice::DontNeed)
+        };
     }
 
     /// The chart texels as a mask over the texture, as [`chart_mask`] made it.
@@ -104,13 +109,30 @@ impl RegionTexture {
     /// The bilinear colour at `uv` under the texture's wrap modes, in stored values: the
     /// numbers the field learns and the losses compare.
     pub fn sample(&self, uv: [f32; 2]) -> [f32; 3] {
+        self.sample_in(uv, ColourSpace::Stored)
+    }
+
+    /// The bilinear colour at `uv` under the texture's wrap modes, filtered in `space` (the
+    /// previews filter in linear light, as `stylecity render` does).
+    pub fn sample_in(&self, uv: [f32; 2], space: ColourSpace) -> [f32; 3] {
         bilinear(
             |i| self.rgb(i),
             [self.width, self.height],
             uv,
             self.wrap,
-            ColourSpace::Stored,
+            space,
         )
+    }
+}
+
+/// Releases ([`RegionTexture::release`]) each of `textures` that `regions` names, once: what a
+/// batch read, so that a pass over a large scene keeps only one batch's pages.
+pub fn release(textures: &[RegionTexture], regions: impl Iterator<Item = usize>) {
+    let mut done = vec![false; textures.len()];
+    for r in regions {
+        if !std::mem::replace(&mut done[r], true) {
+            textures[r].release();
+        }
     }
 }
 
@@ -165,17 +187,22 @@ impl DistillSource for ChartTexels<'_> {
         for ((o, &p), &r) in out.iter_mut().zip(uv).zip(region) {
             *o = self.textures[r as usize].sample(p);
         }
+        release(self.textures, region.iter().map(|&r| r as usize));
         Ok(())
     }
 
     fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>> {
-        Ok(ks
+        let mut regions = Vec::with_capacity(ks.len());
+        let rgb = ks
             .iter()
             .map(|&k| {
                 let (r, i) = self.locate(k);
+                regions.push(r);
                 self.textures[r].rgb(i as usize)
             })
-            .collect())
+            .collect();
+        release(self.textures, regions.into_iter());
+        Ok(rgb)
     }
 }
 
@@ -206,7 +233,12 @@ mod tests {
         assert_eq!(t.charts(), &[0, 1, 2]);
         assert_eq!(t.chart_mask(), vec![true, true, true, false]);
         assert_eq!(t.sample([0.75, 0.75]), [1.0; 3]);
-        assert_eq!(t.decode().rgb, vec![[1.0; 3], [0.0; 3], [0.0; 3], [1.0; 3]]);
+        let texels: Vec<_> = (0..4).map(|i| t.rgb(i)).collect();
+        assert_eq!(texels, vec![[1.0; 3], [0.0; 3], [0.0; 3], [1.0; 3]]);
+        // Released pages read back the same.
+        t.release();
+        assert_eq!(t.sample([0.75, 0.75]), [1.0; 3]);
+        assert_eq!(t.alpha(3), 7);
     }
 
     #[test]

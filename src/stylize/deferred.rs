@@ -3,7 +3,7 @@
 //! see, and the losses' per-pixel gradient is scattered back to the samples.
 
 use crate::render::gbuffer::{GBuffer, BACKGROUND};
-use crate::scene::texture::RegionTexture;
+use crate::scene::texture::{release, RegionTexture};
 
 use super::style::Rgb;
 
@@ -64,12 +64,14 @@ pub(super) fn compose(g: &GBuffer, s: &ViewSamples, colours: &[[f32; 3]], sky: [
     }
 }
 
-/// The content view's colour at each sample, from the original textures.
+/// The content view's colour at each sample, from the original textures (whose pages are
+/// released after, so that views over a large scene keep one view's pages at a time).
 pub(super) fn content_colours(s: &ViewSamples, textures: &[RegionTexture]) -> Vec<[f32; 3]> {
-    s.uv.iter()
-        .zip(&s.region)
+    let colours = (s.uv.iter().zip(&s.region))
         .map(|(&uv, &r)| textures[r as usize].sample(uv))
-        .collect()
+        .collect();
+    release(textures, s.region.iter().map(|&r| r as usize));
+    colours
 }
 
 /// dL/dz per pixel to dL/dcolour per sample, padded to a multiple of 4 samples: each sample

@@ -8,8 +8,8 @@ use crate::gpu::Context;
 use crate::labels;
 use crate::render::gbuffer::{GBufferRenderer, BACKGROUND};
 use crate::render::plan::{View, ViewPlan};
-use crate::render::preview::{self, Backdrop, RegionTextures};
-use crate::render::sampler::Texels;
+use crate::render::preview::{self, Backdrop, TextureSampler};
+use crate::render::sampler::ColourSpace;
 use crate::scene::texture::RegionTexture;
 use crate::scene::RenderScene;
 use crate::sky::Panorama;
@@ -62,39 +62,36 @@ pub(super) fn previews(
         .iter()
         .map(|view| renderer.render(&view.camera()))
         .collect::<Result<Vec<_>>>()?;
-    // Only the textures the previews see are decoded, whole; the others are never sampled and
-    // stand in as one texel, so that a large scene's textures are not all in memory at once.
+    // The originals are sampled from their memory-mapped caches, and the baked textures the
+    // previews see are cached the same way, one at a time; each view's pages are released
+    // after it, so that a large scene's textures are never all in memory.
     let mut seen = vec![false; inputs.textures.len()];
     for g in &gbuffers {
         for &r in g.region.iter().filter(|&&r| r != BACKGROUND) {
             seen[r as usize] = true;
         }
     }
-    let unseen = || Texels {
-        width: 1,
-        height: 1,
-        rgb: vec![[0.0; 3]],
-    };
-    let mut before = Vec::with_capacity(inputs.textures.len());
-    let mut after = Vec::with_capacity(inputs.textures.len());
+    let cache = dirs.textures();
+    let mut baked = Vec::with_capacity(inputs.textures.len());
     for (r, t) in inputs.textures.iter().enumerate() {
-        if seen[r] {
-            before.push(t.decode());
-            after.push(Texels::from_rgba8(&super::read_baked(&(inputs.baked)(r))?));
+        baked.push(if seen[r] {
+            let img = super::read_baked(&(inputs.baked)(r))?;
+            let path = cache.join(format!("baked_{r}.tex"));
+            Some(RegionTexture::new(&img, t.wrap, &[], &path)?)
         } else {
-            before.push(unseen());
-            after.push(unseen());
-        }
+            None
+        });
     }
-    let wraps: Vec<_> = inputs.textures.iter().map(|t| t.wrap).collect();
-    let before_textures = RegionTextures::new(before, wraps.clone())?;
-    let after_textures = RegionTextures::new(after, wraps)?;
+    let before_textures = Mapped(inputs.textures.iter().map(Some).collect());
+    let after_textures = Mapped(baked.iter().map(Option::as_ref).collect());
     let mut sheet = Vec::new();
     let mut afters = Vec::new();
     for (i, (g, view)) in gbuffers.iter().zip(&chosen).enumerate() {
         let backdrop = Backdrop::Sky(inputs.sky, view.camera());
-        let shade = |t: &RegionTextures| {
-            preview::to_srgb8(&preview::shade(g, t, &backdrop), g.width, g.height)
+        let shade = |t: &Mapped| {
+            let img = preview::to_srgb8(&preview::shade(g, t, &backdrop), g.width, g.height);
+            t.release();
+            img
         };
         let (mut before, mut after) = (shade(&before_textures), shade(&after_textures));
         preview::write_png(&before, &dir.join(format!("before_{i:02}.png")))?;
@@ -112,6 +109,26 @@ pub(super) fn previews(
     let count = sheet.len() as u32;
     sheet.extend(afters);
     preview::write_grid(&sheet, count, &dir.join("contact_sheet.png"))
+}
+
+/// Region textures read from their memory-mapped caches, filtered in linear light as
+/// [`preview::RegionTextures`] filters decoded ones; `None` for a region no preview sees.
+struct Mapped<'a>(Vec<Option<&'a RegionTexture>>);
+
+impl Mapped<'_> {
+    /// Drops the pages a view read ([`RegionTexture::release`]).
+    fn release(&self) {
+        self.0.iter().flatten().for_each(|t| t.release());
+    }
+}
+
+impl TextureSampler for Mapped<'_> {
+    fn sample(&self, region: u32, uv: [f32; 2]) -> [f32; 3] {
+        match self.0.get(region as usize) {
+            Some(Some(t)) => t.sample_in(uv, ColourSpace::LinearFromSrgb),
+            _ => [0.0; 3],
+        }
+    }
 }
 
 /// `count` views spread over the levels, both ends included; at each level the ones with the
