@@ -14,7 +14,7 @@
 //! version 1 file is a version 2 file whose regions share one grid, so both are read; a build
 //! that reads only version 1 refuses version 2 by its number rather than misreading it.
 
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -37,16 +37,39 @@ struct Header {
 /// Writes `field` to `path` atomically (a temporary file beside it, then a rename), streaming:
 /// no second copy of the parameters is made.
 pub fn save(field: &Field, path: &Path) -> Result<()> {
-    let header = serde_json::to_vec(&Header {
-        config: field.config.clone(),
-        params: field.params.len() as u64,
-        optimizer_step: field.optimizer.as_ref().map(|o| o.step),
-    })
-    .map_err(|e| Error::format(path, e.to_string()))?;
     let mut arrays: Vec<&[f32]> = vec![&field.params];
     if let Some(o) = &field.optimizer {
         arrays.extend([&o.m[..], &o.v[..]]);
     }
+    let step = field.optimizer.as_ref().map(|o| o.step);
+    save_arrays(&field.config, step, &arrays, path, &mut |_, _| {})
+}
+
+/// Floats written per chunk: no copy of an array is ever whole.
+const CHUNK: usize = 1 << 14;
+
+/// Writes a field file from its arrays (the parameters, then m and v when `step` is set)
+/// wherever they are held, atomically; `written(array, floats)` is told each chunk once it is
+/// on its way to disk, so that a memory-mapped store can drop its pages as it goes.
+pub(super) fn save_arrays(
+    config: &FieldConfig,
+    step: Option<u64>,
+    arrays: &[&[f32]],
+    path: &Path,
+    written: &mut dyn FnMut(usize, std::ops::Range<usize>),
+) -> Result<()> {
+    let n = config.layout().total as usize;
+    assert_eq!(arrays.len(), if step.is_some() { 3 } else { 1 });
+    assert!(
+        arrays.iter().all(|a| a.len() == n),
+        "arrays of the field's size"
+    );
+    let header = serde_json::to_vec(&Header {
+        config: config.clone(),
+        params: n as u64,
+        optimizer_step: step,
+    })
+    .map_err(|e| Error::format(path, e.to_string()))?;
     crate::io::write_atomic(path, |f| {
         let mut crc = crc32fast::Hasher::new();
         let mut put = |bytes: &[u8]| {
@@ -57,32 +80,42 @@ pub fn save(field: &Field, path: &Path) -> Result<()> {
         put(&VERSION.to_le_bytes())?;
         put(&(header.len() as u32).to_le_bytes())?;
         put(&header)?;
-        for array in arrays {
-            // Little-endian on disk, whatever the host; in chunks so that no copy is whole.
-            for chunk in array.chunks(1 << 14) {
-                let bytes: Vec<u8> = chunk.iter().flat_map(|p| p.to_le_bytes()).collect();
+        let mut bytes = Vec::with_capacity(CHUNK * 4);
+        for (i, array) in arrays.iter().enumerate() {
+            // Little-endian on disk, whatever the host.
+            for (k, chunk) in array.chunks(CHUNK).enumerate() {
+                bytes.clear();
+                bytes.extend(chunk.iter().flat_map(|p| p.to_le_bytes()));
                 put(&bytes)?;
+                written(i, k * CHUNK..k * CHUNK + chunk.len());
             }
         }
         f.write_all(&crc.finalize().to_le_bytes())
     })
 }
 
-fn floats(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 /// Reads a `.field` file, refusing other versions, truncation and corruption with a clear error.
+/// The file is read in chunks, so that the parameters (and moments) are the only whole copy.
 pub fn load(path: &Path) -> Result<Field> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |msg: String| Error::format(path, msg);
-    if bytes.len() < 20 || &bytes[..8] != MAGIC {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let size = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    let mut reader = std::io::BufReader::with_capacity(CHUNK * 4, file);
+    let mut crc = crc32fast::Hasher::new();
+    let mut read = |buf: &mut [u8]| -> Result<()> {
+        reader.read_exact(buf).map_err(|e| Error::io(path, e))?;
+        crc.update(buf);
+        Ok(())
+    };
+    let mut start = [0u8; 16];
+    if size < 20 {
         return Err(bad("not a stylecity .field file (bad magic)".into()));
     }
-    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    read(&mut start)?;
+    if &start[..8] != MAGIC {
+        return Err(bad("not a stylecity .field file (bad magic)".into()));
+    }
+    let version = u32::from_le_bytes(start[8..12].try_into().expect("4 bytes"));
     if !READS.contains(&version) {
         return Err(bad(format!(
             "field file version {version}; this build reads versions {} to {VERSION} (re-run \
@@ -90,16 +123,16 @@ pub fn load(path: &Path) -> Result<Field> {
             READS.start()
         )));
     }
-    let hlen = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes")) as usize;
-    let body = bytes.len() - 4;
-    if 16 + hlen > body {
+    let hlen = u32::from_le_bytes(start[12..16].try_into().expect("4 bytes")) as u64;
+    if 16 + hlen > size - 4 {
         return Err(bad(format!(
-            "truncated: header of {hlen} bytes, file of {}",
-            bytes.len()
+            "truncated: header of {hlen} bytes, file of {size}"
         )));
     }
-    let header: Header = serde_json::from_slice(&bytes[16..16 + hlen])
-        .map_err(|e| bad(format!("bad header: {e}")))?;
+    let mut header = vec![0u8; hlen as usize];
+    read(&mut header)?;
+    let header: Header =
+        serde_json::from_slice(&header).map_err(|e| bad(format!("bad header: {e}")))?;
     header
         .config
         .validate()
@@ -116,28 +149,46 @@ pub fn load(path: &Path) -> Result<Field> {
     } else {
         1
     };
-    let expected = 16 + hlen as u64 + arrays * n * 4 + 4;
-    if bytes.len() as u64 != expected {
+    let expected = 16 + hlen + arrays * n * 4 + 4;
+    if size != expected {
         return Err(bad(format!(
-            "truncated or padded: {} bytes, expected {expected}",
-            bytes.len()
+            "truncated or padded: {size} bytes, expected {expected}"
         )));
     }
-    let stored = u32::from_le_bytes(bytes[body..].try_into().expect("4 bytes"));
-    if crc32fast::hash(&bytes[..body]) != stored {
+    let mut floats = || -> Result<Vec<f32>> {
+        let mut out = Vec::with_capacity(n as usize);
+        let mut bytes = vec![0u8; CHUNK * 4];
+        while out.len() < n as usize {
+            let len = (n as usize - out.len()).min(CHUNK) * 4;
+            read(&mut bytes[..len])?;
+            out.extend(
+                bytes[..len]
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            );
+        }
+        Ok(out)
+    };
+    let params = floats()?;
+    let moments = match header.optimizer_step {
+        Some(_) => Some((floats()?, floats()?)),
+        None => None,
+    };
+    let computed = crc.finalize();
+    let mut stored = [0u8; 4];
+    reader
+        .read_exact(&mut stored)
+        .map_err(|e| Error::io(path, e))?;
+    if computed != u32::from_le_bytes(stored) {
         return Err(bad("checksum mismatch: the file is corrupt".into()));
     }
-    let at = 16 + hlen;
-    let len = n as usize * 4;
-    let params = floats(&bytes[at..at + len]);
     if params.iter().any(|p| !p.is_finite()) {
         return Err(bad("parameters contain NaN or infinity".into()));
     }
-    let optimizer = header.optimizer_step.map(|step| OptimizerState {
-        step,
-        m: floats(&bytes[at + len..at + 2 * len]),
-        v: floats(&bytes[at + 2 * len..at + 3 * len]),
-    });
+    let optimizer = header
+        .optimizer_step
+        .zip(moments)
+        .map(|(step, (m, v))| OptimizerState { step, m, v });
     Ok(Field {
         config: header.config,
         params,

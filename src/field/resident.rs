@@ -326,8 +326,8 @@ impl Store {
             return;
         }
         // SAFETY: a shared file mapping refills dropped pages from the file, which holds
-        // everything written so far, so no contents change; no slice of the map is borrowed
-        // across this call (it takes the store by reference between copies).
+        // everything written so far, so no contents change, and a slice of the map borrowed
+        // across this call (a checkpoint being written from it) reads the same values.
         // A failure only leaves the pages resident, so it is not an error.
         let _ = unsafe {
             self.map
@@ -563,10 +563,11 @@ impl Resident {
         Ok(())
     }
 
-    /// The whole field as it stands, with Adam's moments at step `step` when training.
-    pub(super) fn download(&mut self, step: u64) -> Result<Field> {
+    /// The whole field as it stands, with Adam's moments at step `step` when training and
+    /// `moments` asks for them.
+    pub(super) fn download(&mut self, step: u64, moments: bool) -> Result<Field> {
         self.write_back()?;
-        let optimizer = self.moments.as_ref().map(|_| OptimizerState {
+        let optimizer = (moments && self.moments.is_some()).then(|| OptimizerState {
             step,
             m: self.store.array(1).to_vec(),
             v: self.store.array(2).to_vec(),
@@ -578,6 +579,23 @@ impl Resident {
         };
         self.store.release(0, self.store.map.len());
         Ok(field)
+    }
+
+    /// Writes the whole field as it stands, with Adam's moments at step `step` when training,
+    /// to a `.field` file straight from the store: no copy of the field is made, and the
+    /// store's pages leave the process as they are written.
+    pub(super) fn save(&mut self, step: u64, path: &Path) -> Result<()> {
+        self.write_back()?;
+        let arrays: Vec<&[f32]> = if self.moments.is_some() {
+            (0..3).map(|i| self.store.array(i)).collect()
+        } else {
+            vec![self.store.array(0)]
+        };
+        let step = self.moments.as_ref().map(|_| step);
+        let (store, n) = (&self.store, self.store.n);
+        super::file::save_arrays(&self.config, step, &arrays, path, &mut |i, floats| {
+            store.release((i * n + floats.start) * 4, floats.len() * 4)
+        })
     }
 
     /// An arena-sized array (gradients) in the whole field's layout: resident regions and

@@ -501,6 +501,19 @@ impl Trainer {
 
     /// Writes the resident regions back and returns the whole field with its optimizer state.
     pub fn download(&mut self) -> Result<Field> {
-        self.field.download(self.step)
+        self.field.download(self.step, true)
+    }
+
+    /// The whole field without its optimizer state: what baking needs, at a third of the
+    /// memory.
+    pub fn download_params(&mut self) -> Result<Field> {
+        self.field.download(self.step, false)
+    }
+
+    /// Writes the whole field with its optimizer state to a `.field` file, straight from the
+    /// paged store (see [`super::save`] for the format): a checkpoint of a field that does not
+    /// fit in memory.
+    pub fn save(&mut self, path: &std::path::Path) -> Result<()> {
+        self.field.save(self.step, path)
     }
 }

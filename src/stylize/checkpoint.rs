@@ -154,9 +154,20 @@ impl Checkpoints {
 
     /// Writes `field` and then `state` (pointing at it), and removes the older field files.
     pub fn save(&mut self, state: &mut State, field: &Field) -> Result<()> {
+        self.save_with(state, |path| save_field(field, path))
+    }
+
+    /// Like [`Checkpoints::save`], the field written by `write` to the path it is given: a
+    /// trainer writes its paged field from its store ([`crate::field::Trainer::save`]), so
+    /// that a checkpoint needs no copy of the field in memory.
+    pub fn save_with(
+        &mut self,
+        state: &mut State,
+        write: impl FnOnce(&Path) -> Result<()>,
+    ) -> Result<()> {
         let name = format!("field-{:06}.field", self.serial);
         self.serial += 1;
-        save_field(field, &self.dir.join(&name))?;
+        write(&self.dir.join(&name))?;
         state.field_file = name.clone();
         let json = serde_json::to_vec_pretty(state)
             .map_err(|e| Error::format(self.dir.join(STATE), e.to_string()))?;

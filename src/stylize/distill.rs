@@ -13,21 +13,24 @@ use super::{checkpointed, Event, Progress, StylizeConfig};
 
 /// Distils the field from the textures, sampling chart texels uniformly over all regions (over
 /// one group of regions a step when the field is paged), until the PSNR target or the step
-/// budget. Returns the bytes the field took on the GPU.
+/// budget. Returns the distilled field (without moments) and the bytes it took on the GPU.
+/// `field` is dropped once the trainer's store holds it: while it trains, the field is in
+/// memory only as the store's pages that a step touches.
 pub(super) fn distill(
     (ctx, paging): (&Arc<Context>, &Paging),
     cfg: &StylizeConfig,
     textures: &[RegionTexture],
     state: &mut State,
-    field: &mut Field,
+    field: Field,
     checkpoints: &mut Checkpoints,
     progress: Progress<'_>,
-) -> Result<u64> {
+) -> Result<(Field, u64)> {
     let adam = AdamConfig {
         lr: cfg.distill_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::paged(ctx, field, cfg.distill_batch, adam, paging)?;
+    let mut trainer = Trainer::paged(ctx, &field, cfg.distill_batch, adam, paging)?;
+    drop(field);
     let mut source = ChartTexels::new(textures);
     let distill_cfg = DistillConfig {
         steps: cfg.distill_steps,
@@ -54,8 +57,8 @@ pub(super) fn distill(
             });
             let cancelled = progress.cancelled();
             if cancelled || last_save.elapsed() >= cfg.checkpoint_interval {
-                // Not kept: the field and its moments are in the trainer's store until the end.
-                checkpoints.save(state, &trainer.download()?)?;
+                // From the trainer's store, where the field and its moments stay until the end.
+                checkpoints.save_with(state, |path| trainer.save(path))?;
                 checkpointed(progress, state);
                 last_save = Instant::now();
             }
@@ -67,10 +70,9 @@ pub(super) fn distill(
     )?;
     state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
     // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
-    *field = trainer.download()?;
-    field.optimizer = None;
+    let field = trainer.download_params()?;
     state.stage = Stage::Style;
-    checkpoints.save(state, field)?;
+    checkpoints.save(state, &field)?;
     checkpointed(progress, state);
-    Ok(trainer.gpu_bytes())
+    Ok((field, trainer.gpu_bytes()))
 }

@@ -664,12 +664,12 @@ fn run(
         state.stage = Stage::Style;
     }
     if state.stage == Stage::Distill {
-        report.field_gpu_bytes = distill::distill(
+        (field, report.field_gpu_bytes) = distill::distill(
             (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
             &mut state,
-            &mut field,
+            field,
             &mut checkpoints,
             progress,
         )?;
@@ -706,11 +706,11 @@ fn run(
             seams: &seams,
             edit,
         };
-        optimise::optimise(
+        field = optimise::optimise(
             &inputs,
             &mut renderer,
             &mut state,
-            &mut field,
+            field,
             &mut checkpoints,
             progress,
         )?;
@@ -730,6 +730,8 @@ fn run(
     let t = Instant::now();
     crate::field::save(&field, &dirs.field())?;
     let mut eval = Evaluator::paged(ctx, &field, 1 << 18, &paging(cfg, &dirs))?;
+    // The evaluator's store holds it now.
+    drop(field);
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
     // Named by scene region id, which a shard's own numbering is not.
@@ -773,6 +775,7 @@ fn run(
         report.texels_baked += w as u64 * h as u64;
         // Streamed to disk so that no more than one baked texture is in memory at a time.
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
+        tex.release();
     }
     // The coarser levels of detail, baked from the field on the finest surface.
     let t_lod = Instant::now();

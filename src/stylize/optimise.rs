@@ -72,15 +72,16 @@ pub(super) struct StyleInputs<'a> {
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
-/// the schedule position are checkpointed at every level boundary and every interval.
+/// the schedule position are checkpointed at every level boundary and every interval. Returns
+/// the field without moments; `field` is dropped once the trainer's store holds it.
 pub(super) fn optimise(
     inputs: &StyleInputs<'_>,
     renderer: &mut GBufferRenderer,
     state: &mut State,
-    field: &mut Field,
+    field: Field,
     checkpoints: &mut Checkpoints,
     progress: Progress<'_>,
-) -> Result<()> {
+) -> Result<Field> {
     let StyleInputs {
         ctx,
         weights,
@@ -104,7 +105,8 @@ pub(super) fn optimise(
     let batch = view_batch(cfg)
         + seam_step.as_ref().map_or(0, SeamStep::batch)
         + edit.as_ref().map_or(0, |e| e.len() as u32);
-    let mut trainer = Trainer::paged(ctx, field, batch, adam, paging)?;
+    let mut trainer = Trainer::paged(ctx, &field, batch, adam, paging)?;
+    drop(field);
     let loss_cfg = LossConfig {
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
@@ -262,8 +264,7 @@ pub(super) fn optimise(
             });
             let cancelled = progress.cancelled();
             if cancelled || last_save.elapsed() >= cfg.checkpoint_interval {
-                *field = trainer.download()?;
-                checkpoints.save(state, field)?;
+                checkpoints.save_with(state, |path| trainer.save(path))?;
                 checkpointed(progress, state);
                 last_save = Instant::now();
             }
@@ -276,10 +277,10 @@ pub(super) fn optimise(
         if state.level == cfg.levels {
             state.stage = Stage::Done;
         }
-        *field = trainer.download()?;
-        checkpoints.save(state, field)?;
+        checkpoints.save_with(state, |path| trainer.save(path))?;
         checkpointed(progress, state);
         last_save = Instant::now();
     }
-    Ok(())
+    // Baking needs the parameters only; the moments stay in the checkpoint.
+    trainer.download_params()
 }

@@ -435,6 +435,12 @@ fn paged_field_trains_like_an_unpaged_one() {
     let ctx = gpu();
     for mlp_per_region in [false, true] {
         let (f, paging) = paged_setup(mlp_per_region, 21);
+        // In a file, as stylize keeps it, so that written-back pages leave the process.
+        let dir = tempfile::tempdir().unwrap();
+        let paging = Paging {
+            store: Some(dir.path().join("field.pages")),
+            ..paging
+        };
         let cfg = AdamConfig::default();
         let mut paged = Trainer::paged(&ctx, &f, 64, cfg, &paging).unwrap();
         let mut whole = Trainer::new(&ctx, &f, 64, cfg).unwrap();
@@ -448,6 +454,11 @@ fn paged_field_trains_like_an_unpaged_one() {
             paged.step(&batch(&s)).unwrap();
             whole.step(&batch(&s)).unwrap();
         }
+        // A checkpoint written straight from the store (no download) holds the same field.
+        let checkpoint = dir.path().join("checkpoint.field");
+        paged.save(&checkpoint).unwrap();
+        let params_only = paged.download_params().unwrap();
+        assert!(params_only.optimizer.is_none());
         let s = samples_on(64, 99, 3, 1);
         let tol = Tol {
             abs: 1e-6,
@@ -462,6 +473,8 @@ fn paged_field_trains_like_an_unpaged_one() {
             tol,
         );
         let (got, want) = (paged.download().unwrap(), whole.download().unwrap());
+        assert_eq!(stylecity::field::load(&checkpoint).unwrap(), got);
+        assert_eq!(params_only.params, got.params);
         assert_close("paged params", &got.params, &want.params, tol);
         let (go, wo) = (got.optimizer.unwrap(), want.optimizer.unwrap());
         assert_eq!(go.step, 7);
