@@ -146,3 +146,84 @@ fn stylize_and_field_fit_have_the_flags_their_errors_name() {
         }
     }
 }
+
+/// A one-quad glTF whose base colour is the KTX2 file `ktx2` (through `KHR_texture_basisu`
+/// alone), written into `dir` as `name.gltf`.
+fn ktx2_quad(dir: &std::path::Path, name: &str, ktx2: &[u8]) -> std::path::PathBuf {
+    let pos: [[f32; 3]; 4] = [
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0],
+    ];
+    let uv: [[f32; 2]; 4] = [[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]];
+    let idx: [u16; 6] = [0, 1, 2, 0, 2, 3];
+    let mut bin = bytemuck::cast_slice(&pos).to_vec();
+    bin.extend_from_slice(bytemuck::cast_slice(&uv));
+    bin.extend_from_slice(bytemuck::cast_slice(&idx));
+    std::fs::write(dir.join(format!("{name}.bin")), &bin).unwrap();
+    std::fs::write(dir.join(format!("{name}.ktx2")), ktx2).unwrap();
+    let doc = serde_json::json!({
+        "asset": {"version": "2.0"},
+        "extensionsUsed": ["KHR_texture_basisu"],
+        "extensionsRequired": ["KHR_texture_basisu"],
+        "buffers": [{"uri": format!("{name}.bin"), "byteLength": bin.len()}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 48},
+            {"buffer": 0, "byteOffset": 48, "byteLength": 32},
+            {"buffer": 0, "byteOffset": 80, "byteLength": 12},
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3",
+             "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"bufferView": 1, "componentType": 5126, "count": 4, "type": "VEC2"},
+            {"bufferView": 2, "componentType": 5123, "count": 6, "type": "SCALAR"},
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "TEXCOORD_0": 1},
+                                    "indices": 2, "material": 0}]}],
+        "materials": [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}],
+        "textures": [{"extensions": {"KHR_texture_basisu": {"source": 0}}}],
+        "images": [{"uri": format!("{name}.ktx2"), "mimeType": "image/ktx2"}],
+        "nodes": [{"mesh": 0}],
+        "scenes": [{"nodes": [0]}],
+        "scene": 0,
+    });
+    let path = dir.join(format!("{name}.gltf"));
+    std::fs::write(&path, serde_json::to_vec(&doc).unwrap()).unwrap();
+    path
+}
+
+/// A truncated KTX2 texture stops `tiles info` and `plan` with an error that names the file,
+/// the image and the format; the same scene with the whole file reads.
+#[test]
+fn a_corrupt_ktx2_texture_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tiles/tests/fixtures/basisu/milk_etc1s.ktx2");
+    let ktx2 = std::fs::read(fixture).unwrap();
+    let good = ktx2_quad(dir.path(), "good", &ktx2);
+    let line = stdout_of(stylecity().args(["tiles", "info"]).arg(&good));
+    // The fixture is 64×48.
+    assert!(line.contains("texels=3072"), "{line}");
+    let bad = ktx2_quad(dir.path(), "bad", &ktx2[..ktx2.len() / 2]);
+    let views = dir.path().join("views.json");
+    for args in [
+        vec!["tiles".into(), "info".into(), bad.clone().into_os_string()],
+        vec![
+            "plan".into(),
+            "--scene".into(),
+            bad.clone().into_os_string(),
+            "--out".into(),
+            views.clone().into_os_string(),
+            "--no-coverage".into(),
+        ],
+    ] {
+        let run = stylecity().args(&args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(!run.status.success(), "{args:?} accepted a truncated KTX2");
+        assert!(
+            stderr.contains("bad.gltf: image 0: KTX2:"),
+            "{args:?}: {stderr}"
+        );
+    }
+}
