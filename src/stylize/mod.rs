@@ -621,6 +621,8 @@ fn run(
     let seams = SeamGraph::build(&scene, &SeamConfig::default());
     report.seam_pairs = seams.pairs.len();
     report.seam_delta.0 = seams.delta(|s| textures[s.region as usize].sample(s.uv));
+    // The seam points run along every chart's border, so they touch most texture pages.
+    textures.iter().for_each(RegionTexture::release);
     report.stages.push(("read", t.elapsed().as_secs_f64()));
 
     let mut fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
