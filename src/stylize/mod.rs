@@ -623,6 +623,8 @@ fn run(
     let seams = SeamGraph::build(&scene, &SeamConfig::default());
     report.seam_pairs = seams.pairs.len();
     report.seam_delta.0 = seams.delta(|s| textures[s.region as usize].sample(s.uv));
+    // The seam points run along every chart's border, so they touch most texture pages.
+    textures.iter().for_each(RegionTexture::release);
     report.stages.push(("read", t.elapsed().as_secs_f64()));
 
     let mut fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
@@ -666,12 +668,12 @@ fn run(
         state.stage = Stage::Style;
     }
     if state.stage == Stage::Distill {
-        report.field_gpu_bytes = distill::distill(
+        (field, report.field_gpu_bytes) = distill::distill(
             (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
             &mut state,
-            &mut field,
+            field,
             &mut checkpoints,
             progress,
         )?;
@@ -709,11 +711,11 @@ fn run(
             edit,
             stored_bank: job.part.map(|p| p.bank),
         };
-        optimise::optimise(
+        field = optimise::optimise(
             &inputs,
             &mut renderer,
             &mut state,
-            &mut field,
+            field,
             &mut checkpoints,
             progress,
         )?;
@@ -733,6 +735,8 @@ fn run(
     let t = Instant::now();
     crate::field::save(&field, &dirs.field())?;
     let mut eval = Evaluator::paged(ctx, &field, 1 << 18, &paging(cfg, &dirs))?;
+    // The evaluator's store holds it now.
+    drop(field);
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
     // Named by scene region id, which a shard's own numbering is not.
@@ -776,6 +780,7 @@ fn run(
         report.texels_baked += w as u64 * h as u64;
         // Streamed to disk so that no more than one baked texture is in memory at a time.
         write_baked(&to_rgba(&rgb, w, h, tex), &baked_path(r))?;
+        tex.release();
     }
     // The coarser levels of detail, baked from the field on the finest surface.
     let t_lod = Instant::now();
