@@ -37,8 +37,8 @@ pub struct EvalArgs {
     /// The style image the run was given.
     #[arg(long)]
     style: PathBuf,
-    /// The style image's class ids (as `stylize --style-labels`); default: the heuristic
-    /// segmenter's, as `stylize` takes them.
+    /// The style image's class ids (as `stylize --style-labels`); default: the map beside the
+    /// style (`NAME.labels.png`), else the heuristic segmenter's, as `stylize` takes them.
     #[arg(long = "style-labels")]
     style_labels: Option<PathBuf>,
     /// Long side the style image is resized to before its statistics are taken (stylize's
@@ -208,10 +208,7 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     let pairs = pairs(a)?;
     let seams = seams(a)?;
     let style = load_style(&a.style)?;
-    let style_labels = match &a.style_labels {
-        Some(p) => labels::style::load(p, style.width(), style.height())?,
-        None => labels::style::segment(&style),
-    };
+    let (style_labels, _) = labels::style::resolve(a.style_labels.as_deref(), &a.style, &style)?;
     let mut style_colours = ClassColours::default();
     style_colours.add(&Rgb::from_image(&style), style_labels.as_raw())?;
     let (mut before_colours, mut after_colours) =

@@ -42,10 +42,7 @@ pub fn run(global: &Global, a: &SkyArgs) -> anyhow::Result<()> {
         );
     }
     let style = load_style(&a.style)?;
-    let style_labels = match &a.style_labels {
-        Some(p) => labels::style::load(p, style.width(), style.height())?,
-        None => labels::style::segment(&style),
-    };
+    let (style_labels, _) = labels::style::resolve(a.style_labels.as_deref(), &a.style, &style)?;
     let cfg = SkyConfig {
         width: a.size,
         seed: a.seed,

@@ -20,6 +20,8 @@ use super::{summary, Global, ProgressMode};
 /// The style photo the demo uses: Venice at sunset, CC0 (Greg Zaal, HDRI Haven), credited in
 /// the README. Bundled in the binary so that the demo runs from any folder.
 const DEMO_STYLE: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.png");
+/// Its hand-checked labels (README, "Semantic labels"), written beside it as its sidecar.
+const DEMO_STYLE_LABELS: &[u8] = include_bytes!("../../tools/data/styles/venice_sunset.labels.png");
 
 /// The painting `demo --artistic` uses: The Starry Night (Vincent van Gogh, 1889, public
 /// domain), the reproduction Debian's opencv-doc ships; credited in the README.
@@ -580,6 +582,12 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
         (a.out.join("style.png"), DEMO_STYLE)
     };
     stylecity::io::write_atomic(&style, |w| std::io::Write::write_all(w, bytes))?;
+    if !a.artistic {
+        let labels = a.out.join("style.labels.png");
+        stylecity::io::write_atomic(&labels, |w| {
+            std::io::Write::write_all(w, DEMO_STYLE_LABELS)
+        })?;
+    }
     let mut extra = Map::new();
     extra.insert("city_triangles".into(), json!(city.triangles));
     extra.insert(

@@ -35,6 +35,30 @@ const GROUND_MAX_SAT: f32 = 0.3;
 const PLANT_MIN_SAT: f32 = 0.2;
 const PLANT_HUES: std::ops::RangeInclusive<f32> = 65.0..=170.0;
 
+/// The label map that travels with a style image: `NAME.labels.png` beside `NAME.EXT`, if there
+/// is one (the bundled `venice_sunset.png` has a hand-checked one: the heuristic takes its dark
+/// pine for building).
+pub fn sidecar(style: &Path) -> Option<std::path::PathBuf> {
+    let stem = style.file_stem()?.to_str()?;
+    let path = style.with_file_name(format!("{stem}.labels.png"));
+    path.is_file().then_some(path)
+}
+
+/// The labels of the style image at `style` (decoded as `img`): the `given` map, else its
+/// [`sidecar`], else the heuristic [`segment`]; and which ("file", "sidecar" or "heuristic").
+pub fn resolve(
+    given: Option<&Path>,
+    style: &Path,
+    img: &image::RgbImage,
+) -> Result<(image::GrayImage, &'static str)> {
+    let (w, h) = img.dimensions();
+    Ok(match (given, sidecar(style)) {
+        (Some(p), _) => (load(p, w, h)?, "file"),
+        (None, Some(p)) => (load(&p, w, h)?, "sidecar"),
+        (None, None) => (segment(img), "heuristic"),
+    })
+}
+
 /// Reads a label map for a style image of `width`×`height`: a PNG whose first channel is the
 /// class id (0-8) of each pixel.
 pub fn load(path: &Path, width: u32, height: u32) -> Result<image::GrayImage> {
@@ -246,6 +270,47 @@ mod tests {
         });
         let labels = segment(&img);
         assert_eq!(labels.get_pixel(5, 5).0[0], Class::Building as u8);
+    }
+
+    #[test]
+    fn a_sidecar_map_is_found_beside_its_style() {
+        let dir = tempfile::tempdir().unwrap();
+        let style = dir.path().join("photo.png");
+        let img = postcard();
+        img.save(&style).unwrap();
+        let (labels, source) = resolve(None, &style, &img).unwrap();
+        assert_eq!((labels, source), (segment(&img), "heuristic"));
+        let map = image::GrayImage::from_pixel(40, 30, image::Luma([5]));
+        map.save(dir.path().join("photo.labels.png")).unwrap();
+        assert_eq!(resolve(None, &style, &img).unwrap(), (map.clone(), "sidecar"));
+        let given = dir.path().join("mine.png");
+        image::GrayImage::from_pixel(40, 30, image::Luma([3]))
+            .save(&given)
+            .unwrap();
+        assert_eq!(resolve(Some(&given), &style, &img).unwrap().1, "file");
+        // A sidecar of the wrong size is an error, not silently ignored.
+        image::GrayImage::new(4, 3)
+            .save(dir.path().join("photo.labels.png"))
+            .unwrap();
+        assert!(resolve(None, &style, &img).is_err());
+    }
+
+    /// The bundled map is the photo's size, and its pine (the canopy above the colonnade) is
+    /// plant where the heuristic calls it building.
+    #[test]
+    fn the_bundled_venice_map_labels_the_pine() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles");
+        let style = root.join("venice_sunset.png");
+        let img = image::open(&style).unwrap().to_rgb8();
+        let (labels, source) = resolve(None, &style, &img).unwrap();
+        assert_eq!(source, "sidecar");
+        let heuristic = segment(&img);
+        let at = |m: &image::GrayImage, x, y| m.get_pixel(x, y).0[0];
+        assert_eq!(at(&labels, 300, 40), Class::Plant as u8);
+        assert_eq!(at(&heuristic, 300, 40), Class::Building as u8);
+        assert_eq!(at(&labels, 150, 150), Class::Building as u8);
+        assert_eq!(at(&labels, 300, 300), Class::Road as u8);
+        assert_eq!(at(&labels, 450, 20), Class::Sky as u8);
     }
 
     #[test]

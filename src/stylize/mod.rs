@@ -562,7 +562,8 @@ fn run(
         root: out.to_path_buf(),
     };
     let style_img = style::load_style(style_path)?;
-    let (style_labels, source) = style_labels(cfg, &style_img)?;
+    let given = cfg.style_labels.as_deref();
+    let (style_labels, source) = labels::style::resolve(given, style_path, &style_img)?;
     report.style_labels = source.into();
 
     let t = Instant::now();
@@ -869,7 +870,8 @@ fn run(
 }
 
 /// The style image's classes, from `cfg.style_labels` or the heuristic segmenter, and which
-/// ("file" or "heuristic").
+/// ("file" or "heuristic"). A run ([`Job`]) also looks for the map beside its style image
+/// ([`labels::style::resolve`]).
 pub fn style_labels(
     cfg: &StylizeConfig,
     style_img: &image::RgbImage,
