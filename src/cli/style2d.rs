@@ -179,7 +179,8 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         None => None,
     };
     let view_labels = classes.as_ref().map(|(v, ..)| labels_resized(v, w, h));
-    let style_labels = (classes.as_ref()).map(|(.., s, _)| labels_resized(s, style.width(), style.height()));
+    let style_labels =
+        (classes.as_ref()).map(|(.., s, _)| labels_resized(s, style.width(), style.height()));
     let ctx = global.context()?;
     let cfg = LossConfig {
         content_weight: a.content_weight,
@@ -277,9 +278,18 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         style_colours.add(&Rgb::from_image(full), style_ids.as_raw())?;
         for d in class_distances(&figures.0, &figures.1, &style_colours) {
             let name = d.class.name();
-            m.insert(format!("{name}_de_before"), json!((d.before * 100.0).round() / 100.0));
-            m.insert(format!("{name}_de_after"), json!((d.after * 100.0).round() / 100.0));
-            m.insert(format!("{name}_moved"), json!((d.moved() * 100.0).round() / 100.0));
+            m.insert(
+                format!("{name}_de_before"),
+                json!((d.before * 100.0).round() / 100.0),
+            );
+            m.insert(
+                format!("{name}_de_after"),
+                json!((d.after * 100.0).round() / 100.0),
+            );
+            m.insert(
+                format!("{name}_moved"),
+                json!((d.moved() * 100.0).round() / 100.0),
+            );
         }
     }
     m.insert("ms_per_step".into(), json!(ms_per_step.round()));

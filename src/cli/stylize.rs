@@ -584,9 +584,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     stylecity::io::write_atomic(&style, |w| std::io::Write::write_all(w, bytes))?;
     if !a.artistic {
         let labels = a.out.join("style.labels.png");
-        stylecity::io::write_atomic(&labels, |w| {
-            std::io::Write::write_all(w, DEMO_STYLE_LABELS)
-        })?;
+        stylecity::io::write_atomic(&labels, |w| std::io::Write::write_all(w, DEMO_STYLE_LABELS))?;
     }
     let mut extra = Map::new();
     extra.insert("city_triangles".into(), json!(city.triangles));

@@ -282,7 +282,10 @@ mod tests {
         assert_eq!((labels, source), (segment(&img), "heuristic"));
         let map = image::GrayImage::from_pixel(40, 30, image::Luma([5]));
         map.save(dir.path().join("photo.labels.png")).unwrap();
-        assert_eq!(resolve(None, &style, &img).unwrap(), (map.clone(), "sidecar"));
+        assert_eq!(
+            resolve(None, &style, &img).unwrap(),
+            (map.clone(), "sidecar")
+        );
         let given = dir.path().join("mine.png");
         image::GrayImage::from_pixel(40, 30, image::Luma([3]))
             .save(&given)
