@@ -331,7 +331,9 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -
     crate::io::write_atomic(&dir.root.join(&style_name), |w| {
         std::io::Write::write_all(w, &style_bytes)
     })?;
-    let (style_labels, _) = stylize::style_labels(cfg, &style_img)?;
+    // As a run finds them: the given map, else the one beside the style, else the heuristic.
+    let given = cfg.style_labels.as_deref();
+    let (style_labels, _) = crate::labels::style::resolve(given, inputs.style, &style_img)?;
     let labels_name = "style_labels.png".to_string();
     let labels_rgb =
         image::RgbImage::from_fn(style_labels.width(), style_labels.height(), |x, y| {

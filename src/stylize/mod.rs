@@ -877,20 +877,6 @@ fn run(
     Ok(report)
 }
 
-/// The style image's classes, from `cfg.style_labels` or the heuristic segmenter, and which
-/// ("file" or "heuristic"). A run ([`Job`]) also looks for the map beside its style image
-/// ([`labels::style::resolve`]).
-pub fn style_labels(
-    cfg: &StylizeConfig,
-    style_img: &image::RgbImage,
-) -> Result<(image::GrayImage, &'static str)> {
-    let (w, h) = style_img.dimensions();
-    Ok(match &cfg.style_labels {
-        Some(p) => (labels::style::load(p, w, h)?, "file"),
-        None => (labels::style::segment(style_img), "heuristic"),
-    })
-}
-
 /// The previews' sky: the user's panorama, else one synthesised from the style image; and
 /// where it came from ("file", or the synthesis's source).
 pub fn sky(
