@@ -39,7 +39,7 @@ fn assert_close(what: &str, ours: &[f32], reference: &[f64]) {
 #[test]
 #[cfg_attr(
     not(ci),
-    ignore = "needs python3 with numpy (tools/setup.sh); CI runs it"
+    ignore = "needs python3 with numpy and pillow (tools/setup.sh); CI runs it"
 )]
 fn towers_match_an_independent_numpy_clip() {
     let weights = ClipWeights::random(SMALL, 7).unwrap();

@@ -2,7 +2,8 @@
 """Independent CLIP reference for cross-checking stylecity's CLIP towers (src/cpu/clip.rs, and the
 Vulkan kernels that follow it).
 
-Shares no code with the Rust engine: it parses the safetensors file itself, and runs OpenAI's
+Shares no code with the Rust engine: it parses the safetensors file with numpy (the parser of
+tools/vgg_reference.py), and runs OpenAI's
 CLIP architecture in float64 with numpy as the paper's CLIP (Radford et al. 2021) defines it:
 - image: stride-`patch` patch embedding (no bias), class token, positional embedding, ln_pre,
   pre-LN residual blocks (multi-head attention with 64-wide heads, MLP with QuickGELU), ln_post
@@ -10,7 +11,7 @@ CLIP architecture in float64 with numpy as the paper's CLIP (Radford et al. 2021
 - text: token + positional embedding, the same blocks with a causal mask, ln_final, the row of
   the end-of-text token (the largest id), `@ text_projection`.
 
-Needs:  pip install numpy
+Needs:  pip install numpy pillow (pillow for vgg_reference.py's imports)
 Usage:  python3 tools/clip_reference.py WEIGHTS.safetensors IMAGE.f32 TOKENS.json
 IMAGE.f32 is the preprocessed [3, S, S] image as raw little-endian float32, TOKENS.json a list of
 the context's token ids.
@@ -18,29 +19,16 @@ Prints one JSON object: {"image": [...], "text": [...]}.
 """
 
 import json
-import struct
+import os
 import sys
 
 import numpy as np
 
+# The one numpy safetensors parser of the tools (it shares nothing with the Rust side).
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from vgg_reference import read_safetensors  # noqa: E402
+
 HEAD = 64
-
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        data = f.read()
-    (n,) = struct.unpack("<Q", data[:8])
-    header = json.loads(data[8 : 8 + n])
-    body = data[8 + n :]
-    kinds = {"F32": np.float32, "F16": np.float16, "F64": np.float64}
-    out = {}
-    for name, t in header.items():
-        if name == "__metadata__":
-            continue
-        lo, hi = t["data_offsets"]
-        arr = np.frombuffer(body[lo:hi], dtype=kinds[t["dtype"]]).reshape(t["shape"])
-        out[name] = arr.astype(np.float64)
-    return out
 
 
 def layer_norm(x, w, b):
@@ -112,7 +100,9 @@ def encode_text(t, tokens):
 
 def main():
     weights, image, tokens = sys.argv[1:4]
-    t = read_safetensors(weights)
+    with open(weights, "rb") as f:
+        tensors, _ = read_safetensors(f.read())
+    t = {name: a.astype(np.float64) for name, a in tensors.items()}
     img = np.fromfile(image, dtype="<f4").astype(np.float64)
     size = int(round((img.size / 3) ** 0.5))
     img = img.reshape(3, size, size)
