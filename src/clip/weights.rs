@@ -11,10 +11,10 @@ use std::path::Path;
 
 use rand::{Rng, SeedableRng};
 
-use safetensors::{Dtype, SafeTensors};
+use safetensors::SafeTensors;
 
 use crate::error::{Error, Result};
-use crate::vgg::weights::floats;
+use crate::vgg::weights::{f32_safetensors, floats};
 
 /// Head width of every CLIP transformer (OpenAI's and open_clip's configs fix it at 64).
 pub const HEAD_WIDTH: usize = 64;
@@ -398,23 +398,8 @@ impl ClipWeights {
         ));
         let scale = [self.logit_scale];
         out.push(("logit_scale".into(), vec![], &scale));
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = out
-            .into_iter()
-            .map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
-            .collect();
-        let views = bytes
-            .iter()
-            .map(|(name, shape, data)| {
-                safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), data)
-                    .map(|v| (name.clone(), v))
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| {
-                Error::InvalidInput(format!("cannot describe CLIP as safetensors: {e}"))
-            })?;
         let meta = HashMap::from([("format".to_string(), "clip-openai".to_string())]);
-        safetensors::serialize(views, &Some(meta))
-            .map_err(|e| Error::InvalidInput(format!("cannot serialise CLIP: {e}")))
+        f32_safetensors(&out, meta)
     }
 }
 
@@ -579,17 +564,11 @@ mod tests {
             .map(|(n, t)| (n, t.shape().to_vec(), floats(t.dtype(), t.data()).unwrap()))
             .collect();
         edit(&mut tensors);
-        let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
-            .into_iter()
-            .map(|(n, s, v)| (n, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        let refs: Vec<(String, Vec<usize>, &[f32])> = tensors
+            .iter()
+            .map(|(n, s, v)| (n.clone(), s.clone(), v.as_slice()))
             .collect();
-        let views = data.iter().map(|(n, s, d)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(Dtype::F32, s.clone(), d).unwrap(),
-            )
-        });
-        safetensors::serialize(views, &None).unwrap()
+        f32_safetensors(&refs, HashMap::new()).unwrap()
     }
 
     fn error(bytes: &[u8]) -> String {

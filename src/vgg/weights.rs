@@ -372,38 +372,43 @@ impl VggWeights {
     /// The cache format: f32 `block{b}_conv{c}.weight` / `.bias`, with the preprocessing in the
     /// metadata.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let mut buffers = Vec::new();
+        let mut tensors: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
         for c in &self.convs {
             let s = c.spec;
-            buffers.push((
-                format!("{}.weight", s.name),
-                vec![s.out_channels, s.in_channels, 3, 3],
-                le(&c.weight),
-            ));
-            buffers.push((
-                format!("{}.bias", s.name),
-                vec![s.out_channels],
-                le(&c.bias),
-            ));
+            let shape = vec![s.out_channels, s.in_channels, 3, 3];
+            tensors.push((format!("{}.weight", s.name), shape, &c.weight));
+            tensors.push((format!("{}.bias", s.name), vec![s.out_channels], &c.bias));
         }
-        let views = buffers
-            .iter()
-            .map(|(name, shape, data)| {
-                safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), data)
-                    .map(|v| (name.clone(), v))
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| {
-                Error::InvalidInput(format!("cannot describe the weights as safetensors: {e}"))
-            })?;
         let meta = HashMap::from([
             ("format".to_string(), "stylecity-vgg19".to_string()),
             ("preprocess".to_string(), self.preprocess.name().to_string()),
         ]);
-        safetensors::serialize(views, &Some(meta))
-            .map_err(|e| Error::InvalidInput(format!("cannot serialise the weights: {e}")))
+        f32_safetensors(&tensors, meta)
     }
+}
+
+/// f32 tensors (name, shape, values) as a safetensors file with `meta`.
+pub(crate) fn f32_safetensors(
+    tensors: &[(String, Vec<usize>, &[f32])],
+    meta: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), data)| {
+            safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), data)
+                .map(|v| (name.clone(), v))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| {
+            Error::InvalidInput(format!("cannot describe the tensors as safetensors: {e}"))
+        })?;
+    safetensors::serialize(views, &Some(meta))
+        .map_err(|e| Error::InvalidInput(format!("cannot serialise the tensors: {e}")))
 }
 
 /// Little-endian floats of any safetensors float type, as f32.
