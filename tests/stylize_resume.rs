@@ -35,6 +35,9 @@ fn args(scene: &Path, style: &Path, out: &Path) -> Vec<String> {
         "4096",
         "--checkpoint-every",
         "0",
+        // The default 4096-wide sky takes minutes in a debug build; the test is about steps.
+        "--sky-size",
+        "64",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -156,7 +159,7 @@ fn sigterm_checkpoints_and_exits_interrupted() {
     a[every + 1] = "3600".into();
     let steps = a.iter().position(|s| s == "--distill-steps").unwrap();
     a[steps + 1] = "100000".into();
-    a.extend(["--sky-size", "64", "--progress", "json"].map(String::from));
+    a.extend(["--progress", "json"].map(String::from));
     let mut child = Command::new(env!("CARGO_BIN_EXE_stylecity"))
         .args(&a)
         .stdout(Stdio::piped())

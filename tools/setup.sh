@@ -20,6 +20,22 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}"
   $sudo apt-get clean
 fi
+# Debian 12's lavapipe is Mesa 22.3; bookworm-backports has Mesa 25, which runs the same binary's
+# kernels 1.6-3× faster (README, "Choosing the device and checking it"). Take it there.
+if grep -qx 'VERSION_CODENAME=bookworm' /etc/os-release 2>/dev/null \
+  && ! dpkg --compare-versions "$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers)" ge 25; then
+  sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  if ! grep -rqs 'bookworm-backports' /etc/apt/sources.list /etc/apt/sources.list.d/; then
+    printf '%s\n' 'Types: deb' 'URIs: http://deb.debian.org/debian' 'Suites: bookworm-backports' \
+      'Components: main' 'Signed-By: /usr/share/keyrings/debian-archive-keyring.gpg' \
+      | $sudo tee /etc/apt/sources.list.d/backports.sources >/dev/null
+  fi
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq -t bookworm-backports \
+    mesa-vulkan-drivers
+  $sudo apt-get clean
+fi
 if ! command -v cargo >/dev/null; then
   echo "setup: cargo not found; install Rust stable (https://rustup.rs) first" >&2
   exit 1

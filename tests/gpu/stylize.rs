@@ -31,6 +31,9 @@ pub fn tiny_config() -> StylizeConfig {
         style_lr: 2e-2,
         // The photorealism term on for the second of the two levels.
         photoreal_warmup: 1,
+        // The default 4096-wide sky takes minutes of CPU in a debug build; no test here is
+        // about its detail.
+        sky_size: 64,
         field: FieldConfig {
             levels: 8,
             features: 2,
