@@ -3,7 +3,9 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::kernels::{self, layer_norm_bwd, layer_norm_fwd, quick_gelu_bwd, quick_gelu_fwd};
+use crate::gpu::kernels::{
+    self, layer_norm_bwd, layer_norm_fwd, quick_gelu_bwd, quick_gelu_fwd, softmax_bwd, softmax_fwd,
+};
 use crate::gpu::{Context, Pipeline, Recorder};
 use crate::vgg::ops::{elementwise, need};
 
@@ -41,7 +43,12 @@ impl LayerNorm {
             width: width as u32,
             eps,
         };
-        rec.run(&self.fwd, b, &push, [groups(rec, rows)?, 1, 1])
+        rec.run(
+            &self.fwd,
+            b,
+            &push,
+            [groups(rec, "layer norm", rows)?, 1, 1],
+        )
     }
 
     /// Records dx from dy through the forward's x and stats.
@@ -62,7 +69,12 @@ impl LayerNorm {
             rows: rows as u32,
             width: width as u32,
         };
-        rec.run(&self.bwd, b, &push, [groups(rec, rows)?, 1, 1])
+        rec.run(
+            &self.bwd,
+            b,
+            &push,
+            [groups(rec, "layer norm", rows)?, 1, 1],
+        )
     }
 }
 
@@ -106,13 +118,69 @@ impl QuickGelu {
     }
 }
 
+/// Attention's softmax over rows, `scale` folded in and optionally causal, forward and input
+/// gradient: one workgroup per row.
+pub struct Softmax {
+    fwd: Pipeline,
+    bwd: Pipeline,
+}
+
+impl Softmax {
+    pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        Ok(Softmax {
+            fwd: Pipeline::compute(ctx, &kernels::SOFTMAX_FWD, &[])?,
+            bwd: Pipeline::compute(ctx, &kernels::SOFTMAX_BWD, &[])?,
+        })
+    }
+
+    /// Records y = softmax(scale·x) over each of `push.rows` rows of `push.width`; with
+    /// `push.causal`, row r sees columns 0..=r mod width (see `cpu::softmax::seen`).
+    pub fn forward(
+        &self,
+        rec: &mut Recorder<'_>,
+        b: &softmax_fwd::Bindings<'_>,
+        push: &softmax_fwd::Push,
+    ) -> Result<()> {
+        let bytes = 4 * push.rows as u64 * push.width as u64;
+        need("softmax x", b.x, bytes)?;
+        need("softmax y", b.y, bytes)?;
+        let rows = softmax_rows(rec, push.rows, push.width)?;
+        rec.run(&self.fwd, b, push, [rows, 1, 1])
+    }
+
+    /// Records dx from dy through the forward's output y.
+    pub fn backward(
+        &self,
+        rec: &mut Recorder<'_>,
+        b: &softmax_bwd::Bindings<'_>,
+        push: &softmax_bwd::Push,
+    ) -> Result<()> {
+        let bytes = 4 * push.rows as u64 * push.width as u64;
+        for (what, binding) in [("y", b.y), ("dy", b.dy), ("dx", b.dx)] {
+            need(&format!("softmax {what}"), binding, bytes)?;
+        }
+        let rows = softmax_rows(rec, push.rows, push.width)?;
+        rec.run(&self.bwd, b, push, [rows, 1, 1])
+    }
+}
+
+/// The softmax's workgroups, one a row; rows of no columns have no softmax.
+fn softmax_rows(rec: &Recorder<'_>, rows: u32, width: u32) -> Result<u32> {
+    if width == 0 {
+        return Err(Error::InvalidInput(format!(
+            "softmax of {rows} rows of width 0: a row needs at least one column"
+        )));
+    }
+    groups(rec, "softmax", rows as usize)
+}
+
 /// One workgroup per row, within the device's limit (65,535 at least; CLIP has at most a few
 /// thousand rows a batch).
-fn groups(rec: &Recorder<'_>, rows: usize) -> Result<u32> {
+fn groups(rec: &Recorder<'_>, what: &str, rows: usize) -> Result<u32> {
     let limit = rec.context().info().max_workgroup_count[0] as usize;
     if rows == 0 || rows > limit {
         return Err(Error::InvalidInput(format!(
-            "layer norm of {rows} rows: one workgroup a row, and the device allows 1 to {limit}"
+            "{what} of {rows} rows: one workgroup a row, and the device allows 1 to {limit}"
         )));
     }
     Ok(rows as u32)

@@ -1,14 +1,15 @@
 //! Reference of CLIP's two towers (OpenAI's ViT image encoder and causal text encoder), in the
 //! layout the Vulkan kernels will take: activations are `[tokens, width]` row-major, weights as
 //! torch stores them (`[out, in]`). Each operation is its own function, one per kernel to come
-//! (`layer_norm`, `linear`, `attention`, `quick_gelu`), so that each kernel's test can hold its
+//! (`layer_norm`, `linear`, `attention` with `cpu::softmax`, `quick_gelu`), so that each kernel's test can hold its
 //! reference beside it.
 
 use super::layer_norm::LayerNormFwd;
 use super::quick_gelu::QuickGeluFwd;
+use super::softmax::{seen, SoftmaxFwd};
 use crate::clip::tokenizer::Tokens;
 use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
-use crate::gpu::kernels::{layer_norm_fwd, quick_gelu_fwd};
+use crate::gpu::kernels::{layer_norm_fwd, quick_gelu_fwd, softmax_fwd};
 
 /// CLIP's layer norm epsilon (torch's default).
 pub const LN_EPS: f32 = 1e-5;
@@ -57,42 +58,65 @@ pub fn quick_gelu(x: &mut [f32]) {
 }
 
 /// Multi-head scaled dot-product attention of stacked `qkv` (`[tokens, 3·width]`, Q then K then
-/// V, as `in_proj` lays them out) into `[tokens, width]`; with `causal`, token i attends to
-/// tokens 0..=i only (the text tower's mask).
-pub fn attention(qkv: &[f32], tokens: usize, width: usize, causal: bool) -> Vec<f32> {
-    let heads = width / HEAD_WIDTH;
-    let scale = (HEAD_WIDTH as f32).powf(-0.5);
-    let at = |t: usize, part: usize, h: usize, d: usize| {
-        qkv[t * 3 * width + part * width + h * HEAD_WIDTH + d]
-    };
-    let mut out = vec![0.0; tokens * width];
-    let mut scores = vec![0.0f32; tokens];
+/// V, as `in_proj` lays them out) into `[tokens, width]`, in `heads` heads of `width / heads`;
+/// with `causal`, token i attends to tokens 0..=i only (the text tower's mask). It is composed
+/// as the GPU composes it: every head's scores `[heads, tokens, tokens]`, their softmax (the
+/// 1/sqrt(head width) scale folded in), then the probabilities times V.
+pub fn attention(qkv: &[f32], tokens: usize, width: usize, heads: usize, causal: bool) -> Vec<f32> {
+    let hw = width / heads;
+    let at =
+        |t: usize, part: usize, h: usize, d: usize| qkv[t * 3 * width + part * width + h * hw + d];
+    let rows = heads * tokens;
+    let mut scores = vec![0.0f32; rows * tokens];
     for h in 0..heads {
         for i in 0..tokens {
-            let seen = if causal { i + 1 } else { tokens };
-            for (j, s) in scores[..seen].iter_mut().enumerate() {
-                *s = scale
-                    * (0..HEAD_WIDTH)
-                        .map(|d| at(i, 0, h, d) * at(j, 1, h, d))
-                        .sum::<f32>();
+            let row = h * tokens + i;
+            for j in 0..seen(row, tokens, causal) {
+                scores[row * tokens + j] = (0..hw).map(|d| at(i, 0, h, d) * at(j, 1, h, d)).sum();
             }
-            // Softmax with the row's maximum taken out, as the kernel will.
-            let max = scores[..seen]
-                .iter()
-                .copied()
-                .fold(f32::NEG_INFINITY, f32::max);
-            let mut total = 0.0;
-            for s in &mut scores[..seen] {
-                *s = (*s - max).exp();
-                total += *s;
-            }
-            for d in 0..HEAD_WIDTH {
-                let v: f32 = (0..seen).map(|j| scores[j] * at(j, 2, h, d)).sum();
-                out[i * width + h * HEAD_WIDTH + d] = v / total;
+        }
+    }
+    let mut probs = vec![0.0; scores.len()];
+    let push = softmax_fwd::Push {
+        rows: rows as u32,
+        width: tokens as u32,
+        scale: (hw as f32).powf(-0.5),
+        causal: causal as u32,
+    };
+    super::softmax::softmax_fwd(
+        SoftmaxFwd {
+            x: &scores,
+            y: &mut probs,
+        },
+        &push,
+    );
+    let mut out = vec![0.0; tokens * width];
+    for h in 0..heads {
+        for i in 0..tokens {
+            let p = &probs[(h * tokens + i) * tokens..][..tokens];
+            for d in 0..hw {
+                out[i * width + h * hw + d] = (0..tokens).map(|j| p[j] * at(j, 2, h, d)).sum();
             }
         }
     }
     out
+}
+
+/// The attention sublayer of a block over its normed input `x` (`[tokens, width]`): the QKV
+/// projection, [`attention`] and the output projection.
+pub fn self_attention(
+    x: &[f32],
+    in_proj: &Linear,
+    out_proj: &Linear,
+    tokens: usize,
+    heads: usize,
+    causal: bool,
+) -> Vec<f32> {
+    let width = out_proj.outputs;
+    linear(
+        &attention(&linear(x, in_proj), tokens, width, heads, causal),
+        out_proj,
+    )
 }
 
 /// One residual block over `x` (`[tokens, width]`), in place.
@@ -100,9 +124,13 @@ pub fn block(x: &mut [f32], b: &Block, tokens: usize, causal: bool) {
     let width = b.ln_1.weight.len();
     let mut h = x.to_vec();
     layer_norm(&mut h, &b.ln_1);
-    let attended = linear(
-        &attention(&linear(&h, &b.in_proj), tokens, width, causal),
+    let attended = self_attention(
+        &h,
+        &b.in_proj,
         &b.out_proj,
+        tokens,
+        width / HEAD_WIDTH,
+        causal,
     );
     for (v, a) in x.iter_mut().zip(&attended) {
         *v += a;

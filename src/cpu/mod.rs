@@ -14,4 +14,5 @@ pub mod quick_gelu;
 pub mod raster;
 pub mod reduce_moments;
 pub mod seam_l2;
+pub mod softmax;
 pub mod vgg;

@@ -209,3 +209,111 @@ fn quick_gelu_fwd_and_bwd_match_cpu_and_finite_differences() {
         }
     }
 }
+
+#[test]
+fn softmax_fwd_and_bwd_match_cpu_and_finite_differences() {
+    use stylecity::clip::ops::Softmax;
+    use stylecity::cpu::softmax::{softmax_bwd, softmax_fwd, SoftmaxBwd, SoftmaxFwd};
+    use stylecity::gpu::kernels::{softmax_bwd as sbwd, softmax_fwd as sfwd};
+    let ctx = gpu();
+    let kernel = Softmax::new(&ctx).unwrap();
+    // (rows, width, causal): the vision tower's 50 tokens, the text tower's 77 (causal), a stack
+    // of 12 heads' score blocks, rows and widths off the 64-thread workgroup, awkward widths.
+    let mut shapes = vec![
+        (50, 50, false),
+        (77, 77, true),
+        (3, 7, false),
+        (3, 7, true),
+        (7, 7, true),
+        (12 * 50, 50, false),
+        (8 * 77, 77, true),
+    ];
+    shapes.extend(AWKWARD.iter().map(|&w| (2, w, false)));
+    for (k, &(rows, width, causal)) in shapes.iter().enumerate() {
+        let n = rows * width;
+        let seed = 500 + 10 * k as u64;
+        // Logits as large as attention's (|q·k| up to ~100 before the 1/8 scale).
+        let x = random_f32(seed, n, -80.0, 80.0);
+        let dy = random_f32(seed + 1, n, -1.0, 1.0);
+        let scale = 0.125;
+        let fpush = sfwd::Push {
+            rows: rows as u32,
+            width: width as u32,
+            scale,
+            causal: causal as u32,
+        };
+        let bpush = sbwd::Push {
+            rows: rows as u32,
+            width: width as u32,
+            scale,
+        };
+        let (xb, dyb) = (
+            ctx.buffer_from("x", &x).unwrap(),
+            ctx.buffer_from("dy", &dy).unwrap(),
+        );
+        let out = |name: &str| Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap();
+        let (yb, dxb) = (out("y"), out("dx"));
+        ctx.submit(|rec| {
+            let f = sfwd::Bindings {
+                x: xb.bind(),
+                y: yb.bind(),
+            };
+            kernel.forward(rec, &f, &fpush)?;
+            let b = sbwd::Bindings {
+                y: yb.bind(),
+                dy: dyb.bind(),
+                dx: dxb.bind(),
+            };
+            kernel.backward(rec, &b, &bpush)
+        })
+        .unwrap();
+        let forward = |xs: &[f32]| {
+            let mut y = vec![0.0; n];
+            softmax_fwd(SoftmaxFwd { x: xs, y: &mut y }, &fpush);
+            y
+        };
+        let y = forward(&x);
+        let mut dx = vec![0.0; n];
+        let b = SoftmaxBwd {
+            y: &y,
+            dy: &dy,
+            dx: &mut dx,
+        };
+        softmax_bwd(b, &bpush);
+        let what = format!("softmax {rows}x{width} causal={causal}");
+        let got_y: Vec<f32> = ctx.readback(&yb, 0, n).unwrap();
+        let got_dx: Vec<f32> = ctx.readback(&dxb, 0, n).unwrap();
+        // exp is a few ulp off on a GPU, and the row sums run in another order.
+        let tol = Tol {
+            abs: 1e-6,
+            rel: 1e-4,
+        }
+        .summing(width);
+        assert_close(&format!("{what} y"), &got_y, &y, tol);
+        assert_close(&format!("{what} dx"), &got_dx, &dx, tol);
+        if causal {
+            let masked = (0..n).filter(|&i| i % width > (i / width) % width);
+            assert!(masked.clone().all(|i| got_y[i] == 0.0 && got_dx[i] == 0.0));
+        }
+        if n <= 64 {
+            let f = |xs: &[f32]| {
+                forward(xs)
+                    .iter()
+                    .zip(&dy)
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum::<f64>()
+            };
+            check_gradient(
+                &format!("{what} dx"),
+                f,
+                &x,
+                &got_dx,
+                1e-3,
+                Tol {
+                    abs: 2e-3,
+                    rel: 2e-2,
+                },
+            );
+        }
+    }
+}
