@@ -1,6 +1,8 @@
 #version 460
 
-// C[M,N] (+)= op(A)[M,K] · op(B)[K,N], all row-major and packed. Each workgroup computes a
+// C[M,N] (+)= op(A)[M,K] · op(B)[K,N], all row-major and packed; a batch of such products (the
+// dispatch's z, one per attention head) lies packed one after another in each of A, B and C.
+// Each workgroup computes a
 // BM×BN block of C through shared-memory tiles of depth TK; each thread owns a 4×4 block of C and
 // reads its operands as vec4s (4 rows of A, 4 columns of B per k), the load width CPU drivers such
 // as lavapipe and GPUs both handle best.
@@ -28,18 +30,18 @@ const uint BN = WX * 4u;
 shared vec4 tile_a[TK * WY]; // [kk][row / 4]
 shared vec4 tile_b[TK * WX]; // [kk][col / 4]
 
-float load_a(uint row, uint kk) {
+float load_a(uint a0, uint row, uint kk) {
     if (row >= pc.m || kk >= pc.k) {
         return 0.0;
     }
-    return TRANS_A ? a[kk * pc.m + row] : a[row * pc.k + kk];
+    return a[a0 + (TRANS_A ? kk * pc.m + row : row * pc.k + kk)];
 }
 
-float load_b(uint kk, uint col) {
+float load_b(uint b0, uint kk, uint col) {
     if (kk >= pc.k || col >= pc.n) {
         return 0.0;
     }
-    return TRANS_B ? b[col * pc.k + kk] : b[kk * pc.n + col];
+    return b[b0 + (TRANS_B ? col * pc.k + kk : kk * pc.n + col)];
 }
 
 void main() {
@@ -49,6 +51,10 @@ void main() {
     uint threads = WX * WY;
     uint row0 = gl_WorkGroupID.y * BM;
     uint col0 = gl_WorkGroupID.x * BN;
+    uint batch = gl_WorkGroupID.z;
+    uint a0 = batch * pc.m * pc.k;
+    uint b0 = batch * pc.k * pc.n;
+    uint c0 = batch * pc.m * pc.n;
 
     mat4 acc = mat4(0.0); // acc[j][i]: row 4*ty+i, column 4*tx+j
 
@@ -56,14 +62,16 @@ void main() {
         for (uint i = tid; i < TK * WY; i += threads) {
             uint kk = i / WY;
             uint r = (i % WY) * 4u;
-            tile_a[i] = vec4(load_a(row0 + r, k0 + kk), load_a(row0 + r + 1u, k0 + kk),
-                             load_a(row0 + r + 2u, k0 + kk), load_a(row0 + r + 3u, k0 + kk));
+            tile_a[i] = vec4(load_a(a0, row0 + r, k0 + kk), load_a(a0, row0 + r + 1u, k0 + kk),
+                             load_a(a0, row0 + r + 2u, k0 + kk),
+                             load_a(a0, row0 + r + 3u, k0 + kk));
         }
         for (uint i = tid; i < TK * WX; i += threads) {
             uint kk = i / WX;
             uint col = (i % WX) * 4u;
-            tile_b[i] = vec4(load_b(k0 + kk, col0 + col), load_b(k0 + kk, col0 + col + 1u),
-                             load_b(k0 + kk, col0 + col + 2u), load_b(k0 + kk, col0 + col + 3u));
+            tile_b[i] = vec4(load_b(b0, k0 + kk, col0 + col), load_b(b0, k0 + kk, col0 + col + 1u),
+                             load_b(b0, k0 + kk, col0 + col + 2u),
+                             load_b(b0, k0 + kk, col0 + col + 3u));
         }
         barrier();
         for (uint kk = 0u; kk < TK; ++kk) {
@@ -79,7 +87,7 @@ void main() {
         for (uint j = 0u; j < 4u; ++j) {
             uint col = col0 + tx * 4u + j;
             if (row < pc.m && col < pc.n) {
-                uint at = row * pc.n + col;
+                uint at = c0 + row * pc.n + col;
                 c[at] = pc.accumulate != 0u ? c[at] + acc[j][i] : acc[j][i];
             }
         }

@@ -4,6 +4,7 @@
 //! differentiable preprocessing and the global and directional CLIP losses are still to come, so
 //! `stylize --text` only records its prompt.
 
+pub mod attention;
 pub mod ops;
 pub mod tokenizer;
 pub mod weights;

@@ -4,9 +4,11 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{
-    self, layer_norm_bwd, layer_norm_fwd, quick_gelu_bwd, quick_gelu_fwd, softmax_bwd, softmax_fwd,
+    self, add_bias, layer_norm_bwd, layer_norm_fwd, matmul_tiled, quick_gelu_bwd, quick_gelu_fwd,
+    softmax_bwd, softmax_fwd,
 };
-use crate::gpu::{Context, Pipeline, Recorder};
+use crate::gpu::ops::MatmulTiled;
+use crate::gpu::{Binding, Context, Pipeline, Recorder};
 use crate::vgg::ops::{elementwise, need};
 
 /// Layer norm, forward and input gradient: one workgroup per row.
@@ -115,6 +117,88 @@ impl QuickGelu {
             need(&format!("quick_gelu {what}"), binding, 4 * n as u64)?;
         }
         elementwise(rec, &self.bwd, b, &quick_gelu_bwd::Push { n: n as u32 }, n)
+    }
+}
+
+/// A linear layer's weights on the GPU as torch stores them, `weight` `[outputs, inputs]` and
+/// `bias` `[outputs]`: windows of whatever buffer holds the model.
+#[derive(Clone, Copy)]
+pub struct LinearView<'a> {
+    pub weight: Binding<'a>,
+    pub bias: Binding<'a>,
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
+/// y = x Wᵀ + b over rows, and its input gradient dx = dy W: the tiled matmul and a bias add.
+pub struct Linear {
+    /// x Wᵀ, W as stored; also attention's Q Kᵀ.
+    pub(crate) nt: MatmulTiled,
+    /// dy W; also attention's P V.
+    pub(crate) nn: MatmulTiled,
+    bias: Pipeline,
+}
+
+impl Linear {
+    pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        Ok(Linear {
+            nt: MatmulTiled::new(ctx, false, true)?,
+            nn: MatmulTiled::new(ctx, false, false)?,
+            bias: Pipeline::compute(ctx, &kernels::ADD_BIAS, &[])?,
+        })
+    }
+
+    /// Records y = x Wᵀ + b for `rows` rows of x.
+    pub fn forward(
+        &self,
+        rec: &mut Recorder<'_>,
+        l: &LinearView<'_>,
+        x: Binding<'_>,
+        y: Binding<'_>,
+        rows: usize,
+    ) -> Result<()> {
+        need("linear weight", l.weight, 4 * (l.inputs * l.outputs) as u64)?;
+        need("linear bias", l.bias, 4 * l.outputs as u64)?;
+        let b = matmul_tiled::Bindings {
+            a: x,
+            b: l.weight,
+            c: y,
+        };
+        self.nt.run(rec, &b, &product(rows, l.outputs, l.inputs))?;
+        let n = rows * l.outputs;
+        let push = add_bias::Push {
+            n: n as u32,
+            width: l.outputs as u32,
+        };
+        let b = add_bias::Bindings { bias: l.bias, y };
+        elementwise(rec, &self.bias, &b, &push, n)
+    }
+
+    /// Records dx = dy W for `rows` rows of dy (the weights are frozen: no weight gradient).
+    pub fn backward(
+        &self,
+        rec: &mut Recorder<'_>,
+        l: &LinearView<'_>,
+        dy: Binding<'_>,
+        dx: Binding<'_>,
+        rows: usize,
+    ) -> Result<()> {
+        let b = matmul_tiled::Bindings {
+            a: dy,
+            b: l.weight,
+            c: dx,
+        };
+        self.nn.run(rec, &b, &product(rows, l.inputs, l.outputs))
+    }
+}
+
+/// The push block of C[m,n] = A[m,k]·B[k,n] (operands transposed as the pipeline says).
+pub fn product(m: usize, n: usize, k: usize) -> matmul_tiled::Push {
+    matmul_tiled::Push {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        accumulate: 0,
     }
 }
 

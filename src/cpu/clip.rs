@@ -4,12 +4,16 @@
 //! (`layer_norm`, `linear`, `attention` with `cpu::softmax`, `quick_gelu`), so that each kernel's test can hold its
 //! reference beside it.
 
+use super::attention_heads::attention_heads;
 use super::layer_norm::LayerNormFwd;
+use super::matmul_tiled::matmul_tiled_batched;
 use super::quick_gelu::QuickGeluFwd;
-use super::softmax::{seen, SoftmaxFwd};
+use super::softmax::SoftmaxFwd;
+use crate::clip::attention::{heads_push, scale};
+use crate::clip::ops::product;
 use crate::clip::tokenizer::Tokens;
 use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
-use crate::gpu::kernels::{layer_norm_fwd, quick_gelu_fwd, softmax_fwd};
+use crate::gpu::kernels::{add_bias, layer_norm_fwd, quick_gelu_fwd, softmax_fwd};
 
 /// CLIP's layer norm epsilon (torch's default).
 pub const LN_EPS: f32 = 1e-5;
@@ -35,17 +39,18 @@ pub fn layer_norm(x: &mut [f32], norm: &Norm) {
     x.copy_from_slice(&y);
 }
 
-/// `x Wᵀ + b` for every row of `x` (`[rows, inputs]` → `[rows, outputs]`).
+/// `x Wᵀ + b` for every row of `x` (`[rows, inputs]` → `[rows, outputs]`): the tiled matmul
+/// with W as stored (`[outputs, inputs]`, so transposed), then the bias, as on the GPU.
 pub fn linear(x: &[f32], l: &Linear) -> Vec<f32> {
     let rows = x.len() / l.inputs;
     let mut y = vec![0.0; rows * l.outputs];
-    for r in 0..rows {
-        let xr = &x[r * l.inputs..(r + 1) * l.inputs];
-        for o in 0..l.outputs {
-            let w = &l.weight[o * l.inputs..(o + 1) * l.inputs];
-            y[r * l.outputs + o] = l.bias[o] + xr.iter().zip(w).map(|(a, b)| a * b).sum::<f32>();
-        }
-    }
+    let push = product(rows, l.outputs, l.inputs);
+    super::matmul_tiled::matmul_tiled(x, &l.weight, &mut y, &push, false, true);
+    let push = add_bias::Push {
+        n: y.len() as u32,
+        width: l.outputs as u32,
+    };
+    super::add_bias::add_bias(&l.bias, &mut y, &push);
     y
 }
 
@@ -59,28 +64,27 @@ pub fn quick_gelu(x: &mut [f32]) {
 
 /// Multi-head scaled dot-product attention of stacked `qkv` (`[tokens, 3·width]`, Q then K then
 /// V, as `in_proj` lays them out) into `[tokens, width]`, in `heads` heads of `width / heads`;
-/// with `causal`, token i attends to tokens 0..=i only (the text tower's mask). It is composed
-/// as the GPU composes it: every head's scores `[heads, tokens, tokens]`, their softmax (the
-/// 1/sqrt(head width) scale folded in), then the probabilities times V.
+/// with `causal`, token i attends to tokens 0..=i only (the text tower's mask). Composed as the
+/// GPU composes it: the heads split out, every head's scores `[heads, tokens, tokens]` in one
+/// batched matmul, their softmax (the 1/sqrt(head width) scale folded in), the probabilities
+/// times V, and the heads merged back.
 pub fn attention(qkv: &[f32], tokens: usize, width: usize, heads: usize, causal: bool) -> Vec<f32> {
     let hw = width / heads;
-    let at =
-        |t: usize, part: usize, h: usize, d: usize| qkv[t * 3 * width + part * width + h * hw + d];
-    let rows = heads * tokens;
-    let mut scores = vec![0.0f32; rows * tokens];
-    for h in 0..heads {
-        for i in 0..tokens {
-            let row = h * tokens + i;
-            for j in 0..seen(row, tokens, causal) {
-                scores[row * tokens + j] = (0..hw).map(|d| at(i, 0, h, d) * at(j, 1, h, d)).sum();
-            }
-        }
-    }
+    let split = |part: usize| {
+        let mut h = vec![0.0; tokens * width];
+        let push = heads_push(tokens, heads, hw, 3 * width, part * width);
+        attention_heads(qkv, &mut h, &push, false);
+        h
+    };
+    let (q, k, v) = (split(0), split(1), split(2));
+    let mut scores = vec![0.0; heads * tokens * tokens];
+    let push = product(tokens, tokens, hw);
+    matmul_tiled_batched(&q, &k, &mut scores, &push, heads, false, true);
     let mut probs = vec![0.0; scores.len()];
     let push = softmax_fwd::Push {
-        rows: rows as u32,
+        rows: (heads * tokens) as u32,
         width: tokens as u32,
-        scale: (hw as f32).powf(-0.5),
+        scale: scale(hw),
         causal: causal as u32,
     };
     super::softmax::softmax_fwd(
@@ -90,15 +94,11 @@ pub fn attention(qkv: &[f32], tokens: usize, width: usize, heads: usize, causal:
         },
         &push,
     );
+    let mut o = vec![0.0; tokens * width];
+    let push = product(tokens, hw, tokens);
+    matmul_tiled_batched(&probs, &v, &mut o, &push, heads, false, false);
     let mut out = vec![0.0; tokens * width];
-    for h in 0..heads {
-        for i in 0..tokens {
-            let p = &probs[(h * tokens + i) * tokens..][..tokens];
-            for d in 0..hw {
-                out[i * width + h * hw + d] = (0..tokens).map(|j| p[j] * at(j, 2, h, d)).sum();
-            }
-        }
-    }
+    attention_heads(&o, &mut out, &heads_push(tokens, heads, hw, width, 0), true);
     out
 }
 

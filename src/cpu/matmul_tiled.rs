@@ -13,6 +13,29 @@ pub fn matmul_tiled(
     trans_a: bool,
     trans_b: bool,
 ) {
+    matmul_tiled_batched(a, b, c, push, 1, trans_a, trans_b);
+}
+
+/// `batch` products as one dispatch of the kernel runs them (its z workgroups): each operand holds
+/// its `batch` matrices packed one after another.
+pub fn matmul_tiled_batched(
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    push: &Push,
+    batch: usize,
+    trans_a: bool,
+    trans_b: bool,
+) {
+    let (m, n, k) = (push.m as usize, push.n as usize, push.k as usize);
+    for z in 0..batch {
+        let a = &a[z * m * k..][..m * k];
+        let b = &b[z * k * n..][..k * n];
+        one_product(a, b, &mut c[z * m * n..][..m * n], push, trans_a, trans_b);
+    }
+}
+
+fn one_product(a: &[f32], b: &[f32], c: &mut [f32], push: &Push, trans_a: bool, trans_b: bool) {
     let (m, n, k) = (push.m as usize, push.n as usize, push.k as usize);
     let accumulate = push.accumulate != 0;
     for row in 0..m {

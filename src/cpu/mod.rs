@@ -1,7 +1,9 @@
 //! Plain-Rust references of every kernel, with the shaders' loop structure, for the tests.
 
 pub mod adam;
+pub mod add_bias;
 pub mod atlas_sample;
+pub mod attention_heads;
 pub mod clip;
 pub mod copy;
 pub mod field_fwd;

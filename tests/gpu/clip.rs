@@ -317,3 +317,205 @@ fn softmax_fwd_and_bwd_match_cpu_and_finite_differences() {
         }
     }
 }
+
+/// Random weights of a linear layer, small enough that deep products stay O(1).
+fn random_linear(seed: u64, inputs: usize, outputs: usize) -> stylecity::clip::weights::Linear {
+    let bound = 1.0 / (inputs as f32).sqrt();
+    stylecity::clip::weights::Linear {
+        weight: random_f32(seed, inputs * outputs, -bound, bound),
+        bias: random_f32(seed + 1, outputs, -0.1, 0.1),
+        inputs,
+        outputs,
+    }
+}
+
+#[test]
+fn attention_heads_and_add_bias_match_cpu() {
+    use stylecity::clip::attention::heads_push;
+    use stylecity::cpu::add_bias::add_bias;
+    use stylecity::cpu::attention_heads::attention_heads;
+    use stylecity::gpu::kernels::{self, add_bias as bias, attention_heads as heads};
+    use stylecity::gpu::{Pipeline, Spec};
+    let ctx = gpu();
+    let pipe = |merge| {
+        Pipeline::compute(
+            &ctx,
+            &kernels::ATTENTION_HEADS,
+            &[Spec::bool("MERGE", merge)],
+        )
+        .unwrap()
+    };
+    let (split, merge) = (pipe(false), pipe(true));
+    // Token-major rows wider than the heads, the heads at an odd offset, as K sits in QKV.
+    for &(tokens, nheads, hw) in &[(7, 3, 5), (50, 4, 8), (77, 1, 1)] {
+        let (stride, offset) = (3 * nheads * hw + 2, nheads * hw + 1);
+        let rows = random_f32(tokens as u64, tokens * stride, -1.0, 1.0);
+        let n = tokens * nheads * hw;
+        let push = heads_push(tokens, nheads, hw, stride, offset);
+        let src = ctx.buffer_from("rows", &rows).unwrap();
+        let split_b = Buffer::new(&ctx, "heads", BufferDesc::storage(4 * n as u64)).unwrap();
+        let merged = ctx
+            .buffer_from("merged", &vec![0.0f32; rows.len()])
+            .unwrap();
+        ctx.submit(|rec| {
+            let b = heads::Bindings {
+                src: src.bind(),
+                dst: split_b.bind(),
+            };
+            rec.run_threads(&split, &b, &push, [n as u32, 1, 1])?;
+            let b = heads::Bindings {
+                src: split_b.bind(),
+                dst: merged.bind(),
+            };
+            rec.run_threads(&merge, &b, &push, [n as u32, 1, 1])
+        })
+        .unwrap();
+        let mut want = vec![0.0; n];
+        attention_heads(&rows, &mut want, &push, false);
+        let got: Vec<f32> = ctx.readback(&split_b, 0, n).unwrap();
+        assert_close(
+            &format!("split {tokens}x{nheads}x{hw}"),
+            &got,
+            &want,
+            Tol::F32,
+        );
+        let mut want_rows = vec![0.0; rows.len()];
+        attention_heads(&want, &mut want_rows, &push, true);
+        let got: Vec<f32> = ctx.readback(&merged, 0, rows.len()).unwrap();
+        let what = format!("merge {tokens}x{nheads}x{hw}");
+        assert_close(&what, &got, &want_rows, Tol::F32);
+    }
+    let add = Pipeline::compute(&ctx, &kernels::ADD_BIAS, &[]).unwrap();
+    for &width in AWKWARD {
+        let rows = 3;
+        let y0 = random_f32(width as u64, rows * width, -1.0, 1.0);
+        let b = random_f32(width as u64 + 1, width, -1.0, 1.0);
+        let (yb, bb) = (
+            ctx.buffer_from("y", &y0).unwrap(),
+            ctx.buffer_from("bias", &b).unwrap(),
+        );
+        let push = bias::Push {
+            n: (rows * width) as u32,
+            width: width as u32,
+        };
+        ctx.submit(|rec| {
+            let bindings = bias::Bindings {
+                bias: bb.bind(),
+                y: yb.bind(),
+            };
+            rec.run_threads(&add, &bindings, &push, [push.n, 1, 1])
+        })
+        .unwrap();
+        let mut want = y0.clone();
+        add_bias(&b, &mut want, &push);
+        let got: Vec<f32> = ctx.readback(&yb, 0, rows * width).unwrap();
+        assert_close(&format!("add_bias 3x{width}"), &got, &want, Tol::F32);
+    }
+}
+
+/// The GPU's attention sublayer (projections included) against `cpu::clip::self_attention`, with
+/// and without the causal mask; its input gradient against central differences of the reference.
+#[test]
+fn attention_fwd_and_bwd_match_cpu_and_finite_differences() {
+    use stylecity::clip::attention::{Attention, AttentionState, AttentionWeights};
+    use stylecity::clip::ops::LinearView;
+    use stylecity::cpu::clip::self_attention;
+    let ctx = gpu();
+    let kernel = Attention::new(&ctx).unwrap();
+    // (tokens, width, heads, causal): the vision tower's 50 tokens and the text tower's 77 in
+    // narrow heads, CLIP's own 64-wide heads, a prompt-sized 7, and tiny ones for the differences.
+    let cases = [
+        (50, 32, 4, false),
+        (77, 32, 4, true),
+        (7, 32, 4, true),
+        (7, 32, 4, false),
+        (50, 128, 2, false),
+        (5, 6, 2, false),
+        (6, 6, 3, true),
+    ];
+    for (c, &(tokens, width, heads, causal)) in cases.iter().enumerate() {
+        let seed = 900 + 10 * c as u64;
+        let in_proj = random_linear(seed, width, 3 * width);
+        let out_proj = random_linear(seed + 2, width, width);
+        let x = random_f32(seed + 4, tokens * width, -2.0, 2.0);
+        let dy = random_f32(seed + 5, tokens * width, -1.0, 1.0);
+        let buf = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
+        let (wi, bi, wo, bo) = (
+            buf("in w", &in_proj.weight),
+            buf("in b", &in_proj.bias),
+            buf("out w", &out_proj.weight),
+            buf("out b", &out_proj.bias),
+        );
+        let (xb, dyb) = (buf("x", &x), buf("dy", &dy));
+        let out = |name: &str| {
+            Buffer::new(&ctx, name, BufferDesc::storage(4 * (tokens * width) as u64)).unwrap()
+        };
+        let (yb, dxb) = (out("y"), out("dx"));
+        let state = AttentionState::new(&ctx, tokens, width, heads, causal).unwrap();
+        let w = AttentionWeights {
+            in_proj: LinearView {
+                weight: wi.bind(),
+                bias: bi.bind(),
+                inputs: width,
+                outputs: 3 * width,
+            },
+            out_proj: LinearView {
+                weight: wo.bind(),
+                bias: bo.bind(),
+                inputs: width,
+                outputs: width,
+            },
+        };
+        ctx.submit(|rec| {
+            kernel.forward(rec, &w, xb.bind(), yb.bind(), &state)?;
+            kernel.backward(rec, &w, dyb.bind(), dxb.bind(), &state)
+        })
+        .unwrap();
+        let what = format!("attention {tokens}x{width} in {heads} heads causal={causal}");
+        let reference = |xs: &[f32]| self_attention(xs, &in_proj, &out_proj, tokens, heads, causal);
+        let got_y: Vec<f32> = ctx.readback(&yb, 0, tokens * width).unwrap();
+        // Sums over the width, the tokens and the width again, in the tiles' order.
+        let tol = Tol {
+            abs: 1e-5,
+            rel: 1e-4,
+        }
+        .summing(width + tokens);
+        assert_close(&format!("{what} y"), &got_y, &reference(&x), tol);
+        let got_dx: Vec<f32> = ctx.readback(&dxb, 0, tokens * width).unwrap();
+        // L = Σ dy·y in f64, so that its differences are the gradient's alone.
+        let loss = |xs: &[f32]| {
+            reference(xs)
+                .iter()
+                .zip(&dy)
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum::<f64>()
+        };
+        if tokens * width <= 36 {
+            let tol = Tol {
+                abs: 2e-3,
+                rel: 2e-2,
+            };
+            check_gradient(&format!("{what} dx"), loss, &x, &got_dx, 1e-3, tol);
+        } else {
+            // Too many inputs to difference one by one: the derivative along random directions
+            // u, (L(x + h·u) − L(x − h·u)) / 2h, must be dx·u.
+            for d in 0..3 {
+                let u = random_f32(seed + 6 + d, x.len(), -1.0, 1.0);
+                let h = 1e-2f32;
+                let at = |sign: f32| -> Vec<f32> {
+                    x.iter().zip(&u).map(|(&a, &b)| a + sign * h * b).collect()
+                };
+                let fd = (loss(&at(1.0)) - loss(&at(-1.0))) / (2.0 * h as f64);
+                let dot: f64 = got_dx
+                    .iter()
+                    .zip(&u)
+                    .map(|(&g, &b)| g as f64 * b as f64)
+                    .sum();
+                assert!(
+                    (fd - dot).abs() <= 1e-3 + 1e-2 * fd.abs(),
+                    "{what}: dx·u = {dot}, finite differences {fd}"
+                );
+            }
+        }
+    }
+}

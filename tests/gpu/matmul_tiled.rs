@@ -152,3 +152,41 @@ fn matmul_tiled_refuses_short_buffers() {
         "{err}"
     );
 }
+
+/// A batch (attention's heads) runs as the dispatch's z: each product must match its own
+/// reference, so a wrong batch offset in any operand fails.
+#[test]
+fn matmul_tiled_batched_matches_cpu() {
+    use stylecity::cpu::matmul_tiled::matmul_tiled_batched;
+    let ctx = gpu();
+    let (batch, m, n, k) = (3, 50, 7, 13);
+    for (ta, tb) in [(false, false), (false, true), (true, false)] {
+        let kernel = MatmulTiled::new(&ctx, ta, tb).unwrap();
+        let a = random_f32(31, batch * m * k, -1.0, 1.0);
+        let b = random_f32(32, batch * k * n, -1.0, 1.0);
+        let (ab, bb) = (
+            ctx.buffer_from("a", &a).unwrap(),
+            ctx.buffer_from("b", &b).unwrap(),
+        );
+        let cb = Buffer::new(&ctx, "c", BufferDesc::storage(4 * (batch * m * n) as u64)).unwrap();
+        let p = push((m, n, k), false);
+        ctx.submit(|rec| {
+            let bindings = matmul_tiled::Bindings {
+                a: ab.bind(),
+                b: bb.bind(),
+                c: cb.bind(),
+            };
+            kernel.run_batched(rec, &bindings, &p, batch as u32)
+        })
+        .unwrap();
+        let got: Vec<f32> = ctx.readback(&cb, 0, batch * m * n).unwrap();
+        let mut want = vec![0.0; batch * m * n];
+        matmul_tiled_batched(&a, &b, &mut want, &p, batch, ta, tb);
+        assert_close(
+            &format!("batched matmul ta={ta} tb={tb}"),
+            &got,
+            &want,
+            Tol::F32.summing(k),
+        );
+    }
+}

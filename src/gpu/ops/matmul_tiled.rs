@@ -51,10 +51,22 @@ impl MatmulTiled {
         bindings: &matmul_tiled::Bindings<'_>,
         push: &matmul_tiled::Push,
     ) -> Result<()> {
+        self.run_batched(rec, bindings, push, 1)
+    }
+
+    /// Records `batch` such products in one dispatch, each operand holding its `batch` matrices
+    /// packed one after another (attention's heads).
+    pub fn run_batched(
+        &self,
+        rec: &mut Recorder<'_>,
+        bindings: &matmul_tiled::Bindings<'_>,
+        push: &matmul_tiled::Push,
+        batch: u32,
+    ) -> Result<()> {
         let &matmul_tiled::Push { m, n, k, .. } = push;
-        if m == 0 || n == 0 || k == 0 {
+        if m == 0 || n == 0 || k == 0 || batch == 0 {
             return Err(Error::InvalidInput(format!(
-                "matmul of {m}x{k} by {k}x{n}: every dimension must be at least 1"
+                "matmul of {batch} × {m}x{k} by {k}x{n}: every dimension must be at least 1"
             )));
         }
         for (name, binding, rows, cols) in [
@@ -62,7 +74,7 @@ impl MatmulTiled {
             ("B", bindings.b, k, n),
             ("C", bindings.c, m, n),
         ] {
-            let need = rows as u64 * cols as u64 * 4;
+            let need = batch as u64 * rows as u64 * cols as u64 * 4;
             if binding.range() < need {
                 return Err(Error::InvalidInput(format!(
                     "matmul {m}x{n}x{k}: {name} is bound to {} bytes, needs {need}",
@@ -74,7 +86,7 @@ impl MatmulTiled {
             &self.pipeline,
             bindings,
             push,
-            [n.div_ceil(self.block), m.div_ceil(self.block), 1],
+            [n.div_ceil(self.block), m.div_ceil(self.block), batch],
         )
     }
 }
