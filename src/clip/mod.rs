@@ -5,6 +5,7 @@
 //! `stylize --text` only records its prompt.
 
 pub mod attention;
+pub mod block;
 pub mod ops;
 pub mod tokenizer;
 pub mod weights;

@@ -497,25 +497,135 @@ fn attention_fwd_and_bwd_match_cpu_and_finite_differences() {
             };
             check_gradient(&format!("{what} dx"), loss, &x, &got_dx, 1e-3, tol);
         } else {
-            // Too many inputs to difference one by one: the derivative along random directions
-            // u, (L(x + h·u) − L(x − h·u)) / 2h, must be dx·u.
-            for d in 0..3 {
-                let u = random_f32(seed + 6 + d, x.len(), -1.0, 1.0);
-                let h = 1e-2f32;
-                let at = |sign: f32| -> Vec<f32> {
-                    x.iter().zip(&u).map(|(&a, &b)| a + sign * h * b).collect()
-                };
-                let fd = (loss(&at(1.0)) - loss(&at(-1.0))) / (2.0 * h as f64);
-                let dot: f64 = got_dx
-                    .iter()
-                    .zip(&u)
-                    .map(|(&g, &b)| g as f64 * b as f64)
-                    .sum();
-                assert!(
-                    (fd - dot).abs() <= 1e-3 + 1e-2 * fd.abs(),
-                    "{what}: dx·u = {dot}, finite differences {fd}"
-                );
-            }
+            check_directional(&format!("{what} dx"), loss, &x, &got_dx, seed + 6);
         }
+    }
+}
+
+/// The directional derivative of `loss` at `x` along three random directions against `grad`:
+/// for inputs too many to difference one by one.
+fn check_directional(what: &str, loss: impl Fn(&[f32]) -> f64, x: &[f32], grad: &[f32], seed: u64) {
+    for d in 0..3 {
+        let u = random_f32(seed + d, x.len(), -1.0, 1.0);
+        let h = 1e-2f32;
+        let at =
+            |sign: f32| -> Vec<f32> { x.iter().zip(&u).map(|(&a, &b)| a + sign * h * b).collect() };
+        let fd = (loss(&at(1.0)) - loss(&at(-1.0))) / (2.0 * h as f64);
+        let dot: f64 = grad
+            .iter()
+            .zip(&u)
+            .map(|(&g, &b)| g as f64 * b as f64)
+            .sum();
+        assert!(
+            (fd - dot).abs() <= 1e-3 + 1e-2 * fd.abs(),
+            "{what}: grad·u = {dot}, finite differences {fd}"
+        );
+    }
+}
+
+/// A linear layer's buffers (weight, bias) as the GPU's view of it.
+fn linear_view<'a>(
+    (w, b): &'a (Buffer, Buffer),
+    l: &stylecity::clip::weights::Linear,
+) -> stylecity::clip::ops::LinearView<'a> {
+    stylecity::clip::ops::LinearView {
+        weight: w.bind(),
+        bias: b.bind(),
+        inputs: l.inputs,
+        outputs: l.outputs,
+    }
+}
+
+/// A random pre-LN block of `width` (CLIP's 64-wide heads).
+fn random_block(seed: u64, width: usize) -> stylecity::clip::weights::Block {
+    use stylecity::clip::weights::{Block, Norm};
+    let norm = |s: u64| Norm {
+        weight: random_f32(s, width, 0.5, 1.5),
+        bias: random_f32(s + 1, width, -0.2, 0.2),
+    };
+    Block {
+        ln_1: norm(seed),
+        in_proj: random_linear(seed + 2, width, 3 * width),
+        out_proj: random_linear(seed + 4, width, width),
+        ln_2: norm(seed + 6),
+        fc: random_linear(seed + 8, width, 4 * width),
+        proj: random_linear(seed + 10, 4 * width, width),
+    }
+}
+
+/// One whole residual block on the GPU against `cpu::clip::block`; its input gradient against
+/// finite differences of the reference along random directions.
+#[test]
+fn block_fwd_and_bwd_match_cpu_and_finite_differences() {
+    use stylecity::clip::attention::AttentionWeights;
+    use stylecity::clip::block::{BlockKernels, BlockState, BlockWeights, NormView};
+    use stylecity::clip::weights::HEAD_WIDTH;
+    let ctx = gpu();
+    let kernels = BlockKernels::new(&ctx).unwrap();
+    for (c, &(tokens, width, causal)) in [(50, 128, false), (7, 64, true)].iter().enumerate() {
+        let seed = 2000 + 100 * c as u64;
+        let block = random_block(seed, width);
+        let x = random_f32(seed + 50, tokens * width, -2.0, 2.0);
+        let dy = random_f32(seed + 51, tokens * width, -1.0, 1.0);
+        let buf = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
+        let norm =
+            |n: &stylecity::clip::weights::Norm| (buf("ln w", &n.weight), buf("ln b", &n.bias));
+        let lin = |l: &stylecity::clip::weights::Linear| (buf("w", &l.weight), buf("b", &l.bias));
+        let (ln1, ln2) = (norm(&block.ln_1), norm(&block.ln_2));
+        let (inp, outp, fc, proj) = (
+            lin(&block.in_proj),
+            lin(&block.out_proj),
+            lin(&block.fc),
+            lin(&block.proj),
+        );
+        let w = BlockWeights {
+            ln_1: NormView {
+                weight: ln1.0.bind(),
+                bias: ln1.1.bind(),
+            },
+            attn: AttentionWeights {
+                in_proj: linear_view(&inp, &block.in_proj),
+                out_proj: linear_view(&outp, &block.out_proj),
+            },
+            ln_2: NormView {
+                weight: ln2.0.bind(),
+                bias: ln2.1.bind(),
+            },
+            fc: linear_view(&fc, &block.fc),
+            proj: linear_view(&proj, &block.proj),
+        };
+        let (xb, dyb) = (buf("x", &x), buf("dy", &dy));
+        let out = |name: &str| {
+            Buffer::new(&ctx, name, BufferDesc::storage(4 * (tokens * width) as u64)).unwrap()
+        };
+        let (yb, dxb) = (out("y"), out("dx"));
+        let state = BlockState::new(&ctx, tokens, width, width / HEAD_WIDTH, causal).unwrap();
+        ctx.submit(|rec| {
+            kernels.forward(rec, &w, xb.bind(), yb.bind(), &state)?;
+            kernels.backward(rec, &w, xb.bind(), dyb.bind(), dxb.bind(), &state)
+        })
+        .unwrap();
+        let what = format!("block {tokens}x{width} causal={causal}");
+        let reference = |xs: &[f32]| {
+            let mut y = xs.to_vec();
+            stylecity::cpu::clip::block(&mut y, &block, tokens, causal);
+            y
+        };
+        let got_y: Vec<f32> = ctx.readback(&yb, 0, tokens * width).unwrap();
+        let tol = Tol {
+            abs: 1e-5,
+            rel: 1e-4,
+        }
+        .summing(4 * width + tokens);
+        assert_close(&format!("{what} y"), &got_y, &reference(&x), tol);
+        let got_dx: Vec<f32> = ctx.readback(&dxb, 0, tokens * width).unwrap();
+        let loss = |xs: &[f32]| {
+            reference(xs)
+                .iter()
+                .zip(&dy)
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum::<f64>()
+        };
+        check_directional(&format!("{what} dx"), loss, &x, &got_dx, seed + 60);
     }
 }
