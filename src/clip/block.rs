@@ -4,7 +4,8 @@
 use std::sync::Arc;
 
 use crate::clip::attention::{Attention, AttentionState, AttentionWeights};
-use crate::clip::ops::{LayerNorm, Linear, LinearView, QuickGelu};
+use crate::clip::ops::{LayerNorm, Linear, LinearBuffers, LinearView, QuickGelu};
+use crate::clip::weights::{Block, Norm};
 use crate::cpu::clip::LN_EPS;
 use crate::error::Result;
 use crate::gpu::kernels::quick_gelu_fwd;
@@ -31,11 +32,69 @@ pub struct BlockWeights<'a> {
     pub proj: LinearView<'a>,
 }
 
+/// A layer norm's weights uploaded.
+pub struct NormBuffers {
+    weight: Buffer,
+    bias: Buffer,
+}
+
+impl NormBuffers {
+    pub fn upload(ctx: &Arc<Context>, name: &str, n: &Norm) -> Result<Self> {
+        Ok(NormBuffers {
+            weight: ctx.buffer_from(&format!("{name} weight"), &n.weight)?,
+            bias: ctx.buffer_from(&format!("{name} bias"), &n.bias)?,
+        })
+    }
+
+    pub fn view(&self) -> NormView<'_> {
+        NormView {
+            weight: self.weight.bind(),
+            bias: self.bias.bind(),
+        }
+    }
+}
+
+/// A block's weights uploaded, a buffer a tensor.
+pub struct BlockBuffers {
+    ln_1: NormBuffers,
+    in_proj: LinearBuffers,
+    out_proj: LinearBuffers,
+    ln_2: NormBuffers,
+    fc: LinearBuffers,
+    proj: LinearBuffers,
+}
+
+impl BlockBuffers {
+    pub fn upload(ctx: &Arc<Context>, b: &Block) -> Result<Self> {
+        Ok(BlockBuffers {
+            ln_1: NormBuffers::upload(ctx, "ln_1", &b.ln_1)?,
+            in_proj: LinearBuffers::upload(ctx, "in_proj", &b.in_proj)?,
+            out_proj: LinearBuffers::upload(ctx, "out_proj", &b.out_proj)?,
+            ln_2: NormBuffers::upload(ctx, "ln_2", &b.ln_2)?,
+            fc: LinearBuffers::upload(ctx, "fc", &b.fc)?,
+            proj: LinearBuffers::upload(ctx, "proj", &b.proj)?,
+        })
+    }
+
+    pub fn view(&self) -> BlockWeights<'_> {
+        BlockWeights {
+            ln_1: self.ln_1.view(),
+            attn: AttentionWeights {
+                in_proj: self.in_proj.view(),
+                out_proj: self.out_proj.view(),
+            },
+            ln_2: self.ln_2.view(),
+            fc: self.fc.view(),
+            proj: self.proj.view(),
+        }
+    }
+}
+
 /// The pipelines of a block, built once and shared by every block of both towers.
 pub struct BlockKernels {
-    norm: LayerNorm,
+    pub(crate) norm: LayerNorm,
     attention: Attention,
-    linear: Linear,
+    pub(crate) linear: Linear,
     gelu: QuickGelu,
     add: Pipeline,
 }
@@ -178,7 +237,7 @@ impl BlockKernels {
     }
 
     /// y += r over `n` values: `add_bias` with a "bias" as long as y.
-    fn residual(
+    pub(crate) fn residual(
         &self,
         rec: &mut Recorder<'_>,
         r: Binding<'_>,

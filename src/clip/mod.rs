@@ -8,4 +8,5 @@ pub mod attention;
 pub mod block;
 pub mod ops;
 pub mod tokenizer;
+pub mod vision;
 pub mod weights;

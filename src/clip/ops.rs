@@ -2,13 +2,14 @@
 
 use std::sync::Arc;
 
+use crate::clip::weights;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{
     self, add_bias, layer_norm_bwd, layer_norm_fwd, matmul_tiled, quick_gelu_bwd, quick_gelu_fwd,
     softmax_bwd, softmax_fwd,
 };
 use crate::gpu::ops::MatmulTiled;
-use crate::gpu::{Binding, Context, Pipeline, Recorder};
+use crate::gpu::{Binding, Buffer, Context, Pipeline, Recorder};
 use crate::vgg::ops::{elementwise, need};
 
 /// Layer norm, forward and input gradient: one workgroup per row.
@@ -128,6 +129,34 @@ pub struct LinearView<'a> {
     pub bias: Binding<'a>,
     pub inputs: usize,
     pub outputs: usize,
+}
+
+/// A linear layer's weights uploaded, a buffer a tensor.
+pub struct LinearBuffers {
+    weight: Buffer,
+    bias: Buffer,
+    inputs: usize,
+    outputs: usize,
+}
+
+impl LinearBuffers {
+    pub fn upload(ctx: &Arc<Context>, name: &str, l: &weights::Linear) -> Result<Self> {
+        Ok(LinearBuffers {
+            weight: ctx.buffer_from(&format!("{name} weight"), &l.weight)?,
+            bias: ctx.buffer_from(&format!("{name} bias"), &l.bias)?,
+            inputs: l.inputs,
+            outputs: l.outputs,
+        })
+    }
+
+    pub fn view(&self) -> LinearView<'_> {
+        LinearView {
+            weight: self.weight.bind(),
+            bias: self.bias.bind(),
+            inputs: self.inputs,
+            outputs: self.outputs,
+        }
+    }
 }
 
 /// y = x Wᵀ + b over rows, and its input gradient dx = dy W: the tiled matmul and a bias add.

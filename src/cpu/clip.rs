@@ -13,7 +13,7 @@ use crate::clip::attention::{heads_push, scale};
 use crate::clip::ops::product;
 use crate::clip::tokenizer::Tokens;
 use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
-use crate::gpu::kernels::{add_bias, layer_norm_fwd, quick_gelu_fwd, softmax_fwd};
+use crate::gpu::kernels::{add_bias, layer_norm_fwd, patchify, quick_gelu_fwd, softmax_fwd};
 
 /// CLIP's layer norm epsilon (torch's default).
 pub const LN_EPS: f32 = 1e-5;
@@ -157,32 +157,31 @@ fn project(x: &[f32], row: usize, proj: &[f32], width: usize) -> Vec<f32> {
 /// normalised by CLIP's mean and deviation. Returns the (unnormalised) image embedding.
 pub fn encode_image(w: &ClipWeights, image: &[f32]) -> Vec<f32> {
     let c = &w.config;
-    let (size, p, width, grid) = (c.image_size, c.patch, c.vision_width, c.grid());
+    let (size, p, width) = (c.image_size, c.patch, c.vision_width);
     assert_eq!(image.len(), 3 * size * size, "a [3, {size}, {size}] image");
     let tokens = c.image_tokens();
+    // The patch embedding, a stride-p convolution, as the GPU runs it: the patches as rows (the
+    // class token's zero), times the kernel's `[width, 3·p·p]`.
+    let cols = 3 * p * p;
+    let mut patches = vec![0.0; tokens * cols];
+    let push = patchify::Push {
+        size: size as u32,
+        patch_size: p as u32,
+    };
+    super::patchify::patchify_fwd(image, &mut patches, &push);
     let mut x = vec![0.0; tokens * width];
-    x[..width].copy_from_slice(&w.vision.class_embedding);
-    // The patch embedding: a stride-p convolution, one token per patch in row-major order.
-    for gy in 0..grid {
-        for gx in 0..grid {
-            let t = 1 + gy * grid + gx;
-            for o in 0..width {
-                let mut acc = 0.0;
-                for ch in 0..3 {
-                    for ky in 0..p {
-                        for kx in 0..p {
-                            let pixel = image[(ch * size + gy * p + ky) * size + gx * p + kx];
-                            acc += pixel * w.vision.conv1[((o * 3 + ch) * p + ky) * p + kx];
-                        }
-                    }
-                }
-                x[t * width + o] = acc;
-            }
-        }
-    }
-    for (v, pos) in x.iter_mut().zip(&w.vision.positional_embedding) {
-        *v += pos;
-    }
+    let push = product(tokens, width, cols);
+    super::matmul_tiled::matmul_tiled(&patches, &w.vision.conv1, &mut x, &push, false, true);
+    let whole = |n: usize| add_bias::Push {
+        n: n as u32,
+        width: n as u32,
+    };
+    super::add_bias::add_bias(
+        &w.vision.positional_embedding,
+        &mut x,
+        &whole(tokens * width),
+    );
+    super::add_bias::add_bias(&w.vision.class_embedding, &mut x, &whole(width));
     layer_norm(&mut x, &w.vision.ln_pre);
     for b in &w.vision.blocks {
         block(&mut x, b, tokens, false);

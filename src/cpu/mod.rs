@@ -12,6 +12,7 @@ pub mod layer_norm;
 pub mod loss;
 pub mod matmul_tiled;
 pub mod matting;
+pub mod patchify;
 pub mod quick_gelu;
 pub mod raster;
 pub mod reduce_moments;

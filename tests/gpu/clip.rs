@@ -523,19 +523,6 @@ fn check_directional(what: &str, loss: impl Fn(&[f32]) -> f64, x: &[f32], grad: 
     }
 }
 
-/// A linear layer's buffers (weight, bias) as the GPU's view of it.
-fn linear_view<'a>(
-    (w, b): &'a (Buffer, Buffer),
-    l: &stylecity::clip::weights::Linear,
-) -> stylecity::clip::ops::LinearView<'a> {
-    stylecity::clip::ops::LinearView {
-        weight: w.bind(),
-        bias: b.bind(),
-        inputs: l.inputs,
-        outputs: l.outputs,
-    }
-}
-
 /// A random pre-LN block of `width` (CLIP's 64-wide heads).
 fn random_block(seed: u64, width: usize) -> stylecity::clip::weights::Block {
     use stylecity::clip::weights::{Block, Norm};
@@ -557,8 +544,7 @@ fn random_block(seed: u64, width: usize) -> stylecity::clip::weights::Block {
 /// finite differences of the reference along random directions.
 #[test]
 fn block_fwd_and_bwd_match_cpu_and_finite_differences() {
-    use stylecity::clip::attention::AttentionWeights;
-    use stylecity::clip::block::{BlockKernels, BlockState, BlockWeights, NormView};
+    use stylecity::clip::block::{BlockBuffers, BlockKernels, BlockState};
     use stylecity::clip::weights::HEAD_WIDTH;
     let ctx = gpu();
     let kernels = BlockKernels::new(&ctx).unwrap();
@@ -567,33 +553,9 @@ fn block_fwd_and_bwd_match_cpu_and_finite_differences() {
         let block = random_block(seed, width);
         let x = random_f32(seed + 50, tokens * width, -2.0, 2.0);
         let dy = random_f32(seed + 51, tokens * width, -1.0, 1.0);
+        let uploaded = BlockBuffers::upload(&ctx, &block).unwrap();
+        let w = uploaded.view();
         let buf = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
-        let norm =
-            |n: &stylecity::clip::weights::Norm| (buf("ln w", &n.weight), buf("ln b", &n.bias));
-        let lin = |l: &stylecity::clip::weights::Linear| (buf("w", &l.weight), buf("b", &l.bias));
-        let (ln1, ln2) = (norm(&block.ln_1), norm(&block.ln_2));
-        let (inp, outp, fc, proj) = (
-            lin(&block.in_proj),
-            lin(&block.out_proj),
-            lin(&block.fc),
-            lin(&block.proj),
-        );
-        let w = BlockWeights {
-            ln_1: NormView {
-                weight: ln1.0.bind(),
-                bias: ln1.1.bind(),
-            },
-            attn: AttentionWeights {
-                in_proj: linear_view(&inp, &block.in_proj),
-                out_proj: linear_view(&outp, &block.out_proj),
-            },
-            ln_2: NormView {
-                weight: ln2.0.bind(),
-                bias: ln2.1.bind(),
-            },
-            fc: linear_view(&fc, &block.fc),
-            proj: linear_view(&proj, &block.proj),
-        };
         let (xb, dyb) = (buf("x", &x), buf("dy", &dy));
         let out = |name: &str| {
             Buffer::new(&ctx, name, BufferDesc::storage(4 * (tokens * width) as u64)).unwrap()
@@ -627,5 +589,129 @@ fn block_fwd_and_bwd_match_cpu_and_finite_differences() {
                 .sum::<f64>()
         };
         check_directional(&format!("{what} dx"), loss, &x, &got_dx, seed + 60);
+    }
+}
+
+/// The image tower on the GPU against `cpu::clip::encode_image` on a small random CLIP of
+/// ViT-B/32's shape; the image's gradient against finite differences along random directions.
+#[test]
+fn vision_tower_fwd_and_bwd_match_cpu_and_finite_differences() {
+    use stylecity::clip::vision::VisionTower;
+    use stylecity::clip::weights::{ClipConfig, ClipWeights};
+    use stylecity::cpu::clip::encode_image;
+    let ctx = gpu();
+    // 48-px images in 16-px patches (10 tokens), two 128-wide layers of two 64-wide heads.
+    let config = ClipConfig {
+        embed: 24,
+        image_size: 48,
+        patch: 16,
+        vision_width: 128,
+        vision_layers: 2,
+        context: 8,
+        vocab: 600,
+        text_width: 64,
+        text_layers: 1,
+    };
+    let weights = ClipWeights::random(config, 3).unwrap();
+    let tower = VisionTower::new(&ctx, &weights).unwrap();
+    let n = 3 * 48 * 48;
+    let image = random_f32(40, n, -2.0, 2.0);
+    let d_embedding = random_f32(41, config.embed, -1.0, 1.0);
+    let (ib, db) = (
+        ctx.buffer_from("image", &image).unwrap(),
+        ctx.buffer_from("d embedding", &d_embedding).unwrap(),
+    );
+    let eb = Buffer::new(
+        &ctx,
+        "embedding",
+        BufferDesc::storage(4 * config.embed as u64),
+    )
+    .unwrap();
+    let dib = Buffer::new(&ctx, "d image", BufferDesc::storage(4 * n as u64)).unwrap();
+    ctx.submit(|rec| {
+        tower.forward(rec, ib.bind(), eb.bind())?;
+        tower.backward(rec, db.bind(), dib.bind())
+    })
+    .unwrap();
+    let got: Vec<f32> = ctx.readback(&eb, 0, config.embed).unwrap();
+    let tol = Tol {
+        abs: 1e-5,
+        rel: 1e-4,
+    }
+    .summing(3 * 16 * 16 + 4 * 128);
+    assert_close(
+        "image embedding",
+        &got,
+        &encode_image(&weights, &image),
+        tol,
+    );
+    let got_d: Vec<f32> = ctx.readback(&dib, 0, n).unwrap();
+    let loss = |xs: &[f32]| {
+        encode_image(&weights, xs)
+            .iter()
+            .zip(&d_embedding)
+            .map(|(&a, &b)| a as f64 * b as f64)
+            .sum::<f64>()
+    };
+    check_directional("d image", loss, &image, &got_d, 42);
+}
+
+#[test]
+fn patchify_fwd_and_bwd_match_cpu() {
+    use stylecity::cpu::patchify::{patchify_bwd, patchify_fwd};
+    use stylecity::gpu::kernels::{self, patchify};
+    use stylecity::gpu::{Pipeline, Spec};
+    let ctx = gpu();
+    let pipe = |backward| {
+        Pipeline::compute(
+            &ctx,
+            &kernels::PATCHIFY,
+            &[Spec::bool("BACKWARD", backward)],
+        )
+        .unwrap()
+    };
+    let (fwd, bwd) = (pipe(false), pipe(true));
+    // ViT-B/32's 224² in 32-px patches, and odd sides and patches.
+    for &(size, p) in &[(224usize, 32usize), (21, 7), (5, 1), (9, 9)] {
+        let push = patchify::Push {
+            size: size as u32,
+            patch_size: p as u32,
+        };
+        let (pixels, values) = (3 * size * size, ((size / p).pow(2) + 1) * 3 * p * p);
+        let image = random_f32(size as u64, pixels, -1.0, 1.0);
+        let d_patches = random_f32(size as u64 + 1, values, -1.0, 1.0);
+        let (ib, dpb) = (
+            ctx.buffer_from("image", &image).unwrap(),
+            ctx.buffer_from("d patches", &d_patches).unwrap(),
+        );
+        let out = |name: &str, n: usize| {
+            Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap()
+        };
+        let (pb, dib) = (out("patches", values), out("d image", pixels));
+        ctx.submit(|rec| {
+            let b = patchify::Bindings {
+                src: ib.bind(),
+                dst: pb.bind(),
+            };
+            rec.run_threads(&fwd, &b, &push, [values as u32, 1, 1])?;
+            let b = patchify::Bindings {
+                src: dpb.bind(),
+                dst: dib.bind(),
+            };
+            rec.run_threads(&bwd, &b, &push, [pixels as u32, 1, 1])
+        })
+        .unwrap();
+        let (mut patches, mut d_image) = (vec![0.0; values], vec![0.0; pixels]);
+        patchify_fwd(&image, &mut patches, &push);
+        patchify_bwd(&d_patches, &mut d_image, &push);
+        let got: Vec<f32> = ctx.readback(&pb, 0, values).unwrap();
+        assert_close(&format!("patchify {size}/{p}"), &got, &patches, Tol::F32);
+        let got: Vec<f32> = ctx.readback(&dib, 0, pixels).unwrap();
+        assert_close(
+            &format!("patchify bwd {size}/{p}"),
+            &got,
+            &d_image,
+            Tol::F32,
+        );
     }
 }
