@@ -4,9 +4,9 @@
 
 use std::sync::Arc;
 
-use crate::clip::ops::{product, Linear, LinearView, Softmax};
+use crate::clip::ops::{operands, product, Linear, LinearView, Softmax};
 use crate::error::{Error, Result};
-use crate::gpu::kernels::{self, attention_heads, matmul_tiled, softmax_bwd, softmax_fwd};
+use crate::gpu::kernels::{self, attention_heads, softmax_bwd, softmax_fwd};
 use crate::gpu::ops::MatmulTiled;
 use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 use crate::vgg::ops::elementwise;
@@ -141,7 +141,7 @@ impl Attention {
             self.heads(rec, false, s.qkv.bind(), dst.bind(), &push)?;
         }
         let bh = heads as u32;
-        let scores = operands(&s.q, &s.k, &s.scores);
+        let scores = operands(s.q.bind(), s.k.bind(), s.scores.bind());
         self.linear
             .nt
             .run_batched(rec, &scores, &product(t, t, hw), bh)?;
@@ -156,7 +156,7 @@ impl Attention {
             y: s.probs.bind(),
         };
         self.softmax.forward(rec, &b, &push)?;
-        let pv = operands(&s.probs, &s.v, &s.o_heads);
+        let pv = operands(s.probs.bind(), s.v.bind(), s.o_heads.bind());
         self.linear
             .nn
             .run_batched(rec, &pv, &product(t, hw, t), bh)?;
@@ -185,11 +185,11 @@ impl Attention {
         self.heads(rec, false, s.d_o.bind(), s.d_o_heads.bind(), &push)?;
         let bh = heads as u32;
         // dP = dO Vᵀ and dV = Pᵀ dO.
-        let d_probs = operands(&s.d_o_heads, &s.v, &s.d_probs);
+        let d_probs = operands(s.d_o_heads.bind(), s.v.bind(), s.d_probs.bind());
         self.linear
             .nt
             .run_batched(rec, &d_probs, &product(t, t, hw), bh)?;
-        let dv = operands(&s.probs, &s.d_o_heads, &s.dv);
+        let dv = operands(s.probs.bind(), s.d_o_heads.bind(), s.dv.bind());
         self.tn.run_batched(rec, &dv, &product(t, hw, t), bh)?;
         let push = softmax_bwd::Push {
             rows: (heads * t) as u32,
@@ -203,11 +203,11 @@ impl Attention {
         };
         self.softmax.backward(rec, &b, &push)?;
         // dQ = dS K and dK = dSᵀ Q.
-        let dq = operands(&s.d_scores, &s.k, &s.dq);
+        let dq = operands(s.d_scores.bind(), s.k.bind(), s.dq.bind());
         self.linear
             .nn
             .run_batched(rec, &dq, &product(t, hw, t), bh)?;
-        let dk = operands(&s.d_scores, &s.q, &s.dk);
+        let dk = operands(s.d_scores.bind(), s.q.bind(), s.dk.bind());
         self.tn.run_batched(rec, &dk, &product(t, hw, t), bh)?;
         for (part, src) in [&s.dq, &s.dk, &s.dv].into_iter().enumerate() {
             let push = heads_push(t, heads, hw, 3 * width, part * width);
@@ -228,15 +228,6 @@ impl Attention {
         let n = (push.tokens * push.heads * push.head_width) as usize;
         let b = attention_heads::Bindings { src, dst };
         elementwise(rec, pipeline, &b, push, n)
-    }
-}
-
-/// The whole of three buffers as a product's A, B and C.
-fn operands<'a>(a: &'a Buffer, b: &'a Buffer, c: &'a Buffer) -> matmul_tiled::Bindings<'a> {
-    matmul_tiled::Bindings {
-        a: a.bind(),
-        b: b.bind(),
-        c: c.bind(),
     }
 }
 

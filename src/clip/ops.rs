@@ -188,11 +188,7 @@ impl Linear {
     ) -> Result<()> {
         need("linear weight", l.weight, 4 * (l.inputs * l.outputs) as u64)?;
         need("linear bias", l.bias, 4 * l.outputs as u64)?;
-        let b = matmul_tiled::Bindings {
-            a: x,
-            b: l.weight,
-            c: y,
-        };
+        let b = operands(x, l.weight, y);
         self.nt.run(rec, &b, &product(rows, l.outputs, l.inputs))?;
         let n = rows * l.outputs;
         let push = add_bias::Push {
@@ -212,11 +208,7 @@ impl Linear {
         dx: Binding<'_>,
         rows: usize,
     ) -> Result<()> {
-        let b = matmul_tiled::Bindings {
-            a: dy,
-            b: l.weight,
-            c: dx,
-        };
+        let b = operands(dy, l.weight, dx);
         self.nn.run(rec, &b, &product(rows, l.inputs, l.outputs))
     }
 }
@@ -229,6 +221,15 @@ pub fn product(m: usize, n: usize, k: usize) -> matmul_tiled::Push {
         k: k as u32,
         accumulate: 0,
     }
+}
+
+/// Three bindings as a product's A, B and C.
+pub(crate) fn operands<'a>(
+    a: Binding<'a>,
+    b: Binding<'a>,
+    c: Binding<'a>,
+) -> matmul_tiled::Bindings<'a> {
+    matmul_tiled::Bindings { a, b, c }
 }
 
 /// Attention's softmax over rows, `scale` folded in and optionally causal, forward and input

@@ -5,11 +5,11 @@
 use std::sync::Arc;
 
 use crate::clip::block::{BlockBuffers, BlockKernels, BlockState, NormBuffers};
-use crate::clip::ops::product;
+use crate::clip::ops::{operands, product};
 use crate::clip::weights::{ClipWeights, HEAD_WIDTH};
 use crate::cpu::clip::LN_EPS;
 use crate::error::Result;
-use crate::gpu::kernels::{self, layer_norm_bwd, layer_norm_fwd, matmul_tiled, patchify};
+use crate::gpu::kernels::{self, layer_norm_bwd, layer_norm_fwd, patchify};
 use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 use crate::vgg::ops::{elementwise, need};
 
@@ -223,8 +223,4 @@ impl VisionTower {
     fn last(&self) -> &Buffer {
         self.xs.last().expect("xs holds ln_pre's output at least")
     }
-}
-
-fn operands<'a>(a: Binding<'a>, b: Binding<'a>, c: Binding<'a>) -> matmul_tiled::Bindings<'a> {
-    matmul_tiled::Bindings { a, b, c }
 }

@@ -318,6 +318,17 @@ fn softmax_fwd_and_bwd_match_cpu_and_finite_differences() {
     }
 }
 
+/// `kernel`'s pipeline with its boolean specialization constant `flag` set to `value`.
+fn flagged(
+    ctx: &crate::common::Gpu,
+    kernel: &'static stylecity::gpu::kernel::KernelInfo,
+    flag: &'static str,
+    value: bool,
+) -> stylecity::gpu::Pipeline {
+    stylecity::gpu::Pipeline::compute(ctx, kernel, &[stylecity::gpu::Spec::bool(flag, value)])
+        .unwrap()
+}
+
 /// Random weights of a linear layer, small enough that deep products stay O(1).
 fn random_linear(seed: u64, inputs: usize, outputs: usize) -> stylecity::clip::weights::Linear {
     let bound = 1.0 / (inputs as f32).sqrt();
@@ -335,16 +346,9 @@ fn attention_heads_and_add_bias_match_cpu() {
     use stylecity::cpu::add_bias::add_bias;
     use stylecity::cpu::attention_heads::attention_heads;
     use stylecity::gpu::kernels::{self, add_bias as bias, attention_heads as heads};
-    use stylecity::gpu::{Pipeline, Spec};
+    use stylecity::gpu::Pipeline;
     let ctx = gpu();
-    let pipe = |merge| {
-        Pipeline::compute(
-            &ctx,
-            &kernels::ATTENTION_HEADS,
-            &[Spec::bool("MERGE", merge)],
-        )
-        .unwrap()
-    };
+    let pipe = |merge| flagged(&ctx, &kernels::ATTENTION_HEADS, "MERGE", merge);
     let (split, merge) = (pipe(false), pipe(true));
     // Token-major rows wider than the heads, the heads at an odd offset, as K sits in QKV.
     for &(tokens, nheads, hw) in &[(7, 3, 5), (50, 4, 8), (77, 1, 1)] {
@@ -660,16 +664,8 @@ fn vision_tower_fwd_and_bwd_match_cpu_and_finite_differences() {
 fn patchify_fwd_and_bwd_match_cpu() {
     use stylecity::cpu::patchify::{patchify_bwd, patchify_fwd};
     use stylecity::gpu::kernels::{self, patchify};
-    use stylecity::gpu::{Pipeline, Spec};
     let ctx = gpu();
-    let pipe = |backward| {
-        Pipeline::compute(
-            &ctx,
-            &kernels::PATCHIFY,
-            &[Spec::bool("BACKWARD", backward)],
-        )
-        .unwrap()
-    };
+    let pipe = |backward| flagged(&ctx, &kernels::PATCHIFY, "BACKWARD", backward);
     let (fwd, bwd) = (pipe(false), pipe(true));
     // ViT-B/32's 224² in 32-px patches, and odd sides and patches.
     for &(size, p) in &[(224usize, 32usize), (21, 7), (5, 1), (9, 9)] {
