@@ -9,6 +9,7 @@
 pub mod attention;
 pub mod block;
 pub mod ops;
+pub mod text;
 pub mod tokenizer;
 pub mod vision;
 pub mod weights;

@@ -5,6 +5,7 @@
 //! reference beside it.
 
 use super::attention_heads::attention_heads;
+use super::embed_tokens::EmbedTokens;
 use super::layer_norm::LayerNormFwd;
 use super::matmul_tiled::matmul_tiled_batched;
 use super::quick_gelu::QuickGeluFwd;
@@ -13,7 +14,9 @@ use crate::clip::attention::{heads_push, scale};
 use crate::clip::ops::product;
 use crate::clip::tokenizer::Tokens;
 use crate::clip::weights::{Block, ClipWeights, Linear, Norm, HEAD_WIDTH};
-use crate::gpu::kernels::{add_bias, layer_norm_fwd, patchify, quick_gelu_fwd, softmax_fwd};
+use crate::gpu::kernels::{
+    add_bias, embed_tokens, layer_norm_fwd, patchify, quick_gelu_fwd, softmax_fwd,
+};
 
 /// CLIP's layer norm epsilon (torch's default).
 pub const LN_EPS: f32 = 1e-5;
@@ -144,13 +147,20 @@ pub fn block(x: &mut [f32], b: &Block, tokens: usize, causal: bool) {
     }
 }
 
-/// Row `row` of `x` (`[_, width]`) times `proj` (`[width, embed]`).
+/// Row `row` of `x` (`[_, width]`) times `proj` (`[width, embed]`), the tiled matmul of one row.
 fn project(x: &[f32], row: usize, proj: &[f32], width: usize) -> Vec<f32> {
     let embed = proj.len() / width;
-    let xr = &x[row * width..(row + 1) * width];
-    (0..embed)
-        .map(|e| (0..width).map(|i| xr[i] * proj[i * embed + e]).sum())
-        .collect()
+    let mut out = vec![0.0; embed];
+    let push = product(1, embed, width);
+    super::matmul_tiled::matmul_tiled(
+        &x[row * width..][..width],
+        proj,
+        &mut out,
+        &push,
+        false,
+        false,
+    );
+    out
 }
 
 /// The image tower: `image` is CLIP's preprocessed input, `[3, size, size]` planar RGB, already
@@ -199,19 +209,28 @@ pub fn encode_text(w: &ClipWeights, tokens: &Tokens) -> Vec<f32> {
     let (n, width) = (c.context, c.text_width);
     assert_eq!(n, tokens.len(), "CLIP's context is the tokenizer's");
     let mut x = vec![0.0; n * width];
-    for (t, &id) in tokens.iter().enumerate() {
-        let id = id as usize;
-        for i in 0..width {
-            x[t * width + i] =
-                w.text.token_embedding[id * width + i] + w.text.positional_embedding[t * width + i];
-        }
-    }
+    let b = EmbedTokens {
+        ids: tokens,
+        table: &w.text.token_embedding,
+        positions: &w.text.positional_embedding,
+        x: &mut x,
+    };
+    let push = embed_tokens::Push {
+        tokens: n as u32,
+        width: width as u32,
+    };
+    super::embed_tokens::embed_tokens(b, &push);
     for b in &w.text.blocks {
         block(&mut x, b, n, true);
     }
     layer_norm(&mut x, &w.text.ln_final);
-    let end = (0..n).max_by_key(|&t| tokens[t]).unwrap_or(0);
-    project(&x, end, &w.text.projection, width)
+    project(&x, end_token(tokens), &w.text.projection, width)
+}
+
+/// The end-of-text token's position, where the text tower is pooled: CLIP finds it as the
+/// largest id.
+pub fn end_token(tokens: &Tokens) -> usize {
+    (0..tokens.len()).max_by_key(|&t| tokens[t]).unwrap_or(0)
 }
 
 /// Cosine similarity of two embeddings.

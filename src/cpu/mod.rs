@@ -6,6 +6,7 @@ pub mod atlas_sample;
 pub mod attention_heads;
 pub mod clip;
 pub mod copy;
+pub mod embed_tokens;
 pub mod field_fwd;
 pub mod field_train;
 pub mod layer_norm;

@@ -711,3 +711,104 @@ fn patchify_fwd_and_bwd_match_cpu() {
         );
     }
 }
+
+/// The text tower on the GPU against `cpu::clip::encode_text`, on a small random CLIP with
+/// CLIP's vocabulary and context fed by the real tokenizer; ids outside the vocabulary refused.
+#[test]
+fn text_tower_fwd_matches_cpu() {
+    use stylecity::clip::text::TextTower;
+    use stylecity::clip::tokenizer::Tokenizer;
+    use stylecity::clip::weights::{ClipConfig, ClipWeights};
+    use stylecity::cpu::clip::encode_text;
+    let ctx = gpu();
+    let config = ClipConfig {
+        embed: 24,
+        image_size: 32,
+        patch: 16,
+        vision_width: 64,
+        vision_layers: 1,
+        context: 77,
+        vocab: 49408,
+        text_width: 64,
+        text_layers: 2,
+    };
+    let weights = ClipWeights::random(config, 5).unwrap();
+    let tower = TextTower::new(&ctx, &weights).unwrap();
+    let tokenizer = Tokenizer::bundled().unwrap();
+    let eb = Buffer::new(
+        &ctx,
+        "embedding",
+        BufferDesc::storage(4 * config.embed as u64),
+    )
+    .unwrap();
+    let tol = Tol {
+        abs: 1e-5,
+        rel: 1e-4,
+    }
+    .summing(4 * 64 + 77);
+    for text in ["a city at night with lit windows", "a photo of a city"] {
+        let tokens = tokenizer.tokenize(text).unwrap();
+        let prompt = tower.prompt(&ctx, &tokens).unwrap();
+        ctx.submit(|rec| tower.forward(rec, &prompt, eb.bind()))
+            .unwrap();
+        let got: Vec<f32> = ctx.readback(&eb, 0, config.embed).unwrap();
+        assert_close(text, &got, &encode_text(&weights, &tokens), tol);
+    }
+    let mut bad = tokenizer.tokenize("a city").unwrap();
+    bad[1] = 49408;
+    let err = tower
+        .prompt(&ctx, &bad)
+        .err()
+        .expect("an id past the vocabulary");
+    assert!(err.to_string().contains("token id 49408"), "{err}");
+}
+
+#[test]
+fn embed_tokens_matches_cpu() {
+    use stylecity::cpu::embed_tokens::{embed_tokens, EmbedTokens};
+    use stylecity::gpu::kernels::{self, embed_tokens as embed};
+    let ctx = gpu();
+    let pipeline = stylecity::gpu::Pipeline::compute(&ctx, &kernels::EMBED_TOKENS, &[]).unwrap();
+    for &(tokens, width, vocab) in &[(7usize, 257usize, 13u32), (1, 1, 1), (77, 64, 300)] {
+        let seed = 3000 + width as u64;
+        let ids: Vec<u32> = (0..tokens as u32).map(|t| (t * 7 + 3) % vocab).collect();
+        let table = random_f32(seed, vocab as usize * width, -1.0, 1.0);
+        let positions = random_f32(seed + 1, tokens * width, -1.0, 1.0);
+        let buf = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
+        let (ib, tb, pb) = (
+            ctx.buffer_from("ids", &ids).unwrap(),
+            buf("table", &table),
+            buf("positions", &positions),
+        );
+        let xb = Buffer::new(&ctx, "x", BufferDesc::storage(4 * (tokens * width) as u64)).unwrap();
+        let push = embed::Push {
+            tokens: tokens as u32,
+            width: width as u32,
+        };
+        ctx.submit(|rec| {
+            let b = embed::Bindings {
+                ids: ib.bind(),
+                table: tb.bind(),
+                positions: pb.bind(),
+                x: xb.bind(),
+            };
+            rec.run_threads(&pipeline, &b, &push, [(tokens * width) as u32, 1, 1])
+        })
+        .unwrap();
+        let mut x = vec![0.0; tokens * width];
+        let b = EmbedTokens {
+            ids: &ids,
+            table: &table,
+            positions: &positions,
+            x: &mut x,
+        };
+        embed_tokens(b, &push);
+        let got: Vec<f32> = ctx.readback(&xb, 0, tokens * width).unwrap();
+        assert_close(
+            &format!("embed_tokens {tokens}x{width}"),
+            &got,
+            &x,
+            Tol::F32,
+        );
+    }
+}
