@@ -1,8 +1,8 @@
 //! Reference of CLIP's two towers (OpenAI's ViT image encoder and causal text encoder), in the
-//! layout the Vulkan kernels will take: activations are `[tokens, width]` row-major, weights as
-//! torch stores them (`[out, in]`). Each operation is its own function, one per kernel to come
-//! (`layer_norm`, `linear`, `attention` with `cpu::softmax`, `quick_gelu`), so that each kernel's test can hold its
-//! reference beside it.
+//! layout the Vulkan kernels take: activations are `[tokens, width]` row-major, weights as torch
+//! stores them (`[out, in]`). Each operation (`layer_norm`, `linear`, `attention`,
+//! `self_attention`, `block`, `quick_gelu`) composes the kernels' own references in the order
+//! `src/clip/` runs the kernels, so that each GPU test holds its reference beside it.
 
 use super::attention_heads::attention_heads;
 use super::embed_tokens::EmbedTokens;
