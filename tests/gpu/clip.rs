@@ -812,3 +812,50 @@ fn embed_tokens_matches_cpu() {
         );
     }
 }
+
+/// Shapes that cannot run are refused with the reason, before anything is recorded.
+#[test]
+fn clip_kernels_refuse_bad_shapes() {
+    use stylecity::clip::attention::{Attention, AttentionState, AttentionWeights};
+    use stylecity::clip::ops::{LinearBuffers, Softmax};
+    use stylecity::gpu::kernels::softmax_fwd;
+    let ctx = gpu();
+    let err = AttentionState::new(&ctx, 7, 30, 4, false)
+        .err()
+        .expect("30 is not 4 heads");
+    assert!(
+        err.to_string().contains("the width in whole heads"),
+        "{err}"
+    );
+    // Projections of width 16 for attention of width 32.
+    let kernel = Attention::new(&ctx).unwrap();
+    let state = AttentionState::new(&ctx, 7, 32, 4, false).unwrap();
+    let (inp, outp) = (
+        LinearBuffers::upload(&ctx, "in", &random_linear(1, 16, 48)).unwrap(),
+        LinearBuffers::upload(&ctx, "out", &random_linear(2, 16, 16)).unwrap(),
+    );
+    let w = AttentionWeights {
+        in_proj: inp.view(),
+        out_proj: outp.view(),
+    };
+    let x = Buffer::new(&ctx, "x", BufferDesc::storage(4 * 7 * 32)).unwrap();
+    let err = ctx
+        .submit(|rec| kernel.forward(rec, &w, x.bind(), x.bind(), &state))
+        .unwrap_err();
+    assert!(err.to_string().contains("in_proj is (48, 16)"), "{err}");
+    let softmax = Softmax::new(&ctx).unwrap();
+    let push = softmax_fwd::Push {
+        rows: 3,
+        width: 0,
+        scale: 1.0,
+        causal: 1,
+    };
+    let b = softmax_fwd::Bindings {
+        x: x.bind(),
+        y: x.bind(),
+    };
+    let err = ctx
+        .submit(|rec| softmax.forward(rec, &b, &push))
+        .unwrap_err();
+    assert!(err.to_string().contains("width 0"), "{err}");
+}
