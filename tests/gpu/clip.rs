@@ -9,6 +9,12 @@ use stylecity::gpu::{Buffer, BufferDesc};
 
 use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD};
 
+/// Σ a·b in f64: the loss L = Σ dy·y whose differences check a gradient are then the
+/// gradient's alone.
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
+}
+
 /// The reference forward: y and the rows' stats.
 fn reference(x: &[f32], weight: &[f32], bias: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
     let (mut y, mut stats) = (vec![0.0; x.len()], vec![0.0; 2 * rows]);
@@ -110,10 +116,7 @@ fn layer_norm_fwd_and_bwd_match_cpu_and_finite_differences() {
             // L = Σ dy·y in f64, so that its differences are the gradient's alone.
             let f = |xs: &[f32]| {
                 let (y, _) = reference(xs, &weight, &bias, rows);
-                y.iter()
-                    .zip(&dy)
-                    .map(|(&a, &b)| a as f64 * b as f64)
-                    .sum::<f64>()
+                dot(&y, &dy)
             };
             check_gradient(
                 &format!("{what} dx"),
@@ -190,10 +193,7 @@ fn quick_gelu_fwd_and_bwd_match_cpu_and_finite_differences() {
                     QuickGeluFwd { x: xs, y: &mut y },
                     &qfwd::Push { n: n as u32 },
                 );
-                y.iter()
-                    .zip(&dy)
-                    .map(|(&a, &b)| a as f64 * b as f64)
-                    .sum::<f64>()
+                dot(&y, &dy)
             };
             check_gradient(
                 &format!("quick_gelu {n} dx"),
@@ -296,13 +296,7 @@ fn softmax_fwd_and_bwd_match_cpu_and_finite_differences() {
             assert!(masked.clone().all(|i| got_y[i] == 0.0 && got_dx[i] == 0.0));
         }
         if n <= 64 {
-            let f = |xs: &[f32]| {
-                forward(xs)
-                    .iter()
-                    .zip(&dy)
-                    .map(|(&a, &b)| a as f64 * b as f64)
-                    .sum::<f64>()
-            };
+            let f = |xs: &[f32]| dot(&forward(xs), &dy);
             check_gradient(
                 &format!("{what} dx"),
                 f,
@@ -487,13 +481,7 @@ fn attention_fwd_and_bwd_match_cpu_and_finite_differences() {
         assert_close(&format!("{what} y"), &got_y, &reference(&x), tol);
         let got_dx: Vec<f32> = ctx.readback(&dxb, 0, tokens * width).unwrap();
         // L = Σ dy·y in f64, so that its differences are the gradient's alone.
-        let loss = |xs: &[f32]| {
-            reference(xs)
-                .iter()
-                .zip(&dy)
-                .map(|(&a, &b)| a as f64 * b as f64)
-                .sum::<f64>()
-        };
+        let loss = |xs: &[f32]| dot(&reference(xs), &dy);
         if tokens * width <= 36 {
             let tol = Tol {
                 abs: 2e-3,
@@ -515,14 +503,10 @@ fn check_directional(what: &str, loss: impl Fn(&[f32]) -> f64, x: &[f32], grad: 
         let at =
             |sign: f32| -> Vec<f32> { x.iter().zip(&u).map(|(&a, &b)| a + sign * h * b).collect() };
         let fd = (loss(&at(1.0)) - loss(&at(-1.0))) / (2.0 * h as f64);
-        let dot: f64 = grad
-            .iter()
-            .zip(&u)
-            .map(|(&g, &b)| g as f64 * b as f64)
-            .sum();
+        let along = dot(grad, &u);
         assert!(
-            (fd - dot).abs() <= 1e-3 + 1e-2 * fd.abs(),
-            "{what}: grad·u = {dot}, finite differences {fd}"
+            (fd - along).abs() <= 1e-3 + 1e-2 * fd.abs(),
+            "{what}: grad·u = {along}, finite differences {fd}"
         );
     }
 }
@@ -585,13 +569,7 @@ fn block_fwd_and_bwd_match_cpu_and_finite_differences() {
         .summing(4 * width + tokens);
         assert_close(&format!("{what} y"), &got_y, &reference(&x), tol);
         let got_dx: Vec<f32> = ctx.readback(&dxb, 0, tokens * width).unwrap();
-        let loss = |xs: &[f32]| {
-            reference(xs)
-                .iter()
-                .zip(&dy)
-                .map(|(&a, &b)| a as f64 * b as f64)
-                .sum::<f64>()
-        };
+        let loss = |xs: &[f32]| dot(&reference(xs), &dy);
         check_directional(&format!("{what} dx"), loss, &x, &got_dx, seed + 60);
     }
 }
@@ -650,13 +628,7 @@ fn vision_tower_fwd_and_bwd_match_cpu_and_finite_differences() {
         tol,
     );
     let got_d: Vec<f32> = ctx.readback(&dib, 0, n).unwrap();
-    let loss = |xs: &[f32]| {
-        encode_image(&weights, xs)
-            .iter()
-            .zip(&d_embedding)
-            .map(|(&a, &b)| a as f64 * b as f64)
-            .sum::<f64>()
-    };
+    let loss = |xs: &[f32]| dot(&encode_image(&weights, xs), &d_embedding);
     check_directional("d image", loss, &image, &got_d, 42);
 }
 
@@ -708,6 +680,12 @@ fn patchify_fwd_and_bwd_match_cpu() {
             &got,
             &d_image,
             Tol::F32,
+        );
+        // The backward is the forward's adjoint, <P x, d> = <x, Pᵀ d>: it is the gradient.
+        let (lhs, rhs) = (dot(&patches, &d_patches), dot(&image, &got));
+        assert!(
+            (lhs - rhs).abs() < 1e-9 * values as f64,
+            "adjoint: {lhs} against {rhs}"
         );
     }
 }
