@@ -11,8 +11,24 @@ use stylecity::scene::RenderScene;
 
 const BIN: &str = env!("CARGO_BIN_EXE_stylecity");
 
+/// The bundled style photo at half size (256×192): `job plan` runs VGG-19 over the whole style
+/// image for the shared patch bank, and the flow, not the bank, is under test here.
 fn style() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png")
+    static SMALL: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    SMALL
+        .get_or_init(|| {
+            let photo =
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
+            let small = image::open(photo).unwrap().resize_exact(
+                256,
+                192,
+                image::imageops::FilterType::Triangle,
+            );
+            let path = Path::new(env!("CARGO_TARGET_TMPDIR")).join("job_style_256.png");
+            small.save(&path).unwrap();
+            path
+        })
+        .clone()
 }
 
 fn stylecity(args: &[&str]) -> Output {

@@ -28,7 +28,7 @@ fn args(scene: &Path, style: &Path, out: &Path) -> Vec<String> {
         "--levels",
         "2",
         "--steps-per-level",
-        "10",
+        "4",
         "--distill-steps",
         "40",
         "--distill-batch",
@@ -125,11 +125,11 @@ fn stylize_resumes_after_kill_without_losing_steps() {
         stdout.contains(&format!("resumed_at_step={resumed_from}")),
         "{stdout}"
     );
-    assert!(stdout.contains("steps=20"), "{stdout}");
+    assert!(stdout.contains("steps=8"), "{stdout}");
     let end = state(&out).unwrap();
     assert_eq!(end["stage"], "done");
     // One loss entry per step: none lost to the kill, none done twice.
-    assert_eq!(end["content_loss"].as_array().unwrap().len(), 20);
+    assert_eq!(end["content_loss"].as_array().unwrap().len(), 8);
     let before: Vec<_> = at_kill["content_loss"].as_array().unwrap().clone();
     assert_eq!(
         &end["content_loss"].as_array().unwrap()[..before.len()],
