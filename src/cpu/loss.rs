@@ -128,12 +128,10 @@ pub struct Loss {
     pub content: f64,
     pub style: f64,
     pub semantic: f64,
+    pub colour: f64,
     pub grad: Vec<f32>,
 }
 
-/// `PerceptualLoss::eval` of `z` against the features of `content` (an image of z's size) and
-/// the statistics of `style`, under `mask` (z's width×height) if given, with the semantic term
-/// if `semantics` are given, in the order the GPU takes: forward, the terms and their
 /// One mean/std style term at a tap, the global and the per-class ones alike (as
 /// `loss::meanstd_term` on the GPU): λ·Σ_c (Δμ² + Δσ²) / (C·unit²) of the `weight`-masked
 /// [C][pixels] features `feat` against `target`, its gradient added into `grad`. `shape` is
@@ -166,7 +164,27 @@ fn meanstd_term(
     lambda * style_term(&mean_std(&moments), target) / norm
 }
 
-/// gradients at each tap, backward.
+/// A tap's features in `trace` (of an image of width×height), [C][pixels], with C and the
+/// tap's width and height.
+fn tap_features(
+    trace: &vgg::Trace,
+    tap: Tap,
+    width: usize,
+    height: usize,
+) -> (&[f32], usize, usize, usize) {
+    match tap.stage() {
+        Some(s) => {
+            let (f, c, w, h) = &trace.outputs[s];
+            (f, *c, *w, *h)
+        }
+        None => (&trace.input, 3, width, height),
+    }
+}
+
+/// `PerceptualLoss::eval` of `z` against the features of `content` (an image of z's size) and
+/// the statistics of `style`, under `mask` (z's width×height) if given, with the semantic term
+/// if `semantics` are given and the colour term if `cfg.colour_weight` is not 0, in the order
+/// the GPU takes: forward, the terms and their gradients at each tap, backward.
 pub fn perceptual_loss(
     weights: &VggWeights,
     cfg: &LossConfig,
@@ -178,7 +196,7 @@ pub fn perceptual_loss(
 ) -> Loss {
     let (affine, convs) = (weights.preprocess().affine(), weights.convs());
     let taps = || cfg.style_taps.iter().chain([&cfg.content_tap]);
-    let stages = taps().map(|t| t.stage()).max().expect("a tap") + 1;
+    let stages = taps().map(|t| t.stages()).max().expect("a tap");
     let (w, h) = (z.width, z.height);
     let zt = vgg::forward(convs, &affine, z.data, w, h, stages);
     let ct = vgg::forward(convs, &affine, content, w, h, stages);
@@ -203,8 +221,9 @@ pub fn perceptual_loss(
         weight.map_or(positions as f64, |w| w.iter().map(|&v| v as f64).sum())
     };
 
-    let mut grads = vec![Vec::new(); stages];
-    let ci = cfg.content_tap.stage();
+    // Per tap, by `Tap::stages`: the input's gradient first, then each stage's.
+    let mut grads = vec![Vec::new(); stages + 1];
+    let ci = cfg.content_tap.stage().expect("a VGG content tap");
     let (feat, c, tw, th) = &zt.outputs[ci];
     let positions = tw * th;
     let weight = weight_at(cfg.content_tap);
@@ -234,7 +253,7 @@ pub fn perceptual_loss(
         .map(|(i, &v)| w_of(i) * v as f64)
         .sum();
     let content_loss = cfg.content_weight as f64 * weighted / norm;
-    grads[ci] = g;
+    grads[ci + 1] = g;
 
     // The style image's weights: without its sky, and per class present at every style tap.
     let pools = cfg
@@ -255,23 +274,36 @@ pub fn perceptual_loss(
             .map(|l| l[tap.pools() as usize].0.as_slice())
     };
 
-    let mut style_loss = 0.0;
-    for &tap in &cfg.style_taps {
-        let s = tap.stage();
-        let (feat, c, tw, th) = &zt.outputs[s];
-        let (c, pixels) = (*c, tw * th);
-        let (sfeat, _, sw, sh) = &st.outputs[s];
+    // The style taps, then the input when the colour term is on: its global form without
+    // labels, and always mean/std.
+    let colour_w = cfg.colour_weight as f64;
+    let colour = (colour_w != 0.0).then_some(Tap::Input);
+    let stat_taps: Vec<Tap> = cfg.style_taps.iter().copied().chain(colour).collect();
+    let (mut style_loss, mut colour_loss) = (0.0, 0.0);
+    for &tap in &stat_taps {
+        let (feat, c, tw, th) = tap_features(&zt, tap, w, h);
+        let pixels = tw * th;
+        let (sfeat, _, sw, sh) = tap_features(&st, tap, style.width, style.height);
         let weight = weight_at(tap);
         let sum_w = sum_of(weight, pixels);
-        if grads[s].is_empty() {
-            grads[s] = vec![0.0; feat.len()];
+        let g = &mut grads[tap.stages()];
+        if g.is_empty() {
+            *g = vec![0.0; feat.len()];
+        }
+        if tap == Tap::Input {
+            if semantics.is_none() {
+                let target = mean_std(&masked_moments(sfeat, whole_at(tap), c, sw * sh));
+                let shape = (c, pixels, unit2);
+                colour_loss += meanstd_term(feat, weight, &target, shape, colour_w, g);
+            }
+            continue;
         }
         let style_w = cfg.style_weight as f64;
         match cfg.style {
             StyleKind::MeanStd => {
                 let target = mean_std(&masked_moments(sfeat, whole_at(tap), c, sw * sh));
                 let shape = (c, pixels, unit2);
-                style_loss += meanstd_term(feat, weight, &target, shape, style_w, &mut grads[s]);
+                style_loss += meanstd_term(feat, weight, &target, shape, style_w, g);
             }
             StyleKind::Gram => {
                 // The style image's G = F·Fᵀ / HW; z's raw F·diag(w)·Fᵀ and dL/dF = D·F·diag(w).
@@ -280,7 +312,7 @@ pub fn perceptual_loss(
                 matmul_tiled(sfeat, sfeat, &mut target, &push, false, true);
                 let inv = 1.0 / (sw * sh) as f32;
                 target.iter_mut().for_each(|t| *t *= inv);
-                let mut fw = feat.clone();
+                let mut fw = feat.to_vec();
                 if let Some(weight) = weight {
                     mask_features(feat, weight, &mut fw);
                 }
@@ -305,34 +337,40 @@ pub fn perceptual_loss(
                     k: c as u32,
                     accumulate: 1,
                 };
-                matmul_tiled(&diff, &fw, &mut grads[s], &push, false, false);
+                matmul_tiled(&diff, &fw, g, &push, false, false);
             }
         }
     }
 
+    // Per class: the semantic term at the style taps, the colour term at the input.
     let mut semantic_loss = 0.0;
     let view_classes = semantics.map_or(Vec::new(), |s| class_masks(s.view, mask, w, h, pools));
     for m in &view_classes {
         let find = |c| style_classes.iter().find(|k| k.class == c);
         let matched = m.class.rematch(|c| find(c).is_some()).and_then(find);
-        for &tap in &cfg.style_taps {
-            let Some(weight) = m.at(tap) else { continue };
-            let s = tap.stage();
-            let (feat, c, tw, th) = &zt.outputs[s];
-            let (c, pixels) = (*c, tw * th);
-            let (sfeat, _, sw, sh) = &st.outputs[s];
+        for &tap in &stat_taps {
+            let (lambda, sum) = match tap {
+                Tap::Input => (colour_w, &mut colour_loss),
+                _ => (cfg.semantic_weight as f64, &mut semantic_loss),
+            };
+            let Some(weight) = m.at(tap).filter(|_| lambda != 0.0) else {
+                continue;
+            };
+            let (feat, c, tw, th) = tap_features(&zt, tap, w, h);
+            let (sfeat, _, sw, sh) = tap_features(&st, tap, style.width, style.height);
             let style_weight = matched.map_or(whole_at(tap), |k| k.at(tap));
             let target = mean_std(&masked_moments(sfeat, style_weight, c, sw * sh));
-            let lambda = cfg.semantic_weight as f64;
-            let shape = (c, pixels, unit2);
-            semantic_loss +=
-                meanstd_term(feat, Some(weight), &target, shape, lambda, &mut grads[s]);
+            let shape = (c, tw * th, unit2);
+            let g = &mut grads[tap.stages()];
+            *sum += meanstd_term(feat, Some(weight), &target, shape, lambda, g);
         }
     }
+    let grad_input = grads.remove(0);
     Loss {
         content: content_loss,
         style: style_loss,
         semantic: semantic_loss,
-        grad: vgg::backward(convs, &affine, &zt, grads, w, h),
+        colour: colour_loss,
+        grad: vgg::backward(convs, &affine, &zt, grads, grad_input, w, h),
     }
 }

@@ -274,13 +274,15 @@ pub fn forward(
     Trace { input, outputs }
 }
 
-/// dL/dRGB from dL/d(stage outputs) (`grads[s]`, empty where a stage has no loss term), back
-/// through the stages `trace` ran, in the order the GPU does.
+/// dL/dRGB from dL/d(stage outputs) (`grads[s]`, empty where a stage has no loss term) and
+/// dL/d(network input) (`grad_input`, the input tap's; empty without one), back through the
+/// stages `trace` ran, in the order the GPU does.
 pub fn backward(
     convs: &[Conv3x3],
     affine: &ChannelAffine,
     trace: &Trace,
     mut grads: Vec<Vec<f32>>,
+    mut grad_input: Vec<f32>,
     width: usize,
     height: usize,
 ) -> Vec<f32> {
@@ -290,7 +292,9 @@ pub fn backward(
             *g = vec![0.0; out.len()];
         }
     }
-    let mut grad_input = vec![0.0; width * height * 3];
+    if grad_input.is_empty() {
+        grad_input = vec![0.0; width * height * 3];
+    }
     for s in (0..stages).rev() {
         let (src, c, w, h) = if s == 0 {
             (trace.input.as_slice(), 3, width, height)
@@ -308,12 +312,13 @@ pub fn backward(
             }
             Stage::Pool => maxpool2x2_bwd(src, &g, &mut below, c, w, h, false),
         }
-        if s == 0 {
-            grad_input = below;
+        let into = if s == 0 {
+            &mut grad_input
         } else {
-            for (a, b) in grads[s - 1].iter_mut().zip(&below) {
-                *a += b;
-            }
+            &mut grads[s - 1]
+        };
+        for (a, b) in into.iter_mut().zip(&below) {
+            *a += b;
         }
     }
     let mut grad_rgb = vec![0.0; width * height * 3];

@@ -43,6 +43,13 @@
 //! and the taps where each has a term, each a mean over the channels), on the same
 //! weighted-moment kernels. With style labels the global term's style statistics leave out the style image's
 //! sky, as z's leave out the scene's (paper §3.3). Both take the mean/std statistic.
+//!
+//! The colour term (not the paper's: its VGG taps barely move mean colour, README "Where the
+//! colours are held back") is the same mean/std distance at [`Tap::Input`], the network's
+//! preprocessed input, so its 3 "channels" are the image's colours per unit of the 0-1 image:
+//! `colour_weight · mean_ch (Δμ_ch² + Δσ_ch²)` per view class against its matched style class,
+//! summed over the classes like the semantic term, or once over the whole (masked) view
+//! without labels. Its gradient is added into the input gradient ([`Network::backward`]).
 
 pub mod kernels;
 pub mod matting;
@@ -65,6 +72,9 @@ use kernels::LossKernels;
 /// a ReLU that never fires) have a finite gradient.
 pub const STD_EPS: f32 = 1e-5;
 
+/// λ_col's default, chosen by measurement (README, "Where the colours are held back").
+pub const COLOUR_WEIGHT: f32 = 10.0;
+
 /// Which style statistic is matched.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StyleKind {
@@ -80,6 +90,9 @@ pub struct LossConfig {
     pub style_weight: f32,
     /// λ_ls, the weight of the local semantic style term (used when labels are given).
     pub semantic_weight: f32,
+    /// λ_col, the weight of the colour term: mean/std at [`Tap::Input`], per class with labels
+    /// as the semantic term is, over the whole view without (0 leaves it out).
+    pub colour_weight: f32,
     pub style: StyleKind,
     pub content_tap: Tap,
     pub style_taps: Vec<Tap>,
@@ -91,6 +104,7 @@ impl Default for LossConfig {
             content_weight: 10.0,
             style_weight: 1.0,
             semantic_weight: 0.1,
+            colour_weight: COLOUR_WEIGHT,
             style: StyleKind::MeanStd,
             content_tap: Tap::Relu4_2,
             style_taps: vec![Tap::Relu2_1, Tap::Relu3_1, Tap::Relu4_1],
@@ -144,6 +158,7 @@ pub struct LossValue {
     pub content: f32,
     pub style: f32,
     pub semantic: f32,
+    pub colour: f32,
     pub total: f32,
     pub grad: Vec<f32>,
 }
@@ -165,13 +180,23 @@ pub struct PerceptualLoss {
 }
 
 /// One style term of an evaluation: z's statistics at `layer`'s tap under `weight` (every
-/// position 1 without one; Σw `sum_w`) against `layer`, weighed by `lambda`. The global term
-/// has one per style tap, the semantic term one per class and tap.
+/// position 1 without one; Σw `sum_w`) against `layer`, weighed by `lambda`, counted in
+/// `term`. The global term has one per style tap, the semantic term one per class and tap,
+/// the colour term one per class (or one for the view without labels) at [`Tap::Input`].
 struct StyleTerm<'a> {
     layer: &'a StyleLayer,
     weight: Option<&'a Buffer>,
     sum_w: f32,
     lambda: f32,
+    term: Term,
+}
+
+/// Which of [`LossValue`]'s figures a style term adds to.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Term {
+    Style,
+    Semantic,
+    Colour,
 }
 
 /// A tap's features in `acts`, [channels][positions], with those two sizes.
@@ -193,9 +218,20 @@ impl PerceptualLoss {
                 "the style loss needs at least one tap".into(),
             ));
         }
-        let terms = [cfg.content_weight, cfg.style_weight, cfg.semantic_weight];
+        let terms = [
+            cfg.content_weight,
+            cfg.style_weight,
+            cfg.semantic_weight,
+            cfg.colour_weight,
+        ];
         if !terms.iter().all(|w| w.is_finite()) {
             return Err(Error::InvalidInput("loss weights must be finite".into()));
+        }
+        if cfg.content_tap == Tap::Input || cfg.style_taps.contains(&Tap::Input) {
+            return Err(Error::InvalidInput(
+                "the input is the colour term's tap (colour_weight), not a content or style tap"
+                    .into(),
+            ));
         }
         let net = Network::new(ctx, weights)?;
         let taps = [cfg.style_taps.as_slice(), &[cfg.content_tap]].concat();
@@ -226,7 +262,7 @@ impl PerceptualLoss {
         labels: Option<&[u8]>,
     ) -> Result<StyleTargets> {
         check_rgb("an RGB image", rgb, width, height)?;
-        let taps = &self.cfg.style_taps;
+        let taps = &self.statistics_taps();
         let (w, h) = (width as usize, height as usize);
         // The weights at every tap of the whole image (less its sky with labels; every pixel 1
         // without) and of each class.
@@ -261,13 +297,12 @@ impl PerceptualLoss {
             .chain(classes.iter().map(|(_, w)| w))
             .collect();
         // Per set and tap: the (Σw, mean, M2) triplets, or the raw Gram product F·Fᵀ.
-        let kind = self.cfg.style;
         let stats = self.ctx.submit(|rec| {
             self.net.forward(rec, &acts)?;
             let mut stats = Vec::new();
             for (&tap, weight) in sets.iter().flat_map(|weights| taps.iter().zip(*weights)) {
                 let (feat, c, pixels) = features(&acts, tap)?;
-                stats.push(match kind {
+                stats.push(match self.kind_at(tap) {
                     StyleKind::MeanStd => {
                         self.kernels
                             .moments(rec, feat, weight.as_ref(), c, pixels)?
@@ -282,6 +317,7 @@ impl PerceptualLoss {
             let mut layers = Vec::new();
             for (&tap, stat) in taps.iter().zip(stats) {
                 let (_, c, pixels) = features(&acts, tap)?;
+                let kind = self.kind_at(tap);
                 let target = match kind {
                     StyleKind::MeanStd => self.read_mean_std(stat, c)?,
                     StyleKind::Gram => {
@@ -339,15 +375,31 @@ impl PerceptualLoss {
             )));
         }
         let style_taps: Vec<Tap> = style.layers.iter().map(|l| l.tap).collect();
-        if style_taps != cfg.style_taps || style.layers.iter().any(|l| l.kind != cfg.style) {
+        let want = self.statistics_taps();
+        if style_taps != want || style.layers.iter().any(|l| l.kind != self.kind_at(l.tap)) {
             return Err(Error::InvalidInput(format!(
-                "style targets are {:?} statistics of taps {style_taps:?}; this loss uses {:?} of {:?}",
+                "style targets are {:?} statistics of taps {style_taps:?}; this loss uses {:?} of {want:?}",
                 style.layers.first().map(|l| l.kind),
                 cfg.style,
-                cfg.style_taps
             )));
         }
         Ok(())
+    }
+
+    /// The taps whose statistics the style targets hold: the style taps, then the input when
+    /// the colour term is on.
+    fn statistics_taps(&self) -> Vec<Tap> {
+        let colour = (self.cfg.colour_weight != 0.0).then_some(Tap::Input);
+        self.cfg.style_taps.iter().copied().chain(colour).collect()
+    }
+
+    /// The statistic matched at `tap`: the configured one, but always mean/std for the colour
+    /// term (a 3×3 Gram matrix of colours would mix the channels' means into their spread).
+    fn kind_at(&self, tap: Tap) -> StyleKind {
+        match tap {
+            Tap::Input => StyleKind::MeanStd,
+            _ => self.cfg.style,
+        }
     }
 
     /// Checks `len` class ids (`what`) for the semantic term, which takes the mean/std
@@ -426,15 +478,22 @@ impl PerceptualLoss {
                 None => (None, features(acts, tap)?.2 as f32),
             })
         };
-        // Per class of the view: its weights at each style tap where it has enough of them,
-        // against the statistics of the class it is matched to.
+        // A class's terms are the semantic term at the style taps and, at the input, the
+        // colour term; without labels the colour term is the view's, as the global term is.
+        let class_term = |tap: Tap| match tap {
+            Tap::Input => (Term::Colour, cfg.colour_weight),
+            _ => (Term::Semantic, cfg.semantic_weight),
+        };
+        // Per class of the view: its weights at each tap where it has enough of them, against
+        // the statistics of the class it is matched to.
         let mut class_weights = Vec::new();
         if let Some(labels) = labels {
             let (w, h) = (self.width as usize, self.height as usize);
             let pools = self.check_labels(labels, w * h, "the view's labels")?;
             for m in semantic::class_masks(labels, mask, w, h, pools) {
                 for layer in style.matched(m.class) {
-                    if let Some(weight) = m.at(layer.tap) {
+                    let on = class_term(layer.tap).1 != 0.0;
+                    if let Some(weight) = m.at(layer.tap).filter(|_| on) {
                         let sum_w = m.levels[layer.tap.pools() as usize].1 as f32;
                         let buffer = self.ctx.buffer_from("class weight", weight)?;
                         class_weights.push((layer, buffer, sum_w));
@@ -442,25 +501,32 @@ impl PerceptualLoss {
                 }
             }
         }
-        // The global style term at each style tap, then the semantic term's.
+        // The global style term at each style tap (and the colour term without labels), then
+        // the classes'.
         let mut terms = Vec::new();
         for layer in &style.layers {
+            let (term, lambda) = match layer.tap {
+                Tap::Input if labels.is_some() => continue,
+                Tap::Input => (Term::Colour, cfg.colour_weight),
+                _ => (Term::Style, cfg.style_weight),
+            };
             let (weight, sum_w) = weight_of(layer.tap)?;
-            let lambda = cfg.style_weight;
             terms.push(StyleTerm {
                 layer,
                 weight,
                 sum_w,
                 lambda,
+                term,
             });
         }
         for (layer, weight, sum_w) in &class_weights {
-            let (weight, sum_w, lambda) = (Some(weight), *sum_w, cfg.semantic_weight);
+            let (term, lambda) = class_term(layer.tap);
             terms.push(StyleTerm {
                 layer,
-                weight,
-                sum_w,
+                weight: Some(weight),
+                sum_w: *sum_w,
                 lambda,
+                term,
             });
         }
         self.ctx.upload(acts.rgb(), 0, z)?;
@@ -512,7 +578,8 @@ impl PerceptualLoss {
         let mut values = Vec::new();
         for (term, m) in terms.iter().zip(&style_moments) {
             let layer = term.layer;
-            values.push(
+            values.push((
+                term.term,
                 term.lambda as f64
                     * match layer.kind {
                         StyleKind::MeanStd => {
@@ -525,18 +592,22 @@ impl PerceptualLoss {
                             Moments::from_partials(&partials)[0].mean / (unit2 * unit2)
                         }
                     },
-            );
+            ));
         }
-        let (global, classes) = values.split_at(style.layers.len());
         // Folded from +0: an empty sum (no labels) is 0, where `sum` gives -0.
-        let sum = |values: &[f64]| values.iter().fold(0.0, |s, v| s + v);
-        let (style_loss, semantic_loss) = (sum(global), sum(classes));
+        let sum = |of: Term| {
+            let values = values.iter().filter(|(t, _)| *t == of);
+            values.fold(0.0, |s, (_, v)| s + v)
+        };
+        let (style_loss, semantic_loss) = (sum(Term::Style), sum(Term::Semantic));
+        let colour_loss = sum(Term::Colour);
         let grad = self.ctx.readback(acts.grad_rgb(), 0, z.len())?;
         Ok(LossValue {
             content: content_loss as f32,
             style: style_loss as f32,
             semantic: semantic_loss as f32,
-            total: (content_loss + style_loss + semantic_loss) as f32,
+            colour: colour_loss as f32,
+            total: (content_loss + style_loss + semantic_loss + colour_loss) as f32,
             grad,
         })
     }

@@ -43,9 +43,13 @@ pub const STAGES: [Stage; 17] = [
     Stage::Conv(12),
 ];
 
-/// A feature tap: the output of a conv's ReLU.
+/// A feature tap: the output of a conv's ReLU, or the network's input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Tap {
+    /// The preprocessed image that the first conv reads (3 channels at full resolution, in the
+    /// weights' input space, planar like the other taps): the colour term's "features". No
+    /// stage outputs it, so it is not among [`Tap::ALL`], the taps a user names.
+    Input,
     Relu1_1,
     Relu2_1,
     Relu3_1,
@@ -66,6 +70,7 @@ impl Tap {
 
     pub fn name(self) -> &'static str {
         match self {
+            Tap::Input => "input",
             Tap::Relu1_1 => "relu1_1",
             Tap::Relu2_1 => "relu2_1",
             Tap::Relu3_1 => "relu3_1",
@@ -99,21 +104,27 @@ impl Tap {
             .collect()
     }
 
-    /// The index into [`STAGES`] of the stage whose output this tap is.
-    pub fn stage(self) -> usize {
+    /// The index into [`STAGES`] of the stage whose output this tap is; `None` for the input.
+    pub fn stage(self) -> Option<usize> {
         match self {
-            Tap::Relu1_1 => 0,
-            Tap::Relu2_1 => 3,
-            Tap::Relu3_1 => 6,
-            Tap::Relu4_1 => 11,
-            Tap::Relu4_2 => 12,
-            Tap::Relu5_1 => 16,
+            Tap::Input => None,
+            Tap::Relu1_1 => Some(0),
+            Tap::Relu2_1 => Some(3),
+            Tap::Relu3_1 => Some(6),
+            Tap::Relu4_1 => Some(11),
+            Tap::Relu4_2 => Some(12),
+            Tap::Relu5_1 => Some(16),
         }
+    }
+
+    /// How many stages run before the tap is there: its stage and those before it.
+    pub fn stages(self) -> usize {
+        self.stage().map_or(0, |s| s + 1)
     }
 
     /// How many pools lie before the tap: its resolution is the input's halved this often.
     pub fn pools(self) -> u32 {
-        STAGES[..self.stage()]
+        STAGES[..self.stage().unwrap_or(0)]
             .iter()
             .filter(|s| **s == Stage::Pool)
             .count() as u32
@@ -269,7 +280,8 @@ impl Network {
 
     /// Records the input-gradient pass: from the tap gradients written into
     /// `acts.grad(tap)` (the taps named in `seeded`; other stages start from zero) back to
-    /// `acts.grad_rgb()`. Overwrites the stage gradients on the way.
+    /// `acts.grad_rgb()`. Overwrites the stage gradients on the way; a seeded [`Tap::Input`]'s
+    /// gradient is added to, so that its term reaches the pixels with the others'.
     pub fn backward(
         &self,
         rec: &mut Recorder<'_>,
@@ -278,22 +290,24 @@ impl Network {
     ) -> Result<()> {
         let k = &self.kernels;
         let stages = acts.outputs.len();
-        let deepest = seeded
+        let needed = seeded
             .iter()
-            .map(|t| t.stage())
+            .map(|t| t.stages())
             .max()
             .ok_or_else(|| Error::InvalidInput("backward with no tap gradient".into()))?;
-        if deepest >= stages {
+        if needed > stages {
             return Err(Error::InvalidInput(format!(
                 "a gradient at a tap deeper than the activations kept ({} stages)",
                 stages
             )));
         }
         let mut has_grad = vec![false; stages];
-        for t in seeded {
-            has_grad[t.stage()] = true;
-        }
-        for s in (0..=deepest).rev() {
+        seeded
+            .iter()
+            .filter_map(|t| t.stage())
+            .for_each(|s| has_grad[s] = true);
+        let input_seeded = seeded.contains(&Tap::Input);
+        for s in (0..needed).rev() {
             if !has_grad[s] {
                 // Nothing deeper reaches this stage: no loss term depends on it.
                 continue;
@@ -305,7 +319,11 @@ impl Network {
             } else {
                 &acts.grads[s - 1]
             };
-            let accumulate = s > 0 && has_grad[s - 1];
+            let accumulate = if s == 0 {
+                input_seeded
+            } else {
+                has_grad[s - 1]
+            };
             match STAGES[s] {
                 Stage::Conv(c) => {
                     let conv = &self.convs[c];
@@ -373,6 +391,8 @@ pub struct Activations {
     grads: Vec<Buffer>,
     grad_input: Buffer,
     grad_rgb: Buffer,
+    /// Whether the gradient buffers exist.
+    backward: bool,
 }
 
 impl Activations {
@@ -391,7 +411,7 @@ impl Activations {
         let deepest = taps
             .iter()
             .copied()
-            .max_by_key(|t| t.stage())
+            .max_by_key(|t| t.stages())
             .ok_or_else(|| Error::InvalidInput("no VGG tap requested".into()))?;
         let min = 1u32 << deepest.pools();
         if images == 0 || width < min || height < min {
@@ -401,7 +421,7 @@ impl Activations {
                 deepest.pools()
             )));
         }
-        let stages = deepest.stage() + 1;
+        let stages = deepest.stages();
         let mut shapes = Vec::with_capacity(stages);
         let mut cur = Shape {
             images,
@@ -455,6 +475,7 @@ impl Activations {
             grads,
             grad_input: buf("vgg input gradient", grad_bytes)?,
             grad_rgb: buf("vgg rgb gradient", grad_bytes)?,
+            backward,
         })
     }
 
@@ -484,30 +505,39 @@ impl Activations {
         &self.grad_rgb
     }
 
-    fn check_tap(&self, tap: Tap) -> Result<usize> {
-        let s = tap.stage();
-        if s >= self.outputs.len() {
+    /// The stage whose output `tap` is (`None` for the input), if these activations keep it.
+    fn check_tap(&self, tap: Tap) -> Result<Option<usize>> {
+        if tap.stages() > self.outputs.len() {
             return Err(Error::InvalidInput(format!(
                 "tap {tap} is deeper than these activations keep"
             )));
         }
-        Ok(s)
+        Ok(tap.stage())
     }
 
     /// A tap's features, planar [images][C][H][W].
     pub fn tap(&self, tap: Tap) -> Result<&Buffer> {
-        Ok(&self.outputs[self.check_tap(tap)?])
+        Ok(match self.check_tap(tap)? {
+            Some(s) => &self.outputs[s],
+            None => &self.input,
+        })
     }
 
     /// The gradient buffer of a tap, which a loss writes before [`Network::backward`].
     pub fn grad(&self, tap: Tap) -> Result<&Buffer> {
         let s = self.check_tap(tap)?;
-        self.grads.get(s).ok_or_else(|| {
-            Error::InvalidInput("these activations were made without gradients".into())
-        })
+        if !self.backward {
+            return Err(Error::InvalidInput(
+                "these activations were made without gradients".into(),
+            ));
+        }
+        Ok(s.map_or(&self.grad_input, |s| &self.grads[s]))
     }
 
     pub fn shape(&self, tap: Tap) -> Result<Shape> {
-        Ok(self.shapes[self.check_tap(tap)?])
+        Ok(match self.check_tap(tap)? {
+            Some(s) => self.shapes[s],
+            None => self.stage_input(0).1,
+        })
     }
 }

@@ -360,17 +360,19 @@ fn check_loss(style_kind: StyleKind, masked: bool, fd_points: &[usize]) {
         mask.as_deref(),
         None,
     );
-    assert!(want.content > 0.0 && want.style > 0.0);
+    assert!(want.content > 0.0 && want.style > 0.0 && want.colour > 0.0);
     for (what, got, want) in [
         ("content", got.content, want.content),
         ("style", got.style, want.style),
+        ("colour", got.colour, want.colour),
     ] {
         assert!(
             (got as f64 - want).abs() < 1e-3 * want,
             "{what} {got} vs {want}"
         );
     }
-    assert!((got.total - got.content - got.style).abs() <= 1e-6 * got.total.abs());
+    let sum = got.content + got.style + got.colour;
+    assert!((got.total - sum).abs() <= 1e-6 * got.total.abs());
     let gmax = want.grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
     let tol = Tol {
         abs: 2e-3 * gmax,
@@ -529,18 +531,19 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
         Some(&mask),
         Some(semantics),
     );
-    assert!(want.semantic > 0.0 && want.style > 0.0);
+    assert!(want.semantic > 0.0 && want.style > 0.0 && want.colour > 0.0);
     for (what, got, want) in [
         ("content", got.content, want.content),
         ("style", got.style, want.style),
         ("semantic", got.semantic, want.semantic),
+        ("colour", got.colour, want.colour),
     ] {
         assert!(
             (got as f64 - want).abs() < 1e-3 * want,
             "{what} {got} vs {want}"
         );
     }
-    let sum = got.content + got.style + got.semantic;
+    let sum = got.content + got.style + got.semantic + got.colour;
     assert!((got.total - sum).abs() <= 1e-6 * got.total.abs());
     let gmax = want.grad.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
     let tol = Tol {
@@ -548,9 +551,11 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
         rel: 1e-2,
     };
     assert_close("dL/dz with labels", &got.grad, &want.grad, tol);
-    // The labels change the gradient: the semantic term is in it.
+    // The labels change the gradient: the semantic term is in it, and the colour term per
+    // class instead of over the view.
     let global = loss.eval(&z, Some(&mask), None, &ct, &st).unwrap();
     assert_eq!(global.semantic, 0.0);
+    assert!((global.colour - got.colour).abs() > 1e-3 * got.colour);
     let moved = got
         .grad
         .iter()
@@ -582,6 +587,104 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
         .err()
         .unwrap();
     assert!(err.to_string().contains("not sky"), "{err}");
+}
+
+/// The mean RGB of the pixels of `class` in an interleaved image with class ids `labels`.
+fn class_mean(rgb: &[f32], labels: &[u8], class: Class) -> [f64; 3] {
+    let mut sum = [0.0; 3];
+    let mut n = 0.0;
+    for (px, _) in rgb.chunks(3).zip(labels).filter(|(_, &l)| l == class as u8) {
+        (0..3).for_each(|c| sum[c] += px[c] as f64);
+        n += 1.0;
+    }
+    sum.map(|s| s / n)
+}
+
+/// The colour term alone, descended with Adam on the pixels: each class's mean colour goes to
+/// its matched style class's (window climbs to building), and the sky, which has no term, is
+/// never touched.
+#[test]
+fn colour_term_moves_class_means_to_the_style() {
+    let ctx = gpu();
+    let weights = random_weights(2300);
+    let (w, h) = (14u32, 11u32);
+    let n = (w * h) as usize;
+    let mut z = random_f32(80, 3 * n, 0.0, 1.0);
+    let view = view_labels(w as usize, h as usize);
+    // The style: a dark red building band and a pale grey road band under its sky, each with
+    // some spread.
+    let (sw, sh) = (2 * w as usize, 2 * h as usize);
+    let sty = style_labels(sw, sh);
+    let noise = random_f32(81, 3 * sw * sh, -0.1, 0.1);
+    let style: Vec<f32> = (0..3 * sw * sh)
+        .map(|i| {
+            let base = match Class::from_id(sty[i / 3]) {
+                Some(Class::Building) => [0.55, 0.2, 0.15][i % 3],
+                Some(Class::Road) => [0.8, 0.8, 0.75][i % 3],
+                _ => [0.5, 0.7, 0.95][i % 3],
+            };
+            base + noise[i]
+        })
+        .collect();
+    let cfg = LossConfig {
+        content_weight: 0.0,
+        style_weight: 0.0,
+        semantic_weight: 0.0,
+        colour_weight: 1.0,
+        content_tap: Tap::Relu1_1,
+        style_taps: vec![Tap::Relu1_1],
+        ..LossConfig::default()
+    };
+    let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg).unwrap();
+    let st = loss
+        .style_targets(&style, sw as u32, sh as u32, Some(&sty))
+        .unwrap();
+    let ct = loss.content_targets(&z).unwrap();
+    let style_mean = |class| class_mean(&style, &sty, class);
+    // View class → the style class it is matched to.
+    let pairs = [
+        (Class::Building, Class::Building),
+        (Class::Window, Class::Building),
+        (Class::Car, Class::Road),
+    ];
+    let distance = |z: &[f32], (view_class, style_class): (Class, Class)| {
+        let (a, b) = (class_mean(z, &view, view_class), style_mean(style_class));
+        (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>().sqrt()
+    };
+    let before: Vec<f64> = pairs.iter().map(|&p| distance(&z, p)).collect();
+    let start = z.clone();
+    let adam = stylecity::field::AdamConfig {
+        lr: 0.02,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: 0.0,
+    };
+    let (mut m, mut v) = (vec![0.0; z.len()], vec![0.0; z.len()]);
+    let mut values = Vec::new();
+    for t in 1..=30 {
+        let value = loss.eval(&z, None, Some(&view), &ct, &st).unwrap();
+        assert_eq!(
+            (value.content, value.style, value.semantic),
+            (0.0, 0.0, 0.0)
+        );
+        let mut grad = value.grad.clone();
+        let push = adam.push(z.len() as u32, t);
+        stylecity::cpu::adam::adam(&mut z, &mut grad, &mut m, &mut v, &push);
+        values.push(value.colour);
+    }
+    let after: Vec<f64> = pairs.iter().map(|&p| distance(&z, p)).collect();
+    for ((pair, b), a) in pairs.iter().zip(&before).zip(&after) {
+        assert!(*b > 0.2, "{pair:?} starts {b} from its target");
+        assert!(a < &(0.2 * b), "{pair:?}: distance {b} → {a}");
+    }
+    assert!(values[29] < 0.1 * values[0], "colour term {values:?}");
+    let sky = (0..n).filter(|&p| view[p] == Class::Sky as u8);
+    assert!(sky.flat_map(|p| 3 * p..3 * p + 3).all(|i| z[i] == start[i]));
+    // Without labels the term is the view's, sky included, against the whole style image.
+    let whole = loss.eval(&start, None, None, &ct, &st).unwrap();
+    let sky_pixel = 3 * view.iter().position(|&l| l == Class::Sky as u8).unwrap();
+    assert!(whole.colour > 0.0 && whole.grad[sky_pixel] != 0.0);
 }
 
 /// The unmasked kernels (no weight read) against the masked ones with a mask of ones.

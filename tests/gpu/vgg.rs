@@ -322,7 +322,9 @@ fn network_taps_match_cpu() {
             h as usize,
             17,
         );
-        for tap in Tap::ALL {
+        // The input tap too: the preprocessed image, which the colour term reads.
+        let input = (trace.input.clone(), 3, w as usize, h as usize);
+        for tap in std::iter::once(Tap::Input).chain(Tap::ALL) {
             let s = acts.shape(tap).unwrap();
             let per_image = s.len() / 2;
             let got: Vec<f32> = ctx
@@ -332,7 +334,7 @@ fn network_taps_match_cpu() {
                     per_image,
                 )
                 .unwrap();
-            let (want, c, tw, th) = &trace.outputs[tap.stage()];
+            let (want, c, tw, th) = tap.stage().map_or(&input, |s| &trace.outputs[s]);
             assert_eq!(
                 (s.images, s.channels, s.width, s.height),
                 (2, *c as u32, *tw as u32, *th as u32),
@@ -410,7 +412,7 @@ fn vgg_features_cli_writes_taps() {
     );
     for tap in Tap::ALL {
         let t = file.tensor(tap.name()).unwrap();
-        let (want, c, tw, th) = &trace.outputs[tap.stage()];
+        let (want, c, tw, th) = &trace.outputs[tap.stage().expect("a conv tap")];
         assert_eq!(t.dtype(), safetensors::Dtype::F32);
         assert_eq!(t.shape(), &[*c, *th, *tw], "{tap}");
         let got: Vec<f32> = t
