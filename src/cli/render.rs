@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
+use stylecity::labels::{self, scene::label_scene, scene::ClassMap};
 use stylecity::render::plan::{reference_cameras, CoverageTracker, ViewKind};
 use stylecity::render::preview::{self, Backdrop, RegionTextures};
 use stylecity::render::{plan, GBufferRenderer, PlanConfig, ViewPlan};
@@ -88,6 +89,11 @@ pub struct RenderArgs {
     /// GPU memory for cached geometry, MiB.
     #[arg(long, default_value_t = 512)]
     gpu_budget_mib: u64,
+    /// Also write each view's class ids, `view_NNNN_labels.png` (8-bit, sky 0 where nothing
+    /// covers a pixel; the scene labelled as `stylize` labels it), as `style2d --labels` takes
+    /// them.
+    #[arg(long)]
+    labels: bool,
 }
 
 fn bar(len: u64, what: &str) -> ProgressBar {
@@ -227,8 +233,12 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let background = background(&a.background)?;
     let sky = a.sky.as_deref().map(Panorama::load).transpose()?;
-    let scene = open_scene(&a.scene)?;
+    let mut scene = open_scene(&a.scene)?;
     let plan = load_plan(&a.views, &scene, &a.scene)?;
+    if a.labels {
+        // The G-buffer's semantic channel reads the scene's label textures, as `stylize` does.
+        label_scene(&scene, &ClassMap::default())?.apply(&mut scene);
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let textures = RegionTextures::load(&scene)?;
     let ctx = global.context()?;
@@ -251,6 +261,16 @@ pub fn run_render(global: &Global, a: &RenderArgs) -> anyhow::Result<()> {
         let px = preview::shade(&gbuf, &textures, &backdrop);
         let img = preview::to_srgb8(&px, gbuf.width, gbuf.height);
         preview::write_png(&img, &a.out.join(format!("view_{:04}.png", v.index)))?;
+        if a.labels {
+            let ids = labels::pixel_labels(&gbuf);
+            let ids = image::GrayImage::from_raw(gbuf.width, gbuf.height, ids)
+                .expect("one class per pixel");
+            let path = a.out.join(format!("view_{:04}_labels.png", v.index));
+            stylecity::io::write_atomic(&path, |f| {
+                ids.write_to(f, image::ImageFormat::Png)
+                    .map_err(std::io::Error::other)
+            })?;
+        }
         images.push(img);
         progress.inc(1);
     }

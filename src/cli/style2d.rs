@@ -15,7 +15,7 @@ use stylecity::cpu::adam::adam;
 use stylecity::eval::{class_distances, ClassColours};
 use stylecity::field::AdamConfig;
 use stylecity::labels;
-use stylecity::loss::{LossConfig, PerceptualLoss};
+use stylecity::loss::{LossConfig, PerceptualLoss, COLOUR_WEIGHT};
 use stylecity::stylize::style::Rgb;
 use stylecity::vgg::net::Tap;
 
@@ -60,6 +60,9 @@ pub struct Style2dArgs {
     /// λ_ls, the local semantic style weight (with --labels).
     #[arg(long = "semantic-weight", default_value_t = 0.1)]
     semantic_weight: f32,
+    /// λ_col, the colour term's weight: per class with --labels, over the image without (0: off).
+    #[arg(long = "colour-weight", default_value_t = COLOUR_WEIGHT)]
+    colour_weight: f32,
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -186,6 +189,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         content_weight: a.content_weight,
         style_weight: a.style_weight,
         semantic_weight: a.semantic_weight,
+        colour_weight: a.colour_weight,
         style_taps: a.style_taps.clone(),
         ..LossConfig::default()
     };
@@ -222,7 +226,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         )?;
         anyhow::ensure!(value.total.is_finite(), "the loss diverged (lower --lr)");
         adam.step(&mut z, &value.grad);
-        first.get_or_insert((value.content, value.style, value.semantic));
+        first.get_or_insert((value.content, value.style, value.semantic, value.colour));
         bar.inc(1);
     }
     let ms_per_step = started.elapsed().as_secs_f64() * 1000.0 / a.steps as f64;
@@ -235,7 +239,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         &style_targets,
     )?;
     bar.finish_and_clear();
-    let (c0, s0, sem0) = first.expect("at least one step");
+    let (c0, s0, sem0, col0) = first.expect("at least one step");
 
     let result = to_rgb8(&z, w, h);
     write_png(&a.out, &result)?;
@@ -266,6 +270,8 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
     m.insert("content_loss_end".into(), round(end.content));
     m.insert("style_loss_start".into(), round(s0));
     m.insert("style_loss_end".into(), round(end.style));
+    m.insert("colour_loss_start".into(), round(col0));
+    m.insert("colour_loss_end".into(), round(end.colour));
     if let (Some((_, full, style_ids, source)), Some(ids)) = (&classes, &view_labels) {
         m.insert("semantic_loss_start".into(), round(sem0));
         m.insert("semantic_loss_end".into(), round(end.semantic));

@@ -125,6 +125,10 @@ pub struct Settings {
     /// global term alone.
     #[arg(long = "semantic-weight")]
     semantic_weight: Option<f32>,
+    /// λ_col, the colour term's weight: each view class's mean and spread of colour against
+    /// its style class's (README, "The loss convention"); 0 turns it off.
+    #[arg(long = "colour-weight", default_value_t = stylecity::loss::COLOUR_WEIGHT)]
+    colour_weight: f32,
     /// w_s, the seam term's weight: the two sides of every cut between charts, textures or
     /// tiles are pulled together (README, "Seams"); 0 turns it off.
     #[arg(long = "seam-weight", default_value_t = stylecity::stylize::DEFAULT_SEAM_WEIGHT)]
@@ -222,6 +226,7 @@ impl Settings {
             photoreal_weight: self.photoreal_weight.unwrap_or(defaults.photoreal_weight),
             photoreal_warmup: self.photoreal_warmup,
             semantic_weight: self.semantic_weight.unwrap_or(defaults.semantic_weight),
+            colour_weight: self.colour_weight,
             seam_weight: self.seam_weight,
             style_labels: self.style_labels.clone(),
             class_map: self.class_map.clone(),
@@ -445,6 +450,7 @@ pub(super) fn print_report(
         ("content", r.content_loss),
         ("style", r.style_loss),
         ("semantic", r.semantic_loss),
+        ("colour", r.colour_loss),
         ("photoreal", r.photoreal_loss),
         ("seam", r.seam_loss),
     ];

@@ -112,9 +112,12 @@ impl<'w> Evaluator<'w> {
         let at = match self.losses.iter().position(|(s, ..)| *s == size) {
             Some(at) => at,
             None => {
+                // The style distance is the VGG style term alone: the colours have their own
+                // figures (per class ΔE*ab).
                 let cfg = LossConfig {
                     content_weight: 1.0,
                     style_weight: 1.0,
+                    colour_weight: 0.0,
                     ..LossConfig::default()
                 };
                 let mut loss = PerceptualLoss::new(&self.ctx, self.weights, size.0, size.1, cfg)?;

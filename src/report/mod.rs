@@ -182,6 +182,7 @@ fn summary(html: &mut String, r: &StylizeReport) {
         ("content loss", r.content_loss),
         ("style loss", r.style_loss),
         ("semantic loss", r.semantic_loss),
+        ("colour loss", r.colour_loss),
         ("photoreal loss", r.photoreal_loss),
     ] {
         rows.push((
@@ -310,6 +311,7 @@ fn losses(html: &mut String, run: &Run<'_>) {
         ("content", Some(cfg.content_weight), &s.content_loss),
         ("style", Some(cfg.style_weight), &s.style_loss),
         ("semantic", Some(cfg.semantic_weight), &s.semantic_loss),
+        ("colour", Some(cfg.colour_weight), &s.colour_loss),
         ("photoreal", Some(cfg.photoreal_weight), &s.photoreal_loss),
         ("seam", Some(cfg.seam_weight), &s.seam_loss),
         // An edit run's weight is the edit's (`stylecity edit --edit-weight`), not a setting.

@@ -57,6 +57,9 @@ pub struct State {
     /// The local semantic style term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub semantic_loss: Vec<f32>,
+    /// The colour term (absent from checkpoints taken before it existed).
+    #[serde(default)]
+    pub colour_loss: Vec<f32>,
     /// The seam term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub seam_loss: Vec<f32>,
@@ -86,6 +89,7 @@ impl State {
             photoreal_loss: Vec::new(),
             seam_loss: Vec::new(),
             semantic_loss: Vec::new(),
+            colour_loss: Vec::new(),
             edited_loss: Vec::new(),
             views: Vec::new(),
             field_file: String::new(),

@@ -95,6 +95,9 @@ pub struct StylizeConfig {
     pub photoreal_warmup: u32,
     /// λ_ls, the local semantic style loss weight (paper: 0.1); 0 leaves only the global term.
     pub semantic_weight: f32,
+    /// λ_col, the colour term's weight ([`crate::loss`]: each view class's colour mean/std
+    /// against its matched style class); 0 turns it off.
+    pub colour_weight: f32,
     /// w_s, the seam term's weight ([`crate::loss::seam`]); 0 turns the term off (the bake
     /// still blends seams).
     pub seam_weight: f32,
@@ -160,6 +163,7 @@ impl Default for StylizeConfig {
             photoreal_weight: 1e-3,
             photoreal_warmup: 2,
             semantic_weight: 0.1,
+            colour_weight: crate::loss::COLOUR_WEIGHT,
             seam_weight: DEFAULT_SEAM_WEIGHT,
             style_labels: None,
             class_map: None,
@@ -225,6 +229,7 @@ impl StylizeConfig {
             (self.style_weight, "--style-weight"),
             (self.photoreal_weight, "--photoreal-weight"),
             (self.semantic_weight, "--semantic-weight"),
+            (self.colour_weight, "--colour-weight"),
             (self.seam_weight, "--seam-weight"),
             (self.distill_lr, "distillation learning rate"),
             (self.style_lr, "--lr"),
@@ -269,6 +274,7 @@ pub struct StylizeReport {
     pub style_loss: (f32, f32),
     pub photoreal_loss: (f32, f32),
     pub semantic_loss: (f32, f32),
+    pub colour_loss: (f32, f32),
     pub seam_loss: (f32, f32),
     /// Seam pairs of the scene's seam graph, and `seam_delta` (mean ΔE*ab across them) of the
     /// original textures and of the baked ones.
@@ -368,6 +374,7 @@ pub enum Event<'a> {
         content: f32,
         style: f32,
         semantic: f32,
+        colour: f32,
         photoreal: f32,
     },
     /// A checkpoint was written: a resume continues from here.
@@ -728,6 +735,7 @@ fn run(
     report.style_loss = ends(&state.style_loss);
     report.photoreal_loss = ends(&state.photoreal_loss);
     report.semantic_loss = ends(&state.semantic_loss);
+    report.colour_loss = ends(&state.colour_loss);
     report.seam_loss = ends(&state.seam_loss);
     report.edited_loss = ends(&state.edited_loss);
     report.stages.push(("stylize", t.elapsed().as_secs_f64()));

@@ -1,5 +1,5 @@
 //! The style stage: progressive levels of views, each step λ_c·L_c + λ_gs·L_gs (+ λ_ls·L_ls,
-//! λ_pht·L_pht) on one view against one style patch, pulled back into the field.
+//! λ_col·L_col, λ_pht·L_pht) on one view against one style patch, pulled back into the field.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -114,6 +114,7 @@ pub(super) fn optimise(
         content_weight: cfg.content_weight,
         style_weight: cfg.style_weight,
         semantic_weight: cfg.semantic_weight,
+        colour_weight: cfg.colour_weight,
         style_taps: cfg.style_taps.clone(),
         ..LossConfig::default()
     };
@@ -179,6 +180,7 @@ pub(super) fn optimise(
                 state.style_loss.push(0.0);
                 state.photoreal_loss.push(0.0);
                 state.semantic_loss.push(0.0);
+                state.colour_loss.push(0.0);
                 state.seam_loss.push(0.0);
                 if edit.is_some() {
                     state.edited_loss.push(0.0);
@@ -196,7 +198,9 @@ pub(super) fn optimise(
             let z_samples = trainer.forward(&s.uv, &s.region)?;
             let z = compose(&g, &s, &z_samples, cfg.sky);
             let (content, patch, stats) = content_cache[which].as_ref().expect("filled");
-            let view_labels = (cfg.semantic_weight > 0.0).then(|| labels::pixel_labels(&g));
+            // The class terms (semantic, colour) need the view's labels.
+            let by_class = cfg.semantic_weight > 0.0 || cfg.colour_weight > 0.0;
+            let view_labels = by_class.then(|| labels::pixel_labels(&g));
             let mut value = loss.eval(
                 &z.data,
                 Some(&mask),
@@ -255,6 +259,7 @@ pub(super) fn optimise(
             state.style_loss.push(value.style);
             state.photoreal_loss.push(photoreal);
             state.semantic_loss.push(value.semantic);
+            state.colour_loss.push(value.colour);
             state.seam_loss.push(seam);
             state.step += 1;
             state.style_steps += 1;
@@ -264,6 +269,7 @@ pub(super) fn optimise(
                 content: value.content,
                 style: value.style,
                 semantic: value.semantic,
+                colour: value.colour,
                 photoreal,
             });
             progress.event(&Event::Progress {
