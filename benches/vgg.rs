@@ -64,7 +64,7 @@ fn main() -> anyhow::Result<()> {
                 .map(|i| ((i * 7919) % 1000) as f32 / 1000.0)
                 .collect();
             ctx.upload(acts.rgb(), 0, &rgb)?;
-            let flops = conv_flops(&weights, size, size, tap.stage() + 1);
+            let flops = conv_flops(&weights, size, size, tap.stages());
             for backward in [false, true] {
                 let (seconds, checksum) = run(&ctx, &net, &acts, tap, backward)?;
                 let total = if backward { 2.0 * flops } else { flops };
