@@ -73,7 +73,7 @@ use kernels::LossKernels;
 pub const STD_EPS: f32 = 1e-5;
 
 /// λ_col's default, chosen by measurement (README, "Where the colours are held back").
-pub const COLOUR_WEIGHT: f32 = 10.0;
+pub const COLOUR_WEIGHT: f32 = 100.0;
 
 /// Which style statistic is matched.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
