@@ -102,3 +102,65 @@ fn towers_match_an_independent_numpy_clip() {
     assert!(cosine(&other, &text_embedding) < 0.999);
     assert!(cosine(&image_embedding, &text_embedding).abs() < 0.999);
 }
+
+/// CLIP's preprocessing (`cpu::clip_preprocess` over `clip::preprocess`'s taps) against Pillow's
+/// bicubic resize and torchvision's crop as OpenAI's CLIP runs them
+/// (`tools/clip_preprocess_reference.py`), shrinking and enlarging, landscape and portrait.
+#[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs python3 with numpy and pillow (tools/setup.sh); CI runs it"
+)]
+fn preprocess_matches_pillow() {
+    use stylecity::clip::preprocess::PreprocessPlan;
+    use stylecity::cpu::clip_preprocess::clip_preprocess;
+    let dir = tempfile::tempdir().unwrap();
+    for &(w, h, size) in &[
+        (96usize, 64usize, 224usize),
+        (37, 53, 224),
+        (301, 203, 48),
+        (50, 81, 32),
+    ] {
+        let view: Vec<f32> = (0..3 * w * h)
+            .map(|i| (i * 7919 % 1013) as f32 / 1012.0)
+            .collect();
+        let file = dir.path().join("view.f32");
+        let raw: Vec<u8> = view.iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(&file, raw).unwrap();
+        let run = Command::new("python3")
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/tools/clip_preprocess_reference.py"
+            ))
+            .arg(&file)
+            .args([w, h, size].map(|v| v.to_string()))
+            .output()
+            .expect("run python3");
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let reference: Vec<f64> = serde_json::from_slice(&run.stdout).unwrap();
+        let plan = PreprocessPlan::new(w, h, size).unwrap();
+        let t = &plan.forward;
+        let mut ours = vec![0.0; 3 * size * size];
+        clip_preprocess(
+            false,
+            &view,
+            &t.rows,
+            &t.index,
+            &t.weight,
+            &mut ours,
+            &plan.push(false),
+        );
+        let what = format!("{w}×{h} → {size}²");
+        assert_eq!(ours.len(), reference.len(), "{what}: lengths");
+        for (i, (&a, &b)) in ours.iter().zip(&reference).enumerate() {
+            assert!(
+                (a as f64 - b).abs() < 1e-4,
+                "{what}[{i}]: {a} against Pillow's {b}"
+            );
+        }
+    }
+}

@@ -3,12 +3,14 @@
 //! Vulkan: the image tower forward and input gradient (`vision`), the text tower forward
 //! (`text`), built from one residual block (`block`), multi-head attention (`attention`) and the
 //! kernels of `ops` (layer norm, QuickGELU, softmax, linear layers over the batched
-//! `matmul_tiled`). CLIP's differentiable preprocessing and the global and directional CLIP
-//! losses are still to come, so `stylize --text` only records its prompt.
+//! `matmul_tiled`), fed by CLIP's differentiable preprocessing (`preprocess`: a view of any size
+//! to the 224² input, Pillow's bicubic, the centre crop, CLIP's mean and deviation). The global
+//! and directional CLIP losses are still to come, so `stylize --text` only records its prompt.
 
 pub mod attention;
 pub mod block;
 pub mod ops;
+pub mod preprocess;
 pub mod text;
 pub mod tokenizer;
 pub mod vision;

@@ -5,6 +5,7 @@ pub mod add_bias;
 pub mod atlas_sample;
 pub mod attention_heads;
 pub mod clip;
+pub mod clip_preprocess;
 pub mod copy;
 pub mod embed_tokens;
 pub mod field_fwd;

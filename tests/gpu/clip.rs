@@ -837,3 +837,145 @@ fn clip_kernels_refuse_bad_shapes() {
         .unwrap_err();
     assert!(err.to_string().contains("width 0"), "{err}");
 }
+
+/// CLIP's preprocessing on the GPU against `cpu::clip_preprocess`, both ways, on views smaller
+/// and larger than the input, landscape and portrait, odd sides; the backward is the forward's
+/// adjoint, so it is the gradient of the (affine) forward.
+#[test]
+fn clip_preprocess_fwd_and_bwd_match_cpu() {
+    use stylecity::clip::preprocess::Preprocess;
+    use stylecity::cpu::clip_preprocess::clip_preprocess;
+    let ctx = gpu();
+    for &(w, h, size) in &[
+        (96usize, 64usize, 224usize),
+        (37, 53, 224),
+        (301, 203, 48),
+        (7, 7, 7),
+    ] {
+        let pre = Preprocess::new(&ctx, w, h, size).unwrap();
+        let plan = pre.plan().clone();
+        let (view, input) = (3 * w * h, 3 * size * size);
+        let rgb = random_f32(w as u64, view, 0.0, 1.0);
+        let d_input = random_f32(h as u64, input, -1.0, 1.0);
+        let (rb, db) = (
+            ctx.buffer_from("rgb", &rgb).unwrap(),
+            ctx.buffer_from("d input", &d_input).unwrap(),
+        );
+        let out = |name: &str, n: usize| {
+            Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap()
+        };
+        let (ib, drb) = (out("input", input), out("d rgb", view));
+        ctx.submit(|rec| {
+            pre.forward(rec, rb.bind(), ib.bind())?;
+            pre.backward(rec, db.bind(), drb.bind())
+        })
+        .unwrap();
+        let reference = |backward: bool, src: &[f32], n: usize| {
+            let t = if backward {
+                &plan.backward
+            } else {
+                &plan.forward
+            };
+            let mut dst = vec![0.0; n];
+            let push = plan.push(backward);
+            clip_preprocess(backward, src, &t.rows, &t.index, &t.weight, &mut dst, &push);
+            dst
+        };
+        let what = format!("{w}×{h} → {size}²");
+        let expected = reference(false, &rgb, input);
+        let got: Vec<f32> = ctx.readback(&ib, 0, input).unwrap();
+        assert_close(&what, &got, &expected, Tol::F32.summing(64));
+        let got_d: Vec<f32> = ctx.readback(&drb, 0, view).unwrap();
+        let expected_d = reference(true, &d_input, view);
+        assert_close(
+            &format!("{what} bwd"),
+            &got_d,
+            &expected_d,
+            Tol::F32.summing(64),
+        );
+        // <P x, d> = <x, Pᵀ d>, with P the forward less its constant (the forward of black).
+        let offset = reference(false, &vec![0.0; view], input);
+        let linear: Vec<f32> = expected.iter().zip(&offset).map(|(a, b)| a - b).collect();
+        let (lhs, rhs) = (dot(&linear, &d_input), dot(&rgb, &got_d));
+        assert!(
+            (lhs - rhs).abs() < 1e-4 * (1.0 + lhs.abs()),
+            "{what} adjoint: {lhs} against {rhs}"
+        );
+    }
+    let err = Preprocess::new(&ctx, 0, 5, 224)
+        .err()
+        .expect("an empty view");
+    assert!(err.to_string().contains("0×5"), "{err}");
+}
+
+/// The image tower fed by the preprocessing: a 61×40 view's embedding and the view's gradient
+/// on the GPU, against the references composed and their finite differences.
+#[test]
+fn preprocessed_vision_tower_grad_matches_finite_differences() {
+    use stylecity::clip::preprocess::Preprocess;
+    use stylecity::clip::vision::VisionTower;
+    use stylecity::clip::weights::{ClipConfig, ClipWeights};
+    use stylecity::cpu::clip::encode_image;
+    use stylecity::cpu::clip_preprocess::clip_preprocess;
+    let ctx = gpu();
+    let config = ClipConfig {
+        embed: 24,
+        image_size: 32,
+        patch: 16,
+        vision_width: 64,
+        vision_layers: 1,
+        context: 8,
+        vocab: 600,
+        text_width: 64,
+        text_layers: 1,
+    };
+    let weights = ClipWeights::random(config, 9).unwrap();
+    let tower = VisionTower::new(&ctx, &weights).unwrap();
+    let (w, h, s) = (61, 40, config.image_size);
+    let pre = Preprocess::new(&ctx, w, h, s).unwrap();
+    let plan = pre.plan().clone();
+    let rgb = random_f32(50, 3 * w * h, 0.0, 1.0);
+    let d_embedding = random_f32(51, config.embed, -1.0, 1.0);
+    let buf =
+        |name: &str, n: usize| Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap();
+    let (rb, db) = (
+        ctx.buffer_from("rgb", &rgb).unwrap(),
+        ctx.buffer_from("d embedding", &d_embedding).unwrap(),
+    );
+    let (ib, eb, dib, drb) = (
+        buf("input", 3 * s * s),
+        buf("embedding", config.embed),
+        buf("d input", 3 * s * s),
+        buf("d rgb", 3 * w * h),
+    );
+    ctx.submit(|rec| {
+        pre.forward(rec, rb.bind(), ib.bind())?;
+        tower.forward(rec, ib.bind(), eb.bind())?;
+        tower.backward(rec, db.bind(), dib.bind())?;
+        pre.backward(rec, dib.bind(), drb.bind())
+    })
+    .unwrap();
+    let embed = |view: &[f32]| {
+        let t = &plan.forward;
+        let mut input = vec![0.0; 3 * s * s];
+        clip_preprocess(
+            false,
+            view,
+            &t.rows,
+            &t.index,
+            &t.weight,
+            &mut input,
+            &plan.push(false),
+        );
+        encode_image(&weights, &input)
+    };
+    let got: Vec<f32> = ctx.readback(&eb, 0, config.embed).unwrap();
+    let tol = Tol {
+        abs: 1e-5,
+        rel: 1e-4,
+    }
+    .summing(3 * 16 * 16 + 2 * 64);
+    assert_close("view embedding", &got, &embed(&rgb), tol);
+    let got_d: Vec<f32> = ctx.readback(&drb, 0, 3 * w * h).unwrap();
+    check_directional("d view", |v| dot(&embed(v), &d_embedding), &rgb, &got_d, 52);
+}
