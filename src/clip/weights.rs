@@ -1,10 +1,11 @@
 //! CLIP's weights: the image tower (a ViT) and the text tower (a causal transformer), read from a
 //! safetensors file in OpenAI's and open_clip's state-dict naming (`visual.conv1.weight`,
 //! `visual.transformer.resblocks.N.attn.in_proj_weight`, `token_embedding.weight`, ...), which
-//! is what open_clip's `open_clip_model.safetensors` holds and what a user's converted
-//! `ViT-B-32.pt` holds. No CLIP weights can be had on this machine, so the shapes are inferred,
-//! checked against each other, and tested on seeded random weights of any size
-//! ([`ClipWeights::random`]).
+//! is what open_clip's `open_clip_model.safetensors` holds, or in Hugging Face's `CLIPModel`
+//! naming (`vision_model.*`, `text_model.*`, `visual_projection`, `text_projection`,
+//! `logit_scale`), mapped onto OpenAI's. No CLIP weights can be had on this machine, so the
+//! shapes are inferred, checked against each other, and tested on seeded random weights of any
+//! size ([`ClipWeights::random`]).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -122,44 +123,189 @@ pub struct ClipWeights {
     pub logit_scale: f32,
 }
 
-/// The tensors of a safetensors file by name, as f32 with their shapes.
-struct Tensors<'a> {
-    st: SafeTensors<'a>,
-    origin: &'a Path,
+/// Where a file's tensor values come from, converted to f32 only when read.
+type Values<'a> = Box<dyn Fn() -> std::result::Result<Vec<f32>, String> + 'a>;
+
+/// One tensor as the file holds it: its shape and its values.
+struct Entry<'a> {
+    shape: Vec<usize>,
+    values: Values<'a>,
 }
 
-impl Tensors<'_> {
+/// A file's tensors by their names in OpenAI's state dict, whatever the file's own layout
+/// (`layout` names it in errors).
+struct Tensors<'a> {
+    entries: HashMap<String, Entry<'a>>,
+    origin: &'a Path,
+    layout: &'static str,
+}
+
+/// A safetensors tensor's values, if its dtype is a float one.
+fn safetensors_values<'a>(t: safetensors::tensor::TensorView<'a>) -> Values<'a> {
+    Box::new(move || floats(t.dtype(), t.data()).ok_or(format!("{:?}", t.dtype())))
+}
+
+impl<'a> Tensors<'a> {
+    /// A safetensors file's tensors: in OpenAI's naming as they are, in Hugging Face's
+    /// `CLIPModel` naming mapped onto it.
+    fn from_safetensors(st: &'a SafeTensors<'a>, origin: &'a Path) -> Result<Self> {
+        if st.tensor(HF_PATCH).is_ok() {
+            return Tensors::hugging_face(st, origin);
+        }
+        let entries = st
+            .tensors()
+            .into_iter()
+            .map(|(name, t)| {
+                let shape = t.shape().to_vec();
+                (
+                    name,
+                    Entry {
+                        shape,
+                        values: safetensors_values(t),
+                    },
+                )
+            })
+            .collect();
+        Ok(Tensors {
+            entries,
+            origin,
+            layout: "OpenAI's or open_clip's naming",
+        })
+    }
+
+    /// Hugging Face's `CLIPModel` (`transformers`' `modeling_clip.py`): renamed tensors, the
+    /// separate q/k/v projections stacked into `in_proj` (rows q, k, v, as torch's
+    /// `MultiheadAttention` packs them), and the two projections, `nn.Linear`s without bias
+    /// stored `[embed, width]`, transposed to OpenAI's `[width, embed]` matrices.
+    fn hugging_face(st: &'a SafeTensors<'a>, origin: &'a Path) -> Result<Self> {
+        let mut entries = HashMap::new();
+        let mut qkv: HashMap<String, [Option<safetensors::tensor::TensorView<'a>>; 3]> =
+            HashMap::new();
+        for (name, t) in st.tensors() {
+            // The index buffers `position_ids` some exports carry are no weights.
+            if name.ends_with("embeddings.position_ids") {
+                continue;
+            }
+            let unknown = || {
+                Error::format(
+                    origin,
+                    format!(
+                        "unexpected tensor `{name}` in a Hugging Face CLIPModel file (its \
+                         `vision_model.`/`text_model.` towers, `visual_projection`, \
+                         `text_projection` and `logit_scale` are understood)"
+                    ),
+                )
+            };
+            let Some(openai) = hugging_face_name(&name) else {
+                return Err(unknown());
+            };
+            if let Some((prefix, which, part)) = openai.split_once("attn.").and_then(|(p, rest)| {
+                let (proj, part) = rest.split_once("_proj.")?;
+                let which = ["q", "k", "v"].iter().position(|q| *q == proj)?;
+                Some((p.to_string(), which, part.to_string()))
+            }) {
+                let key = format!("{prefix}attn.in_proj_{part}");
+                qkv.entry(key).or_default()[which] = Some(t);
+                continue;
+            }
+            let shape = t.shape().to_vec();
+            let entry = if openai == "visual.proj" || openai == "text_projection" {
+                let &[rows, cols] = &shape[..] else {
+                    return Err(Error::format(
+                        origin,
+                        format!("`{name}` has shape {shape:?}, not [embed, width]"),
+                    ));
+                };
+                let values = safetensors_values(t);
+                Entry {
+                    shape: vec![cols, rows],
+                    values: Box::new(move || {
+                        let v = values()?;
+                        Ok((0..rows * cols)
+                            .map(|i| v[(i % rows) * cols + i / rows])
+                            .collect())
+                    }),
+                }
+            } else {
+                Entry {
+                    shape,
+                    values: safetensors_values(t),
+                }
+            };
+            entries.insert(openai, entry);
+        }
+        for (key, parts) in qkv {
+            let [Some(q), Some(k), Some(v)] = parts else {
+                return Err(Error::format(
+                    origin,
+                    format!("`{key}` needs all three of q_proj, k_proj and v_proj"),
+                ));
+            };
+            let (qs, ks, vs) = (q.shape().to_vec(), k.shape().to_vec(), v.shape().to_vec());
+            if qs != ks || qs != vs || qs.is_empty() {
+                return Err(Error::format(
+                    origin,
+                    format!("`{key}`: q, k and v have shapes {qs:?}, {ks:?}, {vs:?}"),
+                ));
+            }
+            let mut shape = qs;
+            shape[0] *= 3;
+            let parts = [q, k, v].map(safetensors_values);
+            let values: Values<'a> = Box::new(move || {
+                let mut all = Vec::new();
+                for p in &parts {
+                    all.extend(p()?);
+                }
+                Ok(all)
+            });
+            entries.insert(key, Entry { shape, values });
+        }
+        Ok(Tensors {
+            entries,
+            origin,
+            layout: "Hugging Face's CLIPModel naming, mapped onto OpenAI's",
+        })
+    }
+
+    fn has(&self, name: &str) -> bool {
+        self.entries.contains_key(name)
+    }
+
+    fn entry(&self, name: &str) -> Result<&Entry<'a>> {
+        self.entries.get(name).ok_or_else(|| self.missing(name))
+    }
+
     fn shape(&self, name: &str) -> Result<Vec<usize>> {
-        let t = self.st.tensor(name).map_err(|_| self.missing(name))?;
-        Ok(t.shape().to_vec())
+        Ok(self.entry(name)?.shape.clone())
     }
 
     fn missing(&self, name: &str) -> Error {
         Error::format(
             self.origin,
             format!(
-                "missing tensor `{name}`: expected a CLIP state dict in OpenAI's or open_clip's \
-                 naming (`visual.conv1.weight`, `token_embedding.weight`, ...)"
+                "missing tensor `{name}`: expected a CLIP state dict (read in {}; OpenAI's names \
+                 are `visual.conv1.weight`, `token_embedding.weight`, ...)",
+                self.layout
             ),
         )
     }
 
     /// The tensor `name`, which must have `shape`.
     fn read(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        let t = self.st.tensor(name).map_err(|_| self.missing(name))?;
-        if t.shape() != shape {
+        let t = self.entry(name)?;
+        if t.shape != shape {
             return Err(Error::format(
                 self.origin,
                 format!(
                     "`{name}` has shape {:?} where the rest of the model needs {shape:?}",
-                    t.shape()
+                    t.shape
                 ),
             ));
         }
-        let values = floats(t.dtype(), t.data()).ok_or_else(|| {
+        let values = (t.values)().map_err(|dtype| {
             Error::format(
                 self.origin,
-                format!("`{name}` is {:?}, not a float type", t.dtype()),
+                format!("`{name}` is {dtype}, not a float type"),
             )
         })?;
         if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
@@ -226,10 +372,7 @@ impl Tensors<'_> {
     /// How many `{prefix}.resblocks.N` there are.
     fn layers(&self, prefix: &str) -> usize {
         (0..)
-            .take_while(|i| {
-                let name = format!("{prefix}.resblocks.{i}.ln_1.weight");
-                self.st.tensor(&name).is_ok()
-            })
+            .take_while(|i| self.has(&format!("{prefix}.resblocks.{i}.ln_1.weight")))
             .count()
     }
 }
@@ -239,9 +382,15 @@ impl ClipWeights {
     pub fn from_safetensors(bytes: &[u8], origin: &Path) -> Result<ClipWeights> {
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| Error::format(origin, format!("not a readable safetensors file: {e}")))?;
-        let t = Tensors { st, origin };
+        let t = Tensors::from_safetensors(&st, origin)?;
+        ClipWeights::from_tensors(&t)
+    }
+
+    /// The model from a file's tensors in OpenAI's naming, every size inferred and checked.
+    fn from_tensors(t: &Tensors<'_>) -> Result<ClipWeights> {
+        let origin = t.origin;
         let bad = |msg: String| Error::format(origin, msg);
-        if t.st.tensor("visual.attnpool.positional_embedding").is_ok() {
+        if t.has("visual.attnpool.positional_embedding") {
             return Err(bad(
                 "this is a ResNet CLIP (RN50 and the like): only ViT image towers are supported; \
                  use ViT-B-32's weights"
@@ -401,6 +550,79 @@ impl ClipWeights {
         let meta = HashMap::from([("format".to_string(), "clip-openai".to_string())]);
         f32_safetensors(&out, meta)
     }
+}
+
+/// The tensor Hugging Face's `CLIPModel` always has: its layout's mark.
+const HF_PATCH: &str = "vision_model.embeddings.patch_embedding.weight";
+
+/// A Hugging Face `CLIPModel` tensor's name in OpenAI's state dict, the attention's q/k/v as
+/// `attn.q_proj.weight` and the like (stacked by the caller); `None` for a name it has no
+/// place for.
+fn hugging_face_name(name: &str) -> Option<String> {
+    const WHOLE: [(&str, &str); 7] = [
+        (HF_PATCH, "visual.conv1.weight"),
+        (
+            "vision_model.embeddings.class_embedding",
+            "visual.class_embedding",
+        ),
+        (
+            "vision_model.embeddings.position_embedding.weight",
+            "visual.positional_embedding",
+        ),
+        (
+            "text_model.embeddings.token_embedding.weight",
+            "token_embedding.weight",
+        ),
+        (
+            "text_model.embeddings.position_embedding.weight",
+            "positional_embedding",
+        ),
+        ("visual_projection.weight", "visual.proj"),
+        ("text_projection.weight", "text_projection"),
+    ];
+    if name == "logit_scale" {
+        return Some(name.into());
+    }
+    if let Some((_, to)) = WHOLE.iter().find(|(from, _)| *from == name) {
+        return Some(to.to_string());
+    }
+    // `pre_layrnorm` is Hugging Face's own spelling.
+    const NORMS: [(&str, &str); 3] = [
+        ("vision_model.pre_layrnorm.", "visual.ln_pre."),
+        ("vision_model.post_layernorm.", "visual.ln_post."),
+        ("text_model.final_layer_norm.", "ln_final."),
+    ];
+    for (from, to) in NORMS {
+        if let Some(part @ ("weight" | "bias")) = name.strip_prefix(from) {
+            return Some(format!("{to}{part}"));
+        }
+    }
+    let (tower, rest) = if let Some(rest) = name.strip_prefix("vision_model.encoder.layers.") {
+        ("visual.transformer", rest)
+    } else {
+        (
+            "transformer",
+            name.strip_prefix("text_model.encoder.layers.")?,
+        )
+    };
+    let (layer, rest) = rest.split_once('.')?;
+    layer.parse::<usize>().ok()?;
+    let (module, part) = rest.rsplit_once('.')?;
+    if part != "weight" && part != "bias" {
+        return None;
+    }
+    let module = match module {
+        "layer_norm1" => "ln_1",
+        "layer_norm2" => "ln_2",
+        "mlp.fc1" => "mlp.c_fc",
+        "mlp.fc2" => "mlp.c_proj",
+        "self_attn.out_proj" => "attn.out_proj",
+        "self_attn.q_proj" => "attn.q_proj",
+        "self_attn.k_proj" => "attn.k_proj",
+        "self_attn.v_proj" => "attn.v_proj",
+        _ => return None,
+    };
+    Some(format!("{tower}.resblocks.{layer}.{module}.{part}"))
 }
 
 /// Seeded random tensors for [`ClipWeights::random`].
@@ -636,6 +858,117 @@ mod tests {
         }));
         assert!(e.contains("square grid"), "{e}");
         assert!(error(b"not safetensors").contains("not a readable safetensors file"));
+    }
+
+    /// OpenAI's tensors as Hugging Face's `CLIPModel` names them, written out independently of
+    /// the loader's mapping: renamed, in_proj split into q/k/v, the projections transposed.
+    fn as_hugging_face(
+        tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+    ) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut out = Vec::new();
+        for (name, shape, v) in tensors {
+            let (tower, rest) = match name.strip_prefix("visual.") {
+                Some(rest) => ("vision_model", rest.to_string()),
+                None => ("text_model", name.clone()),
+            };
+            if let Some(rest) = rest.strip_prefix("transformer.resblocks.") {
+                let (layer, module) = rest.split_once('.').unwrap();
+                let p = format!("{tower}.encoder.layers.{layer}");
+                if let Some(part) = module.strip_prefix("attn.in_proj_") {
+                    let third = v.len() / 3;
+                    let mut s = shape.clone();
+                    s[0] /= 3;
+                    for (i, q) in ["q", "k", "v"].iter().enumerate() {
+                        let name = format!("{p}.self_attn.{q}_proj.{part}");
+                        out.push((name, s.clone(), v[i * third..(i + 1) * third].to_vec()));
+                    }
+                    continue;
+                }
+                let module = module
+                    .replace("ln_1", "layer_norm1")
+                    .replace("ln_2", "layer_norm2")
+                    .replace("mlp.c_fc", "mlp.fc1")
+                    .replace("mlp.c_proj", "mlp.fc2")
+                    .replace("attn.out_proj", "self_attn.out_proj");
+                out.push((format!("{p}.{module}"), shape, v));
+                continue;
+            }
+            let transposed = |v: &[f32], rows: usize, cols: usize| -> Vec<f32> {
+                (0..rows * cols)
+                    .map(|i| v[(i % rows) * cols + i / rows])
+                    .collect()
+            };
+            let hf = match name.as_str() {
+                "visual.proj" | "text_projection" => {
+                    let n = if tower == "vision_model" {
+                        "visual_projection"
+                    } else {
+                        "text_projection"
+                    };
+                    let t = transposed(&v, shape[0], shape[1]);
+                    out.push((format!("{n}.weight"), vec![shape[1], shape[0]], t));
+                    continue;
+                }
+                "visual.conv1.weight" => "vision_model.embeddings.patch_embedding.weight".into(),
+                "visual.class_embedding" => "vision_model.embeddings.class_embedding".into(),
+                "visual.positional_embedding" => {
+                    "vision_model.embeddings.position_embedding.weight".into()
+                }
+                "token_embedding.weight" => "text_model.embeddings.token_embedding.weight".into(),
+                "positional_embedding" => "text_model.embeddings.position_embedding.weight".into(),
+                "logit_scale" => "logit_scale".into(),
+                n => n
+                    .replace("visual.ln_pre", "vision_model.pre_layrnorm")
+                    .replace("visual.ln_post", "vision_model.post_layernorm")
+                    .replace("ln_final", "text_model.final_layer_norm"),
+            };
+            out.push((hf, shape, v));
+        }
+        out.push((
+            "text_model.embeddings.position_ids".into(),
+            vec![1, 5],
+            vec![0.0; 5],
+        ));
+        out
+    }
+
+    #[test]
+    fn hugging_face_layout_reads_as_openai() {
+        use crate::cpu::clip::encode_image;
+        let openai = ClipWeights::random(TINY, 3).unwrap();
+        let hf = written(|t| *t = as_hugging_face(std::mem::take(t)));
+        let st = SafeTensors::deserialize(&hf).unwrap();
+        assert!(st.tensor("visual.conv1.weight").is_err(), "really renamed");
+        let back = ClipWeights::from_safetensors(&hf, Path::new("hf.safetensors")).unwrap();
+        assert_eq!(back.config, TINY);
+        let image: Vec<f32> = (0..3 * 32 * 32)
+            .map(|i| (i % 17) as f32 / 8.0 - 1.0)
+            .collect();
+        assert_eq!(encode_image(&back, &image), encode_image(&openai, &image));
+        // Every tensor of the text tower too (a float's Debug text round-trips it exactly).
+        assert_eq!(format!("{:?}", back.text), format!("{:?}", openai.text));
+        assert_eq!(back.logit_scale, openai.logit_scale);
+        // A name of neither layout, and a lone q projection, are refused by name.
+        let e = error(&written(|t| {
+            *t = as_hugging_face(std::mem::take(t));
+            t.push((
+                "vision_model.encoder.layers.0.extra.weight".into(),
+                vec![1],
+                vec![0.0],
+            ));
+        }));
+        assert!(
+            e.contains("unexpected tensor `vision_model.encoder.layers.0.extra.weight`"),
+            "{e}"
+        );
+        let e = error(&written(|t| {
+            *t = as_hugging_face(std::mem::take(t));
+            t.retain(|(n, ..)| n != "text_model.encoder.layers.1.self_attn.k_proj.bias");
+        }));
+        assert!(
+            e.contains("transformer.resblocks.1.attn.in_proj_bias") && e.contains("k_proj"),
+            "{e}"
+        );
     }
 
     #[test]
