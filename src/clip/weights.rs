@@ -7,7 +7,7 @@
 //! shapes are inferred, checked against each other, and tested on seeded random weights of any
 //! size ([`ClipWeights::random`]).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use safetensors::SafeTensors;
 
 use crate::error::{Error, Result};
+use crate::vgg::torch_legacy::{self, Tensor as TorchTensor};
 use crate::vgg::weights::{f32_safetensors, floats};
 
 /// Head width of every CLIP transformer (OpenAI's and open_clip's configs fix it at 64).
@@ -267,6 +268,24 @@ impl<'a> Tensors<'a> {
         })
     }
 
+    /// A PyTorch file's tensors (`vgg::torch_legacy`), named by their state-dict paths.
+    fn from_torch(tensors: &'a BTreeMap<String, TorchTensor>, origin: &'a Path) -> Self {
+        let entries = tensors
+            .iter()
+            .map(|(name, t)| {
+                let values: Values<'a> =
+                    Box::new(move || t.to_f32().ok_or(format!("{:?}", t.dtype())));
+                let shape = t.shape().to_vec();
+                (name.clone(), Entry { shape, values })
+            })
+            .collect();
+        Tensors {
+            entries,
+            origin,
+            layout: "a PyTorch file's state-dict paths",
+        }
+    }
+
     fn has(&self, name: &str) -> bool {
         self.entries.contains_key(name)
     }
@@ -466,9 +485,41 @@ impl ClipWeights {
         })
     }
 
+    /// Reads CLIP weights from a file in any layout it can be had in: safetensors (OpenAI's
+    /// and open_clip's naming, or Hugging Face's `CLIPModel`), a PyTorch zip archive (OpenAI's
+    /// TorchScript `ViT-B-32.pt`, open_clip's `.bin` state dict) or a legacy `torch.save`
+    /// state dict, told apart by their first bytes.
     pub fn load(path: &Path) -> Result<ClipWeights> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        ClipWeights::from_safetensors(&bytes, path)
+        ClipWeights::from_bytes(&bytes, path)
+    }
+
+    /// [`ClipWeights::load`] of bytes already read; `origin` names the file in errors.
+    pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<ClipWeights> {
+        let torch = if bytes.starts_with(b"PK\x03\x04") {
+            Some(torch_legacy::read_zip(bytes, origin)?)
+        } else if bytes.starts_with(b"\x80\x02\x8a") {
+            Some(torch_legacy::read_bytes(bytes, origin)?)
+        } else {
+            None
+        };
+        if let Some(tensors) = torch {
+            return ClipWeights::from_tensors(&Tensors::from_torch(&tensors, origin));
+        }
+        ClipWeights::from_safetensors(bytes, origin).map_err(|e| match e {
+            Error::Format { msg, .. } if msg.starts_with("not a readable safetensors file") => {
+                Error::format(
+                    origin,
+                    format!(
+                        "not CLIP weights in a layout this reads ({msg}): expected safetensors \
+                         (OpenAI's or open_clip's naming, or Hugging Face's CLIPModel), a \
+                         PyTorch zip archive (OpenAI's TorchScript ViT-B-32.pt, open_clip's \
+                         .bin) or a legacy torch.save state dict"
+                    ),
+                )
+            }
+            e => e,
+        })
     }
 
     /// Seeded random weights of `config`, scaled as CLIP's initialisation scales them, so that
@@ -969,6 +1020,206 @@ mod tests {
             e.contains("transformer.resblocks.1.attn.in_proj_bias") && e.contains("k_proj"),
             "{e}"
         );
+    }
+
+    /// A protocol-2 pickle assembled opcode by opcode as torch's C++ `Pickler` writes a
+    /// TorchScript module (`torch/csrc/jit/serialization/pickler.cpp`).
+    #[derive(Default)]
+    struct Pickle {
+        out: Vec<u8>,
+        memo: u32,
+    }
+
+    impl Pickle {
+        fn str(&mut self, s: &str) {
+            self.out.push(b'X');
+            self.out.extend((s.len() as u32).to_le_bytes());
+            self.out.extend(s.as_bytes());
+            // LONG_BINPUT, as the pickler memoises its strings.
+            self.out.push(b'r');
+            self.out.extend(self.memo.to_le_bytes());
+            self.memo += 1;
+        }
+        fn int(&mut self, i: usize) {
+            self.out.push(b'J');
+            self.out.extend((i as i32).to_le_bytes());
+        }
+        fn global(&mut self, module: &str, name: &str) {
+            self.out.push(b'c');
+            self.out.extend(format!("{module}\n{name}\n").bytes());
+        }
+        fn ints(&mut self, xs: &[usize]) {
+            self.out.push(b'(');
+            xs.iter().for_each(|&x| self.int(x));
+            self.out.push(b't');
+        }
+        /// `_rebuild_tensor_v2` of a view of FloatStorage `key`.
+        fn tensor(
+            &mut self,
+            key: &str,
+            numel: usize,
+            offset: usize,
+            shape: &[usize],
+            stride: &[usize],
+        ) {
+            self.global("torch._utils", "_rebuild_tensor_v2");
+            self.out.push(b'(');
+            self.out.push(b'(');
+            self.str("storage");
+            self.global("torch", "FloatStorage");
+            self.str(key);
+            self.str("cpu");
+            self.int(numel);
+            self.out.extend(b"tQ");
+            self.int(offset);
+            self.ints(shape);
+            self.ints(stride);
+            self.out.push(0x89);
+            self.global("collections", "OrderedDict");
+            self.out.extend(b")R");
+            self.out.extend(b"tR");
+        }
+    }
+
+    /// A module tree of named tensors, as the flat names spell it.
+    enum Node {
+        Tensor(usize),
+        Module(BTreeMap<String, Node>),
+    }
+
+    /// OpenAI's CLIP as a TorchScript archive (`torch.jit.save`'s zip: `data.pkl`, `data/N`,
+    /// `version`, `byteorder`, `constants.pkl`): one storage per tensor except that the text
+    /// projection is stored transposed (a strided view), each module carrying the non-tensor
+    /// attributes TorchScript keeps (`training`, a float, None), the text blocks their mask.
+    fn torchscript(w: &ClipWeights, edit: impl FnOnce(&mut Pickle)) -> Vec<u8> {
+        let st_bytes = w.to_safetensors().unwrap();
+        let st = SafeTensors::deserialize(&st_bytes).unwrap();
+        let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.shape().to_vec(), floats(t.dtype(), t.data()).unwrap()))
+            .collect();
+        for l in 0..w.config.text_layers {
+            let c = w.config.context;
+            tensors.push((
+                format!("transformer.resblocks.{l}.attn_mask"),
+                vec![c, c],
+                vec![0.0; c * c],
+            ));
+        }
+        let mut root = BTreeMap::new();
+        for (i, (name, ..)) in tensors.iter().enumerate() {
+            let mut node = &mut root;
+            let parts: Vec<&str> = name.split('.').collect();
+            for part in &parts[..parts.len() - 1] {
+                let child = node
+                    .entry(part.to_string())
+                    .or_insert_with(|| Node::Module(BTreeMap::new()));
+                let Node::Module(m) = child else {
+                    unreachable!()
+                };
+                node = m;
+            }
+            node.insert(parts[parts.len() - 1].to_string(), Node::Tensor(i));
+        }
+        let mut p = Pickle::default();
+        p.out.extend([0x80, 2]);
+        fn module(
+            p: &mut Pickle,
+            name: &str,
+            children: &BTreeMap<String, Node>,
+            t: &[(String, Vec<usize>, Vec<f32>)],
+        ) {
+            p.global("__torch__.clip.model", name);
+            p.out.extend([b')', 0x81, b'}', b'(']);
+            p.str("training");
+            p.out.push(0x89);
+            p.str("dropout");
+            p.out.push(b'G');
+            p.out.extend(0.0f64.to_be_bytes());
+            p.str("bias_k");
+            p.out.push(b'N');
+            for (k, child) in children {
+                p.str(k);
+                match child {
+                    Node::Module(m) => module(p, k, m, t),
+                    &Node::Tensor(i) => {
+                        let (name, shape, v) = &t[i];
+                        if name == "text_projection" {
+                            p.tensor(&i.to_string(), v.len(), 0, shape, &[1, shape[0]]);
+                        } else {
+                            let mut stride = vec![1; shape.len()];
+                            for a in (0..shape.len().saturating_sub(1)).rev() {
+                                stride[a] = stride[a + 1] * shape[a + 1];
+                            }
+                            p.tensor(&i.to_string(), v.len(), 0, shape, &stride);
+                        }
+                    }
+                }
+            }
+            p.out.extend(b"ub");
+        }
+        module(&mut p, "CLIP", &root, &tensors);
+        edit(&mut p);
+        p.out.push(b'.');
+        let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        let mut put = |name: &str, data: &[u8]| {
+            zip.start_file(format!("ViT-B-32/{name}"), opts).unwrap();
+            std::io::Write::write_all(&mut zip, data).unwrap();
+        };
+        put("version", b"3\n");
+        put("byteorder", b"little");
+        put("data.pkl", &p.out);
+        put("constants.pkl", b"\x80\x02).");
+        for (i, (name, shape, v)) in tensors.iter().enumerate() {
+            // The transposed view's storage holds the matrix column by column.
+            let stored: Vec<f32> = if name == "text_projection" {
+                let (rows, cols) = (shape[0], shape[1]);
+                (0..rows * cols)
+                    .map(|j| v[(j % rows) * cols + j / rows])
+                    .collect()
+            } else {
+                v.clone()
+            };
+            let raw: Vec<u8> = stored.iter().flat_map(|x| x.to_le_bytes()).collect();
+            put(&format!("data/{i}"), &raw);
+        }
+        zip.finish().unwrap().into_inner()
+    }
+
+    #[test]
+    fn torchscript_archive_reads_as_safetensors() {
+        use crate::cpu::clip::encode_image;
+        let w = ClipWeights::random(TINY, 4).unwrap();
+        let back =
+            ClipWeights::from_bytes(&torchscript(&w, |_| {}), Path::new("ViT-B-32.pt")).unwrap();
+        assert_eq!(back.config, TINY);
+        let image: Vec<f32> = (0..3 * 32 * 32)
+            .map(|i| (i % 13) as f32 / 6.0 - 1.0)
+            .collect();
+        assert_eq!(encode_image(&back, &image), encode_image(&w, &image));
+        assert_eq!(format!("{:?}", back.text), format!("{:?}", w.text));
+        assert_eq!(back.logit_scale, w.logit_scale);
+        let refused = |bytes: &[u8]| {
+            ClipWeights::from_bytes(bytes, Path::new("model.pt"))
+                .expect_err("refused")
+                .to_string()
+        };
+        // A pickle that calls anything but the tensor rebuilders is refused, naming it.
+        let e = refused(&torchscript(&w, |p| {
+            p.global("builtins", "eval");
+            p.out.push(b'0');
+        }));
+        assert!(e.contains("unsupported global `builtins.eval`"), "{e}");
+        let e = refused(b"GGUF\x03\x00\x00\x00 something else");
+        assert!(
+            e.contains("model.pt") && e.contains("TorchScript ViT-B-32.pt"),
+            "{e}"
+        );
+        let e = refused(&[b"PK\x03\x04".as_slice(), &[0; 40]].concat());
+        assert!(e.contains("torch zip archive"), "{e}");
     }
 
     #[test]

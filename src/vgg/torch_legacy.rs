@@ -10,6 +10,12 @@
 //! rebuild tensors: anything else is refused rather than guessed at. Every
 //! size a header declares is checked against the bytes actually present before it is used, so a
 //! corrupt or hostile file gives an error, never a panic or a huge allocation.
+//!
+//! The same pickles open the zip archives of PyTorch >= 1.6 ([`read_zip`]): `torch.save`'s
+//! (a state dict, e.g. open_clip's `.bin`) and TorchScript's `torch.jit.save` (OpenAI's
+//! `ViT-B-32.pt`), whose `data.pkl` is a tree of module objects (`__torch__.*` classes rebuilt by
+//! NEWOBJ and BUILD, as torch's C++ `Pickler` writes them) holding the tensors, their storages the
+//! archive's `data/N` entries.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -134,6 +140,8 @@ pub fn read_bytes(bytes: &[u8], origin: &Path) -> Result<BTreeMap<String, Tensor
         buf: bytes,
         pos: 0,
         origin,
+        what: "legacy torch file",
+        file_len: bytes.len(),
     };
 
     match unpickle(&mut r)?.0 {
@@ -264,7 +272,7 @@ fn gather(r: &Reader, name: &str, t: &TensorRef, storage: &[u8]) -> Result<Tenso
         .shape
         .iter()
         .try_fold(1usize, |n, &d| n.checked_mul(d))
-        .filter(|&n| n.saturating_mul(size) <= r.buf.len())
+        .filter(|&n| n.saturating_mul(size) <= r.file_len)
         .ok_or_else(|| bad(format!("shape {:?} is larger than the file", t.shape)))?;
     if numel == 0 {
         return Ok(Tensor {
@@ -342,11 +350,13 @@ struct TensorRef {
 }
 
 /// The callables a GLOBAL may name.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 enum Global {
     RebuildTensorV2,
     OrderedDict,
     Storage(DType),
+    /// A TorchScript class (`__torch__.…`), instantiated by NEWOBJ.
+    Class,
 }
 
 /// Dict keys: strings and integers are all a state dict or the sys-info record use.
@@ -364,10 +374,14 @@ enum Value {
     None,
     Bool(bool),
     Int(i128),
+    /// A float (a TorchScript module's dropout, say): no weight, so its value is not kept.
+    Float,
     Str(Rc<str>),
     Tuple(usize),
     List(usize),
     Dict(usize),
+    /// A TorchScript object: its attributes are the dict its BUILD set.
+    Object(usize),
     Global(Global),
     Storage(Rc<StorageRef>),
     Tensor(Rc<TensorRef>),
@@ -379,6 +393,8 @@ struct Heap {
     tuples: Vec<Vec<Value>>,
     lists: Vec<Vec<Value>>,
     dicts: Vec<BTreeMap<Key, Value>>,
+    /// Each object's attribute dict, once BUILD has set it.
+    objects: Vec<Option<usize>>,
 }
 
 impl Heap {
@@ -402,13 +418,17 @@ struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,
     origin: &'a Path,
+    /// What is being read, for errors: the legacy file or an archive's pickle.
+    what: &'a str,
+    /// The file's size: no storage, size or offset a pickle declares can be larger.
+    file_len: usize,
 }
 
 impl<'a> Reader<'a> {
     fn err(&self, msg: impl std::fmt::Display) -> Error {
         Error::format(
             self.origin,
-            format!("legacy torch file, byte {}: {msg}", self.pos),
+            format!("{}, byte {}: {msg}", self.what, self.pos),
         )
     }
 
@@ -562,14 +582,38 @@ fn unpickle(r: &mut Reader) -> Result<(Value, Heap)> {
                 Value::Str(s.into())
             }
             b'b' => {
-                // BUILD: a state dict's OrderedDict sets its `_metadata` attribute (module
-                // versions), which says nothing about the tensors.
+                // BUILD: a TorchScript object gets its attributes; a state dict's OrderedDict
+                // sets its `_metadata` attribute (module versions), which says nothing about
+                // the tensors.
                 let state = pop(r, &mut stack)?;
-                if !matches!(stack.last(), Some(Value::Dict(_))) || !matches!(state, Value::Dict(_))
-                {
-                    return Err(r.err("BUILD is only understood for a dict's attributes"));
+                match (stack.last(), state) {
+                    (Some(&Value::Object(o)), Value::Dict(d)) if heap.objects[o].is_none() => {
+                        heap.objects[o] = Some(d);
+                    }
+                    (Some(Value::Dict(_)), Value::Dict(_)) => {}
+                    _ => {
+                        return Err(r.err(
+                            "BUILD is only understood for a dict's or a new TorchScript \
+                             object's attributes",
+                        ))
+                    }
                 }
                 continue;
+            }
+            0x81 => {
+                // NEWOBJ of a TorchScript class with no arguments.
+                let args = pop(r, &mut stack)?;
+                let class = pop(r, &mut stack)?;
+                let no_args = matches!(args, Value::Tuple(t) if heap.tuples[t].is_empty());
+                if !matches!(class, Value::Global(Global::Class)) || !no_args {
+                    return Err(r.err("NEWOBJ is only understood for a TorchScript class, `cls()`"));
+                }
+                heap.objects.push(None);
+                Value::Object(heap.objects.len() - 1)
+            }
+            b'G' => {
+                r.array::<8>()?;
+                Value::Float
             }
             b'q' | b'r' => {
                 let i = if op == b'q' { r.u8()?.into() } else { r.u32()? };
@@ -651,12 +695,13 @@ fn global(r: &Reader, module: &str, name: &str) -> Result<Global> {
         ("torch._utils", "_rebuild_tensor_v2") => Some(Global::RebuildTensorV2),
         ("collections", "OrderedDict") => Some(Global::OrderedDict),
         ("torch", storage) => DType::from_storage_class(storage).map(Global::Storage),
+        (m, _) if m == "__torch__" || m.starts_with("__torch__.") => Some(Global::Class),
         _ => None,
     };
     g.ok_or_else(|| {
         r.err(format!(
             "unsupported global `{module}.{name}`: only dicts of tensors with Byte, Half, Float or \
-             Double storages can be read"
+             Double storages, and TorchScript's own classes, can be read"
         ))
     })
 }
@@ -665,7 +710,7 @@ fn int(r: &Reader, v: &Value, what: &str) -> Result<usize> {
     match v {
         Value::Int(i) => usize::try_from(*i)
             .ok()
-            .filter(|&n| n <= r.buf.len())
+            .filter(|&n| n <= r.file_len)
             .ok_or_else(|| r.err(format!("{what} {i} is out of range"))),
         _ => Err(r.err(format!("{what} is not an integer"))),
     }
@@ -750,13 +795,18 @@ fn persistent_storage(r: &Reader, heap: &Heap, pid: Value) -> Result<Value> {
         return Err(r.err("persistent id is not a tuple"));
     };
     let t = &heap.tuples[t];
-    let [Value::Str(kind), Value::Global(Global::Storage(dtype)), Value::Str(key), Value::Str(_location), numel, Value::None] =
-        &t[..]
-    else {
-        return Err(r.err(
-            "persistent id is not ('storage', type, key, location, numel, None); storage views \
-             are not supported",
-        ));
+    // The legacy format adds a sixth element, the view metadata; the zip format has five.
+    let (kind, dtype, key, numel) = match &t[..] {
+        [Value::Str(kind), Value::Global(Global::Storage(dtype)), Value::Str(key), Value::Str(_location), numel]
+        | [Value::Str(kind), Value::Global(Global::Storage(dtype)), Value::Str(key), Value::Str(_location), numel, Value::None] => {
+            (kind, dtype, key, numel)
+        }
+        _ => {
+            return Err(r.err(
+                "persistent id is not ('storage', type, key, location, numel[, None]); storage \
+                 views are not supported",
+            ))
+        }
     };
     if &**kind != "storage" {
         return Err(r.err(format!(
@@ -764,7 +814,7 @@ fn persistent_storage(r: &Reader, heap: &Heap, pid: Value) -> Result<Value> {
         )));
     }
     let numel = int(r, numel, "storage size")?;
-    if numel.saturating_mul(dtype.size()) > r.buf.len() {
+    if numel.saturating_mul(dtype.size()) > r.file_len {
         return Err(r.err(format!(
             "storage {key} declares {numel} elements, more than the file holds"
         )));
@@ -774,6 +824,134 @@ fn persistent_storage(r: &Reader, heap: &Heap, pid: Value) -> Result<Value> {
         dtype: *dtype,
         numel,
     })))
+}
+
+/// The most objects deep a TorchScript module tree may nest (ViT-B/32's is five).
+const MAX_DEPTH: usize = 32;
+
+/// Reads a PyTorch zip archive (`torch.save` since 1.6, or `torch.jit.save`): the tensors of its
+/// `data.pkl`, a state dict or a TorchScript module tree whose tensors are named by their
+/// attribute paths (`visual.conv1.weight`), as the module's `state_dict()` names them.
+pub fn read_zip(bytes: &[u8], origin: &Path) -> Result<BTreeMap<String, Tensor>> {
+    let bad = |msg: String| Error::format(origin, format!("torch zip archive: {msg}"));
+    let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
+        .map_err(|e| bad(format!("not a readable zip: {e}")))?;
+    let pickles: Vec<String> = zip
+        .file_names()
+        .filter(|n| n.split('/').count() == 2 && n.ends_with("/data.pkl"))
+        .map(str::to_string)
+        .collect();
+    let [pickle] = &pickles[..] else {
+        return Err(bad(format!(
+            "expected one `<name>/data.pkl`, found {}: not a torch.save or torch.jit.save archive",
+            pickles.len()
+        )));
+    };
+    let root = pickle.trim_end_matches("data.pkl").to_string();
+    let mut entry = |name: &str, limit: u64| -> Result<Option<Vec<u8>>> {
+        let mut f = match zip.by_name(name) {
+            Ok(f) => f,
+            Err(zip::result::ZipError::FileNotFound) => return Ok(None),
+            Err(e) => return Err(bad(format!("{name}: {e}"))),
+        };
+        if f.size() > limit {
+            return Err(bad(format!(
+                "{name} is {} bytes, more than {limit}",
+                f.size()
+            )));
+        }
+        let mut data = Vec::with_capacity(f.size() as usize);
+        std::io::Read::read_to_end(&mut f, &mut data).map_err(|e| bad(format!("{name}: {e}")))?;
+        Ok(Some(data))
+    };
+    // Entries are stored, so none can be larger than the archive.
+    let limit = bytes.len() as u64;
+    if let Some(order) = entry(&format!("{root}byteorder"), 16)? {
+        if order != b"little" {
+            return Err(bad("the storages are not little-endian".into()));
+        }
+    }
+    let data = entry(pickle, limit)?.expect("listed above");
+    let mut r = Reader {
+        buf: &data,
+        pos: 0,
+        origin,
+        what: pickle,
+        file_len: bytes.len(),
+    };
+    let (object, heap) = unpickle(&mut r)?;
+    if r.pos != data.len() {
+        return Err(r.err("bytes after the pickle's STOP"));
+    }
+    let mut named = BTreeMap::new();
+    let mut seen = std::collections::HashSet::new();
+    collect_tensors(&r, &heap, &object, "", 0, &mut seen, &mut named)?;
+    if named.is_empty() {
+        return Err(bad(format!("{pickle} holds no tensors")));
+    }
+    let mut storages: HashMap<Rc<str>, Vec<u8>> = HashMap::new();
+    named
+        .into_iter()
+        .map(|(name, t)| {
+            let key = &t.storage.key;
+            if !storages.contains_key(key) {
+                let path = format!("{root}data/{key}");
+                let bytes = entry(&path, limit)?
+                    .ok_or_else(|| bad(format!("tensor `{name}`: storage {path} is missing")))?;
+                let want = t.storage.numel * t.storage.dtype.size();
+                if bytes.len() != want {
+                    return Err(bad(format!(
+                        "storage {path} holds {} bytes, its tensors declared {want}",
+                        bytes.len()
+                    )));
+                }
+                storages.insert(key.clone(), bytes);
+            }
+            let tensor = gather(&r, &name, &t, &storages[key])?;
+            Ok((name, tensor))
+        })
+        .collect()
+}
+
+/// The tensors under `v` by dotted path: a dict's string keys and an object's attributes are
+/// path segments; other values (a module's ints, flags, None) hold no weights. A module tree
+/// shares no dict, so one reached twice (which could make the walk exponential) is refused.
+fn collect_tensors(
+    r: &Reader,
+    heap: &Heap,
+    v: &Value,
+    prefix: &str,
+    depth: usize,
+    seen: &mut std::collections::HashSet<usize>,
+    out: &mut BTreeMap<String, Rc<TensorRef>>,
+) -> Result<()> {
+    if depth > MAX_DEPTH {
+        return Err(r.err(format!("objects nested more than {MAX_DEPTH} deep")));
+    }
+    let dict = match *v {
+        Value::Tensor(ref t) => {
+            out.insert(prefix.to_string(), t.clone());
+            return Ok(());
+        }
+        Value::Dict(d) => d,
+        Value::Object(o) => {
+            heap.objects[o].ok_or_else(|| r.err(format!("`{prefix}` was never built")))?
+        }
+        _ => return Ok(()),
+    };
+    if !seen.insert(dict) {
+        return Err(r.err(format!("`{prefix}` is reached twice: not a module tree")));
+    }
+    for (k, v) in &heap.dicts[dict] {
+        let Key::Str(k) = k else { continue };
+        let path = if prefix.is_empty() {
+            k.to_string()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        collect_tensors(r, heap, v, &path, depth + 1, seen, out)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -1128,10 +1306,10 @@ pub(crate) mod tests {
 
     #[test]
     fn rejects_unknown_opcodes_and_globals() {
-        // BINFLOAT ('G') is valid pickle but never appears in a state dict.
-        let float = patch(&sample(), b"NtQ", b"G\0\0\0\0\0\0\0\0tQ");
-        let e = parse_err(&float);
-        assert!(e.contains("unsupported pickle opcode 0x47"), "{e}");
+        // SHORT_BINUNICODE is valid pickle, but of protocol 4, which torch.save does not write.
+        let short = patch(&sample(), b"NtQ", b"\x8c\0tQ");
+        let e = parse_err(&short);
+        assert!(e.contains("unsupported pickle opcode 0x8c"), "{e}");
         let evil = patch(&sample(), b"collections\nOrderedDict\n", b"os\nsystem\n");
         let e = parse_err(&evil);
         assert!(e.contains("unsupported global `os.system`"), "{e}");
