@@ -2,6 +2,7 @@
 
 mod atlas;
 mod city;
+mod clip;
 mod edit;
 mod eval;
 mod field;
@@ -83,6 +84,11 @@ enum Command {
     Vgg {
         #[command(subcommand)]
         command: vgg::VggCommand,
+    },
+    /// CLIP, the text guidance's network: the CLIP score of an image and a prompt.
+    Clip {
+        #[command(subcommand)]
+        command: clip::ClipCommand,
     },
     /// Classic neural style transfer on one image: optimise its pixels under the VGG losses.
     Style2d(style2d::Style2dArgs),
@@ -190,6 +196,7 @@ pub fn main() -> ExitCode {
         Command::City(args) => city::run(&global, &args),
         Command::Labels(args) => labels::run(&global, &args),
         Command::Vgg { command } => vgg::run(&global, &command),
+        Command::Clip { command } => clip::run(&global, &command),
         Command::Style2d(args) => style2d::run(&global, &args),
         Command::Stylize(args) => stylize::stylize(&global, &args),
         Command::Demo(args) => stylize::demo(&global, &args),

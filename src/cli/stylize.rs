@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
+use stylecity::clip::weights::ClipWeights;
 use stylecity::field::FieldConfig;
 use stylecity::render::plan::PlanConfig;
 use stylecity::stylize::{self, Event, Mode, Monitor, StylizeConfig, StylizeReport};
@@ -42,10 +43,15 @@ pub struct StylizeArgs {
     /// Output folder: scene/, previews/, views.json, field.field, checkpoint/.
     #[arg(long)]
     out: PathBuf,
-    /// A text prompt. Recorded, but this version has no CLIP term to use it (no CLIP weights
-    /// can be had offline); it warns so.
+    /// A text prompt. It needs CLIP weights (--clip-weights or $STYLECITY_CLIP_WEIGHTS), which
+    /// are read and checked before any work, but this version's step has no CLIP term yet, so
+    /// the prompt is recorded and does not steer the result; it warns so.
     #[arg(long)]
     text: Option<String>,
+    /// CLIP ViT weights for --text (else $STYLECITY_CLIP_WEIGHTS): OpenAI's ViT-B-32.pt,
+    /// open_clip's safetensors or .bin, or a Hugging Face CLIPModel model.safetensors.
+    #[arg(long)]
+    clip_weights: Option<PathBuf>,
     #[command(flatten)]
     settings: Settings,
     /// Continue from the checkpoint in --out.
@@ -491,15 +497,21 @@ pub(super) fn print_report(
 }
 
 pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
-    if let Some(text) = &a.text {
-        log::warn!(
-            "--text {text:?}: this version has no CLIP term (no CLIP weights can be had \
-             offline), so the prompt does not steer the result"
-        );
-    }
     let mut extra = Map::new();
     if let Some(text) = &a.text {
+        // Before any work: a prompt without usable weights is refused at once.
+        let path =
+            super::clip::weights_path(a.clip_weights.as_deref(), "--clip-weights", "--text")?;
+        let w = ClipWeights::load(&path)?;
+        log::warn!(
+            "--text {text:?}: CLIP weights {} read ({}-wide image tower, {} layers), but this \
+             version's step has no CLIP term yet, so the prompt does not steer the result",
+            path.display(),
+            w.config.vision_width,
+            w.config.vision_layers
+        );
         extra.insert("text".into(), json!(text));
+        extra.insert("clip_weights".into(), json!(path.display().to_string()));
     }
     run_stylize(
         global,
