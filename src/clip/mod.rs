@@ -9,6 +9,7 @@
 
 pub mod attention;
 pub mod block;
+pub mod loss;
 pub mod ops;
 pub mod preprocess;
 pub mod text;

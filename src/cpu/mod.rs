@@ -7,6 +7,7 @@ pub mod attention_heads;
 pub mod clip;
 pub mod clip_preprocess;
 pub mod copy;
+pub mod cosine_loss;
 pub mod embed_tokens;
 pub mod field_fwd;
 pub mod field_train;

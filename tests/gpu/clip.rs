@@ -979,3 +979,138 @@ fn preprocessed_vision_tower_grad_matches_finite_differences() {
     let got_d: Vec<f32> = ctx.readback(&drb, 0, 3 * w * h).unwrap();
     check_directional("d view", |v| dot(&embed(v), &d_embedding), &rgb, &got_d, 52);
 }
+
+/// `cosine_loss.comp` against `cpu::cosine_loss` on awkward lengths, the reference's gradient by
+/// finite differences, and a view equal to its base (a = 0) giving no NaN.
+#[test]
+fn cosine_loss_matches_cpu_and_finite_differences() {
+    use stylecity::cpu::cosine_loss::cosine_loss;
+    use stylecity::gpu::kernels::{self, cosine_loss as k};
+    let ctx = gpu();
+    let pipe = stylecity::gpu::Pipeline::compute(&ctx, &kernels::COSINE_LOSS, &[]).unwrap();
+    for &n in &[1usize, 7, 255, 257, 512, 4099] {
+        let x = random_f32(n as u64, n, -1.0, 1.0);
+        let base = random_f32(n as u64 + 1, n, -0.5, 0.5);
+        let target = random_f32(n as u64 + 2, n, -1.0, 1.0);
+        for same in [false, true] {
+            let base = if same { x.clone() } else { base.clone() };
+            let up = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
+            let (xb, bb, tb) = (up("x", &x), up("base", &base), up("target", &target));
+            let out = |name: &str, n: usize| {
+                Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap()
+            };
+            let (lb, db) = (out("loss", 1), out("dx", n));
+            let push = k::Push { n: n as u32 };
+            ctx.submit(|rec| {
+                let b = k::Bindings {
+                    x: xb.bind(),
+                    base: bb.bind(),
+                    target: tb.bind(),
+                    loss: lb.bind(),
+                    dx: db.bind(),
+                };
+                rec.run(&pipe, &b, &push, [1, 1, 1])
+            })
+            .unwrap();
+            let mut dx = vec![0.0; n];
+            let loss = cosine_loss(&x, &base, &target, &mut dx, &push);
+            let got: Vec<f32> = ctx.readback(&lb, 0, 1).unwrap();
+            assert_close(&format!("loss {n}"), &got, &[loss], Tol::F32.summing(n));
+            let got: Vec<f32> = ctx.readback(&db, 0, n).unwrap();
+            assert_close(&format!("dx {n}"), &got, &dx, Tol::F32.summing(n));
+            if !same {
+                let f = |v: &[f32]| cosine_loss(v, &base, &target, &mut vec![0.0; n], &push) as f64;
+                check_directional(&format!("cosine dx {n}"), f, &x, &dx, n as u64);
+            }
+        }
+    }
+}
+
+/// The global and the directional CLIP losses of a 45×29 view on a small random CLIP: the loss
+/// against the references composed, and the view's gradient by finite differences.
+#[test]
+fn clip_losses_grad_matches_finite_differences() {
+    use stylecity::clip::loss::{ClipLoss, Guidance};
+    use stylecity::clip::preprocess::PreprocessPlan;
+    use stylecity::clip::weights::{ClipConfig, ClipWeights};
+    use stylecity::cpu::clip::{cosine, encode_image};
+    use stylecity::cpu::clip_preprocess::clip_preprocess;
+    let ctx = gpu();
+    let config = ClipConfig {
+        embed: 24,
+        image_size: 32,
+        patch: 16,
+        vision_width: 64,
+        vision_layers: 1,
+        context: 8,
+        vocab: 600,
+        text_width: 64,
+        text_layers: 1,
+    };
+    let weights = ClipWeights::random(config, 13).unwrap();
+    let (w, h) = (45, 29);
+    let plan = PreprocessPlan::new(w, h, 32).unwrap();
+    let embed = |view: &[f32]| {
+        let t = &plan.forward;
+        let mut input = vec![0.0; 3 * 32 * 32];
+        clip_preprocess(
+            false,
+            view,
+            &t.rows,
+            &t.index,
+            &t.weight,
+            &mut input,
+            &plan.push(false),
+        );
+        encode_image(&weights, &input)
+    };
+    let view = random_f32(60, 3 * w * h, 0.0, 1.0);
+    let content = random_f32(61, 3 * w * h, 0.0, 1.0);
+    let (text, source) = (random_f32(62, 24, -1.0, 1.0), random_f32(63, 24, -1.0, 1.0));
+    let content_embedding = embed(&content);
+    let direction: Vec<f32> = text.iter().zip(&source).map(|(t, s)| t - s).collect();
+    let cases = [
+        (
+            Guidance::Global { text: text.clone() },
+            vec![0.0; 24],
+            text.clone(),
+        ),
+        (
+            Guidance::Directional {
+                content: content_embedding.clone(),
+                text: text.clone(),
+                source: source.clone(),
+            },
+            content_embedding.clone(),
+            direction,
+        ),
+    ];
+    let vb = ctx.buffer_from("view", &view).unwrap();
+    let db = Buffer::new(&ctx, "d view", BufferDesc::storage(4 * view.len() as u64)).unwrap();
+    for (guidance, base, target) in cases {
+        let loss = ClipLoss::new(&ctx, &weights, w, h, &guidance).unwrap();
+        ctx.submit(|rec| loss.record(rec, vb.bind(), db.bind()))
+            .unwrap();
+        let reference = |v: &[f32]| {
+            let e: Vec<f32> = embed(v).iter().zip(&base).map(|(a, b)| a - b).collect();
+            1.0 - cosine(&e, &target) as f64
+        };
+        let got: Vec<f32> = ctx.readback(loss.loss(), 0, 1).unwrap();
+        let what = format!("{guidance:?}").chars().take(11).collect::<String>();
+        assert!(
+            (got[0] as f64 - reference(&view)).abs() < 1e-4,
+            "{what}: loss {} against {}",
+            got[0],
+            reference(&view)
+        );
+        let d: Vec<f32> = ctx.readback(&db, 0, view.len()).unwrap();
+        // Large enough (about 0.4 here) that the differences' tolerance is a real test.
+        assert!(dot(&d, &d).sqrt() > 0.05, "{what}: a vanishing gradient");
+        check_directional(&what, reference, &view, &d, 64);
+    }
+    let bad = Guidance::Global { text: vec![0.0; 5] };
+    let e = ClipLoss::new(&ctx, &weights, w, h, &bad)
+        .err()
+        .expect("wrong length");
+    assert!(e.to_string().contains("5 values"), "{e}");
+}
