@@ -1,11 +1,13 @@
 //! Text guidance (paper §3.3, "Text-guided style loss"), so far: CLIP's tokenizer, its weights
-//! in OpenAI's naming, the plain-Rust reference of both towers (`cpu::clip`), and both towers on
-//! Vulkan: the image tower forward and input gradient (`vision`), the text tower forward
-//! (`text`), built from one residual block (`block`), multi-head attention (`attention`) and the
-//! kernels of `ops` (layer norm, QuickGELU, softmax, linear layers over the batched
-//! `matmul_tiled`), fed by CLIP's differentiable preprocessing (`preprocess`: a view of any size
-//! to the 224² input, Pillow's bicubic, the centre crop, CLIP's mean and deviation). The global
-//! and directional CLIP losses are still to come, so `stylize --text` only records its prompt.
+//! in OpenAI's, open_clip's, Hugging Face's and TorchScript's layouts (`weights`), the plain-Rust
+//! reference of both towers (`cpu::clip`), and both towers on Vulkan: the image tower forward and
+//! input gradient (`vision`), the text tower forward (`text`), built from one residual block
+//! (`block`), multi-head attention (`attention`) and the kernels of `ops` (layer norm,
+//! QuickGELU, softmax, linear layers over the batched `matmul_tiled`), fed by CLIP's
+//! differentiable preprocessing (`preprocess`: a view of any size to the 224² input, Pillow's
+//! bicubic, the centre crop, CLIP's mean and deviation). `loss` holds the global and directional
+//! CLIP losses with the view's gradient; they are not yet in `stylize`'s step, so
+//! `stylize --text` only records its prompt.
 
 pub mod attention;
 pub mod block;

@@ -17,9 +17,9 @@ use crate::gpu::{Binding, Buffer, Context, Pipeline, Recorder, Spec};
 use crate::vgg::ops::{elementwise, need};
 
 /// CLIP's per-channel mean and deviation of its training images (RGB, 0-1), from OpenAI's
-/// `clip/clip.py` (`_transform`'s `Normalize`), github.com/openai/CLIP.
-pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
-pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+/// `clip/clip.py` (`_transform`'s `Normalize`), github.com/openai/CLIP; f64 to keep its digits.
+pub const CLIP_MEAN: [f64; 3] = [0.48145466, 0.4578275, 0.40821073];
+pub const CLIP_STD: [f64; 3] = [0.26862954, 0.26130258, 0.27577711];
 
 /// PIL's bicubic (`Resample.c`, `bicubic_filter`, a = -0.5), support 2.
 fn bicubic(x: f64) -> f64 {
@@ -115,7 +115,7 @@ pub fn resized(width: usize, height: usize, size: usize) -> (usize, usize) {
 pub fn crop_start(len: usize, size: usize) -> usize {
     let d = len - size;
     let half = d / 2;
-    if d % 2 == 0 || half % 2 == 0 {
+    if d.is_multiple_of(2) || half.is_multiple_of(2) {
         half
     } else {
         half + 1
@@ -197,12 +197,12 @@ impl PreprocessPlan {
             dst_width: dst.0 as u32,
             dst_height: dst.1 as u32,
             x_rows: taps.x_rows,
-            mean0: CLIP_MEAN[0],
-            mean1: CLIP_MEAN[1],
-            mean2: CLIP_MEAN[2],
-            inv_std0: 1.0 / CLIP_STD[0],
-            inv_std1: 1.0 / CLIP_STD[1],
-            inv_std2: 1.0 / CLIP_STD[2],
+            mean0: CLIP_MEAN[0] as f32,
+            mean1: CLIP_MEAN[1] as f32,
+            mean2: CLIP_MEAN[2] as f32,
+            inv_std0: (1.0 / CLIP_STD[0]) as f32,
+            inv_std1: (1.0 / CLIP_STD[1]) as f32,
+            inv_std2: (1.0 / CLIP_STD[2]) as f32,
         }
     }
 }
