@@ -1091,7 +1091,9 @@ mod tests {
     /// `version`, `byteorder`, `constants.pkl`): one storage per tensor except that the text
     /// projection is stored transposed (a strided view), each module carrying the non-tensor
     /// attributes TorchScript keeps (`training`, a float, None), the text blocks their mask.
-    fn torchscript(w: &ClipWeights, edit: impl FnOnce(&mut Pickle)) -> Vec<u8> {
+    /// With `state_dict`, the pickle is `torch.save`'s of the state dict instead (open_clip's
+    /// `.bin`).
+    fn torchscript(w: &ClipWeights, state_dict: bool, edit: impl FnOnce(&mut Pickle)) -> Vec<u8> {
         let st_bytes = w.to_safetensors().unwrap();
         let st = SafeTensors::deserialize(&st_bytes).unwrap();
         let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = st
@@ -1143,23 +1145,36 @@ mod tests {
                 p.str(k);
                 match child {
                     Node::Module(m) => module(p, k, m, t),
-                    &Node::Tensor(i) => {
-                        let (name, shape, v) = &t[i];
-                        if name == "text_projection" {
-                            p.tensor(&i.to_string(), v.len(), 0, shape, &[1, shape[0]]);
-                        } else {
-                            let mut stride = vec![1; shape.len()];
-                            for a in (0..shape.len().saturating_sub(1)).rev() {
-                                stride[a] = stride[a + 1] * shape[a + 1];
-                            }
-                            p.tensor(&i.to_string(), v.len(), 0, shape, &stride);
-                        }
-                    }
+                    &Node::Tensor(i) => leaf(p, i, t),
                 }
             }
             p.out.extend(b"ub");
         }
-        module(&mut p, "CLIP", &root, &tensors);
+        /// Tensor `i`, in storage `i`.
+        fn leaf(p: &mut Pickle, i: usize, t: &[(String, Vec<usize>, Vec<f32>)]) {
+            let (name, shape, v) = &t[i];
+            if name == "text_projection" {
+                p.tensor(&i.to_string(), v.len(), 0, shape, &[1, shape[0]]);
+            } else {
+                let mut stride = vec![1; shape.len()];
+                for a in (0..shape.len().saturating_sub(1)).rev() {
+                    stride[a] = stride[a + 1] * shape[a + 1];
+                }
+                p.tensor(&i.to_string(), v.len(), 0, shape, &stride);
+            }
+        }
+        if state_dict {
+            // `torch.save(model.state_dict())`: an OrderedDict of the flat names.
+            p.global("collections", "OrderedDict");
+            p.out.extend(b")R(");
+            for (i, (name, ..)) in tensors.iter().enumerate() {
+                p.str(name);
+                leaf(&mut p, i, &tensors);
+            }
+            p.out.push(b'u');
+        } else {
+            module(&mut p, "CLIP", &root, &tensors);
+        }
         edit(&mut p);
         p.out.push(b'.');
         let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
@@ -1194,7 +1209,8 @@ mod tests {
         use crate::cpu::clip::encode_image;
         let w = ClipWeights::random(TINY, 4).unwrap();
         let back =
-            ClipWeights::from_bytes(&torchscript(&w, |_| {}), Path::new("ViT-B-32.pt")).unwrap();
+            ClipWeights::from_bytes(&torchscript(&w, false, |_| {}), Path::new("ViT-B-32.pt"))
+                .unwrap();
         assert_eq!(back.config, TINY);
         let image: Vec<f32> = (0..3 * 32 * 32)
             .map(|i| (i % 13) as f32 / 6.0 - 1.0)
@@ -1208,7 +1224,11 @@ mod tests {
                 .to_string()
         };
         // A pickle that calls anything but the tensor rebuilders is refused, naming it.
-        let e = refused(&torchscript(&w, |p| {
+        let bin = torchscript(&w, true, |_| {});
+        let from_bin =
+            ClipWeights::from_bytes(&bin, Path::new("open_clip_pytorch_model.bin")).unwrap();
+        assert_eq!(encode_image(&from_bin, &image), encode_image(&w, &image));
+        let e = refused(&torchscript(&w, false, |p| {
             p.global("builtins", "eval");
             p.out.push(b'0');
         }));
