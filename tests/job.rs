@@ -1,6 +1,6 @@
 //! Render-farm jobs end to end: a tiled city planned into shards, one shard killed mid-run,
-//! the job run through `openjd run` (Open Job Description) and again through the Slurm
-//! scripts' own command lines, and the two assembled tile sets compared.
+//! the job run through `openjd run` (Open Job Description) and again through a single-node
+//! Slurm (tools/slurm_local.sh), and the two assembled tile sets compared.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -141,6 +141,63 @@ fn openjd() -> Command {
     c
 }
 
+/// Starts the local Slurm if it is not running (tools/slurm_local.sh), submits JOB/slurm/submit.sh
+/// and waits for its array job and its assemble job to leave the queue; the assemble job must
+/// have completed with exit 0. Returns the assemble job's log (its summary line).
+fn slurm_submit_and_wait(slurm: &Path, shards: usize) -> String {
+    ok(
+        &Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/slurm_local.sh"))
+            .output()
+            .expect("bash runs tools/slurm_local.sh"),
+    );
+    let submitted = ok(&Command::new("bash")
+        .arg(slurm.join("submit.sh"))
+        .output()
+        .unwrap());
+    // sbatch --parsable prints `id` or `id;cluster`, one line per job.
+    let ids: Vec<&str> = submitted
+        .lines()
+        .map(|l| l.split(';').next().unwrap().trim())
+        .collect();
+    assert_eq!(
+        ids.len(),
+        2,
+        "an array job and an assemble job: {submitted}"
+    );
+    let started = Instant::now();
+    loop {
+        let queued = ok(&Command::new("squeue")
+            .args(["-h", "-o", "%i %T %r", "-j", &ids.join(",")])
+            .output()
+            .unwrap());
+        if queued.trim().is_empty() {
+            break;
+        }
+        // A shard ran alone in 10 minutes on a loaded 2-core machine; both run at once here.
+        assert!(
+            started.elapsed() < Duration::from_secs(1800),
+            "the Slurm jobs are still queued: {queued}"
+        );
+        std::thread::sleep(Duration::from_secs(2));
+    }
+    // The assemble job starts only once every array task has exited 0 (`afterok`), and a failed
+    // task cancels it, so its end state says how the whole job went. (A finished job stays
+    // known to the controller for MinJobAge, 300 s: the assemble job's is read at once, an
+    // early shard's may be gone already.)
+    let shown = ok(&Command::new("scontrol")
+        .args(["-o", "show", "job", ids[1]])
+        .output()
+        .unwrap());
+    let logs: String = (0..shards)
+        .map(|k| std::fs::read_to_string(slurm.join(format!("shard-{k}.log"))).unwrap_or_default())
+        .collect();
+    assert!(
+        shown.contains("JobState=COMPLETED") && shown.contains("ExitCode=0:0"),
+        "{shown}\n{logs}"
+    );
+    std::fs::read_to_string(slurm.join("assemble.log")).unwrap()
+}
+
 /// The whole farm flow on `side`² tiles in `shards` shards.
 fn farm_round_trip(side: u32, shards: usize) {
     let weights = stylecity::vgg::weights::default_cache_path().unwrap();
@@ -215,8 +272,8 @@ fn farm_round_trip(side: u32, shards: usize) {
     ]));
     assert!(again.contains("done=already"), "{again}");
 
-    // Job B, never killed: each array index of the Slurm script run by its own command line,
-    // then the assemble script.
+    // Job B, never killed: submitted to a single-node Slurm on this machine with the generated
+    // submit.sh (an array job over the shards, and assemble after all of them, `afterok`).
     ok(&stylecity(&[
         "job",
         "export",
@@ -224,18 +281,7 @@ fn farm_round_trip(side: u32, shards: usize) {
         "--slurm",
     ]));
     let slurm = b.join("slurm");
-    for k in 0..shards {
-        let out = Command::new("bash")
-            .arg(slurm.join("shard.sbatch"))
-            .env("SLURM_ARRAY_TASK_ID", k.to_string())
-            .output()
-            .unwrap();
-        ok(&out);
-    }
-    let assembled = ok(&Command::new("bash")
-        .arg(slurm.join("assemble.sbatch"))
-        .output()
-        .unwrap());
+    let assembled = slurm_submit_and_wait(&slurm, shards);
     // Seams across shard borders, which assemble stitches from both owners' bakes, are no
     // worse than the seams inside a shard, which its own bake stitched.
     let inside = figure(&assembled, "seam_delta_inside_stitched");
@@ -313,7 +359,7 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
 #[test]
 #[cfg_attr(
     not(ci),
-    ignore = "needs the real VGG-19 weights, openjd-cli and node (tools/setup.sh); CI runs it"
+    ignore = "needs the real VGG-19 weights, openjd-cli, node and root for a local Slurm (tools/setup.sh); CI runs it"
 )]
 fn farm_job_survives_a_killed_shard_through_openjd_and_slurm() {
     farm_round_trip(2, 2);

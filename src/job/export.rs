@@ -105,6 +105,8 @@ pub struct Slurm {
     pub submit: String,
 }
 
+/// `logs` is double-quoted in the `#SBATCH` lines: sbatch splits a directive at spaces outside
+/// quotes (checked with slurm-wlm 22.05).
 pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
     let bin = quoted(farm.stylecity);
     let job = quoted(farm.job);
@@ -112,7 +114,7 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
         "#!/bin/bash\n\
          #SBATCH --job-name=stylecity-shards\n\
          #SBATCH --array=0-{last}\n\
-         #SBATCH --output={logs}/shard-%a.log\n\
+         #SBATCH --output=\"{logs}/shard-%a.log\"\n\
          # A preempted shard exits 5 after a checkpoint; requeued, it continues from there.\n\
          #SBATCH --requeue\n\
          set -euo pipefail\n\
@@ -123,7 +125,7 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
     let assemble = format!(
         "#!/bin/bash\n\
          #SBATCH --job-name=stylecity-assemble\n\
-         #SBATCH --output={logs}/assemble.log\n\
+         #SBATCH --output=\"{logs}/assemble.log\"\n\
          set -euo pipefail\n\
          exec {bin} job assemble {job} --out {out}\n",
         logs = logs.display(),
@@ -134,7 +136,9 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
          set -euo pipefail\n\
          here=$(cd \"$(dirname \"$0\")\" && pwd)\n\
          array=$(sbatch --parsable \"$here/shard.sbatch\")\n\
-         sbatch --parsable --dependency=afterok:\"${array%%;*}\" \"$here/assemble.sbatch\"\n"
+         # A failed shard cancels the assemble job instead of leaving it pending forever.\n\
+         sbatch --parsable --dependency=afterok:\"${array%%;*}\" --kill-on-invalid-dep=yes \\\n\
+           \"$here/assemble.sbatch\"\n"
         .to_string();
     Slurm {
         shards,
@@ -170,10 +174,17 @@ mod tests {
         let range = &t["steps"][0]["parameterSpace"]["taskParameterDefinitions"][0]["range"];
         assert_eq!(range, "0-7");
         assert_eq!(t["steps"][1]["dependencies"][0]["dependsOn"], "shards");
-        let s = slurm(&farm, Path::new("/farm/logs"));
+        let s = slurm(&farm, Path::new("/farm/it's a job/slurm"));
         assert!(s.shards.contains("#SBATCH --array=0-7"), "{}", s.shards);
         // The quote in the path survives the shell.
         assert!(s.shards.contains(r"'/farm/it'\''s a job'"), "{}", s.shards);
+        assert!(
+            s.shards
+                .contains("#SBATCH --output=\"/farm/it's a job/slurm/shard-%a.log\"\n"),
+            "{}",
+            s.shards
+        );
         assert!(s.submit.contains("--dependency=afterok:"));
+        assert!(s.submit.contains("--kill-on-invalid-dep=yes"));
     }
 }
