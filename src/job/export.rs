@@ -98,7 +98,8 @@ fn quoted(p: &Path) -> String {
 }
 
 /// The Slurm scripts: an array job over the shards, the assemble job, and a submit script that
-/// queues the assemble job to start once every array task has succeeded (`afterok`).
+/// queues the assemble job to start once every array task has succeeded (`afterok`) and prints
+/// both jobs' ids (`sbatch --parsable`), a line each.
 pub struct Slurm {
     pub shards: String,
     pub assemble: String,
@@ -136,6 +137,7 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
          set -euo pipefail\n\
          here=$(cd \"$(dirname \"$0\")\" && pwd)\n\
          array=$(sbatch --parsable \"$here/shard.sbatch\")\n\
+         echo \"$array\"\n\
          # A failed shard cancels the assemble job instead of leaving it pending forever.\n\
          sbatch --parsable --dependency=afterok:\"${array%%;*}\" --kill-on-invalid-dep=yes \\\n\
            \"$here/assemble.sbatch\"\n"
