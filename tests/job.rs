@@ -325,9 +325,10 @@ fn farm_round_trip(side: u32, shards: usize) {
     // Not bit for bit: the field's gradients are summed with float atomics in whatever order
     // the device runs them, so even two unkilled runs differ (max 2 levels in the PNG bakes),
     // and a resumed shard's trajectory a little more; JPEG then amplifies a level's change at
-    // a few block edges, so the largest difference is a poor bound (13 and 17 levels measured
-    // in two runs of 2 shards on 2×2 tiles, means 0.47 and 0.52) and the bound is on the
-    // mean and the 99.9th percentile.
+    // a few block edges, so the largest difference is a poor bound and the bound is on the
+    // mean and the 99.9th percentile, at about twice what was measured (2 shards on 2×2 tiles:
+    // max 13 and 17 levels, means 0.47 and 0.52; with the colour term, mean 0.93, 99th
+    // percentile 5, 99.9th 8, max 14).
     let count: u64 = histogram.iter().sum();
     let mean = (histogram.iter().enumerate())
         .map(|(d, &n)| d as f64 * n as f64)
@@ -346,7 +347,7 @@ fn farm_round_trip(side: u32, shards: usize) {
     let (p99, p999) = (quantile(0.99), quantile(0.999));
     eprintln!("killed against unkilled: mean {mean:.3}, p99 {p99}, p99.9 {p999}, max {worst}");
     assert!(
-        mean < 1.0 && p999 <= 8,
+        mean < 2.0 && p999 <= 16,
         "killed and unkilled jobs differ by {mean:.3} levels on average, {p99} at the 99th \
          percentile, {p999} at the 99.9th, {worst} at most"
     );
