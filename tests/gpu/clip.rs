@@ -11,6 +11,21 @@ use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD}
 
 /// Σ a·b in f64: the loss L = Σ dy·y whose differences check a gradient are then the
 /// gradient's alone.
+/// The preprocessing and loss tests' CLIP: a one-layer, 64-wide image tower on 32² images in
+/// 16-px patches (its small text tower is never run there).
+const SMALL_IMAGE_TOWER: stylecity::clip::weights::ClipConfig =
+    stylecity::clip::weights::ClipConfig {
+        embed: 24,
+        image_size: 32,
+        patch: 16,
+        vision_width: 64,
+        vision_layers: 1,
+        context: 8,
+        vocab: 600,
+        text_width: 64,
+        text_layers: 1,
+    };
+
 fn dot(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
 }
@@ -914,21 +929,11 @@ fn clip_preprocess_fwd_and_bwd_match_cpu() {
 fn preprocessed_vision_tower_grad_matches_finite_differences() {
     use stylecity::clip::preprocess::Preprocess;
     use stylecity::clip::vision::VisionTower;
-    use stylecity::clip::weights::{ClipConfig, ClipWeights};
+    use stylecity::clip::weights::ClipWeights;
     use stylecity::cpu::clip::encode_image;
     use stylecity::cpu::clip_preprocess::clip_preprocess;
     let ctx = gpu();
-    let config = ClipConfig {
-        embed: 24,
-        image_size: 32,
-        patch: 16,
-        vision_width: 64,
-        vision_layers: 1,
-        context: 8,
-        vocab: 600,
-        text_width: 64,
-        text_layers: 1,
-    };
+    let config = SMALL_IMAGE_TOWER;
     let weights = ClipWeights::random(config, 9).unwrap();
     let tower = VisionTower::new(&ctx, &weights).unwrap();
     let (w, h, s) = (61, 40, config.image_size);
@@ -1032,21 +1037,11 @@ fn cosine_loss_matches_cpu_and_finite_differences() {
 fn clip_losses_grad_matches_finite_differences() {
     use stylecity::clip::loss::{ClipLoss, Guidance};
     use stylecity::clip::preprocess::PreprocessPlan;
-    use stylecity::clip::weights::{ClipConfig, ClipWeights};
+    use stylecity::clip::weights::ClipWeights;
     use stylecity::cpu::clip::{cosine, encode_image};
     use stylecity::cpu::clip_preprocess::clip_preprocess;
     let ctx = gpu();
-    let config = ClipConfig {
-        embed: 24,
-        image_size: 32,
-        patch: 16,
-        vision_width: 64,
-        vision_layers: 1,
-        context: 8,
-        vocab: 600,
-        text_width: 64,
-        text_layers: 1,
-    };
+    let config = SMALL_IMAGE_TOWER;
     let weights = ClipWeights::random(config, 13).unwrap();
     let (w, h) = (45, 29);
     let plan = PreprocessPlan::new(w, h, 32).unwrap();
