@@ -13,13 +13,13 @@ packages=(mesa-vulkan-drivers libvulkan1 vulkan-validationlayers assimp-testmode
   slurmctld slurmd slurm-client munge)
 # npm installs the viewer check's pinned CesiumJS and puppeteer-core.
 command -v npm >/dev/null || packages+=(nodejs npm)
+sudo=""
+[ "$(id -u)" -eq 0 ] || sudo="sudo"
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
 if [ ${#missing[@]} -gt 0 ]; then
-  sudo=""
-  [ "$(id -u)" -eq 0 ] || sudo="sudo"
   $sudo apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}"
   $sudo apt-get clean
@@ -28,8 +28,6 @@ fi
 # kernels 1.6-3× faster (README, "Choosing the device and checking it"). Take it there.
 if grep -qx 'VERSION_CODENAME=bookworm' /etc/os-release 2>/dev/null \
   && ! dpkg --compare-versions "$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers)" ge 25; then
-  sudo=""
-  [ "$(id -u)" -eq 0 ] || sudo="sudo"
   if ! grep -rqs 'bookworm-backports' /etc/apt/sources.list /etc/apt/sources.list.d/; then
     printf '%s\n' 'Types: deb' 'URIs: http://deb.debian.org/debian' 'Suites: bookworm-backports' \
       'Components: main' 'Signed-By: /usr/share/keyrings/debian-archive-keyring.gpg' \
