@@ -1,12 +1,18 @@
-//! CLIP's towers (`stylecity::cpu::clip`, the reference the Vulkan kernels will be held to)
-//! against an independent numpy implementation (`tools/clip_reference.py`), on seeded random
-//! weights in OpenAI's naming: no CLIP weights can be had here.
+//! CLIP's towers (`stylecity::cpu::clip`, the reference the Vulkan kernels are held to) and its
+//! weight loaders against an independent numpy implementation (`tools/clip_reference.py`), on
+//! seeded random weights written in every layout the loaders read: no CLIP weights can be had
+//! here.
 
+use std::path::Path;
 use std::process::Command;
 
-use stylecity::clip::tokenizer::Tokenizer;
+use stylecity::clip::tokenizer::{Tokenizer, Tokens};
 use stylecity::clip::weights::{ClipConfig, ClipWeights};
-use stylecity::cpu::clip::{cosine, encode_image, encode_text};
+use stylecity::cpu::clip::{cosine, encode_image, encode_text, end_token};
+
+#[path = "support/clip_layouts.rs"]
+mod layouts;
+use layouts::Storage;
 
 /// A small CLIP of ViT-B/32's shape: 64-px images in 16-px patches, two 64-wide layers a tower,
 /// CLIP's real vocabulary and context so the real tokenizer feeds it.
@@ -36,71 +42,130 @@ fn assert_close(what: &str, ours: &[f32], reference: &[f64]) {
     }
 }
 
-#[test]
-#[cfg_attr(
-    not(ci),
-    ignore = "needs python3 with numpy and pillow (tools/setup.sh); CI runs it"
-)]
-fn towers_match_an_independent_numpy_clip() {
-    let weights = ClipWeights::random(SMALL, 7).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("clip.safetensors");
-    std::fs::write(&file, weights.to_safetensors().unwrap()).unwrap();
-    // What the file reads back as is what both sides run.
-    let weights = ClipWeights::load(&file).unwrap();
-    assert_eq!(weights.config, SMALL);
-
-    let s = SMALL.image_size;
-    let image: Vec<f32> = (0..3 * s * s)
-        .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 1.5)
-        .collect();
-    let raw: Vec<u8> = image.iter().flat_map(|v| v.to_le_bytes()).collect();
-    std::fs::write(dir.path().join("image.f32"), raw).unwrap();
-    let tokenizer = Tokenizer::bundled().unwrap();
-    let tokens = tokenizer
-        .tokenize("a city at night with lit windows")
-        .unwrap();
-    std::fs::write(
-        dir.path().join("tokens.json"),
-        serde_json::to_vec(&tokens.to_vec()).unwrap(),
-    )
-    .unwrap();
-
+/// The reference's embeddings of one weights file: `(layout it read, image, text)`.
+fn reference(weights: &Path, image: &Path, tokens: &Tokens) -> (String, Vec<f64>, Vec<f64>) {
+    let ids = weights.with_extension("tokens.json");
+    std::fs::write(&ids, serde_json::to_vec(&tokens.to_vec()).unwrap()).unwrap();
     let run = Command::new("python3")
         .arg(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/tools/clip_reference.py"
         ))
-        .arg(&file)
-        .arg(dir.path().join("image.f32"))
-        .arg(dir.path().join("tokens.json"))
+        .arg(weights)
+        .arg(image)
+        .arg(&ids)
         .output()
         .expect("run python3");
     assert!(
         run.status.success(),
-        "{}",
+        "{}: {}",
+        weights.display(),
         String::from_utf8_lossy(&run.stderr)
     );
-    let reference: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let out: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
     let floats = |key: &str| -> Vec<f64> {
-        reference[key]
+        out[key]
             .as_array()
             .unwrap()
             .iter()
             .map(|v| v.as_f64().unwrap())
             .collect()
     };
-    let (image_embedding, text_embedding) = (
-        encode_image(&weights, &image),
-        encode_text(&weights, &tokens),
-    );
-    assert_close("image embedding", &image_embedding, &floats("image"));
-    assert_close("text embedding", &text_embedding, &floats("text"));
-    // Another prompt moves the text embedding (the causal mask and the end-token pooling see the
-    // prompt), and the image embedding is not the text one.
-    let other = encode_text(&weights, &tokenizer.tokenize("a photo of a cat").unwrap());
-    assert!(cosine(&other, &text_embedding) < 0.999);
-    assert!(cosine(&image_embedding, &text_embedding).abs() < 0.999);
+    let layout = out["layout"].as_str().unwrap().to_string();
+    (layout, floats("image"), floats("text"))
+}
+
+/// The same seeded weights written in each layout CLIP weights come in, each read by our loader
+/// and by the reference's own parser and name mapping, both towers compared.
+#[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs python3 with numpy and pillow (tools/setup.sh); CI runs it"
+)]
+fn towers_match_an_independent_numpy_clip() {
+    let random = ClipWeights::random(SMALL, 7).unwrap();
+    let openai = random.to_safetensors().unwrap();
+    let tensors = layouts::read_f32(&openai);
+    let hugging_face =
+        layouts::hugging_face_safetensors(&layouts::as_hugging_face(tensors.clone()));
+    let dir = tempfile::tempdir().unwrap();
+    let files = [
+        ("clip.safetensors", openai, "openai safetensors"),
+        ("hf.safetensors", hugging_face, "hugging face safetensors"),
+        (
+            "ViT-B-32.pt",
+            layouts::torchscript(tensors.clone(), Storage::Half, false, |_| {}),
+            "torchscript",
+        ),
+        (
+            "open_clip_pytorch_model.bin",
+            layouts::torchscript(tensors, Storage::Float, true, |_| {}),
+            "torch.save state dict",
+        ),
+    ];
+
+    let s = SMALL.image_size;
+    let image: Vec<f32> = (0..3 * s * s)
+        .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 1.5)
+        .collect();
+    let raw: Vec<u8> = image.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let image_file = dir.path().join("image.f32");
+    std::fs::write(&image_file, raw).unwrap();
+    let tokenizer = Tokenizer::bundled().unwrap();
+    let tokens = tokenizer
+        .tokenize("a city at night with lit windows")
+        .unwrap();
+    // Hugging Face's tokenizer pads with the end-of-text id where OpenAI's pads with 0: both
+    // sides must still pool at the first end-of-text token.
+    let end = tokens.iter().position(|&t| t == tokenizer.end).unwrap();
+    let mut padded = tokens;
+    padded[end..].fill(tokenizer.end);
+
+    for (name, bytes, layout) in files {
+        let file = dir.path().join(name);
+        std::fs::write(&file, bytes).unwrap();
+        // What the file reads back as is what our side runs.
+        let weights = ClipWeights::load(&file).unwrap();
+        assert_eq!(weights.config, SMALL, "{name}");
+        let ours_text = encode_text(&weights, &tokens);
+        let prompt = if layout.starts_with("hugging face") {
+            assert_close(
+                &format!("{name}: text embedding of the padded context"),
+                &encode_text(&weights, &padded),
+                &ours_text.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+            );
+            &padded
+        } else {
+            &tokens
+        };
+        let (read_as, image_ref, text_ref) = reference(&file, &image_file, prompt);
+        assert_eq!(read_as, layout, "{name}: the reference read another layout");
+        let image_embedding = encode_image(&weights, &image);
+        assert_close(
+            &format!("{name}: image embedding"),
+            &image_embedding,
+            &image_ref,
+        );
+        assert_close(&format!("{name}: text embedding"), &ours_text, &text_ref);
+        // Another prompt moves the text embedding (the causal mask and the end-token pooling
+        // see the prompt), and the image embedding is not the text one.
+        let other = encode_text(&weights, &tokenizer.tokenize("a photo of a cat").unwrap());
+        assert!(cosine(&other, &ours_text) < 0.999, "{name}");
+        assert!(cosine(&image_embedding, &ours_text).abs() < 0.999, "{name}");
+    }
+}
+
+/// The text tower pools at the first largest id, as torch's `argmax` finds it: a context padded
+/// with the end-of-text id (as Hugging Face's tokenizer pads) pools where one padded with 0 does.
+#[test]
+fn text_pools_at_the_first_end_of_text_token() {
+    let tokenizer = Tokenizer::bundled().unwrap();
+    let tokens = tokenizer.tokenize("a photo of a city").unwrap();
+    assert_eq!(&tokens[..7], &[49406, 320, 1125, 539, 320, 1305, 49407]);
+    let mut padded = tokens;
+    padded[6..].fill(tokenizer.end);
+    assert_eq!(end_token(&tokens), 6);
+    assert_eq!(end_token(&padded), 6);
 }
 
 /// CLIP's preprocessing (`cpu::clip_preprocess` over `clip::preprocess`'s taps) against Pillow's

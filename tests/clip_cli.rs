@@ -5,7 +5,11 @@ use std::process::{Command, Output};
 
 use stylecity::clip::preprocess::PreprocessPlan;
 use stylecity::clip::tokenizer::Tokenizer;
-use stylecity::clip::weights::{ClipConfig, ClipWeights};
+use stylecity::clip::weights::ClipWeights;
+
+#[path = "support/small_clip.rs"]
+mod small_clip;
+use small_clip::SMALL_CLIP;
 use stylecity::cpu::clip::{cosine, encode_image, encode_text};
 use stylecity::cpu::clip_preprocess::clip_preprocess;
 
@@ -50,18 +54,7 @@ fn text_without_clip_weights_is_refused_before_any_work() {
 
 #[test]
 fn clip_score_matches_the_references_on_random_weights() {
-    // CLIP's vocabulary and context, so the real tokenizer feeds it; one small layer a tower.
-    let config = ClipConfig {
-        embed: 24,
-        image_size: 32,
-        patch: 16,
-        vision_width: 64,
-        vision_layers: 1,
-        context: 77,
-        vocab: 49408,
-        text_width: 64,
-        text_layers: 1,
-    };
+    let config = SMALL_CLIP;
     let weights = ClipWeights::random(config, 11).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("clip.safetensors");

@@ -1,7 +1,18 @@
-//! `stylecity eval` end to end on real photos with the real VGG-19 weights.
+//! `stylecity eval` end to end: on real photos with the real VGG-19 weights, and with its CLIP
+//! score on random weights.
 
 use std::path::Path;
 use std::process::{Command, Output};
+
+use stylecity::clip::weights::ClipWeights;
+
+#[path = "support/small_clip.rs"]
+mod small_clip;
+use small_clip::SMALL_CLIP;
+
+// Seeded random VGG-19 weights, as the GPU tests make them.
+#[path = "gpu/vgg_weights.rs"]
+mod vgg_weights;
 
 const STYLES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/data/styles");
 
@@ -99,4 +110,111 @@ fn eval_refuses_a_stylized_scene_that_is_not_a_copy() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success());
     assert!(err.contains("is not a restyle of"), "{err}");
+}
+
+/// `stylecity clip score`'s cosine of `image` against `prompt`.
+fn clip_cosine(weights: &Path, image: &Path, prompt: &str) -> f64 {
+    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .args(["--json", "clip", "score", "--text", prompt])
+        .arg("--weights")
+        .arg(weights)
+        .arg("--image")
+        .arg(image)
+        .output()
+        .expect("run stylecity");
+    figures(&run)["cosine"].as_f64().unwrap()
+}
+
+/// `eval --text` on small random VGG-19 and CLIP weights: its CLIP score before and after is the
+/// mean over the views of max(cos, 0) of `clip score`'s cosines of the same files.
+#[test]
+fn eval_reports_the_clip_score_that_clip_score_gives() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let vgg = dir.path().join("vgg.safetensors");
+    let random_vgg = vgg_weights::random_weights(5).to_safetensors().unwrap();
+    std::fs::write(&vgg, random_vgg).unwrap();
+    let clip = dir.path().join("clip.safetensors");
+    let random_clip = ClipWeights::random(SMALL_CLIP, 11)
+        .unwrap()
+        .to_safetensors()
+        .unwrap();
+    std::fs::write(&clip, random_clip).unwrap();
+    let views = ["a.png", "b.png"];
+    for (side, k) in [("before", 1u32), ("after", 3)] {
+        let folder = dir.path().join(side);
+        std::fs::create_dir(&folder).unwrap();
+        for (i, view) in views.iter().enumerate() {
+            let i = i as u32 + 1;
+            image::RgbImage::from_fn(48, 40, |x, y| {
+                image::Rgb([
+                    (x * 5 * k) as u8,
+                    (y * 7 * i) as u8,
+                    ((x * y * k) % 256) as u8,
+                ])
+            })
+            .save(folder.join(view))
+            .unwrap();
+        }
+    }
+    let prompt = "a city at night with lit windows";
+    let (vgg_arg, clip_arg) = (vgg.to_str().unwrap(), clip.to_str().unwrap());
+    let figures = figures(&eval(
+        dir.path(),
+        &[
+            "--json",
+            // The smallest style statistics: VGG-19 on lavapipe is most of the test's time.
+            "--style-size",
+            "16",
+            "--weights",
+            vgg_arg,
+            "--clip-weights",
+            clip_arg,
+            "--text",
+            prompt,
+        ],
+    ));
+    let mut cosines = Vec::new();
+    for (side, key) in [
+        ("before", "clip_score_before"),
+        ("after", "clip_score_after"),
+    ] {
+        let cos: Vec<f64> = views
+            .iter()
+            .map(|v| clip_cosine(&clip, &dir.path().join(side).join(v), prompt))
+            .collect();
+        let expected = cos.iter().map(|c| c.max(0.0)).sum::<f64>() / cos.len() as f64;
+        let got = figures[key].as_f64().unwrap();
+        assert!(
+            (got - expected).abs() < 1e-4,
+            "{key} {got} against `clip score`'s {cos:?}"
+        );
+        cosines.extend(cos);
+    }
+    // The views score apart, and not all at the clamp.
+    assert!(
+        cosines.iter().filter(|&&c| c > 0.0).count() >= 2,
+        "{cosines:?}"
+    );
+    assert_ne!(figures["clip_score_before"], figures["clip_score_after"]);
+    assert_eq!(figures["clip_text"], prompt);
+
+    // Without CLIP weights --text is refused before any work (the folders are not even read).
+    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .args([
+            "eval",
+            "--before",
+            "/nonexistent/b",
+            "--after",
+            "/nonexistent/a",
+        ])
+        .args(["--style", "/nonexistent/style.png", "--text", prompt])
+        .env_remove("STYLECITY_CLIP_WEIGHTS")
+        .output()
+        .expect("run stylecity");
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("eval --text needs CLIP ViT weights") && err.contains("--clip-weights PATH"),
+        "{err}"
+    );
 }

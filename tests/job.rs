@@ -304,6 +304,17 @@ fn farm_round_trip(side: u32, shards: usize) {
     let across = figure(&assembled, "seam_delta_across_stitched");
     assert!(figure(&assembled, "seam_pairs_across") > 0.0, "{assembled}");
     assert!(figure(&assembled, "seam_pairs_inside") > 0.0, "{assembled}");
+    // The figures themselves, key=value, for the record (the README's).
+    for key in [
+        "seam_delta_inside_baked",
+        "seam_delta_across_baked",
+        "seam_delta_inside_stitched",
+        "seam_delta_across_stitched",
+        "seam_pairs_inside",
+        "seam_pairs_across",
+    ] {
+        println!("{key}={}", figure(&assembled, key));
+    }
     assert!(across <= inside, "{assembled}");
 
     // The two assembled tile sets agree texel for texel, within rounding.
@@ -345,7 +356,7 @@ fn farm_round_trip(side: u32, shards: usize) {
     };
     let worst = (0..256).rev().find(|&d| histogram[d] > 0).unwrap_or(0);
     let (p99, p999) = (quantile(0.99), quantile(0.999));
-    eprintln!("killed against unkilled: mean {mean:.3}, p99 {p99}, p99.9 {p999}, max {worst}");
+    println!("killed_vs_unkilled_mean={mean:.3} p99={p99} p99_9={p999} max={worst}");
     assert!(
         mean < 2.0 && p999 <= 16,
         "killed and unkilled jobs differ by {mean:.3} levels on average, {p99} at the 99th \
@@ -415,8 +426,32 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     let dir = tempfile::tempdir().unwrap();
     let scene = tiled_city(dir.path(), 2);
     let job = dir.path().join("job");
-    // 2048² views need 1 GiB of VGG-19 activations in one buffer; lavapipe binds 128 MiB.
-    plan(&scene, &job, 2, 2048);
+    // 2048² views need 1 GiB of VGG-19 activations in one buffer; lavapipe binds 128 MiB. The
+    // plan computes the style statistics at the views' size, so it refuses such a device too.
+    let big = stylecity(&[
+        "job",
+        "plan",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--style",
+        style().to_str().unwrap(),
+        "--out",
+        dir.path().join("big").to_str().unwrap(),
+        "--shards",
+        "2",
+        "--resolution",
+        "2048",
+    ]);
+    let err = String::from_utf8_lossy(&big.stderr);
+    assert_eq!(big.status.code(), Some(3), "{err}");
+    assert!(err.contains("maxStorageBufferRange"), "{err}");
+    // A job planned on a larger device: its settings ask for 2048² views.
+    plan(&scene, &job, 2, 64);
+    let manifest = job.join("job.json");
+    let mut m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    m["settings"]["resolution"] = 2048.into();
+    std::fs::write(&manifest, serde_json::to_vec(&m).unwrap()).unwrap();
     let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "0"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "{err}");
@@ -430,4 +465,86 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "2"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("shards 0 to 1"));
+}
+
+/// Every argument of `job plan` is checked before the device opens: with STYLECITY_DEVICE
+/// naming no device, a bad argument still fails as bad input (exit 2) with its message, and
+/// only good arguments reach the device (exit 3). No weights or device are needed.
+#[test]
+fn job_plan_checks_its_arguments_before_the_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiled_city(dir.path(), 2);
+    let style = style();
+    let not_an_image = dir.path().join("style.png");
+    std::fs::write(&not_an_image, b"not a PNG").unwrap();
+    let a_file = dir.path().join("a-file");
+    std::fs::write(&a_file, b"").unwrap();
+    let holds_a_job = dir.path().join("old-job");
+    std::fs::create_dir(&holds_a_job).unwrap();
+    std::fs::write(holds_a_job.join("job.json"), b"{}").unwrap();
+    let fresh = dir.path().join("job");
+    let (scene, style) = (scene.to_str().unwrap(), style.to_str().unwrap());
+    let plan = |scene: &str, style: &str, out: &Path, more: &[&str]| {
+        let out = Command::new(BIN)
+            .env("STYLECITY_DEVICE", "no-such-device-anywhere")
+            .args(["job", "plan", "--scene", scene, "--style", style])
+            .args(["--out", out.to_str().unwrap()])
+            .args(more)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let missing = dir.path().join("no-scene.glb");
+    let cases: [(&str, &str, &Path, &[&str], &str); 7] = [
+        (
+            missing.to_str().unwrap(),
+            style,
+            &fresh,
+            &["--shards", "2"],
+            "no-scene.glb",
+        ),
+        (
+            scene,
+            not_an_image.to_str().unwrap(),
+            &fresh,
+            &["--shards", "2"],
+            "style image",
+        ),
+        (scene, style, &fresh, &["--shards", "5"], "--shards 5"),
+        (
+            scene,
+            style,
+            &fresh,
+            &["--shard-texels", "0"],
+            "--shard-texels",
+        ),
+        (scene, style, &a_file, &["--shards", "2"], "is a file"),
+        (
+            scene,
+            style,
+            &holds_a_job,
+            &["--shards", "2"],
+            "already holds a job",
+        ),
+        (
+            scene,
+            style,
+            &fresh,
+            &["--shards", "2", "--levels", "0"],
+            "--levels",
+        ),
+    ];
+    for (scene, style, out, more, message) in cases {
+        let (code, err) = plan(scene, style, out, more);
+        assert_eq!(code, Some(2), "{more:?}: {err}");
+        assert!(err.contains(message), "{more:?}: {err}");
+    }
+    // Good arguments get as far as the device, which does not exist.
+    let (code, err) = plan(scene, style, &fresh, &["--shards", "2"]);
+    assert_eq!(code, Some(3), "{err}");
+    assert!(err.contains("STYLECITY_DEVICE"), "{err}");
+    assert!(!fresh.join("job.json").exists());
 }

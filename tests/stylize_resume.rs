@@ -136,6 +136,23 @@ fn stylize_resumes_after_kill_without_losing_steps() {
         &before[..]
     );
     assert!(out.join("scene").join(scene.file_name().unwrap()).is_file());
+    // Resumed once more, a finished run only bakes again, from its checkpoint's field read
+    // straight into the bake's store: the same field, and no step done twice.
+    let field = std::fs::read(out.join("field.field")).unwrap();
+    let again = Command::new(bin)
+        .args(args(&scene, &style, &out))
+        .arg("--resume")
+        .output()
+        .unwrap();
+    let again_out = String::from_utf8_lossy(&again.stdout);
+    assert!(
+        again.status.success(),
+        "{again_out}\n{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert!(again_out.contains("resumed_at_step=8"), "{again_out}");
+    assert_eq!(std::fs::read(out.join("field.field")).unwrap(), field);
+    assert_eq!(state(&out).unwrap()["content_loss"], end["content_loss"]);
     // The finished run opens in a real viewer; its report shows `OUT/viewer.png`.
     let shot = out.join("viewer.png");
     cesium::assert_shown(&cesium::viewer_check(&out, &shot), &shot);
@@ -196,6 +213,21 @@ fn sigterm_checkpoints_and_exits_interrupted() {
     assert_eq!(last["stage"], "distill");
     let progress = events.iter().find(|e| e["event"] == "progress").unwrap();
     assert!(progress["total"].as_u64() == Some(100000) && progress.get("eta_s").is_some());
+    // A farm monitor sees each stage begin and end: the sky and the scene were done, and
+    // distillation had begun when the signal came.
+    let stages = |kind: &str| -> Vec<String> {
+        let of_kind = events.iter().filter(|e| e["event"] == kind);
+        of_kind
+            .filter(|e| kind == "stage_start" || e["seconds"].as_f64().is_some_and(|s| s >= 0.0))
+            .map(|e| e["stage"].as_str().unwrap_or_default().to_string())
+            .collect()
+    };
+    assert_eq!(
+        stages("stage_start"),
+        ["sky", "read", "distill"],
+        "{events:?}"
+    );
+    assert_eq!(stages("stage_end"), ["sky", "read"], "{events:?}");
     let saved = state(&out).expect("a checkpoint");
     assert_eq!(saved["distill_step"], last["distill_step"]);
 }

@@ -13,7 +13,9 @@ target/debug/stylecity weights fetch
 # (README, "Long runs"), which keep the suite within its time and run by name with --ignored.
 cargo test --workspace -- --include-ignored \
   --skip eight_shards_survive_a_killed_shard \
-  --skip an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does
+  --skip an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does \
+  --skip text_term_alone_lowers_its_loss \
+  --skip text_guidance_raises_the_clip_score
 # The embedding example (README, "Progress, stopping and embedding"), stopped after its third
 # event and resumed to the end: it fails unless the stop checkpointed and the resume continued.
 embed_out="$(mktemp -d)"

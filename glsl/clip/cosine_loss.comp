@@ -5,17 +5,20 @@
 // embedding, t the prompt's); the directional one has base the content's image embedding and
 // t the prompt's text embedding less the source prompt's. Norms are held at least EPS, as
 // torch's cosine_similarity holds them, so a = 0 (the view still the content) gives no NaN.
+// Both are scaled by `scale` and added to what `loss` and `dx` hold, so that several terms and
+// windows sum in place (`clip::loss` zeroes them first).
 // One workgroup: an embedding is a few hundred floats.
 layout(local_size_x = 256) in;
 
 layout(set = 0, binding = 0) readonly buffer X { float x[]; };
 layout(set = 0, binding = 1) readonly buffer Base { float base[]; };
 layout(set = 0, binding = 2) readonly buffer Target { float target[]; };
-layout(set = 0, binding = 3) writeonly buffer Loss { float loss[]; };
-layout(set = 0, binding = 4) writeonly buffer Dx { float dx[]; };
+layout(set = 0, binding = 3) buffer Loss { float loss[]; };
+layout(set = 0, binding = 4) buffer Dx { float dx[]; };
 
 layout(push_constant) uniform Push {
     uint n;
+    float scale;
 } pc;
 
 const float EPS = 1e-8;
@@ -49,10 +52,12 @@ void main() {
     float nt = max(sqrt(s_tt[0]), EPS);
     float cosine = s_at[0] / (na * nt);
     if (tid == 0u) {
-        loss[0] = 1.0 - cosine;
+        float l = pc.scale * (1.0 - cosine);
+        loss[0] += l;
     }
     for (uint i = tid; i < pc.n; i += 256u) {
         float a = x[i] - base[i];
-        dx[i] = -(target[i] / (na * nt) - cosine * a / (na * na));
+        float d = -pc.scale * (target[i] / (na * nt) - cosine * a / (na * na));
+        dx[i] += d;
     }
 }

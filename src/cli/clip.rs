@@ -1,17 +1,17 @@
 //! `stylecity clip score`: the cosine similarity of an image's and a prompt's CLIP embeddings
-//! (the paper's CLIP score), and where the CLIP weights come from for every command that takes
-//! them.
+//! (the paper's CLIP score of one view is its max(cos, 0)), the one path `eval --text` scores its
+//! views by too, and where the CLIP weights come from for every command that takes them.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde_json::{json, Map};
 use stylecity::clip::preprocess::Preprocess;
-use stylecity::clip::text::TextTower;
-use stylecity::clip::tokenizer::Tokenizer;
+use stylecity::clip::text::embed_texts;
 use stylecity::clip::vision::VisionTower;
-use stylecity::clip::weights::ClipWeights;
+use stylecity::clip::weights::{ClipConfig, ClipWeights};
 use stylecity::cpu::clip::cosine;
-use stylecity::gpu::{Buffer, BufferDesc};
+use stylecity::gpu::{Buffer, BufferDesc, Context};
 
 use super::{summary, Global};
 
@@ -53,6 +53,58 @@ pub fn weights_path(flag: Option<&Path>, flag_name: &str, why: &str) -> anyhow::
     }
 }
 
+/// A prompt's CLIP embedding, computed once on the GPU, and the cosine of image files' embeddings
+/// with it: what `clip score` prints and `eval --text` averages.
+pub struct ClipScorer {
+    ctx: Arc<Context>,
+    config: ClipConfig,
+    vision: VisionTower,
+    text: Vec<f32>,
+    /// Where the weights were read from.
+    pub path: PathBuf,
+}
+
+impl ClipScorer {
+    pub fn new(ctx: &Arc<Context>, path: &Path, text: &str) -> anyhow::Result<ClipScorer> {
+        let w = ClipWeights::load(path)?;
+        // The prompt first: one that does not tokenize is refused before any image's work.
+        let text = embed_texts(ctx, &w, &[text])?.remove(0);
+        Ok(ClipScorer {
+            ctx: ctx.clone(),
+            config: w.config,
+            vision: VisionTower::new(ctx, &w)?,
+            text,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The cosine of `image`'s CLIP embedding, after CLIP's own preprocessing, and the prompt's.
+    pub fn cosine(&self, image: &Path) -> anyhow::Result<f32> {
+        let (rgb, width, height) = super::vgg::load_rgb(image)?;
+        let ctx = &self.ctx;
+        let s = self.config.image_size;
+        let pre = Preprocess::new(ctx, width as usize, height as usize, s)?;
+        let buf = |name: &str, n: usize| Buffer::new(ctx, name, BufferDesc::storage(4 * n as u64));
+        let view = ctx.buffer_from("view", &rgb)?;
+        let input = buf("clip input", 3 * s * s)?;
+        let emb = buf("image embedding", self.config.embed)?;
+        ctx.submit(|rec| {
+            pre.forward(rec, view.bind(), input.bind())?;
+            self.vision.forward(rec, input.bind(), emb.bind())
+        })?;
+        let a: Vec<f32> = ctx.readback(&emb, 0, self.config.embed)?;
+        Ok(cosine(&a, &self.text))
+    }
+}
+
+/// The CLIP score of a set of views, as the paper reports it (its comparison and ablation tables,
+/// after Hessel et al.'s CLIPScore): the mean over the views of max(cos, 0), that is CLIP-S with
+/// w = 1 where Hessel et al. take w = 2.5 (and torchmetrics 100): the paper's figures, 0.186 to
+/// 0.309, are on this scale.
+pub fn clip_score(cosines: &[f32]) -> f64 {
+    cosines.iter().map(|&c| c.max(0.0) as f64).sum::<f64>() / cosines.len().max(1) as f64
+}
+
 pub fn run(global: &Global, cmd: &ClipCommand) -> anyhow::Result<()> {
     let ClipCommand::Score {
         weights,
@@ -60,38 +112,9 @@ pub fn run(global: &Global, cmd: &ClipCommand) -> anyhow::Result<()> {
         text,
     } = cmd;
     let path = weights_path(weights.as_deref(), "--weights", "`clip score`")?;
-    let w = ClipWeights::load(&path)?;
-    let tokens = Tokenizer::bundled()?.tokenize(text)?;
-    anyhow::ensure!(
-        w.config.context == tokens.len(),
-        "{}: a text context of {} tokens, where CLIP's tokenizer makes {}",
-        path.display(),
-        w.config.context,
-        tokens.len()
-    );
-    let (rgb, width, height) = super::vgg::load_rgb(image)?;
-    let ctx = global.context()?;
-    let pre = Preprocess::new(&ctx, width as usize, height as usize, w.config.image_size)?;
-    let vision = VisionTower::new(&ctx, &w)?;
-    let text_tower = TextTower::new(&ctx, &w)?;
-    let prompt = text_tower.prompt(&ctx, &tokens)?;
-    let s = w.config.image_size;
-    let buf = |name: &str, n: usize| Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64));
-    let view = ctx.buffer_from("view", &rgb)?;
-    let input = buf("clip input", 3 * s * s)?;
-    let (image_emb, text_emb) = (
-        buf("image embedding", w.config.embed)?,
-        buf("text embedding", w.config.embed)?,
-    );
-    ctx.submit(|rec| {
-        pre.forward(rec, view.bind(), input.bind())?;
-        vision.forward(rec, input.bind(), image_emb.bind())?;
-        text_tower.forward(rec, &prompt, text_emb.bind())
-    })?;
-    let a: Vec<f32> = ctx.readback(&image_emb, 0, w.config.embed)?;
-    let b: Vec<f32> = ctx.readback(&text_emb, 0, w.config.embed)?;
+    let scorer = ClipScorer::new(&global.context()?, &path, text)?;
     let mut m = Map::new();
-    m.insert("cosine".into(), json!(cosine(&a, &b)));
+    m.insert("cosine".into(), json!(scorer.cosine(image)?));
     m.insert("image".into(), json!(image.display().to_string()));
     m.insert("text".into(), json!(text));
     m.insert("weights".into(), json!(path.display().to_string()));

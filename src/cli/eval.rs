@@ -1,6 +1,7 @@
 //! `stylecity eval`: how a restyle did, from before/after renders of the same views: eSSIM,
-//! VGG-19 perceptual distance, style distances, the edge-energy ratio and, with the views'
-//! labels, per-class colour distances to the style (`stylecity::eval`).
+//! VGG-19 perceptual distance, style distances, the edge-energy ratio, with the views' labels
+//! per-class colour distances to the style (`stylecity::eval`) and, with a text, the paper's CLIP
+//! score (`clip score`'s path).
 
 use std::path::{Path, PathBuf};
 
@@ -16,6 +17,7 @@ use stylecity::scene::seam::{SeamConfig, SeamGraph};
 use stylecity::scene::RenderScene;
 use stylecity::stylize::style::{load_style, Rgb};
 
+use super::clip::{clip_score, weights_path, ClipScorer};
 use super::vgg::load_weights;
 use super::{summary, Global};
 
@@ -59,6 +61,15 @@ pub struct EvalArgs {
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// The text the run was steered by: the paper's CLIP score of the views against it,
+    /// `clip_score_before` and `clip_score_after` (the mean over the views of max(cos, 0), each
+    /// view scored as `clip score` scores it). Needs CLIP weights.
+    #[arg(long)]
+    text: Option<String>,
+    /// CLIP ViT weights for --text (else $STYLECITY_CLIP_WEIGHTS), in any layout `clip score`
+    /// reads.
+    #[arg(long = "clip-weights", requires = "text")]
+    clip_weights: Option<PathBuf>,
 }
 
 /// The PNG files of a folder, by name.
@@ -206,6 +217,12 @@ fn seams(a: &EvalArgs) -> anyhow::Result<Option<(usize, f64, Option<f64>)>> {
 }
 
 pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
+    // Missing CLIP weights are refused before any work, as `stylize --text` refuses them.
+    let clip_weights = a
+        .text
+        .as_ref()
+        .map(|_| weights_path(a.clip_weights.as_deref(), "--clip-weights", "eval --text"))
+        .transpose()?;
     let pairs = pairs(a)?;
     let seams = seams(a)?;
     let style = load_style(&a.style)?;
@@ -222,8 +239,18 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     let weights = load_weights(a.weights.as_deref())?;
     let ctx = global.context()?;
     let mut evaluator = Evaluator::new(&ctx, &weights, Rgb::from_image(&style));
+    let scorer = match (&clip_weights, &a.text) {
+        (Some(path), Some(text)) => Some(ClipScorer::new(&ctx, path, text)?),
+        _ => None,
+    };
     let mut figures: Vec<PairFigures> = Vec::new();
-    eprintln!("pair  essim  perceptual  style_before  style_after  edge_ratio");
+    let (mut clip_before, mut clip_after) = (Vec::new(), Vec::new());
+    let clip_columns = if scorer.is_some() {
+        "  clip_before  clip_after"
+    } else {
+        ""
+    };
+    eprintln!("pair  essim  perceptual  style_before  style_after  edge_ratio{clip_columns}");
     for Pair {
         before: b,
         after,
@@ -242,9 +269,16 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
             after_colours.add(&after_img, &ids)?;
             labelled += 1;
         }
+        let mut clip = String::new();
+        if let Some(scorer) = &scorer {
+            let (cb, ca) = (scorer.cosine(b)?, scorer.cosine(after)?);
+            clip = format!("  {cb:.4}  {ca:.4}");
+            clip_before.push(cb);
+            clip_after.push(ca);
+        }
         let name = b.file_stem().and_then(|n| n.to_str()).unwrap_or_default();
         eprintln!(
-            "{name}  {:.4}  {:.4}  {:.4}  {:.4}  {:.4}",
+            "{name}  {:.4}  {:.4}  {:.4}  {:.4}  {:.4}{clip}",
             f.essim,
             f.perceptual,
             f.style_before,
@@ -264,6 +298,15 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     m.insert("style_after".into(), round(s.style_after));
     m.insert("edge_energy_ratio".into(), round(s.edge_energy_ratio));
     m.insert("labelled_pairs".into(), json!(labelled));
+    if let (Some(scorer), Some(text)) = (&scorer, &a.text) {
+        m.insert("clip_score_before".into(), round(clip_score(&clip_before)));
+        m.insert("clip_score_after".into(), round(clip_score(&clip_after)));
+        m.insert("clip_text".into(), json!(text));
+        m.insert(
+            "clip_weights".into(),
+            json!(scorer.path.display().to_string()),
+        );
+    }
     let classes = class_distances(&before_colours, &after_colours, &style_colours);
     if !classes.is_empty() {
         eprintln!("class  delta_e_before  delta_e_after  moved");

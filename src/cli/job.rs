@@ -96,21 +96,21 @@ fn plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --shards N or --shard-texels T"),
     };
     let started = std::time::Instant::now();
+    let cfg = a.settings.config();
+    let inputs = PlanInputs {
+        scene: &a.scene,
+        style: &a.style,
+        out: &a.out,
+        cfg: &cfg,
+        settings: serde_json::to_value(&a.settings)?,
+        sharding,
+        ring: a.ring,
+    };
+    // Every argument is checked before the device opens: a typo fails at once, on any node.
+    let prepared = job::prepare(&inputs)?;
     let ctx = global.context()?;
     let weights = weights_or_fetch()?;
-    let m = job::plan(
-        &ctx,
-        &weights,
-        &PlanInputs {
-            scene: &a.scene,
-            style: &a.style,
-            out: &a.out,
-            cfg: &a.settings.config(),
-            settings: serde_json::to_value(&a.settings)?,
-            sharding,
-            ring: a.ring,
-        },
-    )?;
+    let m = job::plan(&ctx, &weights, prepared)?;
     let mut f = Map::new();
     f.insert("shards".into(), json!(m.shards.len()));
     f.insert("regions".into(), json!(m.regions.len()));
@@ -243,15 +243,19 @@ fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {
         stylecity::io::write_atomic(path, |w| std::io::Write::write_all(w, text))?;
         Ok(())
     };
+    // Checked before anything is written.
+    let slurm_dir = dir.root.join("slurm");
+    let slurm = a
+        .slurm
+        .then(|| export::slurm(&farm, &slurm_dir))
+        .transpose()?;
     let mut f = Map::new();
     if a.openjd {
         let path = dir.root.join("openjd.json");
         write(&path, &serde_json::to_vec_pretty(&export::openjd(&farm))?)?;
         f.insert("openjd".into(), json!(path.display().to_string()));
     }
-    if a.slurm {
-        let slurm_dir = dir.root.join("slurm");
-        let s = export::slurm(&farm, &slurm_dir);
+    if let Some(s) = slurm {
         for (name, text) in [
             ("shard.sbatch", &s.shards),
             ("assemble.sbatch", &s.assemble),

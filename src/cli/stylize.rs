@@ -9,10 +9,9 @@ use std::time::{Duration, Instant};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
-use stylecity::clip::weights::ClipWeights;
 use stylecity::field::FieldConfig;
 use stylecity::render::plan::PlanConfig;
-use stylecity::stylize::{self, Event, Mode, Monitor, StylizeConfig, StylizeReport};
+use stylecity::stylize::{self, Event, Mode, Monitor, StylizeConfig, StylizeReport, TextGuidance};
 use stylecity::vgg::net::Tap;
 use stylecity::vgg::weights::{self, VggWeights};
 
@@ -43,11 +42,18 @@ pub struct StylizeArgs {
     /// Output folder: scene/, previews/, views.json, field.field, checkpoint/.
     #[arg(long)]
     out: PathBuf,
-    /// A text prompt. It needs CLIP weights (--clip-weights or $STYLECITY_CLIP_WEIGHTS), which
-    /// are read and checked before any work, but this version's step has no CLIP term yet, so
-    /// the prompt is recorded and does not steer the result; it warns so.
+    /// A text prompt that steers the style (paper §3.3): each step adds λ_ts·(L_glb + L_dir),
+    /// CLIP's global loss against the prompt and its directional loss from --source-text,
+    /// on random crops of the view. It needs CLIP weights (--clip-weights or
+    /// $STYLECITY_CLIP_WEIGHTS), read and checked before any work.
     #[arg(long)]
     text: Option<String>,
+    /// The source prompt of the directional CLIP loss: what the scene looks like before.
+    #[arg(long = "source-text", default_value = stylize::text::SOURCE_TEXT)]
+    source_text: String,
+    /// λ_ts, the text term's weight (paper: 5); 0 records the prompt without the term.
+    #[arg(long = "text-weight", default_value_t = stylize::text::TEXT_WEIGHT)]
+    text_weight: f32,
     /// CLIP ViT weights for --text (else $STYLECITY_CLIP_WEIGHTS): OpenAI's ViT-B-32.pt,
     /// open_clip's safetensors or .bin, or a Hugging Face CLIPModel model.safetensors.
     #[arg(long)]
@@ -459,6 +465,7 @@ pub(super) fn print_report(
         ("colour", r.colour_loss),
         ("photoreal", r.photoreal_loss),
         ("seam", r.seam_loss),
+        ("clip", r.clip_loss),
     ];
     for (name, (start, end)) in terms {
         // Losses of 1e5..1e8 with 4 decimals: what the logs need, without float noise.
@@ -504,30 +511,24 @@ pub(super) fn print_report(
 
 pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
     let mut extra = Map::new();
+    let mut cfg = a.settings.config();
     if let Some(text) = &a.text {
-        // Before any work: a prompt without usable weights is refused at once.
+        // Before any work: a prompt without usable weights is refused at once. The weights are
+        // read here, once for the run.
         let path =
             super::clip::weights_path(a.clip_weights.as_deref(), "--clip-weights", "--text")?;
-        let w = ClipWeights::load(&path)?;
-        log::warn!(
-            "--text {text:?}: CLIP weights {} read ({}-wide image tower, {} layers), but this \
-             version's step has no CLIP term yet, so the prompt does not steer the result",
-            path.display(),
-            w.config.vision_width,
-            w.config.vision_layers
-        );
+        let guidance = TextGuidance {
+            source: a.source_text.clone(),
+            weight: a.text_weight,
+            ..TextGuidance::load(&path, text)?
+        };
         extra.insert("text".into(), json!(text));
+        extra.insert("source_text".into(), json!(guidance.source));
+        extra.insert("text_weight".into(), json!(guidance.weight));
         extra.insert("clip_weights".into(), json!(path.display().to_string()));
+        cfg.text = Some(guidance);
     }
-    run_stylize(
-        global,
-        &a.scene,
-        &a.style,
-        &a.out,
-        &a.settings.config(),
-        a.resume,
-        extra,
-    )
+    run_stylize(global, &a.scene, &a.style, &a.out, &cfg, a.resume, extra)
 }
 
 pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {

@@ -8,6 +8,8 @@
 //! the edges), but in f32 without PIL's rounding to 8 bits between its two passes. The resize is
 //! linear, so the crop folds into its taps and the whole map is one separable sum per output,
 //! `clip_preprocess.comp`; its backward is the same kernel over the transposed taps, the adjoint.
+//! A [`Window`] of the view (the text loss's random crops) folds into the taps the same way: the
+//! transform runs on the window as if it were the image, reading the view in place.
 
 use std::sync::Arc;
 
@@ -15,6 +17,27 @@ use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, clip_preprocess};
 use crate::gpu::{Binding, Buffer, Context, Pipeline, Recorder, Spec};
 use crate::vgg::ops::{elementwise, need};
+
+/// A rectangle of a view, in pixels from its top-left corner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    pub x: usize,
+    pub y: usize,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Window {
+    /// The whole of a `width`×`height` view.
+    pub fn whole(width: usize, height: usize) -> Self {
+        Window {
+            x: 0,
+            y: 0,
+            width,
+            height,
+        }
+    }
+}
 
 /// CLIP's per-channel mean and deviation of its training images (RGB, 0-1), from OpenAI's
 /// `clip/clip.py` (`_transform`'s `Normalize`), github.com/openai/CLIP; f64 to keep its digits.
@@ -74,6 +97,12 @@ impl AxisTaps {
             taps.offsets.push(taps.index.len() as u32);
         }
         taps
+    }
+
+    /// The same taps reading from `origin` on: a window's axis within the view's.
+    fn shifted(mut self, origin: usize) -> Self {
+        self.index.iter_mut().for_each(|i| *i += origin as u32);
+        self
     }
 
     /// The adjoint's taps: for each of `src` source positions, the outputs it feeds.
@@ -160,15 +189,34 @@ pub struct PreprocessPlan {
 impl PreprocessPlan {
     /// Errors unless a `width`×`height` view and a `size`² input are both non-empty.
     pub fn new(width: usize, height: usize, size: usize) -> Result<Self> {
+        PreprocessPlan::window(width, height, Window::whole(width, height), size)
+    }
+
+    /// CLIP's transform of `window` of a `width`×`height` view, as if the window were the
+    /// image; its adjoint spreads the gradient over the whole view (zero outside the window).
+    /// Errors unless the window is non-empty and inside the view.
+    pub fn window(width: usize, height: usize, window: Window, size: usize) -> Result<Self> {
         if width == 0 || height == 0 || size == 0 {
             return Err(Error::InvalidInput(format!(
                 "CLIP preprocessing of a {width}×{height} view to {size}²: every side must be \
                  at least 1"
             )));
         }
-        let (rw, rh) = resized(width, height, size);
-        let y = AxisTaps::resize_crop(height, rh, crop_start(rh, size), size);
-        let x = AxisTaps::resize_crop(width, rw, crop_start(rw, size), size);
+        let Window {
+            x: x0,
+            y: y0,
+            width: ww,
+            height: wh,
+        } = window;
+        if ww == 0 || wh == 0 || x0 + ww > width || y0 + wh > height {
+            return Err(Error::InvalidInput(format!(
+                "CLIP preprocessing window {ww}×{wh} at ({x0}, {y0}): it must be non-empty and \
+                 inside the {width}×{height} view"
+            )));
+        }
+        let (rw, rh) = resized(ww, wh, size);
+        let y = AxisTaps::resize_crop(wh, rh, crop_start(rh, size), size).shifted(y0);
+        let x = AxisTaps::resize_crop(ww, rw, crop_start(rw, size), size).shifted(x0);
         Ok(PreprocessPlan {
             width,
             height,
@@ -227,15 +275,14 @@ impl TapBuffers {
 /// CLIP's preprocessing of `width`×`height` views, its taps uploaded once.
 pub struct Preprocess {
     plan: PreprocessPlan,
-    fwd: Pipeline,
-    bwd: Pipeline,
+    /// The forward and the backward kernel, shared by the windows made from this one.
+    kernels: Arc<[Pipeline; 2]>,
     forward_taps: TapBuffers,
     backward_taps: TapBuffers,
 }
 
 impl Preprocess {
     pub fn new(ctx: &Arc<Context>, width: usize, height: usize, size: usize) -> Result<Self> {
-        let plan = PreprocessPlan::new(width, height, size)?;
         let pipeline = |backward| {
             Pipeline::compute(
                 ctx,
@@ -243,9 +290,25 @@ impl Preprocess {
                 &[Spec::bool("BACKWARD", backward)],
             )
         };
+        let kernels = Arc::new([pipeline(false)?, pipeline(true)?]);
+        Preprocess::with_plan(ctx, PreprocessPlan::new(width, height, size)?, kernels)
+    }
+
+    /// The preprocessing of `window` of the same view, on the same kernels: only its taps are
+    /// built and uploaded.
+    pub fn window(&self, ctx: &Arc<Context>, window: Window) -> Result<Preprocess> {
+        let p = &self.plan;
+        let plan = PreprocessPlan::window(p.width, p.height, window, p.size)?;
+        Preprocess::with_plan(ctx, plan, self.kernels.clone())
+    }
+
+    fn with_plan(
+        ctx: &Arc<Context>,
+        plan: PreprocessPlan,
+        kernels: Arc<[Pipeline; 2]>,
+    ) -> Result<Self> {
         Ok(Preprocess {
-            fwd: pipeline(false)?,
-            bwd: pipeline(true)?,
+            kernels,
             forward_taps: TapBuffers::upload(ctx, "clip preprocess", &plan.forward)?,
             backward_taps: TapBuffers::upload(ctx, "clip preprocess adjoint", &plan.backward)?,
             plan,
@@ -292,10 +355,11 @@ impl Preprocess {
         };
         need("clip preprocess source", src, src_bytes)?;
         need("clip preprocess destination", dst, dst_bytes)?;
+        let [fwd, bwd] = &*self.kernels;
         let (pipeline, taps) = if backward {
-            (&self.bwd, &self.backward_taps)
+            (bwd, &self.backward_taps)
         } else {
-            (&self.fwd, &self.forward_taps)
+            (fwd, &self.forward_taps)
         };
         let b = clip_preprocess::Bindings {
             src,

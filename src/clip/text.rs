@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use crate::clip::block::{BlockBuffers, BlockKernels, BlockState, NormBuffers};
 use crate::clip::ops::{operands, product};
-use crate::clip::tokenizer::Tokens;
+use crate::clip::tokenizer::{Tokenizer, Tokens, CONTEXT};
 use crate::clip::weights::{ClipWeights, HEAD_WIDTH};
 use crate::cpu::clip::{end_token, LN_EPS};
 use crate::error::{Error, Result};
@@ -130,4 +130,37 @@ impl TextTower {
         let b = operands(self.pooled.bind(), self.projection.bind(), embedding);
         k.linear.nn.run(rec, &b, &product(1, self.embed_dim, width))
     }
+}
+
+/// Errors unless `w`'s text tower takes the context CLIP's tokenizer makes.
+pub fn check_context(w: &ClipWeights) -> Result<()> {
+    if w.config.context != CONTEXT {
+        return Err(Error::InvalidInput(format!(
+            "the CLIP weights have a text context of {} tokens, where CLIP's tokenizer makes \
+             {CONTEXT}",
+            w.config.context
+        )));
+    }
+    Ok(())
+}
+
+/// The (unnormalised) embeddings of `texts`, each tokenized by CLIP's own tokenizer, through one
+/// tower on the GPU, read back: a prompt's embedding is a constant of the guidance.
+pub fn embed_texts(ctx: &Arc<Context>, w: &ClipWeights, texts: &[&str]) -> Result<Vec<Vec<f32>>> {
+    check_context(w)?;
+    let tokenizer = Tokenizer::bundled()?;
+    let tower = TextTower::new(ctx, w)?;
+    let embedding = Buffer::new(
+        ctx,
+        "text embedding",
+        BufferDesc::storage(4 * w.config.embed as u64),
+    )?;
+    texts
+        .iter()
+        .map(|text| {
+            let prompt = tower.prompt(ctx, &tokenizer.tokenize(text)?)?;
+            ctx.submit(|rec| tower.forward(rec, &prompt, embedding.bind()))?;
+            ctx.readback(&embedding, 0, w.config.embed)
+        })
+        .collect()
 }

@@ -808,8 +808,15 @@ fn config_check(c: &ClipConfig) -> std::result::Result<(), String> {
     Ok(())
 }
 
+// The other layouts' writers, shared with the numpy cross-check (tests/clip.rs).
+#[cfg(test)]
+#[path = "../../tests/support/clip_layouts.rs"]
+mod layouts;
+
 #[cfg(test)]
 mod tests {
+    use super::layouts::{as_hugging_face, hugging_face_safetensors, read_f32, torchscript};
+    use super::layouts::{Named, Storage};
     use super::*;
 
     const TINY: ClipConfig = ClipConfig {
@@ -825,23 +832,27 @@ mod tests {
     };
 
     /// The tiny model's safetensors with `edit` applied to its tensor list before writing.
-    fn written(edit: impl FnOnce(&mut Vec<(String, Vec<usize>, Vec<f32>)>)) -> Vec<u8> {
-        let bytes = ClipWeights::random(TINY, 3)
-            .unwrap()
-            .to_safetensors()
-            .unwrap();
-        let st = SafeTensors::deserialize(&bytes).unwrap();
-        let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = st
-            .tensors()
-            .into_iter()
-            .map(|(n, t)| (n, t.shape().to_vec(), floats(t.dtype(), t.data()).unwrap()))
-            .collect();
+    fn written(edit: impl FnOnce(&mut Vec<Named>)) -> Vec<u8> {
+        let mut tensors = tiny_tensors(3);
         edit(&mut tensors);
         let refs: Vec<(String, Vec<usize>, &[f32])> = tensors
             .iter()
             .map(|(n, s, v)| (n.clone(), s.clone(), v.as_slice()))
             .collect();
         f32_safetensors(&refs, HashMap::new()).unwrap()
+    }
+
+    /// The tiny model of `seed`'s tensors in OpenAI's naming.
+    fn tiny_tensors(seed: u64) -> Vec<Named> {
+        let w = ClipWeights::random(TINY, seed).unwrap();
+        read_f32(&w.to_safetensors().unwrap())
+    }
+
+    /// The tiny model as a Hugging Face file, with `edit` applied to its tensors before writing.
+    fn hugging_face(edit: impl FnOnce(&mut Vec<Named>)) -> Vec<u8> {
+        let mut tensors = as_hugging_face(tiny_tensors(3));
+        edit(&mut tensors);
+        hugging_face_safetensors(&tensors)
     }
 
     fn error(bytes: &[u8]) -> String {
@@ -911,83 +922,11 @@ mod tests {
         assert!(error(b"not safetensors").contains("not a readable safetensors file"));
     }
 
-    /// OpenAI's tensors as Hugging Face's `CLIPModel` names them, written out independently of
-    /// the loader's mapping: renamed, in_proj split into q/k/v, the projections transposed.
-    fn as_hugging_face(
-        tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
-    ) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-        let mut out = Vec::new();
-        for (name, shape, v) in tensors {
-            let (tower, rest) = match name.strip_prefix("visual.") {
-                Some(rest) => ("vision_model", rest.to_string()),
-                None => ("text_model", name.clone()),
-            };
-            if let Some(rest) = rest.strip_prefix("transformer.resblocks.") {
-                let (layer, module) = rest.split_once('.').unwrap();
-                let p = format!("{tower}.encoder.layers.{layer}");
-                if let Some(part) = module.strip_prefix("attn.in_proj_") {
-                    let third = v.len() / 3;
-                    let mut s = shape.clone();
-                    s[0] /= 3;
-                    for (i, q) in ["q", "k", "v"].iter().enumerate() {
-                        let name = format!("{p}.self_attn.{q}_proj.{part}");
-                        out.push((name, s.clone(), v[i * third..(i + 1) * third].to_vec()));
-                    }
-                    continue;
-                }
-                let module = module
-                    .replace("ln_1", "layer_norm1")
-                    .replace("ln_2", "layer_norm2")
-                    .replace("mlp.c_fc", "mlp.fc1")
-                    .replace("mlp.c_proj", "mlp.fc2")
-                    .replace("attn.out_proj", "self_attn.out_proj");
-                out.push((format!("{p}.{module}"), shape, v));
-                continue;
-            }
-            let transposed = |v: &[f32], rows: usize, cols: usize| -> Vec<f32> {
-                (0..rows * cols)
-                    .map(|i| v[(i % rows) * cols + i / rows])
-                    .collect()
-            };
-            let hf = match name.as_str() {
-                "visual.proj" | "text_projection" => {
-                    let n = if tower == "vision_model" {
-                        "visual_projection"
-                    } else {
-                        "text_projection"
-                    };
-                    let t = transposed(&v, shape[0], shape[1]);
-                    out.push((format!("{n}.weight"), vec![shape[1], shape[0]], t));
-                    continue;
-                }
-                "visual.conv1.weight" => "vision_model.embeddings.patch_embedding.weight".into(),
-                "visual.class_embedding" => "vision_model.embeddings.class_embedding".into(),
-                "visual.positional_embedding" => {
-                    "vision_model.embeddings.position_embedding.weight".into()
-                }
-                "token_embedding.weight" => "text_model.embeddings.token_embedding.weight".into(),
-                "positional_embedding" => "text_model.embeddings.position_embedding.weight".into(),
-                "logit_scale" => "logit_scale".into(),
-                n => n
-                    .replace("visual.ln_pre", "vision_model.pre_layrnorm")
-                    .replace("visual.ln_post", "vision_model.post_layernorm")
-                    .replace("ln_final", "text_model.final_layer_norm"),
-            };
-            out.push((hf, shape, v));
-        }
-        out.push((
-            "text_model.embeddings.position_ids".into(),
-            vec![1, 5],
-            vec![0.0; 5],
-        ));
-        out
-    }
-
     #[test]
     fn hugging_face_layout_reads_as_openai() {
         use crate::cpu::clip::encode_image;
         let openai = ClipWeights::random(TINY, 3).unwrap();
-        let hf = written(|t| *t = as_hugging_face(std::mem::take(t)));
+        let hf = hugging_face(|_| {});
         let st = SafeTensors::deserialize(&hf).unwrap();
         assert!(st.tensor("visual.conv1.weight").is_err(), "really renamed");
         let back = ClipWeights::from_safetensors(&hf, Path::new("hf.safetensors")).unwrap();
@@ -1000,8 +939,7 @@ mod tests {
         assert_eq!(format!("{:?}", back.text), format!("{:?}", openai.text));
         assert_eq!(back.logit_scale, openai.logit_scale);
         // A name of neither layout, and a lone q projection, are refused by name.
-        let e = error(&written(|t| {
-            *t = as_hugging_face(std::mem::take(t));
+        let e = error(&hugging_face(|t| {
             t.push((
                 "vision_model.encoder.layers.0.extra.weight".into(),
                 vec![1],
@@ -1012,8 +950,7 @@ mod tests {
             e.contains("unexpected tensor `vision_model.encoder.layers.0.extra.weight`"),
             "{e}"
         );
-        let e = error(&written(|t| {
-            *t = as_hugging_face(std::mem::take(t));
+        let e = error(&hugging_face(|t| {
             t.retain(|(n, ..)| n != "text_model.encoder.layers.1.self_attn.k_proj.bias");
         }));
         assert!(
@@ -1022,195 +959,15 @@ mod tests {
         );
     }
 
-    /// A protocol-2 pickle assembled opcode by opcode as torch's C++ `Pickler` writes a
-    /// TorchScript module (`torch/csrc/jit/serialization/pickler.cpp`).
-    #[derive(Default)]
-    struct Pickle {
-        out: Vec<u8>,
-        memo: u32,
-    }
-
-    impl Pickle {
-        fn str(&mut self, s: &str) {
-            self.out.push(b'X');
-            self.out.extend((s.len() as u32).to_le_bytes());
-            self.out.extend(s.as_bytes());
-            // LONG_BINPUT, as the pickler memoises its strings.
-            self.out.push(b'r');
-            self.out.extend(self.memo.to_le_bytes());
-            self.memo += 1;
-        }
-        fn int(&mut self, i: usize) {
-            self.out.push(b'J');
-            self.out.extend((i as i32).to_le_bytes());
-        }
-        fn global(&mut self, module: &str, name: &str) {
-            self.out.push(b'c');
-            self.out.extend(format!("{module}\n{name}\n").bytes());
-        }
-        fn ints(&mut self, xs: &[usize]) {
-            self.out.push(b'(');
-            xs.iter().for_each(|&x| self.int(x));
-            self.out.push(b't');
-        }
-        /// `_rebuild_tensor_v2` of a view of FloatStorage `key`.
-        fn tensor(
-            &mut self,
-            key: &str,
-            numel: usize,
-            offset: usize,
-            shape: &[usize],
-            stride: &[usize],
-        ) {
-            self.global("torch._utils", "_rebuild_tensor_v2");
-            self.out.push(b'(');
-            self.out.push(b'(');
-            self.str("storage");
-            self.global("torch", "FloatStorage");
-            self.str(key);
-            self.str("cpu");
-            self.int(numel);
-            self.out.extend(b"tQ");
-            self.int(offset);
-            self.ints(shape);
-            self.ints(stride);
-            self.out.push(0x89);
-            self.global("collections", "OrderedDict");
-            self.out.extend(b")R");
-            self.out.extend(b"tR");
-        }
-    }
-
-    /// A module tree of named tensors, as the flat names spell it.
-    enum Node {
-        Tensor(usize),
-        Module(BTreeMap<String, Node>),
-    }
-
-    /// OpenAI's CLIP as a TorchScript archive (`torch.jit.save`'s zip: `data.pkl`, `data/N`,
-    /// `version`, `byteorder`, `constants.pkl`): one storage per tensor except that the text
-    /// projection is stored transposed (a strided view), each module carrying the non-tensor
-    /// attributes TorchScript keeps (`training`, a float, None), the text blocks their mask.
-    /// With `state_dict`, the pickle is `torch.save`'s of the state dict instead (open_clip's
-    /// `.bin`).
-    fn torchscript(w: &ClipWeights, state_dict: bool, edit: impl FnOnce(&mut Pickle)) -> Vec<u8> {
-        let st_bytes = w.to_safetensors().unwrap();
-        let st = SafeTensors::deserialize(&st_bytes).unwrap();
-        let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = st
-            .tensors()
-            .into_iter()
-            .map(|(n, t)| (n, t.shape().to_vec(), floats(t.dtype(), t.data()).unwrap()))
-            .collect();
-        for l in 0..w.config.text_layers {
-            let c = w.config.context;
-            tensors.push((
-                format!("transformer.resblocks.{l}.attn_mask"),
-                vec![c, c],
-                vec![0.0; c * c],
-            ));
-        }
-        let mut root = BTreeMap::new();
-        for (i, (name, ..)) in tensors.iter().enumerate() {
-            let mut node = &mut root;
-            let parts: Vec<&str> = name.split('.').collect();
-            for part in &parts[..parts.len() - 1] {
-                let child = node
-                    .entry(part.to_string())
-                    .or_insert_with(|| Node::Module(BTreeMap::new()));
-                let Node::Module(m) = child else {
-                    unreachable!()
-                };
-                node = m;
-            }
-            node.insert(parts[parts.len() - 1].to_string(), Node::Tensor(i));
-        }
-        let mut p = Pickle::default();
-        p.out.extend([0x80, 2]);
-        fn module(
-            p: &mut Pickle,
-            name: &str,
-            children: &BTreeMap<String, Node>,
-            t: &[(String, Vec<usize>, Vec<f32>)],
-        ) {
-            p.global("__torch__.clip.model", name);
-            p.out.extend([b')', 0x81, b'}', b'(']);
-            p.str("training");
-            p.out.push(0x89);
-            p.str("dropout");
-            p.out.push(b'G');
-            p.out.extend(0.0f64.to_be_bytes());
-            p.str("bias_k");
-            p.out.push(b'N');
-            for (k, child) in children {
-                p.str(k);
-                match child {
-                    Node::Module(m) => module(p, k, m, t),
-                    &Node::Tensor(i) => leaf(p, i, t),
-                }
-            }
-            p.out.extend(b"ub");
-        }
-        /// Tensor `i`, in storage `i`.
-        fn leaf(p: &mut Pickle, i: usize, t: &[(String, Vec<usize>, Vec<f32>)]) {
-            let (name, shape, v) = &t[i];
-            if name == "text_projection" {
-                p.tensor(&i.to_string(), v.len(), 0, shape, &[1, shape[0]]);
-            } else {
-                let mut stride = vec![1; shape.len()];
-                for a in (0..shape.len().saturating_sub(1)).rev() {
-                    stride[a] = stride[a + 1] * shape[a + 1];
-                }
-                p.tensor(&i.to_string(), v.len(), 0, shape, &stride);
-            }
-        }
-        if state_dict {
-            // `torch.save(model.state_dict())`: an OrderedDict of the flat names.
-            p.global("collections", "OrderedDict");
-            p.out.extend(b")R(");
-            for (i, (name, ..)) in tensors.iter().enumerate() {
-                p.str(name);
-                leaf(&mut p, i, &tensors);
-            }
-            p.out.push(b'u');
-        } else {
-            module(&mut p, "CLIP", &root, &tensors);
-        }
-        edit(&mut p);
-        p.out.push(b'.');
-        let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-        let opts = zip::write::SimpleFileOptions::default()
-            .compression_method(zip::CompressionMethod::Stored);
-        let mut put = |name: &str, data: &[u8]| {
-            zip.start_file(format!("ViT-B-32/{name}"), opts).unwrap();
-            std::io::Write::write_all(&mut zip, data).unwrap();
-        };
-        put("version", b"3\n");
-        put("byteorder", b"little");
-        put("data.pkl", &p.out);
-        put("constants.pkl", b"\x80\x02).");
-        for (i, (name, shape, v)) in tensors.iter().enumerate() {
-            // The transposed view's storage holds the matrix column by column.
-            let stored: Vec<f32> = if name == "text_projection" {
-                let (rows, cols) = (shape[0], shape[1]);
-                (0..rows * cols)
-                    .map(|j| v[(j % rows) * cols + j / rows])
-                    .collect()
-            } else {
-                v.clone()
-            };
-            let raw: Vec<u8> = stored.iter().flat_map(|x| x.to_le_bytes()).collect();
-            put(&format!("data/{i}"), &raw);
-        }
-        zip.finish().unwrap().into_inner()
-    }
-
     #[test]
     fn torchscript_archive_reads_as_safetensors() {
         use crate::cpu::clip::encode_image;
         let w = ClipWeights::random(TINY, 4).unwrap();
+        let archive = |state_dict, edit: fn(&mut _)| {
+            torchscript(tiny_tensors(4), Storage::Float, state_dict, edit)
+        };
         let back =
-            ClipWeights::from_bytes(&torchscript(&w, false, |_| {}), Path::new("ViT-B-32.pt"))
-                .unwrap();
+            ClipWeights::from_bytes(&archive(false, |_| {}), Path::new("ViT-B-32.pt")).unwrap();
         assert_eq!(back.config, TINY);
         let image: Vec<f32> = (0..3 * 32 * 32)
             .map(|i| (i % 13) as f32 / 6.0 - 1.0)
@@ -1224,14 +981,24 @@ mod tests {
                 .to_string()
         };
         // A pickle that calls anything but the tensor rebuilders is refused, naming it.
-        let bin = torchscript(&w, true, |_| {});
+        let bin = archive(true, |_| {});
         let from_bin =
             ClipWeights::from_bytes(&bin, Path::new("open_clip_pytorch_model.bin")).unwrap();
         assert_eq!(encode_image(&from_bin, &image), encode_image(&w, &image));
-        let e = refused(&torchscript(&w, false, |p| {
+        let e = refused(&archive(false, |p| {
             p.global("builtins", "eval");
             p.out.push(b'0');
         }));
+        // OpenAI ships its archive in half precision: read as the halves' values.
+        let halves = torchscript(tiny_tensors(4), Storage::Half, false, |_| {});
+        let from_half = ClipWeights::from_bytes(&halves, Path::new("ViT-B-32.pt")).unwrap();
+        let rounded: Vec<f32> = w
+            .text
+            .projection
+            .iter()
+            .map(|&v| half::f16::from_f32(v).to_f32())
+            .collect();
+        assert_eq!(from_half.text.projection, rounded);
         assert!(e.contains("unsupported global `builtins.eval`"), "{e}");
         let e = refused(b"GGUF\x03\x00\x00\x00 something else");
         assert!(

@@ -228,9 +228,15 @@ pub fn encode_text(w: &ClipWeights, tokens: &Tokens) -> Vec<f32> {
 }
 
 /// The end-of-text token's position, where the text tower is pooled: CLIP finds it as the
-/// largest id.
+/// first largest id (torch's `argmax`, which OpenAI's and Hugging Face's models both call), so
+/// a context padded with the end-of-text id itself, as Hugging Face's tokenizer pads, pools at
+/// the same token as one padded with zeros.
 pub fn end_token(tokens: &Tokens) -> usize {
-    (0..tokens.len()).max_by_key(|&t| tokens[t]).unwrap_or(0)
+    // `max_by_key` keeps the last of equal maxima: search from the end to get the first.
+    (0..tokens.len())
+        .rev()
+        .max_by_key(|&t| tokens[t])
+        .unwrap_or(0)
 }
 
 /// Cosine similarity of two embeddings.

@@ -97,103 +97,184 @@ pub(super) fn save_arrays(
 /// Reads a `.field` file, refusing other versions, truncation and corruption with a clear error.
 /// The file is read in chunks, so that the parameters (and moments) are the only whole copy.
 pub fn load(path: &Path) -> Result<Field> {
-    let bad = |msg: String| Error::format(path, msg);
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let size = file.metadata().map_err(|e| Error::io(path, e))?.len();
-    let mut reader = std::io::BufReader::with_capacity(CHUNK * 4, file);
-    let mut crc = crc32fast::Hasher::new();
-    let mut read = |buf: &mut [u8]| -> Result<()> {
-        reader.read_exact(buf).map_err(|e| Error::io(path, e))?;
-        crc.update(buf);
-        Ok(())
-    };
-    let mut start = [0u8; 16];
-    if size < 20 {
-        return Err(bad("not a stylecity .field file (bad magic)".into()));
-    }
-    read(&mut start)?;
-    if &start[..8] != MAGIC {
-        return Err(bad("not a stylecity .field file (bad magic)".into()));
-    }
-    let version = u32::from_le_bytes(start[8..12].try_into().expect("4 bytes"));
-    if !READS.contains(&version) {
-        return Err(bad(format!(
-            "field file version {version}; this build reads versions {} to {VERSION} (re-run \
-             `stylecity field fit` or `stylecity stylize` with this build)",
-            READS.start()
-        )));
-    }
-    let hlen = u32::from_le_bytes(start[12..16].try_into().expect("4 bytes")) as u64;
-    if 16 + hlen > size - 4 {
-        return Err(bad(format!(
-            "truncated: header of {hlen} bytes, file of {size}"
-        )));
-    }
-    let mut header = vec![0u8; hlen as usize];
-    read(&mut header)?;
-    let header: Header =
-        serde_json::from_slice(&header).map_err(|e| bad(format!("bad header: {e}")))?;
-    header
-        .config
-        .validate()
-        .map_err(|e| bad(format!("bad configuration: {e}")))?;
-    let n = header.config.layout().total as u64;
-    if header.params != n {
-        return Err(bad(format!(
-            "header says {} parameters, the configuration needs {n}",
-            header.params
-        )));
-    }
-    let arrays = if header.optimizer_step.is_some() {
-        3
-    } else {
-        1
-    };
-    let expected = 16 + hlen + arrays * n * 4 + 4;
-    if size != expected {
-        return Err(bad(format!(
-            "truncated or padded: {size} bytes, expected {expected}"
-        )));
-    }
-    let mut floats = || -> Result<Vec<f32>> {
-        let mut out = Vec::with_capacity(n as usize);
-        let mut bytes = vec![0u8; CHUNK * 4];
-        while out.len() < n as usize {
-            let len = (n as usize - out.len()).min(CHUNK) * 4;
-            read(&mut bytes[..len])?;
-            out.extend(
-                bytes[..len]
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
-            );
-        }
-        Ok(out)
-    };
-    let params = floats()?;
-    let moments = match header.optimizer_step {
-        Some(_) => Some((floats()?, floats()?)),
-        None => None,
-    };
-    let computed = crc.finalize();
-    let mut stored = [0u8; 4];
-    reader
-        .read_exact(&mut stored)
-        .map_err(|e| Error::io(path, e))?;
-    if computed != u32::from_le_bytes(stored) {
-        return Err(bad("checksum mismatch: the file is corrupt".into()));
-    }
-    if params.iter().any(|p| !p.is_finite()) {
-        return Err(bad("parameters contain NaN or infinity".into()));
-    }
-    let optimizer = header
-        .optimizer_step
-        .zip(moments)
-        .map(|(step, (m, v))| OptimizerState { step, m, v });
+    let mut reader = Reader::open(path)?;
+    let n = reader.floats();
+    let arrays = if reader.step().is_some() { 3 } else { 1 };
+    let mut read = (0..arrays)
+        .map(|_| {
+            let mut out = vec![0.0f32; n];
+            reader.read(&mut out).map(|()| out)
+        })
+        .collect::<Result<Vec<_>>>()?
+        .into_iter();
+    let params = read.next().expect("one array at least");
+    let (config, step) = (reader.config().clone(), reader.step());
+    reader.finish()?;
+    let optimizer = step.map(|step| OptimizerState {
+        step,
+        m: read.next().expect("moments with a step"),
+        v: read.next().expect("moments with a step"),
+    });
     Ok(Field {
-        config: header.config,
+        config,
         params,
         optimizer,
     })
+}
+
+/// A `.field` file read front to back into wherever its arrays go (a `Vec`, or the pages of a
+/// memory-mapped store): its header checked on opening, its values as they are read, and its
+/// checksum at [`Reader::finish`].
+pub(super) struct Reader<'a> {
+    path: &'a Path,
+    reader: std::io::BufReader<std::fs::File>,
+    crc: crc32fast::Hasher,
+    header: Header,
+    bytes: Vec<u8>,
+    /// Whether a parameter, and whether a moment, read so far was NaN or infinite: refused at
+    /// [`Reader::finish`], after the checksum, so that corruption is named as such.
+    non_finite: [bool; 2],
+    /// Floats read so far, to tell the parameters from the moments.
+    read: usize,
+}
+
+impl<'a> Reader<'a> {
+    pub(super) fn open(path: &'a Path) -> Result<Self> {
+        let bad = |msg: String| Error::format(path, msg);
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let size = file.metadata().map_err(|e| Error::io(path, e))?.len();
+        let mut reader = Reader {
+            path,
+            reader: std::io::BufReader::with_capacity(CHUNK * 4, file),
+            crc: crc32fast::Hasher::new(),
+            header: Header {
+                config: FieldConfig::default(),
+                params: 0,
+                optimizer_step: None,
+            },
+            bytes: Vec::new(),
+            non_finite: [false; 2],
+            read: 0,
+        };
+        let mut start = [0u8; 16];
+        if size < 20 {
+            return Err(bad("not a stylecity .field file (bad magic)".into()));
+        }
+        reader.take(&mut start)?;
+        if &start[..8] != MAGIC {
+            return Err(bad("not a stylecity .field file (bad magic)".into()));
+        }
+        let version = u32::from_le_bytes(start[8..12].try_into().expect("4 bytes"));
+        if !READS.contains(&version) {
+            return Err(bad(format!(
+                "field file version {version}; this build reads versions {} to {VERSION} (re-run \
+                 `stylecity field fit` or `stylecity stylize` with this build)",
+                READS.start()
+            )));
+        }
+        let hlen = u32::from_le_bytes(start[12..16].try_into().expect("4 bytes")) as u64;
+        if 16 + hlen > size - 4 {
+            return Err(bad(format!(
+                "truncated: header of {hlen} bytes, file of {size}"
+            )));
+        }
+        let mut header = vec![0u8; hlen as usize];
+        reader.take(&mut header)?;
+        let header: Header =
+            serde_json::from_slice(&header).map_err(|e| bad(format!("bad header: {e}")))?;
+        header
+            .config
+            .validate()
+            .map_err(|e| bad(format!("bad configuration: {e}")))?;
+        let n = header.config.layout().total as u64;
+        if header.params != n {
+            return Err(bad(format!(
+                "header says {} parameters, the configuration needs {n}",
+                header.params
+            )));
+        }
+        let arrays = if header.optimizer_step.is_some() {
+            3
+        } else {
+            1
+        };
+        let expected = 16 + hlen + arrays * n * 4 + 4;
+        if size != expected {
+            return Err(bad(format!(
+                "truncated or padded: {size} bytes, expected {expected}"
+            )));
+        }
+        reader.header = header;
+        Ok(reader)
+    }
+
+    fn take(&mut self, buf: &mut [u8]) -> Result<()> {
+        self.reader
+            .read_exact(buf)
+            .map_err(|e| Error::io(self.path, e))?;
+        self.crc.update(buf);
+        Ok(())
+    }
+
+    pub(super) fn config(&self) -> &FieldConfig {
+        &self.header.config
+    }
+
+    /// Adam's step when the file holds moments.
+    pub(super) fn step(&self) -> Option<u64> {
+        self.header.optimizer_step
+    }
+
+    /// Floats in each array: the parameters, and m and v when there are moments.
+    pub(super) fn floats(&self) -> usize {
+        self.header.params as usize
+    }
+
+    /// The next `out.len()` floats of the file, within one array: the parameters first, then
+    /// m and v.
+    pub(super) fn read(&mut self, out: &mut [f32]) -> Result<()> {
+        let mut bytes = std::mem::take(&mut self.bytes);
+        bytes.resize(CHUNK * 4, 0);
+        for chunk in out.chunks_mut(CHUNK) {
+            let len = chunk.len() * 4;
+            self.take(&mut bytes[..len])?;
+            for (o, c) in chunk.iter_mut().zip(bytes[..len].chunks_exact(4)) {
+                *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            }
+            let array = (self.read >= self.floats()) as usize;
+            self.non_finite[array] |= chunk.iter().any(|p| !p.is_finite());
+            self.read += chunk.len();
+        }
+        self.bytes = bytes;
+        Ok(())
+    }
+
+    /// Checks the checksum, then the values, once every array has been read.
+    pub(super) fn finish(mut self) -> Result<()> {
+        let mut stored = [0u8; 4];
+        self.reader
+            .read_exact(&mut stored)
+            .map_err(|e| Error::io(self.path, e))?;
+        if self.crc.finalize() != u32::from_le_bytes(stored) {
+            return Err(Error::format(
+                self.path,
+                "checksum mismatch: the file is corrupt",
+            ));
+        }
+        for (bad, what) in self
+            .non_finite
+            .into_iter()
+            .zip(["parameters", "Adam's moments"])
+        {
+            if bad {
+                return Err(Error::format(
+                    self.path,
+                    format!("{what} contain NaN or infinity"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

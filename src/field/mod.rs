@@ -192,6 +192,54 @@ pub struct OptimizerState {
     pub v: Vec<f32>,
 }
 
+/// A field's initial parameters ([`Field::init`]) in storage order, a piece at a time, so that
+/// a store can take them without the whole field ever being in memory.
+pub(crate) struct InitValues {
+    rng: ChaCha8Rng,
+    /// (first float, floats, bound) of each run drawn uniform in ±bound, in storage order; the
+    /// floats between runs (the MLPs' padding) are 0.
+    runs: Vec<(usize, usize, f32)>,
+    at: usize,
+}
+
+impl InitValues {
+    pub(crate) fn new(config: &FieldConfig, seed: u64) -> Self {
+        let layout = config.layout();
+        let mut runs = vec![(0, layout.mlp_offset as usize, 1e-4)];
+        let sets = if config.mlp_per_region {
+            config.regions
+        } else {
+            1
+        };
+        for s in 0..sets as usize {
+            let mut at = layout.mlp_offset as usize + s * layout.mlp_size as usize;
+            for (out, inp) in config.mlp_shapes() {
+                let (out, inp) = (out as usize, inp as usize);
+                runs.push((at, out * inp, (6.0 / (out + inp) as f32).sqrt()));
+                at += out * inp;
+            }
+        }
+        InitValues {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            runs,
+            at: 0,
+        }
+    }
+
+    /// Writes the next `out.len()` parameters.
+    pub(crate) fn fill(&mut self, out: &mut [f32]) {
+        let end = self.at + out.len();
+        out.fill(0.0);
+        for &(start, len, bound) in &self.runs {
+            let (from, to) = (start.max(self.at), (start + len).min(end));
+            for p in from..to {
+                out[p - self.at] = self.rng.gen_range(-bound..bound);
+            }
+        }
+        self.at = end;
+    }
+}
+
 /// A field's configuration and parameters, on the host.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Field {
@@ -205,11 +253,27 @@ impl Field {
     /// tiny-cuda-nn initialises them; deterministic for a seed.
     pub fn init(config: FieldConfig, seed: u64) -> Result<Field> {
         config.validate()?;
+        let mut params = vec![0.0f32; config.layout().total as usize];
+        InitValues::new(&config, seed).fill(&mut params);
+        Ok(Field {
+            config,
+            params,
+            optimizer: None,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The initialisation as its definition reads: the grids, then each MLP's matrices, one
+    /// generator in storage order.
+    fn by_definition(config: &FieldConfig, seed: u64) -> Vec<f32> {
         let layout = config.layout();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut params = vec![0.0f32; layout.total as usize];
-        let grid_end = layout.mlp_offset as usize;
-        for p in &mut params[..grid_end] {
+        for p in &mut params[..layout.mlp_offset as usize] {
             *p = rng.gen_range(-1e-4..1e-4);
         }
         let sets = if config.mlp_per_region {
@@ -217,22 +281,47 @@ impl Field {
         } else {
             1
         };
-        let shapes = config.mlp_shapes();
         for s in 0..sets as usize {
             let mut at = layout.mlp_offset as usize + s * layout.mlp_size as usize;
-            for &(out, inp) in &shapes {
-                let (out, inp) = (out as usize, inp as usize);
+            for (out, inp) in config.mlp_shapes() {
+                let n = (out * inp) as usize;
                 let bound = (6.0 / (out + inp) as f32).sqrt();
-                for p in &mut params[at..at + out * inp] {
+                for p in &mut params[at..at + n] {
                     *p = rng.gen_range(-bound..bound);
                 }
-                at += out * inp;
+                at += n;
             }
         }
-        Ok(Field {
-            config,
-            params,
-            optimizer: None,
-        })
+        params
+    }
+
+    #[test]
+    fn initialisation_in_pieces_is_the_whole_one() {
+        for mlp_per_region in [false, true] {
+            let config = FieldConfig {
+                regions: 3,
+                levels: 3,
+                log2_table: 7,
+                finest_resolution: 40,
+                width: 16,
+                hidden_layers: 2,
+                mlp_per_region,
+                ..FieldConfig::default()
+            };
+            let whole = Field::init(config.clone(), 9).unwrap().params;
+            assert_eq!(whole, by_definition(&config, 9));
+            // Pieces of awkward sizes that cut the runs anywhere.
+            let mut values = InitValues::new(&config, 9);
+            let mut pieces = Vec::new();
+            for size in [1, 7, 1000, 3, 4099].iter().cycle() {
+                if pieces.len() >= whole.len() {
+                    break;
+                }
+                let mut out = vec![f32::NAN; (*size).min(whole.len() - pieces.len())];
+                values.fill(&mut out);
+                pieces.extend(out);
+            }
+            assert_eq!(pieces, whole);
+        }
     }
 }

@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use super::resident::{Paging, Resident};
+use super::resident::{Moments, Paging, Resident};
 use super::trainer::check_regions;
 use super::{Field, FieldConfig, Layout};
 use crate::error::{Error, Result};
@@ -71,13 +71,28 @@ impl Evaluator {
 
     /// An evaluator whose resident regions stay within `paging`.
     pub fn paged(ctx: &Arc<Context>, field: &Field, chunk: u32, paging: &Paging) -> Result<Self> {
-        let resident = Resident::new(ctx, field, false, 1, paging)?;
+        Evaluator::over(ctx, Resident::new(ctx, field, false, 1, paging)?, chunk)
+    }
+
+    /// An evaluator of the field in a `.field` file, read straight into its store (paging's
+    /// `store`), so that the host never holds the whole field.
+    pub fn read(
+        ctx: &Arc<Context>,
+        path: &std::path::Path,
+        chunk: u32,
+        paging: &Paging,
+    ) -> Result<Self> {
+        let (resident, _) = Resident::read(ctx, path, Moments::None, 1, paging)?;
+        Evaluator::over(ctx, resident, chunk)
+    }
+
+    pub(super) fn over(ctx: &Arc<Context>, resident: Resident, chunk: u32) -> Result<Self> {
         let c = chunk.max(1) as u64;
         Ok(Evaluator {
             fwd: Pipeline::compute(
                 ctx,
                 &kernels::FIELD_FWD,
-                &field_specs(&field.config, &resident.arena),
+                &field_specs(&resident.config, &resident.arena),
             )?,
             field: resident,
             uv: Buffer::new(ctx, "eval uv", BufferDesc::storage(c * 8))?,
@@ -91,6 +106,12 @@ impl Evaluator {
     /// How many regions the field has.
     pub fn regions(&self) -> u32 {
         self.field.config.regions
+    }
+
+    /// Writes the field's parameters to a `.field` file straight from the store (see
+    /// [`super::save`]).
+    pub fn save(&mut self, path: &std::path::Path) -> Result<()> {
+        self.field.save(0, false, path)
     }
 
     /// RGB in [0,1] at each (uv, region).

@@ -10,7 +10,8 @@ use std::sync::Arc;
 
 use memmap2::MmapMut;
 
-use super::{round4, Field, FieldConfig, Layout, OptimizerState};
+use super::file::Reader;
+use super::{round4, Field, FieldConfig, InitValues, Layout, OptimizerState};
 use crate::error::{Error, Result};
 use crate::gpu::{Buffer, BufferDesc, Context};
 
@@ -268,6 +269,18 @@ impl Residency {
     }
 }
 
+/// Which of Adam's moments a field read from a file trains with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Moments {
+    /// None: the field is evaluated, not trained.
+    None,
+    /// The file's, or zero (a new optimizer's) if it has none.
+    FromFile,
+}
+
+/// Floats a store fills before it drops their pages: 4 MiB.
+const PIECE: usize = 1 << 20;
+
 /// The host copy of a whole field: parameters, then Adam's m and v when training, in the
 /// field's own layout, in a memory-mapped file (or anonymous memory) so that the OS pages it.
 struct Store {
@@ -280,7 +293,58 @@ struct Store {
 
 impl Store {
     fn new(field: &Field, moments: bool, path: Option<&Path>) -> Result<Self> {
-        let n = field.params.len();
+        let mut store = Store::zeros(field.params.len(), moments, path)?;
+        store.array_mut(0).copy_from_slice(&field.params);
+        if moments {
+            if let Some(o) = &field.optimizer {
+                store.array_mut(1).copy_from_slice(&o.m);
+                store.array_mut(2).copy_from_slice(&o.v);
+            }
+        }
+        store.release(0, store.map.len());
+        Ok(store)
+    }
+
+    /// A store filled from a `.field` file a piece at a time, each piece's pages dropped once
+    /// written, so that the host never holds the whole field. Moments the file has and the
+    /// store does not take are read (for the checksum) and dropped; moments the file lacks
+    /// start at zero, as a new optimizer's do.
+    fn read(file: &mut Reader<'_>, moments: Moments, path: Option<&Path>) -> Result<Self> {
+        let n = file.floats();
+        let mut store = Store::zeros(n, moments != Moments::None, path)?;
+        let in_file = if file.step().is_some() { 3 } else { 1 };
+        let mut scratch = Vec::new();
+        for i in 0..in_file {
+            for at in (0..n).step_by(PIECE) {
+                let len = PIECE.min(n - at);
+                if i == 0 || moments == Moments::FromFile {
+                    file.read(&mut store.array_mut(i)[at..at + len])?;
+                    store.release((i * n + at) * 4, len * 4);
+                } else {
+                    scratch.resize(len, 0.0);
+                    file.read(&mut scratch)?;
+                }
+            }
+        }
+        Ok(store)
+    }
+
+    /// A store holding a new field's initialisation ([`Field::init`]), made a piece at a time
+    /// with each piece's pages dropped once written; its moments (when it has them) are zero.
+    fn init(config: &FieldConfig, seed: u64, moments: bool, path: Option<&Path>) -> Result<Self> {
+        let n = config.layout().total as usize;
+        let mut store = Store::zeros(n, moments, path)?;
+        let mut values = InitValues::new(config, seed);
+        for at in (0..n).step_by(PIECE) {
+            let len = PIECE.min(n - at);
+            values.fill(&mut store.array_mut(0)[at..at + len]);
+            store.release(at * 4, len * 4);
+        }
+        Ok(store)
+    }
+
+    /// A store of `n` floats an array, all zero.
+    fn zeros(n: usize, moments: bool, path: Option<&Path>) -> Result<Self> {
         let arrays = if moments { 3 } else { 1 };
         let bytes = (n * arrays * 4).max(4);
         let map = match path {
@@ -298,20 +362,11 @@ impl Store {
             }
             None => MmapMut::map_anon(bytes).map_err(|e| Error::io(Path::new("<anon>"), e))?,
         };
-        let mut store = Store {
+        Ok(Store {
             map,
             n,
             file_backed: path.is_some(),
-        };
-        store.array_mut(0).copy_from_slice(&field.params);
-        if moments {
-            if let Some(o) = &field.optimizer {
-                store.array_mut(1).copy_from_slice(&o.m);
-                store.array_mut(2).copy_from_slice(&o.v);
-            }
-        }
-        store.release(0, store.map.len());
-        Ok(store)
+        })
     }
 
     /// Drops the pages of bytes `at..at + len` from the process once they are copied to or
@@ -375,8 +430,77 @@ impl Resident {
         per_float: u64,
         paging: &Paging,
     ) -> Result<Self> {
-        let config = field.config.clone();
+        field.config.validate()?;
+        let store = Store::new(field, moments, paging.store.as_deref())?;
+        Resident::over(ctx, field.config.clone(), store, moments, per_float, paging)
+    }
+
+    /// Like [`Resident::new`], a new field initialised straight into the store
+    /// ([`Field::init`]'s values).
+    pub(super) fn init(
+        ctx: &Arc<Context>,
+        config: FieldConfig,
+        seed: u64,
+        moments: bool,
+        per_float: u64,
+        paging: &Paging,
+    ) -> Result<Self> {
         config.validate()?;
+        let store = Store::init(&config, seed, moments, paging.store.as_deref())?;
+        Resident::over(ctx, config, store, moments, per_float, paging)
+    }
+
+    /// Like [`Resident::new`], the field read from a `.field` file straight into the store;
+    /// returns Adam's step too (0 unless the file has moments and they are taken).
+    pub(super) fn read(
+        ctx: &Arc<Context>,
+        path: &Path,
+        moments: Moments,
+        per_float: u64,
+        paging: &Paging,
+    ) -> Result<(Self, u64)> {
+        let mut file = Reader::open(path)?;
+        let config = file.config().clone();
+        let step = match moments {
+            Moments::FromFile => file.step().unwrap_or(0),
+            Moments::None => 0,
+        };
+        let store = Store::read(&mut file, moments, paging.store.as_deref())?;
+        file.finish()?;
+        let train = moments != Moments::None;
+        let resident = Resident::over(ctx, config, store, train, per_float, paging)?;
+        Ok((resident, step))
+    }
+
+    /// The same field for inference: written back to its store, its GPU buffers freed, and a
+    /// parameters-only arena sized under `paging` over the same store, so that no copy of the
+    /// whole field is ever made on the host.
+    pub(super) fn into_inference(mut self, paging: &Paging) -> Result<Resident> {
+        self.write_back()?;
+        let Resident {
+            ctx,
+            config,
+            store,
+            levels,
+            params,
+            moments,
+            ..
+        } = self;
+        // Freed before the new arena is allocated: the GPU (on lavapipe, the process) never
+        // holds both.
+        drop((levels, params, moments));
+        Resident::over(&ctx, config, store, false, 1, paging)
+    }
+
+    /// A resident view of `store` (see [`Resident::new`]).
+    fn over(
+        ctx: &Arc<Context>,
+        config: FieldConfig,
+        store: Store,
+        moments: bool,
+        per_float: u64,
+        paging: &Paging,
+    ) -> Result<Self> {
         let full = config.layout();
         let sizes: Vec<u64> = (0..config.regions)
             .map(|r| config.grid_floats(config.region_grid(r)))
@@ -423,7 +547,6 @@ impl Resident {
             total: round4(mlp_offset + mlp_floats) as u32,
         };
         let residency = Residency::new(sizes, capacity, slots);
-        let store = Store::new(field, moments, paging.store.as_deref())?;
         // Bound as storage (grids) and as a uniform block (MLPs).
         let desc = BufferDesc::storage(arena.total as u64 * 4)
             .with_usage(ash::vk::BufferUsageFlags::UNIFORM_BUFFER);
@@ -563,11 +686,10 @@ impl Resident {
         Ok(())
     }
 
-    /// The whole field as it stands, with Adam's moments at step `step` when training and
-    /// `moments` asks for them.
-    pub(super) fn download(&mut self, step: u64, moments: bool) -> Result<Field> {
+    /// The whole field as it stands, with Adam's moments at step `step` when training.
+    pub(super) fn download(&mut self, step: u64) -> Result<Field> {
         self.write_back()?;
-        let optimizer = (moments && self.moments.is_some()).then(|| OptimizerState {
+        let optimizer = self.moments.is_some().then(|| OptimizerState {
             step,
             m: self.store.array(1).to_vec(),
             v: self.store.array(2).to_vec(),
@@ -581,17 +703,18 @@ impl Resident {
         Ok(field)
     }
 
-    /// Writes the whole field as it stands, with Adam's moments at step `step` when training,
-    /// to a `.field` file straight from the store: no copy of the field is made, and the
-    /// store's pages leave the process as they are written.
-    pub(super) fn save(&mut self, step: u64, path: &Path) -> Result<()> {
+    /// Writes the whole field as it stands, with Adam's moments at step `step` when it trains
+    /// and `moments` asks for them, to a `.field` file straight from the store: no copy of the
+    /// field is made, and the store's pages leave the process as they are written.
+    pub(super) fn save(&mut self, step: u64, moments: bool, path: &Path) -> Result<()> {
         self.write_back()?;
-        let arrays: Vec<&[f32]> = if self.moments.is_some() {
+        let moments = moments && self.moments.is_some();
+        let arrays: Vec<&[f32]> = if moments {
             (0..3).map(|i| self.store.array(i)).collect()
         } else {
             vec![self.store.array(0)]
         };
-        let step = self.moments.as_ref().map(|_| step);
+        let step = moments.then_some(step);
         let (store, n) = (&self.store, self.store.n);
         super::file::save_arrays(&self.config, step, &arrays, path, &mut |i, floats| {
             store.release((i * n + floats.start) * 4, floats.len() * 4)
@@ -657,6 +780,55 @@ mod tests {
                 Move::Load { .. } => None,
             })
             .collect()
+    }
+
+    /// A field of a few more floats than a store's piece, so that filling crosses pieces.
+    fn over_a_piece(seed: u64) -> Field {
+        let config = FieldConfig {
+            levels: 2,
+            features: 2,
+            log2_table: 18,
+            base_resolution: 1024,
+            finest_resolution: 2048,
+            width: 16,
+            hidden_layers: 1,
+            ..FieldConfig::default()
+        };
+        let mut f = Field::init(config, seed).unwrap();
+        assert!(f.params.len() > PIECE && !f.params.len().is_multiple_of(PIECE));
+        let n = f.params.len();
+        f.optimizer = Some(OptimizerState {
+            step: 5,
+            m: (0..n).map(|i| i as f32 * 1e-6).collect(),
+            v: (0..n).map(|i| (n - i) as f32 * 1e-6).collect(),
+        });
+        f
+    }
+
+    #[test]
+    fn stores_fill_across_pieces_from_a_file_and_from_the_initialisation() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = over_a_piece(3);
+        let file = dir.path().join("f.field");
+        super::super::save(&f, &file).unwrap();
+        let o = f.optimizer.as_ref().unwrap();
+        let pages = dir.path().join("store");
+        for moments in [Moments::None, Moments::FromFile] {
+            let mut reader = Reader::open(&file).unwrap();
+            let store = Store::read(&mut reader, moments, Some(&pages)).unwrap();
+            reader.finish().unwrap();
+            assert_eq!(store.array(0), &f.params[..]);
+            if moments == Moments::FromFile {
+                assert_eq!((store.array(1), store.array(2)), (&o.m[..], &o.v[..]));
+            }
+        }
+        let store = Store::init(&f.config, 3, true, Some(&pages)).unwrap();
+        assert_eq!(store.array(0), &f.params[..]);
+        assert!(store
+            .array(1)
+            .iter()
+            .chain(store.array(2))
+            .all(|&x| x == 0.0));
     }
 
     #[test]

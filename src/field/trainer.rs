@@ -3,9 +3,9 @@
 
 use std::sync::Arc;
 
-use super::network::{field_specs, fwd_push, mlp_binding};
+use super::network::{field_specs, fwd_push, mlp_binding, Evaluator};
 use super::optimizer::{record_adam, AdamConfig};
-use super::resident::{Paging, Resident};
+use super::resident::{Moments, Paging, Resident};
 use super::{Field, FieldConfig};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, adam, field_fwd, field_train, matmul_tiled};
@@ -20,6 +20,19 @@ pub fn check_regions(region: &[u32], regions: u32) -> Result<()> {
         ))),
         None => Ok(()),
     }
+}
+
+/// Floats of GPU memory per arena float when training: a parameter, a gradient and two
+/// moments.
+const PER_FLOAT: u64 = 4;
+
+fn check_batch(batch: u32) -> Result<()> {
+    if batch == 0 || !batch.is_multiple_of(4) {
+        return Err(Error::InvalidInput(format!(
+            "--batch {batch}: use a positive multiple of 4"
+        )));
+    }
+    Ok(())
 }
 
 /// Trains a field: one fused kernel per sample, GEMMs for the MLP's weight gradients, Adam.
@@ -76,14 +89,9 @@ impl Trainer {
         adam: AdamConfig,
         paging: &Paging,
     ) -> Result<Self> {
-        let config = field.config.clone();
-        config.validate()?;
-        if batch == 0 || !batch.is_multiple_of(4) {
-            return Err(Error::InvalidInput(format!(
-                "--batch {batch}: use a positive multiple of 4"
-            )));
-        }
-        let n = config.layout().total as usize;
+        field.config.validate()?;
+        check_batch(batch)?;
+        let n = field.config.layout().total as usize;
         let step = match &field.optimizer {
             Some(o) if o.m.len() == n && o.v.len() == n => o.step,
             Some(_) => {
@@ -93,8 +101,48 @@ impl Trainer {
             }
             None => 0,
         };
-        // Each arena float has a parameter, a gradient and two moments.
-        let resident = Resident::new(ctx, field, true, 4, paging)?;
+        let resident = Resident::new(ctx, field, true, PER_FLOAT, paging)?;
+        Trainer::over(ctx, resident, step, batch, adam)
+    }
+
+    /// A trainer of a new field ([`Field::init`]'s), initialised straight into its store so
+    /// that the host never holds the whole field.
+    pub fn init(
+        ctx: &Arc<Context>,
+        config: FieldConfig,
+        seed: u64,
+        batch: u32,
+        adam: AdamConfig,
+        paging: &Paging,
+    ) -> Result<Self> {
+        check_batch(batch)?;
+        let resident = Resident::init(ctx, config, seed, true, PER_FLOAT, paging)?;
+        Trainer::over(ctx, resident, 0, batch, adam)
+    }
+
+    /// A trainer of the field in a `.field` file, read straight into its store (paging's
+    /// `store`) so that the host never holds the whole field; with the file's moments, or
+    /// fresh ones if it has none (a field saved for a stage with another loss).
+    pub fn read(
+        ctx: &Arc<Context>,
+        path: &std::path::Path,
+        batch: u32,
+        adam: AdamConfig,
+        paging: &Paging,
+    ) -> Result<Self> {
+        check_batch(batch)?;
+        let (resident, step) = Resident::read(ctx, path, Moments::FromFile, PER_FLOAT, paging)?;
+        Trainer::over(ctx, resident, step, batch, adam)
+    }
+
+    fn over(
+        ctx: &Arc<Context>,
+        resident: Resident,
+        step: u64,
+        batch: u32,
+        adam: AdamConfig,
+    ) -> Result<Self> {
+        let config = resident.config.clone();
         let arena = resident.arena;
         let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &field_specs(&config, &arena))?;
         let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
@@ -501,19 +549,32 @@ impl Trainer {
 
     /// Writes the resident regions back and returns the whole field with its optimizer state.
     pub fn download(&mut self) -> Result<Field> {
-        self.field.download(self.step, true)
+        self.field.download(self.step)
     }
 
-    /// The whole field without its optimizer state: what baking needs, at a third of the
-    /// memory.
-    pub fn download_params(&mut self) -> Result<Field> {
-        self.field.download(self.step, false)
+    /// The trained field as an [`Evaluator`] of `chunk` samples over the trainer's own store:
+    /// the training buffers are freed first, and the parameters never leave the store.
+    pub fn into_evaluator(self, chunk: u32, paging: &Paging) -> Result<Evaluator> {
+        let (ctx, field) = {
+            // Destructured in a block of its own so that the kernels, gradients and batch
+            // buffers are dropped here, before the evaluator's arena is allocated.
+            let trainer = self;
+            let Trainer { ctx, field, .. } = trainer;
+            (ctx, field)
+        };
+        Evaluator::over(&ctx, field.into_inference(paging)?, chunk)
     }
 
     /// Writes the whole field with its optimizer state to a `.field` file, straight from the
     /// paged store (see [`super::save`] for the format): a checkpoint of a field that does not
     /// fit in memory.
     pub fn save(&mut self, path: &std::path::Path) -> Result<()> {
-        self.field.save(self.step, path)
+        self.field.save(self.step, true, path)
+    }
+
+    /// Like [`Trainer::save`], the parameters alone: a field whose next stage starts its own
+    /// moments.
+    pub fn save_params(&mut self, path: &std::path::Path) -> Result<()> {
+        self.field.save(self.step, false, path)
     }
 }

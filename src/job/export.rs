@@ -7,6 +7,8 @@ use std::path::Path;
 
 use serde_json::{json, Value};
 
+use crate::error::{Error, Result};
+
 /// What a template runs: the binary, the job folder and the assembled output, all absolute.
 #[derive(Clone, Copy)]
 pub struct Farm<'a> {
@@ -106,9 +108,39 @@ pub struct Slurm {
     pub submit: String,
 }
 
-/// `logs` is double-quoted in the `#SBATCH` lines: sbatch splits a directive at spaces outside
-/// quotes (checked with slurm-wlm 22.05).
-pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
+/// `logs` as a filename pattern of an `#SBATCH --output` line, to be double-quoted there
+/// (sbatch splits a directive at spaces outside quotes; checked with slurm-wlm 22.05). Such a
+/// line cannot hold a double quote (it ends the quoted word), a backslash (sbatch's directive
+/// parser takes it as an escape, and in a pattern it turns every replacement off, so that all
+/// shards would log to one `shard-%a.log`) or a control character such as a newline (it ends
+/// the line); a path with one is refused. A `%` is written `%%`, the pattern's literal percent
+/// sign (sbatch(1), "filename pattern").
+fn log_pattern(logs: &Path) -> Result<String> {
+    let refuse = |what: &str| {
+        Err(Error::InvalidInput(format!(
+            "the Slurm log folder {logs:?} holds {what}, which an `#SBATCH --output` line cannot \
+             take: move the job folder to a path without it"
+        )))
+    };
+    let Some(text) = logs.to_str() else {
+        return refuse("bytes that are not UTF-8");
+    };
+    if text.contains('"') {
+        return refuse("a double quote (\")");
+    }
+    if text.contains('\\') {
+        return refuse("a backslash (\\)");
+    }
+    if text.chars().any(char::is_control) {
+        return refuse("a control character (a newline, a tab)");
+    }
+    Ok(text.replace('%', "%%"))
+}
+
+/// The Slurm scripts of `farm`, logging into `logs`; a log folder that an `#SBATCH` line cannot
+/// name is refused ([`Error::InvalidInput`]).
+pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Result<Slurm> {
+    let logs = log_pattern(logs)?;
     let bin = quoted(farm.stylecity);
     let job = quoted(farm.job);
     let shards = format!(
@@ -121,7 +153,6 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
          set -euo pipefail\n\
          exec {bin} job run {job} --shard \"${{SLURM_ARRAY_TASK_ID:?set by sbatch --array}}\"\n",
         last = farm.shards.saturating_sub(1),
-        logs = logs.display(),
     );
     let assemble = format!(
         "#!/bin/bash\n\
@@ -129,7 +160,6 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
          #SBATCH --output=\"{logs}/assemble.log\"\n\
          set -euo pipefail\n\
          exec {bin} job assemble {job} --out {out}\n",
-        logs = logs.display(),
         out = quoted(farm.out),
     );
     let submit = "#!/bin/bash\n\
@@ -142,11 +172,11 @@ pub fn slurm(farm: &Farm<'_>, logs: &Path) -> Slurm {
          sbatch --parsable --dependency=afterok:\"${array%%;*}\" --kill-on-invalid-dep=yes \\\n\
            \"$here/assemble.sbatch\"\n"
         .to_string();
-    Slurm {
+    Ok(Slurm {
         shards,
         assemble,
         submit,
-    }
+    })
 }
 
 #[cfg(test)]
@@ -176,7 +206,7 @@ mod tests {
         let range = &t["steps"][0]["parameterSpace"]["taskParameterDefinitions"][0]["range"];
         assert_eq!(range, "0-7");
         assert_eq!(t["steps"][1]["dependencies"][0]["dependsOn"], "shards");
-        let s = slurm(&farm, Path::new("/farm/it's a job/slurm"));
+        let s = slurm(&farm, Path::new("/farm/it's a job/slurm")).unwrap();
         assert!(s.shards.contains("#SBATCH --array=0-7"), "{}", s.shards);
         // The quote in the path survives the shell.
         assert!(s.shards.contains(r"'/farm/it'\''s a job'"), "{}", s.shards);
@@ -188,5 +218,38 @@ mod tests {
         );
         assert!(s.submit.contains("--dependency=afterok:"));
         assert!(s.submit.contains("--kill-on-invalid-dep=yes"));
+    }
+
+    #[test]
+    fn slurm_refuses_a_log_folder_its_directives_cannot_name() {
+        let farm = |job: &'static str| Farm {
+            stylecity: Path::new("/opt/bin/stylecity"),
+            job: Path::new(job),
+            out: Path::new("/farm/out"),
+            shards: 2,
+        };
+        for (job, what) in [
+            ("/farm/a \"big\" job", "double quote"),
+            ("/farm/a\\job", "backslash"),
+            ("/farm/a\njob", "control character"),
+        ] {
+            let logs = Path::new(job).join("slurm");
+            let err = slurm(&farm(job), &logs).err().expect(job).to_string();
+            assert!(err.contains(what), "{err}");
+            // The error names the path as written, escaped so that it is visible.
+            assert!(err.contains(&format!("{logs:?}")), "{err}");
+            assert!(err.contains("move the job folder"), "{err}");
+        }
+        // A percent sign is the pattern's own escape, not a replacement symbol.
+        let s = slurm(&farm("/farm/100%job"), Path::new("/farm/100%job/slurm")).unwrap();
+        assert!(
+            s.shards
+                .contains("#SBATCH --output=\"/farm/100%%job/slurm/shard-%a.log\"\n"),
+            "{}",
+            s.shards
+        );
+        assert!(s.assemble.contains("100%%job/slurm/assemble.log"));
+        // In the shell words it stays itself.
+        assert!(s.shards.contains("'/farm/100%job'"), "{}", s.shards);
     }
 }

@@ -7,8 +7,10 @@
 //!   complete plan.
 //! - What every shard must share, made once by `job plan`: `views.json` (the view plan, on the
 //!   whole scene), `style.*` and `style_labels.png` (the style and its classes: the heuristic
-//!   segmentation runs once), `sky/` (the panorama). The style's patch crops and hence its
-//!   statistics follow from the stored style image and the seed, identical for every shard.
+//!   segmentation runs once), `style_bank.json` (the style patch bank: crops and descriptors),
+//!   `style_targets.json` (the style statistics of every patch at the views' size, which a
+//!   shard loads instead of running VGG-19 over the patches, so that every shard trains
+//!   against bit-identical targets), `sky/` (the panorama).
 //! - `shards/K/`: all that `job run --shard K` writes: `run/` (the stylize output folder of
 //!   its part: checkpoint, baked textures) and, last and atomically, `done.json`, which makes
 //!   the shard finished. A finished shard is a no-op; an unfinished one resumes its checkpoint.
@@ -29,20 +31,21 @@ use serde::{Deserialize, Serialize};
 use crate::bake::charts::{blend_seams, chart_mask, dilate, grow, SeamPoint, SeamTargets};
 use crate::error::{Error, Result};
 use crate::gpu::{Context, DeviceInfo};
+use crate::loss::PerceptualLoss;
 use crate::render::plan::{plan as plan_views, ViewPlan};
 use crate::render::preview;
 use crate::render::sampler::Texels;
 use crate::scene::seam::{seam_delta, SeamConfig, SeamGraph, SeamSide};
 use crate::scene::{Aabb, RenderScene};
-use crate::stylize::patches::StyleBank;
+use crate::stylize::patches::{Crops, PatchBank, StoredTargets, StyleBank, TargetsKey};
 use crate::stylize::{self, Job, Monitor, Part, StylizeConfig, StylizeReport};
 use crate::vgg::net::Network;
 use crate::vgg::weights::VggWeights;
 
 pub const JOB_FILE: &str = "job.json";
 const DONE_FILE: &str = "done.json";
-/// 2: the style patch bank in the job folder (`bank`).
-const VERSION: u32 = 2;
+/// 2: the style patch bank in the job folder (`bank`); 3: its style statistics (`targets`).
+const VERSION: u32 = 3;
 
 /// Channels of VGG-19's first block, whose activations at the training resolution are the
 /// largest buffer a style step binds.
@@ -62,6 +65,8 @@ pub struct Manifest {
     pub views: String,
     /// The style patch bank's crops and descriptors ([`StyleBank`]).
     pub bank: String,
+    /// The style statistics of the bank's patches ([`StoredTargets`]).
+    pub targets: String,
     /// The sky folder, if the plan made one.
     pub sky: Option<String>,
     /// Every region of the scene, by scene region id.
@@ -148,7 +153,7 @@ impl JobDir {
                 ),
             ));
         }
-        for name in [&m.style, &m.style_labels, &m.views, &m.bank]
+        for name in [&m.style, &m.style_labels, &m.views, &m.bank, &m.targets]
             .into_iter()
             .chain(&m.sky)
         {
@@ -251,26 +256,46 @@ pub struct PlanInputs<'a> {
     pub ring: f32,
 }
 
-/// Plans a job: shards, and what they share, into `out`. The device and the weights make the
-/// style patch bank's descriptors (one VGG-19 pass over the style image), once for all shards.
-pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -> Result<Manifest> {
+/// A job's plan checked against its inputs before any device is opened: the settings, the
+/// scene (read), the partition, the style image (read) and the job folder (created, empty of
+/// any job). [`plan`] then makes what needs the device.
+pub struct Prepared<'a> {
+    inputs: &'a PlanInputs<'a>,
+    scene_path: PathBuf,
+    scene: RenderScene,
+    regions: Vec<RegionEntry>,
+    shards: Vec<ShardPlan>,
+    style_img: image::RgbImage,
+}
+
+/// Checks every argument of `job plan` and reads the scene and the style, so that a bad
+/// argument fails at once, whatever the device.
+pub fn prepare<'a>(inputs: &'a PlanInputs<'a>) -> Result<Prepared<'a>> {
     let cfg = inputs.cfg;
     cfg.validate()?;
-    let dir = JobDir {
-        root: inputs.out.to_path_buf(),
-    };
-    if dir.root.join("shards").exists() || dir.manifest().exists() {
-        return Err(Error::InvalidInput(format!(
-            "{} already holds a job: choose an empty --out folder",
-            dir.root.display()
-        )));
-    }
     if !(inputs.ring.is_finite() && inputs.ring >= 0.0) {
         return Err(Error::InvalidInput(
             "--ring must be a non-negative distance".into(),
         ));
     }
-    std::fs::create_dir_all(&dir.root).map_err(|e| Error::io(&dir.root, e))?;
+    if inputs.sharding == Sharding::Texels(0) {
+        return Err(Error::InvalidInput(
+            "--shard-texels must be positive".into(),
+        ));
+    }
+    let root = inputs.out;
+    if root.exists() && !root.is_dir() {
+        return Err(Error::InvalidInput(format!(
+            "--out {} is a file: give a new or empty folder",
+            root.display()
+        )));
+    }
+    if root.join("shards").exists() || root.join(JOB_FILE).exists() {
+        return Err(Error::InvalidInput(format!(
+            "{} already holds a job: choose an empty --out folder",
+            root.display()
+        )));
+    }
     let scene_path = std::fs::canonicalize(inputs.scene).map_err(|e| Error::io(inputs.scene, e))?;
     let scene = RenderScene::open(&scene_path)?;
     let infos = scene.regions();
@@ -281,11 +306,6 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -
         .collect();
     let n = match inputs.sharding {
         Sharding::Count(n) => n,
-        Sharding::Texels(0) => {
-            return Err(Error::InvalidInput(
-                "--shard-texels must be positive".into(),
-            ))
-        }
         Sharding::Texels(t) => (texels.iter().sum::<u64>().div_ceil(t) as usize).min(infos.len()),
     };
     let groups = partition(&bounds, &texels, n)?;
@@ -315,12 +335,42 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -
             }
         })
         .collect();
+    let style_img = stylize::style::load_style(inputs.style)?;
+    std::fs::create_dir_all(root).map_err(|e| Error::io(root, e))?;
+    Ok(Prepared {
+        inputs,
+        scene_path,
+        scene,
+        regions,
+        shards,
+        style_img,
+    })
+}
+
+/// Plans a job: shards, and what they share, into the job folder. The device and the weights
+/// make the style patch bank's descriptors (one VGG-19 pass over the style image) and the
+/// style statistics of its patches (one pass each), once for all shards.
+pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, prepared: Prepared<'_>) -> Result<Manifest> {
+    let Prepared {
+        inputs,
+        scene_path,
+        scene,
+        regions,
+        shards,
+        style_img,
+    } = prepared;
+    let cfg = inputs.cfg;
+    // The patches are cut at the views' size: their statistics take the activations a style
+    // step does.
+    Needs::of(cfg, &[]).check_style_pass(ctx.info())?;
+    let dir = JobDir {
+        root: inputs.out.to_path_buf(),
+    };
 
     let views = plan_views(&scene, &cfg.plan_config())?;
     let views_name = "views.json".to_string();
     views.save(&dir.root.join(&views_name))?;
 
-    let style_img = stylize::style::load_style(inputs.style)?;
     let ext = inputs
         .style
         .extension()
@@ -335,12 +385,13 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -
     let given = cfg.style_labels.as_deref();
     let (style_labels, _) = crate::labels::style::resolve(given, inputs.style, &style_img)?;
     let labels_name = "style_labels.png".to_string();
+    let labels_path = dir.root.join(&labels_name);
     let labels_rgb =
         image::RgbImage::from_fn(style_labels.width(), style_labels.height(), |x, y| {
             let c = style_labels.get_pixel(x, y).0[0];
             image::Rgb([c, c, c])
         });
-    preview::write_png(&labels_rgb, &dir.root.join(&labels_name))?;
+    preview::write_png(&labels_rgb, &labels_path)?;
     let bank = StyleBank::describe(
         &Network::new(ctx, weights)?,
         &style_img,
@@ -349,6 +400,24 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -
     )?;
     let bank_name = "style_bank.json".to_string();
     bank.save(&dir.root.join(&bank_name))?;
+    // The statistics of the patches as a shard cuts them: from the job's own files.
+    let style_path = dir.root.join(&style_name);
+    let (shard_labels, _) =
+        crate::labels::style::resolve(Some(&labels_path), &style_path, &style_img)?;
+    let patches = PatchBank::new(
+        ctx,
+        weights,
+        &style_img,
+        Some(&shard_labels),
+        Crops::Stored(&bank),
+        cfg.resolution,
+    )?;
+    let res = cfg.resolution;
+    let mut loss = PerceptualLoss::new(ctx, weights, res, res, cfg.loss_config())?;
+    let key = TargetsKey::of(&style_img, Some(&shard_labels), &bank, res, weights);
+    let targets = StoredTargets::new(key, &patches.style_targets(&mut loss, None)?);
+    let targets_name = "style_targets.json".to_string();
+    targets.save(&dir.root.join(&targets_name))?;
     let (sky, _) = stylize::sky(cfg, &style_img, &style_labels)?;
     let sky_name = "sky".to_string();
     sky.write(&dir.root.join(&sky_name))?;
@@ -361,6 +430,7 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, inputs: &PlanInputs<'_>) -
         style_labels: labels_name,
         views: views_name,
         bank: bank_name,
+        targets: targets_name,
         sky: Some(sky_name),
         regions,
         shards,
@@ -420,6 +490,26 @@ impl Needs {
         }
     }
 
+    /// Refuses a device that cannot run VGG-19 at the job's resolution, in one storage buffer
+    /// per activation ([`Error::Unsupported`]): what a style step, and `job plan`'s statistics
+    /// of the style patches (cut at the views' size), need.
+    pub fn check_style_pass(&self, info: &DeviceInfo) -> Result<()> {
+        let mib = |b: u64| b.div_ceil(1 << 20);
+        let range = info.max_storage_buffer_range;
+        if self.vgg_binding > range {
+            return Err(Error::Unsupported(format!(
+                "the VGG-19 activations at the job's --resolution take {} MiB in one storage \
+                 buffer, over maxStorageBufferRange ({} MiB): a smaller --resolution fits on {}; \
+                 plan the job with smaller settings or run this on another device \
+                 (STYLECITY_DEVICE)",
+                mib(self.vgg_binding),
+                mib(range),
+                info.name
+            )));
+        }
+        Ok(())
+    }
+
     /// Refuses a device whose limits the shard cannot meet ([`Error::Unsupported`]: exit
     /// status 3, so that a farm retries on another node), naming the limit and the setting.
     pub fn check(&self, info: &DeviceInfo) -> Result<()> {
@@ -433,14 +523,7 @@ impl Needs {
                 info.name
             )))
         };
-        if self.vgg_binding > range {
-            return refuse(format!(
-                "the VGG-19 activations at the job's --resolution take {} MiB in one storage \
-                 buffer, over maxStorageBufferRange ({} MiB): a smaller --resolution fits",
-                mib(self.vgg_binding),
-                mib(range)
-            ));
-        }
+        self.check_style_pass(info)?;
         if self.field_page > range {
             return refuse(format!(
                 "the largest region's field page takes {} MiB, over maxStorageBufferRange ({} \
@@ -535,13 +618,25 @@ pub fn run_shard(
             ),
         ));
     }
+    let labels_path = dir.root.join(&m.style_labels);
     let cfg = StylizeConfig {
-        style_labels: Some(dir.root.join(&m.style_labels)),
+        style_labels: Some(labels_path.clone()),
         ..cfg.clone()
     };
+    let style = dir.root.join(&m.style);
+    // The stored statistics must be those of the patches this shard cuts, before it starts.
+    let targets = StoredTargets::load(&dir.root.join(&m.targets))?;
+    let style_img = stylize::style::load_style(&style)?;
+    let (labels, _) = crate::labels::style::resolve(Some(&labels_path), &style, &style_img)?;
+    targets.check(&TargetsKey::of(
+        &style_img,
+        Some(&labels),
+        &bank,
+        cfg.resolution,
+        weights,
+    ))?;
     let trained = shard.trained();
     let run = dir.shard_run(k);
-    let style = dir.root.join(&m.style);
     let job = Job {
         scene: &m.scene,
         style: &style,
@@ -553,6 +648,7 @@ pub fn run_shard(
             owned: &shard.regions,
             views: &views,
             bank: &bank,
+            targets: &targets,
         }),
     };
     let report = stylize::stylize(ctx, weights, &job, &cfg, monitor)?;

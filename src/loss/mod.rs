@@ -58,6 +58,8 @@ pub mod semantic;
 
 use std::sync::Arc;
 
+use serde::{Deserialize, Serialize};
+
 use crate::cpu::loss::mean_std;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{content_mse, gram_diff, mask_features, matmul_tiled, style_meanstd_bwd};
@@ -76,7 +78,7 @@ pub const STD_EPS: f32 = 1e-5;
 pub const COLOUR_WEIGHT: f32 = 100.0;
 
 /// Which style statistic is matched.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum StyleKind {
     /// Per-channel mean and standard deviation (the paper's global style loss).
     MeanStd,
@@ -146,6 +148,48 @@ impl StyleTargets {
     }
 }
 
+/// One style tap's target statistics on the host alone: a [`StyleLayer`] without its buffer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LayerStats {
+    pub tap: Tap,
+    pub kind: StyleKind,
+    /// \[C\]\[mean, std\] for [`StyleKind::MeanStd`], the \[C\]\[C\] Gram matrix for
+    /// [`StyleKind::Gram`].
+    pub target: Vec<f32>,
+}
+
+/// [`StyleTargets`] on the host alone, which a render-farm job stores once for all its shards
+/// (`stylize::patches::StoredTargets`): the whole image's layers, then each class's, by class
+/// id ([`Class`]), in the order [`PerceptualLoss::style_targets`] gives them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StyleStats {
+    /// The whole image's (without its sky when it has labels), one per statistics tap.
+    pub layers: Vec<LayerStats>,
+    /// Each class present in the labels: its id and its layers.
+    pub classes: Vec<(u8, Vec<LayerStats>)>,
+}
+
+impl StyleTargets {
+    /// The statistics without their device buffers.
+    pub fn stats(&self) -> StyleStats {
+        let host = |layers: &[StyleLayer]| -> Vec<LayerStats> {
+            (layers.iter())
+                .map(|l| LayerStats {
+                    tap: l.tap,
+                    kind: l.kind,
+                    target: l.target.clone(),
+                })
+                .collect()
+        };
+        StyleStats {
+            layers: host(&self.layers),
+            classes: (self.classes.iter())
+                .map(|c| (c.class as u8, host(&c.layers)))
+                .collect(),
+        }
+    }
+}
+
 /// The content image's features at the content tap, on the device.
 pub struct ContentTargets {
     pub tap: Tap,
@@ -177,6 +221,8 @@ pub struct PerceptualLoss {
     /// F·Fᵀ and d·F for the Gram option.
     gram: MatmulTiled,
     gram_grad: MatmulTiled,
+    /// Images run through VGG-19 for style targets so far ([`PerceptualLoss::style_passes`]).
+    style_passes: u64,
 }
 
 /// One style term of an evaluation: z's statistics at `layer`'s tap under `weight` (every
@@ -247,6 +293,7 @@ impl PerceptualLoss {
             width,
             height,
             acts,
+            style_passes: 0,
         })
     }
 
@@ -312,6 +359,7 @@ impl PerceptualLoss {
             }
             Ok(stats)
         })?;
+        self.style_passes += 1;
         let mut sets = Vec::new();
         for stats in stats.chunks(taps.len()) {
             let mut layers = Vec::new();
@@ -326,27 +374,74 @@ impl PerceptualLoss {
                         raw.iter().map(|v| v * inv).collect()
                     }
                 };
-                let buffer = self.ctx.buffer_from("style target", &target)?;
-                layers.push(StyleLayer {
-                    tap,
-                    kind,
-                    target,
-                    buffer,
-                });
+                layers.push(LayerStats { tap, kind, target });
             }
             sets.push(layers);
         }
         // The whole image's set comes first, the classes' in their order.
-        let classes = classes
-            .iter()
-            .zip(sets.split_off(1))
-            .map(|((class, _), layers)| ClassTargets {
-                class: *class,
-                layers,
-            })
+        let classes = (classes.iter().zip(sets.split_off(1)))
+            .map(|((class, _), layers)| (*class as u8, layers))
             .collect();
         let layers = sets.remove(0);
-        Ok(StyleTargets { layers, classes })
+        self.upload_style_targets(&StyleStats { layers, classes })
+    }
+
+    /// How many images [`PerceptualLoss::style_targets`] has run through VGG-19.
+    pub fn style_passes(&self) -> u64 {
+        self.style_passes
+    }
+
+    /// Style targets from statistics on the host, computed by [`PerceptualLoss::style_targets`]
+    /// (of this loss or of one configured alike), onto the device. Statistics of other taps or
+    /// another statistic than this loss's, or of the wrong sizes, are refused.
+    pub fn upload_style_targets(&self, stats: &StyleStats) -> Result<StyleTargets> {
+        let taps = self.statistics_taps();
+        let upload = |layers: &[LayerStats]| -> Result<Vec<StyleLayer>> {
+            let got: Vec<(Tap, StyleKind)> = layers.iter().map(|l| (l.tap, l.kind)).collect();
+            let want: Vec<(Tap, StyleKind)> = taps.iter().map(|&t| (t, self.kind_at(t))).collect();
+            if got != want {
+                return Err(Error::InvalidInput(format!(
+                    "style statistics of {got:?}; this loss uses {want:?}"
+                )));
+            }
+            let mut out = Vec::with_capacity(layers.len());
+            for l in layers {
+                let c = self.acts.shape(l.tap)?.channels as usize;
+                let len = match l.kind {
+                    StyleKind::MeanStd => 2 * c,
+                    StyleKind::Gram => c * c,
+                };
+                if l.target.len() != len || l.target.iter().any(|v| !v.is_finite()) {
+                    return Err(Error::InvalidInput(format!(
+                        "the {:?} style statistics of {} are {len} finite floats; got {}",
+                        l.kind,
+                        l.tap,
+                        l.target.len()
+                    )));
+                }
+                out.push(StyleLayer {
+                    tap: l.tap,
+                    kind: l.kind,
+                    target: l.target.clone(),
+                    buffer: self.ctx.buffer_from("style target", &l.target)?,
+                });
+            }
+            Ok(out)
+        };
+        let mut classes = Vec::with_capacity(stats.classes.len());
+        for (id, layers) in &stats.classes {
+            let class = Class::from_id(*id).ok_or_else(|| {
+                Error::InvalidInput(format!("style statistics of class id {id}, not a class"))
+            })?;
+            classes.push(ClassTargets {
+                class,
+                layers: upload(layers)?,
+            });
+        }
+        Ok(StyleTargets {
+            layers: upload(&stats.layers)?,
+            classes,
+        })
     }
 
     /// Content features of an image of the loss's own width×height.

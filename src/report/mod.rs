@@ -187,18 +187,20 @@ fn summary(html: &mut String, r: &StylizeReport) {
     ] {
         rows.push((
             name,
-            format!("{start:.4} → {end:.4} (first → last five steps)"),
+            format!("{start:.4} → {end:.4} (first → last five steps, or halves)"),
         ));
     }
-    // Terms only some runs have: the seam term needs seams, L_edited an edit.
+    // Terms only some runs have: the seam term needs seams, the CLIP term a prompt, L_edited an
+    // edit.
     for (name, (start, end)) in [
         ("seam loss", r.seam_loss),
+        ("clip loss", r.clip_loss),
         ("edited-view loss", r.edited_loss),
     ] {
         if start != 0.0 || end != 0.0 {
             rows.push((
                 name,
-                format!("{start:.4} → {end:.4} (first → last five steps)"),
+                format!("{start:.4} → {end:.4} (first → last five steps, or halves)"),
             ));
         }
     }
@@ -314,6 +316,7 @@ fn losses(html: &mut String, run: &Run<'_>) {
         ("colour", Some(cfg.colour_weight), &s.colour_loss),
         ("photoreal", Some(cfg.photoreal_weight), &s.photoreal_loss),
         ("seam", Some(cfg.seam_weight), &s.seam_loss),
+        ("clip", cfg.text.as_ref().map(|t| t.weight), &s.clip_loss),
         // An edit run's weight is the edit's (`stylecity edit --edit-weight`), not a setting.
         ("edited-view", None, &s.edited_loss),
     ] {

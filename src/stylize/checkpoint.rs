@@ -4,11 +4,13 @@
 //! it, then older field files are removed. `state.json` therefore always names a complete field.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::field::{load as load_field, save as save_field, Field};
+use crate::field::{AdamConfig, Evaluator, FieldConfig, Paging, Trainer};
+use crate::gpu::Context;
 
 const STATE: &str = "state.json";
 const VERSION: u32 = 1;
@@ -63,6 +65,10 @@ pub struct State {
     /// The seam term (absent from checkpoints taken before it existed).
     #[serde(default)]
     pub seam_loss: Vec<f32>,
+    /// The text term λ_ts·L_clip, 0 without text guidance (absent from checkpoints taken
+    /// before it existed).
+    #[serde(default)]
+    pub clip_loss: Vec<f32>,
     /// L_edited of an edit run (empty otherwise).
     #[serde(default)]
     pub edited_loss: Vec<f32>,
@@ -90,9 +96,46 @@ impl State {
             seam_loss: Vec::new(),
             semantic_loss: Vec::new(),
             colour_loss: Vec::new(),
+            clip_loss: Vec::new(),
             edited_loss: Vec::new(),
             views: Vec::new(),
             field_file: String::new(),
+        }
+    }
+}
+
+/// Where the field a stage goes on from is: a new field (its configuration and seed), or a
+/// checkpoint's file. Either is made or read straight into the stage's store, so that the host
+/// never holds the whole field.
+#[derive(Debug)]
+pub enum Start {
+    New { config: FieldConfig, seed: u64 },
+    Saved(PathBuf),
+}
+
+impl Start {
+    /// A trainer of `batch` samples over it, with the file's moments (fresh ones if it has none).
+    pub fn trainer(
+        self,
+        ctx: &Arc<Context>,
+        batch: u32,
+        adam: AdamConfig,
+        paging: &Paging,
+    ) -> Result<Trainer> {
+        match self {
+            Start::New { config, seed } => Trainer::init(ctx, config, seed, batch, adam, paging),
+            Start::Saved(path) => Trainer::read(ctx, &path, batch, adam, paging),
+        }
+    }
+
+    /// An evaluator of a checkpoint's field, `chunk` samples a submission: what a run resumed
+    /// after its style stage bakes.
+    pub fn evaluator(self, ctx: &Arc<Context>, chunk: u32, paging: &Paging) -> Result<Evaluator> {
+        match self {
+            Start::New { .. } => Err(Error::InvalidInput(
+                "a new field has no style to bake: the style stage makes one".into(),
+            )),
+            Start::Saved(path) => Evaluator::read(ctx, &path, chunk, paging),
         }
     }
 }
@@ -121,8 +164,10 @@ impl Checkpoints {
         self.dir.join(STATE).is_file()
     }
 
-    /// Reads the last checkpoint; refuses one of another run or another version.
-    pub fn load(&mut self, fingerprint: &str) -> Result<(State, Field)> {
+    /// Reads the last checkpoint's state, and where its field is; refuses one of another run
+    /// or another version. The field stays in its file, which the stage that goes on reads
+    /// into its store (a damaged one is refused then).
+    pub fn load(&mut self, fingerprint: &str) -> Result<(State, Start)> {
         let path = self.dir.join(STATE);
         let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
         let state: State = serde_json::from_slice(&bytes)
@@ -151,19 +196,20 @@ impl Checkpoints {
                 "field_file must name a file beside it",
             ));
         }
-        let field = load_field(&self.dir.join(&state.field_file))?;
+        let field = Start::Saved(self.dir.join(&state.field_file));
         self.serial = serial_of(&state.field_file).map_or(0, |s| s + 1);
         Ok((state, field))
     }
 
-    /// Writes `field` and then `state` (pointing at it), and removes the older field files.
-    pub fn save(&mut self, state: &mut State, field: &Field) -> Result<()> {
-        self.save_with(state, |path| save_field(field, path))
+    /// The field file the last [`Checkpoints::save_with`] wrote for `state`.
+    pub fn field_of(&self, state: &State) -> Start {
+        Start::Saved(self.dir.join(&state.field_file))
     }
 
-    /// Like [`Checkpoints::save`], the field written by `write` to the path it is given: a
-    /// trainer writes its paged field from its store ([`crate::field::Trainer::save`]), so
-    /// that a checkpoint needs no copy of the field in memory.
+    /// Writes a field (by `write`, to the path it is given) and then `state` (pointing at it),
+    /// and removes the older field files. A trainer writes its paged field from its store
+    /// ([`crate::field::Trainer::save`]), so that a checkpoint needs no copy of the field in
+    /// memory.
     pub fn save_with(
         &mut self,
         state: &mut State,
@@ -214,7 +260,7 @@ fn serial_of(name: &str) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::FieldConfig;
+    use crate::field::{save as save_field, Field};
 
     fn tiny() -> Field {
         let config = FieldConfig {
@@ -236,11 +282,11 @@ mod tests {
         assert!(!c.exists());
         let mut state = State::new("run a".into());
         let f = tiny();
-        c.save(&mut state, &f).unwrap();
+        c.save_with(&mut state, |p| save_field(&f, p)).unwrap();
         state.stage = Stage::Style;
         state.level = 2;
         state.content_loss.push(1.5);
-        c.save(&mut state, &f).unwrap();
+        c.save_with(&mut state, |p| save_field(&f, p)).unwrap();
         let fields = std::fs::read_dir(dir.path())
             .unwrap()
             .filter(|e| serial_of(&e.as_ref().unwrap().file_name().to_string_lossy()).is_some())
@@ -248,12 +294,16 @@ mod tests {
         assert_eq!(fields, 1);
 
         let mut again = Checkpoints::new(dir.path()).unwrap();
-        let (s, g) = again.load("run a").unwrap();
+        let (s, start) = again.load("run a").unwrap();
         assert_eq!(s, state);
+        let Start::Saved(path) = start else {
+            panic!("a checkpoint's field stays in its file")
+        };
+        let g = crate::field::load(&path).unwrap();
         assert_eq!(g.params, f.params);
         // The next save never reuses the name the state points at.
         let mut s2 = s.clone();
-        again.save(&mut s2, &g).unwrap();
+        again.save_with(&mut s2, |p| save_field(&g, p)).unwrap();
         assert_ne!(s2.field_file, s.field_file);
 
         let err = again.load("run b").unwrap_err().to_string();

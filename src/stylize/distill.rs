@@ -4,33 +4,32 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::error::{Error, Result};
-use crate::field::{psnr, AdamConfig, DistillConfig, Field, Paging, Trainer};
+use crate::field::{psnr, AdamConfig, DistillConfig, Paging};
 use crate::gpu::Context;
 use crate::scene::texture::{ChartTexels, RegionTexture};
 
-use super::checkpoint::{Checkpoints, Stage, State};
+use super::checkpoint::{Checkpoints, Stage, Start, State};
 use super::{checkpointed, Event, Progress, StylizeConfig};
 
 /// Distils the field from the textures, sampling chart texels uniformly over all regions (over
 /// one group of regions a step when the field is paged), until the PSNR target or the step
-/// budget. Returns the distilled field (without moments) and the bytes it took on the GPU.
-/// `field` is dropped once the trainer's store holds it: while it trains, the field is in
-/// memory only as the store's pages that a step touches.
+/// budget. Returns the bytes the field took on the GPU; the distilled field (without moments)
+/// is the checkpoint it leaves. While it trains, the field is in memory only as the store's
+/// pages that a step touches.
 pub(super) fn distill(
     (ctx, paging): (&Arc<Context>, &Paging),
     cfg: &StylizeConfig,
     textures: &[RegionTexture],
     state: &mut State,
-    field: Field,
+    field: Start,
     checkpoints: &mut Checkpoints,
     progress: Progress<'_>,
-) -> Result<(Field, u64)> {
+) -> Result<u64> {
     let adam = AdamConfig {
         lr: cfg.distill_lr,
         ..AdamConfig::default()
     };
-    let mut trainer = Trainer::paged(ctx, &field, cfg.distill_batch, adam, paging)?;
-    drop(field);
+    let mut trainer = field.trainer(ctx, cfg.distill_batch, adam, paging)?;
     let mut source = ChartTexels::new(textures);
     let distill_cfg = DistillConfig {
         steps: cfg.distill_steps,
@@ -70,9 +69,8 @@ pub(super) fn distill(
     )?;
     state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
     // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
-    let field = trainer.download_params()?;
     state.stage = Stage::Style;
-    checkpoints.save(state, &field)?;
+    checkpoints.save_with(state, |path| trainer.save_params(path))?;
     checkpointed(progress, state);
-    Ok((field, trainer.gpu_bytes()))
+    Ok(trainer.gpu_bytes())
 }

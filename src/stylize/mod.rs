@@ -26,6 +26,7 @@ pub mod patches;
 mod previews;
 mod seams;
 pub mod style;
+pub mod text;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -34,7 +35,7 @@ use std::time::{Duration, Instant};
 use crate::bake::charts::{bake_charts, chart_mask, SeamPoint, SeamTargets};
 use crate::bake::lod;
 use crate::error::{Error, Result};
-use crate::field::{Evaluator, Field, FieldConfig, Paging};
+use crate::field::{Evaluator, FieldConfig, Paging};
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
@@ -50,9 +51,10 @@ use crate::sky::synth::{synthesize, SkyConfig};
 use crate::sky::{valid_width, Panorama, MAX_WIDTH};
 use crate::vgg::net::Tap;
 use crate::vgg::weights::VggWeights;
-use checkpoint::{Checkpoints, Stage, State};
+use checkpoint::{Checkpoints, Stage, Start, State};
 use edit::Edit;
 pub use mode::{Init, Mode};
+pub use text::TextGuidance;
 
 /// Grid parameters per texel by default: where distillation PSNR against parameters per texel
 /// flattens on the measured photographs of smooth content; finely grained ones (weathered
@@ -101,6 +103,8 @@ pub struct StylizeConfig {
     /// w_s, the seam term's weight ([`crate::loss::seam`]); 0 turns the term off (the bake
     /// still blends seams).
     pub seam_weight: f32,
+    /// The text-guided term λ_ts·L_clip (paper §3.3, [`text`]); `None` runs without it.
+    pub text: Option<TextGuidance>,
     /// The style image's class ids (a PNG of its size); without one, the heuristic segmenter's.
     pub style_labels: Option<PathBuf>,
     /// The user's names for the scene's classes (`--class-map`).
@@ -165,6 +169,7 @@ impl Default for StylizeConfig {
             semantic_weight: 0.1,
             colour_weight: crate::loss::COLOUR_WEIGHT,
             seam_weight: DEFAULT_SEAM_WEIGHT,
+            text: None,
             style_labels: None,
             class_map: None,
             distill_lr: 2e-2,
@@ -207,6 +212,19 @@ impl StylizeConfig {
             resolution: self.resolution,
             seed: self.seed,
             ..self.plan.clone()
+        }
+    }
+
+    /// The perceptual loss of the style stage: this run's weights and style taps. A job's plan
+    /// computes its stored style statistics with the same loss.
+    pub fn loss_config(&self) -> LossConfig {
+        LossConfig {
+            content_weight: self.content_weight,
+            style_weight: self.style_weight,
+            semantic_weight: self.semantic_weight,
+            colour_weight: self.colour_weight,
+            style_taps: self.style_taps.clone(),
+            ..LossConfig::default()
         }
     }
 
@@ -255,7 +273,7 @@ impl StylizeConfig {
         if self.distill_batch == 0 || !self.distill_batch.is_multiple_of(4) {
             return bad("--distill-batch must be a positive multiple of 4");
         }
-        Ok(())
+        self.text.as_ref().map_or(Ok(()), TextGuidance::validate)
     }
 }
 
@@ -276,6 +294,8 @@ pub struct StylizeReport {
     pub semantic_loss: (f32, f32),
     pub colour_loss: (f32, f32),
     pub seam_loss: (f32, f32),
+    /// λ_ts·L_clip, (0, 0) without text guidance.
+    pub clip_loss: (f32, f32),
     /// Seam pairs of the scene's seam graph, and `seam_delta` (mean ΔE*ab across them) of the
     /// original textures and of the baked ones.
     pub seam_pairs: usize,
@@ -347,6 +367,10 @@ impl OutDir {
     }
 }
 
+/// Samples a bake evaluates per submission: large enough to amortise a submission, small
+/// enough that its buffers stay a few MiB.
+const BAKE_CHUNK: u32 = 1 << 18;
+
 /// How much of the GPU the field may take while it trains or bakes: the same budget as the
 /// G-buffer's chunks, the whole field on the host in `dirs.field_pages()`.
 fn paging(cfg: &StylizeConfig, dirs: &OutDir) -> Paging {
@@ -376,7 +400,13 @@ pub enum Event<'a> {
         semantic: f32,
         colour: f32,
         photoreal: f32,
+        clip: f32,
     },
+    /// A stage began: `sky`, `read`, `distill`, `plan`, `stylize`, `bake`, `lod` (inside
+    /// `bake`) or `previews`. A resumed run starts and ends every stage, even one it skips.
+    StageStart { stage: &'a str },
+    /// A stage ended after `seconds` (the summary's `*_s`).
+    StageEnd { stage: &'a str, seconds: f64 },
     /// A checkpoint was written: a resume continues from here.
     Checkpoint {
         stage: &'a str,
@@ -402,6 +432,19 @@ impl Monitor for Quiet {
 }
 
 pub type Progress<'a> = &'a dyn Monitor;
+
+/// Reports a stage's start and returns its clock.
+fn stage_start(progress: Progress<'_>, stage: &'static str) -> Instant {
+    progress.event(&Event::StageStart { stage });
+    Instant::now()
+}
+
+/// A stage's end: its seconds go into the report and to the monitor. The levels of detail are
+/// baked inside the bake stage and reported apart, so `bake` excludes their time.
+fn stage_end(report: &mut StylizeReport, progress: Progress<'_>, stage: &'static str, s: f64) {
+    report.stages.push((stage, s));
+    progress.event(&Event::StageEnd { stage, seconds: s });
+}
 
 /// Reports a checkpoint just written from `state`.
 fn checkpointed(progress: Progress<'_>, state: &State) {
@@ -516,6 +559,8 @@ pub struct Part<'a> {
     pub views: &'a crate::render::plan::ViewPlan,
     /// The job's style patch bank (crops and descriptors), made once for every shard.
     pub bank: &'a patches::StyleBank,
+    /// The style statistics of the bank's patches, made once with it.
+    pub targets: &'a patches::StoredTargets,
 }
 
 /// Runs the whole job.
@@ -575,7 +620,7 @@ fn run(
     let (style_labels, source) = labels::style::resolve(given, style_path, &style_img)?;
     report.style_labels = source.into();
 
-    let t = Instant::now();
+    let t = stage_start(progress, "sky");
     // A shard makes no previews; the job's plan step made the sky once.
     let sky = if job.part.is_some() {
         report.sky = "job".into();
@@ -588,9 +633,9 @@ fn run(
         report.sky = source;
         Some(pano)
     };
-    report.stages.push(("sky", t.elapsed().as_secs_f64()));
+    stage_end(&mut report, progress, "sky", t.elapsed().as_secs_f64());
 
-    let t = Instant::now();
+    let t = stage_start(progress, "read");
     let mut scene = RenderScene::open(scene_path)?;
     if let Some(part) = &job.part {
         scene.retain_regions(part.regions)?;
@@ -633,7 +678,7 @@ fn run(
     report.seam_delta.0 = seams.delta(|s| textures[s.region as usize].sample(s.uv));
     // The seam points run along every chart's border, so they touch most texture pages.
     textures.iter().for_each(RegionTexture::release);
-    report.stages.push(("read", t.elapsed().as_secs_f64()));
+    stage_end(&mut report, progress, "read", t.elapsed().as_secs_f64());
 
     let mut fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
     if let Some(e) = edit {
@@ -643,6 +688,13 @@ fn run(
         fingerprint += &format!(" edit_view={view} mask={:08x}", crc32fast::hash(&mask));
     }
     let mut checkpoints = Checkpoints::new(&dirs.checkpoints())?;
+    let mut config = cfg.field.clone();
+    config.regions = regions;
+    config.region_grids = textures
+        .iter()
+        .map(|t| config.grid_for_texels(t.width, t.height, cfg.field_budget))
+        .collect();
+    report.field_params = config.layout().total as u64;
     let (mut state, mut field) = if checkpoints.exists() {
         if !resume {
             return Err(Error::InvalidInput(format!(
@@ -655,28 +707,27 @@ fn run(
         report.resumed_at = Some(s.style_steps);
         (s, f)
     } else {
-        let mut config = cfg.field.clone();
-        config.regions = regions;
-        config.region_grids = textures
-            .iter()
-            .map(|t| config.grid_for_texels(t.width, t.height, cfg.field_budget))
-            .collect();
-        (State::new(fingerprint), Field::init(config, cfg.seed)?)
+        (
+            State::new(fingerprint),
+            Start::New {
+                config,
+                seed: cfg.seed,
+            },
+        )
     };
     report.texels = textures
         .iter()
         .map(|t| t.width as u64 * t.height as u64)
         .sum();
-    report.field_params = field.params.len() as u64;
 
     // Distillation.
-    let t = Instant::now();
+    let t = stage_start(progress, "distill");
     if state.stage == Stage::Distill && cfg.init == Init::Random {
         // The artistic mode starts from the field's initialisation, a near-flat grey.
         state.stage = Stage::Style;
     }
     if state.stage == Stage::Distill {
-        (field, report.field_gpu_bytes) = distill::distill(
+        report.field_gpu_bytes = distill::distill(
             (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
@@ -685,13 +736,14 @@ fn run(
             &mut checkpoints,
             progress,
         )?;
+        field = checkpoints.field_of(&state);
     }
     report.distill_steps = state.distill_step;
     report.psnr_db = state.psnr_db.unwrap_or(0.0);
-    report.stages.push(("distill", t.elapsed().as_secs_f64()));
+    stage_end(&mut report, progress, "distill", t.elapsed().as_secs_f64());
 
     // View planning: deterministic, so a resumed run plans the same views again.
-    let t = Instant::now();
+    let t = stage_start(progress, "plan");
     let views = match (&job.part, edit) {
         (Some(part), _) => part.views.clone(),
         (None, Some(e)) => e.plan.clone(),
@@ -699,13 +751,13 @@ fn run(
     };
     views.save(&dirs.views())?;
     report.views = views.views.len() as u32;
-    report.stages.push(("plan", t.elapsed().as_secs_f64()));
+    stage_end(&mut report, progress, "plan", t.elapsed().as_secs_f64());
 
     // Style optimisation.
-    let t = Instant::now();
+    let t = stage_start(progress, "stylize");
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
     renderer.set_memory_budget(cfg.gpu_budget);
-    if state.stage == Stage::Style {
+    let mut eval = if state.stage == Stage::Style {
         let inputs = optimise::StyleInputs {
             ctx,
             weights,
@@ -718,18 +770,20 @@ fn run(
             seams: &seams,
             edit,
             stored_bank: job.part.map(|p| p.bank),
+            stored_targets: job.part.map(|p| p.targets),
         };
-        field = optimise::optimise(
+        optimise::optimise(
             &inputs,
             &mut renderer,
             &mut state,
             field,
             &mut checkpoints,
             progress,
-        )?;
-    }
-    // The run is checkpointed as done: baking needs the parameters only.
-    field.optimizer = None;
+        )?
+    } else {
+        // A run resumed after its style stage; baking needs the parameters only.
+        field.evaluator(ctx, BAKE_CHUNK, &paging(cfg, &dirs))?
+    };
     report.style_steps = state.style_steps;
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
@@ -737,15 +791,13 @@ fn run(
     report.semantic_loss = ends(&state.semantic_loss);
     report.colour_loss = ends(&state.colour_loss);
     report.seam_loss = ends(&state.seam_loss);
+    report.clip_loss = ends(&state.clip_loss);
     report.edited_loss = ends(&state.edited_loss);
-    report.stages.push(("stylize", t.elapsed().as_secs_f64()));
+    stage_end(&mut report, progress, "stylize", t.elapsed().as_secs_f64());
 
     // Bake and write the scene back.
-    let t = Instant::now();
-    crate::field::save(&field, &dirs.field())?;
-    let mut eval = Evaluator::paged(ctx, &field, 1 << 18, &paging(cfg, &dirs))?;
-    // The evaluator's store holds it now.
-    drop(field);
+    let t = stage_start(progress, "bake");
+    eval.save(&dirs.field())?;
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
     // Named by scene region id, which a shard's own numbering is not.
@@ -792,7 +844,7 @@ fn run(
         tex.release();
     }
     // The coarser levels of detail, baked from the field on the finest surface.
-    let t_lod = Instant::now();
+    let t_lod = stage_start(progress, "lod");
     let coarse = lod::coarse_levels(scene_path, &scene)?;
     let coarse_path = |r: usize| baked_dir.join(format!("coarse_{r}.png"));
     if let Some(coarse) = &coarse {
@@ -823,11 +875,17 @@ fn run(
         }
     }
     let lod_s = t_lod.elapsed().as_secs_f64();
+    stage_end(&mut report, progress, "lod", lod_s);
     drop(eval);
     if job.part.is_some() {
         drop(textures);
         remove_scratch(&[dirs.field_pages(), cache])?;
-        report.stages.push(("bake", t.elapsed().as_secs_f64()));
+        stage_end(
+            &mut report,
+            progress,
+            "bake",
+            t.elapsed().as_secs_f64() - lod_s,
+        );
         report.stages.push(("total", t_all.elapsed().as_secs_f64()));
         return Ok(report);
     }
@@ -852,12 +910,14 @@ fn run(
         copy.files_written,
         copy.images_replaced
     );
-    report
-        .stages
-        .push(("bake", t.elapsed().as_secs_f64() - lod_s));
-    report.stages.push(("lod", lod_s));
+    stage_end(
+        &mut report,
+        progress,
+        "bake",
+        t.elapsed().as_secs_f64() - lod_s,
+    );
 
-    let t = Instant::now();
+    let t = stage_start(progress, "previews");
     let sky = sky.expect("a whole run has a sky");
     let shown = previews::Inputs {
         cfg,
@@ -870,7 +930,7 @@ fn run(
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
-    report.stages.push(("previews", t.elapsed().as_secs_f64()));
+    stage_end(&mut report, progress, "previews", t.elapsed().as_secs_f64());
     drop(textures);
     remove_scratch(&[dirs.field_pages(), baked_dir.clone(), cache])?;
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
@@ -1004,12 +1064,13 @@ fn baked_seam_delta(
     })
 }
 
-/// Means of the first and the last five values (single steps are noisy).
+/// Means of the first and the last five values (single steps are noisy), or of the first and
+/// the last half of a shorter run, so that start and end share no step unless there is one.
 fn ends(v: &[f32]) -> (f32, f32) {
     if v.is_empty() {
         return (0.0, 0.0);
     }
-    let k = v.len().min(5);
+    let k = (v.len() / 2).clamp(1, 5);
     let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
     (mean(&v[..k]), mean(&v[v.len() - k..]))
 }
@@ -1069,5 +1130,15 @@ mod tests {
         let gone = dir.path().join("gone.png");
         let err = fingerprint(&scene, &style, &with(&gone), None).unwrap_err();
         assert!(err.to_string().contains("gone.png"), "{err}");
+    }
+
+    #[test]
+    fn loss_ends_share_no_step() {
+        assert_eq!(ends(&[]), (0.0, 0.0));
+        assert_eq!(ends(&[3.0]), (3.0, 3.0));
+        assert_eq!(ends(&[1.0, 2.0, 3.0, 4.0]), (1.5, 3.5));
+        assert_eq!(ends(&[1.0, 2.0, 3.0]), (1.0, 3.0));
+        let long: Vec<f32> = (0..12).map(|i| i as f32).collect();
+        assert_eq!(ends(&long), (2.0, 9.0));
     }
 }

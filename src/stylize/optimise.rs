@@ -1,5 +1,6 @@
 //! The style stage: progressive levels of views, each step λ_c·L_c + λ_gs·L_gs (+ λ_ls·L_ls,
-//! λ_col·L_col, λ_pht·L_pht) on one view against one style patch, pulled back into the field.
+//! λ_col·L_col, λ_pht·L_pht, λ_ts·L_clip) on one view against one style patch, pulled back into
+//! the field.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -9,23 +10,34 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
-use crate::field::{AdamConfig, Batch, Field, Paging, Trainer};
+use crate::field::{AdamConfig, Batch, Evaluator, Paging};
 use crate::gpu::Context;
 use crate::labels;
 use crate::loss::matting::{MattingLoss, MattingStats};
-use crate::loss::{ContentTargets, LossConfig, PerceptualLoss, StyleTargets};
+use crate::loss::{ContentTargets, PerceptualLoss};
 use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::ViewPlan;
 use crate::scene::seam::SeamGraph;
 use crate::scene::texture::RegionTexture;
 use crate::vgg::weights::VggWeights;
 
-use super::checkpoint::{Checkpoints, Stage, State};
+use super::checkpoint::{Checkpoints, Stage, Start, State};
 use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
 use super::edit::{Edit, EditTerm};
-use super::patches::{nearest_patch, Crops, PatchBank, StyleBank};
+use super::patches::{nearest_patch, Crops, PatchBank, StoredTargets, StyleBank};
 use super::seams::SeamStep;
+use super::text::TextTerm;
 use super::{checkpointed, Event, Progress, StylizeConfig};
+
+/// What a view's steps compare against, made once per view: c's VGG features, the nearest
+/// style patch, c's matting statistics (with the photorealism term) and E_I(c) (with the text
+/// term).
+type ViewTargets = (
+    ContentTargets,
+    usize,
+    Option<MattingStats>,
+    Option<Vec<f32>>,
+);
 
 /// The batch capacity a view needs: every sample may be foreground, rounded up to 4.
 fn view_batch(cfg: &StylizeConfig) -> u32 {
@@ -71,19 +83,21 @@ pub(super) struct StyleInputs<'a> {
     pub edit: Option<&'a Edit>,
     /// A render-farm job's patch bank, made once for all its shards.
     pub stored_bank: Option<&'a StyleBank>,
+    /// And the style statistics of its patches, computed once with it.
+    pub stored_targets: Option<&'a StoredTargets>,
 }
 
 /// Level by level, style steps over the level's views until the schedule ends; the field and
 /// the schedule position are checkpointed at every level boundary and every interval. Returns
-/// the field without moments; `field` is dropped once the trainer's store holds it.
+/// the field as an evaluator over the trainer's store, for baking.
 pub(super) fn optimise(
     inputs: &StyleInputs<'_>,
     renderer: &mut GBufferRenderer,
     state: &mut State,
-    field: Field,
+    field: Start,
     checkpoints: &mut Checkpoints,
     progress: Progress<'_>,
-) -> Result<Field> {
+) -> Result<Evaluator> {
     let StyleInputs {
         ctx,
         weights,
@@ -96,6 +110,7 @@ pub(super) fn optimise(
         seams,
         edit,
         stored_bank,
+        stored_targets,
     } = *inputs;
     let adam = AdamConfig {
         lr: cfg.style_lr,
@@ -108,16 +123,8 @@ pub(super) fn optimise(
     let batch = view_batch(cfg)
         + seam_step.as_ref().map_or(0, SeamStep::batch)
         + edit.as_ref().map_or(0, |e| e.len() as u32);
-    let mut trainer = Trainer::paged(ctx, &field, batch, adam, paging)?;
-    drop(field);
-    let loss_cfg = LossConfig {
-        content_weight: cfg.content_weight,
-        style_weight: cfg.style_weight,
-        semantic_weight: cfg.semantic_weight,
-        colour_weight: cfg.colour_weight,
-        style_taps: cfg.style_taps.clone(),
-        ..LossConfig::default()
-    };
+    let mut trainer = field.trainer(ctx, batch, adam, paging)?;
+    let loss_cfg = cfg.loss_config();
     let deepest_pools = (loss_cfg.style_taps.iter())
         .chain([&loss_cfg.content_tap])
         .map(|t| t.pools())
@@ -127,6 +134,11 @@ pub(super) fn optimise(
     let (res, pht) = (cfg.resolution, cfg.photoreal_weight);
     let matting = (pht > 0.0)
         .then(|| MattingLoss::new(ctx, res, res, pht))
+        .transpose()?;
+    // The prompts' embeddings and the CLIP tower are made once for the run.
+    let mut text = (cfg.text.as_ref())
+        .filter(|t| t.weight > 0.0)
+        .map(|t| TextTerm::new(ctx, t, res as usize, cfg.seed))
         .transpose()?;
     let crops = match stored_bank {
         Some(bank) => Crops::Stored(bank),
@@ -143,11 +155,7 @@ pub(super) fn optimise(
         crops,
         cfg.resolution,
     )?;
-    let mut style_targets: Vec<StyleTargets> = Vec::with_capacity(bank.patches.len());
-    for p in &bank.patches {
-        let (rgb, labels) = (&p.rgb, p.labels.as_deref());
-        style_targets.push(loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)?);
-    }
+    let style_targets = bank.style_targets(&mut loss, stored_targets)?;
     let total_steps: u64 = (0..cfg.levels)
         .map(|l| level_steps(cfg, level_views(views, l).len()) as u64)
         .sum();
@@ -161,8 +169,9 @@ pub(super) fn optimise(
             )));
         }
         // Per view: c's features, its nearest style patch and, with the photorealism term, its
-        // matting statistics, kept for the level's later epochs.
-        let mut content_cache: Vec<Option<(ContentTargets, usize, Option<MattingStats>)>> =
+        // matting statistics, with the text term its CLIP image embedding, kept for the level's
+        // later epochs.
+        let mut content_cache: Vec<Option<ViewTargets>> =
             level_views.iter().map(|_| None).collect();
         let steps = level_steps(cfg, level_views.len());
         while state.step < steps {
@@ -182,6 +191,7 @@ pub(super) fn optimise(
                 state.semantic_loss.push(0.0);
                 state.colour_loss.push(0.0);
                 state.seam_loss.push(0.0);
+                state.clip_loss.push(0.0);
                 if edit.is_some() {
                     state.edited_loss.push(0.0);
                 }
@@ -193,11 +203,13 @@ pub(super) fn optimise(
                 let c = compose(&g, &s, &content_colours(&s, textures), cfg.sky);
                 let stats = matting.as_ref().map(|m| m.stats(&c.data)).transpose()?;
                 let patch = nearest_patch(&bank.descriptor(&c)?, &bank);
-                content_cache[which] = Some((loss.content_targets(&c.data)?, patch, stats));
+                let clip = text.as_ref().map(|t| t.content(&c.data)).transpose()?;
+                content_cache[which] = Some((loss.content_targets(&c.data)?, patch, stats, clip));
             }
             let z_samples = trainer.forward(&s.uv, &s.region)?;
             let z = compose(&g, &s, &z_samples, cfg.sky);
-            let (content, patch, stats) = content_cache[which].as_ref().expect("filled");
+            let (content, patch, stats, clip_content) =
+                content_cache[which].as_ref().expect("filled");
             // The class terms (semantic, colour) need the view's labels.
             let by_class = cfg.semantic_weight > 0.0 || cfg.colour_weight > 0.0;
             let view_labels = by_class.then(|| labels::pixel_labels(&g));
@@ -218,6 +230,17 @@ pub(super) fn optimise(
                         .zip(&p.grad)
                         .for_each(|(g, d)| *g += d);
                     p.loss
+                }
+                _ => 0.0,
+            };
+            // L_clip sees the whole of z, sky included.
+            let clip = match (&mut text, clip_content) {
+                (Some(t), Some(c)) => {
+                    let v = t.eval(&z.data, c, state.style_steps)?;
+                    (value.grad.iter_mut())
+                        .zip(&v.grad)
+                        .for_each(|(g, d)| *g += d);
+                    v.loss
                 }
                 _ => 0.0,
             };
@@ -261,6 +284,7 @@ pub(super) fn optimise(
             state.semantic_loss.push(value.semantic);
             state.colour_loss.push(value.colour);
             state.seam_loss.push(seam);
+            state.clip_loss.push(clip);
             state.step += 1;
             state.style_steps += 1;
             progress.event(&Event::Step {
@@ -271,6 +295,7 @@ pub(super) fn optimise(
                 semantic: value.semantic,
                 colour: value.colour,
                 photoreal,
+                clip,
             });
             progress.event(&Event::Progress {
                 stage: "stylize",
@@ -297,5 +322,6 @@ pub(super) fn optimise(
         last_save = Instant::now();
     }
     // Baking needs the parameters only; the moments stay in the checkpoint.
-    trainer.download_params()
+    drop((loss, matting, bank, style_targets, seam_step, text));
+    trainer.into_evaluator(super::BAKE_CHUNK, paging)
 }

@@ -15,7 +15,7 @@
 //! its descriptors are computed once per run; per view, [`nearest_patch`] picks the patch whose
 //! descriptor is nearest the content view's (Eq. 3, in squared distance).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use image::imageops::FilterType;
@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::gpu::Context;
+use crate::loss::{PerceptualLoss, StyleStats, StyleTargets};
 use crate::vgg::net::{Network, Tap};
 use crate::vgg::weights::VggWeights;
 
@@ -298,6 +299,184 @@ impl StyleBank {
     }
 }
 
+/// What the style statistics of a bank's patches depend on beside the loss's taps and
+/// statistic (which [`PerceptualLoss::upload_style_targets`] checks): a shard recomputes it
+/// from its own inputs and refuses stored statistics made from others.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TargetsKey {
+    /// The CRC-32 of the style image's decoded RGB bytes, and its size.
+    pub style_crc: u32,
+    pub width: u32,
+    pub height: u32,
+    /// The CRC-32 of the style's class ids (one per pixel), if it has labels.
+    pub labels_crc: Option<u32>,
+    /// The bank's crops: `count` beside the whole image, seeded by `seed`.
+    pub count: u32,
+    pub seed: u64,
+    /// The long side the patches are resized to: the views' (`--resolution`).
+    pub view_long: u32,
+    /// [`VggWeights::fingerprint`].
+    pub weights: u32,
+}
+
+impl TargetsKey {
+    /// The key of `bank`'s patches of `style` (with `labels`) resized to `view_long`, through
+    /// `weights`.
+    pub fn of(
+        style: &image::RgbImage,
+        labels: Option<&image::GrayImage>,
+        bank: &StyleBank,
+        view_long: u32,
+        weights: &VggWeights,
+    ) -> TargetsKey {
+        TargetsKey {
+            style_crc: crc32fast::hash(style.as_raw()),
+            width: style.width(),
+            height: style.height(),
+            labels_crc: labels.map(|l| crc32fast::hash(l.as_raw())),
+            count: bank.count,
+            seed: bank.seed,
+            view_long,
+            weights: weights.fingerprint(),
+        }
+    }
+}
+
+/// The style statistics of every patch of a bank ([`PatchBank::style_targets`]), computed once
+/// by a render-farm job's plan (`JOB/style_targets.json`) so that its shards run no VGG-19
+/// pass over the patches and all use bit-identical statistics.
+///
+/// The file is JSON: `version` ([`StoredTargets::VERSION`]), `key` ([`TargetsKey`]: what they
+/// were computed from), `crc` (the CRC-32 of the statistics, [`StoredTargets::checksum`], so
+/// that a damaged number is caught, not trained on) and `patches`, one [`StyleStats`] per patch
+/// in the bank's order (JSON keeps every f32 exactly). It is written atomically.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StoredTargets {
+    /// [`StoredTargets::VERSION`] when written.
+    pub version: u32,
+    /// What the statistics were computed from.
+    pub key: TargetsKey,
+    /// [`StoredTargets::checksum`] of `patches`.
+    pub crc: u32,
+    /// One patch's statistics each, in the bank's order.
+    pub patches: Vec<StyleStats>,
+    /// Where it was read from, for the errors that name it.
+    #[serde(skip)]
+    path: PathBuf,
+}
+
+impl StoredTargets {
+    pub const VERSION: u32 = 1;
+
+    /// The statistics `targets` of a bank's patches (in its order), computed from `key`'s inputs.
+    pub fn new(key: TargetsKey, targets: &[StyleTargets]) -> StoredTargets {
+        let patches: Vec<StyleStats> = targets.iter().map(StyleTargets::stats).collect();
+        StoredTargets {
+            version: Self::VERSION,
+            key,
+            crc: Self::checksum(&patches),
+            patches,
+            path: PathBuf::new(),
+        }
+    }
+
+    /// The CRC-32 of the statistics: per patch, its whole image's layers then each class's
+    /// (the class id first), each layer its tap's name and its floats' little-endian bytes.
+    pub fn checksum(patches: &[StyleStats]) -> u32 {
+        let mut h = crc32fast::Hasher::new();
+        for p in patches {
+            let sets = std::iter::once((None, &p.layers))
+                .chain(p.classes.iter().map(|(id, l)| (Some(*id), l)));
+            for (id, layers) in sets {
+                h.update(&id.map_or([0xff], |id| [id]));
+                for l in layers {
+                    h.update(l.tap.name().as_bytes());
+                    h.update(bytemuck::cast_slice(&l.target));
+                }
+            }
+        }
+        h.finalize()
+    }
+
+    /// Writes the statistics as JSON, atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let json = serde_json::to_vec(self).map_err(|e| Error::format(path, e.to_string()))?;
+        crate::io::write_atomic(path, |w| std::io::Write::write_all(w, &json))
+    }
+
+    /// Reads statistics [`StoredTargets::save`] wrote, refusing a file of another version or
+    /// one whose statistics do not match their checksum (damaged or truncated).
+    pub fn load(path: &Path) -> Result<StoredTargets> {
+        let again = "plan the job again (`stylecity job plan`)";
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let mut stored: StoredTargets = serde_json::from_slice(&bytes).map_err(|e| {
+            Error::format(
+                path,
+                format!(
+                    "not readable as stored style statistics, damaged or truncated ({e}): {again}"
+                ),
+            )
+        })?;
+        if stored.version != Self::VERSION {
+            return Err(Error::format(
+                path,
+                format!(
+                    "style statistics version {} but this build reads {}: {again}",
+                    stored.version,
+                    Self::VERSION
+                ),
+            ));
+        }
+        let crc = Self::checksum(&stored.patches);
+        if crc != stored.crc {
+            return Err(Error::format(
+                path,
+                format!(
+                    "damaged: the statistics sum to CRC-32 {crc:08x}, the file records {:08x}: \
+                     {again}",
+                    stored.crc
+                ),
+            ));
+        }
+        stored.path = path.to_path_buf();
+        Ok(stored)
+    }
+
+    /// Refuses statistics computed from other inputs than `want`'s, naming what differs.
+    pub fn check(&self, want: &TargetsKey) -> Result<()> {
+        let (k, w) = (&self.key, want);
+        let differs = [
+            (
+                "style image",
+                (k.style_crc, k.width, k.height) != (w.style_crc, w.width, w.height),
+            ),
+            ("style labels", k.labels_crc != w.labels_crc),
+            (
+                "style patch count or seed",
+                (k.count, k.seed) != (w.count, w.seed),
+            ),
+            ("--resolution", k.view_long != w.view_long),
+            ("VGG-19 weights", k.weights != w.weights),
+        ];
+        let names: Vec<&str> = differs
+            .iter()
+            .filter(|(_, d)| *d)
+            .map(|(n, _)| *n)
+            .collect();
+        if names.is_empty() {
+            return Ok(());
+        }
+        Err(Error::format(
+            &self.path,
+            format!(
+                "stale: computed for another {} than this job's: plan the job again \
+                 (`stylecity job plan`)",
+                names.join(", ")
+            ),
+        ))
+    }
+}
+
 /// Where a patch bank's crops and their descriptors come from.
 #[derive(Clone, Copy, Debug)]
 pub enum Crops<'a> {
@@ -347,6 +526,40 @@ impl PatchBank {
             descriptors: described.descriptors,
             net,
         })
+    }
+
+    /// The style statistics of every patch ([`PerceptualLoss::style_targets`], one VGG-19 pass
+    /// each), or, with `stored`, the statistics a job's plan computed for these patches,
+    /// uploaded without a pass.
+    pub fn style_targets(
+        &self,
+        loss: &mut PerceptualLoss,
+        stored: Option<&StoredTargets>,
+    ) -> Result<Vec<StyleTargets>> {
+        let Some(stored) = stored else {
+            return (self.patches.iter())
+                .map(|p| {
+                    let (rgb, labels) = (&p.rgb, p.labels.as_deref());
+                    loss.style_targets(&rgb.data, rgb.width, rgb.height, labels)
+                })
+                .collect();
+        };
+        if stored.patches.len() != self.patches.len() {
+            return Err(Error::format(
+                &stored.path,
+                format!(
+                    "statistics of {} patches for a bank of {}: plan the job again",
+                    stored.patches.len(),
+                    self.patches.len()
+                ),
+            ));
+        }
+        (stored.patches.iter())
+            .map(|p| {
+                loss.upload_style_targets(p)
+                    .map_err(|e| Error::format(&stored.path, format!("{e}: plan the job again")))
+            })
+            .collect()
     }
 
     /// The descriptor of a view (or any image).
@@ -576,6 +789,96 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Statistics of two patches, one with a class, as a plan stores them.
+    fn stored() -> StoredTargets {
+        use crate::loss::{LayerStats, StyleKind};
+        let layer = |tap, n: usize, base: f32| LayerStats {
+            tap,
+            kind: StyleKind::MeanStd,
+            target: (0..n).map(|i| base + i as f32 / 7.0).collect(),
+        };
+        let patch = |base| StyleStats {
+            layers: vec![
+                layer(Tap::Relu2_1, 6, base),
+                layer(Tap::Input, 6, base + 1.0),
+            ],
+            classes: vec![(1, vec![layer(Tap::Relu2_1, 6, base + 2.0)])],
+        };
+        let key = TargetsKey {
+            style_crc: 1,
+            width: 300,
+            height: 200,
+            labels_crc: Some(2),
+            count: 1,
+            seed: 3,
+            view_long: 64,
+            weights: 4,
+        };
+        let patches = vec![patch(0.1), patch(0.3)];
+        StoredTargets {
+            version: StoredTargets::VERSION,
+            key,
+            crc: StoredTargets::checksum(&patches),
+            patches,
+            path: PathBuf::new(),
+        }
+    }
+
+    #[test]
+    fn stored_targets_round_trip_and_damage_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("style_targets.json");
+        let made = stored();
+        made.save(&path).unwrap();
+        let loaded = StoredTargets::load(&path).unwrap();
+        assert_eq!(loaded.patches, made.patches, "JSON keeps every float");
+        assert_eq!(loaded.key, made.key);
+        loaded.check(&made.key).unwrap();
+
+        // Truncated, as a copy cut short leaves it.
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let err = StoredTargets::load(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("style_targets.json") && err.contains("truncated"),
+            "{err}"
+        );
+        assert!(err.contains("plan the job again"), "{err}");
+
+        // One number changed: still JSON, but not the statistics recorded.
+        let mut json: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+        json["patches"][1]["classes"][0][1][0]["target"][3] = serde_json::json!(0.5);
+        std::fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+        let err = StoredTargets::load(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("style_targets.json") && err.contains("damaged"),
+            "{err}"
+        );
+
+        // Another version.
+        json = serde_json::from_slice(&bytes).unwrap();
+        json["version"] = serde_json::json!(StoredTargets::VERSION + 1);
+        std::fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+        let err = StoredTargets::load(&path).unwrap_err().to_string();
+        assert!(err.contains("version"), "{err}");
+
+        // Stale: made for another resolution and other weights.
+        std::fs::write(&path, &bytes).unwrap();
+        let loaded = StoredTargets::load(&path).unwrap();
+        let want = TargetsKey {
+            view_long: 96,
+            weights: 5,
+            ..made.key.clone()
+        };
+        let err = loaded.check(&want).unwrap_err().to_string();
+        assert!(
+            err.contains("style_targets.json")
+                && err.contains("stale")
+                && err.contains("--resolution, VGG-19 weights"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -44,7 +44,9 @@ pub const STAGES: [Stage; 17] = [
 ];
 
 /// A feature tap: the output of a conv's ReLU, or the network's input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 pub enum Tap {
     /// The preprocessed image that the first conv reads (3 channels at full resolution, in the
     /// weights' input space, planar like the other taps): the colour term's "features". No

@@ -161,6 +161,19 @@ impl VggWeights {
         &self.convs
     }
 
+    /// A CRC-32 of every convolution's weights and biases and of the preprocessing: what
+    /// anything computed through the network depends on (a render-farm job's stored style
+    /// statistics record it, so that a shard with other weights refuses them).
+    pub fn fingerprint(&self) -> u32 {
+        let mut h = crc32fast::Hasher::new();
+        for c in &self.convs {
+            h.update(bytemuck::cast_slice(&c.weight));
+            h.update(bytemuck::cast_slice(&c.bias));
+        }
+        h.update(self.preprocess.name().as_bytes());
+        h.finalize()
+    }
+
     /// A convolution by its Keras name, e.g. `block4_conv1`.
     pub fn conv(&self, name: &str) -> Option<&Conv3x3> {
         self.convs.iter().find(|c| c.spec.name == name)

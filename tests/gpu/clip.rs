@@ -13,7 +13,7 @@ use crate::common::{assert_close, check_gradient, gpu, random_f32, Tol, AWKWARD}
 /// gradient's alone.
 /// The preprocessing and loss tests' CLIP: a one-layer, 64-wide image tower on 32² images in
 /// 16-px patches (its small text tower is never run there).
-const SMALL_IMAGE_TOWER: stylecity::clip::weights::ClipConfig =
+pub const SMALL_IMAGE_TOWER: stylecity::clip::weights::ClipConfig =
     stylecity::clip::weights::ClipConfig {
         embed: 24,
         image_size: 32,
@@ -715,15 +715,8 @@ fn text_tower_fwd_matches_cpu() {
     use stylecity::cpu::clip::encode_text;
     let ctx = gpu();
     let config = ClipConfig {
-        embed: 24,
-        image_size: 32,
-        patch: 16,
-        vision_width: 64,
-        vision_layers: 1,
-        context: 77,
-        vocab: 49408,
-        text_width: 64,
         text_layers: 2,
+        ..crate::small_clip::SMALL_CLIP
     };
     let weights = ClipWeights::random(config, 5).unwrap();
     let tower = TextTower::new(&ctx, &weights).unwrap();
@@ -985,8 +978,9 @@ fn preprocessed_vision_tower_grad_matches_finite_differences() {
     check_directional("d view", |v| dot(&embed(v), &d_embedding), &rgb, &got_d, 52);
 }
 
-/// `cosine_loss.comp` against `cpu::cosine_loss` on awkward lengths, the reference's gradient by
-/// finite differences, and a view equal to its base (a = 0) giving no NaN.
+/// `cosine_loss.comp` against `cpu::cosine_loss` on awkward lengths, added to what the loss and
+/// the gradient held and scaled, the reference's gradient by finite differences, and a view
+/// equal to its base (a = 0) giving no NaN.
 #[test]
 fn cosine_loss_matches_cpu_and_finite_differences() {
     use stylecity::cpu::cosine_loss::cosine_loss;
@@ -997,15 +991,17 @@ fn cosine_loss_matches_cpu_and_finite_differences() {
         let x = random_f32(n as u64, n, -1.0, 1.0);
         let base = random_f32(n as u64 + 1, n, -0.5, 0.5);
         let target = random_f32(n as u64 + 2, n, -1.0, 1.0);
+        // What the outputs held before: the kernel adds to it.
+        let (loss0, dx0) = (vec![0.25f32], random_f32(n as u64 + 3, n, -1.0, 1.0));
         for same in [false, true] {
             let base = if same { x.clone() } else { base.clone() };
             let up = |name: &str, v: &[f32]| ctx.buffer_from(name, v).unwrap();
             let (xb, bb, tb) = (up("x", &x), up("base", &base), up("target", &target));
-            let out = |name: &str, n: usize| {
-                Buffer::new(&ctx, name, BufferDesc::storage(4 * n as u64)).unwrap()
+            let (lb, db) = (up("loss", &loss0), up("dx", &dx0));
+            let push = k::Push {
+                n: n as u32,
+                scale: 0.7,
             };
-            let (lb, db) = (out("loss", 1), out("dx", n));
-            let push = k::Push { n: n as u32 };
             ctx.submit(|rec| {
                 let b = k::Bindings {
                     x: xb.bind(),
@@ -1017,26 +1013,34 @@ fn cosine_loss_matches_cpu_and_finite_differences() {
                 rec.run(&pipe, &b, &push, [1, 1, 1])
             })
             .unwrap();
-            let mut dx = vec![0.0; n];
-            let loss = cosine_loss(&x, &base, &target, &mut dx, &push);
+            let (mut loss, mut dx) = (loss0.clone(), dx0.clone());
+            cosine_loss(&x, &base, &target, &mut loss, &mut dx, &push);
             let got: Vec<f32> = ctx.readback(&lb, 0, 1).unwrap();
-            assert_close(&format!("loss {n}"), &got, &[loss], Tol::F32.summing(n));
+            assert_close(&format!("loss {n}"), &got, &loss, Tol::F32.summing(n));
+            assert!(got.iter().all(|v| v.is_finite()), "loss {n}: {got:?}");
             let got: Vec<f32> = ctx.readback(&db, 0, n).unwrap();
             assert_close(&format!("dx {n}"), &got, &dx, Tol::F32.summing(n));
             if !same {
-                let f = |v: &[f32]| cosine_loss(v, &base, &target, &mut vec![0.0; n], &push) as f64;
-                check_directional(&format!("cosine dx {n}"), f, &x, &dx, n as u64);
+                let f = |v: &[f32]| {
+                    let mut l = [0.0];
+                    cosine_loss(v, &base, &target, &mut l, &mut vec![0.0; n], &push);
+                    l[0] as f64
+                };
+                let (mut l, mut d) = ([0.0], vec![0.0; n]);
+                cosine_loss(&x, &base, &target, &mut l, &mut d, &push);
+                check_directional(&format!("cosine dx {n}"), f, &x, &d, n as u64);
             }
         }
     }
 }
 
-/// The global and the directional CLIP losses of a 45×29 view on a small random CLIP: the loss
-/// against the references composed, and the view's gradient by finite differences.
+/// L_clip = L_glb + L_dir of a 45×29 view on a small random CLIP, averaged over windows (the
+/// whole view; three crops, one of them the whole view's width): the loss against the
+/// references composed, and the view's gradient by finite differences.
 #[test]
 fn clip_losses_grad_matches_finite_differences() {
     use stylecity::clip::loss::{ClipLoss, Guidance};
-    use stylecity::clip::preprocess::PreprocessPlan;
+    use stylecity::clip::preprocess::{PreprocessPlan, Window};
     use stylecity::clip::weights::ClipWeights;
     use stylecity::cpu::clip::{cosine, encode_image};
     use stylecity::cpu::clip_preprocess::clip_preprocess;
@@ -1044,8 +1048,8 @@ fn clip_losses_grad_matches_finite_differences() {
     let config = SMALL_IMAGE_TOWER;
     let weights = ClipWeights::random(config, 13).unwrap();
     let (w, h) = (45, 29);
-    let plan = PreprocessPlan::new(w, h, 32).unwrap();
-    let embed = |view: &[f32]| {
+    let embed = |view: &[f32], window: Window| {
+        let plan = PreprocessPlan::window(w, h, window, 32).unwrap();
         let t = &plan.forward;
         let mut input = vec![0.0; 3 * 32 * 32];
         clip_preprocess(
@@ -1059,53 +1063,85 @@ fn clip_losses_grad_matches_finite_differences() {
         );
         encode_image(&weights, &input)
     };
+    let whole = Window::whole(w, h);
     let view = random_f32(60, 3 * w * h, 0.0, 1.0);
     let content = random_f32(61, 3 * w * h, 0.0, 1.0);
     let (text, source) = (random_f32(62, 24, -1.0, 1.0), random_f32(63, 24, -1.0, 1.0));
-    let content_embedding = embed(&content);
+    let content_embedding = embed(&content, whole);
     let direction: Vec<f32> = text.iter().zip(&source).map(|(t, s)| t - s).collect();
-    let cases = [
-        (
-            Guidance::Global { text: text.clone() },
-            vec![0.0; 24],
-            text.clone(),
-        ),
-        (
-            Guidance::Directional {
-                content: content_embedding.clone(),
-                text: text.clone(),
-                source: source.clone(),
-            },
-            content_embedding.clone(),
-            direction,
-        ),
+    let guidance = Guidance {
+        text: text.clone(),
+        source: source.clone(),
+    };
+    let mut loss = ClipLoss::new(&ctx, &weights, w, h, &guidance).unwrap();
+    let got = loss.embed(&content).unwrap();
+    let tol = Tol {
+        abs: 1e-5,
+        rel: 1e-4,
+    }
+    .summing(3 * 16 * 16 + 2 * 64);
+    assert_close("content embedding", &got, &content_embedding, tol);
+    let crops = [
+        Window {
+            x: 3,
+            y: 2,
+            width: 20,
+            height: 20,
+        },
+        Window {
+            x: 0,
+            y: 5,
+            width: 45,
+            height: 17,
+        },
+        Window {
+            x: 30,
+            y: 10,
+            width: 15,
+            height: 19,
+        },
     ];
-    let vb = ctx.buffer_from("view", &view).unwrap();
-    let db = Buffer::new(&ctx, "d view", BufferDesc::storage(4 * view.len() as u64)).unwrap();
-    for (guidance, base, target) in cases {
-        let loss = ClipLoss::new(&ctx, &weights, w, h, &guidance).unwrap();
-        ctx.submit(|rec| loss.record(rec, vb.bind(), db.bind()))
-            .unwrap();
+    for windows in [&[whole][..], &crops[..]] {
+        loss.set_windows(windows).unwrap();
+        let value = loss.eval(&view, &content_embedding).unwrap();
         let reference = |v: &[f32]| {
-            let e: Vec<f32> = embed(v).iter().zip(&base).map(|(a, b)| a - b).collect();
-            1.0 - cosine(&e, &target) as f64
+            let terms = windows.iter().map(|&win| {
+                let e = embed(v, win);
+                let a: Vec<f32> = e
+                    .iter()
+                    .zip(&content_embedding)
+                    .map(|(a, b)| a - b)
+                    .collect();
+                (1.0 - cosine(&e, &text) as f64) + (1.0 - cosine(&a, &direction) as f64)
+            });
+            terms.sum::<f64>() / windows.len() as f64
         };
-        let got: Vec<f32> = ctx.readback(loss.loss(), 0, 1).unwrap();
-        let what = format!("{guidance:?}").chars().take(11).collect::<String>();
+        let what = format!("{} windows", windows.len());
         assert!(
-            (got[0] as f64 - reference(&view)).abs() < 1e-4,
+            (value.loss as f64 - reference(&view)).abs() < 1e-4,
             "{what}: loss {} against {}",
-            got[0],
+            value.loss,
             reference(&view)
         );
-        let d: Vec<f32> = ctx.readback(&db, 0, view.len()).unwrap();
+        let d = &value.grad;
         // Large enough (about 0.4 here) that the differences' tolerance is a real test.
-        assert!(dot(&d, &d).sqrt() > 0.05, "{what}: a vanishing gradient");
-        check_directional(&what, reference, &view, &d, 64);
+        assert!(dot(d, d).sqrt() > 0.05, "{what}: a vanishing gradient");
+        check_directional(&what, reference, &view, d, 64);
+        if windows.len() > 1 {
+            // Pixels no window covers get no gradient: column 21..30 of rows 0..2.
+            let outside = (0..2).flat_map(|y| (21..30).map(move |x| (y * w + x) * 3));
+            assert!(outside.into_iter().all(|i| d[i..i + 3] == [0.0; 3]));
+        }
     }
-    let bad = Guidance::Global { text: vec![0.0; 5] };
+    let bad = Guidance {
+        text: vec![0.0; 5],
+        source,
+    };
     let e = ClipLoss::new(&ctx, &weights, w, h, &bad)
         .err()
         .expect("wrong length");
     assert!(e.to_string().contains("5 values"), "{e}");
+    let e = loss.set_windows(&[Window { x: 40, ..whole }]).unwrap_err();
+    assert!(e.to_string().contains("inside the 45×29 view"), "{e}");
+    assert!(loss.set_windows(&[]).is_err());
 }

@@ -457,7 +457,9 @@ fn paged_field_trains_like_an_unpaged_one() {
         // A checkpoint written straight from the store (no download) holds the same field.
         let checkpoint = dir.path().join("checkpoint.field");
         paged.save(&checkpoint).unwrap();
-        let params_only = paged.download_params().unwrap();
+        let params_path = dir.path().join("params.field");
+        paged.save_params(&params_path).unwrap();
+        let params_only = stylecity::field::load(&params_path).unwrap();
         assert!(params_only.optimizer.is_none());
         let s = samples_on(64, 99, 3, 1);
         let tol = Tol {
@@ -481,6 +483,40 @@ fn paged_field_trains_like_an_unpaged_one() {
         assert_close("paged m", &go.m, &wo.m, tol);
         assert_close("paged v", &go.v, &wo.v, tol);
         assert_ne!(got.params, f.params, "the steps changed the field");
+        // Baking takes the trainer's store as it is (no host copy of the field): it evaluates
+        // and saves what the trainer trained.
+        let mut eval = paged.into_evaluator(16, &paging).unwrap();
+        let baked = eval.eval(&s.uv, &s.region).unwrap();
+        let want = whole.forward(&s.uv, &s.region).unwrap();
+        assert_close("evaluator", baked.as_flattened(), want.as_flattened(), tol);
+        let saved = dir.path().join("baked.field");
+        eval.save(&saved).unwrap();
+        assert_eq!(stylecity::field::load(&saved).unwrap(), params_only);
+    }
+}
+
+/// A new field made straight into a trainer's paged store is the one `Field::init` makes, with
+/// zero moments.
+#[test]
+fn a_field_initialised_in_its_store_is_field_init() {
+    let ctx = gpu();
+    for mlp_per_region in [false, true] {
+        let (f, paging) = paged_setup(mlp_per_region, 5);
+        let dir = tempfile::tempdir().unwrap();
+        let paging = Paging {
+            store: Some(dir.path().join("field.pages")),
+            ..paging
+        };
+        let cfg = AdamConfig::default();
+        let mut t = Trainer::init(&ctx, f.config.clone(), 77, 64, cfg, &paging).unwrap();
+        assert!(!t.holds_all());
+        let got = t.download().unwrap();
+        assert_eq!(
+            got.params,
+            Field::init(f.config.clone(), 77).unwrap().params
+        );
+        let o = got.optimizer.unwrap();
+        assert!(o.step == 0 && o.m.iter().chain(&o.v).all(|&x| x == 0.0));
     }
 }
 

@@ -16,6 +16,10 @@ mod raster;
 mod recorder;
 mod reduce_moments;
 mod seam;
+// The command-line tests' small CLIP, which the text tower's test gives a second layer.
+#[path = "../support/small_clip.rs"]
+mod small_clip;
 mod stylize;
+mod stylize_text;
 mod validation;
 mod vgg;

@@ -2,10 +2,13 @@
 //! pass over the whole image, picks that crop back out when the crop itself is the view; every
 //! patch comes at the views' scale.
 
-use stylecity::stylize::patches::{cut, nearest_patch, Crops, PatchBank, StyleBank, GRID};
+use stylecity::loss::{LossConfig, PerceptualLoss};
+use stylecity::stylize::patches::{
+    cut, nearest_patch, Crops, PatchBank, StoredTargets, StyleBank, TargetsKey, GRID,
+};
 use stylecity::vgg::net::Network;
 
-use crate::common::{gpu, real_weights};
+use crate::common::{gpu, random_weights, real_weights};
 use crate::stylize::style_path;
 
 #[test]
@@ -90,4 +93,79 @@ fn a_stored_bank_is_the_bank_recomputed() {
     std::fs::write(&path, old.to_string()).unwrap();
     let err = StyleBank::load(&path).unwrap_err().to_string();
     assert!(err.contains("plan the job again"), "{err}");
+}
+
+/// A render-farm job's style statistics, computed once by its plan, saved and loaded by every
+/// shard: the loaded targets are the computed ones to the last bit, uploading them runs no
+/// VGG-19 pass (the loss counts its passes), and a recomputation on the same device gives the
+/// same bits again (the moments are reduced in a fixed order).
+#[test]
+fn stored_style_targets_are_the_computed_ones_without_a_pass() {
+    let gpu = gpu();
+    let weights = random_weights(4400);
+    let style = image::RgbImage::from_fn(300, 200, |x, y| {
+        image::Rgb([(x % 251) as u8, (y * 3 % 256) as u8, ((x + y) % 97) as u8])
+    });
+    // Sky above, buildings, road below: classes the statistics carry.
+    let labels = image::GrayImage::from_fn(300, 200, |_, y| {
+        image::Luma([[0, 1, 3][y as usize * 3 / 200]])
+    });
+    let random = Crops::Random { count: 2, seed: 5 };
+    let bank = PatchBank::new(&gpu, &weights, &style, Some(&labels), random, 64).unwrap();
+    let loss = || PerceptualLoss::new(&gpu, &weights, 64, 64, LossConfig::default()).unwrap();
+    let mut planned = loss();
+    let computed = bank.style_targets(&mut planned, None).unwrap();
+    assert_eq!(planned.style_passes(), 3, "one pass per patch");
+    assert!(computed.iter().all(|t| !t.classes.is_empty()));
+
+    let described =
+        StyleBank::describe(&Network::new(&gpu, &weights).unwrap(), &style, 2, 5).unwrap();
+    let key = TargetsKey::of(&style, Some(&labels), &described, 64, &weights);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("style_targets.json");
+    StoredTargets::new(key.clone(), &computed)
+        .save(&path)
+        .unwrap();
+    let loaded = StoredTargets::load(&path).unwrap();
+    loaded.check(&key).unwrap();
+
+    let mut shard = loss();
+    let uploaded = bank.style_targets(&mut shard, Some(&loaded)).unwrap();
+    assert_eq!(
+        shard.style_passes(),
+        0,
+        "a shard runs no VGG-19 pass over the patches"
+    );
+    let stats =
+        |t: &[stylecity::loss::StyleTargets]| t.iter().map(|t| t.stats()).collect::<Vec<_>>();
+    assert_eq!(stats(&uploaded), stats(&computed), "bit for bit");
+    let again = bank.style_targets(&mut shard, None).unwrap();
+    assert_eq!(shard.style_passes(), 3);
+    assert_eq!(stats(&again), stats(&computed), "recomputed, bit for bit");
+
+    // Statistics of another loss (no colour term: no input tap) are refused, naming the file.
+    let mut plain = PerceptualLoss::new(
+        &gpu,
+        &weights,
+        64,
+        64,
+        LossConfig {
+            colour_weight: 0.0,
+            ..LossConfig::default()
+        },
+    )
+    .unwrap();
+    let err = bank
+        .style_targets(&mut plain, Some(&loaded))
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        err.contains("style_targets.json") && err.contains("plan the job again"),
+        "{err}"
+    );
+    // And another weights' statistics are stale.
+    let other = TargetsKey::of(&style, Some(&labels), &described, 64, &random_weights(4401));
+    let err = loaded.check(&other).unwrap_err().to_string();
+    assert!(err.contains("VGG-19 weights"), "{err}");
 }

@@ -108,7 +108,7 @@ fn correlation(a: &[f32], b: &[f32]) -> f64 {
 }
 
 /// One fresh (not resumed) run of `scene` with the bundled style photo.
-fn stylize_once(
+pub fn stylize_once(
     ctx: &Arc<Context>,
     weights: &VggWeights,
     scene: &Path,
