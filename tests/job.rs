@@ -7,7 +7,11 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use stylecity::city::{generate_tiles, CityConfig, TilesConfig};
+use stylecity::clip::weights::ClipWeights;
 use stylecity::scene::RenderScene;
+
+#[path = "support/small_clip.rs"]
+mod small_clip;
 
 const BIN: &str = env!("CARGO_BIN_EXE_stylecity");
 
@@ -63,8 +67,21 @@ fn tiled_city(dir: &Path, side: u32) -> PathBuf {
     out
 }
 
-/// `job plan` on a tiny schedule: checkpoints at every step, so a kill loses nothing.
-fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32) -> String {
+/// The prompt the farm jobs steer by.
+const PROMPT: &str = "a city at night with lit windows";
+
+/// A small random CLIP (CLIP's vocabulary and context, one small layer a tower), as open_clip's
+/// safetensors in `dir`; `seed` picks the weights.
+fn small_clip(dir: &Path, seed: u64) -> PathBuf {
+    let file = dir.join(format!("clip-{seed}.safetensors"));
+    let weights = ClipWeights::random(small_clip::SMALL_CLIP, seed).unwrap();
+    std::fs::write(&file, weights.to_safetensors().unwrap()).unwrap();
+    file
+}
+
+/// `job plan` on a tiny schedule, steered by [`PROMPT`] through the CLIP weights `clip`:
+/// checkpoints at every step, so a kill loses nothing.
+fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32, clip: &Path) -> String {
     let shards = shards.to_string();
     let resolution = resolution.to_string();
     let style = style();
@@ -97,6 +114,10 @@ fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32) -> String {
         "0",
         "--sky-size",
         "64",
+        "--text",
+        PROMPT,
+        "--clip-weights",
+        clip.to_str().unwrap(),
     ];
     ok(&stylecity(&args))
 }
@@ -224,10 +245,11 @@ fn farm_round_trip(side: u32, shards: usize) {
     );
     let dir = tempfile::tempdir().unwrap();
     let scene = tiled_city(dir.path(), side);
+    let clip = small_clip(dir.path(), 21);
     let (planned_a, b) = (dir.path().join("job-a"), dir.path().join("job-b"));
-    let planned = plan(&scene, &planned_a, shards, 64);
+    let planned = plan(&scene, &planned_a, shards, 64, &clip);
     assert!(planned.contains(&format!("shards={shards}")), "{planned}");
-    plan(&scene, &b, shards, 64);
+    plan(&scene, &b, shards, 64, &clip);
     // The shared inputs are the same for both jobs: planning is deterministic.
     for f in ["views.json", "style_labels.png", "sky/sky.exr"] {
         assert_eq!(
@@ -253,6 +275,24 @@ fn farm_round_trip(side: u32, shards: usize) {
         )),
         "{err}"
     );
+    // A shard refuses CLIP weights other than those the job was planned with, before any work.
+    let other = small_clip(dir.path(), 22);
+    let refused = stylecity(&[
+        "job",
+        "run",
+        b.to_str().unwrap(),
+        "--shard",
+        "0",
+        "--clip-weights",
+        other.to_str().unwrap(),
+    ]);
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("not the ones the job was planned with"),
+        "{err}"
+    );
+    assert!(state(&b, 0).is_none(), "{err}");
 
     // Job A: shard 1 killed mid-way, the job folder moved (a farm may mount it elsewhere on
     // the next node), then the whole job through Open Job Description, which reruns shard 1
@@ -287,6 +327,16 @@ fn farm_round_trip(side: u32, shards: usize) {
         "1",
     ]));
     assert!(again.contains("done=already"), "{again}");
+    // Every shard steered by the prompt: its text term is in each step's losses.
+    for k in 0..shards {
+        let history = state(&a, k).unwrap()["clip_loss"].clone();
+        let losses = history.as_array().unwrap();
+        assert!(!losses.is_empty(), "shard {k}");
+        assert!(
+            losses.iter().all(|l| l.as_f64().unwrap() > 0.0),
+            "shard {k}: {history}"
+        );
+    }
 
     // Job B, never killed: submitted to a single-node Slurm on this machine with the generated
     // submit.sh (an array job over the shards, and assemble after all of them, `afterok`).
@@ -446,7 +496,7 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     assert_eq!(big.status.code(), Some(3), "{err}");
     assert!(err.contains("maxStorageBufferRange"), "{err}");
     // A job planned on a larger device: its settings ask for 2048² views.
-    plan(&scene, &job, 2, 64);
+    plan(&scene, &job, 2, 64, &small_clip(dir.path(), 21));
     let manifest = job.join("job.json");
     let mut m: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
@@ -487,6 +537,7 @@ fn job_plan_checks_its_arguments_before_the_device() {
     let plan = |scene: &str, style: &str, out: &Path, more: &[&str]| {
         let out = Command::new(BIN)
             .env("STYLECITY_DEVICE", "no-such-device-anywhere")
+            .env_remove("STYLECITY_CLIP_WEIGHTS")
             .args(["job", "plan", "--scene", scene, "--style", style])
             .args(["--out", out.to_str().unwrap()])
             .args(more)
@@ -498,7 +549,10 @@ fn job_plan_checks_its_arguments_before_the_device() {
         )
     };
     let missing = dir.path().join("no-scene.glb");
-    let cases: [(&str, &str, &Path, &[&str], &str); 7] = [
+    let clip = small_clip(dir.path(), 21);
+    let clip = clip.to_str().unwrap();
+    let long_prompt = "a city ".repeat(60);
+    let cases: [(&str, &str, &Path, &[&str], &str); 10] = [
         (
             missing.to_str().unwrap(),
             style,
@@ -536,15 +590,53 @@ fn job_plan_checks_its_arguments_before_the_device() {
             &["--shards", "2", "--levels", "0"],
             "--levels",
         ),
+        // A prompt without weights, weights that are not CLIP's, a prompt CLIP cannot hold.
+        (
+            scene,
+            style,
+            &fresh,
+            &["--shards", "2", "--text", PROMPT],
+            "needs CLIP ViT weights",
+        ),
+        (
+            scene,
+            style,
+            &fresh,
+            &[
+                "--shards",
+                "2",
+                "--text",
+                PROMPT,
+                "--clip-weights",
+                not_an_image.to_str().unwrap(),
+            ],
+            "style.png",
+        ),
+        (
+            scene,
+            style,
+            &fresh,
+            &[
+                "--shards",
+                "2",
+                "--text",
+                &long_prompt,
+                "--clip-weights",
+                clip,
+            ],
+            "shorten it",
+        ),
     ];
     for (scene, style, out, more, message) in cases {
         let (code, err) = plan(scene, style, out, more);
         assert_eq!(code, Some(2), "{more:?}: {err}");
         assert!(err.contains(message), "{more:?}: {err}");
     }
-    // Good arguments get as far as the device, which does not exist.
-    let (code, err) = plan(scene, style, &fresh, &["--shards", "2"]);
+    // Good arguments, a prompt and its weights get as far as the device, which does not
+    // exist, and leave no job folder behind.
+    let text = ["--shards", "2", "--text", PROMPT, "--clip-weights", clip];
+    let (code, err) = plan(scene, style, &fresh, &text);
     assert_eq!(code, Some(3), "{err}");
     assert!(err.contains("STYLECITY_DEVICE"), "{err}");
-    assert!(!fresh.join("job.json").exists());
+    assert!(!fresh.exists());
 }

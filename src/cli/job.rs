@@ -6,7 +6,7 @@ use anyhow::Context as _;
 use serde_json::{json, Map};
 use stylecity::job::{self, export, JobDir, PlanInputs, ShardOutcome, Sharding};
 
-use super::stylize::{weights_or_fetch, RunMonitor, Settings};
+use super::stylize::{record_text, weights_or_fetch, RunMonitor, Settings};
 use super::{summary, Global};
 
 #[derive(clap::Subcommand)]
@@ -53,6 +53,11 @@ pub struct RunArgs {
     job: PathBuf,
     #[arg(long)]
     shard: usize,
+    /// Where this node keeps the CLIP weights of a job planned with --text (else
+    /// $STYLECITY_CLIP_WEIGHTS, else the path `job plan` read them from); they must be the
+    /// same file.
+    #[arg(long = "clip-weights")]
+    clip_weights: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -96,13 +101,20 @@ fn plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --shards N or --shard-texels T"),
     };
     let started = std::time::Instant::now();
-    let cfg = a.settings.config();
+    let mut cfg = a.settings.config();
+    let mut settings = serde_json::to_value(&a.settings)?;
+    // The prompt's weights are read and checked here, before the device, and recorded for the
+    // shards, which read them again (they steer every step).
+    if let Some((guidance, path)) = a.settings.text.guidance(None)? {
+        settings["text"] = serde_json::to_value(a.settings.text.planned(&guidance, &path)?)?;
+        cfg.text = Some(guidance);
+    }
     let inputs = PlanInputs {
         scene: &a.scene,
         style: &a.style,
         out: &a.out,
         cfg: &cfg,
-        settings: serde_json::to_value(&a.settings)?,
+        settings,
         sharding,
         ring: a.ring,
     };
@@ -146,7 +158,8 @@ fn run_shard(global: &Global, a: &RunArgs) -> anyhow::Result<()> {
     let dir = JobDir {
         root: a.job.clone(),
     };
-    let cfg = settings(&dir)?.config();
+    let recorded = settings(&dir)?;
+    let mut cfg = recorded.config();
     let mut f = Map::new();
     f.insert("shard".into(), json!(a.shard));
     // A finished shard needs no device: the farm may rerun it anywhere.
@@ -155,6 +168,16 @@ fn run_shard(global: &Global, a: &RunArgs) -> anyhow::Result<()> {
         f.insert("regions".into(), json!(done.baked.len()));
         summary(global, &f);
         return Ok(());
+    }
+    // A node may keep the weights elsewhere than the planning node did.
+    let here = a.clip_weights.clone().or_else(|| {
+        std::env::var_os(super::clip::WEIGHTS_VAR)
+            .filter(|p| !p.is_empty())
+            .map(PathBuf::from)
+    });
+    if let Some((guidance, path)) = recorded.text.guidance(here.as_deref())? {
+        record_text(&guidance, &path, &mut f);
+        cfg.text = Some(guidance);
     }
     let ctx = global.context()?;
     // The device's limits before the weights and the scene are read.

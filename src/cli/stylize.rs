@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use anyhow::Context as _;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde_json::{json, Map};
 use stylecity::city::{self, CityConfig};
@@ -42,6 +43,17 @@ pub struct StylizeArgs {
     /// Output folder: scene/, previews/, views.json, field.field, checkpoint/.
     #[arg(long)]
     out: PathBuf,
+    #[command(flatten)]
+    settings: Settings,
+    /// Continue from the checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+}
+
+/// Text guidance (paper §3.3). `job plan` records these with the other settings, and the
+/// weights' checksum, so that every shard steers by the same prompt and the same weights.
+#[derive(clap::Args, serde::Serialize, serde::Deserialize)]
+pub struct TextArgs {
     /// A text prompt that steers the style (paper §3.3): each step adds λ_ts·(L_glb + L_dir),
     /// CLIP's global loss against the prompt and its directional loss from --source-text,
     /// on random crops of the view. It needs CLIP weights (--clip-weights or
@@ -58,11 +70,64 @@ pub struct StylizeArgs {
     /// open_clip's safetensors or .bin, or a Hugging Face CLIPModel model.safetensors.
     #[arg(long)]
     clip_weights: Option<PathBuf>,
-    #[command(flatten)]
-    settings: Settings,
-    /// Continue from the checkpoint in --out.
-    #[arg(long)]
-    resume: bool,
+    /// CRC-32 of the weights `job plan` read: a shard refuses other weights.
+    #[arg(skip)]
+    clip_weights_crc: Option<u32>,
+}
+
+impl TextArgs {
+    /// The guidance these flags ask for, its weights read (before any work), and where they
+    /// were read; None without --text. The weights are at `here` if given, else at
+    /// `--clip-weights`, else at `$STYLECITY_CLIP_WEIGHTS`.
+    pub(super) fn guidance(
+        &self,
+        here: Option<&Path>,
+    ) -> anyhow::Result<Option<(TextGuidance, PathBuf)>> {
+        let Some(text) = &self.text else {
+            return Ok(None);
+        };
+        let flag = here.or(self.clip_weights.as_deref());
+        let path = super::clip::weights_path(flag, "--clip-weights", "--text")?;
+        let guidance = TextGuidance {
+            source: self.source_text.clone(),
+            weight: self.text_weight,
+            ..TextGuidance::load(&path, text)?
+        };
+        if let Some(crc) = self.clip_weights_crc.filter(|&c| c != guidance.weights_crc) {
+            anyhow::bail!(
+                "{}: these CLIP weights (CRC-32 {:08x}) are not the ones the job was planned \
+                 with ({crc:08x}); give those to `job run --clip-weights`",
+                path.display(),
+                guidance.weights_crc
+            );
+        }
+        Ok(Some((guidance, path)))
+    }
+
+    /// These flags as `job plan` records them: the weights by their absolute path (shards run
+    /// in other folders) and their checksum.
+    pub(super) fn planned(&self, guidance: &TextGuidance, path: &Path) -> anyhow::Result<TextArgs> {
+        let path = std::path::absolute(path).with_context(|| path.display().to_string())?;
+        Ok(TextArgs {
+            text: self.text.clone(),
+            source_text: self.source_text.clone(),
+            text_weight: self.text_weight,
+            clip_weights: Some(path),
+            clip_weights_crc: Some(guidance.weights_crc),
+        })
+    }
+}
+
+/// What the summary records of a run's text guidance.
+pub(super) fn record_text(
+    guidance: &TextGuidance,
+    path: &Path,
+    extra: &mut Map<String, serde_json::Value>,
+) {
+    extra.insert("text".into(), json!(guidance.prompt));
+    extra.insert("source_text".into(), json!(guidance.source));
+    extra.insert("text_weight".into(), json!(guidance.weight));
+    extra.insert("clip_weights".into(), json!(path.display().to_string()));
 }
 
 /// `--mode`: what the run aims at ([`Mode`]).
@@ -87,6 +152,8 @@ impl From<ModeArg> for Mode {
 /// The stylize settings; `job plan` records them in the job for every shard to read back.
 #[derive(clap::Args, serde::Serialize, serde::Deserialize)]
 pub struct Settings {
+    #[command(flatten)]
+    pub(super) text: TextArgs,
     /// photoreal (the main job) or artistic: an artwork as the style, with the paper's preset
     /// (λ_pht = 0, λ_gs = 10, λ_ls = 1, no distillation: the field starts from its near-flat
     /// random initialisation; the whole painting as the one style patch). The weight flags
@@ -512,20 +579,10 @@ pub(super) fn print_report(
 pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
     let mut extra = Map::new();
     let mut cfg = a.settings.config();
-    if let Some(text) = &a.text {
-        // Before any work: a prompt without usable weights is refused at once. The weights are
-        // read here, once for the run.
-        let path =
-            super::clip::weights_path(a.clip_weights.as_deref(), "--clip-weights", "--text")?;
-        let guidance = TextGuidance {
-            source: a.source_text.clone(),
-            weight: a.text_weight,
-            ..TextGuidance::load(&path, text)?
-        };
-        extra.insert("text".into(), json!(text));
-        extra.insert("source_text".into(), json!(guidance.source));
-        extra.insert("text_weight".into(), json!(guidance.weight));
-        extra.insert("clip_weights".into(), json!(path.display().to_string()));
+    // Before any work: a prompt without usable weights is refused at once. The weights are read
+    // here, once for the run.
+    if let Some((guidance, path)) = a.settings.text.guidance(None)? {
+        record_text(&guidance, &path, &mut extra);
         cfg.text = Some(guidance);
     }
     run_stylize(global, &a.scene, &a.style, &a.out, &cfg, a.resume, extra)

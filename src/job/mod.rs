@@ -257,8 +257,8 @@ pub struct PlanInputs<'a> {
 }
 
 /// A job's plan checked against its inputs before any device is opened: the settings, the
-/// scene (read), the partition, the style image (read) and the job folder (created, empty of
-/// any job). [`plan`] then makes what needs the device.
+/// scene (read), the partition, the style image (read) and the job folder (empty of any job).
+/// [`plan`] then makes what needs the device, and the folder.
 pub struct Prepared<'a> {
     inputs: &'a PlanInputs<'a>,
     scene_path: PathBuf,
@@ -336,7 +336,6 @@ pub fn prepare<'a>(inputs: &'a PlanInputs<'a>) -> Result<Prepared<'a>> {
         })
         .collect();
     let style_img = stylize::style::load_style(inputs.style)?;
-    std::fs::create_dir_all(root).map_err(|e| Error::io(root, e))?;
     Ok(Prepared {
         inputs,
         scene_path,
@@ -363,6 +362,8 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, prepared: Prepared<'_>) ->
     // The patches are cut at the views' size: their statistics take the activations a style
     // step does.
     Needs::of(cfg, &[]).check_style_pass(ctx.info())?;
+    // Only now: a node whose device cannot plan leaves no folder behind.
+    std::fs::create_dir_all(inputs.out).map_err(|e| Error::io(inputs.out, e))?;
     let dir = JobDir {
         root: inputs.out.to_path_buf(),
     };
