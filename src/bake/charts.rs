@@ -228,7 +228,7 @@ pub fn blend_seams(rgb: &mut [[f32; 3]], size: [u32; 2], mask: &[bool], seams: &
 /// size): the field is evaluated at the chart texels and one texel around them (what bilinear
 /// filtering at a chart border reads), seam points are blended to their targets
 /// ([`blend_seams`]), and `gutter` further rings are dilated from the result. Returns RGB in
-/// [0,1], row-major. One evaluator serves every region of a bake, paging regions in as asked.
+/// `[0, 1]`, row-major. One evaluator serves every region of a bake, paging regions in as asked.
 pub fn bake_charts(
     eval: &mut Evaluator,
     region: u32,

@@ -45,9 +45,12 @@ pub struct SurfaceIndex<'s> {
 /// Where on the indexed surface a query landed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SurfacePoint {
+    /// Region (distinct base-colour texture) of the nearest triangle, an index into
+    /// [`crate::scene::RenderScene::regions`].
     pub region: u32,
     /// Texture coordinate there (not folded).
     pub uv: [f32; 2],
+    /// Distance from the query point to the surface point, in scene units.
     pub distance: f32,
 }
 
@@ -56,6 +59,8 @@ pub struct SurfacePoint {
 const MAX_CELLS: f64 = (1u64 << 24) as f64;
 
 impl<'s> SurfaceIndex<'s> {
+    /// Indexes every triangle of `scene` in a uniform grid whose cells are about twice a mean
+    /// triangle's side, coarsened until the grid has at most 2²⁴ cells and about 8 per triangle.
     pub fn new(scene: &'s RenderScene) -> SurfaceIndex<'s> {
         let tris = scene.triangle_count().max(1);
         let area: f64 = scene.triangle_areas().iter().map(|&a| a as f64).sum();

@@ -32,6 +32,8 @@ pub enum ImageFormat {
 }
 
 impl ImageFormat {
+    /// The format for `path`'s extension (`.png`, `.exr` or `.atlas`, any case); other extensions
+    /// are refused.
     pub fn from_path(path: &Path) -> Result<Self> {
         match path
             .extension()

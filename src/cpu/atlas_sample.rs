@@ -26,7 +26,7 @@ fn mix(a: [f32; 4], b: [f32; 4], t: f32) -> [f32; 4] {
     std::array::from_fn(|c| a[c] * (1.0 - t) + b[c] * t)
 }
 
-/// colors[dst] = bilinear sample of the resident tile of each sample in `first..first+count`.
+/// `colors[dst]` = bilinear sample of the resident tile of each sample in `first..first+count`.
 pub fn atlas_sample(
     page_table: &[u32],
     texels: &[u32],

@@ -2,7 +2,7 @@
 
 use crate::gpu::kernels::attention_heads::Push;
 
-/// `attention_heads.comp`: with `merge` false, `dst` ([heads][tokens][head_width]) gets the
+/// `attention_heads.comp`: with `merge` false, `dst` (`[heads][tokens][head_width]`) gets the
 /// heads out of `src`'s token-major rows (`[tokens][stride]`, head h at columns
 /// `offset + h·head_width`); with `merge`, `dst`'s rows get them back from `src`, their other
 /// columns untouched.

@@ -83,6 +83,7 @@ pub fn mlp_forward(
     z
 }
 
+/// Logistic sigmoid, `1 / (1 + e^−z)`: maps the MLP's output logits to RGB in (0, 1).
 pub fn sigmoid(z: f32) -> f32 {
     1.0 / (1.0 + (-z).exp())
 }

@@ -2,12 +2,17 @@
 
 use crate::gpu::kernels::{layer_norm_bwd, layer_norm_fwd};
 
-/// The buffers of `layer_norm_fwd.comp`: `x` and `y` are [rows][width], `stats` [rows][2].
+/// The buffers of `layer_norm_fwd.comp`: `x` and `y` are `[rows][width]`, `stats` `[rows][2]`.
 pub struct LayerNormFwd<'a> {
+    /// Input rows, `[rows][width]`.
     pub x: &'a [f32],
+    /// Per-column scale (γ), `[width]`.
     pub weight: &'a [f32],
+    /// Per-column offset (β), `[width]`.
     pub bias: &'a [f32],
+    /// Normalised output, `[rows][width]`.
     pub y: &'a mut [f32],
+    /// Per-row (mean, 1/sqrt(var + eps)) pairs, `[rows][2]`, kept for the backward pass.
     pub stats: &'a mut [f32],
 }
 
@@ -28,13 +33,18 @@ pub fn layer_norm_fwd(b: LayerNormFwd<'_>, push: &layer_norm_fwd::Push) {
     }
 }
 
-/// The buffers of `layer_norm_bwd.comp`: `x`, `dy` and `dx` are [rows][width], `stats` the
-/// forward's [rows][2].
+/// The buffers of `layer_norm_bwd.comp`: `x`, `dy` and `dx` are `[rows][width]`, `stats`
+/// the forward's `[rows][2]`.
 pub struct LayerNormBwd<'a> {
+    /// Forward input rows, `[rows][width]`.
     pub x: &'a [f32],
+    /// Per-column scale (γ) the forward used, `[width]`.
     pub weight: &'a [f32],
+    /// Per-row (mean, 1/sqrt(var + eps)) pairs the forward wrote, `[rows][2]`.
     pub stats: &'a [f32],
+    /// Gradient with respect to the forward output, `[rows][width]`.
     pub dy: &'a [f32],
+    /// Gradient with respect to `x`, `[rows][width]`, overwritten.
     pub dx: &'a mut [f32],
 }
 

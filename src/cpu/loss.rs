@@ -14,15 +14,20 @@ use crate::vgg::weights::VggWeights;
 
 /// The buffers of `content_mse.comp`; `weight` is `None` for the kernel with `MASKED` false.
 pub struct ContentMse<'a> {
+    /// Features of the stylised view at the content tap, `[channels][positions]`.
     pub feat: &'a [f32],
+    /// Content image's features at the same tap, same layout.
     pub target: &'a [f32],
+    /// Per-position weights (the pooled view mask), `[positions]`.
     pub weight: Option<&'a [f32]>,
+    /// Gradient with respect to `feat`, written or added to as `push.accumulate` says.
     pub grad: &'a mut [f32],
+    /// Squared difference per feature, `[channels][positions]`, unweighted.
     pub sq: &'a mut [f32],
 }
 
-/// `content_mse.comp`: grad (+)= scale·w[p]·(feat − target), sq = (feat − target)² over
-/// [n / positions][positions] features.
+/// `content_mse.comp`: `grad (+)= scale·w[p]·(feat − target)`, `sq = (feat − target)²` over
+/// `[n / positions][positions]` features.
 pub fn content_mse(b: ContentMse<'_>, push: &kernels::content_mse::Push) {
     let positions = push.positions as usize;
     for i in 0..push.n as usize {
@@ -33,7 +38,7 @@ pub fn content_mse(b: ContentMse<'_>, push: &kernels::content_mse::Push) {
     }
 }
 
-/// `masked_moments.comp`: (Σw, mean, M2) of each row of [rows][n] values with column weights,
+/// `masked_moments.comp`: (Σw, mean, M2) of each row of `[rows][n]` values with column weights,
 /// two-pass in f64; without weights, the (count, mean, M2) of `reduce_moments.comp`.
 pub fn masked_moments(src: &[f32], weight: Option<&[f32]>, rows: usize, n: usize) -> Vec<[f32; 3]> {
     let w = |i: usize| weight.map_or(1.0, |w| w[i] as f64);
@@ -51,7 +56,7 @@ pub fn masked_moments(src: &[f32], weight: Option<&[f32]>, rows: usize, n: usize
         .collect()
 }
 
-/// The flat [C][mean, std] of (Σw, mean, M2) moments, σ = sqrt(M2 / Σw + eps).
+/// The flat `[C][mean, std]` of (Σw, mean, M2) moments, σ = sqrt(M2 / Σw + eps).
 pub fn mean_std(moments: &[[f32; 3]]) -> Vec<f32> {
     let std = |m: &[f32; 3]| (m[2] as f64 / m[0] as f64 + STD_EPS as f64).sqrt() as f32;
     moments.iter().flat_map(|m| [m[1], std(m)]).collect()
@@ -60,15 +65,20 @@ pub fn mean_std(moments: &[[f32; 3]]) -> Vec<f32> {
 /// The buffers of `style_meanstd_bwd.comp`, with the (Σw, mean, M2) `moments` as triplets;
 /// `weight` is `None` for the kernel with `MASKED` false.
 pub struct StyleMeanstdBwd<'a> {
+    /// Features at the tap, `[channels][pixels]`.
     pub feat: &'a [f32],
+    /// Per-pixel weights (view mask, or a class's share), `[pixels]`.
     pub weight: Option<&'a [f32]>,
+    /// Per-channel (Σw, mean, M2) of `feat` under `weight`, `[channels]`.
     pub moments: &'a [[f32; 3]],
+    /// Style statistics to match, flat `[channels][mean, std]`.
     pub target: &'a [f32],
+    /// Gradient with respect to `feat`, written or added to as `push.accumulate` says.
     pub grad: &'a mut [f32],
 }
 
 /// `style_meanstd_bwd.comp`: grad (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for
-/// [channels][pixels] features, given their `moments` and the flat [C][mean, std] `target`.
+/// `[channels][pixels]` features, given their `moments` and the flat `[C][mean, std]` `target`.
 pub fn style_meanstd_bwd(b: StyleMeanstdBwd<'_>, push: &kernels::style_meanstd_bwd::Push) {
     let (target, pixels) = (b.target, push.pixels as usize);
     for c in 0..push.channels as usize {
@@ -101,7 +111,7 @@ pub fn gram_diff(
     }
 }
 
-/// `mask_features.comp`: out = feat · w[p] over [channels][positions] features.
+/// `mask_features.comp`: `out = feat · w[p]` over `[channels][positions]` features.
 pub fn mask_features(feat: &[f32], weight: &[f32], out: &mut [f32]) {
     for i in 0..feat.len() {
         out[i] = feat[i] * weight[i % weight.len()];
@@ -111,24 +121,34 @@ pub fn mask_features(feat: &[f32], weight: &[f32], out: &mut [f32]) {
 /// An interleaved H×W×3 RGB image.
 #[derive(Clone, Copy)]
 pub struct Rgb<'a> {
+    /// RGB values in 0-1, row-major `[height][width][3]`.
     pub data: &'a [f32],
+    /// Width in pixels.
     pub width: usize,
+    /// Height in pixels.
     pub height: usize,
 }
 
 /// The class ids of z (its width×height) and of the style image (its own size).
 #[derive(Clone, Copy)]
 pub struct Semantics<'a> {
+    /// Class id per pixel of the view z, row-major width×height ([`crate::labels::Class`] ids).
     pub view: &'a [u8],
+    /// Class id per pixel of the style image, row-major at its own size.
     pub style: &'a [u8],
 }
 
 /// The loss terms (weights applied, in f64) and dL/dz.
 pub struct Loss {
+    /// Content term, weight applied.
     pub content: f64,
+    /// Global style term (mean/std or Gram, as `cfg.style` says), weight applied.
     pub style: f64,
+    /// Local semantic style term L_ls (paper Eq. 6), weight applied; 0 without semantics.
     pub semantic: f64,
+    /// Colour term (mean/std of the RGB input), weight applied; 0 when its weight is 0.
     pub colour: f64,
+    /// dL/dz, the total's gradient with respect to the view, interleaved `[height][width][3]`.
     pub grad: Vec<f32>,
 }
 

@@ -2,7 +2,7 @@
 
 use crate::gpu::kernels::matmul_tiled::Push;
 
-/// C[m,n] (+)= op(A)[m,k]·op(B)[k,n] for the kernel's `push` block, with its `TRANS_A` and
+/// `C[m,n] (+)= op(A)[m,k]·op(B)[k,n]` for the kernel's `push` block, with its `TRANS_A` and
 /// `TRANS_B` specialization constants. Each output sums over k in ascending order, the order the
 /// shader's tiles visit k, so float results agree to rounding.
 pub fn matmul_tiled(

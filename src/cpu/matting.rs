@@ -1,8 +1,8 @@
 //! References of the matting Laplacian kernels, `glsl/loss/matting_stats.comp` and
-//! `glsl/loss/matting_lz.comp`, with their loop structure. Images are interleaved [H][W][3].
+//! `glsl/loss/matting_lz.comp`, with their loop structure. Images are interleaved `[H][W][3]`.
 
 /// `matting_stats.comp`: per window centre, the mean of `content` and the inverse M of the
-/// Cholesky factor of its covariance plus `eps`/9, as [H][W][μ 3, M (00, 10, 11, 20, 21, 22)];
+/// Cholesky factor of its covariance plus `eps`/9, as `[H][W][μ 3, M (00, 10, 11, 20, 21, 22)]`;
 /// zeros where the 3×3 window leaves the image.
 pub fn matting_stats(content: &[f32], width: usize, height: usize, eps: f32) -> Vec<f32> {
     let colour = |x: usize, y: usize| -> [f32; 3] {
@@ -53,7 +53,9 @@ pub fn matting_stats(content: &[f32], width: usize, height: usize, eps: f32) -> 
 /// `accumulate` (the kernel's push constants).
 #[derive(Clone, Copy, Debug)]
 pub struct LzWrite {
+    /// Factor on `L z` in the written gradient: 2·weight for the term weight·zᵀLz.
     pub scale: f32,
+    /// Add to `grad`'s current contents instead of overwriting them.
     pub accumulate: bool,
 }
 

@@ -4,7 +4,9 @@ use crate::gpu::kernels::{quick_gelu_bwd, quick_gelu_fwd};
 
 /// The buffers of `quick_gelu_fwd.comp`.
 pub struct QuickGeluFwd<'a> {
+    /// Input values (the first `push.n` are used).
     pub x: &'a [f32],
+    /// Activations, written for the first `push.n` values.
     pub y: &'a mut [f32],
 }
 
@@ -18,8 +20,11 @@ pub fn quick_gelu_fwd(b: QuickGeluFwd<'_>, push: &quick_gelu_fwd::Push) {
 
 /// The buffers of `quick_gelu_bwd.comp`.
 pub struct QuickGeluBwd<'a> {
+    /// Forward input values.
     pub x: &'a [f32],
+    /// Gradient with respect to the forward output.
     pub dy: &'a [f32],
+    /// Gradient with respect to `x`, overwritten for the first `push.n` values.
     pub dx: &'a mut [f32],
 }
 

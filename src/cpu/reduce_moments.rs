@@ -2,6 +2,7 @@
 
 use crate::gpu::kernels::reduce_moments::Push;
 
+/// One running (count, mean, M2) triplet, M2 the sum of squared deviations from the mean.
 pub type Partial = [f32; 3];
 
 fn push(m: Partial, x: f32) -> Partial {
@@ -83,7 +84,7 @@ fn rows_of(n: usize, chunks: usize) -> Push {
     }
 }
 
-/// Per-row (count, mean, M2) of `data` viewed as [rows][n], by the passes the GPU runs.
+/// Per-row (count, mean, M2) of `data` viewed as `[rows][n]`, by the passes the GPU runs.
 pub fn moments(data: &[f32], rows: usize, n: usize, wg: usize, items: usize) -> Vec<Partial> {
     let mut count = n.div_ceil(wg * items);
     let mut cur = vec![[0.0f32; 3]; rows * count];

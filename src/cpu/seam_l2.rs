@@ -2,11 +2,15 @@
 
 use crate::gpu::kernels::seam_l2::Push;
 
-/// The buffers of `seam_l2.comp`: `rgb` and `grad` are [2n][3] (the pairs' first sides, then
-/// their second sides), `sq` is [n].
+/// The buffers of `seam_l2.comp`: `rgb` and `grad` are `[2n][3]` (the pairs' first sides, then
+/// their second sides), `sq` is `[n]`.
 pub struct SeamL2<'a> {
+    /// Field RGB at both sides of every seam pair, `[2n][3]`: all first sides, then all second
+    /// sides.
     pub rgb: &'a [f32],
+    /// Gradient of the seam term with respect to `rgb` (±`scale`·d), same layout, overwritten.
     pub grad: &'a mut [f32],
+    /// Squared colour distance of each pair, `[n]`.
     pub sq: &'a mut [f32],
 }
 

@@ -13,9 +13,11 @@ pub fn seen(row: usize, width: usize, causal: bool) -> usize {
     }
 }
 
-/// The buffers of `softmax_fwd.comp`: `x` and `y` are [rows][width].
+/// The buffers of `softmax_fwd.comp`: `x` and `y` are `[rows][width]`.
 pub struct SoftmaxFwd<'a> {
+    /// Scores, `[rows][width]`.
     pub x: &'a [f32],
+    /// Probabilities, `[rows][width]`; masked columns are 0.
     pub y: &'a mut [f32],
 }
 
@@ -45,10 +47,13 @@ pub fn softmax_fwd(b: SoftmaxFwd<'_>, push: &softmax_fwd::Push) {
 }
 
 /// The buffers of `softmax_bwd.comp`: the forward's output `y`, and `dy`, `dx`, all
-/// [rows][width].
+/// `[rows][width]`.
 pub struct SoftmaxBwd<'a> {
+    /// Forward output probabilities, `[rows][width]`.
     pub y: &'a [f32],
+    /// Gradient with respect to `y`, `[rows][width]`.
     pub dy: &'a [f32],
+    /// Gradient with respect to the forward input `x`, `[rows][width]`, overwritten.
     pub dx: &'a mut [f32],
 }
 

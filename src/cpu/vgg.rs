@@ -8,22 +8,28 @@ use crate::vgg::weights::{ChannelAffine, Conv3x3};
 /// out, `width`×`height` both.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvShape {
+    /// Number of images in the batch.
     pub images: usize,
+    /// Input channels per image.
     pub cin: usize,
+    /// Output channels per image.
     pub cout: usize,
+    /// Width in pixels, the same in and out.
     pub width: usize,
+    /// Height in pixels, the same in and out.
     pub height: usize,
 }
 
 /// What the forward convolution does with its sums, as the kernel's push flags say.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvOut {
+    /// Clamp the sums (bias included) at 0.
     pub relu: bool,
     /// Add into `dst` rather than overwrite it.
     pub accumulate: bool,
 }
 
-/// `conv3x3.comp` forward: zero padding 1, `weight` [cout][cin][3][3], optional bias and ReLU.
+/// `conv3x3.comp` forward: zero padding 1, `weight` `[cout][cin][3][3]`, optional bias and ReLU.
 pub fn conv3x3(
     src: &[f32],
     weight: &[f32],
@@ -187,7 +193,8 @@ pub fn relu_bwd(act: &[f32], grad: &mut [f32]) {
     }
 }
 
-/// `vgg_preprocess_fwd.comp`: interleaved RGB [images][pixels][3] to planar [images][3][pixels].
+/// `vgg_preprocess_fwd.comp`: interleaved RGB `[images][pixels][3]` to planar
+/// `[images][3][pixels]`.
 pub fn vgg_preprocess_fwd(
     rgb: &[f32],
     dst: &mut [f32],
@@ -227,7 +234,10 @@ pub fn vgg_preprocess_bwd(
 /// The outputs of every stage of the network on one image, as `vgg::net::Network` keeps them:
 /// `outputs[s]` is stage `s`'s output with its (channels, width, height).
 pub struct Trace {
+    /// Preprocessed network input (ImageNet-normalised BGR or RGB, as the weights want), planar
+    /// `[3][height][width]`.
     pub input: Vec<f32>,
+    /// Each stage's output, planar `[channels][height][width]`, with (channels, width, height).
     pub outputs: Vec<(Vec<f32>, usize, usize, usize)>,
 }
 

@@ -12,8 +12,12 @@ use crate::gpu::Context;
 /// What a buffer is for; the named constructors cover the uses the engine has.
 #[derive(Clone, Copy, Debug)]
 pub struct BufferDesc {
+    /// Size in bytes; `Buffer::new` refuses 0.
     pub size: u64,
+    /// Vulkan usages the buffer is created with (storage, transfer source or destination, uniform).
     pub usage: vk::BufferUsageFlags,
+    /// Where the memory lives: device-local, host-to-device (staging, uniform) or device-to-host
+    /// (readback).
     pub location: MemoryLocation,
 }
 
@@ -73,12 +77,16 @@ pub(crate) struct BufferMemory {
     name: String,
 }
 
+/// A Vulkan buffer with its own memory, freed on drop once no pending submission records it.
+/// Buffers made on one [`Context`] can be used only with that context.
 pub struct Buffer {
     memory: Arc<BufferMemory>,
     desc: BufferDesc,
 }
 
 impl Buffer {
+    /// Creates a buffer of `desc.size` bytes (not zeroed) and binds freshly allocated memory to it;
+    /// `name` labels allocator reports and error messages.
     pub fn new(ctx: &Arc<Context>, name: &str, desc: BufferDesc) -> Result<Buffer> {
         if desc.size == 0 {
             return Err(Error::InvalidInput(format!("buffer {name}: size 0")));
@@ -132,22 +140,27 @@ impl Buffer {
         })
     }
 
+    /// Raw Vulkan handle, valid while this buffer or a submission recording it is alive.
     pub fn raw(&self) -> vk::Buffer {
         self.memory.raw
     }
 
+    /// Size in bytes, as asked for in the description.
     pub fn size(&self) -> u64 {
         self.desc.size
     }
 
+    /// Description the buffer was created from.
     pub fn desc(&self) -> &BufferDesc {
         &self.desc
     }
 
+    /// Name given at creation, used in allocator reports and error messages.
     pub fn name(&self) -> &str {
         &self.memory.name
     }
 
+    /// Context whose device owns the buffer.
     pub fn context(&self) -> &Arc<Context> {
         &self.memory.ctx
     }

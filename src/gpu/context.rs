@@ -25,6 +25,8 @@ pub struct ContextOptions {
 }
 
 impl ContextOptions {
+    /// Options from the environment: `STYLECITY_VALIDATION` and `STYLECITY_PROFILE` are on when
+    /// set to anything but empty or `0`; a non-empty `STYLECITY_DEVICE` picks the device.
     pub fn from_env() -> Self {
         let on = |name| {
             std::env::var(name)
@@ -44,11 +46,17 @@ impl ContextOptions {
 /// Optional device features that kernels may need; each is enabled when the device has it.
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct Features {
+    /// 16-bit float arithmetic in shaders (SPIR-V `Float16`).
     pub shader_float16: bool,
+    /// 8-bit integer arithmetic in shaders (SPIR-V `Int8`).
     pub shader_int8: bool,
+    /// 16-bit loads and stores in storage buffers (`StorageBuffer16BitAccess`).
     pub storage_buffer_16bit: bool,
+    /// 8-bit loads and stores in storage buffers (`StorageBuffer8BitAccess`).
     pub storage_buffer_8bit: bool,
+    /// `atomicAdd` on f32 in storage buffers (`VK_EXT_shader_atomic_float`).
     pub float32_atomic_add: bool,
+    /// Timestamp queries on the chosen queue, which the profiler needs.
     pub timestamps: bool,
     /// Vulkan 1.3 dynamic rendering, which the graphics pipelines draw with.
     pub dynamic_rendering: bool,
@@ -59,25 +67,46 @@ pub struct Features {
 /// The facts about a device that decide what kernels can do, as `stylecity info` prints them.
 #[derive(Clone, Debug, Serialize)]
 pub struct DeviceInfo {
+    /// Position of the device in the loader's enumeration; `STYLECITY_DEVICE` can name it by this.
     pub index: usize,
+    /// Device name as the driver reports it.
     pub name: String,
+    /// Device type: `discrete`, `integrated`, `virtual`, `cpu` or `other`.
     pub device_type: String,
+    /// PCI vendor id (0x10de NVIDIA, 0x1002 AMD, 0x8086 Intel, 0x10005 Mesa for lavapipe).
     pub vendor_id: u32,
+    /// Vendor-specific device id.
     pub device_id: u32,
+    /// Highest Vulkan version the device supports, as `major.minor.patch`.
     pub api_version: String,
+    /// Driver name (Vulkan 1.2 driver properties), e.g. `llvmpipe` or `NVIDIA`.
     pub driver_name: String,
+    /// Driver version and build text, free-form as the driver gives it.
     pub driver_info: String,
+    /// Invocations per subgroup (warp or wavefront width).
     pub subgroup_size: u32,
+    /// Largest workgroup-shared memory a compute kernel may declare, in bytes.
     pub max_shared_memory_bytes: u32,
+    /// Largest storage-buffer range one descriptor may bind, in bytes; larger tensors are bound
+    /// in windows.
     pub max_storage_buffer_range: u64,
+    /// Largest uniform-buffer range one descriptor may bind, in bytes.
     pub max_uniform_buffer_range: u64,
+    /// Alignment in bytes that a storage-buffer binding's offset must have.
     pub min_storage_buffer_offset_alignment: u64,
+    /// Largest push-constant block, in bytes.
     pub max_push_constants_bytes: u32,
+    /// Most invocations one compute workgroup may have.
     pub max_workgroup_invocations: u32,
+    /// Most invocations per workgroup along x, y and z.
     pub max_workgroup_size: [u32; 3],
+    /// Most workgroups one dispatch may launch along x, y and z.
     pub max_workgroup_count: [u32; 3],
+    /// Size of each memory heap, in bytes, in the device's heap order.
     pub heap_sizes_bytes: Vec<u64>,
+    /// Nanoseconds per timestamp tick.
     pub timestamp_period_ns: f32,
+    /// Optional features found on the device and enabled.
     pub features: Features,
 }
 
@@ -96,6 +125,8 @@ enum Sync2 {
 /// Numbers contexts in the order they are opened, so that a resource can name the one it belongs to.
 static NEXT_CONTEXT_ID: AtomicU64 = AtomicU64::new(1);
 
+/// The Vulkan instance, device, its one graphics+compute queue and the memory allocator.
+/// Every resource holds an `Arc<Context>`, so the device outlives everything made on it.
 pub struct Context {
     id: u64,
     _entry: ash::Entry,
@@ -188,6 +219,9 @@ impl Context {
         Self::with_options(ContextOptions::from_env())
     }
 
+    /// Opens the context with the given options: loads the Vulkan loader (1.2 or newer), picks a
+    /// device (the named one, else the first discrete GPU, then integrated, virtual, CPU) and
+    /// creates the device with every optional feature it has.
     pub fn with_options(options: ContextOptions) -> Result<Arc<Context>> {
         // SAFETY: loading the system Vulkan loader; the Entry lives as long as the Context.
         let entry = unsafe { ash::Entry::load() }.map_err(|e| Error::Loader(e.to_string()))?;
@@ -326,26 +360,32 @@ impl Context {
         })
     }
 
+    /// Logical device, for raw Vulkan calls.
     pub fn device(&self) -> &ash::Device {
         &self.device
     }
 
+    /// Vulkan instance the device was created from.
     pub fn instance(&self) -> &ash::Instance {
         &self.instance
     }
 
+    /// Physical device chosen at open.
     pub fn physical_device(&self) -> vk::PhysicalDevice {
         self.physical_device
     }
 
+    /// Queue family of the one queue all work is submitted to (graphics and compute).
     pub fn queue_family(&self) -> u32 {
         self.queue_family
     }
 
+    /// Facts about the chosen device, as `stylecity info` prints them.
     pub fn info(&self) -> &DeviceInfo {
         &self.info
     }
 
+    /// Optional features enabled on the device.
     pub fn features(&self) -> &Features {
         &self.info.features
     }
@@ -364,10 +404,13 @@ impl Context {
             .unwrap_or_default()
     }
 
+    /// Whether the Khronos validation layer is loaded and its errors are being counted.
     pub fn validation_enabled(&self) -> bool {
         self.debug.is_some()
     }
 
+    /// Kernel timing profiler; it records only when `STYLECITY_PROFILE` was set and the queue
+    /// has timestamps.
     pub fn profiler(&self) -> &Profiler {
         &self.profiler
     }

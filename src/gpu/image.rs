@@ -9,11 +9,17 @@ use gpu_allocator::MemoryLocation;
 use crate::error::{Error, Result, VkResultExt};
 use crate::gpu::Context;
 
+/// Size, format and usages of a 2D image with one mip level and one layer.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageDesc {
+    /// Width in texels.
     pub width: u32,
+    /// Height in texels.
     pub height: u32,
+    /// Texel format; `Image::new` accepts only those the engine uses (R8, RGBA8, R32, RG32F,
+    /// RGBA16F, RGBA32F and D32 depth).
     pub format: vk::Format,
+    /// Vulkan usages (colour attachment, sampled, transfer source or destination).
     pub usage: vk::ImageUsageFlags,
 }
 
@@ -73,6 +79,7 @@ pub(crate) struct ImageMemory {
     name: String,
 }
 
+/// A 2D device-local image with its view, freed on drop once no pending submission records it.
 pub struct Image {
     memory: Arc<ImageMemory>,
     desc: ImageDesc,
@@ -80,6 +87,8 @@ pub struct Image {
 }
 
 impl Image {
+    /// Creates the image in optimal tiling and `UNDEFINED` layout, with device-local memory and a
+    /// full-range view; refuses an empty extent and unsupported formats.
     pub fn new(ctx: &Arc<Context>, name: &str, desc: ImageDesc) -> Result<Image> {
         let texel = texel_bytes(desc.format).ok_or_else(|| {
             Error::Unsupported(format!(
@@ -165,18 +174,22 @@ impl Image {
         })
     }
 
+    /// Raw Vulkan image handle.
     pub fn raw(&self) -> vk::Image {
         self.memory.raw
     }
 
+    /// View over the whole image (colour, or depth for `D32_SFLOAT`).
     pub fn view(&self) -> vk::ImageView {
         self.memory.view
     }
 
+    /// Name given at creation, used in allocator reports and error messages.
     pub fn name(&self) -> &str {
         &self.memory.name
     }
 
+    /// Context whose device owns the image.
     pub fn context(&self) -> &Arc<Context> {
         &self.memory.ctx
     }
@@ -191,6 +204,7 @@ impl Image {
         ctx.check_owner("image", self.name(), self.context())
     }
 
+    /// Description the image was created from.
     pub fn desc(&self) -> &ImageDesc {
         &self.desc
     }

@@ -7,34 +7,47 @@ use crate::gpu::{Binding, Pipeline, Recorder};
 /// The pipeline stage a shader runs in.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
+    /// A compute shader (`.comp`), run by dispatches.
     Compute,
+    /// A vertex shader (`.vert`) of a graphics pipeline.
     Vertex,
+    /// A fragment shader (`.frag`) of a graphics pipeline.
     Fragment,
 }
 
 /// The kind of resource a binding expects.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BindingKind {
+    /// A storage buffer (`buffer` block), read and/or written.
     StorageBuffer,
+    /// A uniform buffer (`uniform` block), read only.
     UniformBuffer,
+    /// A storage image (`image2D` and kin), loaded and/or stored.
     StorageImage,
+    /// A sampled image without a sampler (`texture2D`).
     SampledImage,
+    /// A combined image sampler (`sampler2D`).
     CombinedImageSampler,
 }
 
 /// How the shader touches a binding; the recorder derives its barriers from this.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Access {
+    /// Declared `readonly`: the dispatch only reads it.
     ReadOnly,
+    /// Declared `writeonly`: the dispatch only writes it.
     WriteOnly,
+    /// Neither qualifier: the dispatch may read and write it.
     ReadWrite,
 }
 
 impl Access {
+    /// Whether the shader may read the binding (anything but `WriteOnly`).
     pub fn reads(self) -> bool {
         self != Access::WriteOnly
     }
 
+    /// Whether the shader may write the binding (anything but `ReadOnly`).
     pub fn writes(self) -> bool {
         self != Access::ReadOnly
     }
@@ -43,17 +56,22 @@ impl Access {
 /// One descriptor binding in set 0.
 #[derive(Clone, Copy, Debug)]
 pub struct BindingInfo {
+    /// Binding number in descriptor set 0 (`layout(binding = N)`).
     pub binding: u32,
     /// The GLSL block name, used in error messages.
     pub name: &'static str,
+    /// Kind of descriptor the shader declares there.
     pub kind: BindingKind,
+    /// How the shader touches it, from its `readonly` / `writeonly` qualifiers.
     pub access: Access,
 }
 
 /// A specialization constant the shader declares.
 #[derive(Clone, Copy, Debug)]
 pub struct SpecConstantInfo {
+    /// Specialization constant id (`layout(constant_id = N)`).
     pub id: u32,
+    /// GLSL name of the constant, or `local_size_x`/`_y`/`_z` for a workgroup-size constant.
     pub name: &'static str,
 }
 
@@ -62,15 +80,19 @@ pub struct SpecConstantInfo {
 pub struct KernelInfo {
     /// Path under `glsl/` without the extension, e.g. `linalg/matmul_tiled`.
     pub name: &'static str,
+    /// Stage the shader runs in.
     pub stage: Stage,
     /// Bindings sorted by binding number.
     pub bindings: &'static [BindingInfo],
+    /// Size of the push-constant block in bytes; 0 when the shader declares none.
     pub push_constant_size: usize,
     /// The workgroup size the shader declares; specialization may override it.
     pub workgroup_size: [u32; 3],
+    /// Specialization constants sorted by id.
     pub spec_constants: &'static [SpecConstantInfo],
     /// Optional SPIR-V capabilities the device must support.
     pub capabilities: &'static [&'static str],
+    /// SPIR-V module as 32-bit words, embedded at build time.
     pub spirv: &'static [u32],
 }
 
@@ -110,10 +132,13 @@ impl KernelInfo {
 /// }
 /// ```
 pub trait KernelBindings<'a> {
+    /// Kernel the bindings belong to; [`Recorder::run`] refuses a pipeline built from another.
     const KERNEL: &'static KernelInfo;
+    /// Kernel's push-constant block (`()` when it has none), laid out at the SPIR-V offsets.
     type Push: bytemuck::NoUninit;
     /// The bindings in binding order, as [`Recorder::dispatch`] takes them.
     type Slots: AsRef<[Binding<'a>]>;
+    /// Gathers the named fields into [`Self::Slots`], the form [`Recorder::dispatch`] takes.
     fn slots(&self) -> Self::Slots;
 }
 

@@ -11,15 +11,19 @@ use crate::gpu::Context;
 /// A specialization constant value, given by the name the shader declares it with.
 #[derive(Clone, Copy, Debug)]
 pub struct Spec {
+    /// Constant name as declared in GLSL (`local_size_x`/`_y`/`_z` set the workgroup size).
     pub name: &'static str,
+    /// Raw 32 bits of the value: a u32, a bool as 0 or 1, or an f32's bit pattern.
     pub bits: u32,
 }
 
 impl Spec {
+    /// An unsigned integer constant (workgroup sizes, tile sizes, item counts).
     pub fn u32(name: &'static str, value: u32) -> Spec {
         Spec { name, bits: value }
     }
 
+    /// A boolean constant, passed as 0 or 1.
     pub fn bool(name: &'static str, value: bool) -> Spec {
         Spec {
             name,
@@ -27,6 +31,7 @@ impl Spec {
         }
     }
 
+    /// A float constant, passed by its bit pattern.
     pub fn f32(name: &'static str, value: f32) -> Spec {
         Spec {
             name,
@@ -44,6 +49,8 @@ pub(crate) struct PipelineObjects {
     raw: vk::Pipeline,
 }
 
+/// A compute or graphics pipeline with its descriptor-set and push-constant layouts, freed on
+/// drop once no pending submission binds it.
 pub struct Pipeline {
     objects: Arc<PipelineObjects>,
     /// The compute kernel, or the vertex shader of a graphics pipeline.
@@ -237,6 +244,7 @@ impl Pipeline {
         })
     }
 
+    /// Reflected kernel it was built from (the vertex shader for a graphics pipeline).
     pub fn info(&self) -> &'static KernelInfo {
         self.info
     }
@@ -246,10 +254,12 @@ impl Pipeline {
         self.workgroup_size
     }
 
+    /// Raw Vulkan pipeline handle.
     pub fn raw(&self) -> vk::Pipeline {
         self.objects.raw
     }
 
+    /// Pipeline layout: descriptor set 0 and the push-constant range.
     pub fn layout(&self) -> vk::PipelineLayout {
         self.objects.layout
     }
@@ -258,6 +268,7 @@ impl Pipeline {
         self.objects.set_layout
     }
 
+    /// Context whose device owns the pipeline.
     pub fn context(&self) -> &Arc<Context> {
         &self.objects.ctx
     }
@@ -290,8 +301,11 @@ impl Pipeline {
 /// One vertex attribute of the single interleaved vertex buffer a graphics pipeline reads.
 #[derive(Clone, Copy, Debug)]
 pub struct VertexAttribute {
+    /// Shader input location (`layout(location = N) in`).
     pub location: u32,
+    /// Attribute format, e.g. `R32G32B32_SFLOAT` for a vec3.
     pub format: vk::Format,
+    /// Byte offset of the attribute inside one vertex.
     pub offset: u32,
 }
 
@@ -299,16 +313,22 @@ pub struct VertexAttribute {
 /// windings and open surfaces) with a less-than depth test that writes depth.
 #[derive(Clone, Copy, Debug)]
 pub struct GraphicsDesc<'a> {
+    /// Bytes from one vertex to the next in the vertex buffer.
     pub vertex_stride: u32,
+    /// Attributes read from each vertex; together they must feed every vertex-shader input.
     pub attributes: &'a [VertexAttribute],
+    /// Formats of the colour attachments, in fragment-output location order.
     pub color_formats: &'a [vk::Format],
+    /// Depth attachment format; `None` draws without a depth test.
     pub depth_format: Option<vk::Format>,
 }
 
 /// The attachment formats a graphics pipeline was built for; draws are checked against them.
 #[derive(Clone, Debug)]
 pub struct GraphicsTargets {
+    /// Formats of the colour attachments, in fragment-output location order.
     pub color_formats: Vec<vk::Format>,
+    /// Depth attachment format; `None` when the pipeline has no depth test.
     pub depth_format: Option<vk::Format>,
 }
 

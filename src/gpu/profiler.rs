@@ -8,9 +8,13 @@ use std::time::Duration;
 /// Totals for one kernel (or copy) name.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct KernelStat {
+    /// Number of timed commands with this name.
     pub calls: u64,
+    /// GPU time summed over all calls, in nanoseconds.
     pub total_ns: f64,
+    /// Shortest single call, in nanoseconds.
     pub min_ns: f64,
+    /// Longest single call, in nanoseconds.
     pub max_ns: f64,
 }
 
@@ -38,6 +42,7 @@ impl Profiler {
         }
     }
 
+    /// Whether commands are being timed (profiling asked for and the queue has timestamps).
     pub fn enabled(&self) -> bool {
         self.enabled
     }
@@ -72,6 +77,7 @@ impl Profiler {
         v
     }
 
+    /// Forgets every total gathered so far, so that a later table covers only what follows.
     pub fn reset(&self) {
         *self.lock() = Totals::default();
     }

@@ -52,10 +52,12 @@ impl Buffer {
 }
 
 impl Binding<'_> {
+    /// Start of the bound window, in bytes from the start of the buffer.
     pub fn offset(&self) -> u64 {
         self.offset
     }
 
+    /// Length of the bound window, in bytes.
     pub fn range(&self) -> u64 {
         self.range
     }
@@ -162,7 +164,9 @@ impl FramePool {
 /// A render target of [`Recorder::draw`] and the value it is cleared to.
 #[derive(Clone, Copy)]
 pub struct Attachment<'a> {
+    /// Image drawn into; its format must match the pipeline's target at this position.
     pub image: &'a Image,
+    /// Value the attachment is cleared to before drawing (colour, or depth for the depth target).
     pub clear: vk::ClearValue,
 }
 
@@ -170,10 +174,15 @@ pub struct Attachment<'a> {
 /// `vertices`, with the push constants `push` (the pipeline's block size exactly).
 #[derive(Clone, Copy)]
 pub struct DrawCall<'a> {
+    /// Vertex buffer, bound whole at offset 0; it needs `VERTEX_BUFFER` usage.
     pub vertices: &'a Buffer,
+    /// Index buffer of u32 indices; it needs `INDEX_BUFFER` usage.
     pub indices: &'a Buffer,
+    /// First index to read, counted in indices (not bytes).
     pub first_index: u32,
+    /// Number of indices to draw (three per triangle).
     pub index_count: u32,
+    /// Push-constant bytes, exactly the size of the pipeline's block.
     pub push: &'a [u8],
 }
 
@@ -350,6 +359,7 @@ impl Context {
 }
 
 impl Recorder<'_> {
+    /// Context the recording is for; everything recorded must have been made on it.
     pub fn context(&self) -> &Arc<Context> {
         self.ctx
     }
@@ -678,6 +688,8 @@ impl Recorder<'_> {
         self.dispatch(pipeline, bindings, push, groups)
     }
 
+    /// Records a copy of `size` bytes from byte `src_offset` of `src` to byte `dst_offset` of
+    /// `dst`, with the barriers the ranges need; a size of 0 records nothing.
     pub fn copy_buffer(
         &mut self,
         src: &Buffer,

@@ -23,12 +23,17 @@ const STYLE_SIDE: u32 = 512;
 
 /// What a run leaves for its report.
 pub struct Run<'a> {
+    /// Settings of the run: the loss weights beside the curves, the patch-bank crops, and the
+    /// full dump at the end.
     pub cfg: &'a StylizeConfig,
+    /// Run's summary figures and stage times.
     pub report: &'a StylizeReport,
     /// The loss histories, and the view each step trained on.
     pub state: &'a State,
     /// The plan those views are from (their levels).
     pub views: &'a ViewPlan,
+    /// Style image at full size; the report shows it scaled to a long side of 512 pixels and cuts
+    /// the patch bank's crops from it.
     pub style: &'a image::RgbImage,
 }
 

@@ -18,7 +18,9 @@ use crate::vgg::weights::{ChannelAffine, VggWeights};
 /// One step of the network: a conv (index into `VggWeights::convs`) with its ReLU, or a pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
+    /// A 3×3 convolution, index into `VggWeights::convs`, followed by its ReLU.
     Conv(usize),
+    /// A 2×2 stride-2 max-pool, halving width and height (odd rows and columns dropped).
     Pool,
 }
 
@@ -52,15 +54,22 @@ pub enum Tap {
     /// weights' input space, planar like the other taps): the colour term's "features". No
     /// stage outputs it, so it is not among [`Tap::ALL`], the taps a user names.
     Input,
+    /// `relu1_1`: 64 channels at full resolution.
     Relu1_1,
+    /// `relu2_1`: 128 channels at 1/2 resolution.
     Relu2_1,
+    /// `relu3_1`: 256 channels at 1/4 resolution.
     Relu3_1,
+    /// `relu4_1`: 512 channels at 1/8 resolution.
     Relu4_1,
+    /// `relu5_1`: 512 channels at 1/16 resolution.
     Relu5_1,
+    /// `relu4_2`: 512 channels at 1/8 resolution; the default content tap (the paper's l_c).
     Relu4_2,
 }
 
 impl Tap {
+    /// The taps a user can name, in this order; [`Tap::Input`] is not among them.
     pub const ALL: [Tap; 6] = [
         Tap::Relu1_1,
         Tap::Relu2_1,
@@ -70,6 +79,7 @@ impl Tap {
         Tap::Relu4_2,
     ];
 
+    /// Lower-case name as users write it (`relu4_2`), or `input` for [`Tap::Input`].
     pub fn name(self) -> &'static str {
         match self {
             Tap::Input => "input",
@@ -178,6 +188,8 @@ pub fn conv_flops(weights: &VggWeights, width: u32, height: u32, stages: usize) 
 }
 
 impl Network {
+    /// Uploads the first 13 convolutions of `weights` (up to conv5_1) in the kernels' packed
+    /// layouts: forward, flipped for the input gradient, and padded biases.
     pub fn new(ctx: &Arc<Context>, weights: &VggWeights) -> Result<Self> {
         let mut convs = Vec::new();
         let mut widest = 0;
@@ -203,12 +215,13 @@ impl Network {
         })
     }
 
+    /// Context whose device holds the weights.
     pub fn context(&self) -> &Arc<Context> {
         &self.ctx
     }
 
     /// Runs one interleaved RGB (0-1) image of `width`×`height` as given and reads back the
-    /// requested taps, planar [C][H][W], in the order asked.
+    /// requested taps, planar `[C][H][W]`, in the order asked.
     pub fn features(
         &self,
         rgb: &[f32],
@@ -383,8 +396,11 @@ impl Network {
 
 /// One batch's device buffers for the network at one image size.
 pub struct Activations {
+    /// Number of images in the batch.
     pub images: u32,
+    /// Width of each input image in pixels.
     pub width: u32,
+    /// Height of each input image in pixels.
     pub height: u32,
     rgb: Buffer,
     input: Buffer,
@@ -497,7 +513,7 @@ impl Activations {
         }
     }
 
-    /// The interleaved RGB (0-1) input, [images][height][width][3].
+    /// The interleaved RGB (0-1) input, `[images][height][width][3]`.
     pub fn rgb(&self) -> &Buffer {
         &self.rgb
     }
@@ -517,7 +533,7 @@ impl Activations {
         Ok(tap.stage())
     }
 
-    /// A tap's features, planar [images][C][H][W].
+    /// A tap's features, planar `[images][C][H][W]`.
     pub fn tap(&self, tap: Tap) -> Result<&Buffer> {
         Ok(match self.check_tap(tap)? {
             Some(s) => &self.outputs[s],
@@ -536,6 +552,7 @@ impl Activations {
         Ok(s.map_or(&self.grad_input, |s| &self.grads[s]))
     }
 
+    /// Shape of a tap's features in these activations (3 channels at full size for the input).
     pub fn shape(&self, tap: Tap) -> Result<Shape> {
         Ok(match self.check_tap(tap)? {
             Some(s) => self.shapes[s],

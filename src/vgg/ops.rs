@@ -15,13 +15,14 @@ use crate::vgg::weights::ChannelAffine;
 /// `stylecity --profile vgg features` on a 128² image under lavapipe, 4 px × 8 channels took
 /// 1.75 s of conv time; 8×8 3.5 s, 4×16 2.8 s, 2×16 3.8 s and 2×8 5.5 s (larger blocks spill).
 pub const CONV_PX: u32 = 4;
+/// Vec4 groups of output channels per conv invocation: 2, so 8 channels (see [`CONV_PX`]).
 pub const CONV_OCV: u32 = 2;
 /// Output channels one conv workgroup covers; weights and biases are padded to a multiple.
 pub const CONV_CHANNEL_BLOCK: usize = 4 * CONV_OCV as usize;
 const CONV_WORKGROUP: u32 = 64;
 const ELEMENTWISE_WORKGROUP: u32 = 256;
 
-/// Re-lays `weight` [cout][cin][3][3] as the kernel reads it: [cout_padded/4][cin][9] vec4s,
+/// Re-lays `weight` `[cout][cin][3][3]` as the kernel reads it: `[cout_padded/4][cin][9]` vec4s,
 /// zero-padded to whole channel blocks.
 pub fn pack_conv_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
     let padded = cout.div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK;
@@ -37,7 +38,7 @@ pub fn pack_conv_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
 }
 
 /// The weights of the input-gradient convolution: dL/dx = conv(dL/dy, W') with
-/// W'[ci][co][ky][kx] = W[co][ci][2−ky][2−kx] (transposed channels, flipped taps), packed.
+/// `W'[ci][co][ky][kx] = W[co][ci][2−ky][2−kx]` (transposed channels, flipped taps), packed.
 pub fn pack_conv_input_grad(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
     let mut flipped = vec![0.0; weight.len()];
     for co in 0..cout {
@@ -63,21 +64,28 @@ pub fn pack_bias(bias: &[f32]) -> Vec<f32> {
 /// The shape of one planar batch: `images` × `channels` × `height` × `width`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shape {
+    /// Images in the batch.
     pub images: u32,
+    /// Channels per image.
     pub channels: u32,
+    /// Width in pixels.
     pub width: u32,
+    /// Height in pixels.
     pub height: u32,
 }
 
 impl Shape {
+    /// Number of f32 values in the batch.
     pub fn len(&self) -> usize {
         self.images as usize * self.channels as usize * self.width as usize * self.height as usize
     }
 
+    /// Whether the batch holds no values (some dimension is 0).
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
+    /// Size of the batch in bytes (4 per f32).
     pub fn bytes(&self) -> u64 {
         self.len() as u64 * 4
     }
@@ -143,6 +151,8 @@ pub(crate) fn need(what: &str, binding: Binding<'_>, bytes: u64) -> Result<()> {
 }
 
 impl VggKernels {
+    /// Builds the pipelines of every VGG kernel: the conv with and without ReLU, the max-pool
+    /// forward and backward, the ReLU backward and the two preprocesses.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let conv = |relu| {
             Pipeline::compute(
@@ -288,7 +298,7 @@ impl VggKernels {
         elementwise(rec, &self.relu_bwd, b, &relu_bwd::Push { n: n as u32 }, n)
     }
 
-    /// Interleaved RGB 0-1 [images][pixels][3] → planar network input [images][3][pixels].
+    /// Interleaved RGB 0-1 `[images][pixels][3]` → planar network input `[images][3][pixels]`.
     pub fn preprocess_fwd(
         &self,
         rec: &mut Recorder<'_>,

@@ -33,9 +33,13 @@ const MAX_GLOBAL_LINE: usize = 256;
 /// The element types of the storages this reader understands.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DType {
+    /// `torch.uint8` (`ByteStorage`), one byte per element.
     U8,
+    /// `torch.float16` (`HalfStorage`), IEEE half precision.
     F16,
+    /// `torch.float32` (`FloatStorage`).
     F32,
+    /// `torch.float64` (`DoubleStorage`).
     F64,
 }
 
@@ -70,14 +74,17 @@ pub struct Tensor {
 }
 
 impl Tensor {
+    /// Element type of the tensor's storage.
     pub fn dtype(&self) -> DType {
         self.dtype
     }
 
+    /// Size of each dimension, outermost first; empty for a scalar.
     pub fn shape(&self) -> &[usize] {
         &self.shape
     }
 
+    /// Number of elements (the product of the shape).
     pub fn numel(&self) -> usize {
         self.data.len() / self.dtype.size()
     }

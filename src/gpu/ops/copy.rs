@@ -13,6 +13,7 @@ pub struct Copy {
 const MAX_GROUPS: u32 = 4096;
 
 impl Copy {
+    /// Builds the copy pipeline (256 invocations per workgroup).
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(Copy {
             pipeline: Pipeline::compute(ctx, &kernels::COPY, &[Spec::u32("local_size_x", 256)])?,

@@ -12,7 +12,7 @@ pub struct MatmulTiled {
 
 impl MatmulTiled {
     /// 16×16 threads with 4×4 outputs each: a 64×64 block of C per workgroup, 8 KiB of shared
-    /// tiles. `trans_a`: A is stored as [K,M]; `trans_b`: B is stored as [N,K].
+    /// tiles. `trans_a`: A is stored as `[K, M]`; `trans_b`: B is stored as `[N, K]`.
     pub fn new(ctx: &Arc<Context>, trans_a: bool, trans_b: bool) -> Result<Self> {
         Self::with_tiles(ctx, trans_a, trans_b, 16)
     }
@@ -43,7 +43,7 @@ impl MatmulTiled {
         })
     }
 
-    /// Records C[m,n] = op(A)[m,k]·op(B)[k,n], or C += … when `push.accumulate` is 1. Each
+    /// Records `C[m,n] = op(A)[m,k]·op(B)[k,n]`, or `C += …` when `push.accumulate` is 1. Each
     /// binding must cover its matrix.
     pub fn run(
         &self,

@@ -1,10 +1,14 @@
+//! Per-row count, mean and variance on the GPU: each pass folds [`PER_GROUP`] items per
+//! workgroup into one (count, mean, M2) partial, and passes repeat until one partial per row
+//! is left.
+
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{self, reduce_moments};
 use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
-/// `glsl/reduce/reduce_moments.comp`: per-row count, mean and variance of a [rows][n] f32 array,
+/// `glsl/reduce/reduce_moments.comp`: per-row count, mean and variance of a `[rows][n]` f32 array,
 /// in as many passes as it takes, over buffers of any size (bound in windows when they exceed
 /// the device's storage range).
 pub struct ReduceMoments {
@@ -12,7 +16,9 @@ pub struct ReduceMoments {
     partials: Pipeline,
 }
 
+/// Invocations per workgroup (`local_size_x`).
 pub const WORKGROUP: u32 = 256;
+/// Values each invocation folds before the workgroup combines them (`ITEMS`).
 pub const ITEMS: u32 = 4;
 /// Items one workgroup reduces to one partial.
 pub const PER_GROUP: u32 = WORKGROUP * ITEMS;
@@ -20,7 +26,9 @@ pub const PER_GROUP: u32 = WORKGROUP * ITEMS;
 /// The moments of one row.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Moments {
+    /// Number of values reduced in the row.
     pub count: f64,
+    /// Arithmetic mean of the row's values.
     pub mean: f64,
     /// Population variance (M2 / count).
     pub variance: f64,
@@ -43,12 +51,15 @@ impl Moments {
             .collect()
     }
 
+    /// Sum of the row's values, recovered as mean × count.
     pub fn sum(&self) -> f64 {
         self.mean * self.count
     }
 }
 
 impl ReduceMoments {
+    /// Builds the two pipelines: one that reads raw f32 values and one that merges
+    /// (count, mean, M2) partials.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let make = |partials| {
             Pipeline::compute(
