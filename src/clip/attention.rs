@@ -25,7 +25,9 @@ pub struct Attention {
 /// `out_proj` `[width, width]`.
 #[derive(Clone, Copy)]
 pub struct AttentionWeights<'a> {
+    /// Q, K and V projections stacked: weight `[3·width, width]`, bias `[3·width]`.
     pub in_proj: LinearView<'a>,
+    /// Output projection: weight `[width, width]`, bias `[width]`.
     pub out_proj: LinearView<'a>,
 }
 
@@ -103,6 +105,8 @@ impl AttentionState {
 }
 
 impl Attention {
+    /// Builds the pipelines: the linear layers, the Aᵀ·B matmul, the heads split and merge
+    /// and the softmax.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let heads = |merge| {
             Pipeline::compute(

@@ -16,15 +16,20 @@ use crate::vgg::ops::{elementwise, need};
 /// A layer norm's scale and shift on the GPU, each `[width]`.
 #[derive(Clone, Copy)]
 pub struct NormView<'a> {
+    /// Per-feature scale γ, `[width]` f32.
     pub weight: Binding<'a>,
+    /// Per-feature shift β, `[width]` f32.
     pub bias: Binding<'a>,
 }
 
 /// One block's weights on the GPU, as `clip::weights::Block` holds them.
 #[derive(Clone, Copy)]
 pub struct BlockWeights<'a> {
+    /// Layer norm before the attention half.
     pub ln_1: NormView<'a>,
+    /// The attention sublayer's Q/K/V and output projections.
     pub attn: AttentionWeights<'a>,
+    /// Layer norm before the MLP half.
     pub ln_2: NormView<'a>,
     /// `[4·width, width]`.
     pub fc: LinearView<'a>,
@@ -39,6 +44,8 @@ pub struct NormBuffers {
 }
 
 impl NormBuffers {
+    /// Uploads a host-side layer norm into two new buffers, `"{name} weight"` and
+    /// `"{name} bias"`.
     pub fn upload(ctx: &Arc<Context>, name: &str, n: &Norm) -> Result<Self> {
         Ok(NormBuffers {
             weight: ctx.buffer_from(&format!("{name} weight"), &n.weight)?,
@@ -46,6 +53,7 @@ impl NormBuffers {
         })
     }
 
+    /// Borrows the buffers as a [`NormView`].
     pub fn view(&self) -> NormView<'_> {
         NormView {
             weight: self.weight.bind(),
@@ -65,6 +73,7 @@ pub struct BlockBuffers {
 }
 
 impl BlockBuffers {
+    /// Uploads every tensor of a host-side [`Block`] into its own buffer.
     pub fn upload(ctx: &Arc<Context>, b: &Block) -> Result<Self> {
         Ok(BlockBuffers {
             ln_1: NormBuffers::upload(ctx, "ln_1", &b.ln_1)?,
@@ -76,6 +85,7 @@ impl BlockBuffers {
         })
     }
 
+    /// Borrows the buffers as the [`BlockWeights`] that [`BlockKernels`] records with.
     pub fn view(&self) -> BlockWeights<'_> {
         BlockWeights {
             ln_1: self.ln_1.view(),
@@ -155,6 +165,8 @@ impl BlockState {
 }
 
 impl BlockKernels {
+    /// Builds the pipelines (layer norm, attention, linear layers, QuickGELU and the residual
+    /// add) for any number of blocks to share.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(BlockKernels {
             norm: LayerNorm::new(ctx)?,

@@ -20,14 +20,18 @@ use crate::vgg::ops::{elementwise, need};
 /// The text side of the guidance: the prompt's and the source prompt's text embeddings.
 #[derive(Clone, Debug)]
 pub struct Guidance {
+    /// E_T of the style prompt s_t, `[embed]`, unnormalised (cosines need no normalising).
     pub text: Vec<f32>,
+    /// E_T of the source prompt c_t, `[embed]`, unnormalised: L_dir's ΔT is `text - source`.
     pub source: Vec<f32>,
 }
 
 /// L_clip of one view, read back: the loss and its gradient in the view (interleaved RGB).
 #[derive(Clone, Debug)]
 pub struct ClipValue {
+    /// L_glb + L_dir, the mean over the windows; unweighted (λ_ts is the caller's).
     pub loss: f32,
+    /// dL/d(view), `[height][width][3]` like the view, the sum over the windows' gradients.
     pub grad: Vec<f32>,
 }
 
@@ -60,6 +64,8 @@ pub struct ClipLoss {
 }
 
 impl ClipLoss {
+    /// Builds the pipelines and buffers for `width`×`height` views and uploads the text side of
+    /// `guidance`; each embedding must have the model's `embed` values.
     pub fn new(
         ctx: &Arc<Context>,
         w: &ClipWeights,

@@ -6,8 +6,8 @@
 //! QuickGELU, softmax, linear layers over the batched `matmul_tiled`), fed by CLIP's
 //! differentiable preprocessing (`preprocess`: a view of any size to the 224² input, Pillow's
 //! bicubic, the centre crop, CLIP's mean and deviation). `loss` holds the global and directional
-//! CLIP losses with the view's gradient; they are not yet in `stylize`'s step, so
-//! `stylize --text` only records its prompt.
+//! CLIP losses with the view's gradient, which `stylize --text` adds to the style step through
+//! `stylize::text`.
 
 pub mod attention;
 pub mod block;

@@ -19,6 +19,7 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
+    /// Builds the forward and backward pipelines.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(LayerNorm {
             fwd: Pipeline::compute(ctx, &kernels::LAYER_NORM_FWD, &[])?,
@@ -88,6 +89,7 @@ pub struct QuickGelu {
 }
 
 impl QuickGelu {
+    /// Builds the forward and backward pipelines.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(QuickGelu {
             fwd: Pipeline::compute(ctx, &kernels::QUICK_GELU_FWD, &[])?,
@@ -125,9 +127,13 @@ impl QuickGelu {
 /// `bias` `[outputs]`: windows of whatever buffer holds the model.
 #[derive(Clone, Copy)]
 pub struct LinearView<'a> {
+    /// `[outputs, inputs]` f32 words, row-major: row o holds output o's weights.
     pub weight: Binding<'a>,
+    /// `[outputs]` f32 words.
     pub bias: Binding<'a>,
+    /// Features in an input row (the width of x and of dx).
     pub inputs: usize,
+    /// Features in an output row (the width of y and of dy).
     pub outputs: usize,
 }
 
@@ -140,6 +146,8 @@ pub struct LinearBuffers {
 }
 
 impl LinearBuffers {
+    /// Uploads a host-side layer into two new buffers, named `"{name} weight"` and
+    /// `"{name} bias"`.
     pub fn upload(ctx: &Arc<Context>, name: &str, l: &weights::Linear) -> Result<Self> {
         Ok(LinearBuffers {
             weight: ctx.buffer_from(&format!("{name} weight"), &l.weight)?,
@@ -149,6 +157,7 @@ impl LinearBuffers {
         })
     }
 
+    /// Borrows the buffers as the [`LinearView`] that [`Linear`] records with.
     pub fn view(&self) -> LinearView<'_> {
         LinearView {
             weight: self.weight.bind(),
@@ -169,6 +178,7 @@ pub struct Linear {
 }
 
 impl Linear {
+    /// Builds the two tiled matmuls (x Wᵀ and dy W) and the bias add.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(Linear {
             nt: MatmulTiled::new(ctx, false, true)?,
@@ -213,7 +223,7 @@ impl Linear {
     }
 }
 
-/// The push block of C[m,n] = A[m,k]·B[k,n] (operands transposed as the pipeline says).
+/// The push block of `C[m,n] = A[m,k]·B[k,n]` (operands transposed as the pipeline says).
 pub fn product(m: usize, n: usize, k: usize) -> matmul_tiled::Push {
     matmul_tiled::Push {
         m: m as u32,
@@ -240,6 +250,7 @@ pub struct Softmax {
 }
 
 impl Softmax {
+    /// Builds the forward and backward pipelines.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(Softmax {
             fwd: Pipeline::compute(ctx, &kernels::SOFTMAX_FWD, &[])?,

@@ -21,9 +21,13 @@ use crate::vgg::ops::{elementwise, need};
 /// A rectangle of a view, in pixels from its top-left corner.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Window {
+    /// Left edge, in pixels from the view's left.
     pub x: usize,
+    /// Top edge, in pixels from the view's top.
     pub y: usize,
+    /// Width in pixels; at least 1, and `x + width` within the view.
     pub width: usize,
+    /// Height in pixels; at least 1, and `y + height` within the view.
     pub height: usize,
 }
 
@@ -42,6 +46,7 @@ impl Window {
 /// CLIP's per-channel mean and deviation of its training images (RGB, 0-1), from OpenAI's
 /// `clip/clip.py` (`_transform`'s `Normalize`), github.com/openai/CLIP; f64 to keep its digits.
 pub const CLIP_MEAN: [f64; 3] = [0.48145466, 0.4578275, 0.40821073];
+/// CLIP's per-channel standard deviation, RGB, 0-1, from the same `Normalize`.
 pub const CLIP_STD: [f64; 3] = [0.26862954, 0.26130258, 0.27577711];
 
 /// PIL's bicubic (`Resample.c`, `bicubic_filter`, a = -0.5), support 2.
@@ -61,8 +66,13 @@ fn bicubic(x: f64) -> f64 {
 /// `t` in `offsets[o]..offsets[o + 1]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AxisTaps {
+    /// Where each output's taps start in `index` and `weight`: one entry per output plus a last
+    /// one, the total (compressed-row layout).
     pub offsets: Vec<u32>,
+    /// Source position of each tap, in pixels along the source axis (for a window, along the
+    /// whole view's).
     pub index: Vec<u32>,
+    /// Weight of each tap (from [`AxisTaps::resize_crop`], an output's weights sum to one).
     pub weight: Vec<f32>,
 }
 
@@ -155,9 +165,14 @@ pub fn crop_start(len: usize, size: usize) -> usize {
 /// from `x_rows` the x rows'; `index` and `weight` the y taps, then the x taps.
 #[derive(Clone, Debug)]
 pub struct Taps {
+    /// The y axis's row offsets (one per output row, plus the end), then from `x_rows` on the x
+    /// axis's, those shifted past the y taps so that they index the same arrays.
     pub rows: Vec<u32>,
+    /// Source position of each tap: the y taps, then the x taps.
     pub index: Vec<u32>,
+    /// Weight of each tap, in the same order as `index`.
     pub weight: Vec<f32>,
+    /// Index in `rows` where the x axis's offsets begin.
     pub x_rows: u32,
 }
 
@@ -179,10 +194,15 @@ impl Taps {
 /// The geometry of one view's preprocessing: its taps both ways and the kernel's push blocks.
 #[derive(Clone, Debug)]
 pub struct PreprocessPlan {
+    /// View width in pixels.
     pub width: usize,
+    /// View height in pixels.
     pub height: usize,
+    /// Side of CLIP's square input in pixels (the model's `image_size`, 224 for ViT-B/32).
     pub size: usize,
+    /// Taps from the view (or its window) to the input.
     pub forward: Taps,
+    /// The adjoint's taps, from the input's gradient back to the whole view's.
     pub backward: Taps,
 }
 
@@ -282,6 +302,8 @@ pub struct Preprocess {
 }
 
 impl Preprocess {
+    /// Builds the forward and backward kernels and uploads the taps of the whole
+    /// `width`×`height` view to a `size`² input.
     pub fn new(ctx: &Arc<Context>, width: usize, height: usize, size: usize) -> Result<Self> {
         let pipeline = |backward| {
             Pipeline::compute(
@@ -315,6 +337,7 @@ impl Preprocess {
         })
     }
 
+    /// The geometry these taps were built from.
     pub fn plan(&self) -> &PreprocessPlan {
         &self.plan
     }

@@ -43,6 +43,8 @@ pub struct Prompt {
 }
 
 impl TextTower {
+    /// Builds the pipelines, uploads `w`'s text tower and allocates the activations for CLIP's
+    /// `context` tokens; one tower embeds any number of prompts in turn.
     pub fn new(ctx: &Arc<Context>, w: &ClipWeights) -> Result<Self> {
         let c = &w.config;
         let (width, tokens) = (c.text_width, c.context);

@@ -33,6 +33,8 @@ pub type Tokens = [u32; CONTEXT];
 /// other non-space characters.
 const WORDS: &str = r"(?i)'s|'t|'re|'ve|'m|'ll|'d|\p{L}+|\p{N}|[^\s\p{L}\p{N}]+";
 
+/// CLIP's byte-level BPE tokenizer: the vocabulary's ids and merge ranks, built once
+/// (from the bundled file by [`Tokenizer::bundled`]) and shared by every prompt.
 pub struct Tokenizer {
     /// Each byte's symbol (GPT-2's reversible byte-to-character map).
     byte_symbol: [char; 256],
@@ -40,7 +42,9 @@ pub struct Tokenizer {
     /// Rank of each merge (symbol pair), lower merges first.
     ranks: HashMap<(String, String), u32>,
     words: regex::Regex,
+    /// Id of `<|startoftext|>` (49,406 with CLIP's vocabulary).
     pub start: u32,
+    /// Id of `<|endoftext|>` (49,407 with CLIP's vocabulary), whose position the text tower pools.
     pub end: u32,
 }
 
@@ -125,6 +129,7 @@ impl Tokenizer {
         })
     }
 
+    /// Number of token ids: 49,408 with CLIP's vocabulary (the text tower's `vocab`).
     pub fn vocab_size(&self) -> usize {
         self.ids.len()
     }

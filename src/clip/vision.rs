@@ -49,6 +49,8 @@ pub struct VisionTower {
 }
 
 impl VisionTower {
+    /// Builds the pipelines, uploads `w`'s image tower and allocates the activations of one
+    /// `image_size`² image, forward and backward.
     pub fn new(ctx: &Arc<Context>, w: &ClipWeights) -> Result<Self> {
         let c = &w.config;
         let (width, tokens, p) = (c.vision_width, c.image_tokens(), c.patch);

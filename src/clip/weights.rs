@@ -26,13 +26,23 @@ pub const HEAD_WIDTH: usize = 64;
 pub struct ClipConfig {
     /// Joint embedding size (ViT-B/32: 512).
     pub embed: usize,
+    /// Side of the square input image in pixels (ViT-B/32: 224).
     pub image_size: usize,
+    /// Side of one square patch in pixels; divides `image_size` (ViT-B/32: 32).
     pub patch: usize,
+    /// Width of the image transformer's residual stream (ViT-B/32: 768), in heads of
+    /// [`HEAD_WIDTH`].
     pub vision_width: usize,
+    /// Residual blocks in the image tower (ViT-B/32: 12).
     pub vision_layers: usize,
+    /// Text context in tokens, start and end included (CLIP: 77).
     pub context: usize,
+    /// Token ids the text tower's embedding holds (CLIP: 49,408).
     pub vocab: usize,
+    /// Width of the text transformer's residual stream (ViT-B/32: 512), in heads of
+    /// [`HEAD_WIDTH`].
     pub text_width: usize,
+    /// Residual blocks in the text tower (ViT-B/32: 12).
     pub text_layers: usize,
 }
 
@@ -50,6 +60,7 @@ impl ClipConfig {
         text_layers: 12,
     };
 
+    /// Patches along each side of the image: `image_size / patch` (ViT-B/32: 7).
     pub fn grid(&self) -> usize {
         self.image_size / self.patch
     }
@@ -63,16 +74,22 @@ impl ClipConfig {
 /// Layer norm's scale and shift.
 #[derive(Clone, Debug)]
 pub struct Norm {
+    /// Per-feature scale γ, `[width]`.
     pub weight: Vec<f32>,
+    /// Per-feature shift β, `[width]`.
     pub bias: Vec<f32>,
 }
 
 /// `y = x Wᵀ + b`, with W stored `[out, in]` as torch stores it.
 #[derive(Clone, Debug)]
 pub struct Linear {
+    /// `[outputs, inputs]`, row-major f32.
     pub weight: Vec<f32>,
+    /// `[outputs]`.
     pub bias: Vec<f32>,
+    /// Length of an input row.
     pub inputs: usize,
+    /// Length of an output row.
     pub outputs: usize,
 }
 
@@ -80,45 +97,65 @@ pub struct Linear {
 /// QuickGELU.
 #[derive(Clone, Debug)]
 pub struct Block {
+    /// Layer norm before the attention half.
     pub ln_1: Norm,
     /// Q, K and V stacked: `[3·width, width]`.
     pub in_proj: Linear,
+    /// Attention's output projection, `[width, width]`.
     pub out_proj: Linear,
+    /// Layer norm before the MLP half.
     pub ln_2: Norm,
+    /// MLP expansion, `[4·width, width]`.
     pub fc: Linear,
+    /// MLP contraction back to the stream, `[width, 4·width]`.
     pub proj: Linear,
 }
 
+/// The image tower (OpenAI's `visual.*`): a ViT over `patch`² patches with a class token,
+/// every tensor row-major f32 in torch's layout.
 #[derive(Clone, Debug)]
 pub struct Vision {
     /// The patch embedding, a stride-`patch` convolution without bias: `[width, 3, patch, patch]`.
     pub conv1: Vec<f32>,
+    /// The class token's embedding, `[width]`, prepended to the patch tokens.
     pub class_embedding: Vec<f32>,
     /// `[image_tokens, width]`.
     pub positional_embedding: Vec<f32>,
+    /// Layer norm over the embedded tokens before the first block.
     pub ln_pre: Norm,
+    /// The residual blocks, `vision_layers` of them, in order.
     pub blocks: Vec<Block>,
+    /// Layer norm over the class token's output, before `proj`.
     pub ln_post: Norm,
     /// `[width, embed]`, applied as `x · proj`.
     pub proj: Vec<f32>,
 }
 
+/// The text tower (OpenAI's top-level `token_embedding`, `transformer.*`, ...): a causal
+/// transformer over `context` tokens, every tensor row-major f32 in torch's layout.
 #[derive(Clone, Debug)]
 pub struct Text {
     /// `[vocab, width]`.
     pub token_embedding: Vec<f32>,
     /// `[context, width]`.
     pub positional_embedding: Vec<f32>,
+    /// The causal residual blocks, `text_layers` of them, in order.
     pub blocks: Vec<Block>,
+    /// Layer norm at the end-of-text token's position, before `projection`.
     pub ln_final: Norm,
     /// `[width, embed]`, applied as `x · text_projection`.
     pub projection: Vec<f32>,
 }
 
+/// A whole CLIP model in memory, both towers, read by [`ClipWeights::load`] or
+/// [`ClipWeights::from_bytes`], or made by [`ClipWeights::random`].
 #[derive(Clone, Debug)]
 pub struct ClipWeights {
+    /// The sizes, inferred from the tensors' shapes and checked against each other.
     pub config: ClipConfig,
+    /// Image encoder E_I.
     pub vision: Vision,
+    /// Text encoder E_T.
     pub text: Text,
     /// log of the logit scale CLIP learned (it multiplies cosine similarities).
     pub logit_scale: f32,

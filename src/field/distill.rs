@@ -13,10 +13,15 @@ use crate::scene::Wrap;
 /// One texel distillation can draw: its region, column and row, and its texture's size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Texel {
+    /// Region (texture) the texel belongs to.
     pub region: u32,
+    /// Column, in texels from the texture's left edge.
     pub x: u32,
+    /// Row, in texels from the texture's first stored row (v = 0).
     pub y: u32,
+    /// Width of the region's texture in texels.
     pub width: u32,
+    /// Height of the region's texture in texels.
     pub height: u32,
 }
 
@@ -67,7 +72,9 @@ pub trait DistillSource {
 /// Every texel of one image in memory, filtered under `wrap` in stored values: the one-region
 /// source of `field fit`.
 pub struct ImageTexels {
+    /// The image's texels, row-major, as stored (an sRGB-encoded image stays encoded).
     pub texels: Texels,
+    /// Wrap modes along u and v, folding a bilinear lookup's neighbours back across an edge.
     pub wrap: [Wrap; 2],
 }
 
@@ -100,8 +107,11 @@ pub struct DistillConfig {
     /// Stop once the PSNR reaches this many dB, measured every `check_every` steps and at the
     /// last on `check_texels` texels; `None` takes every step.
     pub psnr_target: Option<f64>,
+    /// Steps between PSNR checks (0 counts as 1); unused when `psnr_target` is `None`.
     pub check_every: u32,
+    /// About how many texels each PSNR check measures on (see [`DistillSource::psnr_texels`]).
     pub check_texels: usize,
+    /// Seeds each step's sample draw (with the step) and the choice of PSNR texels.
     pub seed: u64,
 }
 
@@ -201,7 +211,9 @@ fn first_texel(source: &dyn DistillSource, region: u32) -> u64 {
 /// A PSNR and the texels it was measured on.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Psnr {
+    /// Peak signal-to-noise ratio in dB, over the three channels (peak 1; at most 120).
     pub db: f64,
+    /// Texels it was measured on.
     pub texels: usize,
 }
 

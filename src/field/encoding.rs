@@ -7,7 +7,10 @@ use super::{round4, FieldConfig};
 /// The part of a hash grid's shape that may differ between regions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RegionGrid {
+    /// Grid resolution of the finest level, in cells per side.
     pub finest_resolution: u32,
+    /// log2 of the entries in each hashed level's table (4 to 24); coarse levels that fit
+    /// densely take only their vertices.
     pub log2_table: u32,
 }
 
@@ -15,9 +18,14 @@ pub struct RegionGrid {
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Level {
+    /// Cells per side; the level has `(resolution + 1)²` vertices.
     pub resolution: u32,
+    /// First entry of the level's table, counted from the grid's first entry or, in
+    /// [`FieldConfig::grid_levels`], from the parameter buffer's start (in entries, not floats).
     pub offset: u32,
+    /// Entries in the level's table: every vertex when dense, else the hash table's size.
     pub size: u32,
+    /// 1 when the level stores every vertex directly (it fits the table), 0 when it is hashed.
     pub dense: u32,
 }
 

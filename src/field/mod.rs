@@ -4,7 +4,7 @@
 //! Layout of the flat buffer (f32):
 //! `[region 0 grid][region 1 grid]...[MLP 0][MLP 1]...`. A region's grid holds every level's
 //! table, level after level, each entry `features` floats. An MLP holds its matrices row-major
-//! ([out][in]) in order: input→hidden, hidden→hidden (`hidden_layers - 1` of them), hidden→RGB.
+//! (`[out][in]`) in order: input→hidden, hidden→hidden (`hidden_layers - 1` of them), hidden→RGB.
 //! Every block starts on a 4-float boundary so that GEMMs can bind it directly.
 //!
 //! The MLP is shared by all regions by default: one decoder keeps colours consistent across
@@ -44,18 +44,27 @@ use encoding::LOG2_TABLE;
 /// Everything that fixes the shape of a field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FieldConfig {
+    /// Hash-grid levels per region, coarse to fine (instant-ngp's L); 1 to 32.
     pub levels: u32,
+    /// Features per grid entry (instant-ngp's F): 1, 2, 4 or 8. `levels × features` is the
+    /// MLP's input width.
     pub features: u32,
     /// log2 of the hash table size per level, for every region without its own `region_grids`
     /// entry.
     pub log2_table: u32,
+    /// Grid resolution of the coarsest level, in cells per side; the levels grow geometrically
+    /// from it to the finest.
     pub base_resolution: u32,
     /// Grid resolution of the finest level, for every region without its own `region_grids`
     /// entry; the texture's larger side makes one level per texel.
     pub finest_resolution: u32,
+    /// Width of each hidden MLP layer: 16, 32 or 64.
     pub width: u32,
+    /// Hidden ReLU layers of the MLP, 1 to 8 (`hidden_layers + 1` matrices, no biases).
     pub hidden_layers: u32,
+    /// Regions (textures) the field holds, each with its own grid; at least 1.
     pub regions: u32,
+    /// Whether each region has its own MLP; `false` (the default) shares one decoder.
     pub mlp_per_region: bool,
     /// One grid shape per region, when regions differ in size (stylize sizes each from its own
     /// texture, see [`FieldConfig::grid_for_texels`]); empty: every region has
@@ -86,10 +95,13 @@ impl Default for FieldConfig {
 /// [`FieldConfig::grid_levels`], whose offsets count from the buffer's start.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Layout {
+    /// First float of the first MLP, on a 64-float (256-byte) boundary after the grids.
     pub mlp_offset: u32,
+    /// Floats of one MLP's matrices, padded to a multiple of 4.
     pub mlp_size: u32,
     /// Floats between per-region MLPs: 0 when the MLP is shared.
     pub mlp_stride: u32,
+    /// Floats in the whole buffer, grids, padding and MLPs: the length of `Field::params`.
     pub total: u32,
 }
 
@@ -98,6 +110,7 @@ fn round4(x: u64) -> u64 {
 }
 
 impl FieldConfig {
+    /// The MLP's input width, `levels × features` (the concatenated grid features).
     pub fn input_dim(&self) -> u32 {
         self.levels * self.features
     }
@@ -187,8 +200,11 @@ impl FieldConfig {
 /// Adam's moments and step count, kept with the field so that training resumes exactly.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OptimizerState {
+    /// Adam steps taken so far: the next step is `step + 1` in the bias corrections.
     pub step: u64,
+    /// Adam's first moments, one per parameter (`Layout::total` floats).
     pub m: Vec<f32>,
+    /// Adam's second moments, one per parameter (`Layout::total` floats).
     pub v: Vec<f32>,
 }
 
@@ -243,8 +259,12 @@ impl InitValues {
 /// A field's configuration and parameters, on the host.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Field {
+    /// The shape of the field.
     pub config: FieldConfig,
+    /// Every parameter, laid out as [`Layout`] says (see the module docs).
     pub params: Vec<f32>,
+    /// Adam's state, to resume training exactly; `None` for a new field, or one saved without
+    /// it (a `.field` file whose `optimizer_step` is null).
     pub optimizer: Option<OptimizerState>,
 }
 

@@ -65,6 +65,8 @@ pub struct Evaluator {
 }
 
 impl Evaluator {
+    /// An evaluator of `field` under the default [`Paging`] (no GPU budget: it pages only when
+    /// one binding cannot hold the field), taking at most `chunk` UVs per submission.
     pub fn new(ctx: &Arc<Context>, field: &Field, chunk: u32) -> Result<Self> {
         Evaluator::paged(ctx, field, chunk, &Paging::default())
     }
@@ -114,7 +116,7 @@ impl Evaluator {
         self.field.save(0, false, path)
     }
 
-    /// RGB in [0,1] at each (uv, region).
+    /// RGB in `[0, 1]` (the MLP's sigmoid) at each (uv, region).
     pub fn eval(&mut self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
         if uv.len() != region.len() {
             return Err(Error::InvalidInput("uv and region counts differ".into()));

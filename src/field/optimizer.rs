@@ -7,10 +7,15 @@ use crate::gpu::{Pipeline, Recorder};
 /// Adam's settings; the defaults are tiny-cuda-nn's for neural graphics primitives.
 #[derive(Clone, Copy, Debug)]
 pub struct AdamConfig {
+    /// Learning rate (default 1e-2).
     pub lr: f32,
+    /// Decay of the first moment's running mean (default 0.9).
     pub beta1: f32,
+    /// Decay of the second moment's running mean (default 0.99).
     pub beta2: f32,
+    /// Added to the second moment's square root, against division by zero (default 1e-15).
     pub eps: f32,
+    /// L2 decay: `weight_decay · p` is added to each non-zero gradient (default 0, none).
     pub weight_decay: f32,
 }
 

@@ -67,7 +67,10 @@ pub type RegionRange = (u32, u32, u32);
 /// A batch of distillation samples. With per-region MLPs, samples must be grouped by region,
 /// each group starting at a multiple of 4 (so that its GEMM can bind it), as `ranges` says.
 pub struct Batch<'a> {
+    /// Texture coordinates in `[0, 1]²` (clamped beyond): u along a texture's columns, v along
+    /// its rows, v = 0 at row 0.
     pub uv: &'a [[f32; 2]],
+    /// Region index of each sample, below the field's region count.
     pub region: &'a [u32],
     /// Target colours; dL/dcolour for [`Trainer::step_output_grad`].
     pub target: &'a [[f32; 3]],
@@ -190,6 +193,7 @@ impl Trainer {
         self.field.groups()
     }
 
+    /// Adam steps taken so far, those of a resumed field's file included.
     pub fn step_count(&self) -> u64 {
         self.step
     }
@@ -383,7 +387,7 @@ impl Trainer {
         Ok(())
     }
 
-    /// RGB in [0,1] at each (uv, region) under the current parameters; at most a batch at once.
+    /// RGB in `[0, 1]` at each (uv, region) under the current parameters; at most a batch at once.
     pub fn forward(&mut self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
         let n = uv.len();
         if region.len() != n || n > self.batch as usize {

@@ -28,6 +28,7 @@ pub enum Stage {
 }
 
 impl Stage {
+    /// The stage's name in [`super::Event::Checkpoint`]: `distill`, `stylize` or `done`.
     pub fn name(self) -> &'static str {
         match self {
             Stage::Distill => "distill",
@@ -40,18 +41,27 @@ impl Stage {
 /// Where the schedule stands, and the loss history so far.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct State {
+    /// Format version of `state.json`; a checkpoint of another version is refused.
     pub version: u32,
     /// What the run was started with (scene, style, settings): a resume with anything else
     /// would silently mix two runs, so it is refused.
     pub fingerprint: String,
+    /// Stage the run continues in.
     pub stage: Stage,
+    /// Distillation steps done; a resume takes the next from here.
     pub distill_step: u32,
+    /// Last PSNR of the field against the textures, in dB; `None` before the first check
+    /// (and in the artistic mode, which never distils).
     pub psnr_db: Option<f64>,
+    /// Progressive level the style stage is at, from 0; the level count once it is over.
     pub level: u32,
+    /// Style steps done within `level`; 0 at each level's start.
     pub step: u32,
     /// Style steps done over all levels.
     pub style_steps: u64,
+    /// λ_c·L_c of each style step, in order (0 for a view the losses could not see).
     pub content_loss: Vec<f32>,
+    /// λ_gs·L_gs of each style step, in order.
     pub style_loss: Vec<f32>,
     /// The photorealism term's, 0 while it is off; absent in checkpoints from before it.
     #[serde(default)]
@@ -80,6 +90,7 @@ pub struct State {
 }
 
 impl State {
+    /// The state of a run not yet started, at its first distillation step.
     pub fn new(fingerprint: String) -> State {
         State {
             version: VERSION,
@@ -109,7 +120,14 @@ impl State {
 /// never holds the whole field.
 #[derive(Debug)]
 pub enum Start {
-    New { config: FieldConfig, seed: u64 },
+    /// A field not made yet, to be initialised straight into the stage's store.
+    New {
+        /// Its shape, per-region grids included.
+        config: FieldConfig,
+        /// Seed of [`crate::field::Field::init`]'s initialisation.
+        seed: u64,
+    },
+    /// A checkpoint's field file (parameters and, when saved with them, Adam's moments).
     Saved(PathBuf),
 }
 
@@ -147,6 +165,7 @@ pub struct Checkpoints {
 }
 
 impl Checkpoints {
+    /// The checkpoint folder `dir`, created if missing.
     pub fn new(dir: &Path) -> Result<Checkpoints> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         Ok(Checkpoints {
@@ -155,6 +174,7 @@ impl Checkpoints {
         })
     }
 
+    /// The folder the checkpoint lives in.
     pub fn dir(&self) -> &Path {
         &self.dir
     }

@@ -50,8 +50,13 @@ pub struct Edit {
 /// What [`prepare`] found: the edit, the view as `stylecity render` draws it (what the user
 /// painted over), and the view's classes (the style labels of the edited view).
 pub struct Prepared {
+    /// The edit, ready for [`super::propagate_edit`].
     pub edit: Edit,
+    /// The requested view rendered from the original textures, 8-bit sRGB: what the edited image
+    /// is compared against.
     pub original: image::RgbImage,
+    /// The view's class id per pixel (8-bit grey, the scene's labels as the G-buffer gives them):
+    /// the edited view's style labels.
     pub labels: image::GrayImage,
 }
 
@@ -88,13 +93,19 @@ pub fn changed_mask(
 /// What the user gives: the plan, the view's index (`view_NNNN.png`), the edited image and how
 /// its changes are found.
 pub struct Request<'a> {
+    /// The view plan the view comes from (the `views.json` that `stylecity render` drew).
     pub plan: ViewPlan,
+    /// The view's `index` in the plan, the NNNN of its `view_NNNN.png`.
     pub view: usize,
+    /// The user's edited image: the view repainted, at the plan's view size.
     pub edited: &'a image::RgbImage,
     /// A user mask (non-zero first channel counts); without one, the pixels that differ from
     /// the original render by more than `threshold`.
     pub mask: Option<&'a image::GrayImage>,
+    /// Without a user mask, how much a channel (0-255) must differ from the original render to
+    /// count as edited (see [`DEFAULT_THRESHOLD`]).
     pub threshold: u8,
+    /// How the original render is drawn, to match the image the user painted over.
     pub look: RenderStyle,
     /// λ_e.
     pub weight: f32,

@@ -1,5 +1,5 @@
-//! The main job (paper Fig. 3, first version: content and global style terms): a textured scene
-//! and a style image in, the same scene with stylized baked textures out.
+//! The main job (paper Fig. 3): a textured scene and a style image (and optionally a text
+//! prompt) in, the same scene with stylized baked textures out.
 //!
 //! 1. Every base-colour texture of the scene becomes a region of one neural texture field,
 //!    its hash grid sized from that texture alone (see [`StylizeConfig::field_budget`]).
@@ -7,9 +7,11 @@
 //! 3. Views are planned (pivots, Bezier novel views, progressive levels).
 //! 4. Level by level, each step rasterises a view's G-buffer, renders the content view c from
 //!    the original textures and the stylized view z from the field, computes
-//!    λ_c·L_c + λ_gs·L_gs on VGG-19 features against a style patch, and pulls dL/dz back into the
-//!    field (deferred back-propagation), then takes an Adam step. The background is masked out:
-//!    it has no UVs, so no gradient reaches the field from it.
+//!    λ_c·L_c + λ_gs·L_gs + λ_ls·L_ls on VGG-19 features against the structure-matched style
+//!    patch, with the colour term, λ_pht·L_pht after its warm-up levels, λ_ts·L_clip when a
+//!    prompt is given, and the seam term, and pulls dL/dz back into the field (deferred
+//!    back-propagation), then takes an Adam step. The background is masked out of the VGG
+//!    terms: it has no UVs, so no gradient reaches the field from it.
 //! 5. Every region is baked at its texture's resolution (times `texture_scale`), charts padded,
 //!    and the scene is written back in its own format with before/after previews.
 //!
@@ -84,10 +86,13 @@ pub struct StylizeConfig {
     pub init: Init,
     /// Distillation step budget and PSNR target (whichever comes first).
     pub distill_steps: u32,
+    /// Distillation stops once the field's PSNR against the textures reaches this, in dB.
     pub distill_psnr_db: f64,
+    /// Texel samples per distillation step: a positive multiple of 4.
     pub distill_batch: u32,
     /// λ_c and λ_gs (paper: 10 and 1).
     pub content_weight: f32,
+    /// λ_gs, the global style term's weight (the mean and deviation of VGG features).
     pub style_weight: f32,
     /// λ_pht, the weight of the matting-Laplacian photorealism term (paper: 1e-3); 0 turns it off.
     pub photoreal_weight: f32,
@@ -111,6 +116,7 @@ pub struct StylizeConfig {
     pub class_map: Option<PathBuf>,
     /// Adam learning rates of the two stages.
     pub distill_lr: f32,
+    /// Adam learning rate of the style stage (`--lr`).
     pub style_lr: f32,
     /// Random crops in the style patch bank, beside the whole image (paper §3.3).
     pub style_patches: u32,
@@ -132,7 +138,11 @@ pub struct StylizeConfig {
     /// The sky the previews show: a user's panorama (`--sky`), else one synthesised from the
     /// style image as `stylecity sky` makes it, `sky_size` pixels wide, written to `OUT/sky/`.
     pub sky_panorama: Option<PathBuf>,
+    /// Width of the synthesised panorama in pixels (even, 16 to [`MAX_WIDTH`]); its height is
+    /// half that. Unused with `sky_panorama`.
     pub sky_size: u32,
+    /// Seeds everything random in the run (the field's initialisation, distillation samples,
+    /// view plan, epoch order, style crops), so that a resumed run repeats what it would have done.
     pub seed: u64,
     /// GPU memory for the scene's cached geometry, in bytes.
     pub gpu_budget: u64,
@@ -280,46 +290,69 @@ impl StylizeConfig {
 /// What a run did, for the summary line and the per-stage table.
 #[derive(Clone, Debug, Default)]
 pub struct StylizeReport {
+    /// Regions (base-colour textures that textured triangles use) that were trained: the
+    /// scene's, or a shard's part's.
     pub regions: u32,
     /// Where the previews' sky came from: "file", or the synthesis's source ("sky", "palette").
     pub sky: String,
+    /// Views in the plan, over every level.
     pub views: u32,
+    /// Distillation steps done, over every invocation of the run (0 in the artistic mode).
     pub distill_steps: u32,
+    /// PSNR of the distilled field against the original textures, in dB; 0 when the run did
+    /// not distil.
     pub psnr_db: f64,
+    /// Style steps done, over every invocation of the run.
     pub style_steps: u64,
     /// Mean of the first and of the last few steps' losses.
     pub content_loss: (f32, f32),
+    /// λ_gs·L_gs, mean of the first and of the last few steps.
     pub style_loss: (f32, f32),
+    /// λ_pht·L_pht, the same; 0 while it is off (warm-up levels, or a zero weight).
     pub photoreal_loss: (f32, f32),
+    /// λ_ls·L_ls, the same.
     pub semantic_loss: (f32, f32),
+    /// λ_col times the colour term, the same.
     pub colour_loss: (f32, f32),
+    /// w_s times the seam term, the same.
     pub seam_loss: (f32, f32),
     /// λ_ts·L_clip, (0, 0) without text guidance.
     pub clip_loss: (f32, f32),
     /// Seam pairs of the scene's seam graph, and `seam_delta` (mean ΔE*ab across them) of the
     /// original textures and of the baked ones.
     pub seam_pairs: usize,
+    /// (before, after): mean ΔE*ab across the seam pairs, sampled from the original textures
+    /// and from the baked ones (the latter 0 for a shard, which writes no scene).
     pub seam_delta: (f64, f64),
     /// L_edited of an edit run ([`edit`]), (0, 0) otherwise.
     pub edited_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
+    /// (stage, seconds) of each stage as it ended, then ("total", seconds) of the invocation.
     pub stages: Vec<(&'static str, f64)>,
     /// Where the scene's labels and the style's came from ([`crate::labels::scene::Source`]
     /// names joined by '+'; "file" or "heuristic").
     pub labels: String,
+    /// Where the style image's labels came from: "file" (`--style-labels`), "sidecar" (a
+    /// `.labels.png` beside the image) or "heuristic".
     pub style_labels: String,
+    /// Folder the restyled scene was written to (`OUT/scene`); empty for a shard.
     pub scene_out: PathBuf,
+    /// Texels baked over the regions this run bakes (at `texture_scale`); the coarser levels of
+    /// detail count in `lod`.
     pub texels_baked: u64,
     /// Coarser REPLACE-refined textures of a tileset baked from the finest surface
     /// (`bake::lod`), and how their chart texels went.
     pub lod_regions: u32,
+    /// Chart texels of those coarser textures baked from the finer surface, and those kept.
     pub lod: crate::bake::lod::Transfer,
     /// Meshes and triangles of the scene left out: no UVs or no base-colour texture.
     pub skipped_meshes: usize,
+    /// Triangles of those skipped meshes.
     pub skipped_triangles: usize,
     /// Texels of the regions' textures, and the field's parameters (grids and MLP).
     pub texels: u64,
+    /// Parameters of the field, grids and MLPs, padding included (`Layout::total`).
     pub field_params: u64,
     /// Bytes the field took on the GPU while training (its resident arena: parameters,
     /// gradients and Adam's moments), 0 when no training stage ran in this invocation.
@@ -328,22 +361,29 @@ pub struct StylizeReport {
 
 /// Where a run's outputs go, all below one folder.
 pub struct OutDir {
+    /// The output folder; everything of the run is below it.
     pub root: PathBuf,
 }
 
 impl OutDir {
+    /// `OUT/scene`: the restyled scene, in the input's format.
     pub fn scene(&self) -> PathBuf {
         self.root.join("scene")
     }
+    /// `OUT/checkpoint`: `state.json` and the field file it names (see [`checkpoint`]).
     pub fn checkpoints(&self) -> PathBuf {
         self.root.join("checkpoint")
     }
+    /// `OUT/previews`: before/after renders, their label maps, the contact sheet and the
+    /// style's labels.
     pub fn previews(&self) -> PathBuf {
         self.root.join("previews")
     }
+    /// `OUT/views.json`: the view plan the run trained on.
     pub fn views(&self) -> PathBuf {
         self.root.join("views.json")
     }
+    /// `OUT/field.field`: the final field (see [`crate::field::save`]), for `field bake`.
     pub fn field(&self) -> PathBuf {
         self.root.join("field.field")
     }
@@ -387,30 +427,52 @@ fn paging(cfg: &StylizeConfig, dirs: &OutDir) -> Paging {
 pub enum Event<'a> {
     /// `done` of `total` units of a stage: distillation steps, style steps, regions baked.
     Progress {
+        /// Stage it belongs to: `distill`, `stylize`, `bake` or `lod`.
         stage: &'a str,
+        /// Units done so far.
         done: u64,
+        /// Units in the whole stage.
         total: u64,
     },
     /// A style step's losses, weights applied.
     Step {
+        /// Style steps done, this one included, over every invocation of the run.
         step: u64,
+        /// Progressive level of the step's view, from 0.
         level: u32,
+        /// λ_c·L_c.
         content: f32,
+        /// λ_gs·L_gs.
         style: f32,
+        /// λ_ls·L_ls.
         semantic: f32,
+        /// The colour term, weighted.
         colour: f32,
+        /// λ_pht·L_pht; 0 during the warm-up levels.
         photoreal: f32,
+        /// λ_ts·L_clip; 0 without text guidance.
         clip: f32,
     },
     /// A stage began: `sky`, `read`, `distill`, `plan`, `stylize`, `bake`, `lod` (inside
     /// `bake`) or `previews`. A resumed run starts and ends every stage, even one it skips.
-    StageStart { stage: &'a str },
+    StageStart {
+        /// The stage's name.
+        stage: &'a str,
+    },
     /// A stage ended after `seconds` (the summary's `*_s`).
-    StageEnd { stage: &'a str, seconds: f64 },
+    StageEnd {
+        /// The stage's name.
+        stage: &'a str,
+        /// Wall-clock seconds from its start.
+        seconds: f64,
+    },
     /// A checkpoint was written: a resume continues from here.
     Checkpoint {
+        /// Stage a resume would continue in: `distill`, `stylize` or `done`.
         stage: &'a str,
+        /// Distillation steps done.
         distill_step: u32,
+        /// Style steps done.
         style_steps: u64,
     },
 }
@@ -418,7 +480,10 @@ pub enum Event<'a> {
 /// Watches a run and may stop it. A run asked to stop writes a checkpoint at its next step (so
 /// that `--resume` loses nothing) and returns [`Error::Cancelled`].
 pub trait Monitor {
+    /// Told of each event as the run goes, on the run's own thread.
     fn event(&self, event: &Event<'_>);
+    /// Asked between steps and between baked textures; `true` stops the run after a
+    /// checkpoint. Never, by default.
     fn cancelled(&self) -> bool {
         false
     }
@@ -431,6 +496,7 @@ impl Monitor for Quiet {
     fn event(&self, _: &Event<'_>) {}
 }
 
+/// How a run's stages take their monitor: borrowed, as a trait object.
 pub type Progress<'a> = &'a dyn Monitor;
 
 /// Reports a stage's start and returns its clock.
@@ -482,6 +548,9 @@ pub struct Stylizer<'a> {
 }
 
 impl<'a> Stylizer<'a> {
+    /// A job of the scene at `scene` (glTF, GLB, OBJ or a 3D Tiles tileset) and the style image
+    /// at `style`, into the folder `out`, with the default settings, a [`Quiet`] monitor and the
+    /// default device.
     pub fn new(scene: &'a Path, style: &'a Path, out: &'a Path) -> Self {
         Stylizer {
             job: Job {
@@ -497,6 +566,7 @@ impl<'a> Stylizer<'a> {
         }
     }
 
+    /// Replaces the settings (by default [`StylizeConfig::default`]).
     pub fn config(mut self, cfg: StylizeConfig) -> Self {
         self.cfg = cfg;
         self
@@ -509,6 +579,7 @@ impl<'a> Stylizer<'a> {
         self
     }
 
+    /// Sends the run's events to `monitor`, which may also cancel it (by default [`Quiet`]).
     pub fn monitor(mut self, monitor: &'a dyn Monitor) -> Self {
         self.monitor = monitor;
         self
@@ -534,7 +605,9 @@ impl<'a> Stylizer<'a> {
 
 /// What to stylize and where the results go.
 pub struct Job<'a> {
+    /// The scene: a glTF, GLB or OBJ file, or a 3D Tiles tileset (`tileset.json` or its folder).
     pub scene: &'a Path,
+    /// The style image (PNG, JPEG, TIFF or EXR; at least 16×16 pixels).
     pub style: &'a Path,
     /// The output folder (see [`OutDir`]).
     pub out: &'a Path,

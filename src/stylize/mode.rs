@@ -31,6 +31,7 @@ pub enum Init {
 }
 
 impl Mode {
+    /// The mode's name as `--mode` spells it: `photoreal` or `artistic`.
     pub fn name(self) -> &'static str {
         match self {
             Mode::Photoreal => "photoreal",

@@ -43,16 +43,22 @@ const TAP: Tap = Tap::Relu3_1;
 /// One style patch, with the class id of each of its pixels when the style image has labels.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Patch {
+    /// The patch's colours, RGB 0-1 as the image stores them (sRGB-encoded).
     pub rgb: Rgb,
+    /// Class id of each pixel, row-major at the patch's size; `None` without style labels.
     pub labels: Option<Vec<u8>>,
 }
 
 /// A crop of the style image in pixels: column, row, width, height.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Crop {
+    /// First column, counted from the left edge.
     pub x: u32,
+    /// First row, counted from the top edge.
     pub y: u32,
+    /// Columns it spans; `x + width` stays within what it crops.
     pub width: u32,
+    /// Rows it spans; `y + height` stays within what it crops.
     pub height: u32,
 }
 
@@ -120,7 +126,7 @@ impl Patch {
     }
 }
 
-/// The self-similarity descriptor of the `window` (in feature cells) of planar [C][H][W]
+/// The self-similarity descriptor of the `window` (in feature cells) of planar `[C][H][W]`
 /// features `features` of `channels`×`height`×`width`: the window averaged over a `grid`×`grid`
 /// grid of cells (a window narrower than the grid repeats its columns or rows), each cell's
 /// feature vector normalised, and the grid²×grid² matrix of their dot products, row-major. A
@@ -188,17 +194,26 @@ pub fn self_similarity(
 /// as [`self_similarity`] gives them; JSON keeps every f32 exactly).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StyleBank {
+    /// Format version, [`StyleBank::VERSION`] when written.
     pub version: u32,
+    /// CRC-32 of the style image's decoded RGB bytes.
     pub style_crc: u32,
+    /// Style image width in pixels.
     pub width: u32,
+    /// Style image height in pixels.
     pub height: u32,
+    /// Random crops beside the whole image.
     pub count: u32,
+    /// Seed the crops were drawn with ([`crops`]).
     pub seed: u64,
+    /// The whole image, then the `count` random crops, in style-image pixels.
     pub crops: Vec<Crop>,
+    /// One self-similarity descriptor per crop, in `crops`' order: [`GRID`]⁴ floats each.
     pub descriptors: Vec<Vec<f32>>,
 }
 
 impl StyleBank {
+    /// The bank file format this build writes and reads.
     pub const VERSION: u32 = 1;
 
     /// The crops of `style` (`count` beside the whole image, seeded by `seed`) and their
@@ -306,12 +321,15 @@ impl StyleBank {
 pub struct TargetsKey {
     /// The CRC-32 of the style image's decoded RGB bytes, and its size.
     pub style_crc: u32,
+    /// Style image width in pixels.
     pub width: u32,
+    /// Style image height in pixels.
     pub height: u32,
     /// The CRC-32 of the style's class ids (one per pixel), if it has labels.
     pub labels_crc: Option<u32>,
     /// The bank's crops: `count` beside the whole image, seeded by `seed`.
     pub count: u32,
+    /// Seed of the crops.
     pub seed: u64,
     /// The long side the patches are resized to: the views' (`--resolution`).
     pub view_long: u32,
@@ -366,6 +384,7 @@ pub struct StoredTargets {
 }
 
 impl StoredTargets {
+    /// The statistics file format this build writes and reads.
     pub const VERSION: u32 = 1;
 
     /// The statistics `targets` of a bank's patches (in its order), computed from `key`'s inputs.
@@ -482,15 +501,23 @@ impl StoredTargets {
 pub enum Crops<'a> {
     /// `count` random crops beside the whole image, seeded by `seed`, described by a pass over
     /// the style image ([`StyleBank::describe`]).
-    Random { count: u32, seed: u64 },
+    Random {
+        /// Random crops beside the whole image (`--style-patches`).
+        count: u32,
+        /// Seed of the crops' sizes and positions.
+        seed: u64,
+    },
     /// A bank made earlier from the same style image (a render-farm job's).
     Stored(&'a StyleBank),
 }
 
 /// The style patches with their descriptors, and the network that describes views.
 pub struct PatchBank {
+    /// The patches, in `crops`' order, each resized to the views' long side.
     pub patches: Vec<Patch>,
+    /// Where each patch was cut from the style image, the whole image first.
     pub crops: Vec<Crop>,
+    /// Each patch's self-similarity descriptor ([`GRID`]⁴ floats), in the same order.
     pub descriptors: Vec<Vec<f32>>,
     net: Network,
 }

@@ -3,15 +3,19 @@
 
 use crate::error::{Error, Result};
 
-/// An RGB image in [0,1], interleaved, row-major: what the losses take.
+/// An RGB image in `[0, 1]`, interleaved, row-major: what the losses take.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rgb {
+    /// Width in pixels.
     pub width: u32,
+    /// Height in pixels.
     pub height: u32,
+    /// `width × height × 3` values, 0-1, sRGB-encoded as the image stores them.
     pub data: Vec<f32>,
 }
 
 impl Rgb {
+    /// The image's 8-bit values divided by 255 (still sRGB-encoded, not linearised).
     pub fn from_image(img: &image::RgbImage) -> Rgb {
         Rgb {
             width: img.width(),
@@ -20,6 +24,7 @@ impl Rgb {
         }
     }
 
+    /// Back to 8 bits: each value clamped to 0-1, times 255, rounded.
     pub fn to_image(&self) -> image::RgbImage {
         let bytes = self
             .data

@@ -27,15 +27,20 @@ pub const SOURCE_TEXT: &str = "a photo of a city";
 /// fraction of the view's: CLIPstyler's patch augmentation (its crops, without its random
 /// perspective), few because each crop is one CLIP forward and backward.
 pub const CROPS: usize = 4;
+/// Least side of a crop, as a fraction of the view's side.
 pub const CROP_MIN: f64 = 0.5;
 
 /// What steers the style by text: the prompt, the source prompt, λ_ts and the CLIP weights,
 /// read once for the run.
 #[derive(Clone)]
 pub struct TextGuidance {
+    /// The style prompt s_t (`--text`).
     pub prompt: String,
+    /// The source prompt c_t (`--source-text`), [`SOURCE_TEXT`] by default.
     pub source: String,
+    /// λ_ts (`--text-weight`), [`TEXT_WEIGHT`] by default; 0 turns the term off.
     pub weight: f32,
+    /// The CLIP weights, shared with the run's text term.
     pub clip: Arc<ClipWeights>,
     /// CRC-32 of the weights file: the run's fingerprint names the weights by their contents,
     /// as it names the other files the settings name.
