@@ -18,6 +18,7 @@ use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Spec};
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct SamplePoint {
+    /// Texture coordinate to sample, in \[0, 1\]² of the level (clamped to the edge).
     pub uv: [f32; 2],
     /// Index of the tile among all tiles of the store.
     pub page: u32,
@@ -34,10 +35,15 @@ const MIN_BORDER: u32 = 2;
 /// What the cache did so far, and what it holds.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct CacheStats {
+    /// Tiles a group needed that were already resident (counted once per tile per group).
     pub hits: u64,
+    /// Tiles a group needed that had to be uploaded into a slot, evicting the least recently used.
     pub misses: u64,
+    /// Bytes copied from staging into tile slots so far (whole slots, border included).
     pub uploaded_bytes: u64,
+    /// Tile slots in the physical cache: how many distinct tiles one group may touch.
     pub slots: usize,
+    /// Device-memory budget the cache was created with (`--memory-budget`), in bytes.
     pub budget_bytes: u64,
     /// Device memory the cache holds: tile slots, page table and staging.
     pub used_bytes: u64,
@@ -133,6 +139,8 @@ pub fn plan(
     Ok((points, push))
 }
 
+/// GPU-resident part of one [`Atlas`]: a page table and LRU tile slots within a byte budget,
+/// sampled bilinearly by `atlas_sample.comp` (see the module doc).
 pub struct AtlasCache {
     ctx: Arc<Context>,
     atlas: Atlas,
@@ -235,16 +243,18 @@ impl AtlasCache {
         })
     }
 
+    /// The store this cache streams tiles from.
     pub fn atlas(&self) -> &Atlas {
         &self.atlas
     }
 
+    /// Hit, miss and upload counts so far, with the slot count and memory held.
     pub fn stats(&self) -> CacheStats {
         self.stats
     }
 
     /// Bilinear RGBA colours (clamp to edge, texel centres at (i+0.5)/size) of `level` at each
-    /// UV in [0,1]², as a storage buffer of `uvs.len()` vec4s in the same order. Batches whose
+    /// UV in \[0,1\]², as a storage buffer of `uvs.len()` vec4s in the same order. Batches whose
     /// tiles fit the cache are cheapest: every group of a batch uploads the tiles it misses.
     pub fn sample(&mut self, level: u32, uvs: &[[f32; 2]]) -> Result<Buffer> {
         if uvs.is_empty() {

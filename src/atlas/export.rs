@@ -2,7 +2,7 @@
 //! then renamed into place).
 //!
 //! - PNG streams one row of tiles at a time (8-bit for RGB8/RGBA8, 16-bit RGBA for RGBA16F,
-//!   clamped to [0,1]), releasing each band's mapped pages behind it.
+//!   clamped to \[0,1\]), releasing each band's mapped pages behind it.
 //! - EXR (half float RGBA) is written by the `exr` crate, which pulls texels one by one straight
 //!   from the map; pages are released a row of tiles at a time.
 //! - JPEG needs the whole image for the encoder, so it is bounded by `max_whole_encode_texels`
@@ -21,12 +21,18 @@ use crate::error::{Error, Result};
 /// The most texels the whole-image JPEG encoder may be given.
 pub const MAX_WHOLE_ENCODE_TEXELS: u64 = 1 << 26;
 
+/// What an [`export()`] wrote; the `atlas export` command prints it as its summary.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct ExportReport {
+    /// Encoder chosen by the extension: `"png"`, `"jpeg"` or `"exr"`.
     pub kind: &'static str,
+    /// Pyramid level exported (0 is full resolution).
     pub level: u32,
+    /// Width of that level in texels.
     pub width: u32,
+    /// Height of that level in texels.
     pub height: u32,
+    /// Size of the written file in bytes.
     pub bytes_out: u64,
 }
 

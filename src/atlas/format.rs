@@ -6,8 +6,12 @@ use half::f16;
 
 use crate::error::{Error, Result};
 
+/// First eight bytes of every store file.
 pub const MAGIC: [u8; 8] = *b"SCATLAS\x1a";
+/// File-format version this build writes and the only one it reads.
 pub const VERSION: u32 = 1;
+/// Length of the encoded header in bytes, its FNV-1a checksum included (the rest of the first
+/// page up to [`PAGE`] is zero).
 pub const HEADER_BYTES: usize = 128;
 /// Tiles start here, and every tile starts on a page boundary, so that reading one tile maps only
 /// that tile's pages.
@@ -22,13 +26,16 @@ pub const MAX_TEXELS: u64 = 1 << 32;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TexelFormat {
+    /// Four bytes per texel: 8-bit RGBA, unsigned normalised.
     Rgba8,
+    /// Three bytes per texel: 8-bit RGB, no alpha (decoded with alpha 1).
     Rgb8,
     /// Four little-endian IEEE half floats.
     Rgba16f,
 }
 
 impl TexelFormat {
+    /// Stored bytes of one texel: 4, 3 or 8.
     pub fn bytes_per_texel(self) -> usize {
         match self {
             TexelFormat::Rgba8 => 4,
@@ -37,6 +44,7 @@ impl TexelFormat {
         }
     }
 
+    /// Lower-case name as the CLI and JSON reports spell it (`rgba8`, `rgb8`, `rgba16f`).
     pub fn name(self) -> &'static str {
         match self {
             TexelFormat::Rgba8 => "rgba8",
@@ -45,6 +53,8 @@ impl TexelFormat {
         }
     }
 
+    /// Reads a format name (case-insensitive), the inverse of [`TexelFormat::name`]; anything else
+    /// is an input error.
     pub fn parse(name: &str) -> Result<TexelFormat> {
         match name.to_ascii_lowercase().as_str() {
             "rgba8" => Ok(TexelFormat::Rgba8),
@@ -73,7 +83,7 @@ impl TexelFormat {
         }
     }
 
-    /// Encodes RGBA colours (8-bit formats clamp to [0,1] and round) into this format's bytes,
+    /// Encodes RGBA colours (8-bit formats clamp to \[0,1\] and round) into this format's bytes,
     /// appending to `out`; the baker hands field output to the store writer this way.
     pub fn encode(self, colors: &[[f32; 4]], out: &mut Vec<u8>) {
         let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
@@ -90,7 +100,7 @@ impl TexelFormat {
         }
     }
 
-    /// Decodes one texel to RGBA in [0,1] (RGB8 gets alpha 1).
+    /// Decodes one texel to RGBA in \[0,1\] (RGB8 gets alpha 1).
     pub fn decode(self, texel: &[u8]) -> [f32; 4] {
         let u = |b: u8| b as f32 / 255.0;
         match self {
@@ -106,8 +116,11 @@ impl TexelFormat {
 /// The fixed part of a store: everything else is computed from it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Header {
+    /// How each texel is stored.
     pub format: TexelFormat,
+    /// Width of level 0 in texels.
     pub width: u32,
+    /// Height of level 0 in texels.
     pub height: u32,
     /// Payload side of a tile in texels (a power of two).
     pub tile: u32,
@@ -118,9 +131,13 @@ pub struct Header {
 /// Where everything of one mip level lives.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Level {
+    /// Width of this level in texels.
     pub width: u32,
+    /// Height of this level in texels.
     pub height: u32,
+    /// Tile columns: `ceil(width / tile)`.
     pub tiles_x: u32,
+    /// Tile rows: `ceil(height / tile)`.
     pub tiles_y: u32,
     /// Index of this level's first tile among all tiles of the store.
     pub first_tile: u64,
@@ -129,7 +146,9 @@ pub struct Level {
 /// The geometry a header implies.
 #[derive(Clone, Debug)]
 pub struct Layout {
+    /// The header this layout was derived from.
     pub header: Header,
+    /// Every mip level, level 0 (full size) first, down to 1×1.
     pub levels: Vec<Level>,
     /// Side of a stored tile: payload plus a border on each side.
     pub pitch: u32,
@@ -137,7 +156,9 @@ pub struct Layout {
     pub tile_bytes: u64,
     /// Bytes from one tile to the next: `tile_bytes` rounded up to whole pages.
     pub tile_stride: u64,
+    /// Tiles over all levels together.
     pub total_tiles: u64,
+    /// Bytes the file must hold: the header page plus every tile at `tile_stride`.
     pub file_len: u64,
 }
 
@@ -211,6 +232,7 @@ impl Layout {
         })
     }
 
+    /// Bytes per texel of the store's format.
     pub fn bpp(&self) -> usize {
         self.header.format.bytes_per_texel()
     }

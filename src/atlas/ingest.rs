@@ -26,11 +26,13 @@ use crate::error::{Error, Result};
 /// The most bytes one row of TIFF strips or tiles may decode to.
 pub const MAX_TIFF_BAND_BYTES: u64 = 256 << 20;
 
+/// Choices for [`ingest()`]: the store's format, its tiling, and the whole-image decode limit.
 #[derive(Clone, Copy, Debug)]
 pub struct IngestOptions {
     /// The store's texel format; by default RGB8 or RGBA8 (by the source's alpha) for 8-bit
     /// sources and RGBA16F for EXR.
     pub format: Option<TexelFormat>,
+    /// Tile size, border and level-0 texel limit of the new store.
     pub writer: WriterOptions,
     /// The most texels the whole-image decoder (JPEG) may be asked for.
     pub max_whole_decode_texels: u64,
@@ -49,13 +51,22 @@ impl Default for IngestOptions {
 /// What an ingest did.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct IngestReport {
+    /// Source file type, recognised by its first bytes: `"png"`, `"tiff"`, `"exr"` or `"jpeg"`.
     pub source: &'static str,
+    /// Width of level 0 in texels.
     pub width: u32,
+    /// Height of level 0 in texels.
     pub height: u32,
+    /// Texel format the store was written in.
     pub format: TexelFormat,
+    /// Mip levels written, down to 1×1.
     pub levels: usize,
+    /// Tiles over all levels.
     pub tiles: u64,
+    /// Size of the source file in bytes.
     pub bytes_in: u64,
+    /// Size of the new store in bytes (its file length; tiles are page-aligned, so it may be
+    /// sparse on disk).
     pub bytes_out: u64,
 }
 

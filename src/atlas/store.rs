@@ -48,26 +48,32 @@ impl Atlas {
         })
     }
 
+    /// File the store was opened from.
     pub fn path(&self) -> &Path {
         &self.path
     }
 
+    /// Geometry of the store: levels, tile pitch and byte offsets.
     pub fn layout(&self) -> &Layout {
         &self.layout
     }
 
+    /// Format, level-0 size, tile side and border as stored in the header.
     pub fn header(&self) -> &Header {
         &self.layout.header
     }
 
+    /// How each texel is stored.
     pub fn format(&self) -> TexelFormat {
         self.layout.header.format
     }
 
+    /// All mip levels, level 0 (full size) first.
     pub fn levels(&self) -> &[Level] {
         &self.layout.levels
     }
 
+    /// Level `level`, or an input error naming the levels there are.
     pub fn level(&self, level: u32) -> Result<&Level> {
         self.layout.levels.get(level as usize).ok_or_else(|| {
             Error::InvalidInput(format!(

@@ -18,7 +18,9 @@ use crate::error::{Error, Result};
 /// Tiling choices for a new store.
 #[derive(Clone, Copy, Debug)]
 pub struct WriterOptions {
+    /// Payload side of a tile in texels: a power of two in 16..=4096 (256 by default).
     pub tile: u32,
+    /// Border texels around each payload, 1..=tile/4 (2 by default, the least GPU sampling takes).
     pub border: u32,
     /// The most level-0 texels accepted (a guard against absurd declared sizes).
     pub max_texels: u64,
@@ -70,6 +72,8 @@ struct LevelSink {
     next_row: u32,
 }
 
+/// A store being written to `NAME.tmp` from level-0 rows ([`AtlasWriter::push_rows`]) or tiles
+/// ([`AtlasWriter::push_tile`]), with every smaller level filtered on the way.
 pub struct AtlasWriter {
     path: PathBuf,
     tmp: PathBuf,
@@ -122,6 +126,7 @@ impl AtlasWriter {
         })
     }
 
+    /// Geometry of the store being written.
     pub fn layout(&self) -> &Layout {
         &self.layout
     }

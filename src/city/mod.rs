@@ -78,6 +78,7 @@ impl Default for CityConfig {
 }
 
 impl CityConfig {
+    /// The most city blocks `--blocks` accepts.
     pub const MAX_BLOCKS: u32 = 64;
 
     /// Says what is wrong with a configuration, and what would work.
@@ -102,18 +103,27 @@ impl CityConfig {
 /// What `generate` wrote.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct CityReport {
+    /// The written `city.gltf`, the file to open as the scene.
     pub gltf: PathBuf,
     /// Every file written, the glTF last.
     pub files: Vec<PathBuf>,
+    /// Triangles of the whole mesh.
     pub triangles: u64,
+    /// Buildings placed.
     pub buildings: u32,
+    /// Trees placed: along the streets, in the parks and on the promenade.
     pub trees: u32,
+    /// Parked cars placed.
     pub cars: u32,
+    /// Pedestrians placed.
     pub people: u32,
+    /// Street lamps placed.
     pub lamps: u32,
     /// Base-colour textures (one per atlas) and their texels, as `tiles info` counts them.
     pub textures: u64,
+    /// Texels of the base-colour atlases together.
     pub texels: u64,
+    /// Semantic label PNGs written, one per atlas, each the size of its base-colour image.
     pub semantic_textures: u64,
     /// Total size of all files written.
     pub bytes: u64,

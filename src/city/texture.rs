@@ -7,14 +7,19 @@ use super::Class;
 /// Which atlas a face lives in. The order is the order of the glTF materials and images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Atlas {
+    /// Walls of every façade style: shop floors and windowed upper floors.
     Facade,
+    /// Roads, crossings, sidewalks, kerbs, grass, water, quays, promenades, roofs and courtyards.
     Ground,
+    /// Trees, cars, people, lamps and rooftop plant, at half the side of the other atlases.
     Props,
 }
 
 impl Atlas {
+    /// Every atlas, in material (and image) order.
     pub const ALL: [Atlas; 3] = [Atlas::Facade, Atlas::Ground, Atlas::Props];
 
+    /// Lower-case name, the stem of the atlas's file names (`facade`, `ground`, `props`).
     pub fn name(self) -> &'static str {
         match self {
             Atlas::Facade => "facade",
@@ -43,18 +48,24 @@ impl Atlas {
 /// Façade styles; each is one row of the façade atlas.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Style {
+    /// Red brick in courses, with mortar joints.
     Brick,
+    /// Smooth sand-coloured render.
     Plaster,
+    /// Grey concrete panels.
     Concrete,
+    /// Curtain-wall glass, used for the towers.
     Glass,
 }
 
 impl Style {
+    /// Every style, in the row order of the façade atlas.
     pub const ALL: [Style; 4] = [Style::Brick, Style::Plaster, Style::Concrete, Style::Glass];
 }
 
 /// Floors and bays one upper-façade cell shows; walls repeat it in whole bays.
 pub const CELL_FLOORS: u32 = 4;
+/// Window bays across one upper-façade cell, and across a shop-floor cell.
 pub const CELL_BAYS: u32 = 4;
 /// Upper-façade variants per style (they differ in which windows are lit).
 pub const FACADE_VARIANTS: u32 = 3;
@@ -74,7 +85,9 @@ pub enum Paint {
     Sidewalk,
     /// Kerb stone faces, 8 m long.
     Kerb,
+    /// Lawn of the parks (class plant).
     Grass,
+    /// The canal's surface (class water).
     Water,
     /// Embankment stone, 8 m long, the full wall height.
     Quay,
@@ -82,11 +95,15 @@ pub enum Paint {
     Promenade,
     /// Whole roofs (stretched), with a coping band at the edge.
     RoofGravel,
+    /// Whole dark tar roof, with a coping band at the edge.
     RoofTar,
+    /// Whole pale membrane roof with welded seams, and a coping band at the edge.
     RoofMembrane,
     /// Courtyard paving, 8 m.
     Courtyard,
+    /// Tree trunk bark (class plant).
     Bark,
+    /// Tree crown foliage; the number picks one of three greens.
     Leaves(u32),
     /// Upper half cabin with windows, lower half painted body with the dark wheel band.
     Car(u32),
@@ -144,7 +161,9 @@ pub fn cells_of(atlas: Atlas) -> Vec<Paint> {
 /// around it holds copies of its edge texels.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Cell {
+    /// Top-left corner of the usable area, in atlas UV.
     pub uv_min: [f32; 2],
+    /// Bottom-right corner of the usable area, in atlas UV.
     pub uv_max: [f32; 2],
 }
 
@@ -167,6 +186,7 @@ impl Cell {
 /// Where each cell of one atlas lies, and the image files the atlas is written to.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AtlasLayout {
+    /// Atlas this layout is of.
     pub atlas: Atlas,
     /// Side of the square image in texels.
     pub size: u32,
@@ -174,6 +194,7 @@ pub struct AtlasLayout {
     pub gutter: u32,
     /// Row-major, in the order of [`cells_of`].
     pub cells: Vec<Cell>,
+    /// What each cell shows, in the order of `cells`.
     pub paints: Vec<Paint>,
     /// Base-colour PNG file name (RGB8).
     pub file: String,
@@ -182,6 +203,8 @@ pub struct AtlasLayout {
 }
 
 impl AtlasLayout {
+    /// The layout of `atlas` when the façade and ground atlases are `texture_size` texels square:
+    /// its cell grid, gutters (size / 128, at least 2 texels) and file names.
     pub fn new(atlas: Atlas, texture_size: u32) -> Self {
         let size = atlas.size(texture_size);
         // 8 texels at 1024² keeps cells apart down to the 128² mip level.

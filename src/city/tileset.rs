@@ -32,6 +32,7 @@ use super::charts::{bake_tile, Footprint, SourceAtlas, TileMesh, TileTexture};
 use super::{atlas_layouts, layout, CityConfig, Class};
 use crate::error::{Error, Result};
 
+/// File name of the tileset document in the output folder.
 pub const TILESET_FILE: &str = "tileset.json";
 
 /// How to cut the city into tiles.
@@ -60,6 +61,7 @@ impl Default for TilesConfig {
 }
 
 impl TilesConfig {
+    /// The most leaf tiles per side `--tiles-per-side` accepts (256² leaves).
     pub const MAX_TILES_PER_SIDE: u32 = 256;
 
     /// Says what is wrong with a configuration, and what would work.
@@ -100,15 +102,20 @@ impl TilesConfig {
 /// What `generate_tiles` wrote.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct TilesReport {
+    /// The written `tileset.json`, the file to open as the scene.
     pub tileset: PathBuf,
     /// Tiles in the tree, the content-less root included, and the tree's depth.
     pub tiles: u64,
+    /// Depth of the tree: the levels with content, plus one for a content-less root.
     pub levels: u32,
+    /// Tiles without children.
     pub leaves: u64,
     /// Base-colour textures (one per content tile) and their texels, as `tiles info` counts
     /// them; every tile also has a semantic texture of the same size.
     pub textures: u64,
+    /// Texels of the base-colour textures together.
     pub texels: u64,
+    /// Triangles over the content of every tile, all levels included.
     pub triangles: u64,
     /// Total size of the files written.
     pub bytes: u64,

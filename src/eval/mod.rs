@@ -33,27 +33,44 @@ use crate::vgg::weights::VggWeights;
 /// The figures of one before/after pair.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PairFigures {
+    /// SSIM of the two Sobel edge maps: 1 when the structure is kept exactly.
     pub essim: f64,
+    /// Mean squared relu4_2 feature difference of after against before (content term at weight
+    /// 1); 0 for identical images.
     pub perceptual: f64,
+    /// Mean/std style distance of the before image to the style image (style term at weight 1).
     pub style_before: f64,
+    /// Mean/std style distance of the after image to the style image; below `style_before` when
+    /// the restyle moved towards the style.
     pub style_after: f64,
+    /// Mean squared Sobel magnitude of the before image.
     pub edge_energy_before: f64,
+    /// Mean squared Sobel magnitude of the after image.
     pub edge_energy_after: f64,
 }
 
 /// The figures of a set of pairs: means over the pairs, and the ratio of the summed edge energies.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Summary {
+    /// Before/after pairs summarised (at least one).
     pub pairs: usize,
+    /// Mean eSSIM over the pairs.
     pub essim: f64,
+    /// Lowest eSSIM of any pair: the view whose structure suffered most.
     pub essim_min: f64,
+    /// Mean perceptual distance over the pairs.
     pub perceptual: f64,
+    /// Mean style distance of the befores.
     pub style_before: f64,
+    /// Mean style distance of the afters.
     pub style_after: f64,
+    /// Summed after edge energy over summed before edge energy: 1 keeps the sharpness, below 1
+    /// blurs (1 when both are flat).
     pub edge_energy_ratio: f64,
 }
 
 impl Summary {
+    /// Summarises `pairs`; an empty set is an input error.
     pub fn of(pairs: &[PairFigures]) -> Result<Summary> {
         if pairs.is_empty() {
             return Err(Error::InvalidInput(
@@ -91,6 +108,8 @@ pub struct Evaluator<'w> {
 }
 
 impl<'w> Evaluator<'w> {
+    /// An evaluator against `style` (sRGB-encoded 0-1, interleaved RGB); networks are made
+    /// lazily, one per image size met.
     pub fn new(ctx: &Arc<Context>, weights: &'w VggWeights, style: Rgb) -> Evaluator<'w> {
         Evaluator {
             ctx: ctx.clone(),
@@ -100,6 +119,8 @@ impl<'w> Evaluator<'w> {
         }
     }
 
+    /// The figures of one view rendered before and after the restyle (the two must be the same
+    /// size; sRGB-encoded 0-1 values).
     pub fn pair(&mut self, before: &Rgb, after: &Rgb) -> Result<PairFigures> {
         let size = (before.width, before.height);
         if size != (after.width, after.height) {
@@ -154,7 +175,9 @@ pub const MIN_CLASS_PIXELS: u64 = 64;
 /// Summed CIELAB colours of each class over a set of labelled images.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ClassColours {
+    /// Pixels seen of each class, indexed by class id.
     pub count: [u64; 9],
+    /// Sum of those pixels' CIELAB (L*, a*, b*) colours, indexed by class id.
     pub sum: [[f64; 3]; 9],
 }
 
@@ -192,8 +215,11 @@ impl ClassColours {
 /// One class's CIELAB distances to the style's colour of that class.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ClassDistance {
+    /// The class measured.
     pub class: Class,
+    /// ΔE*ab from the befores' mean colour of the class to the style's.
     pub before: f64,
+    /// ΔE*ab from the afters' mean colour of the class to the style's.
     pub after: f64,
 }
 

@@ -12,9 +12,13 @@ use crate::error::{Error, Result};
 /// What a template runs: the binary, the job folder and the assembled output, all absolute.
 #[derive(Clone, Copy)]
 pub struct Farm<'a> {
+    /// The stylecity binary the workers run (a path, or a name on their PATH).
     pub stylecity: &'a Path,
+    /// The job folder `job plan` wrote, shared by every worker.
     pub job: &'a Path,
+    /// Where `job assemble` writes the assembled scene.
     pub out: &'a Path,
+    /// Shards in the job: tasks 0 to `shards − 1`.
     pub shards: usize,
 }
 
@@ -103,8 +107,11 @@ fn quoted(p: &Path) -> String {
 /// queues the assemble job to start once every array task has succeeded (`afterok`) and prints
 /// both jobs' ids (`sbatch --parsable`), a line each.
 pub struct Slurm {
+    /// `shard.sbatch`: the array job, one task per shard, requeued after a preemption.
     pub shards: String,
+    /// `assemble.sbatch`: the one assemble job.
     pub assemble: String,
+    /// `submit.sh`: queues both, the assemble job `afterok` the whole array.
     pub submit: String,
 }
 

@@ -42,6 +42,7 @@ use crate::stylize::{self, Job, Monitor, Part, StylizeConfig, StylizeReport};
 use crate::vgg::net::Network;
 use crate::vgg::weights::VggWeights;
 
+/// File name of the manifest in the job folder ([`Manifest`]).
 pub const JOB_FILE: &str = "job.json";
 const DONE_FILE: &str = "done.json";
 /// 2: the style patch bank in the job folder (`bank`); 3: its style statistics (`targets`).
@@ -54,6 +55,8 @@ const VGG_FIRST_CHANNELS: u64 = 64;
 /// A planned job, as `job.json` holds it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
+    /// Manifest format version; a build reads only its own (`VERSION`): plan the job again
+    /// after an upgrade.
     pub version: u32,
     /// The scene every shard reads (absolute).
     pub scene: PathBuf,
@@ -61,7 +64,9 @@ pub struct Manifest {
     pub settings: serde_json::Value,
     /// The shared inputs, file names in the job folder.
     pub style: String,
+    /// The style image's class map (`style_labels.png`, one class id per pixel as grey).
     pub style_labels: String,
+    /// The view plan of the whole scene (`views.json`), which every shard trains on.
     pub views: String,
     /// The style patch bank's crops and descriptors ([`StyleBank`]).
     pub bank: String,
@@ -71,6 +76,7 @@ pub struct Manifest {
     pub sky: Option<String>,
     /// Every region of the scene, by scene region id.
     pub regions: Vec<RegionEntry>,
+    /// Every shard, by shard number K (`shards/K/` in the job folder).
     pub shards: Vec<ShardPlan>,
 }
 
@@ -79,16 +85,23 @@ pub struct Manifest {
 pub struct RegionEntry {
     /// The document and image index that hold its texture ([`crate::scene::RegionInfo`]).
     pub file: String,
+    /// Image index in that document (glTF) or texture index (OBJ).
     pub image: usize,
+    /// Texture width in texels.
     pub width: u32,
+    /// Texture height in texels.
     pub height: u32,
+    /// Number of the shard that owns it: trains it, bakes it, and supplies it to `job assemble`.
     pub shard: u32,
 }
 
 /// One shard: the regions it owns and bakes, and the ring it trains beside them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ShardPlan {
+    /// Scene region ids it owns and bakes, ascending.
     pub regions: Vec<u32>,
+    /// Other shards' regions within the `--ring` margin of its own ([`ring`]): trained for
+    /// context, never baked.
     pub ring: Vec<u32>,
     /// Texels of its own regions.
     pub texels: u64,
@@ -105,19 +118,25 @@ impl ShardPlan {
 /// How many shards: a count, or a texel budget per shard.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Sharding {
+    /// Exactly this many shards, 1 up to the number of regions.
     Count(usize),
+    /// A budget of own-region texels per shard: ceil(total texels / budget) shards, at most one
+    /// per region.
     Texels(u64),
 }
 
 /// Where a job's files are.
 pub struct JobDir {
+    /// The job folder.
     pub root: PathBuf,
 }
 
 impl JobDir {
+    /// `root/job.json`.
     pub fn manifest(&self) -> PathBuf {
         self.root.join(JOB_FILE)
     }
+    /// `root/shards/K`: everything shard `k` writes is below it.
     pub fn shard(&self, k: usize) -> PathBuf {
         self.root.join("shards").join(k.to_string())
     }
@@ -125,10 +144,13 @@ impl JobDir {
     pub fn shard_run(&self, k: usize) -> PathBuf {
         self.shard(k).join("run")
     }
+    /// `root/shards/K/done.json`, whose presence marks shard `k` finished.
     pub fn shard_done(&self, k: usize) -> PathBuf {
         self.shard(k).join(DONE_FILE)
     }
 
+    /// Reads `job.json`, refusing a folder without one, another manifest version, or a shared
+    /// input named outside the job folder.
     pub fn load(&self) -> Result<Manifest> {
         let path = self.manifest();
         let bytes = std::fs::read(&path).map_err(|e| {
@@ -244,12 +266,17 @@ pub fn ring(bounds: &[Aabb], own: &[u32], margin: f32) -> Vec<u32> {
 
 /// What `job plan` is given.
 pub struct PlanInputs<'a> {
+    /// The scene to stylize (glTF, OBJ or tileset.json).
     pub scene: &'a Path,
+    /// The style image.
     pub style: &'a Path,
+    /// The job folder to create: new or empty of any job.
     pub out: &'a Path,
+    /// The stylize settings every shard runs with.
     pub cfg: &'a StylizeConfig,
     /// The settings as the command line took them, stored for the shards.
     pub settings: serde_json::Value,
+    /// How many shards to cut the scene's regions into.
     pub sharding: Sharding,
     /// How far, in scene units, a region may be from a shard's own to join its ring; 0 takes
     /// the regions that touch it.
@@ -446,7 +473,9 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, prepared: Prepared<'_>) ->
 pub struct Done {
     /// Each own region's baked texture (scene region id, file below the shard folder, CRC-32).
     pub baked: Vec<(u32, String, u32)>,
+    /// Style optimisation steps its stylize run reported.
     pub style_steps: u64,
+    /// Wall-clock seconds of the `job run` that finished it (a resumed shard's last run only).
     pub seconds: f64,
 }
 
@@ -454,6 +483,7 @@ pub struct Done {
 pub enum ShardOutcome {
     /// Finished earlier: nothing was done.
     AlreadyDone(Done),
+    /// Ran now, or resumed, to the end: its stylize report and the record it wrote.
     Ran(Box<StylizeReport>, Done),
 }
 
@@ -466,10 +496,13 @@ pub struct Needs {
     pub field_page: u64,
     /// That page with its gradient and Adam moments, which must fit the GPU budget.
     pub field_training: u64,
+    /// The job's GPU budget (`--gpu-budget-mib`) in bytes.
     pub gpu_budget: u64,
 }
 
 impl Needs {
+    /// The needs of training `regions` with `cfg`, in bytes; with no regions only the VGG-19
+    /// figure counts (`job plan`'s style pass).
     pub fn of(cfg: &StylizeConfig, regions: &[&RegionEntry]) -> Needs {
         let res = cfg.resolution as u64;
         let field_page = regions
@@ -674,9 +707,13 @@ pub fn run_shard(
 /// whether a pair's two sides are owned by one shard or by two.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct SeamSplit {
+    /// Mean ΔE*ab of the pairs whose two sides one shard owns.
     pub inside: f64,
+    /// Mean ΔE*ab of the pairs whose sides two different shards own.
     pub across: f64,
+    /// Pairs inside one shard.
     pub inside_pairs: usize,
+    /// Pairs across a shard border.
     pub across_pairs: usize,
 }
 
@@ -699,13 +736,19 @@ impl SeamSplit {
 /// What `job assemble` wrote.
 #[derive(Clone, Debug, Default)]
 pub struct AssembleReport {
+    /// Shards assembled.
     pub shards: usize,
+    /// Regions of the scene, each from its owner.
     pub regions: usize,
+    /// Base-colour images the scene copy replaced with baked textures.
     pub images_replaced: u64,
+    /// Files the scene copy wrote.
     pub files_written: u64,
+    /// The assembled scene's folder, `out/scene`.
     pub scene_out: PathBuf,
     /// Seams of the textures as the shards baked them, and as assembled (stitched).
     pub seams_baked: SeamSplit,
+    /// The same seams after assemble stitched the shard borders.
     pub seams: SeamSplit,
 }
 

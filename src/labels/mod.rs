@@ -9,18 +9,28 @@ pub mod style;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 #[repr(u8)]
 pub enum Class {
+    /// Sky and the background of rendered views; it has no semantic style term of its own.
     Sky = 0,
+    /// Walls, roofs and other built structure; the re-match of windows (and so of lights).
     Building = 1,
+    /// Window glass and frames; re-matched to building.
     Window = 2,
+    /// Roads, sidewalks and other paved ground; the re-match of people and cars.
     Road = 3,
+    /// People; re-matched to road.
     Person = 4,
+    /// Trees, grass and other vegetation; no parent (a missing one takes the whole image).
     Plant = 5,
+    /// Cars and other vehicles; re-matched to road.
     Car = 6,
+    /// Rivers, canals, lakes and the sea; no parent (a missing one takes the whole image).
     Water = 7,
+    /// Street lamps and other lit things; re-matched to window, then building.
     Lights = 8,
 }
 
 impl Class {
+    /// The nine classes in id order, so `ALL[id]` is the class of id `id`.
     pub const ALL: [Class; 9] = [
         Class::Sky,
         Class::Building,
@@ -33,6 +43,8 @@ impl Class {
         Class::Lights,
     ];
 
+    /// Lower-case name, as class maps, reports and `asset.extras.stylecity_semantic_classes`
+    /// spell it.
     pub fn name(self) -> &'static str {
         match self {
             Class::Sky => "sky",

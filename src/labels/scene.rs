@@ -39,14 +39,20 @@ use crate::scene::{RenderScene, SemanticMap, Wrap};
 /// Where a region's labels came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Source {
+    /// StyleCity's `seg_texture_index.png` beside an OBJ.
     SegTexture,
+    /// glTF `EXT_mesh_features` feature IDs, named through `EXT_structural_metadata`.
     MeshFeatures,
+    /// The demo city's label atlases (`extras.stylecity_semantic`).
     CityAtlases,
+    /// Material and mesh names, by the class map or the name table.
     Names,
+    /// The geometry-and-colour guess, for triangles no other source labels.
     Heuristic,
 }
 
 impl Source {
+    /// Snake-case name, as the summary line's `labels=` lists it.
     pub fn name(self) -> &'static str {
         match self {
             Source::SegTexture => "seg_texture",
@@ -69,6 +75,7 @@ pub const GROUND_BAND: f32 = 0.03;
 pub struct ClassMap(BTreeMap<String, Class>);
 
 impl ClassMap {
+    /// Reads a class map from a JSON file (`--class-map`); see [`ClassMap::from_json`].
     pub fn load(path: &Path) -> Result<ClassMap> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let json: Value = serde_json::from_str(&text)
@@ -76,6 +83,8 @@ impl ClassMap {
         Self::from_json(&json).map_err(|m| Error::format(path, m))
     }
 
+    /// Parses a class map object; keys are lower-cased, values are class names (any case) or ids
+    /// 0-8. The error says which entry is wrong.
     pub fn from_json(json: &Value) -> std::result::Result<ClassMap, String> {
         let obj = json
             .as_object()
@@ -108,7 +117,9 @@ impl ClassMap {
 
 /// Every region's label texture and where it came from.
 pub struct SceneLabels {
+    /// One label texture per region, by region id.
     pub maps: Vec<SemanticMap>,
+    /// Per region, the sources that drew into its label texture.
     pub sources: Vec<BTreeSet<Source>>,
 }
 

@@ -20,6 +20,8 @@ fn masked(ctx: &Arc<Context>, info: &'static KernelInfo) -> Result<[Pipeline; 2]
     Ok([make(false)?, make(true)?])
 }
 
+/// The loss shaders of `glsl/loss/`, built once per context (each masked one in both forms),
+/// with the one-float placeholder that stands in for an absent weight binding.
 pub struct LossKernels {
     content_mse: [Pipeline; 2],
     style_meanstd_bwd: [Pipeline; 2],
@@ -31,6 +33,7 @@ pub struct LossKernels {
 }
 
 impl LossKernels {
+    /// Builds every loss pipeline on `ctx`.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         Ok(LossKernels {
             content_mse: masked(ctx, &kernels::CONTENT_MSE)?,
@@ -49,8 +52,8 @@ impl LossKernels {
         weight.map_or(self.no_mask.bind(), |w| w.bind_range(0, len as u64 * 4))
     }
 
-    /// `grad` (+)= scale·w[p]·(feat − target) and `sq` = (feat − target)² over
-    /// [n / positions][positions] features, with one weight per position when `masked` (1
+    /// `grad` (+)= scale·w\[p\]·(feat − target) and `sq` = (feat − target)² over
+    /// \[n / positions\]\[positions\] features, with one weight per position when `masked` (1
     /// otherwise: bind [`Self::weight`] of `None`).
     pub fn content_mse(
         &self,
@@ -76,10 +79,10 @@ impl LossKernels {
         )
     }
 
-    /// `grad` (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for [channels][pixels]
+    /// `grad` (+)= d/dF of scale/2 · Σ_c (μ_c − μ̂_c)² + (σ_c − σ̂_c)² for \[channels\]\[pixels\]
     /// features under per-pixel weights when `masked` (1 otherwise: bind [`Self::weight`] of
     /// `None`), given their (Σw, mean, M2) `moments` from [`Self::moments`] and the
-    /// [C][mean, std] `target`.
+    /// \[C\]\[mean, std\] `target`.
     pub fn style_meanstd_bwd(
         &self,
         rec: &mut Recorder<'_>,
@@ -145,7 +148,7 @@ impl LossKernels {
         Ok(dst)
     }
 
-    /// `out` = `feat`·w[p] over [n / positions][positions] features.
+    /// `out` = `feat`·w\[p\] over \[n / positions\]\[positions\] features.
     pub fn mask_features(
         &self,
         rec: &mut Recorder<'_>,

@@ -34,7 +34,9 @@ pub struct MattingStats {
 /// The term (weight applied) and its gradient, interleaved H×W×3 like z.
 #[derive(Clone, Debug)]
 pub struct MattingValue {
+    /// `weight · Σ_ch z_chᵀ L z_ch`, summed over the pixels (not a mean).
     pub loss: f32,
+    /// dL_pht/dz, `2·weight·L z_ch`, interleaved H×W×3 f32 like z.
     pub grad: Vec<f32>,
 }
 
@@ -53,6 +55,8 @@ pub struct MattingLoss {
 }
 
 impl MattingLoss {
+    /// The term for `width`×`height` views, weighed by `weight` (λ_pht; the paper's 1e-3); errors
+    /// on an empty view or a weight that is not finite.
     pub fn new(ctx: &Arc<Context>, width: u32, height: u32, weight: f32) -> Result<Self> {
         if width == 0 || height == 0 || !weight.is_finite() {
             return Err(Error::InvalidInput(format!(
@@ -75,6 +79,7 @@ impl MattingLoss {
         })
     }
 
+    /// λ_pht, the weight the term is multiplied by.
     pub fn weight(&self) -> f32 {
         self.weight
     }
@@ -94,7 +99,7 @@ impl MattingLoss {
         Ok(MattingStats { content, stats })
     }
 
-    /// Records `matting_stats.comp`: `stats` ([H][W][9]) of the interleaved RGB `content`.
+    /// Records `matting_stats.comp`: `stats` (\[H\]\[W\]\[9\]) of the interleaved RGB `content`.
     pub fn record_stats(
         &self,
         rec: &mut Recorder<'_>,

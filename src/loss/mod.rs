@@ -23,7 +23,7 @@
 //! contrast within a level (README, "The loss convention").
 //!
 //! A mask ([`PerceptualLoss::eval`] with one; paper §3.3: the sky and background stay out of the
-//! losses) is a per-pixel foreground weight m ∈ [0,1]. The mask goes down the network
+//! losses) is a per-pixel foreground weight m ∈ \[0,1\]. The mask goes down the network
 //! by the same 2×2 pooling as the features, as an average, and with the max-pool's floor for odd
 //! sizes (a last row or column that the pool drops is dropped from the mask too): every feature
 //! position p of a tap gets a weight w_p ([`pool_mask2x2`]). Then, with Σw over that tap's positions:
@@ -86,17 +86,24 @@ pub enum StyleKind {
     Gram,
 }
 
+/// Weights and VGG-19 taps of the perceptual loss (paper §3.3); the defaults are the paper's.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LossConfig {
+    /// λ_c, the weight of the content term (10 by default).
     pub content_weight: f32,
+    /// λ_gs, the weight of the global style term (1 by default).
     pub style_weight: f32,
     /// λ_ls, the weight of the local semantic style term (used when labels are given).
     pub semantic_weight: f32,
     /// λ_col, the weight of the colour term: mean/std at [`Tap::Input`], per class with labels
     /// as the semantic term is, over the whole view without (0 leaves it out).
     pub colour_weight: f32,
+    /// Statistic the style terms match: mean/std (the paper's) or Gram.
     pub style: StyleKind,
+    /// Tap of the content term, relu4_2 by default (the paper's l_c = {4}).
     pub content_tap: Tap,
+    /// Taps of the global and semantic style terms, relu2_1, relu3_1, relu4_1 by default (the
+    /// paper's l_s = {2, 3, 4}); at least one, and never [`Tap::Input`].
     pub style_taps: Vec<Tap>,
 }
 
@@ -114,11 +121,15 @@ impl Default for LossConfig {
     }
 }
 
-/// One style tap's target statistics, on the device and on the host: [C][mean, std] for
-/// [`StyleKind::MeanStd`], the [C][C] Gram matrix for [`StyleKind::Gram`].
+/// One style tap's target statistics, on the device and on the host: \[C\]\[mean, std\] for
+/// [`StyleKind::MeanStd`], the \[C\]\[C\] Gram matrix for [`StyleKind::Gram`].
 pub struct StyleLayer {
+    /// Tap the statistics were taken at.
     pub tap: Tap,
+    /// Which statistic `target` holds.
     pub kind: StyleKind,
+    /// Target statistics in VGG feature units, laid out as the struct doc says (also uploaded to
+    /// the device buffer).
     pub target: Vec<f32>,
     buffer: Buffer,
 }
@@ -126,13 +137,18 @@ pub struct StyleLayer {
 /// The style image's statistics at every style tap (without its sky when it has labels), and
 /// each labelled class's mean/std statistics.
 pub struct StyleTargets {
+    /// Whole-image statistics, one per statistics tap (the style taps, then [`Tap::Input`] when
+    /// the colour term is on).
     pub layers: Vec<StyleLayer>,
+    /// Each class present in the style labels at every style tap; empty without labels.
     pub classes: Vec<ClassTargets>,
 }
 
 /// One class of the style image: its mean/std statistics at every style tap.
 pub struct ClassTargets {
+    /// Style-image class these statistics are of.
     pub class: Class,
+    /// Its mean/std statistics, one per statistics tap, in the order of [`StyleTargets::layers`].
     pub layers: Vec<StyleLayer>,
 }
 
@@ -151,7 +167,9 @@ impl StyleTargets {
 /// One style tap's target statistics on the host alone: a [`StyleLayer`] without its buffer.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LayerStats {
+    /// Tap the statistics were taken at.
     pub tap: Tap,
+    /// Which statistic `target` holds.
     pub kind: StyleKind,
     /// \[C\]\[mean, std\] for [`StyleKind::MeanStd`], the \[C\]\[C\] Gram matrix for
     /// [`StyleKind::Gram`].
@@ -192,6 +210,7 @@ impl StyleTargets {
 
 /// The content image's features at the content tap, on the device.
 pub struct ContentTargets {
+    /// Tap the features were taken at (the loss's `content_tap`).
     pub tap: Tap,
     features: Buffer,
 }
@@ -199,11 +218,17 @@ pub struct ContentTargets {
 /// The loss terms (weights applied) and dL/dz, interleaved H×W×3 like z.
 #[derive(Clone, Debug)]
 pub struct LossValue {
+    /// Content term, λ_c times the (masked) mean squared feature difference.
     pub content: f32,
+    /// Global style term, λ_gs times the sum over style taps.
     pub style: f32,
+    /// Local semantic style term (λ_ls); 0 without labels.
     pub semantic: f32,
+    /// Colour term (λ_col) at the network input; 0 when `colour_weight` is 0.
     pub colour: f32,
+    /// Sum of the four terms above.
     pub total: f32,
+    /// dL_total/dz, interleaved H×W×3 f32 like z.
     pub grad: Vec<f32>,
 }
 
@@ -252,6 +277,8 @@ fn features(acts: &Activations, tap: Tap) -> Result<(&Buffer, u32, u32)> {
 }
 
 impl PerceptualLoss {
+    /// The loss for `width`×`height` views through the VGG-19 `weights`; refuses no style tap, a
+    /// weight that is not finite, or [`Tap::Input`] as a content or style tap.
     pub fn new(
         ctx: &Arc<Context>,
         weights: &VggWeights,
@@ -545,7 +572,7 @@ impl PerceptualLoss {
     }
 
     /// The loss terms of `z` and dL/dz (same layout as z: interleaved H×W×3 f32). `mask`, when
-    /// given, is a per-pixel foreground weight in [0,1] (width×height, row-major; e.g. a pixel's
+    /// given, is a per-pixel foreground weight in \[0,1\] (width×height, row-major; e.g. a pixel's
     /// coverage), normalised as the module documentation says; without one every pixel weighs 1.
     /// dL/dF is zero at feature positions of weight zero; dL/dz reaches a pixel of mask zero only
     /// through the receptive field of weighted positions, never from the masked-out region

@@ -13,16 +13,21 @@ use crate::vgg::ops::elementwise;
 
 /// The seam term's value and its gradient per side, in the order of the colours given.
 pub struct SeamValue {
+    /// `seam_weight · mean_k ‖f(a_k) − f(b_k)‖²` over the n pairs.
     pub loss: f32,
+    /// d(loss)/d(colour) of each of the 2n colours given, in their order.
     pub grad: Vec<[f32; 3]>,
 }
 
+/// The seam term's kernel (`seam_l2.comp`) and its weight.
 pub struct SeamLoss {
     pipeline: Pipeline,
+    /// `seam_weight`: the term's multiplier (0 switches its pull off).
     pub weight: f32,
 }
 
 impl SeamLoss {
+    /// Builds the kernel on `ctx` for a term weighed by `weight`.
     pub fn new(ctx: &Arc<Context>, weight: f32) -> Result<Self> {
         Ok(SeamLoss {
             pipeline: Pipeline::compute(ctx, &kernels::SEAM_L2, &[])?,

@@ -23,7 +23,10 @@ pub const MIN_CLASS_WEIGHT: f64 = 1.0;
 /// One class's weights after each pool of the network, with their sums.
 #[derive(Clone, Debug)]
 pub struct ClassMask {
+    /// Class these weights are of (never sky).
     pub class: Class,
+    /// Per level k (full resolution first, then after each 2×2 pool, indexed by `Tap::pools`):
+    /// the row-major weights of the (w >> k)×(h >> k) positions and their sum Σw.
     pub levels: Vec<(Vec<f32>, f64)>,
 }
 

@@ -6,17 +6,24 @@ use serde::{Deserialize, Serialize};
 
 use crate::scene::Aabb;
 
+/// A pinhole camera in scene-local coordinates, as a view plan stores it: eye, look-at target,
+/// up hint, vertical FoV, aspect and clip planes (Vulkan conventions, see the module doc).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
     /// Scene-local coordinates (see `RenderScene::origin`).
     pub eye: Vec3,
+    /// Point looked at, scene-local; it lands at the image centre.
     pub target: Vec3,
+    /// Up hint (need not be unit or orthogonal to the view direction); when it is parallel to the
+    /// view direction, [`Camera::view`] picks another axis.
     pub up: Vec3,
     /// Vertical field of view in radians.
     pub fov_y: f32,
     /// Width over height.
     pub aspect: f32,
+    /// Distance to the near clip plane (depth 0), in scene units.
     pub near: f32,
+    /// Distance to the far clip plane (depth 1), in scene units.
     pub far: f32,
 }
 
@@ -61,6 +68,7 @@ impl Camera {
         p
     }
 
+    /// World (scene-local) → clip: [`Camera::proj`] · [`Camera::view`].
     pub fn view_proj(&self) -> Mat4 {
         self.proj() * self.view()
     }

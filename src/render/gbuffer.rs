@@ -36,8 +36,11 @@ pub const DEFAULT_BUDGET_BYTES: u64 = 512 << 20;
 /// (x, y), where s² = samples.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GBuffer {
+    /// Width of the view in pixels (before supersampling).
     pub width: u32,
+    /// Height of the view in pixels (before supersampling).
     pub height: u32,
+    /// Samples per pixel, s² (1, 4, 9, 16).
     pub samples: u32,
     /// Texture coordinates (0 on background).
     pub uv: Vec<[f32; 2]>,
@@ -69,9 +72,13 @@ pub struct ViewStats {
     pub visible_chunks: usize,
     /// Of those, chunks that had to be uploaded for this view.
     pub uploaded_chunks: usize,
+    /// Resident chunks evicted (least recently used first) to make room for this view's.
     pub evicted_chunks: usize,
+    /// Geometry bytes (vertices and indices) uploaded for this view.
     pub uploaded_bytes: u64,
+    /// Geometry bytes resident on the GPU after this view's uploads, within the budget.
     pub resident_bytes: u64,
+    /// Triangles of the visible chunks, all drawn.
     pub triangles_drawn: u64,
 }
 
@@ -111,6 +118,8 @@ const FORMATS: [vk::Format; 4] = [
     vk::Format::R8_UINT,
 ];
 
+/// Renders G-buffers of one scene: the raster pipeline, its supersampled targets and readback
+/// buffers, and an LRU cache of uploaded chunks within a GPU memory budget.
 pub struct GBufferRenderer<'s> {
     ctx: Arc<Context>,
     scene: &'s RenderScene,

@@ -3,7 +3,7 @@
 //! - [`camera`]: Vulkan-convention cameras and frustum tests.
 //! - [`gbuffer`]: the graphics pipeline that renders UV/region/triangle/semantic/depth targets,
 //!   streaming chunks under a GPU memory budget.
-//! - [`plan`]: pivot views, Bezier novel views and progressive levels (paper §3.1, §3.3).
+//! - [`mod@plan`]: pivot views, Bezier novel views and progressive levels (paper §3.1, §3.3).
 //! - [`sampler`]: the one bilinear texture sampler (wrap modes, colour space).
 //! - [`preview`]: texture shading of a G-buffer and contact sheets.
 

@@ -35,25 +35,33 @@ use crate::error::{Error, Result};
 use crate::render::camera::Camera;
 use crate::scene::RenderScene;
 
+/// Version of `views.json` this build writes and reads (see the module doc).
 pub const PLAN_VERSION: u32 = 1;
 
+/// The planner's knobs (paper §3.1, §3.3); stored in `views.json` with the plan it made.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PlanConfig {
     /// P: pivot camera positions.
     pub pivots: usize,
     /// r: sub-regions (look-at targets).
     pub regions: usize,
+    /// N: progressive levels, the FoV going uniformly from `fov_start` to `fov_end` over them
+    /// (default 5).
     pub levels: usize,
     /// Degrees.
     pub fov_start: f32,
+    /// FoV of the last level in degrees (default 20; level 0 uses `fov_start`, default 90).
     pub fov_end: f32,
     /// Views per level (pivots included in level 0); empty for the default P·r·(l + 1).
     pub views_per_level: Vec<usize>,
+    /// α: novel views are shifted along their right and up axes by up to α · dist_cam (default
+    /// 0.25).
     pub alpha: f32,
     /// Square render resolution in pixels.
     pub resolution: u32,
     /// How far the pivot box is grown outward, as a fraction of the scene's diagonal.
     pub offset: f32,
+    /// Seed of the ChaCha8 stream every random choice is drawn from.
     pub seed: u64,
 }
 
@@ -122,29 +130,47 @@ impl PlanConfig {
     }
 }
 
+/// How a view was made (`pivot`/`novel` in `views.json`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ViewKind {
+    /// One of the P × r pivot views: a pivot position looking at a sub-region centroid (level 0).
     Pivot,
+    /// A view on a quadratic Bezier curve with three pivot views as control points, then shifted
+    /// by up to α · dist_cam.
     Novel,
 }
 
+/// Pinhole intrinsics of a view in pixels, at the plan's resolution.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
+    /// Focal length along x, in pixels.
     pub fx: f32,
+    /// Focal length along y, in pixels.
     pub fy: f32,
+    /// Principal point x, in pixels from the left edge (the image centre).
     pub cx: f32,
+    /// Principal point y, in pixels from the top edge (the image centre).
     pub cy: f32,
 }
 
+/// One planned training view: its camera and where it came from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct View {
+    /// Position of this view in [`ViewPlan::views`].
     pub index: usize,
+    /// Progressive level, 0 (the pivots' level, at `fov_start`) to N − 1 (at `fov_end`).
     pub level: usize,
+    /// Pivot or novel.
     pub kind: ViewKind,
+    /// Indices into [`ViewPlan::views`] of the pivot views it was made from, sorted and
+    /// deduplicated; a pivot view names itself.
     pub parents: Vec<usize>,
     camera: Camera,
+    /// Focal lengths and principal point in pixels, derived from the camera.
     pub intrinsics: Intrinsics,
+    /// Scene-local → camera matrix, column-major 4×4 (right-handed, looking down −Z); the same
+    /// as `camera().view()`, stored for other tools.
     pub world_to_camera: [f32; 16],
 }
 
@@ -169,33 +195,45 @@ impl View {
         }
     }
 
+    /// The view's camera, in scene-local coordinates.
     pub fn camera(&self) -> Camera {
         self.camera
     }
 }
 
+/// A view plan, as `stylecity plan` writes it to `views.json`: every view of every level.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ViewPlan {
+    /// File-format version, [`PLAN_VERSION`].
     pub version: u32,
+    /// World position of the scene-local frame's origin (the scene's `origin`), in f64.
     pub origin: [f64; 3],
+    /// Scene up axis as a unit vector in the local frame.
     pub up: [f32; 3],
+    /// Render width in pixels (the config's `resolution`).
     pub width: u32,
+    /// Render height in pixels (equal to the width: views are square).
     pub height: u32,
+    /// Configuration the plan was made with.
     pub config: PlanConfig,
+    /// All views, level by level; the pivot views come first, indices `0..P·r`.
     pub views: Vec<View>,
 }
 
 impl ViewPlan {
+    /// The P × r pivot views, in order.
     pub fn pivot_views(&self) -> impl Iterator<Item = &View> {
         self.views.iter().filter(|v| v.kind == ViewKind::Pivot)
     }
 
+    /// Writes the plan as pretty-printed JSON, atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
         let text = serde_json::to_vec_pretty(self)
             .map_err(|e| Error::InvalidInput(format!("cannot encode the plan: {e}")))?;
         crate::io::write_atomic(path, |w| std::io::Write::write_all(w, &text))
     }
 
+    /// Reads a `views.json`; another version than [`PLAN_VERSION`] is a format error.
     pub fn load(path: &Path) -> Result<ViewPlan> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let plan: ViewPlan =
@@ -494,6 +532,8 @@ pub struct CoverageTracker {
 }
 
 impl CoverageTracker {
+    /// A tracker that has seen nothing yet, with each triangle's area and texel footprint taken
+    /// from `scene`.
     pub fn new(scene: &RenderScene) -> Self {
         let mut texels = Vec::with_capacity(scene.triangle_count());
         for c in &scene.chunks {
@@ -512,6 +552,8 @@ impl CoverageTracker {
         }
     }
 
+    /// Marks scene triangle ids as seen, e.g. a G-buffer's `triangle` samples;
+    /// [`BACKGROUND`](crate::render::BACKGROUND) and other out-of-range ids are ignored.
     pub fn add(&mut self, triangles: &[u32]) {
         for &t in triangles {
             if let Some(s) = self.seen.get_mut(t as usize) {
@@ -539,6 +581,7 @@ impl CoverageTracker {
         }
     }
 
+    /// Seen fractions of all triangle area and all texel area (0 for an empty scene).
     pub fn coverage(&self) -> Coverage {
         let frac = |w: &[f32]| {
             let total: f64 = w.iter().map(|&x| x as f64).sum();

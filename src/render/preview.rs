@@ -30,6 +30,8 @@ pub struct RegionTextures {
 }
 
 impl RegionTextures {
+    /// Textures and their (u, v) wrap modes, one of each per region id; the two lengths must
+    /// agree.
     pub fn new(texels: Vec<Texels>, wraps: Vec<[Wrap; 2]>) -> Result<Self> {
         if texels.len() != wraps.len() {
             return Err(Error::InvalidInput(format!(

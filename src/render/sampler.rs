@@ -18,8 +18,11 @@ pub enum ColourSpace {
 /// RGB texels in [0, 1] as stored, row-major, v = 0 at the top row (glTF convention).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Texels {
+    /// Width in texels.
     pub width: u32,
+    /// Height in texels.
     pub height: u32,
+    /// `width × height` colours, row-major from the top row.
     pub rgb: Vec<[f32; 3]>,
 }
 
@@ -36,6 +39,8 @@ impl Texels {
         }
     }
 
+    /// Float RGB texels taken as they are (no clamping or colour conversion), as `field fit`
+    /// reads a texture.
     pub fn from_rgb32f(img: &image::Rgb32FImage) -> Texels {
         Texels {
             width: img.width(),
@@ -99,6 +104,7 @@ pub fn bilinear(
     })
 }
 
+/// Decodes one sRGB-encoded channel value in \[0, 1\] to linear light (the IEC 61966-2-1 curve).
 pub fn srgb_to_linear(c: f32) -> f32 {
     if c <= 0.04045 {
         c / 12.92
@@ -107,6 +113,7 @@ pub fn srgb_to_linear(c: f32) -> f32 {
     }
 }
 
+/// Encodes one linear channel value to sRGB, clamping it to \[0, 1\] first.
 pub fn linear_to_srgb(c: f32) -> f32 {
     let c = c.clamp(0.0, 1.0);
     if c <= 0.0031308 {

@@ -38,16 +38,21 @@ pub struct RasterVertex {
 /// An axis-aligned box in scene-local coordinates.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Aabb {
+    /// Lowest corner (smallest x, y and z).
     pub min: Vec3,
+    /// Highest corner (largest x, y and z).
     pub max: Vec3,
 }
 
 impl Aabb {
+    /// The box of nothing: inverted (min +∞, max −∞), so that a union with it changes nothing and
+    /// [`Aabb::is_empty`] holds.
     pub const EMPTY: Aabb = Aabb {
         min: Vec3::splat(f32::INFINITY),
         max: Vec3::splat(f32::NEG_INFINITY),
     };
 
+    /// The smallest box holding every point; [`Aabb::EMPTY`] for none.
     pub fn of_points(points: impl IntoIterator<Item = Vec3>) -> Aabb {
         let mut b = Aabb::EMPTY;
         for p in points {
@@ -57,6 +62,7 @@ impl Aabb {
         b
     }
 
+    /// The smallest box holding both boxes.
     pub fn union(&self, o: &Aabb) -> Aabb {
         Aabb {
             min: self.min.min(o.min),
@@ -64,14 +70,17 @@ impl Aabb {
         }
     }
 
+    /// Midpoint of the box.
     pub fn center(&self) -> Vec3 {
         (self.min + self.max) * 0.5
     }
 
+    /// Extent along each axis, in scene units (negative for an empty box).
     pub fn size(&self) -> Vec3 {
         self.max - self.min
     }
 
+    /// Whether the box holds no point (min above max on some axis).
     pub fn is_empty(&self) -> bool {
         self.min.cmpgt(self.max).any()
     }
@@ -80,6 +89,7 @@ impl Aabb {
 /// Triangles of one texture, drawn with one call.
 #[derive(Clone, Debug)]
 pub struct Chunk {
+    /// Vertices of this chunk's triangles, scene-local.
     pub vertices: Vec<RasterVertex>,
     /// Three per triangle, into `vertices`.
     pub indices: Vec<u32>,
@@ -88,10 +98,12 @@ pub struct Chunk {
     /// Scene-wide id of this chunk's first triangle; the G-buffer's triangle id is this plus the
     /// triangle's place in the chunk.
     pub triangle_base: u32,
+    /// Box around the chunk's vertices, which frustum culling tests.
     pub bounds: Aabb,
 }
 
 impl Chunk {
+    /// Triangles in the chunk, at most [`CHUNK_TRIANGLES`].
     pub fn triangle_count(&self) -> usize {
         self.indices.len() / 3
     }
@@ -105,9 +117,12 @@ impl Chunk {
 /// How a texture coordinate outside [0, 1] is folded back (the glTF sampler's wrap modes).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Wrap {
+    /// The texture tiles the plane (glTF `REPEAT`, 10497, the default).
     #[default]
     Repeat,
+    /// Every other tile is mirrored (glTF `MIRRORED_REPEAT`, 33648).
     MirroredRepeat,
+    /// Coordinates are clamped to the edge texels (glTF `CLAMP_TO_EDGE`, 33071).
     ClampToEdge,
 }
 
@@ -171,7 +186,9 @@ pub struct RegionInfo {
     pub file: String,
     /// Image index in that document (glTF) or texture index (OBJ).
     pub image: usize,
+    /// Texture width in texels.
     pub width: u32,
+    /// Texture height in texels.
     pub height: u32,
     /// Wrap modes in u and v.
     pub wrap: [Wrap; 2],
@@ -209,12 +226,16 @@ impl Detail {
 /// a texel is its first channel.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SemanticMap {
+    /// Width in texels (that of the region's texture, or any other: lookups go by UV).
     pub width: u32,
+    /// Height in texels.
     pub height: u32,
+    /// One class id per texel ([`crate::labels::Class`]), row-major from the top row.
     pub labels: Vec<u8>,
 }
 
 impl SemanticMap {
+    /// Takes each pixel's red channel as its class id.
     pub fn from_image(img: &image::RgbaImage) -> SemanticMap {
         SemanticMap {
             width: img.width(),
@@ -253,14 +274,17 @@ pub struct RenderScene {
     /// Unit up direction in the local frame: +Y for glTF and OBJ, +Z for 3D Tiles (the local
     /// vertical at the origin for Earth-centred tilesets).
     pub up: Vec3,
+    /// The triangles, in chunks of one region and at most [`CHUNK_TRIANGLES`] each.
     pub chunks: Vec<Chunk>,
     regions: Vec<RegionInfo>,
     source: Source,
+    /// Scene-local box around every chunk.
     pub bounds: Aabb,
     /// Per region, a label texture that gives the semantic class of every sample on it.
     pub semantic_maps: Vec<Option<SemanticMap>>,
     /// Meshes left out because they have no texture coordinates or no base-colour texture.
     pub skipped_meshes: usize,
+    /// Triangles of those skipped meshes.
     pub skipped_triangles: usize,
 }
 
@@ -682,10 +706,12 @@ impl RenderScene {
         out
     }
 
+    /// The file the scene was opened from (`memory` for one built by [`RenderScene::from_chunks`]).
     pub fn path(&self) -> &Path {
         &self.path
     }
 
+    /// Every region, by region id (the chunks' `region`).
     pub fn regions(&self) -> &[RegionInfo] {
         &self.regions
     }
@@ -704,6 +730,7 @@ impl RenderScene {
             .collect()
     }
 
+    /// Triangles over all chunks; scene triangle ids run from 0 to this.
     pub fn triangle_count(&self) -> usize {
         self.chunks.iter().map(Chunk::triangle_count).sum()
     }

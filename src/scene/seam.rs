@@ -51,6 +51,7 @@ impl Default for SeamConfig {
 /// One side of a seam pair: a point of a region's texture.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SeamSide {
+    /// Region id ([`RenderScene::regions`]) whose texture this side reads.
     pub region: u32,
     /// Folded into [0, 1]² by the region's wrap modes: what the field and the sampler are
     /// asked about.
@@ -60,8 +61,11 @@ pub struct SeamSide {
 /// The same 3D point through two sides of a seam.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SeamPair {
+    /// Scene-local point on the seam edge (a segment centre) where the pair was sampled.
     pub position: [f32; 3],
+    /// One side of the cut.
     pub a: SeamSide,
+    /// The other side of the cut.
     pub b: SeamSide,
 }
 
@@ -74,7 +78,9 @@ pub struct SeamGraph {
     pub welded_vertices: usize,
     /// Seam edges, and those of them between two regions (the rest cut one region's charts).
     pub edges: usize,
+    /// Of the `edges`, those between two different regions.
     pub region_edges: usize,
+    /// Point pairs sampled along every seam edge.
     pub pairs: Vec<SeamPair>,
 }
 

@@ -13,8 +13,12 @@ use crate::field::{DistillSource, Texel};
 use crate::render::sampler::{bilinear, ColourSpace};
 use crate::scene::Wrap;
 
+/// One region's original texture in a memory-mapped cache file: its 8-bit RGBA texels and its
+/// chart texels, sampled as the scene's sampler would.
 pub struct RegionTexture {
+    /// Width in texels.
     pub width: u32,
+    /// Height in texels.
     pub height: u32,
     /// The sampler's wrap modes in u and v.
     pub wrap: [Wrap; 2],
@@ -60,7 +64,7 @@ impl RegionTexture {
         self.width as usize * self.height as usize
     }
 
-    /// Texel `i`'s RGB in [0,1], as stored (sRGB-encoded values; nothing is linearised, so the
+    /// Texel `i`'s RGB in \[0,1\], as stored (sRGB-encoded values; nothing is linearised, so the
     /// field, the losses and the baked texture all see the same numbers).
     pub fn rgb(&self, i: usize) -> [f32; 3] {
         let p = &self.map[i * 4..i * 4 + 3];
@@ -101,7 +105,7 @@ impl RegionTexture {
         mask
     }
 
-    /// The UV folded into [0,1]² as the sampler folds it: the point the field is asked about.
+    /// The UV folded into \[0,1\]² as the sampler folds it: the point the field is asked about.
     pub fn fold(&self, uv: [f32; 2]) -> [f32; 2] {
         [self.wrap[0].fold_uv(uv[0]), self.wrap[1].fold_uv(uv[1])]
     }
@@ -144,6 +148,7 @@ pub struct ChartTexels<'a> {
 }
 
 impl<'a> ChartTexels<'a> {
+    /// Numbers the chart texels of `textures`, region 0's first.
     pub fn new(textures: &'a [RegionTexture]) -> Self {
         let cumulative = textures
             .iter()

@@ -34,8 +34,11 @@ pub fn valid_width(width: u32) -> bool {
 /// An equirectangular panorama, 2:1, linear RGB.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Panorama {
+    /// Width in pixels: 360° of azimuth (twice the height).
     pub width: u32,
+    /// Height in pixels: 180° of elevation, zenith to nadir.
     pub height: u32,
+    /// `width × height` linear RGB pixels, row-major from the zenith row.
     pub rgb: Vec<[f32; 3]>,
 }
 
@@ -49,13 +52,20 @@ pub const FACES: [(&str, CubeFace); 6] = [
     ("nz", CubeFace::NegZ),
 ];
 
+/// One face of the sky cube, named by the scene-frame axis (+Z up) it looks along.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CubeFace {
+    /// Looks along +X (azimuth 0, u = 0).
     PosX,
+    /// Looks along −X.
     NegX,
+    /// Looks along +Y.
     PosY,
+    /// Looks along −Y.
     NegY,
+    /// Looks up, at the zenith.
     PosZ,
+    /// Looks down, at the nadir.
     NegZ,
 }
 
@@ -78,12 +88,18 @@ impl CubeFace {
 /// The files [`Panorama::write`] made.
 #[derive(Clone, Debug)]
 pub struct SkyFiles {
+    /// `sky.exr`: the panorama as linear half-float RGB.
     pub exr: PathBuf,
+    /// `sky.png`: the panorama encoded to 8-bit sRGB.
     pub png: PathBuf,
+    /// `sky_px.png` … `sky_nz.png`, one per cube face in [`FACES`] order, each `width / 4` pixels
+    /// square.
     pub faces: Vec<PathBuf>,
 }
 
 impl Panorama {
+    /// A panorama of linear RGB pixels; refuses one that is not 2:1, wider than [`MAX_WIDTH`], or
+    /// whose pixel count does not match.
     pub fn new(width: u32, height: u32, rgb: Vec<[f32; 3]>) -> Result<Panorama> {
         if width != 2 * height || width == 0 {
             return Err(Error::InvalidInput(format!(

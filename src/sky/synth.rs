@@ -45,10 +45,12 @@ const GROUND_FADE: f32 = 0.35;
 /// reads as a void under it.
 const GROUND_SHARE: f32 = 0.5;
 
+/// Settings of [`synthesize`].
 #[derive(Clone, Debug)]
 pub struct SkyConfig {
     /// Panorama width (the height is half).
     pub width: u32,
+    /// Seed of the texture noise; the same seed and inputs give the same panorama.
     pub seed: u64,
     /// Vertical field of view the style photo is taken to have.
     pub style_fov_deg: f32,
@@ -74,6 +76,7 @@ pub enum SkySource {
 }
 
 impl SkySource {
+    /// Lower-case name for reports: `sky` or `palette`.
     pub fn as_str(self) -> &'static str {
         match self {
             SkySource::Sky => "sky",
@@ -82,8 +85,10 @@ impl SkySource {
     }
 }
 
+/// What [`synthesize`] did, for the summary line.
 #[derive(Clone, Debug)]
 pub struct SkyReport {
+    /// Whether the colours came from the style's sky pixels or its top rows.
     pub source: SkySource,
     /// Fraction of the style image labelled sky.
     pub sky_fraction: f32,
