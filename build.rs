@@ -554,6 +554,7 @@ fn interface(
             );
             let _ = writeln!(code, "    pub struct Push {{");
             for f in &fields {
+                let _ = writeln!(code, "        /// {}", f.doc);
                 let _ = writeln!(code, "        pub {}: {},", f.name, f.ty);
             }
             let _ = writeln!(code, "    }}");
@@ -623,6 +624,8 @@ struct PushField {
     name: String,
     ty: String,
     offset: usize,
+    /// Its doc line: the shader's own name for it, so a reader finds it in the GLSL.
+    doc: String,
 }
 
 const RUST_KEYWORDS: &[&str] = &[
@@ -699,6 +702,7 @@ impl Reflection {
                     name: format!("_pad{pads}"),
                     ty: format!("[u32; {}]", (offset - end) / 4),
                     offset: end,
+                    doc: format!("Padding: the shader puts `{member}` at byte {offset}."),
                 });
                 pads += 1;
             }
@@ -706,6 +710,7 @@ impl Reflection {
                 name: field_name(member),
                 ty: rust,
                 offset,
+                doc: format!("`{member}` of the shader's push-constant block, at byte {offset}."),
             });
             end = offset + size;
         }
