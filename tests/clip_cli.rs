@@ -50,6 +50,21 @@ fn text_without_clip_weights_is_refused_before_any_work() {
         "{err}"
     );
     assert!(!out.exists(), "nothing is written");
+    // The text term's other flags mean nothing without a prompt: refused, not ignored.
+    for flag in [
+        ["--text-weight", "2"],
+        ["--source-text", "a photo"],
+        ["--clip-weights", "clip.pt"],
+    ] {
+        let scene = ["--scene", "scene.glb", "--style", "style.png"];
+        let run = stylecity(
+            &[&["stylize"], &scene[..], &["--out", "out"], &flag].concat(),
+            None,
+        );
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(run.status.code(), Some(2), "{flag:?}: {err}");
+        assert!(err.contains("--text <TEXT>"), "{flag:?}: {err}");
+    }
 }
 
 #[test]

@@ -61,14 +61,14 @@ pub struct TextArgs {
     #[arg(long)]
     text: Option<String>,
     /// The source prompt of the directional CLIP loss: what the scene looks like before.
-    #[arg(long = "source-text", default_value = stylize::text::SOURCE_TEXT)]
+    #[arg(long = "source-text", default_value = stylize::text::SOURCE_TEXT, requires = "text")]
     source_text: String,
     /// λ_ts, the text term's weight (paper: 5); 0 records the prompt without the term.
-    #[arg(long = "text-weight", default_value_t = stylize::text::TEXT_WEIGHT)]
+    #[arg(long = "text-weight", default_value_t = stylize::text::TEXT_WEIGHT, requires = "text")]
     text_weight: f32,
     /// CLIP ViT weights for --text (else $STYLECITY_CLIP_WEIGHTS): OpenAI's ViT-B-32.pt,
     /// open_clip's safetensors or .bin, or a Hugging Face CLIPModel model.safetensors.
-    #[arg(long)]
+    #[arg(long, requires = "text")]
     clip_weights: Option<PathBuf>,
     /// CRC-32 of the weights `job plan` read: a shard refuses other weights.
     #[arg(skip)]
