@@ -18,6 +18,7 @@ pub mod io;
 pub mod job;
 pub mod labels;
 pub mod loss;
+pub mod par;
 pub mod render;
 pub mod report;
 pub mod scene;

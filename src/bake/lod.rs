@@ -137,15 +137,24 @@ impl<'s> SurfaceIndex<'s> {
         }
     }
 
-    /// The triangle's corners (positions and UVs) and region.
-    fn triangle(&self, id: u32) -> ([Vec3; 3], UvTriangle, u32) {
+    /// The chunk that holds triangle `id`, and the triangle's first index in it.
+    fn locate(&self, id: u32) -> (&crate::scene::Chunk, usize) {
         let chunks = &self.scene.chunks;
         let c = &chunks[chunks.partition_point(|c| c.triangle_base <= id) - 1];
-        let k = (id - c.triangle_base) as usize * 3;
-        let v = |j: usize| c.vertices[c.indices[k + j] as usize];
+        (c, (id - c.triangle_base) as usize * 3)
+    }
+
+    /// The triangle's corners: all the search's inner loop reads.
+    fn corners(&self, id: u32) -> [Vec3; 3] {
+        let (c, k) = self.locate(id);
+        [0, 1, 2].map(|j| Vec3::from(c.vertices[c.indices[k + j] as usize].position))
+    }
+
+    /// The triangle's UVs and region, for the one triangle a search lands on.
+    fn texture_of(&self, id: u32) -> (UvTriangle, u32) {
+        let (c, k) = self.locate(id);
         (
-            [0, 1, 2].map(|j| Vec3::from(v(j).position)),
-            [0, 1, 2].map(|j| v(j).uv),
+            [0, 1, 2].map(|j| c.vertices[c.indices[k + j] as usize].uv),
             c.region,
         )
     }
@@ -154,6 +163,14 @@ impl<'s> SurfaceIndex<'s> {
     /// cells outward from `p`'s cell until no nearer point can lie further out.
     pub fn nearest(&self, p: Vec3, radius: f32) -> Option<SurfacePoint> {
         let home = self.cell_of(p);
+        // How far `p` lies inside its own cell: every point outside the shells 0..=k is more
+        // than k cells and this far from it, so most searches end at their own cell.
+        let q = (p - self.origin) / self.cell;
+        let inside = [q.x, q.y, q.z]
+            .map(|v| (v - v.floor()).min(v.ceil() - v))
+            .into_iter()
+            .fold(f32::INFINITY, f32::min)
+            * self.cell;
         let rings = (radius / self.cell).ceil() as i64 + 1;
         let mut best: Option<(f32, u32, [f32; 3])> = None;
         for k in 0..=rings {
@@ -169,8 +186,7 @@ impl<'s> SurfaceIndex<'s> {
                         };
                         let span = self.cell_start[c] as usize..self.cell_start[c + 1] as usize;
                         for &t in &self.entries[span] {
-                            let (corners, _, _) = self.triangle(t);
-                            let (q, bary) = closest_on_triangle(p, corners);
+                            let (q, bary) = closest_on_triangle(p, self.corners(t));
                             let d = (q - p).length();
                             if d <= radius && best.is_none_or(|b| d < b.0) {
                                 best = Some((d, t, bary));
@@ -179,13 +195,13 @@ impl<'s> SurfaceIndex<'s> {
                     }
                 }
             }
-            // Every point outside the shells searched so far is at least k cells away.
-            if best.is_some_and(|b| b.0 <= k as f32 * self.cell) {
+            let beyond = k as f32 * self.cell + inside;
+            if best.map_or(radius, |b| b.0) <= beyond {
                 break;
             }
         }
         best.map(|(distance, t, bary)| {
-            let (_, uv, region) = self.triangle(t);
+            let (uv, region) = self.texture_of(t);
             SurfacePoint {
                 region,
                 uv: [0, 1].map(|d| (0..3).map(|j| bary[j] * uv[j][d]).sum()),
@@ -325,9 +341,14 @@ pub fn bake_coarse(
         return Ok((original.clone(), transfer));
     }
     let wraps: Vec<_> = finer.scene.regions().iter().map(|r| r.wrap).collect();
+    // The searches are independent, and most of the stage's time: one run of samples per core.
+    let mut hits = vec![None; points.len()];
+    crate::par::fill(&mut hits, |i| {
+        points[i].and_then(|p| finer.nearest(p, tolerance))
+    });
     let (mut at, mut query_uv, mut query_region) = (Vec::new(), Vec::new(), Vec::new());
-    for (i, p) in points.iter().enumerate() {
-        let Some(hit) = p.and_then(|p| finer.nearest(p, tolerance)) else {
+    for (i, hit) in hits.into_iter().enumerate() {
+        let Some(hit) = hit else {
             continue;
         };
         let wrap = wraps[hit.region as usize];
@@ -505,6 +526,57 @@ mod tests {
         assert_eq!(t.texels_baked, 0);
         assert!(t.texels_kept > 0);
         assert_eq!(img, far);
+    }
+
+    /// `nearest` (the grid's shells and their early stop) finds what trying every triangle
+    /// finds: a soup of small random triangles of varied size in three chunks, queried on the
+    /// surface, near it, far from it and outside the grid, at a small and a large radius.
+    #[test]
+    fn nearest_is_the_nearest_of_all_triangles() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut v3 = |s: f32| Vec3::new(rng.gen(), rng.gen(), rng.gen()) * s;
+        let mut chunks = Vec::new();
+        for region in 0..3 {
+            let mut vertices = Vec::new();
+            for _ in 0..200 {
+                let (a, size) = (v3(10.0), 0.05 + 2.0 * v3(1.0).x);
+                for corner in [a, a + v3(size), a + v3(size)] {
+                    let uv = [corner.x / 10.0, corner.y / 10.0];
+                    vertices.push(RasterVertex {
+                        position: corner.into(),
+                        uv,
+                        semantic: 0,
+                    });
+                }
+            }
+            chunks.push(Chunk {
+                indices: (0..vertices.len() as u32).collect(),
+                vertices,
+                region,
+                triangle_base: 0,
+                bounds: crate::scene::Aabb::EMPTY,
+            });
+        }
+        let scene = RenderScene::from_chunks(chunks, vec![flat(1, 1, [0; 4]); 3]).unwrap();
+        let index = SurfaceIndex::new(&scene);
+        let all: Vec<u32> = (0..scene.triangle_count() as u32).collect();
+        let mut queries: Vec<Vec3> = (0..300).map(|_| v3(12.0) - Vec3::splat(1.0)).collect();
+        // On the surface: triangle centroids.
+        queries.extend(all.iter().step_by(7).map(|&t| {
+            let c = index.corners(t);
+            (c[0] + c[1] + c[2]) / 3.0
+        }));
+        for p in queries {
+            for radius in [0.3, 4.0] {
+                let brute = (all.iter())
+                    .map(|&t| (closest_on_triangle(p, index.corners(t)).0 - p).length())
+                    .filter(|&d| d <= radius)
+                    .fold(None, |b: Option<f32>, d| Some(b.map_or(d, |b| b.min(d))));
+                let got = index.nearest(p, radius).map(|s| s.distance);
+                assert_eq!(got, brute, "{p} within {radius}");
+            }
+        }
     }
 
     #[test]

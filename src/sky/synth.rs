@@ -641,32 +641,23 @@ fn render(profile: &Profile, octaves: &[Octave], cfg: &SkyConfig) -> Result<Pano
         .sqrt()
         .max(1e-6);
     let mut rgb = vec![[0.0f32; 3]; (pw * ph) as usize];
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let rows_per = (ph as usize).div_ceil(threads);
-    std::thread::scope(|scope| {
-        for (chunk, out) in rgb.chunks_mut(rows_per * pw as usize).enumerate() {
-            let (noise, offsets) = (&noise, &offsets);
-            scope.spawn(move || {
-                for (i, px) in out.iter_mut().enumerate() {
-                    let (x, y) = (i as u32 % pw, (chunk * rows_per) as u32 + i as u32 / pw);
-                    let u = (x as f32 + 0.5) / pw as f32;
-                    let v = (y as f32 + 0.5) / ph as f32;
-                    let dir = Panorama::direction(u, v);
-                    let mut c = profile.at(dir.z);
-                    let fade = smoothstep(TEXTURE_FADE.0, TEXTURE_FADE.1, dir.z);
-                    if fade > 0.0 {
-                        for (o, off) in octaves.iter().zip(offsets) {
-                            let p = dir / o.wavelength;
-                            let n = off.map(|d| noise.at(p + d) / spread);
-                            for (r, row) in o.chol.iter().enumerate() {
-                                c[r] += fade * (row[0] * n[0] + row[1] * n[1] + row[2] * n[2]);
-                            }
-                        }
-                    }
-                    *px = c.map(|l| (l.exp() - EPS).max(0.0));
+    crate::par::fill(&mut rgb, |i| {
+        let (x, y) = (i as u32 % pw, i as u32 / pw);
+        let u = (x as f32 + 0.5) / pw as f32;
+        let v = (y as f32 + 0.5) / ph as f32;
+        let dir = Panorama::direction(u, v);
+        let mut c = profile.at(dir.z);
+        let fade = smoothstep(TEXTURE_FADE.0, TEXTURE_FADE.1, dir.z);
+        if fade > 0.0 {
+            for (o, off) in octaves.iter().zip(&offsets) {
+                let p = dir / o.wavelength;
+                let n = off.map(|d| noise.at(p + d) / spread);
+                for (r, row) in o.chol.iter().enumerate() {
+                    c[r] += fade * (row[0] * n[0] + row[1] * n[1] + row[2] * n[2]);
                 }
-            });
+            }
         }
+        c.map(|l| (l.exp() - EPS).max(0.0))
     });
     Panorama::new(pw, ph, rgb)
 }
