@@ -35,8 +35,13 @@ fn style() -> PathBuf {
         .clone()
 }
 
+/// The binary, with no CLIP weights from the caller's environment: a job's own are used.
 fn stylecity(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().unwrap()
+    Command::new(BIN)
+        .args(args)
+        .env_remove("STYLECITY_CLIP_WEIGHTS")
+        .output()
+        .unwrap()
 }
 
 fn ok(out: &Output) -> String {
@@ -79,9 +84,9 @@ fn small_clip(dir: &Path, seed: u64) -> PathBuf {
     file
 }
 
-/// `job plan` on a tiny schedule, steered by [`PROMPT`] through the CLIP weights `clip`:
-/// checkpoints at every step, so a kill loses nothing.
-fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32, clip: &Path) -> String {
+/// `job plan` on a tiny schedule, steered by [`PROMPT`] through the CLIP weights `clip` if
+/// given: checkpoints at every step, so a kill loses nothing.
+fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32, clip: Option<&Path>) -> String {
     let shards = shards.to_string();
     let resolution = resolution.to_string();
     let style = style();
@@ -114,12 +119,11 @@ fn plan(scene: &Path, job: &Path, shards: usize, resolution: u32, clip: &Path) -
         "0",
         "--sky-size",
         "64",
-        "--text",
-        PROMPT,
-        "--clip-weights",
-        clip.to_str().unwrap(),
     ];
-    ok(&stylecity(&args))
+    let text = clip.map(|c| ["--text", PROMPT, "--clip-weights", c.to_str().unwrap()]);
+    ok(&stylecity(
+        &[&args[..], text.as_ref().map_or(&[], |t| &t[..])].concat(),
+    ))
 }
 
 fn state(job: &Path, shard: usize) -> Option<serde_json::Value> {
@@ -174,7 +178,7 @@ fn openjd() -> Command {
         std::env::var("PATH").unwrap_or_default()
     );
     let mut c = Command::new("openjd");
-    c.env("PATH", path);
+    c.env("PATH", path).env_remove("STYLECITY_CLIP_WEIGHTS");
     c
 }
 
@@ -247,9 +251,9 @@ fn farm_round_trip(side: u32, shards: usize) {
     let scene = tiled_city(dir.path(), side);
     let clip = small_clip(dir.path(), 21);
     let (planned_a, b) = (dir.path().join("job-a"), dir.path().join("job-b"));
-    let planned = plan(&scene, &planned_a, shards, 64, &clip);
+    let planned = plan(&scene, &planned_a, shards, 64, Some(&clip));
     assert!(planned.contains(&format!("shards={shards}")), "{planned}");
-    plan(&scene, &b, shards, 64, &clip);
+    plan(&scene, &b, shards, 64, Some(&clip));
     // The shared inputs are the same for both jobs: planning is deterministic.
     for f in ["views.json", "style_labels.png", "sky/sky.exr"] {
         assert_eq!(
@@ -292,6 +296,36 @@ fn farm_round_trip(side: u32, shards: usize) {
         err.contains("not the ones the job was planned with"),
         "{err}"
     );
+    // Where the planned file is not on the node, $STYLECITY_CLIP_WEIGHTS is taken, and must
+    // be the same weights; without it the shard says which file it lacks.
+    let away = dir.path().join("clip-away");
+    std::fs::rename(&clip, &away).unwrap();
+    let run_b = |weights: Option<&Path>| {
+        let mut c = Command::new(BIN);
+        c.args(["job", "run", b.to_str().unwrap(), "--shard", "0"]);
+        c.env_remove("STYLECITY_CLIP_WEIGHTS");
+        if let Some(w) = weights {
+            c.env("STYLECITY_CLIP_WEIGHTS", w);
+        }
+        let out = c.output().unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, err) = run_b(Some(&other));
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("not the ones the job was planned with"),
+        "{err}"
+    );
+    let (code, err) = run_b(None);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("which this node does not have") && err.contains(clip.to_str().unwrap()),
+        "{err}"
+    );
+    std::fs::rename(&away, &clip).unwrap();
     assert!(state(&b, 0).is_none(), "{err}");
 
     // Job A: shard 1 killed mid-way, the job folder moved (a farm may mount it elsewhere on
@@ -496,7 +530,21 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     assert_eq!(big.status.code(), Some(3), "{err}");
     assert!(err.contains("maxStorageBufferRange"), "{err}");
     // A job planned on a larger device: its settings ask for 2048² views.
-    plan(&scene, &job, 2, 64, &small_clip(dir.path(), 21));
+    plan(&scene, &job, 2, 64, None);
+    // CLIP weights for a job planned without a prompt are refused, not ignored.
+    let clip = small_clip(dir.path(), 21);
+    let args = [
+        "job",
+        "run",
+        job.to_str().unwrap(),
+        "--shard",
+        "0",
+        "--clip-weights",
+    ];
+    let out = stylecity(&[&args[..], &[clip.to_str().unwrap()]].concat());
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("planned without --text"), "{err}");
     let manifest = job.join("job.json");
     let mut m: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
@@ -610,7 +658,7 @@ fn job_plan_checks_its_arguments_before_the_device() {
                 "--clip-weights",
                 not_an_image.to_str().unwrap(),
             ],
-            "style.png",
+            "style.png: not CLIP weights",
         ),
         (
             scene,

@@ -105,7 +105,7 @@ fn plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
     let mut settings = serde_json::to_value(&a.settings)?;
     // The prompt's weights are read and checked here, before the device, and recorded for the
     // shards, which read them again (they steer every step).
-    if let Some((guidance, path)) = a.settings.text.guidance(None)? {
+    if let Some((guidance, path)) = a.settings.text.guidance("--text")? {
         settings["text"] = serde_json::to_value(a.settings.text.planned(&guidance, &path)?)?;
         cfg.text = Some(guidance);
     }
@@ -169,18 +169,29 @@ fn run_shard(global: &Global, a: &RunArgs) -> anyhow::Result<()> {
         summary(global, &f);
         return Ok(());
     }
-    // A node may keep the weights elsewhere than the planning node did.
-    let here = a.clip_weights.clone().or_else(|| {
-        std::env::var_os(super::clip::WEIGHTS_VAR)
-            .filter(|p| !p.is_empty())
-            .map(PathBuf::from)
-    });
-    if let Some((guidance, path)) = recorded.text.guidance(here.as_deref())? {
+    let mut text = recorded.text;
+    if text.text.is_none() && a.clip_weights.is_some() {
+        anyhow::bail!("--clip-weights: this job was planned without --text");
+    }
+    // The weights: this node's copy if it names one, else the planning node's path if this node
+    // sees it, else $STYLECITY_CLIP_WEIGHTS. Whichever it is, it must be the planned file.
+    let planned = text.clip_weights.take();
+    let why = match &planned {
+        Some(p) => format!(
+            "the job's --text (planned with the CLIP weights at {}, which this node does not \
+             have)",
+            p.display()
+        ),
+        None => "the job's --text".into(),
+    };
+    text.clip_weights = a.clip_weights.clone().or(planned.filter(|p| p.exists()));
+    if let Some((guidance, path)) = text.guidance(&why)? {
         record_text(&guidance, &path, &mut f);
         cfg.text = Some(guidance);
     }
     let ctx = global.context()?;
-    // The device's limits before the weights and the scene are read.
+    // The device's limits before the VGG weights and the scene are read (the CLIP weights, a
+    // check of the job's own inputs, came first).
     job::preflight(&dir, a.shard, &cfg, ctx.info())?;
     let weights = weights_or_fetch()?;
     let monitor = RunMonitor::new(global.progress)?;

@@ -59,7 +59,7 @@ pub struct TextArgs {
     /// on random crops of the view. It needs CLIP weights (--clip-weights or
     /// $STYLECITY_CLIP_WEIGHTS), read and checked before any work.
     #[arg(long)]
-    text: Option<String>,
+    pub(super) text: Option<String>,
     /// The source prompt of the directional CLIP loss: what the scene looks like before.
     #[arg(long = "source-text", default_value = stylize::text::SOURCE_TEXT, requires = "text")]
     source_text: String,
@@ -69,25 +69,21 @@ pub struct TextArgs {
     /// CLIP ViT weights for --text (else $STYLECITY_CLIP_WEIGHTS): OpenAI's ViT-B-32.pt,
     /// open_clip's safetensors or .bin, or a Hugging Face CLIPModel model.safetensors.
     #[arg(long, requires = "text")]
-    clip_weights: Option<PathBuf>,
+    pub(super) clip_weights: Option<PathBuf>,
     /// CRC-32 of the weights `job plan` read: a shard refuses other weights.
     #[arg(skip)]
     clip_weights_crc: Option<u32>,
 }
 
 impl TextArgs {
-    /// The guidance these flags ask for, its weights read (before any work), and where they
-    /// were read; None without --text. The weights are at `here` if given, else at
-    /// `--clip-weights`, else at `$STYLECITY_CLIP_WEIGHTS`.
-    pub(super) fn guidance(
-        &self,
-        here: Option<&Path>,
-    ) -> anyhow::Result<Option<(TextGuidance, PathBuf)>> {
+    /// The guidance these flags ask for, its weights read (before any work) from
+    /// `--clip-weights`, else `$STYLECITY_CLIP_WEIGHTS`, and where they were read; None without
+    /// --text. `why` names what needs them in the error when neither is given.
+    pub(super) fn guidance(&self, why: &str) -> anyhow::Result<Option<(TextGuidance, PathBuf)>> {
         let Some(text) = &self.text else {
             return Ok(None);
         };
-        let flag = here.or(self.clip_weights.as_deref());
-        let path = super::clip::weights_path(flag, "--clip-weights", "--text")?;
+        let path = super::clip::weights_path(self.clip_weights.as_deref(), "--clip-weights", why)?;
         let guidance = TextGuidance {
             source: self.source_text.clone(),
             weight: self.text_weight,
@@ -581,7 +577,7 @@ pub fn stylize(global: &Global, a: &StylizeArgs) -> anyhow::Result<()> {
     let mut cfg = a.settings.config();
     // Before any work: a prompt without usable weights is refused at once. The weights are read
     // here, once for the run.
-    if let Some((guidance, path)) = a.settings.text.guidance(None)? {
+    if let Some((guidance, path)) = a.settings.text.guidance("--text")? {
         record_text(&guidance, &path, &mut extra);
         cfg.text = Some(guidance);
     }

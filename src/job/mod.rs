@@ -46,7 +46,7 @@ use crate::vgg::weights::VggWeights;
 pub const JOB_FILE: &str = "job.json";
 const DONE_FILE: &str = "done.json";
 /// 2: the style patch bank in the job folder (`bank`); 3: its style statistics (`targets`).
-const VERSION: u32 = 3;
+const VERSION: u32 = 4;
 
 /// Channels of VGG-19's first block, whose activations at the training resolution are the
 /// largest buffer a style step binds.

@@ -32,7 +32,7 @@ pub struct Run<'a> {
     pub state: &'a State,
     /// The plan those views are from (their levels).
     pub views: &'a ViewPlan,
-    /// Style image at full size; the report shows it scaled to a long side of 512 pixels and cuts
+    /// Style image at full size; the report shows it scaled to a long side of at most 512 pixels and cuts
     /// the patch bank's crops from it.
     pub style: &'a image::RgbImage,
 }
