@@ -600,6 +600,10 @@ fn job_plan_checks_its_arguments_before_the_device() {
     let clip = small_clip(dir.path(), 21);
     let clip = clip.to_str().unwrap();
     let long_prompt = "a city ".repeat(60);
+    let not_clip = not_an_image.to_str().unwrap();
+    let with_text = ["--shards", "2", "--text"];
+    let not_clip_args = [&with_text[..], &[PROMPT, "--clip-weights", not_clip]].concat();
+    let long_prompt_args = [&with_text[..], &[&long_prompt, "--clip-weights", clip]].concat();
     let cases: [(&str, &str, &Path, &[&str], &str); 10] = [
         (
             missing.to_str().unwrap(),
@@ -650,30 +654,10 @@ fn job_plan_checks_its_arguments_before_the_device() {
             scene,
             style,
             &fresh,
-            &[
-                "--shards",
-                "2",
-                "--text",
-                PROMPT,
-                "--clip-weights",
-                not_an_image.to_str().unwrap(),
-            ],
+            &not_clip_args,
             "style.png: not CLIP weights",
         ),
-        (
-            scene,
-            style,
-            &fresh,
-            &[
-                "--shards",
-                "2",
-                "--text",
-                &long_prompt,
-                "--clip-weights",
-                clip,
-            ],
-            "shorten it",
-        ),
+        (scene, style, &fresh, &long_prompt_args, "shorten it"),
     ];
     for (scene, style, out, more, message) in cases {
         let (code, err) = plan(scene, style, out, more);
