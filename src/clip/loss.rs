@@ -118,17 +118,24 @@ impl ClipLoss {
     }
 
     /// The windows the next losses average over (at least one), each through CLIP's transform
-    /// as if it were the image; their taps are uploaded here, the kernels are kept.
+    /// as if it were the image; their taps are uploaded here, over the buffers of the windows
+    /// before them, and the kernels are kept. All are checked first: a bad one changes nothing.
     pub fn set_windows(&mut self, windows: &[Window]) -> Result<()> {
         if windows.is_empty() {
             return Err(Error::InvalidInput(
                 "the CLIP loss needs at least one window of the view".into(),
             ));
         }
-        self.windows = windows
-            .iter()
-            .map(|&w| self.whole.window(&self.ctx, w))
-            .collect::<Result<_>>()?;
+        let plans = (windows.iter())
+            .map(|&w| self.whole.plan_window(w))
+            .collect::<Result<Vec<_>>>()?;
+        self.windows.truncate(plans.len());
+        for (k, (plan, &window)) in plans.into_iter().zip(windows).enumerate() {
+            match self.windows.get_mut(k) {
+                Some(taps) => taps.set_plan(&self.ctx, plan)?,
+                None => self.windows.push(self.whole.window(&self.ctx, window)?),
+            }
+        }
         Ok(())
     }
 

@@ -290,6 +290,32 @@ impl TapBuffers {
             weight: ctx.buffer_from(&format!("{what} tap weight"), &t.weight)?,
         })
     }
+
+    /// Writes `t` over these buffers, making one anew only where `t` outgrows it: a crop's
+    /// taps change every step, and their buffers are made once.
+    fn rewrite(&mut self, ctx: &Arc<Context>, what: &str, t: &Taps) -> Result<()> {
+        fn put<T: bytemuck::NoUninit>(
+            ctx: &Arc<Context>,
+            buffer: &mut Buffer,
+            name: String,
+            data: &[T],
+        ) -> Result<()> {
+            if std::mem::size_of_val(data) as u64 > buffer.size() {
+                *buffer = ctx.buffer_from(&name, data)?;
+                Ok(())
+            } else {
+                ctx.upload(buffer, 0, data)
+            }
+        }
+        put(ctx, &mut self.rows, format!("{what} rows"), &t.rows)?;
+        put(ctx, &mut self.index, format!("{what} tap index"), &t.index)?;
+        put(
+            ctx,
+            &mut self.weight,
+            format!("{what} tap weight"),
+            &t.weight,
+        )
+    }
 }
 
 /// CLIP's preprocessing of `width`×`height` views, its taps uploaded once.
@@ -319,9 +345,32 @@ impl Preprocess {
     /// The preprocessing of `window` of the same view, on the same kernels: only its taps are
     /// built and uploaded.
     pub fn window(&self, ctx: &Arc<Context>, window: Window) -> Result<Preprocess> {
+        Preprocess::with_plan(ctx, self.plan_window(window)?, self.kernels.clone())
+    }
+
+    /// The geometry of `window` of this view (errors unless it is non-empty and inside it).
+    pub fn plan_window(&self, window: Window) -> Result<PreprocessPlan> {
         let p = &self.plan;
-        let plan = PreprocessPlan::window(p.width, p.height, window, p.size)?;
-        Preprocess::with_plan(ctx, plan, self.kernels.clone())
+        PreprocessPlan::window(p.width, p.height, window, p.size)
+    }
+
+    /// Moves these taps to `plan`, another window of the same view ([`Preprocess::plan_window`]),
+    /// over the same buffers (made anew only where the new taps outgrow them).
+    pub fn set_plan(&mut self, ctx: &Arc<Context>, plan: PreprocessPlan) -> Result<()> {
+        let p = &self.plan;
+        if (plan.width, plan.height, plan.size) != (p.width, p.height, p.size) {
+            return Err(Error::InvalidInput(format!(
+                "a CLIP preprocessing of a {}×{} view to {}² cannot take the taps of a {}×{} \
+                 view to {}²",
+                p.width, p.height, p.size, plan.width, plan.height, plan.size
+            )));
+        }
+        self.forward_taps
+            .rewrite(ctx, "clip preprocess", &plan.forward)?;
+        self.backward_taps
+            .rewrite(ctx, "clip preprocess adjoint", &plan.backward)?;
+        self.plan = plan;
+        Ok(())
     }
 
     fn with_plan(

@@ -1101,7 +1101,11 @@ fn clip_losses_grad_matches_finite_differences() {
             height: 19,
         },
     ];
-    for windows in [&[whole][..], &crops[..]] {
+    // The same three crops in another order: the taps move over the buffers the first three
+    // were uploaded to.
+    let moved = [crops[2], crops[0], crops[1]];
+    // Last, the whole view again: its taps outgrow the crop's buffers, which are made anew.
+    for windows in [&[whole][..], &crops[..], &moved[..], &[whole][..]] {
         loss.set_windows(windows).unwrap();
         let value = loss.eval(&view, &content_embedding).unwrap();
         let reference = |v: &[f32]| {
@@ -1141,7 +1145,12 @@ fn clip_losses_grad_matches_finite_differences() {
         .err()
         .expect("wrong length");
     assert!(e.to_string().contains("5 values"), "{e}");
-    let e = loss.set_windows(&[Window { x: 40, ..whole }]).unwrap_err();
+    // A bad window among good ones changes nothing: the loss is still the whole view's.
+    let before = loss.eval(&view, &content_embedding).unwrap().loss;
+    let e = loss
+        .set_windows(&[crops[0], Window { x: 40, ..whole }])
+        .unwrap_err();
     assert!(e.to_string().contains("inside the 45×29 view"), "{e}");
+    assert_eq!(loss.eval(&view, &content_embedding).unwrap().loss, before);
     assert!(loss.set_windows(&[]).is_err());
 }
