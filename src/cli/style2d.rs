@@ -15,7 +15,7 @@ use stylecity::cpu::adam::adam;
 use stylecity::eval::{class_distances, ClassColours};
 use stylecity::field::AdamConfig;
 use stylecity::labels;
-use stylecity::loss::{LossConfig, PerceptualLoss, COLOUR_WEIGHT};
+use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, COLOUR_WEIGHT};
 use stylecity::stylize::style::Rgb;
 use stylecity::vgg::net::Tap;
 
@@ -63,9 +63,30 @@ pub struct Style2dArgs {
     /// λ_col, the colour term's weight: per class with --labels, over the image without (0: off).
     #[arg(long = "colour-weight", default_value_t = COLOUR_WEIGHT)]
     colour_weight: f32,
+    /// What the style terms match: the channels' mean and std (the paper's), or their Gram
+    /// matrices (Gatys et al.), which also match how channels co-occur: brush strokes.
+    #[arg(long = "style-statistic", value_enum, default_value_t = Statistic::MeanStd)]
+    style_statistic: Statistic,
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
     #[arg(long)]
     weights: Option<PathBuf>,
+}
+
+/// `--style-statistic` ([`StyleKind`]).
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Statistic {
+    #[value(name = "meanstd")]
+    MeanStd,
+    Gram,
+}
+
+impl From<Statistic> for StyleKind {
+    fn from(s: Statistic) -> StyleKind {
+        match s {
+            Statistic::MeanStd => StyleKind::MeanStd,
+            Statistic::Gram => StyleKind::Gram,
+        }
+    }
 }
 
 fn parse_tap(name: &str) -> Result<Tap, String> {
@@ -190,6 +211,7 @@ pub fn run(global: &Global, a: &Style2dArgs) -> anyhow::Result<()> {
         style_weight: a.style_weight,
         semantic_weight: a.semantic_weight,
         colour_weight: a.colour_weight,
+        style: a.style_statistic.into(),
         style_taps: a.style_taps.clone(),
         ..LossConfig::default()
     };
