@@ -37,11 +37,17 @@ fn style() -> PathBuf {
 
 /// The binary, with no CLIP weights from the caller's environment: a job's own are used.
 fn stylecity(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .env_remove("STYLECITY_CLIP_WEIGHTS")
-        .output()
-        .unwrap()
+    stylecity_with_clip(args, None)
+}
+
+/// The binary with `$STYLECITY_CLIP_WEIGHTS` set to `clip`, or unset.
+fn stylecity_with_clip(args: &[&str], clip: Option<&Path>) -> Output {
+    let mut c = Command::new(BIN);
+    c.args(args).env_remove("STYLECITY_CLIP_WEIGHTS");
+    if let Some(w) = clip {
+        c.env("STYLECITY_CLIP_WEIGHTS", w);
+    }
+    c.output().unwrap()
 }
 
 fn ok(out: &Output) -> String {
@@ -301,13 +307,8 @@ fn farm_round_trip(side: u32, shards: usize) {
     let away = dir.path().join("clip-away");
     std::fs::rename(&clip, &away).unwrap();
     let run_b = |weights: Option<&Path>| {
-        let mut c = Command::new(BIN);
-        c.args(["job", "run", b.to_str().unwrap(), "--shard", "0"]);
-        c.env_remove("STYLECITY_CLIP_WEIGHTS");
-        if let Some(w) = weights {
-            c.env("STYLECITY_CLIP_WEIGHTS", w);
-        }
-        let out = c.output().unwrap();
+        let args = ["job", "run", b.to_str().unwrap(), "--shard", "0"];
+        let out = stylecity_with_clip(&args, weights);
         (
             out.status.code(),
             String::from_utf8_lossy(&out.stderr).into_owned(),
