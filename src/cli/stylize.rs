@@ -52,7 +52,7 @@ pub struct StylizeArgs {
 
 /// Text guidance (paper §3.3). `job plan` records these with the other settings, and the
 /// weights' checksum, so that every shard steers by the same prompt and the same weights.
-#[derive(clap::Args, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, clap::Args, serde::Serialize, serde::Deserialize)]
 pub struct TextArgs {
     /// A text prompt that steers the style (paper §3.3): each step adds λ_ts·(L_glb + L_dir),
     /// CLIP's global loss against the prompt and its directional loss from --source-text,
@@ -105,11 +105,9 @@ impl TextArgs {
     pub(super) fn planned(&self, guidance: &TextGuidance, path: &Path) -> anyhow::Result<TextArgs> {
         let path = std::path::absolute(path).with_context(|| path.display().to_string())?;
         Ok(TextArgs {
-            text: self.text.clone(),
-            source_text: self.source_text.clone(),
-            text_weight: self.text_weight,
             clip_weights: Some(path),
             clip_weights_crc: Some(guidance.weights_crc),
+            ..self.clone()
         })
     }
 }
