@@ -14,3 +14,16 @@ pub fn write_atomic(
 ) -> Result<()> {
     stylecity_tiles::paths::write_atomic_with(path, write).map_err(|e| Error::io(path, e))
 }
+
+/// Makes `to` name the file `from` names, atomically: a hard link (no copy of a large file)
+/// where the file system allows one, else a copy, made under a temporary name and renamed.
+pub fn link_atomic(from: &Path, to: &Path) -> Result<()> {
+    let mut tmp = to.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let _ = std::fs::remove_file(&tmp);
+    if std::fs::hard_link(from, &tmp).is_err() {
+        std::fs::copy(from, &tmp).map_err(|e| Error::io(&tmp, e))?;
+    }
+    std::fs::rename(&tmp, to).map_err(|e| Error::io(to, e))
+}

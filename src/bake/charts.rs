@@ -4,8 +4,8 @@
 
 use std::collections::HashMap;
 
+use super::source::BakeSource;
 use crate::error::{Error, Result};
-use crate::field::Evaluator;
 use crate::render::sampler::footprint;
 use crate::scene::Wrap;
 
@@ -228,16 +228,16 @@ pub fn blend_seams(rgb: &mut [[f32; 3]], size: [u32; 2], mask: &[bool], seams: &
 /// size): the field is evaluated at the chart texels and one texel around them (what bilinear
 /// filtering at a chart border reads), seam points are blended to their targets
 /// ([`blend_seams`]), and `gutter` further rings are dilated from the result. Returns RGB in
-/// `[0, 1]`, row-major. One evaluator serves every region of a bake, paging regions in as asked.
+/// `[0, 1]`, row-major. One source serves every region of a bake, paging regions in as asked.
 pub fn bake_charts(
-    eval: &mut Evaluator,
+    source: &mut BakeSource<'_>,
     region: u32,
     [width, height]: [u32; 2],
     charts: &[bool],
     gutter: u32,
     seams: Option<&SeamTargets<'_>>,
 ) -> Result<Vec<[f32; 3]>> {
-    super::check_request(eval.regions(), region, width, height)?;
+    super::check_request(source.regions(), region, width, height)?;
     if charts.len() != width as usize * height as usize {
         return Err(Error::InvalidInput(format!(
             "a chart mask of {} texels for a {width}×{height} bake",
@@ -254,7 +254,7 @@ pub fn bake_charts(
             [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h]
         })
         .collect();
-    let colours = eval.eval(&uv, &vec![region; uv.len()])?;
+    let colours = source.colours(&uv, &vec![region; uv.len()])?;
     let mut rgb = vec![[0.0f32; 3]; mask.len()];
     for (&i, c) in texels.iter().zip(colours) {
         rgb[i] = c;

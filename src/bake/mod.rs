@@ -3,6 +3,7 @@
 
 pub mod charts;
 pub mod lod;
+pub mod source;
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};

@@ -223,6 +223,12 @@ pub struct Settings {
     /// Baked texture size relative to the original.
     #[arg(long = "texture-scale", default_value_t = 1.0)]
     texture_scale: f32,
+    /// How much of the original's fine detail the bake adds back to the stylized field: 0 bakes
+    /// the field alone, 1 (the default) all that distillation did not learn (README,
+    /// "Sharpness"). --mode artistic does not distil, so it has none to add (0).
+    #[arg(long = "bake-detail")]
+    #[serde(default)]
+    bake_detail: Option<f32>,
     /// Seconds between checkpoints (there is one at every stage and level end too).
     #[arg(long = "checkpoint-every", default_value_t = 120)]
     checkpoint_every: u64,
@@ -305,6 +311,7 @@ impl Settings {
             class_map: self.class_map.clone(),
             style_lr: self.lr,
             texture_scale: self.texture_scale,
+            bake_detail: self.bake_detail.unwrap_or(defaults.bake_detail),
             checkpoint_interval: Duration::from_secs(self.checkpoint_every),
             seed: self.seed,
             field_budget: self.field_budget,

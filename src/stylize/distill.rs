@@ -1,5 +1,6 @@
 //! The distillation stage (L_tex): the field learns the original textures before styling.
 
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -14,7 +15,8 @@ use super::{checkpointed, Event, Progress, StylizeConfig};
 /// Distils the field from the textures, sampling chart texels uniformly over all regions (over
 /// one group of regions a step when the field is paged), until the PSNR target or the step
 /// budget. Returns the bytes the field took on the GPU; the distilled field (without moments)
-/// is the checkpoint it leaves. While it trains, the field is in memory only as the store's
+/// is the checkpoint it leaves, and is kept at `keep` too when given (the checkpoints after it
+/// replace it, and the bake's detail is measured against it). While it trains, the field is in memory only as the store's
 /// pages that a step touches.
 pub(super) fn distill(
     (ctx, paging): (&Arc<Context>, &Paging),
@@ -22,7 +24,7 @@ pub(super) fn distill(
     textures: &[RegionTexture],
     state: &mut State,
     field: Start,
-    checkpoints: &mut Checkpoints,
+    (checkpoints, keep): (&mut Checkpoints, Option<&Path>),
     progress: Progress<'_>,
 ) -> Result<u64> {
     let adam = AdamConfig {
@@ -70,7 +72,12 @@ pub(super) fn distill(
     state.psnr_db = Some(psnr(&mut trainer, &mut source, 1 << 20, cfg.seed)?.db);
     // The style stage starts its own Adam moments: the distillation's are tuned to another loss.
     state.stage = Stage::Style;
-    checkpoints.save_with(state, |path| trainer.save_params(path))?;
+    checkpoints.save_with(state, |path| {
+        trainer.save_params(path)?;
+        // Before the state that moves on to the style stage is written: a crash in between
+        // redoes the end of distillation, and this with it.
+        keep.map_or(Ok(()), |keep| crate::io::link_atomic(path, keep))
+    })?;
     checkpointed(progress, state);
     Ok(trainer.gpu_bytes())
 }

@@ -36,6 +36,7 @@ use std::time::{Duration, Instant};
 
 use crate::bake::charts::{bake_charts, chart_mask, SeamPoint, SeamTargets};
 use crate::bake::lod;
+use crate::bake::source::{BakeSource, Detail};
 use crate::error::{Error, Result};
 use crate::field::{Evaluator, FieldConfig, Paging};
 use crate::gpu::Context;
@@ -124,6 +125,10 @@ pub struct StylizeConfig {
     pub texture_scale: f32,
     /// Gutter texels dilated around every chart.
     pub gutter: u32,
+    /// How much of the original's detail the bake adds back (`--bake-detail`, see
+    /// [`crate::bake::source`]): 0 bakes the field alone, 1 adds all that distillation did not
+    /// learn. Only a distilled field has it to add: the artistic mode's preset is 0.
+    pub bake_detail: f32,
     /// Seconds between checkpoints (besides those at stage and level ends).
     pub checkpoint_interval: Duration,
     /// Planned views rendered before and after, for the previews and the contact sheet.
@@ -187,6 +192,7 @@ impl Default for StylizeConfig {
             style_patches: 8,
             texture_scale: 1.0,
             gutter: 8,
+            bake_detail: 1.0,
             checkpoint_interval: Duration::from_secs(120),
             previews: 4,
             preview_size: 512,
@@ -271,6 +277,15 @@ impl StylizeConfig {
         }
         if self.texture_scale == 0.0 || self.texture_scale > 16.0 {
             return bad("--texture-scale must be in (0, 16]");
+        }
+        if !(0.0..=1.0).contains(&self.bake_detail) {
+            return bad("--bake-detail must be in [0, 1]");
+        }
+        if self.init == Init::Random && self.bake_detail > 0.0 {
+            return bad(
+                "--bake-detail adds back what distillation did not learn, and the artistic mode \
+                 does not distil: leave --bake-detail out (or 0) with --mode artistic",
+            );
         }
         if !(self.field_budget.is_finite() && self.field_budget > 0.0) {
             return bad("--field-budget must be a positive number of parameters per texel");
@@ -395,6 +410,15 @@ impl OutDir {
     /// scratch, removed at the end: checkpoints are what a resume reads.
     pub fn field_pages(&self) -> PathBuf {
         self.root.join("field.pages")
+    }
+    /// The field as distillation left it, what the bake's detail is measured against
+    /// ([`crate::bake::source`]); written only when the bake adds detail.
+    pub fn distilled(&self) -> PathBuf {
+        self.root.join("distilled.field")
+    }
+    /// The distilled field's store while the bake reads it; scratch, removed at the end.
+    pub fn distilled_pages(&self) -> PathBuf {
+        self.root.join("distilled.pages")
     }
     /// Each region's original texture, decoded (see [`RegionTexture`]); scratch, removed at the
     /// end.
@@ -800,13 +824,14 @@ fn run(
         state.stage = Stage::Style;
     }
     if state.stage == Stage::Distill {
+        let keep = (cfg.bake_detail > 0.0).then(|| dirs.distilled());
         report.field_gpu_bytes = distill::distill(
             (ctx, &paging(cfg, &dirs)),
             cfg,
             &textures,
             &mut state,
             field,
-            &mut checkpoints,
+            (&mut checkpoints, keep.as_deref()),
             progress,
         )?;
         field = checkpoints.field_of(&state);
@@ -830,7 +855,7 @@ fn run(
     let t = stage_start(progress, "stylize");
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
     renderer.set_memory_budget(cfg.gpu_budget);
-    let mut eval = if state.stage == Stage::Style {
+    let eval = if state.stage == Stage::Style {
         let inputs = optimise::StyleInputs {
             ctx,
             weights,
@@ -870,7 +895,7 @@ fn run(
 
     // Bake and write the scene back.
     let t = stage_start(progress, "bake");
-    eval.save(&dirs.field())?;
+    let mut eval = bake_source(ctx, cfg, &dirs, eval, &textures)?;
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
     // Named by scene region id, which a shard's own numbering is not.
@@ -933,7 +958,7 @@ fn run(
                 return Err(Error::Cancelled);
             }
             let original = coarse.decode_region_texture(r)?;
-            let mut colours = |uv: &[[f32; 2]], region: &[u32]| eval.eval(uv, region);
+            let mut colours = |uv: &[[f32; 2]], region: &[u32]| eval.colours(uv, region);
             let (img, transfer) = lod::bake_coarse(
                 coarse,
                 r as u32,
@@ -952,7 +977,7 @@ fn run(
     drop(eval);
     if job.part.is_some() {
         drop(textures);
-        remove_scratch(&[dirs.field_pages(), cache])?;
+        remove_scratch(&[dirs.field_pages(), dirs.distilled_pages(), cache])?;
         stage_end(
             &mut report,
             progress,
@@ -1005,7 +1030,12 @@ fn run(
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     stage_end(&mut report, progress, "previews", t.elapsed().as_secs_f64());
     drop(textures);
-    remove_scratch(&[dirs.field_pages(), baked_dir.clone(), cache])?;
+    remove_scratch(&[
+        dirs.field_pages(),
+        dirs.distilled_pages(),
+        baked_dir.clone(),
+        cache,
+    ])?;
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     let run = crate::report::Run {
         cfg,
@@ -1107,14 +1137,14 @@ fn fingerprint(
 /// Per region, the seam points on it and the colour the bake must give them: the mean of the
 /// field's two sides of each pair.
 fn seam_targets(
-    eval: &mut Evaluator,
+    eval: &mut BakeSource<'_>,
     seams: &SeamGraph,
     regions: usize,
 ) -> Result<Vec<Vec<SeamPoint>>> {
     let sides = || (seams.pairs.iter()).flat_map(|p| [p.a, p.b]);
     let uv: Vec<[f32; 2]> = sides().map(|s| s.uv).collect();
     let region: Vec<u32> = sides().map(|s| s.region).collect();
-    let rgb = eval.eval(&uv, &region)?;
+    let rgb = eval.colours(&uv, &region)?;
     let mut out = vec![Vec::new(); regions];
     for (k, p) in seams.pairs.iter().enumerate() {
         let (a, b) = (rgb[2 * k], rgb[2 * k + 1]);
@@ -1135,6 +1165,54 @@ fn baked_seam_delta(
         let img = Texels::from_rgba8(&read_baked(&baked(r))?);
         Ok((img, textures[r].wrap))
     })
+}
+
+/// What the bake writes (see [`crate::bake::source`]): the stylized field `styled`, saved to
+/// `field.field` first, and when `cfg.bake_detail` asks for it the original's detail against
+/// the distilled field. The two fields then share the GPU budget: each is read back from its
+/// file with half of it (a region that trained within the whole budget, with its moments and
+/// gradients, evaluates within half).
+fn bake_source<'a>(
+    ctx: &Arc<Context>,
+    cfg: &StylizeConfig,
+    dirs: &OutDir,
+    mut styled: Evaluator,
+    textures: &'a [RegionTexture],
+) -> Result<BakeSource<'a>> {
+    styled.save(&dirs.field())?;
+    if cfg.bake_detail == 0.0 {
+        return Ok(BakeSource::new(styled, None));
+    }
+    let distilled = dirs.distilled();
+    if !distilled.is_file() {
+        return Err(Error::InvalidInput(format!(
+            "{} is missing, so the bake has no distilled field to take the original's detail \
+             against (a checkpoint from an older build?): resume with --bake-detail 0, or start \
+             afresh",
+            distilled.display()
+        )));
+    }
+    drop(styled);
+    let half = Paging {
+        gpu_budget: cfg.gpu_budget / 2,
+        ..paging(cfg, dirs)
+    };
+    let styled = Evaluator::read(ctx, &dirs.field(), BAKE_CHUNK, &half)?;
+    let distilled = Evaluator::read(
+        ctx,
+        &distilled,
+        BAKE_CHUNK,
+        &Paging {
+            store: Some(dirs.distilled_pages()),
+            ..half
+        },
+    )?;
+    let detail = Detail {
+        distilled,
+        textures,
+        weight: cfg.bake_detail,
+    };
+    Ok(BakeSource::new(styled, Some(detail)))
 }
 
 /// Means of the first and the last five values (single steps are noisy), or of the first and
@@ -1203,6 +1281,33 @@ mod tests {
         let gone = dir.path().join("gone.png");
         let err = fingerprint(&scene, &style, &with(&gone), None).unwrap_err();
         assert!(err.to_string().contains("gone.png"), "{err}");
+    }
+
+    #[test]
+    fn bake_detail_is_a_share_of_a_distilled_fields_detail() {
+        let ok = StylizeConfig::default();
+        assert_eq!(ok.bake_detail, 1.0);
+        ok.validate().unwrap();
+        for bad in [-0.1, 1.5, f32::NAN] {
+            let cfg = StylizeConfig {
+                bake_detail: bad,
+                ..ok.clone()
+            };
+            let err = cfg.validate().unwrap_err().to_string();
+            assert!(err.contains("--bake-detail must be in [0, 1]"), "{err}");
+        }
+        // The artistic mode never distils, so its preset has no detail and asking for some
+        // says why.
+        let art = Mode::Artistic.apply(ok);
+        art.validate().unwrap();
+        let err = (StylizeConfig {
+            bake_detail: 0.5,
+            ..art
+        })
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("with --mode artistic"), "{err}");
     }
 
     #[test]

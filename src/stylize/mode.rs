@@ -50,6 +50,7 @@ impl Mode {
                 semantic_weight: 1.0,
                 init: Init::Random,
                 style_patches: 0,
+                bake_detail: 0.0,
                 ..cfg
             },
         }
@@ -69,7 +70,10 @@ mod tests {
             (0.0, 10.0, 1.0)
         );
         assert_eq!(art.content_weight, base.content_weight);
-        assert_eq!((art.init, art.style_patches), (Init::Random, 0));
+        assert_eq!(
+            (art.init, art.style_patches, art.bake_detail),
+            (Init::Random, 0, 0.0)
+        );
         let photo = Mode::Photoreal.apply(base.clone());
         assert_eq!(format!("{photo:?}"), format!("{base:?}"));
         assert_eq!(base.init, Init::Distill);

@@ -1,4 +1,5 @@
 use stylecity::bake::bake_image;
+use stylecity::bake::source::{BakeSource, Detail};
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
 use stylecity::field::distill::psnr_db;
 use stylecity::field::{
@@ -802,7 +803,7 @@ fn bake_charts_matches_the_evaluator_inside_charts() {
     let (w, h) = (13u32, 7u32);
     let tri = [[0.05, 0.1], [0.6, 0.2], [0.3, 0.9]];
     let mask = chart_mask(&[tri], w, h);
-    let mut eval = Evaluator::new(&ctx, &f, 1 << 18).unwrap();
+    let mut eval = BakeSource::new(Evaluator::new(&ctx, &f, 1 << 18).unwrap(), None);
     let rgb = bake_charts(&mut eval, 1, [w, h], &mask, 3, None).unwrap();
     let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
     assert!(inside.len() > 10);
@@ -825,4 +826,101 @@ fn bake_charts_matches_the_evaluator_inside_charts() {
     assert!(rgb.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
     assert!(bake_charts(&mut eval, 2, [w, h], &mask, 3, None).is_err());
     assert!(bake_charts(&mut eval, 1, [w, h + 1], &mask, 3, None).is_err());
+}
+
+/// A bake with the original's detail writes styled + weight·(original − distilled) at every
+/// chart texel, and the original itself where the style changed nothing.
+#[test]
+fn detail_bake_adds_what_distillation_missed() {
+    use stylecity::bake::charts::{bake_charts, chart_mask};
+    use stylecity::scene::texture::RegionTexture;
+    let ctx = gpu();
+    let (styled, distilled) = (field(small(false), 9), field(small(false), 10));
+    let (w, h) = (13u32, 7u32);
+    let tri = [[0.05, 0.1], [0.6, 0.2], [0.3, 0.9]];
+    let mask = chart_mask(&[tri], w, h);
+    let noise = random_f32(11, (w * h * 3) as usize, 0.0, 1.0);
+    let img = image::RgbaImage::from_fn(w, h, |x, y| {
+        let i = 3 * (y * w + x) as usize;
+        let c = |k: usize| (noise[i + k] * 255.0).round() as u8;
+        image::Rgba([c(0), c(1), c(2), 255])
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let tex = |r: u32| {
+        let path = dir.path().join(format!("{r}.tex"));
+        RegionTexture::new(&img, [Wrap::Repeat; 2], &[tri], &path).unwrap()
+    };
+    let textures = [tex(0), tex(1)];
+    let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    let uv: Vec<[f32; 2]> = inside
+        .iter()
+        .map(|&i| {
+            let (x, y) = (i as u32 % w, i as u32 / w);
+            [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32]
+        })
+        .collect();
+    let fwd = |f: &Field| {
+        field_fwd(
+            &f.config,
+            &f.config.layout(),
+            &f.params,
+            &uv,
+            &vec![1; uv.len()],
+        )
+    };
+    let (s, d) = (fwd(&styled), fwd(&distilled));
+    for (pair, weight) in [
+        ((&styled, &distilled), 1.0f32),
+        ((&styled, &distilled), 0.5),
+        ((&distilled, &distilled), 1.0),
+    ] {
+        let detail = Detail {
+            distilled: Evaluator::new(&ctx, pair.1, 1 << 18).unwrap(),
+            textures: &textures,
+            weight,
+        };
+        let mut source =
+            BakeSource::new(Evaluator::new(&ctx, pair.0, 1 << 18).unwrap(), Some(detail));
+        let rgb = bake_charts(&mut source, 1, [w, h], &mask, 3, None).unwrap();
+        let same = std::ptr::eq(pair.0, pair.1);
+        let want: Vec<[f32; 3]> = inside
+            .iter()
+            .enumerate()
+            .map(|(j, &i)| {
+                let o = img.as_raw()[4 * i..4 * i + 3]
+                    .iter()
+                    .map(|&v| v as f32 / 255.0);
+                let top = if same { d[j] } else { s[j] };
+                let mut c = [0.0; 3];
+                for (k, o) in o.enumerate() {
+                    c[k] = (top[k] + weight * (o - d[j][k])).clamp(0.0, 1.0);
+                }
+                c
+            })
+            .collect();
+        let got: Vec<[f32; 3]> = inside.iter().map(|&i| rgb[i]).collect();
+        assert_close(
+            "detail bake",
+            got.as_flattened(),
+            want.as_flattened(),
+            Tol::F32.summing(64),
+        );
+        if same {
+            // Nothing styled: the bake is the original texture.
+            let orig: Vec<f32> = inside
+                .iter()
+                .flat_map(|&i| {
+                    img.as_raw()[4 * i..4 * i + 3]
+                        .iter()
+                        .map(|&v| v as f32 / 255.0)
+                })
+                .collect();
+            assert_close(
+                "unstyled detail bake",
+                got.as_flattened(),
+                &orig,
+                Tol::F32.summing(64),
+            );
+        }
+    }
 }
