@@ -73,6 +73,10 @@ pub struct EditArgs {
     /// JSON object of the scene's material, mesh or feature class names to classes.
     #[arg(long = "class-map")]
     class_map: Option<PathBuf>,
+    /// How much of the original's fine detail the bake adds back to the edited field (as
+    /// `stylize --bake-detail`): 0 bakes the field alone, 1 all that distillation did not learn.
+    #[arg(long = "bake-detail", default_value_t = 1.0)]
+    bake_detail: f32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Continue from the checkpoint in --out.
@@ -166,6 +170,7 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
         style_labels: Some(labels),
         class_map: a.class_map.clone(),
         style_lr: a.lr,
+        bake_detail: a.bake_detail,
         seed: a.seed,
         // The previews' sky comes from a view-sized style image: a wider panorama than the
         // quick demo's adds no detail.

@@ -1186,9 +1186,9 @@ fn bake_source<'a>(
     let distilled = dirs.distilled();
     if !distilled.is_file() {
         return Err(Error::InvalidInput(format!(
-            "{} is missing, so the bake has no distilled field to take the original's detail \
-             against (a checkpoint from an older build?): resume with --bake-detail 0, or start \
-             afresh",
+            "{} is missing, so the bake has no distilled field to measure the original's \
+             detail against (was the run started by an older build?): start it afresh, or with \
+             --bake-detail 0 (an option of stylize, edit and job plan)",
             distilled.display()
         )));
     }
