@@ -793,6 +793,18 @@ fn field_bake_png_and_exr_match_the_evaluator() {
     assert!(err.contains("2 regions"), "{err}");
 }
 
+/// The texels inside `mask` (a `w`×`h` chart mask) and the UVs of their centres.
+fn chart_texels(mask: &[bool], w: u32, h: u32) -> (Vec<usize>, Vec<[f32; 2]>) {
+    let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    let uv = (inside.iter())
+        .map(|&i| {
+            let (x, y) = (i as u32 % w, i as u32 / w);
+            [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32]
+        })
+        .collect();
+    (inside, uv)
+}
+
 /// Chart baking evaluates the field exactly where a chart is, and fills the rest from it.
 #[test]
 fn bake_charts_matches_the_evaluator_inside_charts() {
@@ -805,15 +817,8 @@ fn bake_charts_matches_the_evaluator_inside_charts() {
     let mask = chart_mask(&[tri], w, h);
     let mut eval = BakeSource::new(Evaluator::new(&ctx, &f, 1 << 18).unwrap(), None);
     let rgb = bake_charts(&mut eval, 1, [w, h], &mask, 3, None).unwrap();
-    let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    let (inside, uv) = chart_texels(&mask, w, h);
     assert!(inside.len() > 10);
-    let uv: Vec<[f32; 2]> = inside
-        .iter()
-        .map(|&i| {
-            let (x, y) = (i as u32 % w, i as u32 / w);
-            [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32]
-        })
-        .collect();
     let want = field_fwd(&f.config, &layout, &f.params, &uv, &vec![1; uv.len()]);
     let got: Vec<[f32; 3]> = inside.iter().map(|&i| rgb[i]).collect();
     assert_close(
@@ -851,14 +856,7 @@ fn detail_bake_adds_what_distillation_missed() {
         RegionTexture::new(&img, [Wrap::Repeat; 2], &[tri], &path).unwrap()
     };
     let textures = [tex(0), tex(1)];
-    let inside: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
-    let uv: Vec<[f32; 2]> = inside
-        .iter()
-        .map(|&i| {
-            let (x, y) = (i as u32 % w, i as u32 / w);
-            [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32]
-        })
-        .collect();
+    let (inside, uv) = chart_texels(&mask, w, h);
     let fwd = |f: &Field| {
         field_fwd(
             &f.config,
