@@ -70,6 +70,10 @@ pub struct EditArgs {
     /// λ_ls, the semantic style weight against the edited view's classes (paper: 0.1).
     #[arg(long = "semantic-weight", default_value_t = 0.1)]
     semantic_weight: f32,
+    /// λ_col, the colour term's weight against the edited view's classes (as `stylize
+    /// --colour-weight`).
+    #[arg(long = "colour-weight", default_value_t = stylecity::loss::COLOUR_WEIGHT)]
+    colour_weight: f32,
     /// JSON object of the scene's material, mesh or feature class names to classes.
     #[arg(long = "class-map")]
     class_map: Option<PathBuf>,
@@ -167,6 +171,7 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
         content_weight: a.content_weight,
         style_weight: a.style_weight,
         semantic_weight: a.semantic_weight,
+        colour_weight: a.colour_weight,
         style_labels: Some(labels),
         class_map: a.class_map.clone(),
         style_lr: a.lr,
