@@ -43,6 +43,10 @@ pub struct EditArgs {
     /// λ_e, the weight of L_edited (a mean over the edited pixels of the squared RGB distance).
     #[arg(long = "edit-weight", default_value_t = edit::DEFAULT_EDIT_WEIGHT)]
     edit_weight: f32,
+    /// λ_k, the keep term's weight: the colours of the surfaces the edit does not cover are held
+    /// to the original's, at every step's view (0: off).
+    #[arg(long = "keep-weight", default_value_t = edit::DEFAULT_KEEP_WEIGHT)]
+    keep_weight: f32,
     /// The sky colour the view was rendered with (`render --background`), sRGB 0-255 r,g,b.
     #[arg(long, value_delimiter = ',', default_value = BACKGROUND)]
     background: Vec<u8>,
@@ -64,15 +68,17 @@ pub struct EditArgs {
     /// λ_c, the content weight (paper: 10).
     #[arg(long = "content-weight", default_value_t = 10.0)]
     content_weight: f32,
-    /// λ_gs, the global style weight against the edited view (paper: 1).
-    #[arg(long = "style-weight", default_value_t = 1.0)]
+    /// λ_gs, the global style weight against the edited view (paper: 1; off by default, which
+    /// suits a local edit: a whole-view restyle turns the style terms on).
+    #[arg(long = "style-weight", default_value_t = edit::DEFAULT_EDIT_STYLE_WEIGHT)]
     style_weight: f32,
-    /// λ_ls, the semantic style weight against the edited view's classes (paper: 0.1).
-    #[arg(long = "semantic-weight", default_value_t = 0.1)]
+    /// λ_ls, the semantic style weight against the edited view's classes (paper: 0.1; off by
+    /// default).
+    #[arg(long = "semantic-weight", default_value_t = edit::DEFAULT_EDIT_STYLE_WEIGHT)]
     semantic_weight: f32,
     /// λ_col, the colour term's weight against the edited view's classes (as `stylize
-    /// --colour-weight`).
-    #[arg(long = "colour-weight", default_value_t = stylecity::loss::COLOUR_WEIGHT)]
+    /// --colour-weight`; off by default).
+    #[arg(long = "colour-weight", default_value_t = edit::DEFAULT_EDIT_STYLE_WEIGHT)]
     colour_weight: f32,
     /// JSON object of the scene's material, mesh or feature class names to classes.
     #[arg(long = "class-map")]
@@ -125,6 +131,7 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
                 samples: a.samples,
             },
             weight: a.edit_weight,
+            keep_weight: a.keep_weight,
         },
     )?;
     drop(scene);
@@ -204,6 +211,8 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
         json!(round(report.edited_loss.0)),
     );
     extra.insert("edited_loss_end".into(), json!(round(report.edited_loss.1)));
+    extra.insert("kept_loss_start".into(), json!(round(report.kept_loss.0)));
+    extra.insert("kept_loss_end".into(), json!(round(report.kept_loss.1)));
     print_report(global, &report, extra);
     Ok(())
 }

@@ -82,6 +82,9 @@ pub struct State {
     /// L_edited of an edit run (empty otherwise).
     #[serde(default)]
     pub edited_loss: Vec<f32>,
+    /// L_kept of an edit run (empty otherwise; absent from checkpoints taken before it).
+    #[serde(default)]
+    pub kept_loss: Vec<f32>,
     /// The planned view (index into views.json) of each style step.
     #[serde(default)]
     pub views: Vec<u32>,
@@ -109,6 +112,7 @@ impl State {
             colour_loss: Vec::new(),
             clip_loss: Vec::new(),
             edited_loss: Vec::new(),
+            kept_loss: Vec::new(),
             views: Vec::new(),
             field_file: String::new(),
         }

@@ -8,7 +8,13 @@
 //! pixel), a mean over the changed pixels of the squared RGB distance. Its gradient joins the
 //! step's own batch, so each Adam step follows the sum of the terms. A façade whose texels the
 //! edit touched shows the edit from every view, because every view reads the same field.
+//!
+//! The field's MLP is shared and the content term holds structure, not colour, so an edit term
+//! alone leaks into every surface (README, "Editing one view"). The keep term holds the rest:
+//! `L_kept = λ_k · mean_s ‖z_s − c_s‖²` over the samples of each step's view that lie outside
+//! the edit's footprint (the texels under the edited pixels), c_s the original texture there.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
@@ -21,13 +27,25 @@ use crate::render::preview::{self, Backdrop, RegionTextures};
 use crate::scene::texture::RegionTexture;
 use crate::scene::RenderScene;
 
-use super::deferred::view_samples;
+use super::deferred::{view_samples, ViewSamples};
 use super::style::Rgb;
 
-/// λ_e by default: of 10 and 1000, measured on the test scene (README, "Editing one view"),
-/// the one whose edit moved the rest of the scene least against the edited façade (the shared
-/// MLP carries a heavier edit term into every surface).
-pub const DEFAULT_EDIT_WEIGHT: f32 = 10.0;
+/// λ_e by default. On the demo city (README, "Editing one view") 10 did not reach the edited
+/// façade in 18 steps; 1000 does, and the keep term ([`DEFAULT_KEEP_WEIGHT`]) holds the rest.
+pub const DEFAULT_EDIT_WEIGHT: f32 = 1000.0;
+
+/// λ_k by default: as heavy as the edit term. On the demo city it cut what the edit moved
+/// outside its footprint to a fifth (README, "Editing one view"); 0 is the paper's edit.
+pub const DEFAULT_KEEP_WEIGHT: f32 = 1000.0;
+
+/// λ_gs, λ_ls and λ_col of an edit by default: off. With the edited view as the style image,
+/// these terms spread its colours into every class it lacks (README, "Editing one view"); a
+/// whole-view restyle, the paper's use, turns them on.
+pub const DEFAULT_EDIT_STYLE_WEIGHT: f32 = 0.0;
+
+/// The widest square (in texels, each way) one edited pixel's footprint may span: a pixel that
+/// sees a surface edge-on spans a long run of texels, which an edit of it does not mean.
+const MAX_FOOTPRINT: f32 = 32.0;
 
 /// A pixel counts as edited when a channel differs from the original render by more than this
 /// (0-255): above the rounding of a lossless round trip, below any deliberate recolouring.
@@ -45,6 +63,8 @@ pub struct Edit {
     pub mask: Vec<f32>,
     /// λ_e.
     pub weight: f32,
+    /// λ_k, the keep term's weight (0: no keep term).
+    pub keep_weight: f32,
 }
 
 /// What [`prepare`] found: the edit, the view as `stylecity render` draws it (what the user
@@ -109,6 +129,8 @@ pub struct Request<'a> {
     pub look: RenderStyle,
     /// λ_e.
     pub weight: f32,
+    /// λ_k, the keep term's weight (0: none).
+    pub keep_weight: f32,
 }
 
 /// Renders the requested view of the plan from the original textures of `scene` (with its
@@ -123,6 +145,7 @@ pub fn prepare(ctx: &Arc<Context>, scene: &RenderScene, request: Request<'_>) ->
         threshold,
         look,
         weight,
+        keep_weight,
     } = request;
     let Some(v) = plan.views.iter().position(|v| v.index == view) else {
         return Err(Error::InvalidInput(format!(
@@ -174,6 +197,7 @@ pub fn prepare(ctx: &Arc<Context>, scene: &RenderScene, request: Request<'_>) ->
             target: Rgb::from_image(edited),
             mask,
             weight,
+            keep_weight,
         },
         original,
         labels,
@@ -188,6 +212,47 @@ pub(super) struct EditTerm {
     /// m_s / Σm: each counted sample's share of the mean.
     share: Vec<f32>,
     weight: f32,
+    footprint: Footprint,
+    keep_weight: f32,
+}
+
+/// The texels under the edited pixels, per region the edit touches: around each edited
+/// sample's texel, the square its pixel spans in the texture (the UV step to the next pixel
+/// along x and y), so that the texels between two samples count too.
+#[derive(Default)]
+struct Footprint {
+    regions: HashMap<u32, ([u32; 2], Vec<bool>)>,
+}
+
+impl Footprint {
+    fn texel([w, h]: [u32; 2], uv: [f32; 2]) -> [i64; 2] {
+        [
+            (uv[0] * w as f32).floor() as i64,
+            (uv[1] * h as f32).floor() as i64,
+        ]
+    }
+
+    /// Marks the texels within `radius` of folded `uv` in `region` (a `size` texture).
+    fn mark(&mut self, region: u32, size: [u32; 2], uv: [f32; 2], radius: f32) {
+        let (_, texels) = (self.regions.entry(region))
+            .or_insert_with(|| (size, vec![false; size[0] as usize * size[1] as usize]));
+        let [x, y] = Self::texel(size, uv);
+        let r = radius.ceil() as i64;
+        for ty in (y - r).max(0)..=(y + r).min(size[1] as i64 - 1) {
+            for tx in (x - r).max(0)..=(x + r).min(size[0] as i64 - 1) {
+                texels[(ty * size[0] as i64 + tx) as usize] = true;
+            }
+        }
+    }
+
+    /// Whether folded `uv` of `region` lies on an edited texel.
+    fn covers(&self, region: u32, uv: [f32; 2]) -> bool {
+        self.regions.get(&region).is_some_and(|(size, texels)| {
+            let [x, y] = Self::texel(*size, uv);
+            let inside = (0..size[0] as i64).contains(&x) && (0..size[1] as i64).contains(&y);
+            inside && texels[(y * size[0] as i64 + x) as usize]
+        })
+    }
 }
 
 impl EditTerm {
@@ -206,10 +271,34 @@ impl EditTerm {
             target: Vec::new(),
             share: Vec::new(),
             weight: edit.weight,
+            footprint: Footprint::default(),
+            keep_weight: edit.keep_weight,
         };
+        // Each pixel's first sample, for the UV step to the next pixel.
+        let (k, width) = (g.samples as usize, g.width as usize);
+        let first = |p: usize| (g.region.get(p * k).copied(), g.uv.get(p * k).copied());
         for ((&p, &uv), &r) in s.pixel.iter().zip(&s.uv).zip(&s.region) {
             let m = edit.mask[p as usize];
             if m > 0.0 {
+                let t = &textures[r as usize];
+                let size = [t.width, t.height];
+                let right = !(p as usize + 1).is_multiple_of(width);
+                let step = [(right, p as usize + 1), (true, p as usize + width)]
+                    .into_iter()
+                    .filter(|&(on, n)| on && n < width * g.height as usize)
+                    .map(|(_, n)| n)
+                    .filter_map(|n| match first(n) {
+                        (Some(rn), Some(un)) if rn == r => {
+                            let un = t.fold(un);
+                            Some(f32::max(
+                                (un[0] - uv[0]).abs() * size[0] as f32,
+                                (un[1] - uv[1]).abs() * size[1] as f32,
+                            ))
+                        }
+                        _ => None,
+                    })
+                    .fold(1.0f32, f32::max);
+                term.footprint.mark(r, size, uv, step.min(MAX_FOOTPRINT));
                 let p = p as usize * 3;
                 term.uv.push(uv);
                 term.region.push(r);
@@ -258,6 +347,34 @@ impl EditTerm {
     pub fn at(&self, trainer: &mut Trainer) -> Result<(f32, Vec<[f32; 3]>)> {
         Ok(self.eval(&trainer.forward(&self.uv, &self.region)?))
     }
+
+    /// L_kept at a step's view: `z` the field's and `c` the original colours at its samples
+    /// `s`; adds dL_kept/dz to `grad` (the view's per-sample gradient, in the same order).
+    pub fn keep(
+        &self,
+        s: &ViewSamples,
+        z: &[[f32; 3]],
+        c: &[[f32; 3]],
+        grad: &mut [[f32; 3]],
+    ) -> f32 {
+        if self.keep_weight == 0.0 {
+            return 0.0;
+        }
+        let kept: Vec<usize> = (0..s.uv.len())
+            .filter(|&i| !self.footprint.covers(s.region[i], s.uv[i]))
+            .collect();
+        if kept.is_empty() {
+            return 0.0;
+        }
+        let n = kept.len() as f32;
+        let mut loss = 0.0;
+        for i in kept {
+            let d: [f32; 3] = std::array::from_fn(|ch| z[i][ch] - c[i][ch]);
+            loss += d.iter().map(|v| v * v).sum::<f32>();
+            (0..3).for_each(|ch| grad[i][ch] += 2.0 * self.keep_weight * d[ch] / n);
+        }
+        self.keep_weight * loss / n
+    }
 }
 
 #[cfg(test)]
@@ -272,6 +389,70 @@ mod tests {
     }
 
     #[test]
+    fn keep_term_holds_what_the_edit_does_not_cover() {
+        // An 8×4 texture of region 0 whose texel (2, 1) was edited with a one-texel footprint,
+        // and region 1 untouched.
+        let mut footprint = Footprint::default();
+        footprint.mark(0, [8, 4], [2.5 / 8.0, 1.5 / 4.0], 1.0);
+        let at = |x: f32, y: f32| [x / 8.0, y / 4.0];
+        assert!(footprint.covers(0, at(1.5, 0.5)) && footprint.covers(0, at(3.9, 2.9)));
+        assert!(!footprint.covers(0, at(4.5, 1.5)) && !footprint.covers(0, at(2.5, 3.5)));
+        assert!(!footprint.covers(1, at(2.5, 1.5)));
+        let term = EditTerm {
+            uv: Vec::new(),
+            region: Vec::new(),
+            target: Vec::new(),
+            share: Vec::new(),
+            weight: 1.0,
+            footprint,
+            keep_weight: 3.0,
+        };
+        let s = ViewSamples {
+            pixel: vec![0, 1, 2, 3],
+            uv: vec![at(2.5, 1.5), at(6.5, 0.5), at(2.5, 1.5), at(0.5, 3.5)],
+            region: vec![0, 0, 1, 0],
+        };
+        let c = vec![
+            [0.1, 0.2, 0.3],
+            [0.5, 0.5, 0.5],
+            [0.9, 0.0, 0.4],
+            [0.3, 0.3, 0.8],
+        ];
+        let z = vec![
+            [0.7, 0.7, 0.7],
+            [0.4, 0.6, 0.5],
+            [0.8, 0.1, 0.4],
+            [0.3, 0.5, 0.8],
+        ];
+        let loss = |z: &[[f32; 3]]| term.keep(&s, z, &c, &mut [[0.0; 3]; 4]);
+        let mut grad = [[0.0; 3]; 4];
+        let value = term.keep(&s, &z, &c, &mut grad);
+        // Samples 1, 2 and 3 are kept: sample 2 sits on the same texel as 0, but of region 1.
+        let want = 3.0 * ((0.01 + 0.01) + (0.01 + 0.01) + 0.04) / 3.0;
+        assert!((value - want).abs() < 1e-5, "{value} against {want}");
+        assert_eq!(grad[0], [0.0; 3], "the edited texel is left to the edit");
+        for i in 1..4 {
+            for ch in 0..3 {
+                let h = 1e-3;
+                let (mut up, mut down) = (z.clone(), z.clone());
+                up[i][ch] += h;
+                down[i][ch] -= h;
+                let fd = (loss(&up) - loss(&down)) / (2.0 * h);
+                assert!(
+                    (fd - grad[i][ch]).abs() < 1e-3,
+                    "{i} {ch}: {fd} {}",
+                    grad[i][ch]
+                );
+            }
+        }
+        let off = EditTerm {
+            keep_weight: 0.0,
+            ..term
+        };
+        assert_eq!(off.keep(&s, &z, &c, &mut grad), 0.0);
+    }
+
+    #[test]
     fn edit_gradient_matches_finite_differences() {
         let term = EditTerm {
             uv: vec![[0.0; 2]; 3],
@@ -279,6 +460,8 @@ mod tests {
             target: vec![[0.2, 0.9, 0.1], [0.5, 0.5, 0.5], [0.0, 0.0, 1.0]],
             share: vec![0.25, 0.75, 0.0],
             weight: 7.0,
+            footprint: Footprint::default(),
+            keep_weight: 0.0,
         };
         let z = vec![[0.3, 0.1, 0.4], [0.8, 0.45, 0.2], [0.6, 0.6, 0.6]];
         let (loss, grad) = term.eval(&z);

@@ -341,6 +341,8 @@ pub struct StylizeReport {
     pub seam_delta: (f64, f64),
     /// L_edited of an edit run ([`edit`]), (0, 0) otherwise.
     pub edited_loss: (f32, f32),
+    /// L_kept of an edit run, start and end.
+    pub kept_loss: (f32, f32),
     /// Style steps done before this invocation (a resumed run), if any.
     pub resumed_at: Option<u64>,
     /// (stage, seconds) of each stage as it ended, then ("total", seconds) of the invocation.
@@ -891,6 +893,7 @@ fn run(
     report.seam_loss = ends(&state.seam_loss);
     report.clip_loss = ends(&state.clip_loss);
     report.edited_loss = ends(&state.edited_loss);
+    report.kept_loss = ends(&state.kept_loss);
     stage_end(&mut report, progress, "stylize", t.elapsed().as_secs_f64());
 
     // Bake and write the scene back.

@@ -194,6 +194,7 @@ pub(super) fn optimise(
                 state.clip_loss.push(0.0);
                 if edit.is_some() {
                     state.edited_loss.push(0.0);
+                    state.kept_loss.push(0.0);
                 }
                 state.step += 1;
                 state.style_steps += 1;
@@ -265,6 +266,9 @@ pub(super) fn optimise(
                 None => 0.0,
             };
             if let Some(e) = &edit {
+                // L_kept on this view's samples, in the view's own part of the batch.
+                let kept = e.keep(&s, &z_samples, &content_colours(&s, textures), &mut grad);
+                state.kept_loss.push(kept);
                 // One Adam step on the sum: the view's terms and L_edited at the edited view.
                 let (loss, edit_grad) = e.at(&mut trainer)?;
                 uv.extend_from_slice(&e.uv);

@@ -35,8 +35,9 @@ fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 #[test]
-#[ignore = "a long run: distillation and an edit run, about 350 s on lavapipe under load; needs \
-            the real VGG-19 weights; cargo test --test gpu edit -- --ignored"]
+#[ignore = "a long run: distillation and an edit run, 33 s on lavapipe beside another run (350 s \
+            under heavy load); needs the real VGG-19 weights; cargo test --test gpu edit -- \
+            --ignored"]
 fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
     let weights = real_weights();
     let ctx = gpu();
@@ -145,6 +146,7 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
             threshold: edit::DEFAULT_THRESHOLD,
             look,
             weight: edit::DEFAULT_EDIT_WEIGHT,
+            keep_weight: edit::DEFAULT_KEEP_WEIGHT,
         },
     )
     .unwrap();
@@ -161,6 +163,10 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
         steps_per_level: Some(EDIT_STEPS),
         style_labels: Some(labels),
         photoreal_weight: 0.0,
+        // The edit command's defaults: the style terms off, the edit and keep terms on.
+        style_weight: edit::DEFAULT_EDIT_STYLE_WEIGHT,
+        semantic_weight: edit::DEFAULT_EDIT_STYLE_WEIGHT,
+        colour_weight: edit::DEFAULT_EDIT_STYLE_WEIGHT,
         previews: 1,
         // Enough that the distilled field's mean colours are the textures': the unedited
         // surfaces are compared with the original textures.
@@ -201,8 +207,9 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
     );
     eprintln!("L_edited {:?}", report.edited_loss);
     assert_eq!(report.style_steps, EDIT_STEPS as u64);
-    // Measured (README, "Editing one view"): the façade moves 0.25 in sRGB towards the
-    // magenta (its distance to it ×0.83), the other textures' mean 0.04.
+    // Measured (README, "Editing one view", the edit command's defaults): the façade moves
+    // 0.36 in sRGB towards the magenta (its distance to it ×0.73), the other textures' mean
+    // 0.07.
     assert!(
         towards < 0.9 && moved > 0.15,
         "the façade did not take the edit: {towards}"
