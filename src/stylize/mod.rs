@@ -422,6 +422,12 @@ impl OutDir {
     pub fn distilled_pages(&self) -> PathBuf {
         self.root.join("distilled.pages")
     }
+    /// The field stores a finished bake leaves: the stylized field's, and the distilled
+    /// field's when the bake added the original's detail.
+    fn field_stores(&self, cfg: &StylizeConfig) -> Vec<PathBuf> {
+        let detail = (cfg.bake_detail > 0.0).then(|| self.distilled_pages());
+        [self.field_pages()].into_iter().chain(detail).collect()
+    }
     /// Each region's original texture, decoded (see [`RegionTexture`]); scratch, removed at the
     /// end.
     pub fn textures(&self) -> PathBuf {
@@ -980,7 +986,7 @@ fn run(
     drop(eval);
     if job.part.is_some() {
         drop(textures);
-        remove_scratch(&[dirs.field_pages(), dirs.distilled_pages(), cache])?;
+        remove_scratch(&[dirs.field_stores(cfg), vec![cache]].concat())?;
         stage_end(
             &mut report,
             progress,
@@ -1033,12 +1039,7 @@ fn run(
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
     stage_end(&mut report, progress, "previews", t.elapsed().as_secs_f64());
     drop(textures);
-    remove_scratch(&[
-        dirs.field_pages(),
-        dirs.distilled_pages(),
-        baked_dir.clone(),
-        cache,
-    ])?;
+    remove_scratch(&[dirs.field_stores(cfg), vec![baked_dir.clone(), cache]].concat())?;
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
     let run = crate::report::Run {
         cfg,

@@ -316,6 +316,12 @@ fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
     assert_eq!(report.texels, 64 * 48 + 16 * 16);
 
     let field = stylecity::field::load(&out.join("field.field")).unwrap();
+    // The bake's detail was measured against the distilled field, which stays; its store and
+    // the stylized field's are scratch.
+    assert!(out.join("distilled.field").is_file());
+    for scratch in ["distilled.pages", "field.pages"] {
+        assert!(!out.join(scratch).exists(), "{scratch}");
+    }
     let c = &field.config;
     // Regions in (file, image) order: child.glb's 16×16, then textured.glb's 64×48.
     let finest: Vec<u32> = c.region_grids.iter().map(|g| g.finest_resolution).collect();
@@ -352,6 +358,8 @@ fn stylize_epochs_visit_every_view_once() {
         steps_per_level: None,
         distill_steps: 10,
         previews: 1,
+        // Baked from the field alone, as the artistic mode bakes: no distilled field is kept.
+        bake_detail: 0.0,
         // A plan of 2 views at level 0 and 4 at level 1.
         plan: stylecity::render::plan::PlanConfig {
             pivots: 2,
@@ -362,6 +370,9 @@ fn stylize_epochs_visit_every_view_once() {
     };
     let report = stylize_once(&ctx, &weights, &scene, &out, &cfg);
     assert_eq!(report.style_steps, 3 * (2 + 4));
+    for kept in ["distilled.field", "distilled.pages", "field.pages"] {
+        assert!(!out.join(kept).exists(), "{kept}");
+    }
     let json = |p: &Path| -> serde_json::Value {
         serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
     };
