@@ -254,7 +254,8 @@ pub fn bake_charts(
             [(x as f32 + 0.5) / w, (y as f32 + 0.5) / h]
         })
         .collect();
-    let colours = source.colours(&uv, &vec![region; uv.len()])?;
+    let on_chart: Vec<bool> = texels.iter().map(|&i| charts[i]).collect();
+    let colours = source.colours(&uv, &vec![region; uv.len()], Some(&on_chart))?;
     let mut rgb = vec![[0.0f32; 3]; mask.len()];
     for (&i, c) in texels.iter().zip(colours) {
         rgb[i] = c;

@@ -36,14 +36,26 @@ impl<'a> BakeSource<'a> {
         self.styled.regions()
     }
 
-    /// Stored RGB in `[0, 1]` at each (UV folded by its region's wrap modes, region).
-    pub fn colours(&mut self, uv: &[[f32; 2]], region: &[u32]) -> Result<Vec<[f32; 3]>> {
+    /// Stored RGB in `[0, 1]` at each (UV folded by its region's wrap modes, region), with the
+    /// detail added where `detail_at` holds (everywhere without it). Distillation learned the
+    /// charts only, so off them the texture minus the field is whatever the atlas holds there
+    /// (often black): a bake adds no detail on the ring it evaluates around its charts.
+    pub fn colours(
+        &mut self,
+        uv: &[[f32; 2]],
+        region: &[u32],
+        detail_at: Option<&[bool]>,
+    ) -> Result<Vec<[f32; 3]>> {
         let mut rgb = self.styled.eval(uv, region)?;
         let Some(d) = &mut self.detail else {
             return Ok(rgb);
         };
         let base = d.distilled.eval(uv, region)?;
-        for ((c, b), (&p, &r)) in rgb.iter_mut().zip(base).zip(uv.iter().zip(region)) {
+        let points = rgb.iter_mut().zip(base).zip(uv.iter().zip(region));
+        for (i, ((c, b), (&p, &r))) in points.enumerate() {
+            if detail_at.is_some_and(|at| !at[i]) {
+                continue;
+            }
             let o = d.textures[r as usize].sample(p);
             for k in 0..3 {
                 c[k] = (c[k] + d.weight * (o[k] - b[k])).clamp(0.0, 1.0);
@@ -53,10 +65,5 @@ impl<'a> BakeSource<'a> {
         // that a pass over a large scene keeps only what it is reading.
         release(d.textures, region.iter().map(|&r| r as usize));
         Ok(rgb)
-    }
-
-    /// The stylized field, for saving.
-    pub fn styled(&mut self) -> &mut Evaluator {
-        &mut self.styled
     }
 }

@@ -43,8 +43,9 @@ pub const DEFAULT_KEEP_WEIGHT: f32 = 1000.0;
 /// whole-view restyle, the paper's use, turns them on.
 pub const DEFAULT_EDIT_STYLE_WEIGHT: f32 = 0.0;
 
-/// The widest square (in texels, each way) one edited pixel's footprint may span: a pixel that
-/// sees a surface edge-on spans a long run of texels, which an edit of it does not mean.
+/// The longest UV step (in texels) to the next pixel that counts as one pixel's span: a pixel
+/// that sees a surface edge-on, or a step across a chart or wrap seam, spans more, which an
+/// edit of it does not mean.
 const MAX_FOOTPRINT: f32 = 32.0;
 
 /// A pixel counts as edited when a channel differs from the original render by more than this
@@ -147,6 +148,13 @@ pub fn prepare(ctx: &Arc<Context>, scene: &RenderScene, request: Request<'_>) ->
         weight,
         keep_weight,
     } = request;
+    for (w, flag) in [(weight, "--edit-weight"), (keep_weight, "--keep-weight")] {
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(Error::InvalidInput(format!(
+                "{flag} must be a finite non-negative number"
+            )));
+        }
+    }
     let Some(v) = plan.views.iter().position(|v| v.index == view) else {
         return Err(Error::InvalidInput(format!(
             "--view {view}: the plan has views 0..{}",
@@ -232,7 +240,8 @@ impl Footprint {
         ]
     }
 
-    /// Marks the texels within `radius` of folded `uv` in `region` (a `size` texture).
+    /// Marks the texels within `radius` (texels, each way) of folded `uv` in `region` (a `size`
+    /// texture).
     fn mark(&mut self, region: u32, size: [u32; 2], uv: [f32; 2], radius: f32) {
         let (_, texels) = (self.regions.entry(region))
             .or_insert_with(|| (size, vec![false; size[0] as usize * size[1] as usize]));
@@ -297,8 +306,11 @@ impl EditTerm {
                         }
                         _ => None,
                     })
+                    // A longer step crosses a chart or a wrap seam: not this pixel's span.
+                    .filter(|&d| d <= MAX_FOOTPRINT)
                     .fold(1.0f32, f32::max);
-                term.footprint.mark(r, size, uv, step.min(MAX_FOOTPRINT));
+                // The pixel spans half a step each way.
+                term.footprint.mark(r, size, uv, step / 2.0);
                 let p = p as usize * 3;
                 term.uv.push(uv);
                 term.region.push(r);
@@ -348,6 +360,11 @@ impl EditTerm {
         Ok(self.eval(&trainer.forward(&self.uv, &self.region)?))
     }
 
+    /// Whether the keep term is on.
+    pub fn keeps(&self) -> bool {
+        self.keep_weight > 0.0
+    }
+
     /// L_kept at a step's view: `z` the field's and `c` the original colours at its samples
     /// `s`; adds dL_kept/dz to `grad` (the view's per-sample gradient, in the same order).
     pub fn keep(
@@ -357,7 +374,7 @@ impl EditTerm {
         c: &[[f32; 3]],
         grad: &mut [[f32; 3]],
     ) -> f32 {
-        if self.keep_weight == 0.0 {
+        if !self.keeps() {
             return 0.0;
         }
         let kept: Vec<usize> = (0..s.uv.len())

@@ -400,7 +400,8 @@ impl OutDir {
     pub fn views(&self) -> PathBuf {
         self.root.join("views.json")
     }
-    /// `OUT/field.field`: the final field (see [`crate::field::save`]), for `field bake`.
+    /// `OUT/field.field`: the final field (see [`crate::field::save`]), for `field bake` (which
+    /// bakes the field alone, without the original's detail).
     pub fn field(&self) -> PathBuf {
         self.root.join("field.field")
     }
@@ -790,7 +791,11 @@ fn run(
         // The style file is the edited view; which view it is and what counts of it are not.
         let mask: Vec<u8> = e.mask.iter().map(|&m| (m * 255.0) as u8).collect();
         let view = e.plan.views[e.view].index;
-        fingerprint += &format!(" edit_view={view} mask={:08x}", crc32fast::hash(&mask));
+        fingerprint += &format!(
+            " edit_view={view} mask={:08x} weights={:?}",
+            crc32fast::hash(&mask),
+            (e.weight, e.keep_weight)
+        );
     }
     let mut checkpoints = Checkpoints::new(&dirs.checkpoints())?;
     let mut config = cfg.field.clone();
@@ -967,7 +972,7 @@ fn run(
                 return Err(Error::Cancelled);
             }
             let original = coarse.decode_region_texture(r)?;
-            let mut colours = |uv: &[[f32; 2]], region: &[u32]| eval.colours(uv, region);
+            let mut colours = |uv: &[[f32; 2]], region: &[u32]| eval.colours(uv, region, None);
             let (img, transfer) = lod::bake_coarse(
                 coarse,
                 r as u32,
@@ -1148,7 +1153,7 @@ fn seam_targets(
     let sides = || (seams.pairs.iter()).flat_map(|p| [p.a, p.b]);
     let uv: Vec<[f32; 2]> = sides().map(|s| s.uv).collect();
     let region: Vec<u32> = sides().map(|s| s.region).collect();
-    let rgb = eval.colours(&uv, &region)?;
+    let rgb = eval.colours(&uv, &region, None)?;
     let mut out = vec![Vec::new(); regions];
     for (k, p) in seams.pairs.iter().enumerate() {
         let (a, b) = (rgb[2 * k], rgb[2 * k + 1]);
@@ -1190,9 +1195,8 @@ fn bake_source<'a>(
     let distilled = dirs.distilled();
     if !distilled.is_file() {
         return Err(Error::InvalidInput(format!(
-            "{} is missing, so the bake has no distilled field to measure the original's \
-             detail against (was the run started by an older build?): start it afresh, or with \
-             --bake-detail 0 (an option of stylize, edit and job plan)",
+            "{} is missing (was it removed?), so the bake has no distilled field to measure the \
+             original's detail against: start the run afresh",
             distilled.display()
         )));
     }

@@ -267,7 +267,11 @@ pub(super) fn optimise(
             };
             if let Some(e) = &edit {
                 // L_kept on this view's samples, in the view's own part of the batch.
-                let kept = e.keep(&s, &z_samples, &content_colours(&s, textures), &mut grad);
+                let kept = if e.keeps() {
+                    e.keep(&s, &z_samples, &content_colours(&s, textures), &mut grad)
+                } else {
+                    0.0
+                };
                 state.kept_loss.push(kept);
                 // One Adam step on the sum: the view's terms and L_edited at the edited view.
                 let (loss, edit_grad) = e.at(&mut trainer)?;

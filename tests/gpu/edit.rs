@@ -208,8 +208,8 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
     eprintln!("L_edited {:?}", report.edited_loss);
     assert_eq!(report.style_steps, EDIT_STEPS as u64);
     // Measured (README, "Editing one view", the edit command's defaults): the façade moves
-    // 0.36 in sRGB towards the magenta (its distance to it ×0.73), the other textures' mean
-    // 0.07.
+    // 0.355 in sRGB towards the magenta (its distance to it ×0.73), the other textures' mean
+    // 0.068.
     assert!(
         towards < 0.9 && moved > 0.15,
         "the façade did not take the edit: {towards}"
