@@ -16,14 +16,16 @@ pub fn write_atomic(
 }
 
 /// Makes `to` name the file `from` names, atomically: a hard link (no copy of a large file)
-/// where the file system allows one, else a copy, made under a temporary name and renamed.
+/// made under a temporary name and renamed, or where the file system has no hard links a copy
+/// written as [`write_atomic`] writes.
 pub fn link_atomic(from: &Path, to: &Path) -> Result<()> {
     let mut tmp = to.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = std::path::PathBuf::from(tmp);
     let _ = std::fs::remove_file(&tmp);
-    if std::fs::hard_link(from, &tmp).is_err() {
-        std::fs::copy(from, &tmp).map_err(|e| Error::io(&tmp, e))?;
+    if std::fs::hard_link(from, &tmp).is_ok() {
+        return std::fs::rename(&tmp, to).map_err(|e| Error::io(to, e));
     }
-    std::fs::rename(&tmp, to).map_err(|e| Error::io(to, e))
+    let mut source = File::open(from).map_err(|e| Error::io(from, e))?;
+    write_atomic(to, |w| std::io::copy(&mut source, w).map(drop))
 }

@@ -16,8 +16,8 @@ use super::{checkpointed, Event, Progress, StylizeConfig};
 /// one group of regions a step when the field is paged), until the PSNR target or the step
 /// budget. Returns the bytes the field took on the GPU; the distilled field (without moments)
 /// is the checkpoint it leaves, and is kept at `keep` too when given (the checkpoints after it
-/// replace it, and the bake's detail is measured against it). While it trains, the field is in memory only as the store's
-/// pages that a step touches.
+/// replace it, and the bake's detail is measured against it). While it trains, the field is in
+/// memory only as the store's pages that a step touches.
 pub(super) fn distill(
     (ctx, paging): (&Arc<Context>, &Paging),
     cfg: &StylizeConfig,

@@ -21,7 +21,7 @@ use crate::error::{Error, Result};
 use crate::field::Trainer;
 use crate::gpu::Context;
 use crate::labels;
-use crate::render::gbuffer::GBufferRenderer;
+use crate::render::gbuffer::{GBuffer, GBufferRenderer};
 use crate::render::plan::ViewPlan;
 use crate::render::preview::{self, Backdrop, RegionTextures};
 use crate::scene::texture::RegionTexture;
@@ -264,6 +264,29 @@ impl Footprint {
     }
 }
 
+/// The UV step (in texels of `t`, at least 1) from pixel `p`'s sample at folded `uv` of region
+/// `r` to the next pixel's along x and y, over those of them on the same region: how many
+/// texels the pixel spans.
+fn pixel_step(g: &GBuffer, p: usize, r: u32, uv: [f32; 2], t: &RegionTexture) -> f32 {
+    let (k, width) = (g.samples as usize, g.width as usize);
+    let right = !(p + 1).is_multiple_of(width);
+    let next = [(right, p + 1), (true, p + width)];
+    (next.into_iter())
+        .filter(|&(on, n)| on && n < width * g.height as usize)
+        // Each pixel's first sample.
+        .filter(|&(_, n)| g.region[n * k] == r)
+        .map(|(_, n)| {
+            let un = t.fold(g.uv[n * k]);
+            f32::max(
+                (un[0] - uv[0]).abs() * t.width as f32,
+                (un[1] - uv[1]).abs() * t.height as f32,
+            )
+        })
+        // A longer step crosses a chart or a wrap seam: not this pixel's span.
+        .filter(|&d| d <= MAX_FOOTPRINT)
+        .fold(1.0f32, f32::max)
+}
+
 impl EditTerm {
     /// The samples of the edited view the mask counts (at the training renderer's one sample
     /// per pixel), each with its edited colour.
@@ -283,34 +306,13 @@ impl EditTerm {
             footprint: Footprint::default(),
             keep_weight: edit.keep_weight,
         };
-        // Each pixel's first sample, for the UV step to the next pixel.
-        let (k, width) = (g.samples as usize, g.width as usize);
-        let first = |p: usize| (g.region.get(p * k).copied(), g.uv.get(p * k).copied());
         for ((&p, &uv), &r) in s.pixel.iter().zip(&s.uv).zip(&s.region) {
             let m = edit.mask[p as usize];
             if m > 0.0 {
                 let t = &textures[r as usize];
-                let size = [t.width, t.height];
-                let right = !(p as usize + 1).is_multiple_of(width);
-                let step = [(right, p as usize + 1), (true, p as usize + width)]
-                    .into_iter()
-                    .filter(|&(on, n)| on && n < width * g.height as usize)
-                    .map(|(_, n)| n)
-                    .filter_map(|n| match first(n) {
-                        (Some(rn), Some(un)) if rn == r => {
-                            let un = t.fold(un);
-                            Some(f32::max(
-                                (un[0] - uv[0]).abs() * size[0] as f32,
-                                (un[1] - uv[1]).abs() * size[1] as f32,
-                            ))
-                        }
-                        _ => None,
-                    })
-                    // A longer step crosses a chart or a wrap seam: not this pixel's span.
-                    .filter(|&d| d <= MAX_FOOTPRINT)
-                    .fold(1.0f32, f32::max);
                 // The pixel spans half a step each way.
-                term.footprint.mark(r, size, uv, step / 2.0);
+                let radius = pixel_step(&g, p as usize, r, uv, t) / 2.0;
+                term.footprint.mark(r, [t.width, t.height], uv, radius);
                 let p = p as usize * 3;
                 term.uv.push(uv);
                 term.region.push(r);
@@ -360,21 +362,17 @@ impl EditTerm {
         Ok(self.eval(&trainer.forward(&self.uv, &self.region)?))
     }
 
-    /// Whether the keep term is on.
-    pub fn keeps(&self) -> bool {
-        self.keep_weight > 0.0
-    }
-
-    /// L_kept at a step's view: `z` the field's and `c` the original colours at its samples
-    /// `s`; adds dL_kept/dz to `grad` (the view's per-sample gradient, in the same order).
+    /// L_kept at a step's view: `z` the field's colours at its samples `s`, `c` what gives the
+    /// original colours there (sampled only when the term is on); adds dL_kept/dz to `grad` (the
+    /// view's per-sample gradient, in the same order).
     pub fn keep(
         &self,
         s: &ViewSamples,
         z: &[[f32; 3]],
-        c: &[[f32; 3]],
+        c: impl FnOnce() -> Vec<[f32; 3]>,
         grad: &mut [[f32; 3]],
     ) -> f32 {
-        if !self.keeps() {
+        if self.keep_weight == 0.0 {
             return 0.0;
         }
         let kept: Vec<usize> = (0..s.uv.len())
@@ -383,6 +381,7 @@ impl EditTerm {
         if kept.is_empty() {
             return 0.0;
         }
+        let c = c();
         let n = kept.len() as f32;
         let mut loss = 0.0;
         for i in kept {
@@ -441,9 +440,9 @@ mod tests {
             [0.8, 0.1, 0.4],
             [0.3, 0.5, 0.8],
         ];
-        let loss = |z: &[[f32; 3]]| term.keep(&s, z, &c, &mut [[0.0; 3]; 4]);
+        let loss = |z: &[[f32; 3]]| term.keep(&s, z, || c.clone(), &mut [[0.0; 3]; 4]);
         let mut grad = [[0.0; 3]; 4];
-        let value = term.keep(&s, &z, &c, &mut grad);
+        let value = term.keep(&s, &z, || c.clone(), &mut grad);
         // Samples 1, 2 and 3 are kept: sample 2 sits on the same texel as 0, but of region 1.
         let want = 3.0 * ((0.01 + 0.01) + (0.01 + 0.01) + 0.04) / 3.0;
         assert!((value - want).abs() < 1e-5, "{value} against {want}");
@@ -466,7 +465,8 @@ mod tests {
             keep_weight: 0.0,
             ..term
         };
-        assert_eq!(off.keep(&s, &z, &c, &mut grad), 0.0);
+        let sampled = || -> Vec<[f32; 3]> { panic!("the original sampled with the term off") };
+        assert_eq!(off.keep(&s, &z, sampled, &mut grad), 0.0);
     }
 
     #[test]

@@ -244,6 +244,11 @@ impl StylizeConfig {
         }
     }
 
+    /// Whether the bake adds the original's detail, and so the run keeps its distilled field.
+    pub fn bakes_detail(&self) -> bool {
+        self.bake_detail > 0.0
+    }
+
     pub(crate) fn validate(&self) -> Result<()> {
         let bad = |what: &str| Err(Error::InvalidInput(what.to_string()));
         if !(32..=2048).contains(&self.resolution) {
@@ -281,7 +286,7 @@ impl StylizeConfig {
         if !(0.0..=1.0).contains(&self.bake_detail) {
             return bad("--bake-detail must be in [0, 1]");
         }
-        if self.init == Init::Random && self.bake_detail > 0.0 {
+        if self.init == Init::Random && self.bakes_detail() {
             return bad(
                 "--bake-detail adds back what distillation did not learn, and the artistic mode \
                  does not distil: leave --bake-detail out (or 0) with --mode artistic",
@@ -426,7 +431,7 @@ impl OutDir {
     /// The field stores a finished bake leaves: the stylized field's, and the distilled
     /// field's when the bake added the original's detail.
     fn field_stores(&self, cfg: &StylizeConfig) -> Vec<PathBuf> {
-        let detail = (cfg.bake_detail > 0.0).then(|| self.distilled_pages());
+        let detail = cfg.bakes_detail().then(|| self.distilled_pages());
         [self.field_pages()].into_iter().chain(detail).collect()
     }
     /// Each region's original texture, decoded (see [`RegionTexture`]); scratch, removed at the
@@ -837,7 +842,7 @@ fn run(
         state.stage = Stage::Style;
     }
     if state.stage == Stage::Distill {
-        let keep = (cfg.bake_detail > 0.0).then(|| dirs.distilled());
+        let keep = cfg.bakes_detail().then(|| dirs.distilled());
         report.field_gpu_bytes = distill::distill(
             (ctx, &paging(cfg, &dirs)),
             cfg,
@@ -1189,7 +1194,7 @@ fn bake_source<'a>(
     textures: &'a [RegionTexture],
 ) -> Result<BakeSource<'a>> {
     styled.save(&dirs.field())?;
-    if cfg.bake_detail == 0.0 {
+    if !cfg.bakes_detail() {
         return Ok(BakeSource::new(styled, None));
     }
     let distilled = dirs.distilled();

@@ -267,12 +267,8 @@ pub(super) fn optimise(
             };
             if let Some(e) = &edit {
                 // L_kept on this view's samples, in the view's own part of the batch.
-                let kept = if e.keeps() {
-                    e.keep(&s, &z_samples, &content_colours(&s, textures), &mut grad)
-                } else {
-                    0.0
-                };
-                state.kept_loss.push(kept);
+                let c = || content_colours(&s, textures);
+                state.kept_loss.push(e.keep(&s, &z_samples, c, &mut grad));
                 // One Adam step on the sum: the view's terms and L_edited at the edited view.
                 let (loss, edit_grad) = e.at(&mut trainer)?;
                 uv.extend_from_slice(&e.uv);
