@@ -25,6 +25,7 @@ const OPTIONAL_CAPABILITIES: &[(u32, &str)] = &[
     (11, "Int64"),
     (22, "Int16"),
     (39, "Int8"),
+    (64, "GroupNonUniformBallot"),
     (4433, "StorageBuffer16BitAccess"),
     (4448, "StorageBuffer8BitAccess"),
     (6033, "AtomicFloat32AddEXT"),
@@ -148,34 +149,71 @@ fn main() {
         }
 
         let text = std::fs::read_to_string(path).expect("read shader");
+        // `// variant: MACRO` lines build the shader again with MACRO defined, as a kernel of its
+        // own (`STEM_MACRO`) that shares the base kernel's generated interface.
+        let variants: Vec<String> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("// variant: "))
+            .map(|v| v.trim().to_string())
+            .collect();
         let source = ShaderSource::from(text);
-        let mut includer = Includer {
-            include_dir: include_dir.clone(),
-            seen: BTreeSet::new(),
+        let compile = |macros: &[(&str, Option<&str>)]| {
+            let mut includer = Includer {
+                include_dir: include_dir.clone(),
+                seen: BTreeSet::new(),
+            };
+            let compiled =
+                ShaderInput::new(&source, stage, &options, Some(macros), Some(&mut includer))
+                    .and_then(|input| compiler.create_shader(input))
+                    .and_then(|shader| shader.compile());
+            for inc in &includer.seen {
+                println!("cargo:rerun-if-changed={}", inc.display());
+            }
+            compiled.map_err(|e| readable_log(&e.to_string(), &rel))
         };
-        let compiled = ShaderInput::new(
-            &source,
-            stage,
-            &options,
-            None::<&[(&str, Option<&str>)]>,
-            Some(&mut includer),
-        )
-        .and_then(|input| compiler.create_shader(input))
-        .and_then(|shader| shader.compile());
-        for inc in &includer.seen {
-            println!("cargo:rerun-if-changed={}", inc.display());
-        }
-        let words = match compiled {
+        let words = match compile(&[]) {
             Ok(words) => words,
             Err(e) => {
-                failures.push(readable_log(&e.to_string(), &rel));
+                failures.push(e);
                 continue;
             }
         };
-
-        match reflect(&name, &const_name, stage_name, &words) {
-            Ok(code) => out.push_str(&code),
-            Err(e) => failures.push(format!("{rel}: {e}")),
+        let (info, interface) = match reflect(&name, &name, &const_name, stage_name, &words) {
+            Ok(code) => code,
+            Err(e) => {
+                failures.push(format!("{rel}: {e}"));
+                continue;
+            }
+        };
+        out.push_str(&info);
+        out.push_str(&interface);
+        for variant in &variants {
+            let v_const = format!("{const_name}_{variant}");
+            let v_name = format!("{name}.{}", variant.to_lowercase());
+            if let Some(other) = consts.insert(v_const.clone(), rel.clone()) {
+                failures.push(format!(
+                    "{rel}: variant {v_const} is already a kernel of {other}; rename one of them"
+                ));
+                continue;
+            }
+            let reflected = compile(&[(variant.as_str(), None)]).and_then(|words| {
+                reflect(&v_name, &name, &const_name, stage_name, &words)
+                    .map_err(|e| format!("{rel} ({variant}): {e}"))
+            });
+            match reflected {
+                Ok((v_info, v_interface)) if v_interface == interface => {
+                    out.push_str(&v_info.replacen(
+                        &format!("pub const {const_name}:"),
+                        &format!("pub const {v_const}:"),
+                        1,
+                    ))
+                }
+                Ok(_) => failures.push(format!(
+                    "{rel}: variant {variant} changes the bindings or the push block, which it \
+                     must share with the base kernel"
+                )),
+                Err(e) => failures.push(e),
+            }
         }
     }
 
@@ -351,7 +389,15 @@ fn literal(op: Option<&Operand>) -> u32 {
     }
 }
 
-fn reflect(name: &str, const_name: &str, stage: &str, words: &[u32]) -> Result<String, String> {
+/// The `KernelInfo` constant of one compiled shader and the interface module of the kernel it
+/// belongs to (`interface_of`, the shader itself unless it is a variant).
+fn reflect(
+    name: &str,
+    interface_of: &str,
+    const_name: &str,
+    stage: &str,
+    words: &[u32],
+) -> Result<(String, String), String> {
     let (r, module) = Reflection::load(words)?;
 
     let mut bindings = Vec::new();
@@ -476,6 +522,7 @@ fn reflect(name: &str, const_name: &str, stage: &str, words: &[u32]) -> Result<S
     let _ = writeln!(code, "/// `glsl/{name}`");
     let _ = writeln!(code, "pub const {const_name}: KernelInfo = KernelInfo {{");
     let _ = writeln!(code, "    name: {name:?},");
+    let _ = writeln!(code, "    interface: {interface_of:?},");
     let _ = writeln!(code, "    stage: Stage::{stage},");
     let _ = writeln!(code, "    bindings: &[");
     for (binding, bname, kind, access) in &bindings {
@@ -504,16 +551,16 @@ fn reflect(name: &str, const_name: &str, stage: &str, words: &[u32]) -> Result<S
         let _ = write!(code, "{w:#010x}, ");
     }
     let _ = writeln!(code, "\n    ],\n}};\n");
-    code.push_str(&interface(
+    let module = interface(
         &r,
-        name,
+        interface_of,
         const_name,
         stage == "Compute",
         push_block,
         push_size,
         &bindings,
-    )?);
-    Ok(code)
+    )?;
+    Ok((code, module))
 }
 
 /// The module `kernels::<kernel>` for one shader: `Push`, laid out at the SPIR-V offsets and

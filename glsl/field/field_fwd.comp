@@ -1,5 +1,10 @@
 #version 460
 #extension GL_GOOGLE_include_directive : require
+// variant: SHARED_MLP
+#ifdef SHARED_MLP
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#endif
 
 // Field forward for evaluation and baking: one invocation per sample, encoding and MLP fused.
 layout(local_size_x = 64, local_size_x_id = 0) in;
@@ -17,7 +22,6 @@ layout(set = 0, binding = 4) writeonly buffer Rgb { float rgb[]; };
 // what CPU drivers (lavapipe) and GPUs alike load fastest from uniform memory.
 layout(constant_id = 5) const uint MLP_VEC4 = 1;
 layout(set = 0, binding = 5) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
-#define MLP_WEIGHT(i) mlp_w[(i) >> 2][(i) & 3u]
 
 layout(push_constant) uniform Push {
     uint n;
@@ -29,15 +33,17 @@ layout(push_constant) uniform Push {
 #include "field_mlp.glsl"
 
 void main() {
-    uint s = gl_GlobalInvocationID.x;
-    if (s >= pc.n) {
-        return;
-    }
+    // Invocations past the batch evaluate its last sample and store nothing: with SHARED_MLP
+    // every lane takes part in the weight exchange.
+    bool in_batch = gl_GlobalInvocationID.x < pc.n;
+    uint s = min(gl_GlobalInvocationID.x, pc.n - 1u);
     uint r = region[s];
     encode(r, uv[s]);
     vec3 z = mlp_forward(r * pc.mlp_stride);
     vec3 y = 1.0 / (1.0 + exp(-z));
-    rgb[s * 3u] = y.x;
-    rgb[s * 3u + 1u] = y.y;
-    rgb[s * 3u + 2u] = y.z;
+    if (in_batch) {
+        rgb[s * 3u] = y.x;
+        rgb[s * 3u + 1u] = y.y;
+        rgb[s * 3u + 2u] = y.z;
+    }
 }

@@ -1,6 +1,11 @@
 #version 460
 #extension GL_GOOGLE_include_directive : require
 #extension GL_EXT_shader_atomic_float : require
+// variant: SHARED_MLP
+#ifdef SHARED_MLP
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#endif
 
 // One distillation step per sample, fused: encode, MLP forward, L2 loss against the target colour,
 // MLP backward to the encoding, and the scatter of encoding gradients into the grid tables with
@@ -29,7 +34,6 @@ layout(set = 0, binding = 8) writeonly buffer Loss { float loss[]; };
 // The MLPs again, through a uniform block: see field_fwd.comp.
 layout(constant_id = 5) const uint MLP_VEC4 = 1;
 layout(set = 0, binding = 9) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
-#define MLP_WEIGHT(i) mlp_w[(i) >> 2][(i) & 3u]
 
 layout(push_constant) uniform Push {
     uint n;
@@ -42,10 +46,10 @@ layout(push_constant) uniform Push {
 #include "field_mlp.glsl"
 
 void main() {
-    uint s = gl_GlobalInvocationID.x;
-    if (s >= pc.n) {
-        return;
-    }
+    // Invocations past the batch train on its last sample and store nothing: with SHARED_MLP
+    // every lane takes part in the weight exchange.
+    bool in_batch = gl_GlobalInvocationID.x < pc.n;
+    uint s = min(gl_GlobalInvocationID.x, pc.n - 1u);
     uint r = region[s];
     uint mlp = r * pc.mlp_stride;
     vec2 p = uv[s];
@@ -54,64 +58,85 @@ void main() {
     vec3 y = 1.0 / (1.0 + exp(-z));
     vec3 t = vec3(target[s * 3u], target[s * 3u + 1u], target[s * 3u + 2u]);
     vec3 dz;
+    float sample_loss;
     if (OUTPUT_GRAD) {
         // The loss linearised at y: its value is only a diagnostic.
-        loss[s] = dot(t, y);
+        sample_loss = dot(t, y);
         dz = pc.loss_scale * t * y * (1.0 - y);
     } else {
         vec3 err = y - t;
-        loss[s] = dot(err, err);
+        sample_loss = dot(err, err);
         dz = pc.loss_scale * 2.0 * err * y * (1.0 - y);
     }
-
-    for (uint i = 0u; i < IN_DIM; ++i) {
-        acts[s * IN_DIM + i] = x[i];
-    }
     uint h_base = pc.n * IN_DIM;
-    for (uint j = 0u; j < HIDDEN * WIDTH; ++j) {
-        uint layer = j / WIDTH;
-        acts[h_base + layer * pc.n * WIDTH + s * WIDTH + (j % WIDTH)] = h[j];
-    }
     uint dz_base = HIDDEN * pc.n * WIDTH;
-    deltas[dz_base + s * 3u] = dz.x;
-    deltas[dz_base + s * 3u + 1u] = dz.y;
-    deltas[dz_base + s * 3u + 2u] = dz.z;
+    if (in_batch) {
+        loss[s] = sample_loss;
+        for (uint i = 0u; i < IN_DIM; ++i) {
+            acts[s * IN_DIM + i] = x[i];
+        }
+        for (uint j = 0u; j < HIDDEN * WIDTH; ++j) {
+            uint layer = j / WIDTH;
+            acts[h_base + layer * pc.n * WIDTH + s * WIDTH + (j % WIDTH)] = h[j];
+        }
+        deltas[dz_base + s * 3u] = dz.x;
+        deltas[dz_base + s * 3u + 1u] = dz.y;
+        deltas[dz_base + s * 3u + 2u] = dz.z;
+    }
 
-    // Walk the layers backwards; `d` holds the current layer's pre-activation delta.
+    // Walk the layers backwards; `d` holds the current layer's pre-activation delta. Each
+    // column product Σ_o W[o][i]·d[o] is a sum of rows scaled by d[o] (see field_mlp.glsl).
     uint w_out = mlp + WIDTH * IN_DIM + (HIDDEN - 1u) * WIDTH * WIDTH;
     float d[WIDTH];
     for (uint i = 0u; i < WIDTH; ++i) {
-        float g = MLP_WEIGHT(w_out + i) * dz.x + MLP_WEIGHT(w_out + WIDTH + i) * dz.y
-            + MLP_WEIGHT(w_out + 2u * WIDTH + i) * dz.z;
-        d[i] = h[(HIDDEN - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
+        d[i] = 0.0;
+    }
+    for (uint c = 0u; c < 3u; ++c) {
+        MLP_AXPY(d, w_out + c * WIDTH, dz[c], WIDTH)
+    }
+    for (uint i = 0u; i < WIDTH; ++i) {
+        d[i] = h[(HIDDEN - 1u) * WIDTH + i] > 0.0 ? d[i] : 0.0;
     }
     for (uint layer = HIDDEN - 1u; layer > 0u; --layer) {
-        for (uint o = 0u; o < WIDTH; ++o) {
-            deltas[layer * pc.n * WIDTH + s * WIDTH + o] = d[o];
+        if (in_batch) {
+            for (uint o = 0u; o < WIDTH; ++o) {
+                deltas[layer * pc.n * WIDTH + s * WIDTH + o] = d[o];
+            }
         }
         uint w = mlp + WIDTH * IN_DIM + (layer - 1u) * WIDTH * WIDTH;
         float prev[WIDTH];
         for (uint i = 0u; i < WIDTH; ++i) {
-            float g = 0.0;
-            MLP_DOT(g, w + i, WIDTH, d, 0u, WIDTH)
-            prev[i] = h[(layer - 1u) * WIDTH + i] > 0.0 ? g : 0.0;
+            prev[i] = 0.0;
+        }
+        for (uint o = 0u; o < WIDTH; ++o) {
+            MLP_AXPY(prev, w + o * WIDTH, d[o], WIDTH)
         }
         for (uint i = 0u; i < WIDTH; ++i) {
-            d[i] = prev[i];
+            d[i] = h[(layer - 1u) * WIDTH + i] > 0.0 ? prev[i] : 0.0;
         }
     }
-    for (uint o = 0u; o < WIDTH; ++o) {
-        deltas[s * WIDTH + o] = d[o];
+    if (in_batch) {
+        for (uint o = 0u; o < WIDTH; ++o) {
+            deltas[s * WIDTH + o] = d[o];
+        }
     }
-
+    // dL/dencoding, then its scatter into the grid tables.
+    float ge[IN_PAD];
+    for (uint i = 0u; i < IN_PAD; ++i) {
+        ge[i] = 0.0;
+    }
+    for (uint o = 0u; o < WIDTH; ++o) {
+        MLP_AXPY(ge, mlp + o * IN_DIM, d[o], IN_PAD)
+    }
+    if (!in_batch) {
+        return;
+    }
     for (uint l = 0u; l < LEVELS; ++l) {
         uint entry[4];
         float weight[4];
         grid_corners(r * LEVELS + l, p, entry, weight);
         for (uint f = 0u; f < FEATURES; ++f) {
-            uint i = l * FEATURES + f;
-            float g = 0.0;
-            MLP_DOT(g, mlp + i, IN_DIM, d, 0u, WIDTH)
+            float g = ge[l * FEATURES + f];
             for (uint k = 0u; k < 4u; ++k) {
                 atomicAdd(grads[entry[k] * FEATURES + f], weight[k] * g);
             }

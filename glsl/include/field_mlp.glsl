@@ -1,48 +1,93 @@
 // The field's MLP: LEVELS*FEATURES inputs, HIDDEN ReLU layers of WIDTH, 3 sigmoid outputs, no
-// biases (as tiny-cuda-nn). Row-major [out][in] matrices, one after another, from `base`; the
-// including shader defines MLP_WEIGHT(i) to read weight i. The encoding and the hidden activations live in per-invocation globals: arrays sized
-// by specialization constants cannot be passed to functions in valid SPIR-V.
+// biases (as tiny-cuda-nn). Row-major [out][in] matrices, one after another, from `base`, read
+// from the including shader's uniform block `mlp_w` (vec4s). The encoding and the hidden
+// activations live in per-invocation globals: arrays sized by specialization constants cannot
+// be passed to functions in valid SPIR-V.
+//
+// Every product walks the matrices by rows, four weights at a time (MLP_ROW_BEGIN/END), also in
+// the backward pass, where a column's dot product becomes a sum of scaled rows: so that with
+// SHARED_MLP (one MLP for every sample of the subgroup, rows starting at multiples of 4) the 8
+// lanes of each subgroup octet fetch 8 distinct vec4s of a row and hand them round with
+// subgroupBroadcast, instead of each lane gathering every weight itself, which is what lavapipe
+// makes of a uniform-block read whose address it cannot prove uniform (see conv3x3.comp).
 #ifndef FIELD_MLP_GLSL
 #define FIELD_MLP_GLSL
 
 const uint IN_DIM = LEVELS * FEATURES;
-// The encoding, padded with zeros to whole fours: the dot products take four terms per loop
-// iteration, since lavapipe runs every iteration under a lane mask whose upkeep costs more than
-// the multiply-adds. (A row's padding terms read the next row's weights, times zero.) WIDTH is
-// a multiple of 16.
+// The encoding, padded with zeros to whole fours. (A row's padding terms read the next row's
+// weights, times zero; in the backward pass they land in padding slots nothing reads.) WIDTH
+// is a multiple of 16.
 const uint IN_PAD = (IN_DIM + 3u) / 4u * 4u;
 float x[IN_PAD];
 float h[HIDDEN * WIDTH];
 
-// Σ_k MLP_WEIGHT(AT + k·STRIDE) · V[BASE + k] over N terms, N a multiple of 4, into ACC.
-#define MLP_DOT(ACC, AT, STRIDE, V, BASE, N)                                                  \
-    for (uint k_ = 0u; k_ < (N); k_ += 4u) {                                                   \
-        ACC += MLP_WEIGHT((AT) + k_ * (STRIDE)) * V[(BASE) + k_]                                \
-            + MLP_WEIGHT((AT) + (k_ + 1u) * (STRIDE)) * V[(BASE) + k_ + 1u]                     \
-            + MLP_WEIGHT((AT) + (k_ + 2u) * (STRIDE)) * V[(BASE) + k_ + 2u]                     \
-            + MLP_WEIGHT((AT) + (k_ + 3u) * (STRIDE)) * V[(BASE) + k_ + 3u];                    \
+// Weight i of the MLP block, at any alignment.
+#define MLP_WEIGHT(i) mlp_w[(i) >> 2][(i) & 3u]
+
+// MLP_ROW_BEGIN(AT, N) … MLP_ROW_END visits the N weights (N a multiple of 4) from weight AT in
+// fours: inside, `q_` numbers the four and `wv_` holds weights AT + 4·q_ … AT + 4·q_ + 3.
+#ifdef SHARED_MLP
+#define MLP_ROW_BEGIN(AT, N)                                                                   \
+    for (uint f_ = 0u; f_ < (N) / 4u; f_ += 8u) {                                              \
+        vec4 mine_ = mlp_w[((AT) >> 2) + min(f_ + gl_SubgroupInvocationID % 8u, (N) / 4u - 1u)]; \
+        for (uint j_ = 0u; j_ < 8u; ++j_) {                                                    \
+            uint q_ = f_ + j_;                                                                 \
+            vec4 wv_ = subgroupBroadcast(mine_, j_);                                           \
+            if (q_ < (N) / 4u) {
+#define MLP_ROW_END \
+            }       \
+        }           \
     }
+#else
+#define MLP_ROW_BEGIN(AT, N)                                                                   \
+    for (uint q_ = 0u; q_ < (N) / 4u; ++q_) {                                                  \
+        uint at_ = (AT) + 4u * q_;                                                             \
+        vec4 wv_ = vec4(MLP_WEIGHT(at_), MLP_WEIGHT(at_ + 1u), MLP_WEIGHT(at_ + 2u),           \
+                        MLP_WEIGHT(at_ + 3u));                                                 \
+        {
+#define MLP_ROW_END \
+        }           \
+    }
+#endif
+
+// ACC += the row of N weights from AT · V[BASE …].
+#define MLP_DOT(ACC, AT, V, BASE, N)                                                           \
+    MLP_ROW_BEGIN(AT, N)                                                                       \
+    uint b_ = (BASE) + 4u * q_;                                                                \
+    ACC += dot(wv_, vec4(V[b_], V[b_ + 1u], V[b_ + 2u], V[b_ + 3u]));                          \
+    MLP_ROW_END
+
+// OUT[…] += S · the row of N weights from AT (a column product, one row at a time).
+#define MLP_AXPY(OUT, AT, S, N)                                                                \
+    MLP_ROW_BEGIN(AT, N)                                                                       \
+    uint b_ = 4u * q_;                                                                         \
+    OUT[b_] += wv_.x * (S);                                                                    \
+    OUT[b_ + 1u] += wv_.y * (S);                                                               \
+    OUT[b_ + 2u] += wv_.z * (S);                                                               \
+    OUT[b_ + 3u] += wv_.w * (S);                                                               \
+    MLP_ROW_END
 
 vec3 mlp_forward(uint base) {
     uint w = base;
     for (uint o = 0u; o < WIDTH; ++o) {
         float acc = 0.0;
-        MLP_DOT(acc, w + o * IN_DIM, 1u, x, 0u, IN_PAD)
+        MLP_DOT(acc, w + o * IN_DIM, x, 0u, IN_PAD)
         h[o] = max(acc, 0.0);
     }
     w += WIDTH * IN_DIM;
     for (uint layer = 1u; layer < HIDDEN; ++layer) {
         for (uint o = 0u; o < WIDTH; ++o) {
             float acc = 0.0;
-            MLP_DOT(acc, w + o * WIDTH, 1u, h, (layer - 1u) * WIDTH, WIDTH)
+            MLP_DOT(acc, w + o * WIDTH, h, (layer - 1u) * WIDTH, WIDTH)
             h[layer * WIDTH + o] = max(acc, 0.0);
         }
         w += WIDTH * WIDTH;
     }
     vec3 z = vec3(0.0);
-    for (uint i = 0u; i < WIDTH; ++i) {
-        float hv = h[(HIDDEN - 1u) * WIDTH + i];
-        z += vec3(MLP_WEIGHT(w + i), MLP_WEIGHT(w + WIDTH + i), MLP_WEIGHT(w + 2u * WIDTH + i)) * hv;
+    for (uint c = 0u; c < 3u; ++c) {
+        float acc = 0.0;
+        MLP_DOT(acc, w + c * WIDTH, h, (HIDDEN - 1u) * WIDTH, WIDTH)
+        z[c] = acc;
     }
     return z;
 }

@@ -7,6 +7,7 @@ use super::resident::{Moments, Paging, Resident};
 use super::trainer::check_regions;
 use super::{Field, FieldConfig, Layout};
 use crate::error::{Error, Result};
+use crate::gpu::kernel::KernelInfo;
 use crate::gpu::kernels::{self, field_fwd};
 use crate::gpu::{Binding, Buffer, BufferDesc, Context, Pipeline, Spec};
 
@@ -40,6 +41,22 @@ pub(super) fn field_specs(c: &FieldConfig, layout: &Layout) -> [Spec; 6] {
         Spec::u32("HIDDEN", c.hidden_layers),
         Spec::u32("MLP_VEC4", mlp_floats(layout).div_ceil(4)),
     ]
+}
+
+/// `plain`, or its `SHARED_MLP` variant where that is valid and the device can run it: every
+/// sample reads the one MLP (not per region), its rows start at multiples of four weights, and
+/// the device has subgroup broadcast (see `glsl/include/field_mlp.glsl`).
+pub(super) fn field_kernel(
+    ctx: &Context,
+    c: &FieldConfig,
+    plain: &'static KernelInfo,
+    shared: &'static KernelInfo,
+) -> &'static KernelInfo {
+    if ctx.features().subgroup_broadcast && !c.mlp_per_region && c.input_dim().is_multiple_of(4) {
+        shared
+    } else {
+        plain
+    }
 }
 
 /// Floats of the MLP block, which the kernels read as a uniform block.
@@ -93,7 +110,12 @@ impl Evaluator {
         Ok(Evaluator {
             fwd: Pipeline::compute(
                 ctx,
-                &kernels::FIELD_FWD,
+                field_kernel(
+                    ctx,
+                    &resident.config,
+                    &kernels::FIELD_FWD,
+                    &kernels::FIELD_FWD_SHARED_MLP,
+                ),
                 &field_specs(&resident.config, &resident.arena),
             )?,
             field: resident,

@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use super::network::{field_specs, fwd_push, mlp_binding, Evaluator};
+use super::network::{field_kernel, field_specs, fwd_push, mlp_binding, Evaluator};
 use super::optimizer::{record_adam, AdamConfig};
 use super::resident::{Moments, Paging, Resident};
 use super::{Field, FieldConfig};
@@ -147,7 +147,16 @@ impl Trainer {
     ) -> Result<Self> {
         let config = resident.config.clone();
         let arena = resident.arena;
-        let train = Pipeline::compute(ctx, &kernels::FIELD_TRAIN, &field_specs(&config, &arena))?;
+        let train = Pipeline::compute(
+            ctx,
+            field_kernel(
+                ctx,
+                &config,
+                &kernels::FIELD_TRAIN,
+                &kernels::FIELD_TRAIN_SHARED_MLP,
+            ),
+            &field_specs(&config, &arena),
+        )?;
         let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
         let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8)?;
         let b = batch as u64;
@@ -381,8 +390,13 @@ impl Trainer {
         if self.train_output_grad.is_none() {
             let mut specs = field_specs(&self.config, &self.field.arena).to_vec();
             specs.push(Spec::bool("OUTPUT_GRAD", true));
-            self.train_output_grad =
-                Some(Pipeline::compute(&self.ctx, &kernels::FIELD_TRAIN, &specs)?);
+            let kernel = field_kernel(
+                &self.ctx,
+                &self.config,
+                &kernels::FIELD_TRAIN,
+                &kernels::FIELD_TRAIN_SHARED_MLP,
+            );
+            self.train_output_grad = Some(Pipeline::compute(&self.ctx, kernel, &specs)?);
         }
         Ok(())
     }
@@ -417,7 +431,12 @@ impl Trainer {
         if self.fwd.is_none() {
             let pipe = Pipeline::compute(
                 &self.ctx,
-                &kernels::FIELD_FWD,
+                field_kernel(
+                    &self.ctx,
+                    &self.config,
+                    &kernels::FIELD_FWD,
+                    &kernels::FIELD_FWD_SHARED_MLP,
+                ),
                 &field_specs(&self.config, &self.field.arena),
             )?;
             let rgb = Buffer::new(

@@ -62,6 +62,9 @@ pub struct Features {
     pub dynamic_rendering: bool,
     /// Needed by fragment shaders that read `gl_PrimitiveID` (the G-buffer's triangle ids).
     pub geometry_shader: bool,
+    /// Subgroup ballot operations (`subgroupBroadcast`) in compute shaders, on subgroups of a
+    /// multiple of 8 invocations: what `conv3x3_shared` shares its weight loads with.
+    pub subgroup_broadcast: bool,
 }
 
 /// The facts about a device that decide what kernels can do, as `stylecity info` prints them.
@@ -430,6 +433,7 @@ impl Context {
                 "StorageBuffer8BitAccess" => f.storage_buffer_8bit,
                 "AtomicFloat32AddEXT" => f.float32_atomic_add,
                 "Geometry" => f.geometry_shader,
+                "GroupNonUniformBallot" => f.subgroup_broadcast,
                 _ => false,
             };
             if !ok {
@@ -703,6 +707,13 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
             && limits.timestamp_compute_and_graphics == vk::TRUE,
         dynamic_rendering: core13 && q13.dynamic_rendering == vk::TRUE,
         geometry_shader: base_features.geometry_shader == vk::TRUE,
+        subgroup_broadcast: p11
+            .subgroup_supported_stages
+            .contains(vk::ShaderStageFlags::COMPUTE)
+            && p11
+                .subgroup_supported_operations
+                .contains(vk::SubgroupFeatureFlags::BASIC | vk::SubgroupFeatureFlags::BALLOT)
+            && p11.subgroup_size.is_multiple_of(8),
     };
 
     // Enable exactly what was found.

@@ -78,8 +78,13 @@ pub struct SpecConstantInfo {
 /// A compiled shader and its reflected interface.
 #[derive(Debug)]
 pub struct KernelInfo {
-    /// Path under `glsl/` without the extension, e.g. `linalg/matmul_tiled`.
+    /// Path under `glsl/` without the extension, e.g. `linalg/matmul_tiled`; a variant (a
+    /// `// variant: MACRO` line of the shader, built with MACRO defined) adds `.macro`, e.g.
+    /// `vgg/conv3x3.shared_weights`.
     pub name: &'static str,
+    /// The kernel whose generated interface (`kernels::<kernel>::Bindings` and `Push`) this one
+    /// is dispatched with: its own name, or for a variant the base kernel's.
+    pub interface: &'static str,
     /// Stage the shader runs in.
     pub stage: Stage,
     /// Bindings sorted by binding number.
@@ -132,7 +137,8 @@ impl KernelInfo {
 /// }
 /// ```
 pub trait KernelBindings<'a> {
-    /// Kernel the bindings belong to; [`Recorder::run`] refuses a pipeline built from another.
+    /// Kernel the bindings belong to; [`Recorder::run`] refuses a pipeline built from another
+    /// (a variant of this kernel is accepted).
     const KERNEL: &'static KernelInfo;
     /// Kernel's push-constant block (`()` when it has none), laid out at the SPIR-V offsets.
     type Push: bytemuck::NoUninit;
@@ -171,12 +177,12 @@ impl Recorder<'_> {
 }
 
 /// Kernel names are their unique paths under `glsl/`; the constants' addresses are not
-/// guaranteed unique, so the names are compared.
+/// guaranteed unique, so the names are compared. A variant takes its base kernel's bindings.
 fn same_kernel<'b, B: KernelBindings<'b>>(pipeline: &Pipeline) -> Result<()> {
-    let built = pipeline.info().name;
-    if built != B::KERNEL.name {
+    let built = pipeline.info();
+    if built.interface != B::KERNEL.name {
         return Err(Error::Kernel {
-            kernel: built,
+            kernel: built.name,
             msg: format!("dispatched with the bindings of {}", B::KERNEL.name),
         });
     }

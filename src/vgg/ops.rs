@@ -12,8 +12,9 @@ use crate::gpu::{Binding, Context, Pipeline, Recorder, Spec};
 use crate::vgg::weights::ChannelAffine;
 
 /// Pixels along x per conv invocation and vec4 groups of output channels per invocation. With
-/// `stylecity --profile vgg features` on a 128² image under lavapipe, 4 px × 8 channels took
-/// 1.75 s of conv time; 8×8 3.5 s, 4×16 2.8 s, 2×16 3.8 s and 2×8 5.5 s (larger blocks spill).
+/// `stylecity --profile vgg features` on a 256² image under lavapipe, with shared weight loads,
+/// 4 px × 8 channels took 2.9 s of conv time; 8×8 2.9 s, 8×4 4.5 s, 4×16 6.4 s and 2×16 8.9 s
+/// (larger blocks spill; before the weights were shared, 4×8 was also the fastest).
 pub const CONV_PX: u32 = 4;
 /// Vec4 groups of output channels per conv invocation: 2, so 8 channels (see [`CONV_PX`]).
 pub const CONV_OCV: u32 = 2;
@@ -152,12 +153,23 @@ pub(crate) fn need(what: &str, binding: Binding<'_>, bytes: u64) -> Result<()> {
 
 impl VggKernels {
     /// Builds the pipelines of every VGG kernel: the conv with and without ReLU, the max-pool
-    /// forward and backward, the ReLU backward and the two preprocesses.
+    /// forward and backward, the ReLU backward and the two preprocesses. The convolutions share
+    /// their weight loads across subgroups where the device can (`subgroup_broadcast`).
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        Self::with_shared_weights(ctx, ctx.features().subgroup_broadcast)
+    }
+
+    /// [`VggKernels::new`] with the convolution chosen: the `SHARED_WEIGHTS` variant when
+    /// `shared_weights`, which fails on a device without subgroup broadcast, else the plain one.
+    pub fn with_shared_weights(ctx: &Arc<Context>, shared_weights: bool) -> Result<Self> {
         let conv = |relu| {
             Pipeline::compute(
                 ctx,
-                &kernels::CONV3X3,
+                if shared_weights {
+                    &kernels::CONV3X3_SHARED_WEIGHTS
+                } else {
+                    &kernels::CONV3X3
+                },
                 &[
                     Spec::u32("local_size_x", CONV_WORKGROUP),
                     Spec::u32("PX", CONV_PX),

@@ -144,38 +144,43 @@ fn field_train_matches_cpu() {
     }
 }
 
+/// Per-region MLPs run the plain field_train, one shared MLP its SHARED_MLP variant (on
+/// lavapipe): both against finite differences.
 #[test]
 fn field_train_backward_matches_finite_differences() {
     let ctx = gpu();
-    let config = FieldConfig {
-        levels: 2,
-        log2_table: 6,
-        base_resolution: 3,
-        finest_resolution: 9,
-        width: 16,
-        hidden_layers: 2,
-        regions: 2,
-        mlp_per_region: true,
-        ..FieldConfig::default()
-    };
-    let f = field(config, 3);
-    let layout = f.config.layout();
-    let s = samples(8, 33);
-    let mut trainer = Trainer::new(&ctx, &f, 8, AdamConfig::default()).unwrap();
-    let grads = trainer.gradients(&batch(&s)).unwrap();
-    assert!(grads.iter().any(|&g| g != 0.0));
-    let loss = |p: &[f32]| field_train::loss(&f.config, &layout, p, &s.uv, &s.region, &s.target);
-    check_gradient(
-        "dL/dparams",
-        loss,
-        &f.params,
-        &grads,
-        2e-3,
-        Tol {
-            abs: 3e-5,
-            rel: 3e-2,
-        },
-    );
+    for mlp_per_region in [true, false] {
+        let config = FieldConfig {
+            levels: 2,
+            log2_table: 6,
+            base_resolution: 3,
+            finest_resolution: 9,
+            width: 16,
+            hidden_layers: 2,
+            regions: 2,
+            mlp_per_region,
+            ..FieldConfig::default()
+        };
+        let f = field(config, 3);
+        let layout = f.config.layout();
+        let s = samples(8, 33);
+        let mut trainer = Trainer::new(&ctx, &f, 8, AdamConfig::default()).unwrap();
+        let grads = trainer.gradients(&batch(&s)).unwrap();
+        assert!(grads.iter().any(|&g| g != 0.0));
+        let loss =
+            |p: &[f32]| field_train::loss(&f.config, &layout, p, &s.uv, &s.region, &s.target);
+        check_gradient(
+            &format!("dL/dparams mlp_per_region={mlp_per_region}"),
+            loss,
+            &f.params,
+            &grads,
+            2e-3,
+            Tol {
+                abs: 3e-5,
+                rel: 3e-2,
+            },
+        );
+    }
 }
 
 /// Deferred back-propagation: colour gradients pulled back through the field match the CPU

@@ -98,6 +98,47 @@ fn run_checks_the_pipeline_kernel() {
     assert_eq!(ctx.readback::<f32>(&b, 0, 16).unwrap(), src);
 }
 
+/// A `// variant:` build is a kernel of its own, named after its macro, dispatched with its base
+/// kernel's generated bindings and refused with any other kernel's.
+#[test]
+fn a_variant_takes_its_base_kernels_bindings_only() {
+    let v = &kernels::CONV3X3_SHARED_WEIGHTS;
+    assert_eq!(
+        (v.name, v.interface, v.short_name()),
+        (
+            "vgg/conv3x3.shared_weights",
+            "vgg/conv3x3",
+            "conv3x3.shared_weights"
+        )
+    );
+    assert_eq!(kernels::CONV3X3.interface, kernels::CONV3X3.name);
+    assert!(v.capabilities.contains(&"GroupNonUniformBallot"));
+    assert!(!kernels::CONV3X3
+        .capabilities
+        .contains(&"GroupNonUniformBallot"));
+    let ctx = gpu();
+    let pipe = Pipeline::compute(&ctx, &kernels::FIELD_FWD_SHARED_MLP, &[]).unwrap();
+    let a = Buffer::new(&ctx, "a", BufferDesc::storage(64)).unwrap();
+    let err = ctx
+        .submit(|rec| {
+            rec.run(
+                &pipe,
+                &copy::Bindings {
+                    src: a.bind(),
+                    dst: a.bind(),
+                },
+                &copy::Push { n4: 4 },
+                [1, 1, 1],
+            )
+        })
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("field/field_fwd.shared_mlp: dispatched with the bindings of util/copy"),
+        "{err}"
+    );
+}
+
 /// Back-to-back dependent dispatches on the same buffers: the recorder's barriers make the chain
 /// correct, and synchronization validation (on in every test) would report a missing one.
 #[test]

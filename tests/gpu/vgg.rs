@@ -19,6 +19,9 @@ const CONV_SHAPES: &[(u32, u32, u32, u32, u32)] = &[
     (1, 13, 4, 13, 9),
     (2, 4, 17, 9, 13),
     (1, 1, 1, 2, 3),
+    // Two workgroups of pixel blocks (the second partial), subgroups straddling rows, and a
+    // partial last channel block.
+    (1, 19, 20, 37, 11),
 ];
 
 fn shape(images: u32, channels: u32, width: u32, height: u32) -> Shape {
@@ -34,30 +37,103 @@ fn zeros(ctx: &std::sync::Arc<stylecity::gpu::Context>, n: usize) -> Buffer {
     Buffer::new(ctx, "out", BufferDesc::storage((n as u64 * 4).max(4))).unwrap()
 }
 
+/// Both builds of the convolution: plain weight loads, and loads shared across subgroups.
+fn conv_builds(ctx: &std::sync::Arc<stylecity::gpu::Context>) -> Vec<(bool, VggKernels)> {
+    assert!(
+        ctx.features().subgroup_broadcast,
+        "lavapipe offers subgroup broadcast, which conv3x3_shared needs"
+    );
+    [false, true]
+        .into_iter()
+        .map(|shared| {
+            (
+                shared,
+                VggKernels::with_shared_weights(ctx, shared).unwrap(),
+            )
+        })
+        .collect()
+}
+
 #[test]
 fn conv3x3_matches_cpu() {
     let ctx = gpu();
-    let k = VggKernels::new(&ctx).unwrap();
-    for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
-        let (ni, ci, co, wi, hi) = (
-            n as usize,
-            cin as usize,
-            cout as usize,
-            w as usize,
-            h as usize,
-        );
-        let seed = 100 * i as u64;
-        let x = random_f32(seed, ni * ci * wi * hi, -1.0, 1.0);
-        let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
-        let bias = random_f32(seed + 2, co, -0.3, 0.3);
-        let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
-        let src = ctx.buffer_from("x", &x).unwrap();
-        let wbuf = ctx
-            .buffer_from("w", &ops::pack_conv_weights(&weight, ci, co))
-            .unwrap();
-        let bbuf = ctx.buffer_from("b", &ops::pack_bias(&bias)).unwrap();
-        for (relu, accumulate) in [(true, false), (false, true)] {
-            let dst = ctx.buffer_from("y", &prior).unwrap();
+    for (shared, k) in conv_builds(&ctx) {
+        for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
+            let (ni, ci, co, wi, hi) = (
+                n as usize,
+                cin as usize,
+                cout as usize,
+                w as usize,
+                h as usize,
+            );
+            let seed = 100 * i as u64;
+            let x = random_f32(seed, ni * ci * wi * hi, -1.0, 1.0);
+            let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
+            let bias = random_f32(seed + 2, co, -0.3, 0.3);
+            let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
+            let src = ctx.buffer_from("x", &x).unwrap();
+            let wbuf = ctx
+                .buffer_from("w", &ops::pack_conv_weights(&weight, ci, co))
+                .unwrap();
+            let bbuf = ctx.buffer_from("b", &ops::pack_bias(&bias)).unwrap();
+            for (relu, accumulate) in [(true, false), (false, true)] {
+                let dst = ctx.buffer_from("y", &prior).unwrap();
+                ctx.submit(|rec| {
+                    k.conv3x3(
+                        rec,
+                        &conv3x3::Bindings {
+                            src: src.bind(),
+                            weights: wbuf.bind(),
+                            bias: bbuf.bind(),
+                            dst: dst.bind(),
+                        },
+                        shape(n, cin, w, h),
+                        cout,
+                        relu,
+                        accumulate,
+                    )
+                })
+                .unwrap();
+                let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
+                let mut want = prior.clone();
+                let out = cpu::ConvOut { relu, accumulate };
+                let shape = cpu_shape(ni, ci, co, wi, hi);
+                cpu::conv3x3(&x, &weight, Some(&bias), &mut want, shape, out);
+                assert_close(
+                    &format!("conv3x3 {n}x{cin}->{cout} {w}x{h} relu={relu} shared={shared}"),
+                    &got,
+                    &want,
+                    Tol::F32.summing(ci * 9),
+                );
+            }
+        }
+    }
+}
+
+/// The flipped-weight convolution the GPU uses for dL/dx against the scatter formulation.
+#[test]
+fn conv3x3_input_grad_matches_cpu() {
+    let ctx = gpu();
+    for (shared, k) in conv_builds(&ctx) {
+        for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
+            let (ni, ci, co, wi, hi) = (
+                n as usize,
+                cin as usize,
+                cout as usize,
+                w as usize,
+                h as usize,
+            );
+            let seed = 200 * i as u64;
+            let gy = random_f32(seed, ni * co * wi * hi, -1.0, 1.0);
+            let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
+            let src = ctx.buffer_from("gy", &gy).unwrap();
+            let wbuf = ctx
+                .buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co))
+                .unwrap();
+            let bbuf = ctx
+                .buffer_from("b", &ops::pack_bias(&vec![0.0; ci]))
+                .unwrap();
+            let dst = zeros(&ctx, ni * ci * wi * hi);
             ctx.submit(|rec| {
                 k.conv3x3(
                     rec,
@@ -67,77 +143,23 @@ fn conv3x3_matches_cpu() {
                         bias: bbuf.bind(),
                         dst: dst.bind(),
                     },
-                    shape(n, cin, w, h),
-                    cout,
-                    relu,
-                    accumulate,
+                    shape(n, cout, w, h),
+                    cin,
+                    false,
+                    false,
                 )
             })
             .unwrap();
-            let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
-            let mut want = prior.clone();
-            let out = cpu::ConvOut { relu, accumulate };
-            let shape = cpu_shape(ni, ci, co, wi, hi);
-            cpu::conv3x3(&x, &weight, Some(&bias), &mut want, shape, out);
+            let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
+            let mut want = vec![0.0; got.len()];
+            cpu::conv3x3_input_grad(&gy, &weight, &mut want, cpu_shape(ni, ci, co, wi, hi));
             assert_close(
-                &format!("conv3x3 {n}x{cin}->{cout} {w}x{h} relu={relu}"),
+                &format!("conv3x3 input grad {n}x{cin}<-{cout} {w}x{h} shared={shared}"),
                 &got,
                 &want,
-                Tol::F32.summing(ci * 9),
+                Tol::F32.summing(co * 9),
             );
         }
-    }
-}
-
-/// The flipped-weight convolution the GPU uses for dL/dx against the scatter formulation.
-#[test]
-fn conv3x3_input_grad_matches_cpu() {
-    let ctx = gpu();
-    let k = VggKernels::new(&ctx).unwrap();
-    for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
-        let (ni, ci, co, wi, hi) = (
-            n as usize,
-            cin as usize,
-            cout as usize,
-            w as usize,
-            h as usize,
-        );
-        let seed = 200 * i as u64;
-        let gy = random_f32(seed, ni * co * wi * hi, -1.0, 1.0);
-        let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
-        let src = ctx.buffer_from("gy", &gy).unwrap();
-        let wbuf = ctx
-            .buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co))
-            .unwrap();
-        let bbuf = ctx
-            .buffer_from("b", &ops::pack_bias(&vec![0.0; ci]))
-            .unwrap();
-        let dst = zeros(&ctx, ni * ci * wi * hi);
-        ctx.submit(|rec| {
-            k.conv3x3(
-                rec,
-                &conv3x3::Bindings {
-                    src: src.bind(),
-                    weights: wbuf.bind(),
-                    bias: bbuf.bind(),
-                    dst: dst.bind(),
-                },
-                shape(n, cout, w, h),
-                cin,
-                false,
-                false,
-            )
-        })
-        .unwrap();
-        let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
-        let mut want = vec![0.0; got.len()];
-        cpu::conv3x3_input_grad(&gy, &weight, &mut want, cpu_shape(ni, ci, co, wi, hi));
-        assert_close(
-            &format!("conv3x3 input grad {n}x{cin}<-{cout} {w}x{h}"),
-            &got,
-            &want,
-            Tol::F32.summing(co * 9),
-        );
     }
 }
 
