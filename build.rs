@@ -1,5 +1,6 @@
 //! Compiles every shader under `glsl/` to SPIR-V with glslang, reflects its interface with rspirv,
-//! and writes `$OUT_DIR/kernels.rs`: one `KernelInfo` constant per shader and, beside it, a module
+//! and writes `$OUT_DIR/kernels.rs`: one `KernelInfo` constant per shader (and per variant, see
+//! the `// variant:` lines in the main loop) and, beside it, a module
 //! with the kernel's `#[repr(C)]` push-constant struct and its named bindings, so that the host
 //! side cannot drift from the shader. Nothing compiled is committed; the table is regenerated
 //! whenever a shader or an include changes.
@@ -188,6 +189,16 @@ fn main() {
         out.push_str(&info);
         out.push_str(&interface);
         for variant in &variants {
+            if variant.is_empty()
+                || !variant
+                    .chars()
+                    .all(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || c == '_')
+            {
+                failures.push(format!(
+                    "{rel}: variant {variant:?} is not a macro name (A-Z, 0-9, _)"
+                ));
+                continue;
+            }
             let v_const = format!("{const_name}_{variant}");
             let v_name = format!("{name}.{}", variant.to_lowercase());
             if let Some(other) = consts.insert(v_const.clone(), rel.clone()) {
@@ -209,8 +220,9 @@ fn main() {
                     ))
                 }
                 Ok(_) => failures.push(format!(
-                    "{rel}: variant {variant} changes the bindings or the push block, which it \
-                     must share with the base kernel"
+                    "{rel}: variant {variant} changes the bindings, the push block, the \
+                     workgroup size or the specialization constants, which it must share with \
+                     the base kernel"
                 )),
                 Err(e) => failures.push(e),
             }
@@ -551,7 +563,7 @@ fn reflect(
         let _ = write!(code, "{w:#010x}, ");
     }
     let _ = writeln!(code, "\n    ],\n}};\n");
-    let module = interface(
+    let mut module = interface(
         &r,
         interface_of,
         const_name,
@@ -560,6 +572,11 @@ fn reflect(
         push_size,
         &bindings,
     )?;
+    // What else the host sets by name, so that a variant is held to it too.
+    let _ = writeln!(
+        module,
+        "// {interface_of}: workgroup {workgroup:?}, specialization constants {specs:?}\n"
+    );
     Ok((code, module))
 }
 

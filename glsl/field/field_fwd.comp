@@ -18,8 +18,9 @@ layout(set = 0, binding = 1) readonly buffer Params { float params[]; };
 layout(set = 0, binding = 2) readonly buffer Uv { vec2 uv[]; };
 layout(set = 0, binding = 3) readonly buffer Region { uint region[]; };
 layout(set = 0, binding = 4) writeonly buffer Rgb { float rgb[]; };
-// The MLPs, read through a uniform block: weights every invocation reads at the same offset are
-// what CPU drivers (lavapipe) and GPUs alike load fastest from uniform memory.
+// The MLPs, read through a uniform block, the memory GPUs serve same-offset reads from fastest;
+// on lavapipe the SHARED_MLP variant also loads each weight once per subgroup octet (see
+// field_mlp.glsl).
 layout(constant_id = 5) const uint MLP_VEC4 = 1;
 layout(set = 0, binding = 5) uniform Mlp { vec4 mlp_w[MLP_VEC4]; };
 
@@ -39,7 +40,12 @@ void main() {
     uint s = min(gl_GlobalInvocationID.x, pc.n - 1u);
     uint r = region[s];
     encode(r, uv[s]);
+#ifdef SHARED_MLP
+    // One MLP for every sample, whatever the stride says: the octets' fetches assume it.
+    vec3 z = mlp_forward(0u);
+#else
     vec3 z = mlp_forward(r * pc.mlp_stride);
+#endif
     vec3 y = 1.0 / (1.0 + exp(-z));
     if (in_batch) {
         rgb[s * 3u] = y.x;

@@ -51,7 +51,12 @@ void main() {
     bool in_batch = gl_GlobalInvocationID.x < pc.n;
     uint s = min(gl_GlobalInvocationID.x, pc.n - 1u);
     uint r = region[s];
+#ifdef SHARED_MLP
+    // One MLP for every sample, whatever the stride says: the octets' fetches assume it.
+    uint mlp = 0u;
+#else
     uint mlp = r * pc.mlp_stride;
+#endif
     vec2 p = uv[s];
     encode(r, p);
     vec3 z = mlp_forward(mlp);

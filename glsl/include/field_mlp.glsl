@@ -25,7 +25,9 @@ float h[HIDDEN * WIDTH];
 #define MLP_WEIGHT(i) mlp_w[(i) >> 2][(i) & 3u]
 
 // MLP_ROW_BEGIN(AT, N) … MLP_ROW_END visits the N weights (N a multiple of 4) from weight AT in
-// fours: inside, `q_` numbers the four and `wv_` holds weights AT + 4·q_ … AT + 4·q_ + 3.
+// fours: inside, `q_` numbers the four and `wv_` holds weights AT + 4·q_ … AT + 4·q_ + 3. With
+// SHARED_MLP, AT must be a multiple of 4 and every lane of the subgroup must reach the row with
+// the same AT and N, in uniform control flow.
 #ifdef SHARED_MLP
 #define MLP_ROW_BEGIN(AT, N)                                                                   \
     for (uint f_ = 0u; f_ < (N) / 4u; f_ += 8u) {                                              \

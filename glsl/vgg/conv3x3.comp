@@ -16,9 +16,10 @@
 // a scalar or broadcast cache. lavapipe (Mesa 25.0) does not: it treats an address as uniform
 // only if it is built from constants and push constants, so inside the channel loop every load
 // is a per-lane loop of scalar loads. With SHARED_WEIGHTS the 8 lanes of each subgroup octet
-// fetch distinct vec4s and hand them round with subgroupBroadcast: 8× fewer loads, which made
-// the convolutions 2-3× faster on lavapipe (README, "The VGG-19 loss network"). The host picks
-// this variant where the device has subgroup broadcast (`vgg::ops::VggKernels::new`).
+// fetch distinct vec4s and hand them round with subgroupBroadcast: a lane makes 3 loads per
+// input channel instead of 18, which made the convolutions 2-3× faster on lavapipe (README, "The
+// VGG-19 loss network"). The host picks this variant where that is faster
+// (`gpu::Context::prefers_shared_loads`).
 layout(local_size_x = 64, local_size_x_id = 0) in;
 layout(constant_id = 1) const uint PX = 4;
 layout(constant_id = 2) const uint OCV = 2;

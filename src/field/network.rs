@@ -43,16 +43,16 @@ pub(super) fn field_specs(c: &FieldConfig, layout: &Layout) -> [Spec; 6] {
     ]
 }
 
-/// `plain`, or its `SHARED_MLP` variant where that is valid and the device can run it: every
-/// sample reads the one MLP (not per region), its rows start at multiples of four weights, and
-/// the device has subgroup broadcast (see `glsl/include/field_mlp.glsl`).
+/// `plain`, or its `SHARED_MLP` variant where that is valid and faster: every sample reads the
+/// one MLP (not per region), its rows start at multiples of four weights, and the device prefers
+/// shared loads ([`Context::prefers_shared_loads`]; see `glsl/include/field_mlp.glsl`).
 pub(super) fn field_kernel(
     ctx: &Context,
     c: &FieldConfig,
     plain: &'static KernelInfo,
     shared: &'static KernelInfo,
 ) -> &'static KernelInfo {
-    if ctx.features().subgroup_broadcast && !c.mlp_per_region && c.input_dim().is_multiple_of(4) {
+    if ctx.prefers_shared_loads() && !c.mlp_per_region && c.input_dim().is_multiple_of(4) {
         shared
     } else {
         plain

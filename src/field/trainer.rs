@@ -564,6 +564,12 @@ impl Trainer {
         Ok(())
     }
 
+    /// The build of `field_train` this trainer runs, as profiles name it: its `SHARED_MLP`
+    /// variant where that is valid and faster (`network::field_kernel`), else the plain one.
+    pub fn train_kernel(&self) -> &'static str {
+        self.train.info().name
+    }
+
     /// Mean squared error (per channel) of the last step's batch, before its update.
     pub fn last_loss(&self, n: usize) -> Result<f64> {
         let loss: Vec<f32> = self.ctx.readback(&self.loss, 0, n)?;

@@ -62,8 +62,9 @@ pub struct Features {
     pub dynamic_rendering: bool,
     /// Needed by fragment shaders that read `gl_PrimitiveID` (the G-buffer's triangle ids).
     pub geometry_shader: bool,
-    /// Subgroup ballot operations (`subgroupBroadcast`) in compute shaders, on subgroups of a
-    /// multiple of 8 invocations: what `conv3x3_shared` shares its weight loads with.
+    /// `subgroupBroadcast` with a lane chosen at run time (ballot operations in compute shaders
+    /// and Vulkan 1.2's `subgroupBroadcastDynamicId`), on subgroups of a multiple of 8
+    /// invocations: what the kernels' `SHARED_*` variants hand loads round with.
     pub subgroup_broadcast: bool,
 }
 
@@ -418,6 +419,16 @@ impl Context {
         &self.profiler
     }
 
+    /// Whether kernels with a `SHARED_*` variant should run it: on CPU devices with subgroup
+    /// broadcast. lavapipe (Mesa 25.0) proves a load uniform only when its address is built from
+    /// constants and push constants, so a weight every lane reads inside a loop is loaded once
+    /// per lane; the variants load it once per subgroup octet and broadcast it, 2-3× faster
+    /// convolutions there (README, "The VGG-19 loss network"). A GPU serves such loads from a
+    /// broadcast cache, and the variants are unmeasured on one, so GPUs run the plain builds.
+    pub fn prefers_shared_loads(&self) -> bool {
+        self.info.features.subgroup_broadcast && self.info.device_type == "cpu"
+    }
+
     /// Checks that the device supports every optional capability a kernel's SPIR-V declares.
     pub(crate) fn check_capabilities(
         &self,
@@ -437,8 +448,14 @@ impl Context {
                 _ => false,
             };
             if !ok {
+                let why = if *cap == "GroupNonUniformBallot" {
+                    " (with subgroupBroadcastDynamicId, on subgroups of a multiple of 8)"
+                } else {
+                    ""
+                };
                 return Err(Error::Unsupported(format!(
-                    "kernel {kernel} needs the SPIR-V capability {cap}, which {} does not offer",
+                    "kernel {kernel} needs the SPIR-V capability {cap}{why}, which {} does not \
+                     offer",
                     self.info.name
                 )));
             }
@@ -713,7 +730,8 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
             && p11
                 .subgroup_supported_operations
                 .contains(vk::SubgroupFeatureFlags::BASIC | vk::SubgroupFeatureFlags::BALLOT)
-            && p11.subgroup_size.is_multiple_of(8),
+            && p11.subgroup_size.is_multiple_of(8)
+            && q12.subgroup_broadcast_dynamic_id == vk::TRUE,
     };
 
     // Enable exactly what was found.
@@ -723,6 +741,7 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
         .shader_float16(features.shader_float16)
         .shader_int8(features.shader_int8)
         .storage_buffer8_bit_access(features.storage_buffer_8bit)
+        .subgroup_broadcast_dynamic_id(features.subgroup_broadcast)
         .host_query_reset(true);
     let mut e13 = vk::PhysicalDeviceVulkan13Features::default()
         .synchronization2(true)

@@ -190,8 +190,8 @@ fn same_kernel<'b, B: KernelBindings<'b>>(pipeline: &Pipeline) -> Result<()> {
 }
 
 /// One constant per shader under `glsl/`, named after its file (`MATMUL_TILED`, `GBUFFER_VERT`),
-/// and one module per shader with its generated interface (`matmul_tiled::Push`,
-/// `matmul_tiled::Bindings`).
+/// and per variant (`CONV3X3_SHARED_WEIGHTS`), and one module per shader with its generated
+/// interface (`matmul_tiled::Push`, `matmul_tiled::Bindings`), which its variants share.
 pub mod kernels {
     use super::*;
     include!(concat!(env!("OUT_DIR"), "/kernels.rs"));

@@ -154,9 +154,10 @@ pub(crate) fn need(what: &str, binding: Binding<'_>, bytes: u64) -> Result<()> {
 impl VggKernels {
     /// Builds the pipelines of every VGG kernel: the conv with and without ReLU, the max-pool
     /// forward and backward, the ReLU backward and the two preprocesses. The convolutions share
-    /// their weight loads across subgroups where the device can (`subgroup_broadcast`).
+    /// their weight loads across subgroups where that is faster
+    /// ([`Context::prefers_shared_loads`]).
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
-        Self::with_shared_weights(ctx, ctx.features().subgroup_broadcast)
+        Self::with_shared_weights(ctx, ctx.prefers_shared_loads())
     }
 
     /// [`VggKernels::new`] with the convolution chosen: the `SHARED_WEIGHTS` variant when

@@ -37,8 +37,11 @@ fn small(mlp_per_region: bool) -> FieldConfig {
     }
 }
 
-/// The kernel-matching configurations: `small` with a shared and with per-region MLPs, and
-/// one whose encoding (3 levels × 1 feature) is not a whole number of the MLP's four-term steps.
+/// The kernel-matching configurations: `small` with a shared and with per-region MLPs, one
+/// whose encoding (3 levels × 1 feature) is not a whole number of the MLP's four-term steps, and
+/// a wide one whose rows (16 and 9 vec4s) take the shared fetch a second round, the last one
+/// partial. The shared MLPs with encodings a multiple of four wide run the SHARED_MLP variants
+/// on lavapipe, the others the plain builds (`field_train_matches_cpu` checks which).
 fn kernel_configs() -> Vec<FieldConfig> {
     vec![
         small(false),
@@ -46,6 +49,11 @@ fn kernel_configs() -> Vec<FieldConfig> {
         FieldConfig {
             levels: 3,
             features: 1,
+            ..small(false)
+        },
+        FieldConfig {
+            width: 64,
+            levels: 18,
             ..small(false)
         },
     ]
@@ -124,6 +132,15 @@ fn field_train_matches_cpu() {
         let f = field(config, 2);
         let layout = f.config.layout();
         let mut trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
+        let shared = ctx.prefers_shared_loads() && !per_region && f.config.input_dim() % 4 == 0;
+        assert_eq!(
+            trainer.train_kernel(),
+            if shared {
+                "field/field_train.shared_mlp"
+            } else {
+                "field/field_train"
+            }
+        );
         for n in [4usize, 28, 260] {
             let s = samples(n, 10 + n as u64);
             let got = trainer.gradients(&batch(&s)).unwrap();

@@ -37,21 +37,22 @@ fn zeros(ctx: &std::sync::Arc<stylecity::gpu::Context>, n: usize) -> Buffer {
     Buffer::new(ctx, "out", BufferDesc::storage((n as u64 * 4).max(4))).unwrap()
 }
 
-/// Both builds of the convolution: plain weight loads, and loads shared across subgroups.
+/// The builds of the convolution this device runs: plain weight loads, and (with subgroup
+/// broadcast, which lavapipe on an AVX2 CPU has) loads shared across subgroups; without it the
+/// shared build is refused by name.
 fn conv_builds(ctx: &std::sync::Arc<stylecity::gpu::Context>) -> Vec<(bool, VggKernels)> {
-    assert!(
-        ctx.features().subgroup_broadcast,
-        "lavapipe offers subgroup broadcast, which conv3x3_shared needs"
-    );
-    [false, true]
-        .into_iter()
-        .map(|shared| {
-            (
-                shared,
-                VggKernels::with_shared_weights(ctx, shared).unwrap(),
-            )
-        })
-        .collect()
+    let mut builds = vec![(false, VggKernels::with_shared_weights(ctx, false).unwrap())];
+    match VggKernels::with_shared_weights(ctx, true) {
+        Ok(k) => {
+            assert!(ctx.features().subgroup_broadcast);
+            builds.push((true, k));
+        }
+        Err(err) => {
+            assert!(!ctx.features().subgroup_broadcast, "{err}");
+            assert!(err.to_string().contains("GroupNonUniformBallot"), "{err}");
+        }
+    }
+    builds
 }
 
 #[test]
