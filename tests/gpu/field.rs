@@ -132,7 +132,8 @@ fn field_train_matches_cpu() {
         let f = field(config, 2);
         let layout = f.config.layout();
         let mut trainer = Trainer::new(&ctx, &f, 260, AdamConfig::default()).unwrap();
-        let shared = ctx.prefers_shared_loads() && !per_region && f.config.input_dim() % 4 == 0;
+        let shared =
+            ctx.prefers_shared_loads() && !per_region && f.config.input_dim().is_multiple_of(4);
         assert_eq!(
             trainer.train_kernel(),
             if shared {
