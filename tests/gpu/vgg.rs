@@ -55,47 +55,67 @@ fn conv_builds(ctx: &std::sync::Arc<stylecity::gpu::Context>) -> Vec<(bool, VggK
     builds
 }
 
+/// One GPU convolution of `x` (shape `input`) with packed `weights` and `bias` onto `prior`.
+#[allow(clippy::too_many_arguments)]
+fn gpu_conv(
+    ctx: &std::sync::Arc<stylecity::gpu::Context>,
+    k: &VggKernels,
+    x: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    prior: &[f32],
+    input: Shape,
+    cout: u32,
+    (relu, accumulate): (bool, bool),
+) -> Vec<f32> {
+    let src = ctx.buffer_from("x", x).unwrap();
+    let wbuf = ctx.buffer_from("w", weights).unwrap();
+    let bbuf = ctx.buffer_from("b", bias).unwrap();
+    let dst = ctx.buffer_from("y", prior).unwrap();
+    ctx.submit(|rec| {
+        k.conv3x3(
+            rec,
+            &conv3x3::Bindings {
+                src: src.bind(),
+                weights: wbuf.bind(),
+                bias: bbuf.bind(),
+                dst: dst.bind(),
+            },
+            input,
+            cout,
+            relu,
+            accumulate,
+        )
+    })
+    .unwrap();
+    ctx.readback(&dst, 0, prior.len()).unwrap()
+}
+
 #[test]
 fn conv3x3_matches_cpu() {
     let ctx = gpu();
     for (shared, k) in conv_builds(&ctx) {
         for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
-            let (ni, ci, co, wi, hi) = (
-                n as usize,
-                cin as usize,
-                cout as usize,
-                w as usize,
-                h as usize,
-            );
+            let (ni, ci, co) = (n as usize, cin as usize, cout as usize);
+            let (wi, hi) = (w as usize, h as usize);
             let seed = 100 * i as u64;
             let x = random_f32(seed, ni * ci * wi * hi, -1.0, 1.0);
             let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
             let bias = random_f32(seed + 2, co, -0.3, 0.3);
             let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
-            let src = ctx.buffer_from("x", &x).unwrap();
-            let wbuf = ctx
-                .buffer_from("w", &ops::pack_conv_weights(&weight, ci, co))
-                .unwrap();
-            let bbuf = ctx.buffer_from("b", &ops::pack_bias(&bias)).unwrap();
+            let packed = ops::pack_conv_weights(&weight, ci, co);
             for (relu, accumulate) in [(true, false), (false, true)] {
-                let dst = ctx.buffer_from("y", &prior).unwrap();
-                ctx.submit(|rec| {
-                    k.conv3x3(
-                        rec,
-                        &conv3x3::Bindings {
-                            src: src.bind(),
-                            weights: wbuf.bind(),
-                            bias: bbuf.bind(),
-                            dst: dst.bind(),
-                        },
-                        shape(n, cin, w, h),
-                        cout,
-                        relu,
-                        accumulate,
-                    )
-                })
-                .unwrap();
-                let got: Vec<f32> = ctx.readback(&dst, 0, prior.len()).unwrap();
+                let got = gpu_conv(
+                    &ctx,
+                    &k,
+                    &x,
+                    &packed,
+                    &ops::pack_bias(&bias),
+                    &prior,
+                    shape(n, cin, w, h),
+                    cout,
+                    (relu, accumulate),
+                );
                 let mut want = prior.clone();
                 let out = cpu::ConvOut { relu, accumulate };
                 let shape = cpu_shape(ni, ci, co, wi, hi);
@@ -117,41 +137,22 @@ fn conv3x3_input_grad_matches_cpu() {
     let ctx = gpu();
     for (shared, k) in conv_builds(&ctx) {
         for (i, &(n, cin, cout, w, h)) in CONV_SHAPES.iter().enumerate() {
-            let (ni, ci, co, wi, hi) = (
-                n as usize,
-                cin as usize,
-                cout as usize,
-                w as usize,
-                h as usize,
-            );
+            let (ni, ci, co) = (n as usize, cin as usize, cout as usize);
+            let (wi, hi) = (w as usize, h as usize);
             let seed = 200 * i as u64;
             let gy = random_f32(seed, ni * co * wi * hi, -1.0, 1.0);
             let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
-            let src = ctx.buffer_from("gy", &gy).unwrap();
-            let wbuf = ctx
-                .buffer_from("w", &ops::pack_conv_input_grad(&weight, ci, co))
-                .unwrap();
-            let bbuf = ctx
-                .buffer_from("b", &ops::pack_bias(&vec![0.0; ci]))
-                .unwrap();
-            let dst = zeros(&ctx, ni * ci * wi * hi);
-            ctx.submit(|rec| {
-                k.conv3x3(
-                    rec,
-                    &conv3x3::Bindings {
-                        src: src.bind(),
-                        weights: wbuf.bind(),
-                        bias: bbuf.bind(),
-                        dst: dst.bind(),
-                    },
-                    shape(n, cout, w, h),
-                    cin,
-                    false,
-                    false,
-                )
-            })
-            .unwrap();
-            let got: Vec<f32> = ctx.readback(&dst, 0, ni * ci * wi * hi).unwrap();
+            let got = gpu_conv(
+                &ctx,
+                &k,
+                &gy,
+                &ops::pack_conv_input_grad(&weight, ci, co),
+                &ops::pack_bias(&vec![0.0; ci]),
+                &vec![0.0; ni * ci * wi * hi],
+                shape(n, cout, w, h),
+                cin,
+                (false, false),
+            );
             let mut want = vec![0.0; got.len()];
             cpu::conv3x3_input_grad(&gy, &weight, &mut want, cpu_shape(ni, ci, co, wi, hi));
             assert_close(
