@@ -195,12 +195,13 @@ fn summary(html: &mut String, r: &StylizeReport) {
             format!("{start:.4} → {end:.4} (first → last five steps, or halves)"),
         ));
     }
-    // Terms only some runs have: the seam term needs seams, the CLIP term a prompt, L_edited an
-    // edit.
+    // Terms only some runs have: the seam term needs seams, the CLIP term a prompt, L_edited and
+    // the keep term an edit.
     for (name, (start, end)) in [
         ("seam loss", r.seam_loss),
         ("clip loss", r.clip_loss),
         ("edited-view loss", r.edited_loss),
+        ("kept loss", r.kept_loss),
     ] {
         if start != 0.0 || end != 0.0 {
             rows.push((
@@ -322,8 +323,10 @@ fn losses(html: &mut String, run: &Run<'_>) {
         ("photoreal", Some(cfg.photoreal_weight), &s.photoreal_loss),
         ("seam", Some(cfg.seam_weight), &s.seam_loss),
         ("clip", cfg.text.as_ref().map(|t| t.weight), &s.clip_loss),
-        // An edit run's weight is the edit's (`stylecity edit --edit-weight`), not a setting.
+        // An edit run's weights are the edit's (`stylecity edit --edit-weight`,
+        // `--keep-weight`), not settings.
         ("edited-view", None, &s.edited_loss),
+        ("kept", None, &s.kept_loss),
     ] {
         let title = match weight {
             Some(w) => format!("{name} loss (weight {w})"),
@@ -464,6 +467,33 @@ mod tests {
         }
         let shown = image::open(dir.path().join("report/style.png")).unwrap();
         assert_eq!((shown.width(), shown.height()), (300, 200));
+    }
+
+    #[test]
+    fn an_edit_run_plots_its_edited_view_and_keep_terms() {
+        let (dir, cfg, mut report, mut state) = run_dir();
+        state.edited_loss = (0..21).map(|i| 3.0 - i as f32 * 0.1).collect();
+        state.kept_loss = (0..21).map(|i| 19.0 + i as f32 * 0.05).collect();
+        report.edited_loss = (2.8, 1.2);
+        report.kept_loss = (19.1, 19.9);
+        let style = image::RgbImage::from_pixel(64, 48, image::Rgb([200, 120, 40]));
+        let views = plan();
+        let run = Run {
+            cfg: &cfg,
+            report: &report,
+            state: &state,
+            views: &views,
+            style: &style,
+        };
+        let page = std::fs::read_to_string(write(dir.path(), &run).unwrap()).unwrap();
+        for want in [
+            "edited-view loss</th><td>2.8000 → 1.2000",
+            "kept loss</th><td>19.1000 → 19.9000",
+        ] {
+            assert!(page.contains(want), "report.html lacks {want:?}");
+        }
+        // Content, style, and the edit's two terms.
+        assert_eq!(page.matches("<svg").count(), 4);
     }
 
     #[test]
