@@ -43,19 +43,29 @@ pub(super) fn field_specs(c: &FieldConfig, layout: &Layout) -> [Spec; 6] {
     ]
 }
 
-/// `plain`, or its `SHARED_MLP` variant where that is valid and faster: every sample reads the
-/// one MLP (not per region), its rows start at multiples of four weights, and the device prefers
-/// shared loads ([`Context::prefers_shared_loads`]; see `glsl/include/field_mlp.glsl`).
-pub(super) fn field_kernel(
-    ctx: &Context,
-    c: &FieldConfig,
-    plain: &'static KernelInfo,
-    shared: &'static KernelInfo,
-) -> &'static KernelInfo {
-    if ctx.prefers_shared_loads() && !c.mlp_per_region && c.input_dim().is_multiple_of(4) {
-        shared
+/// Whether the field kernels run their `SHARED_MLP` variants, which is valid and faster where
+/// every sample reads the one MLP (not per region), its rows start at multiples of four weights,
+/// and the device prefers shared loads ([`Context::prefers_shared_loads`]; see
+/// `glsl/include/field_mlp.glsl`).
+fn shares_mlp(ctx: &Context, c: &FieldConfig) -> bool {
+    ctx.prefers_shared_loads() && !c.mlp_per_region && c.input_dim().is_multiple_of(4)
+}
+
+/// The build of `field_fwd` to run for `c` on `ctx` (see [`shares_mlp`]).
+pub(super) fn fwd_kernel(ctx: &Context, c: &FieldConfig) -> &'static KernelInfo {
+    if shares_mlp(ctx, c) {
+        &kernels::FIELD_FWD_SHARED_MLP
     } else {
-        plain
+        &kernels::FIELD_FWD
+    }
+}
+
+/// The build of `field_train` to run for `c` on `ctx` (see [`shares_mlp`]).
+pub(super) fn train_kernel(ctx: &Context, c: &FieldConfig) -> &'static KernelInfo {
+    if shares_mlp(ctx, c) {
+        &kernels::FIELD_TRAIN_SHARED_MLP
+    } else {
+        &kernels::FIELD_TRAIN
     }
 }
 
@@ -110,12 +120,7 @@ impl Evaluator {
         Ok(Evaluator {
             fwd: Pipeline::compute(
                 ctx,
-                field_kernel(
-                    ctx,
-                    &resident.config,
-                    &kernels::FIELD_FWD,
-                    &kernels::FIELD_FWD_SHARED_MLP,
-                ),
+                fwd_kernel(ctx, &resident.config),
                 &field_specs(&resident.config, &resident.arena),
             )?,
             field: resident,

@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use super::network::{field_kernel, field_specs, fwd_push, mlp_binding, Evaluator};
+use super::network::{field_specs, fwd_kernel, fwd_push, mlp_binding, train_kernel, Evaluator};
 use super::optimizer::{record_adam, AdamConfig};
 use super::resident::{Moments, Paging, Resident};
 use super::{Field, FieldConfig};
@@ -149,12 +149,7 @@ impl Trainer {
         let arena = resident.arena;
         let train = Pipeline::compute(
             ctx,
-            field_kernel(
-                ctx,
-                &config,
-                &kernels::FIELD_TRAIN,
-                &kernels::FIELD_TRAIN_SHARED_MLP,
-            ),
+            train_kernel(ctx, &config),
             &field_specs(&config, &arena),
         )?;
         let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
@@ -390,12 +385,7 @@ impl Trainer {
         if self.train_output_grad.is_none() {
             let mut specs = field_specs(&self.config, &self.field.arena).to_vec();
             specs.push(Spec::bool("OUTPUT_GRAD", true));
-            let kernel = field_kernel(
-                &self.ctx,
-                &self.config,
-                &kernels::FIELD_TRAIN,
-                &kernels::FIELD_TRAIN_SHARED_MLP,
-            );
+            let kernel = train_kernel(&self.ctx, &self.config);
             self.train_output_grad = Some(Pipeline::compute(&self.ctx, kernel, &specs)?);
         }
         Ok(())
@@ -431,12 +421,7 @@ impl Trainer {
         if self.fwd.is_none() {
             let pipe = Pipeline::compute(
                 &self.ctx,
-                field_kernel(
-                    &self.ctx,
-                    &self.config,
-                    &kernels::FIELD_FWD,
-                    &kernels::FIELD_FWD_SHARED_MLP,
-                ),
+                fwd_kernel(&self.ctx, &self.config),
                 &field_specs(&self.config, &self.field.arena),
             )?;
             let rgb = Buffer::new(
@@ -565,7 +550,7 @@ impl Trainer {
     }
 
     /// The build of `field_train` this trainer runs, as profiles name it: its `SHARED_MLP`
-    /// variant where that is valid and faster (`network::field_kernel`), else the plain one.
+    /// variant where that is valid and faster (`network::train_kernel`), else the plain one.
     pub fn train_kernel(&self) -> &'static str {
         self.train.info().name
     }
