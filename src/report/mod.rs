@@ -469,6 +469,25 @@ mod tests {
         assert_eq!((shown.width(), shown.height()), (300, 200));
     }
 
+    /// `report.html` of the run, with a plain style image and [`plan`]'s views.
+    fn write_page(
+        dir: &Path,
+        cfg: &StylizeConfig,
+        report: &StylizeReport,
+        state: &State,
+    ) -> PathBuf {
+        let style = image::RgbImage::from_pixel(64, 48, image::Rgb([200, 120, 40]));
+        let views = plan();
+        let run = Run {
+            cfg,
+            report,
+            state,
+            views: &views,
+            style: &style,
+        };
+        write(dir, &run).unwrap()
+    }
+
     #[test]
     fn an_edit_run_plots_its_edited_view_and_keep_terms() {
         let (dir, cfg, mut report, mut state) = run_dir();
@@ -476,16 +495,7 @@ mod tests {
         state.kept_loss = (0..21).map(|i| 19.0 + i as f32 * 0.05).collect();
         report.edited_loss = (2.8, 1.2);
         report.kept_loss = (19.1, 19.9);
-        let style = image::RgbImage::from_pixel(64, 48, image::Rgb([200, 120, 40]));
-        let views = plan();
-        let run = Run {
-            cfg: &cfg,
-            report: &report,
-            state: &state,
-            views: &views,
-            style: &style,
-        };
-        let page = std::fs::read_to_string(write(dir.path(), &run).unwrap()).unwrap();
+        let page = std::fs::read_to_string(write_page(dir.path(), &cfg, &report, &state)).unwrap();
         for want in [
             "edited-view loss</th><td>2.8000 → 1.2000",
             "kept loss</th><td>19.1000 → 19.9000",
@@ -499,16 +509,7 @@ mod tests {
     #[test]
     fn eval_fills_the_evaluation_section_in_place() {
         let (dir, cfg, report, state) = run_dir();
-        let style = image::RgbImage::from_pixel(64, 48, image::Rgb([200, 120, 40]));
-        let views = plan();
-        let run = Run {
-            cfg: &cfg,
-            report: &report,
-            state: &state,
-            views: &views,
-            style: &style,
-        };
-        let page = write(dir.path(), &run).unwrap();
+        let page = write_page(dir.path(), &cfg, &report, &state);
         let html = std::fs::read_to_string(&page).unwrap();
         assert!(html.contains("Not measured yet"), "{html}");
         let figures = |essim: f64| {
@@ -529,7 +530,7 @@ mod tests {
         assert!(!html.contains("0.8125") && !html.contains("Not measured yet"));
         // The rest of the page is untouched, and a report rewritten later keeps the figures.
         assert!(html.contains("previews/after_01.png") && html.ends_with("</html>\n"));
-        write(dir.path(), &run).unwrap();
+        write_page(dir.path(), &cfg, &report, &state);
         assert!(std::fs::read_to_string(&page).unwrap().contains("0.9375"));
         // A page without the section is refused rather than appended to.
         std::fs::write(&page, "<html></html>").unwrap();
