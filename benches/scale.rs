@@ -5,8 +5,9 @@
 //! over 16 blocks: 1,280 textures, 131 Mtexels), and stylizes each with `stylecity stylize` on a
 //! short schedule, every command a subprocess under `/usr/bin/time -v` for its peak RSS. Prints
 //! per size one `bench=scale_set` line (generation, `tiles info`, `plan`) and one `bench=scale`
-//! line `regions texels peak_rss_mb gpu_resident_mb field_params_per_texel s_per_step`, then the
-//! ratio of s_per_step between the sizes. A figure the stylize summary does not give is `na`;
+//! line `regions texels peak_rss_mb gpu_resident_mb field_params_per_texel s_per_step` (the
+//! summary's `style_step_s`: the median time between style-step events), then the ratio of
+//! s_per_step between the sizes. A figure the stylize summary does not give is `na`;
 //! a command that fails is reported with its last error line, and the bench goes on.
 //!
 //! `SCALE_BENCH=quarter` (or `full`) runs one size; `SCALE_BENCH_TIMEOUT_S` (default 1800)
@@ -199,11 +200,10 @@ fn bench(size: &Size, dir: &Path, timeout_s: u64) -> Option<f64> {
         timeout_s,
     );
     let s = st.summary.as_ref();
-    let per_step = s.and_then(|s| {
-        let seconds = s.get("stylize_s")?.as_f64()?;
-        let steps = s.get("steps")?.as_f64()?;
-        (steps > 0.0).then(|| seconds / steps)
-    });
+    // The summary's median time between step events: the stage's own seconds also hold its
+    // set-up (reading the distilled field into the trainer's store), which grows with the
+    // scene and is not a step's cost.
+    let per_step = s.and_then(|s| s.get("style_step_s")?.as_f64());
     println!(
         "bench=scale size={} regions={} texels={} peak_rss_mb={} gpu_resident_mb={} \
          field_params_per_texel={} s_per_step={} stylize_s={:.1} stylize={}",

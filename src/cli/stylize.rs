@@ -32,6 +32,12 @@ const DEMO_PAINTING: &[u8] = include_bytes!("../../tools/data/paintings/starry_n
 /// table (2^18 entries per level); the grids are then 2.75× the default's.
 const DEMO_FIELD_BUDGET: f64 = 4.0;
 
+/// λ_col of the full demo. Its 120 steps at `--lr 5e-3` with the default 100 moved the
+/// per-class colours a fifth to a half of the way to the style's (the window class least);
+/// 1000 moves each more than half, with the structure kept (README, "The loss convention",
+/// measured with `stylecity eval`).
+const DEMO_COLOUR_WEIGHT: f32 = 1000.0;
+
 #[derive(clap::Args)]
 pub struct StylizeArgs {
     /// The scene: .gltf, .glb, .obj, or a 3D Tiles tileset.json (or its folder).
@@ -406,6 +412,8 @@ pub(super) struct RunMonitor {
     stop: Arc<AtomicBool>,
     /// The current stage and when it started, for the ETA.
     stage: std::cell::RefCell<(String, Instant)>,
+    /// When each style step's event came.
+    steps: std::cell::RefCell<Vec<Instant>>,
 }
 
 impl RunMonitor {
@@ -419,7 +427,24 @@ impl RunMonitor {
             json: mode == ProgressMode::Json,
             stop,
             stage: std::cell::RefCell::new((String::new(), Instant::now())),
+            steps: std::cell::RefCell::new(Vec::new()),
         })
+    }
+
+    /// The median time (the upper middle one of an even count) between consecutive
+    /// style-step events: what one step takes, without
+    /// the stage's set-up (reading the field, the style bank) and the first step's shader
+    /// compilation, which the stage's seconds include. `None` below two steps.
+    fn step_seconds(&self) -> Option<f64> {
+        let steps = self.steps.borrow();
+        let mut gaps: Vec<f64> = (steps.windows(2))
+            .map(|w| (w[1] - w[0]).as_secs_f64())
+            .collect();
+        if gaps.is_empty() {
+            return None;
+        }
+        gaps.sort_by(f64::total_cmp);
+        Some(gaps[gaps.len() / 2])
     }
 
     /// Closes the progress bars, before the summary line.
@@ -430,6 +455,9 @@ impl RunMonitor {
 
 impl Monitor for RunMonitor {
     fn event(&self, event: &Event<'_>) {
+        if let Event::Step { .. } = event {
+            self.steps.borrow_mut().push(Instant::now());
+        }
         if let Event::Progress { stage, done, total } = *event {
             let mut current = self.stage.borrow_mut();
             if current.0 != stage {
@@ -490,6 +518,10 @@ fn run_stylize(
     };
     let report = stylize::stylize(&ctx, &weights, &job, cfg, &monitor)?;
     monitor.finish();
+    let mut extra = extra;
+    if let Some(s) = monitor.step_seconds() {
+        extra.insert("style_step_s".into(), json!((s * 1e3).round() / 1e3));
+    }
     print_report(global, &report, extra);
     Ok(())
 }
@@ -628,6 +660,7 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             // 22 dB): the largest table (2^18 per level) and more steps gain most, where a
             // larger batch or learning rate gains little (README, "Distillation").
             field_budget: DEMO_FIELD_BUDGET,
+            colour_weight: DEMO_COLOUR_WEIGHT,
             distill_steps: 1000,
             style_patches: 2,
             seed: a.seed,
@@ -679,6 +712,8 @@ fn artistic_demo(cfg: StylizeConfig) -> StylizeConfig {
     StylizeConfig {
         epochs_per_level: ARTISTIC_EPOCHS,
         style_lr: ARTISTIC_LR,
+        // DEMO_COLOUR_WEIGHT was measured with the photo, not the painting.
+        colour_weight: stylecity::loss::COLOUR_WEIGHT,
         ..Mode::Artistic.apply(cfg)
     }
 }

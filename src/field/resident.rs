@@ -50,8 +50,9 @@ struct Place {
     last_used: u64,
 }
 
-/// A region moving between the store and the arena; evictions come before the loads that
-/// may reuse their space.
+/// A region moving between the store and the arena. Within one admission no region is loaded
+/// and then evicted, so its write-backs may all run before its loads (which may reuse the
+/// evicted space).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) enum Move {
     Evict { region: u32, slot: u32, offset: u64 },
@@ -188,10 +189,23 @@ impl Residency {
                     Some(victim) => self.evict(victim, &mut moves),
                     None => {
                         // The batch fits but not around its own scattered regions: write
-                        // them all back and lay the batch out from the start.
+                        // them all back and lay the batch out from the start. One this call
+                        // placed holds nothing yet: its load is dropped, since writing back
+                        // an arena its load has not filled would overwrite its store.
                         for &n in &need {
-                            if self.placed[n as usize].is_some() {
-                                self.evict(n, &mut moves);
+                            let Some(p) = self.placed[n as usize] else {
+                                continue;
+                            };
+                            let here = (moves.iter()).position(
+                                |m| matches!(*m, Move::Load { region, .. } if region == n),
+                            );
+                            match here {
+                                Some(i) => {
+                                    moves.remove(i);
+                                    self.placed[n as usize] = None;
+                                    self.slot_free[p.slot as usize] = true;
+                                }
+                                None => self.evict(n, &mut moves),
                             }
                         }
                         let mut offset = 0;
@@ -580,7 +594,7 @@ impl Resident {
         // The shared MLP is always resident.
         if !resident.config.mlp_per_region {
             let (at, len) = (full.mlp_offset as u64, full.mlp_size as u64);
-            resident.transfer(Transfer::Load, at, mlp_offset, len)?;
+            resident.transfer(Transfer::Load, &[(at, mlp_offset, len)])?;
         }
         Ok(resident)
     }
@@ -602,67 +616,115 @@ impl Resident {
 
     /// Makes `regions` resident (writing back what makes room) and returns each one's slot.
     pub(super) fn admit(&mut self, regions: &[u32]) -> Result<Vec<u32>> {
-        for m in self.residency.admit(regions)? {
-            match m {
+        let moves = self.residency.admit(regions)?;
+        // Write-backs first, as one batch: a load may reuse an evicted region's space.
+        let evicted: Vec<(u32, u32, u64)> = (moves.iter())
+            .filter_map(|m| match *m {
                 Move::Evict {
                     region,
                     slot,
                     offset,
-                } => self.move_region(Transfer::WriteBack, region, slot, offset)?,
+                } => Some((region, slot, offset)),
+                Move::Load { .. } => None,
+            })
+            .collect();
+        let loaded: Vec<(u32, u32, u64)> = (moves.iter())
+            .filter_map(|m| match *m {
                 Move::Load {
                     region,
                     slot,
                     offset,
-                } => {
-                    self.move_region(Transfer::Load, region, slot, offset)?;
-                    let first = offset / self.config.features as u64;
-                    let mut levels = self.config.levels_of(self.config.region_grid(region));
-                    for l in &mut levels {
-                        l.offset = (first + l.offset as u64) as u32;
-                    }
-                    let at = slot as u64 * self.config.levels as u64 * 16;
-                    self.ctx.upload(&self.levels, at, &levels)?;
+                } => Some((region, slot, offset)),
+                Move::Evict { .. } => None,
+            })
+            .collect();
+        self.transfer(Transfer::WriteBack, &self.spans(&evicted))?;
+        self.transfer(Transfer::Load, &self.spans(&loaded))?;
+        let tables: Vec<(u64, Vec<_>)> = (loaded.iter())
+            .map(|&(region, slot, offset)| {
+                let first = offset / self.config.features as u64;
+                let mut levels = self.config.levels_of(self.config.region_grid(region));
+                for l in &mut levels {
+                    l.offset = (first + l.offset as u64) as u32;
                 }
-            }
-        }
+                (slot as u64 * self.config.levels as u64 * 16, levels)
+            })
+            .collect();
+        let parts: Vec<(u64, &[_])> = tables.iter().map(|(at, l)| (*at, &l[..])).collect();
+        self.ctx.upload_parts(&self.levels, &parts)?;
         Ok(regions
             .iter()
             .map(|&r| self.residency.slot(r).expect("admitted above"))
             .collect())
     }
 
-    fn move_region(&mut self, how: Transfer, region: u32, slot: u32, offset: u64) -> Result<()> {
-        let size = self.config.grid_floats(self.config.region_grid(region));
-        self.transfer(how, self.grid_start[region as usize], offset, size)?;
-        if self.config.mlp_per_region {
-            let mlp = self.full.mlp_size as u64;
-            self.transfer(
-                how,
-                self.full.mlp_offset as u64 + region as u64 * mlp,
-                self.arena.mlp_offset as u64 + slot as u64 * mlp,
-                mlp,
-            )?;
+    /// What moving `(region, slot, arena offset)`s copies: `(store float, arena float,
+    /// floats)` of each one's grid and, with per-region MLPs, its MLP.
+    fn spans(&self, regions: &[(u32, u32, u64)]) -> Vec<(u64, u64, u64)> {
+        let mlp = self.full.mlp_size as u64;
+        let mut spans = Vec::new();
+        for &(region, slot, offset) in regions {
+            let size = self.config.grid_floats(self.config.region_grid(region));
+            spans.push((self.grid_start[region as usize], offset, size));
+            if self.config.mlp_per_region {
+                spans.push((
+                    self.full.mlp_offset as u64 + region as u64 * mlp,
+                    self.arena.mlp_offset as u64 + slot as u64 * mlp,
+                    mlp,
+                ));
+            }
         }
-        Ok(())
+        spans
     }
 
-    /// Copies `len` floats of every paged array between the store at `at` and the arena at
-    /// `offset`.
-    fn transfer(&mut self, how: Transfer, at: u64, offset: u64, len: u64) -> Result<()> {
-        let (at, len) = (at as usize, len as usize);
+    /// Copies every paged array's `(store float, arena float, floats)` spans between the
+    /// store and the arena: one batch of copies per array, however many spans (each
+    /// submission waits on a fence, and a step may page hundreds of regions). Spans must not
+    /// overlap in the store.
+    fn transfer(&mut self, how: Transfer, spans: &[(u64, u64, u64)]) -> Result<()> {
+        if spans.is_empty() {
+            return Ok(());
+        }
         let mut buffers = vec![&self.params];
         if let Some((m, v)) = &self.moments {
             buffers.extend([m, v]);
         }
+        let n = self.store.n;
         for (i, buffer) in buffers.into_iter().enumerate() {
-            let stored = &mut self.store.array_mut(i)[at..at + len];
             match how {
-                Transfer::Load => self.ctx.upload(buffer, offset * 4, stored)?,
+                Transfer::Load => {
+                    let array = self.store.array(i);
+                    let parts: Vec<(u64, &[f32])> = (spans.iter())
+                        .map(|&(at, offset, len)| {
+                            (offset * 4, &array[at as usize..(at + len) as usize])
+                        })
+                        .collect();
+                    self.ctx.upload_parts(buffer, &parts)?;
+                }
                 Transfer::WriteBack => {
-                    stored.copy_from_slice(&self.ctx.readback::<f32>(buffer, offset * 4, len)?)
+                    // Disjoint slices of the store, cut in store order.
+                    let mut order: Vec<&(u64, u64, u64)> = spans.iter().collect();
+                    order.sort_unstable_by_key(|s| s.0);
+                    let mut rest = self.store.array_mut(i);
+                    let mut cut = 0;
+                    let mut parts: Vec<(u64, &mut [f32])> = Vec::with_capacity(order.len());
+                    for &(at, offset, len) in order {
+                        assert!(at >= cut, "write-back spans overlap in the store");
+                        let tail = std::mem::take(&mut rest)
+                            .split_at_mut((at - cut) as usize)
+                            .1;
+                        let (piece, tail) = tail.split_at_mut(len as usize);
+                        parts.push((offset * 4, piece));
+                        rest = tail;
+                        cut = at + len;
+                    }
+                    self.ctx.readback_parts(buffer, &mut parts)?;
                 }
             }
-            self.store.release((i * self.store.n + at) * 4, len * 4);
+            for &(at, _, len) in spans {
+                self.store
+                    .release((i * n + at as usize) * 4, len as usize * 4);
+            }
         }
         Ok(())
     }
@@ -671,19 +733,16 @@ impl Resident {
     /// resident.
     fn write_back(&mut self) -> Result<()> {
         let resident: Vec<_> = self.residency.resident().collect();
-        for (region, slot, offset) in resident {
-            self.move_region(Transfer::WriteBack, region, slot, offset)?;
-        }
+        let mut spans = self.spans(&resident);
         if !self.config.mlp_per_region {
             let (full, arena) = (self.full, self.arena);
-            self.transfer(
-                Transfer::WriteBack,
+            spans.push((
                 full.mlp_offset as u64,
                 arena.mlp_offset as u64,
                 full.mlp_size as u64,
-            )?;
+            ));
         }
-        Ok(())
+        self.transfer(Transfer::WriteBack, &spans)
     }
 
     /// The whole field as it stands, with Adam's moments at step `step` when training.
@@ -875,6 +934,37 @@ mod tests {
         spans.sort_unstable();
         assert!(spans.windows(2).all(|w| w[0].1 <= w[1].0));
         assert!(spans.last().unwrap().1 <= 32);
+    }
+
+    #[test]
+    fn residency_never_writes_back_a_region_it_loaded_in_the_same_admission() {
+        // 4 goes into the last hole of 8; 5 (16) fits only once 0, 2 and 4 are laid out again.
+        // 4's arena space was never filled, so it must not be written back over its store.
+        let mut r = Residency::new(vec![8, 8, 8, 8, 8, 16], 40, 6);
+        r.admit(&[0, 1, 2, 3]).unwrap();
+        let moves = r.admit(&[0, 2, 4, 5]).unwrap();
+        let mut evicted = evictions(&moves);
+        evicted.sort_unstable();
+        assert_eq!(evicted, vec![0, 1, 2, 3]);
+        let mut loaded = loads(&moves);
+        loaded.sort_unstable();
+        assert_eq!(loaded, vec![0, 2, 4, 5]);
+        for (i, m) in moves.iter().enumerate() {
+            if let Move::Load { region, .. } = *m {
+                let evicted_later = evictions(&moves[i + 1..]).contains(&region);
+                assert!(
+                    !evicted_later,
+                    "{region} is loaded, then evicted: {moves:?}"
+                );
+            }
+        }
+        // The batch is laid out without overlaps inside the arena.
+        let mut spans: Vec<(u64, u64)> = (r.resident())
+            .map(|(g, _, o)| (o, o + r.sizes[g as usize]))
+            .collect();
+        spans.sort_unstable();
+        assert!(spans.windows(2).all(|w| w[0].1 <= w[1].0));
+        assert!(spans.last().unwrap().1 <= 40);
     }
 
     #[test]

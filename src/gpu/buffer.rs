@@ -216,6 +216,51 @@ impl Drop for BufferMemory {
 /// The most a single staging transfer moves, so that uploads of any size use bounded memory.
 const STAGING_CHUNK: u64 = 32 << 20;
 
+/// One piece of a part in a staging batch: which part, where in it (bytes), where it is
+/// staged, and how long it is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Piece {
+    part: usize,
+    within: u64,
+    staged: u64,
+    len: u64,
+}
+
+/// Cuts parts of `lens` bytes, in order, into batches that each fill one staging buffer of
+/// `chunk` bytes at most: one submission a batch, however many parts it holds.
+fn staging_batches(lens: &[u64], chunk: u64) -> Vec<Vec<Piece>> {
+    let mut batches = vec![Vec::new()];
+    let mut used = 0;
+    for (part, &len) in lens.iter().enumerate() {
+        let mut within = 0;
+        while within < len {
+            if used == chunk {
+                batches.push(Vec::new());
+                used = 0;
+            }
+            let n = (len - within).min(chunk - used);
+            let piece = Piece {
+                part,
+                within,
+                staged: used,
+                len: n,
+            };
+            batches.last_mut().expect("one batch at least").push(piece);
+            used += n;
+            within += n;
+        }
+    }
+    batches.retain(|b| !b.is_empty());
+    batches
+}
+
+/// A staging buffer, its host mapping, and the batches of pieces that go through it.
+struct Staging {
+    buffer: Buffer,
+    ptr: *mut u8,
+    batches: Vec<Vec<Piece>>,
+}
+
 impl Context {
     /// Copies `data` into `buffer` at byte `offset`: directly where the memory is mapped, else
     /// through a bounded staging buffer and a queue copy.
@@ -225,28 +270,88 @@ impl Context {
         offset: u64,
         data: &[T],
     ) -> Result<()> {
+        self.upload_parts(buffer, &[(offset, data)])
+    }
+
+    /// Copies each `(offset, data)` part into `buffer`: directly where the memory is mapped,
+    /// else packed into as few staging submissions as the bounded staging buffer allows (a
+    /// paged field's regions move in one submission a step, not one each, and every
+    /// submission waits on a fence).
+    pub fn upload_parts<T: bytemuck::NoUninit>(
+        self: &Arc<Self>,
+        buffer: &Buffer,
+        parts: &[(u64, &[T])],
+    ) -> Result<()> {
         buffer.check_context(self)?;
-        let bytes: &[u8] = bytemuck::cast_slice(data);
-        buffer.check_range(offset, bytes.len() as u64)?;
+        let parts: Vec<(u64, &[u8])> = parts
+            .iter()
+            .map(|&(offset, data)| (offset, bytemuck::cast_slice(data)))
+            .collect();
+        for &(offset, bytes) in &parts {
+            buffer.check_range(offset, bytes.len() as u64)?;
+        }
         if let Some(ptr) = buffer.mapped() {
-            // SAFETY: the range was checked and no submission is in flight (submit waits).
-            unsafe {
-                std::ptr::copy_nonoverlapping(bytes.as_ptr(), ptr.add(offset as usize), bytes.len())
-            };
+            for (offset, bytes) in parts {
+                // SAFETY: the range was checked and no submission is in flight (submit waits).
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        bytes.as_ptr(),
+                        ptr.add(offset as usize),
+                        bytes.len(),
+                    )
+                };
+            }
             return Ok(());
         }
-        let chunk = STAGING_CHUNK.min(bytes.len().max(1) as u64);
-        let staging = Buffer::new(self, "upload staging", BufferDesc::staging(chunk))?;
-        let sptr = staging
-            .mapped()
-            .ok_or_else(|| Error::Unsupported("staging memory is not host-visible".into()))?;
-        for (i, part) in bytes.chunks(chunk as usize).enumerate() {
-            // SAFETY: `part` fits the staging buffer, which is idle between submissions.
-            unsafe { std::ptr::copy_nonoverlapping(part.as_ptr(), sptr, part.len()) };
-            let dst = offset + i as u64 * chunk;
-            self.submit(|rec| rec.copy_buffer(&staging, 0, buffer, dst, part.len() as u64))?;
+        let lens: Vec<u64> = parts.iter().map(|(_, b)| b.len() as u64).collect();
+        let Some(st) = self.staging(&lens, "upload staging", BufferDesc::staging)? else {
+            return Ok(());
+        };
+        for batch in &st.batches {
+            for p in batch {
+                let piece = &parts[p.part].1[p.within as usize..(p.within + p.len) as usize];
+                // SAFETY: the piece fits the staging buffer, which is idle between submissions.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        piece.as_ptr(),
+                        st.ptr.add(p.staged as usize),
+                        piece.len(),
+                    )
+                };
+            }
+            self.submit(|rec| {
+                for p in batch {
+                    let at = parts[p.part].0 + p.within;
+                    rec.copy_buffer(&st.buffer, p.staged, buffer, at, p.len)?;
+                }
+                Ok(())
+            })?;
         }
         Ok(())
+    }
+
+    /// A host-visible staging buffer for parts of `lens` bytes (the bounded chunk at most),
+    /// its mapping, and the batches that fill it; `None` when there is nothing to copy.
+    fn staging(
+        self: &Arc<Self>,
+        lens: &[u64],
+        name: &str,
+        desc: fn(u64) -> BufferDesc,
+    ) -> Result<Option<Staging>> {
+        let total: u64 = lens.iter().sum();
+        if total == 0 {
+            return Ok(None);
+        }
+        let chunk = STAGING_CHUNK.min(total);
+        let staging = Buffer::new(self, name, desc(chunk))?;
+        let ptr = staging
+            .mapped()
+            .ok_or_else(|| Error::Unsupported(format!("{name} memory is not host-visible")))?;
+        Ok(Some(Staging {
+            batches: staging_batches(lens, chunk),
+            buffer: staging,
+            ptr,
+        }))
     }
 
     /// Reads `count` elements of `T` from `buffer` at byte `offset`.
@@ -256,34 +361,65 @@ impl Context {
         offset: u64,
         count: usize,
     ) -> Result<Vec<T>> {
-        buffer.check_context(self)?;
-        let len = (count * std::mem::size_of::<T>()) as u64;
-        buffer.check_range(offset, len)?;
         let mut out = vec![T::zeroed(); count];
-        let out_bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut out);
-        if let Some(ptr) = buffer.mapped() {
-            // SAFETY: the range was checked; submissions end with a host-read barrier and wait.
-            unsafe {
-                std::ptr::copy_nonoverlapping(
-                    ptr.add(offset as usize),
-                    out_bytes.as_mut_ptr(),
-                    out_bytes.len(),
-                )
-            };
-            return Ok(out);
-        }
-        let chunk = STAGING_CHUNK.min(len.max(1));
-        let staging = Buffer::new(self, "readback staging", BufferDesc::readback(chunk))?;
-        let sptr = staging
-            .mapped()
-            .ok_or_else(|| Error::Unsupported("readback memory is not host-visible".into()))?;
-        for (i, part) in out_bytes.chunks_mut(chunk as usize).enumerate() {
-            let src = offset + i as u64 * chunk;
-            self.submit(|rec| rec.copy_buffer(buffer, src, &staging, 0, part.len() as u64))?;
-            // SAFETY: the copy completed; `part` fits the staging buffer.
-            unsafe { std::ptr::copy_nonoverlapping(sptr, part.as_mut_ptr(), part.len()) };
-        }
+        self.readback_parts(buffer, &mut [(offset, &mut out[..])])?;
         Ok(out)
+    }
+
+    /// Fills each `(offset, out)` part from `buffer` at its byte offset, in as few staging
+    /// submissions as [`Context::upload_parts`] makes.
+    pub fn readback_parts<T: bytemuck::AnyBitPattern + bytemuck::NoUninit>(
+        self: &Arc<Self>,
+        buffer: &Buffer,
+        parts: &mut [(u64, &mut [T])],
+    ) -> Result<()> {
+        buffer.check_context(self)?;
+        let mut parts: Vec<(u64, &mut [u8])> = parts
+            .iter_mut()
+            .map(|(offset, out)| (*offset, bytemuck::cast_slice_mut(out)))
+            .collect();
+        for (offset, bytes) in &parts {
+            buffer.check_range(*offset, bytes.len() as u64)?;
+        }
+        if let Some(ptr) = buffer.mapped() {
+            for (offset, bytes) in parts {
+                // SAFETY: the range was checked; submissions end with a host-read barrier and
+                // wait.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        ptr.add(offset as usize),
+                        bytes.as_mut_ptr(),
+                        bytes.len(),
+                    )
+                };
+            }
+            return Ok(());
+        }
+        let lens: Vec<u64> = parts.iter().map(|(_, b)| b.len() as u64).collect();
+        let Some(st) = self.staging(&lens, "readback staging", BufferDesc::readback)? else {
+            return Ok(());
+        };
+        for batch in &st.batches {
+            self.submit(|rec| {
+                for p in batch {
+                    let at = parts[p.part].0 + p.within;
+                    rec.copy_buffer(buffer, at, &st.buffer, p.staged, p.len)?;
+                }
+                Ok(())
+            })?;
+            for p in batch {
+                let out = &mut parts[p.part].1[p.within as usize..(p.within + p.len) as usize];
+                // SAFETY: the copy into the staging buffer completed; the piece fits it.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        st.ptr.add(p.staged as usize),
+                        out.as_mut_ptr(),
+                        out.len(),
+                    )
+                };
+            }
+        }
+        Ok(())
     }
 
     /// A new storage buffer holding `data`.
@@ -296,5 +432,48 @@ impl Context {
         let buffer = Buffer::new(self, name, BufferDesc::storage(bytes.max(4)))?;
         self.upload(&buffer, 0, data)?;
         Ok(buffer)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every part is covered once, in order, by its pieces; each batch's pieces sit side by
+    /// side in the staging buffer from its start and never past `chunk`.
+    fn check(lens: &[u64], chunk: u64) {
+        let batches = staging_batches(lens, chunk);
+        let mut covered = vec![0u64; lens.len()];
+        for batch in &batches {
+            assert!(!batch.is_empty());
+            let mut staged = 0;
+            for p in batch {
+                assert!(p.len > 0, "an empty piece in {batches:?}");
+                assert_eq!(p.staged, staged, "pieces must pack the staging buffer");
+                assert_eq!(p.within, covered[p.part], "part {} out of order", p.part);
+                staged += p.len;
+                covered[p.part] += p.len;
+            }
+            assert!(staged <= chunk);
+        }
+        assert_eq!(covered, lens, "parts {lens:?} at chunk {chunk}");
+        // Only the last batch may leave room: the others are full.
+        for batch in batches.iter().rev().skip(1) {
+            assert_eq!(batch.iter().map(|p| p.len).sum::<u64>(), chunk);
+        }
+    }
+
+    #[test]
+    fn staging_batches_cover_every_part_in_full_batches() {
+        check(&[], 7);
+        check(&[0, 0], 7);
+        check(&[1], 7);
+        check(&[7], 7);
+        check(&[8], 7);
+        check(&[3, 0, 4, 1, 20, 6, 7, 13], 7);
+        check(&[5; 9], 4);
+        check(&[1, 2, 3, 4, 5, 6, 7, 8, 9], 1);
+        assert_eq!(staging_batches(&[3, 0, 4], 7).len(), 1);
+        assert_eq!(staging_batches(&[3, 0, 5], 7).len(), 2);
     }
 }
