@@ -618,26 +618,21 @@ impl Resident {
     pub(super) fn admit(&mut self, regions: &[u32]) -> Result<Vec<u32>> {
         let moves = self.residency.admit(regions)?;
         // Write-backs first, as one batch: a load may reuse an evicted region's space.
-        let evicted: Vec<(u32, u32, u64)> = (moves.iter())
-            .filter_map(|m| match *m {
+        let (mut evicted, mut loaded) = (Vec::new(), Vec::new());
+        for m in moves {
+            match m {
                 Move::Evict {
                     region,
                     slot,
                     offset,
-                } => Some((region, slot, offset)),
-                Move::Load { .. } => None,
-            })
-            .collect();
-        let loaded: Vec<(u32, u32, u64)> = (moves.iter())
-            .filter_map(|m| match *m {
+                } => evicted.push((region, slot, offset)),
                 Move::Load {
                     region,
                     slot,
                     offset,
-                } => Some((region, slot, offset)),
-                Move::Evict { .. } => None,
-            })
-            .collect();
+                } => loaded.push((region, slot, offset)),
+            }
+        }
         self.transfer(Transfer::WriteBack, &self.spans(&evicted))?;
         self.transfer(Transfer::Load, &self.spans(&loaded))?;
         let tables: Vec<(u64, Vec<_>)> = (loaded.iter())

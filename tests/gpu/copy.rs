@@ -33,7 +33,7 @@ fn copy_matches_cpu() {
 /// through the staging batches, cut across submissions; lavapipe maps every buffer, so here
 /// it takes the direct path, and the packing is unit-tested on its own (`gpu::buffer`).
 #[test]
-fn scattered_parts_round_trip_through_staging() {
+fn scattered_parts_round_trip() {
     let ctx = gpu();
     let floats = (40 << 20) / 4 + 7;
     let background = random_f32(3, floats, -1.0, 1.0);
