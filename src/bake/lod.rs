@@ -15,7 +15,7 @@
 use std::path::Path;
 
 use glam::Vec3;
-use stylecity_tiles::{Filter, Scene};
+use stylecity_tiles::Scene;
 
 use super::charts::{self, Raster, UvTriangle};
 use crate::error::Result;
@@ -255,20 +255,13 @@ pub fn closest_on_triangle(p: Vec3, t: [Vec3; 3]) -> (Vec3, [f32; 3]) {
 }
 
 /// The coarser levels of a tileset: its REPLACE-refined tiles with content, in the finest
-/// detail's local frame. `None` for other scenes and for sets without such tiles.
+/// detail's local frame. `None` for other scenes and for sets without such tiles or with
+/// none textured.
 pub fn coarse_levels(path: &Path, finest: &RenderScene) -> Result<Option<RenderScene>> {
-    let Scene::Tileset(set) = Scene::open(path)? else {
-        return Ok(None);
-    };
-    let mut any = false;
-    for tile in set.tiles(Filter::All) {
-        let tile = tile?;
-        any |= !tile.contents.is_empty() && Detail::Replaced.takes(&tile);
-    }
-    if !any {
+    if !matches!(Scene::open(path)?, Scene::Tileset(_)) {
         return Ok(None);
     }
-    RenderScene::open_detail(path, Detail::Replaced, Some(finest.origin)).map(Some)
+    RenderScene::open_textured(path, Detail::Replaced, Some(finest.origin))
 }
 
 /// How one coarse texture's texels were given their colours.

@@ -50,8 +50,9 @@ pub struct EvalArgs {
     style_size: u32,
     /// The original scene (glTF/GLB, OBJ or 3D Tiles folder), for `seam_delta`: the mean
     /// ΔE*ab across its seams (README, "Seams"), before and after; with --run and a 3D Tiles
-    /// set, also `lod_delta_before` (on it) and `lod_delta_after` (on the run's scene/), over
-    /// the run's planned views (README, "Levels of detail").
+    /// set textured at two depths or more, also `lod_delta_before` (on it) and
+    /// `lod_delta_after` (on the run's scene/), over the run's planned views (README, "Levels
+    /// of detail").
     #[arg(long)]
     scene: Option<PathBuf>,
     /// The restyled scene of the same geometry, for `seam_delta_after`; with --run, the run's
@@ -366,9 +367,21 @@ fn lod_figures(
     let name = main.file_name().context("--scene names no file")?;
     let after = run.join("scene").join(name);
     let size = plan.width;
-    let before = lod_delta(ctx, &main, plan.origin, &cameras, size)
-        .with_context(|| format!("--scene {}", scene.display()))?;
-    let after = lod_delta(ctx, &after, plan.origin, &cameras, size)?;
+    let Some(before) = lod_delta(ctx, &main, plan.origin, &cameras, size)
+        .with_context(|| format!("--scene {}", scene.display()))?
+    else {
+        eprintln!(
+            "lod_delta not measured: fewer than two depths of {} hold textured content",
+            scene.display()
+        );
+        return Ok(());
+    };
+    let after = lod_delta(ctx, &after, plan.origin, &cameras, size)?.with_context(|| {
+        format!(
+            "{}: the run's scene has lost the textured levels of detail of its --scene",
+            after.display()
+        )
+    })?;
     eprintln!("lod pair  delta_e_before  delta_e_after");
     for (b, a) in before.pairs.iter().zip(&after.pairs) {
         eprintln!("{}-{}  {:.2}  {:.2}", b.0, b.1, b.2, a.2);

@@ -43,7 +43,12 @@ pub struct LodDelta {
     pub pairs: Vec<(u32, u32, f64)>,
 }
 
-/// One view at one depth: linear colours, `None` where the render shows no surface.
+/// Each view's linear colours, `None` where its render shows no surface.
+type Renders = Vec<Vec<Option<[f32; 3]>>>;
+
+/// Each view at one depth: linear colours, `None` where the render shows no surface. `None`
+/// for a depth with no textured triangle (a photogrammetry set's coarse levels may be
+/// untextured), which has no colours to compare.
 fn render_level(
     ctx: &Arc<Context>,
     path: &Path,
@@ -51,8 +56,10 @@ fn render_level(
     origin: [f64; 3],
     cameras: &[Camera],
     size: u32,
-) -> Result<Vec<Vec<Option<[f32; 3]>>>> {
-    let scene = RenderScene::open_detail(path, Detail::Level(level), Some(origin))?;
+) -> Result<Option<Renders>> {
+    let Some(scene) = RenderScene::open_textured(path, Detail::Level(level), Some(origin))? else {
+        return Ok(None);
+    };
     let mut renderer = GBufferRenderer::new(ctx, &scene, size, size, 1)?;
     let gbuffers = cameras
         .iter()
@@ -76,68 +83,80 @@ fn render_level(
         })
         .collect::<Result<Vec<_>>>()?;
     let textures = RegionTextures::new(texels, scene.regions().iter().map(|r| r.wrap).collect())?;
-    Ok(gbuffers
-        .iter()
-        .map(|g| {
-            let rgb = preview::shade(g, &textures, &Backdrop::Colour([0.0; 3]));
-            rgb.into_iter()
-                .zip(&g.region)
-                .map(|(c, &r)| (r != BACKGROUND).then_some(c))
-                .collect()
-        })
-        .collect())
+    Ok(Some(
+        gbuffers
+            .iter()
+            .map(|g| {
+                let rgb = preview::shade(g, &textures, &Backdrop::Colour([0.0; 3]));
+                rgb.into_iter()
+                    .zip(&g.region)
+                    .map(|(c, &r)| (r != BACKGROUND).then_some(c))
+                    .collect()
+            })
+            .collect(),
+    ))
 }
 
 /// `lod_delta` of the set at `path` over `cameras` (in the local frame of `origin`, a view
-/// plan's), rendered at `size`².
+/// plan's), rendered at `size`². `None` where fewer than two depths hold textured content
+/// (any scene but a tileset, a set of one level, a set whose coarse levels are untextured):
+/// there is no jump to measure.
 pub fn lod_delta(
     ctx: &Arc<Context>,
     path: &Path,
     origin: [f64; 3],
     cameras: &[Camera],
     size: u32,
-) -> Result<LodDelta> {
+) -> Result<Option<LodDelta>> {
     let levels = content_levels(path)?;
     if levels.len() < 2 {
-        return Err(Error::InvalidInput(format!(
-            "{}: lod_delta compares levels of detail, and this scene has {} (it takes a 3D \
-             Tiles set whose tiles hold content at two depths or more)",
-            path.display(),
-            levels.len()
-        )));
+        return Ok(None);
     }
     if cameras.is_empty() {
         return Err(Error::InvalidInput("lod_delta: no views to render".into()));
     }
-    let mut coarser = render_level(ctx, path, levels[0], origin, cameras, size)?;
+    // Adjacent depths with textured content are compared; untextured ones are passed over.
+    let mut coarser: Option<(u32, Renders)> = None;
     let mut pairs = Vec::new();
-    for w in levels.windows(2) {
-        let finer = render_level(ctx, path, w[1], origin, cameras, size)?;
-        let (mut sum, mut views) = (0.0, 0u32);
-        for (a, b) in coarser.iter().zip(&finer) {
-            let (mut d, mut n) = (0.0f64, 0u64);
-            for (a, b) in a.iter().zip(b) {
-                if let (Some(a), Some(b)) = (a, b) {
-                    let (a, b) = (linear_to_lab(*a), linear_to_lab(*b));
-                    d += (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt() as f64;
-                    n += 1;
-                }
-            }
-            // A view that shows no surface at both depths says nothing about the jump.
-            if n > 0 {
-                sum += d / n as f64;
-                views += 1;
-            }
+    for &level in &levels {
+        let Some(finer) = render_level(ctx, path, level, origin, cameras, size)? else {
+            continue;
+        };
+        if let Some((depth, renders)) = &coarser {
+            let delta = mean_delta(renders, &finer).ok_or_else(|| {
+                Error::InvalidInput(format!(
+                    "lod_delta: no view shows the set at both depths {depth} and {level}"
+                ))
+            })?;
+            pairs.push((*depth, level, delta));
         }
-        if views == 0 {
-            return Err(Error::InvalidInput(format!(
-                "lod_delta: no view shows the set at both depths {} and {}",
-                w[0], w[1]
-            )));
-        }
-        pairs.push((w[0], w[1], sum / views as f64));
-        coarser = finer;
+        coarser = Some((level, finer));
+    }
+    if pairs.is_empty() {
+        return Ok(None);
     }
     let delta_e = pairs.iter().map(|p| p.2).sum::<f64>() / pairs.len() as f64;
-    Ok(LodDelta { delta_e, pairs })
+    Ok(Some(LodDelta { delta_e, pairs }))
+}
+
+/// Mean over views of the mean ΔE*ab over the pixels both renders of a view cover; `None`
+/// when no view shows a surface in both.
+fn mean_delta(coarser: &Renders, finer: &Renders) -> Option<f64> {
+    let (mut sum, mut views) = (0.0, 0u32);
+    for (a, b) in coarser.iter().zip(finer) {
+        let (mut d, mut n) = (0.0f64, 0u64);
+        for (a, b) in a.iter().zip(b) {
+            if let (Some(a), Some(b)) = (a, b) {
+                let (a, b) = (linear_to_lab(*a), linear_to_lab(*b));
+                d += (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt() as f64;
+                n += 1;
+            }
+        }
+        // A view that shows no surface at both depths says nothing about the jump.
+        if n > 0 {
+            sum += d / n as f64;
+            views += 1;
+        }
+    }
+    (views > 0).then(|| sum / views as f64)
 }

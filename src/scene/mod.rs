@@ -335,6 +335,35 @@ impl RenderScene {
         detail: Detail,
         origin: Option<[f64; 3]>,
     ) -> Result<RenderScene> {
+        let (scene, meshes) = Self::read(path, detail, origin)?;
+        scene.ok_or_else(|| {
+            Error::format(
+                path,
+                format!(
+                    "no textured triangles: {meshes} meshes lack TEXCOORD_0 or a \
+                     base-colour texture; give the meshes UVs and a base-colour texture"
+                ),
+            )
+        })
+    }
+
+    /// [`RenderScene::open_detail`], with `None` where that detail has no textured triangle
+    /// (a photogrammetry set's coarse levels may be untextured), rather than an error.
+    pub fn open_textured(
+        path: &Path,
+        detail: Detail,
+        origin: Option<[f64; 3]>,
+    ) -> Result<Option<RenderScene>> {
+        Ok(Self::read(path, detail, origin)?.0)
+    }
+
+    /// The scene at `detail`, or `None` with the number of meshes skipped when none is
+    /// textured.
+    fn read(
+        path: &Path,
+        detail: Detail,
+        origin: Option<[f64; 3]>,
+    ) -> Result<(Option<RenderScene>, usize)> {
         let scene = Scene::open(path)?;
         let mut pending = Vec::new();
         let mut sizes: BTreeMap<(String, usize), (u32, u32)> = BTreeMap::new();
@@ -403,10 +432,12 @@ impl RenderScene {
                 (Source::Tileset(set), Vec3::Z)
             }
         };
-        let images = sizes;
-        let mut scene = Self::build(path, pending, &images, (source, up, origin))?;
+        let meshes = pending.len();
+        let Some(mut scene) = Self::build(path, pending, &sizes, (source, up, origin)) else {
+            return Ok((None, meshes));
+        };
         scene.load_obj_semantics()?;
-        Ok(scene)
+        Ok((Some(scene), meshes))
     }
 
     /// StyleCity's OBJ samples carry one atlas and a label texture in the same UV space.
@@ -504,7 +535,7 @@ impl RenderScene {
         pending: Vec<Pending>,
         sizes: &BTreeMap<(String, usize), (u32, u32)>,
         (source, up, origin): (Source, Vec3, Option<[f64; 3]>),
-    ) -> Result<RenderScene> {
+    ) -> Option<RenderScene> {
         // The origin is the centre of the world box of every textured mesh, in f64.
         let mut lo = [f64::INFINITY; 3];
         let mut hi = [f64::NEG_INFINITY; 3];
@@ -527,13 +558,7 @@ impl RenderScene {
             usable.push(p);
         }
         if usable.is_empty() {
-            return Err(Error::format(
-                path,
-                format!(
-                    "no textured triangles: {skipped_meshes} meshes lack TEXCOORD_0 or a \
-                     base-colour texture; give the meshes UVs and a base-colour texture"
-                ),
-            ));
+            return None;
         }
         let origin: [f64; 3] = origin.unwrap_or(std::array::from_fn(|d| (lo[d] + hi[d]) * 0.5));
         // Regions in a stable order: sorted by (file, image).
@@ -591,7 +616,7 @@ impl RenderScene {
             skipped_triangles,
         };
         scene.finish();
-        Ok(scene)
+        Some(scene)
     }
 
     /// Numbers the triangles, sums the bounds and settles the up direction.

@@ -110,7 +110,11 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
     )
     .unwrap();
     let cameras: Vec<_> = views.views.iter().map(|v| v.camera()).collect();
-    let delta = |p: &Path| lod_delta(&gpu, p, finest.origin, &cameras, 64).unwrap();
+    let delta = |p: &Path| {
+        lod_delta(&gpu, p, finest.origin, &cameras, 64)
+            .unwrap()
+            .expect("the set has textured content at several depths")
+    };
     let before = delta(&path);
     let without = delta(&plain.join("tileset.json"));
     let after = delta(&lod.join("tileset.json"));
