@@ -1104,6 +1104,11 @@ impl GltfAsset {
             match (&img.buffer_view, &img.uri, new) {
                 (Some(v), _, Some(bytes)) => {
                     view_bytes.entry(v.value()).or_insert(bytes);
+                    // The bytes are ours, so is the type: tools in the wild write `image/JPG`
+                    // (assimp's glTF exporter), which the glTF validator counts as an error.
+                    if let Some(fmt) = ImageFormat::sniff(bytes, &what)? {
+                        json["images"][i]["mimeType"] = Value::String(fmt.mime().into());
+                    }
                 }
                 (None, Some(uri), new) => {
                     if uri.starts_with("data:") {

@@ -188,6 +188,26 @@ fn gltf_with_external_and_data_uri_resources_round_trips() {
     );
 }
 
+/// assimp's glTF exporter declares JPEG images `image/JPG`, which the glTF validator refuses; a
+/// rewritten image gets the canonical type of what it holds.
+#[test]
+fn a_rewritten_image_gets_its_canonical_mime_type() {
+    let dir = scratch("mime");
+    let input = glb(&Spec::default());
+    let json_len = u32::from_le_bytes(input[12..16].try_into().unwrap()) as usize;
+    let text = std::str::from_utf8(&input[20..20 + json_len]).unwrap();
+    // Same length, so the GLB's chunk sizes still hold.
+    let text = text.replace("\"image/png\"", "\"image/PNG\"");
+    assert_eq!(text.len(), json_len);
+    let mut wild = input.clone();
+    wild[20..20 + json_len].copy_from_slice(text.as_bytes());
+    write(&dir, "in/model.glb", &wild);
+    copy(&dir.join("in/model.glb"), &dir.join("out"), &mut invert).unwrap();
+    let out = GltfAsset::open(&dir.join("out/model.glb")).unwrap();
+    let image = serde_json::to_value(&out.document().images[0]).unwrap();
+    assert_eq!(image["mimeType"], "image/png");
+}
+
 #[test]
 fn jpeg_textures_stay_jpeg() {
     let dir = scratch("jpeg");
