@@ -32,6 +32,12 @@ fn stdout_of(args: &[&str]) -> String {
 
 /// Stylizes the fixture into `out` on a schedule short enough for a test; returns the summary.
 fn stylize(out: &Path) -> Value {
+    let weights = stylecity::vgg::weights::default_cache_path().unwrap();
+    assert!(
+        weights.is_file(),
+        "this test needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
+        weights.display()
+    );
     let scene = fixture().join("tileset.json");
     let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
     let line = stdout_of(&[
@@ -68,6 +74,10 @@ fn supercompression(ktx2: &[u8]) -> u32 {
 }
 
 #[test]
+#[cfg_attr(
+    not(ci),
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`); CI runs it"
+)]
 fn a_photogrammetry_set_stylizes_in_its_own_tree_and_formats() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
@@ -139,7 +149,8 @@ fn a_photogrammetry_set_stylizes_in_its_own_tree_and_formats() {
 #[test]
 #[cfg_attr(
     not(ci),
-    ignore = "needs Chromium and the viewer's npm packages (tools/setup.sh); CI runs it"
+    ignore = "needs the real VGG-19 weights (`stylecity weights fetch`), Chromium and the \
+              viewer's npm packages (tools/setup.sh); CI runs it"
 )]
 fn the_stylized_photogrammetry_set_opens_in_cesium() {
     let dir = tempfile::tempdir().unwrap();

@@ -50,7 +50,7 @@ pub struct EvalArgs {
     style_size: u32,
     /// The original scene (glTF/GLB, OBJ or 3D Tiles folder), for `seam_delta`: the mean
     /// ΔE*ab across its seams (README, "Seams"), before and after; with --run and a 3D Tiles
-    /// set textured at two depths or more, also `lod_delta_before` (on it) and
+    /// set with textured tiles at two depths or more, also `lod_delta_before` (on it) and
     /// `lod_delta_after` (on the run's scene/), over the run's planned views (README, "Levels
     /// of detail").
     #[arg(long)]
@@ -365,23 +365,35 @@ fn lod_figures(
         scene.to_path_buf()
     };
     let name = main.file_name().context("--scene names no file")?;
-    let after = run.join("scene").join(name);
+    let after_path = run.join("scene").join(name);
     let size = plan.width;
     let Some(before) = lod_delta(ctx, &main, plan.origin, &cameras, size)
         .with_context(|| format!("--scene {}", scene.display()))?
     else {
         eprintln!(
-            "lod_delta not measured: fewer than two depths of {} hold textured content",
+            "lod_delta not measured: fewer than two depths of {} have textured tiles",
             scene.display()
         );
         return Ok(());
     };
-    let after = lod_delta(ctx, &after, plan.origin, &cameras, size)?.with_context(|| {
+    let after = lod_delta(ctx, &after_path, plan.origin, &cameras, size)?.with_context(|| {
         format!(
             "{}: the run's scene has lost the textured levels of detail of its --scene",
-            after.display()
+            after_path.display()
         )
     })?;
+    let depths = |d: &stylecity::eval::lod::LodDelta| -> Vec<(u32, u32)> {
+        d.pairs.iter().map(|p| (p.0, p.1)).collect()
+    };
+    if depths(&before) != depths(&after) {
+        anyhow::bail!(
+            "{}: the run's scene has textured tiles at other depths than its --scene ({:?} \
+             against {:?}), so their lod_delta pairs do not compare",
+            after_path.display(),
+            depths(&after),
+            depths(&before)
+        );
+    }
     eprintln!("lod pair  delta_e_before  delta_e_after");
     for (b, a) in before.pairs.iter().zip(&after.pairs) {
         eprintln!("{}-{}  {:.2}  {:.2}", b.0, b.1, b.2, a.2);

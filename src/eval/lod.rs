@@ -3,7 +3,10 @@
 //! no further ([`Detail::Level`]), shaded as previews are (textures filtered in linear light),
 //! and each pair of adjacent depths is compared by the mean CIELAB distance (ΔE*ab, CIE 1976)
 //! over the pixels both renders cover; `lod_delta` is the mean over views and depth pairs.
+//! Only depths whose own tiles are textured count (there are no colours to compare in an
+//! untextured one), so where a middle depth is untextured the pair spans it.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -17,21 +20,20 @@ use crate::render::preview::{self, Backdrop, RegionTextures};
 use crate::render::sampler::{linear_to_lab, Texels};
 use crate::scene::{Detail, RenderScene};
 
-/// Depths of a tileset that hold content, shallowest first; empty for other scenes.
-pub fn content_levels(path: &Path) -> Result<Vec<u32>> {
+/// Depths of a tileset that hold content, shallowest first, each with its tiles' content
+/// files; empty for other scenes.
+pub fn content_levels(path: &Path) -> Result<Vec<(u32, BTreeSet<String>)>> {
     let Scene::Tileset(set) = Scene::open(path)? else {
         return Ok(Vec::new());
     };
-    let mut levels = Vec::new();
+    let mut levels: BTreeMap<u32, BTreeSet<String>> = BTreeMap::new();
     for tile in set.tiles(Filter::All) {
         let tile = tile?;
         if !tile.contents.is_empty() {
-            levels.push(tile.level);
+            levels.entry(tile.level).or_default().extend(tile.contents);
         }
     }
-    levels.sort_unstable();
-    levels.dedup();
-    Ok(levels)
+    Ok(levels.into_iter().collect())
 }
 
 /// `lod_delta` of one set, with the ΔE of each adjacent pair of depths.
@@ -39,7 +41,7 @@ pub fn content_levels(path: &Path) -> Result<Vec<u32>> {
 pub struct LodDelta {
     /// Mean over views and depth pairs.
     pub delta_e: f64,
-    /// (coarser depth, finer depth, mean ΔE over views).
+    /// (coarser depth, finer depth, mean ΔE over views): adjacent depths with textured tiles.
     pub pairs: Vec<(u32, u32, f64)>,
 }
 
@@ -47,12 +49,13 @@ pub struct LodDelta {
 type Renders = Vec<Vec<Option<[f32; 3]>>>;
 
 /// Each view at one depth: linear colours, `None` where the render shows no surface. `None`
-/// for a depth with no textured triangle (a photogrammetry set's coarse levels may be
-/// untextured), which has no colours to compare.
+/// for a depth whose own tiles (`files`, its content) have no textured triangle (a
+/// photogrammetry set's coarse levels may be untextured): the shallower content the depth
+/// also shows would be compared with itself.
 fn render_level(
     ctx: &Arc<Context>,
     path: &Path,
-    level: u32,
+    (level, files): (u32, &BTreeSet<String>),
     origin: [f64; 3],
     cameras: &[Camera],
     size: u32,
@@ -60,6 +63,11 @@ fn render_level(
     let Some(scene) = RenderScene::open_textured(path, Detail::Level(level), Some(origin))? else {
         return Ok(None);
     };
+    // A composite's k-th model is `content#k`.
+    let own = |r: &crate::scene::RegionInfo| files.contains(r.file.split('#').next().unwrap_or(""));
+    if !scene.regions().iter().any(own) {
+        return Ok(None);
+    }
     let mut renderer = GBufferRenderer::new(ctx, &scene, size, size, 1)?;
     let gbuffers = cameras
         .iter()
@@ -98,9 +106,9 @@ fn render_level(
 }
 
 /// `lod_delta` of the set at `path` over `cameras` (in the local frame of `origin`, a view
-/// plan's), rendered at `size`². `None` where fewer than two depths hold textured content
-/// (any scene but a tileset, a set of one level, a set whose coarse levels are untextured):
-/// there is no jump to measure.
+/// plan's), rendered at `size`². `None` where fewer than two depths have textured tiles of
+/// their own (any scene but a tileset, a set of one level, a set whose coarse levels are
+/// untextured): there is no jump to measure.
 pub fn lod_delta(
     ctx: &Arc<Context>,
     path: &Path,
@@ -118,8 +126,9 @@ pub fn lod_delta(
     // Adjacent depths with textured content are compared; untextured ones are passed over.
     let mut coarser: Option<(u32, Renders)> = None;
     let mut pairs = Vec::new();
-    for &level in &levels {
-        let Some(finer) = render_level(ctx, path, level, origin, cameras, size)? else {
+    for (level, files) in &levels {
+        let level = *level;
+        let Some(finer) = render_level(ctx, path, (level, files), origin, cameras, size)? else {
             continue;
         };
         if let Some((depth, renders)) = &coarser {

@@ -131,3 +131,37 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
     // Restyling the finest level alone makes colours jump; the metric must see it.
     assert!(without.delta_e > 2.0 * after.delta_e, "{without:?}");
 }
+
+/// The obj2tiles set (`tiles/tests/fixtures/obj2tiles/duck`) holds content at seven depths but
+/// textures only at the finest: no untextured depth is compared (each would show only the
+/// shallower content it keeps, compared with itself), and the coarse levels have nothing to bake.
+#[test]
+fn a_set_textured_only_at_its_finest_depth_has_no_lod_delta() {
+    let gpu = common::gpu();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tiles/tests/fixtures/obj2tiles/duck/tileset.json");
+    let levels = content_levels(&path).unwrap();
+    assert_eq!(
+        levels.iter().map(|l| l.0).collect::<Vec<_>>(),
+        (0..7).collect::<Vec<_>>()
+    );
+    assert_eq!(levels[6].1.len(), 15, "{levels:?}");
+    let finest = RenderScene::open(&path).unwrap();
+    assert_eq!(finest.regions().len(), 15);
+    assert!(coarse_levels(&path, &finest).unwrap().is_none());
+    let views = plan(
+        &finest,
+        &PlanConfig {
+            pivots: 2,
+            regions: 1,
+            levels: 1,
+            resolution: 32,
+            ..PlanConfig::default()
+        },
+    )
+    .unwrap();
+    let cameras: Vec<_> = views.views.iter().map(|v| v.camera()).collect();
+    assert!(lod_delta(&gpu, &path, finest.origin, &cameras, 32)
+        .unwrap()
+        .is_none());
+}

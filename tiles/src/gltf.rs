@@ -1103,10 +1103,11 @@ impl GltfAsset {
             let new = new_images.get(&i);
             match (&img.buffer_view, &img.uri, new) {
                 (Some(v), _, Some(bytes)) => {
-                    view_bytes.entry(v.value()).or_insert(bytes);
+                    let stored = *view_bytes.entry(v.value()).or_insert(bytes);
                     // The bytes are ours, so is the type: tools in the wild write `image/JPG`
                     // (assimp's glTF exporter), which the glTF validator counts as an error.
-                    if let Some(fmt) = ImageFormat::sniff(bytes, &what)? {
+                    // Images that share a view get the type of the bytes it holds.
+                    if let Some(fmt) = ImageFormat::sniff(stored, &what)? {
                         json["images"][i]["mimeType"] = Value::String(fmt.mime().into());
                     }
                 }
