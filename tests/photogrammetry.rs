@@ -6,38 +6,26 @@
 //! its own tree and formats, and CesiumJS shows the result.
 
 mod cesium;
+#[path = "support/cli.rs"]
+mod cli;
+#[path = "support/vgg_weights.rs"]
+mod vgg_weights;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use serde_json::Value;
 use stylecity_tiles::gltf::GltfAsset;
+
+use cli::stdout_of;
+use vgg_weights::require_vgg_weights;
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tiles/tests/fixtures/obj2tiles/duck")
 }
 
-fn stdout_of(args: &[&str]) -> String {
-    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
-        .args(args)
-        .output()
-        .expect("run stylecity");
-    assert!(
-        run.status.success(),
-        "stylecity {args:?}: {}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    String::from_utf8_lossy(&run.stdout).into_owned()
-}
-
 /// Stylizes the fixture into `out` on a schedule short enough for a test; returns the summary.
 fn stylize(out: &Path) -> Value {
-    let weights = stylecity::vgg::weights::default_cache_path().unwrap();
-    assert!(
-        weights.is_file(),
-        "this test needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
-        weights.display()
-    );
+    require_vgg_weights();
     let scene = fixture().join("tileset.json");
     let style = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/data/styles/venice_sunset.png");
     let line = stdout_of(&[

@@ -2,6 +2,8 @@
 //! with no step lost and none repeated.
 
 mod cesium;
+#[path = "support/vgg_weights.rs"]
+mod vgg_weights;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -64,12 +66,7 @@ fn tiny_city() -> (tempfile::TempDir, PathBuf, PathBuf) {
               viewer's npm packages (tools/setup.sh); CI runs it"
 )]
 fn stylize_resumes_after_kill_without_losing_steps() {
-    let weights = stylecity::vgg::weights::default_cache_path().unwrap();
-    assert!(
-        weights.is_file(),
-        "this test needs the real VGG-19 weights at {} (run `stylecity weights fetch`)",
-        weights.display()
-    );
+    vgg_weights::require_vgg_weights();
     let (dir, scene, style) = tiny_city();
     let out = dir.path().join("out");
     let bin = env!("CARGO_BIN_EXE_stylecity");

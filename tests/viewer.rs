@@ -4,22 +4,15 @@
 //! finished stylize run is checked in `tests/stylize_resume.rs`, which makes one anyway.
 
 mod cesium;
+#[path = "support/cli.rs"]
+mod cli;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use cesium::{assert_shown, viewer_check};
 
 fn stylecity(args: &[&str]) {
-    let run = Command::new(env!("CARGO_BIN_EXE_stylecity"))
-        .args(args)
-        .output()
-        .expect("run stylecity");
-    assert!(
-        run.status.success(),
-        "stylecity {args:?}: {}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    cli::stdout_of(args);
 }
 
 /// The small city, written out and copied as a run's scene/ would be.
