@@ -15,7 +15,6 @@
 use std::path::Path;
 
 use glam::Vec3;
-use stylecity_tiles::Scene;
 
 use super::charts::{self, Raster, UvTriangle};
 use crate::error::Result;
@@ -258,9 +257,6 @@ pub fn closest_on_triangle(p: Vec3, t: [Vec3; 3]) -> (Vec3, [f32; 3]) {
 /// detail's local frame. `None` for other scenes and for sets without such tiles or with
 /// none textured.
 pub fn coarse_levels(path: &Path, finest: &RenderScene) -> Result<Option<RenderScene>> {
-    if !matches!(Scene::open(path)?, Scene::Tileset(_)) {
-        return Ok(None);
-    }
     RenderScene::open_textured(path, Detail::Replaced, Some(finest.origin))
 }
 

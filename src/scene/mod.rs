@@ -365,6 +365,10 @@ impl RenderScene {
         origin: Option<[f64; 3]>,
     ) -> Result<(Option<RenderScene>, usize)> {
         let scene = Scene::open(path)?;
+        // Other scenes are one level of detail, which nothing replaces.
+        if detail == Detail::Replaced && !matches!(scene, Scene::Tileset(_)) {
+            return Ok((None, 0));
+        }
         let mut pending = Vec::new();
         let mut sizes: BTreeMap<(String, usize), (u32, u32)> = BTreeMap::new();
         let (source, up) = match scene {

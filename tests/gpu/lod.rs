@@ -6,6 +6,7 @@ use std::path::Path;
 use stylecity::bake::lod::{bake_coarse, coarse_levels, SurfaceIndex, Transfer};
 use stylecity::city::{generate_tiles, CityConfig, TilesConfig};
 use stylecity::eval::lod::{content_levels, lod_delta};
+use stylecity::render::camera::Camera;
 use stylecity::render::plan::{plan, PlanConfig};
 use stylecity::render::sampler::{ColourSpace, Texels};
 use stylecity::scene::RenderScene;
@@ -28,6 +29,19 @@ fn write_set(
 ) {
     stylecity_tiles::scene::copy(set, out, &mut |id, img| Ok(pick(id).unwrap_or(img)))
         .expect("write the set back");
+}
+
+/// The cameras of a small plan of `finest`: two pivots, one region each.
+fn cameras(finest: &RenderScene, levels: usize, resolution: u32) -> Vec<Camera> {
+    let cfg = PlanConfig {
+        pivots: 2,
+        regions: 1,
+        levels,
+        resolution,
+        ..PlanConfig::default()
+    };
+    let views = plan(finest, &cfg).unwrap();
+    views.views.iter().map(|v| v.camera()).collect()
 }
 
 #[test]
@@ -98,18 +112,7 @@ fn lod_delta_after_a_lod_consistent_bake_is_no_larger_than_before() {
             .or_else(|| find(coarse.regions(), id).map(|r| baked[r].clone()))
     });
 
-    let views = plan(
-        &finest,
-        &PlanConfig {
-            pivots: 2,
-            regions: 1,
-            levels: 2,
-            resolution: 64,
-            ..PlanConfig::default()
-        },
-    )
-    .unwrap();
-    let cameras: Vec<_> = views.views.iter().map(|v| v.camera()).collect();
+    let cameras = cameras(&finest, 2, 64);
     let delta = |p: &Path| {
         lod_delta(&gpu, p, finest.origin, &cameras, 64)
             .unwrap()
@@ -149,18 +152,11 @@ fn a_set_textured_only_at_its_finest_depth_has_no_lod_delta() {
     let finest = RenderScene::open(&path).unwrap();
     assert_eq!(finest.regions().len(), 15);
     assert!(coarse_levels(&path, &finest).unwrap().is_none());
-    let views = plan(
-        &finest,
-        &PlanConfig {
-            pivots: 2,
-            regions: 1,
-            levels: 1,
-            resolution: 32,
-            ..PlanConfig::default()
-        },
-    )
-    .unwrap();
-    let cameras: Vec<_> = views.views.iter().map(|v| v.camera()).collect();
+    // A single file is one level of detail: nothing in it is replaced.
+    let glb = Path::new(env!("CARGO_MANIFEST_DIR")).join("tiles/tests/fixtures/box_draco.glb");
+    let whole = RenderScene::open(&glb).unwrap();
+    assert!(coarse_levels(&glb, &whole).unwrap().is_none());
+    let cameras = cameras(&finest, 1, 32);
     assert!(lod_delta(&gpu, &path, finest.origin, &cameras, 32)
         .unwrap()
         .is_none());
