@@ -23,6 +23,7 @@ use std::sync::{Arc, OnceLock};
 use clap::{Parser, Subcommand};
 use stylecity::error::{scene_category, Category};
 use stylecity::gpu::{Context, ContextOptions};
+use stylecity::loss::StyleKind;
 
 #[derive(Parser)]
 #[command(
@@ -107,6 +108,35 @@ enum Command {
         #[command(subcommand)]
         command: job::JobCommand,
     },
+}
+
+/// `--style-statistic` of `stylize` and `style2d` ([`StyleKind`]); a job stores it by name.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Statistic {
+    #[default]
+    #[value(name = "meanstd")]
+    MeanStd,
+    Gram,
+}
+
+impl From<Statistic> for StyleKind {
+    fn from(s: Statistic) -> StyleKind {
+        match s {
+            Statistic::MeanStd => StyleKind::MeanStd,
+            Statistic::Gram => StyleKind::Gram,
+        }
+    }
 }
 
 /// The options every command shares, and the process's one GPU context.

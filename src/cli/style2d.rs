@@ -15,7 +15,9 @@ use stylecity::cpu::adam::adam;
 use stylecity::eval::{class_distances, ClassColours};
 use stylecity::field::AdamConfig;
 use stylecity::labels;
-use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, COLOUR_WEIGHT};
+use stylecity::loss::{LossConfig, PerceptualLoss, COLOUR_WEIGHT};
+
+use super::Statistic;
 use stylecity::stylize::style::Rgb;
 use stylecity::vgg::net::Tap;
 
@@ -70,23 +72,6 @@ pub struct Style2dArgs {
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).
     #[arg(long)]
     weights: Option<PathBuf>,
-}
-
-/// `--style-statistic` ([`StyleKind`]).
-#[derive(Clone, Copy, clap::ValueEnum)]
-enum Statistic {
-    #[value(name = "meanstd")]
-    MeanStd,
-    Gram,
-}
-
-impl From<Statistic> for StyleKind {
-    fn from(s: Statistic) -> StyleKind {
-        match s {
-            Statistic::MeanStd => StyleKind::MeanStd,
-            Statistic::Gram => StyleKind::Gram,
-        }
-    }
 }
 
 fn parse_tap(name: &str) -> Result<Tap, String> {

@@ -16,7 +16,7 @@ use stylecity::stylize::{self, Event, Mode, Monitor, StylizeConfig, StylizeRepor
 use stylecity::vgg::net::Tap;
 use stylecity::vgg::weights::{self, VggWeights};
 
-use super::{summary, Global, ProgressMode};
+use super::{summary, Global, ProgressMode, Statistic};
 
 /// The style photo the demo uses: Venice at sunset, CC0 (Greg Zaal, HDRI Haven), credited in
 /// the README. Bundled in the binary so that the demo runs from any folder.
@@ -270,6 +270,14 @@ pub struct Settings {
     )]
     #[serde(with = "tap_names")]
     style_taps: Vec<Tap>,
+    /// What the global style term matches: the channels' mean and std (the paper's), or their
+    /// Gram matrices (Gatys et al.), which also match how channels co-occur: brush strokes.
+    /// The semantic and colour terms match mean/std either way. A Gram term is about ten times
+    /// a mean/std one at the same weight: with --mode artistic, --style-weight 1 gives it the
+    /// preset's pull (README, "The artistic mode").
+    #[arg(long = "style-statistic", value_enum, default_value_t = Statistic::MeanStd)]
+    #[serde(default)]
+    style_statistic: Statistic,
     /// Width of the synthesised sky panorama (the height is half).
     #[arg(long = "sky-size", default_value_t = 4096)]
     sky_size: u32,
@@ -299,6 +307,7 @@ impl Settings {
         let defaults = Mode::from(self.mode).apply(StylizeConfig::default());
         StylizeConfig {
             style_taps: self.style_taps.clone(),
+            style_statistic: self.style_statistic.into(),
             resolution: self.resolution,
             levels: self.levels,
             epochs_per_level: self.epochs_per_level,

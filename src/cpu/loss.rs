@@ -326,11 +326,16 @@ pub fn perceptual_loss(
                 style_loss += meanstd_term(feat, weight, &target, shape, style_w, g);
             }
             StyleKind::Gram => {
-                // The style image's G = F·Fᵀ / HW; z's raw F·diag(w)·Fᵀ and dL/dF = D·F·diag(w).
+                // The style image's G = F·diag(w)·Fᵀ / Σw under its weight without sky (every
+                // position 1 without labels); z's raw F·diag(w)·Fᵀ and dL/dF = D·F·diag(w).
                 let mut target = vec![0.0; c * c];
+                let mut sfw = sfeat.to_vec();
+                if let Some(weight) = whole_at(tap) {
+                    mask_features(sfeat, weight, &mut sfw);
+                }
                 let push = gram_push(c as u32, (sw * sh) as u32);
-                matmul_tiled(sfeat, sfeat, &mut target, &push, false, true);
-                let inv = 1.0 / (sw * sh) as f32;
+                matmul_tiled(&sfw, sfeat, &mut target, &push, false, true);
+                let inv = (1.0 / sum_of(whole_at(tap), sw * sh)) as f32;
                 target.iter_mut().for_each(|t| *t *= inv);
                 let mut fw = feat.to_vec();
                 if let Some(weight) = weight {

@@ -42,7 +42,10 @@
 //! paper) times the class-wise mean/std distance of [`semantic`] (a sum over the view's classes
 //! and the taps where each has a term, each a mean over the channels), on the same
 //! weighted-moment kernels. With style labels the global term's style statistics leave out the style image's
-//! sky, as z's leave out the scene's (paper §3.3). Both take the mean/std statistic.
+//! sky, as z's leave out the scene's (paper §3.3). The semantic term always matches mean/std: a
+//! class's share of a view is too few positions for a C×C Gram matrix at the deep taps. With the
+//! Gram option the global term matches Gram matrices beside it, and a view class that no style
+//! class matches is held to the whole image's mean/std ([`StyleTargets::unmatched`]).
 //!
 //! The colour term (not the paper's: its VGG taps barely move mean colour, README "Where the
 //! colours are held back") is the same mean/std distance at [`Tap::Input`], the network's
@@ -98,7 +101,8 @@ pub struct LossConfig {
     /// λ_col, the weight of the colour term: mean/std at [`Tap::Input`], per class with labels
     /// as the semantic term is, over the whole view without (0 leaves it out).
     pub colour_weight: f32,
-    /// Statistic the style terms match: mean/std (the paper's) or Gram.
+    /// Statistic the global style term matches: mean/std (the paper's) or Gram; the semantic
+    /// and colour terms match mean/std either way.
     pub style: StyleKind,
     /// Tap of the content term, relu4_2 by default (the paper's l_c = {4}).
     pub content_tap: Tap,
@@ -138,10 +142,14 @@ pub struct StyleLayer {
 /// each labelled class's mean/std statistics.
 pub struct StyleTargets {
     /// Whole-image statistics, one per statistics tap (the style taps, then [`Tap::Input`] when
-    /// the colour term is on).
+    /// the colour term is on), of the configured statistic ([`LossConfig::style`]).
     pub layers: Vec<StyleLayer>,
     /// Each class present in the style labels at every style tap; empty without labels.
     pub classes: Vec<ClassTargets>,
+    /// With labels and Gram `layers`: the whole image's mean/std statistics, which a view class
+    /// that matches no style class is held to (the semantic term matches mean/std). `None`
+    /// where `layers` serve.
+    pub unmatched: Option<Vec<StyleLayer>>,
 }
 
 /// One class of the style image: its mean/std statistics at every style tap.
@@ -153,14 +161,15 @@ pub struct ClassTargets {
 }
 
 impl StyleTargets {
-    /// The statistics that the view's `class` is matched to: its own, an ancestor's
+    /// The mean/std statistics that the view's `class` is matched to: its own, an ancestor's
     /// ([`Class::rematch`]), or the whole image's.
     pub fn matched(&self, class: Class) -> &[StyleLayer] {
         let find = |c: Class| self.classes.iter().find(|t| t.class == c);
+        let whole = self.unmatched.as_deref().unwrap_or(&self.layers);
         class
             .rematch(|c| find(c).is_some())
             .and_then(find)
-            .map_or(&self.layers, |t| &t.layers)
+            .map_or(whole, |t| &t.layers)
     }
 }
 
@@ -185,6 +194,9 @@ pub struct StyleStats {
     pub layers: Vec<LayerStats>,
     /// Each class present in the labels: its id and its layers.
     pub classes: Vec<(u8, Vec<LayerStats>)>,
+    /// [`StyleTargets::unmatched`]: with labels and Gram `layers`, the whole image's mean/std.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unmatched: Option<Vec<LayerStats>>,
 }
 
 impl StyleTargets {
@@ -204,6 +216,7 @@ impl StyleTargets {
             classes: (self.classes.iter())
                 .map(|c| (c.class as u8, host(&c.layers)))
                 .collect(),
+            unmatched: self.unmatched.as_deref().map(host),
         }
     }
 }
@@ -339,8 +352,10 @@ impl PerceptualLoss {
         let taps = &self.statistics_taps();
         let (w, h) = (width as usize, height as usize);
         // The weights at every tap of the whole image (less its sky with labels; every pixel 1
-        // without) and of each class.
+        // without), with their sums, and of each class.
         let mut whole: Vec<Option<Buffer>> = taps.iter().map(|_| None).collect();
+        let positions = |t: &Tap| ((w >> t.pools()) * (h >> t.pools())) as f64;
+        let mut whole_sum: Vec<f64> = taps.iter().map(positions).collect();
         let mut classes = Vec::new();
         if let Some(labels) = labels {
             let pools = self.check_labels(labels, w * h, "the style labels")?;
@@ -361,56 +376,73 @@ impl PerceptualLoss {
                 taps.iter().map(buffer).collect()
             };
             whole = upload(&ground)?;
+            whole_sum = taps.iter().map(|t| ground[t.pools() as usize].1).collect();
             for m in masks.iter().filter(|m| present.contains(&m.class)) {
                 classes.push((m.class, upload(&m.levels)?));
             }
         }
+        // The sets of statistics: the whole image's of the configured kind; with labels, the
+        // whole image's mean/std too when that kind is Gram (what the semantic term holds a
+        // class without a match to); each class's mean/std.
+        let global = self.cfg.style;
+        let unmatched = labels.is_some() && global != StyleKind::MeanStd;
+        let mut sets = vec![(&whole, global)];
+        sets.extend(unmatched.then_some((&whole, StyleKind::MeanStd)));
+        sets.extend(classes.iter().map(|(_, w)| (w, StyleKind::MeanStd)));
         let acts = Activations::new(&self.net, 1, width, height, taps, false)?;
         self.ctx.upload(acts.rgb(), 0, rgb)?;
-        let sets: Vec<_> = std::iter::once(&whole)
-            .chain(classes.iter().map(|(_, w)| w))
-            .collect();
-        // Per set and tap: the (Σw, mean, M2) triplets, or the raw Gram product F·Fᵀ.
+        // Per set and tap: the (Σw, mean, M2) triplets, or the raw Gram product F·diag(w)·Fᵀ.
         let stats = self.ctx.submit(|rec| {
             self.net.forward(rec, &acts)?;
             let mut stats = Vec::new();
-            for (&tap, weight) in sets.iter().flat_map(|weights| taps.iter().zip(*weights)) {
-                let (feat, c, pixels) = features(&acts, tap)?;
-                stats.push(match self.kind_at(tap) {
-                    StyleKind::MeanStd => {
-                        self.kernels
-                            .moments(rec, feat, weight.as_ref(), c, pixels)?
-                    }
-                    StyleKind::Gram => self.gram_product(rec, feat, None, c, pixels)?.0,
-                });
+            for (weights, kind) in &sets {
+                for (&tap, weight) in taps.iter().zip(*weights) {
+                    let (feat, c, pixels) = features(&acts, tap)?;
+                    stats.push(match stat_at(tap, *kind) {
+                        StyleKind::MeanStd => {
+                            self.kernels
+                                .moments(rec, feat, weight.as_ref(), c, pixels)?
+                        }
+                        StyleKind::Gram => {
+                            self.gram_product(rec, feat, weight.as_ref(), c, pixels)?.0
+                        }
+                    });
+                }
             }
             Ok(stats)
         })?;
         self.style_passes += 1;
-        let mut sets = Vec::new();
-        for stats in stats.chunks(taps.len()) {
+        let mut read = Vec::new();
+        for ((_, kind), stats) in sets.iter().zip(stats.chunks(taps.len())) {
             let mut layers = Vec::new();
-            for (&tap, stat) in taps.iter().zip(stats) {
-                let (_, c, pixels) = features(&acts, tap)?;
-                let kind = self.kind_at(tap);
+            for ((&tap, stat), sum_w) in taps.iter().zip(stats).zip(&whole_sum) {
+                let (_, c, _) = features(&acts, tap)?;
+                let kind = stat_at(tap, *kind);
                 let target = match kind {
                     StyleKind::MeanStd => self.read_mean_std(stat, c)?,
                     StyleKind::Gram => {
-                        let inv = 1.0 / pixels as f32;
+                        // Only the whole image's set is Gram: G = F·diag(w)·Fᵀ / Σw.
+                        let inv = (1.0 / sum_w) as f32;
                         let raw: Vec<f32> = self.ctx.readback(stat, 0, (c * c) as usize)?;
                         raw.iter().map(|v| v * inv).collect()
                     }
                 };
                 layers.push(LayerStats { tap, kind, target });
             }
-            sets.push(layers);
+            read.push(layers);
         }
-        // The whole image's set comes first, the classes' in their order.
-        let classes = (classes.iter().zip(sets.split_off(1)))
+        // The whole image's set comes first, then its mean/std when asked, the classes' in
+        // their order.
+        let classes = (classes.iter().zip(read.split_off(1 + unmatched as usize)))
             .map(|((class, _), layers)| (*class as u8, layers))
             .collect();
-        let layers = sets.remove(0);
-        self.upload_style_targets(&StyleStats { layers, classes })
+        let unmatched = unmatched.then(|| read.remove(1));
+        let layers = read.remove(0);
+        self.upload_style_targets(&StyleStats {
+            layers,
+            classes,
+            unmatched,
+        })
     }
 
     /// How many images [`PerceptualLoss::style_targets`] has run through VGG-19.
@@ -423,9 +455,9 @@ impl PerceptualLoss {
     /// another statistic than this loss's, or of the wrong sizes, are refused.
     pub fn upload_style_targets(&self, stats: &StyleStats) -> Result<StyleTargets> {
         let taps = self.statistics_taps();
-        let upload = |layers: &[LayerStats]| -> Result<Vec<StyleLayer>> {
+        let upload = |layers: &[LayerStats], kind: StyleKind| -> Result<Vec<StyleLayer>> {
             let got: Vec<(Tap, StyleKind)> = layers.iter().map(|l| (l.tap, l.kind)).collect();
-            let want: Vec<(Tap, StyleKind)> = taps.iter().map(|&t| (t, self.kind_at(t))).collect();
+            let want: Vec<(Tap, StyleKind)> = taps.iter().map(|&t| (t, stat_at(t, kind))).collect();
             if got != want {
                 return Err(Error::InvalidInput(format!(
                     "style statistics of {got:?}; this loss uses {want:?}"
@@ -462,12 +494,24 @@ impl PerceptualLoss {
             })?;
             classes.push(ClassTargets {
                 class,
-                layers: upload(layers)?,
+                layers: upload(layers, StyleKind::MeanStd)?,
             });
         }
+        let gram = self.cfg.style != StyleKind::MeanStd;
+        if stats.unmatched.is_some() && !gram {
+            return Err(Error::InvalidInput(
+                "style statistics with a separate mean/std set for unmatched classes; this loss \
+                 matches mean/std throughout"
+                    .into(),
+            ));
+        }
+        let unmatched = (stats.unmatched.as_deref())
+            .map(|l| upload(l, StyleKind::MeanStd))
+            .transpose()?;
         Ok(StyleTargets {
-            layers: upload(&stats.layers)?,
+            layers: upload(&stats.layers, self.cfg.style)?,
             classes,
+            unmatched,
         })
     }
 
@@ -485,8 +529,14 @@ impl PerceptualLoss {
         Ok(ContentTargets { tap, features })
     }
 
-    /// Checks that `z` and the targets fit this loss.
-    fn check_eval(&self, z: &[f32], content: &ContentTargets, style: &StyleTargets) -> Result<()> {
+    /// Checks that `z`, with `labels` or not, and the targets fit this loss.
+    fn check_eval(
+        &self,
+        z: &[f32],
+        labels: bool,
+        content: &ContentTargets,
+        style: &StyleTargets,
+    ) -> Result<()> {
         check_rgb("an RGB image", z, self.width, self.height)?;
         let cfg = &self.cfg;
         let len = content.features.size() / 4;
@@ -498,12 +548,23 @@ impl PerceptualLoss {
         }
         let style_taps: Vec<Tap> = style.layers.iter().map(|l| l.tap).collect();
         let want = self.statistics_taps();
-        if style_taps != want || style.layers.iter().any(|l| l.kind != self.kind_at(l.tap)) {
+        let kinds = style
+            .layers
+            .iter()
+            .map(|l| (l.kind, stat_at(l.tap, cfg.style)));
+        if style_taps != want || kinds.clone().any(|(got, want)| got != want) {
             return Err(Error::InvalidInput(format!(
                 "style targets are {:?} statistics of taps {style_taps:?}; this loss uses {:?} of {want:?}",
                 style.layers.first().map(|l| l.kind),
                 cfg.style,
             )));
+        }
+        if labels && cfg.style != StyleKind::MeanStd && style.unmatched.is_none() {
+            return Err(Error::InvalidInput(
+                "the view has labels but the Gram style targets were made without the style's: \
+                 make them with its labels"
+                    .into(),
+            ));
         }
         Ok(())
     }
@@ -515,24 +576,10 @@ impl PerceptualLoss {
         self.cfg.style_taps.iter().copied().chain(colour).collect()
     }
 
-    /// The statistic matched at `tap`: the configured one, but always mean/std for the colour
-    /// term (a 3×3 Gram matrix of colours would mix the channels' means into their spread).
-    fn kind_at(&self, tap: Tap) -> StyleKind {
-        match tap {
-            Tap::Input => StyleKind::MeanStd,
-            _ => self.cfg.style,
-        }
-    }
-
-    /// Checks `len` class ids (`what`) for the semantic term, which takes the mean/std
-    /// statistic; returns how many pools reach the deepest style tap.
+    /// Checks `len` class ids (`what`) for the semantic term; returns how many pools reach the
+    /// deepest style tap.
     fn check_labels(&self, labels: &[u8], len: usize, what: &str) -> Result<u32> {
         semantic::check_labels(labels, len, what).map_err(Error::InvalidInput)?;
-        if self.cfg.style != StyleKind::MeanStd {
-            return Err(Error::InvalidInput(format!(
-                "{what} need the mean/std style statistic (the paper's), not Gram"
-            )));
-        }
         Ok(self
             .cfg
             .style_taps
@@ -587,7 +634,7 @@ impl PerceptualLoss {
         content: &ContentTargets,
         style: &StyleTargets,
     ) -> Result<LossValue> {
-        self.check_eval(z, content, style)?;
+        self.check_eval(z, labels.is_some(), content, style)?;
         let (cfg, acts, k, unit2) = (&self.cfg, &self.acts, &self.kernels, self.unit2);
         let masks = mask.map(|m| self.pooled_masks(m)).transpose()?;
         // A tap's pooled mask and Σw; without a mask every position weighs 1.
@@ -846,6 +893,15 @@ impl PerceptualLoss {
     fn read_mean_std(&self, moments: &Buffer, channels: u32) -> Result<Vec<f32>> {
         let triplets: Vec<[f32; 3]> = self.ctx.readback(moments, 0, channels as usize)?;
         Ok(mean_std(&triplets))
+    }
+}
+
+/// The statistic a set of `kind` matches at `tap`: `kind`, but always mean/std for the colour
+/// term (a 3×3 Gram matrix of colours would mix the channels' means into their spread).
+fn stat_at(tap: Tap, kind: StyleKind) -> StyleKind {
+    match tap {
+        Tap::Input => StyleKind::MeanStd,
+        _ => kind,
     }
 }
 

@@ -42,7 +42,7 @@ use crate::field::{Evaluator, FieldConfig, Paging};
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
-use crate::loss::LossConfig;
+use crate::loss::{LossConfig, StyleKind};
 use crate::render::gbuffer::GBufferRenderer;
 use crate::render::plan::{plan, PlanConfig};
 use crate::render::preview;
@@ -138,6 +138,9 @@ pub struct StylizeConfig {
     /// The VGG-19 taps of the style terms (global and semantic): the paper's relu2_1, relu3_1,
     /// relu4_1 by default.
     pub style_taps: Vec<Tap>,
+    /// The statistic the global style term matches ([`LossConfig::style`]): mean/std, the
+    /// paper's, by default.
+    pub style_statistic: StyleKind,
     /// The colour the training views put behind the scene, where the losses mask it out.
     pub sky: [f32; 3],
     /// The sky the previews show: a user's panorama (`--sky`), else one synthesised from the
@@ -197,6 +200,7 @@ impl Default for StylizeConfig {
             previews: 4,
             preview_size: 512,
             style_taps: LossConfig::default().style_taps,
+            style_statistic: StyleKind::MeanStd,
             sky: [0.62, 0.72, 0.85],
             sky_panorama: None,
             sky_size: 4096,
@@ -240,6 +244,7 @@ impl StylizeConfig {
             semantic_weight: self.semantic_weight,
             colour_weight: self.colour_weight,
             style_taps: self.style_taps.clone(),
+            style: self.style_statistic,
             ..LossConfig::default()
         }
     }
@@ -1294,6 +1299,27 @@ mod tests {
         let gone = dir.path().join("gone.png");
         let err = fingerprint(&scene, &style, &with(&gone), None).unwrap_err();
         assert!(err.to_string().contains("gone.png"), "{err}");
+    }
+
+    #[test]
+    fn the_style_statistic_reaches_the_loss_and_the_fingerprint() {
+        let base = StylizeConfig::default();
+        assert_eq!(base.loss_config().style, StyleKind::MeanStd);
+        let gram = StylizeConfig {
+            style_statistic: StyleKind::Gram,
+            ..base.clone()
+        };
+        assert_eq!(gram.loss_config().style, StyleKind::Gram);
+        let dir = tempfile::tempdir().unwrap();
+        let (scene, style) = (dir.path().join("s.glb"), dir.path().join("t.png"));
+        std::fs::write(&scene, b"scene").unwrap();
+        std::fs::write(&style, b"style").unwrap();
+        let print = |cfg: &StylizeConfig| fingerprint(&scene, &style, cfg, None).unwrap();
+        assert_ne!(
+            print(&base),
+            print(&gram),
+            "a resume must not switch statistics"
+        );
     }
 
     #[test]

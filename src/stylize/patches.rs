@@ -399,15 +399,17 @@ impl StoredTargets {
         }
     }
 
-    /// The CRC-32 of the statistics: per patch, its whole image's layers then each class's
-    /// (the class id first), each layer its tap's name and its floats' little-endian bytes.
+    /// The CRC-32 of the statistics: per patch, its whole image's layers (marked 0xff), each
+    /// class's (marked by its id), then the whole image's mean/std if it has them (0xfe), each
+    /// layer its tap's name and its floats' little-endian bytes.
     pub fn checksum(patches: &[StyleStats]) -> u32 {
         let mut h = crc32fast::Hasher::new();
         for p in patches {
-            let sets = std::iter::once((None, &p.layers))
-                .chain(p.classes.iter().map(|(id, l)| (Some(*id), l)));
+            let sets = std::iter::once((0xff, &p.layers))
+                .chain(p.classes.iter().map(|(id, l)| (*id, l)))
+                .chain(p.unmatched.iter().map(|l| (0xfe, l)));
             for (id, layers) in sets {
-                h.update(&id.map_or([0xff], |id| [id]));
+                h.update(&[id]);
                 for l in layers {
                     h.update(l.tap.name().as_bytes());
                     h.update(bytemuck::cast_slice(&l.target));
@@ -818,7 +820,8 @@ mod tests {
         }
     }
 
-    /// Statistics of two patches, one with a class, as a plan stores them.
+    /// Statistics of two patches with a class each, as a plan stores them; the second has the
+    /// whole image's mean/std beside its Gram layers too.
     fn stored() -> StoredTargets {
         use crate::loss::{LayerStats, StyleKind};
         let layer = |tap, n: usize, base: f32| LayerStats {
@@ -832,6 +835,7 @@ mod tests {
                 layer(Tap::Input, 6, base + 1.0),
             ],
             classes: vec![(1, vec![layer(Tap::Relu2_1, 6, base + 2.0)])],
+            unmatched: (base > 0.2).then(|| vec![layer(Tap::Relu2_1, 6, base + 3.0)]),
         };
         let key = TargetsKey {
             style_crc: 1,
@@ -883,6 +887,11 @@ mod tests {
             err.contains("style_targets.json") && err.contains("damaged"),
             "{err}"
         );
+        json = serde_json::from_slice(&bytes).unwrap();
+        json["patches"][1]["unmatched"][0]["target"][0] = serde_json::json!(0.5);
+        std::fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+        let err = StoredTargets::load(&path).unwrap_err().to_string();
+        assert!(err.contains("damaged"), "{err}");
 
         // Another version.
         json = serde_json::from_slice(&bytes).unwrap();

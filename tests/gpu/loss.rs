@@ -8,7 +8,7 @@ use stylecity::gpu::{Buffer, BufferDesc};
 use stylecity::labels::Class;
 use stylecity::loss::kernels::LossKernels;
 use stylecity::loss::semantic::class_masks;
-use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, STD_EPS};
+use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind, StyleLayer, STD_EPS};
 use stylecity::vgg::net::Tap;
 
 use crate::common::{
@@ -474,6 +474,17 @@ fn style_labels(w: usize, h: usize) -> Vec<u8> {
 /// The semantic term: GPU against the CPU composition, central differences, re-matching.
 #[test]
 fn semantic_loss_matches_cpu_and_finite_differences() {
+    check_semantic_loss(StyleKind::MeanStd);
+}
+
+/// The semantic term (mean/std) beside a Gram global term, which leaves out the style's sky
+/// as the mean/std one does; a class without a match is held to the whole image's mean/std.
+#[test]
+fn semantic_loss_beside_a_gram_global_term_matches_cpu_and_finite_differences() {
+    check_semantic_loss(StyleKind::Gram);
+}
+
+fn check_semantic_loss(kind: StyleKind) {
     let ctx = gpu();
     let weights = random_weights(2100);
     // 12x10 → 6x5 → 3x2.
@@ -489,6 +500,7 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
         style_taps: vec![Tap::Relu1_1, Tap::Relu2_1, Tap::Relu3_1],
         // Weigh the semantic term like the global one so that it shows in the gradient.
         semantic_weight: 1.0,
+        style: kind,
         ..LossConfig::default()
     };
     let mut loss = PerceptualLoss::new(&ctx, &weights, w, h, cfg.clone()).unwrap();
@@ -501,11 +513,20 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
     let same = |a: &[_], b: &[_]| std::ptr::eq(a, b);
     assert!(same(st.matched(Class::Window), &st.classes[0].layers));
     assert!(same(st.matched(Class::Car), &st.classes[1].layers));
-    assert!(same(st.matched(Class::Plant), &st.layers));
+    let whole = st.unmatched.as_deref().unwrap_or(&st.layers);
+    assert!(same(st.matched(Class::Plant), whole));
+    let kinds = |layers: &[StyleLayer]| layers.iter().map(|l| l.kind).collect::<Vec<_>>();
+    assert_eq!(kinds(&st.layers[..3]), [kind; 3]);
+    assert_eq!(kinds(whole), [StyleKind::MeanStd; 4]);
+    assert_eq!(kinds(&st.classes[1].layers), [StyleKind::MeanStd; 4]);
+    assert_eq!(st.unmatched.is_some(), kind == StyleKind::Gram);
     // Without its sky, the style's global statistics are others.
     let plain = loss.style_targets(&style, 2 * w, 2 * h, None).unwrap();
-    assert!(plain.classes.is_empty());
+    assert!(plain.classes.is_empty() && plain.unmatched.is_none());
     assert_ne!(plain.layers[0].target, st.layers[0].target);
+    // The statistics go through the host and back unchanged.
+    let again = loss.upload_style_targets(&st.stats()).unwrap();
+    assert_eq!(again.stats(), st.stats());
 
     let view_masks = class_masks(&view, Some(&mask), w as usize, h as usize, 2);
     let plant = view_masks.iter().find(|m| m.class == Class::Plant).unwrap();
@@ -587,6 +608,13 @@ fn semantic_loss_matches_cpu_and_finite_differences() {
         .err()
         .unwrap();
     assert!(err.to_string().contains("not sky"), "{err}");
+    if kind == StyleKind::Gram {
+        // Gram targets made without the style's labels have no mean/std for the classes.
+        let err = loss
+            .eval(&z, Some(&mask), Some(&view), &ct, &plain)
+            .unwrap_err();
+        assert!(err.to_string().contains("without the style's"), "{err}");
+    }
 }
 
 /// The mean RGB of the pixels of `class` in an interleaved image with class ids `labels`.

@@ -8,7 +8,7 @@ use std::time::Duration;
 use stylecity::city::{self, CityConfig};
 use stylecity::field::FieldConfig;
 use stylecity::gpu::Context;
-use stylecity::loss::{LossConfig, PerceptualLoss};
+use stylecity::loss::{LossConfig, PerceptualLoss, StyleKind};
 use stylecity::stylize::style::Rgb;
 use stylecity::stylize::{stylize, Job, StylizeConfig, StylizeReport};
 use stylecity::vgg::weights::VggWeights;
@@ -344,7 +344,8 @@ fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
 }
 
 /// Each epoch of a level trains on every planned view of that level exactly once, and the
-/// epochs' orders differ (shuffled by the seed).
+/// epochs' orders differ (shuffled by the seed). The run takes the Gram option, as a painting's
+/// may (`--style-statistic gram`), beside the labels' mean/std terms.
 #[test]
 fn stylize_epochs_visit_every_view_once() {
     // The schedule, not the looks: random weights suffice.
@@ -360,6 +361,7 @@ fn stylize_epochs_visit_every_view_once() {
         previews: 1,
         // Baked from the field alone, as the artistic mode bakes: no distilled field is kept.
         bake_detail: 0.0,
+        style_statistic: StyleKind::Gram,
         // A plan of 2 views at level 0 and 4 at level 1.
         plan: stylecity::render::plan::PlanConfig {
             pivots: 2,
@@ -370,6 +372,9 @@ fn stylize_epochs_visit_every_view_once() {
     };
     let report = stylize_once(&ctx, &weights, &scene, &out, &cfg);
     assert_eq!(report.style_steps, 3 * (2 + 4));
+    let (style, semantic) = (report.style_loss, report.semantic_loss);
+    assert!(style.0 > 0.0 && style.1.is_finite(), "{style:?}");
+    assert!(semantic.0 > 0.0 && semantic.1.is_finite(), "{semantic:?}");
     for kept in ["distilled.field", "distilled.pages", "field.pages"] {
         assert!(!out.join(kept).exists(), "{kept}");
     }
