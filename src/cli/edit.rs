@@ -43,8 +43,8 @@ pub struct EditArgs {
     /// λ_e, the weight of L_edited (a mean over the edited pixels of the squared RGB distance).
     #[arg(long = "edit-weight", default_value_t = edit::DEFAULT_EDIT_WEIGHT)]
     edit_weight: f32,
-    /// λ_k, the keep term's weight: the colours of the surfaces the edit does not cover are held
-    /// to the original's, at every step's view (0: off).
+    /// λ_k, the keep term's weight: the surfaces the edit does not cover are held, at every
+    /// step's view, to what bakes back to the original's colours (0: off).
     #[arg(long = "keep-weight", default_value_t = edit::DEFAULT_KEEP_WEIGHT)]
     keep_weight: f32,
     /// The sky colour the view was rendered with (`render --background`), sRGB 0-255 r,g,b.

@@ -64,13 +64,17 @@ pub(super) fn compose(g: &GBuffer, s: &ViewSamples, colours: &[[f32; 3]], sky: [
     }
 }
 
-/// The content view's colour at each sample, from the original textures (whose pages are
-/// released after, so that views over a large scene keep one view's pages at a time).
-pub(super) fn content_colours(s: &ViewSamples, textures: &[RegionTexture]) -> Vec<[f32; 3]> {
-    let colours = (s.uv.iter().zip(&s.region))
+/// The original textures' colour at each sample (`uv` of `region`), whose pages are released
+/// after, so that views over a large scene keep one view's pages at a time.
+pub(super) fn content_colours(
+    uv: &[[f32; 2]],
+    region: &[u32],
+    textures: &[RegionTexture],
+) -> Vec<[f32; 3]> {
+    let colours = (uv.iter().zip(region))
         .map(|(&uv, &r)| textures[r as usize].sample(uv))
         .collect();
-    release(textures, s.region.iter().map(|&r| r as usize));
+    release(textures, region.iter().map(|&r| r as usize));
     colours
 }
 

@@ -11,14 +11,15 @@
 //!
 //! The field's MLP is shared and the content term holds structure, not colour, so an edit term
 //! alone leaks into every surface (README, "Editing one view"). The keep term holds the rest:
-//! `L_kept = λ_k · mean_s ‖z_s − c_s‖²` over the samples of each step's view that lie outside
-//! the edit's footprint (the texels under the edited pixels), c_s the original texture there.
+//! `L_kept = λ_k · mean_s ‖z_s − k_s‖²` over the samples of each step's view that lie outside
+//! the edit's footprint (the texels under the edited pixels), k_s the colour that bakes back to
+//! the original texture there ([`KeepTarget`]).
 
 use std::collections::HashMap;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::field::Trainer;
+use crate::field::{Evaluator, Trainer};
 use crate::gpu::Context;
 use crate::labels;
 use crate::render::gbuffer::{GBuffer, GBufferRenderer};
@@ -27,7 +28,7 @@ use crate::render::preview::{self, Backdrop, RegionTextures};
 use crate::scene::texture::RegionTexture;
 use crate::scene::RenderScene;
 
-use super::deferred::{view_samples, ViewSamples};
+use super::deferred::{content_colours, view_samples, ViewSamples};
 use super::style::Rgb;
 
 /// λ_e by default. On the demo city (README, "Editing one view") 10 did not reach the edited
@@ -362,34 +363,77 @@ impl EditTerm {
         Ok(self.eval(&trainer.forward(&self.uv, &self.region)?))
     }
 
-    /// L_kept at a step's view: `z` the field's colours at its samples `s`, `c` what gives the
-    /// original colours there (sampled only when the term is on); adds dL_kept/dz to `grad` (the
-    /// view's per-sample gradient, in the same order).
+    /// L_kept at a step's view: `z` the field's colours at its samples `s`, `k` what gives the
+    /// kept samples' targets (of the samples it is given, in their order; asked only when the
+    /// term is on); adds dL_kept/dz to `grad` (the view's per-sample gradient, in the same
+    /// order).
     pub fn keep(
         &self,
         s: &ViewSamples,
         z: &[[f32; 3]],
-        c: impl FnOnce() -> Vec<[f32; 3]>,
+        k: impl FnOnce(&[usize]) -> Result<Vec<[f32; 3]>>,
         grad: &mut [[f32; 3]],
-    ) -> f32 {
+    ) -> Result<f32> {
         if self.keep_weight == 0.0 {
-            return 0.0;
+            return Ok(0.0);
         }
         let kept: Vec<usize> = (0..s.uv.len())
             .filter(|&i| !self.footprint.covers(s.region[i], s.uv[i]))
             .collect();
         if kept.is_empty() {
-            return 0.0;
+            return Ok(0.0);
         }
-        let c = c();
+        let k = k(&kept)?;
         let n = kept.len() as f32;
         let mut loss = 0.0;
-        for i in kept {
-            let d: [f32; 3] = std::array::from_fn(|ch| z[i][ch] - c[i][ch]);
+        for (&i, k) in kept.iter().zip(&k) {
+            let d: [f32; 3] = std::array::from_fn(|ch| z[i][ch] - k[ch]);
             loss += d.iter().map(|v| v * v).sum::<f32>();
             (0..3).for_each(|ch| grad[i][ch] += 2.0 * self.keep_weight * d[ch] / n);
         }
-        self.keep_weight * loss / n
+        Ok(self.keep_weight * loss / n)
+    }
+}
+
+/// What the keep term holds a sample outside the edit to: the field colour that bakes back to
+/// the original texture. A bake adds `d`·(original − distilled field) to the stylized field
+/// (`--bake-detail` d, [`crate::bake::source`]), so for the baked texel to be the original the
+/// field must stay at `(1 − d)·original + d·distilled` there: the distilled field itself at the
+/// default d = 1. Held to the original instead, the field would go on learning the detail that
+/// distillation left out, and the bake would add that detail a second time, a change outside
+/// the edit (README, "Editing one view").
+pub(super) struct KeepTarget {
+    /// The distilled field, when the bake adds the original's detail.
+    distilled: Option<Evaluator>,
+    /// d, the share of the detail the bake adds.
+    detail: f32,
+}
+
+impl KeepTarget {
+    /// The target of a run whose bake adds `detail` of the original's detail measured against
+    /// `distilled` (`None`: a bake of the field alone, whose target is the original).
+    pub fn new(distilled: Option<Evaluator>, detail: f32) -> KeepTarget {
+        KeepTarget { distilled, detail }
+    }
+
+    /// The targets of samples `kept` of `s`, in that order.
+    pub fn colours(
+        &mut self,
+        s: &ViewSamples,
+        kept: &[usize],
+        textures: &[RegionTexture],
+    ) -> Result<Vec<[f32; 3]>> {
+        let uv: Vec<[f32; 2]> = kept.iter().map(|&i| s.uv[i]).collect();
+        let region: Vec<u32> = kept.iter().map(|&i| s.region[i]).collect();
+        let original = content_colours(&uv, &region, textures);
+        let Some(distilled) = &mut self.distilled else {
+            return Ok(original);
+        };
+        let d = self.detail;
+        let field = distilled.eval(&uv, &region)?;
+        Ok((original.iter().zip(&field))
+            .map(|(o, f)| std::array::from_fn(|c| (1.0 - d) * o[c] + d * f[c]))
+            .collect())
     }
 }
 
@@ -428,7 +472,7 @@ mod tests {
             uv: vec![at(2.5, 1.5), at(6.5, 0.5), at(2.5, 1.5), at(0.5, 3.5)],
             region: vec![0, 0, 1, 0],
         };
-        let c = vec![
+        let c = [
             [0.1, 0.2, 0.3],
             [0.5, 0.5, 0.5],
             [0.9, 0.0, 0.4],
@@ -440,9 +484,10 @@ mod tests {
             [0.8, 0.1, 0.4],
             [0.3, 0.5, 0.8],
         ];
-        let loss = |z: &[[f32; 3]]| term.keep(&s, z, || c.clone(), &mut [[0.0; 3]; 4]);
+        let k = |kept: &[usize]| Ok(kept.iter().map(|&i| c[i]).collect());
+        let loss = |z: &[[f32; 3]]| term.keep(&s, z, k, &mut [[0.0; 3]; 4]).unwrap();
         let mut grad = [[0.0; 3]; 4];
-        let value = term.keep(&s, &z, || c.clone(), &mut grad);
+        let value = term.keep(&s, &z, k, &mut grad).unwrap();
         // Samples 1, 2 and 3 are kept: sample 2 sits on the same texel as 0, but of region 1.
         let want = 3.0 * ((0.01 + 0.01) + (0.01 + 0.01) + 0.04) / 3.0;
         assert!((value - want).abs() < 1e-5, "{value} against {want}");
@@ -465,8 +510,10 @@ mod tests {
             keep_weight: 0.0,
             ..term
         };
-        let sampled = || -> Vec<[f32; 3]> { panic!("the original sampled with the term off") };
-        assert_eq!(off.keep(&s, &z, sampled, &mut grad), 0.0);
+        let sampled = |_: &[usize]| -> Result<Vec<[f32; 3]>> {
+            panic!("the targets sampled with the term off")
+        };
+        assert_eq!(off.keep(&s, &z, sampled, &mut grad).unwrap(), 0.0);
     }
 
     #[test]

@@ -879,6 +879,17 @@ fn run(
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
     renderer.set_memory_budget(cfg.gpu_budget);
     let eval = if state.stage == Stage::Style {
+        // An edit's keep term reads the distilled field beside the trainer, with a quarter of
+        // the budget on top of the trainer's: a region that trains within the whole of it, with
+        // its gradients and moments (four floats a parameter), evaluates within a quarter.
+        let distilled = (
+            dirs.distilled(),
+            Paging {
+                gpu_budget: cfg.gpu_budget / 4,
+                store: Some(dirs.distilled_pages()),
+                ..paging(cfg, &dirs)
+            },
+        );
         let inputs = optimise::StyleInputs {
             ctx,
             weights,
@@ -890,6 +901,7 @@ fn run(
             paging: &paging(cfg, &dirs),
             seams: &seams,
             edit,
+            distilled: (cfg.bakes_detail()).then_some((&distilled.0, &distilled.1)),
             stored_bank: job.part.map(|p| p.bank),
             stored_targets: job.part.map(|p| p.targets),
         };

@@ -2,6 +2,7 @@
 //! λ_col·L_col, λ_pht·L_pht, λ_ts·L_clip) on one view against one style patch, pulled back into
 //! the field.
 
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -23,7 +24,7 @@ use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, Start, State};
 use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
-use super::edit::{Edit, EditTerm};
+use super::edit::{Edit, EditTerm, KeepTarget};
 use super::patches::{nearest_patch, Crops, PatchBank, StoredTargets, StyleBank};
 use super::seams::SeamStep;
 use super::text::TextTerm;
@@ -81,6 +82,9 @@ pub(super) struct StyleInputs<'a> {
     pub seams: &'a SeamGraph,
     /// An edit run's edited view, whose term joins every step.
     pub edit: Option<&'a Edit>,
+    /// The distilled field's file, and the paging it is read with, when the bake adds the
+    /// original's detail: an edit's keep term then holds the field to it ([`KeepTarget`]).
+    pub distilled: Option<(&'a Path, &'a Paging)>,
     /// A render-farm job's patch bank, made once for all its shards.
     pub stored_bank: Option<&'a StyleBank>,
     /// And the style statistics of its patches, computed once with it.
@@ -109,6 +113,7 @@ pub(super) fn optimise(
         paging,
         seams,
         edit,
+        distilled,
         stored_bank,
         stored_targets,
     } = *inputs;
@@ -120,6 +125,13 @@ pub(super) fn optimise(
     let edit = edit
         .map(|e| EditTerm::new(e, renderer, textures))
         .transpose()?;
+    let distilled = match (&edit, distilled) {
+        (Some(_), Some((path, paging))) => {
+            Some(Evaluator::read(ctx, path, view_batch(cfg), paging)?)
+        }
+        _ => None,
+    };
+    let mut keep_target = KeepTarget::new(distilled, cfg.bake_detail);
     let batch = view_batch(cfg)
         + seam_step.as_ref().map_or(0, SeamStep::batch)
         + edit.as_ref().map_or(0, |e| e.len() as u32);
@@ -201,7 +213,8 @@ pub(super) fn optimise(
                 continue;
             }
             if content_cache[which].is_none() {
-                let c = compose(&g, &s, &content_colours(&s, textures), cfg.sky);
+                let colours = content_colours(&s.uv, &s.region, textures);
+                let c = compose(&g, &s, &colours, cfg.sky);
                 let stats = matting.as_ref().map(|m| m.stats(&c.data)).transpose()?;
                 let patch = nearest_patch(&bank.descriptor(&c)?, &bank);
                 let clip = text.as_ref().map(|t| t.content(&c.data)).transpose()?;
@@ -267,8 +280,8 @@ pub(super) fn optimise(
             };
             if let Some(e) = &edit {
                 // L_kept on this view's samples, in the view's own part of the batch.
-                let c = || content_colours(&s, textures);
-                state.kept_loss.push(e.keep(&s, &z_samples, c, &mut grad));
+                let c = |kept: &[usize]| keep_target.colours(&s, kept, textures);
+                state.kept_loss.push(e.keep(&s, &z_samples, c, &mut grad)?);
                 // One Adam step on the sum: the view's terms and L_edited at the edited view.
                 let (loss, edit_grad) = e.at(&mut trainer)?;
                 uv.extend_from_slice(&e.uv);

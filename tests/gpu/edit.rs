@@ -207,6 +207,21 @@ fn an_edited_facade_changes_in_a_held_out_view_and_nothing_else_does() {
     );
     eprintln!("L_edited {:?}", report.edited_loss);
     assert_eq!(report.style_steps, EDIT_STEPS as u64);
+    // The keep term holds the field to what bakes back to the original (the distilled field,
+    // under the default --bake-detail 1), which is where the style stage starts: nothing to
+    // hold at the first step. Held to the original textures, it started at the distilled
+    // field's own error (3.5 on the demo city).
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("checkpoint").join("state.json")).unwrap())
+            .unwrap();
+    let kept: Vec<f64> = (state["kept_loss"].as_array().unwrap().iter())
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    eprintln!("L_kept by step {kept:?}");
+    assert!(
+        kept[0] < 1e-3 && kept[1..].iter().any(|&k| k > 1e-2),
+        "{kept:?}"
+    );
     // Measured (README, "Editing one view", the edit command's defaults): the façade moves
     // 0.355 in sRGB towards the magenta (its distance to it ×0.73), the other textures' mean
     // 0.068.
