@@ -13,7 +13,7 @@
 //! alone leaks into every surface (README, "Editing one view"). The keep term holds the rest:
 //! `L_kept = λ_k · mean_s ‖z_s − k_s‖²` over the samples of each step's view that lie outside
 //! the edit's footprint (the texels under the edited pixels), k_s the colour that bakes back to
-//! the original texture there ([`KeepTarget`]).
+//! the original texture there (`KeepTarget`).
 
 use std::collections::HashMap;
 use std::sync::Arc;
