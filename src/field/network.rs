@@ -159,7 +159,7 @@ impl Evaluator {
             for part in self.field.split(regs) {
                 let uvs: Vec<[f32; 2]> = part.iter().map(|&i| uvs[i]).collect();
                 let regs: Vec<u32> = part.iter().map(|&i| regs[i]).collect();
-                let slots = self.field.admit(&regs)?;
+                let slots = self.field.admit(&regs, false)?;
                 self.ctx.upload(&self.uv, 0, &uvs)?;
                 self.ctx.upload(&self.region, 0, &slots)?;
                 let arena = &self.field.arena;

@@ -41,22 +41,38 @@ impl Default for Paging {
     }
 }
 
-/// Where a resident region sits.
+/// Where a resident region sits, and what of it the arena holds.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Place {
     slot: u32,
     /// First float of its grid in the arena.
     offset: u64,
     last_used: u64,
+    /// Whether its Adam moments are in the arena: a region admitted only to be evaluated
+    /// comes without them, a third of the copying (see [`Residency::train`]).
+    moments: bool,
+    /// Whether the arena's copy has changed since it was loaded or last written back: only
+    /// then does its eviction write it back.
+    dirty: bool,
 }
 
-/// A region moving between the store and the arena. Within one admission no region is loaded
-/// and then evicted, so its write-backs may all run before its loads (which may reuse the
-/// evicted space).
+/// A region moving between the store and the arena: its parameters loaded, or, when `dirty`,
+/// its parameters and moments written back (a clean eviction copies nothing). Within one
+/// admission no region is loaded and then evicted, so its write-backs may all run before its
+/// loads (which may reuse the evicted space).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) enum Move {
-    Evict { region: u32, slot: u32, offset: u64 },
-    Load { region: u32, slot: u32, offset: u64 },
+    Evict {
+        region: u32,
+        slot: u32,
+        offset: u64,
+        dirty: bool,
+    },
+    Load {
+        region: u32,
+        slot: u32,
+        offset: u64,
+    },
 }
 
 /// The bookkeeping of an arena of `capacity` floats and `slots` slots: no GPU, so that the
@@ -214,6 +230,8 @@ impl Residency {
                                 slot: slot as u32,
                                 offset,
                                 last_used: self.tick,
+                                moments: false,
+                                dirty: false,
                             };
                             offset += self.sizes[n as usize];
                             self.place(n, place, &mut moves);
@@ -245,7 +263,37 @@ impl Residency {
             region,
             slot: p.slot,
             offset: p.offset,
+            dirty: p.dirty,
         });
+    }
+
+    /// Marks resident `regions` (any order, repeats allowed) as about to be trained: dirty
+    /// from now until written back. Returns those whose moments are not in the arena yet,
+    /// each once, with its slot and offset: the caller loads them.
+    pub(super) fn train(&mut self, regions: &[u32]) -> Vec<(u32, u32, u64)> {
+        let mut need = Vec::new();
+        for &r in regions {
+            let p = self.placed[r as usize]
+                .as_mut()
+                .expect("only resident regions are trained");
+            if !p.moments {
+                need.push((r, p.slot, p.offset));
+            }
+            (p.moments, p.dirty) = (true, true);
+        }
+        need
+    }
+
+    /// Every dirty resident region with its slot and arena offset, now marked clean: the
+    /// caller writes them back and they stay resident.
+    pub(super) fn clean(&mut self) -> Vec<(u32, u32, u64)> {
+        (self.placed.iter_mut().enumerate())
+            .filter_map(|(r, p)| p.as_mut().filter(|p| p.dirty).map(|p| (r, p)))
+            .map(|(r, p)| {
+                p.dirty = false;
+                (r as u32, p.slot, p.offset)
+            })
+            .collect()
     }
 
     /// The resident region used longest ago, outside the batch being admitted.
@@ -279,6 +327,8 @@ impl Residency {
             slot,
             offset: at,
             last_used: self.tick,
+            moments: false,
+            dirty: false,
         })
     }
 }
@@ -300,9 +350,10 @@ const PIECE: usize = 1 << 20;
 struct Store {
     map: MmapMut,
     n: usize,
-    /// Whether a file backs the map: then pages done with can leave the process (see
-    /// [`Store::release`]); anonymous pages would lose their contents.
-    file_backed: bool,
+    /// The file behind the map, if one backs it: then pages done with can leave the process
+    /// (see [`Store::release`]), where anonymous pages would lose their contents, and paging
+    /// reads and writes it directly ([`Store::read_at`]).
+    file: Option<(std::fs::File, PathBuf)>,
 }
 
 impl Store {
@@ -372,26 +423,59 @@ impl Store {
                     .map_err(|e| Error::io(path, e))?;
                 file.set_len(bytes as u64).map_err(|e| Error::io(path, e))?;
                 // SAFETY: the file was just created for this store and nothing else maps it.
-                unsafe { MmapMut::map_mut(&file) }.map_err(|e| Error::io(path, e))?
+                let map = unsafe { MmapMut::map_mut(&file) }.map_err(|e| Error::io(path, e))?;
+                (map, Some((file, path.to_path_buf())))
             }
-            None => MmapMut::map_anon(bytes).map_err(|e| Error::io(Path::new("<anon>"), e))?,
+            None => {
+                let map = MmapMut::map_anon(bytes);
+                (map.map_err(|e| Error::io(Path::new("<anon>"), e))?, None)
+            }
         };
-        Ok(Store {
-            map,
-            n,
-            file_backed: path.is_some(),
-        })
+        let (map, file) = map;
+        Ok(Store { map, n, file })
     }
 
-    /// Drops the pages of bytes `at..at + len` from the process once they are copied to or
-    /// from the GPU: they stay in the file (and the page cache) and fault back in when next
-    /// needed, so the host's resident memory does not grow with the field.
+    /// Fills `out` from array `i`'s bytes from `at` on. Where a file backs the store it is
+    /// read directly, not through the map: paging a region in through the map would fault
+    /// every page into the process and need them dropped again, a large part of a step that
+    /// pages hundreds of regions (README, "Benchmarks"). Linux keeps the two coherent: the map
+    /// and the file share the page cache.
+    fn read_at(&self, i: usize, at: u64, out: &mut [u8]) -> Result<()> {
+        let start = (i * self.n * 4) as u64 + at;
+        match &self.file {
+            Some((file, path)) => std::os::unix::fs::FileExt::read_exact_at(file, out, start)
+                .map_err(|e| Error::io(path, e)),
+            None => {
+                out.copy_from_slice(&self.map[start as usize..start as usize + out.len()]);
+                Ok(())
+            }
+        }
+    }
+
+    /// Writes `bytes` into array `i` from byte `at` on, through the file where one backs the
+    /// store (see [`Store::read_at`]).
+    fn write_at(&mut self, i: usize, at: u64, bytes: &[u8]) -> Result<()> {
+        let start = (i * self.n * 4) as u64 + at;
+        match &self.file {
+            Some((file, path)) => std::os::unix::fs::FileExt::write_all_at(file, bytes, start)
+                .map_err(|e| Error::io(path, e)),
+            None => {
+                self.map[start as usize..start as usize + bytes.len()].copy_from_slice(bytes);
+                Ok(())
+            }
+        }
+    }
+
+    /// Drops the pages of bytes `at..at + len` from the process once a pass over the map
+    /// (filling the store, saving or downloading it) is done with them: they stay in the file
+    /// (and the page cache) and fault back in when next needed, so the host's resident memory
+    /// does not grow with the field.
     fn release(&self, at: usize, len: usize) {
         const PAGE: usize = 4096;
         let start = at / PAGE * PAGE;
         let end = (at + len).div_ceil(PAGE) * PAGE;
         let end = end.min(self.map.len());
-        if !self.file_backed || start >= end {
+        if self.file.is_none() || start >= end {
             return;
         }
         // SAFETY: a shared file mapping refills dropped pages from the file, which holds
@@ -594,7 +678,7 @@ impl Resident {
         // The shared MLP is always resident.
         if !resident.config.mlp_per_region {
             let (at, len) = (full.mlp_offset as u64, full.mlp_size as u64);
-            resident.transfer(Transfer::Load, &[(at, mlp_offset, len)])?;
+            resident.transfer(Transfer::Load, Arrays::All, &[(at, mlp_offset, len)])?;
         }
         Ok(resident)
     }
@@ -614,8 +698,11 @@ impl Resident {
         self.residency.groups()
     }
 
-    /// Makes `regions` resident (writing back what makes room) and returns each one's slot.
-    pub(super) fn admit(&mut self, regions: &[u32]) -> Result<Vec<u32>> {
+    /// Makes `regions` resident (writing back what makes room and has changed) and returns
+    /// each one's slot; with `train`, their moments too, and they count as changed from now.
+    /// A region evaluated and evicted again, the most of a wide view's regions in a large
+    /// scene, so costs one copy of its parameters and none back.
+    pub(super) fn admit(&mut self, regions: &[u32], train: bool) -> Result<Vec<u32>> {
         let moves = self.residency.admit(regions)?;
         // Write-backs first, as one batch: a load may reuse an evicted region's space.
         let (mut evicted, mut loaded) = (Vec::new(), Vec::new());
@@ -625,7 +712,12 @@ impl Resident {
                     region,
                     slot,
                     offset,
-                } => evicted.push((region, slot, offset)),
+                    dirty,
+                } => {
+                    if dirty {
+                        evicted.push((region, slot, offset))
+                    }
+                }
                 Move::Load {
                     region,
                     slot,
@@ -633,8 +725,12 @@ impl Resident {
                 } => loaded.push((region, slot, offset)),
             }
         }
-        self.transfer(Transfer::WriteBack, &self.spans(&evicted))?;
-        self.transfer(Transfer::Load, &self.spans(&loaded))?;
+        self.transfer(Transfer::WriteBack, Arrays::All, &self.spans(&evicted))?;
+        self.transfer(Transfer::Load, Arrays::Params, &self.spans(&loaded))?;
+        if train && self.moments.is_some() {
+            let need = self.residency.train(regions);
+            self.transfer(Transfer::Load, Arrays::Moments, &self.spans(&need))?;
+        }
         let tables: Vec<(u64, Vec<_>)> = (loaded.iter())
             .map(|&(region, slot, offset)| {
                 let first = offset / self.config.features as u64;
@@ -673,62 +769,46 @@ impl Resident {
     }
 
     /// Copies every paged array's `(store float, arena float, floats)` spans between the
-    /// store and the arena: one batch of copies per array, however many spans (each
-    /// submission waits on a fence, and a step may page hundreds of regions). Spans must not
-    /// overlap in the store.
-    fn transfer(&mut self, how: Transfer, spans: &[(u64, u64, u64)]) -> Result<()> {
+    /// store and the arena, straight between the store's file and the device's memory where
+    /// both allow ([`Store::read_at`], [`Context::upload_with`]): one batch of copies per
+    /// array, however many spans (each submission waits on a fence, and a step may page
+    /// hundreds of regions).
+    fn transfer(&mut self, how: Transfer, arrays: Arrays, spans: &[(u64, u64, u64)]) -> Result<()> {
         if spans.is_empty() {
             return Ok(());
         }
-        let mut buffers = vec![&self.params];
+        let mut buffers = vec![(0, &self.params)];
         if let Some((m, v)) = &self.moments {
-            buffers.extend([m, v]);
+            buffers.extend([(1, m), (2, v)]);
         }
-        let n = self.store.n;
-        for (i, buffer) in buffers.into_iter().enumerate() {
+        buffers.retain(|&(i, _)| match arrays {
+            Arrays::All => true,
+            Arrays::Params => i == 0,
+            Arrays::Moments => i > 0,
+        });
+        let arena: Vec<(u64, u64)> = (spans.iter())
+            .map(|&(_, offset, len)| (offset * 4, len * 4))
+            .collect();
+        let store = &mut self.store;
+        for (i, buffer) in buffers {
+            let at = |k: usize, within: u64| spans[k].0 * 4 + within;
             match how {
-                Transfer::Load => {
-                    let array = self.store.array(i);
-                    let parts: Vec<(u64, &[f32])> = (spans.iter())
-                        .map(|&(at, offset, len)| {
-                            (offset * 4, &array[at as usize..(at + len) as usize])
-                        })
-                        .collect();
-                    self.ctx.upload_parts(buffer, &parts)?;
-                }
-                Transfer::WriteBack => {
-                    // Disjoint slices of the store, cut in store order.
-                    let mut order: Vec<&(u64, u64, u64)> = spans.iter().collect();
-                    order.sort_unstable_by_key(|s| s.0);
-                    let mut rest = self.store.array_mut(i);
-                    let mut cut = 0;
-                    let mut parts: Vec<(u64, &mut [f32])> = Vec::with_capacity(order.len());
-                    for &(at, offset, len) in order {
-                        assert!(at >= cut, "write-back spans overlap in the store");
-                        let tail = std::mem::take(&mut rest)
-                            .split_at_mut((at - cut) as usize)
-                            .1;
-                        let (piece, tail) = tail.split_at_mut(len as usize);
-                        parts.push((offset * 4, piece));
-                        rest = tail;
-                        cut = at + len;
-                    }
-                    self.ctx.readback_parts(buffer, &mut parts)?;
-                }
-            }
-            for &(at, _, len) in spans {
-                self.store
-                    .release((i * n + at as usize) * 4, len as usize * 4);
+                Transfer::Load => self.ctx.upload_with(buffer, &arena, |k, within, out| {
+                    store.read_at(i, at(k, within), out)
+                })?,
+                Transfer::WriteBack => self.ctx.readback_with(buffer, &arena, |k, within, b| {
+                    store.write_at(i, at(k, within), b)
+                })?,
             }
         }
         Ok(())
     }
 
-    /// Writes every resident region (and the shared MLP) back to the store, keeping them
-    /// resident.
+    /// Writes every resident region that has changed (and the shared MLP) back to the store,
+    /// keeping them resident.
     fn write_back(&mut self) -> Result<()> {
-        let resident: Vec<_> = self.residency.resident().collect();
-        let mut spans = self.spans(&resident);
+        let changed = self.residency.clean();
+        let mut spans = self.spans(&changed);
         if !self.config.mlp_per_region {
             let (full, arena) = (self.full, self.arena);
             spans.push((
@@ -737,7 +817,7 @@ impl Resident {
                 full.mlp_size as u64,
             ));
         }
-        self.transfer(Transfer::WriteBack, &spans)
+        self.transfer(Transfer::WriteBack, Arrays::All, &spans)
     }
 
     /// The whole field as it stands, with Adam's moments at step `step` when training.
@@ -810,6 +890,15 @@ impl Resident {
 enum Transfer {
     Load,
     WriteBack,
+}
+
+/// Which of the store's arrays a transfer copies: the parameters and, when training, Adam's
+/// moments.
+#[derive(Clone, Copy)]
+enum Arrays {
+    All,
+    Params,
+    Moments,
 }
 
 #[cfg(test)]
@@ -906,6 +995,38 @@ mod tests {
         assert!(spans.iter().all(|s| s.1 <= 48));
         // Resident regions cost nothing.
         assert!(r.admit(&[3, 2, 0]).unwrap().is_empty());
+    }
+
+    #[test]
+    fn only_changed_regions_are_written_back_and_moments_come_once() {
+        // Three regions of 16 floats in an arena of two.
+        let mut r = Residency::new(vec![16; 3], 32, 3);
+        let dirty = |moves: &[Move]| -> Vec<(u32, bool)> {
+            (moves.iter())
+                .filter_map(|m| match *m {
+                    Move::Evict { region, dirty, .. } => Some((region, dirty)),
+                    Move::Load { .. } => None,
+                })
+                .collect()
+        };
+        r.admit(&[0, 1]).unwrap();
+        // 0 is trained (its moments come now, once), 1 only evaluated.
+        let need: Vec<u32> = r.train(&[0, 0]).iter().map(|n| n.0).collect();
+        assert_eq!(need, vec![0]);
+        assert!(r.train(&[0]).is_empty(), "its moments are already there");
+        // 1 leaves clean (nothing to copy back), then 0 leaves changed.
+        assert_eq!(dirty(&r.admit(&[0, 2]).unwrap()), vec![(1, false)]);
+        assert_eq!(dirty(&r.admit(&[2, 1]).unwrap()), vec![(0, true)]);
+        // A write-back of everything leaves every region clean and resident.
+        r.train(&[2]);
+        let cleaned: Vec<u32> = r.clean().iter().map(|c| c.0).collect();
+        assert_eq!(cleaned, vec![2]);
+        assert!(r.clean().is_empty());
+        // Whichever of 1 and 2 (used at the same tick) makes room, it leaves clean.
+        let left = dirty(&r.admit(&[0]).unwrap());
+        assert!(left.len() == 1 && !left[0].1, "{left:?}");
+        // A region that comes back has lost its moments with its place.
+        assert_eq!(r.train(&[0]).len(), 1);
     }
 
     #[test]

@@ -231,7 +231,7 @@ impl Trainer {
                 "target colours (or colour gradients) contain NaN or infinity".into(),
             ));
         }
-        let slots = self.field.admit(batch.region)?;
+        let slots = self.field.admit(batch.region, true)?;
         let groups = if self.config.mlp_per_region {
             let mut covered = 0usize;
             for &(r, first, count) in batch.ranges {
@@ -431,7 +431,7 @@ impl Trainer {
             )?;
             self.fwd = Some((pipe, rgb));
         }
-        let slots = self.field.admit(region)?;
+        let slots = self.field.admit(region, false)?;
         let (pipe, rgb) = self.fwd.as_ref().expect("built above");
         self.ctx.upload(&self.uv, 0, uv)?;
         self.ctx.upload(&self.region, 0, &slots)?;

@@ -282,46 +282,56 @@ impl Context {
         buffer: &Buffer,
         parts: &[(u64, &[T])],
     ) -> Result<()> {
-        buffer.check_context(self)?;
-        let parts: Vec<(u64, &[u8])> = parts
-            .iter()
-            .map(|&(offset, data)| (offset, bytemuck::cast_slice(data)))
+        let spans: Vec<(u64, u64)> = (parts.iter())
+            .map(|&(offset, data)| (offset, std::mem::size_of_val(data) as u64))
             .collect();
-        for &(offset, bytes) in &parts {
-            buffer.check_range(offset, bytes.len() as u64)?;
+        self.upload_with(buffer, &spans, |part, within, out| {
+            let bytes: &[u8] = bytemuck::cast_slice(parts[part].1);
+            out.copy_from_slice(&bytes[within as usize..within as usize + out.len()]);
+            Ok(())
+        })
+    }
+
+    /// Fills each `(offset, bytes)` span of `buffer` through `fill(span, within, out)`, which
+    /// writes `out`, the bytes from `within` on of that span: straight into the buffer's
+    /// mapping where it is host-visible (a span in one piece), else into staging pieces that
+    /// as few submissions as the bounded staging buffer allows then copy over. A caller that
+    /// reads its data from a file reads it straight into the device's memory.
+    pub fn upload_with(
+        self: &Arc<Self>,
+        buffer: &Buffer,
+        spans: &[(u64, u64)],
+        mut fill: impl FnMut(usize, u64, &mut [u8]) -> Result<()>,
+    ) -> Result<()> {
+        buffer.check_context(self)?;
+        for &(offset, len) in spans {
+            buffer.check_range(offset, len)?;
         }
         if let Some(ptr) = buffer.mapped() {
-            for (offset, bytes) in parts {
+            for (i, &(offset, len)) in spans.iter().enumerate() {
                 // SAFETY: the range was checked and no submission is in flight (submit waits).
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        bytes.as_ptr(),
-                        ptr.add(offset as usize),
-                        bytes.len(),
-                    )
+                let out = unsafe {
+                    std::slice::from_raw_parts_mut(ptr.add(offset as usize), len as usize)
                 };
+                fill(i, 0, out)?;
             }
             return Ok(());
         }
-        let lens: Vec<u64> = parts.iter().map(|(_, b)| b.len() as u64).collect();
+        let lens: Vec<u64> = spans.iter().map(|&(_, len)| len).collect();
         let Some(st) = self.staging(&lens, "upload staging", BufferDesc::staging)? else {
             return Ok(());
         };
         for batch in &st.batches {
             for p in batch {
-                let piece = &parts[p.part].1[p.within as usize..(p.within + p.len) as usize];
                 // SAFETY: the piece fits the staging buffer, which is idle between submissions.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        piece.as_ptr(),
-                        st.ptr.add(p.staged as usize),
-                        piece.len(),
-                    )
+                let out = unsafe {
+                    std::slice::from_raw_parts_mut(st.ptr.add(p.staged as usize), p.len as usize)
                 };
+                fill(p.part, p.within, out)?;
             }
             self.submit(|rec| {
                 for p in batch {
-                    let at = parts[p.part].0 + p.within;
+                    let at = spans[p.part].0 + p.within;
                     rec.copy_buffer(&st.buffer, p.staged, buffer, at, p.len)?;
                 }
                 Ok(())
@@ -373,50 +383,57 @@ impl Context {
         buffer: &Buffer,
         parts: &mut [(u64, &mut [T])],
     ) -> Result<()> {
-        buffer.check_context(self)?;
-        let mut parts: Vec<(u64, &mut [u8])> = parts
-            .iter_mut()
-            .map(|(offset, out)| (*offset, bytemuck::cast_slice_mut(out)))
+        let spans: Vec<(u64, u64)> = (parts.iter())
+            .map(|(offset, out)| (*offset, std::mem::size_of_val(*out) as u64))
             .collect();
-        for (offset, bytes) in &parts {
-            buffer.check_range(*offset, bytes.len() as u64)?;
+        self.readback_with(buffer, &spans, |part, within, bytes| {
+            let out: &mut [u8] = bytemuck::cast_slice_mut(&mut *parts[part].1);
+            out[within as usize..within as usize + bytes.len()].copy_from_slice(bytes);
+            Ok(())
+        })
+    }
+
+    /// Hands each `(offset, bytes)` span of `buffer` to `take(span, within, bytes)`, the bytes
+    /// from `within` on of that span: straight from the buffer's mapping where it is
+    /// host-visible, else from staging pieces, as [`Context::upload_with`] fills them.
+    pub fn readback_with(
+        self: &Arc<Self>,
+        buffer: &Buffer,
+        spans: &[(u64, u64)],
+        mut take: impl FnMut(usize, u64, &[u8]) -> Result<()>,
+    ) -> Result<()> {
+        buffer.check_context(self)?;
+        for &(offset, len) in spans {
+            buffer.check_range(offset, len)?;
         }
         if let Some(ptr) = buffer.mapped() {
-            for (offset, bytes) in parts {
+            for (i, &(offset, len)) in spans.iter().enumerate() {
                 // SAFETY: the range was checked; submissions end with a host-read barrier and
                 // wait.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        ptr.add(offset as usize),
-                        bytes.as_mut_ptr(),
-                        bytes.len(),
-                    )
-                };
+                let bytes =
+                    unsafe { std::slice::from_raw_parts(ptr.add(offset as usize), len as usize) };
+                take(i, 0, bytes)?;
             }
             return Ok(());
         }
-        let lens: Vec<u64> = parts.iter().map(|(_, b)| b.len() as u64).collect();
+        let lens: Vec<u64> = spans.iter().map(|&(_, len)| len).collect();
         let Some(st) = self.staging(&lens, "readback staging", BufferDesc::readback)? else {
             return Ok(());
         };
         for batch in &st.batches {
             self.submit(|rec| {
                 for p in batch {
-                    let at = parts[p.part].0 + p.within;
+                    let at = spans[p.part].0 + p.within;
                     rec.copy_buffer(buffer, at, &st.buffer, p.staged, p.len)?;
                 }
                 Ok(())
             })?;
             for p in batch {
-                let out = &mut parts[p.part].1[p.within as usize..(p.within + p.len) as usize];
                 // SAFETY: the copy into the staging buffer completed; the piece fits it.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        st.ptr.add(p.staged as usize),
-                        out.as_mut_ptr(),
-                        out.len(),
-                    )
+                let bytes = unsafe {
+                    std::slice::from_raw_parts(st.ptr.add(p.staged as usize), p.len as usize)
                 };
+                take(p.part, p.within, bytes)?;
             }
         }
         Ok(())

@@ -452,8 +452,9 @@ fn samples_on(n: usize, seed: u64, a: u32, b: u32) -> Samples {
     s
 }
 
-/// A field larger than its binding limit trains through evictions and reloads and ends where
-/// an unpaged trainer does on the same batches, with shared and with per-region MLPs.
+/// A field larger than its binding limit trains through evictions and reloads (of regions
+/// evaluated first, without their moments, and trained after) and ends where an unpaged
+/// trainer does on the same batches, with shared and with per-region MLPs.
 #[test]
 fn paged_field_trains_like_an_unpaged_one() {
     let ctx = gpu();
@@ -477,6 +478,10 @@ fn paged_field_trains_like_an_unpaged_one() {
             let s = samples_on(64, 60 + step as u64, a, b);
             paged.step(&batch(&s)).unwrap();
             whole.step(&batch(&s)).unwrap();
+            // An evaluation between steps brings other regions in without their moments and
+            // pushes trained ones out; later steps train some of those.
+            let e = samples_on(64, 80 + step as u64, (a + 2) % 6, (b + 3) % 6);
+            paged.forward(&e.uv, &e.region).unwrap();
         }
         // A checkpoint written straight from the store (no download) holds the same field.
         let checkpoint = dir.path().join("checkpoint.field");
