@@ -1,9 +1,10 @@
 //! `stylecity style2d`: classic neural style transfer on one image. The pixels themselves,
 //! initialised from the content image, are optimised with Adam under the VGG-19 content and
-//! mean/std style losses: the loss network end to end, without any texture field. With the
-//! content's labels (`--labels`, e.g. a stylize run's `previews/labels_NN.png`) the local
-//! semantic term joins, against the style's labels as `stylize` takes them, and the summary
-//! gives `eval`'s per-class colour distances: a fast testbed for what moves the colours.
+//! style losses (mean/std, or Gram for the global term): the loss network end to end, without
+//! any texture field. With the content's labels (`--labels`, e.g. a stylize run's
+//! `previews/labels_NN.png`) the local semantic term joins, against the style's labels as
+//! `stylize` takes them, and the summary gives `eval`'s per-class colour distances: a fast
+//! testbed for what moves the colours.
 
 use std::path::{Path, PathBuf};
 
@@ -65,8 +66,9 @@ pub struct Style2dArgs {
     /// λ_col, the colour term's weight: per class with --labels, over the image without (0: off).
     #[arg(long = "colour-weight", default_value_t = COLOUR_WEIGHT)]
     colour_weight: f32,
-    /// What the style terms match: the channels' mean and std (the paper's), or their Gram
-    /// matrices (Gatys et al.), which also match how channels co-occur: brush strokes.
+    /// What the global style term matches: the channels' mean and std (the paper's), or their
+    /// Gram matrices (Gatys et al.), which also match how channels co-occur: brush strokes.
+    /// The semantic and colour terms (with --labels) match mean/std either way.
     #[arg(long = "style-statistic", value_enum, default_value_t = Statistic::MeanStd)]
     style_statistic: Statistic,
     /// VGG-19 weights file (default: the cache `stylecity weights fetch` fills).

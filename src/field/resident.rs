@@ -284,16 +284,21 @@ impl Residency {
         need
     }
 
-    /// Every dirty resident region with its slot and arena offset, now marked clean: the
-    /// caller writes them back and they stay resident.
-    pub(super) fn clean(&mut self) -> Vec<(u32, u32, u64)> {
-        (self.placed.iter_mut().enumerate())
-            .filter_map(|(r, p)| p.as_mut().filter(|p| p.dirty).map(|p| (r, p)))
-            .map(|(r, p)| {
-                p.dirty = false;
-                (r as u32, p.slot, p.offset)
-            })
+    /// Every dirty resident region with its slot and arena offset: what a write-back that
+    /// keeps them resident copies, before [`Residency::clean`].
+    pub(super) fn dirty(&self) -> Vec<(u32, u32, u64)> {
+        (self.placed.iter().enumerate())
+            .filter_map(|(r, p)| p.filter(|p| p.dirty).map(|p| (r as u32, p.slot, p.offset)))
             .collect()
+    }
+
+    /// Marks every resident region clean, once their write-back has succeeded (a failed one
+    /// leaves them dirty, so that nothing is evicted unwritten).
+    pub(super) fn clean(&mut self) {
+        self.placed
+            .iter_mut()
+            .flatten()
+            .for_each(|p| p.dirty = false);
     }
 
     /// The resident region used longest ago, outside the batch being admitted.
@@ -436,10 +441,10 @@ impl Store {
     }
 
     /// Fills `out` from array `i`'s bytes from `at` on. Where a file backs the store it is
-    /// read directly, not through the map: paging a region in through the map would fault
-    /// every page into the process and need them dropped again, a large part of a step that
-    /// pages hundreds of regions (README, "Benchmarks"). Linux keeps the two coherent: the map
-    /// and the file share the page cache.
+    /// read directly, not through the map: paging through the map faulted every page into the
+    /// process (and dirtied it page by page on the way back), which `perf` put at most of the
+    /// kernel's 17 % of a step that pages hundreds of regions (README, "Benchmarks"). Linux
+    /// keeps the two coherent: the map and the file share the page cache.
     fn read_at(&self, i: usize, at: u64, out: &mut [u8]) -> Result<()> {
         let start = (i * self.n * 4) as u64 + at;
         match &self.file {
@@ -807,7 +812,7 @@ impl Resident {
     /// Writes every resident region that has changed (and the shared MLP) back to the store,
     /// keeping them resident.
     fn write_back(&mut self) -> Result<()> {
-        let changed = self.residency.clean();
+        let changed = self.residency.dirty();
         let mut spans = self.spans(&changed);
         if !self.config.mlp_per_region {
             let (full, arena) = (self.full, self.arena);
@@ -817,7 +822,9 @@ impl Resident {
                 full.mlp_size as u64,
             ));
         }
-        self.transfer(Transfer::WriteBack, Arrays::All, &spans)
+        self.transfer(Transfer::WriteBack, Arrays::All, &spans)?;
+        self.residency.clean();
+        Ok(())
     }
 
     /// The whole field as it stands, with Adam's moments at step `step` when training.
@@ -1019,9 +1026,10 @@ mod tests {
         assert_eq!(dirty(&r.admit(&[2, 1]).unwrap()), vec![(0, true)]);
         // A write-back of everything leaves every region clean and resident.
         r.train(&[2]);
-        let cleaned: Vec<u32> = r.clean().iter().map(|c| c.0).collect();
-        assert_eq!(cleaned, vec![2]);
-        assert!(r.clean().is_empty());
+        let changed: Vec<u32> = r.dirty().iter().map(|c| c.0).collect();
+        assert_eq!(changed, vec![2]);
+        r.clean();
+        assert!(r.dirty().is_empty());
         // Whichever of 1 and 2 (used at the same tick) makes room, it leaves clean.
         let left = dirty(&r.admit(&[0]).unwrap());
         assert!(left.len() == 1 && !left[0].1, "{left:?}");

@@ -384,6 +384,7 @@ impl EditTerm {
             return Ok(0.0);
         }
         let k = k(&kept)?;
+        assert_eq!(k.len(), kept.len(), "one target a kept sample");
         let n = kept.len() as f32;
         let mut loss = 0.0;
         for (&i, k) in kept.iter().zip(&k) {
@@ -399,9 +400,11 @@ impl EditTerm {
 /// the original texture. A bake adds `d`·(original − distilled field) to the stylized field
 /// (`--bake-detail` d, [`crate::bake::source`]), so for the baked texel to be the original the
 /// field must stay at `(1 − d)·original + d·distilled` there: the distilled field itself at the
-/// default d = 1. Held to the original instead, the field would go on learning the detail that
-/// distillation left out, and the bake would add that detail a second time, a change outside
-/// the edit (README, "Editing one view").
+/// default d = 1. (The bake clamps to \[0, 1\] and adds the detail inside charts, so near a
+/// chart's edge or a clipped colour it gives the original back only nearly.) Held to the
+/// original instead, the field would go on learning the detail that distillation left out, and
+/// the bake would add that detail a second time, a change outside the edit (README, "Editing
+/// one view").
 pub(super) struct KeepTarget {
     /// The distilled field, when the bake adds the original's detail.
     distilled: Option<Evaluator>,

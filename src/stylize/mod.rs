@@ -882,14 +882,15 @@ fn run(
         // An edit's keep term reads the distilled field beside the trainer, with a quarter of
         // the budget on top of the trainer's: a region that trains within the whole of it, with
         // its gradients and moments (four floats a parameter), evaluates within a quarter.
-        let distilled = (
-            dirs.distilled(),
-            Paging {
-                gpu_budget: cfg.gpu_budget / 4,
-                store: Some(dirs.distilled_pages()),
-                ..paging(cfg, &dirs)
-            },
-        );
+        let distilled = match edit.filter(|_| cfg.bakes_detail()) {
+            Some(_) => Some(distilled_field(&dirs)?),
+            None => None,
+        };
+        let distilled_paging = Paging {
+            gpu_budget: cfg.gpu_budget / 4,
+            store: Some(dirs.distilled_pages()),
+            ..paging(cfg, &dirs)
+        };
         let inputs = optimise::StyleInputs {
             ctx,
             weights,
@@ -901,7 +902,7 @@ fn run(
             paging: &paging(cfg, &dirs),
             seams: &seams,
             edit,
-            distilled: (cfg.bakes_detail()).then_some((&distilled.0, &distilled.1)),
+            distilled: distilled.as_deref().map(|d| (d, &distilled_paging)),
             stored_bank: job.part.map(|p| p.bank),
             stored_targets: job.part.map(|p| p.targets),
         };
@@ -1214,14 +1215,7 @@ fn bake_source<'a>(
     if !cfg.bakes_detail() {
         return Ok(BakeSource::new(styled, None));
     }
-    let distilled = dirs.distilled();
-    if !distilled.is_file() {
-        return Err(Error::InvalidInput(format!(
-            "{} is missing (was it removed?), so the bake has no distilled field to measure the \
-             original's detail against: start the run afresh",
-            distilled.display()
-        )));
-    }
+    let distilled = distilled_field(dirs)?;
     drop(styled);
     let half = Paging {
         gpu_budget: cfg.gpu_budget / 2,
@@ -1243,6 +1237,20 @@ fn bake_source<'a>(
         weight: cfg.bake_detail,
     };
     Ok(BakeSource::new(styled, Some(detail)))
+}
+
+/// The distilled field a run that bakes the original's detail keeps, refused with what to do
+/// when it has gone.
+fn distilled_field(dirs: &OutDir) -> Result<PathBuf> {
+    let distilled = dirs.distilled();
+    if !distilled.is_file() {
+        return Err(Error::InvalidInput(format!(
+            "{} is missing (was it removed?), so there is no distilled field to measure the \
+             original's detail against: start the run afresh",
+            distilled.display()
+        )));
+    }
+    Ok(distilled)
 }
 
 /// Means of the first and the last five values (single steps are noisy), or of the first and
