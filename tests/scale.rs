@@ -1,6 +1,8 @@
 //! Real scenes without a GPU: a tileset that mixes textured and untextured glbs opens in every
 //! command, its untextured meshes skipped and counted; grids are sized from each texture.
 
+#[path = "support/cli.rs"]
+mod cli;
 mod scenes;
 
 use std::process::Command;
@@ -9,20 +11,11 @@ use stylecity::field::{FieldConfig, RegionGrid};
 use stylecity::scene::RenderScene;
 use stylecity_tiles::Scene;
 
+use cli::stdout_of;
 use scenes::{mixed_tileset, BOX_TRIANGLES};
 
 fn stylecity() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stylecity"))
-}
-
-fn stdout_of(cmd: &mut Command) -> String {
-    let run = cmd.output().expect("run stylecity");
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    String::from_utf8_lossy(&run.stdout).into_owned()
 }
 
 #[test]
@@ -64,19 +57,27 @@ fn mixed_tileset_opens_with_untextured_meshes_skipped() {
 fn plan_and_tiles_info_read_the_mixed_tileset() {
     let dir = tempfile::tempdir().unwrap();
     let set = mixed_tileset(dir.path());
-    let line = stdout_of(
-        stylecity()
-            .args(["plan", "--scene"])
-            .arg(&set)
-            .arg("--out")
-            .arg(dir.path().join("views.json"))
-            .args(["--pivots", "3", "--regions", "2", "--levels", "2"])
-            .args(["--views-per-level", "6,8", "--no-coverage"]),
-    );
+    let (set, views) = (set.to_str().unwrap(), dir.path().join("views.json"));
+    let line = stdout_of(&[
+        "plan",
+        "--scene",
+        set,
+        "--out",
+        views.to_str().unwrap(),
+        "--pivots",
+        "3",
+        "--regions",
+        "2",
+        "--levels",
+        "2",
+        "--views-per-level",
+        "6,8",
+        "--no-coverage",
+    ]);
     assert!(line.contains("skipped_meshes=1"), "{line}");
     assert!(line.contains("regions=2"), "{line}");
 
-    let line = stdout_of(stylecity().args(["tiles", "info"]).arg(&set));
+    let line = stdout_of(&["tiles", "info", set]);
     assert!(
         line.contains(&format!("untextured_triangles={BOX_TRIANGLES}")),
         "{line}"
@@ -134,13 +135,11 @@ fn stylize_and_field_fit_have_the_flags_their_errors_name() {
         ),
         ("field", &["--grid-levels", "--log2-table"][..]),
     ] {
-        let mut c = stylecity();
-        if cmd == "field" {
-            c.args(["field", "fit", "--help"]);
+        let help = if cmd == "field" {
+            stdout_of(&["field", "fit", "--help"])
         } else {
-            c.args([cmd, "--help"]);
-        }
-        let help = stdout_of(&mut c);
+            stdout_of(&[cmd, "--help"])
+        };
         for f in flags {
             assert!(help.contains(f), "{cmd} --help lacks {f}:\n{help}");
         }
@@ -202,7 +201,7 @@ fn a_corrupt_ktx2_texture_is_a_clear_error() {
         .join("tiles/tests/fixtures/basisu/milk_etc1s.ktx2");
     let ktx2 = std::fs::read(fixture).unwrap();
     let good = ktx2_quad(dir.path(), "good", &ktx2);
-    let line = stdout_of(stylecity().args(["tiles", "info"]).arg(&good));
+    let line = stdout_of(&["tiles", "info", good.to_str().unwrap()]);
     // The fixture is 64×48.
     assert!(line.contains("texels=3072"), "{line}");
     let bad = ktx2_quad(dir.path(), "bad", &ktx2[..ktx2.len() / 2]);
