@@ -705,8 +705,8 @@ impl Resident {
 
     /// Makes `regions` resident (writing back what makes room and has changed) and returns
     /// each one's slot; with `train`, their moments too, and they count as changed from now.
-    /// A region evaluated and evicted again, the most of a wide view's regions in a large
-    /// scene, so costs one copy of its parameters and none back.
+    /// A region evaluated and evicted again, as most of a wide view's regions in a large scene
+    /// are, so costs one copy of its parameters and none back.
     pub(super) fn admit(&mut self, regions: &[u32], train: bool) -> Result<Vec<u32>> {
         let moves = self.residency.admit(regions)?;
         // Write-backs first, as one batch: a load may reuse an evicted region's space.
