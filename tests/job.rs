@@ -605,7 +605,16 @@ fn job_plan_checks_its_arguments_before_the_device() {
     let with_text = ["--shards", "2", "--text"];
     let not_clip_args = [&with_text[..], &[PROMPT, "--clip-weights", not_clip]].concat();
     let long_prompt_args = [&with_text[..], &[&long_prompt, "--clip-weights", clip]].concat();
-    let cases: [(&str, &str, &Path, &[&str], &str); 10] = [
+    // The shard count is checked before the prompt's weights are read.
+    let too_many_with_text = [
+        "--shards",
+        "5",
+        "--text",
+        PROMPT,
+        "--clip-weights",
+        not_clip,
+    ];
+    let cases: [(&str, &str, &Path, &[&str], &str); 11] = [
         (
             missing.to_str().unwrap(),
             style,
@@ -621,6 +630,7 @@ fn job_plan_checks_its_arguments_before_the_device() {
             "style image",
         ),
         (scene, style, &fresh, &["--shards", "5"], "--shards 5"),
+        (scene, style, &fresh, &too_many_with_text, "--shards 5"),
         (
             scene,
             style,

@@ -101,28 +101,29 @@ fn plan(global: &Global, a: &PlanArgs) -> anyhow::Result<()> {
         _ => anyhow::bail!("give --shards N or --shard-texels T"),
     };
     let started = std::time::Instant::now();
-    let mut cfg = a.settings.config();
-    let mut settings = serde_json::to_value(&a.settings)?;
-    // The prompt's weights are read and checked here, before the device, and recorded for the
-    // shards, which read them again (they steer every step).
-    if let Some((guidance, path)) = a.settings.text.guidance("--text")? {
-        settings["text"] = serde_json::to_value(a.settings.text.planned(&guidance, &path)?)?;
-        cfg.text = Some(guidance);
-    }
+    // The plan needs no text guidance: the shards steer their steps with it.
+    let cfg = a.settings.config();
     let inputs = PlanInputs {
         scene: &a.scene,
         style: &a.style,
         out: &a.out,
         cfg: &cfg,
-        settings,
         sharding,
         ring: a.ring,
     };
-    // Every argument is checked before the device opens: a typo fails at once, on any node.
+    // Every argument is checked before the device opens: a typo fails at once, on any node,
+    // and before the prompt's weights, hundreds of MiB, are read.
     let prepared = job::prepare(&inputs)?;
+    let mut settings = serde_json::to_value(&a.settings)?;
+    // The prompt's weights are read and checked here, before the device, and recorded for the
+    // shards, which read them again (they steer every step).
+    if let Some((guidance, path)) = a.settings.text.guidance("--text")? {
+        guidance.validate()?;
+        settings["text"] = serde_json::to_value(a.settings.text.planned(&guidance, &path)?)?;
+    }
     let ctx = global.context()?;
     let weights = weights_or_fetch()?;
-    let m = job::plan(&ctx, &weights, prepared)?;
+    let m = job::plan(&ctx, &weights, prepared, settings)?;
     let mut f = Map::new();
     f.insert("shards".into(), json!(m.shards.len()));
     f.insert("regions".into(), json!(m.regions.len()));

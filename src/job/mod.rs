@@ -274,8 +274,6 @@ pub struct PlanInputs<'a> {
     pub out: &'a Path,
     /// The stylize settings every shard runs with.
     pub cfg: &'a StylizeConfig,
-    /// The settings as the command line took them, stored for the shards.
-    pub settings: serde_json::Value,
     /// How many shards to cut the scene's regions into.
     pub sharding: Sharding,
     /// How far, in scene units, a region may be from a shard's own to join its ring; 0 takes
@@ -373,10 +371,16 @@ pub fn prepare<'a>(inputs: &'a PlanInputs<'a>) -> Result<Prepared<'a>> {
     })
 }
 
-/// Plans a job: shards, and what they share, into the job folder. The device and the weights
+/// Plans a job: shards, and what they share, into the job folder, with `settings` (the stylize
+/// settings as the command line took them) stored for the shards. The device and the weights
 /// make the style patch bank's descriptors (one VGG-19 pass over the style image) and the
 /// style statistics of its patches (one pass each), once for all shards.
-pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, prepared: Prepared<'_>) -> Result<Manifest> {
+pub fn plan(
+    ctx: &Arc<Context>,
+    weights: &VggWeights,
+    prepared: Prepared<'_>,
+    settings: serde_json::Value,
+) -> Result<Manifest> {
     let Prepared {
         inputs,
         scene_path,
@@ -453,7 +457,7 @@ pub fn plan(ctx: &Arc<Context>, weights: &VggWeights, prepared: Prepared<'_>) ->
     let manifest = Manifest {
         version: VERSION,
         scene: scene_path,
-        settings: inputs.settings.clone(),
+        settings,
         style: style_name,
         style_labels: labels_name,
         views: views_name,

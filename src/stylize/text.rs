@@ -76,7 +76,7 @@ impl TextGuidance {
 
     /// Errors unless the weight is usable, both prompts tokenize and the weights take CLIP's
     /// context: checked before any work.
-    pub(super) fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<()> {
         if !self.weight.is_finite() || self.weight < 0.0 {
             return Err(Error::InvalidInput(
                 "--text-weight must be a finite non-negative number".into(),
