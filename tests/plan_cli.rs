@@ -4,6 +4,9 @@ use std::process::Command;
 
 use stylecity::render::ViewPlan;
 
+#[path = "support/cli.rs"]
+mod cli;
+
 fn stylecity() -> Command {
     Command::new(env!("CARGO_BIN_EXE_stylecity"))
 }
@@ -16,28 +19,22 @@ fn plan_writes_a_documented_views_file() {
         env!("CARGO_MANIFEST_DIR"),
         "/tiles/tests/fixtures/box_meshopt.glb"
     );
-    let run = stylecity()
-        .args(["plan", "--scene", scene, "--out"])
-        .arg(&out)
-        .args([
-            "--pivots",
-            "3",
-            "--regions",
-            "2",
-            "--levels",
-            "3",
-            "--views-per-level",
-            "6,8,10",
-        ])
-        .arg("--no-coverage")
-        .output()
-        .expect("run stylecity");
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let line = String::from_utf8_lossy(&run.stdout);
+    let line = cli::stdout_of(&[
+        "plan",
+        "--scene",
+        scene,
+        "--out",
+        out.to_str().unwrap(),
+        "--pivots",
+        "3",
+        "--regions",
+        "2",
+        "--levels",
+        "3",
+        "--views-per-level",
+        "6,8,10",
+        "--no-coverage",
+    ]);
     assert!(
         line.contains("views=24") && line.contains("pivot_views=6"),
         "{line}"

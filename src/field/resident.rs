@@ -417,7 +417,7 @@ impl Store {
     fn zeros(n: usize, moments: bool, path: Option<&Path>) -> Result<Self> {
         let arrays = if moments { 3 } else { 1 };
         let bytes = (n * arrays * 4).max(4);
-        let map = match path {
+        let (map, file) = match path {
             Some(path) => {
                 let file = std::fs::OpenOptions::new()
                     .read(true)
@@ -436,7 +436,6 @@ impl Store {
                 (map.map_err(|e| Error::io(Path::new("<anon>"), e))?, None)
             }
         };
-        let (map, file) = map;
         Ok(Store { map, n, file })
     }
 

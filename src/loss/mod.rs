@@ -548,11 +548,8 @@ impl PerceptualLoss {
         }
         let style_taps: Vec<Tap> = style.layers.iter().map(|l| l.tap).collect();
         let want = self.statistics_taps();
-        let kinds = style
-            .layers
-            .iter()
-            .map(|l| (l.kind, stat_at(l.tap, cfg.style)));
-        if style_taps != want || kinds.clone().any(|(got, want)| got != want) {
+        let kind_differs = |l: &StyleLayer| l.kind != stat_at(l.tap, cfg.style);
+        if style_taps != want || style.layers.iter().any(kind_differs) {
             return Err(Error::InvalidInput(format!(
                 "style targets are {:?} statistics of taps {style_taps:?}; this loss uses {:?} of {want:?}",
                 style.layers.first().map(|l| l.kind),

@@ -882,10 +882,9 @@ fn run(
         // An edit's keep term reads the distilled field beside the trainer, with a quarter of
         // the budget on top of the trainer's: a region that trains within the whole of it, with
         // its gradients and moments (four floats a parameter), evaluates within a quarter.
-        let distilled = match edit.filter(|_| cfg.bakes_detail()) {
-            Some(_) => Some(distilled_field(&dirs)?),
-            None => None,
-        };
+        let distilled = (edit.filter(|_| cfg.bakes_detail()))
+            .map(|_| distilled_field(&dirs))
+            .transpose()?;
         let distilled_paging = Paging {
             gpu_budget: cfg.gpu_budget / 4,
             store: Some(dirs.distilled_pages()),
