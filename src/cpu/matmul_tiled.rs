@@ -4,7 +4,8 @@ use crate::gpu::kernels::matmul_tiled::Push;
 
 /// `C[m,n] (+)= op(A)[m,k]·op(B)[k,n]` for the kernel's `push` block, with its `TRANS_A` and
 /// `TRANS_B` specialization constants. Each output sums over k in ascending order, the order the
-/// shader's tiles visit k, so float results agree to rounding.
+/// shader's tiles visit k, so float results agree to rounding; the `LONG_K` build sums chunks of
+/// k in this order and adds the chunks in any order, which agrees within the same tolerance.
 pub fn matmul_tiled(
     a: &[f32],
     b: &[f32],

@@ -153,7 +153,7 @@ impl Trainer {
             &field_specs(&config, &arena),
         )?;
         let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
-        let weight_grad = MatmulTiled::with_tiles(ctx, true, false, 8)?;
+        let weight_grad = MatmulTiled::long_k(ctx, true, false, 8)?;
         let b = batch as u64;
         let in_dim = config.input_dim() as u64;
         let wh = config.width as u64 * config.hidden_layers as u64;

@@ -190,3 +190,74 @@ fn matmul_tiled_batched_matches_cpu() {
         );
     }
 }
+
+/// The long-K build (the field's weight gradients) on every awkward size of each axis, K over
+/// several chunks, each transpose, batched: chunks meet in C by atomics, so a wrong chunk or
+/// batch offset, or a lost chunk, fails. On a device without it, `long_k` is the tiled build.
+#[test]
+fn matmul_long_k_matches_cpu() {
+    use stylecity::cpu::matmul_tiled::matmul_tiled_batched;
+    let ctx = gpu();
+    let long_k = ctx.prefers_shared_loads() && ctx.info().features.float32_atomic_add;
+    let mut shapes = vec![(1, (64, 64, 4099)), (2, (3, 64, 2050)), (3, (13, 33, 1025))];
+    for &s in AWKWARD {
+        shapes.push((1, (s, 9, 1100)));
+        shapes.push((1, (5, s, 1030)));
+        shapes.push((1, (7, 3, s)));
+    }
+    for (ta, tb) in [(true, false), (false, false), (false, true), (true, true)] {
+        let kernel = MatmulTiled::long_k(&ctx, ta, tb, 8).unwrap();
+        let want_kernel = if long_k {
+            "linalg/matmul_tiled.long_k"
+        } else {
+            "linalg/matmul_tiled"
+        };
+        assert_eq!(kernel.kernel(), want_kernel);
+        for (i, &(batch, (m, n, k))) in shapes.iter().enumerate() {
+            let seed = i as u64 * 3 + 100;
+            let a = random_f32(seed, batch * m * k, -1.0, 1.0);
+            let b = random_f32(seed + 1, batch * k * n, -1.0, 1.0);
+            let c0 = random_f32(seed + 2, batch * m * n, -1.0, 1.0);
+            let (ab, bb, cb) = (
+                ctx.buffer_from("a", &a).unwrap(),
+                ctx.buffer_from("b", &b).unwrap(),
+                ctx.buffer_from("c", &c0).unwrap(),
+            );
+            let p = push((m, n, k), true);
+            ctx.submit(|rec| {
+                let bindings = matmul_tiled::Bindings {
+                    a: ab.bind(),
+                    b: bb.bind(),
+                    c: cb.bind(),
+                };
+                kernel.run_batched(rec, &bindings, &p, batch as u32)
+            })
+            .unwrap();
+            let got: Vec<f32> = ctx.readback(&cb, 0, batch * m * n).unwrap();
+            let mut want = c0.clone();
+            matmul_tiled_batched(&a, &b, &mut want, &p, batch, ta, tb);
+            assert_close(
+                &format!("long-K matmul {batch} × {m}x{n}x{k} ta={ta} tb={tb}"),
+                &got,
+                &want,
+                Tol::F32.summing(k),
+            );
+        }
+    }
+    if long_k {
+        // It adds its chunks into C, so a product that overwrites C is refused.
+        let kernel = MatmulTiled::long_k(&ctx, true, false, 8).unwrap();
+        let buf = ctx.buffer_from("m", &[0.0f32; 64]).unwrap();
+        let err = ctx
+            .submit(|rec| {
+                let bindings = matmul_tiled::Bindings {
+                    a: buf.bind(),
+                    b: buf.bind(),
+                    c: buf.bind(),
+                };
+                kernel.run(rec, &bindings, &push((4, 4, 4), false))
+            })
+            .unwrap_err();
+        assert!(err.to_string().contains("only accumulates"), "{err}");
+    }
+}

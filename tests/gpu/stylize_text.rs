@@ -61,8 +61,10 @@ fn text_term_alone_lowers_its_loss() {
     let cfg = StylizeConfig {
         levels: 1,
         epochs_per_level: 12,
-        // No distillation: the term alone moves the field from its initialisation.
+        // No distillation: the term alone moves the field from its initialisation, and there
+        // is no distilled field's detail to bake back.
         init: Init::Random,
+        bake_detail: 0.0,
         style_lr: 0.1,
         previews: 1,
         steps_per_level: None,

@@ -7,8 +7,25 @@ use crate::gpu::{Context, Pipeline, Recorder, Spec};
 /// `glsl/linalg/matmul_tiled.comp`: C (+)= op(A)·op(B) for packed row-major f32 matrices.
 pub struct MatmulTiled {
     pipeline: Pipeline,
-    block: u32,
+    blocking: Blocking,
 }
+
+/// How a build divides C among workgroups.
+enum Blocking {
+    /// `block`×`block` outputs a workgroup, through shared tiles.
+    Tiled { block: u32 },
+    /// The `LONG_K` build: a workgroup is one subgroup of `lanes`, owning [`LONG_K_ROWS`] rows by
+    /// 4 columns a lane over [`LONG_K_CHUNK`] of K.
+    LongK { lanes: u32 },
+}
+
+/// Rows of C a `LONG_K` workgroup owns: each k's A values come from one scalar fetch by each of
+/// this many lanes.
+const LONG_K_ROWS: u32 = 8;
+/// The stretch of K one `LONG_K` workgroup sums: long enough that the float atomics adding the
+/// chunks into C cost little beside the sums, short enough that a 16k-sample batch spreads
+/// over 16 chunks a block of C.
+const LONG_K_CHUNK: u32 = 1024;
 
 impl MatmulTiled {
     /// 16×16 threads with 4×4 outputs each: a 64×64 block of C per workgroup, 8 KiB of shared
@@ -39,8 +56,43 @@ impl MatmulTiled {
         )?;
         Ok(MatmulTiled {
             pipeline,
-            block: threads * 4,
+            blocking: Blocking::Tiled { block: threads * 4 },
         })
+    }
+
+    /// For products with few outputs and a long K that always accumulate, such as weight
+    /// gradients summed over a batch: the `LONG_K` build where the device prefers shared loads
+    /// ([`Context::prefers_shared_loads`]) and has float atomics, else [`MatmulTiled::with_tiles`]
+    /// with `threads`.
+    pub fn long_k(ctx: &Arc<Context>, trans_a: bool, trans_b: bool, threads: u32) -> Result<Self> {
+        let lanes = ctx.info().subgroup_size;
+        if !(ctx.prefers_shared_loads() && ctx.info().features.float32_atomic_add)
+            || lanes < LONG_K_ROWS
+        {
+            return Self::with_tiles(ctx, trans_a, trans_b, threads);
+        }
+        let pipeline = Pipeline::compute(
+            ctx,
+            &kernels::MATMUL_TILED_LONG_K,
+            &[
+                Spec::u32("local_size_x", lanes),
+                Spec::u32("local_size_y", 1),
+                Spec::bool("TRANS_A", trans_a),
+                Spec::bool("TRANS_B", trans_b),
+                Spec::u32("ROWS", LONG_K_ROWS),
+                Spec::u32("KCHUNK", LONG_K_CHUNK),
+            ],
+        )?;
+        Ok(MatmulTiled {
+            pipeline,
+            blocking: Blocking::LongK { lanes },
+        })
+    }
+
+    /// The build this product runs (`linalg/matmul_tiled` or `linalg/matmul_tiled.long_k`; a
+    /// profile shows the part after the folder).
+    pub fn kernel(&self) -> &'static str {
+        self.pipeline.info().name
     }
 
     /// Records `C[m,n] = op(A)[m,k]·op(B)[k,n]`, or `C += …` when `push.accumulate` is 1. Each
@@ -82,11 +134,21 @@ impl MatmulTiled {
                 )));
             }
         }
-        rec.run(
-            &self.pipeline,
-            bindings,
-            push,
-            [n.div_ceil(self.block), m.div_ceil(self.block), batch],
-        )
+        let groups = match self.blocking {
+            Blocking::Tiled { block } => [n.div_ceil(block), m.div_ceil(block), batch],
+            Blocking::LongK { lanes } => {
+                if push.accumulate == 0 {
+                    return Err(Error::InvalidInput(
+                        "the long-K matmul adds its chunks into C, so it only accumulates".into(),
+                    ));
+                }
+                [
+                    n.div_ceil(4 * lanes),
+                    m.div_ceil(LONG_K_ROWS),
+                    batch * k.div_ceil(LONG_K_CHUNK),
+                ]
+            }
+        };
+        rec.run(&self.pipeline, bindings, push, groups)
     }
 }
