@@ -1,6 +1,7 @@
 //! The seam graph on scenes we did not hand-make: the generated tiled city (tiles with their own
 //! textures, baked from the same atlases, so both sides of a tile border show the same texels)
-//! and assimp-testmodels' BoxTextured (a cube whose faces are separate UV charts).
+//! assimp-testmodels' BoxTextured (a cube whose faces are separate UV charts) and the obj2tiles
+//! duck (a photogrammetry-shaped tile set whose Draco tiles were quantized each in its own box).
 
 use std::path::Path;
 
@@ -101,4 +102,42 @@ fn the_box_has_its_cube_edges_as_seams() {
     // Density follows texels: at least one pair per texel along each seam.
     let info = &scene.regions()[0];
     assert!(g.pairs.len() as u32 >= g.edges as u32 * info.width.min(info.height) / 8);
+}
+
+/// The duck's leaf tiles went through Draco at 14 bits, each tile quantized in its own box, so
+/// where two tiles meet their vertices lie up to a quantization step apart, 4-10 times the
+/// first weld's tolerance on this small scene. The second weld joins them: with it off, 32 of
+/// the 455 edges between tiles are found.
+#[test]
+fn the_draco_tiles_of_a_photogrammetry_set_meet_at_seams() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tiles/tests/fixtures/obj2tiles/duck");
+    let scene = RenderScene::open(&path.join("tileset.json")).unwrap();
+    let first_only = SeamConfig {
+        boundary_weld: 0.0,
+        ..SeamConfig::default()
+    };
+    let before = SeamGraph::build(&scene, &first_only);
+    let g = SeamGraph::build(&scene, &SeamConfig::default());
+    assert!(before.region_edges < 50, "{}", before.region_edges);
+    assert!(
+        g.region_edges >= 400,
+        "{} tile-border edges",
+        g.region_edges
+    );
+    // Across the borders both sides show the same duck, up to ETC1S: pairs matched at random
+    // do not.
+    let colours = side_colours(&scene, &g);
+    let across: Vec<[[f32; 3]; 2]> = (g.pairs.iter().zip(&colours))
+        .filter(|(p, _)| p.a.region != p.b.region)
+        .map(|(_, &c)| c)
+        .collect();
+    assert!(across.len() > 5000, "{} pairs across tiles", across.len());
+    let matched = seam_delta(across.iter().copied());
+    let shuffled = seam_delta(
+        (0..across.len()).map(|i| [across[i][0], across[(i * 7919 + 13) % across.len()][1]]),
+    );
+    assert!(
+        matched < 0.1 * shuffled,
+        "seam_delta across tile borders {matched:.2}, of shuffled pairs {shuffled:.2}"
+    );
 }

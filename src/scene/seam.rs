@@ -11,6 +11,15 @@
 //!   1e-5: 2 mm on a 200 m city, far below any texel, far above f32 rounding of coordinates
 //!   that are scene-local) are one vertex. Each position joins the first earlier one within the
 //!   tolerance, looked up in the 27 grid cells around it.
+//! - **Welding where tiles meet.** Tiles whose positions were quantized each in its own box
+//!   (Draco, `KHR_mesh_quantization`) meet up to a quantization step apart: about 1.7 / 2^bits
+//!   of the tile's size, far more than the weld tolerance on a small scene. So the open
+//!   boundaries (edges of one triangle) are welded again, across chunks only: each boundary
+//!   vertex joins the nearest boundary vertex of another chunk within `boundary_weld` × the
+//!   larger chunk's bounding-box diagonal (default 2e-3: positions of 10 bits and more; Draco's
+//!   encoder defaults to 11, glTF-Transform's to 14). On the obj2tiles duck (Draco at 14 bits,
+//!   `tiles/tests/fixtures/obj2tiles/duck`) the first weld alone finds 32 of its 455 seam
+//!   edges between tiles.
 //! - **Seam edges.** A 3D edge (a pair of welded vertices) used by triangles whose UVs across it
 //!   differ: another region, or UVs that are not the same texels (a repeating wrap's whole-tile
 //!   shift is the same texels). Edges must be shared whole: a T-junction (one side's edge split
@@ -36,6 +45,9 @@ pub struct SeamConfig {
     /// The most pairs one edge gives (a sliver mapped across a whole texture must not flood
     /// the graph).
     pub max_per_edge: u32,
+    /// Weld tolerance of open-boundary vertices of different chunks, relative to the larger
+    /// chunk's bounding-box diagonal (see the module notes).
+    pub boundary_weld: f32,
 }
 
 impl Default for SeamConfig {
@@ -44,6 +56,7 @@ impl Default for SeamConfig {
             weld: 1e-5,
             samples_per_texel: 1.0,
             max_per_edge: 1024,
+            boundary_weld: 2e-3,
         }
     }
 }
@@ -88,7 +101,125 @@ pub struct SeamGraph {
 #[derive(Clone, Copy)]
 struct EdgeSide {
     region: u32,
+    chunk: u32,
     uv: [[f32; 2]; 2],
+}
+
+/// Every triangle edge of `scene` by its welded ends (`ids`, per vertex of the chunks in order).
+fn edge_sides(scene: &RenderScene, ids: &[u32]) -> HashMap<(u32, u32), Vec<EdgeSide>> {
+    let mut edges: HashMap<(u32, u32), Vec<EdgeSide>> = HashMap::new();
+    let mut base = 0usize;
+    for (chunk, c) in scene.chunks.iter().enumerate() {
+        for t in c.indices.chunks_exact(3) {
+            for (i, j) in [(0, 1), (1, 2), (2, 0)] {
+                let (vi, vj) = (t[i] as usize, t[j] as usize);
+                let (wi, wj) = (ids[base + vi], ids[base + vj]);
+                if wi == wj {
+                    continue;
+                }
+                let (ui, uj) = (c.vertices[vi].uv, c.vertices[vj].uv);
+                let (key, uv) = if wi < wj {
+                    ((wi, wj), [ui, uj])
+                } else {
+                    ((wj, wi), [uj, ui])
+                };
+                edges.entry(key).or_default().push(EdgeSide {
+                    region: c.region,
+                    chunk: chunk as u32,
+                    uv,
+                });
+            }
+        }
+        base += c.vertices.len();
+    }
+    edges
+}
+
+/// The second weld (module notes): joins each open-boundary vertex to the nearest one of
+/// another chunk within `rel` × the larger of their chunks' box diagonals, rewriting `ids`.
+/// Returns how many welded ids it joined to another.
+fn weld_boundaries(
+    scene: &RenderScene,
+    edges: &HashMap<(u32, u32), Vec<EdgeSide>>,
+    ids: &mut [u32],
+    reps: &[Vec3],
+    rel: f32,
+) -> usize {
+    let diagonals: Vec<f32> = (scene.chunks.iter())
+        .map(|c| {
+            let (lo, hi) = c.vertices.iter().fold(
+                (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+                |(lo, hi), v| (lo.min(v.position.into()), hi.max(v.position.into())),
+            );
+            if c.vertices.is_empty() {
+                0.0
+            } else {
+                (hi - lo).length()
+            }
+        })
+        .collect();
+    // Each boundary vertex with the chunk it bounds (the first, if several), in id order.
+    let mut boundary: Vec<(u32, u32)> = (edges.iter())
+        .filter(|(_, s)| s.len() == 1)
+        .flat_map(|(&(a, b), s)| [(a, s[0].chunk), (b, s[0].chunk)])
+        .collect();
+    boundary.sort_unstable();
+    boundary.dedup_by_key(|v| v.0);
+    let tol = |chunk: u32| rel * diagonals[chunk as usize];
+    let cell = boundary.iter().map(|&(_, c)| tol(c)).fold(0.0, f32::max);
+    if boundary.is_empty() || cell <= 0.0 {
+        return 0;
+    }
+    let key = |p: Vec3| (p / cell).floor().as_ivec3();
+    let mut grid: HashMap<glam::IVec3, Vec<usize>> = HashMap::new();
+    for (k, &(id, _)) in boundary.iter().enumerate() {
+        grid.entry(key(reps[id as usize])).or_default().push(k);
+    }
+    // Union-find over welded ids: each boundary vertex links to its nearest partner.
+    let mut parent: Vec<u32> = (0..reps.len() as u32).collect();
+    fn root(parent: &mut [u32], mut i: u32) -> u32 {
+        while parent[i as usize] != i {
+            parent[i as usize] = parent[parent[i as usize] as usize];
+            i = parent[i as usize];
+        }
+        i
+    }
+    let mut joined = 0;
+    for &(id, chunk) in &boundary {
+        let p = reps[id as usize];
+        let c = key(p);
+        let mut nearest: Option<(f32, u32)> = None;
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let Some(list) = grid.get(&(c + glam::IVec3::new(dx, dy, dz))) else {
+                        continue;
+                    };
+                    for &k in list {
+                        let (other, other_chunk) = boundary[k];
+                        let d = reps[other as usize].distance(p);
+                        if other_chunk != chunk
+                            && d <= tol(chunk).max(tol(other_chunk))
+                            && nearest.is_none_or(|(best, _)| d < best)
+                        {
+                            nearest = Some((d, other));
+                        }
+                    }
+                }
+            }
+        }
+        if let Some((_, other)) = nearest {
+            let (a, b) = (root(&mut parent, id), root(&mut parent, other));
+            if a != b {
+                parent[a.max(b) as usize] = a.min(b);
+                joined += 1;
+            }
+        }
+    }
+    for id in ids.iter_mut() {
+        *id = root(&mut parent, *id);
+    }
+    joined
 }
 
 /// Welds positions within `tol`: returns each position's welded id and each id's position.
@@ -152,35 +283,16 @@ impl SeamGraph {
         let positions: Vec<Vec3> = (scene.chunks.iter())
             .flat_map(|c| c.vertices.iter().map(|v| Vec3::from(v.position)))
             .collect();
-        let (ids, reps) = weld(&positions, tol);
+        let (mut ids, reps) = weld(&positions, tol);
         let regions = scene.regions();
-        let mut edges: HashMap<(u32, u32), Vec<EdgeSide>> = HashMap::new();
-        let mut base = 0usize;
-        for c in &scene.chunks {
-            for t in c.indices.chunks_exact(3) {
-                for (i, j) in [(0, 1), (1, 2), (2, 0)] {
-                    let (vi, vj) = (t[i] as usize, t[j] as usize);
-                    let (wi, wj) = (ids[base + vi], ids[base + vj]);
-                    if wi == wj {
-                        continue;
-                    }
-                    let (ui, uj) = (c.vertices[vi].uv, c.vertices[vj].uv);
-                    let (key, uv) = if wi < wj {
-                        ((wi, wj), [ui, uj])
-                    } else {
-                        ((wj, wi), [uj, ui])
-                    };
-                    edges.entry(key).or_default().push(EdgeSide {
-                        region: c.region,
-                        uv,
-                    });
-                }
-            }
-            base += c.vertices.len();
+        let mut edges = edge_sides(scene, &ids);
+        let joined = weld_boundaries(scene, &edges, &mut ids, &reps, cfg.boundary_weld);
+        if joined > 0 {
+            edges = edge_sides(scene, &ids);
         }
         let mut graph = SeamGraph {
             weld_distance: tol,
-            welded_vertices: reps.len(),
+            welded_vertices: reps.len() - joined,
             ..SeamGraph::default()
         };
         // Sorted, so that the pairs come in the same order on every run.
@@ -406,10 +518,50 @@ mod tests {
         // 1e-6 against a diagonal of about 2.4: inside 1e-5 × diagonal, welded.
         let near = SeamGraph::build(&two_tiles(1e-6), &SeamConfig::default());
         assert_eq!(near.region_edges, 1);
-        // 1e-3: ten times the tolerance, two separate borders and no seam between the tiles.
-        let far = SeamGraph::build(&two_tiles(1e-3), &SeamConfig::default());
+        // 1e-3: forty times that tolerance, but a quantization step of a unit tile (inside
+        // 2e-3 × its diagonal of √2), at the tiles' open boundaries: the second weld joins it.
+        let step = SeamGraph::build(&two_tiles(1e-3), &SeamConfig::default());
+        assert_eq!((step.region_edges, step.welded_vertices), (1, 8));
+        assert_eq!(step.pairs.len(), 16);
+        // Without the second weld, two separate borders and no seam between the tiles.
+        let first_only = SeamConfig {
+            boundary_weld: 0.0,
+            ..SeamConfig::default()
+        };
+        let apart = SeamGraph::build(&two_tiles(1e-3), &first_only);
+        assert_eq!((apart.region_edges, apart.welded_vertices), (0, 10));
+        assert_eq!(apart.edges, 1);
+        // 1e-2 is beyond both.
+        let far = SeamGraph::build(&two_tiles(1e-2), &SeamConfig::default());
         assert_eq!((far.region_edges, far.welded_vertices), (0, 10));
-        assert_eq!(far.edges, 1);
+    }
+
+    /// The second weld joins chunks only: a slit inside one chunk, its sides a quantization
+    /// step apart, stays open.
+    #[test]
+    fn the_boundary_weld_leaves_one_chunks_own_boundaries_alone() {
+        let v = |x: f32, z: f32| vertex([x, 0.0, z], [x / 3.0, z]);
+        // Two unit squares 1e-3 apart along x, in one chunk and one texture.
+        let vertices = vec![
+            v(0.0, 0.0),
+            v(1.0, 0.0),
+            v(1.0, 1.0),
+            v(0.0, 1.0),
+            v(1.001, 0.0),
+            v(2.001, 0.0),
+            v(2.001, 1.0),
+            v(1.001, 1.0),
+        ];
+        let chunk = Chunk {
+            indices: vec![0, 1, 2, 0, 2, 3, 4, 5, 6, 4, 6, 7],
+            vertices,
+            region: 0,
+            triangle_base: 0,
+            bounds: crate::scene::Aabb::EMPTY,
+        };
+        let scene = RenderScene::from_chunks(vec![chunk], vec![image::RgbaImage::new(8, 8)]);
+        let g = SeamGraph::build(&scene.unwrap(), &SeamConfig::default());
+        assert_eq!((g.edges, g.welded_vertices, g.pairs.len()), (0, 8, 0));
     }
 
     #[test]
