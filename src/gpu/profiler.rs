@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::sync::Mutex;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Totals for one kernel (or copy) name.
 #[derive(Clone, Copy, Debug, Default)]
@@ -23,6 +23,34 @@ struct Totals {
     kernels: HashMap<&'static str, KernelStat>,
     submits: u64,
     host_ns: f64,
+    gpu_ns: f64,
+    spans: Vec<Span>,
+}
+
+/// A stretch of a run from a [`Profiler::mark`] to its [`Profiler::span`].
+#[derive(Clone, Copy, Debug)]
+struct Span {
+    name: &'static str,
+    wall_ns: f64,
+    gpu_ns: f64,
+    host_ns: f64,
+    submits: u64,
+}
+
+/// Where the totals stood at a moment, to time what follows it ([`Profiler::span`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Mark {
+    at: Instant,
+    gpu_ns: f64,
+    host_ns: f64,
+    submits: u64,
+}
+
+impl Mark {
+    /// Wall time since the mark.
+    pub fn elapsed(&self) -> Duration {
+        self.at.elapsed()
+    }
 }
 
 /// Enabled by `STYLECITY_PROFILE=1` or `--profile`. Timing every command costs two timestamp
@@ -62,12 +90,43 @@ impl Profiler {
         s.total_ns += ns;
         s.min_ns = s.min_ns.min(ns);
         s.max_ns = s.max_ns.max(ns);
+        t.gpu_ns += ns;
     }
 
     pub(crate) fn record_submit(&self, host: Duration) {
         let mut t = self.lock();
         t.submits += 1;
         t.host_ns += host.as_nanos() as f64;
+    }
+
+    /// The totals now, for a later [`Profiler::span`].
+    pub fn mark(&self) -> Mark {
+        let t = self.lock();
+        Mark {
+            at: Instant::now(),
+            gpu_ns: t.gpu_ns,
+            host_ns: t.host_ns,
+            submits: t.submits,
+        }
+    }
+
+    /// Keeps, for the table, what the run did since `since` under `name` (a stage): wall time,
+    /// GPU time, submits' host time, and so the time spent between submits. Nothing when
+    /// profiling is off.
+    pub fn span(&self, name: &'static str, since: Mark) {
+        if !self.enabled {
+            return;
+        }
+        let wall_ns = since.at.elapsed().as_nanos() as f64;
+        let mut t = self.lock();
+        let span = Span {
+            name,
+            wall_ns,
+            gpu_ns: t.gpu_ns - since.gpu_ns,
+            host_ns: t.host_ns - since.host_ns,
+            submits: t.submits - since.submits,
+        };
+        t.spans.push(span);
     }
 
     /// Per-kernel totals, the most expensive first.
@@ -85,9 +144,9 @@ impl Profiler {
     /// The table `STYLECITY_PROFILE=1` prints at exit.
     pub fn table(&self, device: &str) -> String {
         let stats = self.stats();
-        let (submits, host_ns) = {
+        let (submits, host_ns, spans) = {
             let t = self.lock();
-            (t.submits, t.host_ns)
+            (t.submits, t.host_ns, t.spans.clone())
         };
         let gpu_total: f64 = stats.iter().map(|(_, s)| s.total_ns).sum();
         let mut out = String::new();
@@ -120,6 +179,29 @@ impl Profiler {
             submits,
             host_ns / 1e6
         );
+        if !spans.is_empty() {
+            // Record-to-fence minus GPU time is the submits' own overhead; wall minus
+            // record-to-fence is the host's work between submits.
+            let _ = writeln!(
+                out,
+                "{:<28} {:>8} {:>11} {:>11} {:>11} {:>11} {:>6}",
+                "stage", "submits", "wall ms", "GPU ms", "fence ms", "between ms", "host"
+            );
+            for s in &spans {
+                let host = (s.host_ns - s.gpu_ns).max(0.0) + (s.wall_ns - s.host_ns).max(0.0);
+                let _ = writeln!(
+                    out,
+                    "{:<28} {:>8} {:>11.1} {:>11.1} {:>11.1} {:>11.1} {:>5.1}%",
+                    s.name,
+                    s.submits,
+                    s.wall_ns / 1e6,
+                    s.gpu_ns / 1e6,
+                    s.host_ns / 1e6,
+                    (s.wall_ns - s.host_ns) / 1e6,
+                    100.0 * host / s.wall_ns.max(1.0)
+                );
+            }
+        }
         out
     }
 
@@ -127,5 +209,40 @@ impl Profiler {
         if self.enabled && !self.lock().kernels.is_empty() {
             eprint!("{}", self.table(device));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_span_splits_its_wall_time_into_gpu_fence_and_between_submits() {
+        let p = Profiler::new(true, 1.0);
+        p.record_ticks("before", 0, 5_000_000);
+        let m = p.mark();
+        // One submit: 1 ms of GPU time inside 3 ms from record to fence.
+        p.record_ticks("k", 0, 1_000_000);
+        p.record_submit(Duration::from_millis(3));
+        std::thread::sleep(Duration::from_millis(20));
+        p.span("stylize", m);
+        let table = p.table("dev");
+        let row = table
+            .lines()
+            .find(|l| l.starts_with("stylize"))
+            .unwrap_or_else(|| panic!("{table}"));
+        let f: Vec<f64> = row
+            .split_whitespace()
+            .skip(1)
+            .map(|v| v.trim_end_matches('%').parse().unwrap())
+            .collect();
+        // submits, wall, GPU (the kernel before the mark is not in it), fence, between, host.
+        assert_eq!((f[0], f[2], f[3]), (1.0, 1.0, 3.0), "{row}");
+        assert!(f[1] >= 20.0 && (f[4] - (f[1] - 3.0)).abs() < 0.11, "{row}");
+        assert!((f[5] - 100.0 * (f[1] - 1.0) / f[1]).abs() < 0.11, "{row}");
+        // Off, it keeps nothing.
+        let off = Profiler::new(false, 1.0);
+        off.span("stylize", off.mark());
+        assert!(off.lock().spans.is_empty());
     }
 }

@@ -285,11 +285,15 @@ impl SeamGraph {
             .collect();
         let (mut ids, reps) = weld(&positions, tol);
         let regions = scene.regions();
-        let mut edges = edge_sides(scene, &ids);
-        let joined = weld_boundaries(scene, &edges, &mut ids, &reps, cfg.boundary_weld);
-        if joined > 0 {
-            edges = edge_sides(scene, &ids);
-        }
+        let first = edge_sides(scene, &ids);
+        let joined = weld_boundaries(scene, &first, &mut ids, &reps, cfg.boundary_weld);
+        // The first map goes before the second is made: it is the graph's largest allocation.
+        let edges = if joined > 0 {
+            drop(first);
+            edge_sides(scene, &ids)
+        } else {
+            first
+        };
         let mut graph = SeamGraph {
             weld_distance: tol,
             welded_vertices: reps.len() - joined,

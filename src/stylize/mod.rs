@@ -39,6 +39,7 @@ use crate::bake::lod;
 use crate::bake::source::{BakeSource, Detail};
 use crate::error::{Error, Result};
 use crate::field::{Evaluator, FieldConfig, Paging};
+use crate::gpu::profiler::Mark;
 use crate::gpu::Context;
 use crate::labels;
 use crate::labels::scene::{label_scene, ClassMap};
@@ -542,10 +543,23 @@ impl Monitor for Quiet {
 /// How a run's stages take their monitor: borrowed, as a trait object.
 pub type Progress<'a> = &'a dyn Monitor;
 
-/// Reports a stage's start and returns its clock.
-fn stage_start(progress: Progress<'_>, stage: &'static str) -> Instant {
+/// Reports a stage's start and returns its clock, which also marks the profiler's totals.
+fn stage_start(ctx: &Context, progress: Progress<'_>, stage: &'static str) -> Mark {
     progress.event(&Event::StageStart { stage });
-    Instant::now()
+    ctx.profiler().mark()
+}
+
+/// [`stage_end`] of a stage that nests no other, which `--profile` also splits into GPU time,
+/// submits and the host's work between them.
+fn stage_done(
+    ctx: &Context,
+    report: &mut StylizeReport,
+    progress: Progress<'_>,
+    stage: &'static str,
+    clock: Mark,
+) {
+    stage_end(report, progress, stage, clock.elapsed().as_secs_f64());
+    ctx.profiler().span(stage, clock);
 }
 
 /// A stage's end: its seconds go into the report and to the monitor. The levels of detail are
@@ -736,7 +750,7 @@ fn run(
     let (style_labels, source) = labels::style::resolve(given, style_path, &style_img)?;
     report.style_labels = source.into();
 
-    let t = stage_start(progress, "sky");
+    let t = stage_start(ctx, progress, "sky");
     // A shard makes no previews; the job's plan step made the sky once.
     let sky = if job.part.is_some() {
         report.sky = "job".into();
@@ -749,9 +763,9 @@ fn run(
         report.sky = source;
         Some(pano)
     };
-    stage_end(&mut report, progress, "sky", t.elapsed().as_secs_f64());
+    stage_done(ctx, &mut report, progress, "sky", t);
 
-    let t = stage_start(progress, "read");
+    let t = stage_start(ctx, progress, "read");
     let mut scene = RenderScene::open(scene_path)?;
     if let Some(part) = &job.part {
         scene.retain_regions(part.regions)?;
@@ -794,7 +808,7 @@ fn run(
     report.seam_delta.0 = seams.delta(|s| textures[s.region as usize].sample(s.uv));
     // The seam points run along every chart's border, so they touch most texture pages.
     textures.iter().for_each(RegionTexture::release);
-    stage_end(&mut report, progress, "read", t.elapsed().as_secs_f64());
+    stage_done(ctx, &mut report, progress, "read", t);
 
     let mut fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
     if let Some(e) = edit {
@@ -841,7 +855,7 @@ fn run(
         .sum();
 
     // Distillation.
-    let t = stage_start(progress, "distill");
+    let t = stage_start(ctx, progress, "distill");
     if state.stage == Stage::Distill && cfg.init == Init::Random {
         // The artistic mode starts from the field's initialisation, a near-flat grey.
         state.stage = Stage::Style;
@@ -861,10 +875,10 @@ fn run(
     }
     report.distill_steps = state.distill_step;
     report.psnr_db = state.psnr_db.unwrap_or(0.0);
-    stage_end(&mut report, progress, "distill", t.elapsed().as_secs_f64());
+    stage_done(ctx, &mut report, progress, "distill", t);
 
     // View planning: deterministic, so a resumed run plans the same views again.
-    let t = stage_start(progress, "plan");
+    let t = stage_start(ctx, progress, "plan");
     let views = match (&job.part, edit) {
         (Some(part), _) => part.views.clone(),
         (None, Some(e)) => e.plan.clone(),
@@ -872,10 +886,10 @@ fn run(
     };
     views.save(&dirs.views())?;
     report.views = views.views.len() as u32;
-    stage_end(&mut report, progress, "plan", t.elapsed().as_secs_f64());
+    stage_done(ctx, &mut report, progress, "plan", t);
 
     // Style optimisation.
-    let t = stage_start(progress, "stylize");
+    let t = stage_start(ctx, progress, "stylize");
     let mut renderer = GBufferRenderer::new(ctx, &scene, cfg.resolution, cfg.resolution, 1)?;
     renderer.set_memory_budget(cfg.gpu_budget);
     let eval = if state.stage == Stage::Style {
@@ -927,10 +941,10 @@ fn run(
     report.clip_loss = ends(&state.clip_loss);
     report.edited_loss = ends(&state.edited_loss);
     report.kept_loss = ends(&state.kept_loss);
-    stage_end(&mut report, progress, "stylize", t.elapsed().as_secs_f64());
+    stage_done(ctx, &mut report, progress, "stylize", t);
 
     // Bake and write the scene back.
-    let t = stage_start(progress, "bake");
+    let t = stage_start(ctx, progress, "bake");
     let mut eval = bake_source(ctx, cfg, &dirs, eval, &textures)?;
     let baked_dir = dirs.baked();
     std::fs::create_dir_all(&baked_dir).map_err(|e| Error::io(&baked_dir, e))?;
@@ -978,7 +992,7 @@ fn run(
         tex.release();
     }
     // The coarser levels of detail, baked from the field on the finest surface.
-    let t_lod = stage_start(progress, "lod");
+    let t_lod = stage_start(ctx, progress, "lod");
     let coarse = lod::coarse_levels(scene_path, &scene)?;
     let coarse_path = |r: usize| baked_dir.join(format!("coarse_{r}.png"));
     if let Some(coarse) = &coarse {
@@ -1009,7 +1023,7 @@ fn run(
         }
     }
     let lod_s = t_lod.elapsed().as_secs_f64();
-    stage_end(&mut report, progress, "lod", lod_s);
+    stage_done(ctx, &mut report, progress, "lod", t_lod);
     drop(eval);
     if job.part.is_some() {
         drop(textures);
@@ -1051,7 +1065,7 @@ fn run(
         t.elapsed().as_secs_f64() - lod_s,
     );
 
-    let t = stage_start(progress, "previews");
+    let t = stage_start(ctx, progress, "previews");
     let sky = sky.expect("a whole run has a sky");
     let shown = previews::Inputs {
         cfg,
@@ -1064,7 +1078,7 @@ fn run(
     // The style's classes as the losses saw them, to check a heuristic segmentation by eye.
     let style_classes = dirs.previews().join("style_labels.png");
     preview::write_png(&labels::colourise(&style_labels), &style_classes)?;
-    stage_end(&mut report, progress, "previews", t.elapsed().as_secs_f64());
+    stage_done(ctx, &mut report, progress, "previews", t);
     drop(textures);
     remove_scratch(&[dirs.field_stores(cfg), vec![baked_dir.clone(), cache]].concat())?;
     report.stages.push(("total", t_all.elapsed().as_secs_f64()));
