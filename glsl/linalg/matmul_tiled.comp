@@ -65,7 +65,6 @@ float load_b(uint b0, uint kk, uint col) {
 
 #ifdef LONG_K
 void main() {
-    uint lane = gl_SubgroupInvocationID;
     uint chunks = (pc.k + KCHUNK - 1u) / KCHUNK;
     uint batch = gl_WorkGroupID.z / chunks;
     uint k0 = (gl_WorkGroupID.z % chunks) * KCHUNK;
@@ -74,9 +73,11 @@ void main() {
     uint b0 = batch * pc.k * pc.n;
     uint c0 = batch * pc.m * pc.n;
     uint row0 = gl_WorkGroupID.y * ROWS;
-    uint col0 = (gl_WorkGroupID.x * gl_SubgroupSize + lane) * 4u;
-    // Lanes past ROWS fetch a row again; rows and columns past the matrix read zero.
-    uint my_row = row0 + lane % ROWS;
+    uint col0 = gl_GlobalInvocationID.x * 4u;
+    // Every lane of the workgroup shares the rows, so each subgroup's first ROWS lanes fetch
+    // them for it (the host makes the workgroup one subgroup, at least ROWS wide); lanes past
+    // ROWS fetch a row again. Rows and columns past the matrix read zero.
+    uint my_row = row0 + gl_SubgroupInvocationID % ROWS;
 
     vec4 acc[ROWS]; // acc[r]: row row0 + r, columns col0..col0 + 3
     for (uint r = 0u; r < ROWS; ++r) {

@@ -144,11 +144,10 @@ impl Profiler {
     /// The table `STYLECITY_PROFILE=1` prints at exit.
     pub fn table(&self, device: &str) -> String {
         let stats = self.stats();
-        let (submits, host_ns, spans) = {
+        let (submits, host_ns, gpu_total, spans) = {
             let t = self.lock();
-            (t.submits, t.host_ns, t.spans.clone())
+            (t.submits, t.host_ns, t.gpu_ns, t.spans.clone())
         };
-        let gpu_total: f64 = stats.iter().map(|(_, s)| s.total_ns).sum();
         let mut out = String::new();
         let _ = writeln!(
             out,

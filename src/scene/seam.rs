@@ -16,8 +16,9 @@
 //!   of the tile's size, far more than the weld tolerance on a small scene. So the open
 //!   boundaries (edges of one triangle) are welded again, across chunks only: each boundary
 //!   vertex joins the nearest boundary vertex of another chunk within `boundary_weld` × the
-//!   larger chunk's bounding-box diagonal (default 2e-3: positions of 10 bits and more; Draco's
-//!   encoder defaults to 11, glTF-Transform's to 14). On the obj2tiles duck (Draco at 14 bits,
+//!   smaller chunk's bounding-box diagonal (default 2e-3: positions of 10 bits and more; Draco's
+//!   encoder defaults to 11, glTF-Transform's to 14), unless some chunk has a vertex on both
+//!   sides (joining them would fold one of its own edges to a point). On the obj2tiles duck (Draco at 14 bits,
 //!   `tiles/tests/fixtures/obj2tiles/duck`) the first weld alone finds 32 of its 455 seam
 //!   edges between tiles.
 //! - **Seam edges.** A 3D edge (a pair of welded vertices) used by triangles whose UVs across it
@@ -45,7 +46,7 @@ pub struct SeamConfig {
     /// The most pairs one edge gives (a sliver mapped across a whole texture must not flood
     /// the graph).
     pub max_per_edge: u32,
-    /// Weld tolerance of open-boundary vertices of different chunks, relative to the larger
+    /// Weld tolerance of open-boundary vertices of different chunks, relative to the smaller
     /// chunk's bounding-box diagonal (see the module notes).
     pub boundary_weld: f32,
 }
@@ -101,7 +102,6 @@ pub struct SeamGraph {
 #[derive(Clone, Copy)]
 struct EdgeSide {
     region: u32,
-    chunk: u32,
     uv: [[f32; 2]; 2],
 }
 
@@ -109,7 +109,7 @@ struct EdgeSide {
 fn edge_sides(scene: &RenderScene, ids: &[u32]) -> HashMap<(u32, u32), Vec<EdgeSide>> {
     let mut edges: HashMap<(u32, u32), Vec<EdgeSide>> = HashMap::new();
     let mut base = 0usize;
-    for (chunk, c) in scene.chunks.iter().enumerate() {
+    for c in &scene.chunks {
         for t in c.indices.chunks_exact(3) {
             for (i, j) in [(0, 1), (1, 2), (2, 0)] {
                 let (vi, vj) = (t[i] as usize, t[j] as usize);
@@ -125,7 +125,6 @@ fn edge_sides(scene: &RenderScene, ids: &[u32]) -> HashMap<(u32, u32), Vec<EdgeS
                 };
                 edges.entry(key).or_default().push(EdgeSide {
                     region: c.region,
-                    chunk: chunk as u32,
                     uv,
                 });
             }
@@ -136,8 +135,9 @@ fn edge_sides(scene: &RenderScene, ids: &[u32]) -> HashMap<(u32, u32), Vec<EdgeS
 }
 
 /// The second weld (module notes): joins each open-boundary vertex to the nearest one of
-/// another chunk within `rel` × the larger of their chunks' box diagonals, rewriting `ids`.
-/// Returns how many welded ids it joined to another.
+/// another chunk within `rel` × the smaller of their chunks' box diagonals, rewriting `ids`.
+/// Two groups never join if some chunk has a vertex in each: that would fold one of its own
+/// edges to a point. Returns how many welded ids it joined to another.
 fn weld_boundaries(
     scene: &RenderScene,
     edges: &HashMap<(u32, u32), Vec<EdgeSide>>,
@@ -145,38 +145,55 @@ fn weld_boundaries(
     reps: &[Vec3],
     rel: f32,
 ) -> usize {
-    let diagonals: Vec<f32> = (scene.chunks.iter())
-        .map(|c| {
-            let (lo, hi) = c.vertices.iter().fold(
-                (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
-                |(lo, hi), v| (lo.min(v.position.into()), hi.max(v.position.into())),
-            );
-            if c.vertices.is_empty() {
-                0.0
-            } else {
-                (hi - lo).length()
-            }
-        })
-        .collect();
-    // Each boundary vertex with the chunk it bounds (the first, if several), in id order.
-    let mut boundary: Vec<(u32, u32)> = (edges.iter())
+    let tol = |chunk: u32| {
+        let b = &scene.chunks[chunk as usize].bounds;
+        if b.is_empty() {
+            0.0
+        } else {
+            rel * b.size().length()
+        }
+    };
+    // The boundary vertices, in id order, each with every chunk that uses it (sorted): a vertex
+    // the first weld shared between chunks belongs to all of them.
+    let mut chunks_of: HashMap<u32, Vec<u32>> = (edges.iter())
         .filter(|(_, s)| s.len() == 1)
-        .flat_map(|(&(a, b), s)| [(a, s[0].chunk), (b, s[0].chunk)])
+        .flat_map(|(&(a, b), _)| [(a, Vec::new()), (b, Vec::new())])
         .collect();
+    if chunks_of.is_empty() {
+        return 0;
+    }
+    let mut base = 0usize;
+    for (chunk, c) in scene.chunks.iter().enumerate() {
+        for v in 0..c.vertices.len() {
+            if let Some(list) = chunks_of.get_mut(&ids[base + v]) {
+                if list.last() != Some(&(chunk as u32)) {
+                    list.push(chunk as u32);
+                }
+            }
+        }
+        base += c.vertices.len();
+    }
+    let mut boundary: Vec<u32> = chunks_of.keys().copied().collect();
     boundary.sort_unstable();
-    boundary.dedup_by_key(|v| v.0);
-    let tol = |chunk: u32| rel * diagonals[chunk as usize];
-    let cell = boundary.iter().map(|&(_, c)| tol(c)).fold(0.0, f32::max);
-    if boundary.is_empty() || cell <= 0.0 {
+    // A vertex's reach: the smallest tolerance of its chunks.
+    let reach = |id: u32| {
+        (chunks_of[&id].iter())
+            .map(|&c| tol(c))
+            .fold(f32::INFINITY, f32::min)
+    };
+    let cell = boundary.iter().map(|&id| reach(id)).fold(0.0, f32::max);
+    if cell <= 0.0 {
         return 0;
     }
     let key = |p: Vec3| (p / cell).floor().as_ivec3();
-    let mut grid: HashMap<glam::IVec3, Vec<usize>> = HashMap::new();
-    for (k, &(id, _)) in boundary.iter().enumerate() {
-        grid.entry(key(reps[id as usize])).or_default().push(k);
+    let mut grid: HashMap<glam::IVec3, Vec<u32>> = HashMap::new();
+    for &id in &boundary {
+        grid.entry(key(reps[id as usize])).or_default().push(id);
     }
-    // Union-find over welded ids: each boundary vertex links to its nearest partner.
+    let disjoint = |a: &[u32], b: &[u32]| !a.iter().any(|c| b.binary_search(c).is_ok());
+    // Union-find over welded ids; each root keeps the sorted chunks of its group.
     let mut parent: Vec<u32> = (0..reps.len() as u32).collect();
+    let mut group: HashMap<u32, Vec<u32>> = chunks_of.clone();
     fn root(parent: &mut [u32], mut i: u32) -> u32 {
         while parent[i as usize] != i {
             parent[i as usize] = parent[parent[i as usize] as usize];
@@ -185,7 +202,7 @@ fn weld_boundaries(
         i
     }
     let mut joined = 0;
-    for &(id, chunk) in &boundary {
+    for &id in &boundary {
         let p = reps[id as usize];
         let c = key(p);
         let mut nearest: Option<(f32, u32)> = None;
@@ -195,11 +212,10 @@ fn weld_boundaries(
                     let Some(list) = grid.get(&(c + glam::IVec3::new(dx, dy, dz))) else {
                         continue;
                     };
-                    for &k in list {
-                        let (other, other_chunk) = boundary[k];
+                    for &other in list {
                         let d = reps[other as usize].distance(p);
-                        if other_chunk != chunk
-                            && d <= tol(chunk).max(tol(other_chunk))
+                        if d <= reach(id).min(reach(other))
+                            && disjoint(&chunks_of[&id], &chunks_of[&other])
                             && nearest.is_none_or(|(best, _)| d < best)
                         {
                             nearest = Some((d, other));
@@ -208,13 +224,20 @@ fn weld_boundaries(
                 }
             }
         }
-        if let Some((_, other)) = nearest {
-            let (a, b) = (root(&mut parent, id), root(&mut parent, other));
-            if a != b {
-                parent[a.max(b) as usize] = a.min(b);
-                joined += 1;
-            }
+        let Some((_, other)) = nearest else {
+            continue;
+        };
+        let (a, b) = (root(&mut parent, id), root(&mut parent, other));
+        if a == b || !disjoint(&group[&a], &group[&b]) {
+            continue;
         }
+        let (keep, gone) = (a.min(b), a.max(b));
+        let mut merged = group.remove(&gone).expect("every root has a group");
+        merged.extend_from_slice(&group[&keep]);
+        merged.sort_unstable();
+        group.insert(keep, merged);
+        parent[gone as usize] = keep;
+        joined += 1;
     }
     for id in ids.iter_mut() {
         *id = root(&mut parent, *id);
@@ -538,6 +561,49 @@ mod tests {
         // 1e-2 is beyond both.
         let far = SeamGraph::build(&two_tiles(1e-2), &SeamConfig::default());
         assert_eq!((far.region_edges, far.welded_vertices), (0, 10));
+    }
+
+    /// The second weld never folds a chunk's own edge: chunk A's right side has two vertices
+    /// 1.4e-3 apart (half the tolerance), chunk B's left side one vertex between them. Joining
+    /// B's to both would make A's short edge a point, so B's joins one of them only.
+    #[test]
+    fn the_boundary_weld_never_joins_two_vertices_of_one_chunk() {
+        let v = |x: f32, z: f32| vertex([x, 0.0, z], [x, z]);
+        let d = 1.4e-3;
+        let a = Chunk {
+            // A fan from (0, 0) over (1, 0), (1, 0.5), (1, 0.5 + d), (1, 1), (0, 1).
+            vertices: vec![
+                v(0.0, 0.0),
+                v(1.0, 0.0),
+                v(1.0, 0.5),
+                v(1.0, 0.5 + d),
+                v(1.0, 1.0),
+                v(0.0, 1.0),
+            ],
+            indices: vec![0, 1, 2, 0, 2, 3, 0, 3, 4, 0, 4, 5],
+            region: 0,
+            triangle_base: 0,
+            bounds: crate::scene::Aabb::EMPTY,
+        };
+        let b = Chunk {
+            // A fan from (2, 0) over (2, 1), (1, 1), (1, 0.5 + d / 2), (1, 0).
+            vertices: vec![
+                v(2.0, 0.0),
+                v(2.0, 1.0),
+                v(1.0, 1.0),
+                v(1.0, 0.5 + d / 2.0),
+                v(1.0, 0.0),
+            ],
+            indices: vec![0, 1, 2, 0, 2, 3, 0, 3, 4],
+            region: 1,
+            triangle_base: 0,
+            bounds: crate::scene::Aabb::EMPTY,
+        };
+        let tex = |w| image::RgbaImage::new(w, w);
+        let scene = RenderScene::from_chunks(vec![a, b], vec![tex(8), tex(8)]).unwrap();
+        let g = SeamGraph::build(&scene, &SeamConfig::default());
+        // 11 vertices; the first weld shares the two corners, the second B's middle one.
+        assert_eq!(g.welded_vertices, 8);
     }
 
     /// The second weld joins chunks only: a slit inside one chunk, its sides a quantization

@@ -550,16 +550,18 @@ fn stage_start(ctx: &Context, progress: Progress<'_>, stage: &'static str) -> Ma
 }
 
 /// [`stage_end`] of a stage that nests no other, which `--profile` also splits into GPU time,
-/// submits and the host's work between them.
+/// submits and the host's work between them. Returns the stage's seconds.
 fn stage_done(
     ctx: &Context,
     report: &mut StylizeReport,
     progress: Progress<'_>,
     stage: &'static str,
     clock: Mark,
-) {
-    stage_end(report, progress, stage, clock.elapsed().as_secs_f64());
+) -> f64 {
+    let s = clock.elapsed().as_secs_f64();
+    stage_end(report, progress, stage, s);
     ctx.profiler().span(stage, clock);
+    s
 }
 
 /// A stage's end: its seconds go into the report and to the monitor. The levels of detail are
@@ -1022,8 +1024,7 @@ fn run(
             write_baked(&img, &coarse_path(r))?;
         }
     }
-    let lod_s = t_lod.elapsed().as_secs_f64();
-    stage_done(ctx, &mut report, progress, "lod", t_lod);
+    let lod_s = stage_done(ctx, &mut report, progress, "lod", t_lod);
     drop(eval);
     if job.part.is_some() {
         drop(textures);

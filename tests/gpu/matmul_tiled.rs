@@ -244,8 +244,9 @@ fn matmul_long_k_matches_cpu() {
             );
         }
     }
-    if long_k {
-        // It adds its chunks into C, so a product that overwrites C is refused.
+    {
+        // It adds its chunks into C, so a product that overwrites C is refused, on every
+        // device alike.
         let kernel = MatmulTiled::long_k(&ctx, true, false, 8).unwrap();
         let buf = ctx.buffer_from("m", &[0.0f32; 64]).unwrap();
         let err = ctx

@@ -8,6 +8,9 @@ use crate::gpu::{Context, Pipeline, Recorder, Spec};
 pub struct MatmulTiled {
     pipeline: Pipeline,
     blocking: Blocking,
+    /// Made by [`MatmulTiled::long_k`], whose `LONG_K` build can only add into C: a product
+    /// that would overwrite C is refused on every device, not only where that build runs.
+    accumulates_only: bool,
 }
 
 /// How a build divides C among workgroups.
@@ -34,9 +37,9 @@ impl MatmulTiled {
         Self::with_tiles(ctx, trans_a, trans_b, 16)
     }
 
-    /// `threads`² invocations per workgroup, each computing 4×4 outputs. Small blocks keep both
-    /// cores busy on products with few outputs and a long K, such as weight gradients summed over
-    /// a batch.
+    /// `threads`² invocations per workgroup, each computing 4×4 outputs. Small blocks keep more
+    /// workgroups busy on products with few outputs (where [`MatmulTiled::long_k`] falls back
+    /// to this build).
     pub fn with_tiles(
         ctx: &Arc<Context>,
         trans_a: bool,
@@ -57,6 +60,7 @@ impl MatmulTiled {
         Ok(MatmulTiled {
             pipeline,
             blocking: Blocking::Tiled { block: threads * 4 },
+            accumulates_only: false,
         })
     }
 
@@ -65,11 +69,14 @@ impl MatmulTiled {
     /// ([`Context::prefers_shared_loads`]) and has float atomics, else [`MatmulTiled::with_tiles`]
     /// with `threads`.
     pub fn long_k(ctx: &Arc<Context>, trans_a: bool, trans_b: bool, threads: u32) -> Result<Self> {
+        // Shared loads need subgroups of a multiple of 8 (`subgroup_broadcast`), so a
+        // workgroup of one subgroup has the LONG_K_ROWS lanes that fetch the rows.
         let lanes = ctx.info().subgroup_size;
-        if !(ctx.prefers_shared_loads() && ctx.info().features.float32_atomic_add)
-            || lanes < LONG_K_ROWS
-        {
-            return Self::with_tiles(ctx, trans_a, trans_b, threads);
+        if !(ctx.prefers_shared_loads() && ctx.info().features.float32_atomic_add) {
+            return Ok(MatmulTiled {
+                accumulates_only: true,
+                ..Self::with_tiles(ctx, trans_a, trans_b, threads)?
+            });
         }
         let pipeline = Pipeline::compute(
             ctx,
@@ -86,6 +93,7 @@ impl MatmulTiled {
         Ok(MatmulTiled {
             pipeline,
             blocking: Blocking::LongK { lanes },
+            accumulates_only: true,
         })
     }
 
@@ -134,20 +142,18 @@ impl MatmulTiled {
                 )));
             }
         }
+        if self.accumulates_only && push.accumulate == 0 {
+            return Err(Error::InvalidInput(
+                "the long-K matmul adds its chunks into C, so it only accumulates".into(),
+            ));
+        }
         let groups = match self.blocking {
             Blocking::Tiled { block } => [n.div_ceil(block), m.div_ceil(block), batch],
-            Blocking::LongK { lanes } => {
-                if push.accumulate == 0 {
-                    return Err(Error::InvalidInput(
-                        "the long-K matmul adds its chunks into C, so it only accumulates".into(),
-                    ));
-                }
-                [
-                    n.div_ceil(4 * lanes),
-                    m.div_ceil(LONG_K_ROWS),
-                    batch * k.div_ceil(LONG_K_CHUNK),
-                ]
-            }
+            Blocking::LongK { lanes } => [
+                n.div_ceil(4 * lanes),
+                m.div_ceil(LONG_K_ROWS),
+                batch * k.div_ceil(LONG_K_CHUNK),
+            ],
         };
         rec.run(&self.pipeline, bindings, push, groups)
     }
