@@ -23,6 +23,22 @@ fn side_colours(scene: &RenderScene, g: &SeamGraph) -> Vec<[[f32; 3]; 2]> {
     g.pairs.iter().map(|p| [at(p.a), at(p.b)]).collect()
 }
 
+/// `seam_delta` in the original textures over the pairs between two regions, and over the
+/// same pairs' sides matched at random: where the graph joins the same surface, the first is
+/// far below the second.
+fn across_borders(scene: &RenderScene, g: &SeamGraph) -> (usize, f64, f64) {
+    let colours = side_colours(scene, g);
+    let across: Vec<[[f32; 3]; 2]> = (g.pairs.iter().zip(&colours))
+        .filter(|(p, _)| p.a.region != p.b.region)
+        .map(|(_, &c)| c)
+        .collect();
+    let matched = seam_delta(across.iter().copied());
+    let shuffled = seam_delta(
+        (0..across.len()).map(|i| [across[i][0], across[(i * 7919 + 13) % across.len()][1]]),
+    );
+    (across.len(), matched, shuffled)
+}
+
 #[test]
 fn tile_borders_of_the_tiled_city_are_seams_whose_sides_agree() {
     let dir = tempfile::tempdir().unwrap();
@@ -59,15 +75,7 @@ fn tile_borders_of_the_tiled_city_are_seams_whose_sides_agree() {
     }
     // The tiles' textures are baked from one atlas: across the borders both sides show the same
     // surface, up to JPEG and resampling; pairs matched at random do not.
-    let colours = side_colours(&scene, &g);
-    let across: Vec<[[f32; 3]; 2]> = (g.pairs.iter().zip(&colours))
-        .filter(|(p, _)| p.a.region != p.b.region)
-        .map(|(_, &c)| c)
-        .collect();
-    let matched = seam_delta(across.iter().copied());
-    let shuffled = seam_delta(
-        (0..across.len()).map(|i| [across[i][0], across[(i * 7919 + 13) % across.len()][1]]),
-    );
+    let (_, matched, shuffled) = across_borders(&scene, &g);
     assert!(
         matched < 0.35 * shuffled,
         "seam_delta across tile borders {matched:.2}, of shuffled pairs {shuffled:.2}"
@@ -126,16 +134,8 @@ fn the_draco_tiles_of_a_photogrammetry_set_meet_at_seams() {
     );
     // Across the borders both sides show the same duck, up to ETC1S: pairs matched at random
     // do not.
-    let colours = side_colours(&scene, &g);
-    let across: Vec<[[f32; 3]; 2]> = (g.pairs.iter().zip(&colours))
-        .filter(|(p, _)| p.a.region != p.b.region)
-        .map(|(_, &c)| c)
-        .collect();
-    assert!(across.len() > 5000, "{} pairs across tiles", across.len());
-    let matched = seam_delta(across.iter().copied());
-    let shuffled = seam_delta(
-        (0..across.len()).map(|i| [across[i][0], across[(i * 7919 + 13) % across.len()][1]]),
-    );
+    let (across, matched, shuffled) = across_borders(&scene, &g);
+    assert!(across > 5000, "{across} pairs across tiles");
     assert!(
         matched < 0.1 * shuffled,
         "seam_delta across tile borders {matched:.2}, of shuffled pairs {shuffled:.2}"

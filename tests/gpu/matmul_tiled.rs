@@ -20,25 +20,33 @@ fn run(
     a: &[f32],
     b: &[f32],
     c0: &[f32],
-    (m, n, k): (usize, usize, usize),
+    shape: (usize, usize, usize),
     accumulate: bool,
+) -> Vec<f32> {
+    run_batched(ctx, kernel, [a, b, c0], &push(shape, accumulate), 1)
+}
+
+/// `batch` products of `p` in one dispatch, of the operands A, B and C's start; returns C.
+fn run_batched(
+    ctx: &crate::common::Gpu,
+    kernel: &MatmulTiled,
+    [a, b, c0]: [&[f32]; 3],
+    p: &matmul_tiled::Push,
+    batch: usize,
 ) -> Vec<f32> {
     let ab = ctx.buffer_from("a", a).unwrap();
     let bb = ctx.buffer_from("b", b).unwrap();
     let cb = ctx.buffer_from("c", c0).unwrap();
     ctx.submit(|rec| {
-        kernel.run(
-            rec,
-            &matmul_tiled::Bindings {
-                a: ab.bind(),
-                b: bb.bind(),
-                c: cb.bind(),
-            },
-            &push((m, n, k), accumulate),
-        )
+        let bindings = matmul_tiled::Bindings {
+            a: ab.bind(),
+            b: bb.bind(),
+            c: cb.bind(),
+        };
+        kernel.run_batched(rec, &bindings, p, batch as u32)
     })
     .unwrap();
-    ctx.readback(&cb, 0, m * n).unwrap()
+    ctx.readback(&cb, 0, batch * (p.m * p.n) as usize).unwrap()
 }
 
 #[test]
@@ -164,22 +172,10 @@ fn matmul_tiled_batched_matches_cpu() {
         let kernel = MatmulTiled::new(&ctx, ta, tb).unwrap();
         let a = random_f32(31, batch * m * k, -1.0, 1.0);
         let b = random_f32(32, batch * k * n, -1.0, 1.0);
-        let (ab, bb) = (
-            ctx.buffer_from("a", &a).unwrap(),
-            ctx.buffer_from("b", &b).unwrap(),
-        );
-        let cb = Buffer::new(&ctx, "c", BufferDesc::storage(4 * (batch * m * n) as u64)).unwrap();
+        // C starts as garbage: the product overwrites it.
+        let c0 = vec![7.0; batch * m * n];
         let p = push((m, n, k), false);
-        ctx.submit(|rec| {
-            let bindings = matmul_tiled::Bindings {
-                a: ab.bind(),
-                b: bb.bind(),
-                c: cb.bind(),
-            };
-            kernel.run_batched(rec, &bindings, &p, batch as u32)
-        })
-        .unwrap();
-        let got: Vec<f32> = ctx.readback(&cb, 0, batch * m * n).unwrap();
+        let got = run_batched(&ctx, &kernel, [&a, &b, &c0], &p, batch);
         let mut want = vec![0.0; batch * m * n];
         matmul_tiled_batched(&a, &b, &mut want, &p, batch, ta, tb);
         assert_close(
@@ -218,22 +214,8 @@ fn matmul_long_k_matches_cpu() {
             let a = random_f32(seed, batch * m * k, -1.0, 1.0);
             let b = random_f32(seed + 1, batch * k * n, -1.0, 1.0);
             let c0 = random_f32(seed + 2, batch * m * n, -1.0, 1.0);
-            let (ab, bb, cb) = (
-                ctx.buffer_from("a", &a).unwrap(),
-                ctx.buffer_from("b", &b).unwrap(),
-                ctx.buffer_from("c", &c0).unwrap(),
-            );
             let p = push((m, n, k), true);
-            ctx.submit(|rec| {
-                let bindings = matmul_tiled::Bindings {
-                    a: ab.bind(),
-                    b: bb.bind(),
-                    c: cb.bind(),
-                };
-                kernel.run_batched(rec, &bindings, &p, batch as u32)
-            })
-            .unwrap();
-            let got: Vec<f32> = ctx.readback(&cb, 0, batch * m * n).unwrap();
+            let got = run_batched(&ctx, &kernel, [&a, &b, &c0], &p, batch);
             let mut want = c0.clone();
             matmul_tiled_batched(&a, &b, &mut want, &p, batch, ta, tb);
             assert_close(
