@@ -187,7 +187,8 @@ impl Profiler {
                 "stage", "submits", "wall ms", "GPU ms", "fence ms", "between ms", "host"
             );
             for s in &spans {
-                let host = (s.host_ns - s.gpu_ns).max(0.0) + (s.wall_ns - s.host_ns).max(0.0);
+                // The submits' overhead plus the time between them.
+                let host = (s.wall_ns - s.gpu_ns).max(0.0);
                 let _ = writeln!(
                     out,
                     "{:<28} {:>8} {:>11.1} {:>11.1} {:>11.1} {:>11.1} {:>5.1}%",

@@ -176,12 +176,15 @@ fn weld_boundaries(
     let mut boundary: Vec<u32> = chunks_of.keys().copied().collect();
     boundary.sort_unstable();
     // A vertex's reach: the smallest tolerance of its chunks.
-    let reach = |id: u32| {
-        (chunks_of[&id].iter())
-            .map(|&c| tol(c))
-            .fold(f32::INFINITY, f32::min)
-    };
-    let cell = boundary.iter().map(|&id| reach(id)).fold(0.0, f32::max);
+    let reach: HashMap<u32, f32> = (chunks_of.iter())
+        .map(|(&id, chunks)| {
+            (
+                id,
+                chunks.iter().map(|&c| tol(c)).fold(f32::INFINITY, f32::min),
+            )
+        })
+        .collect();
+    let cell = reach.values().copied().fold(0.0, f32::max);
     if cell <= 0.0 {
         return 0;
     }
@@ -204,26 +207,15 @@ fn weld_boundaries(
     let mut joined = 0;
     for &id in &boundary {
         let p = reps[id as usize];
-        let c = key(p);
-        let mut nearest: Option<(f32, u32)> = None;
-        for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let Some(list) = grid.get(&(c + glam::IVec3::new(dx, dy, dz))) else {
-                        continue;
-                    };
-                    for &other in list {
-                        let d = reps[other as usize].distance(p);
-                        if d <= reach(id).min(reach(other))
-                            && disjoint(&chunks_of[&id], &chunks_of[&other])
-                            && nearest.is_none_or(|(best, _)| d < best)
-                        {
-                            nearest = Some((d, other));
-                        }
-                    }
-                }
-            }
-        }
+        // The first of the nearest, in the cells' and the lists' fixed order.
+        let nearest = cells_around(key(p))
+            .filter_map(|n| grid.get(&n))
+            .flatten()
+            .map(|&other| (reps[other as usize].distance(p), other))
+            .filter(|&(d, other)| {
+                d <= reach[&id].min(reach[&other]) && disjoint(&chunks_of[&id], &chunks_of[&other])
+            })
+            .reduce(|best, c| if c.0 < best.0 { c } else { best });
         let Some((_, other)) = nearest else {
             continue;
         };
@@ -245,6 +237,14 @@ fn weld_boundaries(
     joined
 }
 
+/// The 27 grid cells around `c`, `c` among them: where a point within one cell's size of a
+/// point in `c` lies.
+fn cells_around(c: glam::IVec3) -> impl Iterator<Item = glam::IVec3> {
+    (-1..=1).flat_map(move |dz| {
+        (-1..=1).flat_map(move |dy| (-1..=1).map(move |dx| c + glam::IVec3::new(dx, dy, dz)))
+    })
+}
+
 /// Welds positions within `tol`: returns each position's welded id and each id's position.
 fn weld(positions: &[Vec3], tol: f32) -> (Vec<u32>, Vec<Vec3>) {
     let cell = |p: Vec3| (p / tol).floor().as_ivec3();
@@ -253,23 +253,11 @@ fn weld(positions: &[Vec3], tol: f32) -> (Vec<u32>, Vec<Vec3>) {
     let mut ids = Vec::with_capacity(positions.len());
     for &p in positions {
         let c = cell(p);
-        let mut found = None;
-        'search: for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let Some(list) = grid.get(&(c + glam::IVec3::new(dx, dy, dz))) else {
-                        continue;
-                    };
-                    if let Some(&id) = list
-                        .iter()
-                        .find(|&&id| reps[id as usize].distance(p) <= tol)
-                    {
-                        found = Some(id);
-                        break 'search;
-                    }
-                }
-            }
-        }
+        let found = cells_around(c)
+            .filter_map(|n| grid.get(&n))
+            .flatten()
+            .copied()
+            .find(|&id| reps[id as usize].distance(p) <= tol);
         let id = found.unwrap_or_else(|| {
             let id = reps.len() as u32;
             reps.push(p);
