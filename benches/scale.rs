@@ -5,8 +5,10 @@
 //! over 16 blocks: 1,280 textures, 131 Mtexels), and stylizes each with `stylecity stylize` on a
 //! short schedule, every command a subprocess under `/usr/bin/time -v` for its peak RSS. Prints
 //! per size one `bench=scale_set` line (generation, `tiles info`, `plan`) and one `bench=scale`
-//! line `regions texels peak_rss_mb gpu_resident_mb field_params_per_texel s_per_step` (the
-//! summary's `style_step_s`: the median time between style-step events), then the ratio of
+//! line `regions texels peak_rss_mb gpu_resident_mb field_params_per_texel trained_sample_share
+//! s_per_step` (the summary's `style_step_s`: the median time between the 8 style-step events;
+//! the share is of the steps' samples they trained, below 1 where wide views see more of the
+//! field than the GPU budget holds), then the ratio of
 //! s_per_step between the sizes. A figure the stylize summary does not give is `na`;
 //! a command that fails is reported with its last error line, and the bench goes on.
 //!
@@ -191,7 +193,7 @@ fn bench(size: &Size, dir: &Path, timeout_s: u64) -> Option<f64> {
             "--levels",
             "1",
             "--steps-per-level",
-            "4",
+            "8",
             "--distill-steps",
             "20",
             "--distill-batch",
@@ -206,13 +208,15 @@ fn bench(size: &Size, dir: &Path, timeout_s: u64) -> Option<f64> {
     let per_step = s.and_then(|s| s.get("style_step_s")?.as_f64());
     println!(
         "bench=scale size={} regions={} texels={} peak_rss_mb={} gpu_resident_mb={} \
-         field_params_per_texel={} s_per_step={} stylize_s={:.1} stylize={}",
+         field_params_per_texel={} trained_sample_share={} s_per_step={} stylize_s={:.1} \
+         stylize={}",
         size.name,
         figure(s.and_then(|s| s.get("regions"))),
         figure(i.and_then(|i| i.get("texels"))),
         mb(st.peak_rss_mb),
         figure(s.and_then(|s| s.get("gpu_resident_mb"))),
         figure(s.and_then(|s| s.get("field_params_per_texel"))),
+        figure(s.and_then(|s| s.get("trained_sample_share"))),
         per_step.map_or("na".to_string(), |v| format!("{v:.3}")),
         st.seconds,
         status(&st),

@@ -564,6 +564,9 @@ pub(super) fn print_report(
     m.insert("distill_steps".into(), json!(r.distill_steps));
     m.insert("psnr_db".into(), json!(round(r.psnr_db, 100.0)));
     m.insert("steps".into(), json!(r.style_steps));
+    if let Some(share) = r.trained_sample_share {
+        m.insert("trained_sample_share".into(), json!(round(share, 1000.0)));
+    }
     if let Some(at) = r.resumed_at {
         m.insert("resumed_at_step".into(), json!(at));
     }

@@ -18,6 +18,10 @@ use crate::gpu::{Buffer, BufferDesc, Context};
 /// Arena placements are whole multiples of this many floats: a grid entry is at most 8 floats.
 const ALIGN: u64 = 8;
 
+/// A step of a field the arena cannot hold whole loads at most this share of it
+/// ([`Resident::choose`]): a wide view's step then costs about what a close view's does.
+const LOADS_PER_STEP: u64 = 16;
+
 /// How much of the GPU a field may take, and where its host copy lives.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Paging {
@@ -166,6 +170,57 @@ impl Residency {
             out[part_of[r as usize]].push(i);
         }
         out
+    }
+
+    /// The regions of `regions` (one entry per sample) a step trains when the arena cannot hold
+    /// the whole field and they do not fit it together, or would load more than `loads` floats
+    /// of grids; `None` when they fit within that. The most-sampled come first; each is taken if
+    /// it fits beside those taken, and one not resident only while the grids newly loaded stay
+    /// within `loads` floats (the first is taken whatever it loads, so that a step always
+    /// trains something). So a wide view of a scene far larger than the arena copies a
+    /// bounded amount a step, however many regions it sees: the regions it leaves out cover
+    /// few of its pixels each, and closer views train them.
+    pub(super) fn choose(&self, regions: &[u32], loads: u64) -> Option<Vec<u32>> {
+        let mut sorted = regions.to_vec();
+        sorted.sort_unstable();
+        let mut counts: Vec<(u32, usize)> = Vec::new();
+        for r in sorted {
+            match counts.last_mut() {
+                Some((last, n)) if *last == r => *n += 1,
+                _ => counts.push((r, 1)),
+            }
+        }
+        if self.holds_all() {
+            return None;
+        }
+        let floats: u64 = counts.iter().map(|&(r, _)| self.sizes[r as usize]).sum();
+        let new: u64 = (counts.iter())
+            .filter(|&&(r, _)| self.placed[r as usize].is_none())
+            .map(|&(r, _)| self.sizes[r as usize])
+            .sum();
+        if floats <= self.capacity && counts.len() <= self.slots as usize && new <= loads {
+            return None;
+        }
+        counts.sort_by_key(|&(r, n)| (std::cmp::Reverse(n), r));
+        let (mut taken, mut used, mut loaded) = (Vec::new(), 0u64, 0u64);
+        for (r, _) in counts {
+            let size = self.sizes[r as usize];
+            let load = if self.placed[r as usize].is_some() {
+                0
+            } else {
+                size
+            };
+            if used + size <= self.capacity
+                && taken.len() < self.slots as usize
+                && (loaded + load <= loads || taken.is_empty())
+            {
+                taken.push(r);
+                used += size;
+                loaded += load;
+            }
+        }
+        taken.sort_unstable();
+        Some(taken)
     }
 
     /// Makes `regions` (any order, repeats allowed) resident and returns the moves that do it.
@@ -697,6 +752,13 @@ impl Resident {
         self.residency.split(regions)
     }
 
+    /// The regions of a batch a step trains when they do not all fit on the GPU together
+    /// ([`Residency::choose`]), with at most a sixteenth of the arena newly loaded a step.
+    pub(super) fn choose(&self, regions: &[u32]) -> Option<Vec<u32>> {
+        self.residency
+            .choose(regions, self.residency.capacity / LOADS_PER_STEP)
+    }
+
     /// Runs of consecutive regions that fit on the GPU together.
     pub(super) fn groups(&self) -> Vec<std::ops::Range<u32>> {
         self.residency.groups()
@@ -1118,6 +1180,32 @@ mod tests {
         // reports the flags.
         let big = Residency::new(vec![40, 8], 32, 4);
         assert_eq!(big.split(&[0, 1]), vec![vec![0], vec![1]]);
+    }
+
+    #[test]
+    fn residency_chooses_the_most_sampled_regions_within_the_arena_and_the_loads() {
+        let mut r = Residency::new(vec![16, 16, 8, 24, 8], 32, 4);
+        // Regions 0 and 2 fit together: nothing is left out, unless loading both (24 floats)
+        // passes the loads.
+        assert_eq!(r.choose(&[0, 2, 2, 0], 1000), None);
+        assert_eq!(r.choose(&[0, 2, 2, 0], 16), Some(vec![0]));
+        // 3 has the most samples, then 1, 4 and 0: 3 and 4 fill the arena (24 + 8), so 1 and 0
+        // are left out.
+        let batch = [3, 3, 3, 1, 1, 4, 4, 0];
+        assert_eq!(r.choose(&batch, 1000), Some(vec![3, 4]));
+        // With 8 floats of loads a step, 3 is taken all the same (a step trains something),
+        // and then nothing else fits the loads.
+        assert_eq!(r.choose(&batch, 8), Some(vec![3]));
+        // A region already resident costs no loads.
+        r.admit(&[3]).unwrap();
+        assert_eq!(r.choose(&batch, 8), Some(vec![3, 4]));
+        assert_eq!(r.choose(&batch, 0), Some(vec![3]));
+        // Slots bound the choice too, and ties go to the lower region id.
+        let slots = Residency::new(vec![1; 5], 1000, 2);
+        assert_eq!(slots.choose(&[4, 2, 0], 1000), Some(vec![0, 2]));
+        // An arena that holds the whole field never leaves a region out: each loads once.
+        let all = Residency::new(vec![8; 3], 24, 3);
+        assert_eq!(all.choose(&[0, 1, 2], 0), None);
     }
 
     #[test]

@@ -191,6 +191,14 @@ impl Trainer {
         self.field.holds_all()
     }
 
+    /// The regions of a batch (one entry per sample) a step trains when the GPU cannot hold the
+    /// whole field and they do not fit on it together, or would load more than a sixteenth of
+    /// its budget; `None` when they fit within that. The most-sampled come first. Stylizing leaves the rest of a wide view out of the
+    /// step, so that its time does not grow with the scene.
+    pub fn step_regions(&self, region: &[u32]) -> Option<Vec<u32>> {
+        self.field.choose(region)
+    }
+
     /// Runs of consecutive regions that fit on the GPU together: a sampler that draws each
     /// batch from one of them never thrashes.
     pub fn region_groups(&self) -> Vec<std::ops::Range<u32>> {

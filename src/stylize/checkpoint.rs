@@ -88,6 +88,18 @@ pub struct State {
     /// The planned view (index into views.json) of each style step.
     #[serde(default)]
     pub views: Vec<u32>,
+    /// Foreground samples of the style steps so far, and those of them the steps trained: a
+    /// wide view of a field the GPU cannot hold whole trains its most-sampled regions only.
+    #[serde(default)]
+    pub samples: u64,
+    /// The trained ones of `samples`.
+    #[serde(default)]
+    pub samples_trained: u64,
+    /// Per region, the mean of field minus original colour over its samples when a step last
+    /// evaluated it: what a wide view that leaves the region out of its step tints it by
+    /// (`stylize::deferred::fill_in`). Empty until a view's regions first overflow the GPU.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub offsets: Vec<[f32; 3]>,
     /// The field file beside `state.json`.
     pub field_file: String,
 }
@@ -114,6 +126,9 @@ impl State {
             edited_loss: Vec::new(),
             kept_loss: Vec::new(),
             views: Vec::new(),
+            samples: 0,
+            samples_trained: 0,
+            offsets: Vec::new(),
             field_file: String::new(),
         }
     }

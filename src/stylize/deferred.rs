@@ -32,6 +32,52 @@ pub(super) fn view_samples(g: &GBuffer, textures: &[RegionTexture]) -> ViewSampl
     s
 }
 
+impl ViewSamples {
+    /// The samples of the (sorted) `regions`, and their indices here: the part of a view a
+    /// step trains when its regions do not all fit on the GPU.
+    pub(super) fn part(&self, regions: &[u32]) -> (ViewSamples, Vec<usize>) {
+        let index: Vec<usize> = (0..self.region.len())
+            .filter(|&i| regions.binary_search(&self.region[i]).is_ok())
+            .collect();
+        let part = ViewSamples {
+            pixel: index.iter().map(|&i| self.pixel[i]).collect(),
+            uv: index.iter().map(|&i| self.uv[i]).collect(),
+            region: index.iter().map(|&i| self.region[i]).collect(),
+        };
+        (part, index)
+    }
+}
+
+/// Every sample's colour for a view of which only the samples at `index` were evaluated, to
+/// `evaluated`: the others are their original colour (`content`) shifted by their region's
+/// entry of `offsets`, the mean of field minus original over its samples when it was last
+/// evaluated, which this updates for the evaluated regions. A region a wide view leaves out
+/// covers a few pixels, where a tint is what shows of its style.
+pub(super) fn fill_in(
+    s: &ViewSamples,
+    index: &[usize],
+    evaluated: &[[f32; 3]],
+    content: &[[f32; 3]],
+    offsets: &mut [[f32; 3]],
+) -> Vec<[f32; 3]> {
+    let mut sums: std::collections::BTreeMap<u32, ([f64; 3], u32)> = Default::default();
+    for (&i, z) in index.iter().zip(evaluated) {
+        let (sum, n) = sums.entry(s.region[i]).or_default();
+        (0..3).for_each(|c| sum[c] += (z[c] - content[i][c]) as f64);
+        *n += 1;
+    }
+    for (r, (sum, n)) in sums {
+        offsets[r as usize] = sum.map(|v| (v / n as f64) as f32);
+    }
+    let mut out: Vec<[f32; 3]> = (content.iter().zip(&s.region))
+        .map(|(c, &r)| std::array::from_fn(|k| (c[k] + offsets[r as usize][k]).clamp(0.0, 1.0)))
+        .collect();
+    for (&i, z) in index.iter().zip(evaluated) {
+        out[i] = *z;
+    }
+    out
+}
+
 /// A view image from per-sample colours: each pixel the mean of its k samples, the background
 /// samples sky-coloured.
 pub(super) fn compose(g: &GBuffer, s: &ViewSamples, colours: &[[f32; 3]], sky: [f32; 3]) -> Rgb {
@@ -111,6 +157,35 @@ pub(super) fn survives_pooling(mask: &[f32], width: u32, height: u32, pools: u32
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_part_of_a_view_is_evaluated_and_the_rest_tinted_by_its_last_offset() {
+        let s = ViewSamples {
+            pixel: vec![0, 1, 2, 3],
+            uv: vec![[0.1, 0.1], [0.2, 0.2], [0.3, 0.3], [0.4, 0.4]],
+            region: vec![2, 0, 2, 1],
+        };
+        let (part, index) = s.part(&[0, 2]);
+        assert_eq!(index, vec![0, 1, 2]);
+        assert_eq!(part.region, vec![2, 0, 2]);
+        assert_eq!(part.pixel, vec![0, 1, 2]);
+        let content = [[0.5; 3], [0.2; 3], [0.3; 3], [0.9; 3]];
+        let evaluated = [[0.6, 0.5, 0.5], [0.1, 0.2, 0.2], [0.4, 0.3, 0.3]];
+        let mut offsets = vec![[0.0; 3], [0.25, 0.0, -0.5], [9.0; 3]];
+        let out = fill_in(&s, &index, &evaluated, &content, &mut offsets);
+        // The evaluated samples keep their colours; region 1's sample is its content shifted
+        // by its offset, clamped to [0, 1].
+        assert_eq!(&out[..3], &evaluated[..]);
+        for (got, want) in out[3].iter().zip([1.0, 0.9, 0.4]) {
+            assert!((got - want).abs() < 1e-6, "{:?}", out[3]);
+        }
+        // Region 2's offset is the mean of (0.1, 0, 0) and (0.1, 0, 0); region 0's, (-0.1, 0, 0).
+        for (got, want) in offsets[2].iter().zip([0.1, 0.0, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{:?}", offsets[2]);
+        }
+        assert!((offsets[0][0] + 0.1).abs() < 1e-6);
+        assert_eq!(offsets[1], [0.25, 0.0, -0.5]);
+    }
 
     #[test]
     fn foreground_in_dropped_rows_does_not_survive_pooling() {

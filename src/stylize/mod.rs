@@ -382,6 +382,10 @@ pub struct StylizeReport {
     pub texels: u64,
     /// Parameters of the field, grids and MLPs, padding included (`Layout::total`).
     pub field_params: u64,
+    /// The share of the style steps' foreground samples they trained: below 1 when wide views
+    /// saw more of the field than the GPU holds ([`crate::field::Trainer::step_regions`]);
+    /// `None` before any step.
+    pub trained_sample_share: Option<f64>,
     /// Bytes the field took on the GPU while training (its resident arena: parameters,
     /// gradients and Adam's moments), 0 when no training stage ran in this invocation.
     pub field_gpu_bytes: u64,
@@ -934,6 +938,8 @@ fn run(
         field.evaluator(ctx, BAKE_CHUNK, &paging(cfg, &dirs))?
     };
     report.style_steps = state.style_steps;
+    report.trained_sample_share =
+        (state.samples > 0).then(|| state.samples_trained as f64 / state.samples as f64);
     report.content_loss = ends(&state.content_loss);
     report.style_loss = ends(&state.style_loss);
     report.photoreal_loss = ends(&state.photoreal_loss);

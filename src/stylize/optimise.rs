@@ -23,7 +23,7 @@ use crate::scene::texture::RegionTexture;
 use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, Start, State};
-use super::deferred::{compose, content_colours, scatter, survives_pooling, view_samples};
+use super::deferred::{compose, content_colours, fill_in, scatter, survives_pooling, view_samples};
 use super::edit::{Edit, EditTerm, KeepTarget};
 use super::patches::{nearest_patch, Crops, PatchBank, StoredTargets, StyleBank};
 use super::seams::SeamStep;
@@ -212,15 +212,37 @@ pub(super) fn optimise(
                 state.style_steps += 1;
                 continue;
             }
+            // A view whose regions do not fit on the GPU together (a wide view of a large
+            // scene) trains its most-sampled ones; the rest are composed from their original
+            // colours, tinted by where their style stood when last trained, and get no
+            // gradient this step. An edit's keep term needs every sample, so it pages instead.
+            let trained = match edit {
+                Some(_) => None,
+                None => trainer.step_regions(&s.region),
+            };
+            let colours = (content_cache[which].is_none() || trained.is_some())
+                .then(|| content_colours(&s.uv, &s.region, textures));
             if content_cache[which].is_none() {
-                let colours = content_colours(&s.uv, &s.region, textures);
-                let c = compose(&g, &s, &colours, cfg.sky);
+                let colours = colours.as_ref().expect("made for a new view");
+                let c = compose(&g, &s, colours, cfg.sky);
                 let stats = matting.as_ref().map(|m| m.stats(&c.data)).transpose()?;
                 let patch = nearest_patch(&bank.descriptor(&c)?, &bank);
                 let clip = text.as_ref().map(|t| t.content(&c.data)).transpose()?;
                 content_cache[which] = Some((loss.content_targets(&c.data)?, patch, stats, clip));
             }
-            let z_samples = trainer.forward(&s.uv, &s.region)?;
+            let (z_samples, part) = match (&trained, &colours) {
+                (Some(regions), Some(colours)) => {
+                    let (part, index) = s.part(regions);
+                    let z_part = trainer.forward(&part.uv, &part.region)?;
+                    state.offsets.resize(textures.len(), [0.0; 3]);
+                    let z = fill_in(&s, &index, &z_part, colours, &mut state.offsets);
+                    (z, Some(part))
+                }
+                _ => (trainer.forward(&s.uv, &s.region)?, None),
+            };
+            let trains = part.as_ref().unwrap_or(&s);
+            state.samples += s.uv.len() as u64;
+            state.samples_trained += trains.uv.len() as u64;
             let z = compose(&g, &s, &z_samples, cfg.sky);
             let (content, patch, stats, clip_content) =
                 content_cache[which].as_ref().expect("filled");
@@ -263,11 +285,14 @@ pub(super) fn optimise(
             if cfg.epochs_per_level == 1 {
                 content_cache[which] = None;
             }
-            let (mut uv, mut region, mut grad) = scatter(&g, &s, &value.grad);
+            let (mut uv, mut region, mut grad) = scatter(&g, trains, &value.grad);
             let seam = match &seam_step {
                 Some(step) => {
                     let mut resident = vec![false; textures.len()];
-                    s.region.iter().for_each(|&r| resident[r as usize] = true);
+                    trains
+                        .region
+                        .iter()
+                        .for_each(|&r| resident[r as usize] = true);
                     let key = cfg.seed ^ 0x5ea3_0000_0000 ^ state.style_steps;
                     step.append(
                         &mut trainer,

@@ -418,3 +418,61 @@ fn stylize_epochs_visit_every_view_once() {
         level1[0]
     );
 }
+
+/// A field the GPU cannot hold whole: each step trains the most-sampled regions of its view
+/// that fit beside each other, loading at most a sixteenth of the budget a step, and composes
+/// the rest of the view from the original colours tinted by their regions' last offsets. The
+/// run finishes under the budget, trains part of its samples and keeps the tints it learned.
+#[test]
+fn stylize_a_field_larger_than_the_gpu_trains_part_of_each_view() {
+    // The paging, not the looks: random weights suffice.
+    let weights = random_weights(4003);
+    let ctx = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let scene = tiny_city(&dir.path().join("city"));
+    let once = StylizeConfig {
+        levels: 1,
+        steps_per_level: Some(1),
+        distill_steps: 5,
+        previews: 1,
+        ..tiny_config()
+    };
+    // The regions' grids, from a run the default budget holds whole.
+    let whole = stylize_once(&ctx, &weights, &scene, &dir.path().join("whole"), &once);
+    assert_eq!(whole.trained_sample_share, Some(1.0));
+    let c = stylecity::field::load(&dir.path().join("whole").join("field.field"))
+        .unwrap()
+        .config;
+    let grids: Vec<u64> = c.region_grids.iter().map(|&g| c.grid_floats(g)).collect();
+    let (largest, smallest) = (grids.iter().max().unwrap(), grids.iter().min().unwrap());
+    assert!(grids.len() >= 2, "{grids:?}");
+    // Room for the MLP and the largest grid, but not for it and any other (parameters,
+    // gradients and moments: 16 bytes a float; the arena rounds to 64 floats).
+    let mlp = c.layout().mlp_size as u64;
+    let budget = 16 * (mlp + 128 + largest + smallest / 2);
+    let cfg = StylizeConfig {
+        steps_per_level: Some(6),
+        distill_steps: 20,
+        gpu_budget: budget,
+        ..once
+    };
+    let out = dir.path().join("out");
+    let report = stylize_once(&ctx, &weights, &scene, &out, &cfg);
+    assert_eq!(report.style_steps, 6);
+    assert!(report.field_gpu_bytes <= cfg.gpu_budget);
+    let share = report.trained_sample_share.unwrap();
+    assert!(share > 0.0 && share < 1.0, "trained share {share}");
+    assert!(report.style_loss.1.is_finite() && report.content_loss.1.is_finite());
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("checkpoint").join("state.json")).unwrap())
+            .unwrap();
+    let offsets: Vec<f64> = (state["offsets"].as_array().unwrap().iter())
+        .flat_map(|o| o.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    assert_eq!(offsets.len(), 3 * report.regions as usize);
+    assert!(offsets.iter().all(|v| v.is_finite() && v.abs() <= 1.0));
+    assert!(
+        offsets.iter().any(|&v| v != 0.0),
+        "no region's tint was learned"
+    );
+}
