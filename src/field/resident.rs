@@ -174,13 +174,18 @@ impl Residency {
 
     /// The regions of `regions` (one entry per sample) a step trains when the arena cannot hold
     /// the whole field and they do not fit it together, or would load more than `loads` floats
-    /// of grids; `None` when they fit within that. The most-sampled come first; each is taken if
-    /// it fits beside those taken, and one not resident only while the grids newly loaded stay
-    /// within `loads` floats (the first is taken whatever it loads, so that a step always
-    /// trains something). So a wide view of a scene far larger than the arena copies a
+    /// of grids; `None` when they fit within that, or when none fits the arena at all (which
+    /// [`Residency::admit`] then refuses, naming the flags). The most-sampled are taken first,
+    /// each if it fits beside those taken, and one not resident only while the grids newly
+    /// loaded stay within `loads` floats (the first is taken whatever it loads, so that a step
+    /// always trains something); the result is in region order. Unless the arena has to be laid
+    /// out afresh around its scattered residents (see [`Residency::admit`]), a wide view of a scene far larger than the arena copies a
     /// bounded amount a step, however many regions it sees: the regions it leaves out cover
     /// few of its pixels each, and closer views train them.
     pub(super) fn choose(&self, regions: &[u32], loads: u64) -> Option<Vec<u32>> {
+        if self.holds_all() {
+            return None;
+        }
         let mut sorted = regions.to_vec();
         sorted.sort_unstable();
         let mut counts: Vec<(u32, usize)> = Vec::new();
@@ -189,9 +194,6 @@ impl Residency {
                 Some((last, n)) if *last == r => *n += 1,
                 _ => counts.push((r, 1)),
             }
-        }
-        if self.holds_all() {
-            return None;
         }
         let floats: u64 = counts.iter().map(|&(r, _)| self.sizes[r as usize]).sum();
         let new: u64 = (counts.iter())
@@ -220,7 +222,7 @@ impl Residency {
             }
         }
         taken.sort_unstable();
-        Some(taken)
+        (!taken.is_empty()).then_some(taken)
     }
 
     /// Makes `regions` (any order, repeats allowed) resident and returns the moves that do it.
@@ -1200,6 +1202,11 @@ mod tests {
         r.admit(&[3]).unwrap();
         assert_eq!(r.choose(&batch, 8), Some(vec![3, 4]));
         assert_eq!(r.choose(&batch, 0), Some(vec![3]));
+        // A region larger than the arena is never taken; with nothing else, admitting the
+        // batch refuses it.
+        let big = Residency::new(vec![40, 8, 8], 32, 4);
+        assert_eq!(big.choose(&[0, 0, 1], 1000), Some(vec![1]));
+        assert_eq!(big.choose(&[0, 0], 1000), None);
         // Slots bound the choice too, and ties go to the lower region id.
         let slots = Residency::new(vec![1; 5], 1000, 2);
         assert_eq!(slots.choose(&[4, 2, 0], 1000), Some(vec![0, 2]));

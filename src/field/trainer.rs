@@ -193,8 +193,10 @@ impl Trainer {
 
     /// The regions of a batch (one entry per sample) a step trains when the GPU cannot hold the
     /// whole field and they do not fit on it together, or would load more than a sixteenth of
-    /// its budget; `None` when they fit within that. The most-sampled come first. Stylizing leaves the rest of a wide view out of the
-    /// step, so that its time does not grow with the scene.
+    /// its budget; `None` when they fit within that, or when not even the most-sampled fits (for
+    /// [`Trainer::forward`] to refuse with the flags to change). Chosen most-sampled first,
+    /// returned in region order. Stylizing leaves the rest of a wide view out of the step, so
+    /// that its time does not grow with the scene.
     pub fn step_regions(&self, region: &[u32]) -> Option<Vec<u32>> {
         self.field.choose(region)
     }

@@ -97,7 +97,7 @@ pub struct State {
     pub samples_trained: u64,
     /// Per region, the mean of field minus original colour over its samples when a step last
     /// evaluated it: what a wide view that leaves the region out of its step tints it by
-    /// (`stylize::deferred::fill_in`). Empty until a view's regions first overflow the GPU.
+    /// (`stylize::deferred::fill_in`). Empty for a field the GPU holds whole.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub offsets: Vec<[f32; 3]>,
     /// The field file beside `state.json`.

@@ -48,18 +48,16 @@ impl ViewSamples {
     }
 }
 
-/// Every sample's colour for a view of which only the samples at `index` were evaluated, to
-/// `evaluated`: the others are their original colour (`content`) shifted by their region's
-/// entry of `offsets`, the mean of field minus original over its samples when it was last
-/// evaluated, which this updates for the evaluated regions. A region a wide view leaves out
-/// covers a few pixels, where a tint is what shows of its style.
-pub(super) fn fill_in(
+/// Sets the `offsets` entry of each region evaluated at the samples `index` of `s` (to
+/// `evaluated`; `content` holds every sample's original colour): the mean of field minus
+/// original over its samples there.
+pub(super) fn learn_offsets(
     s: &ViewSamples,
     index: &[usize],
     evaluated: &[[f32; 3]],
     content: &[[f32; 3]],
     offsets: &mut [[f32; 3]],
-) -> Vec<[f32; 3]> {
+) {
     let mut sums: std::collections::BTreeMap<u32, ([f64; 3], u32)> = Default::default();
     for (&i, z) in index.iter().zip(evaluated) {
         let (sum, n) = sums.entry(s.region[i]).or_default();
@@ -69,6 +67,21 @@ pub(super) fn fill_in(
     for (r, (sum, n)) in sums {
         offsets[r as usize] = sum.map(|v| (v / n as f64) as f32);
     }
+}
+
+/// Every sample's colour for a view of which only the samples at `index` were evaluated, to
+/// `evaluated`: the others are their original colour (`content`) shifted by their region's
+/// entry of `offsets` (first updated by [`learn_offsets`]), where it stood when a step last
+/// evaluated it. A region a wide view leaves out covers a few pixels, where a tint is what
+/// shows of its style.
+pub(super) fn fill_in(
+    s: &ViewSamples,
+    index: &[usize],
+    evaluated: &[[f32; 3]],
+    content: &[[f32; 3]],
+    offsets: &mut [[f32; 3]],
+) -> Vec<[f32; 3]> {
+    learn_offsets(s, index, evaluated, content, offsets);
     let mut out: Vec<[f32; 3]> = (content.iter().zip(&s.region))
         .map(|(c, &r)| std::array::from_fn(|k| (c[k] + offsets[r as usize][k]).clamp(0.0, 1.0)))
         .collect();
@@ -125,7 +138,8 @@ pub(super) fn content_colours(
 }
 
 /// dL/dz per pixel to dL/dcolour per sample, padded to a multiple of 4 samples: each sample
-/// weighs 1/k in its pixel, and padding samples carry no gradient, so they change nothing.
+/// weighs 1/k in its pixel, and padding samples carry no gradient, so they change nothing. They
+/// repeat the first sample, so that they bring no region into the batch that it did not have.
 pub(super) fn scatter(
     g: &GBuffer,
     s: &ViewSamples,
@@ -138,8 +152,8 @@ pub(super) fn scatter(
         *gs = std::array::from_fn(|c| pixel_grad[p as usize * 3 + c] / k);
     }
     let (mut uv, mut region) = (s.uv.clone(), s.region.clone());
-    uv.resize(n, [0.0, 0.0]);
-    region.resize(n, 0);
+    uv.resize(n, s.uv.first().copied().unwrap_or_default());
+    region.resize(n, s.region.first().copied().unwrap_or_default());
     (uv, region, grad)
 }
 

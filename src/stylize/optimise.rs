@@ -23,7 +23,9 @@ use crate::scene::texture::RegionTexture;
 use crate::vgg::weights::VggWeights;
 
 use super::checkpoint::{Checkpoints, Stage, Start, State};
-use super::deferred::{compose, content_colours, fill_in, scatter, survives_pooling, view_samples};
+use super::deferred::{
+    compose, content_colours, fill_in, learn_offsets, scatter, survives_pooling, view_samples,
+};
 use super::edit::{Edit, EditTerm, KeepTarget};
 use super::patches::{nearest_patch, Crops, PatchBank, StoredTargets, StyleBank};
 use super::seams::SeamStep;
@@ -216,11 +218,10 @@ pub(super) fn optimise(
             // scene) trains its most-sampled ones; the rest are composed from their original
             // colours, tinted by where their style stood when last trained, and get no
             // gradient this step. An edit's keep term needs every sample, so it pages instead.
-            let trained = match edit {
-                Some(_) => None,
-                None => trainer.step_regions(&s.region),
-            };
-            let colours = (content_cache[which].is_none() || trained.is_some())
+            // Every step of a paged field learns the tints of the regions it evaluates.
+            let paged = edit.is_none() && !trainer.holds_all();
+            let trained = paged.then(|| trainer.step_regions(&s.region)).flatten();
+            let colours = (content_cache[which].is_none() || paged)
                 .then(|| content_colours(&s.uv, &s.region, textures));
             if content_cache[which].is_none() {
                 let colours = colours.as_ref().expect("made for a new view");
@@ -230,15 +231,24 @@ pub(super) fn optimise(
                 let clip = text.as_ref().map(|t| t.content(&c.data)).transpose()?;
                 content_cache[which] = Some((loss.content_targets(&c.data)?, patch, stats, clip));
             }
+            if paged {
+                state.offsets.resize(textures.len(), [0.0; 3]);
+            }
             let (z_samples, part) = match (&trained, &colours) {
                 (Some(regions), Some(colours)) => {
                     let (part, index) = s.part(regions);
                     let z_part = trainer.forward(&part.uv, &part.region)?;
-                    state.offsets.resize(textures.len(), [0.0; 3]);
                     let z = fill_in(&s, &index, &z_part, colours, &mut state.offsets);
                     (z, Some(part))
                 }
-                _ => (trainer.forward(&s.uv, &s.region)?, None),
+                _ => {
+                    let z = trainer.forward(&s.uv, &s.region)?;
+                    if let (true, Some(colours)) = (paged, &colours) {
+                        let all: Vec<usize> = (0..z.len()).collect();
+                        learn_offsets(&s, &all, &z, colours, &mut state.offsets);
+                    }
+                    (z, None)
+                }
             };
             let trains = part.as_ref().unwrap_or(&s);
             state.samples += s.uv.len() as u64;

@@ -445,7 +445,9 @@ fn stylize_a_field_larger_than_the_gpu_trains_part_of_each_view() {
         .config;
     let grids: Vec<u64> = c.region_grids.iter().map(|&g| c.grid_floats(g)).collect();
     let (largest, smallest) = (grids.iter().max().unwrap(), grids.iter().min().unwrap());
-    assert!(grids.len() >= 2, "{grids:?}");
+    // The arena rounds down to 64 floats and regions to 8: past 136 floats, half the smallest
+    // grid is more than that slack.
+    assert!(grids.len() >= 2 && *smallest > 136, "{grids:?}");
     // Room for the MLP and the largest grid, but not for it and any other (parameters,
     // gradients and moments: 16 bytes a float; the arena rounds to 64 floats).
     let mlp = c.layout().mlp_size as u64;
