@@ -179,9 +179,10 @@ impl Residency {
     /// each if it fits beside those taken, and one not resident only while the grids newly
     /// loaded stay within `loads` floats (the first is taken whatever it loads, so that a step
     /// always trains something); the result is in region order. Unless the arena has to be laid
-    /// out afresh around its scattered residents (see [`Residency::admit`]), a wide view of a scene far larger than the arena copies a
-    /// bounded amount a step, however many regions it sees: the regions it leaves out cover
-    /// few of its pixels each, and closer views train them.
+    /// out afresh around its scattered residents (see [`Residency::admit`]), a wide view of a
+    /// scene far larger than the arena so copies a bounded amount a step, however many regions
+    /// it sees: the regions it leaves out cover few of its pixels each, and closer views train
+    /// them.
     pub(super) fn choose(&self, regions: &[u32], loads: u64) -> Option<Vec<u32>> {
         if self.holds_all() {
             return None;
