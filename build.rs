@@ -29,6 +29,7 @@ const OPTIONAL_CAPABILITIES: &[(u32, &str)] = &[
     (64, "GroupNonUniformBallot"),
     (4433, "StorageBuffer16BitAccess"),
     (4448, "StorageBuffer8BitAccess"),
+    (5347, "PhysicalStorageBufferAddresses"),
     (6033, "AtomicFloat32AddEXT"),
 ];
 

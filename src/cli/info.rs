@@ -47,9 +47,9 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
         .collect();
     eprintln!("heaps             {}", heaps.join(", "));
     eprintln!(
-        "features          fp16={} int8={} storage16={} storage8={} float_atomic_add={} timestamps={} subgroup_broadcast={}",
+        "features          fp16={} int8={} storage16={} storage8={} float_atomic_add={} timestamps={} subgroup_broadcast={} buffer_device_address={}",
         f.shader_float16, f.shader_int8, f.storage_buffer_16bit, f.storage_buffer_8bit,
-        f.float32_atomic_add, f.timestamps, f.subgroup_broadcast
+        f.float32_atomic_add, f.timestamps, f.subgroup_broadcast, f.buffer_device_address
     );
     let mut m = Map::new();
     m.insert("device".into(), json!(info.name));
@@ -67,6 +67,10 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
     m.insert("float_atomic_add".into(), json!(f.float32_atomic_add));
     m.insert("fp16".into(), json!(f.shader_float16));
     m.insert("subgroup_broadcast".into(), json!(f.subgroup_broadcast));
+    m.insert(
+        "buffer_device_address".into(),
+        json!(f.buffer_device_address),
+    );
     summary(global, &m);
     Ok(())
 }

@@ -22,3 +22,4 @@ pub mod reduce_moments;
 pub mod seam_l2;
 pub mod softmax;
 pub mod vgg;
+pub mod winograd;

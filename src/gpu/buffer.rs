@@ -75,6 +75,8 @@ pub(crate) struct BufferMemory {
     raw: vk::Buffer,
     allocation: Option<Allocation>,
     name: String,
+    /// Device address of a storage buffer on a device with buffer device addresses.
+    address: Option<u64>,
 }
 
 /// A Vulkan buffer with its own memory, freed on drop once no pending submission records it.
@@ -91,9 +93,18 @@ impl Buffer {
         if desc.size == 0 {
             return Err(Error::InvalidInput(format!("buffer {name}: size 0")));
         }
+        // Every storage buffer gets an address where the device has them, so that any can be
+        // handed to a kernel that reads through pointers (`Binding::address`).
+        let addressed = ctx.features().buffer_device_address
+            && desc.usage.contains(vk::BufferUsageFlags::STORAGE_BUFFER);
+        let usage = if addressed {
+            desc.usage | vk::BufferUsageFlags::SHADER_DEVICE_ADDRESS
+        } else {
+            desc.usage
+        };
         let info = vk::BufferCreateInfo::default()
             .size(desc.size)
-            .usage(desc.usage)
+            .usage(usage)
             .sharing_mode(vk::SharingMode::EXCLUSIVE);
         let device = ctx.device();
         // SAFETY: valid create info; the buffer is destroyed in Drop.
@@ -129,15 +140,30 @@ impl Buffer {
                 result: e,
             });
         }
+        let address = addressed.then(|| {
+            // SAFETY: the buffer has SHADER_DEVICE_ADDRESS usage and bound memory, allocated with
+            // the device-address flag (the allocator is made with buffer_device_address on).
+            unsafe {
+                device
+                    .get_buffer_device_address(&vk::BufferDeviceAddressInfo::default().buffer(raw))
+            }
+        });
         Ok(Buffer {
             memory: Arc::new(BufferMemory {
                 ctx: ctx.clone(),
                 raw,
                 allocation: Some(allocation),
                 name: name.to_string(),
+                address,
             }),
             desc,
         })
+    }
+
+    /// Device address of the buffer's first byte: storage buffers on a device with
+    /// [`Features::buffer_device_address`](crate::gpu::Features), else `None`.
+    pub fn device_address(&self) -> Option<u64> {
+        self.memory.address
     }
 
     /// Raw Vulkan handle, valid while this buffer or a submission recording it is alive.

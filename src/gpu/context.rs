@@ -66,6 +66,10 @@ pub struct Features {
     /// and Vulkan 1.2's `subgroupBroadcastDynamicId`), on subgroups of a multiple of 8
     /// invocations: what the kernels' `SHARED_*` variants hand loads round with.
     pub subgroup_broadcast: bool,
+    /// Buffer device addresses with 64-bit integers in shaders (Vulkan 1.2's
+    /// `bufferDeviceAddress` and `shaderInt64`): kernels that read through a pointer in their
+    /// push constants, as the Winograd convolutions do (`vgg::ops`).
+    pub buffer_device_address: bool,
 }
 
 /// The facts about a device that decide what kernels can do, as `stylecity info` prints them.
@@ -297,7 +301,7 @@ impl Context {
                     device: device.clone(),
                     physical_device: candidate.pd,
                     debug_settings: Default::default(),
-                    buffer_device_address: false,
+                    buffer_device_address: info.features.buffer_device_address,
                     allocation_sizes: Default::default(),
                 });
                 let allocator = match allocator {
@@ -445,6 +449,7 @@ impl Context {
                 "AtomicFloat32AddEXT" => f.float32_atomic_add,
                 "Geometry" => f.geometry_shader,
                 "GroupNonUniformBallot" => f.subgroup_broadcast,
+                "Int64" | "PhysicalStorageBufferAddresses" => f.buffer_device_address,
                 _ => false,
             };
             if !ok {
@@ -732,6 +737,8 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
                 .contains(vk::SubgroupFeatureFlags::BASIC | vk::SubgroupFeatureFlags::BALLOT)
             && p11.subgroup_size.is_multiple_of(8)
             && q12.subgroup_broadcast_dynamic_id == vk::TRUE,
+        buffer_device_address: q12.buffer_device_address == vk::TRUE
+            && base_features.shader_int64 == vk::TRUE,
     };
 
     // Enable exactly what was found.
@@ -742,12 +749,14 @@ fn build_device(instance: &ash::Instance, c: &Candidate) -> Result<BuiltDevice> 
         .shader_int8(features.shader_int8)
         .storage_buffer8_bit_access(features.storage_buffer_8bit)
         .subgroup_broadcast_dynamic_id(features.subgroup_broadcast)
+        .buffer_device_address(features.buffer_device_address)
         .host_query_reset(true);
     let mut e13 = vk::PhysicalDeviceVulkan13Features::default()
         .synchronization2(true)
         .dynamic_rendering(features.dynamic_rendering);
-    let enabled_base =
-        vk::PhysicalDeviceFeatures::default().geometry_shader(features.geometry_shader);
+    let enabled_base = vk::PhysicalDeviceFeatures::default()
+        .geometry_shader(features.geometry_shader)
+        .shader_int64(features.buffer_device_address);
     let mut esync = vk::PhysicalDeviceSynchronization2Features::default().synchronization2(true);
     let mut eaf = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default()
         .shader_buffer_float32_atomic_add(features.float32_atomic_add);

@@ -51,7 +51,7 @@ impl Buffer {
     }
 }
 
-impl Binding<'_> {
+impl<'a> Binding<'a> {
     /// Start of the bound window, in bytes from the start of the buffer.
     pub fn offset(&self) -> u64 {
         self.offset
@@ -60,6 +60,36 @@ impl Binding<'_> {
     /// Length of the bound window, in bytes.
     pub fn range(&self) -> u64 {
         self.range
+    }
+
+    /// The first `range` bytes of this window, for a kernel that fills less of a buffer than
+    /// was bound (a chunk of scratch). Errors if the window is shorter.
+    pub fn prefix(&self, range: u64) -> Result<Binding<'a>> {
+        if range > self.range {
+            return Err(Error::InvalidInput(format!(
+                "buffer {}: {range} bytes asked of a {}-byte window",
+                self.buffer.name(),
+                self.range
+            )));
+        }
+        Ok(Binding { range, ..*self })
+    }
+
+    /// Device address of the window's first byte, as the two 32-bit halves (low first) that a
+    /// push-constant `uvec2` takes (`GL_EXT_buffer_reference_uvec2`). A kernel that reads or
+    /// writes through it still declares the binding, so that the recorder orders its accesses
+    /// and holds the buffer; its shader keeps to the bound window. Errors on a buffer without
+    /// an address (see [`Buffer::device_address`]).
+    pub fn address(&self) -> Result<[u32; 2]> {
+        let base = self.buffer.device_address().ok_or_else(|| {
+            Error::Unsupported(format!(
+                "buffer {} has no device address: the device lacks bufferDeviceAddress or \
+                 shaderInt64, or the buffer is not a storage buffer",
+                self.buffer.name()
+            ))
+        })?;
+        let a = base + self.offset;
+        Ok([a as u32, (a >> 32) as u32])
     }
 }
 

@@ -5,7 +5,7 @@
 //! [`Activations`] holds one batch's buffers for one image size, forward outputs of every stage
 //! up to the deepest tap it was made for (the backward pass needs them all) and their gradients.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{
@@ -149,12 +149,30 @@ impl std::fmt::Display for Tap {
     }
 }
 
+/// One convolution's weights on the device, each direction packed for the kernel that runs it
+/// ([`VggKernels::winograd`]): for the direct kernel once, for the Winograd kernels per tile
+/// size when activations first need it (the tile follows the image size).
 struct GpuConv {
     cin: u32,
     cout: u32,
-    weights: Buffer,
-    grad_weights: Buffer,
+    /// `[cout][cin][3][3]`, kept to pack the Winograd tiles from.
+    weight: Vec<f32>,
+    /// Forward and input-gradient weights for the direct kernel, where it runs.
+    direct: [Option<Buffer>; 2],
+    /// Forward and input-gradient weights for the Winograd kernels, by tile (2, 4).
+    winograd: [[OnceLock<Buffer>; 2]; 2],
     bias: Buffer,
+}
+
+impl GpuConv {
+    /// Input and output channels of the forward (`backward` false) or input-gradient pass.
+    fn channels(&self, backward: bool) -> (u32, u32) {
+        if backward {
+            (self.cout, self.cin)
+        } else {
+            (self.cin, self.cout)
+        }
+    }
 }
 
 /// The frozen VGG-19 on the device.
@@ -191,24 +209,31 @@ impl Network {
     /// Uploads the first 13 convolutions of `weights` (up to conv5_1) in the kernels' packed
     /// layouts: forward, flipped for the input gradient, and padded biases.
     pub fn new(ctx: &Arc<Context>, weights: &VggWeights) -> Result<Self> {
+        let kernels = VggKernels::new(ctx)?;
         let mut convs = Vec::new();
         let mut widest = 0;
         for conv in &weights.convs()[..13] {
             let (cin, cout) = (conv.spec.in_channels, conv.spec.out_channels);
             widest = widest.max(cin).max(cout);
             let name = conv.spec.name;
+            let forward = (!kernels.winograd(cin as u32, cout as u32))
+                .then(|| ctx.buffer_from(name, &ops::pack_conv_weights(&conv.weight, cin, cout)))
+                .transpose()?;
+            let backward = (!kernels.winograd(cout as u32, cin as u32))
+                .then(|| ctx.buffer_from(name, &ops::pack_conv_input_grad(&conv.weight, cin, cout)))
+                .transpose()?;
             convs.push(GpuConv {
                 cin: cin as u32,
                 cout: cout as u32,
-                weights: ctx.buffer_from(name, &ops::pack_conv_weights(&conv.weight, cin, cout))?,
-                grad_weights: ctx
-                    .buffer_from(name, &ops::pack_conv_input_grad(&conv.weight, cin, cout))?,
+                weight: conv.weight.clone(),
+                direct: [forward, backward],
+                winograd: Default::default(),
                 bias: ctx.buffer_from(name, &ops::pack_bias(&conv.bias))?,
             });
         }
         Ok(Network {
             ctx: ctx.clone(),
-            kernels: VggKernels::new(ctx)?,
+            kernels,
             convs,
             zero_bias: ctx.buffer_from("zero bias", &ops::pack_bias(&vec![0.0; widest]))?,
             affine: weights.preprocess().affine(),
@@ -218,6 +243,50 @@ impl Network {
     /// Context whose device holds the weights.
     pub fn context(&self) -> &Arc<Context> {
         &self.ctx
+    }
+
+    /// The Winograd tile of conv `c`'s forward (or, with `backward`, input-gradient) pass on
+    /// `input` (its channels are the pass's), `None` where the direct kernel runs it.
+    fn conv_tile(&self, c: usize, backward: bool, input: Shape) -> Option<u32> {
+        let (cin, cout) = self.convs[c].channels(backward);
+        self.kernels
+            .winograd(cin, cout)
+            .then(|| VggKernels::winograd_tile(input))
+    }
+
+    /// The weights of conv `c`'s pass for `tile` (`None`: the direct kernel's). The Winograd
+    /// ones exist once [`Network::pack_winograd`] made them (activations do, for their sizes).
+    fn conv_weights(&self, c: usize, backward: bool, tile: Option<u32>) -> Result<&Buffer> {
+        let conv = &self.convs[c];
+        let dir = backward as usize;
+        match tile {
+            None => conv.direct[dir].as_ref(),
+            Some(t) => conv.winograd[dir][t as usize / 4].get(),
+        }
+        .ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "conv {c}: no weights for tile {tile:?}: activations of another network"
+            ))
+        })
+    }
+
+    /// Packs and uploads conv `c`'s Winograd weights for `tile` unless they are there. Not
+    /// while recording: it submits the upload.
+    fn pack_winograd(&self, c: usize, backward: bool, tile: u32) -> Result<()> {
+        let conv = &self.convs[c];
+        let slot = &conv.winograd[backward as usize][tile as usize / 4];
+        if slot.get().is_some() {
+            return Ok(());
+        }
+        let (cin, cout) = (conv.cin as usize, conv.cout as usize);
+        let packed = if backward {
+            ops::pack_winograd_input_grad(&conv.weight, cin, cout, tile)
+        } else {
+            ops::pack_winograd_weights(&conv.weight, cin, cout, tile)
+        };
+        // Two activations made at once may both pack; the first one set is kept.
+        let _ = slot.set(self.ctx.buffer_from("vgg winograd weights", &packed)?);
+        Ok(())
     }
 
     /// Runs one interleaved RGB (0-1) image of `width`×`height` as given and reads back the
@@ -266,19 +335,14 @@ impl Network {
             match *stage {
                 Stage::Conv(c) => {
                     let conv = &self.convs[c];
-                    k.conv3x3(
-                        rec,
-                        &conv3x3::Bindings {
-                            src: src.bind(),
-                            weights: conv.weights.bind(),
-                            bias: conv.bias.bind(),
-                            dst: acts.outputs[s].bind(),
-                        },
-                        shape,
-                        conv.cout,
-                        true,
-                        false,
-                    )?
+                    let tile = acts.tiles[s][0];
+                    let b = ConvBuffers {
+                        src,
+                        weights: self.conv_weights(c, false, tile)?,
+                        bias: &conv.bias,
+                        dst: &acts.outputs[s],
+                    };
+                    acts.conv(k, rec, b, tile, shape, conv.cout, (true, false))?
                 }
                 Stage::Pool => k.maxpool_fwd(
                     rec,
@@ -351,19 +415,14 @@ impl Network {
                         },
                         out.len(),
                     )?;
-                    k.conv3x3(
-                        rec,
-                        &conv3x3::Bindings {
-                            src: g.bind(),
-                            weights: conv.grad_weights.bind(),
-                            bias: self.zero_bias.bind(),
-                            dst: below.bind(),
-                        },
-                        out,
-                        conv.cin,
-                        false,
-                        accumulate,
-                    )?;
+                    let tile = acts.tiles[s][1];
+                    let b = ConvBuffers {
+                        src: g,
+                        weights: self.conv_weights(c, true, tile)?,
+                        bias: &self.zero_bias,
+                        dst: below,
+                    };
+                    acts.conv(k, rec, b, tile, out, conv.cin, (false, accumulate))?;
                 }
                 Stage::Pool => k.maxpool_bwd(
                     rec,
@@ -411,6 +470,19 @@ pub struct Activations {
     grad_rgb: Buffer,
     /// Whether the gradient buffers exist.
     backward: bool,
+    /// Scratch of the Winograd convolutions (transformed tiles, products), when any runs.
+    winograd: Option<(Buffer, Buffer)>,
+    /// Per stage, the Winograd tile of its convolution's forward and input-gradient passes
+    /// (`None`: the direct kernel, or not a convolution).
+    tiles: Vec<[Option<u32>; 2]>,
+}
+
+/// The buffers of one convolution, whichever kernel runs it.
+struct ConvBuffers<'a> {
+    src: &'a Buffer,
+    weights: &'a Buffer,
+    bias: &'a Buffer,
+    dst: &'a Buffer,
 }
 
 impl Activations {
@@ -482,6 +554,41 @@ impl Activations {
             Vec::new()
         };
         let grad_bytes = if backward { rgb_bytes } else { 4 };
+        // Each convolution's kernel at this size, its weights packed for it, and scratch for
+        // the largest Winograd convolution these activations run, either way.
+        let mut scratch = (0, 0);
+        let mut tiles = vec![[None; 2]; stages];
+        for (s, stage) in STAGES[..stages].iter().enumerate() {
+            if let Stage::Conv(c) = *stage {
+                let conv = &net.convs[c];
+                let output = shapes[s];
+                let input = Shape {
+                    channels: conv.cin,
+                    ..output
+                };
+                let passes = [(false, input, conv.cout), (true, output, conv.cin)];
+                for (dir, (back, input, cout)) in passes.into_iter().enumerate() {
+                    if back && !backward {
+                        continue;
+                    }
+                    let tile = net.conv_tile(c, back, input);
+                    if let Some(t) = tile {
+                        net.pack_winograd(c, back, t)?;
+                        let (a, b) = ops::winograd_scratch_bytes(input, cout, t);
+                        scratch = (scratch.0.max(a), scratch.1.max(b));
+                    }
+                    tiles[s][dir] = tile;
+                }
+            }
+        }
+        let winograd = if scratch.0 > 0 {
+            Some((
+                buf("vgg winograd tiles", scratch.0)?,
+                buf("vgg winograd products", scratch.1)?,
+            ))
+        } else {
+            None
+        };
         Ok(Activations {
             images,
             width,
@@ -494,7 +601,45 @@ impl Activations {
             grad_input: buf("vgg input gradient", grad_bytes)?,
             grad_rgb: buf("vgg rgb gradient", grad_bytes)?,
             backward,
+            winograd,
+            tiles,
         })
+    }
+
+    /// Records `b.dst` (+)= conv3x3(`b.src`) of shape `input` to `cout` channels, with
+    /// `(relu, accumulate)`, by the Winograd kernels at `tile`, or the direct one for `None`.
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        &self,
+        k: &VggKernels,
+        rec: &mut Recorder<'_>,
+        b: ConvBuffers<'_>,
+        tile: Option<u32>,
+        input: Shape,
+        cout: u32,
+        (relu, accumulate): (bool, bool),
+    ) -> Result<()> {
+        let Some(tile) = tile else {
+            let bindings = conv3x3::Bindings {
+                src: b.src.bind(),
+                weights: b.weights.bind(),
+                bias: b.bias.bind(),
+                dst: b.dst.bind(),
+            };
+            return k.conv3x3(rec, &bindings, input, cout, relu, accumulate);
+        };
+        let (tiles, products) = self.winograd.as_ref().ok_or_else(|| {
+            Error::InvalidInput("a Winograd convolution on activations without scratch".into())
+        })?;
+        let bindings = ops::WinogradBindings {
+            src: b.src.bind(),
+            weights: b.weights.bind(),
+            bias: b.bias.bind(),
+            dst: b.dst.bind(),
+            tiles: tiles.bind(),
+            products: products.bind(),
+        };
+        k.conv3x3_winograd(rec, &bindings, input, cout, tile, (relu, accumulate))
     }
 
     fn stage_input(&self, s: usize) -> (&Buffer, Shape) {

@@ -1,8 +1,10 @@
 //! VGG kernels and network against their `src/cpu/` references, and the `vgg features` command.
 
 use stylecity::cpu::vgg as cpu;
+use stylecity::cpu::winograd as cpu_winograd;
 use stylecity::gpu::kernels::{
     conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
+    winograd_gemm, winograd_input, winograd_output,
 };
 use stylecity::gpu::{Buffer, BufferDesc};
 use stylecity::vgg::net::{Activations, Network, Tap};
@@ -163,6 +165,215 @@ fn conv3x3_input_grad_matches_cpu() {
             );
         }
     }
+}
+
+/// (images, cin, cout, width, height, chunk): the Winograd convolution's input channels are a
+/// multiple of 4; odd sizes, 1×1, outputs off the 8-channel block, several images, and chunks
+/// that split the tiles unevenly (one tile; a chunk ending inside an image).
+const WINOGRAD_SHAPES: &[(u32, u32, u32, u32, u32, usize)] = &[
+    (1, 4, 5, 7, 5, 3),
+    (2, 8, 9, 1, 1, 1),
+    (1, 4, 16, 13, 9, 100),
+    (2, 12, 3, 6, 4, 5),
+    // Several GEMM workgroups of tiles and of channel blocks, the last of each partial.
+    (1, 16, 20, 37, 11, 40),
+];
+
+/// Each Winograd kernel against its reference, both tiles, on one chunk of tiles in the middle
+/// of the batch and a stride wider than the chunk.
+#[test]
+fn winograd_kernels_match_cpu() {
+    let ctx = gpu();
+    let k = VggKernels::with_winograd(&ctx).unwrap();
+    for tile in [2u32, 4] {
+        let xis = ops::winograd_xis(tile) as usize;
+        for (i, &(n, cin, cout, w, h, chunk)) in WINOGRAD_SHAPES.iter().enumerate() {
+            let (ci, co) = (cin as usize, cout as usize);
+            let input = shape(n, cin, w, h);
+            let total = ops::winograd_tiles(input, tile) as usize;
+            let first = total / 3;
+            let count = chunk.min(total - first);
+            let c = ops::Chunk {
+                tile,
+                first,
+                count,
+                stride: count.next_multiple_of(8) + 8,
+            };
+            let planes = cpu_winograd::Planes {
+                channels: ci,
+                width: w as usize,
+                height: h as usize,
+            };
+            let seed = 600 * i as u64 + tile as u64;
+            let x = random_f32(seed, input.len(), -1.0, 1.0);
+            let src = ctx.buffer_from("x", &x).unwrap();
+            // Garbage where the kernel writes: every value it leaves must be its own.
+            let tiles = ctx
+                .buffer_from(
+                    "tiles",
+                    &random_f32(seed + 1, xis * ci * c.stride, 5.0, 9.0),
+                )
+                .unwrap();
+            let b = winograd_input::Bindings {
+                src: src.bind(),
+                tiles: tiles.bind(),
+            };
+            ctx.submit(|rec| k.winograd_input(rec, &b, input, c))
+                .unwrap();
+            let want = cpu_winograd::winograd_input(&x, planes, c);
+            let what = format!("winograd input {n}x{cin} {w}x{h} {c:?}");
+            let got = ctx.readback(&tiles, 0, want.len()).unwrap();
+            assert_close(&what, &got, &want, Tol::F32.summing(xis));
+
+            let padded = co.next_multiple_of(8);
+            let weights = random_f32(seed + 2, xis * ci * padded, -0.5, 0.5);
+            let wbuf = ctx.buffer_from("u", &weights).unwrap();
+            let garbage = random_f32(seed + 3, xis * padded * c.stride, 5.0, 9.0);
+            let products = ctx.buffer_from("m", &garbage).unwrap();
+            let b = winograd_gemm::Bindings {
+                tiles: tiles.bind(),
+                weights: wbuf.bind(),
+                products: products.bind(),
+            };
+            let dims = [xis as u32, cin, padded as u32, c.stride as u32];
+            ctx.submit(|rec| k.winograd_gemm(rec, &b, dims)).unwrap();
+            let m = cpu_winograd::winograd_gemm(&want, &weights, xis, ci, padded, c.stride);
+            let what = format!("winograd gemm {cin}->{padded} x{} tile {tile}", c.stride);
+            let got = ctx.readback(&products, 0, m.len()).unwrap();
+            assert_close(&what, &got, &m, Tol::F32.summing(ci * xis));
+
+            let output = shape(n, cout, w, h);
+            let bias = random_f32(seed + 4, co, -0.3, 0.3);
+            let prior = random_f32(seed + 5, output.len(), -1.0, 1.0);
+            let bbuf = ctx.buffer_from("b", &bias).unwrap();
+            for flags in [(true, false), (false, true)] {
+                let dst = ctx.buffer_from("y", &prior).unwrap();
+                let b = winograd_output::Bindings {
+                    products: products.bind(),
+                    bias: bbuf.bind(),
+                    dst: dst.bind(),
+                };
+                ctx.submit(|rec| k.winograd_output(rec, &b, output, c, flags))
+                    .unwrap();
+                let mut want_y = prior.clone();
+                let outs = cpu_winograd::Planes {
+                    channels: co,
+                    ..planes
+                };
+                cpu_winograd::winograd_output(&m, &bias, &mut want_y, outs, padded, c, flags);
+                let what = format!("winograd output {n}x{cout} {w}x{h} {c:?} {flags:?}");
+                let got = ctx.readback(&dst, 0, prior.len()).unwrap();
+                // The output sums (tile + 2)² products scaled by up to 8² in Aᵀ M A; these
+                // products (5 to 9) cancel, so the rounding is measured against the terms.
+                assert_close(&what, &got, &want_y, Tol::F32.summing(xis * 64));
+            }
+        }
+    }
+}
+
+/// The whole Winograd convolution, both tiles, against the direct reference, forward and as the
+/// input gradient, with scratch that holds only a third of the tiles so that they go in several
+/// chunks; and its refusals.
+#[test]
+fn conv3x3_winograd_matches_cpu() {
+    let ctx = gpu();
+    let k = VggKernels::with_winograd(&ctx).unwrap();
+    let run = |x: &[f32], u: &[f32], bias: &[f32], prior: &[f32], dims, flags| {
+        let (input, cout, tile) = dims;
+        let (tiles, products) = scratch_for(input, cout, tile);
+        let (src, wbuf) = (
+            ctx.buffer_from("x", x).unwrap(),
+            ctx.buffer_from("u", u).unwrap(),
+        );
+        let bbuf = ctx.buffer_from("b", bias).unwrap();
+        let dst = ctx.buffer_from("y", prior).unwrap();
+        let tbuf = zeros(&ctx, tiles);
+        let pbuf = zeros(&ctx, products);
+        let b = ops::WinogradBindings {
+            src: src.bind(),
+            weights: wbuf.bind(),
+            bias: bbuf.bind(),
+            dst: dst.bind(),
+            tiles: tbuf.bind(),
+            products: pbuf.bind(),
+        };
+        ctx.submit(|rec| k.conv3x3_winograd(rec, &b, input, cout, tile, flags))
+            .unwrap();
+        ctx.readback(&dst, 0, prior.len()).unwrap()
+    };
+    for tile in [2u32, 4] {
+        let xis = ops::winograd_xis(tile) as usize;
+        for (i, &(n, cin, cout, w, h, _)) in WINOGRAD_SHAPES.iter().enumerate() {
+            let (ni, ci, co) = (n as usize, cin as usize, cout as usize);
+            let (wi, hi) = (w as usize, h as usize);
+            let seed = 700 * i as u64 + tile as u64;
+            let x = random_f32(seed, ni * ci * wi * hi, -1.0, 1.0);
+            let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
+            let bias = random_f32(seed + 2, co, -0.3, 0.3);
+            let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
+            let u = ops::pack_winograd_weights(&weight, ci, co, tile);
+            let dims = (shape(n, cin, w, h), cout, tile);
+            for flags in [(true, false), (false, true)] {
+                let got = run(&x, &u, &ops::pack_bias(&bias), &prior, dims, flags);
+                let mut want = prior.clone();
+                let out = cpu::ConvOut {
+                    relu: flags.0,
+                    accumulate: flags.1,
+                };
+                let s = cpu_shape(ni, ci, co, wi, hi);
+                cpu::conv3x3(&x, &weight, Some(&bias), &mut want, s, out);
+                let what = format!("winograd {tile} conv3x3 {n}x{cin}->{cout} {w}x{h} {flags:?}");
+                assert_close(&what, &got, &want, Tol::F32.summing(ci * xis));
+            }
+            // The input gradient needs a multiple of 4 outputs of the layer.
+            if co % 4 == 0 {
+                let gy = random_f32(seed + 4, ni * co * wi * hi, -1.0, 1.0);
+                let u = ops::pack_winograd_input_grad(&weight, ci, co, tile);
+                let zero = vec![0.0; ci.next_multiple_of(8)];
+                let blank = vec![0.0; x.len()];
+                let dims = (shape(n, cout, w, h), cin, tile);
+                let got = run(&gy, &u, &zero, &blank, dims, (false, false));
+                let mut want = vec![0.0; x.len()];
+                cpu::conv3x3_input_grad(&gy, &weight, &mut want, cpu_shape(ni, ci, co, wi, hi));
+                let what = format!("winograd {tile} input grad {n}x{cin}<-{cout} {w}x{h}");
+                assert_close(&what, &got, &want, Tol::F32.summing(co * xis));
+            }
+        }
+    }
+    // Three input channels, scratch too small for one chunk of 8 tiles and a tile of 3 are
+    // refused.
+    let one = zeros(&ctx, 8192);
+    let small = zeros(&ctx, 16);
+    let refused = |input: Shape, tiles: &Buffer, tile: u32| {
+        let b = ops::WinogradBindings {
+            src: one.bind(),
+            weights: one.bind(),
+            bias: one.bind(),
+            dst: one.bind(),
+            tiles: tiles.bind(),
+            products: one.bind(),
+        };
+        ctx.submit(|rec| k.conv3x3_winograd(rec, &b, input, 8, tile, (true, false)))
+            .unwrap_err()
+            .to_string()
+    };
+    let err = refused(shape(1, 3, 4, 4), &one, 2);
+    assert!(err.contains("multiple of 4 input channels"), "{err}");
+    let err = refused(shape(1, 4, 4, 4), &small, 2);
+    assert!(err.contains("holds no chunk"), "{err}");
+    let err = refused(shape(1, 4, 4, 4), &one, 3);
+    assert!(err.contains("tiles of 2 and 4"), "{err}");
+}
+
+/// Scratch for a Winograd convolution of `input` to `cout` channels at `tile` that holds a
+/// third of its tiles (at least 8), in floats: (tiles, products).
+fn scratch_for(input: Shape, cout: u32, tile: u32) -> (usize, usize) {
+    let chunk = (ops::winograd_tiles(input, tile) as usize / 3)
+        .next_multiple_of(8)
+        .max(8);
+    let padded = (cout as usize).next_multiple_of(8);
+    let xis = ops::winograd_xis(tile) as usize;
+    (xis * input.channels as usize * chunk, xis * padded * chunk)
 }
 
 #[test]
