@@ -23,6 +23,7 @@
 layout(local_size_x = 8, local_size_x_id = 0) in;
 layout(constant_id = 1) const uint NP = 8;
 layout(constant_id = 2) const uint KU = 4;
+// One output channel per lane of an octet: the host's WINOGRAD_CHANNEL_BLOCK.
 const uint R = 8u;
 
 layout(set = 0, binding = 0) readonly buffer Tiles { uint64_t tiles[]; };

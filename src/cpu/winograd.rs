@@ -1,6 +1,6 @@
-//! References of the Winograd F(2×2, 3×3) convolution kernels (`glsl/vgg/winograd_*.comp`), with
-//! their layouts: a [`Chunk`] of 2×2 output tiles, and scratch rows `[ξ][channel]` of
-//! `chunk.stride` tiles.
+//! References of the Winograd convolution kernels F(2×2, 3×3) and F(4×4, 3×3)
+//! (`glsl/vgg/winograd_*.comp`), with their layouts: a [`Chunk`] of output tiles, and scratch
+//! rows `[ξ][channel]` of `chunk.stride` tiles.
 
 pub use crate::vgg::ops::Chunk;
 
@@ -39,10 +39,11 @@ fn matrices(tile: usize) -> (&'static [f32], &'static [f32]) {
     }
 }
 
-/// Tiles a row and tiles an image of `planes` at `tile`.
-fn tiling(planes: Planes, tile: usize) -> (usize, usize) {
-    let x = planes.width.div_ceil(tile);
-    (x, x * planes.height.div_ceil(tile))
+/// A chunk's tile `m`, patch side `m + 2`, and the tiles a row and an image of `planes` have.
+fn tiling(planes: Planes, chunk: Chunk) -> (usize, usize, usize, usize) {
+    let m = chunk.tile as usize;
+    let x = planes.width.div_ceil(m);
+    (m, m + 2, x, x * planes.height.div_ceil(m))
 }
 
 /// `winograd_input.comp`: `tiles[ξ][c][t]` = element ξ of Bᵀ d B, d the zero-padded
@@ -54,10 +55,8 @@ pub fn winograd_input(src: &[f32], planes: Planes, chunk: Chunk) -> Vec<f32> {
         width,
         height,
     } = planes;
-    let m = chunk.tile as usize;
-    let p = m + 2;
+    let (m, p, tiles_x, per_image) = tiling(planes, chunk);
     let (bt, _) = matrices(m);
-    let (tiles_x, per_image) = tiling(planes, m);
     let mut out = vec![0.0; p * p * channels * chunk.stride];
     for t in 0..chunk.count {
         let n = chunk.first + t;
@@ -135,10 +134,8 @@ pub fn winograd_output(
         width,
         height,
     } = planes;
-    let m = chunk.tile as usize;
-    let p = m + 2;
+    let (m, p, tiles_x, per_image) = tiling(planes, chunk);
     let (_, at) = matrices(m);
-    let (tiles_x, per_image) = tiling(planes, m);
     for t in 0..chunk.count {
         let n = chunk.first + t;
         let (image, tile) = (n / per_image, n % per_image);
@@ -266,7 +263,7 @@ mod tests {
                 let mut want = prior.clone();
                 conv3x3(&x, &weight, Some(&bias), &mut want, shape, out);
                 let mut got = prior.clone();
-                let u = pack_winograd_weights(&weight, cin, cout, tile);
+                let u = pack_winograd_weights(&weight, cin, cout, tile).unwrap();
                 winograd_conv(&x, &u, &bias, &mut got, shape, tile, chunk, out);
                 for (j, (g, w)) in got.iter().zip(&want).enumerate() {
                     let what = format!("tile {tile} {shape:?} [{j}]");
@@ -281,7 +278,7 @@ mod tests {
                     ..shape
                 };
                 let mut got = vec![0.0; x.len()];
-                let u = pack_winograd_input_grad(&weight, cin, cout, tile);
+                let u = pack_winograd_input_grad(&weight, cin, cout, tile).unwrap();
                 let linear = ConvOut {
                     relu: false,
                     accumulate: false,

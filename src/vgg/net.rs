@@ -155,7 +155,8 @@ impl std::fmt::Display for Tap {
 struct GpuConv {
     cin: u32,
     cout: u32,
-    /// `[cout][cin][3][3]`, kept to pack the Winograd tiles from.
+    /// `[cout][cin][3][3]`, kept to pack the Winograd tiles from (empty where neither pass is
+    /// a Winograd one).
     weight: Vec<f32>,
     /// Forward and input-gradient weights for the direct kernel, where it runs.
     direct: [Option<Buffer>; 2],
@@ -216,16 +217,24 @@ impl Network {
             let (cin, cout) = (conv.spec.in_channels, conv.spec.out_channels);
             widest = widest.max(cin).max(cout);
             let name = conv.spec.name;
-            let forward = (!kernels.winograd(cin as u32, cout as u32))
+            let winograd = [
+                kernels.winograd(cin as u32, cout as u32),
+                kernels.winograd(cout as u32, cin as u32),
+            ];
+            let forward = (!winograd[0])
                 .then(|| ctx.buffer_from(name, &ops::pack_conv_weights(&conv.weight, cin, cout)))
                 .transpose()?;
-            let backward = (!kernels.winograd(cout as u32, cin as u32))
+            let backward = (!winograd[1])
                 .then(|| ctx.buffer_from(name, &ops::pack_conv_input_grad(&conv.weight, cin, cout)))
                 .transpose()?;
             convs.push(GpuConv {
                 cin: cin as u32,
                 cout: cout as u32,
-                weight: conv.weight.clone(),
+                weight: if winograd.contains(&true) {
+                    conv.weight.clone()
+                } else {
+                    Vec::new()
+                },
                 direct: [forward, backward],
                 winograd: Default::default(),
                 bias: ctx.buffer_from(name, &ops::pack_bias(&conv.bias))?,
@@ -280,9 +289,9 @@ impl Network {
         }
         let (cin, cout) = (conv.cin as usize, conv.cout as usize);
         let packed = if backward {
-            ops::pack_winograd_input_grad(&conv.weight, cin, cout, tile)
+            ops::pack_winograd_input_grad(&conv.weight, cin, cout, tile)?
         } else {
-            ops::pack_winograd_weights(&conv.weight, cin, cout, tile)
+            ops::pack_winograd_weights(&conv.weight, cin, cout, tile)?
         };
         // Two activations made at once may both pack; the first one set is kept.
         let _ = slot.set(self.ctx.buffer_from("vgg winograd weights", &packed)?);

@@ -59,9 +59,14 @@ fn input_grad_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
     flipped
 }
 
-/// Output channels per invocation of `winograd_gemm.comp`; the Winograd weights and biases are
-/// padded to a multiple.
+/// Output channels per invocation of `winograd_gemm.comp` (its `R`, one per lane of a subgroup
+/// octet); the Winograd weights and products are padded to a multiple.
 pub const WINOGRAD_CHANNEL_BLOCK: usize = 8;
+
+/// `channels` rounded up to whole [`WINOGRAD_CHANNEL_BLOCK`]s.
+fn winograd_padded(channels: u32) -> u64 {
+    (channels as u64).next_multiple_of(WINOGRAD_CHANNEL_BLOCK as u64)
+}
 /// Tiles per invocation of `winograd_gemm.comp`, and input channels per accumulator update
 /// (the Winograd convolution takes inputs with a multiple of this many channels). Measured on
 /// lavapipe (2026-12-25, a scratch harness timing the three kernels of one 128→128 convolution
@@ -125,8 +130,14 @@ pub fn winograd_xis(tile: u32) -> u32 {
 /// `weight` `[cout][cin][3][3]` as `winograd_gemm.comp` reads it for F(`tile`×`tile`, 3×3):
 /// `G g Gᵀ` per channel pair, with Lavin and Gray's G (for tile 2 [[1, 0, 0], [½, ½, ½],
 /// [½, −½, ½], [0, 0, 1]]), laid out `[ξ][cin][cout_padded]` with ξ = (tile + 2)·row + column of
-/// the result, the output channels zero-padded to whole blocks. `tile` is 2 or 4.
-pub fn pack_winograd_weights(weight: &[f32], cin: usize, cout: usize, tile: u32) -> Vec<f32> {
+/// the result, the output channels zero-padded to whole blocks. Errors unless `tile` is 2 or 4.
+pub fn pack_winograd_weights(
+    weight: &[f32],
+    cin: usize,
+    cout: usize,
+    tile: u32,
+) -> Result<Vec<f32>> {
+    check_tile(tile)?;
     const G2: [[f32; 3]; 4] = [
         [1.0, 0.0, 0.0],
         [0.5, 0.5, 0.5],
@@ -143,7 +154,7 @@ pub fn pack_winograd_weights(weight: &[f32], cin: usize, cout: usize, tile: u32)
     ];
     let g: &[[f32; 3]] = if tile == 4 { &G4 } else { &G2 };
     let p = g.len();
-    let padded = cout.div_ceil(WINOGRAD_CHANNEL_BLOCK) * WINOGRAD_CHANNEL_BLOCK;
+    let padded = winograd_padded(cout as u32) as usize;
     let mut out = vec![0.0; p * p * cin * padded];
     for co in 0..cout {
         for ci in 0..cin {
@@ -161,12 +172,17 @@ pub fn pack_winograd_weights(weight: &[f32], cin: usize, cout: usize, tile: u32)
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// The input-gradient convolution's weights (see [`pack_conv_input_grad`]) for the Winograd
 /// kernels.
-pub fn pack_winograd_input_grad(weight: &[f32], cin: usize, cout: usize, tile: u32) -> Vec<f32> {
+pub fn pack_winograd_input_grad(
+    weight: &[f32],
+    cin: usize,
+    cout: usize,
+    tile: u32,
+) -> Result<Vec<f32>> {
     pack_winograd_weights(&input_grad_weights(weight, cin, cout), cout, cin, tile)
 }
 
@@ -180,14 +196,14 @@ pub fn winograd_tiles(shape: Shape, tile: u32) -> u64 {
 /// [`WINOGRAD_SCRATCH_BYTES`].
 pub fn winograd_scratch_bytes(input: Shape, cout: u32, tile: u32) -> (u64, u64) {
     let stride = winograd_tiles(input, tile).next_multiple_of(WINOGRAD_TILES as u64);
-    let padded = (cout as u64).next_multiple_of(WINOGRAD_CHANNEL_BLOCK as u64);
+    let padded = winograd_padded(cout);
     let xis = winograd_xis(tile) as u64;
     let per = |channels: u64| (4 * xis * channels * stride).min(WINOGRAD_SCRATCH_BYTES);
     (per(input.channels as u64), per(padded))
 }
 
 /// The buffers of one Winograd convolution: `weights` from [`pack_winograd_weights`] (or
-/// [`pack_winograd_input_grad`]), `bias` padded to whole blocks, and the two scratch buffers,
+/// [`pack_winograd_input_grad`]), one bias per output channel, and the two scratch buffers,
 /// sized by [`winograd_scratch_bytes`] or smaller (the tiles then go in more chunks).
 #[derive(Clone, Copy)]
 pub struct WinogradBindings<'a> {
@@ -195,13 +211,13 @@ pub struct WinogradBindings<'a> {
     pub src: Binding<'a>,
     /// The transformed weights.
     pub weights: Binding<'a>,
-    /// One bias per output channel, padded.
+    /// One bias per output channel.
     pub bias: Binding<'a>,
     /// The output, planar NCHW.
     pub dst: Binding<'a>,
     /// Scratch for the transformed input tiles.
     pub tiles: Binding<'a>,
-    /// Scratch for the 16 products.
+    /// Scratch for the products.
     pub products: Binding<'a>,
 }
 
@@ -374,7 +390,8 @@ impl VggKernels {
     }
 
     /// The tile of a Winograd convolution of `input`: F(4×4, 3×3), 36 multiply-adds per 16
-    /// outputs and channel pair, where that makes at least 64 tiles (one GEMM subgroup's), else
+    /// outputs and channel pair, where that makes at least 64 tiles (what one GEMM workgroup
+    /// takes on lavapipe's subgroups of 8), else
     /// F(2×2, 3×3), 16 per 4. Measured on lavapipe (2026-12-25, a scratch harness, not kept,
     /// timing the three kernels alone, the fastest of two alternated runs): F(4×4) took
     /// 102, 49, 35 and 45 ms for 64→64 at 256², 128→128 at 128², 256→256 at 64² and 512→512 at
@@ -453,13 +470,13 @@ impl VggKernels {
             channels: cout,
             ..input
         };
-        let padded = (cout as usize).next_multiple_of(WINOGRAD_CHANNEL_BLOCK) as u64;
+        let padded = winograd_padded(cout);
         let cin = input.channels as u64;
         let per = 4 * winograd_xis(tile) as u64;
         need("conv3x3 input", b.src, input.bytes())?;
         need("conv3x3 output", b.dst, output.bytes())?;
         need("conv3x3 Winograd weights", b.weights, per * cin * padded)?;
-        need("conv3x3 bias", b.bias, padded * 4)?;
+        need("conv3x3 bias", b.bias, cout as u64 * 4)?;
         // The largest chunk both scratch buffers hold, in whole GEMM invocations.
         let total = winograd_tiles(input, tile);
         let fits = (b.tiles.range() / (per * cin)).min(b.products.range() / (per * padded));
@@ -620,7 +637,7 @@ impl VggKernels {
     ) -> Result<()> {
         let k = self.winograd_kernels()?;
         check_chunk(output, chunk)?;
-        let padded = (output.channels as usize).next_multiple_of(WINOGRAD_CHANNEL_BLOCK) as u64;
+        let padded = winograd_padded(output.channels);
         let per = 4 * winograd_xis(chunk.tile) as u64;
         need(
             "Winograd products",

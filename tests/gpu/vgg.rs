@@ -175,8 +175,10 @@ const WINOGRAD_SHAPES: &[(u32, u32, u32, u32, u32, usize)] = &[
     (2, 8, 9, 1, 1, 1),
     (1, 4, 16, 13, 9, 100),
     (2, 12, 3, 6, 4, 5),
-    // Several GEMM workgroups of tiles and of channel blocks, the last of each partial.
+    // Three channel blocks, the last partial.
     (1, 16, 20, 37, 11, 40),
+    // Chunks wider than one GEMM workgroup's 64 tiles (of either size), the last partial.
+    (2, 4, 8, 64, 40, 1000),
 ];
 
 /// Each Winograd kernel against its reference, both tiles, on one chunk of tiles in the middle
@@ -311,7 +313,7 @@ fn conv3x3_winograd_matches_cpu() {
             let weight = random_f32(seed + 1, co * ci * 9, -0.5, 0.5);
             let bias = random_f32(seed + 2, co, -0.3, 0.3);
             let prior = random_f32(seed + 3, ni * co * wi * hi, -1.0, 1.0);
-            let u = ops::pack_winograd_weights(&weight, ci, co, tile);
+            let u = ops::pack_winograd_weights(&weight, ci, co, tile).unwrap();
             let dims = (shape(n, cin, w, h), cout, tile);
             for flags in [(true, false), (false, true)] {
                 let got = run(&x, &u, &ops::pack_bias(&bias), &prior, dims, flags);
@@ -328,7 +330,7 @@ fn conv3x3_winograd_matches_cpu() {
             // The input gradient needs a multiple of 4 outputs of the layer.
             if co % 4 == 0 {
                 let gy = random_f32(seed + 4, ni * co * wi * hi, -1.0, 1.0);
-                let u = ops::pack_winograd_input_grad(&weight, ci, co, tile);
+                let u = ops::pack_winograd_input_grad(&weight, ci, co, tile).unwrap();
                 let zero = vec![0.0; ci.next_multiple_of(8)];
                 let blank = vec![0.0; x.len()];
                 let dims = (shape(n, cout, w, h), cin, tile);
@@ -534,6 +536,58 @@ fn relu_and_preprocess_match_cpu() {
             Tol::F32,
         );
     }
+}
+
+/// The backward pass through the first three blocks against the CPU chain, at a size where the
+/// network mixes the kernels: the direct one (conv1_1 both ways), F(4×4) (block 1: 90 tiles of
+/// 4×4) and F(2×2) (block 2: 25 of 4×4, 90 of 2×2).
+#[test]
+fn network_backward_with_both_winograd_tiles_matches_cpu() {
+    let ctx = gpu();
+    let weights = random_weights(1100);
+    let net = Network::new(&ctx, &weights).unwrap();
+    let (w, h) = (40u32, 36u32);
+    let rgb = random_f32(11, (w * h * 3) as usize, 0.0, 1.0);
+    let taps = [Tap::Relu2_1, Tap::Relu3_1];
+    let acts = Activations::new(&net, 1, w, h, &taps, true).unwrap();
+    ctx.upload(acts.rgb(), 0, &rgb).unwrap();
+    let trace = cpu::forward(
+        weights.convs(),
+        &weights.preprocess().affine(),
+        &rgb,
+        w as usize,
+        h as usize,
+        Tap::Relu3_1.stages(),
+    );
+    let mut grads = vec![Vec::new(); trace.outputs.len()];
+    for (i, tap) in taps.iter().enumerate() {
+        let s = tap.stage().unwrap();
+        let g = random_f32(12 + i as u64, trace.outputs[s].0.len(), -1.0, 1.0);
+        ctx.upload(acts.grad(*tap).unwrap(), 0, &g).unwrap();
+        grads[s] = g;
+    }
+    ctx.submit(|rec| {
+        net.forward(rec, &acts)?;
+        net.backward(rec, &acts, &taps)
+    })
+    .unwrap();
+    let got: Vec<f32> = ctx.readback(acts.grad_rgb(), 0, rgb.len()).unwrap();
+    let affine = weights.preprocess().affine();
+    let want = cpu::backward(
+        weights.convs(),
+        &affine,
+        &trace,
+        grads,
+        Vec::new(),
+        w as usize,
+        h as usize,
+    );
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    let tol = Tol {
+        abs: 1e-4 * scale,
+        rel: 1e-3,
+    };
+    assert_close("grad rgb", &got, &want, tol);
 }
 
 #[test]
