@@ -160,7 +160,7 @@ struct GpuConv {
     weight: Vec<f32>,
     /// Forward and input-gradient weights for the direct kernel, where it runs.
     direct: [Option<Buffer>; 2],
-    /// Forward and input-gradient weights for the Winograd kernels, by tile (2, 4).
+    /// Forward and input-gradient weights for the Winograd kernels, by tile (`ops::tile_slot`).
     winograd: [[OnceLock<Buffer>; 2]; 2],
     bias: Buffer,
 }
@@ -270,7 +270,7 @@ impl Network {
         let dir = backward as usize;
         match tile {
             None => conv.direct[dir].as_ref(),
-            Some(t) => conv.winograd[dir][t as usize / 4].get(),
+            Some(t) => conv.winograd[dir][ops::tile_slot(t)].get(),
         }
         .ok_or_else(|| {
             Error::InvalidInput(format!(
@@ -283,7 +283,7 @@ impl Network {
     /// while recording: it submits the upload.
     fn pack_winograd(&self, c: usize, backward: bool, tile: u32) -> Result<()> {
         let conv = &self.convs[c];
-        let slot = &conv.winograd[backward as usize][tile as usize / 4];
+        let slot = &conv.winograd[backward as usize][ops::tile_slot(tile)];
         if slot.get().is_some() {
             return Ok(());
         }
@@ -569,17 +569,15 @@ impl Activations {
         let mut tiles = vec![[None; 2]; stages];
         for (s, stage) in STAGES[..stages].iter().enumerate() {
             if let Stage::Conv(c) = *stage {
-                let conv = &net.convs[c];
-                let output = shapes[s];
-                let input = Shape {
-                    channels: conv.cin,
-                    ..output
-                };
-                let passes = [(false, input, conv.cout), (true, output, conv.cin)];
-                for (dir, (back, input, cout)) in passes.into_iter().enumerate() {
+                for (dir, back) in [false, true].into_iter().enumerate() {
                     if back && !backward {
                         continue;
                     }
+                    let (cin, cout) = net.convs[c].channels(back);
+                    let input = Shape {
+                        channels: cin,
+                        ..shapes[s]
+                    };
                     let tile = net.conv_tile(c, back, input);
                     if let Some(t) = tile {
                         net.pack_winograd(c, back, t)?;

@@ -67,6 +67,7 @@ pub const WINOGRAD_CHANNEL_BLOCK: usize = 8;
 fn winograd_padded(channels: u32) -> u64 {
     (channels as u64).next_multiple_of(WINOGRAD_CHANNEL_BLOCK as u64)
 }
+
 /// Tiles per invocation of `winograd_gemm.comp`, and input channels per accumulator update
 /// (the Winograd convolution takes inputs with a multiple of this many channels). Measured on
 /// lavapipe (2026-12-25, a scratch harness timing the three kernels of one 128→128 convolution
@@ -120,6 +121,11 @@ fn check_tile(tile: u32) -> Result<()> {
             "F({tile}x{tile}, 3x3): the Winograd kernels have tiles of 2 and 4"
         )))
     }
+}
+
+/// Where a checked tile's pipelines and weights sit in the pairs kept per tile: 0 for 2, 1 for 4.
+pub(crate) fn tile_slot(tile: u32) -> usize {
+    tile as usize / 4
 }
 
 /// Frequencies (values per transformed tile) of F(`tile`×`tile`, 3×3): (tile + 2)².
@@ -221,7 +227,7 @@ pub struct WinogradBindings<'a> {
     pub products: Binding<'a>,
 }
 
-/// The Winograd pipelines, the transforms by tile (index 0: tile 2, 1: tile 4).
+/// The Winograd pipelines, the transforms by tile ([`tile_slot`]).
 struct WinogradKernels {
     input: [Pipeline; 2],
     gemm: Pipeline,
@@ -364,11 +370,11 @@ impl VggKernels {
     /// the Winograd kernels are built too (see [`VggKernels::winograd`]).
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let shared = ctx.prefers_shared_loads();
-        let mut k = Self::with_shared_weights(ctx, shared)?;
         if shared && ctx.features().buffer_device_address {
-            k.winograd = Some(WinogradKernels::new(ctx)?);
+            Self::with_winograd(ctx)
+        } else {
+            Self::with_shared_weights(ctx, shared)
         }
-        Ok(k)
     }
 
     /// [`VggKernels::new`] with the Winograd kernels whatever the device (refused by name where
@@ -391,8 +397,7 @@ impl VggKernels {
 
     /// The tile of a Winograd convolution of `input`: F(4×4, 3×3), 36 multiply-adds per 16
     /// outputs and channel pair, where that makes at least 64 tiles (what one GEMM workgroup
-    /// takes on lavapipe's subgroups of 8), else
-    /// F(2×2, 3×3), 16 per 4. Measured on lavapipe (2026-12-25, a scratch harness, not kept,
+    /// takes on lavapipe's subgroups of 8), else F(2×2, 3×3), 16 per 4. Measured on lavapipe (2026-12-25, a scratch harness, not kept,
     /// timing the three kernels alone, the fastest of two alternated runs): F(4×4) took
     /// 102, 49, 35 and 45 ms for 64→64 at 256², 128→128 at 128², 256→256 at 64² and 512→512 at
     /// 32², F(2×2) 190, 78, 65 and 56 ms; at 16² (16 tiles of 4×4) 39 against 13 ms, most of
@@ -473,11 +478,8 @@ impl VggKernels {
         let padded = winograd_padded(cout);
         let cin = input.channels as u64;
         let per = 4 * winograd_xis(tile) as u64;
-        need("conv3x3 input", b.src, input.bytes())?;
-        need("conv3x3 output", b.dst, output.bytes())?;
-        need("conv3x3 Winograd weights", b.weights, per * cin * padded)?;
-        need("conv3x3 bias", b.bias, cout as u64 * 4)?;
-        // The largest chunk both scratch buffers hold, in whole GEMM invocations.
+        // The three kernels' calls check the bindings' sizes. The largest chunk both scratch
+        // buffers hold, in whole GEMM invocations:
         let total = winograd_tiles(input, tile);
         let fits = (b.tiles.range() / (per * cin)).min(b.products.range() / (per * padded));
         let step = WINOGRAD_TILES as u64;
@@ -559,7 +561,7 @@ impl VggKernels {
             per * input.channels as u64 * chunk.stride as u64,
         )?;
         rec.run_threads(
-            &k.input[chunk.tile as usize / 4],
+            &k.input[tile_slot(chunk.tile)],
             b,
             &winograd_input::Push {
                 src_address: b.src.address()?,
@@ -652,7 +654,7 @@ impl VggKernels {
             &k.output_linear
         };
         rec.run_threads(
-            &pipelines[chunk.tile as usize / 4],
+            &pipelines[tile_slot(chunk.tile)],
             b,
             &winograd_output::Push {
                 products_address: b.products.address()?,
