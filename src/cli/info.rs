@@ -11,6 +11,10 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
         let value = serde_json::to_value(info)?;
         if let Value::Object(mut map) = value {
             map.insert("validation".into(), json!(ctx.validation_enabled()));
+            let tuning = ctx
+                .tuning()
+                .map(|t| json!({"file": t.path(), "choices": t.choices()}));
+            map.insert("tuning".into(), json!(tuning));
             summary(global, &map);
         }
         return Ok(());
@@ -51,6 +55,20 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
         f.shader_float16, f.shader_int8, f.storage_buffer_16bit, f.storage_buffer_8bit,
         f.float32_atomic_add, f.timestamps, f.subgroup_broadcast, f.buffer_device_address
     );
+    // The kernel choices measured on this device so far, each with the times it was chosen by.
+    let choices = ctx.tuning().map(|t| t.choices()).unwrap_or_default();
+    match ctx.tuning() {
+        Some(t) => eprintln!(
+            "tuning            {} ({} choices)",
+            t.path().display(),
+            choices.len()
+        ),
+        None => eprintln!("tuning            off (kernels chosen by rule)"),
+    }
+    for (key, c) in &choices {
+        let ms: Vec<String> = c.ms.iter().map(|(k, t)| format!("{k} {t:.1}")).collect();
+        eprintln!("  {key}: {} ({} ms)", c.kernel, ms.join(", "));
+    }
     let mut m = Map::new();
     m.insert("device".into(), json!(info.name));
     m.insert("driver".into(), json!(info.driver_name));
@@ -71,6 +89,7 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
         "buffer_device_address".into(),
         json!(f.buffer_device_address),
     );
+    m.insert("tuned_choices".into(), json!(choices.len()));
     summary(global, &m);
     Ok(())
 }

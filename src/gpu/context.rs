@@ -1,6 +1,7 @@
 //! The one Vulkan context: instance, physical device choice, device, queue and allocator.
 
 use std::ffi::{c_void, CStr, CString};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -11,9 +12,10 @@ use serde::Serialize;
 use crate::error::{Error, Result, VkResultExt};
 use crate::gpu::profiler::Profiler;
 use crate::gpu::recorder::FramePool;
+use crate::gpu::tuning::Tuning;
 
-/// How to open the context. `from_env` reads `STYLECITY_VALIDATION`, `STYLECITY_DEVICE` and
-/// `STYLECITY_PROFILE`.
+/// How to open the context. `from_env` reads `STYLECITY_VALIDATION`, `STYLECITY_DEVICE`,
+/// `STYLECITY_PROFILE` and `STYLECITY_TUNING`.
 #[derive(Clone, Debug, Default)]
 pub struct ContextOptions {
     /// Load the Khronos validation layer (with synchronization validation) and count its errors.
@@ -22,11 +24,15 @@ pub struct ContextOptions {
     pub device: Option<String>,
     /// Time every recorded kernel with timestamp queries and print a table at exit.
     pub profile: bool,
+    /// A folder where kernel choices measured on this device are cached ([`Tuning`]); `None`
+    /// chooses them by rule, without measuring.
+    pub tuning: Option<PathBuf>,
 }
 
 impl ContextOptions {
     /// Options from the environment: `STYLECITY_VALIDATION` and `STYLECITY_PROFILE` are on when
-    /// set to anything but empty or `0`; a non-empty `STYLECITY_DEVICE` picks the device.
+    /// set to anything but empty or `0`; a non-empty `STYLECITY_DEVICE` picks the device;
+    /// `STYLECITY_TUNING` names the tuning folder, and `off` (or `0`, or empty) is none.
     pub fn from_env() -> Self {
         let on = |name| {
             std::env::var(name)
@@ -39,6 +45,9 @@ impl ContextOptions {
                 .ok()
                 .filter(|v| !v.is_empty()),
             profile: on("STYLECITY_PROFILE"),
+            tuning: std::env::var_os("STYLECITY_TUNING")
+                .filter(|v| !v.is_empty() && v != "0" && v != "off")
+                .map(PathBuf::from),
         }
     }
 }
@@ -150,6 +159,7 @@ pub struct Context {
     info: DeviceInfo,
     pub(crate) frames: FramePool,
     pub(crate) profiler: Profiler,
+    tuning: Option<Tuning>,
 }
 
 unsafe extern "system" fn debug_callback(
@@ -320,6 +330,10 @@ impl Context {
                 if options.profile && !info.features.timestamps {
                     log::warn!("profiling requested but this queue has no timestamp support");
                 }
+                let tuning = options
+                    .tuning
+                    .as_deref()
+                    .map(|dir| Tuning::open(dir, &info));
                 Ok(Context {
                     id: NEXT_CONTEXT_ID.fetch_add(1, Ordering::Relaxed),
                     _entry: entry,
@@ -335,6 +349,7 @@ impl Context {
                     info,
                     frames: FramePool::default(),
                     profiler,
+                    tuning,
                 })
             }
             Err(e) => {
@@ -421,6 +436,12 @@ impl Context {
     /// has timestamps.
     pub fn profiler(&self) -> &Profiler {
         &self.profiler
+    }
+
+    /// The measured kernel choices of this device, when the context was opened with a tuning
+    /// folder.
+    pub fn tuning(&self) -> Option<&Tuning> {
+        self.tuning.as_ref()
     }
 
     /// Whether kernels with a `SHARED_*` variant should run it: on CPU devices with subgroup

@@ -8,6 +8,7 @@ pub mod ops;
 mod pipeline;
 pub mod profiler;
 mod recorder;
+pub mod tuning;
 
 pub use buffer::{Buffer, BufferDesc};
 pub use context::{Context, ContextOptions, DeviceInfo, Features};

@@ -11,8 +11,8 @@ use crate::error::{Error, Result};
 use crate::gpu::kernels::{
     conv3x3, maxpool2x2_bwd, maxpool2x2_fwd, relu_bwd, vgg_preprocess_bwd, vgg_preprocess_fwd,
 };
-use crate::gpu::{Buffer, BufferDesc, Context, Recorder};
-use crate::vgg::ops::{self, Shape, VggKernels};
+use crate::gpu::{tuning, Buffer, BufferDesc, Context, Recorder};
+use crate::vgg::ops::{self, ConvKernel, Shape, VggKernels};
 use crate::vgg::weights::{ChannelAffine, VggWeights};
 
 /// One step of the network: a conv (index into `VggWeights::convs`) with its ReLU, or a pool.
@@ -150,16 +150,16 @@ impl std::fmt::Display for Tap {
 }
 
 /// One convolution's weights on the device, each direction packed for the kernel that runs it
-/// ([`VggKernels::winograd`]): for the direct kernel once, for the Winograd kernels per tile
-/// size when activations first need it (the tile follows the image size).
+/// ([`Network::conv_kernel`]) when activations first need it: which kernel follows the image
+/// size. Where the direct kernel is a direction's only one, its weights are packed at once.
 struct GpuConv {
     cin: u32,
     cout: u32,
-    /// `[cout][cin][3][3]`, kept to pack the Winograd tiles from (empty where neither pass is
-    /// a Winograd one).
+    /// `[cout][cin][3][3]`, kept to pack from (empty where both passes have one kernel, packed
+    /// at once).
     weight: Vec<f32>,
-    /// Forward and input-gradient weights for the direct kernel, where it runs.
-    direct: [Option<Buffer>; 2],
+    /// Forward and input-gradient weights for the direct kernel.
+    direct: [OnceLock<Buffer>; 2],
     /// Forward and input-gradient weights for the Winograd kernels, by tile (`ops::tile_slot`).
     winograd: [[OnceLock<Buffer>; 2]; 2],
     bias: Buffer,
@@ -221,12 +221,15 @@ impl Network {
                 kernels.winograd(cin as u32, cout as u32),
                 kernels.winograd(cout as u32, cin as u32),
             ];
-            let forward = (!winograd[0])
-                .then(|| ctx.buffer_from(name, &ops::pack_conv_weights(&conv.weight, cin, cout)))
-                .transpose()?;
-            let backward = (!winograd[1])
-                .then(|| ctx.buffer_from(name, &ops::pack_conv_input_grad(&conv.weight, cin, cout)))
-                .transpose()?;
+            let direct: [OnceLock<Buffer>; 2] = Default::default();
+            if !winograd[0] {
+                let packed = ops::pack_conv_weights(&conv.weight, cin, cout);
+                let _ = direct[0].set(ctx.buffer_from(name, &packed)?);
+            }
+            if !winograd[1] {
+                let packed = ops::pack_conv_input_grad(&conv.weight, cin, cout);
+                let _ = direct[1].set(ctx.buffer_from(name, &packed)?);
+            }
             convs.push(GpuConv {
                 cin: cin as u32,
                 cout: cout as u32,
@@ -235,7 +238,7 @@ impl Network {
                 } else {
                     Vec::new()
                 },
-                direct: [forward, backward],
+                direct,
                 winograd: Default::default(),
                 bias: ctx.buffer_from(name, &ops::pack_bias(&conv.bias))?,
             });
@@ -254,47 +257,124 @@ impl Network {
         &self.ctx
     }
 
-    /// The Winograd tile of conv `c`'s forward (or, with `backward`, input-gradient) pass on
-    /// `input` (its channels are the pass's), `None` where the direct kernel runs it.
-    fn conv_tile(&self, c: usize, backward: bool, input: Shape) -> Option<u32> {
-        let (cin, cout) = self.convs[c].channels(backward);
-        self.kernels
-            .winograd(cin, cout)
-            .then(|| VggKernels::winograd_tile(input))
+    /// The kernel of conv `c`'s forward (or, with `backward`, input-gradient) pass on `input`
+    /// (its channels are the pass's). Where more than one can run it
+    /// ([`VggKernels::candidates`]) and the context measures its choices ([`Context::tuning`]),
+    /// the fastest as measured on this device, once per power of two of the pass's pixels
+    /// (images × width × height) at the first such size met; else by rule
+    /// ([`VggKernels::winograd_tile`]). Not while recording: measuring submits.
+    pub fn conv_kernel(&self, c: usize, backward: bool, input: Shape) -> Result<ConvKernel> {
+        let conv = self.convs.get(c).ok_or_else(|| {
+            Error::InvalidInput(format!("conv {c}: the network has {}", self.convs.len()))
+        })?;
+        let (cin, cout) = conv.channels(backward);
+        let candidates = self.kernels.candidates(cin, cout);
+        if candidates.len() == 1 {
+            return Ok(ConvKernel::Direct);
+        }
+        let Some(tuning) = self.ctx.tuning() else {
+            return Ok(ConvKernel::Winograd(VggKernels::winograd_tile(input)));
+        };
+        let pixels = input.images as f64 * input.width as f64 * input.height as f64;
+        let key = format!(
+            "vgg conv3x3 {cin}>{cout} 2^{} px, kernels {:08x}",
+            pixels.log2().round(),
+            self.kernels.version()
+        );
+        let names: Vec<String> = candidates.iter().map(|k| k.name()).collect();
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        let chosen = tuning.choose(&key, &names, |name| {
+            self.time_conv(input, cout, ConvKernel::parse(name)?)
+        })?;
+        ConvKernel::parse(&chosen)
     }
 
-    /// The weights of conv `c`'s pass for `tile` (`None`: the direct kernel's). The Winograd
-    /// ones exist once [`Network::pack_winograd`] made them (activations do, for their sizes).
-    fn conv_weights(&self, c: usize, backward: bool, tile: Option<u32>) -> Result<&Buffer> {
-        let conv = &self.convs[c];
-        let dir = backward as usize;
-        match tile {
-            None => conv.direct[dir].as_ref(),
-            Some(t) => conv.winograd[dir][ops::tile_slot(t)].get(),
-        }
-        .ok_or_else(|| {
+    /// Milliseconds one convolution of `input` to `cout` channels takes by `kernel`
+    /// ([`tuning::time_submission`]), on zeros: the kernels' time does not depend on the
+    /// values.
+    fn time_conv(&self, input: Shape, cout: u32, kernel: ConvKernel) -> Result<f64> {
+        let ctx = &self.ctx;
+        let buf = |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes));
+        let output = Shape {
+            channels: cout,
+            ..input
+        };
+        let floats = ops::conv_weight_floats(input.channels as usize, cout as usize, kernel);
+        let (src, dst) = (
+            buf("tuning input", input.bytes())?,
+            buf("tuning output", output.bytes())?,
+        );
+        let weights = buf("tuning weights", floats as u64 * 4)?;
+        let scratch = match kernel {
+            ConvKernel::Direct => None,
+            ConvKernel::Winograd(t) => {
+                let (a, b) = ops::winograd_scratch_bytes(input, cout, t);
+                Some((buf("tuning tiles", a)?, buf("tuning products", b)?))
+            }
+        };
+        ctx.submit(|rec| {
+            for b in [&src, &dst, &weights] {
+                rec.fill_buffer(b, 0, b.size(), 0)?;
+            }
+            Ok(())
+        })?;
+        tuning::time_submission(ctx, |rec| {
+            let b = ConvBuffers {
+                src: &src,
+                weights: &weights,
+                bias: &self.zero_bias,
+                dst: &dst,
+            };
+            record_conv(
+                &self.kernels,
+                rec,
+                b,
+                scratch.as_ref(),
+                kernel,
+                input,
+                cout,
+                (true, false),
+            )
+        })
+    }
+
+    /// The weights of conv `c`'s pass for `kernel`, once [`Network::pack`] made them
+    /// (activations do, for their sizes).
+    fn conv_weights(&self, c: usize, backward: bool, kernel: ConvKernel) -> Result<&Buffer> {
+        self.weight_slot(c, backward, kernel).get().ok_or_else(|| {
             Error::InvalidInput(format!(
-                "conv {c}: no weights for tile {tile:?}: activations of another network"
+                "conv {c}: no weights for {}: activations of another network",
+                kernel.name()
             ))
         })
     }
 
-    /// Packs and uploads conv `c`'s Winograd weights for `tile` unless they are there. Not
-    /// while recording: it submits the upload.
-    fn pack_winograd(&self, c: usize, backward: bool, tile: u32) -> Result<()> {
+    fn weight_slot(&self, c: usize, backward: bool, kernel: ConvKernel) -> &OnceLock<Buffer> {
         let conv = &self.convs[c];
-        let slot = &conv.winograd[backward as usize][ops::tile_slot(tile)];
+        let dir = backward as usize;
+        match kernel {
+            ConvKernel::Direct => &conv.direct[dir],
+            ConvKernel::Winograd(t) => &conv.winograd[dir][ops::tile_slot(t)],
+        }
+    }
+
+    /// Packs and uploads conv `c`'s weights for `kernel` unless they are there. Not while
+    /// recording: it submits the upload.
+    fn pack(&self, c: usize, backward: bool, kernel: ConvKernel) -> Result<()> {
+        let slot = self.weight_slot(c, backward, kernel);
         if slot.get().is_some() {
             return Ok(());
         }
-        let (cin, cout) = (conv.cin as usize, conv.cout as usize);
-        let packed = if backward {
-            ops::pack_winograd_input_grad(&conv.weight, cin, cout, tile)?
-        } else {
-            ops::pack_winograd_weights(&conv.weight, cin, cout, tile)?
+        let conv = &self.convs[c];
+        let (w, cin, cout) = (&conv.weight, conv.cin as usize, conv.cout as usize);
+        let packed = match (kernel, backward) {
+            (ConvKernel::Direct, false) => ops::pack_conv_weights(w, cin, cout),
+            (ConvKernel::Direct, true) => ops::pack_conv_input_grad(w, cin, cout),
+            (ConvKernel::Winograd(t), false) => ops::pack_winograd_weights(w, cin, cout, t)?,
+            (ConvKernel::Winograd(t), true) => ops::pack_winograd_input_grad(w, cin, cout, t)?,
         };
         // Two activations made at once may both pack; the first one set is kept.
-        let _ = slot.set(self.ctx.buffer_from("vgg winograd weights", &packed)?);
+        let _ = slot.set(self.ctx.buffer_from("vgg conv weights", &packed)?);
         Ok(())
     }
 
@@ -344,14 +424,15 @@ impl Network {
             match *stage {
                 Stage::Conv(c) => {
                     let conv = &self.convs[c];
-                    let tile = acts.tiles[s][0];
+                    let kernel = acts.kernels[s][0];
                     let b = ConvBuffers {
                         src,
-                        weights: self.conv_weights(c, false, tile)?,
+                        weights: self.conv_weights(c, false, kernel)?,
                         bias: &conv.bias,
                         dst: &acts.outputs[s],
                     };
-                    acts.conv(k, rec, b, tile, shape, conv.cout, (true, false))?
+                    let scratch = acts.winograd.as_ref();
+                    record_conv(k, rec, b, scratch, kernel, shape, conv.cout, (true, false))?
                 }
                 Stage::Pool => k.maxpool_fwd(
                     rec,
@@ -424,14 +505,15 @@ impl Network {
                         },
                         out.len(),
                     )?;
-                    let tile = acts.tiles[s][1];
+                    let kernel = acts.kernels[s][1];
                     let b = ConvBuffers {
                         src: g,
-                        weights: self.conv_weights(c, true, tile)?,
+                        weights: self.conv_weights(c, true, kernel)?,
                         bias: &self.zero_bias,
                         dst: below,
                     };
-                    acts.conv(k, rec, b, tile, out, conv.cin, (false, accumulate))?;
+                    let (scratch, flags) = (acts.winograd.as_ref(), (false, accumulate));
+                    record_conv(k, rec, b, scratch, kernel, out, conv.cin, flags)?;
                 }
                 Stage::Pool => k.maxpool_bwd(
                     rec,
@@ -481,9 +563,9 @@ pub struct Activations {
     backward: bool,
     /// Scratch of the Winograd convolutions (transformed tiles, products), when any runs.
     winograd: Option<(Buffer, Buffer)>,
-    /// Per stage, the Winograd tile of its convolution's forward and input-gradient passes
-    /// (`None`: the direct kernel, or not a convolution).
-    tiles: Vec<[Option<u32>; 2]>,
+    /// Per stage, the kernel of its convolution's forward and input-gradient passes (unused
+    /// for a pool, and the second without gradients).
+    kernels: Vec<[ConvKernel; 2]>,
 }
 
 /// The buffers of one convolution, whichever kernel runs it.
@@ -492,6 +574,41 @@ struct ConvBuffers<'a> {
     weights: &'a Buffer,
     bias: &'a Buffer,
     dst: &'a Buffer,
+}
+
+/// Records `b.dst` (+)= conv3x3(`b.src`) of shape `input` to `cout` channels, with
+/// `(relu, accumulate)`, by `kernel`; a Winograd one in `scratch` (transformed tiles, products).
+#[allow(clippy::too_many_arguments)]
+fn record_conv(
+    k: &VggKernels,
+    rec: &mut Recorder<'_>,
+    b: ConvBuffers<'_>,
+    scratch: Option<&(Buffer, Buffer)>,
+    kernel: ConvKernel,
+    input: Shape,
+    cout: u32,
+    (relu, accumulate): (bool, bool),
+) -> Result<()> {
+    let ConvKernel::Winograd(tile) = kernel else {
+        let bindings = conv3x3::Bindings {
+            src: b.src.bind(),
+            weights: b.weights.bind(),
+            bias: b.bias.bind(),
+            dst: b.dst.bind(),
+        };
+        return k.conv3x3(rec, &bindings, input, cout, relu, accumulate);
+    };
+    let (tiles, products) = scratch
+        .ok_or_else(|| Error::InvalidInput("a Winograd convolution without scratch".into()))?;
+    let bindings = ops::WinogradBindings {
+        src: b.src.bind(),
+        weights: b.weights.bind(),
+        bias: b.bias.bind(),
+        dst: b.dst.bind(),
+        tiles: tiles.bind(),
+        products: products.bind(),
+    };
+    k.conv3x3_winograd(rec, &bindings, input, cout, tile, (relu, accumulate))
 }
 
 impl Activations {
@@ -566,7 +683,7 @@ impl Activations {
         // Each convolution's kernel at this size, its weights packed for it, and scratch for
         // the largest Winograd convolution these activations run, either way.
         let mut scratch = (0, 0);
-        let mut tiles = vec![[None; 2]; stages];
+        let mut kernels = vec![[ConvKernel::Direct; 2]; stages];
         for (s, stage) in STAGES[..stages].iter().enumerate() {
             if let Stage::Conv(c) = *stage {
                 for (dir, back) in [false, true].into_iter().enumerate() {
@@ -578,13 +695,13 @@ impl Activations {
                         channels: cin,
                         ..shapes[s]
                     };
-                    let tile = net.conv_tile(c, back, input);
-                    if let Some(t) = tile {
-                        net.pack_winograd(c, back, t)?;
+                    let kernel = net.conv_kernel(c, back, input)?;
+                    net.pack(c, back, kernel)?;
+                    if let ConvKernel::Winograd(t) = kernel {
                         let (a, b) = ops::winograd_scratch_bytes(input, cout, t);
                         scratch = (scratch.0.max(a), scratch.1.max(b));
                     }
-                    tiles[s][dir] = tile;
+                    kernels[s][dir] = kernel;
                 }
             }
         }
@@ -609,44 +726,20 @@ impl Activations {
             grad_rgb: buf("vgg rgb gradient", grad_bytes)?,
             backward,
             winograd,
-            tiles,
+            kernels,
         })
     }
 
-    /// Records `b.dst` (+)= conv3x3(`b.src`) of shape `input` to `cout` channels, with
-    /// `(relu, accumulate)`, by the Winograd kernels at `tile`, or the direct one for `None`.
-    #[allow(clippy::too_many_arguments)]
-    fn conv(
-        &self,
-        k: &VggKernels,
-        rec: &mut Recorder<'_>,
-        b: ConvBuffers<'_>,
-        tile: Option<u32>,
-        input: Shape,
-        cout: u32,
-        (relu, accumulate): (bool, bool),
-    ) -> Result<()> {
-        let Some(tile) = tile else {
-            let bindings = conv3x3::Bindings {
-                src: b.src.bind(),
-                weights: b.weights.bind(),
-                bias: b.bias.bind(),
-                dst: b.dst.bind(),
-            };
-            return k.conv3x3(rec, &bindings, input, cout, relu, accumulate);
-        };
-        let (tiles, products) = self.winograd.as_ref().ok_or_else(|| {
-            Error::InvalidInput("a Winograd convolution on activations without scratch".into())
-        })?;
-        let bindings = ops::WinogradBindings {
-            src: b.src.bind(),
-            weights: b.weights.bind(),
-            bias: b.bias.bind(),
-            dst: b.dst.bind(),
-            tiles: tiles.bind(),
-            products: products.bind(),
-        };
-        k.conv3x3_winograd(rec, &bindings, input, cout, tile, (relu, accumulate))
+    /// The kernel that runs conv `conv`'s forward (or, with `backward`, input-gradient) pass
+    /// in these activations; `None` where they do not run that pass.
+    pub fn conv_kernel(&self, conv: usize, backward: bool) -> Option<ConvKernel> {
+        if backward && !self.backward {
+            return None;
+        }
+        let s = STAGES[..self.outputs.len()]
+            .iter()
+            .position(|s| *s == Stage::Conv(conv))?;
+        Some(self.kernels[s][backward as usize])
     }
 
     fn stage_input(&self, s: usize) -> (&Buffer, Shape) {

@@ -24,11 +24,53 @@ pub const CONV_CHANNEL_BLOCK: usize = 4 * CONV_OCV as usize;
 const CONV_WORKGROUP: u32 = 64;
 const ELEMENTWISE_WORKGROUP: u32 = 256;
 
+/// Which kernel runs a 3×3 convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvKernel {
+    /// The direct convolution, `conv3x3.comp` ([`VggKernels::conv3x3`]).
+    Direct,
+    /// The Winograd convolution F(`tile`×`tile`, 3×3), tile 2 or 4
+    /// ([`VggKernels::conv3x3_winograd`]).
+    Winograd(u32),
+}
+
+impl ConvKernel {
+    /// The name a tuning cache keeps: `direct`, `winograd2` or `winograd4`.
+    pub fn name(self) -> String {
+        match self {
+            ConvKernel::Direct => "direct".into(),
+            ConvKernel::Winograd(t) => format!("winograd{t}"),
+        }
+    }
+
+    /// The kernel [`ConvKernel::name`] names.
+    pub fn parse(name: &str) -> Result<Self> {
+        match name {
+            "direct" => Ok(ConvKernel::Direct),
+            "winograd2" => Ok(ConvKernel::Winograd(2)),
+            "winograd4" => Ok(ConvKernel::Winograd(4)),
+            _ => Err(Error::InvalidInput(format!(
+                "no convolution kernel {name:?}: direct, winograd2 or winograd4"
+            ))),
+        }
+    }
+}
+
+/// Floats of a convolution's weights packed for `kernel` ([`pack_conv_weights`],
+/// [`pack_winograd_weights`]).
+pub fn conv_weight_floats(cin: usize, cout: usize, kernel: ConvKernel) -> usize {
+    match kernel {
+        ConvKernel::Direct => cout.div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK * cin * 9,
+        ConvKernel::Winograd(t) => {
+            winograd_xis(t) as usize * cin * winograd_padded(cout as u32) as usize
+        }
+    }
+}
+
 /// Re-lays `weight` `[cout][cin][3][3]` as the kernel reads it: `[cout_padded/4][cin][9]` vec4s,
 /// zero-padded to whole channel blocks.
 pub fn pack_conv_weights(weight: &[f32], cin: usize, cout: usize) -> Vec<f32> {
-    let padded = cout.div_ceil(CONV_CHANNEL_BLOCK) * CONV_CHANNEL_BLOCK;
-    let mut out = vec![0.0; padded * cin * 9];
+    let mut out = vec![0.0; conv_weight_floats(cin, cout, ConvKernel::Direct)];
     for co in 0..cout {
         for ci in 0..cin {
             for k in 0..9 {
@@ -161,7 +203,7 @@ pub fn pack_winograd_weights(
     let g: &[[f32; 3]] = if tile == 4 { &G4 } else { &G2 };
     let p = g.len();
     let padded = winograd_padded(cout as u32) as usize;
-    let mut out = vec![0.0; p * p * cin * padded];
+    let mut out = vec![0.0; conv_weight_floats(cin, cout, ConvKernel::Winograd(tile))];
     for co in 0..cout {
         for ci in 0..cin {
             let w = &weight[(co * cin + ci) * 9..][..9];
@@ -308,6 +350,9 @@ pub struct VggKernels {
     preprocess_fwd: Pipeline,
     preprocess_bwd: Pipeline,
     winograd: Option<WinogradKernels>,
+    /// A checksum of the convolutions' SPIR-V and specialisation: measured choices are of
+    /// these builds ([`VggKernels::version`]).
+    version: u32,
 }
 
 /// Records an elementwise kernel over `n` items: grid-stride, with the workgroup count kept
@@ -366,11 +411,14 @@ impl VggKernels {
     /// Builds the pipelines of every VGG kernel: the conv with and without ReLU, the max-pool
     /// forward and backward, the ReLU backward and the two preprocesses. The convolutions share
     /// their weight loads across subgroups where that is faster
-    /// ([`Context::prefers_shared_loads`]), and there, on a device with buffer device addresses,
-    /// the Winograd kernels are built too (see [`VggKernels::winograd`]).
+    /// ([`Context::prefers_shared_loads`]). The Winograd kernels are built too (see
+    /// [`VggKernels::winograd`]) on a device with subgroup broadcast and buffer device
+    /// addresses, where the loads are shared or the context measures its kernel choices
+    /// ([`Context::tuning`]): on a GPU, they run only where measured faster.
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let shared = ctx.prefers_shared_loads();
-        if shared && ctx.features().buffer_device_address {
+        let f = ctx.features();
+        if f.subgroup_broadcast && f.buffer_device_address && (shared || ctx.tuning().is_some()) {
             Self::with_winograd(ctx)
         } else {
             Self::with_shared_weights(ctx, shared)
@@ -395,6 +443,22 @@ impl VggKernels {
             && cout as usize >= WINOGRAD_CHANNEL_BLOCK
     }
 
+    /// The kernels that can run a convolution of `cin` to `cout` channels: the direct one,
+    /// and where [`VggKernels::winograd`] both Winograd tiles.
+    pub fn candidates(&self, cin: u32, cout: u32) -> Vec<ConvKernel> {
+        let mut all = vec![ConvKernel::Direct];
+        if self.winograd(cin, cout) {
+            all.extend([ConvKernel::Winograd(2), ConvKernel::Winograd(4)]);
+        }
+        all
+    }
+
+    /// A checksum of the convolution kernels' SPIR-V and specialisation constants, which a
+    /// measured choice of kernel is cached with: a rebuilt kernel is measured again.
+    pub fn version(&self) -> u32 {
+        self.version
+    }
+
     /// The tile of a Winograd convolution of `input`: F(4×4, 3×3), 36 multiply-adds per 16
     /// outputs and channel pair, where that makes at least 64 tiles (what one GEMM workgroup
     /// takes on lavapipe's subgroups of 8), else F(2×2, 3×3), 16 per 4. Measured on lavapipe (2026-12-25, a scratch harness, not kept,
@@ -414,14 +478,34 @@ impl VggKernels {
     /// `shared_weights`, which fails on a device without subgroup broadcast, else the plain one;
     /// no Winograd kernels.
     pub fn with_shared_weights(ctx: &Arc<Context>, shared_weights: bool) -> Result<Self> {
+        let direct = if shared_weights {
+            &kernels::CONV3X3_SHARED_WEIGHTS
+        } else {
+            &kernels::CONV3X3
+        };
+        let mut version = crc32fast::Hasher::new();
+        let sources = [
+            direct,
+            &kernels::WINOGRAD_INPUT,
+            &kernels::WINOGRAD_GEMM,
+            &kernels::WINOGRAD_OUTPUT,
+        ];
+        for k in sources {
+            version.update(bytemuck::cast_slice(k.spirv));
+        }
+        let specs = [
+            CONV_WORKGROUP,
+            CONV_PX,
+            CONV_OCV,
+            WINOGRAD_TILES,
+            WINOGRAD_KU,
+            ctx.info().subgroup_size,
+        ];
+        version.update(bytemuck::cast_slice(&specs));
         let conv = |relu| {
             Pipeline::compute(
                 ctx,
-                if shared_weights {
-                    &kernels::CONV3X3_SHARED_WEIGHTS
-                } else {
-                    &kernels::CONV3X3
-                },
+                direct,
                 &[
                     Spec::u32("local_size_x", CONV_WORKGROUP),
                     Spec::u32("PX", CONV_PX),
@@ -440,6 +524,7 @@ impl VggKernels {
             preprocess_fwd: plain(&kernels::VGG_PREPROCESS_FWD)?,
             preprocess_bwd: plain(&kernels::VGG_PREPROCESS_BWD)?,
             winograd: None,
+            version: version.finalize(),
         })
     }
 

@@ -223,6 +223,14 @@ pub fn check_golden_image(name: &str, actual: &image::RgbImage) {
     }
 }
 
+/// Like [`gpu`], measuring its kernel choices and caching them in `dir`.
+pub fn gpu_tuned(dir: &std::path::Path) -> Gpu {
+    validated(ContextOptions {
+        tuning: Some(dir.to_path_buf()),
+        ..ContextOptions::from_env()
+    })
+}
+
 /// Like [`gpu`], with kernel timing on as well.
 pub fn gpu_profiled() -> Gpu {
     validated(ContextOptions {

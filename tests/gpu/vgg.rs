@@ -8,10 +8,10 @@ use stylecity::gpu::kernels::{
 };
 use stylecity::gpu::{Buffer, BufferDesc};
 use stylecity::vgg::net::{Activations, Network, Tap};
-use stylecity::vgg::ops::{self, Shape, VggKernels};
+use stylecity::vgg::ops::{self, ConvKernel, Shape, VggKernels};
 use stylecity::vgg::weights::{Preprocess, VggWeights};
 
-use crate::common::{assert_close, gpu, random_f32, random_weights, Tol};
+use crate::common::{assert_close, gpu, gpu_tuned, random_f32, random_weights, Tol};
 
 /// (images, cin, cout, width, height): odd sizes, 1×1, channel counts off multiples of 4 and of
 /// the 8-channel block.
@@ -546,10 +546,19 @@ fn network_backward_with_both_winograd_tiles_matches_cpu() {
     let ctx = gpu();
     let weights = random_weights(1100);
     let net = Network::new(&ctx, &weights).unwrap();
-    let (w, h) = (40u32, 36u32);
+    let acts = Activations::new(&net, 1, 40, 36, &BACKWARD_TAPS, true).unwrap();
+    backward_matches_cpu(&net, &acts, &weights);
+}
+
+const BACKWARD_TAPS: [Tap; 2] = [Tap::Relu2_1, Tap::Relu3_1];
+
+/// Runs `acts` (one image, made for [`BACKWARD_TAPS`]) forward and back from random tap
+/// gradients, and compares dL/dRGB with the CPU chain's.
+fn backward_matches_cpu(net: &Network, acts: &Activations, weights: &VggWeights) {
+    let ctx = net.context();
+    let (w, h) = (acts.width, acts.height);
     let rgb = random_f32(11, (w * h * 3) as usize, 0.0, 1.0);
-    let taps = [Tap::Relu2_1, Tap::Relu3_1];
-    let acts = Activations::new(&net, 1, w, h, &taps, true).unwrap();
+    let taps = BACKWARD_TAPS;
     ctx.upload(acts.rgb(), 0, &rgb).unwrap();
     let trace = cpu::forward(
         weights.convs(),
@@ -567,8 +576,8 @@ fn network_backward_with_both_winograd_tiles_matches_cpu() {
         grads[s] = g;
     }
     ctx.submit(|rec| {
-        net.forward(rec, &acts)?;
-        net.backward(rec, &acts, &taps)
+        net.forward(rec, acts)?;
+        net.backward(rec, acts, &taps)
     })
     .unwrap();
     let got: Vec<f32> = ctx.readback(acts.grad_rgb(), 0, rgb.len()).unwrap();
@@ -588,6 +597,79 @@ fn network_backward_with_both_winograd_tiles_matches_cpu() {
         rel: 1e-3,
     };
     assert_close("grad rgb", &got, &want, tol);
+}
+
+/// With a tuning folder, each convolution pass that more than one kernel can run is timed once
+/// per power of two of its pixels, and the fastest kept, in the device's cache file. Another
+/// context reading that file takes its choices without measuring: planted as the direct kernel
+/// everywhere, the network runs them all direct, and its gradient still matches the CPU chain.
+#[test]
+fn measured_conv_choices_are_cached_and_obeyed() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = random_weights(1200);
+    let passes = |net: &Network, acts: &Activations| {
+        let mut all = Vec::new();
+        for c in 0..5 {
+            for back in [false, true] {
+                all.push((c, back, acts.conv_kernel(c, back).unwrap()));
+            }
+        }
+        assert!(net.context().tuning().is_some());
+        all
+    };
+    let ctx = gpu_tuned(dir.path());
+    let f = ctx.features();
+    assert!(
+        f.subgroup_broadcast && f.buffer_device_address,
+        "the test device has one kernel per convolution: nothing to measure"
+    );
+    let net = Network::new(&ctx, &weights).unwrap();
+    let acts = Activations::new(&net, 1, 40, 36, &BACKWARD_TAPS, true).unwrap();
+    let tuning = ctx.tuning().unwrap();
+    let choices = tuning.choices();
+    // Through relu3_1 at 40×36, the passes with a choice (not conv1_1's, either way) are of six
+    // kinds: 64>64 at 2^10 px (conv1_2 both ways), 64>128 and 128>64 and 128>128 at 2^8, and
+    // 128>256 and 256>128 at 2^6.
+    assert_eq!(choices.len(), 6, "{choices:#?}");
+    for (key, c) in &choices {
+        assert_eq!(c.ms.len(), 3, "{key}");
+        let fastest = c.ms.iter().min_by(|a, b| a.1.total_cmp(b.1)).unwrap();
+        assert_eq!(&c.kernel, fastest.0, "{key}");
+        assert!(c.ms.values().all(|&t| t > 0.0), "{key}: {:?}", c.ms);
+    }
+    let (_, square) = (choices.iter())
+        .find(|(k, _)| k.contains(" 64>64 "))
+        .unwrap();
+    for (c, back, kernel) in passes(&net, &acts) {
+        match c {
+            0 => assert_eq!(kernel, ConvKernel::Direct, "conv1_1 has one kernel"),
+            1 => assert_eq!(kernel.name(), square.kernel, "conv1_2, backward {back}"),
+            _ => {
+                let kind = kernel.name();
+                assert!(
+                    choices.values().any(|ch| ch.kernel == kind),
+                    "{c} {back}: {kind}"
+                );
+            }
+        }
+    }
+    backward_matches_cpu(&net, &acts, &weights);
+
+    // Plant the direct kernel in every choice; a new context takes it as measured.
+    let text = std::fs::read_to_string(tuning.path()).unwrap();
+    let mut file: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for c in file["choices"].as_object_mut().unwrap().values_mut() {
+        c["kernel"] = "direct".into();
+    }
+    std::fs::write(tuning.path(), file.to_string()).unwrap();
+    let ctx = gpu_tuned(dir.path());
+    let net = Network::new(&ctx, &weights).unwrap();
+    let acts = Activations::new(&net, 1, 40, 36, &BACKWARD_TAPS, true).unwrap();
+    for (c, back, kernel) in passes(&net, &acts) {
+        assert_eq!(kernel, ConvKernel::Direct, "conv {c} backward {back}");
+    }
+    backward_matches_cpu(&net, &acts, &weights);
+    assert_eq!(ctx.tuning().unwrap().choices().len(), 6);
 }
 
 #[test]

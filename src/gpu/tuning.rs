@@ -1,0 +1,280 @@
+//! Measured kernel choices. Where a device has more than one kernel for the same work (the VGG's
+//! direct and Winograd convolutions), the first run on a device times each on the work's shape
+//! and keeps the fastest. The choices are cached in one JSON file per device and driver, so
+//! that later runs, and a resumed one, take the same kernels without measuring again.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::gpu::{Context, DeviceInfo, Recorder};
+
+/// One work shape's measured choice.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Choice {
+    /// The fastest candidate, the one that runs.
+    pub kernel: String,
+    /// Each candidate's time in milliseconds, as measured.
+    pub ms: BTreeMap<String, f64>,
+}
+
+/// What the cache file holds: the device and driver it was measured on, which its name also
+/// encodes, and the choices by work key.
+#[derive(Default, Serialize, Deserialize)]
+struct CacheFile {
+    device: String,
+    driver: String,
+    choices: BTreeMap<String, Choice>,
+}
+
+/// The measured choices of one device and driver, read from and written to their cache file.
+pub struct Tuning {
+    path: PathBuf,
+    device: String,
+    driver: String,
+    choices: Mutex<BTreeMap<String, Choice>>,
+}
+
+impl Tuning {
+    /// The choices cached in `dir` for `info`'s device and driver. A missing file is an empty
+    /// cache; an unreadable or corrupt one is warned about and measured again (its choices are
+    /// only ever a speed-up), and replaced at the next choice.
+    pub fn open(dir: &Path, info: &DeviceInfo) -> Tuning {
+        let device = format!(
+            "{} ({:04x}:{:04x})",
+            info.name, info.vendor_id, info.device_id
+        );
+        let driver = format!(
+            "{} {} (Vulkan {})",
+            info.driver_name, info.driver_info, info.api_version
+        );
+        Self::at(dir, device, driver)
+    }
+
+    /// [`Tuning::open`] of the device and driver so described.
+    fn at(dir: &Path, device: String, driver: String) -> Tuning {
+        // The name keeps what a person can read of the device, and a checksum of the rest.
+        let words: Vec<&str> = (device.split(|c: char| !c.is_ascii_alphanumeric()))
+            .filter(|w| !w.is_empty())
+            .collect();
+        let readable: String = words.join("-").chars().take(48).collect();
+        let sum = crc32fast::hash(format!("{device}\n{driver}").as_bytes());
+        let path = dir.join(format!("{readable}-{sum:08x}.json"));
+        let choices = match read(&path) {
+            Ok(file) if file.device == device && file.driver == driver => file.choices,
+            Ok(_) => {
+                log::warn!(
+                    "kernel tuning cache {} is of another device or driver; measuring again",
+                    path.display()
+                );
+                BTreeMap::new()
+            }
+            Err(e) => {
+                if !matches!(&e, Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound)
+                {
+                    log::warn!("{e}; measuring the kernels again");
+                }
+                BTreeMap::new()
+            }
+        };
+        Tuning {
+            path,
+            device,
+            driver,
+            choices: Mutex::new(choices),
+        }
+    }
+
+    /// The cache file this device's choices are read from and written to.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The choices known so far, by work key.
+    pub fn choices(&self) -> BTreeMap<String, Choice> {
+        self.choices.lock().map(|c| c.clone()).unwrap_or_default()
+    }
+
+    /// The kernel for the work `key`: the cached choice if it is one of `candidates`, else the
+    /// fastest of them as `time` measures them (milliseconds), remembered and written to the
+    /// cache file at once (a failed write is warned about, and the choice kept for this run).
+    /// A single candidate is returned unmeasured.
+    pub fn choose(
+        &self,
+        key: &str,
+        candidates: &[&str],
+        mut time: impl FnMut(&str) -> Result<f64>,
+    ) -> Result<String> {
+        let [first, rest @ ..] = candidates else {
+            return Err(Error::InvalidInput(format!(
+                "{key}: no kernel to choose from"
+            )));
+        };
+        if rest.is_empty() {
+            return Ok(first.to_string());
+        }
+        // Held while measuring, so that two threads asking for the same key measure it once.
+        let mut choices = self
+            .choices
+            .lock()
+            .map_err(|_| Error::InvalidInput("the kernel tuning lock was poisoned".into()))?;
+        if let Some(c) = choices
+            .get(key)
+            .filter(|c| candidates.contains(&c.kernel.as_str()))
+        {
+            return Ok(c.kernel.clone());
+        }
+        let mut ms = BTreeMap::new();
+        for &c in candidates {
+            let t = time(c)?;
+            if !(t.is_finite() && t >= 0.0) {
+                return Err(Error::InvalidInput(format!("{key}: {c} timed at {t} ms")));
+            }
+            ms.insert(c.to_string(), t);
+        }
+        let (kernel, _) = (ms.iter())
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .map(|(k, t)| (k.clone(), *t))
+            .unwrap_or_default();
+        let times: Vec<String> = ms.iter().map(|(k, t)| format!("{k} {t:.2} ms")).collect();
+        log::info!("tuned {key}: {kernel} ({})", times.join(", "));
+        choices.insert(
+            key.to_string(),
+            Choice {
+                kernel: kernel.clone(),
+                ms,
+            },
+        );
+        if let Err(e) = self.write(&choices) {
+            log::warn!("{e}: the kernel choices of this run are not cached");
+        }
+        Ok(kernel)
+    }
+
+    /// Writes `choices` over what the file holds now, so that processes tuning at once lose
+    /// none of each other's choices but those of the same keys.
+    fn write(&self, choices: &BTreeMap<String, Choice>) -> Result<()> {
+        let mut file = match read(&self.path) {
+            Ok(f) if f.device == self.device && f.driver == self.driver => f,
+            _ => CacheFile {
+                device: self.device.clone(),
+                driver: self.driver.clone(),
+                choices: BTreeMap::new(),
+            },
+        };
+        file.choices
+            .extend(choices.iter().map(|(k, c)| (k.clone(), c.clone())));
+        if let Some(dir) = self.path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        crate::io::write_atomic(&self.path, |w| {
+            serde_json::to_writer_pretty(&mut *w, &file).map_err(std::io::Error::other)
+        })
+    }
+}
+
+fn read(path: &Path) -> Result<CacheFile> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| {
+        Error::InvalidInput(format!(
+            "kernel tuning cache {} is corrupt: {e}",
+            path.display()
+        ))
+    })
+}
+
+/// Milliseconds `record`'s work takes on `ctx`'s device, submit to fence: the fastest of two
+/// submissions after one that is not counted, which compiles the pipelines (lavapipe compiles
+/// at the first dispatch) and warms the caches.
+pub fn time_submission(
+    ctx: &Arc<Context>,
+    mut record: impl FnMut(&mut Recorder<'_>) -> Result<()>,
+) -> Result<f64> {
+    ctx.submit(&mut record)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..2 {
+        let started = Instant::now();
+        ctx.submit(&mut record)?;
+        best = best.min(started.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(best)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn open(dir: &Path, driver: &str) -> Tuning {
+        Tuning::at(
+            dir,
+            "llvmpipe (LLVM 15.0.6, 256 bits)".into(),
+            driver.into(),
+        )
+    }
+
+    #[test]
+    fn the_fastest_is_kept_cached_and_read_back_without_measuring() {
+        let dir = tempfile::tempdir().unwrap();
+        let t = open(dir.path(), "Mesa 25.0.7");
+        let times = [("direct", 30.0), ("winograd2", 12.5), ("winograd4", 20.0)];
+        let mut measured = Vec::new();
+        let got = t
+            .choose(
+                "conv 64>64 1x32x32",
+                &["direct", "winograd2", "winograd4"],
+                |c| {
+                    measured.push(c.to_string());
+                    Ok(times.iter().find(|(k, _)| *k == c).unwrap().1)
+                },
+            )
+            .unwrap();
+        assert_eq!(got, "winograd2");
+        assert_eq!(measured, ["direct", "winograd2", "winograd4"]);
+        // A single candidate is not measured.
+        let one = t
+            .choose("conv 3>64", &["direct"], |_| panic!("measured"))
+            .unwrap();
+        assert_eq!(one, "direct");
+
+        // Another process on the same device and driver reads the choice and measures nothing.
+        let again = open(dir.path(), "Mesa 25.0.7");
+        assert_eq!(again.path(), t.path());
+        let c = &again.choices()["conv 64>64 1x32x32"];
+        assert_eq!(c.kernel, "winograd2");
+        assert_eq!(c.ms["direct"], 30.0);
+        let cands = ["direct", "winograd2", "winograd4"];
+        let got = again.choose("conv 64>64 1x32x32", &cands, |_| panic!("measured"));
+        assert_eq!(got.unwrap(), "winograd2");
+        // A cached kernel that is no longer a candidate is measured again.
+        let got = again.choose("conv 64>64 1x32x32", &["direct", "winograd4"], |c| {
+            Ok(if c == "direct" { 1.0 } else { 2.0 })
+        });
+        assert_eq!(got.unwrap(), "direct");
+
+        // Another driver has its own file, and measures.
+        let other = open(dir.path(), "Mesa 25.2.1");
+        assert_ne!(other.path(), t.path());
+        assert!(other.choices().is_empty());
+    }
+
+    #[test]
+    fn a_corrupt_cache_is_measured_again_and_replaced_and_bad_times_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = open(dir.path(), "Mesa").path().to_path_buf();
+        std::fs::write(&path, b"{\"device\": 3").unwrap();
+        let t = open(dir.path(), "Mesa");
+        assert!(t.choices().is_empty());
+        let got = t.choose("k", &["a", "b"], |c| Ok(if c == "a" { 2.0 } else { 1.0 }));
+        assert_eq!(got.unwrap(), "b");
+        assert_eq!(open(dir.path(), "Mesa").choices()["k"].kernel, "b");
+
+        let err = t.choose("nan", &["a", "b"], |_| Ok(f64::NAN)).unwrap_err();
+        assert!(err.to_string().contains("timed at NaN"), "{err}");
+        assert!(t.choose("none", &[], |_| Ok(1.0)).is_err());
+        assert!(!t.choices().contains_key("nan"));
+    }
+}
