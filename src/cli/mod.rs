@@ -207,13 +207,13 @@ pub fn main() -> ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     let mut options = ContextOptions::from_env();
-    // The CLI measures its kernel choices unless told not to, and caches them beside the
-    // weights.
-    if std::env::var_os("STYLECITY_TUNING").is_none() {
-        options.tuning = stylecity::vgg::weights::default_cache_dir()
-            .ok()
-            .map(|d| d.join("tuning"));
-    }
+    // The CLI measures its kernel choices, and caches them beside the weights unless
+    // `STYLECITY_TUNING` names another folder, or is `off` (or `0`).
+    options.tuning = match std::env::var_os("STYLECITY_TUNING").filter(|v| !v.is_empty()) {
+        Some(v) if v == "off" || v == "0" => None,
+        Some(dir) => Some(dir.into()),
+        None => (stylecity::vgg::weights::default_cache_dir().ok()).map(|d| d.join("tuning")),
+    };
     options.profile |= cli.profile;
     options.validation |= cli.validate;
     let mut global = Global {

@@ -14,8 +14,8 @@ use crate::gpu::profiler::Profiler;
 use crate::gpu::recorder::FramePool;
 use crate::gpu::tuning::Tuning;
 
-/// How to open the context. `from_env` reads `STYLECITY_VALIDATION`, `STYLECITY_DEVICE`,
-/// `STYLECITY_PROFILE` and `STYLECITY_TUNING`.
+/// How to open the context. `from_env` reads `STYLECITY_VALIDATION`, `STYLECITY_DEVICE` and
+/// `STYLECITY_PROFILE`.
 #[derive(Clone, Debug, Default)]
 pub struct ContextOptions {
     /// Load the Khronos validation layer (with synchronization validation) and count its errors.
@@ -25,14 +25,14 @@ pub struct ContextOptions {
     /// Time every recorded kernel with timestamp queries and print a table at exit.
     pub profile: bool,
     /// A folder where kernel choices measured on this device are cached ([`Tuning`]); `None`
-    /// chooses them by rule, without measuring.
+    /// (`from_env`'s) chooses them by rule, without measuring. The CLI sets it
+    /// (`STYLECITY_TUNING`).
     pub tuning: Option<PathBuf>,
 }
 
 impl ContextOptions {
     /// Options from the environment: `STYLECITY_VALIDATION` and `STYLECITY_PROFILE` are on when
-    /// set to anything but empty or `0`; a non-empty `STYLECITY_DEVICE` picks the device;
-    /// `STYLECITY_TUNING` names the tuning folder, and `off` (or `0`, or empty) is none.
+    /// set to anything but empty or `0`; a non-empty `STYLECITY_DEVICE` picks the device.
     pub fn from_env() -> Self {
         let on = |name| {
             std::env::var(name)
@@ -45,9 +45,7 @@ impl ContextOptions {
                 .ok()
                 .filter(|v| !v.is_empty()),
             profile: on("STYLECITY_PROFILE"),
-            tuning: std::env::var_os("STYLECITY_TUNING")
-                .filter(|v| !v.is_empty() && v != "0" && v != "off")
-                .map(PathBuf::from),
+            tuning: None,
         }
     }
 }

@@ -60,6 +60,8 @@ pub struct Pipeline {
     push_size: usize,
     graphics: Option<GraphicsTargets>,
     workgroup_size: [u32; 3],
+    /// [`Pipeline::build_sum`].
+    build_sum: u32,
 }
 
 fn descriptor_type(kind: BindingKind) -> vk::DescriptorType {
@@ -127,6 +129,12 @@ impl Pipeline {
             );
             data.push(spec.bits);
         }
+        let mut sum = crc32fast::Hasher::new();
+        sum.update(bytemuck::cast_slice(info.spirv));
+        for (entry, bits) in entries.iter().zip(&data) {
+            sum.update(bytemuck::cast_slice(&[entry.constant_id, *bits]));
+        }
+        let build_sum = sum.finalize();
         let invocations: u64 = workgroup_size.iter().map(|&v| v as u64).product();
         if workgroup_size.contains(&0)
             || invocations > limits.max_workgroup_invocations as u64
@@ -241,7 +249,14 @@ impl Pipeline {
             push_size: info.push_constant_size,
             graphics: None,
             workgroup_size,
+            build_sum,
         })
+    }
+
+    /// A checksum of the SPIR-V and specialisation constants the pipeline was built from (of
+    /// both shaders for a graphics pipeline): a kernel's measured speed holds for its build.
+    pub fn build_sum(&self) -> u32 {
+        self.build_sum
     }
 
     /// Reflected kernel it was built from (the vertex shader for a graphics pipeline).
@@ -520,6 +535,7 @@ impl Pipeline {
                 depth_format: desc.depth_format,
             }),
             workgroup_size: [1; 3],
+            build_sum: crc32fast::hash(bytemuck::cast_slice(&[vert.spirv, frag.spirv].concat())),
         })
     }
 }

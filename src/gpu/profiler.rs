@@ -2,6 +2,7 @@
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -57,6 +58,8 @@ impl Mark {
 /// writes each, so it is off unless asked for.
 pub struct Profiler {
     enabled: bool,
+    /// Sections that run work the table should not count (kernel measurements), open now.
+    paused: AtomicU32,
     period_ns: f64,
     totals: Mutex<Totals>,
 }
@@ -65,6 +68,7 @@ impl Profiler {
     pub(crate) fn new(enabled: bool, period_ns: f32) -> Self {
         Profiler {
             enabled,
+            paused: AtomicU32::new(0),
             period_ns: period_ns as f64,
             totals: Mutex::new(Totals::default()),
         }
@@ -73,6 +77,26 @@ impl Profiler {
     /// Whether commands are being timed (profiling asked for and the queue has timestamps).
     pub fn enabled(&self) -> bool {
         self.enabled
+    }
+
+    /// Whether submissions are timed now: [`Profiler::enabled`], outside [`Profiler::paused`].
+    pub(crate) fn recording(&self) -> bool {
+        self.enabled && self.paused.load(Ordering::SeqCst) == 0
+    }
+
+    /// Runs `f` with its submissions untimed and uncounted: a kernel measurement's dispatches
+    /// are not the run's work, and timestamps around each would tilt the measurement against
+    /// kernels of several dispatches. Its wall time still falls in the stage around it.
+    pub(crate) fn paused<T>(&self, f: impl FnOnce() -> T) -> T {
+        struct Resume<'a>(&'a AtomicU32);
+        impl Drop for Resume<'_> {
+            fn drop(&mut self) {
+                self.0.fetch_sub(1, Ordering::SeqCst);
+            }
+        }
+        self.paused.fetch_add(1, Ordering::SeqCst);
+        let _resume = Resume(&self.paused);
+        f()
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Totals> {

@@ -303,7 +303,7 @@ impl Context {
             r
         };
         self.frames.give_back(frame);
-        if self.profiler.enabled() {
+        if self.profiler.recording() {
             self.profiler.record_submit(started.elapsed());
         }
         reset?;
@@ -466,7 +466,7 @@ impl Recorder<'_> {
     }
 
     fn begin_timing(&mut self, label: &'static str) -> Result<Option<(vk::QueryPool, u32)>> {
-        if !self.ctx.profiler.enabled() {
+        if !self.ctx.profiler.recording() {
             return Ok(None);
         }
         let slot = self.timed.len() as u32;

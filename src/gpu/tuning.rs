@@ -5,7 +5,8 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -24,7 +25,7 @@ pub struct Choice {
 
 /// What the cache file holds: the device and driver it was measured on, which its name also
 /// encodes, and the choices by work key.
-#[derive(Default, Serialize, Deserialize)]
+#[derive(Serialize, Deserialize)]
 struct CacheFile {
     device: String,
     driver: String,
@@ -37,7 +38,13 @@ pub struct Tuning {
     device: String,
     driver: String,
     choices: Mutex<BTreeMap<String, Choice>>,
+    /// Whether a write failed already, so that a read-only folder is warned about once.
+    write_failed: AtomicBool,
 }
+
+/// Held while a cache file is read, merged and replaced: two contexts of one process on the
+/// same device would otherwise share the temporary file's name.
+static WRITING: Mutex<()> = Mutex::new(());
 
 impl Tuning {
     /// The choices cached in `dir` for `info`'s device and driver. A missing file is an empty
@@ -86,7 +93,13 @@ impl Tuning {
             device,
             driver,
             choices: Mutex::new(choices),
+            write_failed: AtomicBool::new(false),
         }
+    }
+
+    /// The choices, whatever panicked while they were held: they are only ever a cache.
+    fn lock(&self) -> MutexGuard<'_, BTreeMap<String, Choice>> {
+        self.choices.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
     /// The cache file this device's choices are read from and written to.
@@ -96,13 +109,14 @@ impl Tuning {
 
     /// The choices known so far, by work key.
     pub fn choices(&self) -> BTreeMap<String, Choice> {
-        self.choices.lock().map(|c| c.clone()).unwrap_or_default()
+        self.lock().clone()
     }
 
     /// The kernel for the work `key`: the cached choice if it is one of `candidates`, else the
     /// fastest of them as `time` measures them (milliseconds), remembered and written to the
-    /// cache file at once (a failed write is warned about, and the choice kept for this run).
-    /// A single candidate is returned unmeasured.
+    /// cache file at once (a failed write is warned about once, and the choices kept for this
+    /// run). A single candidate is returned unmeasured. A failed measurement is returned, and
+    /// nothing remembered.
     pub fn choose(
         &self,
         key: &str,
@@ -118,10 +132,7 @@ impl Tuning {
             return Ok(first.to_string());
         }
         // Held while measuring, so that two threads asking for the same key measure it once.
-        let mut choices = self
-            .choices
-            .lock()
-            .map_err(|_| Error::InvalidInput("the kernel tuning lock was poisoned".into()))?;
+        let mut choices = self.lock();
         if let Some(c) = choices
             .get(key)
             .filter(|c| candidates.contains(&c.kernel.as_str()))
@@ -150,14 +161,22 @@ impl Tuning {
             },
         );
         if let Err(e) = self.write(&choices) {
-            log::warn!("{e}: the kernel choices of this run are not cached");
+            if !self.write_failed.swap(true, Ordering::SeqCst) {
+                log::warn!(
+                    "{e}: the kernel choices this run measures are not cached (STYLECITY_TUNING \
+                     names another folder)"
+                );
+            }
         }
         Ok(kernel)
     }
 
-    /// Writes `choices` over what the file holds now, so that processes tuning at once lose
-    /// none of each other's choices but those of the same keys.
+    /// Writes `choices` over what the file holds now, so that a process keeps the choices
+    /// others wrote since it opened the file. Processes are not locked out of each other: of
+    /// two writing at once, the last replaces the other's new choices, which are then measured
+    /// again by a later run.
     fn write(&self, choices: &BTreeMap<String, Choice>) -> Result<()> {
+        let _writing = WRITING.lock().unwrap_or_else(PoisonError::into_inner);
         let mut file = match read(&self.path) {
             Ok(f) if f.device == self.device && f.driver == self.driver => f,
             _ => CacheFile {
@@ -190,18 +209,21 @@ fn read(path: &Path) -> Result<CacheFile> {
 /// Milliseconds `record`'s work takes on `ctx`'s device, submit to fence: the fastest of two
 /// submissions after one that is not counted, which compiles the pipelines (lavapipe compiles
 /// at the first dispatch) and warms the caches.
+/// The profiler neither times nor counts these submissions ([`crate::gpu::profiler`]).
 pub fn time_submission(
     ctx: &Arc<Context>,
     mut record: impl FnMut(&mut Recorder<'_>) -> Result<()>,
 ) -> Result<f64> {
-    ctx.submit(&mut record)?;
-    let mut best = f64::INFINITY;
-    for _ in 0..2 {
-        let started = Instant::now();
+    ctx.profiler().paused(|| {
         ctx.submit(&mut record)?;
-        best = best.min(started.elapsed().as_secs_f64() * 1e3);
-    }
-    Ok(best)
+        let mut best = f64::INFINITY;
+        for _ in 0..2 {
+            let started = Instant::now();
+            ctx.submit(&mut record)?;
+            best = best.min(started.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(best)
+    })
 }
 
 #[cfg(test)]

@@ -262,18 +262,26 @@ impl Network {
     /// ([`VggKernels::candidates`]) and the context measures its choices ([`Context::tuning`]),
     /// the fastest as measured on this device, once per power of two of the pass's pixels
     /// (images × width × height) at the first such size met; else by rule
-    /// ([`VggKernels::winograd_tile`]). Not while recording: measuring submits.
+    /// ([`VggKernels::winograd_tile`]), also where measuring fails (say, out of memory at a
+    /// large size), which is warned about. Not while recording: measuring submits.
     pub fn conv_kernel(&self, c: usize, backward: bool, input: Shape) -> Result<ConvKernel> {
         let conv = self.convs.get(c).ok_or_else(|| {
             Error::InvalidInput(format!("conv {c}: the network has {}", self.convs.len()))
         })?;
         let (cin, cout) = conv.channels(backward);
+        if input.channels != cin {
+            return Err(Error::InvalidInput(format!(
+                "conv {c} (backward {backward}) takes {cin} channels, not {}",
+                input.channels
+            )));
+        }
         let candidates = self.kernels.candidates(cin, cout);
         if candidates.len() == 1 {
             return Ok(ConvKernel::Direct);
         }
+        let rule = ConvKernel::Winograd(VggKernels::winograd_tile(input));
         let Some(tuning) = self.ctx.tuning() else {
-            return Ok(ConvKernel::Winograd(VggKernels::winograd_tile(input)));
+            return Ok(rule);
         };
         let pixels = input.images as f64 * input.width as f64 * input.height as f64;
         let key = format!(
@@ -281,17 +289,23 @@ impl Network {
             pixels.log2().round(),
             self.kernels.version()
         );
-        let names: Vec<String> = candidates.iter().map(|k| k.name()).collect();
-        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        let names: Vec<&str> = candidates.iter().map(|k| k.name()).collect();
         let chosen = tuning.choose(&key, &names, |name| {
             self.time_conv(input, cout, ConvKernel::parse(name)?)
-        })?;
-        ConvKernel::parse(&chosen)
+        });
+        match chosen.and_then(|k| ConvKernel::parse(&k)) {
+            Ok(k) => Ok(k),
+            Err(e) => {
+                log::warn!("{key}: {e}; {} runs it", rule.name());
+                Ok(rule)
+            }
+        }
     }
 
     /// Milliseconds one convolution of `input` to `cout` channels takes by `kernel`
     /// ([`tuning::time_submission`]), on zeros: the kernels' time does not depend on the
-    /// values.
+    /// values. With the forward's ReLU and no accumulation whichever the pass: the input
+    /// gradient's differ by one read or none per output, the same for every kernel.
     fn time_conv(&self, input: Shape, cout: u32, kernel: ConvKernel) -> Result<f64> {
         let ctx = &self.ctx;
         let buf = |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes));
@@ -664,24 +678,9 @@ impl Activations {
                 max >> 20
             )));
         }
-        let buf =
-            |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes.max(4)));
-        let rgb_bytes = images as u64 * width as u64 * height as u64 * 12;
-        let outputs = shapes
-            .iter()
-            .map(|s| buf("vgg activation", s.bytes()))
-            .collect::<Result<Vec<_>>>()?;
-        let grads = if backward {
-            shapes
-                .iter()
-                .map(|s| buf("vgg gradient", s.bytes()))
-                .collect::<Result<Vec<_>>>()?
-        } else {
-            Vec::new()
-        };
-        let grad_bytes = if backward { rgb_bytes } else { 4 };
         // Each convolution's kernel at this size, its weights packed for it, and scratch for
-        // the largest Winograd convolution these activations run, either way.
+        // the largest Winograd convolution these activations run, either way; measured (where
+        // the context measures) before the activations take their memory.
         let mut scratch = (0, 0);
         let mut kernels = vec![[ConvKernel::Direct; 2]; stages];
         for (s, stage) in STAGES[..stages].iter().enumerate() {
@@ -705,6 +704,22 @@ impl Activations {
                 }
             }
         }
+        let buf =
+            |name: &str, bytes: u64| Buffer::new(ctx, name, BufferDesc::storage(bytes.max(4)));
+        let rgb_bytes = images as u64 * width as u64 * height as u64 * 12;
+        let outputs = shapes
+            .iter()
+            .map(|s| buf("vgg activation", s.bytes()))
+            .collect::<Result<Vec<_>>>()?;
+        let grads = if backward {
+            shapes
+                .iter()
+                .map(|s| buf("vgg gradient", s.bytes()))
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
+        let grad_bytes = if backward { rgb_bytes } else { 4 };
         let winograd = if scratch.0 > 0 {
             Some((
                 buf("vgg winograd tiles", scratch.0)?,

@@ -35,11 +35,14 @@ pub enum ConvKernel {
 }
 
 impl ConvKernel {
-    /// The name a tuning cache keeps: `direct`, `winograd2` or `winograd4`.
-    pub fn name(self) -> String {
+    /// The name a tuning cache keeps: `direct`, `winograd2` or `winograd4` (for a tile other
+    /// than 2 or 4, which no kernel has, `winograd`).
+    pub fn name(self) -> &'static str {
         match self {
-            ConvKernel::Direct => "direct".into(),
-            ConvKernel::Winograd(t) => format!("winograd{t}"),
+            ConvKernel::Direct => "direct",
+            ConvKernel::Winograd(2) => "winograd2",
+            ConvKernel::Winograd(4) => "winograd4",
+            ConvKernel::Winograd(_) => "winograd",
         }
     }
 
@@ -350,9 +353,6 @@ pub struct VggKernels {
     preprocess_fwd: Pipeline,
     preprocess_bwd: Pipeline,
     winograd: Option<WinogradKernels>,
-    /// A checksum of the convolutions' SPIR-V and specialisation: measured choices are of
-    /// these builds ([`VggKernels::version`]).
-    version: u32,
 }
 
 /// Records an elementwise kernel over `n` items: grid-stride, with the workgroup count kept
@@ -418,15 +418,24 @@ impl VggKernels {
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let shared = ctx.prefers_shared_loads();
         let f = ctx.features();
-        if f.subgroup_broadcast && f.buffer_device_address && (shared || ctx.tuning().is_some()) {
-            Self::with_winograd(ctx)
-        } else {
-            Self::with_shared_weights(ctx, shared)
+        if !(f.subgroup_broadcast && f.buffer_device_address) {
+            return Self::with_shared_weights(ctx, shared);
         }
+        if shared {
+            return Self::with_winograd(ctx);
+        }
+        if ctx.tuning().is_none() {
+            return Self::with_shared_weights(ctx, false);
+        }
+        // Built only to be measured: a driver that cannot build them loses nothing it ran.
+        Self::with_winograd(ctx).or_else(|e| {
+            log::warn!("{e}: the convolutions run the direct kernel");
+            Self::with_shared_weights(ctx, false)
+        })
     }
 
     /// [`VggKernels::new`] with the Winograd kernels whatever the device (refused by name where
-    /// it lacks subgroup broadcast or buffer device addresses), for the tests.
+    /// it lacks subgroup broadcast or buffer device addresses).
     pub fn with_winograd(ctx: &Arc<Context>) -> Result<Self> {
         let mut k = Self::with_shared_weights(ctx, ctx.prefers_shared_loads())?;
         k.winograd = Some(WinogradKernels::new(ctx)?);
@@ -453,10 +462,21 @@ impl VggKernels {
         all
     }
 
-    /// A checksum of the convolution kernels' SPIR-V and specialisation constants, which a
-    /// measured choice of kernel is cached with: a rebuilt kernel is measured again.
+    /// A checksum of the convolution pipelines' builds ([`Pipeline::build_sum`]) and of the
+    /// host's chunking, which a measured choice of kernel is cached with: a rebuilt kernel is
+    /// measured again.
     pub fn version(&self) -> u32 {
-        self.version
+        let mut sum = crc32fast::Hasher::new();
+        let mut pipes = vec![&self.conv_relu, &self.conv_linear];
+        if let Some(w) = &self.winograd {
+            pipes.extend(w.input.iter().chain([&w.gemm]));
+            pipes.extend(w.output_relu.iter().chain(&w.output_linear));
+        }
+        for p in pipes {
+            sum.update(&p.build_sum().to_le_bytes());
+        }
+        sum.update(&WINOGRAD_SCRATCH_BYTES.to_le_bytes());
+        sum.finalize()
     }
 
     /// The tile of a Winograd convolution of `input`: F(4×4, 3×3), 36 multiply-adds per 16
@@ -483,25 +503,6 @@ impl VggKernels {
         } else {
             &kernels::CONV3X3
         };
-        let mut version = crc32fast::Hasher::new();
-        let sources = [
-            direct,
-            &kernels::WINOGRAD_INPUT,
-            &kernels::WINOGRAD_GEMM,
-            &kernels::WINOGRAD_OUTPUT,
-        ];
-        for k in sources {
-            version.update(bytemuck::cast_slice(k.spirv));
-        }
-        let specs = [
-            CONV_WORKGROUP,
-            CONV_PX,
-            CONV_OCV,
-            WINOGRAD_TILES,
-            WINOGRAD_KU,
-            ctx.info().subgroup_size,
-        ];
-        version.update(bytemuck::cast_slice(&specs));
         let conv = |relu| {
             Pipeline::compute(
                 ctx,
@@ -524,7 +525,6 @@ impl VggKernels {
             preprocess_fwd: plain(&kernels::VGG_PREPROCESS_FWD)?,
             preprocess_bwd: plain(&kernels::VGG_PREPROCESS_BWD)?,
             winograd: None,
-            version: version.finalize(),
         })
     }
 

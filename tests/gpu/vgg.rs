@@ -601,21 +601,33 @@ fn backward_matches_cpu(net: &Network, acts: &Activations, weights: &VggWeights)
 
 /// With a tuning folder, each convolution pass that more than one kernel can run is timed once
 /// per power of two of its pixels, and the fastest kept, in the device's cache file. Another
-/// context reading that file takes its choices without measuring: planted as the direct kernel
-/// everywhere, the network runs them all direct, and its gradient still matches the CPU chain.
+/// context reading that file takes its choices without measuring: with the slowest kernel
+/// planted in every choice, and made-up times, the network runs the planted kernels, the file
+/// keeps the made-up times, and the gradient still matches the CPU chain.
 #[test]
 fn measured_conv_choices_are_cached_and_obeyed() {
     let dir = tempfile::tempdir().unwrap();
     let weights = random_weights(1200);
-    let passes = |net: &Network, acts: &Activations| {
-        let mut all = Vec::new();
-        for c in 0..5 {
+    let (w, h) = (40u32, 36u32);
+    // Each pass of conv1_2 … conv3_1 (conv1_1 has one kernel either way), with the key it is
+    // measured under: its channels and the power of two of its pixels.
+    let passes = [
+        (1, 64, 64, 10),
+        (2, 64, 128, 8),
+        (3, 128, 128, 8),
+        (4, 128, 256, 6),
+    ];
+    let keyed = |choices: &std::collections::BTreeMap<String, _>| {
+        let mut out = Vec::new();
+        for (c, cin, cout, px) in passes {
             for back in [false, true] {
-                all.push((c, back, acts.conv_kernel(c, back).unwrap()));
+                let (i, o) = if back { (cout, cin) } else { (cin, cout) };
+                let want = format!(" {i}>{o} 2^{px} px,");
+                let key = choices.keys().find(|k: &&String| k.contains(&want));
+                out.push((c, back, key.unwrap_or_else(|| panic!("no{want}")).clone()));
             }
         }
-        assert!(net.context().tuning().is_some());
-        all
+        out
     };
     let ctx = gpu_tuned(dir.path());
     let f = ctx.features();
@@ -624,12 +636,10 @@ fn measured_conv_choices_are_cached_and_obeyed() {
         "the test device has one kernel per convolution: nothing to measure"
     );
     let net = Network::new(&ctx, &weights).unwrap();
-    let acts = Activations::new(&net, 1, 40, 36, &BACKWARD_TAPS, true).unwrap();
+    let acts = Activations::new(&net, 1, w, h, &BACKWARD_TAPS, true).unwrap();
     let tuning = ctx.tuning().unwrap();
     let choices = tuning.choices();
-    // Through relu3_1 at 40×36, the passes with a choice (not conv1_1's, either way) are of six
-    // kinds: 64>64 at 2^10 px (conv1_2 both ways), 64>128 and 128>64 and 128>128 at 2^8, and
-    // 128>256 and 256>128 at 2^6.
+    // Six kinds of pass: conv1_2 and conv2_2 are the same either way.
     assert_eq!(choices.len(), 6, "{choices:#?}");
     for (key, c) in &choices {
         assert_eq!(c.ms.len(), 3, "{key}");
@@ -637,39 +647,49 @@ fn measured_conv_choices_are_cached_and_obeyed() {
         assert_eq!(&c.kernel, fastest.0, "{key}");
         assert!(c.ms.values().all(|&t| t > 0.0), "{key}: {:?}", c.ms);
     }
-    let (_, square) = (choices.iter())
-        .find(|(k, _)| k.contains(" 64>64 "))
-        .unwrap();
-    for (c, back, kernel) in passes(&net, &acts) {
-        match c {
-            0 => assert_eq!(kernel, ConvKernel::Direct, "conv1_1 has one kernel"),
-            1 => assert_eq!(kernel.name(), square.kernel, "conv1_2, backward {back}"),
-            _ => {
-                let kind = kernel.name();
-                assert!(
-                    choices.values().any(|ch| ch.kernel == kind),
-                    "{c} {back}: {kind}"
-                );
-            }
-        }
+    for (c, back, key) in keyed(&choices) {
+        let kernel = acts.conv_kernel(c, back).unwrap();
+        assert_eq!(
+            kernel.name(),
+            choices[&key].kernel,
+            "conv {c} backward {back}"
+        );
     }
+    assert_eq!(acts.conv_kernel(0, false), Some(ConvKernel::Direct));
+    assert_eq!(acts.conv_kernel(0, true), Some(ConvKernel::Direct));
     backward_matches_cpu(&net, &acts, &weights);
 
-    // Plant the direct kernel in every choice; a new context takes it as measured.
+    // Plant the slowest kernel of each choice, with times no device measured.
     let text = std::fs::read_to_string(tuning.path()).unwrap();
     let mut file: serde_json::Value = serde_json::from_str(&text).unwrap();
-    for c in file["choices"].as_object_mut().unwrap().values_mut() {
-        c["kernel"] = "direct".into();
+    let mut planted = std::collections::BTreeMap::new();
+    for (key, c) in file["choices"].as_object_mut().unwrap() {
+        let ms = c["ms"].as_object().unwrap();
+        let slowest = (ms.iter())
+            .max_by(|a, b| a.1.as_f64().unwrap().total_cmp(&b.1.as_f64().unwrap()))
+            .map(|(k, _)| k.clone())
+            .unwrap();
+        c["kernel"] = slowest.clone().into();
+        c["ms"] = serde_json::json!({"direct": 1001.0, "winograd2": 1002.0, "winograd4": 1003.0});
+        planted.insert(key.clone(), slowest);
     }
     std::fs::write(tuning.path(), file.to_string()).unwrap();
     let ctx = gpu_tuned(dir.path());
     let net = Network::new(&ctx, &weights).unwrap();
-    let acts = Activations::new(&net, 1, 40, 36, &BACKWARD_TAPS, true).unwrap();
-    for (c, back, kernel) in passes(&net, &acts) {
-        assert_eq!(kernel, ConvKernel::Direct, "conv {c} backward {back}");
+    let acts = Activations::new(&net, 1, w, h, &BACKWARD_TAPS, true).unwrap();
+    let choices = ctx.tuning().unwrap().choices();
+    for (c, back, key) in keyed(&choices) {
+        let kernel = acts.conv_kernel(c, back).unwrap();
+        assert_eq!(kernel.name(), planted[&key], "conv {c} backward {back}");
+        assert_eq!(
+            choices[&key].ms["winograd4"], 1003.0,
+            "{key} was measured again"
+        );
     }
     backward_matches_cpu(&net, &acts, &weights);
-    assert_eq!(ctx.tuning().unwrap().choices().len(), 6);
+    let reread: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuning.path()).unwrap()).unwrap();
+    assert_eq!(reread, file, "the file was rewritten");
 }
 
 #[test]
