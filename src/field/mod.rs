@@ -30,7 +30,7 @@ pub use distill::{
 pub use encoding::{Level, RegionGrid};
 pub use file::{load, save};
 pub use network::Evaluator;
-pub use optimizer::AdamConfig;
+pub use optimizer::{AdamConfig, AdamKernel};
 pub use resident::Paging;
 pub use trainer::{check_regions, Batch, Trainer};
 

@@ -1,8 +1,10 @@
 //! The optimizer: Adam over the whole flat parameter buffer.
 
-use crate::error::Result;
-use crate::gpu::kernels::adam;
-use crate::gpu::{Pipeline, Recorder};
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::kernels::{self, adam};
+use crate::gpu::{Context, Pipeline, Recorder};
 
 /// Adam's settings; the defaults are tiny-cuda-nn's for neural graphics primitives.
 #[derive(Clone, Copy, Debug)]
@@ -50,20 +52,43 @@ impl Default for AdamConfig {
 
 const ADAM_GROUPS: u32 = 1024;
 
-/// Records Adam's step `step` over the first `total` parameters.
-pub(super) fn record_adam(
-    rec: &mut Recorder<'_>,
-    pipe: &Pipeline,
-    config: &AdamConfig,
-    bindings: &adam::Bindings<'_>,
-    total: u32,
-    step: u64,
-) -> Result<()> {
-    let t = step.min(i32::MAX as u64) as i32;
-    rec.run(
-        pipe,
-        bindings,
-        &config.push(total, t),
-        [total.div_ceil(256).min(ADAM_GROUPS), 1, 1],
-    )
+/// The `adam` kernel. Reading its four buffers through their device addresses, as the VGG's
+/// Winograd kernels do, did not make it faster on lavapipe: 39.6 s against 40.0 s over the
+/// demo's 1,120 steps (2026-12-25), the table's traffic being what it costs.
+pub struct AdamKernel {
+    pipe: Pipeline,
+}
+
+impl AdamKernel {
+    /// Builds the kernel's pipeline.
+    pub fn new(ctx: &Arc<Context>) -> Result<Self> {
+        Ok(AdamKernel {
+            pipe: Pipeline::compute(ctx, &kernels::ADAM, &[])?,
+        })
+    }
+
+    /// Records Adam's step `step` (1-based) over the first `total` parameters of the bound
+    /// windows, each of which must hold them.
+    pub fn record(
+        &self,
+        rec: &mut Recorder<'_>,
+        config: &AdamConfig,
+        bindings: &adam::Bindings<'_>,
+        total: u32,
+        step: u64,
+    ) -> Result<()> {
+        let b = bindings;
+        let bytes = total as u64 * 4;
+        if [b.params, b.grads, b.m, b.v]
+            .iter()
+            .any(|w| w.range() < bytes)
+        {
+            return Err(Error::InvalidInput(format!(
+                "Adam over {total} parameters: a bound window holds fewer"
+            )));
+        }
+        let t = step.min(i32::MAX as u64) as i32;
+        let groups = total.div_ceil(256).min(ADAM_GROUPS);
+        rec.run(&self.pipe, bindings, &config.push(total, t), [groups, 1, 1])
+    }
 }

@@ -4,11 +4,11 @@
 use std::sync::Arc;
 
 use super::network::{field_specs, fwd_kernel, fwd_push, mlp_binding, train_kernel, Evaluator};
-use super::optimizer::{record_adam, AdamConfig};
+use super::optimizer::{AdamConfig, AdamKernel};
 use super::resident::{Moments, Paging, Resident};
 use super::{Field, FieldConfig};
 use crate::error::{Error, Result};
-use crate::gpu::kernels::{self, adam, field_fwd, field_train, matmul_tiled};
+use crate::gpu::kernels::{adam, field_fwd, field_train, matmul_tiled};
 use crate::gpu::ops::MatmulTiled;
 use crate::gpu::{Buffer, BufferDesc, Context, Pipeline, Recorder, Spec};
 
@@ -47,7 +47,7 @@ pub struct Trainer {
     /// alone never needs them, and each costs a shader compile.
     train_output_grad: Option<Pipeline>,
     fwd: Option<(Pipeline, Buffer)>,
-    adam: Pipeline,
+    adam: AdamKernel,
     weight_grad: MatmulTiled,
     /// Over the arena, like the parameters.
     grads: Buffer,
@@ -152,7 +152,7 @@ impl Trainer {
             train_kernel(ctx, &config),
             &field_specs(&config, &arena),
         )?;
-        let adam_pipe = Pipeline::compute(ctx, &kernels::ADAM, &[])?;
+        let adam_pipe = AdamKernel::new(ctx)?;
         let weight_grad = MatmulTiled::long_k(ctx, true, false, 8)?;
         let b = batch as u64;
         let in_dim = config.input_dim() as u64;
@@ -321,7 +321,7 @@ impl Trainer {
             m: m.bind_range(at, bytes),
             v: v.bind_range(at, bytes),
         };
-        record_adam(rec, &self.adam, &self.adam_config, &bindings, len, step)
+        (self.adam).record(rec, &self.adam_config, &bindings, len, step)
     }
 
     /// One Adam step on a loss known only through its gradient at each sample's colour:

@@ -3,8 +3,8 @@ use stylecity::bake::source::{BakeSource, Detail};
 use stylecity::cpu::{adam::adam, field_fwd::field_fwd, field_train};
 use stylecity::field::distill::psnr_db;
 use stylecity::field::{
-    distill, psnr, AdamConfig, Batch, DistillConfig, DistillSource, Evaluator, Field, FieldConfig,
-    ImageTexels, OptimizerState, Paging, RegionGrid, Trainer,
+    distill, psnr, AdamConfig, AdamKernel, Batch, DistillConfig, DistillSource, Evaluator, Field,
+    FieldConfig, ImageTexels, OptimizerState, Paging, RegionGrid, Trainer,
 };
 use stylecity::render::sampler::Texels;
 use stylecity::scene::Wrap;
@@ -258,6 +258,74 @@ fn field_output_grad_matches_cpu_and_finite_differences() {
         Tol::F32.summing(64),
     );
     assert!(trainer.forward(&s.uv, &[7; 37]).is_err());
+}
+
+/// The `adam` kernel against `cpu::adam` on awkward sizes and one past a full grid of
+/// workgroups (the kernel strides over the rest), on windows that start inside their buffers,
+/// with a third of the gradients zero and a weight decay: every buffer, the untouched entries
+/// and the cleared gradients included.
+#[test]
+fn adam_kernel_matches_cpu() {
+    let ctx = gpu();
+    let kernel = AdamKernel::new(&ctx).unwrap();
+    let cfg = AdamConfig {
+        weight_decay: 1e-3,
+        ..AdamConfig::default()
+    };
+    // 64 floats ahead of each window: 256 bytes, any device's storage-offset alignment.
+    let skip = 64usize;
+    for n in AWKWARD.iter().copied().chain([1024 * 256 * 2 + 3]) {
+        let seed = n as u64 * 4;
+        let mut params = random_f32(seed, n, -1.0, 1.0);
+        let mut grads = random_f32(seed + 1, n, -0.1, 0.1);
+        grads.iter_mut().step_by(3).for_each(|g| *g = 0.0);
+        let mut m = random_f32(seed + 2, n, -0.01, 0.01);
+        let mut v = random_f32(seed + 3, n, 0.0, 1e-3);
+        let upload = |name: &str, x: &[f32]| {
+            let padded = [vec![7.0; skip], x.to_vec()].concat();
+            ctx.buffer_from(name, &padded).unwrap()
+        };
+        let bufs = [
+            upload("params", &params),
+            upload("grads", &grads),
+            upload("m", &m),
+            upload("v", &v),
+        ];
+        let (at, bytes) = (skip as u64 * 4, n as u64 * 4);
+        let bindings = stylecity::gpu::kernels::adam::Bindings {
+            params: bufs[0].bind_range(at, bytes),
+            grads: bufs[1].bind_range(at, bytes),
+            m: bufs[2].bind_range(at, bytes),
+            v: bufs[3].bind_range(at, bytes),
+        };
+        ctx.submit(|rec| kernel.record(rec, &cfg, &bindings, n as u32, 3))
+            .unwrap();
+        adam(
+            &mut params,
+            &mut grads,
+            &mut m,
+            &mut v,
+            &cfg.push(n as u32, 3),
+        );
+        for (b, want) in bufs.iter().zip([&params, &grads, &m, &v]) {
+            let got: Vec<f32> = ctx.readback(b, 0, skip + n).unwrap();
+            assert!(got[..skip].iter().all(|&x| x == 7.0), "before the window");
+            let name = format!("{} n={n}", b.name());
+            assert_close(&name, &got[skip..], want, Tol::F32);
+        }
+    }
+    // A window shorter than the parameters asked for is refused.
+    let small = ctx.buffer_from("small", &[0.0f32; 4]).unwrap();
+    let b = stylecity::gpu::kernels::adam::Bindings {
+        params: small.bind(),
+        grads: small.bind(),
+        m: small.bind(),
+        v: small.bind(),
+    };
+    let err = ctx
+        .submit(|rec| kernel.record(rec, &cfg, &b, 5, 1))
+        .unwrap_err();
+    assert!(err.to_string().contains("fewer"), "{err}");
 }
 
 /// A whole step (gradients, GEMMs, Adam with zero-gradient skipping) equals the CPU's.
