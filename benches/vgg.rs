@@ -66,6 +66,15 @@ fn main() -> anyhow::Result<()> {
             ctx.upload(acts.rgb(), 0, &rgb)?;
             let flops = conv_flops(&weights, size, size, tap.stages());
             for backward in [false, true] {
+                // The kernel of each convolution pass, in the order they run.
+                let mut kernels: Vec<&str> = (0..13)
+                    .filter_map(|c| acts.conv_kernel(c, false))
+                    .map(|k| k.name())
+                    .collect();
+                if backward {
+                    let back = (0..13).rev().filter_map(|c| acts.conv_kernel(c, true));
+                    kernels.extend(back.map(|k| k.name()));
+                }
                 let (seconds, checksum) = run(&ctx, &net, &acts, tap, backward)?;
                 let total = if backward { 2.0 * flops } else { flops };
                 let pass = if backward {
@@ -77,10 +86,11 @@ fn main() -> anyhow::Result<()> {
                 let key = [("pass", pass), ("tap", &tap_name), ("size", &size_name)];
                 let ms = seconds * 1000.0;
                 println!(
-                    "pass={pass} tap={tap} size={size} weights={source} ms_per_image={ms:.1} gflop={:.2} gflop_per_s={:.2} checksum={checksum:.4e} {}",
+                    "pass={pass} tap={tap} size={size} weights={source} ms_per_image={ms:.1} gflop={:.2} gflop_per_s={:.2} checksum={checksum:.4e} {} conv_kernels={}",
                     total / 1e9,
                     total / seconds / 1e9,
                     peer::report(&peer, &key, "ms_per_image", ms, false),
+                    kernels.join("/"),
                 );
             }
         }

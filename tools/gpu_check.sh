@@ -51,4 +51,6 @@ benches_started=$(date +%s)
 step field 120 cargo bench --bench field
 VGG_BENCH_512=1 step vgg 150 cargo bench --bench vgg
 step demo_quick 200 env STYLECITY_PROFILE=1 "$bin" demo --quick --out "$out/demo"
+# The convolution kernels the demo measured on this card, with their times (`stylecity info`).
+"$bin" info 2>&1 | sed -n 's/^  \(vgg conv3x3 .*\)/card='"$card"' tuned: \1/p'
 echo "card=$card gpu_check_run_s=$(( $(date +%s) - benches_started ))"

@@ -212,7 +212,9 @@ pub fn main() -> ExitCode {
     options.tuning = match std::env::var_os("STYLECITY_TUNING").filter(|v| !v.is_empty()) {
         Some(v) if v == "off" || v == "0" => None,
         Some(dir) => Some(dir.into()),
-        None => (stylecity::vgg::weights::default_cache_dir().ok()).map(|d| d.join("tuning")),
+        None => stylecity::vgg::weights::default_cache_dir()
+            .ok()
+            .map(|d| d.join("tuning")),
     };
     options.profile |= cli.profile;
     options.validation |= cli.validate;

@@ -67,8 +67,8 @@ impl AdamKernel {
         })
     }
 
-    /// Records Adam's step `step` (1-based) over the first `total` parameters of the bound
-    /// windows, each of which must hold them.
+    /// Records Adam's step `step` (1-based: step 0 would divide by a zero bias correction) over
+    /// the first `total` parameters of the bound windows, each of which must hold them.
     pub fn record(
         &self,
         rec: &mut Recorder<'_>,
@@ -77,6 +77,9 @@ impl AdamKernel {
         total: u32,
         step: u64,
     ) -> Result<()> {
+        if step == 0 {
+            return Err(Error::InvalidInput("Adam's steps count from 1".into()));
+        }
         let b = bindings;
         let bytes = total as u64 * 4;
         if [b.params, b.grads, b.m, b.v]

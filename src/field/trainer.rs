@@ -152,7 +152,7 @@ impl Trainer {
             train_kernel(ctx, &config),
             &field_specs(&config, &arena),
         )?;
-        let adam_pipe = AdamKernel::new(ctx)?;
+        let adam_kernel = AdamKernel::new(ctx)?;
         let weight_grad = MatmulTiled::long_k(ctx, true, false, 8)?;
         let b = batch as u64;
         let in_dim = config.input_dim() as u64;
@@ -174,7 +174,7 @@ impl Trainer {
             train,
             train_output_grad: None,
             fwd: None,
-            adam: adam_pipe,
+            adam: adam_kernel,
             weight_grad,
             batch,
             step,
@@ -321,7 +321,8 @@ impl Trainer {
             m: m.bind_range(at, bytes),
             v: v.bind_range(at, bytes),
         };
-        (self.adam).record(rec, &self.adam_config, &bindings, len, step)
+        self.adam
+            .record(rec, &self.adam_config, &bindings, len, step)
     }
 
     /// One Adam step on a loss known only through its gradient at each sample's colour:

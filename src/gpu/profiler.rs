@@ -86,7 +86,9 @@ impl Profiler {
 
     /// Runs `f` with its submissions untimed and uncounted: a kernel measurement's dispatches
     /// are not the run's work, and timestamps around each would tilt the measurement against
-    /// kernels of several dispatches. Its wall time still falls in the stage around it.
+    /// kernels of several dispatches. Its wall time still falls in the stage around it. The
+    /// pause is the context's: another thread's submissions started meanwhile go uncounted
+    /// too (the engine submits from one thread).
     pub(crate) fn paused<T>(&self, f: impl FnOnce() -> T) -> T {
         struct Resume<'a>(&'a AtomicU32);
         impl Drop for Resume<'_> {

@@ -271,6 +271,9 @@ pub struct Recorder<'a> {
     written: Touched,
     read: Touched,
     barriers: u32,
+    /// Whether this submission is profiled: decided once, when it starts, so that a pause
+    /// ([`crate::gpu::profiler`]) begun or ended meanwhile leaves it whole.
+    profiled: bool,
     timed: Vec<&'static str>,
     /// The resources recorded so far, released after the fence; only their drop matters.
     held: Vec<Arc<dyn Send + Sync>>,
@@ -284,8 +287,9 @@ impl Context {
         f: impl FnOnce(&mut Recorder<'_>) -> Result<T>,
     ) -> Result<T> {
         let started = Instant::now();
+        let profiled = self.profiler.recording();
         let mut frame = self.frames.take(self)?;
-        let result = self.record_and_run(&mut frame, f);
+        let result = self.record_and_run(&mut frame, profiled, f);
         let d = self.device();
         // SAFETY: the frame's work is complete (or was never submitted), so its pools can be
         // reset for the next submission.
@@ -303,7 +307,7 @@ impl Context {
             r
         };
         self.frames.give_back(frame);
-        if self.profiler.recording() {
+        if profiled {
             self.profiler.record_submit(started.elapsed());
         }
         reset?;
@@ -313,6 +317,7 @@ impl Context {
     fn record_and_run<T>(
         self: &Arc<Self>,
         frame: &mut Frame,
+        profiled: bool,
         f: impl FnOnce(&mut Recorder<'_>) -> Result<T>,
     ) -> Result<T> {
         let d = self.device();
@@ -328,6 +333,7 @@ impl Context {
             written: Touched::default(),
             read: Touched::default(),
             barriers: 0,
+            profiled,
             timed: Vec::new(),
             held: Vec::new(),
         };
@@ -466,7 +472,7 @@ impl Recorder<'_> {
     }
 
     fn begin_timing(&mut self, label: &'static str) -> Result<Option<(vk::QueryPool, u32)>> {
-        if !self.ctx.profiler.recording() {
+        if !self.profiled {
             return Ok(None);
         }
         let slot = self.timed.len() as u32;

@@ -3,7 +3,7 @@
 //! and keeps the fastest. The choices are cached in one JSON file per device and driver, so
 //! that later runs, and a resumed one, take the same kernels without measuring again.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
@@ -40,6 +40,8 @@ pub struct Tuning {
     choices: Mutex<BTreeMap<String, Choice>>,
     /// Whether a write failed already, so that a read-only folder is warned about once.
     write_failed: AtomicBool,
+    /// The keys whose measuring failed this run, which their fallbacks run until it ends.
+    failed: Mutex<BTreeSet<String>>,
 }
 
 /// Held while a cache file is read, merged and replaced: two contexts of one process on the
@@ -94,6 +96,7 @@ impl Tuning {
             driver,
             choices: Mutex::new(choices),
             write_failed: AtomicBool::new(false),
+            failed: Mutex::new(BTreeSet::new()),
         }
     }
 
@@ -115,21 +118,23 @@ impl Tuning {
     /// The kernel for the work `key`: the cached choice if it is one of `candidates`, else the
     /// fastest of them as `time` measures them (milliseconds), remembered and written to the
     /// cache file at once (a failed write is warned about once, and the choices kept for this
-    /// run). A single candidate is returned unmeasured. A failed measurement is returned, and
-    /// nothing remembered.
+    /// run). A single candidate is returned unmeasured. Where measuring fails (an error, or a
+    /// time that is not a finite non-negative number), `fallback` (one of the candidates) runs
+    /// it: warned about once, and kept for the rest of the run, not cached.
     pub fn choose(
         &self,
         key: &str,
         candidates: &[&str],
+        fallback: &str,
         mut time: impl FnMut(&str) -> Result<f64>,
     ) -> Result<String> {
-        let [first, rest @ ..] = candidates else {
+        if !candidates.contains(&fallback) {
             return Err(Error::InvalidInput(format!(
-                "{key}: no kernel to choose from"
+                "{key}: the fallback {fallback:?} is not one of the kernels {candidates:?}"
             )));
-        };
-        if rest.is_empty() {
-            return Ok(first.to_string());
+        }
+        if candidates.len() == 1 {
+            return Ok(fallback.to_string());
         }
         // Held while measuring, so that two threads asking for the same key measure it once.
         let mut choices = self.lock();
@@ -139,17 +144,27 @@ impl Tuning {
         {
             return Ok(c.kernel.clone());
         }
+        let mut failed = self.failed.lock().unwrap_or_else(PoisonError::into_inner);
+        if failed.contains(key) {
+            return Ok(fallback.to_string());
+        }
         let mut ms = BTreeMap::new();
         for &c in candidates {
-            let t = time(c)?;
-            if !(t.is_finite() && t >= 0.0) {
-                return Err(Error::InvalidInput(format!("{key}: {c} timed at {t} ms")));
-            }
-            ms.insert(c.to_string(), t);
+            let why = match time(c) {
+                Ok(t) if t.is_finite() && t >= 0.0 => {
+                    ms.insert(c.to_string(), t);
+                    continue;
+                }
+                Ok(t) => format!("timed at {t} ms"),
+                Err(e) => e.to_string(),
+            };
+            log::warn!("{key}: measuring {c} failed ({why}); {fallback} runs it this run");
+            failed.insert(key.to_string());
+            return Ok(fallback.to_string());
         }
-        let (kernel, _) = (ms.iter())
+        let kernel = (ms.iter())
             .min_by(|a, b| a.1.total_cmp(b.1))
-            .map(|(k, t)| (k.clone(), *t))
+            .map(|(k, _)| k.clone())
             .unwrap_or_default();
         let times: Vec<String> = ms.iter().map(|(k, t)| format!("{k} {t:.2} ms")).collect();
         log::info!("tuned {key}: {kernel} ({})", times.join(", "));
@@ -163,8 +178,8 @@ impl Tuning {
         if let Err(e) = self.write(&choices) {
             if !self.write_failed.swap(true, Ordering::SeqCst) {
                 log::warn!(
-                    "{e}: the kernel choices this run measures are not cached (STYLECITY_TUNING \
-                     names another folder)"
+                    "{e}: the kernel choices this run measures are not cached (the CLI's \
+                     STYLECITY_TUNING names another folder)"
                 );
             }
         }
@@ -248,6 +263,7 @@ mod tests {
             .choose(
                 "conv 64>64 1x32x32",
                 &["direct", "winograd2", "winograd4"],
+                "winograd4",
                 |c| {
                     measured.push(c.to_string());
                     Ok(times.iter().find(|(k, _)| *k == c).unwrap().1)
@@ -258,7 +274,7 @@ mod tests {
         assert_eq!(measured, ["direct", "winograd2", "winograd4"]);
         // A single candidate is not measured.
         let one = t
-            .choose("conv 3>64", &["direct"], |_| panic!("measured"))
+            .choose("conv 3>64", &["direct"], "direct", |_| panic!("measured"))
             .unwrap();
         assert_eq!(one, "direct");
 
@@ -269,12 +285,17 @@ mod tests {
         assert_eq!(c.kernel, "winograd2");
         assert_eq!(c.ms["direct"], 30.0);
         let cands = ["direct", "winograd2", "winograd4"];
-        let got = again.choose("conv 64>64 1x32x32", &cands, |_| panic!("measured"));
+        let got = again.choose("conv 64>64 1x32x32", &cands, "direct", |_| {
+            panic!("measured")
+        });
         assert_eq!(got.unwrap(), "winograd2");
         // A cached kernel that is no longer a candidate is measured again.
-        let got = again.choose("conv 64>64 1x32x32", &["direct", "winograd4"], |c| {
-            Ok(if c == "direct" { 1.0 } else { 2.0 })
-        });
+        let got = again.choose(
+            "conv 64>64 1x32x32",
+            &["direct", "winograd4"],
+            "winograd4",
+            |c| Ok(if c == "direct" { 1.0 } else { 2.0 }),
+        );
         assert_eq!(got.unwrap(), "direct");
 
         // Another driver has its own file, and measures.
@@ -284,19 +305,33 @@ mod tests {
     }
 
     #[test]
-    fn a_corrupt_cache_is_measured_again_and_replaced_and_bad_times_are_refused() {
+    fn a_corrupt_cache_is_measured_again_and_a_failed_measurement_falls_back() {
         let dir = tempfile::tempdir().unwrap();
         let path = open(dir.path(), "Mesa").path().to_path_buf();
         std::fs::write(&path, b"{\"device\": 3").unwrap();
         let t = open(dir.path(), "Mesa");
         assert!(t.choices().is_empty());
-        let got = t.choose("k", &["a", "b"], |c| Ok(if c == "a" { 2.0 } else { 1.0 }));
+        let got = t.choose("k", &["a", "b"], "a", |c| {
+            Ok(if c == "a" { 2.0 } else { 1.0 })
+        });
         assert_eq!(got.unwrap(), "b");
         assert_eq!(open(dir.path(), "Mesa").choices()["k"].kernel, "b");
 
-        let err = t.choose("nan", &["a", "b"], |_| Ok(f64::NAN)).unwrap_err();
-        assert!(err.to_string().contains("timed at NaN"), "{err}");
-        assert!(t.choose("none", &[], |_| Ok(1.0)).is_err());
-        assert!(!t.choices().contains_key("nan"));
+        // A NaN time, or an error, gives the fallback, which runs the key for the rest of the
+        // run without measuring again, and is not cached.
+        let got = t.choose("nan", &["a", "b"], "b", |_| Ok(f64::NAN));
+        assert_eq!(got.unwrap(), "b");
+        let got = t.choose("nan", &["a", "b"], "b", |_| panic!("measured again"));
+        assert_eq!(got.unwrap(), "b");
+        let got = t.choose("oom", &["a", "b"], "a", |c| match c {
+            "a" => Ok(1.0),
+            _ => Err(Error::InvalidInput("out of device memory".into())),
+        });
+        assert_eq!(got.unwrap(), "a");
+        assert!(!t.choices().contains_key("nan") && !t.choices().contains_key("oom"));
+        assert!(!open(dir.path(), "Mesa").choices().contains_key("nan"));
+        // No candidates, or a fallback that is not one, are refused.
+        assert!(t.choose("none", &[], "a", |_| Ok(1.0)).is_err());
+        assert!(t.choose("k2", &["a", "b"], "c", |_| Ok(1.0)).is_err());
     }
 }

@@ -262,8 +262,9 @@ impl Network {
     /// ([`VggKernels::candidates`]) and the context measures its choices ([`Context::tuning`]),
     /// the fastest as measured on this device, once per power of two of the pass's pixels
     /// (images × width × height) at the first such size met; else by rule
-    /// ([`VggKernels::winograd_tile`]), also where measuring fails (say, out of memory at a
-    /// large size), which is warned about. Not while recording: measuring submits.
+    /// (F(4×4) or F(2×2) by [`VggKernels::winograd_tile`] on CPU devices, the direct kernel on
+    /// GPUs), also where measuring fails (say, out of memory at a large size), which is warned
+    /// about once. Not while recording: measuring submits.
     pub fn conv_kernel(&self, c: usize, backward: bool, input: Shape) -> Result<ConvKernel> {
         let conv = self.convs.get(c).ok_or_else(|| {
             Error::InvalidInput(format!("conv {c}: the network has {}", self.convs.len()))
@@ -279,7 +280,13 @@ impl Network {
         if candidates.len() == 1 {
             return Ok(ConvKernel::Direct);
         }
-        let rule = ConvKernel::Winograd(VggKernels::winograd_tile(input));
+        // The rule, where nothing is measured or measuring fails: the Winograd kernels where
+        // they are built unmeasured (CPU devices), else the direct one.
+        let rule = if self.ctx.prefers_shared_loads() {
+            ConvKernel::Winograd(VggKernels::winograd_tile(input))
+        } else {
+            ConvKernel::Direct
+        };
         let Some(tuning) = self.ctx.tuning() else {
             return Ok(rule);
         };
@@ -290,16 +297,10 @@ impl Network {
             self.kernels.version()
         );
         let names: Vec<&str> = candidates.iter().map(|k| k.name()).collect();
-        let chosen = tuning.choose(&key, &names, |name| {
+        let chosen = tuning.choose(&key, &names, rule.name(), |name| {
             self.time_conv(input, cout, ConvKernel::parse(name)?)
-        });
-        match chosen.and_then(|k| ConvKernel::parse(&k)) {
-            Ok(k) => Ok(k),
-            Err(e) => {
-                log::warn!("{key}: {e}; {} runs it", rule.name());
-                Ok(rule)
-            }
-        }
+        })?;
+        ConvKernel::parse(&chosen)
     }
 
     /// Milliseconds one convolution of `input` to `cout` channels takes by `kernel`
@@ -326,11 +327,14 @@ impl Network {
                 Some((buf("tuning tiles", a)?, buf("tuning products", b)?))
             }
         };
-        ctx.submit(|rec| {
-            for b in [&src, &dst, &weights] {
-                rec.fill_buffer(b, 0, b.size(), 0)?;
-            }
-            Ok(())
+        // The zeroing stays out of the profile too.
+        ctx.profiler().paused(|| {
+            ctx.submit(|rec| {
+                for b in [&src, &dst, &weights] {
+                    rec.fill_buffer(b, 0, b.size(), 0)?;
+                }
+                Ok(())
+            })
         })?;
         tuning::time_submission(ctx, |rec| {
             let b = ConvBuffers {

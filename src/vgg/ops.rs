@@ -418,20 +418,20 @@ impl VggKernels {
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let shared = ctx.prefers_shared_loads();
         let f = ctx.features();
+        let mut k = Self::with_shared_weights(ctx, shared)?;
         if !(f.subgroup_broadcast && f.buffer_device_address) {
-            return Self::with_shared_weights(ctx, shared);
+            return Ok(k);
         }
         if shared {
-            return Self::with_winograd(ctx);
+            k.winograd = Some(WinogradKernels::new(ctx)?);
+        } else if ctx.tuning().is_some() {
+            // Built only to be measured: a driver that cannot build them loses nothing it ran.
+            match WinogradKernels::new(ctx) {
+                Ok(w) => k.winograd = Some(w),
+                Err(e) => log::warn!("{e}: the convolutions run the direct kernel"),
+            }
         }
-        if ctx.tuning().is_none() {
-            return Self::with_shared_weights(ctx, false);
-        }
-        // Built only to be measured: a driver that cannot build them loses nothing it ran.
-        Self::with_winograd(ctx).or_else(|e| {
-            log::warn!("{e}: the convolutions run the direct kernel");
-            Self::with_shared_weights(ctx, false)
-        })
+        Ok(k)
     }
 
     /// [`VggKernels::new`] with the Winograd kernels whatever the device (refused by name where

@@ -223,10 +223,12 @@ pub fn check_golden_image(name: &str, actual: &image::RgbImage) {
     }
 }
 
-/// Like [`gpu`], measuring its kernel choices and caching them in `dir`.
-pub fn gpu_tuned(dir: &std::path::Path) -> Gpu {
+/// Like [`gpu`], measuring its kernel choices and caching them in `dir`, and with `profile`
+/// timing every kernel too.
+pub fn gpu_tuned(dir: &std::path::Path, profile: bool) -> Gpu {
     validated(ContextOptions {
         tuning: Some(dir.to_path_buf()),
+        profile,
         ..ContextOptions::from_env()
     })
 }

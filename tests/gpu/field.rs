@@ -261,9 +261,9 @@ fn field_output_grad_matches_cpu_and_finite_differences() {
 }
 
 /// The `adam` kernel against `cpu::adam` on awkward sizes and one past a full grid of
-/// workgroups (the kernel strides over the rest), on windows that start inside their buffers,
-/// with a third of the gradients zero and a weight decay: every buffer, the untouched entries
-/// and the cleared gradients included.
+/// workgroups (the kernel strides over the rest), on windows that start inside their buffers
+/// and end past the parameters, with a third of the gradients zero and a weight decay: every
+/// buffer, the untouched entries and the cleared gradients included; step 0 is refused.
 #[test]
 fn adam_kernel_matches_cpu() {
     let ctx = gpu();
@@ -278,11 +278,12 @@ fn adam_kernel_matches_cpu() {
         let seed = n as u64 * 4;
         let mut params = random_f32(seed, n, -1.0, 1.0);
         let mut grads = random_f32(seed + 1, n, -0.1, 0.1);
-        grads.iter_mut().step_by(3).for_each(|g| *g = 0.0);
+        grads.iter_mut().skip(1).step_by(3).for_each(|g| *g = 0.0);
         let mut m = random_f32(seed + 2, n, -0.01, 0.01);
         let mut v = random_f32(seed + 3, n, 0.0, 1e-3);
+        // 5 floats after too, which the windows cover but the kernel must leave alone.
         let upload = |name: &str, x: &[f32]| {
-            let padded = [vec![7.0; skip], x.to_vec()].concat();
+            let padded = [vec![7.0; skip], x.to_vec(), vec![7.0; 5]].concat();
             ctx.buffer_from(name, &padded).unwrap()
         };
         let bufs = [
@@ -291,7 +292,7 @@ fn adam_kernel_matches_cpu() {
             upload("m", &m),
             upload("v", &v),
         ];
-        let (at, bytes) = (skip as u64 * 4, n as u64 * 4);
+        let (at, bytes) = (skip as u64 * 4, (n as u64 + 5) * 4);
         let bindings = stylecity::gpu::kernels::adam::Bindings {
             params: bufs[0].bind_range(at, bytes),
             grads: bufs[1].bind_range(at, bytes),
@@ -308,8 +309,13 @@ fn adam_kernel_matches_cpu() {
             &cfg.push(n as u32, 3),
         );
         for (b, want) in bufs.iter().zip([&params, &grads, &m, &v]) {
-            let got: Vec<f32> = ctx.readback(b, 0, skip + n).unwrap();
-            assert!(got[..skip].iter().all(|&x| x == 7.0), "before the window");
+            let got: Vec<f32> = ctx.readback(b, 0, skip + n + 5).unwrap();
+            let outside = got[..skip].iter().chain(&got[skip + n..]);
+            assert!(
+                outside.into_iter().all(|&x| x == 7.0),
+                "outside the parameters"
+            );
+            let got = &got[..skip + n];
             let name = format!("{} n={n}", b.name());
             assert_close(&name, &got[skip..], want, Tol::F32);
         }
@@ -326,6 +332,10 @@ fn adam_kernel_matches_cpu() {
         .submit(|rec| kernel.record(rec, &cfg, &b, 5, 1))
         .unwrap_err();
     assert!(err.to_string().contains("fewer"), "{err}");
+    let err = ctx
+        .submit(|rec| kernel.record(rec, &cfg, &b, 4, 0))
+        .unwrap_err();
+    assert!(err.to_string().contains("from 1"), "{err}");
 }
 
 /// A whole step (gradients, GEMMs, Adam with zero-gradient skipping) equals the CPU's.

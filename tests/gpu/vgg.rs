@@ -629,7 +629,7 @@ fn measured_conv_choices_are_cached_and_obeyed() {
         }
         out
     };
-    let ctx = gpu_tuned(dir.path());
+    let ctx = gpu_tuned(dir.path(), false);
     let f = ctx.features();
     assert!(
         f.subgroup_broadcast && f.buffer_device_address,
@@ -674,7 +674,7 @@ fn measured_conv_choices_are_cached_and_obeyed() {
         planted.insert(key.clone(), slowest);
     }
     std::fs::write(tuning.path(), file.to_string()).unwrap();
-    let ctx = gpu_tuned(dir.path());
+    let ctx = gpu_tuned(dir.path(), false);
     let net = Network::new(&ctx, &weights).unwrap();
     let acts = Activations::new(&net, 1, w, h, &BACKWARD_TAPS, true).unwrap();
     let choices = ctx.tuning().unwrap().choices();
@@ -687,9 +687,40 @@ fn measured_conv_choices_are_cached_and_obeyed() {
         );
     }
     backward_matches_cpu(&net, &acts, &weights);
-    let reread: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(tuning.path()).unwrap()).unwrap();
-    assert_eq!(reread, file, "the file was rewritten");
+    // Written compact here, where the cache writes it pretty: any rewrite changes the text.
+    let reread = std::fs::read_to_string(tuning.path()).unwrap();
+    assert_eq!(reread, file.to_string(), "the file was rewritten");
+}
+
+/// Measuring is not the run's work: with profiling on, activations that measure their kernels
+/// leave no convolution or zeroing in the profile, nor any submission of theirs.
+#[test]
+fn measuring_stays_out_of_the_profile() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = gpu_tuned(dir.path(), true);
+    assert!(
+        ctx.profiler().enabled(),
+        "the test device has no timestamps"
+    );
+    let net = Network::new(&ctx, &random_weights(1300)).unwrap();
+    let acts = Activations::new(&net, 1, 24, 20, &[Tap::Relu2_1], false).unwrap();
+    assert_eq!(
+        ctx.tuning().unwrap().choices().len(),
+        2,
+        "64>64 and 64>128 measured"
+    );
+    let rows: Vec<&str> = ctx.profiler().stats().iter().map(|(k, _)| *k).collect();
+    for row in &rows {
+        assert!(
+            !(row.starts_with("conv3x3") || row.starts_with("winograd") || *row == "fill_buffer"),
+            "{row} in the profile: {rows:?}"
+        );
+    }
+    // The run's own work is still profiled.
+    ctx.submit(|rec| net.forward(rec, &acts)).unwrap();
+    let rows: Vec<&str> = ctx.profiler().stats().iter().map(|(k, _)| *k).collect();
+    let convs = |r: &&str| r.starts_with("winograd") || r.starts_with("conv3x3");
+    assert!(rows.iter().any(convs), "{rows:?}");
 }
 
 #[test]
