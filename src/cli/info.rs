@@ -67,7 +67,12 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
     }
     for (key, c) in &choices {
         let ms: Vec<String> = c.ms.iter().map(|(k, t)| format!("{k} {t:.1}")).collect();
-        eprintln!("  {key}: {} ({} ms)", c.kernel, ms.join(", "));
+        eprintln!(
+            "  {key}: {} ({} ms; build {})",
+            c.kernel,
+            ms.join(", "),
+            c.build
+        );
     }
     let mut m = Map::new();
     m.insert("device".into(), json!(info.name));

@@ -21,6 +21,10 @@ pub struct Choice {
     pub kernel: String,
     /// Each candidate's time in milliseconds, as measured.
     pub ms: BTreeMap<String, f64>,
+    /// The candidates' build the times are of (a checksum the caller gives): a choice of
+    /// another build is measured again, and replaced.
+    #[serde(default)]
+    pub build: String,
 }
 
 /// What the cache file holds: the device and driver it was measured on, which its name also
@@ -115,8 +119,9 @@ impl Tuning {
         self.lock().clone()
     }
 
-    /// The kernel for the work `key`: the cached choice if it is one of `candidates`, else the
-    /// fastest of them as `time` measures them (milliseconds), remembered and written to the
+    /// The kernel for the work `key`: the cached choice if it is one of `candidates` and of
+    /// their `build`, else the fastest of them as `time` measures them (milliseconds),
+    /// remembered and written to the
     /// cache file at once (a failed write is warned about once, and the choices kept for this
     /// run). A single candidate is returned unmeasured. Where measuring fails (an error, or a
     /// time that is not a finite non-negative number), `fallback` (one of the candidates) runs
@@ -124,6 +129,7 @@ impl Tuning {
     pub fn choose(
         &self,
         key: &str,
+        build: &str,
         candidates: &[&str],
         fallback: &str,
         mut time: impl FnMut(&str) -> Result<f64>,
@@ -140,7 +146,7 @@ impl Tuning {
         let mut choices = self.lock();
         if let Some(c) = choices
             .get(key)
-            .filter(|c| candidates.contains(&c.kernel.as_str()))
+            .filter(|c| c.build == build && candidates.contains(&c.kernel.as_str()))
         {
             return Ok(c.kernel.clone());
         }
@@ -173,6 +179,7 @@ impl Tuning {
             Choice {
                 kernel: kernel.clone(),
                 ms,
+                build: build.to_string(),
             },
         );
         if let Err(e) = self.write(&choices) {
@@ -262,6 +269,7 @@ mod tests {
         let got = t
             .choose(
                 "conv 64>64 1x32x32",
+                "b1",
                 &["direct", "winograd2", "winograd4"],
                 "winograd4",
                 |c| {
@@ -274,7 +282,9 @@ mod tests {
         assert_eq!(measured, ["direct", "winograd2", "winograd4"]);
         // A single candidate is not measured.
         let one = t
-            .choose("conv 3>64", &["direct"], "direct", |_| panic!("measured"))
+            .choose("conv 3>64", "b1", &["direct"], "direct", |_| {
+                panic!("measured")
+            })
             .unwrap();
         assert_eq!(one, "direct");
 
@@ -285,18 +295,27 @@ mod tests {
         assert_eq!(c.kernel, "winograd2");
         assert_eq!(c.ms["direct"], 30.0);
         let cands = ["direct", "winograd2", "winograd4"];
-        let got = again.choose("conv 64>64 1x32x32", &cands, "direct", |_| {
+        let got = again.choose("conv 64>64 1x32x32", "b1", &cands, "direct", |_| {
             panic!("measured")
         });
         assert_eq!(got.unwrap(), "winograd2");
         // A cached kernel that is no longer a candidate is measured again.
         let got = again.choose(
             "conv 64>64 1x32x32",
+            "b1",
             &["direct", "winograd4"],
             "winograd4",
             |c| Ok(if c == "direct" { 1.0 } else { 2.0 }),
         );
         assert_eq!(got.unwrap(), "direct");
+        // A choice of another build is measured again, and replaced: one entry per key.
+        let got = again.choose("conv 64>64 1x32x32", "b2", &cands, "direct", |c| {
+            Ok(if c == "winograd4" { 1.0 } else { 2.0 })
+        });
+        assert_eq!(got.unwrap(), "winograd4");
+        let c = &open(dir.path(), "Mesa 25.0.7").choices()["conv 64>64 1x32x32"];
+        assert_eq!((c.kernel.as_str(), c.build.as_str()), ("winograd4", "b2"));
+        assert_eq!(again.choices().len(), 1);
 
         // Another driver has its own file, and measures.
         let other = open(dir.path(), "Mesa 25.2.1");
@@ -311,7 +330,7 @@ mod tests {
         std::fs::write(&path, b"{\"device\": 3").unwrap();
         let t = open(dir.path(), "Mesa");
         assert!(t.choices().is_empty());
-        let got = t.choose("k", &["a", "b"], "a", |c| {
+        let got = t.choose("k", "b1", &["a", "b"], "a", |c| {
             Ok(if c == "a" { 2.0 } else { 1.0 })
         });
         assert_eq!(got.unwrap(), "b");
@@ -319,11 +338,11 @@ mod tests {
 
         // A NaN time, or an error, gives the fallback, which runs the key for the rest of the
         // run without measuring again, and is not cached.
-        let got = t.choose("nan", &["a", "b"], "b", |_| Ok(f64::NAN));
+        let got = t.choose("nan", "b1", &["a", "b"], "b", |_| Ok(f64::NAN));
         assert_eq!(got.unwrap(), "b");
-        let got = t.choose("nan", &["a", "b"], "b", |_| panic!("measured again"));
+        let got = t.choose("nan", "b1", &["a", "b"], "b", |_| panic!("measured again"));
         assert_eq!(got.unwrap(), "b");
-        let got = t.choose("oom", &["a", "b"], "a", |c| match c {
+        let got = t.choose("oom", "b1", &["a", "b"], "a", |c| match c {
             "a" => Ok(1.0),
             _ => Err(Error::InvalidInput("out of device memory".into())),
         });
@@ -331,7 +350,7 @@ mod tests {
         assert!(!t.choices().contains_key("nan") && !t.choices().contains_key("oom"));
         assert!(!open(dir.path(), "Mesa").choices().contains_key("nan"));
         // No candidates, or a fallback that is not one, are refused.
-        assert!(t.choose("none", &[], "a", |_| Ok(1.0)).is_err());
-        assert!(t.choose("k2", &["a", "b"], "c", |_| Ok(1.0)).is_err());
+        assert!(t.choose("none", "b1", &[], "a", |_| Ok(1.0)).is_err());
+        assert!(t.choose("k2", "b1", &["a", "b"], "c", |_| Ok(1.0)).is_err());
     }
 }

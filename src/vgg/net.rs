@@ -291,13 +291,10 @@ impl Network {
             return Ok(rule);
         };
         let pixels = input.images as f64 * input.width as f64 * input.height as f64;
-        let key = format!(
-            "vgg conv3x3 {cin}>{cout} 2^{} px, kernels {:08x}",
-            pixels.log2().round(),
-            self.kernels.version()
-        );
+        let key = format!("vgg conv3x3 {cin}>{cout} 2^{} px", pixels.log2().round());
+        let build = format!("{:08x}", self.kernels.version());
         let names: Vec<&str> = candidates.iter().map(|k| k.name()).collect();
-        let chosen = tuning.choose(&key, &names, rule.name(), |name| {
+        let chosen = tuning.choose(&key, &build, &names, rule.name(), |name| {
             self.time_conv(input, cout, ConvKernel::parse(name)?)
         })?;
         ConvKernel::parse(&chosen)

@@ -622,8 +622,8 @@ fn measured_conv_choices_are_cached_and_obeyed() {
         for (c, cin, cout, px) in passes {
             for back in [false, true] {
                 let (i, o) = if back { (cout, cin) } else { (cin, cout) };
-                let want = format!(" {i}>{o} 2^{px} px,");
-                let key = choices.keys().find(|k: &&String| k.contains(&want));
+                let want = format!(" {i}>{o} 2^{px} px");
+                let key = choices.keys().find(|k: &&String| k.ends_with(&want));
                 out.push((c, back, key.unwrap_or_else(|| panic!("no{want}")).clone()));
             }
         }
