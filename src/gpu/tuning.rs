@@ -87,8 +87,9 @@ impl Tuning {
                 BTreeMap::new()
             }
             Err(e) => {
-                if !matches!(&e, Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound)
-                {
+                let missing = matches!(&e, Error::Io { source, .. }
+                    if source.kind() == std::io::ErrorKind::NotFound);
+                if !missing {
                     log::warn!("{e}; measuring the kernels again");
                 }
                 BTreeMap::new()
@@ -121,11 +122,11 @@ impl Tuning {
 
     /// The kernel for the work `key`: the cached choice if it is one of `candidates` and of
     /// their `build`, else the fastest of them as `time` measures them (milliseconds),
-    /// remembered and written to the
-    /// cache file at once (a failed write is warned about once, and the choices kept for this
-    /// run). A single candidate is returned unmeasured. Where measuring fails (an error, or a
-    /// time that is not a finite non-negative number), `fallback` (one of the candidates) runs
-    /// it: warned about once, and kept for the rest of the run, not cached.
+    /// remembered and written to the cache file at once (a failed write is warned about once,
+    /// and the choices kept for this run). A single candidate is returned unmeasured. Where
+    /// measuring fails (an error, or a time that is not a finite non-negative number),
+    /// `fallback` (one of the candidates) runs it: warned about once, and kept for the rest of
+    /// the run, not cached.
     pub fn choose(
         &self,
         key: &str,
