@@ -56,15 +56,18 @@ pub fn run(global: &Global) -> anyhow::Result<()> {
         f.float32_atomic_add, f.timestamps, f.subgroup_broadcast, f.buffer_device_address
     );
     // The kernel choices measured on this device so far, each with the times it was chosen by.
-    let choices = ctx.tuning().map(|t| t.choices()).unwrap_or_default();
-    match ctx.tuning() {
-        Some(t) => eprintln!(
-            "tuning            {} ({} choices)",
-            t.path().display(),
-            choices.len()
-        ),
-        None => eprintln!("tuning            off (kernels chosen by rule)"),
-    }
+    let choices = match ctx.tuning() {
+        Some(t) => {
+            let choices = t.choices();
+            let file = t.path().display();
+            eprintln!("tuning            {file} ({} choices)", choices.len());
+            choices
+        }
+        None => {
+            eprintln!("tuning            off (kernels chosen by rule)");
+            Default::default()
+        }
+    };
     for (key, c) in &choices {
         let ms: Vec<String> = c.ms.iter().map(|(k, t)| format!("{k} {t:.1}")).collect();
         eprintln!(

@@ -39,11 +39,18 @@ fn matrices(tile: usize) -> (&'static [f32], &'static [f32]) {
     }
 }
 
-/// A chunk's tile `m`, patch side `m + 2`, and the tiles a row and an image of `planes` have.
-fn tiling(planes: Planes, chunk: Chunk) -> (usize, usize, usize, usize) {
+/// A chunk's tile `m` and patch side `m + 2`, and `origin(t)`: the image of the chunk's tile
+/// `t` and the top-left pixel of its output tile, tiles counted image by image, row by row.
+fn tiling(planes: Planes, chunk: Chunk) -> (usize, usize, impl Fn(usize) -> (usize, usize, usize)) {
     let m = chunk.tile as usize;
-    let x = planes.width.div_ceil(m);
-    (m, m + 2, x, x * planes.height.div_ceil(m))
+    let tiles_x = planes.width.div_ceil(m);
+    let per_image = tiles_x * planes.height.div_ceil(m);
+    let origin = move |t: usize| {
+        let n = chunk.first + t;
+        let tile = n % per_image;
+        (n / per_image, (tile / tiles_x) * m, (tile % tiles_x) * m)
+    };
+    (m, m + 2, origin)
 }
 
 /// `winograd_input.comp`: `tiles[ξ][c][t]` = element ξ of Bᵀ d B, d the zero-padded
@@ -55,14 +62,13 @@ pub fn winograd_input(src: &[f32], planes: Planes, chunk: Chunk) -> Vec<f32> {
         width,
         height,
     } = planes;
-    let (m, p, tiles_x, per_image) = tiling(planes, chunk);
+    let (m, p, origin) = tiling(planes, chunk);
     let (bt, _) = matrices(m);
     let mut out = vec![0.0; p * p * channels * chunk.stride];
     for t in 0..chunk.count {
-        let n = chunk.first + t;
-        let (image, tile) = (n / per_image, n % per_image);
-        let y0 = ((tile / tiles_x) * m) as isize - 1;
-        let x0 = ((tile % tiles_x) * m) as isize - 1;
+        // The patch starts one pixel above and left of the output tile (the zero padding).
+        let (image, y0, x0) = origin(t);
+        let (y0, x0) = (y0 as isize - 1, x0 as isize - 1);
         for c in 0..channels {
             let plane = &src[(image * channels + c) * width * height..][..width * height];
             let d = |r: usize, k: usize| {
@@ -134,13 +140,10 @@ pub fn winograd_output(
         width,
         height,
     } = planes;
-    let (m, p, tiles_x, per_image) = tiling(planes, chunk);
+    let (m, p, origin) = tiling(planes, chunk);
     let (_, at) = matrices(m);
     for t in 0..chunk.count {
-        let n = chunk.first + t;
-        let (image, tile) = (n / per_image, n % per_image);
-        let y0 = (tile / tiles_x) * m;
-        let x0 = (tile % tiles_x) * m;
+        let (image, y0, x0) = origin(t);
         for o in 0..channels {
             let mm = |xi: usize| products[(xi * out_padded + o) * chunk.stride + t];
             // s = Aᵀ M, then s A.

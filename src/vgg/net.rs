@@ -222,13 +222,11 @@ impl Network {
                 kernels.winograd(cout as u32, cin as u32),
             ];
             let direct: [OnceLock<Buffer>; 2] = Default::default();
-            if !winograd[0] {
-                let packed = ops::pack_conv_weights(&conv.weight, cin, cout);
-                let _ = direct[0].set(ctx.buffer_from(name, &packed)?);
-            }
-            if !winograd[1] {
-                let packed = ops::pack_conv_input_grad(&conv.weight, cin, cout);
-                let _ = direct[1].set(ctx.buffer_from(name, &packed)?);
+            for (back, slot) in [false, true].into_iter().zip(&direct) {
+                if !winograd[back as usize] {
+                    let packed = packed(&conv.weight, cin, cout, ConvKernel::Direct, back)?;
+                    let _ = slot.set(ctx.buffer_from(name, &packed)?);
+                }
             }
             convs.push(GpuConv {
                 cin: cin as u32,
@@ -381,13 +379,8 @@ impl Network {
             return Ok(());
         }
         let conv = &self.convs[c];
-        let (w, cin, cout) = (&conv.weight, conv.cin as usize, conv.cout as usize);
-        let packed = match (kernel, backward) {
-            (ConvKernel::Direct, false) => ops::pack_conv_weights(w, cin, cout),
-            (ConvKernel::Direct, true) => ops::pack_conv_input_grad(w, cin, cout),
-            (ConvKernel::Winograd(t), false) => ops::pack_winograd_weights(w, cin, cout, t)?,
-            (ConvKernel::Winograd(t), true) => ops::pack_winograd_input_grad(w, cin, cout, t)?,
-        };
+        let (cin, cout) = (conv.cin as usize, conv.cout as usize);
+        let packed = packed(&conv.weight, cin, cout, kernel, backward)?;
         // Two activations made at once may both pack; the first one set is kept.
         let _ = slot.set(self.ctx.buffer_from("vgg conv weights", &packed)?);
         Ok(())
@@ -581,6 +574,23 @@ pub struct Activations {
     /// Per stage, the kernel of its convolution's forward and input-gradient passes (unused
     /// for a pool, and the second without gradients).
     kernels: Vec<[ConvKernel; 2]>,
+}
+
+/// `weight` `[cout][cin][3][3]` packed for `kernel`'s forward (or, with `backward`,
+/// input-gradient) pass.
+fn packed(
+    weight: &[f32],
+    cin: usize,
+    cout: usize,
+    kernel: ConvKernel,
+    backward: bool,
+) -> Result<Vec<f32>> {
+    Ok(match (kernel, backward) {
+        (ConvKernel::Direct, false) => ops::pack_conv_weights(weight, cin, cout),
+        (ConvKernel::Direct, true) => ops::pack_conv_input_grad(weight, cin, cout),
+        (ConvKernel::Winograd(t), false) => ops::pack_winograd_weights(weight, cin, cout, t)?,
+        (ConvKernel::Winograd(t), true) => ops::pack_winograd_input_grad(weight, cin, cout, t)?,
+    })
 }
 
 /// The buffers of one convolution, whichever kernel runs it.

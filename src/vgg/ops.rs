@@ -247,10 +247,14 @@ pub fn winograd_tiles(shape: Shape, tile: u32) -> u64 {
 /// [`WINOGRAD_SCRATCH_BYTES`].
 pub fn winograd_scratch_bytes(input: Shape, cout: u32, tile: u32) -> (u64, u64) {
     let stride = winograd_tiles(input, tile).next_multiple_of(WINOGRAD_TILES as u64);
-    let padded = winograd_padded(cout);
-    let xis = winograd_xis(tile) as u64;
-    let per = |channels: u64| (4 * xis * channels * stride).min(WINOGRAD_SCRATCH_BYTES);
-    (per(input.channels as u64), per(padded))
+    let per = |channels: u64| (tile_bytes(tile, channels) * stride).min(WINOGRAD_SCRATCH_BYTES);
+    (per(input.channels as u64), per(winograd_padded(cout)))
+}
+
+/// Bytes one tile takes in a scratch buffer of `channels` rows per ξ (`[ξ][channels][stride]`,
+/// f32) at `tile`: the scratch of `stride` tiles is `stride` times this.
+fn tile_bytes(tile: u32, channels: u64) -> u64 {
+    4 * winograd_xis(tile) as u64 * channels
 }
 
 /// The buffers of one Winograd convolution: `weights` from [`pack_winograd_weights`] (or
@@ -418,13 +422,12 @@ impl VggKernels {
     pub fn new(ctx: &Arc<Context>) -> Result<Self> {
         let shared = ctx.prefers_shared_loads();
         let f = ctx.features();
-        let mut k = Self::with_shared_weights(ctx, shared)?;
-        if !(f.subgroup_broadcast && f.buffer_device_address) {
-            return Ok(k);
+        let winograd = f.subgroup_broadcast && f.buffer_device_address;
+        if winograd && shared {
+            return Self::with_winograd(ctx);
         }
-        if shared {
-            k.winograd = Some(WinogradKernels::new(ctx)?);
-        } else if ctx.tuning().is_some() {
+        let mut k = Self::with_shared_weights(ctx, shared)?;
+        if winograd && ctx.tuning().is_some() {
             // Built only to be measured: a driver that cannot build them loses nothing it ran.
             match WinogradKernels::new(ctx) {
                 Ok(w) => k.winograd = Some(w),
@@ -481,8 +484,9 @@ impl VggKernels {
 
     /// The tile of a Winograd convolution of `input`: F(4×4, 3×3), 36 multiply-adds per 16
     /// outputs and channel pair, where that makes at least 64 tiles (what one GEMM workgroup
-    /// takes on lavapipe's subgroups of 8), else F(2×2, 3×3), 16 per 4. Measured on lavapipe (2026-12-25, a scratch harness, not kept,
-    /// timing the three kernels alone, the fastest of two alternated runs): F(4×4) took
+    /// takes on lavapipe's subgroups of 8), else F(2×2, 3×3), 16 per 4. Measured on lavapipe
+    /// (2026-12-25, a scratch harness, not kept, timing the three kernels alone, the fastest of
+    /// two alternated runs): F(4×4) took
     /// 102, 49, 35 and 45 ms for 64→64 at 256², 128→128 at 128², 256→256 at 64² and 512→512 at
     /// 32², F(2×2) 190, 78, 65 and 56 ms; at 16² (16 tiles of 4×4) 39 against 13 ms, most of
     /// the GEMM's lanes idle.
@@ -562,11 +566,11 @@ impl VggKernels {
         };
         let padded = winograd_padded(cout);
         let cin = input.channels as u64;
-        let per = 4 * winograd_xis(tile) as u64;
+        let (in_tile, out_tile) = (tile_bytes(tile, cin), tile_bytes(tile, padded));
         // The three kernels' calls check the bindings' sizes. The largest chunk both scratch
         // buffers hold, in whole GEMM invocations:
         let total = winograd_tiles(input, tile);
-        let fits = (b.tiles.range() / (per * cin)).min(b.products.range() / (per * padded));
+        let fits = (b.tiles.range() / in_tile).min(b.products.range() / out_tile);
         let step = WINOGRAD_TILES as u64;
         let chunk = (fits / step * step).min(total.next_multiple_of(step));
         if chunk == 0 {
@@ -586,8 +590,8 @@ impl VggKernels {
                 count: count as usize,
                 stride: count.next_multiple_of(step) as usize,
             };
-            let tiles = b.tiles.prefix(per * cin * chunk.stride as u64)?;
-            let products = b.products.prefix(per * padded * chunk.stride as u64)?;
+            let tiles = b.tiles.prefix(in_tile * chunk.stride as u64)?;
+            let products = b.products.prefix(out_tile * chunk.stride as u64)?;
             self.winograd_input(
                 rec,
                 &winograd_input::Bindings { src: b.src, tiles },
@@ -620,8 +624,8 @@ impl VggKernels {
     fn winograd_kernels(&self) -> Result<&WinogradKernels> {
         self.winograd.as_ref().ok_or_else(|| {
             Error::Unsupported(
-                "the Winograd convolution was not built: it needs a CPU device with subgroup \
-                 broadcast and buffer device addresses"
+                "the Winograd convolution was not built: it needs subgroup broadcast and buffer \
+                 device addresses, and a CPU device or measured kernel choices"
                     .into(),
             )
         })
@@ -638,13 +642,9 @@ impl VggKernels {
     ) -> Result<()> {
         let k = self.winograd_kernels()?;
         check_chunk(input, chunk)?;
-        let per = 4 * winograd_xis(chunk.tile) as u64;
         need("Winograd input", b.src, input.bytes())?;
-        need(
-            "Winograd tiles",
-            b.tiles,
-            per * input.channels as u64 * chunk.stride as u64,
-        )?;
+        let tiles = tile_bytes(chunk.tile, input.channels as u64) * chunk.stride as u64;
+        need("Winograd tiles", b.tiles, tiles)?;
         rec.run_threads(
             &k.input[tile_slot(chunk.tile)],
             b,
@@ -725,12 +725,8 @@ impl VggKernels {
         let k = self.winograd_kernels()?;
         check_chunk(output, chunk)?;
         let padded = winograd_padded(output.channels);
-        let per = 4 * winograd_xis(chunk.tile) as u64;
-        need(
-            "Winograd products",
-            b.products,
-            per * padded * chunk.stride as u64,
-        )?;
+        let products = tile_bytes(chunk.tile, padded) * chunk.stride as u64;
+        need("Winograd products", b.products, products)?;
         need("Winograd bias", b.bias, output.channels as u64 * 4)?;
         need("Winograd output", b.dst, output.bytes())?;
         let pipelines = if relu {
