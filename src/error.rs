@@ -94,8 +94,15 @@ pub enum Error {
     Fetch(String),
     /// The run was stopped on request (a signal, or an embedder's monitor) after writing a
     /// checkpoint, from which `--resume` continues.
-    #[error("stopped on request; a checkpoint was written: --resume continues the run")]
+    #[error(
+        "stopped on request; a checkpoint was written: the same command continues the run \
+         (stylize, demo and edit with --resume; job run as it is)"
+    )]
     Cancelled,
+    /// Another process holds the lock of the work asked for (the same shard, the same output
+    /// folder): nothing was changed, and the text names the lock.
+    #[error("{0}")]
+    Busy(String),
 }
 
 /// The library's result type: `E` defaults to [`Error`].
@@ -117,6 +124,9 @@ pub enum Category {
     Internal,
     /// Stopped on request (a signal, or an embedder's monitor), after a checkpoint.
     Interrupted,
+    /// Another process is doing the same work (a farm's duplicate of a shard): nothing was
+    /// changed; retrying once it ends finds the work done or resumes it.
+    Busy,
 }
 
 impl Category {
@@ -128,6 +138,7 @@ impl Category {
             Category::Device => 3,
             Category::Environment => 4,
             Category::Interrupted => 5,
+            Category::Busy => 6,
         }
     }
 }
@@ -165,6 +176,7 @@ impl Error {
                 Category::BadInput
             }
             Error::Cancelled => Category::Interrupted,
+            Error::Busy(_) => Category::Busy,
         }
     }
 
@@ -223,10 +235,12 @@ mod tests {
             Category::Device,
             Category::Environment,
             Category::Interrupted,
+            Category::Busy,
         ]
         .map(Category::exit_code)
         .to_vec();
-        assert_eq!(codes, [1, 2, 3, 4, 5]);
+        assert_eq!(codes, [1, 2, 3, 4, 5, 6]);
+        assert_eq!(Error::Busy("x".into()).category(), Category::Busy);
     }
 
     #[test]

@@ -31,6 +31,21 @@ fn bad_input_exits_2() {
     // A usage error clap finds.
     let (code, _) = status(&["sky", "--bogus"], &[]);
     assert_eq!(code, 2);
+    // A plan that cannot be made is refused before any work, naming the flag, and writes
+    // nothing.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let scene = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tiles/tests/fixtures/box_webp.glb"
+    );
+    let args = [
+        "stylize", "--scene", scene, "--style", STYLE, "--pivots", "0", "--out",
+    ];
+    let (code, err) = status(&[&args[..], &[out.to_str().unwrap()]].concat(), &[]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--pivots"), "{err}");
+    assert!(!out.exists());
 }
 
 #[test]

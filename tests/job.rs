@@ -362,6 +362,30 @@ fn farm_round_trip(side: u32, shards: usize) {
         "1",
     ]));
     assert!(again.contains("done=already"), "{again}");
+    // A record whose texture changed or went since is stale: the shard bakes it again from its
+    // checkpoint, as assemble's "run the shard again" says, and is then finished again.
+    let run_a1 = || stylecity(&["job", "run", a.to_str().unwrap(), "--shard", "1"]);
+    let record = a.join("shards/1/done.json");
+    let read_record = || -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap()
+    };
+    let baked = a
+        .join("shards/1")
+        .join(read_record()["baked"][0][1].as_str().unwrap());
+    std::fs::write(&baked, b"damaged").unwrap();
+    let rebaked = ok(&run_a1());
+    assert!(rebaked.contains("done=now"), "{rebaked}");
+    assert!(ok(&run_a1()).contains("done=already"));
+    // A record of another job (or of this one before its job.json changed) is refused.
+    let kept = read_record();
+    let mut foreign = kept.clone();
+    foreign["job"] = "0badc0de".into();
+    std::fs::write(&record, serde_json::to_vec(&foreign).unwrap()).unwrap();
+    let refused = run_a1();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{err}");
+    assert!(err.contains("was written for job 0badc0de"), "{err}");
+    std::fs::write(&record, serde_json::to_vec(&kept).unwrap()).unwrap();
     // Every shard steered by the prompt: its text term is in each step's losses.
     for k in 0..shards {
         let history = state(&a, k).unwrap()["clip_loss"].clone();
@@ -547,8 +571,8 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("planned without --text"), "{err}");
     let manifest = job.join("job.json");
-    let mut m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    let planned = std::fs::read(&manifest).unwrap();
+    let mut m: serde_json::Value = serde_json::from_slice(&planned).unwrap();
     m["settings"]["resolution"] = 2048.into();
     std::fs::write(&manifest, serde_json::to_vec(&m).unwrap()).unwrap();
     let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "0"]);
@@ -561,9 +585,60 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
     // Refused before anything was written.
     assert!(!job.join("shards/0/run").exists());
     // A shard that does not exist is bad input, naming the range.
+    let run = || {
+        let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "0"]);
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        (out.status.code(), err)
+    };
     let out = stylecity(&["job", "run", job.to_str().unwrap(), "--shard", "2"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("shards 0 to 1"));
+    // A setting no device could run is the job's fault (2, naming job.json), not the device's
+    // (3, which a farm retries elsewhere); owners that disagree are refused, not a panic.
+    let edited = |edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut m: serde_json::Value = serde_json::from_slice(&planned).unwrap();
+        edit(&mut m);
+        std::fs::write(&manifest, serde_json::to_vec(&m).unwrap()).unwrap();
+        run()
+    };
+    let (code, err) = edited(&|m| m["settings"]["resolution"] = 100_000.into());
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("job.json") && err.contains("--resolution"),
+        "{err}"
+    );
+    let (code, err) = edited(&|m| m["regions"][0]["shard"] = 7.into());
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("region 0 names shard 7"), "{err}");
+    let (code, err) = edited(&|m| {
+        let regions = m["regions"].as_array_mut().unwrap();
+        regions.truncate(regions.len() - 1);
+    });
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("not one of its"), "{err}");
+    std::fs::write(&manifest, &planned).unwrap();
+    // A scene changed since the plan (a re-export) is refused before any work.
+    let tileset = scene.join("tileset.json");
+    let exported = std::fs::read(&tileset).unwrap();
+    std::fs::write(&tileset, [&exported[..], b"\n"].concat()).unwrap();
+    let (code, err) = run();
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("has changed since the job was planned"),
+        "{err}"
+    );
+    std::fs::write(&tileset, &exported).unwrap();
+    // While another process runs the shard (a farm's requeue of a live task), a second run
+    // changes nothing and says so: exit 6.
+    let lock = std::fs::File::create(job.join("shards/0/.lock")).unwrap();
+    lock.try_lock().unwrap();
+    let (code, err) = run();
+    assert_eq!(code, Some(6), "{err}");
+    assert!(
+        err.contains("shard 0 is being run by another process"),
+        "{err}"
+    );
+    assert!(!job.join("shards/0/run").exists());
 }
 
 /// Every argument of `job plan` is checked before the device opens: with STYLECITY_DEVICE

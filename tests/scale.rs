@@ -53,6 +53,38 @@ fn mixed_tileset_opens_with_untextured_meshes_skipped() {
     assert_eq!(summary.textures, 2);
 }
 
+/// Triangles with a NaN or infinite corner are left out and counted; a scene of nothing else
+/// is refused with a message that says why, not restyled as an empty scene.
+#[test]
+fn non_finite_corners_are_left_out_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let glb = scenes::box_glb([0.0; 3], Some(&scenes::ramp_png(8, 8)));
+    // The BIN chunk follows the header (12 bytes) and the JSON chunk; positions lead it.
+    let json_len = u32::from_le_bytes(glb[12..16].try_into().unwrap()) as usize;
+    let bin = 12 + 8 + json_len + 8;
+    let with = |vertices: std::ops::Range<usize>, value: f32| {
+        let mut g = glb.clone();
+        for c in vertices.start * 3..vertices.end * 3 {
+            g[bin + 4 * c..bin + 4 * c + 4].copy_from_slice(&value.to_le_bytes());
+        }
+        g
+    };
+    // The first face's four corners: its two triangles go.
+    let path = dir.path().join("one_face.glb");
+    std::fs::write(&path, with(0..4, f32::NAN)).unwrap();
+    let scene = RenderScene::open(&path).unwrap();
+    assert_eq!(scene.triangle_count(), BOX_TRIANGLES - 2);
+    assert_eq!(scene.skipped_triangles, 2);
+    assert!(scene.bounds.min.x.is_finite() && scene.bounds.max.x.is_finite());
+    let path = dir.path().join("all.glb");
+    std::fs::write(&path, with(0..24, f32::INFINITY)).unwrap();
+    let Err(err) = RenderScene::open(&path) else {
+        panic!("a box of infinite corners opened")
+    };
+    let err = err.to_string();
+    assert!(err.contains("finite positions and UVs"), "{err}");
+}
+
 #[test]
 fn plan_and_tiles_info_read_the_mixed_tileset() {
     let dir = tempfile::tempdir().unwrap();

@@ -23,8 +23,10 @@ if [ -z "$device_line" ]; then
   echo "gpu_check: stylecity info found no Vulkan device" >&2
   exit 1
 fi
-# The card as the engine opens it (STYLECITY_DEVICE picks another), spaces made underscores.
-card=$(sed -n 's/^device=\([^ ]*\).*/\1/p' <<<"$device_line")
+# The card as the engine opens it (STYLECITY_DEVICE picks another; a name with spaces comes
+# quoted), spaces made underscores.
+card=$(sed -n -e 's/^device="\([^"]*\)".*/\1/p' -e 's/^device=\([^" ][^ ]*\).*/\1/p' \
+  <<<"$device_line" | tr ' ' '_')
 if command -v vulkaninfo >/dev/null; then
   vulkaninfo --summary 2>/dev/null | grep -E 'deviceName|driverInfo' | sed 's/^/gpu_check_vulkaninfo: /'
 fi

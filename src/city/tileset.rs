@@ -31,6 +31,7 @@ use serde_json::{json, Value};
 use super::charts::{bake_tile, Footprint, SourceAtlas, TileMesh, TileTexture};
 use super::{atlas_layouts, layout, CityConfig, Class};
 use crate::error::{Error, Result};
+use stylecity_tiles::paths;
 
 /// File name of the tileset document in the output folder.
 pub const TILESET_FILE: &str = "tileset.json";
@@ -438,18 +439,6 @@ fn replaceable(dir: &Path) -> Result<bool> {
     Ok(doc["asset"]["extras"]["stylecity_city"].is_object())
 }
 
-/// `.NAME.SUFFIX` beside `dir`.
-fn beside(dir: &Path, suffix: &str) -> Result<PathBuf> {
-    let name = dir
-        .file_name()
-        .ok_or_else(|| Error::InvalidInput(format!("{} is not a folder name", dir.display())))?;
-    let parent = match dir.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    Ok(parent.join(format!(".{}.{suffix}", name.to_string_lossy())))
-}
-
 /// Generates the city described by `city` as a tileset cut as `tiles` describes into `out_dir`,
 /// replacing an earlier tiled city there (never a folder holding anything else).
 pub fn generate_tiles(
@@ -466,7 +455,7 @@ pub fn generate_tiles(
             out_dir.display()
         )));
     }
-    let partial = beside(out_dir, "partial")?;
+    let partial = paths::beside(out_dir, "partial")?;
     if partial.exists() {
         std::fs::remove_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
     }
@@ -606,16 +595,6 @@ fn write_all(
     let mut report = w.report;
     report.bytes += json.len() as u64;
     // The old set, if any, steps aside only once the new one is complete.
-    let old = beside(out_dir, "old")?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
-    }
-    if out_dir.exists() {
-        std::fs::rename(out_dir, &old).map_err(|e| Error::io(out_dir, e))?;
-    }
-    std::fs::rename(partial, out_dir).map_err(|e| Error::io(out_dir, e))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
-    }
+    paths::replace_dir(partial, out_dir)?;
     Ok(report)
 }

@@ -70,12 +70,11 @@ pub struct AssembleArgs {
 }
 
 #[derive(clap::Args)]
-#[group(id = "farm", required = true, multiple = true, args = ["openjd", "slurm"])]
 pub struct ExportArgs {
     /// The job folder.
     job: PathBuf,
     /// Write JOB/openjd.json, an Open Job Description (2023-09) template.
-    #[arg(long)]
+    #[arg(long, required_unless_present = "slurm")]
     openjd: bool,
     /// Write JOB/slurm/: shard.sbatch (an array job), assemble.sbatch and submit.sh.
     #[arg(long)]
@@ -256,6 +255,11 @@ fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
 }
 
 fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {
+    // Read first, so that a folder that is not a job gets the message that says so.
+    JobDir {
+        root: a.job.clone(),
+    }
+    .load()?;
     let dir = JobDir {
         root: std::fs::canonicalize(&a.job).with_context(|| a.job.display().to_string())?,
     };

@@ -166,6 +166,9 @@ impl Global {
 }
 
 /// Prints the one-line summary every command ends with: `key=value ...`, or JSON with `--json`.
+/// A text value with a space, a quote or a backslash in it (a path, a device's name) is written
+/// as a JSON string, quotes and escapes included, so that the line splits on spaces and every
+/// value reads back as it was.
 pub fn summary(global: &Global, figures: &serde_json::Map<String, serde_json::Value>) {
     if global.json {
         println!("{}", serde_json::Value::Object(figures.clone()));
@@ -173,7 +176,12 @@ pub fn summary(global: &Global, figures: &serde_json::Map<String, serde_json::Va
         let line: Vec<String> = figures
             .iter()
             .map(|(k, v)| match v {
-                serde_json::Value::String(s) => format!("{k}={}", s.replace(' ', "_")),
+                serde_json::Value::String(s)
+                    if s.contains(|c: char| c.is_whitespace() || c == '"' || c == '\\') =>
+                {
+                    format!("{k}={v}")
+                }
+                serde_json::Value::String(s) => format!("{k}={s}"),
                 other => format!("{k}={other}"),
             })
             .collect();
@@ -218,6 +226,21 @@ pub fn main() -> ExitCode {
     };
     options.profile |= cli.profile;
     options.validation |= cli.validate;
+    let checkpoints = matches!(
+        cli.command,
+        Command::Stylize(_)
+            | Command::Demo(_)
+            | Command::Edit(_)
+            | Command::Job {
+                command: job::JobCommand::Run(_)
+            }
+    );
+    if checkpoints {
+        if let Err(e) = stylize::stop_flag() {
+            eprintln!("error: {e:#}");
+            return ExitCode::from(Category::Internal.exit_code());
+        }
+    }
     let mut global = Global {
         json: cli.json,
         progress: cli.progress,

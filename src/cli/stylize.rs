@@ -425,16 +425,28 @@ pub(super) struct RunMonitor {
     steps: std::cell::RefCell<Vec<Instant>>,
 }
 
+/// The flag SIGINT and SIGTERM set, the handlers installed at the first call: `main` calls it
+/// first thing for the commands that checkpoint, so that a signal during their set-up (opening
+/// the device, reading the scene) stops them at their first checkpoint, exit status 5, rather
+/// than killing them (143) before a monitor exists.
+pub(super) fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    static STOP: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    if let Some(stop) = STOP.get() {
+        return Ok(stop.clone());
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(signal, stop.clone())?;
+    }
+    Ok(STOP.get_or_init(|| stop).clone())
+}
+
 impl RunMonitor {
     pub(super) fn new(mode: ProgressMode) -> anyhow::Result<RunMonitor> {
-        let stop = Arc::new(AtomicBool::new(false));
-        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(signal, stop.clone())?;
-        }
         Ok(RunMonitor {
             bars: Bars::new(),
             json: mode == ProgressMode::Json,
-            stop,
+            stop: stop_flag()?,
             stage: std::cell::RefCell::new((String::new(), Instant::now())),
             steps: std::cell::RefCell::new(Vec::new()),
         })

@@ -45,8 +45,9 @@ use crate::vgg::weights::VggWeights;
 /// File name of the manifest in the job folder ([`Manifest`]).
 pub const JOB_FILE: &str = "job.json";
 const DONE_FILE: &str = "done.json";
-/// 2: the style patch bank in the job folder (`bank`); 3: its style statistics (`targets`).
-const VERSION: u32 = 4;
+/// 2: the style patch bank in the job folder (`bank`); 3: its style statistics (`targets`);
+/// 5: the scene's checksum (`scene_crc`), and shards' records tied to their job.
+const VERSION: u32 = 5;
 
 /// Channels of VGG-19's first block, whose activations at the training resolution are the
 /// largest buffer a style step binds.
@@ -60,6 +61,10 @@ pub struct Manifest {
     pub version: u32,
     /// The scene every shard reads (absolute).
     pub scene: PathBuf,
+    /// CRC-32 of the scene's main file as planned (its tileset.json, .gltf, .glb or .obj;
+    /// `stylize::scene_crc`), in hex: a shard refuses to run, and assemble to write, a scene
+    /// that changed since.
+    pub scene_crc: String,
     /// The stylize settings as the command line took them; every shard reads them back.
     pub settings: serde_json::Value,
     /// The shared inputs, file names in the job folder.
@@ -78,6 +83,50 @@ pub struct Manifest {
     pub regions: Vec<RegionEntry>,
     /// Every shard, by shard number K (`shards/K/` in the job folder).
     pub shards: Vec<ShardPlan>,
+}
+
+impl Manifest {
+    /// Errors unless every region has one owner among the shards and every shard lists
+    /// exactly the regions it owns, and rings of regions that exist.
+    fn check_owners(&self) -> std::result::Result<(), String> {
+        let n = self.regions.len();
+        for (r, e) in self.regions.iter().enumerate() {
+            let owner = self.shards.get(e.shard as usize);
+            if !owner.is_some_and(|s| s.regions.contains(&(r as u32))) {
+                return Err(format!(
+                    "region {r} names shard {} as its owner, which does not list it ({} shards)",
+                    e.shard,
+                    self.shards.len()
+                ));
+            }
+        }
+        for (k, s) in self.shards.iter().enumerate() {
+            let stray = (s.regions.iter().chain(&s.ring)).find(|&&r| {
+                (r as usize) >= n
+                    || (s.regions.contains(&r) && self.regions[r as usize].shard != k as u32)
+            });
+            if let Some(r) = stray {
+                return Err(format!(
+                    "shard {k} lists region {r}, which is not one of its {n} regions or not its own"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Errors unless the scene's main file is as it was planned.
+    pub fn check_scene(&self) -> Result<()> {
+        let now = format!("{:08x}", stylize::scene_crc(&self.scene)?);
+        if now != self.scene_crc {
+            return Err(Error::InvalidInput(format!(
+                "{} has changed since the job was planned (its main file's CRC-32 is {now}, \
+                 planned {}): plan the job again",
+                self.scene.display(),
+                self.scene_crc
+            )));
+        }
+        Ok(())
+    }
 }
 
 /// One region (one base-colour texture) and the shard that owns it.
@@ -149,9 +198,15 @@ impl JobDir {
         self.shard(k).join(DONE_FILE)
     }
 
-    /// Reads `job.json`, refusing a folder without one, another manifest version, or a shared
-    /// input named outside the job folder.
+    /// Reads `job.json`, refusing a folder without one, another manifest version, a shared
+    /// input named outside the job folder, or shards and owners that disagree.
     pub fn load(&self) -> Result<Manifest> {
+        self.load_with_id().map(|(m, _)| m)
+    }
+
+    /// [`JobDir::load`], with the job's identity: the CRC-32 of `job.json` in hex, which every
+    /// shard's record carries ([`Done::job`]).
+    pub fn load_with_id(&self) -> Result<(Manifest, String)> {
         let path = self.manifest();
         let bytes = std::fs::read(&path).map_err(|e| {
             if e.kind() == std::io::ErrorKind::NotFound {
@@ -164,17 +219,21 @@ impl JobDir {
                 Error::io(&path, e)
             }
         })?;
-        let m: Manifest = serde_json::from_slice(&bytes)
-            .map_err(|e| Error::format(&path, format!("not a job manifest: {e}")))?;
-        if m.version != VERSION {
+        let not_a_job =
+            |e: serde_json::Error| Error::format(&path, format!("not a job manifest: {e}"));
+        // The version first: another version's fields would not parse.
+        #[derive(Deserialize)]
+        struct Versioned {
+            version: u32,
+        }
+        let Versioned { version } = serde_json::from_slice(&bytes).map_err(not_a_job)?;
+        if version != VERSION {
             return Err(Error::format(
                 &path,
-                format!(
-                    "job version {} but this build reads {VERSION}: plan the job again",
-                    m.version
-                ),
+                format!("job version {version} but this build reads {VERSION}: plan the job again"),
             ));
         }
+        let m: Manifest = serde_json::from_slice(&bytes).map_err(not_a_job)?;
         for name in [&m.style, &m.style_labels, &m.views, &m.bank, &m.targets]
             .into_iter()
             .chain(&m.sky)
@@ -186,7 +245,8 @@ impl JobDir {
                 ));
             }
         }
-        Ok(m)
+        m.check_owners().map_err(|msg| Error::format(&path, msg))?;
+        Ok((m, format!("{:08x}", crc32fast::hash(&bytes))))
     }
 }
 
@@ -456,6 +516,7 @@ pub fn plan(
 
     let manifest = Manifest {
         version: VERSION,
+        scene_crc: format!("{:08x}", stylize::scene_crc(&scene_path)?),
         scene: scene_path,
         settings,
         style: style_name,
@@ -476,6 +537,9 @@ pub fn plan(
 /// What a finished shard wrote, as its `done.json` holds it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Done {
+    /// The job it was written for ([`JobDir::load_with_id`]): a record copied from another
+    /// job, or left from before `job.json` changed, is refused.
+    pub job: String,
     /// Each own region's baked texture (scene region id, file below the shard folder, CRC-32).
     pub baked: Vec<(u32, String, u32)>,
     /// Style optimisation steps its stylize run reported.
@@ -595,6 +659,11 @@ impl Needs {
 /// (the weights, the scene) is read.
 pub fn preflight(dir: &JobDir, k: usize, cfg: &StylizeConfig, info: &DeviceInfo) -> Result<()> {
     let m = dir.load()?;
+    // A bad setting is the job's fault, not the device's: no other node would do better.
+    cfg.validate().map_err(|e| match e {
+        Error::InvalidInput(msg) => Error::format(dir.manifest(), format!("its settings: {msg}")),
+        other => other,
+    })?;
     let shard = shard_of(&m, k)?;
     let trained: Vec<&RegionEntry> = shard
         .trained()
@@ -613,13 +682,58 @@ fn shard_of(m: &Manifest, k: usize) -> Result<&ShardPlan> {
     })
 }
 
-/// The finished record of shard `k`, if it finished.
+/// The finished record of shard `k`, if it finished and the record still holds. A record of
+/// another job (copied from one, or left from before `job.json` changed) is an error. A record
+/// whose baked textures are gone or changed is stale: the shard is unfinished again, and its
+/// next run bakes them anew from its checkpoint.
 pub fn done(dir: &JobDir, k: usize) -> Result<Option<Done>> {
+    done_of(dir, k, &dir.load_with_id()?.1)
+}
+
+/// [`done`] against the job's identity `job`, read once by a caller that checks many shards.
+fn done_of(dir: &JobDir, k: usize, job: &str) -> Result<Option<Done>> {
     let path = dir.shard_done(k);
-    match std::fs::read(&path) {
+    let d: Done = match std::fs::read(&path) {
         Ok(bytes) => serde_json::from_slice(&bytes)
-            .map(Some)
-            .map_err(|e| Error::format(&path, format!("not a finished shard record: {e}"))),
+            .map_err(|e| Error::format(&path, format!("not a finished shard record: {e}")))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(&path, e)),
+    };
+    if d.job != job {
+        return Err(Error::format(
+            &path,
+            format!(
+                "was written for job {} but {} is job {job} (planned again, edited, or the shard \
+                 copied from another job): remove {} and run the shard again",
+                d.job,
+                dir.manifest().display(),
+                dir.shard(k).display()
+            ),
+        ));
+    }
+    for (_, rel, crc) in &d.baked {
+        if recorded_bytes(dir, k, rel, *crc)?.is_none() {
+            log::warn!(
+                "shard {k}: {rel} is gone or not what the shard recorded: it is baked again"
+            );
+            return Ok(None);
+        }
+    }
+    Ok(Some(d))
+}
+
+/// The bytes of shard `k`'s baked texture `rel` (as its record names it), if they are there
+/// and their CRC-32 is `crc`.
+fn recorded_bytes(dir: &JobDir, k: usize, rel: &str, crc: u32) -> Result<Option<Vec<u8>>> {
+    if rel.contains("..") || rel.starts_with('/') {
+        return Err(Error::format(
+            dir.shard_done(k),
+            format!("{rel:?} is not below the shard folder"),
+        ));
+    }
+    let path = dir.shard(k).join(rel);
+    match std::fs::read(&path) {
+        Ok(bytes) => Ok((crc32fast::hash(&bytes) == crc).then_some(bytes)),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(Error::io(&path, e)),
     }
@@ -636,11 +750,15 @@ pub fn run_shard(
     cfg: &StylizeConfig,
     monitor: &dyn Monitor,
 ) -> Result<ShardOutcome> {
-    let m = dir.load()?;
+    let (m, job_id) = dir.load_with_id()?;
     let shard = shard_of(&m, k)?;
-    if let Some(d) = done(dir, k)? {
+    // Held to the end, the record included: a farm's duplicate of this shard (a requeue while
+    // this run still goes) stops here instead of sharing its files.
+    let _lock = crate::io::lock(&dir.shard(k).join(".lock"), &format!("shard {k}"))?;
+    if let Some(d) = done_of(dir, k, &job_id)? {
         return Ok(ShardOutcome::AlreadyDone(d));
     }
+    m.check_scene()?;
     preflight(dir, k, cfg, ctx.info())?;
     let started = std::time::Instant::now();
     let views = ViewPlan::load(&dir.root.join(&m.views))?;
@@ -698,6 +816,7 @@ pub fn run_shard(
         baked.push((r, rel, crc32fast::hash(&bytes)));
     }
     let d = Done {
+        job: job_id,
         baked,
         style_steps: report.style_steps,
         seconds: started.elapsed().as_secs_f64(),
@@ -765,11 +884,11 @@ pub struct AssembleReport {
 /// again. A shard stitched its own seams already, against its field; across a border the two
 /// owners' fields differ, so only assemble sees both sides.
 pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<AssembleReport> {
-    let m = dir.load()?;
+    let (m, job) = dir.load_with_id()?;
     let mut records = Vec::with_capacity(m.shards.len());
     let mut missing = Vec::new();
     for k in 0..m.shards.len() {
-        match done(dir, k)? {
+        match done_of(dir, k, &job)? {
             Some(d) => records.push(d),
             None => missing.push(k.to_string()),
         }
@@ -783,6 +902,7 @@ pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<Assembl
             dir.root.display()
         )));
     }
+    m.check_scene()?;
     let scene = RenderScene::open(&m.scene)?;
     let same_regions = scene.regions().len() == m.regions.len()
         && (scene.regions().iter().zip(&m.regions)).all(|(s, e)| {
@@ -807,21 +927,19 @@ pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<Assembl
                     format!("shard {k} owns region {r} but did not bake it"),
                 )
             })?;
-        if rel.contains("..") || rel.starts_with('/') {
-            return Err(Error::format(
-                dir.shard_done(k),
-                format!("{rel:?} is not below the shard folder"),
-            ));
-        }
         let path = dir.shard(k).join(rel);
-        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-        if crc32fast::hash(&bytes) != *crc {
-            return Err(Error::format(
+        // Checked by `done` above; this reads what is there now.
+        let bytes = recorded_bytes(dir, k, rel, *crc)?.ok_or_else(|| {
+            Error::format(
                 &path,
-                format!("differs from what shard {k} recorded: run the shard again"),
-            ));
-        }
-        stylize::read_baked(&path)
+                format!(
+                    "is gone or differs from what shard {k} recorded: run the shard again \
+                     (`stylecity job run {} --shard {k}` bakes it anew)",
+                    dir.root.display()
+                ),
+            )
+        })?;
+        stylize::decode_baked(&path, &bytes)
     };
     let seams = SeamGraph::build(&scene, &SeamConfig::default());
     let owner = |side: SeamSide| m.regions[side.region as usize].shard;
@@ -863,7 +981,10 @@ pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<Assembl
     };
     let after = seams.colours_by_region(n, |r| Ok((Texels::from_rgba8(&stitched(r)?), wrap(r))))?;
     let scene_out = out.join("scene");
-    let copy = stylecity_tiles::scene::copy(&m.scene, &scene_out, &mut |id, img| {
+    // Two assembles into one folder would share its partial scene.
+    let what = format!("the assemble into {}", out.display());
+    let _lock = crate::io::lock(&out.join(".lock"), &what)?;
+    let copy = stylecity_tiles::scene::copy_replacing(&m.scene, &scene_out, &mut |id, img| {
         let r = m
             .regions
             .iter()

@@ -93,10 +93,11 @@ impl PlanConfig {
         }
     }
 
-    fn check(&self) -> Result<()> {
+    /// Errors on a plan that cannot be made, naming the flags (`plan`'s and `stylize`'s).
+    pub(crate) fn check(&self) -> Result<()> {
         let bad = |m: String| Err(Error::InvalidInput(m));
         if self.pivots == 0 || self.regions == 0 || self.levels == 0 {
-            return bad("pivots, regions and levels must be at least 1".into());
+            return bad("--pivots, --regions and --levels must be at least 1".into());
         }
         if !self.views_per_level.is_empty() && self.views_per_level.len() != self.levels {
             return bad(format!(

@@ -65,8 +65,12 @@ pub fn footprint(size: [u32; 2], uv: [f32; 2], wrap: [Wrap; 2]) -> ([usize; 4], 
     let x = uv[0] as f64 * w as f64 - 0.5;
     let y = uv[1] as f64 * h as f64 - 0.5;
     let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-    let (x0, y0) = (x0 as i64, y0 as i64);
+    // A UV far outside the texture (a file's ±1e30, an infinity, NaN) has no fraction left to
+    // filter; bounded, its neighbour's index cannot overflow, and every wrap mode folds it.
+    let frac = |t: f64| if t.is_finite() { t as f32 } else { 0.0 };
+    let (fx, fy) = (frac(x - x0), frac(y - y0));
+    let bound = |t: f64| t.clamp(-(2f64.powi(40)), 2f64.powi(40)) as i64;
+    let (x0, y0) = (bound(x0), bound(y0));
     let at = |xi: i64, yi: i64| (wrap[1].fold(yi, h) * w + wrap[0].fold(xi, w)) as usize;
     (
         [
@@ -152,6 +156,28 @@ mod tests {
             image::Rgba([v, v, v, 7])
         });
         Texels::from_rgba8(&img)
+    }
+
+    /// UVs a file may hold that no texture reaches (±1e30, infinities, NaN) sample a texel of
+    /// it under every wrap mode instead of overflowing.
+    #[test]
+    fn uvs_far_outside_sample_an_edge_or_a_folded_texel() {
+        let t = checker();
+        for wrap in [Wrap::Repeat, Wrap::ClampToEdge, Wrap::MirroredRepeat] {
+            for u in [1e30, -1e30, f32::INFINITY, f32::NEG_INFINITY, f32::NAN] {
+                let c = t.sample([u, 0.25], [wrap; 2], ColourSpace::Stored);
+                assert!(
+                    c.iter().all(|v| (0.0..=1.0).contains(v)),
+                    "{wrap:?} {u}: {c:?}"
+                );
+            }
+        }
+        // Clamped, a far UV is the edge's texel.
+        let edge = t.sample([1e30, 0.25], [Wrap::ClampToEdge; 2], ColourSpace::Stored);
+        assert_eq!(
+            edge,
+            t.sample([1.0, 0.25], [Wrap::ClampToEdge; 2], ColourSpace::Stored)
+        );
     }
 
     #[test]

@@ -340,8 +340,10 @@ impl RenderScene {
             Error::format(
                 path,
                 format!(
-                    "no textured triangles: {meshes} meshes lack TEXCOORD_0 or a \
-                     base-colour texture; give the meshes UVs and a base-colour texture"
+                    "no textured triangles among its {meshes} meshes: a triangle is restyled \
+                     where its mesh has TEXCOORD_0 (`vt` in an OBJ) and a base-colour texture \
+                     and its corners have finite positions and UVs (a warning above counts any \
+                     left out for NaN or infinite values)"
                 ),
             )
         })
@@ -546,13 +548,30 @@ impl RenderScene {
         let mut skipped_meshes = 0;
         let mut skipped_triangles = 0;
         let mut usable = Vec::new();
-        for p in pending {
+        let mut nonfinite_triangles = 0;
+        for mut p in pending {
+            if let Some(uvs) = &p.mesh.uvs {
+                // A triangle with a NaN or infinite corner (position or UV) has no place in a
+                // view or on a texture: it is left out, and counted.
+                let finite: Vec<bool> = (p.mesh.positions.iter().zip(uvs))
+                    .map(|(v, uv)| v.iter().chain(uv).all(|c| c.is_finite()))
+                    .collect();
+                let before = p.mesh.triangle_count();
+                let kept: Vec<u32> = (p.mesh.indices.chunks_exact(3))
+                    .filter(|t| t.iter().all(|&i| finite.get(i as usize) == Some(&true)))
+                    .flatten()
+                    .copied()
+                    .collect();
+                p.mesh.indices = kept;
+                nonfinite_triangles += before - p.mesh.triangle_count();
+            }
             if p.mesh.uvs.is_none() || p.key.1 == usize::MAX || p.mesh.indices.is_empty() {
                 skipped_meshes += 1;
                 skipped_triangles += p.mesh.triangle_count();
                 continue;
             }
-            for v in &p.mesh.positions {
+            for &i in &p.mesh.indices {
+                let v = p.mesh.positions[i as usize];
                 let w = mesh::transform_point(&p.mesh.transform, v.map(f64::from));
                 for d in 0..3 {
                     lo[d] = lo[d].min(w[d]);
@@ -560,6 +579,14 @@ impl RenderScene {
                 }
             }
             usable.push(p);
+        }
+        skipped_triangles += nonfinite_triangles;
+        if nonfinite_triangles > 0 {
+            log::warn!(
+                "{}: {nonfinite_triangles} triangles with NaN or infinite positions or UVs were \
+                 left out",
+                path.display()
+            );
         }
         if usable.is_empty() {
             return None;

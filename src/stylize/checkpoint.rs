@@ -224,7 +224,8 @@ impl Checkpoints {
         if state.fingerprint != fingerprint {
             return Err(Error::InvalidInput(format!(
                 "{} belongs to a run with other inputs or settings ({}); resume with the same \
-                 arguments, or choose another --out folder",
+                 arguments, or choose another --out folder (for a job's shard: plan the job \
+                 again, or remove the shard's folder)",
                 path.display(),
                 state.fingerprint
             )));

@@ -309,6 +309,8 @@ impl StylizeConfig {
         if self.distill_batch == 0 || !self.distill_batch.is_multiple_of(4) {
             return bad("--distill-batch must be a positive multiple of 4");
         }
+        // Before the sky and the distillation, not after them.
+        self.plan_config().check()?;
         self.text.as_ref().map_or(Ok(()), TextGuidance::validate)
     }
 }
@@ -398,6 +400,10 @@ pub struct OutDir {
 }
 
 impl OutDir {
+    /// `OUT/.lock`: held while a run writes the folder ([`crate::io::lock`]).
+    pub fn lock(&self) -> PathBuf {
+        self.root.join(".lock")
+    }
     /// `OUT/scene`: the restyled scene, in the input's format.
     pub fn scene(&self) -> PathBuf {
         self.root.join("scene")
@@ -755,6 +761,9 @@ fn run(
     let given = cfg.style_labels.as_deref();
     let (style_labels, source) = labels::style::resolve(given, style_path, &style_img)?;
     report.style_labels = source.into();
+    // Held to the end: a second run into the same folder would share its checkpoint, its
+    // field's pages and its baked textures.
+    let _lock = crate::io::lock(&dirs.lock(), &format!("the run into {}", out.display()))?;
 
     let t = stage_start(ctx, progress, "sky");
     // A shard makes no previews; the job's plan step made the sky once.
@@ -881,6 +890,17 @@ fn run(
     }
     report.distill_steps = state.distill_step;
     report.psnr_db = state.psnr_db.unwrap_or(0.0);
+    // Far short of the target, the field's blur shows wherever the style changes the colours
+    // (the bake's detail term restores it only where the style does not).
+    if let Some(db) = state.psnr_db.filter(|&db| db < cfg.distill_psnr_db - 6.0) {
+        log::warn!(
+            "distillation stopped at {db:.1} dB after {} steps, well short of --distill-psnr \
+             {:.0}: the restyled textures will be blurred where the style changes them; more \
+             --distill-steps help",
+            state.distill_step,
+            cfg.distill_psnr_db
+        );
+    }
     stage_done(ctx, &mut report, progress, "distill", t);
 
     // View planning: deterministic, so a resumed run plans the same views again.
@@ -1046,7 +1066,7 @@ fn run(
     }
     report.seam_delta.1 = baked_seam_delta(&seams, &textures, &baked_path)?;
     let scene_out = dirs.scene();
-    let copy = stylecity_tiles::scene::copy(scene_path, &scene_out, &mut |id, img| {
+    let copy = stylecity_tiles::scene::copy_replacing(scene_path, &scene_out, &mut |id, img| {
         let is = |info: &crate::scene::RegionInfo| info.file == id.file && info.image == id.image;
         let coarse_r = coarse
             .as_ref()
@@ -1132,6 +1152,15 @@ fn remove_scratch(paths: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
+/// CRC-32 of a scene's main file: `scene` itself, or a folder's `tileset.json`. Its other
+/// files (buffers, textures, tiles) count through it: a re-export changes the sizes, bounds or
+/// names it holds.
+pub(crate) fn scene_crc(scene: &Path) -> Result<u32> {
+    let file = stylecity_tiles::scene::main_file(scene);
+    let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;
+    Ok(crc32fast::hash(&bytes))
+}
+
 /// The run's identity: a resume must see the same inputs, settings and part of the scene.
 fn fingerprint(
     scene: &Path,
@@ -1142,11 +1171,6 @@ fn fingerprint(
     let hash = |p: &Path| -> Result<u32> {
         let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
         Ok(crc32fast::hash(&bytes))
-    };
-    let scene_file = if scene.is_dir() {
-        scene.join("tileset.json")
-    } else {
-        scene.to_path_buf()
     };
     let part = part.map_or(String::new(), |p| {
         let key = format!("{:?} {:?} {:?}", p.regions, p.owned, p.views);
@@ -1166,7 +1190,7 @@ fn fingerprint(
     );
     Ok(format!(
         "scene={:08x} style={:08x} settings={:08x}{part}",
-        hash(&scene_file)?,
+        scene_crc(scene)?,
         hash(style)?,
         crc32fast::hash(
             format!(
@@ -1294,7 +1318,16 @@ fn write_baked(img: &image::RgbaImage, path: &Path) -> Result<()> {
 
 /// Reads a texture [`write_baked`] wrote.
 pub(crate) fn read_baked(path: &Path) -> Result<image::RgbaImage> {
-    let img = image::open(path).map_err(|e| Error::format(path, e.to_string()))?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_baked(path, &bytes)
+}
+
+/// A baked texture's PNG bytes (read from `path`) decoded.
+pub(crate) fn decode_baked(path: &Path, bytes: &[u8]) -> Result<image::RgbaImage> {
+    let reader = stylecity_tiles::gltf::image_reader(bytes, image::ImageFormat::Png);
+    let img = reader
+        .decode()
+        .map_err(|e| Error::format(path, e.to_string()))?;
     Ok(img.into_rgba8())
 }
 

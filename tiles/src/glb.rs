@@ -29,7 +29,7 @@ pub fn parse<'a>(bytes: &'a [u8], what: &str) -> Result<Glb<'a>> {
         return Err(Error::unsupported(
             what,
             format!("GLB version {version}"),
-            "only glTF 2.0 is read; convert glTF 1.0 content with a tool such as 3d-tiles-tools",
+            crate::gltf::GLTF1_HINT,
         ));
     }
     let length = u32_at(bytes, 8).unwrap_or(0) as usize;

@@ -32,7 +32,12 @@ const SUPPORTED_REQUIRED: &[&str] = &[
     "EXT_meshopt_compression",
     "KHR_draco_mesh_compression",
     "KHR_texture_basisu",
+    "EXT_texture_webp",
 ];
+
+/// What to do with glTF 1.0 (a verified conversion: CesiumMilkTruck of assimp-testmodels).
+pub(crate) const GLTF1_HINT: &str =
+    "only glTF 2.0 is read; convert it first, for example with `npx gltf-pipeline -i IN -o OUT.glb`";
 
 /// The most elements an accessor without a buffer view may declare (its data is all zeros, so
 /// nothing in the file bounds it).
@@ -98,12 +103,41 @@ pub fn decode_image(bytes: &[u8], what: &str) -> Result<image::RgbaImage> {
     let Some(fmt) = fmt.image_format() else {
         return ktx2::decode(bytes, what);
     };
-    image::load_from_memory_with_format(bytes, fmt)
+    let (w, h) = image_dimensions(bytes, what)?;
+    if w > ktx2::MAX_SIDE || h > ktx2::MAX_SIDE {
+        return Err(Error::unsupported(
+            what,
+            format!("a {w}×{h} texture"),
+            format!(
+                "textures up to {0}×{0} texels are read (as for KTX2): downscale it, for \
+                 example with `gltf-transform resize --width 8192 --height 8192 IN OUT`",
+                ktx2::MAX_SIDE
+            ),
+        ));
+    }
+    image_reader(bytes, fmt)
+        .decode()
         .map(|i| i.to_rgba8())
         .map_err(|source| Error::Image {
             what: what.to_string(),
             source,
         })
+}
+
+/// A reader of `bytes` in `fmt`, with room for the largest texture read (16384² texels of
+/// RGBA16, 2 GiB) where the `image` crate's default stops at 512 MiB, about 11.6k² of RGBA8.
+/// The dimensions are checked before decoding, so a header's lie allocates nothing.
+pub fn image_reader(
+    bytes: &[u8],
+    fmt: image::ImageFormat,
+) -> image::ImageReader<std::io::Cursor<&[u8]>> {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(ktx2::MAX_SIDE);
+    limits.max_image_height = Some(ktx2::MAX_SIDE);
+    limits.max_alloc = Some((ktx2::MAX_SIDE as u64).pow(2) * 8);
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), fmt);
+    reader.limits(limits);
+    reader
 }
 
 /// Width and height from the image header alone.
@@ -250,6 +284,15 @@ impl GltfAsset {
         let json: Value = serde_json::from_slice(json_bytes).map_err(|e| Error::json(rel, e))?;
         if !json.is_object() {
             return Err(Error::malformed(rel, "the glTF JSON is not an object"));
+        }
+        // glTF 1.0 keeps its objects in maps, where 2.0 has arrays: say so, not that the JSON
+        // is wrong.
+        // (1.0 files write the version as a string or as the number 1.)
+        let version = &json["asset"]["version"];
+        let version =
+            (version.as_str().map(str::to_string)).or(version.as_f64().map(|v| v.to_string()));
+        if let Some(v) = version.filter(|v| !v.starts_with('2')) {
+            return Err(Error::unsupported(rel, format!("glTF {v}"), GLTF1_HINT));
         }
         let doc = Root::deserialize(&json).map_err(|e| Error::json(rel, e))?;
         let mut buffers = Vec::with_capacity(doc.buffers.len());
@@ -730,7 +773,10 @@ impl GltfAsset {
             return Ok(Cow::Owned(d));
         }
         let p = paths::resolve(&self.rel, uri, &what)?;
-        Ok(Cow::Owned(paths::read(&paths::join(&self.root, &p))?))
+        let bytes = paths::read(&paths::join(&self.root, &p)).map_err(|e| {
+            Error::malformed(&what, format!("its file {uri:?} cannot be read: {e}"))
+        })?;
+        Ok(Cow::Owned(bytes))
     }
 
     /// The file image `i` lives in (below the root), if it is neither embedded nor a data URI.
@@ -850,10 +896,17 @@ impl GltfAsset {
     fn check_required(&self) -> Result<()> {
         for ext in &self.doc.extensions_required {
             if !SUPPORTED_REQUIRED.contains(&ext.as_str()) {
+                let hint = if ext.starts_with("EXT_texture_") || ext.starts_with("KHR_texture_") {
+                    "its textures are in a format this build does not decode: re-encode them as \
+                     PNG, JPEG, WebP or KTX2 (for example `gltf-transform png IN OUT`)"
+                } else {
+                    "re-export the file without it; `tiles info` and `tiles copy` still work on \
+                     it, since they do not decode geometry"
+                };
                 return Err(Error::unsupported(
                     self.what(),
                     format!("required extension {ext}"),
-                    "`tiles info` and `tiles copy` still work on this file, since they do not decode geometry",
+                    hint,
                 ));
             }
         }
@@ -1290,6 +1343,23 @@ mod tests {
             );
         }
         assert!(decode_image(b"GIF89a....", "t").is_err());
+        // Past the `image` crate's default 512 MiB: 11600² RGBA8 is 538 MB.
+        let big = image::RgbaImage::from_pixel(11_600, 11_600, image::Rgba([9, 8, 7, 255]));
+        let png = encode_image(&big, ImageFormat::Png, "t").unwrap();
+        drop(big);
+        assert_eq!(
+            decode_image(&png, "t").unwrap().get_pixel(11_599, 3).0,
+            [9, 8, 7, 255]
+        );
+        // A header that claims more than a GPU samples is refused before anything is decoded,
+        // naming the size: a PNG of 20000² (its IHDR patched, its pixels never there).
+        let mut claims = encode_image(&image::RgbaImage::new(1, 1), ImageFormat::Png, "t").unwrap();
+        claims[16..24].copy_from_slice(&[0, 0, 0x4e, 0x20, 0, 0, 0x4e, 0x20]);
+        let mut crc = flate2::Crc::new();
+        crc.update(&claims[12..29]);
+        claims[29..33].copy_from_slice(&crc.sum().to_be_bytes());
+        let e = decode_image(&claims, "t").unwrap_err().to_string();
+        assert!(e.contains("20000×20000") && e.contains("16384"), "{e}");
         assert!(decode_image(b"\x89PNG\r\n\x1a\n broken", "t").is_err());
     }
 }

@@ -246,7 +246,21 @@ impl ObjScene {
             .textures
             .get(i)
             .ok_or_else(|| Error::malformed(&self.obj, format!("texture {i} does not exist")))?;
-        paths::read(&paths::join(&self.root, rel))
+        paths::read(&paths::join(&self.root, rel)).map_err(|e| {
+            // A bare "No such file" names neither the material nor the library that want it.
+            let users: Vec<&str> = (self.materials.iter())
+                .filter(|m| m.texture == Some(i))
+                .map(|m| m.name.as_str())
+                .collect();
+            Error::malformed(
+                &self.obj,
+                format!(
+                    "the map_Kd {rel:?} of material {} (in {}) cannot be read: {e}",
+                    users.join(", "),
+                    self.mtllibs.join(", ")
+                ),
+            )
+        })
     }
 
     pub fn decode_texture(&self, i: usize) -> Result<image::RgbaImage> {

@@ -79,6 +79,39 @@ pub fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
 
+/// `.NAME.SUFFIX` beside the folder `dir`: where a whole tree is written before it takes
+/// `dir`'s place ([`replace_dir`]).
+pub fn beside(dir: &Path, suffix: &str) -> Result<PathBuf> {
+    let name = dir
+        .file_name()
+        .ok_or_else(|| Error::malformed(dir.display().to_string(), "is not a folder name"))?;
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    Ok(parent.join(format!(".{}.{suffix}", name.to_string_lossy())))
+}
+
+/// Puts the complete folder `partial` in `dir`'s place. An old `dir` steps aside (to
+/// `.NAME.old`) only then, and is removed after, so that `dir` names the old tree or the new
+/// one, each whole (but for the instant between the two renames, when it names none); a
+/// leftover `.NAME.old` of a crash is removed first.
+pub fn replace_dir(partial: &Path, dir: &Path) -> Result<()> {
+    let old = beside(dir, "old")?;
+    let remove = |d: &Path| -> Result<()> {
+        if d.exists() {
+            std::fs::remove_dir_all(d).map_err(|e| Error::io(d, e))?;
+        }
+        Ok(())
+    };
+    remove(&old)?;
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?;
+    }
+    std::fs::rename(partial, dir).map_err(|e| Error::io(dir, e))?;
+    remove(&old)
+}
+
 /// Creates `path`'s folder, then writes `bytes` through [`write_atomic_with`].
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));

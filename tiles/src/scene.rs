@@ -131,8 +131,8 @@ fn kind_of(path: &Path) -> Result<&'static str> {
     })
 }
 
-/// A folder stands for its `tileset.json`.
-fn main_file(path: &Path) -> PathBuf {
+/// A scene's main file: a folder stands for its `tileset.json`.
+pub fn main_file(path: &Path) -> PathBuf {
     if path.is_dir() {
         path.join("tileset.json")
     } else {
@@ -333,6 +333,41 @@ impl Writer<'_, '_> {
         }
         Ok(rw.main)
     }
+}
+
+/// [`copy`] into the folder `output` as a whole: the scene is written into a folder beside it
+/// ([`paths::beside`]), which then takes its place ([`paths::replace_dir`]), so that a reader,
+/// or a crash, finds the earlier scene there or the new one, never a mix of the two or of
+/// another scene's files. For folders that hold one scene and nothing else, such as a
+/// stylize run's `scene/`, which it replaces whole; an `output` that holds the input is
+/// refused.
+pub fn copy_replacing(
+    input: &Path,
+    output: &Path,
+    callback: &mut dyn FnMut(&ImageId, image::RgbaImage) -> Result<image::RgbaImage, CallbackError>,
+) -> Result<CopyReport> {
+    let source = std::fs::canonicalize(main_file(input)).map_err(|e| Error::io(input, e))?;
+    if let Ok(out) = std::fs::canonicalize(output) {
+        if source.starts_with(&out) {
+            return Err(Error::unsupported(
+                output.display().to_string(),
+                "replacing a folder that holds the input scene",
+                "choose an output folder outside the input's",
+            ));
+        }
+    }
+    let partial = paths::beside(output, "partial")?;
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
+    }
+    let copied = copy(input, &partial, callback).and_then(|report| {
+        paths::replace_dir(&partial, output)?;
+        Ok(report)
+    });
+    if copied.is_err() {
+        let _ = std::fs::remove_dir_all(&partial);
+    }
+    copied
 }
 
 /// Reads the scene at `input` and writes it to `output` in the same form, every base-colour image

@@ -3,7 +3,9 @@ mod common;
 use common::*;
 use serde_json::json;
 use std::path::Path;
-use stylecity_tiles::{copy, CallbackError, Error, GltfAsset, ImageId, RgbaImage, Scene};
+use stylecity_tiles::{
+    copy, copy_replacing, CallbackError, Error, GltfAsset, ImageId, RgbaImage, Scene,
+};
 
 fn invert(_: &ImageId, mut img: RgbaImage) -> Result<RgbaImage, CallbackError> {
     for p in img.pixels_mut() {
@@ -68,6 +70,26 @@ fn unknown_required_extension_is_refused_for_geometry_only() {
     let e = a.meshes().unwrap_err();
     assert!(matches!(e, Error::Unsupported { .. }), "{e}");
     assert_eq!(a.stats().unwrap().triangles, 2);
+}
+
+/// glTF 1.0 (the version a string or a number) is refused as such, naming a converter, not as
+/// invalid JSON; a texture extension's refusal says to re-encode the textures.
+#[test]
+fn gltf_1_and_texture_extensions_are_refused_with_what_to_do() {
+    for version in [json!("1.0"), json!(1)] {
+        let (mut doc, bin) = gltf_parts(&Spec::default());
+        doc["asset"]["version"] = version.clone();
+        let e = open_bytes(&glb_from(&doc, &bin)).map(|_| ()).unwrap_err();
+        assert!(matches!(e, Error::Unsupported { .. }), "{e}");
+        assert!(e.to_string().contains("gltf-pipeline"), "{version}: {e}");
+    }
+    let (mut doc, bin) = gltf_parts(&Spec::default());
+    doc["extensionsRequired"] = json!(["EXT_texture_avif"]);
+    let e = open_bytes(&glb_from(&doc, &bin))
+        .unwrap()
+        .meshes()
+        .unwrap_err();
+    assert!(e.to_string().contains("re-encode them as PNG"), "{e}");
 }
 
 #[test]
@@ -140,6 +162,42 @@ fn glb_copy_replaces_only_the_image() {
         std::error::Error::source(&e).unwrap().to_string(),
         "no paint left"
     );
+}
+
+/// A folder written whole replaces an earlier one whole: another scene's files there (and a
+/// crashed run's leftovers beside it) are gone, and a folder holding the input is refused.
+#[test]
+fn copy_replacing_swaps_in_the_whole_folder() {
+    let dir = scratch("copy_replacing");
+    write(&dir, "in/model.glb", &glb(&Spec::default()));
+    let out = dir.join("out/scene");
+    write(&dir, "out/scene/tileset.json", b"{}");
+    write(&dir, "out/scene/tiles/0.glb", b"an earlier scene's tile");
+    write(
+        &dir,
+        "out/.scene.partial/half.glb",
+        b"a killed run's leftover",
+    );
+    write(&dir, "out/.scene.old/x", b"a killed swap's leftover");
+    let report = copy_replacing(&dir.join("in/model.glb"), &out, &mut invert).unwrap();
+    assert_eq!(report.images_replaced, 1);
+    let mut names: Vec<_> = std::fs::read_dir(dir.join("out"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["scene"]);
+    let files: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(files, ["model.glb"]);
+    // Again over its own output: replaced, the same.
+    copy_replacing(&dir.join("in/model.glb"), &out, &mut invert).unwrap();
+    assert!(out.join("model.glb").is_file());
+    let e = copy_replacing(&dir.join("in/model.glb"), &dir.join("in"), &mut invert).unwrap_err();
+    assert!(matches!(e, Error::Unsupported { .. }), "{e}");
+    assert!(dir.join("in/model.glb").is_file());
 }
 
 #[test]
@@ -590,6 +648,40 @@ fn draco_compressed_files_from_gltf_transform_decode() {
     if let Ok(a) = open_bytes(&bytes) {
         let _ = a.meshes();
     }
+}
+
+/// BoxTextured through `gltf-transform webp` (also what `gltf-transform optimize` does by
+/// default): EXT_texture_webp required, the texture's only image a lossy WebP. Its geometry
+/// and its texture are read, the texture close to the PNG original's, and it copies back.
+#[test]
+fn webp_only_textures_from_gltf_transform_are_read() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let png = GltfAsset::open(&fixtures.join("box_draco.glb")).unwrap();
+    let a = GltfAsset::open(&fixtures.join("box_webp.glb")).unwrap();
+    let m = a.meshes().unwrap();
+    assert_eq!(triangle_set(&m[0]), triangle_set(&png.meshes().unwrap()[0]));
+    assert_eq!(m[0].base_color_image, Some(0));
+    let (want, got) = (png.decode_image(0).unwrap(), a.decode_image(0).unwrap());
+    assert_eq!(want.dimensions(), got.dimensions());
+    let diff: u64 = (want.as_raw().iter().zip(got.as_raw()))
+        .map(|(p, q)| p.abs_diff(*q) as u64)
+        .sum();
+    let mean = diff as f64 / want.as_raw().len() as f64;
+    assert!(mean < 4.0, "WebP against PNG: {mean:.2} levels on average");
+    let dir = scratch("webp_only");
+    let r = copy(
+        &fixtures.join("box_webp.glb"),
+        &dir.join("out"),
+        &mut invert,
+    )
+    .unwrap();
+    assert_eq!(r.images_replaced, 1);
+    let back = GltfAsset::open(&dir.join("out/box_webp.glb")).unwrap();
+    let inverted = back.decode_image(0).unwrap();
+    assert_eq!(
+        inverted.get_pixel(5, 5).0[0],
+        255 - got.get_pixel(5, 5).0[0]
+    );
 }
 
 /// A WebP alternative (EXT_texture_webp) is restyled with its PNG fallback; a GIF image, which
