@@ -69,6 +69,16 @@ pub fn lock(path: &Path, what: &str) -> Result<WorkLock> {
                 path.display()
             )));
         }
+        // Some cluster file systems keep no locks (NFS mounted `nolock`, Lustre without
+        // `flock`): the work goes on unguarded, as it did before there was a lock.
+        Err(std::fs::TryLockError::Error(e)) if lockless(&e) => {
+            log::warn!(
+                "{}: this file system takes no locks ({e}), so nothing stops a second run of \
+                 {what}",
+                path.display()
+            );
+            return Ok(WorkLock { _file: file });
+        }
         Err(std::fs::TryLockError::Error(e)) => return Err(Error::io(path, e)),
     }
     // The holder's id, for the message above; the lock does not depend on it.
@@ -79,6 +89,12 @@ pub fn lock(path: &Path, what: &str) -> Result<WorkLock> {
         .and_then(|()| file.write_all(pid.as_bytes()));
     written.map_err(|e| Error::io(path, e))?;
     Ok(WorkLock { _file: file })
+}
+
+/// Whether `e` says that the file system does not do locks at all (ENOLCK, ENOSYS, EOPNOTSUPP
+/// on Linux), rather than that this lock failed.
+fn lockless(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::Unsupported || matches!(e.raw_os_error(), Some(37 | 38 | 95))
 }
 
 #[cfg(test)]

@@ -374,7 +374,13 @@ fn farm_round_trip(side: u32, shards: usize) {
         .join(read_record()["baked"][0][1].as_str().unwrap());
     std::fs::write(&baked, b"damaged").unwrap();
     let rebaked = ok(&run_a1());
-    assert!(rebaked.contains("done=now"), "{rebaked}");
+    // From the finished checkpoint (the resume's step is the last), not trained again.
+    assert!(
+        rebaked.contains("done=now") && rebaked.contains("resumed_at_step="),
+        "{rebaked}"
+    );
+    let crc = read_record()["baked"][0][2].as_u64().unwrap();
+    assert_eq!(crc32fast::hash(&std::fs::read(&baked).unwrap()) as u64, crc);
     assert!(ok(&run_a1()).contains("done=already"));
     // A record of another job (or of this one before its job.json changed) is refused.
     let kept = read_record();
@@ -615,7 +621,10 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
         regions.truncate(regions.len() - 1);
     });
     assert_eq!(code, Some(2), "{err}");
-    assert!(err.contains("not one of its"), "{err}");
+    assert!(
+        err.contains("which the job's 3 regions do not hold"),
+        "{err}"
+    );
     std::fs::write(&manifest, &planned).unwrap();
     // A scene changed since the plan (a re-export) is refused before any work.
     let tileset = scene.join("tileset.json");

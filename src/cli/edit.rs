@@ -136,7 +136,12 @@ pub fn run(global: &Global, a: &EditArgs) -> anyhow::Result<()> {
     )?;
     drop(scene);
     let dir = a.out.join("edit");
-    std::fs::create_dir_all(&dir)?;
+    // The run locks OUT itself; this holds the edit's own inputs, written before it, against a
+    // second edit into the same folder.
+    let _lock = stylecity::io::lock(
+        &dir.join(".lock"),
+        &format!("the edit in {}", dir.display()),
+    )?;
     preview::write_png(&prepared.original, &dir.join("original.png"))?;
     let (w, h) = prepared.original.dimensions();
     let mask_png = image::GrayImage::from_raw(

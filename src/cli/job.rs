@@ -169,6 +169,11 @@ fn run_shard(global: &Global, a: &RunArgs) -> anyhow::Result<()> {
         summary(global, &f);
         return Ok(());
     }
+    // The job's own settings, then the shard's claim, before the prompt's weights and the
+    // device: a bad setting fails the same on any node, and a duplicate of a running shard
+    // stops at once.
+    job::check_settings(&dir, &cfg)?;
+    let claim = job::claim(&dir, a.shard)?;
     let mut text = recorded.text;
     if text.text.is_none() && a.clip_weights.is_some() {
         anyhow::bail!("--clip-weights: this job was planned without --text");
@@ -195,7 +200,7 @@ fn run_shard(global: &Global, a: &RunArgs) -> anyhow::Result<()> {
     job::preflight(&dir, a.shard, &cfg, ctx.info())?;
     let weights = weights_or_fetch()?;
     let monitor = RunMonitor::new(global.progress)?;
-    let outcome = job::run_shard(&ctx, &weights, &dir, a.shard, &cfg, &monitor)?;
+    let outcome = job::run_shard(&ctx, &weights, &claim, &cfg, &monitor)?;
     let d = match outcome {
         ShardOutcome::AlreadyDone(d) => {
             f.insert("done".into(), json!("already"));

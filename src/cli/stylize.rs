@@ -527,6 +527,8 @@ fn run_stylize(
     resume: bool,
     extra: Map<String, serde_json::Value>,
 ) -> anyhow::Result<()> {
+    // Before the device and the weights: a bad setting fails the same on any node.
+    cfg.validate()?;
     let ctx = global.context()?;
     let weights = weights_or_fetch()?;
     let monitor = RunMonitor::new(global.progress)?;
@@ -702,6 +704,12 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
         ..CityConfig::default()
     };
     let started = std::time::Instant::now();
+    // Before anything is written: a second demo into the same folder would regenerate the
+    // city under this one's run (which locks only its own run folder).
+    let _lock = stylecity::io::lock(
+        &a.out.join(".lock"),
+        &format!("the demo in {}", a.out.display()),
+    )?;
     // The city is generated afresh unless a resumed run already has it: generation is
     // deterministic, so a regenerated city equals the one the checkpoint was taken on.
     let city = city::generate(&city_cfg, &city_dir)?;

@@ -107,7 +107,8 @@ impl Manifest {
             });
             if let Some(r) = stray {
                 return Err(format!(
-                    "shard {k} lists region {r}, which is not one of its {n} regions or not its own"
+                    "shard {k} lists region {r}, which the job's {n} regions do not hold, or \
+                     whose owner is another shard"
                 ));
             }
         }
@@ -659,11 +660,7 @@ impl Needs {
 /// (the weights, the scene) is read.
 pub fn preflight(dir: &JobDir, k: usize, cfg: &StylizeConfig, info: &DeviceInfo) -> Result<()> {
     let m = dir.load()?;
-    // A bad setting is the job's fault, not the device's: no other node would do better.
-    cfg.validate().map_err(|e| match e {
-        Error::InvalidInput(msg) => Error::format(dir.manifest(), format!("its settings: {msg}")),
-        other => other,
-    })?;
+    check_settings(dir, cfg)?;
     let shard = shard_of(&m, k)?;
     let trained: Vec<&RegionEntry> = shard
         .trained()
@@ -671,6 +668,20 @@ pub fn preflight(dir: &JobDir, k: usize, cfg: &StylizeConfig, info: &DeviceInfo)
         .map(|&r| &m.regions[r as usize])
         .collect();
     Needs::of(cfg, &trained).check(info)
+}
+
+/// Errors unless the job's recorded settings (`cfg` less this node's text guidance, whose
+/// weights are the node's own) could run: a bad one is the job's fault, named in `job.json`,
+/// not the device's, since no other node would do better.
+pub fn check_settings(dir: &JobDir, cfg: &StylizeConfig) -> Result<()> {
+    let recorded = StylizeConfig {
+        text: None,
+        ..cfg.clone()
+    };
+    recorded.validate().map_err(|e| match e {
+        Error::InvalidInput(msg) => Error::format(dir.manifest(), format!("its settings: {msg}")),
+        other => other,
+    })
 }
 
 fn shard_of(m: &Manifest, k: usize) -> Result<&ShardPlan> {
@@ -704,7 +715,8 @@ fn done_of(dir: &JobDir, k: usize, job: &str) -> Result<Option<Done>> {
             &path,
             format!(
                 "was written for job {} but {} is job {job} (planned again, edited, or the shard \
-                 copied from another job): remove {} and run the shard again",
+                 copied from another job): remove it and run the shard again (and remove {} \
+                 if the settings changed, whose checkpoint is then another run's)",
                 d.job,
                 dir.manifest().display(),
                 dir.shard(k).display()
@@ -739,22 +751,39 @@ fn recorded_bytes(dir: &JobDir, k: usize, rel: &str, crc: u32) -> Result<Option<
     }
 }
 
-/// Runs shard `k` of the job in `dir`: its part of the stylize pipeline, resumed from its
-/// checkpoint if it has one; nothing if it finished. Writes only below `dir.shard(k)`.
-/// `cfg` is the job's settings ([`Manifest::settings`] as the caller reads them).
+/// Shard `k` of a job, claimed by this process ([`claim`]) until dropped.
+pub struct Claim<'a> {
+    dir: &'a JobDir,
+    k: usize,
+    _lock: crate::io::WorkLock,
+}
+
+/// Claims shard `k` of the job in `dir` for a run: its lock (`shards/K/.lock`), which
+/// [`run_shard`] needs held from before it reads the shard's record until it has written it.
+/// A farm's duplicate of a shard still running (a requeue while the first worker goes) gets
+/// [`Error::Busy`] here, before it opens a device or reads anything heavy.
+pub fn claim(dir: &JobDir, k: usize) -> Result<Claim<'_>> {
+    shard_of(&dir.load()?, k)?;
+    Ok(Claim {
+        dir,
+        k,
+        _lock: crate::io::lock(&dir.shard(k).join(".lock"), &format!("shard {k}"))?,
+    })
+}
+
+/// Runs the claimed shard: its part of the stylize pipeline, resumed from its checkpoint if it
+/// has one; nothing if it finished. Writes only below its `shards/K` folder. `cfg` is the
+/// job's settings ([`Manifest::settings`] as the caller reads them).
 pub fn run_shard(
     ctx: &Arc<Context>,
     weights: &VggWeights,
-    dir: &JobDir,
-    k: usize,
+    claim: &Claim<'_>,
     cfg: &StylizeConfig,
     monitor: &dyn Monitor,
 ) -> Result<ShardOutcome> {
+    let (dir, k) = (claim.dir, claim.k);
     let (m, job_id) = dir.load_with_id()?;
     let shard = shard_of(&m, k)?;
-    // Held to the end, the record included: a farm's duplicate of this shard (a requeue while
-    // this run still goes) stops here instead of sharing its files.
-    let _lock = crate::io::lock(&dir.shard(k).join(".lock"), &format!("shard {k}"))?;
     if let Some(d) = done_of(dir, k, &job_id)? {
         return Ok(ShardOutcome::AlreadyDone(d));
     }
@@ -903,6 +932,8 @@ pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<Assembl
         )));
     }
     m.check_scene()?;
+    let scene_out = out.join("scene");
+    stylecity_tiles::check_replacing(&m.scene, &scene_out)?;
     let scene = RenderScene::open(&m.scene)?;
     let same_regions = scene.regions().len() == m.regions.len()
         && (scene.regions().iter().zip(&m.regions)).all(|(s, e)| {
@@ -980,7 +1011,6 @@ pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<Assembl
         }))
     };
     let after = seams.colours_by_region(n, |r| Ok((Texels::from_rgba8(&stitched(r)?), wrap(r))))?;
-    let scene_out = out.join("scene");
     // Two assembles into one folder would share its partial scene.
     let what = format!("the assemble into {}", out.display());
     let _lock = crate::io::lock(&out.join(".lock"), &what)?;

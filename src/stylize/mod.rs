@@ -255,7 +255,9 @@ impl StylizeConfig {
         self.bake_detail > 0.0
     }
 
-    pub(crate) fn validate(&self) -> Result<()> {
+    /// Errors on a setting no run could take, naming its flag: what a run checks first,
+    /// and what a caller checks before opening the device.
+    pub fn validate(&self) -> Result<()> {
         let bad = |what: &str| Err(Error::InvalidInput(what.to_string()));
         if !(32..=2048).contains(&self.resolution) {
             return bad("--resolution must be 32..=2048 (VGG-19 pools five times)");
@@ -761,6 +763,10 @@ fn run(
     let given = cfg.style_labels.as_deref();
     let (style_labels, source) = labels::style::resolve(given, style_path, &style_img)?;
     report.style_labels = source.into();
+    // What the end of the run would refuse, refused now (a shard writes no scene).
+    if job.part.is_none() {
+        stylecity_tiles::check_replacing(scene_path, &dirs.scene())?;
+    }
     // Held to the end: a second run into the same folder would share its checkpoint, its
     // field's pages and its baked textures.
     let _lock = crate::io::lock(&dirs.lock(), &format!("the run into {}", out.display()))?;
@@ -894,9 +900,9 @@ fn run(
     // (the bake's detail term restores it only where the style does not).
     if let Some(db) = state.psnr_db.filter(|&db| db < cfg.distill_psnr_db - 6.0) {
         log::warn!(
-            "distillation stopped at {db:.1} dB after {} steps, well short of --distill-psnr \
-             {:.0}: the restyled textures will be blurred where the style changes them; more \
-             --distill-steps help",
+            "distillation stopped at {db:.1} dB after {} steps, well short of the {:.0} dB \
+             target: the restyled textures will be blurred where the style changes them; more \
+             distillation steps help (`--distill-steps` of stylize and job plan)",
             state.distill_step,
             cfg.distill_psnr_db
         );

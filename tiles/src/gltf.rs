@@ -773,9 +773,8 @@ impl GltfAsset {
             return Ok(Cow::Owned(d));
         }
         let p = paths::resolve(&self.rel, uri, &what)?;
-        let bytes = paths::read(&paths::join(&self.root, &p)).map_err(|e| {
-            Error::malformed(&what, format!("its file {uri:?} cannot be read: {e}"))
-        })?;
+        let file = paths::join(&self.root, &p);
+        let bytes = paths::read_named(&file, &what, || format!("its file {uri:?}"))?;
         Ok(Cow::Owned(bytes))
     }
 

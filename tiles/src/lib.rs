@@ -44,5 +44,7 @@ pub use gltf::{AssetStats, GltfAsset, ImageFormat};
 pub use image::RgbaImage;
 pub use mesh::{Mat4, TriangleMesh};
 pub use obj::ObjScene;
-pub use scene::{copy, copy_replacing, CallbackError, CopyReport, ImageId, Scene, Summary};
+pub use scene::{
+    check_replacing, copy, copy_replacing, CallbackError, CopyReport, ImageId, Scene, Summary,
+};
 pub use tileset::{BoundingVolume, Filter, Refine, Tile, Tiles, Tileset};

@@ -246,19 +246,19 @@ impl ObjScene {
             .textures
             .get(i)
             .ok_or_else(|| Error::malformed(&self.obj, format!("texture {i} does not exist")))?;
-        paths::read(&paths::join(&self.root, rel)).map_err(|e| {
-            // A bare "No such file" names neither the material nor the library that want it.
+        // A bare "No such file" names neither the material nor the library that want it.
+        paths::read_named(&paths::join(&self.root, rel), &self.obj, || {
             let users: Vec<&str> = (self.materials.iter())
                 .filter(|m| m.texture == Some(i))
                 .map(|m| m.name.as_str())
                 .collect();
-            Error::malformed(
-                &self.obj,
-                format!(
-                    "the map_Kd {rel:?} of material {} (in {}) cannot be read: {e}",
-                    users.join(", "),
-                    self.mtllibs.join(", ")
-                ),
+            let users = match users.is_empty() {
+                true => "no material".to_string(),
+                false => format!("material {}", users.join(", ")),
+            };
+            format!(
+                "the map_Kd {rel:?} of {users} (in {})",
+                self.mtllibs.join(", ")
             )
         })
     }

@@ -79,6 +79,18 @@ pub fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
 
+/// [`read`] of a file that `what` names, where a missing file is the naming file's fault: its
+/// error says so (`why` says which reference), and other failures stay I/O errors, the
+/// environment's.
+pub fn read_named(path: &Path, what: &str, why: impl FnOnce() -> String) -> Result<Vec<u8>> {
+    read(path).map_err(|e| match e {
+        Error::Io { ref source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+            Error::malformed(what, format!("{} cannot be read: {e}", why()))
+        }
+        other => other,
+    })
+}
+
 /// `.NAME.SUFFIX` beside the folder `dir`: where a whole tree is written before it takes
 /// `dir`'s place ([`replace_dir`]).
 pub fn beside(dir: &Path, suffix: &str) -> Result<PathBuf> {
@@ -92,24 +104,39 @@ pub fn beside(dir: &Path, suffix: &str) -> Result<PathBuf> {
     Ok(parent.join(format!(".{}.{suffix}", name.to_string_lossy())))
 }
 
+/// Removes whatever `path` names, without following a symbolic link: a folder with all it
+/// holds, a file, a link; nothing if there is nothing.
+pub fn remove_any(path: &Path) -> Result<()> {
+    let removed = match std::fs::symlink_metadata(path) {
+        Ok(m) if m.is_dir() => std::fs::remove_dir_all(path),
+        Ok(_) => std::fs::remove_file(path),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e),
+    };
+    removed.map_err(|e| Error::io(path, e))
+}
+
 /// Puts the complete folder `partial` in `dir`'s place. An old `dir` steps aside (to
 /// `.NAME.old`) only then, and is removed after, so that `dir` names the old tree or the new
 /// one, each whole (but for the instant between the two renames, when it names none); a
-/// leftover `.NAME.old` of a crash is removed first.
+/// leftover `.NAME.old` of a crash is removed first. A symbolic link at `dir` is refused: the
+/// swap would replace the link, not the folder it names.
 pub fn replace_dir(partial: &Path, dir: &Path) -> Result<()> {
     let old = beside(dir, "old")?;
-    let remove = |d: &Path| -> Result<()> {
-        if d.exists() {
-            std::fs::remove_dir_all(d).map_err(|e| Error::io(d, e))?;
+    remove_any(&old)?;
+    match std::fs::symlink_metadata(dir) {
+        Ok(m) if m.file_type().is_symlink() => {
+            return Err(Error::malformed(
+                dir.display().to_string(),
+                "is a symbolic link; give the folder it names as the output instead",
+            ))
         }
-        Ok(())
-    };
-    remove(&old)?;
-    if dir.exists() {
-        std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?;
+        Ok(_) => std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(Error::io(dir, e)),
     }
     std::fs::rename(partial, dir).map_err(|e| Error::io(dir, e))?;
-    remove(&old)
+    remove_any(&old)
 }
 
 /// Creates `path`'s folder, then writes `bytes` through [`write_atomic_with`].

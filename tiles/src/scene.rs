@@ -335,37 +335,70 @@ impl Writer<'_, '_> {
     }
 }
 
-/// [`copy`] into the folder `output` as a whole: the scene is written into a folder beside it
-/// ([`paths::beside`]), which then takes its place ([`paths::replace_dir`]), so that a reader,
-/// or a crash, finds the earlier scene there or the new one, never a mix of the two or of
-/// another scene's files. For folders that hold one scene and nothing else, such as a
-/// stylize run's `scene/`, which it replaces whole; an `output` that holds the input is
-/// refused.
-pub fn copy_replacing(
-    input: &Path,
-    output: &Path,
-    callback: &mut dyn FnMut(&ImageId, image::RgbaImage) -> Result<image::RgbaImage, CallbackError>,
-) -> Result<CopyReport> {
-    let source = std::fs::canonicalize(main_file(input)).map_err(|e| Error::io(input, e))?;
+/// The file [`copy_replacing`] leaves in each folder it writes: its mark that the folder holds
+/// one copied scene and nothing else, so that it may be replaced whole.
+pub const REPLACEABLE_MARK: &str = ".stylecity-scene";
+
+/// Errors unless [`copy_replacing`] may write `input` into the folder `output`: `output` is
+/// missing, empty, or a copy it wrote before (its [`REPLACEABLE_MARK`]), and the input's folder
+/// (which holds every file the scene names) is not `output` nor inside it. Callers with hours
+/// of work before the copy check this first.
+pub fn check_replacing(input: &Path, output: &Path) -> Result<()> {
+    let root = main_file(input);
+    let root = root.parent().filter(|p| !p.as_os_str().is_empty());
+    let source =
+        std::fs::canonicalize(root.unwrap_or(Path::new("."))).map_err(|e| Error::io(input, e))?;
+    let what = output.display().to_string();
     if let Ok(out) = std::fs::canonicalize(output) {
         if source.starts_with(&out) {
             return Err(Error::unsupported(
-                output.display().to_string(),
+                what,
                 "replacing a folder that holds the input scene",
                 "choose an output folder outside the input's",
             ));
         }
     }
-    let partial = paths::beside(output, "partial")?;
-    if partial.exists() {
-        std::fs::remove_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
+    let entries = match std::fs::read_dir(output) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(Error::io(output, e)),
+    };
+    let (mut any, mut marked) = (false, false);
+    for entry in entries {
+        let name = entry.map_err(|e| Error::io(output, e))?.file_name();
+        any = true;
+        marked |= name == REPLACEABLE_MARK;
     }
+    if any && !marked {
+        return Err(Error::unsupported(
+            what,
+            "replacing a folder this engine did not write",
+            "it holds other files: move them, or choose another output folder",
+        ));
+    }
+    Ok(())
+}
+
+/// [`copy`] into the folder `output` as a whole: the scene is written into a folder beside it
+/// ([`paths::beside`]), which then takes its place ([`paths::replace_dir`]), so that a reader,
+/// or a crash, finds the earlier scene there or the new one, never a mix of the two or of
+/// another scene's files. For folders that hold one scene and nothing else, such as a
+/// stylize run's `scene/`; what [`check_replacing`] refuses is refused.
+pub fn copy_replacing(
+    input: &Path,
+    output: &Path,
+    callback: &mut dyn FnMut(&ImageId, image::RgbaImage) -> Result<image::RgbaImage, CallbackError>,
+) -> Result<CopyReport> {
+    check_replacing(input, output)?;
+    let partial = paths::beside(output, "partial")?;
+    paths::remove_any(&partial)?;
     let copied = copy(input, &partial, callback).and_then(|report| {
+        paths::write_atomic(&partial.join(REPLACEABLE_MARK), b"")?;
         paths::replace_dir(&partial, output)?;
         Ok(report)
     });
     if copied.is_err() {
-        let _ = std::fs::remove_dir_all(&partial);
+        let _ = paths::remove_any(&partial);
     }
     copied
 }

@@ -92,6 +92,20 @@ fn gltf_1_and_texture_extensions_are_refused_with_what_to_do() {
     assert!(e.to_string().contains("re-encode them as PNG"), "{e}");
 }
 
+/// A real glTF 1.0 file (assimp-testmodels' CesiumMilkTruck, objects in maps) is refused as
+/// glTF 1, naming the converter that was checked to convert it.
+#[test]
+#[ignore = "needs assimp-testmodels (/usr/share/assimp/models); tools/test.sh runs it"]
+fn a_real_gltf_1_file_is_refused_as_such() {
+    let truck = Path::new("/usr/share/assimp/models/glTF/CesiumMilkTruck/CesiumMilkTruck.gltf");
+    let e = Scene::open(truck).map(|_| ()).unwrap_err();
+    assert!(matches!(e, Error::Unsupported { .. }), "{e}");
+    assert!(
+        e.to_string().contains("glTF 1 ") && e.to_string().contains("gltf-pipeline"),
+        "{e}"
+    );
+}
+
 #[test]
 fn glb_copy_replaces_only_the_image() {
     let dir = scratch("glb_copy");
@@ -163,41 +177,52 @@ fn glb_copy_replaces_only_the_image() {
         "no paint left"
     );
 }
-
-/// A folder written whole replaces an earlier one whole: another scene's files there (and a
-/// crashed run's leftovers beside it) are gone, and a folder holding the input is refused.
+/// A folder written whole replaces an earlier copy whole: that scene's files there (and a
+/// crashed run's leftovers beside it) are gone. A folder of files this did not write, a
+/// folder holding the input and a symbolic link are refused, and left as they were.
 #[test]
 fn copy_replacing_swaps_in_the_whole_folder() {
     let dir = scratch("copy_replacing");
     write(&dir, "in/model.glb", &glb(&Spec::default()));
+    let input = dir.join("in/model.glb");
     let out = dir.join("out/scene");
+    let names = |d: &Path| {
+        let mut n: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        n.sort();
+        n
+    };
+    write(&dir, "out/scene/mine.txt", b"a user's own file");
+    let e = copy_replacing(&input, &out, &mut invert).unwrap_err();
+    assert!(e.to_string().contains("did not write"), "{e}");
+    assert_eq!(names(&out), ["mine.txt"]);
+    std::fs::remove_file(out.join("mine.txt")).unwrap();
+    // An earlier copy of another scene: marked, so replaced whole.
     write(&dir, "out/scene/tileset.json", b"{}");
     write(&dir, "out/scene/tiles/0.glb", b"an earlier scene's tile");
+    write(&dir, "out/scene/.stylecity-scene", b"");
     write(
         &dir,
         "out/.scene.partial/half.glb",
         b"a killed run's leftover",
     );
     write(&dir, "out/.scene.old/x", b"a killed swap's leftover");
-    let report = copy_replacing(&dir.join("in/model.glb"), &out, &mut invert).unwrap();
+    let report = copy_replacing(&input, &out, &mut invert).unwrap();
     assert_eq!(report.images_replaced, 1);
-    let mut names: Vec<_> = std::fs::read_dir(dir.join("out"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .collect();
-    names.sort();
-    assert_eq!(names, ["scene"]);
-    let files: Vec<_> = std::fs::read_dir(&out)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .collect();
-    assert_eq!(files, ["model.glb"]);
+    assert_eq!(names(&dir.join("out")), ["scene"]);
+    assert_eq!(names(&out), [".stylecity-scene", "model.glb"]);
     // Again over its own output: replaced, the same.
-    copy_replacing(&dir.join("in/model.glb"), &out, &mut invert).unwrap();
+    copy_replacing(&input, &out, &mut invert).unwrap();
     assert!(out.join("model.glb").is_file());
-    let e = copy_replacing(&dir.join("in/model.glb"), &dir.join("in"), &mut invert).unwrap_err();
+    let e = copy_replacing(&input, &dir.join("in"), &mut invert).unwrap_err();
     assert!(matches!(e, Error::Unsupported { .. }), "{e}");
-    assert!(dir.join("in/model.glb").is_file());
+    assert!(input.is_file());
+    std::os::unix::fs::symlink(&out, dir.join("out/link")).unwrap();
+    let e = copy_replacing(&input, &dir.join("out/link"), &mut invert).unwrap_err();
+    assert!(e.to_string().contains("symbolic link"), "{e}");
+    assert!(out.join("model.glb").is_file());
 }
 
 #[test]
