@@ -626,17 +626,6 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
         "{err}"
     );
     std::fs::write(&manifest, &planned).unwrap();
-    // A scene changed since the plan (a re-export) is refused before any work.
-    let tileset = scene.join("tileset.json");
-    let exported = std::fs::read(&tileset).unwrap();
-    std::fs::write(&tileset, [&exported[..], b"\n"].concat()).unwrap();
-    let (code, err) = run();
-    assert_eq!(code, Some(2), "{err}");
-    assert!(
-        err.contains("has changed since the job was planned"),
-        "{err}"
-    );
-    std::fs::write(&tileset, &exported).unwrap();
     // While another process runs the shard (a farm's requeue of a live task), a second run
     // changes nothing and says so: exit 6.
     let lock = std::fs::File::create(job.join("shards/0/.lock")).unwrap();
@@ -648,6 +637,27 @@ fn a_shard_refuses_a_device_it_cannot_fit() {
         "{err}"
     );
     assert!(!job.join("shards/0/run").exists());
+    drop(lock);
+    // A scene re-exported since the plan is refused before any training, though its
+    // tileset.json is the same: two tiles' contents swapped.
+    let mut tiles: Vec<PathBuf> = walk(&scene)
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "glb"))
+        .collect();
+    tiles.sort();
+    let (a, b) = (
+        std::fs::read(&tiles[0]).unwrap(),
+        std::fs::read(&tiles[1]).unwrap(),
+    );
+    std::fs::write(&tiles[0], &b).unwrap();
+    std::fs::write(&tiles[1], &a).unwrap();
+    let (code, err) = run();
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("has changed since the job was planned"),
+        "{err}"
+    );
+    assert!(state(&job, 0).is_none(), "nothing was trained");
 }
 
 /// Every argument of `job plan` is checked before the device opens: with STYLECITY_DEVICE

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use serde_json::{json, Map, Value};
-use stylecity_tiles::{copy, Scene};
+use stylecity_tiles::{copy, copy_replacing, Scene};
 
 use super::{summary, Global};
 
@@ -32,7 +32,18 @@ pub fn run(global: &Global, cmd: &TilesCommand) -> anyhow::Result<()> {
         }
         TilesCommand::Copy { input, output } => {
             let started = std::time::Instant::now();
-            let report = copy(input, output, &mut |_, image| Ok(image))?;
+            // Into a folder, the scene replaces the folder whole (and a folder of other files is
+            // refused), so that it is never mixed with another scene's files; a file name of
+            // the input's kind writes that one file and its resources beside it.
+            let main = stylecity_tiles::scene::main_file(input);
+            let to_file = output.extension().is_some()
+                && output.extension() == main.extension()
+                && !output.is_dir();
+            let keep = &mut |_: &_, image| Ok(image);
+            let report = match to_file {
+                true => copy(input, output, keep)?,
+                false => copy_replacing(input, output, keep)?,
+            };
             let mut m = match serde_json::to_value(&report)? {
                 Value::Object(m) => m,
                 _ => Map::new(),

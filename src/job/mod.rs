@@ -61,9 +61,8 @@ pub struct Manifest {
     pub version: u32,
     /// The scene every shard reads (absolute).
     pub scene: PathBuf,
-    /// CRC-32 of the scene's main file as planned (its tileset.json, .gltf, .glb or .obj;
-    /// `stylize::scene_crc`), in hex: a shard refuses to run, and assemble to write, a scene
-    /// that changed since.
+    /// The scene's [`RenderScene::content_crc`] as planned, in hex: a shard refuses to train,
+    /// and assemble to write, a scene that changed since.
     pub scene_crc: String,
     /// The stylize settings as the command line took them; every shard reads them back.
     pub settings: serde_json::Value,
@@ -111,20 +110,6 @@ impl Manifest {
                      whose owner is another shard"
                 ));
             }
-        }
-        Ok(())
-    }
-
-    /// Errors unless the scene's main file is as it was planned.
-    pub fn check_scene(&self) -> Result<()> {
-        let now = format!("{:08x}", stylize::scene_crc(&self.scene)?);
-        if now != self.scene_crc {
-            return Err(Error::InvalidInput(format!(
-                "{} has changed since the job was planned (its main file's CRC-32 is {now}, \
-                 planned {}): plan the job again",
-                self.scene.display(),
-                self.scene_crc
-            )));
         }
         Ok(())
     }
@@ -517,7 +502,7 @@ pub fn plan(
 
     let manifest = Manifest {
         version: VERSION,
-        scene_crc: format!("{:08x}", stylize::scene_crc(&scene_path)?),
+        scene_crc: format!("{:08x}", scene.content_crc()),
         scene: scene_path,
         settings,
         style: style_name,
@@ -787,7 +772,6 @@ pub fn run_shard(
     if let Some(d) = done_of(dir, k, &job_id)? {
         return Ok(ShardOutcome::AlreadyDone(d));
     }
-    m.check_scene()?;
     preflight(dir, k, cfg, ctx.info())?;
     let started = std::time::Instant::now();
     let views = ViewPlan::load(&dir.root.join(&m.views))?;
@@ -834,6 +818,7 @@ pub fn run_shard(
             views: &views,
             bank: &bank,
             targets: &targets,
+            scene_crc: &m.scene_crc,
         }),
     };
     let report = stylize::stylize(ctx, weights, &job, &cfg, monitor)?;
@@ -931,10 +916,10 @@ pub fn assemble(dir: &JobDir, out: &Path, cfg: &StylizeConfig) -> Result<Assembl
             dir.root.display()
         )));
     }
-    m.check_scene()?;
     let scene_out = out.join("scene");
     stylecity_tiles::check_replacing(&m.scene, &scene_out)?;
     let scene = RenderScene::open(&m.scene)?;
+    stylize::check_planned_scene(&scene, &m.scene_crc)?;
     let same_regions = scene.regions().len() == m.regions.len()
         && (scene.regions().iter().zip(&m.regions)).all(|(s, e)| {
             (&s.file, s.image, s.width, s.height) == (&e.file, e.image, e.width, e.height)

@@ -650,6 +650,27 @@ impl RenderScene {
         Some(scene)
     }
 
+    /// CRC-32 of the scene as read: its frame's origin, every region's texture (file, image,
+    /// size) and every chunk's vertices and triangles. A re-export that changes any tile's
+    /// geometry or any texture's size changes it, whether or not the main file changes; the
+    /// texels themselves are not read for it.
+    pub fn content_crc(&self) -> u32 {
+        let mut h = crc32fast::Hasher::new();
+        self.origin.iter().for_each(|o| h.update(&o.to_le_bytes()));
+        for r in &self.regions {
+            h.update(r.file.as_bytes());
+            for v in [r.image as u64, r.width as u64, r.height as u64] {
+                h.update(&v.to_le_bytes());
+            }
+        }
+        for c in &self.chunks {
+            h.update(&c.region.to_le_bytes());
+            h.update(bytemuck::cast_slice(&c.indices));
+            h.update(bytemuck::cast_slice(&c.vertices));
+        }
+        h.finalize()
+    }
+
     /// Numbers the triangles, sums the bounds and settles the up direction.
     fn finish(&mut self) {
         let mut base = 0u32;

@@ -705,6 +705,9 @@ pub struct Part<'a> {
     pub bank: &'a patches::StyleBank,
     /// The style statistics of the bank's patches, made once with it.
     pub targets: &'a patches::StoredTargets,
+    /// The scene's [`RenderScene::content_crc`] when the job was planned, in hex: a scene
+    /// re-exported since is refused before any training.
+    pub scene_crc: &'a str,
 }
 
 /// Runs the whole job.
@@ -789,6 +792,7 @@ fn run(
     let t = stage_start(ctx, progress, "read");
     let mut scene = RenderScene::open(scene_path)?;
     if let Some(part) = &job.part {
+        check_planned_scene(&scene, part.scene_crc)?;
         scene.retain_regions(part.regions)?;
     }
     report.skipped_meshes = scene.skipped_meshes;
@@ -1158,10 +1162,24 @@ fn remove_scratch(paths: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
-/// CRC-32 of a scene's main file: `scene` itself, or a folder's `tileset.json`. Its other
-/// files (buffers, textures, tiles) count through it: a re-export changes the sizes, bounds or
-/// names it holds.
-pub(crate) fn scene_crc(scene: &Path) -> Result<u32> {
+/// Errors unless `scene` is the scene a job was planned on (its [`RenderScene::content_crc`],
+/// `planned`, in hex).
+pub(crate) fn check_planned_scene(scene: &RenderScene, planned: &str) -> Result<()> {
+    let now = format!("{:08x}", scene.content_crc());
+    if now != planned {
+        return Err(Error::InvalidInput(format!(
+            "{} has changed since the job was planned (its content's CRC-32 is {now}, planned \
+             {planned}): plan the job again",
+            scene.path().display()
+        )));
+    }
+    Ok(())
+}
+
+/// CRC-32 of a scene's main file, `scene` itself or a folder's `tileset.json`, for a resume's
+/// fingerprint: its other files count only through what it holds (sizes, bounds, names), which
+/// a re-export changes. (A job's shards also check the scene as read, [`check_planned_scene`].)
+fn scene_crc(scene: &Path) -> Result<u32> {
     let file = stylecity_tiles::scene::main_file(scene);
     let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;
     Ok(crc32fast::hash(&bytes))
