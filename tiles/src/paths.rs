@@ -116,11 +116,13 @@ pub fn remove_any(path: &Path) -> Result<()> {
     removed.map_err(|e| Error::io(path, e))
 }
 
-/// Puts the complete folder `partial` in `dir`'s place. An old `dir` steps aside (to
-/// `.NAME.old`) only then, and is removed after, so that `dir` names the old tree or the new
-/// one, each whole (but for the instant between the two renames, when it names none); a
-/// leftover `.NAME.old` of a crash is removed first. A symbolic link at `dir` is refused: the
-/// swap would replace the link, not the folder it names.
+/// Puts the complete folder `partial` in `dir`'s place, so that `dir` names the old tree or the
+/// new one, each whole. On Linux the two are exchanged in one step (`renameat2`'s
+/// `RENAME_EXCHANGE`) and the old tree, now at `partial`, removed. Elsewhere, or on a file
+/// system that cannot exchange, the old `dir` steps aside to `.NAME.old` first and is removed
+/// after (for the instant between the two renames `dir` names nothing); a leftover
+/// `.NAME.old` of a crash is removed first. A symbolic link at `dir` is refused: the swap would
+/// replace the link, not the folder it names.
 pub fn replace_dir(partial: &Path, dir: &Path) -> Result<()> {
     let old = beside(dir, "old")?;
     remove_any(&old)?;
@@ -131,12 +133,41 @@ pub fn replace_dir(partial: &Path, dir: &Path) -> Result<()> {
                 "is a symbolic link; give the folder it names as the output instead",
             ))
         }
+        Ok(m) if m.is_dir() && exchange(partial, dir) => return remove_any(partial),
         Ok(_) => std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
         Err(e) => return Err(Error::io(dir, e)),
     }
     std::fs::rename(partial, dir).map_err(|e| Error::io(dir, e))?;
     remove_any(&old)
+}
+
+/// Exchanges the folders `a` and `b` in one step; false where the system or its file system
+/// cannot (the caller then renames twice).
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let c = |p: &Path| std::ffi::CString::new(p.as_os_str().as_bytes()).ok();
+    let (Some(a), Some(b)) = (c(a), c(b)) else {
+        return false;
+    };
+    // SAFETY: both are NUL-terminated paths that outlive the call, relative to the working
+    // folder (AT_FDCWD), as renameat2(2) takes them.
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            a.as_ptr(),
+            libc::AT_FDCWD,
+            b.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    rc == 0
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_: &Path, _: &Path) -> bool {
+    false
 }
 
 /// Creates `path`'s folder, then writes `bytes` through [`write_atomic_with`].
