@@ -340,8 +340,9 @@ impl Writer<'_, '_> {
 pub const REPLACEABLE_MARK: &str = ".stylecity-scene";
 
 /// Errors unless [`copy_replacing`] may write `input` into the folder `output`: `output` is
-/// missing, empty, or a copy it wrote before (its [`REPLACEABLE_MARK`]), and the input's folder
-/// (which holds every file the scene names) is not `output` nor inside it. Callers with hours
+/// missing, empty, or a copy it wrote before (its [`REPLACEABLE_MARK`]), not a symbolic link,
+/// and the input's folder (which holds every file the scene names) is not `output` nor inside
+/// it. Callers with hours
 /// of work before the copy check this first.
 pub fn check_replacing(input: &Path, output: &Path) -> Result<()> {
     let root = main_file(input);
@@ -349,6 +350,12 @@ pub fn check_replacing(input: &Path, output: &Path) -> Result<()> {
     let source =
         std::fs::canonicalize(root.unwrap_or(Path::new("."))).map_err(|e| Error::io(input, e))?;
     let what = output.display().to_string();
+    if std::fs::symlink_metadata(output).is_ok_and(|m| m.file_type().is_symlink()) {
+        return Err(Error::malformed(
+            what,
+            "is a symbolic link; give the folder it names as the output instead",
+        ));
+    }
     if let Ok(out) = std::fs::canonicalize(output) {
         if source.starts_with(&out) {
             return Err(Error::unsupported(
