@@ -260,15 +260,15 @@ fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
 }
 
 fn export_templates(global: &Global, a: &ExportArgs) -> anyhow::Result<()> {
-    // Read first, so that a folder that is not a job gets the message that says so.
-    JobDir {
+    // Read before the path is made absolute, so that a folder that is not a job gets the
+    // message that says so.
+    let m = JobDir {
         root: a.job.clone(),
     }
     .load()?;
     let dir = JobDir {
         root: std::fs::canonicalize(&a.job).with_context(|| a.job.display().to_string())?,
     };
-    let m = dir.load()?;
     let out = match &a.assemble_out {
         Some(p) => absolute(p)?,
         None => dir.root.join("assembled"),

@@ -35,12 +35,8 @@ pub fn run(global: &Global, cmd: &TilesCommand) -> anyhow::Result<()> {
             // Into a folder, the scene replaces the folder whole (and a folder of other files is
             // refused), so that it is never mixed with another scene's files; a file name of
             // the input's kind writes that one file and its resources beside it.
-            let main = stylecity_tiles::scene::main_file(input);
-            let to_file = output.extension().is_some()
-                && output.extension() == main.extension()
-                && !output.is_dir();
             let keep = &mut |_: &_, image| Ok(image);
-            let report = match to_file {
+            let report = match stylecity_tiles::scene::names_a_file(input, output) {
                 true => copy(input, output, keep)?,
                 false => copy_replacing(input, output, keep)?,
             };

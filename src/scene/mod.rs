@@ -570,8 +570,11 @@ impl RenderScene {
                 skipped_triangles += p.mesh.triangle_count();
                 continue;
             }
-            for &i in &p.mesh.indices {
-                let v = p.mesh.positions[i as usize];
+            // The kept triangles' vertices, each once (a vertex is in about six triangles).
+            let mut used = vec![false; p.mesh.positions.len()];
+            p.mesh.indices.iter().for_each(|&i| used[i as usize] = true);
+            let kept = (p.mesh.positions.iter().zip(&used)).filter(|(_, &u)| u);
+            for (v, _) in kept {
                 let w = mesh::transform_point(&p.mesh.transform, v.map(f64::from));
                 for d in 0..3 {
                     lo[d] = lo[d].min(w[d]);

@@ -124,15 +124,10 @@ pub fn remove_any(path: &Path) -> Result<()> {
 /// `.NAME.old` of a crash is removed first. A symbolic link at `dir` is refused: the swap would
 /// replace the link, not the folder it names.
 pub fn replace_dir(partial: &Path, dir: &Path) -> Result<()> {
+    refuse_link(dir)?;
     let old = beside(dir, "old")?;
     remove_any(&old)?;
     match std::fs::symlink_metadata(dir) {
-        Ok(m) if m.file_type().is_symlink() => {
-            return Err(Error::malformed(
-                dir.display().to_string(),
-                "is a symbolic link; give the folder it names as the output instead",
-            ))
-        }
         Ok(m) if m.is_dir() && exchange(partial, dir) => return remove_any(partial),
         Ok(_) => std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
@@ -140,6 +135,18 @@ pub fn replace_dir(partial: &Path, dir: &Path) -> Result<()> {
     }
     std::fs::rename(partial, dir).map_err(|e| Error::io(dir, e))?;
     remove_any(&old)
+}
+
+/// Errors if `dir` is a symbolic link: a folder replaced whole would replace the link, not the
+/// folder it names.
+pub fn refuse_link(dir: &Path) -> Result<()> {
+    if std::fs::symlink_metadata(dir).is_ok_and(|m| m.file_type().is_symlink()) {
+        return Err(Error::malformed(
+            dir.display().to_string(),
+            "is a symbolic link; give the folder it names as the output instead",
+        ));
+    }
+    Ok(())
 }
 
 /// Exchanges the folders `a` and `b` in one step; false where the system or its file system

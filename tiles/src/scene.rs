@@ -335,6 +335,13 @@ impl Writer<'_, '_> {
     }
 }
 
+/// Whether [`copy`] takes `output` for a file name rather than a folder: it has the extension
+/// of the input's main file and is not a folder.
+pub fn names_a_file(input: &Path, output: &Path) -> bool {
+    let ext = output.extension();
+    ext.is_some() && ext == main_file(input).extension() && !output.is_dir()
+}
+
 /// The file [`copy_replacing`] leaves in each folder it writes: its mark that the folder holds
 /// one copied scene and nothing else, so that it may be replaced whole.
 pub const REPLACEABLE_MARK: &str = ".stylecity-scene";
@@ -342,20 +349,14 @@ pub const REPLACEABLE_MARK: &str = ".stylecity-scene";
 /// Errors unless [`copy_replacing`] may write `input` into the folder `output`: `output` is
 /// missing, empty, or a copy it wrote before (its [`REPLACEABLE_MARK`]), not a symbolic link,
 /// and the input's folder (which holds every file the scene names) is not `output` nor inside
-/// it. Callers with hours
-/// of work before the copy check this first.
+/// it. Callers with hours of work before the copy check this first.
 pub fn check_replacing(input: &Path, output: &Path) -> Result<()> {
     let root = main_file(input);
     let root = root.parent().filter(|p| !p.as_os_str().is_empty());
     let source =
         std::fs::canonicalize(root.unwrap_or(Path::new("."))).map_err(|e| Error::io(input, e))?;
     let what = output.display().to_string();
-    if std::fs::symlink_metadata(output).is_ok_and(|m| m.file_type().is_symlink()) {
-        return Err(Error::malformed(
-            what,
-            "is a symbolic link; give the folder it names as the output instead",
-        ));
-    }
+    paths::refuse_link(output)?;
     if let Ok(out) = std::fs::canonicalize(output) {
         if source.starts_with(&out) {
             return Err(Error::unsupported(
@@ -425,8 +426,7 @@ pub fn copy(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let same_ext = output.extension().is_some() && output.extension() == input.extension();
-    let (out_root, out_name) = if same_ext && !output.is_dir() {
+    let (out_root, out_name) = if names_a_file(&input, output) {
         let name = output
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
