@@ -15,8 +15,8 @@ def levels_of(levels, base, finest, log2_table):
     table = 1 << log2_table
     out, offset = [], 0
     for l in range(levels):
-        res = max(1, int(math.floor(base * math.exp(scale * l) + 0.5)))
-        vertices = (res + 1) * (res + 1)
+        res = max(2, int(math.floor(base * math.exp(scale * l) + 0.5)))
+        vertices = res * res
         dense = vertices <= table
         size = vertices if dense else table
         out.append((res, offset, size, dense))
@@ -63,8 +63,9 @@ def main():
     }
 
     def encode(grid, uv):
-        pos = jnp.clip(uv, 0.0, 1.0)[:, None, :] * res[None, :, None].astype(jnp.float32)
-        cell = jnp.minimum(jnp.floor(pos), res[None, :, None].astype(jnp.float32) - 1.0)
+        resf = res[None, :, None].astype(jnp.float32)
+        pos = jnp.clip(jnp.clip(uv, 0.0, 1.0)[:, None, :] * resf - 0.5, 0.0, resf - 1.0)
+        cell = jnp.minimum(jnp.floor(pos), resf - 2.0)
         f = pos - cell
         c = cell.astype(jnp.uint32)
         feats = 0.0
@@ -72,7 +73,7 @@ def main():
             px = c[..., 0] + (k & 1)
             py = c[..., 1] + (k >> 1)
             hashed = (px ^ (py * jnp.uint32(2654435761))) & mask
-            e = jnp.where(dense, py * (res + 1) + px, hashed) + offset
+            e = jnp.where(dense, py * res + px, hashed) + offset
             wx = f[..., 0] if k & 1 else 1.0 - f[..., 0]
             wy = f[..., 1] if k >> 1 else 1.0 - f[..., 1]
             feats = feats + (wx * wy)[..., None] * grid[e]

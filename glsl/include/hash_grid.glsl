@@ -6,20 +6,26 @@
 #ifndef HASH_GRID_GLSL
 #define HASH_GRID_GLSL
 
-// Entry index and bilinear weight of each of the 4 cell corners around `uv` at level `l` of
-// the levels table (region * LEVELS + level).
-// Dense levels index the (res+1)^2 vertices directly; larger ones use the spatial hash
+// Entry index and bilinear weight of each of the 4 vertices around `uv` at level `l` of the
+// levels table (region * LEVELS + level).
+// A level of resolution res tiles the unit square with res×res cells and has a vertex at each
+// cell's centre, vertex (i, j) at ((i + 0.5) / res, (j + 0.5) / res). At the finest level,
+// one cell per texel, the vertices are the texel centres, where a bilinear texture lookup has
+// its nodes, so that level alone can hold a texture's every texel; vertices on the texel
+// corners could hold only its [1 2 1]-blurred copy (README, "How big the field is"). Beyond
+// the outer vertices the level is constant, as a clamp-to-edge lookup.
+// Dense levels index the res^2 vertices directly; larger ones use the spatial hash
 // x*1 xor y*2654435761 modulo the (power-of-two) table size.
 void grid_corners(uint l, vec2 uv, out uint entry[4], out float weight[4]) {
     uvec4 lv = levels[l];
     float res = float(lv.x);
-    vec2 pos = clamp(uv, 0.0, 1.0) * res;
-    vec2 cell = min(floor(pos), vec2(res - 1.0));
+    vec2 pos = clamp(clamp(uv, 0.0, 1.0) * res - 0.5, 0.0, res - 1.0);
+    vec2 cell = min(floor(pos), vec2(res - 2.0));
     vec2 f = pos - cell;
     uvec2 c = uvec2(cell);
     for (uint k = 0u; k < 4u; ++k) {
         uvec2 p = c + uvec2(k & 1u, k >> 1u);
-        uint e = lv.w != 0u ? p.y * (lv.x + 1u) + p.x : (p.x ^ (p.y * 2654435761u)) & (lv.z - 1u);
+        uint e = lv.w != 0u ? p.y * lv.x + p.x : (p.x ^ (p.y * 2654435761u)) & (lv.z - 1u);
         entry[k] = lv.y + e;
         float wx = (k & 1u) != 0u ? f.x : 1.0 - f.x;
         float wy = (k >> 1u) != 0u ? f.y : 1.0 - f.y;

@@ -28,9 +28,12 @@ const DEMO_STYLE_LABELS: &[u8] = include_bytes!("../../tools/data/styles/venice_
 /// domain), the reproduction Debian's opencv-doc ships; credited in the README.
 const DEMO_PAINTING: &[u8] = include_bytes!("../../tools/data/paintings/starry_night.jpg");
 
-/// Grid parameters per texel of the full demo: enough that every 1024² atlas gets the largest
-/// table (2^18 entries per level); the grids are then 2.75× the default's.
-const DEMO_FIELD_BUDGET: f64 = 4.0;
+/// Grid parameters per texel of the full demo, and the largest table it may take: enough that
+/// every level of a 1024² atlas is dense (2^20 entries hold the finest level's vertices), so
+/// that the field can hold each texel of the city's grain. The grids are then 4.7 parameters
+/// per texel, 6.3× the 8-bit RGB bytes (README, "Distillation: PSNR against steps").
+const DEMO_FIELD_BUDGET: f64 = 5.0;
+const DEMO_LOG2_TABLE: u32 = 20;
 
 /// λ_col of the full demo. Its 120 steps at `--lr 5e-3` with the default 100 moved the
 /// per-class colours a fifth to a half of the way to the style's (the window class least);
@@ -653,8 +656,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
     // step at 96², ~5 s at 128²), with the paper's loss weights: one epoch per level over a
     // small plan, P·r = 6 views at the first level with --quick (18 steps in all), 8 without
     // (120 steps over five levels).
-    // The full demo's distillation adds more: 1000 steps of its larger field took 18 minutes
-    // beside other builds (about 1 s a step).
+    // The full demo's distillation adds more: its larger field reached the 35 dB target in
+    // about 1.5 minutes (about 0.11 s a step).
     let cfg = if a.quick {
         StylizeConfig {
             resolution: 96,
@@ -683,9 +686,13 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             resolution: 128,
             levels: 5,
             // The city's atlases hold texel-sized grain (a 3×3 blur of the façade atlas is
-            // 22 dB): the largest table (2^18 per level) and more steps gain most, where a
-            // larger batch or learning rate gains little (README, "Distillation").
+            // 22 dB): dense grids gain most, then steps, where a learning-rate decay gains
+            // nothing (README, "Distillation").
             field_budget: DEMO_FIELD_BUDGET,
+            field: FieldConfig {
+                log2_table: DEMO_LOG2_TABLE,
+                ..StylizeConfig::default().field
+            },
             colour_weight: DEMO_COLOUR_WEIGHT,
             distill_steps: 1000,
             style_patches: 2,

@@ -61,11 +61,18 @@ pub trait DistillSource {
     /// The stored colours of texels `ks`, in that order: what [`psnr`] compares against.
     fn stored(&mut self, ks: &[u64]) -> Result<Vec<[f32; 3]>>;
 
-    /// Which texels [`psnr`] measures on: every one up to `max`, else about `max` of them
-    /// evenly strided. A source whose texels are costly to reach out of order picks others.
-    fn psnr_texels(&self, max: usize, _seed: u64) -> Vec<u64> {
-        let stride = self.texel_count().div_ceil(max.max(1) as u64).max(1);
-        (0..self.texel_count()).step_by(stride as usize).collect()
+    /// Which texels [`psnr`] measures on, in order: every one up to `max`, else about `max`
+    /// of them, one drawn (seeded) from each run of as many texels: as even as a fixed stride,
+    /// which read the demo city's atlases 0.5 dB above a million of their texels, and without
+    /// its bias. A source whose texels are costly to reach out of order picks others.
+    fn psnr_texels(&self, max: usize, seed: u64) -> Vec<u64> {
+        let n = self.texel_count();
+        let run = n.div_ceil(max.max(1) as u64).max(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        (0..n)
+            .step_by(run as usize)
+            .map(|k| k + rng.gen_range(0..run.min(n - k)))
+            .collect()
     }
 }
 
@@ -288,9 +295,17 @@ mod tests {
     }
 
     #[test]
-    fn psnr_texels_stride_evenly_over_every_region() {
+    fn psnr_texels_spread_evenly_over_every_region() {
         assert_eq!(Two.psnr_texels(100, 0), (0..7).collect::<Vec<_>>());
-        assert_eq!(Two.psnr_texels(3, 0), vec![0, 3, 6]);
+        let drawn: Vec<Vec<u64>> = (0..20).map(|seed| Two.psnr_texels(3, seed)).collect();
+        for ks in &drawn {
+            assert!(
+                ks.len() == 3 && ks[0] < 3 && (3..6).contains(&ks[1]) && ks[2] == 6,
+                "{ks:?}"
+            );
+        }
+        assert_eq!(drawn[4], Two.psnr_texels(3, 4));
+        assert!(drawn.iter().any(|ks| ks != &drawn[0]), "the seed draws");
         let t = Two.texel(6);
         assert_eq!((t.region, t.x, t.y), (1, 1, 1));
         assert_eq!(t.centre(), [0.75, 0.75]);

@@ -18,7 +18,8 @@ pub struct RegionGrid {
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Level {
-    /// Cells per side; the level has `(resolution + 1)²` vertices.
+    /// Cells per side (at least 2); the level has a vertex at each cell's centre,
+    /// `resolution²` in all.
     pub resolution: u32,
     /// First entry of the level's table, counted from the grid's first entry or, in
     /// [`FieldConfig::grid_levels`], from the parameter buffer's start (in entries, not floats).
@@ -45,7 +46,8 @@ impl FieldConfig {
     }
 
     /// instant-ngp's level schedule for one grid: resolutions grow geometrically from the base
-    /// to the finest. Offsets count entries from the grid's first.
+    /// to the finest, and are at least 2, the fewest vertices a bilinear cell needs. Offsets
+    /// count entries from the grid's first.
     pub(super) fn levels_of(&self, grid: RegionGrid) -> Vec<Level> {
         let scale = if self.levels > 1 {
             ((grid.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
@@ -59,8 +61,8 @@ impl FieldConfig {
             .map(|l| {
                 let res = ((self.base_resolution as f64) * (scale * l as f64).exp())
                     .round()
-                    .max(1.0) as u64;
-                let vertices = (res + 1) * (res + 1);
+                    .max(2.0) as u64;
+                let vertices = res * res;
                 let dense = vertices <= table;
                 let size = if dense { vertices } else { table };
                 let level = Level {

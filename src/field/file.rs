@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! magic    8 bytes  "SCFIELD\0"
-//! version  u32 LE   2
+//! version  u32 LE   3
 //! hlen     u32 LE   length of the JSON header
 //! header   hlen     {"config": FieldConfig, "params": N, "optimizer_step": null | t}
 //! params   N f32 LE
@@ -10,9 +10,10 @@
 //! crc32    u32 LE   of every byte before it
 //! ```
 //!
-//! Version 2 lets the configuration give every region its own grid (`region_grids`). A
-//! version 1 file is a version 2 file whose regions share one grid, so both are read; a build
-//! that reads only version 1 refuses version 2 by its number rather than misreading it.
+//! Version 2 let the configuration give every region its own grid (`region_grids`). Version 3
+//! moved the grid's vertices from the cell corners to the cell centres (`hash_grid.glsl`): the
+//! same parameters mean another field, and a dense level has other entries, so versions 1
+//! and 2 are refused by their number rather than misread.
 
 use std::io::{Read, Write};
 use std::path::Path;
@@ -23,9 +24,7 @@ use crate::error::{Error, Result};
 use crate::field::{Field, FieldConfig, OptimizerState};
 
 const MAGIC: &[u8; 8] = b"SCFIELD\0";
-const VERSION: u32 = 2;
-/// The versions this build reads.
-const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
+const VERSION: u32 = 3;
 
 #[derive(Serialize, Deserialize)]
 struct Header {
@@ -165,11 +164,10 @@ impl<'a> Reader<'a> {
             return Err(bad("not a stylecity .field file (bad magic)".into()));
         }
         let version = u32::from_le_bytes(start[8..12].try_into().expect("4 bytes"));
-        if !READS.contains(&version) {
+        if version != VERSION {
             return Err(bad(format!(
-                "field file version {version}; this build reads versions {} to {VERSION} (re-run \
-                 `stylecity field fit` or `stylecity stylize` with this build)",
-                READS.start()
+                "field file version {version}; this build reads version {VERSION} (re-run \
+                 `stylecity field fit` or `stylecity stylize` with this build)"
             )));
         }
         let hlen = u32::from_le_bytes(start[12..16].try_into().expect("4 bytes")) as u64;
@@ -318,24 +316,16 @@ mod tests {
         };
         check(&bytes[..bytes.len() - 9], "truncated");
         check(&bytes[..10], "bad magic");
-        let mut v3 = bytes.clone();
-        v3[8] = 3;
-        check(&v3, "version 3");
+        for version in [2, 4] {
+            let mut other = bytes.clone();
+            other[8] = version;
+            check(&other, &format!("version {version}"));
+        }
         let mut flipped = bytes.clone();
         let last = flipped.len() - 20;
         flipped[last] ^= 0x40;
         check(&flipped, "checksum");
         check(b"PK\x03\x04 not a field at all", "bad magic");
-
-        // A version 1 file (one grid for every region) is still read.
-        let mut v1 = bytes.clone();
-        v1[8] = 1;
-        let body = v1.len() - 4;
-        let crc = crc32fast::hash(&v1[..body]);
-        v1[body..].copy_from_slice(&crc.to_le_bytes());
-        let p = dir.path().join("v1.field");
-        std::fs::write(&p, &v1).unwrap();
-        assert_eq!(load(&p).unwrap(), f);
     }
 
     #[test]

@@ -129,7 +129,10 @@ pub fn assert_close(what: &str, actual: &[f32], expected: &[f32], tol: Tol) {
 
 /// Checks an analytic gradient against central differences of `f` (evaluated in f64) at `x`,
 /// with steps of `step` (relative to |x| where that is larger). Small steps keep ReLU kinks out
-/// of the difference; large ones keep float rounding out of it.
+/// of the difference; large ones keep float rounding out of it. Where a kink lies within the
+/// step all the same, the gradient at `x` is the slope on `x`'s side of it: an element whose
+/// central difference is off but one of whose one-sided differences matches counts as a kink,
+/// and at most 1 % of the elements (and 2) may be one.
 pub fn check_gradient(
     what: &str,
     f: impl Fn(&[f32]) -> f64,
@@ -140,7 +143,9 @@ pub fn check_gradient(
 ) {
     assert_eq!(x.len(), grad.len(), "{what}: gradient length");
     let mut fd = Vec::with_capacity(x.len());
+    let mut kinks = 0usize;
     let mut probe = x.to_vec();
+    let at = f(x);
     for i in 0..x.len() {
         let h = step.max(x[i].abs() * step);
         probe[i] = x[i] + h;
@@ -148,9 +153,31 @@ pub fn check_gradient(
         probe[i] = x[i] - h;
         let down = f(&probe);
         probe[i] = x[i];
-        let actual_h = ((x[i] + h) as f64 - (x[i] - h) as f64) / 2.0;
-        fd.push(((up - down) / (2.0 * actual_h)) as f32);
+        let (h_up, h_down) = (
+            (x[i] + h) as f64 - x[i] as f64,
+            x[i] as f64 - (x[i] - h) as f64,
+        );
+        let central = (up - down) / (h_up + h_down);
+        let g = grad[i] as f64;
+        let near = |d: f64| (d - g).abs() <= tol.abs + tol.rel * d.abs();
+        let side = [(up - at) / h_up, (at - down) / h_down]
+            .into_iter()
+            .find(|&d| near(d));
+        fd.push(match side {
+            Some(d) if !near(central) => {
+                kinks += 1;
+                d as f32
+            }
+            _ => central as f32,
+        });
     }
+    let allowed = (x.len() / 100).max(2);
+    assert!(
+        kinks <= allowed,
+        "{what}: {kinks}/{} elements have a kink within the step (at most {allowed} may): a \
+         smaller step, or the gradient is wrong",
+        x.len()
+    );
     assert_close(what, grad, &fd, tol);
 }
 
