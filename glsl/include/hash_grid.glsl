@@ -10,10 +10,11 @@
 // levels table (region * LEVELS + level).
 // A level of resolution res tiles the unit square with res×res cells and has a vertex at each
 // cell's centre, vertex (i, j) at ((i + 0.5) / res, (j + 0.5) / res). At the finest level,
-// one cell per texel, the vertices are the texel centres, where a bilinear texture lookup has
-// its nodes, so that level alone can hold a texture's every texel; vertices on the texel
-// corners could hold only its [1 2 1]-blurred copy (README, "How big the field is"). Beyond
-// the outer vertices the level is constant, as a clamp-to-edge lookup.
+// one cell per texel of a square texture, the vertices are the texel centres, where the
+// bilinear lookup distillation learns has its nodes, so that level alone is that lookup;
+// vertices on the texel corners made it bilinear between the texel edges instead, which no
+// choice of theirs fits inside every texel (README, "How big the field is"). Beyond the outer
+// vertices the level is constant, as a clamp-to-edge lookup.
 // Dense levels index the res^2 vertices directly; larger ones use the spatial hash
 // x*1 xor y*2654435761 modulo the (power-of-two) table size.
 void grid_corners(uint l, vec2 uv, out uint entry[4], out float weight[4]) {

@@ -188,8 +188,9 @@ impl DistillSource for Source {
         Ok(out)
     }
 
-    /// All texels of a small texture; for a large image, evenly strided texels; for a large atlas,
-    /// a seeded sample of whole tiles, tile after tile, so that reading them stays local.
+    /// All texels of a small texture; for a large image, one drawn from each run of texels; for a
+    /// large atlas, a seeded sample of whole tiles, tile after tile, so that reading them stays
+    /// local.
     fn psnr_texels(&self, max: usize, seed: u64) -> Vec<u64> {
         let (tw, th) = self.size();
         let t = match self {

@@ -30,8 +30,9 @@ const DEMO_PAINTING: &[u8] = include_bytes!("../../tools/data/paintings/starry_n
 
 /// Grid parameters per texel of the full demo, and the largest table it may take: enough that
 /// every level of a 1024² atlas is dense (2^20 entries hold the finest level's vertices), so
-/// that the field can hold each texel of the city's grain. The grids are then 4.7 parameters
-/// per texel, 6.3× the 8-bit RGB bytes (README, "Distillation: PSNR against steps").
+/// that the field can hold each texel of the city's grain. The grids are then 4.6 parameters
+/// per texel, 6.2× the city's 8-bit RGB bytes (the 512² props atlas gets 2^17) (README,
+/// "Distillation: PSNR against steps").
 const DEMO_FIELD_BUDGET: f64 = 5.0;
 const DEMO_LOG2_TABLE: u32 = 20;
 
@@ -686,8 +687,8 @@ pub fn demo(global: &Global, a: &DemoArgs) -> anyhow::Result<()> {
             resolution: 128,
             levels: 5,
             // The city's atlases hold texel-sized grain (a 3×3 blur of the façade atlas is
-            // 22 dB): dense grids gain most, then steps, where a learning-rate decay gains
-            // nothing (README, "Distillation").
+            // 22 dB): dense grids gain most, then samples, where a learning-rate decay gained
+            // 0.2 dB (README, "Distillation").
             field_budget: DEMO_FIELD_BUDGET,
             field: FieldConfig {
                 log2_table: DEMO_LOG2_TABLE,

@@ -6,6 +6,10 @@ use crate::field::{FieldConfig, Layout, Level};
 /// Entries and bilinear weights of the 4 vertices around `uv` at level `lv`, the vertices at
 /// the level's cell centres.
 pub fn grid_corners(lv: &Level, uv: [f32; 2]) -> ([u32; 4], [f32; 4]) {
+    debug_assert!(
+        lv.resolution >= 2,
+        "a bilinear cell needs 2 vertices a side"
+    );
     let res = lv.resolution as f32;
     let pos = uv.map(|t| (t.clamp(0.0, 1.0) * res - 0.5).clamp(0.0, res - 1.0));
     let cell = pos.map(|t| t.floor().min(res - 2.0));

@@ -37,7 +37,7 @@ pub(super) fn distill(
         steps: cfg.distill_steps,
         psnr_target: Some(cfg.distill_psnr_db),
         check_every: 50,
-        // A strided sample is enough to decide whether to stop; the report measures more.
+        // A sample is enough to decide whether to stop; the report measures more.
         check_texels: 1 << 16,
         seed: cfg.seed,
     };

@@ -131,8 +131,9 @@ pub fn assert_close(what: &str, actual: &[f32], expected: &[f32], tol: Tol) {
 /// with steps of `step` (relative to |x| where that is larger). Small steps keep ReLU kinks out
 /// of the difference; large ones keep float rounding out of it. Where a kink lies within the
 /// step all the same, the gradient at `x` is the slope on `x`'s side of it: an element whose
-/// central difference is off but one of whose one-sided differences matches counts as a kink,
-/// and at most 1 % of the elements (and 2) may be one.
+/// central difference is off, whose two one-sided differences disagree, and one of which
+/// matches the gradient and stays put when its step halves counts as a kink, and is compared
+/// with that side. At most 1 % of the elements, or 2 if that is more, may be one.
 pub fn check_gradient(
     what: &str,
     f: impl Fn(&[f32]) -> f64,
@@ -148,28 +149,34 @@ pub fn check_gradient(
     let at = f(x);
     for i in 0..x.len() {
         let h = step.max(x[i].abs() * step);
-        probe[i] = x[i] + h;
-        let up = f(&probe);
-        probe[i] = x[i] - h;
-        let down = f(&probe);
-        probe[i] = x[i];
-        let (h_up, h_down) = (
-            (x[i] + h) as f64 - x[i] as f64,
-            x[i] as f64 - (x[i] - h) as f64,
-        );
-        let central = (up - down) / (h_up + h_down);
+        // The difference quotient from x to x + s (s of either sign).
+        let mut slope = |s: f32| {
+            probe[i] = x[i] + s;
+            let d = (f(&probe) - at) / ((x[i] + s) as f64 - x[i] as f64);
+            probe[i] = x[i];
+            d
+        };
+        let (ahead, behind) = (slope(h), slope(-h));
+        let central = (ahead + behind) / 2.0;
         let g = grad[i] as f64;
-        let near = |d: f64| (d - g).abs() <= tol.abs + tol.rel * d.abs();
-        let side = [(up - at) / h_up, (at - down) / h_down]
-            .into_iter()
-            .find(|&d| near(d));
-        fd.push(match side {
-            Some(d) if !near(central) => {
-                kinks += 1;
-                d as f32
-            }
-            _ => central as f32,
-        });
+        let agree = |a: f64, b: f64| (a - b).abs() <= tol.abs + tol.rel * a.abs().max(b.abs());
+        // A kink: the two sides' slopes differ, and on one of them the slope stays put when
+        // the step halves (the slope of a side that crosses the kink moves) and is the gradient.
+        let kink_free = |s: f32, d: f64, slope: &mut dyn FnMut(f32) -> f64| {
+            let half = slope(s / 2.0);
+            agree(d, half) && agree(g, d) && agree(g, half)
+        };
+        let side = if agree(g, central) || agree(ahead, behind) {
+            None
+        } else if kink_free(h, ahead, &mut slope) {
+            Some(ahead)
+        } else if kink_free(-h, behind, &mut slope) {
+            Some(behind)
+        } else {
+            None
+        };
+        kinks += side.is_some() as usize;
+        fd.push(side.unwrap_or(central) as f32);
     }
     let allowed = (x.len() / 100).max(2);
     assert!(
