@@ -102,7 +102,7 @@ impl Manifest {
         for (k, s) in self.shards.iter().enumerate() {
             let owner = |r: u32| self.regions.get(r as usize).map(|e| e.shard);
             let not_own = s.regions.iter().find(|&&r| owner(r) != Some(k as u32));
-            let stray = not_own.or(s.ring.iter().find(|&&r| owner(r).is_none()));
+            let stray = not_own.or_else(|| s.ring.iter().find(|&&r| owner(r).is_none()));
             if let Some(r) = stray {
                 return Err(format!(
                     "shard {k} lists region {r}, which the job's {n} regions do not hold, or \

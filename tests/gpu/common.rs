@@ -162,19 +162,15 @@ pub fn check_gradient(
         let agree = |a: f64, b: f64| (a - b).abs() <= tol.abs + tol.rel * a.abs().max(b.abs());
         // A kink: the two sides' slopes differ, and on one of them the slope stays put when
         // the step halves (the slope of a side that crosses the kink moves) and is the gradient.
-        let kink_free = |s: f32, d: f64, slope: &mut dyn FnMut(f32) -> f64| {
-            let half = slope(s / 2.0);
-            agree(d, half) && agree(g, d) && agree(g, half)
-        };
-        let side = if agree(g, central) || agree(ahead, behind) {
-            None
-        } else if kink_free(h, ahead, &mut slope) {
-            Some(ahead)
-        } else if kink_free(-h, behind, &mut slope) {
-            Some(behind)
-        } else {
-            None
-        };
+        let kink = !agree(g, central) && !agree(ahead, behind);
+        let side = [(h, ahead), (-h, behind)]
+            .into_iter()
+            .filter(|_| kink)
+            .find(|&(s, d)| {
+                let half = slope(s / 2.0);
+                agree(d, half) && agree(g, d) && agree(g, half)
+            })
+            .map(|(_, d)| d);
         kinks += side.is_some() as usize;
         fd.push(side.unwrap_or(central) as f32);
     }
