@@ -126,10 +126,19 @@ fn grids_follow_each_texture_and_the_budget() {
         base_resolution: 16,
         ..FieldConfig::default()
     };
-    for (w, h) in [(1024u32, 1024u32), (640, 480), (250, 250), (7, 3)] {
+    // One cell per texel along each axis; under the base resolution (16), the base along the
+    // longer side, in the texture's aspect (rounded up).
+    let sizes = [
+        ((1024u32, 1024u32), [1024, 1024]),
+        ((640, 480), [640, 480]),
+        ((250, 250), [250, 250]),
+        ((300, 1000), [300, 1000]),
+        ((7, 3), [16, 7]),
+    ];
+    for ((w, h), finest) in sizes {
         for budget in [0.1, 0.5, 2.0] {
             let g = cfg.grid_for_texels(w, h, budget);
-            assert_eq!(g.finest_resolution, w.max(h).max(16));
+            assert_eq!(g.finest, finest, "{w}x{h}");
             let limit = budget * (w * h) as f64;
             let floats = |log2_table| cfg.grid_floats(RegionGrid { log2_table, ..g }) as f64;
             assert!((4..=18).contains(&g.log2_table), "{g:?}");

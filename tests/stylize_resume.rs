@@ -227,4 +227,32 @@ fn sigterm_checkpoints_and_exits_interrupted() {
     assert_eq!(stages("stage_end"), ["sky", "read"], "{events:?}");
     let saved = state(&out).expect("a checkpoint");
     assert_eq!(saved["distill_step"], last["distill_step"]);
+
+    // A texture repainted at its own size leaves the glTF, the geometry and every texture's
+    // size as they were; the resume is still another run's, refused with the checkpoint kept.
+    let facade = scene.with_file_name("facade.png");
+    let mut painted = image::open(&facade).unwrap();
+    painted.invert();
+    painted.save(&facade).unwrap();
+    // Were it taken, the resume would distil its 100,000 steps: it is given a minute.
+    let mut resume = Command::new(env!("CARGO_BIN_EXE_stylecity"))
+        .args(&a)
+        .arg("--resume")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while resume.try_wait().unwrap().is_none() {
+        if started.elapsed() > Duration::from_secs(60) {
+            resume.kill().unwrap();
+            panic!("the resume of a repainted scene was taken");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let refused = resume.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{err}");
+    assert!(err.contains("other inputs"), "{err}");
+    assert_eq!(state(&out).unwrap(), saved);
 }

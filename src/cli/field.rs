@@ -14,7 +14,7 @@ use stylecity::atlas::{Atlas, AtlasCache};
 use stylecity::bake::bake_image;
 use stylecity::field::{
     self, distill, psnr, AdamConfig, DistillConfig, DistillSource, Field, FieldConfig, ImageTexels,
-    Texel, Trainer,
+    RegionGrid, Texel, Trainer,
 };
 use stylecity::gpu::Context;
 use stylecity::render::sampler::Texels;
@@ -54,7 +54,8 @@ pub struct FitArgs {
     log2_table: u32,
     #[arg(long = "base-resolution", default_value_t = 16)]
     base_resolution: u32,
-    /// Finest grid resolution (default: the texture's larger side, one cell per texel).
+    /// Cells of the finest grid level along the texture's larger side, the other side in the
+    /// texture's aspect (default: the larger side, one cell per texel).
     #[arg(long)]
     finest: Option<u32>,
     /// MLP width: 16, 32 or 64.
@@ -233,17 +234,18 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     let ctx = global.context()?;
     let mut source = Source::open(&ctx, a)?;
     let (tw, th) = source.size();
+    let finest = a.finest.unwrap_or(tw.max(th));
     let config = FieldConfig {
         levels: a.levels,
         features: a.features,
         log2_table: a.log2_table,
         base_resolution: a.base_resolution,
-        finest_resolution: a.finest.unwrap_or(tw.max(th)),
+        finest_resolution: finest,
         width: a.width,
         hidden_layers: a.layers,
         regions: 1,
         mlp_per_region: false,
-        region_grids: Vec::new(),
+        region_grids: vec![RegionGrid::in_aspect(tw, th, finest, a.log2_table)],
     };
     let field = Field::init(config, a.seed)?;
     if !(a.lr.is_finite() && a.lr > 0.0 && a.weight_decay.is_finite() && a.weight_decay >= 0.0) {

@@ -7,12 +7,13 @@ use crate::field::{FieldConfig, Layout, Level};
 /// the level's cell centres.
 pub fn grid_corners(lv: &Level, uv: [f32; 2]) -> ([u32; 4], [f32; 4]) {
     debug_assert!(
-        lv.resolution >= 2,
+        lv.cells.iter().all(|&c| c >= 2),
         "a bilinear cell needs 2 vertices a side"
     );
-    let res = lv.resolution as f32;
-    let pos = uv.map(|t| (t.clamp(0.0, 1.0) * res - 0.5).clamp(0.0, res - 1.0));
-    let cell = pos.map(|t| t.floor().min(res - 2.0));
+    let res = lv.cells.map(f32::from);
+    let pos: [f32; 2] =
+        std::array::from_fn(|a| (uv[a].clamp(0.0, 1.0) * res[a] - 0.5).clamp(0.0, res[a] - 1.0));
+    let cell: [f32; 2] = std::array::from_fn(|a| pos[a].floor().min(res[a] - 2.0));
     let f = [pos[0] - cell[0], pos[1] - cell[1]];
     let c = [cell[0] as u32, cell[1] as u32];
     let mut entry = [0u32; 4];
@@ -20,7 +21,7 @@ pub fn grid_corners(lv: &Level, uv: [f32; 2]) -> ([u32; 4], [f32; 4]) {
     for k in 0..4u32 {
         let p = [c[0] + (k & 1), c[1] + (k >> 1)];
         let e = if lv.dense != 0 {
-            p[1] * lv.resolution + p[0]
+            p[1] * lv.cells[0] as u32 + p[0]
         } else {
             (p[0] ^ p[1].wrapping_mul(2654435761)) & (lv.size - 1)
         };
@@ -119,36 +120,39 @@ pub fn field_fwd(
 mod tests {
     use super::*;
 
-    /// One cell per texel puts the vertices on the texel centres: a centre takes one vertex
-    /// whole, a point between four centres a quarter of each, and the border clamps to the
-    /// outer vertices.
+    /// One cell per texel puts the vertices on the texel centres, along both axes of a
+    /// non-square texture too: a centre takes one vertex whole, a point between four centres a
+    /// quarter of each, and the border clamps to the outer vertices.
     #[test]
     fn the_finest_levels_vertices_are_the_texel_centres() {
-        let lv = Level {
-            resolution: 8,
-            offset: 5,
-            size: 64,
-            dense: 1,
-        };
-        for (x, y) in [(0u32, 0u32), (3, 6), (7, 7), (7, 0)] {
-            let (entry, weight) =
-                grid_corners(&lv, [(x as f32 + 0.5) / 8.0, (y as f32 + 0.5) / 8.0]);
-            let whole: Vec<u32> = (0..4)
-                .filter(|&k| weight[k] == 1.0)
-                .map(|k| entry[k])
-                .collect();
-            assert_eq!(
-                whole,
-                [5 + y * 8 + x],
-                "texel ({x}, {y}): {entry:?} {weight:?}"
-            );
-        }
-        let (entry, weight) = grid_corners(&lv, [0.5, 0.25]);
-        assert_eq!(weight, [0.25; 4]);
-        assert_eq!(entry.map(|e| e - 5), [8 + 3, 8 + 4, 16 + 3, 16 + 4]);
-        for corner in [[0.0, 0.0], [0.03, 0.01]] {
-            let (entry, weight) = grid_corners(&lv, corner);
-            assert_eq!((entry[0], weight[0]), (5, 1.0), "{corner:?}");
+        for (w, h) in [(8u32, 8u32), (8, 4), (4, 8)] {
+            let lv = Level {
+                cells: [w as u16, h as u16],
+                offset: 5,
+                size: w * h,
+                dense: 1,
+            };
+            let at = |x: u32, y: u32| [(x as f32 + 0.5) / w as f32, (y as f32 + 0.5) / h as f32];
+            for (x, y) in [(0, 0), (2, 1), (w - 1, h - 1), (w - 1, 0), (0, h - 1)] {
+                let (entry, weight) = grid_corners(&lv, at(x, y));
+                let whole: Vec<u32> = (0..4)
+                    .filter(|&k| weight[k] == 1.0)
+                    .map(|k| entry[k])
+                    .collect();
+                assert_eq!(
+                    whole,
+                    [5 + y * w + x],
+                    "{w}x{h}, texel ({x}, {y}): {entry:?} {weight:?}"
+                );
+            }
+            let between = [(2.0 / w as f32), (2.0 / h as f32)];
+            let (entry, weight) = grid_corners(&lv, between);
+            assert_eq!(weight, [0.25; 4], "{w}x{h}");
+            assert_eq!(entry.map(|e| e - 5), [w + 1, w + 2, 2 * w + 1, 2 * w + 2]);
+            for corner in [[0.0, 0.0], [0.03, 0.01]] {
+                let (entry, weight) = grid_corners(&lv, corner);
+                assert_eq!((entry[0], weight[0]), (5, 1.0), "{w}x{h} {corner:?}");
+            }
         }
     }
 }

@@ -7,20 +7,33 @@ use super::{round4, FieldConfig};
 /// The part of a hash grid's shape that may differ between regions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RegionGrid {
-    /// Grid resolution of the finest level, in cells per side.
-    pub finest_resolution: u32,
+    /// Cells of the finest level along u and v: a texture's width and height, one cell per
+    /// texel, so that on a non-square texture both axes' vertices are its texel centres.
+    pub finest: [u32; 2],
     /// log2 of the entries in each hashed level's table (4 to 24); coarse levels that fit
     /// densely take only their vertices.
     pub log2_table: u32,
 }
 
-/// One grid level: resolution (cells per side), first entry, entry count, dense or hashed.
+impl RegionGrid {
+    /// A grid of 2^`log2_table`-entry tables whose finest level has `long` cells along a
+    /// `width`×`height` texture's longer side and the texture's aspect along the other
+    /// (rounded up, at least 2): with `long` the longer side, one cell per texel.
+    pub fn in_aspect(width: u32, height: u32, long: u32, log2_table: u32) -> RegionGrid {
+        let side = width.max(height).max(1) as u64;
+        let finest = [width, height].map(|n| (n as u64 * long as u64).div_ceil(side).max(2) as u32);
+        RegionGrid { finest, log2_table }
+    }
+}
+
+/// One grid level: cells along u and v, first entry, entry count, dense or hashed.
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Level {
-    /// Cells per side (at least 2); the level has a vertex at each cell's centre,
-    /// `resolution²` in all.
-    pub resolution: u32,
+    /// Cells along u and v (at least 2 each); the level has a vertex at each cell's centre,
+    /// `cells[0] · cells[1]` in all. The kernels read the pair as one `uint`, u in its low
+    /// half.
+    pub cells: [u16; 2],
     /// First entry of the level's table, counted from the grid's first entry or, in
     /// [`FieldConfig::grid_levels`], from the parameter buffer's start (in entries, not floats).
     pub offset: u32,
@@ -33,6 +46,9 @@ pub struct Level {
 /// The table sizes the kernels take: a level's hash is masked with its power-of-two size.
 pub(super) const LOG2_TABLE: std::ops::RangeInclusive<u32> = 4..=24;
 
+/// The most cells a level has along an axis: [`Level::cells`] holds each in 16 bits.
+pub(super) const MAX_CELLS: u32 = u16::MAX as u32;
+
 impl FieldConfig {
     /// Region `region`'s grid shape: its `region_grids` entry, or the shared one.
     pub fn region_grid(&self, region: u32) -> RegionGrid {
@@ -40,18 +56,20 @@ impl FieldConfig {
             .get(region as usize)
             .copied()
             .unwrap_or(RegionGrid {
-                finest_resolution: self.finest_resolution,
+                finest: [self.finest_resolution; 2],
                 log2_table: self.log2_table,
             })
     }
 
-    /// instant-ngp's level schedule for one grid: resolutions grow geometrically from the base
-    /// to the finest, and are at least 2, the fewest vertices a bilinear cell needs. Offsets
+    /// instant-ngp's level schedule for one grid: along the finest level's longer axis the
+    /// resolutions grow geometrically from the base to the finest, and the shorter axis keeps
+    /// the finest level's aspect, so that the finest level is one cell per texel along both;
+    /// every axis has at least 2 cells, the fewest vertices a bilinear cell needs. Offsets
     /// count entries from the grid's first.
     pub(super) fn levels_of(&self, grid: RegionGrid) -> Vec<Level> {
+        let long = grid.finest[0].max(grid.finest[1]) as f64;
         let scale = if self.levels > 1 {
-            ((grid.finest_resolution as f64).ln() - (self.base_resolution as f64).ln())
-                / (self.levels - 1) as f64
+            (long.ln() - (self.base_resolution as f64).ln()) / (self.levels - 1) as f64
         } else {
             0.0
         };
@@ -59,14 +77,16 @@ impl FieldConfig {
         let mut offset = 0u64;
         (0..self.levels)
             .map(|l| {
-                let res = ((self.base_resolution as f64) * (scale * l as f64).exp())
-                    .round()
-                    .max(2.0) as u64;
-                let vertices = res * res;
+                let res = ((self.base_resolution as f64) * (scale * l as f64).exp()).round();
+                // At the finest level res is the longer side, and res · n / long is n exactly.
+                let cells = grid
+                    .finest
+                    .map(|n| (res * n as f64 / long).round().max(2.0) as u64);
+                let vertices = cells[0] * cells[1];
                 let dense = vertices <= table;
                 let size = if dense { vertices } else { table };
                 let level = Level {
-                    resolution: res as u32,
+                    cells: cells.map(|c| c as u16),
                     offset: offset as u32,
                     size: size as u32,
                     dense: dense as u32,
@@ -103,22 +123,17 @@ impl FieldConfig {
     }
 
     /// The grid a `width`×`height` texture gets when its tables may hold `budget` parameters
-    /// per texel: the finest level makes one cell per texel, and the table is the largest, up
-    /// to 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4 if none
-    /// does). Past the size at which every level is dense a larger table adds nothing, so the
-    /// search stops there.
+    /// per texel: the finest level makes one cell per texel (a texture whose longer side is
+    /// under the base resolution gets the base along it, in its aspect), and the table is the
+    /// largest, up to 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4
+    /// if none does). Past the size at which every level is dense a larger table adds nothing,
+    /// so the search stops there.
     pub fn grid_for_texels(&self, width: u32, height: u32, budget: f64) -> RegionGrid {
-        let finest_resolution = width.max(height).max(self.base_resolution);
+        let long = width.max(height).max(self.base_resolution);
         let limit = budget * width as f64 * height as f64;
-        let mut grid = RegionGrid {
-            finest_resolution,
-            log2_table: *LOG2_TABLE.start(),
-        };
+        let mut grid = RegionGrid::in_aspect(width, height, long, *LOG2_TABLE.start());
         for log2_table in LOG2_TABLE.start() + 1..=self.log2_table.min(*LOG2_TABLE.end()) {
-            let next = RegionGrid {
-                finest_resolution,
-                log2_table,
-            };
+            let next = RegionGrid { log2_table, ..grid };
             let floats = self.grid_floats(next);
             if floats as f64 > limit || floats == self.grid_floats(grid) {
                 break;

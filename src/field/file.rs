@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! magic    8 bytes  "SCFIELD\0"
-//! version  u32 LE   3
+//! version  u32 LE   4
 //! hlen     u32 LE   length of the JSON header
 //! header   hlen     {"config": FieldConfig, "params": N, "optimizer_step": null | t}
 //! params   N f32 LE
@@ -13,7 +13,9 @@
 //! Version 2 let the configuration give every region its own grid (`region_grids`). Version 3
 //! moved the grid's vertices from the cell corners to the cell centres (`hash_grid.glsl`): the
 //! same parameters mean another field, and a dense level has other entries, so versions 1
-//! and 2 are refused by their number rather than misread.
+//! and 2 are refused by their number rather than misread. Version 4 gave a region's grid a
+//! resolution per axis (`RegionGrid::finest`), so a non-square texture's levels differ from
+//! what version 3 made of the same configuration.
 
 use std::io::{Read, Write};
 use std::path::Path;
@@ -24,7 +26,7 @@ use crate::error::{Error, Result};
 use crate::field::{Field, FieldConfig, OptimizerState};
 
 const MAGIC: &[u8; 8] = b"SCFIELD\0";
-const VERSION: u32 = 3;
+const VERSION: u32 = 4;
 
 #[derive(Serialize, Deserialize)]
 struct Header {
@@ -316,7 +318,7 @@ mod tests {
         };
         check(&bytes[..bytes.len() - 9], "truncated");
         check(&bytes[..10], "bad magic");
-        for version in [2, 4] {
+        for version in [3, 5] {
             let mut other = bytes.clone();
             other[8] = version;
             check(&other, &format!("version {version}"));
@@ -336,15 +338,15 @@ mod tests {
             regions: 3,
             region_grids: vec![
                 RegionGrid {
-                    finest_resolution: 40,
+                    finest: [40, 40],
                     log2_table: 8,
                 },
                 RegionGrid {
-                    finest_resolution: 17,
+                    finest: [17, 5],
                     log2_table: 5,
                 },
                 RegionGrid {
-                    finest_resolution: 300,
+                    finest: [120, 300],
                     log2_table: 10,
                 },
             ],

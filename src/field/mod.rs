@@ -39,7 +39,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use encoding::LOG2_TABLE;
+use encoding::{LOG2_TABLE, MAX_CELLS};
 
 /// Everything that fixes the shape of a field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -55,8 +55,8 @@ pub struct FieldConfig {
     /// Grid resolution of the coarsest level, in cells per side; the levels grow geometrically
     /// from it to the finest.
     pub base_resolution: u32,
-    /// Grid resolution of the finest level, for every region without its own `region_grids`
-    /// entry; the texture's larger side makes one level per texel.
+    /// Grid resolution of the finest level along both axes, for every region without its own
+    /// `region_grids` entry (a square grid).
     pub finest_resolution: u32,
     /// Width of each hidden MLP layer: 16, 32 or 64.
     pub width: u32,
@@ -151,10 +151,17 @@ impl FieldConfig {
             if !LOG2_TABLE.contains(&g.log2_table) {
                 return bad(format!("--log2-table {}: use 4 to 24", g.log2_table));
             }
-            if self.base_resolution < 1 || g.finest_resolution < self.base_resolution {
+            let [u, v] = g.finest;
+            if self.base_resolution < 1 || u.max(v) < self.base_resolution || u.min(v) < 1 {
                 return bad(format!(
-                    "grid resolutions {}..{}: the finest must be at least the base",
-                    self.base_resolution, g.finest_resolution
+                    "grid resolutions {} to {u}x{v}: the finest level's longer side must be at \
+                     least the base",
+                    self.base_resolution
+                ));
+            }
+            if u.max(v) > MAX_CELLS {
+                return bad(format!(
+                    "a finest level of {u}x{v} cells: at most {MAX_CELLS} along an axis"
                 ));
             }
         }

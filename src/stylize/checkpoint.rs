@@ -13,9 +13,10 @@ use crate::field::{AdamConfig, Evaluator, FieldConfig, Paging, Trainer};
 use crate::gpu::Context;
 
 const STATE: &str = "state.json";
-/// 2 since the field's grid vertices moved to the cell centres (`.field` version 3): an older
-/// checkpoint's field is refused here, with the way out, rather than by the field file.
-const VERSION: u32 = 2;
+/// 3 since a region's grid has a resolution per axis (`.field` version 4; 2 since its vertices
+/// moved to the cell centres, version 3): an older checkpoint's field is refused here, with
+/// the way out, rather than by the field file.
+const VERSION: u32 = 3;
 
 /// Which part of the run the checkpoint was taken in.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -816,8 +816,10 @@ fn run(
     let cache = dirs.textures();
     std::fs::create_dir_all(&cache).map_err(|e| Error::io(&cache, e))?;
     let mut textures = Vec::with_capacity(regions as usize);
+    let mut texels = crc32fast::Hasher::new();
     for r in 0..regions {
         let img = scene.decode_region_texture(r as usize)?;
+        texels.update(img.as_raw());
         let wrap = scene.regions()[r as usize].wrap;
         let path = cache.join(format!("{r}.tex"));
         textures.push(RegionTexture::new(
@@ -835,7 +837,8 @@ fn run(
     textures.iter().for_each(RegionTexture::release);
     stage_done(ctx, &mut report, progress, "read", t);
 
-    let mut fingerprint = fingerprint(scene_path, style_path, cfg, job.part.as_ref())?;
+    let scene_id = scene_identity(scene_path, &scene, texels.finalize())?;
+    let mut fingerprint = fingerprint(&scene_id, style_path, cfg, job.part.as_ref())?;
     if let Some(e) = edit {
         // The style file is the edited view; which view it is and what counts of it are not.
         let mask: Vec<u8> = e.mask.iter().map(|&m| (m * 255.0) as u8).collect();
@@ -1176,18 +1179,25 @@ pub(crate) fn check_planned_scene(scene: &RenderScene, planned: &str) -> Result<
     Ok(())
 }
 
-/// CRC-32 of a scene's main file, `scene` itself or a folder's `tileset.json`, for a resume's
-/// fingerprint: its other files count only through what it holds (sizes, bounds, names), which
-/// a re-export changes. (A job's shards also check the scene as read, [`check_planned_scene`].)
-fn scene_crc(scene: &Path) -> Result<u32> {
-    let file = stylecity_tiles::scene::main_file(scene);
+/// The scene's part of a resume's fingerprint, three CRC-32s: of its main file (`scene` itself
+/// or a folder's `tileset.json`: materials and samplers, which the scene as read does not
+/// keep), of the scene as read ([`RenderScene::content_crc`], what a job's shards check,
+/// [`check_planned_scene`]: a tile replaced under an unchanged `tileset.json`), and of the
+/// decoded texels of its textures, `texels` (a texture repainted at the same size).
+fn scene_identity(path: &Path, scene: &RenderScene, texels: u32) -> Result<String> {
+    let file = stylecity_tiles::scene::main_file(path);
     let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;
-    Ok(crc32fast::hash(&bytes))
+    let main = crc32fast::hash(&bytes);
+    Ok(format!(
+        "{main:08x}/{:08x}/{texels:08x}",
+        scene.content_crc()
+    ))
 }
 
-/// The run's identity: a resume must see the same inputs, settings and part of the scene.
+/// The run's identity: a resume must see the same inputs (`scene`, from [`scene_identity`]),
+/// settings and part of the scene.
 fn fingerprint(
-    scene: &Path,
+    scene: &str,
     style: &Path,
     cfg: &StylizeConfig,
     part: Option<&Part<'_>>,
@@ -1213,8 +1223,7 @@ fn fingerprint(
         ]
     );
     Ok(format!(
-        "scene={:08x} style={:08x} settings={:08x}{part}",
-        scene_crc(scene)?,
+        "scene={scene} style={:08x} settings={:08x}{part}",
         hash(style)?,
         crc32fast::hash(
             format!(
@@ -1378,7 +1387,7 @@ mod tests {
             std::fs::write(&p, bytes).unwrap();
             p
         };
-        let (scene, style) = (file("a.gltf", b"{}"), file("s.png", b"style"));
+        let (scene, style) = ("scene", file("s.png", b"style"));
         let labels_here = file("labels.png", b"classes");
         // A job folder moved elsewhere: the same labels at another path.
         let labels_moved = file("moved.png", b"classes");
@@ -1386,7 +1395,7 @@ mod tests {
             style_labels: Some(labels.to_path_buf()),
             ..StylizeConfig::default()
         };
-        let print = |cfg: &StylizeConfig| fingerprint(&scene, &style, cfg, None).unwrap();
+        let print = |cfg: &StylizeConfig| fingerprint(scene, &style, cfg, None).unwrap();
         assert_eq!(print(&with(&labels_here)), print(&with(&labels_moved)));
         // Other labels are another run; so are none at all.
         let other = file("other.png", b"other classes");
@@ -1394,7 +1403,7 @@ mod tests {
         assert_ne!(print(&with(&labels_here)), print(&StylizeConfig::default()));
         // A missing file is an error that names it, not a fingerprint that ignores it.
         let gone = dir.path().join("gone.png");
-        let err = fingerprint(&scene, &style, &with(&gone), None).unwrap_err();
+        let err = fingerprint(scene, &style, &with(&gone), None).unwrap_err();
         assert!(err.to_string().contains("gone.png"), "{err}");
     }
 
@@ -1408,10 +1417,9 @@ mod tests {
         };
         assert_eq!(gram.loss_config().style, StyleKind::Gram);
         let dir = tempfile::tempdir().unwrap();
-        let (scene, style) = (dir.path().join("s.glb"), dir.path().join("t.png"));
-        std::fs::write(&scene, b"scene").unwrap();
+        let style = dir.path().join("t.png");
         std::fs::write(&style, b"style").unwrap();
-        let print = |cfg: &StylizeConfig| fingerprint(&scene, &style, cfg, None).unwrap();
+        let print = |cfg: &StylizeConfig| fingerprint("scene", &style, cfg, None).unwrap();
         assert_ne!(
             print(&base),
             print(&gram),

@@ -26,11 +26,12 @@ fn small(mlp_per_region: bool) -> FieldConfig {
         mlp_per_region,
         region_grids: vec![
             RegionGrid {
-                finest_resolution: 40,
+                finest: [40, 40],
                 log2_table: 8,
             },
+            // A non-square texture's grid: its axes' resolutions differ at every level.
             RegionGrid {
-                finest_resolution: 23,
+                finest: [23, 9],
                 log2_table: 6,
             },
         ],

@@ -324,8 +324,8 @@ fn stylize_mixed_tileset_sizes_each_region_from_its_texture() {
     }
     let c = &field.config;
     // Regions in (file, image) order: child.glb's 16×16, then textured.glb's 64×48.
-    let finest: Vec<u32> = c.region_grids.iter().map(|g| g.finest_resolution).collect();
-    assert_eq!(finest, [16, 64]);
+    let finest: Vec<[u32; 2]> = c.region_grids.iter().map(|g| g.finest).collect();
+    assert_eq!(finest, [[16, 16], [64, 48]]);
     for (g, texels) in c.region_grids.iter().zip([16 * 16, 64 * 48]) {
         let floats = c.grid_floats(*g) as f64;
         assert!(
