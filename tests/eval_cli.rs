@@ -63,6 +63,7 @@ fn eval_of_identical_folders_is_perfect() {
     assert_eq!(figures["essim"], 1.0);
     assert_eq!(figures["perceptual"], 0.0);
     assert_eq!(figures["edge_energy_ratio"], 1.0);
+    assert_eq!(figures["relative_edge_energy_ratio"], 1.0);
     assert_eq!(figures["style_before"], figures["style_after"]);
     assert!(figures["style_after"].as_f64().unwrap() > 0.0);
 }

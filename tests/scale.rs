@@ -127,13 +127,15 @@ fn grids_follow_each_texture_and_the_budget() {
         ..FieldConfig::default()
     };
     // One cell per texel along each axis; under the base resolution (16), the base along the
-    // longer side, in the texture's aspect (rounded up).
+    // longer side, and over the 65535 cells a level holds that many, in the texture's aspect
+    // (rounded up).
     let sizes = [
         ((1024u32, 1024u32), [1024, 1024]),
         ((640, 480), [640, 480]),
         ((250, 250), [250, 250]),
         ((300, 1000), [300, 1000]),
         ((7, 3), [16, 7]),
+        ((70_000, 100), [65_535, 94]),
     ];
     for ((w, h), finest) in sizes {
         for budget in [0.1, 0.5, 2.0] {

@@ -251,7 +251,10 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     } else {
         ""
     };
-    eprintln!("pair  essim  perceptual  style_before  style_after  edge_ratio{clip_columns}");
+    eprintln!(
+        "pair  essim  perceptual  style_before  style_after  edge_ratio  relative_edge_ratio\
+         {clip_columns}"
+    );
     for Pair {
         before: b,
         after,
@@ -279,12 +282,13 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
         }
         let name = b.file_stem().and_then(|n| n.to_str()).unwrap_or_default();
         eprintln!(
-            "{name}  {:.4}  {:.4}  {:.4}  {:.4}  {:.4}{clip}",
+            "{name}  {:.4}  {:.4}  {:.4}  {:.4}  {:.4}  {:.4}{clip}",
             f.essim,
             f.perceptual,
             f.style_before,
             f.style_after,
-            f.edge_energy_after / f.edge_energy_before
+            f.edge_energy_after / f.edge_energy_before,
+            f.relative_edge_energy_after / f.relative_edge_energy_before
         );
         figures.push(f);
     }
@@ -298,6 +302,10 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
     m.insert("style_before".into(), round(s.style_before));
     m.insert("style_after".into(), round(s.style_after));
     m.insert("edge_energy_ratio".into(), round(s.edge_energy_ratio));
+    m.insert(
+        "relative_edge_energy_ratio".into(),
+        round(s.relative_edge_energy_ratio),
+    );
     m.insert("labelled_pairs".into(), json!(labelled));
     if let (Some(scorer), Some(text)) = (&scorer, &a.text) {
         m.insert("clip_score_before".into(), round(clip_score(&clip_before)));

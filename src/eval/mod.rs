@@ -8,7 +8,11 @@
 //! - **style distance**: the mean/std style term at weight 1 (relu2_1, relu3_1, relu4_1) of the
 //!   before and of the after image against the style image, so that the two can be compared.
 //! - **edge energy**: the mean squared Sobel magnitude; the ratio after/before says whether the
-//!   restyle kept the befores' sharpness (1) or blurred them (< 1).
+//!   restyle kept the befores' sharpness (1) or blurred them (< 1). It also falls with contrast:
+//!   a view darkened evenly to half keeps a quarter of it, every edge as sharp as before.
+//! - **relative edge energy**: the same of the log luma's Sobel map, whose edges are each
+//!   step's ratio (Weber contrast) rather than its difference, so that darkening or a palette of
+//!   lower contrast leaves its ratio after/before near 1 and a blur still lowers it.
 //! - **per-class colour** ([`ClassColours`], with the views' and the style's labels): for each
 //!   class that the views and the style image both have (sky aside: the renders' sky is a
 //!   backdrop, not texture), the CIELAB distance (ΔE*ab, CIE 1976) of the befores' and of the
@@ -47,6 +51,10 @@ pub struct PairFigures {
     pub edge_energy_before: f64,
     /// Mean squared Sobel magnitude of the after image.
     pub edge_energy_after: f64,
+    /// Mean squared Sobel magnitude of the before image's log luma ([`log_luma`]).
+    pub relative_edge_energy_before: f64,
+    /// Mean squared Sobel magnitude of the after image's log luma.
+    pub relative_edge_energy_after: f64,
 }
 
 /// The figures of a set of pairs: means over the pairs, and the ratio of the summed edge energies.
@@ -65,8 +73,10 @@ pub struct Summary {
     /// Mean style distance of the afters.
     pub style_after: f64,
     /// Summed after edge energy over summed before edge energy: 1 keeps the sharpness, below 1
-    /// blurs (1 when both are flat).
+    /// blurs or lowers the contrast (1 when both are flat).
     pub edge_energy_ratio: f64,
+    /// The same ratio of the relative edge energies: below 1 blurs, whatever the contrast.
+    pub relative_edge_energy_ratio: f64,
 }
 
 impl Summary {
@@ -80,7 +90,11 @@ impl Summary {
         let mean =
             |f: fn(&PairFigures) -> f64| pairs.iter().map(f).sum::<f64>() / pairs.len() as f64;
         let energy = |f: fn(&PairFigures) -> f64| pairs.iter().map(f).sum::<f64>();
-        let before = energy(|p| p.edge_energy_before);
+        // Flat befores have no edges to keep: their ratio is 1 when the afters are flat too.
+        let ratio = |before: f64, after: f64| match before {
+            0.0 => (after == 0.0) as u8 as f64,
+            b => after / b,
+        };
         Ok(Summary {
             pairs: pairs.len(),
             essim: mean(|p| p.essim),
@@ -88,11 +102,14 @@ impl Summary {
             perceptual: mean(|p| p.perceptual),
             style_before: mean(|p| p.style_before),
             style_after: mean(|p| p.style_after),
-            // Flat befores have no edges to keep: their ratio is 1 when the afters are flat too.
-            edge_energy_ratio: match before {
-                0.0 => (energy(|p| p.edge_energy_after) == 0.0) as u8 as f64,
-                b => energy(|p| p.edge_energy_after) / b,
-            },
+            edge_energy_ratio: ratio(
+                energy(|p| p.edge_energy_before),
+                energy(|p| p.edge_energy_after),
+            ),
+            relative_edge_energy_ratio: ratio(
+                energy(|p| p.relative_edge_energy_before),
+                energy(|p| p.relative_edge_energy_after),
+            ),
         })
     }
 }
@@ -130,6 +147,8 @@ impl<'w> Evaluator<'w> {
             )));
         }
         let (edges_before, edges_after) = (sobel(before), sobel(after));
+        let (w, h) = (size.0 as usize, size.1 as usize);
+        let relative = |img: &Rgb| edge_energy(&sobel_of(&log_luma(img), w, h));
         let at = match self.losses.iter().position(|(s, ..)| *s == size) {
             Some(at) => at,
             None => {
@@ -165,6 +184,8 @@ impl<'w> Evaluator<'w> {
             style_after: of_after.style as f64,
             edge_energy_before: edge_energy(&edges_before),
             edge_energy_after: edge_energy(&edges_after),
+            relative_edge_energy_before: relative(before),
+            relative_edge_energy_after: relative(after),
         })
     }
 }
@@ -258,15 +279,33 @@ fn lab_of_stored(rgb: [f32; 3]) -> [f64; 3] {
     linear_to_lab(rgb.map(|v| srgb_to_linear(v.clamp(0.0, 1.0)))).map(f64::from)
 }
 
-/// The Sobel gradient magnitude of the luma (Rec. 601 weights on the stored values), borders
-/// clamped, scaled so that a unit step edge gives 1.
-pub fn sobel(img: &Rgb) -> Vec<f32> {
-    let (w, h) = (img.width as usize, img.height as usize);
-    let luma: Vec<f32> = img
-        .data
-        .chunks_exact(3)
+/// The luma of each pixel: Rec. 601 weights on the stored (sRGB-encoded) values.
+pub fn luma(img: &Rgb) -> Vec<f32> {
+    (img.data.chunks_exact(3))
         .map(|c| 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2])
-        .collect();
+        .collect()
+}
+
+/// What [`log_luma`] adds before the logarithm: 5 of the 8-bit steps, so that a step's ratio
+/// counts where the luma is well above the quantisation (one step up from black reads
+/// ln(1 + 0.0039/0.02) ≈ 0.18, not infinity) and darkening by half keeps about 0.9 of the
+/// relative edge energy at mid-grey.
+pub const LOG_LUMA_EPS: f32 = 0.02;
+
+/// ln(luma + [`LOG_LUMA_EPS`]) of each pixel: its Sobel map holds the ratios across edges.
+pub fn log_luma(img: &Rgb) -> Vec<f32> {
+    luma(img).iter().map(|y| (y + LOG_LUMA_EPS).ln()).collect()
+}
+
+/// The Sobel gradient magnitude of the luma, borders clamped, scaled so that a unit step edge
+/// gives 1.
+pub fn sobel(img: &Rgb) -> Vec<f32> {
+    sobel_of(&luma(img), img.width as usize, img.height as usize)
+}
+
+/// The Sobel gradient magnitude of a `w`×`h` single-channel image (row-major), borders clamped,
+/// scaled so that a unit step edge gives 1.
+pub fn sobel_of(luma: &[f32], w: usize, h: usize) -> Vec<f32> {
     let at = |x: isize, y: isize| {
         let x = x.clamp(0, w as isize - 1) as usize;
         let y = y.clamp(0, h as isize - 1) as usize;
@@ -415,9 +454,47 @@ mod tests {
             style_after: 1.0,
             edge_energy_before: before,
             edge_energy_after: after,
+            relative_edge_energy_before: 2.0 * after,
+            relative_edge_energy_after: before,
         };
         let s = Summary::of(&[pair(1.0, 0.5), pair(3.0, 3.0)]).unwrap();
         assert_eq!((s.pairs, s.edge_energy_ratio, s.essim_min), (2, 0.875, 0.5));
+        assert_eq!(s.relative_edge_energy_ratio, 4.0 / 7.0);
+        // Flat before and after: nothing was lost.
+        let flat = Summary::of(&[pair(0.0, 0.0)]).unwrap();
+        assert_eq!(
+            (flat.edge_energy_ratio, flat.relative_edge_energy_ratio),
+            (1.0, 1.0)
+        );
         assert!(Summary::of(&[]).is_err());
+    }
+
+    /// Halving a view's luma quarters its edge energy and leaves nearly all of the relative
+    /// one; a blur lowers both.
+    #[test]
+    fn darkening_lowers_the_edge_energy_but_not_the_relative_one() {
+        let (w, h) = (32u32, 24u32);
+        let pattern = |x: u32, y: u32| 0.3 + 0.3 * ((x / 3 + y / 2) % 3) as f32;
+        let view = grey(w, h, pattern);
+        let darker = grey(w, h, |x, y| 0.5 * pattern(x, y));
+        let blurred = grey(w, h, |x, y| {
+            let near = |d: u32, n: u32| d.saturating_sub(1)..(d + 2).min(n);
+            let cells: Vec<f32> = (near(y, h))
+                .flat_map(|y| near(x, w).map(move |x| pattern(x, y)))
+                .collect();
+            cells.iter().sum::<f32>() / cells.len() as f32
+        });
+        let energy = |img: &Rgb| edge_energy(&sobel(img));
+        let relative = |img: &Rgb| edge_energy(&sobel_of(&log_luma(img), w as usize, h as usize));
+        let darkened = energy(&darker) / energy(&view);
+        assert!((darkened - 0.25).abs() < 1e-4, "{darkened}");
+        let kept = relative(&darker) / relative(&view);
+        assert!((0.85..1.0).contains(&kept), "{kept}");
+        for (what, ratio) in [
+            ("edge", energy(&blurred) / energy(&view)),
+            ("relative edge", relative(&blurred) / relative(&view)),
+        ] {
+            assert!(ratio < 0.8, "a blur keeps {ratio} of the {what} energy");
+        }
     }
 }

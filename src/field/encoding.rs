@@ -47,7 +47,7 @@ pub struct Level {
 pub(super) const LOG2_TABLE: std::ops::RangeInclusive<u32> = 4..=24;
 
 /// The most cells a level has along an axis: [`Level::cells`] holds each in 16 bits.
-pub(super) const MAX_CELLS: u32 = u16::MAX as u32;
+pub const MAX_CELLS: u32 = u16::MAX as u32;
 
 impl FieldConfig {
     /// Region `region`'s grid shape: its `region_grids` entry, or the shared one.
@@ -124,12 +124,13 @@ impl FieldConfig {
 
     /// The grid a `width`×`height` texture gets when its tables may hold `budget` parameters
     /// per texel: the finest level makes one cell per texel (a texture whose longer side is
-    /// under the base resolution gets the base along it, in its aspect), and the table is the
+    /// under the base resolution gets the base along it, and one over [`MAX_CELLS`] that many,
+    /// each in its aspect: its hashed tables hold far fewer entries anyway), and the table is the
     /// largest, up to 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4
     /// if none does). Past the size at which every level is dense a larger table adds nothing,
     /// so the search stops there.
     pub fn grid_for_texels(&self, width: u32, height: u32, budget: f64) -> RegionGrid {
-        let long = width.max(height).max(self.base_resolution);
+        let long = width.max(height).max(self.base_resolution).min(MAX_CELLS);
         let limit = budget * width as f64 * height as f64;
         let mut grid = RegionGrid::in_aspect(width, height, long, *LOG2_TABLE.start());
         for log2_table in LOG2_TABLE.start() + 1..=self.log2_table.min(*LOG2_TABLE.end()) {

@@ -39,7 +39,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use encoding::{LOG2_TABLE, MAX_CELLS};
+use encoding::LOG2_TABLE;
+pub use encoding::MAX_CELLS;
 
 /// Everything that fixes the shape of a field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -52,8 +53,8 @@ pub struct FieldConfig {
     /// log2 of the hash table size per level, for every region without its own `region_grids`
     /// entry.
     pub log2_table: u32,
-    /// Grid resolution of the coarsest level, in cells per side; the levels grow geometrically
-    /// from it to the finest.
+    /// Grid resolution of the coarsest level along a grid's longer axis, in cells; the levels
+    /// grow geometrically from it to the finest, the shorter axis in the finest level's aspect.
     pub base_resolution: u32,
     /// Grid resolution of the finest level along both axes, for every region without its own
     /// `region_grids` entry (a square grid).
@@ -152,11 +153,17 @@ impl FieldConfig {
                 return bad(format!("--log2-table {}: use 4 to 24", g.log2_table));
             }
             let [u, v] = g.finest;
-            if self.base_resolution < 1 || u.max(v) < self.base_resolution || u.min(v) < 1 {
+            if self.base_resolution < 1 || u.max(v) < self.base_resolution {
                 return bad(format!(
                     "grid resolutions {} to {u}x{v}: the finest level's longer side must be at \
                      least the base",
                     self.base_resolution
+                ));
+            }
+            if u.min(v) < 2 {
+                return bad(format!(
+                    "a finest level of {u}x{v} cells: a bilinear cell needs 2 vertices along \
+                     each axis"
                 ));
             }
             if u.max(v) > MAX_CELLS {

@@ -219,7 +219,7 @@ impl Checkpoints {
                 &path,
                 format!(
                     "checkpoint version {} but this build writes {VERSION}; start afresh in \
-                     another --out folder",
+                     another --out folder (for a job's shard: remove the shard's folder)",
                     state.version
                 ),
             ));

@@ -1181,9 +1181,10 @@ pub(crate) fn check_planned_scene(scene: &RenderScene, planned: &str) -> Result<
 
 /// The scene's part of a resume's fingerprint, three CRC-32s: of its main file (`scene` itself
 /// or a folder's `tileset.json`: materials and samplers, which the scene as read does not
-/// keep), of the scene as read ([`RenderScene::content_crc`], what a job's shards check,
-/// [`check_planned_scene`]: a tile replaced under an unchanged `tileset.json`), and of the
-/// decoded texels of its textures, `texels` (a texture repainted at the same size).
+/// keep), of the scene as read ([`RenderScene::content_crc`], the check a job's shards make
+/// of the whole scene, [`check_planned_scene`]; here of the shard's part: a tile replaced under
+/// an unchanged `tileset.json`), and of the decoded texels of its textures, `texels` (a texture
+/// repainted at the same size).
 fn scene_identity(path: &Path, scene: &RenderScene, texels: u32) -> Result<String> {
     let file = stylecity_tiles::scene::main_file(path);
     let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;

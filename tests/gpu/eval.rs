@@ -52,6 +52,10 @@ fn eval_of_identical_views_is_perfect_and_blur_is_not() {
         "a city photo is not the style photo"
     );
     assert_eq!(same.edge_energy_before, same.edge_energy_after);
+    assert_eq!(
+        same.relative_edge_energy_before,
+        same.relative_edge_energy_after
+    );
 
     let blurred = eval.pair(&view, &blur(&view)).unwrap();
     assert!(
@@ -62,6 +66,11 @@ fn eval_of_identical_views_is_perfect_and_blur_is_not() {
     assert!(blurred.perceptual > 0.0);
     let ratio = blurred.edge_energy_after / blurred.edge_energy_before;
     assert!(ratio < 0.8, "a blur keeps {ratio} of the edge energy");
+    let relative = blurred.relative_edge_energy_after / blurred.relative_edge_energy_before;
+    assert!(
+        relative < 0.8,
+        "a blur keeps {relative} of the relative edge energy"
+    );
     assert!(eval
         .pair(&view, &photo("city_overcast.png", 48, 64))
         .is_err());
