@@ -9,7 +9,9 @@ use anyhow::{bail, Context as _};
 use image::imageops::FilterType;
 use serde_json::{json, Map};
 use stylecity::eval::lod::lod_delta;
-use stylecity::eval::{class_distances, ClassColours, Evaluator, PairFigures, Summary};
+use stylecity::eval::{
+    class_distances, energy_ratio, ClassColours, Evaluator, PairFigures, Summary,
+};
 use stylecity::labels;
 use stylecity::render::plan::ViewPlan;
 use stylecity::render::sampler::Texels;
@@ -287,8 +289,8 @@ pub fn run(global: &Global, a: &EvalArgs) -> anyhow::Result<()> {
             f.perceptual,
             f.style_before,
             f.style_after,
-            f.edge_energy_after / f.edge_energy_before,
-            f.relative_edge_energy_after / f.relative_edge_energy_before
+            energy_ratio(f.edge_energy_before, f.edge_energy_after),
+            energy_ratio(f.relative_edge_energy_before, f.relative_edge_energy_after)
         );
         figures.push(f);
     }

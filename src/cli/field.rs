@@ -55,7 +55,8 @@ pub struct FitArgs {
     #[arg(long = "base-resolution", default_value_t = 16)]
     base_resolution: u32,
     /// Cells of the finest grid level along the texture's larger side, the other side in the
-    /// texture's aspect (default: the larger side, one cell per texel, up to 65535).
+    /// texture's aspect (default: the larger side, one cell per texel, at least the base
+    /// resolution and at most 65535).
     #[arg(long)]
     finest: Option<u32>,
     /// MLP width: 16, 32 or 64.
@@ -234,8 +235,10 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     let ctx = global.context()?;
     let mut source = Source::open(&ctx, a)?;
     let (tw, th) = source.size();
-    // An atlas may be wider than a level can be; its hashed tables hold far fewer entries.
-    let finest = a.finest.unwrap_or(tw.max(th).min(field::MAX_CELLS));
+    // As stylize sizes a grid: at least the base, and an atlas may be wider than a level can
+    // be (its hashed tables hold far fewer entries anyway).
+    let finest =
+        (a.finest).unwrap_or_else(|| tw.max(th).max(a.base_resolution).min(field::MAX_CELLS));
     let config = FieldConfig {
         levels: a.levels,
         features: a.features,

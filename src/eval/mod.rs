@@ -11,8 +11,9 @@
 //!   restyle kept the befores' sharpness (1) or blurred them (< 1). It also falls with contrast:
 //!   a view darkened evenly to half keeps a quarter of it, every edge as sharp as before.
 //! - **relative edge energy**: the same of the log luma's Sobel map, whose edges are each
-//!   step's ratio (Weber contrast) rather than its difference, so that darkening or a palette of
-//!   lower contrast leaves its ratio after/before near 1 and a blur still lowers it.
+//!   step's ratio (Weber contrast) rather than its difference, so that an even darkening of mid
+//!   and bright content leaves its ratio after/before near 1, while a blur lowers it, and so
+//!   does a contrast squeezed towards the mean (a grey veil over the view).
 //! - **per-class colour** ([`ClassColours`], with the views' and the style's labels): for each
 //!   class that the views and the style image both have (sky aside: the renders' sky is a
 //!   backdrop, not texture), the CIELAB distance (ΔE*ab, CIE 1976) of the befores' and of the
@@ -75,7 +76,8 @@ pub struct Summary {
     /// Summed after edge energy over summed before edge energy: 1 keeps the sharpness, below 1
     /// blurs or lowers the contrast (1 when both are flat).
     pub edge_energy_ratio: f64,
-    /// The same ratio of the relative edge energies: below 1 blurs, whatever the contrast.
+    /// The same ratio of the relative edge energies: near 1 under an even darkening of mid and
+    /// bright content, below 1 under a blur or a veil that squeezes the contrast.
     pub relative_edge_energy_ratio: f64,
 }
 
@@ -90,11 +92,6 @@ impl Summary {
         let mean =
             |f: fn(&PairFigures) -> f64| pairs.iter().map(f).sum::<f64>() / pairs.len() as f64;
         let energy = |f: fn(&PairFigures) -> f64| pairs.iter().map(f).sum::<f64>();
-        // Flat befores have no edges to keep: their ratio is 1 when the afters are flat too.
-        let ratio = |before: f64, after: f64| match before {
-            0.0 => (after == 0.0) as u8 as f64,
-            b => after / b,
-        };
         Ok(Summary {
             pairs: pairs.len(),
             essim: mean(|p| p.essim),
@@ -102,11 +99,11 @@ impl Summary {
             perceptual: mean(|p| p.perceptual),
             style_before: mean(|p| p.style_before),
             style_after: mean(|p| p.style_after),
-            edge_energy_ratio: ratio(
+            edge_energy_ratio: energy_ratio(
                 energy(|p| p.edge_energy_before),
                 energy(|p| p.edge_energy_after),
             ),
-            relative_edge_energy_ratio: ratio(
+            relative_edge_energy_ratio: energy_ratio(
                 energy(|p| p.relative_edge_energy_before),
                 energy(|p| p.relative_edge_energy_after),
             ),
@@ -187,6 +184,15 @@ impl<'w> Evaluator<'w> {
             relative_edge_energy_before: relative(before),
             relative_edge_energy_after: relative(after),
         })
+    }
+}
+
+/// After over before of two edge energies. Flat befores have no edges to keep and no ratio: 1
+/// when the afters are flat too, else 0.
+pub fn energy_ratio(before: f64, after: f64) -> f64 {
+    match before {
+        0.0 => (after == 0.0) as u8 as f64,
+        b => after / b,
     }
 }
 

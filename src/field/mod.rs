@@ -153,7 +153,13 @@ impl FieldConfig {
                 return bad(format!("--log2-table {}: use 4 to 24", g.log2_table));
             }
             let [u, v] = g.finest;
-            if self.base_resolution < 1 || u.max(v) < self.base_resolution {
+            if !(1..=MAX_CELLS).contains(&self.base_resolution) {
+                return bad(format!(
+                    "--base-resolution {}: use 1 to {MAX_CELLS}",
+                    self.base_resolution
+                ));
+            }
+            if u.max(v) < self.base_resolution {
                 return bad(format!(
                     "grid resolutions {} to {u}x{v}: the finest level's longer side must be at \
                      least the base",
