@@ -336,6 +336,39 @@ mod tests {
     }
 
     #[test]
+    fn grids_a_level_cannot_hold_are_refused_by_name() {
+        let ok = FieldConfig {
+            levels: 4,
+            log2_table: 8,
+            finest_resolution: 40,
+            width: 16,
+            ..FieldConfig::default()
+        };
+        ok.validate().unwrap();
+        let grid = |finest| FieldConfig {
+            region_grids: vec![RegionGrid {
+                finest,
+                log2_table: 8,
+            }],
+            ..ok.clone()
+        };
+        grid([40, 2]).validate().unwrap();
+        let base = FieldConfig {
+            base_resolution: 70_000,
+            ..ok.clone()
+        };
+        for (cfg, needle) in [
+            (grid([40, 1]), "2 vertices along each axis"),
+            (grid([8, 8]), "at least the base"),
+            (grid([70_000, 40]), "at most 65535 along an axis"),
+            (base, "--base-resolution 70000: use 1 to 65535"),
+        ] {
+            let err = cfg.validate().unwrap_err().to_string();
+            assert!(err.contains(needle), "{needle}: {err}");
+        }
+    }
+
+    #[test]
     fn initialisation_in_pieces_is_the_whole_one() {
         for mlp_per_region in [false, true] {
             let config = FieldConfig {
