@@ -235,10 +235,8 @@ fn fit(global: &Global, a: &FitArgs) -> anyhow::Result<()> {
     let ctx = global.context()?;
     let mut source = Source::open(&ctx, a)?;
     let (tw, th) = source.size();
-    // As stylize sizes a grid: at least the base, and an atlas may be wider than a level can
-    // be (its hashed tables hold far fewer entries anyway).
-    let finest =
-        (a.finest).unwrap_or_else(|| tw.max(th).max(a.base_resolution).min(field::MAX_CELLS));
+    // As stylize sizes a grid.
+    let finest = (a.finest).unwrap_or_else(|| RegionGrid::texel_side(tw, th, a.base_resolution));
     let config = FieldConfig {
         levels: a.levels,
         features: a.features,

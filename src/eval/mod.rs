@@ -143,9 +143,12 @@ impl<'w> Evaluator<'w> {
                 size.0, size.1, after.width, after.height
             )));
         }
-        let (edges_before, edges_after) = (sobel(before), sobel(after));
+        // Each image's luma once, for both edge maps.
         let (w, h) = (size.0 as usize, size.1 as usize);
-        let relative = |img: &Rgb| edge_energy(&sobel_of(&log_luma(img), w, h));
+        let (luma_before, luma_after) = (luma(before), luma(after));
+        let (edges_before, edges_after) =
+            (sobel_of(&luma_before, w, h), sobel_of(&luma_after, w, h));
+        let relative = |y: &[f32]| edge_energy(&sobel_of(&log_luma(y), w, h));
         let at = match self.losses.iter().position(|(s, ..)| *s == size) {
             Some(at) => at,
             None => {
@@ -181,8 +184,8 @@ impl<'w> Evaluator<'w> {
             style_after: of_after.style as f64,
             edge_energy_before: edge_energy(&edges_before),
             edge_energy_after: edge_energy(&edges_after),
-            relative_edge_energy_before: relative(before),
-            relative_edge_energy_after: relative(after),
+            relative_edge_energy_before: relative(&luma_before),
+            relative_edge_energy_after: relative(&luma_after),
         })
     }
 }
@@ -298,15 +301,10 @@ pub fn luma(img: &Rgb) -> Vec<f32> {
 /// relative edge energy at mid-grey.
 pub const LOG_LUMA_EPS: f32 = 0.02;
 
-/// ln(luma + [`LOG_LUMA_EPS`]) of each pixel: its Sobel map holds the ratios across edges.
-pub fn log_luma(img: &Rgb) -> Vec<f32> {
-    luma(img).iter().map(|y| (y + LOG_LUMA_EPS).ln()).collect()
-}
-
-/// The Sobel gradient magnitude of the luma, borders clamped, scaled so that a unit step edge
-/// gives 1.
-pub fn sobel(img: &Rgb) -> Vec<f32> {
-    sobel_of(&luma(img), img.width as usize, img.height as usize)
+/// ln(luma + [`LOG_LUMA_EPS`]) of each pixel's [`luma`]: its Sobel map holds the ratios across
+/// edges.
+pub fn log_luma(luma: &[f32]) -> Vec<f32> {
+    luma.iter().map(|y| (y + LOG_LUMA_EPS).ln()).collect()
 }
 
 /// The Sobel gradient magnitude of a `w`×`h` single-channel image (row-major), borders clamped,
@@ -393,6 +391,11 @@ mod tests {
             height: h,
             data,
         }
+    }
+
+    /// The Sobel map of an image's luma, as [`Evaluator::pair`] takes it.
+    fn sobel(img: &Rgb) -> Vec<f32> {
+        sobel_of(&luma(img), img.width as usize, img.height as usize)
     }
 
     #[test]
@@ -491,7 +494,8 @@ mod tests {
             cells.iter().sum::<f32>() / cells.len() as f32
         });
         let energy = |img: &Rgb| edge_energy(&sobel(img));
-        let relative = |img: &Rgb| edge_energy(&sobel_of(&log_luma(img), w as usize, h as usize));
+        let relative =
+            |img: &Rgb| edge_energy(&sobel_of(&log_luma(&luma(img)), w as usize, h as usize));
         let darkened = energy(&darker) / energy(&view);
         assert!((darkened - 0.25).abs() < 1e-4, "{darkened}");
         let kept = relative(&darker) / relative(&view);

@@ -16,6 +16,13 @@ pub struct RegionGrid {
 }
 
 impl RegionGrid {
+    /// Cells along the longer side of the finest level a `width`×`height` texture gets: one per
+    /// texel, at least `base` (the coarsest level's), at most [`MAX_CELLS`] (its hashed tables
+    /// hold far fewer entries anyway).
+    pub fn texel_side(width: u32, height: u32, base: u32) -> u32 {
+        width.max(height).max(base).min(MAX_CELLS)
+    }
+
     /// A grid of 2^`log2_table`-entry tables whose finest level has `long` cells along a
     /// `width`×`height` texture's longer side and the texture's aspect along the other
     /// (rounded up, at least 2): with `long` the longer side, one cell per texel.
@@ -123,14 +130,13 @@ impl FieldConfig {
     }
 
     /// The grid a `width`×`height` texture gets when its tables may hold `budget` parameters
-    /// per texel: the finest level makes one cell per texel (a texture whose longer side is
-    /// under the base resolution gets the base along it, and one over [`MAX_CELLS`] that many,
-    /// each in its aspect: its hashed tables hold far fewer entries anyway), and the table is the
-    /// largest, up to 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4
-    /// if none does). Past the size at which every level is dense a larger table adds nothing,
-    /// so the search stops there.
+    /// per texel: the finest level makes one cell per texel ([`RegionGrid::texel_side`] along
+    /// the longer side, the other in its aspect), and the table is the largest, up to
+    /// 2^`log2_table`, whose grid stays within `budget`·width·height floats (2^4 if none does).
+    /// Past the size at which every level is dense a larger table adds nothing, so the search
+    /// stops there.
     pub fn grid_for_texels(&self, width: u32, height: u32, budget: f64) -> RegionGrid {
-        let long = width.max(height).max(self.base_resolution).min(MAX_CELLS);
+        let long = RegionGrid::texel_side(width, height, self.base_resolution);
         let limit = budget * width as f64 * height as f64;
         let mut grid = RegionGrid::in_aspect(width, height, long, *LOG2_TABLE.start());
         for log2_table in LOG2_TABLE.start() + 1..=self.log2_table.min(*LOG2_TABLE.end()) {

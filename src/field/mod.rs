@@ -147,18 +147,18 @@ impl FieldConfig {
                 self.regions
             ));
         }
+        if !(1..=MAX_CELLS).contains(&self.base_resolution) {
+            return bad(format!(
+                "--base-resolution {}: use 1 to {MAX_CELLS}",
+                self.base_resolution
+            ));
+        }
         for r in 0..self.regions {
             let g = self.region_grid(r);
             if !LOG2_TABLE.contains(&g.log2_table) {
                 return bad(format!("--log2-table {}: use 4 to 24", g.log2_table));
             }
             let [u, v] = g.finest;
-            if !(1..=MAX_CELLS).contains(&self.base_resolution) {
-                return bad(format!(
-                    "--base-resolution {}: use 1 to {MAX_CELLS}",
-                    self.base_resolution
-                ));
-            }
             if u.max(v) < self.base_resolution {
                 return bad(format!(
                     "grid resolutions {} to {u}x{v}: the finest level's longer side must be at \
